@@ -1,0 +1,52 @@
+"""Device interfaces the closed loop talks to: the arm, the nose (sensor board), the clock.
+
+Each has a simulated implementation (oio_slam.sim) and a serial one (oio_slam.hardware); the
+same contract tests run against both.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from oio_slam.types import JointState, SensorSample
+
+
+@runtime_checkable
+class Arm(Protocol):
+    """A 5-joint arm: encoder readings in, joint targets out."""
+
+    joint_names: tuple[str, ...]
+
+    def read(self) -> JointState:
+        """The latest encoder reading."""
+        ...
+
+    def command(self, q_target_rad: np.ndarray) -> None:
+        """Move toward (5,) joint targets [rad]; speed/accel/jerk limits apply on the arm side."""
+        ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class Nose(Protocol):
+    """The fingertip sensor board: odour sensors with temperature/humidity beside each."""
+
+    def read(self) -> list[SensorSample]:
+        """All samples received since the previous call, oldest first."""
+        ...
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
+class Clock(Protocol):
+    """Trial time. The simulator's clock advances the simulated world when slept on."""
+
+    def now(self) -> float:
+        """Seconds since the trial started."""
+        ...
+
+    def sleep_until(self, t_s: float) -> None: ...

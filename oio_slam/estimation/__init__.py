@@ -1,0 +1,1 @@
+"""oio_slam.estimation."""

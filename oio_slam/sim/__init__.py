@@ -1,0 +1,1 @@
+"""The simulated world: plume models, sensor models, the simulated arm, scenarios."""

@@ -1,0 +1,137 @@
+"""Frozen dataclasses that cross stage boundaries (see ARCHITECTURE.md section 1).
+
+Arrays inside these records are never mutated after construction. Units are SI (seconds,
+metres, radians, volts, amperes) unless a field name says otherwise.
+Indices: k time step / pose, j landmark, i sensor channel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import gtsam
+import numpy as np
+
+SensorKind = Literal["mox", "ec"]
+
+
+@dataclass(frozen=True, slots=True)
+class JointState:
+    """One reading of the arm's joint encoders.
+
+    t_s: host time since trial start [s].
+    q_rad: (5,) arm joint angles [rad] in ArmModel.joint_names order.
+    ticks: (5,) raw encoder ticks when the reading came from an encoder, else None.
+    """
+
+    t_s: float
+    q_rad: np.ndarray
+    ticks: np.ndarray | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SensorSample:
+    """One raw reading of one fingertip odour sensor with its temperature/humidity neighbour.
+
+    kind "mox": value is the load-resistor voltage V_RL [V].
+    kind "ec": value is the chronoamperometric current [A], t_step_s the time since the
+    potential step [s] and step_id the index of that step (samples of one step share it).
+    temperature_c / humidity_pct are nan when the T/RH sample is missing.
+    """
+
+    t_s: float
+    sensor_id: int
+    kind: SensorKind
+    value: float
+    temperature_c: float = math.nan
+    humidity_pct: float = math.nan
+    t_step_s: float = math.nan
+    step_id: int = -1
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """Range evidence from one sensing action, ready for an estimator.
+
+    rssi: the olfactory RSSI [dB-like, larger = closer], from the log-distance model's view.
+    range_m / range_sigma_m: range to the source implied by rssi at the calibrated source
+    strength, and its 1-sigma.
+    value: the compensated olfactory value (resistance or current ratio) rssi came from.
+    bout: the bout detector fired on this sample (moving toward the source / odour hit).
+    warm: False when taken before the sensor's configured warm-up finished.
+    """
+
+    t_s: float
+    sensor_id: int
+    rssi: float
+    range_m: float
+    range_sigma_m: float
+    bout: bool
+    value: float
+    warm: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class Odometry:
+    """Relative fingertip motion between two encoder readings.
+
+    ee0_T_ee1: pose of the later fingertip frame in the earlier one.
+    covariance: (6, 6) in GTSAM's Pose3 tangent order [rotation, translation] [rad^2, m^2].
+    """
+
+    t0_s: float
+    t1_s: float
+    ee0_T_ee1: gtsam.Pose3
+    covariance: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    """What an estimator receives at time step k.
+
+    world_T_ee: fingertip pose from forward kinematics of this step's encoder reading (dead
+    reckoning; used for initial values, not as a measurement).
+    odometry: from step k-1 to k; None at k = 0.
+    observations: the frontend observations taken at this step (possibly none).
+    """
+
+    k: int
+    t_s: float
+    world_T_ee: gtsam.Pose3
+    odometry: Odometry | None
+    observations: tuple[Observation, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class Landmark:
+    """A candidate odour source.
+
+    position_m: (3,) world frame [m]; covariance_m2: (3, 3) marginal covariance [m^2].
+    source_strength: the log-distance model's A for this source (estimated or fixed).
+    rank: 0 is the best (least uncertain) landmark.
+    """
+
+    j: int
+    position_m: np.ndarray
+    covariance_m2: np.ndarray
+    source_strength: float
+    n_observations: int
+    rank: int = 0
+
+    @property
+    def sigma_m(self) -> float:
+        """sqrt of the largest eigenvalue of the marginal covariance [m]."""
+        return float(math.sqrt(max(float(np.linalg.eigvalsh(self.covariance_m2)[-1]), 0.0)))
+
+
+@dataclass(frozen=True, slots=True)
+class LandmarkBank:
+    """The estimator's candidate sources at one time, sorted best first (rank 0)."""
+
+    t_s: float
+    landmarks: tuple[Landmark, ...] = field(default_factory=tuple)
+
+    def best(self) -> Landmark | None:
+        return self.landmarks[0] if self.landmarks else None
