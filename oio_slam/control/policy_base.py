@@ -1,0 +1,85 @@
+"""The Policy protocol: every source-seeking controller takes the same input each step."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from oio_slam.errors import ConfigError
+from oio_slam.types import LandmarkBank, Observation
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Workspace:
+    """Where the fingertip may be sent: a cylindrical shell about the base z axis [m, rad].
+
+    The closed loop runs IK on every target, so this is a planning aid, not a safety limit.
+    """
+
+    r_min_m: float = 0.12
+    r_max_m: float = 0.42
+    z_min_m: float = 0.03
+    z_max_m: float = 0.40
+    azimuth_min_rad: float = -1.91986
+    azimuth_max_rad: float = 1.91986
+
+    def __post_init__(self) -> None:
+        if not (0 <= self.r_min_m < self.r_max_m):
+            raise ConfigError("workspace needs 0 <= r_min_m < r_max_m")
+        if not (self.z_min_m < self.z_max_m):
+            raise ConfigError("workspace needs z_min_m < z_max_m")
+        if not (self.azimuth_min_rad < self.azimuth_max_rad):
+            raise ConfigError("workspace needs azimuth_min_rad < azimuth_max_rad")
+
+    def clip(self, p_m: np.ndarray) -> np.ndarray:
+        """The point of the workspace nearest (in cylindrical coordinates) to p_m (3,)."""
+        r = float(np.hypot(p_m[0], p_m[1]))
+        az = float(np.arctan2(p_m[1], p_m[0]))
+        r = min(max(r, self.r_min_m), self.r_max_m)
+        az = min(max(az, self.azimuth_min_rad), self.azimuth_max_rad)
+        z = min(max(float(p_m[2]), self.z_min_m), self.z_max_m)
+        return np.array([r * np.cos(az), r * np.sin(az), z])
+
+
+@dataclass(frozen=True, slots=True)
+class PolicyInput:
+    """What a policy sees at step k.
+
+    world_t_ee: (3,) fingertip position from forward kinematics of the encoders [m].
+    world_t_sensors: (S, 3) sensor positions [m].
+    observations: frontend observations new at this step.
+    bank: the estimator's landmark bank (None for policies that run without an estimator).
+    """
+
+    k: int
+    t_s: float
+    world_t_ee: np.ndarray
+    world_t_sensors: np.ndarray
+    observations: tuple[Observation, ...] = ()
+    bank: LandmarkBank | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """A policy's decision: where the fingertip should go next.
+
+    world_t_target: (3,) fingertip target [m] (the loop solves IK for it).
+    done: the policy declares the source found (the loop still scores by ground truth).
+    """
+
+    world_t_target: np.ndarray
+    done: bool = False
+    note: str = field(default="")
+
+
+@runtime_checkable
+class Policy(Protocol):
+    name: str
+
+    def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
+        """Start a new trial from fingertip position world_t_ee0 (3,) [m]."""
+        ...
+
+    def act(self, inp: PolicyInput) -> Command: ...
