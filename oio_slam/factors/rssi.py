@@ -1,0 +1,113 @@
+"""Our RSSI factor: the log-distance model with the source strength as a variable.
+
+    rssi = A - 10 n log10(d),   d = |world_T_ee * ee_t_sensor - world_t_source|  [m]
+
+Variables: pose X(k) (Pose3, or Pose2 for planar datasets), landmark L(j) (Point3 / Point2),
+source strength A(j) (a 1-vector [dB]) and optionally the path-loss exponent n (a 1-vector).
+Residual (1,) [dB] = predicted - measured. Jacobians are analytic, chained from GTSAM's own
+compose/range H-argument overloads.
+
+An unknown multiplicative range bias s (r = s d) is the same model with n = 1:
+-10 log10(r) = -10 log10(s) - 10 log10(d), so A = -10 log10(s); see oio_slam.io.plaza.
+
+Degenerate case: below min_range_m the range is clamped and the geometric Jacobians are zero
+(the direction to a coincident source is undefined); the residual stays finite.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+
+from oio_slam.errors import MeasurementError
+
+_TEN_OVER_LN10 = 10.0 / math.log(10.0)
+
+
+def rssi_prediction(A_db: float, n: float, d_m: float) -> float:
+    """Predicted RSSI [dB] at distance d_m [m] for source strength A_db and exponent n."""
+    return A_db - 10.0 * n * math.log10(d_m)
+
+
+def range_from_rssi(rssi_db: float, A_db: float, n: float) -> float:
+    """Inverse log-distance model: range [m] at which a source of strength A gives rssi."""
+    return 10.0 ** ((A_db - rssi_db) / (10.0 * n))
+
+
+def rssi_sigma_to_range_sigma(sigma_db: float, range_m: float, n: float) -> float:
+    """First-order range 1-sigma [m] of an RSSI 1-sigma [dB] at range_m."""
+    return range_m * sigma_db / (_TEN_OVER_LN10 * n)
+
+
+def _check(rssi_db: float, n: float | None) -> None:
+    if not math.isfinite(rssi_db):
+        raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
+    if n is not None and not (math.isfinite(n) and n > 0.0):
+        raise MeasurementError(f"path-loss exponent n must be finite and > 0, got {n}")
+
+
+def rssi_factor(
+    pose_key: int,
+    landmark_key: int,
+    strength_key: int,
+    rssi_db: float,
+    noise: gtsam.noiseModel.Base,
+    ee_T_sensor: gtsam.Pose3 | None = None,
+    n: float | None = 1.5,
+    n_key: int | None = None,
+    min_range_m: float = 1e-3,
+) -> gtsam.CustomFactor:
+    """A CustomFactor on (X, L, A) or (X, L, A, N) for one RSSI reading [dB].
+
+    ee_T_sensor: sensor mount on the fingertip (Pose3 poses); None for Pose2/Point2 graphs.
+    n: fixed path-loss exponent, used when n_key is None.
+    """
+    _check(rssi_db, None if n_key is not None else n)
+    if not (math.isfinite(min_range_m) and min_range_m > 0.0):
+        raise MeasurementError(f"min_range_m must be > 0, got {min_range_m}")
+    z = float(rssi_db)
+    n_fixed = float(n) if n is not None else 1.0
+    planar = ee_T_sensor is None
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        keys = this.keys()
+        A = v.atVector(keys[2])[0]
+        n_ = v.atVector(keys[3])[0] if n_key is not None else n_fixed
+        if planar:
+            pose = v.atPose2(keys[0])
+            lm = v.atPoint2(keys[1])
+            if H is None:
+                d = pose.range(lm)
+            else:
+                Hx = np.zeros((1, 3), order="F")
+                Hl = np.zeros((1, 2), order="F")
+                d = pose.range(lm, Hx, Hl)
+        else:
+            pose = v.atPose3(keys[0])
+            lm = v.atPoint3(keys[1])
+            if H is None:
+                d = pose.compose(ee_T_sensor).range(lm)
+            else:
+                Hc = np.zeros((6, 6), order="F")
+                w_T_s = pose.compose(ee_T_sensor, Hc, None)
+                Hs = np.zeros((1, 6), order="F")
+                Hl = np.zeros((1, 3), order="F")
+                d = w_T_s.range(lm, Hs, Hl)
+                Hx = Hs @ Hc
+        degenerate = d < min_range_m
+        if degenerate:
+            d = min_range_m
+        log_d = math.log10(d)
+        if H is not None:
+            dedd = 0.0 if degenerate else -n_ * _TEN_OVER_LN10 / d
+            H[0] = dedd * Hx
+            H[1] = dedd * Hl
+            H[2] = np.ones((1, 1))
+            if n_key is not None:
+                H[3] = np.array([[-10.0 * log_d]])
+        return np.array([A - 10.0 * n_ * log_d - z])
+
+    keys = [pose_key, landmark_key, strength_key] + ([n_key] if n_key is not None else [])
+    return gtsam.CustomFactor(noise, keys, error)

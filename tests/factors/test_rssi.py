@@ -1,0 +1,140 @@
+"""RSSI factor: vs the built-in range factor, vs numerical derivatives, degenerate cases."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import A, L, N, X
+from gtsam.utils.numerical_derivative import (
+    numericalDerivative41,
+    numericalDerivative42,
+    numericalDerivative43,
+    numericalDerivative44,
+)
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from oio_slam.errors import MeasurementError
+from oio_slam.factors import range_from_rssi, rssi_factor, rssi_prediction
+
+OFFSET = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.02, 0.10]))
+UNIT = gtsam.noiseModel.Unit.Create(1)
+
+
+def _random_pose(rng: np.random.Generator) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 1.0, 3)), rng.normal(0, 0.3, 3))
+
+
+def _values(pose, lm, a, n=None) -> gtsam.Values:
+    v = gtsam.Values()
+    v.insert(X(0), pose)
+    v.insert(L(0), lm)
+    v.insert(A(0), np.array([a]))
+    if n is not None:
+        v.insert(N(0), np.array([n]))
+    return v
+
+
+def _jacobians(f, v) -> list[np.ndarray]:
+    jf = f.linearize(v)
+    Ab = jf.jacobian()[0]
+    dims = [6, 3, 1, 1][: len(f.keys())]
+    out, c = [], 0
+    for d in dims:
+        out.append(Ab[:, c : c + d])
+        c += d
+    return out
+
+
+def test_error_matches_log_distance_model():
+    rng = np.random.default_rng(0)
+    pose = _random_pose(rng)
+    lm = np.array([0.3, 0.1, 0.2])
+    f = rssi_factor(X(0), L(0), A(0), -20.0, UNIT, OFFSET, n=1.7)
+    d = pose.compose(OFFSET).range(lm)
+    e = f.unwhitenedError(_values(pose, lm, -5.0))
+    assert e[0] == pytest.approx(rssi_prediction(-5.0, 1.7, d) + 20.0, rel=1e-12)
+    assert range_from_rssi(rssi_prediction(-5.0, 1.7, d), -5.0, 1.7) == pytest.approx(d)
+
+
+def test_jacobian_matches_builtin_range_factor_chain():
+    """de/dX and de/dL equal (-10 n / (d ln10)) times RangeFactorWithTransform3D's Jacobians."""
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        pose = _random_pose(rng)
+        lm = rng.normal(0, 0.5, 3)
+        n = 1.3
+        v = _values(pose, lm, 0.0)
+        f = rssi_factor(X(0), L(0), A(0), -10.0, UNIT, OFFSET, n=n)
+        ref = gtsam.RangeFactorWithTransform3D(X(0), L(0), 1.0, UNIT, OFFSET)
+        d = pose.compose(OFFSET).range(lm)
+        scale = -10.0 * n / (d * math.log(10.0))
+        Ab_ref = ref.linearize(v).jacobian()[0]
+        Hx, Hl, Ha = _jacobians(f, v)
+        np.testing.assert_allclose(Hx, scale * Ab_ref[:, :6], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(Hl, scale * Ab_ref[:, 6:9], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(Ha, [[1.0]])
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.floats(0.8, 2.5), a=st.floats(-30, 10))
+def test_jacobians_match_numerical_derivative(seed, n, a):
+    rng = np.random.default_rng(seed)
+    pose = _random_pose(rng)
+    lm = rng.normal(0, 0.5, 3)
+    if pose.compose(OFFSET).range(lm) < 0.05:
+        lm = lm + 0.2
+    v = _values(pose, lm, a, n)
+    f = rssi_factor(X(0), L(0), A(0), -12.0, UNIT, OFFSET, n_key=N(0))
+
+    def h(p, l, av, nv):
+        return f.unwhitenedError(_values(p, l, float(av[0]), float(nv[0])))
+
+    args = (pose, lm, np.array([a]), np.array([n]))
+    Hx, Hl, Ha, Hn = _jacobians(f, v)
+    np.testing.assert_allclose(Hx, numericalDerivative41(h, *args), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(Hl, numericalDerivative42(h, *args), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(Ha, numericalDerivative43(h, *args), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(Hn, numericalDerivative44(h, *args), rtol=1e-5, atol=1e-6)
+
+
+def test_planar_pose2_jacobians():
+    rng = np.random.default_rng(3)
+    pose = gtsam.Pose2(0.3, -0.2, 0.7)
+    lm = np.array([1.0, 2.0])
+    v = gtsam.Values()
+    v.insert(X(0), pose)
+    v.insert(L(0), lm)
+    v.insert(A(0), np.array([-3.0]))
+    f = rssi_factor(X(0), L(0), A(0), -8.0, UNIT, None, n=1.0)
+    Ab = f.linearize(v).jacobian()[0]
+    ref = gtsam.RangeFactor2D(X(0), L(0), 1.0, UNIT).linearize(v).jacobian()[0]
+    d = pose.range(lm)
+    np.testing.assert_allclose(Ab[:, :5], -10.0 / (d * math.log(10.0)) * ref, rtol=1e-9)
+    assert rng is not None
+
+
+def test_degenerate_coincident_source_is_finite():
+    pose = gtsam.Pose3()
+    lm = np.array([0.0, 0.02, 0.10])  # exactly at the sensor
+    f = rssi_factor(X(0), L(0), A(0), 0.0, UNIT, OFFSET, n=1.5, min_range_m=1e-3)
+    v = _values(pose, lm, 0.0)
+    e = f.unwhitenedError(v)
+    assert np.isfinite(e).all()
+    assert e[0] == pytest.approx(-15.0 * math.log10(1e-3))
+    Hx, Hl, Ha = _jacobians(f, v)
+    assert np.all(Hx == 0.0) and np.all(Hl == 0.0) and Ha[0, 0] == 1.0
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_bad_rssi_rejected(bad):
+    with pytest.raises(MeasurementError):
+        rssi_factor(X(0), L(0), A(0), bad, UNIT, OFFSET)
+
+
+def test_bad_exponent_rejected():
+    with pytest.raises(MeasurementError):
+        rssi_factor(X(0), L(0), A(0), 1.0, UNIT, OFFSET, n=0.0)
