@@ -221,7 +221,7 @@ class ArmModel:
 
     # ---- inverse kinematics ------------------------------------------------------------------
     def ik(self, world_t_target: np.ndarray, q0: np.ndarray | None = None, *, frame: int | str = -1,
-           tol_m: float = 1e-4, max_iter: int = 200, damping: float = 1e-3, restarts: int = 4,
+           tol_m: float = 1e-4, max_iter: int = 200, damping: float = 1e-3, restarts: int = 8,
            rng: np.random.Generator | None = None) -> IkResult:
         """Damped least squares to a tool-point position, within joint limits.
 
@@ -245,9 +245,11 @@ class ArmModel:
         q, err, it = best
         return IkResult(q, bool(err <= tol_m), float(err), it)
 
-    def _dls(self, target, q, frame, tol_m, max_iter, damping):
-        lam2 = damping**2
-        err_n = math.inf
+    def _dls(self, target, q, frame, tol_m, max_iter, damping, max_step_rad=0.3):
+        """One damped-least-squares descent. The damping grows with the error (Levenberg-style:
+        long steps far away are shortened, the final approach is Gauss-Newton), joints at a
+        limit that the step would push further out are frozen, and steps are capped at
+        max_step_rad so the linearisation stays valid."""
         best_q, best_e = q.copy(), math.inf
         for it in range(1, max_iter + 1):
             e = target - self.point(q, frame)
@@ -257,15 +259,15 @@ class ArmModel:
             if err_n <= tol_m:
                 return q, err_n, it
             J = self.point_jacobian(q, frame)
-            # joints pinned at a limit and pushing outward are removed from the step
-            dq_free = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(3), e)
-            q_new = np.clip(q + dq_free, self.lower_rad, self.upper_rad)
-            pinned = (q_new != q + dq_free)
-            if np.any(pinned):
-                Jf = J.copy()
-                Jf[:, pinned] = 0.0
-                dq = Jf.T @ np.linalg.solve(Jf @ Jf.T + lam2 * np.eye(3), e)
-                q_new = np.clip(q + dq, self.lower_rad, self.upper_rad)
+            g = J.T @ e
+            pinned = ((q <= self.lower_rad + 1e-9) & (g < 0)) | ((q >= self.upper_rad - 1e-9) & (g > 0))
+            Jf = J * ~pinned
+            lam2 = damping**2 + (0.5 * err_n) ** 2
+            dq = Jf.T @ np.linalg.solve(Jf @ Jf.T + lam2 * np.eye(3), e)
+            n = float(np.linalg.norm(dq))
+            if n > max_step_rad:
+                dq *= max_step_rad / n
+            q_new = np.clip(q + dq, self.lower_rad, self.upper_rad)
             if np.allclose(q_new, q, atol=1e-12):
                 break
             q = q_new
