@@ -1,0 +1,423 @@
+"""Gradient following with bout detection: the paper's Experiment 1.
+
+The policy ascends the filtered olfactory signal in fingertip space. Each sensing action gives
+one raw value y_k, the mean RSSI of this step's usable observations (RSSI is in the log domain,
+10 log10 of the concentration estimate, larger = closer). The paper's filter (section "Bout
+Detection") runs on it:
+
+    y'_k = mean(y_{k-4} .. y_k)                 moving average, window 5 (trailing: online)
+    d_k  = y'_k - y'_{k-1}
+    bout = d_k > d_{k-1} and y'_k > baseline    baseline from the first five samples
+
+Behaviour, a small state machine:
+
+- ``baseline``: hold still for the first ``n_baseline`` sensing actions with a signal and
+  record the baseline (mean of those raw values; the paper compares with "the initial baseline
+  measurements", we take their mean plus ``detect_margin_db`` so one noisy sample does not
+  blind the detector).
+- ``search``: no signal above the baseline. Sweep in azimuth at the current radius and height,
+  reversing at the workspace limits and moving to the next (radius, height) ring at each
+  reversal, so the whole workspace is covered even when the source is behind the arm.
+- ``ascend``: keep the current direction while the signal rises (``d_k > 0`` or a bout);
+  otherwise turn: back toward the best recent point when it is more than half a step away
+  (the moving average lags, so "the best point" is the centroid of the positions behind the
+  best average), else a direction not yet tried since the last rise (perpendicular ones
+  first, chosen with the injected generator, the reverse last). Directions are the six unit moves of
+  the fingertip in cylindrical coordinates about the base z axis (radial in/out, azimuth +/-,
+  up/down), which match the arm's joints better than Cartesian axes. When the signal stays
+  below the detection level for ``lost_steps`` actions, go back to the best point seen and
+  search again.
+
+The policy never declares ``done``: the paper's trials end when the sensor is within 10 cm of
+the source, which only the loop (ground truth) can judge.
+
+Also here, reused by the other baselines: :class:`SignalFilter`, :class:`SweepSearch`,
+:func:`step_signal`, :func:`cylindrical_step`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from oio_slam.control.policy_base import Command, PolicyInput, Workspace
+from oio_slam.errors import ConfigError
+from oio_slam.types import Observation
+
+logger = logging.getLogger(__name__)
+
+# Direction indices in cylindrical coordinates: (component, sign), component 0 = r, 1 = az, 2 = z.
+DIRECTIONS: tuple[tuple[int, int], ...] = ((0, 1), (0, -1), (1, 1), (1, -1), (2, 1), (2, -1))
+
+
+def _reverse(d: int) -> int:
+    return d ^ 1
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+
+
+def config_from_mapping(cls, data: dict):
+    """Build config dataclass ``cls`` from a parsed TOML table; unknown keys are an error."""
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(
+            f"unknown keys {unknown} for {cls.__name__}; valid keys are {sorted(names)}"
+        )
+    return cls(**data)
+
+
+def step_signal(observations: tuple[Observation, ...]) -> tuple[float | None, int]:
+    """Mean RSSI of this step's usable observations, and how many were dropped.
+
+    Usable: warm and finite RSSI. Returns (None, n_dropped) when none is usable.
+    """
+    values = [o.rssi for o in observations if o.warm and math.isfinite(o.rssi)]
+    dropped = len(observations) - len(values)
+    if not values:
+        return None, dropped
+    return float(np.mean(values)), dropped
+
+
+def cylindrical_step(
+    p_m: np.ndarray,
+    direction: int,
+    *,
+    step_m: float,
+    max_azimuth_step_rad: float,
+    workspace: Workspace,
+) -> np.ndarray:
+    """Fingertip target one step from p_m (3,) [m] along DIRECTIONS[direction], clipped."""
+    comp, sign = DIRECTIONS[direction]
+    r = max(float(np.hypot(p_m[0], p_m[1])), 1e-6)
+    az = float(np.arctan2(p_m[1], p_m[0]))
+    z = float(p_m[2])
+    if comp == 0:
+        r += sign * step_m
+    elif comp == 1:
+        az += sign * min(step_m / r, max_azimuth_step_rad)
+    else:
+        z += sign * step_m
+    return workspace.clip(np.array([r * math.cos(az), r * math.sin(az), z]))
+
+
+@dataclass(frozen=True, slots=True)
+class FilterState:
+    """The filter's view after one raw sample (RSSI units, dB-like)."""
+
+    y_ma: float
+    delta: float
+    bout: bool
+    rising: bool
+    detected: bool
+
+
+class SignalFilter:
+    """The paper's moving average + bout detector, online, with a first-samples baseline."""
+
+    def __init__(self, *, window: int = 5, n_baseline: int = 5, detect_margin_db: float = 0.5):
+        if window < 1 or n_baseline < 1:
+            raise ConfigError("window and n_baseline must be >= 1")
+        if not (math.isfinite(detect_margin_db) and detect_margin_db >= 0):
+            raise ConfigError("detect_margin_db must be finite and >= 0")
+        self._window = window
+        self._n_baseline = n_baseline
+        self._margin = detect_margin_db
+        self.reset()
+
+    def reset(self) -> None:
+        self._raw: deque[float] = deque(maxlen=self._window)
+        self._baseline_samples: list[float] = []
+        self.baseline: float | None = None
+        self._prev_ma: float | None = None
+        self._prev_delta: float | None = None
+
+    @property
+    def calibrated(self) -> bool:
+        return self.baseline is not None
+
+    @property
+    def threshold(self) -> float:
+        """Detection level: baseline + margin (inf before the baseline is complete)."""
+        return math.inf if self.baseline is None else self.baseline + self._margin
+
+    def update(self, y: float) -> FilterState:
+        if not math.isfinite(y):
+            raise ConfigError("SignalFilter.update needs a finite sample; drop it before")
+        if self.baseline is None:
+            self._baseline_samples.append(y)
+            if len(self._baseline_samples) == self._n_baseline:
+                self.baseline = float(np.mean(self._baseline_samples))
+        self._raw.append(y)
+        y_ma = float(np.mean(self._raw))
+        delta = 0.0 if self._prev_ma is None else y_ma - self._prev_ma
+        detected = y_ma > self.threshold
+        bout = (
+            self._prev_delta is not None and delta > self._prev_delta and detected
+        )
+        rising = detected and (delta > 0.0 or bout)
+        self._prev_delta = None if self._prev_ma is None else delta
+        self._prev_ma = y_ma
+        return FilterState(y_ma=y_ma, delta=delta, bout=bout, rising=rising, detected=detected)
+
+
+class SweepSearch:
+    """Azimuth sweep over rings of (radius, height), reversing at the azimuth limits.
+
+    rings: sequence of (r_frac, z_frac) in [0, 1] of the workspace's radial and height ranges.
+    """
+
+    def __init__(
+        self,
+        workspace: Workspace,
+        *,
+        step_m: float,
+        max_azimuth_step_rad: float,
+        rings: tuple[tuple[float, float], ...],
+    ):
+        if not rings:
+            raise ConfigError("SweepSearch needs at least one ring")
+        self._ws = workspace
+        self._step = step_m
+        self._max_daz = max_azimuth_step_rad
+        self._rings = [
+            (
+                workspace.r_min_m + fr * (workspace.r_max_m - workspace.r_min_m),
+                workspace.z_min_m + fz * (workspace.z_max_m - workspace.z_min_m),
+            )
+            for fr, fz in rings
+        ]
+        self._ring = 0
+        self._dir = 1
+
+    def reset(self, p_m: np.ndarray, rng: np.random.Generator) -> None:
+        """Start from p_m (3,): the nearest ring first, sweeping toward the farther limit."""
+        r = float(np.hypot(p_m[0], p_m[1]))
+        z = float(p_m[2])
+        az = float(np.arctan2(p_m[1], p_m[0]))
+        self._ring = int(np.argmin([math.hypot(r - rr, z - zz) for rr, zz in self._rings]))
+        room_pos = self._ws.azimuth_max_rad - az
+        room_neg = az - self._ws.azimuth_min_rad
+        if abs(room_pos - room_neg) < 1e-3:
+            self._dir = 1 if rng.random() < 0.5 else -1
+        else:
+            self._dir = 1 if room_pos > room_neg else -1
+
+    @property
+    def direction(self) -> int:
+        """The sweep's current DIRECTIONS index (azimuth + or -)."""
+        return 2 if self._dir > 0 else 3
+
+    def next_target(self, p_m: np.ndarray) -> np.ndarray:
+        r = max(float(np.hypot(p_m[0], p_m[1])), 1e-6)
+        az = float(np.arctan2(p_m[1], p_m[0]))
+        z = float(p_m[2])
+        daz = min(self._step / r, self._max_daz)
+        tol = 1e-3
+        if (self._dir > 0 and az >= self._ws.azimuth_max_rad - tol) or (
+            self._dir < 0 and az <= self._ws.azimuth_min_rad + tol
+        ):
+            self._dir = -self._dir
+            self._ring = (self._ring + 1) % len(self._rings)
+        r_goal, z_goal = self._rings[self._ring]
+        r_new = r + float(np.clip(r_goal - r, -self._step, self._step))
+        z_new = z + float(np.clip(z_goal - z, -self._step, self._step))
+        az_new = az + self._dir * daz
+        return self._ws.clip(
+            np.array([r_new * math.cos(az_new), r_new * math.sin(az_new), z_new])
+        )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GradientConfig:
+    """Gradient follower settings.
+
+    step_m: fingertip step per sensing action [m] (10 deg/s joints at ~0.3 m reach ~5 cm/s).
+    max_azimuth_step_rad: base rotation per action [rad] (10 deg/s for a 1 s action).
+    window / n_baseline: the paper's moving-average length and baseline sample count.
+    detect_margin_db: signal above baseline + this counts as "on the plume" [RSSI units].
+    lost_steps: actions below the detection level before the policy searches again.
+    memory_steps: how many recent filtered values (with the centroid of the positions they
+        average over) a turn may steer back to; older ones are forgotten (the plume moves).
+    rings: search rings (r_frac, z_frac) in [0, 1] of the workspace ranges.
+    """
+
+    step_m: float = 0.04
+    max_azimuth_step_rad: float = 0.17
+    window: int = 5
+    n_baseline: int = 5
+    detect_margin_db: float = 0.5
+    lost_steps: int = 8
+    memory_steps: int = 20
+    rings: tuple[tuple[float, float], ...] = ((0.5, 0.3), (0.85, 0.3), (0.5, 0.7), (0.15, 0.5))
+
+    def __post_init__(self) -> None:
+        _check_positive("step_m", self.step_m)
+        _check_positive("max_azimuth_step_rad", self.max_azimuth_step_rad)
+        if min(self.window, self.n_baseline, self.lost_steps, self.memory_steps) < 1:
+            raise ConfigError("window, n_baseline, lost_steps and memory_steps must be >= 1")
+        if not (math.isfinite(self.detect_margin_db) and self.detect_margin_db >= 0):
+            raise ConfigError("detect_margin_db must be finite and >= 0")
+        if not self.rings:
+            raise ConfigError("rings must list at least one (r_frac, z_frac)")
+        rings = tuple(tuple(float(v) for v in ring) for ring in self.rings)
+        for ring in rings:
+            if len(ring) != 2 or not all(0.0 <= v <= 1.0 for v in ring):
+                raise ConfigError(f"each ring is (r_frac, z_frac) in [0, 1], got {ring}")
+        object.__setattr__(self, "rings", rings)
+
+    @classmethod
+    def from_mapping(cls, data: dict) -> GradientConfig:
+        """From a parsed TOML table, e.g. ``[control.gradient]``."""
+        return config_from_mapping(cls, data)
+
+
+class GradientPolicy:
+    """Experiment 1: ascend the filtered signal; sweep in azimuth when there is none."""
+
+    name = "gradient"
+
+    def __init__(self, config: GradientConfig | None = None, workspace: Workspace | None = None):
+        self.config = config or GradientConfig()
+        self.workspace = workspace or Workspace()
+        c = self.config
+        self._filter = SignalFilter(
+            window=c.window, n_baseline=c.n_baseline, detect_margin_db=c.detect_margin_db
+        )
+        self._search = SweepSearch(
+            self.workspace,
+            step_m=c.step_m,
+            max_azimuth_step_rad=c.max_azimuth_step_rad,
+            rings=c.rings,
+        )
+        self._rng = np.random.default_rng(0)
+        self.n_dropped = 0
+        self.mode = "baseline"
+        self._hold = np.zeros(3)
+        self._dir = 2
+        self._tried: set[int] = set()
+        self._below = 0
+        self._best_ma = -math.inf
+        self._best_p = np.zeros(3)
+        self._silent = 0
+        self._positions: deque[np.ndarray] = deque(maxlen=self.config.window)
+        self._memory: deque[tuple[float, np.ndarray]] = deque(maxlen=self.config.memory_steps)
+
+    def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
+        p0 = np.asarray(world_t_ee0, dtype=float).reshape(3)
+        self._rng = rng
+        self._filter.reset()
+        self._search.reset(p0, rng)
+        self.n_dropped = 0
+        self.mode = "baseline"
+        self._hold = self.workspace.clip(p0)
+        self._dir = self._search.direction
+        self._tried = set()
+        self._below = 0
+        self._best_ma = -math.inf
+        self._best_p = self._hold.copy()
+        self._silent = 0
+        self._positions = deque(maxlen=self.config.window)
+        self._memory = deque(maxlen=self.config.memory_steps)
+
+    def _step(self, p: np.ndarray, d: int) -> np.ndarray:
+        c = self.config
+        return cylindrical_step(
+            p, d, step_m=c.step_m, max_azimuth_step_rad=c.max_azimuth_step_rad,
+            workspace=self.workspace,
+        )
+
+    def _turn(self, p: np.ndarray) -> int:
+        """Where to go when the signal stops rising.
+
+        Back toward the best recent point (the centroid of the positions behind the best
+        moving average) when it is more than half a step away; otherwise a direction not tried
+        since the last rise, perpendicular first, the reverse last.
+        """
+        self._tried.add(self._dir)
+        if self._memory:
+            best_ma, best_c = max(self._memory, key=lambda m: m[0])
+            gap = float(np.linalg.norm(best_c - p))
+            worse = best_ma - self._memory[-1][0] > self.config.detect_margin_db
+            if worse and gap > 0.5 * self.config.step_m:
+                dists = [float(np.linalg.norm(self._step(p, d) - best_c)) for d in range(6)]
+                d_best = int(np.argmin(dists))
+                if dists[d_best] < gap - 0.25 * self.config.step_m:
+                    return d_best
+        rev = _reverse(self._dir)
+        options = [d for d in range(6) if d not in self._tried and d != rev]
+        if not options and rev not in self._tried:
+            options = [rev]
+        if not options:  # every direction failed: a local maximum; start over around it
+            self._tried = set()
+            options = [d for d in range(6) if d != self._dir]
+        # Directions blocked by the workspace boundary are no use.
+        movable = [d for d in options if np.linalg.norm(self._step(p, d) - p) > 0.5e-3]
+        pool = movable or options
+        return int(pool[int(self._rng.integers(len(pool)))])
+
+    def act(self, inp: PolicyInput) -> Command:
+        p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
+        y, dropped = step_signal(inp.observations)
+        if dropped:
+            self.n_dropped += dropped
+            logger.debug("gradient: dropped %d unusable observations at k=%d", dropped, inp.k)
+        if y is None:
+            # No new evidence: hold in baseline (not for ever), sweep in search, hold in ascend.
+            return self._no_evidence(p)
+        st = self._filter.update(y)
+        self._positions.append(p.copy())
+        if self.mode == "baseline":
+            if not self._filter.calibrated:
+                return Command(self._hold, note="baseline")
+            self.mode = "search"
+        if st.detected:
+            centroid = np.mean(self._positions, axis=0)
+            self._memory.append((st.y_ma, centroid))
+            if st.y_ma > self._best_ma:
+                self._best_ma = st.y_ma
+                self._best_p = centroid
+        if self.mode == "search":
+            if st.detected:
+                self.mode = "ascend"
+                self._dir = self._search.direction
+                self._tried = set()
+                self._below = 0
+                return Command(self._step(p, self._dir), note="ascend: plume found")
+            return Command(self._search.next_target(p), note="search")
+        # ascend
+        if not st.detected:
+            self._below += 1
+            if self._below >= self.config.lost_steps:
+                self.mode = "search"
+                self._search.reset(self._best_p, self._rng)
+                return Command(self.workspace.clip(self._best_p), note="lost: back to best")
+        else:
+            self._below = 0
+        if st.rising:
+            self._tried = set()
+            target = self._step(p, self._dir)
+            if np.linalg.norm(target - p) < 1e-3 * 0.5:  # blocked by the workspace
+                self._dir = self._turn(p)
+                target = self._step(p, self._dir)
+            return Command(target, note=f"ascend: rising, dir {self._dir}")
+        self._dir = self._turn(p)
+        return Command(self._step(p, self._dir), note=f"ascend: turn to dir {self._dir}")
+
+    def _no_evidence(self, p: np.ndarray) -> Command:
+        if self.mode == "baseline":
+            self._silent += 1
+            if self._silent < self.config.n_baseline:
+                return Command(self._hold, note="baseline: no observations")
+            # No signal at all: search anyway; the baseline completes when samples come.
+            self.mode = "search"
+        if self.mode == "search":
+            return Command(self._search.next_target(p), note="search: no observations")
+        return Command(self.workspace.clip(p), note="ascend: no observations, hold")

@@ -1,0 +1,191 @@
+"""Gradient following (Experiment 1) on a synthetic signal."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from oio_slam.control.gradient import (
+    GradientConfig,
+    GradientPolicy,
+    SignalFilter,
+    cylindrical_step,
+    step_signal,
+)
+from oio_slam.control.policy_base import Command, Policy, PolicyInput, Workspace
+from oio_slam.errors import ConfigError
+from oio_slam.types import Observation
+
+WS = Workspace()
+
+
+class BlobPlume:
+    """A steady Gaussian blob (ppm) on a small background: a PlumeModel for tests."""
+
+    def __init__(self, source_m, *, peak_ppm=50.0, sigma_m=0.12, background_ppm=0.01):
+        self.sources_m = np.asarray(source_m, dtype=float).reshape(1, 3)
+        self.peak = peak_ppm
+        self.sigma = sigma_m
+        self.background = background_ppm
+
+    def concentration(self, t_s, points_m):
+        d2 = np.sum((np.asarray(points_m) - self.sources_m[0]) ** 2, axis=1)
+        return self.background + self.peak * np.exp(-0.5 * d2 / self.sigma**2)
+
+
+def _cyl(r, az, z):
+    return np.array([r * math.cos(az), r * math.sin(az), z])
+
+
+def _obs(t, c_ppm, rng, noise_db=0.3, sensor_id=0):
+    rssi = 10 * math.log10(c_ppm) + noise_db * rng.standard_normal()
+    return Observation(t_s=t, sensor_id=sensor_id, rssi=rssi, range_m=1.0,
+                       range_sigma_m=0.5, bout=False, value=c_ppm)
+
+
+def run_loop(policy, plume, p0, *, steps, seed, max_move_m=0.05, signal=True):
+    """Move the fingertip toward each target by at most max_move_m a step; return the path."""
+    rng = np.random.default_rng(seed)
+    policy.reset(p0, rng)
+    noise_rng = np.random.default_rng(seed + 1000)
+    p = np.asarray(p0, dtype=float).copy()
+    path = [p.copy()]
+    for k in range(steps):
+        obs = ()
+        if signal:
+            c = float(plume.concentration(float(k), p[None, :])[0])
+            obs = (_obs(float(k), c, noise_rng),)
+        cmd = policy.act(PolicyInput(k=k, t_s=float(k), world_t_ee=p.copy(),
+                                     world_t_sensors=p[None, :].copy(), observations=obs))
+        assert isinstance(cmd, Command)
+        assert cmd.world_t_target.shape == (3,)
+        assert np.all(np.isfinite(cmd.world_t_target))
+        d = cmd.world_t_target - p
+        n = np.linalg.norm(d)
+        p = p + (d if n <= max_move_m else d * (max_move_m / n))
+        path.append(p.copy())
+    return np.array(path)
+
+
+def test_policy_protocol():
+    assert isinstance(GradientPolicy(), Policy)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_reaches_source_behind_the_arm(seed):
+    src = _cyl(0.28, 1.3, 0.12)
+    plume = BlobPlume(src)
+    p0 = _cyl(0.28, -1.3, 0.15)
+    path = run_loop(GradientPolicy(), plume, p0, steps=90, seed=seed)
+    dist = np.linalg.norm(path - src, axis=1)
+    assert dist[0] > 0.4
+    assert dist.min() < 0.06, f"closest approach {dist.min():.3f} m"
+    # It stays near the source once there (it hovers: the signal is flat and noisy at the peak).
+    assert np.median(dist[-20:]) < 0.12 and dist[-20:].max() < 0.2, dist[-20:]
+
+
+@pytest.mark.parametrize("src_cyl", [(0.18, 0.8, 0.05), (0.35, -0.5, 0.35)])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_climbs_to_source_off_the_search_ring(src_cyl, seed):
+    src = _cyl(*src_cyl)
+    path = run_loop(GradientPolicy(), BlobPlume(src), _cyl(0.28, -1.3, 0.15), steps=90, seed=seed)
+    dist = np.linalg.norm(path - src, axis=1)
+    assert dist.min() < 0.10, f"closest approach {dist.min():.3f} m"
+
+
+def test_no_signal_searches_within_workspace():
+    plume = BlobPlume(_cyl(0.3, 0.0, 0.1), peak_ppm=0.0)  # flat background: no plume
+    p0 = _cyl(0.25, 0.0, 0.15)
+    path = run_loop(GradientPolicy(), plume, p0, steps=120, seed=3)
+    az = np.arctan2(path[:, 1], path[:, 0])
+    r = np.hypot(path[:, 0], path[:, 1])
+    # Sweeps across most of the azimuth range (both sides of the start).
+    assert az.max() > WS.azimuth_max_rad - 0.1 and az.min() < WS.azimuth_min_rad + 0.1
+    tol = 1e-9
+    assert np.all((r >= WS.r_min_m - tol) & (r <= WS.r_max_m + tol))
+    assert np.all((path[:, 2] >= WS.z_min_m - tol) & (path[:, 2] <= WS.z_max_m + tol))
+
+
+def test_empty_observations_hold_then_search():
+    policy = GradientPolicy()
+    p0 = _cyl(0.25, 0.0, 0.15)
+    path = run_loop(policy, BlobPlume(p0), p0, steps=30, seed=4, signal=False)
+    cfg = policy.config
+    # Holds for the baseline window, then moves (search), never leaving the workspace.
+    assert np.allclose(path[: cfg.n_baseline], p0)
+    assert np.linalg.norm(path[-1] - p0) > 0.1
+    assert policy.mode == "search"
+
+
+def test_unusable_observations_are_counted():
+    policy = GradientPolicy()
+    p0 = _cyl(0.25, 0.0, 0.15)
+    policy.reset(p0, np.random.default_rng(0))
+    bad = (Observation(t_s=0.0, sensor_id=0, rssi=math.nan, range_m=1.0, range_sigma_m=1.0,
+                       bout=False, value=0.0),
+           Observation(t_s=0.0, sensor_id=1, rssi=-3.0, range_m=1.0, range_sigma_m=1.0,
+                       bout=False, value=0.0, warm=False))
+    cmd = policy.act(PolicyInput(k=0, t_s=0.0, world_t_ee=p0, world_t_sensors=p0[None],
+                                 observations=bad))
+    assert policy.n_dropped == 2
+    assert np.allclose(cmd.world_t_target, WS.clip(p0))
+
+
+def test_signal_filter_matches_paper_rule():
+    f = SignalFilter(window=5, n_baseline=5, detect_margin_db=0.0)
+    ys = [0.0, 0.1, -0.1, 0.0, 0.0]  # baseline mean 0
+    for y in ys:
+        f.update(y)
+    assert f.baseline == pytest.approx(0.0)
+    # Moving average over the last five raw samples; delta against the previous average.
+    st1 = f.update(1.0)
+    assert st1.y_ma == pytest.approx(np.mean([0.1, -0.1, 0.0, 0.0, 1.0]))
+    st2 = f.update(3.0)
+    assert st2.delta == pytest.approx(np.mean([-0.1, 0, 0, 1, 3]) - st1.y_ma)
+    assert st2.bout and st2.rising and st2.detected  # delta grew, above baseline
+    st3 = f.update(1.0)  # average still rises, but by less: no bout, still rising
+    assert not st3.bout and st3.rising
+    f2 = SignalFilter(window=5, n_baseline=5, detect_margin_db=0.0)
+    for y in [0.0] * 5:
+        f2.update(y)
+    st = f2.update(-1.0)
+    assert not st.detected and not st.rising and not st.bout
+
+
+def test_step_signal_means_usable():
+    rng = np.random.default_rng(0)
+    obs = (_obs(0, 10.0, rng, 0.0, 0), _obs(0, 1.0, rng, 0.0, 1))
+    y, dropped = step_signal(obs)
+    assert y == pytest.approx(5.0) and dropped == 0
+    assert step_signal(()) == (None, 0)
+
+
+def test_cylindrical_step_moves_and_clips():
+    p = _cyl(0.3, 0.0, 0.2)
+    q = cylindrical_step(p, 0, step_m=0.04, max_azimuth_step_rad=0.17, workspace=WS)
+    assert np.hypot(q[0], q[1]) == pytest.approx(0.34)
+    q = cylindrical_step(p, 2, step_m=0.04, max_azimuth_step_rad=0.1, workspace=WS)
+    assert math.atan2(q[1], q[0]) == pytest.approx(0.1)
+    edge = _cyl(WS.r_max_m, 0.0, 0.2)
+    q = cylindrical_step(edge, 0, step_m=0.04, max_azimuth_step_rad=0.17, workspace=WS)
+    assert np.allclose(q, edge)
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError):
+        GradientConfig(step_m=0.0)
+    with pytest.raises(ConfigError):
+        GradientConfig(rings=((1.5, 0.2),))
+    with pytest.raises(ConfigError):
+        GradientConfig.from_mapping({"stepm": 0.1})
+    assert GradientConfig.from_mapping({"step_m": 0.03}).step_m == 0.03
+
+
+def test_seed_reproduces_path():
+    plume = BlobPlume(_cyl(0.28, 1.0, 0.12))
+    p0 = _cyl(0.28, -1.0, 0.15)
+    a = run_loop(GradientPolicy(), plume, p0, steps=40, seed=7)
+    b = run_loop(GradientPolicy(), plume, p0, steps=40, seed=7)
+    assert np.array_equal(a, b)
