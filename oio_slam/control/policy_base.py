@@ -65,13 +65,15 @@ class PolicyInput:
 class Command:
     """A policy's decision: where the fingertip should go next.
 
-    world_t_target: (3,) fingertip target [m] (the loop solves IK for it).
+    world_t_target: (3,) target position [m] of the tool point ``frame`` (the loop solves IK):
+    "ee" the fingertip (default), "nose" the midpoint of the sensors, or a sensor index.
     done: the policy declares the source found (the loop still scores by ground truth).
     """
 
     world_t_target: np.ndarray
     done: bool = False
     note: str = field(default="")
+    frame: str | int = "ee"
 
 
 @runtime_checkable
