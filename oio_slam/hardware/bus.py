@@ -1,0 +1,287 @@
+"""FeetechBus: transactions on a Feetech STS bus over a pyserial object, and ``scan``.
+
+Each transaction: reset_input_buffer (stale bytes from a timed-out earlier reply must not be
+taken as this answer), write, then read status packets until every expected (id, length) has
+arrived or the timeout expires. Replies with another id or length are counted as stale and
+skipped. Timeouts and corrupt replies are retried ``retries`` times, then raised as
+DeviceTimeoutError / ProtocolError. A port that fails (unplugged USB) raises PortLostError.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import serial
+
+from oio_slam.errors import ConfigError, DeviceError, DeviceTimeoutError, ProtocolError
+from oio_slam.hardware import feetech as ft
+
+logger = logging.getLogger(__name__)
+
+
+class ServoError(DeviceError):
+    """A servo reported error bits in its status packet (voltage, angle, overheat, ...)."""
+
+    def __init__(self, servo_id: int, bits: int, message: str | None = None) -> None:
+        self.servo_id = servo_id
+        self.bits = bits
+        super().__init__(
+            message
+            or f"servo {servo_id} reports {ft.describe_status(bits)} (status 0x{bits:02X}): "
+            "check its supply voltage, temperature and load, then power-cycle it"
+        )
+
+
+class PortLostError(DeviceError):
+    """The serial port failed (unplugged, device vanished). Reopen it to continue."""
+
+
+@dataclass(frozen=True, slots=True)
+class StatusReply:
+    """One status packet: servo id, ERROR byte bits, parameter bytes."""
+
+    servo_id: int
+    error: int
+    data: bytes
+
+
+@dataclass(slots=True)
+class BusStats:
+    """Counters since the bus was created (mutable, read them any time)."""
+
+    transactions: int = 0
+    retries: int = 0
+    timeouts: int = 0
+    checksum_errors: int = 0
+    bad_headers: int = 0
+    garbage_bytes: int = 0
+    stale_replies: int = 0
+    servo_errors: int = 0
+    port_errors: int = 0
+    failed_transactions: int = 0
+    last_error_bits: dict[int, int] = field(default_factory=dict)
+
+
+class FeetechBus:
+    """Feetech STS instructions over an open pyserial object.
+
+    timeout_s: how long to wait for the replies of one attempt [s].
+    retries: extra attempts after a timeout or corrupt reply (bounded, >= 0).
+    """
+
+    def __init__(self, port: serial.SerialBase, *, timeout_s: float = 0.05, retries: int = 2):
+        if not timeout_s > 0:
+            raise ConfigError(f"timeout_s must be > 0, got {timeout_s}")
+        if retries < 0:
+            raise ConfigError(f"retries must be >= 0, got {retries}")
+        self.port = port
+        self.timeout_s = float(timeout_s)
+        self.retries = int(retries)
+        self.stats = BusStats()
+        self._parser = ft.PacketParser()
+
+    # -- low level ----------------------------------------------------------------------------
+
+    def _sync_parser_stats(self) -> None:
+        p, s = self._parser, self.stats
+        s.checksum_errors = p.n_checksum_errors
+        s.bad_headers = p.n_bad_headers
+        s.garbage_bytes = p.n_garbage_bytes
+
+    def _send(self, frame: bytes) -> None:
+        try:
+            self.port.reset_input_buffer()
+            self.port.write(frame)
+        except (serial.SerialException, OSError) as e:
+            self.stats.port_errors += 1
+            raise PortLostError(f"serial port failed while writing: {e}") from e
+
+    def _receive(self, expected: list[tuple[int, int]]) -> dict[int, StatusReply]:
+        """Collect one status packet per (id, n_params) in ``expected``; ordered by arrival."""
+        want = dict(expected)
+        got: dict[int, StatusReply] = {}
+        self._parser.reset()
+        deadline = time.monotonic() + self.timeout_s
+        bytes_left = sum(n + 6 for n in want.values())
+        while len(got) < len(want):
+            if time.monotonic() > deadline:
+                break
+            try:
+                chunk = self.port.read(max(1, min(bytes_left, 256)))
+            except (serial.SerialException, OSError) as e:
+                self.stats.port_errors += 1
+                raise PortLostError(f"serial port failed while reading: {e}") from e
+            if not chunk:
+                break  # pyserial timeout
+            for pkt in self._parser.feed(chunk):
+                n_expected = want.get(pkt.servo_id)
+                if n_expected is None or len(pkt.params) != n_expected or pkt.servo_id in got:
+                    self.stats.stale_replies += 1
+                    logger.debug("skipping stale/unexpected reply %s", pkt)
+                    continue
+                got[pkt.servo_id] = StatusReply(pkt.servo_id, pkt.code, pkt.params)
+                bytes_left -= n_expected + 6
+            bytes_left = max(bytes_left, 1)
+        self._sync_parser_stats()
+        return got
+
+    def transact(
+        self, frame: bytes, expected: list[tuple[int, int]]
+    ) -> dict[int, StatusReply]:
+        """Send ``frame`` and return the expected replies, retrying on timeout/corruption.
+
+        expected: (servo id, number of reply params) per reply; [] for no reply.
+        Raises DeviceTimeoutError (missing replies after all attempts), PortLostError.
+        Status error bits are recorded in stats but not raised here.
+        """
+        self.stats.transactions += 1
+        missing: list[int] = []
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self.stats.retries += 1
+            checksum_before = self._parser.n_checksum_errors
+            self._send(frame)
+            if not expected:
+                return {}
+            got = self._receive(expected)
+            missing = [i for i, _ in expected if i not in got]
+            if not missing:
+                for reply in got.values():
+                    if reply.error:
+                        self.stats.servo_errors += 1
+                        self.stats.last_error_bits[reply.servo_id] = reply.error
+                    else:
+                        self.stats.last_error_bits.pop(reply.servo_id, None)
+                return got
+            corrupt = self._parser.n_checksum_errors > checksum_before
+            self.stats.timeouts += 0 if corrupt else 1
+            logger.debug(
+                "attempt %d: no valid reply from %s (%s)", attempt + 1, missing,
+                "corrupt" if corrupt else "timeout",
+            )
+        self.stats.failed_transactions += 1
+        logger.warning("servos %s did not answer after %d attempts", missing, self.retries + 1)
+        raise DeviceTimeoutError(
+            f"servos {missing} did not answer after {self.retries + 1} attempts: check power, "
+            "wiring, ids and baud rate (STS3215 default 1 Mbps)"
+        )
+
+    # -- instructions -------------------------------------------------------------------------
+
+    def ping(self, servo_id: int) -> StatusReply:
+        return self.transact(ft.ping(servo_id), [(servo_id, 0)])[servo_id]
+
+    def read(self, servo_id: int, address: int, n: int) -> StatusReply:
+        return self.transact(ft.read(servo_id, address, n), [(servo_id, n)])[servo_id]
+
+    def write(self, servo_id: int, address: int, data: bytes, *, reply: bool = True) -> None:
+        """WRITE; waits for the status packet unless broadcast or ``reply`` is False."""
+        expect = [(servo_id, 0)] if reply and servo_id != ft.BROADCAST_ID else []
+        replies = self.transact(ft.write(servo_id, address, data), expect)
+        self._raise_errors(replies)
+
+    def reg_write(self, servo_id: int, address: int, data: bytes) -> None:
+        expect = [(servo_id, 0)] if servo_id != ft.BROADCAST_ID else []
+        self._raise_errors(self.transact(ft.reg_write(servo_id, address, data), expect))
+
+    def action(self) -> None:
+        self.transact(ft.action(), [])
+
+    def sync_read(self, address: int, n: int, ids: tuple[int, ...]) -> dict[int, StatusReply]:
+        return self.transact(ft.sync_read(address, n, list(ids)), [(i, n) for i in ids])
+
+    def sync_write(self, address: int, n: int, data_by_id: dict[int, bytes]) -> None:
+        self.transact(ft.sync_write(address, n, data_by_id), [])
+
+    # -- registers by name --------------------------------------------------------------------
+
+    def read_register(self, servo_id: int, name: str) -> int:
+        """Read one STS3215 register by name; raises ServoError when error bits are set."""
+        reg = _register(name)
+        reply = self.read(servo_id, reg.address, reg.size)
+        self._raise_errors({servo_id: reply})
+        return ft.decode_register(reg, reply.data)
+
+    def write_register(self, servo_id: int, name: str, value: int) -> None:
+        reg = _register(name)
+        self.write(servo_id, reg.address, ft.encode_register(reg, value))
+
+    def sync_write_register(self, name: str, values: dict[int, int]) -> None:
+        reg = _register(name)
+        self.sync_write(
+            reg.address, reg.size, {i: ft.encode_register(reg, v) for i, v in values.items()}
+        )
+
+    @staticmethod
+    def _raise_errors(replies: dict[int, StatusReply]) -> None:
+        for reply in replies.values():
+            if reply.error:
+                raise ServoError(reply.servo_id, reply.error)
+
+
+def _register(name: str) -> ft.Register:
+    try:
+        return ft.STS3215_TABLE[name]
+    except KeyError:
+        raise ProtocolError(f"unknown STS3215 register {name!r}") from None
+
+
+# --- scan --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ServoInfo:
+    """A servo found on the bus: id, model number (STS3215 = 777), present position [ticks]."""
+
+    servo_id: int
+    model: int
+    position: int
+    error: int = 0
+
+
+def scan_bus(bus: FeetechBus, ids: range | tuple[int, ...] = range(0, 253)) -> list[ServoInfo]:
+    """Ping each id once (no retries) and read model and position of those that answer."""
+    found: list[ServoInfo] = []
+    saved = bus.retries
+    bus.retries = 0
+    try:
+        for servo_id in ids:
+            try:
+                bus.ping(servo_id)
+            except DeviceTimeoutError:
+                continue
+            bus.retries = saved
+            try:
+                model = bus.read(servo_id, 3, 2)
+                pos = bus.read(servo_id, 56, 2)
+            finally:
+                bus.retries = 0
+            found.append(
+                ServoInfo(
+                    servo_id,
+                    int.from_bytes(model.data, "little"),
+                    ft.decode_sign_magnitude(int.from_bytes(pos.data, "little"), 15),
+                    model.error | pos.error,
+                )
+            )
+    finally:
+        bus.retries = saved
+    return found
+
+
+def scan(
+    port_url: str,
+    ids: range | tuple[int, ...] = range(0, 253),
+    baud: int = ft.DEFAULT_BAUDRATE,
+    timeout_s: float = 0.02,
+) -> list[ServoInfo]:
+    """Open ``port_url``, list the servos that answer a PING among ``ids``, close the port."""
+    from oio_slam.hardware.transport import open_port
+
+    port = open_port(port_url, baudrate=baud, timeout_s=timeout_s)
+    try:
+        return scan_bus(FeetechBus(port, timeout_s=timeout_s, retries=1), ids)
+    finally:
+        port.close()

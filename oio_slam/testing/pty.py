@@ -1,0 +1,148 @@
+"""PtyDevice: serve a ByteDevice on a pseudo-terminal so real pyserial can open it.
+
+Rules (each one bites otherwise): the slave is made raw right after openpty (a cooked pty
+echoes, buffers lines, swallows XOFF/^C and maps CR); the slave fd stays open in here for the
+whole life of the device so the client may close and reopen the port (EIO on the master,
+which happens when no slave fd is open, is treated as EOF); a select loop thread moves bytes.
+
+The client opens ``path``, a symlink to the current /dev/pts/N (like /dev/serial/by-id/...).
+When the device's ``present`` goes False the pty is torn down (the client's reads and writes
+fail) and the symlink removed; when it comes back a new pty is made and the symlink updated.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import select
+import sys
+import tempfile
+import threading
+import tty
+
+from oio_slam.errors import DeviceError
+from oio_slam.hardware.sim_device import ByteDevice
+
+logger = logging.getLogger(__name__)
+
+
+class PtyDevice:
+    """Serve ``device`` on a pty; a context manager. ``path`` is what pyserial opens.
+
+    tick_s: poll period of the select loop [s] (how often ``device.poll()`` runs).
+    """
+
+    def __init__(self, device: ByteDevice, *, name: str = "dev", tick_s: float = 0.002) -> None:
+        if not sys.platform.startswith(("linux", "darwin")):
+            raise DeviceError("PtyDevice needs a POSIX pty (Linux/macOS); use oiosim:// instead")
+        self.device = device
+        self.tick_s = tick_s
+        self._dir = tempfile.mkdtemp(prefix="oio-pty-")
+        self.path = os.path.join(self._dir, name)
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.n_rx_bytes = 0
+        self.n_tx_bytes = 0
+        self.n_ptys = 0
+
+    # -- pty lifecycle ------------------------------------------------------------------------
+
+    def _open_pty(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        tmp = self.path + ".new"
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+        os.symlink(os.ttyname(slave), tmp)
+        os.replace(tmp, self.path)
+        self.n_ptys += 1
+        logger.debug("pty %s -> %s", self.path, os.ttyname(slave))
+
+    def _close_pty(self) -> None:
+        if os.path.lexists(self.path):
+            os.unlink(self.path)
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = None
+
+    def start(self) -> PtyDevice:
+        self._open_pty()
+        self._thread = threading.Thread(target=self._run, name=f"pty-{self.path}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        self._close_pty()
+        try:
+            os.rmdir(self._dir)
+        except OSError:
+            pass
+
+    def __enter__(self) -> PtyDevice:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # -- loop ---------------------------------------------------------------------------------
+
+    def _write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view and self._master is not None:
+            try:
+                n = os.write(self._master, view)
+            except BlockingIOError:
+                select.select([], [self._master], [], self.tick_s)
+                continue
+            except OSError as e:
+                if e.errno == errno.EIO:
+                    return  # no reader: bytes are lost as on an unplugged line
+                raise
+            self.n_tx_bytes += n
+            view = view[n:]
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            present = self.device.present
+            if not present and self._master is not None:
+                logger.debug("pty %s: device unplugged", self.path)
+                self._close_pty()
+            elif present and self._master is None:
+                self._open_pty()
+            if self._master is None:
+                self._stop.wait(self.tick_s)
+                continue
+            try:
+                ready, _, _ = select.select([self._master], [], [], self.tick_s)
+            except (OSError, ValueError):
+                continue
+            if ready:
+                try:
+                    data = os.read(self._master, 4096)
+                except BlockingIOError:
+                    data = b""
+                except OSError as e:
+                    if e.errno != errno.EIO:
+                        logger.warning("pty %s read failed: %s", self.path, e)
+                    data = b""  # EIO: no slave open, i.e. EOF for now
+                    self._stop.wait(self.tick_s)
+                if data:
+                    self.n_rx_bytes += len(data)
+                    reply = self.device.receive(data)
+                    if reply:
+                        self._write(reply)
+            out = self.device.poll()
+            if out:
+                self._write(out)
