@@ -1,1 +1,64 @@
-"""oio_slam.frontend."""
+"""oio_slam.frontend: raw odour-sensor signals to bouts, RSSI and range evidence.
+
+Public API (see each module's docstring):
+
+- physics (the lead's): MoxParams, EcParams and the forward/inverse sensor maps.
+- mox: invert_mox, mox_ratio, mox_baseline_resistance, MoxReading.
+- ec: fit_cottrell, CottrellFit, ec_ratio.
+- bouts: paper_bouts / PaperBoutDetector, schmuker_bouts / SchmukerBoutDetector, BoutEvent.
+- rssi: paper_rssi, LogDistanceModel, RangeEstimate, fit_log_distance, LogDistanceFit.
+- stereo: RangeWindow, range_window, StereoPairer.
+- config: FrontendConfig (+ WarmupConfig, ValidationConfig, ActionConfig, EcFitConfig).
+- pipeline: Frontend (online), run_frontend (batch), FrontendStats, FrontendResult.
+"""
+
+from __future__ import annotations
+
+from oio_slam.frontend.bouts import (
+    BoutEvent,
+    PaperBoutConfig,
+    PaperBoutDetector,
+    SchmukerBoutDetector,
+    SchmukerConfig,
+    SchmukerResult,
+    paper_bouts,
+    paper_moving_average,
+    schmuker_bouts,
+    schmuker_filter,
+)
+from oio_slam.frontend.config import (
+    ActionConfig,
+    EcFitConfig,
+    FrontendConfig,
+    ValidationConfig,
+    WarmupConfig,
+)
+from oio_slam.frontend.ec import CottrellFit, ec_ratio, fit_cottrell
+from oio_slam.frontend.mox import MoxReading, invert_mox, mox_baseline_resistance, mox_ratio
+from oio_slam.frontend.physics import EcParams, MoxParams
+from oio_slam.frontend.pipeline import (
+    DROP_REASONS,
+    Frontend,
+    FrontendResult,
+    FrontendStats,
+    run_frontend,
+)
+from oio_slam.frontend.rssi import (
+    LogDistanceFit,
+    LogDistanceModel,
+    RangeEstimate,
+    fit_log_distance,
+    paper_rssi,
+)
+from oio_slam.frontend.stereo import RangeWindow, StereoPairer, range_window
+
+__all__ = [
+    "DROP_REASONS", "ActionConfig", "BoutEvent", "CottrellFit", "EcFitConfig", "EcParams",
+    "Frontend", "FrontendConfig", "FrontendResult", "FrontendStats", "LogDistanceFit",
+    "LogDistanceModel", "MoxParams", "MoxReading", "PaperBoutConfig", "PaperBoutDetector",
+    "RangeEstimate", "RangeWindow", "SchmukerBoutDetector", "SchmukerConfig", "SchmukerResult",
+    "StereoPairer", "ValidationConfig", "WarmupConfig", "ec_ratio", "fit_cottrell",
+    "fit_log_distance", "invert_mox", "mox_baseline_resistance", "mox_ratio", "paper_bouts",
+    "paper_moving_average", "paper_rssi", "range_window", "run_frontend", "schmuker_bouts",
+    "schmuker_filter",
+]

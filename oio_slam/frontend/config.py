@@ -1,0 +1,228 @@
+"""Frontend configuration: frozen, keyword-only dataclasses, validated, loadable from TOML text.
+
+TOML layout (every table and key optional; defaults shown by ``FrontendConfig().to_toml()``)::
+
+    kind = "mox"                 # sensor kind of the fingertip pair
+    sensor_ids = [0, 1]
+    bout_method = "paper"        # or "schmuker"
+    strict = false
+    [mox]          # MoxParams fields (physics.py), shared by the pair
+    [ec]           # EcParams fields
+    [warmup]       # mox_s, ec_s
+    [validation]   # env_policy, saturation margins, ...
+    [action]       # mox_action_s, pair_max_dt_s
+    [ec_fit]       # window_start_s, window_end_s, min_samples, fit_background, estimator
+    [paper_bout]   # PaperBoutConfig
+    [schmuker]     # SchmukerConfig
+    [rssi]         # LogDistanceModel
+
+The frontend never opens files: callers read the text and pass it to ``from_toml``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import tomli_w
+
+from oio_slam.errors import ConfigError
+from oio_slam.frontend.bouts import PaperBoutConfig, SchmukerConfig
+from oio_slam.frontend.physics import EcParams, MoxParams
+from oio_slam.frontend.rssi import LogDistanceModel
+
+EnvPolicy = Literal["last", "reference", "drop"]
+BoutMethod = Literal["paper", "schmuker"]
+EcEstimator = Literal["fit", "per_sample"]
+
+
+def _nonneg(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WarmupConfig:
+    """Warm-up per sensor kind [s], counted from the first sample a sensor sends. Readings
+    before it are flagged warm=False (the paper: MOX about 1 h, EC 1-2 min). A simulation
+    starts after warm-up: :meth:`FrontendConfig.for_simulation` sets both to 0."""
+
+    mox_s: float = 3600.0
+    ec_s: float = 90.0
+
+    def __post_init__(self) -> None:
+        _nonneg("warmup.mox_s", self.mox_s)
+        _nonneg("warmup.ec_s", self.ec_s)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ValidationConfig:
+    """What counts as a bad sample.
+
+    env_policy: for a missing (nan) or implausible T/RH: "last" (the sensor's last valid
+    T/RH, else the reference conditions; counted), "reference" (always the reference
+    conditions; counted) or "drop" (drop the sample; counted).
+    mox_saturation_margin_v: a divider voltage within this of 0 or V_c is saturated [V].
+    ec_saturation_a: a current at or above this is saturated [A].
+    t_range_c / rh_range_pct: plausible T [C] / RH [%]; outside counts as missing.
+    """
+
+    env_policy: EnvPolicy = "last"
+    mox_saturation_margin_v: float = 0.005
+    ec_saturation_a: float = 1.0e-3
+    t_range_c: tuple[float, float] = (-40.0, 85.0)
+    rh_range_pct: tuple[float, float] = (0.0, 100.0)
+
+    def __post_init__(self) -> None:
+        if self.env_policy not in ("last", "reference", "drop"):
+            raise ConfigError(
+                f"env_policy must be 'last', 'reference' or 'drop', got {self.env_policy!r}"
+            )
+        _nonneg("mox_saturation_margin_v", self.mox_saturation_margin_v)
+        if not (math.isfinite(self.ec_saturation_a) and self.ec_saturation_a > 0):
+            raise ConfigError(f"ec_saturation_a must be > 0, got {self.ec_saturation_a!r}")
+        for name in ("t_range_c", "rh_range_pct"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ConfigError(f"{name} must be (low, high) with low < high, got {(lo, hi)!r}")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ActionConfig:
+    """mox_action_s: MOX samples are averaged into one observation per sensing action of this
+    length [s] (the paper: 1.0 s); 0 gives one observation per MOX sample.
+    pair_max_dt_s: two sensors' observations at most this far apart [s] form a range window.
+    """
+
+    mox_action_s: float = 1.0
+    pair_max_dt_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        _nonneg("action.mox_action_s", self.mox_action_s)
+        _nonneg("action.pair_max_dt_s", self.pair_max_dt_s)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EcFitConfig:
+    """The EC window: samples of one potential step with window_start_s <= t_step_s <=
+    window_end_s [s] are used; the observation is emitted when a later sample of the step (or
+    a new step) shows the window is complete. min_samples: fewer are dropped (counted).
+    estimator: "fit" (Cottrell regression) or "per_sample" (mean of per-sample inversions).
+    fit_background: fit the background current instead of holding EcParams.i_background_a.
+    """
+
+    window_start_s: float = 0.05
+    window_end_s: float = 0.5
+    min_samples: int = 4
+    fit_background: bool = True
+    estimator: EcEstimator = "fit"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.window_start_s) and self.window_start_s > 0):
+            raise ConfigError(f"ec_fit.window_start_s must be > 0, got {self.window_start_s!r}")
+        if not (math.isfinite(self.window_end_s) and self.window_end_s > self.window_start_s):
+            raise ConfigError("ec_fit.window_end_s must be finite and > window_start_s")
+        if not (isinstance(self.min_samples, int) and self.min_samples >= 3):
+            raise ConfigError(f"ec_fit.min_samples must be an integer >= 3, got {self.min_samples!r}")
+        if self.estimator not in ("fit", "per_sample"):
+            raise ConfigError(f"ec_fit.estimator must be 'fit' or 'per_sample', got {self.estimator!r}")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FrontendConfig:
+    """The whole frontend: one fingertip pair of sensors of one kind.
+
+    sensor_ids: the two sensors (or one) of the pair; their samples must carry this kind.
+    bout_method: which detector sets Observation.bout ("paper" or "schmuker"); its input is
+    the per-action concentration estimate [ppm]. strict: raise MeasurementError on a bad
+    sample instead of dropping and counting it.
+    """
+
+    kind: Literal["mox", "ec"] = "mox"
+    sensor_ids: tuple[int, ...] = (0, 1)
+    bout_method: BoutMethod = "paper"
+    strict: bool = False
+    mox: MoxParams = field(default_factory=MoxParams)
+    ec: EcParams = field(default_factory=EcParams)
+    warmup: WarmupConfig = field(default_factory=WarmupConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
+    action: ActionConfig = field(default_factory=ActionConfig)
+    ec_fit: EcFitConfig = field(default_factory=EcFitConfig)
+    paper_bout: PaperBoutConfig = field(default_factory=PaperBoutConfig)
+    schmuker: SchmukerConfig = field(default_factory=SchmukerConfig)
+    rssi: LogDistanceModel = field(default_factory=LogDistanceModel)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("mox", "ec"):
+            raise ConfigError(f"kind must be 'mox' or 'ec', got {self.kind!r}")
+        ids = tuple(self.sensor_ids)
+        if not ids or len(set(ids)) != len(ids) or not all(isinstance(i, int) for i in ids):
+            raise ConfigError(f"sensor_ids must be distinct integers, got {self.sensor_ids!r}")
+        if self.bout_method not in ("paper", "schmuker"):
+            raise ConfigError(f"bout_method must be 'paper' or 'schmuker', got {self.bout_method!r}")
+
+    @classmethod
+    def for_simulation(cls, kind: Literal["mox", "ec"] = "mox", **overrides: Any) -> FrontendConfig:
+        """The simulator's config: warm-up 0 (the paper starts after warm-up)."""
+        overrides.setdefault("warmup", WarmupConfig(mox_s=0.0, ec_s=0.0))
+        return cls(kind=kind, **overrides)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FrontendConfig:
+        """Build from a TOML-shaped dict (see the module docstring). Unknown keys are errors."""
+        return _build(cls, data, "frontend")
+
+    @classmethod
+    def from_toml(cls, text: str) -> FrontendConfig:
+        """Parse TOML text. Raises ConfigError with the offending key."""
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"frontend config is not valid TOML: {e}") from e
+        return cls.from_dict(data.get("frontend", data))
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_plain(self)
+
+    def to_toml(self) -> str:
+        """TOML text that :meth:`from_toml` reads back to an equal config."""
+        return tomli_w.dumps(self.to_dict())
+
+
+def _to_plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple):
+        return [_to_plain(x) for x in obj]
+    return obj
+
+
+def _build(cls: type, data: Any, where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"[{where}] must be a table, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(fields)
+    if unknown:
+        raise ConfigError(f"unknown key(s) in [{where}]: {sorted(unknown)}; known: {sorted(fields)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        default = fields[name].default
+        if default is dataclasses.MISSING and fields[name].default_factory is not dataclasses.MISSING:
+            default = fields[name].default_factory()
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _build(type(default), value, f"{where}.{name}")
+        elif isinstance(default, tuple):
+            if not isinstance(value, (list, tuple)):
+                raise ConfigError(f"{where}.{name} must be an array, got {value!r}")
+            kwargs[name] = tuple(value)
+        elif isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            kwargs[name] = float(value)
+        else:
+            kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except TypeError as e:
+        raise ConfigError(f"bad [{where}] table: {e}") from e

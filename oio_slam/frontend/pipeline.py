@@ -1,0 +1,396 @@
+"""The online frontend: SensorSamples in, Observations (and belief-map range windows) out.
+
+One observation per sensing action per sensor:
+
+- MOX: samples are inverted one by one (divider -> R_s -> compensated ratio -> ppm) and
+  averaged over a sensing action of ``action.mox_action_s`` (the paper: 1.0 s; time bins
+  floor(t_s / mox_action_s)); the observation is emitted when the first sample of the next
+  action arrives, or on :meth:`Frontend.flush`. With mox_action_s = 0 every sample is an
+  observation.
+- EC: the samples of one potential step inside the fit window
+  ``[ec_fit.window_start_s, ec_fit.window_end_s]`` (time since the step) give one Cottrell
+  regression; the observation is emitted when a sample past the window (or of a new step)
+  arrives, or on flush.
+
+Each observation carries the log-distance rssi of the concentration estimate, the range at
+the calibrated source strength and its sigma (the rssi noise plus the estimate's standard
+error), the bout flag of the configured detector (fed warm estimates only) and the warm-up
+flag. :func:`run_frontend` runs the same code on a list.
+
+Bad samples are dropped and counted in ``frontend.stats`` with a logged reason (WARNING the
+first time per sensor and reason, DEBUG after), or raise MeasurementError when
+``config.strict``. Drop reasons: unknown_sensor, wrong_kind, bad_time, time_backwards,
+nan_value, zero_voltage, negative_value, saturated, bad_step_time, bad_step_id, env_missing
+(env_policy "drop"), bad_compensation, ec_window_too_few, ec_fit_failed, nonfinite_output.
+A missing T/RH replaced by the last or reference values is counted as env_substituted.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from oio_slam.errors import MeasurementError
+from oio_slam.frontend.bouts import BoutEvent, PaperBoutDetector, SchmukerBoutDetector
+from oio_slam.frontend.config import FrontendConfig
+from oio_slam.frontend.ec import ec_ratio, fit_cottrell
+from oio_slam.frontend.mox import invert_mox
+from oio_slam.frontend.physics import cottrell_concentration
+from oio_slam.frontend.stereo import RangeWindow, StereoPairer
+from oio_slam.types import Observation, SensorSample
+
+logger = logging.getLogger(__name__)
+
+DROP_REASONS = (
+    "unknown_sensor", "wrong_kind", "bad_time", "time_backwards", "nan_value", "zero_voltage",
+    "negative_value", "saturated", "bad_step_time", "bad_step_id", "env_missing",
+    "bad_compensation", "ec_window_too_few", "ec_fit_failed", "nonfinite_output",
+)
+
+
+class FrontendStats:
+    """Counters: ``stats["time_backwards"]``, ``stats.dropped`` (total drops), ``as_dict()``.
+
+    Besides the drop reasons: samples_in, samples_used, observations, env_substituted,
+    ec_outside_window (samples of a step outside the fit window, not an error).
+    """
+
+    def __init__(self) -> None:
+        self.counts: Counter[str] = Counter()
+
+    def __getitem__(self, key: str) -> int:
+        return self.counts[key]
+
+    @property
+    def dropped(self) -> int:
+        return sum(self.counts[r] for r in DROP_REASONS)
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.counts)
+
+
+@dataclass(slots=True)
+class _Estimate:
+    t_s: float
+    sensor_id: int
+    c_ppm: float
+    c_se_ppm: float
+    value: float
+
+
+@dataclass(slots=True)
+class _SensorState:
+    first_t: float = math.nan
+    last_t: float = -math.inf
+    last_env: tuple[float, float] | None = None
+    # MOX action accumulator
+    bin: int | None = None
+    acc_t: list[float] = field(default_factory=list)
+    acc_c: list[float] = field(default_factory=list)
+    acc_v: list[float] = field(default_factory=list)
+    # EC step window
+    step_id: int | None = None
+    step_done: bool = False
+    ec_t: list[float] = field(default_factory=list)
+    ec_ts: list[float] = field(default_factory=list)
+    ec_i: list[float] = field(default_factory=list)
+    ec_tc: list[float] = field(default_factory=list)
+    ec_rh: list[float] = field(default_factory=list)
+    warned: set[str] = field(default_factory=set)
+
+
+class Frontend:
+    """Online frontend for one fingertip pair. ``feed(sample) -> list[Observation]``."""
+
+    def __init__(self, config: FrontendConfig | None = None) -> None:
+        self.config = config or FrontendConfig()
+        self.stats = FrontendStats()
+        self._state = {i: _SensorState() for i in self.config.sensor_ids}
+        if self.config.bout_method == "paper":
+            self._paper = {i: PaperBoutDetector(self.config.paper_bout) for i in self.config.sensor_ids}
+            self._schmuker: dict[int, SchmukerBoutDetector] = {}
+        else:
+            self._paper = {}
+            self._schmuker = {i: SchmukerBoutDetector(self.config.schmuker) for i in self.config.sensor_ids}
+        ids = self.config.sensor_ids
+        self._pairer = StereoPairer((ids[0], ids[1]), self.config.action.pair_max_dt_s) if len(ids) >= 2 else None
+        self._windows: list[RangeWindow] = []
+
+    # --- public -------------------------------------------------------------------------
+
+    @property
+    def bout_events(self) -> dict[int, list[BoutEvent]]:
+        """Schmuker bout events per sensor id (empty with bout_method "paper")."""
+        return {i: det.events for i, det in self._schmuker.items()}
+
+    def pop_windows(self) -> list[RangeWindow]:
+        """Range windows formed since the last call, oldest first."""
+        out, self._windows = self._windows, []
+        return out
+
+    def feed(self, sample: SensorSample) -> list[Observation]:
+        """Process one sample; returns the observations it completed (often none)."""
+        self.stats.counts["samples_in"] += 1
+        est = self._process(sample)
+        return [o for e in est if (o := self._observe(e)) is not None]
+
+    def feed_many(self, samples: Iterable[SensorSample]) -> list[Observation]:
+        out: list[Observation] = []
+        for s in samples:
+            out.extend(self.feed(s))
+        return out
+
+    def flush(self) -> list[Observation]:
+        """Close every open MOX action and EC window (end of a sensing action or stream)."""
+        est: list[_Estimate] = []
+        for sid, st in self._state.items():
+            if self.config.kind == "mox":
+                e = self._close_mox(sid, st)
+            else:
+                e = self._close_ec(sid, st)
+            if e is not None:
+                est.append(e)
+        est.sort(key=lambda e: (e.t_s, e.sensor_id))
+        return [o for e in est if (o := self._observe(e)) is not None]
+
+    # --- validation -----------------------------------------------------------------------
+
+    def _drop(self, sid: int, reason: str, detail: str) -> None:
+        msg = f"sensor {sid}: {reason}: {detail}"
+        if self.config.strict:
+            raise MeasurementError(msg + " (strict mode; set strict=false to drop and count)")
+        self.stats.counts[reason] += 1
+        st = self._state.get(sid)
+        if st is not None and reason not in st.warned:
+            st.warned.add(reason)
+            logger.warning("dropped sample, %s (further drops of this kind are logged at DEBUG)", msg)
+        else:
+            logger.debug("dropped sample, %s", msg)
+
+    def _env(self, sid: int, st: _SensorState, s: SensorSample, t_ref: float, rh_ref: float):
+        v = self.config.validation
+        t_c, rh = s.temperature_c, s.humidity_pct
+        ok = (
+            math.isfinite(t_c) and math.isfinite(rh)
+            and v.t_range_c[0] <= t_c <= v.t_range_c[1]
+            and v.rh_range_pct[0] <= rh <= v.rh_range_pct[1]
+        )
+        if ok:
+            st.last_env = (t_c, rh)
+            return t_c, rh
+        if v.env_policy == "drop":
+            self._drop(sid, "env_missing", f"T={t_c!r} C, RH={rh!r} % missing or implausible")
+            return None
+        self.stats.counts["env_substituted"] += 1
+        if v.env_policy == "last" and st.last_env is not None:
+            return st.last_env
+        return t_ref, rh_ref
+
+    def _process(self, s: SensorSample) -> list[_Estimate]:
+        sid = s.sensor_id
+        st = self._state.get(sid)
+        if st is None:
+            self._drop(sid, "unknown_sensor", f"id not in sensor_ids {self.config.sensor_ids}")
+            return []
+        if s.kind != self.config.kind:
+            self._drop(sid, "wrong_kind", f"kind {s.kind!r}, configured {self.config.kind!r}")
+            return []
+        if not math.isfinite(s.t_s):
+            self._drop(sid, "bad_time", f"t_s={s.t_s!r}")
+            return []
+        if s.t_s < st.last_t:
+            self._drop(sid, "time_backwards", f"t_s={s.t_s} after {st.last_t}")
+            return []
+        st.last_t = s.t_s
+        if math.isnan(st.first_t):
+            st.first_t = s.t_s
+        if not math.isfinite(s.value):
+            self._drop(sid, "nan_value", f"value={s.value!r} at t={s.t_s}")
+            return []
+        if self.config.kind == "mox":
+            return self._process_mox(sid, st, s)
+        return self._process_ec(sid, st, s)
+
+    # --- MOX --------------------------------------------------------------------------------
+
+    def _process_mox(self, sid: int, st: _SensorState, s: SensorSample) -> list[_Estimate]:
+        p = self.config.mox
+        margin = self.config.validation.mox_saturation_margin_v
+        v = s.value
+        if v == 0.0:
+            self._drop(sid, "zero_voltage", f"V=0 at t={s.t_s} (open circuit or ADC fault)")
+            return []
+        if v < 0.0:
+            self._drop(sid, "negative_value", f"V={v} at t={s.t_s}")
+            return []
+        if v <= margin or v >= p.v_c_v - margin:
+            self._drop(sid, "saturated", f"V={v} outside ({margin}, {p.v_c_v - margin}) V")
+            return []
+        env = self._env(sid, st, s, p.t_ref_c, p.rh_ref_pct)
+        if env is None:
+            return []
+        reading = invert_mox(v, env[0], env[1], p)
+        if not (math.isfinite(reading.ratio) and reading.ratio > 0 and math.isfinite(reading.c_ppm)):
+            self._drop(sid, "bad_compensation", f"ratio={reading.ratio} at T/RH={env}")
+            return []
+        self.stats.counts["samples_used"] += 1
+        a = self.config.action.mox_action_s
+        if a == 0.0:
+            return [_Estimate(s.t_s, sid, reading.c_ppm, 0.0, reading.ratio)]
+        b = math.floor(s.t_s / a)
+        out = []
+        if st.bin is not None and b != st.bin:
+            e = self._close_mox(sid, st)
+            if e is not None:
+                out.append(e)
+        st.bin = b
+        st.acc_t.append(s.t_s)
+        st.acc_c.append(reading.c_ppm)
+        st.acc_v.append(reading.ratio)
+        return out
+
+    def _close_mox(self, sid: int, st: _SensorState) -> _Estimate | None:
+        if not st.acc_c:
+            return None
+        c = np.asarray(st.acc_c)
+        n = c.size
+        se = float(np.std(c, ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+        e = _Estimate(st.acc_t[-1], sid, float(np.mean(c)), se, float(np.mean(st.acc_v)))
+        st.acc_t, st.acc_c, st.acc_v, st.bin = [], [], [], None
+        return e
+
+    # --- EC ---------------------------------------------------------------------------------
+
+    def _process_ec(self, sid: int, st: _SensorState, s: SensorSample) -> list[_Estimate]:
+        p = self.config.ec
+        w = self.config.ec_fit
+        i = s.value
+        if i < 0.0:
+            self._drop(sid, "negative_value", f"I={i} A at t={s.t_s}")
+            return []
+        if i >= self.config.validation.ec_saturation_a:
+            self._drop(sid, "saturated", f"I={i} A >= {self.config.validation.ec_saturation_a} A")
+            return []
+        if not (math.isfinite(s.t_step_s) and s.t_step_s > 0):
+            self._drop(sid, "bad_step_time", f"t_step_s={s.t_step_s!r} (must be > 0)")
+            return []
+        if s.step_id < 0:
+            self._drop(sid, "bad_step_id", f"step_id={s.step_id}")
+            return []
+        env = self._env(sid, st, s, p.t_ref_c, p.rh_ref_pct)
+        if env is None:
+            return []
+        self.stats.counts["samples_used"] += 1
+        out = []
+        if st.step_id is not None and s.step_id != st.step_id:
+            e = self._close_ec(sid, st)
+            if e is not None:
+                out.append(e)
+        if st.step_id != s.step_id:
+            st.step_id, st.step_done = s.step_id, False
+        if st.step_done or s.t_step_s < w.window_start_s:
+            self.stats.counts["ec_outside_window"] += 1
+        elif s.t_step_s <= w.window_end_s:
+            st.ec_t.append(s.t_s)
+            st.ec_ts.append(s.t_step_s)
+            st.ec_i.append(i)
+            st.ec_tc.append(env[0])
+            st.ec_rh.append(env[1])
+        else:
+            self.stats.counts["ec_outside_window"] += 1
+            e = self._close_ec(sid, st)
+            if e is not None:
+                out.append(e)
+        return out
+
+    def _close_ec(self, sid: int, st: _SensorState) -> _Estimate | None:
+        if st.step_done or st.step_id is None:
+            return None
+        st.step_done = True
+        t, ts, i, tc, rh = st.ec_t, st.ec_ts, st.ec_i, st.ec_tc, st.ec_rh
+        st.ec_t, st.ec_ts, st.ec_i, st.ec_tc, st.ec_rh = [], [], [], [], []
+        w = self.config.ec_fit
+        p = self.config.ec
+        if len(i) < w.min_samples:
+            self._drop(sid, "ec_window_too_few",
+                       f"step {st.step_id}: {len(i)} samples in the window, need {w.min_samples}")
+            return None
+        if w.estimator == "fit":
+            try:
+                fit = fit_cottrell(ts, i, tc, rh, p, fit_background=w.fit_background)
+            except MeasurementError as e:
+                self._drop(sid, "ec_fit_failed", f"step {st.step_id}: {e}")
+                return None
+            c, se = fit.c_ppm, fit.c_se_ppm
+        else:
+            cs = cottrell_concentration(np.asarray(i), np.asarray(ts), np.asarray(tc), np.asarray(rh), p)
+            c = float(np.mean(cs))
+            se = float(np.std(cs, ddof=1) / math.sqrt(cs.size))
+        return _Estimate(t[-1], sid, c, se, float(ec_ratio(c, w.window_end_s, p)))
+
+    # --- estimate -> observation -----------------------------------------------------------
+
+    def _observe(self, e: _Estimate) -> Observation | None:
+        cfg = self.config
+        st = self._state[e.sensor_id]
+        warmup = cfg.warmup.mox_s if cfg.kind == "mox" else cfg.warmup.ec_s
+        warm = (e.t_s - st.first_t) >= warmup
+        model = cfg.rssi
+        c = max(e.c_ppm, 0.0)
+        if not (math.isfinite(c) and math.isfinite(e.c_se_ppm) and math.isfinite(e.value)):
+            self._drop(e.sensor_id, "nonfinite_output", f"c={e.c_ppm}, se={e.c_se_ppm}, value={e.value}")
+            return None
+        rssi = model.rssi_from_concentration(c)
+        meas_sigma = model.rssi_sigma_from_concentration(c, e.c_se_ppm)
+        rng = model.range_from_rssi(rssi, meas_sigma)
+        bout = False
+        if warm:
+            if cfg.bout_method == "paper":
+                bout = self._paper[e.sensor_id].update(c)
+            else:
+                bout, _ = self._schmuker[e.sensor_id].update(c, e.t_s)
+        obs = Observation(
+            t_s=e.t_s,
+            sensor_id=e.sensor_id,
+            rssi=rssi,
+            range_m=rng.range_m,
+            range_sigma_m=rng.sigma_m,
+            bout=bool(bout),
+            value=e.value,
+            warm=bool(warm),
+        )
+        self.stats.counts["observations"] += 1
+        if self._pairer is not None:
+            win = self._pairer.add(obs)
+            if win is not None:
+                self._windows.append(win)
+        return obs
+
+
+@dataclass(frozen=True, slots=True)
+class FrontendResult:
+    """Output of :func:`run_frontend`: observations and windows in emission order, the
+    Schmuker events per sensor, and the stats counters."""
+
+    observations: tuple[Observation, ...]
+    windows: tuple[RangeWindow, ...]
+    bout_events: dict[int, tuple[BoutEvent, ...]]
+    stats: dict[str, int]
+
+
+def run_frontend(samples: Iterable[SensorSample], config: FrontendConfig | None = None) -> FrontendResult:
+    """Batch: the online :class:`Frontend` over a whole list, then flushed (same code path)."""
+    fe = Frontend(config)
+    obs = fe.feed_many(samples)
+    obs.extend(fe.flush())
+    return FrontendResult(
+        observations=tuple(obs),
+        windows=tuple(fe.pop_windows()),
+        bout_events={i: tuple(ev) for i, ev in fe.bout_events.items()},
+        stats=fe.stats.as_dict(),
+    )

@@ -1,0 +1,235 @@
+"""Olfactory RSSI: the paper's conversion and a log-distance path-loss model in the log domain.
+
+The paper turns an olfactory value v (a resistance or current ratio, larger = closer) into a
+dBm-like number by inverting and negating it: ``rssi_paper = -1 / v``. That keeps the radio
+convention (less negative = stronger) but has no distance model.
+
+For range evidence we use the radio log-distance model on the concentration estimate::
+
+    rssi = 10 * log10(c_ppm + floor_ppm) = A - 10 * n * log10(d)        [dB re 1 ppm]
+
+A is the source strength (rssi at 1 m), n the path-loss exponent and sigma the rssi noise
+[dB]. The model exposes rssi itself (and its Jacobian in A and d), so an estimator can keep A
+as an unknown; :meth:`LogDistanceModel.range_from_rssi` gives a range and its 1-sigma at the
+calibrated A by first-order propagation. :func:`fit_log_distance` fits A, n and sigma, with
+their covariance, from a calibration sweep at known distances.
+
+Pure functions and frozen dataclasses; no I/O (TOML is produced and parsed as text).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tomllib
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import tomli_w
+
+from oio_slam.errors import ConfigError, MeasurementError
+
+logger = logging.getLogger(__name__)
+
+_LN10 = math.log(10.0)
+
+
+def paper_rssi(value):
+    """The paper's RSSI: ``-1 / value`` for an olfactory value > 0 (ratio >= 1 in gas).
+
+    Returns a number in [-1, 0) for ratios >= 1; larger (closer to 0) means closer to the source.
+    Raises MeasurementError for a value that is not finite and positive.
+    """
+    v = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(v) & (v > 0)):
+        raise MeasurementError(
+            "paper_rssi needs finite positive olfactory values; drop NaN/zero readings first"
+        )
+    out = -1.0 / v
+    return float(out) if out.ndim == 0 else out
+
+
+@dataclass(frozen=True, slots=True)
+class RangeEstimate:
+    """A range implied by one rssi reading.
+
+    range_m: range [m], clipped to [min_range_m, max_range_m]. sigma_m: its 1-sigma [m] (first
+    order; capped at max_range_m). capped: the uncapped range exceeded max_range_m (no or weak
+    odour: treat as weak "far away" evidence).
+    """
+
+    range_m: float
+    sigma_m: float
+    capped: bool
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LogDistanceModel:
+    """rssi = 10 log10(c_ppm + floor_ppm) = a_db - 10 n log10(d / 1 m).
+
+    a_db: rssi at 1 m [dB re 1 ppm] (source strength). n: path-loss exponent (> 0).
+    sigma_db: rssi noise 1-sigma [dB]. floor_ppm: added before the log so zero concentration
+    maps to a finite rssi. min_range_m / max_range_m: ranges are clipped into this interval.
+    """
+
+    a_db: float = 0.0
+    n: float = 2.0
+    sigma_db: float = 3.0
+    floor_ppm: float = 0.01
+    min_range_m: float = 0.005
+    max_range_m: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.a_db):
+            raise ConfigError(f"a_db must be finite, got {self.a_db!r}")
+        for name in ("n", "sigma_db", "floor_ppm", "min_range_m", "max_range_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+        if self.min_range_m >= self.max_range_m:
+            raise ConfigError(
+                f"min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
+            )
+
+    def rssi_from_concentration(self, c_ppm):
+        """rssi [dB] from concentration [ppm] (negative values are clipped to 0 first)."""
+        c = np.maximum(np.asarray(c_ppm, dtype=np.float64), 0.0)
+        out = 10.0 * np.log10(c + self.floor_ppm)
+        return float(out) if out.ndim == 0 else out
+
+    def rssi_sigma_from_concentration(self, c_ppm, c_se_ppm):
+        """Measurement part of the rssi 1-sigma [dB] from a concentration standard error [ppm].
+
+        First order: d rssi / d c = 10 / (ln 10 (c + floor)). The model's sigma_db is not
+        included (see :meth:`total_sigma_db`).
+        """
+        c = np.maximum(np.asarray(c_ppm, dtype=np.float64), 0.0)
+        out = 10.0 / _LN10 * np.abs(np.asarray(c_se_ppm, dtype=np.float64)) / (c + self.floor_ppm)
+        return float(out) if out.ndim == 0 else out
+
+    def total_sigma_db(self, meas_sigma_db: float = 0.0) -> float:
+        """sqrt(sigma_db^2 + meas_sigma_db^2) [dB]."""
+        return math.hypot(self.sigma_db, meas_sigma_db)
+
+    def predict_rssi(self, range_m, a_db: float | None = None):
+        """Expected rssi [dB] at range_m [m] (clipped below at min_range_m) for source strength
+        a_db (default: the calibrated one). This is the measurement function an estimator that
+        keeps A unknown uses."""
+        a = self.a_db if a_db is None else a_db
+        d = np.maximum(np.asarray(range_m, dtype=np.float64), self.min_range_m)
+        out = a - 10.0 * self.n * np.log10(d)
+        return float(out) if out.ndim == 0 else out
+
+    def rssi_jacobian(self, range_m):
+        """(d rssi / d A, d rssi / d range [dB/m]) at range_m [m] (clipped at min_range_m)."""
+        d = np.maximum(np.asarray(range_m, dtype=np.float64), self.min_range_m)
+        dr = -10.0 * self.n / (_LN10 * d)
+        if dr.ndim == 0:
+            return 1.0, float(dr)
+        return np.ones_like(dr), dr
+
+    def range_from_rssi(self, rssi: float, meas_sigma_db: float = 0.0) -> RangeEstimate:
+        """Range [m] and its first-order 1-sigma [m] from one rssi [dB] at the calibrated A.
+
+        d = 10^((A - rssi) / (10 n)); sigma_d = d ln10 / (10 n) * sqrt(sigma_db^2 + meas^2).
+        The range is clipped into [min_range_m, max_range_m] and sigma is capped at max_range_m.
+        """
+        if not (math.isfinite(rssi) and math.isfinite(meas_sigma_db)):
+            raise MeasurementError(f"rssi and its sigma must be finite, got {rssi!r}, {meas_sigma_db!r}")
+        exponent = (self.a_db - rssi) / (10.0 * self.n)
+        # exponent > log10(max) means capped; avoid overflow for very weak readings.
+        capped = exponent > math.log10(self.max_range_m)
+        d = self.max_range_m if capped else max(10.0**exponent, self.min_range_m)
+        sigma_rssi = self.total_sigma_db(meas_sigma_db)
+        sigma_d = min(d * _LN10 / (10.0 * self.n) * sigma_rssi, self.max_range_m)
+        return RangeEstimate(range_m=float(d), sigma_m=float(sigma_d), capped=bool(capped))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LogDistanceFit:
+    """Least-squares fit of rssi = A - 10 n log10(d) to a calibration sweep.
+
+    a_db, n: estimates. sigma_db: residual 1-sigma [dB] (dof-corrected).
+    cov: (2, 2) covariance of (a_db, n). n_samples: number of readings used.
+    """
+
+    a_db: float
+    n: float
+    sigma_db: float
+    cov: np.ndarray
+    n_samples: int
+
+    def to_model(self, **overrides) -> LogDistanceModel:
+        """A LogDistanceModel with the fitted A, n, sigma (other fields from overrides)."""
+        return LogDistanceModel(a_db=self.a_db, n=self.n, sigma_db=self.sigma_db, **overrides)
+
+    def to_toml(self) -> str:
+        """TOML text of the fit, table ``[log_distance_fit]`` (cov as a 2x2 array)."""
+        table = {
+            "a_db": float(self.a_db),
+            "n": float(self.n),
+            "sigma_db": float(self.sigma_db),
+            "cov": [[float(x) for x in row] for row in np.asarray(self.cov)],
+            "n_samples": int(self.n_samples),
+        }
+        return tomli_w.dumps({"log_distance_fit": table})
+
+    @classmethod
+    def from_toml(cls, text: str) -> LogDistanceFit:
+        """Parse :meth:`to_toml` output. Raises ConfigError on malformed text."""
+        try:
+            table = tomllib.loads(text)["log_distance_fit"]
+            cov = np.asarray(table["cov"], dtype=np.float64)
+            fit = cls(
+                a_db=float(table["a_db"]),
+                n=float(table["n"]),
+                sigma_db=float(table["sigma_db"]),
+                cov=cov,
+                n_samples=int(table["n_samples"]),
+            )
+        except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"not a log-distance fit TOML ([log_distance_fit] table): {e}") from e
+        if fit.cov.shape != (2, 2):
+            raise ConfigError(f"log_distance_fit.cov must be 2x2, got shape {fit.cov.shape}")
+        return fit
+
+
+def fit_log_distance(distances_m, rssi) -> LogDistanceFit:
+    """Fit A, n, sigma of rssi = A - 10 n log10(d) by linear least squares.
+
+    distances_m: (N,) known source distances [m] > 0, at least two distinct values.
+    rssi: (N,) readings [dB] (e.g. ``model.rssi_from_concentration(c_ppm)``). Needs N >= 3.
+    Returns the estimates and the (2, 2) covariance sigma^2 (X^T X)^-1 of (A, n).
+    """
+    d = np.asarray(distances_m, dtype=np.float64).ravel()
+    y = np.asarray(rssi, dtype=np.float64).ravel()
+    if d.shape != y.shape:
+        raise MeasurementError(f"distances ({d.size}) and rssi ({y.size}) differ in length")
+    if d.size < 3:
+        raise MeasurementError(f"a log-distance fit needs at least 3 readings, got {d.size}")
+    if not (np.all(np.isfinite(d)) and np.all(np.isfinite(y)) and np.all(d > 0)):
+        raise MeasurementError("calibration distances must be finite and > 0, rssi finite")
+    x = -10.0 * np.log10(d)
+    if np.ptp(x) <= 1e-12:
+        raise MeasurementError("calibration needs at least two distinct distances")
+    X = np.column_stack([np.ones_like(x), x])
+    theta, *_ = np.linalg.lstsq(X, y, rcond=None)
+    resid = y - X @ theta
+    dof = d.size - 2
+    sigma2 = float(resid @ resid) / dof
+    cov = sigma2 * np.linalg.inv(X.T @ X)
+    fit = LogDistanceFit(
+        a_db=float(theta[0]),
+        n=float(theta[1]),
+        sigma_db=math.sqrt(sigma2),
+        cov=cov,
+        n_samples=int(d.size),
+    )
+    logger.debug("log-distance fit: A=%.3f dB n=%.3f sigma=%.3f dB (N=%d)", fit.a_db, fit.n,
+                 fit.sigma_db, fit.n_samples)
+    return fit
+
+
+def model_to_toml_table(model: LogDistanceModel) -> dict:
+    """The model as a plain dict (a TOML table)."""
+    return asdict(model)
