@@ -1,1 +1,31 @@
-"""oio_slam.io."""
+"""oio_slam.io: trial logs (MCAP), recovery, TUM trajectories, datasets.
+
+    from oio_slam.io import TrialLogWriter, TrialLogReader, recover
+    from oio_slam.io.tum import write_tum, read_tum
+"""
+
+from __future__ import annotations
+
+from oio_slam.io.log import (
+    LogEntry,
+    ReadStatus,
+    RecoverReport,
+    TrialLogReader,
+    TrialLogWriter,
+    recover,
+)
+from oio_slam.io.records import CommandRecord, GroundTruth, RawBytes
+from oio_slam.io.schemas import SCHEMA_VERSION
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "CommandRecord",
+    "GroundTruth",
+    "LogEntry",
+    "RawBytes",
+    "ReadStatus",
+    "RecoverReport",
+    "TrialLogReader",
+    "TrialLogWriter",
+    "recover",
+]
