@@ -47,9 +47,8 @@ def write_tum(
     for ti, Ti in zip(t, T, strict=True):
         q = rotation_to_quat_xyzw(Ti[:3, :3])
         x, y, z = Ti[:3, 3]
-        lines.append(
-            f"{ti!r} {x!r} {y!r} {z!r} {q[0]!r} {q[1]!r} {q[2]!r} {q[3]!r}\n"
-        )
+        # repr of a Python float is the shortest string that reads back bit for bit
+        lines.append(" ".join(repr(float(v)) for v in (ti, x, y, z, *q)) + "\n")
     out = Path(path)
     try:
         out.write_text("".join(lines), encoding="utf-8")
