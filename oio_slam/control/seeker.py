@@ -1,0 +1,162 @@
+"""The landmark seeker: the policy behind ``--algo isam2`` and ``--algo ekf``.
+
+Three phases, driven only by the estimator's landmark bank and the fingertip kinematics:
+
+1. **Explore** while the bank has no credible landmark: sweep the sensor midpoint ("nose")
+   across the shoulder-pan range at full joint speed, weaving in height and radius so that
+   the range spheres are not all centred on one circle (a planar arc leaves a mirror
+   ambiguity about its plane; the weave breaks it). The arm starts at a pan limit, so a
+   sweep toward the other limit covers the workspace; at the far limit it sweeps back on a
+   different radius and height.
+2. **Approach** once the best landmark's sigma (sqrt of the largest covariance eigenvalue)
+   is below ``approach_sigma_m``: send the nose toward the landmark estimate. Each action
+   chooses among a fan of candidate next points (toward the landmark, and toward it with
+   lateral and vertical offsets) the one that maximises **expected information gain about the
+   landmark plus progress toward it**. The gain of a range-type RSSI reading at sensor point
+   p for a landmark l with covariance P is 0.5 log(1 + g^2 u' P u / sigma_rssi^2), with
+   u = (l - p)/|l - p| and g = 10 n / (ln(10) |l - p|) the RSSI slope: readings close to the
+   source and across the long axis of the covariance ellipsoid shrink it fastest (active
+   sensing on the D-optimality criterion, one step ahead).
+3. **Declare found** when the nose is within ``found_radius_m`` of the estimate and sigma is
+   below ``found_sigma_m``; keep sensing and re-ranking (the bank may change its mind; the
+   policy follows the new best landmark).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from oio_slam.control.policy_base import Command, PolicyInput, Workspace
+from oio_slam.errors import ConfigError
+from oio_slam.types import Landmark
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SeekerConfig:
+    """Distances [m], angles [rad]. step_m: how far ahead each approach target lies (about
+    what the arm covers in one action at 10 deg/s per joint). sweep_lead_rad: how far ahead of
+    the current azimuth the explore target is placed (enough to keep the pan joint at full
+    speed). path_loss_n / rssi_sigma_db: the range model used to score information gain."""
+
+    approach_sigma_m: float = 0.20
+    min_observations: int = 4
+    found_radius_m: float = 0.04
+    found_sigma_m: float = 0.05
+    step_m: float = 0.08
+    sweep_lead_rad: float = 0.45
+    sweep_r_m: tuple[float, ...] = (0.30, 0.24, 0.36)
+    sweep_z_m: tuple[float, ...] = (0.14, 0.08, 0.20)
+    weave_amplitude_m: float = 0.05
+    weave_period_steps: int = 6
+    path_loss_n: float = 1.5
+    rssi_sigma_db: float = 3.0
+    progress_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("approach_sigma_m", "found_radius_m", "found_sigma_m", "step_m", "sweep_lead_rad",
+                     "path_loss_n", "rssi_sigma_db"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"SeekerConfig.{name} must be positive, got {v!r}")
+        if len(self.sweep_r_m) != len(self.sweep_z_m) or not self.sweep_r_m:
+            raise ConfigError("sweep_r_m and sweep_z_m need the same, non-zero length")
+
+
+def information_gain(p_m: np.ndarray, landmark_m: np.ndarray, cov_m2: np.ndarray, *,
+                     path_loss_n: float, rssi_sigma_db: float) -> float:
+    """Expected information [nats] one RSSI reading at p_m gives about the landmark."""
+    d_vec = np.asarray(landmark_m) - np.asarray(p_m)
+    d = max(float(np.linalg.norm(d_vec)), 0.02)  # epsilon at the singularity: the source itself
+    u = d_vec / d
+    g = 10.0 * path_loss_n / (math.log(10.0) * d)
+    return 0.5 * math.log1p(g * g * float(u @ cov_m2 @ u) / rssi_sigma_db**2)
+
+
+class LandmarkSeeker:
+    """Policy: explore until the bank is credible, then approach the best landmark."""
+
+    def __init__(self, name: str = "isam2", config: SeekerConfig | None = None,
+                 workspace: Workspace | None = None) -> None:
+        self.name = name
+        self.config = config or SeekerConfig()
+        self.workspace = workspace or Workspace()
+        self._phase = "explore"
+        self._direction = 1.0
+        self._lap = 0
+        self._k0 = 0
+
+    @property
+    def phase(self) -> str:
+        return self._phase
+
+    def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
+        az0 = math.atan2(world_t_ee0[1], world_t_ee0[0])
+        mid = 0.5 * (self.workspace.azimuth_min_rad + self.workspace.azimuth_max_rad)
+        self._direction = 1.0 if az0 <= mid else -1.0
+        self._phase = "explore"
+        self._lap = 0
+        self._rng = rng
+
+    def _credible(self, best: Landmark | None) -> bool:
+        c = self.config
+        return best is not None and best.n_observations >= c.min_observations and best.sigma_m <= c.approach_sigma_m
+
+    def act(self, inp: PolicyInput) -> Command:
+        nose = inp.world_t_sensors.mean(axis=0)
+        best = inp.bank.best() if inp.bank is not None else None
+        if self._credible(best):
+            return self._approach(inp, nose, best)
+        self._phase = "explore"
+        return self._explore(inp, nose)
+
+    # ---- phases -------------------------------------------------------------------------------
+    def _explore(self, inp: PolicyInput, nose: np.ndarray) -> Command:
+        c, ws = self.config, self.workspace
+        az = math.atan2(nose[1], nose[0])
+        at_end = (self._direction > 0 and az >= ws.azimuth_max_rad - 0.05) or \
+                 (self._direction < 0 and az <= ws.azimuth_min_rad + 0.05)
+        if at_end:
+            self._direction = -self._direction
+            self._lap += 1
+        lap = self._lap % len(c.sweep_r_m)
+        phase = 2 * math.pi * inp.k / max(c.weave_period_steps, 1)
+        r = c.sweep_r_m[lap] + c.weave_amplitude_m * math.cos(phase)
+        z = c.sweep_z_m[lap] + c.weave_amplitude_m * math.sin(phase)
+        az_t = az + self._direction * c.sweep_lead_rad
+        target = ws.clip(np.array([r * math.cos(az_t), r * math.sin(az_t), z]))
+        return Command(target, done=False, note=f"explore lap {self._lap}", frame="nose")
+
+    def _approach(self, inp: PolicyInput, nose: np.ndarray, best: Landmark) -> Command:
+        c, ws = self.config, self.workspace
+        goal = ws.clip(best.position_m)
+        to_goal = goal - nose
+        dist = float(np.linalg.norm(to_goal))
+        if dist <= c.found_radius_m:
+            self._phase = "found" if best.sigma_m <= c.found_sigma_m else "refine"
+            return Command(goal, done=self._phase == "found",
+                           note=f"{self._phase}: landmark {best.j} sigma {best.sigma_m:.3f} m", frame="nose")
+        self._phase = "approach"
+        u = to_goal / dist
+        step = min(c.step_m, dist)
+        # a fan of candidates: straight, and offset across the approach direction
+        side = np.cross(u, [0.0, 0.0, 1.0])
+        if np.linalg.norm(side) < 1e-6:
+            side = np.array([1.0, 0.0, 0.0])
+        side /= np.linalg.norm(side)
+        up = np.cross(side, u)
+        best_score, best_p = -math.inf, goal if dist <= step else nose + u * step
+        for a in (0.0, 0.5, -0.5):
+            for b in (0.0, 0.5, -0.5):
+                direction = u + a * side + b * up
+                p = ws.clip(nose + step * direction / np.linalg.norm(direction))
+                gain = information_gain(p, best.position_m, best.covariance_m2,
+                                        path_loss_n=c.path_loss_n, rssi_sigma_db=c.rssi_sigma_db)
+                progress = (dist - float(np.linalg.norm(goal - p))) / step
+                score = gain + c.progress_weight * progress
+                if score > best_score:
+                    best_score, best_p = score, p
+        return Command(best_p, done=False, note=f"approach landmark {best.j} sigma {best.sigma_m:.3f} m",
+                       frame="nose")
