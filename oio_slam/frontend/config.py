@@ -7,6 +7,7 @@ TOML layout (every table and key optional; defaults shown by ``FrontendConfig().
     bout_method = "paper"        # or "schmuker"
     strict = false
     [mox]          # MoxParams fields (physics.py), shared by the pair
+    [mox_baseline] # mode = "config" | "initial", n_samples
     [ec]           # EcParams fields
     [warmup]       # mox_s, ec_s
     [validation]   # env_policy, saturation margins, ...
@@ -106,6 +107,24 @@ class ActionConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class MoxBaselineConfig:
+    """Clean-air baseline R0 of each MOX unit. mode "config": MoxParams.r0_ohm as calibrated.
+    mode "initial": the first n_samples valid samples of each sensor (clean air: the paper
+    starts each episode outside the plume) give R0 = exp(mean log(R_s / g(T, RH))); those
+    samples yield no observation. Units differ by several % from the nominal R0, which at
+    low concentration matters (a 5 % R0 error reads as ~0.04 ppm)."""
+
+    mode: Literal["config", "initial"] = "config"
+    n_samples: int = 10
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("config", "initial"):
+            raise ConfigError(f"mox_baseline.mode must be 'config' or 'initial', got {self.mode!r}")
+        if not (isinstance(self.n_samples, int) and self.n_samples >= 1):
+            raise ConfigError(f"mox_baseline.n_samples must be an integer >= 1, got {self.n_samples!r}")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class EcFitConfig:
     """The EC window: samples of one potential step with window_start_s <= t_step_s <=
     window_end_s [s] are used; the observation is emitted when a later sample of the step (or
@@ -146,6 +165,7 @@ class FrontendConfig:
     bout_method: BoutMethod = "paper"
     strict: bool = False
     mox: MoxParams = field(default_factory=MoxParams)
+    mox_baseline: MoxBaselineConfig = field(default_factory=MoxBaselineConfig)
     ec: EcParams = field(default_factory=EcParams)
     warmup: WarmupConfig = field(default_factory=WarmupConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
@@ -163,6 +183,8 @@ class FrontendConfig:
             raise ConfigError(f"sensor_ids must be distinct integers, got {self.sensor_ids!r}")
         if self.bout_method not in ("paper", "schmuker"):
             raise ConfigError(f"bout_method must be 'paper' or 'schmuker', got {self.bout_method!r}")
+        if not isinstance(self.strict, bool):
+            raise ConfigError(f"strict must be true or false, got {self.strict!r}")
 
     @classmethod
     def for_simulation(cls, kind: Literal["mox", "ec"] = "mox", **overrides: Any) -> FrontendConfig:

@@ -3,10 +3,14 @@
 One observation per sensing action per sensor:
 
 - MOX: samples are inverted one by one (divider -> R_s -> compensated ratio -> ppm) and
-  averaged over a sensing action of ``action.mox_action_s`` (the paper: 1.0 s; time bins
-  floor(t_s / mox_action_s)); the observation is emitted when the first sample of the next
-  action arrives, or on :meth:`Frontend.flush`. With mox_action_s = 0 every sample is an
-  observation.
+  averaged over a sensing action of ``action.mox_action_s`` (the paper: 1.0 s): an action
+  opens at its first sample and closes when a sample of the same sensor arrives at least
+  mox_action_s after that first one (so alternating bursts and continuous streams both
+  work), or on :meth:`Frontend.flush` (call it at the end of each controller action to align
+  exactly). The observation is stamped with the action's last sample time. With
+  mox_action_s = 0 every sample is an observation. With ``mox_baseline.mode = "initial"`` the
+  first ``n_samples`` valid samples of each sensor (taken in clean air, as the paper
+  guarantees) estimate that unit's R0 and produce no observation.
 - EC: the samples of one potential step inside the fit window
   ``[ec_fit.window_start_s, ec_fit.window_end_s]`` (time since the step) give one Cottrell
   regression; the observation is emitted when a sample past the window (or of a new step)
@@ -31,7 +35,7 @@ import logging
 import math
 from collections import Counter
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -39,8 +43,8 @@ from oio_slam.errors import MeasurementError
 from oio_slam.frontend.bouts import BoutEvent, PaperBoutDetector, SchmukerBoutDetector
 from oio_slam.frontend.config import FrontendConfig
 from oio_slam.frontend.ec import ec_ratio, fit_cottrell
-from oio_slam.frontend.mox import invert_mox
-from oio_slam.frontend.physics import cottrell_concentration
+from oio_slam.frontend.mox import invert_mox, mox_baseline_resistance
+from oio_slam.frontend.physics import MoxParams, cottrell_concentration, mox_resistance_from_voltage
 from oio_slam.frontend.stereo import RangeWindow, StereoPairer
 from oio_slam.types import Observation, SensorSample
 
@@ -57,7 +61,7 @@ class FrontendStats:
     """Counters: ``stats["time_backwards"]``, ``stats.dropped`` (total drops), ``as_dict()``.
 
     Besides the drop reasons: samples_in, samples_used, observations, env_substituted,
-    ec_outside_window (samples of a step outside the fit window, not an error).
+    baseline_samples (MOX samples spent estimating R0), ec_outside_window (samples of a step outside the fit window, not an error).
     """
 
     def __init__(self) -> None:
@@ -88,8 +92,10 @@ class _SensorState:
     first_t: float = math.nan
     last_t: float = -math.inf
     last_env: tuple[float, float] | None = None
-    # MOX action accumulator
-    bin: int | None = None
+    # MOX action accumulator and per-unit baseline
+    acc_start: float = math.nan
+    mox: MoxParams | None = None
+    baseline_log: list[float] = field(default_factory=list)
     acc_t: list[float] = field(default_factory=list)
     acc_c: list[float] = field(default_factory=list)
     acc_v: list[float] = field(default_factory=list)
@@ -234,6 +240,21 @@ class Frontend:
         env = self._env(sid, st, s, p.t_ref_c, p.rh_ref_pct)
         if env is None:
             return []
+        if st.mox is None:
+            bl = self.config.mox_baseline
+            if bl.mode == "config":
+                st.mox = p
+            else:
+                r_s = float(mox_resistance_from_voltage(v, p))
+                st.baseline_log.append(math.log(r_s / float(mox_baseline_resistance(env[0], env[1], p))))
+                self.stats.counts["baseline_samples"] += 1
+                if len(st.baseline_log) == bl.n_samples:
+                    scale = math.exp(sum(st.baseline_log) / bl.n_samples)
+                    st.mox = replace(p, r0_ohm=p.r0_ohm * scale)
+                    logger.info("sensor %d: clean-air R0 estimated %.1f ohm (config %.1f ohm)",
+                                sid, st.mox.r0_ohm, p.r0_ohm)
+                return []
+        p = st.mox
         reading = invert_mox(v, env[0], env[1], p)
         if not (math.isfinite(reading.ratio) and reading.ratio > 0 and math.isfinite(reading.c_ppm)):
             self._drop(sid, "bad_compensation", f"ratio={reading.ratio} at T/RH={env}")
@@ -242,13 +263,13 @@ class Frontend:
         a = self.config.action.mox_action_s
         if a == 0.0:
             return [_Estimate(s.t_s, sid, reading.c_ppm, 0.0, reading.ratio)]
-        b = math.floor(s.t_s / a)
         out = []
-        if st.bin is not None and b != st.bin:
+        if st.acc_t and s.t_s - st.acc_start >= a * (1.0 - 1e-6):
             e = self._close_mox(sid, st)
             if e is not None:
                 out.append(e)
-        st.bin = b
+        if not st.acc_t:
+            st.acc_start = s.t_s
         st.acc_t.append(s.t_s)
         st.acc_c.append(reading.c_ppm)
         st.acc_v.append(reading.ratio)
@@ -261,7 +282,7 @@ class Frontend:
         n = c.size
         se = float(np.std(c, ddof=1) / math.sqrt(n)) if n > 1 else 0.0
         e = _Estimate(st.acc_t[-1], sid, float(np.mean(c)), se, float(np.mean(st.acc_v)))
-        st.acc_t, st.acc_c, st.acc_v, st.bin = [], [], [], None
+        st.acc_t, st.acc_c, st.acc_v, st.acc_start = [], [], [], math.nan
         return e
 
     # --- EC ---------------------------------------------------------------------------------

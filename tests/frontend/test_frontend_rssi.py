@@ -1,0 +1,145 @@
+"""RSSI: paper conversion, log-distance model, range inverse with sigma, calibration fit, TOML."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from oio_slam.errors import ConfigError, MeasurementError
+from oio_slam.frontend import LogDistanceFit, LogDistanceModel, fit_log_distance, paper_rssi
+
+
+def test_paper_rssi_inverts_and_negates():
+    assert paper_rssi(2.0) == -0.5
+    np.testing.assert_allclose(paper_rssi(np.array([1.0, 4.0])), [-1.0, -0.25])
+    assert paper_rssi(10.0) > paper_rssi(1.5)  # larger value (closer) -> larger rssi
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(MeasurementError):
+            paper_rssi(bad)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    a=st.floats(-20, 30), n=st.floats(0.5, 4.0), d=st.floats(0.01, 1.9),
+)
+def test_range_from_rssi_inverts_predict(a, n, d):
+    m = LogDistanceModel(a_db=a, n=n, sigma_db=2.0, max_range_m=2.0)
+    r = m.range_from_rssi(m.predict_rssi(d))
+    assert r.range_m == pytest.approx(d, rel=1e-9)
+    assert not r.capped
+
+
+def test_range_sigma_is_first_order_propagation():
+    m = LogDistanceModel(a_db=5.0, n=2.0, sigma_db=1.5)
+    rssi = m.predict_rssi(0.3)
+    eps = 1e-6
+    dd = (m.range_from_rssi(rssi + eps).range_m - m.range_from_rssi(rssi - eps).range_m) / (2 * eps)
+    r = m.range_from_rssi(rssi, meas_sigma_db=2.0)
+    assert r.sigma_m == pytest.approx(abs(dd) * math.hypot(1.5, 2.0), rel=1e-6)
+    # the Jacobian the estimator uses agrees with a numerical derivative of predict_rssi
+    dA, dr = m.rssi_jacobian(0.3)
+    assert dA == 1.0
+    num = (m.predict_rssi(0.3 + eps) - m.predict_rssi(0.3 - eps)) / (2 * eps)
+    assert dr == pytest.approx(num, rel=1e-6)
+    assert m.predict_rssi(0.3, a_db=7.0) == pytest.approx(m.predict_rssi(0.3) + 2.0)
+
+
+def test_weak_reading_is_capped_at_max_range():
+    m = LogDistanceModel(a_db=0.0, n=2.0, sigma_db=3.0, max_range_m=1.5)
+    r = m.range_from_rssi(m.rssi_from_concentration(0.0))  # 10 log10(floor) = -20 dB -> 10 m
+    assert r.capped and r.range_m == 1.5 and r.sigma_m <= 1.5
+    far = m.range_from_rssi(-1e6)  # no overflow
+    assert far.capped and math.isfinite(far.sigma_m)
+    near = m.range_from_rssi(1e3)
+    assert near.range_m == m.min_range_m and not near.capped
+    with pytest.raises(MeasurementError):
+        m.range_from_rssi(math.nan)
+
+
+def test_rssi_from_concentration_and_its_sigma():
+    m = LogDistanceModel(floor_ppm=0.01)
+    assert m.rssi_from_concentration(0.99) == pytest.approx(0.0)
+    assert m.rssi_from_concentration(-1.0) == pytest.approx(-20.0)  # clipped at 0 ppm
+    c, se = 2.0, 0.01
+    num = (m.rssi_from_concentration(c + se) - m.rssi_from_concentration(c - se)) / 2
+    assert m.rssi_sigma_from_concentration(c, se) == pytest.approx(num, rel=1e-4)
+
+
+def _sweep(rng, a, n, sigma, n_per=20):
+    d = np.repeat(np.geomspace(0.05, 1.0, 10), n_per)
+    return d, a - 10 * n * np.log10(d) + rng.normal(0, sigma, d.size)
+
+
+def test_fit_recovers_known_a_and_n():
+    rng = np.random.default_rng(11)
+    fit = fit_log_distance(*_sweep(rng, 8.0, 2.3, 1.5))
+    se = np.sqrt(np.diag(fit.cov))
+    assert abs(fit.a_db - 8.0) < 4 * se[0] and se[0] < 0.5
+    assert abs(fit.n - 2.3) < 4 * se[1] and se[1] < 0.1
+    assert fit.sigma_db == pytest.approx(1.5, rel=0.15)
+    assert fit.n_samples == 200
+
+
+def test_fit_covariance_is_calibrated():
+    """Across 300 seeded sweeps the spread of (A, n) matches the reported covariance."""
+    rng = np.random.default_rng(5)
+    est, covs = [], []
+    for _ in range(300):
+        fit = fit_log_distance(*_sweep(rng, 3.0, 1.8, 2.0, n_per=3))
+        est.append((fit.a_db, fit.n))
+        covs.append(fit.cov)
+    est = np.array(est)
+    emp = np.cov(est.T)
+    mean_cov = np.mean(covs, axis=0)
+    np.testing.assert_allclose(np.diag(emp), np.diag(mean_cov), rtol=0.25)
+    tol = 3 * np.sqrt(np.diag(mean_cov) / 300)
+    assert np.all(np.abs(est.mean(axis=0) - [3.0, 1.8]) < tol)
+
+
+def test_fit_from_simulated_concentrations_through_the_frontend_model():
+    """Calibration data as the frontend produces it: c = S d^-n (ppm), lognormal noise."""
+    rng = np.random.default_rng(2)
+    m = LogDistanceModel(floor_ppm=1e-3)
+    d = np.repeat(np.geomspace(0.05, 0.8, 8), 10)
+    c = 4.0 * d ** (-1.7) * np.exp(rng.normal(0, 0.2, d.size))
+    fit = fit_log_distance(d, m.rssi_from_concentration(c))
+    assert fit.a_db == pytest.approx(10 * math.log10(4.0), abs=0.3)
+    assert fit.n == pytest.approx(1.7, abs=0.1)
+    model = fit.to_model(floor_ppm=1e-3, max_range_m=2.0)
+    assert model.range_from_rssi(model.rssi_from_concentration(4.0 * 0.3**-1.7)).range_m == pytest.approx(0.3, rel=0.1)
+
+
+def test_fit_toml_round_trip_and_errors():
+    rng = np.random.default_rng(0)
+    fit = fit_log_distance(*_sweep(rng, 1.0, 2.0, 1.0))
+    back = LogDistanceFit.from_toml(fit.to_toml())
+    assert back.a_db == fit.a_db and back.n == fit.n and back.sigma_db == fit.sigma_db
+    np.testing.assert_array_equal(back.cov, fit.cov)
+    with pytest.raises(ConfigError):
+        LogDistanceFit.from_toml("[log_distance_fit]\na_db = 1.0\n")
+    with pytest.raises(ConfigError):
+        LogDistanceFit.from_toml("not toml ===")
+
+
+def test_fit_rejects_bad_calibration_data():
+    with pytest.raises(MeasurementError):
+        fit_log_distance([0.1, 0.2], [1.0, 0.0])
+    with pytest.raises(MeasurementError):
+        fit_log_distance([0.1, 0.1, 0.1], [1.0, 0.0, 2.0])
+    with pytest.raises(MeasurementError):
+        fit_log_distance([0.1, 0.0, 0.3], [1.0, 0.0, 2.0])
+    with pytest.raises(MeasurementError):
+        fit_log_distance([0.1, 0.2, 0.3], [1.0, math.nan, 2.0])
+    with pytest.raises(MeasurementError):
+        fit_log_distance([0.1, 0.2, 0.3], [1.0, 2.0])
+
+
+def test_model_config_validation():
+    for kwargs in ({"n": 0.0}, {"sigma_db": -1.0}, {"a_db": math.inf},
+                   {"min_range_m": 2.0, "max_range_m": 1.0}, {"floor_ppm": 0.0}):
+        with pytest.raises(ConfigError):
+            LogDistanceModel(**kwargs)
