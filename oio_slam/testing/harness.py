@@ -1,0 +1,77 @@
+"""simulated_hardware(): both simulated devices for one world, yielding their URLs.
+
+    with simulated_hardware(arm=sim_arm, sample_source=world_samples) as hw:
+        arm = SerialArm(hw.arm_url, hw.calibration); nose = SerialNose(hw.nose_url)
+        ...  # the closed loop, through the real drivers and real pyserial
+
+transport "pty" (POSIX; real termios/select code paths) or "oiosim" (in-process, no thread).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from oio_slam.devices import Arm
+from oio_slam.hardware.calibration import ArmCalibration
+from oio_slam.hardware.sim_board import SimBoard, SimBoardConfig
+from oio_slam.hardware.sim_servo import SimServoBus, sim_bus_for_arm
+from oio_slam.testing import protocol_oiosim
+from oio_slam.testing.pty import PtyDevice
+from oio_slam.types import SensorSample
+
+_names = itertools.count()
+
+
+@dataclass(frozen=True, slots=True)
+class SimHardware:
+    """URLs to give SerialArm / SerialNose, and the simulated devices (for fault knobs)."""
+
+    arm_url: str
+    nose_url: str
+    servo_bus: SimServoBus
+    board: SimBoard
+    calibration: ArmCalibration
+
+
+@contextmanager
+def simulated_hardware(
+    *,
+    arm: Arm | None = None,
+    joint_source: Callable[[], np.ndarray] | None = None,
+    goal_sink: Callable[[np.ndarray], None] | None = None,
+    sample_source: Callable[[], list[SensorSample]] | None = None,
+    calibration: ArmCalibration | None = None,
+    board_config: SimBoardConfig | None = None,
+    transport: Literal["pty", "oiosim"] = "pty",
+    rng: np.random.Generator | None = None,
+) -> Iterator[SimHardware]:
+    """Start a SimServoBus (driven by ``arm``, or by joint_source/goal_sink, or its own motion
+    model) and a SimBoard (fed by ``sample_source``), reachable through pyserial."""
+    cal = calibration or ArmCalibration()
+    rng = rng if rng is not None else np.random.default_rng(0)
+    if arm is not None:
+        bus = sim_bus_for_arm(arm, cal, rng=rng)
+    else:
+        bus = SimServoBus.from_calibration(
+            cal, joint_source=joint_source, goal_sink=goal_sink, rng=rng
+        )
+    board = SimBoard(sample_source or (lambda: []), board_config, rng=rng)
+    with ExitStack() as stack:
+        if transport == "pty":
+            arm_url = stack.enter_context(PtyDevice(bus, name="arm")).path
+            nose_url = stack.enter_context(PtyDevice(board, name="nose")).path
+        elif transport == "oiosim":
+            k = next(_names)
+            arm_url = protocol_oiosim.register(f"arm{k}", bus)
+            nose_url = protocol_oiosim.register(f"nose{k}", board)
+            stack.callback(protocol_oiosim.unregister, f"arm{k}")
+            stack.callback(protocol_oiosim.unregister, f"nose{k}")
+        else:
+            raise ValueError(f"transport must be 'pty' or 'oiosim', got {transport!r}")
+        yield SimHardware(arm_url, nose_url, bus, board, cal)
