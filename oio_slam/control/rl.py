@@ -1,0 +1,491 @@
+"""Tabular Expected SARSA and Q-learning on a fingertip position grid: the paper's Experiment 3.
+
+State: the fingertip's cell in a Cartesian grid over the workspace (cell centres inside the
+:class:`Workspace` shell). Actions (7): stay, or move one cell along +x, -x, +y, -y, +z, -z;
+a move that would leave the grid's valid cells stays put. The paper's agent picks an
+*acceleration* for one second; with a state that is position only that is not Markov, so here
+an action is a one-cell move per sensing action (a velocity), which is what a position-only
+table can represent. Reward for entering a cell: ``reward_inside`` (-1) when the concentration
+there, at the current plume time, is above the in-plume threshold, else ``reward_outside`` (-5).
+
+Training runs in :class:`GridPlumeEnv`, a tabular environment at grid level, **not** the full
+arm simulator: no IK, no joint limits, no sensor dynamics, and the in-plume flag comes from the
+plume's ground-truth concentration. To make training fast the plume is queried once per
+sample time on all cell centres (a few vectorised calls), giving a (T, S) table of in-plume
+flags; an episode starts at a random plume time offset and walks through these snapshots, so
+the reward keeps the plume's time-correlated intermittency (the aleatoric noise Expected SARSA
+is meant to cope with).
+
+Deployed, :class:`RlPolicy` looks up the greedy action for the fingertip's cell and sends the
+fingertip to the neighbouring cell's centre. Like the paper's tabular agent it does not use
+the observations: what it knows about the plume is what training stored in the table, so it
+only transfers to worlds like the one it was trained in.
+
+Update rules (s, a, r, s'):
+
+    Q-learning:        Q(s,a) += alpha * (r + gamma * max_a' Q(s',a') - Q(s,a))
+    Expected SARSA:    Q(s,a) += alpha * (r + gamma * sum_a' pi(a'|s') Q(s',a') - Q(s,a))
+
+with pi epsilon-greedy: eps / n_actions on every action plus (1 - eps) shared among the greedy
+(tied-maximum) actions. The paper's equation (gamma / n) sum_i Q(s'_i, a'_i) is the uniform
+special case; the expectation under the behaviour policy is the standard Expected SARSA
+(van Seijen et al. 2009) and is what we use. Episodes are cut at ``steps`` (a time limit, not
+a terminal state), so the last transition still bootstraps.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Literal
+
+import numpy as np
+
+from oio_slam.control.gradient import config_from_mapping
+from oio_slam.control.policy_base import Command, PolicyInput, Workspace
+from oio_slam.errors import ConfigError, PlumeError
+
+logger = logging.getLogger(__name__)
+
+Algo = Literal["expected_sarsa", "q_learning"]
+ALGOS: tuple[str, ...] = ("expected_sarsa", "q_learning")
+
+# Action k moves the fingertip by ACTIONS[k] cells. Index 0 is "stay".
+ACTIONS = np.array(
+    [[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]],
+    dtype=np.int64,
+)
+N_ACTIONS = ACTIONS.shape[0]
+
+
+def _finite_pos(name: str, v: float) -> None:
+    if not (math.isfinite(v) and v > 0):
+        raise ConfigError(f"{name} must be a positive finite number, got {v!r}")
+
+
+# --- grid --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PositionGrid:
+    """Cartesian cells over the workspace; states are the valid cells in C order.
+
+    origin_m: (3,) centre of cell (0, 0, 0) [m]. cell_m: edge length [m].
+    valid: (nx, ny, nz) bool, True where the cell centre lies inside the workspace.
+    Derived: centres_m (S, 3) [m], next_state (S, 7) int, flat_to_state (nx*ny*nz,) int (-1
+    for invalid cells).
+    """
+
+    origin_m: np.ndarray
+    cell_m: float
+    valid: np.ndarray
+    centres_m: np.ndarray = field(init=False, repr=False)
+    next_state: np.ndarray = field(init=False, repr=False)
+    flat_to_state: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        origin = np.asarray(self.origin_m, dtype=np.float64)
+        valid = np.asarray(self.valid)
+        if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+            raise ConfigError(f"grid origin_m must be a finite (3,) vector, got {origin!r}")
+        _finite_pos("grid cell_m", float(self.cell_m))
+        if valid.ndim != 3 or valid.dtype != np.bool_ or not valid.any():
+            raise ConfigError("grid valid must be a 3-D bool array with at least one True")
+        origin = origin.copy()
+        valid = valid.copy()
+        idx = np.argwhere(valid)  # C order == np.flatnonzero order
+        centres = origin + idx * float(self.cell_m)
+        flat_to_state = np.full(valid.size, -1, dtype=np.int64)
+        flat_to_state[np.flatnonzero(valid)] = np.arange(idx.shape[0])
+        shape = np.array(valid.shape)
+        nxt = np.empty((idx.shape[0], N_ACTIONS), dtype=np.int64)
+        for a in range(N_ACTIONS):
+            j = idx + ACTIONS[a]
+            inside = np.all((j >= 0) & (j < shape), axis=1)
+            target = np.full(idx.shape[0], -1, dtype=np.int64)
+            flat = np.ravel_multi_index(tuple(np.clip(j, 0, shape - 1).T), valid.shape)
+            target[inside] = flat_to_state[flat[inside]]
+            own = np.arange(idx.shape[0])
+            nxt[:, a] = np.where(target >= 0, target, own)
+        for arr in (origin, valid, centres, flat_to_state, nxt):
+            arr.setflags(write=False)
+        object.__setattr__(self, "origin_m", origin)
+        object.__setattr__(self, "cell_m", float(self.cell_m))
+        object.__setattr__(self, "valid", valid)
+        object.__setattr__(self, "centres_m", centres)
+        object.__setattr__(self, "next_state", nxt)
+        object.__setattr__(self, "flat_to_state", flat_to_state)
+
+    @classmethod
+    def from_workspace(cls, workspace: Workspace, cell_m: float) -> PositionGrid:
+        """Cells of size cell_m [m] whose centres lie in the workspace shell."""
+        _finite_pos("cell_m", cell_m)
+        w = workspace
+        az = np.linspace(w.azimuth_min_rad, w.azimuth_max_rad, 721)
+        xs = np.concatenate([w.r_max_m * np.cos(az), w.r_min_m * np.cos(az)])
+        ys = np.concatenate([w.r_max_m * np.sin(az), w.r_min_m * np.sin(az)])
+        lo = np.array([xs.min(), ys.min(), w.z_min_m])
+        hi = np.array([xs.max(), ys.max(), w.z_max_m])
+        n = np.floor((hi - lo) / cell_m).astype(int) + 1
+        # Centre the lattice in the bounding box.
+        origin = lo + 0.5 * ((hi - lo) - (n - 1) * cell_m)
+        gx, gy, gz = np.meshgrid(*(origin[i] + cell_m * np.arange(n[i]) for i in range(3)),
+                                 indexing="ij")
+        r = np.hypot(gx, gy)
+        a = np.arctan2(gy, gx)
+        valid = ((r >= w.r_min_m) & (r <= w.r_max_m) & (a >= w.azimuth_min_rad)
+                 & (a <= w.azimuth_max_rad) & (gz >= w.z_min_m) & (gz <= w.z_max_m))
+        return cls(origin_m=origin, cell_m=cell_m, valid=valid)
+
+    @property
+    def n_states(self) -> int:
+        return int(self.centres_m.shape[0])
+
+    def state_of(self, p_m: np.ndarray) -> int:
+        """The valid cell nearest to p_m (3,) [m]."""
+        p = np.asarray(p_m, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(p)):
+            raise ConfigError(f"position must be finite to look up a grid cell, got {p!r}")
+        j = np.rint((p - self.origin_m) / self.cell_m).astype(np.int64)
+        shape = np.array(self.valid.shape)
+        if np.all((j >= 0) & (j < shape)):
+            s = int(self.flat_to_state[np.ravel_multi_index(tuple(j), self.valid.shape)])
+            if s >= 0:
+                return s
+        return int(np.argmin(np.sum((self.centres_m - p) ** 2, axis=1)))
+
+
+# --- environment -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EnvConfig:
+    """How the tabular training environment samples the plume.
+
+    cell_m: grid cell size [m] (about one arm step per 1 s sensing action).
+    t0_s / dt_s / n_samples: plume snapshot times t0 + i dt, i < n_samples [s] (the paper lets
+        the plume develop 30 s before tracking).
+    threshold_ppm: in-plume threshold [ppm]; None = threshold_fraction x the largest time-mean
+        concentration over the grid.
+    off_plume_max: start cells are those in the plume at most this fraction of the snapshots.
+    """
+
+    cell_m: float = 0.04
+    t0_s: float = 30.0
+    dt_s: float = 1.0
+    n_samples: int = 60
+    threshold_ppm: float | None = None
+    threshold_fraction: float = 0.1
+    off_plume_max: float = 0.0
+
+    def __post_init__(self) -> None:
+        _finite_pos("cell_m", self.cell_m)
+        _finite_pos("dt_s", self.dt_s)
+        if not (math.isfinite(self.t0_s) and self.t0_s >= 0):
+            raise ConfigError("t0_s must be finite and >= 0")
+        if self.n_samples < 1:
+            raise ConfigError("n_samples must be >= 1")
+        if self.threshold_ppm is not None:
+            _finite_pos("threshold_ppm", self.threshold_ppm)
+        if not (0 < self.threshold_fraction < 1):
+            raise ConfigError("threshold_fraction must be in (0, 1)")
+        if not (0 <= self.off_plume_max < 1):
+            raise ConfigError("off_plume_max must be in [0, 1)")
+
+    @classmethod
+    def from_mapping(cls, data: dict) -> EnvConfig:
+        return config_from_mapping(cls, data)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RlConfig:
+    """Learning settings (the paper's values by default).
+
+    q_init: initial action value; None = reward_outside / (1 - gamma), the value of never
+        finding the plume. The paper does not say; zero would be optimistic here (every
+        reward is negative), which makes the agent try every untried action of every cell
+        before exploiting, and 1000 x 100 steps are far too few for that on ~2000 cells.
+    """
+
+    gamma: float = 0.8
+    alpha: float = 0.1
+    epsilon: float = 0.1
+    reward_inside: float = -1.0
+    reward_outside: float = -5.0
+    q_init: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.q_init is not None and not math.isfinite(self.q_init):
+            raise ConfigError("q_init must be finite or None")
+        if not (0 <= self.gamma < 1):
+            raise ConfigError("gamma must be in [0, 1)")
+        if not (0 < self.alpha <= 1):
+            raise ConfigError("alpha must be in (0, 1]")
+        if not (0 <= self.epsilon <= 1):
+            raise ConfigError("epsilon must be in [0, 1]")
+        if not (math.isfinite(self.reward_inside) and math.isfinite(self.reward_outside)):
+            raise ConfigError("rewards must be finite")
+
+    @property
+    def initial_value(self) -> float:
+        if self.q_init is not None:
+            return float(self.q_init)
+        return self.reward_outside / (1.0 - self.gamma)
+
+    @classmethod
+    def from_mapping(cls, data: dict) -> RlConfig:
+        return config_from_mapping(cls, data)
+
+
+class GridPlumeEnv:
+    """Tabular grid-level training environment built from plume snapshots.
+
+    inside: (T, S) bool, in-plume flag of each cell at each snapshot.
+    start_states: (n,) int, the off-plume cells episodes start from.
+    """
+
+    def __init__(self, grid: PositionGrid, inside: np.ndarray, *, off_plume_max: float = 0.0):
+        inside = np.asarray(inside, dtype=bool)
+        if inside.ndim != 2 or inside.shape[1] != grid.n_states:
+            raise ConfigError(f"inside must be (T, {grid.n_states}), got {inside.shape}")
+        self.grid = grid
+        self.inside = inside
+        self.p_inside = inside.mean(axis=0)
+        starts = np.flatnonzero(self.p_inside <= off_plume_max)
+        if starts.size == 0:
+            raise PlumeError(
+                "no off-plume cell to start training episodes from; raise threshold_ppm"
+            )
+        if not inside.any():
+            raise PlumeError(
+                "the plume never exceeds the in-plume threshold on the grid; lower threshold_ppm "
+                "or check that the source lies in the workspace"
+            )
+        self.start_states = starts
+
+    @classmethod
+    def from_plume(cls, plume, grid: PositionGrid, config: EnvConfig | None = None,
+                   ) -> tuple[GridPlumeEnv, float]:
+        """Snapshot ``plume`` (a PlumeModel) on the cell centres; returns (env, threshold_ppm)."""
+        c = config or EnvConfig()
+        conc = np.empty((c.n_samples, grid.n_states))
+        for i in range(c.n_samples):
+            t = c.t0_s + i * c.dt_s
+            try:
+                out = np.asarray(plume.concentration(t, grid.centres_m), dtype=np.float64)
+            except PlumeError:
+                raise
+            except Exception as e:
+                raise PlumeError(f"plume.concentration({t}) raised {type(e).__name__}: {e}") from e
+            if out.shape != (grid.n_states,) or not np.all(np.isfinite(out)):
+                raise PlumeError(
+                    f"plume.concentration must return {grid.n_states} finite values, got "
+                    f"shape {out.shape}"
+                )
+            conc[i] = out
+        thr = c.threshold_ppm
+        if thr is None:
+            peak = float(conc.mean(axis=0).max())
+            if peak <= 0:
+                raise PlumeError("the plume is zero everywhere on the grid at every snapshot")
+            thr = c.threshold_fraction * peak
+        return cls(grid, conc > thr, off_plume_max=c.off_plume_max), float(thr)
+
+    def reward(self, t_index: int, s_next: int, config: RlConfig) -> float:
+        flag = self.inside[t_index % self.inside.shape[0], s_next]
+        return config.reward_inside if flag else config.reward_outside
+
+
+# --- update rules ------------------------------------------------------------------------------
+
+
+def epsilon_greedy_probs(q_row: np.ndarray, epsilon: float) -> np.ndarray:
+    """(A,) action probabilities of epsilon-greedy on q_row (A,); ties share the greedy mass."""
+    q_row = np.asarray(q_row, dtype=np.float64)
+    n = q_row.shape[0]
+    greedy = q_row == q_row.max()
+    return np.full(n, epsilon / n) + greedy * ((1.0 - epsilon) / int(greedy.sum()))
+
+
+def expected_sarsa_update(q: np.ndarray, s: int, a: int, r: float, s_next: int, *,
+                          alpha: float, gamma: float, epsilon: float) -> float:
+    """Apply one Expected SARSA update to q (S, A) in place; return the TD error."""
+    v_next = float(epsilon_greedy_probs(q[s_next], epsilon) @ q[s_next])
+    td = r + gamma * v_next - q[s, a]
+    q[s, a] += alpha * td
+    return float(td)
+
+
+def q_learning_update(q: np.ndarray, s: int, a: int, r: float, s_next: int, *,
+                      alpha: float, gamma: float) -> float:
+    """Apply one Q-learning update to q (S, A) in place; return the TD error."""
+    td = r + gamma * float(q[s_next].max()) - q[s, a]
+    q[s, a] += alpha * td
+    return float(td)
+
+
+def greedy_action(q_row: np.ndarray, rng: np.random.Generator) -> int:
+    """argmax of q_row with ties broken uniformly by rng."""
+    best = np.flatnonzero(q_row == q_row.max())
+    return int(best[0]) if best.size == 1 else int(best[rng.integers(best.size)])
+
+
+@dataclass(frozen=True, slots=True)
+class TrainResult:
+    """q: (S, A) learned table; returns: (episodes,) undiscounted return per episode."""
+
+    algo: str
+    q: np.ndarray
+    returns: np.ndarray
+
+
+def train_tabular(env: GridPlumeEnv, *, algo: str, config: RlConfig, episodes: int, steps: int,
+                  rng: np.random.Generator,
+                  progress: Callable[[int], None] | None = None) -> TrainResult:
+    """Train a table from config.initial_value with epsilon-greedy behaviour; seeded by rng."""
+    if algo not in ALGOS:
+        raise ConfigError(f"algo must be one of {ALGOS}, got {algo!r}")
+    if episodes < 1 or steps < 1:
+        raise ConfigError("episodes and steps must be >= 1")
+    q = np.full((env.grid.n_states, N_ACTIONS), config.initial_value)
+    nxt = env.grid.next_state
+    inside = env.inside
+    n_t = inside.shape[0]
+    eps, alpha, gamma = config.epsilon, config.alpha, config.gamma
+    r_in, r_out = config.reward_inside, config.reward_outside
+    expected = algo == "expected_sarsa"
+    returns = np.empty(episodes)
+    for ep in range(episodes):
+        s = int(env.start_states[rng.integers(env.start_states.size)])
+        t0 = int(rng.integers(n_t))
+        explore = rng.random(steps) < eps
+        random_a = rng.integers(N_ACTIONS, size=steps)
+        total = 0.0
+        for j in range(steps):
+            a = int(random_a[j]) if explore[j] else greedy_action(q[s], rng)
+            s2 = int(nxt[s, a])
+            r = r_in if inside[(t0 + j) % n_t, s2] else r_out
+            if expected:
+                expected_sarsa_update(q, s, a, r, s2, alpha=alpha, gamma=gamma, epsilon=eps)
+            else:
+                q_learning_update(q, s, a, r, s2, alpha=alpha, gamma=gamma)
+            total += r
+            s = s2
+        returns[ep] = total
+        if progress is not None:
+            progress(ep)
+    return TrainResult(algo=algo, q=q, returns=returns)
+
+
+def greedy_rollouts(env: GridPlumeEnv, q: np.ndarray, *, steps: int, rng: np.random.Generator,
+                    config: RlConfig) -> np.ndarray:
+    """(n_starts, steps + 1) state paths of the greedy policy from every start state."""
+    starts = env.start_states
+    paths = np.empty((starts.size, steps + 1), dtype=np.int64)
+    for i, s in enumerate(starts):
+        s = int(s)
+        paths[i, 0] = s
+        for j in range(steps):
+            s = int(env.grid.next_state[s, greedy_action(q[s], rng)])
+            paths[i, j + 1] = s
+    return paths
+
+
+# --- the deployable table and policy ------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class QTable:
+    """A trained table with the grid it indexes and how it was trained.
+
+    q: (S, A) action values. meta: plain scalars (gamma, alpha, epsilon, seed, threshold_ppm,
+    episodes, steps) kept with the table for provenance.
+    """
+
+    algo: str
+    q: np.ndarray
+    grid: PositionGrid
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        q = np.asarray(self.q, dtype=np.float64)
+        if q.shape != (self.grid.n_states, N_ACTIONS) or not np.all(np.isfinite(q)):
+            raise ConfigError(
+                f"q table must be finite with shape ({self.grid.n_states}, {N_ACTIONS}), "
+                f"got {q.shape}"
+            )
+        if self.algo not in ALGOS:
+            raise ConfigError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        q = q.copy()
+        q.setflags(write=False)
+        object.__setattr__(self, "q", q)
+
+    FORMAT_VERSION = 1
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Plain arrays for ``np.savez`` (no object arrays: loads with allow_pickle=False)."""
+        out = {
+            "format_version": np.array(self.FORMAT_VERSION, dtype=np.int64),
+            "algo": np.array(self.algo),
+            "q": self.q,
+            "origin_m": self.grid.origin_m,
+            "cell_m": np.array(self.grid.cell_m),
+            "valid": self.grid.valid,
+        }
+        for k, v in self.meta.items():
+            out[f"meta_{k}"] = np.array(v)
+        return out
+
+    @classmethod
+    def from_arrays(cls, arrays) -> QTable:
+        """Inverse of :meth:`to_arrays` (a dict or an ``np.load`` NpzFile)."""
+        keys = set(arrays.keys())
+        need = {"format_version", "algo", "q", "origin_m", "cell_m", "valid"}
+        if not need <= keys:
+            raise ConfigError(f"RL table file lacks {sorted(need - keys)}; retrain with "
+                              "`oio-slam train`")
+        version = int(arrays["format_version"])
+        if version != cls.FORMAT_VERSION:
+            raise ConfigError(f"RL table format {version} is not supported (want "
+                              f"{cls.FORMAT_VERSION}); retrain with `oio-slam train`")
+        grid = PositionGrid(origin_m=np.asarray(arrays["origin_m"]),
+                            cell_m=float(arrays["cell_m"]), valid=np.asarray(arrays["valid"]))
+        meta = {k[5:]: np.asarray(arrays[k]).item() for k in sorted(keys) if k.startswith("meta_")}
+        return cls(algo=str(arrays["algo"]), q=np.asarray(arrays["q"]), grid=grid, meta=meta)
+
+
+class RlPolicy:
+    """Greedy deployment of a trained table: go to the neighbouring cell the table prefers.
+
+    Ignores the observations (the paper's tabular agent is a function of position only);
+    ties are broken with the generator given to reset. Never declares ``done``.
+    """
+
+    name = "rl"
+
+    def __init__(self, q_table: np.ndarray | QTable, grid: PositionGrid | None = None, *,
+                 workspace: Workspace | None = None):
+        if isinstance(q_table, QTable):
+            grid = q_table.grid if grid is None else grid
+            q_table = q_table.q
+        if grid is None:
+            raise ConfigError("RlPolicy needs the PositionGrid the table was trained on")
+        q = np.asarray(q_table, dtype=np.float64)
+        if q.shape != (grid.n_states, N_ACTIONS) or not np.all(np.isfinite(q)):
+            raise ConfigError(f"q table must be finite, shape ({grid.n_states}, {N_ACTIONS}); "
+                              f"got {q.shape}")
+        self.q = q
+        self.grid = grid
+        self.workspace = workspace or Workspace()
+        self._rng = np.random.default_rng(0)
+
+    def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
+        self._rng = rng
+
+    def act(self, inp: PolicyInput) -> Command:
+        s = self.grid.state_of(inp.world_t_ee)
+        a = greedy_action(self.q[s], self._rng)
+        s2 = int(self.grid.next_state[s, a])
+        target = self.workspace.clip(self.grid.centres_m[s2])
+        return Command(target, note=f"rl: cell {s} action {a}")
