@@ -68,12 +68,15 @@ class ValidationConfig:
     conditions; counted) or "drop" (drop the sample; counted).
     mox_saturation_margin_v: a divider voltage within this of 0 or V_c is saturated [V].
     ec_saturation_a: a current at or above this is saturated [A].
+    ec_negative_tolerance_a: currents in [-tolerance, 0) are kept (noise around a zero
+    background); below that they are dropped as negative [A]. Default 0: any negative drops.
     t_range_c / rh_range_pct: plausible T [C] / RH [%]; outside counts as missing.
     """
 
     env_policy: EnvPolicy = "last"
     mox_saturation_margin_v: float = 0.005
     ec_saturation_a: float = 1.0e-3
+    ec_negative_tolerance_a: float = 0.0
     t_range_c: tuple[float, float] = (-40.0, 85.0)
     rh_range_pct: tuple[float, float] = (0.0, 100.0)
 
@@ -83,6 +86,7 @@ class ValidationConfig:
                 f"env_policy must be 'last', 'reference' or 'drop', got {self.env_policy!r}"
             )
         _nonneg("mox_saturation_margin_v", self.mox_saturation_margin_v)
+        _nonneg("ec_negative_tolerance_a", self.ec_negative_tolerance_a)
         if not (math.isfinite(self.ec_saturation_a) and self.ec_saturation_a > 0):
             raise ConfigError(f"ec_saturation_a must be > 0, got {self.ec_saturation_a!r}")
         for name in ("t_range_c", "rh_range_pct"):

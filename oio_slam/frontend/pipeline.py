@@ -291,7 +291,7 @@ class Frontend:
         p = self.config.ec
         w = self.config.ec_fit
         i = s.value
-        if i < 0.0:
+        if i < -self.config.validation.ec_negative_tolerance_a:
             self._drop(sid, "negative_value", f"I={i} A at t={s.t_s}")
             return []
         if i >= self.config.validation.ec_saturation_a:
