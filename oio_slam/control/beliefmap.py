@@ -1,0 +1,388 @@
+"""RSSI-inspired belief maps (sphere trilateration): the paper's Experiment 2.
+
+Every sensing action with a usable range gives one belief sphere: centre = the mean position of
+the sensors that observed, radius = their mean range. With two sensors the paper's window is
+used: the larger range is the upper bound, the smaller the lower bound, the mean the radius; the
+half-width (floored at ``min_sigma_m``) is the sphere's 1-sigma. With one sensor the frontend's
+``range_sigma_m`` is. Only the last ``n_spheres`` (5) spheres are kept, so stale belief about a
+moving plume is forgotten.
+
+:func:`trilaterate` (least squares, no I/O):
+
+1. Linearise: subtracting the mean sphere equation, ``2 (c_i - c_mean) . x = |c_i|^2 - r_i^2 -
+   mean(|c|^2 - r^2)`` (weighted by 1 / sigma_i^2).
+2. SVD of that system. Collinear centres: no fix (a circle of solutions). Centres (nearly)
+   coplanar, always the case with three spheres: the solution line is ``x_p + t n`` with ``n``
+   the weak direction; the spheres give a quadratic in t whose two roots are the mirror pair
+   (the two points reflected through the plane of the centres). When the spheres do not quite
+   meet the roots are complex and both candidates collapse to the closest point.
+3. With non-coplanar centres the full least-squares point is tried; it is the single point
+   ("Voronoi vertex") when its normalised RMS residual is at most ``max_rms``, otherwise the
+   evidence is inconsistent and the pair (along the weakest direction) is kept instead.
+4. Each candidate is refined by Gauss-Newton on the range residuals (|x - c_i| - r_i) / sigma_i.
+
+The policy: no usable sphere yet, sweep in azimuth (as the gradient follower); fewer than three
+spheres, or degenerate geometry, probe with short moves along alternating axes so the next
+spheres are not collinear; a pair, head for one (chosen with the generator, preferring a
+candidate inside the workspace: the mirror point is often under the table) and switch to the
+other when the filtered RSSI falls; a single consistent point, head for it. While moving straight
+at a candidate the newest centres become collinear; the last fix is then kept for up to
+``keep_fix_steps`` actions. The policy never declares ``done``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from oio_slam.control.gradient import (
+    SignalFilter,
+    SweepSearch,
+    config_from_mapping,
+    cylindrical_step,
+    step_signal,
+)
+from oio_slam.control.policy_base import Command, PolicyInput, Workspace
+from oio_slam.errors import ConfigError
+from oio_slam.types import Observation
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class Sphere:
+    """One belief sphere: centre_m (3,) [m], radius_m [m], sigma_m its 1-sigma [m].
+
+    lower_m / upper_m: the two-sensor window (equal to radius_m with one sensor).
+    """
+
+    t_s: float
+    centre_m: np.ndarray
+    radius_m: float
+    sigma_m: float
+    lower_m: float
+    upper_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class Fix:
+    """Trilateration result.
+
+    kind: "none" (not enough spheres or collinear centres), "pair" (mirror candidates),
+    "single" (a consistent unique point). points_m: (0, 3), (2, 3) or (1, 3) [m].
+    rms: per point, the RMS of the normalised range residuals [-].
+    """
+
+    kind: str
+    points_m: np.ndarray
+    rms: np.ndarray
+
+
+_NONE = Fix("none", np.empty((0, 3)), np.empty(0))
+
+
+def sphere_from_observations(
+    observations: tuple[Observation, ...],
+    world_t_sensors: np.ndarray,
+    world_t_ee: np.ndarray,
+    *,
+    max_range_m: float,
+    min_sigma_m: float,
+) -> tuple[Sphere | None, int]:
+    """This step's belief sphere and the number of observations dropped.
+
+    Usable: warm, finite positive range and sigma, range <= max_range_m (farther means "no
+    signal": the clean-air reading maps to a huge range).
+    """
+    sensors = np.asarray(world_t_sensors, dtype=np.float64).reshape(-1, 3)
+    by_sensor: dict[int, list[Observation]] = {}
+    dropped = 0
+    for o in observations:
+        ok = (
+            o.warm
+            and math.isfinite(o.range_m)
+            and math.isfinite(o.range_sigma_m)
+            and 0 < o.range_m <= max_range_m
+            and o.range_sigma_m > 0
+        )
+        if not ok:
+            dropped += 1
+            continue
+        by_sensor.setdefault(o.sensor_id, []).append(o)
+    if not by_sensor:
+        return None, dropped
+    centres, ranges, sigmas = [], [], []
+    for sid, obs in sorted(by_sensor.items()):
+        pos = sensors[sid] if 0 <= sid < sensors.shape[0] else np.asarray(world_t_ee, float)
+        centres.append(pos)
+        ranges.append(float(np.mean([o.range_m for o in obs])))
+        sigmas.append(float(np.mean([o.range_sigma_m for o in obs])))
+    lower, upper = min(ranges), max(ranges)
+    if len(ranges) >= 2:
+        sigma = max(0.5 * (upper - lower), min_sigma_m)
+    else:
+        sigma = max(sigmas[0], min_sigma_m)
+    t = max(o.t_s for obs in by_sensor.values() for o in obs)
+    return (
+        Sphere(
+            t_s=t,
+            centre_m=np.mean(centres, axis=0),
+            radius_m=float(np.mean(ranges)),
+            sigma_m=sigma,
+            lower_m=lower,
+            upper_m=upper,
+        ),
+        dropped,
+    )
+
+
+def _refine(x: np.ndarray, c: np.ndarray, r: np.ndarray, s: np.ndarray, iters: int = 10):
+    """Gauss-Newton on (|x - c_i| - r_i) / s_i; returns (x, normalised rms)."""
+    for _ in range(iters):
+        d = x - c
+        n = np.linalg.norm(d, axis=1)
+        n = np.maximum(n, 1e-9)  # epsilon at a sphere centre
+        res = (n - r) / s
+        J = (d / n[:, None]) / s[:, None]
+        # Levenberg damping keeps the step sane on the rank-deficient (coplanar) problems.
+        H = J.T @ J + 1e-6 * np.eye(3)
+        dx = -np.linalg.solve(H, J.T @ res)
+        x = x + dx
+        if np.linalg.norm(dx) < 1e-7:
+            break
+    n = np.maximum(np.linalg.norm(x - c, axis=1), 1e-9)
+    return x, float(np.sqrt(np.mean(((n - r) / s) ** 2)))
+
+
+def trilaterate(
+    centres_m: np.ndarray,
+    radii_m: np.ndarray,
+    sigmas_m: np.ndarray,
+    *,
+    collinear_tol: float = 0.05,
+    coplanar_tol: float = 0.15,
+    max_rms: float = 2.0,
+) -> Fix:
+    """Sphere intersection by least squares: the mirror pair, or a single point.
+
+    centres_m: (n, 3) [m]; radii_m, sigmas_m: (n,) [m]. Tolerances are ratios of singular
+    values of the centred centre matrix (geometry), max_rms a normalised residual.
+    """
+    c = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
+    r = np.asarray(radii_m, dtype=np.float64).reshape(-1)
+    s = np.asarray(sigmas_m, dtype=np.float64).reshape(-1)
+    if c.shape[0] != r.shape[0] or r.shape != s.shape:
+        raise ConfigError("trilaterate needs matching (n, 3) centres, (n,) radii and sigmas")
+    if c.shape[0] < 3 or not (np.all(np.isfinite(c)) and np.all(np.isfinite(r))):
+        return _NONE
+    w = 1.0 / s**2
+    w = w / w.sum()
+    c_mean = w @ c
+    k = np.sum(c**2, axis=1) - r**2
+    A = 2.0 * (c - c_mean)
+    b = k - w @ k
+    sw = np.sqrt(w)[:, None]
+    U, sv, Vt = np.linalg.svd(sw * A, full_matrices=True)
+    if sv[0] <= 1e-12 or sv[1] < collinear_tol * sv[0]:
+        return _NONE
+    bw = sw[:, 0] * b
+    # Solution restricted to the two strong directions (min-norm along the weak one).
+    coef = (U[:, :2].T @ bw) / sv[:2]
+    x_p = Vt[:2].T @ coef
+    n = Vt[2]
+    # |x_p + t n - c_i|^2 = r_i^2, averaged with the weights: t^2 + 2 t beta + gamma = 0.
+    dp = x_p - c
+    beta = float(w @ (dp @ n))
+    gamma = float(w @ (np.sum(dp**2, axis=1) - r**2))
+    disc = beta**2 - gamma
+    roots = [-beta] if disc <= 0 else [-beta + math.sqrt(disc), -beta - math.sqrt(disc)]
+    pair = [_refine(x_p + t * n, c, r, s) for t in roots]
+    if sv[2] >= coplanar_tol * sv[0]:
+        x_full = x_p + n * float((U[:, 2] @ bw) / sv[2])
+        x1, rms1 = _refine(x_full, c, r, s)
+        if rms1 <= max_rms:
+            return Fix("single", x1[None, :], np.array([rms1]))
+    if len(pair) == 1:
+        pair = pair * 2
+    pts = np.array([p for p, _ in pair])
+    return Fix("pair", pts, np.array([q for _, q in pair]))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BeliefMapConfig:
+    """Belief-map policy settings.
+
+    n_spheres: spheres kept (the paper: 5). step_m / max_azimuth_step_rad: as the gradient
+    follower. max_range_m: ranges beyond this mean "no signal" [m]. min_sigma_m: floor of a
+    sphere's 1-sigma [m]. max_rms: normalised residual a single point must reach.
+    outside_margin_m: a candidate farther than this outside the workspace is implausible [m].
+    keep_fix_steps: actions a fix is kept while the geometry is degenerate.
+    min_commit_steps: actions toward a candidate before a falling RSSI may switch it.
+    rings: the search rings (r_frac, z_frac) when there is no signal.
+    """
+
+    n_spheres: int = 5
+    step_m: float = 0.04
+    max_azimuth_step_rad: float = 0.17
+    max_range_m: float = 1.5
+    min_sigma_m: float = 0.01
+    max_rms: float = 2.0
+    collinear_tol: float = 0.05
+    coplanar_tol: float = 0.15
+    outside_margin_m: float = 0.05
+    keep_fix_steps: int = 8
+    min_commit_steps: int = 2
+    window: int = 5
+    rings: tuple[tuple[float, float], ...] = ((0.5, 0.3), (0.85, 0.3), (0.5, 0.7), (0.15, 0.5))
+
+    def __post_init__(self) -> None:
+        if self.n_spheres < 3:
+            raise ConfigError("n_spheres must be >= 3 (three spheres give the mirror pair)")
+        for name in ("step_m", "max_azimuth_step_rad", "max_range_m", "min_sigma_m", "max_rms"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a positive finite number, got {v!r}")
+        if not (0 < self.collinear_tol < 1 and 0 < self.coplanar_tol < 1):
+            raise ConfigError("collinear_tol and coplanar_tol must be in (0, 1)")
+        if not (math.isfinite(self.outside_margin_m) and self.outside_margin_m >= 0):
+            raise ConfigError("outside_margin_m must be finite and >= 0")
+        if self.keep_fix_steps < 0 or self.min_commit_steps < 0 or self.window < 1:
+            raise ConfigError("keep_fix_steps, min_commit_steps >= 0 and window >= 1")
+        rings = tuple(tuple(float(v) for v in ring) for ring in self.rings)
+        if not rings or any(len(g) != 2 or not all(0 <= v <= 1 for v in g) for g in rings):
+            raise ConfigError("rings must be (r_frac, z_frac) pairs in [0, 1]")
+        object.__setattr__(self, "rings", rings)
+
+    @classmethod
+    def from_mapping(cls, data: dict) -> BeliefMapConfig:
+        """From a parsed TOML table, e.g. ``[control.beliefmap]``."""
+        return config_from_mapping(cls, data)
+
+
+# Probe order while spheres are too few or collinear: alternate the three axes.
+_PROBE = (4, 2, 0, 5, 3, 1)
+
+
+class BeliefMapPolicy:
+    """Experiment 2: trilaterate the last five RSSI spheres and head for a candidate."""
+
+    name = "beliefmap"
+
+    def __init__(self, config: BeliefMapConfig | None = None, workspace: Workspace | None = None):
+        self.config = config or BeliefMapConfig()
+        self.workspace = workspace or Workspace()
+        c = self.config
+        self._search = SweepSearch(self.workspace, step_m=c.step_m,
+                                   max_azimuth_step_rad=c.max_azimuth_step_rad, rings=c.rings)
+        self._filter = SignalFilter(window=c.window, n_baseline=1, detect_margin_db=0.0)
+        self.reset(np.array([0.25, 0.0, 0.2]), np.random.default_rng(0))
+
+    def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
+        p0 = np.asarray(world_t_ee0, dtype=float).reshape(3)
+        self._rng = rng
+        self.spheres: deque[Sphere] = deque(maxlen=self.config.n_spheres)
+        self._search.reset(p0, rng)
+        self._filter.reset()
+        self.n_dropped = 0
+        self.fix: Fix = _NONE
+        self._fix_age = 0
+        self.goal: np.ndarray | None = None
+        self._commit = 0
+        self._probe = 0
+        self.mode = "search"
+
+    def _plausible(self, p: np.ndarray) -> bool:
+        return float(np.linalg.norm(self.workspace.clip(p) - p)) <= self.config.outside_margin_m
+
+    def _choose(self, fix: Fix) -> np.ndarray:
+        """Candidate to head for: keep following the one nearest the current goal."""
+        pts = fix.points_m
+        if fix.kind == "single":
+            return pts[0]
+        if self.goal is not None:
+            return pts[int(np.argmin(np.linalg.norm(pts - self.goal, axis=1)))]
+        ok = [i for i in range(len(pts)) if self._plausible(pts[i])]
+        pool = ok or list(range(len(pts)))
+        return pts[pool[int(self._rng.integers(len(pool)))]]
+
+    def _other(self, fix: Fix) -> np.ndarray | None:
+        if fix.kind != "pair" or self.goal is None:
+            return None
+        pts = fix.points_m
+        other = pts[int(np.argmax(np.linalg.norm(pts - self.goal, axis=1)))]
+        if np.linalg.norm(other - self.goal) < 1e-3:
+            return None
+        return other
+
+    def _toward(self, p: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        g = self.workspace.clip(goal)
+        d = g - p
+        n = float(np.linalg.norm(d))
+        if n > self.config.step_m:
+            d = d * (self.config.step_m / n)
+        return self.workspace.clip(p + d)
+
+    def act(self, inp: PolicyInput) -> Command:
+        c = self.config
+        p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
+        sphere, dropped = sphere_from_observations(
+            inp.observations, inp.world_t_sensors, p, max_range_m=c.max_range_m,
+            min_sigma_m=c.min_sigma_m,
+        )
+        if dropped:
+            self.n_dropped += dropped
+            logger.debug("beliefmap: dropped %d unusable observations at k=%d", dropped, inp.k)
+        falling = False
+        y, _ = step_signal(inp.observations) if sphere is not None else (None, 0)
+        if y is not None:
+            st = self._filter.update(y)
+            falling = st.delta < 0
+        if sphere is not None:
+            self.spheres.append(sphere)
+        if not self.spheres:
+            self.mode = "search"
+            return Command(self._search.next_target(p), note="search: no sphere")
+        fix = _NONE
+        if sphere is not None and len(self.spheres) >= 3:
+            sp = list(self.spheres)
+            fix = trilaterate(
+                np.array([q.centre_m for q in sp]), np.array([q.radius_m for q in sp]),
+                np.array([q.sigma_m for q in sp]), collinear_tol=c.collinear_tol,
+                coplanar_tol=c.coplanar_tol, max_rms=c.max_rms,
+            )
+        if fix.kind != "none":
+            self.fix = fix
+            self._fix_age = 0
+        else:
+            self._fix_age += 1
+            if self._fix_age > c.keep_fix_steps:
+                self.fix = _NONE
+                self.goal = None
+        if self.fix.kind == "none":
+            self.mode = "probe"
+            d = _PROBE[self._probe % len(_PROBE)]
+            self._probe += 1
+            target = cylindrical_step(p, d, step_m=c.step_m,
+                                      max_azimuth_step_rad=c.max_azimuth_step_rad,
+                                      workspace=self.workspace)
+            return Command(target, note=f"probe: {len(self.spheres)} spheres")
+        self.mode = self.fix.kind
+        if self.goal is None:
+            self.goal = self._choose(self.fix)
+            self._commit = 0
+        else:
+            # Re-anchor the goal on the newest fix (same candidate: the nearest one).
+            self.goal = self._choose(self.fix) if fix.kind != "none" else self.goal
+            self._commit += 1
+        note = f"{self.mode}: toward candidate"
+        if falling and self._commit >= c.min_commit_steps:
+            other = self._other(self.fix)
+            if other is not None:
+                self.goal = other
+                self._commit = 0
+                note = "pair: RSSI fell, switch to the mirror candidate"
+        return Command(self._toward(p, self.goal), note=note)
