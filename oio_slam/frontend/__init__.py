@@ -56,7 +56,8 @@ from oio_slam.frontend.stereo import RangeWindow, StereoPairer, range_window
 __all__ = [
     "DROP_REASONS", "ActionConfig", "BoutEvent", "CottrellFit", "EcFitConfig", "EcParams",
     "Frontend", "FrontendConfig", "FrontendResult", "FrontendStats", "LogDistanceFit",
-    "LogDistanceModel", "MoxBaselineConfig", "MoxParams", "MoxReading", "PaperBoutConfig", "PaperBoutDetector",
+    "LogDistanceModel", "MoxBaselineConfig", "MoxParams", "MoxReading", "PaperBoutConfig",
+    "PaperBoutDetector",
     "RangeEstimate", "RangeWindow", "SchmukerBoutDetector", "SchmukerConfig", "SchmukerResult",
     "StereoPairer", "ValidationConfig", "WarmupConfig", "ec_ratio", "fit_cottrell",
     "fit_log_distance", "invert_mox", "mox_baseline_resistance", "mox_ratio", "paper_bouts",

@@ -125,7 +125,9 @@ class MoxBaselineConfig:
         if self.mode not in ("config", "initial"):
             raise ConfigError(f"mox_baseline.mode must be 'config' or 'initial', got {self.mode!r}")
         if not (isinstance(self.n_samples, int) and self.n_samples >= 1):
-            raise ConfigError(f"mox_baseline.n_samples must be an integer >= 1, got {self.n_samples!r}")
+            raise ConfigError(
+                f"mox_baseline.n_samples must be an integer >= 1, got {self.n_samples!r}"
+            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -149,9 +151,13 @@ class EcFitConfig:
         if not (math.isfinite(self.window_end_s) and self.window_end_s > self.window_start_s):
             raise ConfigError("ec_fit.window_end_s must be finite and > window_start_s")
         if not (isinstance(self.min_samples, int) and self.min_samples >= 3):
-            raise ConfigError(f"ec_fit.min_samples must be an integer >= 3, got {self.min_samples!r}")
+            raise ConfigError(
+                f"ec_fit.min_samples must be an integer >= 3, got {self.min_samples!r}"
+            )
         if self.estimator not in ("fit", "per_sample"):
-            raise ConfigError(f"ec_fit.estimator must be 'fit' or 'per_sample', got {self.estimator!r}")
+            raise ConfigError(
+                f"ec_fit.estimator must be 'fit' or 'per_sample', got {self.estimator!r}"
+            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -186,7 +192,9 @@ class FrontendConfig:
         if not ids or len(set(ids)) != len(ids) or not all(isinstance(i, int) for i in ids):
             raise ConfigError(f"sensor_ids must be distinct integers, got {self.sensor_ids!r}")
         if self.bout_method not in ("paper", "schmuker"):
-            raise ConfigError(f"bout_method must be 'paper' or 'schmuker', got {self.bout_method!r}")
+            raise ConfigError(
+                f"bout_method must be 'paper' or 'schmuker', got {self.bout_method!r}"
+            )
         if not isinstance(self.strict, bool):
             raise ConfigError(f"strict must be true or false, got {self.strict!r}")
 
@@ -232,12 +240,15 @@ def _build(cls: type, data: Any, where: str) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(data) - set(fields)
     if unknown:
-        raise ConfigError(f"unknown key(s) in [{where}]: {sorted(unknown)}; known: {sorted(fields)}")
+        raise ConfigError(
+            f"unknown key(s) in [{where}]: {sorted(unknown)}; known: {sorted(fields)}"
+        )
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
-        default = fields[name].default
-        if default is dataclasses.MISSING and fields[name].default_factory is not dataclasses.MISSING:
-            default = fields[name].default_factory()
+        f = fields[name]
+        default = f.default
+        if default is dataclasses.MISSING and f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
         if dataclasses.is_dataclass(default):
             kwargs[name] = _build(type(default), value, f"{where}.{name}")
         elif isinstance(default, tuple):

@@ -40,7 +40,9 @@ class CottrellFit:
     n_samples: int
 
 
-def fit_cottrell(t_step_s, i_a, t_c, rh_pct, p: EcParams, *, fit_background: bool = True) -> CottrellFit:
+def fit_cottrell(
+    t_step_s, i_a, t_c, rh_pct, p: EcParams, *, fit_background: bool = True
+) -> CottrellFit:
     """Least-squares fit of i = i_bg + c s(T, RH) / sqrt(t) over one step's window.
 
     t_step_s: (N,) time since the potential step [s] > 0. i_a: (N,) current [A].

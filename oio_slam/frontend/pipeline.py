@@ -4,11 +4,13 @@ One observation per sensing action per sensor:
 
 - MOX: samples are inverted one by one (divider -> R_s -> compensated ratio -> ppm) and
   averaged over a sensing action of ``action.mox_action_s`` (the paper: 1.0 s): an action
-  opens at its first sample and closes when a sample of the same sensor arrives at least
-  mox_action_s after that first one (so alternating bursts and continuous streams both
-  work), or on :meth:`Frontend.flush` (call it at the end of each controller action to align
-  exactly). The observation is stamped with the action's last sample time. With
-  mox_action_s = 0 every sample is an observation. With ``mox_baseline.mode = "initial"`` the
+  opens at its first sample and closes at the sample after which one more sample at the
+  current rate would reach mox_action_s (first sample at 0.1 s, 10 Hz: closed at 1.0 s), or
+  when a sample of that sensor arrives mox_action_s or more after the first one (a gap),
+  or on :meth:`Frontend.flush` (call it at the end of each controller action to align
+  exactly). Alternating bursts and continuous streams both work. The observation is
+  stamped with the action's last sample time. With mox_action_s = 0 every sample is an
+  observation. With ``mox_baseline.mode = "initial"`` the
   first ``n_samples`` valid samples of each sensor (taken in clean air, as the paper
   guarantees) estimate that unit's R0 and produce no observation.
 - EC: the samples of one potential step inside the fit window
@@ -61,7 +63,8 @@ class FrontendStats:
     """Counters: ``stats["time_backwards"]``, ``stats.dropped`` (total drops), ``as_dict()``.
 
     Besides the drop reasons: samples_in, samples_used, observations, env_substituted,
-    baseline_samples (MOX samples spent estimating R0), ec_outside_window (samples of a step outside the fit window, not an error).
+    baseline_samples (MOX samples spent estimating R0), ec_outside_window (samples of a step
+    outside the fit window: not an error).
     """
 
     def __init__(self) -> None:
@@ -117,14 +120,17 @@ class Frontend:
         self.config = config or FrontendConfig()
         self.stats = FrontendStats()
         self._state = {i: _SensorState() for i in self.config.sensor_ids}
+        ids = self.config.sensor_ids
         if self.config.bout_method == "paper":
-            self._paper = {i: PaperBoutDetector(self.config.paper_bout) for i in self.config.sensor_ids}
+            self._paper = {i: PaperBoutDetector(self.config.paper_bout) for i in ids}
             self._schmuker: dict[int, SchmukerBoutDetector] = {}
         else:
             self._paper = {}
-            self._schmuker = {i: SchmukerBoutDetector(self.config.schmuker) for i in self.config.sensor_ids}
-        ids = self.config.sensor_ids
-        self._pairer = StereoPairer((ids[0], ids[1]), self.config.action.pair_max_dt_s) if len(ids) >= 2 else None
+            self._schmuker = {i: SchmukerBoutDetector(self.config.schmuker) for i in ids}
+        self._pairer = (
+            StereoPairer((ids[0], ids[1]), self.config.action.pair_max_dt_s)
+            if len(ids) >= 2 else None
+        )
         self._windows: list[RangeWindow] = []
 
     # --- public -------------------------------------------------------------------------
@@ -174,7 +180,7 @@ class Frontend:
         st = self._state.get(sid)
         if st is not None and reason not in st.warned:
             st.warned.add(reason)
-            logger.warning("dropped sample, %s (further drops of this kind are logged at DEBUG)", msg)
+            logger.warning("dropped sample, %s (further drops of this kind: DEBUG)", msg)
         else:
             logger.debug("dropped sample, %s", msg)
 
@@ -246,7 +252,8 @@ class Frontend:
                 st.mox = p
             else:
                 r_s = float(mox_resistance_from_voltage(v, p))
-                st.baseline_log.append(math.log(r_s / float(mox_baseline_resistance(env[0], env[1], p))))
+                r0_env = float(mox_baseline_resistance(env[0], env[1], p))
+                st.baseline_log.append(math.log(r_s / r0_env))
                 self.stats.counts["baseline_samples"] += 1
                 if len(st.baseline_log) == bl.n_samples:
                     scale = math.exp(sum(st.baseline_log) / bl.n_samples)
@@ -256,23 +263,32 @@ class Frontend:
                 return []
         p = st.mox
         reading = invert_mox(v, env[0], env[1], p)
-        if not (math.isfinite(reading.ratio) and reading.ratio > 0 and math.isfinite(reading.c_ppm)):
+        ok = math.isfinite(reading.ratio) and reading.ratio > 0 and math.isfinite(reading.c_ppm)
+        if not ok:
             self._drop(sid, "bad_compensation", f"ratio={reading.ratio} at T/RH={env}")
             return []
         self.stats.counts["samples_used"] += 1
         a = self.config.action.mox_action_s
         if a == 0.0:
             return [_Estimate(s.t_s, sid, reading.c_ppm, 0.0, reading.ratio)]
+        full = a * (1.0 - 1e-6)
         out = []
-        if st.acc_t and s.t_s - st.acc_start >= a * (1.0 - 1e-6):
+        if st.acc_t and s.t_s - st.acc_start >= full:  # a gap: the previous action is over
             e = self._close_mox(sid, st)
             if e is not None:
                 out.append(e)
         if not st.acc_t:
             st.acc_start = s.t_s
+        dt = s.t_s - st.acc_t[-1] if st.acc_t else 0.0
         st.acc_t.append(s.t_s)
         st.acc_c.append(reading.c_ppm)
         st.acc_v.append(reading.ratio)
+        # One more sample at the current rate would reach the action length: close now (no
+        # waiting for the next sample, which with alternating sensors comes an action later).
+        if dt > 0.0 and (s.t_s - st.acc_start) + dt >= full:
+            e = self._close_mox(sid, st)
+            if e is not None:
+                out.append(e)
         return out
 
     def _close_mox(self, sid: int, st: _SensorState) -> _Estimate | None:
@@ -349,7 +365,9 @@ class Frontend:
                 return None
             c, se = fit.c_ppm, fit.c_se_ppm
         else:
-            cs = cottrell_concentration(np.asarray(i), np.asarray(ts), np.asarray(tc), np.asarray(rh), p)
+            cs = cottrell_concentration(
+                np.asarray(i), np.asarray(ts), np.asarray(tc), np.asarray(rh), p
+            )
             c = float(np.mean(cs))
             se = float(np.std(cs, ddof=1) / math.sqrt(cs.size))
         return _Estimate(t[-1], sid, c, se, float(ec_ratio(c, w.window_end_s, p)))
@@ -364,7 +382,8 @@ class Frontend:
         model = cfg.rssi
         c = max(e.c_ppm, 0.0)
         if not (math.isfinite(c) and math.isfinite(e.c_se_ppm) and math.isfinite(e.value)):
-            self._drop(e.sensor_id, "nonfinite_output", f"c={e.c_ppm}, se={e.c_se_ppm}, value={e.value}")
+            detail = f"c={e.c_ppm}, se={e.c_se_ppm}, value={e.value}"
+            self._drop(e.sensor_id, "nonfinite_output", detail)
             return None
         rssi = model.rssi_from_concentration(c)
         meas_sigma = model.rssi_sigma_from_concentration(c, e.c_se_ppm)
@@ -404,7 +423,9 @@ class FrontendResult:
     stats: dict[str, int]
 
 
-def run_frontend(samples: Iterable[SensorSample], config: FrontendConfig | None = None) -> FrontendResult:
+def run_frontend(
+    samples: Iterable[SensorSample], config: FrontendConfig | None = None
+) -> FrontendResult:
     """Batch: the online :class:`Frontend` over a whole list, then flushed (same code path)."""
     fe = Frontend(config)
     obs = fe.feed_many(samples)

@@ -128,6 +128,12 @@ class LogDistanceModel:
             return 1.0, float(dr)
         return np.ones_like(dr), dr
 
+    def rssi_sigma_from_range(self, range_m: float, range_sigma_m: float) -> float:
+        """Total rssi 1-sigma [dB] back from an observation's range and range sigma [m] (the
+        inverse of the propagation in :meth:`range_from_rssi`; exact when not capped)."""
+        d = max(float(range_m), self.min_range_m)
+        return float(range_sigma_m) * 10.0 * self.n / (_LN10 * d)
+
     def range_from_rssi(self, rssi: float, meas_sigma_db: float = 0.0) -> RangeEstimate:
         """Range [m] and its first-order 1-sigma [m] from one rssi [dB] at the calibrated A.
 
@@ -135,7 +141,9 @@ class LogDistanceModel:
         The range is clipped into [min_range_m, max_range_m] and sigma is capped at max_range_m.
         """
         if not (math.isfinite(rssi) and math.isfinite(meas_sigma_db)):
-            raise MeasurementError(f"rssi and its sigma must be finite, got {rssi!r}, {meas_sigma_db!r}")
+            raise MeasurementError(
+                f"rssi and its sigma must be finite, got {rssi!r}, {meas_sigma_db!r}"
+            )
         exponent = (self.a_db - rssi) / (10.0 * self.n)
         # exponent > log10(max) means capped; avoid overflow for very weak readings.
         capped = exponent > math.log10(self.max_range_m)

@@ -43,10 +43,14 @@ class RangeWindow:
 def range_window(a: Observation, b: Observation) -> RangeWindow:
     """Window from one observation of each of two different sensors."""
     if a.sensor_id == b.sensor_id:
-        raise MeasurementError(f"a range window needs two different sensors, got {a.sensor_id} twice")
+        raise MeasurementError(
+            f"a range window needs two different sensors, got {a.sensor_id} twice"
+        )
     for o in (a, b):
         if not (math.isfinite(o.range_m) and math.isfinite(o.rssi)):
-            raise MeasurementError(f"observation of sensor {o.sensor_id} has a non-finite range/rssi")
+            raise MeasurementError(
+                f"observation of sensor {o.sensor_id} has a non-finite range/rssi"
+            )
     return RangeWindow(
         t_s=max(a.t_s, b.t_s),
         lower_m=min(a.range_m, b.range_m),
@@ -66,7 +70,9 @@ class StereoPairer:
 
     def __init__(self, sensor_ids: tuple[int, int], max_dt_s: float) -> None:
         if len(sensor_ids) != 2 or sensor_ids[0] == sensor_ids[1]:
-            raise MeasurementError(f"a stereo pair needs two distinct sensor ids, got {sensor_ids!r}")
+            raise MeasurementError(
+                f"a stereo pair needs two distinct sensor ids, got {sensor_ids!r}"
+            )
         self.sensor_ids = (int(sensor_ids[0]), int(sensor_ids[1]))
         self.max_dt_s = float(max_dt_s)
         self._latest: dict[int, Observation] = {}

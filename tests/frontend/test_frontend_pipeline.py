@@ -12,6 +12,7 @@ from oio_slam.errors import ConfigError, MeasurementError
 from oio_slam.frontend import (
     DROP_REASONS,
     ActionConfig,
+    EcFitConfig,
     Frontend,
     FrontendConfig,
     MoxBaselineConfig,
@@ -224,7 +225,7 @@ def test_ec_fit_uses_the_transient_before_it_settles():
 
 
 def test_ec_per_sample_estimator():
-    cfg = sim_cfg("ec", ec_fit=FrontendConfig().ec_fit.__class__(estimator="per_sample"))
+    cfg = sim_cfg("ec", ec_fit=EcFitConfig(estimator="per_sample"))
     res = run_frontend([ec(0.0, 0, 0.1 * k, c=1.0) for k in range(1, 11)], cfg)
     assert len(res.observations) == 1
     assert res.observations[0].rssi == pytest.approx(10 * math.log10(1.01), abs=1e-6)
@@ -262,9 +263,17 @@ def test_mox_actions_average_alternating_bursts_and_pair_into_windows():
 def test_mox_continuous_stream_groups_by_action_length():
     cfg = sim_cfg(action=ActionConfig(mox_action_s=1.0))
     fe = Frontend(cfg)
-    obs = fe.feed_many([mox(round(0.1 * k, 9)) for k in range(1, 31)])
-    obs += fe.flush()
-    assert [round(o.t_s, 6) for o in obs] == [1.0, 2.0, 3.0]
+    emitted_at = []
+    for k in range(1, 31):
+        if fe.feed(mox(round(0.1 * k, 9))):
+            emitted_at.append(k)
+    assert emitted_at == [10, 20, 30]  # on the action's last sample, no waiting
+    assert fe.flush() == []
+    # a gap closes the open action too; flush closes the last one
+    fe.feed(mox(3.1))
+    fe.feed(mox(3.2))
+    assert len(fe.feed(mox(9.0))) == 1
+    assert len(fe.flush()) == 1 and fe.flush() == []
 
 
 def test_range_window_pairs_only_close_observations():

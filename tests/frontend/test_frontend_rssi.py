@@ -143,3 +143,9 @@ def test_model_config_validation():
                    {"min_range_m": 2.0, "max_range_m": 1.0}, {"floor_ppm": 0.0}):
         with pytest.raises(ConfigError):
             LogDistanceModel(**kwargs)
+
+
+def test_rssi_sigma_recovered_from_range_sigma():
+    m = LogDistanceModel(a_db=5.0, n=2.2, sigma_db=1.5)
+    r = m.range_from_rssi(m.predict_rssi(0.4), meas_sigma_db=2.0)
+    assert m.rssi_sigma_from_range(r.range_m, r.sigma_m) == pytest.approx(math.hypot(1.5, 2.0))
