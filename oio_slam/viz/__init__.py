@@ -1,1 +1,32 @@
-"""oio_slam.viz."""
+"""oio_slam.viz: rerun recordings of trials (the only package that imports rerun).
+
+    from oio_slam.viz import TrialViz, VizConfig, add_rerun_args
+"""
+
+from __future__ import annotations
+
+from oio_slam.viz.geometry import (
+    DEFAULT_ELLIPSOID_PROB,
+    VizError,
+    chi2_scale,
+    concentration_colors,
+    covariance_to_ellipsoid,
+    plane_grid,
+    rank_colors,
+)
+from oio_slam.viz.trial_viz import TrialViz, VizConfig, add_rerun_args, default_blueprint, so101_urdf_path
+
+__all__ = [
+    "DEFAULT_ELLIPSOID_PROB",
+    "TrialViz",
+    "VizConfig",
+    "VizError",
+    "add_rerun_args",
+    "chi2_scale",
+    "concentration_colors",
+    "covariance_to_ellipsoid",
+    "default_blueprint",
+    "plane_grid",
+    "rank_colors",
+    "so101_urdf_path",
+]

@@ -1,0 +1,109 @@
+"""Pure helpers for the visualisation (no rerun import): covariance ellipsoids, colours, grids.
+
+Quaternions are x, y, z, w (rerun's order), produced by oio_slam.kinematics.conversions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.stats import chi2
+
+from oio_slam.errors import OioSlamError
+from oio_slam.kinematics.conversions import rotation_to_quat_xyzw
+
+
+class VizError(OioSlamError, ValueError):
+    """Bad input handed to the visualisation (a non-finite or non-symmetric covariance...)."""
+
+
+#: Default probability mass inside a landmark ellipsoid (chi-square, 3 dof): k = 2.796.
+DEFAULT_ELLIPSOID_PROB = 0.95
+
+
+def chi2_scale(prob: float = DEFAULT_ELLIPSOID_PROB, dof: int = 3) -> float:
+    """k such that the k-sigma ellipsoid of a dof-dimensional Gaussian holds `prob` of its mass:
+    k = sqrt(chi2.ppf(prob, dof)). For dof 3: 0.199 -> 1.0, 0.95 -> 2.796, 0.99 -> 3.368."""
+    if not (0.0 < prob < 1.0):
+        raise VizError(f"ellipsoid probability must be in (0, 1), got {prob}")
+    if dof < 1:
+        raise VizError(f"dof must be >= 1, got {dof}")
+    return float(math.sqrt(chi2.ppf(prob, dof)))
+
+
+def covariance_to_ellipsoid(cov_m2: np.ndarray, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """(3, 3) covariance [m^2] -> (half_sizes (3,) [m], quaternion (4,) x y z w).
+
+    The ellipsoid {x : x^T cov^-1 x <= k^2} has semi-axes k * sqrt(eigenvalues) along the
+    eigenvectors; the quaternion rotates the unit axes onto those eigenvectors (a proper
+    rotation: one eigenvector is flipped if the eigenbasis is left-handed). Tiny negative
+    eigenvalues from round-off are clipped to 0.
+    """
+    C = np.asarray(cov_m2, dtype=np.float64)
+    if C.shape != (3, 3):
+        raise VizError(f"covariance must be (3, 3), got {C.shape}")
+    if not np.isfinite(C).all():
+        raise VizError("covariance has NaN or infinite entries")
+    scale = max(float(np.abs(C).max()), 1e-300)
+    if np.abs(C - C.T).max() > 1e-9 * scale:
+        raise VizError("covariance is not symmetric")
+    if not (k > 0 and math.isfinite(k)):
+        raise VizError(f"ellipsoid scale k must be > 0, got {k}")
+    w, V = np.linalg.eigh(0.5 * (C + C.T))
+    if w.min() < -1e-9 * scale:
+        raise VizError(f"covariance is not positive semi-definite (eigenvalue {w.min():.3g})")
+    w = np.clip(w, 0.0, None)
+    if np.linalg.det(V) < 0:
+        V[:, 0] = -V[:, 0]
+    return k * np.sqrt(w), rotation_to_quat_xyzw(V)
+
+
+_RANK_COLORS = np.array(
+    [
+        [230, 60, 50, 255],  # rank 0: red, the best candidate
+        [245, 160, 40, 255],
+        [240, 220, 60, 255],
+        [80, 170, 240, 255],
+    ],
+    dtype=np.uint8,
+)
+_OTHER = np.array([150, 150, 150, 200], dtype=np.uint8)
+
+
+def rank_colors(ranks: np.ndarray) -> np.ndarray:
+    """(N,) landmark ranks -> (N, 4) RGBA uint8: best red, then orange, yellow, blue, grey."""
+    r = np.asarray(ranks, dtype=np.int64).ravel()
+    out = np.tile(_OTHER, (len(r), 1))
+    ok = (r >= 0) & (r < len(_RANK_COLORS))
+    out[ok] = _RANK_COLORS[r[ok]]
+    return out
+
+
+def concentration_colors(values: np.ndarray, vmax: float | None = None) -> np.ndarray:
+    """(N,) concentrations [ppm] >= 0 -> (N, 4) RGBA uint8 on a log scale (viridis), with
+    alpha rising with concentration so an empty background stays see-through."""
+    from matplotlib import colormaps  # lazy: only plume slices need it
+
+    c = np.nan_to_num(np.asarray(values, dtype=np.float64).ravel(), nan=0.0, posinf=0.0)
+    c = np.clip(c, 0.0, None)
+    top = float(c.max()) if vmax is None else float(vmax)
+    if top <= 0:
+        x = np.zeros_like(c)
+    else:
+        x = np.clip(np.log1p(c / top * 1e3) / np.log1p(1e3), 0.0, 1.0)
+    rgba = (colormaps["viridis"](x) * 255).astype(np.uint8)
+    rgba[:, 3] = (40 + 215 * x).astype(np.uint8)
+    return rgba
+
+
+def plane_grid(
+    x_range_m: tuple[float, float], y_range_m: tuple[float, float], z_m: float, n: int = 40
+) -> np.ndarray:
+    """An n x n grid of points (n*n, 3) [m] on the horizontal plane z = z_m."""
+    if n < 2:
+        raise VizError(f"grid needs n >= 2, got {n}")
+    xs = np.linspace(*x_range_m, n)
+    ys = np.linspace(*y_range_m, n)
+    X, Y = np.meshgrid(xs, ys, indexing="xy")
+    return np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, float(z_m))])
