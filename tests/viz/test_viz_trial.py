@@ -38,7 +38,6 @@ def test_memory_recording_gets_data(rng):
     before = len(v.memory.drain_as_bytes())
     _fill(v, rng)
     v.close()
-    v.memory is not None and v.memory.drain_as_bytes()
     assert before > 0
     assert len(v.memory.drain_as_bytes()) > 10_000
     v.close()  # idempotent
