@@ -76,11 +76,14 @@ def fit_cottrell(
     else:
         X = xs[:, None]
         y = i - p.i_background_a
-    theta, *_ = np.linalg.lstsq(X, y, rcond=None)
-    resid = y - X @ theta
-    dof = t.size - n_par
-    sigma2 = float(resid @ resid) / dof
-    cov = sigma2 * np.linalg.inv(X.T @ X)
+    try:
+        theta, *_ = np.linalg.lstsq(X, y, rcond=None)
+        resid = y - X @ theta
+        dof = t.size - n_par
+        sigma2 = float(resid @ resid) / dof
+        cov = sigma2 * np.linalg.inv(X.T @ X)
+    except np.linalg.LinAlgError as e:
+        raise MeasurementError(f"Cottrell fit is degenerate: {e}") from e
     if fit_background:
         i_bg, c_scaled = float(theta[0]), float(theta[1])
         i_bg_se, c_se_scaled = math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1])

@@ -46,7 +46,12 @@ from oio_slam.frontend.bouts import BoutEvent, PaperBoutDetector, SchmukerBoutDe
 from oio_slam.frontend.config import FrontendConfig
 from oio_slam.frontend.ec import ec_ratio, fit_cottrell
 from oio_slam.frontend.mox import invert_mox, mox_baseline_resistance
-from oio_slam.frontend.physics import MoxParams, cottrell_concentration, mox_resistance_from_voltage
+from oio_slam.frontend.physics import (
+    MoxParams,
+    cottrell_concentration,
+    cottrell_slope,
+    mox_resistance_from_voltage,
+)
 from oio_slam.frontend.stereo import RangeWindow, StereoPairer
 from oio_slam.types import Observation, SensorSample
 
@@ -321,6 +326,9 @@ class Frontend:
             return []
         env = self._env(sid, st, s, p.t_ref_c, p.rh_ref_pct)
         if env is None:
+            return []
+        if not float(cottrell_slope(env[0], env[1], p)) > 0.0:
+            self._drop(sid, "bad_compensation", f"T/RH={env} outside the compensation's range")
             return []
         self.stats.counts["samples_used"] += 1
         out = []

@@ -221,11 +221,14 @@ def fit_log_distance(distances_m, rssi) -> LogDistanceFit:
     if np.ptp(x) <= 1e-12:
         raise MeasurementError("calibration needs at least two distinct distances")
     X = np.column_stack([np.ones_like(x), x])
-    theta, *_ = np.linalg.lstsq(X, y, rcond=None)
-    resid = y - X @ theta
-    dof = d.size - 2
-    sigma2 = float(resid @ resid) / dof
-    cov = sigma2 * np.linalg.inv(X.T @ X)
+    try:
+        theta, *_ = np.linalg.lstsq(X, y, rcond=None)
+        resid = y - X @ theta
+        dof = d.size - 2
+        sigma2 = float(resid @ resid) / dof
+        cov = sigma2 * np.linalg.inv(X.T @ X)
+    except np.linalg.LinAlgError as e:
+        raise MeasurementError(f"log-distance fit is degenerate: {e}") from e
     fit = LogDistanceFit(
         a_db=float(theta[0]),
         n=float(theta[1]),

@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from oio_slam.errors import ConfigError, MeasurementError
 from oio_slam.frontend import (
@@ -348,3 +350,44 @@ def test_config_toml_round_trip_and_errors():
         FrontendConfig(sensor_ids=(0, 0))
     with pytest.raises(ConfigError):
         FrontendConfig.from_toml("[warmup]\nmox_s = -1.0\n")
+
+
+any_float = st.floats(allow_nan=True, allow_infinity=True)
+garbage = st.lists(
+    st.tuples(
+        st.one_of(st.floats(-5, 100), any_float),  # t_s
+        st.integers(-1, 2),  # sensor id
+        st.one_of(st.floats(0, 5), st.floats(0, 1e-5), any_float),  # value
+        st.one_of(st.just(25.0), any_float),  # T
+        st.one_of(st.just(50.0), any_float),  # RH
+        st.one_of(st.floats(0, 1.2), any_float),  # t_step_s
+        st.integers(-2, 5),  # step id
+    ),
+    max_size=200,
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(rows=garbage, kind=st.sampled_from(["mox", "ec"]))
+def test_arbitrary_samples_never_crash_or_emit_nan(rows, kind):
+    samples = [
+        SensorSample(t_s=r[0], sensor_id=r[1], kind=kind, value=r[2], temperature_c=r[3],
+                     humidity_pct=r[4], t_step_s=r[5], step_id=r[6])
+        for r in rows
+    ]
+    cfg = FrontendConfig.for_simulation(kind, action=ActionConfig(mox_action_s=0.5))
+    res = run_frontend(samples, cfg)
+    assert all_finite(list(res.observations))
+    assert all(o.range_sigma_m > 0 and o.range_m > 0 for o in res.observations)
+    assert res.stats.get("samples_in", 0) == len(samples)
+
+
+def test_temperature_beyond_the_compensation_model_is_dropped():
+    # EcParams k_t = 0.02 / C: at -30 C the factor 1 + 0.02 * (-55) < 0 is unphysical
+    fe = Frontend(sim_cfg("ec"))
+    assert fe.feed(ec(0.0, 0, 0.1, value=1e-6, t_c=-30.0)) == []
+    assert fe.stats["bad_compensation"] == 1
+    p = MoxParams(k_t_per_c=-0.05)  # MOX factor 1 - 0.05 * 55 < 0 at 80 C
+    fe = Frontend(sim_cfg(mox=p))
+    assert fe.feed(mox(1.0, t_c=80.0, value=2.0)) == []
+    assert fe.stats["bad_compensation"] == 1
