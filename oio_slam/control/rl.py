@@ -310,8 +310,13 @@ def epsilon_greedy_probs(q_row: np.ndarray, epsilon: float) -> np.ndarray:
 
 def expected_sarsa_update(q: np.ndarray, s: int, a: int, r: float, s_next: int, *,
                           alpha: float, gamma: float, epsilon: float) -> float:
-    """Apply one Expected SARSA update to q (S, A) in place; return the TD error."""
-    v_next = float(epsilon_greedy_probs(q[s_next], epsilon) @ q[s_next])
+    """Apply one Expected SARSA update to q (S, A) in place; return the TD error.
+
+    The expectation under epsilon-greedy in closed form: every greedy (tied) action has the
+    row's maximum, so sum_a pi(a) Q(a) = epsilon * mean(Q) + (1 - epsilon) * max(Q).
+    """
+    row = q[s_next].tolist()  # same float arithmetic as train_tabular's inner loop
+    v_next = epsilon * (sum(row) / len(row)) + (1.0 - epsilon) * max(row)
     td = r + gamma * v_next - q[s, a]
     q[s, a] += alpha * td
     return float(td)
@@ -320,7 +325,7 @@ def expected_sarsa_update(q: np.ndarray, s: int, a: int, r: float, s_next: int, 
 def q_learning_update(q: np.ndarray, s: int, a: int, r: float, s_next: int, *,
                       alpha: float, gamma: float) -> float:
     """Apply one Q-learning update to q (S, A) in place; return the TD error."""
-    td = r + gamma * float(q[s_next].max()) - q[s, a]
+    td = r + gamma * max(q[s_next].tolist()) - q[s, a]
     q[s, a] += alpha * td
     return float(td)
 
@@ -348,10 +353,14 @@ def train_tabular(env: GridPlumeEnv, *, algo: str, config: RlConfig, episodes: i
         raise ConfigError(f"algo must be one of {ALGOS}, got {algo!r}")
     if episodes < 1 or steps < 1:
         raise ConfigError("episodes and steps must be >= 1")
-    q = np.full((env.grid.n_states, N_ACTIONS), config.initial_value)
-    nxt = env.grid.next_state
-    inside = env.inside
-    n_t = inside.shape[0]
+    # The inner loop runs on Python lists (a 7-element numpy row costs more per call than the
+    # arithmetic); the update is expected_sarsa_update / q_learning_update written out, and
+    # tests check the two agree. Random draws are made per episode, in this order: start cell,
+    # plume time offset, explore flags, random actions, tie-break uniforms.
+    Q = np.full((env.grid.n_states, N_ACTIONS), config.initial_value).tolist()
+    nxt = env.grid.next_state.tolist()
+    inside = env.inside.tolist()
+    n_t = len(inside)
     eps, alpha, gamma = config.epsilon, config.alpha, config.gamma
     r_in, r_out = config.reward_inside, config.reward_outside
     expected = algo == "expected_sarsa"
@@ -359,22 +368,32 @@ def train_tabular(env: GridPlumeEnv, *, algo: str, config: RlConfig, episodes: i
     for ep in range(episodes):
         s = int(env.start_states[rng.integers(env.start_states.size)])
         t0 = int(rng.integers(n_t))
-        explore = rng.random(steps) < eps
-        random_a = rng.integers(N_ACTIONS, size=steps)
+        explore = (rng.random(steps) < eps).tolist()
+        random_a = rng.integers(N_ACTIONS, size=steps).tolist()
+        tie_u = rng.random(steps).tolist()
         total = 0.0
         for j in range(steps):
-            a = int(random_a[j]) if explore[j] else greedy_action(q[s], rng)
-            s2 = int(nxt[s, a])
-            r = r_in if inside[(t0 + j) % n_t, s2] else r_out
-            if expected:
-                expected_sarsa_update(q, s, a, r, s2, alpha=alpha, gamma=gamma, epsilon=eps)
+            row = Q[s]
+            if explore[j]:
+                a = random_a[j]
             else:
-                q_learning_update(q, s, a, r, s2, alpha=alpha, gamma=gamma)
+                m = max(row)
+                best = [i for i in range(N_ACTIONS) if row[i] == m]
+                a = best[0] if len(best) == 1 else best[int(tie_u[j] * len(best))]
+            s2 = nxt[s][a]
+            r = r_in if inside[(t0 + j) % n_t][s2] else r_out
+            row2 = Q[s2]
+            if expected:
+                v = eps * (sum(row2) / N_ACTIONS) + (1.0 - eps) * max(row2)
+            else:
+                v = max(row2)
+            row[a] += alpha * (r + gamma * v - row[a])
             total += r
             s = s2
         returns[ep] = total
         if progress is not None:
             progress(ep)
+    q = np.array(Q, dtype=np.float64)
     return TrainResult(algo=algo, q=q, returns=returns)
 
 

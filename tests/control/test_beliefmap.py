@@ -175,6 +175,15 @@ def test_reaches_source(seed, src_cyl):
     assert np.median(dist[-10:]) < 0.10
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_reaches_source_with_noisier_ranges(seed):
+    src = _cyl(0.28, 1.2, 0.10)
+    world = RangeWorld(src, rel_noise=0.15)
+    path = run_loop(BeliefMapPolicy(), world, _cyl(0.28, -1.2, 0.15), steps=70, seed=seed)
+    dist = np.linalg.norm(path - src, axis=1)
+    assert dist.min() < 0.10, f"closest approach {dist.min():.3f} m"
+
+
 def test_no_signal_searches_within_workspace():
     p0 = _cyl(0.25, 0.0, 0.15)
     policy = BeliefMapPolicy()

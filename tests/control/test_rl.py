@@ -104,6 +104,10 @@ def test_epsilon_greedy_probs_valid(q_list, eps):
     q_row = np.array(q_list)
     p = epsilon_greedy_probs(q_row, eps)
     assert np.all(p >= 0) and p.sum() == pytest.approx(1.0)
+    # The closed form the update uses equals the expectation under these probabilities.
+    q = np.stack([np.zeros(N_ACTIONS), q_row])
+    td = expected_sarsa_update(q, 0, 0, 0.0, 1, alpha=1.0, gamma=1.0, epsilon=eps)
+    assert td == pytest.approx(p @ q_row, abs=1e-9)
     # The expectation lies between the mean and the max of the row.
     assert q_row.mean() - 1e-9 <= p @ q_row <= q_row.max() + 1e-9
     if eps == 0.0:
@@ -193,6 +197,47 @@ def test_short_training_improves_return(env, algo):
                              config=RlConfig())
     hit, hit0 = (np.mean(env.p_inside[p[:, -1]] > 0.5) for p in (paths, paths0))
     assert hit > 0.5 and hit > 3 * hit0, (hit, hit0)
+
+
+def _reference_train(env, algo, config, episodes, steps, rng):
+    """train_tabular written with the public update functions and numpy rows."""
+    q = np.full((env.grid.n_states, N_ACTIONS), config.initial_value)
+    returns = []
+    for _ in range(episodes):
+        s = int(env.start_states[rng.integers(env.start_states.size)])
+        t0 = int(rng.integers(env.inside.shape[0]))
+        explore = rng.random(steps) < config.epsilon
+        random_a = rng.integers(N_ACTIONS, size=steps)
+        tie_u = rng.random(steps)
+        total = 0.0
+        for j in range(steps):
+            if explore[j]:
+                a = int(random_a[j])
+            else:
+                best = np.flatnonzero(q[s] == q[s].max())
+                a = int(best[int(tie_u[j] * best.size)])
+            s2 = int(env.grid.next_state[s, a])
+            r = env.reward(t0 + j, s2, config)
+            if algo == "expected_sarsa":
+                expected_sarsa_update(q, s, a, r, s2, alpha=config.alpha, gamma=config.gamma,
+                                      epsilon=config.epsilon)
+            else:
+                q_learning_update(q, s, a, r, s2, alpha=config.alpha, gamma=config.gamma)
+            total += r
+            s = s2
+        returns.append(total)
+    return q, np.array(returns)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_fast_training_loop_matches_the_update_rules(env, algo):
+    cfg = RlConfig()
+    res = train_tabular(env, algo=algo, config=cfg, episodes=30, steps=40,
+                        rng=np.random.default_rng(11))
+    q_ref, ret_ref = _reference_train(env, algo, cfg, 30, 40, np.random.default_rng(11))
+    assert np.array_equal(res.q, q_ref)
+    assert np.array_equal(res.returns, ret_ref)
+    assert not np.all(res.q == cfg.initial_value)  # it did learn something
 
 
 def test_training_is_seeded(env):
