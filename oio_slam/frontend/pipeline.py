@@ -115,7 +115,6 @@ class _SensorState:
     ec_i: list[float] = field(default_factory=list)
     ec_tc: list[float] = field(default_factory=list)
     ec_rh: list[float] = field(default_factory=list)
-    warned: set[str] = field(default_factory=set)
 
 
 class Frontend:
@@ -137,6 +136,7 @@ class Frontend:
             if len(ids) >= 2 else None
         )
         self._windows: list[RangeWindow] = []
+        self._warned: set[tuple[int, str]] = set()
 
     # --- public -------------------------------------------------------------------------
 
@@ -182,9 +182,8 @@ class Frontend:
         if self.config.strict:
             raise MeasurementError(msg + " (strict mode; set strict=false to drop and count)")
         self.stats.counts[reason] += 1
-        st = self._state.get(sid)
-        if st is not None and reason not in st.warned:
-            st.warned.add(reason)
+        if (sid, reason) not in self._warned:
+            self._warned.add((sid, reason))
             logger.warning("dropped sample, %s (further drops of this kind: DEBUG)", msg)
         else:
             logger.debug("dropped sample, %s", msg)

@@ -98,9 +98,11 @@ def test_time_going_backwards_is_dropped():
         f2.feed(mox(1.0))
 
 
-def test_unknown_sensor_and_wrong_kind_are_dropped():
+def test_unknown_sensor_and_wrong_kind_are_dropped(caplog):
     fe = Frontend(sim_cfg())
-    assert fe.feed(mox(1.0, sid=7)) == [] and fe.stats["unknown_sensor"] == 1
+    with caplog.at_level(logging.WARNING, logger="oio_slam.frontend.pipeline"):
+        assert fe.feed(mox(1.0, sid=7)) == [] and fe.stats["unknown_sensor"] == 1
+    assert "unknown_sensor" in caplog.text
     assert fe.feed(ec(0.0, 0, 0.1)) == [] and fe.stats["wrong_kind"] == 1
 
 
