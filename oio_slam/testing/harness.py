@@ -18,6 +18,7 @@ from typing import Literal
 import numpy as np
 
 from oio_slam.devices import Arm
+from oio_slam.errors import ConfigError
 from oio_slam.hardware.calibration import ArmCalibration
 from oio_slam.hardware.sim_board import SimBoard, SimBoardConfig
 from oio_slam.hardware.sim_servo import SimServoBus, sim_bus_for_arm
@@ -73,5 +74,5 @@ def simulated_hardware(
             stack.callback(protocol_oiosim.unregister, f"arm{k}")
             stack.callback(protocol_oiosim.unregister, f"nose{k}")
         else:
-            raise ValueError(f"transport must be 'pty' or 'oiosim', got {transport!r}")
+            raise ConfigError(f"transport must be 'pty' or 'oiosim', got {transport!r}")
         yield SimHardware(arm_url, nose_url, bus, board, cal)
