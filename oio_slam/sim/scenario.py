@@ -14,7 +14,12 @@ Scaled here (assumptions):
   put it back in a TOML file for harder trials). On the SO-101 model the fingertip's azimuth
   about the pan axis is -shoulder_pan, so this is shoulder_pan +1.3..+1.5 rad; the arm starts at
   the shoulder_pan limit -1.92 rad (fingertip azimuth +1.81), i.e. at least 3.2 rad (183 deg)
-  of base rotation away.
+  of base rotation away **when reaching forward**. Caveat (measured): the SO-101 URDF has no
+  self- or table-collision model and its shoulder_lift/elbow/wrist ranges let the arm fold back
+  over its own base; sensors on the 100 mm boards can then touch a source at 0.25-0.40 m without
+  turning the base at all (an IK seeded at the start pose finds shoulder_pan -1.77). The
+  180-degree premise therefore holds only for forward reaching; constrain the workspace in the
+  controller/oracle (or the arm model) if fold-back poses are not wanted.
 * The mean wind (0.07 m/s along +x) carries the plume from the source across the arm's path
   between start and source, so the start is off-plume (the paper purges the room to start off
   plume) and the arm crosses the plume before it reaches the source.

@@ -208,9 +208,9 @@ class AmbientConfig:
 
     t_mean_c: float = 24.0
     rh_mean_pct: float = 45.0
-    t_sigma_c: float = 0.5
-    rh_sigma_pct: float = 2.0
-    tau_s: float = 300.0
+    t_sigma_c: float = 0.3
+    rh_sigma_pct: float = 1.5
+    tau_s: float = 1800.0
 
     def __post_init__(self) -> None:
         for n in ("t_mean_c", "rh_mean_pct"):
@@ -265,6 +265,12 @@ class ThSensorConfig:
         _nonneg("ThSensorConfig", ("resolution_c", "resolution_pct"), self, strict=True)
 
 
+def _to_resolution(x: float, step: float) -> float:
+    """x rounded to a multiple of step, printed without binary noise (0.01 -> 2 decimals)."""
+    digits = max(0, -math.floor(math.log10(step)) + 2)
+    return round(round(x / step) * step, digits)
+
+
 class ThSensor:
     """One T/RH sensor: reads the ambient with its own bias and noise."""
 
@@ -279,7 +285,7 @@ class ThSensor:
         n = self._rng.normal(0.0, 1.0, 2)
         t = ambient.t_c + self.bias[0] + c.noise_c * n[0]
         rh = min(max(ambient.rh_pct + self.bias[1] + c.noise_pct * n[1], 0.0), 100.0)
-        return round(t / c.resolution_c) * c.resolution_c, round(rh / c.resolution_pct) * c.resolution_pct
+        return _to_resolution(t, c.resolution_c), _to_resolution(rh, c.resolution_pct)
 
 
 # --- the nose --------------------------------------------------------------------------------
