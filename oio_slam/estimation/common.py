@@ -1,0 +1,64 @@
+"""Input checks and counters shared by the estimators."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+from oio_slam.errors import MeasurementError
+from oio_slam.types import Observation, Step
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(slots=True)
+class InputCounters:
+    """Counted drops: cold (warm=False), bad observations, bad odometry, GTSAM failures."""
+
+    n_steps: int = 0
+    n_observations: int = 0
+    n_cold: int = 0
+    n_bad_observations: int = 0
+    n_bad_odometry: int = 0
+    n_failures: int = 0
+
+
+def observation_problem(obs: Observation, n_sensors: int) -> str | None:
+    """Why obs is unusable, or None when it is fine."""
+    if not (0 <= obs.sensor_id < n_sensors):
+        return f"unknown sensor_id {obs.sensor_id} (config has {n_sensors} mounts)"
+    if not math.isfinite(obs.rssi):
+        return f"rssi is {obs.rssi}"
+    if not (math.isfinite(obs.range_m) and obs.range_m > 0.0):
+        return f"range_m is {obs.range_m} (must be finite and > 0)"
+    if not (math.isfinite(obs.range_sigma_m) and obs.range_sigma_m > 0.0):
+        return f"range_sigma_m is {obs.range_sigma_m} (must be finite and > 0)"
+    return None
+
+
+def usable_observations(step: Step, n_sensors: int, counters: InputCounters) -> list[Observation]:
+    """Warm, valid observations of step; the rest are counted and logged."""
+    out = []
+    for obs in step.observations:
+        counters.n_observations += 1
+        if not obs.warm:
+            counters.n_cold += 1
+            continue
+        why = observation_problem(obs, n_sensors)
+        if why is not None:
+            counters.n_bad_observations += 1
+            logger.warning("step %d: dropped observation of sensor %d: %s", step.k, obs.sensor_id, why)
+            continue
+        out.append(obs)
+    return out
+
+
+def check_step_time(step: Step, last_k: int | None, last_t: float | None) -> None:
+    """MeasurementError unless k follows last_k by one and t_s increases."""
+    if not math.isfinite(step.t_s):
+        raise MeasurementError(f"step {step.k}: t_s is {step.t_s}; time stamps must be finite")
+    if last_k is not None and step.k != last_k + 1:
+        raise MeasurementError(f"step k={step.k} after k={last_k}: steps must be consecutive")
+    if last_t is not None and step.t_s <= last_t:
+        raise MeasurementError(f"step {step.k}: time {step.t_s} s does not increase past {last_t} s")

@@ -1,0 +1,142 @@
+"""EstimatorConfig: one frozen, keyword-only config shared by the iSAM2, batch and EKF estimators."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from oio_slam.errors import ConfigError
+from oio_slam.factors.noise import ROBUST_KERNELS
+
+
+def _default_mounts() -> tuple[gtsam.Pose3, ...]:
+    return (
+        gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.0, 0.10])),
+        gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.02, 0.10])),
+    )
+
+
+def _positive(name: str, value: float, allow_inf: bool = False) -> None:
+    ok = value > 0.0 and (math.isfinite(value) or (allow_inf and value == math.inf))
+    if not ok:
+        raise ConfigError(f"estimator config: {name} must be > 0, got {value}")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class EstimatorConfig:
+    """Configuration of every estimator.
+
+    ee_T_sensor: mount of sensor channel i on the fingertip (index = Observation.sensor_id).
+    path_loss_n: log-distance exponent n; estimate_n adds one shared n variable (iSAM2/batch).
+    rssi_sigma_db: RSSI 1-sigma [dB]; robust_kernel/robust_k: kernel and width [sigmas].
+    prior_rot_sigma_rad / prior_trans_sigma_m: prior on the first fingertip pose.
+    strength_prior_sigma_db: loose prior on each source strength A around its initial value.
+    landmark_prior_sigma_m: loose prior on each landmark around its multilateration.
+    window_s: fixed-lag smoother window of the online iSAM2 [s]; math.inf = full iSAM2.
+    init_*: landmark initialisation by multilateration over the recent unexplained spheres;
+      a landmark enters once its fit is observable (sigma below init_max_sigma_m) and is at
+      least init_min_separation_m from every live landmark.
+    association_gate_sigma: an observation joins the landmark group that predicts its RSSI
+      best, if within this many sigmas; otherwise it goes to the initialisation pool.
+    prune_delta_chi2: a mirror hypothesis is pruned once its RSSI chi-square exceeds its
+      sibling's by this much; hypotheses closer than merge_distance_m are merged.
+    """
+
+    ee_T_sensor: tuple[gtsam.Pose3, ...] = field(default_factory=_default_mounts)
+    path_loss_n: float = 1.5
+    estimate_n: bool = False
+    n_prior_sigma: float = 0.5
+    rssi_sigma_db: float = 2.0
+    robust_kernel: str = "huber"
+    robust_k: float = 2.0
+    prior_rot_sigma_rad: float = 1e-3
+    prior_trans_sigma_m: float = 1e-3
+    strength_prior_sigma_db: float = 10.0
+    landmark_prior_sigma_m: float = 1.0
+    window_s: float = 10.0
+    init_min_observations: int = 12
+    init_pool_size: int = 30
+    init_min_baseline_m: float = 0.10
+    init_gate_sigma: float = 2.0
+    init_max_sigma_m: float = 0.10
+    init_min_separation_m: float = 0.15
+    association_gate_sigma: float = 3.0
+    prune_delta_chi2: float = 9.0
+    merge_distance_m: float = 0.02
+    max_landmarks: int = 8
+    min_range_m: float = 1e-3
+    relinearize_threshold: float = 0.01
+    factorization: str = "CHOLESKY"
+    batch_max_iterations: int = 50
+    ekf_process_sigma_m: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if len(self.ee_T_sensor) == 0:
+            raise ConfigError("estimator config: ee_T_sensor needs at least one sensor mount")
+        for i, m in enumerate(self.ee_T_sensor):
+            if not isinstance(m, gtsam.Pose3):
+                raise ConfigError(f"estimator config: ee_T_sensor[{i}] must be a gtsam.Pose3")
+        for name in (
+            "path_loss_n", "n_prior_sigma", "rssi_sigma_db", "robust_k", "prior_rot_sigma_rad",
+            "prior_trans_sigma_m", "strength_prior_sigma_db", "landmark_prior_sigma_m",
+            "init_min_baseline_m", "init_gate_sigma", "init_max_sigma_m", "init_min_separation_m", "association_gate_sigma",
+            "prune_delta_chi2", "merge_distance_m", "min_range_m", "relinearize_threshold",
+            "ekf_process_sigma_m",
+        ):
+            _positive(name, float(getattr(self, name)))
+        _positive("window_s", float(self.window_s), allow_inf=True)
+        if self.robust_kernel not in ROBUST_KERNELS:
+            raise ConfigError(
+                f"estimator config: robust_kernel must be one of {ROBUST_KERNELS}, "
+                f"got {self.robust_kernel!r}"
+            )
+        if self.factorization not in ("CHOLESKY", "QR"):
+            raise ConfigError("estimator config: factorization must be 'CHOLESKY' or 'QR'")
+        if self.init_min_observations < 4:
+            raise ConfigError("estimator config: init_min_observations must be >= 4")
+        if self.init_pool_size < self.init_min_observations:
+            raise ConfigError("estimator config: init_pool_size must be >= init_min_observations")
+        if self.max_landmarks < 1 or self.batch_max_iterations < 1:
+            raise ConfigError("estimator config: max_landmarks, batch_max_iterations must be >= 1")
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> EstimatorConfig:
+        """Build from a mapping (e.g. a TOML table). ee_T_sensor may be a list of [x, y, z]
+        translations [m] or of 4x4 matrices."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ConfigError(f"estimator config: unknown keys {sorted(unknown)}")
+        kw = dict(values)
+        if "ee_T_sensor" in kw:
+            kw["ee_T_sensor"] = tuple(_to_pose(m) for m in kw["ee_T_sensor"])
+        try:
+            return cls(**kw)
+        except TypeError as e:
+            raise ConfigError(f"estimator config: {e}") from e
+
+    @classmethod
+    def from_toml(cls, text: str, table: str = "estimator") -> EstimatorConfig:
+        """Parse TOML text; the values live under [table] if present, else at top level."""
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"estimator config: invalid TOML: {e}") from e
+        return cls.from_dict(data.get(table, data))
+
+
+def _to_pose(m: Any) -> gtsam.Pose3:
+    if isinstance(m, gtsam.Pose3):
+        return m
+    a = np.asarray(m, dtype=np.float64)
+    if a.shape == (3,):
+        return gtsam.Pose3(gtsam.Rot3(), a)
+    if a.shape == (4, 4):
+        return gtsam.Pose3(a)
+    raise ConfigError(f"estimator config: a sensor mount must be [x, y, z] or 4x4, got {a.shape}")

@@ -1,0 +1,290 @@
+"""Online estimator: iSAM2 (GTSAM's IncrementalFixedLagSmoother) over fingertip poses,
+landmarks and source strengths, fed only new factors and values each step.
+
+Design (measured in benchmarks/bench_estimation.py): the RSSI factor is a Python CustomFactor
+(our model, unknown source strength A per landmark), and GTSAM's optimisers copy the whole
+Values into every Python factor call, so its cost grows with the graph. A fixed-lag window
+(config.window_s, default 10 s) keeps the graph small: old poses are marginalised, landmarks,
+strengths and n stay alive (re-stamped every step) and carry the marginalised information.
+window_s = math.inf gives full iSAM2.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+
+import gtsam
+import numpy as np
+
+from oio_slam.errors import EstimationError, MeasurementError
+from oio_slam.estimation.common import InputCounters, check_step_time, usable_observations
+from oio_slam.estimation.config import EstimatorConfig
+from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, rank_landmarks
+from oio_slam.factors import odometry_factor, pose_prior_factor, robust_noise, rssi_factor
+from oio_slam.types import Landmark, LandmarkBank, Step
+
+logger = logging.getLogger(__name__)
+
+
+def X(k: int) -> int:
+    return gtsam.symbol("x", k)
+
+
+def L(j: int) -> int:
+    return gtsam.symbol("l", j)
+
+
+def A(j: int) -> int:
+    return gtsam.symbol("a", j)
+
+
+N_KEY = gtsam.symbol("n", 0)
+_BIG_LAG_S = 1e12
+
+
+def key_name(key: int) -> str:
+    """'x12' style name of a GTSAM key."""
+    s = gtsam.Symbol(key)
+    return f"{chr(s.chr())}{s.index()}"
+
+
+def _failing_key(e: RuntimeError) -> str:
+    m = re.search(r"near variable (\d+)", str(e))
+    return key_name(int(m.group(1))) if m else "unknown key"
+
+
+def _copy_value(src: gtsam.Values, dst: gtsam.Values, key: int) -> None:
+    c = chr(gtsam.Symbol(key).chr())
+    if c == "x":
+        dst.insert(key, src.atPose3(key))
+    elif c == "l":
+        dst.insert(key, src.atPoint3(key))
+    else:
+        dst.insert(key, src.atVector(key))
+
+
+class Isam2Estimator:
+    """Online olfactory landmark SLAM on the Estimator protocol.
+
+    record=True keeps every factor and initial value it creates (BatchEstimator uses it).
+    """
+
+    name = "isam2"
+
+    def __init__(self, config: EstimatorConfig | None = None, record: bool = False) -> None:
+        self.config = config if config is not None else EstimatorConfig()
+        cfg = self.config
+        self._lag = cfg.window_s if math.isfinite(cfg.window_s) else _BIG_LAG_S
+        self._smoother = self._new_smoother()
+        self.manager = LandmarkManager(cfg)
+        self.counters = InputCounters()
+        self._rssi_noise = robust_noise(cfg.rssi_sigma_db, cfg.robust_kernel, cfg.robust_k)  # type: ignore[arg-type]
+        self._est = gtsam.Values()
+        self._last_k: int | None = None
+        self._last_t: float | None = None
+        self._t_of_k: dict[int, float] = {}
+        self._window_factors: list[gtsam.NonlinearFactor] = []
+        self._bank: LandmarkBank | None = None
+        self._cov_cache: dict[int, np.ndarray] = {}
+        self.record = record
+        self.recorded_factors: list[tuple[gtsam.NonlinearFactor, int | None]] = []
+        self.recorded_initial = gtsam.Values()
+        self.pruned: set[int] = set()
+
+    # -- plumbing --------------------------------------------------------------------------
+    def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self.config.relinearize_threshold)
+        p.relinearizeSkip = 1
+        if self.config.factorization == "QR":
+            p.setFactorization("QR")
+        return gtsam.IncrementalFixedLagSmoother(self._lag, p)
+
+    def _n(self) -> float:
+        if self.config.estimate_n and self._est.exists(N_KEY):
+            return float(self._est.atVector(N_KEY)[0])
+        return self.config.path_loss_n
+
+    def _estimates(self) -> dict[int, tuple[np.ndarray, float]]:
+        out = {}
+        for j in self.manager.live_landmarks():
+            if self._est.exists(L(j)):
+                out[j] = (self._est.atPoint3(L(j)), float(self._est.atVector(A(j))[0]))
+        return out
+
+    def _add(self, graph: gtsam.NonlinearFactorGraph, f: gtsam.NonlinearFactor, j: int | None) -> None:
+        graph.add(f)
+        self._window_factors.append(f)
+        if self.record:
+            self.recorded_factors.append((f, j))
+
+    def _rssi(self, k: int, j: int, i: int, rssi: float) -> gtsam.CustomFactor:
+        cfg = self.config
+        return rssi_factor(
+            X(k), L(j), A(j), rssi, self._rssi_noise, cfg.ee_T_sensor[i],
+            n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
+            min_range_m=cfg.min_range_m,
+        )
+
+    # -- protocol --------------------------------------------------------------------------
+    def add_step(self, step: Step) -> None:
+        """Add step k: odometry factor from k-1 (or a prior at k = 0), RSSI factors for
+        associated observations, new landmarks from the pool; one iSAM2 update."""
+        cfg = self.config
+        check_step_time(step, self._last_k, self._last_t)
+        k, t = step.k, step.t_s
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        stamps: dict[int, float] = {X(k): t}
+
+        if self._last_k is None:
+            self._add(graph, pose_prior_factor(X(k), step.world_T_ee, cfg.prior_rot_sigma_rad, cfg.prior_trans_sigma_m), None)
+            pose0 = step.world_T_ee
+        else:
+            prev = self._est.atPose3(X(self._last_k))
+            try:
+                if step.odometry is None:
+                    raise MeasurementError(f"step {k}: odometry is missing")
+                f = odometry_factor(X(self._last_k), X(k), step.odometry)
+                self._add(graph, f, None)
+                pose0 = prev.compose(step.odometry.ee0_T_ee1)
+            except MeasurementError as e:
+                self.counters.n_bad_odometry += 1
+                logger.warning("step %d: odometry dropped (%s); using a loose prior at the FK pose", k, e)
+                self._add(graph, pose_prior_factor(X(k), step.world_T_ee, 10 * cfg.prior_rot_sigma_rad, 10 * cfg.prior_trans_sigma_m), None)
+                pose0 = step.world_T_ee
+        values.insert(X(k), pose0)
+        if self.record:
+            self.recorded_initial.insert(X(k), pose0)
+        self._t_of_k[k] = t
+
+        n = self._n()
+        est = self._estimates()
+        for obs in usable_observations(step, len(cfg.ee_T_sensor), self.counters):
+            p = pose0.compose(cfg.ee_T_sensor[obs.sensor_id]).translation()
+            g = self.manager.associate(p, obs.rssi, est, n)
+            if g is None:
+                self.manager.pool_add(PoolEntry(k, t, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m))
+                continue
+            for j in self.manager.record(g, p, obs.rssi):
+                self._add(graph, self._rssi(k, j, obs.sensor_id, obs.rssi), j)
+
+        spawn = self.manager.try_spawn(n)
+        if spawn is not None:
+            self._add_spawn(spawn, graph, values, k, t)
+
+        for j in self.manager.live_landmarks():
+            stamps[L(j)] = t
+            stamps[A(j)] = t
+        if cfg.estimate_n and (self._est.exists(N_KEY) or values.exists(N_KEY)):
+            stamps[N_KEY] = t
+
+        self._update(graph, values, stamps)
+        self._last_k, self._last_t = k, t
+        self.counters.n_steps += 1
+        self._bank = None
+        pruned = self.manager.prune(self._estimates(), self._n())
+        self.pruned.update(pruned)
+        if len(self._window_factors) > 4096 and math.isfinite(cfg.window_s):
+            self._window_factors = [
+                f for f in self._window_factors if all(self._est.exists(key) for key in f.keys())
+            ]
+
+    def _add_spawn(self, spawn: Spawn, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int, t: float) -> None:
+        cfg = self.config
+        if cfg.estimate_n and not self._est.exists(N_KEY) and not values.exists(N_KEY):
+            values.insert(N_KEY, np.array([cfg.path_loss_n]))
+            self._add(graph, gtsam.PriorFactorVector(N_KEY, np.array([cfg.path_loss_n]), gtsam.noiseModel.Isotropic.Sigma(1, cfg.n_prior_sigma)), None)
+            if self.record:
+                self.recorded_initial.insert(N_KEY, np.array([cfg.path_loss_n]))
+        for h in spawn.hypotheses:
+            values.insert(L(h.j), h.position_m)
+            values.insert(A(h.j), np.array([h.source_strength]))
+            if self.record:
+                self.recorded_initial.insert(L(h.j), h.position_m)
+                self.recorded_initial.insert(A(h.j), np.array([h.source_strength]))
+            self._add(graph, gtsam.PriorFactorPoint3(L(h.j), h.position_m, gtsam.noiseModel.Isotropic.Sigma(3, cfg.landmark_prior_sigma_m)), h.j)
+            self._add(graph, gtsam.PriorFactorVector(A(h.j), np.array([h.source_strength]), gtsam.noiseModel.Isotropic.Sigma(1, cfg.strength_prior_sigma_db)), h.j)
+            for e in spawn.entries:
+                alive = e.k == k or (self._est.exists(X(e.k)) and t - e.t_s < 0.8 * self._lag)
+                if alive:
+                    self._add(graph, self._rssi(e.k, h.j, e.i, e.rssi), h.j)
+
+    def _smoother_update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float]) -> None:
+        self._smoother.update(graph, values, stamps)
+
+    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float]) -> None:
+        try:
+            self._smoother_update(graph, values, stamps)
+            self._est = self._smoother.calculateEstimate()
+            return
+        except RuntimeError as e:
+            self.counters.n_failures += 1
+            err = EstimationError(f"iSAM2 update failed near {_failing_key(e)}: {e}; rebuilding the graph")
+            logger.error("%s", err)
+            cause = e
+        try:
+            self._rebuild(values, stamps)
+        except RuntimeError as e2:
+            raise EstimationError(
+                f"iSAM2 could not recover (near {_failing_key(e2)}): {e2}; "
+                "check the observations and the landmark priors"
+            ) from cause
+
+    def _rebuild(self, new_values: gtsam.Values, stamps: dict[int, float]) -> None:
+        """A fresh smoother from the recorded factors over the live keys, at the last good
+        estimate, with weak priors on the new keys and on the carried-over landmarks."""
+        cfg = self.config
+        values = gtsam.Values()
+        for src in (self._est, new_values):
+            for key in src.keys():
+                if not values.exists(key):
+                    _copy_value(src, values, key)
+        graph = gtsam.NonlinearFactorGraph()
+        for f in self._window_factors:
+            if all(values.exists(key) for key in f.keys()):
+                graph.add(f)
+        weak_pose = gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
+        for key in values.keys():
+            c = chr(gtsam.Symbol(key).chr())
+            if c == "x" and new_values.exists(key):
+                graph.add(gtsam.PriorFactorPose3(key, values.atPose3(key), weak_pose))
+            elif c == "l":
+                graph.add(gtsam.PriorFactorPoint3(key, values.atPoint3(key), gtsam.noiseModel.Isotropic.Sigma(3, cfg.landmark_prior_sigma_m)))
+        all_stamps = {key: self._t_of_k.get(gtsam.Symbol(key).index(), self._last_t or 0.0) for key in values.keys() if chr(gtsam.Symbol(key).chr()) == "x"}
+        all_stamps.update(stamps)
+        for key in values.keys():
+            all_stamps.setdefault(key, max(all_stamps.values()))
+        self._smoother = self._new_smoother()
+        self._smoother_update(graph, values, all_stamps)
+        self._est = self._smoother.calculateEstimate()
+        logger.warning("iSAM2 rebuilt over %d variables and %d factors", values.size(), graph.size())
+
+    # -- results ---------------------------------------------------------------------------
+    def estimate(self) -> gtsam.Values:
+        """The current estimate of the live variables (poses in the window, landmarks, A)."""
+        return self._est
+
+    def bank(self) -> LandmarkBank:
+        if self._bank is not None:
+            return self._bank
+        lms = []
+        for j in self.manager.live_landmarks():
+            if not self._est.exists(L(j)):
+                continue
+            try:
+                cov = np.asarray(self._smoother.marginalCovariance(L(j)))
+            except RuntimeError as e:
+                logger.warning("marginal covariance of %s failed: %s", key_name(L(j)), e)
+                cov = np.full((3, 3), math.inf)
+            lms.append(
+                Landmark(
+                    j=j, position_m=np.asarray(self._est.atPoint3(L(j))).copy(), covariance_m2=cov,
+                    source_strength=float(self._est.atVector(A(j))[0]),
+                    n_observations=self.manager.n_observations(j),
+                )
+            )
+        self._bank = rank_landmarks(self._last_t or 0.0, lms)
+        return self._bank

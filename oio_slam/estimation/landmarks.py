@@ -1,0 +1,250 @@
+"""Landmark bookkeeping shared by every estimator: association, initialisation, pruning, ranking.
+
+Data association (the stated rule): an observation joins the landmark group whose live
+hypotheses predict its RSSI best (smallest |rssi - rssi_hat| over hypotheses), if that residual
+is within association_gate_sigma * rssi_sigma_db; otherwise it goes to the initialisation
+pool. The pool keeps the last init_pool_size unexplained observations; once it holds
+init_min_observations spanning init_min_baseline_m, its spheres (radius = Observation.range_m,
+the range at the calibrated source strength) are intersected (two mirror points when the sensor
+positions are coplanar). From those points and six more on the mean-range shell around the
+sensors, the RSSI model is fitted with A profiled out (so a wrong calibration only scales the
+spheres). If the best fit's RMS residual is below init_gate_sigma sigmas a new group starts with
+it, plus the next distinct local optimum (typically the mirror) when its chi-square is within
+prune_delta_chi2 of the best: up to two hypotheses. Each hypothesis is its own landmark j with
+its own source strength A(j); every observation of the group is added to each live hypothesis.
+
+Pruning: a hypothesis dies once its RSSI chi-square over the group's observations exceeds the
+best sibling's by prune_delta_chi2, or when it comes within merge_distance_m of a better one.
+
+Ranking: by Landmark.sigma_m (sqrt of the largest eigenvalue of the 3x3 marginal position
+covariance), smallest first; ties go to the landmark with more observations.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from oio_slam.estimation.config import EstimatorConfig
+from oio_slam.estimation.multilateration import fit_rssi_source, mirror_points, multilaterate
+from oio_slam.types import Landmark, LandmarkBank
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class PoolEntry:
+    """An unexplained observation: step k, time [s], sensor i, sensor position (3,) [m]."""
+
+    k: int
+    t_s: float
+    i: int
+    position_m: np.ndarray
+    rssi: float
+    range_m: float
+    range_sigma_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class Hypothesis:
+    """A new landmark j of group g with its initial position (3,) [m] and strength [dB]."""
+
+    j: int
+    g: int
+    position_m: np.ndarray
+    source_strength: float
+
+
+@dataclass(frozen=True, slots=True)
+class Spawn:
+    """A new group: its hypotheses and the pool entries that started it."""
+
+    g: int
+    hypotheses: tuple[Hypothesis, ...]
+    entries: tuple[PoolEntry, ...]
+
+
+@dataclass(slots=True)
+class _Group:
+    g: int
+    live: list[int]
+    positions: list[np.ndarray] = field(default_factory=list)
+    rssi: list[float] = field(default_factory=list)
+
+
+Estimates = Mapping[int, tuple[np.ndarray, float]]  # j -> (position (3,) [m], A [dB])
+
+
+class LandmarkManager:
+    """Association, initialisation and pruning; no GTSAM, no I/O."""
+
+    def __init__(self, config: EstimatorConfig) -> None:
+        self._cfg = config
+        self._pool: deque[PoolEntry] = deque(maxlen=config.init_pool_size)
+        self._groups: dict[int, _Group] = {}
+        self._group_of: dict[int, int] = {}
+        self._n_obs: dict[int, int] = {}
+        self._next_j = 0
+        self.n_pruned = 0
+        self._last_positions: dict[int, np.ndarray] | None = None
+
+    # -- queries ---------------------------------------------------------------------------
+    def live_landmarks(self) -> list[int]:
+        return [j for grp in self._groups.values() for j in grp.live]
+
+    def live_in_group(self, g: int) -> list[int]:
+        return list(self._groups[g].live)
+
+    def group_of(self, j: int) -> int:
+        return self._group_of[j]
+
+    def n_observations(self, j: int) -> int:
+        return self._n_obs.get(j, 0)
+
+    # -- association -----------------------------------------------------------------------
+    def associate(self, position_m: np.ndarray, rssi: float, est: Estimates, n: float) -> int | None:
+        """The group that explains this RSSI best within the gate, or None."""
+        self._last_positions = {j: np.asarray(v[0]) for j, v in est.items()}
+        best_g, best_r = None, math.inf
+        for grp in self._groups.values():
+            for j in grp.live:
+                if j not in est:
+                    continue
+                l, A = est[j]
+                d = max(float(np.linalg.norm(position_m - l)), self._cfg.min_range_m)
+                r = abs(rssi - (A - 10.0 * n * math.log10(d)))
+                if r < best_r:
+                    best_g, best_r = grp.g, r
+        if best_g is not None and best_r <= self._cfg.association_gate_sigma * self._cfg.rssi_sigma_db:
+            return best_g
+        return None
+
+    def record(self, g: int, position_m: np.ndarray, rssi: float) -> list[int]:
+        """Store an associated observation; returns the live landmarks that receive it."""
+        grp = self._groups[g]
+        grp.positions.append(np.asarray(position_m, dtype=np.float64))
+        grp.rssi.append(float(rssi))
+        for j in grp.live:
+            self._n_obs[j] = self._n_obs.get(j, 0) + 1
+        return list(grp.live)
+
+    def pool_add(self, entry: PoolEntry) -> None:
+        self._pool.append(entry)
+
+    # -- initialisation --------------------------------------------------------------------
+    def try_spawn(self, n: float) -> Spawn | None:
+        """Multilaterate the pool; a new group if its spheres agree (see module docstring)."""
+        cfg = self._cfg
+        if len(self._pool) < cfg.init_min_observations:
+            return None
+        if len(self.live_landmarks()) >= cfg.max_landmarks:
+            return None
+        entries = tuple(self._pool)
+        c = np.array([e.position_m for e in entries])
+        span = float(np.max(np.linalg.norm(c[:, None, :] - c[None, :, :], axis=2)))
+        if span < cfg.init_min_baseline_m:
+            return None
+        r = np.array([e.range_m for e in entries])
+        s = np.array([e.range_sigma_m for e in entries])
+        rssi = np.array([e.rssi for e in entries])
+        # starts: the sphere intersections, and the shell of mean range around the centroid
+        starts = [cand.position_m for cand in multilaterate(c, r, s)]
+        centroid = c.mean(axis=0)
+        rm = float(np.median(r))
+        for axis in np.vstack([np.eye(3), -np.eye(3)]):
+            starts.append(centroid + rm * axis)
+        fits = fit_rssi_source(c, rssi, n, cfg.rssi_sigma_db, starts, cfg.min_range_m)
+        # and from the mirrors of the best local optimum (plane reflection, sphere inversion)
+        fits += fit_rssi_source(
+            c, rssi, n, cfg.rssi_sigma_db, mirror_points(c, fits[0].position_m), cfg.min_range_m
+        )
+        fits.sort(key=lambda f: f.chi2)
+        logger.debug(
+            "pool fits (chi2, sigma, position): %s",
+            [(round(f.chi2, 1), round(f.sigma_m, 3), np.round(f.position_m, 3).tolist()) for f in fits],
+        )
+        dof = max(len(entries) - 4, 1)
+        best = fits[0]
+        if not (np.all(np.isfinite(best.position_m)) and math.sqrt(best.chi2 / dof) <= cfg.init_gate_sigma):
+            return None
+        if best.sigma_m > cfg.init_max_sigma_m:
+            return None  # not observable yet: wait for more spheres
+        existing = [est for est in (self._last_positions or {}).values()]
+        if any(np.linalg.norm(best.position_m - q) < cfg.init_min_separation_m for q in existing):
+            return None  # explained by a known landmark once it converges; keep pooling
+        good = [best]
+        for f in fits[1:]:
+            if f.chi2 - best.chi2 > cfg.prune_delta_chi2 or len(good) >= 2:
+                break
+            if f.sigma_m <= 3.0 * cfg.init_max_sigma_m and all(
+                np.linalg.norm(f.position_m - q.position_m) > cfg.merge_distance_m for q in good
+            ):
+                good.append(f)
+        g = max(self._groups, default=-1) + 1
+        hyps = []
+        for f in good[: max(1, cfg.max_landmarks - len(self.live_landmarks()))]:
+            hyps.append(Hypothesis(self._next_j, g, f.position_m.copy(), f.source_strength))
+            self._group_of[self._next_j] = g
+            self._n_obs[self._next_j] = len(entries)
+            self._next_j += 1
+        grp = _Group(g, [h.j for h in hyps], [e.position_m for e in entries], list(rssi))
+        self._groups[g] = grp
+        self._pool.clear()
+        logger.info(
+            "landmark group %d started from %d spheres: %d hypotheses %s",
+            g, len(entries), len(hyps), [np.round(h.position_m, 3).tolist() for h in hyps],
+        )
+        return Spawn(g, tuple(hyps), entries)
+
+    # -- pruning ---------------------------------------------------------------------------
+    def prune(self, est: Estimates, n: float) -> list[int]:
+        """Drop mirror hypotheses the data have ruled out; returns the pruned landmarks."""
+        cfg = self._cfg
+        pruned: list[int] = []
+        for grp in self._groups.values():
+            if len(grp.live) < 2:
+                continue
+            p = np.array(grp.positions)
+            z = np.array(grp.rssi)
+            chi2 = {}
+            for j in grp.live:
+                if j not in est:
+                    continue
+                l, A = est[j]
+                d = np.maximum(np.linalg.norm(p - l, axis=1), cfg.min_range_m)
+                chi2[j] = float(np.sum(((z - (A - 10.0 * n * np.log10(d))) / cfg.rssi_sigma_db) ** 2))
+            if len(chi2) < 2:
+                continue
+            order = sorted(chi2, key=chi2.__getitem__)
+            best = order[0]
+            for j in order[1:]:
+                far = np.linalg.norm(est[j][0] - est[best][0]) > cfg.merge_distance_m
+                if chi2[j] - chi2[best] > cfg.prune_delta_chi2 or not far:
+                    grp.live.remove(j)
+                    pruned.append(j)
+        if pruned:
+            self.n_pruned += len(pruned)
+            logger.info("pruned landmark hypotheses %s", pruned)
+        return pruned
+
+
+def rank_landmarks(t_s: float, landmarks: list[Landmark]) -> LandmarkBank:
+    """Sort by sigma_m (largest-eigenvalue sqrt), then by more observations; set rank."""
+    def key(lm: Landmark) -> tuple[float, int]:
+        s = lm.sigma_m if np.all(np.isfinite(lm.covariance_m2)) else math.inf
+        return (s, -lm.n_observations)
+
+    ordered = sorted(landmarks, key=key)
+    out = tuple(
+        Landmark(
+            j=lm.j, position_m=lm.position_m, covariance_m2=lm.covariance_m2,
+            source_strength=lm.source_strength, n_observations=lm.n_observations, rank=r,
+        )
+        for r, lm in enumerate(ordered)
+    )
+    return LandmarkBank(t_s=t_s, landmarks=out)

@@ -1,0 +1,113 @@
+"""Synthetic olfactory SLAM trials for tests and benchmarks (no plume simulator).
+
+A fingertip sweeps back and forth along an arc (radius_m about the base z axis, radius
+varying by radial_amplitude_m and height by z_amplitude_m: a pure circular arc leaves an exact
+inversion ambiguity when the source strength is unknown, see multilateration.mirror_points), reading RSSI from sources by the log-distance model with Gaussian
+noise; several sources add in the concentration domain. Odometry is the true relative motion
+with Gaussian noise of the stated covariance; Step.world_T_ee is its dead reckoning.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from oio_slam.errors import ConfigError
+from oio_slam.factors.rssi import range_from_rssi, rssi_sigma_to_range_sigma
+from oio_slam.types import Observation, Odometry, Step
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class SyntheticTrialConfig:
+    """sources_m (K, 3) [m] and strengths_db (K,) [dB]; the first source is the target."""
+
+    n_steps: int = 30
+    dt_s: float = 1.0
+    radius_m: float = 0.3
+    height_m: float = 0.2
+    z_amplitude_m: float = 0.15
+    radial_amplitude_m: float = 0.08
+    sweep_rad: float = 1.2
+    sweep_period_s: float = 30.0
+    sources_m: tuple[tuple[float, float, float], ...] = ((0.35, 0.05, 0.12),)
+    strengths_db: tuple[float, ...] = (-10.0,)
+    calibrated_strength_db: float = -10.0
+    path_loss_n: float = 1.5
+    rssi_sigma_db: float = 2.0
+    odo_rot_sigma_rad: float = 1e-3
+    odo_trans_sigma_m: float = 1e-3
+    ee_T_sensor: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.10), (0.0, 0.02, 0.10))
+
+    def __post_init__(self) -> None:
+        if self.n_steps < 1 or self.dt_s <= 0 or self.rssi_sigma_db <= 0:
+            raise ConfigError("synthetic trial: n_steps >= 1, dt_s > 0, rssi_sigma_db > 0")
+        if len(self.sources_m) != len(self.strengths_db) or not self.sources_m:
+            raise ConfigError("synthetic trial: one strength per source, at least one source")
+
+
+@dataclass(frozen=True, slots=True)
+class SyntheticTrial:
+    steps: tuple[Step, ...]
+    sources_m: np.ndarray  # (K, 3) [m]
+    true_world_T_ee: tuple[gtsam.Pose3, ...] = field(default_factory=tuple)
+
+
+def _true_pose(cfg: SyntheticTrialConfig, t: float) -> gtsam.Pose3:
+    phi = cfg.sweep_rad * math.sin(2.0 * math.pi * t / cfg.sweep_period_s)
+    z = cfg.height_m + cfg.z_amplitude_m * math.sin(2.0 * math.pi * t / (0.5 * cfg.sweep_period_s))
+    rad = cfg.radius_m + cfg.radial_amplitude_m * math.sin(2.0 * math.pi * t / (cfg.sweep_period_s / 3.0))
+    p = np.array([rad * math.cos(phi), rad * math.sin(phi), z])
+    return gtsam.Pose3(gtsam.Rot3.Rz(phi), p)
+
+
+def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> SyntheticTrial:
+    """Draw one trial; every random number comes from rng."""
+    src = np.array(cfg.sources_m, dtype=np.float64)
+    strengths = np.array(cfg.strengths_db, dtype=np.float64)
+    mounts = [gtsam.Pose3(gtsam.Rot3(), np.array(m, dtype=np.float64)) for m in cfg.ee_T_sensor]
+    sig = np.array([cfg.odo_rot_sigma_rad] * 3 + [cfg.odo_trans_sigma_m] * 3)
+    cov = np.diag(sig**2)
+    steps, truth = [], []
+    dead = None
+    prev_true = None
+    for k in range(cfg.n_steps):
+        t = k * cfg.dt_s
+        pose = _true_pose(cfg, t)
+        truth.append(pose)
+        if prev_true is None:
+            odo = None
+            dead = pose
+        else:
+            rel = prev_true.between(pose)
+            meas = rel.retract(rng.normal(0.0, 1.0, 6) * sig)
+            odo = Odometry(t - cfg.dt_s, t, meas, cov)
+            dead = dead.compose(meas)
+        prev_true = pose
+        obs = []
+        for i, m in enumerate(mounts):
+            p = pose.compose(m).translation()
+            d = np.maximum(np.linalg.norm(src - p, axis=1), 1e-3)
+            lin = np.sum(10.0 ** ((strengths - 10.0 * cfg.path_loss_n * np.log10(d)) / 10.0))
+            rssi = 10.0 * math.log10(lin) + rng.normal(0.0, cfg.rssi_sigma_db)
+            r = range_from_rssi(rssi, cfg.calibrated_strength_db, cfg.path_loss_n)
+            obs.append(
+                Observation(
+                    t_s=t, sensor_id=i, rssi=rssi, range_m=r,
+                    range_sigma_m=rssi_sigma_to_range_sigma(cfg.rssi_sigma_db, r, cfg.path_loss_n),
+                    bout=False, value=10.0 ** (rssi / 10.0), warm=True,
+                )
+            )
+        steps.append(Step(k=k, t_s=t, world_T_ee=dead, odometry=odo, observations=tuple(obs)))
+    return SyntheticTrial(tuple(steps), src, tuple(truth))
+
+
+def estimator_config_kwargs(cfg: SyntheticTrialConfig) -> dict:
+    """The EstimatorConfig fields that must match this trial (mounts, n, sigma)."""
+    return {
+        "ee_T_sensor": tuple(gtsam.Pose3(gtsam.Rot3(), np.array(m)) for m in cfg.ee_T_sensor),
+        "path_loss_n": cfg.path_loss_n,
+        "rssi_sigma_db": cfg.rssi_sigma_db,
+    }
