@@ -39,6 +39,7 @@ class Serial(SerialBase):
     def __init__(self, *args, **kwargs) -> None:
         self._device: ByteDevice | None = None
         self._rx = bytearray()
+        self._rx_lock = threading.Lock()  # read and write may come from different threads
         super().__init__(*args, **kwargs)
 
     def open(self) -> None:
@@ -78,33 +79,41 @@ class Serial(SerialBase):
 
     @property
     def in_waiting(self) -> int:
-        self._rx += self._dev().poll()
-        return len(self._rx)
+        dev = self._dev()
+        with self._rx_lock:
+            self._rx += dev.poll()
+            return len(self._rx)
 
     def read(self, size: int = 1) -> bytes:
         dev = self._dev()
         deadline = None if self._timeout is None else time.monotonic() + self._timeout
         while True:
-            self._rx += dev.poll()
-            if len(self._rx) >= size or self._timeout == 0:
+            with self._rx_lock:
+                self._rx += dev.poll()
+                n = len(self._rx)
+            if n >= size or self._timeout == 0:
                 break
             if deadline is not None and time.monotonic() >= deadline:
                 break
             time.sleep(0.0005)
             dev = self._dev()
-        out = bytes(self._rx[:size])
-        del self._rx[:size]
+        with self._rx_lock:
+            out = bytes(self._rx[:size])
+            del self._rx[:size]
         return out
 
     def write(self, data) -> int:
         dev = self._dev()
         data = to_bytes(data)
-        self._rx += dev.receive(data)
+        reply = dev.receive(data)
+        with self._rx_lock:
+            self._rx += reply
         return len(data)
 
     def reset_input_buffer(self) -> None:
         self._dev()
-        self._rx.clear()
+        with self._rx_lock:
+            self._rx.clear()
 
     def reset_output_buffer(self) -> None:
         self._dev()

@@ -146,3 +146,30 @@ class PtyDevice:
             out = self.device.poll()
             if out:
                 self._write(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m oio_slam.testing.pty [--ids 1-5]``: serve a simulated SO-101 bus on a pty
+    and print its path (then e.g. ``oio-slam hw scan --port PATH``); Ctrl-C to stop."""
+    import argparse
+    import time
+
+    from oio_slam.hardware.cli import parse_ids
+    from oio_slam.hardware.sim_servo import SimServoBus
+
+    parser = argparse.ArgumentParser(prog="python -m oio_slam.testing.pty")
+    parser.add_argument("--ids", default="1-5")
+    args = parser.parse_args(argv)
+    with PtyDevice(SimServoBus(parse_ids(args.ids)), name="so101") as pty:
+        sys.stdout.write(f"{pty.path}\n")
+        sys.stdout.flush()
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

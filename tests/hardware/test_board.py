@@ -134,3 +134,22 @@ def test_aligner_resets_when_board_time_goes_back():
     a.add(1.0, 30.0)
     assert a.n_resets == 1 and a.n_points == 1
     assert a.to_host(1.0) == pytest.approx(30.0)
+
+
+DOC_LINES = [
+    b"$OIO,H,0,4294767296,1,0.1.0,sim*4333\r\n",
+    b"$OIO,MOX,12,4294827296,0,3300,1650,1000,900*6CD1\r\n",
+    b"$OIO,EC,13,5,1,3,250,-1234*95C0\r\n",
+    b"$OIO,TH,20,7,0,2512,4530*783F\r\n",
+]
+
+
+@pytest.mark.parametrize("line", DOC_LINES)
+def test_examples_in_docs_decode(line):
+    """The literal lines of docs/sensor-board-protocol.md."""
+    assert bp.encode_record(bp.decode_record(line)) == line
+
+
+def test_doc_command_lines():
+    assert [bp.encode_command(c) for c in ("START", "STOP", "HELLO")] == [
+        b"$OIO,START*05D3\r\n", b"$OIO,STOP*EF6E\r\n", b"$OIO,HELLO*4112\r\n"]

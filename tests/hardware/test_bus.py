@@ -124,3 +124,31 @@ def test_scan_lists_servos(serve):
     assert [s.servo_id for s in found] == [1, 4, 7]
     assert {s.model for s in found} == {777}
     assert found[1].position == 1000
+
+
+def test_world_callables_see_actual_ticks(serve):
+    """joint_source gives actual ticks; goal_sink gets goal + homing offset (actual ticks)."""
+    import numpy as np
+
+    world = {"q": np.array([2500.0, 2600.0]), "goals": []}
+    sim = SimServoBus((1, 2), homing_offsets=(100, -200), joint_source=lambda: world["q"],
+                      goal_sink=lambda g: world["goals"].append(g.copy()))
+    port = open_port(serve(sim), baudrate=1_000_000, timeout_s=0.02)
+    try:
+        bus = FeetechBus(port, timeout_s=0.02)
+        assert bus.read_register(1, "Present_Position") == 2400
+        assert bus.read_register(2, "Present_Position") == 2800
+        bus.sync_write_register("Torque_Enable", {1: 1, 2: 1})
+        bus.sync_write_register("Goal_Position", {1: 1000, 2: 1000})
+        bus.ping(1)  # barrier
+        assert np.allclose(world["goals"][-1], [1100, 800])
+    finally:
+        port.close()
+
+
+def test_pty_client_can_close_and_reopen(serve_pty, sim):
+    url = serve_pty(sim)
+    for _ in range(3):  # e.g. a baud change reopens the port
+        port = open_port(url, baudrate=1_000_000, timeout_s=0.02)
+        assert FeetechBus(port, timeout_s=0.02).ping(1).error == 0
+        port.close()

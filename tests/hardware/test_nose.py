@@ -194,3 +194,16 @@ def test_port_gone_for_good(serve, feed):
                 nose.read()
                 time.sleep(0.01)
         assert isinstance(nose._error, DeviceError)
+
+
+def test_board_err_records_and_missing_channel(serve, feed):
+    board, nose = make(serve, feed, nose_cfg=SerialNoseConfig(mox_channel=2))
+    with nose:
+        nose._port.write(b"$OIO,REBOOT*0000\r\n")  # the board answers ERR,1,BAD_COMMAND
+        feed.push(mox(0.0, tc=math.nan))  # one channel only: channel 2 is missing
+        t_end = time.monotonic() + 3
+        while (nose.stats.board_errors == 0 or nose.stats.parse_errors == 0) and time.monotonic() < t_end:
+            nose.read()
+            time.sleep(0.01)
+        assert nose.stats.board_errors == 1 and nose.stats.parse_errors == 1
+        assert nose.read() == []
