@@ -3,10 +3,14 @@ landmarks and source strengths, fed only new factors and values each step.
 
 Design (measured in benchmarks/bench_estimation.py): the RSSI factor is a Python CustomFactor
 (our model, unknown source strength A per landmark), and GTSAM's optimisers copy the whole
-Values into every Python factor call, so its cost grows with the graph. A fixed-lag window
-(config.window_s, default 10 s) keeps the graph small: old poses are marginalised, landmarks,
-strengths and n stay alive (re-stamped every step) and carry the marginalised information.
-window_s = math.inf gives full iSAM2.
+Values into every Python factor call, so its cost grows with the graph. So the poses live in a
+fixed-lag window (config.window_s, default 10 s): landmarks, strengths and n stay alive
+(re-stamped every step). Marginalising a pose together with its RSSI factors would freeze
+their linearisation at an early, poor landmark estimate (measured: NEES far above chi-square),
+so before a pose leaves the window (at half the window's age) its RSSI factors are removed
+from iSAM2 and their readings re-added as a few nonlinear chunk factors on (L, A) with the
+sensor position fixed at the pose's estimate (oio_slam.factors.rssi_batch_factor); the pose
+then leaves with its odometry factors only. window_s = math.inf gives full iSAM2.
 """
 
 from __future__ import annotations
@@ -22,7 +26,13 @@ from oio_slam.errors import EstimationError, MeasurementError
 from oio_slam.estimation.common import InputCounters, check_step_time, usable_observations
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, rank_landmarks
-from oio_slam.factors import odometry_factor, pose_prior_factor, robust_noise, rssi_factor
+from oio_slam.factors import (
+    odometry_factor,
+    pose_prior_factor,
+    robust_noise,
+    rssi_batch_factor,
+    rssi_factor,
+)
 from oio_slam.types import Landmark, LandmarkBank, Step
 
 logger = logging.getLogger(__name__)
@@ -92,6 +102,11 @@ class Isam2Estimator:
         self.recorded_factors: list[tuple[gtsam.NonlinearFactor, int | None]] = []
         self.recorded_initial = gtsam.Values()
         self.pruned: set[int] = set()
+        self._pending: list[tuple[int, int, int, int, float, gtsam.NonlinearFactor]] = []
+        self._rssi_index: dict[int, list[tuple[int, int, int, float]]] = {}  # k -> idx, j, i, rssi
+        self._removed_cache: dict[int, gtsam.NonlinearFactor] = {}
+        self._unfrozen: list[int] = []  # pose indices k with RSSI factors still in iSAM2
+        self.n_frozen_poses = 0
 
     # -- plumbing --------------------------------------------------------------------------
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
@@ -119,6 +134,11 @@ class Isam2Estimator:
         self._window_factors.append(f)
         if self.record:
             self.recorded_factors.append((f, j))
+
+    def _add_rssi(self, graph: gtsam.NonlinearFactorGraph, k: int, j: int, i: int, rssi: float) -> None:
+        f = self._rssi(k, j, i, rssi)
+        self._pending.append((graph.size(), k, j, i, rssi, f))
+        self._add(graph, f, j)
 
     def _rssi(self, k: int, j: int, i: int, rssi: float) -> gtsam.CustomFactor:
         cfg = self.config
@@ -169,7 +189,7 @@ class Isam2Estimator:
                 self.manager.pool_add(PoolEntry(k, t, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m))
                 continue
             for j in self.manager.record(g, p, obs.rssi):
-                self._add(graph, self._rssi(k, j, obs.sensor_id, obs.rssi), j)
+                self._add_rssi(graph, k, j, obs.sensor_id, obs.rssi)
 
         spawn = self.manager.try_spawn(n)
         if spawn is not None:
@@ -181,7 +201,8 @@ class Isam2Estimator:
         if cfg.estimate_n and (self._est.exists(N_KEY) or values.exists(N_KEY)):
             stamps[N_KEY] = t
 
-        self._update(graph, values, stamps)
+        remove = self._freeze(graph, t) if math.isfinite(cfg.window_s) else []
+        self._update(graph, values, stamps, remove)
         self._last_k, self._last_t = k, t
         self.counters.n_steps += 1
         self._bank = None
@@ -210,15 +231,65 @@ class Isam2Estimator:
             for e in spawn.entries:
                 alive = e.k == k or (self._est.exists(X(e.k)) and t - e.t_s < 0.8 * self._lag)
                 if alive:
-                    self._add(graph, self._rssi(e.k, h.j, e.i, e.rssi), h.j)
+                    self._add_rssi(graph, e.k, h.j, e.i, e.rssi)
 
-    def _smoother_update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float]) -> None:
-        self._smoother.update(graph, values, stamps)
+    def _freeze(self, graph: gtsam.NonlinearFactorGraph, t: float) -> list[int]:
+        """Move the RSSI readings of poses older than half the window into chunk factors on
+        (L, A); returns the iSAM2 factor indices to remove. Runs once a quarter window of
+        poses is due, so chunks hold many readings."""
+        age = 0.5 * self._lag
+        due = [k for k in self._unfrozen if t - self._t_of_k[k] >= age]
+        if not due or t - self._t_of_k[due[0]] < age + 0.25 * self._lag:
+            return []
+        cfg = self.config
+        rows: dict[int, tuple[list[np.ndarray], list[float]]] = {}
+        remove: list[int] = []
+        for k in due:
+            pose = self._est.atPose3(X(k))
+            for idx, j, i, rssi in self._rssi_index.pop(k, []):
+                remove.append(idx)
+                if j in self.pruned:
+                    continue
+                pr = rows.setdefault(j, ([], []))
+                pr[0].append(pose.compose(cfg.ee_T_sensor[i]).translation())
+                pr[1].append(rssi)
+        due_set = set(due)
+        self._unfrozen = [k for k in self._unfrozen if k not in due_set]
+        self.n_frozen_poses += len(due)
+        removed = {id(f) for f in self._factors_by_index(remove)}
+        self._window_factors = [f for f in self._window_factors if id(f) not in removed]
+        for j, (pos, z) in rows.items():
+            f = rssi_batch_factor(
+                L(j), A(j), np.array(pos), np.array(z), cfg.rssi_sigma_db,
+                n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
+                kernel=cfg.robust_kernel, kernel_k=cfg.robust_k, min_range_m=cfg.min_range_m,
+            )
+            graph.add(f)
+            self._window_factors.append(f)
+        return remove
 
-    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float]) -> None:
+    def _factors_by_index(self, idx: list[int]) -> list[gtsam.NonlinearFactor]:
+        return [self._removed_cache.pop(i) for i in idx if i in self._removed_cache]
+
+    def _smoother_update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float], remove: list[int] | None = None) -> None:
+        self._smoother.update(graph, values, stamps, remove or [])
+
+    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float], remove: list[int] | None = None) -> None:
+        pending, self._pending = self._pending, []
         try:
-            self._smoother_update(graph, values, stamps)
+            self._smoother_update(graph, values, stamps, remove)
             self._est = self._smoother.calculateEstimate()
+            if math.isfinite(self.config.window_s):
+                new_idx = self._smoother.getISAM2Result().getNewFactorsIndices()
+                ks = set()
+                for pos, k, j, i, rssi, f in pending:
+                    idx = int(new_idx[pos])
+                    self._rssi_index.setdefault(k, []).append((idx, j, i, rssi))
+                    self._removed_cache[idx] = f
+                    ks.add(k)
+                for k in sorted(ks - set(self._unfrozen)):
+                    self._unfrozen.append(k)
+                self._unfrozen.sort()
             return
         except RuntimeError as e:
             self.counters.n_failures += 1
@@ -258,6 +329,11 @@ class Isam2Estimator:
         for key in values.keys():
             all_stamps.setdefault(key, max(all_stamps.values()))
         self._smoother = self._new_smoother()
+        # factor indices of the old smoother are void: the carried-over RSSI factors stay
+        # attached to their poses (marginalised with them) in this degraded mode
+        self._rssi_index.clear()
+        self._removed_cache.clear()
+        self._unfrozen.clear()
         self._smoother_update(graph, values, all_stamps)
         self._est = self._smoother.calculateEstimate()
         logger.warning("iSAM2 rebuilt over %d variables and %d factors", values.size(), graph.size())

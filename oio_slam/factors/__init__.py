@@ -5,6 +5,7 @@ from oio_slam.factors.odometry import odometry_factor, pose_prior_factor
 from oio_slam.factors.range import range_factor
 from oio_slam.factors.rssi import (
     range_from_rssi,
+    rssi_batch_factor,
     rssi_factor,
     rssi_prediction,
     rssi_sigma_to_range_sigma,
@@ -18,6 +19,7 @@ __all__ = [
     "range_factor",
     "range_from_rssi",
     "robust_noise",
+    "rssi_batch_factor",
     "rssi_factor",
     "rssi_prediction",
     "rssi_sigma_to_range_sigma",

@@ -111,3 +111,70 @@ def rssi_factor(
 
     keys = [pose_key, landmark_key, strength_key] + ([n_key] if n_key is not None else [])
     return gtsam.CustomFactor(noise, keys, error)
+
+
+def _row_weights(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
+    """IRLS weights of whitened residuals, as GTSAM's Robust noise model applies them."""
+    a = np.abs(e)
+    if kernel == "huber":
+        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+    if kernel == "tukey":
+        return np.where(a <= k, (1.0 - (e / k) ** 2) ** 2, 0.0)
+    return np.ones_like(e)
+
+
+def rssi_batch_factor(
+    landmark_key: int,
+    strength_key: int,
+    sensor_positions_m: np.ndarray,
+    rssi_db: np.ndarray,
+    sigma_db: float,
+    n: float | None = 1.5,
+    n_key: int | None = None,
+    kernel: str = "huber",
+    kernel_k: float = 2.0,
+    min_range_m: float = 1e-3,
+) -> gtsam.CustomFactor:
+    """M RSSI readings from known sensor positions (M, 3) [m] as one factor on (L, A[, N]).
+
+    Used for observations whose fingertip pose has left the online window: the pose is then
+    known to ~1 mm, far below the range noise, so its reading keeps informing the landmark
+    nonlinearly (relinearised at the current landmark estimate) instead of being frozen into
+    a linear marginal. Robust kernels act per row (IRLS weights, as GTSAM's Robust model).
+    Residual (M,) whitened.
+    """
+    p = np.array(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
+    z = np.array(rssi_db, dtype=np.float64).reshape(-1)
+    if len(p) != len(z) or len(z) == 0:
+        raise MeasurementError("rssi_batch_factor needs one position per reading, at least one")
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(z))):
+        raise MeasurementError("rssi_batch_factor: positions and readings must be finite")
+    if not (math.isfinite(sigma_db) and sigma_db > 0.0):
+        raise MeasurementError(f"rssi sigma must be > 0 dB, got {sigma_db}")
+    _check(0.0, None if n_key is not None else n)
+    n_fixed = float(n) if n is not None else 1.0
+    m = len(z)
+    k_s = 10.0 / math.log(10.0)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        keys = this.keys()
+        lm = v.atPoint3(keys[0])
+        A_ = v.atVector(keys[1])[0]
+        n_ = v.atVector(keys[2])[0] if n_key is not None else n_fixed
+        diff = lm - p
+        d2 = np.sum(diff * diff, axis=1)
+        degenerate = d2 < min_range_m**2
+        d2 = np.where(degenerate, min_range_m**2, d2)
+        log10_d = 0.5 * np.log10(d2)
+        e = (A_ - 10.0 * n_ * log10_d - z) / sigma_db
+        sw = np.sqrt(_row_weights(e, kernel, kernel_k))
+        if H is not None:
+            dl = np.where(degenerate[:, None], 0.0, -n_ * k_s * diff / d2[:, None])
+            H[0] = (sw / sigma_db)[:, None] * dl
+            H[1] = (sw / sigma_db).reshape(m, 1)
+            if n_key is not None:
+                H[2] = (sw * (-10.0 * log10_d) / sigma_db).reshape(m, 1)
+        return sw * e
+
+    keys = [landmark_key, strength_key] + ([n_key] if n_key is not None else [])
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(m), keys, error)

@@ -138,3 +138,80 @@ def test_bad_rssi_rejected(bad):
 def test_bad_exponent_rejected():
     with pytest.raises(MeasurementError):
         rssi_factor(X(0), L(0), A(0), 1.0, UNIT, OFFSET, n=0.0)
+
+
+def _batch_setup(rng, m=7):
+    p = rng.normal(0, 0.3, (m, 3))
+    z = rng.normal(-20, 3, m)
+    lm = rng.normal(0, 0.3, 3) + 0.5
+    return p, z, lm
+
+
+def test_batch_factor_matches_per_row_factors():
+    """Gaussian kernel: the stacked rows equal single rssi_factors at poses on the sensors."""
+    from oio_slam.factors import rssi_batch_factor
+
+    rng = np.random.default_rng(5)
+    p, z, lm = _batch_setup(rng)
+    sigma = 2.0
+    f = rssi_batch_factor(L(0), A(0), p, z, sigma, n=1.4, kernel="gaussian")
+    v = gtsam.Values()
+    v.insert(L(0), lm)
+    v.insert(A(0), np.array([-7.0]))
+    Ab = f.linearize(v).jacobian()
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+    total = 0.0
+    for r in range(len(z)):
+        vr = _values(gtsam.Pose3(gtsam.Rot3(), p[r]), lm, -7.0)
+        g = rssi_factor(X(0), L(0), A(0), z[r], noise, gtsam.Pose3(), n=1.4)
+        Jr, br = g.linearize(vr).jacobian()
+        np.testing.assert_allclose(Ab[0][r, :4], Jr[0, 6:10], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(Ab[1][r], br[0], rtol=1e-9, atol=1e-12)
+        total += g.error(vr)
+    assert f.error(v) == pytest.approx(total, rel=1e-12)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), kernel=st.sampled_from(["gaussian", "huber"]))
+def test_batch_factor_numerical_jacobian(seed, kernel):
+    from oio_slam.factors import rssi_batch_factor
+
+    rng = np.random.default_rng(seed)
+    p, z, lm = _batch_setup(rng)
+    # Huber weights are held constant in the Jacobian (IRLS); compare where all rows are inliers
+    f = rssi_batch_factor(L(0), A(0), p, z, 200.0, n_key=N(0), kernel=kernel, kernel_k=2.0)
+    v = gtsam.Values()
+    v.insert(L(0), lm)
+    v.insert(A(0), np.array([-15.0]))
+    v.insert(N(0), np.array([1.5]))
+
+    from gtsam.utils.numerical_derivative import numericalDerivative31, numericalDerivative32, numericalDerivative33
+
+    def h(l, a, nn):
+        w = gtsam.Values()
+        w.insert(L(0), l)
+        w.insert(A(0), a)
+        w.insert(N(0), nn)
+        return f.unwhitenedError(w)
+
+    J = f.linearize(v).jacobian()[0]
+    args = (lm, np.array([-15.0]), np.array([1.5]))
+    np.testing.assert_allclose(J[:, :3], numericalDerivative31(h, *args), rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(J[:, 3:4], numericalDerivative32(h, *args), rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(J[:, 4:5], numericalDerivative33(h, *args), rtol=1e-5, atol=1e-8)
+
+
+def test_batch_factor_degenerate_and_bad_input():
+    from oio_slam.factors import rssi_batch_factor
+
+    p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    f = rssi_batch_factor(L(0), A(0), p, np.array([0.0, 0.0]), 1.0, n=1.0, kernel="gaussian")
+    v = gtsam.Values()
+    v.insert(L(0), np.zeros(3))
+    v.insert(A(0), np.array([0.0]))
+    J, b = f.linearize(v).jacobian()
+    assert np.all(np.isfinite(J)) and np.all(J[0, :3] == 0.0)
+    with pytest.raises(MeasurementError):
+        rssi_batch_factor(L(0), A(0), p, np.array([0.0, math.nan]), 1.0)
+    with pytest.raises(MeasurementError):
+        rssi_batch_factor(L(0), A(0), p, np.array([0.0]), 1.0)
