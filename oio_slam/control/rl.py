@@ -163,7 +163,10 @@ class PositionGrid:
 class EnvConfig:
     """How the tabular training environment samples the plume.
 
-    cell_m: grid cell size [m] (about one arm step per 1 s sensing action).
+    cell_m: grid cell size [m]. One cell per 1 s sensing action; 10 deg/s joints move the
+        fingertip ~5 cm/s at 0.3 m reach. 6 cm (616 cells) learns in the paper's 1000 x 100
+        steps (greedy success 99 % on the default scenario); 4 cm (1960 cells) does not
+        reliably (23-91 %), see the report.
     t0_s / dt_s / n_samples: plume snapshot times t0 + i dt, i < n_samples [s] (the paper lets
         the plume develop 30 s before tracking).
     threshold_ppm: in-plume threshold [ppm]; None = threshold_fraction x the largest time-mean
@@ -171,7 +174,7 @@ class EnvConfig:
     off_plume_max: start cells are those in the plume at most this fraction of the snapshots.
     """
 
-    cell_m: float = 0.04
+    cell_m: float = 0.06
     t0_s: float = 30.0
     dt_s: float = 1.0
     n_samples: int = 60
@@ -241,59 +244,79 @@ class RlConfig:
 class GridPlumeEnv:
     """Tabular grid-level training environment built from plume snapshots.
 
-    inside: (T, S) bool, in-plume flag of each cell at each snapshot.
+    inside: (W, T, S) bool, in-plume flag of each cell at each snapshot of each world (W plume
+        realisations, e.g. source placements drawn by a scenario; T snapshot times).
+    p_inside: (S,) fraction of all snapshots in which a cell is in the plume.
     start_states: (n,) int, the off-plume cells episodes start from.
     """
 
     def __init__(self, grid: PositionGrid, inside: np.ndarray, *, off_plume_max: float = 0.0):
         inside = np.asarray(inside, dtype=bool)
-        if inside.ndim != 2 or inside.shape[1] != grid.n_states:
-            raise ConfigError(f"inside must be (T, {grid.n_states}), got {inside.shape}")
+        if inside.ndim == 2:
+            inside = inside[None]
+        if inside.ndim != 3 or inside.shape[2] != grid.n_states or inside.shape[1] < 1:
+            raise ConfigError(f"inside must be (W, T, {grid.n_states}), got {inside.shape}")
         self.grid = grid
         self.inside = inside
-        self.p_inside = inside.mean(axis=0)
-        starts = np.flatnonzero(self.p_inside <= off_plume_max)
-        if starts.size == 0:
-            raise PlumeError(
-                "no off-plume cell to start training episodes from; raise threshold_ppm"
-            )
+        self.p_inside = inside.mean(axis=(0, 1))
         if not inside.any():
             raise PlumeError(
                 "the plume never exceeds the in-plume threshold on the grid; lower threshold_ppm "
                 "or check that the source lies in the workspace"
             )
+        starts = np.flatnonzero(self.p_inside <= off_plume_max)
+        if starts.size == 0:
+            raise PlumeError(
+                "no off-plume cell to start training episodes from; raise threshold_ppm"
+            )
         self.start_states = starts
 
     @classmethod
-    def from_plume(cls, plume, grid: PositionGrid, config: EnvConfig | None = None,
-                   ) -> tuple[GridPlumeEnv, float]:
-        """Snapshot ``plume`` (a PlumeModel) on the cell centres; returns (env, threshold_ppm)."""
+    def from_plumes(cls, plumes, grid: PositionGrid, config: EnvConfig | None = None,
+                    ) -> tuple[GridPlumeEnv, float]:
+        """Snapshot each PlumeModel in ``plumes`` on the cell centres at t0 + i dt.
+
+        One vectorised ``concentration`` call per snapshot. Returns (env, threshold_ppm).
+        """
         c = config or EnvConfig()
-        conc = np.empty((c.n_samples, grid.n_states))
-        for i in range(c.n_samples):
-            t = c.t0_s + i * c.dt_s
-            try:
-                out = np.asarray(plume.concentration(t, grid.centres_m), dtype=np.float64)
-            except PlumeError:
-                raise
-            except Exception as e:
-                raise PlumeError(f"plume.concentration({t}) raised {type(e).__name__}: {e}") from e
-            if out.shape != (grid.n_states,) or not np.all(np.isfinite(out)):
-                raise PlumeError(
-                    f"plume.concentration must return {grid.n_states} finite values, got "
-                    f"shape {out.shape}"
-                )
-            conc[i] = out
+        plumes = list(plumes)
+        if not plumes:
+            raise ConfigError("from_plumes needs at least one plume")
+        conc = np.empty((len(plumes), c.n_samples, grid.n_states))
+        for w, plume in enumerate(plumes):
+            for i in range(c.n_samples):
+                t = c.t0_s + i * c.dt_s
+                try:
+                    out = np.asarray(plume.concentration(t, grid.centres_m), dtype=np.float64)
+                except PlumeError:
+                    raise
+                except Exception as e:
+                    raise PlumeError(
+                        f"plume.concentration({t}) raised {type(e).__name__}: {e}"
+                    ) from e
+                if out.shape != (grid.n_states,) or not np.all(np.isfinite(out)):
+                    raise PlumeError(
+                        f"plume.concentration must return {grid.n_states} finite values, got "
+                        f"shape {out.shape}"
+                    )
+                conc[w, i] = out
         thr = c.threshold_ppm
         if thr is None:
-            peak = float(conc.mean(axis=0).max())
+            peak = float(conc.mean(axis=(0, 1)).max())
             if peak <= 0:
                 raise PlumeError("the plume is zero everywhere on the grid at every snapshot")
             thr = c.threshold_fraction * peak
         return cls(grid, conc > thr, off_plume_max=c.off_plume_max), float(thr)
 
-    def reward(self, t_index: int, s_next: int, config: RlConfig) -> float:
-        flag = self.inside[t_index % self.inside.shape[0], s_next]
+    @classmethod
+    def from_plume(cls, plume, grid: PositionGrid, config: EnvConfig | None = None,
+                   ) -> tuple[GridPlumeEnv, float]:
+        """One world: :meth:`from_plumes` with a single plume."""
+        return cls.from_plumes([plume], grid, config)
+
+    def reward(self, w: int, t_index: int, s_next: int, config: RlConfig) -> float:
+        """Reward for entering s_next at snapshot t_index (wrapping) of world w."""
+        flag = self.inside[w, t_index % self.inside.shape[1], s_next]
         return config.reward_inside if flag else config.reward_outside
 
 
@@ -356,17 +379,19 @@ def train_tabular(env: GridPlumeEnv, *, algo: str, config: RlConfig, episodes: i
     # The inner loop runs on Python lists (a 7-element numpy row costs more per call than the
     # arithmetic); the update is expected_sarsa_update / q_learning_update written out, and
     # tests check the two agree. Random draws are made per episode, in this order: start cell,
-    # plume time offset, explore flags, random actions, tie-break uniforms.
+    # world, plume time offset, explore flags, random actions, tie-break uniforms.
     Q = np.full((env.grid.n_states, N_ACTIONS), config.initial_value).tolist()
     nxt = env.grid.next_state.tolist()
     inside = env.inside.tolist()
-    n_t = len(inside)
+    n_w = len(inside)
+    n_t = len(inside[0])
     eps, alpha, gamma = config.epsilon, config.alpha, config.gamma
     r_in, r_out = config.reward_inside, config.reward_outside
     expected = algo == "expected_sarsa"
     returns = np.empty(episodes)
     for ep in range(episodes):
         s = int(env.start_states[rng.integers(env.start_states.size)])
+        world = inside[int(rng.integers(n_w))]
         t0 = int(rng.integers(n_t))
         explore = (rng.random(steps) < eps).tolist()
         random_a = rng.integers(N_ACTIONS, size=steps).tolist()
@@ -381,7 +406,7 @@ def train_tabular(env: GridPlumeEnv, *, algo: str, config: RlConfig, episodes: i
                 best = [i for i in range(N_ACTIONS) if row[i] == m]
                 a = best[0] if len(best) == 1 else best[int(tie_u[j] * len(best))]
             s2 = nxt[s][a]
-            r = r_in if inside[(t0 + j) % n_t][s2] else r_out
+            r = r_in if world[(t0 + j) % n_t][s2] else r_out
             row2 = Q[s2]
             if expected:
                 v = eps * (sum(row2) / N_ACTIONS) + (1.0 - eps) * max(row2)

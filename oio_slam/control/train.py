@@ -35,8 +35,30 @@ from oio_slam.errors import ConfigError, OioSlamError, PlumeError
 
 logger = logging.getLogger(__name__)
 
-# The default world for `oio-slam train` when --plume is not given (the simulator's scenario).
-DEFAULT_PLUME_SPEC = "oio_slam.sim.scenarios:default_plume"
+# `oio-slam train` trains on worlds seed, seed + 1, ...: the default seed keeps them apart from
+# the small seeds `oio-slam bench` runs (training on a benchmark trial's world would be a leak).
+DEFAULT_TRAIN_SEED = 100_000
+DEFAULT_N_WORLDS = 4
+
+
+def scenario_plume_factory(scenario=None) -> Callable[[int], object]:
+    """factory(seed) -> the plume SimWorld(scenario, seed) builds (same placement and plume
+    streams), without the arm and nose. Default scenario: the simulator's default (MOX)."""
+    from oio_slam.sim.plumes import PuffPlume, SteadyPlume
+    from oio_slam.sim.scenario import default_scenario
+
+    sc = scenario or default_scenario()
+
+    def factory(seed: int):
+        # Mirrors oio_slam.sim.world.SimWorld.__init__: streams 0 (sources) and 1 (plume).
+        rng_src, rng_plume = (np.random.default_rng(s)
+                              for s in np.random.SeedSequence(int(seed)).spawn(4)[:2])
+        srcs = sc.plume_sources(sc.draw_sources(rng_src))
+        if sc.plume_model == "puff":
+            return PuffPlume(srcs, sc.puff, rng_plume)
+        return SteadyPlume(srcs, sc.steady)
+
+    return factory
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,31 +151,41 @@ def train(
     rl_config: RlConfig | None = None,
     env_config: EnvConfig | None = None,
     workspace: Workspace | None = None,
+    n_worlds: int = 1,
     success_radius_m: float = 0.10,
     progress: Callable[[int], None] | None = None,
 ) -> TrainReport:
-    """Train Expected SARSA and Q-learning on plume_factory(seed) and write them to out_dir.
+    """Train Expected SARSA and Q-learning and write them to out_dir.
 
+    The worlds are plume_factory(seed + i) for i < n_worlds (each episode draws one; more
+    worlds = a policy for a distribution of source placements rather than one plume).
     Writes expected_sarsa.npz, q_learning.npz, learning_curves.png, train.json. Both learners
     get generators from the same seed; a seed reproduces the tables bit for bit.
     progress(i) is called after each of the 2 x episodes episodes.
     """
+    if n_worlds < 1:
+        raise ConfigError("n_worlds must be >= 1")
     t_start = time.perf_counter()
     rl_config = rl_config or RlConfig()
     env_config = env_config or EnvConfig()
     workspace = workspace or Workspace()
     out = Path(out_dir)
-    try:
-        plume = plume_factory(int(seed))
-    except OioSlamError:
-        raise
-    except Exception as e:
-        raise PlumeError(f"plume factory raised {type(e).__name__}: {e}") from e
-    sources = np.asarray(getattr(plume, "sources_m", np.empty((0, 3))), dtype=np.float64)
-    if sources.ndim != 2 or sources.shape[1] != 3 or sources.shape[0] < 1:
-        raise PlumeError("the plume's sources_m must be a (K >= 1, 3) array")
+    plumes, targets = [], []
+    for i in range(n_worlds):
+        try:
+            plume = plume_factory(int(seed) + i)
+        except OioSlamError:
+            raise
+        except Exception as e:
+            raise PlumeError(f"plume factory raised {type(e).__name__}: {e}") from e
+        sources = np.asarray(getattr(plume, "sources_m", np.empty((0, 3))), dtype=np.float64)
+        if sources.ndim != 2 or sources.shape[1] != 3 or sources.shape[0] < 1:
+            raise PlumeError("the plume's sources_m must be a (K >= 1, 3) array")
+        plumes.append(plume)
+        targets.append(sources[0])
+    targets_m = np.array(targets)
     grid = PositionGrid.from_workspace(workspace, env_config.cell_m)
-    env, thr = GridPlumeEnv.from_plume(plume, grid, env_config)
+    env, thr = GridPlumeEnv.from_plumes(plumes, grid, env_config)
     logger.info("training on %d cells, threshold %.4g ppm, %.0f%% cells ever in plume",
                 grid.n_states, thr, 100 * float(env.inside.any(axis=0).mean()))
     seeds = np.random.SeedSequence(int(seed)).spawn(len(ALGOS) * 2)
@@ -175,7 +207,7 @@ def train(
                             rng=np.random.default_rng(seeds[0]), progress=_tick)
         meta = {"gamma": rl_config.gamma, "alpha": rl_config.alpha,
                 "epsilon": rl_config.epsilon, "seed": int(seed), "episodes": int(episodes),
-                "steps": int(steps), "threshold_ppm": thr}
+                "steps": int(steps), "threshold_ppm": thr, "n_worlds": int(n_worlds)}
         table = QTable(algo=algo, q=res.q, grid=grid, meta=meta)
         paths[algo] = save_q_table(out / f"{algo}.npz", table)
         returns[algo] = res.returns
@@ -184,13 +216,15 @@ def train(
         rollouts = greedy_rollouts(env, res.q, steps=steps, rng=np.random.default_rng(seeds[1 + i]),
                                    config=rl_config)
         end = grid.centres_m[rollouts[:, -1]]
-        success[algo] = float(np.mean(np.linalg.norm(end - sources[0], axis=1)
-                                      <= success_radius_m))
+        # Every end point against every world's target: the success rate over starts x worlds.
+        d = np.linalg.norm(end[:, None, :] - targets_m[None, :, :], axis=2)
+        success[algo] = float(np.mean(d <= success_radius_m))
     png = plot_learning_curves(out / "learning_curves.png", returns,
                                title=f"RL baseline, {grid.n_states} cells, seed {seed}")
     wall = time.perf_counter() - t_start
     summary = {
-        "seed": int(seed), "episodes": int(episodes), "steps": int(steps),
+        "seed": int(seed), "n_worlds": int(n_worlds), "episodes": int(episodes),
+        "steps": int(steps), "targets_m": targets_m.tolist(),
         "n_states": grid.n_states, "cell_m": grid.cell_m, "threshold_ppm": thr,
         "gamma": rl_config.gamma, "alpha": rl_config.alpha, "epsilon": rl_config.epsilon,
         "final_return": final, "greedy_success": success,
@@ -217,11 +251,19 @@ def add_parser(subparsers):
         "q_learning.npz, learning_curves.png and train.json.",
     )
     p.add_argument("--out", default="out/rl", help="output directory (default out/rl)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=DEFAULT_TRAIN_SEED,
+                   help=f"worlds are seed, seed+1, ... (default {DEFAULT_TRAIN_SEED}, away from "
+                   "the benchmark's trial seeds)")
+    p.add_argument("--worlds", type=int, default=DEFAULT_N_WORLDS,
+                   help=f"plume realisations to train on (default {DEFAULT_N_WORLDS})")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--plume", default=None, metavar="MODULE:FACTORY",
-                   help=f"plume factory(seed) to train in (default {DEFAULT_PLUME_SPEC})")
+                   help="plume factory(seed) to train in (default: the simulator's scenario)")
+    p.add_argument("--scenario", default="default",
+                   help="built-in scenario name or .toml path, when --plume is not given")
+    p.add_argument("--sensor", choices=("mox", "ec"), default="mox",
+                   help="sensor kind whose cross-sensitivities weight the plume (default mox)")
     p.add_argument("--cell-m", type=float, default=EnvConfig().cell_m,
                    help="grid cell size [m]")
     p.add_argument("--threshold-ppm", type=float, default=None,
@@ -233,12 +275,19 @@ def add_parser(subparsers):
 def run(args) -> int:
     """Run `oio-slam train` from parsed args; 0 on success, 1 on a clean error."""
     from oio_slam.sim.loader import load_plume_factory
+    from oio_slam.sim.scenario import load_scenario
 
-    spec = args.plume or DEFAULT_PLUME_SPEC
     try:
         env_config = EnvConfig(cell_m=args.cell_m, threshold_ppm=args.threshold_ppm)
-        if args.episodes < 1 or args.steps < 1:
-            raise ConfigError("--episodes and --steps must be >= 1")
+        if args.episodes < 1 or args.steps < 1 or args.worlds < 1:
+            raise ConfigError("--episodes, --steps and --worlds must be >= 1")
+        if args.plume:
+            spec = args.plume
+
+            def factory(seed: int):
+                return load_plume_factory(spec, seed)
+        else:
+            factory = scenario_plume_factory(load_scenario(args.scenario).with_sensor(args.sensor))
         bar = None
         if sys.stderr.isatty():
             from tqdm import tqdm
@@ -247,7 +296,7 @@ def run(args) -> int:
         try:
             report = train(
                 args.out,
-                plume_factory=lambda seed: load_plume_factory(spec, seed),
+                plume_factory=factory, n_worlds=args.worlds,
                 seed=args.seed, episodes=args.episodes, steps=args.steps,
                 env_config=env_config,
                 progress=(lambda i: bar.update(1)) if bar is not None else None,

@@ -148,7 +148,7 @@ def test_grid_rejects_bad_input():
 def test_env_snapshots_and_off_plume_starts():
     g = small_grid()
     env, thr = GridPlumeEnv.from_plume(FlickerPlume(0), g, EnvConfig(cell_m=0.06, n_samples=20))
-    assert env.inside.shape == (20, g.n_states)
+    assert env.inside.shape == (1, 20, g.n_states)
     assert thr > 0
     assert np.all(env.p_inside[env.start_states] == 0)
     assert env.inside.any()
@@ -205,7 +205,8 @@ def _reference_train(env, algo, config, episodes, steps, rng):
     returns = []
     for _ in range(episodes):
         s = int(env.start_states[rng.integers(env.start_states.size)])
-        t0 = int(rng.integers(env.inside.shape[0]))
+        w = int(rng.integers(env.inside.shape[0]))
+        t0 = int(rng.integers(env.inside.shape[1]))
         explore = rng.random(steps) < config.epsilon
         random_a = rng.integers(N_ACTIONS, size=steps)
         tie_u = rng.random(steps)
@@ -217,7 +218,7 @@ def _reference_train(env, algo, config, episodes, steps, rng):
                 best = np.flatnonzero(q[s] == q[s].max())
                 a = int(best[int(tie_u[j] * best.size)])
             s2 = int(env.grid.next_state[s, a])
-            r = env.reward(t0 + j, s2, config)
+            r = env.reward(w, t0 + j, s2, config)
             if algo == "expected_sarsa":
                 expected_sarsa_update(q, s, a, r, s2, alpha=config.alpha, gamma=config.gamma,
                                       epsilon=config.epsilon)
@@ -354,3 +355,54 @@ def test_train_reports_factory_failure(tmp_path):
 
 def test_smooth():
     assert np.allclose(smooth(np.array([1.0, 3.0, 5.0, 7.0]), 2), [1.0, 2.0, 4.0, 6.0])
+
+
+# --- several worlds, the scenario factory, the command line ------------------------------
+
+
+def test_two_worlds_env_and_fast_loop():
+    g = small_grid()
+    plumes = [FlickerPlume(0, source_m=(0.0, 0.28, 0.1)), FlickerPlume(1, source_m=(0.28, 0, 0.2))]
+    env2, _ = GridPlumeEnv.from_plumes(plumes, g, EnvConfig(cell_m=0.06, n_samples=8))
+    assert env2.inside.shape == (2, 8, g.n_states)
+    # Each world's plume is where its source is.
+    for w, pl in enumerate(plumes):
+        s = g.state_of(pl.sources_m[0])
+        assert env2.inside[w, :, s].all() and not env2.inside[1 - w, :, s].any()
+    res = train_tabular(env2, algo="expected_sarsa", config=RlConfig(), episodes=20, steps=30,
+                        rng=np.random.default_rng(1))
+    q_ref, ret_ref = _reference_train(env2, "expected_sarsa", RlConfig(), 20, 30,
+                                      np.random.default_rng(1))
+    assert np.array_equal(res.q, q_ref) and np.array_equal(res.returns, ret_ref)
+
+
+def test_scenario_factory_matches_the_simulated_world():
+    from oio_slam.control.train import scenario_plume_factory
+    from oio_slam.sim.world import SimWorld
+
+    factory = scenario_plume_factory()
+    for seed in (0, 3):
+        world = SimWorld(seed=seed)
+        plume = factory(seed)
+        assert np.array_equal(plume.sources_m, world.truth.sources_m)
+        pts = world.arm.true_positions()[1:]
+        # The same plume stream: same concentrations at the same (later) time.
+        t = world.preroll_s + 1.0
+        assert np.array_equal(plume.concentration(t, pts), world.plume.concentration(t, pts))
+
+
+def test_cli_train_runs(tmp_path, capsys):
+    import argparse
+
+    from oio_slam.control.train import add_parser, run
+
+    ap = argparse.ArgumentParser(prog="oio-slam")
+    sub = ap.add_subparsers(dest="cmd")
+    add_parser(sub)
+    args = ap.parse_args(["train", "--out", str(tmp_path), "--episodes", "5", "--steps", "5",
+                          "--worlds", "1", "--seed", "7"])
+    assert run(args) == 0
+    assert (tmp_path / "expected_sarsa.npz").exists() and (tmp_path / "learning_curves.png").exists()
+    bad = ap.parse_args(["train", "--out", str(tmp_path), "--plume", "no_such_module:f"])
+    assert run(bad) == 1
+    assert "oio-slam train:" in capsys.readouterr().err
