@@ -82,11 +82,11 @@ def _uf(x: Any) -> float:
 def _arr(a: np.ndarray) -> list[Any]:
     """float array -> nested lists, NaN -> None. Inf is refused (not JSON)."""
     a = np.asarray(a, dtype=np.float64)
+    if all(map(math.isfinite, a.ravel().tolist())):  # fast path (cheaper than np.isfinite)
+        return a.tolist()
     if np.isinf(a).any():
         raise LogError("cannot log an infinite value; clip or drop it before logging")
-    if np.isnan(a).any():
-        return np.where(np.isnan(a), None, a.astype(object)).tolist()
-    return a.tolist()
+    return np.where(np.isnan(a), None, a.astype(object)).tolist()
 
 
 def _uarr(x: Any) -> np.ndarray:
@@ -126,7 +126,7 @@ def encode_joint_state(r: JointState) -> dict[str, Any]:
     return {
         "t_s": float(r.t_s),
         "q_rad": _arr(r.q_rad),
-        "ticks": None if r.ticks is None else [int(v) for v in np.asarray(r.ticks).ravel()],
+        "ticks": None if r.ticks is None else np.asarray(r.ticks).ravel().astype(np.int64).tolist(),
     }
 
 

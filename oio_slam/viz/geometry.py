@@ -5,6 +5,7 @@ Quaternions are x, y, z, w (rerun's order), produced by oio_slam.kinematics.conv
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -12,6 +13,8 @@ from scipy.stats import chi2
 
 from oio_slam.errors import OioSlamError
 from oio_slam.kinematics.conversions import rotation_to_quat_xyzw
+
+logger = logging.getLogger(__name__)
 
 
 class VizError(OioSlamError, ValueError):
@@ -57,6 +60,46 @@ def covariance_to_ellipsoid(cov_m2: np.ndarray, k: float) -> tuple[np.ndarray, n
     if np.linalg.det(V) < 0:
         V[:, 0] = -V[:, 0]
     return k * np.sqrt(w), rotation_to_quat_xyzw(V)
+
+
+def ellipsoids_from_covariances(
+    covs_m2: np.ndarray, k: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batch of (L, 3, 3) covariances -> half_sizes (L, 3) [m], quaternions (L, 4) x y z w,
+    sigma (L,) [m] = sqrt(largest eigenvalue) (Landmark.sigma_m). Same result as
+    covariance_to_ellipsoid on each, with one batched eigendecomposition.
+
+    One that covariance_to_ellipsoid rejects is drawn as a point (zero half sizes, identity
+    rotation, sigma NaN) and logged at warning level, so a bad estimate never stops a trial.
+    """
+    C = np.asarray(covs_m2, dtype=np.float64).reshape(-1, 3, 3)
+    n = len(C)
+    halves = np.zeros((n, 3))
+    quats = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (n, 1))
+    sigmas = np.full(n, math.nan)
+    if n == 0:
+        return halves, quats, sigmas
+    if not (k > 0 and math.isfinite(k)):
+        raise VizError(f"ellipsoid scale k must be > 0, got {k}")
+    finite = np.isfinite(C).all(axis=(1, 2))
+    Cs = np.where(finite[:, None, None], C, 0.0)
+    scale = np.maximum(np.abs(Cs).max(axis=(1, 2)), 1e-300)
+    sym = np.abs(Cs - Cs.transpose(0, 2, 1)).max(axis=(1, 2)) <= 1e-9 * scale
+    w, V = np.linalg.eigh(0.5 * (Cs + Cs.transpose(0, 2, 1)))
+    psd = w[:, 0] >= -1e-9 * scale
+    ok = finite & sym & psd
+    flip = np.linalg.det(V) < 0
+    V[flip, :, 0] *= -1.0
+    w = np.clip(w, 0.0, None)
+    for i in range(n):
+        if not ok[i]:
+            why = "non-finite" if not finite[i] else ("not symmetric" if not sym[i] else "not PSD")
+            logger.warning("covariance %d not drawable (%s): drawn as a point", i, why)
+            continue
+        halves[i] = k * np.sqrt(w[i])
+        quats[i] = rotation_to_quat_xyzw(V[i])
+        sigmas[i] = math.sqrt(w[i, -1])
+    return halves, quats, sigmas
 
 
 _RANK_COLORS = np.array(

@@ -46,7 +46,7 @@ from oio_slam.viz.geometry import (
     DEFAULT_ELLIPSOID_PROB,
     chi2_scale,
     concentration_colors,
-    covariance_to_ellipsoid,
+    ellipsoids_from_covariances,
     rank_colors,
 )
 
@@ -210,6 +210,8 @@ class TrialViz:
         self._joint_names: tuple[str, ...] = ()
         self._scalars: dict[str, tuple[list[float], list[float]]] = defaultdict(lambda: ([], []))
         self._steps: list[tuple[int, float, np.ndarray | None, np.ndarray | None]] = []
+        self._banks: list[tuple[float, int | None, LandmarkBank]] = []
+        self._targets: list[tuple[float, int | None, np.ndarray]] = []
         self._traj_tail: np.ndarray | None = None
         self._block = 0
         self._styled: set[str] = set()
@@ -284,6 +286,8 @@ class TrialViz:
         if self.rec is None or self._closed:
             return
         self._flush_steps()
+        self._flush_banks()
+        self._flush_targets()
         for path, (ts, vs) in self._scalars.items():
             if ts:
                 self.rec.send_columns(
@@ -432,37 +436,58 @@ class TrialViz:
     # ------------------------------------------------------------ beliefs and world
 
     def log_bank(self, bank: LandmarkBank, k: int | None = None) -> None:
-        """Every candidate landmark: ellipsoid (k-sigma), centre, rank label; and its sigma."""
+        """Every candidate landmark: ellipsoid (k-sigma), centre, rank label; and its sigma.
+
+        Buffered like the per-step data and sent as columns (one row per bank, partitioned
+        by its number of landmarks); an empty bank shows no landmark at its time."""
         if self.rec is None:
             return
-        self._at(bank.t_s, k)
-        lms = bank.landmarks
-        if not lms:
-            self.rec.log("world/landmarks", rr.Clear(recursive=False))
+        self._banks.append((float(bank.t_s), None if k is None else int(k), bank))
+        if len(self._banks) >= self.config.batch_steps:
+            self._flush_banks()
+
+    def _flush_banks(self) -> None:
+        if self.rec is None or not self._banks:
             return
-        halves, quats, centers, labels = [], [], [], []
-        for lm in lms:
-            try:
-                h, q = covariance_to_ellipsoid(lm.covariance_m2, self.k_ellipsoid)
-                sigma = float(h.max()) / self.k_ellipsoid  # = Landmark.sigma_m
-            except ValueError as e:
-                logger.warning("landmark j=%d: covariance not drawable (%s); drawn as a point", lm.j, e)
-                h, q, sigma = np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), math.nan
-            halves.append(h)
-            quats.append(rr.Quaternion(xyzw=q))
-            centers.append(np.asarray(lm.position_m, dtype=np.float64))
-            labels.append(f"#{lm.rank} j{lm.j} " + (f"σ={sigma * 100:.1f} cm" if math.isfinite(sigma) else "σ=?"))
-            if math.isfinite(sigma):
-                self._scalar(f"/landmarks/sigma/j{lm.j}", bank.t_s, sigma)
-        colors = rank_colors(np.array([lm.rank for lm in lms]))
-        self.rec.log(
-            "world/landmarks",
-            rr.Ellipsoids3D(
-                centers=np.array(centers), half_sizes=np.array(halves), quaternions=quats,
-                colors=colors, labels=labels, fill_mode="MajorWireframe",
-            ),
+        banks, self._banks = self._banks, []
+        ts = np.array([b[0] for b in banks])
+        idx = [rr.TimeColumn("trial_time", duration=ts)]
+        if all(b[1] is not None for b in banks):
+            idx.append(rr.TimeColumn("step", sequence=np.array([b[1] for b in banks], dtype=np.int64)))
+        lengths = [len(b[2].landmarks) for b in banks]
+        lms = [lm for b in banks for lm in b[2].landmarks]
+        if lms:
+            halves, quats, sigmas = ellipsoids_from_covariances(
+                np.array([lm.covariance_m2 for lm in lms], dtype=np.float64), self.k_ellipsoid
+            )
+            centers = np.array([lm.position_m for lm in lms], dtype=np.float64).reshape(-1, 3)
+            colors = rank_colors(np.array([lm.rank for lm in lms]))
+            labels = [
+                f"#{lm.rank} j{lm.j} " + (f"σ={sg * 100:.1f} cm" if math.isfinite(sg) else "σ=?")
+                for lm, sg in zip(lms, sigmas, strict=True)
+            ]
+            row_t = np.repeat(ts, lengths)
+            for lm, t, sg in zip(lms, row_t, sigmas, strict=True):
+                if math.isfinite(sg):
+                    self._scalar(f"/landmarks/sigma/j{lm.j}", float(t), float(sg))
+        else:
+            halves = centers = np.zeros((0, 3))
+            quats = np.zeros((0, 4))
+            colors = np.zeros((0, 4), dtype=np.uint8)
+            labels = []
+        if "world/landmarks" not in self._styled:
+            self.rec.log("world/landmarks", rr.Ellipsoids3D.from_fields(fill_mode="MajorWireframe"), static=True)
+            self._styled.add("world/landmarks")
+        self.rec.send_columns(
+            "world/landmarks", indexes=idx,
+            columns=rr.Ellipsoids3D.columns(
+                centers=centers, half_sizes=halves, quaternions=quats, colors=colors, labels=labels
+            ).partition(lengths),
         )
-        self.rec.log("world/landmarks/centers", rr.Points3D(np.array(centers), radii=0.004, colors=colors))
+        self.rec.send_columns(
+            "world/landmarks/centers", indexes=idx,
+            columns=rr.Points3D.columns(positions=centers, colors=colors).partition(lengths),
+        )
 
     def log_belief_spheres(self, t_s: float, centers_m: np.ndarray, radii_m: np.ndarray, k: int | None = None) -> None:
         """Range spheres of the belief map: centres (M, 3) [m], radii (M,) [m]."""
@@ -480,12 +505,28 @@ class TrialViz:
         )
 
     def log_command(self, t_s: float, world_t_target: np.ndarray, k: int | None = None) -> None:
-        """The controller's target point (3,) [m]."""
+        """The controller's target point (3,) [m]; buffered, sent with the steps."""
         if self.rec is None:
             return
-        self._at(t_s, k)
-        self.rec.log("world/targets", rr.Points3D(np.asarray(world_t_target, dtype=np.float64).reshape(1, 3),
-                                                  radii=0.006, colors=[[255, 255, 255]]))
+        p = np.asarray(world_t_target, dtype=np.float64).reshape(3)
+        self._targets.append((float(t_s), None if k is None else int(k), p))
+        if len(self._targets) >= self.config.batch_steps:
+            self._flush_targets()
+
+    def _flush_targets(self) -> None:
+        if self.rec is None or not self._targets:
+            return
+        rows, self._targets = self._targets, []
+        idx = [rr.TimeColumn("trial_time", duration=np.array([r[0] for r in rows]))]
+        if all(r[1] is not None for r in rows):
+            idx.append(rr.TimeColumn("step", sequence=np.array([r[1] for r in rows], dtype=np.int64)))
+        if "world/targets" not in self._styled:
+            self.rec.log("world/targets", rr.Points3D.from_fields(radii=0.006, colors=[[255, 255, 255]]), static=True)
+            self._styled.add("world/targets")
+        self.rec.send_columns(
+            "world/targets", indexes=idx,
+            columns=rr.Points3D.columns(positions=np.array([r[2] for r in rows])),
+        )
 
     def log_truth(self, sources_m: np.ndarray) -> None:
         """True source positions (K, 3) [m], static."""

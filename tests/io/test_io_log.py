@@ -222,3 +222,16 @@ def test_unknown_record_opcodes_are_skipped_by_the_scanner(tmp_path):
     q.write_bytes(buf[: cut + 9 + length] + extra + buf[cut + 9 + length :])
     r = TrialLogReader(q)
     assert r.raw()[0].data == b"x"
+
+
+def test_nan_inside_arrays_round_trips_and_inf_is_refused(tmp_path):
+    from oio_slam.types import JointState
+
+    p = tmp_path / "n.mcap"
+    q = np.array([0.1, math.nan, 0.3, 0.4, 0.5])
+    with TrialLogWriter(p, metadata={}) as w:
+        w.write_joint_state(JointState(0.0, q))
+        with pytest.raises(LogError, match="infinite"):
+            w.write_joint_state(JointState(0.1, np.array([0.0, math.inf, 0, 0, 0])))
+    got = TrialLogReader(p).joint_states()
+    assert len(got) == 1 and np.array_equal(got[0].q_rad, q, equal_nan=True)

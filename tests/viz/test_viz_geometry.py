@@ -98,3 +98,22 @@ def test_plane_grid():
     assert g[:, 0].min() == 0.0 and g[:, 1].max() == 1.0
     with pytest.raises(VizError):
         plane_grid((0, 1), (0, 1), 0.0, n=1)
+
+
+def test_batch_matches_single_and_survives_a_bad_one(rng):
+    from oio_slam.types import Landmark
+    from oio_slam.viz.geometry import ellipsoids_from_covariances
+
+    covs = []
+    for _ in range(4):
+        A = rng.normal(size=(3, 3)) * 0.02
+        covs.append(A @ A.T)
+    covs.insert(2, np.full((3, 3), np.nan))
+    h, q, sig = ellipsoids_from_covariances(np.array(covs), 2.5)
+    assert h.shape == (5, 3) and q.shape == (5, 4) and sig.shape == (5,)
+    assert np.isnan(sig[2]) and (h[2] == 0).all() and np.array_equal(q[2], [0, 0, 0, 1])
+    for i in (0, 1, 3, 4):
+        h1, q1 = covariance_to_ellipsoid(covs[i], 2.5)
+        assert np.array_equal(h[i], h1) and np.array_equal(q[i], q1)
+        lm = Landmark(0, np.zeros(3), covs[i], 1.0, 1)
+        assert sig[i] == pytest.approx(lm.sigma_m, rel=1e-12)
