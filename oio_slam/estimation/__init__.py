@@ -1,1 +1,18 @@
-"""oio_slam.estimation."""
+"""oio_slam.estimation: iSAM2 online estimator, batch LM, reference EKF, landmark bank."""
+
+from oio_slam.estimation.batch import BatchEstimator
+from oio_slam.estimation.config import EstimatorConfig
+from oio_slam.estimation.ekf import EkfEstimator
+from oio_slam.estimation.estimator_base import Estimator
+from oio_slam.estimation.factory import ESTIMATORS, make_estimator
+from oio_slam.estimation.isam2 import Isam2Estimator
+
+__all__ = [
+    "ESTIMATORS",
+    "BatchEstimator",
+    "EkfEstimator",
+    "Estimator",
+    "EstimatorConfig",
+    "Isam2Estimator",
+    "make_estimator",
+]

@@ -362,5 +362,5 @@ class Isam2Estimator:
                     n_observations=self.manager.n_observations(j),
                 )
             )
-        self._bank = rank_landmarks(self._last_t or 0.0, lms)
+        self._bank = rank_landmarks(self._last_t or 0.0, lms, self.manager.leaders())
         return self._bank

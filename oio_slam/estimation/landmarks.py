@@ -17,7 +17,9 @@ Pruning: a hypothesis dies once its RSSI chi-square over the group's observation
 best sibling's by prune_delta_chi2, or when it comes within merge_distance_m of a better one.
 
 Ranking: by Landmark.sigma_m (sqrt of the largest eigenvalue of the 3x3 marginal position
-covariance), smallest first; ties go to the landmark with more observations.
+covariance), smallest first; ties go to the landmark with more observations. Unresolved mirror
+siblings (not the lowest-chi-square hypothesis of their group) rank after every group leader:
+a tight but less likely mirror must not drive the arm.
 """
 
 from __future__ import annotations
@@ -92,6 +94,7 @@ class LandmarkManager:
         self._next_j = 0
         self.n_pruned = 0
         self._last_positions: dict[int, np.ndarray] | None = None
+        self._leader: dict[int, int] = {}
 
     # -- queries ---------------------------------------------------------------------------
     def live_landmarks(self) -> list[int]:
@@ -105,6 +108,16 @@ class LandmarkManager:
 
     def n_observations(self, j: int) -> int:
         return self._n_obs.get(j, 0)
+
+    def leaders(self) -> set[int]:
+        """The lowest-chi-square live hypothesis of every group."""
+        out = set()
+        for grp in self._groups.values():
+            if not grp.live:
+                continue
+            j = self._leader.get(grp.g)
+            out.add(j if j in grp.live else grp.live[0])
+        return out
 
     # -- association -----------------------------------------------------------------------
     def associate(self, position_m: np.ndarray, rssi: float, est: Estimates, n: float) -> int | None:
@@ -222,6 +235,7 @@ class LandmarkManager:
                 continue
             order = sorted(chi2, key=chi2.__getitem__)
             best = order[0]
+            self._leader[grp.g] = best
             for j in order[1:]:
                 far = np.linalg.norm(est[j][0] - est[best][0]) > cfg.merge_distance_m
                 if chi2[j] - chi2[best] > cfg.prune_delta_chi2 or not far:
@@ -233,11 +247,15 @@ class LandmarkManager:
         return pruned
 
 
-def rank_landmarks(t_s: float, landmarks: list[Landmark]) -> LandmarkBank:
-    """Sort by sigma_m (largest-eigenvalue sqrt), then by more observations; set rank."""
-    def key(lm: Landmark) -> tuple[float, int]:
+def rank_landmarks(
+    t_s: float, landmarks: list[Landmark], leaders: set[int] | None = None
+) -> LandmarkBank:
+    """Sort group leaders first, then by sigma_m (largest-eigenvalue sqrt), then by more
+    observations; set rank. leaders None: every landmark leads its own group."""
+    def key(lm: Landmark) -> tuple[int, float, int]:
         s = lm.sigma_m if np.all(np.isfinite(lm.covariance_m2)) else math.inf
-        return (s, -lm.n_observations)
+        lead = 0 if leaders is None or lm.j in leaders else 1
+        return (lead, s, -lm.n_observations)
 
     ordered = sorted(landmarks, key=key)
     out = tuple(

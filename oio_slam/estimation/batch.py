@@ -1,0 +1,101 @@
+"""Batch re-optimisation: Levenberg-Marquardt over a whole trial's graph.
+
+The graph is exactly the factors the online estimator created (per-observation RSSI factors on
+their poses, odometry, priors), minus those of pruned mirror hypotheses: the online front end
+(association, initialisation, pruning) runs inside, recording; bank() solves the full graph
+from the recorded initial values with oio_slam.estimation.lm and reads marginals from it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import gtsam
+import numpy as np
+
+from oio_slam.errors import EstimationError
+from oio_slam.estimation.config import EstimatorConfig
+from oio_slam.estimation.isam2 import A, Isam2Estimator, L, key_name
+from oio_slam.estimation.landmarks import rank_landmarks
+from oio_slam.estimation.lm import LmResult, levenberg_marquardt
+from oio_slam.types import Landmark, LandmarkBank, Step
+
+logger = logging.getLogger(__name__)
+
+
+class BatchEstimator:
+    """Whole-trial LM on the Estimator protocol; solves lazily when bank() is asked."""
+
+    name = "batch"
+
+    def __init__(self, config: EstimatorConfig | None = None) -> None:
+        self.config = config if config is not None else EstimatorConfig()
+        self._online = Isam2Estimator(self.config, record=True)
+        self._bank: LandmarkBank | None = None
+        self.result: LmResult | None = None
+
+    @property
+    def counters(self):  # noqa: ANN201 - the online front end's InputCounters
+        return self._online.counters
+
+    def add_step(self, step: Step) -> None:
+        self._online.add_step(step)
+        self._bank = None
+
+    def graph(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """The whole trial's graph and initial values (recorded initial guesses)."""
+        pruned = self._online.pruned
+        g = gtsam.NonlinearFactorGraph()
+        for f, j in self._online.recorded_factors:
+            if j is None or j not in pruned:
+                g.add(f)
+        init = gtsam.Values()
+        rec = self._online.recorded_initial
+        for key in rec.keys():
+            c = chr(gtsam.Symbol(key).chr())
+            if c in "la" and gtsam.Symbol(key).index() in pruned:
+                continue
+            if c == "x":
+                init.insert(key, rec.atPose3(key))
+            elif c == "l":
+                init.insert(key, rec.atPoint3(key))
+            else:
+                init.insert(key, rec.atVector(key))
+        return g, init
+
+    def optimize(self) -> LmResult:
+        g, init = self.graph()
+        if g.size() == 0:
+            raise EstimationError("batch: no steps added yet; add steps before asking for a bank")
+        self.result = levenberg_marquardt(g, init, max_iterations=self.config.batch_max_iterations)
+        return self.result
+
+    def bank(self) -> LandmarkBank:
+        if self._bank is not None:
+            return self._bank
+        if self._online.counters.n_steps == 0:
+            return LandmarkBank(t_s=0.0)
+        res = self.optimize()
+        g, _ = self.graph()
+        live = [j for j in self._online.manager.live_landmarks() if res.values.exists(L(j))]
+        covs: dict[int, np.ndarray] = {}
+        try:
+            marg = gtsam.Marginals(g, res.values)
+            for j in live:
+                covs[j] = np.asarray(marg.marginalCovariance(L(j)))
+        except RuntimeError as e:
+            logger.warning("batch marginals failed (%s); covariances set to inf", e)
+        lms = [
+            Landmark(
+                j=j, position_m=np.asarray(res.values.atPoint3(L(j))).copy(),
+                covariance_m2=covs.get(j, np.full((3, 3), math.inf)),
+                source_strength=float(res.values.atVector(A(j))[0]),
+                n_observations=self._online.manager.n_observations(j),
+            )
+            for j in live
+        ]
+        t = self._online._last_t or 0.0
+        logger.debug("batch: %d landmarks %s", len(lms), [key_name(L(j)) for j in live])
+        self._bank = rank_landmarks(t, lms, self._online.manager.leaders())
+        return self._bank
