@@ -36,7 +36,6 @@ def _mat(rows: int | None, cols: int | None, item: dict[str, Any] | None = None)
 
 def _obj(props: dict[str, Any], required: list[str] | None = None, title: str = "") -> dict[str, Any]:
     return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
         "title": title,
         "type": "object",
         "properties": props,
@@ -141,6 +140,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         {"t_s": _NUM, "summary": {"type": "object"}}, title="oio_slam.Summary"
     ),
 }
+
+
+_DIALECT = "https://json-schema.org/draft/2020-12/schema"
+SCHEMAS = {name: {"$schema": _DIALECT, **schema} for name, schema in SCHEMAS.items()}
 
 
 def check(instance: Any, schema: dict[str, Any], where: str = "$") -> list[str]:

@@ -11,10 +11,12 @@ from oio_slam.viz.geometry import (
     chi2_scale,
     concentration_colors,
     covariance_to_ellipsoid,
+    ellipsoids_from_covariances,
     plane_grid,
     rank_colors,
 )
 from oio_slam.viz.trial_viz import TrialViz, VizConfig, add_rerun_args, default_blueprint, so101_urdf_path
+from oio_slam.viz.from_log import log_trial, log_trial_to_rrd
 
 __all__ = [
     "DEFAULT_ELLIPSOID_PROB",
@@ -26,6 +28,9 @@ __all__ = [
     "concentration_colors",
     "covariance_to_ellipsoid",
     "default_blueprint",
+    "ellipsoids_from_covariances",
+    "log_trial",
+    "log_trial_to_rrd",
     "plane_grid",
     "rank_colors",
     "so101_urdf_path",

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.metadata
 import logging
 import math
 import os
@@ -41,6 +40,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from oio_slam.errors import ConfigError, ModelError
+from oio_slam.kinematics.model import so101_urdf_path
 from oio_slam.types import LandmarkBank, Observation, SensorSample
 from oio_slam.viz.geometry import (
     DEFAULT_ELLIPSOID_PROB,
@@ -54,21 +54,6 @@ logger = logging.getLogger(__name__)
 
 LiveMode = Literal["none", "spawn", "connect", "serve"]
 _LIVE_MODES = ("none", "spawn", "connect", "serve")
-
-SO101_URDF_REL = "cmeel.prefix/share/example-robot-data/robots/so_arm_description/urdf/so101.urdf"
-
-
-def so101_urdf_path() -> Path:
-    """Path of example-robot-data's SO-101 URDF (raises ModelError if not installed)."""
-    try:
-        dist = importlib.metadata.distribution("example-robot-data")
-    except importlib.metadata.PackageNotFoundError as e:
-        raise ModelError("example-robot-data is not installed: pip install example-robot-data") from e
-    p = Path(str(dist.locate_file(SO101_URDF_REL)))
-    if not p.is_file():
-        raise ModelError(f"SO-101 URDF not found at {p}: reinstall example-robot-data")
-    return p
-
 
 @contextlib.contextmanager
 def _ros_package_path(share_dir: Path | None) -> Iterator[None]:
