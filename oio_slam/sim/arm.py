@@ -42,6 +42,7 @@ class SimArm:
         self._q_true = q0.copy()
         self._t_s = 0.0
         self._closed = False
+        self._moving = False
         self.n_commands = 0
 
     # ---- Arm protocol ------------------------------------------------------------------------
@@ -58,6 +59,7 @@ class SimArm:
         if q.shape != self._q_true.shape or not np.all(np.isfinite(q)):
             raise KinematicsError(f"joint target must be a finite {self._q_true.shape} vector [rad], got {q!r}")
         self._traj.set_target(q)
+        self._moving = True
         self.n_commands += 1
 
     def close(self) -> None:
@@ -66,7 +68,12 @@ class SimArm:
     # ---- simulation side ---------------------------------------------------------------------
     def advance(self, dt_s: float) -> None:
         """Move the servos dt_s [s] along their trajectories and let the encoder bias drift."""
-        q_servo = self._traj.step(dt_s)
+        tr = self._traj
+        if self._moving:
+            tr.step(dt_s)
+            # Ruckig's Finished sets q = target and qd = 0 exactly; then stop stepping
+            self._moving = not (np.array_equal(tr.q, tr.target) and not tr.qd.any())
+        q_servo = tr.q
         self._bias = self.encoder.advance_bias(self._bias, dt_s, self._rng)
         self._q_true = np.clip(q_servo - self._bias, self.model.lower_rad, self.model.upper_rad)
         self._t_s += dt_s

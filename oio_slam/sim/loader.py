@@ -70,11 +70,14 @@ class CheckedPlume:
     """Wraps any PlumeModel: validates once at construction and on every query.
 
     Also enforces non-decreasing t_s (the contract), so a caller bug shows up here.
+    check_outputs=False skips the per-query output check (for the trusted built-in models;
+    the one-off validation still runs).
     """
 
-    def __init__(self, inner: PlumeModel, *, name: str = "plume") -> None:
+    def __init__(self, inner: PlumeModel, *, name: str = "plume", check_outputs: bool = True) -> None:
         self.inner = inner
         self.name = name
+        self.check_outputs = check_outputs
         self.sources_m = validate_plume(inner, name=name)
         self._t_last = 0.0
 
@@ -92,6 +95,8 @@ class CheckedPlume:
             raise
         except Exception as e:
             raise PlumeError(f"{self.name}.concentration raised {type(e).__name__}: {e}") from e
+        if not self.check_outputs:
+            return out
         return _check_output(out, p.shape[0], self.name)
 
 

@@ -172,7 +172,8 @@ class PuffPlumeConfig:
     puff_sigma_mps / puff_tau_s: each puff's own OU velocity (relative dispersion), 3-D.
     release_hz: puffs per second per source. sigma0_m: puff size at release [m].
     puff_diffusivity_m2_s: K in sigma^2 = sigma0^2 + 2 K age [m^2/s].
-    max_age_s: puffs older than this are dropped [s]. dt_s: internal time step [s].
+    max_age_s: puffs older than this are dropped [s]. dt_s: internal time step [s]; between
+    steps the puffs stand still (a query at any t sees the last step at or before t).
     room_min_m / room_max_m: the room box; puffs outside are vented [m].
     floor_reflection / floor_z_m: reflecting floor (image puffs) at this height [m].
     """
@@ -187,7 +188,7 @@ class PuffPlumeConfig:
     sigma0_m: float = 0.01
     puff_diffusivity_m2_s: float = 1.0e-4
     max_age_s: float = 40.0
-    dt_s: float = 0.05
+    dt_s: float = 0.1
     room_min_m: tuple[float, float, float] = (-2.0, -2.0, 0.0)
     room_max_m: tuple[float, float, float] = (2.0, 2.0, 2.5)
     floor_reflection: bool = True
@@ -244,6 +245,11 @@ class PuffPlume:
         self._meander_sigma = np.array([c.meander_sigma_mps, c.meander_sigma_mps, c.meander_sigma_z_mps])
         self._a_w = math.exp(-c.dt_s / c.meander_tau_s)
         self._a_p = math.exp(-c.dt_s / c.puff_tau_s)
+        self._b_w = self._meander_sigma * math.sqrt(1.0 - self._a_w**2)
+        self._b_p = c.puff_sigma_mps * math.sqrt(1.0 - self._a_p**2)
+        # venting and ageing are checked every ~0.5 s (a puff may linger that long past a wall)
+        self._prune_every = max(1, int(round(0.5 / c.dt_s)))
+        self._n_steps = 0
         self.reset()
 
     # ---- state ---------------------------------------------------------------------------
@@ -254,6 +260,7 @@ class PuffPlume:
         self._s = _PuffState(pos=np.zeros((p, 3)), vel=np.zeros((p, 3)), t_rel=np.zeros(p),
                              mass=np.zeros(p), head=np.zeros(self._k, dtype=np.int64),
                              wind_dev=wind_dev)
+        self._n_steps = 0
 
     @property
     def t_s(self) -> float:
@@ -269,16 +276,18 @@ class PuffPlume:
         return self._wind + self._s.wind_dev
 
     def _release(self, n: int) -> None:
+        """n new puffs from every source (all sources in one vectorised write)."""
         s, c = self._s, self.config
-        for k in range(self._k):
-            idx = (s.head[k] + np.arange(n)) % self._per_source + k * self._per_source
-            s.pos[idx] = self.sources_m[k] + self._rng.normal(0.0, c.sigma0_m, (n, 3))
-            if c.floor_reflection:
-                s.pos[idx, 2] = np.abs(s.pos[idx, 2] - c.floor_z_m) + c.floor_z_m
-            s.vel[idx] = self._rng.normal(0.0, c.puff_sigma_mps, (n, 3))
-            s.t_rel[idx] = s.t_s
-            s.mass[idx] = self._strength[k] / c.release_hz
-            s.head[k] = (s.head[k] + n) % self._per_source
+        idx = ((s.head[:, None] + np.arange(n)[None, :]) % self._per_source
+               + (np.arange(self._k) * self._per_source)[:, None]).ravel()
+        pos = np.repeat(self.sources_m, n, axis=0) + self._rng.normal(0.0, c.sigma0_m, (self._k * n, 3))
+        if c.floor_reflection:
+            pos[:, 2] = np.abs(pos[:, 2] - c.floor_z_m) + c.floor_z_m
+        s.pos[idx] = pos
+        s.vel[idx] = self._rng.normal(0.0, c.puff_sigma_mps, (self._k * n, 3))
+        s.t_rel[idx] = s.t_s
+        s.mass[idx] = np.repeat(self._strength, n) / c.release_hz
+        s.head = (s.head + n) % self._per_source
 
     def _step(self) -> None:
         s, c = self._s, self.config
@@ -289,19 +298,23 @@ class PuffPlume:
             s.release_acc -= n
             self._release(n)
         # OU wind meander (exact discretisation) and per-puff OU velocities
-        s.wind_dev = s.wind_dev * self._a_w + self._rng.normal(0.0, 1.0, 3) * (
-            self._meander_sigma * math.sqrt(1.0 - self._a_w**2))
+        s.wind_dev = s.wind_dev * self._a_w + self._rng.normal(0.0, 1.0, 3) * self._b_w
         s.vel *= self._a_p
-        s.vel += self._rng.normal(0.0, c.puff_sigma_mps * math.sqrt(1.0 - self._a_p**2), s.vel.shape)
-        s.pos += (self._wind + s.wind_dev + s.vel) * dt
+        s.vel += self._rng.normal(0.0, self._b_p, s.vel.shape)
+        s.pos += s.vel * dt
+        s.pos += (self._wind + s.wind_dev) * dt
         if c.floor_reflection:
-            below = s.pos[:, 2] < c.floor_z_m
-            s.pos[below, 2] = 2.0 * c.floor_z_m - s.pos[below, 2]
-            s.vel[below, 2] = -s.vel[below, 2]
+            z = s.pos[:, 2]
+            below = z < c.floor_z_m
+            if below.any():
+                z[below] = 2.0 * c.floor_z_m - z[below]
+                s.vel[below, 2] = -s.vel[below, 2]
         s.t_s += dt
-        out = np.any((s.pos < self._room_lo) | (s.pos > self._room_hi), axis=1)
-        old = (s.t_s - s.t_rel) > c.max_age_s
-        s.mass[out | old] = 0.0
+        self._n_steps += 1
+        if self._n_steps % self._prune_every == 0:
+            out = np.any((s.pos < self._room_lo) | (s.pos > self._room_hi), axis=1)
+            out |= (s.t_s - s.t_rel) > c.max_age_s
+            s.mass[out] = 0.0
 
     def advance_to(self, t_s: float) -> None:
         """Advance the puffs to the last internal step at or before t_s."""
@@ -318,17 +331,18 @@ class PuffPlume:
         p = _check_points(points_m)
         self.advance_to(t_s)
         s, c = self._s, self.config
-        live = np.flatnonzero(s.mass)
-        if live.size == 0 or p.shape[0] == 0:
+        if p.shape[0] == 0 or not s.mass.any():
             return np.zeros(p.shape[0])
-        pos = s.pos[live]
-        var = c.sigma0_m**2 + 2.0 * c.puff_diffusivity_m2_s * (s.t_s - s.t_rel[live])
-        amp = s.mass[live] / (2.0 * math.pi * var) ** 1.5
+        # all ring slots at once: empty slots have zero mass (cheaper than gathering live ones)
+        pos = s.pos
+        var = c.sigma0_m**2 + 2.0 * c.puff_diffusivity_m2_s * (s.t_s - s.t_rel)
+        amp = s.mass / (2.0 * math.pi * var) ** 1.5
         inv = -0.5 / var
-        d2 = ((p[:, None, :2] - pos[None, :, :2]) ** 2).sum(axis=2)
-        dz = p[:, None, 2] - pos[None, :, 2]
-        e = np.exp(d2 * inv + dz * dz * inv)
+        diff = p[:, None, :] - pos[None, :, :]
+        d2 = np.einsum("npk,npk->np", diff, diff)
+        e = np.exp(d2 * inv)
         if c.floor_reflection:
-            dzi = p[:, None, 2] + pos[None, :, 2] - 2.0 * c.floor_z_m
-            e += np.exp(d2 * inv + dzi * dzi * inv)
+            # image puff below the floor: |x - x_img|^2 = d2 + 4 (z_p - f)(z_puff - f)
+            f = c.floor_z_m
+            e += np.exp((d2 + 4.0 * np.outer(p[:, 2] - f, pos[:, 2] - f)) * inv)
         return e @ amp

@@ -152,8 +152,6 @@ class Scenario:
             if abs(r - round(r)) > 1e-6:
                 raise ConfigError(f"nose.{name} ({period}) must be a multiple of protocol.dt_s "
                                   f"({self.protocol.dt_s})")
-        if self.plume_model == "puff" and self.puff.dt_s > self.protocol.dt_s + 1e-12:
-            raise ConfigError("puff.dt_s must not exceed protocol.dt_s")
 
     @property
     def sensor(self) -> SensorKind:

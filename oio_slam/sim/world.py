@@ -82,7 +82,7 @@ class SimWorld:
             srcs = sc.plume_sources(positions)
             inner: PlumeModel = (PuffPlume(srcs, sc.puff, rng_plume) if sc.plume_model == "puff"
                                  else SteadyPlume(srcs, sc.steady))
-            self.plume = CheckedPlume(inner, name=f"{sc.plume_model} plume")
+            self.plume = CheckedPlume(inner, name=f"{sc.plume_model} plume", check_outputs=False)
         elif isinstance(plume, str):
             self.plume = load_plume_factory(plume, self.seed)
         else:
@@ -142,7 +142,8 @@ class SimWorld:
             self.step()
 
     def _check_success(self, t_s: float, sensors: np.ndarray) -> None:
-        d = float(np.min(np.linalg.norm(sensors - self.truth.target_m, axis=1)))
+        rel = sensors - self.truth.target_m
+        d = math.sqrt(float(np.min(np.einsum("ij,ij->i", rel, rel))))
         self.min_sensor_distance_m = min(self.min_sensor_distance_m, d)
         if self.first_success_s is None and d <= self.scenario.protocol.success_radius_m:
             self.first_success_s = t_s
