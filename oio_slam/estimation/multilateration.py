@@ -65,8 +65,9 @@ def multilaterate(
     else:
         basis = vt[:2]  # in-plane directions
         normal = vt[2]
-        y, *_ = np.linalg.lstsq(M @ basis.T, b, rcond=None)
-        x0 = mean + basis.T @ y - normal * (normal @ (mean + basis.T @ y - mean))
+        # x = mean + basis^T y + t normal; the in-plane part from M x = b (M normal ~ 0)
+        y, *_ = np.linalg.lstsq(M @ basis.T, b - M @ mean, rcond=None)
+        x0 = mean + basis.T @ y
         # |x0 + t n - c_i|^2 = r_i^2, averaged over i: t^2 + 2 beta t + gamma = 0
         diff = x0 - c
         beta = float(np.mean(diff @ normal))

@@ -1,0 +1,57 @@
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+
+from oio_slam.errors import ConfigError
+from oio_slam.estimation import EstimatorConfig
+
+
+def test_defaults_are_valid():
+    cfg = EstimatorConfig()
+    assert len(cfg.ee_T_sensor) == 2
+    assert cfg.robust_kernel in ("huber", "tukey", "gaussian")
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"rssi_sigma_db": 0.0},
+        {"path_loss_n": -1.0},
+        {"robust_kernel": "cauchy"},
+        {"window_s": math.nan},
+        {"init_min_observations": 2},
+        {"ee_T_sensor": ()},
+        {"factorization": "LU"},
+    ],
+)
+def test_bad_values_raise_config_error(kw):
+    with pytest.raises(ConfigError):
+        EstimatorConfig(**kw)
+
+
+def test_from_toml_with_translations_and_inf_window():
+    text = """
+[estimator]
+ee_T_sensor = [[0.0, 0.0, 0.1], [0.0, 0.02, 0.1]]
+path_loss_n = 2.0
+robust_kernel = "tukey"
+robust_k = 4.685
+window_s = inf
+"""
+    cfg = EstimatorConfig.from_toml(text)
+    assert cfg.path_loss_n == 2.0 and cfg.robust_kernel == "tukey" and math.isinf(cfg.window_s)
+    np.testing.assert_allclose(cfg.ee_T_sensor[1].translation(), [0.0, 0.02, 0.1])
+    assert isinstance(cfg.ee_T_sensor[0], gtsam.Pose3)
+
+
+def test_from_dict_rejects_unknown_keys_and_bad_mounts():
+    with pytest.raises(ConfigError):
+        EstimatorConfig.from_dict({"rssi_sigma": 2.0})
+    with pytest.raises(ConfigError):
+        EstimatorConfig.from_dict({"ee_T_sensor": [[0.0, 1.0]]})
+    with pytest.raises(ConfigError):
+        EstimatorConfig.from_toml("not = [valid")

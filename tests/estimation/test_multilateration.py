@@ -1,0 +1,61 @@
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from oio_slam.estimation.multilateration import fit_rssi_source, mirror_points, multilaterate
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_exact_spheres_in_3d_give_the_point(seed):
+    rng = np.random.default_rng(seed)
+    c = rng.uniform(-0.5, 0.5, (8, 3))
+    x = rng.uniform(-0.5, 0.5, 3)
+    r = np.linalg.norm(c - x, axis=1)
+    cands = multilaterate(c, r)
+    assert len(cands) == 1
+    np.testing.assert_allclose(cands[0].position_m, x, atol=1e-6)
+
+
+def test_coplanar_centres_give_both_mirrors():
+    rng = np.random.default_rng(1)
+    c = np.column_stack([rng.uniform(-0.3, 0.3, (10, 2)), np.full(10, 0.2)])
+    x = np.array([0.1, -0.05, 0.45])
+    r = np.linalg.norm(c - x, axis=1)
+    cands = multilaterate(c, r)
+    assert len(cands) == 2
+    zs = sorted(cd.position_m[2] for cd in cands)
+    np.testing.assert_allclose(zs, [-0.05, 0.45], atol=1e-6)
+    for cd in cands:
+        np.testing.assert_allclose(cd.position_m[:2], x[:2], atol=1e-6)
+
+
+def test_collinear_centres_are_degenerate():
+    c = np.column_stack([np.linspace(0, 1, 6), np.zeros(6), np.zeros(6)])
+    assert multilaterate(c, np.ones(6)) == []
+
+
+def test_sphere_inversion_scales_every_distance_equally():
+    """For sensors on a circle, the inverted point's distances are a constant multiple."""
+    phi = np.linspace(-1.0, 1.0, 12)
+    c = np.column_stack([0.3 * np.cos(phi), 0.3 * np.sin(phi), np.zeros_like(phi)])
+    c = np.vstack([c, c + [0, 0, 1e-3]])  # a thin band so the sphere fit is defined
+    x = np.array([0.4, 0.05, 0.0])
+    inv = mirror_points(c, x)[1]
+    ratio = np.linalg.norm(c - inv, axis=1) / np.linalg.norm(c - x, axis=1)
+    assert np.ptp(ratio) < 1e-2 * ratio.mean()
+    assert np.linalg.norm(inv - x) > 0.1
+
+
+def test_rssi_fit_recovers_source_with_unknown_strength():
+    rng = np.random.default_rng(2)
+    c = rng.uniform(-0.4, 0.4, (40, 3))
+    x = np.array([0.2, 0.1, -0.1])
+    d = np.linalg.norm(c - x, axis=1)
+    z = -7.0 - 15.0 * np.log10(d)
+    fits = fit_rssi_source(c, z, 1.5, 1.0, [np.zeros(3)])
+    np.testing.assert_allclose(fits[0].position_m, x, atol=1e-5)
+    assert abs(fits[0].source_strength + 7.0) < 1e-5
+    assert fits[0].chi2 < 1e-8
