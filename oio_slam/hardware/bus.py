@@ -17,6 +17,7 @@ import serial
 
 from oio_slam.errors import ConfigError, DeviceError, DeviceTimeoutError, ProtocolError
 from oio_slam.hardware import feetech as ft
+from oio_slam.hardware.transport import PORT_ERRORS
 
 logger = logging.getLogger(__name__)
 
@@ -94,7 +95,7 @@ class FeetechBus:
         try:
             self.port.reset_input_buffer()
             self.port.write(frame)
-        except (serial.SerialException, OSError) as e:
+        except PORT_ERRORS as e:
             self.stats.port_errors += 1
             raise PortLostError(f"serial port failed while writing: {e}") from e
 
@@ -110,7 +111,7 @@ class FeetechBus:
                 break
             try:
                 chunk = self.port.read(max(1, min(bytes_left, 256)))
-            except (serial.SerialException, OSError) as e:
+            except PORT_ERRORS as e:
                 self.stats.port_errors += 1
                 raise PortLostError(f"serial port failed while reading: {e}") from e
             if not chunk:

@@ -24,12 +24,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import serial
-
 from oio_slam.errors import ConfigError, DeviceError, DeviceTimeoutError, ProtocolError
 from oio_slam.hardware import board as bp
 from oio_slam.hardware.bus import PortLostError
-from oio_slam.hardware.transport import open_port
+from oio_slam.hardware.transport import PORT_ERRORS, open_port
 from oio_slam.types import SensorSample
 
 logger = logging.getLogger(__name__)
@@ -175,7 +173,7 @@ class SerialNose:
         )
         try:
             port.write(bp.encode_command("START"))
-        except (serial.SerialException, OSError) as e:
+        except PORT_ERRORS as e:
             port.close()
             raise PortLostError(f"cannot write START to {self.url}: {e}") from e
         return port
@@ -185,7 +183,7 @@ class SerialNose:
             try:
                 n = self._port.in_waiting
                 data = self._port.read(max(1, min(n, 4096)))
-            except (serial.SerialException, OSError, TypeError, AttributeError) as e:
+            except (*PORT_ERRORS, TypeError, AttributeError) as e:
                 if self._stop.is_set():
                     return
                 self.stats.port_losses += 1

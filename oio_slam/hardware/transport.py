@@ -18,6 +18,16 @@ logger = logging.getLogger(__name__)
 
 _HANDLER_PACKAGE = "oio_slam.testing"
 
+try:  # termios.error is not an OSError: pyserial lets it escape from tcflush on a vanished tty
+    import termios
+
+    _TERMIOS_ERRORS: tuple[type[BaseException], ...] = (termios.error,)
+except ImportError:  # Windows
+    _TERMIOS_ERRORS = ()
+
+#: What a pyserial call raises when the port fails underneath it (USB unplugged).
+PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, *_TERMIOS_ERRORS)
+
 
 def _register_handlers() -> None:
     if _HANDLER_PACKAGE not in serial.protocol_handler_packages:
@@ -67,7 +77,7 @@ def open_port(
         if rts is not None:
             port.rts = rts
         port.open()
-    except (serial.SerialException, OSError, ValueError) as e:
+    except (*PORT_ERRORS, ValueError) as e:
         raise DeviceError(
             f"cannot open serial port {url!r}: {e}. Check the cable, the path "
             "(prefer /dev/serial/by-id/...) and that you may use it (Linux: the dialout group)."
