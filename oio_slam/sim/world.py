@@ -42,6 +42,24 @@ class WorldTruth:
     sources_m: np.ndarray
 
 
+def _streams(seed: int) -> tuple[np.random.Generator, ...]:
+    """The trial's independent generators: (sources, plume, nose, arm), in this fixed order."""
+    return tuple(np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(4))
+
+
+def build_plume(scenario: Scenario, seed: int) -> PlumeModel:
+    """The built-in plume SimWorld(scenario, seed) uses: same source draw, same plume stream.
+
+    For callers that need the odour world without the arm and nose (RL training, plume
+    statistics). Purged room, source opened at plume time 0.
+    """
+    rng_src, rng_plume = _streams(seed)[:2]
+    srcs = scenario.plume_sources(scenario.draw_sources(rng_src))
+    if scenario.plume_model == "puff":
+        return PuffPlume(srcs, scenario.puff, rng_plume)
+    return SteadyPlume(srcs, scenario.steady)
+
+
 class SimClock:
     """Implements :class:`oio_slam.devices.Clock`; sleeping advances the world."""
 
@@ -75,13 +93,9 @@ class SimWorld:
         self.scenario = scenario or default_scenario()
         self.seed = int(seed)
         sc = self.scenario
-        rng_src, rng_plume, rng_nose, rng_arm = (np.random.default_rng(s)
-                                                  for s in np.random.SeedSequence(self.seed).spawn(4))
+        _, _, rng_nose, rng_arm = _streams(self.seed)
         if plume is None:
-            positions = sc.draw_sources(rng_src)
-            srcs = sc.plume_sources(positions)
-            inner: PlumeModel = (PuffPlume(srcs, sc.puff, rng_plume) if sc.plume_model == "puff"
-                                 else SteadyPlume(srcs, sc.steady))
+            inner = build_plume(sc, self.seed)
             self.plume = CheckedPlume(inner, name=f"{sc.plume_model} plume", check_outputs=False)
         elif isinstance(plume, str):
             self.plume = load_plume_factory(plume, self.seed)

@@ -236,3 +236,14 @@ def test_scenario_file_path_and_missing_name(tmp_path):
         load_scenario("nope")
     with pytest.raises(ConfigError, match="does not exist"):
         load_scenario(tmp_path / "missing.toml")
+
+
+def test_build_plume_is_the_worlds_plume(model):
+    from oio_slam.sim.world import build_plume
+
+    sc = load_scenario("distractors")
+    w = SimWorld(sc, 9, arm_model=model)
+    alone = build_plume(sc, 9)
+    np.testing.assert_array_equal(alone.sources_m, w.truth.sources_m)
+    pts = np.array([[0.2, -0.2, 0.15], [0.4, 0.1, 0.12]])
+    np.testing.assert_array_equal(alone.concentration(45.0, pts), w.plume.concentration(45.0, pts))
