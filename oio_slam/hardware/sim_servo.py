@@ -193,10 +193,9 @@ class SimServoBus(SimDeviceBase):
             return bytes(out)
 
     def poll(self) -> bytes:
-        with self.lock:
-            if self.present:
-                self._update_motion()
-            return b""
+        # servos never talk unasked; motion is advanced when an instruction arrives, so the
+        # world's joint_source is not called from the transport's idle loop
+        return b""
 
     def on_replug(self) -> None:
         self._parser.reset()
