@@ -81,7 +81,7 @@ def load_plaza(name_or_path: str) -> PlazaData:
     if not p.exists() and not p.suffix:
         try:
             p = Path(gtsam.findExampleDataFile(f"{name_or_path}_.mat"))
-        except RuntimeError as e:
+        except (RuntimeError, FileNotFoundError) as e:
             raise LogError(f"no Plaza dataset named {name_or_path!r}; use Plaza1, Plaza2 or a path") from e
     if not p.exists():
         raise LogError(f"{p} does not exist; give Plaza1, Plaza2, a PlazaN_.mat or a PlazaN_DR.txt")
