@@ -7,7 +7,10 @@ convention (joint zero at the middle of the calibrated range, as in so101_new_ca
 
     q_rad = sign * (ticks - (range_min + range_max) / 2) * 2*pi / 4096,  sign = -1 if drive_mode
 
-Note 4096 (not LeRobot's 4095 of its DEGREES mode): 2*pi/4096 rad per tick.
+Note 4096 (not LeRobot's 4095 of its DEGREES mode): 2*pi/4096 rad per tick. Without a
+calibration file every joint gets range 1..4095, i.e. zero at tick 2048 (the zero tick of
+oio_slam.kinematics.encoder.EncoderModel, and of the STS "set position to 2048" command).
+A LeRobot range of 0..4095 (wrist_roll) puts zero at 2047.5, half a tick away.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ class JointCalibration:
     servo_id: int
     drive_mode: int = 0
     homing_offset: int = 0
-    range_min: int = 0
+    range_min: int = 1  # default range 1..4095: zero at tick 2048, as oio_slam.kinematics.encoder
     range_max: int = TICKS_PER_REV - 1
 
     def __post_init__(self) -> None:

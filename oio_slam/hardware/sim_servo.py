@@ -17,6 +17,7 @@ disappear()/reappear() for a port that vanishes.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -86,7 +87,8 @@ class SimServo:
         return self.get("Homing_Offset")
 
     def present(self) -> int:
-        return int(round(self.actual - self.homing_offset)) % ft.TICKS_PER_REV
+        # round half up (plus a hair): world angles on a half-tick grid must not flicker
+        return int(math.floor(self.actual - self.homing_offset + 0.5 + 1e-9)) % ft.TICKS_PER_REV
 
     def goal_actual(self) -> float:
         """Goal in actual (offset-free) ticks, unwrapped near the present actual position."""

@@ -103,3 +103,18 @@ def test_joint_motion_and_sensor_stream(transport):
     v = np.array([s.value for s in samples])
     assert v[0] == pytest.approx(1.0, abs=0.002) and v[-1] == pytest.approx(1.2, abs=0.003)
     assert np.all(np.diff(v) >= -0.0011)
+
+
+def test_default_calibration_reads_the_sim_encoder_ticks_exactly():
+    """Default calibration: zero at tick 2048, 2*pi/4096 per tick, as kinematics.encoder."""
+    from oio_slam.kinematics.encoder import EncoderModel
+
+    enc = EncoderModel()
+    world = WorldArm()
+    q_true = np.array([0.3, -0.2, 0.1, -0.05, 1.0])
+    world.q = world.target = enc.to_rad(enc.to_ticks(q_true))
+    with simulated_hardware(arm=world, transport="oiosim") as hw:
+        with SerialArm(hw.arm_url, hw.calibration, SerialArmConfig(timeout_s=0.02)) as arm:
+            s = arm.read()
+    assert np.array_equal(s.ticks, enc.to_ticks(world.q))
+    assert np.allclose(s.q_rad, world.q, atol=1e-12)
