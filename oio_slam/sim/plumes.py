@@ -48,6 +48,8 @@ from oio_slam.errors import ConfigError, PlumeError
 
 logger = logging.getLogger(__name__)
 
+_CHUNK_ELEMS = 1 << 18  # points x puffs per block in PuffPlume.concentration
+
 
 def _finite_vec(name: str, v: tuple[float, ...], n: int = 3) -> None:
     if len(v) != n or not all(math.isfinite(float(x)) for x in v):
@@ -331,18 +333,32 @@ class PuffPlume:
         p = _check_points(points_m)
         self.advance_to(t_s)
         s, c = self._s, self.config
-        if p.shape[0] == 0 or not s.mass.any():
+        live = np.flatnonzero(s.mass)
+        if p.shape[0] == 0 or live.size == 0:
             return np.zeros(p.shape[0])
-        # all ring slots at once: empty slots have zero mass (cheaper than gathering live ones)
-        pos = s.pos
-        var = c.sigma0_m**2 + 2.0 * c.puff_diffusivity_m2_s * (s.t_s - s.t_rel)
-        amp = s.mass / (2.0 * math.pi * var) ** 1.5
+        pos = s.pos[live]
+        var = c.sigma0_m**2 + 2.0 * c.puff_diffusivity_m2_s * (s.t_s - s.t_rel[live])
+        amp = s.mass[live] / (2.0 * math.pi * var) ** 1.5
         inv = -0.5 / var
-        diff = p[:, None, :] - pos[None, :, :]
-        d2 = np.einsum("npk,npk->np", diff, diff)
-        e = np.exp(d2 * inv)
-        if c.floor_reflection:
-            # image puff below the floor: |x - x_img|^2 = d2 + 4 (z_p - f)(z_puff - f)
-            f = c.floor_z_m
-            e += np.exp((d2 + 4.0 * np.outer(p[:, 2] - f, pos[:, 2] - f)) * inv)
-        return e @ amp
+        f = c.floor_z_m
+        if p.shape[0] <= 16:  # the sensors' case: direct differences, fewest numpy calls
+            diff = p[:, None, :] - pos[None, :, :]
+            d2 = np.einsum("npk,npk->np", diff, diff)
+            e = np.exp(d2 * inv)
+            if c.floor_reflection:
+                e += np.exp((d2 + 4.0 * np.outer(p[:, 2] - f, pos[:, 2] - f)) * inv)
+            return e @ amp
+        pos_sq = np.einsum("pk,pk->p", pos, pos)
+        out = np.empty(p.shape[0])
+        step = max(1, _CHUNK_ELEMS // live.size)  # bound the (n, P) temporaries
+        for i0 in range(0, p.shape[0], step):
+            q = p[i0:i0 + step]
+            # |q - x|^2 = |q|^2 + |x|^2 - 2 q.x (one GEMM); clamp round-off below zero
+            d2 = np.einsum("nk,nk->n", q, q)[:, None] + pos_sq[None, :] - 2.0 * (q @ pos.T)
+            np.maximum(d2, 0.0, out=d2)
+            e = np.exp(d2 * inv)
+            if c.floor_reflection:
+                # image puff below the floor: |q - x_img|^2 = d2 + 4 (z_q - f)(z_x - f)
+                e += np.exp((d2 + 4.0 * np.outer(q[:, 2] - f, pos[:, 2] - f)) * inv)
+            out[i0:i0 + step] = e @ amp
+        return out

@@ -237,3 +237,36 @@ def test_bad_sources_raise():
         PlumeSource(position_m=(0.0, 0.0, 0.0), emission_ppm_m3_s=0.0)
     with pytest.raises(ConfigError):
         SteadyPlume(())
+
+
+def test_puff_small_and_large_queries_agree():
+    """The few-point path and the blocked GEMM path give the same field."""
+    pl = _puff(seed=2)
+    pl.advance_to(20.0)
+    pts = np.random.default_rng(0).uniform([-0.1, -0.3, 0.0], [0.8, 0.3, 0.4], (3000, 3))
+    big = pl.concentration(20.0, pts)
+    small = np.concatenate([pl.concentration(20.0, pts[i:i + 10]) for i in range(0, 3000, 10)])
+    np.testing.assert_allclose(big, small, rtol=1e-9, atol=1e-12)
+    assert big.max() > 1.0
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from hypothesis.extra.numpy import arrays  # noqa: E402
+
+_coords = st.floats(min_value=-3.0, max_value=3.0, allow_nan=False)
+
+
+@settings(max_examples=40, deadline=None)
+@given(pts=arrays(np.float64, st.tuples(st.integers(0, 40), st.just(3)), elements=_coords),
+       wind=st.tuples(st.floats(-0.2, 0.2), st.floats(-0.2, 0.2), st.just(0.0)),
+       t=st.floats(0.0, 20.0))
+def test_any_query_is_finite_non_negative_and_shaped(pts, wind, t):
+    steady = SteadyPlume((PlumeSource(position_m=(0.1, -0.2, 0.1), emission_ppm_m3_s=Q),),
+                         SteadyPlumeConfig(wind_mps=wind))
+    puff = PuffPlume((PlumeSource(position_m=(0.1, -0.2, 0.1), emission_ppm_m3_s=Q),),
+                     PuffPlumeConfig(wind_mps=wind), np.random.default_rng(0))
+    for pl in (steady, puff):
+        c = pl.concentration(t, pts)
+        assert c.shape == (pts.shape[0],)
+        assert np.all(np.isfinite(c)) and np.all(c >= 0)

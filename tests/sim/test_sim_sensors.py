@@ -229,3 +229,16 @@ def test_nose_config_validation():
     with pytest.raises(ConfigError):
         SimNose(NoseConfig(sample_period_s=0.1), 2, 0.03, np.random.default_rng(0), np.zeros(2))
     assert EcSensorConfig().params == EcParams()
+
+
+from hypothesis import given  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@given(v=st.floats(-1.0, 6.0), bits=st.integers(1, 16))
+def test_adc_error_is_at_most_half_an_lsb_inside_the_range(v, bits):
+    q = quantise_adc(v, bits, 5.0)
+    lsb = 5.0 / ((1 << bits) - 1)
+    assert 0.0 <= q <= 5.0
+    if 0.0 <= v <= 5.0:
+        assert abs(q - v) <= lsb / 2 + 1e-12
