@@ -1,10 +1,17 @@
 """simulated_hardware(): both simulated devices for one world, yielding their URLs.
 
-    with simulated_hardware(arm=sim_arm, sample_source=world_samples) as hw:
-        arm = SerialArm(hw.arm_url, hw.calibration); nose = SerialNose(hw.nose_url)
-        ...  # the closed loop, through the real drivers and real pyserial
+    w = SimWorld(seed=1)
+    with simulated_hardware(arm=w.arm, sample_source=w.nose.read) as hw:
+        arm = SerialArm(hw.arm_url, hw.calibration, clock=w.clock.now)
+        nose = SerialNose(hw.nose_url, clock=w.clock.now)
+        ...  # the closed loop, through the real drivers and real pyserial bytes
 
-transport "pty" (POSIX; real termios/select code paths) or "oiosim" (in-process, no thread).
+transport "pty" (POSIX; the real termios/select code paths) or "oiosim" (in-process).
+Threads: over a pty, ``arm.read``/``arm.command`` of the wrapped world arm run in the pty
+thread (while the caller's thread is blocked in a SerialArm transaction, so not concurrently
+with it, but possibly concurrently with the world stepping); over oiosim they run in the
+caller's thread. ``sample_source`` always runs in a reader thread (SerialNose's, or the
+pty's): it must be safe to call while the world advances (a list swap or a queue is).
 """
 
 from __future__ import annotations

@@ -31,6 +31,7 @@ class WorldArm:
         self.rate = rate_rad_s
         self.t_last = time.monotonic()
         self.k = 0
+        self.t_next_sample = 0.0
 
     def _advance(self) -> None:
         now = time.monotonic()
@@ -55,6 +56,9 @@ class WorldArm:
         """Sensor 0 (MOX) reads V_RL = 1 V + 0.5 V per rad of shoulder_pan, every call."""
         with self.lock:
             self._advance()
+            if self.t_last < self.t_next_sample:
+                return []
+            self.t_next_sample = self.t_last + 0.005  # 200 Hz
             self.k += 1
             t = self.k * 0.005
             v = 1.0 + 0.5 * self.q[0]
@@ -118,3 +122,35 @@ def test_default_calibration_reads_the_sim_encoder_ticks_exactly():
             s = arm.read()
     assert np.array_equal(s.ticks, enc.to_ticks(world.q))
     assert np.allclose(s.q_rad, world.q, atol=1e-12)
+
+
+@pytest.mark.parametrize("transport", TRANSPORTS)
+def test_sim_world_through_the_serial_drivers(transport):
+    """The simulated world's arm and nose reached only through SerialArm/SerialNose bytes."""
+    from oio_slam.sim.world import SimWorld
+
+    w = SimWorld(seed=1)
+    with simulated_hardware(arm=w.arm, sample_source=w.nose.read, transport=transport) as hw:
+        arm = SerialArm(hw.arm_url, hw.calibration, SerialArmConfig(timeout_s=0.05), clock=w.clock.now)
+        nose = SerialNose(hw.nose_url, clock=w.clock.now)
+        try:
+            q0 = arm.read().q_rad
+            arm.command(q0 + np.array([0.2, 0, 0, 0, 0]))
+            samples = []
+            for k in range(1, 201):
+                w.clock.sleep_until(k * w.dt_s)
+                s = arm.read()
+                samples += nose.read()
+            t_end = time.monotonic() + 2
+            while len(samples) < 100 and time.monotonic() < t_end:
+                samples += nose.read()
+                time.sleep(0.01)
+        finally:
+            arm.close()
+            nose.close()
+    assert s.t_s == pytest.approx(200 * w.dt_s)
+    assert np.allclose(s.q_rad - q0, [0.2, 0, 0, 0, 0], atol=2 * 2 * np.pi / 4096)
+    assert np.allclose(s.q_rad, w.arm.read().q_rad)
+    assert len(samples) == 100 and nose.stats.seq_gaps == 0 and nose.stats.crc_errors == 0
+    assert samples[-1].t_s == pytest.approx(200 * w.dt_s, abs=w.dt_s)
+    assert all(np.isfinite(x.temperature_c) for x in samples)
