@@ -362,6 +362,10 @@ class TrialViz:
             P = np.stack(ps)  # (N, 1 + S, 3)
             n, m, _ = P.shape
             idx = [rr.TimeColumn("trial_time", duration=ts), rr.TimeColumn("step", sequence=ks)]
+            if "world/fingertip" not in self._styled:
+                self.rec.log("world/fingertip", rr.Points3D.from_fields(radii=0.006, colors=[[60, 200, 120]]), static=True)
+                self.rec.log("world/sensors", rr.Points3D.from_fields(radii=0.005, colors=[[90, 140, 255]]), static=True)
+                self._styled.add("world/fingertip")
             self.rec.send_columns(
                 "world/fingertip", indexes=idx,
                 columns=rr.Points3D.columns(positions=P[:, 0, :]),
