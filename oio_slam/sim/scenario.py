@@ -43,15 +43,8 @@ from typing import Literal
 import numpy as np
 
 from oio_slam.errors import ConfigError
-from oio_slam.frontend.physics import EcParams, MoxParams  # noqa: F401  (type hints for TOML)
 from oio_slam.sim.plumes import PlumeSource, PuffPlumeConfig, SteadyPlumeConfig
-from oio_slam.sim.sensors import (  # noqa: F401  (type hints for TOML)
-    AmbientConfig,
-    EcSensorConfig,
-    MoxSensorConfig,
-    NoseConfig,
-    ThSensorConfig,
-)
+from oio_slam.sim.sensors import NoseConfig
 from oio_slam.types import SensorKind
 
 logger = logging.getLogger(__name__)

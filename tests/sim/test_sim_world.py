@@ -247,3 +247,13 @@ def test_build_plume_is_the_worlds_plume(model):
     np.testing.assert_array_equal(alone.sources_m, w.truth.sources_m)
     pts = np.array([[0.2, -0.2, 0.15], [0.4, 0.1, 0.12]])
     np.testing.assert_array_equal(alone.concentration(45.0, pts), w.plume.concentration(45.0, pts))
+
+
+def test_toml_reaches_the_shared_physics_params():
+    sc = scenario_from_toml("[nose]\nkind = 'ec'\n[nose.mox.params]\nr0_ohm = 30000\n"
+                            "topology = 'low_side'\n[nose.ec.params]\nn_electrons = 1\n"
+                            "[puff]\nrelease_hz = 5\n")
+    assert sc.nose.mox.params.r0_ohm == 30000.0 and sc.nose.mox.params.topology == "low_side"
+    assert sc.nose.ec.params.n_electrons == 1 and sc.puff.release_hz == 5.0
+    with pytest.raises(ConfigError, match="n_electrons"):
+        scenario_from_toml("[nose.ec.params]\nn_electrons = 0\n")
