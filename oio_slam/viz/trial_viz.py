@@ -39,7 +39,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from oio_slam.errors import ConfigError, ModelError
+from oio_slam.errors import ConfigError, ModelError, PlumeError
 from oio_slam.kinematics.model import so101_urdf_path
 from oio_slam.types import LandmarkBank, Observation, SensorSample
 from oio_slam.viz.geometry import (
@@ -47,6 +47,7 @@ from oio_slam.viz.geometry import (
     chi2_scale,
     concentration_colors,
     ellipsoids_from_covariances,
+    plane_grid,
     rank_colors,
 )
 
@@ -539,3 +540,28 @@ class TrialViz:
             raise ConfigError(f"{len(p)} points but {len(c)} concentrations")
         self._at(t_s)
         self.rec.log("world/plume/slice", rr.Points3D(p, radii=0.004, colors=concentration_colors(c, vmax_ppm)))
+
+    def log_plume_model_slice(
+        self,
+        t_s: float,
+        plume: Any,
+        *,
+        z_m: float,
+        x_range_m: tuple[float, float] = (-0.1, 0.5),
+        y_range_m: tuple[float, float] = (-0.4, 0.4),
+        n: int = 40,
+        vmax_ppm: float | None = None,
+    ) -> None:
+        """Sample a PlumeModel (ARCHITECTURE section 4) on an n x n horizontal grid at height
+        z_m [m] and time t_s, and draw it with log_plume_slice. Call it at the trial's current
+        time only (a stateful plume advances to t_s)."""
+        if self.rec is None:
+            return
+        pts = plane_grid(x_range_m, y_range_m, z_m, n)
+        try:
+            c = np.asarray(plume.concentration(float(t_s), pts), dtype=np.float64)
+        except Exception as e:  # noqa: BLE001 - any plume failure becomes our error
+            raise PlumeError(f"plume model failed on the viz slice at t={t_s:.3f} s: {e}") from e
+        if c.shape != (len(pts),):
+            raise PlumeError(f"plume returned shape {c.shape} for {len(pts)} points; expected ({len(pts)},)")
+        self.log_plume_slice(t_s, pts, c, vmax_ppm)

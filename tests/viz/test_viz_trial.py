@@ -118,3 +118,30 @@ def test_config_and_args(tmp_path):
     assert VizConfig.from_dict({"rrd_path": "x.rrd", "batch_steps": 10}).batch_steps == 10
     with pytest.raises(ConfigError, match="does not exist"):
         TrialViz(VizConfig(rrd_path=str(tmp_path / "no" / "x.rrd")))
+
+
+class _Plume:
+    sources_m = np.array([[0.3, 0.1, 0.05]])
+
+    def __init__(self, bad: bool = False) -> None:
+        self.bad = bad
+        self.calls: list[tuple[float, int]] = []
+
+    def concentration(self, t_s, points_m):
+        self.calls.append((t_s, len(points_m)))
+        if self.bad:
+            return np.zeros(3)
+        return 40.0 * np.exp(-np.sum((points_m - self.sources_m[0]) ** 2, axis=1) / 0.01)
+
+
+def test_plume_model_slice():
+    from oio_slam.errors import PlumeError
+
+    v = TrialViz(VizConfig(memory=True, urdf_meshes=False))
+    plume = _Plume()
+    v.log_plume_model_slice(1.5, plume, z_m=0.05, n=12)
+    assert plume.calls == [(1.5, 144)]
+    with pytest.raises(PlumeError, match="shape"):
+        v.log_plume_model_slice(2.0, _Plume(bad=True), z_m=0.05)
+    v.close()
+    assert len(v.memory.drain_as_bytes()) > 0
