@@ -16,6 +16,7 @@ disappear()/reappear() for a port that vanishes.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -342,19 +343,25 @@ class SimServoBus(SimDeviceBase):
         return frame
 
 
-def sim_bus_for_arm(arm, calibration: ArmCalibration, **kwargs) -> SimServoBus:
+def sim_bus_for_arm(arm, calibration: ArmCalibration, *, world_lock=None, **kwargs) -> SimServoBus:
     """A SimServoBus driven by any oio_slam.devices.Arm (e.g. the simulated arm).
 
     The servos report the arm's joint angles as ticks through ``calibration`` (their EEPROM holds
-    its offsets) and forward goals to ``arm.command`` in radians.
+    its offsets) and forward goals to ``arm.command`` in radians. world_lock: a lock (e.g.
+    threading.RLock) held around every call into ``arm``; hold it too while stepping the world
+    when the bus is served from another thread (a pty).
     """
     offsets = np.array([j.homing_offset for j in calibration.joints], dtype=np.float64)
+    lock = world_lock if world_lock is not None else contextlib.nullcontext()
 
     def joint_source() -> np.ndarray:
-        return calibration.rad_to_ticks(arm.read().q_rad) + offsets
+        with lock:
+            q = arm.read().q_rad
+        return calibration.rad_to_ticks(q) + offsets
 
     def goal_sink(goal_actual: np.ndarray) -> None:
-        arm.command(calibration.ticks_to_rad(goal_actual - offsets))
+        with lock:
+            arm.command(calibration.ticks_to_rad(goal_actual - offsets))
 
     return SimServoBus.from_calibration(
         calibration, joint_source=joint_source, goal_sink=goal_sink, **kwargs

@@ -11,7 +11,8 @@ Threads: over a pty, ``arm.read``/``arm.command`` of the wrapped world arm run i
 thread (while the caller's thread is blocked in a SerialArm transaction, so not concurrently
 with it, but possibly concurrently with the world stepping); over oiosim they run in the
 caller's thread. ``sample_source`` always runs in a reader thread (SerialNose's, or the
-pty's): it must be safe to call while the world advances (a list swap or a queue is).
+pty's). Pass ``world_lock`` (a threading.RLock) and hold it while stepping the world: every
+call into the world arm and the sample source then takes it.
 """
 
 from __future__ import annotations
@@ -58,18 +59,24 @@ def simulated_hardware(
     board_config: SimBoardConfig | None = None,
     transport: Literal["pty", "oiosim"] = "pty",
     rng: np.random.Generator | None = None,
+    world_lock=None,
 ) -> Iterator[SimHardware]:
     """Start a SimServoBus (driven by ``arm``, or by joint_source/goal_sink, or its own motion
     model) and a SimBoard (fed by ``sample_source``), reachable through pyserial."""
     cal = calibration or ArmCalibration()
     rng = rng if rng is not None else np.random.default_rng(0)
     if arm is not None:
-        bus = sim_bus_for_arm(arm, cal, rng=rng)
+        bus = sim_bus_for_arm(arm, cal, world_lock=world_lock, rng=rng)
     else:
         bus = SimServoBus.from_calibration(
             cal, joint_source=joint_source, goal_sink=goal_sink, rng=rng
         )
-    board = SimBoard(sample_source or (lambda: []), board_config, rng=rng)
+    source = sample_source or (lambda: [])
+    if world_lock is not None and sample_source is not None:
+        def source() -> list[SensorSample]:
+            with world_lock:
+                return sample_source()
+    board = SimBoard(source, board_config, rng=rng)
     with ExitStack() as stack:
         if transport == "pty":
             arm_url = stack.enter_context(PtyDevice(bus, name="arm")).path

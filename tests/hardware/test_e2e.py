@@ -130,7 +130,9 @@ def test_sim_world_through_the_serial_drivers(transport):
     from oio_slam.sim.world import SimWorld
 
     w = SimWorld(seed=1)
-    with simulated_hardware(arm=w.arm, sample_source=w.nose.read, transport=transport) as hw:
+    lock = threading.RLock()
+    with simulated_hardware(arm=w.arm, sample_source=w.nose.read, transport=transport,
+                            world_lock=lock) as hw:
         arm = SerialArm(hw.arm_url, hw.calibration, SerialArmConfig(timeout_s=0.05), clock=w.clock.now)
         nose = SerialNose(hw.nose_url, clock=w.clock.now)
         try:
@@ -138,7 +140,8 @@ def test_sim_world_through_the_serial_drivers(transport):
             arm.command(q0 + np.array([0.2, 0, 0, 0, 0]))
             samples = []
             for k in range(1, 201):
-                w.clock.sleep_until(k * w.dt_s)
+                with lock:
+                    w.clock.sleep_until(k * w.dt_s)
                 s = arm.read()
                 samples += nose.read()
             t_end = time.monotonic() + 2
