@@ -35,6 +35,15 @@ class BatchEstimator:
         self._bank: LandmarkBank | None = None
         self.result: LmResult | None = None
 
+    @classmethod
+    def from_online(cls, online: Isam2Estimator) -> BatchEstimator:
+        """Re-optimise what an online estimator built with record=True has seen."""
+        if not online.record:
+            raise EstimationError("batch: the online estimator was not recording; use record=True")
+        b = cls(online.config)
+        b._online = online
+        return b
+
     @property
     def counters(self):  # noqa: ANN201 - the online front end's InputCounters
         return self._online.counters

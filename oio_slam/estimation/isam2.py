@@ -105,6 +105,9 @@ class Isam2Estimator:
         self._pending: list[tuple[int, int, int, int, float, gtsam.NonlinearFactor]] = []
         self._rssi_index: dict[int, list[tuple[int, int, int, float]]] = {}  # k -> idx, j, i, rssi
         self._removed_cache: dict[int, gtsam.NonlinearFactor] = {}
+        self._chunk_rows: dict[int, tuple[list[np.ndarray], list[float]]] = {}
+        self._chunk: dict[int, tuple[int, gtsam.NonlinearFactor]] = {}  # j -> iSAM2 index, factor
+        self._pending_chunks: list[tuple[int, int, gtsam.NonlinearFactor]] = []
         self._unfrozen: list[int] = []  # pose indices k with RSSI factors still in iSAM2
         self.n_frozen_poses = 0
 
@@ -259,11 +262,19 @@ class Isam2Estimator:
         removed = {id(f) for f in self._factors_by_index(remove)}
         self._window_factors = [f for f in self._window_factors if id(f) not in removed]
         for j, (pos, z) in rows.items():
+            allpos, allz = self._chunk_rows.setdefault(j, ([], []))
+            allpos.extend(pos)
+            allz.extend(z)
+            old = self._chunk.pop(j, None)
+            if old is not None:  # one chunk factor per landmark: replace it by a longer one
+                remove.append(old[0])
+                self._window_factors = [f for f in self._window_factors if f is not old[1]]
             f = rssi_batch_factor(
-                L(j), A(j), np.array(pos), np.array(z), cfg.rssi_sigma_db,
+                L(j), A(j), np.array(allpos), np.array(allz), cfg.rssi_sigma_db,
                 n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
                 kernel=cfg.robust_kernel, kernel_k=cfg.robust_k, min_range_m=cfg.min_range_m,
             )
+            self._pending_chunks.append((graph.size(), j, f))
             graph.add(f)
             self._window_factors.append(f)
         return remove
@@ -276,6 +287,7 @@ class Isam2Estimator:
 
     def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float], remove: list[int] | None = None) -> None:
         pending, self._pending = self._pending, []
+        chunks, self._pending_chunks = self._pending_chunks, []
         try:
             self._smoother_update(graph, values, stamps, remove)
             self._est = self._smoother.calculateEstimate()
@@ -287,6 +299,8 @@ class Isam2Estimator:
                     self._rssi_index.setdefault(k, []).append((idx, j, i, rssi))
                     self._removed_cache[idx] = f
                     ks.add(k)
+                for pos, j, f in chunks:
+                    self._chunk[j] = (int(new_idx[pos]), f)
                 for k in sorted(ks - set(self._unfrozen)):
                     self._unfrozen.append(k)
                 self._unfrozen.sort()
@@ -333,6 +347,8 @@ class Isam2Estimator:
         # attached to their poses (marginalised with them) in this degraded mode
         self._rssi_index.clear()
         self._removed_cache.clear()
+        self._chunk.clear()
+        self._chunk_rows.clear()
         self._unfrozen.clear()
         self._smoother_update(graph, values, all_stamps)
         self._est = self._smoother.calculateEstimate()

@@ -95,6 +95,7 @@ class LandmarkManager:
         self.n_pruned = 0
         self._last_positions: dict[int, np.ndarray] | None = None
         self._leader: dict[int, int] = {}
+        self._pool_new = 0  # entries since the last initialisation attempt
 
     # -- queries ---------------------------------------------------------------------------
     def live_landmarks(self) -> list[int]:
@@ -148,13 +149,15 @@ class LandmarkManager:
 
     def pool_add(self, entry: PoolEntry) -> None:
         self._pool.append(entry)
+        self._pool_new += 1
 
     # -- initialisation --------------------------------------------------------------------
     def try_spawn(self, n: float) -> Spawn | None:
         """Multilaterate the pool; a new group if its spheres agree (see module docstring)."""
         cfg = self._cfg
-        if len(self._pool) < cfg.init_min_observations:
+        if len(self._pool) < cfg.init_min_observations or self._pool_new == 0:
             return None
+        self._pool_new = 0  # retry only once new spheres arrive
         if len(self.live_landmarks()) >= cfg.max_landmarks:
             return None
         entries = tuple(self._pool)

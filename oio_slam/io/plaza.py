@@ -209,3 +209,17 @@ def run_plaza(name_or_path: str, config: PlazaConfig | None = None) -> dict:
             out["landmark_rmse_m"] = float(np.sqrt(np.mean(errs))) if errs else None
     logger.info("plaza %s: %s", data.name, out)
     return out
+
+
+def cmd_plaza(name_or_path: str, json_path: str | None = None) -> dict:
+    """`oio-slam dataset plaza PATH [--json OUT]`: run and (optionally) write the JSON.
+    Returns the result dict; LogError/ConfigError propagate for the CLI to report."""
+    import json
+
+    out = run_plaza(name_or_path)
+    if json_path is not None:
+        try:
+            Path(json_path).write_text(json.dumps(out, indent=2) + "\n")
+        except OSError as e:
+            raise LogError(f"cannot write {json_path}: {e}") from e
+    return out
