@@ -241,6 +241,8 @@ class SerialArm:
         self.faulted = False
         self.stats.last_status.clear()
         self.hold()
+        if self._torque_on:
+            self._with_port(lambda: self._sync_write_byte("Torque_Enable", 1))
 
     @property
     def last_state(self) -> JointState | None:

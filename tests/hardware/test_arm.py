@@ -154,6 +154,9 @@ def test_overload_makes_arm_safe(arm, sim):
         arm.command(np.zeros(5))
     sim.faults.error_bits.clear()
     arm.clear_fault()
+    arm.read()
+    assert all(s.get("Torque_Enable") == 1 for s in sim.servos.values())  # torque restored
+    assert all(s.get("Goal_Position") == s.present() for s in sim.servos.values())  # held
     arm.command(np.zeros(5))
 
 
