@@ -194,3 +194,14 @@ def test_port_gone_for_good_raises(serve, sim, cal):
         with pytest.raises(PortLostError, match="did not come back"):
             for _ in range(50):
                 arm.read()
+
+
+def test_fault_action_hold(serve, sim, cal):
+    cfg = SerialArmConfig(timeout_s=0.02, fault_action="hold")
+    with SerialArm(serve(sim), cal, cfg) as arm:
+        sim.faults.error_bits[5] = int(ft.StatusBit.OVERCURRENT)
+        arm.read()
+        arm.read()
+        assert arm.faulted and arm.stats.safe_actions == 1
+        for s in sim.servos.values():
+            assert s.get("Torque_Enable") == 1 and s.get("Goal_Position") == s.present()

@@ -152,3 +152,24 @@ def test_pty_client_can_close_and_reopen(serve_pty, sim):
         port = open_port(url, baudrate=1_000_000, timeout_s=0.02)
         assert FeetechBus(port, timeout_s=0.02).ping(1).error == 0
         port.close()
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.one_of(
+    st.binary(max_size=30),
+    st.builds(lambda i, c, d: ft.encode_packet(i, c, d), st.sampled_from([1, 2, 3, 0xFE, 7]),
+              st.sampled_from([int(x) for x in ft.Instruction] + [0x42]), st.binary(max_size=24)),
+), max_size=12))
+def test_simulator_survives_any_bytes(chunks):
+    sim = SimServoBus((1, 2, 3))
+    for c in chunks:
+        out = sim.receive(c)
+        ft.PacketParser().feed(out)  # whatever it answers is framed
+    # still answers properly afterwards
+    sim.faults = type(sim.faults)()
+    replies = ft.PacketParser().feed(sim.receive(b"\xff" * 3 + ft.ping(2)))
+    assert replies and replies[-1].servo_id == 2
