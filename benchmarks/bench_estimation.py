@@ -1,0 +1,166 @@
+"""Estimation benchmarks: online step latency, ranking, batch and EKF cost.
+
+    .venv/bin/python benchmarks/bench_estimation.py [--sizes 600 10000] [--budget-s 60]
+
+Per case (n_poses x n_sources), on one synthetic trial (oio_slam.estimation.synthetic):
+- ours: Isam2Estimator.add_step (median, p99) and bank() (ranking by marginals) per step;
+- bare_custom: plain gtsam.ISAM2 fed the same kind of factors (odometry + one RSSI
+  CustomFactor per reading, true association, values at truth), update + calculateEstimate;
+- bare_builtin: plain gtsam.ISAM2 with the built-in RangeFactorWithTransform3D instead;
+both baselines in the same run; a baseline stops after --budget-s and is then compared on the
+same prefix of steps (ratio = ours / baseline on median step time).
+Plus: batch LM (+ marginals) over the whole recorded trial, and the EKF step cost.
+Writes out/bench/estimation.json and prints a table. Wall times, not for tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from oio_slam.estimation import BatchEstimator, EkfEstimator, EstimatorConfig, Isam2Estimator
+from oio_slam.estimation.synthetic import SyntheticTrialConfig, estimator_config_kwargs, make_trial
+from oio_slam.factors import odometry_factor, pose_prior_factor, range_factor, robust_noise, rssi_factor
+
+
+def trial_config(n_steps: int, n_sources: int) -> SyntheticTrialConfig:
+    if n_sources == 1:
+        return SyntheticTrialConfig(n_steps=n_steps, rssi_sigma_db=2.0)
+    phis = np.linspace(-1.0, 1.0, n_sources)
+    src = tuple((0.36 * math.cos(p), 0.36 * math.sin(p), 0.12) for p in phis)
+    return SyntheticTrialConfig(
+        n_steps=n_steps, rssi_sigma_db=2.0, sources_m=src,
+        strengths_db=tuple(-10.0 - j for j in range(n_sources)),
+    )
+
+
+def pct(a: list[float]) -> dict:
+    x = np.asarray(a) * 1e3
+    return {"median_ms": float(np.median(x)), "p99_ms": float(np.percentile(x, 99)),
+            "max_ms": float(x.max()), "steps": int(len(x))}
+
+
+def run_ours(trial, cfg: EstimatorConfig) -> tuple[Isam2Estimator, list[float], list[float]]:
+    est = Isam2Estimator(cfg, record=True)
+    step_t, bank_t = [], []
+    for s in trial.steps:
+        t0 = time.perf_counter()
+        est.add_step(s)
+        t1 = time.perf_counter()
+        est.bank()
+        t2 = time.perf_counter()
+        step_t.append(t1 - t0)
+        bank_t.append(t2 - t1)
+    return est, step_t, bank_t
+
+
+def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[float]:
+    """Plain ISAM2, same factor stream, true association and initial values at truth."""
+    isam = gtsam.ISAM2(gtsam.ISAM2Params())
+    src = trial.sources_m
+    noise = robust_noise(cfg.rssi_sigma_db, cfg.robust_kernel, cfg.robust_k)  # type: ignore[arg-type]
+    A0 = -10.0
+    L = [gtsam.symbol("l", j) for j in range(len(src))]
+    Akey = [gtsam.symbol("a", j) for j in range(len(src))]
+    times: list[float] = []
+    t_start = time.perf_counter()
+    for s, true_pose in zip(trial.steps, trial.true_world_T_ee):
+        g = gtsam.NonlinearFactorGraph()
+        v = gtsam.Values()
+        x = gtsam.symbol("x", s.k)
+        if s.k == 0:
+            g.add(pose_prior_factor(x, s.world_T_ee, cfg.prior_rot_sigma_rad, cfg.prior_trans_sigma_m))
+            for j in range(len(src)):
+                v.insert(L[j], src[j])
+                g.add(gtsam.PriorFactorPoint3(L[j], src[j], gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+                if kind == "custom":
+                    v.insert(Akey[j], np.array([A0 - j]))
+                    g.add(gtsam.PriorFactorVector(Akey[j], np.array([A0 - j]), gtsam.noiseModel.Isotropic.Sigma(1, 10.0)))
+        else:
+            g.add(odometry_factor(gtsam.symbol("x", s.k - 1), x, s.odometry))
+        v.insert(x, true_pose)
+        for o in s.observations:
+            p = true_pose.compose(cfg.ee_T_sensor[o.sensor_id]).translation()
+            j = int(np.argmin(np.linalg.norm(src - p, axis=1)))
+            if kind == "custom":
+                g.add(rssi_factor(x, L[j], Akey[j], o.rssi, noise, cfg.ee_T_sensor[o.sensor_id], n=cfg.path_loss_n))
+            else:
+                g.add(range_factor(x, L[j], o.range_m, o.range_sigma_m, cfg.ee_T_sensor[o.sensor_id], cfg.robust_kernel, cfg.robust_k))  # type: ignore[arg-type]
+        t0 = time.perf_counter()
+        isam.update(g, v)
+        isam.calculateEstimate()
+        times.append(time.perf_counter() - t0)
+        if time.perf_counter() - t_start > budget_s:
+            break
+    return times
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[600, 10000])
+    ap.add_argument("--sources", type=int, nargs="+", default=[1, 5])
+    ap.add_argument("--budget-s", type=float, default=60.0)
+    ap.add_argument("--out", default="out/bench/estimation.json")
+    args = ap.parse_args()
+    results: dict = {"cases": [], "machine_note": "2 shared cores; wall times"}
+    for n in args.sizes:
+        for ns in args.sources:
+            tc = trial_config(n, ns)
+            trial = make_trial(tc, np.random.default_rng(0))
+            cfg = EstimatorConfig(**estimator_config_kwargs(tc))
+            est, st, bt = run_ours(trial, cfg)
+            case: dict = {"n_poses": n, "n_sources": ns, "n_landmarks_found": len(est.bank().landmarks)}
+            case["ours_step"] = pct(st)
+            case["ours_bank"] = pct(bt)
+            best = est.bank().best()
+            case["best_error_m"] = float(np.linalg.norm(best.position_m - trial.sources_m[0])) if best else None
+            for kind in ("custom", "builtin"):
+                bare = run_bare(trial, cfg, kind, args.budget_s)
+                m = len(bare)
+                case[f"bare_{kind}"] = pct(bare)
+                case[f"ratio_vs_bare_{kind}"] = float(np.median(st[:m]) / np.median(bare))
+                case[f"ratio_vs_bare_{kind}_p99"] = float(np.percentile(st[:m], 99) / np.percentile(bare, 99))
+            if n == max(args.sizes):
+                b = BatchEstimator.from_online(est)
+                t0 = time.perf_counter()
+                res = b.optimize()
+                t1 = time.perf_counter()
+                b.bank()
+                t2 = time.perf_counter()
+                case["batch"] = {"lm_s": t1 - t0, "lm_plus_marginals_s": t2 - t0, "iterations": res.iterations,
+                                 "n_factors": int(b.graph()[0].size())}
+            ekf = EkfEstimator(cfg)
+            et = []
+            for s in trial.steps:
+                t0 = time.perf_counter()
+                ekf.add_step(s)
+                ekf.bank()
+                et.append(time.perf_counter() - t0)
+            case["ekf_step"] = pct(et)
+            results["cases"].append(case)
+            print(
+                f"N={n:6d} sources={ns}: ours {case['ours_step']['median_ms']:.2f} ms median, "
+                f"{case['ours_step']['p99_ms']:.2f} ms p99 | bank {case['ours_bank']['median_ms']:.3f} ms | "
+                f"bare custom {case['bare_custom']['median_ms']:.2f}/{case['bare_custom']['p99_ms']:.2f} ms "
+                f"({case['bare_custom']['steps']} steps), ratio {case['ratio_vs_bare_custom']:.2f} | "
+                f"bare builtin {case['bare_builtin']['median_ms']:.2f}/{case['bare_builtin']['p99_ms']:.2f} ms "
+                f"({case['bare_builtin']['steps']} steps), ratio {case['ratio_vs_bare_builtin']:.2f} | "
+                f"ekf {case['ekf_step']['median_ms']:.3f} ms | landmarks {case['n_landmarks_found']}"
+                + (f" | batch LM {case['batch']['lm_s']:.1f} s (+marginals {case['batch']['lm_plus_marginals_s']:.1f} s)" if "batch" in case else ""),
+                flush=True,
+            )
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
