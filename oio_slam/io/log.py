@@ -30,6 +30,7 @@ import math
 import os
 import re
 import struct
+import threading
 import time
 import tomllib
 from collections import Counter
@@ -163,6 +164,7 @@ class TrialLogWriter:
         self._channels: dict[str, int] = {}
         self._seq: Counter[int] = Counter()
         self._closed = False
+        self._lock = threading.RLock()  # device reader threads may call write_raw concurrently
         self.n_messages = 0
         self._writer.add_metadata(
             "trial",
@@ -194,9 +196,13 @@ class TrialLogWriter:
 
     def close(self) -> None:
         """Finish the file (summary, indexes, footer) and close it. Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._finish()
+
+    def _finish(self) -> None:
         try:
             self._writer.finish()
             self._file.flush()
@@ -223,6 +229,10 @@ class TrialLogWriter:
 
     def flush(self) -> None:
         """Close the open chunk and push everything to the OS (and to disk if fsync)."""
+        with self._lock:
+            self._flush_locked()
+
+    def _flush_locked(self) -> None:
         self._check_open()
         flush = getattr(self._writer, "flush", None)
         if flush is not None:
@@ -241,7 +251,7 @@ class TrialLogWriter:
 
     def _maybe_flush(self) -> None:
         if time.monotonic() - self._last_flush >= self._flush_interval_s:
-            self.flush()
+            self._flush_locked()
 
     # ------------------------------------------------------------ channels
 
@@ -271,21 +281,22 @@ class TrialLogWriter:
         return cid
 
     def _write(self, topic: str, t_s: float, data: bytes, publish_time_ns: int | None = None) -> None:
-        self._check_open()
         if not math.isfinite(float(t_s)):
             raise LogError(f"record for {topic} has non-finite time {t_s}")
-        cid = self._channel(topic)
         log_time = self.log_time_ns(t_s)
-        self._writer.add_message(
-            channel_id=cid,
-            log_time=log_time,
-            data=data,
-            publish_time=log_time if publish_time_ns is None else int(publish_time_ns),
-            sequence=self._seq[cid],
-        )
-        self._seq[cid] += 1
-        self.n_messages += 1
-        self._maybe_flush()
+        with self._lock:
+            self._check_open()
+            cid = self._channel(topic)
+            self._writer.add_message(
+                channel_id=cid,
+                log_time=log_time,
+                data=data,
+                publish_time=log_time if publish_time_ns is None else int(publish_time_ns),
+                sequence=self._seq[cid],
+            )
+            self._seq[cid] += 1
+            self.n_messages += 1
+            self._maybe_flush()
 
     def _write_typed(self, topic: str, record: Any) -> None:
         payload = _TYPED[topic][1](record)
@@ -388,8 +399,10 @@ class TrialLogWriter:
             raise LogError("attachment name must not be empty")
         mt = media_type or _MEDIA_TYPES.get(Path(name).suffix.lower(), "application/octet-stream")
         now = time.time_ns()
-        self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type=mt, data=bytes(data))
-        self._file.flush()
+        with self._lock:
+            self._check_open()
+            self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type=mt, data=bytes(data))
+            self._file.flush()
 
     def write_config(self, config: dict[str, Any], *, name: str = "config.toml") -> None:
         """Attach the trial config as TOML (or JSON when the name ends .json or TOML cannot
@@ -416,7 +429,9 @@ class TrialLogWriter:
         embed_urdf and the file exists) and the calibration as calibration.json."""
         self._check_open()
         meta = {"urdf_name": str(urdf_name), "urdf_path": "" if urdf_path is None else str(urdf_path)}
-        self._writer.add_metadata("robot", meta)
+        with self._lock:
+            self._check_open()
+            self._writer.add_metadata("robot", meta)
         if embed_urdf and urdf_path is not None and Path(urdf_path).is_file():
             self.attach(Path(urdf_path).name, Path(urdf_path).read_bytes(), "application/xml")
         if calibration is not None:

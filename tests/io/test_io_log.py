@@ -235,3 +235,28 @@ def test_nan_inside_arrays_round_trips_and_inf_is_refused(tmp_path):
             w.write_joint_state(JointState(0.1, np.array([0.0, math.inf, 0, 0, 0])))
     got = TrialLogReader(p).joint_states()
     assert len(got) == 1 and np.array_equal(got[0].q_rad, q, equal_nan=True)
+
+
+def test_concurrent_writers_lose_nothing(tmp_path):
+    import threading
+
+    from oio_slam.types import JointState
+
+    p = tmp_path / "thr.mcap"
+    with TrialLogWriter(p, metadata={}, chunk_size=4096, flush_interval_s=0.001) as w:
+        def reader_thread(src: str) -> None:
+            for i in range(500):
+                w.write_raw(src, f"{src} {i}\n".encode(), t_s=i * 1e-3)
+
+        threads = [threading.Thread(target=reader_thread, args=(s,)) for s in ("arm", "nose")]
+        for t in threads:
+            t.start()
+        for k in range(500):
+            w.write_joint_state(JointState(k * 1e-3, np.full(5, float(k))))
+        for t in threads:
+            t.join()
+    r = TrialLogReader(p)
+    assert r.status.indexed
+    for src in ("arm", "nose"):
+        assert [x.data for x in r.raw(src)] == [f"{src} {i}\n".encode() for i in range(500)]
+    assert len(r.joint_states()) == 500
