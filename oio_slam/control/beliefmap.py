@@ -25,7 +25,9 @@ The policy: no usable sphere yet, sweep in azimuth (as the gradient follower); f
 spheres, or degenerate geometry, probe with short moves along alternating axes so the next
 spheres are not collinear; a pair, head for one (chosen with the generator, preferring a
 candidate inside the workspace: the mirror point is often under the table) and switch to the
-other when the filtered RSSI falls; a single consistent point, head for it. While moving straight
+other when the filtered RSSI falls; a single consistent point, head for it. "Head for" moves
+the nose (the mean sensor position, where success is scored) one step toward the point; the
+fingertip target keeps the current fingertip-to-nose offset. While moving straight
 at a candidate the newest centres become collinear; the last fix is then kept for up to
 ``keep_fix_steps`` actions. The policy never declares ``done``.
 """
@@ -44,6 +46,8 @@ from oio_slam.control.gradient import (
     SweepSearch,
     config_from_mapping,
     cylindrical_step,
+    ee_target_for_nose,
+    nose_position,
     step_signal,
 )
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
@@ -318,13 +322,14 @@ class BeliefMapPolicy:
             return None
         return other
 
-    def _toward(self, p: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        g = self.workspace.clip(goal)
-        d = g - p
+    def _toward(self, inp: PolicyInput, goal: np.ndarray) -> np.ndarray:
+        """Fingertip target moving the nose (mean sensor position) one step toward goal."""
+        nose = nose_position(inp)
+        d = goal - nose
         n = float(np.linalg.norm(d))
         if n > self.config.step_m:
             d = d * (self.config.step_m / n)
-        return self.workspace.clip(p + d)
+        return ee_target_for_nose(inp, nose + d, self.workspace)
 
     def act(self, inp: PolicyInput) -> Command:
         c = self.config
@@ -345,7 +350,9 @@ class BeliefMapPolicy:
             self.spheres.append(sphere)
         if not self.spheres:
             self.mode = "search"
-            return Command(self._search.next_target(p), note="search: no sphere")
+            target = ee_target_for_nose(inp, self._search.next_target(nose_position(inp)),
+                                        self.workspace)
+            return Command(target, note="search: no sphere")
         fix = _NONE
         if sphere is not None and len(self.spheres) >= 3:
             sp = list(self.spheres)
@@ -385,4 +392,4 @@ class BeliefMapPolicy:
                 self.goal = other
                 self._commit = 0
                 note = "pair: RSSI fell, switch to the mirror candidate"
-        return Command(self._toward(p, self.goal), note=note)
+        return Command(self._toward(inp, self.goal), note=note)

@@ -1,8 +1,10 @@
 """Gradient following with bout detection: the paper's Experiment 1.
 
 The policy ascends the filtered olfactory signal in fingertip space. Each sensing action gives
-one raw value y_k, the mean RSSI of this step's usable observations (RSSI is in the log domain,
-10 log10 of the concentration estimate, larger = closer). The paper's filter (section "Bout
+one raw value y_k: the mean over the sensors that reported of (RSSI - that sensor's baseline)
+(RSSI is in the log domain, 10 log10 of the concentration estimate, larger = closer; the
+per-sensor baselines keep the alternating sensors' offsets out of the differential, see
+:class:`SensorFilters`). The paper's filter (section "Bout
 Detection") runs on it:
 
     y'_k = mean(y_{k-4} .. y_k)                 moving average, window 5 (trailing: online)
@@ -18,7 +20,8 @@ Behaviour, a small state machine:
 - ``search``: no signal above the baseline. Sweep in azimuth at the current radius and height,
   reversing at the workspace limits and moving to the next (radius, height) ring at each
   reversal, so the whole workspace is covered even when the source is behind the arm.
-- ``ascend``: keep the current direction while the signal rises (``d_k > 0`` or a bout);
+- ``ascend``: keep the current direction while the filtered signal rises (``d_k > 0`` above the
+  baseline; the bout rule alone also fires during a slowing decay, so it is not enough);
   otherwise turn: back toward the best recent point when it is more than half a step away
   (the moving average lags, so "the best point" is the centroid of the positions behind the
   best average), else a direction not yet tried since the last rise (perpendicular ones
@@ -108,6 +111,26 @@ def cylindrical_step(
     return workspace.clip(np.array([r * math.cos(az), r * math.sin(az), z]))
 
 
+def nose_position(inp: PolicyInput) -> np.ndarray:
+    """(3,) the point that smells: the mean of the finite sensor positions, else the fingertip.
+
+    Success is scored at the sensors, which may sit centimetres from the fingertip frame, so
+    policies that aim at a point aim the nose at it (see :func:`ee_target_for_nose`).
+    """
+    sensors = np.asarray(inp.world_t_sensors, dtype=np.float64).reshape(-1, 3)
+    ok = np.all(np.isfinite(sensors), axis=1)
+    if ok.any():
+        return sensors[ok].mean(axis=0)
+    return np.asarray(inp.world_t_ee, dtype=np.float64).reshape(3)
+
+
+def ee_target_for_nose(inp: PolicyInput, nose_target_m: np.ndarray,
+                       workspace: Workspace) -> np.ndarray:
+    """Fingertip target that moves the nose to nose_target_m (3,) at the current offset."""
+    ee = np.asarray(inp.world_t_ee, dtype=np.float64).reshape(3)
+    return workspace.clip(ee + (np.asarray(nose_target_m, dtype=np.float64) - nose_position(inp)))
+
+
 @dataclass(frozen=True, slots=True)
 class FilterState:
     """The filter's view after one raw sample (RSSI units, dB-like)."""
@@ -122,9 +145,13 @@ class FilterState:
 class SignalFilter:
     """The paper's moving average + bout detector, online, with a first-samples baseline."""
 
-    def __init__(self, *, window: int = 5, n_baseline: int = 5, detect_margin_db: float = 0.5):
-        if window < 1 or n_baseline < 1:
-            raise ConfigError("window and n_baseline must be >= 1")
+    def __init__(self, *, window: int = 5, n_baseline: int = 5, detect_margin_db: float = 0.5,
+                 detect_sigmas: float = 3.0):
+        if not (math.isfinite(detect_sigmas) and detect_sigmas >= 0):
+            raise ConfigError("detect_sigmas must be finite and >= 0")
+        self._sigmas = detect_sigmas
+        if window < 1 or n_baseline < 0:
+            raise ConfigError("window must be >= 1 and n_baseline >= 0 (0: set .baseline yourself)")
         if not (math.isfinite(detect_margin_db) and detect_margin_db >= 0):
             raise ConfigError("detect_margin_db must be finite and >= 0")
         self._window = window
@@ -136,6 +163,7 @@ class SignalFilter:
         self._raw: deque[float] = deque(maxlen=self._window)
         self._baseline_samples: list[float] = []
         self.baseline: float | None = None
+        self.noise_sigma: float = 0.0
         self._prev_ma: float | None = None
         self._prev_delta: float | None = None
 
@@ -145,33 +173,116 @@ class SignalFilter:
 
     @property
     def threshold(self) -> float:
-        """Detection level: baseline + margin (inf before the baseline is complete)."""
-        return math.inf if self.baseline is None else self.baseline + self._margin
+        """Detection level for the current average (inf before the baseline is complete).
+
+        baseline + max(margin, detect_sigmas * noise_sigma / sqrt(samples in the average)):
+        the clean-air noise of the baseline samples, so a noisy sensor (EC) does not "detect"
+        its own noise.
+        """
+        if self.baseline is None:
+            return math.inf
+        n = max(len(self._raw), 1)
+        return self.baseline + max(self._margin, self._sigmas * self.noise_sigma / math.sqrt(n))
 
     def update(self, y: float) -> FilterState:
         if not math.isfinite(y):
             raise ConfigError("SignalFilter.update needs a finite sample; drop it before")
-        if self.baseline is None:
+        if self.baseline is None and self._n_baseline > 0:
             self._baseline_samples.append(y)
             if len(self._baseline_samples) == self._n_baseline:
                 self.baseline = float(np.mean(self._baseline_samples))
+                self.noise_sigma = float(np.std(self._baseline_samples))
         self._raw.append(y)
         y_ma = float(np.mean(self._raw))
         delta = 0.0 if self._prev_ma is None else y_ma - self._prev_ma
-        detected = y_ma > self.threshold
+        detected = bool(y_ma > self.threshold)
         bout = (
             self._prev_delta is not None and delta > self._prev_delta and detected
         )
-        rising = detected and (delta > 0.0 or bout)
+        # Keep direction only on a rising average. The paper's bout rule alone (d_k > d_{k-1})
+        # also fires while a signal decays ever more slowly (a MOX sensor's recovery), which
+        # would keep the arm going the wrong way; the bout flag is still reported.
+        rising = detected and delta > 0.0
         self._prev_delta = None if self._prev_ma is None else delta
         self._prev_ma = y_ma
         return FilterState(y_ma=y_ma, delta=delta, bout=bout, rising=rising, detected=detected)
 
 
-class SweepSearch:
-    """Azimuth sweep over rings of (radius, height), reversing at the azimuth limits.
+class SensorFilters:
+    """The paper's filter on the sensors' interleaved stream, with per-sensor baselines.
 
-    rings: sequence of (r_frac, z_frac) in [0, 1] of the workspace's radial and height ranges.
+    The sensors are read in turn (one per action in the simulator, as in the paper) and differ
+    in calibration and, at the start, in what they smell, so one moving average over the raw
+    interleaved stream would see the sensor-to-sensor offset as a rise or fall at every action.
+    Each sensor's baseline is its mean over the first ``n_baseline`` actions with data (a sensor
+    first seen later uses the mean of all of them); an action's value is the mean over the
+    sensors that reported of (rssi - that sensor's baseline), and one :class:`SignalFilter`
+    (baseline 0, noise = the spread of the baseline samples about their sensor's mean) runs on
+    that. Before calibration the state detects nothing.
+    """
+
+    def __init__(self, *, window: int = 5, n_baseline: int = 5, detect_margin_db: float = 0.5,
+                 detect_sigmas: float = 3.0):
+        if n_baseline < 1:
+            raise ConfigError("n_baseline must be >= 1")
+        self._n_baseline = n_baseline
+        self._combined = SignalFilter(window=window, n_baseline=0,
+                                      detect_margin_db=detect_margin_db,
+                                      detect_sigmas=detect_sigmas)
+        self.reset()
+
+    def reset(self) -> None:
+        self._combined.reset()
+        self._early: dict[int, list[float]] = {}
+        self._baselines: dict[int, float] = {}
+        self._n_actions = 0
+        self._fallback = 0.0
+
+    @property
+    def calibrated(self) -> bool:
+        return self._n_actions >= self._n_baseline
+
+    @property
+    def baselines(self) -> dict[int, float]:
+        """Per-sensor baseline rssi (empty before calibration)."""
+        return dict(self._baselines)
+
+    def update(self, observations: tuple[Observation, ...]) -> tuple[FilterState | None, int]:
+        """Feed one action's observations; (combined state or None, observations dropped)."""
+        by_sensor: dict[int, list[float]] = {}
+        dropped = 0
+        for o in observations:
+            if o.warm and math.isfinite(o.rssi):
+                by_sensor.setdefault(o.sensor_id, []).append(o.rssi)
+            else:
+                dropped += 1
+        if not by_sensor:
+            return None, dropped
+        values = {sid: float(np.mean(v)) for sid, v in by_sensor.items()}
+        self._n_actions += 1
+        if self._n_actions <= self._n_baseline:
+            for sid, y in values.items():
+                self._early.setdefault(sid, []).append(y)
+            if self._n_actions < self._n_baseline:
+                return FilterState(y_ma=float(np.mean(list(values.values()))), delta=0.0,
+                                   bout=False, rising=False, detected=False), dropped
+            self._baselines = {sid: float(np.mean(v)) for sid, v in self._early.items()}
+            self._fallback = float(np.mean([v for vs in self._early.values() for v in vs]))
+            resid = [v - self._baselines[sid] for sid, vs in self._early.items() for v in vs]
+            self._combined.baseline = 0.0
+            self._combined.noise_sigma = float(np.std(resid))
+        y = float(np.mean([v - self._baselines.setdefault(sid, self._fallback)
+                           for sid, v in values.items()]))
+        return self._combined.update(y), dropped
+
+
+class SweepSearch:
+    """Azimuth sweep of a point (the nose) over rings of (radius, height).
+
+    rings: sequence of (r_frac, z_frac) in [0, 1] of the workspace's radial and height ranges,
+    swept in order from the first. The sweep reverses, and moves on to the next ring, at an
+    azimuth limit or when the point stops advancing in azimuth for two actions (the fingertip
+    is clipped at the workspace edge while the nose, offset from it, is not).
     """
 
     def __init__(
@@ -196,13 +307,15 @@ class SweepSearch:
         ]
         self._ring = 0
         self._dir = 1
+        self._last_az: float | None = None
+        self._stuck = 0
 
     def reset(self, p_m: np.ndarray, rng: np.random.Generator) -> None:
-        """Start from p_m (3,): the nearest ring first, sweeping toward the farther limit."""
-        r = float(np.hypot(p_m[0], p_m[1]))
-        z = float(p_m[2])
+        """Start from p_m (3,) on the first ring, sweeping toward the farther azimuth limit."""
         az = float(np.arctan2(p_m[1], p_m[0]))
-        self._ring = int(np.argmin([math.hypot(r - rr, z - zz) for rr, zz in self._rings]))
+        self._ring = 0
+        self._last_az = None
+        self._stuck = 0
         room_pos = self._ws.azimuth_max_rad - az
         room_neg = az - self._ws.azimuth_min_rad
         if abs(room_pos - room_neg) < 1e-3:
@@ -216,23 +329,30 @@ class SweepSearch:
         return 2 if self._dir > 0 else 3
 
     def next_target(self, p_m: np.ndarray) -> np.ndarray:
+        """Where the point should go next (3,) [m] (not clipped: the caller clips its command)."""
         r = max(float(np.hypot(p_m[0], p_m[1])), 1e-6)
         az = float(np.arctan2(p_m[1], p_m[0]))
         z = float(p_m[2])
         daz = min(self._step / r, self._max_daz)
+        if self._last_az is not None and self._dir * (az - self._last_az) < 0.25 * daz:
+            self._stuck += 1
+        else:
+            self._stuck = 0
+        self._last_az = az
         tol = 1e-3
-        if (self._dir > 0 and az >= self._ws.azimuth_max_rad - tol) or (
+        at_limit = (self._dir > 0 and az >= self._ws.azimuth_max_rad - tol) or (
             self._dir < 0 and az <= self._ws.azimuth_min_rad + tol
-        ):
+        )
+        if at_limit or self._stuck >= 2:
             self._dir = -self._dir
             self._ring = (self._ring + 1) % len(self._rings)
+            self._stuck = 0
         r_goal, z_goal = self._rings[self._ring]
         r_new = r + float(np.clip(r_goal - r, -self._step, self._step))
         z_new = z + float(np.clip(z_goal - z, -self._step, self._step))
-        az_new = az + self._dir * daz
-        return self._ws.clip(
-            np.array([r_new * math.cos(az_new), r_new * math.sin(az_new), z_new])
-        )
+        az_new = float(np.clip(az + self._dir * daz, self._ws.azimuth_min_rad,
+                               self._ws.azimuth_max_rad))
+        return np.array([r_new * math.cos(az_new), r_new * math.sin(az_new), z_new])
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -242,7 +362,8 @@ class GradientConfig:
     step_m: fingertip step per sensing action [m] (10 deg/s joints at ~0.3 m reach ~5 cm/s).
     max_azimuth_step_rad: base rotation per action [rad] (10 deg/s for a 1 s action).
     window / n_baseline: the paper's moving-average length and baseline sample count.
-    detect_margin_db: signal above baseline + this counts as "on the plume" [RSSI units].
+    detect_margin_db / detect_sigmas: the filtered signal counts as "on the plume" above
+        baseline + max(margin, detect_sigmas x the baseline samples' spread / sqrt(n)) [dB].
     lost_steps: actions below the detection level before the policy searches again.
     memory_steps: how many recent filtered values (with the centroid of the positions they
         average over) a turn may steer back to; older ones are forgotten (the plume moves).
@@ -254,6 +375,7 @@ class GradientConfig:
     window: int = 5
     n_baseline: int = 5
     detect_margin_db: float = 0.5
+    detect_sigmas: float = 3.0
     lost_steps: int = 8
     memory_steps: int = 20
     rings: tuple[tuple[float, float], ...] = ((0.5, 0.3), (0.85, 0.3), (0.5, 0.7), (0.15, 0.5))
@@ -265,6 +387,8 @@ class GradientConfig:
             raise ConfigError("window, n_baseline, lost_steps and memory_steps must be >= 1")
         if not (math.isfinite(self.detect_margin_db) and self.detect_margin_db >= 0):
             raise ConfigError("detect_margin_db must be finite and >= 0")
+        if not (math.isfinite(self.detect_sigmas) and self.detect_sigmas >= 0):
+            raise ConfigError("detect_sigmas must be finite and >= 0")
         if not self.rings:
             raise ConfigError("rings must list at least one (r_frac, z_frac)")
         rings = tuple(tuple(float(v) for v in ring) for ring in self.rings)
@@ -288,8 +412,9 @@ class GradientPolicy:
         self.config = config or GradientConfig()
         self.workspace = workspace or Workspace()
         c = self.config
-        self._filter = SignalFilter(
-            window=c.window, n_baseline=c.n_baseline, detect_margin_db=c.detect_margin_db
+        self._filter = SensorFilters(
+            window=c.window, n_baseline=c.n_baseline, detect_margin_db=c.detect_margin_db,
+            detect_sigmas=c.detect_sigmas,
         )
         self._search = SweepSearch(
             self.workspace,
@@ -365,14 +490,13 @@ class GradientPolicy:
 
     def act(self, inp: PolicyInput) -> Command:
         p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
-        y, dropped = step_signal(inp.observations)
+        st, dropped = self._filter.update(inp.observations)
         if dropped:
             self.n_dropped += dropped
             logger.debug("gradient: dropped %d unusable observations at k=%d", dropped, inp.k)
-        if y is None:
+        if st is None:
             # No new evidence: hold in baseline (not for ever), sweep in search, hold in ascend.
-            return self._no_evidence(p)
-        st = self._filter.update(y)
+            return self._no_evidence(p, inp)
         self._positions.append(p.copy())
         if self.mode == "baseline":
             if not self._filter.calibrated:
@@ -391,7 +515,7 @@ class GradientPolicy:
                 self._tried = set()
                 self._below = 0
                 return Command(self._step(p, self._dir), note="ascend: plume found")
-            return Command(self._search.next_target(p), note="search")
+            return Command(self._search_target(inp), note="search")
         # ascend
         if not st.detected:
             self._below += 1
@@ -411,7 +535,11 @@ class GradientPolicy:
         self._dir = self._turn(p)
         return Command(self._step(p, self._dir), note=f"ascend: turn to dir {self._dir}")
 
-    def _no_evidence(self, p: np.ndarray) -> Command:
+    def _search_target(self, inp: PolicyInput) -> np.ndarray:
+        nose = nose_position(inp)
+        return ee_target_for_nose(inp, self._search.next_target(nose), self.workspace)
+
+    def _no_evidence(self, p: np.ndarray, inp: PolicyInput) -> Command:
         if self.mode == "baseline":
             self._silent += 1
             if self._silent < self.config.n_baseline:
@@ -419,5 +547,5 @@ class GradientPolicy:
             # No signal at all: search anyway; the baseline completes when samples come.
             self.mode = "search"
         if self.mode == "search":
-            return Command(self._search.next_target(p), note="search: no observations")
+            return Command(self._search_target(inp), note="search: no observations")
         return Command(self.workspace.clip(p), note="ascend: no observations, hold")

@@ -1,6 +1,6 @@
 """Tabular Expected SARSA and Q-learning on a fingertip position grid: the paper's Experiment 3.
 
-State: the fingertip's cell in a Cartesian grid over the workspace (cell centres inside the
+State: the nose's (sensors') cell in a Cartesian grid over the workspace (cell centres inside the
 :class:`Workspace` shell). Actions (7): stay, or move one cell along +x, -x, +y, -y, +z, -z;
 a move that would leave the grid's valid cells stays put. The paper's agent picks an
 *acceleration* for one second; with a state that is position only that is not Markov, so here
@@ -16,8 +16,9 @@ flags; an episode starts at a random plume time offset and walks through these s
 the reward keeps the plume's time-correlated intermittency (the aleatoric noise Expected SARSA
 is meant to cope with).
 
-Deployed, :class:`RlPolicy` looks up the greedy action for the fingertip's cell and sends the
-fingertip to the neighbouring cell's centre. Like the paper's tabular agent it does not use
+Deployed, :class:`RlPolicy` looks up the greedy action for the nose's cell (the mean sensor
+position: the grid is where odour is smelled) and moves the fingertip by what brings the nose
+to the neighbouring cell's centre. Like the paper's tabular agent it does not use
 the observations: what it knows about the plume is what training stored in the table, so it
 only transfers to worlds like the one it was trained in.
 
@@ -42,7 +43,7 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from oio_slam.control.gradient import config_from_mapping
+from oio_slam.control.gradient import config_from_mapping, ee_target_for_nose, nose_position
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
 from oio_slam.errors import ConfigError, PlumeError
 
@@ -528,8 +529,10 @@ class RlPolicy:
         self._rng = rng
 
     def act(self, inp: PolicyInput) -> Command:
-        s = self.grid.state_of(inp.world_t_ee)
+        # The grid is where the nose is (training scores odour at the cell), so the state is
+        # the nose's cell and the fingertip moves by what brings the nose to the next cell.
+        s = self.grid.state_of(nose_position(inp))
         a = greedy_action(self.q[s], self._rng)
         s2 = int(self.grid.next_state[s, a])
-        target = self.workspace.clip(self.grid.centres_m[s2])
+        target = ee_target_for_nose(inp, self.grid.centres_m[s2], self.workspace)
         return Command(target, note=f"rl: cell {s} action {a}")

@@ -268,6 +268,9 @@ def add_parser(subparsers):
                    help="grid cell size [m]")
     p.add_argument("--threshold-ppm", type=float, default=None,
                    help="in-plume threshold [ppm] (default: 10%% of the peak mean)")
+    p.add_argument("--threshold-fraction", type=float, default=EnvConfig().threshold_fraction,
+                   help="in-plume threshold as a fraction of the peak mean concentration, when "
+                   "--threshold-ppm is not given")
     p.set_defaults(func=run)
     return p
 
@@ -278,7 +281,8 @@ def run(args) -> int:
     from oio_slam.sim.scenario import load_scenario
 
     try:
-        env_config = EnvConfig(cell_m=args.cell_m, threshold_ppm=args.threshold_ppm)
+        env_config = EnvConfig(cell_m=args.cell_m, threshold_ppm=args.threshold_ppm,
+                               threshold_fraction=args.threshold_fraction)
         if args.episodes < 1 or args.steps < 1 or args.worlds < 1:
             raise ConfigError("--episodes, --steps and --worlds must be >= 1")
         if args.plume:
