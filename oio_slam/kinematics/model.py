@@ -97,7 +97,8 @@ class ArmModel:
 
     def __init__(self, urdf_path: str | Path, *, ee_frame: str, joint_names: tuple[str, ...] | None = None,
                  locked_q: dict[str, float] | None = None, tool: ToolConfig | None = None,
-                 encoder: EncoderModel | None = None, home_q_rad: np.ndarray | None = None) -> None:
+                 encoder: EncoderModel | None = None, home_q_rad: np.ndarray | None = None,
+                 facing_joint: str | None = None, facing_window_rad: float = 0.15) -> None:
         path = Path(urdf_path)
         if not path.is_file():
             raise ModelError(f"URDF {path} does not exist; pass the path of a readable .urdf file")
@@ -134,6 +135,10 @@ class ArmModel:
         self._ee_t_sensor = np.array(self.tool.ee_t_sensor_m, dtype=float)
         self.encoder = encoder or EncoderModel(drift_deg2_per_s=EncoderModel().drift_deg2_per_s[: self.n_joints]
                                                + (1e-3,) * max(0, self.n_joints - 5))
+        if facing_joint is not None and facing_joint not in self.joint_names:
+            raise ModelError(f"facing_joint {facing_joint!r} is not one of {self.joint_names}")
+        self.facing_joint = None if facing_joint is None else self.joint_names.index(facing_joint)
+        self.facing_window_rad = float(facing_window_rad)
         self.home_q_rad = (np.zeros(self.n_joints) if home_q_rad is None
                            else self.check_q(np.asarray(home_q_rad, dtype=float)))
 
@@ -142,7 +147,7 @@ class ArmModel:
     def default(cls, tool: ToolConfig | None = None) -> ArmModel:
         """The SO-101 with the default two-sensor tool."""
         return cls(so101_urdf_path(), ee_frame=SO101_EE_FRAME, joint_names=SO101_JOINTS,
-                   locked_q={"gripper": 0.0}, tool=tool)
+                   locked_q={"gripper": 0.0}, tool=tool, facing_joint="shoulder_pan")
 
     @property
     def n_joints(self) -> int:
@@ -222,9 +227,14 @@ class ArmModel:
     # ---- inverse kinematics ------------------------------------------------------------------
     def ik(self, world_t_target: np.ndarray, q0: np.ndarray | None = None, *, frame: int | str = -1,
            tol_m: float = 1e-4, max_iter: int = 200, damping: float = 1e-3, restarts: int = 8,
-           rng: np.random.Generator | None = None) -> IkResult:
+           rng: np.random.Generator | None = None, face_target: bool | None = None) -> IkResult:
         """Damped least squares to a tool-point position, within joint limits.
 
+        face_target (default: on for arms with a base yaw joint, ``facing_joint``, such as the
+        SO-101's shoulder_pan): the yaw joint is held within ``facing_window_rad`` of the
+        target's azimuth, so the arm reaches forward instead of folding back over its base
+        (the URDF has no collision model; a real arm folding over its base hits it, and the
+        paper's protocol, turning at least 180 deg to reach the source, assumes it cannot).
         Unreachable targets return the closest configuration found (reached=False, error_m > tol).
         Restarts from seeded random configurations when the first descent stalls.
         """
@@ -232,20 +242,30 @@ class ArmModel:
         if target.shape != (3,) or not np.all(np.isfinite(target)):
             raise KinematicsError(f"IK target must be a finite 3-vector [m], got {world_t_target!r}")
         self.frame_offset(frame)
-        q = self.home_q_rad.copy() if q0 is None else np.clip(self.check_q(q0, limits=False), self.lower_rad, self.upper_rad)
-        best = self._dls(target, q, frame, tol_m, max_iter, damping)
+        lower, upper = self.lower_rad.copy(), self.upper_rad.copy()
+        if (self.facing_joint is not None) if face_target is None else face_target:
+            if self.facing_joint is None:
+                raise KinematicsError("face_target needs a base yaw joint (ArmModel.facing_joint)")
+            j = self.facing_joint
+            az = math.atan2(target[1], target[0])
+            lo = min(max(az - self.facing_window_rad, self.lower_rad[j]), self.upper_rad[j])
+            hi = max(min(az + self.facing_window_rad, self.upper_rad[j]), self.lower_rad[j])
+            lower[j], upper[j] = lo, hi
+        q = self.home_q_rad.copy() if q0 is None else self.check_q(q0, limits=False)
+        q = np.clip(q, lower, upper)
+        best = self._dls(target, q, frame, tol_m, max_iter, damping, lower, upper)
         rng = rng or np.random.default_rng(0)
         tries = 0
         while best[1] > tol_m and tries < restarts:
             tries += 1
-            qr = rng.uniform(self.lower_rad, self.upper_rad)
-            cand = self._dls(target, qr, frame, tol_m, max_iter, damping)
+            qr = rng.uniform(lower, upper)
+            cand = self._dls(target, qr, frame, tol_m, max_iter, damping, lower, upper)
             if cand[1] < best[1]:
                 best = cand
         q, err, it = best
         return IkResult(q, bool(err <= tol_m), float(err), it)
 
-    def _dls(self, target, q, frame, tol_m, max_iter, damping, max_step_rad=0.3):
+    def _dls(self, target, q, frame, tol_m, max_iter, damping, lower, upper, max_step_rad=0.3):
         """One damped-least-squares descent. The damping grows with the error (Levenberg-style:
         long steps far away are shortened, the final approach is Gauss-Newton), joints at a
         limit that the step would push further out are frozen, and steps are capped at
@@ -260,14 +280,14 @@ class ArmModel:
                 return q, err_n, it
             J = self.point_jacobian(q, frame)
             g = J.T @ e
-            pinned = ((q <= self.lower_rad + 1e-9) & (g < 0)) | ((q >= self.upper_rad - 1e-9) & (g > 0))
+            pinned = ((q <= lower + 1e-9) & (g < 0)) | ((q >= upper - 1e-9) & (g > 0))
             Jf = J * ~pinned
             lam2 = damping**2 + (0.5 * err_n) ** 2
             dq = Jf.T @ np.linalg.solve(Jf @ Jf.T + lam2 * np.eye(3), e)
             n = float(np.linalg.norm(dq))
             if n > max_step_rad:
                 dq *= max_step_rad / n
-            q_new = np.clip(q + dq, self.lower_rad, self.upper_rad)
+            q_new = np.clip(q + dq, lower, upper)
             if np.allclose(q_new, q, atol=1e-12):
                 break
             q = q_new

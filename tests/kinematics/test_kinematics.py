@@ -136,10 +136,31 @@ def test_ik_reaches_random_reachable_targets_under_1mm(arm):
     for frame in (-1, 0, "nose"):
         for _ in range(15):
             target = arm.point(random_q(arm, rng), frame)
-            res = arm.ik(target, arm.home_q_rad, frame=frame, rng=rng)
+            res = arm.ik(target, arm.home_q_rad, frame=frame, rng=rng, face_target=False)
             assert res.reached, (frame, target, res.error_m)
             assert np.linalg.norm(arm.point(res.q_rad, frame) - target) < 1e-3
             assert np.all(res.q_rad >= arm.lower_rad - 1e-12) and np.all(res.q_rad <= arm.upper_rad + 1e-12)
+
+
+def test_ik_facing_target_reaches_forward_targets_and_never_folds_back(arm):
+    rng = np.random.default_rng(8)
+    n = 0
+    while n < 30:
+        q = random_q(arm, rng)
+        p = arm.point(q, "nose")
+        az = math.atan2(p[1], p[0])
+        if abs(az - q[0]) > 0.1 or np.hypot(p[0], p[1]) < 0.1:
+            continue  # a folded-back (or over-the-base) configuration: not a forward target
+        n += 1
+        res = arm.ik(p, arm.home_q_rad, frame="nose", rng=rng)
+        assert res.reached, (p, res.error_m)
+        assert abs(res.q_rad[0] - az) <= arm.facing_window_rad + 1e-9
+    # a target behind the pan range cannot be reached by folding back over the base
+    behind = arm.point(np.array([0.0, -1.7, -1.69, 0.0, 0.0]), "nose")  # folded: x < 0
+    assert behind[0] < -0.3
+    res = arm.ik(behind, arm.home_q_rad, frame="nose")
+    assert abs(res.q_rad[0] - np.clip(math.atan2(behind[1], behind[0]), arm.lower_rad[0], arm.upper_rad[0])) <= 0.16
+    assert arm.ik(behind, arm.home_q_rad, frame="nose", face_target=False).reached
 
 
 def test_ik_unreachable_returns_closest_and_says_so(arm):
