@@ -169,7 +169,7 @@ def test_simulator_survives_any_bytes(chunks):
     for c in chunks:
         out = sim.receive(c)
         ft.PacketParser().feed(out)  # whatever it answers is framed
-    # still answers properly afterwards
-    sim.faults = type(sim.faults)()
+    # still answers properly afterwards (the filler completes or breaks any partial frame)
+    sim.receive(b"\x00" * 260)
     replies = ft.PacketParser().feed(sim.receive(b"\xff" * 3 + ft.ping(2)))
     assert replies and replies[-1].servo_id == 2
