@@ -52,14 +52,29 @@ class RangeWorld:
         return tuple(out)
 
 
-def run_loop(policy, world, p0, *, steps, seed, max_move_m=0.05, empty=False):
+def fingertip_pair(p):
+    return np.array([p - OFFSET, p + OFFSET])
+
+
+def radial_nose(p):
+    """Two sensors 9 cm radially out from the fingertip and 4 cm below (SO-101-like)."""
+    az = math.atan2(p[1], p[0])
+    out = np.array([math.cos(az), math.sin(az), 0.0])
+    side = np.array([-math.sin(az), math.cos(az), 0.0])
+    c = p + 0.09 * out + np.array([0.0, 0.0, -0.04])
+    return np.array([c - 0.015 * side, c + 0.015 * side])
+
+
+def run_loop(policy, world, p0, *, steps, seed, max_move_m=0.05, empty=False,
+             sensors_of=fingertip_pair):
+    """Closed loop on a point arm; returns the nose (mean sensor) path."""
     rng = np.random.default_rng(seed)
     noise = np.random.default_rng(seed + 100)
     policy.reset(p0, rng)
     p = np.asarray(p0, float).copy()
-    path = [p.copy()]
+    path = [sensors_of(p).mean(axis=0)]
     for k in range(steps):
-        sensors = np.array([p - OFFSET, p + OFFSET])
+        sensors = sensors_of(p)
         obs = () if empty else world.observe(float(k), sensors, noise)
         cmd = policy.act(PolicyInput(k=k, t_s=float(k), world_t_ee=p.copy(),
                                      world_t_sensors=sensors, observations=obs))
@@ -67,7 +82,7 @@ def run_loop(policy, world, p0, *, steps, seed, max_move_m=0.05, empty=False):
         d = cmd.world_t_target - p
         n = np.linalg.norm(d)
         p = p + (d if n <= max_move_m else d * (max_move_m / n))
-        path.append(p.copy())
+        path.append(sensors_of(p).mean(axis=0))
     return np.array(path)
 
 
@@ -182,6 +197,16 @@ def test_reaches_source_with_noisier_ranges(seed):
     path = run_loop(BeliefMapPolicy(), world, _cyl(0.28, -1.2, 0.15), steps=70, seed=seed)
     dist = np.linalg.norm(path - src, axis=1)
     assert dist.min() < 0.10, f"closest approach {dist.min():.3f} m"
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_offset_nose_reaches_source(seed):
+    """Spheres are centred on the sensors; the nose, not the fingertip frame, goes to the fix."""
+    src = _cyl(0.30, 1.0, 0.10)
+    path = run_loop(BeliefMapPolicy(), RangeWorld(src), _cyl(0.25, -1.2, 0.2), steps=60,
+                    seed=seed, sensors_of=radial_nose)
+    dist = np.linalg.norm(path - src, axis=1)
+    assert dist.min() < 0.05, f"closest nose approach {dist.min():.3f} m"
 
 
 def test_no_signal_searches_within_workspace():

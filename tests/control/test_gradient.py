@@ -10,8 +10,12 @@ import pytest
 from oio_slam.control.gradient import (
     GradientConfig,
     GradientPolicy,
+    SensorFilters,
     SignalFilter,
+    SweepSearch,
     cylindrical_step,
+    ee_target_for_nose,
+    nose_position,
     step_signal,
 )
 from oio_slam.control.policy_base import Command, Policy, PolicyInput, Workspace
@@ -45,27 +49,44 @@ def _obs(t, c_ppm, rng, noise_db=0.3, sensor_id=0):
                        range_sigma_m=0.5, bout=False, value=c_ppm)
 
 
-def run_loop(policy, plume, p0, *, steps, seed, max_move_m=0.05, signal=True):
-    """Move the fingertip toward each target by at most max_move_m a step; return the path."""
+def radial_nose(p):
+    """Two sensors 9 cm radially out from the fingertip and 4 cm below, 3 cm apart (SO-101-like)."""
+    az = math.atan2(p[1], p[0])
+    out = np.array([math.cos(az), math.sin(az), 0.0])
+    side = np.array([-math.sin(az), math.cos(az), 0.0])
+    c = p + 0.09 * out + np.array([0.0, 0.0, -0.04])
+    return np.array([c - 0.015 * side, c + 0.015 * side])
+
+
+def run_loop(policy, plume, p0, *, steps, seed, max_move_m=0.05, signal=True, sensors_of=None,
+             alternate=False):
+    """Move the fingertip toward each target by at most max_move_m a step; return the path.
+
+    sensors_of(p) -> (S, 3) sensor positions (default: one sensor at the fingertip); the path
+    returned is the nose (mean sensor position). alternate: one sensor reports per action.
+    """
     rng = np.random.default_rng(seed)
     policy.reset(p0, rng)
     noise_rng = np.random.default_rng(seed + 1000)
+    sensors_of = sensors_of or (lambda q: q[None, :].copy())
     p = np.asarray(p0, dtype=float).copy()
-    path = [p.copy()]
+    path = [sensors_of(p).mean(axis=0)]
     for k in range(steps):
         obs = ()
+        sensors = sensors_of(p)
         if signal:
-            c = float(plume.concentration(float(k), p[None, :])[0])
-            obs = (_obs(float(k), c, noise_rng),)
+            c = plume.concentration(float(k), sensors)
+            ids = [k % len(sensors)] if alternate else range(len(sensors))
+            obs = tuple(_obs(float(k), float(c[i]), noise_rng, sensor_id=i) for i in ids)
         cmd = policy.act(PolicyInput(k=k, t_s=float(k), world_t_ee=p.copy(),
-                                     world_t_sensors=p[None, :].copy(), observations=obs))
+                                     world_t_sensors=sensors, observations=obs))
         assert isinstance(cmd, Command)
         assert cmd.world_t_target.shape == (3,)
         assert np.all(np.isfinite(cmd.world_t_target))
         d = cmd.world_t_target - p
         n = np.linalg.norm(d)
         p = p + (d if n <= max_move_m else d * (max_move_m / n))
-        path.append(p.copy())
+        path.append(sensors_of(p).mean(axis=0))
     return np.array(path)
 
 
@@ -93,6 +114,16 @@ def test_climbs_to_source_off_the_search_ring(src_cyl, seed):
     path = run_loop(GradientPolicy(), BlobPlume(src), _cyl(0.28, -1.3, 0.15), steps=90, seed=seed)
     dist = np.linalg.norm(path - src, axis=1)
     assert dist.min() < 0.10, f"closest approach {dist.min():.3f} m"
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_offset_alternating_nose_reaches_source(seed):
+    """Sensors offset from the fingertip and read in turn (as in the simulator)."""
+    src = _cyl(0.30, 0.9, 0.10)
+    path = run_loop(GradientPolicy(), BlobPlume(src), _cyl(0.25, -1.3, 0.2), steps=90, seed=seed,
+                    sensors_of=radial_nose, alternate=True)
+    dist = np.linalg.norm(path - src, axis=1)
+    assert dist.min() < 0.08, f"closest nose approach {dist.min():.3f} m"
 
 
 def test_no_signal_searches_within_workspace():
@@ -152,6 +183,78 @@ def test_signal_filter_matches_paper_rule():
         f2.update(y)
     st = f2.update(-1.0)
     assert not st.detected and not st.rising and not st.bout
+
+
+def test_bout_rule_alone_does_not_keep_direction():
+    """A decay that slows down (a MOX recovery) fires the paper's bout rule, never "rising"."""
+    f = SignalFilter(window=5, n_baseline=5, detect_margin_db=0.0)
+    for y in [-20.0] * 5:
+        f.update(y)
+    states = [f.update(-20 + 15 * math.exp(-k / 3)) for k in range(8)]  # jump, then decay
+    decay = states[5:]
+    assert any(st.bout for st in decay)
+    assert not any(st.rising for st in decay)
+
+
+def _o(sid, rssi):
+    return Observation(t_s=0.0, sensor_id=sid, rssi=rssi, range_m=1.0, range_sigma_m=1.0,
+                       bout=False, value=0.0)
+
+
+def test_sensor_filters_remove_the_offset_of_alternating_sensors():
+    rng = np.random.default_rng(0)
+    sf = SensorFilters(window=5, n_baseline=5, detect_margin_db=0.5)
+    # Clean air: sensor 0 reads -20 dB, sensor 1 -15 dB (calibration/odour offset), in turn.
+    states = [sf.update((_o(k % 2, (-20.0 if k % 2 == 0 else -15.0)
+                             + 0.1 * rng.standard_normal()),))[0] for k in range(40)]
+    assert sf.calibrated
+    assert sf.baselines[0] == pytest.approx(-20, abs=0.2)
+    assert sf.baselines[1] == pytest.approx(-15, abs=0.2)
+    assert not any(st.detected or st.rising for st in states)
+    # A single interleaved average would see the 5 dB offset as a rise or fall each action.
+    naive = SignalFilter(window=5, n_baseline=5, detect_margin_db=0.5)
+    deltas = [naive.update(-20.0 if k % 2 == 0 else -15.0).delta for k in range(20)]
+    assert max(abs(d) for d in deltas[6:]) > 0.5
+    # A real rise on both sensors is seen.
+    st = None
+    for k in range(5):
+        st, _ = sf.update((_o(k % 2, (-20.0 if k % 2 == 0 else -15.0) + 4.0 * (k + 1)),))
+    assert st.detected and st.rising
+
+
+def test_noisy_baseline_raises_the_detection_level():
+    rng = np.random.default_rng(1)
+    sf = SensorFilters(window=5, n_baseline=5, detect_margin_db=0.5, detect_sigmas=3.0)
+    noise = 2.0  # dB, like the EC regression in clean air
+    false = 0
+    for k in range(200):
+        st, _ = sf.update((_o(0, -18.0 + noise * rng.standard_normal()),))
+        false += st.detected
+    assert false <= 10, false  # a 0.5 dB margin alone would fire on a large fraction
+    for _ in range(5):
+        st, _ = sf.update((_o(0, -18.0 + 10.0),))
+    assert st.detected
+
+
+def test_sweep_reverses_when_blocked():
+    sweep = SweepSearch(WS, step_m=0.04, max_azimuth_step_rad=0.17, rings=((0.5, 0.3),))
+    p = _cyl(0.27, 0.0, 0.14)
+    sweep.reset(p, np.random.default_rng(0))
+    d0 = sweep.direction
+    for _ in range(3):  # the caller's clip keeps the point where it is
+        sweep.next_target(p)
+    assert sweep.direction != d0
+
+
+def test_nose_helpers():
+    ee = np.array([0.2, 0.0, 0.2])
+    sensors = np.array([[0.29, -0.01, 0.16], [0.29, 0.01, 0.16]])
+    inp = PolicyInput(k=0, t_s=0.0, world_t_ee=ee, world_t_sensors=sensors)
+    assert np.allclose(nose_position(inp), [0.29, 0.0, 0.16])
+    tgt = ee_target_for_nose(inp, np.array([0.30, 0.0, 0.16]), WS)
+    assert np.allclose(tgt, [0.21, 0.0, 0.2])
+    nan_inp = PolicyInput(k=0, t_s=0.0, world_t_ee=ee, world_t_sensors=np.full((2, 3), np.nan))
+    assert np.allclose(nose_position(nan_inp), ee)
 
 
 def test_step_signal_means_usable():

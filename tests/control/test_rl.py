@@ -312,6 +312,11 @@ def test_rl_policy_follows_table_and_ignores_empty_observations():
     expect = g.centres_m[g.next_state[s, 5]]
     assert np.allclose(cmd.world_t_target, WS.clip(expect))
     assert not cmd.done
+    # The state is the nose's cell: with sensors 5 cm out from the fingertip, the fingertip
+    # moves by what brings the nose to the next cell.
+    ee = p - np.array([0.0, 0.05, 0.0])
+    cmd = policy.act(PolicyInput(k=1, t_s=1.0, world_t_ee=ee, world_t_sensors=p[None]))
+    assert np.allclose(cmd.world_t_target, WS.clip(ee + (expect - p)))
     with pytest.raises(ConfigError):
         RlPolicy(np.zeros((3, 7)), g)
 
