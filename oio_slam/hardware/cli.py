@@ -64,8 +64,8 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
         print(f"oio-slam hw scan: no servo answered on {args.port} at {args.baud} baud: check "
               "power, wiring and the baud rate", file=err)
         return 1
-    print(f"{'id':>3}  {'model':>6}  {'position':>8}  status", file=out)
+    print(f"{'id':>3}  {'model':<14}  {'position':>8}  status", file=out)
     for s in found:
         model = f"{s.model}" + (" (STS3215)" if s.model == STS3215_MODEL else "")
-        print(f"{s.servo_id:>3}  {model:>6}  {s.position:>8}  0x{s.error:02X}", file=out)
+        print(f"{s.servo_id:>3}  {model:<14}  {s.position:>8}  0x{s.error:02X}", file=out)
     return 0
