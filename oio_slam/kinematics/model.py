@@ -141,6 +141,8 @@ class ArmModel:
         self.facing_window_rad = float(facing_window_rad)
         self.home_q_rad = (np.zeros(self.n_joints) if home_q_rad is None
                            else self.check_q(np.asarray(home_q_rad, dtype=float)))
+        if self.facing_joint is not None:
+            self._init_facing()
 
     # ---- construction ------------------------------------------------------------------------
     @classmethod
@@ -247,9 +249,9 @@ class ArmModel:
             if self.facing_joint is None:
                 raise KinematicsError("face_target needs a base yaw joint (ArmModel.facing_joint)")
             j = self.facing_joint
-            az = math.atan2(target[1], target[0])
-            lo = min(max(az - self.facing_window_rad, self.lower_rad[j]), self.upper_rad[j])
-            hi = max(min(az + self.facing_window_rad, self.upper_rad[j]), self.lower_rad[j])
+            q_face = self.facing_angle(target)
+            lo = min(max(q_face - self.facing_window_rad, self.lower_rad[j]), self.upper_rad[j])
+            hi = max(min(q_face + self.facing_window_rad, self.upper_rad[j]), self.lower_rad[j])
             lower[j], upper[j] = lo, hi
         q = self.home_q_rad.copy() if q0 is None else self.check_q(q0, limits=False)
         q = np.clip(q, lower, upper)
@@ -264,6 +266,29 @@ class ArmModel:
                 best = cand
         q, err, it = best
         return IkResult(q, bool(err <= tol_m), float(err), it)
+
+    def _init_facing(self) -> None:
+        """Calibrate the yaw joint's facing map: q_yaw = sign * (azimuth about its axis - az0)."""
+        j = self.facing_joint
+        q = self.home_q_rad.copy()
+        pin.forwardKinematics(self.model, self.data, q)
+        self._facing_axis_xy = np.array(self.data.oMi[j + 1].translation[:2])
+        def az(qj: float) -> float:
+            qq = q.copy()
+            qq[j] = qj
+            p = self.point(qq, "nose")[:2] - self._facing_axis_xy
+            return math.atan2(p[1], p[0])
+        self._facing_az0 = az(0.0)
+        d = az(0.1) - self._facing_az0
+        self._facing_sign = 1.0 if math.remainder(d, 2 * math.pi) > 0 else -1.0
+
+    def facing_angle(self, world_t_target: np.ndarray) -> float:
+        """Yaw joint angle [rad] that turns the arm's plane toward world_t_target (3,)."""
+        if self.facing_joint is None:
+            raise KinematicsError("this arm has no facing joint")
+        p = np.asarray(world_t_target, dtype=float)[:2] - self._facing_axis_xy
+        az = math.atan2(p[1], p[0])
+        return self._facing_sign * math.remainder(az - self._facing_az0, 2 * math.pi)
 
     def _dls(self, target, q, frame, tol_m, max_iter, damping, lower, upper, max_step_rad=0.3):
         """One damped-least-squares descent. The damping grows with the error (Levenberg-style:

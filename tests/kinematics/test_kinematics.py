@@ -148,19 +148,25 @@ def test_ik_facing_target_reaches_forward_targets_and_never_folds_back(arm):
     while n < 30:
         q = random_q(arm, rng)
         p = arm.point(q, "nose")
-        az = math.atan2(p[1], p[0])
-        if abs(az - q[0]) > 0.1 or np.hypot(p[0], p[1]) < 0.1:
+        if abs(arm.facing_angle(p) - q[0]) > 0.1 or np.hypot(p[0], p[1]) < 0.1:
             continue  # a folded-back (or over-the-base) configuration: not a forward target
         n += 1
         res = arm.ik(p, arm.home_q_rad, frame="nose", rng=rng)
         assert res.reached, (p, res.error_m)
-        assert abs(res.q_rad[0] - az) <= arm.facing_window_rad + 1e-9
+        assert abs(res.q_rad[0] - arm.facing_angle(p)) <= arm.facing_window_rad + 1e-9
     # a target behind the pan range cannot be reached by folding back over the base
     behind = arm.point(np.array([0.0, -1.7, -1.69, 0.0, 0.0]), "nose")  # folded: x < 0
     assert behind[0] < -0.3
     res = arm.ik(behind, arm.home_q_rad, frame="nose")
-    assert abs(res.q_rad[0] - np.clip(math.atan2(behind[1], behind[0]), arm.lower_rad[0], arm.upper_rad[0])) <= 0.16
+    assert abs(res.q_rad[0] - np.clip(arm.facing_angle(behind), arm.lower_rad[0], arm.upper_rad[0])) <= 0.16
+    assert not res.reached
     assert arm.ik(behind, arm.home_q_rad, frame="nose", face_target=False).reached
+
+
+def test_facing_angle_turns_the_arm_plane_toward_the_target(arm):
+    for pan in (-1.5, -0.4, 0.0, 0.7, 1.8):
+        q = np.array([pan, 0.3, -0.2, 0.1, 0.0])
+        assert arm.facing_angle(arm.point(q, "nose")) == pytest.approx(pan, abs=0.02)
 
 
 def test_ik_unreachable_returns_closest_and_says_so(arm):
