@@ -90,7 +90,8 @@ class BatchEstimator:
         live = [j for j in self._online.manager.live_landmarks() if res.values.exists(L(j))]
         covs: dict[int, np.ndarray] = {}
         try:
-            marg = gtsam.Marginals(g, res.values)
+            # linearise here (Python-owned Values: no per-factor copy), then marginals
+            marg = gtsam.Marginals(g.linearize(res.values), res.values)
             for j in live:
                 covs[j] = np.asarray(marg.marginalCovariance(L(j)))
         except RuntimeError as e:

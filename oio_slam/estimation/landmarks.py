@@ -96,6 +96,7 @@ class LandmarkManager:
         self._last_positions: dict[int, np.ndarray] | None = None
         self._leader: dict[int, int] = {}
         self._pool_new = 0  # entries since the last initialisation attempt
+        self._retry_after = 1
 
     # -- queries ---------------------------------------------------------------------------
     def live_landmarks(self) -> list[int]:
@@ -155,9 +156,11 @@ class LandmarkManager:
     def try_spawn(self, n: float) -> Spawn | None:
         """Multilaterate the pool; a new group if its spheres agree (see module docstring)."""
         cfg = self._cfg
-        if len(self._pool) < cfg.init_min_observations or self._pool_new == 0:
+        if len(self._pool) < cfg.init_min_observations or self._pool_new < self._retry_after:
             return None
-        self._pool_new = 0  # retry only once new spheres arrive
+        # after a failed attempt, retry once a few new spheres arrived (bounded cost per step)
+        self._pool_new = 0
+        self._retry_after = 1
         if len(self.live_landmarks()) >= cfg.max_landmarks:
             return None
         entries = tuple(self._pool)
@@ -211,6 +214,7 @@ class LandmarkManager:
         grp = _Group(g, [h.j for h in hyps], [e.position_m for e in entries], list(rssi))
         self._groups[g] = grp
         self._pool.clear()
+        self._retry_after = 1
         logger.info(
             "landmark group %d started from %d spheres: %d hypotheses %s",
             g, len(entries), len(hyps), [np.round(h.position_m, 3).tolist() for h in hyps],
