@@ -33,6 +33,11 @@ def _csv_choice(choices: tuple[str, ...]):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from oio_slam.control import train as train_mod
+    from oio_slam.hardware import cli as hw_cli
+    from oio_slam.viz import add_rerun_args
+    from oio_slam.viz import commands as view_commands
+
     p = argparse.ArgumentParser(prog="oio-slam", description="Olfactory inertial odometry: find an odour source with a robot arm.")
     p.add_argument("--version", action="version", version=f"oio-slam {__version__}")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
@@ -45,7 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--scenario", type=Path, help="scenario TOML (default: the paper's protocol on the SO-101)")
     r.add_argument("--plume", metavar="MODULE:FACTORY", help="external plume model: factory(seed) -> PlumeModel")
     r.add_argument("--log", type=Path, metavar="PATH.mcap", help="write the trial log (MCAP)")
-    r.add_argument("--rrd", type=Path, metavar="PATH.rrd", help="write a rerun recording")
+    add_rerun_args(r)
     r.add_argument("--json", type=Path, metavar="PATH", help="write the trial summary JSON ('-' for stdout)")
     r.add_argument("--arm", metavar="URL", help="real arm, e.g. serial:///dev/ttyACM0")
     r.add_argument("--nose", metavar="URL", help="real sensor board, e.g. serial:///dev/ttyUSB0")
@@ -57,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("log", type=Path, metavar="LOG.mcap")
     rp.add_argument("--estimator", choices=("isam2", "batch", "ekf"), default="isam2")
     rp.add_argument("--json", type=Path, metavar="PATH")
-    rp.add_argument("--rrd", type=Path, metavar="PATH.rrd")
+    add_rerun_args(rp)
     rp.add_argument("--tum", type=Path, metavar="PATH", help="write the fingertip trajectory (TUM format)")
 
     b = sub.add_parser("bench", help="the paper's experiment grid: algorithms x sensors x trials")
@@ -77,20 +82,10 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("path", nargs="?", default="Plaza1", help="Plaza1 / Plaza2, or PlazaN_.mat, or PlazaN_DR.txt")
     pl.add_argument("--json", type=Path, metavar="PATH")
 
-    t = sub.add_parser("train", help="train the RL baseline (Expected SARSA and Q-learning)")
-    t.add_argument("--out", type=Path, default=Path("out/rl"))
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--episodes", type=int, default=1000)
-    t.add_argument("--steps", type=int, default=100)
-    t.add_argument("--sensor", choices=SENSORS, default="mox")
-    t.add_argument("--plume", metavar="MODULE:FACTORY")
+    train_mod.add_parser(sub)
+    hw_cli.add_parser(sub)
 
-    hw = sub.add_parser("hw", help="hardware utilities")
-    hsub = hw.add_subparsers(dest="hw_command", required=True, metavar="HWCOMMAND")
-    sc = hsub.add_parser("scan", help="list servos on a Feetech bus (id, model, position)")
-    sc.add_argument("--port", required=True, metavar="URL")
-    sc.add_argument("--baud", type=int, default=1_000_000)
-    sc.add_argument("--ids", default="0-252", help="id range to ping, e.g. 1-6")
+    view_commands.add_view_parser(sub)
 
     lg = sub.add_parser("log", help="trial log utilities")
     lsub = lg.add_subparsers(dest="log_command", required=True, metavar="LOGCOMMAND")
@@ -118,14 +113,6 @@ def _setup_logging(verbosity: int) -> None:
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
 
 
-def _parse_ids(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out.extend(range(int(lo), int(hi or lo) + 1))
-    return out
-
-
 def dispatch(args: argparse.Namespace) -> int:
     if args.command == "run":
         from oio_slam.app import run_command
@@ -149,11 +136,13 @@ def dispatch(args: argparse.Namespace) -> int:
         return 0
     if args.command == "train":
         from oio_slam.app import train_command
-        train_command(args)
-        return 0
+        return train_command(args)
     if args.command == "hw":
         from oio_slam.app import hw_scan_command
-        return hw_scan_command(args.port, args.baud, _parse_ids(args.ids))
+        return hw_scan_command(args)
+    if args.command == "view":
+        from oio_slam.viz.commands import run_view
+        return run_view(args)
     if args.command == "log":
         from oio_slam.app import log_command
         return log_command(args)

@@ -1,0 +1,180 @@
+"""One simulated (or hardware) trial, assembled from the parts: the application layer behind
+``oio-slam run`` and each cell of ``oio-slam bench``.
+
+A trial = world (SimWorld, or serial devices) + frontend + estimator (isam2/ekf only) +
+policy, run by :func:`oio_slam.control.loop.run_trial`, scored against ground truth when
+there is some, and summarised with the keys of ARCHITECTURE.md section 3 [contract].
+
+Success is scored on the **sensors** (the nearest one within success_radius_m of the target),
+as in the paper ("moves the sensor within 10 centimeters") and issue 3; the contract's
+wording says "fingertip": in the paper the sensors *are* the fingertip tool, and our
+fingertip frame sits 100 mm behind them, so scoring that frame would demand the sensors
+overshoot the source. ``final_distance_m`` is measured the same way; the fingertip-frame
+distance is reported beside it as ``final_fingertip_distance_m``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from oio_slam.control.loop import LoopConfig, StepRecord, Truth, TrialOutcome, oracle_time_s, run_trial
+from oio_slam.control.policy_base import Policy, Workspace
+from oio_slam.errors import ConfigError
+from oio_slam.estimation import EstimatorConfig, make_estimator
+from oio_slam.frontend import Frontend, FrontendConfig, MoxBaselineConfig
+from oio_slam.frontend.rssi import LogDistanceModel
+from oio_slam.kinematics import ArmModel, MotionLimits
+
+logger = logging.getLogger(__name__)
+
+ESTIMATOR_POLICIES = ("isam2", "ekf")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TrialSpec:
+    """What one trial runs: policy, sensor kind, seed, world (scenario / external plume)."""
+
+    algo: str = "isam2"
+    sensor: str = "mox"
+    seed: int = 0
+    scenario: str | None = None
+    plume: str | None = None
+    rl_model: str | None = None
+    time_limit_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.algo not in ("isam2", "ekf", "gradient", "beliefmap", "rl"):
+            raise ConfigError(f"unknown algo {self.algo!r}; choose isam2, ekf, gradient, beliefmap or rl")
+        if self.sensor not in ("mox", "ec"):
+            raise ConfigError(f"unknown sensor {self.sensor!r}; choose mox or ec")
+
+
+def load_range_model(kind: str) -> LogDistanceModel:
+    """The log-distance model calibrated on the simulator for this sensor kind
+    (oio_slam/data/calibration/<kind>.toml, written by scripts/calibrate_sim.py)."""
+    from oio_slam.frontend.rssi import LogDistanceFit
+
+    ref = resources.files("oio_slam") / "data" / "calibration" / f"{kind}.toml"
+    if not ref.is_file():
+        logger.warning("no calibration for %s: using the default range model", kind)
+        return LogDistanceModel()
+    fit = LogDistanceFit.from_toml(ref.read_text())
+    return fit.to_model()
+
+
+def frontend_config(kind: str) -> FrontendConfig:
+    """Simulation frontend: warm-up done (the paper starts after it), per-unit clean-air
+    baseline from the first samples (the trial starts off-plume), calibrated range model."""
+    return FrontendConfig.for_simulation(kind, mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10),
+                                         rssi=load_range_model(kind))
+
+
+def estimator_config(arm_model: ArmModel, range_model: LogDistanceModel) -> EstimatorConfig:
+    return EstimatorConfig(ee_T_sensor=arm_model.ee_T_sensor, path_loss_n=range_model.n,
+                           rssi_sigma_db=range_model.sigma_db)
+
+
+def workspace_for(arm_model: ArmModel) -> Workspace:
+    j = arm_model.facing_joint if arm_model.facing_joint is not None else 0
+    # SO-101: the tool's azimuth is -shoulder_pan; keep the workspace inside the pan range
+    lim = float(min(abs(arm_model.lower_rad[j]), abs(arm_model.upper_rad[j])))
+    return Workspace(azimuth_min_rad=-lim, azimuth_max_rad=lim)
+
+
+def make_policy(spec: TrialSpec, arm_model: ArmModel, range_model: LogDistanceModel) -> Policy:
+    ws = workspace_for(arm_model)
+    if spec.algo in ESTIMATOR_POLICIES:
+        from oio_slam.control.seeker import LandmarkSeeker, SeekerConfig
+
+        return LandmarkSeeker(spec.algo, SeekerConfig(path_loss_n=range_model.n, rssi_sigma_db=range_model.sigma_db), ws)
+    if spec.algo == "gradient":
+        from oio_slam.control.gradient import GradientPolicy
+
+        return GradientPolicy(workspace=ws)
+    if spec.algo == "beliefmap":
+        from oio_slam.control.beliefmap import BeliefMapPolicy
+
+        return BeliefMapPolicy(workspace=ws)
+    from oio_slam.control.rl import load_or_train_policy
+
+    return load_or_train_policy(spec.rl_model, sensor=spec.sensor, workspace=ws)
+
+
+def summary_dict(spec: TrialSpec, outcome: TrialOutcome, *, time_limit_s: float, success_radius_m: float,
+                 oracle_s: float | None, extra: dict | None = None) -> dict:
+    """The trial summary JSON [contract: ARCHITECTURE.md section 3], plus diagnostics."""
+    def num(x):
+        return None if x is None or not math.isfinite(x) else float(x)
+
+    out = {
+        "algo": spec.algo, "sensor": spec.sensor, "seed": spec.seed,
+        "success": bool(outcome.success),
+        "time_to_localize_s": num(outcome.time_to_localize_s),
+        "time_limit_s": float(time_limit_s), "success_radius_m": float(success_radius_m),
+        "final_distance_m": num(outcome.final_distance_m),
+        "landmark_error_m": num(outcome.landmark_error_m),
+        "landmark_sigma_m": num(outcome.landmark_sigma_m),
+        "n_steps": int(outcome.n_steps), "wall_s": float(outcome.wall_s),
+        "oracle_time_s": num(oracle_s),
+        "reason": outcome.reason,
+        "declared_found_s": num(outcome.declared_found_s),
+        "n_landmarks": 0 if outcome.final_bank is None else len(outcome.final_bank.landmarks),
+    }
+    out.update(extra or {})
+    return out
+
+
+def run_sim_trial(spec: TrialSpec, *, on_step: Callable[[StepRecord], None] | None = None,
+                  on_world: Callable[[object], None] | None = None,
+                  progress: Callable[[float], None] | None = None) -> dict:
+    """Run one simulated trial and return its summary dict."""
+    from oio_slam.sim.scenario import load_scenario
+    from oio_slam.sim.world import SimWorld
+
+    scenario = load_scenario(spec.scenario or "default").with_sensor(spec.sensor)
+    if spec.time_limit_s is not None:
+        scenario = replace(scenario, protocol=replace(scenario.protocol, time_limit_s=float(spec.time_limit_s)))
+    arm_model = ArmModel.default()
+    world = SimWorld(scenario, spec.seed, plume=spec.plume, arm_model=arm_model)
+    if on_world is not None:
+        on_world(world)
+    fe_cfg = frontend_config(spec.sensor)
+    frontend = Frontend(fe_cfg)
+    estimator = (make_estimator(spec.algo, estimator_config(arm_model, fe_cfg.rssi))
+                 if spec.algo in ESTIMATOR_POLICIES else None)
+    policy = make_policy(spec, arm_model, fe_cfg.rssi)
+    proto = scenario.protocol
+    loop_cfg = LoopConfig(time_limit_s=proto.time_limit_s, success_radius_m=proto.success_radius_m,
+                          sensing_period_s=scenario.nose.sensing_period_s,
+                          score_dt_s=max(proto.dt_s, min(0.05, scenario.nose.sensing_period_s)))
+
+    def observe(samples):
+        return frontend.feed_many(samples) + frontend.flush()
+
+    truth = Truth(world.truth.target_m, lambda: world.true_positions()[1:])
+    q_start = world.arm.read().q_rad
+    rng = np.random.default_rng(np.random.SeedSequence([spec.seed, 7]))
+    try:
+        outcome = run_trial(arm=world.arm, nose=world.nose, clock=world.clock, arm_model=arm_model,
+                            observe=observe, policy=policy, estimator=estimator, config=loop_cfg, rng=rng,
+                            truth=truth, on_step=on_step, progress=progress)
+    finally:
+        world.close()
+    oracle = oracle_time_s(arm_model, q_start, world.truth.target_m, limits=MotionLimits(),
+                           success_radius_m=proto.success_radius_m, time_limit_s=proto.time_limit_s)
+    extra = {
+        "final_fingertip_distance_m": float(np.linalg.norm(world.true_positions()[0] - world.truth.target_m)),
+        "min_sensor_distance_m": float(world.min_sensor_distance_m),
+        "frontend_dropped": int(frontend.stats.dropped),
+        "ik_unreached": int(outcome.counters.get("ik_unreached", 0)),
+        "source_m": [float(x) for x in world.truth.target_m],
+    }
+    return summary_dict(spec, outcome, time_limit_s=proto.time_limit_s, success_radius_m=proto.success_radius_m,
+                        oracle_s=oracle, extra=extra)
