@@ -101,14 +101,56 @@ def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[fl
     return times
 
 
+def nees_figures(n_trials: int) -> dict:
+    """NEES of the best landmark over seeded synthetic trials, for each estimator and noise."""
+    from oio_slam.estimation import make_estimator
+
+    out = {}
+    for sigma_db, n_steps in ((1.0, 30), (2.0, 30), (1.0, 60), (2.0, 60), (3.0, 60)):
+        for name in ("isam2", "batch", "ekf"):
+            vals, errs = [], []
+            for seed in range(n_trials):
+                tc = SyntheticTrialConfig(n_steps=n_steps, rssi_sigma_db=sigma_db)
+                tr = make_trial(tc, np.random.default_rng(50_000 + seed))
+                est = make_estimator(name, EstimatorConfig(**estimator_config_kwargs(tc)))
+                for s in tr.steps:
+                    est.add_step(s)
+                b = est.bank().best()
+                if b is None:
+                    vals.append(math.inf)
+                    continue
+                e = b.position_m - tr.sources_m[0]
+                vals.append(float(e @ np.linalg.solve(b.covariance_m2, e)))
+                errs.append(float(np.linalg.norm(e)))
+            v = np.array(vals)
+            key = f"{name}_sigma{sigma_db:g}dB_{n_steps}steps"
+            out[key] = {
+                "trials": n_trials, "no_landmark": int(np.sum(~np.isfinite(v))),
+                "nees_mean": float(np.mean(v[np.isfinite(v)])), "nees_median": float(np.median(v)),
+                "frac_below_chi2_3_95": float(np.mean(v < 7.815)),
+                "error_median_m": float(np.median(errs)) if errs else None,
+            }
+            r = out[key]
+            print(f"NEES {key}: mean {r['nees_mean']:.2f} median {r['nees_median']:.2f} "
+                  f"(chi2(3): 3.00, 2.37) below 7.81: {r['frac_below_chi2_3_95']:.2f} (0.95) "
+                  f"error median {r['error_median_m']:.3f} m, no landmark {r['no_landmark']}", flush=True)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[600, 10000])
     ap.add_argument("--sources", type=int, nargs="+", default=[1, 5])
     ap.add_argument("--budget-s", type=float, default=60.0)
     ap.add_argument("--out", default="out/bench/estimation.json")
+    ap.add_argument("--nees", type=int, default=0, help="also run N seeded NEES trials per setting")
+    ap.add_argument("--only-nees", action="store_true")
     args = ap.parse_args()
     results: dict = {"cases": [], "machine_note": "2 shared cores; wall times"}
+    if args.nees or args.only_nees:
+        results["nees"] = nees_figures(args.nees or 50)
+    if args.only_nees:
+        args.sizes = []
     for n in args.sizes:
         for ns in args.sources:
             tc = trial_config(n, ns)
@@ -155,7 +197,7 @@ def main() -> int:
                 + (f" | batch LM {case['batch']['lm_s']:.1f} s (+marginals {case['batch']['lm_plus_marginals_s']:.1f} s)" if "batch" in case else ""),
                 flush=True,
             )
-    out = Path(args.out)
+    out = Path(args.out if not args.only_nees else str(Path(args.out).with_name("estimation_nees.json")))
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {out}")

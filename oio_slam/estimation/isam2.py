@@ -108,6 +108,8 @@ class Isam2Estimator:
         self._chunk_rows: dict[int, tuple[list[np.ndarray], list[float]]] = {}
         self._chunk: dict[int, tuple[int, gtsam.NonlinearFactor]] = {}  # j -> iSAM2 index, factor
         self._pending_chunks: list[tuple[int, int, gtsam.NonlinearFactor]] = []
+        self._rssi_meta: dict[int, tuple[int, int, int, float]] = {}  # id(factor) -> k, j, i, rssi
+        self._chunk_meta: dict[int, int] = {}  # id(chunk factor) -> j
         self._unfrozen: list[int] = []  # pose indices k with RSSI factors still in iSAM2
         self.n_frozen_poses = 0
 
@@ -140,6 +142,7 @@ class Isam2Estimator:
 
     def _add_rssi(self, graph: gtsam.NonlinearFactorGraph, k: int, j: int, i: int, rssi: float) -> None:
         f = self._rssi(k, j, i, rssi)
+        self._rssi_meta[id(f)] = (k, j, i, rssi)
         self._pending.append((graph.size(), k, j, i, rssi, f))
         self._add(graph, f, j)
 
@@ -194,9 +197,11 @@ class Isam2Estimator:
             for j in self.manager.record(g, p, obs.rssi):
                 self._add_rssi(graph, k, j, obs.sensor_id, obs.rssi)
 
+        # freeze before spawning: a new landmark's chunk must be the only one this update
+        remove: list[int] = self._freeze(graph, t) if math.isfinite(cfg.window_s) else []
         spawn = self.manager.try_spawn(n)
         if spawn is not None:
-            self._add_spawn(spawn, graph, values, k, t)
+            remove += self._add_spawn(spawn, graph, values, k, t)
 
         for j in self.manager.live_landmarks():
             stamps[L(j)] = t
@@ -204,7 +209,6 @@ class Isam2Estimator:
         if cfg.estimate_n and (self._est.exists(N_KEY) or values.exists(N_KEY)):
             stamps[N_KEY] = t
 
-        remove = self._freeze(graph, t) if math.isfinite(cfg.window_s) else []
         self._update(graph, values, stamps, remove)
         self._last_k, self._last_t = k, t
         self.counters.n_steps += 1
@@ -216,8 +220,11 @@ class Isam2Estimator:
                 f for f in self._window_factors if all(self._est.exists(key) for key in f.keys())
             ]
 
-    def _add_spawn(self, spawn: Spawn, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int, t: float) -> None:
+    def _add_spawn(self, spawn: Spawn, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int, t: float) -> list[int]:
+        """New landmarks with loose priors and the readings that started them: on their poses
+        while those are young, else (pose frozen or gone) as chunk rows at their positions."""
         cfg = self.config
+        remove: list[int] = []
         if cfg.estimate_n and not self._est.exists(N_KEY) and not values.exists(N_KEY):
             values.insert(N_KEY, np.array([cfg.path_loss_n]))
             self._add(graph, gtsam.PriorFactorVector(N_KEY, np.array([cfg.path_loss_n]), gtsam.noiseModel.Isotropic.Sigma(1, cfg.n_prior_sigma)), None)
@@ -231,10 +238,17 @@ class Isam2Estimator:
                 self.recorded_initial.insert(A(h.j), np.array([h.source_strength]))
             self._add(graph, gtsam.PriorFactorPoint3(L(h.j), h.position_m, gtsam.noiseModel.Isotropic.Sigma(3, cfg.landmark_prior_sigma_m)), h.j)
             self._add(graph, gtsam.PriorFactorVector(A(h.j), np.array([h.source_strength]), gtsam.noiseModel.Isotropic.Sigma(1, cfg.strength_prior_sigma_db)), h.j)
+            old_pos, old_z = [], []
             for e in spawn.entries:
-                alive = e.k == k or (self._est.exists(X(e.k)) and t - e.t_s < 0.8 * self._lag)
-                if alive:
+                young = e.k == k or (self._est.exists(X(e.k)) and t - e.t_s < 0.4 * self._lag)
+                if young:
                     self._add_rssi(graph, e.k, h.j, e.i, e.rssi)
+                else:
+                    old_pos.append(e.position_m)
+                    old_z.append(e.rssi)
+            if old_pos:
+                remove += self._extend_chunk(graph, h.j, old_pos, old_z)
+        return remove
 
     def _freeze(self, graph: gtsam.NonlinearFactorGraph, t: float) -> list[int]:
         """Move the RSSI readings of poses older than half the window into chunk factors on
@@ -260,23 +274,35 @@ class Isam2Estimator:
         self._unfrozen = [k for k in self._unfrozen if k not in due_set]
         self.n_frozen_poses += len(due)
         removed = {id(f) for f in self._factors_by_index(remove)}
+        for fid in removed:
+            self._rssi_meta.pop(fid, None)
         self._window_factors = [f for f in self._window_factors if id(f) not in removed]
         for j, (pos, z) in rows.items():
-            allpos, allz = self._chunk_rows.setdefault(j, ([], []))
-            allpos.extend(pos)
-            allz.extend(z)
-            old = self._chunk.pop(j, None)
-            if old is not None:  # one chunk factor per landmark: replace it by a longer one
-                remove.append(old[0])
-                self._window_factors = [f for f in self._window_factors if f is not old[1]]
-            f = rssi_batch_factor(
-                L(j), A(j), np.array(allpos), np.array(allz), cfg.rssi_sigma_db,
-                n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
-                kernel=cfg.robust_kernel, kernel_k=cfg.robust_k, min_range_m=cfg.min_range_m,
-            )
-            self._pending_chunks.append((graph.size(), j, f))
-            graph.add(f)
-            self._window_factors.append(f)
+            remove += self._extend_chunk(graph, j, pos, z)
+        return remove
+
+    def _extend_chunk(self, graph: gtsam.NonlinearFactorGraph, j: int, pos: list[np.ndarray], z: list[float]) -> list[int]:
+        """Append readings to landmark j's chunk factor (one per landmark, replaced by a longer
+        one); returns the iSAM2 index of the factor it replaces, if any."""
+        cfg = self.config
+        allpos, allz = self._chunk_rows.setdefault(j, ([], []))
+        allpos.extend(pos)
+        allz.extend(z)
+        remove = []
+        old = self._chunk.pop(j, None)
+        if old is not None:
+            remove.append(old[0])
+            self._chunk_meta.pop(id(old[1]), None)
+            self._window_factors = [f for f in self._window_factors if f is not old[1]]
+        f = rssi_batch_factor(
+            L(j), A(j), np.array(allpos), np.array(allz), cfg.rssi_sigma_db,
+            n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
+            kernel=cfg.robust_kernel, kernel_k=cfg.robust_k, min_range_m=cfg.min_range_m,
+        )
+        self._pending_chunks.append((graph.size(), j, f))
+        self._chunk_meta[id(f)] = j
+        graph.add(f)
+        self._window_factors.append(f)
         return remove
 
     def _factors_by_index(self, idx: list[int]) -> list[gtsam.NonlinearFactor]:
@@ -291,19 +317,7 @@ class Isam2Estimator:
         try:
             self._smoother_update(graph, values, stamps, remove)
             self._est = self._smoother.calculateEstimate()
-            if math.isfinite(self.config.window_s):
-                new_idx = self._smoother.getISAM2Result().getNewFactorsIndices()
-                ks = set()
-                for pos, k, j, i, rssi, f in pending:
-                    idx = int(new_idx[pos])
-                    self._rssi_index.setdefault(k, []).append((idx, j, i, rssi))
-                    self._removed_cache[idx] = f
-                    ks.add(k)
-                for pos, j, f in chunks:
-                    self._chunk[j] = (int(new_idx[pos]), f)
-                for k in sorted(ks - set(self._unfrozen)):
-                    self._unfrozen.append(k)
-                self._unfrozen.sort()
+            self._register(pending, chunks)
             return
         except RuntimeError as e:
             self.counters.n_failures += 1
@@ -318,6 +332,21 @@ class Isam2Estimator:
                 "check the observations and the landmark priors"
             ) from cause
 
+    def _register(self, pending: list, chunks: list) -> None:
+        """Remember the iSAM2 indices of the RSSI and chunk factors just added (for freezing)."""
+        if not math.isfinite(self.config.window_s):
+            return
+        new_idx = self._smoother.getISAM2Result().getNewFactorsIndices()
+        ks = set()
+        for pos, k, j, i, rssi, f in pending:
+            idx = int(new_idx[pos])
+            self._rssi_index.setdefault(k, []).append((idx, j, i, rssi))
+            self._removed_cache[idx] = f
+            ks.add(k)
+        for pos, j, f in chunks:
+            self._chunk[j] = (int(new_idx[pos]), f)
+        self._unfrozen = sorted(set(self._unfrozen) | ks)
+
     def _rebuild(self, new_values: gtsam.Values, stamps: dict[int, float]) -> None:
         """A fresh smoother from the recorded factors over the live keys, at the last good
         estimate, with weak priors on the new keys and on the carried-over landmarks."""
@@ -328,30 +357,50 @@ class Isam2Estimator:
                 if not values.exists(key):
                     _copy_value(src, values, key)
         graph = gtsam.NonlinearFactorGraph()
+        graph_factors = []
         for f in self._window_factors:
             if all(values.exists(key) for key in f.keys()):
                 graph.add(f)
+                graph_factors.append(f)
         weak_pose = gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
+        # the window's oldest pose carried the marginalised past: anchor it at its estimate
+        pose_ks = [gtsam.Symbol(key).index() for key in values.keys() if chr(gtsam.Symbol(key).chr()) == "x"]
+        if pose_ks and math.isfinite(cfg.window_s):
+            k0 = min(pose_ks)
+            f0 = pose_prior_factor(X(k0), values.atPose3(X(k0)), cfg.prior_rot_sigma_rad, cfg.prior_trans_sigma_m)
+            graph.add(f0)
+            graph_factors.append(f0)
         for key in values.keys():
             c = chr(gtsam.Symbol(key).chr())
             if c == "x" and new_values.exists(key):
-                graph.add(gtsam.PriorFactorPose3(key, values.atPose3(key), weak_pose))
+                f = gtsam.PriorFactorPose3(key, values.atPose3(key), weak_pose)
             elif c == "l":
-                graph.add(gtsam.PriorFactorPoint3(key, values.atPoint3(key), gtsam.noiseModel.Isotropic.Sigma(3, cfg.landmark_prior_sigma_m)))
+                f = gtsam.PriorFactorPoint3(key, values.atPoint3(key), gtsam.noiseModel.Isotropic.Sigma(3, cfg.landmark_prior_sigma_m))
+            else:
+                continue
+            graph.add(f)
+            graph_factors.append(f)
         all_stamps = {key: self._t_of_k.get(gtsam.Symbol(key).index(), self._last_t or 0.0) for key in values.keys() if chr(gtsam.Symbol(key).chr()) == "x"}
         all_stamps.update(stamps)
         for key in values.keys():
             all_stamps.setdefault(key, max(all_stamps.values()))
         self._smoother = self._new_smoother()
-        # factor indices of the old smoother are void: the carried-over RSSI factors stay
-        # attached to their poses (marginalised with them) in this degraded mode
+        # factor indices of the old smoother are void: register the carried-over RSSI and
+        # chunk factors under their new indices (pending lists are rebuilt from the graph)
         self._rssi_index.clear()
         self._removed_cache.clear()
         self._chunk.clear()
-        self._chunk_rows.clear()
         self._unfrozen.clear()
+        pending, chunks = [], []
+        for pos, f in enumerate(graph_factors):
+            if id(f) in self._rssi_meta:
+                k, j, i, rssi = self._rssi_meta[id(f)]
+                pending.append((pos, k, j, i, rssi, f))
+            elif id(f) in self._chunk_meta:
+                chunks.append((pos, self._chunk_meta[id(f)], f))
         self._smoother_update(graph, values, all_stamps)
         self._est = self._smoother.calculateEstimate()
+        self._register(pending, chunks)
         logger.warning("iSAM2 rebuilt over %d variables and %d factors", values.size(), graph.size())
 
     # -- results ---------------------------------------------------------------------------
