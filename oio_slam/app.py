@@ -44,7 +44,7 @@ class TrialRecorder:
                 meta.update({k: str(v) for k, v in asdict(spec).items()})
             self.writer = TrialLogWriter(log_path, metadata=meta)
             if spec is not None:
-                self.writer.write_config({k: v for k, v in asdict(spec).items() if v is not None}, name="trial.toml")
+                self.writer.write_config({k: v for k, v in asdict(spec).items() if v is not None})
         if viz_config is not None and viz_config.enabled:
             from oio_slam.viz import TrialViz
 
@@ -240,7 +240,7 @@ def replay_steps(reader):
 
     steps: list[tuple[JointState, list[SensorSample]]] = []
     for entry in reader.records():
-        rec = entry.record
+        rec = entry.value
         if isinstance(rec, JointState):
             steps.append((rec, []))
         elif isinstance(rec, SensorSample) and steps:

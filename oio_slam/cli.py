@@ -74,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", type=Path, default=Path("out/bench-grid"))
     b.add_argument("--seed", type=int, default=0, help="first trial seed")
     b.add_argument("--plume", metavar="MODULE:FACTORY")
+    b.add_argument("--scenario", help="built-in scenario name (default, wide, distractors, steady) or TOML path")
     b.add_argument("--rl-model", type=Path)
 
     d = sub.add_parser("dataset", help="range-only SLAM on a public dataset")

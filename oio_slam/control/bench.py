@@ -44,6 +44,7 @@ class TrialJob:
     seed: int
     plume: str | None = None
     rl_model: str | None = None
+    scenario: str | None = None
 
 
 def run_job(job: TrialJob) -> dict:
@@ -52,7 +53,7 @@ def run_job(job: TrialJob) -> dict:
 
     try:
         return run_sim_trial(TrialSpec(algo=job.algo, sensor=job.sensor, seed=job.seed, plume=job.plume,
-                                       rl_model=job.rl_model))
+                                       rl_model=job.rl_model, scenario=job.scenario))
     except Exception as e:  # one broken trial must not take the grid down; it is reported
         logger.exception("trial %s failed", job)
         return {"algo": job.algo, "sensor": job.sensor, "seed": job.seed, "success": False,
@@ -62,11 +63,12 @@ def run_job(job: TrialJob) -> dict:
 
 
 def make_jobs(algos: Iterable[str], sensors: Iterable[str], trials: int, seed0: int = 0,
-              plume: str | None = None, rl_model: str | None = None) -> list[TrialJob]:
+              plume: str | None = None, rl_model: str | None = None,
+              scenario: str | None = None) -> list[TrialJob]:
     if trials < 1:
         raise ConfigError(f"--trials must be >= 1, got {trials}")
     # the same seeds in every cell: cells differ by policy and sensor, not by luck of the draw
-    return [TrialJob(a, s, seed0 + i, plume, rl_model) for a in algos for s in sensors for i in range(trials)]
+    return [TrialJob(a, s, seed0 + i, plume, rl_model, scenario) for a in algos for s in sensors for i in range(trials)]
 
 
 def run_jobs(jobs: list[TrialJob], *, workers: int | None = None, scheduler: str | None = None,
@@ -222,7 +224,8 @@ def bench_command(args) -> dict:
     from tqdm import tqdm
 
     jobs = make_jobs(args.algos, args.sensors, args.trials, args.seed, args.plume,
-                     None if args.rl_model is None else str(args.rl_model))
+                     None if args.rl_model is None else str(args.rl_model),
+                     None if args.scenario is None else str(args.scenario))
     bar = tqdm(total=len(jobs), desc="trials", unit="trial", disable=None)
 
     def progress(done: int, total: int) -> None:

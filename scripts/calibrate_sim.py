@@ -1,0 +1,91 @@
+"""Calibrate the log-distance range model on the simulator, as a user would on the bench:
+a known source, the fingertip held at many known distances, a fit of
+rssi = A - 10 n log10(d). Writes oio_slam/data/calibration/<sensor>.toml.
+
+    python scripts/calibrate_sim.py --sensor mox --seeds 8
+
+Calibration seeds start at 500000, away from the trial seeds of `oio-slam bench`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from oio_slam.frontend import Frontend, FrontendConfig, MoxBaselineConfig, fit_log_distance
+from oio_slam.kinematics import ArmModel
+from oio_slam.sim.scenario import load_scenario
+from oio_slam.sim.world import SimWorld
+
+OUT = Path(__file__).resolve().parent.parent / "oio_slam" / "data" / "calibration"
+
+
+def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.Generator):
+    sc = load_scenario("default").with_sensor(sensor)
+    arm = ArmModel.default()
+    world = SimWorld(sc, seed, arm_model=arm)
+    fe = Frontend(FrontendConfig.for_simulation(sensor, mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10)))
+    src = world.truth.target_m
+    d_out, r_out = [], []
+    t = 0.0
+    q = world.arm.read().q_rad
+    # start off-plume for the baseline, then visit points around the source
+    for _ in range(n_points):
+        u = rng.normal(size=3)
+        u /= np.linalg.norm(u)
+        d = float(np.exp(rng.uniform(np.log(0.04), np.log(0.6))))
+        target = src + d * u
+        target[2] = np.clip(target[2], 0.03, 0.45)
+        ik = arm.ik(target, q, frame=int(rng.integers(0, 2)))
+        world.arm.command(ik.q_rad)
+        t_end = t + hold_s + 20.0
+        while t < t_end:
+            t += 1.0
+            world.clock.sleep_until(t)
+            obs = fe.feed_many(world.nose.read()) + fe.flush()
+            moving = not world.arm.at_target
+            if moving:
+                continue
+            pos = world.true_positions()[1:]
+            for o in obs:
+                d_out.append(float(np.linalg.norm(pos[o.sensor_id] - src)))
+                r_out.append(o.rssi)
+            if t >= t_end - 20.0 + hold_s and not moving:
+                break
+        q = world.arm.read().q_rad
+    return np.array(d_out), np.array(r_out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--sensor", choices=("mox", "ec"), default="mox")
+    ap.add_argument("--seeds", type=int, default=6)
+    ap.add_argument("--points", type=int, default=12)
+    ap.add_argument("--hold", type=float, default=8.0)
+    args = ap.parse_args()
+    rng = np.random.default_rng(12345)
+    ds, rs = [], []
+    for s in range(args.seeds):
+        d, r = sweep(args.sensor, 500_000 + s, args.points, args.hold, rng)
+        ds.append(d)
+        rs.append(r)
+    d = np.concatenate(ds)
+    r = np.concatenate(rs)
+    fit = fit_log_distance(d, r)
+    print(f"{args.sensor}: {len(d)} readings, A = {fit.a_db:.2f} dB, n = {fit.n:.3f}, sigma = {fit.sigma_db:.2f} dB")
+    print(f"  cov(A, n) = {fit.cov.tolist()}")
+    for lo, hi in ((0.0, 0.1), (0.1, 0.2), (0.2, 0.35), (0.35, 1.0)):
+        m = (d >= lo) & (d < hi)
+        if m.any():
+            res = r[m] - (fit.a_db - 10 * fit.n * np.log10(d[m]))
+            print(f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings, residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB")
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"{args.sensor}.toml"
+    path.write_text(f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}\n" + fit.to_toml())
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
