@@ -3,8 +3,10 @@
 A fingertip sweeps back and forth along an arc (radius_m about the base z axis, radius
 varying by radial_amplitude_m and height by z_amplitude_m: a pure circular arc leaves an exact
 inversion ambiguity when the source strength is unknown, see multilateration.mirror_points), reading RSSI from sources by the log-distance model with Gaussian
-noise; several sources add in the concentration domain. Odometry is the true relative motion
-with Gaussian noise of the stated covariance; Step.world_T_ee is its dead reckoning.
+noise; several sources add in the concentration domain. As on an arm with absolute encoders,
+each step's forward-kinematics pose is the true pose with independent Gaussian noise
+(odo_*_sigma), Step.world_T_ee is that pose and the odometry is the motion between
+consecutive ones (covariance twice the per-pose one): it does not drift.
 """
 
 from __future__ import annotations
@@ -69,23 +71,16 @@ def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> Synthetic
     strengths = np.array(cfg.strengths_db, dtype=np.float64)
     mounts = [gtsam.Pose3(gtsam.Rot3(), np.array(m, dtype=np.float64)) for m in cfg.ee_T_sensor]
     sig = np.array([cfg.odo_rot_sigma_rad] * 3 + [cfg.odo_trans_sigma_m] * 3)
-    cov = np.diag(sig**2)
+    cov = np.diag(2.0 * sig**2)
     steps, truth = [], []
-    dead = None
-    prev_true = None
+    prev_fk = None
     for k in range(cfg.n_steps):
         t = k * cfg.dt_s
         pose = _true_pose(cfg, t)
         truth.append(pose)
-        if prev_true is None:
-            odo = None
-            dead = pose
-        else:
-            rel = prev_true.between(pose)
-            meas = rel.retract(rng.normal(0.0, 1.0, 6) * sig)
-            odo = Odometry(t - cfg.dt_s, t, meas, cov)
-            dead = dead.compose(meas)
-        prev_true = pose
+        fk = pose.retract(rng.normal(0.0, 1.0, 6) * sig)
+        odo = None if prev_fk is None else Odometry(t - cfg.dt_s, t, prev_fk.between(fk), cov)
+        prev_fk = fk
         obs = []
         for i, m in enumerate(mounts):
             p = pose.compose(m).translation()
@@ -100,7 +95,7 @@ def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> Synthetic
                     bout=False, value=10.0 ** (rssi / 10.0), warm=True,
                 )
             )
-        steps.append(Step(k=k, t_s=t, world_T_ee=dead, odometry=odo, observations=tuple(obs)))
+        steps.append(Step(k=k, t_s=t, world_T_ee=fk, odometry=odo, observations=tuple(obs)))
     return SyntheticTrial(tuple(steps), src, tuple(truth))
 
 
