@@ -21,15 +21,19 @@ moving plume is forgotten.
    evidence is inconsistent and the pair (along the weakest direction) is kept instead.
 4. Each candidate is refined by Gauss-Newton on the range residuals (|x - c_i| - r_i) / sigma_i.
 
-The policy: no usable sphere yet, sweep in azimuth (as the gradient follower); fewer than three
+The policy: no usable sphere yet, sweep in azimuth (as the gradient follower); one or two
 spheres, or degenerate geometry, probe with short moves along alternating axes so the next
-spheres are not collinear; a pair, head for one (chosen with the generator, preferring a
-candidate inside the workspace: the mirror point is often under the table) and switch to the
-other when the filtered RSSI falls; a single consistent point, head for it. "Head for" moves
-the nose (the mean sensor position, where success is scored) one step toward the point; the
-fingertip target keeps the current fingertip-to-nose offset. While moving straight
-at a candidate the newest centres become collinear; the last fix is then kept for up to
-``keep_fix_steps`` actions. The policy never declares ``done``.
+spheres are not collinear; three or more spheres without a plausible fix, keep sweeping (its
+arc adds geometry). Candidates the nose cannot reach (farther than ``outside_margin_m`` outside
+the workspace, e.g. the mirror point under the table) are dropped. A pair: head for one (chosen
+with the generator) and switch to the other when the filtered RSSI falls; a single consistent
+point: head for it. "Head for" moves the nose (the mean sensor position, where success is
+scored) one step toward the point; the fingertip target keeps the current fingertip-to-nose
+offset. While moving straight at a candidate the newest centres become collinear; the last fix
+is then kept for up to ``keep_fix_steps`` actions. Spheres older than ``sphere_ttl_steps``
+actions are forgotten (with the five-sphere window, the paper's "forget" for a moving plume);
+arrived at a point and the trial goes on (the policy cannot see success), all spheres are
+forgotten and the sweep resumes. The policy never declares ``done``.
 """
 
 from __future__ import annotations
@@ -42,13 +46,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from oio_slam.control.gradient import (
-    SignalFilter,
+    SensorFilters,
     SweepSearch,
     config_from_mapping,
     cylindrical_step,
     ee_target_for_nose,
     nose_position,
-    step_signal,
 )
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
 from oio_slam.errors import ConfigError
@@ -223,9 +226,14 @@ class BeliefMapConfig:
     n_spheres: spheres kept (the paper: 5). step_m / max_azimuth_step_rad: as the gradient
     follower. max_range_m: ranges beyond this mean "no signal" [m]. min_sigma_m: floor of a
     sphere's 1-sigma [m]. max_rms: normalised residual a single point must reach.
-    outside_margin_m: a candidate farther than this outside the workspace is implausible [m].
+    outside_margin_m: a candidate farther than this outside the workspace is implausible [m]
+        (dropped; the nose sits ~10 cm beyond the fingertip, hence the default).
+    sphere_ttl_steps: a sphere older than this many actions is forgotten.
     keep_fix_steps: actions a fix is kept while the geometry is degenerate.
     min_commit_steps: actions toward a candidate before a falling RSSI may switch it.
+    arrive_m / dwell_steps: a nose within arrive_m of its goal for dwell_steps actions has
+        arrived; the policy never sees ground truth, so if the trial goes on the spheres were
+        wrong: they are forgotten and the sweep resumes.
     rings: the search rings (r_frac, z_frac) when there is no signal.
     """
 
@@ -237,9 +245,12 @@ class BeliefMapConfig:
     max_rms: float = 2.0
     collinear_tol: float = 0.05
     coplanar_tol: float = 0.15
-    outside_margin_m: float = 0.05
+    outside_margin_m: float = 0.10
+    sphere_ttl_steps: int = 10
     keep_fix_steps: int = 8
     min_commit_steps: int = 2
+    arrive_m: float = 0.03
+    dwell_steps: int = 3
     window: int = 5
     rings: tuple[tuple[float, float], ...] = ((0.5, 0.3), (0.85, 0.3), (0.5, 0.7), (0.15, 0.5))
 
@@ -254,8 +265,12 @@ class BeliefMapConfig:
             raise ConfigError("collinear_tol and coplanar_tol must be in (0, 1)")
         if not (math.isfinite(self.outside_margin_m) and self.outside_margin_m >= 0):
             raise ConfigError("outside_margin_m must be finite and >= 0")
+        if self.sphere_ttl_steps < 1:
+            raise ConfigError("sphere_ttl_steps must be >= 1")
         if self.keep_fix_steps < 0 or self.min_commit_steps < 0 or self.window < 1:
             raise ConfigError("keep_fix_steps, min_commit_steps >= 0 and window >= 1")
+        if not (math.isfinite(self.arrive_m) and self.arrive_m > 0) or self.dwell_steps < 1:
+            raise ConfigError("arrive_m must be > 0 and dwell_steps >= 1")
         rings = tuple(tuple(float(v) for v in ring) for ring in self.rings)
         if not rings or any(len(g) != 2 or not all(0 <= v <= 1 for v in g) for g in rings):
             raise ConfigError("rings must be (r_frac, z_frac) pairs in [0, 1]")
@@ -282,13 +297,16 @@ class BeliefMapPolicy:
         c = self.config
         self._search = SweepSearch(self.workspace, step_m=c.step_m,
                                    max_azimuth_step_rad=c.max_azimuth_step_rad, rings=c.rings)
-        self._filter = SignalFilter(window=c.window, n_baseline=1, detect_margin_db=0.0)
+        # "RSSI falls" = the filtered, per-sensor-baselined RSSI falls (the sensors alternate).
+        self._filter = SensorFilters(window=c.window, n_baseline=2, detect_margin_db=0.0,
+                                     detect_sigmas=0.0)
         self.reset(np.array([0.25, 0.0, 0.2]), np.random.default_rng(0))
 
     def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
         p0 = np.asarray(world_t_ee0, dtype=float).reshape(3)
         self._rng = rng
         self.spheres: deque[Sphere] = deque(maxlen=self.config.n_spheres)
+        self._sphere_k: deque[int] = deque(maxlen=self.config.n_spheres)
         self._search.reset(p0, rng)
         self._filter.reset()
         self.n_dropped = 0
@@ -297,10 +315,21 @@ class BeliefMapPolicy:
         self.goal: np.ndarray | None = None
         self._commit = 0
         self._probe = 0
+        self._dwell = 0
+        self.n_forgotten = 0
         self.mode = "search"
 
     def _plausible(self, p: np.ndarray) -> bool:
         return float(np.linalg.norm(self.workspace.clip(p) - p)) <= self.config.outside_margin_m
+
+    def _plausible_only(self, fix: Fix) -> Fix:
+        """Drop candidates the arm cannot bring the nose to (e.g. the mirror under the table)."""
+        if fix.kind == "none":
+            return fix
+        keep = [i for i in range(fix.points_m.shape[0]) if self._plausible(fix.points_m[i])]
+        if not keep:
+            return _NONE
+        return Fix(fix.kind, fix.points_m[keep], fix.rms[keep])
 
     def _choose(self, fix: Fix) -> np.ndarray:
         """Candidate to head for: keep following the one nearest the current goal."""
@@ -342,12 +371,30 @@ class BeliefMapPolicy:
             self.n_dropped += dropped
             logger.debug("beliefmap: dropped %d unusable observations at k=%d", dropped, inp.k)
         falling = False
-        y, _ = step_signal(inp.observations) if sphere is not None else (None, 0)
-        if y is not None:
-            st = self._filter.update(y)
+        st, _ = self._filter.update(inp.observations)
+        if st is not None:
             falling = st.delta < 0
         if sphere is not None:
             self.spheres.append(sphere)
+            self._sphere_k.append(inp.k)
+        while self._sphere_k and inp.k - self._sphere_k[0] > c.sphere_ttl_steps:
+            self.spheres.popleft()  # stale belief: the plume has moved on
+            self._sphere_k.popleft()
+        if self.goal is not None and np.linalg.norm(nose_position(inp) - self.goal) <= c.arrive_m:
+            self._dwell += 1
+        else:
+            self._dwell = 0
+        if self._dwell >= c.dwell_steps:
+            # Arrived and the trial goes on: the belief was wrong (a plume that moved, ranges off
+            # calibration). Forget it and sweep again from here.
+            self.spheres.clear()
+            self._sphere_k.clear()
+            self.fix, self.goal, self._dwell = _NONE, None, 0
+            self.n_forgotten += 1
+            self._search.reset(nose_position(inp), self._rng)
+            target = ee_target_for_nose(inp, self._search.next_target(nose_position(inp)),
+                                        self.workspace)
+            return Command(target, note="arrived, nothing found: forget the spheres, search")
         if not self.spheres:
             self.mode = "search"
             target = ee_target_for_nose(inp, self._search.next_target(nose_position(inp)),
@@ -361,6 +408,7 @@ class BeliefMapPolicy:
                 np.array([q.sigma_m for q in sp]), collinear_tol=c.collinear_tol,
                 coplanar_tol=c.coplanar_tol, max_rms=c.max_rms,
             )
+            fix = self._plausible_only(fix)
         if fix.kind != "none":
             self.fix = fix
             self._fix_age = 0
@@ -369,6 +417,12 @@ class BeliefMapPolicy:
             if self._fix_age > c.keep_fix_steps:
                 self.fix = _NONE
                 self.goal = None
+        if self.fix.kind == "none" and len(self.spheres) >= 3:
+            # Enough spheres but no plausible fix: keep sweeping (its arc adds geometry).
+            self.mode = "search"
+            target = ee_target_for_nose(inp, self._search.next_target(nose_position(inp)),
+                                        self.workspace)
+            return Command(target, note=f"search: {len(self.spheres)} spheres, no fix")
         if self.fix.kind == "none":
             self.mode = "probe"
             d = _PROBE[self._probe % len(_PROBE)]

@@ -4,8 +4,7 @@ The policy ascends the filtered olfactory signal in fingertip space. Each sensin
 one raw value y_k: the mean over the sensors that reported of (RSSI - that sensor's baseline)
 (RSSI is in the log domain, 10 log10 of the concentration estimate, larger = closer; the
 per-sensor baselines keep the alternating sensors' offsets out of the differential, see
-:class:`SensorFilters`). The paper's filter (section "Bout
-Detection") runs on it:
+:class:`SensorFilters`). The paper's filter (section "Bout Detection") runs on it:
 
     y'_k = mean(y_{k-4} .. y_k)                 moving average, window 5 (trailing: online)
     d_k  = y'_k - y'_{k-1}
@@ -14,28 +13,32 @@ Detection") runs on it:
 Behaviour, a small state machine:
 
 - ``baseline``: hold still for the first ``n_baseline`` sensing actions with a signal and
-  record the baseline (mean of those raw values; the paper compares with "the initial baseline
-  measurements", we take their mean plus ``detect_margin_db`` so one noisy sample does not
-  blind the detector).
-- ``search``: no signal above the baseline. Sweep in azimuth at the current radius and height,
-  reversing at the workspace limits and moving to the next (radius, height) ring at each
-  reversal, so the whole workspace is covered even when the source is behind the arm.
+  record each sensor's baseline (the mean of its samples; the paper compares with "the initial
+  baseline measurements"). "On the plume" means the filtered value is above the baseline by
+  more than max(``detect_margin_db``, ``detect_sigmas`` x the baseline samples' spread /
+  sqrt(n)), so neither one noisy sample nor a noisy sensor's clean-air scatter (EC) counts.
+- ``search``: no signal above the baseline. The nose (mean sensor position; it sits
+  centimetres from the fingertip frame on the SO-101) sweeps in azimuth on a ring of (radius,
+  height), reversing at the azimuth limits (or when the fingertip is blocked) and moving to the
+  next ring at each reversal, so the workspace is covered even when the source is behind the
+  arm.
 - ``ascend``: keep the current direction while the filtered signal rises (``d_k > 0`` above the
-  baseline; the bout rule alone also fires during a slowing decay, so it is not enough);
-  otherwise turn: back toward the best recent point when it is more than half a step away
-  (the moving average lags, so "the best point" is the centroid of the positions behind the
-  best average), else a direction not yet tried since the last rise (perpendicular ones
-  first, chosen with the injected generator, the reverse last). Directions are the six unit moves of
-  the fingertip in cylindrical coordinates about the base z axis (radial in/out, azimuth +/-,
-  up/down), which match the arm's joints better than Cartesian axes. When the signal stays
-  below the detection level for ``lost_steps`` actions, go back to the best point seen and
-  search again.
+  detection level; the bout rule alone also fires during a slowing decay, a MOX sensor's
+  recovery, so it is not enough); otherwise turn: back toward the best recent point when it is
+  more than half a step away and better by more than ``detect_margin_db`` (the moving average
+  lags, so "the best point" is the centroid of the positions behind the best average), else a
+  direction not yet tried since the last rise (perpendicular ones first, chosen with the
+  injected generator, the reverse last). Directions are the six unit moves of the fingertip in
+  cylindrical coordinates about the base z axis (radial in/out, azimuth +/-, up/down), which
+  match the arm's joints better than Cartesian axes. When the signal stays below the detection
+  level for ``lost_steps`` actions, go back to the best point seen and search again.
 
 The policy never declares ``done``: the paper's trials end when the sensor is within 10 cm of
 the source, which only the loop (ground truth) can judge.
 
-Also here, reused by the other baselines: :class:`SignalFilter`, :class:`SweepSearch`,
-:func:`step_signal`, :func:`cylindrical_step`.
+Also here, reused by the other baselines: :class:`SignalFilter`, :class:`SensorFilters`,
+:class:`SweepSearch`, :func:`step_signal`, :func:`cylindrical_step`, :func:`nose_position`,
+:func:`ee_target_for_nose`.
 """
 
 from __future__ import annotations

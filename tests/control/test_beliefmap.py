@@ -222,6 +222,40 @@ def test_no_signal_searches_within_workspace():
     assert policy.mode == "search" and policy.n_dropped == 200
 
 
+def _obs_at(t, sensor_id, range_m, rssi=-5.0):
+    return Observation(t_s=t, sensor_id=sensor_id, rssi=rssi, range_m=range_m,
+                       range_sigma_m=0.02, bout=False, value=0.0)
+
+
+def test_stale_spheres_are_forgotten():
+    policy = BeliefMapPolicy(BeliefMapConfig(sphere_ttl_steps=4))
+    p = _cyl(0.25, 0.0, 0.15)
+    policy.reset(p, np.random.default_rng(0))
+    inp = dict(world_t_ee=p, world_t_sensors=p[None])
+    policy.act(PolicyInput(k=0, t_s=0.0, observations=(_obs_at(0.0, 0, 0.3),), **inp))
+    assert len(policy.spheres) == 1
+    for k in range(1, 6):  # clean air from now on: no new sphere
+        cmd = policy.act(PolicyInput(k=k, t_s=float(k), observations=(_obs_at(k, 0, 50.0),), **inp))
+    assert len(policy.spheres) == 0 and policy.mode == "search"
+    assert np.all(np.isfinite(cmd.world_t_target))
+
+
+def test_mirror_under_the_table_is_dropped():
+    """Spheres from a horizontal arc: the mirror pair straddles the plane z = 0.10; the one
+    below the table (z = -0.10) cannot be reached and is never the goal."""
+    src = _cyl(0.30, 0.2, 0.30)
+    policy = BeliefMapPolicy()
+    policy.reset(_cyl(0.25, 0.0, 0.15), np.random.default_rng(1))
+    for k in range(6):
+        p = _cyl(0.25 + 0.01 * (k % 2), -0.3 + 0.12 * k, 0.10)
+        d = float(np.linalg.norm(p - src))
+        policy.act(PolicyInput(k=k, t_s=float(k), world_t_ee=p, world_t_sensors=p[None],
+                               observations=(_obs_at(float(k), 0, d),)))
+    assert policy.fix.kind != "none"
+    assert np.all(policy.fix.points_m[:, 2] > 0.0)  # the mirror at z = -0.10 was dropped
+    assert policy.goal is not None and np.linalg.norm(policy.goal - src) < 0.03
+
+
 def test_empty_observations_search():
     p0 = _cyl(0.25, 0.0, 0.15)
     path = run_loop(BeliefMapPolicy(), None, p0, steps=20, seed=6, empty=True)

@@ -407,7 +407,8 @@ def test_cli_train_runs(tmp_path, capsys):
     args = ap.parse_args(["train", "--out", str(tmp_path), "--episodes", "5", "--steps", "5",
                           "--worlds", "1", "--seed", "7"])
     assert run(args) == 0
-    assert (tmp_path / "expected_sarsa.npz").exists() and (tmp_path / "learning_curves.png").exists()
+    assert (tmp_path / "expected_sarsa.npz").exists()
+    assert (tmp_path / "learning_curves.png").exists()
     bad = ap.parse_args(["train", "--out", str(tmp_path), "--plume", "no_such_module:f"])
     assert run(bad) == 1
     assert "oio-slam train:" in capsys.readouterr().err
