@@ -39,6 +39,8 @@ class EstimatorConfig:
     strength_prior_sigma_db: loose prior on each source strength A around its initial value.
     landmark_prior_sigma_m: loose prior on each landmark around its multilateration.
     window_s: fixed-lag smoother window of the online iSAM2 [s]; math.inf = full iSAM2.
+    relinearize_threshold / extra_updates: iSAM2 relinearisation threshold and the number of
+      extra (data-free) iSAM2 iterations per step.
     init_*: landmark initialisation by multilateration over the recent unexplained spheres;
       a landmark enters once its fit is observable (sigma below init_max_sigma_m) and is at
       least init_min_separation_m from every live landmark.
@@ -72,6 +74,7 @@ class EstimatorConfig:
     max_landmarks: int = 8
     min_range_m: float = 1e-3
     relinearize_threshold: float = 0.01
+    extra_updates: int = 0
     factorization: str = "CHOLESKY"
     batch_max_iterations: int = 50
     ekf_process_sigma_m: float = 1e-4
@@ -102,6 +105,8 @@ class EstimatorConfig:
             raise ConfigError("estimator config: init_min_observations must be >= 4")
         if self.init_pool_size < self.init_min_observations:
             raise ConfigError("estimator config: init_pool_size must be >= init_min_observations")
+        if self.extra_updates < 0:
+            raise ConfigError("estimator config: extra_updates must be >= 0")
         if self.max_landmarks < 1 or self.batch_max_iterations < 1:
             raise ConfigError("estimator config: max_landmarks, batch_max_iterations must be >= 1")
 

@@ -246,6 +246,8 @@ class Isam2Estimator:
                 else:
                     old_pos.append(e.position_m)
                     old_z.append(e.rssi)
+                    if self.record:  # the batch graph keeps every reading on its pose
+                        self.recorded_factors.append((self._rssi(e.k, h.j, e.i, e.rssi), h.j))
             if old_pos:
                 remove += self._extend_chunk(graph, h.j, old_pos, old_z)
         return remove
@@ -316,8 +318,10 @@ class Isam2Estimator:
         chunks, self._pending_chunks = self._pending_chunks, []
         try:
             self._smoother_update(graph, values, stamps, remove)
-            self._est = self._smoother.calculateEstimate()
             self._register(pending, chunks)
+            for _ in range(self.config.extra_updates):  # more Gauss-Newton steps, no new data
+                self._smoother_update(gtsam.NonlinearFactorGraph(), gtsam.Values(), stamps, [])
+            self._est = self._smoother.calculateEstimate()
             return
         except RuntimeError as e:
             self.counters.n_failures += 1
