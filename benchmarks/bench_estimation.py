@@ -101,6 +101,50 @@ def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[fl
     return times
 
 
+def factor_costs() -> dict:
+    """Per-factor linearisation cost [us]: our RSSI CustomFactor vs the built-in range factor,
+    called from Python (graph.linearize with a Python-owned Values) and from inside GTSAM's
+    own LM (one iteration; GTSAM copies the Values into every Python factor call)."""
+    out = {}
+    mount = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.0, 0.1]))
+    noise = robust_noise(2.0, "huber", 2.0)
+    for n in (100, 1000, 10000):
+        v = gtsam.Values()
+        g_c = gtsam.NonlinearFactorGraph()
+        g_b = gtsam.NonlinearFactorGraph()
+        lk, ak = gtsam.symbol("l", 0), gtsam.symbol("a", 0)
+        v.insert(lk, np.array([0.35, 0.05, 0.12]))
+        v.insert(ak, np.array([-10.0]))
+        g_c.add(gtsam.PriorFactorPoint3(lk, np.array([0.35, 0.05, 0.12]), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+        g_c.add(gtsam.PriorFactorVector(ak, np.array([-10.0]), gtsam.noiseModel.Isotropic.Sigma(1, 10.0)))
+        g_b.add(gtsam.PriorFactorPoint3(lk, np.array([0.35, 0.05, 0.12]), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+        for k in range(n):
+            x = gtsam.symbol("x", k)
+            pose = gtsam.Pose3(gtsam.Rot3.Rz(0.001 * k), np.array([0.3 * math.cos(0.01 * k), 0.3 * math.sin(0.01 * k), 0.2]))
+            v.insert(x, pose)
+            prior = gtsam.PriorFactorPose3(x, pose, gtsam.noiseModel.Isotropic.Sigma(6, 1e-3))
+            g_c.add(prior)
+            g_b.add(prior)
+            g_c.add(rssi_factor(x, lk, ak, -5.0, noise, mount, n=1.5))
+            g_b.add(gtsam.RangeFactorWithTransform3D(x, lk, 0.2, noise, mount))
+        t0 = time.perf_counter()
+        g_c.linearize(v)
+        t1 = time.perf_counter()
+        g_b.linearize(v)
+        t2 = time.perf_counter()
+        row = {"python_linearize_custom_us": (t1 - t0) / n * 1e6, "python_linearize_builtin_us": (t2 - t1) / n * 1e6}
+        if n <= 1000:
+            for name, g in (("custom", g_c), ("builtin", g_b)):
+                params = gtsam.LevenbergMarquardtParams()
+                params.setMaxIterations(1)
+                t0 = time.perf_counter()
+                gtsam.LevenbergMarquardtOptimizer(g, v, params).optimize()
+                row[f"gtsam_lm_1iter_{name}_us_per_factor"] = (time.perf_counter() - t0) / n * 1e6
+        out[str(n)] = row
+        print(f"factor cost N={n}: " + ", ".join(f"{k} {val:.1f}" for k, val in row.items()), flush=True)
+    return out
+
+
 def nees_figures(n_trials: int) -> dict:
     """NEES of the best landmark over seeded synthetic trials, for each estimator and noise."""
     from oio_slam.estimation import make_estimator
@@ -147,6 +191,7 @@ def main() -> int:
     ap.add_argument("--only-nees", action="store_true")
     args = ap.parse_args()
     results: dict = {"cases": [], "machine_note": "2 shared cores; wall times"}
+    results["factor_costs"] = factor_costs()
     if args.nees or args.only_nees:
         results["nees"] = nees_figures(args.nees or 50)
     if args.only_nees:
