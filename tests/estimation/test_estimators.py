@@ -153,3 +153,20 @@ def test_isam2_recovers_from_a_gtsam_failure(trial, est_cfg, caplog):
         ref.add_step(s)
     d = float(np.linalg.norm(est.bank().best().position_m - ref.bank().best().position_m))
     assert d < 0.05
+
+
+@pytest.mark.parametrize("name", ["isam2", "batch"])
+def test_path_loss_exponent_is_learnt(name, trial_cfg, est_cfg):
+    from oio_slam.estimation.isam2 import N_KEY
+    from oio_slam.estimation.synthetic import make_trial
+
+    cfg = dataclasses.replace(est_cfg, path_loss_n=1.2, estimate_n=True)  # truth: 1.5
+    for seed in range(3):
+        tr = make_trial(trial_cfg, np.random.default_rng(seed))
+        est = make_estimator(name, cfg)
+        for s in tr.steps:
+            est.add_step(s)
+        est.bank()
+        values = est.estimate() if name == "isam2" else est.result.values
+        n_hat = float(values.atVector(N_KEY)[0])
+        assert abs(n_hat - 1.5) < 0.2, n_hat
