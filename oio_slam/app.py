@@ -42,7 +42,8 @@ class TrialRecorder:
             meta = {"oio_slam_version": __version__, "created_unix_s": f"{time.time():.3f}"}
             if spec is not None:
                 meta.update({k: str(v) for k, v in asdict(spec).items()})
-            self.writer = TrialLogWriter(log_path, metadata=meta)
+            # small chunks: a crash (or kill -9) loses at most the open chunk, a few hundred records
+            self.writer = TrialLogWriter(log_path, metadata=meta, chunk_size=8 * 1024)
             if spec is not None:
                 self.writer.write_config({k: v for k, v in asdict(spec).items() if v is not None})
         if viz_config is not None and viz_config.enabled:

@@ -45,6 +45,7 @@ class TrialJob:
     plume: str | None = None
     rl_model: str | None = None
     scenario: str | None = None
+    time_limit_s: float | None = None
 
 
 def run_job(job: TrialJob) -> dict:
@@ -53,7 +54,8 @@ def run_job(job: TrialJob) -> dict:
 
     try:
         return run_sim_trial(TrialSpec(algo=job.algo, sensor=job.sensor, seed=job.seed, plume=job.plume,
-                                       rl_model=job.rl_model, scenario=job.scenario))
+                                       rl_model=job.rl_model, scenario=job.scenario,
+                                       time_limit_s=job.time_limit_s))
     except Exception as e:  # one broken trial must not take the grid down; it is reported
         logger.exception("trial %s failed", job)
         return {"algo": job.algo, "sensor": job.sensor, "seed": job.seed, "success": False,

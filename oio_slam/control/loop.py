@@ -133,6 +133,7 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
     reason = "time limit reached"
     k = 0
     last_target = None
+    last_ee = None
     still_since = clock.now()
     q_target = q_prev
     counters = {"ik_unreached": 0, "estimator_errors": 0}
@@ -163,11 +164,13 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
                 declared_t = t
             if on_step is not None:
                 on_step(StepRecord(k, t, js, tuple(samples), obs, bank, cmd, q_target, ik.reached))
-            moving = last_target is None or np.linalg.norm(target - last_target) > 1e-3 or \
-                np.linalg.norm(js.q_rad - q_prev) > 1e-3
+            # still = the target and the fingertip both moved less than 5 mm (encoder drift and
+            # quantisation move the joint readings a little even when the arm is at rest)
+            moving = last_target is None or np.linalg.norm(target - last_target) > 5e-3 or \
+                np.linalg.norm(positions[0] - last_ee) > 5e-3
             if moving:
                 still_since = t
-            last_target = target
+            last_target, last_ee = target, positions[0]
             q_prev, t_prev = js.q_rad, js.t_s
             k += 1
             # advance to the next sensing action, scoring in between

@@ -1,0 +1,115 @@
+"""`oio-slam run`, `replay`, `bench`: contracts of ARCHITECTURE.md section 3."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from oio_slam.cli import main
+
+CONTRACT_KEYS = {"algo", "sensor", "seed", "success", "time_to_localize_s", "time_limit_s", "success_radius_m",
+                 "final_distance_m", "landmark_error_m", "landmark_sigma_m", "n_steps", "wall_s", "oracle_time_s"}
+
+
+def _run_json(tmp_path, *args):
+    out = tmp_path / "s.json"
+    rc = main(["run", *args, "--json", str(out)])
+    assert rc == 0
+    return json.loads(out.read_text())
+
+
+def test_run_writes_the_contract_summary_and_a_seed_reproduces_it(tmp_path):
+    a = _run_json(tmp_path, "--seed", "4", "--time-limit", "30")
+    assert CONTRACT_KEYS <= set(a)
+    assert a["algo"] == "isam2" and a["sensor"] == "mox" and a["seed"] == 4
+    assert a["time_limit_s"] == 30.0 and a["success_radius_m"] == 0.10
+    assert isinstance(a["success"], bool)
+    if a["success"]:
+        assert 0 < a["time_to_localize_s"] <= 30 and a["final_distance_m"] <= 0.10
+    assert a["oracle_time_s"] is not None and 10 < a["oracle_time_s"] < 30
+    b = _run_json(tmp_path, "--seed", "4", "--time-limit", "30")
+    a.pop("wall_s"), b.pop("wall_s")
+    assert a == b
+
+
+@pytest.mark.parametrize("algo,sensor", [("gradient", "ec"), ("beliefmap", "mox"), ("ekf", "ec")])
+def test_run_other_policies(tmp_path, algo, sensor):
+    s = _run_json(tmp_path, "--algo", algo, "--sensor", sensor, "--seed", "2", "--time-limit", "25")
+    assert s["algo"] == algo and s["sensor"] == sensor
+    assert s["n_steps"] >= 1
+    if algo in ("gradient", "beliefmap"):
+        assert s["landmark_error_m"] is None
+
+
+def test_run_with_an_external_plume(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "control"))  # loop_plumes
+    s = _run_json(tmp_path, "--plume", "loop_plumes:far_blob", "--time-limit", "30", "--algo", "gradient")
+    assert s["n_steps"] >= 1
+
+
+def test_clean_errors_exit_1_with_one_line(capsys):
+    assert main(["run", "--arm", "serial:///dev/nonexistent"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--nose" in err[0]
+    assert main(["run", "--plume", "no_such_module_xyz:factory"]) == 1
+    assert "no_such_module_xyz" in capsys.readouterr().err
+    assert main(["run", "--scenario", "/nonexistent.toml"]) == 1
+
+
+def test_bad_usage_exits_2():
+    r = subprocess.run([sys.executable, "-m", "oio_slam.cli", "run", "--algo", "nope"], capture_output=True, text=True)
+    assert r.returncode == 2 and "invalid choice" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "oio_slam.cli", "bench", "--algos", "isam2,zzz"], capture_output=True, text=True)
+    assert r.returncode == 2
+
+
+def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
+    from oio_slam.app import replay
+    from oio_slam.io import TrialLogReader
+
+    log = tmp_path / "t.mcap"
+    s = _run_json(tmp_path, "--seed", "1", "--time-limit", "25", "--scenario", "wide", "--log", str(log))
+    reader = TrialLogReader(log)
+    online = list(reader.banks())
+    assert len(online) == s["n_steps"]
+    _, traj, banks = replay(reader, "isam2")
+    assert len(banks) == len(online)
+    n_landmarks = 0
+    for a, b in zip(online, banks):
+        assert len(a.landmarks) == len(b.landmarks)
+        for la, lb in zip(a.landmarks, b.landmarks):
+            n_landmarks += 1
+            np.testing.assert_array_equal(la.position_m, lb.position_m)
+            np.testing.assert_array_equal(la.covariance_m2, lb.covariance_m2)
+    assert reader.summary["seed"] == 1
+    # replay CLI: JSON contract, TUM export, batch and EKF
+    for est in ("isam2", "batch", "ekf"):
+        out = tmp_path / f"r_{est}.json"
+        tum = tmp_path / f"{est}.tum"
+        assert main(["replay", str(log), "--estimator", est, "--json", str(out), "--tum", str(tum)]) == 0
+        r = json.loads(out.read_text())
+        assert {"estimator", "landmarks", "landmark_error_m", "n_poses", "wall_s"} <= set(r)
+        assert r["n_poses"] == s["n_steps"]
+        rows = [ln for ln in tum.read_text().splitlines() if not ln.startswith("#")]
+        assert len(rows) == s["n_steps"] and len(rows[0].split()) == 8
+
+
+def test_replay_of_a_truncated_log_reads_what_it_can(tmp_path, capsys):
+    log = tmp_path / "t.mcap"
+    s = _run_json(tmp_path, "--seed", "1", "--time-limit", "40", "--scenario", "wide", "--log", str(log))
+    data = log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    out = tmp_path / "r.json"
+    assert main(["replay", str(cut), "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert s["n_steps"] // 3 < r["n_poses"] < s["n_steps"]
+    fixed = tmp_path / "fixed.mcap"
+    assert main(["log", "recover", str(cut), str(fixed)]) == 0
+    assert main(["replay", str(tmp_path / "missing.mcap")]) == 1
+    assert "missing.mcap" in capsys.readouterr().err

@@ -1,0 +1,117 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from oio_slam.control.loop import LoopConfig, Truth, oracle_time_s, run_trial
+from oio_slam.control.policy_base import Command, PolicyInput
+from oio_slam.errors import ConfigError
+from oio_slam.frontend import Frontend
+from oio_slam.kinematics import ArmModel, MotionLimits
+from oio_slam.sim.scenario import load_scenario
+from oio_slam.sim.world import SimWorld
+from oio_slam.trial import frontend_config
+
+
+class GoTo:
+    """Scripted policy: send the nose to a fixed point (the oracle when it is the source)."""
+
+    name = "goto"
+
+    def __init__(self, p):
+        self.p = np.asarray(p, float)
+
+    def reset(self, world_t_ee0, rng):
+        pass
+
+    def act(self, inp: PolicyInput) -> Command:
+        return Command(self.p, frame="nose")
+
+
+class Still:
+    name = "still"
+
+    def reset(self, world_t_ee0, rng):
+        self.p = None
+
+    def act(self, inp):
+        if self.p is None:
+            self.p = inp.world_t_ee.copy()
+        return Command(self.p)
+
+
+class BadTarget(Still):
+    name = "bad"
+
+    def act(self, inp):
+        return Command(np.array([np.nan, 0.0, 0.0]))
+
+
+@pytest.fixture(scope="module")
+def arm_model():
+    return ArmModel.default()
+
+
+def _run(world, policy, arm_model, **cfg):
+    fe = Frontend(frontend_config("mox"))
+    truth = Truth(world.truth.target_m, lambda: world.true_positions()[1:])
+    return run_trial(arm=world.arm, nose=world.nose, clock=world.clock, arm_model=arm_model,
+                     observe=lambda s: fe.feed_many(s) + fe.flush(), policy=policy, estimator=None,
+                     config=LoopConfig(**cfg), rng=np.random.default_rng(0), truth=truth)
+
+
+def test_oracle_policy_matches_oracle_time(arm_model):
+    world = SimWorld(load_scenario("default"), 3, arm_model=arm_model)
+    q0 = world.arm.read().q_rad
+    src = world.truth.target_m
+    t_oracle = oracle_time_s(arm_model, q0, src, limits=MotionLimits(), success_radius_m=0.10)
+    # the base must turn > 180 deg at 10 deg/s: no controller can be faster than that allows
+    turn = abs(arm_model.facing_angle(src) - q0[0])
+    assert turn > math.pi
+    assert t_oracle >= (turn - 0.6) / MotionLimits().v_rad_s
+    out = _run(world, GoTo(src), arm_model)
+    assert out.success
+    # the closed loop re-plans every 1 s from encoder readings: within 1.5 s of the oracle
+    assert t_oracle - 0.1 <= out.time_to_localize_s <= t_oracle + 1.5
+    assert out.final_distance_m <= 0.10
+    assert out.reason == "source reached"
+
+
+def test_stalled_policy_ends_with_a_reason(arm_model):
+    world = SimWorld(load_scenario("default"), 1, arm_model=arm_model)
+    out = _run(world, Still(), arm_model, stall_s=5.0)
+    assert not out.success and "stalled" in out.reason
+    assert out.n_steps < 10
+
+
+def test_bad_policy_target_ends_the_trial(arm_model):
+    world = SimWorld(load_scenario("default"), 1, arm_model=arm_model)
+    out = _run(world, BadTarget(), arm_model)
+    assert not out.success and "bad target" in out.reason
+
+
+@pytest.mark.parametrize("factory,match", [("loop_plumes:failing", "PlumeError"), ("loop_plumes:nan_after", "NaN")])
+def test_plume_failing_mid_trial_ends_with_reason(arm_model, factory, match):
+    world = SimWorld(load_scenario("default"), 1, plume=factory, arm_model=arm_model)
+    out = _run(world, GoTo(world.truth.target_m), arm_model)
+    assert not out.success
+    assert match in out.reason
+    assert 4 <= out.n_steps <= 7  # it ran until the plume failed at 5 s of trial time
+
+
+def test_unreachable_source_times_out_cleanly(arm_model):
+    world = SimWorld(load_scenario("default"), 1, plume="loop_plumes:outside", arm_model=arm_model)
+    out = _run(world, GoTo(world.truth.target_m), arm_model, time_limit_s=10.0)
+    assert not out.success and out.reason == "time limit reached"
+    assert out.final_distance_m > 1.5
+    assert oracle_time_s(arm_model, world.arm.read().q_rad, world.truth.target_m, limits=MotionLimits(),
+                         success_radius_m=0.10) is None
+
+
+def test_loop_config_validation():
+    with pytest.raises(ConfigError):
+        LoopConfig(time_limit_s=0)
+    with pytest.raises(ConfigError):
+        LoopConfig(sensing_period_s=0.1, score_dt_s=0.5)
