@@ -367,6 +367,9 @@ class GradientConfig:
     window / n_baseline: the paper's moving-average length and baseline sample count.
     detect_margin_db / detect_sigmas: the filtered signal counts as "on the plume" above
         baseline + max(margin, detect_sigmas x the baseline samples' spread / sqrt(n)) [dB].
+        2 dB: in the simulator the EC regression scatters a few dB above the clean-air floor
+        while all five baseline samples can sit exactly on it (spread 0); 0.5 dB gave 13/20
+        EC successes, 2 dB 19/20 (MOX unchanged, 20/20).
     lost_steps: actions below the detection level before the policy searches again.
     memory_steps: how many recent filtered values (with the centroid of the positions they
         average over) a turn may steer back to; older ones are forgotten (the plume moves).
@@ -377,7 +380,7 @@ class GradientConfig:
     max_azimuth_step_rad: float = 0.17
     window: int = 5
     n_baseline: int = 5
-    detect_margin_db: float = 0.5
+    detect_margin_db: float = 2.0
     detect_sigmas: float = 3.0
     lost_steps: int = 8
     memory_steps: int = 20
