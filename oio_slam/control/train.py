@@ -238,6 +238,46 @@ def train(
                        n_states=grid.n_states, wall_s=wall)
 
 
+def train_policy(
+    *,
+    plume_factory: Callable[[int], object] | None = None,
+    seed: int = DEFAULT_TRAIN_SEED,
+    n_worlds: int = DEFAULT_N_WORLDS,
+    algo: str = "expected_sarsa",
+    episodes: int = 1000,
+    steps: int = 100,
+    rl_config: RlConfig | None = None,
+    env_config: EnvConfig | None = None,
+    workspace: Workspace | None = None,
+) -> RlPolicy:
+    """Train one table in memory (no files) and return the deployable policy.
+
+    For `--algo rl` without a saved table: a few seconds on the default scenario. Worlds are
+    plume_factory(seed + i), default the simulator's default scenario (MOX weights).
+    """
+    if algo not in ALGOS:
+        raise ConfigError(f"algo must be one of {ALGOS}, got {algo!r}")
+    if n_worlds < 1:
+        raise ConfigError("n_worlds must be >= 1")
+    factory = plume_factory or scenario_plume_factory()
+    env_config = env_config or EnvConfig()
+    workspace = workspace or Workspace()
+    plumes = []
+    for i in range(n_worlds):
+        try:
+            plumes.append(factory(int(seed) + i))
+        except OioSlamError:
+            raise
+        except Exception as e:
+            raise PlumeError(f"plume factory raised {type(e).__name__}: {e}") from e
+    grid = PositionGrid.from_workspace(workspace, env_config.cell_m)
+    env, _ = GridPlumeEnv.from_plumes(plumes, grid, env_config)
+    ss = np.random.SeedSequence(int(seed)).spawn(len(ALGOS) * 2)
+    res = train_tabular(env, algo=algo, config=rl_config or RlConfig(), episodes=episodes,
+                        steps=steps, rng=np.random.default_rng(ss[0]))
+    return RlPolicy(res.q, grid, workspace=workspace)
+
+
 # --- command line (the lead wires these into oio_slam/cli.py) ----------------------------------
 
 

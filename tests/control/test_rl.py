@@ -412,3 +412,17 @@ def test_cli_train_runs(tmp_path, capsys):
     bad = ap.parse_args(["train", "--out", str(tmp_path), "--plume", "no_such_module:f"])
     assert run(bad) == 1
     assert "oio-slam train:" in capsys.readouterr().err
+
+
+def test_train_policy_in_memory_matches_saved(tmp_path):
+    from oio_slam.control.train import train_policy
+
+    env_config = EnvConfig(cell_m=0.06, n_samples=10)
+    pol = train_policy(plume_factory=FlickerPlume, seed=5, n_worlds=2, episodes=40, steps=30,
+                       env_config=env_config)
+    assert isinstance(pol, Policy)
+    rep = train(tmp_path, plume_factory=FlickerPlume, seed=5, n_worlds=2, episodes=40, steps=30,
+                env_config=env_config)
+    assert np.array_equal(pol.q, load_q_table(rep.paths["expected_sarsa"]).q)
+    with pytest.raises(ConfigError):
+        train_policy(plume_factory=FlickerPlume, algo="sarsa")
