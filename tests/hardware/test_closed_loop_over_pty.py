@@ -23,8 +23,10 @@ pytestmark = [pytest.mark.skipif(sys.platform == "win32", reason="ptys are POSIX
 
 
 class _LockedClock:
-    def __init__(self, world, lock):
-        self._w, self._lock = world, lock
+    """Advances the world under the lock, then hands the samples it produced to the board."""
+
+    def __init__(self, world, lock, pending, produced):
+        self._w, self._lock, self._pending, self._produced = world, lock, pending, produced
 
     def now(self):
         return self._w.clock.now()
@@ -32,6 +34,9 @@ class _LockedClock:
     def sleep_until(self, t):
         with self._lock:
             self._w.clock.sleep_until(t)
+            s = self._w.nose.read()
+            self._pending.extend(s)
+            self._produced[0] += len(s)
 
 
 class _SyncedNose:
@@ -59,11 +64,12 @@ def test_full_trial_through_serial_drivers_over_pty():
     world = SimWorld(load_scenario("default"), seed, arm_model=arm_model)
     lock = threading.RLock()
     produced = [0]
+    pending = []
 
-    def source():
-        s = world.nose.read()
-        produced[0] += len(s)
-        return s
+    def source():  # the board's sample feed (called in its thread, under the world lock)
+        out = pending[:]
+        pending.clear()
+        return out
 
     spec = TrialSpec(algo="isam2", sensor="mox", seed=seed)
     fe = Frontend(frontend_config("mox"))
@@ -74,7 +80,7 @@ def test_full_trial_through_serial_drivers_over_pty():
             from oio_slam.estimation import make_estimator
             from oio_slam.trial import estimator_config
 
-            out = run_trial(arm=arm, nose=nose, clock=_LockedClock(world, lock), arm_model=arm_model,
+            out = run_trial(arm=arm, nose=nose, clock=_LockedClock(world, lock, pending, produced), arm_model=arm_model,
                             observe=lambda s: fe.feed_many(s) + fe.flush(),
                             policy=make_policy(spec, arm_model, fe.config.rssi),
                             estimator=make_estimator("isam2", estimator_config(arm_model, fe.config.rssi)),
