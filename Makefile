@@ -22,16 +22,20 @@ $(TEST_STAMP): $(PY) pyproject.toml
 
 setup: $(STAMP)
 
+# one full trial on the simulator: iSAM2 seeker, MOX, the paper's protocol on the SO-101
 demo: $(STAMP)
 	mkdir -p $(OUT)
-	$(VENV)/bin/oio-slam demo --out $(OUT)
+	$(VENV)/bin/oio-slam run --algo isam2 --sensor mox --seed 0 \
+		--json $(OUT)/demo.json --log $(OUT)/demo.mcap --rrd $(OUT)/demo.rrd
+	@echo "wrote $(OUT)/demo.json $(OUT)/demo.mcap $(OUT)/demo.rrd (open with: rerun $(OUT)/demo.rrd)"
 
 test: $(TEST_STAMP)
 	$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
+# speed benchmarks (figures under out/bench/); the experiment grid is `oio-slam bench`
 bench: $(STAMP)
 	mkdir -p $(OUT)/bench
-	for b in benchmarks/bench_*.py; do $(PY) $$b || exit 1; done
+	for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) $(OUT) *.egg-info
