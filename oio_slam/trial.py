@@ -102,9 +102,29 @@ def make_policy(spec: TrialSpec, arm_model: ArmModel, range_model: LogDistanceMo
         from oio_slam.control.beliefmap import BeliefMapPolicy
 
         return BeliefMapPolicy(workspace=ws)
-    from oio_slam.control.rl import load_or_train_policy
+    from oio_slam.control.train import load_rl_policy
 
-    return load_or_train_policy(spec.rl_model, sensor=spec.sensor, workspace=ws)
+    if spec.rl_model is not None:
+        return load_rl_policy(spec.rl_model, workspace=ws)
+    return _trained_rl_policy(spec.scenario or "default", spec.sensor, ws)
+
+
+_RL_CACHE: dict = {}
+
+
+def _trained_rl_policy(scenario: str, sensor: str, ws: Workspace) -> Policy:
+    """Expected SARSA trained in memory on the scenario's plumes (training worlds are seeds
+    100000+, away from the benchmark's trial seeds), once per process and scenario/sensor."""
+    import copy
+
+    from oio_slam.control.train import scenario_plume_factory, train_policy
+    from oio_slam.sim.scenario import load_scenario
+
+    key = (scenario, sensor)
+    if key not in _RL_CACHE:
+        factory = scenario_plume_factory(load_scenario(scenario).with_sensor(sensor))
+        _RL_CACHE[key] = train_policy(plume_factory=factory, workspace=ws)
+    return copy.deepcopy(_RL_CACHE[key])
 
 
 def summary_dict(spec: TrialSpec, outcome: TrialOutcome, *, time_limit_s: float, success_radius_m: float,
