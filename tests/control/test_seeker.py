@@ -1,0 +1,61 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from oio_slam.control.policy_base import PolicyInput, Workspace
+from oio_slam.control.seeker import LandmarkSeeker, SeekerConfig, information_gain
+from oio_slam.types import Landmark, LandmarkBank
+
+
+def _inp(k, nose, bank=None):
+    nose = np.asarray(nose, float)
+    return PolicyInput(k, float(k), nose - [0.1, 0, 0], np.vstack([nose + [0, 0.015, 0], nose - [0, 0.015, 0]]),
+                       (), bank)
+
+
+def test_information_gain_prefers_close_readings_across_the_long_axis():
+    lm = np.array([0.3, 0.0, 0.1])
+    cov = np.diag([0.04, 0.0004, 0.0004])  # long axis along x
+    kw = dict(path_loss_n=1.5, rssi_sigma_db=3.0)
+    along = information_gain(lm - [0.1, 0, 0], lm, cov, **kw)
+    across = information_gain(lm - [0, 0.1, 0], lm, cov, **kw)
+    assert along > across  # a range reading along the long axis constrains it
+    near = information_gain(lm - [0.05, 0, 0], lm, cov, **kw)
+    far = information_gain(lm - [0.3, 0, 0], lm, cov, **kw)
+    assert near > far > 0
+    assert math.isfinite(information_gain(lm, lm, cov, **kw))  # epsilon at the source itself
+
+
+def test_explores_toward_the_far_pan_limit_then_back():
+    ws = Workspace()
+    pol = LandmarkSeeker(workspace=ws)
+    start = np.array([-0.1, 0.35, 0.2])
+    pol.reset(start, np.random.default_rng(0))
+    cmd = pol.act(_inp(0, start))
+    assert cmd.frame == "nose" and not cmd.done and pol.phase == "explore"
+    az0, az1 = math.atan2(start[1], start[0]), math.atan2(cmd.world_t_target[1], cmd.world_t_target[0])
+    assert az1 < az0  # from the +azimuth limit toward the other one
+    at_end = np.array([0.3 * math.cos(ws.azimuth_min_rad), 0.3 * math.sin(ws.azimuth_min_rad), 0.14])
+    cmd = pol.act(_inp(30, at_end))
+    assert math.atan2(cmd.world_t_target[1], cmd.world_t_target[0]) > ws.azimuth_min_rad + 0.1
+
+
+def test_approaches_a_credible_landmark_and_declares_it_found():
+    pol = LandmarkSeeker(config=SeekerConfig())
+    pol.reset(np.array([-0.1, 0.35, 0.2]), np.random.default_rng(0))
+    lm = Landmark(0, np.array([0.2, -0.2, 0.15]), np.eye(3) * 0.05**2, -20.0, 10)
+    bank = LandmarkBank(1.0, (lm,))
+    nose = np.array([0.3, 0.1, 0.15])
+    cmd = pol.act(_inp(5, nose, bank))
+    assert pol.phase == "approach" and not cmd.done
+    step = np.linalg.norm(cmd.world_t_target - nose)
+    assert step <= SeekerConfig().step_m + 1e-9
+    assert np.linalg.norm(cmd.world_t_target - lm.position_m) < np.linalg.norm(nose - lm.position_m)
+    tight = Landmark(0, lm.position_m, np.eye(3) * 0.02**2, -20.0, 30)
+    cmd = pol.act(_inp(9, lm.position_m + [0.01, 0, 0], LandmarkBank(2.0, (tight,))))
+    assert cmd.done and pol.phase == "found"
+    loose = Landmark(0, lm.position_m, np.eye(3) * 0.5**2, -20.0, 30)
+    pol.act(_inp(10, nose, LandmarkBank(3.0, (loose,))))
+    assert pol.phase == "explore"  # an uncertain bank sends it back to exploring
