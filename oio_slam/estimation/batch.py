@@ -24,6 +24,22 @@ from oio_slam.types import Landmark, LandmarkBank, Step
 logger = logging.getLogger(__name__)
 
 
+def landmark_covariances(gfg: gtsam.GaussianFactorGraph, keys: list[int]) -> dict[int, np.ndarray]:
+    """Marginal (3, 3) covariances of Point3 keys: eliminate everything else (COLAMD) into
+    the joint marginal information of the keys, invert that small matrix. Much cheaper than
+    gtsam.Marginals on a 10,000-pose graph (a full Bayes tree); linearise from Python first.
+    """
+    if not keys:
+        return {}
+    marginal = gfg.marginal(keys)
+    ordering = gtsam.Ordering()
+    for key in keys:
+        ordering.push_back(key)
+    info, _ = marginal.hessian(ordering)
+    cov = np.linalg.inv(info)
+    return {key: cov[3 * i : 3 * i + 3, 3 * i : 3 * i + 3].copy() for i, key in enumerate(keys)}
+
+
 class BatchEstimator:
     """Whole-trial LM on the Estimator protocol; solves lazily when bank() is asked."""
 
@@ -90,11 +106,9 @@ class BatchEstimator:
         live = [j for j in self._online.manager.live_landmarks() if res.values.exists(L(j))]
         covs: dict[int, np.ndarray] = {}
         try:
-            # linearise here (Python-owned Values: no per-factor copy), then marginals
-            marg = gtsam.Marginals(g.linearize(res.values), res.values)
-            for j in live:
-                covs[j] = np.asarray(marg.marginalCovariance(L(j)))
-        except RuntimeError as e:
+            covs = landmark_covariances(g.linearize(res.values), [L(j) for j in live])
+            covs = {j: covs[L(j)] for j in live}
+        except (RuntimeError, np.linalg.LinAlgError) as e:
             logger.warning("batch marginals failed (%s); covariances set to inf", e)
         lms = [
             Landmark(

@@ -44,3 +44,26 @@ def test_singular_system_raises_estimation_error():
     # no prior: the system is gauge-free; damping hides it at first, so force lambda tiny
     with pytest.raises(EstimationError):
         levenberg_marquardt(g, v, lambda_initial=0.0)
+
+
+def test_landmark_covariances_match_gtsam_marginals():
+    from oio_slam.estimation.batch import landmark_covariances
+
+    rng = np.random.default_rng(4)
+    g = gtsam.NonlinearFactorGraph()
+    v = gtsam.Values()
+    lks = [gtsam.symbol("l", j) for j in range(2)]
+    for j, lk in enumerate(lks):
+        v.insert(lk, rng.normal(size=3))
+        g.add(gtsam.PriorFactorPoint3(lk, v.atPoint3(lk), gtsam.noiseModel.Isotropic.Sigma(3, 2.0)))
+    for k in range(20):
+        x = gtsam.symbol("x", k)
+        pose = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3))
+        v.insert(x, pose)
+        g.add(gtsam.PriorFactorPose3(x, pose, gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
+        for lk in lks:
+            g.add(gtsam.RangeFactor3D(x, lk, pose.range(v.atPoint3(lk)), gtsam.noiseModel.Isotropic.Sigma(1, 0.1)))
+    ref = gtsam.Marginals(g, v)
+    ours = landmark_covariances(g.linearize(v), lks)
+    for lk in lks:
+        np.testing.assert_allclose(ours[lk], ref.marginalCovariance(lk), rtol=1e-8, atol=1e-12)
