@@ -39,7 +39,8 @@ class EstimatorConfig:
     strength_prior_sigma_db: loose prior on each source strength A around its initial value.
     landmark_prior_sigma_m: loose prior on each landmark around its multilateration.
     window_s: fixed-lag smoother window of the online iSAM2 [s]; math.inf = full iSAM2.
-    relinearize_threshold / extra_updates: iSAM2 relinearisation threshold and the number of
+    relinearize_threshold / relinearize_strength_db / extra_updates: iSAM2 relinearisation
+      thresholds (poses and landmarks [rad, m]; source strengths [dB]) and the number of
       extra (data-free) iSAM2 iterations per step.
     init_*: landmark initialisation by multilateration over the recent unexplained spheres;
       a landmark enters once its fit is observable (sigma below init_max_sigma_m) and is at
@@ -74,6 +75,7 @@ class EstimatorConfig:
     max_landmarks: int = 8
     min_range_m: float = 1e-3
     relinearize_threshold: float = 0.01
+    relinearize_strength_db: float = 0.05
     extra_updates: int = 0
     factorization: str = "CHOLESKY"
     batch_max_iterations: int = 50
@@ -90,6 +92,7 @@ class EstimatorConfig:
             "prior_trans_sigma_m", "strength_prior_sigma_db", "landmark_prior_sigma_m",
             "init_min_baseline_m", "init_gate_sigma", "init_max_sigma_m", "init_min_separation_m", "association_gate_sigma",
             "prune_delta_chi2", "merge_distance_m", "min_range_m", "relinearize_threshold",
+            "relinearize_strength_db",
             "ekf_process_sigma_m",
         ):
             _positive(name, float(getattr(self, name)))

@@ -116,7 +116,16 @@ class Isam2Estimator:
     # -- plumbing --------------------------------------------------------------------------
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(self.config.relinearize_threshold)
+        # per variable type: poses [rad, m] and landmarks [m] at relinearize_threshold, the
+        # source strength and n at their own (a 0.01 dB change is noise, and relinearising A
+        # relinearises every RSSI and chunk factor of its landmark)
+        thr = self.config.relinearize_threshold
+        tmap = gtsam.ISAM2ThresholdMap()
+        tmap.insert(("x", np.full(6, thr)))
+        tmap.insert(("l", np.full(3, thr)))
+        tmap.insert(("a", np.array([self.config.relinearize_strength_db])))
+        tmap.insert(("n", np.array([thr])))
+        p.setRelinearizeThreshold(tmap)
         p.relinearizeSkip = 1
         if self.config.factorization == "QR":
             p.setFactorization("QR")
