@@ -36,6 +36,10 @@ class EstimatorConfig:
     path_loss_n: log-distance exponent n; estimate_n adds one shared n variable (iSAM2/batch).
     rssi_sigma_db: RSSI 1-sigma [dB]; robust_kernel/robust_k: kernel and width [sigmas].
     prior_rot_sigma_rad / prior_trans_sigma_m: prior on the first fingertip pose.
+    fk_prior_*: if set, every pose also gets a prior at Step.world_T_ee with these sigmas: right
+      for an arm whose forward kinematics is absolute (encoders do not drift), and needed for
+      long trials (>> window_s), where odometry alone lets the window's poses wander and the
+      readings frozen at them make the landmark overconfident (measured, see the report).
     strength_prior_sigma_db: loose prior on each source strength A around its initial value.
     landmark_prior_sigma_m: loose prior on each landmark around its multilateration.
     window_s: fixed-lag smoother window of the online iSAM2 [s]; math.inf = full iSAM2.
@@ -60,6 +64,8 @@ class EstimatorConfig:
     robust_k: float = 2.0
     prior_rot_sigma_rad: float = 1e-3
     prior_trans_sigma_m: float = 1e-3
+    fk_prior_trans_sigma_m: float | None = None
+    fk_prior_rot_sigma_rad: float | None = None
     strength_prior_sigma_db: float = 10.0
     landmark_prior_sigma_m: float = 1.0
     window_s: float = 10.0
@@ -97,6 +103,11 @@ class EstimatorConfig:
         ):
             _positive(name, float(getattr(self, name)))
         _positive("window_s", float(self.window_s), allow_inf=True)
+        if (self.fk_prior_trans_sigma_m is None) != (self.fk_prior_rot_sigma_rad is None):
+            raise ConfigError("estimator config: set both fk_prior sigmas or neither")
+        if self.fk_prior_trans_sigma_m is not None:
+            _positive("fk_prior_trans_sigma_m", float(self.fk_prior_trans_sigma_m))
+            _positive("fk_prior_rot_sigma_rad", float(self.fk_prior_rot_sigma_rad))
         if self.robust_kernel not in ROBUST_KERNELS:
             raise ConfigError(
                 f"estimator config: robust_kernel must be one of {ROBUST_KERNELS}, "

@@ -190,6 +190,8 @@ class Isam2Estimator:
                 logger.warning("step %d: odometry dropped (%s); using a loose prior at the FK pose", k, e)
                 self._add(graph, pose_prior_factor(X(k), step.world_T_ee, 10 * cfg.prior_rot_sigma_rad, 10 * cfg.prior_trans_sigma_m), None)
                 pose0 = step.world_T_ee
+        if cfg.fk_prior_trans_sigma_m is not None and self._last_k is not None:
+            self._add(graph, pose_prior_factor(X(k), step.world_T_ee, cfg.fk_prior_rot_sigma_rad, cfg.fk_prior_trans_sigma_m), None)
         values.insert(X(k), pose0)
         if self.record:
             self.recorded_initial.insert(X(k), pose0)

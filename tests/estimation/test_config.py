@@ -26,6 +26,9 @@ def test_defaults_are_valid():
         {"init_min_observations": 2},
         {"ee_T_sensor": ()},
         {"factorization": "LU"},
+        {"fk_prior_trans_sigma_m": 1e-3},
+        {"fk_prior_trans_sigma_m": 0.0, "fk_prior_rot_sigma_rad": 1e-3},
+        {"extra_updates": -1},
     ],
 )
 def test_bad_values_raise_config_error(kw):
