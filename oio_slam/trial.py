@@ -56,24 +56,27 @@ class TrialSpec:
             raise ConfigError(f"unknown sensor {self.sensor!r}; choose mox or ec")
 
 
-def load_range_model(kind: str) -> LogDistanceModel:
-    """The log-distance model calibrated on the simulator for this sensor kind
-    (oio_slam/data/calibration/<kind>.toml, written by scripts/calibrate_sim.py)."""
+def load_range_model(kind: str, scenario: str | None = None) -> LogDistanceModel:
+    """The log-distance model calibrated on the simulator for this sensor kind, as a user
+    calibrates in their own room: oio_slam/data/calibration/<scenario>_<kind>.toml when the
+    scenario has its own, else <kind>.toml (the default scenario); written by
+    scripts/calibrate_sim.py."""
     from oio_slam.frontend.rssi import LogDistanceFit
 
-    ref = resources.files("oio_slam") / "data" / "calibration" / f"{kind}.toml"
-    if not ref.is_file():
-        logger.warning("no calibration for %s: using the default range model", kind)
-        return LogDistanceModel()
-    fit = LogDistanceFit.from_toml(ref.read_text())
-    return fit.to_model()
+    base = resources.files("oio_slam") / "data" / "calibration"
+    name = Path(scenario).stem if scenario else "default"
+    for ref in (base / f"{name}_{kind}.toml", base / f"{kind}.toml"):
+        if ref.is_file():
+            return LogDistanceFit.from_toml(ref.read_text()).to_model()
+    logger.warning("no calibration for %s: using the default range model", kind)
+    return LogDistanceModel()
 
 
-def frontend_config(kind: str) -> FrontendConfig:
+def frontend_config(kind: str, scenario: str | None = None) -> FrontendConfig:
     """Simulation frontend: warm-up done (the paper starts after it), per-unit clean-air
     baseline from the first samples (the trial starts off-plume), calibrated range model."""
     return FrontendConfig.for_simulation(kind, mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10),
-                                         rssi=load_range_model(kind))
+                                         rssi=load_range_model(kind, scenario))
 
 
 def estimator_config(arm_model: ArmModel, range_model: LogDistanceModel) -> EstimatorConfig:
@@ -165,7 +168,7 @@ def run_sim_trial(spec: TrialSpec, *, on_step: Callable[[StepRecord], None] | No
     world = SimWorld(scenario, spec.seed, plume=spec.plume, arm_model=arm_model)
     if on_world is not None:
         on_world(world)
-    fe_cfg = frontend_config(spec.sensor)
+    fe_cfg = frontend_config(spec.sensor, spec.scenario)
     frontend = Frontend(fe_cfg)
     estimator = (make_estimator(spec.algo, estimator_config(arm_model, fe_cfg.rssi))
                  if spec.algo in ESTIMATOR_POLICIES else None)

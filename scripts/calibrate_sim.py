@@ -19,11 +19,12 @@ from oio_slam.kinematics import ArmModel
 from oio_slam.sim.scenario import load_scenario
 from oio_slam.sim.world import SimWorld
 
+SCENARIO = "default"
 OUT = Path(__file__).resolve().parent.parent / "oio_slam" / "data" / "calibration"
 
 
 def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.Generator):
-    sc = load_scenario("default").with_sensor(sensor)
+    sc = load_scenario(SCENARIO).with_sensor(sensor)
     arm = ArmModel.default()
     world = SimWorld(sc, seed, arm_model=arm)
     fe = Frontend(FrontendConfig.for_simulation(sensor, mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10)))
@@ -64,7 +65,11 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=6)
     ap.add_argument("--points", type=int, default=12)
     ap.add_argument("--hold", type=float, default=8.0)
+    ap.add_argument("--scenario", default="default", help="scenario name or TOML path")
+    ap.add_argument("--out", type=Path, default=None, help="where to write the fit (default: the package's calibration)")
     args = ap.parse_args()
+    global SCENARIO
+    SCENARIO = args.scenario
     rng = np.random.default_rng(12345)
     ds, rs = [], []
     for s in range(args.seeds):
@@ -81,8 +86,8 @@ def main() -> None:
         if m.any():
             res = r[m] - (fit.a_db - 10 * fit.n * np.log10(d[m]))
             print(f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings, residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB")
-    OUT.mkdir(parents=True, exist_ok=True)
-    path = OUT / f"{args.sensor}.toml"
+    path = args.out or OUT / f"{args.sensor}.toml"
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}\n" + fit.to_toml())
     print(f"wrote {path}")
 
