@@ -67,6 +67,7 @@ class BatchEstimator:
     def add_step(self, step: Step) -> None:
         self._online.add_step(step)
         self._bank = None
+        self.result = None
 
     def graph(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         """The whole trial's graph and initial values (recorded initial guesses)."""
@@ -101,7 +102,7 @@ class BatchEstimator:
             return self._bank
         if self._online.counters.n_steps == 0:
             return LandmarkBank(t_s=0.0)
-        res = self.optimize()
+        res = self.result if self.result is not None else self.optimize()
         g, _ = self.graph()
         live = [j for j in self._online.manager.live_landmarks() if res.values.exists(L(j))]
         covs: dict[int, np.ndarray] = {}
