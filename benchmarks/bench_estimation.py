@@ -187,11 +187,14 @@ def main() -> int:
     ap.add_argument("--sources", type=int, nargs="+", default=[1, 5])
     ap.add_argument("--budget-s", type=float, default=60.0)
     ap.add_argument("--out", default="out/bench/estimation.json")
+    ap.add_argument("--fk-prior-sigma", type=float, default=None,
+                    help="give every pose an absolute FK prior with this sigma [m, rad]")
     ap.add_argument("--nees", type=int, default=0, help="also run N seeded NEES trials per setting")
     ap.add_argument("--only-nees", action="store_true")
     args = ap.parse_args()
     results: dict = {"cases": [], "machine_note": "2 shared cores; wall times"}
-    results["factor_costs"] = factor_costs()
+    if args.sizes and not args.only_nees:
+        results["factor_costs"] = factor_costs()
     if args.nees or args.only_nees:
         results["nees"] = nees_figures(args.nees or 50)
     if args.only_nees:
@@ -200,12 +203,17 @@ def main() -> int:
         for ns in args.sources:
             tc = trial_config(n, ns)
             trial = make_trial(tc, np.random.default_rng(0))
-            cfg = EstimatorConfig(**estimator_config_kwargs(tc))
+            cfg = EstimatorConfig(
+                **estimator_config_kwargs(tc),
+                fk_prior_trans_sigma_m=args.fk_prior_sigma, fk_prior_rot_sigma_rad=args.fk_prior_sigma,
+            )
             est, st, bt = run_ours(trial, cfg)
             case: dict = {"n_poses": n, "n_sources": ns, "n_landmarks_found": len(est.bank().landmarks)}
             case["ours_step"] = pct(st)
             case["ours_bank"] = pct(bt)
             best = est.bank().best()
+            case["best_sigma_m"] = best.sigma_m if best else None
+            case["fk_prior_sigma"] = args.fk_prior_sigma
             case["best_error_m"] = float(np.linalg.norm(best.position_m - trial.sources_m[0])) if best else None
             for kind in ("custom", "builtin"):
                 bare = run_bare(trial, cfg, kind, args.budget_s)
