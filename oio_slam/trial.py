@@ -80,8 +80,12 @@ def frontend_config(kind: str, scenario: str | None = None) -> FrontendConfig:
 
 
 def estimator_config(arm_model: ArmModel, range_model: LogDistanceModel) -> EstimatorConfig:
+    """The estimator for this arm and range model. The SO-101's encoders are absolute, so FK of
+    each reading is also a pose prior; its sigmas cover the encoder bias after a 60 s trial
+    (base 1.1 deg at the paper's drift: about 7 mm at 0.35 m), with margin."""
     return EstimatorConfig(ee_T_sensor=arm_model.ee_T_sensor, path_loss_n=range_model.n,
-                           rssi_sigma_db=range_model.sigma_db)
+                           rssi_sigma_db=range_model.sigma_db,
+                           fk_prior_trans_sigma_m=0.01, fk_prior_rot_sigma_rad=0.02)
 
 
 def workspace_for(arm_model: ArmModel) -> Workspace:

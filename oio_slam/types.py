@@ -91,8 +91,10 @@ class Odometry:
 class Step:
     """What an estimator receives at time step k.
 
-    world_T_ee: fingertip pose from forward kinematics of this step's encoder reading (dead
-    reckoning; used for initial values, not as a measurement).
+    world_T_ee: fingertip pose from forward kinematics of this step's encoder reading. The
+    encoders are absolute, so this is a measurement whose error is the encoder's (quantisation
+    and the slowly drifting bias); estimators may use it as a pose prior (EstimatorConfig
+    fk_prior_*) as well as for initial values.
     odometry: from step k-1 to k; None at k = 0.
     observations: the frontend observations taken at this step (possibly none).
     """
@@ -122,7 +124,9 @@ class Landmark:
 
     @property
     def sigma_m(self) -> float:
-        """sqrt of the largest eigenvalue of the marginal covariance [m]."""
+        """sqrt of the largest eigenvalue of the marginal covariance [m] (inf if not finite)."""
+        if not np.all(np.isfinite(self.covariance_m2)):
+            return math.inf
         return float(math.sqrt(max(float(np.linalg.eigvalsh(self.covariance_m2)[-1]), 0.0)))
 
 

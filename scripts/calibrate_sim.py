@@ -24,6 +24,11 @@ OUT = Path(__file__).resolve().parent.parent / "oio_slam" / "data" / "calibratio
 
 
 def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.Generator):
+    """One calibration run: the nose is sent through random points around the known source
+    (0.04-0.6 m away) at the trial's joint speeds, and every reading is paired with the true
+    sensor-source distance at its time. Moving readings are kept on purpose: a seeking arm
+    reads while moving, and the MOX rise/decay lag biases moving readings low; a still-arm
+    calibration would not see that bias. hold_s: dwell at each point [s]."""
     sc = load_scenario(SCENARIO).with_sensor(sensor)
     arm = ArmModel.default()
     world = SimWorld(sc, seed, arm_model=arm)
@@ -32,29 +37,32 @@ def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.G
     d_out, r_out = [], []
     t = 0.0
     q = world.arm.read().q_rad
-    # start off-plume for the baseline, then visit points around the source
+    # a few actions off-plume first, for the clean-air baseline
+    for _ in range(3):
+        t += 1.0
+        world.clock.sleep_until(t)
+        fe.feed_many(world.nose.read())
+        fe.flush()
     for _ in range(n_points):
         u = rng.normal(size=3)
         u /= np.linalg.norm(u)
         d = float(np.exp(rng.uniform(np.log(0.04), np.log(0.6))))
         target = src + d * u
         target[2] = np.clip(target[2], 0.03, 0.45)
-        ik = arm.ik(target, q, frame=int(rng.integers(0, 2)))
+        ik = arm.ik(target, q, frame="nose")
         world.arm.command(ik.q_rad)
-        t_end = t + hold_s + 20.0
-        while t < t_end:
+        held = 0.0
+        for _ in range(40):
             t += 1.0
             world.clock.sleep_until(t)
-            obs = fe.feed_many(world.nose.read()) + fe.flush()
-            moving = not world.arm.at_target
-            if moving:
-                continue
             pos = world.true_positions()[1:]
-            for o in obs:
+            for o in fe.feed_many(world.nose.read()) + fe.flush():
                 d_out.append(float(np.linalg.norm(pos[o.sensor_id] - src)))
                 r_out.append(o.rssi)
-            if t >= t_end - 20.0 + hold_s and not moving:
-                break
+            if world.arm.at_target:
+                held += 1.0
+                if held >= hold_s:
+                    break
         q = world.arm.read().q_rad
     return np.array(d_out), np.array(r_out)
 
@@ -64,7 +72,7 @@ def main() -> None:
     ap.add_argument("--sensor", choices=("mox", "ec"), default="mox")
     ap.add_argument("--seeds", type=int, default=6)
     ap.add_argument("--points", type=int, default=12)
-    ap.add_argument("--hold", type=float, default=8.0)
+    ap.add_argument("--hold", type=float, default=2.0)
     ap.add_argument("--scenario", default="default", help="scenario name or TOML path")
     ap.add_argument("--out", type=Path, default=None, help="where to write the fit (default: the package's calibration)")
     args = ap.parse_args()

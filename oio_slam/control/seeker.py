@@ -3,11 +3,13 @@
 Three phases, driven only by the estimator's landmark bank and the fingertip kinematics:
 
 1. **Explore** while the bank has no credible landmark: sweep the sensor midpoint ("nose")
-   across the shoulder-pan range at full joint speed, weaving in height and radius so that
-   the range spheres are not all centred on one circle (a planar arc leaves a mirror
-   ambiguity about its plane; the weave breaks it). The arm starts at a pan limit, so a
-   sweep toward the other limit covers the workspace; at the far limit it sweeps back on a
-   different radius and height.
+   across the shoulder-pan range at full joint speed (targets ``sweep_lead_rad`` ahead in
+   azimuth), weaving in height and radius so that the range spheres are not all centred on
+   one circle (a planar arc leaves a mirror ambiguity about its plane; the weave breaks it).
+   The arm starts at a pan limit, so a sweep toward the other limit covers the workspace; at
+   the far end (the azimuth limit, or no azimuth progress for two actions: the pan joint is at
+   its limit before the nose reaches the workspace's edge) it sweeps back on the next lap's
+   radius and height.
 2. **Approach** once the best landmark's sigma (sqrt of the largest covariance eigenvalue)
    is below ``approach_sigma_m``: send the nose toward the landmark estimate. Each action
    chooses among a fan of candidate next points (toward the landmark, and toward it with
@@ -20,6 +22,11 @@ Three phases, driven only by the estimator's landmark bank and the fingertip kin
 3. **Declare found** when the nose is within ``found_radius_m`` of the estimate and sigma is
    below ``found_sigma_m``; keep sensing and re-ranking (the bank may change its mind; the
    policy follows the new best landmark).
+4. **Refute** a landmark the nose has reached when, after ``refute_after_steps`` actions
+   there, no reading came within ``refute_margin_db`` of what the landmark's own model
+   predicts at that distance (A - 10 n log10(d)): the source is not there. A refuted
+   landmark is ignored from then on and exploration resumes (an overconfident estimate
+   otherwise holds the arm at an empty spot until the time limit).
 """
 
 from __future__ import annotations
@@ -47,13 +54,15 @@ class SeekerConfig:
     found_sigma_m: float = 0.05
     step_m: float = 0.08
     sweep_lead_rad: float = 0.45
-    sweep_r_m: tuple[float, ...] = (0.30, 0.24, 0.36)
-    sweep_z_m: tuple[float, ...] = (0.14, 0.08, 0.20)
-    weave_amplitude_m: float = 0.05
+    sweep_r_m: tuple[float, ...] = (0.30, 0.22, 0.38, 0.30)
+    sweep_z_m: tuple[float, ...] = (0.14, 0.24, 0.08, 0.30)
+    weave_amplitude_m: float = 0.04
     weave_period_steps: int = 6
     path_loss_n: float = 1.5
     rssi_sigma_db: float = 3.0
     progress_weight: float = 1.0
+    refute_after_steps: int = 4
+    refute_margin_db: float = 6.0
 
     def __post_init__(self) -> None:
         for name in ("approach_sigma_m", "found_radius_m", "found_sigma_m", "step_m", "sweep_lead_rad",
@@ -86,7 +95,8 @@ class LandmarkSeeker:
         self._phase = "explore"
         self._direction = 1.0
         self._lap = 0
-        self._k0 = 0
+        self._last_az: float | None = None
+        self._stuck = 0
 
     @property
     def phase(self) -> str:
@@ -96,9 +106,13 @@ class LandmarkSeeker:
         az0 = math.atan2(world_t_ee0[1], world_t_ee0[0])
         mid = 0.5 * (self.workspace.azimuth_min_rad + self.workspace.azimuth_max_rad)
         self._direction = 1.0 if az0 <= mid else -1.0
-        self._phase = "explore"
         self._lap = 0
+        self._last_az = None
+        self._stuck = 0
+        self._phase = "explore"
         self._rng = rng
+        self._refuted: set[int] = set()
+        self._at_lm: dict[int, list[float]] = {}
 
     def _credible(self, best: Landmark | None) -> bool:
         c = self.config
@@ -106,21 +120,44 @@ class LandmarkSeeker:
 
     def act(self, inp: PolicyInput) -> Command:
         nose = inp.world_t_sensors.mean(axis=0)
-        best = inp.bank.best() if inp.bank is not None else None
+        best = None
+        if inp.bank is not None:
+            best = next((lm for lm in inp.bank.landmarks if lm.j not in self._refuted), None)
         if self._credible(best):
-            return self._approach(inp, nose, best)
+            self._check_refuted(inp, nose, best)
+            if best.j not in self._refuted:
+                return self._approach(inp, nose, best)
         self._phase = "explore"
         return self._explore(inp, nose)
+
+    def _check_refuted(self, inp: PolicyInput, nose: np.ndarray, best: Landmark) -> None:
+        c = self.config
+        if float(np.linalg.norm(nose - best.position_m)) > 2 * c.found_radius_m:
+            return
+        margins = self._at_lm.setdefault(best.j, [])
+        for o in inp.observations:
+            if 0 <= o.sensor_id < len(inp.world_t_sensors):
+                d = max(float(np.linalg.norm(inp.world_t_sensors[o.sensor_id] - best.position_m)), 0.02)
+                margins.append(o.rssi - (best.source_strength - 10.0 * c.path_loss_n * math.log10(d)))
+        if len(margins) >= c.refute_after_steps and max(margins) < -c.refute_margin_db:
+            self._refuted.add(best.j)
+            self._phase = "explore"
 
     # ---- phases -------------------------------------------------------------------------------
     def _explore(self, inp: PolicyInput, nose: np.ndarray) -> Command:
         c, ws = self.config, self.workspace
         az = math.atan2(nose[1], nose[0])
+        if self._last_az is not None and self._direction * (az - self._last_az) < 0.03:
+            self._stuck += 1
+        else:
+            self._stuck = 0
+        self._last_az = az
         at_end = (self._direction > 0 and az >= ws.azimuth_max_rad - 0.05) or \
                  (self._direction < 0 and az <= ws.azimuth_min_rad + 0.05)
-        if at_end:
+        if at_end or self._stuck >= 2:
             self._direction = -self._direction
             self._lap += 1
+            self._stuck = 0
         lap = self._lap % len(c.sweep_r_m)
         phase = 2 * math.pi * inp.k / max(c.weave_period_steps, 1)
         r = c.sweep_r_m[lap] + c.weave_amplitude_m * math.cos(phase)

@@ -260,11 +260,17 @@ def rank_landmarks(
     """Sort group leaders first, then by sigma_m (largest-eigenvalue sqrt), then by more
     observations; set rank. leaders None: every landmark leads its own group."""
     def key(lm: Landmark) -> tuple[int, float, int]:
-        s = lm.sigma_m if np.all(np.isfinite(lm.covariance_m2)) else math.inf
         lead = 0 if leaders is None or lm.j in leaders else 1
-        return (lead, s, -lm.n_observations)
+        return (lead, lm.sigma_m, -lm.n_observations)
 
-    ordered = sorted(landmarks, key=key)
+    # a landmark whose estimate or marginal is not finite (a degenerate linearisation) is no
+    # evidence a controller can act on: it is left out of the bank, and logged
+    finite = [lm for lm in landmarks
+              if np.all(np.isfinite(lm.position_m)) and np.all(np.isfinite(lm.covariance_m2))]
+    if len(finite) < len(landmarks):
+        logger.warning("left %d landmark(s) with a non-finite estimate or covariance out of the bank",
+                       len(landmarks) - len(finite))
+    ordered = sorted(finite, key=key)
     out = tuple(
         Landmark(
             j=lm.j, position_m=lm.position_m, covariance_m2=lm.covariance_m2,
