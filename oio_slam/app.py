@@ -7,7 +7,6 @@ together. The algorithms themselves (frontend, estimation, control) do no I/O.
 from __future__ import annotations
 
 import logging
-import math
 import sys
 import time
 from dataclasses import asdict

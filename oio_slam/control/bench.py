@@ -16,7 +16,7 @@ import math
 import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -84,7 +84,7 @@ def run_jobs(jobs: list[TrialJob], *, workers: int | None = None, scheduler: str
         except ImportError as e:  # pragma: no cover - dask is a core dependency
             raise ConfigError("--scheduler needs dask.distributed: pip install 'dask[distributed]'") from e
         try:
-            client = Client(scheduler, timeout="10s")
+            client = Client(scheduler, timeout="5s")
         except OSError as e:
             raise ConfigError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from e
         try:
@@ -245,5 +245,4 @@ def bench_command(args) -> dict:
     return summary
 
 
-__all__ = ["PAPER_RESULTS", "TrialJob", "bench_command", "make_jobs", "run_jobs", "summarise", "write_outputs",
-           "asdict"]
+__all__ = ["PAPER_RESULTS", "TrialJob", "bench_command", "make_jobs", "run_jobs", "summarise", "write_outputs"]

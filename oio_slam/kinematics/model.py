@@ -13,7 +13,7 @@ from __future__ import annotations
 import importlib.metadata
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import gtsam

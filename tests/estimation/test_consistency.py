@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from oio_slam.estimation import EstimatorConfig, make_estimator
 from oio_slam.estimation.synthetic import SyntheticTrialConfig, estimator_config_kwargs, make_trial

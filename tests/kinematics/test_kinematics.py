@@ -194,8 +194,9 @@ def test_trajectory_never_exceeds_limits(target, dt):
         assert np.all(np.abs(traj.qd) <= lim.v_rad_s * (1 + 1e-9))
         assert np.all(np.abs(traj.qdd) <= lim.a_rad_s2 * (1 + 1e-9))
         assert np.all(np.abs(traj.qdd - a_prev) <= lim.j_rad_s3 * dt * (1 + 1e-6) + 1e-12)
-        # positions move no faster than the velocity limit allows
+        # positions and velocities change no faster than the limits allow
         assert np.all(np.abs(traj.q - q_prev) <= lim.v_rad_s * dt * (1 + 1e-6) + 1e-12)
+        assert np.all(np.abs(traj.qd - v_prev) <= lim.a_rad_s2 * dt * (1 + 1e-6) + 1e-12)
         q_prev, v_prev, a_prev = traj.q.copy(), traj.qd.copy(), traj.qdd.copy()
     assert traj.at_target
     np.testing.assert_allclose(traj.q, target, atol=1e-12)
