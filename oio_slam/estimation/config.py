@@ -40,7 +40,10 @@ class EstimatorConfig:
       for an arm whose forward kinematics is absolute (encoders do not drift), and needed for
       long trials (>> window_s), where odometry alone lets the window's poses wander and the
       readings frozen at them make the landmark overconfident (measured, see the report).
-    strength_prior_sigma_db: loose prior on each source strength A around its initial value.
+    strength_prior_sigma_db: prior on each source strength A around its initial value.
+    strength_prior_db: a calibrated source strength A0 [dB]; when set, landmark
+      initialisation fits A with the prior (A0, strength_prior_sigma_db), which breaks the
+      range-scale / sphere-inversion ambiguity of sweeps on one arc. None: A free.
     landmark_prior_sigma_m: loose prior on each landmark around its multilateration.
     window_s: fixed-lag smoother window of the online iSAM2 [s]; math.inf = full iSAM2.
     relinearize_threshold / relinearize_strength_db / extra_updates: iSAM2 relinearisation
@@ -67,6 +70,7 @@ class EstimatorConfig:
     fk_prior_trans_sigma_m: float | None = None
     fk_prior_rot_sigma_rad: float | None = None
     strength_prior_sigma_db: float = 10.0
+    strength_prior_db: float | None = None
     landmark_prior_sigma_m: float = 1.0
     window_s: float = 10.0
     init_min_observations: int = 12
@@ -103,6 +107,8 @@ class EstimatorConfig:
         ):
             _positive(name, float(getattr(self, name)))
         _positive("window_s", float(self.window_s), allow_inf=True)
+        if self.strength_prior_db is not None and not math.isfinite(float(self.strength_prior_db)):
+            raise ConfigError("estimator config: strength_prior_db must be finite or None")
         if (self.fk_prior_trans_sigma_m is None) != (self.fk_prior_rot_sigma_rad is None):
             raise ConfigError("estimator config: set both fk_prior sigmas or neither")
         if self.fk_prior_trans_sigma_m is not None:

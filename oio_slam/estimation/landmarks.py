@@ -177,10 +177,12 @@ class LandmarkManager:
         rm = float(np.median(r))
         for axis in np.vstack([np.eye(3), -np.eye(3)]):
             starts.append(centroid + rm * axis)
-        fits = fit_rssi_source(c, rssi, n, cfg.rssi_sigma_db, starts, cfg.min_range_m)
+        prior = None if cfg.strength_prior_db is None else (cfg.strength_prior_db, cfg.strength_prior_sigma_db)
+        fits = fit_rssi_source(c, rssi, n, cfg.rssi_sigma_db, starts, cfg.min_range_m, strength_prior=prior)
         # and from the mirrors of the best local optimum (plane reflection, sphere inversion)
         fits += fit_rssi_source(
-            c, rssi, n, cfg.rssi_sigma_db, mirror_points(c, fits[0].position_m), cfg.min_range_m
+            c, rssi, n, cfg.rssi_sigma_db, mirror_points(c, fits[0].position_m), cfg.min_range_m,
+            strength_prior=prior,
         )
         fits.sort(key=lambda f: f.chi2)
         logger.debug(

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 
@@ -111,21 +113,35 @@ def fit_rssi_source(
     starts_m: list[np.ndarray],
     min_range_m: float = 1e-3,
     iterations: int = 30,
+    strength_prior: tuple[float, float] | None = None,
 ) -> list[RssiFit]:
     """Local least-squares fits of rssi = A - 10 n log10|x - c_i| from each start, with A
-    profiled out in closed form; returns one fit per start, best (lowest chi2) first."""
+    profiled out in closed form; returns one fit per start, best (lowest chi2) first.
+
+    strength_prior: optional (A0, sigma_A) [dB], a Gaussian prior on A (a calibrated source
+    strength). Without it, sensors on one arc or sphere cannot tell a source from its
+    inversion in that sphere (the scale of all ranges trades against A); with it, they can.
+    A is then the prior-weighted mean and the prior adds one residual."""
     c = np.asarray(centers_m, dtype=np.float64)
     z = np.asarray(rssi_db, dtype=np.float64)
     k = 10.0 * n / np.log(10.0)
+    w_prior = 0.0 if strength_prior is None else 1.0 / strength_prior[1] ** 2
+    a0 = 0.0 if strength_prior is None else float(strength_prior[0])
+    w_meas = 1.0 / sigma_db**2
 
     def resid(x: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
         diff = x - c
         d2 = np.maximum(np.sum(diff**2, axis=1), min_range_m**2)
         g = -0.5 * k * np.log(d2)  # -10 n log10 d
-        A = float(np.mean(z - g))
+        W = len(z) * w_meas + w_prior
+        A = float((w_meas * np.sum(z - g) + w_prior * a0) / W)
         r = (z - g - A) / sigma_db
         dg = -k * diff / d2[:, None]
-        J = -(dg - dg.mean(axis=0)) / sigma_db
+        dA = -w_meas * dg.sum(axis=0) / W  # dA/dx
+        J = (-dg - dA) / sigma_db
+        if w_prior > 0:
+            r = np.append(r, (A - a0) * math.sqrt(w_prior))
+            J = np.vstack([J, dA * math.sqrt(w_prior)])
         return r, A, J
 
     fits = []

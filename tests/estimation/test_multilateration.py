@@ -59,3 +59,20 @@ def test_rssi_fit_recovers_source_with_unknown_strength():
     np.testing.assert_allclose(fits[0].position_m, x, atol=1e-5)
     assert abs(fits[0].source_strength + 7.0) < 1e-5
     assert fits[0].chi2 < 1e-8
+
+
+def test_strength_prior_breaks_the_sphere_inversion_ambiguity_of_an_arc():
+    # sensors on an arc of radius 0.3 m about the base axis; the source inside the arc's sphere
+    az = np.linspace(-1.0, 1.0, 25)
+    c = np.column_stack([0.3 * np.cos(az), 0.3 * np.sin(az), np.full_like(az, 0.15)])
+    src = np.array([0.18, 0.05, 0.15])
+    a_true, n = -10.0, 1.5
+    z = a_true - 10 * n * np.log10(np.linalg.norm(c - src, axis=1))
+    inv = mirror_points(c, src)[1]  # the inversion of the source in the sensors' sphere
+    free = fit_rssi_source(c, z, n, 2.0, [src, inv])
+    assert abs(free[0].chi2 - free[1].chi2) < 1e-6  # A free: the two fit equally well
+    assert np.linalg.norm(free[0].position_m - free[1].position_m) > 0.05  # ...at two places
+    prior = fit_rssi_source(c, z, n, 2.0, [src, inv], strength_prior=(a_true, 1.0))
+    for fit in prior:  # with the calibrated A, the descent from the mirror comes back too
+        np.testing.assert_allclose(fit.position_m, src, atol=1e-3)
+        assert abs(fit.source_strength - a_true) < 1e-2
