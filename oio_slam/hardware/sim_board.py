@@ -164,23 +164,16 @@ class SimBoard(SimDeviceBase):
     def _apply_faults(self, line: bytes) -> bytes:
         f = self.faults
 
-        def hit(counter: str, prob: float) -> bool:
-            n = getattr(f, counter)
-            if n > 0:
-                setattr(f, counter, n - 1)
-                return True
-            return prob > 0 and bool(self.rng.random() < prob)
-
-        if hit("drop_next", f.p_drop):
+        if self._fault_hit("drop_next", f.p_drop):
             self.n_faults_injected += 1
             return b""
-        if hit("corrupt_next", f.p_corrupt):
+        if self._fault_hit("corrupt_next", f.p_corrupt):
             self.n_faults_injected += 1
             k = int(self.rng.integers(1, max(2, len(line) - 7)))
             b = bytearray(line)
             b[k] = ord("0") + (b[k] - ord("0") + 1) % 10 if chr(b[k]).isdigit() else ord("#")
             line = bytes(b)
-        if hit("garbage_next", f.p_garbage):
+        if self._fault_hit("garbage_next", f.p_garbage):
             self.n_faults_injected += 1
             junk = bytes(self.rng.integers(0, 256, size=12, dtype=np.uint8)).replace(b"\n", b"?")
             line = junk + b"\r\n" + line

@@ -28,6 +28,15 @@ class ByteDevice(Protocol):
 class SimDeviceBase:
     """Lock and plug state shared by the simulated devices."""
 
+    def _fault_hit(self, counter: str, prob: float) -> bool:
+        """Whether the fault named ``counter`` fires now: a pending one-shot count on
+        ``self.faults`` (decremented), or a random draw with probability ``prob``."""
+        n = getattr(self.faults, counter)
+        if n > 0:
+            setattr(self.faults, counter, n - 1)
+            return True
+        return prob > 0 and bool(self.rng.random() < prob)
+
     def __init__(self) -> None:
         self.lock = threading.RLock()
         self.present = True

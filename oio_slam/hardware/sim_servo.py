@@ -320,20 +320,13 @@ class SimServoBus(SimDeviceBase):
         f = self.faults
         self.n_replies += 1
 
-        def hit(counter: str, prob: float) -> bool:
-            n = getattr(f, counter)
-            if n > 0:
-                setattr(f, counter, n - 1)
-                return True
-            return prob > 0 and bool(self.rng.random() < prob)
-
-        if hit("drop_next", f.p_drop):
+        if self._fault_hit("drop_next", f.p_drop):
             self.n_faults_injected += 1
             return b""
-        if hit("corrupt_next", f.p_corrupt):
+        if self._fault_hit("corrupt_next", f.p_corrupt):
             self.n_faults_injected += 1
             frame = frame[:-1] + bytes(((frame[-1] ^ 0x5A) & 0xFF,))
-        if hit("garbage_next", f.p_garbage):
+        if self._fault_hit("garbage_next", f.p_garbage):
             self.n_faults_injected += 1
             frame = bytes(self.rng.integers(0, 256, size=5, dtype=np.uint8)) + b"\xff" + frame
         if f.partial_next > 0:
