@@ -44,21 +44,11 @@ DEFAULT_N_WORLDS = 4
 def scenario_plume_factory(scenario=None) -> Callable[[int], object]:
     """factory(seed) -> the plume SimWorld(scenario, seed) builds (same placement and plume
     streams), without the arm and nose. Default scenario: the simulator's default (MOX)."""
-    from oio_slam.sim.plumes import PuffPlume, SteadyPlume
     from oio_slam.sim.scenario import default_scenario
+    from oio_slam.sim.world import build_plume
 
     sc = scenario or default_scenario()
-
-    def factory(seed: int):
-        # Mirrors oio_slam.sim.world.SimWorld.__init__: streams 0 (sources) and 1 (plume).
-        rng_src, rng_plume = (np.random.default_rng(s)
-                              for s in np.random.SeedSequence(int(seed)).spawn(4)[:2])
-        srcs = sc.plume_sources(sc.draw_sources(rng_src))
-        if sc.plume_model == "puff":
-            return PuffPlume(srcs, sc.puff, rng_plume)
-        return SteadyPlume(srcs, sc.steady)
-
-    return factory
+    return lambda seed: build_plume(sc, int(seed))
 
 
 @dataclass(frozen=True, slots=True)
