@@ -32,7 +32,8 @@ def test_run_writes_the_contract_summary_and_a_seed_reproduces_it(tmp_path):
     if a["success"]:
         assert 0 < a["time_to_localize_s"] <= 30 and a["final_distance_m"] <= 0.10
     assert a["oracle_time_s"] is not None and 10 < a["oracle_time_s"] < 30
-    b = _run_json(tmp_path, "--seed", "4", "--time-limit", "30")
+    # the same seed again, now also logging: recording must not perturb the trial
+    b = _run_json(tmp_path, "--seed", "4", "--time-limit", "30", "--log", str(tmp_path / "b.mcap"))
     a.pop("wall_s"), b.pop("wall_s")
     assert a == b
 
