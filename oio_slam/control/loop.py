@@ -136,7 +136,7 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
     last_ee = None
     still_since = clock.now()
     q_target = q_prev
-    counters = {"ik_unreached": 0, "estimator_errors": 0}
+    counters = {"ik_unreached": 0}
     try:
         while True:
             t = clock.now()
