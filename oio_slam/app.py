@@ -148,7 +148,8 @@ def run_command(args) -> dict:
         raise ConfigError("hardware runs need both --arm URL and --nose URL")
     spec = TrialSpec(algo=args.algo, sensor=args.sensor, seed=args.seed,
                      scenario=None if args.scenario is None else str(args.scenario), plume=args.plume,
-                     rl_model=None if args.rl_model is None else str(args.rl_model), time_limit_s=args.time_limit)
+                     rl_model=None if args.rl_model is None else str(args.rl_model), time_limit_s=args.time_limit,
+                     sensor_lag_steps=args.sensor_lag_steps)
     if args.scenario is not None and not Path(args.scenario).is_file():
         from oio_slam.sim.scenario import builtin_scenarios
 
@@ -219,7 +220,8 @@ def run_hardware(args, spec, viz_cfg) -> dict:
         limit = spec.time_limit_s or 60.0
         outcome = run_trial(arm=arm, nose=nose, clock=clock, arm_model=arm_model,
                             observe=lambda s: frontend.feed_many(s) + frontend.flush(), policy=policy,
-                            estimator=estimator, config=LoopConfig(time_limit_s=limit),
+                            estimator=estimator,
+                            config=LoopConfig(time_limit_s=limit, sensor_lag_steps=spec.sensor_lag_steps),
                             rng=np.random.default_rng(spec.seed), truth=None, on_step=recorder.on_step)
         summary = summary_dict(spec, outcome, time_limit_s=limit, success_radius_m=0.10, oracle_s=None)
     finally:
@@ -254,8 +256,8 @@ def replay(reader, estimator_name: str, *, on_step=None):
     from oio_slam.estimation import make_estimator
     from oio_slam.frontend import Frontend
     from oio_slam.kinematics import ArmModel
+    from oio_slam.control.loop import StepBuilder
     from oio_slam.trial import estimator_config, frontend_config
-    from oio_slam.types import Step
 
     cfg = reader.config or {}
     sensor = cfg.get("sensor", "mox")
@@ -264,19 +266,18 @@ def replay(reader, estimator_name: str, *, on_step=None):
     frontend = Frontend(fe_cfg)
     est = make_estimator(estimator_name, estimator_config(arm_model, fe_cfg.rssi))
     traj, banks = [], []
-    q_prev = t_prev = None
     steps = replay_steps(reader)
     if not steps:
         raise LogError("the log holds no joint states: nothing to replay")
+    builder = StepBuilder(arm_model, int(cfg.get("sensor_lag_steps", 0)))
     for k, (js, samples) in enumerate(steps):
         obs = tuple(frontend.feed_many(samples) + frontend.flush())
-        world_T_ee = arm_model.world_T_ee(js.q_rad)
-        odo = None if k == 0 else arm_model.odometry(q_prev, js.q_rad, t_prev, js.t_s)
-        est.add_step(Step(k, js.t_s, world_T_ee, odo, obs))
+        step = builder.add(js, obs)
+        if step is not None:
+            est.add_step(step)
+            traj.append((step.t_s, step.world_T_ee))
         if estimator_name != "batch":
             banks.append(est.bank())
-        traj.append((js.t_s, world_T_ee))
-        q_prev, t_prev = js.q_rad, js.t_s
         if on_step is not None:
             on_step(k, js, samples, obs)
     return est, traj, banks

@@ -57,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--calibration", type=Path, help="LeRobot SO-101 calibration JSON (with --arm)")
     r.add_argument("--rl-model", type=Path, help="trained RL table (.npz) for --algo rl")
     r.add_argument("--time-limit", type=float, help="override the scenario's time limit [s]")
+    r.add_argument("--sensor-lag-steps", type=int, default=0, metavar="D",
+                   help="attach each action's readings to the pose D actions earlier (sensor response lag)")
 
     rp = sub.add_parser("replay", help="re-run the frontend and an estimator on a logged trial")
     rp.add_argument("log", type=Path, metavar="LOG.mcap")

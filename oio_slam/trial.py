@@ -48,12 +48,15 @@ class TrialSpec:
     plume: str | None = None
     rl_model: str | None = None
     time_limit_s: float | None = None
+    sensor_lag_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.algo not in ("isam2", "ekf", "gradient", "beliefmap", "rl"):
             raise ConfigError(f"unknown algo {self.algo!r}; choose isam2, ekf, gradient, beliefmap or rl")
         if self.sensor not in ("mox", "ec"):
             raise ConfigError(f"unknown sensor {self.sensor!r}; choose mox or ec")
+        if not (isinstance(self.sensor_lag_steps, int) and self.sensor_lag_steps >= 0):
+            raise ConfigError(f"sensor_lag_steps must be an integer >= 0, got {self.sensor_lag_steps!r}")
 
 
 def load_range_model(kind: str, scenario: str | None = None) -> LogDistanceModel:
@@ -180,7 +183,8 @@ def run_sim_trial(spec: TrialSpec, *, on_step: Callable[[StepRecord], None] | No
     proto = scenario.protocol
     loop_cfg = LoopConfig(time_limit_s=proto.time_limit_s, success_radius_m=proto.success_radius_m,
                           sensing_period_s=scenario.nose.sensing_period_s,
-                          score_dt_s=max(proto.dt_s, min(0.05, scenario.nose.sensing_period_s)))
+                          score_dt_s=max(proto.dt_s, min(0.05, scenario.nose.sensing_period_s)),
+                          sensor_lag_steps=spec.sensor_lag_steps)
 
     def observe(samples):
         return frontend.feed_many(samples) + frontend.flush()

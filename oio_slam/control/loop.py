@@ -37,6 +37,7 @@ class LoopConfig:
     sensing_period_s: float = 1.0
     score_dt_s: float = 0.05
     stall_s: float = 15.0
+    sensor_lag_steps: int = 0
 
     def __post_init__(self) -> None:
         for name in ("time_limit_s", "success_radius_m", "sensing_period_s", "score_dt_s", "stall_s"):
@@ -45,6 +46,8 @@ class LoopConfig:
                 raise ConfigError(f"LoopConfig.{name} must be positive, got {v!r}")
         if self.score_dt_s > self.sensing_period_s:
             raise ConfigError("score_dt_s must not exceed sensing_period_s")
+        if not (isinstance(self.sensor_lag_steps, int) and self.sensor_lag_steps >= 0):
+            raise ConfigError(f"sensor_lag_steps must be an integer >= 0, got {self.sensor_lag_steps!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,6 +87,42 @@ class TrialOutcome:
     final_bank: LandmarkBank | None = None
     counters: dict = field(default_factory=dict)
 
+
+
+class StepBuilder:
+    """Turns encoder readings and observations into estimator Steps (used online and in replay).
+
+    Sensor response lag: a MOX sensor (rise ~2 s, decay ~8 s) or an EC cell reports the air it
+    sampled seconds ago; on a moving arm that shifts every range sphere back along the path,
+    like an unmodelled camera-IMU time offset in VIO. With lag_steps = d, the observations of
+    action k are attached to the fingertip pose of action k - d (the first d actions' to pose
+    0); the pose chain and its odometry are unchanged, only delayed by d actions.
+    """
+
+    def __init__(self, arm_model: ArmModel, lag_steps: int = 0) -> None:
+        self.arm_model = arm_model
+        self.lag_steps = int(lag_steps)
+        self._history: list[JointState] = []  # the last lag_steps + 2 readings
+        self._n = 0  # readings seen
+        self._pending: list[Observation] = []
+
+    def add(self, js: JointState, obs: tuple[Observation, ...]) -> Step | None:
+        """The Step for the estimator after one action's reading js and observations, or
+        None while fewer than lag_steps + 1 readings have come (their observations wait)."""
+        self._history.append(js)
+        del self._history[: -(self.lag_steps + 2)]
+        self._n += 1
+        self._pending.extend(obs)
+        k = self._n - 1 - self.lag_steps
+        if k < 0:
+            return None
+        pose = self._history[-1 - self.lag_steps]
+        prev = self._history[-2 - self.lag_steps] if k > 0 else None
+        m = self.arm_model
+        odo = None if prev is None else m.odometry(prev.q_rad, pose.q_rad, prev.t_s, pose.t_s)
+        step = Step(k, pose.t_s, m.world_T_ee(pose.q_rad), odo, tuple(self._pending))
+        self._pending = []
+        return step
 
 
 def oracle_time_s(arm_model: ArmModel, q_start: np.ndarray, source_m: np.ndarray, *,
@@ -126,7 +165,6 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
     period = config.sensing_period_s
     js = arm.read()
     q_prev = js.q_rad
-    t_prev = js.t_s
     policy.reset(arm_model.point(q_prev, -1), rng)
     success_t = None
     declared_t = None
@@ -137,17 +175,18 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
     still_since = clock.now()
     q_target = q_prev
     counters = {"ik_unreached": 0}
+    steps = StepBuilder(arm_model, config.sensor_lag_steps)
     try:
         while True:
             t = clock.now()
             js = arm.read()
             samples = nose.read()
             obs = tuple(observe(samples))
-            world_T_ee = arm_model.world_T_ee(js.q_rad)
-            odo = None if k == 0 else arm_model.odometry(q_prev, js.q_rad, t_prev, js.t_s)
             bank = None
             if estimator is not None:
-                estimator.add_step(Step(k, t, world_T_ee, odo, obs))
+                step = steps.add(js, obs)
+                if step is not None:
+                    estimator.add_step(step)
                 bank = estimator.bank()
             positions = arm_model.positions(js.q_rad)
             cmd = policy.act(PolicyInput(k, t, positions[0], positions[1:], obs, bank))
@@ -171,7 +210,7 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
             if moving:
                 still_since = t
             last_target, last_ee = target, positions[0]
-            q_prev, t_prev = js.q_rad, js.t_s
+            q_prev = js.q_rad
             k += 1
             # advance to the next sensing action, scoring in between
             t_next = min(t + period, config.time_limit_s)

@@ -100,6 +100,21 @@ def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
         assert len(rows) == s["n_steps"] and len(rows[0].split()) == 8
 
 
+def test_replay_with_sensor_lag_compensation_reproduces_the_online_run(tmp_path):
+    from oio_slam.app import replay
+    from oio_slam.io import TrialLogReader
+
+    log = tmp_path / "lag.mcap"
+    s = _run_json(tmp_path, "--seed", "3", "--time-limit", "30", "--scenario", "stillair", "--sensor-lag-steps", "2",
+                  "--log", str(log))
+    reader = TrialLogReader(log)
+    online = list(reader.banks())
+    _, traj, banks = replay(reader, "isam2")
+    assert len(traj) == s["n_steps"] - 2  # the last two actions' poses await their readings
+    for a, b in zip(online, banks, strict=True):
+        assert [lm.position_m.tolist() for lm in a.landmarks] == [lm.position_m.tolist() for lm in b.landmarks]
+
+
 def test_replay_of_a_truncated_log_reads_what_it_can(tmp_path, capsys):
     log = tmp_path / "t.mcap"
     s = _run_json(tmp_path, "--seed", "1", "--time-limit", "40", "--scenario", "wide", "--log", str(log))
