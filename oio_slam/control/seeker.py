@@ -97,6 +97,8 @@ class LandmarkSeeker:
         self._lap = 0
         self._last_az: float | None = None
         self._stuck = 0
+        self._refuted: set[int] = set()
+        self._at_lm: dict[int, list[float]] = {}
 
     @property
     def phase(self) -> str:
@@ -126,6 +128,7 @@ class LandmarkSeeker:
         if self._credible(best):
             self._check_refuted(inp, nose, best)
             if best.j not in self._refuted:
+                self._last_az = None  # the sweep's progress check restarts when it resumes
                 return self._approach(inp, nose, best)
         self._phase = "explore"
         return self._explore(inp, nose)
@@ -137,7 +140,8 @@ class LandmarkSeeker:
         margins = self._at_lm.setdefault(best.j, [])
         for o in inp.observations:
             if 0 <= o.sensor_id < len(inp.world_t_sensors):
-                d = max(float(np.linalg.norm(inp.world_t_sensors[o.sensor_id] - best.position_m)), 0.02)
+                # the far-field log model over-predicts inside the plume's core: floor d at 5 cm
+                d = max(float(np.linalg.norm(inp.world_t_sensors[o.sensor_id] - best.position_m)), 0.05)
                 margins.append(o.rssi - (best.source_strength - 10.0 * c.path_loss_n * math.log10(d)))
         if len(margins) >= c.refute_after_steps and max(margins) < -c.refute_margin_db:
             self._refuted.add(best.j)

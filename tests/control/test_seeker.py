@@ -59,3 +59,28 @@ def test_approaches_a_credible_landmark_and_declares_it_found():
     loose = Landmark(0, lm.position_m, np.eye(3) * 0.5**2, -20.0, 30)
     pol.act(_inp(10, nose, LandmarkBank(3.0, (loose,))))
     assert pol.phase == "explore"  # an uncertain bank sends it back to exploring
+
+
+def test_a_landmark_whose_predicted_signal_is_absent_on_arrival_is_refuted():
+    from oio_slam.types import Observation
+
+    cfg = SeekerConfig()
+    pol = LandmarkSeeker(config=cfg)
+    pol.reset(np.array([-0.1, 0.35, 0.2]), np.random.default_rng(0))
+    lm = Landmark(0, np.array([0.2, -0.2, 0.15]), np.eye(3) * 0.03**2, -10.0, 30)
+    bank = LandmarkBank(1.0, (lm,))
+    at = lm.position_m + [0.01, 0.0, 0.0]
+    quiet = (Observation(0.0, 0, -40.0, 1.0, 0.5, False, 0.0),)  # 20+ dB below the prediction
+    for k in range(cfg.refute_after_steps):
+        inp = _inp(10 + k, at, bank)
+        inp = PolicyInput(inp.k, inp.t_s, inp.world_t_ee, inp.world_t_sensors, quiet, bank)
+        cmd = pol.act(inp)
+    assert pol.phase == "explore" and not cmd.done
+    # a loud reading at the estimate would have kept it
+    pol2 = LandmarkSeeker(config=cfg)
+    pol2.reset(np.array([-0.1, 0.35, 0.2]), np.random.default_rng(0))
+    loud = (Observation(0.0, 0, 5.0, 0.02, 0.01, True, 10.0),)
+    for k in range(cfg.refute_after_steps):
+        inp = _inp(10 + k, at, bank)
+        cmd = pol2.act(PolicyInput(inp.k, inp.t_s, inp.world_t_ee, inp.world_t_sensors, loud, bank))
+    assert pol2.phase == "found" and cmd.done
