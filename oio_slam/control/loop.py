@@ -164,8 +164,7 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
     wall0 = time.perf_counter()
     period = config.sensing_period_s
     js = arm.read()
-    q_prev = js.q_rad
-    policy.reset(arm_model.point(q_prev, -1), rng)
+    policy.reset(arm_model.point(js.q_rad, -1), rng)
     success_t = None
     declared_t = None
     reason = "time limit reached"
@@ -173,7 +172,6 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
     last_target = None
     last_ee = None
     still_since = clock.now()
-    q_target = q_prev
     counters = {"ik_unreached": 0}
     steps = StepBuilder(arm_model, config.sensor_lag_steps)
     try:
@@ -210,7 +208,6 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
             if moving:
                 still_since = t
             last_target, last_ee = target, positions[0]
-            q_prev = js.q_rad
             k += 1
             # advance to the next sensing action, scoring in between
             t_next = min(t + period, config.time_limit_s)

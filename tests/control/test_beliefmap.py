@@ -18,13 +18,11 @@ from oio_slam.control.beliefmap import (
 from oio_slam.control.policy_base import Command, Policy, PolicyInput, Workspace
 from oio_slam.errors import ConfigError
 from oio_slam.types import Observation
+from policy_fixtures import cyl as _cyl
+from policy_fixtures import radial_nose
 
 WS = Workspace()
 OFFSET = np.array([0.0, 0.015, 0.0])  # the two fingertip sensors, +-1.5 cm
-
-
-def _cyl(r, az, z):
-    return np.array([r * math.cos(az), r * math.sin(az), z])
 
 
 class RangeWorld:
@@ -54,15 +52,6 @@ class RangeWorld:
 
 def fingertip_pair(p):
     return np.array([p - OFFSET, p + OFFSET])
-
-
-def radial_nose(p):
-    """Two sensors 9 cm radially out from the fingertip and 4 cm below (SO-101-like)."""
-    az = math.atan2(p[1], p[0])
-    out = np.array([math.cos(az), math.sin(az), 0.0])
-    side = np.array([-math.sin(az), math.cos(az), 0.0])
-    c = p + 0.09 * out + np.array([0.0, 0.0, -0.04])
-    return np.array([c - 0.015 * side, c + 0.015 * side])
 
 
 def run_loop(policy, world, p0, *, steps, seed, max_move_m=0.05, empty=False,

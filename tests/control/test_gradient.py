@@ -21,6 +21,8 @@ from oio_slam.control.gradient import (
 from oio_slam.control.policy_base import Command, Policy, PolicyInput, Workspace
 from oio_slam.errors import ConfigError
 from oio_slam.types import Observation
+from policy_fixtures import cyl as _cyl
+from policy_fixtures import radial_nose
 
 WS = Workspace()
 
@@ -39,23 +41,10 @@ class BlobPlume:
         return self.background + self.peak * np.exp(-0.5 * d2 / self.sigma**2)
 
 
-def _cyl(r, az, z):
-    return np.array([r * math.cos(az), r * math.sin(az), z])
-
-
 def _obs(t, c_ppm, rng, noise_db=0.3, sensor_id=0):
     rssi = 10 * math.log10(c_ppm) + noise_db * rng.standard_normal()
     return Observation(t_s=t, sensor_id=sensor_id, rssi=rssi, range_m=1.0,
                        range_sigma_m=0.5, bout=False, value=c_ppm)
-
-
-def radial_nose(p):
-    """Two sensors 9 cm radially out from the fingertip and 4 cm below, 3 cm apart (SO-101-like)."""
-    az = math.atan2(p[1], p[0])
-    out = np.array([math.cos(az), math.sin(az), 0.0])
-    side = np.array([-math.sin(az), math.cos(az), 0.0])
-    c = p + 0.09 * out + np.array([0.0, 0.0, -0.04])
-    return np.array([c - 0.015 * side, c + 0.015 * side])
 
 
 def run_loop(policy, plume, p0, *, steps, seed, max_move_m=0.05, signal=True, sensors_of=None,
