@@ -177,7 +177,11 @@ def test_port_disappears_and_comes_back(serve, feed):
         while nose.stats.reconnects == 0 and time.monotonic() < t_end:
             time.sleep(0.01)
         assert nose.stats.reconnects == 1
-        assert board.commands.count("START") == 2  # the host restarted the stream
+        # the host restarted the stream; the board's thread reads the command asynchronously
+        t_end = time.monotonic() + 3
+        while board.commands.count("START") < 2 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert board.commands.count("START") == 2
         feed.push(mox(1.0), ec(1.01))
         assert len(collect(nose, 2)) == 2
         assert nose.stats.board_restarts == 0
