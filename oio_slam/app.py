@@ -149,7 +149,7 @@ def run_command(args) -> dict:
     spec = TrialSpec(algo=args.algo, sensor=args.sensor, seed=args.seed,
                      scenario=None if args.scenario is None else str(args.scenario), plume=args.plume,
                      rl_model=None if args.rl_model is None else str(args.rl_model), time_limit_s=args.time_limit,
-                     sensor_lag_steps=args.sensor_lag_steps)
+                     sensor_lag_steps=args.sensor_lag_steps, success_radius_m=args.success_radius)
     if args.scenario is not None and not Path(args.scenario).is_file():
         from oio_slam.sim.scenario import builtin_scenarios
 

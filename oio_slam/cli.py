@@ -57,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--calibration", type=Path, help="LeRobot SO-101 calibration JSON (with --arm)")
     r.add_argument("--rl-model", type=Path, help="trained RL table (.npz) for --algo rl")
     r.add_argument("--time-limit", type=float, help="override the scenario's time limit [s]")
+    r.add_argument("--success-radius", type=float, metavar="M",
+                   help="override the scenario's success radius [m] (the paper: 0.10)")
     r.add_argument("--sensor-lag-steps", type=int, default=0, metavar="D",
                    help="attach each action's readings to the pose D actions earlier (sensor response lag)")
 

@@ -39,7 +39,9 @@ ESTIMATOR_POLICIES = ("isam2", "ekf")
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class TrialSpec:
-    """What one trial runs: policy, sensor kind, seed, world (scenario / external plume)."""
+    """What one trial runs: policy, sensor kind, seed, world (scenario / external plume).
+    time_limit_s / success_radius_m override the scenario's protocol (the paper: 60 s, 10 cm);
+    a tiny radius makes a trial run its full time (what scripts/nees_sim.py does)."""
 
     algo: str = "isam2"
     sensor: str = "mox"
@@ -49,6 +51,7 @@ class TrialSpec:
     rl_model: str | None = None
     time_limit_s: float | None = None
     sensor_lag_steps: int = 0
+    success_radius_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in ("isam2", "ekf", "gradient", "beliefmap", "rl"):
@@ -57,6 +60,10 @@ class TrialSpec:
             raise ConfigError(f"unknown sensor {self.sensor!r}; choose mox or ec")
         if not (isinstance(self.sensor_lag_steps, int) and self.sensor_lag_steps >= 0):
             raise ConfigError(f"sensor_lag_steps must be an integer >= 0, got {self.sensor_lag_steps!r}")
+        for name in ("time_limit_s", "success_radius_m"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} must be a positive number, got {v!r}")
 
 
 def load_range_model(kind: str, scenario: str | None = None) -> LogDistanceModel:
@@ -82,12 +89,19 @@ def frontend_config(kind: str, scenario: str | None = None) -> FrontendConfig:
                                          rssi=load_range_model(kind, scenario))
 
 
+INIT_MAX_SIGMA_M = 0.10
+
+
 def estimator_config(arm_model: ArmModel, range_model: LogDistanceModel) -> EstimatorConfig:
     """The estimator for this arm and range model. The SO-101's encoders are absolute, so FK of
     each reading is also a pose prior; its sigmas cover the encoder bias after a 60 s trial
-    (base 1.1 deg at the paper's drift: about 7 mm at 0.35 m), with margin."""
+    (base 1.1 deg at the paper's drift: about 7 mm at 0.35 m), with margin. The readings'
+    calibrated correlation time goes with the range model, so landmark covariances count
+    correlated readings once (see EstimatorConfig.rssi_correlation_readings)."""
     return EstimatorConfig(ee_T_sensor=arm_model.ee_T_sensor, path_loss_n=range_model.n,
                            rssi_sigma_db=range_model.sigma_db,
+                           rssi_correlation_readings=range_model.correlation_readings,
+                           init_max_sigma_m=INIT_MAX_SIGMA_M,
                            fk_prior_trans_sigma_m=0.01, fk_prior_rot_sigma_rad=0.02)
 
 
@@ -171,6 +185,8 @@ def run_sim_trial(spec: TrialSpec, *, on_step: Callable[[StepRecord], None] | No
     scenario = load_scenario(spec.scenario or "default").with_sensor(spec.sensor)
     if spec.time_limit_s is not None:
         scenario = replace(scenario, protocol=replace(scenario.protocol, time_limit_s=float(spec.time_limit_s)))
+    if spec.success_radius_m is not None:
+        scenario = replace(scenario, protocol=replace(scenario.protocol, success_radius_m=float(spec.success_radius_m)))
     arm_model = ArmModel.default()
     world = SimWorld(scenario, spec.seed, plume=spec.plume, arm_model=arm_model)
     if on_world is not None:

@@ -1,6 +1,7 @@
 """Calibrate the log-distance range model on the simulator, as a user would on the bench:
 a known source, the fingertip held at many known distances, a fit of
-rssi = A - 10 n log10(d). Writes oio_slam/data/calibration/<sensor>.toml.
+rssi = A - 10 n log10(d), and the correlation time of its residuals (readings of a moving
+nose in a plume are far from independent). Writes oio_slam/data/calibration/<sensor>.toml.
 
     python scripts/calibrate_sim.py --sensor mox --seeds 8
 
@@ -79,15 +80,18 @@ def main() -> None:
     global SCENARIO
     SCENARIO = args.scenario
     rng = np.random.default_rng(12345)
-    ds, rs = [], []
+    ds, rs, runs = [], [], []
     for s in range(args.seeds):
         d, r = sweep(args.sensor, 500_000 + s, args.points, args.hold, rng)
         ds.append(d)
         rs.append(r)
+        runs.append(np.full(d.size, s))
     d = np.concatenate(ds)
     r = np.concatenate(rs)
-    fit = fit_log_distance(d, r)
-    print(f"{args.sensor}: {len(d)} readings, A = {fit.a_db:.2f} dB, n = {fit.n:.3f}, sigma = {fit.sigma_db:.2f} dB")
+    fit = fit_log_distance(d, r, runs=np.concatenate(runs))
+    print(f"{args.sensor}: {len(d)} readings, A = {fit.a_db:.2f} dB, n = {fit.n:.3f}, sigma = {fit.sigma_db:.2f} dB, "
+          f"residual correlation time {fit.correlation_readings:.1f} readings "
+          f"(effective sigma {fit.to_model().effective_sigma_db:.2f} dB)")
     print(f"  cov(A, n) = {fit.cov.tolist()}")
     for lo, hi in ((0.0, 0.1), (0.1, 0.2), (0.2, 0.35), (0.35, 1.0)):
         m = (d >= lo) & (d < hi)
@@ -96,7 +100,8 @@ def main() -> None:
             print(f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings, residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB")
     path = args.out or OUT / f"{args.sensor}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}\n" + fit.to_toml())
+    scen = "" if args.scenario == "default" else f" --scenario {args.scenario}"
+    path.write_text(f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}{scen}\n" + fit.to_toml())
     print(f"wrote {path}")
 
 

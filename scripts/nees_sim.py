@@ -1,69 +1,94 @@
 """NEES of the best landmark on simulated plume trials (not the synthetic range data of
 benchmarks/bench_estimation.py): how honest the online covariance is in the puff plume.
 
-    python scripts/nees_sim.py --scenario stillair --trials 20 --estimator isam2
+    python scripts/nees_sim.py --scenario stillair --trials 40 --estimator isam2 --workers 2
 
-For every trial, at the last step that has a best landmark, NEES = e' P^-1 e with e the
-error to the target source and P the landmark's marginal covariance; chi-square(3) has mean
-3 and 95 % below 7.81. Prints and writes out/bench/nees_sim_<scenario>_<estimator>.json.
+Protocol: closed-loop trials of the landmark seeker that run their full time limit (success
+radius 1 mm, so a trial does not stop when the nose passes the source and the estimator keeps
+working on what the seeker does next). At every step with a best landmark, NEES = e' P^-1 e,
+e the error to the target source, P the landmark's 3x3 marginal covariance.
+
+Reported: for the last step of each trial with a landmark (one sample per trial, independent
+across trials), the mean NEES and its two-sided 95 % chi-square band for M trials
+(M * mean ~ chi2(3 M), Bar-Shalom's average-NEES test), the share below chi2_3(0.95) = 7.81,
+and median error against median sigma; and the same figures over all steps (correlated in
+time, so descriptive only). Writes out/bench/nees_sim_<scenario>_<estimator>_<sensor>.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
-
-from oio_slam.trial import TrialSpec, run_sim_trial
+from scipy.stats import chi2
 
 OUT = Path(__file__).resolve().parent.parent / "out" / "bench"
 
 
+def one_trial(args: tuple[str, str, str, int]) -> dict:
+    from oio_slam.trial import TrialSpec, run_sim_trial
+
+    scenario, estimator, sensor, seed = args
+    world, samples = {}, []
+
+    def on_world(w):
+        world["w"] = w
+
+    def on_step(r):
+        lm = None if r.bank is None else r.bank.best()
+        if lm is None:
+            return
+        e = lm.position_m - world["w"].truth.target_m
+        samples.append({"t_s": r.t_s, "nees": float(e @ np.linalg.solve(lm.covariance_m2, e)),
+                        "error_m": float(np.linalg.norm(e)), "sigma_m": float(lm.sigma_m)})
+
+    run_sim_trial(TrialSpec(algo=estimator, sensor=sensor, seed=seed, scenario=scenario, success_radius_m=1e-3),
+                  on_step=on_step, on_world=on_world)
+    return {"seed": seed, "samples": samples}
+
+
+def summarise(rows: list[dict], dim: int = 3) -> dict:
+    final = [r["samples"][-1] for r in rows if r["samples"]]
+    every = [s for r in rows for s in r["samples"]]
+    out: dict = {"trials": len(rows), "with_landmark": len(final)}
+    if final:
+        nees = np.array([s["nees"] for s in final])
+        m = len(nees)
+        out["final"] = {
+            "nees_mean": float(nees.mean()), "nees_median": float(np.median(nees)),
+            "nees_mean_band_95": [float(chi2.ppf(0.025, dim * m) / m), float(chi2.ppf(0.975, dim * m) / m)],
+            "consistent": bool(chi2.ppf(0.025, dim * m) / m <= nees.mean() <= chi2.ppf(0.975, dim * m) / m),
+            "share_below_7_81": float(np.mean(nees < chi2.ppf(0.95, dim))),
+            "error_median_m": float(np.median([s["error_m"] for s in final])),
+            "sigma_median_m": float(np.median([s["sigma_m"] for s in final])),
+        }
+        nees_all = np.array([s["nees"] for s in every])
+        out["all_steps"] = {"samples": len(nees_all), "nees_mean": float(nees_all.mean()),
+                            "nees_median": float(np.median(nees_all)),
+                            "share_below_7_81": float(np.mean(nees_all < chi2.ppf(0.95, dim)))}
+    return out
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="stillair")
-    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--trials", type=int, default=40)
     ap.add_argument("--estimator", choices=("isam2", "ekf"), default="isam2")
     ap.add_argument("--sensor", choices=("mox", "ec"), default="mox")
+    ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    rows = []
-    for seed in range(args.trials):
-        last = {}
-        world = {}
-
-        def on_world(w):
-            world["w"] = w
-
-        def on_step(r):
-            if r.bank is not None and r.bank.best() is not None:
-                last["lm"] = r.bank.best()
-
-        s = run_sim_trial(TrialSpec(algo=args.estimator, sensor=args.sensor, seed=seed, scenario=args.scenario),
-                          on_step=on_step, on_world=on_world)
-        lm = last.get("lm")
-        if lm is None:
-            rows.append({"seed": seed, "landmark": False, "success": s["success"]})
-            continue
-        e = lm.position_m - world["w"].truth.target_m
-        nees = float(e @ np.linalg.solve(lm.covariance_m2, e))
-        rows.append({"seed": seed, "landmark": True, "success": s["success"], "error_m": float(np.linalg.norm(e)),
-                     "sigma_m": lm.sigma_m, "nees": nees})
-    with_lm = [r for r in rows if r["landmark"]]
-    nees = np.array([r["nees"] for r in with_lm])
-    out = {"scenario": args.scenario, "estimator": args.estimator, "sensor": args.sensor, "trials": args.trials,
-           "with_landmark": len(with_lm),
-           "nees_mean": float(nees.mean()) if nees.size else None,
-           "nees_median": float(np.median(nees)) if nees.size else None,
-           "share_below_7_81": float(np.mean(nees < 7.81)) if nees.size else None,
-           "error_median_m": float(np.median([r["error_m"] for r in with_lm])) if with_lm else None,
-           "sigma_median_m": float(np.median([r["sigma_m"] for r in with_lm])) if with_lm else None,
+    jobs = [(args.scenario, args.estimator, args.sensor, seed) for seed in range(args.trials)]
+    with ProcessPoolExecutor(args.workers) as pool:
+        rows = list(pool.map(one_trial, jobs))
+    out = {"scenario": args.scenario, "estimator": args.estimator, "sensor": args.sensor, **summarise(rows),
            "rows": rows}
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / f"nees_sim_{args.scenario}_{args.estimator}_{args.sensor}.json"
-    path.write_text(json.dumps(out, indent=2))
-    print({k: v for k, v in out.items() if k != "rows"})
+    path.write_text(json.dumps(out, indent=1))
+    print(json.dumps({k: v for k, v in out.items() if k != "rows"}, indent=1))
     print(f"wrote {path}")
 
 

@@ -34,7 +34,15 @@ class EstimatorConfig:
 
     ee_T_sensor: mount of sensor channel i on the fingertip (index = Observation.sensor_id).
     path_loss_n: log-distance exponent n; estimate_n adds one shared n variable (iSAM2/batch).
-    rssi_sigma_db: RSSI 1-sigma [dB]; robust_kernel/robust_k: kernel and width [sigmas].
+    rssi_sigma_db: RSSI 1-sigma of one reading [dB]; robust_kernel/robust_k: kernel and width
+      [per-reading sigmas].
+    rssi_correlation_readings: integrated autocorrelation time of the RSSI residuals
+      [readings] (the calibration measures it; 1 = independent). Readings of a moving nose in
+      a plume are strongly correlated (MOX lag, puff persistence): every information-bearing
+      use of the readings (the RSSI factors, the EKF update, multilateration covariances,
+      hypothesis chi-square) carries rssi_factor_sigma_db = rssi_sigma_db * sqrt(tau), so N
+      readings inform as N / tau independent ones; the per-reading gates (association,
+      initialisation RMS, robust kernel width) stay in per-reading sigmas.
     prior_rot_sigma_rad / prior_trans_sigma_m: prior on the first fingertip pose.
     fk_prior_*: if set, every pose also gets a prior at Step.world_T_ee with these sigmas: right
       for an arm whose forward kinematics is absolute (encoders do not drift), and needed for
@@ -63,6 +71,7 @@ class EstimatorConfig:
     estimate_n: bool = False
     n_prior_sigma: float = 0.5
     rssi_sigma_db: float = 2.0
+    rssi_correlation_readings: float = 1.0
     robust_kernel: str = "huber"
     robust_k: float = 2.0
     prior_rot_sigma_rad: float = 1e-3
@@ -107,6 +116,9 @@ class EstimatorConfig:
         ):
             _positive(name, float(getattr(self, name)))
         _positive("window_s", float(self.window_s), allow_inf=True)
+        tau = float(self.rssi_correlation_readings)
+        if not (math.isfinite(tau) and tau >= 1.0):
+            raise ConfigError(f"estimator config: rssi_correlation_readings must be >= 1, got {tau}")
         if self.strength_prior_db is not None and not math.isfinite(float(self.strength_prior_db)):
             raise ConfigError("estimator config: strength_prior_db must be finite or None")
         if (self.fk_prior_trans_sigma_m is None) != (self.fk_prior_rot_sigma_rad is None):
@@ -129,6 +141,18 @@ class EstimatorConfig:
             raise ConfigError("estimator config: extra_updates must be >= 0")
         if self.max_landmarks < 1 or self.batch_max_iterations < 1:
             raise ConfigError("estimator config: max_landmarks, batch_max_iterations must be >= 1")
+
+    @property
+    def rssi_factor_sigma_db(self) -> float:
+        """The sigma [dB] each RSSI reading carries in factors and filters:
+        rssi_sigma_db * sqrt(rssi_correlation_readings)."""
+        return self.rssi_sigma_db * math.sqrt(self.rssi_correlation_readings)
+
+    @property
+    def robust_factor_k(self) -> float:
+        """The robust kernel width in units of rssi_factor_sigma_db that keeps it at robust_k
+        per-reading sigmas."""
+        return self.robust_k / math.sqrt(self.rssi_correlation_readings)
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> EstimatorConfig:

@@ -82,7 +82,7 @@ class EkfEstimator:
         cfg = self.config
         check_step_time(step, self._last_k, self._last_t)
         n = cfg.path_loss_n
-        R = cfg.rssi_sigma_db**2
+        R = cfg.rssi_factor_sigma_db**2
         for f in self.filters.values():
             f.predict(cfg.ekf_process_sigma_m**2)
         est = self._estimates()
@@ -113,7 +113,7 @@ class EkfEstimator:
             x = np.concatenate([hyp.position_m, [hyp.source_strength]])
             diff = hyp.position_m - c
             d2 = np.maximum(np.sum(diff**2, axis=1), cfg.min_range_m**2)
-            J = np.hstack([-n * _K_LOG * diff / d2[:, None], np.ones((len(c), 1))]) / cfg.rssi_sigma_db
+            J = np.hstack([-n * _K_LOG * diff / d2[:, None], np.ones((len(c), 1))]) / cfg.rssi_factor_sigma_db
             info = J.T @ J + np.diag([1.0 / cfg.landmark_prior_sigma_m**2] * 3 + [1.0 / cfg.strength_prior_sigma_db**2])
             P = np.linalg.inv(info)
             self.filters[hyp.j] = _LandmarkEkf(x, 0.5 * (P + P.T))

@@ -90,7 +90,7 @@ class Isam2Estimator:
         self._smoother = self._new_smoother()
         self.manager = LandmarkManager(cfg)
         self.counters = InputCounters()
-        self._rssi_noise = robust_noise(cfg.rssi_sigma_db, cfg.robust_kernel, cfg.robust_k)  # type: ignore[arg-type]
+        self._rssi_noise = robust_noise(cfg.rssi_factor_sigma_db, cfg.robust_kernel, cfg.robust_factor_k)  # type: ignore[arg-type]
         self._est = gtsam.Values()
         self._last_k: int | None = None
         self._last_t: float | None = None
@@ -308,9 +308,9 @@ class Isam2Estimator:
             self._chunk_meta.pop(id(old[1]), None)
             self._window_factors = [f for f in self._window_factors if f is not old[1]]
         f = rssi_batch_factor(
-            L(j), A(j), np.array(allpos), np.array(allz), cfg.rssi_sigma_db,
+            L(j), A(j), np.array(allpos), np.array(allz), cfg.rssi_factor_sigma_db,
             n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
-            kernel=cfg.robust_kernel, kernel_k=cfg.robust_k, min_range_m=cfg.min_range_m,
+            kernel=cfg.robust_kernel, kernel_k=cfg.robust_factor_k, min_range_m=cfg.min_range_m,
         )
         self._pending_chunks.append((graph.size(), j, f))
         self._chunk_meta[id(f)] = j

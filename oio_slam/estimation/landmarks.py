@@ -178,10 +178,10 @@ class LandmarkManager:
         for axis in np.vstack([np.eye(3), -np.eye(3)]):
             starts.append(centroid + rm * axis)
         prior = None if cfg.strength_prior_db is None else (cfg.strength_prior_db, cfg.strength_prior_sigma_db)
-        fits = fit_rssi_source(c, rssi, n, cfg.rssi_sigma_db, starts, cfg.min_range_m, strength_prior=prior)
+        fits = fit_rssi_source(c, rssi, n, cfg.rssi_factor_sigma_db, starts, cfg.min_range_m, strength_prior=prior)
         # and from the mirrors of the best local optimum (plane reflection, sphere inversion)
         fits += fit_rssi_source(
-            c, rssi, n, cfg.rssi_sigma_db, mirror_points(c, fits[0].position_m), cfg.min_range_m,
+            c, rssi, n, cfg.rssi_factor_sigma_db, mirror_points(c, fits[0].position_m), cfg.min_range_m,
             strength_prior=prior,
         )
         fits.sort(key=lambda f: f.chi2)
@@ -191,7 +191,9 @@ class LandmarkManager:
         )
         dof = max(len(entries) - 4, 1)
         best = fits[0]
-        if not (np.all(np.isfinite(best.position_m)) and math.sqrt(best.chi2 / dof) <= cfg.init_gate_sigma):
+        # chi2 is in factor sigmas; the RMS gate is in per-reading sigmas
+        rms = math.sqrt(best.chi2 / dof) * cfg.rssi_factor_sigma_db / cfg.rssi_sigma_db
+        if not (np.all(np.isfinite(best.position_m)) and rms <= cfg.init_gate_sigma):
             return None
         if best.sigma_m > cfg.init_max_sigma_m:
             return None  # not observable yet: wait for more spheres
@@ -239,7 +241,7 @@ class LandmarkManager:
                     continue
                 l, A = est[j]
                 d = np.maximum(np.linalg.norm(p - l, axis=1), cfg.min_range_m)
-                chi2[j] = float(np.sum(((z - (A - 10.0 * n * np.log10(d))) / cfg.rssi_sigma_db) ** 2))
+                chi2[j] = float(np.sum(((z - (A - 10.0 * n * np.log10(d))) / cfg.rssi_factor_sigma_db) ** 2))
             if len(chi2) < 2:
                 continue
             order = sorted(chi2, key=chi2.__getitem__)

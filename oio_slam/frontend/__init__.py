@@ -6,7 +6,8 @@ Public API (see each module's docstring):
 - mox: invert_mox, mox_ratio, mox_baseline_resistance, MoxReading.
 - ec: fit_cottrell, CottrellFit, ec_ratio.
 - bouts: paper_bouts / PaperBoutDetector, schmuker_bouts / SchmukerBoutDetector, BoutEvent.
-- rssi: paper_rssi, LogDistanceModel, RangeEstimate, fit_log_distance, LogDistanceFit.
+- rssi: paper_rssi, LogDistanceModel, RangeEstimate, fit_log_distance, LogDistanceFit,
+  residual_correlation_time.
 - stereo: RangeWindow, range_window, StereoPairer.
 - config: FrontendConfig (+ WarmupConfig, ValidationConfig, ActionConfig, EcFitConfig).
 - pipeline: Frontend (online), run_frontend (batch), FrontendStats, FrontendResult.
@@ -50,6 +51,7 @@ from oio_slam.frontend.rssi import (
     RangeEstimate,
     fit_log_distance,
     paper_rssi,
+    residual_correlation_time,
 )
 from oio_slam.frontend.stereo import RangeWindow, StereoPairer, range_window
 
@@ -61,6 +63,6 @@ __all__ = [
     "RangeEstimate", "RangeWindow", "SchmukerBoutDetector", "SchmukerConfig", "SchmukerResult",
     "StereoPairer", "ValidationConfig", "WarmupConfig", "ec_ratio", "fit_cottrell",
     "fit_log_distance", "invert_mox", "mox_baseline_resistance", "mox_ratio", "paper_bouts",
-    "paper_moving_average", "paper_rssi", "range_window", "run_frontend", "schmuker_bouts",
+    "paper_moving_average", "paper_rssi", "range_window", "residual_correlation_time", "run_frontend", "schmuker_bouts",
     "schmuker_filter",
 ]

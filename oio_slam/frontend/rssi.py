@@ -68,13 +68,18 @@ class LogDistanceModel:
     """rssi = 10 log10(c_ppm + floor_ppm) = a_db - 10 n log10(d / 1 m).
 
     a_db: rssi at 1 m [dB re 1 ppm] (source strength). n: path-loss exponent (> 0).
-    sigma_db: rssi noise 1-sigma [dB]. floor_ppm: added before the log so zero concentration
-    maps to a finite rssi. min_range_m / max_range_m: ranges are clipped into this interval.
+    sigma_db: rssi noise 1-sigma [dB] of one reading. floor_ppm: added before the log so zero
+    concentration maps to a finite rssi. min_range_m / max_range_m: ranges are clipped into
+    this interval. correlation_readings: integrated autocorrelation time of the rssi residuals
+    in readings at the calibrated sampling rate (1 = independent readings; see
+    :func:`residual_correlation_time`); :attr:`effective_sigma_db` folds it into the sigma an
+    estimator that treats readings as independent must use.
     """
 
     a_db: float = 0.0
     n: float = 2.0
     sigma_db: float = 3.0
+    correlation_readings: float = 1.0
     floor_ppm: float = 0.01
     min_range_m: float = 0.005
     max_range_m: float = 2.0
@@ -86,10 +91,19 @@ class LogDistanceModel:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+        if not (math.isfinite(self.correlation_readings) and self.correlation_readings >= 1.0):
+            raise ConfigError(f"correlation_readings must be a finite number >= 1, got {self.correlation_readings!r}")
         if self.min_range_m >= self.max_range_m:
             raise ConfigError(
                 f"min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
             )
+
+    @property
+    def effective_sigma_db(self) -> float:
+        """sigma_db * sqrt(correlation_readings) [dB]: the per-reading sigma under which N
+        readings treated as independent carry the information of N / correlation_readings
+        independent ones (the variance of a mean of correlated residuals)."""
+        return self.sigma_db * math.sqrt(self.correlation_readings)
 
     def rssi_from_concentration(self, c_ppm):
         """rssi [dB] from concentration [ppm] (negative values are clipped to 0 first)."""
@@ -158,7 +172,9 @@ class LogDistanceFit:
     """Least-squares fit of rssi = A - 10 n log10(d) to a calibration sweep.
 
     a_db, n: estimates. sigma_db: residual 1-sigma [dB] (dof-corrected).
-    cov: (2, 2) covariance of (a_db, n). n_samples: number of readings used.
+    cov: (2, 2) covariance of (a_db, n) (readings taken as independent). n_samples: number of
+    readings used. correlation_readings: integrated autocorrelation time of the residuals in
+    readings (1.0 when the fit was not given run labels).
     """
 
     a_db: float
@@ -166,10 +182,14 @@ class LogDistanceFit:
     sigma_db: float
     cov: np.ndarray
     n_samples: int
+    correlation_readings: float = 1.0
 
     def to_model(self, **overrides) -> LogDistanceModel:
-        """A LogDistanceModel with the fitted A, n, sigma (other fields from overrides)."""
-        return LogDistanceModel(a_db=self.a_db, n=self.n, sigma_db=self.sigma_db, **overrides)
+        """A LogDistanceModel with the fitted A, n, sigma, correlation (other fields from
+        overrides)."""
+        kw = {"a_db": self.a_db, "n": self.n, "sigma_db": self.sigma_db,
+              "correlation_readings": self.correlation_readings, **overrides}
+        return LogDistanceModel(**kw)
 
     def to_toml(self) -> str:
         """TOML text of the fit, table ``[log_distance_fit]`` (cov as a 2x2 array)."""
@@ -179,6 +199,7 @@ class LogDistanceFit:
             "sigma_db": float(self.sigma_db),
             "cov": [[float(x) for x in row] for row in np.asarray(self.cov)],
             "n_samples": int(self.n_samples),
+            "correlation_readings": float(self.correlation_readings),
         }
         return tomli_w.dumps({"log_distance_fit": table})
 
@@ -194,6 +215,7 @@ class LogDistanceFit:
                 sigma_db=float(table["sigma_db"]),
                 cov=cov,
                 n_samples=int(table["n_samples"]),
+                correlation_readings=float(table.get("correlation_readings", 1.0)),
             )
         except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as e:
             raise ConfigError(f"not a log-distance fit TOML ([log_distance_fit] table): {e}") from e
@@ -202,17 +224,65 @@ class LogDistanceFit:
         return fit
 
 
-def fit_log_distance(distances_m, rssi) -> LogDistanceFit:
+def residual_correlation_time(residuals, runs) -> float:
+    """Integrated autocorrelation time tau = 1 + 2 sum_k rho_k [readings] of residual
+    sequences, >= 1.
+
+    residuals: (N,) residuals in time order within each run. runs: (N,) run labels; each run
+    is one contiguous recording, demeaned on its own (a per-run offset is what an estimator's
+    source-strength variable absorbs, not reading-to-reading correlation). The autocovariance
+    is pooled over runs and summed over its initial positive sequence (up to the first lag
+    where rho_k <= 0; Geyer's truncation), which avoids the noise of the long tail. For an
+    AR(1) sequence with coefficient phi, tau = (1 + phi) / (1 - phi).
+    """
+    r = np.asarray(residuals, dtype=np.float64).ravel()
+    lab = np.asarray(runs).ravel()
+    if r.shape != lab.shape:
+        raise MeasurementError(f"residuals ({r.size}) and run labels ({lab.size}) differ in length")
+    seqs = []
+    for u in dict.fromkeys(lab.tolist()):
+        x = r[lab == u]
+        if x.size >= 2:
+            seqs.append(x - x.mean())
+    if not seqs:
+        return 1.0
+    var = sum(float(x @ x) for x in seqs)
+    if var <= 0.0:
+        return 1.0
+    total = 0.0
+    lags = 0
+    for k in range(1, max(x.size for x in seqs)):
+        rho = sum(float(x[:-k] @ x[k:]) for x in seqs if x.size > k) / var
+        if rho <= 0.0:
+            break
+        total += rho
+        lags = k
+    # Demeaning each run lowers every autocovariance by about var(run mean) = sigma^2 tau / m
+    # (m: run length), which biases tau low by ~20 % for runs of 100-150 readings at tau ~ 8.
+    # With rho_k = rho_hat_k (1 - tau/m) + tau/m summed over the same lags:
+    # tau = (1 + 2 S) / (1 + 2 (S - K) / m), S = sum of rho_hat, K = number of lags.
+    m = sum(x.size**2 for x in seqs) / sum(x.size for x in seqs)
+    denom = 1.0 + 2.0 * (total - lags) / m
+    tau = (1.0 + 2.0 * total) / denom if denom > 0.25 else 1.0 + 2.0 * total
+    return float(max(tau, 1.0))
+
+
+def fit_log_distance(distances_m, rssi, runs=None) -> LogDistanceFit:
     """Fit A, n, sigma of rssi = A - 10 n log10(d) by linear least squares.
 
     distances_m: (N,) known source distances [m] > 0, at least two distinct values.
     rssi: (N,) readings [dB] (e.g. ``model.rssi_from_concentration(c_ppm)``). Needs N >= 3.
+    runs: optional (N,) run labels, readings in time order within each run; when given, the
+    residuals' correlation time is measured (:func:`residual_correlation_time`), else taken
+    as 1 (independent readings).
     Returns the estimates and the (2, 2) covariance sigma^2 (X^T X)^-1 of (A, n).
     """
     d = np.asarray(distances_m, dtype=np.float64).ravel()
     y = np.asarray(rssi, dtype=np.float64).ravel()
     if d.shape != y.shape:
         raise MeasurementError(f"distances ({d.size}) and rssi ({y.size}) differ in length")
+    if runs is not None and np.asarray(runs).size != d.size:
+        raise MeasurementError(f"run labels ({np.asarray(runs).size}) and readings ({d.size}) differ in length")
     if d.size < 3:
         raise MeasurementError(f"a log-distance fit needs at least 3 readings, got {d.size}")
     if not (np.all(np.isfinite(d)) and np.all(np.isfinite(y)) and np.all(d > 0)):
@@ -235,6 +305,7 @@ def fit_log_distance(distances_m, rssi) -> LogDistanceFit:
         sigma_db=math.sqrt(sigma2),
         cov=cov,
         n_samples=int(d.size),
+        correlation_readings=1.0 if runs is None else residual_correlation_time(resid, runs),
     )
     logger.debug("log-distance fit: A=%.3f dB n=%.3f sigma=%.3f dB (N=%d)", fit.a_db, fit.n,
                  fit.sigma_db, fit.n_samples)

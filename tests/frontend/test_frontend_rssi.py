@@ -10,7 +10,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from oio_slam.errors import ConfigError, MeasurementError
-from oio_slam.frontend import LogDistanceFit, LogDistanceModel, fit_log_distance, paper_rssi
+from oio_slam.frontend import (
+    LogDistanceFit,
+    LogDistanceModel,
+    fit_log_distance,
+    paper_rssi,
+    residual_correlation_time,
+)
 
 
 def test_paper_rssi_inverts_and_negates():
@@ -118,6 +124,7 @@ def test_fit_toml_round_trip_and_errors():
     fit = fit_log_distance(*_sweep(rng, 1.0, 2.0, 1.0))
     back = LogDistanceFit.from_toml(fit.to_toml())
     assert back.a_db == fit.a_db and back.n == fit.n and back.sigma_db == fit.sigma_db
+    assert back.correlation_readings == fit.correlation_readings == 1.0
     np.testing.assert_array_equal(back.cov, fit.cov)
     with pytest.raises(ConfigError):
         LogDistanceFit.from_toml("[log_distance_fit]\na_db = 1.0\n")
@@ -140,7 +147,8 @@ def test_fit_rejects_bad_calibration_data():
 
 def test_model_config_validation():
     for kwargs in ({"n": 0.0}, {"sigma_db": -1.0}, {"a_db": math.inf},
-                   {"min_range_m": 2.0, "max_range_m": 1.0}, {"floor_ppm": 0.0}):
+                   {"min_range_m": 2.0, "max_range_m": 1.0}, {"floor_ppm": 0.0},
+                   {"correlation_readings": 0.5}, {"correlation_readings": math.nan}):
         with pytest.raises(ConfigError):
             LogDistanceModel(**kwargs)
 
@@ -149,3 +157,62 @@ def test_rssi_sigma_recovered_from_range_sigma():
     m = LogDistanceModel(a_db=5.0, n=2.2, sigma_db=1.5)
     r = m.range_from_rssi(m.predict_rssi(0.4), meas_sigma_db=2.0)
     assert m.rssi_sigma_from_range(r.range_m, r.sigma_m) == pytest.approx(math.hypot(1.5, 2.0))
+
+
+def _ar1(rng, phi, n, sigma=1.0):
+    """Stationary AR(1) with marginal 1-sigma `sigma`."""
+    e = rng.normal(0.0, sigma * math.sqrt(1 - phi * phi), n)
+    x = np.empty(n)
+    x[0] = rng.normal(0.0, sigma)
+    for i in range(1, n):
+        x[i] = phi * x[i - 1] + e[i]
+    return x
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.5, 0.8])
+def test_correlation_time_of_ar1_matches_theory(phi):
+    rng = np.random.default_rng(3)
+    runs = [_ar1(rng, phi, 400) for _ in range(20)]
+    tau = residual_correlation_time(np.concatenate(runs), np.repeat(np.arange(20), 400))
+    assert tau == pytest.approx((1 + phi) / (1 - phi), rel=0.15)
+    assert tau >= 1.0
+
+
+def test_correlation_time_ignores_per_run_offsets_and_short_runs():
+    """An offset per run is the source strength's business, not reading-to-reading correlation."""
+    rng = np.random.default_rng(4)
+    x = np.concatenate([rng.normal(10.0 * k, 1.0, 300) for k in range(6)] + [np.array([5.0])])
+    labels = np.concatenate([np.full(300, k) for k in range(6)] + [np.array([99])])
+    assert residual_correlation_time(x, labels) < 1.2
+    assert residual_correlation_time(np.zeros(10), np.zeros(10)) == 1.0
+    with pytest.raises(MeasurementError):
+        residual_correlation_time(np.zeros(4), np.zeros(3))
+
+
+def test_effective_sigma_gives_the_spread_of_a_mean_of_correlated_readings():
+    """What the estimator relies on: N correlated readings with per-reading sigma_eff treated as
+    independent give the right variance of their mean."""
+    rng = np.random.default_rng(8)
+    phi, n, sigma = 0.8, 200, 2.0
+    tau = residual_correlation_time(np.concatenate([_ar1(rng, phi, n, sigma) for _ in range(30)]),
+                                    np.repeat(np.arange(30), n))
+    m = LogDistanceModel(sigma_db=sigma, correlation_readings=tau)
+    means = [(_ar1(rng, phi, n, sigma)).mean() for _ in range(600)]
+    assert np.var(means) == pytest.approx(m.effective_sigma_db**2 / n, rel=0.25)
+    assert np.var(means) > 3 * sigma**2 / n  # the independent-readings sigma is far too small
+
+
+def test_fit_with_run_labels_measures_and_keeps_the_correlation():
+    rng = np.random.default_rng(6)
+    d = np.tile(np.geomspace(0.05, 1.0, 300), 8)
+    r = 2.0 - 15.0 * np.log10(d) + np.concatenate([_ar1(rng, 0.7, 300, 3.0) for _ in range(8)])
+    fit = fit_log_distance(d, r, runs=np.repeat(np.arange(8), 300))
+    assert fit.correlation_readings == pytest.approx(1.7 / 0.3, rel=0.2)
+    back = LogDistanceFit.from_toml(fit.to_toml())
+    assert back.correlation_readings == fit.correlation_readings
+    assert back.to_model().effective_sigma_db == pytest.approx(fit.sigma_db * math.sqrt(fit.correlation_readings))
+    # calibration files written before the field existed read as independent readings
+    old = "\n".join(line for line in fit.to_toml().splitlines() if "correlation" not in line)
+    assert LogDistanceFit.from_toml(old).correlation_readings == 1.0
+    with pytest.raises(MeasurementError):
+        fit_log_distance(d, r, runs=np.zeros(5))
