@@ -62,6 +62,12 @@ class EstimatorConfig:
       least init_min_separation_m from every live landmark.
     association_gate_sigma: an observation joins the landmark group that predicts its RSSI
       best, if within this many sigmas; otherwise it goes to the initialisation pool.
+    min_range_m: ranges below this are clamped in the RSSI model [m] (finite residuals).
+    near_field_m: near-field radius d0 of the RSSI model [m]: every estimator (factors, EKF,
+      multilateration fit, association, pruning) uses rssi = A - 10 n log10(sqrt(d^2 + d0^2)),
+      so readings taken on a source (finite size, saturating core) carry bounded position
+      information (gradient <= 10 n / (ln10 * 2 d0)) instead of 10 n / (ln10 d). 0 = off
+      (the plain log-distance model).
     prune_delta_chi2: a mirror hypothesis is pruned once its RSSI chi-square exceeds its
       sibling's by this much; hypotheses closer than merge_distance_m are merged.
     """
@@ -93,6 +99,7 @@ class EstimatorConfig:
     merge_distance_m: float = 0.02
     max_landmarks: int = 8
     min_range_m: float = 1e-3
+    near_field_m: float = 0.0
     relinearize_threshold: float = 0.01
     relinearize_strength_db: float = 0.05
     extra_updates: int = 0
@@ -116,6 +123,9 @@ class EstimatorConfig:
         ):
             _positive(name, float(getattr(self, name)))
         _positive("window_s", float(self.window_s), allow_inf=True)
+        d0 = float(self.near_field_m)
+        if not (math.isfinite(d0) and d0 >= 0.0):
+            raise ConfigError(f"estimator config: near_field_m must be finite and >= 0, got {d0}")
         tau = float(self.rssi_correlation_readings)
         if not (math.isfinite(tau) and tau >= 1.0):
             raise ConfigError(f"estimator config: rssi_correlation_readings must be >= 1, got {tau}")

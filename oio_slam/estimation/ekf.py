@@ -25,7 +25,8 @@ _K_LOG = 10.0 / math.log(10.0)
 
 
 class _LandmarkEkf:
-    """x (4,), P (4, 4); measurement z = A - 10 n log10 |p - l| + v, v ~ N(0, R)."""
+    """x (4,), P (4, 4); measurement z = A - 10 n log10 d_eff + v, v ~ N(0, R), with
+    d_eff = sqrt(|p - l|^2 + d0^2) (d0 = near_field_m, 0 = plain model)."""
 
     def __init__(self, x: np.ndarray, P: np.ndarray) -> None:
         self.x = x.astype(np.float64)
@@ -36,17 +37,20 @@ class _LandmarkEkf:
         Q = np.diag([q_m2, q_m2, q_m2, 0.0])
         self.P = self.P + Q
 
-    def h(self, p: np.ndarray, n: float, min_range_m: float) -> tuple[float, np.ndarray]:
+    def h(self, p: np.ndarray, n: float, min_range_m: float, near_field_m: float = 0.0) -> tuple[float, np.ndarray]:
         diff = self.x[:3] - p
-        d = max(float(np.linalg.norm(diff)), min_range_m)
+        d = max(math.hypot(float(np.linalg.norm(diff)), near_field_m), min_range_m)  # d_eff
         H = np.zeros((1, 4))
         H[0, :3] = -n * _K_LOG * diff / (d * d)
         H[0, 3] = 1.0
         return self.x[3] - 10.0 * n * math.log10(d), H
 
-    def update(self, z: float, p: np.ndarray, n: float, R: float, min_range_m: float, gate: float) -> bool:
+    def update(
+        self, z: float, p: np.ndarray, n: float, R: float, min_range_m: float, gate: float,
+        near_field_m: float = 0.0,
+    ) -> bool:
         """One scalar update; False (no update) when the innovation fails the gate."""
-        hx, H = self.h(p, n, min_range_m)
+        hx, H = self.h(p, n, min_range_m, near_field_m)
         y = z - hx
         S = float((H @ self.P @ H.T)[0, 0]) + R
         if y * y / S > gate * gate:
@@ -93,7 +97,9 @@ class EkfEstimator:
                 self.manager.pool_add(PoolEntry(step.k, step.t_s, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m))
                 continue
             for j in self.manager.record(g, p, obs.rssi):
-                ok = self.filters[j].update(obs.rssi, p, n, R, cfg.min_range_m, 3.0 * cfg.association_gate_sigma)
+                ok = self.filters[j].update(
+                    obs.rssi, p, n, R, cfg.min_range_m, 3.0 * cfg.association_gate_sigma, cfg.near_field_m
+                )
                 self.n_gated += 0 if ok else 1
         spawn = self.manager.try_spawn(n)
         if spawn is not None:
@@ -112,7 +118,7 @@ class EkfEstimator:
         for hyp in spawn.hypotheses:
             x = np.concatenate([hyp.position_m, [hyp.source_strength]])
             diff = hyp.position_m - c
-            d2 = np.maximum(np.sum(diff**2, axis=1), cfg.min_range_m**2)
+            d2 = np.maximum(np.sum(diff**2, axis=1) + cfg.near_field_m**2, cfg.min_range_m**2)  # d_eff^2
             J = np.hstack([-n * _K_LOG * diff / d2[:, None], np.ones((len(c), 1))]) / cfg.rssi_factor_sigma_db
             info = J.T @ J + np.diag([1.0 / cfg.landmark_prior_sigma_m**2] * 3 + [1.0 / cfg.strength_prior_sigma_db**2])
             P = np.linalg.inv(info)

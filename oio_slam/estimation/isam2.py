@@ -160,7 +160,7 @@ class Isam2Estimator:
         return rssi_factor(
             X(k), L(j), A(j), rssi, self._rssi_noise, cfg.ee_T_sensor[i],
             n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
-            min_range_m=cfg.min_range_m,
+            min_range_m=cfg.min_range_m, near_field_m=cfg.near_field_m,
         )
 
     # -- protocol --------------------------------------------------------------------------
@@ -311,6 +311,7 @@ class Isam2Estimator:
             L(j), A(j), np.array(allpos), np.array(allz), cfg.rssi_factor_sigma_db,
             n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
             kernel=cfg.robust_kernel, kernel_k=cfg.robust_factor_k, min_range_m=cfg.min_range_m,
+            near_field_m=cfg.near_field_m,
         )
         self._pending_chunks.append((graph.size(), j, f))
         self._chunk_meta[id(f)] = j

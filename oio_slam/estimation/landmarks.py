@@ -131,7 +131,8 @@ class LandmarkManager:
                 if j not in est:
                     continue
                 l, A = est[j]
-                d = max(float(np.linalg.norm(position_m - l)), self._cfg.min_range_m)
+                d = math.hypot(float(np.linalg.norm(position_m - l)), self._cfg.near_field_m)  # d_eff
+                d = max(d, self._cfg.min_range_m)
                 r = abs(rssi - (A - 10.0 * n * math.log10(d)))
                 if r < best_r:
                     best_g, best_r = grp.g, r
@@ -178,11 +179,14 @@ class LandmarkManager:
         for axis in np.vstack([np.eye(3), -np.eye(3)]):
             starts.append(centroid + rm * axis)
         prior = None if cfg.strength_prior_db is None else (cfg.strength_prior_db, cfg.strength_prior_sigma_db)
-        fits = fit_rssi_source(c, rssi, n, cfg.rssi_factor_sigma_db, starts, cfg.min_range_m, strength_prior=prior)
+        fits = fit_rssi_source(
+            c, rssi, n, cfg.rssi_factor_sigma_db, starts, cfg.min_range_m, strength_prior=prior,
+            near_field_m=cfg.near_field_m,
+        )
         # and from the mirrors of the best local optimum (plane reflection, sphere inversion)
         fits += fit_rssi_source(
             c, rssi, n, cfg.rssi_factor_sigma_db, mirror_points(c, fits[0].position_m), cfg.min_range_m,
-            strength_prior=prior,
+            strength_prior=prior, near_field_m=cfg.near_field_m,
         )
         fits.sort(key=lambda f: f.chi2)
         logger.debug(
@@ -240,7 +244,7 @@ class LandmarkManager:
                 if j not in est:
                     continue
                 l, A = est[j]
-                d = np.maximum(np.linalg.norm(p - l, axis=1), cfg.min_range_m)
+                d = np.maximum(np.hypot(np.linalg.norm(p - l, axis=1), cfg.near_field_m), cfg.min_range_m)
                 chi2[j] = float(np.sum(((z - (A - 10.0 * n * np.log10(d))) / cfg.rssi_factor_sigma_db) ** 2))
             if len(chi2) < 2:
                 continue

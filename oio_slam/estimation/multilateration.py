@@ -114,6 +114,7 @@ def fit_rssi_source(
     min_range_m: float = 1e-3,
     iterations: int = 30,
     strength_prior: tuple[float, float] | None = None,
+    near_field_m: float = 0.0,
 ) -> list[RssiFit]:
     """Local least-squares fits of rssi = A - 10 n log10|x - c_i| from each start, with A
     profiled out in closed form; returns one fit per start, best (lowest chi2) first.
@@ -121,18 +122,22 @@ def fit_rssi_source(
     strength_prior: optional (A0, sigma_A) [dB], a Gaussian prior on A (a calibrated source
     strength). Without it, sensors on one arc or sphere cannot tell a source from its
     inversion in that sphere (the scale of all ranges trades against A); with it, they can.
-    A is then the prior-weighted mean and the prior adds one residual."""
+    A is then the prior-weighted mean and the prior adds one residual.
+
+    near_field_m: near-field radius d0 [m]: |x - c_i|^2 -> |x - c_i|^2 + d0^2 (see
+    oio_slam.factors.rssi); 0 = plain model."""
     c = np.asarray(centers_m, dtype=np.float64)
     z = np.asarray(rssi_db, dtype=np.float64)
     k = 10.0 * n / np.log(10.0)
     w_prior = 0.0 if strength_prior is None else 1.0 / strength_prior[1] ** 2
     a0 = 0.0 if strength_prior is None else float(strength_prior[0])
     w_meas = 1.0 / sigma_db**2
+    d0_sq = float(near_field_m) ** 2
 
     def resid(x: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
         diff = x - c
-        d2 = np.maximum(np.sum(diff**2, axis=1), min_range_m**2)
-        g = -0.5 * k * np.log(d2)  # -10 n log10 d
+        d2 = np.maximum(np.sum(diff**2, axis=1) + d0_sq, min_range_m**2)  # d_eff^2
+        g = -0.5 * k * np.log(d2)  # -10 n log10 d_eff
         W = len(z) * w_meas + w_prior
         A = float((w_meas * np.sum(z - g) + w_prior * a0) / W)
         r = (z - g - A) / sigma_db

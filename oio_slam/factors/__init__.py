@@ -4,6 +4,7 @@ from oio_slam.factors.noise import ROBUST_KERNELS, gaussian_from_covariance, rob
 from oio_slam.factors.odometry import odometry_factor, pose_prior_factor
 from oio_slam.factors.range import range_factor
 from oio_slam.factors.rssi import (
+    effective_range,
     range_from_rssi,
     rssi_batch_factor,
     rssi_factor,
@@ -13,6 +14,7 @@ from oio_slam.factors.rssi import (
 
 __all__ = [
     "ROBUST_KERNELS",
+    "effective_range",
     "gaussian_from_covariance",
     "odometry_factor",
     "pose_prior_factor",

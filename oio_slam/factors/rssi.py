@@ -10,8 +10,17 @@ compose/range H-argument overloads.
 An unknown multiplicative range bias s (r = s d) is the same model with n = 1:
 -10 log10(r) = -10 log10(s) - 10 log10(d), so A = -10 log10(s); see oio_slam.io.plaza.
 
-Degenerate case: below min_range_m the range is clamped and the geometric Jacobians are zero
-(the direction to a coincident source is undefined); the residual stays finite.
+Near field (optional, near_field_m = d0 > 0): a real plume source has a finite size and the
+concentration saturates in its core, so the model uses d_eff = sqrt(d^2 + d0^2) in place of d,
+
+    rssi = A - 10 n log10(d_eff),   d rssi / d d = -10 n / ln10 * d / d_eff^2,
+
+which bounds the geometric gradient by 10 n / (ln10 * 2 d0) (at d = d0) instead of letting
+10 n / (ln10 d) explode when the nose sits on the source. d0 = 0 (default) is the plain model.
+
+Degenerate case: below min_range_m the (effective) range is clamped and the geometric Jacobians
+are zero (the direction to a coincident source is undefined); the residual stays finite. With
+d0 >= min_range_m the clamp never acts and d = 0 gives a finite residual and zero Jacobians.
 """
 
 from __future__ import annotations
@@ -26,9 +35,23 @@ from oio_slam.errors import MeasurementError
 _TEN_OVER_LN10 = 10.0 / math.log(10.0)
 
 
-def rssi_prediction(A_db: float, n: float, d_m: float) -> float:
-    """Predicted RSSI [dB] at distance d_m [m] for source strength A_db and exponent n."""
-    return A_db - 10.0 * n * math.log10(d_m)
+def effective_range(d_m: float, near_field_m: float = 0.0) -> float:
+    """d_eff = sqrt(d^2 + d0^2) [m]; exactly d_m when near_field_m = 0."""
+    return math.hypot(d_m, near_field_m)
+
+
+def check_near_field(near_field_m: float) -> float:
+    """near_field_m as a float; MeasurementError unless finite and >= 0."""
+    d0 = float(near_field_m)
+    if not (math.isfinite(d0) and d0 >= 0.0):
+        raise MeasurementError(f"near_field_m must be finite and >= 0, got {near_field_m}")
+    return d0
+
+
+def rssi_prediction(A_db: float, n: float, d_m: float, near_field_m: float = 0.0) -> float:
+    """Predicted RSSI [dB] at distance d_m [m] for source strength A_db and exponent n
+    (near_field_m: the near-field radius d0 [m], see the module docstring)."""
+    return A_db - 10.0 * n * math.log10(effective_range(d_m, near_field_m))
 
 
 def range_from_rssi(rssi_db: float, A_db: float, n: float) -> float:
@@ -58,15 +81,18 @@ def rssi_factor(
     n: float | None = 1.5,
     n_key: int | None = None,
     min_range_m: float = 1e-3,
+    near_field_m: float = 0.0,
 ) -> gtsam.CustomFactor:
     """A CustomFactor on (X, L, A) or (X, L, A, N) for one RSSI reading [dB].
 
     ee_T_sensor: sensor mount on the fingertip (Pose3 poses); None for Pose2/Point2 graphs.
     n: fixed path-loss exponent, used when n_key is None.
+    near_field_m: near-field radius d0 [m] (d -> sqrt(d^2 + d0^2)); 0 = plain model.
     """
     _check(rssi_db, None if n_key is not None else n)
     if not (math.isfinite(min_range_m) and min_range_m > 0.0):
         raise MeasurementError(f"min_range_m must be > 0, got {min_range_m}")
+    d0 = check_near_field(near_field_m)
     z = float(rssi_db)
     n_fixed = float(n) if n is not None else 1.0
     planar = ee_T_sensor is None
@@ -96,12 +122,14 @@ def rssi_factor(
                 Hl = np.zeros((1, 3), order="F")
                 d = w_T_s.range(lm, Hs, Hl)
                 Hx = Hs @ Hc
-        degenerate = d < min_range_m
+        d_eff = effective_range(d, d0)  # == d when d0 = 0
+        degenerate = d_eff < min_range_m
         if degenerate:
-            d = min_range_m
-        log_d = math.log10(d)
+            d_eff = min_range_m
+        log_d = math.log10(d_eff)
         if H is not None:
-            dedd = 0.0 if degenerate else -n_ * _TEN_OVER_LN10 / d
+            # d e / d d = -10 n / ln10 * d / d_eff^2 (d / d_eff = 1 exactly when d0 = 0)
+            dedd = 0.0 if degenerate else -n_ * _TEN_OVER_LN10 / d_eff * (d / d_eff)
             H[0] = dedd * Hx
             H[1] = dedd * Hl
             H[2] = np.ones((1, 1))
@@ -134,6 +162,7 @@ def rssi_batch_factor(
     kernel: str = "huber",
     kernel_k: float = 2.0,
     min_range_m: float = 1e-3,
+    near_field_m: float = 0.0,
 ) -> gtsam.CustomFactor:
     """M RSSI readings from known sensor positions (M, 3) [m] as one factor on (L, A[, N]).
 
@@ -141,6 +170,7 @@ def rssi_batch_factor(
     known to ~1 mm, far below the range noise, so its reading keeps informing the landmark
     nonlinearly (relinearised at the current landmark estimate) instead of being frozen into
     a linear marginal. Robust kernels act per row (IRLS weights, as GTSAM's Robust model).
+    near_field_m: near-field radius d0 [m] (d^2 -> d^2 + d0^2); 0 = plain model.
     Residual (M,) whitened.
     """
     p = np.array(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
@@ -152,6 +182,7 @@ def rssi_batch_factor(
     if not (math.isfinite(sigma_db) and sigma_db > 0.0):
         raise MeasurementError(f"rssi sigma must be > 0 dB, got {sigma_db}")
     _check(0.0, None if n_key is not None else n)
+    d0_sq = check_near_field(near_field_m) ** 2
     n_fixed = float(n) if n is not None else 1.0
     m = len(z)
     k_s = 10.0 / math.log(10.0)
@@ -162,7 +193,7 @@ def rssi_batch_factor(
         A_ = v.atVector(keys[1])[0]
         n_ = v.atVector(keys[2])[0] if n_key is not None else n_fixed
         diff = lm - p
-        d2 = np.sum(diff * diff, axis=1)
+        d2 = np.sum(diff * diff, axis=1) + d0_sq  # d_eff^2
         degenerate = d2 < min_range_m**2
         d2 = np.where(degenerate, min_range_m**2, d2)
         log10_d = 0.5 * np.log10(d2)

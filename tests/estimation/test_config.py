@@ -29,6 +29,9 @@ def test_defaults_are_valid():
         {"fk_prior_trans_sigma_m": 1e-3},
         {"fk_prior_trans_sigma_m": 0.0, "fk_prior_rot_sigma_rad": 1e-3},
         {"extra_updates": -1},
+        {"near_field_m": -0.1},
+        {"near_field_m": math.nan},
+        {"near_field_m": math.inf},
     ],
 )
 def test_bad_values_raise_config_error(kw):
@@ -58,3 +61,9 @@ def test_from_dict_rejects_unknown_keys_and_bad_mounts():
         EstimatorConfig.from_dict({"ee_T_sensor": [[0.0, 1.0]]})
     with pytest.raises(ConfigError):
         EstimatorConfig.from_toml("not = [valid")
+
+
+def test_near_field_defaults_off_and_accepts_zero_and_positive():
+    assert EstimatorConfig().near_field_m == 0.0
+    assert EstimatorConfig(near_field_m=0.0).near_field_m == 0.0
+    assert EstimatorConfig.from_dict({"near_field_m": 0.03}).near_field_m == 0.03

@@ -1,6 +1,9 @@
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import pytest
 
 from oio_slam.estimation.ekf import EkfEstimator, _LandmarkEkf
 from oio_slam.estimation.synthetic import SyntheticTrialConfig, make_trial
@@ -44,3 +47,74 @@ def test_synthetic_trial_is_reproducible_bit_for_bit():
         np.testing.assert_array_equal(sa.world_T_ee.matrix(), sb.world_T_ee.matrix())
     c = make_trial(cfg, np.random.default_rng(4))
     assert c.steps[3].observations[0].rssi != a.steps[3].observations[0].rssi
+
+
+def _numerical_h(f: _LandmarkEkf, p, n, d0, eps=1e-7):
+    J = np.zeros(4)
+    for i in range(4):
+        dx = np.zeros(4)
+        dx[i] = eps
+        hp = _LandmarkEkf(f.x + dx, f.P).h(p, n, 1e-3, d0)[0]
+        hm = _LandmarkEkf(f.x - dx, f.P).h(p, n, 1e-3, d0)[0]
+        J[i] = (hp - hm) / (2 * eps)
+    return J
+
+
+def test_ekf_near_field_prediction_and_jacobian():
+    d0, n, A = 0.05, 1.5, -10.0
+    src = np.array([0.3, 0.0, 0.1])
+    f = _LandmarkEkf(np.concatenate([src, [A]]), np.eye(4))
+    rng = np.random.default_rng(1)
+    for d in (0.0, 0.01, 0.05, 0.3):
+        u = rng.normal(0, 1, 3)
+        p = src + d * u / np.linalg.norm(u)
+        hx, H = f.h(p, n, 1e-3, d0)
+        assert hx == pytest.approx(A - 10 * n * np.log10(np.sqrt(d**2 + d0**2)), rel=1e-12)
+        assert np.all(np.isfinite(H))
+        np.testing.assert_allclose(H[0], _numerical_h(f, p, n, d0), rtol=1e-6, atol=1e-6)
+        assert np.linalg.norm(H[0, :3]) <= 10 * n / np.log(10) / (2 * d0) * (1 + 1e-12)
+    # d0 = 0: the plain model, bit for bit
+    p = src + [0.0, 0.2, 0.0]
+    assert f.h(p, n, 1e-3, 0.0)[0] == A - 10.0 * n * math.log10(float(np.linalg.norm(src - p)))
+    np.testing.assert_array_equal(f.h(p, n, 1e-3, 0.0)[1], f.h(p, n, 1e-3)[1])
+
+
+def test_ekf_near_field_update_on_the_source_stays_modest():
+    """Readings with the nose on the source: with d0 each shrinks P a bounded amount; without,
+    the 1 cm gradient collapses the position variance along the line to the source."""
+    src = np.array([0.3, 0.0, 0.1])
+    P0 = np.diag([0.01, 0.01, 0.01, 1.0])
+    traces = {}
+    for d0 in (0.0, 0.05):
+        f = _LandmarkEkf(np.concatenate([src, [-10.0]]), P0)
+        p = src + [0.01, 0.0, 0.0]
+        z = f.h(p, 1.5, 1e-3, d0)[0]
+        for _ in range(5):
+            assert f.update(z, p, 1.5, 1.0, 1e-3, gate=100.0, near_field_m=d0)
+        traces[d0] = f.P[0, 0]  # along the direction to the source
+    assert traces[0.05] > 1e-3  # sigma 4 cm
+    assert traces[0.0] < 1e-5  # sigma 1.7 mm
+
+
+def test_ekf_spawn_information_uses_the_near_field():
+    from oio_slam.estimation import EstimatorConfig
+    from oio_slam.estimation.landmarks import Hypothesis, PoolEntry, Spawn
+
+    src = np.array([0.3, 0.0, 0.1])
+    rng = np.random.default_rng(2)
+    u = rng.normal(0, 1, (12, 3))
+    pts = src + 0.01 * u / np.linalg.norm(u, axis=1, keepdims=True)
+    entries = tuple(PoolEntry(k, 0.1 * k, 0, q, -10.0, 0.01, 0.01) for k, q in enumerate(pts))
+    spawn = Spawn(0, (Hypothesis(0, 0, src, -10.0),), entries)
+    sig = {}
+    for d0 in (0.0, 0.05):
+        est = EkfEstimator(EstimatorConfig(near_field_m=d0))
+        est._spawn(spawn, 1.5)
+        P = est.filters[0].P
+        d2 = np.sum((src - pts) ** 2, axis=1) + d0**2
+        J = np.hstack([-1.5 * 10 / np.log(10) * (src - pts) / d2[:, None], np.ones((12, 1))]) / est.config.rssi_factor_sigma_db
+        cfg = est.config
+        info = J.T @ J + np.diag([1 / cfg.landmark_prior_sigma_m**2] * 3 + [1 / cfg.strength_prior_sigma_db**2])
+        np.testing.assert_allclose(P, np.linalg.inv(info), rtol=1e-9, atol=1e-15)
+        sig[d0] = np.sqrt(np.max(np.linalg.eigvalsh(P[:3, :3])))
+    assert sig[0.05] > 10 * sig[0.0]

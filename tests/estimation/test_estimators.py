@@ -170,3 +170,51 @@ def test_path_loss_exponent_is_learnt(name, trial_cfg, est_cfg):
         values = est.estimate() if name == "isam2" else est.result.values
         n_hat = float(values.atVector(N_KEY)[0])
         assert abs(n_hat - 1.5) < 0.2, n_hat
+
+
+def test_near_field_reaches_every_model_site():
+    """near_field_m flows from the config into the iSAM2 factors (per reading and chunked) and
+    the landmark manager's association and pruning."""
+    from gtsam.symbol_shorthand import A as A_
+    from gtsam.symbol_shorthand import L as L_
+    from gtsam.symbol_shorthand import X as X_
+
+    from oio_slam.estimation import EstimatorConfig, Isam2Estimator
+    from oio_slam.estimation.landmarks import LandmarkManager, _Group
+
+    d0, n, a = 0.05, 1.5, -10.0
+    cfg = EstimatorConfig(near_field_m=d0, path_loss_n=n, robust_kernel="gaussian")
+    est = Isam2Estimator(cfg)
+    mount = cfg.ee_T_sensor[0]
+    src = mount.translation() + [0.01, 0.0, 0.0]
+    v = gtsam.Values()
+    v.insert(X_(0), gtsam.Pose3())
+    v.insert(L_(0), src)
+    v.insert(A_(0), np.array([a]))
+    expected = a - 10 * n * math.log10(math.hypot(0.01, d0))
+    assert est._rssi(0, 0, 0, 0.0).unwhitenedError(v)[0] == pytest.approx(expected, rel=1e-12)
+    g = gtsam.NonlinearFactorGraph()
+    est._extend_chunk(g, 0, [mount.translation()], [0.0])
+    assert g.at(0).unwhitenedError(v)[0] * cfg.rssi_factor_sigma_db == pytest.approx(expected, rel=1e-12)
+
+    on_source = a - 10 * n * math.log10(d0)  # a reading with the nose on the source
+    for near, joins in ((d0, True), (0.0, False)):
+        m = LandmarkManager(EstimatorConfig(near_field_m=near, path_loss_n=n))
+        m._groups[0] = _Group(0, [0, 1])
+        m._group_of.update({0: 0, 1: 0})
+        est_ = {0: (src, a), 1: (src + [0.0, 0.0, 0.3], a)}
+        assert (m.associate(src, on_source, est_, n) == 0) is joins
+        for _ in range(3):
+            m.record(0, src, on_source)
+        # the hypothesis at the source explains the readings exactly only with the near field
+        assert m.prune(est_, n) == ([1] if joins else [0])
+
+
+@pytest.mark.parametrize("name", ESTIMATORS)
+def test_estimators_run_with_a_near_field(name, trial, est_cfg):
+    est = make_estimator(name, dataclasses.replace(est_cfg, near_field_m=0.02))
+    for s in trial.steps:
+        est.add_step(s)
+    best = est.bank().best()
+    assert best is not None
+    assert np.linalg.norm(best.position_m - trial.sources_m[0]) < 0.12

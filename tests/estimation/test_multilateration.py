@@ -76,3 +76,39 @@ def test_strength_prior_breaks_the_sphere_inversion_ambiguity_of_an_arc():
     for fit in prior:  # with the calibrated A, the descent from the mirror comes back too
         np.testing.assert_allclose(fit.position_m, src, atol=1e-3)
         assert abs(fit.source_strength - a_true) < 1e-2
+
+
+def _profiled_residual(x, c, z, n, sigma, d0):
+    g = -10 * n * np.log10(np.sqrt(np.sum((x - c) ** 2, axis=1) + d0**2))
+    A = np.mean(z - g)
+    return (z - g - A) / sigma
+
+
+def test_rssi_fit_honours_the_near_field():
+    rng = np.random.default_rng(3)
+    x = np.array([0.2, 0.1, -0.1])
+    # half the readings within 1-3 cm of the source (the nose dwelling on it), half farther
+    u = rng.normal(0, 1, (40, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    dist = np.concatenate([rng.uniform(0.01, 0.03, 20), rng.uniform(0.1, 0.4, 20)])
+    c = x + dist[:, None] * u
+    d0, n = 0.05, 1.5
+    z = -7.0 - 10 * n * np.log10(np.sqrt(dist**2 + d0**2))
+    fit = fit_rssi_source(c, z, n, 1.0, [x + [0.05, -0.03, 0.04]], near_field_m=d0)[0]
+    np.testing.assert_allclose(fit.position_m, x, atol=1e-5)
+    assert abs(fit.source_strength + 7.0) < 1e-5
+    assert fit.chi2 < 1e-8
+    # its covariance is the inverse Gauss-Newton information of the near-field residuals
+    eps = 1e-7
+    J = np.column_stack([
+        (_profiled_residual(x + e, c, z, n, 1.0, d0) - _profiled_residual(x - e, c, z, n, 1.0, d0)) / (2 * eps)
+        for e in np.eye(3) * eps
+    ])
+    np.testing.assert_allclose(fit.covariance_m2, np.linalg.inv(J.T @ J), rtol=1e-5)
+    # the plain model cannot explain the saturated core
+    plain = fit_rssi_source(c, z, n, 1.0, [x + [0.05, -0.03, 0.04]])[0]
+    assert plain.chi2 > 1.0
+    # and d0 = 0 is the default
+    same = fit_rssi_source(c, z, n, 1.0, [x + [0.05, -0.03, 0.04]], near_field_m=0.0)[0]
+    np.testing.assert_array_equal(same.position_m, plain.position_m)
+    assert same.chi2 == plain.chi2

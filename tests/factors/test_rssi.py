@@ -215,3 +215,206 @@ def test_batch_factor_degenerate_and_bad_input():
         rssi_batch_factor(L(0), A(0), p, np.array([0.0, math.nan]), 1.0)
     with pytest.raises(MeasurementError):
         rssi_batch_factor(L(0), A(0), p, np.array([0.0]), 1.0)
+
+
+# -- near field: d -> d_eff = sqrt(d^2 + d0^2) ----------------------------------------------
+
+D0 = 0.05
+K_LN = 10.0 / math.log(10.0)
+
+
+def _lm_at_range(pose: gtsam.Pose3, d: float, rng: np.random.Generator) -> np.ndarray:
+    u = rng.normal(0, 1, 3)
+    return pose.compose(OFFSET).translation() + d * u / np.linalg.norm(u)
+
+
+def _check_numerical(f, pose, lm, a, n):
+    v = _values(pose, lm, a, n)
+
+    def h(p, l, av, nv):
+        return f.unwhitenedError(_values(p, l, float(av[0]), float(nv[0])))
+
+    args = (pose, lm, np.array([a]), np.array([n]))
+    Hs = _jacobians(f, v)
+    for H, num in zip(Hs, (numericalDerivative41, numericalDerivative42, numericalDerivative43, numericalDerivative44)):
+        assert np.all(np.isfinite(H))
+        np.testing.assert_allclose(H, num(h, *args), rtol=1e-5, atol=1e-6)
+    return Hs
+
+
+@pytest.mark.parametrize("d", [0.5, 0.05, 0.01, 1e-4])
+def test_near_field_jacobians_match_numerical_derivative(d):
+    rng = np.random.default_rng(int(d * 1e4))
+    for _ in range(5):
+        pose = _random_pose(rng)
+        lm = _lm_at_range(pose, d, rng)
+        f = rssi_factor(X(0), L(0), A(0), -12.0, UNIT, OFFSET, n_key=N(0), near_field_m=D0)
+        e = f.unwhitenedError(_values(pose, lm, -3.0, 1.6))
+        d_true = pose.compose(OFFSET).range(lm)
+        assert e[0] == pytest.approx(-3.0 - 16.0 * math.log10(math.sqrt(d_true**2 + D0**2)) + 12.0, rel=1e-12)
+        _check_numerical(f, pose, lm, -3.0, 1.6)
+
+
+def test_near_field_coincident_source_is_finite_with_zero_geometric_jacobian():
+    f = rssi_factor(X(0), L(0), A(0), -12.0, UNIT, OFFSET, n_key=N(0), near_field_m=D0)
+    for pose in (gtsam.Pose3(), _random_pose(np.random.default_rng(11))):
+        lm = pose.compose(OFFSET).translation()  # d = 0 (exactly for the identity pose)
+        v = _values(pose, lm, -3.0, 1.6)
+        e = f.unwhitenedError(v)
+        assert e[0] == pytest.approx(-3.0 - 16.0 * math.log10(D0) + 12.0, rel=1e-12)
+        Hx, Hl, _, _ = _check_numerical(f, pose, lm, -3.0, 1.6)
+        assert np.max(np.abs(Hl)) < 1e-9 and np.max(np.abs(Hx)) < 1e-9
+    # planar graphs too
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose2(0.3, -0.2, 0.7))
+    v.insert(L(0), np.array([0.3, -0.2]))
+    v.insert(A(0), np.array([0.0]))
+    g = rssi_factor(X(0), L(0), A(0), 0.0, UNIT, None, n=1.0, near_field_m=D0)
+    J, b = g.linearize(v).jacobian()
+    assert np.all(np.isfinite(J)) and np.all(np.isfinite(b)) and np.all(J[0, :5] == 0.0)
+
+
+def test_near_field_planar_matches_builtin_range_chain():
+    pose = gtsam.Pose2(0.3, -0.2, 0.7)
+    lm = np.array([0.31, -0.18])
+    v = gtsam.Values()
+    v.insert(X(0), pose)
+    v.insert(L(0), lm)
+    v.insert(A(0), np.array([-3.0]))
+    f = rssi_factor(X(0), L(0), A(0), -8.0, UNIT, None, n=1.0, near_field_m=D0)
+    Ab = f.linearize(v).jacobian()[0]
+    ref = gtsam.RangeFactor2D(X(0), L(0), 1.0, UNIT).linearize(v).jacobian()[0]
+    d = pose.range(lm)
+    np.testing.assert_allclose(Ab[:, :5], -K_LN * d / (d * d + D0 * D0) * ref, rtol=1e-9)
+
+
+def test_near_field_zero_is_bit_identical_to_the_plain_model():
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        pose = _random_pose(rng)
+        lm = rng.normal(0, 0.5, 3)
+        n = 1.3
+        v = _values(pose, lm, -4.0)
+        d = pose.compose(OFFSET).range(lm)
+        for f in (
+            rssi_factor(X(0), L(0), A(0), -10.0, UNIT, OFFSET, n=n),
+            rssi_factor(X(0), L(0), A(0), -10.0, UNIT, OFFSET, n=n, near_field_m=0.0),
+        ):
+            assert f.unwhitenedError(v)[0] == -4.0 - 10.0 * n * math.log10(d) - -10.0
+            Hl = _jacobians(f, v)[1]
+            ref = gtsam.RangeFactorWithTransform3D(X(0), L(0), 1.0, UNIT, OFFSET).linearize(v).jacobian()[0]
+            np.testing.assert_allclose(Hl, -n * K_LN / d * ref[:, 6:9], rtol=1e-12)
+
+
+def test_near_field_bounds_the_information_of_a_reading_on_the_source():
+    n = 1.5
+    bound = 10.0 * n / math.log(10.0) / (2.0 * D0)
+    pose = gtsam.Pose3()
+    rng = np.random.default_rng(13)
+    worst = 0.0
+    for d in np.concatenate([np.geomspace(1e-4, 1.0, 60), [0.01, D0]]):
+        lm = _lm_at_range(pose, d, rng)
+        v = _values(pose, lm, 0.0)
+        Hl = _jacobians(rssi_factor(X(0), L(0), A(0), 0.0, UNIT, OFFSET, n=n, near_field_m=D0), v)[1]
+        worst = max(worst, float(np.linalg.norm(Hl)))
+        assert np.linalg.norm(Hl) <= bound * (1 + 1e-12)
+        if d == 0.01:
+            plain = _jacobians(rssi_factor(X(0), L(0), A(0), 0.0, UNIT, OFFSET, n=n), v)[1]
+            assert np.linalg.norm(plain) == pytest.approx(10.0 * n / math.log(10.0) / 0.01, rel=1e-9)
+            assert np.linalg.norm(plain) > 5.0 * bound
+    assert worst == pytest.approx(bound, rel=1e-9)  # attained at d = d0
+
+
+@pytest.mark.parametrize("bad", [-0.1, math.nan, math.inf])
+def test_bad_near_field_rejected(bad):
+    from oio_slam.factors import rssi_batch_factor
+
+    with pytest.raises(MeasurementError):
+        rssi_factor(X(0), L(0), A(0), 1.0, UNIT, OFFSET, near_field_m=bad)
+    with pytest.raises(MeasurementError):
+        rssi_batch_factor(L(0), A(0), np.zeros((1, 3)), np.zeros(1), 1.0, near_field_m=bad)
+
+
+def _batch_near_field_setup():
+    rng = np.random.default_rng(14)
+    lm = np.array([0.4, 0.1, 0.3])
+    u = rng.normal(0, 1, (6, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    dist = np.array([0.0, 1e-4, 0.01, 0.03, 0.2, 0.6])
+    p = lm - dist[:, None] * u
+    p[0] = lm  # exactly on the source
+    z = rng.normal(-20, 3, len(p))
+    return p, z, lm
+
+
+def _batch_values(lm, a, n=None):
+    v = gtsam.Values()
+    v.insert(L(0), lm)
+    v.insert(A(0), np.array([a]))
+    if n is not None:
+        v.insert(N(0), np.array([n]))
+    return v
+
+
+@pytest.mark.parametrize("kernel", ["gaussian", "huber"])
+def test_batch_near_field_numerical_jacobian_including_d_zero(kernel):
+    from gtsam.utils.numerical_derivative import (
+        numericalDerivative31,
+        numericalDerivative32,
+        numericalDerivative33,
+    )
+
+    from oio_slam.factors import rssi_batch_factor
+
+    p, z, lm = _batch_near_field_setup()
+    f = rssi_batch_factor(L(0), A(0), p, z, 200.0, n_key=N(0), kernel=kernel, near_field_m=D0)
+    v = _batch_values(lm, -15.0, 1.5)
+    e = f.unwhitenedError(v)
+    d2 = np.sum((lm - p) ** 2, axis=1)
+    np.testing.assert_allclose(e, (-15.0 - 15.0 * np.log10(np.sqrt(d2 + D0**2)) - z) / 200.0, rtol=1e-12)
+
+    def h(l, a, nn):
+        return f.unwhitenedError(_batch_values(l, float(a[0]), float(nn[0])))
+
+    J = f.linearize(v).jacobian()[0]
+    assert np.all(np.isfinite(J))
+    args = (lm, np.array([-15.0]), np.array([1.5]))
+    np.testing.assert_allclose(J[:, :3], numericalDerivative31(h, *args), rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(J[:, 3:4], numericalDerivative32(h, *args), rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(J[:, 4:5], numericalDerivative33(h, *args), rtol=1e-5, atol=1e-8)
+    assert np.all(J[0, :3] == 0.0)  # d = 0: zero gradient (the exact limit)
+
+
+def test_batch_near_field_matches_per_row_factors_and_is_bounded():
+    from oio_slam.factors import rssi_batch_factor
+
+    p, z, lm = _batch_near_field_setup()
+    sigma, n = 2.0, 1.4
+    f = rssi_batch_factor(L(0), A(0), p, z, sigma, n=n, kernel="gaussian", near_field_m=D0)
+    v = _batch_values(lm, -7.0)
+    Jb, bb = f.linearize(v).jacobian()
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+    for r in range(len(z)):
+        g = rssi_factor(X(0), L(0), A(0), z[r], noise, gtsam.Pose3(), n=n, near_field_m=D0)
+        Jr, br = g.linearize(_values(gtsam.Pose3(gtsam.Rot3(), p[r]), lm, -7.0)).jacobian()
+        np.testing.assert_allclose(Jb[r, :4], Jr[0, 6:10], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(bb[r], br[0], rtol=1e-9, atol=1e-12)
+    bound = 10.0 * n / math.log(10.0) / (2.0 * D0) / sigma
+    assert np.all(np.linalg.norm(Jb[:, :3], axis=1) <= bound * (1 + 1e-12))
+    plain = rssi_batch_factor(L(0), A(0), p, z, sigma, n=n, kernel="gaussian").linearize(v).jacobian()[0]
+    assert np.linalg.norm(plain[2, :3]) > 5.0 * bound  # d = 1 cm without the floor
+
+
+def test_batch_near_field_zero_is_bit_identical_to_the_plain_model():
+    from oio_slam.factors import rssi_batch_factor
+
+    rng = np.random.default_rng(15)
+    p, z, lm = _batch_setup(rng)
+    v = _batch_values(lm, -7.0)
+    d2 = np.sum((lm - p) * (lm - p), axis=1)
+    expected = (-7.0 - 10.0 * 1.4 * (0.5 * np.log10(d2)) - z) / 2.0
+    for f in (
+        rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4, kernel="gaussian"),
+        rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4, kernel="gaussian", near_field_m=0.0),
+    ):
+        np.testing.assert_array_equal(f.unwhitenedError(v), expected)
