@@ -89,7 +89,8 @@ def frontend_config(kind: str, scenario: str | None = None) -> FrontendConfig:
                                          rssi=load_range_model(kind, scenario))
 
 
-INIT_MAX_SIGMA_M = 0.10
+INIT_MAX_SIGMA_M = 0.50
+NEAR_FIELD_M = 0.05
 
 
 def estimator_config(arm_model: ArmModel, range_model: LogDistanceModel) -> EstimatorConfig:
@@ -101,7 +102,7 @@ def estimator_config(arm_model: ArmModel, range_model: LogDistanceModel) -> Esti
     return EstimatorConfig(ee_T_sensor=arm_model.ee_T_sensor, path_loss_n=range_model.n,
                            rssi_sigma_db=range_model.sigma_db,
                            rssi_correlation_readings=range_model.correlation_readings,
-                           init_max_sigma_m=INIT_MAX_SIGMA_M,
+                           init_max_sigma_m=INIT_MAX_SIGMA_M, near_field_m=NEAR_FIELD_M,
                            fk_prior_trans_sigma_m=0.01, fk_prior_rot_sigma_rad=0.02)
 
 

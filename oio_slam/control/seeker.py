@@ -41,12 +41,19 @@ from oio_slam.errors import ConfigError
 from oio_slam.types import Landmark
 
 
+_PROBE_DIRECTIONS = np.array(
+    [v for v in np.vstack([np.eye(3), -np.eye(3)])]
+    + [np.array([x, y, z]) / math.sqrt(3.0) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]
+)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SeekerConfig:
     """Distances [m], angles [rad]. step_m: how far ahead each approach target lies (about
     what the arm covers in one action at 10 deg/s per joint). sweep_lead_rad: how far ahead of
     the current azimuth the explore target is placed (enough to keep the pan joint at full
-    speed). path_loss_n / rssi_sigma_db: the range model used to score information gain."""
+    speed). path_loss_n / rssi_sigma_db: the range model used to score information gain.
+    probe_min_m / probe_max_m: radius range of the refine probes around a landmark."""
 
     approach_sigma_m: float = 0.20
     min_observations: int = 4
@@ -63,9 +70,12 @@ class SeekerConfig:
     progress_weight: float = 1.0
     refute_after_steps: int = 4
     refute_margin_db: float = 6.0
+    probe_min_m: float = 0.05
+    probe_max_m: float = 0.10
 
     def __post_init__(self) -> None:
         for name in ("approach_sigma_m", "found_radius_m", "found_sigma_m", "step_m", "sweep_lead_rad",
+                     "probe_min_m", "probe_max_m",
                      "path_loss_n", "rssi_sigma_db"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -99,6 +109,7 @@ class LandmarkSeeker:
         self._stuck = 0
         self._refuted: set[int] = set()
         self._at_lm: dict[int, list[float]] = {}
+        self._probe: tuple[int, np.ndarray] | None = None
 
     @property
     def phase(self) -> str:
@@ -115,6 +126,7 @@ class LandmarkSeeker:
         self._rng = rng
         self._refuted: set[int] = set()
         self._at_lm: dict[int, list[float]] = {}
+        self._probe = None
 
     def _credible(self, best: Landmark | None) -> bool:
         c = self.config
@@ -170,15 +182,47 @@ class LandmarkSeeker:
         target = ws.clip(np.array([r * math.cos(az_t), r * math.sin(az_t), z]))
         return Command(target, done=False, note=f"explore lap {self._lap}", frame="nose")
 
+    def _probe_point(self, best: Landmark, nose: np.ndarray) -> np.ndarray:
+        """Refine: readings from one spot cannot tell range from source strength (the landmark
+        slides to the nose with a weaker A and its covariance shrinks on repeated, correlated
+        readings: measured, NEES ~100 after a 20 s dwell). So the nose probes a shell around the
+        landmark (radius between probe_min_m and probe_max_m, about the landmark's sigma) at the
+        point of largest information gain, never the spot it stands on: readings at several
+        distances pin A and the position, or refute the landmark."""
+        c, ws = self.config, self.workspace
+        r = min(max(best.sigma_m, c.probe_min_m), c.probe_max_m)
+        best_gain, best_p = -math.inf, None
+        for u in _PROBE_DIRECTIONS:
+            p = ws.clip(best.position_m + r * u)
+            if float(np.linalg.norm(p - nose)) < 0.5 * r:
+                continue
+            gain = information_gain(p, best.position_m, best.covariance_m2,
+                                    path_loss_n=c.path_loss_n, rssi_sigma_db=c.rssi_sigma_db)
+            if gain > best_gain:
+                best_gain, best_p = gain, p
+        return ws.clip(best.position_m) if best_p is None else best_p
+
     def _approach(self, inp: PolicyInput, nose: np.ndarray, best: Landmark) -> Command:
         c, ws = self.config, self.workspace
         goal = ws.clip(best.position_m)
         to_goal = goal - nose
         dist = float(np.linalg.norm(to_goal))
-        if dist <= c.found_radius_m:
-            self._phase = "found" if best.sigma_m <= c.found_sigma_m else "refine"
-            return Command(goal, done=self._phase == "found",
-                           note=f"{self._phase}: landmark {best.j} sigma {best.sigma_m:.3f} m", frame="nose")
+        if self._probe is not None and self._probe[0] == best.j and \
+                float(np.linalg.norm(self._probe[1] - nose)) > c.found_radius_m:
+            return Command(self._probe[1], done=False,
+                           note=f"refine: probe around landmark {best.j} sigma {best.sigma_m:.3f} m", frame="nose")
+        if dist <= c.found_radius_m or (self._probe is not None and self._probe[0] == best.j):
+            if best.sigma_m <= c.found_sigma_m:
+                self._phase = "found"
+                self._probe = None
+                return Command(goal, done=True, note=f"found: landmark {best.j} sigma {best.sigma_m:.3f} m",
+                               frame="nose")
+            self._phase = "refine"
+            p = self._probe_point(best, nose)
+            self._probe = (best.j, p)
+            return Command(p, done=False, note=f"refine: probe around landmark {best.j} sigma {best.sigma_m:.3f} m",
+                           frame="nose")
+        self._probe = None
         self._phase = "approach"
         u = to_goal / dist
         step = min(c.step_m, dist)

@@ -84,3 +84,28 @@ def test_a_landmark_whose_predicted_signal_is_absent_on_arrival_is_refuted():
         inp = _inp(10 + k, at, bank)
         cmd = pol2.act(PolicyInput(inp.k, inp.t_s, inp.world_t_ee, inp.world_t_sensors, loud, bank))
     assert pol2.phase == "found" and cmd.done
+
+
+def test_refine_probes_around_the_landmark_instead_of_dwelling_on_it():
+    """At a landmark that is not yet tight, readings from one spot cannot separate range from
+    source strength: the nose is sent to probe points around it, a new one once it arrives."""
+    cfg = SeekerConfig()
+    pol = LandmarkSeeker(config=cfg)
+    pol.reset(np.array([-0.1, 0.35, 0.2]), np.random.default_rng(0))
+    lm = Landmark(0, np.array([0.25, 0.0, 0.15]), np.diag([0.08**2, 0.03**2, 0.03**2]), -20.0, 30)
+    bank = LandmarkBank(1.0, (lm,))
+    nose = lm.position_m + [0.01, 0, 0]
+    probes = []
+    for k in range(6):
+        cmd = pol.act(_inp(k, nose, bank))
+        assert pol.phase == "refine" and not cmd.done
+        r = np.linalg.norm(cmd.world_t_target - lm.position_m)
+        assert cfg.probe_min_m - 1e-9 <= r <= cfg.probe_max_m + 1e-9
+        # until the nose gets there, the probe stays the same
+        assert np.allclose(pol.act(_inp(k, nose, bank)).world_t_target, cmd.world_t_target)
+        probes.append(cmd.world_t_target)
+        nose = cmd.world_t_target.copy()  # arrived
+    assert all(np.linalg.norm(a - b) > 0.02 for a, b in zip(probes, probes[1:]))  # never the same spot twice running
+    # the first probe goes along the landmark's long axis (x), where a reading informs most
+    first = probes[0] - lm.position_m
+    assert abs(first[0]) > max(abs(first[1]), abs(first[2]))
