@@ -14,7 +14,9 @@ logger = logging.getLogger(__name__)
 
 @dataclass(slots=True)
 class InputCounters:
-    """Counted drops: cold (warm=False), bad observations, bad odometry, GTSAM failures."""
+    """Counted drops: cold (warm=False), bad observations, bad odometry, GTSAM failures, and
+    non-detections (EstimatorConfig.rssi_censor_db) no landmark took: they give no sphere, so
+    they do not enter the initialisation pool."""
 
     n_steps: int = 0
     n_observations: int = 0
@@ -22,6 +24,7 @@ class InputCounters:
     n_bad_observations: int = 0
     n_bad_odometry: int = 0
     n_failures: int = 0
+    n_censored_unassociated: int = 0
 
 
 def observation_problem(obs: Observation, n_sensors: int) -> str | None:

@@ -43,6 +43,16 @@ class EstimatorConfig:
       hypothesis chi-square) carries rssi_factor_sigma_db = rssi_sigma_db * sqrt(tau), so N
       readings inform as N / tau independent ones; the per-reading gates (association,
       initialisation RMS, robust kernel width) stay in per-reading sigmas.
+    rssi_censor_db: detection level [dB] of the RSSI (e.g. just above the sensor floor,
+      10 log10(floor_ppm) plus a margin). A reading with rssi <= rssi_censor_db is a
+      non-detection (censored, Tobit-like): it only says "the predicted RSSI here is at most
+      rssi_censor_db", so everywhere the model is used (RSSI factors per reading and chunked,
+      EKF update, association, pruning) its residual is one-sided, max(0, pred -
+      rssi_censor_db): zero (no information) where the landmark predicts no detection, the
+      usual residual against the level where it predicts a detectable signal. Non-detections
+      give no sphere, so they never enter the initialisation pool (unassociated ones are
+      counted in InputCounters.n_censored_unassociated and dropped). None (default) = off:
+      every reading is an exact RSSI value.
     prior_rot_sigma_rad / prior_trans_sigma_m: prior on the first fingertip pose.
     fk_prior_*: if set, every pose also gets a prior at Step.world_T_ee with these sigmas: right
       for an arm whose forward kinematics is absolute (encoders do not drift), and needed for
@@ -78,6 +88,7 @@ class EstimatorConfig:
     n_prior_sigma: float = 0.5
     rssi_sigma_db: float = 2.0
     rssi_correlation_readings: float = 1.0
+    rssi_censor_db: float | None = None
     robust_kernel: str = "huber"
     robust_k: float = 2.0
     prior_rot_sigma_rad: float = 1e-3
@@ -129,6 +140,9 @@ class EstimatorConfig:
         tau = float(self.rssi_correlation_readings)
         if not (math.isfinite(tau) and tau >= 1.0):
             raise ConfigError(f"estimator config: rssi_correlation_readings must be >= 1, got {tau}")
+        c = self.rssi_censor_db
+        if c is not None and not (isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)):
+            raise ConfigError(f"estimator config: rssi_censor_db must be a finite number or None, got {c!r}")
         if self.strength_prior_db is not None and not math.isfinite(float(self.strength_prior_db)):
             raise ConfigError("estimator config: strength_prior_db must be finite or None")
         if (self.fk_prior_trans_sigma_m is None) != (self.fk_prior_rot_sigma_rad is None):

@@ -4,7 +4,14 @@ State x = [world_t_source (3) [m], A [dB]], covariance P (4, 4). The fingertip p
 from the step's forward kinematics (not estimated): the EKF is the landmark half of the
 problem, as in the paper. Association, initialisation (multilateration + RSSI fit, with its
 Fisher covariance as P0) and mirror pruning are the same LandmarkManager as the iSAM2
-estimator's. Textbook letters (x, P, F, Q, R, H, K, y, S) are used inside the filter only.
+estimator's.
+
+Non-detections (config.rssi_censor_db = c, a reading z <= c): the one-sided measurement
+"predicted RSSI <= c". Where the filter predicts h(x) <= c it is explained: no update (counted
+in n_censored_skipped, neither gated nor used); where h(x) > c it updates as a reading z = c
+(residual h(x) - c, the factor graph's one-sided residual). Non-detections never enter the
+initialisation pool, so the spawn's information matrix is that of detected readings only.
+Textbook letters (x, P, F, Q, R, H, K, y, S) are used inside the filter only.
 """
 
 from __future__ import annotations
@@ -47,10 +54,17 @@ class _LandmarkEkf:
 
     def update(
         self, z: float, p: np.ndarray, n: float, R: float, min_range_m: float, gate: float,
-        near_field_m: float = 0.0,
-    ) -> bool:
-        """One scalar update; False (no update) when the innovation fails the gate."""
+        near_field_m: float = 0.0, censor_db: float | None = None,
+    ) -> bool | None:
+        """One scalar update; False (no update) when the innovation fails the gate.
+
+        censor_db: detection level c; z <= c is a non-detection: None (no update) when the
+        prediction h(x) <= c, else the update of a reading z = c (one-sided residual)."""
         hx, H = self.h(p, n, min_range_m, near_field_m)
+        if censor_db is not None and z <= censor_db:
+            if hx <= censor_db:
+                return None
+            z = censor_db
         y = z - hx
         S = float((H @ self.P @ H.T)[0, 0]) + R
         if y * y / S > gate * gate:
@@ -74,6 +88,7 @@ class EkfEstimator:
         self.counters = InputCounters()
         self.filters: dict[int, _LandmarkEkf] = {}
         self.n_gated = 0
+        self.n_censored_skipped = 0  # non-detections the filter already explained (no update)
         self._last_k: int | None = None
         self._last_t: float | None = None
         self._bank: LandmarkBank | None = None
@@ -94,13 +109,20 @@ class EkfEstimator:
             p = step.world_T_ee.compose(cfg.ee_T_sensor[obs.sensor_id]).translation()
             g = self.manager.associate(p, obs.rssi, est, n)
             if g is None:
+                if self.manager.is_censored(obs.rssi):  # a non-detection gives no sphere
+                    self.counters.n_censored_unassociated += 1
+                    continue
                 self.manager.pool_add(PoolEntry(step.k, step.t_s, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m))
                 continue
             for j in self.manager.record(g, p, obs.rssi):
                 ok = self.filters[j].update(
-                    obs.rssi, p, n, R, cfg.min_range_m, 3.0 * cfg.association_gate_sigma, cfg.near_field_m
+                    obs.rssi, p, n, R, cfg.min_range_m, 3.0 * cfg.association_gate_sigma, cfg.near_field_m,
+                    cfg.rssi_censor_db,
                 )
-                self.n_gated += 0 if ok else 1
+                if ok is None:
+                    self.n_censored_skipped += 1
+                elif not ok:
+                    self.n_gated += 1
         spawn = self.manager.try_spawn(n)
         if spawn is not None:
             self._spawn(spawn, n)
@@ -112,7 +134,8 @@ class EkfEstimator:
 
     def _spawn(self, spawn: Spawn, n: float) -> None:
         """P0 = inverse Fisher information of the spawn's readings at the fit (the fit used
-        them, so they are not replayed as updates)."""
+        them, so they are not replayed as updates). The pool holds detected readings only
+        (non-detections are never pooled), so every row here is an exact reading."""
         cfg = self.config
         c = np.array([e.position_m for e in spawn.entries])
         for hyp in spawn.hypotheses:

@@ -11,6 +11,9 @@ so before a pose leaves the window (at half the window's age) its RSSI factors a
 from iSAM2 and their readings re-added as a few nonlinear chunk factors on (L, A) with the
 sensor position fixed at the pose's estimate (oio_slam.factors.rssi_batch_factor); the pose
 then leaves with its odometry factors only. window_s = math.inf gives full iSAM2.
+
+Non-detections (config.rssi_censor_db): both factor kinds get the detection level and give
+such readings the one-sided residual; unassociated ones are counted, not pooled.
 """
 
 from __future__ import annotations
@@ -160,7 +163,7 @@ class Isam2Estimator:
         return rssi_factor(
             X(k), L(j), A(j), rssi, self._rssi_noise, cfg.ee_T_sensor[i],
             n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
-            min_range_m=cfg.min_range_m, near_field_m=cfg.near_field_m,
+            min_range_m=cfg.min_range_m, near_field_m=cfg.near_field_m, censor_db=cfg.rssi_censor_db,
         )
 
     # -- protocol --------------------------------------------------------------------------
@@ -203,6 +206,9 @@ class Isam2Estimator:
             p = pose0.compose(cfg.ee_T_sensor[obs.sensor_id]).translation()
             g = self.manager.associate(p, obs.rssi, est, n)
             if g is None:
+                if self.manager.is_censored(obs.rssi):  # a non-detection gives no sphere
+                    self.counters.n_censored_unassociated += 1
+                    continue
                 self.manager.pool_add(PoolEntry(k, t, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m))
                 continue
             for j in self.manager.record(g, p, obs.rssi):
@@ -311,7 +317,7 @@ class Isam2Estimator:
             L(j), A(j), np.array(allpos), np.array(allz), cfg.rssi_factor_sigma_db,
             n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
             kernel=cfg.robust_kernel, kernel_k=cfg.robust_factor_k, min_range_m=cfg.min_range_m,
-            near_field_m=cfg.near_field_m,
+            near_field_m=cfg.near_field_m, censor_db=cfg.rssi_censor_db,
         )
         self._pending_chunks.append((graph.size(), j, f))
         self._chunk_meta[id(f)] = j

@@ -13,6 +13,11 @@ it, plus the next distinct local optimum (typically the mirror) when its chi-squ
 prune_delta_chi2 of the best: up to two hypotheses. Each hypothesis is its own landmark j with
 its own source strength A(j); every observation of the group is added to each live hypothesis.
 
+Non-detections (EstimatorConfig.rssi_censor_db set, rssi <= it) carry the one-sided residual
+max(0, rssi_hat - censor) in association and pruning: one where the landmark predicts no
+detection is explained exactly and joins its group (it then adds its one-sided factor). They
+give no sphere, so the estimators never put them in the initialisation pool (is_censored).
+
 Pruning: a hypothesis dies once its RSSI chi-square over the group's observations exceeds the
 best sibling's by prune_delta_chi2, or when it comes within merge_distance_m of a better one.
 
@@ -34,6 +39,7 @@ import numpy as np
 
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.multilateration import fit_rssi_source, mirror_points, multilaterate
+from oio_slam.factors.rssi import rssi_residual
 from oio_slam.types import Landmark, LandmarkBank
 
 logger = logging.getLogger(__name__)
@@ -133,7 +139,9 @@ class LandmarkManager:
                 l, A = est[j]
                 d = math.hypot(float(np.linalg.norm(position_m - l)), self._cfg.near_field_m)  # d_eff
                 d = max(d, self._cfg.min_range_m)
-                r = abs(rssi - (A - 10.0 * n * math.log10(d)))
+                # a non-detection (rssi <= rssi_censor_db): the one-sided residual, so one far
+                # from the landmark (predicted below the level) is explained exactly
+                r = abs(rssi_residual(A - 10.0 * n * math.log10(d), rssi, self._cfg.rssi_censor_db))
                 if r < best_r:
                     best_g, best_r = grp.g, r
         if best_g is not None and best_r <= self._cfg.association_gate_sigma * self._cfg.rssi_sigma_db:
@@ -148,6 +156,11 @@ class LandmarkManager:
         for j in grp.live:
             self._n_obs[j] = self._n_obs.get(j, 0) + 1
         return list(grp.live)
+
+    def is_censored(self, rssi: float) -> bool:
+        """A non-detection: rssi at or below EstimatorConfig.rssi_censor_db (never when None)."""
+        c = self._cfg.rssi_censor_db
+        return c is not None and rssi <= c
 
     def pool_add(self, entry: PoolEntry) -> None:
         self._pool.append(entry)
@@ -245,7 +258,8 @@ class LandmarkManager:
                     continue
                 l, A = est[j]
                 d = np.maximum(np.hypot(np.linalg.norm(p - l, axis=1), cfg.near_field_m), cfg.min_range_m)
-                chi2[j] = float(np.sum(((z - (A - 10.0 * n * np.log10(d))) / cfg.rssi_factor_sigma_db) ** 2))
+                r = rssi_residual(A - 10.0 * n * np.log10(d), z, cfg.rssi_censor_db)  # one-sided if censored
+                chi2[j] = float(np.sum((r / cfg.rssi_factor_sigma_db) ** 2))
             if len(chi2) < 2:
                 continue
             order = sorted(chi2, key=chi2.__getitem__)

@@ -9,6 +9,7 @@ from oio_slam.factors.rssi import (
     rssi_batch_factor,
     rssi_factor,
     rssi_prediction,
+    rssi_residual,
     rssi_sigma_to_range_sigma,
 )
 
@@ -24,5 +25,6 @@ __all__ = [
     "rssi_batch_factor",
     "rssi_factor",
     "rssi_prediction",
+    "rssi_residual",
     "rssi_sigma_to_range_sigma",
 ]

@@ -18,6 +18,17 @@ concentration saturates in its core, so the model uses d_eff = sqrt(d^2 + d0^2) 
 which bounds the geometric gradient by 10 n / (ln10 * 2 d0) (at d = d0) instead of letting
 10 n / (ln10 d) explode when the nose sits on the source. d0 = 0 (default) is the plain model.
 
+Non-detections (optional, censor_db = c): a reading at or below the sensor's detection level
+(no odour: the RSSI sits at the floor) says only "the predicted RSSI here is at most c", not
+"the source is far". Such a censored reading (z <= c, decided from the factor's own measured
+value) gets the one-sided (Tobit-like hinge) residual
+
+    e = max(0, pred - c),   pred = A - 10 n log10(d_eff),
+
+zero with zero Jacobians while the model predicts no detection there, and the usual residual
+pred - c with the usual Jacobians when the landmark predicts a detectable signal. Robust
+kernels act on it like on any residual. censor_db = None (default): every reading is exact.
+
 Degenerate case: below min_range_m the (effective) range is clamped and the geometric Jacobians
 are zero (the direction to a coincident source is undefined); the residual stays finite. With
 d0 >= min_range_m the clamp never acts and d = 0 gives a finite residual and zero Jacobians.
@@ -54,6 +65,16 @@ def rssi_prediction(A_db: float, n: float, d_m: float, near_field_m: float = 0.0
     return A_db - 10.0 * n * math.log10(effective_range(d_m, near_field_m))
 
 
+def rssi_residual(pred_db, rssi_db, censor_db: float | None = None):
+    """Model residual pred - rssi [dB] (float or array); for a non-detection (rssi <= censor_db)
+    the one-sided max(0, pred - censor_db). censor_db None: pred - rssi for every reading."""
+    if censor_db is None:
+        return pred_db - rssi_db
+    cen = np.asarray(rssi_db) <= censor_db
+    out = np.where(cen, np.maximum(np.asarray(pred_db) - censor_db, 0.0), np.asarray(pred_db) - rssi_db)
+    return float(out) if out.ndim == 0 else out
+
+
 def range_from_rssi(rssi_db: float, A_db: float, n: float) -> float:
     """Inverse log-distance model: range [m] at which a source of strength A gives rssi."""
     return 10.0 ** ((A_db - rssi_db) / (10.0 * n))
@@ -62,6 +83,16 @@ def range_from_rssi(rssi_db: float, A_db: float, n: float) -> float:
 def rssi_sigma_to_range_sigma(sigma_db: float, range_m: float, n: float) -> float:
     """First-order range 1-sigma [m] of an RSSI 1-sigma [dB] at range_m."""
     return range_m * sigma_db / (_TEN_OVER_LN10 * n)
+
+
+def check_censor(censor_db: float | None) -> float | None:
+    """censor_db as a float (or None); MeasurementError unless finite."""
+    if censor_db is None:
+        return None
+    c = float(censor_db)
+    if not math.isfinite(c):
+        raise MeasurementError(f"censor_db must be finite or None, got {censor_db}")
+    return c
 
 
 def _check(rssi_db: float, n: float | None) -> None:
@@ -82,20 +113,26 @@ def rssi_factor(
     n_key: int | None = None,
     min_range_m: float = 1e-3,
     near_field_m: float = 0.0,
+    censor_db: float | None = None,
 ) -> gtsam.CustomFactor:
     """A CustomFactor on (X, L, A) or (X, L, A, N) for one RSSI reading [dB].
 
     ee_T_sensor: sensor mount on the fingertip (Pose3 poses); None for Pose2/Point2 graphs.
     n: fixed path-loss exponent, used when n_key is None.
     near_field_m: near-field radius d0 [m] (d -> sqrt(d^2 + d0^2)); 0 = plain model.
+    censor_db: detection level c [dB]; if rssi_db <= c the reading is a non-detection and the
+      residual is one-sided, max(0, pred - c) (see the module docstring). None = exact reading.
     """
     _check(rssi_db, None if n_key is not None else n)
     if not (math.isfinite(min_range_m) and min_range_m > 0.0):
         raise MeasurementError(f"min_range_m must be > 0, got {min_range_m}")
     d0 = check_near_field(near_field_m)
-    z = float(rssi_db)
+    c = check_censor(censor_db)
+    censored = c is not None and float(rssi_db) <= c
+    z = c if censored else float(rssi_db)
     n_fixed = float(n) if n is not None else 1.0
     planar = ee_T_sensor is None
+    dims = (3, 2, 1, 1) if planar else (6, 3, 1, 1)  # tangent dimensions of X, L, A, N
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
         keys = this.keys()
@@ -127,6 +164,13 @@ def rssi_factor(
         if degenerate:
             d_eff = min_range_m
         log_d = math.log10(d_eff)
+        e = A - 10.0 * n_ * log_d - z
+        if censored and e <= 0.0:
+            # a non-detection where none is predicted: explained, no information
+            if H is not None:
+                for i, dim in enumerate(dims[: len(keys)]):
+                    H[i] = np.zeros((1, dim))
+            return np.zeros(1)
         if H is not None:
             # d e / d d = -10 n / ln10 * d / d_eff^2 (d / d_eff = 1 exactly when d0 = 0)
             dedd = 0.0 if degenerate else -n_ * _TEN_OVER_LN10 / d_eff * (d / d_eff)
@@ -135,7 +179,7 @@ def rssi_factor(
             H[2] = np.ones((1, 1))
             if n_key is not None:
                 H[3] = np.array([[-10.0 * log_d]])
-        return np.array([A - 10.0 * n_ * log_d - z])
+        return np.array([e])
 
     keys = [pose_key, landmark_key, strength_key] + ([n_key] if n_key is not None else [])
     return gtsam.CustomFactor(noise, keys, error)
@@ -163,6 +207,7 @@ def rssi_batch_factor(
     kernel_k: float = 2.0,
     min_range_m: float = 1e-3,
     near_field_m: float = 0.0,
+    censor_db: float | None = None,
 ) -> gtsam.CustomFactor:
     """M RSSI readings from known sensor positions (M, 3) [m] as one factor on (L, A[, N]).
 
@@ -171,6 +216,9 @@ def rssi_batch_factor(
     nonlinearly (relinearised at the current landmark estimate) instead of being frozen into
     a linear marginal. Robust kernels act per row (IRLS weights, as GTSAM's Robust model).
     near_field_m: near-field radius d0 [m] (d^2 -> d^2 + d0^2); 0 = plain model.
+    censor_db: detection level c [dB]; rows with rssi <= c are non-detections with the
+      one-sided residual max(0, pred - c) (zero row, zero Jacobian while pred <= c; the kernel
+      weights the positive part as any residual). None = every row exact.
     Residual (M,) whitened.
     """
     p = np.array(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
@@ -183,6 +231,13 @@ def rssi_batch_factor(
         raise MeasurementError(f"rssi sigma must be > 0 dB, got {sigma_db}")
     _check(0.0, None if n_key is not None else n)
     d0_sq = check_near_field(near_field_m) ** 2
+    c = check_censor(censor_db)
+    cen = None if c is None else z <= c  # censored rows
+    if cen is not None:
+        if cen.any():
+            z = np.where(cen, c, z)  # the one-sided residual is measured from the level
+        else:
+            cen = None
     n_fixed = float(n) if n is not None else 1.0
     m = len(z)
     k_s = 10.0 / math.log(10.0)
@@ -198,7 +253,12 @@ def rssi_batch_factor(
         d2 = np.where(degenerate, min_range_m**2, d2)
         log10_d = 0.5 * np.log10(d2)
         e = (A_ - 10.0 * n_ * log10_d - z) / sigma_db
-        sw = np.sqrt(_row_weights(e, kernel, kernel_k))
+        if cen is None:
+            sw = np.sqrt(_row_weights(e, kernel, kernel_k))
+        else:
+            off = cen & (e <= 0.0)  # non-detections the model explains: no residual, no gradient
+            e = np.where(off, 0.0, e)
+            sw = np.where(off, 0.0, np.sqrt(_row_weights(e, kernel, kernel_k)))
         if H is not None:
             dl = np.where(degenerate[:, None], 0.0, -n_ * k_s * diff / d2[:, None])
             H[0] = (sw / sigma_db)[:, None] * dl

@@ -67,3 +67,17 @@ def test_near_field_defaults_off_and_accepts_zero_and_positive():
     assert EstimatorConfig().near_field_m == 0.0
     assert EstimatorConfig(near_field_m=0.0).near_field_m == 0.0
     assert EstimatorConfig.from_dict({"near_field_m": 0.03}).near_field_m == 0.03
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, "-17", True])
+def test_censor_level_must_be_finite(bad):
+    with pytest.raises(ConfigError):
+        EstimatorConfig(rssi_censor_db=bad)
+    with pytest.raises(ConfigError):
+        EstimatorConfig.from_dict({"rssi_censor_db": bad})
+
+
+def test_censor_level_defaults_off_and_accepts_finite():
+    assert EstimatorConfig().rssi_censor_db is None
+    assert EstimatorConfig(rssi_censor_db=-17.0).rssi_censor_db == -17.0
+    assert EstimatorConfig.from_toml("[estimator]\nrssi_censor_db = -17.5\n").rssi_censor_db == -17.5

@@ -118,3 +118,43 @@ def test_ekf_spawn_information_uses_the_near_field():
         np.testing.assert_allclose(P, np.linalg.inv(info), rtol=1e-9, atol=1e-15)
         sig[d0] = np.sqrt(np.max(np.linalg.eigvalsh(P[:3, :3])))
     assert sig[0.05] > 10 * sig[0.0]
+
+
+# -- non-detections (rssi_censor_db) ---------------------------------------------------------
+
+
+def test_ekf_censored_reading_far_from_the_landmark_changes_nothing():
+    src, A, n, c = np.array([0.3, 0.0, 0.1]), -10.0, 1.5, -17.0
+    f = _LandmarkEkf(np.concatenate([src, [A]]), np.diag([0.01, 0.01, 0.01, 1.0]))
+    x0, P0 = f.x.copy(), f.P.copy()
+    p = src + [4.0, 0.0, 0.0]  # predicted -19.0 dB < c: a non-detection is what it predicts
+    assert f.h(p, n, 1e-3)[0] < c
+    for z in (c, -20.0, -40.0):
+        assert f.update(z, p, n, 1.0, 1e-3, gate=100.0, censor_db=c) is None
+    np.testing.assert_array_equal(f.x, x0)
+    np.testing.assert_array_equal(f.P, P0)
+    # without censoring the same reading is an exact one and moves the landmark
+    assert f.update(-40.0, p, n, 1.0, 1e-3, gate=100.0)
+    assert not np.array_equal(f.x, x0)
+
+
+def test_ekf_censored_reading_where_a_strong_signal_is_predicted_pushes_the_landmark_away():
+    src, A, n, c = np.array([0.3, 0.0, 0.1]), -10.0, 1.5, -17.0
+    f = _LandmarkEkf(np.concatenate([src, [A]]), np.diag([0.01, 0.01, 0.01, 1.0]))
+    p = src + [0.05, 0.1, 0.0]
+    hx = f.h(p, n, 1e-3)[0]
+    assert hx > c + 5.0
+    g = _LandmarkEkf(f.x.copy(), f.P.copy())
+    d0 = np.linalg.norm(f.x[:3] - p)
+    assert f.update(-40.0, p, n, 1.0, 1e-3, gate=100.0, censor_db=c) is True
+    assert np.linalg.norm(f.x[:3] - p) > d0
+    # it is the update of a reading at the level, not at the floor
+    assert g.update(c, p, n, 1.0, 1e-3, gate=100.0)
+    np.testing.assert_array_equal(f.x, g.x)
+    np.testing.assert_array_equal(f.P, g.P)
+    # a detection above the level is unaffected by censoring
+    h1 = _LandmarkEkf(f.x.copy(), f.P.copy())
+    h2 = _LandmarkEkf(f.x.copy(), f.P.copy())
+    assert h1.update(-12.0, p, n, 1.0, 1e-3, gate=100.0, censor_db=c)
+    assert h2.update(-12.0, p, n, 1.0, 1e-3, gate=100.0)
+    np.testing.assert_array_equal(h1.x, h2.x)

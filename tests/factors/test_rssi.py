@@ -418,3 +418,201 @@ def test_batch_near_field_zero_is_bit_identical_to_the_plain_model():
         rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4, kernel="gaussian", near_field_m=0.0),
     ):
         np.testing.assert_array_equal(f.unwhitenedError(v), expected)
+
+
+# -- non-detections: censor_db, one-sided residual max(0, pred - c) -------------------------
+
+C = -15.0  # detection level [dB]
+
+
+def _pred(pose, lm, a, n, d0=0.0):
+    return a - 10.0 * n * math.log10(math.hypot(pose.compose(OFFSET).range(lm), d0))
+
+
+@pytest.mark.parametrize("d0", [0.0, D0])
+def test_censored_reading_predicted_below_the_level_is_explained(d0):
+    """A non-detection where the landmark predicts none: zero error and zero Jacobians, also
+    through a robust noise model."""
+    from oio_slam.factors import robust_noise
+
+    rng = np.random.default_rng(21)
+    for _ in range(10):
+        pose = _random_pose(rng)
+        lm = _lm_at_range(pose, rng.uniform(0.5, 2.0), rng)
+        a, n = -22.0, 1.6
+        assert _pred(pose, lm, a, n, d0) < C
+        for z in (C, C - 0.01, -40.0):
+            f = rssi_factor(X(0), L(0), A(0), z, UNIT, OFFSET, n_key=N(0), near_field_m=d0, censor_db=C)
+            v = _values(pose, lm, a, n)
+            assert np.all(f.unwhitenedError(v) == 0.0)
+            for H in _jacobians(f, v):
+                assert np.all(H == 0.0)
+            fr = rssi_factor(X(0), L(0), A(0), z, robust_noise(2.0, "huber", 2.0), OFFSET, n=n, censor_db=C)
+            assert fr.error(_values(pose, lm, a)) == 0.0
+    # planar graphs too
+    v = gtsam.Values()
+    v.insert(X(0), gtsam.Pose2(0.3, -0.2, 0.7))
+    v.insert(L(0), np.array([3.0, 2.0]))
+    v.insert(A(0), np.array([-12.0]))
+    g = rssi_factor(X(0), L(0), A(0), -30.0, UNIT, None, n=1.0, censor_db=C)
+    J, b = g.linearize(v).jacobian()
+    assert np.all(J == 0.0) and np.all(b == 0.0)
+
+
+@pytest.mark.parametrize("d0", [0.0, D0])
+def test_censored_reading_predicted_above_the_level_pulls_like_a_reading_at_the_level(d0):
+    rng = np.random.default_rng(22)
+    for _ in range(10):
+        pose = _random_pose(rng)
+        lm = _lm_at_range(pose, rng.uniform(0.02, 0.3), rng)
+        a, n = -3.0, 1.6
+        pred = _pred(pose, lm, a, n, d0)
+        assert pred > C + 1.0
+        f = rssi_factor(X(0), L(0), A(0), -30.0, UNIT, OFFSET, n_key=N(0), near_field_m=d0, censor_db=C)
+        v = _values(pose, lm, a, n)
+        assert f.unwhitenedError(v)[0] == pytest.approx(pred - C, rel=1e-12)
+        Hs = _check_numerical(f, pose, lm, a, n)  # analytic == numerical
+        # the same as an exact reading at the level
+        ref = rssi_factor(X(0), L(0), A(0), C, UNIT, OFFSET, n_key=N(0), near_field_m=d0)
+        assert f.unwhitenedError(v)[0] == ref.unwhitenedError(v)[0]
+        for H, Hr in zip(Hs, _jacobians(ref, v)):
+            np.testing.assert_array_equal(H, Hr)
+
+
+def test_detected_readings_and_censor_none_are_bit_identical_to_the_exact_model():
+    rng = np.random.default_rng(23)
+    for _ in range(20):
+        pose = _random_pose(rng)
+        lm = rng.normal(0, 0.5, 3)
+        v = _values(pose, lm, -4.0, 1.3)
+        for z in (-40.0, C, -10.0):  # censor_db=None: even readings below C are exact
+            plain = rssi_factor(X(0), L(0), A(0), z, UNIT, OFFSET, n_key=N(0))
+            off = rssi_factor(X(0), L(0), A(0), z, UNIT, OFFSET, n_key=N(0), censor_db=None)
+            np.testing.assert_array_equal(off.unwhitenedError(v), plain.unwhitenedError(v))
+            for H, Hr in zip(_jacobians(off, v), _jacobians(plain, v)):
+                np.testing.assert_array_equal(H, Hr)
+        # a detection (z > C) with censoring on is the exact reading
+        for z in (C + 1e-9, -10.0, 5.0):
+            plain = rssi_factor(X(0), L(0), A(0), z, UNIT, OFFSET, n_key=N(0))
+            on = rssi_factor(X(0), L(0), A(0), z, UNIT, OFFSET, n_key=N(0), censor_db=C)
+            np.testing.assert_array_equal(on.unwhitenedError(v), plain.unwhitenedError(v))
+            for H, Hr in zip(_jacobians(on, v), _jacobians(plain, v)):
+                np.testing.assert_array_equal(H, Hr)
+
+
+def _batch_censor_setup():
+    """Rows: 0-2 detected, 3-4 censored and predicted below C, 5-6 censored and predicted
+    above C (the landmark predicts a detectable signal there)."""
+    rng = np.random.default_rng(24)
+    lm = np.array([0.4, 0.1, 0.3])
+    u = rng.normal(0, 1, (7, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    dist = np.array([0.1, 0.3, 0.4, 1.5, 2.5, 0.05, 0.2])
+    p = lm - dist[:, None] * u
+    a, n = -20.0, 1.5
+    pred = a - 10.0 * n * np.log10(dist)
+    z = np.array([pred[0] + 0.7, pred[1] - 1.2, pred[2] + 0.3, -30.0, C, -25.0, C])
+    return p, z, lm, a, n, pred
+
+
+@pytest.mark.parametrize("kernel", ["gaussian", "huber"])
+def test_batch_censored_rows_match_per_row_factors(kernel):
+    from oio_slam.factors import robust_noise, rssi_batch_factor
+
+    p, z, lm, a, n, pred = _batch_censor_setup()
+    assert np.all(pred[3:5] < C) and np.all(pred[5:] > C + 3.0)
+    sigma, k = 2.0, 2.0
+    f = rssi_batch_factor(L(0), A(0), p, z, sigma, n=n, kernel=kernel, kernel_k=k, censor_db=C)
+    v = _batch_values(lm, a)
+    e = f.unwhitenedError(v)
+    Jb, bb = f.linearize(v).jacobian()
+    assert np.all(e[3:5] == 0.0) and np.all(Jb[3:5] == 0.0)
+    # the one-sided rows are weighted by the kernel as exact readings at the level
+    z_lvl = np.where(z <= C, C, z)
+    ref = rssi_batch_factor(L(0), A(0), p, z_lvl, sigma, n=n, kernel=kernel, kernel_k=k)
+    np.testing.assert_array_equal(e[[0, 1, 2, 5, 6]], ref.unwhitenedError(v)[[0, 1, 2, 5, 6]])
+    Jr = ref.linearize(v).jacobian()[0]
+    np.testing.assert_array_equal(Jb[[0, 1, 2, 5, 6]], Jr[[0, 1, 2, 5, 6]])
+    if kernel == "huber":
+        assert abs(e[5]) < abs(pred[5] - C) / sigma  # row 5 is a Huber outlier, down-weighted
+    noise = robust_noise(sigma, kernel, k) if kernel != "gaussian" else gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+    total = 0.0
+    for r in range(len(z)):
+        g = rssi_factor(X(0), L(0), A(0), z[r], noise, gtsam.Pose3(), n=n, censor_db=C)
+        vr = _values(gtsam.Pose3(gtsam.Rot3(), p[r]), lm, a)
+        if kernel == "gaussian":
+            Jr1, br1 = g.linearize(vr).jacobian()
+            np.testing.assert_allclose(Jb[r, :4], Jr1[0, 6:10], rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(bb[r], br1[0], rtol=1e-9, atol=1e-12)
+        total += g.error(vr)
+    if kernel == "gaussian":
+        assert f.error(v) == pytest.approx(total, rel=1e-12)
+
+
+def test_batch_censored_numerical_jacobian():
+    from gtsam.utils.numerical_derivative import (
+        numericalDerivative31,
+        numericalDerivative32,
+        numericalDerivative33,
+    )
+
+    from oio_slam.factors import rssi_batch_factor
+
+    p, z, lm, a, n, _ = _batch_censor_setup()
+    f = rssi_batch_factor(L(0), A(0), p, z, 200.0, n_key=N(0), kernel="huber", censor_db=C)
+    v = _batch_values(lm, a, n)
+    e = f.unwhitenedError(v)
+    pred = a - 10.0 * n * 0.5 * np.log10(np.sum((lm - p) ** 2, axis=1))
+    np.testing.assert_allclose(e[5:], (pred[5:] - C) / 200.0, rtol=1e-12)
+
+    def h(l, av, nv):
+        return f.unwhitenedError(_batch_values(l, float(av[0]), float(nv[0])))
+
+    J = f.linearize(v).jacobian()[0]
+    args = (lm, np.array([a]), np.array([n]))
+    np.testing.assert_allclose(J[:, :3], numericalDerivative31(h, *args), rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(J[:, 3:4], numericalDerivative32(h, *args), rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(J[:, 4:5], numericalDerivative33(h, *args), rtol=1e-5, atol=1e-8)
+    assert np.all(J[3:5] == 0.0)
+
+
+def test_batch_censor_none_or_nothing_censored_is_bit_identical():
+    from oio_slam.factors import rssi_batch_factor
+
+    rng = np.random.default_rng(25)
+    p, z, lm = _batch_setup(rng)
+    z = z.copy()
+    z[0] = -60.0
+    v = _batch_values(lm, -7.0)
+
+    def same(f, g):
+        np.testing.assert_array_equal(f.unwhitenedError(v), g.unwhitenedError(v))
+        for Hf, Hg in zip(f.linearize(v).jacobian(), g.linearize(v).jacobian()):
+            np.testing.assert_array_equal(Hf, Hg)
+
+    # censor_db None: every row exact, even z = -60 dB
+    same(rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4, censor_db=None), rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4))
+    # a level below every reading: nothing censored
+    same(rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4, censor_db=-61.0), rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_bad_censor_level_rejected(bad):
+    from oio_slam.factors import rssi_batch_factor
+
+    with pytest.raises(MeasurementError):
+        rssi_factor(X(0), L(0), A(0), 1.0, UNIT, OFFSET, censor_db=bad)
+    with pytest.raises(MeasurementError):
+        rssi_batch_factor(L(0), A(0), np.zeros((1, 3)), np.zeros(1), 1.0, censor_db=bad)
+
+
+def test_rssi_residual_helper():
+    from oio_slam.factors import rssi_residual
+
+    assert rssi_residual(-3.0, -5.0) == 2.0
+    assert rssi_residual(-20.0, -30.0, C) == 0.0  # censored, predicted below: explained
+    assert rssi_residual(-10.0, -30.0, C) == 5.0  # censored, predicted above: pred - C
+    assert rssi_residual(-10.0, -12.0, C) == 2.0  # detected: exact
+    np.testing.assert_array_equal(
+        rssi_residual(np.array([-20.0, -10.0, -10.0]), np.array([-30.0, -30.0, -12.0]), C), [0.0, 5.0, 2.0]
+    )
