@@ -1,7 +1,8 @@
 """Calibrate the log-distance range model on the simulator, as a user would on the bench:
 a known source, the fingertip held at many known distances, a fit of
-rssi = A - 10 n log10(d), and the correlation time of its residuals (readings of a moving
-nose in a plume are far from independent). Writes oio_slam/data/calibration/<sensor>.toml.
+rssi = A - 10 n log10(sqrt(d^2 + d0^2)) with non-detections fitted as censored, and the
+correlation time of its residuals (readings of a moving nose in a plume are far from
+independent). Writes oio_slam/data/calibration/<sensor>.toml.
 
     python scripts/calibrate_sim.py --sensor mox --seeds 8
 
@@ -75,6 +76,10 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=12)
     ap.add_argument("--hold", type=float, default=2.0)
     ap.add_argument("--scenario", default="default", help="scenario name or TOML path")
+    ap.add_argument("--near-field", type=float, default=0.05, metavar="M",
+                    help="near-field radius d0 of the model, d -> sqrt(d^2 + d0^2) [m] (0: plain log-distance)")
+    ap.add_argument("--detect-ppm", type=float, default=0.01, metavar="PPM",
+                    help="detection level above the floor: readings at or below it are fitted as non-detections (0: off)")
     ap.add_argument("--out", type=Path, default=None, help="where to write the fit (default: the package's calibration)")
     args = ap.parse_args()
     global SCENARIO
@@ -88,19 +93,22 @@ def main() -> None:
         runs.append(np.full(d.size, s))
     d = np.concatenate(ds)
     r = np.concatenate(rs)
-    fit = fit_log_distance(d, r, runs=np.concatenate(runs))
+    fit = fit_log_distance(d, r, runs=np.concatenate(runs), near_field_m=args.near_field, detect_ppm=args.detect_ppm)
     print(f"{args.sensor}: {len(d)} readings, A = {fit.a_db:.2f} dB, n = {fit.n:.3f}, sigma = {fit.sigma_db:.2f} dB, "
-          f"residual correlation time {fit.correlation_readings:.1f} readings "
+          f"{fit.n_censored} non-detections, residual correlation time {fit.correlation_readings:.1f} readings "
           f"(effective sigma {fit.to_model().effective_sigma_db:.2f} dB)")
     print(f"  cov(A, n) = {fit.cov.tolist()}")
     for lo, hi in ((0.0, 0.1), (0.1, 0.2), (0.2, 0.35), (0.35, 1.0)):
         m = (d >= lo) & (d < hi)
         if m.any():
-            res = r[m] - (fit.a_db - 10 * fit.n * np.log10(d[m]))
-            print(f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings, residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB")
+            det = m & (r > (fit.to_model().censor_db if fit.detect_ppm > 0 else -np.inf))
+            res = r[det] - fit.to_model().predict_rssi(d[det])
+            print(f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings ({m.sum() - det.sum()} non-detections), "
+                  f"detected residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB")
     path = args.out or OUT / f"{args.sensor}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     scen = "" if args.scenario == "default" else f" --scenario {args.scenario}"
+    scen += f" --near-field {args.near_field} --detect-ppm {args.detect_ppm}"
     path.write_text(f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}{scen}\n" + fit.to_toml())
     print(f"wrote {path}")
 

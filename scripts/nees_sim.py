@@ -28,10 +28,10 @@ from scipy.stats import chi2
 OUT = Path(__file__).resolve().parent.parent / "out" / "bench"
 
 
-def one_trial(args: tuple[str, str, str, int]) -> dict:
+def one_trial(args: tuple[str, str, str, int, int]) -> dict:
     from oio_slam.trial import TrialSpec, run_sim_trial
 
-    scenario, estimator, sensor, seed = args
+    scenario, estimator, sensor, seed, lag = args
     world, samples = {}, []
 
     def on_world(w):
@@ -45,7 +45,8 @@ def one_trial(args: tuple[str, str, str, int]) -> dict:
         samples.append({"t_s": r.t_s, "nees": float(e @ np.linalg.solve(lm.covariance_m2, e)),
                         "error_m": float(np.linalg.norm(e)), "sigma_m": float(lm.sigma_m)})
 
-    run_sim_trial(TrialSpec(algo=estimator, sensor=sensor, seed=seed, scenario=scenario, success_radius_m=1e-3),
+    run_sim_trial(TrialSpec(algo=estimator, sensor=sensor, seed=seed, scenario=scenario, success_radius_m=1e-3,
+                            sensor_lag_steps=lag),
                   on_step=on_step, on_world=on_world)
     return {"seed": seed, "samples": samples}
 
@@ -79,14 +80,18 @@ def main() -> None:
     ap.add_argument("--estimator", choices=("isam2", "ekf"), default="isam2")
     ap.add_argument("--sensor", choices=("mox", "ec"), default="mox")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0, help="first trial seed")
+    ap.add_argument("--sensor-lag-steps", type=int, default=0, metavar="D")
+    ap.add_argument("--out", type=Path, default=None, help="output JSON (default under out/bench/)")
     args = ap.parse_args()
-    jobs = [(args.scenario, args.estimator, args.sensor, seed) for seed in range(args.trials)]
+    jobs = [(args.scenario, args.estimator, args.sensor, seed, args.sensor_lag_steps)
+            for seed in range(args.seed, args.seed + args.trials)]
     with ProcessPoolExecutor(args.workers) as pool:
         rows = list(pool.map(one_trial, jobs))
-    out = {"scenario": args.scenario, "estimator": args.estimator, "sensor": args.sensor, **summarise(rows),
-           "rows": rows}
-    OUT.mkdir(parents=True, exist_ok=True)
-    path = OUT / f"nees_sim_{args.scenario}_{args.estimator}_{args.sensor}.json"
+    out = {"scenario": args.scenario, "estimator": args.estimator, "sensor": args.sensor,
+           "sensor_lag_steps": args.sensor_lag_steps, "first_seed": args.seed, **summarise(rows), "rows": rows}
+    path = args.out or OUT / f"nees_sim_{args.scenario}_{args.estimator}_{args.sensor}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1))
     print(json.dumps({k: v for k, v in out.items() if k != "rows"}, indent=1))
     print(f"wrote {path}")

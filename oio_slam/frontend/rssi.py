@@ -74,6 +74,11 @@ class LogDistanceModel:
     in readings at the calibrated sampling rate (1 = independent readings; see
     :func:`residual_correlation_time`); :attr:`effective_sigma_db` folds it into the sigma an
     estimator that treats readings as independent must use.
+    near_field_m: near-field radius d0 [m]: the model uses d_eff = sqrt(d^2 + d0^2) in place of
+    d (a source has a finite size; concentration saturates in its core); 0 = the plain model.
+    detect_ppm: detection level above the floor [ppm]; a reading at or below
+    :attr:`censor_db` = 10 log10(floor_ppm + detect_ppm) is a non-detection, which says only
+    that the rssi there is below that level (a censored reading); 0 = no censoring.
     """
 
     a_db: float = 0.0
@@ -83,6 +88,8 @@ class LogDistanceModel:
     floor_ppm: float = 0.01
     min_range_m: float = 0.005
     max_range_m: float = 2.0
+    near_field_m: float = 0.0
+    detect_ppm: float = 0.0
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.a_db):
@@ -91,6 +98,10 @@ class LogDistanceModel:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+        for name in ("near_field_m", "detect_ppm"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
         if not (math.isfinite(self.correlation_readings) and self.correlation_readings >= 1.0):
             raise ConfigError(f"correlation_readings must be a finite number >= 1, got {self.correlation_readings!r}")
         if self.min_range_m >= self.max_range_m:
@@ -104,6 +115,16 @@ class LogDistanceModel:
         readings treated as independent carry the information of N / correlation_readings
         independent ones (the variance of a mean of correlated residuals)."""
         return self.sigma_db * math.sqrt(self.correlation_readings)
+
+    @property
+    def censor_db(self) -> float | None:
+        """The rssi [dB] at or below which a reading is a non-detection; None without a
+        detection level."""
+        return None if self.detect_ppm == 0.0 else 10.0 * math.log10(self.floor_ppm + self.detect_ppm)
+
+    def _d_eff(self, range_m):
+        d = np.maximum(np.asarray(range_m, dtype=np.float64), self.min_range_m)
+        return np.hypot(d, self.near_field_m) if self.near_field_m > 0.0 else d
 
     def rssi_from_concentration(self, c_ppm):
         """rssi [dB] from concentration [ppm] (negative values are clipped to 0 first)."""
@@ -126,18 +147,18 @@ class LogDistanceModel:
         return math.hypot(self.sigma_db, meas_sigma_db)
 
     def predict_rssi(self, range_m, a_db: float | None = None):
-        """Expected rssi [dB] at range_m [m] (clipped below at min_range_m) for source strength
-        a_db (default: the calibrated one). This is the measurement function an estimator that
-        keeps A unknown uses."""
+        """Expected rssi [dB] at range_m [m] (clipped below at min_range_m; d_eff with the
+        near field) for source strength a_db (default: the calibrated one). This is the
+        measurement function an estimator that keeps A unknown uses."""
         a = self.a_db if a_db is None else a_db
-        d = np.maximum(np.asarray(range_m, dtype=np.float64), self.min_range_m)
-        out = a - 10.0 * self.n * np.log10(d)
+        out = a - 10.0 * self.n * np.log10(self._d_eff(range_m))
         return float(out) if out.ndim == 0 else out
 
     def rssi_jacobian(self, range_m):
         """(d rssi / d A, d rssi / d range [dB/m]) at range_m [m] (clipped at min_range_m)."""
         d = np.maximum(np.asarray(range_m, dtype=np.float64), self.min_range_m)
-        dr = -10.0 * self.n / (_LN10 * d)
+        de = self._d_eff(d)
+        dr = -10.0 * self.n * d / (_LN10 * de * de)
         if dr.ndim == 0:
             return 1.0, float(dr)
         return np.ones_like(dr), dr
@@ -146,13 +167,15 @@ class LogDistanceModel:
         """Total rssi 1-sigma [dB] back from an observation's range and range sigma [m] (the
         inverse of the propagation in :meth:`range_from_rssi`; exact when not capped)."""
         d = max(float(range_m), self.min_range_m)
-        return float(range_sigma_m) * 10.0 * self.n / (_LN10 * d)
+        de = float(self._d_eff(d))
+        return float(range_sigma_m) * 10.0 * self.n * d / (_LN10 * de * de)
 
     def range_from_rssi(self, rssi: float, meas_sigma_db: float = 0.0) -> RangeEstimate:
         """Range [m] and its first-order 1-sigma [m] from one rssi [dB] at the calibrated A.
 
-        d = 10^((A - rssi) / (10 n)); sigma_d = d ln10 / (10 n) * sqrt(sigma_db^2 + meas^2).
-        The range is clipped into [min_range_m, max_range_m] and sigma is capped at max_range_m.
+        d_eff = 10^((A - rssi) / (10 n)), d = sqrt(d_eff^2 - d0^2) (d = d_eff without a near
+        field); sigma_d = d_eff^2 ln10 / (10 n d) * sqrt(sigma_db^2 + meas^2). The range is
+        clipped into [min_range_m, max_range_m] and sigma is capped at max_range_m.
         """
         if not (math.isfinite(rssi) and math.isfinite(meas_sigma_db)):
             raise MeasurementError(
@@ -161,9 +184,15 @@ class LogDistanceModel:
         exponent = (self.a_db - rssi) / (10.0 * self.n)
         # exponent > log10(max) means capped; avoid overflow for very weak readings.
         capped = exponent > math.log10(self.max_range_m)
-        d = self.max_range_m if capped else max(10.0**exponent, self.min_range_m)
+        d0 = self.near_field_m
+        if capped:
+            d = self.max_range_m
+        else:
+            d_eff = 10.0**exponent
+            d = max(math.sqrt(max(d_eff * d_eff - d0 * d0, 0.0)), self.min_range_m)
+        d_eff = math.hypot(d, d0)
         sigma_rssi = self.total_sigma_db(meas_sigma_db)
-        sigma_d = min(d * _LN10 / (10.0 * self.n) * sigma_rssi, self.max_range_m)
+        sigma_d = min(d_eff * d_eff / d * _LN10 / (10.0 * self.n) * sigma_rssi, self.max_range_m)
         return RangeEstimate(range_m=float(d), sigma_m=float(sigma_d), capped=bool(capped))
 
 
@@ -174,7 +203,9 @@ class LogDistanceFit:
     a_db, n: estimates. sigma_db: residual 1-sigma [dB] (dof-corrected).
     cov: (2, 2) covariance of (a_db, n) (readings taken as independent). n_samples: number of
     readings used. correlation_readings: integrated autocorrelation time of the residuals in
-    readings (1.0 when the fit was not given run labels).
+    readings (1.0 when the fit was not given run labels). near_field_m / detect_ppm: the model
+    the fit was made with (see LogDistanceModel); n_censored: readings taken as non-detections
+    (fitted as censored: a Tobit maximum-likelihood fit instead of least squares).
     """
 
     a_db: float
@@ -183,12 +214,16 @@ class LogDistanceFit:
     cov: np.ndarray
     n_samples: int
     correlation_readings: float = 1.0
+    near_field_m: float = 0.0
+    detect_ppm: float = 0.0
+    n_censored: int = 0
 
     def to_model(self, **overrides) -> LogDistanceModel:
-        """A LogDistanceModel with the fitted A, n, sigma, correlation (other fields from
-        overrides)."""
+        """A LogDistanceModel with the fitted A, n, sigma, correlation, near field and
+        detection level (other fields from overrides)."""
         kw = {"a_db": self.a_db, "n": self.n, "sigma_db": self.sigma_db,
-              "correlation_readings": self.correlation_readings, **overrides}
+              "correlation_readings": self.correlation_readings, "near_field_m": self.near_field_m,
+              "detect_ppm": self.detect_ppm, **overrides}
         return LogDistanceModel(**kw)
 
     def to_toml(self) -> str:
@@ -200,6 +235,9 @@ class LogDistanceFit:
             "cov": [[float(x) for x in row] for row in np.asarray(self.cov)],
             "n_samples": int(self.n_samples),
             "correlation_readings": float(self.correlation_readings),
+            "near_field_m": float(self.near_field_m),
+            "detect_ppm": float(self.detect_ppm),
+            "n_censored": int(self.n_censored),
         }
         return tomli_w.dumps({"log_distance_fit": table})
 
@@ -216,6 +254,9 @@ class LogDistanceFit:
                 cov=cov,
                 n_samples=int(table["n_samples"]),
                 correlation_readings=float(table.get("correlation_readings", 1.0)),
+                near_field_m=float(table.get("near_field_m", 0.0)),
+                detect_ppm=float(table.get("detect_ppm", 0.0)),
+                n_censored=int(table.get("n_censored", 0)),
             )
         except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as e:
             raise ConfigError(f"not a log-distance fit TOML ([log_distance_fit] table): {e}") from e
@@ -267,15 +308,20 @@ def residual_correlation_time(residuals, runs) -> float:
     return float(max(tau, 1.0))
 
 
-def fit_log_distance(distances_m, rssi, runs=None) -> LogDistanceFit:
-    """Fit A, n, sigma of rssi = A - 10 n log10(d) by linear least squares.
+def fit_log_distance(distances_m, rssi, runs=None, *, near_field_m: float = 0.0,
+                     floor_ppm: float = 0.01, detect_ppm: float = 0.0) -> LogDistanceFit:
+    """Fit A, n, sigma of rssi = A - 10 n log10(d_eff), d_eff = sqrt(d^2 + near_field_m^2).
 
     distances_m: (N,) known source distances [m] > 0, at least two distinct values.
     rssi: (N,) readings [dB] (e.g. ``model.rssi_from_concentration(c_ppm)``). Needs N >= 3.
     runs: optional (N,) run labels, readings in time order within each run; when given, the
-    residuals' correlation time is measured (:func:`residual_correlation_time`), else taken
-    as 1 (independent readings).
-    Returns the estimates and the (2, 2) covariance sigma^2 (X^T X)^-1 of (A, n).
+    residuals' correlation time is measured (:func:`residual_correlation_time`, on the detected
+    readings), else taken as 1 (independent readings).
+    detect_ppm > 0: readings at or below 10 log10(floor_ppm + detect_ppm) are non-detections and
+    the fit is a Tobit maximum-likelihood fit (censored Gaussian): a plain least-squares fit
+    would take "nothing detected" for "the floor value was measured" and bend the curve down.
+    Returns the estimates and the (2, 2) covariance of (A, n): sigma^2 (X^T X)^-1 for least
+    squares, the inverse observed information for Tobit.
     """
     d = np.asarray(distances_m, dtype=np.float64).ravel()
     y = np.asarray(rssi, dtype=np.float64).ravel()
@@ -287,29 +333,89 @@ def fit_log_distance(distances_m, rssi, runs=None) -> LogDistanceFit:
         raise MeasurementError(f"a log-distance fit needs at least 3 readings, got {d.size}")
     if not (np.all(np.isfinite(d)) and np.all(np.isfinite(y)) and np.all(d > 0)):
         raise MeasurementError("calibration distances must be finite and > 0, rssi finite")
-    x = -10.0 * np.log10(d)
+    for name, v in (("near_field_m", near_field_m), ("detect_ppm", detect_ppm)):
+        if not (math.isfinite(v) and v >= 0):
+            raise MeasurementError(f"{name} must be finite and >= 0, got {v}")
+    x = -10.0 * np.log10(np.hypot(d, near_field_m))
     if np.ptp(x) <= 1e-12:
         raise MeasurementError("calibration needs at least two distinct distances")
+    censored = (y <= 10.0 * math.log10(floor_ppm + detect_ppm)) if detect_ppm > 0 else np.zeros(d.size, bool)
+    det = ~censored
+    if det.sum() < 3 or np.ptp(x[det]) <= 1e-12:
+        raise MeasurementError(f"calibration needs at least 3 detected readings at 2+ distances, got {int(det.sum())}")
     X = np.column_stack([np.ones_like(x), x])
     try:
-        theta, *_ = np.linalg.lstsq(X, y, rcond=None)
-        resid = y - X @ theta
-        dof = d.size - 2
-        sigma2 = float(resid @ resid) / dof
-        cov = sigma2 * np.linalg.inv(X.T @ X)
+        theta, *_ = np.linalg.lstsq(X[det], y[det], rcond=None)
+        resid = y[det] - X[det] @ theta
+        dof = int(det.sum()) - 2
+        sigma2 = float(resid @ resid) / max(dof, 1)
+        cov = sigma2 * np.linalg.inv(X[det].T @ X[det])
     except np.linalg.LinAlgError as e:
         raise MeasurementError(f"log-distance fit is degenerate: {e}") from e
+    sigma = math.sqrt(sigma2)
+    if censored.any():
+        theta, sigma, cov = _tobit_fit(X, y, censored, theta, sigma, 10.0 * math.log10(floor_ppm + detect_ppm))
+        resid = y[det] - X[det] @ theta
+    tau = 1.0
+    if runs is not None:
+        tau = residual_correlation_time(resid, np.asarray(runs).ravel()[det])
     fit = LogDistanceFit(
         a_db=float(theta[0]),
         n=float(theta[1]),
-        sigma_db=math.sqrt(sigma2),
+        sigma_db=float(sigma),
         cov=cov,
         n_samples=int(d.size),
-        correlation_readings=1.0 if runs is None else residual_correlation_time(resid, runs),
+        correlation_readings=tau,
+        near_field_m=float(near_field_m),
+        detect_ppm=float(detect_ppm),
+        n_censored=int(censored.sum()),
     )
-    logger.debug("log-distance fit: A=%.3f dB n=%.3f sigma=%.3f dB (N=%d)", fit.a_db, fit.n,
-                 fit.sigma_db, fit.n_samples)
+    logger.debug("log-distance fit: A=%.3f dB n=%.3f sigma=%.3f dB (N=%d, %d censored)", fit.a_db, fit.n,
+                 fit.sigma_db, fit.n_samples, fit.n_censored)
     return fit
+
+
+def _tobit_fit(X: np.ndarray, y: np.ndarray, censored: np.ndarray, theta0: np.ndarray, sigma0: float,
+               level_db: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """Maximum likelihood of y ~ N(X theta, sigma^2) with the censored rows known only to lie
+    at or below level_db; parameters (A, n, log sigma), analytic gradient; covariance of
+    (A, n) from the inverse of a finite-difference Hessian of the negative log-likelihood."""
+    from scipy.optimize import minimize
+    from scipy.special import log_ndtr
+
+    det = ~censored
+    Xd, yd, Xc = X[det], y[det], X[censored]
+
+    def nll(p):
+        th, ls = p[:2], p[2]
+        s = math.exp(ls)
+        rd = (yd - Xd @ th) / s
+        zc = (level_db - Xc @ th) / s
+        lc = log_ndtr(zc)
+        f = 0.5 * float(rd @ rd) + det.sum() * ls - float(lc.sum())
+        # d/dmu log Phi(z) = -phi(z)/Phi(z)/s (inverse Mills ratio)
+        mills = np.exp(-0.5 * zc * zc - lc) / math.sqrt(2.0 * math.pi)
+        g_th = -(Xd.T @ rd) / s + (Xc.T @ mills) / s
+        g_ls = -float(rd @ rd) + det.sum() + float(mills @ zc)
+        return f, np.concatenate([g_th, [g_ls]])
+
+    p0 = np.array([theta0[0], theta0[1], math.log(max(sigma0, 1e-6))])
+    res = minimize(nll, p0, jac=True, method="BFGS")
+    if not np.all(np.isfinite(res.x)):
+        raise MeasurementError(f"censored log-distance fit failed: {res.message}")
+    p = res.x
+    h = 1e-4 * np.maximum(1.0, np.abs(p))
+    Hm = np.empty((3, 3))
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = h[i]
+        Hm[:, i] = (nll(p + e)[1] - nll(p - e)[1]) / (2.0 * h[i])
+    Hm = 0.5 * (Hm + Hm.T)
+    try:
+        cov = np.linalg.inv(Hm)[:2, :2]
+    except np.linalg.LinAlgError as e:
+        raise MeasurementError(f"censored log-distance fit is degenerate: {e}") from e
+    return p[:2].copy(), math.exp(p[2]), cov
 
 
 def model_to_toml_table(model: LogDistanceModel) -> dict:

@@ -216,3 +216,62 @@ def test_fit_with_run_labels_measures_and_keeps_the_correlation():
     assert LogDistanceFit.from_toml(old).correlation_readings == 1.0
     with pytest.raises(MeasurementError):
         fit_log_distance(d, r, runs=np.zeros(5))
+
+
+def _censored_sweep(rng, a, n, sigma, floor_ppm=0.01, detect_ppm=0.01, d0=0.0):
+    d = np.repeat(np.geomspace(0.05, 1.2, 12), 60)
+    y = a - 10 * n * np.log10(np.hypot(d, d0)) + rng.normal(0, sigma, d.size)
+    level = 10 * math.log10(floor_ppm + detect_ppm)
+    return d, np.where(y <= level, 10 * math.log10(floor_ppm), y), level
+
+
+def test_tobit_fit_recovers_the_curve_that_least_squares_bends():
+    """Non-detections read as the floor value: the censored fit recovers A, n and sigma from
+    what was detected and how often nothing was (with the floor close to the censored values'
+    mean, least squares happens to be only slightly off here: measured, ~1.5 sigma in n)."""
+    rng = np.random.default_rng(21)
+    d, y, level = _censored_sweep(rng, -17.0, 2.2, 4.0)
+    assert 0.1 < np.mean(y <= level) < 0.5  # a real share of non-detections
+    tobit = fit_log_distance(d, y, detect_ppm=0.01)
+    se = np.sqrt(np.diag(tobit.cov))
+    assert tobit.n_censored == int(np.sum(y <= level))
+    assert abs(tobit.a_db + 17.0) < 4 * se[0] and abs(tobit.n - 2.2) < 4 * se[1]
+    assert tobit.sigma_db == pytest.approx(4.0, rel=0.1)
+    back = LogDistanceFit.from_toml(tobit.to_toml())
+    assert back.n_censored == tobit.n_censored and back.detect_ppm == 0.01
+    m = back.to_model()
+    assert m.censor_db == pytest.approx(level)
+    assert LogDistanceModel().censor_db is None
+
+
+def test_tobit_covariance_matches_the_spread_over_seeds():
+    rng = np.random.default_rng(22)
+    est, covs = [], []
+    for _ in range(60):
+        d, y, _ = _censored_sweep(rng, -17.0, 2.2, 4.0)
+        f = fit_log_distance(d[::3], y[::3], detect_ppm=0.01)
+        est.append((f.a_db, f.n))
+        covs.append(f.cov)
+    np.testing.assert_allclose(np.var(np.array(est), axis=0, ddof=1), np.diag(np.mean(covs, axis=0)), rtol=0.4)
+
+
+def test_near_field_model_fit_and_inverse():
+    rng = np.random.default_rng(23)
+    d, y, _ = _censored_sweep(rng, -8.0, 1.6, 2.0, d0=0.05)
+    fit = fit_log_distance(d, y, near_field_m=0.05, detect_ppm=0.01)
+    assert fit.n == pytest.approx(1.6, abs=0.05) and fit.near_field_m == 0.05
+    m = fit.to_model()
+    for r in (0.01, 0.05, 0.3):
+        assert m.range_from_rssi(m.predict_rssi(r)).range_m == pytest.approx(r, rel=1e-6)
+        h = 1e-6
+        num = (m.predict_rssi(r + h) - m.predict_rssi(r - h)) / (2 * h)
+        assert m.rssi_jacobian(r)[1] == pytest.approx(num, rel=1e-5)
+        est = m.range_from_rssi(m.predict_rssi(r))
+        assert m.rssi_sigma_from_range(est.range_m, est.sigma_m) == pytest.approx(m.sigma_db, rel=1e-6)
+    # inside the near field the model saturates: a reading stronger than A - 10 n log10(d0)
+    # maps to the closest range, not to a range below it
+    assert m.range_from_rssi(m.predict_rssi(0.0) + 5.0).range_m == m.min_range_m
+    with pytest.raises(ConfigError):
+        LogDistanceModel(near_field_m=-0.1)
+    with pytest.raises(MeasurementError):
+        fit_log_distance(d, y, detect_ppm=math.nan)
