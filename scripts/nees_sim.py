@@ -22,55 +22,9 @@ import json
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-import numpy as np
-from scipy.stats import chi2
+from oio_slam.nees import nees_trial, summarise
 
 OUT = Path(__file__).resolve().parent.parent / "out" / "bench"
-
-
-def one_trial(args: tuple[str, str, str, int, int]) -> dict:
-    from oio_slam.trial import TrialSpec, run_sim_trial
-
-    scenario, estimator, sensor, seed, lag = args
-    world, samples = {}, []
-
-    def on_world(w):
-        world["w"] = w
-
-    def on_step(r):
-        lm = None if r.bank is None else r.bank.best()
-        if lm is None:
-            return
-        e = lm.position_m - world["w"].truth.target_m
-        samples.append({"t_s": r.t_s, "nees": float(e @ np.linalg.solve(lm.covariance_m2, e)),
-                        "error_m": float(np.linalg.norm(e)), "sigma_m": float(lm.sigma_m)})
-
-    run_sim_trial(TrialSpec(algo=estimator, sensor=sensor, seed=seed, scenario=scenario, success_radius_m=1e-3,
-                            sensor_lag_steps=lag),
-                  on_step=on_step, on_world=on_world)
-    return {"seed": seed, "samples": samples}
-
-
-def summarise(rows: list[dict], dim: int = 3) -> dict:
-    final = [r["samples"][-1] for r in rows if r["samples"]]
-    every = [s for r in rows for s in r["samples"]]
-    out: dict = {"trials": len(rows), "with_landmark": len(final)}
-    if final:
-        nees = np.array([s["nees"] for s in final])
-        m = len(nees)
-        out["final"] = {
-            "nees_mean": float(nees.mean()), "nees_median": float(np.median(nees)),
-            "nees_mean_band_95": [float(chi2.ppf(0.025, dim * m) / m), float(chi2.ppf(0.975, dim * m) / m)],
-            "consistent": bool(chi2.ppf(0.025, dim * m) / m <= nees.mean() <= chi2.ppf(0.975, dim * m) / m),
-            "share_below_7_81": float(np.mean(nees < chi2.ppf(0.95, dim))),
-            "error_median_m": float(np.median([s["error_m"] for s in final])),
-            "sigma_median_m": float(np.median([s["sigma_m"] for s in final])),
-        }
-        nees_all = np.array([s["nees"] for s in every])
-        out["all_steps"] = {"samples": len(nees_all), "nees_mean": float(nees_all.mean()),
-                            "nees_median": float(np.median(nees_all)),
-                            "share_below_7_81": float(np.mean(nees_all < chi2.ppf(0.95, dim)))}
-    return out
 
 
 def main() -> None:
@@ -87,7 +41,7 @@ def main() -> None:
     jobs = [(args.scenario, args.estimator, args.sensor, seed, args.sensor_lag_steps)
             for seed in range(args.seed, args.seed + args.trials)]
     with ProcessPoolExecutor(args.workers) as pool:
-        rows = list(pool.map(one_trial, jobs))
+        rows = list(pool.map(nees_trial, jobs))
     out = {"scenario": args.scenario, "estimator": args.estimator, "sensor": args.sensor,
            "sensor_lag_steps": args.sensor_lag_steps, "first_seed": args.seed, **summarise(rows), "rows": rows}
     path = args.out or OUT / f"nees_sim_{args.scenario}_{args.estimator}_{args.sensor}.json"

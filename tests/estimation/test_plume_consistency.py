@@ -1,0 +1,28 @@
+"""The landmark covariance is honest on the simulated plume, not only on synthetic ranges.
+
+Eight full-length `stillair` trials (seeds 0-7, deterministic). With the range model of
+issue 5's fixes (correlated readings counted once, near field, censored non-detections) the
+final NEES mean was 2.0 over 40 trials (docs/results/nees-sim.md); with readings taken as
+independent it was 41 and landmarks were ~0.7 m off. The bound below is the upper end of the
+two-sided 95 % chi-square band for the trials that have a landmark: an overconfident estimator
+fails it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2
+
+from oio_slam.nees import nees_trial, summarise
+
+
+def test_final_landmark_nees_is_not_overconfident_on_stillair_plume_trials():
+    rows = [nees_trial(("stillair", "isam2", "mox", seed, 0)) for seed in range(8)]
+    s = summarise(rows)
+    assert s["with_landmark"] >= 5
+    m = s["with_landmark"]
+    assert s["final"]["nees_mean"] <= chi2.ppf(0.975, 3 * m) / m
+    assert s["final"]["error_median_m"] < 0.3
+    # each sample is a real NEES: finite, positive
+    every = np.array([x["nees"] for r in rows for x in r["samples"]])
+    assert np.all(np.isfinite(every)) and np.all(every > 0)
