@@ -69,6 +69,45 @@ def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.G
     return np.array(d_out), np.array(r_out)
 
 
+def sweep_like_a_trial(sensor: str, seed: int):
+    """One calibration run with the trial's own motion: the seeker's exploration sweep (no
+    estimator, so it never leaves the sweep) for the scenario's full time limit past a known
+    source, every reading paired with its true sensor-source distance. The residuals'
+    correlation time may depend on how the nose moves through the plume (readings at a held
+    point stay correlated while the plume meanders there). Measured in `default` (MOX): 19.8
+    readings with held points (6 seeds); along sweeps 6.6 (6 seeds) but 17.0 (20 seeds), so
+    the estimate is dominated by seed-to-seed spread, and points stay the default."""
+    from oio_slam.control.loop import LoopConfig, Truth, run_trial
+    from oio_slam.control.seeker import LandmarkSeeker
+    from oio_slam.trial import workspace_for
+
+    sc = load_scenario(SCENARIO).with_sensor(sensor)
+    arm = ArmModel.default()
+    world = SimWorld(sc, seed, arm_model=arm)
+    fe = Frontend(FrontendConfig.for_simulation(sensor, mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10)))
+    src = world.truth.target_m
+    d_out, r_out = [], []
+
+    def observe(samples):
+        obs = fe.feed_many(samples) + fe.flush()
+        pos = world.true_positions()[1:]
+        for o in obs:
+            d_out.append(float(np.linalg.norm(pos[o.sensor_id] - src)))
+            r_out.append(o.rssi)
+        return obs
+
+    proto = sc.protocol
+    cfg = LoopConfig(time_limit_s=proto.time_limit_s, success_radius_m=1e-3, sensing_period_s=sc.nose.sensing_period_s,
+                     score_dt_s=max(proto.dt_s, min(0.05, sc.nose.sensing_period_s)))
+    try:
+        run_trial(arm=world.arm, nose=world.nose, clock=world.clock, arm_model=arm, observe=observe,
+                  policy=LandmarkSeeker(workspace=workspace_for(arm)), estimator=None, config=cfg,
+                  rng=np.random.default_rng(seed), truth=Truth(src, lambda: world.true_positions()[1:]))
+    finally:
+        world.close()
+    return np.array(d_out), np.array(r_out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sensor", choices=("mox", "ec"), default="mox")
@@ -80,17 +119,29 @@ def main() -> None:
                     help="near-field radius d0 of the model, d -> sqrt(d^2 + d0^2) [m] (0: plain log-distance)")
     ap.add_argument("--detect-ppm", type=float, default=0.01, metavar="PPM",
                     help="detection level above the floor: readings at or below it are fitted as non-detections (0: off)")
+    ap.add_argument("--motion", choices=("points", "sweep", "both"), default="points",
+                    help="points (default): random held points around the source; sweep: the seeker's exploration "
+                         "sweep for a full trial; both: the two, each run its own sequence")
     ap.add_argument("--out", type=Path, default=None, help="where to write the fit (default: the package's calibration)")
     args = ap.parse_args()
     global SCENARIO
     SCENARIO = args.scenario
     rng = np.random.default_rng(12345)
     ds, rs, runs = [], [], []
+    label = 0
     for s in range(args.seeds):
-        d, r = sweep(args.sensor, 500_000 + s, args.points, args.hold, rng)
-        ds.append(d)
-        rs.append(r)
-        runs.append(np.full(d.size, s))
+        if args.motion in ("points", "both"):
+            d, r = sweep(args.sensor, 500_000 + s, args.points, args.hold, rng)
+            ds.append(d)
+            rs.append(r)
+            runs.append(np.full(d.size, label))
+            label += 1
+        if args.motion in ("sweep", "both"):
+            d, r = sweep_like_a_trial(args.sensor, 600_000 + s)
+            ds.append(d)
+            rs.append(r)
+            runs.append(np.full(d.size, label))
+            label += 1
     d = np.concatenate(ds)
     r = np.concatenate(rs)
     fit = fit_log_distance(d, r, runs=np.concatenate(runs), near_field_m=args.near_field, detect_ppm=args.detect_ppm)
@@ -108,7 +159,7 @@ def main() -> None:
     path = args.out or OUT / f"{args.sensor}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     scen = "" if args.scenario == "default" else f" --scenario {args.scenario}"
-    scen += f" --near-field {args.near_field} --detect-ppm {args.detect_ppm}"
+    scen += f" --near-field {args.near_field} --detect-ppm {args.detect_ppm} --motion {args.motion}"
     path.write_text(f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}{scen}\n" + fit.to_toml())
     print(f"wrote {path}")
 
