@@ -53,7 +53,8 @@ class SeekerConfig:
     what the arm covers in one action at 10 deg/s per joint). sweep_lead_rad: how far ahead of
     the current azimuth the explore target is placed (enough to keep the pan joint at full
     speed). path_loss_n / rssi_sigma_db: the range model used to score information gain.
-    probe_min_m / probe_max_m: radius range of the refine probes around a landmark."""
+    probe_min_m / probe_max_m: radius range of the refine probes around a landmark;
+    probe_max_steps: actions after which an unreached probe is replaced by another."""
 
     approach_sigma_m: float = 0.20
     min_observations: int = 4
@@ -72,6 +73,7 @@ class SeekerConfig:
     refute_margin_db: float = 6.0
     probe_min_m: float = 0.05
     probe_max_m: float = 0.10
+    probe_max_steps: int = 4
 
     def __post_init__(self) -> None:
         for name in ("approach_sigma_m", "found_radius_m", "found_sigma_m", "step_m", "sweep_lead_rad",
@@ -80,6 +82,8 @@ class SeekerConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"SeekerConfig.{name} must be positive, got {v!r}")
+        if not (isinstance(self.probe_max_steps, int) and self.probe_max_steps >= 1):
+            raise ConfigError(f"SeekerConfig.probe_max_steps must be an integer >= 1, got {self.probe_max_steps!r}")
         if len(self.sweep_r_m) != len(self.sweep_z_m) or not self.sweep_r_m:
             raise ConfigError("sweep_r_m and sweep_z_m need the same, non-zero length")
 
@@ -110,6 +114,7 @@ class LandmarkSeeker:
         self._refuted: set[int] = set()
         self._at_lm: dict[int, list[float]] = {}
         self._probe: tuple[int, np.ndarray] | None = None
+        self._probe_steps = 0
 
     @property
     def phase(self) -> str:
@@ -127,6 +132,7 @@ class LandmarkSeeker:
         self._refuted: set[int] = set()
         self._at_lm: dict[int, list[float]] = {}
         self._probe = None
+        self._probe_steps = 0
 
     def _credible(self, best: Landmark | None) -> bool:
         c = self.config
@@ -182,13 +188,14 @@ class LandmarkSeeker:
         target = ws.clip(np.array([r * math.cos(az_t), r * math.sin(az_t), z]))
         return Command(target, done=False, note=f"explore lap {self._lap}", frame="nose")
 
-    def _probe_point(self, best: Landmark, nose: np.ndarray) -> np.ndarray:
-        """Refine: readings from one spot cannot tell range from source strength (the landmark
-        slides to the nose with a weaker A and its covariance shrinks on repeated, correlated
-        readings: measured, NEES ~100 after a 20 s dwell). So the nose probes a shell around the
-        landmark (radius between probe_min_m and probe_max_m, about the landmark's sigma) at the
-        point of largest information gain, never the spot it stands on: readings at several
-        distances pin A and the position, or refute the landmark."""
+    def _probe_point(self, best: Landmark, nose: np.ndarray, avoid: np.ndarray | None = None) -> np.ndarray:
+        """Refine: readings from one spot cannot tell range from source strength (with the nose
+        resting on a wrong landmark it slid along with a weaker A and its covariance kept
+        shrinking: measured, NEES 1.8 -> 99 in a 20 s dwell; the estimators' near field now bounds
+        what each such reading says). So the nose probes a shell around the landmark (radius
+        between probe_min_m and probe_max_m, about the landmark's sigma) at the point of largest
+        information gain, never the spot it stands on: readings at several distances pin A and
+        the position, or refute the landmark."""
         c, ws = self.config, self.workspace
         r = min(max(best.sigma_m, c.probe_min_m), c.probe_max_m)
         best_gain, best_p = -math.inf, None
@@ -196,6 +203,8 @@ class LandmarkSeeker:
             p = ws.clip(best.position_m + r * u)
             if float(np.linalg.norm(p - nose)) < 0.5 * r:
                 continue
+            if avoid is not None and float(np.linalg.norm(p - avoid)) < 0.5 * r:
+                continue  # the previous probe: reached already, or not reachable
             gain = information_gain(p, best.position_m, best.covariance_m2,
                                     path_loss_n=c.path_loss_n, rssi_sigma_db=c.rssi_sigma_db)
             if gain > best_gain:
@@ -207,8 +216,9 @@ class LandmarkSeeker:
         goal = ws.clip(best.position_m)
         to_goal = goal - nose
         dist = float(np.linalg.norm(to_goal))
-        if self._probe is not None and self._probe[0] == best.j and \
+        if self._probe is not None and self._probe[0] == best.j and self._probe_steps < c.probe_max_steps and \
                 float(np.linalg.norm(self._probe[1] - nose)) > c.found_radius_m:
+            self._probe_steps += 1
             return Command(self._probe[1], done=False,
                            note=f"refine: probe around landmark {best.j} sigma {best.sigma_m:.3f} m", frame="nose")
         if dist <= c.found_radius_m or (self._probe is not None and self._probe[0] == best.j):
@@ -218,8 +228,10 @@ class LandmarkSeeker:
                 return Command(goal, done=True, note=f"found: landmark {best.j} sigma {best.sigma_m:.3f} m",
                                frame="nose")
             self._phase = "refine"
-            p = self._probe_point(best, nose)
+            prev = self._probe[1] if self._probe is not None and self._probe[0] == best.j else None
+            p = self._probe_point(best, nose, avoid=prev)
             self._probe = (best.j, p)
+            self._probe_steps = 0  # a probe the arm cannot reach is given up after probe_max_steps
             return Command(p, done=False, note=f"refine: probe around landmark {best.j} sigma {best.sigma_m:.3f} m",
                            frame="nose")
         self._probe = None

@@ -109,3 +109,19 @@ def test_refine_probes_around_the_landmark_instead_of_dwelling_on_it():
     # the first probe goes along the landmark's long axis (x), where a reading informs most
     first = probes[0] - lm.position_m
     assert abs(first[0]) > max(abs(first[1]), abs(first[2]))
+
+
+def test_an_unreachable_probe_is_replaced():
+    """If the arm cannot get to a probe (IK limit, workspace edge), the seeker picks another
+    after probe_max_steps actions instead of commanding it until the loop's stall timeout."""
+    cfg = SeekerConfig(probe_max_steps=3)
+    pol = LandmarkSeeker(config=cfg)
+    pol.reset(np.array([-0.1, 0.35, 0.2]), np.random.default_rng(0))
+    lm = Landmark(0, np.array([0.25, 0.0, 0.15]), np.eye(3) * 0.06**2, -20.0, 30)
+    bank = LandmarkBank(1.0, (lm,))
+    nose = lm.position_m + [0.01, 0, 0]  # the arm never moves
+    first = pol.act(_inp(0, nose, bank)).world_t_target
+    same = [np.allclose(pol.act(_inp(k, nose, bank)).world_t_target, first) for k in range(1, 4)]
+    assert all(same)
+    nxt = pol.act(_inp(4, nose, bank)).world_t_target
+    assert pol.phase == "refine" and np.linalg.norm(nxt - first) > 0.02
