@@ -100,12 +100,12 @@ def estimator_config(arm_model: ArmModel, range_model: LogDistanceModel) -> Esti
     landmark covariances count correlated readings once, readings on the source carry bounded
     information, and non-detections are one-sided (see EstimatorConfig). The init gate is
     loose (0.5 m) because those covariances are honest; the seeker approaches only below its
-    own approach_sigma_m."""
+    own approach_sigma_m. iSAM2 steps with dogleg (see EstimatorConfig.optimizer)."""
     return EstimatorConfig(ee_T_sensor=arm_model.ee_T_sensor, path_loss_n=range_model.n,
                            rssi_sigma_db=range_model.sigma_db,
                            rssi_correlation_readings=range_model.correlation_readings,
                            init_max_sigma_m=INIT_MAX_SIGMA_M, near_field_m=range_model.near_field_m,
-                           rssi_censor_db=range_model.censor_db,
+                           rssi_censor_db=range_model.censor_db, optimizer="dogleg",
                            fk_prior_trans_sigma_m=0.01, fk_prior_rot_sigma_rad=0.02)
 
 

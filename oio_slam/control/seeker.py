@@ -54,9 +54,12 @@ class SeekerConfig:
     the current azimuth the explore target is placed (enough to keep the pan joint at full
     speed). path_loss_n / rssi_sigma_db: the range model used to score information gain.
     probe_min_m / probe_max_m: radius range of the refine probes around a landmark;
-    probe_max_steps: actions after which an unreached probe is replaced by another."""
+    probe_max_steps: actions after which an unreached probe is replaced by another.
+    approach_sigma_m / approach_exit_sigma_m: a landmark is approached once its sigma is below
+    the first, and left only when it rises above the second (hysteresis)."""
 
     approach_sigma_m: float = 0.20
+    approach_exit_sigma_m: float = 0.50
     min_observations: int = 4
     found_radius_m: float = 0.04
     found_sigma_m: float = 0.05
@@ -76,12 +79,14 @@ class SeekerConfig:
     probe_max_steps: int = 4
 
     def __post_init__(self) -> None:
-        for name in ("approach_sigma_m", "found_radius_m", "found_sigma_m", "step_m", "sweep_lead_rad",
+        for name in ("approach_sigma_m", "approach_exit_sigma_m", "found_radius_m", "found_sigma_m", "step_m", "sweep_lead_rad",
                      "probe_min_m", "probe_max_m",
                      "path_loss_n", "rssi_sigma_db"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"SeekerConfig.{name} must be positive, got {v!r}")
+        if self.approach_exit_sigma_m < self.approach_sigma_m:
+            raise ConfigError("SeekerConfig.approach_exit_sigma_m must be >= approach_sigma_m")
         if not (isinstance(self.probe_max_steps, int) and self.probe_max_steps >= 1):
             raise ConfigError(f"SeekerConfig.probe_max_steps must be an integer >= 1, got {self.probe_max_steps!r}")
         if len(self.sweep_r_m) != len(self.sweep_z_m) or not self.sweep_r_m:
@@ -115,6 +120,7 @@ class LandmarkSeeker:
         self._at_lm: dict[int, list[float]] = {}
         self._probe: tuple[int, np.ndarray] | None = None
         self._probe_steps = 0
+        self._engaged: int | None = None
 
     @property
     def phase(self) -> str:
@@ -133,10 +139,19 @@ class LandmarkSeeker:
         self._at_lm: dict[int, list[float]] = {}
         self._probe = None
         self._probe_steps = 0
+        self._engaged = None
 
     def _credible(self, best: Landmark | None) -> bool:
+        """Approach once sigma <= approach_sigma_m; keep approaching the same landmark while
+        sigma <= approach_exit_sigma_m (hysteresis: a plume landmark's marginal sigma swings
+        between linearisations along its range ridge, measured 0.17-0.69 m on consecutive
+        steps with the error steady at ~0.1 m, and a single threshold turned the arm back and
+        forth)."""
         c = self.config
-        return best is not None and best.n_observations >= c.min_observations and best.sigma_m <= c.approach_sigma_m
+        if best is None or best.n_observations < c.min_observations:
+            return False
+        limit = c.approach_exit_sigma_m if best.j == self._engaged else c.approach_sigma_m
+        return best.sigma_m <= limit
 
     def act(self, inp: PolicyInput) -> Command:
         nose = inp.world_t_sensors.mean(axis=0)
@@ -147,7 +162,9 @@ class LandmarkSeeker:
             self._check_refuted(inp, nose, best)
             if best.j not in self._refuted:
                 self._last_az = None  # the sweep's progress check restarts when it resumes
+                self._engaged = best.j
                 return self._approach(inp, nose, best)
+        self._engaged = None
         self._phase = "explore"
         return self._explore(inp, nose)
 

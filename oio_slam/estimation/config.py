@@ -67,6 +67,9 @@ class EstimatorConfig:
     relinearize_threshold / relinearize_strength_db / extra_updates: iSAM2 relinearisation
       thresholds (poses and landmarks [rad, m]; source strengths [dB]) and the number of
       extra (data-free) iSAM2 iterations per step.
+    optimizer: iSAM2's step, "gauss_newton" (GTSAM's default) or "dogleg" (Powell's trust
+      region, initial radius dogleg_initial_delta): the trials use dogleg, because Gauss-Newton
+      oscillates along a plume landmark's range ridge.
     init_*: landmark initialisation by multilateration over the recent unexplained spheres;
       a landmark enters once its fit is observable (sigma below init_max_sigma_m) and is at
       least init_min_separation_m from every live landmark.
@@ -115,6 +118,8 @@ class EstimatorConfig:
     relinearize_strength_db: float = 0.05
     extra_updates: int = 0
     factorization: str = "CHOLESKY"
+    optimizer: str = "gauss_newton"
+    dogleg_initial_delta: float = 1.0
     batch_max_iterations: int = 50
     ekf_process_sigma_m: float = 1e-4
 
@@ -155,6 +160,9 @@ class EstimatorConfig:
                 f"estimator config: robust_kernel must be one of {ROBUST_KERNELS}, "
                 f"got {self.robust_kernel!r}"
             )
+        if self.optimizer not in ("gauss_newton", "dogleg"):
+            raise ConfigError(f"estimator config: optimizer must be 'gauss_newton' or 'dogleg', got {self.optimizer!r}")
+        _positive("dogleg_initial_delta", float(self.dogleg_initial_delta))
         if self.factorization not in ("CHOLESKY", "QR"):
             raise ConfigError("estimator config: factorization must be 'CHOLESKY' or 'QR'")
         if self.init_min_observations < 4:

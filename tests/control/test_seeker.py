@@ -56,9 +56,16 @@ def test_approaches_a_credible_landmark_and_declares_it_found():
     tight = Landmark(0, lm.position_m, np.eye(3) * 0.02**2, -20.0, 30)
     cmd = pol.act(_inp(9, lm.position_m + [0.01, 0, 0], LandmarkBank(2.0, (tight,))))
     assert cmd.done and pol.phase == "found"
-    loose = Landmark(0, lm.position_m, np.eye(3) * 0.5**2, -20.0, 30)
-    pol.act(_inp(10, nose, LandmarkBank(3.0, (loose,))))
+    # hysteresis: once engaged, a swing of the same landmark's sigma up to the exit level
+    # keeps the approach; above it, exploring resumes, and re-engaging needs approach_sigma_m
+    swing = Landmark(0, lm.position_m, np.eye(3) * 0.35**2, -20.0, 30)
+    pol.act(_inp(10, nose, LandmarkBank(3.0, (swing,))))
+    assert pol.phase == "approach"
+    loose = Landmark(0, lm.position_m, np.eye(3) * 0.6**2, -20.0, 30)
+    pol.act(_inp(11, nose, LandmarkBank(4.0, (loose,))))
     assert pol.phase == "explore"  # an uncertain bank sends it back to exploring
+    pol.act(_inp(12, nose, LandmarkBank(5.0, (swing,))))
+    assert pol.phase == "explore"
 
 
 def test_a_landmark_whose_predicted_signal_is_absent_on_arrival_is_refuted():

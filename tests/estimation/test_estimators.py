@@ -218,3 +218,19 @@ def test_estimators_run_with_a_near_field(name, trial, est_cfg):
     best = est.bank().best()
     assert best is not None
     assert np.linalg.norm(best.position_m - trial.sources_m[0]) < 0.12
+
+
+def test_dogleg_isam2_agrees_with_batch(trial, est_cfg):
+    """The trust-region step (the trials' choice) converges to the same landmark as LM."""
+    dl = make_estimator("isam2", dataclasses.replace(est_cfg, optimizer="dogleg"))
+    ba = make_estimator("batch", est_cfg)
+    for s in trial.steps:
+        dl.add_step(s)
+        ba.add_step(s)
+    b_dl, b_ba = dl.bank().best(), ba.bank().best()
+    assert float(np.linalg.norm(b_dl.position_m - b_ba.position_m)) < 0.5 * b_ba.sigma_m
+    assert abs(b_dl.sigma_m - b_ba.sigma_m) < 0.3 * b_ba.sigma_m
+    with pytest.raises(ConfigError):
+        dataclasses.replace(est_cfg, optimizer="newton")
+    with pytest.raises(ConfigError):
+        dataclasses.replace(est_cfg, dogleg_initial_delta=0.0)
