@@ -2,7 +2,7 @@
 
 Eight full-length `stillair` trials (seeds 0-7, deterministic). With the range model of
 issue 5's fixes (correlated readings counted once, near field, censored non-detections) the
-final NEES mean was 2.0 over 40 trials (docs/results/nees-sim.md); with readings taken as
+final NEES mean was 3.4 over 40 trials (docs/results/nees-sim.md); with readings taken as
 independent it was 41 and landmarks were ~0.7 m off. The bound below is the upper end of the
 two-sided 95 % chi-square band for the trials that have a landmark: an overconfident estimator
 fails it.
