@@ -189,6 +189,8 @@ def main() -> int:
     ap.add_argument("--out", default="out/bench/estimation.json")
     ap.add_argument("--fk-prior-sigma", type=float, default=None,
                     help="give every pose an absolute FK prior with this sigma [m, rad]")
+    ap.add_argument("--optimizer", choices=("gauss_newton", "dogleg"), default="gauss_newton",
+                    help="our iSAM2's step (the trials use dogleg); the bare GTSAM baseline keeps Gauss-Newton")
     ap.add_argument("--nees", type=int, default=0, help="also run N seeded NEES trials per setting")
     ap.add_argument("--only-nees", action="store_true")
     args = ap.parse_args()
@@ -206,6 +208,7 @@ def main() -> int:
             cfg = EstimatorConfig(
                 **estimator_config_kwargs(tc),
                 fk_prior_trans_sigma_m=args.fk_prior_sigma, fk_prior_rot_sigma_rad=args.fk_prior_sigma,
+                optimizer=args.optimizer,
             )
             est, st, bt = run_ours(trial, cfg)
             case: dict = {"n_poses": n, "n_sources": ns, "n_landmarks_found": len(est.bank().landmarks)}
@@ -214,6 +217,7 @@ def main() -> int:
             best = est.bank().best()
             case["best_sigma_m"] = best.sigma_m if best else None
             case["fk_prior_sigma"] = args.fk_prior_sigma
+            case["optimizer"] = args.optimizer
             case["best_error_m"] = float(np.linalg.norm(best.position_m - trial.sources_m[0])) if best else None
             for kind in ("custom", "builtin"):
                 bare = run_bare(trial, cfg, kind, args.budget_s)
