@@ -60,6 +60,17 @@ def test_clean_errors_exit_1_with_one_line(capsys):
     assert main(["run", "--plume", "no_such_module_xyz:factory"]) == 1
     assert "no_such_module_xyz" in capsys.readouterr().err
     assert main(["run", "--scenario", "/nonexistent.toml"]) == 1
+    capsys.readouterr()
+    assert main(["run", "--success-radius", "-0.1"]) == 1
+    assert "success_radius_m" in capsys.readouterr().err
+
+
+def test_success_radius_override_runs_the_full_time(tmp_path):
+    """A 1 mm radius (what scripts/nees_sim.py uses) never scores success, so the trial runs
+    to its time limit; the summary reports the radius used."""
+    s = _run_json(tmp_path, "--seed", "0", "--time-limit", "12", "--success-radius", "0.001")
+    assert s["success_radius_m"] == 0.001 and s["success"] is False
+    assert s["n_steps"] >= 11
 
 
 def test_bad_usage_exits_2():
