@@ -2,7 +2,8 @@
 a known source, the fingertip held at many known distances, a fit of
 rssi = A - 10 n log10(sqrt(d^2 + d0^2)) with non-detections fitted as censored, and the
 correlation time of its residuals (readings of a moving nose in a plume are far from
-independent). Writes oio_slam/data/calibration/<sensor>.toml.
+independent), measured along the seeker's exploration sweeps, the motion the estimator sees
+(held points give 2-3x longer correlation). Writes oio_slam/data/calibration/<sensor>.toml.
 
     python scripts/calibrate_sim.py --sensor mox --seeds 8
 
@@ -12,11 +13,19 @@ Calibration seeds start at 500000, away from the trial seeds of `oio-slam bench`
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
-from oio_slam.frontend import Frontend, FrontendConfig, MoxBaselineConfig, fit_log_distance
+from oio_slam.frontend import (
+    Frontend,
+    FrontendConfig,
+    MoxBaselineConfig,
+    detected_residuals,
+    fit_log_distance,
+    residual_correlation_time,
+)
 from oio_slam.kinematics import ArmModel
 from oio_slam.sim.scenario import load_scenario
 from oio_slam.sim.world import SimWorld
@@ -122,6 +131,9 @@ def main() -> None:
     ap.add_argument("--motion", choices=("points", "sweep", "both"), default="points",
                     help="points (default): random held points around the source; sweep: the seeker's exploration "
                          "sweep for a full trial; both: the two, each run its own sequence")
+    ap.add_argument("--tau-sweeps", type=int, default=20, metavar="N",
+                    help="measure the residual correlation time on N exploration sweeps (the trials' motion) "
+                         "against the fitted model, instead of on the fit's own runs (0: keep the fit's)")
     ap.add_argument("--out", type=Path, default=None, help="where to write the fit (default: the package's calibration)")
     args = ap.parse_args()
     global SCENARIO
@@ -145,6 +157,18 @@ def main() -> None:
     d = np.concatenate(ds)
     r = np.concatenate(rs)
     fit = fit_log_distance(d, r, runs=np.concatenate(runs), near_field_m=args.near_field, detect_ppm=args.detect_ppm)
+    if args.tau_sweeps > 0:
+        model = fit.to_model()
+        res, lab = [], []
+        for k in range(args.tau_sweeps):
+            dd, rr = sweep_like_a_trial(args.sensor, 600_000 + k)
+            mask, r_k = detected_residuals(model, dd, rr)
+            res.append(r_k)
+            lab.append(np.full(r_k.size, k))
+        tau_sweep = residual_correlation_time(np.concatenate(res), np.concatenate(lab))
+        print(f"  correlation time: {fit.correlation_readings:.1f} readings on the calibration runs, "
+              f"{tau_sweep:.1f} on {args.tau_sweeps} exploration sweeps (kept)")
+        fit = dataclasses.replace(fit, correlation_readings=tau_sweep)
     print(f"{args.sensor}: {len(d)} readings, A = {fit.a_db:.2f} dB, n = {fit.n:.3f}, sigma = {fit.sigma_db:.2f} dB, "
           f"{fit.n_censored} non-detections, residual correlation time {fit.correlation_readings:.1f} readings "
           f"(effective sigma {fit.to_model().effective_sigma_db:.2f} dB)")
@@ -159,7 +183,8 @@ def main() -> None:
     path = args.out or OUT / f"{args.sensor}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     scen = "" if args.scenario == "default" else f" --scenario {args.scenario}"
-    scen += f" --near-field {args.near_field} --detect-ppm {args.detect_ppm} --motion {args.motion}"
+    scen += (f" --near-field {args.near_field} --detect-ppm {args.detect_ppm} --motion {args.motion}"
+             f" --tau-sweeps {args.tau_sweeps}")
     path.write_text(f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}{scen}\n" + fit.to_toml())
     print(f"wrote {path}")
 

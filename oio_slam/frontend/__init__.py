@@ -50,6 +50,7 @@ from oio_slam.frontend.rssi import (
     LogDistanceModel,
     RangeEstimate,
     fit_log_distance,
+    detected_residuals,
     paper_rssi,
     residual_correlation_time,
 )
@@ -63,6 +64,6 @@ __all__ = [
     "RangeEstimate", "RangeWindow", "SchmukerBoutDetector", "SchmukerConfig", "SchmukerResult",
     "StereoPairer", "ValidationConfig", "WarmupConfig", "ec_ratio", "fit_cottrell",
     "fit_log_distance", "invert_mox", "mox_baseline_resistance", "mox_ratio", "paper_bouts",
-    "paper_moving_average", "paper_rssi", "range_window", "residual_correlation_time", "run_frontend", "schmuker_bouts",
+    "detected_residuals", "paper_moving_average", "paper_rssi", "range_window", "residual_correlation_time", "run_frontend", "schmuker_bouts",
     "schmuker_filter",
 ]

@@ -265,6 +265,28 @@ class LogDistanceFit:
         return fit
 
 
+def detected_residuals(model: LogDistanceModel, distances_m, rssi) -> tuple[np.ndarray, np.ndarray]:
+    """(mask of detected readings, their residuals about E[rssi | detected, d]).
+
+    Without a detection level this is rssi - predict_rssi(d) for every reading. With one, only
+    readings above censor_db count, and their expected value is the truncated-normal mean
+    mu + sigma phi(a) / (1 - Phi(a)), a = (censor_db - mu) / sigma: far from the source only the
+    high readings are detected, so plain residuals carry a distance-dependent offset that a
+    sweep (distance changing slowly) turns into spurious correlation."""
+    from scipy.special import log_ndtr
+
+    d = np.asarray(distances_m, dtype=np.float64).ravel()
+    y = np.asarray(rssi, dtype=np.float64).ravel()
+    mu = np.asarray(model.predict_rssi(d), dtype=np.float64).reshape(-1)
+    c = model.censor_db
+    if c is None:
+        return np.ones(d.size, bool), y - mu
+    det = y > c
+    a = (c - mu[det]) / model.sigma_db
+    mills = np.exp(-0.5 * a * a - log_ndtr(-a)) / math.sqrt(2.0 * math.pi)  # phi(a) / (1 - Phi(a))
+    return det, y[det] - (mu[det] + model.sigma_db * mills)
+
+
 def residual_correlation_time(residuals, runs) -> float:
     """Integrated autocorrelation time tau = 1 + 2 sum_k rho_k [readings] of residual
     sequences, >= 1.
@@ -315,8 +337,8 @@ def fit_log_distance(distances_m, rssi, runs=None, *, near_field_m: float = 0.0,
     distances_m: (N,) known source distances [m] > 0, at least two distinct values.
     rssi: (N,) readings [dB] (e.g. ``model.rssi_from_concentration(c_ppm)``). Needs N >= 3.
     runs: optional (N,) run labels, readings in time order within each run; when given, the
-    residuals' correlation time is measured (:func:`residual_correlation_time`, on the detected
-    readings), else taken as 1 (independent readings).
+    residuals' correlation time is measured (:func:`residual_correlation_time` on
+    :func:`detected_residuals`), else taken as 1 (independent readings).
     detect_ppm > 0: readings at or below 10 log10(floor_ppm + detect_ppm) are non-detections and
     the fit is a Tobit maximum-likelihood fit (censored Gaussian): a plain least-squares fit
     would take "nothing detected" for "the floor value was measured" and bend the curve down.
@@ -355,10 +377,13 @@ def fit_log_distance(distances_m, rssi, runs=None, *, near_field_m: float = 0.0,
     sigma = math.sqrt(sigma2)
     if censored.any():
         theta, sigma, cov = _tobit_fit(X, y, censored, theta, sigma, 10.0 * math.log10(floor_ppm + detect_ppm))
-        resid = y[det] - X[det] @ theta
     tau = 1.0
     if runs is not None:
-        tau = residual_correlation_time(resid, np.asarray(runs).ravel()[det])
+        fitted = LogDistanceModel(a_db=float(theta[0]), n=float(theta[1]), sigma_db=float(sigma),
+                                  floor_ppm=floor_ppm, near_field_m=near_field_m, detect_ppm=detect_ppm,
+                                  min_range_m=min(float(d.min()), 0.005))
+        mask, resid = detected_residuals(fitted, d, y)
+        tau = residual_correlation_time(resid, np.asarray(runs).ravel()[mask])
     fit = LogDistanceFit(
         a_db=float(theta[0]),
         n=float(theta[1]),
