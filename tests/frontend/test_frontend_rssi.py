@@ -14,6 +14,7 @@ from oio_slam.frontend import (
     LogDistanceFit,
     LogDistanceModel,
     fit_log_distance,
+    detected_residuals,
     paper_rssi,
     residual_correlation_time,
 )
@@ -275,3 +276,21 @@ def test_near_field_model_fit_and_inverse():
         LogDistanceModel(near_field_m=-0.1)
     with pytest.raises(MeasurementError):
         fit_log_distance(d, y, detect_ppm=math.nan)
+
+
+def test_detected_residuals_remove_the_truncation_offset():
+    """Far from the source only high readings are detected: their plain residuals sit above the
+    curve, which a slow sweep turns into spurious correlation; about the truncated-normal mean
+    they are centred at every distance."""
+    rng = np.random.default_rng(24)
+    d, y, level = _censored_sweep(rng, -17.0, 2.2, 4.0)
+    m = LogDistanceModel(a_db=-17.0, n=2.2, sigma_db=4.0, detect_ppm=0.01)
+    mask, r = detected_residuals(m, d, y)
+    assert np.array_equal(mask, y > level)
+    far = d[mask] > 0.7
+    plain = y[mask] - m.predict_rssi(d[mask])
+    assert plain[far].mean() > 1.0  # the truncation offset
+    assert abs(r[far].mean()) < 0.5 and abs(r[~far].mean()) < 0.5
+    # without a detection level: plain residuals of every reading
+    mask0, r0 = detected_residuals(LogDistanceModel(a_db=-17.0, n=2.2, sigma_db=4.0), d, y)
+    assert mask0.all() and np.allclose(r0, y - (-17.0 - 22.0 * np.log10(d)))
