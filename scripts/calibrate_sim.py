@@ -82,10 +82,9 @@ def sweep_like_a_trial(sensor: str, seed: int):
     """One calibration run with the trial's own motion: the seeker's exploration sweep (no
     estimator, so it never leaves the sweep) for the scenario's full time limit past a known
     source, every reading paired with its true sensor-source distance. The residuals'
-    correlation time may depend on how the nose moves through the plume (readings at a held
-    point stay correlated while the plume meanders there). Measured in `default` (MOX): 19.8
-    readings with held points (6 seeds); along sweeps 6.6 (6 seeds) but 17.0 (20 seeds), so
-    the estimate is dominated by seed-to-seed spread, and points stay the default."""
+    correlation time depends on how the nose moves through the plume: readings at a held
+    point stay correlated while the plume meanders there (default MOX: 22.9 readings with held
+    points, 5.7 along sweeps), so --tau-sweeps measures it on this motion."""
     from oio_slam.control.loop import LoopConfig, Truth, run_trial
     from oio_slam.control.seeker import LandmarkSeeker
     from oio_slam.trial import workspace_for
