@@ -179,6 +179,17 @@ def summary_dict(spec: TrialSpec, outcome: TrialOutcome, *, time_limit_s: float,
     return out
 
 
+def loop_config(scenario, **overrides) -> LoopConfig:
+    """The closed loop of a simulated trial from the scenario's protocol and nose (overrides:
+    any LoopConfig field, e.g. success_radius_m)."""
+    proto = scenario.protocol
+    kw = dict(time_limit_s=proto.time_limit_s, success_radius_m=proto.success_radius_m,
+              sensing_period_s=scenario.nose.sensing_period_s,
+              score_dt_s=max(proto.dt_s, min(0.05, scenario.nose.sensing_period_s)))
+    kw.update(overrides)
+    return LoopConfig(**kw)
+
+
 def run_sim_trial(spec: TrialSpec, *, on_step: Callable[[StepRecord], None] | None = None,
                   on_world: Callable[[object], None] | None = None,
                   progress: Callable[[float], None] | None = None) -> dict:
@@ -201,10 +212,7 @@ def run_sim_trial(spec: TrialSpec, *, on_step: Callable[[StepRecord], None] | No
                  if spec.algo in ESTIMATOR_POLICIES else None)
     policy = make_policy(spec, arm_model, fe_cfg.rssi)
     proto = scenario.protocol
-    loop_cfg = LoopConfig(time_limit_s=proto.time_limit_s, success_radius_m=proto.success_radius_m,
-                          sensing_period_s=scenario.nose.sensing_period_s,
-                          score_dt_s=max(proto.dt_s, min(0.05, scenario.nose.sensing_period_s)),
-                          sensor_lag_steps=spec.sensor_lag_steps)
+    loop_cfg = loop_config(scenario, sensor_lag_steps=spec.sensor_lag_steps)
 
     def observe(samples):
         return frontend.feed_many(samples) + frontend.flush()

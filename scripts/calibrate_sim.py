@@ -85,9 +85,9 @@ def sweep_like_a_trial(sensor: str, seed: int):
     correlation time depends on how the nose moves through the plume: readings at a held
     point stay correlated while the plume meanders there (default MOX: 22.9 readings with held
     points, 5.7 along sweeps), so --tau-sweeps measures it on this motion."""
-    from oio_slam.control.loop import LoopConfig, Truth, run_trial
+    from oio_slam.control.loop import Truth, run_trial
     from oio_slam.control.seeker import LandmarkSeeker
-    from oio_slam.trial import workspace_for
+    from oio_slam.trial import loop_config, workspace_for
 
     sc = load_scenario(SCENARIO).with_sensor(sensor)
     arm = ArmModel.default()
@@ -104,9 +104,7 @@ def sweep_like_a_trial(sensor: str, seed: int):
             r_out.append(o.rssi)
         return obs
 
-    proto = sc.protocol
-    cfg = LoopConfig(time_limit_s=proto.time_limit_s, success_radius_m=1e-3, sensing_period_s=sc.nose.sensing_period_s,
-                     score_dt_s=max(proto.dt_s, min(0.05, sc.nose.sensing_period_s)))
+    cfg = loop_config(sc, success_radius_m=1e-3)
     try:
         run_trial(arm=world.arm, nose=world.nose, clock=world.clock, arm_model=arm, observe=observe,
                   policy=LandmarkSeeker(workspace=workspace_for(arm)), estimator=None, config=cfg,

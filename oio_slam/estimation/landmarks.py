@@ -127,6 +127,12 @@ class LandmarkManager:
             out.add(j if j in grp.live else grp.live[0])
         return out
 
+    def _predict(self, dist_m, A: float, n: float):
+        """Model RSSI [dB] at sensor-landmark distance(s) dist_m: A - 10 n log10(d_eff), d_eff =
+        sqrt(d^2 + near_field_m^2) clamped at min_range_m (the factors' model)."""
+        d = np.maximum(np.hypot(dist_m, self._cfg.near_field_m), self._cfg.min_range_m)
+        return A - 10.0 * n * np.log10(d)
+
     # -- association -----------------------------------------------------------------------
     def associate(self, position_m: np.ndarray, rssi: float, est: Estimates, n: float) -> int | None:
         """The group that explains this RSSI best within the gate, or None."""
@@ -137,11 +143,10 @@ class LandmarkManager:
                 if j not in est:
                     continue
                 l, A = est[j]
-                d = math.hypot(float(np.linalg.norm(position_m - l)), self._cfg.near_field_m)  # d_eff
-                d = max(d, self._cfg.min_range_m)
                 # a non-detection (rssi <= rssi_censor_db): the one-sided residual, so one far
                 # from the landmark (predicted below the level) is explained exactly
-                r = abs(rssi_residual(A - 10.0 * n * math.log10(d), rssi, self._cfg.rssi_censor_db))
+                pred = float(self._predict(np.linalg.norm(position_m - l), A, n))
+                r = abs(rssi_residual(pred, rssi, self._cfg.rssi_censor_db))
                 if r < best_r:
                     best_g, best_r = grp.g, r
         if best_g is not None and best_r <= self._cfg.association_gate_sigma * self._cfg.rssi_sigma_db:
@@ -257,8 +262,8 @@ class LandmarkManager:
                 if j not in est:
                     continue
                 l, A = est[j]
-                d = np.maximum(np.hypot(np.linalg.norm(p - l, axis=1), cfg.near_field_m), cfg.min_range_m)
-                r = rssi_residual(A - 10.0 * n * np.log10(d), z, cfg.rssi_censor_db)  # one-sided if censored
+                pred = self._predict(np.linalg.norm(p - l, axis=1), A, n)
+                r = rssi_residual(pred, z, cfg.rssi_censor_db)  # one-sided if censored
                 chi2[j] = float(np.sum((r / cfg.rssi_factor_sigma_db) ** 2))
             if len(chi2) < 2:
                 continue
