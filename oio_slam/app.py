@@ -130,8 +130,12 @@ def format_summary(s: dict) -> str:
         return "-" if v is None else f"{v:{spec}}{unit}"
     lines = [
         f"oio-slam run: {s['algo']} / {s['sensor']} / seed {s['seed']}",
-        f"  result             {'SUCCESS' if s['success'] else 'not found'} ({s.get('reason', '')})",
-        f"  time to localise   {f(s['time_to_localize_s'], ' s', '.1f')}   (oracle {f(s['oracle_time_s'], ' s', '.1f')}, limit {s['time_limit_s']:.0f} s)",
+        f"  ended              {s.get('reason', '')}",
+        f"  first pass         {f(s['time_to_localize_s'], ' s', '.1f')}   (oracle {f(s['oracle_time_s'], ' s', '.1f')}, limit {s['time_limit_s']:.0f} s)",
+        ("  declaration        no declaration" if not s.get("declared") else
+         f"  declaration        {'SUCCESS' if s['declared_success'] else 'WRONG'} at "
+         f"{f(s['declared_s'], ' s', '.1f')}, error {f(s['declared_error_m'], ' m', '.3f')}, "
+         f"sigma {f(s['declared_sigma_m'], ' m', '.3f')}"),
         f"  final distance     {f(s['final_distance_m'], ' m', '.3f')}   (success radius {s['success_radius_m']:.2f} m)",
         f"  best landmark      error {f(s['landmark_error_m'], ' m', '.3f')}, sigma {f(s['landmark_sigma_m'], ' m', '.3f')}",
         f"  steps              {s['n_steps']} in {s['wall_s']:.2f} s wall",

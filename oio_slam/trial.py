@@ -66,6 +66,17 @@ class TrialSpec:
                 raise ConfigError(f"{name} must be a positive number, got {v!r}")
 
 
+def range_calibration_name(kind: str, scenario: str | None = None) -> str | None:
+    """Which packaged range calibration a simulated trial uses: ``<scenario>_<kind>.toml``
+    when the scenario has its own, else ``<kind>.toml`` (None: none is packaged)."""
+    base = resources.files("oio_slam") / "data" / "calibration"
+    name = Path(scenario).stem if scenario else "default"
+    for fname in (f"{name}_{kind}.toml", f"{kind}.toml"):
+        if (base / fname).is_file():
+            return f"oio_slam/data/calibration/{fname}"
+    return None
+
+
 def load_range_model(kind: str, scenario: str | None = None) -> LogDistanceModel:
     """The log-distance model calibrated on the simulator for this sensor kind, as a user
     calibrates in their own room: oio_slam/data/calibration/<scenario>_<kind>.toml when the
@@ -73,11 +84,10 @@ def load_range_model(kind: str, scenario: str | None = None) -> LogDistanceModel
     scripts/calibrate_sim.py."""
     from oio_slam.frontend.rssi import LogDistanceFit
 
-    base = resources.files("oio_slam") / "data" / "calibration"
-    name = Path(scenario).stem if scenario else "default"
-    for ref in (base / f"{name}_{kind}.toml", base / f"{kind}.toml"):
-        if ref.is_file():
-            return LogDistanceFit.from_toml(ref.read_text()).to_model()
+    name = range_calibration_name(kind, scenario)
+    if name is not None:
+        ref = resources.files("oio_slam") / "data" / "calibration" / Path(name).name
+        return LogDistanceFit.from_toml(ref.read_text()).to_model()
     logger.warning("no calibration for %s: using the default range model", kind)
     return LogDistanceModel()
 
@@ -155,11 +165,55 @@ def _trained_rl_policy(scenario: str, sensor: str, ws: Workspace) -> Policy:
     return copy.deepcopy(_RL_CACHE[key])
 
 
+def _num(x):
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def _vec(a) -> list | None:
+    if a is None:
+        return None
+    arr = np.asarray(a, dtype=float)
+    return [[_num(x) for x in row] for row in arr] if arr.ndim == 2 else [_num(x) for x in arr]
+
+
+def bank_json(bank) -> list[dict]:
+    """Each landmark of a bank, best first: position_m, covariance_m2, strength, p_target
+    (None: the bank does not rank by target probability), rank."""
+    if bank is None:
+        return []
+    return [{"position_m": _vec(lm.position_m), "covariance_m2": _vec(lm.covariance_m2),
+             "strength": _num(lm.source_strength), "p_target": None, "rank": int(lm.rank),
+             "n_observations": int(lm.n_observations)} for lm in bank.landmarks]
+
+
+def declaration_dict(outcome: TrialOutcome) -> dict:
+    """The declared-trial keys of the trial summary; every key present, None where it does not
+    apply."""
+    d = outcome.declaration
+    ms = np.asarray(outcome.decision_ms, dtype=float)
+    out = {
+        "first_pass_s": _num(outcome.time_to_localize_s),
+        "declared": d is not None,
+        "declared_s": None if d is None else _num(d.t_s),
+        "declared_position_m": None if d is None else _vec(d.position_m),
+        "declared_error_m": None if d is None else _num(d.error_m),
+        "declared_sigma_m": None if d is None else _num(d.sigma_m),
+        "declared_source_index": None if d is None else d.source_index,
+        "declared_success": bool(d is not None and d.success),
+        "false_declaration": bool(d is not None and d.success is False),
+        "path_length_m": float(outcome.path_length_m),
+        "decision_ms_median": float(np.median(ms)) if ms.size else None,
+        "decision_ms_p99": float(np.percentile(ms, 99)) if ms.size else None,
+        "first_landmark_s": _num(outcome.first_landmark_s),
+        "bank": bank_json(outcome.final_bank),
+    }
+    return out
+
+
 def summary_dict(spec: TrialSpec, outcome: TrialOutcome, *, time_limit_s: float, success_radius_m: float,
                  oracle_s: float | None, extra: dict | None = None) -> dict:
     """The trial summary JSON [contract: ARCHITECTURE.md section 3], plus diagnostics."""
-    def num(x):
-        return None if x is None or not math.isfinite(x) else float(x)
+    num = _num
 
     out = {
         "algo": spec.algo, "sensor": spec.sensor, "seed": spec.seed,
@@ -175,6 +229,7 @@ def summary_dict(spec: TrialSpec, outcome: TrialOutcome, *, time_limit_s: float,
         "declared_found_s": num(outcome.declared_found_s),
         "n_landmarks": 0 if outcome.final_bank is None else len(outcome.final_bank.landmarks),
     }
+    out.update(declaration_dict(outcome))
     out.update(extra or {})
     return out
 
@@ -217,7 +272,7 @@ def run_sim_trial(spec: TrialSpec, *, on_step: Callable[[StepRecord], None] | No
     def observe(samples):
         return frontend.feed_many(samples) + frontend.flush()
 
-    truth = Truth(world.truth.target_m, lambda: world.true_positions()[1:])
+    truth = Truth(world.truth.target_m, lambda: world.true_positions()[1:], world.truth.sources_m)
     q_start = world.arm.read().q_rad
     rng = np.random.default_rng(np.random.SeedSequence([spec.seed, 7]))
     try:
@@ -234,6 +289,7 @@ def run_sim_trial(spec: TrialSpec, *, on_step: Callable[[StepRecord], None] | No
         "frontend_dropped": int(frontend.stats.dropped),
         "ik_unreached": int(outcome.counters.get("ik_unreached", 0)),
         "source_m": [float(x) for x in world.truth.target_m],
+        "range_calibration": range_calibration_name(spec.sensor, spec.scenario),
     }
     return summary_dict(spec, outcome, time_limit_s=proto.time_limit_s, success_radius_m=proto.success_radius_m,
                         oracle_s=oracle, extra=extra)

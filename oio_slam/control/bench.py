@@ -34,7 +34,10 @@ PAPER_RESULTS = {
 }
 
 SUMMARY_KEYS = ("algo", "sensor", "seed", "success", "time_to_localize_s", "time_limit_s", "success_radius_m",
-                "final_distance_m", "landmark_error_m", "landmark_sigma_m", "n_steps", "wall_s", "oracle_time_s")
+                "final_distance_m", "landmark_error_m", "landmark_sigma_m", "n_steps", "wall_s", "oracle_time_s",
+                "first_pass_s", "declared", "declared_s", "declared_error_m", "declared_sigma_m",
+                "declared_source_index", "declared_success", "false_declaration", "path_length_m",
+                "decision_ms_median", "decision_ms_p99", "first_landmark_s")
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,7 +64,12 @@ def run_job(job: TrialJob) -> dict:
         return {"algo": job.algo, "sensor": job.sensor, "seed": job.seed, "success": False,
                 "time_to_localize_s": None, "time_limit_s": None, "success_radius_m": None,
                 "final_distance_m": None, "landmark_error_m": None, "landmark_sigma_m": None,
-                "n_steps": 0, "wall_s": 0.0, "oracle_time_s": None, "reason": f"crashed: {type(e).__name__}: {e}"}
+                "n_steps": 0, "wall_s": 0.0, "oracle_time_s": None, "first_pass_s": None, "declared": False,
+                "declared_s": None, "declared_position_m": None, "declared_error_m": None,
+                "declared_sigma_m": None, "declared_source_index": None, "declared_success": False,
+                "false_declaration": False, "path_length_m": None, "decision_ms_median": None,
+                "decision_ms_p99": None, "first_landmark_s": None, "range_calibration": None, "bank": [],
+                "reason": f"crashed: {type(e).__name__}: {e}"}
 
 
 def make_jobs(algos: Iterable[str], sensors: Iterable[str], trials: int, seed0: int = 0,

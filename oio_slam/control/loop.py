@@ -52,10 +52,66 @@ class LoopConfig:
 
 @dataclass(frozen=True, slots=True)
 class Truth:
-    """Scoring-only ground truth: the target source and the true sensor positions now."""
+    """Scoring-only ground truth: the target source (3,) [m], the true sensor positions now
+    (S, 3) [m], and every source of the world (K, 3) [m] with the target first (None: the
+    target alone)."""
 
     source_m: np.ndarray
     sensor_positions: Callable[[], np.ndarray]
+    sources_m: np.ndarray | None = None
+
+    def all_sources(self) -> np.ndarray:
+        """(K, 3) [m]: sources_m, or the target alone."""
+        if self.sources_m is None:
+            return np.asarray(self.source_m, dtype=float).reshape(1, 3)
+        return np.asarray(self.sources_m, dtype=float).reshape(-1, 3)
+
+
+@dataclass(frozen=True, slots=True)
+class Declaration:
+    """A policy's declaration and, where ground truth exists, its score.
+
+    t_s: when it was made [s]; position_m (3,) / covariance_m2 (3, 3) or None: what the policy
+    declared [m, m^2]. error_m: declared position to the target [m]; sensor_distance_m: the
+    nearest sensor to the target at that moment [m]; source_index: the row of the world's
+    sources within the success radius of the declared position (nearest first), else None;
+    success: declared position and a sensor both within the success radius of the target.
+    The scored fields are None without ground truth.
+    """
+
+    t_s: float
+    position_m: np.ndarray
+    covariance_m2: np.ndarray | None = None
+    error_m: float | None = None
+    sensor_distance_m: float | None = None
+    source_index: int | None = None
+    success: bool | None = None
+
+    @property
+    def sigma_m(self) -> float | None:
+        """sqrt of the largest eigenvalue of the declared covariance [m], or None."""
+        if self.covariance_m2 is None:
+            return None
+        c = np.asarray(self.covariance_m2, dtype=float)
+        if c.shape != (3, 3) or not np.all(np.isfinite(c)):
+            return None
+        return float(math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (c + c.T))[-1]), 0.0)))
+
+
+def score_declaration(t_s: float, position_m: np.ndarray, covariance_m2: np.ndarray | None,
+                      truth: Truth | None, success_radius_m: float) -> Declaration:
+    """Score a declaration against ground truth (see :class:`Declaration`)."""
+    pos = np.asarray(position_m, dtype=float).reshape(3)
+    cov = None if covariance_m2 is None else np.asarray(covariance_m2, dtype=float).reshape(3, 3)
+    if truth is None:
+        return Declaration(t_s, pos, cov)
+    err = float(np.linalg.norm(pos - truth.source_m))
+    sensor_d = float(np.min(np.linalg.norm(truth.sensor_positions() - truth.source_m, axis=1)))
+    d_src = np.linalg.norm(truth.all_sources() - pos, axis=1)
+    j = int(np.argmin(d_src))
+    index = j if d_src[j] <= success_radius_m else None
+    return Declaration(t_s, pos, cov, err, sensor_d, index,
+                       bool(err <= success_radius_m and sensor_d <= success_radius_m))
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,6 +131,13 @@ class StepRecord:
 
 @dataclass(frozen=True, slots=True)
 class TrialOutcome:
+    """How a trial ended. success / time_to_localize_s: the paper's criterion (first time a
+    sensor came within the success radius of the target; the trial does not stop there).
+    declaration: the policy's declaration, scored (None: it never declared). path_length_m:
+    distance the nose (sensor midpoint) travelled [m]. decision_ms: wall time of estimator
+    plus policy per action [ms] (diagnostic). first_landmark_s: when the bank first held a
+    landmark."""
+
     success: bool
     time_to_localize_s: float | None
     final_distance_m: float | None
@@ -86,6 +149,15 @@ class TrialOutcome:
     declared_found_s: float | None = None
     final_bank: LandmarkBank | None = None
     counters: dict = field(default_factory=dict)
+    declaration: Declaration | None = None
+    path_length_m: float = 0.0
+    decision_ms: tuple[float, ...] = ()
+    first_landmark_s: float | None = None
+
+    @property
+    def first_pass_s(self) -> float | None:
+        """The paper's metric (alias of time_to_localize_s)."""
+        return self.time_to_localize_s
 
 
 
@@ -157,9 +229,11 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
               progress: Callable[[float], None] | None = None) -> TrialOutcome:
     """Run one trial. ``observe`` is the frontend (raw samples -> observations).
 
-    Ends on success (truth known), on time-out, on a stall, or on an OioSlamError raised by
-    a device, the world or an estimator (the reason names it; nothing recorded is lost:
-    on_step has seen every completed step).
+    Ends when the policy declares (``Command.done``: the arm is stopped where it is and the
+    declaration is scored), on time-out, on a stall, or on an OioSlamError raised by a device,
+    the world or an estimator (the reason names it; nothing recorded is lost: on_step has seen
+    every completed step). Passing near the source does not end a trial: the first pass is
+    recorded (the paper's metric) and the search goes on until the policy declares.
     """
     wall0 = time.perf_counter()
     period = config.sensing_period_s
@@ -167,27 +241,60 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
     policy.reset(arm_model.point(js.q_rad, -1), rng)
     success_t = None
     declared_t = None
+    declaration: Declaration | None = None
+    first_landmark_t = None
     reason = "time limit reached"
     k = 0
     last_target = None
     last_ee = None
     still_since = clock.now()
     counters = {"ik_unreached": 0}
+    decision_ms: list[float] = []
+    path_m = 0.0
+    last_nose = None
     steps = StepBuilder(arm_model, config.sensor_lag_steps)
+
     try:
         while True:
             t = clock.now()
             js = arm.read()
             samples = nose.read()
             obs = tuple(observe(samples))
+            positions = arm_model.positions(js.q_rad)
+            if truth is None:  # no ground truth: the path from forward kinematics per action
+                here = positions[1:].mean(axis=0)
+                if last_nose is not None:
+                    path_m += float(np.linalg.norm(here - last_nose))
+                last_nose = here
+            elif last_nose is None:
+                last_nose = truth.sensor_positions().mean(axis=0)
+            tic = time.perf_counter()
             bank = None
             if estimator is not None:
                 step = steps.add(js, obs)
                 if step is not None:
                     estimator.add_step(step)
                 bank = estimator.bank()
-            positions = arm_model.positions(js.q_rad)
+                if first_landmark_t is None and bank.landmarks:
+                    first_landmark_t = t
             cmd = policy.act(PolicyInput(k, t, positions[0], positions[1:], obs, bank))
+            decision_ms.append(1e3 * (time.perf_counter() - tic))
+            if cmd.done:
+                # the search ends here: hold the arm where it is and score the declaration
+                declared_t = t
+                where = (positions[1:].mean(axis=0) if cmd.declared_position_m is None
+                         else np.asarray(cmd.declared_position_m, dtype=float))
+                if where.shape != (3,) or not np.all(np.isfinite(where)):
+                    reason = f"policy {policy.name} declared a bad position {where!r}"
+                    break
+                declaration = score_declaration(t, where, cmd.declared_covariance_m2, truth,
+                                                config.success_radius_m)
+                arm.command(js.q_rad)
+                if on_step is not None:
+                    on_step(StepRecord(k, t, js, tuple(samples), obs, bank, cmd, js.q_rad, True))
+                k += 1
+                reason = "policy declared the source found"
+                break
             target = np.asarray(cmd.world_t_target, dtype=float)
             if target.shape != (3,) or not np.all(np.isfinite(target)):
                 reason = f"policy {policy.name} returned a bad target {target!r}"
@@ -197,8 +304,6 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
                 counters["ik_unreached"] += 1
             q_target = ik.q_rad
             arm.command(q_target)
-            if cmd.done and declared_t is None:
-                declared_t = t
             if on_step is not None:
                 on_step(StepRecord(k, t, js, tuple(samples), obs, bank, cmd, q_target, ik.reached))
             # still = the target and the fingertip both moved less than 5 mm (encoder drift and
@@ -209,25 +314,22 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
                 still_since = t
             last_target, last_ee = target, positions[0]
             k += 1
-            # advance to the next sensing action, scoring in between
+            # advance to the next sensing action, scoring the paper's first pass in between
             t_next = min(t + period, config.time_limit_s)
             tt = t
             while tt < t_next - 1e-12:
                 tt = min(tt + config.score_dt_s, t_next)
                 clock.sleep_until(tt)
-                if truth is not None and success_t is None:
-                    d = np.min(np.linalg.norm(truth.sensor_positions() - truth.source_m, axis=1))
-                    if d <= config.success_radius_m:
+                if truth is not None:
+                    sensors = truth.sensor_positions()
+                    here = sensors.mean(axis=0)
+                    path_m += float(np.linalg.norm(here - last_nose))
+                    last_nose = here
+                    if success_t is None and \
+                            np.min(np.linalg.norm(sensors - truth.source_m, axis=1)) <= config.success_radius_m:
                         success_t = tt
-                        break
             if progress is not None:
                 progress(clock.now())
-            if success_t is not None:
-                reason = "source reached"
-                break
-            if truth is None and declared_t is not None:
-                reason = "policy declared the source found"
-                break
             if clock.now() >= config.time_limit_s - 1e-12:
                 break
             if clock.now() - still_since >= config.stall_s:
@@ -255,4 +357,8 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
         declared_found_s=declared_t,
         final_bank=final_bank,
         counters=counters,
+        declaration=declaration,
+        path_length_m=path_m,
+        decision_ms=tuple(decision_ms),
+        first_landmark_s=first_landmark_t,
     )

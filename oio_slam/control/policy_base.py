@@ -63,17 +63,29 @@ class PolicyInput:
 
 @dataclass(frozen=True, slots=True)
 class Command:
-    """A policy's decision: where the fingertip should go next.
+    """A policy's decision: where the fingertip should go next, or a declaration.
 
     world_t_target: (3,) target position [m] of the tool point ``frame`` (the loop solves IK):
     "ee" the fingertip (default), "nose" the midpoint of the sensors, or a sensor index.
-    done: the policy declares the source found (the loop still scores by ground truth).
+    done: the policy **declares** the source found and ends its search; the loop stops the arm
+    there and scores the declaration (the trial ends at the declaration or the time limit).
+    declared_position_m: (3,) where the policy says the source is [m]; None declares the nose
+    (sensor midpoint) position at the moment of the declaration.
+    declared_covariance_m2: (3, 3) the policy's covariance of that position [m^2], or None
+    for policies without one.
+    phase: which part of the policy chose this action (e.g. "explore", "approach"), for logs.
+    expected_gain: what the policy expected the action to gain (its own criterion, e.g.
+    nats of information per second), or None.
     """
 
     world_t_target: np.ndarray
     done: bool = False
     note: str = field(default="")
     frame: str | int = "ee"
+    declared_position_m: np.ndarray | None = None
+    declared_covariance_m2: np.ndarray | None = None
+    phase: str = ""
+    expected_gain: float | None = None
 
 
 @runtime_checkable

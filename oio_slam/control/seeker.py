@@ -243,7 +243,8 @@ class LandmarkSeeker:
                 self._phase = "found"
                 self._probe = None
                 return Command(goal, done=True, note=f"found: landmark {best.j} sigma {best.sigma_m:.3f} m",
-                               frame="nose")
+                               frame="nose", declared_position_m=best.position_m,
+                               declared_covariance_m2=best.covariance_m2, phase="declare")
             self._phase = "refine"
             prev = self._probe[1] if self._probe is not None and self._probe[0] == best.j else None
             p = self._probe_point(best, nose, avoid=prev)
