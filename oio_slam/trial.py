@@ -165,6 +165,10 @@ def _trained_rl_policy(scenario: str, sensor: str, ws: Workspace) -> Policy:
     return copy.deepcopy(_RL_CACHE[key])
 
 
+#: Summary keys measured in wall time: they differ between runs of the same seed.
+WALL_TIME_KEYS = ("wall_s", "decision_ms_median", "decision_ms_p99")
+
+
 def _num(x):
     return None if x is None or not math.isfinite(x) else float(x)
 

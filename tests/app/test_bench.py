@@ -32,7 +32,10 @@ def test_grid_in_local_processes_writes_every_output(tmp_path):
     from oio_slam.control.bench import run_job
 
     here = run_job(jobs[0])
-    here.pop("wall_s"), trials[0].pop("wall_s")
+    from oio_slam.trial import WALL_TIME_KEYS
+
+    for key in WALL_TIME_KEYS:
+        here.pop(key), trials[0].pop(key)
     assert here == trials[0]
 
 

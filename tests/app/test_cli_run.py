@@ -13,7 +13,11 @@ import pytest
 from oio_slam.cli import main
 
 CONTRACT_KEYS = {"algo", "sensor", "seed", "success", "time_to_localize_s", "time_limit_s", "success_radius_m",
-                 "final_distance_m", "landmark_error_m", "landmark_sigma_m", "n_steps", "wall_s", "oracle_time_s"}
+                 "final_distance_m", "landmark_error_m", "landmark_sigma_m", "n_steps", "wall_s", "oracle_time_s",
+                 "first_pass_s", "declared", "declared_s", "declared_position_m", "declared_error_m",
+                 "declared_sigma_m", "declared_success", "declared_source_index", "false_declaration",
+                 "path_length_m", "decision_ms_median", "decision_ms_p99", "first_landmark_s",
+                 "range_calibration", "bank"}
 
 
 def _run_json(tmp_path, *args):
@@ -30,11 +34,17 @@ def test_run_writes_the_contract_summary_and_a_seed_reproduces_it(tmp_path):
     assert a["time_limit_s"] == 30.0 and a["success_radius_m"] == 0.10
     assert isinstance(a["success"], bool)
     if a["success"]:
-        assert 0 < a["time_to_localize_s"] <= 30 and a["final_distance_m"] <= 0.10
+        assert 0 < a["time_to_localize_s"] <= 30 and a["first_pass_s"] == a["time_to_localize_s"]
+    if not a["declared"]:
+        assert a["declared_s"] is None and a["declared_error_m"] is None and not a["declared_success"]
+    assert a["range_calibration"] == "oio_slam/data/calibration/mox.toml"
     assert a["oracle_time_s"] is not None and 10 < a["oracle_time_s"] < 30
     # the same seed again, now also logging: recording must not perturb the trial
     b = _run_json(tmp_path, "--seed", "4", "--time-limit", "30", "--log", str(tmp_path / "b.mcap"))
-    a.pop("wall_s"), b.pop("wall_s")
+    from oio_slam.trial import WALL_TIME_KEYS
+
+    for key in WALL_TIME_KEYS:
+        a.pop(key), b.pop(key)
     assert a == b
 
 

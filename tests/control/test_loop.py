@@ -16,18 +16,23 @@ from oio_slam.trial import frontend_config
 
 
 class GoTo:
-    """Scripted policy: send the nose to a fixed point (the oracle when it is the source)."""
+    """Scripted policy: send the nose to a fixed point (the oracle when it is the source) and
+    declare it once the nose is within 1 cm of it (``declare=False``: never declare)."""
 
     name = "goto"
 
-    def __init__(self, p):
+    def __init__(self, p, declare=True, declared_position=None):
         self.p = np.asarray(p, float)
+        self.declare = declare
+        self.declared_position = declared_position
 
     def reset(self, world_t_ee0, rng):
         pass
 
     def act(self, inp: PolicyInput) -> Command:
-        return Command(self.p, frame="nose")
+        at = np.linalg.norm(inp.world_t_sensors.mean(axis=0) - self.p) <= 0.01
+        return Command(self.p, frame="nose", done=bool(self.declare and at),
+                       declared_position_m=self.declared_position)
 
 
 class Still:
@@ -76,7 +81,12 @@ def test_oracle_policy_matches_oracle_time(arm_model):
     # the closed loop re-plans every 1 s from encoder readings: within 1.5 s of the oracle
     assert t_oracle - 0.1 <= out.time_to_localize_s <= t_oracle + 1.5
     assert out.final_distance_m <= 0.10
-    assert out.reason == "source reached"
+    assert out.reason == "policy declared the source found"
+    d = out.declaration
+    assert d is not None and d.success and d.source_index == 0
+    assert d.error_m <= 0.01 and d.sensor_distance_m <= 0.10
+    assert out.path_length_m > 0.3  # the base turned more than 180 degrees
+    assert len(out.decision_ms) == out.n_steps
 
 
 def test_stalled_policy_ends_with_a_reason(arm_model):
@@ -115,3 +125,33 @@ def test_loop_config_validation():
         LoopConfig(time_limit_s=0)
     with pytest.raises(ConfigError):
         LoopConfig(sensing_period_s=0.1, score_dt_s=0.5)
+
+
+def test_passing_by_does_not_end_a_trial(arm_model):
+    """The paper's first pass is recorded, but only a declaration ends the search."""
+    world = SimWorld(load_scenario("default"), 3, arm_model=arm_model)
+    out = _run(world, GoTo(world.truth.target_m, declare=False), arm_model, stall_s=5.0)
+    assert out.success and out.time_to_localize_s is not None
+    assert out.declaration is None and "stalled" in out.reason
+
+
+def test_declaration_away_from_the_source_is_scored_false(arm_model):
+    world = SimWorld(load_scenario("default"), 3, arm_model=arm_model)
+    src = world.truth.target_m
+    out = _run(world, GoTo(src, declared_position=src + np.array([0.0, 0.0, 0.15])), arm_model)
+    d = out.declaration
+    assert d is not None and not d.success and d.source_index is None
+    assert d.sensor_distance_m <= 0.10 and abs(d.error_m - 0.15) < 1e-9
+
+
+def test_declaration_scoring_names_the_nearest_source():
+    from oio_slam.control.loop import score_declaration
+
+    sources = np.array([[0.3, 0.0, 0.1], [0.0, 0.3, 0.1]])
+    truth = Truth(sources[0], lambda: np.array([[0.0, 0.29, 0.1], [0.0, 0.31, 0.1]]), sources)
+    d = score_declaration(12.0, sources[1] + [0.02, 0.0, 0.0], None, truth, 0.10)
+    assert d.source_index == 1 and d.success is False and d.sigma_m is None
+    d = score_declaration(12.0, sources[0], np.diag([4e-4, 1e-4, 1e-4]), truth, 0.10)
+    assert d.source_index == 0 and d.success is False  # no sensor at the source
+    assert abs(d.sigma_m - 0.02) < 1e-12
+    assert score_declaration(1.0, sources[0], None, None, 0.1).success is None
