@@ -129,7 +129,7 @@ def dispatch(args: argparse.Namespace) -> int:
         _write_json(replay_command(args), args.json)
         return 0
     if args.command == "bench":
-        from oio_slam.control.bench import bench_command
+        from oio_slam.app.bench import bench_command
         bench_command(args)
         return 0
     if args.command == "dataset":

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from oio_slam.control.bench import PAPER_RESULTS, make_jobs, run_jobs, summarise, write_outputs
+from oio_slam.app.bench import PAPER_RESULTS, make_jobs, run_jobs, summarise, write_outputs
 from oio_slam.errors import ConfigError
 
 
@@ -29,11 +29,12 @@ def test_grid_in_local_processes_writes_every_output(tmp_path):
     assert len(data["trials"]) == 4 and "summary" in data
     assert "paper" in (tmp_path / "summary.md").read_text()
     # the same trial in a worker process and here gives the same result
-    from oio_slam.control.bench import run_job
+    from oio_slam.app.bench import run_job
 
     here = run_job(jobs[0])
-    here.pop("wall_s"), trials[0].pop("wall_s")
-    assert here == trials[0]
+    wall = ("wall_s", "decision_ms_median", "decision_ms_p99")  # measured, not simulated
+    assert {k: v for k, v in here.items() if k not in wall} == {
+        k: v for k, v in trials[0].items() if k not in wall}
 
 
 @pytest.mark.timeout(240)
@@ -54,7 +55,15 @@ def test_unreachable_scheduler_and_bad_trial_count():
 
 
 def test_a_crashing_trial_is_a_row_not_a_crash():
-    from oio_slam.control.bench import TrialJob, run_job
+    from oio_slam.app.bench import TrialJob, run_job
 
     row = run_job(TrialJob("gradient", "mox", 0, plume="loop_plumes_missing:factory"))
     assert row["success"] is False and row["reason"]
+
+
+def test_old_import_path_re_exports_the_grid():
+    import oio_slam.app.bench as new
+    import oio_slam.control.bench as old
+
+    assert old.__all__ == new.__all__
+    assert all(getattr(old, name) is getattr(new, name) for name in new.__all__)
