@@ -35,6 +35,10 @@ from oio_slam.kinematics import ArmModel, MotionLimits
 logger = logging.getLogger(__name__)
 
 ESTIMATOR_POLICIES = ("isam2", "ekf")
+#: Every policy a trial accepts (``oio-slam bench`` runs them all by default).
+ALGOS = ("isam2", "ekf", "gradient", "beliefmap", "rl")
+#: Sensor kinds on the fingertip.
+SENSORS = ("mox", "ec")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -54,10 +58,10 @@ class TrialSpec:
     success_radius_m: float | None = None
 
     def __post_init__(self) -> None:
-        if self.algo not in ("isam2", "ekf", "gradient", "beliefmap", "rl"):
-            raise ConfigError(f"unknown algo {self.algo!r}; choose isam2, ekf, gradient, beliefmap or rl")
-        if self.sensor not in ("mox", "ec"):
-            raise ConfigError(f"unknown sensor {self.sensor!r}; choose mox or ec")
+        if self.algo not in ALGOS:
+            raise ConfigError(f"unknown algo {self.algo!r}; choose one of {', '.join(ALGOS)}")
+        if self.sensor not in SENSORS:
+            raise ConfigError(f"unknown sensor {self.sensor!r}; choose one of {', '.join(SENSORS)}")
         if not (isinstance(self.sensor_lag_steps, int) and self.sensor_lag_steps >= 0):
             raise ConfigError(f"sensor_lag_steps must be an integer >= 0, got {self.sensor_lag_steps!r}")
         for name in ("time_limit_s", "success_radius_m"):
