@@ -11,6 +11,7 @@ import argparse
 import json
 import logging
 import sys
+from importlib import resources
 from pathlib import Path
 
 from oio_slam import __version__
@@ -20,16 +21,6 @@ logger = logging.getLogger("oio_slam.cli")
 
 ALGOS = ("isam2", "ekf", "gradient", "beliefmap", "rl")
 SENSORS = ("mox", "ec")
-
-
-def _csv_choice(choices: tuple[str, ...]):
-    def parse(text: str) -> tuple[str, ...]:
-        items = tuple(s.strip() for s in text.split(",") if s.strip())
-        bad = [s for s in items if s not in choices]
-        if bad or not items:
-            raise argparse.ArgumentTypeError(f"choose from {','.join(choices)} (comma-separated), got {text!r}")
-        return items
-    return parse
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -70,15 +61,22 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--tum", type=Path, metavar="PATH", help="write the fingertip trajectory (TUM format)")
 
     b = sub.add_parser("bench", help="the paper's experiment grid: algorithms x sensors x trials")
-    b.add_argument("--trials", type=int, default=5)
-    b.add_argument("--algos", type=_csv_choice(ALGOS), default=ALGOS)
-    b.add_argument("--sensors", type=_csv_choice(SENSORS), default=SENSORS)
+    b.add_argument("--trials", type=int, default=20, help="trials per cell (default 20)")
+    b.add_argument("--algos", metavar="A,B", help="policies (default: every one a trial accepts)")
+    b.add_argument("--sensors", metavar="S,T", help="sensor kinds (default: every one a trial accepts)")
     b.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU count)")
     b.add_argument("--scheduler", metavar="ADDRESS", help="run the trials on a Dask distributed cluster")
     b.add_argument("--out", type=Path, default=Path("out/bench-grid"))
-    b.add_argument("--seed", type=int, default=0, help="first trial seed")
-    b.add_argument("--plume", metavar="MODULE:FACTORY")
-    b.add_argument("--scenario", help="built-in scenario name (default, wide, distractors, steady) or TOML path")
+    b.add_argument("--resume", action="store_true",
+                   help="continue the grid in --out: run only trials without a row (crashed ones again)")
+    b.add_argument("--seed", type=int, default=0, help="first trial seed (>= 0)")
+    b.add_argument("--plume", metavar="MODULE:FACTORY", help="external plume model: factory(seed) -> PlumeModel")
+    scenarios = resources.files("oio_slam") / "data" / "scenarios"
+    names = ", ".join(sorted(p.name[:-5] for p in scenarios.iterdir() if p.name.endswith(".toml")))
+    b.add_argument("--scenario", metavar="NAME|PATH", help=f"packaged scenario ({names}) or a TOML path")
+    b.add_argument("--time-limit", type=float, metavar="S", help="override the scenario's time limit [s]")
+    b.add_argument("--task", choices=("seek", "map"), default="seek",
+                   help="seek the target (map: not implemented yet)")
     b.add_argument("--rl-model", type=Path)
 
     d = sub.add_parser("dataset", help="range-only SLAM on a public dataset")

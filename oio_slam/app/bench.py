@@ -1,10 +1,24 @@
-"""The paper's experiment grid: every policy x sensor x N seeded trials.
+"""The experiment grid behind ``oio-slam bench``: every policy x sensor x N seeded trials.
 
-Each trial is independent (its own seed, its own purged room and 30 s of plume development),
-so trials run in local worker processes or on a Dask distributed cluster. Outputs under
-``--out``: results.json ({"trials": [...], "summary": {...}}, the trial summary keys of
-ARCHITECTURE.md), results.csv, summary.md (mean/std of time to localise and success rate per
-cell beside the paper's figures) and PNG plots.
+Each trial is independent (its own seed, its own purged room and plume development), so
+trials run in local worker processes or on a Dask distributed cluster. The grid's inputs are
+checked in this process before anything is spawned (:func:`prepare_grid`): policy and sensor
+names, the scenario (name or TOML), an external ``--plume`` (imported and probed once at
+t = 0), trial count and seed.
+
+Outputs under ``--out``:
+
+* ``trials.jsonl``: one row per trial, appended and flushed as each trial finishes, so an
+  interrupted grid keeps what it ran; ``--resume`` continues it without redoing finished
+  trials (matched on algo, sensor, seed, scenario, plume, time limit and RL model; crashed
+  trials are retried);
+* built from that file at the end: ``results.json`` (``{"trials": [...], "summary": {...}}``,
+  each trial with the trial summary keys), ``results.csv``, ``summary.md`` (per cell:
+  declared success with a 95 % Wilson interval, false declarations, time to declare,
+  declared error, the paper's first-pass metric, path length, decision time) and PNG plots.
+
+A crashed trial is a row with its reason (every summary key present, null where unknown);
+a grid with crashed trials ends with an error once its outputs are written.
 """
 
 from __future__ import annotations
@@ -14,183 +28,665 @@ import json
 import logging
 import math
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
-from oio_slam.errors import ConfigError
+from oio_slam.errors import ConfigError, OioSlamError
 
 logger = logging.getLogger(__name__)
 
 #: The paper's Table of results (real SO-style 5-DoF arm, 5 trials per cell, source 2 m from
-#: the shoulder, 60 s limit, 10 cm success): mean and std of time to localise [s].
+#: the shoulder, 60 s limit, 10 cm success): mean and std of the first pass [s].
 PAPER_RESULTS = {
     ("gradient", "ec"): (38.6, 4.2), ("gradient", "mox"): (24.6, 4.1),
     ("beliefmap", "ec"): (36.4, 6.4), ("beliefmap", "mox"): (24.4, 4.3),
     ("rl", "ec"): (32.8, 8.1), ("rl", "mox"): (21.0, 8.1),
 }
+#: The scenario the paper's protocol is packaged as; its figures are shown for it only.
+PAPER_SCENARIO = "default"
+#: Tasks a grid can run; "map" (map every source) is not implemented yet.
+TASKS = ("seek", "map")
+#: File of trial rows under --out, one JSON object a line, appended as trials finish.
+ROWS_FILE = "trials.jsonl"
+#: Measured (not simulated) fields of a row: they differ between two runs of one trial.
+WALL_TIME_KEYS = ("wall_s", "decision_ms_median", "decision_ms_p99")
+CRASH_PREFIX = "crashed: "
+_Z95 = 1.959963984540054  # standard normal quantile of 0.975
 
-SUMMARY_KEYS = ("algo", "sensor", "seed", "success", "time_to_localize_s", "time_limit_s", "success_radius_m",
-                "final_distance_m", "landmark_error_m", "landmark_sigma_m", "n_steps", "wall_s", "oracle_time_s",
-                "first_pass_s", "declared", "declared_s", "declared_error_m", "declared_sigma_m",
-                "declared_source_index", "declared_success", "false_declaration", "path_length_m",
-                "decision_ms_median", "decision_ms_p99", "first_landmark_s")
+
+# ---- rows ------------------------------------------------------------------------------------
+def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
+    """A trial that raised instead of finishing, as a row with every trial summary key.
+
+    spec: the trial's TrialSpec (its time_limit_s and success_radius_m resolved). Outcomes
+    that did not happen are False (no success, no declaration); everything unknown is None.
+    This is the one list of the summary keys in this module: the CSV columns come from it.
+    """
+    return {
+        "algo": spec.algo, "sensor": spec.sensor, "seed": spec.seed, "success": False,
+        "time_to_localize_s": None, "time_limit_s": spec.time_limit_s,
+        "success_radius_m": spec.success_radius_m, "final_distance_m": None,
+        "landmark_error_m": None, "landmark_sigma_m": None, "n_steps": None,
+        "wall_s": float(wall_s), "oracle_time_s": None, "reason": CRASH_PREFIX + reason,
+        "declared_found_s": None, "n_landmarks": None,
+        "first_pass_s": None, "declared": False, "declared_s": None,
+        "declared_position_m": None, "declared_error_m": None, "declared_sigma_m": None,
+        "declared_source_index": None, "declared_success": False, "false_declaration": False,
+        "path_length_m": None, "decision_ms_median": None, "decision_ms_p99": None,
+        "first_landmark_s": None, "bank": None,
+        "final_fingertip_distance_m": None, "min_sensor_distance_m": None,
+        "frontend_dropped": None, "ik_unreached": None, "source_m": None,
+        "range_calibration": None,
+        **grid_fields(spec),
+    }
+
+
+def grid_fields(spec) -> dict:
+    """What a row adds to the trial summary to say which grid cell and world it belongs to."""
+    return {"scenario": spec.scenario, "plume": spec.plume, "rl_model": spec.rl_model}
+
+
+def row_keys() -> tuple[str, ...]:
+    """Every key of a row, in report order (the crash row's keys)."""
+    from oio_slam.trial import TrialSpec
+
+    return tuple(crash_row(TrialSpec(), ""))
+
+
+def is_crash(row: dict) -> bool:
+    return str(row.get("reason") or "").startswith(CRASH_PREFIX)
+
+
+def job_key(algo: str, sensor: str, seed: int, scenario: str | None, plume: str | None,
+            time_limit_s: float | None, rl_model: str | None) -> tuple:
+    """What makes two trials the same trial (``--resume`` matches rows on it)."""
+    limit = None if time_limit_s is None else float(time_limit_s)
+    return (algo, sensor, int(seed), scenario, plume, limit, rl_model)
+
+
+def spec_key(spec) -> tuple:
+    return job_key(spec.algo, spec.sensor, spec.seed, spec.scenario, spec.plume, spec.time_limit_s,
+                   spec.rl_model)
+
+
+def row_key(row: dict) -> tuple:
+    return job_key(row["algo"], row["sensor"], row["seed"], row.get("scenario"), row.get("plume"),
+                   row.get("time_limit_s"), row.get("rl_model"))
+
+
+def run_job(spec) -> dict:
+    """Run one trial (a TrialSpec) in this process and return its row; never raises (a
+    failed trial is a row with its reason)."""
+    import time
+
+    from oio_slam.trial import run_sim_trial
+
+    t0 = time.perf_counter()
+    try:
+        row = run_sim_trial(spec)
+    except Exception as e:  # one broken trial must not take the grid down; it is reported
+        logger.exception("trial %s failed", spec)
+        return crash_row(spec, f"{type(e).__name__}: {e}", wall_s=time.perf_counter() - t0)
+    row.update(grid_fields(spec))
+    return row
+
+
+class RowLog:
+    """The grid's rows on disk (``trials.jsonl``): appended and flushed one trial at a time.
+
+    A line that does not parse (the last one, when the process died while writing it) is
+    skipped, counted in ``dropped`` and logged.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.dropped = 0
+
+    def exists(self) -> bool:
+        return self.path.is_file() and self.path.stat().st_size > 0
+
+    def append(self, row: dict) -> None:
+        line = json.dumps(row, allow_nan=False)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a", encoding="utf-8") as f:
+            f.write(line + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def read(self) -> list[dict]:
+        if not self.path.is_file():
+            return []
+        rows = []
+        self.dropped = 0
+        text = self.path.read_text(encoding="utf-8")
+        for n, line in enumerate(text.splitlines(), start=1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                row = None
+            if not isinstance(row, dict) or "algo" not in row:
+                self.dropped += 1
+                logger.warning("%s line %d is not a trial row (cut short?): skipped", self.path, n)
+                continue
+            rows.append(row)
+        if text and not text.endswith("\n"):
+            # a cut-short last line: end it so the next append starts a fresh line
+            with self.path.open("a", encoding="utf-8") as f:
+                f.write("\n")
+        return rows
+
+
+# ---- the grid --------------------------------------------------------------------------------
+def accepted_algos() -> tuple[str, ...]:
+    """The policies a trial accepts (the grid's default: all of them)."""
+    from oio_slam.trial import ALGOS
+
+    return tuple(ALGOS)
+
+
+def accepted_sensors() -> tuple[str, ...]:
+    from oio_slam.trial import SENSORS
+
+    return tuple(SENSORS)
+
+
+def packaged_scenarios() -> tuple[str, ...]:
+    """Names of the scenarios shipped in oio_slam/data/scenarios."""
+    root = resources.files("oio_slam") / "data" / "scenarios"
+    return tuple(sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml")))
+
+
+def _names(kind: str, names: Iterable[str], accepted: Sequence[str]) -> tuple[str, ...]:
+    items = tuple(names)
+    if not items:
+        raise ConfigError(f"--{kind} is empty; choose from {','.join(accepted)}")
+    bad = [s for s in items if s not in accepted]
+    if bad:
+        raise ConfigError(f"unknown {kind} {','.join(bad)}; choose from {','.join(accepted)}")
+    if len(set(items)) != len(items):
+        raise ConfigError(f"--{kind} names one twice: {','.join(items)}")
+    return items
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GridSpec:
+    """What a grid runs.
+
+    algos / sensors: policy and sensor names (every cell runs the same seeds). trials: per
+    cell (>= 1). seed: the first trial seed (>= 0); a cell's trials are seed .. seed+trials-1.
+    scenario: packaged scenario name or TOML path. plume: external ``module:factory`` or None
+    (the scenario's built-in plume). rl_model: trained RL table (.npz) for ``rl``, or None
+    (trained in memory). time_limit_s: override of the scenario's limit [s], or None.
+    task: "seek" ("map" is not implemented yet).
+    """
+
+    algos: tuple[str, ...]
+    sensors: tuple[str, ...]
+    trials: int = 20
+    seed: int = 0
+    scenario: str = PAPER_SCENARIO
+    plume: str | None = None
+    rl_model: str | None = None
+    time_limit_s: float | None = None
+    task: str = "seek"
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise ConfigError(f"unknown --task {self.task!r}; choose from {', '.join(TASKS)}")
+        if self.task != "seek":
+            raise ConfigError(f"--task {self.task} is not implemented yet; bench runs --task seek")
+        if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
+            raise ConfigError(f"--trials must be an integer >= 1, got {self.trials!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"--seed must be an integer >= 0, got {self.seed!r}")
+        limit = self.time_limit_s
+        if limit is not None and not (math.isfinite(limit) and limit > 0):
+            raise ConfigError(f"--time-limit must be a positive number of seconds, got {limit!r}")
+        if not self.scenario:
+            raise ConfigError("--scenario is empty; give a packaged scenario name or a TOML path")
+        object.__setattr__(self, "algos", _names("algos", self.algos, accepted_algos()))
+        object.__setattr__(self, "sensors", _names("sensors", self.sensors, accepted_sensors()))
 
 
 @dataclass(frozen=True, slots=True)
-class TrialJob:
-    algo: str
-    sensor: str
-    seed: int
-    plume: str | None = None
-    rl_model: str | None = None
-    scenario: str | None = None
-    time_limit_s: float | None = None
+class GridSetup:
+    """A checked grid: its spec, the loaded scenario and the resolved protocol.
+
+    time_limit_s / success_radius_m: what every trial runs [s, m]. scenario_label: the
+    scenario as the report names it (packaged name, or path and its name).
+    """
+
+    grid: GridSpec
+    scenario: object  # oio_slam.sim.scenario.Scenario
+    time_limit_s: float
+    success_radius_m: float
+    scenario_label: str
+
+    @property
+    def paper_applies(self) -> bool:
+        """The paper's figures compare only with its own setup (packaged default, its plume)."""
+        return self.grid.scenario == PAPER_SCENARIO and self.grid.plume is None
+
+    @property
+    def plume_label(self) -> str:
+        if self.grid.plume is not None:
+            return f"external plume {self.grid.plume}"
+        return f"built-in {self.scenario.plume_model} plume"
+
+    def jobs(self) -> list:
+        """Every trial of the grid as a TrialSpec, cell by cell, seeds in order (the same seeds
+        in every cell: cells differ by policy and sensor, not by the luck of the draw)."""
+        from oio_slam.trial import TrialSpec
+
+        g = self.grid
+        return [TrialSpec(algo=a, sensor=s, seed=g.seed + i, scenario=g.scenario, plume=g.plume,
+                          rl_model=g.rl_model, time_limit_s=self.time_limit_s,
+                          success_radius_m=self.success_radius_m)
+                for a in g.algos for s in g.sensors for i in range(g.trials)]
 
 
-def run_job(job: TrialJob) -> dict:
-    """Run one trial in this process; never raises (a failed trial is a row with its reason)."""
-    from oio_slam.trial import TrialSpec, run_sim_trial
+def prepare_grid(grid: GridSpec) -> GridSetup:
+    """Check everything a grid needs before any trial is spawned: load the scenario, import
+    and probe an external plume once (its factory at the first seed, queried at t = 0), check
+    the RL model file. Raises ConfigError / PlumeError naming the problem."""
+    from oio_slam.sim.scenario import load_scenario
 
-    try:
-        return run_sim_trial(TrialSpec(algo=job.algo, sensor=job.sensor, seed=job.seed, plume=job.plume,
-                                       rl_model=job.rl_model, scenario=job.scenario,
-                                       time_limit_s=job.time_limit_s))
-    except Exception as e:  # one broken trial must not take the grid down; it is reported
-        logger.exception("trial %s failed", job)
-        return {"algo": job.algo, "sensor": job.sensor, "seed": job.seed, "success": False,
-                "time_to_localize_s": None, "time_limit_s": None, "success_radius_m": None,
-                "final_distance_m": None, "landmark_error_m": None, "landmark_sigma_m": None,
-                "n_steps": 0, "wall_s": 0.0, "oracle_time_s": None, "first_pass_s": None, "declared": False,
-                "declared_s": None, "declared_position_m": None, "declared_error_m": None,
-                "declared_sigma_m": None, "declared_source_index": None, "declared_success": False,
-                "false_declaration": False, "path_length_m": None, "decision_ms_median": None,
-                "decision_ms_p99": None, "first_landmark_s": None, "range_calibration": None, "bank": [],
-                "reason": f"crashed: {type(e).__name__}: {e}"}
+    scenario = load_scenario(grid.scenario)
+    if grid.plume is not None:
+        from oio_slam.sim.loader import load_plume_factory
 
-
-def make_jobs(algos: Iterable[str], sensors: Iterable[str], trials: int, seed0: int = 0,
-              plume: str | None = None, rl_model: str | None = None,
-              scenario: str | None = None) -> list[TrialJob]:
-    if trials < 1:
-        raise ConfigError(f"--trials must be >= 1, got {trials}")
-    # the same seeds in every cell: cells differ by policy and sensor, not by luck of the draw
-    return [TrialJob(a, s, seed0 + i, plume, rl_model, scenario) for a in algos for s in sensors for i in range(trials)]
+        load_plume_factory(grid.plume, grid.seed)
+    if grid.rl_model is not None and not Path(grid.rl_model).is_file():
+        raise ConfigError(f"--rl-model {grid.rl_model} does not exist; "
+                          "train one with `oio-slam train`")
+    proto = scenario.protocol
+    time_limit = float(grid.time_limit_s if grid.time_limit_s is not None else proto.time_limit_s)
+    path = Path(grid.scenario)
+    is_file = path.suffix == ".toml" or path.exists()  # as load_scenario decides
+    label = f"{grid.scenario} ({scenario.name})" if is_file else grid.scenario
+    return GridSetup(grid, scenario, time_limit, float(proto.success_radius_m), label)
 
 
-def run_jobs(jobs: list[TrialJob], *, workers: int | None = None, scheduler: str | None = None,
-             progress: Callable[[int, int], None] | None = None) -> list[dict]:
-    """Run jobs locally (processes) or on a Dask cluster at ``scheduler``; keeps job order."""
+def run_jobs(jobs: list, *, workers: int | None = None, scheduler: str | None = None,
+             on_row: Callable[[int, dict], None] | None = None) -> list[dict]:
+    """Run trials (TrialSpecs) locally in processes or on a Dask cluster at ``scheduler``.
+
+    on_row(index, row) is called here, in this process, as each trial finishes (any order);
+    the returned list keeps job order.
+    """
     results: list[dict | None] = [None] * len(jobs)
-    done = 0
-    if scheduler:
-        try:
-            from distributed import Client, as_completed
-        except ImportError as e:  # pragma: no cover - dask is a core dependency
-            raise ConfigError("--scheduler needs dask.distributed: pip install 'dask[distributed]'") from e
-        try:
-            client = Client(scheduler, timeout="5s")
-        except OSError as e:
-            raise ConfigError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from e
-        try:
-            futures = {client.submit(run_job, j, pure=False): i for i, j in enumerate(jobs)}
-            for fut in as_completed(futures):
-                results[futures[fut]] = fut.result()
-                done += 1
-                if progress:
-                    progress(done, len(jobs))
-        finally:
-            client.close()
-        return results  # type: ignore[return-value]
-    workers = workers or min(len(jobs), os.cpu_count() or 1)
-    if workers <= 1:
-        for i, j in enumerate(jobs):
-            results[i] = run_job(j)
-            if progress:
-                progress(i + 1, len(jobs))
-        return results  # type: ignore[return-value]
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futs = {pool.submit(run_job, j): i for i, j in enumerate(jobs)}
-        from concurrent.futures import as_completed as cf_completed
 
-        for fut in cf_completed(futs):
-            results[futs[fut]] = fut.result()
-            done += 1
-            if progress:
-                progress(done, len(jobs))
+    def finished(i: int, row: dict) -> None:
+        results[i] = row
+        if on_row is not None:
+            on_row(i, row)
+
+    if not jobs:
+        return []
+    if scheduler:
+        _run_dask(jobs, scheduler, finished)
+    else:
+        if workers is not None and workers < 1:
+            raise ConfigError(f"--workers must be >= 1, got {workers}")
+        workers = workers or min(len(jobs), os.cpu_count() or 1)
+        if workers <= 1:
+            for i, j in enumerate(jobs):
+                finished(i, run_job(j))
+        else:
+            _run_pool(jobs, workers, finished)
     return results  # type: ignore[return-value]
 
 
-def summarise(trials: list[dict]) -> dict:
-    """Per (algo, sensor) cell: n, success rate, mean/std/median time to localise (successful
-    trials), mean landmark error, mean oracle time, and the paper's figures."""
+def _run_pool(jobs: list, workers: int, finished: Callable[[int, dict], None]) -> None:
+    from concurrent.futures import as_completed
+
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)))
+    try:
+        futs = {pool.submit(run_job, j): i for i, j in enumerate(jobs)}
+        for fut in as_completed(futs):
+            finished(futs[fut], fut.result())
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)  # interrupted: queued trials never start
+        raise
+    pool.shutdown(wait=True)
+
+
+def _run_dask(jobs: list, scheduler: str, finished: Callable[[int, dict], None]) -> None:
+    try:
+        from distributed import Client, as_completed
+    except ImportError as e:  # pragma: no cover - dask is a core dependency
+        raise ConfigError("--scheduler needs dask.distributed: "
+                          "pip install 'dask[distributed]'") from e
+    try:
+        client = Client(scheduler, timeout="5s")
+    except OSError as e:
+        raise ConfigError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from e
+    try:
+        futures = {client.submit(run_job, j, pure=False): i for i, j in enumerate(jobs)}
+        for fut in as_completed(futures):
+            finished(futures[fut], fut.result())
+    finally:
+        client.close()
+
+
+@dataclass(frozen=True, slots=True)
+class GridResult:
+    """A finished grid: its rows in job order, the summary, the files written, how many
+    trials ran now, were taken from an earlier run (--resume) or crashed, and how many lines
+    of the rows file were not rows (cut short) and were skipped."""
+
+    trials: list[dict]
+    summary: dict
+    paths: list[Path]
+    n_run: int
+    n_reused: int
+    n_crashed: int = 0
+    n_dropped: int = 0
+
+
+def run_grid(setup: GridSetup, out: Path, *, workers: int | None = None,
+             scheduler: str | None = None, resume: bool = False,
+             progress: Callable[[int, int], None] | None = None) -> GridResult:
+    """Run (or with ``resume`` continue) a checked grid, appending each finished trial to
+    ``out/trials.jsonl``, then build results.json, results.csv, summary.md and the plots
+    from that file. progress(done, total) counts trials, those taken from the file included.
+    """
+    log = RowLog(out / ROWS_FILE)
+    jobs = setup.jobs()
+    if log.exists() and not resume:
+        raise ConfigError(f"{log.path} holds trials of an earlier grid: pass --resume to "
+                          "continue it, or choose another --out")
+    finished = {row_key(r) for r in log.read() if not is_crash(r)} if resume else set()
+    todo = [j for j in jobs if spec_key(j) not in finished]
+    n_reused = len(jobs) - len(todo)
+    if resume:
+        logger.info("resume: %d of %d trials already in %s, %d to run", n_reused, len(jobs),
+                    log.path, len(todo))
+    done = n_reused
+    if progress is not None:
+        progress(done, len(jobs))
+
+    def on_row(_i: int, row: dict) -> None:
+        nonlocal done
+        log.append(row)
+        done += 1
+        if progress is not None:
+            progress(done, len(jobs))
+
+    try:
+        run_jobs(todo, workers=workers, scheduler=scheduler, on_row=on_row)
+    except KeyboardInterrupt:
+        logger.warning("interrupted: %d of %d trials are saved in %s; rerun with --resume to "
+                       "finish", done, len(jobs), log.path)
+        raise
+    latest = {row_key(r): r for r in log.read()}
+    missing = [j for j in jobs if spec_key(j) not in latest]
+    if missing:  # pragma: no cover - every job appended a row above
+        raise OioSlamError(f"{len(missing)} trials have no row in {log.path}; rerun with --resume")
+    trials = [latest[spec_key(j)] for j in jobs]
+    summary = summarise(trials, setup)
+    paths = [log.path, *write_outputs(out, trials, summary)]
+    return GridResult(trials, summary, paths, n_run=len(todo), n_reused=n_reused,
+                      n_crashed=sum(is_crash(t) for t in trials), n_dropped=log.dropped)
+
+
+# ---- statistics ------------------------------------------------------------------------------
+def wilson_interval(k: int, n: int, z: float = _Z95) -> tuple[float, float] | None:
+    """Wilson score interval of a binomial proportion k/n (95 % by default); None if n = 0."""
+    if n <= 0:
+        return None
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4.0 * n * n)) / denom
+    lo = 0.0 if k <= 0 else max(0.0, centre - half)
+    hi = 1.0 if k >= n else min(1.0, centre + half)
+    return lo, hi
+
+
+def _values(rows: list[dict], key: str) -> np.ndarray:
+    return np.array([r[key] for r in rows if r.get(key) is not None], dtype=float)
+
+
+def _stat(a: np.ndarray, fn) -> float | None:
+    return float(fn(a)) if a.size else None
+
+
+def _std(a: np.ndarray) -> float | None:
+    return float(a.std(ddof=1)) if a.size > 1 else None
+
+
+def summarise_cell(rows: list[dict], paper: tuple[float, float] | None) -> dict:
+    """The report of one (algo, sensor) cell. Rates are over all its trials (a crashed trial
+    counts as unsuccessful); times are over the trials that achieved them."""
+    n = len(rows)
+    ran = [r for r in rows if not is_crash(r)]
+    declared = [r for r in ran if r.get("declared")]
+    good = [r for r in declared if r.get("declared_success")]
+    first = [r for r in ran if r.get("success")]
+    n_false = sum(bool(r.get("false_declaration")) for r in ran)
+    t_declare = _values(good, "declared_s")
+    t_first = _values(first, "first_pass_s")
+    ci = wilson_interval(len(good), n)
+    ci_first = wilson_interval(len(first), n)
+    return {
+        "algo": rows[0]["algo"], "sensor": rows[0]["sensor"], "n": n, "n_crashed": n - len(ran),
+        "declared_success_n": len(good),
+        "declared_success_rate": len(good) / n if n else None,
+        "declared_success_ci95": None if ci is None else list(ci),
+        "declared_n": len(declared),
+        "false_declarations": n_false,
+        "false_declaration_rate": n_false / n if n else None,
+        "declare_time_mean_s": _stat(t_declare, np.mean),
+        "declare_time_std_s": _std(t_declare),
+        "declare_time_median_s": _stat(t_declare, np.median),
+        "declared_error_median_m": _stat(_values(declared, "declared_error_m"), np.median),
+        "first_pass_success_n": len(first),
+        "first_pass_success_rate": len(first) / n if n else None,
+        "first_pass_success_ci95": None if ci_first is None else list(ci_first),
+        "first_pass_time_mean_s": _stat(t_first, np.mean),
+        "first_pass_time_std_s": _std(t_first),
+        "first_pass_time_median_s": _stat(t_first, np.median),
+        "path_length_median_m": _stat(_values(ran, "path_length_m"), np.median),
+        "decision_ms_median": _stat(_values(ran, "decision_ms_median"), np.median),
+        "decision_ms_p99_max": _stat(_values(ran, "decision_ms_p99"), np.max),
+        "landmark_error_median_m": _stat(_values(ran, "landmark_error_m"), np.median),
+        "oracle_time_mean_s": _stat(_values(ran, "oracle_time_s"), np.mean),
+        "paper_time_mean_s": None if paper is None else paper[0],
+        "paper_time_std_s": None if paper is None else paper[1],
+    }
+
+
+def summarise(trials: list[dict], setup: GridSetup) -> dict:
+    """The grid's summary: its setup (scenario, plume, protocol, n per cell) and one report
+    per (algo, sensor) cell, cells in grid order."""
     cells: dict[str, dict] = {}
-    keys = sorted({(t["algo"], t["sensor"]) for t in trials})
-    for algo, sensor in keys:
-        rows = [t for t in trials if t["algo"] == algo and t["sensor"] == sensor]
-        times = np.array([t["time_to_localize_s"] for t in rows if t["success"]], dtype=float)
-        lm = np.array([t["landmark_error_m"] for t in rows if t.get("landmark_error_m") is not None], dtype=float)
-        oracle = np.array([t["oracle_time_s"] for t in rows if t.get("oracle_time_s") is not None], dtype=float)
-        paper = PAPER_RESULTS.get((algo, sensor))
-        cells[f"{algo}/{sensor}"] = {
-            "algo": algo, "sensor": sensor, "n": len(rows),
-            "success_rate": float(np.mean([t["success"] for t in rows])),
-            "time_mean_s": float(times.mean()) if times.size else None,
-            "time_std_s": float(times.std(ddof=1)) if times.size > 1 else None,
-            "time_median_s": float(np.median(times)) if times.size else None,
-            "landmark_error_mean_m": float(lm.mean()) if lm.size else None,
-            "oracle_time_mean_s": float(oracle.mean()) if oracle.size else None,
-            "paper_time_mean_s": paper[0] if paper else None,
-            "paper_time_std_s": paper[1] if paper else None,
-        }
-    return {"cells": cells}
+    for algo in setup.grid.algos:
+        for sensor in setup.grid.sensors:
+            rows = [t for t in trials if t["algo"] == algo and t["sensor"] == sensor]
+            if not rows:
+                continue
+            paper = PAPER_RESULTS.get((algo, sensor)) if setup.paper_applies else None
+            cells[f"{algo}/{sensor}"] = summarise_cell(rows, paper)
+    ns = sorted({c["n"] for c in cells.values()})
+    return {
+        "scenario": setup.grid.scenario, "scenario_label": setup.scenario_label,
+        "plume": setup.grid.plume, "plume_label": setup.plume_label, "task": setup.grid.task,
+        "time_limit_s": setup.time_limit_s, "success_radius_m": setup.success_radius_m,
+        "first_seed": setup.grid.seed, "trials_per_cell": ns[0] if len(ns) == 1 else ns,
+        "n_trials": len(trials), "n_crashed": sum(is_crash(t) for t in trials),
+        "paper_compared": setup.paper_applies, "setup": setup_text(setup),
+        "cells": cells,
+    }
 
 
-def _fmt(v, spec=".1f") -> str:
+# ---- report ----------------------------------------------------------------------------------
+def _range_text(r: Sequence[float], unit: str, spec: str = ".2f") -> str:
+    lo, hi = float(r[0]), float(r[1])
+    return f"{lo:{spec}} {unit}" if lo == hi else f"{lo:{spec}}..{hi:{spec}} {unit}"
+
+
+def setup_text(setup: GridSetup) -> str:
+    """One paragraph saying what every trial of the grid ran, read from the scenario."""
+    sc = setup.scenario
+    proto = sc.protocol
+    parts = [f"scenario {setup.scenario_label}, simulated SO-101 (example-robot-data URDF)"]
+    if setup.grid.plume is not None:
+        parts.append(f"world from the external plume {setup.grid.plume} (factory(seed); its first "
+                     "source is the target; the scenario's source placement and plume model are "
+                     "not used)")
+    else:
+        wind = sc.puff.wind_mps if sc.plume_model == "puff" else sc.steady.wind_mps
+        target = sc.sources[0]
+        wind_text = ", ".join(f"{w:g}" for w in wind)
+        parts.append(f"built-in {sc.plume_model} plume, mean wind ({wind_text}) m/s")
+        parts.append(f"target drawn per seed at {_range_text(target.radius_m, 'm')} from the pan "
+                     f"axis, azimuth {_range_text(target.azimuth_rad, 'rad')}, height "
+                     f"{_range_text(target.z_m, 'm')}")
+        if len(sc.sources) > 1:
+            parts.append(f"{len(sc.sources) - 1} distractor source(s)")
+    parts.append(f"{proto.preroll_s:g} s of plume development before tracking")
+    parts.append(f"{setup.time_limit_s:g} s limit")
+    parts.append(f"success radius {setup.success_radius_m * 100:g} cm")
+    parts.append(f"{sc.nose.sensing_period_s:g} s per sensing action")
+    text = "Setup: " + "; ".join(parts) + "."
+    text += (" A trial runs until the policy declares the source or the time limit. Declared "
+             "success: the declared position and a sensor both within the success radius of the "
+             "target, before the limit; a declaration that misses is a false declaration. First "
+             "pass (the paper's metric): a sensor within the success radius at any time.")
+    if setup.paper_applies:
+        text += (" The paper's first-pass figures are from 5 trials per cell on a real arm in a "
+                 "real room; ours are from the simulator, so compare trends, not seconds.")
+    return text
+
+
+def _fmt(v, spec: str = ".1f") -> str:
     return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
+def _pct(rate, ci) -> str:
+    if rate is None:
+        return "-"
+    return f"{rate * 100:.0f}% [{ci[0] * 100:.0f}, {ci[1] * 100:.0f}]"
+
+
+def _mean_std(mean, std) -> str:
+    if mean is None:
+        return "-"
+    return f"{mean:.1f}" if std is None else f"{mean:.1f} +- {std:.1f}"
+
+
+def title_text(summary: dict) -> str:
+    n = summary["trials_per_cell"]
+    return (f"scenario {summary['scenario_label']}, {summary['plume_label']}, "
+            f"{summary['time_limit_s']:g} s limit, n = {n} per cell")
+
+
+def summary_markdown(trials: list[dict], summary: dict) -> str:
+    paper = summary["paper_compared"]
+    head = ["algo", "sensor", "n", "declared success [95% CI]", "false decl. (rate)",
+            "time to declare mean +- std (median) s", "declared err median (m)",
+            "first pass success", "first pass mean +- std (s)"]
+    if paper:
+        head.append("paper first pass mean +- std (s)")
+    head += ["path median (m)", "decision ms median / max p99", "oracle (s)"]
+    lines = [f"# oio_slam experiment grid: {title_text(summary)}", "", summary["setup"], "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for c in summary["cells"].values():
+        n_crash = f" ({c['n_crashed']} crashed)" if c["n_crashed"] else ""
+        declare = _mean_std(c["declare_time_mean_s"], c["declare_time_std_s"])
+        if c["declare_time_median_s"] is not None:
+            declare += f" ({c['declare_time_median_s']:.1f})"
+        row = [c["algo"], c["sensor"], f"{c['n']}{n_crash}",
+               _pct(c["declared_success_rate"], c["declared_success_ci95"]),
+               f"{c['false_declarations']} ({_fmt(c['false_declaration_rate'] * 100, '.0f')}%)",
+               declare, _fmt(c["declared_error_median_m"], ".3f"),
+               _pct(c["first_pass_success_rate"], c["first_pass_success_ci95"]),
+               _mean_std(c["first_pass_time_mean_s"], c["first_pass_time_std_s"])]
+        if paper:
+            row.append(_mean_std(c["paper_time_mean_s"], c["paper_time_std_s"]))
+        row += [_fmt(c["path_length_median_m"], ".2f"),
+                f"{_fmt(c['decision_ms_median'], '.2f')} / {_fmt(c['decision_ms_p99_max'], '.2f')}",
+                _fmt(c["oracle_time_mean_s"])]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", ("Rates are over all n trials of a cell (a crashed trial counts as "
+                   "unsuccessful); times are over the trials that achieved them; decision time "
+                   "is estimator plus policy per action (median of the trials' medians, largest "
+                   "of their 99th percentiles), wall time on the machine that ran the grid.")]
+    crashed = [t for t in trials if is_crash(t)]
+    if crashed:
+        lines += ["", "## Crashed trials", ""]
+        lines += [f"- {t['algo']}/{t['sensor']} seed {t['seed']}: {t['reason']}" for t in crashed]
+    missed = [t for t in trials if not t.get("declared_success") and not is_crash(t)]
+    if missed:
+        lines += ["", "## Trials without a declared success", ""]
+        for t in missed:
+            line = f"- {t['algo']}/{t['sensor']} seed {t['seed']}: {t.get('reason', '')}"
+            if t.get("false_declaration") and t.get("declared_error_m") is not None:
+                line += f" (false declaration, error {t['declared_error_m']:.3f} m)"
+            lines.append(line)
+    return "\n".join(lines) + "\n"
+
+
+def _csv_value(v):
+    if isinstance(v, (list, tuple, dict)):
+        return json.dumps(v)
+    return v
+
+
 def write_outputs(out: Path, trials: list[dict], summary: dict) -> list[Path]:
+    """results.json, results.csv (every row key but the landmark bank), summary.md, plots."""
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     p = out / "results.json"
-    p.write_text(json.dumps({"trials": trials, "summary": summary}, indent=2, allow_nan=False))
+    text = json.dumps({"trials": trials, "summary": summary}, indent=2, allow_nan=False)
+    p.write_text(text + "\n")
     paths.append(p)
     p = out / "results.csv"
-    cols = list(SUMMARY_KEYS) + ["reason"]
+    cols = [k for k in row_keys() if k != "bank"]
     with p.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
         for t in trials:
-            w.writerow({k: t.get(k) for k in cols})
+            w.writerow({k: _csv_value(t.get(k)) for k in cols})
     paths.append(p)
-    lines = [
-        "# oio_slam experiment grid", "",
-        "Setup: simulated SO-101 (example-robot-data URDF), puff plume, source where the arm must turn at "
-        "least 180 deg about the base (scaled to the SO-101's ~0.5 m reach: the paper's source stood 2 m "
-        "from a larger arm's shoulder), 60 s limit, success when a sensor is within 10 cm, 1.0 s per "
-        "sensing action, joints at 10 deg/s. The paper's figures are from 5 trials per cell on a real "
-        "arm in a real room; ours are from the simulator, so compare trends, not seconds.", "",
-        "| algo | sensor | n | success | time mean (s) | time std (s) | median (s) | oracle (s) | landmark err (m) | paper mean +- std (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for c in summary["cells"].values():
-        paper = "-" if c["paper_time_mean_s"] is None else f"{c['paper_time_mean_s']:.1f} +- {c['paper_time_std_s']:.1f}"
-        lines.append(f"| {c['algo']} | {c['sensor']} | {c['n']} | {c['success_rate'] * 100:.0f}% | {_fmt(c['time_mean_s'])} | "
-                     f"{_fmt(c['time_std_s'])} | {_fmt(c['time_median_s'])} | {_fmt(c['oracle_time_mean_s'])} | "
-                     f"{_fmt(c['landmark_error_mean_m'], '.3f')} | {paper} |")
-    failures = [t for t in trials if not t["success"]]
-    if failures:
-        lines += ["", "## Unsuccessful trials", ""]
-        lines += [f"- {t['algo']}/{t['sensor']} seed {t['seed']}: {t.get('reason', '')}" for t in failures]
     p = out / "summary.md"
-    p.write_text("\n".join(lines) + "\n")
+    p.write_text(summary_markdown(trials, summary))
     paths.append(p)
     paths += _plots(out, trials, summary)
     return paths
+
+
+# ---- plots -----------------------------------------------------------------------------------
+_SENSOR_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple")
+
+
+def _cell_positions(cells: list[dict]) -> tuple[list[float], list[float], list[str]]:
+    """x of each cell (algos grouped, a gap between algos), algo tick positions and labels."""
+    xs, ticks, labels = [], [], []
+    x = 0.0
+    algos = list(dict.fromkeys(c["algo"] for c in cells))
+    for algo in algos:
+        group = [c for c in cells if c["algo"] == algo]
+        start = x
+        for _ in group:
+            xs.append(x)
+            x += 1.0
+        ticks.append((start + x - 1.0) / 2)
+        labels.append(algo)
+        x += 0.6
+    return xs, ticks, labels
+
+
+def _legend_outside(ax) -> None:
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
 
 
 def _plots(out: Path, trials: list[dict], summary: dict) -> list[Path]:
@@ -200,57 +696,143 @@ def _plots(out: Path, trials: list[dict], summary: dict) -> list[Path]:
     import matplotlib.pyplot as plt
 
     cells = list(summary["cells"].values())
-    labels = [f"{c['algo']}\n{c['sensor']}" for c in cells]
-    data = [[t["time_to_localize_s"] for t in trials if t["algo"] == c["algo"] and t["sensor"] == c["sensor"]
-             and t["success"]] for c in cells]
-    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(cells)), 4))
-    ax.boxplot([d if d else [math.nan] for d in data], tick_labels=labels)
-    for i, c in enumerate(cells, start=1):
-        if c["paper_time_mean_s"] is not None:
-            ax.errorbar(i + 0.25, c["paper_time_mean_s"], yerr=c["paper_time_std_s"], fmt="rs", ms=4,
-                        label="paper (real arm)" if i == 1 else None)
-        if c["oracle_time_mean_s"] is not None:
-            ax.plot(i, c["oracle_time_mean_s"], "g_", ms=18, label="oracle" if i == 1 else None)
-    ax.set_ylabel("time to localise [s] (successful trials)")
-    ax.set_title("time to bring a sensor within 10 cm of the source")
-    ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    p1 = out / "time_to_localize.png"
-    fig.savefig(p1, dpi=120)
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(cells)), 3.5))
-    ax.bar(range(len(cells)), [c["success_rate"] * 100 for c in cells])
-    ax.set_xticks(range(len(cells)), labels)
-    ax.set_ylabel("success rate [%]")
+    sensors = list(dict.fromkeys(c["sensor"] for c in cells))
+    colour = {s: _SENSOR_COLOURS[i % len(_SENSOR_COLOURS)] for i, s in enumerate(sensors)}
+    xs, ticks, labels = _cell_positions(cells)
+    width = max(7.0, 0.8 * len(cells) + 4.5)
+    title = title_text(summary)
+    paths = []
+
+    # success rates with 95 % Wilson intervals: declared success (solid), first pass (hatched)
+    fig, ax = plt.subplots(figsize=(width, 4.2))
+    seen: set[str] = set()
+    for x, c in zip(xs, cells):
+        bars = ((-0.2, c["declared_success_rate"], c["declared_success_ci95"], None,
+                 "declared success"),
+                (0.2, c["first_pass_success_rate"], c["first_pass_success_ci95"], "//",
+                 "first pass"))
+        for dx, rate, ci, hatch, what in bars:
+            label = f"{what}, {c['sensor']}"
+            yerr = [[max(rate - ci[0], 0.0) * 100], [max(ci[1] - rate, 0.0) * 100]]
+            ax.bar(x + dx, rate * 100, width=0.38, color=colour[c["sensor"]], hatch=hatch,
+                   alpha=1.0 if hatch is None else 0.45, edgecolor="black", linewidth=0.5,
+                   label=None if label in seen else label)
+            ax.errorbar(x + dx, rate * 100, yerr=yerr, fmt="none", ecolor="black", capsize=3, lw=1)
+            seen.add(label)
+    ax.set_xticks(ticks, labels)
+    ax.set_ylabel("success rate [%] (95 % Wilson interval)")
     ax.set_ylim(0, 105)
+    ax.set_title(f"success\n{title}", fontsize=9)
+    _legend_outside(ax)
     fig.tight_layout()
-    p2 = out / "success_rate.png"
-    fig.savefig(p2, dpi=120)
+    p = out / "success_rate.png"
+    fig.savefig(p, dpi=120)
     plt.close(fig)
-    return [p1, p2]
+    paths.append(p)
+
+    for key, cell_key, fname, ylabel, what, none in (
+            ("declared_s", "declared_success", "time_to_declare.png",
+             "time to declare [s] (declared successes)", "time to declare", "no declared success"),
+            ("first_pass_s", "success", "first_pass.png",
+             "first pass [s] (trials with a first pass)", "first pass (the paper's metric)",
+             "no first pass")):
+        fig, ax = plt.subplots(figsize=(width, 4.2))
+        data = [[t[key] for t in trials if t["algo"] == c["algo"] and t["sensor"] == c["sensor"]
+                 and t.get(cell_key) and t.get(key) is not None] for c in cells]
+        for s in sensors:
+            idx = [i for i, c in enumerate(cells) if c["sensor"] == s and data[i]]
+            if idx:
+                bp = ax.boxplot([data[i] for i in idx], positions=[xs[i] for i in idx], widths=0.6,
+                                patch_artist=True, manage_ticks=False,
+                                medianprops={"color": "black"})
+                for box in bp["boxes"]:
+                    box.set(facecolor=colour[s], alpha=0.6)
+                ax.plot([], [], "s", color=colour[s], alpha=0.6, label=s)
+        for x, d in zip(xs, data):
+            ax.text(x, 1.01, f"n={len(d)}", transform=ax.get_xaxis_transform(), ha="center",
+                    va="bottom", fontsize=7)
+        if key == "first_pass_s" and summary["paper_compared"]:
+            first = True
+            for x, c in zip(xs, cells):
+                if c["paper_time_mean_s"] is not None:
+                    ax.errorbar(x + 0.38, c["paper_time_mean_s"], yerr=c["paper_time_std_s"],
+                                fmt="rs", ms=4, capsize=2,
+                                label="paper (real arm, n=5)" if first else None)
+                    first = False
+        oracle_label = True
+        for x, c in zip(xs, cells):
+            if c["oracle_time_mean_s"] is not None:
+                ax.plot([x - 0.3, x + 0.3], [c["oracle_time_mean_s"]] * 2, "g-", lw=1,
+                        label="oracle (knows the source)" if oracle_label else None)
+                oracle_label = False
+        if not any(data):
+            ax.text(0.5, 0.5, none, transform=ax.transAxes,
+                    ha="center", va="center")
+        ax.set_xticks(ticks, labels)
+        ax.set_xlim(min(xs) - 0.8, max(xs) + 0.8)
+        ax.set_ylim(0, summary["time_limit_s"] * 1.05)
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{what}\n{title}", fontsize=9, pad=14)
+        if ax.get_legend_handles_labels()[0]:
+            _legend_outside(ax)
+        fig.tight_layout()
+        p = out / fname
+        fig.savefig(p, dpi=120)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
+# ---- command ---------------------------------------------------------------------------------
+def _split(text: str | Sequence[str] | None) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    if isinstance(text, str):
+        return tuple(s.strip() for s in text.split(",") if s.strip())
+    return tuple(text)
+
+
+def grid_from_args(args) -> GridSpec:
+    """The GridSpec an ``oio-slam bench`` command line asks for."""
+    algos = _split(args.algos)
+    sensors = _split(args.sensors)
+    return GridSpec(algos=accepted_algos() if algos is None else algos,
+                    sensors=accepted_sensors() if sensors is None else sensors,
+                    trials=args.trials, seed=args.seed,
+                    scenario=PAPER_SCENARIO if args.scenario is None else str(args.scenario),
+                    plume=args.plume,
+                    rl_model=None if args.rl_model is None else str(args.rl_model),
+                    time_limit_s=args.time_limit, task=args.task)
 
 
 def bench_command(args) -> dict:
+    """``oio-slam bench``: check the grid, run it with a progress bar, print summary.md.
+
+    Raises OioSlamError after writing the outputs when trials crashed (exit status 1)."""
     from tqdm import tqdm
 
-    jobs = make_jobs(args.algos, args.sensors, args.trials, args.seed, args.plume,
-                     None if args.rl_model is None else str(args.rl_model),
-                     None if args.scenario is None else str(args.scenario))
-    bar = tqdm(total=len(jobs), desc="trials", unit="trial", disable=None)
+    setup = prepare_grid(grid_from_args(args))
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    bar = tqdm(total=len(setup.jobs()), desc="trials", unit="trial", disable=None)
 
     def progress(done: int, total: int) -> None:
         bar.n = done
         bar.refresh()
 
     try:
-        trials = run_jobs(jobs, workers=args.workers, scheduler=args.scheduler, progress=progress)
+        result = run_grid(setup, args.out, workers=args.workers, scheduler=args.scheduler,
+                          resume=args.resume, progress=progress)
     finally:
         bar.close()
-    summary = summarise(trials)
-    paths = write_outputs(args.out, trials, summary)
     print((args.out / "summary.md").read_text())
-    print("wrote " + ", ".join(str(p) for p in paths))
-    return summary
+    print("wrote " + ", ".join(str(p) for p in result.paths))
+    if result.n_crashed:
+        raise OioSlamError(f"{result.n_crashed} of {len(result.trials)} trials crashed (reasons in "
+                           f"{args.out / 'summary.md'}); fix the cause and rerun with --resume")
+    return result.summary
 
 
-__all__ = ["PAPER_RESULTS", "TrialJob", "bench_command", "make_jobs", "run_jobs", "summarise", "write_outputs"]
+__all__ = ["PAPER_RESULTS", "GridResult", "GridSetup", "GridSpec", "RowLog", "accepted_algos",
+           "bench_command", "crash_row", "prepare_grid", "run_grid", "run_job", "run_jobs",
+           "summarise", "wilson_interval", "write_outputs"]
