@@ -271,8 +271,10 @@ class GridSetup:
 
     @property
     def paper_applies(self) -> bool:
-        """The paper's figures compare only with its own setup (packaged default, its plume)."""
-        return self.grid.scenario == PAPER_SCENARIO and self.grid.plume is None
+        """The paper's figures compare only with its own setup: the packaged default scenario
+        with its plume and its time limit."""
+        return (self.grid.scenario == PAPER_SCENARIO and self.grid.plume is None
+                and self.time_limit_s == self.scenario.protocol.time_limit_s)
 
     @property
     def plume_label(self) -> str:
@@ -346,16 +348,32 @@ def run_jobs(jobs: list, *, workers: int | None = None, scheduler: str | None = 
 
 def _run_pool(jobs: list, workers: int, finished: Callable[[int, dict], None]) -> None:
     from concurrent.futures import as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
     pool = ProcessPoolExecutor(max_workers=min(workers, len(jobs)))
     try:
         futs = {pool.submit(run_job, j): i for i, j in enumerate(jobs)}
         for fut in as_completed(futs):
             finished(futs[fut], fut.result())
+    except BrokenProcessPool as e:
+        _stop_workers(pool)
+        raise OioSlamError(f"a trial's worker process died ({e}); the finished trials are saved: "
+                           "rerun with --resume (--workers 1 shows the failing trial)") from e
     except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)  # interrupted: queued trials never start
+        _stop_workers(pool)  # interrupted: running trials stop, queued ones never start
         raise
     pool.shutdown(wait=True)
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    terminate = getattr(pool, "terminate_workers", None)  # Python >= 3.14
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # before shutdown drops them
+    pool.shutdown(wait=False, cancel_futures=True)
+    if terminate is not None:
+        terminate()
+        return
+    for proc in procs:
+        proc.terminate()
 
 
 def _run_dask(jobs: list, scheduler: str, finished: Callable[[int, dict], None]) -> None:

@@ -23,7 +23,7 @@ from oio_slam.app.bench import (
     wilson_interval,
 )
 from oio_slam.cli import main
-from oio_slam.errors import ConfigError
+from oio_slam.errors import ConfigError, OioSlamError
 
 PLUMES = '''
 import numpy as np
@@ -57,6 +57,15 @@ def negative_plume(seed):
 
 def wrong_shape(seed):
     return Blob(extra_point=True)
+
+
+def worker_dies_on_seed_1(seed):
+    import multiprocessing
+    import os
+
+    if seed == 1 and multiprocessing.parent_process() is not None:
+        os._exit(3)  # as a segfault in a native library would
+    return Blob()
 
 
 def odd_seeds_crash(seed):
@@ -283,6 +292,14 @@ def test_a_grid_with_crashed_trials_exits_non_zero_and_keeps_their_rows(tmp_path
     assert "## Crashed trials" in (out / "summary.md").read_text()
 
 
+def test_a_dead_worker_process_is_a_clean_error(tmp_path, plumes):
+    plume = f"{plumes}:worker_dies_on_seed_1"
+    setup = prepare_grid(_grid(algos=("gradient",), trials=2, plume=plume))
+    with pytest.raises(OioSlamError, match="worker process died.*--resume"):
+        run_grid(setup, tmp_path, workers=2)
+    assert not (tmp_path / "results.json").exists()
+
+
 # ---- the report ------------------------------------------------------------------------------
 def test_wilson_interval():
     assert wilson_interval(0, 0) is None
@@ -321,7 +338,7 @@ def _synthetic_trials(setup):
 
 
 def test_cell_report_counts_declarations_and_first_passes():
-    setup = prepare_grid(_grid(trials=4))
+    setup = prepare_grid(_grid(trials=4, time_limit_s=None))
     summary = summarise(_synthetic_trials(setup), setup)
     c = summary["cells"]["gradient/mox"]
     assert c["n"] == 4 and c["declared_success_n"] == 2 and c["declared_n"] == 3
@@ -358,7 +375,7 @@ def test_the_report_names_its_scenario_and_shows_the_paper_only_for_its_setup(tm
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", capture)
     reports = {}
     for scenario in ("default", "stillair"):
-        setup = prepare_grid(_grid(trials=4, scenario=scenario))
+        setup = prepare_grid(_grid(trials=4, scenario=scenario, time_limit_s=None))
         trials = _synthetic_trials(setup)
         bench.write_outputs(tmp_path / scenario, trials, summarise(trials, setup))
         reports[scenario] = (tmp_path / scenario / "summary.md").read_text()
@@ -374,6 +391,12 @@ def test_the_report_names_its_scenario_and_shows_the_paper_only_for_its_setup(tm
     assert len(titles) == 6 and len(set(titles)) == 6
     assert all("n = 4 per cell" in t for t in titles)
     assert sum("scenario stillair" in t for t in titles) == 3
+
+
+def test_the_paper_is_not_compared_with_another_time_limit():
+    assert prepare_grid(_grid(time_limit_s=None)).paper_applies
+    assert not prepare_grid(_grid(time_limit_s=3.0)).paper_applies
+    assert not prepare_grid(_grid(time_limit_s=None, scenario="wide")).paper_applies
 
 
 def test_the_report_names_an_external_plume(tmp_path, plumes):
