@@ -23,6 +23,18 @@ ALGOS = ("isam2", "ekf", "gradient", "beliefmap", "rl")
 SENSORS = ("mox", "ec")
 
 
+def _bench_names(kind: str):
+    """--algos / --sensors of bench: the names a trial accepts (imported only when given)."""
+    def parse(text: str) -> tuple[str, ...]:
+        from oio_slam.app.bench import parse_names
+
+        try:
+            return parse_names(kind, text)
+        except OioSlamError as e:
+            raise argparse.ArgumentTypeError(str(e)) from e
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     from oio_slam.control import train as train_mod
     from oio_slam.hardware import cli as hw_cli
@@ -62,8 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="the paper's experiment grid: algorithms x sensors x trials")
     b.add_argument("--trials", type=int, default=20, help="trials per cell (default 20)")
-    b.add_argument("--algos", metavar="A,B", help="policies (default: every one a trial accepts)")
-    b.add_argument("--sensors", metavar="S,T", help="sensor kinds (default: every one a trial accepts)")
+    b.add_argument("--algos", type=_bench_names("algos"), metavar="A,B",
+                   help="policies (default: every one a trial accepts)")
+    b.add_argument("--sensors", type=_bench_names("sensors"), metavar="S,T",
+                   help="sensor kinds (default: every one a trial accepts)")
     b.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU count)")
     b.add_argument("--scheduler", metavar="ADDRESS", help="run the trials on a Dask distributed cluster")
     b.add_argument("--out", type=Path, default=Path("out/bench-grid"))

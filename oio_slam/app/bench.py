@@ -203,6 +203,14 @@ def packaged_scenarios() -> tuple[str, ...]:
     return tuple(sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml")))
 
 
+def parse_names(kind: str, text: str | Iterable[str]) -> tuple[str, ...]:
+    """``--algos`` / ``--sensors`` (kind "algos" | "sensors"): comma-separated names, each one
+    a trial accepts, none twice. Raises ConfigError naming the bad ones and the choices."""
+    accepted = accepted_algos() if kind == "algos" else accepted_sensors()
+    names = [s.strip() for s in text.split(",")] if isinstance(text, str) else list(text)
+    return _names(kind, [s for s in names if s], accepted)
+
+
 def _names(kind: str, names: Iterable[str], accepted: Sequence[str]) -> tuple[str, ...]:
     items = tuple(names)
     if not items:
@@ -802,21 +810,12 @@ def _plots(out: Path, trials: list[dict], summary: dict) -> list[Path]:
 
 
 # ---- command ---------------------------------------------------------------------------------
-def _split(text: str | Sequence[str] | None) -> tuple[str, ...] | None:
-    if text is None:
-        return None
-    if isinstance(text, str):
-        return tuple(s.strip() for s in text.split(",") if s.strip())
-    return tuple(text)
-
-
 def grid_from_args(args) -> GridSpec:
-    """The GridSpec an ``oio-slam bench`` command line asks for."""
-    algos = _split(args.algos)
-    sensors = _split(args.sensors)
-    return GridSpec(algos=accepted_algos() if algos is None else algos,
-                    sensors=accepted_sensors() if sensors is None else sensors,
-                    trials=args.trials, seed=args.seed,
+    """The GridSpec an ``oio-slam bench`` command line asks for (--algos / --sensors: names,
+    comma-separated text, or None for every one a trial accepts)."""
+    algos = accepted_algos() if args.algos is None else parse_names("algos", args.algos)
+    sensors = accepted_sensors() if args.sensors is None else parse_names("sensors", args.sensors)
+    return GridSpec(algos=algos, sensors=sensors, trials=args.trials, seed=args.seed,
                     scenario=PAPER_SCENARIO if args.scenario is None else str(args.scenario),
                     plume=args.plume,
                     rl_model=None if args.rl_model is None else str(args.rl_model),
@@ -852,5 +851,5 @@ def bench_command(args) -> dict:
 
 
 __all__ = ["PAPER_RESULTS", "GridResult", "GridSetup", "GridSpec", "RowLog", "accepted_algos",
-           "bench_command", "crash_row", "prepare_grid", "run_grid", "run_job", "run_jobs",
+           "bench_command", "crash_row", "parse_names", "prepare_grid", "run_grid", "run_job", "run_jobs",
            "summarise", "wilson_interval", "write_outputs"]

@@ -152,6 +152,7 @@ def test_algo_list_comes_from_the_trial(monkeypatch):
     assert bench.grid_from_args(args).algos == trial.ALGOS
     monkeypatch.setattr(trial, "ALGOS", (*trial.ALGOS, "newpolicy"))
     assert bench.grid_from_args(args).algos[-1] == "newpolicy"
+    assert bench.parse_names("algos", "newpolicy, gradient") == ("newpolicy", "gradient")
 
 
 # ---- written as each trial finishes; --resume ------------------------------------------------
@@ -223,8 +224,6 @@ time_limt_s = 60.0
 @pytest.mark.parametrize("argv,message", [
     (["--scenario", "stilair"], "no built-in scenario 'stilair'"),
     (["--scenario", "{bad_toml}"], "unknown key(s) ['time_limt_s']"),
-    (["--algos", "gradient,gradeint"], "unknown algos gradeint"),
-    (["--sensors", "pid"], "unknown sensors pid"),
     (["--plume", "no_such_plume_module:factory"], "cannot import plume module"),
     (["--plume", "{plumes}:missing"], "has no callable 'missing'"),
     (["--plume", "{plumes}:nan_plume"], "NaN"),
@@ -250,11 +249,18 @@ def test_bad_grid_input_is_one_line_and_spawns_nothing(argv, message, tmp_path, 
     assert len(err.splitlines()) == 1 and message in err, err
 
 
-@pytest.mark.parametrize("argv", [["--task", "explore"], ["--trials", "many"]])
-def test_bench_usage_errors_exit_2(argv):
+@pytest.mark.parametrize("argv,message", [
+    (["--task", "explore"], "invalid choice: 'explore'"),
+    (["--trials", "many"], "invalid int value: 'many'"),
+    (["--algos", "gradient,gradeint"], "unknown algos gradeint; choose from isam2,"),
+    (["--algos", "gradient,gradient"], "names one twice"),
+    (["--sensors", "pid"], "unknown sensors pid; choose from mox,ec"),
+])
+def test_bench_usage_errors_exit_2(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         main(["bench", *argv])
     assert e.value.code == 2
+    assert message in capsys.readouterr().err.splitlines()[-1]
 
 
 def test_help_lists_every_packaged_scenario_and_the_grid_options(capsys):
