@@ -33,6 +33,7 @@ from oio_slam.errors import ConfigError, DeviceError, DeviceTimeoutError, Protoc
 from oio_slam.hardware import feetech as ft
 from oio_slam.hardware.bus import FeetechBus, PortLostError, ServoError
 from oio_slam.hardware.calibration import RAD_PER_TICK, ArmCalibration
+from oio_slam.hardware.health import ServoHealth, check_servos
 from oio_slam.hardware.transport import open_port
 from oio_slam.types import JointState
 
@@ -50,6 +51,9 @@ class SerialArmConfig:
     max_speed_rad_s / max_accel_rad_s2: per-joint limits sent with every goal (the paper:
     10 deg/s, 700 deg/s^2). check_calibration: compare the servos' EEPROM Homing_Offset with
     the calibration at start-up (ConfigError on mismatch unless write_calibration).
+    expected_model: the model number every servo must report (None accepts any); the start-up
+    check also refuses a supply voltage outside a servo's own EEPROM limits, a temperature
+    above its limit and set error bits, before torque is enabled.
     """
 
     baudrate: int = ft.DEFAULT_BAUDRATE
@@ -64,6 +68,7 @@ class SerialArmConfig:
     reconnect_interval_s: float = 0.2
     fatal_status_mask: int = int(_FATAL)
     fault_action: Literal["torque_off", "hold"] = "torque_off"
+    expected_model: int | None = ft.STS3215_MODEL
 
     def __post_init__(self) -> None:
         if self.baudrate <= 0:
@@ -134,6 +139,7 @@ class SerialArm:
         self._torque_on = False
         self._closed = False
         self._last: JointState | None = None
+        self.health: list[ServoHealth] = []
         self._port = open_port(url, baudrate=self.config.baudrate, timeout_s=self.config.timeout_s)
         self.bus = FeetechBus(self._port, timeout_s=self.config.timeout_s, retries=self.config.retries)
         try:
@@ -156,10 +162,9 @@ class SerialArm:
                 f"servos {missing} on {self.url} did not answer a PING: check power, wiring and "
                 "ids (`oio-slam hw scan --port URL` lists what is on the bus)"
             )
-        for servo_id in self.ids:
-            model = self.bus.read_register(servo_id, "Model_Number")
-            if model != ft.STS3215_MODEL:
-                logger.warning("servo %d is model %d, expected STS3215 (777)", servo_id, model)
+        self.health = check_servos(
+            self.bus, self.ids, expected_model=self.config.expected_model, where=self.url
+        )
         if self.config.check_calibration or self.config.write_calibration:
             self._check_calibration()
         if self.config.torque_on_start:

@@ -2,9 +2,15 @@
 
 Each transaction: reset_input_buffer (stale bytes from a timed-out earlier reply must not be
 taken as this answer), write, then read status packets until every expected (id, length) has
-arrived or the timeout expires. Replies with another id or length are counted as stale and
-skipped. Timeouts and corrupt replies are retried ``retries`` times, then raised as
-DeviceTimeoutError / ProtocolError. A port that fails (unplugged USB) raises PortLostError.
+arrived or the timeout expires. What is dropped, and counted in ``BusStats.stale_by_reason``:
+a reply from an id that was not asked (``id``), of another length (``length``), a second reply
+from the same id (``duplicate``), a frame whose ERROR byte has bit 7 set, i.e. an instruction
+and not a status (``not_status``; the vendor SDK rejects these too), and our own request read
+back, as a half-duplex adapter with echo does (``echo``). Timeouts and corrupt replies are
+retried ``retries`` times (counted per servo and per instruction), then raised as
+DeviceTimeoutError; attempt k (0-based) waits (k + 1) * timeout_s. A port that fails (unplugged USB) raises PortLostError. Status error bits
+are decoded (voltage, angle, overheat, overcurrent, overload) and raised as ServoError naming
+the servo by the register helpers.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ class ServoError(DeviceError):
     def __init__(self, servo_id: int, bits: int, message: str | None = None) -> None:
         self.servo_id = servo_id
         self.bits = bits
+        self.names = tuple(b.name for b in ft.StatusBit if bits & b.value)
         super().__init__(
             message
             or f"servo {servo_id} reports {ft.describe_status(bits)} (status 0x{bits:02X}): "
@@ -63,6 +70,26 @@ class BusStats:
     port_errors: int = 0
     failed_transactions: int = 0
     last_error_bits: dict[int, int] = field(default_factory=dict)
+    #: extra attempts, keyed by the servo that did not answer / by instruction name
+    retries_by_servo: dict[int, int] = field(default_factory=dict)
+    retries_by_instruction: dict[str, int] = field(default_factory=dict)
+    #: transactions given up, per servo that never answered
+    failures_by_servo: dict[int, int] = field(default_factory=dict)
+    #: dropped replies by reason: id, length, duplicate, not_status, echo
+    stale_by_reason: dict[str, int] = field(default_factory=dict)
+    #: status packets with error bits, per servo
+    error_reports_by_servo: dict[int, int] = field(default_factory=dict)
+
+
+def _bump(counts: dict, key) -> None:
+    counts[key] = counts.get(key, 0) + 1
+
+
+def _instruction_name(frame: bytes) -> str:
+    try:
+        return ft.Instruction(frame[4]).name
+    except ValueError:
+        return f"0x{frame[4]:02X}"
 
 
 class FeetechBus:
@@ -99,12 +126,24 @@ class FeetechBus:
             self.stats.port_errors += 1
             raise PortLostError(f"serial port failed while writing: {e}") from e
 
-    def _receive(self, expected: list[tuple[int, int]]) -> dict[int, StatusReply]:
-        """Collect one status packet per (id, n_params) in ``expected``; ordered by arrival."""
+    def _drop(self, reason: str, pkt: ft.Packet) -> None:
+        self.stats.stale_replies += 1
+        _bump(self.stats.stale_by_reason, reason)
+        logger.debug("dropping reply (%s): %s", reason, pkt)
+
+    def _receive(
+        self, expected: list[tuple[int, int]], request: ft.Packet | None = None,
+        timeout_s: float | None = None,
+    ) -> dict[int, StatusReply]:
+        """Collect one status packet per (id, n_params) in ``expected``; ordered by arrival.
+
+        request: the frame just sent, so that it is not taken as a reply when echoed.
+        timeout_s: how long to wait for all of them (default ``self.timeout_s``) [s].
+        """
         want = dict(expected)
         got: dict[int, StatusReply] = {}
         self._parser.reset()
-        deadline = time.monotonic() + self.timeout_s
+        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
         bytes_left = sum(n + 6 for n in want.values())
         while len(got) < len(want):
             if time.monotonic() > deadline:
@@ -115,15 +154,24 @@ class FeetechBus:
                 self.stats.port_errors += 1
                 raise PortLostError(f"serial port failed while reading: {e}") from e
             if not chunk:
-                break  # pyserial timeout
+                continue  # pyserial read timeout; the deadline ends the wait
             for pkt in self._parser.feed(chunk):
                 n_expected = want.get(pkt.servo_id)
-                if n_expected is None or len(pkt.params) != n_expected or pkt.servo_id in got:
-                    self.stats.stale_replies += 1
-                    logger.debug("skipping stale/unexpected reply %s", pkt)
+                if request is not None and pkt == request:
+                    self._drop("echo", pkt)
+                elif pkt.code & 0x80:
+                    self._drop("not_status", pkt)
+                elif n_expected is None:
+                    self._drop("id", pkt)
+                elif len(pkt.params) != n_expected:
+                    self._drop("length", pkt)
+                elif pkt.servo_id in got:
+                    self._drop("duplicate", pkt)
+                else:
+                    got[pkt.servo_id] = StatusReply(pkt.servo_id, pkt.code, pkt.params)
+                    bytes_left -= n_expected + 6
                     continue
-                got[pkt.servo_id] = StatusReply(pkt.servo_id, pkt.code, pkt.params)
-                bytes_left -= n_expected + 6
+                bytes_left += len(pkt.params) + 6  # the dropped frame used up read budget
             bytes_left = max(bytes_left, 1)
         self._sync_parser_stats()
         return got
@@ -139,19 +187,26 @@ class FeetechBus:
         """
         self.stats.transactions += 1
         missing: list[int] = []
+        request = ft.decode_frame(frame)
+        name = _instruction_name(frame)
         for attempt in range(self.retries + 1):
             if attempt:
                 self.stats.retries += 1
+                _bump(self.stats.retries_by_instruction, name)
+                for servo_id in missing:
+                    _bump(self.stats.retries_by_servo, servo_id)
             checksum_before = self._parser.n_checksum_errors
             self._send(frame)
             if not expected:
                 return {}
-            got = self._receive(expected)
+            # a loaded host can delay the reply: each retry waits longer (1x, 2x, 3x, ...)
+            got = self._receive(expected, request, self.timeout_s * (attempt + 1))
             missing = [i for i, _ in expected if i not in got]
             if not missing:
                 for reply in got.values():
                     if reply.error:
                         self.stats.servo_errors += 1
+                        _bump(self.stats.error_reports_by_servo, reply.servo_id)
                         self.stats.last_error_bits[reply.servo_id] = reply.error
                     else:
                         self.stats.last_error_bits.pop(reply.servo_id, None)
@@ -163,10 +218,13 @@ class FeetechBus:
                 "corrupt" if corrupt else "timeout",
             )
         self.stats.failed_transactions += 1
-        logger.warning("servos %s did not answer after %d attempts", missing, self.retries + 1)
+        for servo_id in missing:
+            _bump(self.stats.failures_by_servo, servo_id)
+        logger.debug("servos %s did not answer %s after %d attempts", missing, name,
+                     self.retries + 1)
         raise DeviceTimeoutError(
-            f"servos {missing} did not answer after {self.retries + 1} attempts: check power, "
-            "wiring, ids and baud rate (STS3215 default 1 Mbps)"
+            f"servos {missing} did not answer {name} after {self.retries + 1} attempts: check "
+            "power, wiring, ids and baud rate (STS3215 default 1 Mbps)"
         )
 
     # -- instructions -------------------------------------------------------------------------

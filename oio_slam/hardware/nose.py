@@ -12,7 +12,8 @@ Sample times: the board clock (uint32 us, unwrapped) mapped to the host clock by
 lower-envelope fit (board.ClockAligner), so t_s is the measurement time plus the smallest
 transport delay seen, not the jittery arrival time. Bad lines are counted and logged, never
 raised. A lost port is reopened (the board is sent START again); a board that restarts (a new
-hello line) resets the clock map.
+hello line) resets the clock map. Records before the first hello (a board that streams
+before START) are counted in ``NoseStats.before_hello`` and dropped; their raw lines are kept.
 """
 
 from __future__ import annotations
@@ -76,6 +77,9 @@ class NoseStats:
     port_losses: int = 0
     reconnects: int = 0
     clock_backwards: int = 0
+    #: records that arrived before the board's first hello line (a board streaming before
+    #: START): not turned into samples (their clock is not anchored), raw bytes kept
+    before_hello: int = 0
 
 
 class SerialNose:
@@ -258,6 +262,12 @@ class SerialNose:
         self.stats.records += 1
         if isinstance(rec, bp.Hello):
             self._on_hello(rec)
+        elif self.hello is None:
+            self.stats.before_hello += 1
+            if self.stats.before_hello == 1:
+                logger.warning("sensor board streams before START (no hello yet): dropping its "
+                               "records until the hello line; raw lines are kept")
+            return
         self._track_seq(rec.seq)
         backwards = self._unwrap.n_backwards
         t_board = self._unwrap.unwrap(rec.t_mcu_us)

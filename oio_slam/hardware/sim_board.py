@@ -6,7 +6,8 @@ loses its first lines), answers with a hello line, then on every poll() turns th
 a TH line when a sensor's T/RH changed, then MOX (V_RL in mV) or EC (current in nA). The board
 clock is t_mcu_us = clock_offset_us + t_s * 1e6 * (1 + drift_ppm * 1e-6) mod 2**32, from each
 sample's time, so it wraps and drifts on request. Fault knobs: corrupt / drop / garbage the
-next N lines or with a probability (injected Generator); disappear()/reappear().
+next N lines or with a probability (injected Generator); ``stream_before_start``;
+disappear()/reappear().
 """
 
 from __future__ import annotations
@@ -55,6 +56,8 @@ class BoardFaults:
     p_corrupt: float = 0.0
     p_drop: float = 0.0
     p_garbage: float = 0.0
+    #: misbehave like a board that streams from power-up, without waiting for START
+    stream_before_start: bool = False
 
 
 class SimBoard(SimDeviceBase):
@@ -113,6 +116,11 @@ class SimBoard(SimDeviceBase):
                     continue
                 self.commands.append(cmd)
                 if cmd == "START":
+                    if self.faults.stream_before_start and not self.streaming:
+                        # lines such a board had already sent when START reached it
+                        for sample in self.sample_source():
+                            for line in self.lines_for(sample):
+                                out += self._apply_faults(line)
                     self.streaming = True
                     self._th_sent.clear()
                     out += self.hello_line()
@@ -124,7 +132,7 @@ class SimBoard(SimDeviceBase):
 
     def poll(self) -> bytes:
         with self.lock:
-            if not (self.present and self.streaming):
+            if not (self.present and (self.streaming or self.faults.stream_before_start)):
                 return b""
             out = bytearray()
             for sample in self.sample_source():

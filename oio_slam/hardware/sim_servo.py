@@ -9,9 +9,17 @@ present, ...). Semantics modelled:
   pushed to ``goal_sink((N,) actual goal ticks)`` (torque-off servos send their actual
   position), or from a built-in model: with torque on, each servo moves toward its goal at
   Goal_Velocity ticks/s (default 3000 when 0); acceleration is not modelled.
+EEPROM identity and limits (the start-up check reads them): model number (777), firmware
+3.10, Max_Temperature_Limit 70 C, Min/Max_Voltage_Limit 4.0/14.0 V; these are the simulator's
+defaults, a real servo's values are what ``oio-slam hw health`` prints. Feedback: supply
+voltage ``supply_v`` (default 12 V), temperature, load and current (set them per servo with
+``SimServo.set``).
 Fault knobs (``faults``): drop / corrupt checksum / prepend garbage / truncate the next N
-replies or with a probability (injected Generator), error bits per servo, and
-disappear()/reappear() for a port that vanishes.
+replies or with a probability (injected Generator), error bits per servo, ``echo`` (every
+request is read back before its reply, as on a half-duplex adapter with echo),
+``stale_next`` (a reply of another id and length goes first), and disappear()/reappear() for
+a port that vanishes. Misconfiguration: ``model`` / ``supply_v`` / ``SimServo.set`` (e.g.
+``set("Max_Voltage_Limit", 80)`` for a servo rated up to 8 V).
 """
 
 from __future__ import annotations
@@ -48,25 +56,32 @@ class ServoFaults:
     p_corrupt: float = 0.0
     p_garbage: float = 0.0
     error_bits: dict[int, int] = field(default_factory=dict)
+    echo: bool = False
+    stale_next: int = 0
 
 
 class SimServo:
     """One STS3215's control table and position state (no bytes)."""
 
     def __init__(self, servo_id: int, *, homing_offset: int = 0, range_min: int = 0,
-                 range_max: int = 4095, actual_ticks: float = 2048.0) -> None:
+                 range_max: int = 4095, actual_ticks: float = 2048.0,
+                 model: int = ft.STS3215_MODEL, supply_v: float = 12.0) -> None:
         self.table = bytearray(256)
-        self._set("Model_Number", ft.STS3215_MODEL)
-        self.table[0], self.table[1] = 3, 10
-        self._set("ID", servo_id)
-        self._set("Response_Status_Level", 1)
-        self._set("Min_Position_Limit", range_min)
-        self._set("Max_Position_Limit", range_max)
-        self._set("Max_Torque_Limit", 1000)
-        self._set("Homing_Offset", homing_offset)
-        self._set("Torque_Limit", 1000)
-        self._set("Present_Voltage", 120)
-        self._set("Present_Temperature", 30)
+        self.set("Model_Number", model)
+        self.set("Firmware_Major_Version", 3)
+        self.set("Firmware_Minor_Version", 10)
+        self.set("Max_Temperature_Limit", 70)
+        self.set("Max_Voltage_Limit", 140)
+        self.set("Min_Voltage_Limit", 40)
+        self.set("ID", servo_id)
+        self.set("Response_Status_Level", 1)
+        self.set("Min_Position_Limit", range_min)
+        self.set("Max_Position_Limit", range_max)
+        self.set("Max_Torque_Limit", 1000)
+        self.set("Homing_Offset", homing_offset)
+        self.set("Torque_Limit", 1000)
+        self.set("Present_Voltage", int(round(supply_v * 10)))
+        self.set("Present_Temperature", 30)
         self.actual = float(actual_ticks)
         self.velocity = 0.0
         self.power_up()
@@ -75,9 +90,11 @@ class SimServo:
     def servo_id(self) -> int:
         return self.table[5]
 
-    def _set(self, name: str, value: int) -> None:
+    def set(self, name: str, value: int) -> None:
+        """Set a register directly (EEPROM included, no Lock): the test's hand on the servo."""
         reg = _T[name]
         self.table[reg.address:reg.address + reg.size] = ft.encode_register(reg, value)
+
 
     def get(self, name: str) -> int:
         reg = _T[name]
@@ -97,13 +114,13 @@ class SimServo:
         return float(goal)
 
     def power_up(self) -> None:
-        self._set("Torque_Enable", 0)
-        self._set("Goal_Position", self.present())
+        self.set("Torque_Enable", 0)
+        self.set("Goal_Position", self.present())
 
     def refresh(self, status_bits: int) -> None:
-        self._set("Present_Position", self.present())
+        self.set("Present_Position", self.present())
         v = int(round(self.velocity))
-        self._set("Present_Velocity", max(-32767, min(32767, v)))
+        self.set("Present_Velocity", max(-32767, min(32767, v)))
         self.table[_T["Status"].address] = status_bits & 0xFF
         self.table[_T["Moving"].address] = 1 if abs(self.velocity) > 0.5 else 0
 
@@ -140,6 +157,8 @@ class SimServoBus(SimDeviceBase):
         ranges: tuple[tuple[int, int], ...] | None = None,
         clock: Callable[[], float] = time.monotonic,
         rng: np.random.Generator | None = None,
+        model: int = ft.STS3215_MODEL,
+        supply_v: float = 12.0,
     ) -> None:
         super().__init__()
         if len(set(ids)) != len(ids) or not ids:
@@ -159,6 +178,7 @@ class SimServoBus(SimDeviceBase):
             i: SimServo(
                 i, homing_offset=off, range_min=lo, range_max=hi,
                 actual_ticks=(start[k] if start is not None else off + 0.5 * (lo + hi)),
+                model=model, supply_v=supply_v,
             )
             for k, (i, off, (lo, hi)) in enumerate(zip(self.ids, offsets, rngs, strict=True))
         }
@@ -191,7 +211,13 @@ class SimServoBus(SimDeviceBase):
                 self.n_instructions += 1
                 self.log.append(pkt)
                 self._update_motion()
+                if self.faults.echo:
+                    out += ft.encode(pkt)
                 for frame in self._handle(pkt):
+                    if self.faults.stale_next > 0 and pkt.servo_id != ft.BROADCAST_ID:
+                        self.faults.stale_next -= 1
+                        self.n_faults_injected += 1
+                        out += ft.status((pkt.servo_id + 1) % ft.MAX_SERVO_ID, 0, b"\x00" * 3)
                     out += self._apply_faults(frame)
             return bytes(out)
 
@@ -244,6 +270,12 @@ class SimServoBus(SimDeviceBase):
             dtype=np.float64,
         )
         self.goal_sink(goals)
+
+    def set_supply_voltage(self, volts: float) -> None:
+        """The bus supply every servo measures (Present_Voltage) [V]."""
+        with self.lock:
+            for s in self.servos.values():
+                s.set("Present_Voltage", int(round(volts * 10)))
 
     def set_actual(self, ticks: np.ndarray) -> None:
         """Move the built-in servos' actual positions (e.g. by hand, torque off)."""

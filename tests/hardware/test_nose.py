@@ -211,3 +211,21 @@ def test_board_err_records_and_missing_channel(serve, feed):
             time.sleep(0.01)
         assert nose.stats.board_errors == 1 and nose.stats.parse_errors == 1
         assert nose.read() == []
+
+
+def test_board_streaming_before_start_is_a_counted_drop(serve_sim, feed):
+    """Records before the hello are not samples (their clock is not anchored); raw is kept."""
+    board = SimBoard(feed)
+    board.faults.stream_before_start = True
+    feed.push(mox(0.0), mox(0.01), mox(0.02))  # in flight when START reaches the board
+    nose = SerialNose(serve_sim(board), CFG)
+    with nose:
+        feed.push(mox(0.03), mox(0.04))
+        got = collect(nose, 2)
+        time.sleep(0.05)
+        assert len(got) + len(nose.read()) == 2
+        assert nose.stats.before_hello == 4 and nose.stats.samples == 2  # TH + 3 MOX
+        assert got[0].temperature_c == 25.0  # TH is sent again after START
+        lines = [b for _, b in nose.drain_raw()]
+    assert sum(1 for b in lines if b.startswith(b"$OIO,MOX,")) == 5  # nothing received is lost
+    assert sum(1 for b in lines if b.startswith(b"$OIO,H,")) == 1
