@@ -34,7 +34,6 @@ def _csv_choice(choices: tuple[str, ...]):
 
 def build_parser() -> argparse.ArgumentParser:
     from oio_slam.control import train as train_mod
-    from oio_slam.hardware import cli as hw_cli
     from oio_slam.viz import add_rerun_args
     from oio_slam.viz import commands as view_commands
 
@@ -88,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--json", type=Path, metavar="PATH")
 
     train_mod.add_parser(sub)
-    hw_cli.add_parser(sub)
+    _add_hw_parser(sub)
 
     view_commands.add_view_parser(sub)
 
@@ -100,6 +99,57 @@ def build_parser() -> argparse.ArgumentParser:
     info = lsub.add_parser("info", help="summarise a trial log")
     info.add_argument("log", type=Path)
     return p
+
+
+def _servo_ids(text: str) -> tuple[int, ...]:
+    from oio_slam.errors import ConfigError
+    from oio_slam.hardware.cli import parse_ids
+
+    try:
+        return parse_ids(text)
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix(f"--ids {text!r}: ")) from e
+
+
+def _add_hw_parser(sub) -> None:
+    """`hw scan`, `hw health`, `hw sim` (work in oio_slam.app.hw)."""
+    hw = sub.add_parser("hw", help="hardware tools: Feetech servo bus, simulated devices")
+    hsub = hw.add_subparsers(dest="hw_command", required=True, metavar="HWCOMMAND")
+    port_help = "port URL, e.g. serial:///dev/ttyACM0, /dev/serial/by-id/..., /dev/pts/5"
+    scan = hsub.add_parser("scan", help="list servos on a Feetech bus (id, model, position)")
+    scan.add_argument("--port", required=True, help=port_help)
+    scan.add_argument("--baud", type=int, default=1_000_000, help="bus speed (default 1000000)")
+    scan.add_argument("--ids", type=_servo_ids, default="0-252",
+                      help="ids to ping, e.g. 1-6 (default 0-252)")
+    scan.add_argument("--timeout-s", type=float, default=0.01, help="wait per absent id [s]")
+    health = hsub.add_parser("health", help="per servo: model, firmware, position, voltage, "
+                             "temperature, load, current, errors; exit 1 when one is out of range")
+    health.add_argument("--port", required=True, help=port_help)
+    health.add_argument("--baud", type=int, default=1_000_000)
+    health.add_argument("--ids", type=_servo_ids, help="servo ids, e.g. 1-6 (default: scan 0-252)")
+    health.add_argument("--timeout-s", type=float, default=0.02, help="reply timeout [s]")
+    health.add_argument("--watch", type=float, metavar="S", help="refresh every S seconds")
+    health.add_argument("--count", type=int, metavar="N", help="with --watch: stop after N tables")
+    health.add_argument("--model", type=int, default=777,
+                        help="expected model number (default 777, STS3215; 0 accepts any)")
+    sim = hsub.add_parser("sim", help="serve a simulated servo bus and sensor board on ptys "
+                          "(prints their ports) until Ctrl-C")
+    sim.add_argument("--seed", type=int, default=0, help="seed of the simulated world")
+    sim.add_argument("--calibration", type=Path, help="LeRobot calibration JSON for the servos")
+
+
+def _dispatch_hw(args: argparse.Namespace) -> int:
+    from oio_slam.app import hw
+
+    if args.hw_command == "scan":
+        return hw.scan(args.port, ids=args.ids, baud=args.baud,
+                       timeout_s=args.timeout_s, out=sys.stdout, err=sys.stderr)
+    if args.hw_command == "health":
+        return hw.health(args.port, ids=args.ids,
+                         baud=args.baud, timeout_s=args.timeout_s, watch_s=args.watch,
+                         count=args.count, expected_model=args.model or None,
+                         out=sys.stdout, err=sys.stderr)
+    return hw.sim(seed=args.seed, calibration=args.calibration, out=sys.stdout)
 
 
 def _write_json(obj: dict, dest: Path | None) -> None:
@@ -143,8 +193,7 @@ def dispatch(args: argparse.Namespace) -> int:
         from oio_slam.app import train_command
         return train_command(args)
     if args.command == "hw":
-        from oio_slam.app import hw_scan_command
-        return hw_scan_command(args)
+        return _dispatch_hw(args)
     if args.command == "view":
         from oio_slam.viz.commands import run_view
         return run_view(args)

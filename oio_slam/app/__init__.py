@@ -337,12 +337,6 @@ def train_command(args) -> int:
     return train_mod.run(args)
 
 
-def hw_scan_command(args) -> int:
-    from oio_slam.hardware import cli as hw_cli
-
-    return hw_cli.run(args)
-
-
 def log_command(args) -> int:
     if args.log_command == "recover":
         from oio_slam.io.commands import cmd_recover

@@ -300,23 +300,35 @@ class ServoInfo:
     error: int = 0
 
 
-def scan_bus(bus: FeetechBus, ids: range | tuple[int, ...] = range(0, 253)) -> list[ServoInfo]:
-    """Ping each id once (no retries) and read model and position of those that answer."""
+def scan_bus(
+    bus: FeetechBus, ids: range | tuple[int, ...] = range(0, 253), *,
+    timeout_s: float | None = None,
+) -> list[ServoInfo]:
+    """Ping each id once (no retries, ``timeout_s`` per id, default the bus's) and read the
+    model and position of those that answer (with the bus's retries and timeout).
+
+    An absent id is the normal answer here: it is not logged above debug level.
+    """
     found: list[ServoInfo] = []
-    saved = bus.retries
-    bus.retries = 0
+    saved = bus.retries, bus.timeout_s, getattr(bus.port, "timeout", None)
+    ping_timeout = saved[1] if timeout_s is None else float(timeout_s)
+
+    def pinging(on: bool) -> None:
+        bus.retries = 0 if on else saved[0]
+        bus.timeout_s = ping_timeout if on else saved[1]
+        if saved[2] is not None:
+            bus.port.timeout = min(saved[2], ping_timeout) if on else saved[2]
+
     try:
         for servo_id in ids:
+            pinging(True)
             try:
                 bus.ping(servo_id)
             except DeviceTimeoutError:
                 continue
-            bus.retries = saved
-            try:
-                model = bus.read(servo_id, 3, 2)
-                pos = bus.read(servo_id, 56, 2)
-            finally:
-                bus.retries = 0
+            pinging(False)
+            model = bus.read(servo_id, 3, 2)
+            pos = bus.read(servo_id, 56, 2)
             found.append(
                 ServoInfo(
                     servo_id,
@@ -326,7 +338,7 @@ def scan_bus(bus: FeetechBus, ids: range | tuple[int, ...] = range(0, 253)) -> l
                 )
             )
     finally:
-        bus.retries = saved
+        pinging(False)
     return found
 
 
@@ -334,13 +346,17 @@ def scan(
     port_url: str,
     ids: range | tuple[int, ...] = range(0, 253),
     baud: int = ft.DEFAULT_BAUDRATE,
-    timeout_s: float = 0.02,
+    timeout_s: float = 0.01,
 ) -> list[ServoInfo]:
-    """Open ``port_url``, list the servos that answer a PING among ``ids``, close the port."""
+    """Open ``port_url``, list the servos that answer a PING among ``ids``, close the port.
+
+    timeout_s: wait per pinged id [s] (what an absent id costs).
+    """
     from oio_slam.hardware.transport import open_port
 
-    port = open_port(port_url, baudrate=baud, timeout_s=timeout_s)
+    port = open_port(port_url, baudrate=baud, timeout_s=max(timeout_s, 0.02))
     try:
-        return scan_bus(FeetechBus(port, timeout_s=timeout_s, retries=1), ids)
+        bus = FeetechBus(port, timeout_s=max(timeout_s, 0.02), retries=1)
+        return scan_bus(bus, ids, timeout_s=timeout_s)
     finally:
         port.close()

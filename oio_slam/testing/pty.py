@@ -48,6 +48,13 @@ class PtyDevice:
         self.n_tx_bytes = 0
         self.n_ptys = 0
 
+    @property
+    def tty_path(self) -> str:
+        """The current /dev/pts/N behind ``path`` (it changes when the device is replugged)."""
+        if self._slave is None:
+            raise DeviceError(f"{self.path}: the simulated device is unplugged")
+        return os.ttyname(self._slave)
+
     # -- pty lifecycle ------------------------------------------------------------------------
 
     def _open_pty(self) -> None:
