@@ -8,7 +8,8 @@ from the same id (``duplicate``), a frame whose ERROR byte has bit 7 set, i.e. a
 and not a status (``not_status``; the vendor SDK rejects these too), and our own request read
 back, as a half-duplex adapter with echo does (``echo``). Timeouts and corrupt replies are
 retried ``retries`` times (counted per servo and per instruction), then raised as
-DeviceTimeoutError; attempt k (0-based) waits (k + 1) * timeout_s. A port that fails (unplugged USB) raises PortLostError. Status error bits
+DeviceTimeoutError; attempt k (0-based) waits (k + 1) * timeout_s. A port that fails
+(unplugged USB) raises PortLostError. Status error bits
 are decoded (voltage, angle, overheat, overcurrent, overload) and raised as ServoError naming
 the servo by the register helpers.
 """

@@ -107,7 +107,7 @@ def test_health_model_check_and_watch(served):
     assert out.getvalue().count("1 servo(s), all in range") == 3
 
 
-# --- hw sim end to end, in a subprocess ------------------------------------------------------------
+# --- hw sim end to end, in a subprocess -----------------------------------------------------------
 
 
 @pytest.mark.skipif(not sys.platform.startswith(("linux", "darwin")), reason="needs ptys")

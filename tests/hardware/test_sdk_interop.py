@@ -176,7 +176,7 @@ def test_sdk_frames_equal_ours():
     assert sdk_frame(1, scs.INST_PING).hex(" ") == "ff ff 01 02 01 fb"  # vendor doc example
 
 
-# --- (b) our FeetechBus -> a device answering with SDK-built frames --------------------------------
+# --- (b) our FeetechBus -> a device answering with SDK-built frames -------------------------------
 
 
 class GoldenDevice:
