@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--arm", metavar="URL", help="real arm, e.g. serial:///dev/ttyACM0")
     r.add_argument("--nose", metavar="URL", help="real sensor board, e.g. serial:///dev/ttyUSB0")
     r.add_argument("--calibration", type=Path, help="LeRobot SO-101 calibration JSON (with --arm)")
+    r.add_argument("--dry-run", action="store_true",
+                   help="with --arm: torque stays off, goals are not sent; reads and logs only")
     r.add_argument("--rl-model", type=Path, help="trained RL table (.npz) for --algo rl")
     r.add_argument("--time-limit", type=float, help="override the scenario's time limit [s]")
     r.add_argument("--success-radius", type=float, metavar="M",

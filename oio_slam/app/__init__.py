@@ -212,9 +212,11 @@ def run_hardware(args, spec, viz_cfg) -> dict:
         if w is not None:
             w.write_raw("board", data, t_s=t_host_s)
 
-    arm = open_arm(args.arm, calibration=args.calibration, clock=clock.now)
-    nose = None
+    arm = nose = None
+    completed = False
     try:
+        arm = open_arm(args.arm, calibration=args.calibration, clock=clock.now,
+                       config={"dry_run": bool(getattr(args, "dry_run", False))})
         nose = open_nose(args.nose, clock=clock.now, on_raw=on_raw)
         fe_cfg = frontend_config(spec.sensor)
         frontend = Frontend(fe_cfg)
@@ -228,10 +230,14 @@ def run_hardware(args, spec, viz_cfg) -> dict:
                             config=LoopConfig(time_limit_s=limit, sensor_lag_steps=spec.sensor_lag_steps),
                             rng=np.random.default_rng(spec.seed), truth=None, on_step=recorder.on_step)
         summary = summary_dict(spec, outcome, time_limit_s=limit, success_radius_m=0.10, oracle_s=None)
+        completed = True
     finally:
         if nose is not None:
             nose.close()
-        arm.close()
+        if arm is not None:
+            arm.close()  # torque off
+        if not completed and w is not None:
+            w.close()  # Ctrl-C or a lost device: what was logged so far stays readable
     recorder.finish(summary)
     print(format_summary(summary), file=sys.stderr if str(args.json) == "-" else sys.stdout)
     return summary

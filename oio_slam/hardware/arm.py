@@ -54,6 +54,11 @@ class SerialArmConfig:
     expected_model: the model number every servo must report (None accepts any); the start-up
     check also refuses a supply voltage outside a servo's own EEPROM limits, a temperature
     above its limit and set error bits, before torque is enabled.
+    dry_run: never enable torque and never send a goal (command() only counts and logs);
+    read() works as usual, so a trial runs, reads and logs with the arm limp.
+    torque_off_on_close: close() switches torque off (best effort: a lost port cannot be
+    reached); it runs on Ctrl-C and on any error that ends a run. False leaves the servos
+    holding their last goal.
     """
 
     baudrate: int = ft.DEFAULT_BAUDRATE
@@ -69,6 +74,8 @@ class SerialArmConfig:
     fatal_status_mask: int = int(_FATAL)
     fault_action: Literal["torque_off", "hold"] = "torque_off"
     expected_model: int | None = ft.STS3215_MODEL
+    dry_run: bool = False
+    torque_off_on_close: bool = True
 
     def __post_init__(self) -> None:
         if self.baudrate <= 0:
@@ -110,6 +117,8 @@ class ArmStats:
     servo_error_reports: int = 0
     faults: int = 0
     safe_actions: int = 0
+    dry_run_commands: int = 0
+    torque_off_on_close: int = 0
     last_status: dict[int, int] = field(default_factory=dict)
 
 
@@ -167,8 +176,10 @@ class SerialArm:
         )
         if self.config.check_calibration or self.config.write_calibration:
             self._check_calibration()
-        if self.config.torque_on_start:
+        if self.config.torque_on_start and not self.config.dry_run:
             self.set_torque(True)
+        elif self.config.dry_run:
+            logger.info("dry run: torque stays off on %s, goals are not sent", self.url)
 
     def _check_calibration(self) -> None:
         for joint, cal in zip(self.joint_names, self.calibration.joints, strict=True):
@@ -212,6 +223,10 @@ class SerialArm:
                 f"arm is faulted (status {bits}): it was made safe ({self.config.fault_action}); "
                 "let the servos cool / remove the load, then call clear_fault()",
             )
+        if self.config.dry_run:
+            self.stats.dry_run_commands += 1
+            logger.debug("dry run: goal %s not sent", q)
+            return
         ticks = np.rint(self.calibration.rad_to_ticks(q))
         clipped = np.clip(ticks, self.calibration.range_min, self.calibration.range_max)
         if np.any(clipped != ticks):
@@ -221,9 +236,22 @@ class SerialArm:
         self.stats.commands += 1
 
     def close(self) -> None:
+        """Torque off (unless ``torque_off_on_close`` is False or torque was never on), then
+        close the port. Never raises."""
         if self._closed:
             return
         self._closed = True
+        if self.config.torque_off_on_close and self._torque_on:
+            try:
+                self._sync_write_byte("Torque_Enable", 0)
+                self._sync_write_byte("Lock", 0)
+                self.bus.ping(self.ids[0])  # the SYNC_WRITEs have no reply: wait for the bus
+                self._torque_on = False
+                self.stats.torque_off_on_close += 1
+                logger.info("arm %s: torque off", self.url)
+            except DeviceError as e:
+                logger.error("arm %s: could not switch torque off on close (%s): the servos "
+                             "hold their last goal until powered off", self.url, e)
         try:
             self._port.close()
         except Exception as e:  # noqa: BLE001 - closing a lost port must not raise
@@ -232,8 +260,12 @@ class SerialArm:
     # -- extra API ----------------------------------------------------------------------------
 
     def set_torque(self, on: bool) -> None:
-        """Torque on (after holding: goal = present) or off, for every joint."""
+        """Torque on (after holding: goal = present) or off, for every joint. In a dry run
+        torque stays off."""
         self._check_open()
+        if on and self.config.dry_run:
+            logger.info("dry run: torque stays off")
+            return
         self._with_port(lambda: self._set_torque(on))
 
     def hold(self) -> None:

@@ -192,6 +192,7 @@ def test_arm_starts_with_an_accepted_other_model(serve):
     arm = SerialArm(serve(sim), cal, SerialArmConfig(timeout_s=0.02, expected_model=2825))
     try:
         assert [h.model for h in arm.health] == [2825] * 5
+        arm.bus.ping(1)  # barrier: SYNC_WRITE has no reply, the pty thread works in order
         assert all(s.get("Torque_Enable") == 1 for s in sim.servos.values())
     finally:
         arm.close()
