@@ -37,3 +37,20 @@ def test_real_board_streams():
     with SerialNose(BOARD) as nose:
         time.sleep(1.0)
         assert nose.read()
+
+
+@pytest.mark.skipif(not ARM, reason="set OIO_ARM_PORT to run on a real arm")
+def test_real_servo_health_read_only():
+    from oio_slam.hardware.bus import FeetechBus
+    from oio_slam.hardware.health import read_health
+    from oio_slam.hardware.transport import open_port
+
+    port = open_port(ARM, baudrate=1_000_000, timeout_s=0.05)
+    try:
+        bus = FeetechBus(port, timeout_s=0.05)
+        for i in (1, 2, 3, 4, 5):
+            h = read_health(bus, i)
+            assert 0 < h.min_voltage_v < h.max_voltage_v and h.max_temperature_c > 0
+            assert h.voltage_v > 0 and 0 <= h.position < 4096
+    finally:
+        port.close()
