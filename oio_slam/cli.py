@@ -90,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     train_mod.add_parser(sub)
     _add_hw_parser(sub)
+    _add_calibrate_parser(sub)
 
     view_commands.add_view_parser(sub)
 
@@ -138,6 +139,34 @@ def _add_hw_parser(sub) -> None:
                           "(prints their ports) until Ctrl-C")
     sim.add_argument("--seed", type=int, default=0, help="seed of the simulated world")
     sim.add_argument("--calibration", type=Path, help="LeRobot calibration JSON for the servos")
+
+
+def _add_calibrate_parser(sub) -> None:
+    """`calibrate` (work in oio_slam.app.calibrate)."""
+    c = sub.add_parser("calibrate", help="fit the range model on a rig with a source at a known "
+                       "position; write a calibration TOML")
+    c.add_argument("--arm", required=True, metavar="URL", help="e.g. serial:///dev/ttyACM0")
+    c.add_argument("--nose", required=True, metavar="URL", help="e.g. serial:///dev/ttyUSB0")
+    c.add_argument("--source-at", required=True, metavar="X,Y,Z",
+                   help="source position in the arm's base frame [m]")
+    c.add_argument("--sensor", choices=SENSORS, default="mox")
+    c.add_argument("--calibration", type=Path, help="LeRobot SO-101 calibration JSON")
+    c.add_argument("--points", type=int, default=12, help="points visited around the source")
+    c.add_argument("--hold-s", type=float, default=5.0, help="dwell at each point [s]")
+    c.add_argument("--max-speed-deg-s", type=float, help="joint speed limit (default 10)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the point draw")
+    c.add_argument("--out", type=Path, help="TOML to write (default calibration-SENSOR.toml)")
+
+
+def _dispatch_calibrate(args: argparse.Namespace) -> int:
+    from oio_slam.app import calibrate as cal
+
+    plan = cal.CalibrationPlan(source_m=cal.parse_point(args.source_at), sensor=args.sensor,
+                               n_points=args.points, hold_s=args.hold_s, seed=args.seed)
+    return cal.calibrate(args.arm, args.nose, plan,
+                         out_path=args.out or Path(f"calibration-{args.sensor}.toml"),
+                         calibration=args.calibration, max_speed_deg_s=args.max_speed_deg_s,
+                         out=sys.stdout)
 
 
 def _dispatch_hw(args: argparse.Namespace) -> int:
@@ -196,6 +225,8 @@ def dispatch(args: argparse.Namespace) -> int:
         return train_command(args)
     if args.command == "hw":
         return _dispatch_hw(args)
+    if args.command == "calibrate":
+        return _dispatch_calibrate(args)
     if args.command == "view":
         from oio_slam.viz.commands import run_view
         return run_view(args)
