@@ -57,10 +57,14 @@ class CalibrationPlan:
         if self.sensor not in ("mox", "ec"):
             raise ConfigError(f"sensor must be 'mox' or 'ec', got {self.sensor!r}")
         if self.n_points < 2:
-            raise ConfigError(f"n_points must be >= 2 (a fit needs 2+ distances), got {self.n_points}")
+            raise ConfigError(
+                f"n_points must be >= 2 (a fit needs 2+ distances), got {self.n_points}"
+            )
         lo, hi = self.distance_range_m
         if not 0 < lo < hi:
-            raise ConfigError(f"distance_range_m must be 0 < min < max, got {self.distance_range_m}")
+            raise ConfigError(
+                f"distance_range_m must be 0 < min < max, got {self.distance_range_m}"
+            )
         if not self.z_range_m[0] < self.z_range_m[1]:
             raise ConfigError(f"z_range_m must be (min, max), got {self.z_range_m}")
         for name in ("hold_s", "max_move_s", "baseline_s", "period_s"):
@@ -161,7 +165,8 @@ def format_fit(result) -> str:
     sa, sn = (math.sqrt(max(v, 0.0)) for v in np.diag(result.cov))
     return (f"A = {result.a_db:.2f} +- {sa:.2f} dB, n = {result.n:.3f} +- {sn:.3f}, "
             f"sigma = {result.sigma_db:.2f} dB ({result.n_samples} readings, "
-            f"{result.n_censored} censored, correlation {result.correlation_readings:.1f} readings)")
+            f"{result.n_censored} censored, "
+            f"correlation {result.correlation_readings:.1f} readings)")
 
 
 def calibrate(arm_url: str, nose_url: str, plan: CalibrationPlan, *, out_path: Path,
