@@ -90,6 +90,7 @@ def test_close_switches_torque_off(serve):
     arm.close()
     assert torque(sim) == [0] * 5 and arm.stats.torque_off_on_close == 1
     keep = SerialArm(serve(sim), cal, SerialArmConfig(timeout_s=0.02, torque_off_on_close=False))
+    keep.bus.ping(1)  # barrier: the torque-on SYNC_WRITE has no reply
     keep.close()
     assert torque(sim) == [1] * 5
 
