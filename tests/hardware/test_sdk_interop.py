@@ -77,6 +77,11 @@ def sdk_host():
     sim = SimServoBus((1, 2, 3), homing_offsets=(0, 100, -709))
     with PtyDevice(sim, name="so101") as pty:
         port = scs.PortHandler(pty.path)
+        # PortHandler opens with serial.Serial(port, baudrate): Linux ptys accept and ignore
+        # 1 Mbps, macOS refuses a non-standard rate on a pty, so ask for 115200 there (a pty
+        # has no bit timing either way)
+        if not sys.platform.startswith("linux"):
+            port.baudrate = 115_200
         assert port.openPort(), "the SDK could not open the pty"
         try:
             yield sim, port, scs.PacketHandler(0)
