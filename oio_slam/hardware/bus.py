@@ -9,9 +9,9 @@ and not a status (``not_status``; the vendor SDK rejects these too), and our own
 back, as a half-duplex adapter with echo does (``echo``). Timeouts and corrupt replies are
 retried ``retries`` times (counted per servo and per instruction), then raised as
 DeviceTimeoutError; attempt k (0-based) waits (k + 1) * timeout_s. A port that fails
-(unplugged USB) raises PortLostError. Status error bits
-are decoded (voltage, angle, overheat, overcurrent, overload) and raised as ServoError naming
-the servo by the register helpers.
+(unplugged USB) raises PortLostError. Status error bits are decoded (voltage, angle,
+overheat, overcurrent, overload) and raised as ServoError naming the servo by the register
+helpers.
 """
 
 from __future__ import annotations
@@ -146,6 +146,7 @@ class FeetechBus:
         self._parser.reset()
         deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
         bytes_left = sum(n + 6 for n in want.values())
+        echo: ft.Packet | None = None
         while len(got) < len(want):
             if time.monotonic() > deadline:
                 break
@@ -158,8 +159,8 @@ class FeetechBus:
                 continue  # pyserial read timeout; the deadline ends the wait
             for pkt in self._parser.feed(chunk):
                 n_expected = want.get(pkt.servo_id)
-                if request is not None and pkt == request:
-                    self._drop("echo", pkt)
+                if request is not None and pkt == request and echo is None:
+                    echo = pkt  # decided below: our request read back, or a look-alike reply
                 elif pkt.code & 0x80:
                     self._drop("not_status", pkt)
                 elif n_expected is None:
@@ -174,6 +175,15 @@ class FeetechBus:
                     continue
                 bytes_left += len(pkt.params) + 6  # the dropped frame used up read budget
             bytes_left = max(bytes_left, 1)
+        if echo is not None:
+            # a status can equal the request byte for byte (READ of 2 bytes answered with
+            # error 0x02 and data equal to address and length): when no other reply came from
+            # that id, the look-alike was the reply
+            if echo.servo_id not in got and want.get(echo.servo_id) == len(echo.params) \
+                    and not echo.code & 0x80:
+                got[echo.servo_id] = StatusReply(echo.servo_id, echo.code, echo.params)
+            else:
+                self._drop("echo", echo)
         self._sync_parser_stats()
         return got
 

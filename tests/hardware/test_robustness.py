@@ -89,6 +89,23 @@ def test_half_duplex_echo_is_not_taken_as_the_reply(bus, sim):
     assert bus.stats.stale_by_reason == {"echo": 2}
 
 
+def test_a_reply_that_looks_like_the_echo_is_still_the_reply(serve):
+    # READ(1, 56, 2) is FF FF 01 04 02 38 02 BE; so is a status with error ANGLE (0x02) and
+    # position 0x0238: without an echo adapter it is the answer, not an echo
+    look_alike = ft.status(1, int(ft.StatusBit.ANGLE), b"\x38\x02")
+    assert look_alike == ft.read(1, 56, 2)
+    bus = scripted_bus(serve, look_alike, ft.read(1, 56, 2) + ft.status(1, 0, b"\x18\x05"))
+    try:
+        first = bus.read(1, 56, 2)
+        assert (first.error, first.data) == (int(ft.StatusBit.ANGLE), b"\x38\x02")
+        assert bus.stats.stale_by_reason == {} and bus.stats.retries == 0
+        second = bus.read(1, 56, 2)  # echo, then the reply
+        assert (second.error, second.data) == (0, b"\x18\x05")
+        assert bus.stats.stale_by_reason == {"echo": 1}
+    finally:
+        bus.port.close()
+
+
 def test_reply_of_wrong_length_or_an_instruction_is_dropped(serve):
     good = ft.status(1, 0, b"\x18\x05")
     bus = scripted_bus(serve, ft.status(1, 0, b"\x01") + ft.encode_packet(1, 0x82, b"\x00\x00")
