@@ -16,6 +16,7 @@ Writes out/bench/estimation.json and prints a table. Wall times, not for tests.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -27,6 +28,7 @@ import numpy as np
 from oio_slam.estimation import BatchEstimator, EkfEstimator, EstimatorConfig, Isam2Estimator
 from oio_slam.estimation.synthetic import SyntheticTrialConfig, estimator_config_kwargs, make_trial
 from oio_slam.factors import odometry_factor, pose_prior_factor, range_factor, robust_noise, rssi_factor
+from oio_slam.models.rssi import RssiModel
 
 
 def trial_config(n_steps: int, n_sources: int) -> SyntheticTrialConfig:
@@ -64,7 +66,7 @@ def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[fl
     """Plain ISAM2, same factor stream, true association and initial values at truth."""
     isam = gtsam.ISAM2(gtsam.ISAM2Params())
     src = trial.sources_m
-    noise = robust_noise(cfg.rssi_sigma_db, cfg.robust_kernel, cfg.robust_k)  # type: ignore[arg-type]
+    noise = robust_noise(cfg.rssi.sigma_db, cfg.robust.kernel, cfg.robust.k)  # type: ignore[arg-type]
     A0 = -10.0
     L = [gtsam.symbol("l", j) for j in range(len(src))]
     Akey = [gtsam.symbol("a", j) for j in range(len(src))]
@@ -75,7 +77,7 @@ def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[fl
         v = gtsam.Values()
         x = gtsam.symbol("x", s.k)
         if s.k == 0:
-            g.add(pose_prior_factor(x, s.world_T_ee, cfg.prior_rot_sigma_rad, cfg.prior_trans_sigma_m))
+            g.add(pose_prior_factor(x, s.world_T_ee, cfg.priors.rot_sigma_rad, cfg.priors.trans_sigma_m))
             for j in range(len(src)):
                 v.insert(L[j], src[j])
                 g.add(gtsam.PriorFactorPoint3(L[j], src[j], gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
@@ -86,12 +88,12 @@ def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[fl
             g.add(odometry_factor(gtsam.symbol("x", s.k - 1), x, s.odometry))
         v.insert(x, true_pose)
         for o in s.observations:
-            p = true_pose.compose(cfg.ee_T_sensor[o.sensor_id]).translation()
+            p = true_pose.compose(cfg.mounts[o.sensor_id]).translation()
             j = int(np.argmin(np.linalg.norm(src - p, axis=1)))
             if kind == "custom":
-                g.add(rssi_factor(x, L[j], Akey[j], o.rssi, noise, cfg.ee_T_sensor[o.sensor_id], n=cfg.path_loss_n))
+                g.add(rssi_factor((x, L[j], Akey[j]), o.rssi, cfg.rssi, noise, cfg.mounts[o.sensor_id]))
             else:
-                g.add(range_factor(x, L[j], o.range_m, o.range_sigma_m, cfg.ee_T_sensor[o.sensor_id], cfg.robust_kernel, cfg.robust_k))  # type: ignore[arg-type]
+                g.add(range_factor(x, L[j], o.range_m, o.range_sigma_m, cfg.mounts[o.sensor_id], cfg.robust.kernel, cfg.robust.k))  # type: ignore[arg-type]
         t0 = time.perf_counter()
         isam.update(g, v)
         isam.calculateEstimate()
@@ -108,6 +110,7 @@ def factor_costs() -> dict:
     out = {}
     mount = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.0, 0.1]))
     noise = robust_noise(2.0, "huber", 2.0)
+    model = RssiModel(n=1.5, min_range_m=1e-3)
     for n in (100, 1000, 10000):
         v = gtsam.Values()
         g_c = gtsam.NonlinearFactorGraph()
@@ -125,7 +128,7 @@ def factor_costs() -> dict:
             prior = gtsam.PriorFactorPose3(x, pose, gtsam.noiseModel.Isotropic.Sigma(6, 1e-3))
             g_c.add(prior)
             g_b.add(prior)
-            g_c.add(rssi_factor(x, lk, ak, -5.0, noise, mount, n=1.5))
+            g_c.add(rssi_factor((x, lk, ak), -5.0, model, noise, mount))
             g_b.add(gtsam.RangeFactorWithTransform3D(x, lk, 0.2, noise, mount))
         t0 = time.perf_counter()
         g_c.linearize(v)
@@ -205,11 +208,11 @@ def main() -> int:
         for ns in args.sources:
             tc = trial_config(n, ns)
             trial = make_trial(tc, np.random.default_rng(0))
-            cfg = EstimatorConfig(
-                **estimator_config_kwargs(tc),
-                fk_prior_trans_sigma_m=args.fk_prior_sigma, fk_prior_rot_sigma_rad=args.fk_prior_sigma,
-                optimizer=args.optimizer,
-            )
+            kw = estimator_config_kwargs(tc)
+            kw["priors"] = dataclasses.replace(kw["priors"], fk_trans_sigma_m=args.fk_prior_sigma,
+                                               fk_rot_sigma_rad=args.fk_prior_sigma)
+            kw["isam2"] = dataclasses.replace(kw["isam2"], optimizer=args.optimizer)
+            cfg = EstimatorConfig(**kw)
             est, st, bt = run_ours(trial, cfg)
             case: dict = {"n_poses": n, "n_sources": ns, "n_landmarks_found": len(est.bank().landmarks)}
             case["ours_step"] = pct(st)

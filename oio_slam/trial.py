@@ -99,24 +99,10 @@ def frontend_config(kind: str, scenario: str | None = None) -> FrontendConfig:
                                          rssi=load_range_model(kind, scenario))
 
 
-INIT_MAX_SIGMA_M = 0.50
-
-
 def estimator_config(arm_model: ArmModel, range_model: LogDistanceModel) -> EstimatorConfig:
-    """The estimator for this arm and range model. The SO-101's encoders are absolute, so FK of
-    each reading is also a pose prior; its sigmas cover the encoder bias after a 60 s trial
-    (base 1.1 deg at the paper's drift: about 7 mm at 0.35 m), with margin. The readings'
-    calibrated correlation time, near-field radius and detection level go with the range model:
-    landmark covariances count correlated readings once, readings on the source carry bounded
-    information, and non-detections are one-sided (see EstimatorConfig). The init gate is
-    loose (0.5 m) because those covariances are honest; the seeker approaches only below its
-    own approach_sigma_m. iSAM2 steps with dogleg (see EstimatorConfig.optimizer)."""
-    return EstimatorConfig(ee_T_sensor=arm_model.ee_T_sensor, path_loss_n=range_model.n,
-                           rssi_sigma_db=range_model.sigma_db,
-                           rssi_correlation_readings=range_model.correlation_readings,
-                           init_max_sigma_m=INIT_MAX_SIGMA_M, near_field_m=range_model.near_field_m,
-                           rssi_censor_db=range_model.censor_db, optimizer="dogleg",
-                           fk_prior_trans_sigma_m=0.01, fk_prior_rot_sigma_rad=0.02)
+    """The estimator for this arm and calibrated range model (the EstimatorConfig defaults
+    are what a trial runs: dogleg, FK pose priors, a 0.5 m initialisation gate)."""
+    return EstimatorConfig(rssi=range_model, mounts=arm_model.ee_T_sensor)
 
 
 def workspace_for(arm_model: ArmModel) -> Workspace:
@@ -131,7 +117,7 @@ def make_policy(spec: TrialSpec, arm_model: ArmModel, range_model: LogDistanceMo
     if spec.algo in ESTIMATOR_POLICIES:
         from oio_slam.control.seeker import LandmarkSeeker, SeekerConfig
 
-        return LandmarkSeeker(spec.algo, SeekerConfig(path_loss_n=range_model.n, rssi_sigma_db=range_model.sigma_db), ws)
+        return LandmarkSeeker(spec.algo, SeekerConfig(rssi=range_model), ws)
     if spec.algo == "gradient":
         from oio_slam.control.gradient import GradientPolicy
 

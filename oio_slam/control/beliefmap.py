@@ -7,7 +7,7 @@ half-width (floored at ``min_sigma_m``) is the sphere's 1-sigma. With one sensor
 ``range_sigma_m`` is. Only the last ``n_spheres`` (5) spheres are kept, so stale belief about a
 moving plume is forgotten.
 
-:func:`trilaterate` (least squares, no I/O):
+:func:`oio_slam.models.geometry.trilaterate` (least squares, no I/O):
 
 1. Linearise: subtracting the mean sphere equation, ``2 (c_i - c_mean) . x = |c_i|^2 - r_i^2 -
    mean(|c|^2 - r^2)`` (weighted by 1 / sigma_i^2).
@@ -55,6 +55,8 @@ from oio_slam.control.gradient import (
 )
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
 from oio_slam.errors import ConfigError
+from oio_slam.models.geometry import NO_FIX as _NONE
+from oio_slam.models.geometry import Fix, trilaterate
 from oio_slam.types import Observation
 
 logger = logging.getLogger(__name__)
@@ -75,21 +77,6 @@ class Sphere:
     upper_m: float
 
 
-@dataclass(frozen=True, slots=True)
-class Fix:
-    """Trilateration result.
-
-    kind: "none" (not enough spheres or collinear centres), "pair" (mirror candidates),
-    "single" (a consistent unique point). points_m: (0, 3), (2, 3) or (1, 3) [m].
-    rms: per point, the RMS of the normalised range residuals [-].
-    """
-
-    kind: str
-    points_m: np.ndarray
-    rms: np.ndarray
-
-
-_NONE = Fix("none", np.empty((0, 3)), np.empty(0))
 
 
 def sphere_from_observations(
@@ -145,78 +132,6 @@ def sphere_from_observations(
         ),
         dropped,
     )
-
-
-def _refine(x: np.ndarray, c: np.ndarray, r: np.ndarray, s: np.ndarray, iters: int = 10):
-    """Gauss-Newton on (|x - c_i| - r_i) / s_i; returns (x, normalised rms)."""
-    for _ in range(iters):
-        d = x - c
-        n = np.linalg.norm(d, axis=1)
-        n = np.maximum(n, 1e-9)  # epsilon at a sphere centre
-        res = (n - r) / s
-        J = (d / n[:, None]) / s[:, None]
-        # Levenberg damping keeps the step sane on the rank-deficient (coplanar) problems.
-        H = J.T @ J + 1e-6 * np.eye(3)
-        dx = -np.linalg.solve(H, J.T @ res)
-        x = x + dx
-        if np.linalg.norm(dx) < 1e-7:
-            break
-    n = np.maximum(np.linalg.norm(x - c, axis=1), 1e-9)
-    return x, float(np.sqrt(np.mean(((n - r) / s) ** 2)))
-
-
-def trilaterate(
-    centres_m: np.ndarray,
-    radii_m: np.ndarray,
-    sigmas_m: np.ndarray,
-    *,
-    collinear_tol: float = 0.05,
-    coplanar_tol: float = 0.15,
-    max_rms: float = 2.0,
-) -> Fix:
-    """Sphere intersection by least squares: the mirror pair, or a single point.
-
-    centres_m: (n, 3) [m]; radii_m, sigmas_m: (n,) [m]. Tolerances are ratios of singular
-    values of the centred centre matrix (geometry), max_rms a normalised residual.
-    """
-    c = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
-    r = np.asarray(radii_m, dtype=np.float64).reshape(-1)
-    s = np.asarray(sigmas_m, dtype=np.float64).reshape(-1)
-    if c.shape[0] != r.shape[0] or r.shape != s.shape:
-        raise ConfigError("trilaterate needs matching (n, 3) centres, (n,) radii and sigmas")
-    if c.shape[0] < 3 or not (np.all(np.isfinite(c)) and np.all(np.isfinite(r))):
-        return _NONE
-    w = 1.0 / s**2
-    w = w / w.sum()
-    c_mean = w @ c
-    k = np.sum(c**2, axis=1) - r**2
-    A = 2.0 * (c - c_mean)
-    b = k - w @ k
-    sw = np.sqrt(w)[:, None]
-    U, sv, Vt = np.linalg.svd(sw * A, full_matrices=True)
-    if sv[0] <= 1e-12 or sv[1] < collinear_tol * sv[0]:
-        return _NONE
-    bw = sw[:, 0] * b
-    # Solution restricted to the two strong directions (min-norm along the weak one).
-    coef = (U[:, :2].T @ bw) / sv[:2]
-    x_p = Vt[:2].T @ coef
-    n = Vt[2]
-    # |x_p + t n - c_i|^2 = r_i^2, averaged with the weights: t^2 + 2 t beta + gamma = 0.
-    dp = x_p - c
-    beta = float(w @ (dp @ n))
-    gamma = float(w @ (np.sum(dp**2, axis=1) - r**2))
-    disc = beta**2 - gamma
-    roots = [-beta] if disc <= 0 else [-beta + math.sqrt(disc), -beta - math.sqrt(disc)]
-    pair = [_refine(x_p + t * n, c, r, s) for t in roots]
-    if sv[2] >= coplanar_tol * sv[0]:
-        x_full = x_p + n * float((U[:, 2] @ bw) / sv[2])
-        x1, rms1 = _refine(x_full, c, r, s)
-        if rms1 <= max_rms:
-            return Fix("single", x1[None, :], np.array([rms1]))
-    if len(pair) == 1:
-        pair = pair * 2
-    pts = np.array([p for p, _ in pair])
-    return Fix("pair", pts, np.array([q for _, q in pair]))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

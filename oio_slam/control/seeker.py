@@ -24,7 +24,7 @@ Three phases, driven only by the estimator's landmark bank and the fingertip kin
    policy follows the new best landmark).
 4. **Refute** a landmark the nose has reached when, after ``refute_after_steps`` actions
    there, no reading came within ``refute_margin_db`` of what the landmark's own model
-   predicts at that distance (A - 10 n log10(d)): the source is not there. A refuted
+   predicts at that distance (the RSSI model at the landmark's A): the source is not there. A refuted
    landmark is ignored from then on and exploration resumes (an overconfident estimate
    otherwise holds the arm at an empty spot until the time limit).
 """
@@ -32,12 +32,13 @@ Three phases, driven only by the estimator's landmark bank and the fingertip kin
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
 from oio_slam.errors import ConfigError
+from oio_slam.models.rssi import RssiModel
 from oio_slam.types import Landmark
 
 
@@ -52,7 +53,7 @@ class SeekerConfig:
     """Distances [m], angles [rad]. step_m: how far ahead each approach target lies (about
     what the arm covers in one action at 10 deg/s per joint). sweep_lead_rad: how far ahead of
     the current azimuth the explore target is placed (enough to keep the pan joint at full
-    speed). path_loss_n / rssi_sigma_db: the range model used to score information gain.
+    speed). rssi: the calibrated RSSI model (information gain and refutation).
     probe_min_m / probe_max_m: radius range of the refine probes around a landmark;
     probe_max_steps: actions after which an unreached probe is replaced by another.
     approach_sigma_m / approach_exit_sigma_m: a landmark is approached once its sigma is below
@@ -69,8 +70,9 @@ class SeekerConfig:
     sweep_z_m: tuple[float, ...] = (0.14, 0.24, 0.08, 0.30)
     weave_amplitude_m: float = 0.04
     weave_period_steps: int = 6
-    path_loss_n: float = 1.5
-    rssi_sigma_db: float = 3.0
+    # the fallback without a calibration: a 5 cm near field, as the calibrations have (the
+    # far-field model over-predicts inside a plume's core)
+    rssi: RssiModel = field(default_factory=lambda: RssiModel(n=1.5, sigma_db=3.0, near_field_m=0.05))
     progress_weight: float = 1.0
     refute_after_steps: int = 4
     refute_margin_db: float = 6.0
@@ -80,8 +82,7 @@ class SeekerConfig:
 
     def __post_init__(self) -> None:
         for name in ("approach_sigma_m", "approach_exit_sigma_m", "found_radius_m", "found_sigma_m", "step_m", "sweep_lead_rad",
-                     "probe_min_m", "probe_max_m",
-                     "path_loss_n", "rssi_sigma_db"):
+                     "probe_min_m", "probe_max_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"SeekerConfig.{name} must be positive, got {v!r}")
@@ -94,13 +95,14 @@ class SeekerConfig:
 
 
 def information_gain(p_m: np.ndarray, landmark_m: np.ndarray, cov_m2: np.ndarray, *,
-                     path_loss_n: float, rssi_sigma_db: float) -> float:
-    """Expected information [nats] one RSSI reading at p_m gives about the landmark."""
+                     model: RssiModel) -> float:
+    """Expected information [nats] one RSSI reading at p_m gives about the landmark (the
+    model's slope along the line of sight, its per-reading sigma)."""
     d_vec = np.asarray(landmark_m) - np.asarray(p_m)
-    d = max(float(np.linalg.norm(d_vec)), 0.02)  # epsilon at the singularity: the source itself
+    d = max(float(np.linalg.norm(d_vec)), 0.02)  # epsilon at the source itself: no direction
     u = d_vec / d
-    g = 10.0 * path_loss_n / (math.log(10.0) * d)
-    return 0.5 * math.log1p(g * g * float(u @ cov_m2 @ u) / rssi_sigma_db**2)
+    g = model.slope(d)
+    return 0.5 * math.log1p(g * g * float(u @ cov_m2 @ u) / model.sigma_db**2)
 
 
 class LandmarkSeeker:
@@ -175,9 +177,8 @@ class LandmarkSeeker:
         margins = self._at_lm.setdefault(best.j, [])
         for o in inp.observations:
             if 0 <= o.sensor_id < len(inp.world_t_sensors):
-                # the far-field log model over-predicts inside the plume's core: floor d at 5 cm
-                d = max(float(np.linalg.norm(inp.world_t_sensors[o.sensor_id] - best.position_m)), 0.05)
-                margins.append(o.rssi - (best.source_strength - 10.0 * c.path_loss_n * math.log10(d)))
+                d = float(np.linalg.norm(inp.world_t_sensors[o.sensor_id] - best.position_m))
+                margins.append(o.rssi - c.rssi.predict(d, best.source_strength))
         if len(margins) >= c.refute_after_steps and max(margins) < -c.refute_margin_db:
             self._refuted.add(best.j)
             self._phase = "explore"
@@ -223,7 +224,7 @@ class LandmarkSeeker:
             if avoid is not None and float(np.linalg.norm(p - avoid)) < 0.5 * r:
                 continue  # the previous probe: reached already, or not reachable
             gain = information_gain(p, best.position_m, best.covariance_m2,
-                                    path_loss_n=c.path_loss_n, rssi_sigma_db=c.rssi_sigma_db)
+                                    model=c.rssi)
             if gain > best_gain:
                 best_gain, best_p = gain, p
         return ws.clip(best.position_m) if best_p is None else best_p
@@ -268,7 +269,7 @@ class LandmarkSeeker:
                 direction = u + a * side + b * up
                 p = ws.clip(nose + step * direction / np.linalg.norm(direction))
                 gain = information_gain(p, best.position_m, best.covariance_m2,
-                                        path_loss_n=c.path_loss_n, rssi_sigma_db=c.rssi_sigma_db)
+                                        model=c.rssi)
                 progress = (dist - float(np.linalg.norm(goal - p))) / step
                 score = gain + c.progress_weight * progress
                 if score > best_score:

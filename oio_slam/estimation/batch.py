@@ -16,7 +16,8 @@ import numpy as np
 
 from oio_slam.errors import EstimationError
 from oio_slam.estimation.config import EstimatorConfig
-from oio_slam.estimation.isam2 import A, Isam2Estimator, L, key_name
+from oio_slam.estimation.isam2 import Isam2Estimator
+from oio_slam.factors.keys import A, L, copy_value, key_char, key_index, key_name
 from oio_slam.estimation.landmarks import rank_landmarks
 from oio_slam.estimation.lm import LmResult, levenberg_marquardt
 from oio_slam.types import Landmark, LandmarkBank, Step
@@ -79,22 +80,16 @@ class BatchEstimator:
         init = gtsam.Values()
         rec = self._online.recorded_initial
         for key in rec.keys():
-            c = chr(gtsam.Symbol(key).chr())
-            if c in "la" and gtsam.Symbol(key).index() in pruned:
+            if key_char(key) in "la" and key_index(key) in pruned:
                 continue
-            if c == "x":
-                init.insert(key, rec.atPose3(key))
-            elif c == "l":
-                init.insert(key, rec.atPoint3(key))
-            else:
-                init.insert(key, rec.atVector(key))
+            copy_value(rec, init, key)
         return g, init
 
     def optimize(self) -> LmResult:
         g, init = self.graph()
         if g.size() == 0:
             raise EstimationError("batch: no steps added yet; add steps before asking for a bank")
-        self.result = levenberg_marquardt(g, init, max_iterations=self.config.batch_max_iterations)
+        self.result = levenberg_marquardt(g, init, max_iterations=self.config.batch.max_iterations)
         return self.result
 
     def bank(self) -> LandmarkBank:

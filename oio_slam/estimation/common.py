@@ -15,7 +15,7 @@ logger = logging.getLogger(__name__)
 @dataclass(slots=True)
 class InputCounters:
     """Counted drops: cold (warm=False), bad observations, bad odometry, GTSAM failures, and
-    non-detections (EstimatorConfig.rssi_censor_db) no landmark took: they give no sphere, so
+    non-detections (EstimatorConfig.rssi.censor_db) no landmark took: they give no sphere, so
     they do not enter the initialisation pool."""
 
     n_steps: int = 0

@@ -4,7 +4,7 @@ landmarks and source strengths, fed only new factors and values each step.
 Design (measured in benchmarks/bench_estimation.py): the RSSI factor is a Python CustomFactor
 (our model, unknown source strength A per landmark), and GTSAM's optimisers copy the whole
 Values into every Python factor call, so its cost grows with the graph. So the poses live in a
-fixed-lag window (config.window_s, default 10 s): landmarks, strengths and n stay alive
+fixed-lag window (config.isam2.window_s, default 10 s): landmarks, strengths and n stay alive
 (re-stamped every step). Marginalising a pose together with its RSSI factors would freeze
 their linearisation at an early, poor landmark estimate (measured: NEES far above chi-square),
 so before a pose leaves the window (at half the window's age) its RSSI factors are removed
@@ -12,7 +12,7 @@ from iSAM2 and their readings re-added as a few nonlinear chunk factors on (L, A
 sensor position fixed at the pose's estimate (oio_slam.factors.rssi_batch_factor); the pose
 then leaves with its odometry factors only. window_s = math.inf gives full iSAM2.
 
-Non-detections (config.rssi_censor_db): both factor kinds get the detection level and give
+Non-detections (config.rssi.censor_db): both factor kinds get the detection level and give
 such readings the one-sided residual; unassociated ones are counted, not pooled.
 """
 
@@ -36,46 +36,18 @@ from oio_slam.factors import (
     rssi_batch_factor,
     rssi_factor,
 )
+from oio_slam.factors.keys import N_KEY, A, L, X, copy_value, key_char, key_index, key_name
 from oio_slam.types import Landmark, LandmarkBank, Step
 
 logger = logging.getLogger(__name__)
 
 
-def X(k: int) -> int:
-    return gtsam.symbol("x", k)
-
-
-def L(j: int) -> int:
-    return gtsam.symbol("l", j)
-
-
-def A(j: int) -> int:
-    return gtsam.symbol("a", j)
-
-
-N_KEY = gtsam.symbol("n", 0)
 _BIG_LAG_S = 1e12
-
-
-def key_name(key: int) -> str:
-    """'x12' style name of a GTSAM key."""
-    s = gtsam.Symbol(key)
-    return f"{chr(s.chr())}{s.index()}"
 
 
 def _failing_key(e: RuntimeError) -> str:
     m = re.search(r"near variable (\d+)", str(e))
     return key_name(int(m.group(1))) if m else "unknown key"
-
-
-def _copy_value(src: gtsam.Values, dst: gtsam.Values, key: int) -> None:
-    c = chr(gtsam.Symbol(key).chr())
-    if c == "x":
-        dst.insert(key, src.atPose3(key))
-    elif c == "l":
-        dst.insert(key, src.atPoint3(key))
-    else:
-        dst.insert(key, src.atVector(key))
 
 
 class Isam2Estimator:
@@ -89,11 +61,11 @@ class Isam2Estimator:
     def __init__(self, config: EstimatorConfig | None = None, record: bool = False) -> None:
         self.config = config if config is not None else EstimatorConfig()
         cfg = self.config
-        self._lag = cfg.window_s if math.isfinite(cfg.window_s) else _BIG_LAG_S
+        self._lag = cfg.isam2.window_s if math.isfinite(cfg.isam2.window_s) else _BIG_LAG_S
         self._smoother = self._new_smoother()
         self.manager = LandmarkManager(cfg)
         self.counters = InputCounters()
-        self._rssi_noise = robust_noise(cfg.rssi_factor_sigma_db, cfg.robust_kernel, cfg.robust_factor_k)  # type: ignore[arg-type]
+        self._rssi_noise = robust_noise(cfg.rssi.factor_sigma_db, cfg.robust.kernel, cfg.robust_factor_k)  # type: ignore[arg-type]
         self._est = gtsam.Values()
         self._last_k: int | None = None
         self._last_t: float | None = None
@@ -122,29 +94,30 @@ class Isam2Estimator:
         # per variable type: poses [rad, m] and landmarks [m] at relinearize_threshold, the
         # source strength and n at their own (a 0.01 dB change is noise, and relinearising A
         # relinearises every RSSI and chunk factor of its landmark)
-        thr = self.config.relinearize_threshold
+        ic = self.config.isam2
+        thr = ic.relinearize_threshold
         tmap = gtsam.ISAM2ThresholdMap()
         tmap.insert(("x", np.full(6, thr)))
         tmap.insert(("l", np.full(3, thr)))
-        tmap.insert(("a", np.array([self.config.relinearize_strength_db])))
+        tmap.insert(("a", np.array([ic.relinearize_strength_db])))
         tmap.insert(("n", np.array([thr])))
         p.setRelinearizeThreshold(tmap)
         p.relinearizeSkip = 1
-        if self.config.optimizer == "dogleg":
+        if ic.optimizer == "dogleg":
             # trust region: on a plume landmark's curved range ridge Gauss-Newton overshoots
             # from side to side (measured: 0.11 m of position and 0.17-0.69 m of sigma swing
             # per step, error steady at 0.1 m); Powell's dogleg steps stay on it (7 mm)
             d = gtsam.ISAM2DoglegParams()
-            d.setInitialDelta(self.config.dogleg_initial_delta)
+            d.setInitialDelta(ic.dogleg_initial_delta)
             p.setOptimizationParams(d)
-        if self.config.factorization == "QR":
+        if ic.factorization == "QR":
             p.setFactorization("QR")
         return gtsam.IncrementalFixedLagSmoother(self._lag, p)
 
     def _n(self) -> float:
-        if self.config.estimate_n and self._est.exists(N_KEY):
+        if self.config.isam2.estimate_n and self._est.exists(N_KEY):
             return float(self._est.atVector(N_KEY)[0])
-        return self.config.path_loss_n
+        return self.config.rssi.n
 
     def _estimates(self) -> dict[int, tuple[np.ndarray, float]]:
         out = {}
@@ -167,11 +140,8 @@ class Isam2Estimator:
 
     def _rssi(self, k: int, j: int, i: int, rssi: float) -> gtsam.CustomFactor:
         cfg = self.config
-        return rssi_factor(
-            X(k), L(j), A(j), rssi, self._rssi_noise, cfg.ee_T_sensor[i],
-            n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
-            min_range_m=cfg.min_range_m, near_field_m=cfg.near_field_m, censor_db=cfg.rssi_censor_db,
-        )
+        keys = (X(k), L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
+        return rssi_factor(keys, rssi, cfg.rssi, self._rssi_noise, cfg.mounts[i])
 
     # -- protocol --------------------------------------------------------------------------
     def add_step(self, step: Step) -> None:
@@ -185,7 +155,7 @@ class Isam2Estimator:
         stamps: dict[int, float] = {X(k): t}
 
         if self._last_k is None:
-            self._add(graph, pose_prior_factor(X(k), step.world_T_ee, cfg.prior_rot_sigma_rad, cfg.prior_trans_sigma_m), None)
+            self._add(graph, pose_prior_factor(X(k), step.world_T_ee, cfg.priors.rot_sigma_rad, cfg.priors.trans_sigma_m), None)
             pose0 = step.world_T_ee
         else:
             prev = self._est.atPose3(X(self._last_k))
@@ -198,10 +168,10 @@ class Isam2Estimator:
             except MeasurementError as e:
                 self.counters.n_bad_odometry += 1
                 logger.warning("step %d: odometry dropped (%s); using a loose prior at the FK pose", k, e)
-                self._add(graph, pose_prior_factor(X(k), step.world_T_ee, 10 * cfg.prior_rot_sigma_rad, 10 * cfg.prior_trans_sigma_m), None)
+                self._add(graph, pose_prior_factor(X(k), step.world_T_ee, 10 * cfg.priors.rot_sigma_rad, 10 * cfg.priors.trans_sigma_m), None)
                 pose0 = step.world_T_ee
-        if cfg.fk_prior_trans_sigma_m is not None and self._last_k is not None:
-            self._add(graph, pose_prior_factor(X(k), step.world_T_ee, cfg.fk_prior_rot_sigma_rad, cfg.fk_prior_trans_sigma_m), None)
+        if cfg.priors.fk_trans_sigma_m is not None and self._last_k is not None:
+            self._add(graph, pose_prior_factor(X(k), step.world_T_ee, cfg.priors.fk_rot_sigma_rad, cfg.priors.fk_trans_sigma_m), None)
         values.insert(X(k), pose0)
         if self.record:
             self.recorded_initial.insert(X(k), pose0)
@@ -209,8 +179,8 @@ class Isam2Estimator:
 
         n = self._n()
         est = self._estimates()
-        for obs in usable_observations(step, len(cfg.ee_T_sensor), self.counters):
-            p = pose0.compose(cfg.ee_T_sensor[obs.sensor_id]).translation()
+        for obs in usable_observations(step, len(cfg.mounts), self.counters):
+            p = pose0.compose(cfg.mounts[obs.sensor_id]).translation()
             g = self.manager.associate(p, obs.rssi, est, n)
             if g is None:
                 if self.manager.is_censored(obs.rssi):  # a non-detection gives no sphere
@@ -222,7 +192,7 @@ class Isam2Estimator:
                 self._add_rssi(graph, k, j, obs.sensor_id, obs.rssi)
 
         # freeze before spawning: a new landmark's chunk must be the only one this update
-        remove: list[int] = self._freeze(graph, t) if math.isfinite(cfg.window_s) else []
+        remove: list[int] = self._freeze(graph, t) if math.isfinite(cfg.isam2.window_s) else []
         spawn = self.manager.try_spawn(n)
         if spawn is not None:
             remove += self._add_spawn(spawn, graph, values, k, t)
@@ -230,7 +200,7 @@ class Isam2Estimator:
         for j in self.manager.live_landmarks():
             stamps[L(j)] = t
             stamps[A(j)] = t
-        if cfg.estimate_n and (self._est.exists(N_KEY) or values.exists(N_KEY)):
+        if cfg.isam2.estimate_n and (self._est.exists(N_KEY) or values.exists(N_KEY)):
             stamps[N_KEY] = t
 
         self._update(graph, values, stamps, remove)
@@ -239,7 +209,7 @@ class Isam2Estimator:
         self._bank = None
         pruned = self.manager.prune(self._estimates(), self._n())
         self.pruned.update(pruned)
-        if len(self._window_factors) > 4096 and math.isfinite(cfg.window_s):
+        if len(self._window_factors) > 4096 and math.isfinite(cfg.isam2.window_s):
             self._window_factors = [
                 f for f in self._window_factors if all(self._est.exists(key) for key in f.keys())
             ]
@@ -249,19 +219,19 @@ class Isam2Estimator:
         while those are young, else (pose frozen or gone) as chunk rows at their positions."""
         cfg = self.config
         remove: list[int] = []
-        if cfg.estimate_n and not self._est.exists(N_KEY) and not values.exists(N_KEY):
-            values.insert(N_KEY, np.array([cfg.path_loss_n]))
-            self._add(graph, gtsam.PriorFactorVector(N_KEY, np.array([cfg.path_loss_n]), gtsam.noiseModel.Isotropic.Sigma(1, cfg.n_prior_sigma)), None)
+        if cfg.isam2.estimate_n and not self._est.exists(N_KEY) and not values.exists(N_KEY):
+            values.insert(N_KEY, np.array([cfg.rssi.n]))
+            self._add(graph, gtsam.PriorFactorVector(N_KEY, np.array([cfg.rssi.n]), gtsam.noiseModel.Isotropic.Sigma(1, cfg.priors.n_sigma)), None)
             if self.record:
-                self.recorded_initial.insert(N_KEY, np.array([cfg.path_loss_n]))
+                self.recorded_initial.insert(N_KEY, np.array([cfg.rssi.n]))
         for h in spawn.hypotheses:
             values.insert(L(h.j), h.position_m)
             values.insert(A(h.j), np.array([h.source_strength]))
             if self.record:
                 self.recorded_initial.insert(L(h.j), h.position_m)
                 self.recorded_initial.insert(A(h.j), np.array([h.source_strength]))
-            self._add(graph, gtsam.PriorFactorPoint3(L(h.j), h.position_m, gtsam.noiseModel.Isotropic.Sigma(3, cfg.landmark_prior_sigma_m)), h.j)
-            self._add(graph, gtsam.PriorFactorVector(A(h.j), np.array([h.source_strength]), gtsam.noiseModel.Isotropic.Sigma(1, cfg.strength_prior_sigma_db)), h.j)
+            self._add(graph, gtsam.PriorFactorPoint3(L(h.j), h.position_m, gtsam.noiseModel.Isotropic.Sigma(3, cfg.priors.landmark_sigma_m)), h.j)
+            self._add(graph, gtsam.PriorFactorVector(A(h.j), np.array([h.source_strength]), gtsam.noiseModel.Isotropic.Sigma(1, cfg.priors.strength_sigma_db)), h.j)
             old_pos, old_z = [], []
             for e in spawn.entries:
                 young = e.k == k or (self._est.exists(X(e.k)) and t - e.t_s < 0.4 * self._lag)
@@ -294,7 +264,7 @@ class Isam2Estimator:
                 if j in self.pruned:
                     continue
                 pr = rows.setdefault(j, ([], []))
-                pr[0].append(pose.compose(cfg.ee_T_sensor[i]).translation())
+                pr[0].append(pose.compose(cfg.mounts[i]).translation())
                 pr[1].append(rssi)
         due_set = set(due)
         self._unfrozen = [k for k in self._unfrozen if k not in due_set]
@@ -320,12 +290,9 @@ class Isam2Estimator:
             remove.append(old[0])
             self._chunk_meta.pop(id(old[1]), None)
             self._window_factors = [f for f in self._window_factors if f is not old[1]]
-        f = rssi_batch_factor(
-            L(j), A(j), np.array(allpos), np.array(allz), cfg.rssi_factor_sigma_db,
-            n=cfg.path_loss_n, n_key=N_KEY if cfg.estimate_n else None,
-            kernel=cfg.robust_kernel, kernel_k=cfg.robust_factor_k, min_range_m=cfg.min_range_m,
-            near_field_m=cfg.near_field_m, censor_db=cfg.rssi_censor_db,
-        )
+        keys = (L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
+        f = rssi_batch_factor(keys, np.array(allpos), np.array(allz), cfg.rssi, cfg.robust.kernel,
+                              cfg.robust_factor_k)
         self._pending_chunks.append((graph.size(), j, f))
         self._chunk_meta[id(f)] = j
         graph.add(f)
@@ -344,7 +311,7 @@ class Isam2Estimator:
         try:
             self._smoother_update(graph, values, stamps, remove)
             self._register(pending, chunks)
-            for _ in range(self.config.extra_updates):  # more Gauss-Newton steps, no new data
+            for _ in range(self.config.isam2.extra_updates):  # more Gauss-Newton steps, no new data
                 self._smoother_update(gtsam.NonlinearFactorGraph(), gtsam.Values(), stamps, [])
             self._est = self._smoother.calculateEstimate()
             return
@@ -363,7 +330,7 @@ class Isam2Estimator:
 
     def _register(self, pending: list, chunks: list) -> None:
         """Remember the iSAM2 indices of the RSSI and chunk factors just added (for freezing)."""
-        if not math.isfinite(self.config.window_s):
+        if not math.isfinite(self.config.isam2.window_s):
             return
         new_idx = self._smoother.getISAM2Result().getNewFactorsIndices()
         ks = set()
@@ -384,7 +351,7 @@ class Isam2Estimator:
         for src in (self._est, new_values):
             for key in src.keys():
                 if not values.exists(key):
-                    _copy_value(src, values, key)
+                    copy_value(src, values, key)
         graph = gtsam.NonlinearFactorGraph()
         graph_factors = []
         for f in self._window_factors:
@@ -393,23 +360,23 @@ class Isam2Estimator:
                 graph_factors.append(f)
         weak_pose = gtsam.noiseModel.Isotropic.Sigma(6, 1.0)
         # the window's oldest pose carried the marginalised past: anchor it at its estimate
-        pose_ks = [gtsam.Symbol(key).index() for key in values.keys() if chr(gtsam.Symbol(key).chr()) == "x"]
-        if pose_ks and math.isfinite(cfg.window_s):
+        pose_ks = [key_index(key) for key in values.keys() if key_char(key) == "x"]
+        if pose_ks and math.isfinite(cfg.isam2.window_s):
             k0 = min(pose_ks)
-            f0 = pose_prior_factor(X(k0), values.atPose3(X(k0)), cfg.prior_rot_sigma_rad, cfg.prior_trans_sigma_m)
+            f0 = pose_prior_factor(X(k0), values.atPose3(X(k0)), cfg.priors.rot_sigma_rad, cfg.priors.trans_sigma_m)
             graph.add(f0)
             graph_factors.append(f0)
         for key in values.keys():
-            c = chr(gtsam.Symbol(key).chr())
+            c = key_char(key)
             if c == "x" and new_values.exists(key):
                 f = gtsam.PriorFactorPose3(key, values.atPose3(key), weak_pose)
             elif c == "l":
-                f = gtsam.PriorFactorPoint3(key, values.atPoint3(key), gtsam.noiseModel.Isotropic.Sigma(3, cfg.landmark_prior_sigma_m))
+                f = gtsam.PriorFactorPoint3(key, values.atPoint3(key), gtsam.noiseModel.Isotropic.Sigma(3, cfg.priors.landmark_sigma_m))
             else:
                 continue
             graph.add(f)
             graph_factors.append(f)
-        all_stamps = {key: self._t_of_k.get(gtsam.Symbol(key).index(), self._last_t or 0.0) for key in values.keys() if chr(gtsam.Symbol(key).chr()) == "x"}
+        all_stamps = {key: self._t_of_k.get(key_index(key), self._last_t or 0.0) for key in values.keys() if key_char(key) == "x"}
         all_stamps.update(stamps)
         for key in values.keys():
             all_stamps.setdefault(key, max(all_stamps.values()))

@@ -2,24 +2,25 @@
 
 Data association (the stated rule): an observation joins the landmark group whose live
 hypotheses predict its RSSI best (smallest |rssi - rssi_hat| over hypotheses), if that residual
-is within association_gate_sigma * rssi_sigma_db; otherwise it goes to the initialisation
-pool. The pool keeps the last init_pool_size unexplained observations; once it holds
-init_min_observations spanning init_min_baseline_m, its spheres (radius = Observation.range_m,
+is within robust.association_gate_sigma * rssi.sigma_db; otherwise it goes to the initialisation
+pool. The pool keeps the last init.pool_size unexplained observations; once it holds
+init.min_observations spanning init.min_baseline_m, its spheres (radius = Observation.range_m,
 the range at the calibrated source strength) are intersected (two mirror points when the sensor
 positions are coplanar). From those points and six more on the mean-range shell around the
 sensors, the RSSI model is fitted with A profiled out (so a wrong calibration only scales the
-spheres). If the best fit's RMS residual is below init_gate_sigma sigmas a new group starts with
+spheres). If the best fit's RMS residual is below init.gate_sigma sigmas a new group starts with
 it, plus the next distinct local optimum (typically the mirror) when its chi-square is within
-prune_delta_chi2 of the best: up to two hypotheses. Each hypothesis is its own landmark j with
+init.prune_delta_chi2 of the best: up to two hypotheses. Each hypothesis is its own landmark j with
 its own source strength A(j); every observation of the group is added to each live hypothesis.
 
-Non-detections (EstimatorConfig.rssi_censor_db set, rssi <= it) carry the one-sided residual
+Non-detections (rssi.censor_db set, rssi <= it) carry the one-sided residual
 max(0, rssi_hat - censor) in association and pruning: one where the landmark predicts no
 detection is explained exactly and joins its group (it then adds its one-sided factor). They
 give no sphere, so the estimators never put them in the initialisation pool (is_censored).
 
 Pruning: a hypothesis dies once its RSSI chi-square over the group's observations exceeds the
-best sibling's by prune_delta_chi2, or when it comes within merge_distance_m of a better one.
+best sibling's by init.prune_delta_chi2, or within init.merge_distance_m of a better one.
+Every prediction and residual is the configured RssiModel's (EstimatorConfig.rssi).
 
 Ranking: by Landmark.sigma_m (sqrt of the largest eigenvalue of the 3x3 marginal position
 covariance), smallest first; ties go to the landmark with more observations. Unresolved mirror
@@ -39,7 +40,6 @@ import numpy as np
 
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.multilateration import fit_rssi_source, mirror_points, multilaterate
-from oio_slam.factors.rssi import rssi_residual
 from oio_slam.types import Landmark, LandmarkBank
 
 logger = logging.getLogger(__name__)
@@ -93,7 +93,8 @@ class LandmarkManager:
 
     def __init__(self, config: EstimatorConfig) -> None:
         self._cfg = config
-        self._pool: deque[PoolEntry] = deque(maxlen=config.init_pool_size)
+        self._model = config.rssi
+        self._pool: deque[PoolEntry] = deque(maxlen=config.init.pool_size)
         self._groups: dict[int, _Group] = {}
         self._group_of: dict[int, int] = {}
         self._n_obs: dict[int, int] = {}
@@ -127,12 +128,6 @@ class LandmarkManager:
             out.add(j if j in grp.live else grp.live[0])
         return out
 
-    def _predict(self, dist_m, A: float, n: float):
-        """Model RSSI [dB] at sensor-landmark distance(s) dist_m: A - 10 n log10(d_eff), d_eff =
-        sqrt(d^2 + near_field_m^2) clamped at min_range_m (the factors' model)."""
-        d = np.maximum(np.hypot(dist_m, self._cfg.near_field_m), self._cfg.min_range_m)
-        return A - 10.0 * n * np.log10(d)
-
     # -- association -----------------------------------------------------------------------
     def associate(self, position_m: np.ndarray, rssi: float, est: Estimates, n: float) -> int | None:
         """The group that explains this RSSI best within the gate, or None."""
@@ -143,13 +138,13 @@ class LandmarkManager:
                 if j not in est:
                     continue
                 l, A = est[j]
-                # a non-detection (rssi <= rssi_censor_db): the one-sided residual, so one far
+                # a non-detection (rssi <= censor_db): the one-sided residual, so one far
                 # from the landmark (predicted below the level) is explained exactly
-                pred = float(self._predict(np.linalg.norm(position_m - l), A, n))
-                r = abs(rssi_residual(pred, rssi, self._cfg.rssi_censor_db))
+                pred = self._model.predict(np.linalg.norm(position_m - l), A, n=n)
+                r = abs(self._model.residual(pred, rssi)[0])
                 if r < best_r:
                     best_g, best_r = grp.g, r
-        if best_g is not None and best_r <= self._cfg.association_gate_sigma * self._cfg.rssi_sigma_db:
+        if best_g is not None and best_r <= self._cfg.robust.association_gate_sigma * self._model.sigma_db:
             return best_g
         return None
 
@@ -163,9 +158,8 @@ class LandmarkManager:
         return list(grp.live)
 
     def is_censored(self, rssi: float) -> bool:
-        """A non-detection: rssi at or below EstimatorConfig.rssi_censor_db (never when None)."""
-        c = self._cfg.rssi_censor_db
-        return c is not None and rssi <= c
+        """A non-detection: rssi at or below the model's censor_db (never without one)."""
+        return bool(self._model.is_censored(rssi))
 
     def pool_add(self, entry: PoolEntry) -> None:
         self._pool.append(entry)
@@ -174,18 +168,18 @@ class LandmarkManager:
     # -- initialisation --------------------------------------------------------------------
     def try_spawn(self, n: float) -> Spawn | None:
         """Multilaterate the pool; a new group if its spheres agree (see module docstring)."""
-        cfg = self._cfg
-        if len(self._pool) < cfg.init_min_observations or self._pool_new < self._retry_after:
+        cfg, init, model = self._cfg, self._cfg.init, self._model
+        if len(self._pool) < init.min_observations or self._pool_new < self._retry_after:
             return None
         # after a failed attempt, retry once a few new spheres arrived (bounded cost per step)
         self._pool_new = 0
         self._retry_after = 1
-        if len(self.live_landmarks()) >= cfg.max_landmarks:
+        if len(self.live_landmarks()) >= init.max_landmarks:
             return None
         entries = tuple(self._pool)
         c = np.array([e.position_m for e in entries])
         span = float(np.max(np.linalg.norm(c[:, None, :] - c[None, :, :], axis=2)))
-        if span < cfg.init_min_baseline_m:
+        if span < init.min_baseline_m:
             return None
         r = np.array([e.range_m for e in entries])
         s = np.array([e.range_sigma_m for e in entries])
@@ -196,16 +190,12 @@ class LandmarkManager:
         rm = float(np.median(r))
         for axis in np.vstack([np.eye(3), -np.eye(3)]):
             starts.append(centroid + rm * axis)
-        prior = None if cfg.strength_prior_db is None else (cfg.strength_prior_db, cfg.strength_prior_sigma_db)
-        fits = fit_rssi_source(
-            c, rssi, n, cfg.rssi_factor_sigma_db, starts, cfg.min_range_m, strength_prior=prior,
-            near_field_m=cfg.near_field_m,
-        )
+        pri = cfg.priors
+        prior = None if pri.strength_db is None else (pri.strength_db, pri.strength_sigma_db)
+        fits = fit_rssi_source(c, rssi, model, starts, n=n, strength_prior=prior)
         # and from the mirrors of the best local optimum (plane reflection, sphere inversion)
-        fits += fit_rssi_source(
-            c, rssi, n, cfg.rssi_factor_sigma_db, mirror_points(c, fits[0].position_m), cfg.min_range_m,
-            strength_prior=prior, near_field_m=cfg.near_field_m,
-        )
+        fits += fit_rssi_source(c, rssi, model, mirror_points(c, fits[0].position_m), n=n,
+                                strength_prior=prior)
         fits.sort(key=lambda f: f.chi2)
         logger.debug(
             "pool fits (chi2, sigma, position): %s",
@@ -214,25 +204,25 @@ class LandmarkManager:
         dof = max(len(entries) - 4, 1)
         best = fits[0]
         # chi2 is in factor sigmas; the RMS gate is in per-reading sigmas
-        rms = math.sqrt(best.chi2 / dof) * cfg.rssi_factor_sigma_db / cfg.rssi_sigma_db
-        if not (np.all(np.isfinite(best.position_m)) and rms <= cfg.init_gate_sigma):
+        rms = math.sqrt(best.chi2 / dof) * model.factor_sigma_db / model.sigma_db
+        if not (np.all(np.isfinite(best.position_m)) and rms <= init.gate_sigma):
             return None
-        if best.sigma_m > cfg.init_max_sigma_m:
+        if best.sigma_m > init.max_sigma_m:
             return None  # not observable yet: wait for more spheres
         existing = [est for est in (self._last_positions or {}).values()]
-        if any(np.linalg.norm(best.position_m - q) < cfg.init_min_separation_m for q in existing):
+        if any(np.linalg.norm(best.position_m - q) < init.min_separation_m for q in existing):
             return None  # explained by a known landmark once it converges; keep pooling
         good = [best]
         for f in fits[1:]:
-            if f.chi2 - best.chi2 > cfg.prune_delta_chi2 or len(good) >= 2:
+            if f.chi2 - best.chi2 > init.prune_delta_chi2 or len(good) >= 2:
                 break
-            if f.sigma_m <= 3.0 * cfg.init_max_sigma_m and all(
-                np.linalg.norm(f.position_m - q.position_m) > cfg.merge_distance_m for q in good
+            if f.sigma_m <= 3.0 * init.max_sigma_m and all(
+                np.linalg.norm(f.position_m - q.position_m) > init.merge_distance_m for q in good
             ):
                 good.append(f)
         g = max(self._groups, default=-1) + 1
         hyps = []
-        for f in good[: max(1, cfg.max_landmarks - len(self.live_landmarks()))]:
+        for f in good[: max(1, init.max_landmarks - len(self.live_landmarks()))]:
             hyps.append(Hypothesis(self._next_j, g, f.position_m.copy(), f.source_strength))
             self._group_of[self._next_j] = g
             self._n_obs[self._next_j] = len(entries)
@@ -250,7 +240,7 @@ class LandmarkManager:
     # -- pruning ---------------------------------------------------------------------------
     def prune(self, est: Estimates, n: float) -> list[int]:
         """Drop mirror hypotheses the data have ruled out; returns the pruned landmarks."""
-        cfg = self._cfg
+        init, model = self._cfg.init, self._model
         pruned: list[int] = []
         for grp in self._groups.values():
             if len(grp.live) < 2:
@@ -262,17 +252,17 @@ class LandmarkManager:
                 if j not in est:
                     continue
                 l, A = est[j]
-                pred = self._predict(np.linalg.norm(p - l, axis=1), A, n)
-                r = rssi_residual(pred, z, cfg.rssi_censor_db)  # one-sided if censored
-                chi2[j] = float(np.sum((r / cfg.rssi_factor_sigma_db) ** 2))
+                pred = model.predict(np.linalg.norm(p - l, axis=1), A, n=n)
+                r = model.residual(pred, z)[0]  # one-sided if censored
+                chi2[j] = float(np.sum((r / model.factor_sigma_db) ** 2))
             if len(chi2) < 2:
                 continue
             order = sorted(chi2, key=chi2.__getitem__)
             best = order[0]
             self._leader[grp.g] = best
             for j in order[1:]:
-                far = np.linalg.norm(est[j][0] - est[best][0]) > cfg.merge_distance_m
-                if chi2[j] - chi2[best] > cfg.prune_delta_chi2 or not far:
+                far = np.linalg.norm(est[j][0] - est[best][0]) > init.merge_distance_m
+                if chi2[j] - chi2[best] > init.prune_delta_chi2 or not far:
                     grp.live.remove(j)
                     pruned.append(j)
         if pruned:

@@ -18,7 +18,8 @@ import gtsam
 import numpy as np
 
 from oio_slam.errors import ConfigError
-from oio_slam.factors.rssi import range_from_rssi, rssi_sigma_to_range_sigma
+from oio_slam.estimation.config import Isam2Config, LandmarkInitConfig, PriorConfig
+from oio_slam.models.rssi import RssiModel
 from oio_slam.types import Observation, Odometry, Step
 
 
@@ -65,8 +66,16 @@ def _true_pose(cfg: SyntheticTrialConfig, t: float) -> gtsam.Pose3:
     return gtsam.Pose3(gtsam.Rot3.Rz(phi), p)
 
 
+def rssi_model(cfg: SyntheticTrialConfig) -> RssiModel:
+    """The trial's RSSI model: calibrated strength, n and sigma, a 1 mm clamp, no near field
+    and no detection level (ranges are not capped in practice: max_range_m 1 km)."""
+    return RssiModel(a_db=cfg.calibrated_strength_db, n=cfg.path_loss_n, sigma_db=cfg.rssi_sigma_db,
+                     min_range_m=1e-3, max_range_m=1e3)
+
+
 def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> SyntheticTrial:
     """Draw one trial; every random number comes from rng."""
+    model = rssi_model(cfg)
     src = np.array(cfg.sources_m, dtype=np.float64)
     strengths = np.array(cfg.strengths_db, dtype=np.float64)
     mounts = [gtsam.Pose3(gtsam.Rot3(), np.array(m, dtype=np.float64)) for m in cfg.ee_T_sensor]
@@ -84,15 +93,14 @@ def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> Synthetic
         obs = []
         for i, m in enumerate(mounts):
             p = pose.compose(m).translation()
-            d = np.maximum(np.linalg.norm(src - p, axis=1), 1e-3)
-            lin = np.sum(10.0 ** ((strengths - 10.0 * cfg.path_loss_n * np.log10(d)) / 10.0))
+            # the sources add in the concentration domain
+            lin = np.sum(10.0 ** (model.predict(np.linalg.norm(src - p, axis=1), strengths) / 10.0))
             rssi = 10.0 * math.log10(lin) + rng.normal(0.0, cfg.rssi_sigma_db)
-            r = range_from_rssi(rssi, cfg.calibrated_strength_db, cfg.path_loss_n)
+            rng_est = model.range_from_rssi(rssi)
             obs.append(
                 Observation(
-                    t_s=t, sensor_id=i, rssi=rssi, range_m=r,
-                    range_sigma_m=rssi_sigma_to_range_sigma(cfg.rssi_sigma_db, r, cfg.path_loss_n),
-                    bout=False, value=10.0 ** (rssi / 10.0), warm=True,
+                    t_s=t, sensor_id=i, rssi=rssi, range_m=rng_est.range_m,
+                    range_sigma_m=rng_est.sigma_m, bout=False, value=10.0 ** (rssi / 10.0), warm=True,
                 )
             )
         steps.append(Step(k=k, t_s=t, world_T_ee=fk, odometry=odo, observations=tuple(obs)))
@@ -100,9 +108,14 @@ def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> Synthetic
 
 
 def estimator_config_kwargs(cfg: SyntheticTrialConfig) -> dict:
-    """The EstimatorConfig fields that must match this trial (mounts, n, sigma)."""
+    """The EstimatorConfig fields that must match this trial (its RSSI model and mounts), and
+    the settings its measured figures were taken with: Gauss-Newton iSAM2 steps, no FK pose
+    priors and a 0.10 m initialisation gate (a short sweep of independent readings is
+    observable early; a plume trial's defaults wait for honest covariances)."""
     return {
-        "ee_T_sensor": tuple(gtsam.Pose3(gtsam.Rot3(), np.array(m)) for m in cfg.ee_T_sensor),
-        "path_loss_n": cfg.path_loss_n,
-        "rssi_sigma_db": cfg.rssi_sigma_db,
+        "rssi": rssi_model(cfg),
+        "mounts": tuple(gtsam.Pose3(gtsam.Rot3(), np.array(m)) for m in cfg.ee_T_sensor),
+        "priors": PriorConfig(fk_trans_sigma_m=None, fk_rot_sigma_rad=None),
+        "init": LandmarkInitConfig(max_sigma_m=0.10),
+        "isam2": Isam2Config(optimizer="gauss_newton"),
     }

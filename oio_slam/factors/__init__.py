@@ -1,30 +1,26 @@
-"""oio_slam.factors: odometry, prior, olfactory range and RSSI factors, noise models."""
+"""oio_slam.factors: the key scheme, odometry, prior, olfactory range and RSSI factors, noise
+models."""
 
+from oio_slam.factors.keys import N_KEY, A, L, N, X, copy_value, key_name
 from oio_slam.factors.noise import ROBUST_KERNELS, gaussian_from_covariance, robust_noise
 from oio_slam.factors.odometry import odometry_factor, pose_prior_factor
 from oio_slam.factors.range import range_factor
-from oio_slam.factors.rssi import (
-    effective_range,
-    range_from_rssi,
-    rssi_batch_factor,
-    rssi_factor,
-    rssi_prediction,
-    rssi_residual,
-    rssi_sigma_to_range_sigma,
-)
+from oio_slam.factors.rssi import rssi_batch_factor, rssi_factor
 
 __all__ = [
+    "N_KEY",
     "ROBUST_KERNELS",
-    "effective_range",
+    "A",
+    "L",
+    "N",
+    "X",
+    "copy_value",
     "gaussian_from_covariance",
+    "key_name",
     "odometry_factor",
     "pose_prior_factor",
     "range_factor",
-    "range_from_rssi",
     "robust_noise",
     "rssi_batch_factor",
     "rssi_factor",
-    "rssi_prediction",
-    "rssi_residual",
-    "rssi_sigma_to_range_sigma",
 ]

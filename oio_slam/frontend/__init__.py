@@ -2,12 +2,12 @@
 
 Public API (see each module's docstring):
 
-- physics (the lead's): MoxParams, EcParams and the forward/inverse sensor maps.
+- MoxParams, EcParams (from oio_slam.models.sensors, the sensor physics).
 - mox: invert_mox, mox_ratio, mox_baseline_resistance, MoxReading.
 - ec: fit_cottrell, CottrellFit, ec_ratio.
 - bouts: paper_bouts / PaperBoutDetector, schmuker_bouts / SchmukerBoutDetector, BoutEvent.
-- rssi: paper_rssi, LogDistanceModel, RangeEstimate, fit_log_distance, LogDistanceFit,
-  residual_correlation_time.
+- rssi (from oio_slam.models.rssi): paper_rssi, RssiModel (= LogDistanceModel),
+  RangeEstimate, fit_log_distance, LogDistanceFit, residual_correlation_time.
 - stereo: RangeWindow, range_window, StereoPairer.
 - config: FrontendConfig (+ WarmupConfig, ValidationConfig, ActionConfig, EcFitConfig).
 - pipeline: Frontend (online), run_frontend (batch), FrontendStats, FrontendResult.
@@ -37,7 +37,7 @@ from oio_slam.frontend.config import (
 )
 from oio_slam.frontend.ec import CottrellFit, ec_ratio, fit_cottrell
 from oio_slam.frontend.mox import MoxReading, invert_mox, mox_baseline_resistance, mox_ratio
-from oio_slam.frontend.physics import EcParams, MoxParams
+from oio_slam.models.sensors import EcParams, MoxParams
 from oio_slam.frontend.pipeline import (
     DROP_REASONS,
     Frontend,
@@ -45,10 +45,11 @@ from oio_slam.frontend.pipeline import (
     FrontendStats,
     run_frontend,
 )
-from oio_slam.frontend.rssi import (
+from oio_slam.models.rssi import (
     LogDistanceFit,
     LogDistanceModel,
     RangeEstimate,
+    RssiModel,
     fit_log_distance,
     detected_residuals,
     paper_rssi,
@@ -61,7 +62,7 @@ __all__ = [
     "Frontend", "FrontendConfig", "FrontendResult", "FrontendStats", "LogDistanceFit",
     "LogDistanceModel", "MoxBaselineConfig", "MoxParams", "MoxReading", "PaperBoutConfig",
     "PaperBoutDetector",
-    "RangeEstimate", "RangeWindow", "SchmukerBoutDetector", "SchmukerConfig", "SchmukerResult",
+    "RangeEstimate", "RangeWindow", "RssiModel", "SchmukerBoutDetector", "SchmukerConfig", "SchmukerResult",
     "StereoPairer", "ValidationConfig", "WarmupConfig", "ec_ratio", "fit_cottrell",
     "fit_log_distance", "invert_mox", "mox_baseline_resistance", "mox_ratio", "paper_bouts",
     "detected_residuals", "paper_moving_average", "paper_rssi", "range_window", "residual_correlation_time", "run_frontend", "schmuker_bouts",

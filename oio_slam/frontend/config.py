@@ -15,7 +15,7 @@ TOML layout (every table and key optional; defaults shown by ``FrontendConfig().
     [ec_fit]       # window_start_s, window_end_s, min_samples, fit_background, estimator
     [paper_bout]   # PaperBoutConfig
     [schmuker]     # SchmukerConfig
-    [rssi]         # LogDistanceModel
+    [rssi]         # RssiModel
 
 The frontend never opens files: callers read the text and pass it to ``from_toml``.
 """
@@ -32,8 +32,8 @@ import tomli_w
 
 from oio_slam.errors import ConfigError
 from oio_slam.frontend.bouts import PaperBoutConfig, SchmukerConfig
-from oio_slam.frontend.physics import EcParams, MoxParams
-from oio_slam.frontend.rssi import LogDistanceModel
+from oio_slam.models.sensors import EcParams, MoxParams
+from oio_slam.models.rssi import RssiModel
 
 EnvPolicy = Literal["last", "reference", "drop"]
 BoutMethod = Literal["paper", "schmuker"]
@@ -183,7 +183,7 @@ class FrontendConfig:
     ec_fit: EcFitConfig = field(default_factory=EcFitConfig)
     paper_bout: PaperBoutConfig = field(default_factory=PaperBoutConfig)
     schmuker: SchmukerConfig = field(default_factory=SchmukerConfig)
-    rssi: LogDistanceModel = field(default_factory=LogDistanceModel)
+    rssi: RssiModel = field(default_factory=RssiModel)
 
     def __post_init__(self) -> None:
         if self.kind not in ("mox", "ec"):

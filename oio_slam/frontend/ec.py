@@ -1,6 +1,6 @@
 """Electrochemical (chronoamperometric) inverse: Cottrell per sample and the window regression.
 
-Per sample, :func:`oio_slam.frontend.physics.cottrell_concentration` inverts
+Per sample, :func:`oio_slam.models.sensors.cottrell_concentration` inverts
 I(t) = i_bg + s(T, RH) c / sqrt(t). The paper's regression uses the whole early transient of a
 potential step instead: with x_k = s(T_k, RH_k) / sqrt(t_k), the model
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from oio_slam.errors import MeasurementError
-from oio_slam.frontend.physics import EcParams, cottrell_slope
+from oio_slam.models.sensors import EcParams, cottrell_slope
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,6 +1,6 @@
 """MOX channel inverse: divider voltage -> R_s -> compensated ratio -> concentration.
 
-Uses the shared forward/inverse maps of :mod:`oio_slam.frontend.physics` (the simulator uses
+Uses the shared forward/inverse maps of :mod:`oio_slam.models.sensors` (the simulator uses
 the same ones forward). The compensated ratio is R0(T, RH) / R_s with
 R0(T, RH) = R0 * g(T, RH): 1 in clean air at any temperature and humidity, growing with
 concentration (the paper's "resistance ratio", larger = closer). Vectorised, no state.
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oio_slam.frontend.physics import (
+from oio_slam.models.sensors import (
     MoxParams,
     env_factor,
     mox_concentration,

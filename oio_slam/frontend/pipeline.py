@@ -46,7 +46,7 @@ from oio_slam.frontend.bouts import BoutEvent, PaperBoutDetector, SchmukerBoutDe
 from oio_slam.frontend.config import FrontendConfig
 from oio_slam.frontend.ec import ec_ratio, fit_cottrell
 from oio_slam.frontend.mox import invert_mox, mox_baseline_resistance
-from oio_slam.frontend.physics import (
+from oio_slam.models.sensors import (
     MoxParams,
     cottrell_concentration,
     cottrell_slope,

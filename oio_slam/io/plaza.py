@@ -24,6 +24,7 @@ import numpy as np
 from oio_slam.errors import ConfigError, LogError
 from oio_slam.estimation.lm import levenberg_marquardt
 from oio_slam.factors import robust_noise, rssi_factor
+from oio_slam.models.rssi import RssiModel
 
 logger = logging.getLogger(__name__)
 
@@ -120,6 +121,7 @@ def _L(b: int) -> int:
 
 
 _A_KEY = gtsam.symbol("a", 0)
+_RANGE_MODEL = RssiModel(n=1.0, min_range_m=1e-3)  # -10 log10(r) = A - 10 log10(d): n = 1
 
 
 def _multilaterate_2d(xy: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -185,7 +187,7 @@ def run_plaza(name_or_path: str, config: PlazaConfig | None = None) -> dict:
     for (_, _, b, r), k in zip(td, k_of):
         sigma_db = _TEN_OVER_LN10 * cfg.range_sigma_m / r
         noise = robust_noise(sigma_db, cfg.robust_kernel, cfg.robust_k)  # type: ignore[arg-type]
-        graph.add(rssi_factor(_X(int(k)), _L(int(b)), _A_KEY, -10.0 * math.log10(r), noise, None, n=1.0))
+        graph.add(rssi_factor((_X(int(k)), _L(int(b)), _A_KEY), -10.0 * math.log10(r), _RANGE_MODEL, noise))
     res = levenberg_marquardt(graph, values, max_iterations=cfg.max_iterations)
     wall = time.perf_counter() - t0
     est = res.values

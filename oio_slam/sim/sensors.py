@@ -1,6 +1,6 @@
 """Simulated fingertip sensors: MOX channel, electrochemical cell, T/RH, and the alternating nose.
 
-The steady-state maps come from :mod:`oio_slam.frontend.physics` (the frontend inverts the
+The steady-state maps come from :mod:`oio_slam.models.sensors` (the frontend inverts the
 same functions); this module adds what real sensors add on top. Assumptions:
 
 * MOX (MICS6814-like): the surface state follows the air concentration through a first-order
@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from oio_slam.errors import ConfigError
-from oio_slam.frontend.physics import EcParams, MoxParams, cottrell_current, mox_resistance, mox_voltage
+from oio_slam.models.sensors import EcParams, MoxParams, cottrell_current, mox_resistance, mox_voltage
 from oio_slam.types import SensorKind, SensorSample
 
 logger = logging.getLogger(__name__)

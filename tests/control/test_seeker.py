@@ -6,6 +6,7 @@ import numpy as np
 
 from oio_slam.control.policy_base import PolicyInput, Workspace
 from oio_slam.control.seeker import LandmarkSeeker, SeekerConfig, information_gain
+from oio_slam.models.rssi import RssiModel
 from oio_slam.types import Landmark, LandmarkBank
 
 
@@ -18,7 +19,7 @@ def _inp(k, nose, bank=None):
 def test_information_gain_prefers_close_readings_across_the_long_axis():
     lm = np.array([0.3, 0.0, 0.1])
     cov = np.diag([0.04, 0.0004, 0.0004])  # long axis along x
-    kw = dict(path_loss_n=1.5, rssi_sigma_db=3.0)
+    kw = dict(model=RssiModel(n=1.5, sigma_db=3.0))
     along = information_gain(lm - [0.1, 0, 0], lm, cov, **kw)
     across = information_gain(lm - [0, 0.1, 0], lm, cov, **kw)
     assert along > across  # a range reading along the long axis constrains it

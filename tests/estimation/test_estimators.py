@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from oio_slam.errors import ConfigError, MeasurementError
-from oio_slam.estimation import ESTIMATORS, Estimator, make_estimator
+from oio_slam.estimation import ESTIMATORS, Estimator, Isam2Config, make_estimator
 from oio_slam.types import LandmarkBank, Odometry
 
 
@@ -58,7 +58,7 @@ def test_unknown_name_and_bad_config():
     with pytest.raises(ConfigError):
         make_estimator("ukf")
     with pytest.raises(ConfigError):
-        make_estimator("isam2", {"rssi_sigma_db": -1.0})
+        make_estimator("isam2", {"rssi": {"sigma_db": -1.0}})
 
 
 @pytest.mark.parametrize("name", ESTIMATORS)
@@ -118,7 +118,7 @@ def test_batch_agrees_with_online(trial, est_cfg):
 
 
 def test_full_isam2_window_inf_agrees_with_batch(trial, est_cfg):
-    full = make_estimator("isam2", dataclasses.replace(est_cfg, window_s=math.inf))
+    full = make_estimator("isam2", dataclasses.replace(est_cfg, isam2=dataclasses.replace(est_cfg.isam2, window_s=math.inf)))
     ba = make_estimator("batch", est_cfg)
     for s in trial.steps:
         full.add_step(s)
@@ -157,10 +157,11 @@ def test_isam2_recovers_from_a_gtsam_failure(trial, est_cfg, caplog):
 
 @pytest.mark.parametrize("name", ["isam2", "batch"])
 def test_path_loss_exponent_is_learnt(name, trial_cfg, est_cfg):
-    from oio_slam.estimation.isam2 import N_KEY
+    from oio_slam.factors.keys import N_KEY
     from oio_slam.estimation.synthetic import make_trial
 
-    cfg = dataclasses.replace(est_cfg, path_loss_n=1.2, estimate_n=True)  # truth: 1.5
+    cfg = dataclasses.replace(est_cfg, rssi=dataclasses.replace(est_cfg.rssi, n=1.2),  # truth: 1.5
+                              isam2=dataclasses.replace(est_cfg.isam2, estimate_n=True))
     for seed in range(3):
         tr = make_trial(trial_cfg, np.random.default_rng(seed))
         est = make_estimator(name, cfg)
@@ -172,47 +173,9 @@ def test_path_loss_exponent_is_learnt(name, trial_cfg, est_cfg):
         assert abs(n_hat - 1.5) < 0.2, n_hat
 
 
-def test_near_field_reaches_every_model_site():
-    """near_field_m flows from the config into the iSAM2 factors (per reading and chunked) and
-    the landmark manager's association and pruning."""
-    from gtsam.symbol_shorthand import A as A_
-    from gtsam.symbol_shorthand import L as L_
-    from gtsam.symbol_shorthand import X as X_
-
-    from oio_slam.estimation import EstimatorConfig, Isam2Estimator
-    from oio_slam.estimation.landmarks import LandmarkManager, _Group
-
-    d0, n, a = 0.05, 1.5, -10.0
-    cfg = EstimatorConfig(near_field_m=d0, path_loss_n=n, robust_kernel="gaussian")
-    est = Isam2Estimator(cfg)
-    mount = cfg.ee_T_sensor[0]
-    src = mount.translation() + [0.01, 0.0, 0.0]
-    v = gtsam.Values()
-    v.insert(X_(0), gtsam.Pose3())
-    v.insert(L_(0), src)
-    v.insert(A_(0), np.array([a]))
-    expected = a - 10 * n * math.log10(math.hypot(0.01, d0))
-    assert est._rssi(0, 0, 0, 0.0).unwhitenedError(v)[0] == pytest.approx(expected, rel=1e-12)
-    g = gtsam.NonlinearFactorGraph()
-    est._extend_chunk(g, 0, [mount.translation()], [0.0])
-    assert g.at(0).unwhitenedError(v)[0] * cfg.rssi_factor_sigma_db == pytest.approx(expected, rel=1e-12)
-
-    on_source = a - 10 * n * math.log10(d0)  # a reading with the nose on the source
-    for near, joins in ((d0, True), (0.0, False)):
-        m = LandmarkManager(EstimatorConfig(near_field_m=near, path_loss_n=n))
-        m._groups[0] = _Group(0, [0, 1])
-        m._group_of.update({0: 0, 1: 0})
-        est_ = {0: (src, a), 1: (src + [0.0, 0.0, 0.3], a)}
-        assert (m.associate(src, on_source, est_, n) == 0) is joins
-        for _ in range(3):
-            m.record(0, src, on_source)
-        # the hypothesis at the source explains the readings exactly only with the near field
-        assert m.prune(est_, n) == ([1] if joins else [0])
-
-
 @pytest.mark.parametrize("name", ESTIMATORS)
 def test_estimators_run_with_a_near_field(name, trial, est_cfg):
-    est = make_estimator(name, dataclasses.replace(est_cfg, near_field_m=0.02))
+    est = make_estimator(name, dataclasses.replace(est_cfg, rssi=dataclasses.replace(est_cfg.rssi, near_field_m=0.02)))
     for s in trial.steps:
         est.add_step(s)
     best = est.bank().best()
@@ -221,8 +184,9 @@ def test_estimators_run_with_a_near_field(name, trial, est_cfg):
 
 
 def test_dogleg_isam2_agrees_with_batch(trial, est_cfg):
-    """The trust-region step (the trials' choice) converges to the same landmark as LM."""
-    dl = make_estimator("isam2", dataclasses.replace(est_cfg, optimizer="dogleg"))
+    """The trust-region step (the trials' choice, the default) converges to the same landmark
+    as LM."""
+    dl = make_estimator("isam2", dataclasses.replace(est_cfg, isam2=Isam2Config(optimizer="dogleg")))
     ba = make_estimator("batch", est_cfg)
     for s in trial.steps:
         dl.add_step(s)
@@ -231,6 +195,6 @@ def test_dogleg_isam2_agrees_with_batch(trial, est_cfg):
     assert float(np.linalg.norm(b_dl.position_m - b_ba.position_m)) < 0.5 * b_ba.sigma_m
     assert abs(b_dl.sigma_m - b_ba.sigma_m) < 0.3 * b_ba.sigma_m
     with pytest.raises(ConfigError):
-        dataclasses.replace(est_cfg, optimizer="newton")
+        Isam2Config(optimizer="newton")
     with pytest.raises(ConfigError):
-        dataclasses.replace(est_cfg, dogleg_initial_delta=0.0)
+        Isam2Config(dogleg_initial_delta=0.0)

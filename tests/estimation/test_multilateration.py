@@ -1,52 +1,16 @@
+"""The landmark initialisation's RSSI fit (A profiled out) over the RSSI model."""
+
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
-from oio_slam.estimation.multilateration import fit_rssi_source, mirror_points, multilaterate
-
-
-@settings(max_examples=30, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1))
-def test_exact_spheres_in_3d_give_the_point(seed):
-    rng = np.random.default_rng(seed)
-    c = rng.uniform(-0.5, 0.5, (8, 3))
-    x = rng.uniform(-0.5, 0.5, 3)
-    r = np.linalg.norm(c - x, axis=1)
-    cands = multilaterate(c, r)
-    assert len(cands) == 1
-    np.testing.assert_allclose(cands[0].position_m, x, atol=1e-6)
+from oio_slam.estimation.multilateration import fit_rssi_source
+from oio_slam.models.geometry import mirror_points
+from oio_slam.models.rssi import RssiModel
 
 
-def test_coplanar_centres_give_both_mirrors():
-    rng = np.random.default_rng(1)
-    c = np.column_stack([rng.uniform(-0.3, 0.3, (10, 2)), np.full(10, 0.2)])
-    x = np.array([0.1, -0.05, 0.45])
-    r = np.linalg.norm(c - x, axis=1)
-    cands = multilaterate(c, r)
-    assert len(cands) == 2
-    zs = sorted(cd.position_m[2] for cd in cands)
-    np.testing.assert_allclose(zs, [-0.05, 0.45], atol=1e-6)
-    for cd in cands:
-        np.testing.assert_allclose(cd.position_m[:2], x[:2], atol=1e-6)
-
-
-def test_collinear_centres_are_degenerate():
-    c = np.column_stack([np.linspace(0, 1, 6), np.zeros(6), np.zeros(6)])
-    assert multilaterate(c, np.ones(6)) == []
-
-
-def test_sphere_inversion_scales_every_distance_equally():
-    """For sensors on a circle, the inverted point's distances are a constant multiple."""
-    phi = np.linspace(-1.0, 1.0, 12)
-    c = np.column_stack([0.3 * np.cos(phi), 0.3 * np.sin(phi), np.zeros_like(phi)])
-    c = np.vstack([c, c + [0, 0, 1e-3]])  # a thin band so the sphere fit is defined
-    x = np.array([0.4, 0.05, 0.0])
-    inv = mirror_points(c, x)[1]
-    ratio = np.linalg.norm(c - inv, axis=1) / np.linalg.norm(c - x, axis=1)
-    assert np.ptp(ratio) < 1e-2 * ratio.mean()
-    assert np.linalg.norm(inv - x) > 0.1
+def _m(n: float, sigma_db: float, d0: float = 0.0) -> RssiModel:
+    return RssiModel(n=n, sigma_db=sigma_db, near_field_m=d0, min_range_m=1e-3)
 
 
 def test_rssi_fit_recovers_source_with_unknown_strength():
@@ -55,7 +19,7 @@ def test_rssi_fit_recovers_source_with_unknown_strength():
     x = np.array([0.2, 0.1, -0.1])
     d = np.linalg.norm(c - x, axis=1)
     z = -7.0 - 15.0 * np.log10(d)
-    fits = fit_rssi_source(c, z, 1.5, 1.0, [np.zeros(3)])
+    fits = fit_rssi_source(c, z, _m(1.5, 1.0), [np.zeros(3)])
     np.testing.assert_allclose(fits[0].position_m, x, atol=1e-5)
     assert abs(fits[0].source_strength + 7.0) < 1e-5
     assert fits[0].chi2 < 1e-8
@@ -69,10 +33,10 @@ def test_strength_prior_breaks_the_sphere_inversion_ambiguity_of_an_arc():
     a_true, n = -10.0, 1.5
     z = a_true - 10 * n * np.log10(np.linalg.norm(c - src, axis=1))
     inv = mirror_points(c, src)[1]  # the inversion of the source in the sensors' sphere
-    free = fit_rssi_source(c, z, n, 2.0, [src, inv])
+    free = fit_rssi_source(c, z, _m(n, 2.0), [src, inv])
     assert abs(free[0].chi2 - free[1].chi2) < 1e-6  # A free: the two fit equally well
     assert np.linalg.norm(free[0].position_m - free[1].position_m) > 0.05  # ...at two places
-    prior = fit_rssi_source(c, z, n, 2.0, [src, inv], strength_prior=(a_true, 1.0))
+    prior = fit_rssi_source(c, z, _m(n, 2.0), [src, inv], strength_prior=(a_true, 1.0))
     for fit in prior:  # with the calibrated A, the descent from the mirror comes back too
         np.testing.assert_allclose(fit.position_m, src, atol=1e-3)
         assert abs(fit.source_strength - a_true) < 1e-2
@@ -94,7 +58,7 @@ def test_rssi_fit_honours_the_near_field():
     c = x + dist[:, None] * u
     d0, n = 0.05, 1.5
     z = -7.0 - 10 * n * np.log10(np.sqrt(dist**2 + d0**2))
-    fit = fit_rssi_source(c, z, n, 1.0, [x + [0.05, -0.03, 0.04]], near_field_m=d0)[0]
+    fit = fit_rssi_source(c, z, _m(n, 1.0, d0), [x + [0.05, -0.03, 0.04]])[0]
     np.testing.assert_allclose(fit.position_m, x, atol=1e-5)
     assert abs(fit.source_strength + 7.0) < 1e-5
     assert fit.chi2 < 1e-8
@@ -106,9 +70,9 @@ def test_rssi_fit_honours_the_near_field():
     ])
     np.testing.assert_allclose(fit.covariance_m2, np.linalg.inv(J.T @ J), rtol=1e-5)
     # the plain model cannot explain the saturated core
-    plain = fit_rssi_source(c, z, n, 1.0, [x + [0.05, -0.03, 0.04]])[0]
+    plain = fit_rssi_source(c, z, _m(n, 1.0), [x + [0.05, -0.03, 0.04]])[0]
     assert plain.chi2 > 1.0
     # and d0 = 0 is the default
-    same = fit_rssi_source(c, z, n, 1.0, [x + [0.05, -0.03, 0.04]], near_field_m=0.0)[0]
+    same = fit_rssi_source(c, z, _m(n, 1.0, 0.0), [x + [0.05, -0.03, 0.04]])[0]
     np.testing.assert_array_equal(same.position_m, plain.position_m)
     assert same.chi2 == plain.chi2

@@ -1,4 +1,5 @@
-"""RSSI factor: vs the built-in range factor, vs numerical derivatives, degenerate cases."""
+"""RSSI factors over one RssiModel: vs the built-in range factor, vs numerical derivatives,
+degenerate cases, near field and non-detections."""
 
 from __future__ import annotations
 
@@ -17,11 +18,32 @@ from gtsam.utils.numerical_derivative import (
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from oio_slam.errors import MeasurementError
-from oio_slam.factors import range_from_rssi, rssi_factor, rssi_prediction
+from oio_slam.errors import ConfigError, MeasurementError
+from oio_slam.factors import rssi_batch_factor, rssi_factor
+from oio_slam.models.rssi import RssiModel
 
 OFFSET = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.02, 0.10]))
 UNIT = gtsam.noiseModel.Unit.Create(1)
+
+
+def _model(n=1.5, near_field_m=0.0, censor_db=None, min_range_m=1e-3, sigma_db=1.0) -> RssiModel:
+    """The model of a factor under test; censor_db = 10 log10(floor + detect) (floor: half)."""
+    floor = 0.01 if censor_db is None else 0.5 * 10.0 ** (censor_db / 10.0)
+    detect = 0.0 if censor_db is None else 10.0 ** (censor_db / 10.0) - floor
+    return RssiModel(n=n, sigma_db=sigma_db, near_field_m=near_field_m, floor_ppm=floor,
+                     detect_ppm=detect, min_range_m=min_range_m)
+
+
+def _f(z, noise, mount, *, n=1.5, n_key=None, **model_kw) -> gtsam.CustomFactor:
+    """rssi_factor on (X0, L0, A0[, n_key]) with _model(n, **model_kw)."""
+    keys = (X(0), L(0), A(0)) + ((n_key,) if n_key is not None else ())
+    return rssi_factor(keys, z, _model(n, **model_kw), noise, mount)
+
+
+def _bf(p, z, sigma, *, n=1.5, n_key=None, kernel="huber", kernel_k=2.0, **model_kw) -> gtsam.CustomFactor:
+    """rssi_batch_factor on (L0, A0[, n_key]) with _model(n, sigma_db=sigma, **model_kw)."""
+    keys = (L(0), A(0)) + ((n_key,) if n_key is not None else ())
+    return rssi_batch_factor(keys, p, z, _model(n, sigma_db=sigma, **model_kw), kernel, kernel_k)
 
 
 def _random_pose(rng: np.random.Generator) -> gtsam.Pose3:
@@ -53,11 +75,12 @@ def test_error_matches_log_distance_model():
     rng = np.random.default_rng(0)
     pose = _random_pose(rng)
     lm = np.array([0.3, 0.1, 0.2])
-    f = rssi_factor(X(0), L(0), A(0), -20.0, UNIT, OFFSET, n=1.7)
+    f = _f(-20.0, UNIT, OFFSET, n=1.7)
     d = pose.compose(OFFSET).range(lm)
     e = f.unwhitenedError(_values(pose, lm, -5.0))
-    assert e[0] == pytest.approx(rssi_prediction(-5.0, 1.7, d) + 20.0, rel=1e-12)
-    assert range_from_rssi(rssi_prediction(-5.0, 1.7, d), -5.0, 1.7) == pytest.approx(d)
+    model = RssiModel(a_db=-5.0, n=1.7, min_range_m=1e-3)
+    assert e[0] == pytest.approx(model.predict(d) + 20.0, rel=1e-12)
+    assert model.range_from_rssi(model.predict(d)).range_m == pytest.approx(d)
 
 
 def test_jacobian_matches_builtin_range_factor_chain():
@@ -68,7 +91,7 @@ def test_jacobian_matches_builtin_range_factor_chain():
         lm = rng.normal(0, 0.5, 3)
         n = 1.3
         v = _values(pose, lm, 0.0)
-        f = rssi_factor(X(0), L(0), A(0), -10.0, UNIT, OFFSET, n=n)
+        f = _f(-10.0, UNIT, OFFSET, n=n)
         ref = gtsam.RangeFactorWithTransform3D(X(0), L(0), 1.0, UNIT, OFFSET)
         d = pose.compose(OFFSET).range(lm)
         scale = -10.0 * n / (d * math.log(10.0))
@@ -88,7 +111,7 @@ def test_jacobians_match_numerical_derivative(seed, n, a):
     if pose.compose(OFFSET).range(lm) < 0.05:
         lm = lm + 0.2
     v = _values(pose, lm, a, n)
-    f = rssi_factor(X(0), L(0), A(0), -12.0, UNIT, OFFSET, n_key=N(0))
+    f = _f(-12.0, UNIT, OFFSET, n_key=N(0))
 
     def h(p, l, av, nv):
         return f.unwhitenedError(_values(p, l, float(av[0]), float(nv[0])))
@@ -109,7 +132,7 @@ def test_planar_pose2_jacobians():
     v.insert(X(0), pose)
     v.insert(L(0), lm)
     v.insert(A(0), np.array([-3.0]))
-    f = rssi_factor(X(0), L(0), A(0), -8.0, UNIT, None, n=1.0)
+    f = _f(-8.0, UNIT, None, n=1.0)
     Ab = f.linearize(v).jacobian()[0]
     ref = gtsam.RangeFactor2D(X(0), L(0), 1.0, UNIT).linearize(v).jacobian()[0]
     d = pose.range(lm)
@@ -120,7 +143,7 @@ def test_planar_pose2_jacobians():
 def test_degenerate_coincident_source_is_finite():
     pose = gtsam.Pose3()
     lm = np.array([0.0, 0.02, 0.10])  # exactly at the sensor
-    f = rssi_factor(X(0), L(0), A(0), 0.0, UNIT, OFFSET, n=1.5, min_range_m=1e-3)
+    f = _f(0.0, UNIT, OFFSET, n=1.5, min_range_m=1e-3)
     v = _values(pose, lm, 0.0)
     e = f.unwhitenedError(v)
     assert np.isfinite(e).all()
@@ -132,12 +155,16 @@ def test_degenerate_coincident_source_is_finite():
 @pytest.mark.parametrize("bad", [math.nan, math.inf])
 def test_bad_rssi_rejected(bad):
     with pytest.raises(MeasurementError):
-        rssi_factor(X(0), L(0), A(0), bad, UNIT, OFFSET)
+        _f(bad, UNIT, OFFSET)
 
 
-def test_bad_exponent_rejected():
+def test_bad_exponent_or_keys_rejected():
+    with pytest.raises(ConfigError):
+        _f(1.0, UNIT, OFFSET, n=0.0)
     with pytest.raises(MeasurementError):
-        rssi_factor(X(0), L(0), A(0), 1.0, UNIT, OFFSET, n=0.0)
+        rssi_factor((X(0), L(0)), 1.0, _model(), UNIT, OFFSET)
+    with pytest.raises(MeasurementError):
+        rssi_batch_factor((L(0),), np.zeros((1, 3)), np.zeros(1), _model())
 
 
 def _batch_setup(rng, m=7):
@@ -149,12 +176,10 @@ def _batch_setup(rng, m=7):
 
 def test_batch_factor_matches_per_row_factors():
     """Gaussian kernel: the stacked rows equal single rssi_factors at poses on the sensors."""
-    from oio_slam.factors import rssi_batch_factor
-
     rng = np.random.default_rng(5)
     p, z, lm = _batch_setup(rng)
     sigma = 2.0
-    f = rssi_batch_factor(L(0), A(0), p, z, sigma, n=1.4, kernel="gaussian")
+    f = _bf(p, z, sigma, n=1.4, kernel="gaussian")
     v = gtsam.Values()
     v.insert(L(0), lm)
     v.insert(A(0), np.array([-7.0]))
@@ -163,7 +188,7 @@ def test_batch_factor_matches_per_row_factors():
     total = 0.0
     for r in range(len(z)):
         vr = _values(gtsam.Pose3(gtsam.Rot3(), p[r]), lm, -7.0)
-        g = rssi_factor(X(0), L(0), A(0), z[r], noise, gtsam.Pose3(), n=1.4)
+        g = _f(z[r], noise, gtsam.Pose3(), n=1.4)
         Jr, br = g.linearize(vr).jacobian()
         np.testing.assert_allclose(Ab[0][r, :4], Jr[0, 6:10], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(Ab[1][r], br[0], rtol=1e-9, atol=1e-12)
@@ -174,12 +199,10 @@ def test_batch_factor_matches_per_row_factors():
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), kernel=st.sampled_from(["gaussian", "huber"]))
 def test_batch_factor_numerical_jacobian(seed, kernel):
-    from oio_slam.factors import rssi_batch_factor
-
     rng = np.random.default_rng(seed)
     p, z, lm = _batch_setup(rng)
     # Huber weights are held constant in the Jacobian (IRLS); compare where all rows are inliers
-    f = rssi_batch_factor(L(0), A(0), p, z, 200.0, n_key=N(0), kernel=kernel, kernel_k=2.0)
+    f = _bf(p, z, 200.0, n_key=N(0), kernel=kernel, kernel_k=2.0)
     v = gtsam.Values()
     v.insert(L(0), lm)
     v.insert(A(0), np.array([-15.0]))
@@ -202,19 +225,17 @@ def test_batch_factor_numerical_jacobian(seed, kernel):
 
 
 def test_batch_factor_degenerate_and_bad_input():
-    from oio_slam.factors import rssi_batch_factor
-
     p = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    f = rssi_batch_factor(L(0), A(0), p, np.array([0.0, 0.0]), 1.0, n=1.0, kernel="gaussian")
+    f = _bf(p, np.array([0.0, 0.0]), 1.0, n=1.0, kernel="gaussian")
     v = gtsam.Values()
     v.insert(L(0), np.zeros(3))
     v.insert(A(0), np.array([0.0]))
     J, b = f.linearize(v).jacobian()
     assert np.all(np.isfinite(J)) and np.all(J[0, :3] == 0.0)
     with pytest.raises(MeasurementError):
-        rssi_batch_factor(L(0), A(0), p, np.array([0.0, math.nan]), 1.0)
+        _bf(p, np.array([0.0, math.nan]), 1.0)
     with pytest.raises(MeasurementError):
-        rssi_batch_factor(L(0), A(0), p, np.array([0.0]), 1.0)
+        _bf(p, np.array([0.0]), 1.0)
 
 
 # -- near field: d -> d_eff = sqrt(d^2 + d0^2) ----------------------------------------------
@@ -248,7 +269,7 @@ def test_near_field_jacobians_match_numerical_derivative(d):
     for _ in range(5):
         pose = _random_pose(rng)
         lm = _lm_at_range(pose, d, rng)
-        f = rssi_factor(X(0), L(0), A(0), -12.0, UNIT, OFFSET, n_key=N(0), near_field_m=D0)
+        f = _f(-12.0, UNIT, OFFSET, n_key=N(0), near_field_m=D0)
         e = f.unwhitenedError(_values(pose, lm, -3.0, 1.6))
         d_true = pose.compose(OFFSET).range(lm)
         assert e[0] == pytest.approx(-3.0 - 16.0 * math.log10(math.sqrt(d_true**2 + D0**2)) + 12.0, rel=1e-12)
@@ -256,7 +277,7 @@ def test_near_field_jacobians_match_numerical_derivative(d):
 
 
 def test_near_field_coincident_source_is_finite_with_zero_geometric_jacobian():
-    f = rssi_factor(X(0), L(0), A(0), -12.0, UNIT, OFFSET, n_key=N(0), near_field_m=D0)
+    f = _f(-12.0, UNIT, OFFSET, n_key=N(0), near_field_m=D0)
     for pose in (gtsam.Pose3(), _random_pose(np.random.default_rng(11))):
         lm = pose.compose(OFFSET).translation()  # d = 0 (exactly for the identity pose)
         v = _values(pose, lm, -3.0, 1.6)
@@ -269,7 +290,7 @@ def test_near_field_coincident_source_is_finite_with_zero_geometric_jacobian():
     v.insert(X(0), gtsam.Pose2(0.3, -0.2, 0.7))
     v.insert(L(0), np.array([0.3, -0.2]))
     v.insert(A(0), np.array([0.0]))
-    g = rssi_factor(X(0), L(0), A(0), 0.0, UNIT, None, n=1.0, near_field_m=D0)
+    g = _f(0.0, UNIT, None, n=1.0, near_field_m=D0)
     J, b = g.linearize(v).jacobian()
     assert np.all(np.isfinite(J)) and np.all(np.isfinite(b)) and np.all(J[0, :5] == 0.0)
 
@@ -281,7 +302,7 @@ def test_near_field_planar_matches_builtin_range_chain():
     v.insert(X(0), pose)
     v.insert(L(0), lm)
     v.insert(A(0), np.array([-3.0]))
-    f = rssi_factor(X(0), L(0), A(0), -8.0, UNIT, None, n=1.0, near_field_m=D0)
+    f = _f(-8.0, UNIT, None, n=1.0, near_field_m=D0)
     Ab = f.linearize(v).jacobian()[0]
     ref = gtsam.RangeFactor2D(X(0), L(0), 1.0, UNIT).linearize(v).jacobian()[0]
     d = pose.range(lm)
@@ -297,8 +318,8 @@ def test_near_field_zero_is_bit_identical_to_the_plain_model():
         v = _values(pose, lm, -4.0)
         d = pose.compose(OFFSET).range(lm)
         for f in (
-            rssi_factor(X(0), L(0), A(0), -10.0, UNIT, OFFSET, n=n),
-            rssi_factor(X(0), L(0), A(0), -10.0, UNIT, OFFSET, n=n, near_field_m=0.0),
+            _f(-10.0, UNIT, OFFSET, n=n),
+            _f(-10.0, UNIT, OFFSET, n=n, near_field_m=0.0),
         ):
             assert f.unwhitenedError(v)[0] == -4.0 - 10.0 * n * math.log10(d) - -10.0
             Hl = _jacobians(f, v)[1]
@@ -315,11 +336,11 @@ def test_near_field_bounds_the_information_of_a_reading_on_the_source():
     for d in np.concatenate([np.geomspace(1e-4, 1.0, 60), [0.01, D0]]):
         lm = _lm_at_range(pose, d, rng)
         v = _values(pose, lm, 0.0)
-        Hl = _jacobians(rssi_factor(X(0), L(0), A(0), 0.0, UNIT, OFFSET, n=n, near_field_m=D0), v)[1]
+        Hl = _jacobians(_f(0.0, UNIT, OFFSET, n=n, near_field_m=D0), v)[1]
         worst = max(worst, float(np.linalg.norm(Hl)))
         assert np.linalg.norm(Hl) <= bound * (1 + 1e-12)
         if d == 0.01:
-            plain = _jacobians(rssi_factor(X(0), L(0), A(0), 0.0, UNIT, OFFSET, n=n), v)[1]
+            plain = _jacobians(_f(0.0, UNIT, OFFSET, n=n), v)[1]
             assert np.linalg.norm(plain) == pytest.approx(10.0 * n / math.log(10.0) / 0.01, rel=1e-9)
             assert np.linalg.norm(plain) > 5.0 * bound
     assert worst == pytest.approx(bound, rel=1e-9)  # attained at d = d0
@@ -327,12 +348,10 @@ def test_near_field_bounds_the_information_of_a_reading_on_the_source():
 
 @pytest.mark.parametrize("bad", [-0.1, math.nan, math.inf])
 def test_bad_near_field_rejected(bad):
-    from oio_slam.factors import rssi_batch_factor
-
-    with pytest.raises(MeasurementError):
-        rssi_factor(X(0), L(0), A(0), 1.0, UNIT, OFFSET, near_field_m=bad)
-    with pytest.raises(MeasurementError):
-        rssi_batch_factor(L(0), A(0), np.zeros((1, 3)), np.zeros(1), 1.0, near_field_m=bad)
+    with pytest.raises(ConfigError):
+        _f(1.0, UNIT, OFFSET, near_field_m=bad)
+    with pytest.raises(ConfigError):
+        _bf(np.zeros((1, 3)), np.zeros(1), 1.0, near_field_m=bad)
 
 
 def _batch_near_field_setup():
@@ -364,10 +383,8 @@ def test_batch_near_field_numerical_jacobian_including_d_zero(kernel):
         numericalDerivative33,
     )
 
-    from oio_slam.factors import rssi_batch_factor
-
     p, z, lm = _batch_near_field_setup()
-    f = rssi_batch_factor(L(0), A(0), p, z, 200.0, n_key=N(0), kernel=kernel, near_field_m=D0)
+    f = _bf(p, z, 200.0, n_key=N(0), kernel=kernel, near_field_m=D0)
     v = _batch_values(lm, -15.0, 1.5)
     e = f.unwhitenedError(v)
     d2 = np.sum((lm - p) ** 2, axis=1)
@@ -386,43 +403,39 @@ def test_batch_near_field_numerical_jacobian_including_d_zero(kernel):
 
 
 def test_batch_near_field_matches_per_row_factors_and_is_bounded():
-    from oio_slam.factors import rssi_batch_factor
-
     p, z, lm = _batch_near_field_setup()
     sigma, n = 2.0, 1.4
-    f = rssi_batch_factor(L(0), A(0), p, z, sigma, n=n, kernel="gaussian", near_field_m=D0)
+    f = _bf(p, z, sigma, n=n, kernel="gaussian", near_field_m=D0)
     v = _batch_values(lm, -7.0)
     Jb, bb = f.linearize(v).jacobian()
     noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
     for r in range(len(z)):
-        g = rssi_factor(X(0), L(0), A(0), z[r], noise, gtsam.Pose3(), n=n, near_field_m=D0)
+        g = _f(z[r], noise, gtsam.Pose3(), n=n, near_field_m=D0)
         Jr, br = g.linearize(_values(gtsam.Pose3(gtsam.Rot3(), p[r]), lm, -7.0)).jacobian()
         np.testing.assert_allclose(Jb[r, :4], Jr[0, 6:10], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(bb[r], br[0], rtol=1e-9, atol=1e-12)
     bound = 10.0 * n / math.log(10.0) / (2.0 * D0) / sigma
     assert np.all(np.linalg.norm(Jb[:, :3], axis=1) <= bound * (1 + 1e-12))
-    plain = rssi_batch_factor(L(0), A(0), p, z, sigma, n=n, kernel="gaussian").linearize(v).jacobian()[0]
+    plain = _bf(p, z, sigma, n=n, kernel="gaussian").linearize(v).jacobian()[0]
     assert np.linalg.norm(plain[2, :3]) > 5.0 * bound  # d = 1 cm without the floor
 
 
 def test_batch_near_field_zero_is_bit_identical_to_the_plain_model():
-    from oio_slam.factors import rssi_batch_factor
-
     rng = np.random.default_rng(15)
     p, z, lm = _batch_setup(rng)
     v = _batch_values(lm, -7.0)
     d2 = np.sum((lm - p) * (lm - p), axis=1)
     expected = (-7.0 - 10.0 * 1.4 * (0.5 * np.log10(d2)) - z) / 2.0
     for f in (
-        rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4, kernel="gaussian"),
-        rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4, kernel="gaussian", near_field_m=0.0),
+        _bf(p, z, 2.0, n=1.4, kernel="gaussian"),
+        _bf(p, z, 2.0, n=1.4, kernel="gaussian", near_field_m=0.0),
     ):
         np.testing.assert_array_equal(f.unwhitenedError(v), expected)
 
 
 # -- non-detections: censor_db, one-sided residual max(0, pred - c) -------------------------
 
-C = -15.0  # detection level [dB]
+C = _model(censor_db=-15.0).censor_db  # detection level [dB], -15 dB up to rounding
 
 
 def _pred(pose, lm, a, n, d0=0.0):
@@ -442,19 +455,19 @@ def test_censored_reading_predicted_below_the_level_is_explained(d0):
         a, n = -22.0, 1.6
         assert _pred(pose, lm, a, n, d0) < C
         for z in (C, C - 0.01, -40.0):
-            f = rssi_factor(X(0), L(0), A(0), z, UNIT, OFFSET, n_key=N(0), near_field_m=d0, censor_db=C)
+            f = _f(z, UNIT, OFFSET, n_key=N(0), near_field_m=d0, censor_db=C)
             v = _values(pose, lm, a, n)
             assert np.all(f.unwhitenedError(v) == 0.0)
             for H in _jacobians(f, v):
                 assert np.all(H == 0.0)
-            fr = rssi_factor(X(0), L(0), A(0), z, robust_noise(2.0, "huber", 2.0), OFFSET, n=n, censor_db=C)
+            fr = _f(z, robust_noise(2.0, "huber", 2.0), OFFSET, n=n, censor_db=C)
             assert fr.error(_values(pose, lm, a)) == 0.0
     # planar graphs too
     v = gtsam.Values()
     v.insert(X(0), gtsam.Pose2(0.3, -0.2, 0.7))
     v.insert(L(0), np.array([3.0, 2.0]))
     v.insert(A(0), np.array([-12.0]))
-    g = rssi_factor(X(0), L(0), A(0), -30.0, UNIT, None, n=1.0, censor_db=C)
+    g = _f(-30.0, UNIT, None, n=1.0, censor_db=C)
     J, b = g.linearize(v).jacobian()
     assert np.all(J == 0.0) and np.all(b == 0.0)
 
@@ -468,12 +481,12 @@ def test_censored_reading_predicted_above_the_level_pulls_like_a_reading_at_the_
         a, n = -3.0, 1.6
         pred = _pred(pose, lm, a, n, d0)
         assert pred > C + 1.0
-        f = rssi_factor(X(0), L(0), A(0), -30.0, UNIT, OFFSET, n_key=N(0), near_field_m=d0, censor_db=C)
+        f = _f(-30.0, UNIT, OFFSET, n_key=N(0), near_field_m=d0, censor_db=C)
         v = _values(pose, lm, a, n)
         assert f.unwhitenedError(v)[0] == pytest.approx(pred - C, rel=1e-12)
         Hs = _check_numerical(f, pose, lm, a, n)  # analytic == numerical
         # the same as an exact reading at the level
-        ref = rssi_factor(X(0), L(0), A(0), C, UNIT, OFFSET, n_key=N(0), near_field_m=d0)
+        ref = _f(C, UNIT, OFFSET, n_key=N(0), near_field_m=d0)
         assert f.unwhitenedError(v)[0] == ref.unwhitenedError(v)[0]
         for H, Hr in zip(Hs, _jacobians(ref, v)):
             np.testing.assert_array_equal(H, Hr)
@@ -486,15 +499,15 @@ def test_detected_readings_and_censor_none_are_bit_identical_to_the_exact_model(
         lm = rng.normal(0, 0.5, 3)
         v = _values(pose, lm, -4.0, 1.3)
         for z in (-40.0, C, -10.0):  # censor_db=None: even readings below C are exact
-            plain = rssi_factor(X(0), L(0), A(0), z, UNIT, OFFSET, n_key=N(0))
-            off = rssi_factor(X(0), L(0), A(0), z, UNIT, OFFSET, n_key=N(0), censor_db=None)
+            plain = _f(z, UNIT, OFFSET, n_key=N(0))
+            off = _f(z, UNIT, OFFSET, n_key=N(0), censor_db=None)
             np.testing.assert_array_equal(off.unwhitenedError(v), plain.unwhitenedError(v))
             for H, Hr in zip(_jacobians(off, v), _jacobians(plain, v)):
                 np.testing.assert_array_equal(H, Hr)
         # a detection (z > C) with censoring on is the exact reading
         for z in (C + 1e-9, -10.0, 5.0):
-            plain = rssi_factor(X(0), L(0), A(0), z, UNIT, OFFSET, n_key=N(0))
-            on = rssi_factor(X(0), L(0), A(0), z, UNIT, OFFSET, n_key=N(0), censor_db=C)
+            plain = _f(z, UNIT, OFFSET, n_key=N(0))
+            on = _f(z, UNIT, OFFSET, n_key=N(0), censor_db=C)
             np.testing.assert_array_equal(on.unwhitenedError(v), plain.unwhitenedError(v))
             for H, Hr in zip(_jacobians(on, v), _jacobians(plain, v)):
                 np.testing.assert_array_equal(H, Hr)
@@ -517,19 +530,19 @@ def _batch_censor_setup():
 
 @pytest.mark.parametrize("kernel", ["gaussian", "huber"])
 def test_batch_censored_rows_match_per_row_factors(kernel):
-    from oio_slam.factors import robust_noise, rssi_batch_factor
+    from oio_slam.factors import robust_noise
 
     p, z, lm, a, n, pred = _batch_censor_setup()
     assert np.all(pred[3:5] < C) and np.all(pred[5:] > C + 3.0)
     sigma, k = 2.0, 2.0
-    f = rssi_batch_factor(L(0), A(0), p, z, sigma, n=n, kernel=kernel, kernel_k=k, censor_db=C)
+    f = _bf(p, z, sigma, n=n, kernel=kernel, kernel_k=k, censor_db=C)
     v = _batch_values(lm, a)
     e = f.unwhitenedError(v)
     Jb, bb = f.linearize(v).jacobian()
     assert np.all(e[3:5] == 0.0) and np.all(Jb[3:5] == 0.0)
     # the one-sided rows are weighted by the kernel as exact readings at the level
     z_lvl = np.where(z <= C, C, z)
-    ref = rssi_batch_factor(L(0), A(0), p, z_lvl, sigma, n=n, kernel=kernel, kernel_k=k)
+    ref = _bf(p, z_lvl, sigma, n=n, kernel=kernel, kernel_k=k)
     np.testing.assert_array_equal(e[[0, 1, 2, 5, 6]], ref.unwhitenedError(v)[[0, 1, 2, 5, 6]])
     Jr = ref.linearize(v).jacobian()[0]
     np.testing.assert_array_equal(Jb[[0, 1, 2, 5, 6]], Jr[[0, 1, 2, 5, 6]])
@@ -538,7 +551,7 @@ def test_batch_censored_rows_match_per_row_factors(kernel):
     noise = robust_noise(sigma, kernel, k) if kernel != "gaussian" else gtsam.noiseModel.Isotropic.Sigma(1, sigma)
     total = 0.0
     for r in range(len(z)):
-        g = rssi_factor(X(0), L(0), A(0), z[r], noise, gtsam.Pose3(), n=n, censor_db=C)
+        g = _f(z[r], noise, gtsam.Pose3(), n=n, censor_db=C)
         vr = _values(gtsam.Pose3(gtsam.Rot3(), p[r]), lm, a)
         if kernel == "gaussian":
             Jr1, br1 = g.linearize(vr).jacobian()
@@ -556,10 +569,8 @@ def test_batch_censored_numerical_jacobian():
         numericalDerivative33,
     )
 
-    from oio_slam.factors import rssi_batch_factor
-
     p, z, lm, a, n, _ = _batch_censor_setup()
-    f = rssi_batch_factor(L(0), A(0), p, z, 200.0, n_key=N(0), kernel="huber", censor_db=C)
+    f = _bf(p, z, 200.0, n_key=N(0), kernel="huber", censor_db=C)
     v = _batch_values(lm, a, n)
     e = f.unwhitenedError(v)
     pred = a - 10.0 * n * 0.5 * np.log10(np.sum((lm - p) ** 2, axis=1))
@@ -577,8 +588,6 @@ def test_batch_censored_numerical_jacobian():
 
 
 def test_batch_censor_none_or_nothing_censored_is_bit_identical():
-    from oio_slam.factors import rssi_batch_factor
-
     rng = np.random.default_rng(25)
     p, z, lm = _batch_setup(rng)
     z = z.copy()
@@ -591,28 +600,14 @@ def test_batch_censor_none_or_nothing_censored_is_bit_identical():
             np.testing.assert_array_equal(Hf, Hg)
 
     # censor_db None: every row exact, even z = -60 dB
-    same(rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4, censor_db=None), rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4))
+    same(_bf(p, z, 2.0, n=1.4, censor_db=None), _bf(p, z, 2.0, n=1.4))
     # a level below every reading: nothing censored
-    same(rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4, censor_db=-61.0), rssi_batch_factor(L(0), A(0), p, z, 2.0, n=1.4))
+    same(_bf(p, z, 2.0, n=1.4, censor_db=-61.0), _bf(p, z, 2.0, n=1.4))
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_bad_censor_level_rejected(bad):
-    from oio_slam.factors import rssi_batch_factor
-
-    with pytest.raises(MeasurementError):
-        rssi_factor(X(0), L(0), A(0), 1.0, UNIT, OFFSET, censor_db=bad)
-    with pytest.raises(MeasurementError):
-        rssi_batch_factor(L(0), A(0), np.zeros((1, 3)), np.zeros(1), 1.0, censor_db=bad)
-
-
-def test_rssi_residual_helper():
-    from oio_slam.factors import rssi_residual
-
-    assert rssi_residual(-3.0, -5.0) == 2.0
-    assert rssi_residual(-20.0, -30.0, C) == 0.0  # censored, predicted below: explained
-    assert rssi_residual(-10.0, -30.0, C) == 5.0  # censored, predicted above: pred - C
-    assert rssi_residual(-10.0, -12.0, C) == 2.0  # detected: exact
-    np.testing.assert_array_equal(
-        rssi_residual(np.array([-20.0, -10.0, -10.0]), np.array([-30.0, -30.0, -12.0]), C), [0.0, 5.0, 2.0]
-    )
+    with pytest.raises(ConfigError):
+        _f(1.0, UNIT, OFFSET, censor_db=bad)
+    with pytest.raises(ConfigError):
+        _bf(np.zeros((1, 3)), np.zeros(1), 1.0, censor_db=bad)

@@ -10,14 +10,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from oio_slam.errors import ConfigError, MeasurementError
-from oio_slam.frontend import (
+from oio_slam.models.rssi import (
     LogDistanceFit,
-    LogDistanceModel,
+    RssiModel,
     fit_log_distance,
     detected_residuals,
     paper_rssi,
     residual_correlation_time,
 )
+
+
+def test_frontend_names_are_the_model():
+    from oio_slam.frontend import LogDistanceModel
+    from oio_slam.frontend.rssi import RssiModel as FrontendRssiModel
+
+    assert LogDistanceModel is RssiModel and FrontendRssiModel is RssiModel
 
 
 def test_paper_rssi_inverts_and_negates():
@@ -34,29 +41,28 @@ def test_paper_rssi_inverts_and_negates():
     a=st.floats(-20, 30), n=st.floats(0.5, 4.0), d=st.floats(0.01, 1.9),
 )
 def test_range_from_rssi_inverts_predict(a, n, d):
-    m = LogDistanceModel(a_db=a, n=n, sigma_db=2.0, max_range_m=2.0)
-    r = m.range_from_rssi(m.predict_rssi(d))
+    m = RssiModel(a_db=a, n=n, sigma_db=2.0, max_range_m=2.0)
+    r = m.range_from_rssi(m.predict(d))
     assert r.range_m == pytest.approx(d, rel=1e-9)
     assert not r.capped
 
 
 def test_range_sigma_is_first_order_propagation():
-    m = LogDistanceModel(a_db=5.0, n=2.0, sigma_db=1.5)
-    rssi = m.predict_rssi(0.3)
+    m = RssiModel(a_db=5.0, n=2.0, sigma_db=1.5)
+    rssi = m.predict(0.3)
     eps = 1e-6
     dd = (m.range_from_rssi(rssi + eps).range_m - m.range_from_rssi(rssi - eps).range_m) / (2 * eps)
     r = m.range_from_rssi(rssi, meas_sigma_db=2.0)
     assert r.sigma_m == pytest.approx(abs(dd) * math.hypot(1.5, 2.0), rel=1e-6)
-    # the Jacobian the estimator uses agrees with a numerical derivative of predict_rssi
-    dA, dr = m.rssi_jacobian(0.3)
-    assert dA == 1.0
-    num = (m.predict_rssi(0.3 + eps) - m.predict_rssi(0.3 - eps)) / (2 * eps)
+    # the Jacobian the estimator uses agrees with a numerical derivative of predict
+    dr = m.slope(0.3)
+    num = (m.predict(0.3 + eps) - m.predict(0.3 - eps)) / (2 * eps)
     assert dr == pytest.approx(num, rel=1e-6)
-    assert m.predict_rssi(0.3, a_db=7.0) == pytest.approx(m.predict_rssi(0.3) + 2.0)
+    assert m.predict(0.3, a_db=7.0) == pytest.approx(m.predict(0.3) + 2.0)
 
 
 def test_weak_reading_is_capped_at_max_range():
-    m = LogDistanceModel(a_db=0.0, n=2.0, sigma_db=3.0, max_range_m=1.5)
+    m = RssiModel(a_db=0.0, n=2.0, sigma_db=3.0, max_range_m=1.5)
     r = m.range_from_rssi(m.rssi_from_concentration(0.0))  # 10 log10(floor) = -20 dB -> 10 m
     assert r.capped and r.range_m == 1.5 and r.sigma_m <= 1.5
     far = m.range_from_rssi(-1e6)  # no overflow
@@ -68,7 +74,7 @@ def test_weak_reading_is_capped_at_max_range():
 
 
 def test_rssi_from_concentration_and_its_sigma():
-    m = LogDistanceModel(floor_ppm=0.01)
+    m = RssiModel(floor_ppm=0.01)
     assert m.rssi_from_concentration(0.99) == pytest.approx(0.0)
     assert m.rssi_from_concentration(-1.0) == pytest.approx(-20.0)  # clipped at 0 ppm
     c, se = 2.0, 0.01
@@ -110,7 +116,7 @@ def test_fit_covariance_is_calibrated():
 def test_fit_from_simulated_concentrations_through_the_frontend_model():
     """Calibration data as the frontend produces it: c = S d^-n (ppm), lognormal noise."""
     rng = np.random.default_rng(2)
-    m = LogDistanceModel(floor_ppm=1e-3)
+    m = RssiModel(floor_ppm=1e-3)
     d = np.repeat(np.geomspace(0.05, 0.8, 8), 10)
     c = 4.0 * d ** (-1.7) * np.exp(rng.normal(0, 0.2, d.size))
     fit = fit_log_distance(d, m.rssi_from_concentration(c))
@@ -151,13 +157,13 @@ def test_model_config_validation():
                    {"min_range_m": 2.0, "max_range_m": 1.0}, {"floor_ppm": 0.0},
                    {"correlation_readings": 0.5}, {"correlation_readings": math.nan}):
         with pytest.raises(ConfigError):
-            LogDistanceModel(**kwargs)
+            RssiModel(**kwargs)
 
 
 def test_rssi_sigma_recovered_from_range_sigma():
-    m = LogDistanceModel(a_db=5.0, n=2.2, sigma_db=1.5)
-    r = m.range_from_rssi(m.predict_rssi(0.4), meas_sigma_db=2.0)
-    assert m.rssi_sigma_from_range(r.range_m, r.sigma_m) == pytest.approx(math.hypot(1.5, 2.0))
+    m = RssiModel(a_db=5.0, n=2.2, sigma_db=1.5)
+    r = m.range_from_rssi(m.predict(0.4), meas_sigma_db=2.0)
+    assert abs(m.slope(r.range_m)) * r.sigma_m == pytest.approx(math.hypot(1.5, 2.0))
 
 
 def _ar1(rng, phi, n, sigma=1.0):
@@ -197,9 +203,9 @@ def test_effective_sigma_gives_the_spread_of_a_mean_of_correlated_readings():
     phi, n, sigma = 0.8, 200, 2.0
     tau = residual_correlation_time(np.concatenate([_ar1(rng, phi, n, sigma) for _ in range(30)]),
                                     np.repeat(np.arange(30), n))
-    m = LogDistanceModel(sigma_db=sigma, correlation_readings=tau)
+    m = RssiModel(sigma_db=sigma, correlation_readings=tau)
     means = [(_ar1(rng, phi, n, sigma)).mean() for _ in range(600)]
-    assert np.var(means) == pytest.approx(m.effective_sigma_db**2 / n, rel=0.25)
+    assert np.var(means) == pytest.approx(m.factor_sigma_db**2 / n, rel=0.25)
     assert np.var(means) > 3 * sigma**2 / n  # the independent-readings sigma is far too small
 
 
@@ -211,7 +217,7 @@ def test_fit_with_run_labels_measures_and_keeps_the_correlation():
     assert fit.correlation_readings == pytest.approx(1.7 / 0.3, rel=0.2)
     back = LogDistanceFit.from_toml(fit.to_toml())
     assert back.correlation_readings == fit.correlation_readings
-    assert back.to_model().effective_sigma_db == pytest.approx(fit.sigma_db * math.sqrt(fit.correlation_readings))
+    assert back.to_model().factor_sigma_db == back.to_model().effective_sigma_db == pytest.approx(fit.sigma_db * math.sqrt(fit.correlation_readings))
     # calibration files written before the field existed read as independent readings
     old = "\n".join(line for line in fit.to_toml().splitlines() if "correlation" not in line)
     assert LogDistanceFit.from_toml(old).correlation_readings == 1.0
@@ -242,7 +248,7 @@ def test_tobit_fit_recovers_the_curve_that_least_squares_bends():
     assert back.n_censored == tobit.n_censored and back.detect_ppm == 0.01
     m = back.to_model()
     assert m.censor_db == pytest.approx(level)
-    assert LogDistanceModel().censor_db is None
+    assert RssiModel().censor_db is None
 
 
 def test_tobit_covariance_matches_the_spread_over_seeds():
@@ -263,17 +269,18 @@ def test_near_field_model_fit_and_inverse():
     assert fit.n == pytest.approx(1.6, abs=0.05) and fit.near_field_m == 0.05
     m = fit.to_model()
     for r in (0.01, 0.05, 0.3):
-        assert m.range_from_rssi(m.predict_rssi(r)).range_m == pytest.approx(r, rel=1e-6)
+        assert m.range_from_rssi(m.predict(r)).range_m == pytest.approx(r, rel=1e-6)
         h = 1e-6
-        num = (m.predict_rssi(r + h) - m.predict_rssi(r - h)) / (2 * h)
-        assert m.rssi_jacobian(r)[1] == pytest.approx(num, rel=1e-5)
-        est = m.range_from_rssi(m.predict_rssi(r))
-        assert m.rssi_sigma_from_range(est.range_m, est.sigma_m) == pytest.approx(m.sigma_db, rel=1e-6)
+        num = (m.predict(r + h) - m.predict(r - h)) / (2 * h)
+        assert m.slope(r) == pytest.approx(num, rel=1e-5)
+        est = m.range_from_rssi(m.predict(r))
+        # the range sigma is the rssi sigma through the slope
+        assert abs(m.slope(est.range_m)) * est.sigma_m == pytest.approx(m.sigma_db, rel=1e-6)
     # inside the near field the model saturates: a reading stronger than A - 10 n log10(d0)
     # maps to the closest range, not to a range below it
-    assert m.range_from_rssi(m.predict_rssi(0.0) + 5.0).range_m == m.min_range_m
+    assert m.range_from_rssi(m.predict(0.0) + 5.0).range_m == m.min_range_m
     with pytest.raises(ConfigError):
-        LogDistanceModel(near_field_m=-0.1)
+        RssiModel(near_field_m=-0.1)
     with pytest.raises(MeasurementError):
         fit_log_distance(d, y, detect_ppm=math.nan)
 
@@ -284,13 +291,82 @@ def test_detected_residuals_remove_the_truncation_offset():
     they are centred at every distance."""
     rng = np.random.default_rng(24)
     d, y, level = _censored_sweep(rng, -17.0, 2.2, 4.0)
-    m = LogDistanceModel(a_db=-17.0, n=2.2, sigma_db=4.0, detect_ppm=0.01)
+    m = RssiModel(a_db=-17.0, n=2.2, sigma_db=4.0, detect_ppm=0.01)
     mask, r = detected_residuals(m, d, y)
     assert np.array_equal(mask, y > level)
     far = d[mask] > 0.7
-    plain = y[mask] - m.predict_rssi(d[mask])
+    plain = y[mask] - m.predict(d[mask])
     assert plain[far].mean() > 1.0  # the truncation offset
     assert abs(r[far].mean()) < 0.5 and abs(r[~far].mean()) < 0.5
     # without a detection level: plain residuals of every reading
-    mask0, r0 = detected_residuals(LogDistanceModel(a_db=-17.0, n=2.2, sigma_db=4.0), d, y)
+    mask0, r0 = detected_residuals(RssiModel(a_db=-17.0, n=2.2, sigma_db=4.0), d, y)
     assert mask0.all() and np.allclose(r0, y - (-17.0 - 22.0 * np.log10(d)))
+
+
+# -- the measurement function: one clamp, scalar and vector paths, the censor-aware residual --
+
+
+def _censoring_model(c_db: float = -15.0) -> RssiModel:
+    floor = 0.5 * 10.0 ** (c_db / 10.0)
+    return RssiModel(a_db=-5.0, n=1.7, floor_ppm=floor, detect_ppm=10.0 ** (c_db / 10.0) - floor)
+
+
+def test_residual_is_one_sided_for_non_detections():
+    plain = RssiModel()
+    assert plain.residual(-3.0, -5.0) == (2.0, 1.0)
+    m = _censoring_model()
+    c = m.censor_db
+    assert c == pytest.approx(-15.0, abs=1e-12)
+    assert m.residual(-20.0, -30.0) == (0.0, 0.0)  # censored, predicted below: explained
+    assert m.residual(-10.0, -30.0) == (-10.0 - c, 1.0)  # censored, predicted above: pred - c
+    assert m.residual(-10.0, -12.0) == (2.0, 1.0)  # detected: exact
+    r, dr = m.residual(np.array([-20.0, -10.0, -10.0]), np.array([-30.0, -30.0, -12.0]))
+    np.testing.assert_array_equal(r, [0.0, -10.0 - c, 2.0])
+    np.testing.assert_array_equal(dr, [0.0, 1.0, 1.0])
+    assert m.is_censored(c) and not m.is_censored(c + 1e-9) and not plain.is_censored(-1e9)
+    np.testing.assert_array_equal(m.is_censored(np.array([c - 1.0, c + 1.0])), [True, False])
+
+
+@settings(max_examples=50, deadline=None)
+@given(d=st.floats(0.0, 2.0), d0=st.sampled_from([0.0, 0.05]), n=st.floats(0.8, 3.0))
+def test_scalar_and_vector_paths_agree_and_clamp_once(d, d0, n):
+    m = RssiModel(a_db=-7.0, n=n, near_field_m=d0, min_range_m=0.005)
+    de = max(math.hypot(d, d0), 0.005)
+    assert m.d_eff(d) == de
+    assert m.predict(d) == pytest.approx(float(m.predict(np.array([d]))[0]), rel=1e-15, abs=1e-12)
+    assert m.predict(d) == pytest.approx(-7.0 - 10.0 * n * math.log10(de), rel=1e-15, abs=1e-12)
+    assert m.predict_sq(np.array([d * d]))[0] == pytest.approx(m.predict(d), rel=1e-12, abs=1e-12)
+    g, dg = m.profile_terms(np.array([[d, 0.0, 0.0]]))
+    assert g[0] + m.a_db == pytest.approx(m.predict(d), rel=1e-12, abs=1e-12)
+    if math.hypot(d, d0) < 0.005:
+        assert m.slope(d) == 0.0 and np.all(m.gradient(np.array([[d, 0.0, 0.0]])) == 0.0)
+    else:
+        assert m.slope(d) == pytest.approx(float(m.slope(np.array([d]))[0]), rel=1e-12)
+        # the gradient in the source position is the slope along the line of sight
+        np.testing.assert_allclose(m.gradient(np.array([[d, 0.0, 0.0]]))[0], [m.slope(d), 0.0, 0.0],
+                                   rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(dg[0], [m.slope(d), 0.0, 0.0], rtol=1e-9, atol=1e-12)
+        h = 1e-7 * max(d, 1e-3)
+        if d > h + 0.005:
+            num = (m.predict(d + h) - m.predict(d - h)) / (2 * h)
+            assert m.slope(d) == pytest.approx(num, rel=1e-4, abs=1e-6)
+
+
+def test_factor_sigma_and_from_toml():
+    fit = LogDistanceFit(a_db=-17.0, n=2.0, sigma_db=4.0, cov=np.eye(2), n_samples=10,
+                         correlation_readings=4.0, near_field_m=0.05, detect_ppm=0.01)
+    m = RssiModel.from_toml(fit.to_toml(), min_range_m=0.002)
+    assert m.factor_sigma_db == 8.0 and m.effective_sigma_db == 8.0
+    assert (m.a_db, m.n, m.near_field_m, m.detect_ppm, m.min_range_m) == (-17.0, 2.0, 0.05, 0.01, 0.002)
+    assert m.censor_db == pytest.approx(10.0 * math.log10(0.02))
+    with pytest.raises(ConfigError):
+        RssiModel.from_toml("[other]\n")
+
+
+def test_packaged_calibrations_load():
+    from importlib import resources
+
+    base = resources.files("oio_slam") / "data" / "calibration"
+    for name in ("mox.toml", "ec.toml"):
+        m = RssiModel.from_toml((base / name).read_text())
+        assert m.near_field_m == 0.05 and m.censor_db is not None and m.correlation_readings > 1.0

@@ -1,0 +1,61 @@
+"""The key scheme of the olfactory graph: one GTSAM symbol character per variable type.
+
+    X(k): fingertip pose of step k (Pose3)     L(j): landmark j position (Point3)
+    A(j): source strength of landmark j (1-vector [dB])
+    N(0): the shared path-loss exponent, when estimated (1-vector)
+"""
+
+from __future__ import annotations
+
+import gtsam
+
+
+def X(k: int) -> int:
+    """Key of the fingertip pose of step k."""
+    return gtsam.symbol("x", k)
+
+
+def L(j: int) -> int:
+    """Key of landmark j's position."""
+    return gtsam.symbol("l", j)
+
+
+def A(j: int) -> int:
+    """Key of landmark j's source strength."""
+    return gtsam.symbol("a", j)
+
+
+def N(i: int = 0) -> int:
+    """Key of the path-loss exponent (one shared variable: i = 0)."""
+    return gtsam.symbol("n", i)
+
+
+N_KEY = N(0)
+
+
+def key_char(key: int) -> str:
+    """The symbol character of a key ('x', 'l', 'a' or 'n')."""
+    return chr(gtsam.Symbol(key).chr())
+
+
+def key_index(key: int) -> int:
+    """The symbol index of a key (k or j)."""
+    return int(gtsam.Symbol(key).index())
+
+
+def key_name(key: int) -> str:
+    """'x12' style name of a GTSAM key."""
+    s = gtsam.Symbol(key)
+    return f"{chr(s.chr())}{s.index()}"
+
+
+def copy_value(src: gtsam.Values, dst: gtsam.Values, key: int) -> None:
+    """Insert src's value of key into dst, typed by the key's character (poses Pose3,
+    landmarks Point3, strengths and n vectors)."""
+    c = key_char(key)
+    if c == "x":
+        dst.insert(key, src.atPose3(key))
+    elif c == "l":
+        dst.insert(key, src.atPoint3(key))
+    else:
+        dst.insert(key, src.atVector(key))

@@ -1,0 +1,572 @@
+"""Olfactory RSSI: the paper's conversion and the log-distance path-loss model in the log domain.
+
+The paper turns an olfactory value v (a resistance or current ratio, larger = closer) into a
+dBm-like number by inverting and negating it: ``rssi_paper = -1 / v``. That keeps the radio
+convention (less negative = stronger) but has no distance model.
+
+For range evidence we use the radio log-distance model on the concentration estimate::
+
+    rssi = 10 * log10(c_ppm + floor_ppm) = A - 10 * n * log10(d_eff)        [dB re 1 ppm]
+
+A is the source strength (rssi at 1 m), n the path-loss exponent and sigma the rssi noise
+[dB]; d_eff is the distance with the near field and the clamp (:meth:`RssiModel.d_eff`).
+:class:`RssiModel` is the one implementation of this model: its prediction, slope, gradient
+and censor-aware residual are what every estimator and the seeker use, so an estimator can keep
+A as an unknown; :meth:`RssiModel.range_from_rssi` gives a range and its 1-sigma at the
+calibrated A by first-order propagation. :func:`fit_log_distance` fits A, n and sigma, with
+their covariance, from a calibration sweep at known distances.
+
+Pure functions and frozen dataclasses; no I/O (TOML is produced and parsed as text).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import tomllib
+from dataclasses import dataclass, replace
+
+import numpy as np
+import tomli_w
+
+from oio_slam.errors import ConfigError, MeasurementError
+
+logger = logging.getLogger(__name__)
+
+_LN10 = math.log(10.0)
+_TEN_OVER_LN10 = 10.0 / _LN10
+
+
+def paper_rssi(value):
+    """The paper's RSSI: ``-1 / value`` for an olfactory value > 0 (ratio >= 1 in gas).
+
+    Returns a number in [-1, 0) for ratios >= 1; larger (closer to 0) means closer to the source.
+    Raises MeasurementError for a value that is not finite and positive.
+    """
+    v = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(v) & (v > 0)):
+        raise MeasurementError(
+            "paper_rssi needs finite positive olfactory values; drop NaN/zero readings first"
+        )
+    out = -1.0 / v
+    return float(out) if out.ndim == 0 else out
+
+
+@dataclass(frozen=True, slots=True)
+class RangeEstimate:
+    """A range implied by one rssi reading.
+
+    range_m: range [m], clipped to [min_range_m, max_range_m]. sigma_m: its 1-sigma [m] (first
+    order; capped at max_range_m). capped: the uncapped range exceeded max_range_m (no or weak
+    odour: treat as weak "far away" evidence).
+    """
+
+    range_m: float
+    sigma_m: float
+    capped: bool
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RssiModel:
+    """The calibrated log-distance model, the one place its formula is written::
+
+        rssi = 10 log10(c_ppm + floor_ppm) = a_db - 10 n log10(d_eff / 1 m),
+        d_eff = max(sqrt(d^2 + near_field_m^2), min_range_m)
+
+    Every stage (frontend, factors, landmark manager, EKF, multilateration fit, seeker) takes
+    this object whole. Methods are vectorised: array inputs broadcast and give arrays; a
+    Python float (or 0-d input) gives a float. Residuals are predicted - measured [dB].
+    """
+
+    a_db: float = 0.0  # rssi at 1 m [dB re 1 ppm]: the calibrated source strength
+    n: float = 2.0  # path-loss exponent (> 0)
+    sigma_db: float = 3.0  # rssi noise 1-sigma of one reading [dB]
+    # integrated autocorrelation time of the rssi residuals [readings] at the calibrated
+    # sampling rate (1 = independent; see residual_correlation_time and factor_sigma_db)
+    correlation_readings: float = 1.0
+    floor_ppm: float = 0.01  # added before the log so zero concentration is finite [ppm]
+    min_range_m: float = 0.005  # d_eff is clamped below at this [m]; ranges are clipped to it
+    max_range_m: float = 2.0  # inverted ranges are clipped to this [m] (capped: weak evidence)
+    # near-field radius d0 [m]: a source has a finite size and its core saturates; 0 = plain
+    near_field_m: float = 0.0
+    # detection level above the floor [ppm]: a reading at or below censor_db is a
+    # non-detection (censored); 0 = every reading is exact
+    detect_ppm: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(self.a_db):
+            raise ConfigError(f"a_db must be finite, got {self.a_db!r}")
+        for name in ("n", "sigma_db", "floor_ppm", "min_range_m", "max_range_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"{name} must be a positive finite number, got {value!r}")
+        for name in ("near_field_m", "detect_ppm"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not (math.isfinite(self.correlation_readings) and self.correlation_readings >= 1.0):
+            raise ConfigError(
+                f"correlation_readings must be a finite number >= 1, got {self.correlation_readings!r}"
+            )
+        if self.min_range_m >= self.max_range_m:
+            raise ConfigError(
+                f"min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
+            )
+
+    # -- loading ---------------------------------------------------------------------------
+    @classmethod
+    def from_toml(cls, text: str, **overrides) -> RssiModel:
+        """The model of a calibration TOML (its ``[log_distance_fit]`` table, as written by
+        scripts/calibrate_sim.py); other fields from overrides. Raises ConfigError."""
+        return LogDistanceFit.from_toml(text).to_model(**overrides)
+
+    # -- sigmas and detection ---------------------------------------------------------------
+    @property
+    def factor_sigma_db(self) -> float:
+        """sigma_db * sqrt(correlation_readings) [dB]: the per-reading sigma under which N
+        readings treated as independent carry the information of N / correlation_readings
+        independent ones (the variance of a mean of correlated residuals)."""
+        return self.sigma_db * math.sqrt(self.correlation_readings)
+
+    @property
+    def effective_sigma_db(self) -> float:
+        """Alias of :attr:`factor_sigma_db`."""
+        return self.factor_sigma_db
+
+    @property
+    def censor_db(self) -> float | None:
+        """The rssi [dB] at or below which a reading is a non-detection; None without a
+        detection level."""
+        return None if self.detect_ppm == 0.0 else 10.0 * math.log10(self.floor_ppm + self.detect_ppm)
+
+    def with_censor_db(self, censor_db: float | None) -> RssiModel:
+        """This model with its detection level at censor_db [dB] (up to rounding): detect_ppm
+        set from floor_ppm, which is halved first when the level lies below the floor's rssi;
+        None: no detection level."""
+        if censor_db is None:
+            return replace(self, detect_ppm=0.0)
+        if not math.isfinite(censor_db):
+            raise ConfigError(f"censor_db must be finite or None, got {censor_db!r}")
+        level = 10.0 ** (censor_db / 10.0)
+        floor = self.floor_ppm if self.floor_ppm < level else 0.5 * level
+        return replace(self, floor_ppm=floor, detect_ppm=level - floor)
+
+    def is_censored(self, z_db):
+        """z_db [dB] is a non-detection (at or below censor_db; never without one)."""
+        c = self.censor_db
+        if type(z_db) is float:
+            return c is not None and z_db <= c
+        z = np.asarray(z_db, dtype=np.float64)
+        out = np.zeros(z.shape, bool) if c is None else z <= c
+        return bool(out) if out.ndim == 0 else out
+
+    def total_sigma_db(self, meas_sigma_db: float = 0.0) -> float:
+        """sqrt(sigma_db^2 + meas_sigma_db^2) [dB]."""
+        return math.hypot(self.sigma_db, meas_sigma_db)
+
+    # -- the measurement function -------------------------------------------------------------
+    # Python floats take a math path (the factors' error functions call these per reading);
+    # arrays (and numpy scalars) a numpy one. Both round alike except math.hypot vs np.hypot.
+    def d_eff(self, d_m):
+        """max(sqrt(d^2 + near_field_m^2), min_range_m) [m] at distance(s) d_m [m]."""
+        if type(d_m) is float:
+            de = math.hypot(d_m, self.near_field_m)
+            return de if de >= self.min_range_m else self.min_range_m
+        out = np.maximum(np.hypot(d_m, self.near_field_m), self.min_range_m)
+        return float(out) if out.ndim == 0 else out
+
+    def predict(self, d_m, a_db=None, *, n: float | None = None):
+        """Expected rssi [dB] at distance(s) d_m [m] for source strength a_db [dB] (None: the
+        calibrated a_db; arrays broadcast). n: the path-loss exponent when it is estimated
+        (None: the calibrated n)."""
+        a = self.a_db if a_db is None else a_db
+        n_ = self.n if n is None else n
+        if type(d_m) is float:
+            return a - 10.0 * n_ * math.log10(self.d_eff(d_m))
+        out = a - 10.0 * n_ * np.log10(self.d_eff(d_m))
+        return float(out) if np.ndim(out) == 0 else out
+
+    predict_rssi = predict  # the frontend's name; kept for one release
+
+    def slope(self, d_m, *, n: float | None = None):
+        """d predict / d d [dB/m] at distance(s) d_m [m]: -10 n / ln10 * d / d_eff^2, 0 where
+        d_eff is clamped (the direction to a coincident source is undefined)."""
+        n_ = self.n if n is None else n
+        if type(d_m) is float:
+            de = math.hypot(d_m, self.near_field_m)
+            if de < self.min_range_m:
+                return 0.0
+            return -n_ * _TEN_OVER_LN10 / de * (d_m / de)
+        d = np.asarray(d_m, dtype=np.float64)
+        de = np.hypot(d, self.near_field_m)
+        safe = np.maximum(de, self.min_range_m)
+        out = np.where(de < self.min_range_m, 0.0, -n_ * _TEN_OVER_LN10 / safe * (d / safe))
+        return float(out) if out.ndim == 0 else out
+
+    def d_eff_sq(self, d_sq_m2):
+        """d_eff^2 [m^2] from squared distance(s) [m^2]: max(d^2 + near_field_m^2, min_range_m^2)."""
+        return np.maximum(np.asarray(d_sq_m2, dtype=np.float64) + self.near_field_m**2,
+                          self.min_range_m**2)
+
+    def predict_sq(self, d_sq_m2, a_db=None, *, n: float | None = None):
+        """:meth:`predict` from squared distances (M,) [m^2] (no square root: the vectorised
+        factors and fits work on squared offsets)."""
+        a = self.a_db if a_db is None else a_db
+        n_ = self.n if n is None else n
+        return a - 10.0 * n_ * self.log10_d_eff_sq(d_sq_m2)
+
+    def log10_d_eff_sq(self, d_sq_m2):
+        """log10(d_eff) from squared distances [m^2]: -(d predict / d n) / 10."""
+        return 0.5 * np.log10(self.d_eff_sq(d_sq_m2))
+
+    def log10_d_eff(self, d_m):
+        """log10(d_eff) at distance(s) d_m [m]: -(d predict / d n) / 10."""
+        if type(d_m) is float:
+            return math.log10(self.d_eff(d_m))
+        return np.log10(self.d_eff(d_m))
+
+    def gradient(self, diff_m, *, n: float | None = None, zero_clamped: bool = True):
+        """d predict / d source position [dB/m] for offsets diff_m = source - sensor (M, 3)
+        [m]: -10 n / ln10 * diff / d_eff^2 per row; rows where d_eff is clamped are 0
+        (zero_clamped=False: the clamped d_eff is used instead). Returns (M, 3)."""
+        n_ = self.n if n is None else n
+        diff = np.asarray(diff_m, dtype=np.float64).reshape(-1, 3)
+        d2 = np.sum(diff * diff, axis=1) + self.near_field_m**2
+        clamped = d2 < self.min_range_m**2
+        d2 = np.where(clamped, self.min_range_m**2, d2)
+        g = -n_ * _TEN_OVER_LN10 * diff / d2[:, None]
+        return np.where(clamped[:, None], 0.0, g) if zero_clamped else g
+
+    def profile_terms(self, diff_m: np.ndarray, *, n: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(predict at A = 0 (M,) [dB], gradient in source position (M, 3) [dB/m]) for offsets
+        diff_m = source - sensor (M, 3) [m]: the two terms of a fit that profiles A out (the
+        landmark initialisation). Computed through ln(d_eff^2) with the clamped d_eff (never
+        zeroed); equal to :meth:`predict_sq` and :meth:`gradient` up to rounding."""
+        k = 10.0 * (self.n if n is None else n) / np.log(10.0)
+        diff = np.asarray(diff_m, dtype=np.float64).reshape(-1, 3)
+        d2 = self.d_eff_sq(np.sum(diff**2, axis=1))
+        return -0.5 * k * np.log(d2), -k * diff / d2[:, None]
+
+    def gradient_at(self, diff_m: np.ndarray, d_m: float) -> np.ndarray:
+        """:meth:`gradient` of one offset diff_m = source - sensor (3,) [m] whose norm d_m [m]
+        is known: -10 n / ln10 * diff / d_eff(d)^2 (the clamped d_eff, never zeroed)."""
+        de = self.d_eff(d_m)
+        return -self.n * _TEN_OVER_LN10 * np.asarray(diff_m, dtype=np.float64) / (de * de)
+
+    def residual(self, pred_db, z_db):
+        """(r, dr_dpred) of predicted rssi pred_db against reading(s) z_db [dB], broadcast:
+        r = pred - z for a detection; for a non-detection (z <= censor_db) the one-sided
+        r = max(0, pred - censor_db), with dr_dpred = 1 where pred > censor_db, else 0 (the
+        reading is explained: no information). Floats in, floats out."""
+        c = self.censor_db
+        if type(pred_db) is float and type(z_db) is float:
+            if c is not None and z_db <= c:
+                e = pred_db - c
+                return (e, 1.0) if e > 0.0 else (0.0, 0.0)
+            return pred_db - z_db, 1.0
+        p = np.asarray(pred_db, dtype=np.float64)
+        z = np.asarray(z_db, dtype=np.float64)
+        if c is None:
+            r = p - z
+            dr = np.ones_like(r)
+        else:
+            cen = z <= c
+            e = p - c
+            r = np.where(cen, np.maximum(e, 0.0), p - z)
+            dr = np.where(cen & (e <= 0.0), 0.0, 1.0) * np.ones_like(r)
+        if r.ndim == 0:
+            return float(r), float(dr)
+        return r, dr
+
+    # -- concentrations and the inverse --------------------------------------------------------
+    def rssi_from_concentration(self, c_ppm):
+        """rssi [dB] from concentration [ppm] (negative values are clipped to 0 first)."""
+        c = np.maximum(np.asarray(c_ppm, dtype=np.float64), 0.0)
+        out = 10.0 * np.log10(c + self.floor_ppm)
+        return float(out) if out.ndim == 0 else out
+
+    def rssi_sigma_from_concentration(self, c_ppm, c_se_ppm):
+        """Measurement part of the rssi 1-sigma [dB] from a concentration standard error [ppm].
+
+        First order: d rssi / d c = 10 / (ln 10 (c + floor)). The model's sigma_db is not
+        included (see :meth:`total_sigma_db`).
+        """
+        c = np.maximum(np.asarray(c_ppm, dtype=np.float64), 0.0)
+        out = _TEN_OVER_LN10 * np.abs(np.asarray(c_se_ppm, dtype=np.float64)) / (c + self.floor_ppm)
+        return float(out) if out.ndim == 0 else out
+
+    def range_from_rssi(self, z: float, meas_sigma_db: float = 0.0) -> RangeEstimate:
+        """Range [m] and its first-order 1-sigma [m] from one rssi [dB] at the calibrated A.
+
+        d_eff = 10^((A - rssi) / (10 n)), d = sqrt(d_eff^2 - d0^2) (d = d_eff without a near
+        field); sigma_d = d_eff^2 ln10 / (10 n d) * sqrt(sigma_db^2 + meas^2). The range is
+        clipped into [min_range_m, max_range_m] and sigma is capped at max_range_m.
+        """
+        if not (math.isfinite(z) and math.isfinite(meas_sigma_db)):
+            raise MeasurementError(
+                f"rssi and its sigma must be finite, got {z!r}, {meas_sigma_db!r}"
+            )
+        exponent = (self.a_db - z) / (10.0 * self.n)
+        # exponent > log10(max) means capped; avoid overflow for very weak readings.
+        capped = exponent > math.log10(self.max_range_m)
+        d0 = self.near_field_m
+        if capped:
+            d = self.max_range_m
+        else:
+            d_eff = 10.0**exponent
+            d = max(math.sqrt(max(d_eff * d_eff - d0 * d0, 0.0)), self.min_range_m)
+        d_eff = math.hypot(d, d0)
+        sigma_rssi = self.total_sigma_db(meas_sigma_db)
+        sigma_d = min(d_eff * d_eff / d * _LN10 / (10.0 * self.n) * sigma_rssi, self.max_range_m)
+        return RangeEstimate(range_m=float(d), sigma_m=float(sigma_d), capped=bool(capped))
+
+
+LogDistanceModel = RssiModel  # the name the frontend used; kept for one release
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LogDistanceFit:
+    """Least-squares fit of rssi = A - 10 n log10(d) to a calibration sweep.
+
+    a_db, n: estimates. sigma_db: residual 1-sigma [dB] (dof-corrected).
+    cov: (2, 2) covariance of (a_db, n) (readings taken as independent). n_samples: number of
+    readings used. correlation_readings: integrated autocorrelation time of the residuals in
+    readings (1.0 when the fit was not given run labels). near_field_m / detect_ppm: the model
+    the fit was made with (see RssiModel); n_censored: readings taken as non-detections
+    (fitted as censored: a Tobit maximum-likelihood fit instead of least squares).
+    """
+
+    a_db: float
+    n: float
+    sigma_db: float
+    cov: np.ndarray
+    n_samples: int
+    correlation_readings: float = 1.0
+    near_field_m: float = 0.0
+    detect_ppm: float = 0.0
+    n_censored: int = 0
+
+    def to_model(self, **overrides) -> RssiModel:
+        """An RssiModel with the fitted A, n, sigma, correlation, near field and
+        detection level (other fields from overrides)."""
+        kw = {"a_db": self.a_db, "n": self.n, "sigma_db": self.sigma_db,
+              "correlation_readings": self.correlation_readings, "near_field_m": self.near_field_m,
+              "detect_ppm": self.detect_ppm, **overrides}
+        return RssiModel(**kw)
+
+    def to_toml(self) -> str:
+        """TOML text of the fit, table ``[log_distance_fit]`` (cov as a 2x2 array)."""
+        table = {
+            "a_db": float(self.a_db),
+            "n": float(self.n),
+            "sigma_db": float(self.sigma_db),
+            "cov": [[float(x) for x in row] for row in np.asarray(self.cov)],
+            "n_samples": int(self.n_samples),
+            "correlation_readings": float(self.correlation_readings),
+            "near_field_m": float(self.near_field_m),
+            "detect_ppm": float(self.detect_ppm),
+            "n_censored": int(self.n_censored),
+        }
+        return tomli_w.dumps({"log_distance_fit": table})
+
+    @classmethod
+    def from_toml(cls, text: str) -> LogDistanceFit:
+        """Parse :meth:`to_toml` output. Raises ConfigError on malformed text."""
+        try:
+            table = tomllib.loads(text)["log_distance_fit"]
+            cov = np.asarray(table["cov"], dtype=np.float64)
+            fit = cls(
+                a_db=float(table["a_db"]),
+                n=float(table["n"]),
+                sigma_db=float(table["sigma_db"]),
+                cov=cov,
+                n_samples=int(table["n_samples"]),
+                correlation_readings=float(table.get("correlation_readings", 1.0)),
+                near_field_m=float(table.get("near_field_m", 0.0)),
+                detect_ppm=float(table.get("detect_ppm", 0.0)),
+                n_censored=int(table.get("n_censored", 0)),
+            )
+        except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"not a log-distance fit TOML ([log_distance_fit] table): {e}") from e
+        if fit.cov.shape != (2, 2):
+            raise ConfigError(f"log_distance_fit.cov must be 2x2, got shape {fit.cov.shape}")
+        return fit
+
+
+def detected_residuals(model: RssiModel, distances_m, rssi) -> tuple[np.ndarray, np.ndarray]:
+    """(mask of detected readings, their residuals about E[rssi | detected, d]).
+
+    Without a detection level this is rssi - predict(d) for every reading. With one, only
+    readings above censor_db count, and their expected value is the truncated-normal mean
+    mu + sigma phi(a) / (1 - Phi(a)), a = (censor_db - mu) / sigma: far from the source only the
+    high readings are detected, so plain residuals carry a distance-dependent offset that a
+    sweep (distance changing slowly) turns into spurious correlation."""
+    from scipy.special import log_ndtr
+
+    d = np.asarray(distances_m, dtype=np.float64).ravel()
+    y = np.asarray(rssi, dtype=np.float64).ravel()
+    mu = np.asarray(model.predict(d), dtype=np.float64).reshape(-1)
+    c = model.censor_db
+    if c is None:
+        return np.ones(d.size, bool), y - mu
+    det = y > c
+    a = (c - mu[det]) / model.sigma_db
+    mills = np.exp(-0.5 * a * a - log_ndtr(-a)) / math.sqrt(2.0 * math.pi)  # phi(a) / (1 - Phi(a))
+    return det, y[det] - (mu[det] + model.sigma_db * mills)
+
+
+def residual_correlation_time(residuals, runs) -> float:
+    """Integrated autocorrelation time tau = 1 + 2 sum_k rho_k [readings] of residual
+    sequences, >= 1.
+
+    residuals: (N,) residuals in time order within each run. runs: (N,) run labels; each run
+    is one contiguous recording, demeaned on its own (a per-run offset is what an estimator's
+    source-strength variable absorbs, not reading-to-reading correlation). The autocovariance
+    is pooled over runs and summed over its initial positive sequence (up to the first lag
+    where rho_k <= 0; Geyer's truncation), which avoids the noise of the long tail. For an
+    AR(1) sequence with coefficient phi, tau = (1 + phi) / (1 - phi).
+    """
+    r = np.asarray(residuals, dtype=np.float64).ravel()
+    lab = np.asarray(runs).ravel()
+    if r.shape != lab.shape:
+        raise MeasurementError(f"residuals ({r.size}) and run labels ({lab.size}) differ in length")
+    seqs = []
+    for u in dict.fromkeys(lab.tolist()):
+        x = r[lab == u]
+        if x.size >= 2:
+            seqs.append(x - x.mean())
+    if not seqs:
+        return 1.0
+    var = sum(float(x @ x) for x in seqs)
+    if var <= 0.0:
+        return 1.0
+    total = 0.0
+    lags = 0
+    for k in range(1, max(x.size for x in seqs)):
+        rho = sum(float(x[:-k] @ x[k:]) for x in seqs if x.size > k) / var
+        if rho <= 0.0:
+            break
+        total += rho
+        lags = k
+    # Demeaning each run lowers every autocovariance by about var(run mean) = sigma^2 tau / m
+    # (m: run length), which biases tau low by ~20 % for runs of 100-150 readings at tau ~ 8.
+    # With rho_k = rho_hat_k (1 - tau/m) + tau/m summed over the same lags:
+    # tau = (1 + 2 S) / (1 + 2 (S - K) / m), S = sum of rho_hat, K = number of lags.
+    m = sum(x.size**2 for x in seqs) / sum(x.size for x in seqs)
+    denom = 1.0 + 2.0 * (total - lags) / m
+    tau = (1.0 + 2.0 * total) / denom if denom > 0.25 else 1.0 + 2.0 * total
+    return float(max(tau, 1.0))
+
+
+def fit_log_distance(distances_m, rssi, runs=None, *, near_field_m: float = 0.0,
+                     floor_ppm: float = 0.01, detect_ppm: float = 0.0) -> LogDistanceFit:
+    """Fit A, n, sigma of rssi = A - 10 n log10(d_eff), d_eff = sqrt(d^2 + near_field_m^2).
+
+    distances_m: (N,) known source distances [m] > 0, at least two distinct values.
+    rssi: (N,) readings [dB] (e.g. ``model.rssi_from_concentration(c_ppm)``). Needs N >= 3.
+    runs: optional (N,) run labels, readings in time order within each run; when given, the
+    residuals' correlation time is measured (:func:`residual_correlation_time` on
+    :func:`detected_residuals`), else taken as 1 (independent readings).
+    detect_ppm > 0: readings at or below 10 log10(floor_ppm + detect_ppm) are non-detections and
+    the fit is a Tobit maximum-likelihood fit (censored Gaussian): a plain least-squares fit
+    would take "nothing detected" for "the floor value was measured" and bend the curve down.
+    Returns the estimates and the (2, 2) covariance of (A, n): sigma^2 (X^T X)^-1 for least
+    squares, the inverse observed information for Tobit.
+    """
+    d = np.asarray(distances_m, dtype=np.float64).ravel()
+    y = np.asarray(rssi, dtype=np.float64).ravel()
+    if d.shape != y.shape:
+        raise MeasurementError(f"distances ({d.size}) and rssi ({y.size}) differ in length")
+    if runs is not None and np.asarray(runs).size != d.size:
+        raise MeasurementError(f"run labels ({np.asarray(runs).size}) and readings ({d.size}) differ in length")
+    if d.size < 3:
+        raise MeasurementError(f"a log-distance fit needs at least 3 readings, got {d.size}")
+    if not (np.all(np.isfinite(d)) and np.all(np.isfinite(y)) and np.all(d > 0)):
+        raise MeasurementError("calibration distances must be finite and > 0, rssi finite")
+    for name, v in (("near_field_m", near_field_m), ("detect_ppm", detect_ppm)):
+        if not (math.isfinite(v) and v >= 0):
+            raise MeasurementError(f"{name} must be finite and >= 0, got {v}")
+    x = -10.0 * np.log10(np.hypot(d, near_field_m))
+    if np.ptp(x) <= 1e-12:
+        raise MeasurementError("calibration needs at least two distinct distances")
+    censored = (y <= 10.0 * math.log10(floor_ppm + detect_ppm)) if detect_ppm > 0 else np.zeros(d.size, bool)
+    det = ~censored
+    if det.sum() < 3 or np.ptp(x[det]) <= 1e-12:
+        raise MeasurementError(f"calibration needs at least 3 detected readings at 2+ distances, got {int(det.sum())}")
+    X = np.column_stack([np.ones_like(x), x])
+    try:
+        theta, *_ = np.linalg.lstsq(X[det], y[det], rcond=None)
+        resid = y[det] - X[det] @ theta
+        dof = int(det.sum()) - 2
+        sigma2 = float(resid @ resid) / max(dof, 1)
+        cov = sigma2 * np.linalg.inv(X[det].T @ X[det])
+    except np.linalg.LinAlgError as e:
+        raise MeasurementError(f"log-distance fit is degenerate: {e}") from e
+    sigma = math.sqrt(sigma2)
+    if censored.any():
+        theta, sigma, cov = _tobit_fit(X, y, censored, theta, sigma, 10.0 * math.log10(floor_ppm + detect_ppm))
+    tau = 1.0
+    if runs is not None:
+        fitted = RssiModel(a_db=float(theta[0]), n=float(theta[1]), sigma_db=float(sigma),
+                                  floor_ppm=floor_ppm, near_field_m=near_field_m, detect_ppm=detect_ppm,
+                                  min_range_m=min(float(d.min()), 0.005))
+        mask, resid = detected_residuals(fitted, d, y)
+        tau = residual_correlation_time(resid, np.asarray(runs).ravel()[mask])
+    fit = LogDistanceFit(
+        a_db=float(theta[0]),
+        n=float(theta[1]),
+        sigma_db=float(sigma),
+        cov=cov,
+        n_samples=int(d.size),
+        correlation_readings=tau,
+        near_field_m=float(near_field_m),
+        detect_ppm=float(detect_ppm),
+        n_censored=int(censored.sum()),
+    )
+    logger.debug("log-distance fit: A=%.3f dB n=%.3f sigma=%.3f dB (N=%d, %d censored)", fit.a_db, fit.n,
+                 fit.sigma_db, fit.n_samples, fit.n_censored)
+    return fit
+
+
+def _tobit_fit(X: np.ndarray, y: np.ndarray, censored: np.ndarray, theta0: np.ndarray, sigma0: float,
+               level_db: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """Maximum likelihood of y ~ N(X theta, sigma^2) with the censored rows known only to lie
+    at or below level_db; parameters (A, n, log sigma), analytic gradient; covariance of
+    (A, n) from the inverse of a finite-difference Hessian of the negative log-likelihood."""
+    from scipy.optimize import minimize
+    from scipy.special import log_ndtr
+
+    det = ~censored
+    Xd, yd, Xc = X[det], y[det], X[censored]
+
+    def nll(p):
+        th, ls = p[:2], p[2]
+        s = math.exp(ls)
+        rd = (yd - Xd @ th) / s
+        zc = (level_db - Xc @ th) / s
+        lc = log_ndtr(zc)
+        f = 0.5 * float(rd @ rd) + det.sum() * ls - float(lc.sum())
+        # d/dmu log Phi(z) = -phi(z)/Phi(z)/s (inverse Mills ratio)
+        mills = np.exp(-0.5 * zc * zc - lc) / math.sqrt(2.0 * math.pi)
+        g_th = -(Xd.T @ rd) / s + (Xc.T @ mills) / s
+        g_ls = -float(rd @ rd) + det.sum() + float(mills @ zc)
+        return f, np.concatenate([g_th, [g_ls]])
+
+    p0 = np.array([theta0[0], theta0[1], math.log(max(sigma0, 1e-6))])
+    res = minimize(nll, p0, jac=True, method="BFGS")
+    if not np.all(np.isfinite(res.x)):
+        raise MeasurementError(f"censored log-distance fit failed: {res.message}")
+    p = res.x
+    h = 1e-4 * np.maximum(1.0, np.abs(p))
+    Hm = np.empty((3, 3))
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = h[i]
+        Hm[:, i] = (nll(p + e)[1] - nll(p - e)[1]) / (2.0 * h[i])
+    Hm = 0.5 * (Hm + Hm.T)
+    try:
+        cov = np.linalg.inv(Hm)[:2, :2]
+    except np.linalg.LinAlgError as e:
+        raise MeasurementError(f"censored log-distance fit is degenerate: {e}") from e
+    return p[:2].copy(), math.exp(p[2]), cov
+
