@@ -1,9 +1,11 @@
 """Batch re-optimisation: Levenberg-Marquardt over a whole trial's graph.
 
-The graph is exactly the factors the online estimator created (per-observation RSSI factors on
-their poses, odometry, priors), minus those of pruned mirror hypotheses: the online front end
-(association, initialisation, pruning) runs inside, recording; bank() solves the full graph
-from the recorded initial values with oio_slam.estimation.lm and reads marginals from it.
+The graph is exactly the factors the olfactory graph created (oio_slam.estimation.graph with
+record=True: per-observation RSSI factors on their poses, odometry, priors), minus those of
+pruned mirror hypotheses; bank() solves it from the recorded initial values with
+oio_slam.estimation.lm and reads marginals from it. Association, initialisation and pruning
+need a current estimate at every step: they run on an online iSAM2 estimator that owns the
+recording graph (the batch estimator reads only the graph's public record).
 """
 
 from __future__ import annotations
@@ -62,8 +64,12 @@ class BatchEstimator:
         return b
 
     @property
-    def counters(self):  # noqa: ANN201 - the online front end's InputCounters
-        return self._online.counters
+    def _graph(self):  # noqa: ANN202 - the recording OlfactoryGraph
+        return self._online.graph
+
+    @property
+    def counters(self):  # noqa: ANN201 - the graph's InputCounters
+        return self._graph.counters
 
     def add_step(self, step: Step) -> None:
         self._online.add_step(step)
@@ -72,13 +78,13 @@ class BatchEstimator:
 
     def graph(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
         """The whole trial's graph and initial values (recorded initial guesses)."""
-        pruned = self._online.pruned
+        pruned = self._graph.pruned
         g = gtsam.NonlinearFactorGraph()
-        for f, j in self._online.recorded_factors:
+        for f, j in self._graph.recorded_factors:
             if j is None or j not in pruned:
                 g.add(f)
         init = gtsam.Values()
-        rec = self._online.recorded_initial
+        rec = self._graph.recorded_initial
         for key in rec.keys():
             if key_char(key) in "la" and key_index(key) in pruned:
                 continue
@@ -95,11 +101,11 @@ class BatchEstimator:
     def bank(self) -> LandmarkBank:
         if self._bank is not None:
             return self._bank
-        if self._online.counters.n_steps == 0:
+        if self._graph.counters.n_steps == 0:
             return LandmarkBank(t_s=0.0)
         res = self.result if self.result is not None else self.optimize()
         g, _ = self.graph()
-        live = [j for j in self._online.manager.live_landmarks() if res.values.exists(L(j))]
+        live = [j for j in self._graph.manager.live_landmarks() if res.values.exists(L(j))]
         covs: dict[int, np.ndarray] = {}
         try:
             covs = landmark_covariances(g.linearize(res.values), [L(j) for j in live])
@@ -111,11 +117,11 @@ class BatchEstimator:
                 j=j, position_m=np.asarray(res.values.atPoint3(L(j))).copy(),
                 covariance_m2=covs.get(j, np.full((3, 3), math.inf)),
                 source_strength=float(res.values.atVector(A(j))[0]),
-                n_observations=self._online.manager.n_observations(j),
+                n_observations=self._graph.manager.n_observations(j),
             )
             for j in live
         ]
-        t = self._online._last_t or 0.0
+        t = self._graph.last_t or 0.0
         logger.debug("batch: %d landmarks %s", len(lms), [key_name(L(j)) for j in live])
-        self._bank = rank_landmarks(t, lms, self._online.manager.leaders())
+        self._bank = rank_landmarks(t, lms, self._graph.manager.leaders())
         return self._bank

@@ -1,0 +1,199 @@
+"""OlfactoryGraph: one step of the olfactory factor graph, shared by the online and batch
+estimators.
+
+Per step: the pose factor (a prior at k = 0, else odometry, plus the FK pose prior when
+configured), association of each usable observation with a landmark group (RSSI factors on
+its live hypotheses) or the initialisation pool, the freeze of old readings into chunks (the
+window's rule, see oio_slam.estimation.window), and new landmarks from the pool with their
+priors and the readings that started them. :meth:`OlfactoryGraph.step` returns the new
+factors, values and stamps as a :class:`GraphUpdate`; record=True also keeps every factor and
+initial value on the poses they belong to (the batch estimator's whole-trial graph).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from oio_slam.errors import MeasurementError
+from oio_slam.estimation.common import InputCounters, check_step_time, usable_observations
+from oio_slam.estimation.config import EstimatorConfig
+from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn
+from oio_slam.estimation.window import ChunkWindow, FactorSlot
+from oio_slam.factors import odometry_factor, pose_prior_factor, robust_noise, rssi_factor
+from oio_slam.factors.keys import N_KEY, A, L, X
+from oio_slam.types import Step
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class GraphUpdate:
+    """What one step adds: factors, initial values, smoother stamps [s] per key, the new
+    landmark group (or None), and the iSAM2 factor indices the freeze removes."""
+
+    factors: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    stamps: dict[int, float]
+    spawned: Spawn | None
+    remove: list[int]
+
+
+class OlfactoryGraph:
+    """Graph construction: association, spawning, factor creation, optional recording."""
+
+    def __init__(self, config: EstimatorConfig, record: bool = False) -> None:
+        self.config = config
+        self.manager = LandmarkManager(config)
+        self.counters = InputCounters()
+        self.rssi_noise = robust_noise(config.rssi.factor_sigma_db, config.robust.kernel,  # type: ignore[arg-type]
+                                       config.robust_factor_k)
+        self.record = record
+        self.recorded_factors: list[tuple[gtsam.NonlinearFactor, int | None]] = []  # (f, landmark j)
+        self.recorded_initial = gtsam.Values()
+        self.pruned: set[int] = set()
+        self.last_k: int | None = None
+        self.last_t: float | None = None
+
+    # -- factors and estimates ---------------------------------------------------------------
+    def rssi_factor(self, k: int, j: int, i: int, rssi: float) -> gtsam.CustomFactor:
+        """The RSSI factor of reading rssi [dB] of sensor i at step k on landmark j."""
+        cfg = self.config
+        keys = (X(k), L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
+        return rssi_factor(keys, rssi, cfg.rssi, self.rssi_noise, cfg.mounts[i])
+
+    def n(self, estimate: gtsam.Values) -> float:
+        """The path-loss exponent: estimated when configured and present, else the model's."""
+        if self.config.isam2.estimate_n and estimate.exists(N_KEY):
+            return float(estimate.atVector(N_KEY)[0])
+        return self.config.rssi.n
+
+    def estimates(self, estimate: gtsam.Values) -> dict[int, tuple[np.ndarray, float]]:
+        """j -> (position (3,) [m], A [dB]) of the live landmarks in estimate."""
+        out = {}
+        for j in self.manager.live_landmarks():
+            if estimate.exists(L(j)):
+                out[j] = (estimate.atPoint3(L(j)), float(estimate.atVector(A(j))[0]))
+        return out
+
+    def _add(self, window: ChunkWindow, graph: gtsam.NonlinearFactorGraph, f: gtsam.NonlinearFactor,
+             j: int | None, slot: FactorSlot | None = None) -> None:
+        window.add(graph, f, slot)
+        if self.record:
+            self.recorded_factors.append((f, j))
+
+    def _add_rssi(self, window: ChunkWindow, graph: gtsam.NonlinearFactorGraph, k: int, j: int, i: int,
+                  rssi: float) -> None:
+        f = self.rssi_factor(k, j, i, rssi)
+        self._add(window, graph, f, j, FactorSlot(k, j, i, rssi, f))
+
+    # -- one step ----------------------------------------------------------------------------
+    def step(self, step: Step, estimate: gtsam.Values, window: ChunkWindow) -> GraphUpdate:
+        """The factors, values and stamps step k adds, given the current estimate (previous
+        pose, landmarks) and the window (live factors, freezing)."""
+        cfg, pri = self.config, self.config.priors
+        check_step_time(step, self.last_k, self.last_t)
+        k, t = step.k, step.t_s
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        stamps: dict[int, float] = {X(k): t}
+
+        if self.last_k is None:
+            self._add(window, graph, pose_prior_factor(X(k), step.world_T_ee, pri.rot_sigma_rad, pri.trans_sigma_m), None)
+            pose0 = step.world_T_ee
+        else:
+            prev = estimate.atPose3(X(self.last_k))
+            try:
+                if step.odometry is None:
+                    raise MeasurementError(f"step {k}: odometry is missing")
+                f = odometry_factor(X(self.last_k), X(k), step.odometry)
+                self._add(window, graph, f, None)
+                pose0 = prev.compose(step.odometry.ee0_T_ee1)
+            except MeasurementError as e:
+                self.counters.n_bad_odometry += 1
+                logger.warning("step %d: odometry dropped (%s); using a loose prior at the FK pose", k, e)
+                loose = pose_prior_factor(X(k), step.world_T_ee, 10 * pri.rot_sigma_rad, 10 * pri.trans_sigma_m)
+                self._add(window, graph, loose, None)
+                pose0 = step.world_T_ee
+        if pri.fk_trans_sigma_m is not None and self.last_k is not None:
+            fk = pose_prior_factor(X(k), step.world_T_ee, pri.fk_rot_sigma_rad, pri.fk_trans_sigma_m)
+            self._add(window, graph, fk, None)
+        values.insert(X(k), pose0)
+        if self.record:
+            self.recorded_initial.insert(X(k), pose0)
+        window.note_pose(k, t)
+
+        n = self.n(estimate)
+        est = self.estimates(estimate)
+        for obs in usable_observations(step, len(cfg.mounts), self.counters):
+            p = pose0.compose(cfg.mounts[obs.sensor_id]).translation()
+            g = self.manager.associate(p, obs.rssi, est, n)
+            if g is None:
+                if self.manager.is_censored(obs.rssi):  # a non-detection gives no sphere
+                    self.counters.n_censored_unassociated += 1
+                    continue
+                self.manager.pool_add(PoolEntry(k, t, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m))
+                continue
+            for j in self.manager.record(g, p, obs.rssi):
+                self._add_rssi(window, graph, k, j, obs.sensor_id, obs.rssi)
+
+        # freeze before spawning: a new landmark's chunk must be the only one this update
+        remove = window.freeze(graph, t, estimate, self.pruned)
+        spawn = self.manager.try_spawn(n)
+        if spawn is not None:
+            remove += self._add_spawn(spawn, graph, values, k, t, estimate, window)
+
+        for j in self.manager.live_landmarks():
+            stamps[L(j)] = t
+            stamps[A(j)] = t
+        if cfg.isam2.estimate_n and (estimate.exists(N_KEY) or values.exists(N_KEY)):
+            stamps[N_KEY] = t
+        return GraphUpdate(graph, values, stamps, spawn, remove)
+
+    def _add_spawn(self, spawn: Spawn, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int,
+                   t: float, estimate: gtsam.Values, window: ChunkWindow) -> list[int]:
+        """New landmarks with loose priors and the readings that started them: on their poses
+        while those are young, else (pose frozen or gone) as chunk rows at their positions."""
+        cfg, pri = self.config, self.config.priors
+        remove: list[int] = []
+        if cfg.isam2.estimate_n and not estimate.exists(N_KEY) and not values.exists(N_KEY):
+            n0 = np.array([cfg.rssi.n])
+            values.insert(N_KEY, n0)
+            self._add(window, graph, gtsam.PriorFactorVector(N_KEY, n0, gtsam.noiseModel.Isotropic.Sigma(1, pri.n_sigma)), None)
+            if self.record:
+                self.recorded_initial.insert(N_KEY, n0)
+        for h in spawn.hypotheses:
+            values.insert(L(h.j), h.position_m)
+            values.insert(A(h.j), np.array([h.source_strength]))
+            if self.record:
+                self.recorded_initial.insert(L(h.j), h.position_m)
+                self.recorded_initial.insert(A(h.j), np.array([h.source_strength]))
+            l_prior = gtsam.noiseModel.Isotropic.Sigma(3, pri.landmark_sigma_m)
+            a_prior = gtsam.noiseModel.Isotropic.Sigma(1, pri.strength_sigma_db)
+            self._add(window, graph, gtsam.PriorFactorPoint3(L(h.j), h.position_m, l_prior), h.j)
+            self._add(window, graph, gtsam.PriorFactorVector(A(h.j), np.array([h.source_strength]), a_prior), h.j)
+            old_pos, old_z = [], []
+            for e in spawn.entries:
+                young = e.k == k or (estimate.exists(X(e.k)) and t - e.t_s < 0.4 * window.lag_s)
+                if young:
+                    self._add_rssi(window, graph, e.k, h.j, e.i, e.rssi)
+                else:
+                    old_pos.append(e.position_m)
+                    old_z.append(e.rssi)
+                    if self.record:  # the batch graph keeps every reading on its pose
+                        self.recorded_factors.append((self.rssi_factor(e.k, h.j, e.i, e.rssi), h.j))
+            if old_pos:
+                remove += window.extend_chunk(graph, h.j, old_pos, old_z)
+        return remove
+
+    def finish(self, step: Step, estimate: gtsam.Values) -> list[int]:
+        """After the smoother took step k's update: mark it done, prune mirror hypotheses the
+        data ruled out (returns them)."""
+        self.last_k, self.last_t = step.k, step.t_s
+        self.counters.n_steps += 1
+        pruned = self.manager.prune(self.estimates(estimate), self.n(estimate))
+        self.pruned.update(pruned)
+        return pruned

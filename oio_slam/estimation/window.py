@@ -1,0 +1,168 @@
+"""ChunkWindow: which factors are in iSAM2, and the move of old readings into chunk factors.
+
+The online smoother keeps poses in a fixed-lag window. Before a pose leaves it (at half the
+window's age) its RSSI factors are removed from iSAM2 and their readings re-added as one
+nonlinear chunk factor per landmark on (L, A) with the sensor position fixed at the pose's
+estimate (oio_slam.factors.rssi_batch_factor); the pose then leaves with its odometry factors
+only. This module holds that bookkeeping: each live factor, the RSSI reading behind each
+per-reading factor (:class:`FactorSlot`) and each landmark's chunk (:class:`ChunkSlot`), with
+their iSAM2 factor indices once the smoother has taken them. No optimisation happens here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from oio_slam.estimation.config import EstimatorConfig
+from oio_slam.factors import rssi_batch_factor
+from oio_slam.factors.keys import N_KEY, A, L, X
+
+
+@dataclass(slots=True, eq=False)
+class FactorSlot:
+    """One RSSI reading's factor: step k, landmark j, sensor i, reading rssi [dB], the factor,
+    and its iSAM2 index once added (None before). Compared by identity."""
+
+    k: int
+    j: int
+    i: int
+    rssi: float
+    factor: gtsam.NonlinearFactor
+    isam_index: int | None = None
+
+
+@dataclass(slots=True, eq=False)
+class ChunkSlot:
+    """Landmark j's chunk factor and its iSAM2 index once added. Compared by identity."""
+
+    j: int
+    factor: gtsam.NonlinearFactor
+    isam_index: int | None = None
+
+
+@dataclass(slots=True, eq=False)
+class LiveFactor:
+    """A factor given to iSAM2 and not removed since; slot: the reading or chunk it carries."""
+
+    factor: gtsam.NonlinearFactor
+    slot: FactorSlot | ChunkSlot | None = None
+
+
+class ChunkWindow:
+    """The live factors of the online smoother and the freeze-to-chunk rule.
+
+    lag_s: the smoother's lag [s]; freezing is active only with a finite config.isam2.window_s.
+    """
+
+    def __init__(self, config: EstimatorConfig, lag_s: float) -> None:
+        self.config = config
+        self.lag_s = lag_s
+        self.active = math.isfinite(config.isam2.window_s)
+        self.live: list[LiveFactor] = []
+        self.t_of_k: dict[int, float] = {}
+        self.n_frozen_poses = 0
+        self._pending: list[tuple[int, FactorSlot | ChunkSlot]] = []  # (graph position, slot)
+        self._by_k: dict[int, list[FactorSlot]] = {}  # registered readings per pose
+        self._unfrozen: list[int] = []  # poses k with RSSI factors still in iSAM2
+        self._chunk_rows: dict[int, tuple[list[np.ndarray], list[float]]] = {}
+        self._chunk: dict[int, ChunkSlot] = {}  # j -> its registered chunk
+
+    # -- adding ------------------------------------------------------------------------------
+    def add(self, graph: gtsam.NonlinearFactorGraph, f: gtsam.NonlinearFactor,
+            slot: FactorSlot | ChunkSlot | None = None) -> None:
+        """Add f to this update's graph and to the live factors (slot: what it carries)."""
+        if slot is not None:
+            self._pending.append((graph.size(), slot))
+        graph.add(f)
+        self.live.append(LiveFactor(f, slot))
+
+    def note_pose(self, k: int, t_s: float) -> None:
+        self.t_of_k[k] = t_s
+
+    # -- freezing ----------------------------------------------------------------------------
+    def freeze(self, graph: gtsam.NonlinearFactorGraph, t_s: float, estimate: gtsam.Values,
+               pruned: set[int]) -> list[int]:
+        """Move the RSSI readings of poses older than half the window into chunk factors on
+        (L, A); returns the iSAM2 factor indices to remove. Runs once a quarter window of
+        poses is due, so chunks hold many readings."""
+        if not self.active:
+            return []
+        age = 0.5 * self.lag_s
+        due = [k for k in self._unfrozen if t_s - self.t_of_k[k] >= age]
+        if not due or t_s - self.t_of_k[due[0]] < age + 0.25 * self.lag_s:
+            return []
+        mounts = self.config.mounts
+        rows: dict[int, tuple[list[np.ndarray], list[float]]] = {}
+        remove: list[int] = []
+        removed: set[FactorSlot] = set()
+        for k in due:
+            pose = estimate.atPose3(X(k))
+            for slot in self._by_k.pop(k, []):
+                remove.append(slot.isam_index)
+                removed.add(slot)
+                if slot.j in pruned:
+                    continue
+                pr = rows.setdefault(slot.j, ([], []))
+                pr[0].append(pose.compose(mounts[slot.i]).translation())
+                pr[1].append(slot.rssi)
+        due_set = set(due)
+        self._unfrozen = [k for k in self._unfrozen if k not in due_set]
+        self.n_frozen_poses += len(due)
+        self.live = [lf for lf in self.live if lf.slot not in removed]
+        for j, (pos, z) in rows.items():
+            remove += self.extend_chunk(graph, j, pos, z)
+        return remove
+
+    def extend_chunk(self, graph: gtsam.NonlinearFactorGraph, j: int, pos: list[np.ndarray],
+                     z: list[float]) -> list[int]:
+        """Append readings to landmark j's chunk factor (one per landmark, replaced by a longer
+        one); returns the iSAM2 index of the factor it replaces, if any."""
+        cfg = self.config
+        allpos, allz = self._chunk_rows.setdefault(j, ([], []))
+        allpos.extend(pos)
+        allz.extend(z)
+        remove = []
+        old = self._chunk.pop(j, None)
+        if old is not None:
+            remove.append(old.isam_index)
+            self.live = [lf for lf in self.live if lf.factor is not old.factor]
+        keys = (L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
+        f = rssi_batch_factor(keys, np.array(allpos), np.array(allz), cfg.rssi, cfg.robust.kernel,
+                              cfg.robust_factor_k)
+        self.add(graph, f, ChunkSlot(j, f))
+        return remove
+
+    # -- registration ------------------------------------------------------------------------
+    def take_pending(self) -> list[tuple[int, FactorSlot | ChunkSlot]]:
+        """The slots added since the last update, with their positions in its graph."""
+        pending, self._pending = self._pending, []
+        return pending
+
+    def register(self, new_indices, pending: list[tuple[int, FactorSlot | ChunkSlot]]) -> None:
+        """Record the iSAM2 indices (new_indices[graph position]) of the slots just added."""
+        if not self.active:
+            return
+        ks = set()
+        for pos, slot in pending:
+            slot.isam_index = int(new_indices[pos])
+            if isinstance(slot, FactorSlot):
+                self._by_k.setdefault(slot.k, []).append(slot)
+                ks.add(slot.k)
+            else:
+                self._chunk[slot.j] = slot
+        self._unfrozen = sorted(set(self._unfrozen) | ks)
+
+    def forget_indices(self) -> None:
+        """A new smoother: every registered index is void (the caller re-registers)."""
+        self._by_k.clear()
+        self._chunk.clear()
+        self._unfrozen.clear()
+
+    def trim(self, estimate: gtsam.Values) -> None:
+        """Drop live factors on marginalised variables once the list grows long."""
+        if len(self.live) > 4096 and self.active:
+            self.live = [lf for lf in self.live if all(estimate.exists(key) for key in lf.factor.keys())]
