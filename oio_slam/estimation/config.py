@@ -31,13 +31,14 @@ import numpy as np
 
 from oio_slam.errors import ConfigError
 from oio_slam.factors.noise import ROBUST_KERNELS
-from oio_slam.kinematics.model import ToolConfig
 from oio_slam.models.rssi import RssiModel
 
 
 def default_mounts() -> tuple[gtsam.Pose3, ...]:
     """The sensor mounts of the default fingertip tool (kinematics.ToolConfig): the one source
-    of truth for where the sensors sit."""
+    of truth for where the sensors sit (imported here only: it loads the arm model's stack)."""
+    from oio_slam.kinematics.model import ToolConfig
+
     return ToolConfig().ee_T_sensor
 
 
