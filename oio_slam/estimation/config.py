@@ -79,8 +79,11 @@ class PriorConfig:
     n_sigma: float = 0.5  # prior on the estimated path-loss exponent (Isam2Config.estimate_n)
 
     def __post_init__(self) -> None:
-        _check_positive(self, "priors", ("rot_sigma_rad", "trans_sigma_m", "strength_sigma_db",
-                                         "landmark_sigma_m", "n_sigma"))
+        _check_positive(
+            self,
+            "priors",
+            ("rot_sigma_rad", "trans_sigma_m", "strength_sigma_db", "landmark_sigma_m", "n_sigma"),
+        )
         if (self.fk_trans_sigma_m is None) != (self.fk_rot_sigma_rad is None):
             raise ConfigError("estimator config: set both priors.fk_* sigmas or neither")
         if self.fk_trans_sigma_m is not None:
@@ -107,8 +110,18 @@ class LandmarkInitConfig:
     merge_distance_m: float = 0.02  # hypotheses closer than this are merged [m]
 
     def __post_init__(self) -> None:
-        _check_positive(self, "init", ("min_baseline_m", "gate_sigma", "max_sigma_m",
-                                       "min_separation_m", "prune_delta_chi2", "merge_distance_m"))
+        _check_positive(
+            self,
+            "init",
+            (
+                "min_baseline_m",
+                "gate_sigma",
+                "max_sigma_m",
+                "min_separation_m",
+                "prune_delta_chi2",
+                "merge_distance_m",
+            ),
+        )
         if self.min_observations < 4:
             raise ConfigError("estimator config: init.min_observations must be >= 4")
         if self.pool_size < self.min_observations:
@@ -131,7 +144,8 @@ class RobustConfig:
         _check_positive(self, "robust", ("k", "association_gate_sigma"))
         if self.kernel not in ROBUST_KERNELS:
             raise ConfigError(
-                f"estimator config: robust.kernel must be one of {ROBUST_KERNELS}, got {self.kernel!r}"
+                f"estimator config: robust.kernel must be one of {ROBUST_KERNELS}, "
+                f"got {self.kernel!r}"
             )
 
 
@@ -153,11 +167,15 @@ class Isam2Config:
 
     def __post_init__(self) -> None:
         _positive("isam2", "window_s", float(self.window_s), allow_inf=True)
-        _check_positive(self, "isam2", ("relinearize_threshold", "relinearize_strength_db",
-                                        "dogleg_initial_delta"))
+        _check_positive(
+            self,
+            "isam2",
+            ("relinearize_threshold", "relinearize_strength_db", "dogleg_initial_delta"),
+        )
         if self.optimizer not in ("gauss_newton", "dogleg"):
             raise ConfigError(
-                f"estimator config: isam2.optimizer must be 'gauss_newton' or 'dogleg', got {self.optimizer!r}"
+                "estimator config: isam2.optimizer must be 'gauss_newton' or 'dogleg', "
+                f"got {self.optimizer!r}"
             )
         if self.factorization not in ("CHOLESKY", "QR"):
             raise ConfigError("estimator config: isam2.factorization must be 'CHOLESKY' or 'QR'")
@@ -186,9 +204,14 @@ class BatchConfig:
             raise ConfigError("estimator config: batch.max_iterations must be >= 1")
 
 
-_PARTS: dict[str, type] = {"priors": PriorConfig, "init": LandmarkInitConfig,
-                           "robust": RobustConfig, "isam2": Isam2Config, "ekf": EkfConfig,
-                           "batch": BatchConfig}
+_PARTS: dict[str, type] = {
+    "priors": PriorConfig,
+    "init": LandmarkInitConfig,
+    "robust": RobustConfig,
+    "isam2": Isam2Config,
+    "ekf": EkfConfig,
+    "batch": BatchConfig,
+}
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -260,8 +283,10 @@ def _part(cls: type, value: Any, where: str) -> Any:
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(value) - known)
     if unknown:
-        raise ConfigError(f"estimator config: unknown keys {[f'{where}.{k}' for k in unknown]}; "
-                          f"known: {sorted(known)}")
+        raise ConfigError(
+            f"estimator config: unknown keys {[f'{where}.{k}' for k in unknown]}; "
+            f"known: {sorted(known)}"
+        )
     try:
         return cls(**value)
     except TypeError as e:

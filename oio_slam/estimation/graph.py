@@ -49,10 +49,15 @@ class OlfactoryGraph:
         self.config = config
         self.manager = LandmarkManager(config)
         self.counters = InputCounters()
-        self.rssi_noise = robust_noise(config.rssi.factor_sigma_db, config.robust.kernel,  # type: ignore[arg-type]
-                                       config.robust_factor_k)
+        self.rssi_noise = robust_noise(
+            config.rssi.factor_sigma_db,
+            config.robust.kernel,  # type: ignore[arg-type]
+            config.robust_factor_k,
+        )
         self.record = record
-        self.recorded_factors: list[tuple[gtsam.NonlinearFactor, int | None]] = []  # (f, landmark j)
+        self.recorded_factors: list[
+            tuple[gtsam.NonlinearFactor, int | None]
+        ] = []  # (f, landmark j)
         self.recorded_initial = gtsam.Values()
         self.pruned: set[int] = set()
         self.last_k: int | None = None
@@ -79,14 +84,27 @@ class OlfactoryGraph:
                 out[j] = (estimate.atPoint3(L(j)), float(estimate.atVector(A(j))[0]))
         return out
 
-    def _add(self, window: ChunkWindow, graph: gtsam.NonlinearFactorGraph, f: gtsam.NonlinearFactor,
-             j: int | None, slot: FactorSlot | None = None) -> None:
+    def _add(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        f: gtsam.NonlinearFactor,
+        j: int | None,
+        slot: FactorSlot | None = None,
+    ) -> None:
         window.add(graph, f, slot)
         if self.record:
             self.recorded_factors.append((f, j))
 
-    def _add_rssi(self, window: ChunkWindow, graph: gtsam.NonlinearFactorGraph, k: int, j: int, i: int,
-                  rssi: float) -> None:
+    def _add_rssi(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        k: int,
+        j: int,
+        i: int,
+        rssi: float,
+    ) -> None:
         f = self.rssi_factor(k, j, i, rssi)
         self._add(window, graph, f, j, FactorSlot(k, j, i, rssi, f))
 
@@ -102,7 +120,12 @@ class OlfactoryGraph:
         stamps: dict[int, float] = {X(k): t}
 
         if self.last_k is None:
-            self._add(window, graph, pose_prior_factor(X(k), step.world_T_ee, pri.rot_sigma_rad, pri.trans_sigma_m), None)
+            self._add(
+                window,
+                graph,
+                pose_prior_factor(X(k), step.world_T_ee, pri.rot_sigma_rad, pri.trans_sigma_m),
+                None,
+            )
             pose0 = step.world_T_ee
         else:
             prev = estimate.atPose3(X(self.last_k))
@@ -114,12 +137,18 @@ class OlfactoryGraph:
                 pose0 = prev.compose(step.odometry.ee0_T_ee1)
             except MeasurementError as e:
                 self.counters.n_bad_odometry += 1
-                logger.warning("step %d: odometry dropped (%s); using a loose prior at the FK pose", k, e)
-                loose = pose_prior_factor(X(k), step.world_T_ee, 10 * pri.rot_sigma_rad, 10 * pri.trans_sigma_m)
+                logger.warning(
+                    "step %d: odometry dropped (%s); using a loose prior at the FK pose", k, e
+                )
+                loose = pose_prior_factor(
+                    X(k), step.world_T_ee, 10 * pri.rot_sigma_rad, 10 * pri.trans_sigma_m
+                )
                 self._add(window, graph, loose, None)
                 pose0 = step.world_T_ee
         if pri.fk_trans_sigma_m is not None and self.last_k is not None:
-            fk = pose_prior_factor(X(k), step.world_T_ee, pri.fk_rot_sigma_rad, pri.fk_trans_sigma_m)
+            fk = pose_prior_factor(
+                X(k), step.world_T_ee, pri.fk_rot_sigma_rad, pri.fk_trans_sigma_m
+            )
             self._add(window, graph, fk, None)
         values.insert(X(k), pose0)
         if self.record:
@@ -135,7 +164,9 @@ class OlfactoryGraph:
                 if self.manager.is_censored(obs.rssi):  # a non-detection gives no sphere
                     self.counters.n_censored_unassociated += 1
                     continue
-                self.manager.pool_add(PoolEntry(k, t, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m))
+                self.manager.pool_add(
+                    PoolEntry(k, t, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m)
+                )
                 continue
             for j in self.manager.record(g, p, obs.rssi):
                 self._add_rssi(window, graph, k, j, obs.sensor_id, obs.rssi)
@@ -153,8 +184,16 @@ class OlfactoryGraph:
             stamps[N_KEY] = t
         return GraphUpdate(graph, values, stamps, spawn, remove)
 
-    def _add_spawn(self, spawn: Spawn, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, k: int,
-                   t: float, estimate: gtsam.Values, window: ChunkWindow) -> list[int]:
+    def _add_spawn(
+        self,
+        spawn: Spawn,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        k: int,
+        t: float,
+        estimate: gtsam.Values,
+        window: ChunkWindow,
+    ) -> list[int]:
         """New landmarks with loose priors and the readings that started them: on their poses
         while those are young, else (pose frozen or gone) as chunk rows at their positions."""
         cfg, pri = self.config, self.config.priors
@@ -162,7 +201,14 @@ class OlfactoryGraph:
         if cfg.isam2.estimate_n and not estimate.exists(N_KEY) and not values.exists(N_KEY):
             n0 = np.array([cfg.rssi.n])
             values.insert(N_KEY, n0)
-            self._add(window, graph, gtsam.PriorFactorVector(N_KEY, n0, gtsam.noiseModel.Isotropic.Sigma(1, pri.n_sigma)), None)
+            self._add(
+                window,
+                graph,
+                gtsam.PriorFactorVector(
+                    N_KEY, n0, gtsam.noiseModel.Isotropic.Sigma(1, pri.n_sigma)
+                ),
+                None,
+            )
             if self.record:
                 self.recorded_initial.insert(N_KEY, n0)
         for h in spawn.hypotheses:
@@ -174,7 +220,12 @@ class OlfactoryGraph:
             l_prior = gtsam.noiseModel.Isotropic.Sigma(3, pri.landmark_sigma_m)
             a_prior = gtsam.noiseModel.Isotropic.Sigma(1, pri.strength_sigma_db)
             self._add(window, graph, gtsam.PriorFactorPoint3(L(h.j), h.position_m, l_prior), h.j)
-            self._add(window, graph, gtsam.PriorFactorVector(A(h.j), np.array([h.source_strength]), a_prior), h.j)
+            self._add(
+                window,
+                graph,
+                gtsam.PriorFactorVector(A(h.j), np.array([h.source_strength]), a_prior),
+                h.j,
+            )
             old_pos, old_z = [], []
             for e in spawn.entries:
                 young = e.k == k or (estimate.exists(X(e.k)) and t - e.t_s < 0.4 * window.lag_s)

@@ -33,7 +33,8 @@ from oio_slam.estimation.graph import OlfactoryGraph
 from oio_slam.estimation.landmarks import rank_landmarks
 from oio_slam.estimation.window import ChunkSlot, ChunkWindow, FactorSlot
 from oio_slam.factors import pose_prior_factor
-from oio_slam.factors.keys import N_KEY, A, L, X, copy_value, key_char, key_index, key_name  # noqa: F401
+from oio_slam.factors.keys import A, L, X, copy_value, key_char, key_index, key_name
+from oio_slam.factors.keys import N_KEY  # noqa: F401  (re-exported: the old import path)
 from oio_slam.types import Landmark, LandmarkBank, Step
 
 logger = logging.getLogger(__name__)
@@ -99,8 +100,13 @@ class Isam2Estimator:
             p.setFactorization("QR")
         return gtsam.IncrementalFixedLagSmoother(self._lag, p)
 
-    def _smoother_update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                         stamps: dict[int, float], remove: list[int] | None = None) -> None:
+    def _smoother_update(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        stamps: dict[int, float],
+        remove: list[int] | None = None,
+    ) -> None:
         self._smoother.update(graph, values, stamps, remove or [])
 
     # -- protocol --------------------------------------------------------------------------
@@ -113,20 +119,29 @@ class Isam2Estimator:
         self.graph.finish(step, self._est)
         self.window.trim(self._est)
 
-    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float],
-                remove: list[int] | None = None) -> None:
+    def _update(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        stamps: dict[int, float],
+        remove: list[int] | None = None,
+    ) -> None:
         pending = self.window.take_pending()
         try:
             self._smoother_update(graph, values, stamps, remove)
             if self.window.active:
-                self.window.register(self._smoother.getISAM2Result().getNewFactorsIndices(), pending)
+                self.window.register(
+                    self._smoother.getISAM2Result().getNewFactorsIndices(), pending
+                )
             for _ in range(self.config.isam2.extra_updates):  # more steps, no new data
                 self._smoother_update(gtsam.NonlinearFactorGraph(), gtsam.Values(), stamps, [])
             self._est = self._smoother.calculateEstimate()
             return
         except RuntimeError as e:
             self.counters.n_failures += 1
-            err = EstimationError(f"iSAM2 update failed near {_failing_key(e)}: {e}; rebuilding the graph")
+            err = EstimationError(
+                f"iSAM2 update failed near {_failing_key(e)}: {e}; rebuilding the graph"
+            )
             logger.error("%s", err)
             cause = e
         try:
@@ -156,7 +171,14 @@ class Isam2Estimator:
         pose_ks = [key_index(key) for key in values.keys() if key_char(key) == "x"]
         if pose_ks and math.isfinite(cfg.isam2.window_s):
             k0 = min(pose_ks)
-            carried.append((pose_prior_factor(X(k0), values.atPose3(X(k0)), pri.rot_sigma_rad, pri.trans_sigma_m), None))
+            carried.append(
+                (
+                    pose_prior_factor(
+                        X(k0), values.atPose3(X(k0)), pri.rot_sigma_rad, pri.trans_sigma_m
+                    ),
+                    None,
+                )
+            )
         for key in values.keys():
             c = key_char(key)
             if c == "x" and new_values.exists(key):
@@ -167,8 +189,11 @@ class Isam2Estimator:
         for f, _ in carried:
             graph.add(f)
         last_t = self.graph.last_t or 0.0
-        all_stamps = {key: self.window.t_of_k.get(key_index(key), last_t)
-                      for key in values.keys() if key_char(key) == "x"}
+        all_stamps = {
+            key: self.window.t_of_k.get(key_index(key), last_t)
+            for key in values.keys()
+            if key_char(key) == "x"
+        }
         all_stamps.update(stamps)
         for key in values.keys():
             all_stamps.setdefault(key, max(all_stamps.values()))
@@ -181,7 +206,9 @@ class Isam2Estimator:
         self._est = self._smoother.calculateEstimate()
         if self.window.active:
             self.window.register(self._smoother.getISAM2Result().getNewFactorsIndices(), pending)
-        logger.warning("iSAM2 rebuilt over %d variables and %d factors", values.size(), graph.size())
+        logger.warning(
+            "iSAM2 rebuilt over %d variables and %d factors", values.size(), graph.size()
+        )
 
     # -- results ---------------------------------------------------------------------------
     def estimate(self) -> gtsam.Values:
@@ -202,7 +229,9 @@ class Isam2Estimator:
                 cov = np.full((3, 3), math.inf)
             lms.append(
                 Landmark(
-                    j=j, position_m=np.asarray(self._est.atPoint3(L(j))).copy(), covariance_m2=cov,
+                    j=j,
+                    position_m=np.asarray(self._est.atPoint3(L(j))).copy(),
+                    covariance_m2=cov,
                     source_strength=float(self._est.atVector(A(j))[0]),
                     n_observations=self.manager.n_observations(j),
                 )

@@ -72,8 +72,12 @@ class ChunkWindow:
         self._chunk: dict[int, ChunkSlot] = {}  # j -> its registered chunk
 
     # -- adding ------------------------------------------------------------------------------
-    def add(self, graph: gtsam.NonlinearFactorGraph, f: gtsam.NonlinearFactor,
-            slot: FactorSlot | ChunkSlot | None = None) -> None:
+    def add(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        f: gtsam.NonlinearFactor,
+        slot: FactorSlot | ChunkSlot | None = None,
+    ) -> None:
         """Add f to this update's graph and to the live factors (slot: what it carries)."""
         if slot is not None:
             self._pending.append((graph.size(), slot))
@@ -84,8 +88,13 @@ class ChunkWindow:
         self.t_of_k[k] = t_s
 
     # -- freezing ----------------------------------------------------------------------------
-    def freeze(self, graph: gtsam.NonlinearFactorGraph, t_s: float, estimate: gtsam.Values,
-               pruned: set[int]) -> list[int]:
+    def freeze(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        t_s: float,
+        estimate: gtsam.Values,
+        pruned: set[int],
+    ) -> list[int]:
         """Move the RSSI readings of poses older than half the window into chunk factors on
         (L, A); returns the iSAM2 factor indices to remove. Runs once a quarter window of
         poses is due, so chunks hold many readings."""
@@ -117,8 +126,9 @@ class ChunkWindow:
             remove += self.extend_chunk(graph, j, pos, z)
         return remove
 
-    def extend_chunk(self, graph: gtsam.NonlinearFactorGraph, j: int, pos: list[np.ndarray],
-                     z: list[float]) -> list[int]:
+    def extend_chunk(
+        self, graph: gtsam.NonlinearFactorGraph, j: int, pos: list[np.ndarray], z: list[float]
+    ) -> list[int]:
         """Append readings to landmark j's chunk factor (one per landmark, replaced by a longer
         one); returns the iSAM2 index of the factor it replaces, if any."""
         cfg = self.config
@@ -131,8 +141,9 @@ class ChunkWindow:
             remove.append(old.isam_index)
             self.live = [lf for lf in self.live if lf.factor is not old.factor]
         keys = (L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
-        f = rssi_batch_factor(keys, np.array(allpos), np.array(allz), cfg.rssi, cfg.robust.kernel,
-                              cfg.robust_factor_k)
+        f = rssi_batch_factor(
+            keys, np.array(allpos), np.array(allz), cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k
+        )
         self.add(graph, f, ChunkSlot(j, f))
         return remove
 
@@ -165,4 +176,6 @@ class ChunkWindow:
     def trim(self, estimate: gtsam.Values) -> None:
         """Drop live factors on marginalised variables once the list grows long."""
         if len(self.live) > 4096 and self.active:
-            self.live = [lf for lf in self.live if all(estimate.exists(key) for key in lf.factor.keys())]
+            self.live = [
+                lf for lf in self.live if all(estimate.exists(key) for key in lf.factor.keys())
+            ]

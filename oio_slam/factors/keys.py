@@ -1,8 +1,8 @@
 """The key scheme of the olfactory graph: one GTSAM symbol character per variable type.
 
-    X(k): fingertip pose of step k (Pose3)     L(j): landmark j position (Point3)
-    A(j): source strength of landmark j (1-vector [dB])
-    N(0): the shared path-loss exponent, when estimated (1-vector)
+X(k): fingertip pose of step k (Pose3)     L(j): landmark j position (Point3)
+A(j): source strength of landmark j (1-vector [dB])
+N(0): the shared path-loss exponent, when estimated (1-vector)
 """
 
 from __future__ import annotations

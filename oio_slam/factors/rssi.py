@@ -59,8 +59,14 @@ def _keys(keys: RssiKeys, sizes: tuple[int, int], what: str) -> tuple[int, ...]:
     return k
 
 
-def _rssi_error(model: RssiModel, z: float, ee_T_sensor: gtsam.Pose3 | None,
-                this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+def _rssi_error(
+    model: RssiModel,
+    z: float,
+    ee_T_sensor: gtsam.Pose3 | None,
+    this: gtsam.CustomFactor,
+    v: gtsam.Values,
+    H: list | None,
+) -> np.ndarray:
     """Residual (1,) [dB] of one reading z on (X, L, A[, N]) and its Jacobians."""
     keys = this.keys()
     A = v.atVector(keys[2])[0]
@@ -104,8 +110,13 @@ def _rssi_error(model: RssiModel, z: float, ee_T_sensor: gtsam.Pose3 | None,
     return np.array([e])
 
 
-def rssi_factor(keys: RssiKeys, rssi_db: float, model: RssiModel, noise: gtsam.noiseModel.Base,
-                ee_T_sensor: gtsam.Pose3 | None = None) -> gtsam.CustomFactor:
+def rssi_factor(
+    keys: RssiKeys,
+    rssi_db: float,
+    model: RssiModel,
+    noise: gtsam.noiseModel.Base,
+    ee_T_sensor: gtsam.Pose3 | None = None,
+) -> gtsam.CustomFactor:
     """A CustomFactor for one RSSI reading rssi_db [dB] on keys (X, L, A) or (X, L, A, N).
 
     model: the RSSI model (n unless N is a key, near field, clamp, detection level: a reading
@@ -116,7 +127,9 @@ def rssi_factor(keys: RssiKeys, rssi_db: float, model: RssiModel, noise: gtsam.n
     k = _keys(keys, (3, 4), "rssi_factor")
     if not math.isfinite(rssi_db):
         raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
-    return gtsam.CustomFactor(noise, list(k), partial(_rssi_error, model, float(rssi_db), ee_T_sensor))
+    return gtsam.CustomFactor(
+        noise, list(k), partial(_rssi_error, model, float(rssi_db), ee_T_sensor)
+    )
 
 
 def _row_weights(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
@@ -129,8 +142,16 @@ def _row_weights(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
     return np.ones_like(e)
 
 
-def _rssi_batch_error(model: RssiModel, p: np.ndarray, z: np.ndarray, kernel: str, kernel_k: float,
-                      this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+def _rssi_batch_error(
+    model: RssiModel,
+    p: np.ndarray,
+    z: np.ndarray,
+    kernel: str,
+    kernel_k: float,
+    this: gtsam.CustomFactor,
+    v: gtsam.Values,
+    H: list | None,
+) -> np.ndarray:
     """Whitened residuals (M,) of M readings z at sensor positions p (M, 3) on (L, A[, N])."""
     keys = this.keys()
     lm = v.atPoint3(keys[0])
@@ -152,8 +173,14 @@ def _rssi_batch_error(model: RssiModel, p: np.ndarray, z: np.ndarray, kernel: st
     return sw * e
 
 
-def rssi_batch_factor(keys: RssiKeys, sensor_positions_m: np.ndarray, rssi_db: np.ndarray,
-                      model: RssiModel, kernel: str = "huber", kernel_k: float = 2.0) -> gtsam.CustomFactor:
+def rssi_batch_factor(
+    keys: RssiKeys,
+    sensor_positions_m: np.ndarray,
+    rssi_db: np.ndarray,
+    model: RssiModel,
+    kernel: str = "huber",
+    kernel_k: float = 2.0,
+) -> gtsam.CustomFactor:
     """M RSSI readings from known sensor positions (M, 3) [m] as one factor on keys (L, A) or
     (L, A, N); residual (M,) whitened by model.factor_sigma_db.
 

@@ -29,8 +29,16 @@ class Candidate:
     rms_residual_m: float
 
 
-def refine_spheres(x: np.ndarray, centres_m: np.ndarray, radii_m: np.ndarray, weights: np.ndarray, *,
-                   damping: float = 1e-9, tol_m: float = 1e-9, iterations: int = 10) -> np.ndarray:
+def refine_spheres(
+    x: np.ndarray,
+    centres_m: np.ndarray,
+    radii_m: np.ndarray,
+    weights: np.ndarray,
+    *,
+    damping: float = 1e-9,
+    tol_m: float = 1e-9,
+    iterations: int = 10,
+) -> np.ndarray:
     """Damped Gauss-Newton on weighted sphere residuals w_i (|x - c_i| - r_i) from x (3,) [m].
 
     centres_m (N, 3) [m], radii_m (N,) [m], weights (N,) [1/m] (1 / sigma_i, or ones).
@@ -50,7 +58,9 @@ def refine_spheres(x: np.ndarray, centres_m: np.ndarray, radii_m: np.ndarray, we
     return x
 
 
-def _refine_normalised(x: np.ndarray, c: np.ndarray, r: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, float]:
+def _refine_normalised(
+    x: np.ndarray, c: np.ndarray, r: np.ndarray, s: np.ndarray
+) -> tuple[np.ndarray, float]:
     """:func:`refine_spheres` with trilaterate's settings; returns (x, normalised rms)."""
     x = refine_spheres(x, c, r, 1.0 / s, damping=1e-6, tol_m=1e-7)
     n = np.maximum(np.linalg.norm(x - c, axis=1), 1e-9)

@@ -106,7 +106,8 @@ class RssiModel:
                 raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
         if not (math.isfinite(self.correlation_readings) and self.correlation_readings >= 1.0):
             raise ConfigError(
-                f"correlation_readings must be a finite number >= 1, got {self.correlation_readings!r}"
+                "correlation_readings must be a finite number >= 1, "
+                f"got {self.correlation_readings!r}"
             )
         if self.min_range_m >= self.max_range_m:
             raise ConfigError(
@@ -137,7 +138,9 @@ class RssiModel:
     def censor_db(self) -> float | None:
         """The rssi [dB] at or below which a reading is a non-detection; None without a
         detection level."""
-        return None if self.detect_ppm == 0.0 else 10.0 * math.log10(self.floor_ppm + self.detect_ppm)
+        return (
+            None if self.detect_ppm == 0.0 else 10.0 * math.log10(self.floor_ppm + self.detect_ppm)
+        )
 
     def with_censor_db(self, censor_db: float | None) -> RssiModel:
         """This model with its detection level at censor_db [dB] (up to rounding): detect_ppm
@@ -204,9 +207,10 @@ class RssiModel:
         return float(out) if out.ndim == 0 else out
 
     def d_eff_sq(self, d_sq_m2):
-        """d_eff^2 [m^2] from squared distance(s) [m^2]: max(d^2 + near_field_m^2, min_range_m^2)."""
-        return np.maximum(np.asarray(d_sq_m2, dtype=np.float64) + self.near_field_m**2,
-                          self.min_range_m**2)
+        """d_eff^2 [m^2] from squared distance(s) [m^2]: max(d^2 + d0^2, min_range_m^2)."""
+        return np.maximum(
+            np.asarray(d_sq_m2, dtype=np.float64) + self.near_field_m**2, self.min_range_m**2
+        )
 
     def predict_sq(self, d_sq_m2, a_db=None, *, n: float | None = None):
         """:meth:`predict` from squared distances (M,) [m^2] (no square root: the vectorised
@@ -237,7 +241,9 @@ class RssiModel:
         g = -n_ * _TEN_OVER_LN10 * diff / d2[:, None]
         return np.where(clamped[:, None], 0.0, g) if zero_clamped else g
 
-    def profile_terms(self, diff_m: np.ndarray, *, n: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def profile_terms(
+        self, diff_m: np.ndarray, *, n: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(predict at A = 0 (M,) [dB], gradient in source position (M, 3) [dB/m]) for offsets
         diff_m = source - sensor (M, 3) [m]: the two terms of a fit that profiles A out (the
         landmark initialisation). Computed through ln(d_eff^2) with the clamped d_eff (never
@@ -349,9 +355,15 @@ class LogDistanceFit:
     def to_model(self, **overrides) -> RssiModel:
         """An RssiModel with the fitted A, n, sigma, correlation, near field and
         detection level (other fields from overrides)."""
-        kw = {"a_db": self.a_db, "n": self.n, "sigma_db": self.sigma_db,
-              "correlation_readings": self.correlation_readings, "near_field_m": self.near_field_m,
-              "detect_ppm": self.detect_ppm, **overrides}
+        kw = {
+            "a_db": self.a_db,
+            "n": self.n,
+            "sigma_db": self.sigma_db,
+            "correlation_readings": self.correlation_readings,
+            "near_field_m": self.near_field_m,
+            "detect_ppm": self.detect_ppm,
+            **overrides,
+        }
         return RssiModel(**kw)
 
     def to_toml(self) -> str:
@@ -458,8 +470,15 @@ def residual_correlation_time(residuals, runs) -> float:
     return float(max(tau, 1.0))
 
 
-def fit_log_distance(distances_m, rssi, runs=None, *, near_field_m: float = 0.0,
-                     floor_ppm: float = 0.01, detect_ppm: float = 0.0) -> LogDistanceFit:
+def fit_log_distance(
+    distances_m,
+    rssi,
+    runs=None,
+    *,
+    near_field_m: float = 0.0,
+    floor_ppm: float = 0.01,
+    detect_ppm: float = 0.0,
+) -> LogDistanceFit:
     """Fit A, n, sigma of rssi = A - 10 n log10(d_eff), d_eff = sqrt(d^2 + near_field_m^2).
 
     distances_m: (N,) known source distances [m] > 0, at least two distinct values.
@@ -478,7 +497,9 @@ def fit_log_distance(distances_m, rssi, runs=None, *, near_field_m: float = 0.0,
     if d.shape != y.shape:
         raise MeasurementError(f"distances ({d.size}) and rssi ({y.size}) differ in length")
     if runs is not None and np.asarray(runs).size != d.size:
-        raise MeasurementError(f"run labels ({np.asarray(runs).size}) and readings ({d.size}) differ in length")
+        raise MeasurementError(
+            f"run labels ({np.asarray(runs).size}) and readings ({d.size}) differ in length"
+        )
     if d.size < 3:
         raise MeasurementError(f"a log-distance fit needs at least 3 readings, got {d.size}")
     if not (np.all(np.isfinite(d)) and np.all(np.isfinite(y)) and np.all(d > 0)):
@@ -489,10 +510,16 @@ def fit_log_distance(distances_m, rssi, runs=None, *, near_field_m: float = 0.0,
     x = -10.0 * np.log10(np.hypot(d, near_field_m))
     if np.ptp(x) <= 1e-12:
         raise MeasurementError("calibration needs at least two distinct distances")
-    censored = (y <= 10.0 * math.log10(floor_ppm + detect_ppm)) if detect_ppm > 0 else np.zeros(d.size, bool)
+    censored = (
+        (y <= 10.0 * math.log10(floor_ppm + detect_ppm))
+        if detect_ppm > 0
+        else np.zeros(d.size, bool)
+    )
     det = ~censored
     if det.sum() < 3 or np.ptp(x[det]) <= 1e-12:
-        raise MeasurementError(f"calibration needs at least 3 detected readings at 2+ distances, got {int(det.sum())}")
+        raise MeasurementError(
+            f"calibration needs at least 3 detected readings at 2+ distances, got {int(det.sum())}"
+        )
     X = np.column_stack([np.ones_like(x), x])
     try:
         theta, *_ = np.linalg.lstsq(X[det], y[det], rcond=None)
@@ -504,12 +531,20 @@ def fit_log_distance(distances_m, rssi, runs=None, *, near_field_m: float = 0.0,
         raise MeasurementError(f"log-distance fit is degenerate: {e}") from e
     sigma = math.sqrt(sigma2)
     if censored.any():
-        theta, sigma, cov = _tobit_fit(X, y, censored, theta, sigma, 10.0 * math.log10(floor_ppm + detect_ppm))
+        theta, sigma, cov = _tobit_fit(
+            X, y, censored, theta, sigma, 10.0 * math.log10(floor_ppm + detect_ppm)
+        )
     tau = 1.0
     if runs is not None:
-        fitted = RssiModel(a_db=float(theta[0]), n=float(theta[1]), sigma_db=float(sigma),
-                                  floor_ppm=floor_ppm, near_field_m=near_field_m, detect_ppm=detect_ppm,
-                                  min_range_m=min(float(d.min()), 0.005))
+        fitted = RssiModel(
+            a_db=float(theta[0]),
+            n=float(theta[1]),
+            sigma_db=float(sigma),
+            floor_ppm=floor_ppm,
+            near_field_m=near_field_m,
+            detect_ppm=detect_ppm,
+            min_range_m=min(float(d.min()), 0.005),
+        )
         mask, resid = detected_residuals(fitted, d, y)
         tau = residual_correlation_time(resid, np.asarray(runs).ravel()[mask])
     fit = LogDistanceFit(
@@ -523,13 +558,25 @@ def fit_log_distance(distances_m, rssi, runs=None, *, near_field_m: float = 0.0,
         detect_ppm=float(detect_ppm),
         n_censored=int(censored.sum()),
     )
-    logger.debug("log-distance fit: A=%.3f dB n=%.3f sigma=%.3f dB (N=%d, %d censored)", fit.a_db, fit.n,
-                 fit.sigma_db, fit.n_samples, fit.n_censored)
+    logger.debug(
+        "log-distance fit: A=%.3f dB n=%.3f sigma=%.3f dB (N=%d, %d censored)",
+        fit.a_db,
+        fit.n,
+        fit.sigma_db,
+        fit.n_samples,
+        fit.n_censored,
+    )
     return fit
 
 
-def _tobit_fit(X: np.ndarray, y: np.ndarray, censored: np.ndarray, theta0: np.ndarray, sigma0: float,
-               level_db: float) -> tuple[np.ndarray, float, np.ndarray]:
+def _tobit_fit(
+    X: np.ndarray,
+    y: np.ndarray,
+    censored: np.ndarray,
+    theta0: np.ndarray,
+    sigma0: float,
+    level_db: float,
+) -> tuple[np.ndarray, float, np.ndarray]:
     """Maximum likelihood of y ~ N(X theta, sigma^2) with the censored rows known only to lie
     at or below level_db; parameters (A, n, log sigma), analytic gradient; covariance of
     (A, n) from the inverse of a finite-difference Hessian of the negative log-likelihood."""
@@ -569,4 +616,3 @@ def _tobit_fit(X: np.ndarray, y: np.ndarray, censored: np.ndarray, theta0: np.nd
     except np.linalg.LinAlgError as e:
         raise MeasurementError(f"censored log-distance fit is degenerate: {e}") from e
     return p[:2].copy(), math.exp(p[2]), cov
-

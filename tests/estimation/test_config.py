@@ -114,8 +114,13 @@ def test_from_dict_names_a_bad_key_and_rejects_bad_mounts():
 
 
 def test_from_dict_round_trips_the_parts():
-    cfg = EstimatorConfig.from_dict({"priors": {"fk_trans_sigma_m": None, "fk_rot_sigma_rad": None},
-                                     "batch": {"max_iterations": 7}, "ekf": {"process_sigma_m": 1e-3}})
+    cfg = EstimatorConfig.from_dict(
+        {
+            "priors": {"fk_trans_sigma_m": None, "fk_rot_sigma_rad": None},
+            "batch": {"max_iterations": 7},
+            "ekf": {"process_sigma_m": 1e-3},
+        }
+    )
     assert cfg.priors.fk_trans_sigma_m is None and cfg.batch.max_iterations == 7
     assert cfg.ekf.process_sigma_m == 1e-3
     assert dataclasses.replace(cfg, batch=BatchConfig()).batch.max_iterations == 50

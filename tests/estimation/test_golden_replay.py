@@ -16,7 +16,11 @@ from oio_slam.estimation import ESTIMATORS
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = ROOT / "tests" / "data" / "golden_replays.json"
-LOGS = ("trial_isam2_mox_default_seed0", "trial_isam2_ec_wide_seed3", "trial_isam2_mox_stillair_seed18")
+LOGS = (
+    "trial_isam2_mox_default_seed0",
+    "trial_isam2_ec_wide_seed3",
+    "trial_isam2_mox_stillair_seed18",
+)
 RTOL, ATOL = 1e-9, 1e-12  # rounding across platforms; any change of the algorithm is far larger
 
 
@@ -33,10 +37,20 @@ def _replay(log: str, name: str) -> dict:
     return {
         "n_poses": len(traj),
         "final_pose_m": traj[-1][1].matrix().tolist() if traj else None,
-        "best_per_step_m": [None if b.best() is None else b.best().position_m.tolist() for b in banks],
-        "final": [{"j": lm.j, "position_m": lm.position_m.tolist(), "covariance_m2": lm.covariance_m2.tolist(),
-                   "strength": lm.source_strength, "n_observations": lm.n_observations, "rank": lm.rank}
-                  for lm in est.bank().landmarks],
+        "best_per_step_m": [
+            None if b.best() is None else b.best().position_m.tolist() for b in banks
+        ],
+        "final": [
+            {
+                "j": lm.j,
+                "position_m": lm.position_m.tolist(),
+                "covariance_m2": lm.covariance_m2.tolist(),
+                "strength": lm.source_strength,
+                "n_observations": lm.n_observations,
+                "rank": lm.rank,
+            }
+            for lm in est.bank().landmarks
+        ],
         "observations": obs,
     }
 
@@ -47,7 +61,9 @@ def _close(got, want, where: str) -> None:
         for k in want:
             _close(got[k], want[k], f"{where}.{k}")
     elif isinstance(want, list):
-        assert isinstance(got, list) and len(got) == len(want), f"{where}: length {len(got)} != {len(want)}"
+        assert isinstance(got, list) and len(got) == len(want), (
+            f"{where}: length {len(got)} != {len(want)}"
+        )
         for i, (g, w) in enumerate(zip(got, want)):
             _close(g, w, f"{where}[{i}]")
     elif isinstance(want, float):
@@ -56,7 +72,9 @@ def _close(got, want, where: str) -> None:
         assert got == want, f"{where}: {got!r} != {want!r}"
 
 
-@pytest.mark.skipif(os.environ.get("OIO_SLAM_REGENERATE_GOLDEN") != "1", reason="regenerate on demand")
+@pytest.mark.skipif(
+    os.environ.get("OIO_SLAM_REGENERATE_GOLDEN") != "1", reason="regenerate on demand"
+)
 def test_regenerate_golden_replays():
     out = json.loads(GOLDEN.read_text())
     out["replays"] = {f"{log}/{name}": _replay(log, name) for log in LOGS for name in ESTIMATORS}

@@ -59,11 +59,16 @@ def test_refine_spheres_converges_from_a_nearby_start_and_stops_at_the_point():
     out = refine_spheres(x + [0.02, -0.01, 0.015], c, r, np.ones(8))
     np.testing.assert_allclose(out, x, atol=1e-9)
     # the trilateration settings (more damping, looser stop) reach it too
-    out = refine_spheres(x + [0.02, -0.01, 0.015], c, r, np.full(8, 100.0), damping=1e-6, tol_m=1e-7)
+    out = refine_spheres(
+        x + [0.02, -0.01, 0.015], c, r, np.full(8, 100.0), damping=1e-6, tol_m=1e-7
+    )
     np.testing.assert_allclose(out, x, atol=1e-7)
 
 
 def test_multilateration_is_re_exported_for_one_release():
     from oio_slam.estimation import multilateration
 
-    assert multilateration.multilaterate is multilaterate and multilateration.mirror_points is mirror_points
+    assert (
+        multilateration.multilaterate is multilaterate
+        and multilateration.mirror_points is mirror_points
+    )
