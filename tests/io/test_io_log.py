@@ -147,7 +147,7 @@ def test_foreign_mcap_without_trial_metadata(tmp_path):
 
 def test_newer_schema_version_is_refused(tmp_path, monkeypatch):
     p = tmp_path / "new.mcap"
-    monkeypatch.setattr(logmod, "SCHEMA_VERSION", SCHEMA_VERSION + 1)
+    monkeypatch.setattr(logmod.writer, "SCHEMA_VERSION", SCHEMA_VERSION + 1)
     with logmod.TrialLogWriter(p, metadata={}) as w:
         w.write_raw("nose", b"x", t_s=0.0)
     monkeypatch.undo()
