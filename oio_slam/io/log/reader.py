@@ -26,10 +26,13 @@ from oio_slam.io.log.layout import (
     TOPIC_STEP,
     TOPIC_SUMMARY,
     TOPIC_TRUTH,
+    USER_TYPES,
+    check_schema_versions,
+    decode_user_metadata,
 )
 from oio_slam.io.log.scan import _read_bytes, _scan, _topic_of
+from oio_slam.io.log.urdf import resolve_urdf
 from oio_slam.io.records import CommandRecord, GroundTruth, RawBytes
-from oio_slam.io.schemas import SCHEMA_VERSION
 from oio_slam.types import JointState, LandmarkBank, Observation, SensorSample, Step
 
 logger = logging.getLogger(__name__)
@@ -48,8 +51,9 @@ class ReadStatus:
     """How a log was read.
 
     indexed: the file was intact and read through its index; truncated: no footer (the
-    writer did not finish); n_corrupt_records: records skipped because they did not parse or
-    failed their CRC; n_bad_messages: messages dropped because their payload did not decode;
+    writer did not finish); n_corrupt_records: damaged regions skipped (a record that did
+    not parse or failed its CRC, up to the next plausible record); bytes_skipped: their total
+    size [B]; n_bad_messages: messages dropped because their payload did not decode;
     bytes_unread: bytes of an incomplete record at the end.
     """
 
@@ -60,10 +64,16 @@ class ReadStatus:
     n_bad_messages: int
     bytes_unread: int
     problems: tuple[str, ...]
+    bytes_skipped: int = 0
 
     @property
     def damaged(self) -> bool:
-        return self.truncated or self.n_corrupt_records > 0 or self.n_bad_messages > 0
+        return (
+            self.truncated
+            or self.n_corrupt_records > 0
+            or self.bytes_skipped > 0
+            or self.n_bad_messages > 0
+        )
 
 
 class TrialLogReader:
@@ -88,23 +98,10 @@ class TrialLogReader:
                 "(or damaged at its very start)"
             )
         self.trial_info: dict[str, str] = md["trial"]
-        try:
-            version = int(self.trial_info.get("schema_version", "0"))
-        except ValueError as e:
-            raise LogError(f"{self.path}: unreadable schema_version {self.trial_info.get('schema_version')!r}") from e
-        if version > SCHEMA_VERSION:
-            raise LogError(
-                f"{self.path} uses log schema version {version}, newer than this oio_slam "
-                f"understands ({SCHEMA_VERSION}): upgrade oio_slam to read it"
-            )
-        self.schema_version = version
+        channel_meta = {ch.topic: dict(ch.metadata) for ch in scan.channels.values()}
+        self.schema_version = check_schema_versions(self.path, self.trial_info, channel_meta)
         self.t0_wall_ns = int(self.trial_info.get("t0_wall_ns", "0"))
-        self.metadata: dict[str, Any] = {}
-        for k, v in md.get("user", {}).items():
-            try:
-                self.metadata[k] = json.loads(v)
-            except ValueError:
-                self.metadata[k] = v
+        self.metadata: dict[str, Any] = decode_user_metadata(md.get("user", {}), md.get(USER_TYPES))
         self.robot: dict[str, str] | None = md.get("robot")
         self.attachments: dict[str, bytes] = {a.name: bytes(a.data) for a in scan.attachments}
         self._n_bad = 0
@@ -112,11 +109,12 @@ class TrialLogReader:
         self._cache: list[LogEntry] | None = None
         if not scan.indexed:
             logger.warning(
-                "trial log %s is %s; read %d messages (%d corrupt records skipped)",
+                "trial log %s is %s; read %d messages (%d damaged regions, %d B skipped)",
                 self.path,
                 "truncated" if not scan.footer else "damaged",
                 len(scan.messages),
                 scan.n_corrupt_records,
+                scan.bytes_skipped,
             )
 
     def __enter__(self) -> TrialLogReader:
@@ -139,6 +137,7 @@ class TrialLogReader:
             n_bad_messages=self._n_bad,
             bytes_unread=s.bytes_unread,
             problems=tuple(self._problems),
+            bytes_skipped=s.bytes_skipped,
         )
 
     @property
@@ -236,6 +235,16 @@ class TrialLogReader:
         """The trial summary dict, or None if the trial ended before writing it."""
         s = self._values(TOPIC_SUMMARY)
         return s[-1] if s else None
+
+    @property
+    def urdf_path(self) -> Path | None:
+        """The robot's URDF on this machine: the recorded identifier resolved (a
+        package-relative name, or a path, also one recorded on another machine that points
+        into an installed package); None when the log names none or it is not found here
+        (an embedded copy, if any, is in `attachments`)."""
+        if not self.robot:
+            return None
+        return resolve_urdf(self.robot.get("urdf_path", ""))
 
     @property
     def config(self) -> dict[str, Any] | None:

@@ -13,7 +13,13 @@ from mcap.writer import CompressionType, Writer
 
 import oio_slam
 from oio_slam.errors import LogError
-from oio_slam.io.log.layout import _TYPED, RAW_ENCODING, RAW_PREFIX, _dumps
+from oio_slam.io.log.layout import (
+    _TYPED,
+    RAW_ENCODING,
+    RAW_PREFIX,
+    _dumps,
+    check_schema_versions,
+)
 from oio_slam.io.log.scan import _read_bytes, _scan, _topic_of
 from oio_slam.io.schemas import SCHEMA_VERSION, SCHEMAS
 
@@ -37,13 +43,15 @@ class RecoverReport:
     bytes_unread: int
     topics: dict[str, int]
     problems: tuple[str, ...]
+    bytes_skipped: int = 0
 
     def describe(self) -> str:
         state = "intact" if self.was_intact else ("truncated" if self.truncated else "damaged")
         lines = [
             f"{self.src} ({state}) -> {self.dst}: {self.n_messages} messages, "
             f"{self.n_attachments} attachments, {self.n_metadata} metadata records kept; "
-            f"{self.n_corrupt_records} corrupt records skipped, {self.bytes_unread} B of a cut record lost",
+            f"{self.n_corrupt_records} damaged regions skipped ({self.bytes_skipped} B), "
+            f"{self.bytes_unread} B of a cut record lost",
         ]
         lines += [f"  {t}: {n}" for t, n in sorted(self.topics.items())]
         return "\n".join(lines)
@@ -60,6 +68,9 @@ def recover(
     if not dst_p.parent.is_dir():
         raise LogError(f"cannot write {dst_p}: folder {dst_p.parent} does not exist")
     scan = _scan(_read_bytes(src_p))
+    md = {m.name: dict(m.metadata) for m in scan.metadata}
+    channel_meta = {ch.topic: dict(ch.metadata) for ch in scan.channels.values()}
+    check_schema_versions(src_p, md.get("trial", {}), channel_meta)
     topic_of = _topic_of(scan)
     topics: Counter[str] = Counter()
     with open(dst_p, "wb") as f:
@@ -127,6 +138,7 @@ def recover(
         bytes_unread=scan.bytes_unread,
         topics=dict(topics),
         problems=tuple(problems),
+        bytes_skipped=scan.bytes_skipped,
     )
     logger.info("%s", report.describe())
     return report

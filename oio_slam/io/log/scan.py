@@ -1,13 +1,25 @@
 """Scanning an MCAP trial log into its records, intact or damaged.
 
-An intact file is read through mcap's index. Otherwise a record-by-record pass keeps every
-record that parses and skips (and counts) what does not.
+An intact file is read through mcap's own index. Otherwise a record-by-record pass keeps
+every record that parses and resynchronises after damage:
+
+- a record that does not parse (bad length, bad CRC, garbage) is skipped, and the pass looks
+  for the next plausible record after it: a known opcode, a length that fits in the file,
+  and content that decodes (a chunk's CRC and records, a message on a known channel whose
+  JSON parses, a metadata or channel record that uses exactly its length). The offsets in an
+  intact summary section (chunk, metadata and attachment indexes) are tried first;
+- each damaged region is counted (n_corrupt_records) with its size (bytes_skipped);
+- when nothing plausible follows, the file was cut there: the incomplete tail is
+  bytes_unread and the file counts as truncated.
 """
 
 from __future__ import annotations
 
+import bisect
 import io
+import json
 import logging
+import re
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,11 +30,14 @@ from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import (
     Attachment,
+    AttachmentIndex,
     Channel,
     Chunk,
+    ChunkIndex,
     Footer,
     Message,
     Metadata,
+    MetadataIndex,
     Schema,
 )
 from mcap.stream_reader import breakup_chunk
@@ -31,6 +46,15 @@ from oio_slam.errors import LogError
 from oio_slam.io.log.layout import MAGIC
 
 logger = logging.getLogger(__name__)
+
+_HEADER = 9  # opcode (1 B) + record length (8 B)
+_FOOTER_RECORD = _HEADER + 20
+#: Opcodes defined by the MCAP specification (0x01..0x0F).
+_KNOWN_OPCODES = frozenset(int(o) for o in Opcode)
+#: Where a resynchronising pass may restart: opcode of a record we read, then a length below
+#: 4 GiB (its four high bytes zero).
+_RESYNC = re.compile(rb"[\x02\x03\x04\x05\x06\x09\x0c].{4}\x00\x00\x00\x00", re.DOTALL)
+
 
 @dataclass(slots=True)
 class _Scan:
@@ -44,8 +68,11 @@ class _Scan:
     indexed: bool = False
     footer: bool = False
     n_corrupt_records: int = 0
+    bytes_skipped: int = 0
     bytes_unread: int = 0
     problems: list[str] = field(default_factory=list)
+    # channel id -> message encoding, from channel records and their metadata copies
+    encodings: dict[int, str] = field(default_factory=dict)
 
 
 _PARSERS: dict[int, Callable[[ReadDataStream, int], Any]] = {
@@ -77,7 +104,7 @@ def _read_bytes(path: Path) -> bytes:
 
 def _scan_indexed(buf: bytes) -> _Scan | None:
     """Read an intact, indexed file with mcap's own reader; None if that is not possible."""
-    if len(buf) < 2 * len(MAGIC) + 29 or buf[-len(MAGIC):] != MAGIC:
+    if len(buf) < 2 * len(MAGIC) + _FOOTER_RECORD or buf[-len(MAGIC) :] != MAGIC:
         return None
     try:
         reader = make_reader(io.BytesIO(buf), validate_crcs=True)
@@ -93,60 +120,185 @@ def _scan_indexed(buf: bytes) -> _Scan | None:
         out.attachments = list(reader.iter_attachments())
         return out
     except Exception as e:  # noqa: BLE001 - any failure means: use the tolerant scan
-        logger.warning("indexed read failed (%s: %s); scanning the file record by record", type(e).__name__, e)
+        logger.warning(
+            "indexed read failed (%s: %s); scanning the file record by record",
+            type(e).__name__,
+            e,
+        )
         return None
 
 
+def _summary_offsets(buf: bytes) -> list[int]:
+    """Record offsets listed in the summary section (chunk, metadata and attachment
+    indexes), when the footer and summary are intact; [] otherwise."""
+    size = len(buf)
+    at = size - len(MAGIC) - _FOOTER_RECORD
+    if at < len(MAGIC) or buf[-len(MAGIC) :] != MAGIC:
+        return []
+    opcode, length = struct.unpack_from("<BQ", buf, at)
+    if opcode != Opcode.FOOTER or length != 20:
+        return []
+    (summary_start,) = struct.unpack_from("<Q", buf, at + _HEADER)
+    if not (len(MAGIC) < summary_start < at):
+        return []
+    readers = {
+        Opcode.CHUNK_INDEX: lambda s: ChunkIndex.read(s).chunk_start_offset,
+        Opcode.METADATA_INDEX: lambda s: MetadataIndex.read(s).offset,
+        Opcode.ATTACHMENT_INDEX: lambda s: AttachmentIndex.read(s).offset,
+    }
+    offsets: list[int] = []
+    pos = summary_start
+    try:
+        while pos < at:
+            opcode, length = struct.unpack_from("<BQ", buf, pos)
+            end = pos + _HEADER + length
+            if end > at:
+                return []
+            read = readers.get(opcode)
+            if read is not None:
+                offsets.append(int(read(ReadDataStream(io.BytesIO(buf[pos + _HEADER : end])))))
+            pos = end
+    except Exception:  # noqa: BLE001 - a damaged summary gives no offsets; the scan still runs
+        return []
+    return sorted(o for o in offsets if len(MAGIC) <= o < summary_start)
+
+
+def _fits(buf: bytes, pos: int) -> bool:
+    """Does a record (of any MCAP opcode, with a length that fits) or the end start at pos?"""
+    size = len(buf)
+    if pos == size or (pos + len(MAGIC) == size and buf[pos:] == MAGIC):
+        return True
+    if pos + _HEADER > size:
+        return False
+    opcode, length = struct.unpack_from("<BQ", buf, pos)
+    return opcode in _KNOWN_OPCODES and pos + _HEADER + length <= size
+
+
+def _parse(buf: bytes, pos: int, out: _Scan, *, strict: bool) -> tuple[int, list[Any]]:
+    """Parse the record at pos -> (end offset, records it holds). Raises on a record that
+    does not parse. strict (resynchronising): the content must also be plausible."""
+    size = len(buf)
+    if pos + _HEADER > size:
+        raise _Cut(f"truncated inside a record header at byte {pos}")
+    opcode, length = struct.unpack_from("<BQ", buf, pos)
+    end = pos + _HEADER + length
+    if end > size:
+        raise _Cut(
+            f"record at byte {pos} (opcode 0x{opcode:02x}) needs {length} B, "
+            f"{size - pos - _HEADER} B left"
+        )
+    parser = _PARSERS.get(opcode)
+    if parser is None:
+        # index and summary records, and opcodes of later MCAP versions: skipped by length,
+        # provided a record (or the end of the file) follows
+        if strict or not _fits(buf, end):
+            raise ValueError(f"opcode 0x{opcode:02x} with length {length} is not followed by a record")
+        return end, []
+    stream = ReadDataStream(io.BytesIO(buf[pos + _HEADER : end]))
+    record = parser(stream, length)
+    if isinstance(record, Chunk):
+        records: list[Any] = list(breakup_chunk(record, validate_crc=True))
+    else:
+        records = [record]
+    if strict:
+        _check_plausible(record, stream, length, out)
+    return end, records
+
+
+def _check_plausible(record: Any, stream: ReadDataStream, length: int, out: _Scan) -> None:
+    if not isinstance(record, Message) and stream.count != length:
+        raise ValueError(f"record uses {stream.count} of its {length} B")
+    if isinstance(record, Chunk) and record.uncompressed_crc == 0:
+        raise ValueError("chunk without a CRC cannot be trusted after damage")
+    if isinstance(record, Message):
+        enc = out.encodings.get(record.channel_id)
+        if enc is None:
+            raise ValueError(f"message on unknown channel {record.channel_id}")
+        if enc == "json":
+            json.loads(record.data)
+
+
+class _Cut(Exception):
+    """The file ends inside this record."""
+
+
+def _take(out: _Scan, records: list[Any]) -> None:
+    for record in records:
+        if isinstance(record, Message):
+            out.messages.append(record)
+        elif isinstance(record, Channel):
+            out.channels[record.id] = record
+            out.encodings[record.id] = record.message_encoding
+        elif isinstance(record, Schema):
+            out.schemas[record.id] = record
+        elif isinstance(record, Metadata):
+            out.metadata.append(record)
+            if record.name.startswith("channel."):
+                try:
+                    cid = int(record.name.split(".", 1)[1])
+                except ValueError:
+                    continue
+                out.encodings.setdefault(cid, record.metadata.get("encoding", ""))
+        elif isinstance(record, Attachment):
+            out.attachments.append(record)
+        elif isinstance(record, Footer):
+            out.footer = True
+
+
+def _resync(buf: bytes, start: int, out: _Scan, known: list[int]) -> tuple[int, list[Any]] | None:
+    """The first plausible record at or after `start` -> (its offset, (end, records)); None
+    if there is none. Offsets from the summary section are tried first."""
+    limit = len(buf)
+    for off in known[bisect.bisect_left(known, start) :]:
+        try:
+            parsed = _parse(buf, off, out, strict=True)
+        except Exception:  # noqa: BLE001 - an index entry into damaged bytes: scan instead
+            continue
+        limit = off
+        found: tuple[int, tuple[int, list[Any]]] | None = (off, parsed)
+        break
+    else:
+        found = None
+    m = _RESYNC.search(buf, start, limit)
+    while m is not None:
+        try:
+            return m.start(), _parse(buf, m.start(), out, strict=True)
+        except Exception:  # noqa: BLE001 - not a record: keep looking
+            m = _RESYNC.search(buf, m.start() + 1, limit)
+    return found
+
+
 def _scan_stream(buf: bytes) -> _Scan:
-    """Tolerant record-by-record pass: keeps every complete, valid record; skips a record
-    whose bytes do not parse or whose chunk CRC fails (counted); stops at a truncation."""
+    """Tolerant record-by-record pass (see the module docstring)."""
     out = _Scan()
+    known = _summary_offsets(buf)
     pos, size = len(MAGIC), len(buf)
-    view = memoryview(buf)
-    while pos < size:
-        if pos + 9 > size:
-            out.bytes_unread = size - pos
-            out.problems.append(f"truncated inside a record header at byte {pos}")
-            break
-        opcode, length = struct.unpack_from("<BQ", buf, pos)
-        end = pos + 9 + length
-        if end > size:
-            out.bytes_unread = size - pos
-            out.problems.append(
-                f"truncated: record at byte {pos} (opcode 0x{opcode:02x}) needs {length} B, "
-                f"{size - pos - 9} B left"
-            )
-            break
-        parser = _PARSERS.get(opcode)
-        if parser is not None:
-            try:
-                record = parser(ReadDataStream(io.BytesIO(view[pos + 9 : end])), length)
-                _take(out, record)
-            except Exception as e:  # noqa: BLE001 - a corrupt record is counted and skipped
+    while pos < size and not out.footer:
+        try:
+            pos, records = _parse(buf, pos, out, strict=False)
+            _take(out, records)
+            continue
+        except _Cut as e:
+            why = f"truncated: {e}"
+        except Exception as e:  # noqa: BLE001 - a damaged record is counted and skipped
+            why = f"corrupt record at byte {pos}: {type(e).__name__}: {e}"
+        found = _resync(buf, pos + 1, out, known)
+        if found is None:
+            if why.startswith("truncated"):
+                out.bytes_unread = size - pos
+                out.problems.append(why)
+            else:
                 out.n_corrupt_records += 1
-                out.problems.append(f"corrupt record at byte {pos} (opcode 0x{opcode:02x}): {type(e).__name__}: {e}")
-            if out.footer:
-                break
+                out.bytes_skipped += size - pos
+                out.problems.append(f"{why}; no record follows: {size - pos} B skipped")
+            break
+        nxt, (end, records) = found
+        out.n_corrupt_records += 1
+        out.bytes_skipped += nxt - pos
+        out.problems.append(f"{why}; skipped {nxt - pos} B, resynchronised at byte {nxt}")
+        _take(out, records)
         pos = end
     return out
-
-
-def _take(out: _Scan, record: Any) -> None:
-    if isinstance(record, Chunk):
-        for r in breakup_chunk(record, validate_crc=True):
-            _take(out, r)
-    elif isinstance(record, Message):
-        out.messages.append(record)
-    elif isinstance(record, Channel):
-        out.channels[record.id] = record
-    elif isinstance(record, Schema):
-        out.schemas[record.id] = record
-    elif isinstance(record, Metadata):
-        out.metadata.append(record)
-    elif isinstance(record, Attachment):
-        out.attachments.append(record)
-    elif isinstance(record, Footer):
-        out.footer = True
 
 
 def _scan(buf: bytes) -> _Scan:

@@ -38,8 +38,11 @@ from oio_slam.io.log.layout import (
     TOPIC_STEP,
     TOPIC_SUMMARY,
     TOPIC_TRUTH,
+    USER_TYPES,
     _dumps,
+    encode_user_metadata,
 )
+from oio_slam.io.log.urdf import urdf_identifier
 from oio_slam.io.records import CommandRecord, GroundTruth
 from oio_slam.io.schemas import SCHEMA_VERSION, SCHEMAS
 from oio_slam.types import JointState, LandmarkBank, Observation, SensorSample, Step
@@ -121,11 +124,12 @@ class TrialLogWriter:
             },
         )
         try:
-            user = {str(k): json.dumps(rec.sanitize(v), allow_nan=False) for k, v in metadata.items()}
+            user, types = encode_user_metadata(rec.sanitize(metadata))
         except (TypeError, ValueError) as e:
             self._abort()
             raise LogError(f"trial metadata is not JSON-serialisable: {e}") from e
         self._writer.add_metadata("user", user)
+        self._writer.add_metadata(USER_TYPES, types)
         self.flush()
         self._last_flush = time.monotonic()
 
@@ -371,9 +375,14 @@ class TrialLogWriter:
         embed_urdf: bool = True,
     ) -> None:
         """Record which robot model was used: metadata "robot", the URDF file attached (when
-        embed_urdf and the file exists) and the calibration as calibration.json."""
+        embed_urdf and the file exists) and the calibration as calibration.json.
+
+        The URDF is recorded as a package-relative identifier when it comes from a package
+        (``example-robot-data:so_arm_description/urdf/so101.urdf``), else by its path;
+        TrialLogReader.urdf_path resolves either on the reading machine."""
         self._check_open()
-        meta = {"urdf_name": str(urdf_name), "urdf_path": "" if urdf_path is None else str(urdf_path)}
+        ident = "" if urdf_path is None else urdf_identifier(urdf_path)
+        meta = {"urdf_name": str(urdf_name), "urdf_path": ident}
         with self._lock:
             self._check_open()
             self._writer.add_metadata("robot", meta)

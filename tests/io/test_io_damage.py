@@ -1,0 +1,129 @@
+"""Damage in the middle of a log (bytes inserted, overwritten, deleted) costs only the damaged
+chunk: the scan resynchronises on the next valid record, counts what it skipped, and recover()
+writes a file that mcap's own reader opens."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+from oio_slam.io import TrialLogReader, TrialLogWriter, recover
+from oio_slam.types import JointState
+
+N = 600
+DATA = Path(__file__).resolve().parents[2] / "data"
+
+
+@pytest.fixture(scope="module")
+def intact(tmp_path_factory) -> tuple[bytes, list[tuple[int, int]], int]:
+    """(file bytes, (start, end) of each chunk, most messages in one chunk)."""
+    p = tmp_path_factory.mktemp("dmg") / "full.mcap"
+    with TrialLogWriter(p, metadata={"who": "damage"}, chunk_size=4096) as w:
+        w.write_truth(np.array([[0.1, 0.2, 0.3]]))
+        for k in range(N):
+            w.write_joint_state(JointState(k * 0.01, np.full(5, float(k))))
+    buf = p.read_bytes()
+    with open(p, "rb") as f:
+        idx = make_reader(f).get_summary().chunk_indexes
+    spans = [(c.chunk_start_offset, c.chunk_start_offset + c.chunk_length) for c in idx]
+    with open(p, "rb") as f:
+        per_chunk = [
+            sum(1 for _ in breakup_chunk(r))
+            for r in StreamReader(f, emit_chunks=True).records
+            if isinstance(r, Chunk)
+        ]
+    assert len(spans) >= 8
+    return buf, spans, max(per_chunk)
+
+
+def _damage(buf: bytes, at: int, kind: str, rng: np.random.Generator) -> bytes:
+    junk = bytes(rng.integers(0, 256, size=300, dtype=np.uint8))
+    if kind == "insert":
+        return buf[:at] + junk + buf[at:]
+    if kind == "overwrite":
+        return buf[:at] + junk + buf[at + 300 :]
+    return buf[:at] + buf[at + 300 :]  # delete
+
+
+def _seq(r: TrialLogReader) -> list[int]:
+    return [int(js.q_rad[0]) for js in r.joint_states()]
+
+
+@pytest.mark.parametrize("kind", ["insert", "overwrite", "delete"])
+@pytest.mark.parametrize("where", ["inside chunk 2", "chunk 3/4 boundary", "middle", "inside the last chunk but one"])
+def test_damage_loses_only_the_damaged_chunks(tmp_path, intact, kind, where):
+    buf, spans, per_chunk = intact
+    mid = len(spans) // 2
+    at = {
+        "inside chunk 2": (spans[2][0] + spans[2][1]) // 2,
+        "chunk 3/4 boundary": spans[4][0] - 150,
+        "middle": (spans[mid][0] + spans[mid][1]) // 2 + 7,
+        "inside the last chunk but one": spans[-2][0] + 40,
+    }[where]
+    p = tmp_path / "bad.mcap"
+    p.write_bytes(_damage(buf, at, kind, np.random.default_rng(at)))
+    r = TrialLogReader(p)
+    got = _seq(r)
+    s = r.status
+    assert got == sorted(set(got)) and set(got) <= set(range(N)), "nothing invented, in order"
+    assert len(got) >= N - 2 * per_chunk, (len(got), s.problems)
+    assert got[-1] == N - 1 and got[0] == 0
+    assert s.damaged and s.n_corrupt_records >= 1 and s.bytes_skipped > 0
+    assert not s.truncated  # the footer after the damage was found again
+    assert r.metadata == {"who": "damage"} and r.has_truth
+    out = tmp_path / "fixed.mcap"
+    rep = recover(p, out)
+    assert rep.n_messages == len(got) + 1 and rep.bytes_skipped == s.bytes_skipped
+    with open(out, "rb") as f:  # an independent reader: mcap's own, through the index
+        reader = make_reader(f, validate_crcs=True)
+        assert reader.get_summary() is not None
+        msgs = [(c.topic, m) for _s, c, m in reader.iter_messages(log_time_order=False)]
+    assert len(msgs) == len(got) + 1
+    assert [c for c, _ in msgs].count("/arm/joint_state") == len(got)
+    fixed = TrialLogReader(out)
+    assert fixed.status.indexed and not fixed.status.damaged and _seq(fixed) == got
+
+
+def test_damage_without_a_summary_still_resynchronises(tmp_path, intact):
+    """An unfinished file (no summary to take offsets from) with damage in its middle."""
+    buf, spans, per_chunk = intact
+    cut = buf[: spans[-1][1]]  # the data section only: as if the writer died
+    at = (spans[3][0] + spans[3][1]) // 2
+    p = tmp_path / "bad.mcap"
+    p.write_bytes(_damage(cut, at, "insert", np.random.default_rng(1)))
+    r = TrialLogReader(p)
+    got = _seq(r)
+    assert r.status.truncated and r.status.n_corrupt_records == 1
+    assert len(got) >= N - 2 * per_chunk and got[-1] == N - 1
+
+
+def test_sample_log_with_inserted_bytes_keeps_all_but_one_chunk(tmp_path):
+    src = DATA / "trial_isam2_mox_default_seed0.mcap"
+    buf = src.read_bytes()
+    n_intact = TrialLogReader(src).status.n_messages
+    mid = len(buf) // 2
+    junk = bytes(np.random.default_rng(0).integers(0, 256, size=300, dtype=np.uint8))
+    p = tmp_path / "ins.mcap"
+    p.write_bytes(buf[:mid] + junk + buf[mid:])
+    r = TrialLogReader(p)
+    st = r.status
+    # the log has 8 KiB chunks: one chunk holds at most a few dozen of its messages
+    assert n_intact - 40 <= st.n_messages < n_intact, st.problems
+    assert st.n_corrupt_records == 1 and st.bytes_skipped >= 300
+    assert r.summary is not None and len(r.joint_states()) >= 15
+    rep = recover(p, tmp_path / "fixed.mcap")
+    assert rep.n_messages == st.n_messages
+
+
+def test_garbage_after_the_last_record_is_a_counted_skip(tmp_path, intact):
+    buf, spans, _ = intact
+    p = tmp_path / "tail.mcap"
+    data = buf[: spans[-1][1]]
+    p.write_bytes(data + b"\x06" + b"\xff" * 8 + b"x" * 50)  # a chunk header with a wild length
+    r = TrialLogReader(p)
+    assert len(_seq(r)) == N and r.status.truncated and r.status.bytes_unread == 59
