@@ -348,11 +348,7 @@ def log_command(args) -> int:
         from oio_slam.io.commands import cmd_recover
 
         return cmd_recover(args.src, args.dst)
-    from oio_slam.io import TrialLogReader
+    from oio_slam.io import describe_log
 
-    r = TrialLogReader(args.log)
-    print(f"{args.log}: topics {sorted(r.topics)}")
-    print(f"  status: {r.status}")
-    print(f"  metadata: {r.metadata}")
-    print(f"  summary: {r.summary}")
+    print(describe_log(args.log))
     return 0

@@ -1,6 +1,6 @@
 """oio_slam.io: trial logs (MCAP), recovery, TUM trajectories, datasets.
 
-    from oio_slam.io import TrialLogWriter, TrialLogReader, recover
+    from oio_slam.io import TrialLogWriter, TrialLogReader, describe_log, recover
     from oio_slam.io.tum import write_tum, read_tum
 """
 
@@ -12,6 +12,7 @@ from oio_slam.io.log import (
     RecoverReport,
     TrialLogReader,
     TrialLogWriter,
+    describe_log,
     recover,
 )
 from oio_slam.io.records import CommandRecord, GroundTruth, RawBytes
@@ -27,5 +28,6 @@ __all__ = [
     "RecoverReport",
     "TrialLogReader",
     "TrialLogWriter",
+    "describe_log",
     "recover",
 ]

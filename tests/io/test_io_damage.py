@@ -127,3 +127,11 @@ def test_garbage_after_the_last_record_is_a_counted_skip(tmp_path, intact):
     p.write_bytes(data + b"\x06" + b"\xff" * 8 + b"x" * 50)  # a chunk header with a wild length
     r = TrialLogReader(p)
     assert len(_seq(r)) == N and r.status.truncated and r.status.bytes_unread == 59
+
+
+def test_the_truncated_sample_log_is_a_cut_not_damage():
+    r = TrialLogReader(DATA / "trial_truncated.mcap")
+    s = r.status
+    assert s.truncated and s.bytes_unread > 0
+    assert s.n_corrupt_records == 0 and s.bytes_skipped == 0, s.problems
+    assert len(r.joint_states()) > 0

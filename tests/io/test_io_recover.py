@@ -67,6 +67,7 @@ def test_truncation_anywhere_keeps_a_prefix(tmp_path_factory, frac):
         return
     got = _seq(r)
     assert got == list(range(len(got)))  # a prefix, in order, nothing invented
+    assert r.status.n_corrupt_records == 0 and r.status.bytes_skipped == 0  # a cut, not damage
     if n == len(buf):
         assert len(got) == 400 and r.status.indexed
 

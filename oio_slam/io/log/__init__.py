@@ -36,7 +36,7 @@ from oio_slam.io.log.layout import (
     TOPIC_SUMMARY,
     TOPIC_TRUTH,
 )
-from oio_slam.io.log.reader import LogEntry, ReadStatus, TrialLogReader
+from oio_slam.io.log.reader import LogEntry, ReadStatus, TrialLogReader, describe_log
 from oio_slam.io.log.recover import RecoverReport, recover
 from oio_slam.io.log.writer import TrialLogWriter
 from oio_slam.io.schemas import SCHEMA_VERSION
@@ -59,5 +59,6 @@ __all__ = [
     "RecoverReport",
     "TrialLogReader",
     "TrialLogWriter",
+    "describe_log",
     "recover",
 ]

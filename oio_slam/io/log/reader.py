@@ -260,3 +260,69 @@ class TrialLogReader:
             except ValueError as e:
                 raise LogError(f"{self.path}: attached config.json does not parse: {e}") from e
         return None
+
+
+def describe_log(log: TrialLogReader | str | os.PathLike[str]) -> str:
+    """A trial log described for people, as text: state, time span, topics and their message
+    counts, metadata, robot, attachments, ground truth, summary, and what was dropped or
+    skipped. `log` is an open reader or a path (LogError if it cannot be read)."""
+    r = log if isinstance(log, TrialLogReader) else TrialLogReader(log)
+    s = r.status
+    if s.indexed:
+        state = "intact (indexed)"
+    elif s.truncated:
+        state = "truncated (no footer: the writer did not finish)"
+    else:
+        state = "damaged (read by scanning)"
+    info = r.trial_info
+    lines = [
+        f"{r.path}",
+        f"  state: {state}; schema version {r.schema_version}, written by oio_slam "
+        f"{info.get('oio_slam_version', '?')} on {info.get('created_utc', '?')}",
+    ]
+    times = [e.log_time_ns for e in r.records()]
+    if times:
+        t0, t1 = (min(times) - r.t0_wall_ns) / 1e9, (max(times) - r.t0_wall_ns) / 1e9
+        lines.append(f"  time span: {t0:.3f} .. {t1:.3f} s of trial time ({t1 - t0:.3f} s)")
+    topics = r.topics
+    lines.append(f"  messages: {sum(topics.values())} on {len(topics)} topics")
+    width = max((len(t) for t in topics), default=0)
+    lines += [f"    {t:<{width}}  {n:>7d}" for t, n in sorted(topics.items())]
+    lines.append("  metadata:" if r.metadata else "  metadata: none")
+    lines += [f"    {k}: {_text(v)}" for k, v in r.metadata.items()]
+    if r.robot:
+        lines.append(f"  robot: {r.robot.get('urdf_name', '?')} ({r.robot.get('urdf_path') or 'no URDF named'})")
+    if r.attachments:
+        lines.append(
+            "  attachments: " + ", ".join(f"{n} ({len(b)} B)" for n, b in sorted(r.attachments.items()))
+        )
+    if r.has_truth:
+        src = r.truth.sources_m
+        lines.append(f"  ground truth: {len(src)} source(s) at {_text(src.round(4).tolist())} m")
+    else:
+        lines.append("  ground truth: none (hardware trial, or not recorded)")
+    summary = r.summary
+    if summary is None:
+        lines.append("  summary: none (the trial ended before writing it)")
+    else:
+        lines.append("  summary:")
+        lines += [f"    {k}: {_text(v)}" for k, v in summary.items()]
+    lines.append(
+        f"  dropped: {s.n_corrupt_records} damaged regions ({s.bytes_skipped} B skipped), "
+        f"{s.n_bad_messages} undecodable messages, {s.bytes_unread} B of a cut record unread"
+    )
+    lines += [f"    - {p}" for p in s.problems]
+    return "\n".join(lines)
+
+
+def _text(value: Any) -> str:
+    """A metadata or summary value as short text (floats to 6 significant digits)."""
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, str):
+        return value
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_text(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_text(v)}" for k, v in value.items()) + "}"
+    return json.dumps(value) if value is None or isinstance(value, bool) else str(value)

@@ -164,14 +164,12 @@ def _summary_offsets(buf: bytes) -> list[int]:
 
 
 def _fits(buf: bytes, pos: int) -> bool:
-    """Does a record (of any MCAP opcode, with a length that fits) or the end start at pos?"""
+    """Can a record start at pos: the end of the file, the closing magic, or a header of a
+    known opcode (its length may run past the end: the file was cut there)?"""
     size = len(buf)
     if pos == size or (pos + len(MAGIC) == size and buf[pos:] == MAGIC):
         return True
-    if pos + _HEADER > size:
-        return False
-    opcode, length = struct.unpack_from("<BQ", buf, pos)
-    return opcode in _KNOWN_OPCODES and pos + _HEADER + length <= size
+    return pos < size and buf[pos] in _KNOWN_OPCODES
 
 
 def _parse(buf: bytes, pos: int, out: _Scan, *, strict: bool) -> tuple[int, list[Any]]:
