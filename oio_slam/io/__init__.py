@@ -15,7 +15,7 @@ from oio_slam.io.log import (
     describe_log,
     recover,
 )
-from oio_slam.io.records import CommandRecord, GroundTruth, RawBytes
+from oio_slam.io.records import CommandRecord, GroundTruth, RawBytes, TruePose
 from oio_slam.io.schemas import SCHEMA_VERSION
 
 __all__ = [
@@ -28,6 +28,7 @@ __all__ = [
     "RecoverReport",
     "TrialLogReader",
     "TrialLogWriter",
+    "TruePose",
     "describe_log",
     "recover",
 ]

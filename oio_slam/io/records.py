@@ -67,6 +67,16 @@ class GroundTruth:
     plume: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(frozen=True, slots=True)
+class TruePose:
+    """Ground truth of a simulated trial's motion: the fingertip's true pose at t_s [s]
+    (world_T_ee, world = robot base frame [m]), from the true joint angles (the encoders'
+    drift not included)."""
+
+    t_s: float
+    world_T_ee: gtsam.Pose3
+
+
 # ---------------------------------------------------------------- helpers
 
 
@@ -209,6 +219,10 @@ def encode_truth(r: GroundTruth) -> dict[str, Any]:
     }
 
 
+def encode_true_pose(r: TruePose) -> dict[str, Any]:
+    return {"t_s": float(r.t_s), "world_T_ee": _pose(r.world_T_ee)}
+
+
 # ---------------------------------------------------------------- decoders
 
 
@@ -303,3 +317,7 @@ def decode_truth(d: dict[str, Any]) -> GroundTruth:
         sources_m=_uarr(d["sources_m"]).reshape(-1, 3),
         plume=dict(d.get("plume", {})),
     )
+
+
+def decode_true_pose(d: dict[str, Any]) -> TruePose:
+    return TruePose(t_s=float(d["t_s"]), world_T_ee=_upose(d["world_T_ee"]))

@@ -136,6 +136,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         },
         title="oio_slam.GroundTruth",
     ),
+    "oio_slam.TruePose": _obj(
+        {"t_s": _NUM, "world_T_ee": _mat(4, 4)}, title="oio_slam.TruePose"
+    ),
     "oio_slam.Summary": _obj(
         {"t_s": _NUM, "summary": {"type": "object"}}, title="oio_slam.Summary"
     ),

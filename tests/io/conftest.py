@@ -78,6 +78,7 @@ def write_trial(path, trial: dict[str, list], *, finish: bool = True, **kw) -> T
         w.write_bank(trial["bank"][i])
         t, ft, jt, note = trial["cmd"][i]
         w.write_command(t, world_t_target=ft, joint_target_rad=jt, note=note)
+        w.write_true_pose(trial["step"][i].t_s, trial["step"][i].world_T_ee)
     if finish:
         w.write_summary({"algo": "isam2", "success": True, "time_to_localize_s": None, "n_steps": 50})
         w.close()

@@ -66,6 +66,8 @@ def test_round_trip_is_exact(tmp_path, trial, trial_writer):
     assert r.robot == {"urdf_name": "so101", "urdf_path": ""}
     assert np.array_equal(r.truth.sources_m, [[0.3, 0.1, 0.05], [0.2, -0.1, 0.1]])
     assert r.truth.plume == {"model": "gaussian", "q_ppm": 40.0}
+    assert [p.t_s for p in r.true_poses()] == [s.t_s for s in trial["step"]]
+    assert _eq(r.true_poses()[7].world_T_ee, trial["step"][7].world_T_ee)
     assert r.summary == {"algo": "isam2", "success": True, "time_to_localize_s": None, "n_steps": 50}
 
 
@@ -75,7 +77,7 @@ def test_records_are_in_write_order_and_log_time_is_anchored(tmp_path, trial, tr
     r = TrialLogReader(p)
     topics = [e.topic for e in r.records() if e.topic not in ("/sim/truth", "/trial/summary")]
     per_step = ["/raw/arm", "/arm/joint_state", "/nose/sample", "/frontend/observation",
-                "/estimator/step", "/estimator/bank", "/control/command"]
+                "/estimator/step", "/estimator/bank", "/control/command", "/sim/true_pose"]
     assert topics == per_step * len(trial["js"])
     js = list(r.records(["/arm/joint_state"]))
     for e in js:

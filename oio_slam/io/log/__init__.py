@@ -34,6 +34,7 @@ from oio_slam.io.log.layout import (
     TOPIC_SENSOR_SAMPLE,
     TOPIC_STEP,
     TOPIC_SUMMARY,
+    TOPIC_TRUE_POSE,
     TOPIC_TRUTH,
 )
 from oio_slam.io.log.reader import LogEntry, ReadStatus, TrialLogReader, describe_log
@@ -53,6 +54,7 @@ __all__ = [
     "TOPIC_SENSOR_SAMPLE",
     "TOPIC_STEP",
     "TOPIC_SUMMARY",
+    "TOPIC_TRUE_POSE",
     "TOPIC_TRUTH",
     "LogEntry",
     "ReadStatus",

@@ -25,6 +25,7 @@ TOPIC_BANK = "/estimator/bank"
 TOPIC_COMMAND = "/control/command"
 TOPIC_TRUTH = "/sim/truth"
 TOPIC_SUMMARY = "/trial/summary"
+TOPIC_TRUE_POSE = "/sim/true_pose"
 
 # topic -> (schema name, encoder, decoder)
 _TYPED: dict[str, tuple[str, Callable[[Any], dict[str, Any]], Callable[[dict[str, Any]], Any]]] = {
@@ -39,6 +40,7 @@ _TYPED: dict[str, tuple[str, Callable[[Any], dict[str, Any]], Callable[[dict[str
     TOPIC_BANK: ("oio_slam.LandmarkBank", rec.encode_bank, rec.decode_bank),
     TOPIC_COMMAND: ("oio_slam.Command", rec.encode_command, rec.decode_command),
     TOPIC_TRUTH: ("oio_slam.GroundTruth", rec.encode_truth, rec.decode_truth),
+    TOPIC_TRUE_POSE: ("oio_slam.TruePose", rec.encode_true_pose, rec.decode_true_pose),
     TOPIC_SUMMARY: ("oio_slam.Summary", lambda d: d, lambda d: dict(d["summary"])),
 }
 

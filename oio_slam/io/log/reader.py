@@ -25,6 +25,7 @@ from oio_slam.io.log.layout import (
     TOPIC_SENSOR_SAMPLE,
     TOPIC_STEP,
     TOPIC_SUMMARY,
+    TOPIC_TRUE_POSE,
     TOPIC_TRUTH,
     USER_TYPES,
     check_schema_versions,
@@ -32,7 +33,7 @@ from oio_slam.io.log.layout import (
 )
 from oio_slam.io.log.scan import _read_bytes, _scan, _topic_of
 from oio_slam.io.log.urdf import resolve_urdf
-from oio_slam.io.records import CommandRecord, GroundTruth, RawBytes
+from oio_slam.io.records import CommandRecord, GroundTruth, RawBytes, TruePose
 from oio_slam.types import JointState, LandmarkBank, Observation, SensorSample, Step
 
 logger = logging.getLogger(__name__)
@@ -206,6 +207,11 @@ class TrialLogReader:
 
     def commands(self) -> list[CommandRecord]:
         return self._values(TOPIC_COMMAND)
+
+    def true_poses(self) -> list[TruePose]:
+        """The fingertip's true poses of a simulated trial ([] for hardware trials and for
+        logs recorded without them)."""
+        return self._values(TOPIC_TRUE_POSE)
 
     def raw(self, source: str | None = None) -> list[RawBytes]:
         """Raw device bytes, all sources or one."""

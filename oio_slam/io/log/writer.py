@@ -19,6 +19,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import gtsam
 import numpy as np
 import tomli_w
 from mcap.writer import CompressionType, Writer
@@ -37,13 +38,14 @@ from oio_slam.io.log.layout import (
     TOPIC_SENSOR_SAMPLE,
     TOPIC_STEP,
     TOPIC_SUMMARY,
+    TOPIC_TRUE_POSE,
     TOPIC_TRUTH,
     USER_TYPES,
     _dumps,
     encode_user_metadata,
 )
 from oio_slam.io.log.urdf import urdf_identifier
-from oio_slam.io.records import CommandRecord, GroundTruth
+from oio_slam.io.records import CommandRecord, GroundTruth, TruePose
 from oio_slam.io.schemas import SCHEMA_VERSION, SCHEMAS
 from oio_slam.types import JointState, LandmarkBank, Observation, SensorSample, Step
 
@@ -311,6 +313,13 @@ class TrialLogWriter:
             raise LogError(f"sources_m must be a finite (K, 3) array, got shape {src.shape}")
         self._write_typed(TOPIC_TRUTH, GroundTruth(float(t_s), src, dict(plume or {})))
         self.flush()
+
+    def write_true_pose(self, t_s: float, world_T_ee: gtsam.Pose3) -> None:
+        """Ground truth of a simulated trial's motion: the fingertip's true pose at t_s [s]
+        (from the true joint angles, without encoder drift) on /sim/true_pose."""
+        if not isinstance(world_T_ee, gtsam.Pose3):
+            raise LogError(f"world_T_ee must be a gtsam.Pose3, got {type(world_T_ee).__name__}")
+        self._write_typed(TOPIC_TRUE_POSE, TruePose(float(t_s), world_T_ee))
 
     def write_summary(self, summary: dict[str, Any], *, t_s: float | None = None) -> None:
         """The trial summary dict (ARCHITECTURE.md section 3 keys); flushed at once."""
