@@ -17,6 +17,8 @@ Entity layout (world = robot base frame = URDF ``base_link``, z up, metres):
 - /landmarks/sigma/j<j>          sqrt(largest eigenvalue) of each landmark's covariance
 
 Timelines: ``trial_time`` (duration, seconds since trial start) and ``step`` (sequence k).
+rerun's automatic ``log_time`` / ``log_tick`` timelines are turned off, and the blueprint
+opens the viewer on ``trial_time``.
 Per-sample data (scalars, joint transforms, points) are buffered and sent with
 ``send_columns`` every `batch_steps` steps and on flush()/close(): logging a scalar one by one
 costs ~40 us, a column row ~0.35 us.
@@ -29,6 +31,8 @@ import contextlib
 import logging
 import math
 import os
+import tempfile
+import xml.etree.ElementTree as ET
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -73,6 +77,31 @@ def _ros_package_path(share_dir: Path | None) -> Iterator[None]:
             os.environ["ROS_PACKAGE_PATH"] = old
 
 
+@contextlib.contextmanager
+def _urdf_for_viewing(path: Path, collision: bool) -> Iterator[Path]:
+    """The URDF to hand rerun's loader: `path` itself with collision meshes, else a
+    temporary copy without <collision> elements (relative mesh paths made absolute, so the
+    copy finds the same files)."""
+    if collision:
+        yield path
+        return
+    try:
+        tree = ET.parse(path)
+    except (ET.ParseError, OSError) as e:
+        raise ModelError(f"URDF {path} does not parse: {e}") from e
+    for link in tree.getroot().iter("link"):
+        for c in link.findall("collision"):
+            link.remove(c)
+    for mesh in tree.getroot().iter("mesh"):
+        name = mesh.get("filename", "")
+        if name and "://" not in name and not Path(name).is_absolute():
+            mesh.set("filename", str((path.parent / name).resolve()))
+    with tempfile.TemporaryDirectory(prefix="oio_urdf_") as d:
+        copy = Path(d) / path.name
+        tree.write(copy, encoding="utf-8", xml_declaration=True)
+        yield copy
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class VizConfig:
     """Where a trial's rerun recording goes and how it is drawn.
@@ -83,7 +112,10 @@ class VizConfig:
     memory: keep the recording in memory (tests); TrialViz.memory holds it.
     batch_steps: steps buffered before per-sample data is sent as columns (>= 1).
     ellipsoid_prob: probability mass inside each landmark ellipsoid (chi-square, 3 dof).
-    urdf_meshes: load the arm's meshes (about 19 MB in the .rrd) rather than frames only.
+    urdf_meshes: load the arm's visual meshes (about 9.6 MB in the .rrd for the SO-101)
+        rather than frames only.
+    collision_meshes: also load the URDF's collision meshes (as much again; off by default:
+        the viewer shows the visual ones).
     """
 
     rrd_path: str | None = None
@@ -94,6 +126,7 @@ class VizConfig:
     batch_steps: int = 50
     ellipsoid_prob: float = DEFAULT_ELLIPSOID_PROB
     urdf_meshes: bool = True
+    collision_meshes: bool = False
 
     def __post_init__(self) -> None:
         if self.live not in _LIVE_MODES:
@@ -171,6 +204,7 @@ def default_blueprint(n_sensors: int = 2) -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
+        rrb.TimePanel(timeline="trial_time", state="collapsed"),
         collapse_panels=True,
     )
 
@@ -206,6 +240,10 @@ class TrialViz:
         if not self.enabled:
             return
         self.rec = rr.RecordingStream(config.app_id, recording_id=recording_id)
+        # every record carries trial_time (and step): the wall-clock log_time would be an
+        # extra, empty-looking timeline the viewer might open on
+        self.rec.set_log_time_enabled(False)
+        self.rec.set_log_tick_enabled(False)
         bp = default_blueprint(n_sensors)
         sinks: list[Any] = []
         if config.rrd_path is not None:
@@ -312,8 +350,8 @@ class TrialViz:
         if self.config.urdf_meshes and "cmeel.prefix/share" in path.as_posix():
             share = Path(path.as_posix().split("cmeel.prefix/share")[0]) / "cmeel.prefix/share"
         if self.config.urdf_meshes:
-            with _ros_package_path(share):
-                self.rec.log_file_from_path(path, entity_path_prefix="world/arm", static=True)
+            with _ros_package_path(share), _urdf_for_viewing(path, self.config.collision_meshes) as p:
+                UrdfTree.from_file_path(p, entity_path_prefix="world/arm").log_to_recording(self.rec)
         tree = UrdfTree.from_file_path(path)
         joints = {j.name: j for j in tree.joints()}
         missing = [n for n in joint_names if n not in joints]
