@@ -4,11 +4,13 @@ Layout (docs/log-format.md is the full reference):
 
 - typed channels, message encoding ``json``, schema encoding ``jsonschema``
   (oio_slam.io.schemas): /arm/joint_state, /nose/sample, /frontend/observation,
-  /estimator/step, /estimator/bank, /control/command, /sim/truth, /trial/summary;
+  /estimator/bank, /control/command, /sim/truth, /trial/summary, and (when a caller writes
+  them) /estimator/step and /sim/true_pose;
 - raw device bytes on schemaless channels /raw/<source>, exactly as received;
 - metadata records: "trial" (schema_version, versions, t0_wall_ns), "user" (the caller's
-  metadata, JSON per value), "robot" (URDF name/path), "channel.<id>" (a copy of each
-  channel's topic and schema outside the chunks, so a corrupt chunk does not orphan a topic);
+  metadata as plain strings) with "user.types" (their JSON types), "robot" (URDF name and a
+  package-relative identifier or path), "channel.<id>" (a copy of each channel's topic and
+  schema outside the chunks, so a corrupt chunk does not orphan a topic);
 - attachments: config (TOML or JSON), URDF, calibration, anything given to attach().
 
 log_time of every message = t0_wall_ns + round(t_s * 1e9): trial time in nanoseconds,
@@ -17,8 +19,13 @@ anchored to the wall clock when the writer opened. The exact float t_s is in the
 Crash safety: chunks of `chunk_size` bytes (32 KiB by default) and a flush of the open chunk
 whenever `flush_interval_s` of wall time has passed since the last one, so a kill -9 loses at
 most about flush_interval_s of records (plus whatever the OS loses on power failure unless
-fsync=True). Such a file has no footer; TrialLogReader then falls back to a record-by-record
-scan that keeps every complete chunk, and recover() rewrites it indexed.
+fsync=True). Such a file has no footer, and a file damaged in its middle has a broken index;
+TrialLogReader then falls back to a record-by-record scan (scan.py) that keeps every complete
+chunk, resynchronises after damage and counts what it skipped; recover() rewrites the result
+indexed; describe_log() says all of it in text.
+
+Modules: layout (topics, codecs, metadata and version rules), writer, scan, reader, recover,
+urdf (naming the robot's URDF portably).
 """
 
 from __future__ import annotations
