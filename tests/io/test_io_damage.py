@@ -8,8 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from mcap.reader import make_reader
-from mcap.records import Chunk
+from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from oio_slam.io import TrialLogReader, TrialLogWriter, recover
@@ -20,8 +22,9 @@ DATA = Path(__file__).resolve().parents[2] / "data"
 
 
 @pytest.fixture(scope="module")
-def intact(tmp_path_factory) -> tuple[bytes, list[tuple[int, int]], int]:
-    """(file bytes, (start, end) of each chunk, most messages in one chunk)."""
+def intact(tmp_path_factory) -> tuple[bytes, list[tuple[int, int]], int, list[list[int]]]:
+    """(file bytes, (start, end) of each chunk, most messages in one chunk, the joint-state
+    numbers in each chunk)."""
     p = tmp_path_factory.mktemp("dmg") / "full.mcap"
     with TrialLogWriter(p, metadata={"who": "damage"}, chunk_size=4096) as w:
         w.write_truth(np.array([[0.1, 0.2, 0.3]]))
@@ -32,13 +35,13 @@ def intact(tmp_path_factory) -> tuple[bytes, list[tuple[int, int]], int]:
         idx = make_reader(f).get_summary().chunk_indexes
     spans = [(c.chunk_start_offset, c.chunk_start_offset + c.chunk_length) for c in idx]
     with open(p, "rb") as f:
-        per_chunk = [
-            sum(1 for _ in breakup_chunk(r))
-            for r in StreamReader(f, emit_chunks=True).records
-            if isinstance(r, Chunk)
-        ]
-    assert len(spans) >= 8
-    return buf, spans, max(per_chunk)
+        records = [breakup_chunk(r) for r in StreamReader(f, emit_chunks=True).records
+                   if isinstance(r, Chunk)]
+    per_chunk = [len(r) for r in records]
+    seqs = [[int(m.sequence) for m in r if isinstance(m, Message) and m.channel_id == 2]
+            for r in records]
+    assert len(spans) >= 8 and len(seqs) == len(spans)
+    return buf, spans, max(per_chunk), seqs
 
 
 def _damage(buf: bytes, at: int, kind: str, rng: np.random.Generator) -> bytes:
@@ -57,7 +60,7 @@ def _seq(r: TrialLogReader) -> list[int]:
 @pytest.mark.parametrize("kind", ["insert", "overwrite", "delete"])
 @pytest.mark.parametrize("where", ["inside chunk 2", "chunk 3/4 boundary", "middle", "inside the last chunk but one"])
 def test_damage_loses_only_the_damaged_chunks(tmp_path, intact, kind, where):
-    buf, spans, per_chunk = intact
+    buf, spans, per_chunk, _ = intact
     mid = len(spans) // 2
     at = {
         "inside chunk 2": (spans[2][0] + spans[2][1]) // 2,
@@ -91,7 +94,7 @@ def test_damage_loses_only_the_damaged_chunks(tmp_path, intact, kind, where):
 
 def test_damage_without_a_summary_still_resynchronises(tmp_path, intact):
     """An unfinished file (no summary to take offsets from) with damage in its middle."""
-    buf, spans, per_chunk = intact
+    buf, spans, per_chunk, _ = intact
     cut = buf[: spans[-1][1]]  # the data section only: as if the writer died
     at = (spans[3][0] + spans[3][1]) // 2
     p = tmp_path / "bad.mcap"
@@ -121,7 +124,7 @@ def test_sample_log_with_inserted_bytes_keeps_all_but_one_chunk(tmp_path):
 
 
 def test_garbage_after_the_last_record_is_a_counted_skip(tmp_path, intact):
-    buf, spans, _ = intact
+    buf, spans, _, _ = intact
     p = tmp_path / "tail.mcap"
     data = buf[: spans[-1][1]]
     p.write_bytes(data + b"\x06" + b"\xff" * 8 + b"x" * 50)  # a chunk header with a wild length
@@ -135,3 +138,22 @@ def test_the_truncated_sample_log_is_a_cut_not_damage():
     assert s.truncated and s.bytes_unread > 0
     assert s.n_corrupt_records == 0 and s.bytes_skipped == 0, s.problems
     assert len(r.joint_states()) > 0
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(frac=st.floats(0.0, 1.0), size=st.integers(1, 600), kind=st.sampled_from(["insert", "overwrite", "delete"]))
+def test_damage_anywhere_in_the_data_costs_only_the_chunks_it_touches(tmp_path_factory, intact, frac, size, kind):
+    buf, spans, _, seqs = intact
+    lo, hi = spans[0][1], spans[-1][1]  # after the first chunk (channel records) .. data end
+    at = lo + int(frac * (hi - lo - size))
+    junk = bytes(np.random.default_rng(size).integers(0, 256, size=size, dtype=np.uint8))
+    bad = {"insert": buf[:at] + junk + buf[at:], "overwrite": buf[:at] + junk + buf[at + size :],
+           "delete": buf[:at] + buf[at + size :]}[kind]
+    p = tmp_path_factory.mktemp("any") / "bad.mcap"
+    p.write_bytes(bad)
+    got = _seq(TrialLogReader(p))
+    assert got == sorted(set(got)) and set(got) <= set(range(N))
+    hit = (at, at + 1) if kind == "insert" else (at, at + size)
+    must_keep = {q for (a, b), ks in zip(spans, seqs, strict=True) if b <= hit[0] or a >= hit[1]
+                 for q in ks}
+    assert must_keep <= set(got), sorted(must_keep - set(got))[:10]
