@@ -22,7 +22,7 @@ import math
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Union
+from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
@@ -34,10 +34,12 @@ from oio_slam.types import LandmarkBank
 if TYPE_CHECKING:
     from oio_slam.io.log import TrialLogReader
 
-PoseLike = Union[gtsam.Pose3, np.ndarray]
+PoseLike = gtsam.Pose3 | np.ndarray
 
 _HEADER = "# t tx ty tz qx qy qz qw  (oio_slam fingertip trajectory, world = robot base, metres)\n"
-_TRUE_HEADER = "# t tx ty tz qx qy qz qw  (oio_slam TRUE fingertip trajectory, world = robot base, metres)\n"
+_TRUE_HEADER = (
+    "# t tx ty tz qx qy qz qw  (oio_slam TRUE fingertip trajectory, world = robot base, metres)\n"
+)
 LANDMARK_COLUMNS = ("t_s", "j", "x", "y", "z", "sigma_m", "rank")
 
 
@@ -65,7 +67,9 @@ def _as_matrices(poses: Sequence[PoseLike] | np.ndarray) -> np.ndarray:
         if T.ndim == 2 and T.shape[1] == 7:
             return np.array([pose_matrix(v) for v in T], dtype=np.float64).reshape(-1, 4, 4)
         if T.ndim != 3 or T.shape[1:] != (4, 4):
-            raise LogError(f"poses must be (N, 4, 4) matrices or (N, 7) vectors, got shape {T.shape}")
+            raise LogError(
+                f"poses must be (N, 4, 4) matrices or (N, 7) vectors, got shape {T.shape}"
+            )
         return T
     return np.array([pose_matrix(p) for p in poses], dtype=np.float64).reshape(-1, 4, 4)
 
@@ -113,7 +117,9 @@ def read_tum(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
             continue
         parts = s.replace(",", " ").split()
         if len(parts) != 8:
-            raise LogError(f"{p}:{lineno}: expected 8 numbers 't tx ty tz qx qy qz qw', got {len(parts)}")
+            raise LogError(
+                f"{p}:{lineno}: expected 8 numbers 't tx ty tz qx qy qz qw', got {len(parts)}"
+            )
         try:
             v = [float(x) for x in parts]
         except ValueError as e:
@@ -147,7 +153,9 @@ def write_true_trajectory_tum(path: str | os.PathLike[str], reader: TrialLogRead
             f"{reader.path} has no true trajectory (/sim/true_pose): it is a hardware trial or "
             "was recorded without write_true_pose(); only the estimated trajectory can be written"
         )
-    return write_tum(path, [p.t_s for p in truth], [p.world_T_ee for p in truth], header=_TRUE_HEADER)
+    return write_tum(
+        path, [p.t_s for p in truth], [p.world_T_ee for p in truth], header=_TRUE_HEADER
+    )
 
 
 def write_landmarks_csv(path: str | os.PathLike[str], banks: Iterable[LandmarkBank]) -> int:
@@ -162,9 +170,20 @@ def write_landmarks_csv(path: str | os.PathLike[str], banks: Iterable[LandmarkBa
             w.writerow(LANDMARK_COLUMNS)
             for bank in banks:
                 for lm in bank.landmarks:
-                    x, y, z = (float(v) for v in np.asarray(lm.position_m, dtype=np.float64).reshape(3))
-                    w.writerow([repr(float(bank.t_s)), int(lm.j), repr(x), repr(y), repr(z),
-                                repr(float(lm.sigma_m)), int(lm.rank)])
+                    x, y, z = (
+                        float(v) for v in np.asarray(lm.position_m, dtype=np.float64).reshape(3)
+                    )
+                    w.writerow(
+                        [
+                            repr(float(bank.t_s)),
+                            int(lm.j),
+                            repr(x),
+                            repr(y),
+                            repr(z),
+                            repr(float(lm.sigma_m)),
+                            int(lm.rank),
+                        ]
+                    )
                     n += 1
     except OSError as e:
         raise LogError(f"cannot write landmark CSV {out}: {e}") from e
@@ -186,10 +205,16 @@ def read_landmarks_csv(path: str | os.PathLike[str]) -> np.ndarray:
             raise LogError(f"{p}: header must be {','.join(LANDMARK_COLUMNS)}, got {head}")
         for lineno, row in enumerate(r, start=2):
             if len(row) != len(LANDMARK_COLUMNS):
-                raise LogError(f"{p}:{lineno}: expected {len(LANDMARK_COLUMNS)} values, got {len(row)}")
+                raise LogError(
+                    f"{p}:{lineno}: expected {len(LANDMARK_COLUMNS)} values, got {len(row)}"
+                )
             try:
-                rows.append(tuple(int(v) if c in ("j", "rank") else float(v)
-                                  for c, v in zip(LANDMARK_COLUMNS, row, strict=True)))
+                rows.append(
+                    tuple(
+                        int(v) if c in ("j", "rank") else float(v)
+                        for c, v in zip(LANDMARK_COLUMNS, row, strict=True)
+                    )
+                )
             except ValueError as e:
                 raise LogError(f"{p}:{lineno}: not a number: {e}") from e
     return np.array(rows, dtype=dtype)

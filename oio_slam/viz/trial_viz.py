@@ -350,8 +350,10 @@ class TrialViz:
         if self.config.urdf_meshes and "cmeel.prefix/share" in path.as_posix():
             share = Path(path.as_posix().split("cmeel.prefix/share")[0]) / "cmeel.prefix/share"
         if self.config.urdf_meshes:
-            with _ros_package_path(share), _urdf_for_viewing(path, self.config.collision_meshes) as p:
-                UrdfTree.from_file_path(p, entity_path_prefix="world/arm").log_to_recording(self.rec)
+            collision = self.config.collision_meshes
+            with _ros_package_path(share), _urdf_for_viewing(path, collision) as shown:
+                shown_tree = UrdfTree.from_file_path(shown, entity_path_prefix="world/arm")
+                shown_tree.log_to_recording(self.rec)
         tree = UrdfTree.from_file_path(path)
         joints = {j.name: j for j in tree.joints()}
         missing = [n for n in joint_names if n not in joints]

@@ -35,11 +35,16 @@ def intact(tmp_path_factory) -> tuple[bytes, list[tuple[int, int]], int, list[li
         idx = make_reader(f).get_summary().chunk_indexes
     spans = [(c.chunk_start_offset, c.chunk_start_offset + c.chunk_length) for c in idx]
     with open(p, "rb") as f:
-        records = [breakup_chunk(r) for r in StreamReader(f, emit_chunks=True).records
-                   if isinstance(r, Chunk)]
+        records = [
+            breakup_chunk(r)
+            for r in StreamReader(f, emit_chunks=True).records
+            if isinstance(r, Chunk)
+        ]
     per_chunk = [len(r) for r in records]
-    seqs = [[int(m.sequence) for m in r if isinstance(m, Message) and m.channel_id == 2]
-            for r in records]
+    seqs = [
+        [int(m.sequence) for m in r if isinstance(m, Message) and m.channel_id == 2]
+        for r in records
+    ]
     assert len(spans) >= 8 and len(seqs) == len(spans)
     return buf, spans, max(per_chunk), seqs
 
@@ -58,7 +63,9 @@ def _seq(r: TrialLogReader) -> list[int]:
 
 
 @pytest.mark.parametrize("kind", ["insert", "overwrite", "delete"])
-@pytest.mark.parametrize("where", ["inside chunk 2", "chunk 3/4 boundary", "middle", "inside the last chunk but one"])
+@pytest.mark.parametrize(
+    "where", ["inside chunk 2", "chunk 3/4 boundary", "middle", "inside the last chunk but one"]
+)
 def test_damage_loses_only_the_damaged_chunks(tmp_path, intact, kind, where):
     buf, spans, per_chunk, _ = intact
     mid = len(spans) // 2
@@ -140,20 +147,32 @@ def test_the_truncated_sample_log_is_a_cut_not_damage():
     assert len(r.joint_states()) > 0
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(frac=st.floats(0.0, 1.0), size=st.integers(1, 600), kind=st.sampled_from(["insert", "overwrite", "delete"]))
-def test_damage_anywhere_in_the_data_costs_only_the_chunks_it_touches(tmp_path_factory, intact, frac, size, kind):
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    frac=st.floats(0.0, 1.0),
+    size=st.integers(1, 600),
+    kind=st.sampled_from(["insert", "overwrite", "delete"]),
+)
+def test_damage_anywhere_in_the_data_costs_only_the_chunks_it_touches(
+    tmp_path_factory, intact, frac, size, kind
+):
     buf, spans, _, seqs = intact
     lo, hi = spans[0][1], spans[-1][1]  # after the first chunk (channel records) .. data end
     at = lo + int(frac * (hi - lo - size))
     junk = bytes(np.random.default_rng(size).integers(0, 256, size=size, dtype=np.uint8))
-    bad = {"insert": buf[:at] + junk + buf[at:], "overwrite": buf[:at] + junk + buf[at + size :],
-           "delete": buf[:at] + buf[at + size :]}[kind]
+    bad = {
+        "insert": buf[:at] + junk + buf[at:],
+        "overwrite": buf[:at] + junk + buf[at + size :],
+        "delete": buf[:at] + buf[at + size :],
+    }[kind]
     p = tmp_path_factory.mktemp("any") / "bad.mcap"
     p.write_bytes(bad)
     got = _seq(TrialLogReader(p))
     assert got == sorted(set(got)) and set(got) <= set(range(N))
     hit = (at, at + 1) if kind == "insert" else (at, at + size)
-    must_keep = {q for (a, b), ks in zip(spans, seqs, strict=True) if b <= hit[0] or a >= hit[1]
-                 for q in ks}
+    must_keep = {
+        q for (a, b), ks in zip(spans, seqs, strict=True) if b <= hit[0] or a >= hit[1] for q in ks
+    }
     assert must_keep <= set(got), sorted(must_keep - set(got))[:10]

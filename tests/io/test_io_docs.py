@@ -14,7 +14,7 @@ DOC = (ROOT / "docs" / "log-format.md").read_text(encoding="utf-8")
 
 
 def _table_rows(after: str) -> list[list[str]]:
-    lines = DOC[DOC.index(after):].splitlines()[2:]
+    lines = DOC[DOC.index(after) :].splitlines()[2:]
     rows = []
     for line in lines:
         if not line.startswith("|"):
@@ -25,8 +25,11 @@ def _table_rows(after: str) -> list[list[str]]:
 
 def test_recorded_topics_table_matches_the_sample_logs():
     rows = _table_rows("| topic | schema | writer method | record | in the logs of |")
-    sim_topics = {r[0] for r in rows if r[4] in ("every trial", "simulated trials",
-                                                 "trials that reached their end")}
+    sim_topics = {
+        r[0]
+        for r in rows
+        if r[4] in ("every trial", "simulated trials", "trials that reached their end")
+    }
     seen: set[str] = set()
     for path in sorted((ROOT / "data").glob("trial_isam2_*.mcap")):
         seen |= set(TrialLogReader(path).topics)

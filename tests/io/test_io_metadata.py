@@ -25,13 +25,27 @@ def _raw_metadata(path: Path) -> dict[str, dict[str, str]]:
 
 def test_user_metadata_is_plain_strings_and_types_survive(tmp_path):
     p = tmp_path / "m.mcap"
-    meta = {"algo": "isam2", "seed": 0, "digits": "7", "scenario": None, "ok": True,
-            "gains": [1.0, 2.5], "nested": {"a": 1}}
+    meta = {
+        "algo": "isam2",
+        "seed": 0,
+        "digits": "7",
+        "scenario": None,
+        "ok": True,
+        "gains": [1.0, 2.5],
+        "nested": {"a": 1},
+    }
     with TrialLogWriter(p, metadata=meta) as w:
         w.write_raw("nose", b"x", t_s=0.0)
     raw = _raw_metadata(p)["user"]
-    assert raw == {"algo": "isam2", "seed": "0", "digits": "7", "scenario": "null",
-                   "ok": "true", "gains": "[1.0, 2.5]", "nested": '{"a": 1}'}
+    assert raw == {
+        "algo": "isam2",
+        "seed": "0",
+        "digits": "7",
+        "scenario": "null",
+        "ok": "true",
+        "gains": "[1.0, 2.5]",
+        "nested": '{"a": 1}',
+    }
     assert TrialLogReader(p).metadata == meta  # "7" stays a string, 0 a number
 
 
@@ -51,8 +65,12 @@ def _log_with_channel_version(path: Path, version: str) -> None:
         w.add_metadata("trial", {"schema_version": "1", "t0_wall_ns": "0"})
         sid = w.register_schema("oio_slam.JointState", "jsonschema", b"{}")
         cid = w.register_channel("/arm/joint_state", "json", sid, {"oio_schema_version": version})
-        w.add_message(cid, log_time=0, data=json.dumps({"t_s": 0.0, "q_rad": [0.0] * 5,
-                                                        "ticks": None}).encode(), publish_time=0)
+        w.add_message(
+            cid,
+            log_time=0,
+            data=json.dumps({"t_s": 0.0, "q_rad": [0.0] * 5, "ticks": None}).encode(),
+            publish_time=0,
+        )
         w.finish()
 
 
@@ -62,7 +80,9 @@ def test_a_newer_channel_schema_version_is_refused(tmp_path):
     assert len(TrialLogReader(ok).joint_states()) == 1
     p = tmp_path / "v2.mcap"
     _log_with_channel_version(p, "2")
-    with pytest.raises(LogError, match=r"channel /arm/joint_state uses log schema version 2, newer.*upgrade"):
+    with pytest.raises(
+        LogError, match=r"channel /arm/joint_state uses log schema version 2, newer.*upgrade"
+    ):
         TrialLogReader(p)
     with pytest.raises(LogError, match="upgrade"):
         recover(p, tmp_path / "out.mcap")
@@ -84,8 +104,10 @@ def test_writer_records_a_package_relative_urdf(tmp_path):
 
 def test_reader_resolves_both_forms():
     local = so101_urdf_path()
-    other_machine = ("/home/someone/venv/lib/python3.11/site-packages/cmeel.prefix/share/"
-                     "example-robot-data/robots/so_arm_description/urdf/so101.urdf")
+    other_machine = (
+        "/home/someone/venv/lib/python3.11/site-packages/cmeel.prefix/share/"
+        "example-robot-data/robots/so_arm_description/urdf/so101.urdf"
+    )
     assert resolve_urdf(other_machine) == local
     assert resolve_urdf(str(local)) == local
     assert resolve_urdf("example-robot-data:so_arm_description/urdf/so101.urdf") == local

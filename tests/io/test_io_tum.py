@@ -86,7 +86,7 @@ def test_trajectory_from_pairs_of_every_pose_form(tmp_path, rng):
     assert write_trajectory_tum(p, zip(t, forms)) == 9
     rows = _read_rows(p)
     assert rows.shape == (9, 8) and np.array_equal(rows[:, 0], t)
-    t2, T2 = read_tum(p)
+    _, T2 = read_tum(p)
     assert np.allclose(T2, [q.matrix() for q in poses], atol=1e-12)
     with pytest.raises(LogError, match=r"\(7,\)"):
         write_trajectory_tum(tmp_path / "bad.tum", [(0.0, np.zeros(3))])

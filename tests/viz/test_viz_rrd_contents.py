@@ -21,7 +21,9 @@ def _record(path, *, collision: bool) -> None:
             t = 0.5 * k
             v.log_step(k, t, rng.uniform(-1, 1, 5), rng.normal(size=(3, 3)) * 0.1)
             A = rng.normal(size=(3, 3)) * 0.01
-            v.log_bank(LandmarkBank(t, (Landmark(0, np.array([0.3, 0.1, 0.05]), A @ A.T, 1.0, k),)), k)
+            v.log_bank(
+                LandmarkBank(t, (Landmark(0, np.array([0.3, 0.1, 0.05]), A @ A.T, 1.0, k),)), k
+            )
 
 
 def _contents(path) -> tuple[set[str], set[str], list[str]]:
@@ -49,7 +51,9 @@ def test_rrd_opens_on_trial_time_with_visual_meshes_only(tmp_path):
     assert panel == ["trial_time"]
     assert any("/visual_geometries/" in e for e in entities)
     assert not any("collision" in e for e in entities)
-    assert {f"/world/arm/joints/{j}" for j in ("shoulder_pan", "elbow_flex", "wrist_roll")} <= entities
+    assert {
+        f"/world/arm/joints/{j}" for j in ("shoulder_pan", "elbow_flex", "wrist_roll")
+    } <= entities
     assert {"/world/landmarks", "/world/landmarks/centers", "/landmarks/sigma/j0"} <= entities
 
     both = tmp_path / "both.rrd"
@@ -58,3 +62,27 @@ def test_rrd_opens_on_trial_time_with_visual_meshes_only(tmp_path):
     assert any("/collision_geometries/" in e for e in entities2)
     # the SO-101's collision meshes are the visual ones again: about twice the size
     assert both.stat().st_size > 1.6 * path.stat().st_size
+
+
+def test_the_viewing_copy_drops_collisions_and_keeps_mesh_paths(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    from oio_slam.viz.trial_viz import _urdf_for_viewing
+
+    (tmp_path / "meshes").mkdir()
+    urdf = tmp_path / "r.urdf"
+    urdf.write_text(
+        "<robot name='r'><link name='a'>"
+        "<visual><geometry><mesh filename='meshes/a.stl'/></geometry></visual>"
+        "<collision><geometry><mesh filename='meshes/a.stl'/></geometry></collision>"
+        "<visual><geometry><mesh filename='package://pkg/b.stl'/></geometry></visual>"
+        "</link></robot>"
+    )
+    with _urdf_for_viewing(urdf, collision=False) as copy:
+        root = ET.parse(copy).getroot()
+        assert copy != urdf and root.find("link/collision") is None
+        names = [m.get("filename") for m in root.iter("mesh")]
+    assert names == [str((tmp_path / "meshes" / "a.stl").resolve()), "package://pkg/b.stl"]
+    assert not copy.exists()  # the temporary copy is gone
+    with _urdf_for_viewing(urdf, collision=True) as same:
+        assert same == urdf

@@ -6,7 +6,8 @@ docs/log-format.md describes the layout for people.
 from __future__ import annotations
 
 import json
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from oio_slam.errors import LogError
 from oio_slam.io import records as rec
@@ -43,7 +44,6 @@ _TYPED: dict[str, tuple[str, Callable[[Any], dict[str, Any]], Callable[[dict[str
     TOPIC_TRUE_POSE: ("oio_slam.TruePose", rec.encode_true_pose, rec.decode_true_pose),
     TOPIC_SUMMARY: ("oio_slam.Summary", lambda d: d, lambda d: dict(d["summary"])),
 }
-
 
 
 def _dumps(obj: Any) -> bytes:

@@ -38,6 +38,7 @@ from oio_slam.types import JointState, LandmarkBank, Observation, SensorSample, 
 
 logger = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True, slots=True)
 class LogEntry:
     """One decoded message: its topic, MCAP log_time [ns] and record (a dataclass or dict)."""
@@ -174,7 +175,12 @@ class TrialLogReader:
     def _decode(self, topic: str, m: Message) -> Any:
         if topic.startswith(RAW_PREFIX):
             t_s = (int(m.log_time) - self.t0_wall_ns) / 1e9
-            return RawBytes(t_s=t_s, source=topic[len(RAW_PREFIX) :], data=bytes(m.data), host_time_ns=int(m.publish_time))
+            return RawBytes(
+                t_s=t_s,
+                source=topic[len(RAW_PREFIX) :],
+                data=bytes(m.data),
+                host_time_ns=int(m.publish_time),
+            )
         spec = _TYPED.get(topic)
         if spec is None:
             return None  # a topic of a later writer: ignored
@@ -283,8 +289,10 @@ def describe_log(log: TrialLogReader | str | os.PathLike[str]) -> str:
     info = r.trial_info
     lines = [
         f"{r.path}",
-        f"  state: {state}; schema version {r.schema_version}, written by oio_slam "
-        f"{info.get('oio_slam_version', '?')} on {info.get('created_utc', '?')}",
+        (
+            f"  state: {state}; schema version {r.schema_version}, written by oio_slam "
+            f"{info.get('oio_slam_version', '?')} on {info.get('created_utc', '?')}"
+        ),
     ]
     times = [e.log_time_ns for e in r.records()]
     if times:
@@ -297,10 +305,13 @@ def describe_log(log: TrialLogReader | str | os.PathLike[str]) -> str:
     lines.append("  metadata:" if r.metadata else "  metadata: none")
     lines += [f"    {k}: {_text(v)}" for k, v in r.metadata.items()]
     if r.robot:
-        lines.append(f"  robot: {r.robot.get('urdf_name', '?')} ({r.robot.get('urdf_path') or 'no URDF named'})")
+        lines.append(
+            f"  robot: {r.robot.get('urdf_name', '?')} ({r.robot.get('urdf_path') or 'no URDF named'})"
+        )
     if r.attachments:
         lines.append(
-            "  attachments: " + ", ".join(f"{n} ({len(b)} B)" for n, b in sorted(r.attachments.items()))
+            "  attachments: "
+            + ", ".join(f"{n} ({len(b)} B)" for n, b in sorted(r.attachments.items()))
         )
     if r.has_truth:
         src = r.truth.sources_m

@@ -25,6 +25,7 @@ from oio_slam.io.schemas import SCHEMA_VERSION, SCHEMAS
 
 logger = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True, slots=True)
 class RecoverReport:
     """What recover() salvaged.
@@ -48,10 +49,12 @@ class RecoverReport:
     def describe(self) -> str:
         state = "intact" if self.was_intact else ("truncated" if self.truncated else "damaged")
         lines = [
-            f"{self.src} ({state}) -> {self.dst}: {self.n_messages} messages, "
-            f"{self.n_attachments} attachments, {self.n_metadata} metadata records kept; "
-            f"{self.n_corrupt_records} damaged regions skipped ({self.bytes_skipped} B), "
-            f"{self.bytes_unread} B of a cut record lost",
+            (
+                f"{self.src} ({state}) -> {self.dst}: {self.n_messages} messages, "
+                f"{self.n_attachments} attachments, {self.n_metadata} metadata records kept; "
+                f"{self.n_corrupt_records} damaged regions skipped ({self.bytes_skipped} B), "
+                f"{self.bytes_unread} B of a cut record lost"
+            ),
         ]
         lines += [f"  {t}: {n}" for t, n in sorted(self.topics.items())]
         return "\n".join(lines)
@@ -90,22 +93,37 @@ def recover(
                 return new_channel[cid]
             ch = scan.channels.get(cid)
             if ch is not None:
-                topic, enc, meta, sid = ch.topic, ch.message_encoding, dict(ch.metadata), ch.schema_id
+                topic, enc, meta, sid = (
+                    ch.topic,
+                    ch.message_encoding,
+                    dict(ch.metadata),
+                    ch.schema_id,
+                )
                 schema = scan.schemas.get(sid) if sid else None
             elif cid in topic_of:  # channel record lost with a corrupt chunk: rebuild it
                 topic = topic_of[cid]
                 spec = _TYPED.get(topic)
                 enc = RAW_ENCODING if topic.startswith(RAW_PREFIX) else "json"
                 meta = {"oio_schema_version": str(SCHEMA_VERSION)}
-                schema = None if spec is None else Schema(id=-1, name=spec[0], encoding="jsonschema", data=_dumps(SCHEMAS[spec[0]]))
+                schema = (
+                    None
+                    if spec is None
+                    else Schema(
+                        id=-1, name=spec[0], encoding="jsonschema", data=_dumps(SCHEMAS[spec[0]])
+                    )
+                )
             else:
                 return None
             new_sid = 0
             if schema is not None:
                 if schema.name not in new_schema:
-                    new_schema[schema.name] = w.register_schema(schema.name, schema.encoding, bytes(schema.data))
+                    new_schema[schema.name] = w.register_schema(
+                        schema.name, schema.encoding, bytes(schema.data)
+                    )
                 new_sid = new_schema[schema.name]
-            new_cid = w.register_channel(topic=topic, message_encoding=enc, schema_id=new_sid, metadata=meta)
+            new_cid = w.register_channel(
+                topic=topic, message_encoding=enc, schema_id=new_sid, metadata=meta
+            )
             w.add_metadata(
                 f"channel.{new_cid}",
                 {"topic": topic, "schema": "" if schema is None else schema.name, "encoding": enc},
@@ -120,11 +138,23 @@ def recover(
             if cid is None:
                 problems.append(f"message on unknown channel {m.channel_id} dropped")
                 continue
-            w.add_message(cid, log_time=m.log_time, data=bytes(m.data), publish_time=m.publish_time, sequence=m.sequence)
+            w.add_message(
+                cid,
+                log_time=m.log_time,
+                data=bytes(m.data),
+                publish_time=m.publish_time,
+                sequence=m.sequence,
+            )
             topics[topic_of.get(m.channel_id, "?")] += 1
             n_msg += 1
         for a in scan.attachments:
-            w.add_attachment(create_time=a.create_time, log_time=a.log_time, name=a.name, media_type=a.media_type, data=bytes(a.data))
+            w.add_attachment(
+                create_time=a.create_time,
+                log_time=a.log_time,
+                name=a.name,
+                media_type=a.media_type,
+                data=bytes(a.data),
+            )
         w.finish()
     report = RecoverReport(
         src=src_p,

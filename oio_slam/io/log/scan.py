@@ -23,7 +23,8 @@ import re
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -190,7 +191,9 @@ def _parse(buf: bytes, pos: int, out: _Scan, *, strict: bool) -> tuple[int, list
         # index and summary records, and opcodes of later MCAP versions: skipped by length,
         # provided a record (or the end of the file) follows
         if strict or not _fits(buf, end):
-            raise ValueError(f"opcode 0x{opcode:02x} with length {length} is not followed by a record")
+            raise ValueError(
+                f"opcode 0x{opcode:02x} with length {length} is not followed by a record"
+            )
         return end, []
     stream = ReadDataStream(io.BytesIO(buf[pos + _HEADER : end]))
     record = parser(stream, length)
@@ -250,7 +253,8 @@ def _resync(buf: bytes, start: int, out: _Scan, known: list[int]) -> tuple[int, 
     for off in known[bisect.bisect_left(known, start) :]:
         try:
             parsed = _parse(buf, off, out, strict=True)
-        except Exception:  # noqa: BLE001 - an index entry into damaged bytes: scan instead
+        except Exception as e:  # noqa: BLE001 - an index entry into damaged bytes: scan instead
+            logger.debug("summary offset %d is not a valid record (%s)", off, e)
             continue
         limit = off
         found: tuple[int, tuple[int, list[Any]]] | None = (off, parsed)

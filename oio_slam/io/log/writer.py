@@ -51,7 +51,11 @@ from oio_slam.types import JointState, LandmarkBank, Observation, SensorSample, 
 
 logger = logging.getLogger(__name__)
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
 _SOURCE_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 _MEDIA_TYPES = {
     ".toml": "application/toml",
@@ -60,7 +64,6 @@ _MEDIA_TYPES = {
     ".xml": "application/xml",
     ".txt": "text/plain",
 }
-
 
 
 class TrialLogWriter:
@@ -92,21 +95,27 @@ class TrialLogWriter:
         if not (4 * 1024 <= int(chunk_size) <= 1024 * 1024):
             raise LogError(f"chunk_size {chunk_size} B out of range: use 4 KiB..1 MiB")
         if compression not in _COMPRESSION:
-            raise LogError(f"compression {compression!r} unknown: use one of {sorted(_COMPRESSION)}")
+            raise LogError(
+                f"compression {compression!r} unknown: use one of {sorted(_COMPRESSION)}"
+            )
         if not (flush_interval_s > 0 and math.isfinite(flush_interval_s)):
             raise LogError(f"flush_interval_s must be > 0 (got {flush_interval_s})")
         if not isinstance(metadata, dict):
             raise LogError("metadata must be a dict")
         self.path = Path(path)
         if not self.path.parent.is_dir():
-            raise LogError(f"cannot write trial log {self.path}: folder {self.path.parent} does not exist")
+            raise LogError(
+                f"cannot write trial log {self.path}: folder {self.path.parent} does not exist"
+            )
         try:
             self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as e:
             raise LogError(f"cannot write trial log {self.path}: {e}") from e
         self._flush_interval_s = float(flush_interval_s)
         self._fsync = bool(fsync)
-        self._writer = Writer(self._file, chunk_size=int(chunk_size), compression=_COMPRESSION[compression])
+        self._writer = Writer(
+            self._file, chunk_size=int(chunk_size), compression=_COMPRESSION[compression]
+        )
         self._writer.start(profile="", library=f"oio_slam {oio_slam.__version__}")
         self.t0_wall_ns = time.time_ns()
         self._t0_mono_ns = time.monotonic_ns()
@@ -122,7 +131,9 @@ class TrialLogWriter:
                 "schema_version": str(SCHEMA_VERSION),
                 "oio_slam_version": oio_slam.__version__,
                 "t0_wall_ns": str(self.t0_wall_ns),
-                "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.t0_wall_ns / 1e9)),
+                "created_utc": time.strftime(
+                    "%Y-%m-%dT%H:%M:%SZ", time.gmtime(self.t0_wall_ns / 1e9)
+                ),
             },
         )
         try:
@@ -231,7 +242,9 @@ class TrialLogWriter:
         )
         return cid
 
-    def _write(self, topic: str, t_s: float, data: bytes, publish_time_ns: int | None = None) -> None:
+    def _write(
+        self, topic: str, t_s: float, data: bytes, publish_time_ns: int | None = None
+    ) -> None:
         if not math.isfinite(float(t_s)):
             raise LogError(f"record for {topic} has non-finite time {t_s}")
         log_time = self.log_time_ns(t_s)
@@ -299,7 +312,9 @@ class TrialLogWriter:
             raise LogError(f"joint_target_rad must be 1-D, got shape {jt.shape}")
         if not isinstance(frame, str | int) or isinstance(frame, bool):
             raise LogError(f"frame must be 'ee', 'nose' or a sensor index, got {frame!r}")
-        self._write_typed(TOPIC_COMMAND, CommandRecord(float(t_s), ft, jt, str(note), frame, bool(done)))
+        self._write_typed(
+            TOPIC_COMMAND, CommandRecord(float(t_s), ft, jt, str(note), frame, bool(done))
+        )
 
     def write_truth(
         self, sources_m: np.ndarray, plume: dict[str, Any] | None = None, *, t_s: float = 0.0
@@ -359,7 +374,9 @@ class TrialLogWriter:
         now = time.time_ns()
         with self._lock:
             self._check_open()
-            self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type=mt, data=bytes(data))
+            self._writer.add_attachment(
+                create_time=now, log_time=now, name=name, media_type=mt, data=bytes(data)
+            )
             self._file.flush()
 
     def write_config(self, config: dict[str, Any], *, name: str = "config.toml") -> None:
@@ -373,7 +390,9 @@ class TrialLogWriter:
             except (TypeError, ValueError):
                 name = name[: -len(".toml")] + ".json"
                 logger.info("config has values TOML cannot hold; attaching it as %s", name)
-        self.attach(name, json.dumps(clean, indent=2, allow_nan=False).encode("utf-8"), "application/json")
+        self.attach(
+            name, json.dumps(clean, indent=2, allow_nan=False).encode("utf-8"), "application/json"
+        )
 
     def write_robot(
         self,
