@@ -281,14 +281,14 @@ def _scan_stream(buf: bytes) -> _Scan:
             _take(out, records)
             continue
         except _Cut as e:
-            why = f"truncated: {e}"
+            cut, why = True, str(e)
         except Exception as e:  # noqa: BLE001 - a damaged record is counted and skipped
-            why = f"corrupt record at byte {pos}: {type(e).__name__}: {e}"
+            cut, why = False, f"corrupt record at byte {pos}: {type(e).__name__}: {e}"
         found = _resync(buf, pos + 1, out, known)
         if found is None:
-            if why.startswith("truncated"):
+            if cut:  # nothing valid after it: the file really ends inside this record
                 out.bytes_unread = size - pos
-                out.problems.append(why)
+                out.problems.append(f"truncated: {why}")
             else:
                 out.n_corrupt_records += 1
                 out.bytes_skipped += size - pos
@@ -297,6 +297,8 @@ def _scan_stream(buf: bytes) -> _Scan:
         nxt, (end, records) = found
         out.n_corrupt_records += 1
         out.bytes_skipped += nxt - pos
+        if cut:  # a record follows: the length was damage, not the end of the file
+            why = f"damaged record length: {why}"
         out.problems.append(f"{why}; skipped {nxt - pos} B, resynchronised at byte {nxt}")
         _take(out, records)
         pos = end
