@@ -176,3 +176,48 @@ def test_damage_anywhere_in_the_data_costs_only_the_chunks_it_touches(
         q for (a, b), ks in zip(spans, seqs, strict=True) if b <= hit[0] or a >= hit[1] for q in ks
     }
     assert must_keep <= set(got), sorted(must_keep - set(got))[:10]
+
+
+@pytest.fixture(scope="module")
+def uncompressed(tmp_path_factory) -> tuple[bytes, list[tuple[int, int]]]:
+    p = tmp_path_factory.mktemp("none") / "full.mcap"
+    with TrialLogWriter(p, metadata={}, chunk_size=4096, compression="none") as w:
+        for k in range(N):
+            w.write_joint_state(JointState(k * 0.01, np.full(5, float(k))))
+    with open(p, "rb") as f:
+        idx = make_reader(f).get_summary().chunk_indexes
+    return p.read_bytes(), [
+        (c.chunk_start_offset, c.chunk_start_offset + c.chunk_length) for c in idx
+    ]
+
+
+@pytest.mark.parametrize("frac", [0.1, 0.5, 0.93])
+def test_cut_inside_an_uncompressed_chunk_keeps_its_complete_records(tmp_path, uncompressed, frac):
+    buf, spans = uncompressed
+    a, b = spans[len(spans) // 2]
+    cut = a + int(frac * (b - a))
+    p = tmp_path / "cut.mcap"
+    p.write_bytes(buf[:cut])
+    r = TrialLogReader(p)
+    got = _seq(r)
+    before = TrialLogReader(_write(tmp_path / "pre.mcap", buf[:a]))  # the complete chunks only
+    assert got == list(range(len(got))) and len(got) >= len(_seq(before))
+    if frac > 0.5:
+        assert len(got) > len(_seq(before))
+    s = r.status
+    assert s.truncated and s.n_corrupt_records == 0 and s.bytes_skipped == 0 and s.bytes_unread > 0
+
+
+def test_damage_in_an_uncompressed_log_is_skipped_too(tmp_path, uncompressed):
+    buf, spans = uncompressed
+    at = spans[len(spans) // 2][0] + 3  # inside a chunk's length field
+    p = tmp_path / "bad.mcap"
+    p.write_bytes(_damage(buf, at, "insert", np.random.default_rng(3)))
+    got = _seq(TrialLogReader(p))
+    per_chunk = N // len(spans) + 5  # the chunks are all full but the last
+    assert got == sorted(set(got)) and got[-1] == N - 1 and len(got) >= N - 2 * per_chunk
+
+
+def _write(path: Path, data: bytes) -> Path:
+    path.write_bytes(data)
+    return path

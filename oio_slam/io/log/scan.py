@@ -10,7 +10,8 @@ every record that parses and resynchronises after damage:
   intact summary section (chunk, metadata and attachment indexes) are tried first;
 - each damaged region is counted (n_corrupt_records) with its size (bytes_skipped);
 - when nothing plausible follows, the file was cut there: the incomplete tail is
-  bytes_unread and the file counts as truncated.
+  bytes_unread and the file counts as truncated. A cut inside an uncompressed chunk keeps
+  the chunk's complete records.
 """
 
 from __future__ import annotations
@@ -21,9 +22,9 @@ import json
 import logging
 import re
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any
 
 from mcap.data_stream import ReadDataStream
@@ -223,6 +224,50 @@ class _Cut(Exception):
     """The file ends inside this record."""
 
 
+_IN_CHUNK = {Opcode.SCHEMA: Schema.read, Opcode.CHANNEL: Channel.read}
+
+
+def _salvage_cut_chunk(buf: bytes, pos: int, out: _Scan) -> bool:
+    """The file ends inside the chunk at pos: if the chunk is uncompressed, keep its complete
+    records (its CRC covers the whole chunk, so it cannot be checked) and count the rest as
+    unread. False, keeping nothing, when it is compressed (nothing can be read from part of
+    it) or when its records do not run to the end of the file (then its length was damaged,
+    not cut, and the caller resynchronises)."""
+    size = len(buf)
+    p = pos + _HEADER + 8 + 8 + 8 + 4  # message start/end time, uncompressed size, CRC
+    if p + 4 > size:
+        return False
+    (n_comp,) = struct.unpack_from("<I", buf, p)
+    if n_comp != 0:
+        return False
+    p += 4 + 8  # empty compression string, records length
+    records: list[Any] = []
+    while p + _HEADER <= size:
+        opcode, length = struct.unpack_from("<BQ", buf, p)
+        end = p + _HEADER + length
+        if end > size:
+            break  # the record the file was cut in
+        if opcode != Opcode.MESSAGE and opcode not in _IN_CHUNK:
+            return False
+        stream = ReadDataStream(io.BytesIO(buf[p + _HEADER : end]))
+        try:
+            if opcode == Opcode.MESSAGE:
+                records.append(Message.read(stream, length))
+            else:
+                records.append(_IN_CHUNK[opcode](stream))
+        except Exception:  # noqa: BLE001 - not a chunk's record: the length was damaged
+            return False
+        p = end
+    _take(out, records)
+    kept = len(records)
+    out.bytes_unread = size - p
+    out.problems.append(
+        f"truncated inside the uncompressed chunk at byte {pos}: kept its {kept} complete "
+        f"records, {size - p} B unread"
+    )
+    return True
+
+
 def _take(out: _Scan, records: list[Any]) -> None:
     for record in records:
         if isinstance(record, Message):
@@ -281,6 +326,8 @@ def _scan_stream(buf: bytes) -> _Scan:
             _take(out, records)
             continue
         except _Cut as e:
+            if buf[pos] == Opcode.CHUNK and _salvage_cut_chunk(buf, pos, out):
+                break
             cut, why = True, str(e)
         except Exception as e:  # noqa: BLE001 - a damaged record is counted and skipped
             cut, why = False, f"corrupt record at byte {pos}: {type(e).__name__}: {e}"
