@@ -36,11 +36,16 @@ from mcap.records import (
     Channel,
     Chunk,
     ChunkIndex,
+    DataEnd,
     Footer,
+    Header,
     Message,
+    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
+    Statistics,
+    SummaryOffset,
 )
 from mcap.stream_reader import breakup_chunk
 
@@ -75,6 +80,8 @@ class _Scan:
     problems: list[str] = field(default_factory=list)
     # channel id -> message encoding, from channel records and their metadata copies
     encodings: dict[int, str] = field(default_factory=dict)
+    # the last chunk read: the message indexes after it must point into it
+    last_chunk: Chunk | None = None
 
 
 _PARSERS: dict[int, Callable[[ReadDataStream, int], Any]] = {
@@ -165,13 +172,52 @@ def _summary_offsets(buf: bytes) -> list[int]:
     return sorted(o for o in offsets if len(MAGIC) <= o < summary_start)
 
 
+#: Records read only to check them (indexes, summary): their readers.
+_CHECKED = {
+    Opcode.HEADER: Header.read,
+    Opcode.MESSAGE_INDEX: MessageIndex.read,
+    Opcode.CHUNK_INDEX: ChunkIndex.read,
+    Opcode.ATTACHMENT_INDEX: AttachmentIndex.read,
+    Opcode.STATISTICS: Statistics.read,
+    Opcode.METADATA_INDEX: MetadataIndex.read,
+    Opcode.SUMMARY_OFFSET: SummaryOffset.read,
+    Opcode.DATA_END: DataEnd.read,
+}
+
+
 def _fits(buf: bytes, pos: int) -> bool:
     """Can a record start at pos: the end of the file, the closing magic, or a header of a
-    known opcode (its length may run past the end: the file was cut there)?"""
+    known opcode with a length below 4 GiB (it may run past the end: the file was cut)?"""
     size = len(buf)
     if pos == size or (pos + len(MAGIC) == size and buf[pos:] == MAGIC):
         return True
-    return pos < size and buf[pos] in _KNOWN_OPCODES
+    if pos >= size or buf[pos] not in _KNOWN_OPCODES:
+        return False
+    if pos + _HEADER > size:
+        return True  # cut inside the header
+    (length,) = struct.unpack_from("<Q", buf, pos + 1)
+    return length < 1 << 32
+
+
+def _check_skipped(buf: bytes, pos: int, opcode: int, length: int, out: _Scan) -> None:
+    """Raise unless the record at pos, which is skipped (not kept), reads back exactly; a
+    message index must also point into the chunk before it. A damaged file can keep a
+    record's length intact while its body lost or gained bytes: these checks catch that."""
+    read = _CHECKED.get(opcode)
+    if read is None:
+        return  # an opcode of a later MCAP version: only its length can be checked
+    stream = ReadDataStream(io.BytesIO(buf[pos + _HEADER : pos + _HEADER + length]))
+    record = read(stream)
+    if stream.count != length:
+        raise ValueError(f"record uses {stream.count} of its {length} B")
+    chunk = out.last_chunk
+    if isinstance(record, MessageIndex) and chunk is not None:
+        for t, offset in record.records:
+            if not (
+                chunk.message_start_time <= t <= chunk.message_end_time
+                and offset < chunk.uncompressed_size
+            ):
+                raise ValueError(f"message index entry ({t}, {offset}) is not in its chunk")
 
 
 def _parse(buf: bytes, pos: int, out: _Scan, *, strict: bool) -> tuple[int, list[Any]]:
@@ -190,8 +236,11 @@ def _parse(buf: bytes, pos: int, out: _Scan, *, strict: bool) -> tuple[int, list
     parser = _PARSERS.get(opcode)
     if parser is None:
         # index and summary records, and opcodes of later MCAP versions: skipped by length,
-        # provided a record (or the end of the file) follows
-        if strict or not _fits(buf, end):
+        # provided they check and a record (or the end of the file) follows
+        if strict:
+            raise ValueError(f"opcode 0x{opcode:02x} is not a record to resynchronise on")
+        _check_skipped(buf, pos, opcode, length, out)
+        if not _fits(buf, end):
             raise ValueError(
                 f"opcode 0x{opcode:02x} with length {length} is not followed by a record"
             )
@@ -202,8 +251,13 @@ def _parse(buf: bytes, pos: int, out: _Scan, *, strict: bool) -> tuple[int, list
         records: list[Any] = list(breakup_chunk(record, validate_crc=True))
     else:
         records = [record]
+        if not strict and not isinstance(record, Footer) and not _fits(buf, end):
+            # no CRC covers it: its length is only believed if a record follows
+            raise ValueError(f"record of opcode 0x{opcode:02x} is not followed by a record")
     if strict:
         _check_plausible(record, stream, length, out)
+    if isinstance(record, Chunk):
+        out.last_chunk = record
     return end, records
 
 
