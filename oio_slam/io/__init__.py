@@ -1,6 +1,6 @@
 """oio_slam.io: trial logs (MCAP), recovery, TUM trajectories, datasets.
 
-    from oio_slam.io import TrialLogWriter, TrialLogReader, recover
+    from oio_slam.io import TrialLogWriter, TrialLogReader, describe_log, recover
     from oio_slam.io.tum import write_tum, read_tum
 """
 
@@ -12,9 +12,10 @@ from oio_slam.io.log import (
     RecoverReport,
     TrialLogReader,
     TrialLogWriter,
+    describe_log,
     recover,
 )
-from oio_slam.io.records import CommandRecord, GroundTruth, RawBytes
+from oio_slam.io.records import CommandRecord, GroundTruth, RawBytes, TruePose
 from oio_slam.io.schemas import SCHEMA_VERSION
 
 __all__ = [
@@ -27,5 +28,7 @@ __all__ = [
     "RecoverReport",
     "TrialLogReader",
     "TrialLogWriter",
+    "TruePose",
+    "describe_log",
     "recover",
 ]
