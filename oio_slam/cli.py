@@ -1,157 +1,522 @@
-"""The ``oio-slam`` command [contract: ARCHITECTURE.md section 3].
+"""The ``oio-slam`` command.
 
-The parser is kept apart from the work: each subcommand parses its arguments here and calls
-one function elsewhere. Domain errors (OioSlamError) become one line on stderr and exit 1;
-bad usage exits 2 (argparse); success exits 0. Logging is configured here and only here.
+Parsers only: each subcommand has an ``add_<command>_parser``; :func:`dispatch` turns the
+parsed arguments into typed ones and calls one function of :mod:`oio_slam.app`. Domain errors
+(OioSlamError) become one line on stderr and exit 1; bad usage exits 2 (argparse); success
+exits 0. Logging is configured here and only here.
+
+Building the parser imports no stage (no gtsam, rerun, scipy or pinocchio), so ``--help``,
+``--version`` and usage errors answer at once; each command imports what it needs.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
 
 from oio_slam import __version__
+from oio_slam.config import ALGOS, SENSORS
 from oio_slam.errors import OioSlamError
 
 logger = logging.getLogger("oio_slam.cli")
 
-ALGOS = ("isam2", "ekf", "gradient", "beliefmap", "rl")
-SENSORS = ("mox", "ec")
+ESTIMATORS = ("isam2", "batch", "ekf")
+
+#: `oio-slam train` trains on worlds seed, seed + 1, ... (away from the benchmark's seeds).
+DEFAULT_TRAIN_SEED = 100_000
+DEFAULT_N_WORLDS = 4
 
 
+# ---- argument types --------------------------------------------------------------------------
 def _csv_choice(choices: tuple[str, ...]):
     def parse(text: str) -> tuple[str, ...]:
         items = tuple(s.strip() for s in text.split(",") if s.strip())
         bad = [s for s in items if s not in choices]
         if bad or not items:
-            raise argparse.ArgumentTypeError(f"choose from {','.join(choices)} (comma-separated), got {text!r}")
+            raise argparse.ArgumentTypeError(
+                f"choose from {','.join(choices)} (comma-separated), got {text!r}"
+            )
         return items
+
     return parse
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from oio_slam.control import train as train_mod
-    from oio_slam.hardware import cli as hw_cli
-    from oio_slam.viz import add_rerun_args
-    from oio_slam.viz import commands as view_commands
+def seed_type(text: str) -> int:
+    """A seed: an integer >= 0."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
+    return v
 
-    p = argparse.ArgumentParser(prog="oio-slam", description="Olfactory inertial odometry: find an odour source with a robot arm.")
-    p.add_argument("--version", action="version", version=f"oio-slam {__version__}")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    r = sub.add_parser("run", help="one source-seeking trial (simulator by default)")
-    r.add_argument("--algo", choices=ALGOS, default="isam2")
-    r.add_argument("--sensor", choices=SENSORS, default="mox")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--scenario", type=Path, help="scenario TOML (default: the paper's protocol on the SO-101)")
-    r.add_argument("--plume", metavar="MODULE:FACTORY", help="external plume model: factory(seed) -> PlumeModel")
-    r.add_argument("--log", type=Path, metavar="PATH.mcap", help="write the trial log (MCAP)")
-    add_rerun_args(r)
-    r.add_argument("--json", type=Path, metavar="PATH", help="write the trial summary JSON ('-' for stdout)")
-    r.add_argument("--arm", metavar="URL", help="real arm, e.g. serial:///dev/ttyACM0")
-    r.add_argument("--nose", metavar="URL", help="real sensor board, e.g. serial:///dev/ttyUSB0")
-    r.add_argument("--calibration", type=Path, help="LeRobot SO-101 calibration JSON (with --arm)")
-    r.add_argument("--rl-model", type=Path, help="trained RL table (.npz) for --algo rl")
-    r.add_argument("--time-limit", type=float, help="override the scenario's time limit [s]")
-    r.add_argument("--success-radius", type=float, metavar="M",
-                   help="override the scenario's success radius [m] (the paper: 0.10)")
-    r.add_argument("--sensor-lag-steps", type=int, default=0, metavar="D",
-                   help="attach each action's readings to the pose D actions earlier (sensor response lag)")
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return v
 
-    rp = sub.add_parser("replay", help="re-run the frontend and an estimator on a logged trial")
-    rp.add_argument("log", type=Path, metavar="LOG.mcap")
-    rp.add_argument("--estimator", choices=("isam2", "batch", "ekf"), default="isam2")
-    rp.add_argument("--json", type=Path, metavar="PATH")
-    add_rerun_args(rp)
-    rp.add_argument("--tum", type=Path, metavar="PATH", help="write the fingertip trajectory (TUM format)")
 
-    b = sub.add_parser("bench", help="the paper's experiment grid: algorithms x sensors x trials")
-    b.add_argument("--trials", type=int, default=5)
-    b.add_argument("--algos", type=_csv_choice(ALGOS), default=ALGOS)
-    b.add_argument("--sensors", type=_csv_choice(SENSORS), default=SENSORS)
-    b.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU count)")
-    b.add_argument("--scheduler", metavar="ADDRESS", help="run the trials on a Dask distributed cluster")
-    b.add_argument("--out", type=Path, default=Path("out/bench-grid"))
-    b.add_argument("--seed", type=int, default=0, help="first trial seed")
-    b.add_argument("--plume", metavar="MODULE:FACTORY")
-    b.add_argument("--scenario", help="built-in scenario name (default, wide, distractors, steady) or TOML path")
-    b.add_argument("--rl-model", type=Path)
+def point_type(text: str) -> tuple[float, float, float]:
+    """X,Y,Z [m] (world frame: the robot base)."""
+    import math
 
-    d = sub.add_parser("dataset", help="range-only SLAM on a public dataset")
-    dsub = d.add_subparsers(dest="dataset", required=True, metavar="DATASET")
-    pl = dsub.add_parser("plaza", help="CMU Plaza range-only SLAM (Plaza1, or a path)")
-    pl.add_argument("path", nargs="?", default="Plaza1", help="Plaza1 / Plaza2, or PlazaN_.mat, or PlazaN_DR.txt")
-    pl.add_argument("--json", type=Path, metavar="PATH")
+    try:
+        xyz = tuple(float(s) for s in text.split(","))
+    except ValueError:
+        xyz = ()
+    if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
+        raise argparse.ArgumentTypeError(f"give three numbers X,Y,Z in metres, got {text!r}")
+    return xyz  # type: ignore[return-value]
 
-    train_mod.add_parser(sub)
-    hw_cli.add_parser(sub)
 
-    view_commands.add_view_parser(sub)
-
-    lg = sub.add_parser("log", help="trial log utilities")
-    lsub = lg.add_subparsers(dest="log_command", required=True, metavar="LOGCOMMAND")
-    rc = lsub.add_parser("recover", help="rewrite a truncated or damaged MCAP log, indexed")
-    rc.add_argument("src", type=Path)
-    rc.add_argument("dst", type=Path)
-    info = lsub.add_parser("info", help="summarise a trial log")
-    info.add_argument("log", type=Path)
+# ---- parsers ---------------------------------------------------------------------------------
+def _verbose_parent() -> argparse.ArgumentParser:
+    """-v / --verbose, accepted after the subcommand too."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=argparse.SUPPRESS,
+        help="more log output (-vv for debug)",
+    )
     return p
 
 
-def _write_json(obj: dict, dest: Path | None) -> None:
-    if dest is None:
+def add_rerun_args(p: argparse.ArgumentParser, *, live: bool = True) -> None:
+    """--rrd PATH (alias --save) and, with live, the viewer flags."""
+    g = p.add_argument_group("visualisation (rerun)")
+    g.add_argument(
+        "--rrd",
+        "--save",
+        dest="rrd",
+        type=Path,
+        metavar="PATH",
+        default=None,
+        help="write a rerun recording (.rrd)",
+    )
+    if not live:
         return
-    text = json.dumps(obj, indent=2, allow_nan=False)
-    if str(dest) == "-":
-        sys.stdout.write(text + "\n")
-    else:
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        dest.write_text(text + "\n")
+    m = g.add_mutually_exclusive_group()
+    m.add_argument(
+        "--spawn", action="store_true", help="open a local rerun viewer and stream to it"
+    )
+    m.add_argument(
+        "--connect", action="store_true", help="stream to a running rerun viewer (see --url)"
+    )
+    m.add_argument("--serve", action="store_true", help="host a gRPC server and a web viewer")
+    m.add_argument("--headless", action="store_true", help="no viewer (the default)")
+    g.add_argument(
+        "--url", default=None, help="rerun viewer URL for --connect (default: rerun's local one)"
+    )
+
+
+def _add_trial_args(p: argparse.ArgumentParser) -> None:
+    """Flags a trial file also sets ([trial] table); given, they win over the file."""
+    p.add_argument(
+        "--config",
+        type=Path,
+        metavar="TRIAL.toml",
+        help="trial configuration (see examples/trial.toml); flags override it",
+    )
+    p.add_argument(
+        "--scenario",
+        help="built-in scenario name or scenario TOML path (default: the "
+        "paper's protocol on the SO-101)",
+    )
+    p.add_argument(
+        "--range-calibration",
+        type=Path,
+        metavar="FILE",
+        help="range-model calibration TOML (default: the packaged one of the scenario)",
+    )
+
+
+def add_run_parser(sub, parents) -> None:
+    r = sub.add_parser(
+        "run", parents=parents, help="one source-seeking trial (simulator by default)"
+    )
+    r.add_argument("--algo", choices=ALGOS, default=None, help="policy (default isam2)")
+    r.add_argument("--sensor", choices=SENSORS, default=None, help="sensor kind (default mox)")
+    r.add_argument("--seed", type=seed_type, default=None, help="trial seed, >= 0 (default 0)")
+    _add_trial_args(r)
+    r.add_argument(
+        "--plume",
+        metavar="MODULE:FACTORY",
+        help="external plume model: factory(seed) -> PlumeModel",
+    )
+    r.add_argument("--log", type=Path, metavar="PATH.mcap", help="write the trial log (MCAP)")
+    add_rerun_args(r)
+    r.add_argument(
+        "--json", type=Path, metavar="PATH", help="write the trial summary JSON ('-' for stdout)"
+    )
+    r.add_argument("--arm", metavar="URL", help="real arm, e.g. serial:///dev/ttyACM0")
+    r.add_argument("--nose", metavar="URL", help="real sensor board, e.g. serial:///dev/ttyUSB0")
+    r.add_argument(
+        "--calibration", type=Path, help="LeRobot SO-101 arm calibration JSON (with --arm)"
+    )
+    r.add_argument(
+        "--source-at",
+        type=point_type,
+        metavar="X,Y,Z",
+        help="true source position [m], to score a hardware trial",
+    )
+    r.add_argument("--rl-model", type=Path, help="trained RL table (.npz) for --algo rl")
+    r.add_argument("--time-limit", type=float, help="override the scenario's time limit [s]")
+    r.add_argument(
+        "--success-radius",
+        type=float,
+        metavar="M",
+        help="override the scenario's success radius [m] (the paper: 0.10)",
+    )
+    r.add_argument(
+        "--sensor-lag-steps",
+        type=int,
+        default=None,
+        metavar="D",
+        help="attach each action's readings to the pose D actions earlier (sensor response lag)",
+    )
+
+
+def add_replay_parser(sub, parents) -> None:
+    rp = sub.add_parser(
+        "replay", parents=parents, help="re-run the frontend and an estimator on logged trials"
+    )
+    rp.add_argument("logs", type=Path, nargs="+", metavar="LOG.mcap")
+    rp.add_argument("--estimator", choices=ESTIMATORS, default="isam2")
+    rp.add_argument(
+        "--json", type=Path, metavar="PATH", help="the replay JSON (one log; '-' for stdout)"
+    )
+    rp.add_argument(
+        "--out", type=Path, metavar="DIR", help="one JSON per log and a table (replay.md)"
+    )
+    rp.add_argument(
+        "--config",
+        type=Path,
+        metavar="TRIAL.toml",
+        help="trial configuration ([frontend] / [estimator] tables apply)",
+    )
+    rp.add_argument(
+        "--range-calibration",
+        type=Path,
+        metavar="FILE",
+        help="range-model calibration TOML (default: the one the log's trial used)",
+    )
+    add_rerun_args(rp, live=False)
+    rp.add_argument(
+        "--tum",
+        type=Path,
+        metavar="PATH",
+        help="write the estimator's fingertip trajectory (TUM); the truth beside it "
+        "(PATH.truth.tum) where the log has it",
+    )
+
+
+def add_bench_parser(sub, parents) -> None:
+    b = sub.add_parser(
+        "bench", parents=parents, help="the paper's experiment grid: algorithms x sensors x trials"
+    )
+    b.add_argument("--trials", type=_positive_int, default=5)
+    b.add_argument("--algos", type=_csv_choice(ALGOS), default=ALGOS)
+    b.add_argument("--sensors", type=_csv_choice(SENSORS), default=SENSORS)
+    b.add_argument(
+        "--workers", type=int, default=None, help="local worker processes (default: CPU count)"
+    )
+    b.add_argument(
+        "--scheduler", metavar="ADDRESS", help="run the trials on a Dask distributed cluster"
+    )
+    b.add_argument("--out", type=Path, default=Path("out/bench-grid"))
+    b.add_argument("--seed", type=seed_type, default=0, help="first trial seed")
+    b.add_argument("--plume", metavar="MODULE:FACTORY")
+    b.add_argument(
+        "--scenario",
+        help="built-in scenario name (default, wide, distractors, steady) or TOML path",
+    )
+    b.add_argument("--rl-model", type=Path)
+
+
+def add_dataset_parser(sub, parents) -> None:
+    d = sub.add_parser("dataset", parents=parents, help="range-only SLAM on a public dataset")
+    dsub = d.add_subparsers(dest="dataset", required=True, metavar="DATASET")
+    pl = dsub.add_parser(
+        "plaza", parents=parents, help="CMU Plaza range-only SLAM (Plaza1, or a path)"
+    )
+    pl.add_argument(
+        "path",
+        nargs="?",
+        default="Plaza1",
+        help="Plaza1 / Plaza2, or PlazaN_.mat, or PlazaN_DR.txt",
+    )
+    pl.add_argument("--json", type=Path, metavar="PATH")
+
+
+def add_train_parser(sub, parents) -> None:
+    p = sub.add_parser(
+        "train",
+        parents=parents,
+        help="train the RL baseline (Expected SARSA and Q-learning) and save it as .npz",
+        description="Train tabular Expected SARSA and Q-learning on a fingertip grid in a plume "
+        "(grid-level environment, not the full arm simulator); writes expected_sarsa.npz, "
+        "q_learning.npz, learning_curves.png and train.json.",
+    )
+    p.add_argument(
+        "--out", type=Path, default=Path("out/rl"), help="output directory (default out/rl)"
+    )
+    p.add_argument(
+        "--seed",
+        type=seed_type,
+        default=DEFAULT_TRAIN_SEED,
+        help=f"worlds are seed, seed+1, ... (default {DEFAULT_TRAIN_SEED}, away from "
+        "the benchmark's trial seeds)",
+    )
+    p.add_argument(
+        "--worlds",
+        type=_positive_int,
+        default=DEFAULT_N_WORLDS,
+        help=f"plume realisations to train on (default {DEFAULT_N_WORLDS})",
+    )
+    p.add_argument("--episodes", type=_positive_int, default=1000)
+    p.add_argument("--steps", type=_positive_int, default=100)
+    p.add_argument(
+        "--plume",
+        default=None,
+        metavar="MODULE:FACTORY",
+        help="plume factory(seed) to train in (default: the simulator's scenario)",
+    )
+    p.add_argument(
+        "--scenario",
+        default="default",
+        help="built-in scenario name or .toml path, when --plume is not given",
+    )
+    p.add_argument(
+        "--sensor",
+        choices=SENSORS,
+        default="mox",
+        help="sensor kind whose cross-sensitivities weight the plume (default mox)",
+    )
+    p.add_argument(
+        "--cell-m",
+        type=float,
+        default=None,
+        help="grid cell size [m] (default: the environment's, 0.04)",
+    )
+    p.add_argument(
+        "--threshold-ppm",
+        type=float,
+        default=None,
+        help="in-plume threshold [ppm] (default: 10%% of the peak mean)",
+    )
+    p.add_argument(
+        "--threshold-fraction",
+        type=float,
+        default=None,
+        help="in-plume threshold as a fraction of the peak mean concentration, when "
+        "--threshold-ppm is not given (default 0.1)",
+    )
+
+
+def add_hw_parser(sub, parents) -> None:
+    hw = sub.add_parser("hw", parents=parents, help="hardware tools (Feetech servo bus)")
+    hsub = hw.add_subparsers(dest="hw_command", required=True)
+    scan = hsub.add_parser(
+        "scan", parents=parents, help="list servos on a Feetech bus (id, model, position)"
+    )
+    scan.add_argument(
+        "--port",
+        required=True,
+        help="port URL, e.g. serial:///dev/ttyACM0, /dev/serial/by-id/..., oiosim://so101",
+    )
+    scan.add_argument("--baud", type=int, default=1_000_000, help="bus speed (default 1000000)")
+    scan.add_argument("--ids", default="0-252", help="ids to ping, e.g. 1-6 (default 0-252)")
+    scan.add_argument("--timeout-s", type=float, default=0.02, help="reply timeout per id [s]")
+
+
+def add_view_parser(sub, parents) -> None:
+    p = sub.add_parser(
+        "view",
+        parents=parents,
+        help="turn a trial log (.mcap) into a rerun recording (--rrd) or show it (--spawn)",
+        description="Read a trial log and draw it in rerun: the arm from its URDF, tool-point "
+        "trajectories, signals, landmark ellipsoids and the true source.",
+    )
+    p.add_argument("log", type=Path, help="trial log (.mcap)")
+    p.add_argument(
+        "--no-meshes", action="store_true", help="draw the arm's frames only (smaller .rrd)"
+    )
+    add_rerun_args(p)
+
+
+def add_log_parser(sub, parents) -> None:
+    lg = sub.add_parser("log", parents=parents, help="trial log utilities")
+    lsub = lg.add_subparsers(dest="log_command", required=True, metavar="LOGCOMMAND")
+    rc = lsub.add_parser(
+        "recover", parents=parents, help="rewrite a truncated or damaged MCAP log, indexed"
+    )
+    rc.add_argument("src", type=Path)
+    rc.add_argument("dst", type=Path)
+    info = lsub.add_parser("info", parents=parents, help="summarise a trial log")
+    info.add_argument("log", type=Path)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="oio-slam",
+        description="Olfactory inertial odometry: find an odour source with a robot arm.",
+    )
+    p.add_argument("--version", action="version", version=f"oio-slam {__version__}")
+    p.add_argument(
+        "-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)"
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parents = [_verbose_parent()]
+    for add in (
+        add_run_parser,
+        add_replay_parser,
+        add_bench_parser,
+        add_dataset_parser,
+        add_train_parser,
+        add_hw_parser,
+        add_view_parser,
+        add_log_parser,
+    ):
+        add(sub, parents)
+    return p
+
+
+# ---- dispatch: typed arguments to oio_slam.app -------------------------------------------------
+def _str(v: object) -> str | None:
+    return None if v is None else str(v)
+
+
+def _live(args: argparse.Namespace) -> str:
+    return (
+        "serve" if args.serve else "connect" if args.connect else "spawn" if args.spawn else "none"
+    )
+
+
+def _run(args: argparse.Namespace) -> int:
+    from oio_slam.app.run import Hardware, Outputs, run
+    from oio_slam.config import load_trial_config
+
+    config = load_trial_config(
+        args.config,
+        algo=args.algo,
+        sensor=args.sensor,
+        seed=args.seed,
+        scenario=args.scenario,
+        plume=args.plume,
+        rl_model=_str(args.rl_model),
+        time_limit_s=args.time_limit,
+        success_radius_m=args.success_radius,
+        sensor_lag_steps=args.sensor_lag_steps,
+        range_calibration=_str(args.range_calibration),
+        source_at=args.source_at,
+    )
+    hardware = None
+    if args.arm or args.nose:
+        hardware = Hardware(arm=args.arm, nose=args.nose, calibration=args.calibration)
+    outputs = Outputs(json=args.json, log=args.log, rrd=args.rrd, live=_live(args), url=args.url)
+    run(config, outputs, hardware)
+    return 0
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from oio_slam.app.replay import ReplayOptions, replay_command
+
+    options = ReplayOptions(
+        estimator=args.estimator,
+        range_calibration=_str(args.range_calibration),
+        tum=args.tum,
+        rrd=args.rrd,
+    )
+    return replay_command(
+        args.logs, options, json_path=args.json, out_dir=args.out, config=args.config
+    )
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from oio_slam.control.bench import bench_command
+
+    bench_command(args)
+    return 0
+
+
+def _dataset(args: argparse.Namespace) -> int:
+    from oio_slam.app.plaza import plaza_command
+
+    plaza_command(args.path, json_path=args.json)
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from oio_slam.app.train import TrainOptions, train_command
+
+    return train_command(
+        TrainOptions(
+            out=args.out,
+            seed=args.seed,
+            worlds=args.worlds,
+            episodes=args.episodes,
+            steps=args.steps,
+            plume=args.plume,
+            scenario=args.scenario,
+            sensor=args.sensor,
+            cell_m=args.cell_m,
+            threshold_ppm=args.threshold_ppm,
+            threshold_fraction=args.threshold_fraction,
+        )
+    )
+
+
+def _hw(args: argparse.Namespace) -> int:
+    from oio_slam.hardware import cli as hw_cli
+
+    return hw_cli.run(args)
+
+
+def _view(args: argparse.Namespace) -> int:
+    from oio_slam.app.view import view
+
+    return view(args.log, rrd=args.rrd, live=_live(args), url=args.url, meshes=not args.no_meshes)
+
+
+def _log(args: argparse.Namespace) -> int:
+    from oio_slam.app.logs import log_info, recover_log
+
+    if args.log_command == "recover":
+        return recover_log(args.src, args.dst)
+    return log_info(args.log)
+
+
+_COMMANDS = {
+    "run": _run,
+    "replay": _replay,
+    "bench": _bench,
+    "dataset": _dataset,
+    "train": _train,
+    "hw": _hw,
+    "view": _view,
+    "log": _log,
+}
+
+
+def dispatch(args: argparse.Namespace) -> int:
+    return _COMMANDS[args.command](args)
 
 
 def _setup_logging(verbosity: int) -> None:
     level = logging.WARNING if verbosity == 0 else logging.INFO if verbosity == 1 else logging.DEBUG
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-
-
-def dispatch(args: argparse.Namespace) -> int:
-    if args.command == "run":
-        from oio_slam.app import run_command
-        summary = run_command(args)
-        _write_json(summary, args.json)
-        return 0
-    if args.command == "replay":
-        from oio_slam.app import replay_command
-        _write_json(replay_command(args), args.json)
-        return 0
-    if args.command == "bench":
-        from oio_slam.control.bench import bench_command
-        bench_command(args)
-        return 0
-    if args.command == "dataset":
-        from oio_slam.io.plaza import run_plaza
-        result = run_plaza(args.path)
-        print(f"{result['dataset']}: {result['n_poses']} poses, {result['n_ranges']} ranges, "
-              f"landmark RMSE {result['landmark_rmse_m']:.3f} m, ATE {result['ate_m']:.3f} m, {result['wall_s']:.1f} s")
-        _write_json(result, args.json)
-        return 0
-    if args.command == "train":
-        from oio_slam.app import train_command
-        return train_command(args)
-    if args.command == "hw":
-        from oio_slam.app import hw_scan_command
-        return hw_scan_command(args)
-    if args.command == "view":
-        from oio_slam.viz.commands import run_view
-        return run_view(args)
-    if args.command == "log":
-        from oio_slam.app import log_command
-        return log_command(args)
-    raise AssertionError(args.command)  # argparse guarantees a known command
+    logging.basicConfig(
+        level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

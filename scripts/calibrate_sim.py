@@ -18,20 +18,23 @@ from pathlib import Path
 
 import numpy as np
 
-from oio_slam.frontend import (
-    Frontend,
-    FrontendConfig,
-    MoxBaselineConfig,
-    detected_residuals,
-    fit_log_distance,
-    residual_correlation_time,
-)
+from oio_slam.app.pipeline import Pipeline, build_pipeline
+from oio_slam.config import TrialConfig, TrialSpec
+from oio_slam.frontend import detected_residuals, fit_log_distance, residual_correlation_time
+from oio_slam.frontend.rssi import LogDistanceModel
 from oio_slam.kinematics import ArmModel
 from oio_slam.sim.scenario import load_scenario
 from oio_slam.sim.world import SimWorld
 
 SCENARIO = "default"
 OUT = Path(__file__).resolve().parent.parent / "oio_slam" / "data" / "calibration"
+
+
+def pipeline(sensor: str, arm: ArmModel) -> Pipeline:
+    """The trials' frontend and seeker (no estimator) with the uncalibrated range model: the
+    rssi it reports is what the fit models."""
+    config = TrialConfig(trial=TrialSpec(algo="isam2", sensor=sensor, scenario=SCENARIO))
+    return build_pipeline(config, arm, estimator=None, with_policy=True, range_model=LogDistanceModel())
 
 
 def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.Generator):
@@ -43,7 +46,7 @@ def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.G
     sc = load_scenario(SCENARIO).with_sensor(sensor)
     arm = ArmModel.default()
     world = SimWorld(sc, seed, arm_model=arm)
-    fe = Frontend(FrontendConfig.for_simulation(sensor, mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10)))
+    pipe = pipeline(sensor, arm)
     src = world.truth.target_m
     d_out, r_out = [], []
     t = 0.0
@@ -52,8 +55,7 @@ def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.G
     for _ in range(3):
         t += 1.0
         world.clock.sleep_until(t)
-        fe.feed_many(world.nose.read())
-        fe.flush()
+        pipe.observe(world.nose.read())
     for _ in range(n_points):
         u = rng.normal(size=3)
         u /= np.linalg.norm(u)
@@ -67,7 +69,7 @@ def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.G
             t += 1.0
             world.clock.sleep_until(t)
             pos = world.true_positions()[1:]
-            for o in fe.feed_many(world.nose.read()) + fe.flush():
+            for o in pipe.observe(world.nose.read()):
                 d_out.append(float(np.linalg.norm(pos[o.sensor_id] - src)))
                 r_out.append(o.rssi)
             if world.arm.at_target:
@@ -85,19 +87,18 @@ def sweep_like_a_trial(sensor: str, seed: int):
     correlation time depends on how the nose moves through the plume: readings at a held
     point stay correlated while the plume meanders there (default MOX: 22.9 readings with held
     points, 5.7 along sweeps), so --tau-sweeps measures it on this motion."""
-    from oio_slam.control.loop import Truth, run_trial
-    from oio_slam.control.seeker import LandmarkSeeker
-    from oio_slam.trial import loop_config, workspace_for
+    from oio_slam.app.loop import Truth, run_trial
+    from oio_slam.app.trial import loop_config
 
     sc = load_scenario(SCENARIO).with_sensor(sensor)
     arm = ArmModel.default()
     world = SimWorld(sc, seed, arm_model=arm)
-    fe = Frontend(FrontendConfig.for_simulation(sensor, mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10)))
+    pipe = pipeline(sensor, arm)
     src = world.truth.target_m
     d_out, r_out = [], []
 
     def observe(samples):
-        obs = fe.feed_many(samples) + fe.flush()
+        obs = pipe.observe(samples)
         pos = world.true_positions()[1:]
         for o in obs:
             d_out.append(float(np.linalg.norm(pos[o.sensor_id] - src)))
@@ -107,7 +108,7 @@ def sweep_like_a_trial(sensor: str, seed: int):
     cfg = loop_config(sc, success_radius_m=1e-3)
     try:
         run_trial(arm=world.arm, nose=world.nose, clock=world.clock, arm_model=arm, observe=observe,
-                  policy=LandmarkSeeker(workspace=workspace_for(arm)), estimator=None, config=cfg,
+                  policy=pipe.policy, estimator=None, config=cfg,
                   rng=np.random.default_rng(seed), truth=Truth(src, lambda: world.true_positions()[1:]))
     finally:
         world.close()

@@ -22,7 +22,7 @@ import json
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from oio_slam.nees import nees_trial, summarise
+from oio_slam.app.nees import nees_trial, summarise
 
 OUT = Path(__file__).resolve().parent.parent / "out" / "bench"
 

@@ -3,31 +3,18 @@
 Files: PlazaN_.mat holds DR (time [s], distance [m], heading change [rad]), TD (time,
 sender, beacon id, range [m]), GT (time, x, y, heading) and TL (beacon id, x, y); PlazaN_DR.txt
 and PlazaN_TD.txt hold DR and TD as text. 2-D: Pose2 robot poses and Point2 beacons.
-
-The ranges carry a multiplicative bias (r = s d, s about 1.07 on both datasets). It is
-learnt with the RSSI machinery: -10 log10 r = A - 10 log10 d with n = 1 and one shared source
-strength A = -10 log10 s (oio_slam.factors.rssi_factor on Pose2/Point2), solved by batch LM
-(oio_slam.estimation.lm) after beacons are initialised by multilateration on dead reckoning.
+This module loads them; the range-only SLAM on them is :mod:`oio_slam.app.plaza`.
 """
 
 from __future__ import annotations
 
-import logging
-import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import gtsam
 import numpy as np
 
-from oio_slam.errors import ConfigError, LogError
-from oio_slam.estimation.lm import levenberg_marquardt
-from oio_slam.factors import robust_noise, rssi_factor
-
-logger = logging.getLogger(__name__)
-
-_TEN_OVER_LN10 = 10.0 / math.log(10.0)
+from oio_slam.errors import LogError
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,27 +26,6 @@ class PlazaData:
     td: np.ndarray
     gt: np.ndarray | None
     tl: np.ndarray | None
-
-
-@dataclass(frozen=True, kw_only=True, slots=True)
-class PlazaConfig:
-    """Noise and solver settings. odo_sigmas: Pose2 between (x [m], y [m], theta [rad])."""
-
-    odo_sigmas: tuple[float, float, float] = (0.05, 0.01, 0.02)
-    range_sigma_m: float = 0.5
-    robust_kernel: str = "huber"
-    robust_k: float = 2.0
-    learn_scale: bool = True
-    init_ranges: int = 150
-    max_iterations: int = 100
-
-    def __post_init__(self) -> None:
-        if len(self.odo_sigmas) != 3 or min(self.odo_sigmas) <= 0:
-            raise ConfigError("plaza: odo_sigmas must be three positive sigmas")
-        if not self.range_sigma_m > 0:
-            raise ConfigError("plaza: range_sigma_m must be > 0")
-        if self.init_ranges < 3:
-            raise ConfigError("plaza: init_ranges must be >= 3")
 
 
 def _loadtxt(path: Path, cols: int) -> np.ndarray:
@@ -82,7 +48,9 @@ def load_plaza(name_or_path: str) -> PlazaData:
         try:
             p = Path(gtsam.findExampleDataFile(f"{name_or_path}_.mat"))
         except (RuntimeError, FileNotFoundError) as e:
-            raise LogError(f"no Plaza dataset named {name_or_path!r}; use Plaza1, Plaza2 or a path") from e
+            raise LogError(
+                f"no Plaza dataset named {name_or_path!r}; use Plaza1, Plaza2 or a path"
+            ) from e
     if not p.exists():
         raise LogError(f"{p} does not exist; give Plaza1, Plaza2, a PlazaN_.mat or a PlazaN_DR.txt")
     if p.suffix == ".mat":
@@ -94,9 +62,13 @@ def load_plaza(name_or_path: str) -> PlazaData:
         if missing:
             raise LogError(f"{p} lacks {missing}; is it a Plaza dataset?")
         name = p.name.removesuffix("_.mat")
-        return PlazaData(name, np.asarray(m["DR"], float), np.asarray(m["TD"], float),
-                         np.asarray(m["GT"], float) if "GT" in m else None,
-                         np.asarray(m["TL"], float) if "TL" in m else None)
+        return PlazaData(
+            name,
+            np.asarray(m["DR"], float),
+            np.asarray(m["TD"], float),
+            np.asarray(m["GT"], float) if "GT" in m else None,
+            np.asarray(m["TL"], float) if "TL" in m else None,
+        )
     if p.name.endswith("_DR.txt"):
         stem = p.name.removesuffix("_DR.txt")
         td_path = p.with_name(f"{stem}_TD.txt")
@@ -109,117 +81,3 @@ def load_plaza(name_or_path: str) -> PlazaData:
             gt, tl = full.gt, full.tl
         return PlazaData(stem, dr, td, gt, tl)
     raise LogError(f"{p}: expected a PlazaN_.mat or PlazaN_DR.txt file")
-
-
-def _X(k: int) -> int:
-    return gtsam.symbol("x", k)
-
-
-def _L(b: int) -> int:
-    return gtsam.symbol("l", b)
-
-
-_A_KEY = gtsam.symbol("a", 0)
-
-
-def _multilaterate_2d(xy: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Linear least-squares circle intersection (N, 2) centres, (N,) radii -> (2,)."""
-    M = 2.0 * (xy[1:] - xy[0])
-    b = (np.sum(xy[1:] ** 2, axis=1) - np.sum(xy[0] ** 2)) - (r[1:] ** 2 - r[0] ** 2)
-    sol, *_ = np.linalg.lstsq(M, b, rcond=None)
-    return sol
-
-
-def _align_2d(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid (R, t) minimising |R est + t - gt| (Kabsch, no scale)."""
-    me, mg = est.mean(axis=0), gt.mean(axis=0)
-    H = (est - me).T @ (gt - mg)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, mg - R @ me
-
-
-def run_plaza(name_or_path: str, config: PlazaConfig | None = None) -> dict:
-    """Range-only SLAM on a Plaza dataset. Returns the ARCHITECTURE.md `dataset plaza` keys:
-    dataset, n_poses, n_ranges, landmark_rmse_m, ate_m (both after a 2-D rigid alignment of
-    the trajectory to ground truth; None without ground truth), wall_s; plus range_scale."""
-    cfg = config if config is not None else PlazaConfig()
-    data = load_plaza(name_or_path)
-    t0 = time.perf_counter()
-    dr, td = data.dr, data.td
-    n_poses = len(dr) + 1
-    times = np.concatenate([[dr[0, 0] - 1e-9], dr[:, 0]])
-    pose0 = gtsam.Pose2(*data.gt[0, 1:4]) if data.gt is not None else gtsam.Pose2()
-    odo_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(cfg.odo_sigmas))
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
-    graph.add(gtsam.PriorFactorPose2(_X(0), pose0, gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-3]))))
-    pose = pose0
-    values.insert(_X(0), pose)
-    dead = np.zeros((n_poses, 2))
-    dead[0] = [pose.x(), pose.y()]
-    for k in range(1, n_poses):
-        step = gtsam.Pose2(float(dr[k - 1, 1]), 0.0, float(dr[k - 1, 2]))
-        graph.add(gtsam.BetweenFactorPose2(_X(k - 1), _X(k), step, odo_noise))
-        pose = pose.compose(step)
-        values.insert(_X(k), pose)
-        dead[k] = [pose.x(), pose.y()]
-    # each range goes to the latest pose at or before its time (as GTSAM's Plaza example)
-    good = np.isfinite(td).all(axis=1) & (td[:, 3] > 0)
-    n_dropped = int((~good).sum())
-    if n_dropped:
-        logger.warning("plaza: dropped %d ranges that are NaN or <= 0", n_dropped)
-    td = td[good]
-    k_of = np.clip(np.searchsorted(times, td[:, 0], side="right") - 1, 0, n_poses - 1)
-    beacons = np.unique(td[:, 2]).astype(int)
-    for b in beacons:
-        sel = np.flatnonzero(td[:, 2] == b)[: cfg.init_ranges]
-        if len(sel) < 3:
-            raise LogError(f"plaza: beacon {b} has fewer than 3 ranges; cannot initialise it")
-        values.insert(_L(b), _multilaterate_2d(dead[k_of[sel]], td[sel, 3]))
-        graph.add(gtsam.PriorFactorPoint2(_L(b), values.atPoint2(_L(b)), gtsam.noiseModel.Isotropic.Sigma(2, 100.0)))
-    values.insert(_A_KEY, np.array([0.0]))
-    a_sigma = 10.0 if cfg.learn_scale else 1e-6  # fixed A = 0 means s = 1 (no scale learnt)
-    graph.add(gtsam.PriorFactorVector(_A_KEY, np.array([0.0]), gtsam.noiseModel.Isotropic.Sigma(1, a_sigma)))
-    for (_, _, b, r), k in zip(td, k_of):
-        sigma_db = _TEN_OVER_LN10 * cfg.range_sigma_m / r
-        noise = robust_noise(sigma_db, cfg.robust_kernel, cfg.robust_k)  # type: ignore[arg-type]
-        graph.add(rssi_factor(_X(int(k)), _L(int(b)), _A_KEY, -10.0 * math.log10(r), noise, None, n=1.0))
-    res = levenberg_marquardt(graph, values, max_iterations=cfg.max_iterations)
-    wall = time.perf_counter() - t0
-    est = res.values
-    scale = 10.0 ** (-float(est.atVector(_A_KEY)[0]) / 10.0)
-    out: dict = {
-        "dataset": data.name, "n_poses": int(n_poses), "n_ranges": int(len(td)),
-        "landmark_rmse_m": None, "ate_m": None, "wall_s": float(wall),
-        "range_scale": scale, "lm_iterations": res.iterations,
-    }
-    if data.gt is not None and len(data.gt) == n_poses:
-        xy = np.array([[est.atPose2(_X(k)).x(), est.atPose2(_X(k)).y()] for k in range(n_poses)])
-        R, t = _align_2d(xy, data.gt[:, 1:3])
-        aligned = xy @ R.T + t
-        out["ate_m"] = float(np.sqrt(np.mean(np.sum((aligned - data.gt[:, 1:3]) ** 2, axis=1))))
-        if data.tl is not None:
-            errs = []
-            for bid, x, y in data.tl:
-                if est.exists(_L(int(bid))):
-                    p = R @ est.atPoint2(_L(int(bid))) + t
-                    errs.append(float(np.sum((p - [x, y]) ** 2)))
-            out["landmark_rmse_m"] = float(np.sqrt(np.mean(errs))) if errs else None
-    logger.info("plaza %s: %s", data.name, out)
-    return out
-
-
-def cmd_plaza(name_or_path: str, json_path: str | None = None) -> dict:
-    """`oio-slam dataset plaza PATH [--json OUT]`: run and (optionally) write the JSON.
-    Returns the result dict; LogError/ConfigError propagate for the CLI to report."""
-    import json
-
-    out = run_plaza(name_or_path)
-    if json_path is not None:
-        try:
-            Path(json_path).write_text(json.dumps(out, indent=2) + "\n")
-        except OSError as e:
-            raise LogError(f"cannot write {json_path}: {e}") from e
-    return out

@@ -91,7 +91,7 @@ def test_bad_usage_exits_2():
 
 
 def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
-    from oio_slam.app import replay
+    from oio_slam.app.replay import replay
     from oio_slam.io import TrialLogReader
 
     log = tmp_path / "t.mcap"
@@ -99,7 +99,8 @@ def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
     reader = TrialLogReader(log)
     online = list(reader.banks())
     assert len(online) == s["n_steps"]
-    _, traj, banks = replay(reader, "isam2")
+    res = replay(reader, "isam2")
+    traj, banks = res.trajectory, res.banks
     assert len(banks) == len(online)
     n_landmarks = 0
     for a, b in zip(online, banks):
@@ -122,7 +123,7 @@ def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
 
 
 def test_replay_with_sensor_lag_compensation_reproduces_the_online_run(tmp_path):
-    from oio_slam.app import replay
+    from oio_slam.app.replay import replay
     from oio_slam.io import TrialLogReader
 
     log = tmp_path / "lag.mcap"
@@ -130,7 +131,8 @@ def test_replay_with_sensor_lag_compensation_reproduces_the_online_run(tmp_path)
                   "--log", str(log))
     reader = TrialLogReader(log)
     online = list(reader.banks())
-    _, traj, banks = replay(reader, "isam2")
+    res = replay(reader, "isam2")
+    traj, banks = res.trajectory, res.banks
     assert len(traj) == s["n_steps"] - 2  # the last two actions' poses await their readings
     for a, b in zip(online, banks, strict=True):
         assert [lm.position_m.tolist() for lm in a.landmarks] == [lm.position_m.tolist() for lm in b.landmarks]

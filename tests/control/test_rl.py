@@ -26,7 +26,7 @@ from oio_slam.control.rl import (
     q_learning_update,
     train_tabular,
 )
-from oio_slam.control.train import load_q_table, save_q_table, smooth, train
+from oio_slam.control.train import load_q_table, save_q_table
 from oio_slam.errors import ConfigError, PlumeError
 
 WS = Workspace()
@@ -336,35 +336,6 @@ def test_deployed_policy_reaches_plume(env, start):
     assert env.p_inside[env.grid.state_of(p)] > 0.5
 
 
-def test_train_writes_files_and_reproduces(tmp_path):
-    kw = dict(plume_factory=FlickerPlume, seed=3, episodes=60, steps=40,
-              env_config=EnvConfig(cell_m=0.06, n_samples=10))
-    rep = train(tmp_path / "a", **kw)
-    rep2 = train(tmp_path / "b", **kw)
-    for algo in ALGOS:
-        assert rep.paths[algo].exists()
-        assert rep.returns[algo].shape == (60,)
-        a, b = load_q_table(rep.paths[algo]), load_q_table(rep2.paths[algo])
-        assert np.array_equal(a.q, b.q)
-    assert rep.curves_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert rep.summary_json.exists()
-
-
-def test_train_reports_factory_failure(tmp_path):
-    def bad(seed):
-        raise RuntimeError("no world")
-
-    with pytest.raises(PlumeError):
-        train(tmp_path, plume_factory=bad, seed=0, episodes=1, steps=1)
-
-
-def test_smooth():
-    assert np.allclose(smooth(np.array([1.0, 3.0, 5.0, 7.0]), 2), [1.0, 2.0, 4.0, 6.0])
-
-
-# --- several worlds, the scenario factory, the command line ------------------------------
-
-
 def test_two_worlds_env_and_fast_loop():
     g = small_grid()
     plumes = [FlickerPlume(0, source_m=(0.0, 0.28, 0.1)), FlickerPlume(1, source_m=(0.28, 0, 0.2))]
@@ -379,50 +350,3 @@ def test_two_worlds_env_and_fast_loop():
     q_ref, ret_ref = _reference_train(env2, "expected_sarsa", RlConfig(), 20, 30,
                                       np.random.default_rng(1))
     assert np.array_equal(res.q, q_ref) and np.array_equal(res.returns, ret_ref)
-
-
-def test_scenario_factory_matches_the_simulated_world():
-    from oio_slam.control.train import scenario_plume_factory
-    from oio_slam.sim.world import SimWorld
-
-    factory = scenario_plume_factory()
-    for seed in (0, 3):
-        world = SimWorld(seed=seed)
-        plume = factory(seed)
-        assert np.array_equal(plume.sources_m, world.truth.sources_m)
-        pts = world.arm.true_positions()[1:]
-        # The same plume stream: same concentrations at the same (later) time.
-        t = world.preroll_s + 1.0
-        assert np.array_equal(plume.concentration(t, pts), world.plume.concentration(t, pts))
-
-
-def test_cli_train_runs(tmp_path, capsys):
-    import argparse
-
-    from oio_slam.control.train import add_parser, run
-
-    ap = argparse.ArgumentParser(prog="oio-slam")
-    sub = ap.add_subparsers(dest="cmd")
-    add_parser(sub)
-    args = ap.parse_args(["train", "--out", str(tmp_path), "--episodes", "5", "--steps", "5",
-                          "--worlds", "1", "--seed", "7"])
-    assert run(args) == 0
-    assert (tmp_path / "expected_sarsa.npz").exists()
-    assert (tmp_path / "learning_curves.png").exists()
-    bad = ap.parse_args(["train", "--out", str(tmp_path), "--plume", "no_such_module:f"])
-    assert run(bad) == 1
-    assert "oio-slam train:" in capsys.readouterr().err
-
-
-def test_train_policy_in_memory_matches_saved(tmp_path):
-    from oio_slam.control.train import train_policy
-
-    env_config = EnvConfig(cell_m=0.06, n_samples=10)
-    pol = train_policy(plume_factory=FlickerPlume, seed=5, n_worlds=2, episodes=40, steps=30,
-                       env_config=env_config)
-    assert isinstance(pol, Policy)
-    rep = train(tmp_path, plume_factory=FlickerPlume, seed=5, n_worlds=2, episodes=40, steps=30,
-                env_config=env_config)
-    assert np.array_equal(pol.q, load_q_table(rep.paths["expected_sarsa"]).q)
-    with pytest.raises(ConfigError):
-        train_policy(plume_factory=FlickerPlume, algo="sarsa")

@@ -133,7 +133,7 @@ def test_recover_rewrites_an_indexed_file(tmp_path):
 
 
 def test_recover_cli_function(tmp_path, capsys):
-    from oio_slam.io.commands import cmd_recover
+    from oio_slam.app.logs import recover_log as cmd_recover
 
     p = tmp_path / "cut.mcap"
     _unfinished(p, 20, flush_every=10)

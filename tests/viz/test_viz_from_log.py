@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 
 import numpy as np
@@ -12,7 +11,7 @@ from oio_slam.errors import ConfigError
 from oio_slam.io import TrialLogWriter
 from oio_slam.types import JointState, Landmark, LandmarkBank, Observation, SensorSample
 from oio_slam.viz import TrialViz, VizConfig, log_trial, log_trial_to_rrd
-from oio_slam.viz.commands import add_view_parser, run_view
+from oio_slam.app.view import view
 
 
 def _log(path, rng, n=40, truth=True):
@@ -49,11 +48,8 @@ def test_log_trial_to_rrd_and_view_command(tmp_path, rng, capsys):
     out = tmp_path / "t.rrd"
     assert log_trial_to_rrd(p, out, urdf_meshes=False) == 39
     assert out.stat().st_size > 10_000
-    parser = argparse.ArgumentParser()
-    sub = parser.add_subparsers(dest="command")
-    add_view_parser(sub)
     out2 = tmp_path / "v.rrd"
-    assert run_view(parser.parse_args(["view", str(p), "--rrd", str(out2), "--no-meshes"])) == 0
+    assert view(p, rrd=out2, meshes=False) == 0
     assert out2.stat().st_size > 10_000 and "39 joint states" in capsys.readouterr().out
     with pytest.raises(ConfigError, match="nothing to do"):
-        run_view(parser.parse_args(["view", str(p)]))
+        view(p)

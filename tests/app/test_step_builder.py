@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from oio_slam.control.loop import LoopConfig, StepBuilder
+from oio_slam.app.loop import LoopConfig, StepBuilder
 from oio_slam.errors import ConfigError
 from oio_slam.kinematics import ArmModel
 from oio_slam.types import JointState, Observation

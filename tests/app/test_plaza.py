@@ -6,8 +6,9 @@ import gtsam
 import numpy as np
 import pytest
 
+from oio_slam.app.plaza import PlazaConfig, run_plaza
 from oio_slam.errors import ConfigError, LogError
-from oio_slam.io.plaza import PlazaConfig, load_plaza, run_plaza
+from oio_slam.io.plaza import load_plaza
 
 KEYS = {"dataset", "n_poses", "n_ranges", "landmark_rmse_m", "ate_m", "wall_s"}
 
@@ -18,7 +19,7 @@ def plaza2():
 
 
 def test_plaza2_learns_the_range_scale(plaza2):
-    assert KEYS <= set(plaza2)
+    assert set(plaza2) >= KEYS
     assert plaza2["dataset"] == "Plaza2"
     assert plaza2["n_poses"] == 4091 and plaza2["n_ranges"] == 1816
     assert plaza2["landmark_rmse_m"] < 0.5

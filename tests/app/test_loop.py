@@ -5,14 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from oio_slam.control.loop import LoopConfig, Truth, oracle_time_s, run_trial
+from oio_slam.app.loop import LoopConfig, Truth, oracle_time_s, run_trial
+from oio_slam.app.pipeline import frontend_config
 from oio_slam.control.policy_base import Command, PolicyInput
 from oio_slam.errors import ConfigError
 from oio_slam.frontend import Frontend
 from oio_slam.kinematics import ArmModel, MotionLimits
 from oio_slam.sim.scenario import load_scenario
 from oio_slam.sim.world import SimWorld
-from oio_slam.trial import frontend_config
 
 
 class GoTo:

@@ -1,0 +1,279 @@
+"""Assembly of one trial's stages: range calibration, frontend, estimator and policy.
+
+Every path that runs the stages (simulated trials, hardware runs, replay, the NEES protocol
+and scripts/calibrate_sim.py) builds them here, with :func:`build_pipeline`, so they run the
+same configuration.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from oio_slam.errors import ConfigError
+
+if TYPE_CHECKING:
+    from oio_slam.config import TrialConfig, TrialSpec
+    from oio_slam.control.policy_base import Policy, Workspace
+    from oio_slam.estimation import EstimatorConfig
+    from oio_slam.estimation.estimator_base import Estimator
+    from oio_slam.frontend import Frontend, FrontendConfig
+    from oio_slam.frontend.rssi import LogDistanceModel
+    from oio_slam.kinematics import ArmModel
+    from oio_slam.types import Observation, SensorSample
+
+logger = logging.getLogger(__name__)
+
+#: Policies that steer by an estimator's landmark bank (the others need no estimator).
+ESTIMATOR_POLICIES = ("isam2", "ekf")
+
+#: Estimator for init_max_sigma_m: loose, because the landmark covariances are honest.
+INIT_MAX_SIGMA_M = 0.50
+
+
+# ---- range calibration ----------------------------------------------------------------------
+def range_calibration_name(
+    kind: str, scenario: str | None = None, path: str | Path | None = None
+) -> str | None:
+    """Which range calibration a trial uses: ``path`` when given, else the packaged
+    ``<scenario>_<kind>.toml`` when the scenario has its own, else ``<kind>.toml`` (None: none
+    is packaged)."""
+    if path is not None:
+        return str(path)
+    base = resources.files("oio_slam") / "data" / "calibration"
+    name = Path(scenario).stem if scenario else "default"
+    for fname in (f"{name}_{kind}.toml", f"{kind}.toml"):
+        if (base / fname).is_file():
+            return f"oio_slam/data/calibration/{fname}"
+    return None
+
+
+def load_calibration(
+    kind: str, scenario: str | None = None, *, path: str | Path | None = None
+) -> LogDistanceModel:
+    """The range model (log-distance RSSI) for this sensor kind.
+
+    path: a calibration TOML (``[log_distance_fit]``, as written by scripts/calibrate_sim.py
+    or ``oio-slam calibrate``). Without it, the model calibrated on the simulator:
+    oio_slam/data/calibration/<scenario>_<kind>.toml when the scenario has its own, else
+    <kind>.toml. Raises ConfigError for a missing or malformed file.
+    """
+    from oio_slam.frontend.rssi import LogDistanceFit, LogDistanceModel
+
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as e:
+            raise ConfigError(
+                f"range calibration {p}: cannot read it ({e.strerror}); give a "
+                "calibration TOML written by `oio-slam calibrate`"
+            ) from e
+        try:
+            return LogDistanceFit.from_toml(text).to_model()
+        except ConfigError as e:
+            raise ConfigError(f"range calibration {p}: {e}") from e
+    name = range_calibration_name(kind, scenario)
+    if name is not None:
+        ref = resources.files("oio_slam") / "data" / "calibration" / Path(name).name
+        return LogDistanceFit.from_toml(ref.read_text()).to_model()
+    logger.warning("no calibration for %s: using the default range model", kind)
+    return LogDistanceModel()
+
+
+# ---- the stages' configurations ---------------------------------------------------------------
+def frontend_config(
+    kind: str, scenario: str | None = None, *, range_model: LogDistanceModel | None = None
+) -> FrontendConfig:
+    """Simulation frontend: warm-up done (the paper starts after it), per-unit clean-air
+    baseline from the first samples (the trial starts off-plume), calibrated range model
+    (range_model, else :func:`load_calibration` for the kind and scenario)."""
+    from oio_slam.frontend import FrontendConfig, MoxBaselineConfig
+
+    model = range_model if range_model is not None else load_calibration(kind, scenario)
+    return FrontendConfig.for_simulation(
+        kind, mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10), rssi=model
+    )
+
+
+def estimator_config(arm_model: ArmModel, range_model: LogDistanceModel) -> EstimatorConfig:
+    """The estimator for this arm and range model. The SO-101's encoders are absolute, so FK of
+    each reading is also a pose prior; its sigmas cover the encoder bias after a 60 s trial
+    (base 1.1 deg at the paper's drift: about 7 mm at 0.35 m), with margin. The readings'
+    calibrated correlation time, near-field radius and detection level go with the range model:
+    landmark covariances count correlated readings once, readings on the source carry bounded
+    information, and non-detections are one-sided (see EstimatorConfig). The init gate is
+    loose (0.5 m) because those covariances are honest; the seeker approaches only below its
+    own approach_sigma_m. iSAM2 steps with dogleg (see EstimatorConfig.optimizer)."""
+    from oio_slam.estimation import EstimatorConfig
+
+    return EstimatorConfig(
+        ee_T_sensor=arm_model.ee_T_sensor,
+        path_loss_n=range_model.n,
+        rssi_sigma_db=range_model.sigma_db,
+        rssi_correlation_readings=range_model.correlation_readings,
+        init_max_sigma_m=INIT_MAX_SIGMA_M,
+        near_field_m=range_model.near_field_m,
+        rssi_censor_db=range_model.censor_db,
+        optimizer="dogleg",
+        fk_prior_trans_sigma_m=0.01,
+        fk_prior_rot_sigma_rad=0.02,
+    )
+
+
+def workspace_for(arm_model: ArmModel) -> Workspace:
+    """The policies' workspace: azimuths inside the facing joint's range."""
+    from oio_slam.control.policy_base import Workspace
+
+    j = arm_model.facing_joint if arm_model.facing_joint is not None else 0
+    # SO-101: the tool's azimuth is -shoulder_pan; keep the workspace inside the pan range
+    lim = float(min(abs(arm_model.lower_rad[j]), abs(arm_model.upper_rad[j])))
+    return Workspace(azimuth_min_rad=-lim, azimuth_max_rad=lim)
+
+
+def policy_config_class(algo: str) -> type | None:
+    """The config dataclass of a policy (None: rl, whose table is trained or loaded)."""
+    if algo in ESTIMATOR_POLICIES:
+        from oio_slam.control.seeker import SeekerConfig
+
+        return SeekerConfig
+    if algo == "gradient":
+        from oio_slam.control.gradient import GradientConfig
+
+        return GradientConfig
+    if algo == "beliefmap":
+        from oio_slam.control.beliefmap import BeliefMapConfig
+
+        return BeliefMapConfig
+    return None
+
+
+def _apply(obj: Any, table: Mapping[str, Any] | None, where: str) -> Any:
+    if not table:
+        return obj
+    from oio_slam.config import override
+
+    return override(obj, table, where)
+
+
+def make_policy(
+    spec: TrialSpec,
+    arm_model: ArmModel,
+    range_model: LogDistanceModel,
+    *,
+    overrides: Mapping[str, Any] | None = None,
+) -> Policy:
+    """The policy of spec.algo, with the range model where it scores information (the seeker)
+    and ``overrides`` (a [policy] table) applied to its config."""
+    algo = spec.algo
+    ws = workspace_for(arm_model)
+    if algo in ESTIMATOR_POLICIES:
+        from oio_slam.control.seeker import LandmarkSeeker, SeekerConfig
+
+        cfg = SeekerConfig(path_loss_n=range_model.n, rssi_sigma_db=range_model.sigma_db)
+        return LandmarkSeeker(algo, _apply(cfg, overrides, "policy"), ws)
+    if algo == "gradient":
+        from oio_slam.control.gradient import GradientConfig, GradientPolicy
+
+        return GradientPolicy(_apply(GradientConfig(), overrides, "policy"), workspace=ws)
+    if algo == "beliefmap":
+        from oio_slam.control.beliefmap import BeliefMapConfig, BeliefMapPolicy
+
+        return BeliefMapPolicy(_apply(BeliefMapConfig(), overrides, "policy"), workspace=ws)
+    if overrides:
+        raise ConfigError(
+            f"[policy] keys {sorted(overrides)}: --algo rl has no policy config "
+            "(train the table with `oio-slam train`)"
+        )
+    from oio_slam.control.train import load_rl_policy
+
+    if spec.rl_model is not None:
+        return load_rl_policy(spec.rl_model, workspace=ws)
+    return _trained_rl_policy(spec.scenario or "default", spec.sensor, ws)
+
+
+_RL_CACHE: dict = {}
+
+
+def _trained_rl_policy(scenario: str, sensor: str, ws: Workspace) -> Policy:
+    """Expected SARSA trained in memory on the scenario's plumes (training worlds are seeds
+    100000+, away from the benchmark's trial seeds), once per process and scenario/sensor."""
+    from oio_slam.app.train import scenario_plume_factory
+    from oio_slam.control.train import train_policy
+    from oio_slam.sim.scenario import load_scenario
+
+    key = (scenario, sensor)
+    if key not in _RL_CACHE:
+        factory = scenario_plume_factory(load_scenario(scenario).with_sensor(sensor))
+        logger.info(
+            "--algo rl without --rl-model: training Expected SARSA on the %s scenario "
+            "first (a few seconds)",
+            scenario,
+        )
+        _RL_CACHE[key] = train_policy(plume_factory=factory, workspace=ws)
+    return copy.deepcopy(_RL_CACHE[key])
+
+
+# ---- the pipeline ------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Pipeline:
+    """One trial's stages. observe(samples) is the frontend per sensing action: every sample
+    of the action fed, then flushed, so each action's observations are complete."""
+
+    frontend: Frontend
+    estimator: Estimator | None
+    policy: Policy | None
+    range_model: LogDistanceModel
+    range_calibration: str | None
+
+    def observe(self, samples: list[SensorSample]) -> list[Observation]:
+        """The observations of one sensing action's raw samples."""
+        return self.frontend.feed_many(samples) + self.frontend.flush()
+
+
+def build_pipeline(
+    config: TrialConfig,
+    arm_model: ArmModel,
+    *,
+    estimator: str | None = None,
+    with_policy: bool = True,
+    range_model: LogDistanceModel | None = None,
+) -> Pipeline:
+    """Frontend, estimator and policy of a trial.
+
+    estimator: which estimator to build (isam2, batch, ekf); default the one the policy
+    steers by (none for the policies without one). with_policy=False builds no policy
+    (replay). range_model: use this model instead of the configured calibration (what
+    scripts/calibrate_sim.py does: it fits the model). The config's [frontend], [estimator]
+    and [policy] tables are applied over the configuration trials run.
+    """
+    from oio_slam.estimation import make_estimator
+    from oio_slam.frontend import Frontend
+
+    spec = config.trial
+    if range_model is None:
+        model = load_calibration(spec.sensor, spec.scenario, path=spec.range_calibration)
+        calib = range_calibration_name(spec.sensor, spec.scenario, spec.range_calibration)
+    else:
+        model, calib = range_model, None
+    fe_cfg = _apply(
+        frontend_config(spec.sensor, spec.scenario, range_model=model), config.frontend, "frontend"
+    )
+    name = (
+        estimator
+        if estimator is not None
+        else (spec.algo if spec.algo in ESTIMATOR_POLICIES else None)
+    )
+    est = None
+    if name is not None:
+        est_cfg = _apply(estimator_config(arm_model, fe_cfg.rssi), config.estimator, "estimator")
+        est = make_estimator(name, est_cfg)
+    policy = None
+    if with_policy:
+        policy = make_policy(spec, arm_model, fe_cfg.rssi, overrides=config.policy)
+    return Pipeline(Frontend(fe_cfg), est, policy, fe_cfg.rssi, calib)

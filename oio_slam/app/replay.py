@@ -1,0 +1,368 @@
+"""``oio-slam replay``: the logged raw data through the same frontend and a fresh estimator.
+
+The stages come from :func:`oio_slam.app.pipeline.build_pipeline` with the log's trial
+configuration (sensor, scenario, sensor lag, range calibration), so a replay with the online
+estimator reproduces the online estimates exactly. The chosen estimator's own results are
+what the outputs show: its landmarks (JSON), its fingertip trajectory (TUM) and its banks
+(rerun).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from oio_slam.errors import ConfigError, LogError, OioSlamError
+
+logger = logging.getLogger(__name__)
+
+ESTIMATORS = ("isam2", "batch", "ekf")
+
+
+@dataclass(frozen=True, slots=True)
+class ReplayResult:
+    """What a replay computed. trajectory: (t_s, world_T_ee) per step, the chosen estimator's
+    pose estimates (iSAM2: each pose as estimated when it was added; batch: the whole-trial
+    solution; EKF: the forward kinematics it conditions on, as it estimates no pose).
+    banks: the bank after every logged step (batch: only the final one). n_dropped: joint
+    states dropped (NaN or the wrong number of joints)."""
+
+    estimator: Any
+    trajectory: list[tuple[float, Any]]
+    banks: list[Any]
+    n_dropped: int = 0
+    steps: list[tuple[Any, list, tuple]] = field(default_factory=list)
+
+
+def replay_steps(reader, n_joints: int | None = None) -> tuple[list[tuple[Any, list]], int]:
+    """Group a log's raw records into the loop's steps: (JointState, [SensorSample, ...]).
+
+    The loop logs each step's joint state first, then the sensor samples it consumed. A joint
+    state with NaN values or a vector of the wrong length (n_joints) is dropped and counted,
+    like an undecodable record; its samples join the previous step. Returns (steps, dropped).
+    """
+    from oio_slam.types import JointState, SensorSample
+
+    steps: list[tuple[JointState, list[SensorSample]]] = []
+    dropped = 0
+    for entry in reader.records():
+        rec = entry.value
+        if isinstance(rec, JointState):
+            q = np.asarray(rec.q_rad, dtype=float)
+            if (
+                (n_joints is not None and q.shape != (n_joints,))
+                or not np.all(np.isfinite(q))
+                or not math.isfinite(rec.t_s)
+            ):
+                dropped += 1
+                logger.debug("joint state at t=%s dropped: %s", rec.t_s, q)
+                continue
+            steps.append((rec, []))
+        elif isinstance(rec, SensorSample) and steps:
+            steps[-1][1].append(rec)
+    if dropped:
+        logger.warning("%s: dropped %d joint states (NaN or wrong length)", reader.path, dropped)
+    return steps, dropped
+
+
+def log_trial_config(
+    reader, *, range_calibration: str | None = None, estimator: str = "isam2", stages=None
+):
+    """The TrialConfig a log was recorded with (sensor, scenario, lag, calibration), for the
+    pipeline that replays it. range_calibration overrides the log's; stages (a TrialConfig)
+    gives the [frontend] and [estimator] tables."""
+    from oio_slam.config import TrialConfig, TrialSpec
+
+    cfg = reader.config or {}
+    calib = range_calibration if range_calibration is not None else cfg.get("range_calibration")
+    spec = TrialSpec(
+        algo=estimator if estimator != "batch" else "isam2",
+        sensor=cfg.get("sensor", "mox"),
+        scenario=cfg.get("scenario"),
+        sensor_lag_steps=int(cfg.get("sensor_lag_steps", 0)),
+        range_calibration=calib,
+    )
+    if stages is None:
+        return TrialConfig(trial=spec)
+    return TrialConfig(trial=spec, frontend=stages.frontend, estimator=stages.estimator)
+
+
+def _pose_estimate(est, k: int):
+    """The estimator's current pose estimate of step k, or None when it has none."""
+    from oio_slam.estimation.isam2 import X
+
+    values = est.estimate() if hasattr(est, "estimate") else None
+    if values is not None and values.exists(X(k)):
+        return values.atPose3(X(k))
+    return None
+
+
+def replay(
+    reader,
+    estimator_name: str,
+    *,
+    range_calibration: str | None = None,
+    stages=None,
+    on_step: Callable[..., None] | None = None,
+) -> ReplayResult:
+    """Run the logged raw data through the pipeline with a fresh estimator (isam2, batch or
+    ekf). stages: a TrialConfig whose [frontend] / [estimator] tables apply. on_step(k, js,
+    samples, obs) is called after each step."""
+    from oio_slam.app.loop import StepBuilder
+    from oio_slam.app.pipeline import build_pipeline
+    from oio_slam.estimation.isam2 import X
+    from oio_slam.kinematics import ArmModel
+
+    if estimator_name not in ESTIMATORS:
+        raise LogError(f"unknown estimator {estimator_name!r}; choose {', '.join(ESTIMATORS)}")
+    arm_model = ArmModel.default()
+    config = log_trial_config(reader, range_calibration=range_calibration, stages=stages)
+    pipe = build_pipeline(config, arm_model, estimator=estimator_name, with_policy=False)
+    est = pipe.estimator
+    steps, dropped = replay_steps(reader, arm_model.n_joints)
+    if not steps:
+        raise LogError(f"{reader.path} holds no joint states: nothing to replay")
+    builder = StepBuilder(arm_model, config.trial.sensor_lag_steps)
+    traj: list[tuple[float, Any]] = []
+    banks = []
+    added: list[tuple[int, float, Any]] = []
+    for k, (js, samples) in enumerate(steps):
+        obs = tuple(pipe.observe(samples))
+        step = builder.add(js, obs)
+        if step is not None:
+            est.add_step(step)
+            added.append((step.k, step.t_s, step.world_T_ee))
+            if estimator_name == "isam2":
+                pose = _pose_estimate(est, step.k)
+                traj.append((step.t_s, pose if pose is not None else step.world_T_ee))
+        if estimator_name != "batch":
+            banks.append(est.bank())
+        if on_step is not None:
+            on_step(k, js, samples, obs)
+    if estimator_name == "batch":
+        banks.append(est.bank())
+        values = est.result.values if est.result is not None else None
+        traj = [
+            (t, values.atPose3(X(k)) if values is not None and values.exists(X(k)) else pose)
+            for k, t, pose in added
+        ]
+    elif estimator_name == "ekf":
+        traj = [(t, pose) for _, t, pose in added]
+    return ReplayResult(est, traj, banks, dropped, [(js, s, ()) for js, s in steps])
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReplayOptions:
+    """One replay's choices and outputs (all optional)."""
+
+    estimator: str = "isam2"
+    range_calibration: str | None = None
+    tum: Path | None = None
+    rrd: Path | None = None
+    #: a TrialConfig whose [frontend] / [estimator] tables apply
+    stages: Any = None
+
+
+def truth_tum_path(tum: Path) -> Path:
+    """Where the ground-truth trajectory goes beside a TUM file: PATH.truth.tum."""
+    return tum.with_name(tum.stem + ".truth" + (tum.suffix or ".tum"))
+
+
+def _write_tum(tum: Path, reader, result: ReplayResult) -> Path | None:
+    """The estimator's trajectory at tum and, when the log holds it, the true one beside it
+    (returned)."""
+    from oio_slam.app.recorder import TRUTH_TUM_ATTACHMENT
+    from oio_slam.io.tum import write_tum
+
+    traj = result.trajectory
+    write_tum(tum, np.array([t for t, _ in traj]), [p for _, p in traj])
+    truth = reader.attachments.get(TRUTH_TUM_ATTACHMENT)
+    if truth is None:
+        return None
+    path = truth_tum_path(tum)
+    path.write_bytes(truth)
+    return path
+
+
+def _draw(rrd: Path, reader, result: ReplayResult, estimator: str) -> None:
+    """A rerun recording of the replay: the logged arm and signals, the estimator's banks."""
+    from oio_slam.kinematics import ArmModel
+    from oio_slam.viz import TrialViz, VizConfig
+
+    arm = ArmModel.default()
+    with TrialViz(VizConfig(rrd_path=str(rrd), app_id=f"oio_slam_replay_{estimator}")) as viz:
+        viz.log_arm(arm.urdf_path, joint_names=arm.joint_names)
+        if reader.has_truth:
+            viz.log_truth(reader.truth.sources_m)
+        n = len(result.steps)
+        for k, (js, samples, _) in enumerate(result.steps):
+            viz.log_step(k, js.t_s, js.q_rad, arm.positions(js.q_rad))
+            for s in samples:
+                viz.log_sample(s)
+            if len(result.banks) == n:
+                viz.log_bank(result.banks[k], k)
+        if result.banks and len(result.banks) != n:
+            viz.log_bank(result.banks[-1], n - 1)
+        viz.flush()
+
+
+def replay_log(log: Path, options: ReplayOptions) -> dict:
+    """Replay one log; the replay JSON object (estimator, landmarks, landmark_error_m,
+    n_poses, wall_s, and diagnostics). Writes options.tum / options.rrd when given."""
+    from oio_slam.io import TrialLogReader
+
+    t0 = time.perf_counter()
+    reader = TrialLogReader(log)
+    if reader.status is not None and getattr(reader.status, "truncated", False):
+        logger.warning("%s is truncated; replaying what could be read", log)
+    res = replay(
+        reader,
+        options.estimator,
+        range_calibration=options.range_calibration,
+        stages=options.stages,
+    )
+    bank = res.banks[-1] if res.banks else res.estimator.bank()
+    out: dict[str, Any] = {
+        "estimator": options.estimator,
+        "landmarks": [
+            {
+                "position_m": [float(x) for x in lm.position_m],
+                "sigma_m": float(lm.sigma_m),
+                "rank": int(lm.rank),
+            }
+            for lm in bank.landmarks
+        ],
+        "landmark_error_m": None,
+        "n_poses": len(res.trajectory),
+        "wall_s": 0.0,
+    }
+    best = bank.best()
+    if reader.has_truth and best is not None:
+        out["landmark_error_m"] = float(np.linalg.norm(best.position_m - reader.truth.sources_m[0]))
+    online = list(reader.banks())
+    if online and online[-1].best() is not None and best is not None:
+        out["online_best_position_m"] = [float(x) for x in online[-1].best().position_m]
+        out["difference_from_online_m"] = float(
+            np.linalg.norm(best.position_m - online[-1].best().position_m)
+        )
+    if res.n_dropped:
+        out["dropped_joint_states"] = res.n_dropped
+    if options.tum is not None:
+        _write_tum(options.tum, reader, res)
+    if options.rrd is not None:
+        _draw(options.rrd, reader, res, options.estimator)
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def describe(log: Path, out: dict) -> str:
+    """A few lines saying what a replay found."""
+    lines = [
+        f"replay {log} with {out['estimator']}: {out['n_poses']} poses, "
+        f"{len(out['landmarks'])} landmarks"
+    ]
+    if out["landmarks"]:
+        b = out["landmarks"][0]
+        err = out["landmark_error_m"]
+        lines.append(
+            f"  best landmark at {np.round(b['position_m'], 3).tolist()} m, "
+            f"sigma {b['sigma_m']:.3f} m"
+            + ("" if err is None else f", error {err:.3f} m")
+        )
+    if "difference_from_online_m" in out:
+        lines.append(
+            f"  differs from the online estimate by {out['difference_from_online_m']:.4f} m"
+        )
+    return "\n".join(lines)
+
+
+def replay_many(
+    logs: Sequence[Path], options: ReplayOptions, out_dir: Path
+) -> tuple[list[dict], list[str]]:
+    """Replay several logs: one JSON per log in out_dir (<log stem>.json) and a table
+    (replay.md). An unreadable log is reported (one line) and skipped. Returns (results,
+    problems)."""
+    import json
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results, problems = [], []
+    rows = ["| log | poses | landmarks | best sigma (m) | error (m) |", "|---|---|---|---|---|"]
+    for log in logs:
+        try:
+            r = replay_log(log, options)
+        except OioSlamError as e:
+            problems.append(f"{log}: {e}")
+            logger.warning("skipped %s: %s", log, e)
+            continue
+        r = {"log": str(log), **r}
+        (out_dir / f"{Path(log).stem}.json").write_text(
+            json.dumps(r, indent=2, allow_nan=False) + "\n"
+        )
+        results.append(r)
+        lm = r["landmarks"][0] if r["landmarks"] else None
+        err = r["landmark_error_m"]
+        rows.append(
+            f"| {log} | {r['n_poses']} | {len(r['landmarks'])} | "
+            f"{'-' if lm is None else format(lm['sigma_m'], '.3f')} | "
+            f"{'-' if err is None else format(err, '.3f')} |"
+        )
+    for p in problems:
+        rows.append(f"| {p.split(': ', 1)[0]} | unreadable: {p.split(': ', 1)[-1]} | | | |")
+    (out_dir / "replay.md").write_text("\n".join(rows) + "\n")
+    return results, problems
+
+
+def replay_command(
+    logs: Sequence[Path],
+    options: ReplayOptions,
+    *,
+    json_path: Path | None = None,
+    out_dir: Path | None = None,
+    config: Path | None = None,
+) -> int:
+    """`oio-slam replay LOG...`: one log (its JSON to json_path), or several with out_dir.
+
+    config: a trial TOML: its [frontend] and [estimator] tables apply, and its
+    range_calibration when options has none.
+    Returns 0, or 1 when some logs of several could not be read (each reported in one line).
+    """
+    from oio_slam.app.run import prepare_outputs, write_json
+
+    if config is not None:
+        from dataclasses import replace
+
+        from oio_slam.config import load_trial_config
+
+        stages = load_trial_config(config)
+        calib = options.range_calibration or stages.trial.range_calibration
+        options = replace(options, range_calibration=calib, stages=stages)
+    if len(logs) > 1 and out_dir is None:
+        raise ConfigError("several logs need --out DIR (one JSON per log); --json is for one log")
+    if len(logs) > 1 and (options.tum is not None or options.rrd is not None):
+        raise ConfigError("--tum and --rrd take one log; replay the logs one at a time")
+    files = [p for p in (json_path, options.tum, options.rrd) if p is not None and str(p) != "-"]
+    if options.tum is not None:
+        files.append(truth_tum_path(options.tum))
+    prepare_outputs(files)
+    if out_dir is not None:
+        results, problems = replay_many(logs, options, out_dir)
+        for p in problems:
+            print(f"oio-slam replay: skipped {p}", file=sys.stderr)
+        for r in results:
+            print(describe(Path(r["log"]), r))
+        print(f"wrote {len(results)} replays to {out_dir} (table: {out_dir / 'replay.md'})")
+        if json_path is not None:
+            write_json({"replays": results, "skipped": problems}, json_path)
+        return 1 if problems else 0
+    out = replay_log(logs[0], options)
+    print(describe(logs[0], out), file=sys.stderr if str(json_path) == "-" else sys.stdout)
+    write_json(out, json_path)
+    return 0

@@ -1,0 +1,302 @@
+"""``oio-slam run``: one trial on the simulator or on hardware, recorded and summarised."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from oio_slam.config import TrialConfig
+from oio_slam.errors import ConfigError
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Outputs:
+    """Where a run writes. json: the summary ('-' for stdout); log: the MCAP trial log; rrd:
+    the rerun recording; live: rerun viewer mode (none, spawn, connect, serve) and its url."""
+
+    json: Path | None = None
+    log: Path | None = None
+    rrd: Path | None = None
+    live: str = "none"
+    url: str | None = None
+
+    def files(self) -> list[Path]:
+        return [p for p in (self.json, self.log, self.rrd) if p is not None and str(p) != "-"]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Hardware:
+    """A real rig: arm and sensor-board URLs, and the LeRobot arm calibration."""
+
+    arm: str | None
+    nose: str | None
+    calibration: Path | None = None
+
+    def __post_init__(self) -> None:
+        if not (self.arm and self.nose):
+            raise ConfigError("hardware runs need both --arm URL and --nose URL")
+
+
+def prepare_outputs(paths: Iterable[Path]) -> None:
+    """One rule for every output file, checked before any work: its folder is created when
+    missing; a path that is a folder, or a folder that cannot be created or written, is a
+    ConfigError naming it."""
+    for p in paths:
+        if p.is_dir():
+            raise ConfigError(f"output {p} is a folder: give a file path")
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise ConfigError(f"cannot create the folder of output {p}: {e.strerror}") from e
+        if not os.access(p.parent, os.W_OK):
+            raise ConfigError(f"cannot write output {p}: {p.parent} is not writable")
+
+
+def write_json(obj: dict, dest: Path | None) -> None:
+    """obj as JSON at dest ('-': stdout; None: nowhere)."""
+    if dest is None:
+        return
+    text = json.dumps(obj, indent=2, allow_nan=False)
+    if str(dest) == "-":
+        sys.stdout.write(text + "\n")
+    else:
+        dest.write_text(text + "\n")
+
+
+def _progress_bar(total_s: float, desc: str):
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=round(total_s, 1),
+        desc=desc,
+        unit="sim s",
+        disable=None,
+        leave=False,
+        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s [{elapsed}]",
+    )
+
+    def update(t_s: float) -> None:
+        bar.n = min(round(t_s, 1), bar.total)
+        bar.refresh()
+
+    return bar, update
+
+
+def format_summary(s: dict) -> str:
+    """The summary as a few lines for a terminal."""
+
+    def f(v, unit="", spec=".2f"):
+        return "-" if v is None else f"{v:{spec}}{unit}"
+
+    if not s.get("declared"):
+        declaration = "no declaration"
+    else:
+        declaration = (
+            f"{'SUCCESS' if s['declared_success'] else 'WRONG'} at "
+            f"{f(s['declared_s'], ' s', '.1f')}, error {f(s['declared_error_m'], ' m', '.3f')}, "
+            f"sigma {f(s['declared_sigma_m'], ' m', '.3f')}"
+        )
+    limit = f(s["time_limit_s"], " s", ".0f")
+    return "\n".join(
+        [
+            f"oio-slam run: {s['algo']} / {s['sensor']} / seed {s['seed']}",
+            f"  ended              {s.get('reason', '')}",
+            f"  first pass         {f(s['time_to_localize_s'], ' s', '.1f')}   "
+            f"(oracle {f(s['oracle_time_s'], ' s', '.1f')}, limit {limit})",
+            f"  declaration        {declaration}",
+            f"  final distance     {f(s['final_distance_m'], ' m', '.3f')}   "
+            f"(success radius {f(s['success_radius_m'], ' m')})",
+            f"  best landmark      error {f(s['landmark_error_m'], ' m', '.3f')}, "
+            f"sigma {f(s['landmark_sigma_m'], ' m', '.3f')}",
+            f"  steps              {s['n_steps']} in {s['wall_s']:.2f} s wall",
+        ]
+    )
+
+
+def _check_scenario(config: TrialConfig) -> None:
+    scenario = config.trial.scenario
+    if scenario is None or Path(scenario).is_file():
+        return
+    from oio_slam.sim.scenario import builtin_scenarios
+
+    if scenario not in builtin_scenarios():
+        raise ConfigError(
+            f"scenario {scenario} not found: give a TOML path or one of {builtin_scenarios()}"
+        )
+
+
+def _viz_config(outputs: Outputs):
+    if outputs.rrd is None and outputs.live == "none":
+        return None
+    from oio_slam.viz import VizConfig
+
+    return VizConfig(
+        rrd_path=None if outputs.rrd is None else str(outputs.rrd),
+        live=outputs.live,
+        url=outputs.url,
+        app_id="oio_slam_run",
+    )
+
+
+def run(config: TrialConfig, outputs: Outputs, hardware: Hardware | None = None) -> dict:
+    """Run one trial (simulated, or on hardware), record it, print and write its summary.
+
+    Outputs are checked before the trial starts. A world error (e.g. a plume returning NaN,
+    at pre-roll or mid-trial) is raised after the partial log is closed.
+    """
+    from oio_slam.app.pipeline import range_calibration_name
+
+    _check_scenario(config)
+    prepare_outputs(outputs.files())
+    spec = config.trial
+    calib = range_calibration_name(spec.sensor, spec.scenario, spec.range_calibration)
+    viz_cfg = _viz_config(outputs)
+    if hardware is not None:
+        summary = run_hardware(config, hardware, outputs, viz_cfg, calib)
+    else:
+        summary = run_simulated(config, outputs, viz_cfg, calib)
+    out = sys.stderr if str(outputs.json) == "-" else sys.stdout
+    print(format_summary(summary), file=out)
+    write_json(summary, outputs.json)
+    return summary
+
+
+def run_simulated(config: TrialConfig, outputs: Outputs, viz_cfg, calib: str | None) -> dict:
+    from oio_slam.app.recorder import TrialRecorder
+    from oio_slam.app.trial import sim_trial, trial_scenario
+    from oio_slam.kinematics import ArmModel
+
+    spec = config.trial
+    recorder = TrialRecorder(
+        log_path=outputs.log,
+        viz_config=viz_cfg,
+        spec=spec,
+        arm_model=ArmModel.default(),
+        metadata={"range_calibration": calib},
+    )
+    limit = (
+        trial_scenario(spec).protocol.time_limit_s
+        if spec.time_limit_s is None
+        else spec.time_limit_s
+    )
+    bar, update = _progress_bar(limit, f"{spec.algo}/{spec.sensor} seed {spec.seed}")
+    summary = None
+    try:
+        summary = sim_trial(
+            config, on_step=recorder.on_step, on_world=recorder.on_world, progress=update
+        ).to_dict()
+    except Exception as e:
+        bar.close()
+        recorder.finish({"aborted": True, "reason": f"{type(e).__name__}: {e}"})
+        raise
+    bar.close()
+    recorder.finish(summary)
+    return summary
+
+
+class WallClock:
+    """Real time since construction (the Clock protocol for hardware runs)."""
+
+    def __init__(self) -> None:
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def sleep_until(self, t_s: float) -> None:
+        dt = t_s - self.now()
+        if dt > 0:
+            time.sleep(dt)
+
+
+def run_hardware(
+    config: TrialConfig, hardware: Hardware, outputs: Outputs, viz_cfg, calib: str | None
+) -> dict:
+    """The same loop on a real arm and sensor board, with the same pipeline as a simulated
+    trial. Scored when the source position is given (TrialSpec.source_at), from forward
+    kinematics of the encoders; otherwise the trial ends when the policy declares the source
+    found or at the time limit, unscored."""
+    from oio_slam.app.loop import LoopConfig, Truth, run_trial
+    from oio_slam.app.pipeline import build_pipeline
+    from oio_slam.app.recorder import TrialRecorder
+    from oio_slam.app.trial import trial_summary
+    from oio_slam.config import override
+    from oio_slam.hardware.factory import open_arm, open_nose
+    from oio_slam.kinematics import ArmModel
+
+    spec = config.trial
+    arm_model = ArmModel.default()
+    clock = WallClock()
+    recorder = TrialRecorder(
+        log_path=outputs.log,
+        viz_config=viz_cfg,
+        spec=spec,
+        arm_model=arm_model,
+        metadata={"range_calibration": calib},
+    )
+    w = recorder.writer
+
+    def on_raw(t_host_s: float, data: bytes) -> None:
+        if w is not None:
+            w.write_raw("board", data, t_s=t_host_s)
+
+    pipe = build_pipeline(config, arm_model)
+    limit = spec.time_limit_s or LoopConfig().time_limit_s
+    radius = spec.success_radius_m or LoopConfig().success_radius_m
+    loop_cfg = LoopConfig(
+        time_limit_s=limit, success_radius_m=radius, sensor_lag_steps=spec.sensor_lag_steps
+    )
+    if config.loop:
+        loop_cfg = override(loop_cfg, config.loop, "loop")
+    arm = open_arm(hardware.arm, calibration=hardware.calibration, clock=clock.now)
+    nose = None
+    summary = None
+    try:
+        nose = open_nose(hardware.nose, clock=clock.now, on_raw=on_raw)
+        truth = None
+        if spec.source_at is not None:
+            source = np.asarray(spec.source_at, dtype=float)
+            truth = Truth(source, lambda: arm_model.positions(arm.read().q_rad)[1:])
+        outcome = run_trial(
+            arm=arm,
+            nose=nose,
+            clock=clock,
+            arm_model=arm_model,
+            observe=pipe.observe,
+            policy=pipe.policy,
+            estimator=pipe.estimator,
+            config=loop_cfg,
+            rng=np.random.default_rng(spec.seed),
+            truth=truth,
+            on_step=recorder.on_step,
+        )
+        extra = {
+            "frontend_dropped": int(pipe.frontend.stats.dropped),
+            "ik_unreached": int(outcome.counters.get("ik_unreached", 0)),
+            "source_m": None if spec.source_at is None else [float(x) for x in spec.source_at],
+            "range_calibration": pipe.range_calibration,
+        }
+        summary = trial_summary(
+            spec,
+            outcome,
+            time_limit_s=loop_cfg.time_limit_s,
+            success_radius_m=loop_cfg.success_radius_m,
+            oracle_s=None,
+            extra=extra,
+        ).to_dict()
+    finally:
+        if nose is not None:
+            nose.close()
+        arm.close()
+        recorder.finish(summary or {"aborted": True})
+    return summary
