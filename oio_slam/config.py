@@ -343,6 +343,9 @@ def _check_sections(cfg: TrialConfig, where: str) -> None:
     if cfg.estimator:
         override(EstimatorConfig(), cfg.estimator, f"{where} [estimator]")
     if cfg.loop:
+        in_trial = sorted(set(cfg.loop) & {"time_limit_s", "success_radius_m", "sensor_lag_steps"})
+        if in_trial:
+            raise ConfigError(f"{where} [loop]: set {', '.join(in_trial)} in [trial]")
         override(LoopConfig(), cfg.loop, f"{where} [loop]")
     if cfg.policy:
         cls = policy_config_class(cfg.trial.algo)

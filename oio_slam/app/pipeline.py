@@ -199,6 +199,10 @@ def make_policy(
 
 _RL_CACHE: dict = {}
 
+#: What training the RL table in memory takes on one core of a laptop [s] (1000 episodes of
+#: 100 steps on 4 worlds), said before a run trains it.
+RL_TRAIN_S = 5.0
+
 
 def _trained_rl_policy(scenario: str, sensor: str, ws: Workspace) -> Policy:
     """Expected SARSA trained in memory on the scenario's plumes (training worlds are seeds
@@ -211,9 +215,10 @@ def _trained_rl_policy(scenario: str, sensor: str, ws: Workspace) -> Policy:
     if key not in _RL_CACHE:
         factory = scenario_plume_factory(load_scenario(scenario).with_sensor(sensor))
         logger.info(
-            "--algo rl without --rl-model: training Expected SARSA on the %s scenario "
-            "first (a few seconds)",
+            "--algo rl without --rl-model: training Expected SARSA on the %s scenario before the "
+            "trial (about %.0f s; `oio-slam train` saves a table to reuse)",
             scenario,
+            RL_TRAIN_S,
         )
         _RL_CACHE[key] = train_policy(plume_factory=factory, workspace=ws)
     return copy.deepcopy(_RL_CACHE[key])

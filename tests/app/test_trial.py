@@ -1,0 +1,163 @@
+"""oio_slam.app.trial: the trial summary (one key list), simulated trials, world errors."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+import pytest
+
+from oio_slam.app.loop import Declaration, TrialOutcome
+from oio_slam.app.trial import TrialSummary, run_sim_trial, summary_dict
+from oio_slam.config import TrialSpec
+from oio_slam.errors import PlumeError
+
+#: The trial summary keys of the JSON contract (every one always present).
+CONTRACT = (
+    "algo",
+    "sensor",
+    "seed",
+    "success",
+    "time_to_localize_s",
+    "time_limit_s",
+    "success_radius_m",
+    "final_distance_m",
+    "landmark_error_m",
+    "landmark_sigma_m",
+    "n_steps",
+    "wall_s",
+    "oracle_time_s",
+    "first_pass_s",
+    "declared",
+    "declared_s",
+    "declared_position_m",
+    "declared_error_m",
+    "declared_sigma_m",
+    "declared_success",
+    "declared_source_index",
+    "false_declaration",
+    "path_length_m",
+    "decision_ms_median",
+    "decision_ms_p99",
+    "first_landmark_s",
+    "range_calibration",
+    "bank",
+)
+
+
+def _outcome(**kw) -> TrialOutcome:
+    base = dict(
+        success=False,
+        time_to_localize_s=None,
+        final_distance_m=0.3,
+        landmark_error_m=None,
+        landmark_sigma_m=None,
+        n_steps=4,
+        wall_s=0.1,
+        reason="time limit reached",
+    )
+    base.update(kw)
+    return TrialOutcome(**base)
+
+
+def test_the_summary_holds_every_contract_key_and_is_json():
+    assert set(CONTRACT) <= set(TrialSummary.keys())
+    s = summary_dict(
+        TrialSpec(seed=3),
+        _outcome(),
+        time_limit_s=60.0,
+        success_radius_m=0.1,
+        oracle_s=None,
+        extra={"range_calibration": "oio_slam/data/calibration/mox.toml"},
+    )
+    assert tuple(s) == TrialSummary.keys()
+    assert s["declared"] is False and s["declared_s"] is None and s["bank"] == []
+    assert s["range_calibration"] == "oio_slam/data/calibration/mox.toml"
+    assert json.loads(TrialSummary(**s).to_json()) == s
+
+
+def test_a_declaration_is_scored_in_the_summary_and_nan_becomes_null():
+    d = Declaration(12.0, np.array([0.1, 0.2, 0.3]), np.eye(3) * 1e-4, 0.05, 0.04, 0, True)
+    s = summary_dict(
+        TrialSpec(),
+        _outcome(
+            declaration=d,
+            time_to_localize_s=9.0,
+            success=True,
+            landmark_error_m=float("nan"),
+            decision_ms=(1.0, 3.0),
+        ),
+        time_limit_s=60.0,
+        success_radius_m=0.1,
+        oracle_s=float("inf"),
+    )
+    assert s["declared"] and s["declared_success"] and not s["false_declaration"]
+    assert s["declared_position_m"] == [0.1, 0.2, 0.3] and s["declared_sigma_m"] == pytest.approx(
+        0.01
+    )
+    assert s["first_pass_s"] == s["time_to_localize_s"] == 9.0
+    assert s["landmark_error_m"] is None and s["oracle_time_s"] is None
+    assert s["decision_ms_median"] == 2.0
+    json.dumps(s, allow_nan=False)
+
+
+def test_a_crash_row_has_every_key():
+    row = TrialSummary.crashed("gradient", "ec", 4, "crashed: PlumeError: boom").to_dict()
+    assert set(CONTRACT) <= set(row)
+    assert (row["algo"], row["sensor"], row["seed"], row["success"], row["declared"]) == (
+        "gradient",
+        "ec",
+        4,
+        False,
+        False,
+    )
+    assert row["reason"] == "crashed: PlumeError: boom" and row["n_steps"] == 0
+
+
+class NanMidway:
+    """A blob that returns NaN from t = 33 s on (pre-roll is 30 s: NaN three seconds in)."""
+
+    def __init__(self, t_nan_s: float) -> None:
+        self.sources_m = np.array([[0.1, -0.27, 0.17]])
+        self.t_nan_s = t_nan_s
+
+    def concentration(self, t_s, points_m):
+        c = np.exp(-np.sum((np.asarray(points_m) - self.sources_m[0]) ** 2, axis=1) / 0.01)
+        return c * np.nan if t_s >= self.t_nan_s else c
+
+
+def nan_at_33(seed):
+    return NanMidway(33.0)
+
+
+def nan_at_10(seed):  # during the 30 s pre-roll
+    return NanMidway(10.0)
+
+
+@pytest.mark.parametrize("factory", ["nan_at_10", "nan_at_33"])
+def test_a_nan_from_the_plume_is_an_error_at_preroll_and_mid_trial(factory):
+    with pytest.raises(PlumeError, match="NaN"):
+        run_sim_trial(TrialSpec(algo="gradient", plume=f"{__name__}:{factory}", time_limit_s=10.0))
+
+
+class FarBlob(NanMidway):
+    """A source 2 m from the base: beyond the SO-101's reach."""
+
+    def __init__(self) -> None:
+        super().__init__(float("inf"))
+        self.sources_m = np.array([[2.0, 0.0, 0.1]])
+
+
+def far_blob(seed):
+    return FarBlob()
+
+
+def test_an_unreachable_source_is_reported_before_the_trial(caplog):
+    with caplog.at_level(logging.WARNING, logger="oio_slam.app.trial"):
+        s = run_sim_trial(
+            TrialSpec(algo="gradient", plume=f"{__name__}:far_blob", time_limit_s=2.0)
+        )
+    msg = [r.getMessage() for r in caplog.records if "out of the sensors' reach" in r.getMessage()]
+    assert len(msg) == 1 and "[2.0, 0.0, 0.1]" in msg[0]
+    assert s["oracle_time_s"] is None
