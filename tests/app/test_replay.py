@@ -1,0 +1,155 @@
+"""`oio-slam replay`: the chosen estimator's outputs (TUM beside the truth, rerun banks), bad
+joint states dropped and counted, several logs with --out."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from oio_slam.app.replay import ReplayOptions, replay, replay_log, truth_tum_path
+from oio_slam.cli import main
+from oio_slam.io import TrialLogReader, TrialLogWriter
+from oio_slam.io.tum import read_tum
+from oio_slam.types import JointState, SensorSample
+
+DATA = Path(__file__).resolve().parents[2] / "data"
+
+
+@pytest.fixture(scope="module")
+def trial_log(tmp_path_factory):
+    """A simulated trial long enough for a landmark (the first comes at 33 s), logged."""
+    d = tmp_path_factory.mktemp("replay")
+    log, out = d / "t.mcap", d / "t.json"
+    assert (
+        main(["run", "--seed", "0", "--time-limit", "40", "--log", str(log), "--json", str(out)])
+        == 0
+    )
+    s = json.loads(out.read_text())
+    assert s["n_landmarks"] >= 1
+    return log, s
+
+
+def _rows(path: Path) -> list[str]:
+    return [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
+
+
+def test_tum_is_the_chosen_estimators_trajectory_with_the_truth_beside_it(trial_log, tmp_path):
+    log, s = trial_log
+    trajectories = {}
+    for est in ("isam2", "batch", "ekf"):
+        tum = tmp_path / f"{est}.tum"
+        assert main(["replay", str(log), "--estimator", est, "--tum", str(tum)]) == 0
+        assert len(_rows(tum)) == s["n_steps"]
+        trajectories[est] = tum.read_bytes()
+        truth = truth_tum_path(tum)
+        assert truth.name == f"{est}.truth.tum" and len(_rows(truth)) == s["n_steps"]
+    assert len(set(trajectories.values())) == 3  # three estimators, three trajectories
+    # the EKF estimates no pose: its trajectory is the forward kinematics it conditions on
+    reader = TrialLogReader(log)
+    t_ekf, _ = read_tum(tmp_path / "ekf.tum")
+    _, poses_true = read_tum(tmp_path / "ekf.truth.tum")
+    t_js = np.array([js.t_s for js in reader.joint_states()])
+    np.testing.assert_allclose(t_ekf, t_js)
+    # estimates and truth are the same trajectory to within encoder drift (millimetres)
+    for est in ("isam2", "batch", "ekf"):
+        _, poses = read_tum(tmp_path / f"{est}.tum")
+        err = np.linalg.norm(
+            np.array([p[:3, 3] - q[:3, 3] for p, q in zip(poses, poses_true, strict=True)]), axis=1
+        )
+        assert err.max() < 0.03, est
+
+
+def test_tum_without_truth_in_the_log_writes_only_the_estimate(tmp_path):
+    tum = tmp_path / "e.tum"
+    assert (
+        main(["replay", str(DATA / "trial_isam2_mox_default_seed0.mcap"), "--tum", str(tum)]) == 0
+    )
+    assert tum.is_file() and not truth_tum_path(tum).exists()
+
+
+def test_rrd_draws_the_chosen_estimators_banks(trial_log, tmp_path, monkeypatch):
+    from oio_slam.viz import TrialViz
+
+    log, _ = trial_log
+    drawn = []
+    monkeypatch.setattr(TrialViz, "log_bank", lambda self, bank, k=None: drawn.append((k, bank)))
+    reader = TrialLogReader(log)
+    batch = replay(reader, "batch")
+    rrd = tmp_path / "b.rrd"
+    assert main(["replay", str(log), "--estimator", "batch", "--rrd", str(rrd)]) == 0
+    assert rrd.stat().st_size > 10_000
+    assert len(drawn) == 1  # batch solves once, for the whole trial
+    k, bank = drawn[0]
+    assert k == len(batch.steps) - 1
+    assert [lm.position_m.tolist() for lm in bank.landmarks] == [
+        lm.position_m.tolist() for lm in batch.banks[-1].landmarks
+    ]
+    online_last = list(reader.banks())[-1]
+    assert [lm.position_m.tolist() for lm in bank.landmarks] != [
+        lm.position_m.tolist() for lm in online_last.landmarks
+    ]
+
+
+def _copy_with_bad_joint_states(src: Path, dst: Path, at: int) -> int:
+    """src's raw records into dst with a NaN and a too-short joint state inserted before the
+    at-th joint state. Returns how many were inserted."""
+    r = TrialLogReader(src)
+    w = TrialLogWriter(dst, metadata=r.metadata.get("trial", {}) or {"oio_slam_version": "0"})
+    w.write_config(r.config)
+    w.write_truth(r.truth.sources_m, r.truth.plume)
+    k = 0
+    for e in r.records():
+        v = e.value
+        if isinstance(v, JointState):
+            if k == at:
+                q = np.array(v.q_rad, dtype=float)
+                q[2] = np.nan
+                w.write_joint_state(JointState(v.t_s - 1e-3, q))
+                w.write_joint_state(JointState(v.t_s - 1e-3, q[:3] * 0))
+            w.write_joint_state(v)
+            k += 1
+        elif isinstance(v, SensorSample):
+            w.write_sensor_sample(v)
+    w.close()
+    return 2
+
+
+def test_a_nan_or_short_joint_state_is_dropped_and_counted_not_an_abort(trial_log, tmp_path):
+    log, s = trial_log
+    bad = tmp_path / "bad.mcap"
+    n = _copy_with_bad_joint_states(log, bad, at=5)
+    clean = replay_log(log, ReplayOptions())
+    got = replay_log(bad, ReplayOptions())
+    assert got["dropped_joint_states"] == n and "dropped_joint_states" not in clean
+    assert got["n_poses"] == clean["n_poses"] == s["n_steps"]
+    assert got["landmarks"] == clean["landmarks"]
+
+
+def test_several_logs_with_out_one_json_each_and_a_table_bad_ones_skipped(
+    trial_log, tmp_path, capsys
+):
+    log, _ = trial_log
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not a log")
+    out = tmp_path / "replays"
+    sample = DATA / "trial_isam2_mox_default_seed0.mcap"
+    rc = main(["replay", str(log), str(junk), str(sample), "--out", str(out)])
+    assert rc == 1  # something was skipped
+    err = [
+        ln for ln in capsys.readouterr().err.splitlines() if "skipped" in ln and "oio-slam" in ln
+    ]
+    assert len(err) == 1 and "junk.mcap" in err[0]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "replay.md",
+        "t.json",
+        "trial_isam2_mox_default_seed0.json",
+    ]
+    one = json.loads((out / "t.json").read_text())
+    assert one == {**one, "estimator": "isam2", "log": str(log)}
+    table = (out / "replay.md").read_text()
+    assert "junk.mcap" in table and "unreadable" in table and str(sample) in table
+    assert main(["replay", str(log), str(sample), "--json", str(tmp_path / "x.json")]) == 1
+    assert "--out" in capsys.readouterr().err
