@@ -33,7 +33,6 @@ import dataclasses
 import logging
 import math
 import tomllib
-import types
 import typing
 from dataclasses import dataclass, field
 from importlib import resources
@@ -42,6 +41,7 @@ from typing import Literal
 
 import numpy as np
 
+from oio_slam.config import load
 from oio_slam.errors import ConfigError
 from oio_slam.sim.plumes import PlumeSource, PuffPlumeConfig, SteadyPlumeConfig
 from oio_slam.sim.sensors import NoseConfig
@@ -178,41 +178,10 @@ class Scenario:
 # --- TOML ------------------------------------------------------------------------------------
 
 
-def _convert(hint: object, value: object, where: str) -> object:
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        non_none = [a for a in args if a is not type(None)]
-        return _convert(non_none[0], value, where)
-    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-        if not isinstance(value, dict):
-            raise ConfigError(f"{where} must be a table, got {type(value).__name__}")
-        return from_dict(hint, value, where)
-    if origin is tuple:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where} must be an array, got {value!r}")
-        if args and isinstance(args[0], type) and dataclasses.is_dataclass(args[0]):
-            return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
-        return tuple(float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value)
-    if hint is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    return value
-
-
 def from_dict(cls: type, data: dict, where: str = "scenario") -> object:
-    """Build the frozen config dataclass ``cls`` from a TOML table, rejecting unknown keys."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)}; valid keys: {sorted(names)}")
-    kwargs = {k: _convert(hints[k], v, f"{where}.{k}") for k, v in data.items()}
-    try:
-        return cls(**kwargs)
-    except TypeError as e:
-        raise ConfigError(f"{where}: {e}") from e
+    """Build the frozen config dataclass ``cls`` from a TOML table, rejecting unknown keys
+    (:func:`oio_slam.config.load`)."""
+    return load(cls, data, where)
 
 
 def scenario_from_toml(text: str, *, source: str = "<string>") -> Scenario:
