@@ -169,6 +169,13 @@ def add_run_parser(sub, parents) -> None:
         metavar="X,Y,Z",
         help="true source position [m], to score a hardware trial",
     )
+    r.add_argument(
+        "--urdf",
+        type=Path,
+        metavar="PATH",
+        help="another arm (default: the SO-101); its fingertip frame and sensor mounts go in the "
+        "[arm] table of --config",
+    )
     r.add_argument("--rl-model", type=Path, help="trained RL table (.npz) for --algo rl")
     r.add_argument("--time-limit", type=float, help="override the scenario's time limit [s]")
     r.add_argument(
@@ -419,6 +426,7 @@ def _run(args: argparse.Namespace) -> int:
         sensor_lag_steps=args.sensor_lag_steps,
         range_calibration=_str(args.range_calibration),
         source_at=args.source_at,
+        urdf=_str(args.urdf),
     )
     hardware = None
     if args.arm or args.nose:

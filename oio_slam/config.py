@@ -28,6 +28,7 @@ from oio_slam.errors import ConfigError
 __all__ = [
     "ALGOS",
     "SENSORS",
+    "ArmConfig",
     "TrialConfig",
     "TrialSpec",
     "apply_overrides",
@@ -275,6 +276,8 @@ class TrialSpec:
     range_calibration: str | None = None
     #: true source position (3,) [m], to score a hardware trial (simulation knows it)
     source_at: tuple[float, float, float] | None = None
+    #: arm URDF (None: the SO-101 of example-robot-data); its frames are set in [arm]
+    urdf: str | None = None
 
     def __post_init__(self) -> None:
         one_of("algo", self.algo, ALGOS)
@@ -289,13 +292,56 @@ class TrialSpec:
             v = getattr(self, name)
             if v is not None:
                 positive(f"{name}", v)
-        for name in ("scenario", "plume", "rl_model", "range_calibration"):
+        for name in ("scenario", "plume", "rl_model", "range_calibration", "urdf"):
             _check_path(name, getattr(self, name))
         if self.source_at is not None:
             if len(self.source_at) != 3:
                 raise ConfigError(f"source_at must be 3 numbers X,Y,Z [m], got {self.source_at!r}")
             for i, v in enumerate(self.source_at):
                 finite(f"source_at[{i}]", v)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ArmConfig:
+    """The [arm] table: the arm of --urdf and the sensor mounts of the fingertip tool.
+
+    Without a URDF the arm is the SO-101 and only ee_t_sensor_m may be set.
+    """
+
+    #: fingertip frame of the URDF (required with a URDF)
+    ee_frame: str | None = None
+    #: actuated joints, base to tip (None: every 1-DoF joint not in locked_q)
+    joint_names: tuple[str, ...] | None = None
+    #: joints held fixed [rad], e.g. a gripper
+    locked_q: dict[str, float] = field(default_factory=dict)
+    #: the joint that turns the arm about the vertical (the policies' azimuth; None: the first)
+    facing_joint: str | None = None
+    #: one (x, y, z) offset per odour sensor in the fingertip frame [m] (None: the tool's)
+    ee_t_sensor_m: tuple[tuple[float, float, float], ...] | None = None
+    #: joint angles the simulated arm starts from, before the scenario's start pan [rad]
+    home_q_rad: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.locked_q, Mapping):
+            raise ConfigError(f"locked_q must be a table of joint = angle, got {self.locked_q!r}")
+        for name, v in self.locked_q.items():
+            finite(f"locked_q.{name}", v)
+
+    def check_for(self, urdf: str | None) -> None:
+        """ConfigError when a field needs a URDF that is not given, or the other way round."""
+        if urdf is None:
+            given = [
+                n
+                for n in ("ee_frame", "joint_names", "facing_joint", "home_q_rad")
+                if getattr(self, n) is not None
+            ] + (["locked_q"] if self.locked_q else [])
+            if given:
+                raise ConfigError(
+                    f"[arm] {', '.join(given)} need a URDF (--urdf or [trial] urdf); "
+                    "the SO-101's are built in"
+                )
+        elif self.ee_frame is None:
+            raise ConfigError("--urdf needs [arm] ee_frame: the fingertip frame of the URDF")
 
 
 def _frozen(table: Mapping[str, Any]) -> Mapping[str, Any]:
@@ -311,7 +357,8 @@ class TrialConfig:
     frontend / estimator / policy / loop: fields of FrontendConfig, EstimatorConfig, the
     policy's config (SeekerConfig for isam2/ekf, GradientConfig, BeliefMapConfig) and
     LoopConfig, applied over the configuration a trial runs (composed from the scenario, the
-    range calibration and the arm). Checked against those classes when loaded.
+    range calibration and the arm). arm: an :class:`ArmConfig` table. Checked against those
+    classes when loaded.
     """
 
     trial: TrialSpec = field(default_factory=TrialSpec)
@@ -319,15 +366,16 @@ class TrialConfig:
     estimator: Mapping[str, Any] = field(default_factory=dict)
     policy: Mapping[str, Any] = field(default_factory=dict)
     loop: Mapping[str, Any] = field(default_factory=dict)
+    arm: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name in ("frontend", "estimator", "policy", "loop"):
+        for name in ("frontend", "estimator", "policy", "loop", "arm"):
             if not isinstance(getattr(self, name), Mapping):
                 raise ConfigError(f"[{name}] must be a table")
             object.__setattr__(self, name, _frozen(getattr(self, name)))
 
 
-_SECTIONS = ("trial", "frontend", "estimator", "policy", "loop")
+_SECTIONS = ("trial", "frontend", "estimator", "policy", "loop", "arm")
 
 
 def _check_sections(cfg: TrialConfig, where: str) -> None:
@@ -338,6 +386,10 @@ def _check_sections(cfg: TrialConfig, where: str) -> None:
     from oio_slam.estimation import EstimatorConfig
     from oio_slam.frontend import FrontendConfig
 
+    try:
+        load(ArmConfig, cfg.arm, f"{where} [arm]").check_for(cfg.trial.urdf)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}" if not str(e).startswith(where) else str(e)) from e
     if cfg.frontend:
         override(FrontendConfig(), cfg.frontend, f"{where} [frontend]")
     if cfg.estimator:

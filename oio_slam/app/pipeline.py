@@ -86,6 +86,34 @@ def load_calibration(
     return LogDistanceModel()
 
 
+# ---- the arm -----------------------------------------------------------------------------------
+def build_arm_model(config: TrialConfig) -> ArmModel:
+    """The arm of a trial: the SO-101 (with the [arm] sensor mounts, if given), or the
+    trial's URDF with the frames of its [arm] table."""
+    from oio_slam.config import ArmConfig, load
+    from oio_slam.kinematics import ArmModel, ToolConfig
+
+    arm = load(ArmConfig, config.arm, "arm")
+    arm.check_for(config.trial.urdf)
+    tool = None if arm.ee_t_sensor_m is None else ToolConfig(ee_t_sensor_m=arm.ee_t_sensor_m)
+    if config.trial.urdf is None:
+        return ArmModel.default(tool=tool)
+    import numpy as np
+
+    try:
+        return ArmModel(
+            config.trial.urdf,
+            ee_frame=arm.ee_frame,
+            joint_names=arm.joint_names,
+            locked_q=dict(arm.locked_q),
+            tool=tool,
+            facing_joint=arm.facing_joint,
+            home_q_rad=None if arm.home_q_rad is None else np.asarray(arm.home_q_rad),
+        )
+    except ValueError as e:  # Pinocchio's own errors (e.g. a frame name used twice)
+        raise ConfigError(f"--urdf {config.trial.urdf}: {e}") from e
+
+
 # ---- the stages' configurations ---------------------------------------------------------------
 def frontend_config(
     kind: str, scenario: str | None = None, *, range_model: LogDistanceModel | None = None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import tempfile
 import time
+from collections.abc import Mapping
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,10 @@ from oio_slam.app.loop import StepRecord
 
 #: Attachment of a simulated trial's log: the true fingertip trajectory (TUM text).
 TRUTH_TUM_ATTACHMENT = "truth.tum"
+
+
+def _plain(table: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: _plain(v) if isinstance(v, Mapping) else v for k, v in table.items()}
 
 
 class BeliefSpheres:
@@ -73,6 +78,7 @@ class TrialRecorder:
         viz_config=None,
         spec=None,
         arm_model=None,
+        arm_table: Mapping[str, Any] | None = None,
         metadata: dict[str, Any] | None = None,
         plume_slice_every_s: float = 5.0,
     ) -> None:
@@ -94,7 +100,10 @@ class TrialRecorder:
             # small chunks: a crash (or kill -9) loses at most the open chunk, a few hundred records
             self.writer = TrialLogWriter(log_path, metadata=meta, chunk_size=8 * 1024)
             if spec is not None:
-                self.writer.write_config({k: v for k, v in asdict(spec).items() if v is not None})
+                config = {k: v for k, v in asdict(spec).items() if v is not None}
+                if arm_table:
+                    config["arm"] = _plain(arm_table)
+                self.writer.write_config(config)
         if viz_config is not None and viz_config.enabled:
             from oio_slam.viz import TrialViz
 
@@ -113,7 +122,8 @@ class TrialRecorder:
                 {"scenario": world.scenario.name, "plume_model": world.scenario.plume_model},
             )
             urdf = self.arm_model.urdf_path if self.arm_model is not None else None
-            self.writer.write_robot("so101", urdf)
+            default = urdf is None or urdf.name == "so101.urdf"
+            self.writer.write_robot("so101" if default else urdf.stem, urdf)
         if self.viz is not None:
             self.viz.log_truth(world.truth.sources_m)
 

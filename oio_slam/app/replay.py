@@ -40,6 +40,7 @@ class ReplayResult:
     banks: list[Any]
     n_dropped: int = 0
     steps: list[tuple[Any, list, tuple]] = field(default_factory=list)
+    arm_model: Any = None
 
 
 def replay_steps(reader, n_joints: int | None = None) -> tuple[list[tuple[Any, list]], int]:
@@ -89,10 +90,12 @@ def log_trial_config(
         scenario=cfg.get("scenario"),
         sensor_lag_steps=int(cfg.get("sensor_lag_steps", 0)),
         range_calibration=calib,
+        urdf=cfg.get("urdf"),
     )
+    arm = cfg.get("arm", {})
     if stages is None:
-        return TrialConfig(trial=spec)
-    return TrialConfig(trial=spec, frontend=stages.frontend, estimator=stages.estimator)
+        return TrialConfig(trial=spec, arm=arm)
+    return TrialConfig(trial=spec, frontend=stages.frontend, estimator=stages.estimator, arm=arm)
 
 
 def _pose_estimate(est, k: int):
@@ -117,14 +120,13 @@ def replay(
     ekf). stages: a TrialConfig whose [frontend] / [estimator] tables apply. on_step(k, js,
     samples, obs) is called after each step."""
     from oio_slam.app.loop import StepBuilder
-    from oio_slam.app.pipeline import build_pipeline
+    from oio_slam.app.pipeline import build_arm_model, build_pipeline
     from oio_slam.estimation.isam2 import X
-    from oio_slam.kinematics import ArmModel
 
     if estimator_name not in ESTIMATORS:
         raise LogError(f"unknown estimator {estimator_name!r}; choose {', '.join(ESTIMATORS)}")
-    arm_model = ArmModel.default()
     config = log_trial_config(reader, range_calibration=range_calibration, stages=stages)
+    arm_model = build_arm_model(config)
     pipe = build_pipeline(config, arm_model, estimator=estimator_name, with_policy=False)
     est = pipe.estimator
     steps, dropped = replay_steps(reader, arm_model.n_joints)
@@ -156,7 +158,7 @@ def replay(
         ]
     elif estimator_name == "ekf":
         traj = [(t, pose) for _, t, pose in added]
-    return ReplayResult(est, traj, banks, dropped, [(js, s, ()) for js, s in steps])
+    return ReplayResult(est, traj, banks, dropped, [(js, s, ()) for js, s in steps], arm_model)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -194,10 +196,9 @@ def _write_tum(tum: Path, reader, result: ReplayResult) -> Path | None:
 
 def _draw(rrd: Path, reader, result: ReplayResult, estimator: str) -> None:
     """A rerun recording of the replay: the logged arm and signals, the estimator's banks."""
-    from oio_slam.kinematics import ArmModel
     from oio_slam.viz import TrialViz, VizConfig
 
-    arm = ArmModel.default()
+    arm = result.arm_model
     with TrialViz(VizConfig(rrd_path=str(rrd), app_id=f"oio_slam_replay_{estimator}")) as viz:
         viz.log_arm(arm.urdf_path, joint_names=arm.joint_names)
         if reader.has_truth:
@@ -274,8 +275,7 @@ def describe(log: Path, out: dict) -> str:
         err = out["landmark_error_m"]
         lines.append(
             f"  best landmark at {np.round(b['position_m'], 3).tolist()} m, "
-            f"sigma {b['sigma_m']:.3f} m"
-            + ("" if err is None else f", error {err:.3f} m")
+            f"sigma {b['sigma_m']:.3f} m" + ("" if err is None else f", error {err:.3f} m")
         )
     if "difference_from_online_m" in out:
         lines.append(

@@ -172,16 +172,18 @@ def run(config: TrialConfig, outputs: Outputs, hardware: Hardware | None = None)
 
 
 def run_simulated(config: TrialConfig, outputs: Outputs, viz_cfg, calib: str | None) -> dict:
+    from oio_slam.app.pipeline import build_arm_model
     from oio_slam.app.recorder import TrialRecorder
     from oio_slam.app.trial import sim_trial, trial_scenario
-    from oio_slam.kinematics import ArmModel
 
     spec = config.trial
+    arm_model = build_arm_model(config)
     recorder = TrialRecorder(
         log_path=outputs.log,
         viz_config=viz_cfg,
         spec=spec,
-        arm_model=ArmModel.default(),
+        arm_model=arm_model,
+        arm_table=config.arm,
         metadata={"range_calibration": calib},
     )
     limit = (
@@ -193,7 +195,11 @@ def run_simulated(config: TrialConfig, outputs: Outputs, viz_cfg, calib: str | N
     summary = None
     try:
         summary = sim_trial(
-            config, on_step=recorder.on_step, on_world=recorder.on_world, progress=update
+            config,
+            on_step=recorder.on_step,
+            on_world=recorder.on_world,
+            progress=update,
+            arm_model=arm_model,
         ).to_dict()
     except Exception as e:
         bar.close()
@@ -227,21 +233,21 @@ def run_hardware(
     kinematics of the encoders; otherwise the trial ends when the policy declares the source
     found or at the time limit, unscored."""
     from oio_slam.app.loop import LoopConfig, Truth, run_trial
-    from oio_slam.app.pipeline import build_pipeline
+    from oio_slam.app.pipeline import build_arm_model, build_pipeline
     from oio_slam.app.recorder import TrialRecorder
     from oio_slam.app.trial import trial_summary
     from oio_slam.config import override
     from oio_slam.hardware.factory import open_arm, open_nose
-    from oio_slam.kinematics import ArmModel
 
     spec = config.trial
-    arm_model = ArmModel.default()
+    arm_model = build_arm_model(config)
     clock = WallClock()
     recorder = TrialRecorder(
         log_path=outputs.log,
         viz_config=viz_cfg,
         spec=spec,
         arm_model=arm_model,
+        arm_table=config.arm,
         metadata={"range_calibration": calib},
     )
     w = recorder.writer

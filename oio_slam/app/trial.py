@@ -37,6 +37,7 @@ from oio_slam.app.pipeline import (
     ESTIMATOR_POLICIES,
     INIT_MAX_SIGMA_M,
     Pipeline,
+    build_arm_model,
     build_pipeline,
     estimator_config,
     frontend_config,
@@ -322,14 +323,16 @@ def sim_trial(
     on_world: Callable[[object], None] | None = None,
     progress: Callable[[float], None] | None = None,
     on_pipeline: Callable[[Pipeline], None] | None = None,
+    arm_model: ArmModel | None = None,
 ) -> TrialSummary:
-    """Run one simulated trial: world, pipeline, loop, oracle, summary."""
+    """Run one simulated trial: world, pipeline, loop, oracle, summary. arm_model: the
+    trial's arm when the caller built it already (see build_arm_model)."""
     from oio_slam.sim.world import SimWorld
 
     config = as_config(config)
     spec = config.trial
     scenario = trial_scenario(spec)
-    arm_model = ArmModel.default()
+    arm_model = arm_model if arm_model is not None else build_arm_model(config)
     world = SimWorld(scenario, spec.seed, plume=spec.plume, arm_model=arm_model)
     try:
         if on_world is not None:

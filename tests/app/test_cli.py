@@ -263,3 +263,57 @@ def test_rl_says_it_trains_before_the_trial(caplog, monkeypatch):
     assert len(notes) == 1 and "about 5 s" in notes[0]
     assert pipe.estimator is None and pipe.policy is not None
     assert np.isfinite(pipe.policy.q).all()
+
+
+def _z1_config(tmp_path: Path, **trial: str) -> Path:
+    from oio_slam.kinematics.model import example_robot_data_path
+
+    urdf = example_robot_data_path("z1_description/urdf/z1.urdf")
+    extra = "".join(f"{k} = {v}\n" for k, v in trial.items())
+    p = tmp_path / "z1.toml"
+    p.write_text(
+        f'[trial]\nurdf = "{urdf}"\n{extra}'
+        '[arm]\nee_frame = "link06"\nlocked_q = { jointGripper = 0.0 }\n'
+        'facing_joint = "joint1"\n'
+        "ee_t_sensor_m = [[0.0, 0.015, 0.05], [0.0, -0.015, 0.05]]\n"
+    )
+    return p
+
+
+def test_run_another_example_robot_data_arm_from_its_urdf_and_replay_it(tmp_path):
+    cfg = _z1_config(tmp_path, algo='"isam2"')
+    log = tmp_path / "z1.mcap"
+    s = _summary(tmp_path, "--config", str(cfg), "--time-limit", "5", "--log", str(log))
+    assert s["n_steps"] == 5 and s["path_length_m"] > 0.01  # the Z1 (6 joints) moved
+    from oio_slam.io import TrialLogReader
+
+    reader = TrialLogReader(log)
+    assert reader.config["arm"]["ee_frame"] == "link06"
+    assert len(next(iter(reader.joint_states())).q_rad) == 6
+    out = tmp_path / "r.json"
+    assert main(["replay", str(log), "--json", str(out)]) == 0  # the log names its arm
+    assert json.loads(out.read_text())["n_poses"] == 5
+
+
+def test_arm_table_errors(tmp_path, capsys):
+    from oio_slam.app.pipeline import build_arm_model
+    from oio_slam.config import TrialConfig, load_trial_config
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[arm]\nee_frame = "tip"\n')
+    with pytest.raises(Exception, match="need a URDF"):
+        load_trial_config(bad)
+    cfg = _z1_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace('ee_frame = "link06"\n', ""))
+    with pytest.raises(Exception, match="ee_frame"):
+        load_trial_config(cfg)
+    assert (
+        main(["run", "--urdf", str(tmp_path / "none.urdf"), "--config", str(_z1_config(tmp_path))])
+        == 1
+    )
+    assert "none.urdf" in capsys.readouterr().err
+    # the SO-101 with other sensor mounts: they reach the estimator's model
+    so = build_arm_model(
+        TrialConfig(arm={"ee_t_sensor_m": [[0.0, 0.02, 0.09], [0.0, -0.02, 0.09]]})
+    )
+    assert np.allclose(so.ee_T_sensor[0].translation(), [0.0, 0.02, 0.09])
