@@ -410,8 +410,8 @@ def _live(args: argparse.Namespace) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from oio_slam.app.pipeline import load_trial_config
     from oio_slam.app.run import Hardware, Outputs, run
-    from oio_slam.config import load_trial_config
 
     config = load_trial_config(
         args.config,

@@ -1,5 +1,6 @@
 """Configuration: one loader from TOML tables to frozen dataclasses, shared validators, and the
-trial configuration (``oio-slam run --config trial.toml``).
+trial configuration (``oio-slam run --config trial.toml``; commands load it with
+:func:`oio_slam.app.pipeline.load_trial_config`).
 
 :func:`load` builds a (nested) frozen dataclass from a table; :func:`override` applies a table
 over an existing one (the configuration a trial runs is composed from the scenario and the
@@ -35,7 +36,7 @@ __all__ = [
     "finite",
     "in_range",
     "load",
-    "load_trial_config",
+    "read_trial_config",
     "nonneg",
     "one_of",
     "override",
@@ -378,40 +379,12 @@ class TrialConfig:
 _SECTIONS = ("trial", "frontend", "estimator", "policy", "loop", "arm")
 
 
-def _check_sections(cfg: TrialConfig, where: str) -> None:
-    """Apply each override table to a default instance of its class: unknown keys and bad
-    types fail here, before any trial starts."""
-    from oio_slam.app.loop import LoopConfig
-    from oio_slam.app.pipeline import policy_config_class
-    from oio_slam.estimation import EstimatorConfig
-    from oio_slam.frontend import FrontendConfig
-
-    try:
-        load(ArmConfig, cfg.arm, f"{where} [arm]").check_for(cfg.trial.urdf)
-    except ConfigError as e:
-        raise ConfigError(f"{where}: {e}" if not str(e).startswith(where) else str(e)) from e
-    if cfg.frontend:
-        override(FrontendConfig(), cfg.frontend, f"{where} [frontend]")
-    if cfg.estimator:
-        override(EstimatorConfig(), cfg.estimator, f"{where} [estimator]")
-    if cfg.loop:
-        in_trial = sorted(set(cfg.loop) & {"time_limit_s", "success_radius_m", "sensor_lag_steps"})
-        if in_trial:
-            raise ConfigError(f"{where} [loop]: set {', '.join(in_trial)} in [trial]")
-        override(LoopConfig(), cfg.loop, f"{where} [loop]")
-    if cfg.policy:
-        cls = policy_config_class(cfg.trial.algo)
-        if cls is None:
-            raise ConfigError(
-                f"{where} [policy]: algo {cfg.trial.algo} has no policy config; remove the table"
-            )
-        override(cls(), cfg.policy, f"{where} [policy]")
-
-
-def load_trial_config(path: str | Path | None = None, **overrides: Any) -> TrialConfig:
+def read_trial_config(path: str | Path | None = None, **overrides: Any) -> TrialConfig:
     """The trial configuration of a TOML file (None: the defaults), with ``overrides``
     (TrialSpec fields; None values are ignored) applied over its [trial] table: the one place
-    where command-line flags override the file. Raises ConfigError naming the file and key.
+    where command-line flags override the file. Checks [trial] and [arm]; the stage tables are
+    checked against their classes by :func:`oio_slam.app.pipeline.load_trial_config`, which
+    commands use. Raises ConfigError naming the file and key.
     """
     where = "command line" if path is None else str(path)
     cfg = TrialConfig()
@@ -431,7 +404,10 @@ def load_trial_config(path: str | Path | None = None, **overrides: Any) -> Trial
             **{k: data.get(k, {}) for k in _SECTIONS[1:]},
         )
     cfg = apply_overrides(cfg, **overrides)
-    _check_sections(cfg, where)
+    try:
+        load(ArmConfig, cfg.arm, f"{where} [arm]").check_for(cfg.trial.urdf)
+    except ConfigError as e:
+        raise ConfigError(str(e) if str(e).startswith(where) else f"{where}: {e}") from e
     return cfg
 
 

@@ -86,6 +86,44 @@ def load_calibration(
     return LogDistanceModel()
 
 
+# ---- the trial configuration ---------------------------------------------------------------------
+def check_stage_tables(cfg: TrialConfig, where: str) -> None:
+    """Apply each override table to a default instance of its class: unknown keys and bad
+    types fail here, before any trial starts."""
+    from oio_slam.app.loop import LoopConfig
+    from oio_slam.config import override
+    from oio_slam.estimation import EstimatorConfig
+    from oio_slam.frontend import FrontendConfig
+
+    if cfg.frontend:
+        override(FrontendConfig(), cfg.frontend, f"{where} [frontend]")
+    if cfg.estimator:
+        override(EstimatorConfig(), cfg.estimator, f"{where} [estimator]")
+    if cfg.loop:
+        in_trial = sorted(set(cfg.loop) & {"time_limit_s", "success_radius_m", "sensor_lag_steps"})
+        if in_trial:
+            raise ConfigError(f"{where} [loop]: set {', '.join(in_trial)} in [trial]")
+        override(LoopConfig(), cfg.loop, f"{where} [loop]")
+    if cfg.policy:
+        cls = policy_config_class(cfg.trial.algo)
+        if cls is None:
+            raise ConfigError(
+                f"{where} [policy]: algo {cfg.trial.algo} has no policy config; remove the table"
+            )
+        override(cls(), cfg.policy, f"{where} [policy]")
+
+
+def load_trial_config(path: str | Path | None = None, **overrides: Any) -> TrialConfig:
+    """The trial configuration of a TOML file with command-line overrides
+    (:func:`oio_slam.config.read_trial_config`), every table checked before any trial runs:
+    what ``run``, ``replay`` and ``bench`` load with ``--config``."""
+    from oio_slam.config import read_trial_config
+
+    cfg = read_trial_config(path, **overrides)
+    check_stage_tables(cfg, "command line" if path is None else str(path))
+    return cfg
+
+
 # ---- the arm -----------------------------------------------------------------------------------
 def build_arm_model(config: TrialConfig) -> ArmModel:
     """The arm of a trial: the SO-101 (with the [arm] sensor mounts, if given), or the

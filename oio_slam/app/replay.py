@@ -339,7 +339,7 @@ def replay_command(
     if config is not None:
         from dataclasses import replace
 
-        from oio_slam.config import load_trial_config
+        from oio_slam.app.pipeline import load_trial_config
 
         stages = load_trial_config(config)
         calib = options.range_calibration or stages.trial.range_calibration

@@ -107,7 +107,7 @@ def test_run_with_the_example_config_is_the_default_trial_and_a_file_value_chang
     )
     assert _same(plain, with_file)
     faster = tmp_path / "fast.toml"
-    faster.write_text(EXAMPLE.read_text() + "sensing_period_s = 0.5\n")  # appended to [loop]
+    faster.write_text(EXAMPLE.read_text().replace("[loop]\n", "[loop]\nsensing_period_s = 0.5\n"))
     fast = _summary(
         tmp_path, "--config", str(faster), "--seed", "1", "--time-limit", "6", name="c.json"
     )
@@ -296,8 +296,8 @@ def test_run_another_example_robot_data_arm_from_its_urdf_and_replay_it(tmp_path
 
 
 def test_arm_table_errors(tmp_path, capsys):
-    from oio_slam.app.pipeline import build_arm_model
-    from oio_slam.config import TrialConfig, load_trial_config
+    from oio_slam.app.pipeline import build_arm_model, load_trial_config
+    from oio_slam.config import TrialConfig
 
     bad = tmp_path / "bad.toml"
     bad.write_text('[arm]\nee_frame = "tip"\n')

@@ -8,6 +8,7 @@ from typing import Literal
 
 import pytest
 
+from oio_slam.app.pipeline import load_trial_config
 from oio_slam.config import (
     TrialConfig,
     TrialSpec,
@@ -15,7 +16,6 @@ from oio_slam.config import (
     finite,
     in_range,
     load,
-    load_trial_config,
     nonneg,
     one_of,
     override,
