@@ -30,19 +30,6 @@ DEFAULT_N_WORLDS = 4
 
 
 # ---- argument types --------------------------------------------------------------------------
-def _csv_choice(choices: tuple[str, ...]):
-    def parse(text: str) -> tuple[str, ...]:
-        items = tuple(s.strip() for s in text.split(",") if s.strip())
-        bad = [s for s in items if s not in choices]
-        if bad or not items:
-            raise argparse.ArgumentTypeError(
-                f"choose from {','.join(choices)} (comma-separated), got {text!r}"
-            )
-        return items
-
-    return parse
-
-
 def seed_type(text: str) -> int:
     """A seed: an integer >= 0."""
     try:
@@ -164,6 +151,11 @@ def add_run_parser(sub, parents) -> None:
         "--calibration", type=Path, help="LeRobot SO-101 arm calibration JSON (with --arm)"
     )
     r.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="with --arm: torque stays off, goals are not sent; reads and logs only",
+    )
+    r.add_argument(
         "--source-at",
         type=point_type,
         metavar="X,Y,Z",
@@ -227,13 +219,39 @@ def add_replay_parser(sub, parents) -> None:
     )
 
 
+def _bench_names(kind: str):
+    """--algos / --sensors of bench: the names a trial accepts (imported only when given)."""
+
+    def parse(text: str) -> tuple[str, ...]:
+        from oio_slam.app.bench import parse_names
+
+        try:
+            return parse_names(kind, text)
+        except OioSlamError as e:
+            raise argparse.ArgumentTypeError(str(e)) from e
+
+    return parse
+
+
 def add_bench_parser(sub, parents) -> None:
+    from importlib import resources
+
     b = sub.add_parser(
         "bench", parents=parents, help="the paper's experiment grid: algorithms x sensors x trials"
     )
-    b.add_argument("--trials", type=_positive_int, default=5)
-    b.add_argument("--algos", type=_csv_choice(ALGOS), default=ALGOS)
-    b.add_argument("--sensors", type=_csv_choice(SENSORS), default=SENSORS)
+    b.add_argument("--trials", type=int, default=20, help="trials per cell (default 20)")
+    b.add_argument(
+        "--algos",
+        type=_bench_names("algos"),
+        metavar="A,B",
+        help="policies (default: every one a trial accepts)",
+    )
+    b.add_argument(
+        "--sensors",
+        type=_bench_names("sensors"),
+        metavar="S,T",
+        help="sensor kinds (default: every one a trial accepts)",
+    )
     b.add_argument(
         "--workers", type=int, default=None, help="local worker processes (default: CPU count)"
     )
@@ -241,11 +259,30 @@ def add_bench_parser(sub, parents) -> None:
         "--scheduler", metavar="ADDRESS", help="run the trials on a Dask distributed cluster"
     )
     b.add_argument("--out", type=Path, default=Path("out/bench-grid"))
-    b.add_argument("--seed", type=seed_type, default=0, help="first trial seed")
-    b.add_argument("--plume", metavar="MODULE:FACTORY")
     b.add_argument(
-        "--scenario",
-        help="built-in scenario name (default, wide, distractors, steady) or TOML path",
+        "--resume",
+        action="store_true",
+        help="continue the grid in --out: run only trials without a row (crashed ones again)",
+    )
+    b.add_argument("--seed", type=int, default=0, help="first trial seed (>= 0)")
+    b.add_argument(
+        "--plume",
+        metavar="MODULE:FACTORY",
+        help="external plume model: factory(seed) -> PlumeModel",
+    )
+    scenarios = resources.files("oio_slam") / "data" / "scenarios"
+    names = ", ".join(sorted(p.name[:-5] for p in scenarios.iterdir() if p.name.endswith(".toml")))
+    b.add_argument(
+        "--scenario", metavar="NAME|PATH", help=f"packaged scenario ({names}) or a TOML path"
+    )
+    b.add_argument(
+        "--time-limit", type=float, metavar="S", help="override the scenario's time limit [s]"
+    )
+    b.add_argument(
+        "--task",
+        choices=("seek", "map"),
+        default="seek",
+        help="seek the target (map: not implemented yet)",
     )
     b.add_argument("--rl-model", type=Path)
 
@@ -330,20 +367,83 @@ def add_train_parser(sub, parents) -> None:
     )
 
 
+def _servo_ids(text: str) -> tuple[int, ...]:
+    from oio_slam.errors import ConfigError
+    from oio_slam.hardware.cli import parse_ids
+
+    try:
+        return parse_ids(text)
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix(f"--ids {text!r}: ")) from e
+
+
 def add_hw_parser(sub, parents) -> None:
-    hw = sub.add_parser("hw", parents=parents, help="hardware tools (Feetech servo bus)")
-    hsub = hw.add_subparsers(dest="hw_command", required=True)
+    """`hw scan`, `hw health`, `hw sim` (work in oio_slam.app.hw)."""
+    hw = sub.add_parser(
+        "hw", parents=parents, help="hardware tools: Feetech servo bus, simulated devices"
+    )
+    hsub = hw.add_subparsers(dest="hw_command", required=True, metavar="HWCOMMAND")
+    port_help = "port URL, e.g. serial:///dev/ttyACM0, /dev/serial/by-id/..., /dev/pts/5"
     scan = hsub.add_parser(
         "scan", parents=parents, help="list servos on a Feetech bus (id, model, position)"
     )
-    scan.add_argument(
-        "--port",
-        required=True,
-        help="port URL, e.g. serial:///dev/ttyACM0, /dev/serial/by-id/..., oiosim://so101",
-    )
+    scan.add_argument("--port", required=True, help=port_help)
     scan.add_argument("--baud", type=int, default=1_000_000, help="bus speed (default 1000000)")
-    scan.add_argument("--ids", default="0-252", help="ids to ping, e.g. 1-6 (default 0-252)")
-    scan.add_argument("--timeout-s", type=float, default=0.02, help="reply timeout per id [s]")
+    scan.add_argument(
+        "--ids", type=_servo_ids, default="0-252", help="ids to ping, e.g. 1-6 (default 0-252)"
+    )
+    scan.add_argument("--timeout-s", type=float, default=0.01, help="wait per absent id [s]")
+    health = hsub.add_parser(
+        "health",
+        parents=parents,
+        help="per servo: model, firmware, position, voltage, temperature, "
+        "load, current, errors; exit 1 when one is out of range",
+    )
+    health.add_argument("--port", required=True, help=port_help)
+    health.add_argument("--baud", type=int, default=1_000_000)
+    health.add_argument("--ids", type=_servo_ids, help="servo ids, e.g. 1-6 (default: scan 0-252)")
+    health.add_argument("--timeout-s", type=float, default=0.02, help="reply timeout [s]")
+    health.add_argument("--watch", type=float, metavar="S", help="refresh every S seconds")
+    health.add_argument("--count", type=int, metavar="N", help="with --watch: stop after N tables")
+    health.add_argument(
+        "--model",
+        type=int,
+        default=777,
+        help="expected model number (default 777, STS3215; 0 accepts any)",
+    )
+    sim = hsub.add_parser(
+        "sim",
+        parents=parents,
+        help="serve a simulated servo bus and sensor board on ptys "
+        "(prints their ports) until Ctrl-C",
+    )
+    sim.add_argument("--seed", type=seed_type, default=0, help="seed of the simulated world")
+    sim.add_argument("--calibration", type=Path, help="LeRobot calibration JSON for the servos")
+
+
+def add_calibrate_parser(sub, parents) -> None:
+    """`calibrate` (work in oio_slam.app.calibrate)."""
+    c = sub.add_parser(
+        "calibrate",
+        parents=parents,
+        help="fit the range model on a rig with a source at a known position; "
+        "write a calibration TOML",
+    )
+    c.add_argument("--arm", required=True, metavar="URL", help="e.g. serial:///dev/ttyACM0")
+    c.add_argument("--nose", required=True, metavar="URL", help="e.g. serial:///dev/ttyUSB0")
+    c.add_argument(
+        "--source-at",
+        required=True,
+        metavar="X,Y,Z",
+        help="source position in the arm's base frame [m]",
+    )
+    c.add_argument("--sensor", choices=SENSORS, default="mox")
+    c.add_argument("--calibration", type=Path, help="LeRobot SO-101 calibration JSON")
+    c.add_argument("--points", type=int, default=12, help="points visited around the source")
+    c.add_argument("--hold-s", type=float, default=5.0, help="dwell at each point [s]")
+    c.add_argument("--max-speed-deg-s", type=float, help="joint speed limit (default 10)")
+    c.add_argument("--seed", type=seed_type, default=0, help="seed of the point draw")
+    c.add_argument("--out", type=Path, help="TOML to write (default calibration-SENSOR.toml)")
 
 
 def add_view_parser(sub, parents) -> None:
@@ -391,6 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
         add_dataset_parser,
         add_train_parser,
         add_hw_parser,
+        add_calibrate_parser,
         add_view_parser,
         add_log_parser,
     ):
@@ -430,7 +531,9 @@ def _run(args: argparse.Namespace) -> int:
     )
     hardware = None
     if args.arm or args.nose:
-        hardware = Hardware(arm=args.arm, nose=args.nose, calibration=args.calibration)
+        hardware = Hardware(
+            arm=args.arm, nose=args.nose, calibration=args.calibration, dry_run=args.dry_run
+        )
     outputs = Outputs(json=args.json, log=args.log, rrd=args.rrd, live=_live(args), url=args.url)
     run(config, outputs, hardware)
     return 0
@@ -451,7 +554,7 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from oio_slam.control.bench import bench_command
+    from oio_slam.app.bench import bench_command
 
     bench_command(args)
     return 0
@@ -485,9 +588,51 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _hw(args: argparse.Namespace) -> int:
-    from oio_slam.hardware import cli as hw_cli
+    from oio_slam.app import hw
 
-    return hw_cli.run(args)
+    if args.hw_command == "scan":
+        return hw.scan(
+            args.port,
+            ids=args.ids,
+            baud=args.baud,
+            timeout_s=args.timeout_s,
+            out=sys.stdout,
+            err=sys.stderr,
+        )
+    if args.hw_command == "health":
+        return hw.health(
+            args.port,
+            ids=args.ids,
+            baud=args.baud,
+            timeout_s=args.timeout_s,
+            watch_s=args.watch,
+            count=args.count,
+            expected_model=args.model or None,
+            out=sys.stdout,
+            err=sys.stderr,
+        )
+    return hw.sim(seed=args.seed, calibration=args.calibration, out=sys.stdout)
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from oio_slam.app import calibrate as cal
+
+    plan = cal.CalibrationPlan(
+        source_m=cal.parse_point(args.source_at),
+        sensor=args.sensor,
+        n_points=args.points,
+        hold_s=args.hold_s,
+        seed=args.seed,
+    )
+    return cal.calibrate(
+        args.arm,
+        args.nose,
+        plan,
+        out_path=args.out or Path(f"calibration-{args.sensor}.toml"),
+        calibration=args.calibration,
+        max_speed_deg_s=args.max_speed_deg_s,
+        out=sys.stdout,
+    )
 
 
 def _view(args: argparse.Namespace) -> int:
@@ -511,6 +656,7 @@ _COMMANDS = {
     "dataset": _dataset,
     "train": _train,
     "hw": _hw,
+    "calibrate": _calibrate,
     "view": _view,
     "log": _log,
 }

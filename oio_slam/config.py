@@ -188,8 +188,7 @@ def _kwargs(cls: type, table: Mapping[str, Any], where: str, base: Any) -> dict[
     unknown = sorted(set(table) - set(fields))
     if unknown:
         raise ConfigError(
-            f"{where}: unknown key{'s' if len(unknown) > 1 else ''} "
-            f"{', '.join(unknown)}; allowed: {', '.join(sorted(fields))}"
+            f"{where}: unknown key(s) {unknown}; allowed: {', '.join(sorted(fields))}"
         )
     hints = _hints(cls)
     out = {}

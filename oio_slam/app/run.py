@@ -36,11 +36,13 @@ class Outputs:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Hardware:
-    """A real rig: arm and sensor-board URLs, and the LeRobot arm calibration."""
+    """A real rig: arm and sensor-board URLs, the LeRobot arm calibration, dry run."""
 
     arm: str | None
     nose: str | None
     calibration: Path | None = None
+    #: torque stays off and goals are not sent: the run reads and logs only
+    dry_run: bool = False
 
     def __post_init__(self) -> None:
         if not (self.arm and self.nose):
@@ -201,7 +203,7 @@ def run_simulated(config: TrialConfig, outputs: Outputs, viz_cfg, calib: str | N
             progress=update,
             arm_model=arm_model,
         ).to_dict()
-    except Exception as e:
+    except BaseException as e:  # Ctrl-C too: the log keeps what was recorded
         bar.close()
         recorder.finish({"aborted": True, "reason": f"{type(e).__name__}: {e}"})
         raise
@@ -264,10 +266,15 @@ def run_hardware(
     )
     if config.loop:
         loop_cfg = override(loop_cfg, config.loop, "loop")
-    arm = open_arm(hardware.arm, calibration=hardware.calibration, clock=clock.now)
-    nose = None
+    arm = nose = None
     summary = None
     try:
+        arm = open_arm(
+            hardware.arm,
+            calibration=hardware.calibration,
+            clock=clock.now,
+            config={"dry_run": hardware.dry_run},
+        )
         nose = open_nose(hardware.nose, clock=clock.now, on_raw=on_raw)
         truth = None
         if spec.source_at is not None:
@@ -303,6 +310,8 @@ def run_hardware(
     finally:
         if nose is not None:
             nose.close()
-        arm.close()
+        if arm is not None:
+            arm.close()  # torque off
+        # also after Ctrl-C or a lost device: what was logged so far stays readable
         recorder.finish(summary or {"aborted": True})
     return summary

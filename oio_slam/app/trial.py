@@ -46,14 +46,16 @@ from oio_slam.app.pipeline import (
     range_calibration_name,
     workspace_for,
 )
-from oio_slam.config import TrialConfig, TrialSpec, override
+from oio_slam.config import ALGOS, SENSORS, TrialConfig, TrialSpec, override
 from oio_slam.errors import PlumeError
 from oio_slam.kinematics import ArmModel, MotionLimits
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "ALGOS",
     "ESTIMATOR_POLICIES",
+    "SENSORS",
     "INIT_MAX_SIGMA_M",
     "TrialConfig",
     "TrialSpec",

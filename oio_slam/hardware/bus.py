@@ -2,9 +2,16 @@
 
 Each transaction: reset_input_buffer (stale bytes from a timed-out earlier reply must not be
 taken as this answer), write, then read status packets until every expected (id, length) has
-arrived or the timeout expires. Replies with another id or length are counted as stale and
-skipped. Timeouts and corrupt replies are retried ``retries`` times, then raised as
-DeviceTimeoutError / ProtocolError. A port that fails (unplugged USB) raises PortLostError.
+arrived or the timeout expires. What is dropped, and counted in ``BusStats.stale_by_reason``:
+a reply from an id that was not asked (``id``), of another length (``length``), a second reply
+from the same id (``duplicate``), a frame whose ERROR byte has bit 7 set, i.e. an instruction
+and not a status (``not_status``; the vendor SDK rejects these too), and our own request read
+back, as a half-duplex adapter with echo does (``echo``). Timeouts and corrupt replies are
+retried ``retries`` times (counted per servo and per instruction), then raised as
+DeviceTimeoutError; attempt k (0-based) waits (k + 1) * timeout_s. A port that fails
+(unplugged USB) raises PortLostError. Status error bits are decoded (voltage, angle,
+overheat, overcurrent, overload) and raised as ServoError naming the servo by the register
+helpers.
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ class ServoError(DeviceError):
     def __init__(self, servo_id: int, bits: int, message: str | None = None) -> None:
         self.servo_id = servo_id
         self.bits = bits
+        self.names = tuple(b.name for b in ft.StatusBit if bits & b.value)
         super().__init__(
             message
             or f"servo {servo_id} reports {ft.describe_status(bits)} (status 0x{bits:02X}): "
@@ -63,6 +71,26 @@ class BusStats:
     port_errors: int = 0
     failed_transactions: int = 0
     last_error_bits: dict[int, int] = field(default_factory=dict)
+    #: extra attempts, keyed by the servo that did not answer / by instruction name
+    retries_by_servo: dict[int, int] = field(default_factory=dict)
+    retries_by_instruction: dict[str, int] = field(default_factory=dict)
+    #: transactions given up, per servo that never answered
+    failures_by_servo: dict[int, int] = field(default_factory=dict)
+    #: dropped replies by reason: id, length, duplicate, not_status, echo
+    stale_by_reason: dict[str, int] = field(default_factory=dict)
+    #: status packets with error bits, per servo
+    error_reports_by_servo: dict[int, int] = field(default_factory=dict)
+
+
+def _bump(counts: dict, key) -> None:
+    counts[key] = counts.get(key, 0) + 1
+
+
+def _instruction_name(frame: bytes) -> str:
+    try:
+        return ft.Instruction(frame[4]).name
+    except ValueError:
+        return f"0x{frame[4]:02X}"
 
 
 class FeetechBus:
@@ -99,13 +127,26 @@ class FeetechBus:
             self.stats.port_errors += 1
             raise PortLostError(f"serial port failed while writing: {e}") from e
 
-    def _receive(self, expected: list[tuple[int, int]]) -> dict[int, StatusReply]:
-        """Collect one status packet per (id, n_params) in ``expected``; ordered by arrival."""
+    def _drop(self, reason: str, pkt: ft.Packet) -> None:
+        self.stats.stale_replies += 1
+        _bump(self.stats.stale_by_reason, reason)
+        logger.debug("dropping reply (%s): %s", reason, pkt)
+
+    def _receive(
+        self, expected: list[tuple[int, int]], request: ft.Packet | None = None,
+        timeout_s: float | None = None,
+    ) -> dict[int, StatusReply]:
+        """Collect one status packet per (id, n_params) in ``expected``; ordered by arrival.
+
+        request: the frame just sent, so that it is not taken as a reply when echoed.
+        timeout_s: how long to wait for all of them (default ``self.timeout_s``) [s].
+        """
         want = dict(expected)
         got: dict[int, StatusReply] = {}
         self._parser.reset()
-        deadline = time.monotonic() + self.timeout_s
+        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
         bytes_left = sum(n + 6 for n in want.values())
+        echo: ft.Packet | None = None
         while len(got) < len(want):
             if time.monotonic() > deadline:
                 break
@@ -115,16 +156,34 @@ class FeetechBus:
                 self.stats.port_errors += 1
                 raise PortLostError(f"serial port failed while reading: {e}") from e
             if not chunk:
-                break  # pyserial timeout
+                continue  # pyserial read timeout; the deadline ends the wait
             for pkt in self._parser.feed(chunk):
                 n_expected = want.get(pkt.servo_id)
-                if n_expected is None or len(pkt.params) != n_expected or pkt.servo_id in got:
-                    self.stats.stale_replies += 1
-                    logger.debug("skipping stale/unexpected reply %s", pkt)
+                if request is not None and pkt == request and echo is None:
+                    echo = pkt  # decided below: our request read back, or a look-alike reply
+                elif pkt.code & 0x80:
+                    self._drop("not_status", pkt)
+                elif n_expected is None:
+                    self._drop("id", pkt)
+                elif len(pkt.params) != n_expected:
+                    self._drop("length", pkt)
+                elif pkt.servo_id in got:
+                    self._drop("duplicate", pkt)
+                else:
+                    got[pkt.servo_id] = StatusReply(pkt.servo_id, pkt.code, pkt.params)
+                    bytes_left -= n_expected + 6
                     continue
-                got[pkt.servo_id] = StatusReply(pkt.servo_id, pkt.code, pkt.params)
-                bytes_left -= n_expected + 6
+                bytes_left += len(pkt.params) + 6  # the dropped frame used up read budget
             bytes_left = max(bytes_left, 1)
+        if echo is not None:
+            # a status can equal the request byte for byte (READ of 2 bytes answered with
+            # error 0x02 and data equal to address and length): when no other reply came from
+            # that id, the look-alike was the reply
+            if echo.servo_id not in got and want.get(echo.servo_id) == len(echo.params) \
+                    and not echo.code & 0x80:
+                got[echo.servo_id] = StatusReply(echo.servo_id, echo.code, echo.params)
+            else:
+                self._drop("echo", echo)
         self._sync_parser_stats()
         return got
 
@@ -139,19 +198,26 @@ class FeetechBus:
         """
         self.stats.transactions += 1
         missing: list[int] = []
+        request = ft.decode_frame(frame)
+        name = _instruction_name(frame)
         for attempt in range(self.retries + 1):
             if attempt:
                 self.stats.retries += 1
+                _bump(self.stats.retries_by_instruction, name)
+                for servo_id in missing:
+                    _bump(self.stats.retries_by_servo, servo_id)
             checksum_before = self._parser.n_checksum_errors
             self._send(frame)
             if not expected:
                 return {}
-            got = self._receive(expected)
+            # a loaded host can delay the reply: each retry waits longer (1x, 2x, 3x, ...)
+            got = self._receive(expected, request, self.timeout_s * (attempt + 1))
             missing = [i for i, _ in expected if i not in got]
             if not missing:
                 for reply in got.values():
                     if reply.error:
                         self.stats.servo_errors += 1
+                        _bump(self.stats.error_reports_by_servo, reply.servo_id)
                         self.stats.last_error_bits[reply.servo_id] = reply.error
                     else:
                         self.stats.last_error_bits.pop(reply.servo_id, None)
@@ -163,10 +229,13 @@ class FeetechBus:
                 "corrupt" if corrupt else "timeout",
             )
         self.stats.failed_transactions += 1
-        logger.warning("servos %s did not answer after %d attempts", missing, self.retries + 1)
+        for servo_id in missing:
+            _bump(self.stats.failures_by_servo, servo_id)
+        logger.debug("servos %s did not answer %s after %d attempts", missing, name,
+                     self.retries + 1)
         raise DeviceTimeoutError(
-            f"servos {missing} did not answer after {self.retries + 1} attempts: check power, "
-            "wiring, ids and baud rate (STS3215 default 1 Mbps)"
+            f"servos {missing} did not answer {name} after {self.retries + 1} attempts: check "
+            "power, wiring, ids and baud rate (STS3215 default 1 Mbps)"
         )
 
     # -- instructions -------------------------------------------------------------------------
@@ -242,23 +311,35 @@ class ServoInfo:
     error: int = 0
 
 
-def scan_bus(bus: FeetechBus, ids: range | tuple[int, ...] = range(0, 253)) -> list[ServoInfo]:
-    """Ping each id once (no retries) and read model and position of those that answer."""
+def scan_bus(
+    bus: FeetechBus, ids: range | tuple[int, ...] = range(0, 253), *,
+    timeout_s: float | None = None,
+) -> list[ServoInfo]:
+    """Ping each id once (no retries, ``timeout_s`` per id, default the bus's) and read the
+    model and position of those that answer (with the bus's retries and timeout).
+
+    An absent id is the normal answer here: it is not logged above debug level.
+    """
     found: list[ServoInfo] = []
-    saved = bus.retries
-    bus.retries = 0
+    saved = bus.retries, bus.timeout_s, getattr(bus.port, "timeout", None)
+    ping_timeout = saved[1] if timeout_s is None else float(timeout_s)
+
+    def pinging(on: bool) -> None:
+        bus.retries = 0 if on else saved[0]
+        bus.timeout_s = ping_timeout if on else saved[1]
+        if saved[2] is not None:
+            bus.port.timeout = min(saved[2], ping_timeout) if on else saved[2]
+
     try:
         for servo_id in ids:
+            pinging(True)
             try:
                 bus.ping(servo_id)
             except DeviceTimeoutError:
                 continue
-            bus.retries = saved
-            try:
-                model = bus.read(servo_id, 3, 2)
-                pos = bus.read(servo_id, 56, 2)
-            finally:
-                bus.retries = 0
+            pinging(False)
+            model = bus.read(servo_id, 3, 2)
+            pos = bus.read(servo_id, 56, 2)
             found.append(
                 ServoInfo(
                     servo_id,
@@ -268,7 +349,7 @@ def scan_bus(bus: FeetechBus, ids: range | tuple[int, ...] = range(0, 253)) -> l
                 )
             )
     finally:
-        bus.retries = saved
+        pinging(False)
     return found
 
 
@@ -276,13 +357,17 @@ def scan(
     port_url: str,
     ids: range | tuple[int, ...] = range(0, 253),
     baud: int = ft.DEFAULT_BAUDRATE,
-    timeout_s: float = 0.02,
+    timeout_s: float = 0.01,
 ) -> list[ServoInfo]:
-    """Open ``port_url``, list the servos that answer a PING among ``ids``, close the port."""
+    """Open ``port_url``, list the servos that answer a PING among ``ids``, close the port.
+
+    timeout_s: wait per pinged id [s] (what an absent id costs).
+    """
     from oio_slam.hardware.transport import open_port
 
-    port = open_port(port_url, baudrate=baud, timeout_s=timeout_s)
+    port = open_port(port_url, baudrate=baud, timeout_s=max(timeout_s, 0.02))
     try:
-        return scan_bus(FeetechBus(port, timeout_s=timeout_s, retries=1), ids)
+        bus = FeetechBus(port, timeout_s=max(timeout_s, 0.02), retries=1)
+        return scan_bus(bus, ids, timeout_s=timeout_s)
     finally:
         port.close()

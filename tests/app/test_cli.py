@@ -60,12 +60,12 @@ def test_help_version_and_usage_errors_import_no_heavy_stack(argv, rc):
     [
         ["run", "--seed", "-1"],
         ["run", "--seed", "x"],
-        ["bench", "--seed", "-3"],
         ["train", "--seed", "-1"],
-        ["bench", "--trials", "0"],
+        ["hw", "sim", "--seed", "-1"],
     ],
 )
 def test_a_bad_seed_is_a_usage_error_without_traceback(argv):
+    """(bench checks its own seed and trial count: one line, exit 1; tests/app/test_bench.py)"""
     r = _py("-m", "oio_slam.cli", *argv)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
