@@ -116,7 +116,7 @@ def test_run_with_the_example_config_is_the_default_trial_and_a_file_value_chang
 
 def test_a_bad_config_is_one_line_exit_1(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
-    bad.write_text("[estimator]\nwindow = 3\n")
+    bad.write_text("[estimator.isam2]\nwindow = 3\n")
     assert main(["run", "--config", str(bad)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bad.toml [estimator]" in err[0] and "window_s" in err[0]

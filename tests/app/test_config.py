@@ -112,7 +112,7 @@ def test_validators():
 def test_the_example_trial_file_loads_and_flags_override_it():
     cfg = load_trial_config(EXAMPLE)
     assert cfg.trial == TrialSpec(scenario="default")
-    assert cfg.estimator["optimizer"] == "dogleg" and cfg.loop["stall_s"] == 15.0
+    assert cfg.estimator["isam2"]["optimizer"] == "dogleg" and cfg.loop["stall_s"] == 15.0
     over = load_trial_config(EXAMPLE, seed=7, algo="ekf", time_limit_s=None)
     assert over.trial.seed == 7 and over.trial.algo == "ekf" and over.trial.time_limit_s is None
     assert over.estimator == cfg.estimator
@@ -131,8 +131,9 @@ def test_trial_file_errors_name_the_file_and_the_key(tmp_path):
     bad("[trial]\nseed = -1\n", "seed must be an integer >= 0")
     bad("[trial]\nalgo = 'astar'\n", "algo", "'isam2'")
     bad("[trail]\nseed = 1\n", "trail", "allowed")
-    bad("[estimator]\nwindow_z = 3\n", "[estimator]", "window_z", "window_s")
-    bad("[estimator]\nwindow_s = 'long'\n", "[estimator].window_s", "number")
+    bad("[estimator.isam2]\nwindow_z = 3\n", "[estimator]", "window_z", "window_s")
+    bad("[estimator.isam2]\nwindow_s = 'long'\n", "window_s", "number")
+    bad("[estimator]\nwindow_s = 3\n", "[estimator]", "window_s", "isam2")
     bad("[frontend]\nbout_method = 'magic'\n", "bout_method")
     bad("[loop]\nstall_s = -1\n", "[loop]", "stall_s")
     bad("[loop]\ntime_limit_s = 5\n", "[loop]", "[trial]")
