@@ -129,9 +129,11 @@ def workspace_for(arm_model: ArmModel) -> Workspace:
 def make_policy(spec: TrialSpec, arm_model: ArmModel, range_model: LogDistanceModel) -> Policy:
     ws = workspace_for(arm_model)
     if spec.algo in ESTIMATOR_POLICIES:
-        from oio_slam.control.seeker import LandmarkSeeker, SeekerConfig
+        from oio_slam.control.active import ActiveConfig, ActiveSeeker
 
-        return LandmarkSeeker(spec.algo, SeekerConfig(path_loss_n=range_model.n, rssi_sigma_db=range_model.sigma_db), ws)
+        radius = spec.success_radius_m if spec.success_radius_m is not None else 0.10
+        return ActiveSeeker(spec.algo, range_model, ws,
+                            ActiveConfig(success_radius_m=radius).for_model(range_model))
     if spec.algo == "gradient":
         from oio_slam.control.gradient import GradientPolicy
 

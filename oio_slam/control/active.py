@@ -1,0 +1,261 @@
+"""Active seeker: the policy behind ``--algo isam2`` and ``--algo ekf``.
+
+Every action is chosen by what the readings are expected to tell about the source, from the
+first reading on; the estimator's landmark bank decides when to stop.
+
+- **Belief.** A :class:`~oio_slam.estimation.belief.GridBelief` over the source position takes
+  every reading (detections, weak readings and non-detections) at the sensor position it was
+  sampled at: a MOX or EC sensor reports the air of a few seconds ago, so the reading of action
+  k is placed at the sensor positions of action k - ``lag_steps``.
+- **Motion.** Candidate nose (sensor midpoint) targets: a fan of points one, two and four
+  actions away along 26 directions, the spot the nose is on (dwell), the belief's peak and the
+  best landmark, all clipped to the reachable workspace. Each is scored by the expected
+  information of a reading there (mutual information between the source and the reading's
+  discretised outcome under the belief) times its decorrelation from the readings already taken
+  (a reading next to a recent one repeats much of it: factor 1 - exp(-dt / tau) exp(-dx / ell),
+  tau the readings' calibrated correlation time, ell ``correlation_length_m``), divided by the
+  time to get there at the arm's speed (at least one sensing period). Exploration is what this
+  criterion does while the belief is flat: far from where non-detections ruled the source out.
+- **Declaration.** When the best landmark (the bank's rank order, skipping one where the grid
+  belief has ruled the source out: density below ``min_belief_ratio`` of its peak) has a 95 %
+  ellipsoid inside the success radius, the nose goes to it ("approach"), and once the nose is
+  within ``at_estimate_m`` of it the policy declares it (the landmark's position and covariance).
+  The bank is re-read every action: when it changes its mind the search resumes.
+
+Each Command carries its ``phase`` ("localise", "dwell", "approach", "declare") and its
+``expected_gain`` (nats per second of the chosen candidate; for approach, the landmark's).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from oio_slam.control.policy_base import Command, PolicyInput, Workspace
+from oio_slam.errors import ConfigError
+from oio_slam.estimation.belief import GridBelief, GridBeliefConfig, RangeModel
+from oio_slam.types import Landmark, LandmarkBank
+
+_DIRECTIONS = np.array([v / np.linalg.norm(v) for v in
+                        (np.array([x, y, z], float) for x in (-1, 0, 1) for y in (-1, 0, 1)
+                         for z in (-1, 0, 1)) if np.any(v)])
+
+
+def chi2_quantile_3(p: float) -> float:
+    """The p quantile of the chi-square distribution with 3 degrees of freedom."""
+    from scipy.special import gammaincinv
+
+    return 2.0 * float(gammaincinv(1.5, p))
+
+
+def ellipsoid_radius_m(covariance_m2: np.ndarray, p: float = 0.95) -> float:
+    """Largest semi-axis [m] of the p-probability ellipsoid of a 3-D Gaussian with this
+    covariance (inf when it is not finite)."""
+    c = np.asarray(covariance_m2, dtype=float)
+    if c.shape != (3, 3) or not np.all(np.isfinite(c)):
+        return math.inf
+    lam = float(np.linalg.eigvalsh(0.5 * (c + c.T))[-1])
+    return math.sqrt(max(lam, 0.0) * chi2_quantile_3(p))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ActiveConfig:
+    """success_radius_m: the trial's success radius [m]; a landmark is declarable when its
+    ``declare_probability`` ellipsoid fits inside it. at_estimate_m: how close the nose must be
+    to the landmark to declare [m]. step_m: nose travel of one action [m] (10 deg/s per joint:
+    about 5 cm at the SO-101's reach); nose_speed_mps: the speed used to time a candidate;
+    lookahead_actions: candidate distances along each direction, in actions. lag_steps: how
+    many actions a reading lags the air it sampled. correlation_length_m: decorrelation length
+    of readings in space [m]; correlation_time_s: in time [s] (the calibrated correlation time
+    in readings times the sensing period; see :meth:`for_model`). min_belief_ratio: a landmark
+    where the grid's density is below this fraction of its peak is not acted on.
+    info_points_max: cap on the candidates scored per action (cost bound)."""
+
+    success_radius_m: float = 0.10
+    declare_probability: float = 0.95
+    at_estimate_m: float = 0.03
+    step_m: float = 0.05
+    nose_speed_mps: float = 0.05
+    sensing_period_s: float = 1.0
+    lookahead_actions: tuple[int, ...] = (1, 3)
+    lag_steps: int = 2
+    correlation_length_m: float = 0.03
+    correlation_time_s: float = 6.0
+    min_belief_ratio: float = 0.05
+    belief: GridBeliefConfig = field(default_factory=GridBeliefConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("success_radius_m", "at_estimate_m", "step_m", "nose_speed_mps",
+                     "sensing_period_s", "correlation_length_m", "correlation_time_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"ActiveConfig.{name} must be positive, got {v!r}")
+        if not (0.0 < self.declare_probability < 1.0):
+            raise ConfigError("ActiveConfig.declare_probability must be in (0, 1)")
+        if not (0.0 <= self.min_belief_ratio < 1.0):
+            raise ConfigError("ActiveConfig.min_belief_ratio must be in [0, 1)")
+        if not (isinstance(self.lag_steps, int) and self.lag_steps >= 0):
+            raise ConfigError(f"ActiveConfig.lag_steps must be an integer >= 0, got {self.lag_steps!r}")
+        if not self.lookahead_actions or any(not isinstance(m, int) or m < 1
+                                             for m in self.lookahead_actions):
+            raise ConfigError("ActiveConfig.lookahead_actions must be integers >= 1")
+
+    def for_model(self, model) -> ActiveConfig:
+        """This config with correlation_time_s from the model's correlation time in readings
+        (one reading per sensing period)."""
+        from dataclasses import replace
+
+        tau = float(getattr(model, "correlation_readings", 1.0))
+        return replace(self, correlation_time_s=max(tau, 1.0) * self.sensing_period_s)
+
+
+class ActiveSeeker:
+    """Policy: information-seeking motion on a grid belief, declaration by the landmark bank."""
+
+    def __init__(self, name: str, model: RangeModel, workspace: Workspace | None = None,
+                 config: ActiveConfig | None = None) -> None:
+        self.name = name
+        self.model = model
+        self.workspace = workspace or Workspace()
+        self.config = config or ActiveConfig()
+        self.belief = GridBelief.for_workspace(self.workspace, model, self.config.belief)
+        self._template = self.belief
+        self._phase = "localise"
+        self._rng = np.random.default_rng(0)
+        self._sensor_history: deque[np.ndarray] = deque(maxlen=self.config.lag_steps + 1)
+        self._readings: deque[tuple[float, np.ndarray]] = deque(maxlen=32)
+        self.last_candidates: np.ndarray | None = None
+        self.last_scores: np.ndarray | None = None
+
+    @property
+    def phase(self) -> str:
+        return self._phase
+
+    def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
+        self.belief = GridBelief(self._template.cells_m, self._template.likelihood,
+                                 self.config.belief)
+        self._rng = rng
+        self._phase = "localise"
+        self._sensor_history.clear()
+        self._readings.clear()
+
+    # -- the belief -----------------------------------------------------------------------
+    def _ingest(self, inp: PolicyInput) -> None:
+        sensors = np.asarray(inp.world_t_sensors, dtype=float)
+        self._sensor_history.append(sensors.copy())
+        lagged = self._sensor_history[0]  # the sensors lag_steps actions ago (or the oldest)
+        z, p = [], []
+        for o in inp.observations:
+            if 0 <= o.sensor_id < len(lagged) and math.isfinite(o.rssi):
+                z.append(o.rssi)
+                p.append(lagged[o.sensor_id])
+        if z:
+            self.belief.update(np.array(z), np.array(p))
+            self._readings.append((inp.t_s, np.mean(p, axis=0)))
+
+    def _decorrelation(self, points: np.ndarray, t_s: float) -> np.ndarray:
+        """(P,) 1 - the largest correlation of a reading at each point (taken one sensing
+        period from now) with the readings already taken."""
+        c = self.config
+        if not self._readings:
+            return np.ones(len(points))
+        ts = np.array([r[0] for r in self._readings])
+        ps = np.array([r[1] for r in self._readings])
+        dt = (t_s + c.sensing_period_s) - ts
+        dx = np.linalg.norm(points[:, None, :] - ps[None, :, :], axis=2)
+        rho = np.exp(-dt / c.correlation_time_s)[None, :] * np.exp(-dx / c.correlation_length_m)
+        return 1.0 - rho.max(axis=1)
+
+    # -- landmarks ------------------------------------------------------------------------
+    def _best_landmark(self, bank: LandmarkBank | None) -> Landmark | None:
+        """The best-ranked landmark the grid belief has not ruled out."""
+        if bank is None:
+            return None
+        for lm in bank.landmarks:
+            if self.belief.density_ratio(lm.position_m) >= self.config.min_belief_ratio:
+                return lm
+        return None
+
+    def declarable(self, lm: Landmark) -> bool:
+        """The landmark's declare_probability ellipsoid fits inside the success radius."""
+        c = self.config
+        return ellipsoid_radius_m(lm.covariance_m2, c.declare_probability) <= c.success_radius_m
+
+    def landmark_information(self, points: np.ndarray, lm: Landmark) -> np.ndarray:
+        """(P,) expected information [nats] of one reading at each point (P, 3) [m] about the
+        landmark's position: 0.5 log(1 + g^2 u' P u / s^2), u the unit vector to the landmark,
+        g the RSSI slope at that range, P its covariance, s the posterior's per-reading sigma
+        (D-optimal active sensing, one step ahead)."""
+        lk = self.belief.likelihood
+        dv = np.asarray(lm.position_m, float)[None, :] - points
+        d = np.linalg.norm(dv, axis=1)
+        u = dv / np.maximum(d, 1e-9)[:, None]
+        g = lk.slope(d, float(lm.source_strength))
+        cov = np.asarray(lm.covariance_m2, float)
+        if not np.all(np.isfinite(cov)):
+            return np.zeros(len(points))
+        var = np.einsum("pi,ij,pj->p", u, cov, u)
+        return 0.5 * np.log1p(g * g * var / lk.sigma_db**2)
+
+    # -- motion ---------------------------------------------------------------------------
+    def candidates(self, nose: np.ndarray, extra: list[np.ndarray]) -> np.ndarray:
+        """(P, 3) reachable candidate nose targets [m]: the fan, the dwell spot, the extras."""
+        c, ws = self.config, self.workspace
+        pts = [ws.clip(nose)]
+        for m in c.lookahead_actions:
+            for u in _DIRECTIONS:
+                pts.append(ws.clip(nose + m * c.step_m * u))
+        pts.extend(ws.clip(np.asarray(e, float)) for e in extra)
+        pts = np.array(pts)
+        # drop near-duplicates (clipping folds many fan points onto the boundary)
+        keep = [0]
+        for i in range(1, len(pts)):
+            if np.min(np.linalg.norm(pts[keep] - pts[i], axis=1)) > 0.25 * c.step_m:
+                keep.append(i)
+        return pts[keep]
+
+    def travel_time_s(self, nose: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(P,) time to bring the nose to each point and take a reading [s] (>= one period)."""
+        c = self.config
+        d = np.linalg.norm(points - nose, axis=1)
+        return np.maximum(c.sensing_period_s, np.ceil(d / (c.nose_speed_mps * c.sensing_period_s))
+                          * c.sensing_period_s)
+
+    def act(self, inp: PolicyInput) -> Command:
+        c = self.config
+        self._ingest(inp)
+        nose = np.asarray(inp.world_t_sensors, dtype=float).mean(axis=0)
+        lm = self._best_landmark(inp.bank)
+        if lm is not None and self.declarable(lm):
+            if float(np.linalg.norm(nose - lm.position_m)) <= c.at_estimate_m:
+                self._phase = "declare"
+                return Command(self.workspace.clip(lm.position_m), done=True, frame="nose",
+                               note=f"declare landmark {lm.j} sigma {lm.sigma_m:.3f} m",
+                               declared_position_m=np.asarray(lm.position_m, float).copy(),
+                               declared_covariance_m2=np.asarray(lm.covariance_m2, float).copy(),
+                               phase="declare", expected_gain=0.0)
+            self._phase = "approach"
+            goal = self.workspace.clip(lm.position_m)
+            gain = float(self.belief.expected_information(goal[None, :], self._rng)[0])
+            t = float(self.travel_time_s(nose, goal[None, :])[0])
+            return Command(goal, frame="nose", note=f"approach landmark {lm.j}",
+                           phase="approach", expected_gain=gain / t)
+        extra = [self.belief.peak()]
+        if lm is not None:
+            extra.append(lm.position_m)
+        pts = self.candidates(nose, extra)
+        info, p_here = self.belief.sensing_value(pts, c.success_radius_m, self._rng)
+        # infotaxis: a reading at p either finds the source there (probability p_here: the
+        # belief's entropy is gone) or tells info nats about it; repeats count less
+        gain = p_here * self.belief.entropy() + (1.0 - p_here) * info
+        if lm is not None:  # and what it tells the landmark that will be declared
+            gain = gain + self.landmark_information(pts, lm)
+        score = gain * self._decorrelation(pts, inp.t_s) / self.travel_time_s(nose, pts)
+        i = int(np.argmax(score))
+        self.last_candidates, self.last_scores = pts, score
+        self._phase = "dwell" if i == 0 else "localise"
+        return Command(pts[i], frame="nose", phase=self._phase, expected_gain=float(score[i]),
+                       note=f"{self._phase}: {score[i]:.4f} nats/s")

@@ -1,0 +1,361 @@
+"""A grid belief over the odour source position, updated from the first reading.
+
+The source position x lives on a regular grid of cells over the reachable workspace (plus a
+margin); the source strength A is marginalised over a small grid of values around the
+calibrated one (with a Gaussian prior). Each reading z at sensor position p adds, to every
+(x, A) pair, the log-likelihood of z under the calibrated censored RSSI model at range
+|x - p|:
+
+- a detection (z above the model's detection level c): log N(z; pred(|x - p|, A), s^2);
+- a non-detection (z <= c): log Phi((c - pred) / s), "the RSSI here is below the level",
+  which is what makes "nothing here" push the belief away from the places it visited.
+
+s is the model's honest per-reading sigma (the single-reading sigma inflated by the
+readings' correlation time, so that N correlated readings count as N / tau independent ones).
+
+:meth:`GridBelief.expected_information` scores candidate sensing points by the mutual
+information between the source position and the (discretised) outcome of one reading there:
+a non-detection or one of a few detected RSSI levels, predicted over a sample of the belief.
+
+The RSSI model enters in exactly one place, :class:`RssiLikelihood` (``predict`` and the
+sigma/censoring level); everything else works on its predictions. Pure numpy, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from oio_slam.errors import ConfigError, MeasurementError
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+_TABLE_STEP_M = 1e-3  # range bins of the tabulated model [m] (<= 0.11 dB at the steepest slope)
+
+
+class RangeModel(Protocol):
+    """What the belief needs of an RSSI model (today's frontend.rssi.LogDistanceModel)."""
+
+    a_db: float
+    sigma_db: float
+
+    def predict_rssi(self, range_m, a_db: float | None = None): ...
+
+    @property
+    def effective_sigma_db(self) -> float: ...
+
+    @property
+    def censor_db(self) -> float | None: ...
+
+
+@dataclass(frozen=True, slots=True)
+class RssiLikelihood:
+    """The one place the belief calls the RSSI model.
+
+    model: the calibrated censored log-distance model. sigma_db: the per-reading sigma the
+    posterior uses [dB] (the model's effective sigma: correlation counted once). censor_db: the
+    detection level [dB] (None: every reading is a detection). reading_sigma_db: the sigma of
+    one reading on its own [dB] (what one new reading can tell, before its correlation with
+    earlier ones is discounted; see GridBeliefConfig.info_sigma).
+    """
+
+    model: RangeModel
+    sigma_db: float
+    censor_db: float | None
+    reading_sigma_db: float
+
+    @classmethod
+    def from_model(cls, model: RangeModel) -> RssiLikelihood:
+        sigma = float(model.effective_sigma_db)
+        one = float(model.sigma_db)
+        for v in (sigma, one):
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"the RSSI model's sigmas must be > 0, got {v!r}")
+        c = model.censor_db
+        return cls(model, sigma, None if c is None else float(c), one)
+
+    def predict(self, d_m: np.ndarray, a_db: np.ndarray) -> np.ndarray:
+        """Expected RSSI [dB], shape d_m.shape + (len(a_db),), for ranges d_m [m] and strengths
+        a_db (nA,) [dB]."""
+        d = np.asarray(d_m, dtype=np.float64)
+        out = np.empty(d.shape + (len(a_db),))
+        for m, a in enumerate(a_db):
+            out[..., m] = self.model.predict_rssi(d, float(a))
+        return out
+
+    def slope(self, d_m: np.ndarray, a_db: float) -> np.ndarray:
+        """d RSSI / d range [dB/m] at ranges d_m [m] (central difference of :meth:`predict`,
+        1 mm steps; one-sided at zero range)."""
+        d = np.asarray(d_m, dtype=np.float64)
+        h = 1e-3
+        lo = np.maximum(d - h, 0.0)
+        a = np.array([a_db])
+        return (self.predict(d + h, a)[..., 0] - self.predict(lo, a)[..., 0]) / (d + h - lo)
+
+
+def _entropy(q: np.ndarray, axis: int) -> np.ndarray:
+    q = np.clip(q, 1e-300, 1.0)
+    return -(q * np.log(q)).sum(axis=axis)
+
+
+def _log_ndtr(x: np.ndarray) -> np.ndarray:
+    from scipy.special import log_ndtr
+
+    return log_ndtr(x)
+
+
+def _ndtr(x: np.ndarray) -> np.ndarray:
+    from scipy.special import ndtr
+
+    return ndtr(x)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GridBeliefConfig:
+    """resolution_m: grid spacing [m]. margin_m: how far beyond the workspace the grid goes
+    [m] (a source just outside the reach can still be approached within the success radius).
+    strength_offsets_db: the source strengths A marginalised, as offsets from the calibrated
+    A [dB]; strength_prior_sigma_db: their Gaussian prior's sigma [dB]. info_sigma: the
+    outcome model of :meth:`GridBelief.expected_information`, "reading" (one reading's own
+    sigma: the caller discounts its correlation with earlier readings) or "effective" (the
+    posterior's inflated sigma, an average discount). info_samples: (x, A)
+    pairs drawn from the belief to score a candidate reading; info_levels_db: detected-RSSI
+    bin edges above the detection level, in units of the per-reading sigma (an outcome is a
+    non-detection or one of these bins)."""
+
+    resolution_m: float = 0.025
+    margin_m: float = 0.0
+    strength_offsets_db: tuple[float, ...] = (-12.0, -6.0, 0.0, 6.0, 12.0)
+    strength_prior_sigma_db: float = 6.0
+    info_sigma: str = "reading"
+    info_samples: int = 256
+    info_levels_db: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 3.0)
+
+    def __post_init__(self) -> None:
+        for name in ("resolution_m", "strength_prior_sigma_db"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"GridBeliefConfig.{name} must be positive, got {v!r}")
+        if not (math.isfinite(self.margin_m) and self.margin_m >= 0):
+            raise ConfigError(f"GridBeliefConfig.margin_m must be >= 0, got {self.margin_m!r}")
+        if not self.strength_offsets_db or not all(math.isfinite(v) for v in self.strength_offsets_db):
+            raise ConfigError("GridBeliefConfig.strength_offsets_db needs finite values")
+        if self.info_sigma not in ("reading", "effective"):
+            raise ConfigError(f"GridBeliefConfig.info_sigma must be 'reading' or 'effective', "
+                              f"got {self.info_sigma!r}")
+        if not (isinstance(self.info_samples, int) and self.info_samples >= 8):
+            raise ConfigError(f"GridBeliefConfig.info_samples must be an integer >= 8, "
+                              f"got {self.info_samples!r}")
+        lv = self.info_levels_db
+        if not lv or any(b <= a for a, b in zip(lv, lv[1:])) or lv[0] <= 0:
+            raise ConfigError("GridBeliefConfig.info_levels_db must be positive and increasing")
+
+
+def workspace_cells(workspace, resolution_m: float, margin_m: float = 0.0) -> np.ndarray:
+    """(N, 3) [m] centres of a regular grid inside a cylindrical-shell workspace (an object
+    with r_min_m, r_max_m, z_min_m, z_max_m, azimuth_min_rad, azimuth_max_rad, e.g.
+    control.policy_base.Workspace) grown by margin_m (the floor z = 0 stays the floor)."""
+    ws = workspace
+    r_lo, r_hi = max(ws.r_min_m - margin_m, 0.0), ws.r_max_m + margin_m
+    z_lo, z_hi = max(ws.z_min_m - margin_m, 0.0), ws.z_max_m + margin_m
+    h = float(resolution_m)
+    xs = np.arange(-r_hi, r_hi + 0.5 * h, h)
+    zs = np.arange(z_lo, z_hi + 0.5 * h, h)
+    X, Y, Z = np.meshgrid(xs, xs, zs, indexing="ij")
+    p = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
+    r = np.hypot(p[:, 0], p[:, 1])
+    az = np.arctan2(p[:, 1], p[:, 0])
+    # the azimuth margin: margin_m of arc at the outer radius
+    da = margin_m / max(ws.r_max_m, 1e-6)
+    keep = (r >= r_lo) & (r <= r_hi) & (az >= ws.azimuth_min_rad - da) & (az <= ws.azimuth_max_rad + da)
+    if not np.any(keep):
+        raise ConfigError("the workspace holds no grid cell: lower GridBeliefConfig.resolution_m")
+    return p[keep]
+
+
+class GridBelief:
+    """Posterior over the source position on a grid, A marginalised (see module docstring).
+
+    cells_m: (N, 3) cell centres [m]. likelihood: the RSSI model wrapper. The prior is uniform
+    over the cells and Gaussian in A about the calibrated value.
+    """
+
+    def __init__(self, cells_m: np.ndarray, likelihood: RssiLikelihood,
+                 config: GridBeliefConfig | None = None) -> None:
+        cells = np.asarray(cells_m, dtype=np.float64)
+        if cells.ndim != 2 or cells.shape[1] != 3 or cells.shape[0] == 0 or \
+                not np.all(np.isfinite(cells)):
+            raise ConfigError(f"GridBelief needs finite (N, 3) cells, got shape {cells.shape}")
+        self.config = config or GridBeliefConfig()
+        self.cells_m = cells
+        self.likelihood = likelihood
+        off = np.asarray(self.config.strength_offsets_db, dtype=np.float64)
+        self.strengths_db = float(likelihood.model.a_db) + off
+        prior_a = -0.5 * (off / self.config.strength_prior_sigma_db) ** 2
+        self._log_prior = np.broadcast_to(prior_a - np.log(np.exp(prior_a).sum()),
+                                          (cells.shape[0], off.size)).copy()
+        self._log_post = self._log_prior.copy()  # (N, nA), unnormalised log posterior
+        self.n_readings = 0
+        self.n_censored = 0
+        # the model tabulated once on range bins of table_step_m (lookups, not model calls,
+        # in the per-reading and per-candidate loops): predicted RSSI, the non-detection
+        # log-likelihood and the outcome probabilities per (range bin, strength)
+        lo, hi = cells.min(axis=0), cells.max(axis=0)
+        d_max = float(np.linalg.norm(hi - lo)) + 0.5
+        self._d_step = _TABLE_STEP_M
+        d_tab = np.arange(0.0, d_max + self._d_step, self._d_step)
+        self._mu_tab = likelihood.predict(d_tab, self.strengths_db)  # (D, nA)
+        s, c = likelihood.sigma_db, likelihood.censor_db
+        self._cens_tab = None if c is None else _log_ndtr((c - self._mu_tab) / s)
+        si = s if self.config.info_sigma == "effective" else likelihood.reading_sigma_db
+        base = c if c is not None else float(np.median(self._mu_tab))
+        edges = base + si * np.concatenate([[0.0], self.config.info_levels_db])
+        cdf = _ndtr((edges[None, None, :] - self._mu_tab[..., None]) / si)  # (D, nA, E)
+        pad = np.zeros(self._mu_tab.shape + (1,))
+        self._probs_tab = np.clip(np.diff(np.concatenate([pad, cdf, pad + 1.0], axis=2), axis=2),
+                                  0.0, 1.0)  # (D, nA, B)
+        self._ent_tab = _entropy(self._probs_tab, axis=2)  # (D, nA) outcome entropy given x
+        self._joint: np.ndarray | None = None  # cached normalised posterior
+
+    def _bins(self, d_m: np.ndarray) -> np.ndarray:
+        """Range bin index of distances d_m [m] (nearest bin, clipped to the table)."""
+        i = np.rint(np.asarray(d_m) / self._d_step).astype(np.intp)
+        return np.minimum(i, self._mu_tab.shape[0] - 1)
+
+    @classmethod
+    def for_workspace(cls, workspace, model: RangeModel,
+                      config: GridBeliefConfig | None = None) -> GridBelief:
+        """A belief over the cells of ``workspace`` (see :func:`workspace_cells`)."""
+        cfg = config or GridBeliefConfig()
+        return cls(workspace_cells(workspace, cfg.resolution_m, cfg.margin_m),
+                   RssiLikelihood.from_model(model), cfg)
+
+    # -- update ---------------------------------------------------------------------------
+    def log_likelihood(self, rssi: np.ndarray, sensor_positions_m: np.ndarray) -> np.ndarray:
+        """(N, nA) summed log-likelihood of readings rssi (R,) [dB] taken at sensor positions
+        (R, 3) [m] under every (cell, strength) hypothesis."""
+        z = np.asarray(rssi, dtype=np.float64).reshape(-1)
+        p = np.asarray(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
+        if z.shape[0] != p.shape[0]:
+            raise MeasurementError(f"{z.size} readings but {p.shape[0]} sensor positions")
+        out = np.zeros_like(self._log_post)
+        lk = self.likelihood
+        s = lk.sigma_db
+        for zr, pr in zip(z, p):
+            i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
+            if self._cens_tab is not None and zr <= lk.censor_db:
+                out += self._cens_tab[i]
+            else:
+                r = (zr - self._mu_tab[i]) / s
+                out += -0.5 * r * r - math.log(s) - _LOG_SQRT_2PI
+        return out
+
+    def update(self, rssi, sensor_positions_m) -> None:
+        """Add readings rssi (R,) [dB] taken at sensor positions (R, 3) [m] (a detection or a
+        non-detection each). Readings that are not finite raise MeasurementError."""
+        z = np.asarray(rssi, dtype=np.float64).reshape(-1)
+        p = np.asarray(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
+        if z.size == 0:
+            return
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(p))):
+            raise MeasurementError("belief update needs finite readings and sensor positions; "
+                                   "drop NaN readings first")
+        self._log_post += self.log_likelihood(z, p)
+        self._log_post -= float(self._log_post.max())  # keep it in range
+        self._joint = None
+        self.n_readings += int(z.size)
+        c = self.likelihood.censor_db
+        if c is not None:
+            self.n_censored += int(np.count_nonzero(z <= c))
+
+    # -- queries --------------------------------------------------------------------------
+    def joint(self) -> np.ndarray:
+        """(N, nA) normalised posterior over (cell, strength)."""
+        if self._joint is None:
+            w = np.exp(self._log_post - self._log_post.max())
+            self._joint = w / w.sum()
+            self._cell_w = self._joint.sum(axis=1)
+        return self._joint
+
+    def weights(self) -> np.ndarray:
+        """(N,) posterior mass of each cell (A marginalised), summing to 1."""
+        self.joint()
+        return self._cell_w
+
+    def peak(self) -> np.ndarray:
+        """(3,) the cell of largest posterior mass [m]."""
+        return self.cells_m[int(np.argmax(self.weights()))].copy()
+
+    def mean(self) -> np.ndarray:
+        """(3,) posterior mean [m]."""
+        return self.weights() @ self.cells_m
+
+    def covariance(self) -> np.ndarray:
+        """(3, 3) posterior covariance [m^2] (grid-quantised)."""
+        w = self.weights()
+        dx = self.cells_m - w @ self.cells_m
+        return (dx * w[:, None]).T @ dx
+
+    def mass_within(self, point_m: np.ndarray, radius_m: float) -> float:
+        """Posterior mass within radius_m [m] of point_m (3,) [m]."""
+        d = np.linalg.norm(self.cells_m - np.asarray(point_m, dtype=np.float64), axis=1)
+        return float(self.weights()[d <= radius_m].sum())
+
+    def density_ratio(self, point_m: np.ndarray) -> float:
+        """Posterior mass of the cell nearest point_m over that of the peak cell (1 at the
+        peak, near 0 where the readings ruled the source out)."""
+        w = self.weights()
+        j = int(np.argmin(np.linalg.norm(self.cells_m - np.asarray(point_m, float), axis=1)))
+        return float(w[j] / w.max())
+
+    def entropy(self) -> float:
+        """Entropy of the cell distribution [nats] (log N for a flat belief)."""
+        w = self.weights()
+        w = w[w > 0]
+        return float(-(w * np.log(w)).sum())
+
+    # -- active sensing -------------------------------------------------------------------
+    def sample(self, rng: np.random.Generator, m: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """m (cell index, strength index) pairs drawn from the joint posterior (systematic
+        resampling with one uniform draw from rng): two (m,) int arrays."""
+        m = self.config.info_samples if m is None else int(m)
+        w = self.joint().ravel()
+        u = (rng.uniform() + np.arange(m)) / m
+        flat = np.minimum(np.searchsorted(np.cumsum(w), u), w.size - 1)
+        return np.divmod(flat, len(self.strengths_db))
+
+    def outcome_probabilities(self, points_m: np.ndarray, cell_idx: np.ndarray,
+                              strength_idx: np.ndarray) -> np.ndarray:
+        """(P, m, B) probability of each discretised outcome of one reading at each of the
+        points (P, 3) [m] if the source were at sample (cell_idx, strength_idx): outcome 0 a
+        non-detection (or, without a detection level, an RSSI below the lowest bin edge),
+        then one per detected bin (GridBeliefConfig.info_levels_db)."""
+        pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+        src = self.cells_m[cell_idx]  # (m, 3)
+        d = np.linalg.norm(pts[:, None, :] - src[None, :, :], axis=2)  # (P, m)
+        return self._probs_tab[self._bins(d), np.asarray(strength_idx)[None, :]]
+
+    def expected_information(self, points_m: np.ndarray, rng: np.random.Generator,
+                             samples: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """(P,) expected information [nats] about the source from one reading at each point
+        (P, 3) [m]: the mutual information between the sampled source hypotheses and the
+        discretised outcome, H(mean_x p(o | x)) - mean_x H(p(o | x)). samples: (cell, strength)
+        index arrays from :meth:`sample` (drawn with rng when None; pass the same to compare
+        points on one sample)."""
+        return self.sensing_value(points_m, 0.0, rng, samples)[0]
+
+    def sensing_value(self, points_m: np.ndarray, radius_m: float, rng: np.random.Generator,
+                      samples: tuple[np.ndarray, np.ndarray] | None = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """((P,) expected information [nats], (P,) probability that the source lies within
+        radius_m [m]) of a reading at each point (P, 3) [m], on one sample of the belief (see
+        :meth:`expected_information`)."""
+        ci, ai = self.sample(rng) if samples is None else samples
+        pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+        d = np.linalg.norm(pts[:, None, :] - self.cells_m[ci][None, :, :], axis=2)  # (P, m)
+        b, a = self._bins(d), np.asarray(ai)[None, :]
+        marg = self._probs_tab[b, a].mean(axis=1)  # (P, B)
+        info = np.maximum(_entropy(marg, 1) - self._ent_tab[b, a].mean(axis=1), 0.0)
+        return info, (d <= radius_m).mean(axis=1)
