@@ -116,12 +116,15 @@ class ActiveSeeker:
     """Policy: information-seeking motion on a grid belief, declaration by the landmark bank."""
 
     def __init__(self, name: str, model: RangeModel, workspace: Workspace | None = None,
-                 config: ActiveConfig | None = None) -> None:
+                 config: ActiveConfig | None = None, belief: GridBelief | None = None) -> None:
+        """belief: the prior grid (its cells and likelihood are reused on every reset); None
+        builds one over the workspace from config.belief."""
         self.name = name
         self.model = model
         self.workspace = workspace or Workspace()
         self.config = config or ActiveConfig()
-        self.belief = GridBelief.for_workspace(self.workspace, model, self.config.belief)
+        self.belief = belief if belief is not None else \
+            GridBelief.for_workspace(self.workspace, model, self.config.belief)
         self._template = self.belief
         self._phase = "localise"
         self._rng = np.random.default_rng(0)
@@ -135,8 +138,7 @@ class ActiveSeeker:
         return self._phase
 
     def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
-        self.belief = GridBelief(self._template.cells_m, self._template.likelihood,
-                                 self.config.belief)
+        self.belief = self._template.fresh()
         self._rng = rng
         self._phase = "localise"
         self._sensor_history.clear()
@@ -210,12 +212,11 @@ class ActiveSeeker:
                 pts.append(ws.clip(nose + m * c.step_m * u))
         pts.extend(ws.clip(np.asarray(e, float)) for e in extra)
         pts = np.array(pts)
-        # drop near-duplicates (clipping folds many fan points onto the boundary)
-        keep = [0]
-        for i in range(1, len(pts)):
-            if np.min(np.linalg.norm(pts[keep] - pts[i], axis=1)) > 0.25 * c.step_m:
-                keep.append(i)
-        return pts[keep]
+        # drop near-duplicates (clipping folds many fan points onto the boundary): keep a point
+        # unless an earlier one lies within a quarter step
+        d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+        close = np.tril(d <= 0.25 * c.step_m, k=-1)
+        return pts[~close.any(axis=1)]
 
     def travel_time_s(self, nose: np.ndarray, points: np.ndarray) -> np.ndarray:
         """(P,) time to bring the nose to each point and take a reading [s] (>= one period)."""

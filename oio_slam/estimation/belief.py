@@ -120,17 +120,17 @@ class GridBeliefConfig:
     A [dB]; strength_prior_sigma_db: their Gaussian prior's sigma [dB]. info_sigma: the
     outcome model of :meth:`GridBelief.expected_information`, "reading" (one reading's own
     sigma: the caller discounts its correlation with earlier readings) or "effective" (the
-    posterior's inflated sigma, an average discount). info_samples: (x, A)
-    pairs drawn from the belief to score a candidate reading; info_levels_db: detected-RSSI
+    posterior's inflated sigma, an average discount). info_samples: cells
+    drawn from the belief to score a candidate reading; info_levels_db: detected-RSSI
     bin edges above the detection level, in units of the per-reading sigma (an outcome is a
     non-detection or one of these bins)."""
 
-    resolution_m: float = 0.025
+    resolution_m: float = 0.03
     margin_m: float = 0.0
     strength_offsets_db: tuple[float, ...] = (-12.0, -6.0, 0.0, 6.0, 12.0)
     strength_prior_sigma_db: float = 6.0
     info_sigma: str = "reading"
-    info_samples: int = 256
+    info_samples: int = 128
     info_levels_db: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 3.0)
 
     def __post_init__(self) -> None:
@@ -216,8 +216,8 @@ class GridBelief:
         pad = np.zeros(self._mu_tab.shape + (1,))
         self._probs_tab = np.clip(np.diff(np.concatenate([pad, cdf, pad + 1.0], axis=2), axis=2),
                                   0.0, 1.0)  # (D, nA, B)
-        self._ent_tab = _entropy(self._probs_tab, axis=2)  # (D, nA) outcome entropy given x
         self._joint: np.ndarray | None = None  # cached normalised posterior
+        self._outcome_tab: tuple[np.ndarray, np.ndarray] | None = None
 
     def _bins(self, d_m: np.ndarray) -> np.ndarray:
         """Range bin index of distances d_m [m] (nearest bin, clipped to the table)."""
@@ -231,6 +231,18 @@ class GridBelief:
         cfg = config or GridBeliefConfig()
         return cls(workspace_cells(workspace, cfg.resolution_m, cfg.margin_m),
                    RssiLikelihood.from_model(model), cfg)
+
+    def fresh(self) -> GridBelief:
+        """A new belief at the prior, on the same cells, likelihood, config and strengths."""
+        out = GridBelief.__new__(GridBelief)
+        for name, value in self.__dict__.items():
+            setattr(out, name, value)
+        out._log_post = self._log_prior.copy()
+        out._joint = None
+        out._outcome_tab = None
+        out.n_readings = 0
+        out.n_censored = 0
+        return out
 
     # -- update ---------------------------------------------------------------------------
     def log_likelihood(self, rssi: np.ndarray, sensor_positions_m: np.ndarray) -> np.ndarray:
@@ -265,6 +277,7 @@ class GridBelief:
         self._log_post += self.log_likelihood(z, p)
         self._log_post -= float(self._log_post.max())  # keep it in range
         self._joint = None
+        self._outcome_tab = None
         self.n_readings += int(z.size)
         c = self.likelihood.censor_db
         if c is not None:
@@ -274,7 +287,8 @@ class GridBelief:
     def joint(self) -> np.ndarray:
         """(N, nA) normalised posterior over (cell, strength)."""
         if self._joint is None:
-            w = np.exp(self._log_post - self._log_post.max())
+            # floored at e^-700: below it exp returns subnormals, which are slow and weigh nothing
+            w = np.exp(np.maximum(self._log_post - self._log_post.max(), -700.0))
             self._joint = w / w.sum()
             self._cell_w = self._joint.sum(axis=1)
         return self._joint
@@ -317,45 +331,57 @@ class GridBelief:
         return float(-(w * np.log(w)).sum())
 
     # -- active sensing -------------------------------------------------------------------
-    def sample(self, rng: np.random.Generator, m: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """m (cell index, strength index) pairs drawn from the joint posterior (systematic
-        resampling with one uniform draw from rng): two (m,) int arrays."""
+    def sample(self, rng: np.random.Generator, m: int | None = None) -> np.ndarray:
+        """(m,) cell indices drawn from the posterior over cells (systematic resampling with
+        one uniform draw from rng)."""
         m = self.config.info_samples if m is None else int(m)
-        w = self.joint().ravel()
         u = (rng.uniform() + np.arange(m)) / m
-        flat = np.minimum(np.searchsorted(np.cumsum(w), u), w.size - 1)
-        return np.divmod(flat, len(self.strengths_db))
+        return np.minimum(np.searchsorted(np.cumsum(self.weights()), u), self.cells_m.shape[0] - 1)
 
-    def outcome_probabilities(self, points_m: np.ndarray, cell_idx: np.ndarray,
-                              strength_idx: np.ndarray) -> np.ndarray:
+    def outcome_probabilities(self, points_m: np.ndarray, cell_idx: np.ndarray) -> np.ndarray:
         """(P, m, B) probability of each discretised outcome of one reading at each of the
-        points (P, 3) [m] if the source were at sample (cell_idx, strength_idx): outcome 0 a
-        non-detection (or, without a detection level, an RSSI below the lowest bin edge),
-        then one per detected bin (GridBeliefConfig.info_levels_db)."""
+        points (P, 3) [m] if the source were in cell cell_idx (m,), the strength marginalised
+        over its posterior: outcome 0 a non-detection (or, without a detection
+        level, an RSSI below the lowest bin edge), then one per detected bin
+        (GridBeliefConfig.info_levels_db)."""
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-        src = self.cells_m[cell_idx]  # (m, 3)
-        d = np.linalg.norm(pts[:, None, :] - src[None, :, :], axis=2)  # (P, m)
-        return self._probs_tab[self._bins(d), np.asarray(strength_idx)[None, :]]
+        ci = np.asarray(cell_idx)
+        d = np.linalg.norm(pts[:, None, :] - self.cells_m[ci][None, :, :], axis=2)  # (P, m)
+        return self._outcomes(d, ci)
+
+    def _outcomes(self, d: np.ndarray, ci: np.ndarray) -> np.ndarray:
+        """(P, m, B) outcome probabilities from sensor-to-cell distances d (P, m) [m]; the
+        strength is marginalised over its posterior (taken as independent of the position:
+        one (range bin, outcome) table per update instead of one per cell)."""
+        return self._outcome_table()[0][self._bins(d)]
+
+    def _outcome_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """((D, B) outcome probabilities per range bin, strength marginalised; (D,) their
+        entropies), cached until the next update."""
+        if self._outcome_tab is None:
+            pa = self.joint().sum(axis=0)  # (nA,)
+            tab = np.einsum("dab,a->db", self._probs_tab, pa / pa.sum())
+            self._outcome_tab = (tab, _entropy(tab, 1))
+        return self._outcome_tab
 
     def expected_information(self, points_m: np.ndarray, rng: np.random.Generator,
-                             samples: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                             samples: np.ndarray | None = None) -> np.ndarray:
         """(P,) expected information [nats] about the source from one reading at each point
         (P, 3) [m]: the mutual information between the sampled source hypotheses and the
-        discretised outcome, H(mean_x p(o | x)) - mean_x H(p(o | x)). samples: (cell, strength)
-        index arrays from :meth:`sample` (drawn with rng when None; pass the same to compare
-        points on one sample)."""
+        discretised outcome, H(mean_x p(o | x)) - mean_x H(p(o | x)), the strength
+        marginalised (information about A alone does not count). samples: cell
+        indices from :meth:`sample` (drawn with rng when None)."""
         return self.sensing_value(points_m, 0.0, rng, samples)[0]
 
     def sensing_value(self, points_m: np.ndarray, radius_m: float, rng: np.random.Generator,
-                      samples: tuple[np.ndarray, np.ndarray] | None = None
-                      ) -> tuple[np.ndarray, np.ndarray]:
+                      samples: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """((P,) expected information [nats], (P,) probability that the source lies within
         radius_m [m]) of a reading at each point (P, 3) [m], on one sample of the belief (see
         :meth:`expected_information`)."""
-        ci, ai = self.sample(rng) if samples is None else samples
+        ci = self.sample(rng) if samples is None else np.asarray(samples)
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
         d = np.linalg.norm(pts[:, None, :] - self.cells_m[ci][None, :, :], axis=2)  # (P, m)
-        b, a = self._bins(d), np.asarray(ai)[None, :]
-        marg = self._probs_tab[b, a].mean(axis=1)  # (P, B)
-        info = np.maximum(_entropy(marg, 1) - self._ent_tab[b, a].mean(axis=1), 0.0)
+        tab, ent = self._outcome_table()
+        b = self._bins(d)
+        info = np.maximum(_entropy(tab[b].mean(axis=1), 1) - ent[b].mean(axis=1), 0.0)
         return info, (d <= radius_m).mean(axis=1)
