@@ -28,6 +28,7 @@ Each Command carries its ``phase`` ("localise", "dwell", "approach", "declare") 
 
 from __future__ import annotations
 
+import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -38,6 +39,8 @@ from oio_slam.control.policy_base import Command, PolicyInput, Workspace
 from oio_slam.errors import ConfigError
 from oio_slam.estimation.belief import GridBelief, GridBeliefConfig, RangeModel
 from oio_slam.types import Landmark, LandmarkBank
+
+logger = logging.getLogger(__name__)
 
 _DIRECTIONS = np.array([v / np.linalg.norm(v) for v in
                         (np.array([x, y, z], float) for x in (-1, 0, 1) for y in (-1, 0, 1)
@@ -72,6 +75,9 @@ class ActiveConfig:
     of readings in space [m]; correlation_time_s: in time [s] (the calibrated correlation time
     in readings times the sensing period; see :meth:`for_model`). min_belief_ratio: a landmark
     where the grid's density is below this fraction of its peak is not acted on.
+    landmark_weight: weight of the best landmark's own expected information (D-optimal, see
+    :meth:`ActiveSeeker.landmark_information`) added to the grid's; 0 (default): measured to
+    hold the nose at a biased landmark instead of exploring the belief.
     info_points_max: cap on the candidates scored per action (cost bound)."""
 
     success_radius_m: float = 0.10
@@ -85,6 +91,7 @@ class ActiveConfig:
     correlation_length_m: float = 0.03
     correlation_time_s: float = 6.0
     min_belief_ratio: float = 0.05
+    landmark_weight: float = 0.0
     belief: GridBeliefConfig = field(default_factory=GridBeliefConfig)
 
     def __post_init__(self) -> None:
@@ -132,6 +139,7 @@ class ActiveSeeker:
         self._readings: deque[tuple[float, np.ndarray]] = deque(maxlen=32)
         self.last_candidates: np.ndarray | None = None
         self.last_scores: np.ndarray | None = None
+        self.n_dropped = 0  # observations with an unknown sensor or a non-finite rssi
 
     @property
     def phase(self) -> str:
@@ -143,6 +151,7 @@ class ActiveSeeker:
         self._phase = "localise"
         self._sensor_history.clear()
         self._readings.clear()
+        self.n_dropped = 0
 
     # -- the belief -----------------------------------------------------------------------
     def _ingest(self, inp: PolicyInput) -> None:
@@ -154,6 +163,10 @@ class ActiveSeeker:
             if 0 <= o.sensor_id < len(lagged) and math.isfinite(o.rssi):
                 z.append(o.rssi)
                 p.append(lagged[o.sensor_id])
+            else:
+                self.n_dropped += 1
+                logger.warning("step %d: observation of sensor %d (rssi %r) dropped from the "
+                               "belief (%d so far)", inp.k, o.sensor_id, o.rssi, self.n_dropped)
         if z:
             self.belief.update(np.array(z), np.array(p))
             self._readings.append((inp.t_s, np.mean(p, axis=0)))
@@ -185,6 +198,15 @@ class ActiveSeeker:
         """The landmark's declare_probability ellipsoid fits inside the success radius."""
         c = self.config
         return ellipsoid_radius_m(lm.covariance_m2, c.declare_probability) <= c.success_radius_m
+
+    def _found_gain(self) -> float:
+        """Entropy [nats] the belief loses if the source turns out to lie within the success
+        radius of the nose: its entropy less that of a flat belief over the cells of one
+        success-radius ball (>= 0)."""
+        b = self.belief
+        vol = b.config.resolution_m ** 3
+        n_ball = max(4.0 / 3.0 * math.pi * self.config.success_radius_m ** 3 / vol, 1.0)
+        return max(b.entropy() - math.log(n_ball), 0.0)
 
     def landmark_information(self, points: np.ndarray, lm: Landmark) -> np.ndarray:
         """(P,) expected information [nats] of one reading at each point (P, 3) [m] about the
@@ -249,11 +271,12 @@ class ActiveSeeker:
             extra.append(lm.position_m)
         pts = self.candidates(nose, extra)
         info, p_here = self.belief.sensing_value(pts, c.success_radius_m, self._rng)
-        # infotaxis: a reading at p either finds the source there (probability p_here: the
-        # belief's entropy is gone) or tells info nats about it; repeats count less
-        gain = p_here * self.belief.entropy() + (1.0 - p_here) * info
-        if lm is not None:  # and what it tells the landmark that will be declared
-            gain = gain + self.landmark_information(pts, lm)
+        # infotaxis: a reading at p either finds the source there (probability p_here: what
+        # is left to learn is where in that ball) or tells info nats about it; repeats count
+        # less
+        gain = p_here * self._found_gain() + (1.0 - p_here) * info
+        if lm is not None and c.landmark_weight > 0:  # what it tells the landmark
+            gain = gain + c.landmark_weight * self.landmark_information(pts, lm)
         score = gain * self._decorrelation(pts, inp.t_s) / self.travel_time_s(nose, pts)
         i = int(np.argmax(score))
         self.last_candidates, self.last_scores = pts, score
