@@ -7,15 +7,20 @@ first reading on; the estimator's landmark bank decides when to stop.
   every reading (detections, weak readings and non-detections) at the sensor position it was
   sampled at: a MOX or EC sensor reports the air of a few seconds ago, so the reading of action
   k is placed at the sensor positions of action k - ``lag_steps``.
-- **Motion.** Candidate nose (sensor midpoint) targets: a fan of points one, two and four
+- **Motion.** Candidate nose (sensor midpoint) targets: a fan of points one and three
   actions away along 26 directions, the spot the nose is on (dwell), the belief's peak and the
-  best landmark, all clipped to the reachable workspace. Each is scored by the expected
-  information of a reading there (mutual information between the source and the reading's
-  discretised outcome under the belief) times its decorrelation from the readings already taken
-  (a reading next to a recent one repeats much of it: factor 1 - exp(-dt / tau) exp(-dx / ell),
-  tau the readings' calibrated correlation time, ell ``correlation_length_m``), divided by the
-  time to get there at the arm's speed (at least one sensing period). Exploration is what this
-  criterion does while the belief is flat: far from where non-detections ruled the source out.
+  best landmark, all clipped to the reachable workspace (the loop's IK takes it from there).
+  Each is scored, infotaxis-style, by the expected entropy drop of a reading there: with
+  probability p (the belief's mass within the success radius) the source is there and all but
+  the entropy of one success-radius ball is gone, else the reading tells its mutual information
+  with the source (its outcome discretised: non-detection or one of a few detected levels).
+  That is weighed by the reading's decorrelation from those already taken (a reading next to a
+  recent one repeats much of it: factor 1 - exp(-dt / tau) exp(-dx / ell), tau the readings'
+  calibrated correlation time, ell ``correlation_length_m``) and divided by the time to get
+  there at the arm's speed (at least one sensing period): dwelling competes with moving on the
+  same scale. Exploration is what this criterion does while the belief is flat: toward mass the
+  non-detections have not ruled out. ``landmark_weight`` > 0 adds the best landmark's own
+  (D-optimal) information gain.
 - **Declaration.** When the best landmark (the bank's rank order, skipping one where the grid
   belief has ruled the source out: density below ``min_belief_ratio`` of its peak) has a 95 %
   ellipsoid inside the success radius, the nose goes to it ("approach"), and once the nose is
@@ -23,7 +28,8 @@ first reading on; the estimator's landmark bank decides when to stop.
   The bank is re-read every action: when it changes its mind the search resumes.
 
 Each Command carries its ``phase`` ("localise", "dwell", "approach", "declare") and its
-``expected_gain`` (nats per second of the chosen candidate; for approach, the landmark's).
+``expected_gain`` (expected nats per second of the chosen candidate; for approach, of a
+reading at the landmark).
 """
 
 from __future__ import annotations
@@ -105,7 +111,8 @@ class ActiveConfig:
         if not (0.0 <= self.min_belief_ratio < 1.0):
             raise ConfigError("ActiveConfig.min_belief_ratio must be in [0, 1)")
         if not (isinstance(self.lag_steps, int) and self.lag_steps >= 0):
-            raise ConfigError(f"ActiveConfig.lag_steps must be an integer >= 0, got {self.lag_steps!r}")
+            raise ConfigError(f"ActiveConfig.lag_steps must be an integer >= 0, "
+                              f"got {self.lag_steps!r}")
         if not self.lookahead_actions or any(not isinstance(m, int) or m < 1
                                              for m in self.lookahead_actions):
             raise ConfigError("ActiveConfig.lookahead_actions must be integers >= 1")

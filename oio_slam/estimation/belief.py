@@ -23,6 +23,7 @@ sigma/censoring level); everything else works on its predictions. Pure numpy, no
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -140,7 +141,8 @@ class GridBeliefConfig:
                 raise ConfigError(f"GridBeliefConfig.{name} must be positive, got {v!r}")
         if not (math.isfinite(self.margin_m) and self.margin_m >= 0):
             raise ConfigError(f"GridBeliefConfig.margin_m must be >= 0, got {self.margin_m!r}")
-        if not self.strength_offsets_db or not all(math.isfinite(v) for v in self.strength_offsets_db):
+        offsets = self.strength_offsets_db
+        if not offsets or not all(math.isfinite(v) for v in offsets):
             raise ConfigError("GridBeliefConfig.strength_offsets_db needs finite values")
         if self.info_sigma not in ("reading", "effective"):
             raise ConfigError(f"GridBeliefConfig.info_sigma must be 'reading' or 'effective', "
@@ -149,7 +151,7 @@ class GridBeliefConfig:
             raise ConfigError(f"GridBeliefConfig.info_samples must be an integer >= 8, "
                               f"got {self.info_samples!r}")
         lv = self.info_levels_db
-        if not lv or any(b <= a for a, b in zip(lv, lv[1:])) or lv[0] <= 0:
+        if not lv or any(b <= a for a, b in itertools.pairwise(lv)) or lv[0] <= 0:
             raise ConfigError("GridBeliefConfig.info_levels_db must be positive and increasing")
 
 
@@ -169,7 +171,8 @@ def workspace_cells(workspace, resolution_m: float, margin_m: float = 0.0) -> np
     az = np.arctan2(p[:, 1], p[:, 0])
     # the azimuth margin: margin_m of arc at the outer radius
     da = margin_m / max(ws.r_max_m, 1e-6)
-    keep = (r >= r_lo) & (r <= r_hi) & (az >= ws.azimuth_min_rad - da) & (az <= ws.azimuth_max_rad + da)
+    keep = (r >= r_lo) & (r <= r_hi) & (az >= ws.azimuth_min_rad - da) & \
+        (az <= ws.azimuth_max_rad + da)
     if not np.any(keep):
         raise ConfigError("the workspace holds no grid cell: lower GridBeliefConfig.resolution_m")
     return p[keep]

@@ -136,10 +136,10 @@ def short_trials():
 
     out = {}
     for plume in ("test_active:near_blob", "test_active:zero_plume"):
-        targets = []
+        records = []
         spec = TrialSpec(algo="isam2", sensor="mox", seed=3, plume=plume, time_limit_s=14.0)
-        summary = run_sim_trial(spec, on_step=lambda r: targets.append(r.command.world_t_target))
-        out[plume] = (summary, np.array(targets))
+        summary = run_sim_trial(spec, on_step=records.append)
+        out[plume] = (summary, np.array([r.command.world_t_target for r in records]))
     return out
 
 
