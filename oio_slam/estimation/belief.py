@@ -202,7 +202,7 @@ class GridBelief:
         self._log_post = self._log_prior.copy()  # (N, nA), unnormalised log posterior
         self.n_readings = 0
         self.n_censored = 0
-        # the model tabulated once on range bins of table_step_m (lookups, not model calls,
+        # the model tabulated once on 1 mm range bins (lookups, not model calls,
         # in the per-reading and per-candidate loops): predicted RSSI, the non-detection
         # log-likelihood and the outcome probabilities per (range bin, strength)
         lo, hi = cells.min(axis=0), cells.max(axis=0)
