@@ -11,7 +11,7 @@ first reading on; the estimator's landmark bank decides when to stop.
   actions away along 26 directions, the spot the nose is on (dwell), the belief's peak and the
   best landmark, all clipped to the reachable workspace (the loop's IK takes it from there).
   Each is scored, infotaxis-style, by the expected entropy drop of a reading there: with
-  probability p (the belief's mass within the success radius) the source is there and all but
+  probability p (the belief's mass within ``found_radius_m``) the source is there and all but
   the entropy of one success-radius ball is gone, else the reading tells its mutual information
   with the source (its outcome discretised: non-detection or one of a few detected levels).
   That is weighed by the reading's decorrelation from those already taken (a reading next to a
@@ -73,7 +73,9 @@ def ellipsoid_radius_m(covariance_m2: np.ndarray, p: float = 0.95) -> float:
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ActiveConfig:
     """success_radius_m: the trial's success radius [m]; a landmark is declarable when its
-    ``declare_probability`` ellipsoid fits inside it. at_estimate_m: how close the nose must be
+    ``declare_probability`` ellipsoid fits inside it. found_radius_m: the radius of the motion's
+    "found" outcome [m] (the paper's 10 cm; kept apart from success_radius_m so that a trial
+    scored with another radius moves the same way). at_estimate_m: how close the nose must be
     to the landmark to declare [m]. step_m: nose travel of one action [m] (10 deg/s per joint:
     about 5 cm at the SO-101's reach); nose_speed_mps: the speed used to time a candidate;
     lookahead_actions: candidate distances along each direction, in actions. lag_steps: how
@@ -87,6 +89,7 @@ class ActiveConfig:
     info_points_max: cap on the candidates scored per action (cost bound)."""
 
     success_radius_m: float = 0.10
+    found_radius_m: float = 0.10
     declare_probability: float = 0.95
     at_estimate_m: float = 0.03
     step_m: float = 0.05
@@ -101,8 +104,9 @@ class ActiveConfig:
     belief: GridBeliefConfig = field(default_factory=GridBeliefConfig)
 
     def __post_init__(self) -> None:
-        for name in ("success_radius_m", "at_estimate_m", "step_m", "nose_speed_mps",
-                     "sensing_period_s", "correlation_length_m", "correlation_time_s"):
+        for name in ("success_radius_m", "found_radius_m", "at_estimate_m", "step_m",
+                     "nose_speed_mps", "sensing_period_s", "correlation_length_m",
+                     "correlation_time_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"ActiveConfig.{name} must be positive, got {v!r}")
@@ -207,12 +211,12 @@ class ActiveSeeker:
         return ellipsoid_radius_m(lm.covariance_m2, c.declare_probability) <= c.success_radius_m
 
     def _found_gain(self) -> float:
-        """Entropy [nats] the belief loses if the source turns out to lie within the success
-        radius of the nose: its entropy less that of a flat belief over the cells of one
-        success-radius ball (>= 0)."""
+        """Entropy [nats] the belief loses if the source turns out to lie within found_radius_m
+        of the nose: its entropy less that of a flat belief over the cells of one such ball
+        (>= 0)."""
         b = self.belief
         vol = b.config.resolution_m ** 3
-        n_ball = max(4.0 / 3.0 * math.pi * self.config.success_radius_m ** 3 / vol, 1.0)
+        n_ball = max(4.0 / 3.0 * math.pi * self.config.found_radius_m ** 3 / vol, 1.0)
         return max(b.entropy() - math.log(n_ball), 0.0)
 
     def landmark_information(self, points: np.ndarray, lm: Landmark) -> np.ndarray:
@@ -277,7 +281,7 @@ class ActiveSeeker:
         if lm is not None:
             extra.append(lm.position_m)
         pts = self.candidates(nose, extra)
-        info, p_here = self.belief.sensing_value(pts, c.success_radius_m, self._rng)
+        info, p_here = self.belief.sensing_value(pts, c.found_radius_m, self._rng)
         # infotaxis: a reading at p either finds the source there (probability p_here: what
         # is left to learn is where in that ball) or tells info nats about it; repeats count
         # less
