@@ -188,9 +188,9 @@ def workspace_for(arm_model: ArmModel) -> Workspace:
 def policy_config_class(algo: str) -> type | None:
     """The config dataclass of a policy (None: rl, whose table is trained or loaded)."""
     if algo in ESTIMATOR_POLICIES:
-        from oio_slam.control.seeker import SeekerConfig
+        from oio_slam.control.active import ActiveConfig
 
-        return SeekerConfig
+        return ActiveConfig
     if algo == "gradient":
         from oio_slam.control.gradient import GradientConfig
 
@@ -222,10 +222,11 @@ def make_policy(
     algo = spec.algo
     ws = workspace_for(arm_model)
     if algo in ESTIMATOR_POLICIES:
-        from oio_slam.control.seeker import LandmarkSeeker, SeekerConfig
+        from oio_slam.control.active import ActiveConfig, ActiveSeeker
 
-        cfg = SeekerConfig(rssi=range_model)
-        return LandmarkSeeker(algo, _apply(cfg, overrides, "policy"), ws)
+        radius = spec.success_radius_m if spec.success_radius_m is not None else 0.10
+        cfg = ActiveConfig(success_radius_m=radius).for_model(range_model)
+        return ActiveSeeker(algo, range_model, ws, _apply(cfg, overrides, "policy"))
     if algo == "gradient":
         from oio_slam.control.gradient import GradientConfig, GradientPolicy
 

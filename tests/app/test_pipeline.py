@@ -62,8 +62,8 @@ def test_a_range_calibration_file_reaches_frontend_estimator_and_seeker(arm, tmp
     pipe = build_pipeline(_config(range_calibration=str(p)), arm)
     assert pipe.range_calibration == str(p)
     assert pipe.frontend.config.rssi.sigma_db == 14.0
-    assert pipe.estimator.config.rssi_sigma_db == 14.0
-    assert pipe.policy.config.rssi_sigma_db == 14.0
+    assert pipe.estimator.config.rssi.sigma_db == 14.0
+    assert pipe.policy.belief.likelihood.model.sigma_db == 14.0
     default = build_pipeline(_config(), arm)
     assert default.frontend.config.rssi.sigma_db != 14.0
 
@@ -81,21 +81,22 @@ def test_config_tables_apply_over_what_trials_run(arm):
     base = build_pipeline(_config(), arm)
     pipe = build_pipeline(
         _config(
-            estimator={"window_s": 4.0},
-            policy={"approach_sigma_m": 0.15},
+            estimator={"isam2": {"window_s": 4.0}},
+            policy={"at_estimate_m": 0.02},
             frontend={"bout_method": "schmuker"},
         ),
         arm,
     )
-    assert base.estimator.config.window_s == 10.0 and pipe.estimator.config.window_s == 4.0
+    assert base.estimator.config.isam2.window_s == 10.0
+    assert pipe.estimator.config.isam2.window_s == 4.0
     # the rest is still what trials run: the calibrated model and the trials' optimizer
-    assert pipe.estimator.config.optimizer == "dogleg"
-    assert pipe.estimator.config.rssi_sigma_db == base.estimator.config.rssi_sigma_db
-    assert pipe.policy.config.approach_sigma_m == 0.15
-    assert pipe.policy.config.path_loss_n == base.policy.config.path_loss_n
+    assert pipe.estimator.config.isam2.optimizer == "dogleg"
+    assert pipe.estimator.config.rssi == base.estimator.config.rssi
+    assert pipe.policy.config.at_estimate_m == 0.02
+    assert pipe.policy.config.correlation_time_s == base.policy.config.correlation_time_s
     assert pipe.frontend.config.bout_method == "schmuker"
     with pytest.raises(ConfigError, match="window_s"):
-        build_pipeline(_config(estimator={"window_s": -1.0}), arm)
+        build_pipeline(_config(estimator={"isam2": {"window_s": -1.0}}), arm)
 
 
 def test_observe_is_one_action_fed_then_flushed(arm):

@@ -20,11 +20,12 @@ DATA = Path(__file__).resolve().parents[2] / "data"
 
 @pytest.fixture(scope="module")
 def trial_log(tmp_path_factory):
-    """A simulated trial long enough for a landmark (the first comes at 33 s), logged."""
+    """A simulated trial long enough for a landmark (the first comes at 16 s), logged."""
     d = tmp_path_factory.mktemp("replay")
     log, out = d / "t.mcap", d / "t.json"
     assert (
-        main(["run", "--seed", "0", "--time-limit", "40", "--log", str(log), "--json", str(out)])
+        main(["run", "--seed", "0", "--scenario", "stillair", "--time-limit", "30",
+              "--log", str(log), "--json", str(out)])
         == 0
     )
     s = json.loads(out.read_text())
