@@ -35,6 +35,7 @@ from oio_slam.kinematics import ArmModel, MotionLimits
 logger = logging.getLogger(__name__)
 
 ESTIMATOR_POLICIES = ("isam2", "ekf")
+ALGOS = ("isam2", "ekf", "sweep", "gradient", "beliefmap", "rl")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -54,8 +55,8 @@ class TrialSpec:
     success_radius_m: float | None = None
 
     def __post_init__(self) -> None:
-        if self.algo not in ("isam2", "ekf", "gradient", "beliefmap", "rl"):
-            raise ConfigError(f"unknown algo {self.algo!r}; choose isam2, ekf, gradient, beliefmap or rl")
+        if self.algo not in ALGOS:
+            raise ConfigError(f"unknown algo {self.algo!r}; choose one of {', '.join(ALGOS)}")
         if self.sensor not in ("mox", "ec"):
             raise ConfigError(f"unknown sensor {self.sensor!r}; choose mox or ec")
         if not (isinstance(self.sensor_lag_steps, int) and self.sensor_lag_steps >= 0):
@@ -132,6 +133,10 @@ def make_policy(spec: TrialSpec, arm_model: ArmModel, range_model: LogDistanceMo
         from oio_slam.control.seeker import LandmarkSeeker, SeekerConfig
 
         return LandmarkSeeker(spec.algo, SeekerConfig(path_loss_n=range_model.n, rssi_sigma_db=range_model.sigma_db), ws)
+    if spec.algo == "sweep":
+        from oio_slam.control.sweep import SweepPolicy
+
+        return SweepPolicy(workspace=ws)
     if spec.algo == "gradient":
         from oio_slam.control.gradient import GradientPolicy
 

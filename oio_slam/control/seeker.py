@@ -2,7 +2,8 @@
 
 Three phases, driven only by the estimator's landmark bank and the fingertip kinematics:
 
-1. **Explore** while the bank has no credible landmark: sweep the sensor midpoint ("nose")
+1. **Explore** while the bank has no credible landmark (:class:`oio_slam.control.sweep.
+   ExplorationSweep`): sweep the sensor midpoint ("nose")
    across the shoulder-pan range at full joint speed (targets ``sweep_lead_rad`` ahead in
    azimuth), weaving in height and radius so that the range spheres are not all centred on
    one circle (a planar arc leaves a mirror ambiguity about its plane; the weave breaks it).
@@ -37,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
+from oio_slam.control.sweep import ExplorationSweep, SweepPattern
 from oio_slam.errors import ConfigError
 from oio_slam.types import Landmark
 
@@ -112,10 +114,11 @@ class LandmarkSeeker:
         self.config = config or SeekerConfig()
         self.workspace = workspace or Workspace()
         self._phase = "explore"
-        self._direction = 1.0
-        self._lap = 0
-        self._last_az: float | None = None
-        self._stuck = 0
+        c = self.config
+        self._sweep = ExplorationSweep(
+            SweepPattern(lead_rad=c.sweep_lead_rad, r_m=c.sweep_r_m, z_m=c.sweep_z_m,
+                         weave_amplitude_m=c.weave_amplitude_m,
+                         weave_period_steps=c.weave_period_steps), self.workspace)
         self._refuted: set[int] = set()
         self._at_lm: dict[int, list[float]] = {}
         self._probe: tuple[int, np.ndarray] | None = None
@@ -127,12 +130,7 @@ class LandmarkSeeker:
         return self._phase
 
     def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
-        az0 = math.atan2(world_t_ee0[1], world_t_ee0[0])
-        mid = 0.5 * (self.workspace.azimuth_min_rad + self.workspace.azimuth_max_rad)
-        self._direction = 1.0 if az0 <= mid else -1.0
-        self._lap = 0
-        self._last_az = None
-        self._stuck = 0
+        self._sweep.reset(world_t_ee0)
         self._phase = "explore"
         self._rng = rng
         self._refuted: set[int] = set()
@@ -161,7 +159,7 @@ class LandmarkSeeker:
         if self._credible(best):
             self._check_refuted(inp, nose, best)
             if best.j not in self._refuted:
-                self._last_az = None  # the sweep's progress check restarts when it resumes
+                self._sweep.restart()  # the sweep's progress check restarts when it resumes
                 self._engaged = best.j
                 return self._approach(inp, nose, best)
         self._engaged = None
@@ -184,26 +182,8 @@ class LandmarkSeeker:
 
     # ---- phases -------------------------------------------------------------------------------
     def _explore(self, inp: PolicyInput, nose: np.ndarray) -> Command:
-        c, ws = self.config, self.workspace
-        az = math.atan2(nose[1], nose[0])
-        if self._last_az is not None and self._direction * (az - self._last_az) < 0.03:
-            self._stuck += 1
-        else:
-            self._stuck = 0
-        self._last_az = az
-        at_end = (self._direction > 0 and az >= ws.azimuth_max_rad - 0.05) or \
-                 (self._direction < 0 and az <= ws.azimuth_min_rad + 0.05)
-        if at_end or self._stuck >= 2:
-            self._direction = -self._direction
-            self._lap += 1
-            self._stuck = 0
-        lap = self._lap % len(c.sweep_r_m)
-        phase = 2 * math.pi * inp.k / max(c.weave_period_steps, 1)
-        r = c.sweep_r_m[lap] + c.weave_amplitude_m * math.cos(phase)
-        z = c.sweep_z_m[lap] + c.weave_amplitude_m * math.sin(phase)
-        az_t = az + self._direction * c.sweep_lead_rad
-        target = ws.clip(np.array([r * math.cos(az_t), r * math.sin(az_t), z]))
-        return Command(target, done=False, note=f"explore lap {self._lap}", frame="nose")
+        target = self._sweep.next_target(inp.k, nose)
+        return Command(target, done=False, note=f"explore lap {self._sweep.lap}", frame="nose")
 
     def _probe_point(self, best: Landmark, nose: np.ndarray, avoid: np.ndarray | None = None) -> np.ndarray:
         """Refine: readings from one spot cannot tell range from source strength (with the nose

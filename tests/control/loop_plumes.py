@@ -36,3 +36,44 @@ def nan_after(seed: int) -> _Blob:
 
 def outside(seed: int) -> _Blob:
     return _Blob([2.0, 2.0, 1.5])
+
+
+class _Zero:
+    """Clean air everywhere; the target sits where the exploration sweep passes."""
+
+    def __init__(self, source) -> None:
+        self.sources_m = np.asarray([source], dtype=float)
+
+    def concentration(self, t_s, points_m):
+        return np.zeros(np.asarray(points_m).shape[0])
+
+
+class _Decoy(_Blob):
+    """Odour peaks at ``centre`` while the scored target is elsewhere (a vial with no smell)."""
+
+    def __init__(self, centre, target) -> None:
+        super().__init__(centre)
+        self._centre = self.sources_m.copy()
+        self.sources_m = np.asarray([target], dtype=float)
+
+    def concentration(self, t_s, points_m):
+        d2 = ((np.asarray(points_m) - self._centre[0]) ** 2).sum(axis=1)
+        return 5.0 * np.exp(-0.5 * d2 / 0.10**2)
+
+
+# on the exploration sweep's first lap (nose radius ~0.30 m, height ~0.14 m about the pan axis)
+SWEPT_TARGET = (0.0388 + 0.30 * np.cos(-1.2), 0.30 * np.sin(-1.2), 0.14)
+SWEPT_DECOY = (0.0388 + 0.30 * np.cos(0.9), 0.30 * np.sin(0.9), 0.14)
+
+
+def zero_field(seed: int) -> _Zero:
+    return _Zero(SWEPT_TARGET)
+
+
+def decoy(seed: int) -> _Decoy:
+    return _Decoy(SWEPT_DECOY, SWEPT_TARGET)
+
+
+def swept_blob(seed: int) -> _Blob:
+    b = _Blob(SWEPT_TARGET)
+    return b
