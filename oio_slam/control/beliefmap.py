@@ -32,8 +32,15 @@ scored) one step toward the point; the fingertip target keeps the current finger
 offset. While moving straight at a candidate the newest centres become collinear; the last fix
 is then kept for up to ``keep_fix_steps`` actions. Spheres older than ``sphere_ttl_steps``
 actions are forgotten (with the five-sphere window, the paper's "forget" for a moving plume);
-arrived at a point and the trial goes on (the policy cannot see success), all spheres are
-forgotten and the sweep resumes. The policy never declares ``done``.
+arrived at a point whose fixes do not agree, all spheres are forgotten and the sweep
+resumes.
+
+Declaration (the rule a user of sphere trilateration would use: "the spheres meet at one
+point and I am there"): the last ``declare_fixes`` fixes (the candidate headed for, one per
+action with a fix) lie within ``declare_spread_m`` of their mean (the intersection is tight:
+its spread below the success radius), and the nose is within ``arrive_m`` of that mean. The
+declared position is the mean, its covariance the fixes' scatter (floored at ``min_sigma_m``).
+A flat field gives no usable sphere, so it never declares.
 """
 
 from __future__ import annotations
@@ -235,6 +242,8 @@ class BeliefMapConfig:
         arrived; the policy never sees ground truth, so if the trial goes on the spheres were
         wrong: they are forgotten and the sweep resumes.
     rings: the search rings (r_frac, z_frac) when there is no signal.
+    declare_fixes / declare_spread_m: the declaration rule (module docstring): this many
+        recent fixes within this distance of their mean [m], and the nose at it.
     """
 
     n_spheres: int = 5
@@ -253,8 +262,14 @@ class BeliefMapConfig:
     dwell_steps: int = 3
     window: int = 5
     rings: tuple[tuple[float, float], ...] = ((0.5, 0.3), (0.85, 0.3), (0.5, 0.7), (0.15, 0.5))
+    declare_fixes: int = 4
+    declare_spread_m: float = 0.05
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.declare_fixes, int) and self.declare_fixes >= 2):
+            raise ConfigError("declare_fixes must be an integer >= 2")
+        if not (math.isfinite(self.declare_spread_m) and self.declare_spread_m > 0):
+            raise ConfigError("declare_spread_m must be a positive finite number")
         if self.n_spheres < 3:
             raise ConfigError("n_spheres must be >= 3 (three spheres give the mirror pair)")
         for name in ("step_m", "max_azimuth_step_rad", "max_range_m", "min_sigma_m", "max_rms"):
@@ -318,6 +333,27 @@ class BeliefMapPolicy:
         self._dwell = 0
         self.n_forgotten = 0
         self.mode = "search"
+        self.recent_fixes: deque[np.ndarray] = deque(maxlen=self.config.declare_fixes)
+        self.declared: np.ndarray | None = None
+        self._declared_cov: np.ndarray | None = None
+
+    def _tight(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(mean (3,), covariance (3, 3)) of the recent fixes when they agree, else None."""
+        c = self.config
+        if len(self.recent_fixes) < c.declare_fixes:
+            return None
+        pts = np.array(self.recent_fixes)
+        mean = pts.mean(axis=0)
+        if float(np.max(np.linalg.norm(pts - mean, axis=1))) > c.declare_spread_m:
+            return None
+        cov = np.cov(pts.T, bias=True) + c.min_sigma_m**2 * np.eye(3)
+        return mean, cov
+
+    def _declare(self, inp: PolicyInput) -> Command:
+        p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
+        return Command(self.workspace.clip(p), done=True, declared_position_m=self.declared,
+                       declared_covariance_m2=self._declared_cov, phase="declare",
+                       note=f"declare: {len(self.recent_fixes)} fixes agree, the nose is there")
 
     def _plausible(self, p: np.ndarray) -> bool:
         return float(np.linalg.norm(self.workspace.clip(p) - p)) <= self.config.outside_margin_m
@@ -362,6 +398,8 @@ class BeliefMapPolicy:
 
     def act(self, inp: PolicyInput) -> Command:
         c = self.config
+        if self.declared is not None:  # asked again after a declaration: repeat it
+            return self._declare(inp)
         p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
         sphere, dropped = sphere_from_observations(
             inp.observations, inp.world_t_sensors, p, max_range_m=c.max_range_m,
@@ -384,12 +422,17 @@ class BeliefMapPolicy:
             self._dwell += 1
         else:
             self._dwell = 0
+        tight = self._tight()
+        if tight is not None and np.linalg.norm(nose_position(inp) - tight[0]) <= c.arrive_m:
+            self.declared, self._declared_cov = tight
+            return self._declare(inp)
         if self._dwell >= c.dwell_steps:
             # Arrived and the trial goes on: the belief was wrong (a plume that moved, ranges off
             # calibration). Forget it and sweep again from here.
             self.spheres.clear()
             self._sphere_k.clear()
             self.fix, self.goal, self._dwell = _NONE, None, 0
+            self.recent_fixes.clear()
             self.n_forgotten += 1
             self._search.reset(nose_position(inp), self._rng)
             target = ee_target_for_nose(inp, self._search.next_target(nose_position(inp)),
@@ -417,6 +460,7 @@ class BeliefMapPolicy:
             if self._fix_age > c.keep_fix_steps:
                 self.fix = _NONE
                 self.goal = None
+                self.recent_fixes.clear()
         if self.fix.kind == "none" and len(self.spheres) >= 3:
             # Enough spheres but no plausible fix: keep sweeping (its arc adds geometry).
             self.mode = "search"
@@ -439,11 +483,14 @@ class BeliefMapPolicy:
             # Re-anchor the goal on the newest fix (same candidate: the nearest one).
             self.goal = self._choose(self.fix) if fix.kind != "none" else self.goal
             self._commit += 1
+        if fix.kind != "none":
+            self.recent_fixes.append(self.goal.copy())
         note = f"{self.mode}: toward candidate"
         if falling and self._commit >= c.min_commit_steps:
             other = self._other(self.fix)
             if other is not None:
                 self.goal = other
                 self._commit = 0
+                self.recent_fixes.clear()
                 note = "pair: RSSI fell, switch to the mirror candidate"
         return Command(self._toward(inp, self.goal), note=note)

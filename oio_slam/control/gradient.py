@@ -33,8 +33,15 @@ Behaviour, a small state machine:
   match the arm's joints better than Cartesian axes. When the signal stays below the detection
   level for ``lost_steps`` actions, go back to the best point seen and search again.
 
-The policy never declares ``done``: the paper's trials end when the sensor is within 10 cm of
-the source, which only the loop (ground truth) can judge.
+Declaration (the rule a user of a gradient follower would use: "it stopped climbing"): the
+policy declares when the filtered signal holds a **local maximum** for ``declare_hold_steps``
+actions of ``ascend``: the best point seen (where the best moving average was) stays within
+``declare_radius_m`` of where it was when the hold began (a new best farther away, e.g. a slow
+slope climbed, restarts the hold), and the follower has moved in every direction the workspace
+allows at the best point since (a maximum, not the top of the part of the slope it tried). The nose then settles on the best point (the
+centroid of the nose positions behind the best moving average; within ``settle_m`` or after
+``settle_max_steps`` actions) and declares it. A flat field never rises above
+the detection level, so it never declares.
 
 Also here, reused by the other baselines: :class:`SignalFilter`, :class:`SensorFilters`,
 :class:`SweepSearch`, :func:`step_signal`, :func:`cylindrical_step`, :func:`nose_position`,
@@ -374,6 +381,10 @@ class GradientConfig:
     memory_steps: how many recent filtered values (with the centroid of the positions they
         average over) a turn may steer back to; older ones are forgotten (the plume moves).
     rings: search rings (r_frac, z_frac) in [0, 1] of the workspace ranges.
+    declare_hold_steps / declare_radius_m: the declaration rule (module docstring): the best
+        point stays within declare_radius_m [m] of where it was for this many actions.
+    settle_m / settle_max_steps: then the nose moves to the best point and declares once within
+        settle_m of it [m], or after settle_max_steps actions.
     """
 
     step_m: float = 0.04
@@ -385,9 +396,19 @@ class GradientConfig:
     lost_steps: int = 8
     memory_steps: int = 20
     rings: tuple[tuple[float, float], ...] = ((0.5, 0.3), (0.85, 0.3), (0.5, 0.7), (0.15, 0.5))
+    declare_hold_steps: int = 8
+    declare_radius_m: float = 0.06
+    settle_m: float = 0.02
+    settle_max_steps: int = 4
 
     def __post_init__(self) -> None:
         _check_positive("step_m", self.step_m)
+        _check_positive("declare_radius_m", self.declare_radius_m)
+        _check_positive("settle_m", self.settle_m)
+        if not (isinstance(self.declare_hold_steps, int) and self.declare_hold_steps >= 1):
+            raise ConfigError("declare_hold_steps must be an integer >= 1")
+        if not (isinstance(self.settle_max_steps, int) and self.settle_max_steps >= 0):
+            raise ConfigError("settle_max_steps must be an integer >= 0")
         _check_positive("max_azimuth_step_rad", self.max_azimuth_step_rad)
         if min(self.window, self.n_baseline, self.lost_steps, self.memory_steps) < 1:
             raise ConfigError("window, n_baseline, lost_steps and memory_steps must be >= 1")
@@ -457,6 +478,49 @@ class GradientPolicy:
         self._silent = 0
         self._positions = deque(maxlen=self.config.window)
         self._memory = deque(maxlen=self.config.memory_steps)
+        self._noses: deque[np.ndarray] = deque(maxlen=self.config.window)
+        self._best_nose = self._hold.copy()
+        self._held = 0
+        self._anchor: np.ndarray | None = None
+        self._held_dirs: set[int] = set()
+        self._settle = -1  # actions spent settling on the best point (-1: not settling)
+        self.declared: np.ndarray | None = None
+
+    def _declare_check(self, st: FilterState, improved: bool) -> bool:
+        """Count the actions the local maximum has held; True once it held long enough.
+
+        improved: this action's moving average is the best so far (the best point moved to the
+        centroid behind it). The hold restarts when the best point moves farther than
+        declare_radius_m from where the hold began, or the policy is not ascending."""
+        c = self.config
+        if self.mode != "ascend":
+            self._held = 0
+            return False
+        if improved and (self._anchor is None or float(
+                np.linalg.norm(self._best_nose - self._anchor)) > c.declare_radius_m):
+            self._anchor = self._best_nose.copy()
+            self._held = 0
+            self._held_dirs = set()
+        if self._anchor is None:
+            return False
+        self._held += 1
+        self._held_dirs.add(self._dir)  # the move that brought this reading
+        p = np.asarray(self._best_p, dtype=float)
+        movable = {d for d in range(6) if np.linalg.norm(self._step(p, d) - p) > 0.5e-3}
+        return self._held >= c.declare_hold_steps and movable <= self._held_dirs
+
+    def _settle_on_best(self, inp: PolicyInput) -> Command:
+        """After the local maximum held: bring the nose to the best point, then declare it."""
+        c = self.config
+        far = float(np.linalg.norm(nose_position(inp) - self._best_nose)) > c.settle_m
+        if far and self._settle < c.settle_max_steps:
+            self._settle += 1
+            return Command(ee_target_for_nose(inp, self._best_nose, self.workspace),
+                           note="settle on the local maximum", phase="settle")
+        self.declared = self._best_nose.copy()
+        p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
+        return Command(self.workspace.clip(p), done=True, declared_position_m=self.declared,
+                       note=f"declare: local maximum held {self._held} actions", phase="declare")
 
     def _step(self, p: np.ndarray, d: int) -> np.ndarray:
         c = self.config
@@ -496,6 +560,11 @@ class GradientPolicy:
 
     def act(self, inp: PolicyInput) -> Command:
         p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
+        if self.declared is not None:  # asked again after a declaration: hold, and repeat it
+            return Command(self.workspace.clip(p), done=True, declared_position_m=self.declared,
+                           note="declared", phase="declare")
+        if self._settle >= 0:
+            return self._settle_on_best(inp)
         st, dropped = self._filter.update(inp.observations)
         if dropped:
             self.n_dropped += dropped
@@ -504,16 +573,24 @@ class GradientPolicy:
             # No new evidence: hold in baseline (not for ever), sweep in search, hold in ascend.
             return self._no_evidence(p, inp)
         self._positions.append(p.copy())
+        nose = nose_position(inp)
+        self._noses.append(nose)
         if self.mode == "baseline":
             if not self._filter.calibrated:
                 return Command(self._hold, note="baseline")
             self.mode = "search"
+        improved = False
         if st.detected:
             centroid = np.mean(self._positions, axis=0)
             self._memory.append((st.y_ma, centroid))
             if st.y_ma > self._best_ma:
+                improved = True
                 self._best_ma = st.y_ma
                 self._best_p = centroid
+                self._best_nose = np.mean(self._noses, axis=0)
+        if self._declare_check(st, improved):
+            self._settle = 0
+            return self._settle_on_best(inp)
         if self.mode == "search":
             if st.detected:
                 self.mode = "ascend"

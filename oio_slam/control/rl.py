@@ -22,6 +22,15 @@ to the neighbouring cell's centre. Like the paper's tabular agent it does not us
 the observations: what it knows about the plume is what training stored in the table, so it
 only transfers to worlds like the one it was trained in.
 
+Declaration (the learned policy's own stop rule: the table has learned to stay where odour
+is, so the agent stops when it holds still with a strong signal): the policy declares when,
+for ``hold_steps`` actions, the nose's cell stayed within one cell of where it was (the greedy
+action is "stay", or it dithers between neighbours) and the filtered signal (the gradient
+follower's per-sensor baselined moving average, :class:`SensorFilters`) was above its detection
+level at every one of them (its clean-air reference: the first ``baseline_steps`` actions,
+read while the agent moves; trials start off the plume). The declared position is the mean
+nose position over those actions. A flat field never rises above the detection level, so it never declares.
+
 Update rules (s, a, r, s'):
 
     Q-learning:        Q(s,a) += alpha * (r + gamma * max_a' Q(s',a') - Q(s,a))
@@ -43,7 +52,14 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from oio_slam.control.gradient import config_from_mapping, ee_target_for_nose, nose_position
+from collections import deque
+
+from oio_slam.control.gradient import (
+    SensorFilters,
+    config_from_mapping,
+    ee_target_for_nose,
+    nose_position,
+)
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
 from oio_slam.errors import ConfigError, PlumeError
 
@@ -503,14 +519,17 @@ class QTable:
 class RlPolicy:
     """Greedy deployment of a trained table: go to the neighbouring cell the table prefers.
 
-    Ignores the observations (the paper's tabular agent is a function of position only);
-    ties are broken with the generator given to reset. Never declares ``done``.
+    Moves by the table alone (the paper's tabular agent is a function of position only); the
+    observations only feed the stop rule (module docstring: ``hold_steps`` actions in one
+    cell's neighbourhood with the filtered signal above ``detect_margin_db``). Ties are broken
+    with the generator given to reset.
     """
 
     name = "rl"
 
     def __init__(self, q_table: np.ndarray | QTable, grid: PositionGrid | None = None, *,
-                 workspace: Workspace | None = None):
+                 workspace: Workspace | None = None, hold_steps: int = 5,
+                 detect_margin_db: float = 2.0, baseline_steps: int = 3):
         if isinstance(q_table, QTable):
             grid = q_table.grid if grid is None else grid
             q_table = q_table.q
@@ -523,12 +542,42 @@ class RlPolicy:
         self.q = q
         self.grid = grid
         self.workspace = workspace or Workspace()
-        self._rng = np.random.default_rng(0)
+        if not (isinstance(hold_steps, int) and hold_steps >= 1):
+            raise ConfigError(f"hold_steps must be an integer >= 1, got {hold_steps!r}")
+        _finite_pos("detect_margin_db", detect_margin_db)
+        self.hold_steps = hold_steps
+        if not (isinstance(baseline_steps, int) and baseline_steps >= 1):
+            raise ConfigError(f"baseline_steps must be an integer >= 1, got {baseline_steps!r}")
+        self._filter = SensorFilters(n_baseline=baseline_steps, detect_margin_db=detect_margin_db)
+        self.reset(np.zeros(3), np.random.default_rng(0))
 
     def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
         self._rng = rng
+        self._filter.reset()
+        self._held: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.hold_steps)
+        self.declared: np.ndarray | None = None
+
+    def _holds(self, nose: np.ndarray, detected: bool) -> bool:
+        """Record this action; True once the nose held a strong signal for hold_steps."""
+        if not detected:
+            self._held.clear()
+            return False
+        cell = self.grid.centres_m[self.grid.state_of(nose)]
+        if self._held and np.max(np.abs(cell - self._held[0][1])) > 1.5 * self.grid.cell_m:
+            self._held.clear()
+        self._held.append((nose.copy(), cell))
+        return len(self._held) >= self.hold_steps
 
     def act(self, inp: PolicyInput) -> Command:
+        nose = nose_position(inp)
+        if self.declared is None:
+            st, _ = self._filter.update(inp.observations)
+            if st is not None and self._holds(nose, st.detected):
+                self.declared = np.mean([n for n, _ in self._held], axis=0)
+        if self.declared is not None:
+            return Command(self.workspace.clip(np.asarray(inp.world_t_ee, dtype=float)),
+                           done=True, declared_position_m=self.declared, phase="declare",
+                           note=f"rl: held a strong signal for {self.hold_steps} actions")
         # The grid is where the nose is (training scores odour at the cell), so the state is
         # the nose's cell and the fingertip moves by what brings the nose to the next cell.
         s = self.grid.state_of(nose_position(inp))
