@@ -18,7 +18,7 @@ from oio_slam.errors import OioSlamError
 
 logger = logging.getLogger("oio_slam.cli")
 
-ALGOS = ("isam2", "ekf", "sweep", "gradient", "beliefmap", "rl")
+ALGOS = ("isam2", "ekf", "sweep", "gradient", "beliefmap", "rl", "infotaxis")
 SENSORS = ("mox", "ec")
 
 

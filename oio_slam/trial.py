@@ -35,7 +35,7 @@ from oio_slam.kinematics import ArmModel, MotionLimits
 logger = logging.getLogger(__name__)
 
 ESTIMATOR_POLICIES = ("isam2", "ekf")
-ALGOS = ("isam2", "ekf", "sweep", "gradient", "beliefmap", "rl")
+ALGOS = ("isam2", "ekf", "sweep", "gradient", "beliefmap", "rl", "infotaxis")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -145,6 +145,10 @@ def make_policy(spec: TrialSpec, arm_model: ArmModel, range_model: LogDistanceMo
         from oio_slam.control.beliefmap import BeliefMapPolicy
 
         return BeliefMapPolicy(workspace=ws)
+    if spec.algo == "infotaxis":
+        from oio_slam.control.infotaxis import InfotaxisPolicy, load_encounter_model
+
+        return InfotaxisPolicy(load_encounter_model(spec.sensor), workspace=ws)
     from oio_slam.control.train import load_rl_policy
 
     if spec.rl_model is not None:
@@ -267,6 +271,10 @@ def run_sim_trial(spec: TrialSpec, *, on_step: Callable[[StepRecord], None] | No
     if on_world is not None:
         on_world(world)
     fe_cfg = frontend_config(spec.sensor, spec.scenario)
+    if spec.algo == "infotaxis":  # its hits are the Schmuker detector's bouts
+        from oio_slam.control.infotaxis import BOUT_METHOD
+
+        fe_cfg = replace(fe_cfg, bout_method=BOUT_METHOD)
     frontend = Frontend(fe_cfg)
     estimator = (make_estimator(spec.algo, estimator_config(arm_model, fe_cfg.rssi))
                  if spec.algo in ESTIMATOR_POLICIES else None)
