@@ -26,8 +26,8 @@ known source.
 **Posterior**: uniform prior over the cells; each observation at sensor position r multiplies
 it by P(hit | r, r0) or by 1 - P(hit | r, r0) and renormalises (:func:`bayes_update`).
 
-**Action** (infotaxis): among the reachable next nose positions r' (one step along +-x, +-y,
-+-z, clipped to the workspace), the one with the largest expected entropy drop
+**Action** (infotaxis): among the reachable next nose positions r' (steps of a few sizes along
++-x, +-y, +-z, clipped to the workspace), the one with the largest expected entropy drop
 
     -dS(r') = P_0(r') S + (1 - P_0(r')) [p_hit(r') (S - S_hit) + (1 - p_hit(r')) (S - S_miss)]
 
@@ -247,7 +247,10 @@ def workspace_cells(workspace: Workspace, cell_m: float, *, margin_m: float = 0.
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InfotaxisConfig:
-    """cell_m: posterior grid spacing [m]; step_m: nose move per action [m]; declare_radius_m /
+    """cell_m: posterior grid spacing [m]; step_m / step_factors: the candidate nose moves are
+    step_m x each factor along +-x, +-y, +-z [m] (default 8 and 16 cm: measured on 6 default
+    MOX trials, the nose came within 0.09-0.34 m of the source, 2 first passes; 8 cm alone
+    0.24-0.45 m, none; 8/16/24 cm 0.17-0.41 m, none); declare_radius_m /
     declare_mass: declare when this much posterior mass is within this distance of the nose;
     margin_m: how far beyond the fingertip workspace the grid reaches (the sensors sit ahead
     of the fingertip) [m]. found_term: include the published P_0 term (finding the source at
@@ -256,6 +259,7 @@ class InfotaxisConfig:
 
     cell_m: float = 0.04
     step_m: float = 0.08
+    step_factors: tuple[float, ...] = (1.0, 2.0)
     declare_radius_m: float = 0.10
     declare_mass: float = 0.9
     margin_m: float = 0.08
@@ -266,6 +270,10 @@ class InfotaxisConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"InfotaxisConfig.{name} must be positive, got {v!r}")
+        f = tuple(float(x) for x in self.step_factors)
+        if not f or not all(math.isfinite(x) and x > 0 for x in f):
+            raise ConfigError("InfotaxisConfig.step_factors must be positive numbers")
+        object.__setattr__(self, "step_factors", f)
         if not (0.0 < self.declare_mass < 1.0):
             raise ConfigError("InfotaxisConfig.declare_mass must be in (0, 1)")
 
@@ -346,8 +354,8 @@ class InfotaxisPolicy:
             self.declared = (mean, cov)
             return self._declare(inp)
         ee = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
-        ee_targets = np.array([ee_target_for_nose(inp, nose + c.step_m * m, self.workspace)
-                               for m in _MOVES])
+        ee_targets = np.array([ee_target_for_nose(inp, nose + f * c.step_m * m, self.workspace)
+                               for f in c.step_factors for m in _MOVES])
         noses = ee_targets + (nose - ee)  # where the nose ends up after the clipped move
         i, drops = self.choose(noses)
         return Command(ee_targets[i], note=f"infotaxis: move {i}, mass near {mass:.2f}",
