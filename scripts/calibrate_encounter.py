@@ -2,8 +2,9 @@
 through random points around it (0.03-0.6 m away, held a few seconds each, at the trial's
 joint speeds), every sensing action's hit or miss (bout onsets of ``Observation.bout``, as
 ``infotaxis.EncounterDetector`` makes them, from the trial's frontend with the bout detector
-infotaxis trials use, ``infotaxis.BOUT_METHOD``) paired with the true sensor position relative to the source, and a maximum-likelihood fit of
-the Poisson hit model of oio_slam.control.infotaxis (strength R a, diffusivity D and
+infotaxis trials use, ``infotaxis.BOUT_METHOD``) paired with the true sensor position
+relative to the source, and a maximum-likelihood fit of the Poisson hit model of
+oio_slam.control.infotaxis (strength R a, diffusivity D and
 background rate; the wind V is the scenario's mean wind and the lifetime tau its puff age
 limit, see :func:`fit`) to those flags. Writes
 oio_slam/data/calibration/encounter_<sensor>.toml.
@@ -143,7 +144,8 @@ def main() -> None:
     for lo, hi in ((0.0, 0.05), (0.05, 0.1), (0.1, 0.2), (0.2, 0.3), (0.3, 1.0)):
         m = (d >= lo) & (d < hi)
         if m.any():
-            print(f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} actions, hit rate {hit[m].mean():.3f}, "
+            print(f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} actions, "
+                  f"hit rate {hit[m].mean():.3f}, "
                   f"model {pred[m].mean():.3f}")
     path = args.out or OUT / f"encounter_{args.sensor}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)

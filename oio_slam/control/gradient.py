@@ -38,10 +38,10 @@ policy declares when the filtered signal holds a **local maximum** for ``declare
 actions of ``ascend``: the best point seen (where the best moving average was) stays within
 ``declare_radius_m`` of where it was when the hold began (a new best farther away, e.g. a slow
 slope climbed, restarts the hold), and the follower has moved in every direction the workspace
-allows at the best point since (a maximum, not the top of the part of the slope it tried). The nose then settles on the best point (the
-centroid of the nose positions behind the best moving average; within ``settle_m`` or after
-``settle_max_steps`` actions) and declares it. A flat field never rises above
-the detection level, so it never declares.
+allows at the best point since (a maximum, not the top of the part of the slope it tried).
+The nose then settles on the best point (the centroid of the nose positions behind the best
+moving average; within ``settle_m`` or after ``settle_max_steps`` actions) and declares it.
+A flat field never rises above the detection level, so it never declares.
 
 Also here, reused by the other baselines: :class:`SignalFilter`, :class:`SensorFilters`,
 :class:`SweepSearch`, :func:`step_signal`, :func:`cylindrical_step`, :func:`nose_position`,

@@ -16,8 +16,9 @@ with the Schmuker detector, :data:`BOUT_METHOD`) when that sensor's previous one
 (:class:`EncounterDetector`). Actions inside a bout carry no new update: a bout lasts several
 actions (the sensor's response time and the puff's width), and counting each of its actions
 as an independent Poisson hit made the posterior collapse onto wherever the nose first met a
-plume (measured: false declarations 0.3-0.5 m downwind of the source). And ``background_hz`` adds a constant rate for
-bouts off the plume (sensor noise). Hits are Poisson in an action of ``dt_s``:
+plume (measured: false declarations 0.3-0.5 m downwind of the source). And ``background_hz``
+adds a constant rate for bouts off the plume (sensor noise). Hits are Poisson in an action of
+``dt_s``:
 P(hit | r, r0) = 1 - exp(-(R(r | r0) + b) dt). The parameters are calibrated on the simulator
 (``scripts/calibrate_encounter.py``, written to ``oio_slam/data/calibration/encounter_<sensor>.
 toml``): a maximum-likelihood fit of this model to the bout flags of sensors moved around a
@@ -130,7 +131,8 @@ class EncounterModel:
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(table) - names)
         if unknown:
-            raise ConfigError(f"{source}: unknown [encounter] keys {unknown}; valid: {sorted(names)}")
+            raise ConfigError(f"{source}: unknown [encounter] keys {unknown}; "
+                              f"valid: {sorted(names)}")
         kw = dict(table)
         if "wind_mps" in kw:
             kw["wind_mps"] = tuple(float(x) for x in kw["wind_mps"])
@@ -340,7 +342,8 @@ class InfotaxisPolicy:
             return self._declare(inp)
         sensors = np.asarray(inp.world_t_sensors, dtype=float).reshape(-1, 3)
         for o in inp.observations:
-            if o.warm and 0 <= o.sensor_id < len(sensors) and np.all(np.isfinite(sensors[o.sensor_id])):
+            ok = 0 <= o.sensor_id < len(sensors) and np.all(np.isfinite(sensors[o.sensor_id]))
+            if o.warm and ok:
                 hit = self._encounters.update(o.sensor_id, bool(o.bout))
                 if hit is not None:
                     self.observe(sensors[o.sensor_id], hit)

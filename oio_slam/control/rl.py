@@ -29,7 +29,8 @@ action is "stay", or it dithers between neighbours) and the filtered signal (the
 follower's per-sensor baselined moving average, :class:`SensorFilters`) was above its detection
 level at every one of them (its clean-air reference: the first ``baseline_steps`` actions,
 read while the agent moves; trials start off the plume). The declared position is the mean
-nose position over those actions. A flat field never rises above the detection level, so it never declares.
+nose position over those actions. A flat field never rises above the detection level, so it
+never declares.
 
 Update rules (s, a, r, s'):
 
@@ -47,12 +48,11 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Literal
 
 import numpy as np
-
-from collections import deque
 
 from oio_slam.control.gradient import (
     SensorFilters,

@@ -173,8 +173,8 @@ class SweepPolicy:
         if self.phase == "explore":
             self._remember(inp)
             if self._sweep.lap < c.laps and inp.t_s < c.explore_s:
-                return Command(self._sweep.next_target(inp.k, nose), note=f"sweep lap {self._sweep.lap}",
-                               frame="nose", phase="explore")
+                return Command(self._sweep.next_target(inp.k, nose), frame="nose",
+                               note=f"sweep lap {self._sweep.lap}", phase="explore")
             if self.best_m is None or self.best_db < c.min_rise_db:
             # nothing stood out of the first readings: keep sweeping, never declare
                 return Command(self._sweep.next_target(inp.k, nose), note="sweep: no reading",
@@ -182,7 +182,8 @@ class SweepPolicy:
             self.phase = "return"
         goal = self.workspace.clip(self.best_m)
         self._return_steps += 1
-        if float(np.linalg.norm(nose - goal)) <= c.arrive_m or self._return_steps > c.return_max_steps:
+        arrived = float(np.linalg.norm(nose - goal)) <= c.arrive_m
+        if arrived or self._return_steps > c.return_max_steps:
             self.phase = "declare"
             return Command(goal, done=True, frame="nose", declared_position_m=self.best_m.copy(),
                            note=f"declare at the strongest reading ({self.best_db:+.1f} dB)",

@@ -6,13 +6,13 @@ import math
 
 import numpy as np
 import pytest
+from policy_fixtures import cyl
 
 from oio_slam.control.beliefmap import BeliefMapPolicy
 from oio_slam.control.gradient import GradientPolicy
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
 from oio_slam.control.rl import N_ACTIONS, PositionGrid, RlPolicy
 from oio_slam.types import Observation
-from policy_fixtures import cyl
 
 WS = Workspace()
 OFFSET = np.array([0.0, 0.015, 0.0])
@@ -53,7 +53,8 @@ def loop(policy, observe, p0, *, steps=120, seed=0, max_move_m=0.05, sensors_of=
     p = np.asarray(p0, float).copy()
     for k in range(steps):
         sensors = sensors_of(p)
-        cmd = policy.act(PolicyInput(k, float(k), p.copy(), sensors, observe(float(k), sensors, noise)))
+        obs = observe(float(k), sensors, noise)
+        cmd = policy.act(PolicyInput(k, float(k), p.copy(), sensors, obs))
         assert isinstance(cmd, Command)
         if cmd.done:
             return cmd, sensors.mean(axis=0)

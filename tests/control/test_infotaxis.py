@@ -3,7 +3,6 @@ encounter model and the policy's declaration."""
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
@@ -32,8 +31,9 @@ GRID_MODEL = EncounterModel(strength_m_hz=2.0, diffusivity_m2_s=1.0, lifetime_s=
 def _rate_by_hand(m: EncounterModel, r, r0) -> float:
     rel = np.asarray(r, float) - np.asarray(r0, float)
     d = max(math.sqrt(float(rel @ rel)), m.near_m)
-    lam = math.sqrt(m.diffusivity_m2_s * m.lifetime_s
-                    / (1 + float(np.dot(m.wind_mps, m.wind_mps)) * m.lifetime_s / (4 * m.diffusivity_m2_s)))
+    v2 = float(np.dot(m.wind_mps, m.wind_mps))
+    d_, tau = m.diffusivity_m2_s, m.lifetime_s
+    lam = math.sqrt(d_ * tau / (1 + v2 * tau / (4 * d_)))
     adv = float(rel @ np.asarray(m.wind_mps)) / (2 * m.diffusivity_m2_s)
     return m.strength_m_hz / d * math.exp(adv - d / lam) + m.background_hz
 

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from loop_plumes import SWEPT_DECOY, SWEPT_TARGET
 
 from oio_slam.control.policy_base import PolicyInput, Workspace
 from oio_slam.control.sweep import ExplorationSweep, SweepConfig, SweepPattern, SweepPolicy
 from oio_slam.errors import ConfigError
 from oio_slam.trial import TrialSpec, run_sim_trial
 from oio_slam.types import Observation
-
-from loop_plumes import SWEPT_DECOY, SWEPT_TARGET
 
 
 def _trial(plume: str) -> dict:

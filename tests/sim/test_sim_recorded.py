@@ -10,8 +10,8 @@ from oio_slam.sim import recorded
 from oio_slam.sim.loader import load_plume_factory
 from oio_slam.sim.recorded import RecordedPlume
 
-AXES = dict(x_m=np.array([0.0, 0.1, 0.3]), y_m=np.array([-0.2, 0.0, 0.2, 0.4]),
-            z_m=np.array([0.0, 0.25]))
+AXES = {"x_m": np.array([0.0, 0.1, 0.3]), "y_m": np.array([-0.2, 0.0, 0.2, 0.4]),
+            "z_m": np.array([0.0, 0.25])}
 T = np.array([0.0, 1.0, 3.0])
 
 
@@ -58,13 +58,13 @@ def test_outside_the_grid_is_clean_air_and_time_modes(tmp_path):
 
 
 @pytest.mark.parametrize("over,match", [
-    (dict(c_ppm=None), "lacks"),
-    (dict(t_s=np.array([0.0, 2.0, 1.0])), "strictly increasing"),
-    (dict(x_m=np.array([0.0, 0.1])), "shape"),
-    (dict(y_m=np.array([0.0, 0.0, 0.1, 0.2])), "strictly increasing"),
-    (dict(c_ppm=-np.ones((3, 3, 4, 2))), ">= 0"),
-    (dict(c_ppm=np.full((3, 3, 4, 2), np.nan)), "finite"),
-    (dict(sources_m=np.zeros((2,))), "sources_m"),
+    ({"c_ppm": None}, "lacks"),
+    ({"t_s": np.array([0.0, 2.0, 1.0])}, "strictly increasing"),
+    ({"x_m": np.array([0.0, 0.1])}, "shape"),
+    ({"y_m": np.array([0.0, 0.0, 0.1, 0.2])}, "strictly increasing"),
+    ({"c_ppm": -np.ones((3, 3, 4, 2))}, ">= 0"),
+    ({"c_ppm": np.full((3, 3, 4, 2), np.nan)}, "finite"),
+    ({"sources_m": np.zeros((2,))}, "sources_m"),
 ])
 def test_bad_files_are_clear_errors(tmp_path, over, match):
     with pytest.raises(PlumeError, match=match):
