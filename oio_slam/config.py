@@ -45,7 +45,7 @@ __all__ = [
 ]
 
 #: Policies `oio-slam run --algo` accepts, and sensor kinds.
-ALGOS = ("isam2", "ekf", "gradient", "beliefmap", "rl")
+ALGOS = ("isam2", "ekf", "sweep", "gradient", "beliefmap", "rl", "infotaxis")
 SENSORS = ("mox", "ec")
 
 

@@ -191,6 +191,14 @@ def policy_config_class(algo: str) -> type | None:
         from oio_slam.control.active import ActiveConfig
 
         return ActiveConfig
+    if algo == "sweep":
+        from oio_slam.control.sweep import SweepConfig
+
+        return SweepConfig
+    if algo == "infotaxis":
+        from oio_slam.control.infotaxis import InfotaxisConfig
+
+        return InfotaxisConfig
     if algo == "gradient":
         from oio_slam.control.gradient import GradientConfig
 
@@ -227,6 +235,22 @@ def make_policy(
         radius = spec.success_radius_m if spec.success_radius_m is not None else 0.10
         cfg = ActiveConfig(success_radius_m=radius).for_model(range_model)
         return ActiveSeeker(algo, range_model, ws, _apply(cfg, overrides, "policy"))
+    if algo == "sweep":
+        from oio_slam.control.sweep import SweepConfig, SweepPolicy
+
+        return SweepPolicy(_apply(SweepConfig(), overrides, "policy"), workspace=ws)
+    if algo == "infotaxis":
+        from oio_slam.control.infotaxis import (
+            InfotaxisConfig,
+            InfotaxisPolicy,
+            load_encounter_model,
+        )
+
+        return InfotaxisPolicy(
+            load_encounter_model(spec.sensor),
+            _apply(InfotaxisConfig(), overrides, "policy"),
+            workspace=ws,
+        )
     if algo == "gradient":
         from oio_slam.control.gradient import GradientConfig, GradientPolicy
 
@@ -316,9 +340,14 @@ def build_pipeline(
         calib = range_calibration_name(spec.sensor, spec.scenario, spec.range_calibration)
     else:
         model, calib = range_model, None
-    fe_cfg = _apply(
-        frontend_config(spec.sensor, spec.scenario, range_model=model), config.frontend, "frontend"
-    )
+    fe_cfg = frontend_config(spec.sensor, spec.scenario, range_model=model)
+    if spec.algo == "infotaxis":  # its hits are the bouts of the detector it was calibrated on
+        from dataclasses import replace
+
+        from oio_slam.control.infotaxis import BOUT_METHOD
+
+        fe_cfg = replace(fe_cfg, bout_method=BOUT_METHOD)
+    fe_cfg = _apply(fe_cfg, config.frontend, "frontend")
     name = (
         estimator
         if estimator is not None
