@@ -193,15 +193,28 @@ class EkfConfig:
         _check_positive(self, "ekf", ("process_sigma_m",))
 
 
+BATCH_ENGINES: tuple[str, ...] = ("gtsam", "vectorized")
+
+
 @dataclass(frozen=True, kw_only=True, slots=True)
 class BatchConfig:
-    """The whole-trial Levenberg-Marquardt re-optimisation."""
+    """The whole-trial re-optimisation."""
 
-    max_iterations: int = 50  # LM iterations at most
+    max_iterations: int = 50  # linearisations at most
+    # "gtsam": per-reading RSSI CustomFactors under oio_slam.estimation.lm (Levenberg-
+    # Marquardt); "vectorized": oio_slam.estimation.batch_solver (all readings linearised in
+    # one numpy pass, dogleg; the same optimum, a few times faster on long trials). With
+    # isam2.estimate_n the batch always uses "gtsam" (the vectorised solver has a fixed n).
+    engine: str = "vectorized"
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
             raise ConfigError("estimator config: batch.max_iterations must be >= 1")
+        if self.engine not in BATCH_ENGINES:
+            raise ConfigError(
+                f"estimator config: batch.engine must be one of {BATCH_ENGINES}, "
+                f"got {self.engine!r}"
+            )
 
 
 _PARTS: dict[str, type] = {

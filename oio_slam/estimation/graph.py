@@ -7,7 +7,8 @@ its live hypotheses) or the initialisation pool, the freeze of old readings into
 window's rule, see oio_slam.estimation.window), and new landmarks from the pool with their
 priors and the readings that started them. :meth:`OlfactoryGraph.step` returns the new
 factors, values and stamps as a :class:`GraphUpdate`; record=True also keeps every factor and
-initial value on the poses they belong to (the batch estimator's whole-trial graph).
+initial value on the poses they belong to (the batch estimator's whole-trial graph), and the
+plain (k, j, i, rssi) of every recorded RSSI factor (:class:`RecordedReading`).
 """
 
 from __future__ import annotations
@@ -42,6 +43,16 @@ class GraphUpdate:
     remove: list[int]
 
 
+@dataclass(frozen=True, slots=True)
+class RecordedReading:
+    """The reading behind one recorded RSSI factor: step k, landmark j, sensor i, rssi [dB]."""
+
+    k: int
+    j: int
+    i: int
+    rssi: float
+
+
 class OlfactoryGraph:
     """Graph construction: association, spawning, factor creation, optional recording."""
 
@@ -59,6 +70,8 @@ class OlfactoryGraph:
             tuple[gtsam.NonlinearFactor, int | None]
         ] = []  # (f, landmark j)
         self.recorded_initial = gtsam.Values()
+        # with record=True: one entry per recorded RSSI factor, in recording order
+        self.recorded_readings: list[RecordedReading] = []
         self.pruned: set[int] = set()
         self.last_k: int | None = None
         self.last_t: float | None = None
@@ -107,6 +120,8 @@ class OlfactoryGraph:
     ) -> None:
         f = self.rssi_factor(k, j, i, rssi)
         self._add(window, graph, f, j, FactorSlot(k, j, i, rssi, f))
+        if self.record:
+            self.recorded_readings.append(RecordedReading(k, j, i, rssi))
 
     # -- one step ----------------------------------------------------------------------------
     def step(self, step: Step, estimate: gtsam.Values, window: ChunkWindow) -> GraphUpdate:
@@ -236,6 +251,7 @@ class OlfactoryGraph:
                     old_z.append(e.rssi)
                     if self.record:  # the batch graph keeps every reading on its pose
                         self.recorded_factors.append((self.rssi_factor(e.k, h.j, e.i, e.rssi), h.j))
+                        self.recorded_readings.append(RecordedReading(e.k, h.j, e.i, e.rssi))
             if old_pos:
                 remove += window.extend_chunk(graph, h.j, old_pos, old_z)
         return remove
