@@ -20,9 +20,10 @@ import gtsam
 import numpy as np
 
 from oio_slam.errors import EstimationError
+from oio_slam.estimation.common import InputCounters
 from oio_slam.estimation.config import BatchConfig, EstimatorConfig
-from oio_slam.estimation.isam2 import Isam2Estimator
 from oio_slam.estimation.graph import OlfactoryGraph
+from oio_slam.estimation.isam2 import Isam2Estimator
 from oio_slam.estimation.landmarks import rank_landmarks
 from oio_slam.estimation.lm import LmResult, levenberg_marquardt
 from oio_slam.factors.keys import A, L, X, copy_value, key_char, key_index, key_name
@@ -89,7 +90,7 @@ class BatchEstimator:
         return self._online.graph
 
     @property
-    def counters(self):  # noqa: ANN201 - the graph's InputCounters
+    def counters(self) -> InputCounters:
         return self._graph.counters
 
     def add_step(self, step: Step) -> None:
@@ -106,7 +107,7 @@ class BatchEstimator:
                 g.add(f)
         init = gtsam.Values()
         rec = self._graph.recorded_initial
-        for key in rec.keys():
+        for key in rec.keys():  # noqa: SIM118 - gtsam.Values
             if key_char(key) in "la" and key_index(key) in pruned:
                 continue
             copy_value(rec, init, key)
@@ -170,7 +171,8 @@ class BatchEstimator:
                 logger.warning("batch marginals failed (%s); covariances set to inf", e)
         lms = [
             Landmark(
-                j=j, position_m=np.asarray(res.values.atPoint3(L(j))).copy(),
+                j=j,
+                position_m=np.asarray(res.values.atPoint3(L(j))).copy(),
                 covariance_m2=covs.get(j, np.full((3, 3), math.inf)),
                 source_strength=float(res.values.atVector(A(j))[0]),
                 n_observations=self._graph.manager.n_observations(j),

@@ -34,7 +34,7 @@ from oio_slam.estimation.batch_solver import (
     solve,
 )
 from oio_slam.estimation.lm import levenberg_marquardt
-from oio_slam.factors import A, L, X, robust_noise, rssi_factor
+from oio_slam.factors import N_KEY, A, L, X, robust_noise, rssi_factor
 from oio_slam.models.rssi import RssiModel
 
 DATA = Path(__file__).resolve().parents[2] / "data"
@@ -132,9 +132,7 @@ def test_vectorised_rows_equal_the_custom_factor_linearisation(kernel, d0, censo
     model = RssiModel(
         n=1.5, sigma_db=1.5, correlation_readings=2.0, min_range_m=1e-3, near_field_m=d0
     ).with_censor_db(censor)
-    cfg = EstimatorConfig(
-        rssi=model, mounts=mounts, robust=RobustConfig(kernel=kernel, k=1.5)
-    )
+    cfg = EstimatorConfig(rssi=model, mounts=mounts, robust=RobustConfig(kernel=kernel, k=1.5))
     n, n_lm, r = 12, 3, 60
     poses = [_random_pose(rng) for _ in range(n)]
     lms = rng.normal(0.0, 0.3, (n_lm, 3))
@@ -330,6 +328,9 @@ def test_estimate_n_runs_the_gtsam_engine(trial, est_cfg):
     assert b.engine == "gtsam"
     with pytest.raises(EstimationError, match="estimate_n"):
         problem_from_recording(b.recording)
+    b.bank()  # solved by the CustomFactor LM, n included
+    assert b.result.values.exists(N_KEY)
+    assert b.result.error_final <= b.result.error_initial
 
 
 # -- bad input -----------------------------------------------------------------------------
@@ -355,9 +356,7 @@ def test_bad_problems_raise_clear_errors():
         BatchProblem(**{**ok, "strengths_db": np.zeros(2)})
     with pytest.raises(ConfigError, match="RssiModel"):
         BatchProblem(**{**ok, "model": object()})
-    online = Isam2Estimator(
-        replace(cfg, isam2=Isam2Config(estimate_n=True)), record=True
-    )
+    online = Isam2Estimator(replace(cfg, isam2=Isam2Config(estimate_n=True)), record=True)
     with pytest.raises(EstimationError, match="estimate_n"):
         problem_from_recording(online.graph)
     with pytest.raises(EstimationError, match="record=True"):
