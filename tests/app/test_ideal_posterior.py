@@ -1,0 +1,199 @@
+"""The ideal-posterior check: on a logged trial, and on readings drawn from the model itself."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import runpy
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from oio_slam.app.ideal_posterior import (
+    IdealPosteriorConfig,
+    TrialReadings,
+    check_logs,
+    hdr_mask,
+    make_belief,
+    read_trial,
+    results_json,
+    run_check,
+    summarise,
+)
+from oio_slam.errors import ConfigError
+from oio_slam.frontend.rssi import LogDistanceModel
+from oio_slam.trial import load_range_model
+
+ROOT = Path(__file__).resolve().parents[2]
+LOG = ROOT / "data" / "trial_isam2_mox_default_seed0.mcap"
+
+
+@pytest.fixture(scope="module")
+def logged():
+    return read_trial(LOG)
+
+
+def test_log_readings_rebuilt_per_action(logged):
+    assert logged.sensor == "mox" and logged.scenario == "default" and logged.seed == 0
+    k = logged.t_s.size
+    assert logged.sensors_m.shape == (k, 2, 3)
+    assert logged.obs_rssi.size == logged.obs_action.size == logged.obs_sensor.size > 0
+    assert np.all((logged.obs_action >= 0) & (logged.obs_action < k))
+    assert np.all(np.diff(logged.t_s) > 0)
+    # today's frontend on the logged raw samples gives the logged observations back
+    again = read_trial(LOG, observations="frontend")
+    np.testing.assert_array_equal(again.obs_action, logged.obs_action)
+    np.testing.assert_allclose(again.obs_rssi, logged.obs_rssi, atol=1e-9)
+
+
+def test_log_check_outputs_consistent(logged):
+    cfg = IdealPosteriorConfig()
+    model = load_range_model(logged.sensor, logged.scenario)
+    belief = make_belief(model, cfg)
+    res = run_check(logged, model, cfg, belief=belief)
+    assert len(res.steps) == logged.t_s.size
+    assert res.final.n_readings == logged.obs_rssi.size
+    for s in res.steps:
+        assert 0.0 <= s.mass_near_peak <= 1.0 + 1e-12
+        assert 0.0 < s.hdr_volume_m3 <= belief.cells_m.shape[0] * cfg.resolution_m ** 3 + 1e-12
+        # the peak is a grid cell
+        assert np.min(np.linalg.norm(belief.cells_m - s.peak_m, axis=1)) < 1e-12
+    assert res.truth_to_grid_m <= 0.5 * np.sqrt(3) * cfg.resolution_m + 1e-9
+    # the same posterior rebuilt by hand: its 90 % region holds >= 90 % of the mass and is
+    # the smallest such set (without its weakest cell it holds less)
+    b = belief.fresh()
+    for k in range(logged.t_s.size):
+        sel = logged.obs_action == k
+        if sel.any():
+            b.update(logged.obs_rssi[sel], logged.sensors_m[k, logged.obs_sensor[sel]])
+    w = b.weights()
+    region = hdr_mask(w, cfg.hdr_mass)
+    assert w[region].sum() >= cfg.hdr_mass - 1e-12
+    assert w[region].sum() - w[region].min() < cfg.hdr_mass
+    assert np.count_nonzero(region) * cfg.resolution_m ** 3 == pytest.approx(
+        res.final.hdr_volume_m3)
+    np.testing.assert_array_equal(b.peak(), res.final.peak_m)
+    assert b.mass_within(b.peak(), cfg.radius_m) == pytest.approx(res.final.mass_near_peak)
+
+
+def test_independent_sigma_is_sharper_than_honest(logged):
+    model = load_range_model(logged.sensor, logged.scenario)
+    honest = run_check(logged, model, IdealPosteriorConfig(resolution_m=0.04))
+    indep = run_check(logged, model, IdealPosteriorConfig(resolution_m=0.04,
+                                                          sigma="independent"))
+    assert indep.final.hdr_volume_m3 < honest.final.hdr_volume_m3
+
+
+def test_script_writes_table_and_json(tmp_path, capsys):
+    script = runpy.run_path(str(ROOT / "scripts" / "ideal_posterior.py"))
+    out = tmp_path / "ideal.json"
+    assert script["main"]([str(LOG), "--resolution", "0.04", "--lag-steps", "2",
+                           "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "trial_isam2_mox_default_seed0" in text and "summary" in text
+    data = json.loads(out.read_text())
+    assert data["config"]["lag_steps"] == 2
+    (log,) = data["logs"]
+    assert log["seed"] == 0 and len(log["steps"]) == read_trial(LOG).t_s.size
+    (row,) = data["summary"]
+    assert row["n"] == 1 and row["peak_error_m"]["median"] == pytest.approx(log["peak_error_m"])
+
+
+def test_bad_config_and_log_errors(tmp_path):
+    with pytest.raises(ConfigError, match="sigma"):
+        IdealPosteriorConfig(sigma="loose")
+    with pytest.raises(ConfigError, match="lag_steps"):
+        IdealPosteriorConfig(lag_steps=-1)
+    with pytest.raises(ConfigError, match="observations"):
+        read_trial(LOG, observations="raw")
+
+
+# -- readings drawn from the model --------------------------------------------------------
+SOURCE = np.array([0.10, -0.28, 0.15])
+# non-detections below -5 dB: beyond about 0.35 m from the source most readings are censored,
+# so where the source is NOT is told mostly by them
+MODEL = LogDistanceModel(a_db=-13.4, n=1.9, sigma_db=3.0, correlation_readings=1.0,
+                         near_field_m=0.05, detect_ppm=10 ** -0.5 - 0.01)
+
+
+# 3 cm cells keep these tests quick; the source sits inside a cell, not on a centre
+SYNTH_CONFIG = IdealPosteriorConfig(resolution_m=0.03)
+
+
+def synthetic_readings(rng: np.random.Generator, n_actions: int = 80) -> TrialReadings:
+    """Readings generated from MODEL at random sensor positions of the workspace around
+    SOURCE: one per action, the censored ones reported at the detection level."""
+    r = rng.uniform(0.14, 0.42, n_actions)
+    az = rng.uniform(-1.9, 1.9, n_actions)
+    z = rng.uniform(0.04, 0.38, n_actions)
+    pos = np.column_stack([r * np.cos(az), r * np.sin(az), z])
+    d = np.linalg.norm(pos - SOURCE, axis=1)
+    rssi = MODEL.predict_rssi(d) + MODEL.sigma_db * rng.standard_normal(n_actions)
+    rssi = np.maximum(rssi, MODEL.censor_db)
+    k = np.arange(n_actions)
+    return TrialReadings(name="synthetic", sensor="mox", scenario="synthetic", seed=0,
+                         t_s=k.astype(float), sensors_m=pos[:, None, :], obs_action=k,
+                         obs_sensor=np.zeros(n_actions, dtype=np.intp), obs_rssi=rssi,
+                         source_m=SOURCE)
+
+
+def test_posterior_concentrates_at_the_source_of_model_readings():
+    readings = synthetic_readings(np.random.default_rng(3))
+    n_cens = int(np.count_nonzero(readings.obs_rssi <= MODEL.censor_db))
+    assert n_cens >= readings.obs_rssi.size // 3  # censoring matters in this case
+    cfg = SYNTH_CONFIG
+    res = run_check(readings, MODEL, cfg)
+    f = res.final
+    # within the grid's quantisation of the source (it sits between cells) and concentrated
+    assert f.peak_error_m <= 0.05
+    assert f.mass_near_peak >= 0.8
+    assert res.held_peak_near_s is not None
+    # the posterior narrowed as readings came in
+    assert f.hdr_volume_m3 < 0.1 * res.steps[0].hdr_volume_m3
+
+
+def test_flipped_censored_term_loses_the_source():
+    """The check is only as good as its likelihood: the same readings under a belief whose
+    non-detection term is flipped (log Phi((mu - c) / s)) must not find the source, so the
+    test above would catch such an error."""
+    readings = synthetic_readings(np.random.default_rng(3))
+    cfg = SYNTH_CONFIG
+    belief = make_belief(MODEL, cfg)
+    from scipy.special import log_ndtr
+
+    lk = belief.likelihood
+    flipped = belief.fresh()
+    flipped._cens_tab = log_ndtr((flipped._mu_tab - lk.censor_db) / lk.sigma_db)
+    bad = run_check(readings, MODEL, cfg, belief=flipped)
+    good = run_check(readings, MODEL, cfg, belief=belief)
+    assert good.final.peak_error_m <= 0.05
+    assert bad.final.peak_error_m > 0.15
+
+
+def test_non_detections_carry_the_information():
+    """Leaving the censored readings out loses the source: the case above depends on them."""
+    readings = synthetic_readings(np.random.default_rng(3))
+    det = readings.obs_rssi > MODEL.censor_db
+    only_detected = dataclasses.replace(readings, obs_action=readings.obs_action[det],
+                                        obs_sensor=readings.obs_sensor[det],
+                                        obs_rssi=readings.obs_rssi[det])
+    res = run_check(only_detected, MODEL, SYNTH_CONFIG)
+    assert res.final.peak_error_m > 0.15 or res.final.mass_near_peak < 0.5
+
+
+def test_summary_groups_by_scenario_and_sensor():
+    readings = synthetic_readings(np.random.default_rng(4), n_actions=30)
+    cfg = IdealPosteriorConfig(resolution_m=0.04)
+    a = run_check(readings, MODEL, cfg)
+    b = run_check(dataclasses.replace(readings, sensor="ec", name="other"), MODEL, cfg)
+    rows = summarise([a, b, a])
+    assert [(r["scenario"], r["sensor"], r["n"]) for r in rows] == [
+        ("synthetic", "ec", 1), ("synthetic", "mox", 2)]
+    assert rows[1]["peak_error_m"]["median"] == pytest.approx(a.final.peak_error_m)
+    json.dumps(results_json([a, b], cfg))
+
+
+def test_check_logs_loads_each_trials_model():
+    (res,) = check_logs([LOG], IdealPosteriorConfig(resolution_m=0.04))
+    assert res.name == LOG.stem and res.final.n_readings > 0
