@@ -410,12 +410,13 @@ def format_results(results: Sequence[TrialResult], config: IdealPosteriorConfig)
         return (f"{_f(getattr(r, 'first_' + name), '.0f')}/"
                 f"{_f(getattr(r, 'held_' + name), '.0f')}")
 
-    lines = [f"ideal posterior: sigma {config.sigma}, lag {config.lag_steps} actions, "
+    title = (f"ideal posterior: sigma {config.sigma}, lag {config.lag_steps} actions, "
              f"{100 * config.resolution_m:.0f} cm grid; events: peak within {r_cm} of the "
              f"truth (near), mass within {r_cm} of the peak >= {config.concentrated_mass:.2f} "
-             f"(conc), truth in the {hdr} region (in), as first/held-from time [s]",
-             f"{'log':32s} {'seed':>4s} {'peak err':>8s} {'m@peak':>6s} {'truth':>5s} "
-             f"{'vol L':>6s} {'near':>7s} {'conc':>7s} {'in':>7s}"]
+             f"(conc), truth in the {hdr} region (in), as first/held-from time [s]")
+    columns = (f"{'log':32s} {'seed':>4s} {'peak err':>8s} {'m@peak':>6s} {'truth':>5s} "
+               f"{'vol L':>6s} {'near':>7s} {'conc':>7s} {'in':>7s}")
+    lines = [title, columns]
     for r in results:
         f = r.final
         lines.append(
@@ -423,8 +424,8 @@ def format_results(results: Sequence[TrialResult], config: IdealPosteriorConfig)
             f"{f.mass_near_peak:6.2f} {'in' if f.truth_in_hdr else 'out':>5s} "
             f"{1e3 * f.hdr_volume_m3:6.2f} {ev(r, 'peak_near_s'):>7s} "
             f"{ev(r, 'concentrated_s'):>7s} {ev(r, 'truth_in_hdr_s'):>7s}")
-    lines += ["", "summary: median / mean at the end; per event the logs where it held at the "
-              "end, and the median held-from time [s] among them"]
+    lines += ["", ("summary: median / mean at the end; per event the logs where it held at "
+                   "the end, and the median held-from time [s] among them")]
     lines.append(f"{'scenario':10s} {'sensor':6s} {'n':>3s} {'peak err m':>13s} "
                  f"{'m@peak':>11s} {'in':>5s} {'vol L':>13s} {'near':>9s} {'conc':>9s} "
                  f"{'in':>9s}")
