@@ -54,6 +54,14 @@ class BadTarget(Still):
         return Command(np.array([np.nan, 0.0, 0.0]))
 
 
+@pytest.fixture(autouse=True)
+def _loop_plumes_on_path(monkeypatch):
+    """The test worlds (tests/control/loop_plumes.py) load through the --plume protocol."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "control"))
+
+
 @pytest.fixture(scope="module")
 def arm_model():
     return ArmModel.default()

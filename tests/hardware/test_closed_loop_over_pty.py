@@ -71,7 +71,9 @@ def test_full_trial_through_serial_drivers_over_pty():
         pending.clear()
         return out
 
-    spec = TrialSpec(algo="isam2", sensor="mox", seed=seed)
+    # the sweep's path does not depend on the readings until its return, so the serial and the
+    # direct trial can be compared action by action (the estimator still runs on every step)
+    spec = TrialSpec(algo="sweep", sensor="mox", seed=seed)
     fe = Frontend(frontend_config("mox"))
     with simulated_hardware(arm=world.arm, sample_source=source, transport="pty", world_lock=lock) as hw:
         arm = SerialArm(hw.arm_url, hw.calibration, SerialArmConfig(timeout_s=0.1), clock=world.clock.now)
