@@ -1,4 +1,4 @@
-"""Frozen dataclasses that cross stage boundaries (see ARCHITECTURE.md section 1).
+"""Frozen dataclasses that cross stage boundaries (the data flow of README.md).
 
 Arrays inside these records are never mutated after construction. Units are SI (seconds,
 metres, radians, volts, amperes) unless a field name says otherwise.

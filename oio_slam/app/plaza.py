@@ -80,7 +80,7 @@ def _align_2d(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def run_plaza(name_or_path: str, config: PlazaConfig | None = None) -> dict:
-    """Range-only SLAM on a Plaza dataset. Returns the ARCHITECTURE.md `dataset plaza` keys:
+    """Range-only SLAM on a Plaza dataset. Returns the `dataset plaza` keys of docs/contracts.md:
     dataset, n_poses, n_ranges, landmark_rmse_m, ate_m (both after a 2-D rigid alignment of
     the trajectory to ground truth; None without ground truth), wall_s; plus range_scale."""
     cfg = config if config is not None else PlazaConfig()

@@ -183,7 +183,7 @@ class EnvConfig:
     cell_m: grid cell size [m]. One cell per 1 s sensing action; 10 deg/s joints move the
         fingertip ~5 cm/s at 0.3 m reach. 6 cm (616 cells) learns in the paper's 1000 x 100
         steps (greedy success 99 % on the default scenario); 4 cm (1960 cells) does not
-        reliably (23-91 %), see the report.
+        reliably (23-91 %).
     t0_s / dt_s / n_samples: plume snapshot times t0 + i dt, i < n_samples [s] (the paper lets
         the plume develop 30 s before tracking).
     threshold_ppm: in-plume threshold [ppm]; None = threshold_fraction x the largest time-mean

@@ -2,7 +2,7 @@
 
 Why not gtsam.LevenbergMarquardtOptimizer: GTSAM's own optimisers hand each Python
 CustomFactor a fresh copy of their internal Values on every call (O(N) per factor, O(N^2) per
-iteration; STYLE.md). Linearising from Python with a Python-owned Values passes the same
+iteration). Linearising from Python with a Python-owned Values passes the same
 object to every factor (no copy), so here each iteration is graph.linearize + damped sparse
 elimination in C++ + retract, all O(N).
 """

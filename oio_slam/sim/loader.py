@@ -1,7 +1,7 @@
 """Load an external plume model for ``--plume pkg.module:factory`` and guard its outputs.
 
 The factory is called as ``factory(seed)`` (seed: int) and must return an object satisfying
-:class:`oio_slam.sim.plume_base.PlumeModel` (ARCHITECTURE.md section 4 [contract]).
+:class:`oio_slam.sim.plume_base.PlumeModel` (docs/contracts.md, the world protocol).
 :func:`validate_plume` checks it once (``sources_m`` shape, a probe query at t = 0 near each
 source); :class:`CheckedPlume` re-checks every answer at run time, so a misbehaving external
 model fails with a :class:`~oio_slam.errors.PlumeError` naming the problem instead of
@@ -46,7 +46,7 @@ def validate_plume(plume: object, *, name: str = "plume") -> np.ndarray:
     """
     if not hasattr(plume, "sources_m") or not callable(getattr(plume, "concentration", None)):
         raise PlumeError(f"{name} must have a 'sources_m' (K, 3) array and a "
-                         "'concentration(t_s, points_m)' method (see ARCHITECTURE.md section 4)")
+                         "'concentration(t_s, points_m)' method (see docs/contracts.md)")
     try:
         src = np.asarray(plume.sources_m, dtype=float)
     except (TypeError, ValueError) as e:

@@ -1,4 +1,4 @@
-"""The PlumeModel protocol [contract: ARCHITECTURE.md section 4]."""
+"""The PlumeModel protocol (the world protocol of docs/contracts.md)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""`oio-slam run`, `replay`, `bench`: contracts of ARCHITECTURE.md section 3."""
+"""`oio-slam run`, `replay`, `bench`: contracts of docs/contracts.md."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """The landmark covariance is honest on the simulated plume, not only on synthetic ranges.
 
 Ten full-length `stillair` trials (seeds 0-9, deterministic, ~20 s). With the model of
-issue 5's fixes (correlated readings counted once, near field, censored non-detections,
+the consistency fixes (correlated readings counted once, near field, censored non-detections,
 dogleg) the final NEES mean is 2.3 here (6 of 10 trials with a landmark) and 3.1 over 40
 trials (docs/results/nees-sim.md); with readings taken as independent, no near field, no
 censoring and Gauss-Newton it is 38.7 on these seeds. The bound below is the upper end of the

@@ -1,6 +1,6 @@
 """A stand-in for an external plume (recorded data, GADEN, another simulator) for --plume tests.
 
-Deliberately written without oio_slam: it only follows the contract of ARCHITECTURE.md 4.
+Deliberately written without oio_slam: it only follows the world protocol of docs/contracts.md.
 """
 
 from __future__ import annotations

@@ -337,7 +337,7 @@ class TrialLogWriter:
         self._write_typed(TOPIC_TRUE_POSE, TruePose(float(t_s), world_T_ee))
 
     def write_summary(self, summary: dict[str, Any], *, t_s: float | None = None) -> None:
-        """The trial summary dict (ARCHITECTURE.md section 3 keys); flushed at once."""
+        """The trial summary dict (the keys of docs/contracts.md); flushed at once."""
         t = self.trial_time_s() if t_s is None else float(t_s)
         self._write_typed(TOPIC_SUMMARY, {"t_s": t, "summary": rec.sanitize(summary)})
         self.flush()
