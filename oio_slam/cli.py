@@ -217,6 +217,12 @@ def add_replay_parser(sub, parents) -> None:
         help="write the estimator's fingertip trajectory (TUM); the truth beside it "
         "(PATH.truth.tum) where the log has it",
     )
+    rp.add_argument(
+        "--landmarks",
+        type=Path,
+        metavar="PATH.csv",
+        help="write the estimator's landmarks over time as CSV (t_s,j,x,y,z,sigma_m,rank)",
+    )
 
 
 def _bench_names(kind: str):
@@ -547,6 +553,7 @@ def _replay(args: argparse.Namespace) -> int:
         range_calibration=_str(args.range_calibration),
         tum=args.tum,
         rrd=args.rrd,
+        landmarks_csv=args.landmarks,
     )
     return replay_command(
         args.logs, options, json_path=args.json, out_dir=args.out, config=args.config

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import tempfile
 import time
 from collections.abc import Mapping
 from dataclasses import asdict
@@ -15,7 +14,6 @@ from oio_slam import __version__
 from oio_slam.app.loop import StepRecord
 
 #: Attachment of a simulated trial's log: the true fingertip trajectory (TUM text).
-TRUTH_TUM_ATTACHMENT = "truth.tum"
 
 
 def _plain(table: Mapping[str, Any]) -> dict[str, Any]:
@@ -67,8 +65,8 @@ class TrialRecorder:
     """Feeds every step of a trial to the MCAP log and the rerun recording (each optional).
 
     log_path: the MCAP log (its folder must exist: outputs are checked before a trial runs).
-    metadata: extra log metadata (e.g. the range calibration used). A simulated trial's log
-    also gets the true fingertip trajectory as the attachment ``truth.tum``.
+    metadata: extra log metadata (e.g. the range calibration used), JSON values. A simulated
+    trial's log also gets the true fingertip pose of every step (/sim/true_pose).
     """
 
     def __init__(
@@ -89,14 +87,15 @@ class TrialRecorder:
         self._plume_every = plume_slice_every_s
         self._next_slice = 0.0
         self._spheres = BeliefSpheres()
-        self._truth: list[tuple[float, np.ndarray]] = []
         if log_path is not None:
             from oio_slam.io import TrialLogWriter
 
+            from oio_slam.io.records import sanitize
+
             meta = {"oio_slam_version": __version__, "created_unix_s": f"{time.time():.3f}"}
             if spec is not None:
-                meta.update({k: str(v) for k, v in asdict(spec).items()})
-            meta.update({k: str(v) for k, v in (metadata or {}).items()})
+                meta.update(sanitize(asdict(spec)))
+            meta.update(sanitize(dict(metadata or {})))
             # small chunks: a crash (or kill -9) loses at most the open chunk, a few hundred records
             self.writer = TrialLogWriter(log_path, metadata=meta, chunk_size=8 * 1024)
             if spec is not None:
@@ -145,10 +144,9 @@ class TrialRecorder:
                 frame=str(r.command.frame),
                 done=r.command.done,
             )
-            if self.world is not None:
-                self._truth.append(
-                    (r.joint_state.t_s, np.array(self.world.arm.true_q_rad, dtype=float))
-                )
+            if self.world is not None and self.arm_model is not None:
+                true_q = np.array(self.world.arm.true_q_rad, dtype=float)
+                w.write_true_pose(r.joint_state.t_s, self.arm_model.world_T_ee(true_q))
         v = self.viz
         if v is not None and self.arm_model is not None:
             positions = self.arm_model.positions(r.joint_state.q_rad)
@@ -175,26 +173,11 @@ class TrialRecorder:
                 )
                 self._next_slice = r.t_s + self._plume_every
 
-    def _attach_truth(self) -> None:
-        if not self._truth or self.arm_model is None:
-            return
-        from oio_slam.io.tum import write_tum
-
-        with tempfile.TemporaryDirectory() as d:
-            p = Path(d) / TRUTH_TUM_ATTACHMENT
-            write_tum(
-                p,
-                np.array([t for t, _ in self._truth]),
-                [self.arm_model.world_T_ee(q) for _, q in self._truth],
-            )
-            self.writer.attach(TRUTH_TUM_ATTACHMENT, p.read_bytes(), "text/plain")
-
     def finish(self, summary: dict) -> None:
         """Write the summary and close the outputs (also after a failed trial: what was
         recorded is kept)."""
         if self.writer is not None:
             try:
-                self._attach_truth()
                 self.writer.write_summary(summary)
             finally:
                 self.writer.close()

@@ -169,6 +169,8 @@ class ReplayOptions:
     range_calibration: str | None = None
     tum: Path | None = None
     rrd: Path | None = None
+    #: the estimator's landmarks over time (CSV: t_s,j,x,y,z,sigma_m,rank)
+    landmarks_csv: Path | None = None
     #: a TrialConfig whose [frontend] / [estimator] tables apply
     stages: Any = None
 
@@ -181,16 +183,13 @@ def truth_tum_path(tum: Path) -> Path:
 def _write_tum(tum: Path, reader, result: ReplayResult) -> Path | None:
     """The estimator's trajectory at tum and, when the log holds it, the true one beside it
     (returned)."""
-    from oio_slam.app.recorder import TRUTH_TUM_ATTACHMENT
-    from oio_slam.io.tum import write_tum
+    from oio_slam.io.tum import write_trajectory_tum, write_true_trajectory_tum
 
-    traj = result.trajectory
-    write_tum(tum, np.array([t for t, _ in traj]), [p for _, p in traj])
-    truth = reader.attachments.get(TRUTH_TUM_ATTACHMENT)
-    if truth is None:
+    write_trajectory_tum(tum, result.trajectory)
+    if not reader.true_poses():
         return None
     path = truth_tum_path(tum)
-    path.write_bytes(truth)
+    write_true_trajectory_tum(path, reader)
     return path
 
 
@@ -258,6 +257,10 @@ def replay_log(log: Path, options: ReplayOptions) -> dict:
         out["dropped_joint_states"] = res.n_dropped
     if options.tum is not None:
         _write_tum(options.tum, reader, res)
+    if options.landmarks_csv is not None:
+        from oio_slam.io.tum import write_landmarks_csv
+
+        write_landmarks_csv(options.landmarks_csv, res.banks)
     if options.rrd is not None:
         _draw(options.rrd, reader, res, options.estimator)
     out["wall_s"] = time.perf_counter() - t0
@@ -346,9 +349,12 @@ def replay_command(
         options = replace(options, range_calibration=calib, stages=stages)
     if len(logs) > 1 and out_dir is None:
         raise ConfigError("several logs need --out DIR (one JSON per log); --json is for one log")
-    if len(logs) > 1 and (options.tum is not None or options.rrd is not None):
-        raise ConfigError("--tum and --rrd take one log; replay the logs one at a time")
-    files = [p for p in (json_path, options.tum, options.rrd) if p is not None and str(p) != "-"]
+    one_log = (options.tum, options.rrd, options.landmarks_csv)
+    if len(logs) > 1 and any(p is not None for p in one_log):
+        raise ConfigError(
+            "--tum, --rrd and --landmarks take one log; replay the logs one at a time"
+        )
+    files = [p for p in (json_path, *one_log) if p is not None and str(p) != "-"]
     if options.tum is not None:
         files.append(truth_tum_path(options.tum))
     prepare_outputs(files)

@@ -63,6 +63,24 @@ def test_tum_is_the_chosen_estimators_trajectory_with_the_truth_beside_it(trial_
         assert err.max() < 0.03, est
 
 
+def test_landmarks_csv_holds_the_chosen_estimators_banks(trial_log, tmp_path):
+    from oio_slam.io.tum import read_landmarks_csv
+
+    log, s = trial_log
+    csv = tmp_path / "lm.csv"
+    assert main(["replay", str(log), "--estimator", "isam2", "--landmarks", str(csv)]) == 0
+    rows = read_landmarks_csv(csv)
+    assert rows.size and s["n_landmarks"] >= 1
+    last = rows[(rows["t_s"] == rows["t_s"].max()) & (rows["rank"] == 0)]
+    assert last.size == 1
+    out = tmp_path / "r.json"
+    assert main(["replay", str(log), "--estimator", "isam2", "--json", str(out)]) == 0
+    replayed = json.loads(out.read_text())["landmarks"][0]
+    np.testing.assert_allclose([last["x"][0], last["y"][0], last["z"][0]], replayed["position_m"])
+    assert main(["replay", str(log), str(log), "--out", str(tmp_path / "o"),
+                 "--landmarks", str(csv)]) == 1
+
+
 def test_tum_without_truth_in_the_log_writes_only_the_estimate(tmp_path):
     tum = tmp_path / "e.tum"
     assert (

@@ -294,10 +294,10 @@ def test_solver_matches_the_batch_estimator_on_a_recorded_trial(trial, est_cfg):
 
 
 def test_solver_matches_the_batch_replay_of_a_sample_log():
-    from oio_slam.app import replay
+    from oio_slam.app.replay import replay
     from oio_slam.io import TrialLogReader
 
-    est, _, _ = replay(TrialLogReader(DATA / "trial_isam2_mox_stillair_seed18.mcap"), "batch")
+    est = replay(TrialLogReader(DATA / "trial_isam2_mox_stillair_seed18.mcap"), "batch").estimator
     rec = est.recording
     assert rec.config.rssi.censor_db is not None and rec.config.rssi.near_field_m > 0.0
     assert len(rec.recorded_readings) > 0

@@ -25,7 +25,7 @@ RTOL, ATOL = 1e-9, 1e-12  # rounding across platforms; any change of the algorit
 
 
 def _replay(log: str, name: str) -> dict:
-    from oio_slam.app import replay
+    from oio_slam.app.replay import replay
     from oio_slam.io import TrialLogReader
 
     obs: list[list] = []
@@ -33,7 +33,8 @@ def _replay(log: str, name: str) -> dict:
     def on_step(k, js, samples, step_obs):
         obs.extend([o.t_s, o.sensor_id, o.rssi, o.range_m, o.range_sigma_m] for o in step_obs)
 
-    est, traj, banks = replay(TrialLogReader(ROOT / "data" / f"{log}.mcap"), name, on_step=on_step)
+    res = replay(TrialLogReader(ROOT / "data" / f"{log}.mcap"), name, on_step=on_step)
+    est, traj, banks = res.estimator, res.trajectory, res.banks
     return {
         "n_poses": len(traj),
         "final_pose_m": traj[-1][1].matrix().tolist() if traj else None,
