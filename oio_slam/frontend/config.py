@@ -70,6 +70,9 @@ class ValidationConfig:
     ec_saturation_a: a current at or above this is saturated [A].
     ec_negative_tolerance_a: currents in [-tolerance, 0) are kept (noise around a zero
     background); below that they are dropped as negative [A]. Default 0: any negative drops.
+    ec_noise_floor_a: a negative current within this of zero is the cell's expected noise
+    around a zero background: still dropped and counted (unless within the tolerance), but
+    logged at DEBUG, not WARNING [A]; beyond it the drop is a warning (a wiring or bias fault).
     t_range_c / rh_range_pct: plausible T [C] / RH [%]; outside counts as missing.
     """
 
@@ -77,6 +80,7 @@ class ValidationConfig:
     mox_saturation_margin_v: float = 0.005
     ec_saturation_a: float = 1.0e-3
     ec_negative_tolerance_a: float = 0.0
+    ec_noise_floor_a: float = 1.0e-7
     t_range_c: tuple[float, float] = (-40.0, 85.0)
     rh_range_pct: tuple[float, float] = (0.0, 100.0)
 
@@ -87,6 +91,7 @@ class ValidationConfig:
             )
         _nonneg("mox_saturation_margin_v", self.mox_saturation_margin_v)
         _nonneg("ec_negative_tolerance_a", self.ec_negative_tolerance_a)
+        _nonneg("ec_noise_floor_a", self.ec_noise_floor_a)
         if not (math.isfinite(self.ec_saturation_a) and self.ec_saturation_a > 0):
             raise ConfigError(f"ec_saturation_a must be > 0, got {self.ec_saturation_a!r}")
         for name in ("t_range_c", "rh_range_pct"):

@@ -177,12 +177,14 @@ class Frontend:
 
     # --- validation -----------------------------------------------------------------------
 
-    def _drop(self, sid: int, reason: str, detail: str) -> None:
+    def _drop(self, sid: int, reason: str, detail: str, *, expected: bool = False) -> None:
+        """Count a dropped sample; WARNING the first time per sensor and reason, DEBUG after
+        (expected: a drop that normal operation produces, always DEBUG)."""
         msg = f"sensor {sid}: {reason}: {detail}"
         if self.config.strict:
             raise MeasurementError(msg + " (strict mode; set strict=false to drop and count)")
         self.stats.counts[reason] += 1
-        if (sid, reason) not in self._warned:
+        if not expected and (sid, reason) not in self._warned:
             self._warned.add((sid, reason))
             logger.warning("dropped sample, %s (further drops of this kind: DEBUG)", msg)
         else:
@@ -312,7 +314,8 @@ class Frontend:
         w = self.config.ec_fit
         i = s.value
         if i < -self.config.validation.ec_negative_tolerance_a:
-            self._drop(sid, "negative_value", f"I={i} A at t={s.t_s}")
+            noise = i >= -self.config.validation.ec_noise_floor_a
+            self._drop(sid, "negative_value", f"I={i} A at t={s.t_s}", expected=noise)
             return []
         if i >= self.config.validation.ec_saturation_a:
             self._drop(sid, "saturated", f"I={i} A >= {self.config.validation.ec_saturation_a} A")

@@ -393,3 +393,19 @@ def test_temperature_beyond_the_compensation_model_is_dropped():
     fe = Frontend(sim_cfg(mox=p))
     assert fe.feed(mox(1.0, t_c=80.0, value=2.0)) == []
     assert fe.stats["bad_compensation"] == 1
+
+
+def test_negative_ec_noise_is_counted_quietly_and_a_real_fault_warns(caplog):
+    import logging
+
+    fe = Frontend(sim_cfg("ec"))
+    with caplog.at_level(logging.DEBUG, logger="oio_slam.frontend.pipeline"):
+        fe.feed(ec(0.0, 0, 0.1, value=-5e-9))  # noise around a zero background
+        fe.feed(ec(0.1, 0, 0.2, value=-5e-9))
+    assert fe.stats["negative_value"] == 2
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    caplog.clear()
+    with caplog.at_level(logging.DEBUG, logger="oio_slam.frontend.pipeline"):
+        fe.feed(ec(0.2, 0, 0.3, value=-2e-6))  # far below the noise floor: a fault
+    assert fe.stats["negative_value"] == 3
+    assert [r for r in caplog.records if r.levelno == logging.WARNING]
