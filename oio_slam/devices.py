@@ -24,10 +24,20 @@ class Arm(Protocol):
         ...
 
     def command(self, q_target_rad: np.ndarray) -> None:
-        """Move toward (5,) joint targets [rad]; speed/accel/jerk limits apply on the arm side."""
+        """Move toward (5,) joint targets [rad]; speed/accel/jerk limits apply on the arm side.
+
+        Error contract, the same for every implementation: a target that is not a (5,) vector
+        of finite angles (wrong length or shape, NaN, inf) is a kinematics problem and raises
+        :class:`~oio_slam.errors.KinematicsError` before anything moves. A finite target
+        beyond the joint limits is not an error: the arm clips it to its own limits (the model's
+        for the simulator, the calibrated ranges for the serial arm). Using a closed arm, or
+        a device failure, raises :class:`~oio_slam.errors.DeviceError`.
+        """
         ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Release the arm. Idempotent; read() and command() raise DeviceError afterwards."""
+        ...
 
 
 @runtime_checkable

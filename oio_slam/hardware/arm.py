@@ -29,7 +29,13 @@ from typing import Literal
 
 import numpy as np
 
-from oio_slam.errors import ConfigError, DeviceError, DeviceTimeoutError, ProtocolError
+from oio_slam.errors import (
+    ConfigError,
+    DeviceError,
+    DeviceTimeoutError,
+    KinematicsError,
+    ProtocolError,
+)
 from oio_slam.hardware import feetech as ft
 from oio_slam.hardware.bus import FeetechBus, PortLostError, ServoError
 from oio_slam.hardware.calibration import RAD_PER_TICK, ArmCalibration
@@ -211,11 +217,15 @@ class SerialArm:
         return self._with_port(self._read_once)
 
     def command(self, q_target_rad: np.ndarray) -> None:
-        """Send (N,) joint targets [rad], clipped to the calibrated ranges."""
+        """Send (N,) joint targets [rad], clipped to the calibrated ranges; a target of the
+        wrong shape or with NaN/inf raises KinematicsError."""
         self._check_open()
         q = np.asarray(q_target_rad, dtype=np.float64)
         if q.shape != (len(self.ids),) or not np.all(np.isfinite(q)):
-            raise ConfigError(f"command needs {len(self.ids)} finite joint angles, got {q!r}")
+            raise KinematicsError(
+                f"command needs {len(self.ids)} finite joint angles [rad] as a "
+                f"({len(self.ids)},) vector, got {q!r}"
+            )
         if self.faulted:
             bits = {i: b for i, b in self.stats.last_status.items() if b}
             raise ServoError(

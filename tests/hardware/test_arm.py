@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from oio_slam.devices import Arm
-from oio_slam.errors import ConfigError, DeviceError
+from oio_slam.errors import ConfigError, DeviceError, KinematicsError
 from oio_slam.hardware import feetech as ft
 from oio_slam.hardware.arm import SerialArm, SerialArmConfig
 from oio_slam.hardware.bus import PortLostError, ServoError
@@ -64,9 +64,9 @@ def test_contract(arm, sim):
     assert s1.t_s >= s0.t_s
     # sim starts at the middle of each range: joint zero of the "new calibration" convention
     assert np.allclose(s0.q_rad, 0.0, atol=2 * 2 * np.pi / 4096)
-    with pytest.raises(ConfigError):
+    with pytest.raises(KinematicsError):
         arm.command(np.zeros(4))
-    with pytest.raises(ConfigError):
+    with pytest.raises(KinematicsError):
         arm.command(np.array([0, 0, np.nan, 0, 0]))
     arm.close()
     arm.close()

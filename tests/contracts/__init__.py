@@ -1,0 +1,1 @@
+"""Contract tests: one base class per stage interface, subclassed for every implementation."""
