@@ -45,10 +45,14 @@ class Nose(Protocol):
     """The fingertip sensor board: odour sensors with temperature/humidity beside each."""
 
     def read(self) -> list[SensorSample]:
-        """All samples received since the previous call, oldest first."""
+        """All samples received since the previous call, oldest first (t_s non-decreasing);
+        each sample is returned once. Values are finite; a missing temperature/humidity is
+        NaN; "ec" samples carry t_step_s >= 0 and step_id >= 0, "mox" ones NaN and -1."""
         ...
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Stop the board. Idempotent; read() afterwards returns what was left, never raises."""
+        ...
 
 
 @runtime_checkable
