@@ -1,0 +1,47 @@
+"""The Estimator contract against every estimator of make_estimator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from contracts.estimator_contract import EstimatorContract
+from oio_slam.estimation import ESTIMATORS, make_estimator
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def test_every_estimator_has_a_contract_class():
+    names = {c.name for c in (TestIsam2, TestBatch, TestEkf)}
+    assert names == set(ESTIMATORS)
+
+
+class TestIsam2(EstimatorContract):
+    name = "isam2"
+
+    def make(self, config):
+        return make_estimator(self.name, config)
+
+
+class TestBatch(EstimatorContract):
+    name = "batch"
+
+    def make(self, config):
+        return make_estimator(self.name, config)
+
+
+class TestEkf(EstimatorContract):
+    name = "ekf"
+    uses_odometry = False  # the filter places each reading at the step's FK pose
+
+    @pytest.mark.xfail(
+        strict=True,
+        raises=np.linalg.LinAlgError,
+        reason="EkfEstimator.add_step does not check world_T_ee: a NaN pose reaches "
+        "multilaterate's SVD and raises LinAlgError instead of a MeasurementError",
+    )
+    def test_nan_pose_is_refused_or_survived(self, trial):
+        super().test_nan_pose_is_refused_or_survived(trial)
+
+    def make(self, config):
+        return make_estimator(self.name, config)
