@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 from hardware.conftest import TRANSPORTS, Serve
 
 
