@@ -29,8 +29,16 @@ def flat_observations(t_s: float, n_sensors: int, model: RssiModel) -> tuple[Obs
     rssi = 10.0 * math.log10(model.floor_ppm)
     r = model.range_from_rssi(rssi)
     return tuple(
-        Observation(t_s=t_s, sensor_id=i, rssi=rssi, range_m=r.range_m, range_sigma_m=r.sigma_m,
-                    bout=False, value=1.0, warm=True)
+        Observation(
+            t_s=t_s,
+            sensor_id=i,
+            rssi=rssi,
+            range_m=r.range_m,
+            range_sigma_m=r.sigma_m,
+            bout=False,
+            value=1.0,
+            warm=True,
+        )
         for i in range(n_sensors)
     )
 

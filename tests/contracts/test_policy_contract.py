@@ -23,8 +23,13 @@ def rl_table(tmp_path_factory, arm_model):
     from oio_slam.control.train import save_q_table, train_policy
     from oio_slam.sim.scenario import default_scenario
 
-    policy = train_policy(plume_factory=scenario_plume_factory(default_scenario("mox")),
-                          n_worlds=1, episodes=20, steps=20, workspace=workspace_for(arm_model))
+    policy = train_policy(
+        plume_factory=scenario_plume_factory(default_scenario("mox")),
+        n_worlds=1,
+        episodes=20,
+        steps=20,
+        workspace=workspace_for(arm_model),
+    )
     table = QTable(algo="expected_sarsa", q=policy.q, grid=policy.grid)
     return save_q_table(tmp_path_factory.mktemp("rl") / "table.npz", table)
 
