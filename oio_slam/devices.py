@@ -1,7 +1,7 @@
 """Device interfaces the closed loop talks to: the arm, the nose (sensor board), the clock.
 
 Each has a simulated implementation (oio_slam.sim) and a serial one (oio_slam.hardware); the
-same contract tests run against both.
+same contract tests (tests/contracts) run against both.
 """
 
 from __future__ import annotations
