@@ -6,6 +6,8 @@ import logging
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from oio_slam.errors import MeasurementError
 from oio_slam.types import Observation, Step
 
@@ -58,9 +60,14 @@ def usable_observations(step: Step, n_sensors: int, counters: InputCounters) -> 
 
 
 def check_step_time(step: Step, last_k: int | None, last_t: float | None) -> None:
-    """MeasurementError unless k follows last_k by one and t_s increases."""
+    """MeasurementError unless k follows last_k by one, t_s increases and the fingertip pose
+    is finite (a NaN pose would reach GTSAM or the multilateration's SVD)."""
     if not math.isfinite(step.t_s):
         raise MeasurementError(f"step {step.k}: t_s is {step.t_s}; time stamps must be finite")
+    if not np.all(np.isfinite(step.world_T_ee.matrix())):
+        raise MeasurementError(
+            f"step {step.k}: the fingertip pose is not finite; check the joint readings"
+        )
     if last_k is not None and step.k != last_k + 1:
         raise MeasurementError(f"step k={step.k} after k={last_k}: steps must be consecutive")
     if last_t is not None and step.t_s <= last_t:

@@ -34,14 +34,5 @@ class TestEkf(EstimatorContract):
     name = "ekf"
     uses_odometry = False  # the filter places each reading at the step's FK pose
 
-    @pytest.mark.xfail(
-        strict=True,
-        raises=np.linalg.LinAlgError,
-        reason="EkfEstimator.add_step does not check world_T_ee: a NaN pose reaches "
-        "multilaterate's SVD and raises LinAlgError instead of a MeasurementError",
-    )
-    def test_nan_pose_is_refused_or_survived(self, trial):
-        super().test_nan_pose_is_refused_or_survived(trial)
-
     def make(self, config):
         return make_estimator(self.name, config)
