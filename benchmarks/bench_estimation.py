@@ -27,7 +27,13 @@ import numpy as np
 
 from oio_slam.estimation import BatchEstimator, EkfEstimator, EstimatorConfig, Isam2Estimator
 from oio_slam.estimation.synthetic import SyntheticTrialConfig, estimator_config_kwargs, make_trial
-from oio_slam.factors import odometry_factor, pose_prior_factor, range_factor, robust_noise, rssi_factor
+from oio_slam.factors import (
+    odometry_factor,
+    pose_prior_factor,
+    range_factor,
+    robust_noise,
+    rssi_factor,
+)
 from oio_slam.models.rssi import RssiModel
 
 
@@ -37,15 +43,21 @@ def trial_config(n_steps: int, n_sources: int) -> SyntheticTrialConfig:
     phis = np.linspace(-1.0, 1.0, n_sources)
     src = tuple((0.36 * math.cos(p), 0.36 * math.sin(p), 0.12) for p in phis)
     return SyntheticTrialConfig(
-        n_steps=n_steps, rssi_sigma_db=2.0, sources_m=src,
+        n_steps=n_steps,
+        rssi_sigma_db=2.0,
+        sources_m=src,
         strengths_db=tuple(-10.0 - j for j in range(n_sources)),
     )
 
 
 def pct(a: list[float]) -> dict:
     x = np.asarray(a) * 1e3
-    return {"median_ms": float(np.median(x)), "p99_ms": float(np.percentile(x, 99)),
-            "max_ms": float(x.max()), "steps": int(len(x))}
+    return {
+        "median_ms": float(np.median(x)),
+        "p99_ms": float(np.percentile(x, 99)),
+        "max_ms": float(x.max()),
+        "steps": int(len(x)),
+    }
 
 
 def run_ours(trial, cfg: EstimatorConfig) -> tuple[Isam2Estimator, list[float], list[float]]:
@@ -77,13 +89,23 @@ def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[fl
         v = gtsam.Values()
         x = gtsam.symbol("x", s.k)
         if s.k == 0:
-            g.add(pose_prior_factor(x, s.world_T_ee, cfg.priors.rot_sigma_rad, cfg.priors.trans_sigma_m))
+            g.add(
+                pose_prior_factor(
+                    x, s.world_T_ee, cfg.priors.rot_sigma_rad, cfg.priors.trans_sigma_m
+                )
+            )
             for j in range(len(src)):
                 v.insert(L[j], src[j])
-                g.add(gtsam.PriorFactorPoint3(L[j], src[j], gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+                g.add(
+                    gtsam.PriorFactorPoint3(L[j], src[j], gtsam.noiseModel.Isotropic.Sigma(3, 1.0))
+                )
                 if kind == "custom":
                     v.insert(Akey[j], np.array([A0 - j]))
-                    g.add(gtsam.PriorFactorVector(Akey[j], np.array([A0 - j]), gtsam.noiseModel.Isotropic.Sigma(1, 10.0)))
+                    g.add(
+                        gtsam.PriorFactorVector(
+                            Akey[j], np.array([A0 - j]), gtsam.noiseModel.Isotropic.Sigma(1, 10.0)
+                        )
+                    )
         else:
             g.add(odometry_factor(gtsam.symbol("x", s.k - 1), x, s.odometry))
         v.insert(x, true_pose)
@@ -91,9 +113,23 @@ def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[fl
             p = true_pose.compose(cfg.mounts[o.sensor_id]).translation()
             j = int(np.argmin(np.linalg.norm(src - p, axis=1)))
             if kind == "custom":
-                g.add(rssi_factor((x, L[j], Akey[j]), o.rssi, cfg.rssi, noise, cfg.mounts[o.sensor_id]))
+                g.add(
+                    rssi_factor(
+                        (x, L[j], Akey[j]), o.rssi, cfg.rssi, noise, cfg.mounts[o.sensor_id]
+                    )
+                )
             else:
-                g.add(range_factor(x, L[j], o.range_m, o.range_sigma_m, cfg.mounts[o.sensor_id], cfg.robust.kernel, cfg.robust.k))  # type: ignore[arg-type]
+                g.add(
+                    range_factor(
+                        x,
+                        L[j],
+                        o.range_m,
+                        o.range_sigma_m,
+                        cfg.mounts[o.sensor_id],
+                        cfg.robust.kernel,
+                        cfg.robust.k,
+                    )
+                )  # type: ignore[arg-type]
         t0 = time.perf_counter()
         isam.update(g, v)
         isam.calculateEstimate()
@@ -118,12 +154,27 @@ def factor_costs() -> dict:
         lk, ak = gtsam.symbol("l", 0), gtsam.symbol("a", 0)
         v.insert(lk, np.array([0.35, 0.05, 0.12]))
         v.insert(ak, np.array([-10.0]))
-        g_c.add(gtsam.PriorFactorPoint3(lk, np.array([0.35, 0.05, 0.12]), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
-        g_c.add(gtsam.PriorFactorVector(ak, np.array([-10.0]), gtsam.noiseModel.Isotropic.Sigma(1, 10.0)))
-        g_b.add(gtsam.PriorFactorPoint3(lk, np.array([0.35, 0.05, 0.12]), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+        g_c.add(
+            gtsam.PriorFactorPoint3(
+                lk, np.array([0.35, 0.05, 0.12]), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+            )
+        )
+        g_c.add(
+            gtsam.PriorFactorVector(
+                ak, np.array([-10.0]), gtsam.noiseModel.Isotropic.Sigma(1, 10.0)
+            )
+        )
+        g_b.add(
+            gtsam.PriorFactorPoint3(
+                lk, np.array([0.35, 0.05, 0.12]), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)
+            )
+        )
         for k in range(n):
             x = gtsam.symbol("x", k)
-            pose = gtsam.Pose3(gtsam.Rot3.Rz(0.001 * k), np.array([0.3 * math.cos(0.01 * k), 0.3 * math.sin(0.01 * k), 0.2]))
+            pose = gtsam.Pose3(
+                gtsam.Rot3.Rz(0.001 * k),
+                np.array([0.3 * math.cos(0.01 * k), 0.3 * math.sin(0.01 * k), 0.2]),
+            )
             v.insert(x, pose)
             prior = gtsam.PriorFactorPose3(x, pose, gtsam.noiseModel.Isotropic.Sigma(6, 1e-3))
             g_c.add(prior)
@@ -135,7 +186,10 @@ def factor_costs() -> dict:
         t1 = time.perf_counter()
         g_b.linearize(v)
         t2 = time.perf_counter()
-        row = {"python_linearize_custom_us": (t1 - t0) / n * 1e6, "python_linearize_builtin_us": (t2 - t1) / n * 1e6}
+        row = {
+            "python_linearize_custom_us": (t1 - t0) / n * 1e6,
+            "python_linearize_builtin_us": (t2 - t1) / n * 1e6,
+        }
         if n <= 1000:
             for name, g in (("custom", g_c), ("builtin", g_b)):
                 params = gtsam.LevenbergMarquardtParams()
@@ -144,7 +198,10 @@ def factor_costs() -> dict:
                 gtsam.LevenbergMarquardtOptimizer(g, v, params).optimize()
                 row[f"gtsam_lm_1iter_{name}_us_per_factor"] = (time.perf_counter() - t0) / n * 1e6
         out[str(n)] = row
-        print(f"factor cost N={n}: " + ", ".join(f"{k} {val:.1f}" for k, val in row.items()), flush=True)
+        print(
+            f"factor cost N={n}: " + ", ".join(f"{k} {val:.1f}" for k, val in row.items()),
+            flush=True,
+        )
     return out
 
 
@@ -172,15 +229,20 @@ def nees_figures(n_trials: int) -> dict:
             v = np.array(vals)
             key = f"{name}_sigma{sigma_db:g}dB_{n_steps}steps"
             out[key] = {
-                "trials": n_trials, "no_landmark": int(np.sum(~np.isfinite(v))),
-                "nees_mean": float(np.mean(v[np.isfinite(v)])), "nees_median": float(np.median(v)),
+                "trials": n_trials,
+                "no_landmark": int(np.sum(~np.isfinite(v))),
+                "nees_mean": float(np.mean(v[np.isfinite(v)])),
+                "nees_median": float(np.median(v)),
                 "frac_below_chi2_3_95": float(np.mean(v < 7.815)),
                 "error_median_m": float(np.median(errs)) if errs else None,
             }
             r = out[key]
-            print(f"NEES {key}: mean {r['nees_mean']:.2f} median {r['nees_median']:.2f} "
-                  f"(chi2(3): 3.00, 2.37) below 7.81: {r['frac_below_chi2_3_95']:.2f} (0.95) "
-                  f"error median {r['error_median_m']:.3f} m, no landmark {r['no_landmark']}", flush=True)
+            print(
+                f"NEES {key}: mean {r['nees_mean']:.2f} median {r['nees_median']:.2f} "
+                f"(chi2(3): 3.00, 2.37) below 7.81: {r['frac_below_chi2_3_95']:.2f} (0.95) "
+                f"error median {r['error_median_m']:.3f} m, no landmark {r['no_landmark']}",
+                flush=True,
+            )
     return out
 
 
@@ -190,10 +252,18 @@ def main() -> int:
     ap.add_argument("--sources", type=int, nargs="+", default=[1, 5])
     ap.add_argument("--budget-s", type=float, default=60.0)
     ap.add_argument("--out", default="out/bench/estimation.json")
-    ap.add_argument("--fk-prior-sigma", type=float, default=None,
-                    help="give every pose an absolute FK prior with this sigma [m, rad]")
-    ap.add_argument("--optimizer", choices=("gauss_newton", "dogleg"), default="gauss_newton",
-                    help="our iSAM2's step (the trials use dogleg); the bare GTSAM baseline keeps Gauss-Newton")
+    ap.add_argument(
+        "--fk-prior-sigma",
+        type=float,
+        default=None,
+        help="give every pose an absolute FK prior with this sigma [m, rad]",
+    )
+    ap.add_argument(
+        "--optimizer",
+        choices=("gauss_newton", "dogleg"),
+        default="gauss_newton",
+        help="our iSAM2's step (the trials use dogleg); the bare GTSAM baseline keeps Gauss-Newton",
+    )
     ap.add_argument("--nees", type=int, default=0, help="also run N seeded NEES trials per setting")
     ap.add_argument("--only-nees", action="store_true")
     args = ap.parse_args()
@@ -209,25 +279,36 @@ def main() -> int:
             tc = trial_config(n, ns)
             trial = make_trial(tc, np.random.default_rng(0))
             kw = estimator_config_kwargs(tc)
-            kw["priors"] = dataclasses.replace(kw["priors"], fk_trans_sigma_m=args.fk_prior_sigma,
-                                               fk_rot_sigma_rad=args.fk_prior_sigma)
+            kw["priors"] = dataclasses.replace(
+                kw["priors"],
+                fk_trans_sigma_m=args.fk_prior_sigma,
+                fk_rot_sigma_rad=args.fk_prior_sigma,
+            )
             kw["isam2"] = dataclasses.replace(kw["isam2"], optimizer=args.optimizer)
             cfg = EstimatorConfig(**kw)
             est, st, bt = run_ours(trial, cfg)
-            case: dict = {"n_poses": n, "n_sources": ns, "n_landmarks_found": len(est.bank().landmarks)}
+            case: dict = {
+                "n_poses": n,
+                "n_sources": ns,
+                "n_landmarks_found": len(est.bank().landmarks),
+            }
             case["ours_step"] = pct(st)
             case["ours_bank"] = pct(bt)
             best = est.bank().best()
             case["best_sigma_m"] = best.sigma_m if best else None
             case["fk_prior_sigma"] = args.fk_prior_sigma
             case["optimizer"] = args.optimizer
-            case["best_error_m"] = float(np.linalg.norm(best.position_m - trial.sources_m[0])) if best else None
+            case["best_error_m"] = (
+                float(np.linalg.norm(best.position_m - trial.sources_m[0])) if best else None
+            )
             for kind in ("custom", "builtin"):
                 bare = run_bare(trial, cfg, kind, args.budget_s)
                 m = len(bare)
                 case[f"bare_{kind}"] = pct(bare)
                 case[f"ratio_vs_bare_{kind}"] = float(np.median(st[:m]) / np.median(bare))
-                case[f"ratio_vs_bare_{kind}_p99"] = float(np.percentile(st[:m], 99) / np.percentile(bare, 99))
+                case[f"ratio_vs_bare_{kind}_p99"] = float(
+                    np.percentile(st[:m], 99) / np.percentile(bare, 99)
+                )
             if n == max(args.sizes):
                 b = BatchEstimator.from_online(est)
                 t0 = time.perf_counter()
@@ -235,8 +316,12 @@ def main() -> int:
                 t1 = time.perf_counter()
                 b.bank()
                 t2 = time.perf_counter()
-                case["batch"] = {"lm_s": t1 - t0, "lm_plus_marginals_s": t2 - t0, "iterations": res.iterations,
-                                 "n_factors": int(b.graph()[0].size())}
+                case["batch"] = {
+                    "lm_s": t1 - t0,
+                    "lm_plus_marginals_s": t2 - t0,
+                    "iterations": res.iterations,
+                    "n_factors": int(b.graph()[0].size()),
+                }
             ekf = EkfEstimator(cfg)
             et = []
             for s in trial.steps:
@@ -254,10 +339,16 @@ def main() -> int:
                 f"bare builtin {case['bare_builtin']['median_ms']:.2f}/{case['bare_builtin']['p99_ms']:.2f} ms "
                 f"({case['bare_builtin']['steps']} steps), ratio {case['ratio_vs_bare_builtin']:.2f} | "
                 f"ekf {case['ekf_step']['median_ms']:.3f} ms | landmarks {case['n_landmarks_found']}"
-                + (f" | batch LM {case['batch']['lm_s']:.1f} s (+marginals {case['batch']['lm_plus_marginals_s']:.1f} s)" if "batch" in case else ""),
+                + (
+                    f" | batch LM {case['batch']['lm_s']:.1f} s (+marginals {case['batch']['lm_plus_marginals_s']:.1f} s)"
+                    if "batch" in case
+                    else ""
+                ),
                 flush=True,
             )
-    out = Path(args.out if not args.only_nees else str(Path(args.out).with_name("estimation_nees.json")))
+    out = Path(
+        args.out if not args.only_nees else str(Path(args.out).with_name("estimation_nees.json"))
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {out}")

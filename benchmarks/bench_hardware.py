@@ -51,7 +51,9 @@ def main() -> int:
         arm = SerialArm(url)
         q = np.zeros(5)
         res[f"{transport}_read_us"] = per_call_us(arm.read, n)
-        res[f"{transport}_read_command_us"] = per_call_us(lambda: (arm.read(), arm.command(q)), n // 2)
+        res[f"{transport}_read_command_us"] = per_call_us(
+            lambda: (arm.read(), arm.command(q)), n // 2
+        )
         arm.close()
         if pty:
             pty.stop()

@@ -29,7 +29,9 @@ def main() -> None:
     fk_all = time_per_call(lambda: arm.fk(q()), 2000)
     positions = time_per_call(lambda: arm.positions(q()), 2000)
     odo = time_per_call(lambda: arm.odometry(q(), q(), 0.0, 1.0), 500)
-    ik = time_per_call(lambda: arm.ik(arm.point(q(), "nose"), arm.home_q_rad, frame="nose"), 20, repeats=3)
+    ik = time_per_call(
+        lambda: arm.ik(arm.point(q(), "nose"), arm.home_q_rad, frame="nose"), 20, repeats=3
+    )
     figures = {
         "bare_framesForwardKinematics_us": bare * 1e6,
         "fk_world_T_ee_pose3_us": fk_pose3 * 1e6,

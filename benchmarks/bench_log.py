@@ -116,8 +116,11 @@ _CHILD = textwrap.dedent(
 def crash_loss(tmp: Path, chunk_size: int, flush_interval_s: float, run_s: float = 3.0) -> dict:
     """kill -9 a writer after run_s; how many messages (and seconds of them) were lost."""
     p = tmp / f"kill_{chunk_size}_{flush_interval_s}.mcap"
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(p), str(chunk_size), str(flush_interval_s)],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(p), str(chunk_size), str(flush_interval_s)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     last = (0, 0.0)
     while True:
         line = proc.stdout.readline()
@@ -131,8 +134,15 @@ def crash_loss(tmp: Path, chunk_size: int, flush_interval_s: float, run_s: float
     proc.wait()
     n = len(TrialLogReader(p).joint_states())
     rate = last[0] / last[1]
-    return {"chunk_size": chunk_size, "flush_interval_s": flush_interval_s, "written_at_least": last[0],
-            "recovered": n, "lost": last[0] - n, "lost_s": (last[0] - n) / rate, "rate_msgs_per_s": rate}
+    return {
+        "chunk_size": chunk_size,
+        "flush_interval_s": flush_interval_s,
+        "written_at_least": last[0],
+        "recovered": n,
+        "lost": last[0] - n,
+        "lost_s": (last[0] - n) / rate,
+        "rate_msgs_per_s": rate,
+    }
 
 
 def main() -> None:

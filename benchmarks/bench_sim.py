@@ -27,7 +27,9 @@ from oio_slam.sim.scenario import default_scenario, load_scenario  # noqa: E402
 from oio_slam.sim.world import SimWorld  # noqa: E402
 
 
-def trial(model: ArmModel, kind: str, seed: int, scenario_name: str = "default") -> tuple[float, int, float]:
+def trial(
+    model: ArmModel, kind: str, seed: int, scenario_name: str = "default"
+) -> tuple[float, int, float]:
     """(wall s, samples, process CPU s) of world construction + pre-roll + a 60 s trial."""
     c0 = time.process_time()
     t0 = time.perf_counter()
@@ -71,17 +73,21 @@ def main() -> None:
         fig[f"trial_{kind}_samples"] = n
         fig[f"trial_{kind}_sim_s_per_wall_s"] = 60.0 / med
         fig[f"trial_{kind}_sim_s_per_wall_s_incl_preroll"] = 90.0 / med
-        print(f"60 s trial ({kind}, puff, 10 Hz, {n} samples): {med * 1e3:.0f} ms wall "
-              f"({np.median(cpus) * 1e3:.0f} ms CPU) "
-              f"-> {60.0 / med:.0f} sim s / wall s ({90.0 / med:.0f} incl. 30 s pre-roll)")
+        print(
+            f"60 s trial ({kind}, puff, 10 Hz, {n} samples): {med * 1e3:.0f} ms wall "
+            f"({np.median(cpus) * 1e3:.0f} ms CPU) "
+            f"-> {60.0 / med:.0f} sim s / wall s ({90.0 / med:.0f} incl. 30 s pre-roll)"
+        )
     walls = [trial(model, "mox", s, "distractors")[0] for s in range(3)]
     fig["trial_distractors_mox_wall_s"] = float(np.median(walls))
     print(f"60 s trial (mox, 3 sources): {np.median(walls) * 1e3:.0f} ms wall")
     base = float(np.median([plume_only(s) for s in range(5)]))
     fig["plume_only_90s_wall_s"] = base
     fig["trial_over_plume_only"] = fig["trial_mox_wall_s"] / base
-    print(f"plume alone for the same 90 s: {base * 1e3:.0f} ms (trial / plume = "
-          f"{fig['trial_over_plume_only']:.2f})")
+    print(
+        f"plume alone for the same 90 s: {base * 1e3:.0f} ms (trial / plume = "
+        f"{fig['trial_over_plume_only']:.2f})"
+    )
 
     sc = default_scenario()
     rng = np.random.default_rng(0)
@@ -96,7 +102,9 @@ def main() -> None:
         ts = time_per_call(lambda: steady.concentration(0.0, pts), 200 if n == 1 else 50)
         fig[f"puff_query_{n}_pts_s"] = tp
         fig[f"steady_query_{n}_pts_s"] = ts
-        print(f"query {n:4d} pts: puff ({puff.n_puffs} puffs) {tp * 1e6:8.1f} us, steady {ts * 1e6:7.1f} us")
+        print(
+            f"query {n:4d} pts: puff ({puff.n_puffs} puffs) {tp * 1e6:8.1f} us, steady {ts * 1e6:7.1f} us"
+        )
     fig["puff_query_ratio_1000_over_1"] = fig["puff_query_1000_pts_s"] / fig["puff_query_1_pts_s"]
     write("sim", fig)
 

@@ -35,8 +35,9 @@ NEAR_M = 0.02
 MAX_DISTANCE_M = 0.6
 
 
-def collect(sensor: str, scenario: str, seed: int, n_points: int, hold_s: float,
-            rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def collect(
+    sensor: str, scenario: str, seed: int, n_points: int, hold_s: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) sensor-minus-source positions [m] and (N,) bout flags of one calibration run."""
     sc = load_scenario(scenario).with_sensor(sensor)
     arm = ArmModel.default()
@@ -77,13 +78,25 @@ def collect(sensor: str, scenario: str, seed: int, n_points: int, hold_s: float,
 
 def model_of(theta: np.ndarray, dt_s: float, lifetime_s: float, wind: np.ndarray) -> EncounterModel:
     """theta: log R a, log D, log background."""
-    return EncounterModel(strength_m_hz=math.exp(theta[0]), diffusivity_m2_s=math.exp(theta[1]),
-                          lifetime_s=lifetime_s, wind_mps=tuple(float(x) for x in wind),
-                          near_m=NEAR_M, background_hz=math.exp(theta[2]), dt_s=dt_s)
+    return EncounterModel(
+        strength_m_hz=math.exp(theta[0]),
+        diffusivity_m2_s=math.exp(theta[1]),
+        lifetime_s=lifetime_s,
+        wind_mps=tuple(float(x) for x in wind),
+        near_m=NEAR_M,
+        background_hz=math.exp(theta[2]),
+        dt_s=dt_s,
+    )
 
 
-def neg_log_likelihood(theta: np.ndarray, rel: np.ndarray, hits: np.ndarray, dt_s: float,
-                       lifetime_s: float, wind: np.ndarray) -> float:
+def neg_log_likelihood(
+    theta: np.ndarray,
+    rel: np.ndarray,
+    hits: np.ndarray,
+    dt_s: float,
+    lifetime_s: float,
+    wind: np.ndarray,
+) -> float:
     if not np.all(np.isfinite(theta)) or np.any(np.abs(theta) > 30):
         return 1e12
     m = model_of(theta, dt_s, lifetime_s, wind)
@@ -94,8 +107,9 @@ def neg_log_likelihood(theta: np.ndarray, rel: np.ndarray, hits: np.ndarray, dt_
     return float(-ll.sum())
 
 
-def fit(rel: np.ndarray, hits: np.ndarray, dt_s: float, wind0: np.ndarray,
-        lifetime_s: float) -> tuple[EncounterModel, float]:
+def fit(
+    rel: np.ndarray, hits: np.ndarray, dt_s: float, wind0: np.ndarray, lifetime_s: float
+) -> tuple[EncounterModel, float]:
     """Maximum likelihood from a few starts (Nelder-Mead); (model, negative log-likelihood).
     Hits identify only V / (2 D) and lambda (the likelihood is flat along D, |V| -> infinity at
     a fixed ratio, and runs off to tau -> infinity), so the wind is the scenario's mean wind
@@ -107,9 +121,13 @@ def fit(rel: np.ndarray, hits: np.ndarray, dt_s: float, wind0: np.ndarray,
     best = None
     for d0 in (1e-3, 1e-2, 1e-4):
         x0 = np.array([math.log(0.05), math.log(d0), math.log(0.2 * base)])
-        res = minimize(neg_log_likelihood, x0, args=(rel, hits, dt_s, lifetime_s, wind0),
-                       method="Nelder-Mead",
-                       options={"maxiter": 6000, "maxfev": 6000, "xatol": 1e-4, "fatol": 1e-4})
+        res = minimize(
+            neg_log_likelihood,
+            x0,
+            args=(rel, hits, dt_s, lifetime_s, wind0),
+            method="Nelder-Mead",
+            options={"maxiter": 6000, "maxfev": 6000, "xatol": 1e-4, "fatol": 1e-4},
+        )
         if best is None or res.fun < best.fun:
             best = res
     return model_of(best.x, dt_s, lifetime_s, wind0), float(best.fun)
@@ -137,22 +155,28 @@ def main() -> None:
     model, nll = fit(rel, hit, sc.nose.sensing_period_s, wind0, sc.puff.max_age_s)
     d = np.linalg.norm(rel, axis=1)
     print(f"{args.sensor}: {hit.size} actions, {int(hit.sum())} hits; fit -log L = {nll:.1f}")
-    print(f"  R a = {model.strength_m_hz:.4g} m/s, D = {model.diffusivity_m2_s:.4g} m^2/s, "
-          f"tau = {model.lifetime_s:.4g} s, V = {model.wind_mps}, background "
-          f"{model.background_hz:.4g} /s, lambda = {model.correlation_length_m:.3f} m")
+    print(
+        f"  R a = {model.strength_m_hz:.4g} m/s, D = {model.diffusivity_m2_s:.4g} m^2/s, "
+        f"tau = {model.lifetime_s:.4g} s, V = {model.wind_mps}, background "
+        f"{model.background_hz:.4g} /s, lambda = {model.correlation_length_m:.3f} m"
+    )
     pred = model.hit_probability(rel, np.zeros((1, 3)))[:, 0]
     for lo, hi in ((0.0, 0.05), (0.05, 0.1), (0.1, 0.2), (0.2, 0.3), (0.3, 1.0)):
         m = (d >= lo) & (d < hi)
         if m.any():
-            print(f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} actions, "
-                  f"hit rate {hit[m].mean():.3f}, "
-                  f"model {pred[m].mean():.3f}")
+            print(
+                f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} actions, "
+                f"hit rate {hit[m].mean():.3f}, "
+                f"model {pred[m].mean():.3f}"
+            )
     path = args.out or OUT / f"encounter_{args.sensor}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     scen = "" if args.scenario == "default" else f" --scenario {args.scenario}"
-    path.write_text(f"# written by scripts/calibrate_encounter.py --sensor {args.sensor} --seeds "
-                    f"{args.seeds} --points {args.points} --hold {args.hold}{scen}\n"
-                    f"# {hit.size} sensing actions, {int(hit.sum())} bouts\n" + model.to_toml())
+    path.write_text(
+        f"# written by scripts/calibrate_encounter.py --sensor {args.sensor} --seeds "
+        f"{args.seeds} --points {args.points} --hold {args.hold}{scen}\n"
+        f"# {hit.size} sensing actions, {int(hit.sum())} bouts\n" + model.to_toml()
+    )
     print(f"wrote {path}")
 
 

@@ -34,7 +34,9 @@ def pipeline(sensor: str, arm: ArmModel) -> Pipeline:
     """The trials' frontend and seeker (no estimator) with the uncalibrated range model: the
     rssi it reports is what the fit models."""
     config = TrialConfig(trial=TrialSpec(algo="isam2", sensor=sensor, scenario=SCENARIO))
-    return build_pipeline(config, arm, estimator=None, with_policy=True, range_model=LogDistanceModel())
+    return build_pipeline(
+        config, arm, estimator=None, with_policy=True, range_model=LogDistanceModel()
+    )
 
 
 def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.Generator):
@@ -107,9 +109,18 @@ def sweep_like_a_trial(sensor: str, seed: int):
 
     cfg = loop_config(sc, success_radius_m=1e-3)
     try:
-        run_trial(arm=world.arm, nose=world.nose, clock=world.clock, arm_model=arm, observe=observe,
-                  policy=pipe.policy, estimator=None, config=cfg,
-                  rng=np.random.default_rng(seed), truth=Truth(src, lambda: world.true_positions()[1:]))
+        run_trial(
+            arm=world.arm,
+            nose=world.nose,
+            clock=world.clock,
+            arm_model=arm,
+            observe=observe,
+            policy=pipe.policy,
+            estimator=None,
+            config=cfg,
+            rng=np.random.default_rng(seed),
+            truth=Truth(src, lambda: world.true_positions()[1:]),
+        )
     finally:
         world.close()
     return np.array(d_out), np.array(r_out)
@@ -122,17 +133,41 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=12)
     ap.add_argument("--hold", type=float, default=2.0)
     ap.add_argument("--scenario", default="default", help="scenario name or TOML path")
-    ap.add_argument("--near-field", type=float, default=0.05, metavar="M",
-                    help="near-field radius d0 of the model, d -> sqrt(d^2 + d0^2) [m] (0: plain log-distance)")
-    ap.add_argument("--detect-ppm", type=float, default=0.01, metavar="PPM",
-                    help="detection level above the floor: readings at or below it are fitted as non-detections (0: off)")
-    ap.add_argument("--motion", choices=("points", "sweep", "both"), default="points",
-                    help="points (default): random held points around the source; sweep: the seeker's exploration "
-                         "sweep for a full trial; both: the two, each run its own sequence")
-    ap.add_argument("--tau-sweeps", type=int, default=20, metavar="N",
-                    help="measure the residual correlation time on N exploration sweeps (the trials' motion) "
-                         "against the fitted model, instead of on the fit's own runs (0: keep the fit's)")
-    ap.add_argument("--out", type=Path, default=None, help="where to write the fit (default: the package's calibration)")
+    ap.add_argument(
+        "--near-field",
+        type=float,
+        default=0.05,
+        metavar="M",
+        help="near-field radius d0 of the model, d -> sqrt(d^2 + d0^2) [m] (0: plain log-distance)",
+    )
+    ap.add_argument(
+        "--detect-ppm",
+        type=float,
+        default=0.01,
+        metavar="PPM",
+        help="detection level above the floor: readings at or below it are fitted as non-detections (0: off)",
+    )
+    ap.add_argument(
+        "--motion",
+        choices=("points", "sweep", "both"),
+        default="points",
+        help="points (default): random held points around the source; sweep: the seeker's exploration "
+        "sweep for a full trial; both: the two, each run its own sequence",
+    )
+    ap.add_argument(
+        "--tau-sweeps",
+        type=int,
+        default=20,
+        metavar="N",
+        help="measure the residual correlation time on N exploration sweeps (the trials' motion) "
+        "against the fitted model, instead of on the fit's own runs (0: keep the fit's)",
+    )
+    ap.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="where to write the fit (default: the package's calibration)",
+    )
     args = ap.parse_args()
     global SCENARIO
     SCENARIO = args.scenario
@@ -154,7 +189,9 @@ def main() -> None:
             label += 1
     d = np.concatenate(ds)
     r = np.concatenate(rs)
-    fit = fit_log_distance(d, r, runs=np.concatenate(runs), near_field_m=args.near_field, detect_ppm=args.detect_ppm)
+    fit = fit_log_distance(
+        d, r, runs=np.concatenate(runs), near_field_m=args.near_field, detect_ppm=args.detect_ppm
+    )
     if args.tau_sweeps > 0:
         model = fit.to_model()
         res, lab = [], []
@@ -164,26 +201,37 @@ def main() -> None:
             res.append(r_k)
             lab.append(np.full(r_k.size, k))
         tau_sweep = residual_correlation_time(np.concatenate(res), np.concatenate(lab))
-        print(f"  correlation time: {fit.correlation_readings:.1f} readings on the calibration runs, "
-              f"{tau_sweep:.1f} on {args.tau_sweeps} exploration sweeps (kept)")
+        print(
+            f"  correlation time: {fit.correlation_readings:.1f} readings on the calibration runs, "
+            f"{tau_sweep:.1f} on {args.tau_sweeps} exploration sweeps (kept)"
+        )
         fit = dataclasses.replace(fit, correlation_readings=tau_sweep)
-    print(f"{args.sensor}: {len(d)} readings, A = {fit.a_db:.2f} dB, n = {fit.n:.3f}, sigma = {fit.sigma_db:.2f} dB, "
-          f"{fit.n_censored} non-detections, residual correlation time {fit.correlation_readings:.1f} readings "
-          f"(effective sigma {fit.to_model().effective_sigma_db:.2f} dB)")
+    print(
+        f"{args.sensor}: {len(d)} readings, A = {fit.a_db:.2f} dB, n = {fit.n:.3f}, sigma = {fit.sigma_db:.2f} dB, "
+        f"{fit.n_censored} non-detections, residual correlation time {fit.correlation_readings:.1f} readings "
+        f"(effective sigma {fit.to_model().effective_sigma_db:.2f} dB)"
+    )
     print(f"  cov(A, n) = {fit.cov.tolist()}")
     for lo, hi in ((0.0, 0.1), (0.1, 0.2), (0.2, 0.35), (0.35, 1.0)):
         m = (d >= lo) & (d < hi)
         if m.any():
             det = m & (r > (fit.to_model().censor_db if fit.detect_ppm > 0 else -np.inf))
             res = r[det] - fit.to_model().predict_rssi(d[det])
-            print(f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings ({m.sum() - det.sum()} non-detections), "
-                  f"detected residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB")
+            print(
+                f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings ({m.sum() - det.sum()} non-detections), "
+                f"detected residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB"
+            )
     path = args.out or OUT / f"{args.sensor}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     scen = "" if args.scenario == "default" else f" --scenario {args.scenario}"
-    scen += (f" --near-field {args.near_field} --detect-ppm {args.detect_ppm} --motion {args.motion}"
-             f" --tau-sweeps {args.tau_sweeps}")
-    path.write_text(f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}{scen}\n" + fit.to_toml())
+    scen += (
+        f" --near-field {args.near_field} --detect-ppm {args.detect_ppm} --motion {args.motion}"
+        f" --tau-sweeps {args.tau_sweeps}"
+    )
+    path.write_text(
+        f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}{scen}\n"
+        + fit.to_toml()
+    )
     print(f"wrote {path}")
 
 

@@ -17,18 +17,41 @@ from pathlib import Path
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("logs", nargs="+", type=Path, help="trial logs (.mcap) with ground truth")
-    p.add_argument("--sigma", choices=("honest", "independent"), default="honest",
-                   help="honest: the model's effective sigma (correlated readings counted "
-                        "once); independent: the single-reading sigma")
-    p.add_argument("--lag-steps", type=int, default=0, metavar="D",
-                   help="attach the observations of each action to the pose D actions earlier")
-    p.add_argument("--resolution", type=float, default=0.02, metavar="M",
-                   help="grid spacing [m] (default 0.02)")
-    p.add_argument("--observations", choices=("logged", "frontend"), default="logged",
-                   help="logged: the frontend observations in the log; frontend: re-run "
-                        "today's frontend on the logged raw samples")
-    p.add_argument("--json", type=Path, default=None, metavar="PATH",
-                   help="write per-log results, per-action scores and the summary as JSON")
+    p.add_argument(
+        "--sigma",
+        choices=("honest", "independent"),
+        default="honest",
+        help="honest: the model's effective sigma (correlated readings counted "
+        "once); independent: the single-reading sigma",
+    )
+    p.add_argument(
+        "--lag-steps",
+        type=int,
+        default=0,
+        metavar="D",
+        help="attach the observations of each action to the pose D actions earlier",
+    )
+    p.add_argument(
+        "--resolution",
+        type=float,
+        default=0.02,
+        metavar="M",
+        help="grid spacing [m] (default 0.02)",
+    )
+    p.add_argument(
+        "--observations",
+        choices=("logged", "frontend"),
+        default="logged",
+        help="logged: the frontend observations in the log; frontend: re-run "
+        "today's frontend on the logged raw samples",
+    )
+    p.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="write per-log results, per-action scores and the summary as JSON",
+    )
     return p.parse_args(argv)
 
 
@@ -44,8 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     from oio_slam.errors import OioSlamError
 
     try:
-        config = IdealPosteriorConfig(sigma=args.sigma, lag_steps=args.lag_steps,
-                                      resolution_m=args.resolution)
+        config = IdealPosteriorConfig(
+            sigma=args.sigma, lag_steps=args.lag_steps, resolution_m=args.resolution
+        )
         results = check_logs(args.logs, config, observations=args.observations)
     except OioSlamError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -28,7 +28,9 @@ OUT = Path(__file__).resolve().parent.parent / "out" / "bench"
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--scenario", default="stillair")
     ap.add_argument("--trials", type=int, default=40)
     ap.add_argument("--estimator", choices=("isam2", "ekf"), default="isam2")
@@ -38,12 +40,21 @@ def main() -> None:
     ap.add_argument("--sensor-lag-steps", type=int, default=0, metavar="D")
     ap.add_argument("--out", type=Path, default=None, help="output JSON (default under out/bench/)")
     args = ap.parse_args()
-    jobs = [(args.scenario, args.estimator, args.sensor, seed, args.sensor_lag_steps)
-            for seed in range(args.seed, args.seed + args.trials)]
+    jobs = [
+        (args.scenario, args.estimator, args.sensor, seed, args.sensor_lag_steps)
+        for seed in range(args.seed, args.seed + args.trials)
+    ]
     with ProcessPoolExecutor(args.workers) as pool:
         rows = list(pool.map(nees_trial, jobs))
-    out = {"scenario": args.scenario, "estimator": args.estimator, "sensor": args.sensor,
-           "sensor_lag_steps": args.sensor_lag_steps, "first_seed": args.seed, **summarise(rows), "rows": rows}
+    out = {
+        "scenario": args.scenario,
+        "estimator": args.estimator,
+        "sensor": args.sensor,
+        "sensor_lag_steps": args.sensor_lag_steps,
+        "first_seed": args.seed,
+        **summarise(rows),
+        "rows": rows,
+    }
     path = args.out or OUT / f"nees_sim_{args.scenario}_{args.estimator}_{args.sensor}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1))

@@ -52,8 +52,10 @@ def main() -> None:
     c = np.minimum(c, float(np.finfo(np.float16).max)).astype(np.float16)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(args.out, t_s=t, x_m=x, y_m=y, z_m=z, c_ppm=c, sources_m=src)
-    print(f"wrote {args.out}: {t.size} frames of {x.size}x{y.size}x{z.size} cells, "
-          f"{args.out.stat().st_size / 1024:.0f} KB, peak {c.max():.3g} ppm")
+    print(
+        f"wrote {args.out}: {t.size} frames of {x.size}x{y.size}x{z.size} cells, "
+        f"{args.out.stat().st_size / 1024:.0f} KB, peak {c.max():.3g} ppm"
+    )
 
 
 if __name__ == "__main__":

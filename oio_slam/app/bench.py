@@ -43,9 +43,12 @@ logger = logging.getLogger(__name__)
 #: The paper's Table of results (real SO-style 5-DoF arm, 5 trials per cell, source 2 m from
 #: the shoulder, 60 s limit, 10 cm success): mean and std of the first pass [s].
 PAPER_RESULTS = {
-    ("gradient", "ec"): (38.6, 4.2), ("gradient", "mox"): (24.6, 4.1),
-    ("beliefmap", "ec"): (36.4, 6.4), ("beliefmap", "mox"): (24.4, 4.3),
-    ("rl", "ec"): (32.8, 8.1), ("rl", "mox"): (21.0, 8.1),
+    ("gradient", "ec"): (38.6, 4.2),
+    ("gradient", "mox"): (24.6, 4.1),
+    ("beliefmap", "ec"): (36.4, 6.4),
+    ("beliefmap", "mox"): (24.4, 4.3),
+    ("rl", "ec"): (32.8, 8.1),
+    ("rl", "mox"): (21.0, 8.1),
 }
 #: The scenario the paper's protocol is packaged as; its figures are shown for it only.
 PAPER_SCENARIO = "default"
@@ -68,19 +71,41 @@ def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
     This is the one list of the summary keys in this module: the CSV columns come from it.
     """
     return {
-        "algo": spec.algo, "sensor": spec.sensor, "seed": spec.seed, "success": False,
-        "time_to_localize_s": None, "time_limit_s": spec.time_limit_s,
-        "success_radius_m": spec.success_radius_m, "final_distance_m": None,
-        "landmark_error_m": None, "landmark_sigma_m": None, "n_steps": None,
-        "wall_s": float(wall_s), "oracle_time_s": None, "reason": CRASH_PREFIX + reason,
-        "declared_found_s": None, "n_landmarks": None,
-        "first_pass_s": None, "declared": False, "declared_s": None,
-        "declared_position_m": None, "declared_error_m": None, "declared_sigma_m": None,
-        "declared_source_index": None, "declared_success": False, "false_declaration": False,
-        "path_length_m": None, "decision_ms_median": None, "decision_ms_p99": None,
-        "first_landmark_s": None, "bank": None,
-        "final_fingertip_distance_m": None, "min_sensor_distance_m": None,
-        "frontend_dropped": None, "ik_unreached": None, "source_m": None,
+        "algo": spec.algo,
+        "sensor": spec.sensor,
+        "seed": spec.seed,
+        "success": False,
+        "time_to_localize_s": None,
+        "time_limit_s": spec.time_limit_s,
+        "success_radius_m": spec.success_radius_m,
+        "final_distance_m": None,
+        "landmark_error_m": None,
+        "landmark_sigma_m": None,
+        "n_steps": None,
+        "wall_s": float(wall_s),
+        "oracle_time_s": None,
+        "reason": CRASH_PREFIX + reason,
+        "declared_found_s": None,
+        "n_landmarks": None,
+        "first_pass_s": None,
+        "declared": False,
+        "declared_s": None,
+        "declared_position_m": None,
+        "declared_error_m": None,
+        "declared_sigma_m": None,
+        "declared_source_index": None,
+        "declared_success": False,
+        "false_declaration": False,
+        "path_length_m": None,
+        "decision_ms_median": None,
+        "decision_ms_p99": None,
+        "first_landmark_s": None,
+        "bank": None,
+        "final_fingertip_distance_m": None,
+        "min_sensor_distance_m": None,
+        "frontend_dropped": None,
+        "ik_unreached": None,
+        "source_m": None,
         "range_calibration": None,
         **grid_fields(spec),
     }
@@ -102,21 +127,42 @@ def is_crash(row: dict) -> bool:
     return str(row.get("reason") or "").startswith(CRASH_PREFIX)
 
 
-def job_key(algo: str, sensor: str, seed: int, scenario: str | None, plume: str | None,
-            time_limit_s: float | None, rl_model: str | None) -> tuple:
+def job_key(
+    algo: str,
+    sensor: str,
+    seed: int,
+    scenario: str | None,
+    plume: str | None,
+    time_limit_s: float | None,
+    rl_model: str | None,
+) -> tuple:
     """What makes two trials the same trial (``--resume`` matches rows on it)."""
     limit = None if time_limit_s is None else float(time_limit_s)
     return (algo, sensor, int(seed), scenario, plume, limit, rl_model)
 
 
 def spec_key(spec) -> tuple:
-    return job_key(spec.algo, spec.sensor, spec.seed, spec.scenario, spec.plume, spec.time_limit_s,
-                   spec.rl_model)
+    return job_key(
+        spec.algo,
+        spec.sensor,
+        spec.seed,
+        spec.scenario,
+        spec.plume,
+        spec.time_limit_s,
+        spec.rl_model,
+    )
 
 
 def row_key(row: dict) -> tuple:
-    return job_key(row["algo"], row["sensor"], row["seed"], row.get("scenario"), row.get("plume"),
-                   row.get("time_limit_s"), row.get("rl_model"))
+    return job_key(
+        row["algo"],
+        row["sensor"],
+        row["seed"],
+        row.get("scenario"),
+        row.get("plume"),
+        row.get("time_limit_s"),
+        row.get("rl_model"),
+    )
 
 
 def run_job(spec) -> dict:
@@ -281,8 +327,11 @@ class GridSetup:
     def paper_applies(self) -> bool:
         """The paper's figures compare only with its own setup: the packaged default scenario
         with its plume and its time limit."""
-        return (self.grid.scenario == PAPER_SCENARIO and self.grid.plume is None
-                and self.time_limit_s == self.scenario.protocol.time_limit_s)
+        return (
+            self.grid.scenario == PAPER_SCENARIO
+            and self.grid.plume is None
+            and self.time_limit_s == self.scenario.protocol.time_limit_s
+        )
 
     @property
     def plume_label(self) -> str:
@@ -296,10 +345,21 @@ class GridSetup:
         from oio_slam.trial import TrialSpec
 
         g = self.grid
-        return [TrialSpec(algo=a, sensor=s, seed=g.seed + i, scenario=g.scenario, plume=g.plume,
-                          rl_model=g.rl_model, time_limit_s=self.time_limit_s,
-                          success_radius_m=self.success_radius_m)
-                for a in g.algos for s in g.sensors for i in range(g.trials)]
+        return [
+            TrialSpec(
+                algo=a,
+                sensor=s,
+                seed=g.seed + i,
+                scenario=g.scenario,
+                plume=g.plume,
+                rl_model=g.rl_model,
+                time_limit_s=self.time_limit_s,
+                success_radius_m=self.success_radius_m,
+            )
+            for a in g.algos
+            for s in g.sensors
+            for i in range(g.trials)
+        ]
 
 
 def prepare_grid(grid: GridSpec) -> GridSetup:
@@ -314,8 +374,9 @@ def prepare_grid(grid: GridSpec) -> GridSetup:
 
         load_plume_factory(grid.plume, grid.seed)
     if grid.rl_model is not None and not Path(grid.rl_model).is_file():
-        raise ConfigError(f"--rl-model {grid.rl_model} does not exist; "
-                          "train one with `oio-slam train`")
+        raise ConfigError(
+            f"--rl-model {grid.rl_model} does not exist; train one with `oio-slam train`"
+        )
     proto = scenario.protocol
     time_limit = float(grid.time_limit_s if grid.time_limit_s is not None else proto.time_limit_s)
     path = Path(grid.scenario)
@@ -324,8 +385,13 @@ def prepare_grid(grid: GridSpec) -> GridSetup:
     return GridSetup(grid, scenario, time_limit, float(proto.success_radius_m), label)
 
 
-def run_jobs(jobs: list, *, workers: int | None = None, scheduler: str | None = None,
-             on_row: Callable[[int, dict], None] | None = None) -> list[dict]:
+def run_jobs(
+    jobs: list,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    on_row: Callable[[int, dict], None] | None = None,
+) -> list[dict]:
     """Run trials (TrialSpecs) locally in processes or on a Dask cluster at ``scheduler``.
 
     on_row(index, row) is called here, in this process, as each trial finishes (any order);
@@ -365,8 +431,10 @@ def _run_pool(jobs: list, workers: int, finished: Callable[[int, dict], None]) -
             finished(futs[fut], fut.result())
     except BrokenProcessPool as e:
         _stop_workers(pool)
-        raise OioSlamError(f"a trial's worker process died ({e}); the finished trials are saved: "
-                           "rerun with --resume (--workers 1 shows the failing trial)") from e
+        raise OioSlamError(
+            f"a trial's worker process died ({e}); the finished trials are saved: "
+            "rerun with --resume (--workers 1 shows the failing trial)"
+        ) from e
     except BaseException:
         _stop_workers(pool)  # interrupted: running trials stop, queued ones never start
         raise
@@ -388,8 +456,9 @@ def _run_dask(jobs: list, scheduler: str, finished: Callable[[int, dict], None])
     try:
         from distributed import Client, as_completed
     except ImportError as e:  # pragma: no cover - dask is a core dependency
-        raise ConfigError("--scheduler needs dask.distributed: "
-                          "pip install 'dask[distributed]'") from e
+        raise ConfigError(
+            "--scheduler needs dask.distributed: pip install 'dask[distributed]'"
+        ) from e
     try:
         client = Client(scheduler, timeout="5s")
     except OSError as e:
@@ -417,9 +486,15 @@ class GridResult:
     n_dropped: int = 0
 
 
-def run_grid(setup: GridSetup, out: Path, *, workers: int | None = None,
-             scheduler: str | None = None, resume: bool = False,
-             progress: Callable[[int, int], None] | None = None) -> GridResult:
+def run_grid(
+    setup: GridSetup,
+    out: Path,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    resume: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> GridResult:
     """Run (or with ``resume`` continue) a checked grid, appending each finished trial to
     ``out/trials.jsonl``, then build results.json, results.csv, summary.md and the plots
     from that file. progress(done, total) counts trials, those taken from the file included.
@@ -427,14 +502,21 @@ def run_grid(setup: GridSetup, out: Path, *, workers: int | None = None,
     log = RowLog(out / ROWS_FILE)
     jobs = setup.jobs()
     if log.exists() and not resume:
-        raise ConfigError(f"{log.path} holds trials of an earlier grid: pass --resume to "
-                          "continue it, or choose another --out")
+        raise ConfigError(
+            f"{log.path} holds trials of an earlier grid: pass --resume to "
+            "continue it, or choose another --out"
+        )
     finished = {row_key(r) for r in log.read() if not is_crash(r)} if resume else set()
     todo = [j for j in jobs if spec_key(j) not in finished]
     n_reused = len(jobs) - len(todo)
     if resume:
-        logger.info("resume: %d of %d trials already in %s, %d to run", n_reused, len(jobs),
-                    log.path, len(todo))
+        logger.info(
+            "resume: %d of %d trials already in %s, %d to run",
+            n_reused,
+            len(jobs),
+            log.path,
+            len(todo),
+        )
     done = n_reused
     if progress is not None:
         progress(done, len(jobs))
@@ -449,8 +531,12 @@ def run_grid(setup: GridSetup, out: Path, *, workers: int | None = None,
     try:
         run_jobs(todo, workers=workers, scheduler=scheduler, on_row=on_row)
     except KeyboardInterrupt:
-        logger.warning("interrupted: %d of %d trials are saved in %s; rerun with --resume to "
-                       "finish", done, len(jobs), log.path)
+        logger.warning(
+            "interrupted: %d of %d trials are saved in %s; rerun with --resume to finish",
+            done,
+            len(jobs),
+            log.path,
+        )
         raise
     latest = {row_key(r): r for r in log.read()}
     missing = [j for j in jobs if spec_key(j) not in latest]
@@ -459,8 +545,15 @@ def run_grid(setup: GridSetup, out: Path, *, workers: int | None = None,
     trials = [latest[spec_key(j)] for j in jobs]
     summary = summarise(trials, setup)
     paths = [log.path, *write_outputs(out, trials, summary)]
-    return GridResult(trials, summary, paths, n_run=len(todo), n_reused=n_reused,
-                      n_crashed=sum(is_crash(t) for t in trials), n_dropped=log.dropped)
+    return GridResult(
+        trials,
+        summary,
+        paths,
+        n_run=len(todo),
+        n_reused=n_reused,
+        n_crashed=sum(is_crash(t) for t in trials),
+        n_dropped=log.dropped,
+    )
 
 
 # ---- statistics ------------------------------------------------------------------------------
@@ -503,7 +596,10 @@ def summarise_cell(rows: list[dict], paper: tuple[float, float] | None) -> dict:
     ci = wilson_interval(len(good), n)
     ci_first = wilson_interval(len(first), n)
     return {
-        "algo": rows[0]["algo"], "sensor": rows[0]["sensor"], "n": n, "n_crashed": n - len(ran),
+        "algo": rows[0]["algo"],
+        "sensor": rows[0]["sensor"],
+        "n": n,
+        "n_crashed": n - len(ran),
         "declared_success_n": len(good),
         "declared_success_rate": len(good) / n if n else None,
         "declared_success_ci95": None if ci is None else list(ci),
@@ -543,12 +639,19 @@ def summarise(trials: list[dict], setup: GridSetup) -> dict:
             cells[f"{algo}/{sensor}"] = summarise_cell(rows, paper)
     ns = sorted({c["n"] for c in cells.values()})
     return {
-        "scenario": setup.grid.scenario, "scenario_label": setup.scenario_label,
-        "plume": setup.grid.plume, "plume_label": setup.plume_label, "task": setup.grid.task,
-        "time_limit_s": setup.time_limit_s, "success_radius_m": setup.success_radius_m,
-        "first_seed": setup.grid.seed, "trials_per_cell": ns[0] if len(ns) == 1 else ns,
-        "n_trials": len(trials), "n_crashed": sum(is_crash(t) for t in trials),
-        "paper_compared": setup.paper_applies, "setup": setup_text(setup),
+        "scenario": setup.grid.scenario,
+        "scenario_label": setup.scenario_label,
+        "plume": setup.grid.plume,
+        "plume_label": setup.plume_label,
+        "task": setup.grid.task,
+        "time_limit_s": setup.time_limit_s,
+        "success_radius_m": setup.success_radius_m,
+        "first_seed": setup.grid.seed,
+        "trials_per_cell": ns[0] if len(ns) == 1 else ns,
+        "n_trials": len(trials),
+        "n_crashed": sum(is_crash(t) for t in trials),
+        "paper_compared": setup.paper_applies,
+        "setup": setup_text(setup),
         "cells": cells,
     }
 
@@ -565,17 +668,21 @@ def setup_text(setup: GridSetup) -> str:
     proto = sc.protocol
     parts = [f"scenario {setup.scenario_label}, simulated SO-101 (example-robot-data URDF)"]
     if setup.grid.plume is not None:
-        parts.append(f"world from the external plume {setup.grid.plume} (factory(seed); its first "
-                     "source is the target; the scenario's source placement and plume model are "
-                     "not used)")
+        parts.append(
+            f"world from the external plume {setup.grid.plume} (factory(seed); its first "
+            "source is the target; the scenario's source placement and plume model are "
+            "not used)"
+        )
     else:
         wind = sc.puff.wind_mps if sc.plume_model == "puff" else sc.steady.wind_mps
         target = sc.sources[0]
         wind_text = ", ".join(f"{w:g}" for w in wind)
         parts.append(f"built-in {sc.plume_model} plume, mean wind ({wind_text}) m/s")
-        parts.append(f"target drawn per seed at {_range_text(target.radius_m, 'm')} from the pan "
-                     f"axis, azimuth {_range_text(target.azimuth_rad, 'rad')}, height "
-                     f"{_range_text(target.z_m, 'm')}")
+        parts.append(
+            f"target drawn per seed at {_range_text(target.radius_m, 'm')} from the pan "
+            f"axis, azimuth {_range_text(target.azimuth_rad, 'rad')}, height "
+            f"{_range_text(target.z_m, 'm')}"
+        )
         if len(sc.sources) > 1:
             parts.append(f"{len(sc.sources) - 1} distractor source(s)")
     parts.append(f"{proto.preroll_s:g} s of plume development before tracking")
@@ -583,13 +690,17 @@ def setup_text(setup: GridSetup) -> str:
     parts.append(f"success radius {setup.success_radius_m * 100:g} cm")
     parts.append(f"{sc.nose.sensing_period_s:g} s per sensing action")
     text = "Setup: " + "; ".join(parts) + "."
-    text += (" A trial runs until the policy declares the source or the time limit. Declared "
-             "success: the declared position and a sensor both within the success radius of the "
-             "target, before the limit; a declaration that misses is a false declaration. First "
-             "pass (the paper's metric): a sensor within the success radius at any time.")
+    text += (
+        " A trial runs until the policy declares the source or the time limit. Declared "
+        "success: the declared position and a sensor both within the success radius of the "
+        "target, before the limit; a declaration that misses is a false declaration. First "
+        "pass (the paper's metric): a sensor within the success radius at any time."
+    )
     if setup.paper_applies:
-        text += (" The paper's first-pass figures are from 5 trials per cell on a real arm in a "
-                 "real room; ours are from the simulator, so compare trends, not seconds.")
+        text += (
+            " The paper's first-pass figures are from 5 trials per cell on a real arm in a "
+            "real room; ours are from the simulator, so compare trends, not seconds."
+        )
     return text
 
 
@@ -611,41 +722,69 @@ def _mean_std(mean, std) -> str:
 
 def title_text(summary: dict) -> str:
     n = summary["trials_per_cell"]
-    return (f"scenario {summary['scenario_label']}, {summary['plume_label']}, "
-            f"{summary['time_limit_s']:g} s limit, n = {n} per cell")
+    return (
+        f"scenario {summary['scenario_label']}, {summary['plume_label']}, "
+        f"{summary['time_limit_s']:g} s limit, n = {n} per cell"
+    )
 
 
 def summary_markdown(trials: list[dict], summary: dict) -> str:
     paper = summary["paper_compared"]
-    head = ["algo", "sensor", "n", "declared success [95% CI]", "false decl. (rate)",
-            "time to declare mean +- std (median) s", "declared err median (m)",
-            "first pass success", "first pass mean +- std (s)"]
+    head = [
+        "algo",
+        "sensor",
+        "n",
+        "declared success [95% CI]",
+        "false decl. (rate)",
+        "time to declare mean +- std (median) s",
+        "declared err median (m)",
+        "first pass success",
+        "first pass mean +- std (s)",
+    ]
     if paper:
         head.append("paper first pass mean +- std (s)")
     head += ["path median (m)", "decision ms median / max p99", "oracle (s)"]
-    lines = [f"# oio_slam experiment grid: {title_text(summary)}", "", summary["setup"], "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines = [
+        f"# oio_slam experiment grid: {title_text(summary)}",
+        "",
+        summary["setup"],
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for c in summary["cells"].values():
         n_crash = f" ({c['n_crashed']} crashed)" if c["n_crashed"] else ""
         declare = _mean_std(c["declare_time_mean_s"], c["declare_time_std_s"])
         if c["declare_time_median_s"] is not None:
             declare += f" ({c['declare_time_median_s']:.1f})"
-        row = [c["algo"], c["sensor"], f"{c['n']}{n_crash}",
-               _pct(c["declared_success_rate"], c["declared_success_ci95"]),
-               f"{c['false_declarations']} ({_fmt(c['false_declaration_rate'] * 100, '.0f')}%)",
-               declare, _fmt(c["declared_error_median_m"], ".3f"),
-               _pct(c["first_pass_success_rate"], c["first_pass_success_ci95"]),
-               _mean_std(c["first_pass_time_mean_s"], c["first_pass_time_std_s"])]
+        row = [
+            c["algo"],
+            c["sensor"],
+            f"{c['n']}{n_crash}",
+            _pct(c["declared_success_rate"], c["declared_success_ci95"]),
+            f"{c['false_declarations']} ({_fmt(c['false_declaration_rate'] * 100, '.0f')}%)",
+            declare,
+            _fmt(c["declared_error_median_m"], ".3f"),
+            _pct(c["first_pass_success_rate"], c["first_pass_success_ci95"]),
+            _mean_std(c["first_pass_time_mean_s"], c["first_pass_time_std_s"]),
+        ]
         if paper:
             row.append(_mean_std(c["paper_time_mean_s"], c["paper_time_std_s"]))
-        row += [_fmt(c["path_length_median_m"], ".2f"),
-                f"{_fmt(c['decision_ms_median'], '.2f')} / {_fmt(c['decision_ms_p99_max'], '.2f')}",
-                _fmt(c["oracle_time_mean_s"])]
+        row += [
+            _fmt(c["path_length_median_m"], ".2f"),
+            f"{_fmt(c['decision_ms_median'], '.2f')} / {_fmt(c['decision_ms_p99_max'], '.2f')}",
+            _fmt(c["oracle_time_mean_s"]),
+        ]
         lines.append("| " + " | ".join(row) + " |")
-    lines += ["", ("Rates are over all n trials of a cell (a crashed trial counts as "
-                   "unsuccessful); times are over the trials that achieved them; decision time "
-                   "is estimator plus policy per action (median of the trials' medians, largest "
-                   "of their 99th percentiles), wall time on the machine that ran the grid.")]
+    lines += [
+        "",
+        (
+            "Rates are over all n trials of a cell (a crashed trial counts as "
+            "unsuccessful); times are over the trials that achieved them; decision time "
+            "is estimator plus policy per action (median of the trials' medians, largest "
+            "of their 99th percentiles), wall time on the machine that ran the grid."
+        ),
+    ]
     crashed = [t for t in trials if is_crash(t)]
     if crashed:
         lines += ["", "## Crashed trials", ""]
@@ -733,16 +872,30 @@ def _plots(out: Path, trials: list[dict], summary: dict) -> list[Path]:
     fig, ax = plt.subplots(figsize=(width, 4.2))
     seen: set[str] = set()
     for x, c in zip(xs, cells):
-        bars = ((-0.2, c["declared_success_rate"], c["declared_success_ci95"], None,
-                 "declared success"),
-                (0.2, c["first_pass_success_rate"], c["first_pass_success_ci95"], "//",
-                 "first pass"))
+        bars = (
+            (
+                -0.2,
+                c["declared_success_rate"],
+                c["declared_success_ci95"],
+                None,
+                "declared success",
+            ),
+            (0.2, c["first_pass_success_rate"], c["first_pass_success_ci95"], "//", "first pass"),
+        )
         for dx, rate, ci, hatch, what in bars:
             label = f"{what}, {c['sensor']}"
             yerr = [[max(rate - ci[0], 0.0) * 100], [max(ci[1] - rate, 0.0) * 100]]
-            ax.bar(x + dx, rate * 100, width=0.38, color=colour[c["sensor"]], hatch=hatch,
-                   alpha=1.0 if hatch is None else 0.45, edgecolor="black", linewidth=0.5,
-                   label=None if label in seen else label)
+            ax.bar(
+                x + dx,
+                rate * 100,
+                width=0.38,
+                color=colour[c["sensor"]],
+                hatch=hatch,
+                alpha=1.0 if hatch is None else 0.45,
+                edgecolor="black",
+                linewidth=0.5,
+                label=None if label in seen else label,
+            )
             ax.errorbar(x + dx, rate * 100, yerr=yerr, fmt="none", ecolor="black", capsize=3, lw=1)
             seen.add(label)
     ax.set_xticks(ticks, labels)
@@ -757,43 +910,86 @@ def _plots(out: Path, trials: list[dict], summary: dict) -> list[Path]:
     paths.append(p)
 
     for key, cell_key, fname, ylabel, what, none in (
-            ("declared_s", "declared_success", "time_to_declare.png",
-             "time to declare [s] (declared successes)", "time to declare", "no declared success"),
-            ("first_pass_s", "success", "first_pass.png",
-             "first pass [s] (trials with a first pass)", "first pass (the paper's metric)",
-             "no first pass")):
+        (
+            "declared_s",
+            "declared_success",
+            "time_to_declare.png",
+            "time to declare [s] (declared successes)",
+            "time to declare",
+            "no declared success",
+        ),
+        (
+            "first_pass_s",
+            "success",
+            "first_pass.png",
+            "first pass [s] (trials with a first pass)",
+            "first pass (the paper's metric)",
+            "no first pass",
+        ),
+    ):
         fig, ax = plt.subplots(figsize=(width, 4.2))
-        data = [[t[key] for t in trials if t["algo"] == c["algo"] and t["sensor"] == c["sensor"]
-                 and t.get(cell_key) and t.get(key) is not None] for c in cells]
+        data = [
+            [
+                t[key]
+                for t in trials
+                if t["algo"] == c["algo"]
+                and t["sensor"] == c["sensor"]
+                and t.get(cell_key)
+                and t.get(key) is not None
+            ]
+            for c in cells
+        ]
         for s in sensors:
             idx = [i for i, c in enumerate(cells) if c["sensor"] == s and data[i]]
             if idx:
-                bp = ax.boxplot([data[i] for i in idx], positions=[xs[i] for i in idx], widths=0.6,
-                                patch_artist=True, manage_ticks=False,
-                                medianprops={"color": "black"})
+                bp = ax.boxplot(
+                    [data[i] for i in idx],
+                    positions=[xs[i] for i in idx],
+                    widths=0.6,
+                    patch_artist=True,
+                    manage_ticks=False,
+                    medianprops={"color": "black"},
+                )
                 for box in bp["boxes"]:
                     box.set(facecolor=colour[s], alpha=0.6)
                 ax.plot([], [], "s", color=colour[s], alpha=0.6, label=s)
         for x, d in zip(xs, data):
-            ax.text(x, 1.01, f"n={len(d)}", transform=ax.get_xaxis_transform(), ha="center",
-                    va="bottom", fontsize=7)
+            ax.text(
+                x,
+                1.01,
+                f"n={len(d)}",
+                transform=ax.get_xaxis_transform(),
+                ha="center",
+                va="bottom",
+                fontsize=7,
+            )
         if key == "first_pass_s" and summary["paper_compared"]:
             first = True
             for x, c in zip(xs, cells):
                 if c["paper_time_mean_s"] is not None:
-                    ax.errorbar(x + 0.38, c["paper_time_mean_s"], yerr=c["paper_time_std_s"],
-                                fmt="rs", ms=4, capsize=2,
-                                label="paper (real arm, n=5)" if first else None)
+                    ax.errorbar(
+                        x + 0.38,
+                        c["paper_time_mean_s"],
+                        yerr=c["paper_time_std_s"],
+                        fmt="rs",
+                        ms=4,
+                        capsize=2,
+                        label="paper (real arm, n=5)" if first else None,
+                    )
                     first = False
         oracle_label = True
         for x, c in zip(xs, cells):
             if c["oracle_time_mean_s"] is not None:
-                ax.plot([x - 0.3, x + 0.3], [c["oracle_time_mean_s"]] * 2, "g-", lw=1,
-                        label="oracle (knows the source)" if oracle_label else None)
+                ax.plot(
+                    [x - 0.3, x + 0.3],
+                    [c["oracle_time_mean_s"]] * 2,
+                    "g-",
+                    lw=1,
+                    label="oracle (knows the source)" if oracle_label else None,
+                )
                 oracle_label = False
         if not any(data):
-            ax.text(0.5, 0.5, none, transform=ax.transAxes,
-                    ha="center", va="center")
+            ax.text(0.5, 0.5, none, transform=ax.transAxes, ha="center", va="center")
         ax.set_xticks(ticks, labels)
         ax.set_xlim(min(xs) - 0.8, max(xs) + 0.8)
         ax.set_ylim(0, summary["time_limit_s"] * 1.05)
@@ -815,11 +1011,17 @@ def grid_from_args(args) -> GridSpec:
     comma-separated text, or None for every one a trial accepts)."""
     algos = accepted_algos() if args.algos is None else parse_names("algos", args.algos)
     sensors = accepted_sensors() if args.sensors is None else parse_names("sensors", args.sensors)
-    return GridSpec(algos=algos, sensors=sensors, trials=args.trials, seed=args.seed,
-                    scenario=PAPER_SCENARIO if args.scenario is None else str(args.scenario),
-                    plume=args.plume,
-                    rl_model=None if args.rl_model is None else str(args.rl_model),
-                    time_limit_s=args.time_limit, task=args.task)
+    return GridSpec(
+        algos=algos,
+        sensors=sensors,
+        trials=args.trials,
+        seed=args.seed,
+        scenario=PAPER_SCENARIO if args.scenario is None else str(args.scenario),
+        plume=args.plume,
+        rl_model=None if args.rl_model is None else str(args.rl_model),
+        time_limit_s=args.time_limit,
+        task=args.task,
+    )
 
 
 def bench_command(args) -> dict:
@@ -838,18 +1040,41 @@ def bench_command(args) -> dict:
         bar.refresh()
 
     try:
-        result = run_grid(setup, args.out, workers=args.workers, scheduler=args.scheduler,
-                          resume=args.resume, progress=progress)
+        result = run_grid(
+            setup,
+            args.out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            resume=args.resume,
+            progress=progress,
+        )
     finally:
         bar.close()
     print((args.out / "summary.md").read_text())
     print("wrote " + ", ".join(str(p) for p in result.paths))
     if result.n_crashed:
-        raise OioSlamError(f"{result.n_crashed} of {len(result.trials)} trials crashed (reasons in "
-                           f"{args.out / 'summary.md'}); fix the cause and rerun with --resume")
+        raise OioSlamError(
+            f"{result.n_crashed} of {len(result.trials)} trials crashed (reasons in "
+            f"{args.out / 'summary.md'}); fix the cause and rerun with --resume"
+        )
     return result.summary
 
 
-__all__ = ["PAPER_RESULTS", "GridResult", "GridSetup", "GridSpec", "RowLog", "accepted_algos",
-           "bench_command", "crash_row", "parse_names", "prepare_grid", "run_grid", "run_job", "run_jobs",
-           "summarise", "wilson_interval", "write_outputs"]
+__all__ = [
+    "PAPER_RESULTS",
+    "GridResult",
+    "GridSetup",
+    "GridSpec",
+    "RowLog",
+    "accepted_algos",
+    "bench_command",
+    "crash_row",
+    "parse_names",
+    "prepare_grid",
+    "run_grid",
+    "run_job",
+    "run_jobs",
+    "summarise",
+    "wilson_interval",
+    "write_outputs",
+]

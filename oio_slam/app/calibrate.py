@@ -94,9 +94,17 @@ def parse_point(text: str) -> tuple[float, float, float]:
     return xyz  # type: ignore[return-value]
 
 
-def collect(arm, nose, plan: CalibrationPlan, *, arm_model, frontend,
-            now: Callable[[], float], sleep: Callable[[float], None] = time.sleep,
-            rng: np.random.Generator | None = None) -> CalibrationData:
+def collect(
+    arm,
+    nose,
+    plan: CalibrationPlan,
+    *,
+    arm_model,
+    frontend,
+    now: Callable[[], float],
+    sleep: Callable[[float], None] = time.sleep,
+    rng: np.random.Generator | None = None,
+) -> CalibrationData:
     """Run the calibration motion on ``arm`` (an Arm) reading ``nose`` (a Nose).
 
     arm_model: kinematics (IK of the points, FK of each reading). frontend: turns samples
@@ -138,8 +146,11 @@ def collect(arm, nose, plan: CalibrationPlan, *, arm_model, frontend,
             if float(np.max(np.abs(q - q_goal))) < 0.02:
                 break
         else:
-            logger.warning("calibration point %d not reached within %.0f s; holding where the "
-                           "arm is", k, plan.max_move_s)
+            logger.warning(
+                "calibration point %d not reached within %.0f s; holding where the arm is",
+                k,
+                plan.max_move_s,
+            )
         t_hold = now() + plan.hold_s
         while now() < t_hold:
             q = step(k)
@@ -156,22 +167,36 @@ def fit(data: CalibrationData, plan: CalibrationPlan):
             f"calibration collected {data.rssi.size} readings: check that the sensor board "
             "streams and the source is open, or hold longer at each point (--hold-s)"
         )
-    return fit_log_distance(data.distances_m, data.rssi, data.runs,
-                            near_field_m=plan.near_field_m, detect_ppm=plan.detect_ppm)
+    return fit_log_distance(
+        data.distances_m,
+        data.rssi,
+        data.runs,
+        near_field_m=plan.near_field_m,
+        detect_ppm=plan.detect_ppm,
+    )
 
 
 def format_fit(result) -> str:
     """A, n with 1-sigma from the covariance, sigma, sample counts, correlation time."""
     sa, sn = (math.sqrt(max(v, 0.0)) for v in np.diag(result.cov))
-    return (f"A = {result.a_db:.2f} +- {sa:.2f} dB, n = {result.n:.3f} +- {sn:.3f}, "
-            f"sigma = {result.sigma_db:.2f} dB ({result.n_samples} readings, "
-            f"{result.n_censored} censored, "
-            f"correlation {result.correlation_readings:.1f} readings)")
+    return (
+        f"A = {result.a_db:.2f} +- {sa:.2f} dB, n = {result.n:.3f} +- {sn:.3f}, "
+        f"sigma = {result.sigma_db:.2f} dB ({result.n_samples} readings, "
+        f"{result.n_censored} censored, "
+        f"correlation {result.correlation_readings:.1f} readings)"
+    )
 
 
-def calibrate(arm_url: str, nose_url: str, plan: CalibrationPlan, *, out_path: Path,
-              calibration: Path | None = None, max_speed_deg_s: float | None = None,
-              out: TextIO) -> int:
+def calibrate(
+    arm_url: str,
+    nose_url: str,
+    plan: CalibrationPlan,
+    *,
+    out_path: Path,
+    calibration: Path | None = None,
+    max_speed_deg_s: float | None = None,
+    out: TextIO,
+) -> int:
     """Open the arm and the board, run the motion, fit, write ``out_path``, print the fit."""
     from oio_slam.hardware.factory import open_arm, open_nose
     from oio_slam.kinematics import ArmModel
@@ -188,16 +213,24 @@ def calibrate(arm_url: str, nose_url: str, plan: CalibrationPlan, *, out_path: P
     nose = None
     try:
         nose = open_nose(nose_url, clock=now)
-        data = collect(arm, nose, plan, arm_model=arm_model,
-                       frontend=_frontend(frontend_config(plan.sensor)), now=now)
+        data = collect(
+            arm,
+            nose,
+            plan,
+            arm_model=arm_model,
+            frontend=_frontend(frontend_config(plan.sensor)),
+            now=now,
+        )
     finally:
         if nose is not None:
             nose.close()
         arm.close()
     result = fit(data, plan)
-    header = (f"# written by oio-slam calibrate --sensor {plan.sensor} --source-at "
-              f"{','.join(f'{v:g}' for v in plan.source_m)} --points {plan.n_points} "
-              f"--hold-s {plan.hold_s:g}\n")
+    header = (
+        f"# written by oio-slam calibrate --sensor {plan.sensor} --source-at "
+        f"{','.join(f'{v:g}' for v in plan.source_m)} --points {plan.n_points} "
+        f"--hold-s {plan.hold_s:g}\n"
+    )
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(header + result.to_toml())
     print(format_fit(result), file=out)

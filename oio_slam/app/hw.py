@@ -32,13 +32,22 @@ def format_scan(found: Sequence, n_pinged: int, port: str, baud: int) -> str:
         model = f"{s.model} ({model_name(s.model)})"
         rows.append(f"{s.servo_id:>3}  {model:<16}  {s.position:>8}  {describe_status(s.error)}")
     ids = ",".join(str(s.servo_id) for s in found) or "none"
-    rows.append(f"{len(found)} servo(s) answered on {port} at {baud} baud "
-                f"(ids {ids}; {n_pinged} ids pinged)")
+    rows.append(
+        f"{len(found)} servo(s) answered on {port} at {baud} baud "
+        f"(ids {ids}; {n_pinged} ids pinged)"
+    )
     return "\n".join(rows)
 
 
-def scan(port: str, *, ids: Sequence[int] = ALL_IDS, baud: int = 1_000_000,
-         timeout_s: float = 0.01, out: TextIO, err: TextIO) -> int:
+def scan(
+    port: str,
+    *,
+    ids: Sequence[int] = ALL_IDS,
+    baud: int = 1_000_000,
+    timeout_s: float = 0.01,
+    out: TextIO,
+    err: TextIO,
+) -> int:
     """Ping ``ids`` on ``port``; print the servos found. 1 when none answered.
 
     timeout_s: wait per id [s]; an absent id costs this much, a present one answers in ~1 ms.
@@ -47,8 +56,11 @@ def scan(port: str, *, ids: Sequence[int] = ALL_IDS, baud: int = 1_000_000,
 
     found = scan_bus(port, ids=tuple(ids), baud=baud, timeout_s=timeout_s)
     if not found:
-        print(format_scan(found, len(ids), port, baud).splitlines()[-1]
-              + ": check power, wiring and the baud rate", file=err)
+        print(
+            format_scan(found, len(ids), port, baud).splitlines()[-1]
+            + ": check power, wiring and the baud rate",
+            file=err,
+        )
         return 1
     print(format_scan(found, len(ids), port, baud), file=out)
     return 0
@@ -57,13 +69,16 @@ def scan(port: str, *, ids: Sequence[int] = ALL_IDS, baud: int = 1_000_000,
 # --- hw health -----------------------------------------------------------------------------------
 
 
-def format_health(healths: Sequence, missing: Sequence[int] = (),
-                  expected_model: int | None = 777) -> tuple[str, bool]:
+def format_health(
+    healths: Sequence, missing: Sequence[int] = (), expected_model: int | None = 777
+) -> tuple[str, bool]:
     """(table, all_ok): one row per servo, its problems in the last column."""
     from oio_slam.hardware.feetech import describe_status
 
-    head = (f"{'id':>3}  {'model':>5}  {'fw':>5}  {'position':>8}  {'voltage':>13}  "
-            f"{'temp':>9}  {'load':>7}  {'current':>8}  {'errors':<8}  problems")
+    head = (
+        f"{'id':>3}  {'model':>5}  {'fw':>5}  {'position':>8}  {'voltage':>13}  "
+        f"{'temp':>9}  {'load':>7}  {'current':>8}  {'errors':<8}  problems"
+    )
     rows = [head]
     ok = not missing
     for h in healths:
@@ -77,14 +92,25 @@ def format_health(healths: Sequence, missing: Sequence[int] = (),
             f"{describe_status(h.status):<8}  {'; '.join(problems) or 'ok'}"
         )
     for i in missing:
-        rows.append(f"{i:>3}  {'-':>5}  {'-':>5}  {'-':>8}  {'-':>13}  {'-':>9}  {'-':>7}  "
-                    f"{'-':>8}  {'-':<8}  no reply")
+        rows.append(
+            f"{i:>3}  {'-':>5}  {'-':>5}  {'-':>8}  {'-':>13}  {'-':>9}  {'-':>7}  "
+            f"{'-':>8}  {'-':<8}  no reply"
+        )
     return "\n".join(rows), ok
 
 
-def health(port: str, *, ids: Sequence[int] | None = None, baud: int = 1_000_000,
-           timeout_s: float = 0.02, watch_s: float | None = None, count: int | None = None,
-           expected_model: int | None = 777, out: TextIO, err: TextIO) -> int:
+def health(
+    port: str,
+    *,
+    ids: Sequence[int] | None = None,
+    baud: int = 1_000_000,
+    timeout_s: float = 0.02,
+    watch_s: float | None = None,
+    count: int | None = None,
+    expected_model: int | None = 777,
+    out: TextIO,
+    err: TextIO,
+) -> int:
     """Print each servo's health; 1 when one is out of its own EEPROM limits or reports errors.
 
     ids: None scans 0-252 first. watch_s: refresh every watch_s seconds until Ctrl-C (or
@@ -100,8 +126,11 @@ def health(port: str, *, ids: Sequence[int] | None = None, baud: int = 1_000_000
         if ids is None:
             ids = [s.servo_id for s in scan_bus(bus, ALL_IDS, timeout_s=0.01)]
             if not ids:
-                print(f"no servo answered on {port} at {baud} baud: check power, wiring and "
-                      "the baud rate", file=err)
+                print(
+                    f"no servo answered on {port} at {baud} baud: check power, wiring and "
+                    "the baud rate",
+                    file=err,
+                )
                 return 1
         clear = watch_s is not None and out.isatty()
         n = 0
@@ -116,8 +145,11 @@ def health(port: str, *, ids: Sequence[int] | None = None, baud: int = 1_000_000
             if clear:
                 out.write("\x1b[H\x1b[J")
             stamp = f"{time.strftime('%H:%M:%S')}  " if watch_s is not None else ""
-            print(f"{stamp}{port}: {len(healths)} servo(s), "
-                  f"{'all in range' if ok else 'OUT OF RANGE'}", file=out)
+            print(
+                f"{stamp}{port}: {len(healths)} servo(s), "
+                f"{'all in range' if ok else 'OUT OF RANGE'}",
+                file=out,
+            )
             print(table, file=out)
             out.flush()
             n += 1
@@ -167,8 +199,14 @@ class _RealTimeWorld:
         return out
 
 
-def sim(*, seed: int = 0, calibration: Path | None = None, out: TextIO,
-        ready: threading.Event | None = None, stop: threading.Event | None = None) -> int:
+def sim(
+    *,
+    seed: int = 0,
+    calibration: Path | None = None,
+    out: TextIO,
+    ready: threading.Event | None = None,
+    stop: threading.Event | None = None,
+) -> int:
     """Serve a simulated SO-101 servo bus and sensor board on two ptys until Ctrl-C.
 
     The servos follow a SimWorld arm stepped in real time and the board streams that world's
@@ -178,15 +216,20 @@ def sim(*, seed: int = 0, calibration: Path | None = None, out: TextIO,
     import sys
 
     if not sys.platform.startswith(("linux", "darwin")):
-        raise DeviceError("hw sim needs POSIX ptys (Linux/macOS); on Windows use oiosim:// "
-                          "URLs from oio_slam.testing.protocol_oiosim")
+        raise DeviceError(
+            "hw sim needs POSIX ptys (Linux/macOS); on Windows use oiosim:// "
+            "URLs from oio_slam.testing.protocol_oiosim"
+        )
     from oio_slam.hardware.calibration import ArmCalibration
     from oio_slam.hardware.sim_board import SimBoard
     from oio_slam.hardware.sim_servo import sim_bus_for_arm
     from oio_slam.testing.pty import PtyDevice
 
-    cal = (ArmCalibration.from_lerobot_json(calibration) if calibration is not None
-           else ArmCalibration())
+    cal = (
+        ArmCalibration.from_lerobot_json(calibration)
+        if calibration is not None
+        else ArmCalibration()
+    )
     lock = threading.RLock()
     world = _RealTimeWorld(seed, lock)
     bus = sim_bus_for_arm(world.world.arm, cal, world_lock=lock)

@@ -157,10 +157,16 @@ class TrialResult:
         """JSON-ready dict (SI units): the final scores, the first times and every step."""
         f = self.final
         return {
-            "name": self.name, "sensor": self.sensor, "scenario": self.scenario,
-            "seed": self.seed, "n_readings": f.n_readings, "n_dropped": self.n_dropped,
-            "peak_error_m": f.peak_error_m, "mass_near_peak": f.mass_near_peak,
-            "truth_in_hdr": f.truth_in_hdr, "hdr_volume_m3": f.hdr_volume_m3,
+            "name": self.name,
+            "sensor": self.sensor,
+            "scenario": self.scenario,
+            "seed": self.seed,
+            "n_readings": f.n_readings,
+            "n_dropped": self.n_dropped,
+            "peak_error_m": f.peak_error_m,
+            "mass_near_peak": f.mass_near_peak,
+            "truth_in_hdr": f.truth_in_hdr,
+            "hdr_volume_m3": f.hdr_volume_m3,
             "peak_m": [float(v) for v in f.peak_m],
             "first_peak_near_s": self.first_peak_near_s,
             "first_concentrated_s": self.first_concentrated_s,
@@ -169,10 +175,17 @@ class TrialResult:
             "held_concentrated_s": self.held_concentrated_s,
             "held_truth_in_hdr_s": self.held_truth_in_hdr_s,
             "truth_to_grid_m": self.truth_to_grid_m,
-            "steps": [{"t_s": s.t_s, "peak_error_m": s.peak_error_m,
-                       "mass_near_peak": s.mass_near_peak, "truth_in_hdr": s.truth_in_hdr,
-                       "hdr_volume_m3": s.hdr_volume_m3, "n_readings": s.n_readings}
-                      for s in self.steps],
+            "steps": [
+                {
+                    "t_s": s.t_s,
+                    "peak_error_m": s.peak_error_m,
+                    "mass_near_peak": s.mass_near_peak,
+                    "truth_in_hdr": s.truth_in_hdr,
+                    "hdr_volume_m3": s.hdr_volume_m3,
+                    "n_readings": s.n_readings,
+                }
+                for s in self.steps
+            ],
         }
 
 
@@ -190,8 +203,9 @@ def read_trial(path: str | Path, observations: str = "logged") -> TrialReadings:
     from oio_slam.types import JointState, Observation, SensorSample
 
     if observations not in OBSERVATION_SOURCES:
-        raise ConfigError(f"observations must be one of {OBSERVATION_SOURCES}, "
-                          f"got {observations!r}")
+        raise ConfigError(
+            f"observations must be one of {OBSERVATION_SOURCES}, got {observations!r}"
+        )
     path = Path(path)
     reader = TrialLogReader(path)
     if not reader.has_truth:
@@ -231,21 +245,25 @@ def read_trial(path: str | Path, observations: str = "logged") -> TrialReadings:
         raise LogError(f"{path} holds no joint states: nothing to check")
     arm = ArmModel.default()
     sensors = np.array([arm.positions(js.q_rad)[1:] for js in joints])  # (K, S, 3)
-    keep = [(k, o) for k, o in obs if 0 <= o.sensor_id < sensors.shape[1] and
-            math.isfinite(o.rssi)]
+    keep = [(k, o) for k, o in obs if 0 <= o.sensor_id < sensors.shape[1] and math.isfinite(o.rssi)]
     n_dropped = len(obs) - len(keep)
     if n_dropped:
-        logger.warning("%s: %d observations dropped (rssi not finite or unknown sensor)",
-                       path.name, n_dropped)
+        logger.warning(
+            "%s: %d observations dropped (rssi not finite or unknown sensor)", path.name, n_dropped
+        )
     return TrialReadings(
-        name=path.stem, sensor=sensor, scenario=scenario,
+        name=path.stem,
+        sensor=sensor,
+        scenario=scenario,
         seed=None if seed is None else int(seed),
-        t_s=np.array([js.t_s for js in joints], dtype=np.float64), sensors_m=sensors,
+        t_s=np.array([js.t_s for js in joints], dtype=np.float64),
+        sensors_m=sensors,
         obs_action=np.array([k for k, _ in keep], dtype=np.intp),
         obs_sensor=np.array([o.sensor_id for _, o in keep], dtype=np.intp),
         obs_rssi=np.array([o.rssi for _, o in keep], dtype=np.float64),
         source_m=np.asarray(reader.truth.sources_m, dtype=np.float64)[0].copy(),
-        n_dropped=n_dropped)
+        n_dropped=n_dropped,
+    )
 
 
 # -- the posterior --------------------------------------------------------------------------
@@ -269,9 +287,12 @@ def make_belief(model, config: IdealPosteriorConfig, workspace=None):
         from oio_slam.trial import workspace_for
 
         workspace = workspace_for(ArmModel.default())
-    cfg = GridBeliefConfig(resolution_m=config.resolution_m, margin_m=config.margin_m,
-                           strength_offsets_db=config.strength_offsets_db,
-                           strength_prior_sigma_db=config.strength_prior_sigma_db)
+    cfg = GridBeliefConfig(
+        resolution_m=config.resolution_m,
+        margin_m=config.margin_m,
+        strength_offsets_db=config.strength_offsets_db,
+        strength_prior_sigma_db=config.strength_prior_sigma_db,
+    )
     return GridBelief.for_workspace(workspace, posterior_model(model, config.sigma), cfg)
 
 
@@ -286,23 +307,28 @@ def hdr_mask(weights: np.ndarray, mass: float) -> np.ndarray:
     return w >= w[order[n - 1]]
 
 
-def score(belief, source_m: np.ndarray, config: IdealPosteriorConfig, t_s: float,
-          truth_cell: int) -> StepScore:
+def score(
+    belief, source_m: np.ndarray, config: IdealPosteriorConfig, t_s: float, truth_cell: int
+) -> StepScore:
     """The posterior's scores against the true source (3,) [m] whose nearest cell is
     truth_cell."""
     w = belief.weights()
     peak = belief.peak()
     region = hdr_mask(w, config.hdr_mass)
-    return StepScore(t_s=float(t_s), peak_m=peak,
-                     peak_error_m=float(np.linalg.norm(peak - source_m)),
-                     mass_near_peak=belief.mass_within(peak, config.radius_m),
-                     truth_in_hdr=bool(region[truth_cell]),
-                     hdr_volume_m3=float(np.count_nonzero(region)) * config.resolution_m ** 3,
-                     n_readings=int(belief.n_readings))
+    return StepScore(
+        t_s=float(t_s),
+        peak_m=peak,
+        peak_error_m=float(np.linalg.norm(peak - source_m)),
+        mass_near_peak=belief.mass_within(peak, config.radius_m),
+        truth_in_hdr=bool(region[truth_cell]),
+        hdr_volume_m3=float(np.count_nonzero(region)) * config.resolution_m**3,
+        n_readings=int(belief.n_readings),
+    )
 
 
-def run_check(readings: TrialReadings, model, config: IdealPosteriorConfig,
-              belief=None) -> TrialResult:
+def run_check(
+    readings: TrialReadings, model, config: IdealPosteriorConfig, belief=None
+) -> TrialResult:
     """The ideal posterior of one trial, action by action. model: the calibrated range model
     (the honest one; config.sigma chooses the sigma). belief: a GridBelief at its prior to
     reuse (its .fresh() is taken; None builds one with :func:`make_belief`)."""
@@ -312,8 +338,11 @@ def run_check(readings: TrialReadings, model, config: IdealPosteriorConfig,
     truth_cell = int(np.argmin(d_truth))
     steps: list[StepScore] = []
     order = np.argsort(readings.obs_action, kind="stable")
-    acts, sens, rssi = (readings.obs_action[order], readings.obs_sensor[order],
-                        readings.obs_rssi[order])
+    acts, sens, rssi = (
+        readings.obs_action[order],
+        readings.obs_sensor[order],
+        readings.obs_rssi[order],
+    )
     lo = 0
     for k, t in enumerate(readings.t_s):
         hi = int(np.searchsorted(acts, k, side="right"))
@@ -328,12 +357,21 @@ def run_check(readings: TrialReadings, model, config: IdealPosteriorConfig,
     near = _first_and_held(t_all, [s.peak_error_m <= config.radius_m for s in steps])
     conc = _first_and_held(t_all, [s.mass_near_peak >= config.concentrated_mass for s in steps])
     inside = _first_and_held(t_all, [s.truth_in_hdr for s in steps])
-    return TrialResult(name=readings.name, sensor=readings.sensor, scenario=readings.scenario,
-                       seed=readings.seed, steps=tuple(steps), first_peak_near_s=near[0],
-                       first_concentrated_s=conc[0], first_truth_in_hdr_s=inside[0],
-                       held_peak_near_s=near[1], held_concentrated_s=conc[1],
-                       held_truth_in_hdr_s=inside[1], truth_to_grid_m=float(d_truth[truth_cell]),
-                       n_dropped=readings.n_dropped)
+    return TrialResult(
+        name=readings.name,
+        sensor=readings.sensor,
+        scenario=readings.scenario,
+        seed=readings.seed,
+        steps=tuple(steps),
+        first_peak_near_s=near[0],
+        first_concentrated_s=conc[0],
+        first_truth_in_hdr_s=inside[0],
+        held_peak_near_s=near[1],
+        held_concentrated_s=conc[1],
+        held_truth_in_hdr_s=inside[1],
+        truth_to_grid_m=float(d_truth[truth_cell]),
+        n_dropped=readings.n_dropped,
+    )
 
 
 def _first_and_held(t_s: np.ndarray, hits: Sequence[bool]) -> tuple[float | None, float | None]:
@@ -349,8 +387,9 @@ def _first_and_held(t_s: np.ndarray, hits: Sequence[bool]) -> tuple[float | None
     return first, float(t_s[0 if misses.size == 0 else int(misses[-1]) + 1])
 
 
-def check_logs(paths: Iterable[str | Path], config: IdealPosteriorConfig,
-               observations: str = "logged") -> list[TrialResult]:
+def check_logs(
+    paths: Iterable[str | Path], config: IdealPosteriorConfig, observations: str = "logged"
+) -> list[TrialResult]:
     """:func:`run_check` on every log, each with the range model its trial loaded
     (:func:`oio_slam.trial.load_range_model` for the log's sensor and scenario)."""
     from oio_slam.trial import load_range_model
@@ -384,13 +423,23 @@ def summarise(results: Sequence[TrialResult]) -> list[dict]:
         groups.setdefault((r.scenario, r.sensor), []).append(r)
     rows = []
     for (scenario, sensor), rs in sorted(groups.items()):
-        row = {"scenario": scenario, "sensor": sensor, "n": len(rs),
-               "peak_error_m": _stats([r.final.peak_error_m for r in rs]),
-               "mass_near_peak": _stats([r.final.mass_near_peak for r in rs]),
-               "truth_in_hdr_fraction": float(np.mean([r.final.truth_in_hdr for r in rs])),
-               "hdr_volume_m3": _stats([r.final.hdr_volume_m3 for r in rs])}
-        for key in ("first_peak_near_s", "first_concentrated_s", "first_truth_in_hdr_s",
-                    "held_peak_near_s", "held_concentrated_s", "held_truth_in_hdr_s"):
+        row = {
+            "scenario": scenario,
+            "sensor": sensor,
+            "n": len(rs),
+            "peak_error_m": _stats([r.final.peak_error_m for r in rs]),
+            "mass_near_peak": _stats([r.final.mass_near_peak for r in rs]),
+            "truth_in_hdr_fraction": float(np.mean([r.final.truth_in_hdr for r in rs])),
+            "hdr_volume_m3": _stats([r.final.hdr_volume_m3 for r in rs]),
+        }
+        for key in (
+            "first_peak_near_s",
+            "first_concentrated_s",
+            "first_truth_in_hdr_s",
+            "held_peak_near_s",
+            "held_concentrated_s",
+            "held_truth_in_hdr_s",
+        ):
             row[key] = _stats([getattr(r, key) for r in rs])
         rows.append(row)
     return rows
@@ -407,15 +456,18 @@ def format_results(results: Sequence[TrialResult], config: IdealPosteriorConfig)
     hdr = f"{100 * config.hdr_mass:.0f} %"
 
     def ev(r: TrialResult, name: str) -> str:
-        return (f"{_f(getattr(r, 'first_' + name), '.0f')}/"
-                f"{_f(getattr(r, 'held_' + name), '.0f')}")
+        return f"{_f(getattr(r, 'first_' + name), '.0f')}/{_f(getattr(r, 'held_' + name), '.0f')}"
 
-    title = (f"ideal posterior: sigma {config.sigma}, lag {config.lag_steps} actions, "
-             f"{100 * config.resolution_m:.0f} cm grid; events: peak within {r_cm} of the "
-             f"truth (near), mass within {r_cm} of the peak >= {config.concentrated_mass:.2f} "
-             f"(conc), truth in the {hdr} region (in), as first/held-from time [s]")
-    columns = (f"{'log':32s} {'seed':>4s} {'peak err':>8s} {'m@peak':>6s} {'truth':>5s} "
-               f"{'vol L':>6s} {'near':>7s} {'conc':>7s} {'in':>7s}")
+    title = (
+        f"ideal posterior: sigma {config.sigma}, lag {config.lag_steps} actions, "
+        f"{100 * config.resolution_m:.0f} cm grid; events: peak within {r_cm} of the "
+        f"truth (near), mass within {r_cm} of the peak >= {config.concentrated_mass:.2f} "
+        f"(conc), truth in the {hdr} region (in), as first/held-from time [s]"
+    )
+    columns = (
+        f"{'log':32s} {'seed':>4s} {'peak err':>8s} {'m@peak':>6s} {'truth':>5s} "
+        f"{'vol L':>6s} {'near':>7s} {'conc':>7s} {'in':>7s}"
+    )
     lines = [title, columns]
     for r in results:
         f = r.final
@@ -423,24 +475,35 @@ def format_results(results: Sequence[TrialResult], config: IdealPosteriorConfig)
             f"{r.name:32s} {'-' if r.seed is None else str(r.seed):>4s} {f.peak_error_m:8.3f} "
             f"{f.mass_near_peak:6.2f} {'in' if f.truth_in_hdr else 'out':>5s} "
             f"{1e3 * f.hdr_volume_m3:6.2f} {ev(r, 'peak_near_s'):>7s} "
-            f"{ev(r, 'concentrated_s'):>7s} {ev(r, 'truth_in_hdr_s'):>7s}")
-    lines += ["", ("summary: median / mean at the end; per event the logs where it held at "
-                   "the end, and the median held-from time [s] among them")]
-    lines.append(f"{'scenario':10s} {'sensor':6s} {'n':>3s} {'peak err m':>13s} "
-                 f"{'m@peak':>11s} {'in':>5s} {'vol L':>13s} {'near':>9s} {'conc':>9s} "
-                 f"{'in':>9s}")
+            f"{ev(r, 'concentrated_s'):>7s} {ev(r, 'truth_in_hdr_s'):>7s}"
+        )
+    lines += [
+        "",
+        (
+            "summary: median / mean at the end; per event the logs where it held at "
+            "the end, and the median held-from time [s] among them"
+        ),
+    ]
+    lines.append(
+        f"{'scenario':10s} {'sensor':6s} {'n':>3s} {'peak err m':>13s} "
+        f"{'m@peak':>11s} {'in':>5s} {'vol L':>13s} {'near':>9s} {'conc':>9s} "
+        f"{'in':>9s}"
+    )
     for row in summarise(results):
+
         def mm(st: dict, spec: str, scale: float = 1.0) -> str:
             return f"{_f(st['median'], spec, scale)} / {_f(st['mean'], spec, scale)}"
 
         def held(st: dict) -> str:
             return f"{st['n']}, {_f(st['median'], '.0f')}"
+
         lines.append(
             f"{row['scenario']:10s} {row['sensor']:6s} {row['n']:3d} "
             f"{mm(row['peak_error_m'], '.3f'):>13s} {mm(row['mass_near_peak'], '.2f'):>11s} "
             f"{row['truth_in_hdr_fraction']:5.2f} {mm(row['hdr_volume_m3'], '.1f', 1e3):>13s} "
             f"{held(row['held_peak_near_s']):>9s} {held(row['held_concentrated_s']):>9s} "
-            f"{held(row['held_truth_in_hdr_s']):>9s}")
+            f"{held(row['held_truth_in_hdr_s']):>9s}"
+        )
     return "\n".join(lines)
 
 
@@ -448,5 +511,4 @@ def results_json(results: Sequence[TrialResult], config: IdealPosteriorConfig) -
     """{"config": ..., "logs": [...], "summary": [...]} for json.dump (SI units)."""
     cfg = dataclasses.asdict(config)
     cfg["strength_offsets_db"] = list(cfg["strength_offsets_db"])
-    return {"config": cfg, "logs": [r.to_dict() for r in results],
-            "summary": summarise(results)}
+    return {"config": cfg, "logs": [r.to_dict() for r in results], "summary": summarise(results)}

@@ -40,14 +40,22 @@ class LoopConfig:
     sensor_lag_steps: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("time_limit_s", "success_radius_m", "sensing_period_s", "score_dt_s", "stall_s"):
+        for name in (
+            "time_limit_s",
+            "success_radius_m",
+            "sensing_period_s",
+            "score_dt_s",
+            "stall_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"LoopConfig.{name} must be positive, got {v!r}")
         if self.score_dt_s > self.sensing_period_s:
             raise ConfigError("score_dt_s must not exceed sensing_period_s")
         if not (isinstance(self.sensor_lag_steps, int) and self.sensor_lag_steps >= 0):
-            raise ConfigError(f"sensor_lag_steps must be an integer >= 0, got {self.sensor_lag_steps!r}")
+            raise ConfigError(
+                f"sensor_lag_steps must be an integer >= 0, got {self.sensor_lag_steps!r}"
+            )
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,8 +106,13 @@ class Declaration:
         return float(math.sqrt(max(float(np.linalg.eigvalsh(0.5 * (c + c.T))[-1]), 0.0)))
 
 
-def score_declaration(t_s: float, position_m: np.ndarray, covariance_m2: np.ndarray | None,
-                      truth: Truth | None, success_radius_m: float) -> Declaration:
+def score_declaration(
+    t_s: float,
+    position_m: np.ndarray,
+    covariance_m2: np.ndarray | None,
+    truth: Truth | None,
+    success_radius_m: float,
+) -> Declaration:
     """Score a declaration against ground truth (see :class:`Declaration`)."""
     pos = np.asarray(position_m, dtype=float).reshape(3)
     cov = None if covariance_m2 is None else np.asarray(covariance_m2, dtype=float).reshape(3, 3)
@@ -110,8 +123,15 @@ def score_declaration(t_s: float, position_m: np.ndarray, covariance_m2: np.ndar
     d_src = np.linalg.norm(truth.all_sources() - pos, axis=1)
     j = int(np.argmin(d_src))
     index = j if d_src[j] <= success_radius_m else None
-    return Declaration(t_s, pos, cov, err, sensor_d, index,
-                       bool(err <= success_radius_m and sensor_d <= success_radius_m))
+    return Declaration(
+        t_s,
+        pos,
+        cov,
+        err,
+        sensor_d,
+        index,
+        bool(err <= success_radius_m and sensor_d <= success_radius_m),
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -160,7 +180,6 @@ class TrialOutcome:
     def first_pass_s(self) -> float | None:
         """The paper's metric (alias of time_to_localize_s)."""
         return self.time_to_localize_s
-
 
 
 class StepBuilder:
@@ -215,18 +234,30 @@ def nearest_sensor_reach_m(arm_model: ArmModel, q_start: np.ndarray, source_m: n
     return float(np.min(np.linalg.norm(arm_model.positions(best.q_rad)[1:] - source_m, axis=1)))
 
 
-def oracle_time_s(arm_model: ArmModel, q_start: np.ndarray, source_m: np.ndarray, *,
-                  limits: MotionLimits, success_radius_m: float, dt_s: float = 0.01,
-                  time_limit_s: float = 600.0) -> float | None:
+def oracle_time_s(
+    arm_model: ArmModel,
+    q_start: np.ndarray,
+    source_m: np.ndarray,
+    *,
+    limits: MotionLimits,
+    success_radius_m: float,
+    dt_s: float = 0.01,
+    time_limit_s: float = 600.0,
+) -> float | None:
     """Time a controller that knows the source needs: IK for the sensor midpoint at the
     source, then one limit-respecting joint move, scored like a trial (first time a sensor is
     within success_radius_m). None when the IK target cannot be brought within the radius."""
     best = _best_ik(arm_model, q_start, source_m)
-    traj = JointTrajectory(limits, np.asarray(q_start, float), arm_model.lower_rad, arm_model.upper_rad)
+    traj = JointTrajectory(
+        limits, np.asarray(q_start, float), arm_model.lower_rad, arm_model.upper_rad
+    )
     traj.set_target(best.q_rad)
     t = 0.0
     while t <= time_limit_s:
-        if np.min(np.linalg.norm(arm_model.positions(traj.q)[1:] - source_m, axis=1)) <= success_radius_m:
+        if (
+            np.min(np.linalg.norm(arm_model.positions(traj.q)[1:] - source_m, axis=1))
+            <= success_radius_m
+        ):
             return t
         if traj.at_target:
             return None
@@ -235,12 +266,21 @@ def oracle_time_s(arm_model: ArmModel, q_start: np.ndarray, source_m: np.ndarray
     return None
 
 
-def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
-              observe: Callable[[list[SensorSample]], list[Observation]],
-              policy: Policy, estimator: Estimator | None, config: LoopConfig,
-              rng: np.random.Generator, truth: Truth | None = None,
-              on_step: Callable[[StepRecord], None] | None = None,
-              progress: Callable[[float], None] | None = None) -> TrialOutcome:
+def run_trial(
+    *,
+    arm: Arm,
+    nose: Nose,
+    clock: Clock,
+    arm_model: ArmModel,
+    observe: Callable[[list[SensorSample]], list[Observation]],
+    policy: Policy,
+    estimator: Estimator | None,
+    config: LoopConfig,
+    rng: np.random.Generator,
+    truth: Truth | None = None,
+    on_step: Callable[[StepRecord], None] | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> TrialOutcome:
     """Run one trial. ``observe`` is the frontend (raw samples -> observations).
 
     Ends when the policy declares (``Command.done``: the arm is stopped where it is and the
@@ -297,13 +337,17 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
             if cmd.done:
                 # the search ends here: hold the arm where it is and score the declaration
                 declared_t = t
-                where = (positions[1:].mean(axis=0) if cmd.declared_position_m is None
-                         else np.asarray(cmd.declared_position_m, dtype=float))
+                where = (
+                    positions[1:].mean(axis=0)
+                    if cmd.declared_position_m is None
+                    else np.asarray(cmd.declared_position_m, dtype=float)
+                )
                 if where.shape != (3,) or not np.all(np.isfinite(where)):
                     reason = f"policy {policy.name} declared a bad position {where!r}"
                     break
-                declaration = score_declaration(t, where, cmd.declared_covariance_m2, truth,
-                                                config.success_radius_m)
+                declaration = score_declaration(
+                    t, where, cmd.declared_covariance_m2, truth, config.success_radius_m
+                )
                 arm.command(js.q_rad)
                 if on_step is not None:
                     on_step(StepRecord(k, t, js, tuple(samples), obs, bank, cmd, js.q_rad, True))
@@ -323,8 +367,11 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
                 on_step(StepRecord(k, t, js, tuple(samples), obs, bank, cmd, q_target, ik.reached))
             # still = the target and the fingertip both moved less than 5 mm (encoder drift and
             # quantisation move the joint readings a little even when the arm is at rest)
-            moving = last_target is None or np.linalg.norm(target - last_target) > 5e-3 or \
-                np.linalg.norm(positions[0] - last_ee) > 5e-3
+            moving = (
+                last_target is None
+                or np.linalg.norm(target - last_target) > 5e-3
+                or np.linalg.norm(positions[0] - last_ee) > 5e-3
+            )
             if moving:
                 still_since = t
             last_target, last_ee = target, positions[0]
@@ -340,8 +387,11 @@ def run_trial(*, arm: Arm, nose: Nose, clock: Clock, arm_model: ArmModel,
                     here = sensors.mean(axis=0)
                     path_m += float(np.linalg.norm(here - last_nose))
                     last_nose = here
-                    if success_t is None and \
-                            np.min(np.linalg.norm(sensors - truth.source_m, axis=1)) <= config.success_radius_m:
+                    if (
+                        success_t is None
+                        and np.min(np.linalg.norm(sensors - truth.source_m, axis=1))
+                        <= config.success_radius_m
+                    ):
                         success_t = tt
             if progress is not None:
                 progress(clock.now())

@@ -31,12 +31,27 @@ def nees_trial(args: tuple[str, str, str, int, int]) -> dict:
         if lm is None:
             return
         e = lm.position_m - world["w"].truth.target_m
-        samples.append({"t_s": r.t_s, "nees": float(e @ np.linalg.solve(lm.covariance_m2, e)),
-                        "error_m": float(np.linalg.norm(e)), "sigma_m": float(lm.sigma_m)})
+        samples.append(
+            {
+                "t_s": r.t_s,
+                "nees": float(e @ np.linalg.solve(lm.covariance_m2, e)),
+                "error_m": float(np.linalg.norm(e)),
+                "sigma_m": float(lm.sigma_m),
+            }
+        )
 
-    run_sim_trial(TrialSpec(algo=estimator, sensor=sensor, seed=seed, scenario=scenario, success_radius_m=1e-3,
-                            sensor_lag_steps=lag),
-                  on_step=on_step, on_world=on_world)
+    run_sim_trial(
+        TrialSpec(
+            algo=estimator,
+            sensor=sensor,
+            seed=seed,
+            scenario=scenario,
+            success_radius_m=1e-3,
+            sensor_lag_steps=lag,
+        ),
+        on_step=on_step,
+        on_world=on_world,
+    )
     return {"seed": seed, "samples": samples}
 
 
@@ -49,15 +64,24 @@ def summarise(rows: list[dict], dim: int = 3) -> dict:
         nees = np.array([s["nees"] for s in final])
         m = len(nees)
         out["final"] = {
-            "nees_mean": float(nees.mean()), "nees_median": float(np.median(nees)),
-            "nees_mean_band_95": [float(chi2.ppf(0.025, dim * m) / m), float(chi2.ppf(0.975, dim * m) / m)],
-            "consistent": bool(chi2.ppf(0.025, dim * m) / m <= nees.mean() <= chi2.ppf(0.975, dim * m) / m),
+            "nees_mean": float(nees.mean()),
+            "nees_median": float(np.median(nees)),
+            "nees_mean_band_95": [
+                float(chi2.ppf(0.025, dim * m) / m),
+                float(chi2.ppf(0.975, dim * m) / m),
+            ],
+            "consistent": bool(
+                chi2.ppf(0.025, dim * m) / m <= nees.mean() <= chi2.ppf(0.975, dim * m) / m
+            ),
             "share_below_7_81": float(np.mean(nees < chi2.ppf(0.95, dim))),
             "error_median_m": float(np.median([s["error_m"] for s in final])),
             "sigma_median_m": float(np.median([s["sigma_m"] for s in final])),
         }
         nees_all = np.array([s["nees"] for s in every])
-        out["all_steps"] = {"samples": len(nees_all), "nees_mean": float(nees_all.mean()),
-                            "nees_median": float(np.median(nees_all)),
-                            "share_below_7_81": float(np.mean(nees_all < chi2.ppf(0.95, dim)))}
+        out["all_steps"] = {
+            "samples": len(nees_all),
+            "nees_mean": float(nees_all.mean()),
+            "nees_median": float(np.median(nees_all)),
+            "share_below_7_81": float(np.mean(nees_all < chi2.ppf(0.95, dim))),
+        }
     return out

@@ -48,9 +48,15 @@ from oio_slam.types import Landmark, LandmarkBank
 
 logger = logging.getLogger(__name__)
 
-_DIRECTIONS = np.array([v / np.linalg.norm(v) for v in
-                        (np.array([x, y, z], float) for x in (-1, 0, 1) for y in (-1, 0, 1)
-                         for z in (-1, 0, 1)) if np.any(v)])
+_DIRECTIONS = np.array(
+    [
+        v / np.linalg.norm(v)
+        for v in (
+            np.array([x, y, z], float) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
+        )
+        if np.any(v)
+    ]
+)
 
 
 def chi2_quantile_3(p: float) -> float:
@@ -104,9 +110,16 @@ class ActiveConfig:
     belief: GridBeliefConfig = field(default_factory=GridBeliefConfig)
 
     def __post_init__(self) -> None:
-        for name in ("success_radius_m", "found_radius_m", "at_estimate_m", "step_m",
-                     "nose_speed_mps", "sensing_period_s", "correlation_length_m",
-                     "correlation_time_s"):
+        for name in (
+            "success_radius_m",
+            "found_radius_m",
+            "at_estimate_m",
+            "step_m",
+            "nose_speed_mps",
+            "sensing_period_s",
+            "correlation_length_m",
+            "correlation_time_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"ActiveConfig.{name} must be positive, got {v!r}")
@@ -115,10 +128,12 @@ class ActiveConfig:
         if not (0.0 <= self.min_belief_ratio < 1.0):
             raise ConfigError("ActiveConfig.min_belief_ratio must be in [0, 1)")
         if not (isinstance(self.lag_steps, int) and self.lag_steps >= 0):
-            raise ConfigError(f"ActiveConfig.lag_steps must be an integer >= 0, "
-                              f"got {self.lag_steps!r}")
-        if not self.lookahead_actions or any(not isinstance(m, int) or m < 1
-                                             for m in self.lookahead_actions):
+            raise ConfigError(
+                f"ActiveConfig.lag_steps must be an integer >= 0, got {self.lag_steps!r}"
+            )
+        if not self.lookahead_actions or any(
+            not isinstance(m, int) or m < 1 for m in self.lookahead_actions
+        ):
             raise ConfigError("ActiveConfig.lookahead_actions must be integers >= 1")
 
     def for_model(self, model) -> ActiveConfig:
@@ -133,16 +148,25 @@ class ActiveConfig:
 class ActiveSeeker:
     """Policy: information-seeking motion on a grid belief, declaration by the landmark bank."""
 
-    def __init__(self, name: str, model: RangeModel, workspace: Workspace | None = None,
-                 config: ActiveConfig | None = None, belief: GridBelief | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        model: RangeModel,
+        workspace: Workspace | None = None,
+        config: ActiveConfig | None = None,
+        belief: GridBelief | None = None,
+    ) -> None:
         """belief: the prior grid (its cells and likelihood are reused on every reset); None
         builds one over the workspace from config.belief."""
         self.name = name
         self.model = model
         self.workspace = workspace or Workspace()
         self.config = config or ActiveConfig()
-        self.belief = belief if belief is not None else \
-            GridBelief.for_workspace(self.workspace, model, self.config.belief)
+        self.belief = (
+            belief
+            if belief is not None
+            else GridBelief.for_workspace(self.workspace, model, self.config.belief)
+        )
         self._template = self.belief
         self._phase = "localise"
         self._rng = np.random.default_rng(0)
@@ -176,8 +200,14 @@ class ActiveSeeker:
                 p.append(lagged[o.sensor_id])
             else:
                 self.n_dropped += 1
-                logger.warning("step %d: observation of sensor %d (rssi %r) dropped from the "
-                               "belief (%d so far)", inp.k, o.sensor_id, o.rssi, self.n_dropped)
+                logger.warning(
+                    "step %d: observation of sensor %d (rssi %r) dropped from the "
+                    "belief (%d so far)",
+                    inp.k,
+                    o.sensor_id,
+                    o.rssi,
+                    self.n_dropped,
+                )
         if z:
             self.belief.update(np.array(z), np.array(p))
             self._readings.append((inp.t_s, np.mean(p, axis=0)))
@@ -215,8 +245,8 @@ class ActiveSeeker:
         of the nose: its entropy less that of a flat belief over the cells of one such ball
         (>= 0)."""
         b = self.belief
-        vol = b.config.resolution_m ** 3
-        n_ball = max(4.0 / 3.0 * math.pi * self.config.found_radius_m ** 3 / vol, 1.0)
+        vol = b.config.resolution_m**3
+        n_ball = max(4.0 / 3.0 * math.pi * self.config.found_radius_m**3 / vol, 1.0)
         return max(b.entropy() - math.log(n_ball), 0.0)
 
     def landmark_information(self, points: np.ndarray, lm: Landmark) -> np.ndarray:
@@ -255,8 +285,10 @@ class ActiveSeeker:
         """(P,) time to bring the nose to each point and take a reading [s] (>= one period)."""
         c = self.config
         d = np.linalg.norm(points - nose, axis=1)
-        return np.maximum(c.sensing_period_s, np.ceil(d / (c.nose_speed_mps * c.sensing_period_s))
-                          * c.sensing_period_s)
+        return np.maximum(
+            c.sensing_period_s,
+            np.ceil(d / (c.nose_speed_mps * c.sensing_period_s)) * c.sensing_period_s,
+        )
 
     def act(self, inp: PolicyInput) -> Command:
         c = self.config
@@ -266,17 +298,27 @@ class ActiveSeeker:
         if lm is not None and self.declarable(lm):
             if float(np.linalg.norm(nose - lm.position_m)) <= c.at_estimate_m:
                 self._phase = "declare"
-                return Command(self.workspace.clip(lm.position_m), done=True, frame="nose",
-                               note=f"declare landmark {lm.j} sigma {lm.sigma_m:.3f} m",
-                               declared_position_m=np.asarray(lm.position_m, float).copy(),
-                               declared_covariance_m2=np.asarray(lm.covariance_m2, float).copy(),
-                               phase="declare", expected_gain=0.0)
+                return Command(
+                    self.workspace.clip(lm.position_m),
+                    done=True,
+                    frame="nose",
+                    note=f"declare landmark {lm.j} sigma {lm.sigma_m:.3f} m",
+                    declared_position_m=np.asarray(lm.position_m, float).copy(),
+                    declared_covariance_m2=np.asarray(lm.covariance_m2, float).copy(),
+                    phase="declare",
+                    expected_gain=0.0,
+                )
             self._phase = "approach"
             goal = self.workspace.clip(lm.position_m)
             gain = float(self.belief.expected_information(goal[None, :], self._rng)[0])
             t = float(self.travel_time_s(nose, goal[None, :])[0])
-            return Command(goal, frame="nose", note=f"approach landmark {lm.j}",
-                           phase="approach", expected_gain=gain / t)
+            return Command(
+                goal,
+                frame="nose",
+                note=f"approach landmark {lm.j}",
+                phase="approach",
+                expected_gain=gain / t,
+            )
         extra = [self.belief.peak()]
         if lm is not None:
             extra.append(lm.position_m)
@@ -292,5 +334,10 @@ class ActiveSeeker:
         i = int(np.argmax(score))
         self.last_candidates, self.last_scores = pts, score
         self._phase = "dwell" if i == 0 else "localise"
-        return Command(pts[i], frame="nose", phase=self._phase, expected_gain=float(score[i]),
-                       note=f"{self._phase}: {score[i]:.4f} nats/s")
+        return Command(
+            pts[i],
+            frame="nose",
+            phase=self._phase,
+            expected_gain=float(score[i]),
+            note=f"{self._phase}: {score[i]:.4f} nats/s",
+        )

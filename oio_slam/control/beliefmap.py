@@ -84,8 +84,6 @@ class Sphere:
     upper_m: float
 
 
-
-
 def sphere_from_observations(
     observations: tuple[Observation, ...],
     world_t_sensors: np.ndarray,
@@ -225,11 +223,16 @@ class BeliefMapPolicy:
         self.config = config or BeliefMapConfig()
         self.workspace = workspace or Workspace()
         c = self.config
-        self._search = SweepSearch(self.workspace, step_m=c.step_m,
-                                   max_azimuth_step_rad=c.max_azimuth_step_rad, rings=c.rings)
+        self._search = SweepSearch(
+            self.workspace,
+            step_m=c.step_m,
+            max_azimuth_step_rad=c.max_azimuth_step_rad,
+            rings=c.rings,
+        )
         # "RSSI falls" = the filtered, per-sensor-baselined RSSI falls (the sensors alternate).
-        self._filter = SensorFilters(window=c.window, n_baseline=2, detect_margin_db=0.0,
-                                     detect_sigmas=0.0)
+        self._filter = SensorFilters(
+            window=c.window, n_baseline=2, detect_margin_db=0.0, detect_sigmas=0.0
+        )
         self.reset(np.array([0.25, 0.0, 0.2]), np.random.default_rng(0))
 
     def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
@@ -266,9 +269,14 @@ class BeliefMapPolicy:
 
     def _declare(self, inp: PolicyInput) -> Command:
         p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
-        return Command(self.workspace.clip(p), done=True, declared_position_m=self.declared,
-                       declared_covariance_m2=self._declared_cov, phase="declare",
-                       note=f"declare: {len(self.recent_fixes)} fixes agree, the nose is there")
+        return Command(
+            self.workspace.clip(p),
+            done=True,
+            declared_position_m=self.declared,
+            declared_covariance_m2=self._declared_cov,
+            phase="declare",
+            note=f"declare: {len(self.recent_fixes)} fixes agree, the nose is there",
+        )
 
     def _plausible(self, p: np.ndarray) -> bool:
         return float(np.linalg.norm(self.workspace.clip(p) - p)) <= self.config.outside_margin_m
@@ -317,7 +325,10 @@ class BeliefMapPolicy:
             return self._declare(inp)
         p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
         sphere, dropped = sphere_from_observations(
-            inp.observations, inp.world_t_sensors, p, max_range_m=c.max_range_m,
+            inp.observations,
+            inp.world_t_sensors,
+            p,
+            max_range_m=c.max_range_m,
             min_sigma_m=c.min_sigma_m,
         )
         if dropped:
@@ -350,21 +361,26 @@ class BeliefMapPolicy:
             self.recent_fixes.clear()
             self.n_forgotten += 1
             self._search.reset(nose_position(inp), self._rng)
-            target = ee_target_for_nose(inp, self._search.next_target(nose_position(inp)),
-                                        self.workspace)
+            target = ee_target_for_nose(
+                inp, self._search.next_target(nose_position(inp)), self.workspace
+            )
             return Command(target, note="arrived, nothing found: forget the spheres, search")
         if not self.spheres:
             self.mode = "search"
-            target = ee_target_for_nose(inp, self._search.next_target(nose_position(inp)),
-                                        self.workspace)
+            target = ee_target_for_nose(
+                inp, self._search.next_target(nose_position(inp)), self.workspace
+            )
             return Command(target, note="search: no sphere")
         fix = _NONE
         if sphere is not None and len(self.spheres) >= 3:
             sp = list(self.spheres)
             fix = trilaterate(
-                np.array([q.centre_m for q in sp]), np.array([q.radius_m for q in sp]),
-                np.array([q.sigma_m for q in sp]), collinear_tol=c.collinear_tol,
-                coplanar_tol=c.coplanar_tol, max_rms=c.max_rms,
+                np.array([q.centre_m for q in sp]),
+                np.array([q.radius_m for q in sp]),
+                np.array([q.sigma_m for q in sp]),
+                collinear_tol=c.collinear_tol,
+                coplanar_tol=c.coplanar_tol,
+                max_rms=c.max_rms,
             )
             fix = self._plausible_only(fix)
         if fix.kind != "none":
@@ -379,16 +395,21 @@ class BeliefMapPolicy:
         if self.fix.kind == "none" and len(self.spheres) >= 3:
             # Enough spheres but no plausible fix: keep sweeping (its arc adds geometry).
             self.mode = "search"
-            target = ee_target_for_nose(inp, self._search.next_target(nose_position(inp)),
-                                        self.workspace)
+            target = ee_target_for_nose(
+                inp, self._search.next_target(nose_position(inp)), self.workspace
+            )
             return Command(target, note=f"search: {len(self.spheres)} spheres, no fix")
         if self.fix.kind == "none":
             self.mode = "probe"
             d = _PROBE[self._probe % len(_PROBE)]
             self._probe += 1
-            target = cylindrical_step(p, d, step_m=c.step_m,
-                                      max_azimuth_step_rad=c.max_azimuth_step_rad,
-                                      workspace=self.workspace)
+            target = cylindrical_step(
+                p,
+                d,
+                step_m=c.step_m,
+                max_azimuth_step_rad=c.max_azimuth_step_rad,
+                workspace=self.workspace,
+            )
             return Command(target, note=f"probe: {len(self.spheres)} spheres")
         self.mode = self.fix.kind
         if self.goal is None:

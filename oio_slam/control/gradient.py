@@ -134,8 +134,9 @@ def nose_position(inp: PolicyInput) -> np.ndarray:
     return np.asarray(inp.world_t_ee, dtype=np.float64).reshape(3)
 
 
-def ee_target_for_nose(inp: PolicyInput, nose_target_m: np.ndarray,
-                       workspace: Workspace) -> np.ndarray:
+def ee_target_for_nose(
+    inp: PolicyInput, nose_target_m: np.ndarray, workspace: Workspace
+) -> np.ndarray:
     """Fingertip target that moves the nose to nose_target_m (3,) at the current offset."""
     ee = np.asarray(inp.world_t_ee, dtype=np.float64).reshape(3)
     return workspace.clip(ee + (np.asarray(nose_target_m, dtype=np.float64) - nose_position(inp)))
@@ -155,8 +156,14 @@ class FilterState:
 class SignalFilter:
     """The paper's moving average + bout detector, online, with a first-samples baseline."""
 
-    def __init__(self, *, window: int = 5, n_baseline: int = 5, detect_margin_db: float = 0.5,
-                 detect_sigmas: float = 3.0):
+    def __init__(
+        self,
+        *,
+        window: int = 5,
+        n_baseline: int = 5,
+        detect_margin_db: float = 0.5,
+        detect_sigmas: float = 3.0,
+    ):
         if not (math.isfinite(detect_sigmas) and detect_sigmas >= 0):
             raise ConfigError("detect_sigmas must be finite and >= 0")
         self._sigmas = detect_sigmas
@@ -206,9 +213,7 @@ class SignalFilter:
         y_ma = float(np.mean(self._raw))
         delta = 0.0 if self._prev_ma is None else y_ma - self._prev_ma
         detected = bool(y_ma > self.threshold)
-        bout = (
-            self._prev_delta is not None and delta > self._prev_delta and detected
-        )
+        bout = self._prev_delta is not None and delta > self._prev_delta and detected
         # Keep direction only on a rising average. The paper's bout rule alone (d_k > d_{k-1})
         # also fires while a signal decays ever more slowly (a MOX sensor's recovery), which
         # would keep the arm going the wrong way; the bout flag is still reported.
@@ -231,14 +236,23 @@ class SensorFilters:
     that. Before calibration the state detects nothing.
     """
 
-    def __init__(self, *, window: int = 5, n_baseline: int = 5, detect_margin_db: float = 0.5,
-                 detect_sigmas: float = 3.0):
+    def __init__(
+        self,
+        *,
+        window: int = 5,
+        n_baseline: int = 5,
+        detect_margin_db: float = 0.5,
+        detect_sigmas: float = 3.0,
+    ):
         if n_baseline < 1:
             raise ConfigError("n_baseline must be >= 1")
         self._n_baseline = n_baseline
-        self._combined = SignalFilter(window=window, n_baseline=0,
-                                      detect_margin_db=detect_margin_db,
-                                      detect_sigmas=detect_sigmas)
+        self._combined = SignalFilter(
+            window=window,
+            n_baseline=0,
+            detect_margin_db=detect_margin_db,
+            detect_sigmas=detect_sigmas,
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -274,15 +288,23 @@ class SensorFilters:
             for sid, y in values.items():
                 self._early.setdefault(sid, []).append(y)
             if self._n_actions < self._n_baseline:
-                return FilterState(y_ma=float(np.mean(list(values.values()))), delta=0.0,
-                                   bout=False, rising=False, detected=False), dropped
+                return FilterState(
+                    y_ma=float(np.mean(list(values.values()))),
+                    delta=0.0,
+                    bout=False,
+                    rising=False,
+                    detected=False,
+                ), dropped
             self._baselines = {sid: float(np.mean(v)) for sid, v in self._early.items()}
             self._fallback = float(np.mean([v for vs in self._early.values() for v in vs]))
             resid = [v - self._baselines[sid] for sid, vs in self._early.items() for v in vs]
             self._combined.baseline = 0.0
             self._combined.noise_sigma = float(np.std(resid))
-        y = float(np.mean([v - self._baselines.setdefault(sid, self._fallback)
-                           for sid, v in values.items()]))
+        y = float(
+            np.mean(
+                [v - self._baselines.setdefault(sid, self._fallback) for sid, v in values.items()]
+            )
+        )
         return self._combined.update(y), dropped
 
 
@@ -360,8 +382,9 @@ class SweepSearch:
         r_goal, z_goal = self._rings[self._ring]
         r_new = r + float(np.clip(r_goal - r, -self._step, self._step))
         z_new = z + float(np.clip(z_goal - z, -self._step, self._step))
-        az_new = float(np.clip(az + self._dir * daz, self._ws.azimuth_min_rad,
-                               self._ws.azimuth_max_rad))
+        az_new = float(
+            np.clip(az + self._dir * daz, self._ws.azimuth_min_rad, self._ws.azimuth_max_rad)
+        )
         return np.array([r_new * math.cos(az_new), r_new * math.sin(az_new), z_new])
 
 
@@ -440,7 +463,9 @@ class GradientPolicy:
         self.workspace = workspace or Workspace()
         c = self.config
         self._filter = SensorFilters(
-            window=c.window, n_baseline=c.n_baseline, detect_margin_db=c.detect_margin_db,
+            window=c.window,
+            n_baseline=c.n_baseline,
+            detect_margin_db=c.detect_margin_db,
             detect_sigmas=c.detect_sigmas,
         )
         self._search = SweepSearch(
@@ -496,8 +521,10 @@ class GradientPolicy:
         if self.mode != "ascend":
             self._held = 0
             return False
-        if improved and (self._anchor is None or float(
-                np.linalg.norm(self._best_nose - self._anchor)) > c.declare_radius_m):
+        if improved and (
+            self._anchor is None
+            or float(np.linalg.norm(self._best_nose - self._anchor)) > c.declare_radius_m
+        ):
             self._anchor = self._best_nose.copy()
             self._held = 0
             self._held_dirs = set()
@@ -515,17 +542,28 @@ class GradientPolicy:
         far = float(np.linalg.norm(nose_position(inp) - self._best_nose)) > c.settle_m
         if far and self._settle < c.settle_max_steps:
             self._settle += 1
-            return Command(ee_target_for_nose(inp, self._best_nose, self.workspace),
-                           note="settle on the local maximum", phase="settle")
+            return Command(
+                ee_target_for_nose(inp, self._best_nose, self.workspace),
+                note="settle on the local maximum",
+                phase="settle",
+            )
         self.declared = self._best_nose.copy()
         p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
-        return Command(self.workspace.clip(p), done=True, declared_position_m=self.declared,
-                       note=f"declare: local maximum held {self._held} actions", phase="declare")
+        return Command(
+            self.workspace.clip(p),
+            done=True,
+            declared_position_m=self.declared,
+            note=f"declare: local maximum held {self._held} actions",
+            phase="declare",
+        )
 
     def _step(self, p: np.ndarray, d: int) -> np.ndarray:
         c = self.config
         return cylindrical_step(
-            p, d, step_m=c.step_m, max_azimuth_step_rad=c.max_azimuth_step_rad,
+            p,
+            d,
+            step_m=c.step_m,
+            max_azimuth_step_rad=c.max_azimuth_step_rad,
             workspace=self.workspace,
         )
 
@@ -561,8 +599,13 @@ class GradientPolicy:
     def act(self, inp: PolicyInput) -> Command:
         p = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
         if self.declared is not None:  # asked again after a declaration: hold, and repeat it
-            return Command(self.workspace.clip(p), done=True, declared_position_m=self.declared,
-                           note="declared", phase="declare")
+            return Command(
+                self.workspace.clip(p),
+                done=True,
+                declared_position_m=self.declared,
+                note="declared",
+                phase="declare",
+            )
         if self._settle >= 0:
             return self._settle_on_best(inp)
         st, dropped = self._filter.update(inp.observations)

@@ -110,8 +110,10 @@ class EncounterModel:
         rel = p[:, None, :] - s[None, :, :]
         d = np.maximum(np.sqrt(np.einsum("nmk,nmk->nm", rel, rel)), self.near_m)
         adv = rel @ np.asarray(self.wind_mps) / (2.0 * self.diffusivity_m2_s)
-        return (self.strength_m_hz / d * np.exp(adv - d / self.correlation_length_m)
-                + self.background_hz)
+        return (
+            self.strength_m_hz / d * np.exp(adv - d / self.correlation_length_m)
+            + self.background_hz
+        )
 
     def hit_probability(self, points_m: np.ndarray, sources_m: np.ndarray) -> np.ndarray:
         """(N, M) P(hit in one action of dt_s) = 1 - exp(-rate dt)."""
@@ -126,13 +128,15 @@ class EncounterModel:
             raise ConfigError(f"{source} is not valid TOML: {e}") from e
         table = data.get("encounter")
         if not isinstance(table, dict):
-            raise ConfigError(f"{source} has no [encounter] table; write one with "
-                              "scripts/calibrate_encounter.py")
+            raise ConfigError(
+                f"{source} has no [encounter] table; write one with scripts/calibrate_encounter.py"
+            )
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(table) - names)
         if unknown:
-            raise ConfigError(f"{source}: unknown [encounter] keys {unknown}; "
-                              f"valid: {sorted(names)}")
+            raise ConfigError(
+                f"{source}: unknown [encounter] keys {unknown}; valid: {sorted(names)}"
+            )
         kw = dict(table)
         if "wind_mps" in kw:
             kw["wind_mps"] = tuple(float(x) for x in kw["wind_mps"])
@@ -141,14 +145,16 @@ class EncounterModel:
     def to_toml(self) -> str:
         """The ``[encounter]`` table, readable by :meth:`from_toml`."""
         w = ", ".join(f"{x:.6g}" for x in self.wind_mps)
-        return ("[encounter]\n"
-                f"strength_m_hz = {self.strength_m_hz:.6g}\n"
-                f"diffusivity_m2_s = {self.diffusivity_m2_s:.6g}\n"
-                f"lifetime_s = {self.lifetime_s:.6g}\n"
-                f"wind_mps = [{w}]\n"
-                f"near_m = {self.near_m:.6g}\n"
-                f"background_hz = {self.background_hz:.6g}\n"
-                f"dt_s = {self.dt_s:.6g}\n")
+        return (
+            "[encounter]\n"
+            f"strength_m_hz = {self.strength_m_hz:.6g}\n"
+            f"diffusivity_m2_s = {self.diffusivity_m2_s:.6g}\n"
+            f"lifetime_s = {self.lifetime_s:.6g}\n"
+            f"wind_mps = [{w}]\n"
+            f"near_m = {self.near_m:.6g}\n"
+            f"background_hz = {self.background_hz:.6g}\n"
+            f"dt_s = {self.dt_s:.6g}\n"
+        )
 
 
 def load_encounter_model(sensor: str) -> EncounterModel:
@@ -157,8 +163,10 @@ def load_encounter_model(sensor: str) -> EncounterModel:
 
     ref = resources.files("oio_slam") / "data" / "calibration" / f"encounter_{sensor}.toml"
     if not ref.is_file():
-        raise ConfigError(f"no encounter calibration for sensor {sensor!r}; run "
-                          f"scripts/calibrate_encounter.py --sensor {sensor}")
+        raise ConfigError(
+            f"no encounter calibration for sensor {sensor!r}; run "
+            f"scripts/calibrate_encounter.py --sensor {sensor}"
+        )
     return EncounterModel.from_toml(ref.read_text(encoding="utf-8"), source=str(ref))
 
 
@@ -211,8 +219,9 @@ def _entropies(post: np.ndarray, like: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return z, h
 
 
-def expected_entropy_drop(posterior: np.ndarray, p_hit: np.ndarray,
-                          found_mass: np.ndarray) -> np.ndarray:
+def expected_entropy_drop(
+    posterior: np.ndarray, p_hit: np.ndarray, found_mass: np.ndarray
+) -> np.ndarray:
     """(C,) expected entropy drop [nats] of moving to each of C candidates (module docstring).
 
     posterior: (M,); p_hit: (C, M) P(hit at candidate c | source in cell m); found_mass: (C,)
@@ -226,8 +235,9 @@ def expected_entropy_drop(posterior: np.ndarray, p_hit: np.ndarray,
     return f * s + (1.0 - f) * (s - expected_after)
 
 
-def workspace_cells(workspace: Workspace, cell_m: float, *, margin_m: float = 0.08,
-                    z_floor_m: float = 0.0) -> np.ndarray:
+def workspace_cells(
+    workspace: Workspace, cell_m: float, *, margin_m: float = 0.08, z_floor_m: float = 0.0
+) -> np.ndarray:
     """(M, 3) cell centres [m] on a cubic lattice of cell_m over the sensors' reach: the
     workspace shell widened by margin_m radially, in azimuth (margin_m at r_max) and upward,
     down to z_floor_m (the table)."""
@@ -288,14 +298,23 @@ class InfotaxisPolicy:
 
     name = "infotaxis"
 
-    def __init__(self, model: EncounterModel | None = None, config: InfotaxisConfig | None = None,
-                 workspace: Workspace | None = None, *, cells_m: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        model: EncounterModel | None = None,
+        config: InfotaxisConfig | None = None,
+        workspace: Workspace | None = None,
+        *,
+        cells_m: np.ndarray | None = None,
+    ) -> None:
         self.model = model or EncounterModel()
         self.config = config or InfotaxisConfig()
         self.workspace = workspace or Workspace()
         c = self.config
-        self.cells_m = (workspace_cells(self.workspace, c.cell_m, margin_m=c.margin_m)
-                        if cells_m is None else np.asarray(cells_m, dtype=float).reshape(-1, 3))
+        self.cells_m = (
+            workspace_cells(self.workspace, c.cell_m, margin_m=c.margin_m)
+            if cells_m is None
+            else np.asarray(cells_m, dtype=float).reshape(-1, 3)
+        )
         if self.cells_m.shape[0] < 2:
             raise ConfigError("infotaxis needs at least two posterior cells")
         self.reset(np.array([0.25, 0.0, 0.2]), np.random.default_rng(0))
@@ -357,15 +376,30 @@ class InfotaxisPolicy:
             self.declared = (mean, cov)
             return self._declare(inp)
         ee = np.asarray(inp.world_t_ee, dtype=float).reshape(3)
-        ee_targets = np.array([ee_target_for_nose(inp, nose + f * c.step_m * m, self.workspace)
-                               for f in c.step_factors for m in _MOVES])
+        ee_targets = np.array(
+            [
+                ee_target_for_nose(inp, nose + f * c.step_m * m, self.workspace)
+                for f in c.step_factors
+                for m in _MOVES
+            ]
+        )
         noses = ee_targets + (nose - ee)  # where the nose ends up after the clipped move
         i, drops = self.choose(noses)
-        return Command(ee_targets[i], note=f"infotaxis: move {i}, mass near {mass:.2f}",
-                       phase="search", expected_gain=float(drops[i]))
+        return Command(
+            ee_targets[i],
+            note=f"infotaxis: move {i}, mass near {mass:.2f}",
+            phase="search",
+            expected_gain=float(drops[i]),
+        )
 
     def _declare(self, inp: PolicyInput) -> Command:
         mean, cov = self.declared
         ee = self.workspace.clip(np.asarray(inp.world_t_ee, dtype=float).reshape(3))
-        return Command(ee, done=True, declared_position_m=mean, declared_covariance_m2=cov,
-                       phase="declare", note="infotaxis: posterior mass at the nose")
+        return Command(
+            ee,
+            done=True,
+            declared_position_m=mean,
+            declared_covariance_m2=cov,
+            phase="declare",
+            note="infotaxis: posterior mass at the nose",
+        )

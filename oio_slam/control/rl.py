@@ -147,12 +147,19 @@ class PositionGrid:
         n = np.floor((hi - lo) / cell_m).astype(int) + 1
         # Centre the lattice in the bounding box.
         origin = lo + 0.5 * ((hi - lo) - (n - 1) * cell_m)
-        gx, gy, gz = np.meshgrid(*(origin[i] + cell_m * np.arange(n[i]) for i in range(3)),
-                                 indexing="ij")
+        gx, gy, gz = np.meshgrid(
+            *(origin[i] + cell_m * np.arange(n[i]) for i in range(3)), indexing="ij"
+        )
         r = np.hypot(gx, gy)
         a = np.arctan2(gy, gx)
-        valid = ((r >= w.r_min_m) & (r <= w.r_max_m) & (a >= w.azimuth_min_rad)
-                 & (a <= w.azimuth_max_rad) & (gz >= w.z_min_m) & (gz <= w.z_max_m))
+        valid = (
+            (r >= w.r_min_m)
+            & (r <= w.r_max_m)
+            & (a >= w.azimuth_min_rad)
+            & (a <= w.azimuth_max_rad)
+            & (gz >= w.z_min_m)
+            & (gz <= w.z_max_m)
+        )
         return cls(origin_m=origin, cell_m=cell_m, valid=valid)
 
     @property
@@ -289,8 +296,12 @@ class GridPlumeEnv:
         self.start_states = starts
 
     @classmethod
-    def from_plumes(cls, plumes, grid: PositionGrid, config: EnvConfig | None = None,
-                    ) -> tuple[GridPlumeEnv, float]:
+    def from_plumes(
+        cls,
+        plumes,
+        grid: PositionGrid,
+        config: EnvConfig | None = None,
+    ) -> tuple[GridPlumeEnv, float]:
         """Snapshot each PlumeModel in ``plumes`` on the cell centres at t0 + i dt.
 
         One vectorised ``concentration`` call per snapshot. Returns (env, threshold_ppm).
@@ -326,8 +337,12 @@ class GridPlumeEnv:
         return cls(grid, conc > thr, off_plume_max=c.off_plume_max), float(thr)
 
     @classmethod
-    def from_plume(cls, plume, grid: PositionGrid, config: EnvConfig | None = None,
-                   ) -> tuple[GridPlumeEnv, float]:
+    def from_plume(
+        cls,
+        plume,
+        grid: PositionGrid,
+        config: EnvConfig | None = None,
+    ) -> tuple[GridPlumeEnv, float]:
         """One world: :meth:`from_plumes` with a single plume."""
         return cls.from_plumes([plume], grid, config)
 
@@ -348,8 +363,17 @@ def epsilon_greedy_probs(q_row: np.ndarray, epsilon: float) -> np.ndarray:
     return np.full(n, epsilon / n) + greedy * ((1.0 - epsilon) / int(greedy.sum()))
 
 
-def expected_sarsa_update(q: np.ndarray, s: int, a: int, r: float, s_next: int, *,
-                          alpha: float, gamma: float, epsilon: float) -> float:
+def expected_sarsa_update(
+    q: np.ndarray,
+    s: int,
+    a: int,
+    r: float,
+    s_next: int,
+    *,
+    alpha: float,
+    gamma: float,
+    epsilon: float,
+) -> float:
     """Apply one Expected SARSA update to q (S, A) in place; return the TD error.
 
     The expectation under epsilon-greedy in closed form: every greedy (tied) action has the
@@ -362,8 +386,9 @@ def expected_sarsa_update(q: np.ndarray, s: int, a: int, r: float, s_next: int, 
     return float(td)
 
 
-def q_learning_update(q: np.ndarray, s: int, a: int, r: float, s_next: int, *,
-                      alpha: float, gamma: float) -> float:
+def q_learning_update(
+    q: np.ndarray, s: int, a: int, r: float, s_next: int, *, alpha: float, gamma: float
+) -> float:
     """Apply one Q-learning update to q (S, A) in place; return the TD error."""
     td = r + gamma * max(q[s_next].tolist()) - q[s, a]
     q[s, a] += alpha * td
@@ -385,9 +410,16 @@ class TrainResult:
     returns: np.ndarray
 
 
-def train_tabular(env: GridPlumeEnv, *, algo: str, config: RlConfig, episodes: int, steps: int,
-                  rng: np.random.Generator,
-                  progress: Callable[[int], None] | None = None) -> TrainResult:
+def train_tabular(
+    env: GridPlumeEnv,
+    *,
+    algo: str,
+    config: RlConfig,
+    episodes: int,
+    steps: int,
+    rng: np.random.Generator,
+    progress: Callable[[int], None] | None = None,
+) -> TrainResult:
     """Train a table from config.initial_value with epsilon-greedy behaviour; seeded by rng."""
     if algo not in ALGOS:
         raise ConfigError(f"algo must be one of {ALGOS}, got {algo!r}")
@@ -439,8 +471,9 @@ def train_tabular(env: GridPlumeEnv, *, algo: str, config: RlConfig, episodes: i
     return TrainResult(algo=algo, q=q, returns=returns)
 
 
-def greedy_rollouts(env: GridPlumeEnv, q: np.ndarray, *, steps: int, rng: np.random.Generator,
-                    config: RlConfig) -> np.ndarray:
+def greedy_rollouts(
+    env: GridPlumeEnv, q: np.ndarray, *, steps: int, rng: np.random.Generator, config: RlConfig
+) -> np.ndarray:
     """(n_starts, steps + 1) state paths of the greedy policy from every start state."""
     starts = env.start_states
     paths = np.empty((starts.size, steps + 1), dtype=np.int64)
@@ -504,14 +537,20 @@ class QTable:
         keys = set(arrays.keys())
         need = {"format_version", "algo", "q", "origin_m", "cell_m", "valid"}
         if not need <= keys:
-            raise ConfigError(f"RL table file lacks {sorted(need - keys)}; retrain with "
-                              "`oio-slam train`")
+            raise ConfigError(
+                f"RL table file lacks {sorted(need - keys)}; retrain with `oio-slam train`"
+            )
         version = int(arrays["format_version"])
         if version != cls.FORMAT_VERSION:
-            raise ConfigError(f"RL table format {version} is not supported (want "
-                              f"{cls.FORMAT_VERSION}); retrain with `oio-slam train`")
-        grid = PositionGrid(origin_m=np.asarray(arrays["origin_m"]),
-                            cell_m=float(arrays["cell_m"]), valid=np.asarray(arrays["valid"]))
+            raise ConfigError(
+                f"RL table format {version} is not supported (want "
+                f"{cls.FORMAT_VERSION}); retrain with `oio-slam train`"
+            )
+        grid = PositionGrid(
+            origin_m=np.asarray(arrays["origin_m"]),
+            cell_m=float(arrays["cell_m"]),
+            valid=np.asarray(arrays["valid"]),
+        )
         meta = {k[5:]: np.asarray(arrays[k]).item() for k in sorted(keys) if k.startswith("meta_")}
         return cls(algo=str(arrays["algo"]), q=np.asarray(arrays["q"]), grid=grid, meta=meta)
 
@@ -527,9 +566,16 @@ class RlPolicy:
 
     name = "rl"
 
-    def __init__(self, q_table: np.ndarray | QTable, grid: PositionGrid | None = None, *,
-                 workspace: Workspace | None = None, hold_steps: int = 5,
-                 detect_margin_db: float = 2.0, baseline_steps: int = 3):
+    def __init__(
+        self,
+        q_table: np.ndarray | QTable,
+        grid: PositionGrid | None = None,
+        *,
+        workspace: Workspace | None = None,
+        hold_steps: int = 5,
+        detect_margin_db: float = 2.0,
+        baseline_steps: int = 3,
+    ):
         if isinstance(q_table, QTable):
             grid = q_table.grid if grid is None else grid
             q_table = q_table.q
@@ -537,8 +583,9 @@ class RlPolicy:
             raise ConfigError("RlPolicy needs the PositionGrid the table was trained on")
         q = np.asarray(q_table, dtype=np.float64)
         if q.shape != (grid.n_states, N_ACTIONS) or not np.all(np.isfinite(q)):
-            raise ConfigError(f"q table must be finite, shape ({grid.n_states}, {N_ACTIONS}); "
-                              f"got {q.shape}")
+            raise ConfigError(
+                f"q table must be finite, shape ({grid.n_states}, {N_ACTIONS}); got {q.shape}"
+            )
         self.q = q
         self.grid = grid
         self.workspace = workspace or Workspace()
@@ -575,9 +622,13 @@ class RlPolicy:
             if st is not None and self._holds(nose, st.detected):
                 self.declared = np.mean([n for n, _ in self._held], axis=0)
         if self.declared is not None:
-            return Command(self.workspace.clip(np.asarray(inp.world_t_ee, dtype=float)),
-                           done=True, declared_position_m=self.declared, phase="declare",
-                           note=f"rl: held a strong signal for {self.hold_steps} actions")
+            return Command(
+                self.workspace.clip(np.asarray(inp.world_t_ee, dtype=float)),
+                done=True,
+                declared_position_m=self.declared,
+                phase="declare",
+                note=f"rl: held a strong signal for {self.hold_steps} actions",
+            )
         # The grid is where the nose is (training scores odour at the cell), so the state is
         # the nose's cell and the fingertip moves by what brings the nose to the next cell.
         s = self.grid.state_of(nose_position(inp))

@@ -74,7 +74,9 @@ class SeekerConfig:
     weave_period_steps: int = 6
     # the fallback without a calibration: a 5 cm near field, as the calibrations have (the
     # far-field model over-predicts inside a plume's core)
-    rssi: RssiModel = field(default_factory=lambda: RssiModel(n=1.5, sigma_db=3.0, near_field_m=0.05))
+    rssi: RssiModel = field(
+        default_factory=lambda: RssiModel(n=1.5, sigma_db=3.0, near_field_m=0.05)
+    )
     progress_weight: float = 1.0
     refute_after_steps: int = 4
     refute_margin_db: float = 6.0
@@ -83,21 +85,32 @@ class SeekerConfig:
     probe_max_steps: int = 4
 
     def __post_init__(self) -> None:
-        for name in ("approach_sigma_m", "approach_exit_sigma_m", "found_radius_m", "found_sigma_m", "step_m", "sweep_lead_rad",
-                     "probe_min_m", "probe_max_m"):
+        for name in (
+            "approach_sigma_m",
+            "approach_exit_sigma_m",
+            "found_radius_m",
+            "found_sigma_m",
+            "step_m",
+            "sweep_lead_rad",
+            "probe_min_m",
+            "probe_max_m",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"SeekerConfig.{name} must be positive, got {v!r}")
         if self.approach_exit_sigma_m < self.approach_sigma_m:
             raise ConfigError("SeekerConfig.approach_exit_sigma_m must be >= approach_sigma_m")
         if not (isinstance(self.probe_max_steps, int) and self.probe_max_steps >= 1):
-            raise ConfigError(f"SeekerConfig.probe_max_steps must be an integer >= 1, got {self.probe_max_steps!r}")
+            raise ConfigError(
+                f"SeekerConfig.probe_max_steps must be an integer >= 1, got {self.probe_max_steps!r}"
+            )
         if len(self.sweep_r_m) != len(self.sweep_z_m) or not self.sweep_r_m:
             raise ConfigError("sweep_r_m and sweep_z_m need the same, non-zero length")
 
 
-def information_gain(p_m: np.ndarray, landmark_m: np.ndarray, cov_m2: np.ndarray, *,
-                     model: RssiModel) -> float:
+def information_gain(
+    p_m: np.ndarray, landmark_m: np.ndarray, cov_m2: np.ndarray, *, model: RssiModel
+) -> float:
     """Expected information [nats] one RSSI reading at p_m gives about the landmark (the
     model's slope along the line of sight, its per-reading sigma)."""
     d_vec = np.asarray(landmark_m) - np.asarray(p_m)
@@ -110,17 +123,27 @@ def information_gain(p_m: np.ndarray, landmark_m: np.ndarray, cov_m2: np.ndarray
 class LandmarkSeeker:
     """Policy: explore until the bank is credible, then approach the best landmark."""
 
-    def __init__(self, name: str = "isam2", config: SeekerConfig | None = None,
-                 workspace: Workspace | None = None) -> None:
+    def __init__(
+        self,
+        name: str = "isam2",
+        config: SeekerConfig | None = None,
+        workspace: Workspace | None = None,
+    ) -> None:
         self.name = name
         self.config = config or SeekerConfig()
         self.workspace = workspace or Workspace()
         self._phase = "explore"
         c = self.config
         self._sweep = ExplorationSweep(
-            SweepPattern(lead_rad=c.sweep_lead_rad, r_m=c.sweep_r_m, z_m=c.sweep_z_m,
-                         weave_amplitude_m=c.weave_amplitude_m,
-                         weave_period_steps=c.weave_period_steps), self.workspace)
+            SweepPattern(
+                lead_rad=c.sweep_lead_rad,
+                r_m=c.sweep_r_m,
+                z_m=c.sweep_z_m,
+                weave_amplitude_m=c.weave_amplitude_m,
+                weave_period_steps=c.weave_period_steps,
+            ),
+            self.workspace,
+        )
         self._refuted: set[int] = set()
         self._at_lm: dict[int, list[float]] = {}
         self._probe: tuple[int, np.ndarray] | None = None
@@ -186,7 +209,9 @@ class LandmarkSeeker:
         target = self._sweep.next_target(inp.k, nose)
         return Command(target, done=False, note=f"explore lap {self._sweep.lap}", frame="nose")
 
-    def _probe_point(self, best: Landmark, nose: np.ndarray, avoid: np.ndarray | None = None) -> np.ndarray:
+    def _probe_point(
+        self, best: Landmark, nose: np.ndarray, avoid: np.ndarray | None = None
+    ) -> np.ndarray:
         """Refine: readings from one spot cannot tell range from source strength (with the nose
         resting on a wrong landmark it slid along with a weaker A and its covariance kept
         shrinking: measured, NEES 1.8 -> 99 in a 20 s dwell; the estimators' near field now bounds
@@ -203,8 +228,7 @@ class LandmarkSeeker:
                 continue
             if avoid is not None and float(np.linalg.norm(p - avoid)) < 0.5 * r:
                 continue  # the previous probe: reached already, or not reachable
-            gain = information_gain(p, best.position_m, best.covariance_m2,
-                                    model=c.rssi)
+            gain = information_gain(p, best.position_m, best.covariance_m2, model=c.rssi)
             if gain > best_gain:
                 best_gain, best_p = gain, p
         return ws.clip(best.position_m) if best_p is None else best_p
@@ -214,25 +238,43 @@ class LandmarkSeeker:
         goal = ws.clip(best.position_m)
         to_goal = goal - nose
         dist = float(np.linalg.norm(to_goal))
-        if self._probe is not None and self._probe[0] == best.j and self._probe_steps < c.probe_max_steps and \
-                float(np.linalg.norm(self._probe[1] - nose)) > c.found_radius_m:
+        if (
+            self._probe is not None
+            and self._probe[0] == best.j
+            and self._probe_steps < c.probe_max_steps
+            and float(np.linalg.norm(self._probe[1] - nose)) > c.found_radius_m
+        ):
             self._probe_steps += 1
-            return Command(self._probe[1], done=False,
-                           note=f"refine: probe around landmark {best.j} sigma {best.sigma_m:.3f} m", frame="nose")
+            return Command(
+                self._probe[1],
+                done=False,
+                note=f"refine: probe around landmark {best.j} sigma {best.sigma_m:.3f} m",
+                frame="nose",
+            )
         if dist <= c.found_radius_m or (self._probe is not None and self._probe[0] == best.j):
             if best.sigma_m <= c.found_sigma_m:
                 self._phase = "found"
                 self._probe = None
-                return Command(goal, done=True, note=f"found: landmark {best.j} sigma {best.sigma_m:.3f} m",
-                               frame="nose", declared_position_m=best.position_m,
-                               declared_covariance_m2=best.covariance_m2, phase="declare")
+                return Command(
+                    goal,
+                    done=True,
+                    note=f"found: landmark {best.j} sigma {best.sigma_m:.3f} m",
+                    frame="nose",
+                    declared_position_m=best.position_m,
+                    declared_covariance_m2=best.covariance_m2,
+                    phase="declare",
+                )
             self._phase = "refine"
             prev = self._probe[1] if self._probe is not None and self._probe[0] == best.j else None
             p = self._probe_point(best, nose, avoid=prev)
             self._probe = (best.j, p)
             self._probe_steps = 0  # a probe the arm cannot reach is given up after probe_max_steps
-            return Command(p, done=False, note=f"refine: probe around landmark {best.j} sigma {best.sigma_m:.3f} m",
-                           frame="nose")
+            return Command(
+                p,
+                done=False,
+                note=f"refine: probe around landmark {best.j} sigma {best.sigma_m:.3f} m",
+                frame="nose",
+            )
         self._probe = None
         self._phase = "approach"
         u = to_goal / dist
@@ -248,11 +290,14 @@ class LandmarkSeeker:
             for b in (0.0, 0.5, -0.5):
                 direction = u + a * side + b * up
                 p = ws.clip(nose + step * direction / np.linalg.norm(direction))
-                gain = information_gain(p, best.position_m, best.covariance_m2,
-                                        model=c.rssi)
+                gain = information_gain(p, best.position_m, best.covariance_m2, model=c.rssi)
                 progress = (dist - float(np.linalg.norm(goal - p))) / step
                 score = gain + c.progress_weight * progress
                 if score > best_score:
                     best_score, best_p = score, p
-        return Command(best_p, done=False, note=f"approach landmark {best.j} sigma {best.sigma_m:.3f} m",
-                       frame="nose")
+        return Command(
+            best_p,
+            done=False,
+            note=f"approach landmark {best.j} sigma {best.sigma_m:.3f} m",
+            frame="nose",
+        )

@@ -57,8 +57,9 @@ class SweepPattern:
 class ExplorationSweep:
     """The sweep's state: direction, lap and progress check (see the module docstring)."""
 
-    def __init__(self, pattern: SweepPattern | None = None,
-                 workspace: Workspace | None = None) -> None:
+    def __init__(
+        self, pattern: SweepPattern | None = None, workspace: Workspace | None = None
+    ) -> None:
         self.pattern = pattern or SweepPattern()
         self.workspace = workspace or Workspace()
         self.direction = 1.0
@@ -89,8 +90,9 @@ class ExplorationSweep:
         else:
             self._stuck = 0
         self._last_az = az
-        at_end = (self.direction > 0 and az >= ws.azimuth_max_rad - 0.05) or \
-                 (self.direction < 0 and az <= ws.azimuth_min_rad + 0.05)
+        at_end = (self.direction > 0 and az >= ws.azimuth_max_rad - 0.05) or (
+            self.direction < 0 and az <= ws.azimuth_min_rad + 0.05
+        )
         if at_end or self._stuck >= 2:
             self.direction = -self.direction
             self.lap += 1
@@ -139,8 +141,9 @@ class SweepPolicy:
 
     name = "sweep"
 
-    def __init__(self, config: SweepConfig | None = None,
-                 workspace: Workspace | None = None) -> None:
+    def __init__(
+        self, config: SweepConfig | None = None, workspace: Workspace | None = None
+    ) -> None:
         self.config = config or SweepConfig()
         self.workspace = workspace or Workspace()
         self._sweep = ExplorationSweep(self.config.pattern, self.workspace)
@@ -173,19 +176,32 @@ class SweepPolicy:
         if self.phase == "explore":
             self._remember(inp)
             if self._sweep.lap < c.laps and inp.t_s < c.explore_s:
-                return Command(self._sweep.next_target(inp.k, nose), frame="nose",
-                               note=f"sweep lap {self._sweep.lap}", phase="explore")
+                return Command(
+                    self._sweep.next_target(inp.k, nose),
+                    frame="nose",
+                    note=f"sweep lap {self._sweep.lap}",
+                    phase="explore",
+                )
             if self.best_m is None or self.best_db < c.min_rise_db:
-            # nothing stood out of the first readings: keep sweeping, never declare
-                return Command(self._sweep.next_target(inp.k, nose), note="sweep: no reading",
-                               frame="nose", phase="explore")
+                # nothing stood out of the first readings: keep sweeping, never declare
+                return Command(
+                    self._sweep.next_target(inp.k, nose),
+                    note="sweep: no reading",
+                    frame="nose",
+                    phase="explore",
+                )
             self.phase = "return"
         goal = self.workspace.clip(self.best_m)
         self._return_steps += 1
         arrived = float(np.linalg.norm(nose - goal)) <= c.arrive_m
         if arrived or self._return_steps > c.return_max_steps:
             self.phase = "declare"
-            return Command(goal, done=True, frame="nose", declared_position_m=self.best_m.copy(),
-                           note=f"declare at the strongest reading ({self.best_db:+.1f} dB)",
-                           phase="declare")
+            return Command(
+                goal,
+                done=True,
+                frame="nose",
+                declared_position_m=self.best_m.copy(),
+                note=f"declare at the strongest reading ({self.best_db:+.1f} dB)",
+                phase="declare",
+            )
         return Command(goal, note="return to the strongest reading", frame="nose", phase="return")

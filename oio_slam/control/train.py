@@ -98,6 +98,12 @@ def train_policy(
     grid = PositionGrid.from_workspace(workspace, env_config.cell_m)
     env, _ = GridPlumeEnv.from_plumes(plumes, grid, env_config)
     ss = np.random.SeedSequence(int(seed)).spawn(len(ALGOS) * 2)
-    res = train_tabular(env, algo=algo, config=rl_config or RlConfig(), episodes=episodes,
-                        steps=steps, rng=np.random.default_rng(ss[0]))
+    res = train_tabular(
+        env,
+        algo=algo,
+        config=rl_config or RlConfig(),
+        episodes=episodes,
+        steps=steps,
+        rng=np.random.default_rng(ss[0]),
+    )
     return RlPolicy(res.q, grid, workspace=workspace)

@@ -145,11 +145,14 @@ class GridBeliefConfig:
         if not offsets or not all(math.isfinite(v) for v in offsets):
             raise ConfigError("GridBeliefConfig.strength_offsets_db needs finite values")
         if self.info_sigma not in ("reading", "effective"):
-            raise ConfigError(f"GridBeliefConfig.info_sigma must be 'reading' or 'effective', "
-                              f"got {self.info_sigma!r}")
+            raise ConfigError(
+                f"GridBeliefConfig.info_sigma must be 'reading' or 'effective', "
+                f"got {self.info_sigma!r}"
+            )
         if not (isinstance(self.info_samples, int) and self.info_samples >= 8):
-            raise ConfigError(f"GridBeliefConfig.info_samples must be an integer >= 8, "
-                              f"got {self.info_samples!r}")
+            raise ConfigError(
+                f"GridBeliefConfig.info_samples must be an integer >= 8, got {self.info_samples!r}"
+            )
         lv = self.info_levels_db
         if not lv or any(b <= a for a, b in itertools.pairwise(lv)) or lv[0] <= 0:
             raise ConfigError("GridBeliefConfig.info_levels_db must be positive and increasing")
@@ -171,8 +174,12 @@ def workspace_cells(workspace, resolution_m: float, margin_m: float = 0.0) -> np
     az = np.arctan2(p[:, 1], p[:, 0])
     # the azimuth margin: margin_m of arc at the outer radius
     da = margin_m / max(ws.r_max_m, 1e-6)
-    keep = (r >= r_lo) & (r <= r_hi) & (az >= ws.azimuth_min_rad - da) & \
-        (az <= ws.azimuth_max_rad + da)
+    keep = (
+        (r >= r_lo)
+        & (r <= r_hi)
+        & (az >= ws.azimuth_min_rad - da)
+        & (az <= ws.azimuth_max_rad + da)
+    )
     if not np.any(keep):
         raise ConfigError("the workspace holds no grid cell: lower GridBeliefConfig.resolution_m")
     return p[keep]
@@ -185,11 +192,19 @@ class GridBelief:
     over the cells and Gaussian in A about the calibrated value.
     """
 
-    def __init__(self, cells_m: np.ndarray, likelihood: RssiLikelihood,
-                 config: GridBeliefConfig | None = None) -> None:
+    def __init__(
+        self,
+        cells_m: np.ndarray,
+        likelihood: RssiLikelihood,
+        config: GridBeliefConfig | None = None,
+    ) -> None:
         cells = np.asarray(cells_m, dtype=np.float64)
-        if cells.ndim != 2 or cells.shape[1] != 3 or cells.shape[0] == 0 or \
-                not np.all(np.isfinite(cells)):
+        if (
+            cells.ndim != 2
+            or cells.shape[1] != 3
+            or cells.shape[0] == 0
+            or not np.all(np.isfinite(cells))
+        ):
             raise ConfigError(f"GridBelief needs finite (N, 3) cells, got shape {cells.shape}")
         self.config = config or GridBeliefConfig()
         self.cells_m = cells
@@ -197,8 +212,9 @@ class GridBelief:
         off = np.asarray(self.config.strength_offsets_db, dtype=np.float64)
         self.strengths_db = float(likelihood.model.a_db) + off
         prior_a = -0.5 * (off / self.config.strength_prior_sigma_db) ** 2
-        self._log_prior = np.broadcast_to(prior_a - np.log(np.exp(prior_a).sum()),
-                                          (cells.shape[0], off.size)).copy()
+        self._log_prior = np.broadcast_to(
+            prior_a - np.log(np.exp(prior_a).sum()), (cells.shape[0], off.size)
+        ).copy()
         self._log_post = self._log_prior.copy()  # (N, nA), unnormalised log posterior
         self.n_readings = 0
         self.n_censored = 0
@@ -217,8 +233,9 @@ class GridBelief:
         edges = base + si * np.concatenate([[0.0], self.config.info_levels_db])
         cdf = _ndtr((edges[None, None, :] - self._mu_tab[..., None]) / si)  # (D, nA, E)
         pad = np.zeros(self._mu_tab.shape + (1,))
-        self._probs_tab = np.clip(np.diff(np.concatenate([pad, cdf, pad + 1.0], axis=2), axis=2),
-                                  0.0, 1.0)  # (D, nA, B)
+        self._probs_tab = np.clip(
+            np.diff(np.concatenate([pad, cdf, pad + 1.0], axis=2), axis=2), 0.0, 1.0
+        )  # (D, nA, B)
         self._joint: np.ndarray | None = None  # cached normalised posterior
         self._outcome_tab: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -228,12 +245,16 @@ class GridBelief:
         return np.minimum(i, self._mu_tab.shape[0] - 1)
 
     @classmethod
-    def for_workspace(cls, workspace, model: RangeModel,
-                      config: GridBeliefConfig | None = None) -> GridBelief:
+    def for_workspace(
+        cls, workspace, model: RangeModel, config: GridBeliefConfig | None = None
+    ) -> GridBelief:
         """A belief over the cells of ``workspace`` (see :func:`workspace_cells`)."""
         cfg = config or GridBeliefConfig()
-        return cls(workspace_cells(workspace, cfg.resolution_m, cfg.margin_m),
-                   RssiLikelihood.from_model(model), cfg)
+        return cls(
+            workspace_cells(workspace, cfg.resolution_m, cfg.margin_m),
+            RssiLikelihood.from_model(model),
+            cfg,
+        )
 
     def fresh(self) -> GridBelief:
         """A new belief at the prior, on the same cells, likelihood, config and strengths."""
@@ -275,8 +296,9 @@ class GridBelief:
         if z.size == 0:
             return
         if not (np.all(np.isfinite(z)) and np.all(np.isfinite(p))):
-            raise MeasurementError("belief update needs finite readings and sensor positions; "
-                                   "drop NaN readings first")
+            raise MeasurementError(
+                "belief update needs finite readings and sensor positions; drop NaN readings first"
+            )
         self._log_post += self.log_likelihood(z, p)
         self._log_post -= float(self._log_post.max())  # keep it in range
         self._joint = None
@@ -367,8 +389,9 @@ class GridBelief:
             self._outcome_tab = (tab, _entropy(tab, 1))
         return self._outcome_tab
 
-    def expected_information(self, points_m: np.ndarray, rng: np.random.Generator,
-                             samples: np.ndarray | None = None) -> np.ndarray:
+    def expected_information(
+        self, points_m: np.ndarray, rng: np.random.Generator, samples: np.ndarray | None = None
+    ) -> np.ndarray:
         """(P,) expected information [nats] about the source from one reading at each point
         (P, 3) [m]: the mutual information between the sampled source hypotheses and the
         discretised outcome, H(mean_x p(o | x)) - mean_x H(p(o | x)), the strength
@@ -376,8 +399,13 @@ class GridBelief:
         indices from :meth:`sample` (drawn with rng when None)."""
         return self.sensing_value(points_m, 0.0, rng, samples)[0]
 
-    def sensing_value(self, points_m: np.ndarray, radius_m: float, rng: np.random.Generator,
-                      samples: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def sensing_value(
+        self,
+        points_m: np.ndarray,
+        radius_m: float,
+        rng: np.random.Generator,
+        samples: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """((P,) expected information [nats], (P,) probability that the source lies within
         radius_m [m]) of a reading at each point (P, 3) [m], on one sample of the belief (see
         :meth:`expected_information`)."""

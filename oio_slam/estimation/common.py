@@ -51,7 +51,9 @@ def usable_observations(step: Step, n_sensors: int, counters: InputCounters) -> 
         why = observation_problem(obs, n_sensors)
         if why is not None:
             counters.n_bad_observations += 1
-            logger.warning("step %d: dropped observation of sensor %d: %s", step.k, obs.sensor_id, why)
+            logger.warning(
+                "step %d: dropped observation of sensor %d: %s", step.k, obs.sensor_id, why
+            )
             continue
         out.append(obs)
     return out
@@ -64,4 +66,6 @@ def check_step_time(step: Step, last_k: int | None, last_t: float | None) -> Non
     if last_k is not None and step.k != last_k + 1:
         raise MeasurementError(f"step k={step.k} after k={last_k}: steps must be consecutive")
     if last_t is not None and step.t_s <= last_t:
-        raise MeasurementError(f"step {step.k}: time {step.t_s} s does not increase past {last_t} s")
+        raise MeasurementError(
+            f"step {step.k}: time {step.t_s} s does not increase past {last_t} s"
+        )

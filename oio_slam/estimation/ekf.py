@@ -50,7 +50,9 @@ class _LandmarkEkf:
         H[0, 3] = 1.0
         return model.predict(d, self.x[3]), H
 
-    def update(self, z: float, p: np.ndarray, model: RssiModel, R: float, gate: float) -> bool | None:
+    def update(
+        self, z: float, p: np.ndarray, model: RssiModel, R: float, gate: float
+    ) -> bool | None:
         """One scalar update; False (no update) when the innovation fails the gate.
 
         A non-detection (z <= model.censor_db): None (no update) when the prediction h(x) is
@@ -107,10 +109,16 @@ class EkfEstimator:
                 if self.manager.is_censored(obs.rssi):  # a non-detection gives no sphere
                     self.counters.n_censored_unassociated += 1
                     continue
-                self.manager.pool_add(PoolEntry(step.k, step.t_s, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m))
+                self.manager.pool_add(
+                    PoolEntry(
+                        step.k, step.t_s, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m
+                    )
+                )
                 continue
             for j in self.manager.record(g, p, obs.rssi):
-                ok = self.filters[j].update(obs.rssi, p, model, R, 3.0 * cfg.robust.association_gate_sigma)
+                ok = self.filters[j].update(
+                    obs.rssi, p, model, R, 3.0 * cfg.robust.association_gate_sigma
+                )
                 if ok is None:
                     self.n_censored_skipped += 1
                 elif not ok:
@@ -135,7 +143,9 @@ class EkfEstimator:
             g = model.gradient(hyp.position_m - c, zero_clamped=False)
             J = np.hstack([g, np.ones((len(c), 1))]) / model.factor_sigma_db
             pri = cfg.priors
-            info = J.T @ J + np.diag([1.0 / pri.landmark_sigma_m**2] * 3 + [1.0 / pri.strength_sigma_db**2])
+            info = J.T @ J + np.diag(
+                [1.0 / pri.landmark_sigma_m**2] * 3 + [1.0 / pri.strength_sigma_db**2]
+            )
             P = np.linalg.inv(info)
             self.filters[hyp.j] = _LandmarkEkf(x, 0.5 * (P + P.T))
 
@@ -144,10 +154,14 @@ class EkfEstimator:
             live = set(self.manager.live_landmarks())
             lms = [
                 Landmark(
-                    j=j, position_m=f.x[:3].copy(), covariance_m2=f.P[:3, :3].copy(),
-                    source_strength=float(f.x[3]), n_observations=self.manager.n_observations(j),
+                    j=j,
+                    position_m=f.x[:3].copy(),
+                    covariance_m2=f.P[:3, :3].copy(),
+                    source_strength=float(f.x[3]),
+                    n_observations=self.manager.n_observations(j),
                 )
-                for j, f in self.filters.items() if j in live
+                for j, f in self.filters.items()
+                if j in live
             ]
             self._bank = rank_landmarks(self._last_t or 0.0, lms, self.manager.leaders())
         return self._bank

@@ -15,7 +15,9 @@ from oio_slam.estimation.isam2 import Isam2Estimator
 ESTIMATORS = ("isam2", "batch", "ekf")
 
 
-def make_estimator(name: str, config: EstimatorConfig | Mapping[str, Any] | None = None) -> Estimator:
+def make_estimator(
+    name: str, config: EstimatorConfig | Mapping[str, Any] | None = None
+) -> Estimator:
     """name in {"isam2", "batch", "ekf"}; config an EstimatorConfig, a dict of its fields, or
     None for the defaults."""
     if config is None:
@@ -25,7 +27,9 @@ def make_estimator(name: str, config: EstimatorConfig | Mapping[str, Any] | None
     elif isinstance(config, Mapping):
         cfg = EstimatorConfig.from_dict(config)
     else:
-        raise ConfigError(f"estimator config must be EstimatorConfig or a mapping, got {type(config).__name__}")
+        raise ConfigError(
+            f"estimator config must be EstimatorConfig or a mapping, got {type(config).__name__}"
+        )
     if name == "isam2":
         return Isam2Estimator(cfg)
     if name == "batch":

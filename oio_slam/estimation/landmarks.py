@@ -129,7 +129,9 @@ class LandmarkManager:
         return out
 
     # -- association -----------------------------------------------------------------------
-    def associate(self, position_m: np.ndarray, rssi: float, est: Estimates, n: float) -> int | None:
+    def associate(
+        self, position_m: np.ndarray, rssi: float, est: Estimates, n: float
+    ) -> int | None:
         """The group that explains this RSSI best within the gate, or None."""
         self._last_positions = {j: np.asarray(v[0]) for j, v in est.items()}
         best_g, best_r = None, math.inf
@@ -144,7 +146,10 @@ class LandmarkManager:
                 r = abs(self._model.residual(pred, rssi)[0])
                 if r < best_r:
                     best_g, best_r = grp.g, r
-        if best_g is not None and best_r <= self._cfg.robust.association_gate_sigma * self._model.sigma_db:
+        if (
+            best_g is not None
+            and best_r <= self._cfg.robust.association_gate_sigma * self._model.sigma_db
+        ):
             return best_g
         return None
 
@@ -194,12 +199,16 @@ class LandmarkManager:
         prior = None if pri.strength_db is None else (pri.strength_db, pri.strength_sigma_db)
         fits = fit_rssi_source(c, rssi, model, starts, n=n, strength_prior=prior)
         # and from the mirrors of the best local optimum (plane reflection, sphere inversion)
-        fits += fit_rssi_source(c, rssi, model, mirror_points(c, fits[0].position_m), n=n,
-                                strength_prior=prior)
+        fits += fit_rssi_source(
+            c, rssi, model, mirror_points(c, fits[0].position_m), n=n, strength_prior=prior
+        )
         fits.sort(key=lambda f: f.chi2)
         logger.debug(
             "pool fits (chi2, sigma, position): %s",
-            [(round(f.chi2, 1), round(f.sigma_m, 3), np.round(f.position_m, 3).tolist()) for f in fits],
+            [
+                (round(f.chi2, 1), round(f.sigma_m, 3), np.round(f.position_m, 3).tolist())
+                for f in fits
+            ],
         )
         dof = max(len(entries) - 4, 1)
         best = fits[0]
@@ -233,7 +242,10 @@ class LandmarkManager:
         self._retry_after = 1
         logger.info(
             "landmark group %d started from %d spheres: %d hypotheses %s",
-            g, len(entries), len(hyps), [np.round(h.position_m, 3).tolist() for h in hyps],
+            g,
+            len(entries),
+            len(hyps),
+            [np.round(h.position_m, 3).tolist() for h in hyps],
         )
         return Spawn(g, tuple(hyps), entries)
 
@@ -276,22 +288,32 @@ def rank_landmarks(
 ) -> LandmarkBank:
     """Sort group leaders first, then by sigma_m (largest-eigenvalue sqrt), then by more
     observations; set rank. leaders None: every landmark leads its own group."""
+
     def key(lm: Landmark) -> tuple[int, float, int]:
         lead = 0 if leaders is None or lm.j in leaders else 1
         return (lead, lm.sigma_m, -lm.n_observations)
 
     # a landmark whose estimate or marginal is not finite (a degenerate linearisation) is no
     # evidence a controller can act on: it is left out of the bank, and logged
-    finite = [lm for lm in landmarks
-              if np.all(np.isfinite(lm.position_m)) and np.all(np.isfinite(lm.covariance_m2))]
+    finite = [
+        lm
+        for lm in landmarks
+        if np.all(np.isfinite(lm.position_m)) and np.all(np.isfinite(lm.covariance_m2))
+    ]
     if len(finite) < len(landmarks):
-        logger.warning("left %d landmark(s) with a non-finite estimate or covariance out of the bank",
-                       len(landmarks) - len(finite))
+        logger.warning(
+            "left %d landmark(s) with a non-finite estimate or covariance out of the bank",
+            len(landmarks) - len(finite),
+        )
     ordered = sorted(finite, key=key)
     out = tuple(
         Landmark(
-            j=lm.j, position_m=lm.position_m, covariance_m2=lm.covariance_m2,
-            source_strength=lm.source_strength, n_observations=lm.n_observations, rank=r,
+            j=lm.j,
+            position_m=lm.position_m,
+            covariance_m2=lm.covariance_m2,
+            source_strength=lm.source_strength,
+            n_observations=lm.n_observations,
+            rank=r,
         )
         for r, lm in enumerate(ordered)
     )

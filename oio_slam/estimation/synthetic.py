@@ -61,7 +61,9 @@ class SyntheticTrial:
 def _true_pose(cfg: SyntheticTrialConfig, t: float) -> gtsam.Pose3:
     phi = cfg.sweep_rad * math.sin(2.0 * math.pi * t / cfg.sweep_period_s)
     z = cfg.height_m + cfg.z_amplitude_m * math.sin(2.0 * math.pi * t / (0.5 * cfg.sweep_period_s))
-    rad = cfg.radius_m + cfg.radial_amplitude_m * math.sin(2.0 * math.pi * t / (cfg.sweep_period_s / 3.0))
+    rad = cfg.radius_m + cfg.radial_amplitude_m * math.sin(
+        2.0 * math.pi * t / (cfg.sweep_period_s / 3.0)
+    )
     p = np.array([rad * math.cos(phi), rad * math.sin(phi), z])
     return gtsam.Pose3(gtsam.Rot3.Rz(phi), p)
 
@@ -69,8 +71,13 @@ def _true_pose(cfg: SyntheticTrialConfig, t: float) -> gtsam.Pose3:
 def rssi_model(cfg: SyntheticTrialConfig) -> RssiModel:
     """The trial's RSSI model: calibrated strength, n and sigma, a 1 mm clamp, no near field
     and no detection level (ranges are not capped in practice: max_range_m 1 km)."""
-    return RssiModel(a_db=cfg.calibrated_strength_db, n=cfg.path_loss_n, sigma_db=cfg.rssi_sigma_db,
-                     min_range_m=1e-3, max_range_m=1e3)
+    return RssiModel(
+        a_db=cfg.calibrated_strength_db,
+        n=cfg.path_loss_n,
+        sigma_db=cfg.rssi_sigma_db,
+        min_range_m=1e-3,
+        max_range_m=1e3,
+    )
 
 
 def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> SyntheticTrial:
@@ -99,8 +106,14 @@ def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> Synthetic
             rng_est = model.range_from_rssi(rssi)
             obs.append(
                 Observation(
-                    t_s=t, sensor_id=i, rssi=rssi, range_m=rng_est.range_m,
-                    range_sigma_m=rng_est.sigma_m, bout=False, value=10.0 ** (rssi / 10.0), warm=True,
+                    t_s=t,
+                    sensor_id=i,
+                    rssi=rssi,
+                    range_m=rng_est.range_m,
+                    range_sigma_m=rng_est.sigma_m,
+                    bout=False,
+                    value=10.0 ** (rssi / 10.0),
+                    warm=True,
                 )
             )
         steps.append(Step(k=k, t_s=t, world_T_ee=fk, odometry=odo, observations=tuple(obs)))

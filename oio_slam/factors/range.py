@@ -23,4 +23,6 @@ def range_factor(
     if not (math.isfinite(range_m) and range_m > 0.0):
         raise MeasurementError(f"range must be finite and > 0 m, got {range_m}")
     noise = robust_noise(sigma_m, kernel, kernel_k)
-    return gtsam.RangeFactorWithTransform3D(pose_key, landmark_key, float(range_m), noise, ee_T_sensor)
+    return gtsam.RangeFactorWithTransform3D(
+        pose_key, landmark_key, float(range_m), noise, ee_T_sensor
+    )

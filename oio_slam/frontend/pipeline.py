@@ -58,9 +58,21 @@ from oio_slam.types import Observation, SensorSample
 logger = logging.getLogger(__name__)
 
 DROP_REASONS = (
-    "unknown_sensor", "wrong_kind", "bad_time", "time_backwards", "nan_value", "zero_voltage",
-    "negative_value", "saturated", "bad_step_time", "bad_step_id", "env_missing",
-    "bad_compensation", "ec_window_too_few", "ec_fit_failed", "nonfinite_output",
+    "unknown_sensor",
+    "wrong_kind",
+    "bad_time",
+    "time_backwards",
+    "nan_value",
+    "zero_voltage",
+    "negative_value",
+    "saturated",
+    "bad_step_time",
+    "bad_step_id",
+    "env_missing",
+    "bad_compensation",
+    "ec_window_too_few",
+    "ec_fit_failed",
+    "nonfinite_output",
 )
 
 
@@ -133,7 +145,8 @@ class Frontend:
             self._schmuker = {i: SchmukerBoutDetector(self.config.schmuker) for i in ids}
         self._pairer = (
             StereoPairer((ids[0], ids[1]), self.config.action.pair_max_dt_s)
-            if len(ids) >= 2 else None
+            if len(ids) >= 2
+            else None
         )
         self._windows: list[RangeWindow] = []
         self._warned: set[tuple[int, str]] = set()
@@ -192,7 +205,8 @@ class Frontend:
         v = self.config.validation
         t_c, rh = s.temperature_c, s.humidity_pct
         ok = (
-            math.isfinite(t_c) and math.isfinite(rh)
+            math.isfinite(t_c)
+            and math.isfinite(rh)
             and v.t_range_c[0] <= t_c <= v.t_range_c[1]
             and v.rh_range_pct[0] <= rh <= v.rh_range_pct[1]
         )
@@ -262,8 +276,12 @@ class Frontend:
                 if len(st.baseline_log) == bl.n_samples:
                     scale = math.exp(sum(st.baseline_log) / bl.n_samples)
                     st.mox = replace(p, r0_ohm=p.r0_ohm * scale)
-                    logger.info("sensor %d: clean-air R0 estimated %.1f ohm (config %.1f ohm)",
-                                sid, st.mox.r0_ohm, p.r0_ohm)
+                    logger.info(
+                        "sensor %d: clean-air R0 estimated %.1f ohm (config %.1f ohm)",
+                        sid,
+                        st.mox.r0_ohm,
+                        p.r0_ohm,
+                    )
                 return []
         p = st.mox
         reading = invert_mox(v, env[0], env[1], p)
@@ -361,8 +379,11 @@ class Frontend:
         w = self.config.ec_fit
         p = self.config.ec
         if len(i) < w.min_samples:
-            self._drop(sid, "ec_window_too_few",
-                       f"step {st.step_id}: {len(i)} samples in the window, need {w.min_samples}")
+            self._drop(
+                sid,
+                "ec_window_too_few",
+                f"step {st.step_id}: {len(i)} samples in the window, need {w.min_samples}",
+            )
             return None
         if w.estimator == "fit":
             try:

@@ -91,7 +91,9 @@ class SerialArmConfig:
         if self.reconnect_timeout_s < 0 or not self.reconnect_interval_s > 0:
             raise ConfigError("reconnect_timeout_s must be >= 0 and reconnect_interval_s > 0")
         if self.fault_action not in ("torque_off", "hold"):
-            raise ConfigError(f"fault_action must be 'torque_off' or 'hold', got {self.fault_action!r}")
+            raise ConfigError(
+                f"fault_action must be 'torque_off' or 'hold', got {self.fault_action!r}"
+            )
 
     @property
     def speed_ticks_s(self) -> int:
@@ -150,7 +152,9 @@ class SerialArm:
         self._last: JointState | None = None
         self.health: list[ServoHealth] = []
         self._port = open_port(url, baudrate=self.config.baudrate, timeout_s=self.config.timeout_s)
-        self.bus = FeetechBus(self._port, timeout_s=self.config.timeout_s, retries=self.config.retries)
+        self.bus = FeetechBus(
+            self._port, timeout_s=self.config.timeout_s, retries=self.config.retries
+        )
         try:
             self._start()
         except Exception:
@@ -219,7 +223,8 @@ class SerialArm:
         if self.faulted:
             bits = {i: b for i, b in self.stats.last_status.items() if b}
             raise ServoError(
-                next(iter(bits), -1), next(iter(bits.values()), 0),
+                next(iter(bits), -1),
+                next(iter(bits.values()), 0),
                 f"arm is faulted (status {bits}): it was made safe ({self.config.fault_action}); "
                 "let the servos cool / remove the load, then call clear_fault()",
             )
@@ -250,8 +255,12 @@ class SerialArm:
                 self.stats.torque_off_on_close += 1
                 logger.info("arm %s: torque off", self.url)
             except DeviceError as e:
-                logger.error("arm %s: could not switch torque off on close (%s): the servos "
-                             "hold their last goal until powered off", self.url, e)
+                logger.error(
+                    "arm %s: could not switch torque off on close (%s): the servos "
+                    "hold their last goal until powered off",
+                    self.url,
+                    e,
+                )
         try:
             self._port.close()
         except Exception as e:  # noqa: BLE001 - closing a lost port must not raise
@@ -300,7 +309,10 @@ class SerialArm:
     def _read_ticks(self) -> np.ndarray:
         replies = self.bus.sync_read(56, 2, self.ids)
         ticks = np.array(
-            [ft.decode_sign_magnitude(int.from_bytes(replies[i].data, "little"), 15) for i in self.ids],
+            [
+                ft.decode_sign_magnitude(int.from_bytes(replies[i].data, "little"), 15)
+                for i in self.ids
+            ],
             dtype=np.int64,
         )
         self._check_status({i: replies[i].error for i in self.ids})
@@ -334,7 +346,8 @@ class SerialArm:
             self.stats.faults += 1
             logger.error(
                 "servo fault %s: making the arm safe (%s)",
-                {i: ft.describe_status(b) for i, b in fatal.items()}, self.config.fault_action,
+                {i: ft.describe_status(b) for i, b in fatal.items()},
+                self.config.fault_action,
             )
             self._make_safe()
         elif not fatal:
@@ -365,7 +378,8 @@ class SerialArm:
 
     def _write_goals(self, ticks: np.ndarray) -> None:
         self.bus.sync_write(
-            _GOAL_BLOCK_ADDR, _GOAL_BLOCK_LEN,
+            _GOAL_BLOCK_ADDR,
+            _GOAL_BLOCK_LEN,
             {i: self._goal_block(int(t)) for i, t in zip(self.ids, ticks, strict=True)},
         )
 

@@ -142,7 +142,7 @@ def _body(line: bytes) -> bytes:
     star = line.rfind(b"*")
     if star < 0 or len(line) - star != 5:
         raise ProtocolError(f"line has no '*XXXX' checksum: {line[-8:]!r}")
-    body, crc_txt = line[1:star], line[star + 1:]
+    body, crc_txt = line[1:star], line[star + 1 :]
     try:
         crc = int(crc_txt.decode("ascii"), 16)
     except (UnicodeDecodeError, ValueError) as e:
@@ -256,7 +256,7 @@ class LineSplitter:
             if self._skipping:
                 self._skipping = False
             else:
-                self._buf += data[start:nl + 1]
+                self._buf += data[start : nl + 1]
                 if len(self._buf) > self.max_line + 2:
                     self.n_overlong += 1
                 else:

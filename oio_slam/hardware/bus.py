@@ -133,7 +133,9 @@ class FeetechBus:
         logger.debug("dropping reply (%s): %s", reason, pkt)
 
     def _receive(
-        self, expected: list[tuple[int, int]], request: ft.Packet | None = None,
+        self,
+        expected: list[tuple[int, int]],
+        request: ft.Packet | None = None,
         timeout_s: float | None = None,
     ) -> dict[int, StatusReply]:
         """Collect one status packet per (id, n_params) in ``expected``; ordered by arrival.
@@ -179,17 +181,18 @@ class FeetechBus:
             # a status can equal the request byte for byte (READ of 2 bytes answered with
             # error 0x02 and data equal to address and length): when no other reply came from
             # that id, the look-alike was the reply
-            if echo.servo_id not in got and want.get(echo.servo_id) == len(echo.params) \
-                    and not echo.code & 0x80:
+            if (
+                echo.servo_id not in got
+                and want.get(echo.servo_id) == len(echo.params)
+                and not echo.code & 0x80
+            ):
                 got[echo.servo_id] = StatusReply(echo.servo_id, echo.code, echo.params)
             else:
                 self._drop("echo", echo)
         self._sync_parser_stats()
         return got
 
-    def transact(
-        self, frame: bytes, expected: list[tuple[int, int]]
-    ) -> dict[int, StatusReply]:
+    def transact(self, frame: bytes, expected: list[tuple[int, int]]) -> dict[int, StatusReply]:
         """Send ``frame`` and return the expected replies, retrying on timeout/corruption.
 
         expected: (servo id, number of reply params) per reply; [] for no reply.
@@ -225,14 +228,17 @@ class FeetechBus:
             corrupt = self._parser.n_checksum_errors > checksum_before
             self.stats.timeouts += 0 if corrupt else 1
             logger.debug(
-                "attempt %d: no valid reply from %s (%s)", attempt + 1, missing,
+                "attempt %d: no valid reply from %s (%s)",
+                attempt + 1,
+                missing,
                 "corrupt" if corrupt else "timeout",
             )
         self.stats.failed_transactions += 1
         for servo_id in missing:
             _bump(self.stats.failures_by_servo, servo_id)
-        logger.debug("servos %s did not answer %s after %d attempts", missing, name,
-                     self.retries + 1)
+        logger.debug(
+            "servos %s did not answer %s after %d attempts", missing, name, self.retries + 1
+        )
         raise DeviceTimeoutError(
             f"servos {missing} did not answer {name} after {self.retries + 1} attempts: check "
             "power, wiring, ids and baud rate (STS3215 default 1 Mbps)"
@@ -312,7 +318,9 @@ class ServoInfo:
 
 
 def scan_bus(
-    bus: FeetechBus, ids: range | tuple[int, ...] = range(0, 253), *,
+    bus: FeetechBus,
+    ids: range | tuple[int, ...] = range(0, 253),
+    *,
     timeout_s: float | None = None,
 ) -> list[ServoInfo]:
     """Ping each id once (no retries, ``timeout_s`` per id, default the bus's) and read the

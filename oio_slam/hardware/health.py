@@ -74,8 +74,10 @@ class ServoHealth:
                 f"{self.min_voltage_v:.1f}-{self.max_voltage_v:.1f} V"
             )
         if self.temperature_c > self.max_temperature_c:
-            out.append(f"temperature {self.temperature_c:.0f} C above its limit "
-                       f"{self.max_temperature_c:.0f} C")
+            out.append(
+                f"temperature {self.temperature_c:.0f} C above its limit "
+                f"{self.max_temperature_c:.0f} C"
+            )
         if self.status:
             out.append(f"status {ft.describe_status(self.status)}")
         return tuple(out)
@@ -91,7 +93,7 @@ def decode_health(servo_id: int, eeprom: bytes, feedback: bytes, error: int = 0)
 
     def reg(name: str, block: bytes, start: int) -> int:
         r = _T[name]
-        return ft.decode_register(r, block[r.address - start:r.address - start + r.size])
+        return ft.decode_register(r, block[r.address - start : r.address - start + r.size])
 
     def e(name: str) -> int:
         return reg(name, eeprom, _EEPROM_START)

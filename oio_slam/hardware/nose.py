@@ -172,8 +172,11 @@ class SerialNose:
 
     def _open_and_start(self):
         port = open_port(
-            self.url, baudrate=self.config.baudrate, timeout_s=self.config.read_timeout_s,
-            dtr=False, rts=False,
+            self.url,
+            baudrate=self.config.baudrate,
+            timeout_s=self.config.read_timeout_s,
+            dtr=False,
+            rts=False,
         )
         try:
             port.write(bp.encode_command("START"))
@@ -265,8 +268,10 @@ class SerialNose:
         elif self.hello is None:
             self.stats.before_hello += 1
             if self.stats.before_hello == 1:
-                logger.warning("sensor board streams before START (no hello yet): dropping its "
-                               "records until the hello line; raw lines are kept")
+                logger.warning(
+                    "sensor board streams before START (no hello yet): dropping its "
+                    "records until the hello line; raw lines are kept"
+                )
             return
         self._track_seq(rec.seq)
         backwards = self._unwrap.n_backwards
@@ -288,7 +293,9 @@ class SerialNose:
     def _on_hello(self, rec: bp.Hello) -> None:
         self.stats.hellos += 1
         if rec.protocol != bp.PROTOCOL_VERSION:
-            logger.warning("board speaks protocol %d, this host %d", rec.protocol, bp.PROTOCOL_VERSION)
+            logger.warning(
+                "board speaks protocol %d, this host %d", rec.protocol, bp.PROTOCOL_VERSION
+            )
         if self.hello is not None and not self._expect_hello:
             self.stats.board_restarts += 1
             logger.warning("sensor board said hello again (restart?): resetting its clock map")
@@ -316,12 +323,20 @@ class SerialNose:
                 logger.debug("MOX record has no channel %d", self.config.mox_channel)
                 return None
             return SensorSample(
-                t_s=t_s, sensor_id=rec.idx, kind="mox",
+                t_s=t_s,
+                sensor_id=rec.idx,
+                kind="mox",
                 value=rec.vrl_mv[self.config.mox_channel] * 1e-3,
-                temperature_c=t_c, humidity_pct=rh,
+                temperature_c=t_c,
+                humidity_pct=rh,
             )
         return SensorSample(
-            t_s=t_s, sensor_id=rec.idx, kind="ec", value=rec.current_na * 1e-9,
-            temperature_c=t_c, humidity_pct=rh,
-            t_step_s=rec.t_since_step_us * 1e-6, step_id=rec.step_id,
+            t_s=t_s,
+            sensor_id=rec.idx,
+            kind="ec",
+            value=rec.current_na * 1e-9,
+            temperature_c=t_c,
+            humidity_pct=rh,
+            t_step_s=rec.t_since_step_us * 1e-6,
+            step_id=rec.step_id,
         )

@@ -94,8 +94,13 @@ class SimBoard(SimDeviceBase):
 
     def hello_line(self) -> bytes:
         return bp.encode_record(
-            bp.Hello(self._next_seq(), self._t_last_us, bp.PROTOCOL_VERSION,
-                     self.config.firmware, self.config.board_id)
+            bp.Hello(
+                self._next_seq(),
+                self._t_last_us,
+                bp.PROTOCOL_VERSION,
+                self.config.firmware,
+                self.config.board_id,
+            )
         )
 
     # -- ByteDevice ---------------------------------------------------------------------------
@@ -155,14 +160,22 @@ class SimBoard(SimDeviceBase):
             th = (round(s.temperature_c * 100), round(s.humidity_pct * 100))
             if self._th_sent.get(s.sensor_id) != th:
                 self._th_sent[s.sensor_id] = th
-                lines.append(bp.encode_record(bp.ThRecord(self._next_seq(), t_us, s.sensor_id, *th)))
+                lines.append(
+                    bp.encode_record(bp.ThRecord(self._next_seq(), t_us, s.sensor_id, *th))
+                )
         if s.kind == "mox":
-            rec = bp.MoxRecord(self._next_seq(), t_us, s.sensor_id, self.config.vc_mv,
-                               (round(s.value * 1000.0),))
+            rec = bp.MoxRecord(
+                self._next_seq(), t_us, s.sensor_id, self.config.vc_mv, (round(s.value * 1000.0),)
+            )
         elif s.kind == "ec":
-            rec = bp.EcRecord(self._next_seq(), t_us, s.sensor_id, max(s.step_id, 0),
-                              max(0, round(s.t_step_s * 1e6)) if math.isfinite(s.t_step_s) else 0,
-                              round(s.value * 1e9))
+            rec = bp.EcRecord(
+                self._next_seq(),
+                t_us,
+                s.sensor_id,
+                max(s.step_id, 0),
+                max(0, round(s.t_step_s * 1e6)) if math.isfinite(s.t_step_s) else 0,
+                round(s.value * 1e9),
+            )
         else:
             raise ConfigError(f"SimBoard cannot encode sensor kind {s.kind!r}")
         lines.append(bp.encode_record(rec))

@@ -63,9 +63,17 @@ class ServoFaults:
 class SimServo:
     """One STS3215's control table and position state (no bytes)."""
 
-    def __init__(self, servo_id: int, *, homing_offset: int = 0, range_min: int = 0,
-                 range_max: int = 4095, actual_ticks: float = 2048.0,
-                 model: int = ft.STS3215_MODEL, supply_v: float = 12.0) -> None:
+    def __init__(
+        self,
+        servo_id: int,
+        *,
+        homing_offset: int = 0,
+        range_min: int = 0,
+        range_max: int = 4095,
+        actual_ticks: float = 2048.0,
+        model: int = ft.STS3215_MODEL,
+        supply_v: float = 12.0,
+    ) -> None:
         self.table = bytearray(256)
         self.set("Model_Number", model)
         self.set("Firmware_Major_Version", 3)
@@ -93,12 +101,11 @@ class SimServo:
     def set(self, name: str, value: int) -> None:
         """Set a register directly (EEPROM included, no Lock): the test's hand on the servo."""
         reg = _T[name]
-        self.table[reg.address:reg.address + reg.size] = ft.encode_register(reg, value)
-
+        self.table[reg.address : reg.address + reg.size] = ft.encode_register(reg, value)
 
     def get(self, name: str) -> int:
         reg = _T[name]
-        return ft.decode_register(reg, bytes(self.table[reg.address:reg.address + reg.size]))
+        return ft.decode_register(reg, bytes(self.table[reg.address : reg.address + reg.size]))
 
     @property
     def homing_offset(self) -> int:
@@ -129,7 +136,7 @@ class SimServo:
         end = address + len(data)
         if address < 40 and self.get("Lock") != 0:
             logger.debug("servo %d: EEPROM write at %d ignored (Lock=1)", self.servo_id, address)
-            data = data[max(0, 40 - address):]
+            data = data[max(0, 40 - address) :]
             address = max(address, 40)
             if not data:
                 return False
@@ -176,9 +183,13 @@ class SimServoBus(SimDeviceBase):
         start = self._source_ticks()
         self.servos: dict[int, SimServo] = {
             i: SimServo(
-                i, homing_offset=off, range_min=lo, range_max=hi,
+                i,
+                homing_offset=off,
+                range_min=lo,
+                range_max=hi,
                 actual_ticks=(start[k] if start is not None else off + 0.5 * (lo + hi)),
-                model=model, supply_v=supply_v,
+                model=model,
+                supply_v=supply_v,
             )
             for k, (i, off, (lo, hi)) in enumerate(zip(self.ids, offsets, rngs, strict=True))
         }
@@ -238,7 +249,9 @@ class SimServoBus(SimDeviceBase):
             return None
         ticks = np.asarray(self.joint_source(), dtype=np.float64)
         if ticks.shape != (len(self.ids),):
-            raise ConfigError(f"joint_source must return ({len(self.ids)},) ticks, got {ticks.shape}")
+            raise ConfigError(
+                f"joint_source must return ({len(self.ids)},) ticks, got {ticks.shape}"
+            )
         return ticks
 
     def _update_motion(self) -> None:
@@ -265,8 +278,10 @@ class SimServoBus(SimDeviceBase):
         if self.goal_sink is None:
             return
         goals = np.array(
-            [s.goal_actual() if s.get("Torque_Enable") else s.actual
-             for s in (self.servos[i] for i in self.ids)],
+            [
+                s.goal_actual() if s.get("Torque_Enable") else s.actual
+                for s in (self.servos[i] for i in self.ids)
+            ],
             dtype=np.float64,
         )
         self.goal_sink(goals)
@@ -292,7 +307,9 @@ class SimServoBus(SimDeviceBase):
     def _handle(self, pkt: ft.Packet) -> list[bytes]:
         I = ft.Instruction  # noqa: E741 - short local alias
         sid, p = pkt.servo_id, pkt.params
-        targets = list(self.servos) if sid == ft.BROADCAST_ID else ([sid] if sid in self.servos else [])
+        targets = (
+            list(self.servos) if sid == ft.BROADCAST_ID else ([sid] if sid in self.servos else [])
+        )
         replies: list[bytes] = []
         code = pkt.code
         if code == I.PING:
@@ -302,7 +319,7 @@ class SimServoBus(SimDeviceBase):
             for i in targets[:1] if sid != ft.BROADCAST_ID else []:
                 s = self.servos[i]
                 s.refresh(self.faults.error_bits.get(i, 0))
-                replies.append(self._status(i, bytes(s.table[addr:addr + n])))
+                replies.append(self._status(i, bytes(s.table[addr : addr + n])))
             return replies
         if code in (I.WRITE, I.REG_WRITE) and len(p) >= 2:
             changed = False
@@ -332,7 +349,7 @@ class SimServoBus(SimDeviceBase):
                 if i in self.servos:
                     s = self.servos[i]
                     s.refresh(self.faults.error_bits.get(i, 0))
-                    replies.append(self._status(i, bytes(s.table[addr:addr + n])))
+                    replies.append(self._status(i, bytes(s.table[addr : addr + n])))
             return replies
         if code == I.SYNC_WRITE and sid == ft.BROADCAST_ID and len(p) >= 2:
             addr, n = p[0], p[1]
@@ -341,7 +358,7 @@ class SimServoBus(SimDeviceBase):
             for k in range(0, len(body) - n, n + 1):
                 i = body[k]
                 if i in self.servos:
-                    changed |= self.servos[i].write(addr, body[k + 1:k + 1 + n])
+                    changed |= self.servos[i].write(addr, body[k + 1 : k + 1 + n])
             if changed:
                 self._push_goals()
             return []

@@ -39,7 +39,7 @@ def normalize_url(url: str) -> str:
     if not isinstance(url, str) or not url:
         raise ConfigError(f"a port URL must be a non-empty string, got {url!r}")
     if url.lower().startswith("serial://"):
-        path = url[len("serial://"):]
+        path = url[len("serial://") :]
         if not path:
             raise ConfigError(f"{url!r} names no device; use e.g. serial:///dev/ttyACM0")
         return path
@@ -67,7 +67,10 @@ def open_port(
         raise ConfigError(f"timeout_s must be >= 0, got {timeout_s}")
     try:
         port = serial.serial_for_url(
-            target, baudrate=baudrate, timeout=timeout_s, write_timeout=max(timeout_s, 0.5),
+            target,
+            baudrate=baudrate,
+            timeout=timeout_s,
+            write_timeout=max(timeout_s, 0.5),
             do_not_open=True,
         )
         if exclusive and isinstance(port, serial.Serial) and "://" not in target:

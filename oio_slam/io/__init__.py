@@ -1,7 +1,7 @@
 """oio_slam.io: trial logs (MCAP), recovery, TUM trajectories, datasets.
 
-    from oio_slam.io import TrialLogWriter, TrialLogReader, describe_log, recover
-    from oio_slam.io.tum import write_tum, read_tum
+from oio_slam.io import TrialLogWriter, TrialLogReader, describe_log, recover
+from oio_slam.io.tum import write_tum, read_tum
 """
 
 from __future__ import annotations

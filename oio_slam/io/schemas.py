@@ -34,7 +34,9 @@ def _mat(rows: int | None, cols: int | None, item: dict[str, Any] | None = None)
     return _vec(rows, _vec(cols, item))
 
 
-def _obj(props: dict[str, Any], required: list[str] | None = None, title: str = "") -> dict[str, Any]:
+def _obj(
+    props: dict[str, Any], required: list[str] | None = None, title: str = ""
+) -> dict[str, Any]:
     return {
         "title": title,
         "type": "object",
@@ -136,9 +138,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         },
         title="oio_slam.GroundTruth",
     ),
-    "oio_slam.TruePose": _obj(
-        {"t_s": _NUM, "world_T_ee": _mat(4, 4)}, title="oio_slam.TruePose"
-    ),
+    "oio_slam.TruePose": _obj({"t_s": _NUM, "world_T_ee": _mat(4, 4)}, title="oio_slam.TruePose"),
     "oio_slam.Summary": _obj(
         {"t_s": _NUM, "summary": {"type": "object"}}, title="oio_slam.Summary"
     ),

@@ -75,20 +75,27 @@ class EncoderModel:
 
     def to_ticks(self, q_rad: np.ndarray) -> np.ndarray:
         """Joint angles [rad] -> integer ticks (rounded; zero at ``zero_tick``)."""
-        return np.rint(np.asarray(q_rad, dtype=float) / self.rad_per_tick).astype(np.int64) + self.zero_tick
+        return (
+            np.rint(np.asarray(q_rad, dtype=float) / self.rad_per_tick).astype(np.int64)
+            + self.zero_tick
+        )
 
     def to_rad(self, ticks: np.ndarray) -> np.ndarray:
         """Integer ticks -> joint angles [rad]."""
         return (np.asarray(ticks, dtype=float) - self.zero_tick) * self.rad_per_tick
 
-    def read(self, q_true_rad: np.ndarray, bias_rad: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def read(
+        self, q_true_rad: np.ndarray, bias_rad: np.ndarray, rng: np.random.Generator
+    ) -> np.ndarray:
         """One reading in ticks of the true angles plus the current bias and white noise."""
         q = np.asarray(q_true_rad, dtype=float) + np.asarray(bias_rad, dtype=float)
         if self.noise_rad > 0:
             q = q + rng.normal(0.0, self.noise_rad, size=q.shape)
         return self.to_ticks(q)
 
-    def advance_bias(self, bias_rad: np.ndarray, dt_s: float, rng: np.random.Generator) -> np.ndarray:
+    def advance_bias(
+        self, bias_rad: np.ndarray, dt_s: float, rng: np.random.Generator
+    ) -> np.ndarray:
         """The bias random walk after dt_s more seconds."""
         sd = np.sqrt(self.drift_variance_rad2_per_s[: len(bias_rad)] * max(dt_s, 0.0))
         return np.asarray(bias_rad, dtype=float) + rng.normal(0.0, 1.0, size=len(bias_rad)) * sd

@@ -41,10 +41,14 @@ def example_robot_data_path(relative: str) -> Path:
     try:
         dist = importlib.metadata.distribution("example-robot-data")
     except importlib.metadata.PackageNotFoundError as e:
-        raise ModelError("example-robot-data is not installed; run `pip install example-robot-data`") from e
+        raise ModelError(
+            "example-robot-data is not installed; run `pip install example-robot-data`"
+        ) from e
     path = Path(str(dist.locate_file(f"{_ERD_ROBOTS}/{relative}")))
     if not path.exists():
-        raise ModelError(f"{relative} not found in example-robot-data ({path}); reinstall the package")
+        raise ModelError(
+            f"{relative} not found in example-robot-data ({path}); reinstall the package"
+        )
     return path
 
 
@@ -59,7 +63,10 @@ class ToolConfig:
     ee_t_sensor_m: one (x, y, z) offset per sensor [m] (sensor orientation = fingertip's).
     """
 
-    ee_t_sensor_m: tuple[tuple[float, float, float], ...] = ((0.0, 0.015, 0.10), (0.0, -0.015, 0.10))
+    ee_t_sensor_m: tuple[tuple[float, float, float], ...] = (
+        (0.0, 0.015, 0.10),
+        (0.0, -0.015, 0.10),
+    )
 
     def __post_init__(self) -> None:
         if len(self.ee_t_sensor_m) < 1:
@@ -70,7 +77,9 @@ class ToolConfig:
 
     @property
     def ee_T_sensor(self) -> tuple[gtsam.Pose3, ...]:
-        return tuple(gtsam.Pose3(gtsam.Rot3(), np.asarray(t, dtype=float)) for t in self.ee_t_sensor_m)
+        return tuple(
+            gtsam.Pose3(gtsam.Rot3(), np.asarray(t, dtype=float)) for t in self.ee_t_sensor_m
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,10 +104,19 @@ class ArmModel:
     Pose3 tangent order everywhere in this class's outputs is GTSAM's [w, v].
     """
 
-    def __init__(self, urdf_path: str | Path, *, ee_frame: str, joint_names: tuple[str, ...] | None = None,
-                 locked_q: dict[str, float] | None = None, tool: ToolConfig | None = None,
-                 encoder: EncoderModel | None = None, home_q_rad: np.ndarray | None = None,
-                 facing_joint: str | None = None, facing_window_rad: float = 0.15) -> None:
+    def __init__(
+        self,
+        urdf_path: str | Path,
+        *,
+        ee_frame: str,
+        joint_names: tuple[str, ...] | None = None,
+        locked_q: dict[str, float] | None = None,
+        tool: ToolConfig | None = None,
+        encoder: EncoderModel | None = None,
+        home_q_rad: np.ndarray | None = None,
+        facing_joint: str | None = None,
+        facing_window_rad: float = 0.15,
+    ) -> None:
         path = Path(urdf_path)
         if not path.is_file():
             raise ModelError(f"URDF {path} does not exist; pass the path of a readable .urdf file")
@@ -110,7 +128,9 @@ class ArmModel:
         names = [full.names[i] for i in range(1, full.njoints)]
         locked_q = dict(locked_q or {})
         if joint_names is None:
-            joint_names = tuple(n for n in names if n not in locked_q and full.joints[full.getJointId(n)].nq == 1)
+            joint_names = tuple(
+                n for n in names if n not in locked_q and full.joints[full.getJointId(n)].nq == 1
+            )
         for n in (*joint_names, *locked_q):
             if n not in names:
                 raise ModelError(f"joint {n!r} not in {path.name}; its joints are {names}")
@@ -125,7 +145,9 @@ class ArmModel:
             raise ModelError(f"joints {joint_names} must each be 1-DoF revolute/prismatic")
         self.joint_names = tuple(self.model.names[i] for i in range(1, self.model.njoints))
         if not self.model.existFrame(ee_frame):
-            raise ModelError(f"frame {ee_frame!r} not in {path.name}; frames: {[f.name for f in self.model.frames]}")
+            raise ModelError(
+                f"frame {ee_frame!r} not in {path.name}; frames: {[f.name for f in self.model.frames]}"
+            )
         self.ee_frame = ee_frame
         self._ee_id = self.model.getFrameId(ee_frame)
         self.lower_rad = np.array(self.model.lowerPositionLimit, dtype=float)
@@ -133,14 +155,19 @@ class ArmModel:
         self.tool = tool or ToolConfig()
         self.ee_T_sensor = self.tool.ee_T_sensor
         self._ee_t_sensor = np.array(self.tool.ee_t_sensor_m, dtype=float)
-        self.encoder = encoder or EncoderModel(drift_deg2_per_s=EncoderModel().drift_deg2_per_s[: self.n_joints]
-                                               + (1e-3,) * max(0, self.n_joints - 5))
+        self.encoder = encoder or EncoderModel(
+            drift_deg2_per_s=EncoderModel().drift_deg2_per_s[: self.n_joints]
+            + (1e-3,) * max(0, self.n_joints - 5)
+        )
         if facing_joint is not None and facing_joint not in self.joint_names:
             raise ModelError(f"facing_joint {facing_joint!r} is not one of {self.joint_names}")
         self.facing_joint = None if facing_joint is None else self.joint_names.index(facing_joint)
         self.facing_window_rad = float(facing_window_rad)
-        self.home_q_rad = (np.zeros(self.n_joints) if home_q_rad is None
-                           else self.check_q(np.asarray(home_q_rad, dtype=float)))
+        self.home_q_rad = (
+            np.zeros(self.n_joints)
+            if home_q_rad is None
+            else self.check_q(np.asarray(home_q_rad, dtype=float))
+        )
         if self.facing_joint is not None:
             self._init_facing()
 
@@ -148,8 +175,14 @@ class ArmModel:
     @classmethod
     def default(cls, tool: ToolConfig | None = None) -> ArmModel:
         """The SO-101 with the default two-sensor tool."""
-        return cls(so101_urdf_path(), ee_frame=SO101_EE_FRAME, joint_names=SO101_JOINTS,
-                   locked_q={"gripper": 0.0}, tool=tool, facing_joint="shoulder_pan")
+        return cls(
+            so101_urdf_path(),
+            ee_frame=SO101_EE_FRAME,
+            joint_names=SO101_JOINTS,
+            locked_q={"gripper": 0.0},
+            tool=tool,
+            facing_joint="shoulder_pan",
+        )
 
     @property
     def n_joints(self) -> int:
@@ -164,15 +197,19 @@ class ArmModel:
         """Validated float copy of a joint vector (J,) [rad]; raises KinematicsError."""
         q = np.asarray(q, dtype=float)
         if q.shape != (self.n_joints,):
-            raise KinematicsError(f"joint vector must have {self.n_joints} values ({', '.join(self.joint_names)}), got shape {q.shape}")
+            raise KinematicsError(
+                f"joint vector must have {self.n_joints} values ({', '.join(self.joint_names)}), got shape {q.shape}"
+            )
         if not np.all(np.isfinite(q)):
             raise KinematicsError(f"joint vector has NaN/inf: {q}")
         if limits:
             bad = (q < self.lower_rad - tol) | (q > self.upper_rad + tol)
             if np.any(bad):
                 j = int(np.flatnonzero(bad)[0])
-                raise KinematicsError(f"joint {self.joint_names[j]} = {q[j]:.4f} rad outside "
-                                      f"[{self.lower_rad[j]:.4f}, {self.upper_rad[j]:.4f}]; clip it or recalibrate")
+                raise KinematicsError(
+                    f"joint {self.joint_names[j]} = {q[j]:.4f} rad outside "
+                    f"[{self.lower_rad[j]:.4f}, {self.upper_rad[j]:.4f}]; clip it or recalibrate"
+                )
         return q
 
     def frame_offset(self, frame: int | str) -> np.ndarray:
@@ -183,7 +220,9 @@ class ArmModel:
             return self._ee_t_sensor.mean(axis=0)
         if isinstance(frame, (int, np.integer)) and 0 <= frame < self.n_sensors:
             return self._ee_t_sensor[frame]
-        raise KinematicsError(f"unknown frame {frame!r}: use -1/'ee', 'nose' or a sensor index 0..{self.n_sensors - 1}")
+        raise KinematicsError(
+            f"unknown frame {frame!r}: use -1/'ee', 'nose' or a sensor index 0..{self.n_sensors - 1}"
+        )
 
     # ---- forward kinematics ------------------------------------------------------------------
     def _fk(self, q: np.ndarray) -> pin.SE3:
@@ -227,9 +266,19 @@ class ArmModel:
         return J[:3] - rx @ J[3:]
 
     # ---- inverse kinematics ------------------------------------------------------------------
-    def ik(self, world_t_target: np.ndarray, q0: np.ndarray | None = None, *, frame: int | str = -1,
-           tol_m: float = 1e-4, max_iter: int = 200, damping: float = 1e-3, restarts: int = 8,
-           rng: np.random.Generator | None = None, face_target: bool | None = None) -> IkResult:
+    def ik(
+        self,
+        world_t_target: np.ndarray,
+        q0: np.ndarray | None = None,
+        *,
+        frame: int | str = -1,
+        tol_m: float = 1e-4,
+        max_iter: int = 200,
+        damping: float = 1e-3,
+        restarts: int = 8,
+        rng: np.random.Generator | None = None,
+        face_target: bool | None = None,
+    ) -> IkResult:
         """Damped least squares to a tool-point position, within joint limits.
 
         face_target (default: on for arms with a base yaw joint, ``facing_joint``, such as the
@@ -242,7 +291,9 @@ class ArmModel:
         """
         target = np.asarray(world_t_target, dtype=float)
         if target.shape != (3,) or not np.all(np.isfinite(target)):
-            raise KinematicsError(f"IK target must be a finite 3-vector [m], got {world_t_target!r}")
+            raise KinematicsError(
+                f"IK target must be a finite 3-vector [m], got {world_t_target!r}"
+            )
         self.frame_offset(frame)
         lower, upper = self.lower_rad.copy(), self.upper_rad.copy()
         if (self.facing_joint is not None) if face_target is None else face_target:
@@ -273,11 +324,13 @@ class ArmModel:
         q = self.home_q_rad.copy()
         pin.forwardKinematics(self.model, self.data, q)
         self._facing_axis_xy = np.array(self.data.oMi[j + 1].translation[:2])
+
         def az(qj: float) -> float:
             qq = q.copy()
             qq[j] = qj
             p = self.point(qq, "nose")[:2] - self._facing_axis_xy
             return math.atan2(p[1], p[0])
+
         self._facing_az0 = az(0.0)
         d = az(0.1) - self._facing_az0
         self._facing_sign = 1.0 if math.remainder(d, 2 * math.pi) > 0 else -1.0
@@ -319,8 +372,14 @@ class ArmModel:
         return best_q, best_e, max_iter
 
     # ---- odometry ----------------------------------------------------------------------------
-    def odometry(self, q0: np.ndarray, q1: np.ndarray, t0_s: float, t1_s: float,
-                 reading_sigma_rad: float | None = None) -> Odometry:
+    def odometry(
+        self,
+        q0: np.ndarray,
+        q1: np.ndarray,
+        t0_s: float,
+        t1_s: float,
+        reading_sigma_rad: float | None = None,
+    ) -> Odometry:
         """Relative fingertip motion between two encoder readings with its covariance.
 
         Each reading carries white noise (quantisation + encoder noise, sigma
@@ -357,5 +416,12 @@ class ArmModel:
         return 0.5 * (cov + cov.T) + np.eye(6) * 1e-12
 
 
-__all__ = ["ArmModel", "FkResult", "IkResult", "ToolConfig", "example_robot_data_path",
-           "so101_urdf_path", "pin_to_gtsam_covariance"]
+__all__ = [
+    "ArmModel",
+    "FkResult",
+    "IkResult",
+    "ToolConfig",
+    "example_robot_data_path",
+    "so101_urdf_path",
+    "pin_to_gtsam_covariance",
+]

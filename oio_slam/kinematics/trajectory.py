@@ -40,8 +40,13 @@ class JointTrajectory:
     returns the new joint positions (J,) [rad].
     """
 
-    def __init__(self, limits: MotionLimits, q0_rad: np.ndarray,
-                 lower_rad: np.ndarray | None = None, upper_rad: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        limits: MotionLimits,
+        q0_rad: np.ndarray,
+        lower_rad: np.ndarray | None = None,
+        upper_rad: np.ndarray | None = None,
+    ) -> None:
         q0 = np.asarray(q0_rad, dtype=float)
         if q0.ndim != 1 or not np.all(np.isfinite(q0)):
             raise KinematicsError(f"initial joint vector must be finite (J,), got {q0!r}")
@@ -72,7 +77,9 @@ class JointTrajectory:
 
     @property
     def at_target(self) -> bool:
-        return bool(np.allclose(self.q, self.target, atol=1e-9) and np.allclose(self.qd, 0.0, atol=1e-12))
+        return bool(
+            np.allclose(self.q, self.target, atol=1e-9) and np.allclose(self.qd, 0.0, atol=1e-12)
+        )
 
     def step(self, dt_s: float) -> np.ndarray:
         if not (dt_s > 0 and math.isfinite(dt_s)):

@@ -143,7 +143,11 @@ def cottrell_current(c_ppm, t_step_s, t_c, rh_pct, p: EcParams):
     c_mol_cm3 = p.k_partition * np.asarray(c_ppm)
     h = env_factor(p.k_t_per_c, p.k_rh_per_pct, t_c, rh_pct, p.t_ref_c, p.rh_ref_pct)
     faradaic = (
-        p.n_electrons * FARADAY_C_PER_MOL * p.area_cm2 * c_mol_cm3 * math.sqrt(p.diffusion_cm2_s)
+        p.n_electrons
+        * FARADAY_C_PER_MOL
+        * p.area_cm2
+        * c_mol_cm3
+        * math.sqrt(p.diffusion_cm2_s)
         / np.sqrt(math.pi * np.asarray(t_step_s))
     )
     return faradaic * h + p.i_background_a
@@ -153,8 +157,13 @@ def cottrell_slope(t_c, rh_pct, p: EcParams):
     """Current per ppm per t^-1/2: I(t) = i_bg + slope * c_ppm / sqrt(t)  [A s^1/2 / ppm]."""
     h = env_factor(p.k_t_per_c, p.k_rh_per_pct, t_c, rh_pct, p.t_ref_c, p.rh_ref_pct)
     return (
-        p.n_electrons * FARADAY_C_PER_MOL * p.area_cm2 * p.k_partition
-        * math.sqrt(p.diffusion_cm2_s) / math.sqrt(math.pi) * h
+        p.n_electrons
+        * FARADAY_C_PER_MOL
+        * p.area_cm2
+        * p.k_partition
+        * math.sqrt(p.diffusion_cm2_s)
+        / math.sqrt(math.pi)
+        * h
     )
 
 

@@ -26,15 +26,21 @@ def _check_output(c: object, n: int, who: str) -> np.ndarray:
     try:
         arr = np.asarray(c, dtype=float)
     except (TypeError, ValueError) as e:
-        raise PlumeError(f"{who}.concentration returned {type(c).__name__}, not numbers: {e}") from e
+        raise PlumeError(
+            f"{who}.concentration returned {type(c).__name__}, not numbers: {e}"
+        ) from e
     if arr.shape != (n,):
-        raise PlumeError(f"{who}.concentration returned shape {arr.shape} for {n} points; it must "
-                         f"return ({n},) concentrations [ppm]")
+        raise PlumeError(
+            f"{who}.concentration returned shape {arr.shape} for {n} points; it must "
+            f"return ({n},) concentrations [ppm]"
+        )
     if not np.all(np.isfinite(arr)):
         raise PlumeError(f"{who}.concentration returned NaN/inf; it must return finite ppm values")
     if np.any(arr < 0):
-        raise PlumeError(f"{who}.concentration returned negative values (min {arr.min():g}); "
-                         "concentrations must be >= 0 ppm")
+        raise PlumeError(
+            f"{who}.concentration returned negative values (min {arr.min():g}); "
+            "concentrations must be >= 0 ppm"
+        )
     return arr
 
 
@@ -45,8 +51,10 @@ def validate_plume(plume: object, *, name: str = "plume") -> np.ndarray:
     before the trial's first query (t must not decrease afterwards).
     """
     if not hasattr(plume, "sources_m") or not callable(getattr(plume, "concentration", None)):
-        raise PlumeError(f"{name} must have a 'sources_m' (K, 3) array and a "
-                         "'concentration(t_s, points_m)' method (see docs/contracts.md)")
+        raise PlumeError(
+            f"{name} must have a 'sources_m' (K, 3) array and a "
+            "'concentration(t_s, points_m)' method (see docs/contracts.md)"
+        )
     try:
         src = np.asarray(plume.sources_m, dtype=float)
     except (TypeError, ValueError) as e:
@@ -74,7 +82,9 @@ class CheckedPlume:
     the one-off validation still runs).
     """
 
-    def __init__(self, inner: PlumeModel, *, name: str = "plume", check_outputs: bool = True) -> None:
+    def __init__(
+        self, inner: PlumeModel, *, name: str = "plume", check_outputs: bool = True
+    ) -> None:
         self.inner = inner
         self.name = name
         self.check_outputs = check_outputs
@@ -83,8 +93,10 @@ class CheckedPlume:
 
     def concentration(self, t_s: float, points_m: np.ndarray) -> np.ndarray:
         if not math.isfinite(t_s) or t_s < self._t_last:
-            raise PlumeError(f"{self.name}: query time {t_s} is not finite or went backwards "
-                             f"(last {self._t_last})")
+            raise PlumeError(
+                f"{self.name}: query time {t_s} is not finite or went backwards "
+                f"(last {self._t_last})"
+            )
         self._t_last = t_s
         p = np.asarray(points_m, dtype=float)
         if p.ndim != 2 or p.shape[1] != 3:
@@ -110,7 +122,9 @@ def load_plume_factory(spec: str, seed: int) -> CheckedPlume:
     try:
         module = importlib.import_module(mod_name)
     except ImportError as e:
-        raise PlumeError(f"cannot import plume module {mod_name!r} ({e}); is it on PYTHONPATH?") from e
+        raise PlumeError(
+            f"cannot import plume module {mod_name!r} ({e}); is it on PYTHONPATH?"
+        ) from e
     factory = getattr(module, attr, None)
     if factory is None or not callable(factory):
         raise PlumeError(f"module {mod_name!r} has no callable {attr!r}")

@@ -123,8 +123,14 @@ class SteadyPlumeConfig:
             raise ConfigError("SteadyPlumeConfig.floor_z_m must be finite")
 
 
-def steady_point_source(points_m: np.ndarray, source_m: np.ndarray, q: float, d: float,
-                        wind_mps: np.ndarray, r_min_m: float = 0.0) -> np.ndarray:
+def steady_point_source(
+    points_m: np.ndarray,
+    source_m: np.ndarray,
+    q: float,
+    d: float,
+    wind_mps: np.ndarray,
+    r_min_m: float = 0.0,
+) -> np.ndarray:
     """Exact steady advection-diffusion concentration of one point source (no floor).
 
     points_m (N, 3) [m], source_m (3,) [m], q [ppm m^3/s], d [m^2/s], wind_mps (3,) [m/s]
@@ -139,7 +145,9 @@ def steady_point_source(points_m: np.ndarray, source_m: np.ndarray, q: float, d:
 class SteadyPlume:
     """Time-invariant plume (see module docstring). ``sources_m[0]`` is the target."""
 
-    def __init__(self, sources: tuple[PlumeSource, ...], config: SteadyPlumeConfig | None = None) -> None:
+    def __init__(
+        self, sources: tuple[PlumeSource, ...], config: SteadyPlumeConfig | None = None
+    ) -> None:
         self.config = config or SteadyPlumeConfig()
         self.sources_m, self._strength = _sources_arrays(tuple(sources))
         self._wind = np.asarray(self.config.wind_mps, dtype=float)
@@ -153,11 +161,15 @@ class SteadyPlume:
         out = np.zeros(p.shape[0])
         for k in range(self.sources_m.shape[0]):
             src = self.sources_m[k]
-            out += steady_point_source(p, src, self._strength[k], c.diffusivity_m2_s, self._wind, c.r_min_m)
+            out += steady_point_source(
+                p, src, self._strength[k], c.diffusivity_m2_s, self._wind, c.r_min_m
+            )
             if c.floor_reflection:
                 img = src.copy()
                 img[2] = 2.0 * c.floor_z_m - src[2]
-                out += steady_point_source(p, img, self._strength[k], c.diffusivity_m2_s, self._wind, c.r_min_m)
+                out += steady_point_source(
+                    p, img, self._strength[k], c.diffusivity_m2_s, self._wind, c.r_min_m
+                )
         return out
 
 
@@ -198,7 +210,12 @@ class PuffPlumeConfig:
 
     def __post_init__(self) -> None:
         _finite_vec("PuffPlumeConfig.wind_mps", tuple(self.wind_mps))
-        for name in ("meander_sigma_mps", "meander_sigma_z_mps", "puff_sigma_mps", "puff_diffusivity_m2_s"):
+        for name in (
+            "meander_sigma_mps",
+            "meander_sigma_z_mps",
+            "puff_sigma_mps",
+            "puff_diffusivity_m2_s",
+        ):
             _pos(f"PuffPlumeConfig.{name}", getattr(self, name), allow_zero=True)
         for name in ("meander_tau_s", "puff_tau_s", "release_hz", "sigma0_m", "max_age_s", "dt_s"):
             _pos(f"PuffPlumeConfig.{name}", getattr(self, name))
@@ -216,11 +233,11 @@ class PuffPlumeConfig:
 class _PuffState:
     """Ring buffers, one slot per puff (slot order = release order per source)."""
 
-    pos: np.ndarray      # (P, 3) [m]
-    vel: np.ndarray      # (P, 3) own OU velocity [m/s]
-    t_rel: np.ndarray    # (P,) release time [s]
-    mass: np.ndarray     # (P,) weighted mass [ppm m^3]; 0 = empty slot
-    head: np.ndarray     # (K,) next slot per source (int)
+    pos: np.ndarray  # (P, 3) [m]
+    vel: np.ndarray  # (P, 3) own OU velocity [m/s]
+    t_rel: np.ndarray  # (P,) release time [s]
+    mass: np.ndarray  # (P,) weighted mass [ppm m^3]; 0 = empty slot
+    head: np.ndarray  # (K,) next slot per source (int)
     wind_dev: np.ndarray = field(default_factory=lambda: np.zeros(3))  # OU wind deviation [m/s]
     release_acc: float = 0.0
     t_s: float = 0.0
@@ -233,8 +250,12 @@ class PuffPlume:
     the room (empty it and restart the clock and the wind). ``n_puffs`` counts live puffs.
     """
 
-    def __init__(self, sources: tuple[PlumeSource, ...], config: PuffPlumeConfig | None,
-                 rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        sources: tuple[PlumeSource, ...],
+        config: PuffPlumeConfig | None,
+        rng: np.random.Generator,
+    ) -> None:
         self.config = config or PuffPlumeConfig()
         self.sources_m, self._strength = _sources_arrays(tuple(sources))
         self._rng = rng
@@ -244,7 +265,9 @@ class PuffPlume:
         self._wind = np.asarray(c.wind_mps, dtype=float)
         self._room_lo = np.asarray(c.room_min_m, dtype=float)
         self._room_hi = np.asarray(c.room_max_m, dtype=float)
-        self._meander_sigma = np.array([c.meander_sigma_mps, c.meander_sigma_mps, c.meander_sigma_z_mps])
+        self._meander_sigma = np.array(
+            [c.meander_sigma_mps, c.meander_sigma_mps, c.meander_sigma_z_mps]
+        )
         self._a_w = math.exp(-c.dt_s / c.meander_tau_s)
         self._a_p = math.exp(-c.dt_s / c.puff_tau_s)
         self._b_w = self._meander_sigma * math.sqrt(1.0 - self._a_w**2)
@@ -259,9 +282,14 @@ class PuffPlume:
         """Room purge: no puffs, wind deviation redrawn from its stationary law, t = 0."""
         p = self._k * self._per_source
         wind_dev = self._rng.normal(0.0, 1.0, 3) * self._meander_sigma
-        self._s = _PuffState(pos=np.zeros((p, 3)), vel=np.zeros((p, 3)), t_rel=np.zeros(p),
-                             mass=np.zeros(p), head=np.zeros(self._k, dtype=np.int64),
-                             wind_dev=wind_dev)
+        self._s = _PuffState(
+            pos=np.zeros((p, 3)),
+            vel=np.zeros((p, 3)),
+            t_rel=np.zeros(p),
+            mass=np.zeros(p),
+            head=np.zeros(self._k, dtype=np.int64),
+            wind_dev=wind_dev,
+        )
         self._n_steps = 0
 
     @property
@@ -280,9 +308,13 @@ class PuffPlume:
     def _release(self, n: int) -> None:
         """n new puffs from every source (all sources in one vectorised write)."""
         s, c = self._s, self.config
-        idx = ((s.head[:, None] + np.arange(n)[None, :]) % self._per_source
-               + (np.arange(self._k) * self._per_source)[:, None]).ravel()
-        pos = np.repeat(self.sources_m, n, axis=0) + self._rng.normal(0.0, c.sigma0_m, (self._k * n, 3))
+        idx = (
+            (s.head[:, None] + np.arange(n)[None, :]) % self._per_source
+            + (np.arange(self._k) * self._per_source)[:, None]
+        ).ravel()
+        pos = np.repeat(self.sources_m, n, axis=0) + self._rng.normal(
+            0.0, c.sigma0_m, (self._k * n, 3)
+        )
         if c.floor_reflection:
             pos[:, 2] = np.abs(pos[:, 2] - c.floor_z_m) + c.floor_z_m
         s.pos[idx] = pos
@@ -323,7 +355,9 @@ class PuffPlume:
         if not math.isfinite(t_s):
             raise PlumeError(f"plume time must be finite, got {t_s!r}")
         if t_s < self._s.t_s - self.config.dt_s:
-            raise PlumeError(f"plume time went backwards ({t_s} < {self._s.t_s}); call reset() to purge")
+            raise PlumeError(
+                f"plume time went backwards ({t_s} < {self._s.t_s}); call reset() to purge"
+            )
         n = int(math.floor((t_s - self._s.t_s) / self.config.dt_s + 1e-9))
         for _ in range(n):
             self._step()
@@ -352,7 +386,7 @@ class PuffPlume:
         out = np.empty(p.shape[0])
         step = max(1, _CHUNK_ELEMS // live.size)  # bound the (n, P) temporaries
         for i0 in range(0, p.shape[0], step):
-            q = p[i0:i0 + step]
+            q = p[i0 : i0 + step]
             # |q - x|^2 = |q|^2 + |x|^2 - 2 q.x (one GEMM); clamp round-off below zero
             d2 = np.einsum("nk,nk->n", q, q)[:, None] + pos_sq[None, :] - 2.0 * (q @ pos.T)
             np.maximum(d2, 0.0, out=d2)
@@ -360,5 +394,5 @@ class PuffPlume:
             if c.floor_reflection:
                 # image puff below the floor: |q - x_img|^2 = d2 + 4 (z_q - f)(z_x - f)
                 e += np.exp((d2 + 4.0 * np.outer(q[:, 2] - f, pos[:, 2] - f)) * inv)
-            out[i0:i0 + step] = e @ amp
+            out[i0 : i0 + step] = e @ amp
         return out

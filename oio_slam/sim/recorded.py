@@ -42,8 +42,10 @@ _KEYS = ("t_s", "x_m", "y_m", "z_m", "c_ppm", "sources_m")
 def _axis(name: str, a: np.ndarray, where: str) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     if a.ndim != 1 or a.size < 2 or not np.all(np.isfinite(a)) or np.any(np.diff(a) <= 0):
-        raise PlumeError(f"{where}: {name} must be a finite, strictly increasing 1-D array of at "
-                         f"least 2 values, got shape {a.shape}")
+        raise PlumeError(
+            f"{where}: {name} must be a finite, strictly increasing 1-D array of at "
+            f"least 2 values, got shape {a.shape}"
+        )
     return a
 
 
@@ -51,9 +53,20 @@ class RecordedPlume:
     """Plays a gridded concentration time series (module docstring) through the PlumeModel
     protocol. t_offset_s is added to every query time (where in the recording to start)."""
 
-    def __init__(self, *, t_s: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, z_m: np.ndarray,
-                 c_ppm: np.ndarray, sources_m: np.ndarray, time_interp: str = "linear",
-                 after_end: str = "loop", t_offset_s: float = 0.0, name: str = "recording") -> None:
+    def __init__(
+        self,
+        *,
+        t_s: np.ndarray,
+        x_m: np.ndarray,
+        y_m: np.ndarray,
+        z_m: np.ndarray,
+        c_ppm: np.ndarray,
+        sources_m: np.ndarray,
+        time_interp: str = "linear",
+        after_end: str = "loop",
+        t_offset_s: float = 0.0,
+        name: str = "recording",
+    ) -> None:
         if time_interp not in ("linear", "nearest"):
             raise PlumeError(f"time_interp must be 'linear' or 'nearest', got {time_interp!r}")
         if after_end not in ("loop", "hold", "error"):
@@ -62,23 +75,28 @@ class RecordedPlume:
             raise PlumeError("t_offset_s must be finite")
         t = np.asarray(t_s, dtype=np.float64)
         if t.ndim != 1 or t.size < 1 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-            raise PlumeError(f"{name}: t_s must be a finite, strictly increasing 1-D array, "
-                             f"got shape {t.shape}")
+            raise PlumeError(
+                f"{name}: t_s must be a finite, strictly increasing 1-D array, got shape {t.shape}"
+            )
         self.t_s = t
         self.axes = tuple(_axis(k, a, name) for k, a in (("x_m", x_m), ("y_m", y_m), ("z_m", z_m)))
         c = np.asarray(c_ppm)
         shape = (t.size,) + tuple(a.size for a in self.axes)
         if c.shape != shape:
-            raise PlumeError(f"{name}: c_ppm has shape {c.shape}; with these axes it must be "
-                             f"(T, X, Y, Z) = {shape}")
+            raise PlumeError(
+                f"{name}: c_ppm has shape {c.shape}; with these axes it must be "
+                f"(T, X, Y, Z) = {shape}"
+            )
         c = c.astype(np.float64)
         if not np.all(np.isfinite(c)) or np.any(c < 0):
             raise PlumeError(f"{name}: c_ppm must be finite and >= 0 ppm")
         self.c_ppm = c
         src = np.asarray(sources_m, dtype=np.float64)
         if src.ndim != 2 or src.shape[1] != 3 or src.shape[0] < 1 or not np.all(np.isfinite(src)):
-            raise PlumeError(f"{name}: sources_m must be a finite (K, 3) array with K >= 1, "
-                             f"got shape {src.shape}")
+            raise PlumeError(
+                f"{name}: sources_m must be a finite (K, 3) array with K >= 1, "
+                f"got shape {src.shape}"
+            )
         self.sources_m = src
         self.time_interp = time_interp
         self.after_end = after_end
@@ -90,20 +108,24 @@ class RecordedPlume:
         """Load a recording (module docstring); kw: time_interp, after_end, t_offset_s."""
         p = Path(path)
         if not p.is_file():
-            raise PlumeError(f"recorded plume file {p} does not exist; set {ENV_VAR} to an .npz "
-                             "with t_s, x_m, y_m, z_m, c_ppm, sources_m")
+            raise PlumeError(
+                f"recorded plume file {p} does not exist; set {ENV_VAR} to an .npz "
+                "with t_s, x_m, y_m, z_m, c_ppm, sources_m"
+            )
         try:
             with np.load(p, allow_pickle=False) as data:
                 missing = [k for k in _KEYS if k not in data.files]
                 if missing:
-                    raise PlumeError(f"recorded plume {p} lacks {missing}; it needs the arrays "
-                                     f"{list(_KEYS)}")
+                    raise PlumeError(
+                        f"recorded plume {p} lacks {missing}; it needs the arrays {list(_KEYS)}"
+                    )
                 arrays = {k: data[k] for k in _KEYS}
         except PlumeError:
             raise
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-            raise PlumeError(f"cannot read recorded plume {p} ({e}); it must be a NumPy .npz "
-                             "file") from e
+            raise PlumeError(
+                f"cannot read recorded plume {p} ({e}); it must be a NumPy .npz file"
+            ) from e
         return cls(**arrays, name=str(p), **kw)
 
     @property
@@ -122,8 +144,10 @@ class RecordedPlume:
             return t0 + (t - t0) % self.span_s
         if self.after_end == "loop":
             return t0
-        raise PlumeError(f"{self.name}: query time {t:.3f} s is past the recording's end "
-                         f"({t1:.3f} s); record longer or use after_end='loop' or 'hold'")
+        raise PlumeError(
+            f"{self.name}: query time {t:.3f} s is past the recording's end "
+            f"({t1:.3f} s); record longer or use after_end='loop' or 'hold'"
+        )
 
     def _spatial(self, frame: int, points: np.ndarray) -> np.ndarray:
         """Trilinear interpolation of frame at points (N, 3); 0 outside the grid."""

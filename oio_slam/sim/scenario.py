@@ -116,7 +116,9 @@ class ProtocolConfig:
             raise ConfigError(f"protocol.preroll_s must be >= 0, got {self.preroll_s!r}")
         if not math.isfinite(self.start_pan_rad):
             raise ConfigError("protocol.start_pan_rad must be finite")
-        if self.start_q_rad is not None and not all(math.isfinite(float(x)) for x in self.start_q_rad):
+        if self.start_q_rad is not None and not all(
+            math.isfinite(float(x)) for x in self.start_q_rad
+        ):
             raise ConfigError("protocol.start_q_rad must be finite")
         if len(self.pan_axis_xy_m) != 2:
             raise ConfigError("protocol.pan_axis_xy_m must be [x, y]")
@@ -139,12 +141,16 @@ class Scenario:
             raise ConfigError("a scenario needs at least one source (the target first)")
         if self.plume_model not in ("puff", "steady"):
             raise ConfigError(f"plume_model must be 'puff' or 'steady', got {self.plume_model!r}")
-        for name, period in (("sensing_period_s", self.nose.sensing_period_s),
-                             ("sample_period_s", self.nose.sample_period_s)):
+        for name, period in (
+            ("sensing_period_s", self.nose.sensing_period_s),
+            ("sample_period_s", self.nose.sample_period_s),
+        ):
             r = period / self.protocol.dt_s
             if abs(r - round(r)) > 1e-6:
-                raise ConfigError(f"nose.{name} ({period}) must be a multiple of protocol.dt_s "
-                                  f"({self.protocol.dt_s})")
+                raise ConfigError(
+                    f"nose.{name} ({period}) must be a multiple of protocol.dt_s "
+                    f"({self.protocol.dt_s})"
+                )
 
     @property
     def sensor(self) -> SensorKind:
@@ -169,10 +175,13 @@ class Scenario:
         """PlumeSource records for drawn positions (K, 3) [m], weighted for this sensor kind."""
         kind = self.nose.kind
         return tuple(
-            PlumeSource(position_m=tuple(float(x) for x in positions_m[k]),
-                        emission_ppm_m3_s=s.emission_ppm_m3_s,
-                        weight=s.response_mox if kind == "mox" else s.response_ec)
-            for k, s in enumerate(self.sources))
+            PlumeSource(
+                position_m=tuple(float(x) for x in positions_m[k]),
+                emission_ppm_m3_s=s.emission_ppm_m3_s,
+                weight=s.response_mox if kind == "mox" else s.response_ec,
+            )
+            for k, s in enumerate(self.sources)
+        )
 
 
 # --- TOML ------------------------------------------------------------------------------------
@@ -210,8 +219,10 @@ def load_scenario(name_or_path: str | Path = "default") -> Scenario:
         return scenario_from_toml(p.read_text(encoding="utf-8"), source=str(p))
     res = resources.files("oio_slam") / "data" / "scenarios" / f"{name_or_path}.toml"
     if not res.is_file():
-        raise ConfigError(f"no built-in scenario {str(name_or_path)!r}; choose one of "
-                          f"{builtin_scenarios()} or pass a .toml path")
+        raise ConfigError(
+            f"no built-in scenario {str(name_or_path)!r}; choose one of "
+            f"{builtin_scenarios()} or pass a .toml path"
+        )
     return scenario_from_toml(res.read_text(encoding="utf-8"), source=f"scenario {name_or_path}")
 
 

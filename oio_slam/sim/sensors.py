@@ -37,7 +37,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from oio_slam.errors import ConfigError
-from oio_slam.models.sensors import EcParams, MoxParams, cottrell_current, mox_resistance, mox_voltage
+from oio_slam.models.sensors import (
+    EcParams,
+    MoxParams,
+    cottrell_current,
+    mox_resistance,
+    mox_voltage,
+)
 from oio_slam.types import SensorKind, SensorSample
 
 logger = logging.getLogger(__name__)
@@ -47,7 +53,9 @@ def _nonneg(owner: str, names: tuple[str, ...], obj: object, *, strict: bool = F
     for n in names:
         v = getattr(obj, n)
         if not (math.isfinite(v) and (v > 0 if strict else v >= 0)):
-            raise ConfigError(f"{owner}.{n} must be {'> 0' if strict else '>= 0'} and finite, got {v!r}")
+            raise ConfigError(
+                f"{owner}.{n} must be {'> 0' if strict else '>= 0'} and finite, got {v!r}"
+            )
 
 
 def _lag(x: float, target: float, dt_s: float, tau_rise_s: float, tau_decay_s: float) -> float:
@@ -83,15 +91,23 @@ class MoxSensorConfig:
         if not isinstance(self.params, MoxParams):
             raise ConfigError("MoxSensorConfig.params must be a MoxParams")
         _nonneg("MoxSensorConfig", ("tau_rise_s", "tau_decay_s", "adc_vref_v"), self, strict=True)
-        _nonneg("MoxSensorConfig", ("drift_sigma_per_sqrt_s", "r0_spread_frac", "noise_frac", "noise_v"), self)
+        _nonneg(
+            "MoxSensorConfig",
+            ("drift_sigma_per_sqrt_s", "r0_spread_frac", "noise_frac", "noise_v"),
+            self,
+        )
         if not (0 <= int(self.adc_bits) <= 24) or int(self.adc_bits) != self.adc_bits:
-            raise ConfigError(f"MoxSensorConfig.adc_bits must be an integer in 0..24, got {self.adc_bits!r}")
+            raise ConfigError(
+                f"MoxSensorConfig.adc_bits must be an integer in 0..24, got {self.adc_bits!r}"
+            )
 
 
 class MoxChannel:
     """One MOX sensor's state: lagged concentration c_eff [ppm] and log baseline drift."""
 
-    def __init__(self, config: MoxSensorConfig, rng: np.random.Generator, c0_ppm: float = 0.0) -> None:
+    def __init__(
+        self, config: MoxSensorConfig, rng: np.random.Generator, c0_ppm: float = 0.0
+    ) -> None:
         self.config = config
         self._rng = rng
         self.c_eff_ppm = float(c0_ppm)
@@ -156,13 +172,19 @@ class EcSensorConfig:
         if not isinstance(self.params, EcParams):
             raise ConfigError("EcSensorConfig.params must be an EcParams")
         _nonneg("EcSensorConfig", ("tau_rise_s", "tau_decay_s"), self, strict=True)
-        _nonneg("EcSensorConfig", ("noise_frac", "noise_a", "background_drift_a_per_sqrt_s", "lsb_a"), self)
+        _nonneg(
+            "EcSensorConfig",
+            ("noise_frac", "noise_a", "background_drift_a_per_sqrt_s", "lsb_a"),
+            self,
+        )
 
 
 class EcCell:
     """One electrochemical cell: lagged cell concentration, background drift, current steps."""
 
-    def __init__(self, config: EcSensorConfig, rng: np.random.Generator, c0_ppm: float = 0.0) -> None:
+    def __init__(
+        self, config: EcSensorConfig, rng: np.random.Generator, c0_ppm: float = 0.0
+    ) -> None:
         self.config = config
         self._rng = rng
         self.c_cell_ppm = float(c0_ppm)
@@ -173,7 +195,9 @@ class EcCell:
         c = self.config
         self.c_cell_ppm = _lag(self.c_cell_ppm, float(c_ppm), dt_s, c.tau_rise_s, c.tau_decay_s)
         if c.background_drift_a_per_sqrt_s > 0:
-            self.background_offset_a += c.background_drift_a_per_sqrt_s * math.sqrt(dt_s) * float(self._rng.normal())
+            self.background_offset_a += (
+                c.background_drift_a_per_sqrt_s * math.sqrt(dt_s) * float(self._rng.normal())
+            )
 
     def potential_step(self) -> None:
         """Start a potential step: the Cottrell bulk concentration is frozen at the cell's now."""
@@ -315,8 +339,10 @@ class NoseConfig:
         _nonneg("NoseConfig", ("sensing_period_s", "sample_period_s"), self, strict=True)
         ratio = self.sensing_period_s / self.sample_period_s
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-            raise ConfigError("NoseConfig.sample_period_s must divide sensing_period_s "
-                              f"(got {self.sample_period_s} and {self.sensing_period_s})")
+            raise ConfigError(
+                "NoseConfig.sample_period_s must divide sensing_period_s "
+                f"(got {self.sample_period_s} and {self.sensing_period_s})"
+            )
 
 
 class SimNose:
@@ -327,8 +353,14 @@ class SimNose:
     sees the plume itself, only concentrations queried through PlumeModel.concentration.
     """
 
-    def __init__(self, config: NoseConfig, n_sensors: int, dt_s: float, rng: np.random.Generator,
-                 c0_ppm: np.ndarray) -> None:
+    def __init__(
+        self,
+        config: NoseConfig,
+        n_sensors: int,
+        dt_s: float,
+        rng: np.random.Generator,
+        c0_ppm: np.ndarray,
+    ) -> None:
         if n_sensors < 1:
             raise ConfigError("the nose needs at least one sensor")
         self.config = config
@@ -346,8 +378,9 @@ class SimNose:
         self.th = [ThSensor(config.th, rng) for _ in range(self.n_sensors)]
         c0 = np.asarray(c0_ppm, dtype=float)
         if config.kind == "mox":
-            self.channels: list[MoxChannel | EcCell] = [MoxChannel(config.mox, rng, float(c0[i]))
-                                                        for i in range(self.n_sensors)]
+            self.channels: list[MoxChannel | EcCell] = [
+                MoxChannel(config.mox, rng, float(c0[i])) for i in range(self.n_sensors)
+            ]
         else:
             self.channels = [EcCell(config.ec, rng, float(c0[i])) for i in range(self.n_sensors)]
         self._tick = 0
@@ -386,13 +419,30 @@ class SimNose:
         ch = self.channels[i]
         if self.config.kind == "mox":
             v = ch.read_voltage(amb.t_c, amb.rh_pct)  # type: ignore[union-attr]
-            self._pending.append(SensorSample(t_s=t_s, sensor_id=i, kind="mox", value=v,
-                                              temperature_c=t_rep, humidity_pct=rh_rep))
+            self._pending.append(
+                SensorSample(
+                    t_s=t_s,
+                    sensor_id=i,
+                    kind="mox",
+                    value=v,
+                    temperature_c=t_rep,
+                    humidity_pct=rh_rep,
+                )
+            )
         else:
             cur = ch.read_current(t_step_s, amb.t_c, amb.rh_pct)  # type: ignore[union-attr]
-            self._pending.append(SensorSample(t_s=t_s, sensor_id=i, kind="ec", value=cur,
-                                              temperature_c=t_rep, humidity_pct=rh_rep,
-                                              t_step_s=t_step_s, step_id=a))
+            self._pending.append(
+                SensorSample(
+                    t_s=t_s,
+                    sensor_id=i,
+                    kind="ec",
+                    value=cur,
+                    temperature_c=t_rep,
+                    humidity_pct=rh_rep,
+                    t_step_s=t_step_s,
+                    step_id=a,
+                )
+            )
 
     def read(self) -> list[SensorSample]:
         out, self._pending = self._pending, []

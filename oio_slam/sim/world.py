@@ -88,8 +88,14 @@ class SimWorld:
     arm_model: kinematics (default ArmModel.default()).
     """
 
-    def __init__(self, scenario: Scenario | None = None, seed: int = 0, *,
-                 plume: PlumeModel | str | None = None, arm_model: ArmModel | None = None) -> None:
+    def __init__(
+        self,
+        scenario: Scenario | None = None,
+        seed: int = 0,
+        *,
+        plume: PlumeModel | str | None = None,
+        arm_model: ArmModel | None = None,
+    ) -> None:
         self.scenario = scenario or default_scenario()
         self.seed = int(seed)
         sc = self.scenario
@@ -122,10 +128,13 @@ class SimWorld:
         self.clock = SimClock(self)
         self._last_c = c0
         self.first_success_s: float | None = None
-        self.min_sensor_distance_m = float(np.min(np.linalg.norm(sensors0 - self.truth.target_m, axis=1)))
+        self.min_sensor_distance_m = float(
+            np.min(np.linalg.norm(sensors0 - self.truth.target_m, axis=1))
+        )
         self._check_success(0.0, sensors0)
-        logger.debug("SimWorld seed %d: target %s, %d sources", self.seed, self.truth.target_m,
-                     src.shape[0])
+        logger.debug(
+            "SimWorld seed %d: target %s, %d sources", self.seed, self.truth.target_m, src.shape[0]
+        )
 
     @property
     def t_s(self) -> float:
@@ -169,7 +178,9 @@ class SimWorld:
 
     def sensor_distance_m(self) -> float:
         """Distance of the nearest sensor to the target now [m]."""
-        return float(np.min(np.linalg.norm(self.true_positions()[1:] - self.truth.target_m, axis=1)))
+        return float(
+            np.min(np.linalg.norm(self.true_positions()[1:] - self.truth.target_m, axis=1))
+        )
 
     def fingertip_distance_m(self) -> float:
         """Distance of the fingertip to the target now [m]."""

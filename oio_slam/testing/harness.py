@@ -73,9 +73,11 @@ def simulated_hardware(
         )
     source = sample_source or (lambda: [])
     if world_lock is not None and sample_source is not None:
+
         def source() -> list[SensorSample]:
             with world_lock:
                 return sample_source()
+
     board = SimBoard(source, board_config, rng=rng)
     with ExitStack() as stack:
         if transport == "pty":

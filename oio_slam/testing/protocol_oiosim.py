@@ -73,8 +73,10 @@ class Serial(SerialBase):
         if not self.is_open or self._device is None:
             raise PortNotOpenError()
         if not self._device.present:
-            raise SerialException("device reports readiness to read but returned no data "
-                                  "(device disconnected or multiple access on port?)")
+            raise SerialException(
+                "device reports readiness to read but returned no data "
+                "(device disconnected or multiple access on port?)"
+            )
         return self._device
 
     @property

@@ -1,6 +1,6 @@
 """oio_slam.viz: rerun recordings of trials (the only package that imports rerun).
 
-    from oio_slam.viz import TrialViz, VizConfig, add_rerun_args
+from oio_slam.viz import TrialViz, VizConfig, add_rerun_args
 """
 
 from __future__ import annotations
@@ -15,7 +15,13 @@ from oio_slam.viz.geometry import (
     plane_grid,
     rank_colors,
 )
-from oio_slam.viz.trial_viz import TrialViz, VizConfig, add_rerun_args, default_blueprint, so101_urdf_path
+from oio_slam.viz.trial_viz import (
+    TrialViz,
+    VizConfig,
+    add_rerun_args,
+    default_blueprint,
+    so101_urdf_path,
+)
 from oio_slam.viz.from_log import log_trial, log_trial_to_rrd
 
 __all__ = [

@@ -70,6 +70,7 @@ def log_trial_to_rrd(
 ) -> int:
     """Write a .rrd of the trial in `log_path`; returns the number of joint states drawn."""
     reader = TrialLogReader(log_path)
-    with TrialViz(VizConfig(rrd_path=str(Path(rrd_path)), urdf_meshes=urdf_meshes,
-                            app_id="oio_slam_replay")) as viz:
+    with TrialViz(
+        VizConfig(rrd_path=str(Path(rrd_path)), urdf_meshes=urdf_meshes, app_id="oio_slam_replay")
+    ) as viz:
         return log_trial(reader, viz, arm)

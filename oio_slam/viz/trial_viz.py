@@ -60,6 +60,7 @@ logger = logging.getLogger(__name__)
 LiveMode = Literal["none", "spawn", "connect", "serve"]
 _LIVE_MODES = ("none", "spawn", "connect", "serve")
 
+
 @contextlib.contextmanager
 def _ros_package_path(share_dir: Path | None) -> Iterator[None]:
     """Let rerun's URDF loader resolve package:// mesh URIs (restores the variable after)."""
@@ -179,14 +180,26 @@ def add_rerun_args(parser: argparse.ArgumentParser) -> None:
     --headless is accepted for compatibility and means no viewer (the default).
     """
     g = parser.add_argument_group("visualisation (rerun)")
-    g.add_argument("--rrd", "--save", dest="rrd", metavar="PATH", default=None,
-                   help="write a rerun recording (.rrd) of the trial")
+    g.add_argument(
+        "--rrd",
+        "--save",
+        dest="rrd",
+        metavar="PATH",
+        default=None,
+        help="write a rerun recording (.rrd) of the trial",
+    )
     live = g.add_mutually_exclusive_group()
-    live.add_argument("--spawn", action="store_true", help="open a local rerun viewer and stream to it")
-    live.add_argument("--connect", action="store_true", help="stream to a running rerun viewer (see --url)")
+    live.add_argument(
+        "--spawn", action="store_true", help="open a local rerun viewer and stream to it"
+    )
+    live.add_argument(
+        "--connect", action="store_true", help="stream to a running rerun viewer (see --url)"
+    )
     live.add_argument("--serve", action="store_true", help="host a gRPC server and a web viewer")
     live.add_argument("--headless", action="store_true", help="no viewer (the default)")
-    g.add_argument("--url", default=None, help="rerun viewer URL for --connect (default: rerun's local one)")
+    g.add_argument(
+        "--url", default=None, help="rerun viewer URL for --connect (default: rerun's local one)"
+    )
 
 
 def default_blueprint(n_sensors: int = 2) -> rrb.Blueprint:
@@ -221,7 +234,9 @@ class TrialViz:
         viz.close()
     """
 
-    def __init__(self, config: VizConfig, *, recording_id: str | None = None, n_sensors: int = 2) -> None:
+    def __init__(
+        self, config: VizConfig, *, recording_id: str | None = None, n_sensors: int = 2
+    ) -> None:
         self.config = config
         self.enabled = config.enabled
         self.k_ellipsoid = chi2_scale(config.ellipsoid_prob, 3)
@@ -335,7 +350,13 @@ class TrialViz:
     def log_arm(
         self,
         urdf_path: str | os.PathLike[str] | None = None,
-        joint_names: tuple[str, ...] = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll"),
+        joint_names: tuple[str, ...] = (
+            "shoulder_pan",
+            "shoulder_lift",
+            "elbow_flex",
+            "wrist_flex",
+            "wrist_roll",
+        ),
     ) -> None:
         """Log the arm model once (static) with rerun's URDF loader, and prepare per-joint
         transforms for `joint_names` (the order of q_rad in log_step). Default: SO-101."""
@@ -364,7 +385,9 @@ class TrialViz:
         if not self.config.urdf_meshes:  # still show the frames of the chain
             for j in tree.joints():
                 if j.joint_type == "fixed":
-                    self.rec.log(f"world/arm/joints/{j.name}", j.compute_transform(0.0), static=True)
+                    self.rec.log(
+                        f"world/arm/joints/{j.name}", j.compute_transform(0.0), static=True
+                    )
 
     def log_step(
         self,
@@ -380,8 +403,14 @@ class TrialViz:
             return
         q = None if q_rad is None else np.asarray(q_rad, dtype=np.float64).ravel()
         if q is not None and self._joints and len(q) != len(self._joint_names):
-            raise ConfigError(f"q_rad has {len(q)} values, the arm has {len(self._joint_names)} joints")
-        p = None if positions_m is None else np.asarray(positions_m, dtype=np.float64).reshape(-1, 3)
+            raise ConfigError(
+                f"q_rad has {len(q)} values, the arm has {len(self._joint_names)} joints"
+            )
+        p = (
+            None
+            if positions_m is None
+            else np.asarray(positions_m, dtype=np.float64).reshape(-1, 3)
+        )
         self._steps.append((int(k), float(t_s), q, p))
         if len(self._steps) >= self.config.batch_steps:
             self._flush_steps()
@@ -404,17 +433,29 @@ class TrialViz:
             n, m, _ = P.shape
             idx = [rr.TimeColumn("trial_time", duration=ts), rr.TimeColumn("step", sequence=ks)]
             if "world/fingertip" not in self._styled:
-                self.rec.log("world/fingertip", rr.Points3D.from_fields(radii=0.006, colors=[[60, 200, 120]]), static=True)
-                self.rec.log("world/sensors", rr.Points3D.from_fields(radii=0.005, colors=[[90, 140, 255]]), static=True)
+                self.rec.log(
+                    "world/fingertip",
+                    rr.Points3D.from_fields(radii=0.006, colors=[[60, 200, 120]]),
+                    static=True,
+                )
+                self.rec.log(
+                    "world/sensors",
+                    rr.Points3D.from_fields(radii=0.005, colors=[[90, 140, 255]]),
+                    static=True,
+                )
                 self._styled.add("world/fingertip")
             self.rec.send_columns(
-                "world/fingertip", indexes=idx,
+                "world/fingertip",
+                indexes=idx,
                 columns=rr.Points3D.columns(positions=P[:, 0, :]),
             )
             if m > 1:
                 self.rec.send_columns(
-                    "world/sensors", indexes=idx,
-                    columns=rr.Points3D.columns(positions=P[:, 1:, :].reshape(-1, 3)).partition([m - 1] * n),
+                    "world/sensors",
+                    indexes=idx,
+                    columns=rr.Points3D.columns(positions=P[:, 1:, :].reshape(-1, 3)).partition(
+                        [m - 1] * n
+                    ),
                 )
             strips = P if self._traj_tail is None else np.concatenate([self._traj_tail[None], P])
             self._at(ts[-1], int(ks[-1]))
@@ -422,8 +463,11 @@ class TrialViz:
             for i, name in enumerate(names):
                 self.rec.log(
                     f"world/trajectory/{name}/{self._block:05d}",
-                    rr.LineStrips3D([strips[:, i, :]], radii=0.002 if i == 0 else 0.001,
-                                    colors=[[60, 200, 120]] if i == 0 else [[120, 120, 220]]),
+                    rr.LineStrips3D(
+                        [strips[:, i, :]],
+                        radii=0.002 if i == 0 else 0.001,
+                        colors=[[60, 200, 120]] if i == 0 else [[120, 120, 220]],
+                    ),
                 )
             self._traj_tail = P[-1]
             self._block += 1
@@ -445,7 +489,12 @@ class TrialViz:
         """Raw sensor value (V_RL [V] or current [A]) on /signals/raw/s<i>."""
         if self.rec is None:
             return
-        self._scalar(f"/signals/raw/s{sample.sensor_id}", sample.t_s, sample.value, f"{sample.kind} s{sample.sensor_id}")
+        self._scalar(
+            f"/signals/raw/s{sample.sensor_id}",
+            sample.t_s,
+            sample.value,
+            f"{sample.kind} s{sample.sensor_id}",
+        )
 
     def log_observation(self, obs: Observation) -> None:
         """Filtered value, RSSI and bout flag of one observation."""
@@ -483,7 +532,9 @@ class TrialViz:
         ts = np.array([b[0] for b in banks])
         idx = [rr.TimeColumn("trial_time", duration=ts)]
         if all(b[1] is not None for b in banks):
-            idx.append(rr.TimeColumn("step", sequence=np.array([b[1] for b in banks], dtype=np.int64)))
+            idx.append(
+                rr.TimeColumn("step", sequence=np.array([b[1] for b in banks], dtype=np.int64))
+            )
         lengths = [len(b[2].landmarks) for b in banks]
         lms = [lm for b in banks for lm in b[2].landmarks]
         if lms:
@@ -506,20 +557,28 @@ class TrialViz:
             colors = np.zeros((0, 4), dtype=np.uint8)
             labels = []
         if "world/landmarks" not in self._styled:
-            self.rec.log("world/landmarks", rr.Ellipsoids3D.from_fields(fill_mode="MajorWireframe"), static=True)
+            self.rec.log(
+                "world/landmarks",
+                rr.Ellipsoids3D.from_fields(fill_mode="MajorWireframe"),
+                static=True,
+            )
             self._styled.add("world/landmarks")
         self.rec.send_columns(
-            "world/landmarks", indexes=idx,
+            "world/landmarks",
+            indexes=idx,
             columns=rr.Ellipsoids3D.columns(
                 centers=centers, half_sizes=halves, quaternions=quats, colors=colors, labels=labels
             ).partition(lengths),
         )
         self.rec.send_columns(
-            "world/landmarks/centers", indexes=idx,
+            "world/landmarks/centers",
+            indexes=idx,
             columns=rr.Points3D.columns(positions=centers, colors=colors).partition(lengths),
         )
 
-    def log_belief_spheres(self, t_s: float, centers_m: np.ndarray, radii_m: np.ndarray, k: int | None = None) -> None:
+    def log_belief_spheres(
+        self, t_s: float, centers_m: np.ndarray, radii_m: np.ndarray, k: int | None = None
+    ) -> None:
         """Range spheres of the belief map: centres (M, 3) [m], radii (M,) [m]."""
         if self.rec is None:
             return
@@ -530,8 +589,12 @@ class TrialViz:
         self._at(t_s, k)
         self.rec.log(
             "world/belief/spheres",
-            rr.Ellipsoids3D(centers=c, half_sizes=np.repeat(r[:, None], 3, axis=1),
-                            colors=[[120, 180, 255, 90]], fill_mode="MajorWireframe"),
+            rr.Ellipsoids3D(
+                centers=c,
+                half_sizes=np.repeat(r[:, None], 3, axis=1),
+                colors=[[120, 180, 255, 90]],
+                fill_mode="MajorWireframe",
+            ),
         )
 
     def log_command(self, t_s: float, world_t_target: np.ndarray, k: int | None = None) -> None:
@@ -549,12 +612,19 @@ class TrialViz:
         rows, self._targets = self._targets, []
         idx = [rr.TimeColumn("trial_time", duration=np.array([r[0] for r in rows]))]
         if all(r[1] is not None for r in rows):
-            idx.append(rr.TimeColumn("step", sequence=np.array([r[1] for r in rows], dtype=np.int64)))
+            idx.append(
+                rr.TimeColumn("step", sequence=np.array([r[1] for r in rows], dtype=np.int64))
+            )
         if "world/targets" not in self._styled:
-            self.rec.log("world/targets", rr.Points3D.from_fields(radii=0.006, colors=[[255, 255, 255]]), static=True)
+            self.rec.log(
+                "world/targets",
+                rr.Points3D.from_fields(radii=0.006, colors=[[255, 255, 255]]),
+                static=True,
+            )
             self._styled.add("world/targets")
         self.rec.send_columns(
-            "world/targets", indexes=idx,
+            "world/targets",
+            indexes=idx,
             columns=rr.Points3D.columns(positions=np.array([r[2] for r in rows])),
         )
 
@@ -565,12 +635,22 @@ class TrialViz:
         s = np.asarray(sources_m, dtype=np.float64).reshape(-1, 3)
         self.rec.log(
             "world/truth",
-            rr.Points3D(s, radii=0.012, colors=[[255, 0, 255]], labels=[f"true source {i}" for i in range(len(s))]),
+            rr.Points3D(
+                s,
+                radii=0.012,
+                colors=[[255, 0, 255]],
+                labels=[f"true source {i}" for i in range(len(s))],
+            ),
             static=True,
         )
 
-    def log_plume_slice(self, t_s: float, points_m: np.ndarray, concentration_ppm: np.ndarray,
-                        vmax_ppm: float | None = None) -> None:
+    def log_plume_slice(
+        self,
+        t_s: float,
+        points_m: np.ndarray,
+        concentration_ppm: np.ndarray,
+        vmax_ppm: float | None = None,
+    ) -> None:
         """A plume concentration slice: points (N, 3) [m] coloured by concentration (N,) [ppm]."""
         if self.rec is None:
             return
@@ -579,7 +659,10 @@ class TrialViz:
         if len(p) != len(c):
             raise ConfigError(f"{len(p)} points but {len(c)} concentrations")
         self._at(t_s)
-        self.rec.log("world/plume/slice", rr.Points3D(p, radii=0.004, colors=concentration_colors(c, vmax_ppm)))
+        self.rec.log(
+            "world/plume/slice",
+            rr.Points3D(p, radii=0.004, colors=concentration_colors(c, vmax_ppm)),
+        )
 
     def log_plume_model_slice(
         self,
@@ -603,5 +686,7 @@ class TrialViz:
         except Exception as e:  # noqa: BLE001 - any plume failure becomes our error
             raise PlumeError(f"plume model failed on the viz slice at t={t_s:.3f} s: {e}") from e
         if c.shape != (len(pts),):
-            raise PlumeError(f"plume returned shape {c.shape} for {len(pts)} points; expected ({len(pts)},)")
+            raise PlumeError(
+                f"plume returned shape {c.shape} for {len(pts)} points; expected ({len(pts)},)"
+            )
         self.log_plume_slice(t_s, pts, c, vmax_ppm)

@@ -25,7 +25,7 @@ from oio_slam.app.bench import (
 from oio_slam.cli import main
 from oio_slam.errors import ConfigError, OioSlamError
 
-PLUMES = '''
+PLUMES = """
 import numpy as np
 
 
@@ -72,7 +72,7 @@ def odd_seeds_crash(seed):
     if seed % 2:
         raise RuntimeError("no recording for this seed")
     return Blob()
-'''
+"""
 
 
 @pytest.fixture
@@ -99,8 +99,10 @@ def _measured_out(row: dict) -> dict:
 
 def _cells_without_timing(summary: dict) -> dict:
     timing = ("decision_ms_median", "decision_ms_p99_max")
-    return {name: {k: v for k, v in c.items() if k not in timing}
-            for name, c in summary["cells"].items()}
+    return {
+        name: {k: v for k, v in c.items() if k not in timing}
+        for name, c in summary["cells"].items()
+    }
 
 
 # ---- running ---------------------------------------------------------------------------------
@@ -112,8 +114,15 @@ def test_grid_in_local_processes_writes_every_output(tmp_path):
     assert result.n_run == 4 and result.n_reused == 0 and result.n_crashed == 0
     assert set(result.summary["cells"]) == {"gradient/mox", "isam2/mox"}
     names = {p.name for p in result.paths}
-    assert {"trials.jsonl", "results.json", "results.csv", "summary.md", "success_rate.png",
-            "time_to_declare.png", "first_pass.png"} <= names
+    assert {
+        "trials.jsonl",
+        "results.json",
+        "results.csv",
+        "summary.md",
+        "success_rate.png",
+        "time_to_declare.png",
+        "first_pass.png",
+    } <= names
     data = json.loads((tmp_path / "results.json").read_text())
     assert len(data["trials"]) == 4 and data["summary"]["trials_per_cell"] == 2
     assert all(t["scenario"] == "default" and t["time_limit_s"] == 3.0 for t in data["trials"])
@@ -128,10 +137,12 @@ def test_grid_on_a_local_dask_cluster():
     distributed = pytest.importorskip("distributed")
     jobs = prepare_grid(_grid(trials=1)).jobs()
     seen = []
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:
-        trials = run_jobs(jobs, scheduler=cluster.scheduler_address,
-                          on_row=lambda i, r: seen.append(i))
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        trials = run_jobs(
+            jobs, scheduler=cluster.scheduler_address, on_row=lambda i, r: seen.append(i)
+        )
     assert [(t["algo"], t["seed"]) for t in trials] == [(j.algo, j.seed) for j in jobs]
     assert sorted(seen) == [0, 1]
     assert all(not bench.is_crash(t) for t in trials)
@@ -147,8 +158,17 @@ def test_algo_list_comes_from_the_trial(monkeypatch):
 
     from oio_slam import trial
 
-    args = argparse.Namespace(algos=None, sensors=None, trials=1, seed=0, scenario=None, plume=None,
-                              rl_model=None, time_limit=None, task="seek")
+    args = argparse.Namespace(
+        algos=None,
+        sensors=None,
+        trials=1,
+        seed=0,
+        scenario=None,
+        plume=None,
+        rl_model=None,
+        time_limit=None,
+        task="seek",
+    )
     assert bench.grid_from_args(args).algos == trial.ALGOS
     monkeypatch.setattr(trial, "ALGOS", (*trial.ALGOS, "newpolicy"))
     assert bench.grid_from_args(args).algos[-1] == "newpolicy"
@@ -168,6 +188,7 @@ def test_interrupted_grid_resumes_without_redoing_finished_trials(tmp_path, monk
         def progress(done, total):
             if done >= k:
                 raise _Stop
+
         return progress
 
     out = tmp_path / "resumed"
@@ -184,7 +205,8 @@ def test_interrupted_grid_resumes_without_redoing_finished_trials(tmp_path, monk
     result = run_grid(setup, out, workers=1, resume=True)
     assert result.n_reused == 3 and result.n_run == 3 and len(ran) == 3
     assert {bench.spec_key(s) for s in ran}.isdisjoint(
-        {bench.row_key(r) for r in RowLog(out / "trials.jsonl").read()[:3]})
+        {bench.row_key(r) for r in RowLog(out / "trials.jsonl").read()[:3]}
+    )
     assert len((out / "trials.jsonl").read_text().splitlines()) == 6
     assert [_measured_out(t) for t in result.trials] == [_measured_out(t) for t in clean.trials]
     assert _cells_without_timing(result.summary) == _cells_without_timing(clean.summary)
@@ -221,22 +243,26 @@ time_limt_s = 60.0
 """
 
 
-@pytest.mark.parametrize("argv,message", [
-    (["--scenario", "stilair"], "no built-in scenario 'stilair'"),
-    (["--scenario", "{bad_toml}"], "unknown key(s) ['time_limt_s']"),
-    (["--plume", "no_such_plume_module:factory"], "cannot import plume module"),
-    (["--plume", "{plumes}:missing"], "has no callable 'missing'"),
-    (["--plume", "{plumes}:nan_plume"], "NaN"),
-    (["--plume", "{plumes}:negative_plume"], "negative"),
-    (["--plume", "{plumes}:wrong_shape"], "shape"),
-    (["--trials", "0"], "--trials must be an integer >= 1"),
-    (["--seed", "-1"], "--seed must be an integer >= 0"),
-    (["--task", "map"], "--task map is not implemented yet"),
-    (["--workers", "0"], "--workers must be >= 1"),
-    (["--time-limit", "-3"], "--time-limit must be a positive"),
-])
-def test_bad_grid_input_is_one_line_and_spawns_nothing(argv, message, tmp_path, plumes, monkeypatch,
-                                                       capsys):
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--scenario", "stilair"], "no built-in scenario 'stilair'"),
+        (["--scenario", "{bad_toml}"], "unknown key(s) ['time_limt_s']"),
+        (["--plume", "no_such_plume_module:factory"], "cannot import plume module"),
+        (["--plume", "{plumes}:missing"], "has no callable 'missing'"),
+        (["--plume", "{plumes}:nan_plume"], "NaN"),
+        (["--plume", "{plumes}:negative_plume"], "negative"),
+        (["--plume", "{plumes}:wrong_shape"], "shape"),
+        (["--trials", "0"], "--trials must be an integer >= 1"),
+        (["--seed", "-1"], "--seed must be an integer >= 0"),
+        (["--task", "map"], "--task map is not implemented yet"),
+        (["--workers", "0"], "--workers must be >= 1"),
+        (["--time-limit", "-3"], "--time-limit must be a positive"),
+    ],
+)
+def test_bad_grid_input_is_one_line_and_spawns_nothing(
+    argv, message, tmp_path, plumes, monkeypatch, capsys
+):
     bad_toml = tmp_path / "typo.toml"
     bad_toml.write_text(BAD_KEY_TOML)
     argv = [a.format(bad_toml=bad_toml, plumes=plumes) for a in argv]
@@ -249,13 +275,16 @@ def test_bad_grid_input_is_one_line_and_spawns_nothing(argv, message, tmp_path, 
     assert len(err.splitlines()) == 1 and message in err, err
 
 
-@pytest.mark.parametrize("argv,message", [
-    (["--task", "explore"], "invalid choice: 'explore'"),
-    (["--trials", "many"], "invalid int value: 'many'"),
-    (["--algos", "gradient,gradeint"], "unknown algos gradeint; choose from isam2,"),
-    (["--algos", "gradient,gradient"], "names one twice"),
-    (["--sensors", "pid"], "unknown sensors pid; choose from mox,ec"),
-])
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--task", "explore"], "invalid choice: 'explore'"),
+        (["--trials", "many"], "invalid int value: 'many'"),
+        (["--algos", "gradient,gradeint"], "unknown algos gradeint; choose from isam2,"),
+        (["--algos", "gradient,gradient"], "names one twice"),
+        (["--sensors", "pid"], "unknown sensors pid; choose from mox,ec"),
+    ],
+)
 def test_bench_usage_errors_exit_2(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         main(["bench", *argv])
@@ -288,8 +317,25 @@ def test_crash_rows_carry_every_summary_key():
 
 def test_a_grid_with_crashed_trials_exits_non_zero_and_keeps_their_rows(tmp_path, plumes, capsys):
     out = tmp_path / "grid"
-    code = main(["bench", "--out", str(out), "--workers", "1", "--time-limit", "3", "--trials", "2",
-                 "--algos", "gradient", "--sensors", "mox", "--plume", f"{plumes}:odd_seeds_crash"])
+    code = main(
+        [
+            "bench",
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+            "--time-limit",
+            "3",
+            "--trials",
+            "2",
+            "--algos",
+            "gradient",
+            "--sensors",
+            "mox",
+            "--plume",
+            f"{plumes}:odd_seeds_crash",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 1 and "1 of 2 trials crashed" in err
     trials = json.loads((out / "results.json").read_text())["trials"]
@@ -320,8 +366,13 @@ def test_wilson_interval():
 
 def _row(spec, **kw) -> dict:
     row = crash_row(spec, "")
-    row.update(reason="time limit reached", n_steps=3, path_length_m=1.0, decision_ms_median=1.0,
-               decision_ms_p99=2.0)
+    row.update(
+        reason="time limit reached",
+        n_steps=3,
+        path_length_m=1.0,
+        decision_ms_median=1.0,
+        decision_ms_p99=2.0,
+    )
     row.update(kw)
     return row
 
@@ -330,15 +381,37 @@ def _synthetic_trials(setup):
     g = [j for j in setup.jobs() if j.algo == "gradient"]
     e = [j for j in setup.jobs() if j.algo == "isam2"]
     return [
-        _row(g[0], declared=True, declared_s=10.0, declared_error_m=0.05, declared_success=True,
-             success=True, first_pass_s=8.0, time_to_localize_s=8.0, path_length_m=2.0,
-             decision_ms_median=1.0, decision_ms_p99=5.0),
-        _row(g[1], declared=True, declared_s=20.0, declared_error_m=0.07, declared_success=True,
-             success=True, first_pass_s=12.0, time_to_localize_s=12.0, path_length_m=4.0,
-             decision_ms_median=3.0, decision_ms_p99=9.0),
+        _row(
+            g[0],
+            declared=True,
+            declared_s=10.0,
+            declared_error_m=0.05,
+            declared_success=True,
+            success=True,
+            first_pass_s=8.0,
+            time_to_localize_s=8.0,
+            path_length_m=2.0,
+            decision_ms_median=1.0,
+            decision_ms_p99=5.0,
+        ),
+        _row(
+            g[1],
+            declared=True,
+            declared_s=20.0,
+            declared_error_m=0.07,
+            declared_success=True,
+            success=True,
+            first_pass_s=12.0,
+            time_to_localize_s=12.0,
+            path_length_m=4.0,
+            decision_ms_median=3.0,
+            decision_ms_p99=9.0,
+        ),
         _row(g[2], declared=True, declared_s=30.0, declared_error_m=0.40, false_declaration=True),
         _row(g[3], success=True, first_pass_s=40.0, time_to_localize_s=40.0),
-        _row(e[0]), _row(e[1]), _row(e[2]),
+        _row(e[0]),
+        _row(e[1]),
+        _row(e[2]),
         crash_row(e[3], "RuntimeError: boom"),
     ]
 
@@ -364,8 +437,9 @@ def test_cell_report_counts_declarations_and_first_passes():
     assert summary["n_crashed"] == 1 and summary["trials_per_cell"] == 4
 
 
-def test_the_report_names_its_scenario_and_shows_the_paper_only_for_its_setup(tmp_path,
-                                                                            monkeypatch):
+def test_the_report_names_its_scenario_and_shows_the_paper_only_for_its_setup(
+    tmp_path, monkeypatch
+):
     titles = []
 
     def capture(fig, *a, **k):

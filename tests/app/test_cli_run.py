@@ -12,12 +12,36 @@ import pytest
 
 from oio_slam.cli import main
 
-CONTRACT_KEYS = {"algo", "sensor", "seed", "success", "time_to_localize_s", "time_limit_s", "success_radius_m",
-                 "final_distance_m", "landmark_error_m", "landmark_sigma_m", "n_steps", "wall_s", "oracle_time_s",
-                 "first_pass_s", "declared", "declared_s", "declared_position_m", "declared_error_m",
-                 "declared_sigma_m", "declared_success", "declared_source_index", "false_declaration",
-                 "path_length_m", "decision_ms_median", "decision_ms_p99", "first_landmark_s",
-                 "range_calibration", "bank"}
+CONTRACT_KEYS = {
+    "algo",
+    "sensor",
+    "seed",
+    "success",
+    "time_to_localize_s",
+    "time_limit_s",
+    "success_radius_m",
+    "final_distance_m",
+    "landmark_error_m",
+    "landmark_sigma_m",
+    "n_steps",
+    "wall_s",
+    "oracle_time_s",
+    "first_pass_s",
+    "declared",
+    "declared_s",
+    "declared_position_m",
+    "declared_error_m",
+    "declared_sigma_m",
+    "declared_success",
+    "declared_source_index",
+    "false_declaration",
+    "path_length_m",
+    "decision_ms_median",
+    "decision_ms_p99",
+    "first_landmark_s",
+    "range_calibration",
+    "bank",
+}
 
 
 def _run_json(tmp_path, *args):
@@ -36,7 +60,9 @@ def test_run_writes_the_contract_summary_and_a_seed_reproduces_it(tmp_path):
     if a["success"]:
         assert 0 < a["time_to_localize_s"] <= 30 and a["first_pass_s"] == a["time_to_localize_s"]
     if not a["declared"]:
-        assert a["declared_s"] is None and a["declared_error_m"] is None and not a["declared_success"]
+        assert (
+            a["declared_s"] is None and a["declared_error_m"] is None and not a["declared_success"]
+        )
     assert a["range_calibration"] == "oio_slam/data/calibration/mox.toml"
     assert a["oracle_time_s"] is not None and 10 < a["oracle_time_s"] < 30
     # the same seed again, now also logging: recording must not perturb the trial
@@ -58,8 +84,12 @@ def test_run_other_policies(tmp_path, algo, sensor):
 
 
 def test_run_with_an_external_plume(tmp_path, monkeypatch):
-    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "control"))  # loop_plumes
-    s = _run_json(tmp_path, "--plume", "loop_plumes:far_blob", "--time-limit", "30", "--algo", "gradient")
+    monkeypatch.syspath_prepend(
+        str(Path(__file__).resolve().parent.parent / "control")
+    )  # loop_plumes
+    s = _run_json(
+        tmp_path, "--plume", "loop_plumes:far_blob", "--time-limit", "30", "--algo", "gradient"
+    )
     assert s["n_steps"] >= 1
 
 
@@ -84,9 +114,17 @@ def test_success_radius_override_runs_the_full_time(tmp_path):
 
 
 def test_bad_usage_exits_2():
-    r = subprocess.run([sys.executable, "-m", "oio_slam.cli", "run", "--algo", "nope"], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "oio_slam.cli", "run", "--algo", "nope"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "invalid choice" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "oio_slam.cli", "bench", "--algos", "isam2,zzz"], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "oio_slam.cli", "bench", "--algos", "isam2,zzz"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2
 
 
@@ -95,7 +133,9 @@ def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
     from oio_slam.io import TrialLogReader
 
     log = tmp_path / "t.mcap"
-    s = _run_json(tmp_path, "--seed", "1", "--time-limit", "25", "--scenario", "wide", "--log", str(log))
+    s = _run_json(
+        tmp_path, "--seed", "1", "--time-limit", "25", "--scenario", "wide", "--log", str(log)
+    )
     reader = TrialLogReader(log)
     online = list(reader.banks())
     assert len(online) == s["n_steps"]
@@ -114,7 +154,10 @@ def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
     for est in ("isam2", "batch", "ekf"):
         out = tmp_path / f"r_{est}.json"
         tum = tmp_path / f"{est}.tum"
-        assert main(["replay", str(log), "--estimator", est, "--json", str(out), "--tum", str(tum)]) == 0
+        assert (
+            main(["replay", str(log), "--estimator", est, "--json", str(out), "--tum", str(tum)])
+            == 0
+        )
         r = json.loads(out.read_text())
         assert {"estimator", "landmarks", "landmark_error_m", "n_poses", "wall_s"} <= set(r)
         assert r["n_poses"] == s["n_steps"]
@@ -127,20 +170,35 @@ def test_replay_with_sensor_lag_compensation_reproduces_the_online_run(tmp_path)
     from oio_slam.io import TrialLogReader
 
     log = tmp_path / "lag.mcap"
-    s = _run_json(tmp_path, "--seed", "3", "--time-limit", "30", "--scenario", "stillair", "--sensor-lag-steps", "2",
-                  "--log", str(log))
+    s = _run_json(
+        tmp_path,
+        "--seed",
+        "3",
+        "--time-limit",
+        "30",
+        "--scenario",
+        "stillair",
+        "--sensor-lag-steps",
+        "2",
+        "--log",
+        str(log),
+    )
     reader = TrialLogReader(log)
     online = list(reader.banks())
     res = replay(reader, "isam2")
     traj, banks = res.trajectory, res.banks
     assert len(traj) == s["n_steps"] - 2  # the last two actions' poses await their readings
     for a, b in zip(online, banks, strict=True):
-        assert [lm.position_m.tolist() for lm in a.landmarks] == [lm.position_m.tolist() for lm in b.landmarks]
+        assert [lm.position_m.tolist() for lm in a.landmarks] == [
+            lm.position_m.tolist() for lm in b.landmarks
+        ]
 
 
 def test_replay_of_a_truncated_log_reads_what_it_can(tmp_path, capsys):
     log = tmp_path / "t.mcap"
-    s = _run_json(tmp_path, "--seed", "1", "--time-limit", "40", "--scenario", "wide", "--log", str(log))
+    s = _run_json(
+        tmp_path, "--seed", "1", "--time-limit", "40", "--scenario", "wide", "--log", str(log)
+    )
     data = log.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])

@@ -56,7 +56,7 @@ def test_log_check_outputs_consistent(logged):
     assert res.final.n_readings == logged.obs_rssi.size
     for s in res.steps:
         assert 0.0 <= s.mass_near_peak <= 1.0 + 1e-12
-        assert 0.0 < s.hdr_volume_m3 <= belief.cells_m.shape[0] * cfg.resolution_m ** 3 + 1e-12
+        assert 0.0 < s.hdr_volume_m3 <= belief.cells_m.shape[0] * cfg.resolution_m**3 + 1e-12
         # the peak is a grid cell
         assert np.min(np.linalg.norm(belief.cells_m - s.peak_m, axis=1)) < 1e-12
     assert res.truth_to_grid_m <= 0.5 * np.sqrt(3) * cfg.resolution_m + 1e-9
@@ -71,8 +71,7 @@ def test_log_check_outputs_consistent(logged):
     region = hdr_mask(w, cfg.hdr_mass)
     assert w[region].sum() >= cfg.hdr_mass - 1e-12
     assert w[region].sum() - w[region].min() < cfg.hdr_mass
-    assert np.count_nonzero(region) * cfg.resolution_m ** 3 == pytest.approx(
-        res.final.hdr_volume_m3)
+    assert np.count_nonzero(region) * cfg.resolution_m**3 == pytest.approx(res.final.hdr_volume_m3)
     np.testing.assert_array_equal(b.peak(), res.final.peak_m)
     assert b.mass_within(b.peak(), cfg.radius_m) == pytest.approx(res.final.mass_near_peak)
 
@@ -80,16 +79,17 @@ def test_log_check_outputs_consistent(logged):
 def test_independent_sigma_is_sharper_than_honest(logged):
     model = load_range_model(logged.sensor, logged.scenario)
     honest = run_check(logged, model, IdealPosteriorConfig(resolution_m=0.04))
-    indep = run_check(logged, model, IdealPosteriorConfig(resolution_m=0.04,
-                                                          sigma="independent"))
+    indep = run_check(logged, model, IdealPosteriorConfig(resolution_m=0.04, sigma="independent"))
     assert indep.final.hdr_volume_m3 < honest.final.hdr_volume_m3
 
 
 def test_script_writes_table_and_json(tmp_path, capsys):
     script = runpy.run_path(str(ROOT / "scripts" / "ideal_posterior.py"))
     out = tmp_path / "ideal.json"
-    assert script["main"]([str(LOG), "--resolution", "0.04", "--lag-steps", "2",
-                           "--json", str(out)]) == 0
+    assert (
+        script["main"]([str(LOG), "--resolution", "0.04", "--lag-steps", "2", "--json", str(out)])
+        == 0
+    )
     text = capsys.readouterr().out
     assert "trial_isam2_mox_default_seed0" in text and "summary" in text
     data = json.loads(out.read_text())
@@ -113,8 +113,14 @@ def test_bad_config_and_log_errors(tmp_path):
 SOURCE = np.array([0.10, -0.28, 0.15])
 # non-detections below -5 dB: beyond about 0.35 m from the source most readings are censored,
 # so where the source is NOT is told mostly by them
-MODEL = LogDistanceModel(a_db=-13.4, n=1.9, sigma_db=3.0, correlation_readings=1.0,
-                         near_field_m=0.05, detect_ppm=10 ** -0.5 - 0.01)
+MODEL = LogDistanceModel(
+    a_db=-13.4,
+    n=1.9,
+    sigma_db=3.0,
+    correlation_readings=1.0,
+    near_field_m=0.05,
+    detect_ppm=10**-0.5 - 0.01,
+)
 
 
 # 3 cm cells keep these tests quick; the source sits inside a cell, not on a centre
@@ -132,10 +138,18 @@ def synthetic_readings(rng: np.random.Generator, n_actions: int = 80) -> TrialRe
     rssi = MODEL.predict_rssi(d) + MODEL.sigma_db * rng.standard_normal(n_actions)
     rssi = np.maximum(rssi, MODEL.censor_db)
     k = np.arange(n_actions)
-    return TrialReadings(name="synthetic", sensor="mox", scenario="synthetic", seed=0,
-                         t_s=k.astype(float), sensors_m=pos[:, None, :], obs_action=k,
-                         obs_sensor=np.zeros(n_actions, dtype=np.intp), obs_rssi=rssi,
-                         source_m=SOURCE)
+    return TrialReadings(
+        name="synthetic",
+        sensor="mox",
+        scenario="synthetic",
+        seed=0,
+        t_s=k.astype(float),
+        sensors_m=pos[:, None, :],
+        obs_action=k,
+        obs_sensor=np.zeros(n_actions, dtype=np.intp),
+        obs_rssi=rssi,
+        source_m=SOURCE,
+    )
 
 
 def test_posterior_concentrates_at_the_source_of_model_readings():
@@ -175,9 +189,12 @@ def test_non_detections_carry_the_information():
     """Leaving the censored readings out loses the source: the case above depends on them."""
     readings = synthetic_readings(np.random.default_rng(3))
     det = readings.obs_rssi > MODEL.censor_db
-    only_detected = dataclasses.replace(readings, obs_action=readings.obs_action[det],
-                                        obs_sensor=readings.obs_sensor[det],
-                                        obs_rssi=readings.obs_rssi[det])
+    only_detected = dataclasses.replace(
+        readings,
+        obs_action=readings.obs_action[det],
+        obs_sensor=readings.obs_sensor[det],
+        obs_rssi=readings.obs_rssi[det],
+    )
     res = run_check(only_detected, MODEL, SYNTH_CONFIG)
     assert res.final.peak_error_m > 0.15 or res.final.mass_near_peak < 0.5
 
@@ -189,7 +206,9 @@ def test_summary_groups_by_scenario_and_sensor():
     b = run_check(dataclasses.replace(readings, sensor="ec", name="other"), MODEL, cfg)
     rows = summarise([a, b, a])
     assert [(r["scenario"], r["sensor"], r["n"]) for r in rows] == [
-        ("synthetic", "ec", 1), ("synthetic", "mox", 2)]
+        ("synthetic", "ec", 1),
+        ("synthetic", "mox", 2),
+    ]
     assert rows[1]["peak_error_m"]["median"] == pytest.approx(a.final.peak_error_m)
     json.dumps(results_json([a, b], cfg))
 

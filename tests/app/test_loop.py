@@ -31,8 +31,12 @@ class GoTo:
 
     def act(self, inp: PolicyInput) -> Command:
         at = np.linalg.norm(inp.world_t_sensors.mean(axis=0) - self.p) <= 0.01
-        return Command(self.p, frame="nose", done=bool(self.declare and at),
-                       declared_position_m=self.declared_position)
+        return Command(
+            self.p,
+            frame="nose",
+            done=bool(self.declare and at),
+            declared_position_m=self.declared_position,
+        )
 
 
 class Still:
@@ -70,9 +74,18 @@ def arm_model():
 def _run(world, policy, arm_model, **cfg):
     fe = Frontend(frontend_config("mox"))
     truth = Truth(world.truth.target_m, lambda: world.true_positions()[1:])
-    return run_trial(arm=world.arm, nose=world.nose, clock=world.clock, arm_model=arm_model,
-                     observe=lambda s: fe.feed_many(s) + fe.flush(), policy=policy, estimator=None,
-                     config=LoopConfig(**cfg), rng=np.random.default_rng(0), truth=truth)
+    return run_trial(
+        arm=world.arm,
+        nose=world.nose,
+        clock=world.clock,
+        arm_model=arm_model,
+        observe=lambda s: fe.feed_many(s) + fe.flush(),
+        policy=policy,
+        estimator=None,
+        config=LoopConfig(**cfg),
+        rng=np.random.default_rng(0),
+        truth=truth,
+    )
 
 
 def test_oracle_policy_matches_oracle_time(arm_model):
@@ -110,7 +123,9 @@ def test_bad_policy_target_ends_the_trial(arm_model):
     assert not out.success and "bad target" in out.reason
 
 
-@pytest.mark.parametrize("factory,match", [("loop_plumes:failing", "PlumeError"), ("loop_plumes:nan_after", "NaN")])
+@pytest.mark.parametrize(
+    "factory,match", [("loop_plumes:failing", "PlumeError"), ("loop_plumes:nan_after", "NaN")]
+)
 def test_plume_failing_mid_trial_ends_with_reason(arm_model, factory, match):
     world = SimWorld(load_scenario("default"), 1, plume=factory, arm_model=arm_model)
     out = _run(world, GoTo(world.truth.target_m), arm_model)
@@ -124,8 +139,16 @@ def test_unreachable_source_times_out_cleanly(arm_model):
     out = _run(world, GoTo(world.truth.target_m), arm_model, time_limit_s=10.0)
     assert not out.success and out.reason == "time limit reached"
     assert out.final_distance_m > 1.5
-    assert oracle_time_s(arm_model, world.arm.read().q_rad, world.truth.target_m, limits=MotionLimits(),
-                         success_radius_m=0.10) is None
+    assert (
+        oracle_time_s(
+            arm_model,
+            world.arm.read().q_rad,
+            world.truth.target_m,
+            limits=MotionLimits(),
+            success_radius_m=0.10,
+        )
+        is None
+    )
 
 
 def test_loop_config_validation():

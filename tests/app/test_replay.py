@@ -24,8 +24,21 @@ def trial_log(tmp_path_factory):
     d = tmp_path_factory.mktemp("replay")
     log, out = d / "t.mcap", d / "t.json"
     assert (
-        main(["run", "--seed", "0", "--scenario", "stillair", "--time-limit", "30",
-              "--log", str(log), "--json", str(out)])
+        main(
+            [
+                "run",
+                "--seed",
+                "0",
+                "--scenario",
+                "stillair",
+                "--time-limit",
+                "30",
+                "--log",
+                str(log),
+                "--json",
+                str(out),
+            ]
+        )
         == 0
     )
     s = json.loads(out.read_text())

@@ -6,7 +6,9 @@ import numpy as np
 
 
 class _Blob:
-    def __init__(self, centre, fail_after_s: float | None = None, nan_after_s: float | None = None) -> None:
+    def __init__(
+        self, centre, fail_after_s: float | None = None, nan_after_s: float | None = None
+    ) -> None:
         self.sources_m = np.asarray([centre], dtype=float)
         self.fail_after_s = fail_after_s
         self.nan_after_s = nan_after_s

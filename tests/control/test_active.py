@@ -12,8 +12,9 @@ from oio_slam.estimation.belief import GridBelief, GridBeliefConfig, RssiLikelih
 from oio_slam.frontend.rssi import LogDistanceModel
 from oio_slam.types import Landmark, LandmarkBank
 
-MODEL = LogDistanceModel(a_db=-20.0, n=2.0, sigma_db=4.0, correlation_readings=4.0,
-                         near_field_m=0.05, detect_ppm=0.01)
+MODEL = LogDistanceModel(
+    a_db=-20.0, n=2.0, sigma_db=4.0, correlation_readings=4.0, near_field_m=0.05, detect_ppm=0.01
+)
 
 
 class _Zero:
@@ -50,8 +51,13 @@ def _inp(k, nose, bank=None, obs=()):
 
 
 def _landmark(p, sigma_m, j=0):
-    return Landmark(j=j, position_m=np.asarray(p, float), covariance_m2=np.eye(3) * sigma_m**2,
-                    source_strength=MODEL.a_db, n_observations=20)
+    return Landmark(
+        j=j,
+        position_m=np.asarray(p, float),
+        covariance_m2=np.eye(3) * sigma_m**2,
+        source_strength=MODEL.a_db,
+        n_observations=20,
+    )
 
 
 def _seeker(**kw):
@@ -65,8 +71,9 @@ def test_the_chosen_move_separates_two_mirror_hypotheses():
     # the source is one of two points mirrored in the plane z = 0.2; the nose is on that plane,
     # where a reading cannot tell them apart: the best action leaves the plane
     h = np.array([[0.30, 0.0, 0.30], [0.30, 0.0, 0.10]])
-    belief = GridBelief(h, RssiLikelihood.from_model(MODEL),
-                        GridBeliefConfig(strength_offsets_db=(0.0,)))
+    belief = GridBelief(
+        h, RssiLikelihood.from_model(MODEL), GridBeliefConfig(strength_offsets_db=(0.0,))
+    )
     pol = ActiveSeeker("isam2", MODEL, Workspace(), ActiveConfig(lookahead_actions=(1,)), belief)
     pol.reset(np.zeros(3), np.random.default_rng(1))
     nose = np.array([0.20, 0.0, 0.20])

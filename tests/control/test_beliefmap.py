@@ -45,8 +45,17 @@ class RangeWorld:
                 rssi = -20 * math.log10(max(d, 1e-3))
             else:
                 rng_m, rssi = 50.0, -80.0
-            out.append(Observation(t_s=t, sensor_id=i, rssi=rssi, range_m=rng_m,
-                                   range_sigma_m=self.rel_noise * rng_m, bout=False, value=0.0))
+            out.append(
+                Observation(
+                    t_s=t,
+                    sensor_id=i,
+                    rssi=rssi,
+                    range_m=rng_m,
+                    range_sigma_m=self.rel_noise * rng_m,
+                    bout=False,
+                    value=0.0,
+                )
+            )
         return tuple(out)
 
 
@@ -54,8 +63,9 @@ def fingertip_pair(p):
     return np.array([p - OFFSET, p + OFFSET])
 
 
-def run_loop(policy, world, p0, *, steps, seed, max_move_m=0.05, empty=False,
-             sensors_of=fingertip_pair):
+def run_loop(
+    policy, world, p0, *, steps, seed, max_move_m=0.05, empty=False, sensors_of=fingertip_pair
+):
     """Closed loop on a point arm; returns the nose (mean sensor) path."""
     rng = np.random.default_rng(seed)
     noise = np.random.default_rng(seed + 100)
@@ -65,8 +75,11 @@ def run_loop(policy, world, p0, *, steps, seed, max_move_m=0.05, empty=False,
     for k in range(steps):
         sensors = sensors_of(p)
         obs = () if empty else world.observe(float(k), sensors, noise)
-        cmd = policy.act(PolicyInput(k=k, t_s=float(k), world_t_ee=p.copy(),
-                                     world_t_sensors=sensors, observations=obs))
+        cmd = policy.act(
+            PolicyInput(
+                k=k, t_s=float(k), world_t_ee=p.copy(), world_t_sensors=sensors, observations=obs
+            )
+        )
         assert isinstance(cmd, Command) and np.all(np.isfinite(cmd.world_t_target))
         d = cmd.world_t_target - p
         n = np.linalg.norm(d)
@@ -94,8 +107,9 @@ def test_three_spheres_give_the_mirror_pair():
 def test_four_consistent_spheres_give_one_point():
     rng = np.random.default_rng(0)
     src = np.array([0.05, 0.3, 0.12])
-    centres = np.array([[0.2, 0.0, 0.1], [0.3, 0.1, 0.25], [0.1, 0.1, 0.05], [0.25, 0.2, 0.3],
-                        [0.15, 0.05, 0.2]])
+    centres = np.array(
+        [[0.2, 0.0, 0.1], [0.3, 0.1, 0.25], [0.1, 0.1, 0.05], [0.25, 0.2, 0.3], [0.15, 0.05, 0.2]]
+    )
     r = np.linalg.norm(centres - src, axis=1) + 0.003 * rng.standard_normal(5)
     fix = trilaterate(centres, r, np.full(5, 0.005))
     assert fix.kind == "single"
@@ -120,8 +134,10 @@ def test_degenerate_geometry():
         trilaterate(centres, np.ones(2), np.ones(3))
 
 
-@given(st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(0.0, 0.4)),
-       st.integers(0, 2**31 - 1))
+@given(
+    st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(0.0, 0.4)),
+    st.integers(0, 2**31 - 1),
+)
 @settings(max_examples=60, deadline=None)
 def test_exact_ranges_recover_source(src, seed):
     """Noise-free spheres from four-plus non-coplanar centres meet at the source."""
@@ -138,26 +154,40 @@ def test_exact_ranges_recover_source(src, seed):
 
 
 def test_sphere_window_from_two_sensors():
-    obs = (Observation(t_s=1.0, sensor_id=0, rssi=-10, range_m=0.20, range_sigma_m=0.05,
-                       bout=False, value=0.0),
-           Observation(t_s=1.1, sensor_id=1, rssi=-11, range_m=0.26, range_sigma_m=0.05,
-                       bout=False, value=0.0),
-           Observation(t_s=1.1, sensor_id=1, rssi=-11, range_m=math.nan, range_sigma_m=0.05,
-                       bout=False, value=0.0))
+    obs = (
+        Observation(
+            t_s=1.0, sensor_id=0, rssi=-10, range_m=0.20, range_sigma_m=0.05, bout=False, value=0.0
+        ),
+        Observation(
+            t_s=1.1, sensor_id=1, rssi=-11, range_m=0.26, range_sigma_m=0.05, bout=False, value=0.0
+        ),
+        Observation(
+            t_s=1.1,
+            sensor_id=1,
+            rssi=-11,
+            range_m=math.nan,
+            range_sigma_m=0.05,
+            bout=False,
+            value=0.0,
+        ),
+    )
     sensors = np.array([[0.2, 0.0, 0.1], [0.2, 0.02, 0.1]])
-    sph, dropped = sphere_from_observations(obs, sensors, sensors.mean(0), max_range_m=1.0,
-                                            min_sigma_m=0.01)
+    sph, dropped = sphere_from_observations(
+        obs, sensors, sensors.mean(0), max_range_m=1.0, min_sigma_m=0.01
+    )
     assert dropped == 1
     assert sph.lower_m == 0.20 and sph.upper_m == 0.26
     assert sph.radius_m == pytest.approx(0.23) and sph.sigma_m == pytest.approx(0.03)
     assert np.allclose(sph.centre_m, [0.2, 0.01, 0.1])
     # One sensor: its own range_sigma.
-    sph, _ = sphere_from_observations(obs[:1], sensors, sensors[0], max_range_m=1.0,
-                                      min_sigma_m=0.01)
+    sph, _ = sphere_from_observations(
+        obs[:1], sensors, sensors[0], max_range_m=1.0, min_sigma_m=0.01
+    )
     assert sph.sigma_m == 0.05
     # Beyond max range: no signal.
-    sph, dropped = sphere_from_observations(obs[:2], sensors, sensors[0], max_range_m=0.1,
-                                            min_sigma_m=0.01)
+    sph, dropped = sphere_from_observations(
+        obs[:2], sensors, sensors[0], max_range_m=0.1, min_sigma_m=0.01
+    )
     assert sph is None and dropped == 2
 
 
@@ -192,8 +222,14 @@ def test_reaches_source_with_noisier_ranges(seed):
 def test_offset_nose_reaches_source(seed):
     """Spheres are centred on the sensors; the nose, not the fingertip frame, goes to the fix."""
     src = _cyl(0.30, 1.0, 0.10)
-    path = run_loop(BeliefMapPolicy(), RangeWorld(src), _cyl(0.25, -1.2, 0.2), steps=60,
-                    seed=seed, sensors_of=radial_nose)
+    path = run_loop(
+        BeliefMapPolicy(),
+        RangeWorld(src),
+        _cyl(0.25, -1.2, 0.2),
+        steps=60,
+        seed=seed,
+        sensors_of=radial_nose,
+    )
     dist = np.linalg.norm(path - src, axis=1)
     assert dist.min() < 0.05, f"closest nose approach {dist.min():.3f} m"
 
@@ -212,8 +248,15 @@ def test_no_signal_searches_within_workspace():
 
 
 def _obs_at(t, sensor_id, range_m, rssi=-5.0):
-    return Observation(t_s=t, sensor_id=sensor_id, rssi=rssi, range_m=range_m,
-                       range_sigma_m=0.02, bout=False, value=0.0)
+    return Observation(
+        t_s=t,
+        sensor_id=sensor_id,
+        rssi=rssi,
+        range_m=range_m,
+        range_sigma_m=0.02,
+        bout=False,
+        value=0.0,
+    )
 
 
 def test_stale_spheres_are_forgotten():
@@ -238,8 +281,15 @@ def test_mirror_under_the_table_is_dropped():
     for k in range(6):
         p = _cyl(0.25 + 0.01 * (k % 2), -0.3 + 0.12 * k, 0.10)
         d = float(np.linalg.norm(p - src))
-        policy.act(PolicyInput(k=k, t_s=float(k), world_t_ee=p, world_t_sensors=p[None],
-                               observations=(_obs_at(float(k), 0, d),)))
+        policy.act(
+            PolicyInput(
+                k=k,
+                t_s=float(k),
+                world_t_ee=p,
+                world_t_sensors=p[None],
+                observations=(_obs_at(float(k), 0, d),),
+            )
+        )
     assert policy.fix.kind != "none"
     assert np.all(policy.fix.points_m[:, 2] > 0.0)  # the mirror at z = -0.10 was dropped
     assert policy.goal is not None and np.linalg.norm(policy.goal - src) < 0.03

@@ -27,8 +27,17 @@ def blob_obs(source, peak_ppm=50.0, sigma_m=0.12, background_ppm=0.01):
             d = float(np.linalg.norm(s - source))
             c = background_ppm + peak_ppm * math.exp(-0.5 * d * d / sigma_m**2)
             r = d * math.exp(0.05 * rng.standard_normal())
-            out.append(Observation(t, i, 10 * math.log10(c) + 0.3 * rng.standard_normal(),
-                                   r, 0.05 * r + 0.01, False, c))
+            out.append(
+                Observation(
+                    t,
+                    i,
+                    10 * math.log10(c) + 0.3 * rng.standard_normal(),
+                    r,
+                    0.05 * r + 0.01,
+                    False,
+                    c,
+                )
+            )
         return tuple(out)
 
     return observe
@@ -36,8 +45,10 @@ def blob_obs(source, peak_ppm=50.0, sigma_m=0.12, background_ppm=0.01):
 
 def flat_obs(t, sensors, rng):
     """Clean air: a constant floor with sensor noise; ranges beyond any workspace."""
-    return tuple(Observation(t, i, -20.0 + 0.3 * rng.standard_normal(), 50.0, 5.0, False, 0.01)
-                 for i in range(len(sensors)))
+    return tuple(
+        Observation(t, i, -20.0 + 0.3 * rng.standard_normal(), 50.0, 5.0, False, 0.01)
+        for i in range(len(sensors))
+    )
 
 
 def pair(p):
@@ -67,8 +78,13 @@ def loop(policy, observe, p0, *, steps=120, seed=0, max_move_m=0.05, sensors_of=
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_gradient_declares_at_the_maximum(seed):
     src = cyl(0.28, 0.6, 0.15)
-    cmd, nose = loop(GradientPolicy(workspace=WS), blob_obs(src), cyl(0.28, -0.6, 0.15), seed=seed,
-                     sensors_of=lambda p: p[None, :].copy())
+    cmd, nose = loop(
+        GradientPolicy(workspace=WS),
+        blob_obs(src),
+        cyl(0.28, -0.6, 0.15),
+        seed=seed,
+        sensors_of=lambda p: p[None, :].copy(),
+    )
     assert cmd is not None, "never declared"
     assert np.linalg.norm(cmd.declared_position_m - src) < 0.10
     assert np.linalg.norm(nose - src) < 0.10
@@ -114,11 +130,15 @@ def test_rl_does_not_declare_while_moving_through_the_plume():
     assert cmd is None
 
 
-@pytest.mark.parametrize("make", [
-    lambda: GradientPolicy(workspace=WS),
-    lambda: BeliefMapPolicy(workspace=WS),
-    lambda: RlPolicy(_stay_everywhere_table()[1], _stay_everywhere_table()[0]),
-], ids=["gradient", "beliefmap", "rl"])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: GradientPolicy(workspace=WS),
+        lambda: BeliefMapPolicy(workspace=WS),
+        lambda: RlPolicy(_stay_everywhere_table()[1], _stay_everywhere_table()[0]),
+    ],
+    ids=["gradient", "beliefmap", "rl"],
+)
 @pytest.mark.parametrize("seed", [0, 1])
 def test_no_declaration_on_a_flat_field(make, seed):
     cmd, _ = loop(make(), flat_obs, cyl(0.28, -0.6, 0.15), steps=120, seed=seed)

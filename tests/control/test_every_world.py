@@ -15,7 +15,9 @@ from oio_slam.trial import ALGOS, TrialSpec, run_sim_trial, workspace_for
 
 TESTS = Path(__file__).resolve().parent.parent
 WORLDS = [("scenario", s) for s in builtin_scenarios()] + [
-    ("plume", "oio_slam.sim.recorded:factory"), ("plume", "sim_ext_plume:factory")]
+    ("plume", "oio_slam.sim.recorded:factory"),
+    ("plume", "sim_ext_plume:factory"),
+]
 
 
 @pytest.fixture(scope="module")
@@ -31,8 +33,13 @@ def rl_table(tmp_path_factory):
 @pytest.mark.parametrize("kind,world", WORLDS, ids=[w for _, w in WORLDS])
 def test_runs(kind, world, algo, rl_table, monkeypatch):
     monkeypatch.syspath_prepend(str(TESTS / "sim"))  # sim_ext_plume
-    spec = TrialSpec(algo=algo, seed=1, time_limit_s=2.0,
-                     rl_model=rl_table if algo == "rl" else None, **{kind: world})
+    spec = TrialSpec(
+        algo=algo,
+        seed=1,
+        time_limit_s=2.0,
+        rl_model=rl_table if algo == "rl" else None,
+        **{kind: world},
+    )
     d = run_sim_trial(spec)
     assert d["algo"] == algo and d["n_steps"] >= 2
     assert d["reason"] in ("time limit reached", "policy declared the source found"), d["reason"]

@@ -43,12 +43,29 @@ class BlobPlume:
 
 def _obs(t, c_ppm, rng, noise_db=0.3, sensor_id=0):
     rssi = 10 * math.log10(c_ppm) + noise_db * rng.standard_normal()
-    return Observation(t_s=t, sensor_id=sensor_id, rssi=rssi, range_m=1.0,
-                       range_sigma_m=0.5, bout=False, value=c_ppm)
+    return Observation(
+        t_s=t,
+        sensor_id=sensor_id,
+        rssi=rssi,
+        range_m=1.0,
+        range_sigma_m=0.5,
+        bout=False,
+        value=c_ppm,
+    )
 
 
-def run_loop(policy, plume, p0, *, steps, seed, max_move_m=0.05, signal=True, sensors_of=None,
-             alternate=False):
+def run_loop(
+    policy,
+    plume,
+    p0,
+    *,
+    steps,
+    seed,
+    max_move_m=0.05,
+    signal=True,
+    sensors_of=None,
+    alternate=False,
+):
     """Move the fingertip toward each target by at most max_move_m a step; return the path.
 
     sensors_of(p) -> (S, 3) sensor positions (default: one sensor at the fingertip); the path
@@ -67,8 +84,11 @@ def run_loop(policy, plume, p0, *, steps, seed, max_move_m=0.05, signal=True, se
             c = plume.concentration(float(k), sensors)
             ids = [k % len(sensors)] if alternate else range(len(sensors))
             obs = tuple(_obs(float(k), float(c[i]), noise_rng, sensor_id=i) for i in ids)
-        cmd = policy.act(PolicyInput(k=k, t_s=float(k), world_t_ee=p.copy(),
-                                     world_t_sensors=sensors, observations=obs))
+        cmd = policy.act(
+            PolicyInput(
+                k=k, t_s=float(k), world_t_ee=p.copy(), world_t_sensors=sensors, observations=obs
+            )
+        )
         assert isinstance(cmd, Command)
         assert cmd.world_t_target.shape == (3,)
         assert np.all(np.isfinite(cmd.world_t_target))
@@ -113,8 +133,15 @@ def test_climbs_to_source_off_the_search_ring(src_cyl, seed):
 def test_offset_alternating_nose_reaches_source(seed):
     """Sensors offset from the fingertip and read in turn (as in the simulator)."""
     src = _cyl(0.30, 0.9, 0.10)
-    path = run_loop(GradientPolicy(), BlobPlume(src), _cyl(0.25, -1.3, 0.2), steps=90, seed=seed,
-                    sensors_of=radial_nose, alternate=True)
+    path = run_loop(
+        GradientPolicy(),
+        BlobPlume(src),
+        _cyl(0.25, -1.3, 0.2),
+        steps=90,
+        seed=seed,
+        sensors_of=radial_nose,
+        alternate=True,
+    )
     dist = np.linalg.norm(path - src, axis=1)
     assert dist.min() < 0.08, f"closest nose approach {dist.min():.3f} m"
 
@@ -147,12 +174,30 @@ def test_unusable_observations_are_counted():
     policy = GradientPolicy()
     p0 = _cyl(0.25, 0.0, 0.15)
     policy.reset(p0, np.random.default_rng(0))
-    bad = (Observation(t_s=0.0, sensor_id=0, rssi=math.nan, range_m=1.0, range_sigma_m=1.0,
-                       bout=False, value=0.0),
-           Observation(t_s=0.0, sensor_id=1, rssi=-3.0, range_m=1.0, range_sigma_m=1.0,
-                       bout=False, value=0.0, warm=False))
-    cmd = policy.act(PolicyInput(k=0, t_s=0.0, world_t_ee=p0, world_t_sensors=p0[None],
-                                 observations=bad))
+    bad = (
+        Observation(
+            t_s=0.0,
+            sensor_id=0,
+            rssi=math.nan,
+            range_m=1.0,
+            range_sigma_m=1.0,
+            bout=False,
+            value=0.0,
+        ),
+        Observation(
+            t_s=0.0,
+            sensor_id=1,
+            rssi=-3.0,
+            range_m=1.0,
+            range_sigma_m=1.0,
+            bout=False,
+            value=0.0,
+            warm=False,
+        ),
+    )
+    cmd = policy.act(
+        PolicyInput(k=0, t_s=0.0, world_t_ee=p0, world_t_sensors=p0[None], observations=bad)
+    )
     assert policy.n_dropped == 2
     assert np.allclose(cmd.world_t_target, WS.clip(p0))
 
@@ -190,16 +235,19 @@ def test_bout_rule_alone_does_not_keep_direction():
 
 
 def _o(sid, rssi):
-    return Observation(t_s=0.0, sensor_id=sid, rssi=rssi, range_m=1.0, range_sigma_m=1.0,
-                       bout=False, value=0.0)
+    return Observation(
+        t_s=0.0, sensor_id=sid, rssi=rssi, range_m=1.0, range_sigma_m=1.0, bout=False, value=0.0
+    )
 
 
 def test_sensor_filters_remove_the_offset_of_alternating_sensors():
     rng = np.random.default_rng(0)
     sf = SensorFilters(window=5, n_baseline=5, detect_margin_db=0.5)
     # Clean air: sensor 0 reads -20 dB, sensor 1 -15 dB (calibration/odour offset), in turn.
-    states = [sf.update((_o(k % 2, (-20.0 if k % 2 == 0 else -15.0)
-                             + 0.1 * rng.standard_normal()),))[0] for k in range(40)]
+    states = [
+        sf.update((_o(k % 2, (-20.0 if k % 2 == 0 else -15.0) + 0.1 * rng.standard_normal()),))[0]
+        for k in range(40)
+    ]
     assert sf.calibrated
     assert sf.baselines[0] == pytest.approx(-20, abs=0.2)
     assert sf.baselines[1] == pytest.approx(-15, abs=0.2)

@@ -24,8 +24,15 @@ from oio_slam.errors import ConfigError
 from oio_slam.types import Observation
 
 # a lattice world in cell units: wind along +x, lambda ~ 2 cells (Vergassola et al.'s regime)
-GRID_MODEL = EncounterModel(strength_m_hz=2.0, diffusivity_m2_s=1.0, lifetime_s=150.0,
-                            wind_mps=(1.0, 0.0, 0.0), near_m=0.5, background_hz=0.0, dt_s=1.0)
+GRID_MODEL = EncounterModel(
+    strength_m_hz=2.0,
+    diffusivity_m2_s=1.0,
+    lifetime_s=150.0,
+    wind_mps=(1.0, 0.0, 0.0),
+    near_m=0.5,
+    background_hz=0.0,
+    dt_s=1.0,
+)
 
 
 def _rate_by_hand(m: EncounterModel, r, r0) -> float:
@@ -39,8 +46,14 @@ def _rate_by_hand(m: EncounterModel, r, r0) -> float:
 
 
 def test_rate_matches_the_published_formula():
-    m = EncounterModel(strength_m_hz=0.05, diffusivity_m2_s=2e-3, lifetime_s=30.0,
-                       wind_mps=(0.05, 0.01, 0.0), near_m=0.02, background_hz=0.01)
+    m = EncounterModel(
+        strength_m_hz=0.05,
+        diffusivity_m2_s=2e-3,
+        lifetime_s=30.0,
+        wind_mps=(0.05, 0.01, 0.0),
+        near_m=0.02,
+        background_hz=0.01,
+    )
     rng = np.random.default_rng(0)
     pts, srcs = rng.uniform(-0.3, 0.3, (5, 3)), rng.uniform(-0.3, 0.3, (4, 3))
     got = m.rate_hz(pts, srcs)
@@ -55,8 +68,10 @@ def test_posterior_matches_brute_force_on_a_tiny_grid():
     cells = np.array([[x, y, 0.0] for x in range(3) for y in range(2)], dtype=float)
     m = GRID_MODEL
     rng = np.random.default_rng(3)
-    history = [(cells[rng.integers(len(cells))] + [0.3, 0.2, 0.0], bool(rng.random() < 0.4))
-               for _ in range(8)]
+    history = [
+        (cells[rng.integers(len(cells))] + [0.3, 0.2, 0.0], bool(rng.random() < 0.4))
+        for _ in range(8)
+    ]
     post = np.full(len(cells), 1.0 / len(cells))
     for pos, hit in history:
         post = bayes_update(post, m.hit_probability(pos[None, :], cells)[0], hit)
@@ -96,8 +111,9 @@ def _grid_search(seed: int, n: int = 15, max_steps: int = 150) -> tuple[int | No
     cells = np.array([[x, y, 0.0] for x in range(n) for y in range(n)], dtype=float)
     src = np.array([rng.integers(2, 6), rng.integers(3, n - 3), 0.0], dtype=float)
     pos = np.array([n - 2, rng.integers(2, n - 2), 0.0], dtype=float)
-    policy = InfotaxisPolicy(GRID_MODEL, InfotaxisConfig(cell_m=1.0, found_term=True),
-                             cells_m=cells)
+    policy = InfotaxisPolicy(
+        GRID_MODEL, InfotaxisConfig(cell_m=1.0, found_term=True), cells_m=cells
+    )
     policy.reset(pos, rng)
     moves = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], dtype=float)
     manhattan = int(np.abs(pos - src).sum())

@@ -97,8 +97,7 @@ def test_expected_sarsa_is_the_mean_of_epsilon_greedy_sampling():
     assert abs(mc - p @ q_row) < 4 * se
 
 
-@given(st.lists(st.floats(-100, 100), min_size=N_ACTIONS, max_size=N_ACTIONS),
-       st.floats(0.0, 1.0))
+@given(st.lists(st.floats(-100, 100), min_size=N_ACTIONS, max_size=N_ACTIONS), st.floats(0.0, 1.0))
 @settings(max_examples=100, deadline=None)
 def test_epsilon_greedy_probs_valid(q_list, eps):
     q_row = np.array(q_list)
@@ -186,15 +185,17 @@ def env():
 
 @pytest.mark.parametrize("algo", ALGOS)
 def test_short_training_improves_return(env, algo):
-    res = train_tabular(env, algo=algo, config=RlConfig(), episodes=300, steps=60,
-                        rng=np.random.default_rng(2))
+    res = train_tabular(
+        env, algo=algo, config=RlConfig(), episodes=300, steps=60, rng=np.random.default_rng(2)
+    )
     first, last = res.returns[:50].mean(), res.returns[-50:].mean()
     assert last > first + 30, (first, last)
     # The greedy policy ends in the plume from many more off-plume starts than the untrained one.
     paths = greedy_rollouts(env, res.q, steps=60, rng=np.random.default_rng(3), config=RlConfig())
     untrained = np.full_like(res.q, RlConfig().initial_value)
-    paths0 = greedy_rollouts(env, untrained, steps=60, rng=np.random.default_rng(3),
-                             config=RlConfig())
+    paths0 = greedy_rollouts(
+        env, untrained, steps=60, rng=np.random.default_rng(3), config=RlConfig()
+    )
     hit, hit0 = (np.mean(env.p_inside[p[:, -1]] > 0.5) for p in (paths, paths0))
     assert hit > 0.5 and hit > 3 * hit0, (hit, hit0)
 
@@ -220,8 +221,9 @@ def _reference_train(env, algo, config, episodes, steps, rng):
             s2 = int(env.grid.next_state[s, a])
             r = env.reward(w, t0 + j, s2, config)
             if algo == "expected_sarsa":
-                expected_sarsa_update(q, s, a, r, s2, alpha=config.alpha, gamma=config.gamma,
-                                      epsilon=config.epsilon)
+                expected_sarsa_update(
+                    q, s, a, r, s2, alpha=config.alpha, gamma=config.gamma, epsilon=config.epsilon
+                )
             else:
                 q_learning_update(q, s, a, r, s2, alpha=config.alpha, gamma=config.gamma)
             total += r
@@ -233,8 +235,9 @@ def _reference_train(env, algo, config, episodes, steps, rng):
 @pytest.mark.parametrize("algo", ALGOS)
 def test_fast_training_loop_matches_the_update_rules(env, algo):
     cfg = RlConfig()
-    res = train_tabular(env, algo=algo, config=cfg, episodes=30, steps=40,
-                        rng=np.random.default_rng(11))
+    res = train_tabular(
+        env, algo=algo, config=cfg, episodes=30, steps=40, rng=np.random.default_rng(11)
+    )
     q_ref, ret_ref = _reference_train(env, algo, cfg, 30, 40, np.random.default_rng(11))
     assert np.array_equal(res.q, q_ref)
     assert np.array_equal(res.returns, ret_ref)
@@ -242,10 +245,22 @@ def test_fast_training_loop_matches_the_update_rules(env, algo):
 
 
 def test_training_is_seeded(env):
-    a = train_tabular(env, algo="expected_sarsa", config=RlConfig(), episodes=20, steps=30,
-                      rng=np.random.default_rng(9))
-    b = train_tabular(env, algo="expected_sarsa", config=RlConfig(), episodes=20, steps=30,
-                      rng=np.random.default_rng(9))
+    a = train_tabular(
+        env,
+        algo="expected_sarsa",
+        config=RlConfig(),
+        episodes=20,
+        steps=30,
+        rng=np.random.default_rng(9),
+    )
+    b = train_tabular(
+        env,
+        algo="expected_sarsa",
+        config=RlConfig(),
+        episodes=20,
+        steps=30,
+        rng=np.random.default_rng(9),
+    )
     assert np.array_equal(a.q, b.q) and np.array_equal(a.returns, b.returns)
 
 
@@ -260,8 +275,9 @@ def test_config_validation():
         RlConfig.from_mapping({"gama": 0.5})
     assert RlConfig().initial_value == pytest.approx(-25.0)
     with pytest.raises(ConfigError):
-        train_tabular(None, algo="sarsa", config=RlConfig(), episodes=1, steps=1,
-                      rng=np.random.default_rng(0))
+        train_tabular(
+            None, algo="sarsa", config=RlConfig(), episodes=1, steps=1, rng=np.random.default_rng(0)
+        )
 
 
 # --- save / load / deploy ----------------------------------------------------------------
@@ -270,8 +286,12 @@ def test_config_validation():
 def test_save_load_round_trip_bit_exact(tmp_path):
     g = small_grid()
     rng = np.random.default_rng(4)
-    table = QTable(algo="expected_sarsa", q=rng.standard_normal((g.n_states, N_ACTIONS)),
-                   grid=g, meta={"gamma": 0.8, "seed": 4})
+    table = QTable(
+        algo="expected_sarsa",
+        q=rng.standard_normal((g.n_states, N_ACTIONS)),
+        grid=g,
+        meta={"gamma": 0.8, "seed": 4},
+    )
     path = save_q_table(tmp_path / "t.npz", table)
     back = load_q_table(path)
     assert back.algo == "expected_sarsa"
@@ -324,8 +344,14 @@ def test_rl_policy_follows_table_and_ignores_empty_observations():
 @pytest.mark.parametrize("start", [0, -1])
 def test_deployed_policy_reaches_plume(env, start):
     """The paper's full budget (1000 x 100); deployed greedy from the first and last start cell."""
-    res = train_tabular(env, algo="expected_sarsa", config=RlConfig(), episodes=1000, steps=100,
-                        rng=np.random.default_rng(6))
+    res = train_tabular(
+        env,
+        algo="expected_sarsa",
+        config=RlConfig(),
+        episodes=1000,
+        steps=100,
+        rng=np.random.default_rng(6),
+    )
     policy = RlPolicy(res.q, env.grid)
     p = env.grid.centres_m[env.start_states[start]].copy()
     policy.reset(p, np.random.default_rng(0))
@@ -345,8 +371,15 @@ def test_two_worlds_env_and_fast_loop():
     for w, pl in enumerate(plumes):
         s = g.state_of(pl.sources_m[0])
         assert env2.inside[w, :, s].all() and not env2.inside[1 - w, :, s].any()
-    res = train_tabular(env2, algo="expected_sarsa", config=RlConfig(), episodes=20, steps=30,
-                        rng=np.random.default_rng(1))
-    q_ref, ret_ref = _reference_train(env2, "expected_sarsa", RlConfig(), 20, 30,
-                                      np.random.default_rng(1))
+    res = train_tabular(
+        env2,
+        algo="expected_sarsa",
+        config=RlConfig(),
+        episodes=20,
+        steps=30,
+        rng=np.random.default_rng(1),
+    )
+    q_ref, ret_ref = _reference_train(
+        env2, "expected_sarsa", RlConfig(), 20, 30, np.random.default_rng(1)
+    )
     assert np.array_equal(res.q, q_ref) and np.array_equal(res.returns, ret_ref)

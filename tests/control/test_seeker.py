@@ -12,8 +12,14 @@ from oio_slam.types import Landmark, LandmarkBank
 
 def _inp(k, nose, bank=None):
     nose = np.asarray(nose, float)
-    return PolicyInput(k, float(k), nose - [0.1, 0, 0], np.vstack([nose + [0, 0.015, 0], nose - [0, 0.015, 0]]),
-                       (), bank)
+    return PolicyInput(
+        k,
+        float(k),
+        nose - [0.1, 0, 0],
+        np.vstack([nose + [0, 0.015, 0], nose - [0, 0.015, 0]]),
+        (),
+        bank,
+    )
 
 
 def test_information_gain_prefers_close_readings_across_the_long_axis():
@@ -36,9 +42,14 @@ def test_explores_toward_the_far_pan_limit_then_back():
     pol.reset(start, np.random.default_rng(0))
     cmd = pol.act(_inp(0, start))
     assert cmd.frame == "nose" and not cmd.done and pol.phase == "explore"
-    az0, az1 = math.atan2(start[1], start[0]), math.atan2(cmd.world_t_target[1], cmd.world_t_target[0])
+    az0, az1 = (
+        math.atan2(start[1], start[0]),
+        math.atan2(cmd.world_t_target[1], cmd.world_t_target[0]),
+    )
     assert az1 < az0  # from the +azimuth limit toward the other one
-    at_end = np.array([0.3 * math.cos(ws.azimuth_min_rad), 0.3 * math.sin(ws.azimuth_min_rad), 0.14])
+    at_end = np.array(
+        [0.3 * math.cos(ws.azimuth_min_rad), 0.3 * math.sin(ws.azimuth_min_rad), 0.14]
+    )
     cmd = pol.act(_inp(30, at_end))
     assert math.atan2(cmd.world_t_target[1], cmd.world_t_target[0]) > ws.azimuth_min_rad + 0.1
 
@@ -113,7 +124,9 @@ def test_refine_probes_around_the_landmark_instead_of_dwelling_on_it():
         assert np.allclose(pol.act(_inp(k, nose, bank)).world_t_target, cmd.world_t_target)
         probes.append(cmd.world_t_target)
         nose = cmd.world_t_target.copy()  # arrived
-    assert all(np.linalg.norm(a - b) > 0.02 for a, b in zip(probes, probes[1:]))  # never the same spot twice running
+    assert all(
+        np.linalg.norm(a - b) > 0.02 for a, b in zip(probes, probes[1:])
+    )  # never the same spot twice running
     # the first probe goes along the landmark's long axis (x), where a reading informs most
     first = probes[0] - lm.position_m
     assert abs(first[0]) > max(abs(first[1]), abs(first[2]))

@@ -16,13 +16,13 @@ from oio_slam.estimation.belief import (
 )
 from oio_slam.frontend.rssi import LogDistanceModel
 
-MODEL = LogDistanceModel(a_db=-20.0, n=2.0, sigma_db=4.0, correlation_readings=4.0,
-                         near_field_m=0.05, detect_ppm=0.01)
+MODEL = LogDistanceModel(
+    a_db=-20.0, n=2.0, sigma_db=4.0, correlation_readings=4.0, near_field_m=0.05, detect_ppm=0.01
+)
 
 
 def _tiny(cells, **kw):
-    cfg = GridBeliefConfig(strength_offsets_db=(-3.0, 0.0, 3.0), strength_prior_sigma_db=3.0,
-                           **kw)
+    cfg = GridBeliefConfig(strength_offsets_db=(-3.0, 0.0, 3.0), strength_prior_sigma_db=3.0, **kw)
     return GridBelief(np.asarray(cells, float), RssiLikelihood.from_model(MODEL), cfg)
 
 

@@ -31,8 +31,13 @@ def _censored(cfg: EstimatorConfig, censor_db: float | None) -> EstimatorConfig:
 def test_censored_association_and_pruning():
     """Association and pruning use the one-sided residual of a non-detection."""
     n, a = 1.5, -10.0
-    cfg = _censored(EstimatorConfig(rssi=RssiModel(n=n, sigma_db=2.0, min_range_m=1e-3),
-                                    robust=RobustConfig(kernel="gaussian")), C)
+    cfg = _censored(
+        EstimatorConfig(
+            rssi=RssiModel(n=n, sigma_db=2.0, min_range_m=1e-3),
+            robust=RobustConfig(kernel="gaussian"),
+        ),
+        C,
+    )
     mount = cfg.mounts[0].translation()
     near, far = mount + [0.1, 0.0, 0.0], mount + [1000.0, 0.0, 0.0]  # predicted +5 dB, -55 dB
     p = mount
@@ -69,8 +74,14 @@ def test_non_detections_never_enter_the_pool(name, trial, est_cfg):
     assert est.counters.n_censored_unassociated == 2 * 20
 
 
-def _at_floor(trial: SyntheticTrial, censored, floor_db: float = -20.0, clip_db: float | None = None,
-              seed: int = 0, cfg: SyntheticTrialConfig | None = None) -> SyntheticTrial:
+def _at_floor(
+    trial: SyntheticTrial,
+    censored,
+    floor_db: float = -20.0,
+    clip_db: float | None = None,
+    seed: int = 0,
+    cfg: SyntheticTrialConfig | None = None,
+) -> SyntheticTrial:
     """A copy of trial whose readings are clipped at clip_db and, where censored(rng, obs),
     replaced by the floor value (a non-detection), with range_m recomputed as a front end
     would (it does not know which readings are censored)."""
@@ -84,8 +95,15 @@ def _at_floor(trial: SyntheticTrial, censored, floor_db: float = -20.0, clip_db:
             if censored(rng, o):
                 r = floor_db
             rm = model.range_from_rssi(r)
-            obs.append(dataclasses.replace(o, rssi=r, range_m=rm.range_m, value=10.0 ** (r / 10.0),
-                                           range_sigma_m=rm.sigma_m))
+            obs.append(
+                dataclasses.replace(
+                    o,
+                    rssi=r,
+                    range_m=rm.range_m,
+                    value=10.0 ** (r / 10.0),
+                    range_sigma_m=rm.sigma_m,
+                )
+            )
         steps.append(dataclasses.replace(s, observations=tuple(obs)))
     return dataclasses.replace(trial, steps=tuple(steps))
 

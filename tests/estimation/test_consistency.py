@@ -40,8 +40,10 @@ def test_two_sources_become_two_landmarks():
     seeds = range(6)
     for seed in seeds:
         tc = SyntheticTrialConfig(
-            n_steps=90, rssi_sigma_db=1.0,
-            sources_m=((0.35, 0.05, 0.12), (0.17, -0.32, 0.15)), strengths_db=(-10.0, -13.0),
+            n_steps=90,
+            rssi_sigma_db=1.0,
+            sources_m=((0.35, 0.05, 0.12), (0.17, -0.32, 0.15)),
+            strengths_db=(-10.0, -13.0),
         )
         tr = make_trial(tc, np.random.default_rng(seed))
         est = make_estimator("isam2", EstimatorConfig(**estimator_config_kwargs(tc)))

@@ -114,13 +114,20 @@ def test_ekf_spawn_information_uses_the_near_field():
     spawn = Spawn(0, (Hypothesis(0, 0, src, -10.0),), entries)
     sig = {}
     for d0 in (0.0, 0.05):
-        est = EkfEstimator(EstimatorConfig(rssi=RssiModel(n=1.5, sigma_db=2.0, near_field_m=d0, min_range_m=1e-3)))
+        est = EkfEstimator(
+            EstimatorConfig(rssi=RssiModel(n=1.5, sigma_db=2.0, near_field_m=d0, min_range_m=1e-3))
+        )
         est._spawn(spawn)
         P = est.filters[0].P
         d2 = np.sum((src - pts) ** 2, axis=1) + d0**2
-        J = np.hstack([-1.5 * 10 / np.log(10) * (src - pts) / d2[:, None], np.ones((12, 1))]) / est.config.rssi.factor_sigma_db
+        J = (
+            np.hstack([-1.5 * 10 / np.log(10) * (src - pts) / d2[:, None], np.ones((12, 1))])
+            / est.config.rssi.factor_sigma_db
+        )
         cfg = est.config
-        info = J.T @ J + np.diag([1 / cfg.priors.landmark_sigma_m**2] * 3 + [1 / cfg.priors.strength_sigma_db**2])
+        info = J.T @ J + np.diag(
+            [1 / cfg.priors.landmark_sigma_m**2] * 3 + [1 / cfg.priors.strength_sigma_db**2]
+        )
         np.testing.assert_allclose(P, np.linalg.inv(info), rtol=1e-9, atol=1e-15)
         sig[d0] = np.sqrt(np.max(np.linalg.eigvalsh(P[:3, :3])))
     assert sig[0.05] > 10 * sig[0.0]

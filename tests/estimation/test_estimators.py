@@ -69,8 +69,12 @@ def test_bad_observations_are_counted_not_fatal(name, trial, est_cfg):
         obs = list(s.observations)
         o = obs[0]
         if s.k == 5:
-            obs += [dataclasses.replace(o, rssi=math.nan), dataclasses.replace(o, range_m=0.0),
-                    dataclasses.replace(o, range_m=-1.0), dataclasses.replace(o, sensor_id=7)]
+            obs += [
+                dataclasses.replace(o, rssi=math.nan),
+                dataclasses.replace(o, range_m=0.0),
+                dataclasses.replace(o, range_m=-1.0),
+                dataclasses.replace(o, sensor_id=7),
+            ]
             bad_kinds = 4
         if s.k == 6:
             obs = [dataclasses.replace(x, warm=False) for x in obs]
@@ -118,7 +122,10 @@ def test_batch_agrees_with_online(trial, est_cfg):
 
 
 def test_full_isam2_window_inf_agrees_with_batch(trial, est_cfg):
-    full = make_estimator("isam2", dataclasses.replace(est_cfg, isam2=dataclasses.replace(est_cfg.isam2, window_s=math.inf)))
+    full = make_estimator(
+        "isam2",
+        dataclasses.replace(est_cfg, isam2=dataclasses.replace(est_cfg.isam2, window_s=math.inf)),
+    )
     ba = make_estimator("batch", est_cfg)
     for s in trial.steps:
         full.add_step(s)
@@ -160,8 +167,11 @@ def test_path_loss_exponent_is_learnt(name, trial_cfg, est_cfg):
     from oio_slam.factors.keys import N_KEY
     from oio_slam.estimation.synthetic import make_trial
 
-    cfg = dataclasses.replace(est_cfg, rssi=dataclasses.replace(est_cfg.rssi, n=1.2),  # truth: 1.5
-                              isam2=dataclasses.replace(est_cfg.isam2, estimate_n=True))
+    cfg = dataclasses.replace(
+        est_cfg,
+        rssi=dataclasses.replace(est_cfg.rssi, n=1.2),  # truth: 1.5
+        isam2=dataclasses.replace(est_cfg.isam2, estimate_n=True),
+    )
     for seed in range(3):
         tr = make_trial(trial_cfg, np.random.default_rng(seed))
         est = make_estimator(name, cfg)
@@ -175,7 +185,10 @@ def test_path_loss_exponent_is_learnt(name, trial_cfg, est_cfg):
 
 @pytest.mark.parametrize("name", ESTIMATORS)
 def test_estimators_run_with_a_near_field(name, trial, est_cfg):
-    est = make_estimator(name, dataclasses.replace(est_cfg, rssi=dataclasses.replace(est_cfg.rssi, near_field_m=0.02)))
+    est = make_estimator(
+        name,
+        dataclasses.replace(est_cfg, rssi=dataclasses.replace(est_cfg.rssi, near_field_m=0.02)),
+    )
     for s in trial.steps:
         est.add_step(s)
     best = est.bank().best()
@@ -186,7 +199,9 @@ def test_estimators_run_with_a_near_field(name, trial, est_cfg):
 def test_dogleg_isam2_agrees_with_batch(trial, est_cfg):
     """The trust-region step (the trials' choice, the default) converges to the same landmark
     as LM."""
-    dl = make_estimator("isam2", dataclasses.replace(est_cfg, isam2=Isam2Config(optimizer="dogleg")))
+    dl = make_estimator(
+        "isam2", dataclasses.replace(est_cfg, isam2=Isam2Config(optimizer="dogleg"))
+    )
     ba = make_estimator("batch", est_cfg)
     for s in trial.steps:
         dl.add_step(s)

@@ -40,7 +40,11 @@ def test_singular_system_raises_estimation_error():
     v = gtsam.Values()
     v.insert(0, gtsam.Pose2())
     v.insert(1, gtsam.Pose2())
-    g.add(gtsam.BetweenFactorPose2(0, 1, gtsam.Pose2(1, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)))
+    g.add(
+        gtsam.BetweenFactorPose2(
+            0, 1, gtsam.Pose2(1, 0, 0), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
+        )
+    )
     # no prior: the system is gauge-free; damping hides it at first, so force lambda tiny
     with pytest.raises(EstimationError):
         levenberg_marquardt(g, v, lambda_initial=0.0)
@@ -62,7 +66,11 @@ def test_landmark_covariances_match_gtsam_marginals():
         v.insert(x, pose)
         g.add(gtsam.PriorFactorPose3(x, pose, gtsam.noiseModel.Isotropic.Sigma(6, 0.01)))
         for lk in lks:
-            g.add(gtsam.RangeFactor3D(x, lk, pose.range(v.atPoint3(lk)), gtsam.noiseModel.Isotropic.Sigma(1, 0.1)))
+            g.add(
+                gtsam.RangeFactor3D(
+                    x, lk, pose.range(v.atPoint3(lk)), gtsam.noiseModel.Isotropic.Sigma(1, 0.1)
+                )
+            )
     ref = gtsam.Marginals(g, v)
     ours = landmark_covariances(g.linearize(v), lks)
     for lk in lks:

@@ -64,10 +64,16 @@ def test_rssi_fit_honours_the_near_field():
     assert fit.chi2 < 1e-8
     # its covariance is the inverse Gauss-Newton information of the near-field residuals
     eps = 1e-7
-    J = np.column_stack([
-        (_profiled_residual(x + e, c, z, n, 1.0, d0) - _profiled_residual(x - e, c, z, n, 1.0, d0)) / (2 * eps)
-        for e in np.eye(3) * eps
-    ])
+    J = np.column_stack(
+        [
+            (
+                _profiled_residual(x + e, c, z, n, 1.0, d0)
+                - _profiled_residual(x - e, c, z, n, 1.0, d0)
+            )
+            / (2 * eps)
+            for e in np.eye(3) * eps
+        ]
+    )
     np.testing.assert_allclose(fit.covariance_m2, np.linalg.inv(J.T @ J), rtol=1e-5)
     # the plain model cannot explain the saturated core
     plain = fit_rssi_source(c, z, _m(n, 1.0), [x + [0.05, -0.03, 0.04]])[0]

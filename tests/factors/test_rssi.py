@@ -30,8 +30,14 @@ def _model(n=1.5, near_field_m=0.0, censor_db=None, min_range_m=1e-3, sigma_db=1
     """The model of a factor under test; censor_db = 10 log10(floor + detect) (floor: half)."""
     floor = 0.01 if censor_db is None else 0.5 * 10.0 ** (censor_db / 10.0)
     detect = 0.0 if censor_db is None else 10.0 ** (censor_db / 10.0) - floor
-    return RssiModel(n=n, sigma_db=sigma_db, near_field_m=near_field_m, floor_ppm=floor,
-                     detect_ppm=detect, min_range_m=min_range_m)
+    return RssiModel(
+        n=n,
+        sigma_db=sigma_db,
+        near_field_m=near_field_m,
+        floor_ppm=floor,
+        detect_ppm=detect,
+        min_range_m=min_range_m,
+    )
 
 
 def _f(z, noise, mount, *, n=1.5, n_key=None, **model_kw) -> gtsam.CustomFactor:
@@ -40,7 +46,9 @@ def _f(z, noise, mount, *, n=1.5, n_key=None, **model_kw) -> gtsam.CustomFactor:
     return rssi_factor(keys, z, _model(n, **model_kw), noise, mount)
 
 
-def _bf(p, z, sigma, *, n=1.5, n_key=None, kernel="huber", kernel_k=2.0, **model_kw) -> gtsam.CustomFactor:
+def _bf(
+    p, z, sigma, *, n=1.5, n_key=None, kernel="huber", kernel_k=2.0, **model_kw
+) -> gtsam.CustomFactor:
     """rssi_batch_factor on (L0, A0[, n_key]) with _model(n, sigma_db=sigma, **model_kw)."""
     keys = (L(0), A(0)) + ((n_key,) if n_key is not None else ())
     return rssi_batch_factor(keys, p, z, _model(n, sigma_db=sigma, **model_kw), kernel, kernel_k)
@@ -208,7 +216,11 @@ def test_batch_factor_numerical_jacobian(seed, kernel):
     v.insert(A(0), np.array([-15.0]))
     v.insert(N(0), np.array([1.5]))
 
-    from gtsam.utils.numerical_derivative import numericalDerivative31, numericalDerivative32, numericalDerivative33
+    from gtsam.utils.numerical_derivative import (
+        numericalDerivative31,
+        numericalDerivative32,
+        numericalDerivative33,
+    )
 
     def h(l, a, nn):
         w = gtsam.Values()
@@ -257,7 +269,15 @@ def _check_numerical(f, pose, lm, a, n):
 
     args = (pose, lm, np.array([a]), np.array([n]))
     Hs = _jacobians(f, v)
-    for H, num in zip(Hs, (numericalDerivative41, numericalDerivative42, numericalDerivative43, numericalDerivative44)):
+    for H, num in zip(
+        Hs,
+        (
+            numericalDerivative41,
+            numericalDerivative42,
+            numericalDerivative43,
+            numericalDerivative44,
+        ),
+    ):
         assert np.all(np.isfinite(H))
         np.testing.assert_allclose(H, num(h, *args), rtol=1e-5, atol=1e-6)
     return Hs
@@ -272,7 +292,9 @@ def test_near_field_jacobians_match_numerical_derivative(d):
         f = _f(-12.0, UNIT, OFFSET, n_key=N(0), near_field_m=D0)
         e = f.unwhitenedError(_values(pose, lm, -3.0, 1.6))
         d_true = pose.compose(OFFSET).range(lm)
-        assert e[0] == pytest.approx(-3.0 - 16.0 * math.log10(math.sqrt(d_true**2 + D0**2)) + 12.0, rel=1e-12)
+        assert e[0] == pytest.approx(
+            -3.0 - 16.0 * math.log10(math.sqrt(d_true**2 + D0**2)) + 12.0, rel=1e-12
+        )
         _check_numerical(f, pose, lm, -3.0, 1.6)
 
 
@@ -323,7 +345,11 @@ def test_near_field_zero_is_bit_identical_to_the_plain_model():
         ):
             assert f.unwhitenedError(v)[0] == -4.0 - 10.0 * n * math.log10(d) - -10.0
             Hl = _jacobians(f, v)[1]
-            ref = gtsam.RangeFactorWithTransform3D(X(0), L(0), 1.0, UNIT, OFFSET).linearize(v).jacobian()[0]
+            ref = (
+                gtsam.RangeFactorWithTransform3D(X(0), L(0), 1.0, UNIT, OFFSET)
+                .linearize(v)
+                .jacobian()[0]
+            )
             np.testing.assert_allclose(Hl, -n * K_LN / d * ref[:, 6:9], rtol=1e-12)
 
 
@@ -341,7 +367,9 @@ def test_near_field_bounds_the_information_of_a_reading_on_the_source():
         assert np.linalg.norm(Hl) <= bound * (1 + 1e-12)
         if d == 0.01:
             plain = _jacobians(_f(0.0, UNIT, OFFSET, n=n), v)[1]
-            assert np.linalg.norm(plain) == pytest.approx(10.0 * n / math.log(10.0) / 0.01, rel=1e-9)
+            assert np.linalg.norm(plain) == pytest.approx(
+                10.0 * n / math.log(10.0) / 0.01, rel=1e-9
+            )
             assert np.linalg.norm(plain) > 5.0 * bound
     assert worst == pytest.approx(bound, rel=1e-9)  # attained at d = d0
 
@@ -388,7 +416,9 @@ def test_batch_near_field_numerical_jacobian_including_d_zero(kernel):
     v = _batch_values(lm, -15.0, 1.5)
     e = f.unwhitenedError(v)
     d2 = np.sum((lm - p) ** 2, axis=1)
-    np.testing.assert_allclose(e, (-15.0 - 15.0 * np.log10(np.sqrt(d2 + D0**2)) - z) / 200.0, rtol=1e-12)
+    np.testing.assert_allclose(
+        e, (-15.0 - 15.0 * np.log10(np.sqrt(d2 + D0**2)) - z) / 200.0, rtol=1e-12
+    )
 
     def h(l, a, nn):
         return f.unwhitenedError(_batch_values(l, float(a[0]), float(nn[0])))
@@ -548,7 +578,11 @@ def test_batch_censored_rows_match_per_row_factors(kernel):
     np.testing.assert_array_equal(Jb[[0, 1, 2, 5, 6]], Jr[[0, 1, 2, 5, 6]])
     if kernel == "huber":
         assert abs(e[5]) < abs(pred[5] - C) / sigma  # row 5 is a Huber outlier, down-weighted
-    noise = robust_noise(sigma, kernel, k) if kernel != "gaussian" else gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+    noise = (
+        robust_noise(sigma, kernel, k)
+        if kernel != "gaussian"
+        else gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+    )
     total = 0.0
     for r in range(len(z)):
         g = _f(z[r], noise, gtsam.Pose3(), n=n, censor_db=C)

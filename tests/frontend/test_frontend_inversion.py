@@ -116,8 +116,11 @@ def _mox_stream(c_of_t, p, n, dt=0.1, t_c=28.0, rh=35.0):
     for k in range(1, n + 1):
         t = k * dt
         v = float(mox_voltage(mox_resistance(c_of_t(t), t_c, rh, p), p))
-        out.append(SensorSample(t_s=t, sensor_id=0, kind="mox", value=v, temperature_c=t_c,
-                                humidity_pct=rh))
+        out.append(
+            SensorSample(
+                t_s=t, sensor_id=0, kind="mox", value=v, temperature_c=t_c, humidity_pct=rh
+            )
+        )
     return out
 
 
@@ -140,10 +143,18 @@ def test_frontend_ec_recovers_concentration_across_range():
     for step, c in enumerate(C_RANGE):
         for k in range(1, 11):
             ts = 0.1 * k
-            samples.append(SensorSample(t_s=t0 + ts, sensor_id=0, kind="ec",
-                                        value=float(cottrell_current(c, ts, 25.0, 50.0, p)),
-                                        temperature_c=25.0, humidity_pct=50.0, t_step_s=ts,
-                                        step_id=step))
+            samples.append(
+                SensorSample(
+                    t_s=t0 + ts,
+                    sensor_id=0,
+                    kind="ec",
+                    value=float(cottrell_current(c, ts, 25.0, 50.0, p)),
+                    temperature_c=25.0,
+                    humidity_pct=50.0,
+                    t_step_s=ts,
+                    step_id=step,
+                )
+            )
         t0 += 1.0
     res = run_frontend(samples, cfg)
     assert len(res.observations) == C_RANGE.size

@@ -31,17 +31,35 @@ P = MoxParams()
 
 
 def mox(t, sid=0, c=1.0, t_c=25.0, rh=50.0, value=None):
-    v = float(mox_voltage(mox_resistance(c, 25.0 if math.isnan(t_c) else t_c,
-                                         50.0 if math.isnan(rh) else rh, P), P))
-    return SensorSample(t_s=t, sensor_id=sid, kind="mox", value=v if value is None else value,
-                        temperature_c=t_c, humidity_pct=rh)
+    v = float(
+        mox_voltage(
+            mox_resistance(c, 25.0 if math.isnan(t_c) else t_c, 50.0 if math.isnan(rh) else rh, P),
+            P,
+        )
+    )
+    return SensorSample(
+        t_s=t,
+        sensor_id=sid,
+        kind="mox",
+        value=v if value is None else value,
+        temperature_c=t_c,
+        humidity_pct=rh,
+    )
 
 
 def ec(t0, step, ts, sid=0, c=1.0, value=None, t_c=25.0, rh=50.0, p=None):
     p = p or FrontendConfig().ec
     i = float(cottrell_current(c, ts, t_c, rh, p)) if value is None else value
-    return SensorSample(t_s=t0 + ts, sensor_id=sid, kind="ec", value=i, temperature_c=t_c,
-                        humidity_pct=rh, t_step_s=ts, step_id=step)
+    return SensorSample(
+        t_s=t0 + ts,
+        sensor_id=sid,
+        kind="ec",
+        value=i,
+        temperature_c=t_c,
+        humidity_pct=rh,
+        t_step_s=ts,
+        step_id=step,
+    )
 
 
 def sim_cfg(kind="mox", **kw):
@@ -51,7 +69,9 @@ def sim_cfg(kind="mox", **kw):
 
 
 def all_finite(obs: list[Observation]) -> bool:
-    return all(math.isfinite(x) for o in obs for x in (o.t_s, o.rssi, o.range_m, o.range_sigma_m, o.value))
+    return all(
+        math.isfinite(x) for o in obs for x in (o.t_s, o.rssi, o.range_m, o.range_sigma_m, o.value)
+    )
 
 
 # --- bad input --------------------------------------------------------------------------------
@@ -141,10 +161,20 @@ def test_bad_ec_current_is_dropped(reason, kw):
 
 def test_bad_ec_step_fields_are_dropped():
     fe = Frontend(sim_cfg("ec"))
-    s = SensorSample(t_s=1.0, sensor_id=0, kind="ec", value=1e-6, temperature_c=25.0, humidity_pct=50.0)
+    s = SensorSample(
+        t_s=1.0, sensor_id=0, kind="ec", value=1e-6, temperature_c=25.0, humidity_pct=50.0
+    )
     assert fe.feed(s) == [] and fe.stats["bad_step_time"] == 1
-    s = SensorSample(t_s=1.0, sensor_id=0, kind="ec", value=1e-6, temperature_c=25.0,
-                     humidity_pct=50.0, t_step_s=0.1, step_id=-1)
+    s = SensorSample(
+        t_s=1.0,
+        sensor_id=0,
+        kind="ec",
+        value=1e-6,
+        temperature_c=25.0,
+        humidity_pct=50.0,
+        t_step_s=0.1,
+        step_id=-1,
+    )
     assert fe.feed(s) == [] and fe.stats["bad_step_id"] == 1
 
 
@@ -154,11 +184,19 @@ def test_random_garbage_never_yields_nan():
     t = 0.0
     for k in range(3000):
         t += rng.choice([0.1, 0.1, 0.1, -0.5])
-        value = rng.choice([rng.uniform(0.01, 4.99), math.nan, 0.0, -1.0, 5.0, rng.uniform(-10, 10)])
-        samples.append(SensorSample(t_s=t, sensor_id=int(rng.integers(0, 3)), kind="mox",
-                                    value=float(value),
-                                    temperature_c=float(rng.choice([25.0, math.nan, 300.0])),
-                                    humidity_pct=float(rng.choice([50.0, math.nan]))))
+        value = rng.choice(
+            [rng.uniform(0.01, 4.99), math.nan, 0.0, -1.0, 5.0, rng.uniform(-10, 10)]
+        )
+        samples.append(
+            SensorSample(
+                t_s=t,
+                sensor_id=int(rng.integers(0, 3)),
+                kind="mox",
+                value=float(value),
+                temperature_c=float(rng.choice([25.0, math.nan, 300.0])),
+                humidity_pct=float(rng.choice([50.0, math.nan])),
+            )
+        )
     res = run_frontend(samples, FrontendConfig.for_simulation("mox"))
     assert res.observations and all_finite(list(res.observations))
     assert sum(res.stats.get(r, 0) for r in DROP_REASONS) > 500
@@ -169,8 +207,12 @@ def test_random_garbage_never_yields_nan():
 
 
 def test_warmup_flags_observations_and_keeps_them_out_of_the_bout_baseline():
-    cfg = FrontendConfig(kind="mox", sensor_ids=(0,), warmup=WarmupConfig(mox_s=10.0),
-                         action=ActionConfig(mox_action_s=0.0))
+    cfg = FrontendConfig(
+        kind="mox",
+        sensor_ids=(0,),
+        warmup=WarmupConfig(mox_s=10.0),
+        action=ActionConfig(mox_action_s=0.0),
+    )
     fe = Frontend(cfg)
     obs = fe.feed_many([mox(100.0 + k, c=50.0) for k in range(10)])
     assert not any(o.warm for o in obs) and not any(o.bout for o in obs)
@@ -282,13 +324,17 @@ def test_mox_continuous_stream_groups_by_action_length():
 
 def test_range_window_pairs_only_close_observations():
     def o(t, sid, r):
-        return Observation(t_s=t, sensor_id=sid, rssi=-r, range_m=r, range_sigma_m=0.1, bout=False, value=1.0)
+        return Observation(
+            t_s=t, sensor_id=sid, rssi=-r, range_m=r, range_sigma_m=0.1, bout=False, value=1.0
+        )
 
     w = range_window(o(1.0, 0, 0.4), o(2.0, 1, 0.2))
     assert (w.lower_m, w.mid_m, w.upper_m, w.t_s) == (0.2, pytest.approx(0.3), 0.4, 2.0)
     with pytest.raises(MeasurementError):
         range_window(o(1.0, 0, 0.4), o(2.0, 0, 0.2))
-    cfg = FrontendConfig.for_simulation("mox", action=ActionConfig(mox_action_s=0.0, pair_max_dt_s=0.5))
+    cfg = FrontendConfig.for_simulation(
+        "mox", action=ActionConfig(mox_action_s=0.0, pair_max_dt_s=0.5)
+    )
     fe = Frontend(cfg)
     fe.feed(mox(1.0, sid=0))
     fe.feed(mox(3.0, sid=1))
@@ -303,12 +349,16 @@ def test_initial_baseline_removes_a_unit_r0_error():
 
     def sample(t, c):
         v = float(mox_voltage(mox_resistance(c, 25.0, 50.0, unit), unit))
-        return SensorSample(t_s=t, sensor_id=0, kind="mox", value=v, temperature_c=25.0, humidity_pct=50.0)
+        return SensorSample(
+            t_s=t, sensor_id=0, kind="mox", value=v, temperature_c=25.0, humidity_pct=50.0
+        )
 
     clean = [sample(0.1 * k, 0.0) for k in range(1, 21)]
     gas = [sample(2.0 + 0.1 * k, 1.0) for k in range(1, 11)]
     naive = run_frontend(clean + gas, sim_cfg())
-    fixed = run_frontend(clean + gas, sim_cfg(mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10)))
+    fixed = run_frontend(
+        clean + gas, sim_cfg(mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10))
+    )
     assert fixed.stats["baseline_samples"] == 10
     assert len(fixed.observations) == len(naive.observations) - 10
     floor = FrontendConfig().rssi.floor_ppm
@@ -373,8 +423,16 @@ garbage = st.lists(
 @given(rows=garbage, kind=st.sampled_from(["mox", "ec"]))
 def test_arbitrary_samples_never_crash_or_emit_nan(rows, kind):
     samples = [
-        SensorSample(t_s=r[0], sensor_id=r[1], kind=kind, value=r[2], temperature_c=r[3],
-                     humidity_pct=r[4], t_step_s=r[5], step_id=r[6])
+        SensorSample(
+            t_s=r[0],
+            sensor_id=r[1],
+            kind=kind,
+            value=r[2],
+            temperature_c=r[3],
+            humidity_pct=r[4],
+            t_step_s=r[5],
+            step_id=r[6],
+        )
         for r in rows
     ]
     cfg = FrontendConfig.for_simulation(kind, action=ActionConfig(mox_action_s=0.5))

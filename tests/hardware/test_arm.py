@@ -21,8 +21,9 @@ from .conftest import DATA
 
 pytestmark = pytest.mark.timeout(60)
 
-FAST = SerialArmConfig(max_speed_rad_s=3.0, timeout_s=0.02, reconnect_interval_s=0.05,
-                       reconnect_timeout_s=3.0)
+FAST = SerialArmConfig(
+    max_speed_rad_s=3.0, timeout_s=0.02, reconnect_interval_s=0.05, reconnect_timeout_s=3.0
+)
 
 
 @pytest.fixture
@@ -55,7 +56,13 @@ def wait_until(pred, timeout_s=3.0, arm=None):
 
 def test_contract(arm, sim):
     assert isinstance(arm, Arm)
-    assert arm.joint_names == ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")
+    assert arm.joint_names == (
+        "shoulder_pan",
+        "shoulder_lift",
+        "elbow_flex",
+        "wrist_flex",
+        "wrist_roll",
+    )
     s0 = arm.read()
     s1 = arm.read()
     assert isinstance(s0, JointState)
@@ -89,7 +96,9 @@ def test_command_moves_joints_with_limits(arm, sim, cal):
     arm.command(target)
     arm.read()
     s = sim.servos[1]
-    assert s.get("Goal_Velocity") == FAST.speed_ticks_s and s.get("Acceleration") == FAST.accel_units
+    assert (
+        s.get("Goal_Velocity") == FAST.speed_ticks_s and s.get("Acceleration") == FAST.accel_units
+    )
     assert wait_until(lambda: np.allclose(arm.last_state.q_rad, target, atol=0.002), arm=arm)
     # the goal the servo got is the calibrated tick value
     assert sim.servos[4].get("Goal_Position") == round(cal.rad_to_ticks(target)[3])

@@ -17,7 +17,10 @@ def test_crc_check_value():
 
 GOLDEN = [
     (bp.Hello(0, 4294767296, 1, "0.1.0", "sim"), b"$OIO,H,0,4294767296,1,0.1.0,sim*"),
-    (bp.MoxRecord(12, 4294827296, 0, 3300, (1650, 1000, 900)), b"$OIO,MOX,12,4294827296,0,3300,1650,1000,900*"),
+    (
+        bp.MoxRecord(12, 4294827296, 0, 3300, (1650, 1000, 900)),
+        b"$OIO,MOX,12,4294827296,0,3300,1650,1000,900*",
+    ),
     (bp.EcRecord(13, 5, 1, 3, 250, -1234), b"$OIO,EC,13,5,1,3,250,-1234*"),
     (bp.ThRecord(20, 7, 0, 2512, 4530), b"$OIO,TH,20,7,0,2512,4530*"),
     (bp.ErrRecord(21, 8, 2, "ADC_TIMEOUT"), b"$OIO,ERR,21,8,2,ADC_TIMEOUT*"),
@@ -33,7 +36,10 @@ def test_golden_lines(rec, prefix):
 
 
 def test_commands():
-    assert bp.encode_command("START") == b"$OIO,START*" + f"{bp.crc16(b'OIO,START'):04X}".encode() + b"\r\n"
+    assert (
+        bp.encode_command("START")
+        == b"$OIO,START*" + f"{bp.crc16(b'OIO,START'):04X}".encode() + b"\r\n"
+    )
     for c in bp.COMMANDS:
         assert bp.decode_command(bp.encode_command(c)) == c
     with pytest.raises(ProtocolError):
@@ -43,12 +49,24 @@ def test_commands():
 u32 = st.integers(0, bp.UINT32 - 1)
 i32 = st.integers(-(2**31), 2**31 - 1)
 records = st.one_of(
-    st.builds(bp.MoxRecord, u32, u32, st.integers(0, 7), st.integers(0, 5000),
-              st.lists(st.integers(0, 5000), min_size=1, max_size=4).map(tuple)),
+    st.builds(
+        bp.MoxRecord,
+        u32,
+        u32,
+        st.integers(0, 7),
+        st.integers(0, 5000),
+        st.lists(st.integers(0, 5000), min_size=1, max_size=4).map(tuple),
+    ),
     st.builds(bp.EcRecord, u32, u32, st.integers(0, 7), u32, u32, i32),
     st.builds(bp.ThRecord, u32, u32, st.integers(0, 7), i32, i32),
-    st.builds(bp.Hello, u32, u32, st.integers(0, 9), st.from_regex(r"[0-9a-z.]{1,8}", fullmatch=True),
-              st.from_regex(r"[A-Za-z0-9_-]{1,8}", fullmatch=True)),
+    st.builds(
+        bp.Hello,
+        u32,
+        u32,
+        st.integers(0, 9),
+        st.from_regex(r"[0-9a-z.]{1,8}", fullmatch=True),
+        st.from_regex(r"[A-Za-z0-9_-]{1,8}", fullmatch=True),
+    ),
 )
 
 
@@ -90,7 +108,7 @@ def test_splitter_chunking_invariant(recs, chunk, junk):
     sp = bp.LineSplitter()
     lines = []
     for k in range(0, len(stream), chunk):
-        lines += sp.feed(stream[k:k + chunk])
+        lines += sp.feed(stream[k : k + chunk])
     assert [bp.decode_record(x) for x in lines[1:]] == recs
 
 
@@ -152,4 +170,7 @@ def test_examples_in_docs_decode(line):
 
 def test_doc_command_lines():
     assert [bp.encode_command(c) for c in ("START", "STOP", "HELLO")] == [
-        b"$OIO,START*05D3\r\n", b"$OIO,STOP*EF6E\r\n", b"$OIO,HELLO*4112\r\n"]
+        b"$OIO,START*05D3\r\n",
+        b"$OIO,STOP*EF6E\r\n",
+        b"$OIO,HELLO*4112\r\n",
+    ]

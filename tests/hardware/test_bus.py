@@ -131,8 +131,12 @@ def test_world_callables_see_actual_ticks(serve):
     import numpy as np
 
     world = {"q": np.array([2500.0, 2600.0]), "goals": []}
-    sim = SimServoBus((1, 2), homing_offsets=(100, -200), joint_source=lambda: world["q"],
-                      goal_sink=lambda g: world["goals"].append(g.copy()))
+    sim = SimServoBus(
+        (1, 2),
+        homing_offsets=(100, -200),
+        joint_source=lambda: world["q"],
+        goal_sink=lambda g: world["goals"].append(g.copy()),
+    )
     port = open_port(serve(sim), baudrate=1_000_000, timeout_s=0.02)
     try:
         bus = FeetechBus(port, timeout_s=0.02)
@@ -159,11 +163,20 @@ from hypothesis import strategies as st  # noqa: E402
 
 
 @settings(max_examples=150, deadline=None)
-@given(st.lists(st.one_of(
-    st.binary(max_size=30),
-    st.builds(lambda i, c, d: ft.encode_packet(i, c, d), st.sampled_from([1, 2, 3, 0xFE, 7]),
-              st.sampled_from([int(x) for x in ft.Instruction] + [0x42]), st.binary(max_size=24)),
-), max_size=12))
+@given(
+    st.lists(
+        st.one_of(
+            st.binary(max_size=30),
+            st.builds(
+                lambda i, c, d: ft.encode_packet(i, c, d),
+                st.sampled_from([1, 2, 3, 0xFE, 7]),
+                st.sampled_from([int(x) for x in ft.Instruction] + [0x42]),
+                st.binary(max_size=24),
+            ),
+        ),
+        max_size=12,
+    )
+)
 def test_simulator_survives_any_bytes(chunks):
     sim = SimServoBus((1, 2, 3))
     for c in chunks:

@@ -42,8 +42,9 @@ class Rig:
         self.lock = threading.RLock()
         self.dt = sc.protocol.dt_s
         n_sensors = len(self.model.positions(self.q)) - 1
-        self.nose = SimNose(sc.nose, n_sensors, self.dt, np.random.default_rng(3),
-                            self.concentration())
+        self.nose = SimNose(
+            sc.nose, n_sensors, self.dt, np.random.default_rng(3), self.concentration()
+        )
         self.pending: list = []
         self.t_last = time.monotonic()
         self._stop = threading.Event()
@@ -105,9 +106,27 @@ def rig():
 def test_calibrate_recovers_the_path_loss_and_writes_the_toml(rig, tmp_path, capsys):
     r, arm_url, nose_url = rig
     out = tmp_path / "cal.toml"
-    rc = main(["calibrate", "--arm", arm_url, "--nose", nose_url, "--source-at",
-               ",".join(str(v) for v in r.source), "--points", "5", "--hold-s", "2",
-               "--max-speed-deg-s", "90", "--seed", "1", "--out", str(out)])
+    rc = main(
+        [
+            "calibrate",
+            "--arm",
+            arm_url,
+            "--nose",
+            nose_url,
+            "--source-at",
+            ",".join(str(v) for v in r.source),
+            "--points",
+            "5",
+            "--hold-s",
+            "2",
+            "--max-speed-deg-s",
+            "90",
+            "--seed",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     assert printed.startswith("A = ") and " +- " in printed and f"wrote {out}" in printed

@@ -29,18 +29,35 @@ def test_zero_at_middle_of_range_and_4096_per_rev():
     assert RAD_PER_TICK == 2 * math.pi / 4096
 
 
-@given(st.lists(st.floats(-3.0, 3.0), min_size=5, max_size=5), st.lists(st.booleans(), min_size=5, max_size=5))
+@given(
+    st.lists(st.floats(-3.0, 3.0), min_size=5, max_size=5),
+    st.lists(st.booleans(), min_size=5, max_size=5),
+)
 def test_ticks_rad_round_trip(q, modes):
-    cal = ArmCalibration(joints=tuple(JointCalibration(servo_id=i + 1, drive_mode=int(m))
-                                      for i, m in enumerate(modes)))
+    cal = ArmCalibration(
+        joints=tuple(
+            JointCalibration(servo_id=i + 1, drive_mode=int(m)) for i, m in enumerate(modes)
+        )
+    )
     assert np.allclose(cal.ticks_to_rad(cal.rad_to_ticks(np.array(q))), q)
 
 
-@pytest.mark.parametrize("bad", [
-    {"shoulder_pan": {"id": 1}},
-    {"shoulder_pan": {"id": 1, "drive_mode": 0, "homing_offset": 5000, "range_min": 0, "range_max": 10}},
-    [],
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"shoulder_pan": {"id": 1}},
+        {
+            "shoulder_pan": {
+                "id": 1,
+                "drive_mode": 0,
+                "homing_offset": 5000,
+                "range_min": 0,
+                "range_max": 10,
+            }
+        },
+        [],
+    ],
+)
 def test_bad_calibration(bad):
     with pytest.raises(ConfigError):
         ArmCalibration.from_lerobot_dict(bad)

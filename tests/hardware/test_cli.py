@@ -102,8 +102,9 @@ def test_health_model_check_and_watch(served):
     assert hw.health(url, ids=(1,), out=out, err=err) == 1
     assert "model 2825 (STS3250), expected 777 (STS3215)" in out.getvalue()
     out = io.StringIO()
-    assert hw.health(url, ids=(1,), expected_model=2825, watch_s=0.01, count=3,
-                     out=out, err=err) == 0
+    assert (
+        hw.health(url, ids=(1,), expected_model=2825, watch_s=0.01, count=3, out=out, err=err) == 0
+    )
     assert out.getvalue().count("1 servo(s), all in range") == 3
 
 
@@ -113,8 +114,13 @@ def test_health_model_check_and_watch(served):
 @pytest.mark.skipif(not sys.platform.startswith(("linux", "darwin")), reason="needs ptys")
 def test_hw_sim_serves_scan_health_and_a_run(tmp_path, capsys):
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen([sys.executable, "-m", "oio_slam.cli", "hw", "sim"], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "oio_slam.cli", "hw", "sim"],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         ports = {}
         for _ in range(2):
@@ -125,7 +131,10 @@ def test_hw_sim_serves_scan_health_and_a_run(tmp_path, capsys):
         assert set(ports) == {"arm", "nose"} and ports["arm"].startswith("/dev/")
         scan = subprocess.run(
             [sys.executable, "-m", "oio_slam.cli", "hw", "scan", "--port", ports["arm"]],
-            env=env, capture_output=True, text=True, timeout=60,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
         )
         assert scan.returncode == 0, scan.stderr
         rows = scan.stdout.splitlines()
@@ -134,9 +143,21 @@ def test_hw_sim_serves_scan_health_and_a_run(tmp_path, capsys):
         assert main(["hw", "health", "--port", ports["arm"], "--ids", "1-5"]) == 0
         assert "5 servo(s), all in range" in capsys.readouterr().out
         summary = tmp_path / "run.json"
-        rc = main(["run", "--arm", f"serial://{ports['arm']}", "--nose",
-                   f"serial://{ports['nose']}", "--time-limit", "2", "--algo", "gradient",
-                   "--json", str(summary)])
+        rc = main(
+            [
+                "run",
+                "--arm",
+                f"serial://{ports['arm']}",
+                "--nose",
+                f"serial://{ports['nose']}",
+                "--time-limit",
+                "2",
+                "--algo",
+                "gradient",
+                "--json",
+                str(summary),
+            ]
+        )
         assert rc == 0 and '"n_steps"' in summary.read_text()
     finally:
         proc.terminate()

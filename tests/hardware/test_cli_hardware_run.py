@@ -25,16 +25,39 @@ def test_run_on_serial_devices_logs_raw_bytes(tmp_path):
         out = []
         while state["last"] + 0.1 <= now:
             state["last"] += 0.1
-            out.append(SensorSample(state["last"], state["k"] % 2, "mox", 2.40 + 0.001 * np.sin(state["k"]),
-                                    24.0, 45.0))
+            out.append(
+                SensorSample(
+                    state["last"],
+                    state["k"] % 2,
+                    "mox",
+                    2.40 + 0.001 * np.sin(state["k"]),
+                    24.0,
+                    45.0,
+                )
+            )
             state["k"] += 1
         return out
 
     with simulated_hardware(sample_source=samples, transport="oiosim") as hw:
         log = tmp_path / "hw.mcap"
         out = tmp_path / "hw.json"
-        rc = main(["run", "--arm", hw.arm_url, "--nose", hw.nose_url, "--time-limit", "3",
-                   "--algo", "gradient", "--log", str(log), "--json", str(out)])
+        rc = main(
+            [
+                "run",
+                "--arm",
+                hw.arm_url,
+                "--nose",
+                hw.nose_url,
+                "--time-limit",
+                "3",
+                "--algo",
+                "gradient",
+                "--log",
+                str(log),
+                "--json",
+                str(out),
+            ]
+        )
     assert rc == 0
     s = json.loads(out.read_text())
     assert s["n_steps"] >= 2 and s["success"] is False  # no ground truth on hardware

@@ -19,7 +19,10 @@ from oio_slam.sim.world import SimWorld
 from oio_slam.testing.harness import simulated_hardware
 from oio_slam.trial import TrialSpec, frontend_config, make_policy, run_sim_trial
 
-pytestmark = [pytest.mark.skipif(sys.platform == "win32", reason="ptys are POSIX only"), pytest.mark.timeout(120)]
+pytestmark = [
+    pytest.mark.skipif(sys.platform == "win32", reason="ptys are POSIX only"),
+    pytest.mark.timeout(120),
+]
 
 
 class _LockedClock:
@@ -75,19 +78,29 @@ def test_full_trial_through_serial_drivers_over_pty():
     # direct trial can be compared action by action (the estimator still runs on every step)
     spec = TrialSpec(algo="sweep", sensor="mox", seed=seed)
     fe = Frontend(frontend_config("mox"))
-    with simulated_hardware(arm=world.arm, sample_source=source, transport="pty", world_lock=lock) as hw:
-        arm = SerialArm(hw.arm_url, hw.calibration, SerialArmConfig(timeout_s=0.1), clock=world.clock.now)
+    with simulated_hardware(
+        arm=world.arm, sample_source=source, transport="pty", world_lock=lock
+    ) as hw:
+        arm = SerialArm(
+            hw.arm_url, hw.calibration, SerialArmConfig(timeout_s=0.1), clock=world.clock.now
+        )
         nose = _SyncedNose(SerialNose(hw.nose_url, clock=world.clock.now), produced)
         try:
             from oio_slam.estimation import make_estimator
             from oio_slam.trial import estimator_config
 
-            out = run_trial(arm=arm, nose=nose, clock=_LockedClock(world, lock, pending, produced), arm_model=arm_model,
-                            observe=lambda s: fe.feed_many(s) + fe.flush(),
-                            policy=make_policy(spec, arm_model, fe.config.rssi),
-                            estimator=make_estimator("isam2", estimator_config(arm_model, fe.config.rssi)),
-                            config=LoopConfig(), rng=np.random.default_rng(0),
-                            truth=Truth(world.truth.target_m, lambda: world.true_positions()[1:]))
+            out = run_trial(
+                arm=arm,
+                nose=nose,
+                clock=_LockedClock(world, lock, pending, produced),
+                arm_model=arm_model,
+                observe=lambda s: fe.feed_many(s) + fe.flush(),
+                policy=make_policy(spec, arm_model, fe.config.rssi),
+                estimator=make_estimator("isam2", estimator_config(arm_model, fe.config.rssi)),
+                config=LoopConfig(),
+                rng=np.random.default_rng(0),
+                truth=Truth(world.truth.target_m, lambda: world.true_positions()[1:]),
+            )
             nose.read()  # the samples of the last action, produced after the loop's last read
             stats = nose.nose.stats
             arm_stats = arm.stats

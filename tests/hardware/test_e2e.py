@@ -62,8 +62,11 @@ class WorldArm:
             self.k += 1
             t = self.k * 0.005
             v = 1.0 + 0.5 * self.q[0]
-            return [SensorSample(t_s=t, sensor_id=0, kind="mox", value=v,
-                                 temperature_c=24.0, humidity_pct=45.0)]
+            return [
+                SensorSample(
+                    t_s=t, sensor_id=0, kind="mox", value=v, temperature_c=24.0, humidity_pct=45.0
+                )
+            ]
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
@@ -72,8 +75,9 @@ def test_joint_motion_and_sensor_stream(transport):
     cal = ArmCalibration.from_lerobot_json(DATA / "so101_follower.json")
     target = np.array([0.4, -0.3, 0.2, 0.1, -0.5])
     cfg = SerialArmConfig(max_speed_rad_s=2.0, timeout_s=0.05)
-    with simulated_hardware(arm=world, sample_source=world.samples, calibration=cal,
-                            transport=transport) as hw:
+    with simulated_hardware(
+        arm=world, sample_source=world.samples, calibration=cal, transport=transport
+    ) as hw:
         arm = SerialArm(hw.arm_url, hw.calibration, cfg)
         nose = SerialNose(hw.nose_url)
         try:
@@ -131,9 +135,12 @@ def test_sim_world_through_the_serial_drivers(transport):
 
     w = SimWorld(seed=1)
     lock = threading.RLock()
-    with simulated_hardware(arm=w.arm, sample_source=w.nose.read, transport=transport,
-                            world_lock=lock) as hw:
-        arm = SerialArm(hw.arm_url, hw.calibration, SerialArmConfig(timeout_s=0.05), clock=w.clock.now)
+    with simulated_hardware(
+        arm=w.arm, sample_source=w.nose.read, transport=transport, world_lock=lock
+    ) as hw:
+        arm = SerialArm(
+            hw.arm_url, hw.calibration, SerialArmConfig(timeout_s=0.05), clock=w.clock.now
+        )
         nose = SerialNose(hw.nose_url, clock=w.clock.now)
         try:
             q0 = arm.read().q_rad

@@ -5,7 +5,12 @@ import pytest
 from oio_slam.errors import ConfigError
 from oio_slam.hardware.arm import SerialArmConfig
 from oio_slam.hardware.calibration import ArmCalibration
-from oio_slam.hardware.factory import config_from_dict, lerobot_calibration_path, open_arm, open_nose
+from oio_slam.hardware.factory import (
+    config_from_dict,
+    lerobot_calibration_path,
+    open_arm,
+    open_nose,
+)
 from oio_slam.hardware.sim_board import SimBoard
 from oio_slam.hardware.sim_servo import SimServoBus
 

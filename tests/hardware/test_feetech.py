@@ -142,7 +142,9 @@ def test_parser_keeps_partial_frames():
 
 frames = st.builds(
     lambda i, c, d: ft.encode_packet(i, c, d),
-    st.integers(0, 0xFE), st.integers(0, 255), st.binary(max_size=20),
+    st.integers(0, 0xFE),
+    st.integers(0, 255),
+    st.binary(max_size=20),
 )
 
 
@@ -152,7 +154,7 @@ def test_parser_fuzz_never_raises(data, cuts):
     p = ft.PacketParser()
     pos = 0
     for c in cuts:
-        p.feed(data[pos:pos + c])
+        p.feed(data[pos : pos + c])
         pos += c
     for pkt in p.feed(data[pos:]):
         assert 0 <= pkt.servo_id <= 0xFE
@@ -163,8 +165,11 @@ def test_parser_fuzz_never_raises(data, cuts):
 
 
 @settings(max_examples=150, deadline=None)
-@given(st.lists(frames, min_size=1, max_size=6), st.lists(st.binary(max_size=8), min_size=7, max_size=7),
-       st.integers(1, 17))
+@given(
+    st.lists(frames, min_size=1, max_size=6),
+    st.lists(st.binary(max_size=8), min_size=7, max_size=7),
+    st.integers(1, 17),
+)
 def test_parser_finds_every_frame_between_garbage(fs, junk, chunk):
     # junk without 0xFF cannot create or swallow a header
     junk = [j.replace(b"\xff", b"") for j in junk]
@@ -172,5 +177,5 @@ def test_parser_finds_every_frame_between_garbage(fs, junk, chunk):
     p = ft.PacketParser()
     out = []
     for k in range(0, len(stream), chunk):
-        out += p.feed(stream[k:k + chunk])
+        out += p.feed(stream[k : k + chunk])
     assert [ft.encode(x) for x in out] == fs

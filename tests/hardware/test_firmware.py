@@ -26,9 +26,20 @@ def host_program(tmp_path_factory) -> Path:
         pytest.skip("no C++ compiler (g++) on PATH: the firmware host test needs one")
     exe = tmp_path_factory.mktemp("firmware") / "oio_host"
     src = FIRMWARE / "oio_board"
-    cmd = [cxx, "-std=c++17", "-Wall", "-Wextra", "-Werror", "-O1", f"-I{src}",
-           str(FIRMWARE / "host" / "oio_host.cpp"), str(src / "oio_protocol.cpp"),
-           str(src / "oio_sensors.cpp"), "-o", str(exe)]
+    cmd = [
+        cxx,
+        "-std=c++17",
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        "-O1",
+        f"-I{src}",
+        str(FIRMWARE / "host" / "oio_host.cpp"),
+        str(src / "oio_protocol.cpp"),
+        str(src / "oio_sensors.cpp"),
+        "-o",
+        str(exe),
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=100)
     assert done.returncode == 0, done.stderr
     return exe
@@ -47,8 +58,17 @@ def run(exe: Path, *script: str) -> list[bytes]:
 
 
 def test_lines_equal_our_encoder_byte_for_byte(host_program):
-    lines = run(host_program, "T 4294767296", f"IN {START}", "T 4294827296", "SEQ 12",
-                "MOX 0 3300 1650 1000 900", "EC 1 3 250 -1234", "TH 0 -4500 0", "ERR 7 ADC_TIMEOUT")
+    lines = run(
+        host_program,
+        "T 4294767296",
+        f"IN {START}",
+        "T 4294827296",
+        "SEQ 12",
+        "MOX 0 3300 1650 1000 900",
+        "EC 1 3 250 -1234",
+        "TH 0 -4500 0",
+        "ERR 7 ADC_TIMEOUT",
+    )
     expected = [
         bp.Hello(0, 4294767296, 1, "0.1.0", "host"),
         bp.MoxRecord(12, 4294827296, 0, 3300, (1650, 1000, 900)),
@@ -62,10 +82,19 @@ def test_lines_equal_our_encoder_byte_for_byte(host_program):
 
 
 def test_nothing_streams_before_start_and_after_stop(host_program):
-    lines = run(host_program, "MOX 0 3300 1 2", "EC 1 0 0 5", "TH 0 2500 4000",
-                f"IN {HELLO}", "MOX 0 3300 1 2",  # HELLO answers but does not start
-                f"IN {START}", "MOX 0 3300 3 4",
-                f"IN {STOP}", "MOX 0 3300 5 6", "EC 1 0 0 5")
+    lines = run(
+        host_program,
+        "MOX 0 3300 1 2",
+        "EC 1 0 0 5",
+        "TH 0 2500 4000",
+        f"IN {HELLO}",
+        "MOX 0 3300 1 2",  # HELLO answers but does not start
+        f"IN {START}",
+        "MOX 0 3300 3 4",
+        f"IN {STOP}",
+        "MOX 0 3300 5 6",
+        "EC 1 0 0 5",
+    )
     recs = [bp.decode_record(ln) for ln in lines]
     assert [type(r).__name__ for r in recs] == ["Hello", "Hello", "MoxRecord"]
     assert recs[2].vrl_mv == (3, 4)
@@ -75,16 +104,25 @@ def test_nothing_streams_before_start_and_after_stop(host_program):
 def test_bad_commands_get_err_and_do_not_start(host_program):
     good = START
     bad_crc = good[:-4] + ("0000" if good[-4:] != "0000" else "1111")
-    lines = run(host_program, f"IN {bad_crc}", "IN $OIO,FLY*1234", f"IN {'X' * 200}",
-                "IN hello", "IN ", "MOX 0 1 2", f"IN {good.lower()}")
+    lines = run(
+        host_program,
+        f"IN {bad_crc}",
+        "IN $OIO,FLY*1234",
+        f"IN {'X' * 200}",
+        "IN hello",
+        "IN ",
+        "MOX 0 1 2",
+        f"IN {good.lower()}",
+    )
     recs = [bp.decode_record(ln) for ln in lines]
     assert [(r.code, r.text) for r in recs] == [(1, "BAD_COMMAND")] * 5
     # the empty line is ignored; a lower-case command has a different CRC and body
 
 
 def test_sequence_number_wraps(host_program):
-    lines = run(host_program, "SEQ 4294967294", f"IN {START}", "MOX 0 1 2", "MOX 0 1 3",
-                "EC 1 0 0 0")
+    lines = run(
+        host_program, "SEQ 4294967294", f"IN {START}", "MOX 0 1 2", "MOX 0 1 3", "EC 1 0 0 0"
+    )
     seqs = [bp.decode_record(ln).seq for ln in lines]
     assert seqs == [4294967294, 4294967295, 0, 1]
     gaps = [(b - a - 1) % bp.UINT32 for a, b in zip(seqs, seqs[1:], strict=False)]
@@ -106,8 +144,17 @@ def test_clock_wraps_and_unwraps_on_the_host(host_program):
 
 
 def test_th_only_on_change_and_again_after_start(host_program):
-    lines = run(host_program, f"IN {START}", "TH 0 2500 4000", "TH 0 2500 4000", "TH 1 2500 4000",
-                "TH 0 2501 4000", f"IN {STOP}", f"IN {START}", "TH 0 2501 4000")
+    lines = run(
+        host_program,
+        f"IN {START}",
+        "TH 0 2500 4000",
+        "TH 0 2500 4000",
+        "TH 1 2500 4000",
+        "TH 0 2501 4000",
+        f"IN {STOP}",
+        f"IN {START}",
+        "TH 0 2501 4000",
+    )
     th = [bp.decode_record(ln) for ln in lines if ln.startswith(b"$OIO,TH,")]
     assert [(r.idx, r.t_centi_c) for r in th] == [(0, 2500), (1, 2500), (0, 2501), (0, 2501)]
 
@@ -143,10 +190,13 @@ def test_sht3x_crc_check(host_program):
 
 
 def test_adc_and_ads1115_arithmetic(host_program):
-    lines = run(host_program, f"IN {START}",
-                "ADC 0 12 3300 4095 0 2048 1241",  # RP2040: 12-bit ADC, 3.3 V reference
-                "ADS 1 4 1500 -16384 2048000 1000000",  # -1.024 V across 1 Mohm
-                "ADS 1 4 2500 3 256000 10000000")  # 3 counts at +-0.256 V across 10 Mohm
+    lines = run(
+        host_program,
+        f"IN {START}",
+        "ADC 0 12 3300 4095 0 2048 1241",  # RP2040: 12-bit ADC, 3.3 V reference
+        "ADS 1 4 1500 -16384 2048000 1000000",  # -1.024 V across 1 Mohm
+        "ADS 1 4 2500 3 256000 10000000",
+    )  # 3 counts at +-0.256 V across 10 Mohm
     mox, ec1, ec2 = (bp.decode_record(ln) for ln in lines[1:])
     assert mox.vc_mv == 3300
     assert mox.vrl_mv == (0, round(2048 * 3300 / 4095), round(1241 * 3300 / 4095))

@@ -188,8 +188,9 @@ def test_port_disappears_and_comes_back(serve, feed):
 
 
 def test_port_gone_for_good(serve, feed):
-    board, nose = make(serve, feed, nose_cfg=SerialNoseConfig(reconnect_interval_s=0.05,
-                                                              reconnect_timeout_s=0.2))
+    board, nose = make(
+        serve, feed, nose_cfg=SerialNoseConfig(reconnect_interval_s=0.05, reconnect_timeout_s=0.2)
+    )
     with nose:
         board.disappear()
         with pytest.raises(PortLostError):
@@ -206,7 +207,9 @@ def test_board_err_records_and_missing_channel(serve, feed):
         nose._port.write(b"$OIO,REBOOT*0000\r\n")  # the board answers ERR,1,BAD_COMMAND
         feed.push(mox(0.0, tc=math.nan))  # one channel only: channel 2 is missing
         t_end = time.monotonic() + 3
-        while (nose.stats.board_errors == 0 or nose.stats.parse_errors == 0) and time.monotonic() < t_end:
+        while (
+            nose.stats.board_errors == 0 or nose.stats.parse_errors == 0
+        ) and time.monotonic() < t_end:
             nose.read()
             time.sleep(0.01)
         assert nose.stats.board_errors == 1 and nose.stats.parse_errors == 1

@@ -46,8 +46,11 @@ class Scripted:
 
 
 def scripted_bus(serve, *answers: bytes) -> FeetechBus:
-    return FeetechBus(open_port(serve(Scripted(*answers)), baudrate=1_000_000, timeout_s=0.02),
-                      timeout_s=0.02, retries=1)
+    return FeetechBus(
+        open_port(serve(Scripted(*answers)), baudrate=1_000_000, timeout_s=0.02),
+        timeout_s=0.02,
+        retries=1,
+    )
 
 
 # --- retries and drops -----------------------------------------------------------------------
@@ -108,8 +111,9 @@ def test_a_reply_that_looks_like_the_echo_is_still_the_reply(serve):
 
 def test_reply_of_wrong_length_or_an_instruction_is_dropped(serve):
     good = ft.status(1, 0, b"\x18\x05")
-    bus = scripted_bus(serve, ft.status(1, 0, b"\x01") + ft.encode_packet(1, 0x82, b"\x00\x00")
-                       + good)
+    bus = scripted_bus(
+        serve, ft.status(1, 0, b"\x01") + ft.encode_packet(1, 0x82, b"\x00\x00") + good
+    )
     try:
         assert bus.read_register(1, "Present_Position") == 1304
         assert bus.stats.stale_by_reason == {"length": 1, "not_status": 1}

@@ -35,8 +35,10 @@ def goal_writes(sim: SimServoBus) -> int:
     """Instructions that wrote a Goal_Position (address 42), directly or in a block."""
     n = 0
     for p in sim.log:
-        if p.code in (ft.Instruction.WRITE, ft.Instruction.REG_WRITE) and p.params[0] <= 42 < \
-                p.params[0] + len(p.params) - 1:
+        if (
+            p.code in (ft.Instruction.WRITE, ft.Instruction.REG_WRITE)
+            and p.params[0] <= 42 < p.params[0] + len(p.params) - 1
+        ):
             n += 1
         if p.code == ft.Instruction.SYNC_WRITE and p.params[0] <= 42 < p.params[0] + p.params[1]:
             n += 1
@@ -111,8 +113,22 @@ def test_run_dry_run_reads_and_logs_only(tmp_path):
     nose_url = protocol_oiosim.register("drynose", board)
     try:
         log = tmp_path / "dry.mcap"
-        rc = main(["run", "--arm", arm_url, "--nose", nose_url, "--dry-run", "--time-limit", "2",
-                   "--algo", "gradient", "--log", str(log)])
+        rc = main(
+            [
+                "run",
+                "--arm",
+                arm_url,
+                "--nose",
+                nose_url,
+                "--dry-run",
+                "--time-limit",
+                "2",
+                "--algo",
+                "gradient",
+                "--log",
+                str(log),
+            ]
+        )
     finally:
         protocol_oiosim.unregister("dryarm")
         protocol_oiosim.unregister("drynose")
@@ -132,8 +148,23 @@ def test_lost_sensor_board_ends_the_run_limp_with_the_log_readable(tmp_path):
     try:
         log = tmp_path / "lost.mcap"
         summary = tmp_path / "lost.json"
-        rc = main(["run", "--arm", arm_url, "--nose", nose_url, "--time-limit", "60",
-                   "--algo", "gradient", "--log", str(log), "--json", str(summary)])
+        rc = main(
+            [
+                "run",
+                "--arm",
+                arm_url,
+                "--nose",
+                nose_url,
+                "--time-limit",
+                "60",
+                "--algo",
+                "gradient",
+                "--log",
+                str(log),
+                "--json",
+                str(summary),
+            ]
+        )
     finally:
         timer.cancel()
         protocol_oiosim.unregister("lostarm")
@@ -155,10 +186,26 @@ def test_ctrl_c_over_ptys_torque_off_and_log_finished(tmp_path):
     log = tmp_path / "ctrl-c.mcap"
     with PtyDevice(sim, name="arm") as arm_pty, PtyDevice(board, name="nose") as nose_pty:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "oio_slam.cli", "run", "--arm", f"serial://{arm_pty.path}",
-             "--nose", f"serial://{nose_pty.path}", "--time-limit", "60", "--algo", "gradient",
-             "--log", str(log)],
-            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            [
+                sys.executable,
+                "-m",
+                "oio_slam.cli",
+                "run",
+                "--arm",
+                f"serial://{arm_pty.path}",
+                "--nose",
+                f"serial://{nose_pty.path}",
+                "--time-limit",
+                "60",
+                "--algo",
+                "gradient",
+                "--log",
+                str(log),
+            ],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
         )
         try:
             deadline = time.monotonic() + 60

@@ -167,13 +167,19 @@ def test_sdk_frames_equal_ours():
         (sdk_sent(lambda ph, p: ph.readTx(p, 1, 56, 2)), ft.read(1, 56, 2)),
         (sdk_sent(lambda ph, p: ph.write1ByteTxOnly(p, 1, 40, 1)), ft.write(1, 40, b"\x01")),
         (sdk_sent(lambda ph, p: ph.write2ByteTxOnly(p, 1, 42, 2048)), ft.write(1, 42, b"\x00\x08")),
-        (sdk_sent(lambda ph, p: ph.regWriteTxOnly(p, 1, 42, 2, [0xE8, 0x03])),
-         ft.reg_write(1, 42, b"\xe8\x03")),
+        (
+            sdk_sent(lambda ph, p: ph.regWriteTxOnly(p, 1, 42, 2, [0xE8, 0x03])),
+            ft.reg_write(1, 42, b"\xe8\x03"),
+        ),
         (sdk_frame(scs.BROADCAST_ID, scs.INST_ACTION), ft.action()),
-        (sdk_sent(lambda ph, p: ph.syncReadTx(p, 56, 8, [1, 2, 3, 4, 5, 6], 6)),
-         ft.sync_read(56, 8, [1, 2, 3, 4, 5, 6])),
-        (sdk_sent(lambda ph, p: ph.syncWriteTxOnly(p, 42, 2, [1, 0, 8, 2, 0, 8], 6)),
-         ft.sync_write(42, 2, {1: b"\x00\x08", 2: b"\x00\x08"})),
+        (
+            sdk_sent(lambda ph, p: ph.syncReadTx(p, 56, 8, [1, 2, 3, 4, 5, 6], 6)),
+            ft.sync_read(56, 8, [1, 2, 3, 4, 5, 6]),
+        ),
+        (
+            sdk_sent(lambda ph, p: ph.syncWriteTxOnly(p, 42, 2, [1, 0, 8, 2, 0, 8], 6)),
+            ft.sync_write(42, 2, {1: b"\x00\x08", 2: b"\x00\x08"}),
+        ),
         (sdk_frame(4, 0x20, [0x18, 0x05]), ft.status(4, 0x20, b"\x18\x05")),
     ]
     for theirs, ours in pairs:
@@ -244,8 +250,9 @@ def golden_table() -> dict[bytes, bytes]:
         wr(1, 40, [1]): sdk_frame(1, 0),
         wr(1, 42, _u16(scs.SCS_TOSCS(-100, 15))): sdk_frame(1, 0),
         sdk_sent(lambda ph, p: ph.syncReadTx(p, 56, 2, [1, 2, 3], 3)): sync_replies,
-        sdk_sent(lambda ph, p: ph.syncWriteTxOnly(p, 42, 2, [1, *_u16(1000), 2, *_u16(2000)], 6)):
-            b"",
+        sdk_sent(
+            lambda ph, p: ph.syncWriteTxOnly(p, 42, 2, [1, *_u16(1000), 2, *_u16(2000)], 6)
+        ): b"",
         sdk_sent(lambda ph, p: ph.regWriteTxOnly(p, 2, 42, 2, _u16(1234))): sdk_frame(2, 0),
         sdk_frame(scs.BROADCAST_ID, scs.INST_ACTION): b"",
     }
@@ -277,8 +284,9 @@ def test_our_bus_against_sdk_frames(golden):
     bus.write_register(1, "Torque_Enable", 1)
     bus.write_register(1, "Goal_Position", -100)
     replies = bus.sync_read(56, 2, (1, 2, 3))
-    assert [ft.decode_register(ft.STS3215_TABLE["Present_Position"], replies[i].data)
-            for i in (1, 2, 3)] == [1304, 2048, -5]
+    assert [
+        ft.decode_register(ft.STS3215_TABLE["Present_Position"], replies[i].data) for i in (1, 2, 3)
+    ] == [1304, 2048, -5]
     bus.sync_write_register("Goal_Position", {1: 1000, 2: 2000})
     bus.reg_write(2, 42, ft.encode_register(ft.STS3215_TABLE["Goal_Position"], 1234))
     bus.action()

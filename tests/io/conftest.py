@@ -46,9 +46,16 @@ def make_trial(rng: np.random.Generator, n_steps: int = 50) -> dict[str, list]:
                 step_id=k // 3 if k % 3 == 0 else -1,
             )
         )
-        obs = Observation(t, int(k % 2), float(rng.normal()), float(rng.uniform(0, 1)),
-                          float(rng.uniform(0.01, 0.1)), bool(k % 4 == 0), float(rng.normal()),
-                          warm=k > 3)
+        obs = Observation(
+            t,
+            int(k % 2),
+            float(rng.normal()),
+            float(rng.uniform(0, 1)),
+            float(rng.uniform(0.01, 0.1)),
+            bool(k % 4 == 0),
+            float(rng.normal()),
+            warm=k > 3,
+        )
         out["obs"].append(obs)
         pose = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3))
         odo = None if k == 0 else Odometry(t - 0.01, t, prev.between(pose), _spd(rng, 6))
@@ -60,7 +67,9 @@ def make_trial(rng: np.random.Generator, n_steps: int = 50) -> dict[str, list]:
         )
         out["bank"].append(LandmarkBank(t, lms))
         out["cmd"].append((t, rng.normal(size=3), rng.normal(size=5), f"step {k}"))
-        out["raw"].append((t, bytes(rng.integers(0, 256, size=int(rng.integers(1, 40)), dtype=np.uint8))))
+        out["raw"].append(
+            (t, bytes(rng.integers(0, 256, size=int(rng.integers(1, 40)), dtype=np.uint8)))
+        )
     return out
 
 
@@ -68,9 +77,16 @@ def write_trial(path, trial: dict[str, list], *, finish: bool = True, **kw) -> T
     w = TrialLogWriter(path, metadata={"algo": "isam2", "seed": 7, "gains": [1.0, 2.5]}, **kw)
     w.write_config({"algo": "isam2", "sensor": "mox", "estimator": {"lag_s": 10.0}})
     w.write_robot("so101", None, calibration={"shoulder_pan": {"homing_offset": 12}})
-    w.write_truth(np.array([[0.3, 0.1, 0.05], [0.2, -0.1, 0.1]]), {"model": "gaussian", "q_ppm": 40.0})
+    w.write_truth(
+        np.array([[0.3, 0.1, 0.05], [0.2, -0.1, 0.1]]), {"model": "gaussian", "q_ppm": 40.0}
+    )
     for i in range(len(trial["js"])):
-        w.write_raw("arm", trial["raw"][i][1], t_s=trial["raw"][i][0], host_time_ns=1_700_000_000_000_000_000 + i)
+        w.write_raw(
+            "arm",
+            trial["raw"][i][1],
+            t_s=trial["raw"][i][0],
+            host_time_ns=1_700_000_000_000_000_000 + i,
+        )
         w.write_joint_state(trial["js"][i])
         w.write_sensor_sample(trial["ss"][i])
         w.write_observation(trial["obs"][i])
@@ -80,7 +96,9 @@ def write_trial(path, trial: dict[str, list], *, finish: bool = True, **kw) -> T
         w.write_command(t, world_t_target=ft, joint_target_rad=jt, note=note)
         w.write_true_pose(trial["step"][i].t_s, trial["step"][i].world_T_ee)
     if finish:
-        w.write_summary({"algo": "isam2", "success": True, "time_to_localize_s": None, "n_steps": 50})
+        w.write_summary(
+            {"algo": "isam2", "success": True, "time_to_localize_s": None, "n_steps": 50}
+        )
         w.close()
     return w
 

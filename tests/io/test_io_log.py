@@ -68,7 +68,12 @@ def test_round_trip_is_exact(tmp_path, trial, trial_writer):
     assert r.truth.plume == {"model": "gaussian", "q_ppm": 40.0}
     assert [p.t_s for p in r.true_poses()] == [s.t_s for s in trial["step"]]
     assert _eq(r.true_poses()[7].world_T_ee, trial["step"][7].world_T_ee)
-    assert r.summary == {"algo": "isam2", "success": True, "time_to_localize_s": None, "n_steps": 50}
+    assert r.summary == {
+        "algo": "isam2",
+        "success": True,
+        "time_to_localize_s": None,
+        "n_steps": 50,
+    }
 
 
 def test_records_are_in_write_order_and_log_time_is_anchored(tmp_path, trial, trial_writer):
@@ -76,8 +81,16 @@ def test_records_are_in_write_order_and_log_time_is_anchored(tmp_path, trial, tr
     w = trial_writer(p, trial)
     r = TrialLogReader(p)
     topics = [e.topic for e in r.records() if e.topic not in ("/sim/truth", "/trial/summary")]
-    per_step = ["/raw/arm", "/arm/joint_state", "/nose/sample", "/frontend/observation",
-                "/estimator/step", "/estimator/bank", "/control/command", "/sim/true_pose"]
+    per_step = [
+        "/raw/arm",
+        "/arm/joint_state",
+        "/nose/sample",
+        "/frontend/observation",
+        "/estimator/step",
+        "/estimator/bank",
+        "/control/command",
+        "/sim/true_pose",
+    ]
     assert topics == per_step * len(trial["js"])
     js = list(r.records(["/arm/joint_state"]))
     for e in js:
@@ -105,8 +118,15 @@ def test_every_payload_matches_its_published_schema(tmp_path, trial, trial_write
 
 
 def test_schema_checker_catches_a_bad_record():
-    bad = {"t_s": 1.0, "sensor_id": 0, "kind": "nose", "value": "x", "temperature_c": None,
-           "humidity_pct": None, "t_step_s": None}
+    bad = {
+        "t_s": 1.0,
+        "sensor_id": 0,
+        "kind": "nose",
+        "value": "x",
+        "temperature_c": None,
+        "humidity_pct": None,
+        "t_step_s": None,
+    }
     problems = check(bad, SCHEMAS["oio_slam.SensorSample"])
     assert any("kind" in p for p in problems)
     assert any("value" in p for p in problems)
@@ -246,6 +266,7 @@ def test_concurrent_writers_lose_nothing(tmp_path):
 
     p = tmp_path / "thr.mcap"
     with TrialLogWriter(p, metadata={}, chunk_size=4096, flush_interval_s=0.001) as w:
+
         def reader_thread(src: str) -> None:
             for i in range(500):
                 w.write_raw(src, f"{src} {i}\n".encode(), t_s=i * 1e-3)

@@ -163,7 +163,9 @@ _CHILD = textwrap.dedent(
 
 def test_kill_minus_9_mid_write_loses_at_most_about_a_second(tmp_path):
     p = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(p)], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(p)], stdout=subprocess.PIPE, text=True
+    )
     reports: list[tuple[int, float]] = []
     try:
         deadline = time.monotonic() + 60

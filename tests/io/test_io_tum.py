@@ -25,7 +25,9 @@ def test_quaternion_order_with_a_z_rotation(tmp_path):
 
 
 def test_round_trip_pose_list_and_matrices(tmp_path, rng):
-    poses = [gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3)) for _ in range(30)]
+    poses = [
+        gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3)) for _ in range(30)
+    ]
     t = np.cumsum(rng.uniform(0.01, 0.1, size=30))
     p = tmp_path / "a.tum"
     assert write_tum(p, t, poses) == 30
@@ -78,9 +80,17 @@ def test_trajectory_from_pairs_of_every_pose_form(tmp_path, rng):
     from oio_slam.io.tum import write_trajectory_tum
     from oio_slam.kinematics.conversions import pose3_to_xyz_quat_xyzw
 
-    poses = [gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3)) for _ in range(9)]
-    forms = [poses[k] if k % 3 == 0 else poses[k].matrix() if k % 3 == 1
-             else pose3_to_xyz_quat_xyzw(poses[k]) for k in range(9)]
+    poses = [
+        gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3)) for _ in range(9)
+    ]
+    forms = [
+        poses[k]
+        if k % 3 == 0
+        else poses[k].matrix()
+        if k % 3 == 1
+        else pose3_to_xyz_quat_xyzw(poses[k])
+        for k in range(9)
+    ]
     t = np.cumsum(rng.uniform(0.05, 0.2, size=9))
     p = tmp_path / "est.tum"
     assert write_trajectory_tum(p, zip(t, forms)) == 9

@@ -34,7 +34,13 @@ def random_q(arm, rng):
 
 
 def test_so101_joints_and_reach(arm):
-    assert arm.joint_names == ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")
+    assert arm.joint_names == (
+        "shoulder_pan",
+        "shoulder_lift",
+        "elbow_flex",
+        "wrist_flex",
+        "wrist_roll",
+    )
     assert arm.n_sensors == 2
     p = arm.positions(arm.home_q_rad)
     # the sensors sit 100 mm beyond the fingertip, away from the base
@@ -57,7 +63,9 @@ def test_fk_matches_pinocchio_directly(arm):
         for i, s in enumerate(fk.world_T_sensors):
             expect = M.act(np.asarray(arm.tool.ee_t_sensor_m[i]))
             np.testing.assert_allclose(s.translation(), expect, atol=1e-12)
-        np.testing.assert_allclose(arm.positions(q)[1:], [s.translation() for s in fk.world_T_sensors], atol=1e-12)
+        np.testing.assert_allclose(
+            arm.positions(q)[1:], [s.translation() for s in fk.world_T_sensors], atol=1e-12
+        )
 
 
 def test_pose3_se3_round_trip_both_ways():
@@ -98,12 +106,19 @@ def test_body_jacobian_against_manifold_numerical_derivative(arm):
         for j in range(arm.n_joints):
             dq = np.zeros(arm.n_joints)
             dq[j] = eps
-            Jn[:, j] = (T.localCoordinates(arm.world_T_ee(q + dq)) - T.localCoordinates(arm.world_T_ee(q - dq))) / (2 * eps)
+            Jn[:, j] = (
+                T.localCoordinates(arm.world_T_ee(q + dq))
+                - T.localCoordinates(arm.world_T_ee(q - dq))
+            ) / (2 * eps)
         np.testing.assert_allclose(J, Jn, atol=1e-6)
         for frame in (-1, 0, 1, "nose"):
             Jp = arm.point_jacobian(q, frame)
-            Jpn = np.column_stack([(arm.point(q + e, frame) - arm.point(q - e, frame)) / (2 * eps)
-                                   for e in np.eye(arm.n_joints) * eps])
+            Jpn = np.column_stack(
+                [
+                    (arm.point(q + e, frame) - arm.point(q - e, frame)) / (2 * eps)
+                    for e in np.eye(arm.n_joints) * eps
+                ]
+            )
             np.testing.assert_allclose(Jp, Jpn, atol=1e-7)
 
 
@@ -124,7 +139,9 @@ def test_odometry_covariance_matches_monte_carlo(arm):
     emp = np.cov(xs.T)
     sd = np.sqrt(np.diag(odo.covariance))
     # each variance within ~4 standard errors of a chi-square estimate (sqrt(2/n) relative)
-    np.testing.assert_allclose(np.diag(emp), np.diag(odo.covariance), rtol=4 * math.sqrt(2 / n) + 0.01)
+    np.testing.assert_allclose(
+        np.diag(emp), np.diag(odo.covariance), rtol=4 * math.sqrt(2 / n) + 0.01
+    )
     corr_model = odo.covariance / np.outer(sd, sd)
     corr_emp = emp / np.outer(np.sqrt(np.diag(emp)), np.sqrt(np.diag(emp)))
     np.testing.assert_allclose(corr_emp, corr_model, atol=0.03)
@@ -139,7 +156,9 @@ def test_ik_reaches_random_reachable_targets_under_1mm(arm):
             res = arm.ik(target, arm.home_q_rad, frame=frame, rng=rng, face_target=False)
             assert res.reached, (frame, target, res.error_m)
             assert np.linalg.norm(arm.point(res.q_rad, frame) - target) < 1e-3
-            assert np.all(res.q_rad >= arm.lower_rad - 1e-12) and np.all(res.q_rad <= arm.upper_rad + 1e-12)
+            assert np.all(res.q_rad >= arm.lower_rad - 1e-12) and np.all(
+                res.q_rad <= arm.upper_rad + 1e-12
+            )
 
 
 def test_ik_facing_target_reaches_forward_targets_and_never_folds_back(arm):
@@ -158,7 +177,10 @@ def test_ik_facing_target_reaches_forward_targets_and_never_folds_back(arm):
     behind = arm.point(np.array([0.0, -1.7, -1.69, 0.0, 0.0]), "nose")  # folded: x < 0
     assert behind[0] < -0.3
     res = arm.ik(behind, arm.home_q_rad, frame="nose")
-    assert abs(res.q_rad[0] - np.clip(arm.facing_angle(behind), arm.lower_rad[0], arm.upper_rad[0])) <= 0.16
+    assert (
+        abs(res.q_rad[0] - np.clip(arm.facing_angle(behind), arm.lower_rad[0], arm.upper_rad[0]))
+        <= 0.16
+    )
     assert not res.reached
     assert arm.ik(behind, arm.home_q_rad, frame="nose", face_target=False).reached
 
@@ -232,11 +254,21 @@ def test_encoder_bias_random_walk_variance():
     assert one.shape == (5,) and np.all(np.isfinite(one))
 
 
-@pytest.mark.parametrize("rel,frame", [("ur_description/urdf/ur5_robot.urdf", "tool0"),
-                                       ("panda_description/urdf/panda.urdf", "panda_hand")])
+@pytest.mark.parametrize(
+    "rel,frame",
+    [
+        ("ur_description/urdf/ur5_robot.urdf", "tool0"),
+        ("panda_description/urdf/panda.urdf", "panda_hand"),
+    ],
+)
 def test_other_urdfs_load(rel, frame):
     locked = {"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0} if "panda" in rel else None
-    a = ArmModel(example_robot_data_path(rel), ee_frame=frame, locked_q=locked, tool=ToolConfig(ee_t_sensor_m=((0, 0, 0.1),)))
+    a = ArmModel(
+        example_robot_data_path(rel),
+        ee_frame=frame,
+        locked_q=locked,
+        tool=ToolConfig(ee_t_sensor_m=((0, 0, 0.1),)),
+    )
     assert a.n_joints == (6 if "ur5" in rel else 7)
     q = np.clip(np.zeros(a.n_joints), a.lower_rad, a.upper_rad)
     assert a.positions(q).shape == (2, 3)
@@ -264,8 +296,14 @@ def test_bad_inputs_raise_our_errors(arm, tmp_path):
     with pytest.raises(ModelError, match="could not parse"):
         ArmModel(bad, ee_frame="a")
     with pytest.raises(ModelError, match="frame 'nope'"):
-        ArmModel(example_robot_data_path("so_arm_description/urdf/so101.urdf"), ee_frame="nope",
-                 locked_q={"gripper": 0.0})
+        ArmModel(
+            example_robot_data_path("so_arm_description/urdf/so101.urdf"),
+            ee_frame="nope",
+            locked_q={"gripper": 0.0},
+        )
     with pytest.raises(ModelError, match="joint 'elbow'"):
-        ArmModel(example_robot_data_path("so_arm_description/urdf/so101.urdf"), ee_frame="gripper_frame_link",
-                 joint_names=("elbow",))
+        ArmModel(
+            example_robot_data_path("so_arm_description/urdf/so101.urdf"),
+            ee_frame="gripper_frame_link",
+            joint_names=("elbow",),
+        )

@@ -38,7 +38,9 @@ def test_paper_rssi_inverts_and_negates():
 
 @settings(max_examples=100, deadline=None)
 @given(
-    a=st.floats(-20, 30), n=st.floats(0.5, 4.0), d=st.floats(0.01, 1.9),
+    a=st.floats(-20, 30),
+    n=st.floats(0.5, 4.0),
+    d=st.floats(0.01, 1.9),
 )
 def test_range_from_rssi_inverts_predict(a, n, d):
     m = RssiModel(a_db=a, n=n, sigma_db=2.0, max_range_m=2.0)
@@ -123,7 +125,9 @@ def test_fit_from_simulated_concentrations_through_the_frontend_model():
     assert fit.a_db == pytest.approx(10 * math.log10(4.0), abs=0.3)
     assert fit.n == pytest.approx(1.7, abs=0.1)
     model = fit.to_model(floor_ppm=1e-3, max_range_m=2.0)
-    assert model.range_from_rssi(model.rssi_from_concentration(4.0 * 0.3**-1.7)).range_m == pytest.approx(0.3, rel=0.1)
+    assert model.range_from_rssi(
+        model.rssi_from_concentration(4.0 * 0.3**-1.7)
+    ).range_m == pytest.approx(0.3, rel=0.1)
 
 
 def test_fit_toml_round_trip_and_errors():
@@ -153,9 +157,15 @@ def test_fit_rejects_bad_calibration_data():
 
 
 def test_model_config_validation():
-    for kwargs in ({"n": 0.0}, {"sigma_db": -1.0}, {"a_db": math.inf},
-                   {"min_range_m": 2.0, "max_range_m": 1.0}, {"floor_ppm": 0.0},
-                   {"correlation_readings": 0.5}, {"correlation_readings": math.nan}):
+    for kwargs in (
+        {"n": 0.0},
+        {"sigma_db": -1.0},
+        {"a_db": math.inf},
+        {"min_range_m": 2.0, "max_range_m": 1.0},
+        {"floor_ppm": 0.0},
+        {"correlation_readings": 0.5},
+        {"correlation_readings": math.nan},
+    ):
         with pytest.raises(ConfigError):
             RssiModel(**kwargs)
 
@@ -201,8 +211,9 @@ def test_effective_sigma_gives_the_spread_of_a_mean_of_correlated_readings():
     independent give the right variance of their mean."""
     rng = np.random.default_rng(8)
     phi, n, sigma = 0.8, 200, 2.0
-    tau = residual_correlation_time(np.concatenate([_ar1(rng, phi, n, sigma) for _ in range(30)]),
-                                    np.repeat(np.arange(30), n))
+    tau = residual_correlation_time(
+        np.concatenate([_ar1(rng, phi, n, sigma) for _ in range(30)]), np.repeat(np.arange(30), n)
+    )
     m = RssiModel(sigma_db=sigma, correlation_readings=tau)
     means = [(_ar1(rng, phi, n, sigma)).mean() for _ in range(600)]
     assert np.var(means) == pytest.approx(m.factor_sigma_db**2 / n, rel=0.25)
@@ -217,7 +228,11 @@ def test_fit_with_run_labels_measures_and_keeps_the_correlation():
     assert fit.correlation_readings == pytest.approx(1.7 / 0.3, rel=0.2)
     back = LogDistanceFit.from_toml(fit.to_toml())
     assert back.correlation_readings == fit.correlation_readings
-    assert back.to_model().factor_sigma_db == back.to_model().effective_sigma_db == pytest.approx(fit.sigma_db * math.sqrt(fit.correlation_readings))
+    assert (
+        back.to_model().factor_sigma_db
+        == back.to_model().effective_sigma_db
+        == pytest.approx(fit.sigma_db * math.sqrt(fit.correlation_readings))
+    )
     # calibration files written before the field existed read as independent readings
     old = "\n".join(line for line in fit.to_toml().splitlines() if "correlation" not in line)
     assert LogDistanceFit.from_toml(old).correlation_readings == 1.0
@@ -259,7 +274,9 @@ def test_tobit_covariance_matches_the_spread_over_seeds():
         f = fit_log_distance(d[::3], y[::3], detect_ppm=0.01)
         est.append((f.a_db, f.n))
         covs.append(f.cov)
-    np.testing.assert_allclose(np.var(np.array(est), axis=0, ddof=1), np.diag(np.mean(covs, axis=0)), rtol=0.4)
+    np.testing.assert_allclose(
+        np.var(np.array(est), axis=0, ddof=1), np.diag(np.mean(covs, axis=0)), rtol=0.4
+    )
 
 
 def test_near_field_model_fit_and_inverse():
@@ -343,8 +360,9 @@ def test_scalar_and_vector_paths_agree_and_clamp_once(d, d0, n):
     else:
         assert m.slope(d) == pytest.approx(float(m.slope(np.array([d]))[0]), rel=1e-12)
         # the gradient in the source position is the slope along the line of sight
-        np.testing.assert_allclose(m.gradient(np.array([[d, 0.0, 0.0]]))[0], [m.slope(d), 0.0, 0.0],
-                                   rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(
+            m.gradient(np.array([[d, 0.0, 0.0]]))[0], [m.slope(d), 0.0, 0.0], rtol=1e-9, atol=1e-12
+        )
         np.testing.assert_allclose(dg[0], [m.slope(d), 0.0, 0.0], rtol=1e-9, atol=1e-12)
         h = 1e-7 * max(d, 1e-3)
         if d > h + 0.005:
@@ -353,11 +371,25 @@ def test_scalar_and_vector_paths_agree_and_clamp_once(d, d0, n):
 
 
 def test_factor_sigma_and_from_toml():
-    fit = LogDistanceFit(a_db=-17.0, n=2.0, sigma_db=4.0, cov=np.eye(2), n_samples=10,
-                         correlation_readings=4.0, near_field_m=0.05, detect_ppm=0.01)
+    fit = LogDistanceFit(
+        a_db=-17.0,
+        n=2.0,
+        sigma_db=4.0,
+        cov=np.eye(2),
+        n_samples=10,
+        correlation_readings=4.0,
+        near_field_m=0.05,
+        detect_ppm=0.01,
+    )
     m = RssiModel.from_toml(fit.to_toml(), min_range_m=0.002)
     assert m.factor_sigma_db == 8.0 and m.effective_sigma_db == 8.0
-    assert (m.a_db, m.n, m.near_field_m, m.detect_ppm, m.min_range_m) == (-17.0, 2.0, 0.05, 0.01, 0.002)
+    assert (m.a_db, m.n, m.near_field_m, m.detect_ppm, m.min_range_m) == (
+        -17.0,
+        2.0,
+        0.05,
+        0.01,
+        0.002,
+    )
     assert m.censor_db == pytest.approx(10.0 * math.log10(0.02))
     with pytest.raises(ConfigError):
         RssiModel.from_toml("[other]\n")

@@ -42,18 +42,21 @@ def test_external_plume_drives_the_sensors(kind):
     assert on.mean() > off.mean() + 5 * max(off.std(), 1e-12)
 
 
-@pytest.mark.parametrize("spec, match", [
-    ("no_colon", "pkg.module:factory"),
-    ("a:b:c", "pkg.module:factory"),
-    ("not_a_module_xyz:factory", "cannot import"),
-    ("sim_ext_plume:missing", "no callable"),
-    ("sim_ext_plume:not_callable", "no callable"),
-    ("sim_ext_plume:raises", "RuntimeError"),
-    ("sim_ext_plume:bad_shape", "shape"),
-    ("sim_ext_plume:bad_nan", "NaN"),
-    ("sim_ext_plume:bad_negative", "negative"),
-    ("sim_ext_plume:bad_sources", r"\(K, 3\)"),
-])
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ("no_colon", "pkg.module:factory"),
+        ("a:b:c", "pkg.module:factory"),
+        ("not_a_module_xyz:factory", "cannot import"),
+        ("sim_ext_plume:missing", "no callable"),
+        ("sim_ext_plume:not_callable", "no callable"),
+        ("sim_ext_plume:raises", "RuntimeError"),
+        ("sim_ext_plume:bad_shape", "shape"),
+        ("sim_ext_plume:bad_nan", "NaN"),
+        ("sim_ext_plume:bad_negative", "negative"),
+        ("sim_ext_plume:bad_sources", r"\(K, 3\)"),
+    ],
+)
 def test_bad_external_plumes_fail_clearly(spec, match):
     with pytest.raises(PlumeError, match=match):
         load_plume_factory(spec, 0)

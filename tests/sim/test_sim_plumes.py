@@ -68,7 +68,13 @@ def test_steady_flux_through_sphere_equals_emission():
     x = src + rad * n
     c = pl.concentration(0.0, x)
     dcdn = (pl.concentration(0.0, x + h * n) - pl.concentration(0.0, x - h * n)) / (2 * h)
-    flux = (c * (n @ u) - D * dcdn) * rad**2 * np.sin(T).ravel() * (math.pi / n_th) * (2 * math.pi / n_ph)
+    flux = (
+        (c * (n @ u) - D * dcdn)
+        * rad**2
+        * np.sin(T).ravel()
+        * (math.pi / n_th)
+        * (2 * math.pi / n_ph)
+    )
     assert flux.sum() == pytest.approx(Q, rel=2e-3)
 
 
@@ -109,10 +115,16 @@ def test_response_weights_sum_linearly():
     b = PlumeSource(position_m=(0.3, 0.1, 0.1), emission_ppm_m3_s=2 * Q, weight=0.25)
     both = SteadyPlume((a, b), cfg)
     pts = np.random.default_rng(1).uniform(-0.5, 0.5, (10, 3))
-    expect = (steady_point_source(pts, np.array(a.position_m), Q, cfg.diffusivity_m2_s,
-                                  np.array(cfg.wind_mps), cfg.r_min_m)
-              + 0.25 * steady_point_source(pts, np.array(b.position_m), 2 * Q, cfg.diffusivity_m2_s,
-                                           np.array(cfg.wind_mps), cfg.r_min_m))
+    expect = steady_point_source(
+        pts, np.array(a.position_m), Q, cfg.diffusivity_m2_s, np.array(cfg.wind_mps), cfg.r_min_m
+    ) + 0.25 * steady_point_source(
+        pts,
+        np.array(b.position_m),
+        2 * Q,
+        cfg.diffusivity_m2_s,
+        np.array(cfg.wind_mps),
+        cfg.r_min_m,
+    )
     np.testing.assert_allclose(both.concentration(0.0, pts), expect, rtol=1e-12)
     np.testing.assert_array_equal(both.sources_m[0], a.position_m)
 
@@ -222,9 +234,17 @@ def test_bad_points_raise_plume_error(pts):
         _steady().concentration(0.0, pts)
 
 
-@pytest.mark.parametrize("kw", [{"release_hz": 0.0}, {"dt_s": -1.0}, {"wind_mps": (0.1, 0.0)},
-                                {"room_min_m": (3.0, -1.0, 0.0)}, {"dt_s": 0.8},
-                                {"meander_sigma_mps": float("nan")}])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"release_hz": 0.0},
+        {"dt_s": -1.0},
+        {"wind_mps": (0.1, 0.0)},
+        {"room_min_m": (3.0, -1.0, 0.0)},
+        {"dt_s": 0.8},
+        {"meander_sigma_mps": float("nan")},
+    ],
+)
 def test_bad_puff_config_raises(kw):
     with pytest.raises(ConfigError):
         PuffPlumeConfig(**kw)
@@ -245,7 +265,7 @@ def test_puff_small_and_large_queries_agree():
     pl.advance_to(20.0)
     pts = np.random.default_rng(0).uniform([-0.1, -0.3, 0.0], [0.8, 0.3, 0.4], (3000, 3))
     big = pl.concentration(20.0, pts)
-    small = np.concatenate([pl.concentration(20.0, pts[i:i + 10]) for i in range(0, 3000, 10)])
+    small = np.concatenate([pl.concentration(20.0, pts[i : i + 10]) for i in range(0, 3000, 10)])
     np.testing.assert_allclose(big, small, rtol=1e-9, atol=1e-12)
     assert big.max() > 1.0
 
@@ -258,14 +278,21 @@ _coords = st.floats(min_value=-3.0, max_value=3.0, allow_nan=False)
 
 
 @settings(max_examples=40, deadline=None)
-@given(pts=arrays(np.float64, st.tuples(st.integers(0, 40), st.just(3)), elements=_coords),
-       wind=st.tuples(st.floats(-0.2, 0.2), st.floats(-0.2, 0.2), st.just(0.0)),
-       t=st.floats(0.0, 20.0))
+@given(
+    pts=arrays(np.float64, st.tuples(st.integers(0, 40), st.just(3)), elements=_coords),
+    wind=st.tuples(st.floats(-0.2, 0.2), st.floats(-0.2, 0.2), st.just(0.0)),
+    t=st.floats(0.0, 20.0),
+)
 def test_any_query_is_finite_non_negative_and_shaped(pts, wind, t):
-    steady = SteadyPlume((PlumeSource(position_m=(0.1, -0.2, 0.1), emission_ppm_m3_s=Q),),
-                         SteadyPlumeConfig(wind_mps=wind))
-    puff = PuffPlume((PlumeSource(position_m=(0.1, -0.2, 0.1), emission_ppm_m3_s=Q),),
-                     PuffPlumeConfig(wind_mps=wind), np.random.default_rng(0))
+    steady = SteadyPlume(
+        (PlumeSource(position_m=(0.1, -0.2, 0.1), emission_ppm_m3_s=Q),),
+        SteadyPlumeConfig(wind_mps=wind),
+    )
+    puff = PuffPlume(
+        (PlumeSource(position_m=(0.1, -0.2, 0.1), emission_ppm_m3_s=Q),),
+        PuffPlumeConfig(wind_mps=wind),
+        np.random.default_rng(0),
+    )
     for pl in (steady, puff):
         c = pl.concentration(t, pts)
         assert c.shape == (pts.shape[0],)

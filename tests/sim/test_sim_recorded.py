@@ -10,8 +10,11 @@ from oio_slam.sim import recorded
 from oio_slam.sim.loader import load_plume_factory
 from oio_slam.sim.recorded import RecordedPlume
 
-AXES = {"x_m": np.array([0.0, 0.1, 0.3]), "y_m": np.array([-0.2, 0.0, 0.2, 0.4]),
-            "z_m": np.array([0.0, 0.25])}
+AXES = {
+    "x_m": np.array([0.0, 0.1, 0.3]),
+    "y_m": np.array([-0.2, 0.0, 0.2, 0.4]),
+    "z_m": np.array([0.0, 0.25]),
+}
 T = np.array([0.0, 1.0, 3.0])
 
 
@@ -21,8 +24,9 @@ def _linear(t, x, y, z):
 
 def _write(path, **over):
     gt, gx, gy, gz = np.meshgrid(T, AXES["x_m"], AXES["y_m"], AXES["z_m"], indexing="ij")
-    arrays = dict(t_s=T, c_ppm=_linear(gt, gx, gy, gz), sources_m=np.array([[0.1, 0.0, 0.1]]),
-                  **AXES)
+    arrays = dict(
+        t_s=T, c_ppm=_linear(gt, gx, gy, gz), sources_m=np.array([[0.1, 0.0, 0.1]]), **AXES
+    )
     arrays.update(over)
     arrays = {k: v for k, v in arrays.items() if v is not None}
     np.savez(path, **arrays)
@@ -32,8 +36,9 @@ def _write(path, **over):
 def test_trilinear_and_linear_in_time_are_exact_on_a_linear_field(tmp_path):
     plume = RecordedPlume.from_npz(_write(tmp_path / "p.npz"))
     rng = np.random.default_rng(0)
-    pts = np.column_stack([rng.uniform(0, 0.3, 50), rng.uniform(-0.2, 0.4, 50),
-                           rng.uniform(0, 0.25, 50)])
+    pts = np.column_stack(
+        [rng.uniform(0, 0.3, 50), rng.uniform(-0.2, 0.4, 50), rng.uniform(0, 0.25, 50)]
+    )
     for t in (0.0, 0.4, 1.0, 2.2, 3.0):
         assert np.allclose(plume.concentration(t, pts), _linear(t, *pts.T), rtol=1e-12)
     assert plume.sources_m.shape == (1, 3)
@@ -57,15 +62,18 @@ def test_outside_the_grid_is_clean_air_and_time_modes(tmp_path):
         RecordedPlume.from_npz(path, after_end="error").concentration(3.5, p)
 
 
-@pytest.mark.parametrize("over,match", [
-    ({"c_ppm": None}, "lacks"),
-    ({"t_s": np.array([0.0, 2.0, 1.0])}, "strictly increasing"),
-    ({"x_m": np.array([0.0, 0.1])}, "shape"),
-    ({"y_m": np.array([0.0, 0.0, 0.1, 0.2])}, "strictly increasing"),
-    ({"c_ppm": -np.ones((3, 3, 4, 2))}, ">= 0"),
-    ({"c_ppm": np.full((3, 3, 4, 2), np.nan)}, "finite"),
-    ({"sources_m": np.zeros((2,))}, "sources_m"),
-])
+@pytest.mark.parametrize(
+    "over,match",
+    [
+        ({"c_ppm": None}, "lacks"),
+        ({"t_s": np.array([0.0, 2.0, 1.0])}, "strictly increasing"),
+        ({"x_m": np.array([0.0, 0.1])}, "shape"),
+        ({"y_m": np.array([0.0, 0.0, 0.1, 0.2])}, "strictly increasing"),
+        ({"c_ppm": -np.ones((3, 3, 4, 2))}, ">= 0"),
+        ({"c_ppm": np.full((3, 3, 4, 2), np.nan)}, "finite"),
+        ({"sources_m": np.zeros((2,))}, "sources_m"),
+    ],
+)
 def test_bad_files_are_clear_errors(tmp_path, over, match):
     with pytest.raises(PlumeError, match=match):
         RecordedPlume.from_npz(_write(tmp_path / "bad.npz", **over))

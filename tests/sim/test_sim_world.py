@@ -74,8 +74,9 @@ def test_the_odour_world_does_not_depend_on_the_commands(model):
     _run(moving, 5.0, _sweep)
     np.testing.assert_array_equal(still.truth.sources_m, moving.truth.sources_m)
     pts = np.array([[0.2, -0.2, 0.15], [0.3, -0.25, 0.12]])
-    np.testing.assert_array_equal(still.plume.concentration(40.0, pts),
-                                  moving.plume.concentration(40.0, pts))
+    np.testing.assert_array_equal(
+        still.plume.concentration(40.0, pts), moving.plume.concentration(40.0, pts)
+    )
 
 
 def test_default_protocol_geometry(model):
@@ -92,14 +93,18 @@ def test_default_protocol_geometry(model):
         # note the URDF also allows folding back over the base (no collision model), which
         # an IK seeded at the start pose may find; see the scenario module docstring
         q_fwd = q0.copy()
-        q_fwd[0] = -math.atan2(w.truth.target_m[1] - sc.protocol.pan_axis_xy_m[1],
-                               w.truth.target_m[0] - sc.protocol.pan_axis_xy_m[0])
+        q_fwd[0] = -math.atan2(
+            w.truth.target_m[1] - sc.protocol.pan_axis_xy_m[1],
+            w.truth.target_m[0] - sc.protocol.pan_axis_xy_m[0],
+        )
         ik = model.ik(w.truth.target_m, q_fwd, frame=0)
         assert ik.reached, ik
         assert ik.q_rad[0] - q0[0] >= math.pi
         near = w.truth.target_m + np.array([[0.03, 0.0, 0.0]])
         c_start = w.last_concentration_ppm.max()
-        c_near = np.mean([w.plume.concentration(w.preroll_s + 0.05 * i, near)[0] for i in range(1, 41)])
+        c_near = np.mean(
+            [w.plume.concentration(w.preroll_s + 0.05 * i, near)[0] for i in range(1, 41)]
+        )
         assert c_start < 0.01 * c_near
 
 
@@ -211,16 +216,19 @@ def test_steady_scenario_runs(model):
     assert len(stream) == 20
 
 
-@pytest.mark.parametrize("text, match", [
-    ("bogus = 1", "unknown key"),
-    ("[protocol]\ntime_limit_s = -5", "time_limit_s"),
-    ("[nose]\nkind = 'pid'", "kind"),
-    ("[[sources]]\nradius_m = [0.4, 0.2]", "radius_m"),
-    ("sources = []", "at least one source"),
-    ("[nose]\nsample_period_s = 0.07", "divide"),
-    ("[protocol\n", "not valid TOML"),
-    ("[puff]\nwind_mps = 'east'", "wind_mps"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("bogus = 1", "unknown key"),
+        ("[protocol]\ntime_limit_s = -5", "time_limit_s"),
+        ("[nose]\nkind = 'pid'", "kind"),
+        ("[[sources]]\nradius_m = [0.4, 0.2]", "radius_m"),
+        ("sources = []", "at least one source"),
+        ("[nose]\nsample_period_s = 0.07", "divide"),
+        ("[protocol\n", "not valid TOML"),
+        ("[puff]\nwind_mps = 'east'", "wind_mps"),
+    ],
+)
 def test_bad_scenarios_raise_config_error(text, match):
     with pytest.raises(ConfigError, match=match):
         scenario_from_toml(text)
@@ -250,9 +258,11 @@ def test_build_plume_is_the_worlds_plume(model):
 
 
 def test_toml_reaches_the_shared_physics_params():
-    sc = scenario_from_toml("[nose]\nkind = 'ec'\n[nose.mox.params]\nr0_ohm = 30000\n"
-                            "topology = 'low_side'\n[nose.ec.params]\nn_electrons = 1\n"
-                            "[puff]\nrelease_hz = 5\n")
+    sc = scenario_from_toml(
+        "[nose]\nkind = 'ec'\n[nose.mox.params]\nr0_ohm = 30000\n"
+        "topology = 'low_side'\n[nose.ec.params]\nn_electrons = 1\n"
+        "[puff]\nrelease_hz = 5\n"
+    )
     assert sc.nose.mox.params.r0_ohm == 30000.0 and sc.nose.mox.params.topology == "low_side"
     assert sc.nose.ec.params.n_electrons == 1 and sc.puff.release_hz == 5.0
     with pytest.raises(ConfigError, match="n_electrons"):

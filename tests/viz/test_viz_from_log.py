@@ -26,7 +26,11 @@ def _log(path, rng, n=40, truth=True):
             w.write_joint_state(JointState(t, q))
             w.write_sensor_sample(SensorSample(t, 0, "mox", 1.0 + 0.01 * k))
             w.write_observation(Observation(t, 0, -3.0, 0.3, 0.05, k % 4 == 0, 2.0))
-            w.write_bank(LandmarkBank(t, (Landmark(0, np.array([0.25, 0.05, 0.05]), np.eye(3) * 1e-4, 1.0, k),)))
+            w.write_bank(
+                LandmarkBank(
+                    t, (Landmark(0, np.array([0.25, 0.05, 0.05]), np.eye(3) * 1e-4, 1.0, k),)
+                )
+            )
             w.write_command(t, world_t_target=np.array([0.2, 0.0, 0.1]))
 
 

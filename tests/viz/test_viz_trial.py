@@ -23,8 +23,16 @@ def _fill(v: TrialViz, rng: np.random.Generator, n: int = 30) -> None:
         v.log_sample(SensorSample(t, k % 2, "mox", 1.0 + 0.01 * k))
         v.log_observation(Observation(t, k % 2, -3.0 + 0.01 * k, 0.3, 0.05, k % 5 == 0, 2.0))
         A = rng.normal(size=(3, 3)) * 0.01
-        v.log_bank(LandmarkBank(t, (Landmark(0, np.array([0.3, 0.1, 0.05]), A @ A.T, 1.0, k, 0),
-                                    Landmark(1, np.array([0.2, 0.0, 0.05]), 2 * A @ A.T, 1.0, k, 1))), k)
+        v.log_bank(
+            LandmarkBank(
+                t,
+                (
+                    Landmark(0, np.array([0.3, 0.1, 0.05]), A @ A.T, 1.0, k, 0),
+                    Landmark(1, np.array([0.2, 0.0, 0.05]), 2 * A @ A.T, 1.0, k, 1),
+                ),
+            ),
+            k,
+        )
         v.log_command(t, np.array([0.25, 0.0, 0.1]), k)
     pts = plane_grid((0.0, 0.5), (-0.3, 0.3), 0.05, 10)
     v.log_plume_slice(0.0, pts, np.exp(-np.sum((pts - [0.3, 0.1, 0.05]) ** 2, axis=1) / 0.01))
@@ -63,7 +71,9 @@ def test_saved_rrd_verifies(tmp_path, rng):
     exe = shutil.which("rerun") or str(Path(__import__("sys").executable).parent / "rerun")
     if not Path(exe).exists():
         pytest.skip("rerun CLI not available")
-    out = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 0, out.stderr[-2000:]
 
 
@@ -101,7 +111,9 @@ def test_config_and_args(tmp_path):
     add_rerun_args(p)
     c = VizConfig.from_args(p.parse_args(["--rrd", str(tmp_path / "a.rrd")]))
     assert c.rrd_path == str(tmp_path / "a.rrd") and c.live == "none" and c.enabled
-    c = VizConfig.from_args(p.parse_args(["--save", "x.rrd", "--connect", "--url", "rerun+http://127.0.0.1:9876/proxy"]))
+    c = VizConfig.from_args(
+        p.parse_args(["--save", "x.rrd", "--connect", "--url", "rerun+http://127.0.0.1:9876/proxy"])
+    )
     assert c.live == "connect" and c.url.startswith("rerun+http") and c.rrd_path == "x.rrd"
     assert VizConfig.from_args(p.parse_args(["--spawn"])).live == "spawn"
     assert not VizConfig.from_args(p.parse_args(["--headless"])).enabled
