@@ -84,7 +84,7 @@ def make_problem(tc: SyntheticTrialConfig, seed: int) -> BatchProblem:
     )
     strengths = np.array(tc.strengths_db)
     rk, rj, ri, rz = [], [], [], []
-    for s, truth in zip(steps, trial.true_world_T_ee):
+    for s, truth in zip(steps, trial.true_world_T_ee, strict=True):
         for i, mount in enumerate(cfg.mounts):
             d = np.linalg.norm(trial.sources_m - truth.compose(mount).translation(), axis=1)
             j = int(np.argmin(d))
@@ -135,7 +135,9 @@ def compiled_graph(
     mounts = [gtsam.Pose3(m) for m in problem.ee_T_sensor]
     rd = problem.readings
     at_true_a = [dataclasses.replace(problem.model, a_db=a) for a in tc.strengths_db]
-    for k, j, i, z in zip(rd.k.tolist(), rd.j.tolist(), rd.i.tolist(), rd.z_db.tolist()):
+    for k, j, i, z in zip(
+        rd.k.tolist(), rd.j.tolist(), rd.i.tolist(), rd.z_db.tolist(), strict=True
+    ):
         r = at_true_a[j].range_from_rssi(z)
         g.add(range_factor(X(k), L(j), r.range_m, r.sigma_m, mounts[i], "huber", problem.robust_k))
     return g, values

@@ -84,7 +84,7 @@ def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[fl
     Akey = [gtsam.symbol("a", j) for j in range(len(src))]
     times: list[float] = []
     t_start = time.perf_counter()
-    for s, true_pose in zip(trial.steps, trial.true_world_T_ee):
+    for s, true_pose in zip(trial.steps, trial.true_world_T_ee, strict=True):
         g = gtsam.NonlinearFactorGraph()
         v = gtsam.Values()
         x = gtsam.symbol("x", s.k)
@@ -333,14 +333,21 @@ def main() -> int:
             results["cases"].append(case)
             print(
                 f"N={n:6d} sources={ns}: ours {case['ours_step']['median_ms']:.2f} ms median, "
-                f"{case['ours_step']['p99_ms']:.2f} ms p99 | bank {case['ours_bank']['median_ms']:.3f} ms | "
-                f"bare custom {case['bare_custom']['median_ms']:.2f}/{case['bare_custom']['p99_ms']:.2f} ms "
-                f"({case['bare_custom']['steps']} steps), ratio {case['ratio_vs_bare_custom']:.2f} | "
-                f"bare builtin {case['bare_builtin']['median_ms']:.2f}/{case['bare_builtin']['p99_ms']:.2f} ms "
-                f"({case['bare_builtin']['steps']} steps), ratio {case['ratio_vs_bare_builtin']:.2f} | "
-                f"ekf {case['ekf_step']['median_ms']:.3f} ms | landmarks {case['n_landmarks_found']}"
+                f"{case['ours_step']['p99_ms']:.2f} ms p99 | "
+                f"bank {case['ours_bank']['median_ms']:.3f} ms | "
+                f"bare custom {case['bare_custom']['median_ms']:.2f}/"
+                f"{case['bare_custom']['p99_ms']:.2f} ms "
+                f"({case['bare_custom']['steps']} steps), "
+                f"ratio {case['ratio_vs_bare_custom']:.2f} | "
+                f"bare builtin {case['bare_builtin']['median_ms']:.2f}/"
+                f"{case['bare_builtin']['p99_ms']:.2f} ms "
+                f"({case['bare_builtin']['steps']} steps), "
+                f"ratio {case['ratio_vs_bare_builtin']:.2f} | "
+                f"ekf {case['ekf_step']['median_ms']:.3f} ms | "
+                f"landmarks {case['n_landmarks_found']}"
                 + (
-                    f" | batch LM {case['batch']['lm_s']:.1f} s (+marginals {case['batch']['lm_plus_marginals_s']:.1f} s)"
+                    f" | batch LM {case['batch']['lm_s']:.1f} s "
+                    f"(+marginals {case['batch']['lm_plus_marginals_s']:.1f} s)"
                     if "batch" in case
                     else ""
                 ),

@@ -52,7 +52,8 @@ def main() -> int:
         q = np.zeros(5)
         res[f"{transport}_read_us"] = per_call_us(arm.read, n)
         res[f"{transport}_read_command_us"] = per_call_us(
-            lambda: (arm.read(), arm.command(q)), n // 2
+            lambda: (arm.read(), arm.command(q)),  # noqa: B023 (called in this iteration)
+            n // 2,
         )
         arm.close()
         if pty:

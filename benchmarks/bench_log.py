@@ -101,7 +101,9 @@ _CHILD = textwrap.dedent(
     import numpy as np
     from oio_slam.io import TrialLogWriter
     from oio_slam.types import JointState
-    w = TrialLogWriter(sys.argv[1], metadata={}, chunk_size=int(sys.argv[2]), flush_interval_s=float(sys.argv[3]))
+    w = TrialLogWriter(
+        sys.argv[1], metadata={}, chunk_size=int(sys.argv[2]), flush_interval_s=float(sys.argv[3])
+    )
     k = 0; t0 = time.monotonic()
     while True:
         w.write_joint_state(JointState(k * 0.001, np.full(5, float(k))))

@@ -98,12 +98,14 @@ def main() -> None:
     fig["puff_n_puffs"] = puff.n_puffs
     for n in (1, 1000):
         pts = np.random.default_rng(1).uniform([-0.4, -0.5, 0.0], [0.5, 0.5, 0.4], (n, 3))
-        tp = time_per_call(lambda: puff.concentration(60.0, pts), 200 if n == 1 else 10)
-        ts = time_per_call(lambda: steady.concentration(0.0, pts), 200 if n == 1 else 50)
+        # the lambdas are called within this iteration: binding `pts` late is what is meant
+        tp = time_per_call(lambda: puff.concentration(60.0, pts), 200 if n == 1 else 10)  # noqa: B023
+        ts = time_per_call(lambda: steady.concentration(0.0, pts), 200 if n == 1 else 50)  # noqa: B023
         fig[f"puff_query_{n}_pts_s"] = tp
         fig[f"steady_query_{n}_pts_s"] = ts
         print(
-            f"query {n:4d} pts: puff ({puff.n_puffs} puffs) {tp * 1e6:8.1f} us, steady {ts * 1e6:7.1f} us"
+            f"query {n:4d} pts: puff ({puff.n_puffs} puffs) {tp * 1e6:8.1f} us, "
+            f"steady {ts * 1e6:7.1f} us"
         )
     fig["puff_query_ratio_1000_over_1"] = fig["puff_query_1000_pts_s"] / fig["puff_query_1_pts_s"]
     write("sim", fig)

@@ -145,14 +145,16 @@ def main() -> None:
         type=float,
         default=0.01,
         metavar="PPM",
-        help="detection level above the floor: readings at or below it are fitted as non-detections (0: off)",
+        help="detection level above the floor: readings at or below it are fitted as "
+        "non-detections (0: off)",
     )
     ap.add_argument(
         "--motion",
         choices=("points", "sweep", "both"),
         default="points",
-        help="points (default): random held points around the source; sweep: the seeker's exploration "
-        "sweep for a full trial; both: the two, each run its own sequence",
+        help="points (default): random held points around the source; "
+        "sweep: the seeker's exploration sweep for a full trial; "
+        "both: the two, each run its own sequence",
     )
     ap.add_argument(
         "--tau-sweeps",
@@ -207,8 +209,9 @@ def main() -> None:
         )
         fit = dataclasses.replace(fit, correlation_readings=tau_sweep)
     print(
-        f"{args.sensor}: {len(d)} readings, A = {fit.a_db:.2f} dB, n = {fit.n:.3f}, sigma = {fit.sigma_db:.2f} dB, "
-        f"{fit.n_censored} non-detections, residual correlation time {fit.correlation_readings:.1f} readings "
+        f"{args.sensor}: {len(d)} readings, A = {fit.a_db:.2f} dB, n = {fit.n:.3f}, "
+        f"sigma = {fit.sigma_db:.2f} dB, {fit.n_censored} non-detections, "
+        f"residual correlation time {fit.correlation_readings:.1f} readings "
         f"(effective sigma {fit.to_model().effective_sigma_db:.2f} dB)"
     )
     print(f"  cov(A, n) = {fit.cov.tolist()}")
@@ -218,7 +221,8 @@ def main() -> None:
             det = m & (r > (fit.to_model().censor_db if fit.detect_ppm > 0 else -np.inf))
             res = r[det] - fit.to_model().predict_rssi(d[det])
             print(
-                f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings ({m.sum() - det.sum()} non-detections), "
+                f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings "
+                f"({m.sum() - det.sum()} non-detections), "
                 f"detected residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB"
             )
     path = args.out or OUT / f"{args.sensor}.toml"

@@ -871,7 +871,7 @@ def _plots(out: Path, trials: list[dict], summary: dict) -> list[Path]:
     # success rates with 95 % Wilson intervals: declared success (solid), first pass (hatched)
     fig, ax = plt.subplots(figsize=(width, 4.2))
     seen: set[str] = set()
-    for x, c in zip(xs, cells):
+    for x, c in zip(xs, cells, strict=True):
         bars = (
             (
                 -0.2,
@@ -953,7 +953,7 @@ def _plots(out: Path, trials: list[dict], summary: dict) -> list[Path]:
                 for box in bp["boxes"]:
                     box.set(facecolor=colour[s], alpha=0.6)
                 ax.plot([], [], "s", color=colour[s], alpha=0.6, label=s)
-        for x, d in zip(xs, data):
+        for x, d in zip(xs, data, strict=True):
             ax.text(
                 x,
                 1.01,
@@ -965,7 +965,7 @@ def _plots(out: Path, trials: list[dict], summary: dict) -> list[Path]:
             )
         if key == "first_pass_s" and summary["paper_compared"]:
             first = True
-            for x, c in zip(xs, cells):
+            for x, c in zip(xs, cells, strict=True):
                 if c["paper_time_mean_s"] is not None:
                     ax.errorbar(
                         x + 0.38,
@@ -978,7 +978,7 @@ def _plots(out: Path, trials: list[dict], summary: dict) -> list[Path]:
                     )
                     first = False
         oracle_label = True
-        for x, c in zip(xs, cells):
+        for x, c in zip(xs, cells, strict=True):
             if c["oracle_time_mean_s"] is not None:
                 ax.plot(
                     [x - 0.3, x + 0.3],

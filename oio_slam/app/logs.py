@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from oio_slam.io.log import TrialLogReader, recover
+from oio_slam.io.log import recover
 
 
 def recover_log(src: str | Path, dst: str | Path) -> int:

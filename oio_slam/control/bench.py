@@ -5,5 +5,5 @@ Kept for one release so existing imports keep working; import from ``oio_slam.ap
 
 from __future__ import annotations
 
-from oio_slam.app.bench import *
+from oio_slam.app.bench import *  # noqa: F403 (re-exports the moved module)
 from oio_slam.app.bench import __all__  # noqa: F401

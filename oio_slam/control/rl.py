@@ -49,8 +49,9 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from typing import Literal
 
 import numpy as np
 
@@ -457,10 +458,7 @@ def train_tabular(
             s2 = nxt[s][a]
             r = r_in if world[(t0 + j) % n_t][s2] else r_out
             row2 = Q[s2]
-            if expected:
-                v = eps * (sum(row2) / N_ACTIONS) + (1.0 - eps) * max(row2)
-            else:
-                v = max(row2)
+            v = eps * (sum(row2) / N_ACTIONS) + (1.0 - eps) * max(row2) if expected else max(row2)
             row[a] += alpha * (r + gamma * v - row[a])
             total += r
             s = s2

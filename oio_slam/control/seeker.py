@@ -25,9 +25,9 @@ Three phases, driven only by the estimator's landmark bank and the fingertip kin
    policy follows the new best landmark).
 4. **Refute** a landmark the nose has reached when, after ``refute_after_steps`` actions
    there, no reading came within ``refute_margin_db`` of what the landmark's own model
-   predicts at that distance (the RSSI model at the landmark's A): the source is not there. A refuted
-   landmark is ignored from then on and exploration resumes (an overconfident estimate
-   otherwise holds the arm at an empty spot until the time limit).
+   predicts at that distance (the RSSI model at the landmark's A): the source is not there.
+   A refuted landmark is ignored from then on and exploration resumes (an overconfident
+   estimate otherwise holds the arm at an empty spot until the time limit).
 """
 
 from __future__ import annotations
@@ -42,7 +42,6 @@ from oio_slam.control.sweep import ExplorationSweep, SweepPattern
 from oio_slam.errors import ConfigError
 from oio_slam.models.rssi import RssiModel
 from oio_slam.types import Landmark
-
 
 _PROBE_DIRECTIONS = np.array(
     [v for v in np.vstack([np.eye(3), -np.eye(3)])]
@@ -102,7 +101,8 @@ class SeekerConfig:
             raise ConfigError("SeekerConfig.approach_exit_sigma_m must be >= approach_sigma_m")
         if not (isinstance(self.probe_max_steps, int) and self.probe_max_steps >= 1):
             raise ConfigError(
-                f"SeekerConfig.probe_max_steps must be an integer >= 1, got {self.probe_max_steps!r}"
+                "SeekerConfig.probe_max_steps must be an integer >= 1, "
+                f"got {self.probe_max_steps!r}"
             )
         if len(self.sweep_r_m) != len(self.sweep_z_m) or not self.sweep_r_m:
             raise ConfigError("sweep_r_m and sweep_z_m need the same, non-zero length")

@@ -65,7 +65,9 @@ def _pose_matrices(poses, name: str) -> np.ndarray:
 
 def _array(value, shape: tuple[int | None, ...], name: str, dtype=np.float64) -> np.ndarray:
     a = np.array(value, dtype=dtype)
-    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+    if a.ndim != len(shape) or any(
+        s is not None and s != n for s, n in zip(shape, a.shape, strict=True)
+    ):
         raise MeasurementError(f"{name} must have shape {shape}, got {a.shape}")
     if dtype is np.float64 and not np.all(np.isfinite(a) | (a == math.inf)):
         raise MeasurementError(f"{name} contains NaN or -inf; drop or fix those entries")
@@ -381,10 +383,10 @@ def pose_graph(problem: BatchProblem) -> gtsam.NonlinearFactorGraph:
     cache: dict[bytes, gtsam.noiseModel.Base] = {}
     xs = [_x(k) for k in range(len(problem.world_T_ee))]
     pp = problem.pose_priors
-    for k, m, cov in zip(pp.index.tolist(), pp.world_T_ee, pp.covariance):
+    for k, m, cov in zip(pp.index.tolist(), pp.world_T_ee, pp.covariance, strict=True):
         g.add(gtsam.PriorFactorPose3(xs[k], gtsam.Pose3(m), _noise6(cov, cache)))
     od = problem.odometry
-    for (k0, k1), m, cov in zip(od.index.tolist(), od.ee0_T_ee1, od.covariance):
+    for (k0, k1), m, cov in zip(od.index.tolist(), od.ee0_T_ee1, od.covariance, strict=True):
         g.add(gtsam.BetweenFactorPose3(xs[k0], xs[k1], gtsam.Pose3(m), _noise6(cov, cache)))
     return g
 
@@ -444,7 +446,9 @@ class _System:
         self.units: dict[int, gtsam.noiseModel.Unit] = {}
         self._starts = self.blocks.bounds[:-1].tolist()
         self._ends = self.blocks.bounds[1:].tolist()
-        self._units_of_blocks = [self._unit(e - s) for s, e in zip(self._starts, self._ends)]
+        self._units_of_blocks = [
+            self._unit(e - s) for s, e in zip(self._starts, self._ends, strict=True)
+        ]
         self.ordering = gtsam.Ordering()
         for k in range(self.n_poses):
             self.ordering.push_back(_x(k))
@@ -492,7 +496,7 @@ class _System:
         add = gfg.add
         jf = gtsam.JacobianFactor
         units = self._units_of_blocks
-        for (kx0, kx1, km), s, e, unit in zip(b.keys, self._starts, self._ends, units):
+        for (kx0, kx1, km), s, e, unit in zip(b.keys, self._starts, self._ends, units, strict=True):
             if kx1 is None:
                 add(jf(kx0, first_rows[s:e], km, lm_rows[s:e], rhs[s:e], unit))
             else:
@@ -754,7 +758,7 @@ def factor_graph(problem: BatchProblem) -> tuple[gtsam.NonlinearFactorGraph, gts
     for k, m in enumerate(problem.world_T_ee):
         values.insert(X(k), gtsam.Pose3(m))
     lp = problem.landmark_priors
-    for j, (p, a) in enumerate(zip(problem.landmarks_m, problem.strengths_db)):
+    for j, (p, a) in enumerate(zip(problem.landmarks_m, problem.strengths_db, strict=True)):
         values.insert(L(j), p)
         values.insert(A(j), np.array([a]))
         if math.isfinite(lp.position_sigma_m[j]):
@@ -777,6 +781,8 @@ def factor_graph(problem: BatchProblem) -> tuple[gtsam.NonlinearFactorGraph, gts
     noise = robust_noise(model.factor_sigma_db, kernel, problem.robust_k)  # type: ignore[arg-type]
     mounts = [gtsam.Pose3(m) for m in problem.ee_T_sensor]
     rd = problem.readings
-    for k, j, i, z in zip(rd.k.tolist(), rd.j.tolist(), rd.i.tolist(), rd.z_db.tolist()):
+    for k, j, i, z in zip(
+        rd.k.tolist(), rd.j.tolist(), rd.i.tolist(), rd.z_db.tolist(), strict=True
+    ):
         g.add(rssi_factor((X(k), L(j), A(j)), z, model, noise, mounts[i]))
     return g, values

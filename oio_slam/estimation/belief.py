@@ -279,7 +279,7 @@ class GridBelief:
         out = np.zeros_like(self._log_post)
         lk = self.likelihood
         s = lk.sigma_db
-        for zr, pr in zip(z, p):
+        for zr, pr in zip(z, p, strict=True):
             i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
             if self._cens_tab is not None and zr <= lk.censor_db:
                 out += self._cens_tab[i]

@@ -33,8 +33,16 @@ from oio_slam.estimation.graph import OlfactoryGraph
 from oio_slam.estimation.landmarks import rank_landmarks
 from oio_slam.estimation.window import ChunkSlot, ChunkWindow, FactorSlot
 from oio_slam.factors import pose_prior_factor
-from oio_slam.factors.keys import A, L, X, copy_value, key_char, key_index, key_name
-from oio_slam.factors.keys import N_KEY  # noqa: F401  (re-exported: the old import path)
+from oio_slam.factors.keys import (
+    N_KEY,  # noqa: F401  (re-exported: the old import path)
+    A,
+    L,
+    X,
+    copy_value,
+    key_char,
+    key_index,
+    key_name,
+)
 from oio_slam.types import Landmark, LandmarkBank, Step
 
 logger = logging.getLogger(__name__)

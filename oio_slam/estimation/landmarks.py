@@ -139,10 +139,10 @@ class LandmarkManager:
             for j in grp.live:
                 if j not in est:
                     continue
-                l, A = est[j]
+                lm_m, A = est[j]
                 # a non-detection (rssi <= censor_db): the one-sided residual, so one far
                 # from the landmark (predicted below the level) is explained exactly
-                pred = self._model.predict(np.linalg.norm(position_m - l), A, n=n)
+                pred = self._model.predict(np.linalg.norm(position_m - lm_m), A, n=n)
                 r = abs(self._model.residual(pred, rssi)[0])
                 if r < best_r:
                     best_g, best_r = grp.g, r
@@ -263,8 +263,8 @@ class LandmarkManager:
             for j in grp.live:
                 if j not in est:
                     continue
-                l, A = est[j]
-                pred = model.predict(np.linalg.norm(p - l, axis=1), A, n=n)
+                lm_m, A = est[j]
+                pred = model.predict(np.linalg.norm(p - lm_m, axis=1), A, n=n)
                 r = model.residual(pred, z)[0]  # one-sided if censored
                 chi2[j] = float(np.sum((r / model.factor_sigma_db) ** 2))
             if len(chi2) < 2:

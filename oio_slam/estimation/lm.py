@@ -59,7 +59,7 @@ def levenberg_marquardt(
     it = 0
     converged = False
     damping_cache: tuple[float, gtsam.GaussianFactorGraph] | None = None
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007 (its last value is the count)
         gfg = graph.linearize(values)
         improved = False
         for _ in range(12):

@@ -2,9 +2,10 @@
 
 A fingertip sweeps back and forth along an arc (radius_m about the base z axis, radius
 varying by radial_amplitude_m and height by z_amplitude_m: a pure circular arc leaves an exact
-inversion ambiguity when the source strength is unknown, see multilateration.mirror_points), reading RSSI from sources by the log-distance model with Gaussian
-noise; several sources add in the concentration domain. As on an arm with absolute encoders,
-each step's forward-kinematics pose is the true pose with independent Gaussian noise
+inversion ambiguity when the source strength is unknown, see multilateration.mirror_points),
+reading RSSI from sources by the log-distance model with Gaussian noise; several sources add
+in the concentration domain. As on an arm with absolute encoders, each step's
+forward-kinematics pose is the true pose with independent Gaussian noise
 (odo_*_sigma), Step.world_T_ee is that pose and the odometry is the motion between
 consecutive ones (covariance twice the per-pose one): it does not drift.
 """

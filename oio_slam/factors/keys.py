@@ -10,22 +10,22 @@ from __future__ import annotations
 import gtsam
 
 
-def X(k: int) -> int:
+def X(k: int) -> int:  # noqa: N802 (GTSAM's symbol-shorthand names)
     """Key of the fingertip pose of step k."""
     return gtsam.symbol("x", k)
 
 
-def L(j: int) -> int:
+def L(j: int) -> int:  # noqa: N802 (GTSAM's symbol-shorthand names)
     """Key of landmark j's position."""
     return gtsam.symbol("l", j)
 
 
-def A(j: int) -> int:
+def A(j: int) -> int:  # noqa: N802 (GTSAM's symbol-shorthand names)
     """Key of landmark j's source strength."""
     return gtsam.symbol("a", j)
 
 
-def N(i: int = 0) -> int:
+def N(i: int = 0) -> int:  # noqa: N802 (GTSAM's symbol-shorthand names)
     """Key of the path-loss exponent (one shared variable: i = 0)."""
     return gtsam.symbol("n", i)
 

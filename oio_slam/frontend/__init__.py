@@ -37,7 +37,6 @@ from oio_slam.frontend.config import (
 )
 from oio_slam.frontend.ec import CottrellFit, ec_ratio, fit_cottrell
 from oio_slam.frontend.mox import MoxReading, invert_mox, mox_baseline_resistance, mox_ratio
-from oio_slam.models.sensors import EcParams, MoxParams
 from oio_slam.frontend.pipeline import (
     DROP_REASONS,
     Frontend,
@@ -45,17 +44,18 @@ from oio_slam.frontend.pipeline import (
     FrontendStats,
     run_frontend,
 )
+from oio_slam.frontend.stereo import RangeWindow, StereoPairer, range_window
 from oio_slam.models.rssi import (
     LogDistanceFit,
     LogDistanceModel,
     RangeEstimate,
     RssiModel,
-    fit_log_distance,
     detected_residuals,
+    fit_log_distance,
     paper_rssi,
     residual_correlation_time,
 )
-from oio_slam.frontend.stereo import RangeWindow, StereoPairer, range_window
+from oio_slam.models.sensors import EcParams, MoxParams
 
 __all__ = [
     "DROP_REASONS",

@@ -32,8 +32,8 @@ import tomli_w
 
 from oio_slam.errors import ConfigError
 from oio_slam.frontend.bouts import PaperBoutConfig, SchmukerConfig
-from oio_slam.models.sensors import EcParams, MoxParams
 from oio_slam.models.rssi import RssiModel
+from oio_slam.models.sensors import EcParams, MoxParams
 
 EnvPolicy = Literal["last", "reference", "drop"]
 BoutMethod = Literal["paper", "schmuker"]

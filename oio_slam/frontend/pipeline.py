@@ -46,13 +46,13 @@ from oio_slam.frontend.bouts import BoutEvent, PaperBoutDetector, SchmukerBoutDe
 from oio_slam.frontend.config import FrontendConfig
 from oio_slam.frontend.ec import ec_ratio, fit_cottrell
 from oio_slam.frontend.mox import invert_mox, mox_baseline_resistance
+from oio_slam.frontend.stereo import RangeWindow, StereoPairer
 from oio_slam.models.sensors import (
     MoxParams,
     cottrell_concentration,
     cottrell_slope,
     mox_resistance_from_voltage,
 )
-from oio_slam.frontend.stereo import RangeWindow, StereoPairer
 from oio_slam.types import Observation, SensorSample
 
 logger = logging.getLogger(__name__)
@@ -179,10 +179,7 @@ class Frontend:
         """Close every open MOX action and EC window (end of a sensing action or stream)."""
         est: list[_Estimate] = []
         for sid, st in self._state.items():
-            if self.config.kind == "mox":
-                e = self._close_mox(sid, st)
-            else:
-                e = self._close_ec(sid, st)
+            e = self._close_mox(sid, st) if self.config.kind == "mox" else self._close_ec(sid, st)
             if e is not None:
                 est.append(e)
         est.sort(key=lambda e: (e.t_s, e.sensor_id))

@@ -20,6 +20,7 @@ Goal_Velocity in ticks/s, Acceleration in units of 100 ticks/s^2 (0 = no limit, 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
@@ -406,10 +407,8 @@ class SerialArm:
         deadline = time.monotonic() + self.config.reconnect_timeout_s
         last_error: Exception | None = None
         while True:
-            try:
+            with contextlib.suppress(Exception):
                 self._port.close()
-            except Exception:  # noqa: BLE001
-                pass
             try:
                 self._port = open_port(
                     self.url, baudrate=self.config.baudrate, timeout_s=self.config.timeout_s

@@ -18,6 +18,7 @@ before START) are counted in ``NoseStats.before_hello`` and dropped; their raw l
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import threading
@@ -140,19 +141,15 @@ class SerialNose:
         if self._stop.is_set():
             return
         self._stop.set()
-        try:
+        with contextlib.suppress(Exception):  # the port may be gone
             self._port.write(bp.encode_command("STOP"))
-        except Exception:  # noqa: BLE001 - the port may be gone
-            pass
         if threading.current_thread() is not self._thread and self._thread.is_alive():
             self._thread.join(timeout=1.0)
         pending = self._splitter.pending
         if pending:
             self._keep_raw(self._clock(), pending)
-        try:
+        with contextlib.suppress(Exception):
             self._port.close()
-        except Exception:  # noqa: BLE001
-            pass
 
     # -- extra API ----------------------------------------------------------------------------
 
@@ -206,10 +203,8 @@ class SerialNose:
         if pending:
             self._keep_raw(self._clock(), pending)
         self._splitter = bp.LineSplitter()
-        try:
+        with contextlib.suppress(Exception):
             self._port.close()
-        except Exception:  # noqa: BLE001
-            pass
         deadline = time.monotonic() + self.config.reconnect_timeout_s
         last: Exception | None = None
         while not self._stop.is_set():

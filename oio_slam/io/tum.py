@@ -57,7 +57,8 @@ def pose_matrix(pose: PoseLike) -> np.ndarray:
             raise LogError(f"pose {a.tolist()} has a zero or non-finite quaternion")
         return xyz_quat_xyzw_to_pose3(np.concatenate([a[:3], q / n])).matrix()
     raise LogError(
-        f"a pose must be a gtsam.Pose3, a (4, 4) matrix or (7,) [x y z qx qy qz qw]; got shape {a.shape}"
+        "a pose must be a gtsam.Pose3, a (4, 4) matrix or (7,) [x y z qx qy qz qw]; "
+        f"got shape {a.shape}"
     )
 
 

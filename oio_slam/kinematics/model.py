@@ -76,7 +76,7 @@ class ToolConfig:
                 raise ConfigError(f"sensor offset must be 3 finite numbers, got {t!r}")
 
     @property
-    def ee_T_sensor(self) -> tuple[gtsam.Pose3, ...]:
+    def ee_T_sensor(self) -> tuple[gtsam.Pose3, ...]:  # noqa: N802 (frame convention a_T_b)
         return tuple(
             gtsam.Pose3(gtsam.Rot3(), np.asarray(t, dtype=float)) for t in self.ee_t_sensor_m
         )
@@ -146,7 +146,8 @@ class ArmModel:
         self.joint_names = tuple(self.model.names[i] for i in range(1, self.model.njoints))
         if not self.model.existFrame(ee_frame):
             raise ModelError(
-                f"frame {ee_frame!r} not in {path.name}; frames: {[f.name for f in self.model.frames]}"
+                f"frame {ee_frame!r} not in {path.name}; "
+                f"frames: {[f.name for f in self.model.frames]}"
             )
         self.ee_frame = ee_frame
         self._ee_id = self.model.getFrameId(ee_frame)
@@ -198,7 +199,8 @@ class ArmModel:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.n_joints,):
             raise KinematicsError(
-                f"joint vector must have {self.n_joints} values ({', '.join(self.joint_names)}), got shape {q.shape}"
+                f"joint vector must have {self.n_joints} values "
+                f"({', '.join(self.joint_names)}), got shape {q.shape}"
             )
         if not np.all(np.isfinite(q)):
             raise KinematicsError(f"joint vector has NaN/inf: {q}")
@@ -221,7 +223,8 @@ class ArmModel:
         if isinstance(frame, (int, np.integer)) and 0 <= frame < self.n_sensors:
             return self._ee_t_sensor[frame]
         raise KinematicsError(
-            f"unknown frame {frame!r}: use -1/'ee', 'nose' or a sensor index 0..{self.n_sensors - 1}"
+            f"unknown frame {frame!r}: use -1/'ee', 'nose' "
+            f"or a sensor index 0..{self.n_sensors - 1}"
         )
 
     # ---- forward kinematics ------------------------------------------------------------------
@@ -234,7 +237,7 @@ class ArmModel:
         world_T_ee = se3_to_pose3(self._fk(q))
         return FkResult(world_T_ee, tuple(world_T_ee.compose(s) for s in self.ee_T_sensor))
 
-    def world_T_ee(self, q: np.ndarray) -> gtsam.Pose3:
+    def world_T_ee(self, q: np.ndarray) -> gtsam.Pose3:  # noqa: N802 (frame convention a_T_b)
         return se3_to_pose3(self._fk(self.check_q(q, limits=False)))
 
     def positions(self, q: np.ndarray) -> np.ndarray:

@@ -221,7 +221,7 @@ class PuffPlumeConfig:
             _pos(f"PuffPlumeConfig.{name}", getattr(self, name))
         _finite_vec("PuffPlumeConfig.room_min_m", tuple(self.room_min_m))
         _finite_vec("PuffPlumeConfig.room_max_m", tuple(self.room_max_m))
-        if not all(a < b for a, b in zip(self.room_min_m, self.room_max_m)):
+        if not all(a < b for a, b in zip(self.room_min_m, self.room_max_m, strict=True)):
             raise ConfigError("PuffPlumeConfig.room_min_m must be below room_max_m on every axis")
         if self.dt_s > 0.5 * self.puff_tau_s:
             raise ConfigError("PuffPlumeConfig.dt_s must be at most half of puff_tau_s")

@@ -12,6 +12,7 @@ fail) and the symlink removed; when it comes back a new pty is made and the syml
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import logging
 import os
@@ -75,10 +76,8 @@ class PtyDevice:
             os.unlink(self.path)
         for fd in (self._master, self._slave):
             if fd is not None:
-                try:
+                with contextlib.suppress(OSError):
                     os.close(fd)
-                except OSError:
-                    pass
         self._master = self._slave = None
 
     def start(self) -> PtyDevice:
@@ -92,10 +91,8 @@ class PtyDevice:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
         self._close_pty()
-        try:
+        with contextlib.suppress(OSError):
             os.rmdir(self._dir)
-        except OSError:
-            pass
 
     def __enter__(self) -> PtyDevice:
         return self.start()

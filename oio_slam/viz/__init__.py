@@ -5,6 +5,7 @@ from oio_slam.viz import TrialViz, VizConfig, add_rerun_args
 
 from __future__ import annotations
 
+from oio_slam.viz.from_log import log_trial, log_trial_to_rrd
 from oio_slam.viz.geometry import (
     DEFAULT_ELLIPSOID_PROB,
     VizError,
@@ -22,7 +23,6 @@ from oio_slam.viz.trial_viz import (
     default_blueprint,
     so101_urdf_path,
 )
-from oio_slam.viz.from_log import log_trial, log_trial_to_rrd
 
 __all__ = [
     "DEFAULT_ELLIPSOID_PROB",

@@ -53,7 +53,7 @@ def _run_json(tmp_path, *args):
 
 def test_run_writes_the_contract_summary_and_a_seed_reproduces_it(tmp_path):
     a = _run_json(tmp_path, "--seed", "4", "--time-limit", "30")
-    assert CONTRACT_KEYS <= set(a)
+    assert set(a) >= CONTRACT_KEYS
     assert a["algo"] == "isam2" and a["sensor"] == "mox" and a["seed"] == 4
     assert a["time_limit_s"] == 30.0 and a["success_radius_m"] == 0.10
     assert isinstance(a["success"], bool)
@@ -140,12 +140,12 @@ def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
     online = list(reader.banks())
     assert len(online) == s["n_steps"]
     res = replay(reader, "isam2")
-    traj, banks = res.trajectory, res.banks
+    banks = res.banks
     assert len(banks) == len(online)
     n_landmarks = 0
-    for a, b in zip(online, banks):
+    for a, b in zip(online, banks, strict=True):
         assert len(a.landmarks) == len(b.landmarks)
-        for la, lb in zip(a.landmarks, b.landmarks):
+        for la, lb in zip(a.landmarks, b.landmarks, strict=True):
             n_landmarks += 1
             np.testing.assert_array_equal(la.position_m, lb.position_m)
             np.testing.assert_array_equal(la.covariance_m2, lb.covariance_m2)

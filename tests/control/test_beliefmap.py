@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from policy_fixtures import cyl as _cyl
+from policy_fixtures import radial_nose
 
 from oio_slam.control.beliefmap import (
     BeliefMapConfig,
@@ -18,8 +20,6 @@ from oio_slam.control.beliefmap import (
 from oio_slam.control.policy_base import Command, Policy, PolicyInput, Workspace
 from oio_slam.errors import ConfigError
 from oio_slam.types import Observation
-from policy_fixtures import cyl as _cyl
-from policy_fixtures import radial_nose
 
 WS = Workspace()
 OFFSET = np.array([0.0, 0.015, 0.0])  # the two fingertip sensors, +-1.5 cm

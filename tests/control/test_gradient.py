@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from policy_fixtures import cyl as _cyl
+from policy_fixtures import radial_nose
 
 from oio_slam.control.gradient import (
     GradientConfig,
@@ -21,8 +23,6 @@ from oio_slam.control.gradient import (
 from oio_slam.control.policy_base import Command, Policy, PolicyInput, Workspace
 from oio_slam.errors import ConfigError
 from oio_slam.types import Observation
-from policy_fixtures import cyl as _cyl
-from policy_fixtures import radial_nose
 
 WS = Workspace()
 
@@ -268,7 +268,7 @@ def test_noisy_baseline_raises_the_detection_level():
     sf = SensorFilters(window=5, n_baseline=5, detect_margin_db=0.5, detect_sigmas=3.0)
     noise = 2.0  # dB, like the EC regression in clean air
     false = 0
-    for k in range(200):
+    for _ in range(200):
         st, _ = sf.update((_o(0, -18.0 + noise * rng.standard_normal()),))
         false += st.detected
     assert false <= 10, false  # a 0.5 dB margin alone would fire on a large fraction

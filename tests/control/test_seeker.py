@@ -125,7 +125,7 @@ def test_refine_probes_around_the_landmark_instead_of_dwelling_on_it():
         probes.append(cmd.world_t_target)
         nose = cmd.world_t_target.copy()  # arrived
     assert all(
-        np.linalg.norm(a - b) > 0.02 for a, b in zip(probes, probes[1:])
+        np.linalg.norm(a - b) > 0.02 for a, b in zip(probes, probes[1:], strict=False)
     )  # never the same spot twice running
     # the first probe goes along the landmark's long axis (x), where a reading informs most
     first = probes[0] - lm.position_m

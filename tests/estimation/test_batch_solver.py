@@ -141,7 +141,7 @@ def test_vectorised_rows_equal_the_custom_factor_linearisation(kernel, d0, censo
     d = np.array(
         [
             np.linalg.norm(poses[k].compose(mounts[i]).translation() - lms[j])
-            for k, j, i in zip(rk, rj, ri)
+            for k, j, i in zip(rk, rj, ri, strict=True)
         ]
     )
     # predicted +- a few sigma (some beyond the kernel width), some censored rows
@@ -288,7 +288,7 @@ def test_solver_matches_the_batch_estimator_on_a_recorded_trial(trial, est_cfg):
     assert fast.engine == "vectorized"
     fast_bank = fast.bank()
     assert [a.j for a in fast_bank.landmarks] == [b.j for b in bank.landmarks]
-    for a, b in zip(fast_bank.landmarks, bank.landmarks):
+    for a, b in zip(fast_bank.landmarks, bank.landmarks, strict=True):
         _assert_same_optimum(a.position_m, a.covariance_m2, b.position_m, b.covariance_m2)
     assert fast.result.error_final <= ref.result.error_final * (1 + 1e-6)
 
@@ -312,7 +312,7 @@ def test_solver_matches_the_batch_replay_of_a_sample_log():
     assert bank.landmarks
     assert [a.j for a in fast_bank.landmarks] == [b.j for b in bank.landmarks]
     ids = prob.landmark_ids.tolist()
-    for lm, f in zip(bank.landmarks, fast_bank.landmarks):
+    for lm, f in zip(bank.landmarks, fast_bank.landmarks, strict=True):
         q = ids.index(lm.j)
         _assert_same_optimum(
             sol.landmarks_m[q], sol.landmark_covariances_m2[q], lm.position_m, lm.covariance_m2

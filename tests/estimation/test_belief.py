@@ -42,7 +42,7 @@ def test_grid_posterior_matches_a_brute_force_likelihood_on_a_tiny_grid():
         for m, off in enumerate(offsets):
             a = MODEL.a_db + off
             lik = math.exp(-0.5 * (off / 3.0) ** 2)
-            for zr, pr in zip(z, p):
+            for zr, pr in zip(z, p, strict=True):
                 mu = MODEL.predict_rssi(float(np.linalg.norm(x - pr)), a)
                 lik *= norm.cdf((c - mu) / s) if zr <= c else norm.pdf(zr, mu, s)
             brute[i, m] = lik

@@ -31,7 +31,7 @@ def test_defaults_are_valid_and_what_trials_run():
     assert (cfg.priors.fk_trans_sigma_m, cfg.priors.fk_rot_sigma_rad) == (0.01, 0.02)
     # one source of truth for the sensor mounts: the fingertip tool
     assert len(cfg.mounts) == len(ToolConfig().ee_t_sensor_m) == 2
-    for m, t in zip(cfg.mounts, ToolConfig().ee_t_sensor_m):
+    for m, t in zip(cfg.mounts, ToolConfig().ee_t_sensor_m, strict=True):
         np.testing.assert_array_equal(m.translation(), t)
 
 

@@ -48,7 +48,7 @@ def test_synthetic_trial_is_reproducible_bit_for_bit():
     cfg = SyntheticTrialConfig(n_steps=20)
     a = make_trial(cfg, np.random.default_rng(3))
     b = make_trial(cfg, np.random.default_rng(3))
-    for sa, sb in zip(a.steps, b.steps):
+    for sa, sb in zip(a.steps, b.steps, strict=True):
         assert [o.rssi for o in sa.observations] == [o.rssi for o in sb.observations]
         np.testing.assert_array_equal(sa.world_T_ee.matrix(), sb.world_T_ee.matrix())
     c = make_trial(cfg, np.random.default_rng(4))
@@ -133,7 +133,7 @@ def test_ekf_spawn_information_uses_the_near_field():
     assert sig[0.05] > 10 * sig[0.0]
 
 
-# -- non-detections (the model's censor_db) ---------------------------------------------------------
+# -- non-detections (the model's censor_db) -------------------------------------------------
 
 
 def test_ekf_censored_reading_far_from_the_landmark_changes_nothing():

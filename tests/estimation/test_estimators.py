@@ -164,8 +164,8 @@ def test_isam2_recovers_from_a_gtsam_failure(trial, est_cfg, caplog):
 
 @pytest.mark.parametrize("name", ["isam2", "batch"])
 def test_path_loss_exponent_is_learnt(name, trial_cfg, est_cfg):
-    from oio_slam.factors.keys import N_KEY
     from oio_slam.estimation.synthetic import make_trial
+    from oio_slam.factors.keys import N_KEY
 
     cfg = dataclasses.replace(
         est_cfg,

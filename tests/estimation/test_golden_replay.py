@@ -64,7 +64,7 @@ def _close(got, want, where: str) -> None:
         assert isinstance(got, list) and len(got) == len(want), (
             f"{where}: length {len(got)} != {len(want)}"
         )
-        for i, (g, w) in enumerate(zip(got, want)):
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
             _close(g, w, f"{where}[{i}]")
     elif isinstance(want, float):
         np.testing.assert_allclose(got, want, rtol=RTOL, atol=ATOL, err_msg=where)

@@ -57,7 +57,7 @@ def test_landmark_covariances_match_gtsam_marginals():
     g = gtsam.NonlinearFactorGraph()
     v = gtsam.Values()
     lks = [gtsam.symbol("l", j) for j in range(2)]
-    for j, lk in enumerate(lks):
+    for lk in lks:
         v.insert(lk, rng.normal(size=3))
         g.add(gtsam.PriorFactorPoint3(lk, v.atPoint3(lk), gtsam.noiseModel.Isotropic.Sigma(3, 2.0)))
     for k in range(20):

@@ -121,8 +121,8 @@ def test_jacobians_match_numerical_derivative(seed, n, a):
     v = _values(pose, lm, a, n)
     f = _f(-12.0, UNIT, OFFSET, n_key=N(0))
 
-    def h(p, l, av, nv):
-        return f.unwhitenedError(_values(p, l, float(av[0]), float(nv[0])))
+    def h(p, lm, av, nv):
+        return f.unwhitenedError(_values(p, lm, float(av[0]), float(nv[0])))
 
     args = (pose, lm, np.array([a]), np.array([n]))
     Hx, Hl, Ha, Hn = _jacobians(f, v)
@@ -222,9 +222,9 @@ def test_batch_factor_numerical_jacobian(seed, kernel):
         numericalDerivative33,
     )
 
-    def h(l, a, nn):
+    def h(lm, a, nn):
         w = gtsam.Values()
-        w.insert(L(0), l)
+        w.insert(L(0), lm)
         w.insert(A(0), a)
         w.insert(N(0), nn)
         return f.unwhitenedError(w)
@@ -264,8 +264,8 @@ def _lm_at_range(pose: gtsam.Pose3, d: float, rng: np.random.Generator) -> np.nd
 def _check_numerical(f, pose, lm, a, n):
     v = _values(pose, lm, a, n)
 
-    def h(p, l, av, nv):
-        return f.unwhitenedError(_values(p, l, float(av[0]), float(nv[0])))
+    def h(p, lm, av, nv):
+        return f.unwhitenedError(_values(p, lm, float(av[0]), float(nv[0])))
 
     args = (pose, lm, np.array([a]), np.array([n]))
     Hs = _jacobians(f, v)
@@ -277,6 +277,7 @@ def _check_numerical(f, pose, lm, a, n):
             numericalDerivative43,
             numericalDerivative44,
         ),
+        strict=True,
     ):
         assert np.all(np.isfinite(H))
         np.testing.assert_allclose(H, num(h, *args), rtol=1e-5, atol=1e-6)
@@ -420,8 +421,8 @@ def test_batch_near_field_numerical_jacobian_including_d_zero(kernel):
         e, (-15.0 - 15.0 * np.log10(np.sqrt(d2 + D0**2)) - z) / 200.0, rtol=1e-12
     )
 
-    def h(l, a, nn):
-        return f.unwhitenedError(_batch_values(l, float(a[0]), float(nn[0])))
+    def h(lm, a, nn):
+        return f.unwhitenedError(_batch_values(lm, float(a[0]), float(nn[0])))
 
     J = f.linearize(v).jacobian()[0]
     assert np.all(np.isfinite(J))
@@ -518,7 +519,7 @@ def test_censored_reading_predicted_above_the_level_pulls_like_a_reading_at_the_
         # the same as an exact reading at the level
         ref = _f(C, UNIT, OFFSET, n_key=N(0), near_field_m=d0)
         assert f.unwhitenedError(v)[0] == ref.unwhitenedError(v)[0]
-        for H, Hr in zip(Hs, _jacobians(ref, v)):
+        for H, Hr in zip(Hs, _jacobians(ref, v), strict=True):
             np.testing.assert_array_equal(H, Hr)
 
 
@@ -532,14 +533,14 @@ def test_detected_readings_and_censor_none_are_bit_identical_to_the_exact_model(
             plain = _f(z, UNIT, OFFSET, n_key=N(0))
             off = _f(z, UNIT, OFFSET, n_key=N(0), censor_db=None)
             np.testing.assert_array_equal(off.unwhitenedError(v), plain.unwhitenedError(v))
-            for H, Hr in zip(_jacobians(off, v), _jacobians(plain, v)):
+            for H, Hr in zip(_jacobians(off, v), _jacobians(plain, v), strict=True):
                 np.testing.assert_array_equal(H, Hr)
         # a detection (z > C) with censoring on is the exact reading
         for z in (C + 1e-9, -10.0, 5.0):
             plain = _f(z, UNIT, OFFSET, n_key=N(0))
             on = _f(z, UNIT, OFFSET, n_key=N(0), censor_db=C)
             np.testing.assert_array_equal(on.unwhitenedError(v), plain.unwhitenedError(v))
-            for H, Hr in zip(_jacobians(on, v), _jacobians(plain, v)):
+            for H, Hr in zip(_jacobians(on, v), _jacobians(plain, v), strict=True):
                 np.testing.assert_array_equal(H, Hr)
 
 
@@ -610,8 +611,8 @@ def test_batch_censored_numerical_jacobian():
     pred = a - 10.0 * n * 0.5 * np.log10(np.sum((lm - p) ** 2, axis=1))
     np.testing.assert_allclose(e[5:], (pred[5:] - C) / 200.0, rtol=1e-12)
 
-    def h(l, av, nv):
-        return f.unwhitenedError(_batch_values(l, float(av[0]), float(nv[0])))
+    def h(lm, av, nv):
+        return f.unwhitenedError(_batch_values(lm, float(av[0]), float(nv[0])))
 
     J = f.linearize(v).jacobian()[0]
     args = (lm, np.array([a]), np.array([n]))
@@ -630,7 +631,7 @@ def test_batch_censor_none_or_nothing_censored_is_bit_identical():
 
     def same(f, g):
         np.testing.assert_array_equal(f.unwhitenedError(v), g.unwhitenedError(v))
-        for Hf, Hg in zip(f.linearize(v).jacobian(), g.linearize(v).jacobian()):
+        for Hf, Hg in zip(f.linearize(v).jacobian(), g.linearize(v).jacobian(), strict=True):
             np.testing.assert_array_equal(Hf, Hg)
 
     # censor_db None: every row exact, even z = -60 dB

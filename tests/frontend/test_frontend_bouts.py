@@ -56,7 +56,7 @@ def test_schmuker_online_equals_batch(y, cfg):
     det = SchmukerBoutDetector(cfg)
     flags = []
     events = []
-    for v, tk in zip(y, t):
+    for v, tk in zip(y, t, strict=True):
         flag, ev = det.update(v, tk)
         flags.append(flag)
         if ev is not None:

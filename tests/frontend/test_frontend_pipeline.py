@@ -182,7 +182,7 @@ def test_random_garbage_never_yields_nan():
     rng = np.random.default_rng(4)
     samples = []
     t = 0.0
-    for k in range(3000):
+    for _ in range(3000):
         t += rng.choice([0.1, 0.1, 0.1, -0.5])
         value = rng.choice(
             [rng.uniform(0.01, 4.99), math.nan, 0.0, -1.0, 5.0, rng.uniform(-10, 10)]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -94,10 +96,8 @@ def test_any_single_byte_change_is_caught(rec, pos, value):
 @given(st.binary(max_size=120))
 def test_decode_fuzz_only_our_errors(data):
     for fn in (bp.decode_record, bp.decode_command):
-        try:
+        with contextlib.suppress(OioSlamError):
             fn(data)
-        except OioSlamError:
-            pass
 
 
 @settings(max_examples=100, deadline=None)

@@ -26,7 +26,7 @@ def test_zero_at_middle_of_range_and_4096_per_rev():
     assert np.allclose(cal.ticks_to_rad(cal.mid_ticks), 0.0)
     q = cal.ticks_to_rad(cal.mid_ticks + 1024)
     assert np.allclose(q, math.pi / 2)
-    assert RAD_PER_TICK == 2 * math.pi / 4096
+    assert 2 * math.pi / 4096 == RAD_PER_TICK
 
 
 @given(

@@ -121,9 +121,11 @@ def test_default_calibration_reads_the_sim_encoder_ticks_exactly():
     world = WorldArm()
     q_true = np.array([0.3, -0.2, 0.1, -0.05, 1.0])
     world.q = world.target = enc.to_rad(enc.to_ticks(q_true))
-    with simulated_hardware(arm=world, transport="oiosim") as hw:
-        with SerialArm(hw.arm_url, hw.calibration, SerialArmConfig(timeout_s=0.02)) as arm:
-            s = arm.read()
+    with (
+        simulated_hardware(arm=world, transport="oiosim") as hw,
+        SerialArm(hw.arm_url, hw.calibration, SerialArmConfig(timeout_s=0.02)) as arm,
+    ):
+        s = arm.read()
     assert np.array_equal(s.ticks, enc.to_ticks(world.q))
     assert np.allclose(s.q_rad, world.q, atol=1e-12)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -158,10 +160,8 @@ def test_parser_fuzz_never_raises(data, cuts):
         pos += c
     for pkt in p.feed(data[pos:]):
         assert 0 <= pkt.servo_id <= 0xFE
-    try:
+    with contextlib.suppress(OioSlamError):
         ft.decode_frame(data)
-    except OioSlamError:
-        pass
 
 
 @settings(max_examples=150, deadline=None)

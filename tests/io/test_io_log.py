@@ -26,7 +26,7 @@ def _eq(a, b) -> bool:
             return False
         return a.shape == b.shape and np.array_equal(a, b, equal_nan=True)
     if isinstance(a, tuple):
-        return len(a) == len(b) and all(_eq(x, y) for x, y in zip(a, b))
+        return len(a) == len(b) and all(_eq(x, y) for x, y in zip(a, b, strict=True))
     if isinstance(a, float) and math.isnan(a):
         return isinstance(b, float) and math.isnan(b)
     if hasattr(a, "matrix") and hasattr(b, "matrix"):
@@ -48,7 +48,7 @@ def test_round_trip_is_exact(tmp_path, trial, trial_writer):
         (r.banks(), trial["bank"]),
     ]:
         assert len(got) == len(want)
-        for g, w in zip(got, want):
+        for g, w in zip(got, want, strict=True):
             assert _eq(g, w), (g, w)
     assert r.joint_states()[0].ticks is None and r.joint_states()[1].ticks.dtype == np.int64
     assert r.joint_states()[1].q_rad.dtype == np.float64
@@ -212,10 +212,9 @@ def test_config_that_toml_cannot_hold_falls_back_to_json(tmp_path):
 
 def test_writer_finishes_the_file_when_the_trial_raises(tmp_path):
     p = tmp_path / "err.mcap"
-    with pytest.raises(RuntimeError):
-        with TrialLogWriter(p, metadata={}) as w:
-            w.write_raw("nose", b"abc", t_s=0.0)
-            raise RuntimeError("boom")
+    with pytest.raises(RuntimeError), TrialLogWriter(p, metadata={}) as w:
+        w.write_raw("nose", b"abc", t_s=0.0)
+        raise RuntimeError("boom")
     r = TrialLogReader(p)
     assert r.status.indexed and r.raw()[0].data == b"abc"
 

@@ -1,4 +1,5 @@
-"""Damaged logs: truncation at every kind of place, a corrupt chunk, kill -9 mid-write, recover()."""
+"""Damaged logs: truncation at every kind of place, a corrupt chunk, kill -9 mid-write,
+recover()."""
 
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ def _seq(reader: TrialLogReader) -> list[int]:
 def test_unfinished_file_is_read_by_the_fallback_scanner(tmp_path):
     p = tmp_path / "cut.mcap"
     _unfinished(p, 1000, flush_every=100)
-    with open(p, "rb") as f, pytest.raises(Exception):
+    # whatever the third-party indexed reader raises on a file without its summary
+    with open(p, "rb") as f, pytest.raises(Exception):  # noqa: B017
         list(make_reader(f).iter_messages())  # the indexed reader cannot
     r = TrialLogReader(p)
     st_ = r.status

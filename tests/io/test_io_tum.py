@@ -93,7 +93,7 @@ def test_trajectory_from_pairs_of_every_pose_form(tmp_path, rng):
     ]
     t = np.cumsum(rng.uniform(0.05, 0.2, size=9))
     p = tmp_path / "est.tum"
-    assert write_trajectory_tum(p, zip(t, forms)) == 9
+    assert write_trajectory_tum(p, zip(t, forms, strict=True)) == 9
     rows = _read_rows(p)
     assert rows.shape == (9, 8) and np.array_equal(rows[:, 0], t)
     _, T2 = read_tum(p)
@@ -140,7 +140,7 @@ def test_landmark_csv_round_trip(tmp_path, trial):
     got = read_landmarks_csv(p)
     want = [(b.t_s, lm.j, *lm.position_m, lm.sigma_m, lm.rank) for b in banks for lm in b.landmarks]
     assert len(got) == len(want)
-    for g, w in zip(got, want):
+    for g, w in zip(got, want, strict=True):
         assert tuple(g) == pytest.approx(w, abs=0, rel=0)  # exact: floats written as repr
     assert got["j"].dtype == np.int64 and got["rank"].dtype == np.int64
     (tmp_path / "bad.csv").write_text("t,j\n")

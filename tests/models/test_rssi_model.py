@@ -13,8 +13,8 @@ from oio_slam.errors import ConfigError, MeasurementError
 from oio_slam.models.rssi import (
     LogDistanceFit,
     RssiModel,
-    fit_log_distance,
     detected_residuals,
+    fit_log_distance,
     paper_rssi,
     residual_correlation_time,
 )

@@ -1,4 +1,5 @@
-"""Plume models: the steady model against advection-diffusion theory, the puff model's statistics."""
+"""Plume models: the steady model against advection-diffusion theory, the puff model's
+statistics."""
 
 from __future__ import annotations
 

@@ -100,7 +100,7 @@ def test_packaged_sample_is_small_and_plays(monkeypatch):
     # seeds start at different places in the recording
     a = recorded.factory(1).t_offset_s
     b = recorded.factory(2).t_offset_s
-    assert a != b and 0.0 <= min(a, b)
+    assert a != b and min(a, b) >= 0.0
 
 
 def test_environment_variable_names_the_file(tmp_path, monkeypatch):

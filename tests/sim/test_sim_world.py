@@ -59,7 +59,7 @@ def test_same_seed_gives_bit_identical_streams(model, kind):
     c, _ = _run(SimWorld(sc, 12, arm_model=model), 12.0, _sweep)
     assert len(a) == len(b) == 120
     assert a == b  # frozen dataclasses: field-by-field, floats exactly
-    for (ta, qa, ka), (tb, qb, kb) in zip(ja, jb):
+    for (ta, qa, ka), (tb, qb, kb) in zip(ja, jb, strict=True):
         assert ta == tb
         np.testing.assert_array_equal(qa, qb)
         np.testing.assert_array_equal(ka, kb)

@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
+from oio_slam.app.view import view
 from oio_slam.errors import ConfigError
 from oio_slam.io import TrialLogWriter
 from oio_slam.types import JointState, Landmark, LandmarkBank, Observation, SensorSample
 from oio_slam.viz import TrialViz, VizConfig, log_trial, log_trial_to_rrd
-from oio_slam.app.view import view
 
 
 def _log(path, rng, n=40, truth=True):

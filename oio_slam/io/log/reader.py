@@ -306,7 +306,8 @@ def describe_log(log: TrialLogReader | str | os.PathLike[str]) -> str:
     lines += [f"    {k}: {_text(v)}" for k, v in r.metadata.items()]
     if r.robot:
         lines.append(
-            f"  robot: {r.robot.get('urdf_name', '?')} ({r.robot.get('urdf_path') or 'no URDF named'})"
+            f"  robot: {r.robot.get('urdf_name', '?')} "
+            f"({r.robot.get('urdf_path') or 'no URDF named'})"
         )
     if r.attachments:
         lines.append(

@@ -274,7 +274,7 @@ def _check_plausible(record: Any, stream: ReadDataStream, length: int, out: _Sca
             json.loads(record.data)
 
 
-class _Cut(Exception):
+class _Cut(Exception):  # noqa: N818 (control flow, not an error)
     """The file ends inside this record."""
 
 
