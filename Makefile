@@ -6,7 +6,9 @@ STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
 OUT := out
 
-.PHONY: demo test bench setup clean
+LINT_PATHS := oio_slam tests benchmarks scripts examples
+
+.PHONY: demo test lint bench setup clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -29,7 +31,13 @@ demo: $(STAMP)
 		--json $(OUT)/demo.json --log $(OUT)/demo.mcap --rrd $(OUT)/demo.rrd
 	@echo "wrote $(OUT)/demo.json $(OUT)/demo.mcap $(OUT)/demo.rrd (open with: rerun $(OUT)/demo.rrd)"
 
-test: $(TEST_STAMP)
+# style and types first (fail fast), then the suite
+lint: $(TEST_STAMP)
+	$(VENV)/bin/ruff check $(LINT_PATHS)
+	$(VENV)/bin/ruff format --check $(LINT_PATHS)
+	$(VENV)/bin/mypy oio_slam
+
+test: lint
 	$(PY) -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 # speed benchmarks (figures under out/bench/); the experiment grid is `oio-slam bench`
@@ -38,4 +46,4 @@ bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) $(OUT) *.egg-info
+	rm -rf $(VENV) $(OUT) *.egg-info .mypy_cache .ruff_cache

@@ -15,10 +15,14 @@ import argparse
 import logging
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from oio_slam import __version__
 from oio_slam.config import ALGOS, SENSORS
 from oio_slam.errors import OioSlamError
+
+if TYPE_CHECKING:
+    from oio_slam.viz.trial_viz import LiveMode
 
 logger = logging.getLogger("oio_slam.cli")
 
@@ -61,7 +65,7 @@ def point_type(text: str) -> tuple[float, float, float]:
         xyz = ()
     if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
         raise argparse.ArgumentTypeError(f"give three numbers X,Y,Z in metres, got {text!r}")
-    return xyz  # type: ignore[return-value]
+    return xyz
 
 
 # ---- parsers ---------------------------------------------------------------------------------
@@ -504,7 +508,7 @@ def _str(v: object) -> str | None:
     return None if v is None else str(v)
 
 
-def _live(args: argparse.Namespace) -> str:
+def _live(args: argparse.Namespace) -> LiveMode:
     return (
         "serve" if args.serve else "connect" if args.connect else "spawn" if args.spawn else "none"
     )

@@ -22,7 +22,7 @@ import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 from oio_slam.errors import ConfigError
 
@@ -50,36 +50,36 @@ SENSORS = ("mox", "ec")
 
 
 # ---- validators ------------------------------------------------------------------------------
-def _is_number(v: object) -> bool:
+def _is_number(v: object) -> TypeGuard[int | float]:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
 def finite(name: str, value: object) -> float:
     """value as a float; ConfigError naming ``name`` unless it is a finite number."""
-    if not (_is_number(value) and math.isfinite(value)):  # type: ignore[arg-type]
+    if not (_is_number(value) and math.isfinite(value)):
         raise ConfigError(f"{name} must be a finite number, got {value!r}")
-    return float(value)  # type: ignore[arg-type]
+    return float(value)
 
 
 def positive(name: str, value: object) -> float:
     """value as a float; ConfigError unless it is finite and > 0."""
-    if not (_is_number(value) and math.isfinite(value) and value > 0):  # type: ignore[operator]
+    if not (_is_number(value) and math.isfinite(value) and value > 0):
         raise ConfigError(f"{name} must be a positive number, got {value!r}")
-    return float(value)  # type: ignore[arg-type]
+    return float(value)
 
 
 def nonneg(name: str, value: object) -> float:
     """value as a float; ConfigError unless it is finite and >= 0."""
-    if not (_is_number(value) and math.isfinite(value) and value >= 0):  # type: ignore[operator]
+    if not (_is_number(value) and math.isfinite(value) and value >= 0):
         raise ConfigError(f"{name} must be a number >= 0, got {value!r}")
-    return float(value)  # type: ignore[arg-type]
+    return float(value)
 
 
 def in_range(name: str, value: object, lo: float, hi: float) -> float:
     """value as a float; ConfigError unless lo <= value <= hi."""
-    if not (_is_number(value) and lo <= value <= hi):  # type: ignore[operator]
+    if not (_is_number(value) and lo <= value <= hi):
         raise ConfigError(f"{name} must be within [{lo:g}, {hi:g}], got {value!r}")
-    return float(value)  # type: ignore[arg-type]
+    return float(value)
 
 
 def one_of(name: str, value: object, choices: Iterable[object]) -> object:

@@ -33,10 +33,14 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from oio_slam.errors import ConfigError, OioSlamError
+
+if TYPE_CHECKING:
+    from oio_slam.sim.scenario import Scenario
 
 logger = logging.getLogger(__name__)
 
@@ -318,7 +322,7 @@ class GridSetup:
     """
 
     grid: GridSpec
-    scenario: object  # oio_slam.sim.scenario.Scenario
+    scenario: Scenario
     time_limit_s: float
     success_radius_m: float
     scenario_label: str

@@ -91,7 +91,7 @@ def parse_point(text: str) -> tuple[float, float, float]:
         raise ConfigError(f"--source-at {text!r}: use X,Y,Z in metres, e.g. 0.25,0.0,0.05") from e
     if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
         raise ConfigError(f"--source-at {text!r}: use X,Y,Z in metres, e.g. 0.25,0.0,0.05")
-    return xyz  # type: ignore[return-value]
+    return xyz
 
 
 def collect(

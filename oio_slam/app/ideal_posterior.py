@@ -34,10 +34,14 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from oio_slam.errors import ConfigError, LogError
+
+if TYPE_CHECKING:
+    from oio_slam.estimation.belief import GridBelief
 
 logger = logging.getLogger(__name__)
 
@@ -394,7 +398,7 @@ def check_logs(
     (:func:`oio_slam.trial.load_range_model` for the log's sensor and scenario)."""
     from oio_slam.trial import load_range_model
 
-    beliefs: dict[tuple[str, str], object] = {}
+    beliefs: dict[tuple[str, str], GridBelief] = {}
     out = []
     for p in paths:
         r = read_trial(p, observations)

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 from oio_slam.errors import ConfigError
 
@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from oio_slam.frontend import Frontend, FrontendConfig
     from oio_slam.frontend.rssi import LogDistanceModel
     from oio_slam.kinematics import ArmModel
-    from oio_slam.types import Observation, SensorSample
+    from oio_slam.types import Observation, SensorKind, SensorSample
 
 logger = logging.getLogger(__name__)
 
@@ -163,7 +163,9 @@ def frontend_config(
 
     model = range_model if range_model is not None else load_calibration(kind, scenario)
     return FrontendConfig.for_simulation(
-        kind, mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10), rssi=model
+        cast("SensorKind", kind),  # one of config.SENSORS, checked by TrialSpec
+        mox_baseline=MoxBaselineConfig(mode="initial", n_samples=10),
+        rssi=model,
     )
 
 
@@ -287,7 +289,10 @@ def _trained_rl_policy(scenario: str, sensor: str, ws: Workspace) -> Policy:
 
     key = (scenario, sensor)
     if key not in _RL_CACHE:
-        factory = scenario_plume_factory(load_scenario(scenario).with_sensor(sensor))
+        # sensor is one of config.SENSORS, checked by TrialSpec
+        factory = scenario_plume_factory(
+            load_scenario(scenario).with_sensor(cast("SensorKind", sensor))
+        )
         logger.info(
             "--algo rl without --rl-model: training Expected SARSA on the %s scenario before the "
             "trial (about %.0f s; `oio-slam train` saves a table to reuse)",

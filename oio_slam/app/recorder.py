@@ -109,10 +109,10 @@ class TrialRecorder:
 
             n_sensors = 2 if arm_model is None else arm_model.n_sensors
             self.viz = TrialViz(viz_config, n_sensors=n_sensors)
-            self.viz.log_arm(
-                None if arm_model is None else arm_model.urdf_path,
-                joint_names=None if arm_model is None else arm_model.joint_names,
-            )
+            if arm_model is None:
+                self.viz.log_arm(None)  # the packaged SO-101 and its joints
+            else:
+                self.viz.log_arm(arm_model.urdf_path, joint_names=arm_model.joint_names)
 
     def on_world(self, world) -> None:
         self.world = world
@@ -123,7 +123,7 @@ class TrialRecorder:
             )
             urdf = self.arm_model.urdf_path if self.arm_model is not None else None
             default = urdf is None or urdf.name == "so101.urdf"
-            self.writer.write_robot("so101" if default else urdf.stem, urdf)
+            self.writer.write_robot("so101" if default or urdf is None else urdf.stem, urdf)
         if self.viz is not None:
             self.viz.log_truth(world.truth.sources_m)
 
@@ -176,7 +176,7 @@ class TrialRecorder:
                 self._next_slice = r.t_s + self._plume_every
 
     def _attach_truth(self) -> None:
-        if not self._truth or self.arm_model is None:
+        if not self._truth or self.arm_model is None or self.writer is None:
             return
         from oio_slam.io.tum import write_tum
 

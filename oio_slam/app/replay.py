@@ -16,11 +16,14 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from oio_slam.errors import ConfigError, LogError, OioSlamError
+
+if TYPE_CHECKING:
+    from oio_slam.estimation.batch import BatchEstimator
 
 logger = logging.getLogger(__name__)
 
@@ -129,6 +132,7 @@ def replay(
     arm_model = build_arm_model(config)
     pipe = build_pipeline(config, arm_model, estimator=estimator_name, with_policy=False)
     est = pipe.estimator
+    assert est is not None  # build_pipeline was given an estimator name
     steps, dropped = replay_steps(reader, arm_model.n_joints)
     if not steps:
         raise LogError(f"{reader.path} holds no joint states: nothing to replay")
@@ -151,7 +155,8 @@ def replay(
             on_step(k, js, samples, obs)
     if estimator_name == "batch":
         banks.append(est.bank())
-        values = est.result.values if est.result is not None else None
+        result = cast("BatchEstimator", est).result
+        values = result.values if result is not None else None
         traj = [
             (t, values.atPose3(X(k)) if values is not None and values.exists(X(k)) else pose)
             for k, t, pose in added
@@ -249,10 +254,11 @@ def replay_log(log: Path, options: ReplayOptions) -> dict:
     if reader.has_truth and best is not None:
         out["landmark_error_m"] = float(np.linalg.norm(best.position_m - reader.truth.sources_m[0]))
     online = list(reader.banks())
-    if online and online[-1].best() is not None and best is not None:
-        out["online_best_position_m"] = [float(x) for x in online[-1].best().position_m]
+    online_best = online[-1].best() if online else None
+    if online_best is not None and best is not None:
+        out["online_best_position_m"] = [float(x) for x in online_best.position_m]
         out["difference_from_online_m"] = float(
-            np.linalg.norm(best.position_m - online[-1].best().position_m)
+            np.linalg.norm(best.position_m - online_best.position_m)
         )
     if res.n_dropped:
         out["dropped_joint_states"] = res.n_dropped

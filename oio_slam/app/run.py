@@ -10,11 +10,15 @@ import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
 from oio_slam.config import TrialConfig
 from oio_slam.errors import ConfigError
+
+if TYPE_CHECKING:
+    from oio_slam.viz.trial_viz import LiveMode
 
 logger = logging.getLogger(__name__)
 
@@ -144,7 +148,7 @@ def _viz_config(outputs: Outputs):
 
     return VizConfig(
         rrd_path=None if outputs.rrd is None else str(outputs.rrd),
-        live=outputs.live,
+        live=cast("LiveMode", outputs.live),  # VizConfig checks it
         url=outputs.url,
         app_id="oio_slam_run",
     )
@@ -259,6 +263,7 @@ def run_hardware(
             w.write_raw("board", data, t_s=t_host_s)
 
     pipe = build_pipeline(config, arm_model)
+    assert pipe.policy is not None  # built unless with_policy=False
     limit = spec.time_limit_s or LoopConfig().time_limit_s
     radius = spec.success_radius_m or LoopConfig().success_radius_m
     loop_cfg = LoopConfig(
@@ -269,6 +274,8 @@ def run_hardware(
     arm = nose = None
     summary = None
     try:
+        # Hardware checks that both URLs are given
+        assert hardware.arm is not None and hardware.nose is not None
         arm = open_arm(
             hardware.arm,
             calibration=hardware.calibration,

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -32,6 +33,9 @@ from oio_slam.control.rl import (
 )
 from oio_slam.control.train import DEFAULT_N_WORLDS, DEFAULT_TRAIN_SEED, save_q_table
 from oio_slam.errors import ConfigError, OioSlamError, PlumeError
+
+if TYPE_CHECKING:
+    from oio_slam.types import SensorKind
 
 logger = logging.getLogger(__name__)
 
@@ -269,13 +273,17 @@ def train_command(opts: TrainOptions) -> int:
     )
     if opts.episodes < 1 or opts.steps < 1 or opts.worlds < 1:
         raise ConfigError("--episodes, --steps and --worlds must be >= 1")
+    factory: Callable[[int], object]
     if opts.plume:
         spec = opts.plume
 
-        def factory(seed: int):
+        def from_module(seed: int) -> object:
             return load_plume_factory(spec, seed)
+
+        factory = from_module
     else:
-        factory = scenario_plume_factory(load_scenario(opts.scenario).with_sensor(opts.sensor))
+        scenario = load_scenario(opts.scenario).with_sensor(cast("SensorKind", opts.sensor))
+        factory = scenario_plume_factory(scenario)
     bar = None
     if sys.stderr.isatty():
         from tqdm import tqdm

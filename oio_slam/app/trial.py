@@ -20,7 +20,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -49,6 +49,9 @@ from oio_slam.app.pipeline import (
 from oio_slam.config import ALGOS, SENSORS, TrialConfig, TrialSpec, override
 from oio_slam.errors import PlumeError
 from oio_slam.kinematics import ArmModel, MotionLimits
+
+if TYPE_CHECKING:
+    from oio_slam.types import SensorKind
 
 logger = logging.getLogger(__name__)
 
@@ -295,7 +298,10 @@ def trial_scenario(spec: TrialSpec):
     and the spec's time limit and success radius."""
     from oio_slam.sim.scenario import load_scenario
 
-    scenario = load_scenario(spec.scenario or "default").with_sensor(spec.sensor)
+    # spec.sensor is one of SENSORS, checked by TrialSpec
+    scenario = load_scenario(spec.scenario or "default").with_sensor(
+        cast("SensorKind", spec.sensor)
+    )
     proto = scenario.protocol
     if spec.time_limit_s is not None:
         proto = replace(proto, time_limit_s=float(spec.time_limit_s))
@@ -340,6 +346,7 @@ def sim_trial(
         if on_world is not None:
             on_world(world)
         pipe = build_pipeline(config, arm_model)
+        assert pipe.policy is not None  # built unless with_policy=False
         if on_pipeline is not None:
             on_pipeline(pipe)
         loop_cfg = loop_config(scenario, sensor_lag_steps=spec.sensor_lag_steps)

@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from oio_slam.errors import ConfigError
+
+if TYPE_CHECKING:
+    from oio_slam.viz.trial_viz import LiveMode
 
 
 def view(
     log: Path,
     *,
     rrd: Path | None = None,
-    live: str = "none",
+    live: LiveMode = "none",
     url: str | None = None,
     meshes: bool = True,
 ) -> int:

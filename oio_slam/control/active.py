@@ -269,12 +269,12 @@ class ActiveSeeker:
     def candidates(self, nose: np.ndarray, extra: list[np.ndarray]) -> np.ndarray:
         """(P, 3) reachable candidate nose targets [m]: the fan, the dwell spot, the extras."""
         c, ws = self.config, self.workspace
-        pts = [ws.clip(nose)]
+        fan = [ws.clip(nose)]
         for m in c.lookahead_actions:
             for u in _DIRECTIONS:
-                pts.append(ws.clip(nose + m * c.step_m * u))
-        pts.extend(ws.clip(np.asarray(e, float)) for e in extra)
-        pts = np.array(pts)
+                fan.append(ws.clip(nose + m * c.step_m * u))
+        fan.extend(ws.clip(np.asarray(e, float)) for e in extra)
+        pts = np.array(fan)
         # drop near-duplicates (clipping folds many fan points onto the boundary): keep a point
         # unless an earlier one lies within a quarter step
         d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)

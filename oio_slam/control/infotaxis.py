@@ -50,6 +50,10 @@ from __future__ import annotations
 import math
 import tomllib
 from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from oio_slam.frontend.config import BoutMethod
 
 import numpy as np
 
@@ -65,7 +69,7 @@ _TINY = 1e-300
 #: and 0 % beyond 0.2 m, while the paper's rule fires on 38-72 % of actions at every distance
 #: up to 0.3 m (any rise of the moving average above the first samples), which carries little
 #: information about where the source is.
-BOUT_METHOD = "schmuker"
+BOUT_METHOD: BoutMethod = "schmuker"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -393,6 +397,7 @@ class InfotaxisPolicy:
         )
 
     def _declare(self, inp: PolicyInput) -> Command:
+        assert self.declared is not None  # _declare runs once a declaration is made
         mean, cov = self.declared
         ee = self.workspace.clip(np.asarray(inp.world_t_ee, dtype=float).reshape(3))
         return Command(

@@ -475,8 +475,8 @@ def greedy_rollouts(
     """(n_starts, steps + 1) state paths of the greedy policy from every start state."""
     starts = env.start_states
     paths = np.empty((starts.size, steps + 1), dtype=np.int64)
-    for i, s in enumerate(starts):
-        s = int(s)
+    for i, s0 in enumerate(starts):
+        s = int(s0)
         paths[i, 0] = s
         for j in range(steps):
             s = int(env.grid.next_state[s, greedy_action(q[s], rng)])

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TypeGuard
 
 import numpy as np
 
@@ -158,13 +159,13 @@ class LandmarkSeeker:
         self._sweep.reset(world_t_ee0)
         self._phase = "explore"
         self._rng = rng
-        self._refuted: set[int] = set()
-        self._at_lm: dict[int, list[float]] = {}
+        self._refuted = set()
+        self._at_lm = {}
         self._probe = None
         self._probe_steps = 0
         self._engaged = None
 
-    def _credible(self, best: Landmark | None) -> bool:
+    def _credible(self, best: Landmark | None) -> TypeGuard[Landmark]:
         """Approach once sigma <= approach_sigma_m; keep approaching the same landmark while
         sigma <= approach_exit_sigma_m (hysteresis: a plume landmark's marginal sigma swings
         between linearisations along its range ridge, measured 0.17-0.69 m on consecutive

@@ -191,6 +191,7 @@ class SweepPolicy:
                     phase="explore",
                 )
             self.phase = "return"
+        assert self.best_m is not None  # the return phase starts only at a strongest reading
         goal = self.workspace.clip(self.best_m)
         self._return_steps += 1
         arrived = float(np.linalg.norm(nose - goal)) <= c.arrive_m

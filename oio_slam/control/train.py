@@ -40,7 +40,8 @@ def save_q_table(path: str | Path, table: QTable) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("wb") as f:
-        np.savez(f, **table.to_arrays())
+        # numpy's stub types **kwds like the allow_pickle flag
+        np.savez(f, **table.to_arrays())  # type: ignore[arg-type]
     return path
 
 

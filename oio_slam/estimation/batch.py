@@ -140,6 +140,7 @@ class BatchEstimator:
         prob = problem_from_recording(self._graph)
         sol = solve(prob, BatchSolverConfig(max_iterations=self.config.batch.max_iterations))
         values = gtsam.Values()
+        assert prob.pose_ids is not None and prob.landmark_ids is not None  # set on construction
         for k, m in zip(prob.pose_ids.tolist(), sol.world_T_ee, strict=True):
             values.insert(X(k), gtsam.Pose3(m))
         ids = prob.landmark_ids.tolist()

@@ -646,8 +646,9 @@ def solve(problem: BatchProblem, config: BatchSolverConfig | None = None) -> Bat
 
 
 # -- from what an online estimator recorded ---------------------------------------------
-def _covariance(f: gtsam.NonlinearFactor) -> np.ndarray:
-    return np.asarray(f.noiseModel().covariance(), dtype=np.float64)
+def _covariance(f: gtsam.NoiseModelFactor) -> np.ndarray:
+    # gtsam's stub types noiseModel() as the Base class; these factors carry Gaussian models
+    return np.asarray(f.noiseModel().covariance(), dtype=np.float64)  # type: ignore[attr-defined]
 
 
 def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:

@@ -39,8 +39,11 @@ _TABLE_STEP_M = 1e-3  # range bins of the tabulated model [m] (<= 0.11 dB at the
 class RangeModel(Protocol):
     """What the belief needs of an RSSI model (today's frontend.rssi.LogDistanceModel)."""
 
-    a_db: float
-    sigma_db: float
+    @property
+    def a_db(self) -> float: ...
+
+    @property
+    def sigma_db(self) -> float: ...
 
     def predict_rssi(self, range_m, a_db: float | None = None): ...
 
@@ -281,7 +284,7 @@ class GridBelief:
         s = lk.sigma_db
         for zr, pr in zip(z, p, strict=True):
             i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
-            if self._cens_tab is not None and zr <= lk.censor_db:
+            if self._cens_tab is not None and lk.censor_db is not None and zr <= lk.censor_db:
                 out += self._cens_tab[i]
             else:
                 r = (zr - self._mu_tab[i]) / s

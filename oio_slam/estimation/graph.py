@@ -160,7 +160,11 @@ class OlfactoryGraph:
                 )
                 self._add(window, graph, loose, None)
                 pose0 = step.world_T_ee
-        if pri.fk_trans_sigma_m is not None and self.last_k is not None:
+        if (
+            pri.fk_trans_sigma_m is not None
+            and pri.fk_rot_sigma_rad is not None  # PriorConfig sets both or neither
+            and self.last_k is not None
+        ):
             fk = pose_prior_factor(
                 X(k), step.world_T_ee, pri.fk_rot_sigma_rad, pri.fk_trans_sigma_m
             )

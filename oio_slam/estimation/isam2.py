@@ -115,7 +115,8 @@ class Isam2Estimator:
         stamps: dict[int, float],
         remove: list[int] | None = None,
     ) -> None:
-        self._smoother.update(graph, values, stamps, remove or [])
+        # gtsam's stub wants a Mapping keyed by SupportsInt, which a dict[int, float] is not
+        self._smoother.update(graph, values, stamps, remove or [])  # type: ignore[arg-type]
 
     # -- protocol --------------------------------------------------------------------------
     def add_step(self, step: Step) -> None:

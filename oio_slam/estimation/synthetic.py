@@ -96,7 +96,9 @@ def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> Synthetic
         pose = _true_pose(cfg, t)
         truth.append(pose)
         fk = pose.retract(rng.normal(0.0, 1.0, 6) * sig)
-        odo = None if prev_fk is None else Odometry(t - cfg.dt_s, t, prev_fk.between(fk), cov)
+        odo: Odometry | None = (
+            None if prev_fk is None else Odometry(t - cfg.dt_s, t, prev_fk.between(fk), cov)
+        )
         prev_fk = fk
         obs = []
         for i, m in enumerate(mounts):

@@ -111,6 +111,7 @@ class ChunkWindow:
         for k in due:
             pose = estimate.atPose3(X(k))
             for slot in self._by_k.pop(k, []):
+                assert slot.isam_index is not None  # registered when its factor was added
                 remove.append(slot.isam_index)
                 removed.add(slot)
                 if slot.j in pruned:
@@ -135,9 +136,10 @@ class ChunkWindow:
         allpos, allz = self._chunk_rows.setdefault(j, ([], []))
         allpos.extend(pos)
         allz.extend(z)
-        remove = []
+        remove: list[int] = []
         old = self._chunk.pop(j, None)
         if old is not None:
+            assert old.isam_index is not None  # registered when its factor was added
             remove.append(old.isam_index)
             self.live = [lf for lf in self.live if lf.factor is not old.factor]
         keys = (L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())

@@ -42,6 +42,7 @@ def robust_noise(sigma: float, kernel: RobustKernel, k: float) -> gtsam.noiseMod
         return base
     if not (math.isfinite(k) and k > 0.0):
         raise ConfigError(f"robust kernel width must be > 0, got {k}")
+    m: gtsam.noiseModel.mEstimator.Base
     if kernel == "huber":
         m = gtsam.noiseModel.mEstimator.Huber.Create(float(k))
     elif kernel == "tukey":

@@ -81,13 +81,13 @@ def _rssi_error(
             Hl = np.zeros((1, 2), order="F")
             d = pose.range(lm, Hx, Hl)
     else:
-        pose = v.atPose3(keys[0])
+        world_T_ee = v.atPose3(keys[0])
         lm = v.atPoint3(keys[1])
         if H is None:
-            d = pose.compose(ee_T_sensor).range(lm)
+            d = world_T_ee.compose(ee_T_sensor).range(lm)
         else:
             Hc = np.zeros((6, 6), order="F")
-            w_T_s = pose.compose(ee_T_sensor, Hc, None)
+            w_T_s = world_T_ee.compose(ee_T_sensor, Hc, None)
             Hs = np.zeros((1, 6), order="F")
             Hl = np.zeros((1, 3), order="F")
             d = w_T_s.range(lm, Hs, Hl)

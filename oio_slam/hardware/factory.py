@@ -12,14 +12,17 @@ import dataclasses
 import os
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from oio_slam.errors import ConfigError
 from oio_slam.hardware.arm import SerialArm, SerialArmConfig
 from oio_slam.hardware.calibration import ArmCalibration
 from oio_slam.hardware.nose import SerialNose, SerialNoseConfig
 
-C = TypeVar("C")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+C = TypeVar("C", bound="DataclassInstance")
 
 
 def config_from_dict(cls: type[C], table: dict[str, Any] | None) -> C:

@@ -34,6 +34,9 @@ from oio_slam.types import SensorSample
 
 logger = logging.getLogger(__name__)
 
+#: what the read loop takes for a lost port
+_READ_ERRORS: tuple[type[BaseException], ...] = (*PORT_ERRORS, TypeError, AttributeError)
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SerialNoseConfig:
@@ -187,7 +190,7 @@ class SerialNose:
             try:
                 n = self._port.in_waiting
                 data = self._port.read(max(1, min(n, 4096)))
-            except (*PORT_ERRORS, TypeError, AttributeError) as e:
+            except _READ_ERRORS as e:
                 if self._stop.is_set():
                     return
                 self.stats.port_losses += 1

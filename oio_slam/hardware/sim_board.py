@@ -163,6 +163,7 @@ class SimBoard(SimDeviceBase):
                 lines.append(
                     bp.encode_record(bp.ThRecord(self._next_seq(), t_us, s.sensor_id, *th))
                 )
+        rec: bp.MoxRecord | bp.EcRecord
         if s.kind == "mox":
             rec = bp.MoxRecord(
                 self._next_seq(), t_us, s.sensor_id, self.config.vc_mv, (round(s.value * 1000.0),)

@@ -13,7 +13,10 @@ Both calls may come from a transport thread: implementations guard their state w
 from __future__ import annotations
 
 import threading
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 @runtime_checkable
@@ -27,6 +30,10 @@ class ByteDevice(Protocol):
 
 class SimDeviceBase:
     """Lock and plug state shared by the simulated devices."""
+
+    #: set by the subclass: its fault switches (one-shot counters read by name) and its draws
+    faults: Any
+    rng: np.random.Generator
 
     def _fault_hit(self, counter: str, prob: float) -> bool:
         """Whether the fault named ``counter`` fires now: a pending one-shot count on

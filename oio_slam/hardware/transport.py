@@ -28,6 +28,9 @@ except ImportError:  # Windows
 #: What a pyserial call raises when the port fails underneath it (USB unplugged).
 PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, *_TERMIOS_ERRORS)
 
+#: what opening a port raises on a bad target
+_OPEN_ERRORS: tuple[type[BaseException], ...] = (*PORT_ERRORS, ValueError)
+
 
 def _register_handlers() -> None:
     if _HANDLER_PACKAGE not in serial.protocol_handler_packages:
@@ -80,7 +83,7 @@ def open_port(
         if rts is not None:
             port.rts = rts
         port.open()
-    except (*PORT_ERRORS, ValueError) as e:
+    except _OPEN_ERRORS as e:
         raise DeviceError(
             f"cannot open serial port {url!r}: {e}. Check the cable, the path "
             "(prefer /dev/serial/by-id/...) and that you may use it (Linux: the dialout group)."

@@ -96,7 +96,8 @@ def _arr(a: np.ndarray) -> list[Any]:
         return a.tolist()
     if np.isinf(a).any():
         raise LogError("cannot log an infinite value; clip or drop it before logging")
-    return np.where(np.isnan(a), None, a.astype(object)).tolist()
+    # numpy's stubs do not take None as a value, though an object array holds it
+    return np.where(np.isnan(a), None, a.astype(object)).tolist()  # type: ignore[call-overload]
 
 
 def _uarr(x: Any) -> np.ndarray:

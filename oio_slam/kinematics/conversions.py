@@ -45,7 +45,8 @@ def pin_to_gtsam_covariance(cov_vw: np.ndarray) -> np.ndarray:
 def pose3_to_xyz_quat_xyzw(T: gtsam.Pose3) -> np.ndarray:
     """(7,) [x, y, z, qx, qy, qz, qw] (TUM / rerun order)."""
     q = T.rotation().toQuaternion()
-    return np.array([*np.asarray(T.translation()), q.x(), q.y(), q.z(), q.w()])
+    # gtsam's stubs name the return type Quaternion without defining it
+    return np.array([*np.asarray(T.translation()), q.x(), q.y(), q.z(), q.w()])  # type: ignore[attr-defined]
 
 
 def xyz_quat_xyzw_to_pose3(v: np.ndarray) -> gtsam.Pose3:
@@ -57,5 +58,5 @@ def xyz_quat_xyzw_to_pose3(v: np.ndarray) -> gtsam.Pose3:
 def rotation_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
     """(3, 3) rotation matrix -> unit quaternion (4,) x, y, z, w with w >= 0."""
     q = gtsam.Rot3(np.asarray(R)).toQuaternion()
-    out = np.array([q.x(), q.y(), q.z(), q.w()])
+    out = np.array([q.x(), q.y(), q.z(), q.w()])  # type: ignore[attr-defined]  # as above
     return -out if out[3] < 0 else out

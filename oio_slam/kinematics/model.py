@@ -324,6 +324,7 @@ class ArmModel:
     def _init_facing(self) -> None:
         """Calibrate the yaw joint's facing map: q_yaw = sign * (azimuth about its axis - az0)."""
         j = self.facing_joint
+        assert j is not None  # called only when a facing joint is named
         q = self.home_q_rad.copy()
         pin.forwardKinematics(self.model, self.data, q)
         self._facing_axis_xy = np.array(self.data.oMi[j + 1].translation[:2])

@@ -58,8 +58,8 @@ class JointTrajectory:
         self.qd = np.zeros(self.n)
         self.qdd = np.zeros(self.n)
         self.target = q0.copy()
-        self._dt = None
-        self._otg = None
+        self._dt: float | None = None
+        self._otg: Ruckig | None = None
         self._inp = InputParameter(self.n)
         self._out = OutputParameter(self.n)
         self._inp.max_velocity = [limits.v_rad_s] * self.n
@@ -86,7 +86,7 @@ class JointTrajectory:
             raise KinematicsError(f"dt_s must be positive, got {dt_s!r}")
         if self.at_target:
             return self.q
-        if self._dt != dt_s:
+        if self._otg is None or self._dt != dt_s:  # _otg is None exactly when _dt is
             self._otg = Ruckig(self.n, dt_s)
             self._dt = dt_s
         inp = self._inp

@@ -196,10 +196,10 @@ class RssiModel:
         d_eff is clamped (the direction to a coincident source is undefined)."""
         n_ = self.n if n is None else n
         if type(d_m) is float:
-            de = math.hypot(d_m, self.near_field_m)
-            if de < self.min_range_m:
+            de_s = math.hypot(d_m, self.near_field_m)
+            if de_s < self.min_range_m:
                 return 0.0
-            return -n_ * _TEN_OVER_LN10 / de * (d_m / de)
+            return -n_ * _TEN_OVER_LN10 / de_s * (d_m / de_s)
         d = np.asarray(d_m, dtype=np.float64)
         de = np.hypot(d, self.near_field_m)
         safe = np.maximum(de, self.min_range_m)

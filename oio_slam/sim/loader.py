@@ -13,6 +13,7 @@ from __future__ import annotations
 import importlib
 import logging
 import math
+from typing import Any
 
 import numpy as np
 
@@ -44,7 +45,7 @@ def _check_output(c: object, n: int, who: str) -> np.ndarray:
     return arr
 
 
-def validate_plume(plume: object, *, name: str = "plume") -> np.ndarray:
+def validate_plume(plume: Any, *, name: str = "plume") -> np.ndarray:
     """Check ``plume`` against the PlumeModel contract; return its sources_m as (K, 3) float.
 
     Probes concentration at t = 0 at each source offset by 5 cm and at the origin, so call it

@@ -53,7 +53,7 @@ logger = logging.getLogger(__name__)
 SO101_PAN_AXIS_XY_M = (0.0388, 0.0)
 
 
-def _range(name: str, r: tuple[float, float]) -> None:
+def _range(name: str, r: tuple[float, ...]) -> None:
     if len(r) != 2 or not all(math.isfinite(float(x)) for x in r) or r[0] > r[1]:
         raise ConfigError(f"{name} must be [low, high] with low <= high, got {r!r}")
 
@@ -176,7 +176,11 @@ class Scenario:
         kind = self.nose.kind
         return tuple(
             PlumeSource(
-                position_m=tuple(float(x) for x in positions_m[k]),
+                position_m=(
+                    float(positions_m[k][0]),
+                    float(positions_m[k][1]),
+                    float(positions_m[k][2]),
+                ),
                 emission_ppm_m3_s=s.emission_ppm_m3_s,
                 weight=s.response_mox if kind == "mox" else s.response_ec,
             )

@@ -81,7 +81,7 @@ def ellipsoids_from_covariances(
         return halves, quats, sigmas
     if not (k > 0 and math.isfinite(k)):
         raise VizError(f"ellipsoid scale k must be > 0, got {k}")
-    finite = np.isfinite(C).all(axis=(1, 2))
+    finite = np.asarray(np.isfinite(C).all(axis=(1, 2)))
     Cs = np.where(finite[:, None, None], C, 0.0)
     scale = np.maximum(np.abs(Cs).max(axis=(1, 2)), 1e-300)
     sym = np.abs(Cs - Cs.transpose(0, 2, 1)).max(axis=(1, 2)) <= 1e-9 * scale

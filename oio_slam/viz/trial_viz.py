@@ -37,7 +37,7 @@ from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 import rerun as rr
@@ -429,7 +429,7 @@ class TrialViz:
                 self.rec.send_columns(f"world/arm/joints/{name}", indexes=idx, columns=cols)
         ps = [s[3] for s in self._steps]
         if all(p is not None for p in ps):
-            P = np.stack(ps)  # (N, 1 + S, 3)
+            P = np.stack(cast(list[np.ndarray], ps))  # (N, 1 + S, 3)
             n, m, _ = P.shape
             idx = [rr.TimeColumn("trial_time", duration=ts), rr.TimeColumn("step", sequence=ks)]
             if "world/fingertip" not in self._styled:

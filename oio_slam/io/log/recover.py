@@ -80,10 +80,10 @@ def recover(
         w = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         w.start(profile="", library=f"oio_slam {oio_slam.__version__} (recovered)")
         n_md = 0
-        for md in scan.metadata:
-            if md.name.startswith("channel."):
+        for rec in scan.metadata:
+            if rec.name.startswith("channel."):
                 continue
-            w.add_metadata(md.name, dict(md.metadata))
+            w.add_metadata(rec.name, dict(rec.metadata))
             n_md += 1
         new_schema: dict[str, int] = {}
         new_channel: dict[int, int] = {}

@@ -173,7 +173,7 @@ def _summary_offsets(buf: bytes) -> list[int]:
 
 
 #: Records read only to check them (indexes, summary): their readers.
-_CHECKED = {
+_CHECKED: dict[int, Callable[[Any], Any]] = {
     Opcode.HEADER: Header.read,
     Opcode.MESSAGE_INDEX: MessageIndex.read,
     Opcode.CHUNK_INDEX: ChunkIndex.read,
@@ -345,7 +345,9 @@ def _take(out: _Scan, records: list[Any]) -> None:
             out.footer = True
 
 
-def _resync(buf: bytes, start: int, out: _Scan, known: list[int]) -> tuple[int, list[Any]] | None:
+def _resync(
+    buf: bytes, start: int, out: _Scan, known: list[int]
+) -> tuple[int, tuple[int, list[Any]]] | None:
     """The first plausible record at or after `start` -> (its offset, (end, records)); None
     if there is none. Offsets from the summary section are tried first."""
     limit = len(buf)
