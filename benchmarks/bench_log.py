@@ -101,7 +101,9 @@ _CHILD = textwrap.dedent(
     import numpy as np
     from oio_slam.io import TrialLogWriter
     from oio_slam.types import JointState
-    w = TrialLogWriter(sys.argv[1], metadata={}, chunk_size=int(sys.argv[2]), flush_interval_s=float(sys.argv[3]))
+    w = TrialLogWriter(
+        sys.argv[1], metadata={}, chunk_size=int(sys.argv[2]), flush_interval_s=float(sys.argv[3])
+    )
     k = 0; t0 = time.monotonic()
     while True:
         w.write_joint_state(JointState(k * 0.001, np.full(5, float(k))))
@@ -116,8 +118,11 @@ _CHILD = textwrap.dedent(
 def crash_loss(tmp: Path, chunk_size: int, flush_interval_s: float, run_s: float = 3.0) -> dict:
     """kill -9 a writer after run_s; how many messages (and seconds of them) were lost."""
     p = tmp / f"kill_{chunk_size}_{flush_interval_s}.mcap"
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(p), str(chunk_size), str(flush_interval_s)],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(p), str(chunk_size), str(flush_interval_s)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     last = (0, 0.0)
     while True:
         line = proc.stdout.readline()
@@ -131,8 +136,15 @@ def crash_loss(tmp: Path, chunk_size: int, flush_interval_s: float, run_s: float
     proc.wait()
     n = len(TrialLogReader(p).joint_states())
     rate = last[0] / last[1]
-    return {"chunk_size": chunk_size, "flush_interval_s": flush_interval_s, "written_at_least": last[0],
-            "recovered": n, "lost": last[0] - n, "lost_s": (last[0] - n) / rate, "rate_msgs_per_s": rate}
+    return {
+        "chunk_size": chunk_size,
+        "flush_interval_s": flush_interval_s,
+        "written_at_least": last[0],
+        "recovered": n,
+        "lost": last[0] - n,
+        "lost_s": (last[0] - n) / rate,
+        "rate_msgs_per_s": rate,
+    }
 
 
 def main() -> None:

@@ -56,16 +56,25 @@ def main(time_limit_s: float = 60.0, seed: int = 0) -> dict:
     pipe = build_pipeline(TrialConfig(trial=TrialSpec(algo="sweep", seed=seed)), arm_model)
     try:
         out = run_trial(
-            arm=world.arm, nose=world.nose, clock=world.clock, arm_model=arm_model,
-            observe=pipe.observe, policy=pipe.policy, estimator=StrongestReadings(arm_model),
+            arm=world.arm,
+            nose=world.nose,
+            clock=world.clock,
+            arm_model=arm_model,
+            observe=pipe.observe,
+            policy=pipe.policy,
+            estimator=StrongestReadings(arm_model),
             config=LoopConfig(time_limit_s=time_limit_s),
             rng=np.random.default_rng(seed),
             truth=Truth(world.truth.target_m, lambda: world.true_positions()[1:]),
         )
     finally:
         world.close()
-    return {"landmark_error_m": out.landmark_error_m, "landmark_sigma_m": out.landmark_sigma_m,
-            "first_landmark_s": out.first_landmark_s, "reason": out.reason}
+    return {
+        "landmark_error_m": out.landmark_error_m,
+        "landmark_sigma_m": out.landmark_sigma_m,
+        "first_landmark_s": out.first_landmark_s,
+        "reason": out.reason,
+    }
 
 
 if __name__ == "__main__":

@@ -26,8 +26,13 @@ class RingThenBest:
 
     name = "ring"
 
-    def __init__(self, workspace: Workspace, radius_m: float = 0.30, height_m: float = 0.12,
-                 n_waypoints: int = 8) -> None:
+    def __init__(
+        self,
+        workspace: Workspace,
+        radius_m: float = 0.30,
+        height_m: float = 0.12,
+        n_waypoints: int = 8,
+    ) -> None:
         az = np.linspace(workspace.azimuth_min_rad, workspace.azimuth_max_rad, n_waypoints)
         self.waypoints = [
             workspace.clip(np.array([radius_m * math.cos(a), radius_m * math.sin(a), height_m]))
@@ -52,8 +57,9 @@ class RingThenBest:
             return Command(target, frame="nose", phase="explore")
         goal = self.best[1] if self.best is not None else nose
         there = np.linalg.norm(nose - goal) < 0.02 or self.steps_here > 6
-        return Command(goal, frame="nose", phase="return", done=bool(there),
-                       declared_position_m=goal)
+        return Command(
+            goal, frame="nose", phase="return", done=bool(there), declared_position_m=goal
+        )
 
 
 def main(time_limit_s: float = 60.0, seed: int = 0) -> dict:
@@ -66,8 +72,13 @@ def main(time_limit_s: float = 60.0, seed: int = 0) -> dict:
     policy = RingThenBest(workspace_for(arm_model))
     try:
         out = run_trial(
-            arm=world.arm, nose=world.nose, clock=world.clock, arm_model=arm_model,
-            observe=pipe.observe, policy=policy, estimator=None,
+            arm=world.arm,
+            nose=world.nose,
+            clock=world.clock,
+            arm_model=arm_model,
+            observe=pipe.observe,
+            policy=policy,
+            estimator=None,
             config=LoopConfig(time_limit_s=time_limit_s),
             rng=np.random.default_rng(seed),
             truth=Truth(world.truth.target_m, lambda: world.true_positions()[1:]),
@@ -75,9 +86,12 @@ def main(time_limit_s: float = 60.0, seed: int = 0) -> dict:
     finally:
         world.close()
     d = out.declaration
-    return {"reason": out.reason, "first_pass_s": out.first_pass_s,
-            "declared_error_m": None if d is None else d.error_m,
-            "declared_success": None if d is None else d.success}
+    return {
+        "reason": out.reason,
+        "first_pass_s": out.first_pass_s,
+        "declared_error_m": None if d is None else d.error_m,
+        "declared_success": None if d is None else d.success,
+    }
 
 
 if __name__ == "__main__":

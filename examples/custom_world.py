@@ -16,8 +16,13 @@ class DriftingBlob:
     """c(x, t) = peak * exp(-|x - s(t)|^2 / (2 w^2)), s(t) = s0 + v t, with the source row
     fixed at s0 (the vial does not move; its plume centre does, a little)."""
 
-    def __init__(self, source_m: np.ndarray, peak_ppm: float = 5.0, width_m: float = 0.08,
-                 drift_mps: float = 0.001) -> None:
+    def __init__(
+        self,
+        source_m: np.ndarray,
+        peak_ppm: float = 5.0,
+        width_m: float = 0.08,
+        drift_mps: float = 0.001,
+    ) -> None:
         self.sources_m = np.asarray(source_m, dtype=float).reshape(1, 3)
         self.peak_ppm = peak_ppm
         self.width_m = width_m
@@ -46,8 +51,7 @@ def main(time_limit_s: float = 60.0, seed: int = 0, algo: str = "sweep") -> dict
     from oio_slam.app.trial import run_sim_trial
     from oio_slam.config import TrialSpec
 
-    spec = TrialSpec(algo=algo, seed=seed, plume="custom_world:factory",
-                     time_limit_s=time_limit_s)
+    spec = TrialSpec(algo=algo, seed=seed, plume="custom_world:factory", time_limit_s=time_limit_s)
     return run_sim_trial(spec)
 
 

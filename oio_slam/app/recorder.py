@@ -89,7 +89,6 @@ class TrialRecorder:
         self._spheres = BeliefSpheres()
         if log_path is not None:
             from oio_slam.io import TrialLogWriter
-
             from oio_slam.io.records import sanitize
 
             meta = {"oio_slam_version": __version__, "created_unix_s": f"{time.time():.3f}"}
@@ -108,10 +107,10 @@ class TrialRecorder:
 
             n_sensors = 2 if arm_model is None else arm_model.n_sensors
             self.viz = TrialViz(viz_config, n_sensors=n_sensors)
-            self.viz.log_arm(
-                None if arm_model is None else arm_model.urdf_path,
-                joint_names=None if arm_model is None else arm_model.joint_names,
-            )
+            if arm_model is None:
+                self.viz.log_arm(None)  # the packaged SO-101 and its joints
+            else:
+                self.viz.log_arm(arm_model.urdf_path, joint_names=arm_model.joint_names)
 
     def on_world(self, world) -> None:
         self.world = world
@@ -122,7 +121,7 @@ class TrialRecorder:
             )
             urdf = self.arm_model.urdf_path if self.arm_model is not None else None
             default = urdf is None or urdf.name == "so101.urdf"
-            self.writer.write_robot("so101" if default else urdf.stem, urdf)
+            self.writer.write_robot("so101" if default or urdf is None else urdf.stem, urdf)
         if self.viz is not None:
             self.viz.log_truth(world.truth.sources_m)
 

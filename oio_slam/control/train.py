@@ -40,7 +40,8 @@ def save_q_table(path: str | Path, table: QTable) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("wb") as f:
-        np.savez(f, **table.to_arrays())
+        # numpy's stub types **kwds like the allow_pickle flag
+        np.savez(f, **table.to_arrays())  # type: ignore[arg-type]
     return path
 
 
@@ -98,6 +99,12 @@ def train_policy(
     grid = PositionGrid.from_workspace(workspace, env_config.cell_m)
     env, _ = GridPlumeEnv.from_plumes(plumes, grid, env_config)
     ss = np.random.SeedSequence(int(seed)).spawn(len(ALGOS) * 2)
-    res = train_tabular(env, algo=algo, config=rl_config or RlConfig(), episodes=episodes,
-                        steps=steps, rng=np.random.default_rng(ss[0]))
+    res = train_tabular(
+        env,
+        algo=algo,
+        config=rl_config or RlConfig(),
+        episodes=episodes,
+        steps=steps,
+        rng=np.random.default_rng(ss[0]),
+    )
     return RlPolicy(res.q, grid, workspace=workspace)

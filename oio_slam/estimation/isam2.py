@@ -33,8 +33,16 @@ from oio_slam.estimation.graph import OlfactoryGraph
 from oio_slam.estimation.landmarks import rank_landmarks
 from oio_slam.estimation.window import ChunkSlot, ChunkWindow, FactorSlot
 from oio_slam.factors import pose_prior_factor
-from oio_slam.factors.keys import A, L, X, copy_value, key_char, key_index, key_name
-from oio_slam.factors.keys import N_KEY  # noqa: F401  (re-exported: the old import path)
+from oio_slam.factors.keys import (
+    N_KEY,  # noqa: F401  (re-exported: the old import path)
+    A,
+    L,
+    X,
+    copy_value,
+    key_char,
+    key_index,
+    key_name,
+)
 from oio_slam.types import Landmark, LandmarkBank, Step
 
 logger = logging.getLogger(__name__)
@@ -107,7 +115,8 @@ class Isam2Estimator:
         stamps: dict[int, float],
         remove: list[int] | None = None,
     ) -> None:
-        self._smoother.update(graph, values, stamps, remove or [])
+        # gtsam's stub wants a Mapping keyed by SupportsInt, which a dict[int, float] is not
+        self._smoother.update(graph, values, stamps, remove or [])  # type: ignore[arg-type]
 
     # -- protocol --------------------------------------------------------------------------
     def add_step(self, step: Step) -> None:

@@ -37,7 +37,6 @@ from oio_slam.frontend.config import (
 )
 from oio_slam.frontend.ec import CottrellFit, ec_ratio, fit_cottrell
 from oio_slam.frontend.mox import MoxReading, invert_mox, mox_baseline_resistance, mox_ratio
-from oio_slam.models.sensors import EcParams, MoxParams
 from oio_slam.frontend.pipeline import (
     DROP_REASONS,
     Frontend,
@@ -45,26 +44,59 @@ from oio_slam.frontend.pipeline import (
     FrontendStats,
     run_frontend,
 )
+from oio_slam.frontend.stereo import RangeWindow, StereoPairer, range_window
 from oio_slam.models.rssi import (
     LogDistanceFit,
     LogDistanceModel,
     RangeEstimate,
     RssiModel,
-    fit_log_distance,
     detected_residuals,
+    fit_log_distance,
     paper_rssi,
     residual_correlation_time,
 )
-from oio_slam.frontend.stereo import RangeWindow, StereoPairer, range_window
+from oio_slam.models.sensors import EcParams, MoxParams
 
 __all__ = [
-    "DROP_REASONS", "ActionConfig", "BoutEvent", "CottrellFit", "EcFitConfig", "EcParams",
-    "Frontend", "FrontendConfig", "FrontendResult", "FrontendStats", "LogDistanceFit",
-    "LogDistanceModel", "MoxBaselineConfig", "MoxParams", "MoxReading", "PaperBoutConfig",
+    "DROP_REASONS",
+    "ActionConfig",
+    "BoutEvent",
+    "CottrellFit",
+    "EcFitConfig",
+    "EcParams",
+    "Frontend",
+    "FrontendConfig",
+    "FrontendResult",
+    "FrontendStats",
+    "LogDistanceFit",
+    "LogDistanceModel",
+    "MoxBaselineConfig",
+    "MoxParams",
+    "MoxReading",
+    "PaperBoutConfig",
     "PaperBoutDetector",
-    "RangeEstimate", "RangeWindow", "RssiModel", "SchmukerBoutDetector", "SchmukerConfig", "SchmukerResult",
-    "StereoPairer", "ValidationConfig", "WarmupConfig", "ec_ratio", "fit_cottrell",
-    "fit_log_distance", "invert_mox", "mox_baseline_resistance", "mox_ratio", "paper_bouts",
-    "detected_residuals", "paper_moving_average", "paper_rssi", "range_window", "residual_correlation_time", "run_frontend", "schmuker_bouts",
+    "RangeEstimate",
+    "RangeWindow",
+    "RssiModel",
+    "SchmukerBoutDetector",
+    "SchmukerConfig",
+    "SchmukerResult",
+    "StereoPairer",
+    "ValidationConfig",
+    "WarmupConfig",
+    "ec_ratio",
+    "fit_cottrell",
+    "fit_log_distance",
+    "invert_mox",
+    "mox_baseline_resistance",
+    "mox_ratio",
+    "paper_bouts",
+    "detected_residuals",
+    "paper_moving_average",
+    "paper_rssi",
+    "range_window",
+    "residual_correlation_time",
+    "run_frontend",
+    "schmuker_bouts",
     "schmuker_filter",
 ]

@@ -18,6 +18,7 @@ before START) are counted in ``NoseStats.before_hello`` and dropped; their raw l
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import threading
@@ -32,6 +33,9 @@ from oio_slam.hardware.transport import PORT_ERRORS, open_port
 from oio_slam.types import SensorSample
 
 logger = logging.getLogger(__name__)
+
+#: what the read loop takes for a lost port
+_READ_ERRORS: tuple[type[BaseException], ...] = (*PORT_ERRORS, TypeError, AttributeError)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -140,19 +144,15 @@ class SerialNose:
         if self._stop.is_set():
             return
         self._stop.set()
-        try:
+        with contextlib.suppress(Exception):  # the port may be gone
             self._port.write(bp.encode_command("STOP"))
-        except Exception:  # noqa: BLE001 - the port may be gone
-            pass
         if threading.current_thread() is not self._thread and self._thread.is_alive():
             self._thread.join(timeout=1.0)
         pending = self._splitter.pending
         if pending:
             self._keep_raw(self._clock(), pending)
-        try:
+        with contextlib.suppress(Exception):
             self._port.close()
-        except Exception:  # noqa: BLE001
-            pass
 
     # -- extra API ----------------------------------------------------------------------------
 
@@ -172,8 +172,11 @@ class SerialNose:
 
     def _open_and_start(self):
         port = open_port(
-            self.url, baudrate=self.config.baudrate, timeout_s=self.config.read_timeout_s,
-            dtr=False, rts=False,
+            self.url,
+            baudrate=self.config.baudrate,
+            timeout_s=self.config.read_timeout_s,
+            dtr=False,
+            rts=False,
         )
         try:
             port.write(bp.encode_command("START"))
@@ -187,7 +190,7 @@ class SerialNose:
             try:
                 n = self._port.in_waiting
                 data = self._port.read(max(1, min(n, 4096)))
-            except (*PORT_ERRORS, TypeError, AttributeError) as e:
+            except _READ_ERRORS as e:
                 if self._stop.is_set():
                     return
                 self.stats.port_losses += 1
@@ -203,10 +206,8 @@ class SerialNose:
         if pending:
             self._keep_raw(self._clock(), pending)
         self._splitter = bp.LineSplitter()
-        try:
+        with contextlib.suppress(Exception):
             self._port.close()
-        except Exception:  # noqa: BLE001
-            pass
         deadline = time.monotonic() + self.config.reconnect_timeout_s
         last: Exception | None = None
         while not self._stop.is_set():
@@ -265,8 +266,10 @@ class SerialNose:
         elif self.hello is None:
             self.stats.before_hello += 1
             if self.stats.before_hello == 1:
-                logger.warning("sensor board streams before START (no hello yet): dropping its "
-                               "records until the hello line; raw lines are kept")
+                logger.warning(
+                    "sensor board streams before START (no hello yet): dropping its "
+                    "records until the hello line; raw lines are kept"
+                )
             return
         self._track_seq(rec.seq)
         backwards = self._unwrap.n_backwards
@@ -288,7 +291,9 @@ class SerialNose:
     def _on_hello(self, rec: bp.Hello) -> None:
         self.stats.hellos += 1
         if rec.protocol != bp.PROTOCOL_VERSION:
-            logger.warning("board speaks protocol %d, this host %d", rec.protocol, bp.PROTOCOL_VERSION)
+            logger.warning(
+                "board speaks protocol %d, this host %d", rec.protocol, bp.PROTOCOL_VERSION
+            )
         if self.hello is not None and not self._expect_hello:
             self.stats.board_restarts += 1
             logger.warning("sensor board said hello again (restart?): resetting its clock map")
@@ -316,12 +321,20 @@ class SerialNose:
                 logger.debug("MOX record has no channel %d", self.config.mox_channel)
                 return None
             return SensorSample(
-                t_s=t_s, sensor_id=rec.idx, kind="mox",
+                t_s=t_s,
+                sensor_id=rec.idx,
+                kind="mox",
                 value=rec.vrl_mv[self.config.mox_channel] * 1e-3,
-                temperature_c=t_c, humidity_pct=rh,
+                temperature_c=t_c,
+                humidity_pct=rh,
             )
         return SensorSample(
-            t_s=t_s, sensor_id=rec.idx, kind="ec", value=rec.current_na * 1e-9,
-            temperature_c=t_c, humidity_pct=rh,
-            t_step_s=rec.t_since_step_us * 1e-6, step_id=rec.step_id,
+            t_s=t_s,
+            sensor_id=rec.idx,
+            kind="ec",
+            value=rec.current_na * 1e-9,
+            temperature_c=t_c,
+            humidity_pct=rh,
+            t_step_s=rec.t_since_step_us * 1e-6,
+            step_id=rec.step_id,
         )

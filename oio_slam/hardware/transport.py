@@ -28,6 +28,9 @@ except ImportError:  # Windows
 #: What a pyserial call raises when the port fails underneath it (USB unplugged).
 PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, *_TERMIOS_ERRORS)
 
+#: what opening a port raises on a bad target
+_OPEN_ERRORS: tuple[type[BaseException], ...] = (*PORT_ERRORS, ValueError)
+
 
 def _register_handlers() -> None:
     if _HANDLER_PACKAGE not in serial.protocol_handler_packages:
@@ -39,7 +42,7 @@ def normalize_url(url: str) -> str:
     if not isinstance(url, str) or not url:
         raise ConfigError(f"a port URL must be a non-empty string, got {url!r}")
     if url.lower().startswith("serial://"):
-        path = url[len("serial://"):]
+        path = url[len("serial://") :]
         if not path:
             raise ConfigError(f"{url!r} names no device; use e.g. serial:///dev/ttyACM0")
         return path
@@ -67,7 +70,10 @@ def open_port(
         raise ConfigError(f"timeout_s must be >= 0, got {timeout_s}")
     try:
         port = serial.serial_for_url(
-            target, baudrate=baudrate, timeout=timeout_s, write_timeout=max(timeout_s, 0.5),
+            target,
+            baudrate=baudrate,
+            timeout=timeout_s,
+            write_timeout=max(timeout_s, 0.5),
             do_not_open=True,
         )
         if exclusive and isinstance(port, serial.Serial) and "://" not in target:
@@ -77,7 +83,7 @@ def open_port(
         if rts is not None:
             port.rts = rts
         port.open()
-    except (*PORT_ERRORS, ValueError) as e:
+    except _OPEN_ERRORS as e:
         raise DeviceError(
             f"cannot open serial port {url!r}: {e}. Check the cable, the path "
             "(prefer /dev/serial/by-id/...) and that you may use it (Linux: the dialout group)."

@@ -40,8 +40,13 @@ class JointTrajectory:
     returns the new joint positions (J,) [rad].
     """
 
-    def __init__(self, limits: MotionLimits, q0_rad: np.ndarray,
-                 lower_rad: np.ndarray | None = None, upper_rad: np.ndarray | None = None) -> None:
+    def __init__(
+        self,
+        limits: MotionLimits,
+        q0_rad: np.ndarray,
+        lower_rad: np.ndarray | None = None,
+        upper_rad: np.ndarray | None = None,
+    ) -> None:
         q0 = np.asarray(q0_rad, dtype=float)
         if q0.ndim != 1 or not np.all(np.isfinite(q0)):
             raise KinematicsError(f"initial joint vector must be finite (J,), got {q0!r}")
@@ -53,8 +58,8 @@ class JointTrajectory:
         self.qd = np.zeros(self.n)
         self.qdd = np.zeros(self.n)
         self.target = q0.copy()
-        self._dt = None
-        self._otg = None
+        self._dt: float | None = None
+        self._otg: Ruckig | None = None
         self._inp = InputParameter(self.n)
         self._out = OutputParameter(self.n)
         self._inp.max_velocity = [limits.v_rad_s] * self.n
@@ -72,14 +77,16 @@ class JointTrajectory:
 
     @property
     def at_target(self) -> bool:
-        return bool(np.allclose(self.q, self.target, atol=1e-9) and np.allclose(self.qd, 0.0, atol=1e-12))
+        return bool(
+            np.allclose(self.q, self.target, atol=1e-9) and np.allclose(self.qd, 0.0, atol=1e-12)
+        )
 
     def step(self, dt_s: float) -> np.ndarray:
         if not (dt_s > 0 and math.isfinite(dt_s)):
             raise KinematicsError(f"dt_s must be positive, got {dt_s!r}")
         if self.at_target:
             return self.q
-        if self._dt != dt_s:
+        if self._otg is None or self._dt != dt_s:  # _otg is None exactly when _dt is
             self._otg = Ruckig(self.n, dt_s)
             self._dt = dt_s
         inp = self._inp

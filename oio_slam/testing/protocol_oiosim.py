@@ -43,7 +43,8 @@ class Serial(SerialBase):
         super().__init__(*args, **kwargs)
 
     def open(self) -> None:
-        if self.is_open:
+        # pyserial is untyped: SerialBase sets is_open in its __init__
+        if self.is_open:  # type: ignore[has-type]
             raise SerialException("Port is already open.")
         if self._port is None:
             raise SerialException("Port must be configured before it can be used.")
@@ -73,8 +74,10 @@ class Serial(SerialBase):
         if not self.is_open or self._device is None:
             raise PortNotOpenError()
         if not self._device.present:
-            raise SerialException("device reports readiness to read but returned no data "
-                                  "(device disconnected or multiple access on port?)")
+            raise SerialException(
+                "device reports readiness to read but returned no data "
+                "(device disconnected or multiple access on port?)"
+            )
         return self._device
 
     @property

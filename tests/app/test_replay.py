@@ -24,8 +24,21 @@ def trial_log(tmp_path_factory):
     d = tmp_path_factory.mktemp("replay")
     log, out = d / "t.mcap", d / "t.json"
     assert (
-        main(["run", "--seed", "0", "--scenario", "stillair", "--time-limit", "30",
-              "--log", str(log), "--json", str(out)])
+        main(
+            [
+                "run",
+                "--seed",
+                "0",
+                "--scenario",
+                "stillair",
+                "--time-limit",
+                "30",
+                "--log",
+                str(log),
+                "--json",
+                str(out),
+            ]
+        )
         == 0
     )
     s = json.loads(out.read_text())
@@ -77,8 +90,10 @@ def test_landmarks_csv_holds_the_chosen_estimators_banks(trial_log, tmp_path):
     assert main(["replay", str(log), "--estimator", "isam2", "--json", str(out)]) == 0
     replayed = json.loads(out.read_text())["landmarks"][0]
     np.testing.assert_allclose([last["x"][0], last["y"][0], last["z"][0]], replayed["position_m"])
-    assert main(["replay", str(log), str(log), "--out", str(tmp_path / "o"),
-                 "--landmarks", str(csv)]) == 1
+    assert (
+        main(["replay", str(log), str(log), "--out", str(tmp_path / "o"), "--landmarks", str(csv)])
+        == 1
+    )
 
 
 def test_tum_without_truth_in_the_log_writes_only_the_estimate(tmp_path):

@@ -1,4 +1,5 @@
-"""Damaged logs: truncation at every kind of place, a corrupt chunk, kill -9 mid-write, recover()."""
+"""Damaged logs: truncation at every kind of place, a corrupt chunk, kill -9 mid-write,
+recover()."""
 
 from __future__ import annotations
 
@@ -38,7 +39,8 @@ def _seq(reader: TrialLogReader) -> list[int]:
 def test_unfinished_file_is_read_by_the_fallback_scanner(tmp_path):
     p = tmp_path / "cut.mcap"
     _unfinished(p, 1000, flush_every=100)
-    with open(p, "rb") as f, pytest.raises(Exception):
+    # whatever the third-party indexed reader raises on a file without its summary
+    with open(p, "rb") as f, pytest.raises(Exception):  # noqa: B017
         list(make_reader(f).iter_messages())  # the indexed reader cannot
     r = TrialLogReader(p)
     st_ = r.status
@@ -163,7 +165,9 @@ _CHILD = textwrap.dedent(
 
 def test_kill_minus_9_mid_write_loses_at_most_about_a_second(tmp_path):
     p = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(p)], stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(p)], stdout=subprocess.PIPE, text=True
+    )
     reports: list[tuple[int, float]] = []
     try:
         deadline = time.monotonic() + 60
