@@ -30,8 +30,15 @@ logger = logging.getLogger(__name__)
 class SimArm:
     """The simulated arm. The world calls :meth:`advance`; controllers call read/command."""
 
-    def __init__(self, model: ArmModel, q0_rad: np.ndarray, rng: np.random.Generator, *,
-                 limits: MotionLimits | None = None, encoder: EncoderModel | None = None) -> None:
+    def __init__(
+        self,
+        model: ArmModel,
+        q0_rad: np.ndarray,
+        rng: np.random.Generator,
+        *,
+        limits: MotionLimits | None = None,
+        encoder: EncoderModel | None = None,
+    ) -> None:
         self.model = model
         self.joint_names = tuple(model.joint_names)
         self.encoder = encoder or model.encoder
@@ -57,7 +64,9 @@ class SimArm:
         self._check_open()
         q = np.asarray(q_target_rad, dtype=float)
         if q.shape != self._q_true.shape or not np.all(np.isfinite(q)):
-            raise KinematicsError(f"joint target must be a finite {self._q_true.shape} vector [rad], got {q!r}")
+            raise KinematicsError(
+                f"joint target must be a finite {self._q_true.shape} vector [rad], got {q!r}"
+            )
         self._traj.set_target(q)
         self._moving = True
         self.n_commands += 1
