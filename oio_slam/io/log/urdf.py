@@ -44,7 +44,9 @@ def urdf_identifier(path: str | os.PathLike[str]) -> str:
 
 def resolve_urdf(identifier: str) -> Path | None:
     """The local file an identifier (package-relative or a path) names, or None when it is
-    empty or not found on this machine."""
+    empty or not found on this machine. A path into a robot package's installation (e.g.
+    another virtual environment's example-robot-data) resolves to this installation's copy,
+    so a log replays with the robot model of the environment that reads it."""
     if not identifier:
         return None
     dist_name, sep, rel = identifier.partition(":")
@@ -53,9 +55,9 @@ def resolve_urdf(identifier: str) -> Path | None:
         p = None if root is None else root / rel
         return p if p is not None and p.is_file() else None
     p = Path(identifier)
-    if p.is_file():
-        return p
-    for dist_name, folder in _PACKAGES.items():  # recorded on another machine
+    for dist_name, folder in _PACKAGES.items():  # recorded in another environment
         if f"/{folder}/" in p.as_posix():
-            return resolve_urdf(f"{dist_name}:{p.as_posix().split(f'/{folder}/', 1)[1]}")
-    return None
+            local = resolve_urdf(f"{dist_name}:{p.as_posix().split(f'/{folder}/', 1)[1]}")
+            if local is not None:
+                return local
+    return p if p.is_file() else None
