@@ -12,7 +12,7 @@ import pytest
 
 from oio_slam.cli import main
 
-from .contract_keys import CONTRACT
+from .test_trial import CONTRACT
 
 CONTRACT_KEYS = set(CONTRACT)
 

@@ -13,7 +13,37 @@ from oio_slam.app.trial import TrialSummary, run_sim_trial, summary_dict
 from oio_slam.config import TrialSpec
 from oio_slam.errors import PlumeError
 
-from .contract_keys import CONTRACT
+#: The trial summary keys of the JSON contract (every one always present).
+CONTRACT = (
+    "algo",
+    "sensor",
+    "seed",
+    "success",
+    "time_to_localize_s",
+    "time_limit_s",
+    "success_radius_m",
+    "final_distance_m",
+    "landmark_error_m",
+    "landmark_sigma_m",
+    "n_steps",
+    "wall_s",
+    "oracle_time_s",
+    "first_pass_s",
+    "declared",
+    "declared_s",
+    "declared_position_m",
+    "declared_error_m",
+    "declared_sigma_m",
+    "declared_success",
+    "declared_source_index",
+    "false_declaration",
+    "path_length_m",
+    "decision_ms_median",
+    "decision_ms_p99",
+    "first_landmark_s",
+    "range_calibration",
+    "bank",
+)
 
 
 def _outcome(**kw) -> TrialOutcome:
