@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -79,3 +81,21 @@ def decoy(seed: int) -> _Decoy:
 def swept_blob(seed: int) -> _Blob:
     b = _Blob(SWEPT_TARGET)
     return b
+
+
+class FlickerPlume:
+    """A Gaussian blob whose peak flickers (seeded): a time-varying PlumeModel for tests."""
+
+    def __init__(self, seed, source_m=(0.0, 0.28, 0.1), sigma_m=0.07):
+        self.sources_m = np.asarray(source_m, dtype=float).reshape(1, 3)
+        self.sigma = sigma_m
+        self._rng = np.random.default_rng(seed)
+        self._t = -math.inf
+
+    def concentration(self, t_s, points_m):
+        if t_s < self._t:
+            raise AssertionError("time went backwards")
+        self._t = t_s
+        peak = 10.0 * self._rng.uniform(0.3, 1.0)
+        d2 = np.sum((np.asarray(points_m) - self.sources_m[0]) ** 2, axis=1)
+        return peak * np.exp(-0.5 * d2 / self.sigma**2)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from loop_plumes import FlickerPlume
 
 from oio_slam.control.policy_base import Policy, PolicyInput, Workspace
 from oio_slam.control.rl import (
@@ -30,24 +31,6 @@ from oio_slam.control.train import load_q_table, save_q_table
 from oio_slam.errors import ConfigError, PlumeError
 
 WS = Workspace()
-
-
-class FlickerPlume:
-    """A Gaussian blob whose peak flickers (seeded): a time-varying PlumeModel for tests."""
-
-    def __init__(self, seed, source_m=(0.0, 0.28, 0.1), sigma_m=0.07):
-        self.sources_m = np.asarray(source_m, dtype=float).reshape(1, 3)
-        self.sigma = sigma_m
-        self._rng = np.random.default_rng(seed)
-        self._t = -math.inf
-
-    def concentration(self, t_s, points_m):
-        if t_s < self._t:
-            raise AssertionError("time went backwards")
-        self._t = t_s
-        peak = 10.0 * self._rng.uniform(0.3, 1.0)
-        d2 = np.sum((np.asarray(points_m) - self.sources_m[0]) ** 2, axis=1)
-        return peak * np.exp(-0.5 * d2 / self.sigma**2)
 
 
 def small_grid(cell_m=0.06):
