@@ -72,8 +72,16 @@ def sdk_sent(call) -> bytes:
 # --- (a) SDK host -> our simulated servos ------------------------------------------------------
 
 
+# The SDK waits (2 x LATENCY_TIMER + 2) ms for a status packet: 34 ms with its default of 16 ms,
+# the latency of an FTDI/CH340 adapter. The simulated servos answer from a thread of this
+# process, which a loaded CI runner can hold for longer than that; a real bus never asks the SDK
+# to wait this long, so only the reply deadline changes, not what is sent or read.
+SDK_LATENCY_MS = 250
+
+
 @pytest.fixture
-def sdk_host():
+def sdk_host(monkeypatch):
+    monkeypatch.setattr(scs.port_handler, "LATENCY_TIMER", SDK_LATENCY_MS)
     sim = SimServoBus((1, 2, 3), homing_offsets=(0, 100, -709))
     with PtyDevice(sim, name="so101") as pty:
         port = scs.PortHandler(pty.path)
@@ -262,9 +270,10 @@ def golden_table() -> dict[bytes, bytes]:
 def golden():
     device = GoldenDevice(golden_table())
     with PtyDevice(device, name="golden") as pty:
-        port = open_port(pty.path, baudrate=1_000_000, timeout_s=0.02)
+        # no retries, so a generous deadline: a loaded runner may hold the device thread
+        port = open_port(pty.path, baudrate=1_000_000, timeout_s=0.25)
         try:
-            yield device, FeetechBus(port, timeout_s=0.02, retries=0)
+            yield device, FeetechBus(port, timeout_s=0.25, retries=0)
         finally:
             port.close()
 
