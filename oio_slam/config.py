@@ -30,6 +30,7 @@ __all__ = [
     "ALGOS",
     "SENSORS",
     "ArmConfig",
+    "SafetyConfig",
     "TrialConfig",
     "TrialSpec",
     "apply_overrides",
@@ -344,6 +345,78 @@ class ArmConfig:
             raise ConfigError("--urdf needs [arm] ee_frame: the fingertip frame of the URDF")
 
 
+def _point(name: str, value: object) -> tuple[float, float, float]:
+    if not (isinstance(value, list | tuple) and len(value) == 3):
+        raise ConfigError(f"{name} must be 3 numbers x, y, z [m], got {value!r}")
+    return (
+        finite(f"{name}[0]", value[0]),
+        finite(f"{name}[1]", value[1]),
+        finite(f"{name}[2]", value[2]),
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SafetyConfig:
+    """The [safety] table: what every commanded joint target is checked against before the arm
+    is sent it (simulator and hardware alike; see oio_slam.kinematics.safety).
+
+    A target that fails a check is refused: the arm holds where it is, the refusal is counted
+    (the summary's ``safety_refusals``) and logged. The world frame is the arm's base frame,
+    z up [m].
+    """
+
+    #: check targets at all (false: every target is sent as it is)
+    enabled: bool = True
+    #: the box every joint origin, the fingertip and each sensor must stay in, min corner [m]
+    workspace_min_m: tuple[float, float, float] = (-0.55, -0.55, -0.05)
+    #: the box's max corner [m]
+    workspace_max_m: tuple[float, float, float] = (0.55, 0.55, 0.65)
+    #: height of the table top the arm stands on [m] (None: no table)
+    table_z_m: float | None = 0.0
+    #: how far above the table every moving link and the sensor boards must stay [m]
+    table_margin_m: float = 0.003
+    #: refuse targets where two non-adjacent links of the URDF's collision meshes touch
+    self_collision: bool = True
+    #: the sensor boards as capsules from the fingertip to each sensor, this radius [m]
+    tool_radius_m: float = 0.006
+    #: declared vial positions, one (x, y, z) each: the top of a vial standing on the table
+    #: [m] (None: on hardware a vial at --source-at when it is given, in simulation see
+    #: vials_at_sources; [] for none)
+    vials_m: tuple[tuple[float, float, float], ...] | None = None
+    #: simulation without vials_m: a vial under every source of the world (off by default:
+    #: the packaged scenarios hold their sources in free air)
+    vials_at_sources: bool = False
+    #: vial radius [m] (a vial is a cylinder from the table, or 0.1 m below, up to its top)
+    vial_radius_m: float = 0.012
+    #: the straight joint path to a target is checked every this many radians (0: the target
+    #: only)
+    path_step_rad: float = 0.15
+
+    def __post_init__(self) -> None:
+        lo = _point("workspace_min_m", self.workspace_min_m)
+        hi = _point("workspace_max_m", self.workspace_max_m)
+        if not all(a < b for a, b in zip(lo, hi, strict=True)):
+            raise ConfigError(
+                f"workspace_min_m {lo} must be below workspace_max_m {hi} on every axis"
+            )
+        object.__setattr__(self, "workspace_min_m", lo)
+        object.__setattr__(self, "workspace_max_m", hi)
+        if self.table_z_m is not None:
+            finite("table_z_m", self.table_z_m)
+        nonneg("table_margin_m", self.table_margin_m)
+        nonneg("tool_radius_m", self.tool_radius_m)
+        positive("vial_radius_m", self.vial_radius_m)
+        nonneg("path_step_rad", self.path_step_rad)
+        for name in ("enabled", "self_collision", "vials_at_sources"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.vials_m is not None:
+            if not isinstance(self.vials_m, list | tuple):
+                raise ConfigError(f"vials_m must be an array of [x, y, z], got {self.vials_m!r}")
+            vials = tuple(_point(f"vials_m[{i}]", v) for i, v in enumerate(self.vials_m))
+            object.__setattr__(self, "vials_m", vials)
+
+
 def _frozen(table: Mapping[str, Any]) -> Mapping[str, Any]:
     return types.MappingProxyType(
         {k: _frozen(v) if isinstance(v, Mapping) else v for k, v in table.items()}
@@ -357,8 +430,8 @@ class TrialConfig:
     frontend / estimator / policy / loop: fields of FrontendConfig, EstimatorConfig, the
     policy's config (SeekerConfig for isam2/ekf, GradientConfig, BeliefMapConfig) and
     LoopConfig, applied over the configuration a trial runs (composed from the scenario, the
-    range calibration and the arm). arm: an :class:`ArmConfig` table. Checked against those
-    classes when loaded.
+    range calibration and the arm). arm: an :class:`ArmConfig` table; safety: a
+    :class:`SafetyConfig` table. Checked against those classes when loaded.
     """
 
     trial: TrialSpec = field(default_factory=TrialSpec)
@@ -367,15 +440,36 @@ class TrialConfig:
     policy: Mapping[str, Any] = field(default_factory=dict)
     loop: Mapping[str, Any] = field(default_factory=dict)
     arm: Mapping[str, Any] = field(default_factory=dict)
+    safety: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name in ("frontend", "estimator", "policy", "loop", "arm"):
+        for name in _SECTIONS[1:]:
             if not isinstance(getattr(self, name), Mapping):
                 raise ConfigError(f"[{name}] must be a table")
             object.__setattr__(self, name, _frozen(getattr(self, name)))
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # the tables are read-only views, which pickle cannot copy: rebuild from plain dicts
+        # (bench sends trial configurations to worker processes)
+        return (
+            _rebuild_trial_config,
+            (self.trial, {n: _thawed(getattr(self, n)) for n in _SECTIONS[1:]}),
+        )
 
-_SECTIONS = ("trial", "frontend", "estimator", "policy", "loop", "arm")
+    def safety_config(self) -> SafetyConfig:
+        """The [safety] table as a SafetyConfig (the defaults where it is empty)."""
+        return load(SafetyConfig, self.safety, "safety")
+
+
+def _thawed(table: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: _thawed(v) if isinstance(v, Mapping) else v for k, v in table.items()}
+
+
+def _rebuild_trial_config(trial: TrialSpec, tables: dict[str, Any]) -> TrialConfig:
+    return TrialConfig(trial=trial, **tables)
+
+
+_SECTIONS = ("trial", "frontend", "estimator", "policy", "loop", "arm", "safety")
 
 
 def read_trial_config(path: str | Path | None = None, **overrides: Any) -> TrialConfig:
@@ -405,6 +499,7 @@ def read_trial_config(path: str | Path | None = None, **overrides: Any) -> Trial
     cfg = apply_overrides(cfg, **overrides)
     try:
         load(ArmConfig, cfg.arm, f"{where} [arm]").check_for(cfg.trial.urdf)
+        load(SafetyConfig, cfg.safety, f"{where} [safety]")
     except ConfigError as e:
         raise ConfigError(str(e) if str(e).startswith(where) else f"{where}: {e}") from e
     return cfg

@@ -109,6 +109,7 @@ def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
         "min_sensor_distance_m": None,
         "frontend_dropped": None,
         "ik_unreached": None,
+        "safety_refusals": None,
         "source_m": None,
         "range_calibration": None,
         **grid_fields(spec),

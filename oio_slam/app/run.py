@@ -241,7 +241,7 @@ def run_hardware(
     from oio_slam.app.loop import LoopConfig, Truth, run_trial
     from oio_slam.app.pipeline import build_arm_model, build_pipeline
     from oio_slam.app.recorder import TrialRecorder
-    from oio_slam.app.trial import trial_summary
+    from oio_slam.app.trial import guarded_arm, safety_refusals, trial_summary
     from oio_slam.config import override
     from oio_slam.hardware.factory import open_arm, open_nose
 
@@ -284,11 +284,13 @@ def run_hardware(
         )
         nose = open_nose(hardware.nose, clock=clock.now, on_raw=on_raw)
         truth = None
-        if spec.source_at is not None:
-            source = np.asarray(spec.source_at, dtype=float)
+        source = None if spec.source_at is None else np.asarray(spec.source_at, dtype=float)
+        if source is not None:
             truth = Truth(source, lambda: arm_model.positions(arm.read().q_rad)[1:])
+        # every target checked before it is sent; the vial stands at --source-at, if given
+        guarded = guarded_arm(arm, arm_model, config, vials_m=source)
         outcome = run_trial(
-            arm=arm,
+            arm=guarded,
             nose=nose,
             clock=clock,
             arm_model=arm_model,
@@ -303,6 +305,7 @@ def run_hardware(
         extra = {
             "frontend_dropped": int(pipe.frontend.stats.dropped),
             "ik_unreached": int(outcome.counters.get("ik_unreached", 0)),
+            "safety_refusals": safety_refusals(guarded),
             "source_m": None if spec.source_at is None else [float(x) for x in spec.source_at],
             "range_calibration": pipe.range_calibration,
         }

@@ -51,6 +51,7 @@ from oio_slam.errors import PlumeError
 from oio_slam.kinematics import ArmModel, MotionLimits
 
 if TYPE_CHECKING:
+    from oio_slam.devices import Arm
     from oio_slam.types import SensorKind
 
 logger = logging.getLogger(__name__)
@@ -161,6 +162,8 @@ class TrialSummary:
     min_sensor_distance_m: float | None = None
     frontend_dropped: int | None = None
     ik_unreached: int | None = None
+    #: joint targets the safety checks refused (the arm held instead; None: checks disabled)
+    safety_refusals: int | None = None
     source_m: list | None = None
     # -- contract: which range model the trial used (packaged name or path) --
     range_calibration: str | None = None
@@ -288,6 +291,22 @@ def _warn_if_unreachable(
         )
 
 
+def guarded_arm(arm: Arm, arm_model: ArmModel, config: TrialConfig, *, vials_m=None) -> Arm:
+    """arm behind the trial's [safety] checks (a GuardedArm), or arm itself when they are
+    disabled. vials_m: (V, 3) vial tops [m] where [safety] declares none."""
+    safety = config.safety_config()
+    if not safety.enabled:
+        return arm
+    from oio_slam.kinematics.safety import GuardedArm, SafetyChecker
+
+    return GuardedArm(arm, SafetyChecker(arm_model, safety, vials_m=vials_m))
+
+
+def safety_refusals(arm: Arm) -> int | None:
+    """Targets the safety checks refused on arm (None: it was not guarded)."""
+    return getattr(arm, "refusals", None)
+
+
 def as_config(config: TrialConfig | TrialSpec) -> TrialConfig:
     """A TrialConfig (a bare TrialSpec gets no overrides)."""
     return config if isinstance(config, TrialConfig) else TrialConfig(trial=config)
@@ -366,8 +385,10 @@ def sim_trial(
         )
         _warn_if_unreachable(arm_model, q_start, world.truth.target_m, loop_cfg.success_radius_m)
         rng = np.random.default_rng(np.random.SeedSequence([spec.seed, 7]))
+        vials = world.truth.sources_m if config.safety_config().vials_at_sources else None
+        arm = guarded_arm(world.arm, arm_model, config, vials_m=vials)
         outcome = run_trial(
-            arm=world.arm,
+            arm=arm,
             nose=world.nose,
             clock=world.clock,
             arm_model=arm_model,
@@ -392,6 +413,7 @@ def sim_trial(
         "min_sensor_distance_m": float(world.min_sensor_distance_m),
         "frontend_dropped": int(pipe.frontend.stats.dropped),
         "ik_unreached": int(outcome.counters.get("ik_unreached", 0)),
+        "safety_refusals": safety_refusals(arm),
         "source_m": [float(x) for x in world.truth.target_m],
         "range_calibration": pipe.range_calibration,
     }

@@ -140,6 +140,10 @@ class ArmModel:
             q_ref[full.joints[full.getJointId(n)].idx_q] = v
         lock_ids = [full.getJointId(n) for n in to_lock]
         self.model = pin.buildReducedModel(full, lock_ids, q_ref) if lock_ids else full
+        #: the locked joints (ids in the URDF's full model) and the full model's configuration
+        #: they are locked at, for models built beside this one (collision geometry)
+        self.lock_joint_ids = tuple(lock_ids)
+        self.q_ref_full = q_ref.copy()
         self.data = self.model.createData()
         if self.model.nq != len(joint_names) or self.model.nv != len(joint_names):
             raise ModelError(f"joints {joint_names} must each be 1-DoF revolute/prismatic")
