@@ -160,6 +160,14 @@ def add_run_parser(sub, parents) -> None:
         help="with --arm: torque stays off, goals are not sent; reads and logs only",
     )
     r.add_argument(
+        "--estop",
+        choices=("auto", "stdin", "off"),
+        default="auto",
+        help="software emergency stop: auto (default) watches the terminal for q or space; "
+        "stdin also a pipe (a line stops the run); off. A stop switches torque off, closes the "
+        "log and exits with status 1",
+    )
+    r.add_argument(
         "--source-at",
         type=point_type,
         metavar="X,Y,Z",
@@ -545,7 +553,7 @@ def _run(args: argparse.Namespace) -> int:
             arm=args.arm, nose=args.nose, calibration=args.calibration, dry_run=args.dry_run
         )
     outputs = Outputs(json=args.json, log=args.log, rrd=args.rrd, live=_live(args), url=args.url)
-    run(config, outputs, hardware)
+    run(config, outputs, hardware, estop=args.estop)
     return 0
 
 

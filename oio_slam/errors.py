@@ -50,3 +50,7 @@ class LogError(OioSlamError):
 
 class PlumeError(OioSlamError):
     """A plume model (built-in or loaded with --plume) failed or returned bad values."""
+
+
+class EStopError(OioSlamError):
+    """The run was ended by the software emergency stop (a key in the terminal)."""

@@ -15,9 +15,10 @@ from typing import TYPE_CHECKING, cast
 import numpy as np
 
 from oio_slam.config import TrialConfig
-from oio_slam.errors import ConfigError
+from oio_slam.errors import ConfigError, EStopError
 
 if TYPE_CHECKING:
+    from oio_slam.hardware.estop import EStop, EStopMode
     from oio_slam.viz.trial_viz import LiveMode
 
 logger = logging.getLogger(__name__)
@@ -154,30 +155,80 @@ def _viz_config(outputs: Outputs):
     )
 
 
-def run(config: TrialConfig, outputs: Outputs, hardware: Hardware | None = None) -> dict:
+def run(
+    config: TrialConfig,
+    outputs: Outputs,
+    hardware: Hardware | None = None,
+    *,
+    estop: EStopMode = "auto",
+) -> dict:
     """Run one trial (simulated, or on hardware), record it, print and write its summary.
 
     Outputs are checked before the trial starts. A world error (e.g. a plume returning NaN,
     at pre-roll or mid-trial) is raised after the partial log is closed.
+
+    estop: the software emergency stop on stdin (see oio_slam.hardware.estop): "auto" watches
+    a terminal (q or space), "stdin" also a pipe (a line), "off" nothing. A stop ends the run
+    as Ctrl-C does (torque off, board stopped, log closed), then raises EStopError.
     """
     from oio_slam.app.pipeline import range_calibration_name
+    from oio_slam.hardware.estop import EStop
 
     _check_scenario(config)
     prepare_outputs(outputs.files())
     spec = config.trial
     calib = range_calibration_name(spec.sensor, spec.scenario, spec.range_calibration)
     viz_cfg = _viz_config(outputs)
-    if hardware is not None:
-        summary = run_hardware(config, hardware, outputs, viz_cfg, calib)
-    else:
-        summary = run_simulated(config, outputs, viz_cfg, calib)
+    stop = EStop(estop)
+    try:
+        try:
+            stop.start()
+            if stop.active:
+                print(f"oio-slam run: emergency stop armed: {stop.hint}", file=sys.stderr)
+            if hardware is not None:
+                summary = run_hardware(config, hardware, outputs, viz_cfg, calib, stop)
+            else:
+                summary = run_simulated(config, outputs, viz_cfg, calib, stop)
+        finally:
+            stop.stop()
+    except KeyboardInterrupt:
+        if stop.triggered is None:
+            raise
+        raise EStopError(_estop_message(stop, outputs, hardware)) from None
     out = sys.stderr if str(outputs.json) == "-" else sys.stdout
     print(format_summary(summary), file=out)
     write_json(summary, outputs.json)
     return summary
 
 
-def run_simulated(config: TrialConfig, outputs: Outputs, viz_cfg, calib: str | None) -> dict:
+def _estop_message(stop: EStop, outputs: Outputs, hardware: Hardware | None) -> str:
+    after = stop.triggered_after_s or 0.0
+    what = (
+        "the arm's torque is off (support the arm) and the sensor board is stopped"
+        if hardware is not None
+        else "the simulated trial was abandoned"
+    )
+    log = ""
+    if outputs.log is not None and outputs.log.is_file():
+        log = f"; the trial log {outputs.log} is closed and readable"
+    return (
+        f"emergency stop ({stop.triggered} pressed {after:.1f} s into the run): {what}{log}; "
+        "no summary was written"
+    )
+
+
+def _aborted(stop: EStop | None, e: BaseException | None = None) -> dict:
+    """The log's summary of a run that did not finish."""
+    if stop is not None and stop.triggered is not None:
+        return {"aborted": True, "reason": f"emergency stop ({stop.triggered})"}
+    if e is None:
+        return {"aborted": True}
+    return {"aborted": True, "reason": f"{type(e).__name__}: {e}"}
+
+
+def run_simulated(
+    config: TrialConfig, outputs: Outputs, viz_cfg, calib: str | None, stop: EStop | None = None
+) -> dict:
     from oio_slam.app.pipeline import build_arm_model
     from oio_slam.app.recorder import TrialRecorder
     from oio_slam.app.trial import sim_trial, trial_scenario
@@ -192,14 +243,14 @@ def run_simulated(config: TrialConfig, outputs: Outputs, viz_cfg, calib: str | N
         arm_table=config.arm,
         metadata={"range_calibration": calib},
     )
-    limit = (
-        trial_scenario(spec).protocol.time_limit_s
-        if spec.time_limit_s is None
-        else spec.time_limit_s
-    )
-    bar, update = _progress_bar(limit, f"{spec.algo}/{spec.sensor} seed {spec.seed}")
-    summary = None
-    try:
+    bar = None
+    try:  # from here on, whatever stops the run (Ctrl-C too), the log keeps what was recorded
+        limit = (
+            trial_scenario(spec).protocol.time_limit_s
+            if spec.time_limit_s is None
+            else spec.time_limit_s
+        )
+        bar, update = _progress_bar(limit, f"{spec.algo}/{spec.sensor} seed {spec.seed}")
         summary = sim_trial(
             config,
             on_step=recorder.on_step,
@@ -207,9 +258,10 @@ def run_simulated(config: TrialConfig, outputs: Outputs, viz_cfg, calib: str | N
             progress=update,
             arm_model=arm_model,
         ).to_dict()
-    except BaseException as e:  # Ctrl-C too: the log keeps what was recorded
-        bar.close()
-        recorder.finish({"aborted": True, "reason": f"{type(e).__name__}: {e}"})
+    except BaseException as e:
+        if bar is not None:
+            bar.close()
+        recorder.finish(_aborted(stop, e))
         raise
     bar.close()
     recorder.finish(summary)
@@ -232,7 +284,12 @@ class WallClock:
 
 
 def run_hardware(
-    config: TrialConfig, hardware: Hardware, outputs: Outputs, viz_cfg, calib: str | None
+    config: TrialConfig,
+    hardware: Hardware,
+    outputs: Outputs,
+    viz_cfg,
+    calib: str | None,
+    stop: EStop | None = None,
 ) -> dict:
     """The same loop on a real arm and sensor board, with the same pipeline as a simulated
     trial. Scored when the source position is given (TrialSpec.source_at), from forward
@@ -323,5 +380,5 @@ def run_hardware(
         if arm is not None:
             arm.close()  # torque off
         # also after Ctrl-C or a lost device: what was logged so far stays readable
-        recorder.finish(summary or {"aborted": True})
+        recorder.finish(summary or _aborted(stop))
     return summary

@@ -32,9 +32,13 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import coal
 import numpy as np
 import pinocchio as pin
+
+try:  # Pinocchio 3.x ships hpp-fcl, 4.x its successor coal (same shapes, same names)
+    import coal
+except ImportError:  # pragma: no cover - depends on the installed Pinocchio
+    import hppfcl as coal
 
 from oio_slam.config import SafetyConfig
 from oio_slam.devices import Arm
