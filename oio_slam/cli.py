@@ -303,6 +303,20 @@ def add_bench_parser(sub, parents) -> None:
         help="seek the target (map: not implemented yet)",
     )
     b.add_argument("--rl-model", type=Path)
+    b.add_argument(
+        "--config",
+        type=Path,
+        metavar="TRIAL.toml",
+        help="trial configuration applied to every trial (as for run); the grid's flags win",
+    )
+    b.add_argument(
+        "--range-calibration",
+        type=Path,
+        action="append",
+        metavar="FILE",
+        help="range-model calibration TOML, one per sensor kind of the grid (repeat the flag; "
+        "default: the packaged ones of the scenario)",
+    )
 
 
 def add_dataset_parser(sub, parents) -> None:

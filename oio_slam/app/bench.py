@@ -24,13 +24,14 @@ a grid with crashed trials ends with an error once its outputs are written.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import math
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -40,6 +41,7 @@ import numpy as np
 from oio_slam.errors import ConfigError, OioSlamError
 
 if TYPE_CHECKING:
+    from oio_slam.config import TrialConfig
     from oio_slam.sim.scenario import Scenario
 
 logger = logging.getLogger(__name__)
@@ -67,13 +69,20 @@ _Z95 = 1.959963984540054  # standard normal quantile of 0.975
 
 
 # ---- rows ------------------------------------------------------------------------------------
+def job_spec(job):
+    """The TrialSpec of a grid job (a TrialSpec, or a TrialConfig from --config)."""
+    return getattr(job, "trial", job)
+
+
 def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
     """A trial that raised instead of finishing, as a row with every trial summary key.
 
-    spec: the trial's TrialSpec (its time_limit_s and success_radius_m resolved). Outcomes
-    that did not happen are False (no success, no declaration); everything unknown is None.
-    This is the one list of the summary keys in this module: the CSV columns come from it.
+    spec: the trial's TrialSpec (its time_limit_s and success_radius_m resolved), or its
+    TrialConfig. Outcomes that did not happen are False (no success, no declaration);
+    everything unknown is None. This is the one list of the summary keys in this module: the
+    CSV columns come from it.
     """
+    spec = job_spec(spec)
     return {
         "algo": spec.algo,
         "sensor": spec.sensor,
@@ -111,7 +120,7 @@ def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
         "ik_unreached": None,
         "safety_refusals": None,
         "source_m": None,
-        "range_calibration": None,
+        "range_calibration": spec.range_calibration,
         **grid_fields(spec),
     }
 
@@ -132,6 +141,10 @@ def is_crash(row: dict) -> bool:
     return str(row.get("reason") or "").startswith(CRASH_PREFIX)
 
 
+#: How a trial summary names a packaged range calibration (a given file is named by its path).
+_PACKAGED_CALIBRATION = "oio_slam/data/calibration/"
+
+
 def job_key(
     algo: str,
     sensor: str,
@@ -140,13 +153,16 @@ def job_key(
     plume: str | None,
     time_limit_s: float | None,
     rl_model: str | None,
+    range_calibration: str | None = None,
 ) -> tuple:
-    """What makes two trials the same trial (``--resume`` matches rows on it)."""
+    """What makes two trials the same trial (``--resume`` matches rows on it).
+    range_calibration: the file given (None: the packaged one)."""
     limit = None if time_limit_s is None else float(time_limit_s)
-    return (algo, sensor, int(seed), scenario, plume, limit, rl_model)
+    return (algo, sensor, int(seed), scenario, plume, limit, rl_model, range_calibration)
 
 
 def spec_key(spec) -> tuple:
+    spec = job_spec(spec)
     return job_key(
         spec.algo,
         spec.sensor,
@@ -155,10 +171,14 @@ def spec_key(spec) -> tuple:
         spec.plume,
         spec.time_limit_s,
         spec.rl_model,
+        spec.range_calibration,
     )
 
 
 def row_key(row: dict) -> tuple:
+    calib = row.get("range_calibration")
+    if isinstance(calib, str) and calib.startswith(_PACKAGED_CALIBRATION):
+        calib = None
     return job_key(
         row["algo"],
         row["sensor"],
@@ -167,6 +187,7 @@ def row_key(row: dict) -> tuple:
         row.get("plume"),
         row.get("time_limit_s"),
         row.get("rl_model"),
+        calib,
     )
 
 
@@ -181,9 +202,9 @@ def run_job(spec) -> dict:
     try:
         row = run_sim_trial(spec)
     except Exception as e:  # one broken trial must not take the grid down; it is reported
-        logger.exception("trial %s failed", spec)
+        logger.exception("trial %s failed", job_spec(spec))
         return crash_row(spec, f"{type(e).__name__}: {e}", wall_s=time.perf_counter() - t0)
-    row.update(grid_fields(spec))
+    row.update(grid_fields(job_spec(spec)))
     return row
 
 
@@ -283,7 +304,10 @@ class GridSpec:
     scenario: packaged scenario name or TOML path. plume: external ``module:factory`` or None
     (the scenario's built-in plume). rl_model: trained RL table (.npz) for ``rl``, or None
     (trained in memory). time_limit_s: override of the scenario's limit [s], or None.
-    task: "seek" ("map" is not implemented yet).
+    task: "seek" ("map" is not implemented yet). range_calibrations: range-model TOMLs, one
+    per sensor kind of the grid (empty: the packaged ones). config: a trial configuration
+    TOML applied to every trial (its [trial] table gives what the grid's own fields leave
+    open; its stage, [arm] and [safety] tables apply as they do to ``oio-slam run``).
     """
 
     algos: tuple[str, ...]
@@ -295,6 +319,8 @@ class GridSpec:
     rl_model: str | None = None
     time_limit_s: float | None = None
     task: str = "seek"
+    range_calibrations: tuple[str, ...] = ()
+    config: str | None = None
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -327,6 +353,10 @@ class GridSetup:
     time_limit_s: float
     success_radius_m: float
     scenario_label: str
+    #: range calibration file per sensor kind (kinds not named use the packaged one)
+    calibrations: Mapping[str, str] = field(default_factory=dict)
+    #: the --config trial configuration (None: none)
+    config: TrialConfig | None = None
 
     @property
     def paper_applies(self) -> bool:
@@ -350,21 +380,28 @@ class GridSetup:
         from oio_slam.trial import TrialSpec
 
         g = self.grid
-        return [
-            TrialSpec(
+        base = TrialSpec() if self.config is None else self.config.trial
+        specs = [
+            dataclasses.replace(
+                base,
                 algo=a,
                 sensor=s,
                 seed=g.seed + i,
                 scenario=g.scenario,
                 plume=g.plume,
-                rl_model=g.rl_model,
+                rl_model=g.rl_model if g.rl_model is not None else base.rl_model,
                 time_limit_s=self.time_limit_s,
                 success_radius_m=self.success_radius_m,
+                range_calibration=self.calibrations.get(s),
+                source_at=None,
             )
             for a in g.algos
             for s in g.sensors
             for i in range(g.trials)
         ]
+        if self.config is None:
+            return specs
+        return [dataclasses.replace(self.config, trial=spec) for spec in specs]
 
 
 def prepare_grid(grid: GridSpec) -> GridSetup:
@@ -382,12 +419,80 @@ def prepare_grid(grid: GridSpec) -> GridSetup:
         raise ConfigError(
             f"--rl-model {grid.rl_model} does not exist; train one with `oio-slam train`"
         )
+    config = _grid_config(grid)
+    trial = None if config is None else config.trial
     proto = scenario.protocol
-    time_limit = float(grid.time_limit_s if grid.time_limit_s is not None else proto.time_limit_s)
+    time_limit = float(
+        grid.time_limit_s
+        if grid.time_limit_s is not None
+        else trial.time_limit_s
+        if trial is not None and trial.time_limit_s is not None
+        else proto.time_limit_s
+    )
+    radius = float(
+        trial.success_radius_m
+        if trial is not None and trial.success_radius_m is not None
+        else proto.success_radius_m
+    )
     path = Path(grid.scenario)
     is_file = path.suffix == ".toml" or path.exists()  # as load_scenario decides
     label = f"{grid.scenario} ({scenario.name})" if is_file else grid.scenario
-    return GridSetup(grid, scenario, time_limit, float(proto.success_radius_m), label)
+    files = grid.range_calibrations
+    if not files and trial is not None and trial.range_calibration is not None:
+        files = (trial.range_calibration,)
+    calibrations = _calibrations(files, grid.sensors)
+    return GridSetup(grid, scenario, time_limit, radius, label, calibrations, config)
+
+
+def _grid_config(grid: GridSpec) -> TrialConfig | None:
+    """The --config file, checked for every policy of the grid ([policy] fits one only)."""
+    if grid.config is None:
+        return None
+    from oio_slam.app.pipeline import load_trial_config
+
+    config = load_trial_config(grid.config)
+    if config.policy and len(grid.algos) > 1:
+        raise ConfigError(
+            f"{grid.config} [policy] configures one policy, but the grid runs "
+            f"{', '.join(grid.algos)}: pass --algos with one of them"
+        )
+    for algo in grid.algos:
+        load_trial_config(grid.config, algo=algo)
+    return config
+
+
+def _calibrations(files: Sequence[str], sensors: Sequence[str]) -> dict[str, str]:
+    """{sensor kind: calibration file} for the grid's sensors; a one-line ConfigError for a
+    file of a kind the grid does not run, two files of one kind, or a kind left without one."""
+    from oio_slam.app.pipeline import load_calibration, range_calibration_sensor
+
+    out: dict[str, str] = {}
+    for f in files:
+        kind = range_calibration_sensor(f)
+        if kind is None:
+            if len(sensors) > 1 or len(files) > 1:
+                raise ConfigError(
+                    f"range calibration {f} does not say its sensor kind (no sensor key): "
+                    'add sensor = "mox" or "ec" to it, or run one --sensors'
+                )
+            kind = sensors[0]
+        if kind not in sensors:
+            raise ConfigError(
+                f"range calibration {f} is for the {kind} sensor, but the grid runs "
+                f"{', '.join(sensors)}: pass --sensors {kind}, or a calibration of "
+                f"{' or '.join(sensors)}"
+            )
+        if kind in out:
+            raise ConfigError(f"two range calibrations for {kind}: {out[kind]} and {f}")
+        load_calibration(kind, path=f)  # a malformed file fails here, before any trial
+        out[kind] = str(f)
+    missing = [s for s in sensors if s not in out]
+    if out and missing:
+        raise ConfigError(
+            f"--range-calibration gives none for {', '.join(missing)}: pass one per sensor "
+            f"kind, or --sensors {','.join(out)}"
+        )
+    return out
 
 
 def run_jobs(
@@ -1016,16 +1121,24 @@ def grid_from_args(args) -> GridSpec:
     comma-separated text, or None for every one a trial accepts)."""
     algos = accepted_algos() if args.algos is None else parse_names("algos", args.algos)
     sensors = accepted_sensors() if args.sensors is None else parse_names("sensors", args.sensors)
+    config = getattr(args, "config", None)
+    scenario = args.scenario
+    if scenario is None and config is not None:
+        from oio_slam.config import read_trial_config
+
+        scenario = read_trial_config(config).trial.scenario  # the file's, when it names one
     return GridSpec(
         algos=algos,
         sensors=sensors,
         trials=args.trials,
         seed=args.seed,
-        scenario=PAPER_SCENARIO if args.scenario is None else str(args.scenario),
+        scenario=PAPER_SCENARIO if scenario is None else str(scenario),
         plume=args.plume,
         rl_model=None if args.rl_model is None else str(args.rl_model),
         time_limit_s=args.time_limit,
         task=args.task,
+        range_calibrations=tuple(str(p) for p in getattr(args, "range_calibration", None) or ()),
+        config=None if config is None else str(config),
     )
 
 

@@ -230,6 +230,7 @@ def calibrate(
         f"# written by oio-slam calibrate --sensor {plan.sensor} --source-at "
         f"{','.join(f'{v:g}' for v in plan.source_m)} --points {plan.n_points} "
         f"--hold-s {plan.hold_s:g}\n"
+        f'sensor = "{plan.sensor}"  # the sensor kind this range model is for\n'
     )
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(header + result.to_toml())

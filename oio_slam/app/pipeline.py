@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import copy
 import logging
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, cast
 
+from oio_slam.config import SENSORS
 from oio_slam.errors import ConfigError
 
 if TYPE_CHECKING:
@@ -53,6 +55,50 @@ def range_calibration_name(
     return None
 
 
+_CALIBRATED_WITH = re.compile(r"--sensor[ =](\w+)")
+
+
+def range_calibration_sensor(path: str | Path) -> str | None:
+    """The sensor kind a range calibration TOML was made for: its top-level ``sensor`` key,
+    else the ``--sensor`` of the command in its first comment line (files written before the
+    key existed); None when it says neither. ConfigError when it cannot be read or parsed."""
+    import tomllib
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ConfigError(
+            f"range calibration {p}: cannot read it ({e.strerror}); give a calibration TOML "
+            "written by `oio-slam calibrate`"
+        ) from e
+    try:
+        kind = tomllib.loads(text).get("sensor")
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"range calibration {p} is not valid TOML: {e}") from e
+    if kind is None:
+        first = text.lstrip().splitlines()[0] if text.strip() else ""
+        m = _CALIBRATED_WITH.search(first) if first.startswith("#") else None
+        kind = m.group(1) if m else None
+    if kind is not None and kind not in SENSORS:
+        raise ConfigError(
+            f"range calibration {p}: sensor {kind!r} is not one of {', '.join(SENSORS)}"
+        )
+    return kind
+
+
+def check_range_calibration(path: str | Path, kind: str) -> None:
+    """ConfigError (one line) when the calibration at path was made for another sensor kind."""
+    made_for = range_calibration_sensor(path)
+    if made_for is not None and made_for != kind:
+        raise ConfigError(
+            f"range calibration {path} is for the {made_for} sensor, but the trial uses {kind}: "
+            f"give a {kind} calibration (or --sensor {made_for})"
+        )
+    if made_for is None:
+        logger.info("range calibration %s does not say its sensor kind: used for %s", path, kind)
+
+
 def load_calibration(
     kind: str, scenario: str | None = None, *, path: str | Path | None = None
 ) -> LogDistanceModel:
@@ -66,6 +112,7 @@ def load_calibration(
     from oio_slam.frontend.rssi import LogDistanceFit, LogDistanceModel
 
     if path is not None:
+        check_range_calibration(path, kind)
         p = Path(path)
         try:
             text = p.read_text()
