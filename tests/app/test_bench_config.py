@@ -164,3 +164,10 @@ def test_a_bad_config_is_one_line_before_any_trial(
     assert main(argv) == 1 and spawned == []
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err, err
+
+
+def test_run_refuses_a_calibration_of_another_sensor_kind(tmp_path, capsys):
+    ec = _calibration(tmp_path, "ec")
+    assert main(["run", "--sensor", "mox", "--range-calibration", str(ec)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "is for the ec sensor, but the trial uses mox" in err
