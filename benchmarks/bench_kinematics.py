@@ -6,9 +6,8 @@ every action already pays."""
 from __future__ import annotations
 
 import sys
-from pathlib import Path
-
 import time
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
