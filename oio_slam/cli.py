@@ -147,6 +147,12 @@ def add_run_parser(sub, parents) -> None:
     r.add_argument("--log", type=Path, metavar="PATH.mcap", help="write the trial log (MCAP)")
     add_rerun_args(r)
     r.add_argument(
+        "--collision-meshes",
+        action="store_true",
+        help="with --rrd or a viewer: also draw the URDF's collision meshes, which the safety "
+        "checks use",
+    )
+    r.add_argument(
         "--json", type=Path, metavar="PATH", help="write the trial summary JSON ('-' for stdout)"
     )
     r.add_argument("--arm", metavar="URL", help="real arm, e.g. serial:///dev/ttyACM0")
@@ -490,6 +496,11 @@ def add_view_parser(sub, parents) -> None:
     p.add_argument(
         "--no-meshes", action="store_true", help="draw the arm's frames only (smaller .rrd)"
     )
+    p.add_argument(
+        "--collision-meshes",
+        action="store_true",
+        help="also draw the URDF's collision meshes, which the safety checks use (larger .rrd)",
+    )
     add_rerun_args(p)
 
 
@@ -566,7 +577,14 @@ def _run(args: argparse.Namespace) -> int:
         hardware = Hardware(
             arm=args.arm, nose=args.nose, calibration=args.calibration, dry_run=args.dry_run
         )
-    outputs = Outputs(json=args.json, log=args.log, rrd=args.rrd, live=_live(args), url=args.url)
+    outputs = Outputs(
+        json=args.json,
+        log=args.log,
+        rrd=args.rrd,
+        live=_live(args),
+        url=args.url,
+        collision_meshes=args.collision_meshes,
+    )
     run(config, outputs, hardware, estop=args.estop)
     return 0
 
@@ -671,7 +689,14 @@ def _calibrate(args: argparse.Namespace) -> int:
 def _view(args: argparse.Namespace) -> int:
     from oio_slam.app.view import view
 
-    return view(args.log, rrd=args.rrd, live=_live(args), url=args.url, meshes=not args.no_meshes)
+    return view(
+        args.log,
+        rrd=args.rrd,
+        live=_live(args),
+        url=args.url,
+        meshes=not args.no_meshes,
+        collision_meshes=args.collision_meshes,
+    )
 
 
 def _log(args: argparse.Namespace) -> int:

@@ -27,13 +27,16 @@ logger = logging.getLogger(__name__)
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Outputs:
     """Where a run writes. json: the summary ('-' for stdout); log: the MCAP trial log; rrd:
-    the rerun recording; live: rerun viewer mode (none, spawn, connect, serve) and its url."""
+    the rerun recording; live: rerun viewer mode (none, spawn, connect, serve) and its url;
+    collision_meshes: the recording also draws the URDF's collision meshes (the ones the
+    safety checks use)."""
 
     json: Path | None = None
     log: Path | None = None
     rrd: Path | None = None
     live: str = "none"
     url: str | None = None
+    collision_meshes: bool = False
 
     def files(self) -> list[Path]:
         return [p for p in (self.json, self.log, self.rrd) if p is not None and str(p) != "-"]
@@ -151,6 +154,7 @@ def _viz_config(outputs: Outputs):
         rrd_path=None if outputs.rrd is None else str(outputs.rrd),
         live=cast("LiveMode", outputs.live),  # VizConfig checks it
         url=outputs.url,
+        collision_meshes=outputs.collision_meshes,
         app_id="oio_slam_run",
     )
 

@@ -19,8 +19,10 @@ def view(
     live: LiveMode = "none",
     url: str | None = None,
     meshes: bool = True,
+    collision_meshes: bool = False,
 ) -> int:
-    """Draw the trial in log: to rrd and/or a live viewer (live: spawn, connect, serve)."""
+    """Draw the trial in log: to rrd and/or a live viewer (live: spawn, connect, serve).
+    collision_meshes: the URDF's collision meshes too (the ones the safety checks use)."""
     from oio_slam.io.log import TrialLogReader
     from oio_slam.viz.from_log import log_trial
     from oio_slam.viz.trial_viz import TrialViz, VizConfig
@@ -30,8 +32,11 @@ def view(
         live=live,
         url=url,
         urdf_meshes=meshes,
+        collision_meshes=collision_meshes,
         app_id="oio_slam_replay",
     )
+    if collision_meshes and not meshes:
+        raise ConfigError("--collision-meshes draws meshes: drop --no-meshes")
     if not cfg.enabled:
         raise ConfigError("nothing to do: give --rrd PATH, --spawn, --connect or --serve")
     if rrd is not None:
