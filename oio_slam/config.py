@@ -371,8 +371,10 @@ class SafetyConfig:
     workspace_min_m: tuple[float, float, float] = (-0.55, -0.55, -0.05)
     #: the box's max corner [m]
     workspace_max_m: tuple[float, float, float] = (0.55, 0.55, 0.65)
-    #: height of the table top the arm stands on [m] (None: no table)
-    table_z_m: float | None = 0.0
+    #: check the table: no moving link nor sensor board below its top
+    table: bool = True
+    #: height of the table top the arm stands on [m]
+    table_z_m: float = 0.0
     #: how far above the table every moving link and the sensor boards must stay [m]
     table_margin_m: float = 0.003
     #: refuse targets where two non-adjacent links of the URDF's collision meshes touch
@@ -386,7 +388,7 @@ class SafetyConfig:
     #: simulation without vials_m: a vial under every source of the world (off by default:
     #: the packaged scenarios hold their sources in free air)
     vials_at_sources: bool = False
-    #: vial radius [m] (a vial is a cylinder from the table, or 0.1 m below, up to its top)
+    #: vial radius [m] (a vial is a cylinder from the table top up to its own top)
     vial_radius_m: float = 0.012
     #: the straight joint path to a target is checked every this many radians (0: the target
     #: only)
@@ -401,13 +403,12 @@ class SafetyConfig:
             )
         object.__setattr__(self, "workspace_min_m", lo)
         object.__setattr__(self, "workspace_max_m", hi)
-        if self.table_z_m is not None:
-            finite("table_z_m", self.table_z_m)
+        finite("table_z_m", self.table_z_m)
         nonneg("table_margin_m", self.table_margin_m)
         nonneg("tool_radius_m", self.tool_radius_m)
         positive("vial_radius_m", self.vial_radius_m)
         nonneg("path_step_rad", self.path_step_rad)
-        for name in ("enabled", "self_collision", "vials_at_sources"):
+        for name in ("enabled", "table", "self_collision", "vials_at_sources"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.vials_m is not None:

@@ -50,8 +50,6 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["GuardedArm", "SafetyChecker", "SafetyVerdict"]
 
-#: Height of a vial when there is no table to stand it on [m].
-_VIAL_HEIGHT_NO_TABLE_M = 0.10
 #: Side of the slab that stands for the table (and everything below it) [m].
 _TABLE_SIZE_M = 4.0
 #: A refusal is logged at WARNING this many times per arm, then at DEBUG (all are counted).
@@ -181,9 +179,9 @@ class SafetyChecker:
         return out
 
     def _add_table(self, geom: pin.GeometryModel) -> int | None:
-        z = self.config.table_z_m
-        if z is None:
+        if not self.config.table:
             return None
+        z = self.config.table_z_m
         # a slab whose top is the table top (+ margin): coal tests a box against a mesh by its
         # bounding volumes, a half-space against every triangle (1000x slower, measured)
         top = float(z) + self.config.table_margin_m
@@ -193,9 +191,8 @@ class SafetyChecker:
 
     def _add_vials(self, geom: pin.GeometryModel) -> list[int]:
         out = []
-        z_table = self.config.table_z_m
         for v, top in enumerate(self.vials_m):
-            bottom = top[2] - _VIAL_HEIGHT_NO_TABLE_M if z_table is None else float(z_table)
+            bottom = float(self.config.table_z_m)
             height = float(top[2]) - bottom
             if height <= 1e-4:
                 logger.warning("vial %d at %s is not above the table: not checked", v, top)
@@ -265,9 +262,8 @@ class SafetyChecker:
         tool = np.asarray(m.tool.ee_t_sensor_m, dtype=float) @ M.rotation.T + M.translation
         joints = np.array([self.data.oMi[j].translation for j in range(1, self.model.njoints)])
         points = np.vstack([joints, M.translation, tool])
-        z_table = self.config.table_z_m
-        if z_table is not None:
-            low = points[:, 2] < z_table + self.config.table_margin_m
+        if self.config.table:
+            low = points[:, 2] < self.config.table_z_m + self.config.table_margin_m
             if np.any(low[1:]):  # the first joint (the base's turntable) stands on the table
                 p = points[1 + int(np.argmax(low[1:]))]
                 return SafetyVerdict(

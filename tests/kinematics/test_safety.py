@@ -46,7 +46,7 @@ def test_a_target_through_the_table_is_refused(checker, arm_model):
     bent = checker.check(BOARDS_INTO_TABLE)
     assert not bent.ok and "table" in bent.reason
     # without a table the same targets are fine (what refused them was the table)
-    free = SafetyChecker(arm_model, SafetyConfig(table_z_m=None, workspace_min_m=(-1, -1, -1)))
+    free = SafetyChecker(arm_model, SafetyConfig(table=False, workspace_min_m=(-1, -1, -1)))
     assert free.check(THROUGH_TABLE).ok and free.check(BOARDS_INTO_TABLE).ok
 
 
@@ -126,6 +126,8 @@ def test_the_safety_table_is_validated():
         SafetyConfig(tool_radius_m=-0.01)
     with pytest.raises(ConfigError, match="table_z_m"):
         SafetyConfig(table_z_m=float("nan"))
+    with pytest.raises(ConfigError, match="table must be true or false"):
+        SafetyConfig(table=1)  # type: ignore[arg-type]
 
 
 def test_a_trial_file_sets_the_safety_table(tmp_path):
