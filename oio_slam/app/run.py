@@ -216,7 +216,7 @@ def _estop_message(stop: EStop, outputs: Outputs, hardware: Hardware | None) -> 
     if outputs.log is not None and outputs.log.is_file():
         log = f"; the trial log {outputs.log} is closed and readable"
     return (
-        f"emergency stop ({stop.triggered} pressed {after:.1f} s into the run): {what}{log}; "
+        f"emergency stop ({stop.triggered} {after:.1f} s into the run): {what}{log}; "
         "no summary was written"
     )
 

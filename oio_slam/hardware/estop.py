@@ -50,7 +50,7 @@ class EStop:
     """Watch ``stream`` (default: sys.stdin) for the stop key; a context manager.
 
     mode: one of :data:`ESTOP_MODES`. ``active``: whether a watch is running.
-    ``triggered``: what stopped the run (a description of the key), or None.
+    ``triggered``: what stopped the run (e.g. "'q' pressed"), or None.
     """
 
     def __init__(self, mode: EStopMode = "auto", stream: object | None = None) -> None:
@@ -142,8 +142,8 @@ class EStop:
                 return
 
     def _trigger(self, key: bytes) -> None:
-        names = {b" ": "space", b"\n": "a line on stdin"}
-        self.triggered = names.get(key, repr(key.decode()))
+        names = {b" ": "space pressed", b"\n": "a line received on stdin"}
+        self.triggered = names.get(key, f"{key.decode()!r} pressed")
         self.triggered_after_s = time.monotonic() - self._t0
-        logger.warning("e-stop: %s pressed: stopping the run", self.triggered)
+        logger.warning("e-stop: %s: stopping the run", self.triggered)
         os.kill(os.getpid(), signal.SIGINT)  # wakes the main thread even in a sleep

@@ -105,7 +105,7 @@ def test_a_line_on_a_pipe_stops_a_simulated_run_when_asked(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 1, err
-    assert "emergency stop (a line on stdin pressed" in err
+    assert "emergency stop (a line received on stdin" in err
     assert f"the trial log {log} is closed" in err and "no summary was written" in err
     r = TrialLogReader(log)
     assert r.status.indexed and not r.status.truncated
