@@ -139,7 +139,11 @@ def collect(
         target = src + float(np.exp(rng.uniform(np.log(lo), np.log(hi)))) * u
         target[2] = float(np.clip(target[2], *plan.z_range_m))
         q_goal = arm_model.ik(target, q, frame="nose").q_rad
+        refused = getattr(arm, "refusals", 0)
         arm.command(q_goal)
+        if getattr(arm, "refusals", 0) > refused:  # a GuardedArm held instead of moving
+            logger.warning("calibration point %d refused by the safety checks: skipped", k)
+            continue
         t_give_up = now() + plan.max_move_s
         while now() < t_give_up:
             q = step(k)
@@ -200,6 +204,7 @@ def calibrate(
     """Open the arm and the board, run the motion, fit, write ``out_path``, print the fit."""
     from oio_slam.hardware.factory import open_arm, open_nose
     from oio_slam.kinematics import ArmModel
+    from oio_slam.kinematics.safety import GuardedArm, SafetyChecker
     from oio_slam.trial import frontend_config
 
     t0 = time.monotonic()
@@ -209,7 +214,9 @@ def calibrate(
 
     config = {} if max_speed_deg_s is None else {"max_speed_rad_s": math.radians(max_speed_deg_s)}
     arm_model = ArmModel.default()
-    arm = open_arm(arm_url, calibration=calibration, config=config, clock=now)
+    # every target checked before it is sent, the vial standing at the source
+    checker = SafetyChecker(arm_model, vials_m=np.asarray(plan.source_m, dtype=float))
+    arm = GuardedArm(open_arm(arm_url, calibration=calibration, config=config, clock=now), checker)
     nose = None
     try:
         nose = open_nose(nose_url, clock=now)

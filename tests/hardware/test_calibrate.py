@@ -149,3 +149,41 @@ def test_plan_and_point_validation():
         cal.CalibrationPlan(source_m=(0, 0, 0), n_points=1)
     with pytest.raises(ConfigError, match="distance_range_m"):
         cal.CalibrationPlan(source_m=(0, 0, 0), distance_range_m=(0.5, 0.1))
+
+
+def test_a_point_the_safety_checks_refuse_is_skipped(caplog):
+    """A GuardedArm that refuses every point: the motion neither waits for it nor holds there."""
+    model = ArmModel.default()
+    clock = {"t": 0.0}
+
+    class Refusing:
+        joint_names = model.joint_names
+        refusals = 0
+
+        def read(self):
+            return JointState(clock["t"], model.home_q_rad.copy(), np.zeros(5, dtype=np.int64))
+
+        def command(self, q):
+            self.refusals += 1
+
+    class Quiet:
+        def read(self):
+            return []
+
+        def feed_many(self, samples):
+            return []
+
+        def flush(self):
+            return []
+
+    def sleep(dt):
+        clock["t"] += max(dt, 1e-3)
+
+    plan = cal.CalibrationPlan(source_m=(0.1, -0.27, 0.15), n_points=3, baseline_s=1.0)
+    arm = Refusing()
+    cal.collect(
+        arm, Quiet(), plan, arm_model=model, frontend=Quiet(), now=lambda: clock["t"], sleep=sleep
+    )
+    assert arm.refusals == 3
+    assert clock["t"] < plan.baseline_s + 1.0  # no max_move_s wait, no hold_s dwell
+    assert sum("refused by the safety checks" in r.message for r in caplog.records) == 3
