@@ -343,6 +343,9 @@ class GuardedArm:
             self.arm.command(q)  # the wrapped arm raises its KinematicsError
             return
         here = None if self._last is None else self._last.q_rad
+        if here is not None and np.array_equal(q, here):
+            self.arm.command(q)  # a hold where the arm is: nothing moves, nothing to check
+            return
         verdict = self.checker.check_move(here, q)
         if verdict.ok:
             self.arm.command(q)

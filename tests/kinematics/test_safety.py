@@ -111,6 +111,9 @@ def test_a_guarded_arm_holds_instead_of_sending_a_refused_target(arm_model, chec
     assert arm.refusals == 1 and "table" in arm.last_refusal.reason
     np.testing.assert_allclose(sim.target_rad, here)  # held where it last read, not clipped
     assert sim.n_commands == 2
+    n = checker.n_checks
+    arm.command(here)  # a hold where it last read is sent without a check
+    assert sim.n_commands == 3 and checker.n_checks == n and arm.refusals == 1
     with pytest.raises(KinematicsError):  # bad targets keep the arm's own error contract
         arm.command(np.array([np.nan, 0, 0, 0, 0]))
     assert arm.refusals == 1
