@@ -76,8 +76,8 @@ def _segment_placement(a: np.ndarray, b: np.ndarray) -> pin.SE3:
     d = b - a
     n = float(np.linalg.norm(d))
     z = d / n
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(ref, z)
     x /= np.linalg.norm(x)
     R = np.column_stack([x, np.cross(z, x), z])
     return pin.SE3(R, 0.5 * (a + b))
