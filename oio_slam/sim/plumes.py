@@ -22,11 +22,14 @@ Modelling assumptions, stated once here:
 
 * Units: concentration in ppm; an emission rate Q in ppm m^3/s (the volume of pure vapour
   released per second, times 1e6). A puff carries Q / release_hz [ppm m^3].
-* Several sources (vials) of different compounds share the air. The sensor does not tell
-  compounds apart: what a model returns is the **response-weighted sum**
+* Several sources (vials) of different compounds share the air. ``concentrations`` gives
+  each source's own concentration, one column per source (ppm of that compound). The sensor
+  does not tell compounds apart: ``concentration`` is the **response-weighted sum**
   ``sum_k w_k c_k(x)`` in target-equivalent ppm, where ``w_k`` is the sensor's relative
-  response to compound k (1 for the target, < 1 for distractors: cross-sensitivity). The
-  world builds the plume with the weights of the sensor kind in use (MOX and EC differ).
+  response to compound k (1 for the target, < 1 for distractors: cross-sensitivity), the
+  ``weight`` of each :class:`PlumeSource`. ``responses`` (sensor kind -> (K,) weights),
+  when set, tells the simulator each sensor kind's response to every source (it applies
+  them to ``concentrations``; see :func:`oio_slam.sim.world.build_plume`).
 * The table/floor at z = ``floor_z_m`` reflects odour (image sources / image puffs) when
   ``floor_reflection``; nothing else (the arm, the robot base, walls) disturbs the flow.
   Puffs leaving the room box are vented (dropped).
@@ -40,6 +43,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -80,12 +84,41 @@ class PlumeSource:
         _pos("PlumeSource.weight", self.weight, allow_zero=True)
 
 
-def _sources_arrays(sources: tuple[PlumeSource, ...]) -> tuple[np.ndarray, np.ndarray]:
+def _sources_arrays(
+    sources: tuple[PlumeSource, ...],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(positions (K, 3) [m], emission rates Q (K,) [ppm m^3/s], weights (K,) [-])."""
     if len(sources) == 0:
         raise ConfigError("a plume needs at least one source (the target first)")
     pos = np.array([s.position_m for s in sources], dtype=float).reshape(-1, 3)
-    strength = np.array([s.emission_ppm_m3_s * s.weight for s in sources], dtype=float)
-    return pos, strength
+    emission = np.array([s.emission_ppm_m3_s for s in sources], dtype=float)
+    weight = np.array([s.weight for s in sources], dtype=float)
+    return pos, emission, weight
+
+
+def check_responses(responses: object, n_sources: int, who: str = "plume") -> dict:
+    """A world's ``responses`` as {sensor kind: (K,) float array}; PlumeError unless it maps
+    kind names to K finite values >= 0 (one per row of sources_m)."""
+    if not isinstance(responses, Mapping):
+        raise PlumeError(
+            f"{who}.responses must map a sensor kind ('mox', 'ec') to one relative response "
+            f"per source, got {type(responses).__name__}"
+        )
+    out = {}
+    for kind, values in responses.items():
+        try:
+            w = np.asarray(values, dtype=float).reshape(-1)
+        except (TypeError, ValueError) as e:
+            raise PlumeError(f"{who}.responses[{kind!r}] is not numeric: {e}") from e
+        if w.shape != (n_sources,):
+            raise PlumeError(
+                f"{who}.responses[{kind!r}] has {w.size} values for {n_sources} sources; give "
+                "one relative response per row of sources_m"
+            )
+        if not (np.all(np.isfinite(w)) and np.all(w >= 0)):
+            raise PlumeError(f"{who}.responses[{kind!r}] must be finite and >= 0, got {w}")
+        out[str(kind)] = w
+    return out
 
 
 def _check_points(points_m: np.ndarray) -> np.ndarray:
@@ -149,28 +182,32 @@ class SteadyPlume:
         self, sources: tuple[PlumeSource, ...], config: SteadyPlumeConfig | None = None
     ) -> None:
         self.config = config or SteadyPlumeConfig()
-        self.sources_m, self._strength = _sources_arrays(tuple(sources))
+        self.sources_m, self._emission, self.weights = _sources_arrays(tuple(sources))
+        self.responses: dict[str, np.ndarray] | None = None
         self._wind = np.asarray(self.config.wind_mps, dtype=float)
         if self.config.floor_reflection and self.config.wind_mps[2] != 0.0:
             raise ConfigError("a reflecting floor needs a horizontal wind (wind_mps[2] == 0)")
 
-    def concentration(self, t_s: float, points_m: np.ndarray) -> np.ndarray:
-        """(N, 3) world points [m] -> (N,) target-equivalent concentration [ppm] >= 0."""
+    def concentrations(self, t_s: float, points_m: np.ndarray) -> np.ndarray:
+        """(N, 3) world points [m] -> (N, K) concentration of each source's compound [ppm]."""
         p = _check_points(points_m)
         c = self.config
-        out = np.zeros(p.shape[0])
+        out = np.zeros((p.shape[0], self.sources_m.shape[0]))
         for k in range(self.sources_m.shape[0]):
             src = self.sources_m[k]
-            out += steady_point_source(
-                p, src, self._strength[k], c.diffusivity_m2_s, self._wind, c.r_min_m
-            )
+            q = self._emission[k]
+            out[:, k] = steady_point_source(p, src, q, c.diffusivity_m2_s, self._wind, c.r_min_m)
             if c.floor_reflection:
                 img = src.copy()
                 img[2] = 2.0 * c.floor_z_m - src[2]
-                out += steady_point_source(
-                    p, img, self._strength[k], c.diffusivity_m2_s, self._wind, c.r_min_m
+                out[:, k] += steady_point_source(
+                    p, img, q, c.diffusivity_m2_s, self._wind, c.r_min_m
                 )
         return out
+
+    def concentration(self, t_s: float, points_m: np.ndarray) -> np.ndarray:
+        """(N, 3) world points [m] -> (N,) target-equivalent concentration [ppm] >= 0."""
+        return self.concentrations(t_s, points_m) @ self.weights
 
 
 # --- puff / filament model -------------------------------------------------------------------
@@ -236,7 +273,7 @@ class _PuffState:
     pos: np.ndarray  # (P, 3) [m]
     vel: np.ndarray  # (P, 3) own OU velocity [m/s]
     t_rel: np.ndarray  # (P,) release time [s]
-    mass: np.ndarray  # (P,) weighted mass [ppm m^3]; 0 = empty slot
+    mass: np.ndarray  # (P,) mass of its source's compound [ppm m^3]; 0 = empty slot
     head: np.ndarray  # (K,) next slot per source (int)
     wind_dev: np.ndarray = field(default_factory=lambda: np.zeros(3))  # OU wind deviation [m/s]
     release_acc: float = 0.0
@@ -257,7 +294,8 @@ class PuffPlume:
         rng: np.random.Generator,
     ) -> None:
         self.config = config or PuffPlumeConfig()
-        self.sources_m, self._strength = _sources_arrays(tuple(sources))
+        self.sources_m, self._strength, self.weights = _sources_arrays(tuple(sources))
+        self.responses: dict[str, np.ndarray] | None = None
         self._rng = rng
         c = self.config
         self._k = self.sources_m.shape[0]
@@ -366,13 +404,47 @@ class PuffPlume:
         """(N, 3) world points [m] -> (N,) target-equivalent concentration [ppm] >= 0."""
         p = _check_points(points_m)
         self.advance_to(t_s)
-        s, c = self._s, self.config
-        live = np.flatnonzero(s.mass)
+        live = np.flatnonzero(self._s.mass)
+        out = np.zeros(p.shape[0])
         if p.shape[0] == 0 or live.size == 0:
-            return np.zeros(p.shape[0])
+            return out
+        amp = self._amplitudes(live)
+        if self._k > 1 or self.weights[0] != 1.0:
+            amp = amp * self.weights[live // self._per_source]
+        for rows, e in self._kernel(p, live):
+            out[rows] = e @ amp
+        return out
+
+    def concentrations(self, t_s: float, points_m: np.ndarray) -> np.ndarray:
+        """(N, 3) world points [m] -> (N, K) concentration of each source's compound [ppm]."""
+        p = _check_points(points_m)
+        self.advance_to(t_s)
+        live = np.flatnonzero(self._s.mass)
+        out = np.zeros((p.shape[0], self._k))
+        if p.shape[0] == 0 or live.size == 0:
+            return out
+        amp = self._amplitudes(live)
+        # live slots are in slot order, and each source owns one block of slots
+        bounds = np.searchsorted(live, np.arange(self._k + 1) * self._per_source)
+        for rows, e in self._kernel(p, live):
+            for k in range(self._k):
+                i0, i1 = bounds[k], bounds[k + 1]
+                if i1 > i0:
+                    out[rows, k] = e[:, i0:i1] @ amp[i0:i1]
+        return out
+
+    def _amplitudes(self, live: np.ndarray) -> np.ndarray:
+        """(L,) peak density of each live puff's Gaussian [ppm]."""
+        s, c = self._s, self.config
+        var = c.sigma0_m**2 + 2.0 * c.puff_diffusivity_m2_s * (s.t_s - s.t_rel[live])
+        return s.mass[live] / (2.0 * math.pi * var) ** 1.5
+
+    def _kernel(self, p: np.ndarray, live: np.ndarray) -> Iterator[tuple[slice, np.ndarray]]:
+        """(rows, (n, L) unit-peak Gaussians of the live puffs and their floor images at
+        p[rows]), in blocks that bound the temporaries."""
+        s, c = self._s, self.config
         pos = s.pos[live]
         var = c.sigma0_m**2 + 2.0 * c.puff_diffusivity_m2_s * (s.t_s - s.t_rel[live])
-        amp = s.mass[live] / (2.0 * math.pi * var) ** 1.5
         inv = -0.5 / var
         f = c.floor_z_m
         if p.shape[0] <= 16:  # the sensors' case: direct differences, fewest numpy calls
@@ -381,9 +453,9 @@ class PuffPlume:
             e = np.exp(d2 * inv)
             if c.floor_reflection:
                 e += np.exp((d2 + 4.0 * np.outer(p[:, 2] - f, pos[:, 2] - f)) * inv)
-            return e @ amp
+            yield slice(0, p.shape[0]), e
+            return
         pos_sq = np.einsum("pk,pk->p", pos, pos)
-        out = np.empty(p.shape[0])
         step = max(1, _CHUNK_ELEMS // live.size)  # bound the (n, P) temporaries
         for i0 in range(0, p.shape[0], step):
             q = p[i0 : i0 + step]
@@ -394,5 +466,4 @@ class PuffPlume:
             if c.floor_reflection:
                 # image puff below the floor: |q - x_img|^2 = d2 + 4 (z_q - f)(z_x - f)
                 e += np.exp((d2 + 4.0 * np.outer(q[:, 2] - f, pos[:, 2] - f)) * inv)
-            out[i0 : i0 + step] = e @ amp
-        return out
+            yield slice(i0, i0 + q.shape[0]), e

@@ -25,6 +25,10 @@ Scaled here (assumptions):
   plume) and the arm crosses the plume before it reaches the source.
 * Positions are drawn per trial uniformly in each range from the trial seed; a range with
   equal bounds fixes the value. Times are simulated on a grid of ``dt_s``.
+* Several vials: ``separation_m`` = [low, high] keeps every pair of sources that far apart
+  (the whole draw is repeated until it holds, so a seed still fixes the placement). The
+  ``pair`` and ``trio`` scenarios place two and three vials of the target compound this way;
+  ``distractors`` adds vials of other compounds, sensed more weakly.
 """
 
 from __future__ import annotations
@@ -56,6 +60,13 @@ SO101_PAN_AXIS_XY_M = (0.0388, 0.0)
 def _range(name: str, r: tuple[float, ...]) -> None:
     if len(r) != 2 or not all(math.isfinite(float(x)) for x in r) or r[0] > r[1]:
         raise ConfigError(f"{name} must be [low, high] with low <= high, got {r!r}")
+
+
+def _separated(positions_m: np.ndarray, lo_m: float, hi_m: float) -> bool:
+    """Every pair of the (K, 3) positions [m] is lo_m..hi_m apart."""
+    d = np.linalg.norm(positions_m[:, None, :] - positions_m[None, :, :], axis=2)
+    pairs = d[np.triu_indices(len(positions_m), k=1)]
+    return bool(np.all((pairs >= lo_m) & (pairs <= hi_m)))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -124,13 +135,23 @@ class ProtocolConfig:
             raise ConfigError("protocol.pan_axis_xy_m must be [x, y]")
 
 
+#: Draws of all sources tried before a separation_m constraint is called infeasible.
+MAX_PLACEMENT_DRAWS = 10_000
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Scenario:
-    """A whole simulated trial setup. ``sources[0]`` is the target; the rest are distractors."""
+    """A whole simulated trial setup. ``sources[0]`` is the target; the rest are other vials
+    (distractors, or more sources of the target compound for the mapping task).
+
+    separation_m: [low, high] distance [m] every pair of drawn sources must keep (None: the
+    sources are drawn independently).
+    """
 
     name: str = "default"
     protocol: ProtocolConfig = field(default_factory=ProtocolConfig)
     sources: tuple[SourcePlacement, ...] = (SourcePlacement(),)
+    separation_m: tuple[float, float] | None = None
     plume_model: Literal["puff", "steady"] = "puff"
     puff: PuffPlumeConfig = field(default_factory=PuffPlumeConfig)
     steady: SteadyPlumeConfig = field(default_factory=SteadyPlumeConfig)
@@ -139,6 +160,10 @@ class Scenario:
     def __post_init__(self) -> None:
         if len(self.sources) < 1:
             raise ConfigError("a scenario needs at least one source (the target first)")
+        if self.separation_m is not None:
+            _range("separation_m", tuple(self.separation_m))
+            if self.separation_m[0] < 0:
+                raise ConfigError("separation_m must be >= 0")
         if self.plume_model not in ("puff", "steady"):
             raise ConfigError(f"plume_model must be 'puff' or 'steady', got {self.plume_model!r}")
         for name, period in (
@@ -161,7 +186,23 @@ class Scenario:
         return dataclasses.replace(self, nose=dataclasses.replace(self.nose, kind=kind))
 
     def draw_sources(self, rng: np.random.Generator) -> np.ndarray:
-        """(K, 3) source positions [m], drawn uniformly in each placement's ranges."""
+        """(K, 3) source positions [m], drawn uniformly in each placement's ranges (the whole
+        draw repeated until every pair keeps separation_m; ConfigError when
+        MAX_PLACEMENT_DRAWS draws never do)."""
+        if self.separation_m is None:
+            return self._draw_once(rng)
+        lo, hi = self.separation_m
+        for _ in range(MAX_PLACEMENT_DRAWS):
+            out = self._draw_once(rng)
+            if _separated(out, lo, hi):
+                return out
+        raise ConfigError(
+            f"scenario {self.name!r}: no placement of its {len(self.sources)} sources keeps "
+            f"every pair {self.separation_m[0]}..{self.separation_m[1]} m apart in "
+            f"{MAX_PLACEMENT_DRAWS} draws; widen separation_m or the placement ranges"
+        )
+
+    def _draw_once(self, rng: np.random.Generator) -> np.ndarray:
         ax, ay = self.protocol.pan_axis_xy_m
         out = np.empty((len(self.sources), 3))
         for k, s in enumerate(self.sources):
@@ -170,6 +211,13 @@ class Scenario:
             z = rng.uniform(*s.z_m)
             out[k] = (ax + r * math.cos(az), ay + r * math.sin(az), z)
         return out
+
+    def responses(self) -> dict[str, np.ndarray]:
+        """Each sensor kind's relative response to every source: {"mox": (K,), "ec": (K,)}."""
+        return {
+            "mox": np.array([s.response_mox for s in self.sources], dtype=float),
+            "ec": np.array([s.response_ec for s in self.sources], dtype=float),
+        }
 
     def plume_sources(self, positions_m: np.ndarray) -> tuple[PlumeSource, ...]:
         """PlumeSource records for drawn positions (K, 3) [m], weighted for this sensor kind."""

@@ -12,6 +12,12 @@ ahead (the source opened ``preroll_s`` before, the paper's 30 s): the world quer
 The world advances on a grid of ``protocol.dt_s``: each step moves the arm, queries the plume
 at the true sensor positions and advances the sensors. ``clock.sleep_until(t)`` runs the grid
 up to the last step at or before t; ``clock.now()`` is the latest time slept to.
+
+Compounds: a world that offers ``concentrations`` (one column per source) is read through
+its ``responses`` for the nose's sensor kind (:meth:`CheckedPlume.sensed`); the built-in
+plumes do, with each source's ``response_mox`` / ``response_ec`` from the scenario. The
+scenarios' worlds are also plume factories for ``--plume`` (:func:`scenario_world`,
+e.g. ``--plume oio_slam.sim.world:pair``).
 """
 
 from __future__ import annotations
@@ -55,9 +61,36 @@ def build_plume(scenario: Scenario, seed: int) -> PlumeModel:
     """
     rng_src, rng_plume = _streams(seed)[:2]
     srcs = scenario.plume_sources(scenario.draw_sources(rng_src))
+    plume: PuffPlume | SteadyPlume
     if scenario.plume_model == "puff":
-        return PuffPlume(srcs, scenario.puff, rng_plume)
-    return SteadyPlume(srcs, scenario.steady)
+        plume = PuffPlume(srcs, scenario.puff, rng_plume)
+    else:
+        plume = SteadyPlume(srcs, scenario.steady)
+    plume.responses = scenario.responses()
+    return plume
+
+
+def scenario_world(name: str, seed: int) -> PlumeModel:
+    """The built-in plume of a packaged scenario (or TOML path) for a seed: what
+    ``--scenario name`` simulates, as a world for ``--plume`` (same sources, same air)."""
+    from oio_slam.sim.scenario import load_scenario
+
+    return build_plume(load_scenario(name), seed)
+
+
+def pair(seed: int) -> PlumeModel:
+    """``--plume oio_slam.sim.world:pair``: the pair scenario's world."""
+    return scenario_world("pair", seed)
+
+
+def trio(seed: int) -> PlumeModel:
+    """``--plume oio_slam.sim.world:trio``: the trio scenario's world."""
+    return scenario_world("trio", seed)
+
+
+def distractors(seed: int) -> PlumeModel:
+    """``--plume oio_slam.sim.world:distractors``: the distractors scenario's world."""
+    return scenario_world("distractors", seed)
 
 
 class SimClock:
@@ -109,6 +142,9 @@ class SimWorld:
             self.plume = CheckedPlume(plume, name=type(plume).__name__)
         src = np.array(self.plume.sources_m, dtype=float)
         self.truth = WorldTruth(target_m=src[0].copy(), sources_m=src.copy())
+        self.sensor_kind: str = sc.nose.kind
+        if self.plume.multi_compound:
+            self.plume.response(self.sensor_kind)  # fails now when the world has none for it
 
         self.arm_model = arm_model or ArmModel.default()
         p = sc.protocol
@@ -123,7 +159,7 @@ class SimWorld:
         self._tick = 0
         # pre-roll: the plume develops for preroll_s with the source open
         sensors0 = self.arm.true_positions()[1:]
-        c0 = self.plume.concentration(self.preroll_s, sensors0)
+        c0 = self.plume.sensed(self.preroll_s, sensors0, self.sensor_kind)
         self.nose = SimNose(sc.nose, sensors0.shape[0], self.dt_s, rng_nose, c0)
         self.clock = SimClock(self)
         self._last_c = c0
@@ -153,7 +189,7 @@ class SimWorld:
         self.arm.advance(self.dt_s)
         self.arm.set_time(t)
         sensors = self.arm.true_positions()[1:]
-        c = self.plume.concentration(self.preroll_s + t, sensors)
+        c = self.plume.sensed(self.preroll_s + t, sensors, self.sensor_kind)
         self.nose.advance(c)
         self._last_c = c
         self._check_success(t, sensors)

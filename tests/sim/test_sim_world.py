@@ -205,8 +205,12 @@ def test_distractor_weights_follow_the_sensor_kind(model):
     wm = SimWorld(sc.with_sensor("mox"), 0, arm_model=model)
     we = SimWorld(sc.with_sensor("ec"), 0, arm_model=model)
     np.testing.assert_array_equal(wm.truth.sources_m, we.truth.sources_m)
-    assert wm.plume.inner._strength[1] / wm.plume.inner._strength[0] == pytest.approx(0.4)
-    assert we.plume.inner._strength[1] / we.plume.inner._strength[0] == pytest.approx(0.15)
+    np.testing.assert_allclose(wm.plume.response("mox"), [1.0, 0.4, 0.3])
+    np.testing.assert_allclose(we.plume.response("ec"), [1.0, 0.15, 0.1])
+    # what the sensors read: each source's compound weighted by the kind's response
+    pts = np.array([[0.2, -0.2, 0.15], [0.3, 0.0, 0.12]])
+    cols = wm.plume.concentrations(45.0, pts)
+    np.testing.assert_allclose(wm.plume.sensed(45.0, pts, "mox"), cols @ [1.0, 0.4, 0.3])
 
 
 def test_steady_scenario_runs(model):
