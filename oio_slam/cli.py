@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from oio_slam import __version__
-from oio_slam.config import ALGOS, SENSORS
+from oio_slam.config import ALGOS, SENSORS, TASKS
 from oio_slam.errors import OioSlamError
 
 if TYPE_CHECKING:
@@ -181,6 +181,20 @@ def add_run_parser(sub, parents) -> None:
         help="override the scenario's success radius [m] (the paper: 0.10)",
     )
     r.add_argument(
+        "--task",
+        choices=TASKS,
+        default=None,
+        help="seek: find the target and declare it (default); map: explore the whole time "
+        "limit and score the landmark bank against every source (OSPA)",
+    )
+    r.add_argument(
+        "--target-strength",
+        type=float,
+        metavar="DB",
+        help="the target's source strength (the range model's A) [dB], if known: the bank's "
+        "p_target favours landmarks of that strength (default: the strongest is the target)",
+    )
+    r.add_argument(
         "--sensor-lag-steps",
         type=int,
         default=None,
@@ -290,9 +304,10 @@ def add_bench_parser(sub, parents) -> None:
     )
     b.add_argument(
         "--task",
-        choices=("seek", "map"),
+        choices=TASKS,
         default="seek",
-        help="seek the target (map: not implemented yet)",
+        help="seek: find the target and declare it; map: explore the whole time limit and "
+        "score the landmark bank against every source (OSPA)",
     )
     b.add_argument("--rl-model", type=Path)
 
@@ -538,6 +553,8 @@ def _run(args: argparse.Namespace) -> int:
         range_calibration=_str(args.range_calibration),
         source_at=args.source_at,
         urdf=_str(args.urdf),
+        task=args.task,
+        target_strength_db=args.target_strength,
     )
     hardware = None
     if args.arm or args.nose:

@@ -29,6 +29,7 @@ from oio_slam.errors import ConfigError
 __all__ = [
     "ALGOS",
     "SENSORS",
+    "TASKS",
     "ArmConfig",
     "TrialConfig",
     "TrialSpec",
@@ -47,6 +48,9 @@ __all__ = [
 #: Policies `oio-slam run --algo` accepts, and sensor kinds.
 ALGOS = ("isam2", "ekf", "sweep", "gradient", "beliefmap", "rl", "infotaxis")
 SENSORS = ("mox", "ec")
+#: What a trial is for: seek (find the target and declare it) or map (map every source in
+#: the time budget, scored with OSPA).
+TASKS = ("seek", "map")
 
 
 # ---- validators ------------------------------------------------------------------------------
@@ -278,10 +282,19 @@ class TrialSpec:
     source_at: tuple[float, float, float] | None = None
     #: arm URDF (None: the SO-101 of example-robot-data); its frames are set in [arm]
     urdf: str | None = None
+    #: seek: find the target and declare it; map: explore the whole time limit and score
+    #: the final landmark bank against every source (OSPA)
+    task: str = "seek"
+    #: the user's statement of the target's source strength (the range model's A) [dB]:
+    #: the bank's p_target then favours landmarks near it (None: the strongest is the target)
+    target_strength_db: float | None = None
 
     def __post_init__(self) -> None:
         one_of("algo", self.algo, ALGOS)
         one_of("sensor", self.sensor, SENSORS)
+        one_of("task", self.task, TASKS)
+        if self.target_strength_db is not None:
+            finite("target_strength_db", self.target_strength_db)
         if not (isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0):
             raise ConfigError(f"seed must be an integer >= 0, got {self.seed!r}")
         if not (isinstance(self.sensor_lag_steps, int) and self.sensor_lag_steps >= 0):

@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from oio_slam.config import TASKS
 from oio_slam.errors import ConfigError, OioSlamError
 
 if TYPE_CHECKING:
@@ -57,7 +58,6 @@ PAPER_RESULTS = {
 #: The scenario the paper's protocol is packaged as; its figures are shown for it only.
 PAPER_SCENARIO = "default"
 #: Tasks a grid can run; "map" (map every source) is not implemented yet.
-TASKS = ("seek", "map")
 #: File of trial rows under --out, one JSON object a line, appended as trials finish.
 ROWS_FILE = "trials.jsonl"
 #: Measured (not simulated) fields of a row: they differ between two runs of one trial.
@@ -105,6 +105,10 @@ def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
         "decision_ms_p99": None,
         "first_landmark_s": None,
         "bank": None,
+        "ospa_m": None,
+        "cardinality_error": None,
+        "map": None,
+        "task": spec.task,
         "final_fingertip_distance_m": None,
         "min_sensor_distance_m": None,
         "frontend_dropped": None,
@@ -139,10 +143,11 @@ def job_key(
     plume: str | None,
     time_limit_s: float | None,
     rl_model: str | None,
+    task: str = "seek",
 ) -> tuple:
     """What makes two trials the same trial (``--resume`` matches rows on it)."""
     limit = None if time_limit_s is None else float(time_limit_s)
-    return (algo, sensor, int(seed), scenario, plume, limit, rl_model)
+    return (algo, sensor, int(seed), scenario, plume, limit, rl_model, task)
 
 
 def spec_key(spec) -> tuple:
@@ -154,6 +159,7 @@ def spec_key(spec) -> tuple:
         spec.plume,
         spec.time_limit_s,
         spec.rl_model,
+        spec.task,
     )
 
 
@@ -166,6 +172,7 @@ def row_key(row: dict) -> tuple:
         row.get("plume"),
         row.get("time_limit_s"),
         row.get("rl_model"),
+        row.get("task") or "seek",
     )
 
 
@@ -282,7 +289,7 @@ class GridSpec:
     scenario: packaged scenario name or TOML path. plume: external ``module:factory`` or None
     (the scenario's built-in plume). rl_model: trained RL table (.npz) for ``rl``, or None
     (trained in memory). time_limit_s: override of the scenario's limit [s], or None.
-    task: "seek" ("map" is not implemented yet).
+    task: "seek" or "map" (every trial maps its world and is scored with OSPA).
     """
 
     algos: tuple[str, ...]
@@ -298,8 +305,6 @@ class GridSpec:
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ConfigError(f"unknown --task {self.task!r}; choose from {', '.join(TASKS)}")
-        if self.task != "seek":
-            raise ConfigError(f"--task {self.task} is not implemented yet; bench runs --task seek")
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
             raise ConfigError(f"--trials must be an integer >= 1, got {self.trials!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -359,6 +364,7 @@ class GridSetup:
                 rl_model=g.rl_model,
                 time_limit_s=self.time_limit_s,
                 success_radius_m=self.success_radius_m,
+                task=g.task,
             )
             for a in g.algos
             for s in g.sensors
@@ -624,6 +630,8 @@ def summarise_cell(rows: list[dict], paper: tuple[float, float] | None) -> dict:
         "decision_ms_median": _stat(_values(ran, "decision_ms_median"), np.median),
         "decision_ms_p99_max": _stat(_values(ran, "decision_ms_p99"), np.max),
         "landmark_error_median_m": _stat(_values(ran, "landmark_error_m"), np.median),
+        "ospa_median_m": _stat(_values(ran, "ospa_m"), np.median),
+        "cardinality_error_mean": _stat(_values(ran, "cardinality_error"), np.mean),
         "oracle_time_mean_s": _stat(_values(ran, "oracle_time_s"), np.mean),
         "paper_time_mean_s": None if paper is None else paper[0],
         "paper_time_std_s": None if paper is None else paper[1],
@@ -819,7 +827,7 @@ def write_outputs(out: Path, trials: list[dict], summary: dict) -> list[Path]:
     p.write_text(text + "\n")
     paths.append(p)
     p = out / "results.csv"
-    cols = [k for k in row_keys() if k != "bank"]
+    cols = [k for k in row_keys() if k not in ("bank", "map")]
     with p.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
         w.writeheader()

@@ -358,6 +358,8 @@ def build_pipeline(
         if estimator is not None
         else (spec.algo if spec.algo in ESTIMATOR_POLICIES else None)
     )
+    if name is None and spec.task == "map":  # the mapping task is scored on a landmark bank
+        name = "isam2"
     est = None
     if name is not None:
         est_cfg = _apply(estimator_config(arm_model, fe_cfg.rssi), config.estimator, "estimator")
@@ -365,4 +367,8 @@ def build_pipeline(
     policy = None
     if with_policy:
         policy = make_policy(spec, arm_model, fe_cfg.rssi, overrides=config.policy)
+        if spec.task == "map":
+            from oio_slam.control.mapping import MapExplorer
+
+            policy = MapExplorer(policy, workspace_for(arm_model))
     return Pipeline(Frontend(fe_cfg), est, policy, fe_cfg.rssi, calib)

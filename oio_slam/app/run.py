@@ -313,6 +313,7 @@ def run_hardware(
             success_radius_m=loop_cfg.success_radius_m,
             oracle_s=None,
             extra=extra,
+            sources_m=None if truth is None else truth.all_sources(),
         ).to_dict()
     finally:
         if nose is not None:

@@ -10,6 +10,12 @@ as in the paper ("moves the sensor within 10 centimeters"): in the paper the sen
 the fingertip tool, and our fingertip frame sits 100 mm behind them, so scoring that frame
 would demand the sensors overshoot the source. ``final_distance_m`` is measured the same way;
 the fingertip-frame distance is reported beside it as ``final_fingertip_distance_m``.
+
+``bank`` lists the final landmark bank with each landmark's P(target) from the estimated
+strengths (:func:`oio_slam.estimation.target.target_probabilities`). The mapping task
+(``task = "map"``) explores for the whole time limit; its final bank is the ``map``, scored
+against every source of the world with OSPA (``ospa_m``, cut-off 0.2 m, order 2) and
+``cardinality_error`` (landmarks minus sources). Both are None in the seek task.
 """
 
 from __future__ import annotations
@@ -66,6 +72,8 @@ __all__ = [
     "WALL_TIME_KEYS",
     "bank_json",
     "declaration_dict",
+    "map_dict",
+    "map_json",
     "estimator_config",
     "frontend_config",
     "load_range_model",
@@ -99,9 +107,33 @@ def _vec(a: Any) -> list | None:
     return [[_num(x) for x in row] for row in arr] if arr.ndim == 2 else [_num(x) for x in arr]
 
 
-def bank_json(bank) -> list[dict]:
+def bank_json(bank, *, target_strength_db: float | None = None) -> list[dict]:
     """Each landmark of a bank, best first: position_m, covariance_m2, strength, p_target
-    (None: the bank does not rank by target probability), rank."""
+    (P(this landmark is the target) from the estimated strengths; target_strength_db: the
+    user's statement of the target's strength [dB]), rank, n_observations."""
+    if bank is None:
+        return []
+    from oio_slam.estimation.target import target_probabilities
+
+    p = target_probabilities(
+        [lm.source_strength for lm in bank.landmarks], target_strength_db=target_strength_db
+    )
+    return [
+        {
+            "position_m": _vec(lm.position_m),
+            "covariance_m2": _vec(lm.covariance_m2),
+            "strength": _num(lm.source_strength),
+            "p_target": _num(p[i]),
+            "rank": int(lm.rank),
+            "n_observations": int(lm.n_observations),
+        }
+        for i, lm in enumerate(bank.landmarks)
+    ]
+
+
+def map_json(bank) -> list[dict]:
+    """The mapping task's map: each landmark of the final bank, best first: position_m,
+    covariance_m2, strength, rank."""
     if bank is None:
         return []
     return [
@@ -109,12 +141,26 @@ def bank_json(bank) -> list[dict]:
             "position_m": _vec(lm.position_m),
             "covariance_m2": _vec(lm.covariance_m2),
             "strength": _num(lm.source_strength),
-            "p_target": None,
             "rank": int(lm.rank),
-            "n_observations": int(lm.n_observations),
         }
         for lm in bank.landmarks
     ]
+
+
+def map_dict(task: str, bank, sources_m: np.ndarray | None) -> dict:
+    """The mapping task's keys: map, ospa_m and cardinality_error of the final bank against
+    the world's sources (K, 3) [m] (None without ground truth); all None in the seek task."""
+    if task != "map":
+        return {"ospa_m": None, "cardinality_error": None, "map": None}
+    from oio_slam.eval.ospa import ospa
+
+    out: dict = {"ospa_m": None, "cardinality_error": None, "map": map_json(bank)}
+    if sources_m is not None:
+        est = [lm.position_m for lm in bank.landmarks] if bank is not None else []
+        r = ospa(np.asarray(est, dtype=float).reshape(-1, 3), sources_m)
+        out["ospa_m"] = _num(r.distance_m)
+        out["cardinality_error"] = int(r.cardinality_error)
+    return out
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -156,6 +202,11 @@ class TrialSummary:
     decision_ms_p99: float | None = None
     first_landmark_s: float | None = None
     bank: list = dataclasses.field(default_factory=list)
+    # -- the mapping task's contract keys (None in the seek task) --
+    ospa_m: float | None = None
+    cardinality_error: int | None = None
+    map: list | None = None
+    task: str = "seek"
     # -- diagnostics of simulated trials (None on hardware without --source-at) --
     final_fingertip_distance_m: float | None = None
     min_sensor_distance_m: float | None = None
@@ -184,9 +235,9 @@ class TrialSummary:
         return json.dumps(self.to_dict(), indent=indent, allow_nan=False)
 
 
-def declaration_dict(outcome: TrialOutcome) -> dict:
+def declaration_dict(outcome: TrialOutcome, *, target_strength_db: float | None = None) -> dict:
     """The declared-trial keys of the trial summary; every key present, None where it does not
-    apply."""
+    apply (target_strength_db: see :func:`bank_json`)."""
     d = outcome.declaration
     ms = np.asarray(outcome.decision_ms, dtype=float)
     return {
@@ -203,7 +254,7 @@ def declaration_dict(outcome: TrialOutcome) -> dict:
         "decision_ms_median": float(np.median(ms)) if ms.size else None,
         "decision_ms_p99": float(np.percentile(ms, 99)) if ms.size else None,
         "first_landmark_s": _num(outcome.first_landmark_s),
-        "bank": bank_json(outcome.final_bank),
+        "bank": bank_json(outcome.final_bank, target_strength_db=target_strength_db),
     }
 
 
@@ -215,8 +266,10 @@ def trial_summary(
     success_radius_m: float,
     oracle_s: float | None,
     extra: dict | None = None,
+    sources_m: np.ndarray | None = None,
 ) -> TrialSummary:
-    """The summary of a trial that ran (extra: diagnostics and range_calibration)."""
+    """The summary of a trial that ran (extra: diagnostics and range_calibration; sources_m:
+    every true source (K, 3) [m], which the mapping task is scored against)."""
     return TrialSummary(
         algo=spec.algo,
         sensor=spec.sensor,
@@ -234,7 +287,9 @@ def trial_summary(
         reason=outcome.reason,
         declared_found_s=_num(outcome.declared_found_s),
         n_landmarks=0 if outcome.final_bank is None else len(outcome.final_bank.landmarks),
-        **declaration_dict(outcome),
+        **declaration_dict(outcome, target_strength_db=spec.target_strength_db),
+        **map_dict(spec.task, outcome.final_bank, sources_m),
+        task=spec.task,
         **(extra or {}),
     )
 
@@ -247,6 +302,7 @@ def summary_dict(
     success_radius_m: float,
     oracle_s: float | None,
     extra: dict | None = None,
+    sources_m: np.ndarray | None = None,
 ) -> dict:
     """The trial summary JSON object (see :class:`TrialSummary`)."""
     return trial_summary(
@@ -256,6 +312,7 @@ def summary_dict(
         success_radius_m=success_radius_m,
         oracle_s=oracle_s,
         extra=extra,
+        sources_m=sources_m,
     ).to_dict()
 
 
@@ -402,4 +459,5 @@ def sim_trial(
         success_radius_m=loop_cfg.success_radius_m,
         oracle_s=oracle,
         extra=extra,
+        sources_m=world.truth.sources_m,
     )

@@ -255,7 +255,6 @@ time_limt_s = 60.0
         (["--plume", "{plumes}:wrong_shape"], "shape"),
         (["--trials", "0"], "--trials must be an integer >= 1"),
         (["--seed", "-1"], "--seed must be an integer >= 0"),
-        (["--task", "map"], "--task map is not implemented yet"),
         (["--workers", "0"], "--workers must be >= 1"),
         (["--time-limit", "-3"], "--time-limit must be a positive"),
     ],
@@ -414,6 +413,25 @@ def _synthetic_trials(setup):
         _row(e[2]),
         crash_row(e[3], "RuntimeError: boom"),
     ]
+
+
+def test_a_mapping_grid_runs_map_trials_and_reports_ospa():
+    setup = prepare_grid(_grid(trials=2, scenario="pair", task="map"))
+    jobs = setup.jobs()
+    assert {j.task for j in jobs} == {"map"}
+    seek = prepare_grid(_grid(trials=2, scenario="pair")).jobs()
+    # a mapping trial is not the seek trial of the same seed (--resume tells them apart)
+    assert {bench.spec_key(j) for j in jobs}.isdisjoint({bench.spec_key(j) for j in seek})
+    rows = [
+        _row(j, ospa_m=o, cardinality_error=c)
+        for j, o, c in zip(jobs, (0.05, 0.15, 0.2, 0.1), (0, -1, -2, 1), strict=True)
+    ]
+    assert [r["task"] for r in rows] == ["map"] * 4
+    assert {bench.row_key(r) for r in rows} == {bench.spec_key(j) for j in jobs}
+    summary = summarise(rows, setup)
+    assert summary["task"] == "map"
+    assert summary["cells"]["gradient/mox"]["ospa_median_m"] == pytest.approx(0.1)
+    assert summary["cells"]["isam2/mox"]["cardinality_error_mean"] == pytest.approx(-0.5)
 
 
 def test_cell_report_counts_declarations_and_first_passes():

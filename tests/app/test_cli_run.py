@@ -86,9 +86,33 @@ def test_success_radius_override_runs_the_full_time(tmp_path):
     assert s["n_steps"] >= 11
 
 
+def test_run_task_map_through_a_plume_world(tmp_path):
+    s = _run_json(
+        tmp_path,
+        "--task",
+        "map",
+        "--algo",
+        "sweep",
+        "--plume",
+        "oio_slam.sim.world:trio",
+        "--time-limit",
+        "5",
+        "--target-strength",
+        "-12",
+    )
+    assert set(s) >= CONTRACT_KEYS and s["task"] == "map" and s["n_steps"] == 5
+    assert s["cardinality_error"] == len(s["map"]) - 3 and 0.0 <= s["ospa_m"] <= 0.2
+
+
 def test_bad_usage_exits_2():
     r = subprocess.run(
         [sys.executable, "-m", "oio_slam.cli", "run", "--algo", "nope"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "invalid choice" in r.stderr
+    r = subprocess.run(
+        [sys.executable, "-m", "oio_slam.cli", "run", "--task", "nope"],
         capture_output=True,
         text=True,
     )

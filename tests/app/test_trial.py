@@ -43,6 +43,9 @@ CONTRACT = (
     "first_landmark_s",
     "range_calibration",
     "bank",
+    "ospa_m",
+    "cardinality_error",
+    "map",
 )
 
 
@@ -161,3 +164,79 @@ def test_an_unreachable_source_is_reported_before_the_trial(caplog):
     msg = [r.getMessage() for r in caplog.records if "out of the sensors' reach" in r.getMessage()]
     assert len(msg) == 1 and "[2.0, 0.0, 0.1]" in msg[0]
     assert s["oracle_time_s"] is None
+
+
+def _bank(*positions, strengths=None):
+    from oio_slam.types import Landmark, LandmarkBank
+
+    strengths = strengths or [-10.0] * len(positions)
+    return LandmarkBank(
+        5.0,
+        tuple(
+            Landmark(j, np.asarray(p, float), np.eye(3) * 1e-4, a, 12, rank=j)
+            for j, (p, a) in enumerate(zip(positions, strengths, strict=True))
+        ),
+    )
+
+
+def test_the_mapping_keys_score_the_final_bank_with_ospa():
+    from oio_slam.app.trial import map_dict
+
+    sources = np.array([[0.2, -0.2, 0.15], [0.3, 0.0, 0.12]])
+    bank = _bank([0.2, -0.2, 0.25])  # 10 cm from the first source, the second missed
+    d = map_dict("map", bank, sources)
+    assert d["ospa_m"] == pytest.approx(np.sqrt((0.1**2 + 0.2**2) / 2.0))
+    assert d["cardinality_error"] == -1
+    assert d["map"] == [
+        {
+            "position_m": [0.2, -0.2, 0.25],
+            "covariance_m2": (np.eye(3) * 1e-4).tolist(),
+            "strength": -10.0,
+            "rank": 0,
+        }
+    ]
+    assert map_dict("map", None, sources) == {"ospa_m": 0.2, "cardinality_error": -2, "map": []}
+    assert map_dict("map", bank, None)["ospa_m"] is None  # no ground truth: the map alone
+    nothing = {"ospa_m": None, "cardinality_error": None, "map": None}
+    assert map_dict("seek", bank, sources) == nothing
+    s = summary_dict(
+        TrialSpec(task="map"),
+        _outcome(final_bank=bank),
+        time_limit_s=120.0,
+        success_radius_m=0.1,
+        oracle_s=None,
+        sources_m=sources,
+    )
+    assert s["task"] == "map" and s["cardinality_error"] == -1 and len(s["map"]) == 1
+
+
+def test_the_bank_carries_p_target_from_the_strengths():
+    from oio_slam.app.trial import bank_json
+
+    bank = _bank([0.2, -0.2, 0.15], [0.3, 0.0, 0.12], strengths=[-14.0, -8.0])
+    rows = bank_json(bank)
+    p = [r["p_target"] for r in rows]
+    assert sum(p) == pytest.approx(1.0) and p[1] > 0.8  # 6 dB stronger: most likely the target
+    assert [r["rank"] for r in rows] == [0, 1]  # the estimator's rank is kept
+    stated = [r["p_target"] for r in bank_json(bank, target_strength_db=-14.0)]
+    assert stated[0] > 0.8
+    s = summary_dict(
+        TrialSpec(target_strength_db=-14.0),
+        _outcome(final_bank=bank),
+        time_limit_s=60.0,
+        success_radius_m=0.1,
+        oracle_s=None,
+    )
+    assert [r["p_target"] for r in s["bank"]] == stated
+
+
+def test_a_mapping_trial_runs_to_its_time_limit_and_is_scored_against_every_source():
+    s = run_sim_trial(
+        TrialSpec(algo="gradient", scenario="pair", seed=1, task="map", time_limit_s=6.0)
+    )
+    assert s["task"] == "map" and s["reason"] == "time limit reached"
+    assert not s["declared"] and s["n_steps"] == 6
+    assert 0.0 <= s["ospa_m"] <= 0.2
+    assert s["cardinality_error"] == len(s["map"]) - 2
+    seek = run_sim_trial(TrialSpec(algo="gradient", scenario="pair", seed=1, time_limit_s=3.0))
+    assert (seek["ospa_m"], seek["cardinality_error"], seek["map"]) == (None, None, None)
