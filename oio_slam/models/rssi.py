@@ -326,6 +326,62 @@ class RssiModel:
         sigma_d = min(d_eff * d_eff / d * _LN10 / (10.0 * self.n) * sigma_rssi, self.max_range_m)
         return RangeEstimate(range_m=float(d), sigma_m=float(sigma_d), capped=bool(capped))
 
+    # -- several sources at once ------------------------------------------------------------
+    def predict_sum(
+        self, sensors_m, sources_m, a_db, *, n: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The reading when several sources add in concentration, with its exact Jacobians.
+
+        Each source j contributes 10^(p_j / 10) in concentration, p_j = :meth:`predict` at its
+        distance (near field and clamp as for one source) and its own strength a_db[j]; the
+        sum is converted to dB once::
+
+            pred = 10 log10( sum_j 10^(p_j / 10) )       (= p_0 for a single source)
+
+        sensors_m (M, 3) [m], sources_m (J, 3) [m], a_db (J,) [dB]; n: the path-loss exponent
+        when it is estimated (None: the calibrated n). Returns (pred (M,) [dB], d pred / d
+        sources_m (M, J, 3) [dB/m], d pred / d a_db (M, J) [-], d pred / d sensors_m (M, 3)
+        [dB/m]). d pred / d p_j is source j's share w_j of the summed concentration (each row
+        of d pred / d a_db sums to 1); a source whose d_eff is clamped contributes no position
+        derivative (as in :meth:`gradient`). The sum is taken by log-sum-exp, so a source far
+        below the others neither underflows nor matters."""
+        x = np.asarray(sensors_m, dtype=np.float64).reshape(-1, 3)
+        src = np.asarray(sources_m, dtype=np.float64).reshape(-1, 3)
+        a = np.asarray(a_db, dtype=np.float64).reshape(-1)
+        if a.shape != (src.shape[0],) or src.shape[0] == 0:
+            raise MeasurementError(
+                f"predict_sum needs one strength per source (J >= 1), got {a.size} strengths "
+                f"for {src.shape[0]} sources"
+            )
+        diff = src[None, :, :] - x[:, None, :]  # (M, J, 3) source - sensor
+        d_sq = np.einsum("mjk,mjk->mj", diff, diff)
+        p = self.predict_sq(d_sq, a[None, :], n=n)  # (M, J)
+        top = np.max(p, axis=1, keepdims=True)
+        lin = np.power(10.0, (p - top) / 10.0)
+        total = lin.sum(axis=1, keepdims=True)
+        pred = top[:, 0] + 10.0 * np.log10(total[:, 0])
+        w = lin / total  # (M, J): d pred / d p_j
+        g = self.gradient(diff.reshape(-1, 3), n=n).reshape(diff.shape)  # d p_j / d source_j
+        d_src = w[:, :, None] * g
+        return pred, d_src, w, -d_src.sum(axis=1)
+
+    def residual_sum(
+        self, sensors_m, sources_m, a_db, z_db, *, n: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Residuals of readings z_db (M,) [dB] at sensors_m (M, 3) [m] under the summed model
+        of :meth:`predict_sum`, with the single-source censoring rule of :meth:`residual`
+        (a non-detection is one-sided: no residual while the prediction is at or below
+        censor_db). Returns (r (M,) [dB], d r / d sources_m (M, J, 3), d r / d a_db (M, J),
+        d r / d sensors_m (M, 3))."""
+        pred, d_src, d_a, d_x = self.predict_sum(sensors_m, sources_m, a_db, n=n)
+        z = np.asarray(z_db, dtype=np.float64).reshape(-1)
+        if z.shape != pred.shape:
+            raise MeasurementError(f"{z.size} readings for {pred.size} sensor positions")
+        r, dr = self.residual(pred, z)
+        r = np.asarray(r, dtype=np.float64).reshape(-1)
+        dr = np.asarray(dr, dtype=np.float64).reshape(-1)
+        return r, dr[:, None, None] * d_src, dr[:, None] * d_a, dr[:, None] * d_x
+
 
 LogDistanceModel = RssiModel  # the name the frontend used; kept for one release
 
