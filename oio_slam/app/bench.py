@@ -696,7 +696,7 @@ def setup_text(setup: GridSetup) -> str:
             f"{_range_text(target.z_m, 'm')}"
         )
         if len(sc.sources) > 1:
-            parts.append(f"{len(sc.sources) - 1} distractor source(s)")
+            parts.append(f"{len(sc.sources) - 1} other source(s) (vials beside the target)")
     parts.append(f"{proto.preroll_s:g} s of plume development before tracking")
     parts.append(f"{setup.time_limit_s:g} s limit")
     parts.append(f"success radius {setup.success_radius_m * 100:g} cm")
@@ -788,6 +788,20 @@ def summary_markdown(trials: list[dict], summary: dict) -> str:
             _fmt(c["oracle_time_mean_s"]),
         ]
         lines.append("| " + " | ".join(row) + " |")
+    if summary.get("task") == "map":
+        lines += [
+            "",
+            "Mapping task: the final landmark bank against every source, OSPA (cut-off 0.2 m, "
+            "order 2; 0.2 m = nothing mapped) and cardinality error (landmarks minus sources).",
+            "",
+            "| algo | sensor | n | OSPA median (m) | cardinality error mean |",
+            "|---|---|---|---|---|",
+        ]
+        for c in summary["cells"].values():
+            lines.append(
+                f"| {c['algo']} | {c['sensor']} | {c['n']} | {_fmt(c['ospa_median_m'], '.3f')} "
+                f"| {_fmt(c['cardinality_error_mean'], '.2f')} |"
+            )
     lines += [
         "",
         (

@@ -432,6 +432,9 @@ def test_a_mapping_grid_runs_map_trials_and_reports_ospa():
     assert summary["task"] == "map"
     assert summary["cells"]["gradient/mox"]["ospa_median_m"] == pytest.approx(0.1)
     assert summary["cells"]["isam2/mox"]["cardinality_error_mean"] == pytest.approx(-0.5)
+    md = bench.summary_markdown(rows, summary)
+    assert "| gradient | mox | 2 | 0.100 | -0.50 |" in md
+    assert "| isam2 | mox | 2 | 0.150 | -0.50 |" in md
 
 
 def test_cell_report_counts_declarations_and_first_passes():
