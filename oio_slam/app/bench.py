@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from oio_slam.config import TASKS
 from oio_slam.errors import ConfigError, OioSlamError
 
 if TYPE_CHECKING:
@@ -58,8 +59,6 @@ PAPER_RESULTS = {
 }
 #: The scenario the paper's protocol is packaged as; its figures are shown for it only.
 PAPER_SCENARIO = "default"
-#: Tasks a grid can run; "map" (map every source) is not implemented yet.
-TASKS = ("seek", "map")
 #: File of trial rows under --out, one JSON object a line, appended as trials finish.
 ROWS_FILE = "trials.jsonl"
 #: Measured (not simulated) fields of a row: they differ between two runs of one trial.
@@ -114,6 +113,10 @@ def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
         "decision_ms_p99": None,
         "first_landmark_s": None,
         "bank": None,
+        "ospa_m": None,
+        "cardinality_error": None,
+        "map": None,
+        "task": spec.task,
         "final_fingertip_distance_m": None,
         "min_sensor_distance_m": None,
         "frontend_dropped": None,
@@ -154,11 +157,12 @@ def job_key(
     time_limit_s: float | None,
     rl_model: str | None,
     range_calibration: str | None = None,
+    task: str = "seek",
 ) -> tuple:
     """What makes two trials the same trial (``--resume`` matches rows on it).
     range_calibration: the file given (None: the packaged one)."""
     limit = None if time_limit_s is None else float(time_limit_s)
-    return (algo, sensor, int(seed), scenario, plume, limit, rl_model, range_calibration)
+    return (algo, sensor, int(seed), scenario, plume, limit, rl_model, range_calibration, task)
 
 
 def spec_key(spec) -> tuple:
@@ -172,6 +176,7 @@ def spec_key(spec) -> tuple:
         spec.time_limit_s,
         spec.rl_model,
         spec.range_calibration,
+        spec.task,
     )
 
 
@@ -188,6 +193,7 @@ def row_key(row: dict) -> tuple:
         row.get("time_limit_s"),
         row.get("rl_model"),
         calib,
+        row.get("task") or "seek",
     )
 
 
@@ -304,7 +310,8 @@ class GridSpec:
     scenario: packaged scenario name or TOML path. plume: external ``module:factory`` or None
     (the scenario's built-in plume). rl_model: trained RL table (.npz) for ``rl``, or None
     (trained in memory). time_limit_s: override of the scenario's limit [s], or None.
-    task: "seek" ("map" is not implemented yet). range_calibrations: range-model TOMLs, one
+    task: "seek" or "map" (every trial maps its world and is scored with OSPA).
+    range_calibrations: range-model TOMLs, one
     per sensor kind of the grid (empty: the packaged ones). config: a trial configuration
     TOML applied to every trial (its [trial] table gives what the grid's own fields leave
     open; its stage, [arm] and [safety] tables apply as they do to ``oio-slam run``).
@@ -325,8 +332,6 @@ class GridSpec:
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ConfigError(f"unknown --task {self.task!r}; choose from {', '.join(TASKS)}")
-        if self.task != "seek":
-            raise ConfigError(f"--task {self.task} is not implemented yet; bench runs --task seek")
         if isinstance(self.trials, bool) or not isinstance(self.trials, int) or self.trials < 1:
             raise ConfigError(f"--trials must be an integer >= 1, got {self.trials!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
@@ -394,6 +399,7 @@ class GridSetup:
                 success_radius_m=self.success_radius_m,
                 range_calibration=self.calibrations.get(s),
                 source_at=None,
+                task=g.task,
             )
             for a in g.algos
             for s in g.sensors
@@ -730,6 +736,8 @@ def summarise_cell(rows: list[dict], paper: tuple[float, float] | None) -> dict:
         "decision_ms_median": _stat(_values(ran, "decision_ms_median"), np.median),
         "decision_ms_p99_max": _stat(_values(ran, "decision_ms_p99"), np.max),
         "landmark_error_median_m": _stat(_values(ran, "landmark_error_m"), np.median),
+        "ospa_median_m": _stat(_values(ran, "ospa_m"), np.median),
+        "cardinality_error_mean": _stat(_values(ran, "cardinality_error"), np.mean),
         "oracle_time_mean_s": _stat(_values(ran, "oracle_time_s"), np.mean),
         "paper_time_mean_s": None if paper is None else paper[0],
         "paper_time_std_s": None if paper is None else paper[1],
@@ -794,7 +802,7 @@ def setup_text(setup: GridSetup) -> str:
             f"{_range_text(target.z_m, 'm')}"
         )
         if len(sc.sources) > 1:
-            parts.append(f"{len(sc.sources) - 1} distractor source(s)")
+            parts.append(f"{len(sc.sources) - 1} other source(s) (vials beside the target)")
     parts.append(f"{proto.preroll_s:g} s of plume development before tracking")
     parts.append(f"{setup.time_limit_s:g} s limit")
     parts.append(f"success radius {setup.success_radius_m * 100:g} cm")
@@ -886,6 +894,20 @@ def summary_markdown(trials: list[dict], summary: dict) -> str:
             _fmt(c["oracle_time_mean_s"]),
         ]
         lines.append("| " + " | ".join(row) + " |")
+    if summary.get("task") == "map":
+        lines += [
+            "",
+            "Mapping task: the final landmark bank against every source, OSPA (cut-off 0.2 m, "
+            "order 2; 0.2 m = nothing mapped) and cardinality error (landmarks minus sources).",
+            "",
+            "| algo | sensor | n | OSPA median (m) | cardinality error mean |",
+            "|---|---|---|---|---|",
+        ]
+        for c in summary["cells"].values():
+            lines.append(
+                f"| {c['algo']} | {c['sensor']} | {c['n']} | {_fmt(c['ospa_median_m'], '.3f')} "
+                f"| {_fmt(c['cardinality_error_mean'], '.2f')} |"
+            )
     lines += [
         "",
         (
@@ -925,7 +947,7 @@ def write_outputs(out: Path, trials: list[dict], summary: dict) -> list[Path]:
     p.write_text(text + "\n")
     paths.append(p)
     p = out / "results.csv"
-    cols = [k for k in row_keys() if k != "bank"]
+    cols = [k for k in row_keys() if k not in ("bank", "map")]
     with p.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
         w.writeheader()
