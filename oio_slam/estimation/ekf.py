@@ -11,6 +11,16 @@ Non-detections (config.rssi.censor_db = c, a reading z <= c): the one-sided meas
 in n_censored_skipped, neither gated nor used); where h(x) > c it updates as a reading z = c
 (residual h(x) - c, the factor graph's one-sided residual). Non-detections never enter the
 initialisation pool, so the spawn's information matrix is that of detected readings only.
+
+Correlated residuals (config.rssi.residual_model = "ar1"): the same AR(1) chains as the factor
+graph (oio_slam.estimation.ar1), in measurement-differencing form. A detected reading z_n of
+landmark j chained to its previous one z_m updates with the differenced measurement
+z_n - c z_m = h_n(x) - c h_m(x) + w_n (c = phi^(n - m), Var w = sigma_db^2 (1 - c^2)),
+whose noise is independent of every earlier update for a static source: the iSAM2 graph's
+rssi_ar1_factor, linearised at the current x. The first reading of a chain updates with the
+stationary sigma_db; non-detections keep the inflated one-sided update; a gated reading does
+not advance its chain. The spawn's P0 is the inverse information of its readings chained the
+same way (oio_slam.estimation.ar1.chained_jacobian).
 Textbook letters (x, P, F, Q, R, H, K, y, S) are used inside the filter only.
 """
 
@@ -20,6 +30,7 @@ import logging
 
 import numpy as np
 
+from oio_slam.estimation.ar1 import Ar1Chains, Ar1Link, ChainEnd, ReadingClock, chained_jacobian
 from oio_slam.estimation.common import InputCounters, check_step_time, usable_observations
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, rank_landmarks
@@ -65,12 +76,34 @@ class _LandmarkEkf:
         S = float((H @ self.P @ H.T)[0, 0]) + R
         if y * y / S > gate * gate:
             return False
+        self._correct(y, H, S, R)
+        return True
+
+    def update_chained(
+        self, z: float, p: np.ndarray, link: Ar1Link, model: RssiModel, gate: float
+    ) -> bool:
+        """One detected reading z [dB] at sensor position p (3,) [m] under the AR(1) model:
+        the differenced update r(z) - c r(z_prev) against 0, R = link.sigma_db^2 (link.prev
+        None: a chain's first reading, plain update). False (no update) when gated."""
+        hx, H = self.h(p, model)
+        y = z - hx
+        if link.prev is not None:
+            hp, Hp = self.h(link.prev.position_m, model)
+            y -= link.coefficient * (link.prev.rssi - hp)
+            H = H - link.coefficient * Hp
+        R = link.sigma_db**2
+        S = float((H @ self.P @ H.T)[0, 0]) + R
+        if y * y / S > gate * gate:
+            return False
+        self._correct(y, H, S, R)
+        return True
+
+    def _correct(self, y: float, H: np.ndarray, S: float, R: float) -> None:
         K = self.P @ H.T / S
         self.x = self.x + (K * y).ravel()
         # Joseph form: P stays symmetric positive semi-definite under rounding and gating
         I_KH = np.eye(4) - K @ H
         self.P = I_KH @ self.P @ I_KH.T + R * (K @ K.T)
-        return True
 
 
 class EkfEstimator:
@@ -83,6 +116,9 @@ class EkfEstimator:
         self.manager = LandmarkManager(self.config)
         self.counters = InputCounters()
         self.filters: dict[int, _LandmarkEkf] = {}
+        # the AR(1) residual model's reading index and each filter's chain
+        self.clock = ReadingClock()
+        self.chains = Ar1Chains(self.config.rssi)
         self.n_gated = 0
         self.n_censored_skipped = 0  # non-detections the filter already explained (no update)
         self._last_k: int | None = None
@@ -102,7 +138,11 @@ class EkfEstimator:
         for f in self.filters.values():
             f.predict(cfg.ekf.process_sigma_m**2)
         est = self._estimates()
-        for obs in usable_observations(step, len(cfg.mounts), self.counters):
+        usable = usable_observations(step, len(cfg.mounts), self.counters)
+        n0 = self.clock.n_readings  # reading index of usable[0]
+        self.clock.add_step(step.k, tuple(obs.sensor_id for obs in usable))
+        gate = 3.0 * cfg.robust.association_gate_sigma
+        for q, obs in enumerate(usable):
             p = step.world_T_ee.compose(cfg.mounts[obs.sensor_id]).translation()
             g = self.manager.associate(p, obs.rssi, est, n)
             if g is None:
@@ -115,10 +155,15 @@ class EkfEstimator:
                     )
                 )
                 continue
+            chained = model.ar1 and not model.is_censored(obs.rssi)
             for j in self.manager.record(g, p, obs.rssi):
-                ok = self.filters[j].update(
-                    obs.rssi, p, model, R, 3.0 * cfg.robust.association_gate_sigma
-                )
+                if chained:
+                    link = self.chains.link(j, n0 + q)
+                    ok = self.filters[j].update_chained(obs.rssi, p, link, model, gate)
+                    if ok:
+                        self.chains.advance(j, ChainEnd(n0 + q, step.k, obs.sensor_id, p, obs.rssi))
+                else:
+                    ok = self.filters[j].update(obs.rssi, p, model, R, gate)
                 if ok is None:
                     self.n_censored_skipped += 1
                 elif not ok:
@@ -128,6 +173,7 @@ class EkfEstimator:
             self._spawn(spawn)
         for j in self.manager.prune(self._estimates(), n):
             self.filters.pop(j, None)
+            self.chains.forget(j)
         self._last_k, self._last_t = step.k, step.t_s
         self.counters.n_steps += 1
         self._bank = None
@@ -137,11 +183,22 @@ class EkfEstimator:
         them, so they are not replayed as updates). The pool holds detected readings only
         (non-detections are never pooled), so every row here is an exact reading."""
         cfg, model = self.config, self.config.rssi
-        c = np.array([e.position_m for e in spawn.entries])
+        entries = spawn.entries
+        if model.ar1:  # chained in reading order, as the factor graph chains them
+            entries = tuple(sorted(entries, key=lambda e: self.clock.n(e.k, e.i)))
+        c = np.array([e.position_m for e in entries])
         for hyp in spawn.hypotheses:
             x = np.concatenate([hyp.position_m, [hyp.source_strength]])
-            g = model.gradient(hyp.position_m - c, zero_clamped=False)
-            J = np.hstack([g, np.ones((len(c), 1))]) / model.factor_sigma_db
+            if model.ar1:
+                links = []
+                for e in entries:
+                    r_n = self.clock.n(e.k, e.i)
+                    links.append(self.chains.link(hyp.j, r_n))
+                    self.chains.advance(hyp.j, ChainEnd(r_n, e.k, e.i, e.position_m, e.rssi))
+                J = chained_jacobian(model, hyp.position_m, c, links)
+            else:
+                g = model.gradient(hyp.position_m - c, zero_clamped=False)
+                J = np.hstack([g, np.ones((len(c), 1))]) / model.factor_sigma_db
             pri = cfg.priors
             info = J.T @ J + np.diag(
                 [1.0 / pri.landmark_sigma_m**2] * 3 + [1.0 / pri.strength_sigma_db**2]

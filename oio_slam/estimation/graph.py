@@ -9,6 +9,13 @@ priors and the readings that started them. :meth:`OlfactoryGraph.step` returns t
 factors, values and stamps as a :class:`GraphUpdate`; record=True also keeps every factor and
 initial value on the poses they belong to (the batch estimator's whole-trial graph), and the
 plain (k, j, i, rssi) of every recorded RSSI factor (:class:`RecordedReading`).
+
+Under the AR(1) residual model (config.rssi.residual_model = "ar1") each landmark's detected
+readings form one chain over every sensor (oio_slam.estimation.ar1): a reading is an
+rssi_ar1_factor on its predecessor (sensor position fixed at its current estimate), the first
+of a chain an rssi_factor with the stationary sigma_db, a non-detection the inflated one-sided
+rssi_factor as before. Recording (the batch estimator's graph, whose vectorised solver weighs
+readings as independent) supports only the inflated model: a ConfigError says so.
 """
 
 from __future__ import annotations
@@ -19,12 +26,19 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from oio_slam.errors import MeasurementError
+from oio_slam.errors import ConfigError, MeasurementError
+from oio_slam.estimation.ar1 import Ar1Chains, Ar1Link, ChainEnd, ReadingClock
 from oio_slam.estimation.common import InputCounters, check_step_time, usable_observations
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn
-from oio_slam.estimation.window import ChunkWindow, FactorSlot
-from oio_slam.factors import odometry_factor, pose_prior_factor, robust_noise, rssi_factor
+from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot
+from oio_slam.factors import (
+    odometry_factor,
+    pose_prior_factor,
+    robust_noise,
+    rssi_ar1_factor,
+    rssi_factor,
+)
 from oio_slam.factors.keys import N_KEY, A, L, X
 from oio_slam.types import Step
 
@@ -57,6 +71,12 @@ class OlfactoryGraph:
     """Graph construction: association, spawning, factor creation, optional recording."""
 
     def __init__(self, config: EstimatorConfig, record: bool = False) -> None:
+        if record and config.rssi.ar1:
+            raise ConfigError(
+                "the batch estimator weighs RSSI readings as independent (residual_model "
+                "'inflated'); set [estimator.rssi] residual_model = \"inflated\" for it, or use "
+                "the isam2 or ekf estimator with 'ar1'"
+            )
         self.config = config
         self.manager = LandmarkManager(config)
         self.counters = InputCounters()
@@ -73,6 +93,10 @@ class OlfactoryGraph:
         # with record=True: one entry per recorded RSSI factor, in recording order
         self.recorded_readings: list[RecordedReading] = []
         self.pruned: set[int] = set()
+        # the AR(1) residual model's reading index and each landmark's chain
+        self.clock = ReadingClock()
+        self.chains = Ar1Chains(config.rssi)
+        self._ar1_noise: dict[float, gtsam.noiseModel.Base] = {}  # link sigma [dB] -> noise
         self.last_k: int | None = None
         self.last_t: float | None = None
 
@@ -82,6 +106,42 @@ class OlfactoryGraph:
         cfg = self.config
         keys = (X(k), L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
         return rssi_factor(keys, rssi, cfg.rssi, self.rssi_noise, cfg.mounts[i])
+
+    def ar1_rssi_factor(
+        self, k: int, j: int, i: int, rssi: float, link: Ar1Link
+    ) -> gtsam.CustomFactor:
+        """The factor of detected reading rssi [dB] of sensor i at step k on landmark j, chained
+        by link (the AR(1) model): rssi_ar1_factor, or rssi_factor with the stationary sigma
+        for the first reading of a chain."""
+        cfg = self.config
+        keys = (X(k), L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
+        noise = self._ar1_noise.get(link.sigma_db)
+        if noise is None:
+            noise = robust_noise(
+                link.sigma_db,
+                cfg.robust.kernel,  # type: ignore[arg-type]
+                cfg.robust.k,
+            )
+            self._ar1_noise[link.sigma_db] = noise
+        if link.prev is None:
+            return rssi_factor(keys, rssi, cfg.rssi, noise, cfg.mounts[i])
+        prev = (link.prev.position_m, link.prev.rssi, link.coefficient)
+        return rssi_ar1_factor(keys, rssi, cfg.rssi, noise, cfg.mounts[i], prev)
+
+    def _link(
+        self, j: int, n: int, k: int, i: int, p: np.ndarray, rssi: float, estimate: gtsam.Values
+    ) -> Ar1Link:
+        """The AR(1) link of landmark j's detected reading n (sensor i at step k, position p
+        (3,) [m]); the chain then continues from it. The predecessor's sensor position is
+        taken at its pose's current estimate when that pose is still in the window."""
+        link = self.chains.link(j, n)
+        end = link.prev
+        if end is not None and estimate.exists(X(end.k)):
+            pos = estimate.atPose3(X(end.k)).compose(self.config.mounts[end.i]).translation()
+            end = ChainEnd(end.n, end.k, end.i, pos, end.rssi)
+            link = Ar1Link(link.coefficient, link.sigma_db, end)
+        self.chains.advance(j, ChainEnd(n, k, i, p, rssi))
+        return link
 
     def n(self, estimate: gtsam.Values) -> float:
         """The path-loss exponent: estimated when configured and present, else the model's."""
@@ -117,9 +177,14 @@ class OlfactoryGraph:
         j: int,
         i: int,
         rssi: float,
+        link: Ar1Link | None = None,
     ) -> None:
-        f = self.rssi_factor(k, j, i, rssi)
-        self._add(window, graph, f, j, FactorSlot(k, j, i, rssi, f))
+        """Add the factor of one reading: chained by link (AR(1) model), else independent."""
+        if link is None:
+            f = self.rssi_factor(k, j, i, rssi)
+        else:
+            f = self.ar1_rssi_factor(k, j, i, rssi, link)
+        self._add(window, graph, f, j, FactorSlot(k, j, i, rssi, f, link=link))
         if self.record:
             self.recorded_readings.append(RecordedReading(k, j, i, rssi))
 
@@ -176,7 +241,11 @@ class OlfactoryGraph:
 
         n = self.n(estimate)
         est = self.estimates(estimate)
-        for obs in usable_observations(step, len(cfg.mounts), self.counters):
+        usable = usable_observations(step, len(cfg.mounts), self.counters)
+        n0 = self.clock.n_readings  # reading index of usable[0]
+        self.clock.add_step(k, tuple(obs.sensor_id for obs in usable))
+        ar1 = cfg.rssi.ar1
+        for q, obs in enumerate(usable):
             p = pose0.compose(cfg.mounts[obs.sensor_id]).translation()
             g = self.manager.associate(p, obs.rssi, est, n)
             if g is None:
@@ -187,8 +256,14 @@ class OlfactoryGraph:
                     PoolEntry(k, t, obs.sensor_id, p, obs.rssi, obs.range_m, obs.range_sigma_m)
                 )
                 continue
+            chained = ar1 and not self.manager.is_censored(obs.rssi)
             for j in self.manager.record(g, p, obs.rssi):
-                self._add_rssi(window, graph, k, j, obs.sensor_id, obs.rssi)
+                link = (
+                    self._link(j, n0 + q, k, obs.sensor_id, p, obs.rssi, estimate)
+                    if chained
+                    else None
+                )
+                self._add_rssi(window, graph, k, j, obs.sensor_id, obs.rssi, link)
 
         # freeze before spawning: a new landmark's chunk must be the only one this update
         remove = window.freeze(graph, t, estimate, self.pruned)
@@ -245,19 +320,25 @@ class OlfactoryGraph:
                 gtsam.PriorFactorVector(A(h.j), np.array([h.source_strength]), a_prior),
                 h.j,
             )
-            old_pos, old_z = [], []
-            for e in spawn.entries:
+            old: list[ChunkRow] = []
+            entries = spawn.entries
+            if cfg.rssi.ar1:  # a chain runs in reading order (the pool holds detections only)
+                entries = tuple(sorted(entries, key=lambda e: self.clock.n(e.k, e.i)))
+            for e in entries:
+                link = None
+                if cfg.rssi.ar1:
+                    r_n = self.clock.n(e.k, e.i)
+                    link = self._link(h.j, r_n, e.k, e.i, e.position_m, e.rssi, estimate)
                 young = e.k == k or (estimate.exists(X(e.k)) and t - e.t_s < 0.4 * window.lag_s)
                 if young:
-                    self._add_rssi(window, graph, e.k, h.j, e.i, e.rssi)
+                    self._add_rssi(window, graph, e.k, h.j, e.i, e.rssi, link)
                 else:
-                    old_pos.append(e.position_m)
-                    old_z.append(e.rssi)
+                    old.append(ChunkRow(e.position_m, e.rssi, link))
                     if self.record:  # the batch graph keeps every reading on its pose
                         self.recorded_factors.append((self.rssi_factor(e.k, h.j, e.i, e.rssi), h.j))
                         self.recorded_readings.append(RecordedReading(e.k, h.j, e.i, e.rssi))
-            if old_pos:
-                remove += window.extend_chunk(graph, h.j, old_pos, old_z)
+            if old:
+                remove += window.extend_chunk(graph, h.j, old)
         return remove
 
     def finish(self, step: Step, estimate: gtsam.Values) -> list[int]:

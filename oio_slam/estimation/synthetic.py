@@ -41,6 +41,9 @@ class SyntheticTrialConfig:
     calibrated_strength_db: float = -10.0
     path_loss_n: float = 1.5
     rssi_sigma_db: float = 2.0
+    # AR(1) coefficient of the rssi noise along the reading stream (every sensor, in order;
+    # stationary 1-sigma rssi_sigma_db); 0: independent readings
+    rssi_ar1_phi: float = 0.0
     odo_rot_sigma_rad: float = 1e-3
     odo_trans_sigma_m: float = 1e-3
     ee_T_sensor: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.10), (0.0, 0.02, 0.10))
@@ -50,6 +53,8 @@ class SyntheticTrialConfig:
             raise ConfigError("synthetic trial: n_steps >= 1, dt_s > 0, rssi_sigma_db > 0")
         if len(self.sources_m) != len(self.strengths_db) or not self.sources_m:
             raise ConfigError("synthetic trial: one strength per source, at least one source")
+        if not 0.0 <= self.rssi_ar1_phi < 1.0:
+            raise ConfigError("synthetic trial: rssi_ar1_phi must be in [0, 1)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,6 +96,8 @@ def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> Synthetic
     cov = np.diag(2.0 * sig**2)
     steps, truth = [], []
     prev_fk = None
+    phi = cfg.rssi_ar1_phi
+    noise_db: float | None = None  # the AR(1) noise of the previous reading
     for k in range(cfg.n_steps):
         t = k * cfg.dt_s
         pose = _true_pose(cfg, t)
@@ -105,7 +112,14 @@ def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> Synthetic
             p = pose.compose(m).translation()
             # the sources add in the concentration domain
             lin = np.sum(10.0 ** (model.predict(np.linalg.norm(src - p, axis=1), strengths) / 10.0))
-            rssi = 10.0 * math.log10(lin) + rng.normal(0.0, cfg.rssi_sigma_db)
+            if phi == 0.0:
+                v = rng.normal(0.0, cfg.rssi_sigma_db)
+            elif noise_db is None:
+                v = noise_db = rng.normal(0.0, cfg.rssi_sigma_db)
+            else:
+                w = rng.normal(0.0, cfg.rssi_sigma_db * math.sqrt(1.0 - phi * phi))
+                v = noise_db = phi * noise_db + w
+            rssi = 10.0 * math.log10(lin) + v
             rng_est = model.range_from_rssi(rssi)
             obs.append(
                 Observation(

@@ -3,8 +3,9 @@
 The online smoother keeps poses in a fixed-lag window. Before a pose leaves it (at half the
 window's age) its RSSI factors are removed from iSAM2 and their readings re-added as one
 nonlinear chunk factor per landmark on (L, A) with the sensor position fixed at the pose's
-estimate (oio_slam.factors.rssi_batch_factor); the pose then leaves with its odometry factors
-only. This module holds that bookkeeping: each live factor, the RSSI reading behind each
+estimate (oio_slam.factors.rssi_batch_factor; under the AR(1) residual model
+oio_slam.factors.rssi_ar1_batch_factor, each row keeping its reading's chain link); the pose
+then leaves with its odometry factors only. This module holds that bookkeeping: each live factor, the RSSI reading behind each
 per-reading factor (:class:`FactorSlot`) and each landmark's chunk (:class:`ChunkSlot`), with
 their iSAM2 factor indices once the smoother has taken them. No optimisation happens here.
 """
@@ -17,15 +18,17 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from oio_slam.estimation.ar1 import Ar1Link
 from oio_slam.estimation.config import EstimatorConfig
-from oio_slam.factors import rssi_batch_factor
+from oio_slam.factors import Ar1Rows, rssi_ar1_batch_factor, rssi_batch_factor
 from oio_slam.factors.keys import N_KEY, A, L, X
 
 
 @dataclass(slots=True, eq=False)
 class FactorSlot:
     """One RSSI reading's factor: step k, landmark j, sensor i, reading rssi [dB], the factor,
-    and its iSAM2 index once added (None before). Compared by identity."""
+    its iSAM2 index once added (None before), and its AR(1) chain link (None: a reading
+    weighed as independent, the inflated model or a non-detection). Compared by identity."""
 
     k: int
     j: int
@@ -33,6 +36,17 @@ class FactorSlot:
     rssi: float
     factor: gtsam.NonlinearFactor
     isam_index: int | None = None
+    link: Ar1Link | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ChunkRow:
+    """One reading of a chunk: sensor position (3,) [m] (fixed), rssi [dB], its AR(1) link
+    (None: weighed as independent with rssi.factor_sigma_db)."""
+
+    position_m: np.ndarray
+    rssi: float
+    link: Ar1Link | None = None
 
 
 @dataclass(slots=True, eq=False)
@@ -68,7 +82,7 @@ class ChunkWindow:
         self._pending: list[tuple[int, FactorSlot | ChunkSlot]] = []  # (graph position, slot)
         self._by_k: dict[int, list[FactorSlot]] = {}  # registered readings per pose
         self._unfrozen: list[int] = []  # poses k with RSSI factors still in iSAM2
-        self._chunk_rows: dict[int, tuple[list[np.ndarray], list[float]]] = {}
+        self._chunk_rows: dict[int, list[ChunkRow]] = {}  # j -> every row of its chunk
         self._chunk: dict[int, ChunkSlot] = {}  # j -> its registered chunk
 
     # -- adding ------------------------------------------------------------------------------
@@ -105,7 +119,7 @@ class ChunkWindow:
         if not due or t_s - self.t_of_k[due[0]] < age + 0.25 * self.lag_s:
             return []
         mounts = self.config.mounts
-        rows: dict[int, tuple[list[np.ndarray], list[float]]] = {}
+        rows: dict[int, list[ChunkRow]] = {}
         remove: list[int] = []
         removed: set[FactorSlot] = set()
         for k in due:
@@ -116,38 +130,59 @@ class ChunkWindow:
                 removed.add(slot)
                 if slot.j in pruned:
                     continue
-                pr = rows.setdefault(slot.j, ([], []))
-                pr[0].append(pose.compose(mounts[slot.i]).translation())
-                pr[1].append(slot.rssi)
+                p = pose.compose(mounts[slot.i]).translation()
+                rows.setdefault(slot.j, []).append(ChunkRow(p, slot.rssi, slot.link))
         due_set = set(due)
         self._unfrozen = [k for k in self._unfrozen if k not in due_set]
         self.n_frozen_poses += len(due)
         self.live = [lf for lf in self.live if lf.slot not in removed]
-        for j, (pos, z) in rows.items():
-            remove += self.extend_chunk(graph, j, pos, z)
+        for j, new_rows in rows.items():
+            remove += self.extend_chunk(graph, j, new_rows)
         return remove
 
     def extend_chunk(
-        self, graph: gtsam.NonlinearFactorGraph, j: int, pos: list[np.ndarray], z: list[float]
+        self, graph: gtsam.NonlinearFactorGraph, j: int, rows: list[ChunkRow]
     ) -> list[int]:
         """Append readings to landmark j's chunk factor (one per landmark, replaced by a longer
         one); returns the iSAM2 index of the factor it replaces, if any."""
-        cfg = self.config
-        allpos, allz = self._chunk_rows.setdefault(j, ([], []))
-        allpos.extend(pos)
-        allz.extend(z)
+        all_rows = self._chunk_rows.setdefault(j, [])
+        all_rows.extend(rows)
         remove: list[int] = []
         old = self._chunk.pop(j, None)
         if old is not None:
             assert old.isam_index is not None  # registered when its factor was added
             remove.append(old.isam_index)
             self.live = [lf for lf in self.live if lf.factor is not old.factor]
-        keys = (L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
-        f = rssi_batch_factor(
-            keys, np.array(allpos), np.array(allz), cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k
-        )
+        f = self._chunk_factor(j, all_rows)
         self.add(graph, f, ChunkSlot(j, f))
         return remove
+
+    def _chunk_factor(self, j: int, rows: list[ChunkRow]) -> gtsam.CustomFactor:
+        """Landmark j's chunk factor over rows: the inflated model's rssi_batch_factor, or
+        under the AR(1) model rssi_ar1_batch_factor (chain links with their innovation sigma
+        and a kernel of robust.k of them; independent rows as in the inflated model)."""
+        cfg = self.config
+        keys = (L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
+        pos = np.array([r.position_m for r in rows])
+        z = np.array([r.rssi for r in rows])
+        if not cfg.rssi.ar1:
+            return rssi_batch_factor(
+                keys, pos, z, cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k
+            )
+        links = [r.link for r in rows]
+        ends = [None if lk is None else lk.prev for lk in links]
+        ar1_rows = Ar1Rows(
+            positions_m=pos,
+            rssi_db=z,
+            prev_positions_m=np.array(
+                [r.position_m if e is None else e.position_m for r, e in zip(rows, ends)]
+            ),
+            prev_rssi_db=np.array([r.rssi if e is None else e.rssi for r, e in zip(rows, ends)]),
+            coefficient=np.array([0.0 if lk is None else lk.coefficient for lk in links]),
+            sigma_db=np.array([cfg.rssi.factor_sigma_db if lk is None else lk.sigma_db for lk in links]),
+            kernel_k=np.array([cfg.robust_factor_k if lk is None else cfg.robust.k for lk in links]),
+        )
+        return rssi_ar1_batch_factor(keys, ar1_rows, cfg.rssi, cfg.robust.kernel)
 
     # -- registration ------------------------------------------------------------------------
     def take_pending(self) -> list[tuple[int, FactorSlot | ChunkSlot]]:

@@ -5,10 +5,17 @@ from oio_slam.factors.keys import N_KEY, A, L, N, X, copy_value, key_name
 from oio_slam.factors.noise import ROBUST_KERNELS, gaussian_from_covariance, robust_noise
 from oio_slam.factors.odometry import odometry_factor, pose_prior_factor
 from oio_slam.factors.range import range_factor
-from oio_slam.factors.rssi import rssi_batch_factor, rssi_factor
+from oio_slam.factors.rssi import (
+    Ar1Rows,
+    rssi_ar1_batch_factor,
+    rssi_ar1_factor,
+    rssi_batch_factor,
+    rssi_factor,
+)
 
 __all__ = [
     "N_KEY",
+    "Ar1Rows",
     "ROBUST_KERNELS",
     "A",
     "L",
@@ -21,6 +28,8 @@ __all__ = [
     "pose_prior_factor",
     "range_factor",
     "robust_noise",
+    "rssi_ar1_batch_factor",
+    "rssi_ar1_factor",
     "rssi_batch_factor",
     "rssi_factor",
 ]

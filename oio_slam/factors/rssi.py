@@ -33,6 +33,20 @@ pred - c with the usual Jacobians when the landmark predicts a detectable signal
 kernels act on it like on any residual (RssiModel.residual). censor_db None: every reading is
 exact.
 
+Correlated residuals (model.residual_model = "ar1", see RssiModel.ar1_phi): the residuals of
+consecutive detected readings form an AR(1) sequence, r_n = phi r_(n-1) + w_n. Of the two
+standard exact treatments, a bias state per reading linked by b_n = phi b_(n-1) + w (one
+variable per reading, marginalised with its pose into a linear prior on the landmark: the
+frozen linearisation the online window avoids) and prewhitening, these factors prewhiten:
+:func:`rssi_ar1_factor` has the residual r_n - c r_m [dB] (c = phi^(n - m), 1-sigma
+sigma_db sqrt(1 - c^2) in its noise model), on (X_n, L, A[, N]) with the previous reading m's
+sensor position held fixed at its estimate. Its pose is known to about 1 mm and enters only
+through r_m, whose position gradient times that is below 0.1 dB against an innovation sigma of
+several dB; so the factor keeps the keys of the per-reading factor (the online window's freeze
+and rebuild treat both alike) and r_m is still relinearised at the current landmark, A and n.
+:func:`rssi_ar1_batch_factor` is its chunk form (per-row sigma and coefficient; c = 0 rows are
+chain starts or non-detections).
+
 Degenerate case: below model.min_range_m the effective range is clamped and the geometric Jacobians
 are zero (the direction to a coincident source is undefined); the residual stays finite. With
 d0 >= min_range_m the clamp never acts and d = 0 gives a finite residual and zero Jacobians.
@@ -41,6 +55,7 @@ d0 >= min_range_m the clamp never acts and d = 0 gives a finite residual and zer
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import partial
 
 import gtsam
@@ -201,3 +216,167 @@ def rssi_batch_factor(
         raise MeasurementError("rssi_batch_factor: positions and readings must be finite")
     error = partial(_rssi_batch_error, model, p, z, kernel, float(kernel_k))
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(z)), list(k), error)
+
+
+def _fixed_range(lm: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:
+    """|lm - p| [m] and its Jacobian (3,) in lm (0 at a coincident point)."""
+    diff = np.asarray(lm, dtype=np.float64) - p
+    d = float(math.sqrt(float(diff @ diff)))
+    return d, (diff / d if d > 0.0 else np.zeros(3))
+
+
+def _rssi_ar1_error(
+    model: RssiModel,
+    z: float,
+    ee_T_sensor: gtsam.Pose3,
+    prev_p: np.ndarray,
+    prev_z: float,
+    c: float,
+    this: gtsam.CustomFactor,
+    v: gtsam.Values,
+    H: list | None,
+) -> np.ndarray:
+    """Residual (1,) [dB] r(z) - c r(prev_z) on (X, L, A[, N]) and its Jacobians."""
+    keys = this.keys()
+    A_ = v.atVector(keys[2])[0]
+    n = v.atVector(keys[3])[0] if len(keys) == 4 else None
+    world_T_ee = v.atPose3(keys[0])
+    lm = v.atPoint3(keys[1])
+    if H is None:
+        d = world_T_ee.compose(ee_T_sensor).range(lm)
+    else:
+        Hc = np.zeros((6, 6), order="F")
+        w_T_s = world_T_ee.compose(ee_T_sensor, Hc, None)
+        Hs = np.zeros((1, 6), order="F")
+        Hl = np.zeros((1, 3), order="F")
+        d = w_T_s.range(lm, Hs, Hl)
+    dp, Hlp = _fixed_range(lm, prev_p)
+    e = (model.predict(float(d), A_, n=n) - z) - c * (model.predict(dp, A_, n=n) - prev_z)
+    if H is not None:
+        s, sp = model.slope(float(d), n=n), model.slope(dp, n=n)
+        H[0] = s * (Hs @ Hc)
+        H[1] = s * Hl - c * sp * Hlp.reshape(1, 3)
+        H[2] = np.array([[1.0 - c]])
+        if len(keys) == 4:
+            H[3] = np.array(
+                [[-10.0 * (model.log10_d_eff(float(d)) - c * model.log10_d_eff(dp))]]
+            )
+    return np.array([e])
+
+
+def rssi_ar1_factor(
+    keys: RssiKeys,
+    rssi_db: float,
+    model: RssiModel,
+    noise: gtsam.noiseModel.Base,
+    ee_T_sensor: gtsam.Pose3,
+    prev: tuple[np.ndarray, float, float],
+) -> gtsam.CustomFactor:
+    """A CustomFactor for one detected reading rssi_db [dB] chained to an earlier one, on keys
+    (X, L, A) or (X, L, A, N) (Pose3 poses only): residual r - c r_prev [dB], r = predict -
+    measured.
+
+    prev: (the earlier reading's sensor position (3,) [m], fixed; its rssi [dB]; the AR(1)
+    coefficient c in (0, 1), RssiModel.ar1_coefficient). noise: the link's noise model, 1-sigma
+    model.ar1_sigma_db(c) (robust kernels act on the whitened innovation). Both readings
+    must be detections (above model.censor_db): a non-detection is not in a chain.
+    """
+    k = _keys(keys, (3, 4), "rssi_ar1_factor")
+    p, prev_z, c = prev
+    pp = np.asarray(p, dtype=np.float64).reshape(3)
+    if not (math.isfinite(rssi_db) and math.isfinite(prev_z) and np.all(np.isfinite(pp))):
+        raise MeasurementError("rssi_ar1_factor: readings and the previous position must be finite")
+    if not (0.0 < c < 1.0):
+        raise MeasurementError(f"rssi_ar1_factor: the AR(1) coefficient must be in (0, 1), got {c}")
+    if model.is_censored(float(rssi_db)) or model.is_censored(float(prev_z)):
+        raise MeasurementError(
+            "rssi_ar1_factor: a non-detection is not chained; give it an rssi_factor"
+        )
+    error = partial(
+        _rssi_ar1_error, model, float(rssi_db), ee_T_sensor, pp, float(prev_z), float(c)
+    )
+    return gtsam.CustomFactor(noise, list(k), error)
+
+
+@dataclass(frozen=True, slots=True)
+class Ar1Rows:
+    """M readings of a chunk under the AR(1) residual model, with their sensor positions fixed.
+
+    Row q's residual is (r(positions_m[q], rssi_db[q]) - coefficient[q] r(prev_positions_m[q],
+    prev_rssi_db[q])) / sigma_db[q], r = predict - measured (the one-sided residual for a
+    non-detection, which has coefficient 0), under a robust kernel of width kernel_k[q] in
+    those sigmas. positions_m, prev_positions_m (M, 3) [m]; the rest (M,).
+    """
+
+    positions_m: np.ndarray
+    rssi_db: np.ndarray
+    prev_positions_m: np.ndarray
+    prev_rssi_db: np.ndarray
+    coefficient: np.ndarray
+    sigma_db: np.ndarray
+    kernel_k: np.ndarray
+
+    def __post_init__(self) -> None:
+        m = len(self.rssi_db)
+        shapes = {
+            "positions_m": (m, 3),
+            "prev_positions_m": (m, 3),
+            "prev_rssi_db": (m,),
+            "coefficient": (m,),
+            "sigma_db": (m,),
+            "kernel_k": (m,),
+        }
+        if m == 0:
+            raise MeasurementError("Ar1Rows needs at least one reading")
+        for name, shape in shapes.items():
+            a = getattr(self, name)
+            if np.shape(a) != shape or not np.all(np.isfinite(a)):
+                raise MeasurementError(f"Ar1Rows.{name} must be finite with shape {shape}")
+        if not np.all(np.isfinite(self.rssi_db)):
+            raise MeasurementError("Ar1Rows.rssi_db must be finite")
+        c, s = np.asarray(self.coefficient), np.asarray(self.sigma_db)
+        if np.any(c < 0.0) or np.any(c >= 1.0) or np.any(s <= 0.0) or np.any(self.kernel_k <= 0):
+            raise MeasurementError("Ar1Rows: coefficients in [0, 1), sigmas and kernel widths > 0")
+
+
+def _rssi_ar1_batch_error(
+    model: RssiModel,
+    rows: Ar1Rows,
+    kernel: str,
+    this: gtsam.CustomFactor,
+    v: gtsam.Values,
+    H: list | None,
+) -> np.ndarray:
+    """Whitened residuals (M,) of rows on (L, A[, N])."""
+    keys = this.keys()
+    lm = v.atPoint3(keys[0])
+    A_ = v.atVector(keys[1])[0]
+    n = v.atVector(keys[2])[0] if len(keys) == 3 else None
+    c, s = rows.coefficient, rows.sigma_db
+    diff = lm - rows.positions_m
+    diffp = lm - rows.prev_positions_m
+    d_sq = np.sum(diff * diff, axis=1)
+    dp_sq = np.sum(diffp * diffp, axis=1)
+    r, dr = model.residual(model.predict_sq(d_sq, A_, n=n), rows.rssi_db)
+    rp = model.predict_sq(dp_sq, A_, n=n) - rows.prev_rssi_db  # chained rows: detections
+    e = (r - c * rp) / s
+    sw = np.where(dr > 0.0, np.sqrt(_row_weights(e, kernel, rows.kernel_k)), 0.0) / s
+    if H is not None:
+        m = len(e)
+        gl = model.gradient(diff, n=n) - c[:, None] * model.gradient(diffp, n=n)
+        H[0] = sw[:, None] * gl
+        H[1] = (sw * (1.0 - c)).reshape(m, 1)
+        if len(keys) == 3:
+            dn = model.log10_d_eff_sq(d_sq) - c * model.log10_d_eff_sq(dp_sq)
+            H[2] = (sw * (-10.0 * dn)).reshape(m, 1)
+    return sw * s * e
+
+
+def rssi_ar1_batch_factor(
+    keys: RssiKeys, rows: Ar1Rows, model: RssiModel, kernel: str = "huber"
+) -> gtsam.CustomFactor:
+    """The chunk factor of :func:`rssi_batch_factor` under the AR(1) residual model: M rows
+    (:class:`Ar1Rows`) on keys (L, A) or (L, A, N), residual (M,) whitened row by row."""
+    k = _keys(keys, (2, 3), "rssi_ar1_batch_factor")
+    error = partial(_rssi_ar1_batch_error, model, rows, kernel)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(rows.rssi_db)), list(k), error)

@@ -36,6 +36,12 @@ logger = logging.getLogger(__name__)
 _LN10 = math.log(10.0)
 _TEN_OVER_LN10 = 10.0 / _LN10
 
+#: RssiModel.residual_model: "inflated" (independent readings, sigma * sqrt(tau)) or "ar1"
+RESIDUAL_MODELS: tuple[str, ...] = ("inflated", "ar1")
+#: an AR(1) chain link whose coefficient phi^gap falls below this is dropped: the reading
+#: starts a new chain (the link would change its information by less than 0.1 %)
+AR1_MIN_COEFFICIENT = 1e-3
+
 
 def paper_rssi(value):
     """The paper's RSSI: ``-1 / value`` for an olfactory value > 0 (ratio >= 1 in gas).
@@ -92,6 +98,9 @@ class RssiModel:
     # detection level above the floor [ppm]: a reading at or below censor_db is a
     # non-detection (censored); 0 = every reading is exact
     detect_ppm: float = 0.0
+    # how the estimators weigh correlated residuals: "inflated" (each reading independent
+    # with factor_sigma_db) or "ar1" (a first-order Gauss-Markov residual, see ar1_phi)
+    residual_model: str = "inflated"
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.a_db):
@@ -113,6 +122,10 @@ class RssiModel:
             raise ConfigError(
                 f"min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
             )
+        if self.residual_model not in RESIDUAL_MODELS:
+            raise ConfigError(
+                f"residual_model must be one of {RESIDUAL_MODELS}, got {self.residual_model!r}"
+            )
 
     # -- loading ---------------------------------------------------------------------------
     @classmethod
@@ -133,6 +146,43 @@ class RssiModel:
     def effective_sigma_db(self) -> float:
         """Alias of :attr:`factor_sigma_db`."""
         return self.factor_sigma_db
+
+    # -- the AR(1) residual model (residual_model = "ar1") ----------------------------------
+    @property
+    def ar1(self) -> bool:
+        """The estimators chain detected readings as an AR(1) residual (residual_model)."""
+        return self.residual_model == "ar1"
+
+    @property
+    def ar1_phi(self) -> float:
+        """The AR(1) coefficient per reading, (tau - 1) / (tau + 1), tau =
+        correlation_readings.
+
+        The residuals r_k (predicted - measured, [dB], in the order the estimator receives the
+        readings) are modelled as r_k = phi r_(k-1) + w_k, stationary 1-sigma sigma_db,
+        innovation w_k ~ N(0, sigma_db^2 (1 - phi^2)). tau is the *integrated* autocorrelation
+        time the calibration measures (:func:`residual_correlation_time`), and an AR(1)
+        sequence has tau = (1 + phi) / (1 - phi); inverting that keeps what the inflated model
+        already gets right: N readings inform a constant offset as N / tau independent ones.
+        (exp(-1 / tau) would read tau as an e-folding time: twice the integrated time, so it
+        halves the information on a constant and overweights differences.)"""
+        tau = self.correlation_readings
+        return (tau - 1.0) / (tau + 1.0)
+
+    def ar1_coefficient(self, gap: int) -> float:
+        """phi^gap: the AR(1) link between a reading and the one gap >= 1 readings before it
+        (the readings in between marginalised out: still the exact AR(1) conditional); 0 (no
+        link, a new chain) when that is below AR1_MIN_COEFFICIENT."""
+        if gap < 1:
+            raise MeasurementError(f"an AR(1) gap must be >= 1 reading, got {gap}")
+        c = self.ar1_phi**gap
+        return c if c >= AR1_MIN_COEFFICIENT else 0.0
+
+    def ar1_sigma_db(self, coefficient: float) -> float:
+        """The 1-sigma [dB] of r_k - c r_(k-gap) for c = :meth:`ar1_coefficient` (gap):
+        sigma_db sqrt(1 - c^2) (c = 0: the stationary sigma_db, the first reading of a
+        chain)."""
+        return self.sigma_db * math.sqrt(1.0 - coefficient * coefficient)
 
     @property
     def censor_db(self) -> float | None:
