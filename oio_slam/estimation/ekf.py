@@ -157,6 +157,7 @@ class EkfEstimator:
                 continue
             chained = model.ar1 and not model.is_censored(obs.rssi)
             for j in self.manager.record(g, p, obs.rssi):
+                ok: bool | None
                 if chained:
                     link = self.chains.link(j, n0 + q)
                     ok = self.filters[j].update_chained(obs.rssi, p, link, model, gate)

@@ -5,9 +5,10 @@ window's age) its RSSI factors are removed from iSAM2 and their readings re-adde
 nonlinear chunk factor per landmark on (L, A) with the sensor position fixed at the pose's
 estimate (oio_slam.factors.rssi_batch_factor; under the AR(1) residual model
 oio_slam.factors.rssi_ar1_batch_factor, each row keeping its reading's chain link); the pose
-then leaves with its odometry factors only. This module holds that bookkeeping: each live factor, the RSSI reading behind each
-per-reading factor (:class:`FactorSlot`) and each landmark's chunk (:class:`ChunkSlot`), with
-their iSAM2 factor indices once the smoother has taken them. No optimisation happens here.
+then leaves with its odometry factors only. This module holds that bookkeeping: each live
+factor, the RSSI reading behind each per-reading factor (:class:`FactorSlot`) and each
+landmark's chunk (:class:`ChunkSlot`), with their iSAM2 factor indices once the smoother has
+taken them. No optimisation happens here.
 """
 
 from __future__ import annotations
@@ -166,21 +167,28 @@ class ChunkWindow:
         pos = np.array([r.position_m for r in rows])
         z = np.array([r.rssi for r in rows])
         if not cfg.rssi.ar1:
-            return rssi_batch_factor(
-                keys, pos, z, cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k
-            )
+            return rssi_batch_factor(keys, pos, z, cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k)
         links = [r.link for r in rows]
         ends = [None if lk is None else lk.prev for lk in links]
         ar1_rows = Ar1Rows(
             positions_m=pos,
             rssi_db=z,
             prev_positions_m=np.array(
-                [r.position_m if e is None else e.position_m for r, e in zip(rows, ends)]
+                [
+                    r.position_m if e is None else e.position_m
+                    for r, e in zip(rows, ends, strict=True)
+                ]
             ),
-            prev_rssi_db=np.array([r.rssi if e is None else e.rssi for r, e in zip(rows, ends)]),
+            prev_rssi_db=np.array(
+                [r.rssi if e is None else e.rssi for r, e in zip(rows, ends, strict=True)]
+            ),
             coefficient=np.array([0.0 if lk is None else lk.coefficient for lk in links]),
-            sigma_db=np.array([cfg.rssi.factor_sigma_db if lk is None else lk.sigma_db for lk in links]),
-            kernel_k=np.array([cfg.robust_factor_k if lk is None else cfg.robust.k for lk in links]),
+            sigma_db=np.array(
+                [cfg.rssi.factor_sigma_db if lk is None else lk.sigma_db for lk in links]
+            ),
+            kernel_k=np.array(
+                [cfg.robust_factor_k if lk is None else cfg.robust.k for lk in links]
+            ),
         )
         return rssi_ar1_batch_factor(keys, ar1_rows, cfg.rssi, cfg.robust.kernel)
 

@@ -147,7 +147,7 @@ def rssi_factor(
     )
 
 
-def _row_weights(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
+def _row_weights(e: np.ndarray, kernel: str, k: float | np.ndarray) -> np.ndarray:
     """IRLS weights of whitened residuals, as GTSAM's Robust noise model applies them."""
     a = np.abs(e)
     if kernel == "huber":
@@ -258,9 +258,7 @@ def _rssi_ar1_error(
         H[1] = s * Hl - c * sp * Hlp.reshape(1, 3)
         H[2] = np.array([[1.0 - c]])
         if len(keys) == 4:
-            H[3] = np.array(
-                [[-10.0 * (model.log10_d_eff(float(d)) - c * model.log10_d_eff(dp))]]
-            )
+            H[3] = np.array([[-10.0 * (model.log10_d_eff(float(d)) - c * model.log10_d_eff(dp))]])
     return np.array([e])
 
 
