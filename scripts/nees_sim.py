@@ -38,10 +38,23 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0, help="first trial seed")
     ap.add_argument("--sensor-lag-steps", type=int, default=0, metavar="D")
+    ap.add_argument(
+        "--residual-model",
+        choices=("inflated", "ar1"),
+        default=None,
+        help="the estimators' model of correlated readings (default: what trials run)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="output JSON (default under out/bench/)")
     args = ap.parse_args()
     jobs = [
-        (args.scenario, args.estimator, args.sensor, seed, args.sensor_lag_steps)
+        (
+            args.scenario,
+            args.estimator,
+            args.sensor,
+            seed,
+            args.sensor_lag_steps,
+            args.residual_model,
+        )
         for seed in range(args.seed, args.seed + args.trials)
     ]
     with ProcessPoolExecutor(args.workers) as pool:
@@ -51,11 +64,13 @@ def main() -> None:
         "estimator": args.estimator,
         "sensor": args.sensor,
         "sensor_lag_steps": args.sensor_lag_steps,
+        "residual_model": args.residual_model,
         "first_seed": args.seed,
         **summarise(rows),
         "rows": rows,
     }
-    path = args.out or OUT / f"nees_sim_{args.scenario}_{args.estimator}_{args.sensor}.json"
+    tag = "" if args.residual_model is None else f"_{args.residual_model}"
+    path = args.out or OUT / f"nees_sim_{args.scenario}_{args.estimator}_{args.sensor}{tag}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1))
     print(json.dumps({k: v for k, v in out.items() if k != "rows"}, indent=1))

@@ -14,13 +14,16 @@ import numpy as np
 from scipy.stats import chi2
 
 
-def nees_trial(args: tuple[str, str, str, int, int]) -> dict:
-    """One full-length trial (scenario, estimator, sensor, seed, sensor_lag_steps): the best
-    landmark's NEES, error and sigma at every step that has one. A tuple argument, so it maps
-    over a process pool."""
-    from oio_slam.app.trial import TrialSpec, run_sim_trial
+def nees_trial(args: tuple) -> dict:
+    """One full-length trial (scenario, estimator, sensor, seed, sensor_lag_steps[,
+    residual_model]): the best landmark's NEES, error and sigma at every step that has one.
+    residual_model ("inflated" or "ar1", RssiModel.residual_model) is applied over the
+    calibrated range model; without it the trial runs the default. A tuple argument, so it
+    maps over a process pool."""
+    from oio_slam.app.trial import TrialConfig, TrialSpec, run_sim_trial
 
-    scenario, estimator, sensor, seed, lag = args
+    scenario, estimator, sensor, seed, lag = args[:5]
+    residual = args[5] if len(args) > 5 else None
     world, samples = {}, []
 
     def on_world(w):
@@ -40,18 +43,16 @@ def nees_trial(args: tuple[str, str, str, int, int]) -> dict:
             }
         )
 
-    run_sim_trial(
-        TrialSpec(
-            algo=estimator,
-            sensor=sensor,
-            seed=seed,
-            scenario=scenario,
-            success_radius_m=1e-3,
-            sensor_lag_steps=lag,
-        ),
-        on_step=on_step,
-        on_world=on_world,
+    spec = TrialSpec(
+        algo=estimator,
+        sensor=sensor,
+        seed=seed,
+        scenario=scenario,
+        success_radius_m=1e-3,
+        sensor_lag_steps=lag,
     )
+    table = {} if residual is None else {"rssi": {"residual_model": residual}}
+    run_sim_trial(TrialConfig(trial=spec, estimator=table), on_step=on_step, on_world=on_world)
     return {"seed": seed, "samples": samples}
 
 
