@@ -11,6 +11,12 @@ information-bearing use of the readings (the RSSI factors, the EKF update, multi
 covariances, hypothesis chi-square) carries ``rssi.factor_sigma_db`` = sigma_db * sqrt(tau), so
 N readings inform as N / tau independent ones; the per-reading gates (association,
 initialisation RMS, robust kernel width) stay in per-reading sigmas (``rssi.sigma_db``).
+That is ``rssi.residual_model = "inflated"`` (the default; in a trial TOML
+``[estimator.rssi] residual_model = ...``). ``"ar1"`` chains each landmark's detected readings
+as a first-order Gauss-Markov residual instead (oio_slam.estimation.ar1: the iSAM2 graph's
+prewhitened factors and the EKF's differenced updates; robust kernel width robust.k
+innovation sigmas); exact on AR(1) data, overconfident in the simulated plumes, whose error
+is dominated by the sensors' response and the plume's shape (docs/results/ar1-residuals.md).
 Non-detections (``rssi.censor_db`` set, a reading at or below it) carry the one-sided residual
 max(0, pred - censor_db) everywhere the model is used; they give no sphere, so they never
 enter the initialisation pool (unassociated ones are counted in
