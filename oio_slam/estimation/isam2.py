@@ -15,7 +15,9 @@ leaves with its odometry factors only. window_s = math.inf gives full iSAM2.
 The estimator composes the graph construction (oio_slam.estimation.graph.OlfactoryGraph:
 association, spawning, factors), that window, the smoother, its rebuild after a GTSAM failure,
 and the bank (marginal covariances). Non-detections (config.rssi.censor_db): both factor kinds
-give such readings the one-sided residual; unassociated ones are counted, not pooled.
+give such readings the one-sided residual; unassociated ones are counted, not pooled. With
+config.rssi.residual_model = "ar1" the graph chains each landmark's detected readings as an
+AR(1) residual (prewhitened factors, their chunks likewise; see oio_slam.estimation.ar1).
 """
 
 from __future__ import annotations
