@@ -39,6 +39,7 @@ import numpy as np
 from oio_slam.errors import ConfigError, EstimationError, MeasurementError
 from oio_slam.factors.keys import A, L, X, key_char, key_index
 from oio_slam.factors.noise import ROBUST_KERNELS
+from oio_slam.factors.robust import kernel_loss, kernel_weight
 from oio_slam.models.rssi import RssiModel
 
 if TYPE_CHECKING:
@@ -275,27 +276,6 @@ class BatchSolution:
     error_initial: float
     error_final: float
     converged: bool
-
-
-# -- robust kernels (as gtsam.noiseModel.mEstimator applies them to a whitened residual e) --
-def kernel_weight(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
-    """IRLS weight w(e) of whitened residuals e (GTSAM's mEstimator weight)."""
-    a = np.abs(e)
-    if kernel == "huber":
-        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
-    if kernel == "tukey":
-        return np.where(a <= k, (1.0 - (e / k) ** 2) ** 2, 0.0)
-    return np.ones_like(a)
-
-
-def kernel_loss(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
-    """Robust loss rho(e) of whitened residuals e (GTSAM's mEstimator loss; e^2 / 2 plain)."""
-    a = np.abs(e)
-    if kernel == "huber":
-        return np.where(a <= k, 0.5 * e * e, k * a - 0.5 * k * k)
-    if kernel == "tukey":
-        return np.where(a <= k, k * k / 6.0 * (1.0 - (1.0 - (e / k) ** 2) ** 3), k * k / 6.0)
-    return 0.5 * e * e
 
 
 # -- the vectorised RSSI pass -----------------------------------------------------------

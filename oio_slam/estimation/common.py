@@ -30,9 +30,14 @@ class InputCounters:
 
 
 def observation_problem(obs: Observation, n_sensors: int) -> str | None:
-    """Why obs is unusable, or None when it is fine."""
+    """Why obs is unusable, or None when it is fine: an unknown sensor, or a non-finite time,
+    value, rssi, range or range sigma (a NaN must not reach a factor, a gate or a fit)."""
     if not (0 <= obs.sensor_id < n_sensors):
         return f"unknown sensor_id {obs.sensor_id} (config has {n_sensors} mounts)"
+    if not math.isfinite(obs.t_s):
+        return f"t_s is {obs.t_s}"
+    if not math.isfinite(obs.value):
+        return f"value is {obs.value}"
     if not math.isfinite(obs.rssi):
         return f"rssi is {obs.rssi}"
     if not (math.isfinite(obs.range_m) and obs.range_m > 0.0):

@@ -47,6 +47,7 @@ import gtsam
 import numpy as np
 
 from oio_slam.errors import MeasurementError
+from oio_slam.factors.robust import kernel_weight
 from oio_slam.models.rssi import RssiModel
 
 RssiKeys = tuple[int, ...]  # (X, L, A) or (X, L, A, N) per reading; (L, A) or (L, A, N) per chunk
@@ -132,16 +133,6 @@ def rssi_factor(
     )
 
 
-def _row_weights(e: np.ndarray, kernel: str, k: float) -> np.ndarray:
-    """IRLS weights of whitened residuals, as GTSAM's Robust noise model applies them."""
-    a = np.abs(e)
-    if kernel == "huber":
-        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
-    if kernel == "tukey":
-        return np.where(a <= k, (1.0 - (e / k) ** 2) ** 2, 0.0)
-    return np.ones_like(e)
-
-
 def _rssi_batch_error(
     model: RssiModel,
     p: np.ndarray,
@@ -163,7 +154,7 @@ def _rssi_batch_error(
     r, dr = model.residual(model.predict_sq(d_sq, A_, n=n), z)
     e = r / sigma_db
     # rows a non-detection explains (dr = 0): no residual, no gradient
-    sw = np.where(dr > 0.0, np.sqrt(_row_weights(e, kernel, kernel_k)), 0.0)
+    sw = np.where(dr > 0.0, np.sqrt(kernel_weight(e, kernel, kernel_k)), 0.0)
     if H is not None:
         m = len(z)
         H[0] = (sw / sigma_db)[:, None] * model.gradient(diff, n=n)

@@ -27,8 +27,6 @@ from oio_slam.estimation.batch_solver import (
     PosePriors,
     RssiReadings,
     factor_graph,
-    kernel_loss,
-    kernel_weight,
     linearize_rssi,
     problem_from_recording,
     solve,
@@ -97,20 +95,6 @@ def _problem(
         robust_kernel=cfg.robust.kernel,
         robust_k=cfg.robust_factor_k,
     )
-
-
-# -- kernels -------------------------------------------------------------------------------
-@pytest.mark.parametrize("kernel", ["huber", "tukey"])
-def test_kernels_match_gtsam_mestimators(kernel):
-    k = 1.3
-    m = (
-        gtsam.noiseModel.mEstimator.Huber
-        if kernel == "huber"
-        else gtsam.noiseModel.mEstimator.Tukey
-    ).Create(k)
-    e = np.linspace(-4.0, 4.0, 81)
-    np.testing.assert_allclose(kernel_weight(e, kernel, k), [m.weight(x) for x in e], atol=1e-14)
-    np.testing.assert_allclose(kernel_loss(e, kernel, k), [m.loss(x) for x in e], atol=1e-14)
 
 
 # -- rows against the CustomFactor's own linearisation ----------------------------------

@@ -74,8 +74,12 @@ def test_bad_observations_are_counted_not_fatal(name, trial, est_cfg):
                 dataclasses.replace(o, range_m=0.0),
                 dataclasses.replace(o, range_m=-1.0),
                 dataclasses.replace(o, sensor_id=7),
+                dataclasses.replace(o, t_s=math.nan),
+                dataclasses.replace(o, value=math.nan),
+                dataclasses.replace(o, value=math.inf),
+                dataclasses.replace(o, range_sigma_m=math.inf),
             ]
-            bad_kinds = 4
+            bad_kinds = 8
         if s.k == 6:
             obs = [dataclasses.replace(x, warm=False) for x in obs]
         est.add_step(dataclasses.replace(s, observations=tuple(obs)))
@@ -83,6 +87,25 @@ def test_bad_observations_are_counted_not_fatal(name, trial, est_cfg):
     assert c.n_bad_observations == bad_kinds
     assert c.n_cold == 2
     assert est.bank().best() is not None
+
+
+def test_usable_observations_counts_and_logs_each_non_finite_field(trial, caplog):
+    from oio_slam.estimation.common import InputCounters, usable_observations
+
+    s = trial.steps[10]
+    o = s.observations[0]
+    bad = [
+        dataclasses.replace(o, **{name: v})
+        for name in ("t_s", "value", "rssi", "range_m", "range_sigma_m")
+        for v in (math.nan, math.inf, -math.inf)
+    ]
+    c = InputCounters()
+    with caplog.at_level("WARNING", logger="oio_slam.estimation.common"):
+        out = usable_observations(dataclasses.replace(s, observations=(o, *bad)), 2, c)
+    assert out == [o]
+    assert c.n_observations == 1 + len(bad) and c.n_bad_observations == len(bad)
+    assert len(caplog.records) == len(bad)
+    assert "t_s is nan" in caplog.records[0].getMessage()
 
 
 @pytest.mark.parametrize("name", ["isam2", "batch"])
