@@ -1,13 +1,19 @@
-"""Batch re-optimisation over a whole trial's graph.
+"""Batch re-optimisation over a whole trial's graph, standing alone (no online smoother).
 
-The graph is exactly the factors the olfactory graph created (oio_slam.estimation.graph with
+The graph is exactly the factors the olfactory graph creates (oio_slam.estimation.graph with
 record=True: per-observation RSSI factors on their poses, odometry, priors), minus those of
-pruned mirror hypotheses; bank() solves it from the recorded initial values and reads the
+pruned mirror hypotheses; bank() solves it once from the recorded initial values and reads the
 landmark marginals at the optimum. config.batch.engine picks the solver: "gtsam" (the
 recorded factors under oio_slam.estimation.lm) or "vectorized" (the same problem as arrays,
-oio_slam.estimation.batch_solver). Association, initialisation and pruning
-need a current estimate at every step: they run on an online iSAM2 estimator that owns the
-recording graph (the batch estimator reads only the graph's public record).
+oio_slam.estimation.batch_solver; n included when isam2.estimate_n).
+
+Association, initialisation and pruning need a current estimate at every step. Here it comes
+from two cheap recursive estimators instead of iSAM2: a pose filter (odometry prediction,
+then the forward-kinematics prior as a measurement, in the Pose3 tangent) gives the latest
+fingertip pose, and :class:`LandmarkTracker` the landmark positions, strengths (and n) from
+their readings at the filtered sensor positions, linearised incrementally and relinearised
+past the smoother's thresholds (config.isam2.relinearize_*), as iSAM2 does. Only the
+association decisions depend on them: the batch solve starts from the recorded initial values.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -23,10 +30,11 @@ from oio_slam.errors import EstimationError
 from oio_slam.estimation.common import InputCounters
 from oio_slam.estimation.config import BatchConfig, EstimatorConfig
 from oio_slam.estimation.graph import OlfactoryGraph
-from oio_slam.estimation.isam2 import Isam2Estimator
-from oio_slam.estimation.landmarks import rank_landmarks
+from oio_slam.estimation.landmarks import LandmarkManager, rank_landmarks
 from oio_slam.estimation.lm import LmResult, levenberg_marquardt
-from oio_slam.factors.keys import A, L, X, copy_value, key_char, key_index, key_name
+from oio_slam.estimation.window import ChunkWindow
+from oio_slam.factors.keys import N_KEY, A, L, X, copy_value, key_char, key_index, key_name
+from oio_slam.factors.robust import kernel_weight
 from oio_slam.types import Landmark, LandmarkBank, Step
 
 logger = logging.getLogger(__name__)
@@ -48,6 +56,193 @@ def landmark_covariances(gfg: gtsam.GaussianFactorGraph, keys: list[int]) -> dic
     return {key: cov[3 * i : 3 * i + 3, 3 * i : 3 * i + 3].copy() for i, key in enumerate(keys)}
 
 
+# -- the running estimate association needs ----------------------------------------------
+class PoseFilter:
+    """The latest fingertip pose: odometry prediction, then the FK pose prior
+    (config.priors.fk_*) as a measurement; covariance (6, 6) in GTSAM's tangent order
+    [rotation, translation] [rad^2, m^2]. Without FK priors it dead-reckons, as the graph."""
+
+    def __init__(self, config: EstimatorConfig) -> None:
+        pri = config.priors
+        self._first = np.diag([pri.rot_sigma_rad**2] * 3 + [pri.trans_sigma_m**2] * 3)
+        self._loose = 100.0 * self._first  # the graph's loose prior after bad odometry
+        self._fk: np.ndarray | None = None
+        if pri.fk_rot_sigma_rad is not None and pri.fk_trans_sigma_m is not None:
+            self._fk = np.diag([pri.fk_rot_sigma_rad**2] * 3 + [pri.fk_trans_sigma_m**2] * 3)
+        self.pose: gtsam.Pose3 | None = None
+        self.cov = self._first
+
+    def update(self, step: Step, predicted: gtsam.Pose3, odometry_used: bool) -> gtsam.Pose3:
+        """The pose of step after the graph predicted it (predicted: previous estimate
+        composed with the odometry, or the FK pose when there is none or it was dropped)."""
+        if self.pose is None:
+            self.pose, self.cov = predicted, self._first
+            return predicted
+        if odometry_used:
+            assert step.odometry is not None  # odometry_used says it was there and valid
+            ad = step.odometry.ee0_T_ee1.inverse().AdjointMap()
+            cov = ad @ self.cov @ ad.T + np.asarray(step.odometry.covariance)
+        else:
+            cov = self._loose
+        pose = predicted
+        if self._fk is not None:
+            nu = pose.localCoordinates(step.world_T_ee)
+            gain = cov @ np.linalg.inv(cov + self._fk)
+            pose = pose.retract(gain @ nu)
+            cov = (np.eye(6) - gain) @ cov
+            cov = 0.5 * (cov + cov.T)
+        self.pose, self.cov = pose, cov
+        return pose
+
+
+@dataclass(slots=True)
+class _Track:
+    """One landmark's readings and linearisation: sensor positions (M, 3) [m], readings (M,)
+    [dB], the linearisation point x0 = [position (3), strength] and the normal equations of
+    its readings there (h (4, 4), hn (4,), hnn: the n coupling; g (4,), gn), its prior."""
+
+    positions: list[np.ndarray] = field(default_factory=list)
+    z: list[float] = field(default_factory=list)
+    x0: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    h: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
+    hn: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    hnn: float = 0.0
+    g: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    gn: float = 0.0
+    n_linearized: int = 0  # readings in h, g
+    prior_mean: np.ndarray = field(default_factory=lambda: np.zeros(4))
+    prior_w: np.ndarray = field(default_factory=lambda: np.zeros(4))
+
+
+class LandmarkTracker:
+    """Landmark positions and strengths (and the shared n) from their RSSI readings at known
+    sensor positions, updated every step: the readings' robust normal equations at a
+    linearisation point, one Gauss-Newton solve per update, and a relinearisation of a
+    landmark (all of them when n moves) once its solution leaves config.isam2's thresholds.
+    The rows are the chunk factor's (oio_slam.factors.rssi_batch_factor)."""
+
+    def __init__(self, config: EstimatorConfig) -> None:
+        self.config = config
+        self.tracks: dict[int, _Track] = {}
+        self.x: dict[int, np.ndarray] = {}  # j -> [position (3), strength] estimate
+        self.estimate_n = config.isam2.estimate_n
+        self.n = config.rssi.n
+        self.n0 = config.rssi.n  # linearisation point of n
+        self._n_prior = (config.rssi.n, 1.0 / config.priors.n_sigma**2)
+
+    def spawn(self, j: int, position_m: np.ndarray, strength_db: float) -> None:
+        pri = self.config.priors
+        x = np.append(np.asarray(position_m, dtype=np.float64), strength_db)
+        w = np.array([1.0 / pri.landmark_sigma_m**2] * 3 + [1.0 / pri.strength_sigma_db**2])
+        self.tracks[j] = _Track(x0=x.copy(), prior_mean=x.copy(), prior_w=w)
+        self.x[j] = x
+
+    def remove(self, j: int) -> None:
+        self.tracks.pop(j, None)
+        self.x.pop(j, None)
+
+    def add(self, j: int, position_m: np.ndarray, rssi: float) -> None:
+        tr = self.tracks[j]
+        tr.positions.append(np.asarray(position_m, dtype=np.float64))
+        tr.z.append(float(rssi))
+
+    def _rows(
+        self, tr: _Track, start: int
+    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, float]:
+        """Normal-equation terms of readings start.. of tr at its linearisation point."""
+        cfg, model = self.config, self.config.rssi
+        p = np.array(tr.positions[start:])
+        z = np.array(tr.z[start:])
+        diff = tr.x0[:3] - p
+        d_sq = np.einsum("ra,ra->r", diff, diff)
+        n = self.n0 if self.estimate_n else None
+        pred = model.predict_sq(d_sq, tr.x0[3], n=n)
+        r, dr = model.residual(pred, z)
+        sigma = model.factor_sigma_db
+        e = np.asarray(r, dtype=np.float64) / sigma
+        w = kernel_weight(e, cfg.robust.kernel, cfg.robust_factor_k)
+        c = np.asarray(dr, dtype=np.float64) / sigma
+        jac = np.concatenate([model.gradient(diff, n=n), np.ones((len(z), 1))], axis=1)
+        jac *= c[:, None]
+        jn = c * (-10.0 * model.log10_d_eff_sq(d_sq))
+        wj = w[:, None] * jac
+        return (
+            wj.T @ jac,
+            wj.T @ jn,
+            float(np.sum(w * jn * jn)),
+            wj.T @ e,
+            float(np.sum(w * jn * e)),
+        )
+
+    def _linearize(self, tr: _Track, full: bool) -> None:
+        if full:
+            tr.h[:], tr.hn[:], tr.g[:] = 0.0, 0.0, 0.0
+            tr.hnn = tr.gn = 0.0
+            tr.n_linearized = 0
+        if tr.n_linearized == len(tr.z):
+            return
+        h, hn, hnn, g, gn = self._rows(tr, tr.n_linearized)
+        tr.h += h
+        tr.hn += hn
+        tr.hnn = tr.hnn + hnn
+        tr.g += g
+        tr.gn = tr.gn + gn
+        tr.n_linearized = len(tr.z)
+
+    def _solve(self) -> tuple[dict[int, np.ndarray], float]:
+        """The Gauss-Newton solution at the current linearisation points."""
+        js = list(self.tracks)
+        dim = 4 * len(js) + int(self.estimate_n)
+        H = np.zeros((dim, dim))
+        g = np.zeros(dim)
+        for q, j in enumerate(js):
+            tr = self.tracks[j]
+            s = slice(4 * q, 4 * q + 4)
+            H[s, s] = tr.h + np.diag(tr.prior_w)
+            g[s] = tr.g + tr.prior_w * (tr.x0 - tr.prior_mean)
+            if self.estimate_n:
+                H[s, -1] = H[-1, s] = tr.hn
+                H[-1, -1] += tr.hnn
+                g[-1] += tr.gn
+        if self.estimate_n:
+            mean, w = self._n_prior
+            H[-1, -1] += w
+            g[-1] += w * (self.n0 - mean)
+        try:
+            delta = -np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            logger.debug("landmark tracker: singular system; estimates kept")
+            return dict(self.x), self.n
+        x = {j: self.tracks[j].x0 + delta[4 * q : 4 * q + 4] for q, j in enumerate(js)}
+        return x, (self.n0 + float(delta[-1]) if self.estimate_n else self.n)
+
+    def update(self) -> None:
+        """Fold in the readings added since the last update and re-solve."""
+        if not self.tracks:
+            return
+        ic = self.config.isam2
+        for tr in self.tracks.values():
+            self._linearize(tr, full=False)
+        x, n = self._solve()
+        relin_n = self.estimate_n and abs(n - self.n0) > ic.relinearize_threshold
+        moved = [
+            j
+            for j, xj in x.items()
+            if relin_n
+            or np.max(np.abs(xj[:3] - self.tracks[j].x0[:3])) > ic.relinearize_threshold
+            or abs(xj[3] - self.tracks[j].x0[3]) > ic.relinearize_strength_db
+        ]
+        if moved:
+            if relin_n:
+                self.n0 = n
+            for j in moved:
+                self.tracks[j].x0 = x[j].copy()
+                self._linearize(self.tracks[j], full=True)
+            x, n = self._solve()
+        self.x, self.n = x, n
+
+
+# -- the estimator -------------------------------------------------------------------------
 class BatchEstimator:
     """Whole-trial re-optimisation on the Estimator protocol; solves lazily when bank() is
     asked."""
@@ -56,45 +251,98 @@ class BatchEstimator:
 
     def __init__(self, config: EstimatorConfig | None = None) -> None:
         self.config = config if config is not None else EstimatorConfig()
-        self._online = Isam2Estimator(self.config, record=True)
+        self._graph = OlfactoryGraph(self.config, record=True)
+        # no smoother: the window never freezes (every reading stays on its pose)
+        still = dataclasses.replace(
+            self.config, isam2=dataclasses.replace(self.config.isam2, window_s=math.inf)
+        )
+        self._window = ChunkWindow(still, math.inf)
+        self._poses = PoseFilter(self.config)
+        self._tracker = LandmarkTracker(self.config)
+        self._est = gtsam.Values()  # latest pose, every pose so far, landmarks, A, n
+        self._standalone = True
         self._bank: LandmarkBank | None = None
         self.result: LmResult | None = None
         self._covs: dict[int, np.ndarray] = {}  # landmark j -> (3, 3) [m^2], vectorized engine
 
     @classmethod
-    def from_online(
-        cls, online: Isam2Estimator, batch: BatchConfig | None = None
+    def from_recording(
+        cls, graph: OlfactoryGraph, batch: BatchConfig | None = None
     ) -> BatchEstimator:
-        """Re-optimise what an online estimator built with record=True has seen; batch: the
-        re-optimisation's settings (None: those of online.config)."""
-        if not online.record:
-            raise EstimationError("batch: the online estimator was not recording; use record=True")
-        cfg = online.config if batch is None else dataclasses.replace(online.config, batch=batch)
+        """Re-optimise what a recording OlfactoryGraph (record=True, e.g. an online
+        estimator's) has seen; batch: the re-optimisation's settings (None: the graph's)."""
+        if not graph.record:
+            raise EstimationError("batch: the graph was not recording; use record=True")
+        cfg = graph.config if batch is None else dataclasses.replace(graph.config, batch=batch)
         b = cls(cfg)
-        b._online = online
+        b._graph = graph
+        b._standalone = False
         return b
 
-    @property
-    def online(self) -> Isam2Estimator:
-        """The recording online estimator that association, initialisation and pruning run
-        on (BatchEstimator.from_online(b.online) re-solves the same recording)."""
-        return self._online
+    @classmethod
+    def from_online(cls, online, batch: BatchConfig | None = None) -> BatchEstimator:
+        """Re-optimise what an online estimator built with record=True has seen."""
+        if not online.record:
+            raise EstimationError("batch: the online estimator was not recording; use record=True")
+        return cls.from_recording(online.graph, batch)
 
     @property
     def recording(self) -> OlfactoryGraph:
         """The recording graph: factors, initial values, readings, pruned hypotheses."""
-        return self._online.graph
+        return self._graph
 
     @property
-    def _graph(self) -> OlfactoryGraph:
-        return self._online.graph
+    def manager(self) -> LandmarkManager:
+        return self._graph.manager
 
     @property
     def counters(self) -> InputCounters:
         return self._graph.counters
 
+    def estimate(self) -> gtsam.Values:
+        """The running estimate association uses (filtered poses, tracked landmarks); the
+        optimum is result.values once bank() ran."""
+        return self._est
+
     def add_step(self, step: Step) -> None:
-        self._online.add_step(step)
+        if not self._standalone:
+            raise EstimationError(
+                "batch: this estimator re-solves a recording; add steps to its source"
+            )
+        g = self._graph
+        n_bad = g.counters.n_bad_odometry
+        n_rec = len(g.recorded_readings)
+        up = g.step(step, self._est, self._window)
+        self._window.take_pending()
+        used = (
+            step.odometry is not None
+            and g.counters.n_bad_odometry == n_bad
+            and g.last_k is not None
+        )
+        pose = self._poses.update(step, up.values.atPose3(X(step.k)), used)
+        self._est.insert(X(step.k), pose)
+        if up.spawned is not None:
+            for h in up.spawned.hypotheses:
+                self._tracker.spawn(h.j, h.position_m, h.source_strength)
+        mounts = self.config.mounts
+        for r in g.recorded_readings[n_rec:]:
+            p = self._est.atPose3(X(r.k)).compose(mounts[r.i]).translation()
+            self._tracker.add(r.j, p, r.rssi)
+        self._tracker.update()
+        for j, x in self._tracker.x.items():
+            for key, v in ((L(j), x[:3]), (A(j), x[3:])):
+                if self._est.exists(key):
+                    self._est.update(key, v)
+                else:
+                    self._est.insert(key, v)
+        if self.config.isam2.estimate_n and self._tracker.tracks:
+            nv = np.array([self._tracker.n])
+            if self._est.exists(N_KEY):
+                self._est.update(N_KEY, nv)
+            else:
+                self._est.insert(N_KEY, nv)
+        for j in g.finish(step, self._est):
+            self._tracker.remove(j)
         self._bank = None
         self.result = None
 
@@ -115,9 +363,7 @@ class BatchEstimator:
 
     @property
     def engine(self) -> str:
-        """The solver that runs: config.batch.engine, "gtsam" whenever n is estimated."""
-        if self.config.isam2.estimate_n:
-            return "gtsam"
+        """The solver that runs: config.batch.engine."""
         return self.config.batch.engine
 
     def optimize(self) -> LmResult:
@@ -147,6 +393,8 @@ class BatchEstimator:
         for q, j in enumerate(ids):
             values.insert(L(j), sol.landmarks_m[q])
             values.insert(A(j), np.array([sol.strengths_db[q]]))
+        if sol.path_loss_n is not None:
+            values.insert(N_KEY, np.array([sol.path_loss_n]))
         self._covs = {j: sol.landmark_covariances_m2[q] for q, j in enumerate(ids)}
         self.result = LmResult(
             values, sol.iterations, sol.error_initial, sol.error_final, sol.converged

@@ -30,14 +30,20 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
+import scipy.linalg
+import scipy.linalg.blas
+import scipy.linalg.lapack
+import scipy.sparse
+import scipy.sparse.linalg
 
 from oio_slam.errors import ConfigError, EstimationError, MeasurementError
-from oio_slam.factors.keys import A, L, X, key_char, key_index
+from oio_slam.estimation import se3
+from oio_slam.factors.keys import N_KEY, A, L, X, key_char, key_index
 from oio_slam.factors.noise import ROBUST_KERNELS
 from oio_slam.factors.robust import kernel_loss, kernel_weight
 from oio_slam.models.rssi import RssiModel
@@ -163,6 +169,22 @@ class LandmarkPriors:
 
 
 @dataclass(frozen=True, slots=True)
+class PathLossPrior:
+    """The path-loss exponent n as one variable shared by every reading: its initial value
+    and a Gaussian prior (mean, sigma; sigma inf: no prior)."""
+
+    initial: float
+    mean: float
+    sigma: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.initial) and math.isfinite(self.mean)):
+            raise MeasurementError("path-loss prior: initial value and mean must be finite")
+        if not self.sigma > 0.0:
+            raise MeasurementError("path-loss prior: sigma must be > 0 (inf = no prior)")
+
+
+@dataclass(frozen=True, slots=True)
 class BatchProblem:
     """A whole trial's batch problem as plain data.
 
@@ -189,6 +211,7 @@ class BatchProblem:
     robust_k: float = 2.0
     pose_ids: np.ndarray | None = None
     landmark_ids: np.ndarray | None = None
+    path_loss: PathLossPrior | None = None
 
     def __post_init__(self) -> None:
         poses = _pose_matrices(self.world_T_ee, "world_T_ee")
@@ -206,6 +229,8 @@ class BatchProblem:
         object.__setattr__(self, "strengths_db", a)
         if not isinstance(self.model, RssiModel):
             raise ConfigError(f"batch problem: model must be an RssiModel, got {self.model!r}")
+        if self.path_loss is not None and not isinstance(self.path_loss, PathLossPrior):
+            raise ConfigError("batch problem: path_loss must be a PathLossPrior or None")
         n, n_lm = len(poses), len(lms)
         if len(self.landmark_priors.position_m) != n_lm:
             raise MeasurementError("landmark_priors: one prior per landmark")
@@ -265,7 +290,8 @@ class BatchSolution:
     landmark_covariances_m2 (J, 3, 3) marginal position covariances [m^2] (inf if the
     marginal failed); strength_sigmas_db (J,) marginal 1-sigma of the strengths;
     iterations (linearisations that produced a step), error_initial / error_final (0.5
-    chi^2 with robust losses, the same number gtsam's graph.error gives), converged."""
+    chi^2 with robust losses, the same number gtsam's graph.error gives), converged;
+    path_loss_n and its marginal 1-sigma path_loss_n_sigma when n is a variable (else None)."""
 
     world_T_ee: np.ndarray
     landmarks_m: np.ndarray
@@ -276,20 +302,23 @@ class BatchSolution:
     error_initial: float
     error_final: float
     converged: bool
+    path_loss_n: float | None = None
+    path_loss_n_sigma: float | None = None
 
 
 # -- the vectorised RSSI pass -----------------------------------------------------------
 @dataclass(frozen=True, slots=True)
 class RssiLinearization:
     """Whitened, robust-weighted rows of R readings: residual (R,) (= sqrt(w) r / sigma),
-    d_pose (R, 6) [rotation, translation], d_landmark (R, 3), d_strength (R,), and the
-    robust loss (R,) of each reading."""
+    d_pose (R, 6) [rotation, translation], d_landmark (R, 3), d_strength (R,), the robust
+    loss (R,) of each reading, and d_n (R,) (the path-loss exponent; empty when n is fixed)."""
 
     residual: np.ndarray
     d_pose: np.ndarray
     d_landmark: np.ndarray
     d_strength: np.ndarray
     loss: np.ndarray
+    d_n: np.ndarray = field(default_factory=lambda: np.empty((0,)))
 
 
 def linearize_rssi(
@@ -298,10 +327,12 @@ def linearize_rssi(
     landmarks_m: np.ndarray,
     strengths_db: np.ndarray,
     jacobians: bool = True,
+    n: float | None = None,
 ) -> RssiLinearization:
     """Every reading's robust whitened residual and Jacobian rows in one numpy pass, at poses
     world_T_ee (N, 4, 4) [or (N, 12) as gtsam.utilities.extractPose3 gives], landmarks
-    (J, 3) [m] and strengths (J,) [dB]. jacobians=False: residuals and losses only."""
+    (J, 3) [m] and strengths (J,) [dB]; n: the path-loss exponent as a variable (None: the
+    model's, no d_n rows). jacobians=False: residuals and losses only."""
     rd = problem.readings
     model = problem.model
     if world_T_ee.ndim == 2:  # (N, 12): row-major rotation, then translation
@@ -314,7 +345,7 @@ def linearize_rssi(
     p = np.einsum("rab,rb->ra", rot, t_m) + trans
     diff = p - landmarks_m[rd.j]
     d = np.sqrt(np.einsum("ra,ra->r", diff, diff))
-    pred = model.predict(d, strengths_db[rd.j])
+    pred = model.predict(d, strengths_db[rd.j], n=n)
     r, dr_dpred = model.residual(pred, rd.z_db)
     sigma = float(model.factor_sigma_db)
     e = np.asarray(r, dtype=np.float64) / sigma
@@ -324,23 +355,19 @@ def linearize_rssi(
         empty = np.empty((0,))
         return RssiLinearization(sw * e, empty, empty, empty, loss)
     c = sw * np.asarray(dr_dpred, dtype=np.float64) / sigma  # d whitened / d pred
-    g = c * np.asarray(model.slope(d), dtype=np.float64)  # d whitened / d range
+    g = c * np.asarray(model.slope(d, n=n), dtype=np.float64)  # d whitened / d range
     u = diff / np.maximum(d, 1e-300)[:, None]  # unit vector landmark -> sensor (0 at d = 0)
     v = np.einsum("rba,rb->ra", rot, u)  # the same in the fingertip frame
     # d range / d xi for world_T_ee * Exp([w, t]): [t_m x v, v]
     d_pose = np.concatenate([np.cross(t_m, v), v], axis=1) * g[:, None]
-    return RssiLinearization(sw * e, d_pose, -u * g[:, None], c, loss)
+    d_n = np.empty((0,)) if n is None else c * (-10.0 * np.asarray(model.log10_d_eff(d)))
+    return RssiLinearization(sw * e, d_pose, -u * g[:, None], c, loss, d_n)
 
 
 # -- the linear system ------------------------------------------------------------------
 def _x(k: int) -> int:
-    """Pose k (position in the problem) of the linear system: the graph's X(k)."""
+    """Pose k (position in the problem) of the reference graphs: X(k)."""
     return X(k)
-
-
-def _m(j: int) -> int:
-    """Landmark j's [position, strength] 4-vector of the linear system."""
-    return gtsam.symbol("m", j)
 
 
 def _noise6(cov: np.ndarray, cache: dict[bytes, gtsam.noiseModel.Base]) -> gtsam.noiseModel.Base:
@@ -371,209 +398,356 @@ def pose_graph(problem: BatchProblem) -> gtsam.NonlinearFactorGraph:
     return g
 
 
-@dataclass(frozen=True, slots=True)
-class _Blocks:
-    """Readings grouped into factors: order (R,) sorts readings by factor; bounds (G + 1,)
-    delimit each factor's rows; second (R,) marks rows on the factor's second pose;
-    keys: per factor (X(k0), X(k1) or None, M(j))."""
-
-    order: np.ndarray
-    bounds: np.ndarray
-    second: np.ndarray
-    keys: list[tuple[int, int | None, int]]
+def _information(cov: np.ndarray, what: str) -> np.ndarray:
+    """Inverse covariances (M, 6, 6); MeasurementError unless positive definite."""
+    try:
+        np.linalg.cholesky(cov)
+        return np.linalg.inv(cov)
+    except np.linalg.LinAlgError as e:
+        raise MeasurementError(f"{what}: a covariance is not positive definite; fix it") from e
 
 
-def _group_readings(problem: BatchProblem) -> _Blocks:
-    """One factor per landmark j and run of at most two consecutive poses observing it."""
-    rd = problem.readings
-    if len(rd.z_db) == 0:
-        return _Blocks(np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, bool), [])
-    order = np.lexsort((rd.k, rd.j))
-    kk, jj = rd.k[order], rd.j[order]
-    starts = np.flatnonzero(np.r_[True, (kk[1:] != kk[:-1]) | (jj[1:] != jj[:-1])])
-    pair_k, pair_j = kk[starts].tolist(), jj[starts].tolist()
-    group_of_pair = np.empty(len(starts), dtype=np.int64)
-    second_of_pair = np.zeros(len(starts), dtype=bool)
-    keys: list[tuple[int, int | None, int]] = []
-    a = 0
-    while a < len(pair_k):
-        k0, j0 = pair_k[a], pair_j[a]
-        if a + 1 < len(pair_k) and pair_j[a + 1] == j0 and pair_k[a + 1] == k0 + 1:
-            group_of_pair[a] = group_of_pair[a + 1] = len(keys)
-            second_of_pair[a + 1] = True
-            keys.append((_x(k0), _x(k0 + 1), _m(j0)))
-            a += 2
+@dataclass(slots=True)
+class _Point:
+    """A linearisation point: poses R (N, 3, 3), t (N, 3); landmark states lm (J, 4)
+    [position (3) m, strength dB]; n (the path-loss exponent, None when fixed)."""
+
+    R: np.ndarray
+    t: np.ndarray
+    lm: np.ndarray
+    n: float | None
+
+    def matrices(self) -> np.ndarray:
+        out = np.zeros((len(self.R), 4, 4))
+        out[:, :3, :3] = self.R
+        out[:, :3, 3] = self.t
+        out[:, 3, 3] = 1.0
+        return out
+
+    def dense(self) -> np.ndarray:
+        """The non-pose variables as one vector: [L(0), A(0), ..., L(J-1), A(J-1)[, n]]."""
+        v = self.lm.reshape(-1)
+        return v if self.n is None else np.append(v, self.n)
+
+    def retract(self, xi: np.ndarray, dl: np.ndarray) -> _Point:
+        """Poses T Exp(xi) (xi (N, 6)); the dense variables plus dl."""
+        R, t = se3.retract(self.R, self.t, xi)
+        nj = self.lm.size
+        n = None if self.n is None else self.n + float(dl[nj])
+        return _Point(R, t, self.lm + dl[:nj].reshape(-1, 4), n)
+
+
+_MAX_BANDED_GAP = 8  # odometry across more poses than this: a sparse LU instead of a band
+
+
+class _Step:
+    """The Gauss-Newton system at one point, reduced to the dense variables (Schur
+    complement over the poses), and its quadratic model."""
+
+    def __init__(self, system: _System, gp: np.ndarray, gl: np.ndarray, hpp, hpl, hll) -> None:
+        self.system = system
+        self.gp, self.gl = gp, gl  # gradient: poses (6N,), dense (D,)
+        self.hpp, self.hpl, self.hll = hpp, hpl, hll
+        rhs = np.empty((len(gp), 1 + hpl.shape[1]), order="F")
+        rhs[:, 0] = gp
+        rhs[:, 1:] = hpl
+        self._cb: np.ndarray | None = None
+        if system.banded:
+            # Hpp = C C^T (banded Cholesky), w = C^-1 [gp, Hpl]: S = Hll - w_l^T w_l, and
+            # the Gauss-Newton step needs one more (single-column) solve with C^T
+            cb, info = scipy.linalg.lapack.dpbtrf(hpp, lower=1)
+            if info != 0:
+                raise _singular_poses(f"banded Cholesky failed at row {info}")
+            self._cb = cb
+            w, info = scipy.linalg.lapack.dtbtrs(cb, rhs, uplo="L", trans="N")
+            if info != 0:
+                raise _singular_poses(f"banded solve failed ({info})")
+            self.y, self.z = w[:, 0], w[:, 1:]
+            self.schur = hll - self.z.T @ self.z
+            self.rl = gl - self.z.T @ self.y
         else:
-            group_of_pair[a] = len(keys)
-            keys.append((_x(k0), None, _m(j0)))
-            a += 1
-    pair_of_row = np.cumsum(np.r_[True, (kk[1:] != kk[:-1]) | (jj[1:] != jj[:-1])]) - 1
-    # rows of one group are contiguous already (sorted by j, then k)
-    group = group_of_pair[pair_of_row]
-    bounds = np.searchsorted(group, np.arange(len(keys) + 1))
-    return _Blocks(order, bounds, second_of_pair[pair_of_row], keys)
+            try:
+                w = scipy.sparse.linalg.splu(hpp).solve(rhs)  # Hpp^-1 [gp, Hpl]
+            except RuntimeError as e:
+                raise _singular_poses(str(e)) from e
+            self.y, self.z = w[:, 0], w[:, 1:]
+            self.schur = hll - hpl.T @ self.z
+            self.rl = gl - hpl.T @ self.y
+
+    def gauss_newton(self) -> tuple[np.ndarray, np.ndarray]:
+        """The Gauss-Newton step (poses (6N,), dense (D,))."""
+        if self.gl.size:
+            try:
+                c = scipy.linalg.cho_factor(self.schur)
+            except np.linalg.LinAlgError as e:
+                raise EstimationError(
+                    "batch solver: the landmark system is singular; add priors on the landmarks"
+                ) from e
+            dl = -scipy.linalg.cho_solve(c, self.rl)
+        else:
+            dl = np.zeros(0)
+        if self._cb is None:
+            return -(self.y + self.z @ dl), dl
+        v = np.asfortranarray((self.y + self.z @ dl)[:, None])
+        dp, _ = scipy.linalg.lapack.dtbtrs(self._cb, v, uplo="L", trans="T")
+        return -dp[:, 0], dl
+
+    def hessian_times(self, vp: np.ndarray, vl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (
+            self.system.pose_matvec(self.hpp, vp) + self.hpl @ vl,
+            self.hpl.T @ vp + self.hll @ vl,
+        )
+
+    def decrease(self, dp: np.ndarray, dl: np.ndarray) -> float:
+        """The quadratic model's predicted error decrease for step (dp, dl)."""
+        hp, hl = self.hessian_times(dp, dl)
+        return -float(self.gp @ dp + self.gl @ dl + 0.5 * (dp @ hp + dl @ hl))
+
+    def cauchy(self) -> tuple[np.ndarray, np.ndarray]:
+        """The minimiser of the quadratic model along the steepest descent direction."""
+        hp, hl = self.hessian_times(self.gp, self.gl)
+        gg = self.gp @ self.gp + self.gl @ self.gl
+        ghg = self.gp @ hp + self.gl @ hl
+        s = gg / ghg if ghg > 0.0 else 0.0
+        return -s * self.gp, -s * self.gl
+
+    def covariance(self) -> np.ndarray:
+        """Marginal covariance (D, D) of the dense variables: the inverse Schur complement."""
+        return np.linalg.inv(self.schur)
+
+
+def _singular_poses(why: str) -> EstimationError:
+    return EstimationError(
+        f"batch solver: singular pose system ({why}); every pose needs a prior or odometry "
+        "to a pose that has one"
+    )
 
 
 class _System:
-    """Builds the Gaussian factor graph of the problem at a linearisation point."""
+    """The problem's normal equations from the vectorised linearisation: poses banded
+    (odometry couples pose pairs), the dense variables (landmarks, strengths, n) coupled to
+    every pose that observed them. Sums over factors are np.bincount over index arrays built
+    once here."""
 
     def __init__(self, problem: BatchProblem) -> None:
         self.problem = problem
-        self.n_poses = len(problem.world_T_ee)
+        self.n_poses = n = len(problem.world_T_ee)
         self.n_lm = len(problem.landmarks_m)
-        self.pose_graph = pose_graph(problem)
-        self.blocks = _group_readings(problem)
-        self.units: dict[int, gtsam.noiseModel.Unit] = {}
-        self._starts = self.blocks.bounds[:-1].tolist()
-        self._ends = self.blocks.bounds[1:].tolist()
-        self._units_of_blocks = [
-            self._unit(e - s) for s, e in zip(self._starts, self._ends, strict=True)
-        ]
-        self.ordering = gtsam.Ordering()
-        for k in range(self.n_poses):
-            self.ordering.push_back(_x(k))
-        for j in range(self.n_lm):
-            self.ordering.push_back(_m(j))
+        self.estimate_n = problem.path_loss is not None
+        self.dim = dim = 4 * self.n_lm + int(self.estimate_n)  # dense variables
+        pp, od, rd = problem.pose_priors, problem.odometry, problem.readings
+        self.prior_k = pp.index
+        self.prior_R, self.prior_t = pp.world_T_ee[:, :3, :3], pp.world_T_ee[:, :3, 3]
+        self.prior_info = _information(pp.covariance, "pose prior")
+        self.odo_R, self.odo_t = od.ee0_T_ee1[:, :3, :3], od.ee0_T_ee1[:, :3, 3]
+        self.odo_info = _information(od.covariance, "odometry")
+        self.k0, self.k1 = od.index[:, 0], od.index[:, 1]
+        if np.any(self.k0 == self.k1):
+            raise MeasurementError("odometry: a pose pair must name two different poses")
+        # odometry between near poses (the estimators record k -> k + 1): a banded pose
+        # system, lower bandwidth 6 gap + 5; far pairs: a sparse LU
+        gap = int(np.max(np.abs(self.k1 - self.k0))) if len(self.k0) else 0
+        self.banded = gap <= _MAX_BANDED_GAP
+        self.band = 6 * gap + 5
+        # diagonal pose blocks (N * 36) from pose priors, both ends of odometry, readings
+        e36, e6 = np.arange(36), np.arange(6)
+        self.diag_idx = np.concatenate(
+            [(36 * k[:, None] + e36).ravel() for k in (self.prior_k, self.k0, self.k1, rd.k)]
+        )
+        self.grad_idx = np.concatenate(
+            [(6 * k[:, None] + e6).ravel() for k in (self.prior_k, self.k0, self.k1, rd.k)]
+        )
+        # pose-dense coupling (6N * D): reading r's pose rows times its dense columns
+        cols = 4 * rd.j[:, None] + np.arange(4)[None, :]  # (R, 4)
+        if self.estimate_n:
+            cols = np.concatenate([cols, np.full((len(rd.k), 1), dim - 1)], axis=1)
+        self.cols = cols
+        self.hpl_idx = (
+            ((6 * rd.k[:, None] + e6)[:, :, None] * dim) + cols[:, None, :]
+        ).ravel()  # (R, 6, C)
+        self.hll_idx = (cols[:, :, None] * dim + cols[:, None, :]).ravel()  # (R, C, C)
+        self.gl_idx = cols.ravel()
+        if self.banded:
+            a, b = np.tril_indices(6)
+            base = 6 * np.arange(n)[:, None]
+            n6 = 6 * n
+            self.tril = (a, b)
+            diag_ab = ((a - b) * n6 + base + b).ravel()  # ab[a - b, 6k + b] = D_k[a, b]
+            hi, lo = np.maximum(self.k0, self.k1), np.minimum(self.k0, self.k1)
+            aa, bb = np.meshgrid(e6, e6, indexing="ij")
+            r_ = 6 * hi[:, None, None] + aa
+            c_ = 6 * lo[:, None, None] + bb
+            self.ab_idx = np.concatenate([diag_ab, ((r_ - c_) * n6 + c_).ravel()])
+            self.odo_up = self.k1 > self.k0  # then the block H[k1, k0] is the lower one
         lp = problem.landmark_priors
-        self.prior_sigma = np.concatenate(
+        sig = np.concatenate(
             [np.repeat(lp.position_sigma_m[:, None], 3, axis=1), lp.strength_sigma_db[:, None]],
             axis=1,
-        )  # (J, 4)
-        self.prior_mean = np.concatenate([lp.position_m, lp.strength_db[:, None]], axis=1)
+        ).reshape(-1)
+        mean = np.concatenate([lp.position_m, lp.strength_db[:, None]], axis=1).reshape(-1)
+        if problem.path_loss is not None:
+            sig = np.append(sig, problem.path_loss.sigma)
+            mean = np.append(mean, problem.path_loss.mean)
+        self.prior_w = 1.0 / sig**2  # 0 for no prior (sigma inf)
+        self.prior_mean = mean
 
-    def _unit(self, m: int) -> gtsam.noiseModel.Unit:
-        u = self.units.get(m)
-        if u is None:
-            u = self.units[m] = gtsam.noiseModel.Unit.Create(m)
-        return u
+    # -- the pose block -------------------------------------------------------------------
+    def _pose_blocks(self, diag: np.ndarray, off: np.ndarray):
+        """Hpp from diagonal blocks (N, 6, 6) and odometry blocks H[k1, k0] (M, 6, 6): banded
+        lower storage (band + 1, 6N), or a sparse matrix when the band would be too wide."""
+        n6 = 6 * self.n_poses
+        if self.banded:
+            a, b = self.tril
+            low = np.where(self.odo_up[:, None, None], off, np.swapaxes(off, 1, 2))
+            band_vals = np.concatenate([diag[:, a, b].ravel(), low.ravel()])
+            ab = np.bincount(self.ab_idx, band_vals, minlength=(self.band + 1) * n6)
+            return np.asfortranarray(ab.reshape(self.band + 1, n6))
+        base = 6 * np.arange(self.n_poses)
+        ii, jj = np.meshgrid(np.arange(6), np.arange(6), indexing="ij")
+        rows: list[np.ndarray] = [(base[:, None, None] + ii).ravel()]
+        cols: list[np.ndarray] = [(base[:, None, None] + jj).ravel()]
+        vals: list[np.ndarray] = [diag.ravel()]
+        for r0, c0, blk in ((self.k1, self.k0, off), (self.k0, self.k1, np.swapaxes(off, 1, 2))):
+            rows.append((6 * r0[:, None, None] + ii).ravel())
+            cols.append((6 * c0[:, None, None] + jj).ravel())
+            vals.append(blk.ravel())
+        return scipy.sparse.csc_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n6, n6)
+        )
 
-    def error(self, values: gtsam.Values, lm: np.ndarray) -> float:
-        """Total error at poses values and landmark states lm (J, 4)."""
-        pose12 = gtsam.utilities.extractPose3(values)
-        lin = linearize_rssi(self.problem, pose12, lm[:, :3], lm[:, 3], jacobians=False)
-        return float(lin.loss.sum()) + self.pose_graph.error(values) + self._prior_error(lm)
+    def pose_matvec(self, hpp, v: np.ndarray) -> np.ndarray:
+        if self.banded:
+            return scipy.linalg.blas.dsbmv(self.band, 1.0, hpp, v, lower=1)
+        return hpp @ v
 
-    def _prior_error(self, lm: np.ndarray) -> float:
-        w = (lm - self.prior_mean) / self.prior_sigma
-        return 0.5 * float(np.sum(w * w))
+    # -- error and linearisation ----------------------------------------------------------
+    def _dense_prior(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        r = x - self.prior_mean
+        return 0.5 * float(np.sum(self.prior_w * r * r)), self.prior_w * r
 
-    def linearize(
-        self, values: gtsam.Values, lm: np.ndarray, with_error: bool = True
-    ) -> tuple[gtsam.GaussianFactorGraph, float]:
-        """The linear system at (values, lm) and the total nonlinear error there (nan when
-        with_error is False)."""
-        pose12 = gtsam.utilities.extractPose3(values)
-        lin = linearize_rssi(self.problem, pose12, lm[:, :3], lm[:, 3])
-        gfg = self.pose_graph.linearize(values)
-        b = self.blocks
-        o = b.order
-        second = b.second[:, None]
-        d_pose = lin.d_pose[o]
-        first_rows = np.where(second, 0.0, d_pose)  # (R, 6) rows on a factor's first pose
-        second_rows = np.where(second, d_pose, 0.0)  # (R, 6) rows on its second pose
-        lm_rows = np.concatenate([lin.d_landmark[o], lin.d_strength[o][:, None]], axis=1)
-        rhs = -lin.residual[o]
-        add = gfg.add
-        jf = gtsam.JacobianFactor
-        units = self._units_of_blocks
-        for (kx0, kx1, km), s, e, unit in zip(b.keys, self._starts, self._ends, units, strict=True):
-            if kx1 is None:
-                add(jf(kx0, first_rows[s:e], km, lm_rows[s:e], rhs[s:e], unit))
-            else:
-                add(
-                    jf(
-                        kx0,
-                        first_rows[s:e],
-                        kx1,
-                        second_rows[s:e],
-                        km,
-                        lm_rows[s:e],
-                        rhs[s:e],
-                        unit,
-                    )
-                )
-        unit4 = self._unit(4)
-        for j in range(self.n_lm):
-            inv = 1.0 / self.prior_sigma[j]
-            add(
-                gtsam.JacobianFactor(
-                    _m(j), np.diag(inv), -(lm[j] - self.prior_mean[j]) * inv, unit4
-                )
-            )
-        if not with_error:
-            return gfg, math.nan
-        err = float(lin.loss.sum()) + self.pose_graph.error(values) + self._prior_error(lm)
-        return gfg, err
+    def error(self, pt: _Point) -> float:
+        """The total error (0.5 chi^2 with robust losses) at pt."""
+        lin = linearize_rssi(
+            self.problem, pt.matrices(), pt.lm[:, :3], pt.lm[:, 3], jacobians=False, n=pt.n
+        )
+        ep, _ = se3.prior_residual(
+            pt.R[self.prior_k], pt.t[self.prior_k], self.prior_R, self.prior_t, jacobian=False
+        )
+        eo, _, _ = se3.between_residual(
+            pt.R[self.k0], pt.t[self.k0], pt.R[self.k1], pt.t[self.k1],
+            self.odo_R, self.odo_t, jacobian=False,
+        )  # fmt: skip
+        chi = np.einsum("pa,pab,pb->", ep, self.prior_info, ep)
+        chi += np.einsum("pa,pab,pb->", eo, self.odo_info, eo)
+        return float(lin.loss.sum()) + 0.5 * float(chi) + self._dense_prior(pt.dense())[0]
+
+    def linearize(self, pt: _Point) -> _Step:
+        """The Gauss-Newton system at pt."""
+        n, dim = self.n_poses, self.dim
+        lin = linearize_rssi(self.problem, pt.matrices(), pt.lm[:, :3], pt.lm[:, 3], n=pt.n)
+        # pose priors and odometry: J^T Lambda J and J^T Lambda e
+        ep, Jp = se3.prior_residual(
+            pt.R[self.prior_k], pt.t[self.prior_k], self.prior_R, self.prior_t
+        )
+        eo, J0, J1 = se3.between_residual(
+            pt.R[self.k0], pt.t[self.k0], pt.R[self.k1], pt.t[self.k1], self.odo_R, self.odo_t
+        )
+        assert Jp is not None and J0 is not None and J1 is not None  # jacobian=True
+        JptL = np.swapaxes(Jp, 1, 2) @ self.prior_info
+        J0tL = np.swapaxes(J0, 1, 2) @ self.odo_info
+        J1tL = np.swapaxes(J1, 1, 2) @ self.odo_info
+        res, dp = lin.residual, lin.d_pose
+        rows = [lin.d_landmark, lin.d_strength[:, None]]
+        if self.estimate_n:
+            rows.append(lin.d_n[:, None])
+        dense = np.concatenate(rows, axis=1)  # (R, C): reading r's rows on its dense columns
+        diag_vals = np.concatenate(
+            [
+                (JptL @ Jp).ravel(),
+                (J0tL @ J0).ravel(),
+                (J1tL @ J1).ravel(),
+                (dp[:, :, None] * dp[:, None, :]).ravel(),
+            ]
+        )
+        diag = np.bincount(self.diag_idx, diag_vals, minlength=36 * n).reshape(n, 6, 6)
+        grad_vals = np.concatenate(
+            [
+                np.einsum("pab,pb->pa", JptL, ep).ravel(),
+                np.einsum("pab,pb->pa", J0tL, eo).ravel(),
+                np.einsum("pab,pb->pa", J1tL, eo).ravel(),
+                (dp * res[:, None]).ravel(),
+            ]
+        )
+        gp = np.bincount(self.grad_idx, grad_vals, minlength=6 * n)
+        off = J1tL @ J0  # H[k1, k0]
+        hpl = np.bincount(
+            self.hpl_idx, (dp[:, :, None] * dense[:, None, :]).ravel(), minlength=6 * n * dim
+        ).reshape(6 * n, dim)
+        _, prior_grad = self._dense_prior(pt.dense())
+        hll = np.bincount(
+            self.hll_idx, (dense[:, :, None] * dense[:, None, :]).ravel(), minlength=dim * dim
+        ).reshape(dim, dim) + np.diag(self.prior_w)
+        gl = np.bincount(self.gl_idx, (dense * res[:, None]).ravel(), minlength=dim) + prior_grad
+        return _Step(self, gp, gl, self._pose_blocks(diag, off), hpl, hll)
 
 
-def _dogleg(gn: gtsam.VectorValues, cauchy, radius: float) -> gtsam.VectorValues:
+def _dogleg(step: _Step, gn: tuple[np.ndarray, np.ndarray], radius: float, cauchy: list):
     """Powell's dogleg point of radius on the path 0 -> Cauchy point -> gn (Gauss-Newton);
-    cauchy() computes the Cauchy point, only when the Gauss-Newton step is too long."""
-    n_gn = gn.norm()
+    the Cauchy point is computed (and kept in cauchy) only when gn is too long."""
+    gv = np.concatenate(gn)
+    n_gn = float(np.linalg.norm(gv))
     if n_gn <= radius:
         return gn
-    sd = cauchy()
-    n_sd = sd.norm()
+    if not cauchy:
+        cauchy.append(np.concatenate(step.cauchy()))
+    sd = cauchy[0]
+    n_sd = float(np.linalg.norm(sd))
     if n_sd >= radius:
-        return sd.scale(radius / n_sd)
-    # |sd + tau (gn - sd)| = radius, tau in [0, 1]
-    diff = gn.subtract(sd)
-    a = diff.dot(diff)
-    b = 2.0 * sd.dot(diff)
-    c = n_sd * n_sd - radius * radius
-    tau = (-b + math.sqrt(max(b * b - 4.0 * a * c, 0.0))) / (2.0 * a)
-    return sd.add(diff.scale(tau))
-
-
-def _eliminate(gfg: gtsam.GaussianFactorGraph, ordering: gtsam.Ordering) -> gtsam.GaussianBayesTree:
-    try:
-        return gfg.eliminateMultifrontal(ordering)
-    except RuntimeError as e:
-        raise EstimationError(
-            f"batch solver: singular linear system ({e}); add priors on unconstrained variables"
-        ) from e
+        out = sd * (radius / n_sd)
+    else:  # |sd + tau (gn - sd)| = radius, tau in [0, 1]
+        diff = gv - sd
+        a = diff @ diff
+        b = 2.0 * sd @ diff
+        c = n_sd * n_sd - radius * radius
+        tau = (-b + math.sqrt(max(b * b - 4.0 * a * c, 0.0))) / (2.0 * a)
+        out = sd + tau * diff
+    m = len(gn[0])
+    return out[:m], out[m:]
 
 
 def solve(problem: BatchProblem, config: BatchSolverConfig | None = None) -> BatchSolution:
-    """Minimise the problem's error from its initial values (dogleg over Gauss-Newton on the
-    vectorised linearisation); marginal landmark covariances at the optimum."""
+    """Minimise the problem's error from its initial values (Powell's dogleg over
+    Gauss-Newton on the vectorised linearisation); marginal covariances at the optimum."""
     cfg = config if config is not None else BatchSolverConfig()
     sysm = _System(problem)
-    values = gtsam.Values()
-    for k, m in enumerate(problem.world_T_ee):
-        values.insert(_x(k), gtsam.Pose3(m))
-    lm = np.concatenate([problem.landmarks_m, problem.strengths_db[:, None]], axis=1)
+    pl = problem.path_loss
+    pt = _Point(
+        problem.world_T_ee[:, :3, :3].copy(),
+        problem.world_T_ee[:, :3, 3].copy(),
+        np.concatenate([problem.landmarks_m, problem.strengths_db[:, None]], axis=1),
+        None if pl is None else pl.initial,
+    )
     radius = cfg.initial_radius
     iterations = 0
     converged = False
-    gfg, err = sysm.linearize(values, lm)
-    err0 = err
-    zero: gtsam.VectorValues | None = None
+    accepted = False
+    err = err0 = sysm.error(pt)
+    st = sysm.linearize(pt)
     while True:
-        bt = _eliminate(gfg, sysm.ordering)
         iterations += 1
-        gn = bt.optimize()
-        sd: list[gtsam.VectorValues] = []
-
-        def cauchy(bt: gtsam.GaussianBayesTree = bt, sd: list = sd) -> gtsam.VectorValues:
-            if not sd:
-                sd.append(bt.optimizeGradientSearch())
-            return sd[0]
-
+        gn = st.gauss_newton()
+        n_gn = float(math.sqrt(gn[0] @ gn[0] + gn[1] @ gn[1]))
         if radius is None:
-            radius = gn.norm()
-        if zero is None:
-            zero = gn.scale(0.0)
-        model0 = bt.error(zero)
+            radius = n_gn
+        cauchy: list[np.ndarray] = []
         accepted = False
         while radius >= cfg.min_radius:
-            step = _dogleg(gn, cauchy, radius)
-            predicted = model0 - bt.error(step)
-            cand_values = values.retract(step)
-            cand_lm = lm + np.stack([step.at(_m(j)) for j in range(sysm.n_lm)]) if sysm.n_lm else lm
-            new_err = sysm.error(cand_values, cand_lm)
+            dp, dl = _dogleg(st, gn, radius, cauchy)
+            predicted = st.decrease(dp, dl)
+            cand = pt.retract(dp.reshape(-1, 6), dl)
+            new_err = sysm.error(cand)
             actual = err - new_err
-            step_norm = step.norm()
+            step_norm = float(math.sqrt(dp @ dp + dl @ dl))
             logger.debug(
                 "it %d radius %.3g |step| %.3g err %.9g -> %.9g (predicted decrease %.3g)",
                 iterations, radius, step_norm, err, new_err, predicted,
@@ -584,7 +758,7 @@ def solve(problem: BatchProblem, config: BatchSolverConfig | None = None) -> Bat
                     radius = max(radius, 3.0 * step_norm)
                 elif rho < 0.25:
                     radius = 0.5 * step_norm
-                values, lm, err = cand_values, cand_lm, new_err
+                pt, err = cand, new_err
                 accepted = True
                 converged = actual <= cfg.relative_tol * max(err + actual, 1e-300)
                 break
@@ -593,35 +767,37 @@ def solve(problem: BatchProblem, config: BatchSolverConfig | None = None) -> Bat
             converged = True  # no descent at any radius: at a minimum
         if converged or iterations >= cfg.max_iterations:
             break
-        gfg, _ = sysm.linearize(values, lm, with_error=False)
-    if accepted:  # marginals at the optimum: the factorisation the next step would use
-        bt = _eliminate(sysm.linearize(values, lm, with_error=False)[0], sysm.ordering)
+        st = sysm.linearize(pt)
+    if accepted:  # marginals at the optimum: the system a next step would solve
+        st = sysm.linearize(pt)
     covs = np.full((sysm.n_lm, 3, 3), math.inf)
     a_sig = np.full(sysm.n_lm, math.inf)
-    for j in range(sysm.n_lm):
+    n_sig: float | None = None
+    if sysm.dim:
         try:
-            c4 = np.asarray(bt.marginalCovariance(_m(j)))
-        except RuntimeError as e:
-            logger.warning("batch solver: marginal of landmark %d failed: %s", j, e)
-            continue
-        covs[j] = c4[:3, :3]
-        a_sig[j] = math.sqrt(max(c4[3, 3], 0.0))
-    poses = gtsam.utilities.extractPose3(values)
-    world_T_ee = np.zeros((sysm.n_poses, 4, 4))
-    world_T_ee[:, :3, :3] = poses[:, :9].reshape(-1, 3, 3)
-    world_T_ee[:, :3, 3] = poses[:, 9:]
-    world_T_ee[:, 3, 3] = 1.0
+            cov = st.covariance()
+        except np.linalg.LinAlgError as e:
+            logger.warning("batch solver: landmark marginals failed: %s", e)
+        else:
+            for j in range(sysm.n_lm):
+                c4 = cov[4 * j : 4 * j + 4, 4 * j : 4 * j + 4]
+                covs[j] = c4[:3, :3]
+                a_sig[j] = math.sqrt(max(c4[3, 3], 0.0))
+            if sysm.estimate_n:
+                n_sig = math.sqrt(max(cov[-1, -1], 0.0))
     logger.debug("batch solver: %d iterations, error %.6g -> %.6g", iterations, err0, err)
     return BatchSolution(
-        world_T_ee,
-        lm[:, :3].copy(),
-        lm[:, 3].copy(),
+        pt.matrices(),
+        pt.lm[:, :3].copy(),
+        pt.lm[:, 3].copy(),
         covs,
         a_sig,
         iterations,
         float(err0),
         float(err),
         converged,
+        pt.n,
+        n_sig,
     )
 
 
@@ -639,11 +815,6 @@ def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:
     if not graph.record:
         raise EstimationError("batch solver: the graph was not recording; use record=True")
     cfg = graph.config
-    if cfg.isam2.estimate_n:
-        raise EstimationError(
-            "batch solver: isam2.estimate_n is not supported by the vectorised solver; "
-            "use batch.engine = 'gtsam' for a shared path-loss exponent"
-        )
     rec = graph.recorded_initial
     pruned = graph.pruned
     ks, js = [], []
@@ -667,6 +838,7 @@ def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:
     lp_pos, lp_sig = lms.copy(), np.full(len(js), math.inf)
     sp_mean, sp_sig = strengths.copy(), np.full(len(js), math.inf)
     n_custom = 0
+    path_loss: PathLossPrior | None = None
     for f, j in graph.recorded_factors:
         if j is not None and j in pruned:
             continue
@@ -683,6 +855,10 @@ def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:
             q = jpos[key_index(f.keys()[0])]
             lp_pos[q] = f.prior()
             lp_sig[q] = math.sqrt(_covariance(f)[0, 0])
+        elif isinstance(f, gtsam.PriorFactorVector) and f.keys()[0] == N_KEY:
+            n0 = float(rec.atVector(N_KEY)[0])
+            sigma = math.sqrt(_covariance(f)[0, 0])
+            path_loss = PathLossPrior(n0, float(f.prior()[0]), sigma)
         elif isinstance(f, gtsam.PriorFactorVector):
             q = jpos[key_index(f.keys()[0])]
             sp_mean[q] = f.prior()[0]
@@ -723,14 +899,16 @@ def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:
         robust_k=cfg.robust_factor_k,
         pose_ids=np.array(ks, dtype=np.int64),
         landmark_ids=np.array(js, dtype=np.int64),
+        path_loss=path_loss if cfg.isam2.estimate_n else None,
     )
 
 
 def factor_graph(problem: BatchProblem) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """The same problem as a gtsam graph of per-reading RSSI CustomFactors
-    (oio_slam.factors.rssi_factor on X(k), L(j), A(j), k and j positions in the problem) with
-    the problem's model, compiled pose priors and odometry, and landmark / strength priors,
-    with its initial values: the reference the vectorised solver reproduces."""
+    (oio_slam.factors.rssi_factor on X(k), L(j), A(j)[, N], k and j positions in the problem)
+    with the problem's model, compiled pose priors and odometry, landmark / strength priors
+    (and the n prior), with its initial values: the reference the vectorised solver
+    reproduces."""
     from oio_slam.factors import robust_noise, rssi_factor
 
     model = problem.model
@@ -761,9 +939,20 @@ def factor_graph(problem: BatchProblem) -> tuple[gtsam.NonlinearFactorGraph, gts
     kernel = problem.robust_kernel
     noise = robust_noise(model.factor_sigma_db, kernel, problem.robust_k)  # type: ignore[arg-type]
     mounts = [gtsam.Pose3(m) for m in problem.ee_T_sensor]
+    extra: tuple[int, ...] = ()
+    pl = problem.path_loss
+    if pl is not None:
+        extra = (N_KEY,)
+        values.insert(N_KEY, np.array([pl.initial]))
+        if math.isfinite(pl.sigma):
+            g.add(
+                gtsam.PriorFactorVector(
+                    N_KEY, np.array([pl.mean]), gtsam.noiseModel.Isotropic.Sigma(1, pl.sigma)
+                )
+            )
     rd = problem.readings
     for k, j, i, z in zip(
         rd.k.tolist(), rd.j.tolist(), rd.i.tolist(), rd.z_db.tolist(), strict=True
     ):
-        g.add(rssi_factor((X(k), L(j), A(j)), z, model, noise, mounts[i]))
+        g.add(rssi_factor((X(k), L(j), A(j), *extra), z, model, noise, mounts[i]))
     return g, values

@@ -203,9 +203,8 @@ class BatchConfig:
     max_iterations: int = 50  # linearisations at most
     # "gtsam": per-reading RSSI CustomFactors under oio_slam.estimation.lm (Levenberg-
     # Marquardt); "vectorized": oio_slam.estimation.batch_solver (all readings linearised in
-    # one numpy pass, dogleg: the same optimum, 6-8x faster than "gtsam" at 1,000-3,000
-    # poses in benchmarks/bench_batch.py). With isam2.estimate_n the batch always uses
-    # "gtsam" (the vectorised solver has a fixed n).
+    # one numpy pass, dogleg: the same optimum, n included with isam2.estimate_n; speed
+    # against both in benchmarks/bench_batch.py).
     engine: str = "vectorized"
 
     def __post_init__(self) -> None:

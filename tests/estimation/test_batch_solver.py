@@ -15,7 +15,6 @@ from oio_slam.estimation import (
     BatchConfig,
     BatchEstimator,
     EstimatorConfig,
-    Isam2Config,
     Isam2Estimator,
     RobustConfig,
 )
@@ -24,6 +23,7 @@ from oio_slam.estimation.batch_solver import (
     BatchSolverConfig,
     LandmarkPriors,
     OdometryChain,
+    PathLossPrior,
     PosePriors,
     RssiReadings,
     factor_graph,
@@ -285,9 +285,9 @@ def test_solver_matches_the_batch_replay_of_a_sample_log():
     rec = est.recording
     assert rec.config.rssi.censor_db is not None and rec.config.rssi.near_field_m > 0.0
     assert len(rec.recorded_readings) > 0
-    ref = BatchEstimator.from_online(est.online, GTSAM)
+    ref = BatchEstimator.from_recording(rec, GTSAM)
     bank = ref.bank()
-    fast = BatchEstimator.from_online(est.online, VECTORIZED)
+    fast = BatchEstimator.from_recording(rec, VECTORIZED)
     fast_bank = fast.bank()
     prob = problem_from_recording(rec)
     sol = solve(prob)
@@ -304,17 +304,100 @@ def test_solver_matches_the_batch_replay_of_a_sample_log():
         _assert_same_optimum(f.position_m, f.covariance_m2, lm.position_m, lm.covariance_m2)
 
 
-def test_estimate_n_runs_the_gtsam_engine(trial, est_cfg):
-    cfg = replace(est_cfg, isam2=replace(est_cfg.isam2, estimate_n=True), batch=VECTORIZED)
-    b = BatchEstimator(cfg)
-    for s in trial.steps[:20]:
-        b.add_step(s)
-    assert b.engine == "gtsam"
-    with pytest.raises(EstimationError, match="estimate_n"):
-        problem_from_recording(b.recording)
-    b.bank()  # solved by the CustomFactor LM, n included
-    assert b.result.values.exists(N_KEY)
-    assert b.result.error_final <= b.result.error_initial
+def _synthetic(n_poses: int = 150, seed: int = 5) -> BatchProblem:
+    cfg = EstimatorConfig(
+        mounts=(
+            gtsam.Pose3(gtsam.Rot3.Rx(0.2), np.array([0.0, 0.0, 0.1])),
+            gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.02, 0.1])),
+        ),
+        rssi=RssiModel(n=1.5, sigma_db=1.0, min_range_m=1e-3, near_field_m=0.02),
+    )
+    return _problem(
+        np.random.default_rng(seed),
+        cfg,
+        n_poses,
+        np.array([[0.35, 0.05, 0.12], [0.2, -0.3, 0.1]]),
+        np.array([-10.0, -12.0]),
+    )
+
+
+def test_estimated_n_reaches_the_custom_factor_lm_optimum():
+    """n as one shared variable (exact Jacobian): the optimum of the CustomFactor graph with
+    the N key, from an initial n 0.3 off the truth."""
+    base = _synthetic()
+    prob = replace(base, path_loss=PathLossPrior(initial=1.8, mean=1.6, sigma=0.5))
+    tight = 1e-12
+    sol = solve(prob, BatchSolverConfig(relative_tol=tight))
+    g, init = factor_graph(prob)
+    assert init.exists(N_KEY)
+    ref = levenberg_marquardt(g, init, max_iterations=100, relative_tol=tight)
+    assert sol.error_initial == pytest.approx(ref.error_initial, rel=1e-10)
+    assert sol.error_final == pytest.approx(ref.error_final, rel=1e-8)
+    assert sol.path_loss_n == pytest.approx(float(ref.values.atVector(N_KEY)[0]), abs=1e-5)
+    assert abs(sol.path_loss_n - 1.5) < 0.1  # moved from 1.8 towards the truth
+    assert 0.0 < sol.path_loss_n_sigma < 0.5
+    pos = np.array([ref.values.atPoint3(L(j)) for j in range(2)])
+    assert np.max(np.linalg.norm(sol.landmarks_m - pos, axis=1)) < 1e-5
+    # a fixed n gives no n variable
+    fixed = solve(base)
+    assert fixed.path_loss_n is None and fixed.path_loss_n_sigma is None
+
+
+def test_vectorised_n_rows_equal_the_custom_factor_jacobian():
+    prob = replace(_synthetic(40), path_loss=PathLossPrior(initial=1.7, mean=1.5, sigma=0.5))
+    n = 1.7
+    lin = linearize_rssi(prob, prob.world_T_ee, prob.landmarks_m, prob.strengths_db, n=n)
+    g, values = factor_graph(prob)
+    rows = [g.at(q) for q in range(g.size()) if isinstance(g.at(q), gtsam.CustomFactor)]
+    assert len(rows) == len(lin.residual)
+    for q in (0, 7, 31, len(rows) - 1):
+        jac, b = rows[q].linearize(values).jacobian()
+        np.testing.assert_allclose(lin.d_n[q], jac[0, 10], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(-lin.residual[q], b[0], rtol=1e-9, atol=1e-12)
+
+
+def test_far_odometry_pairs_take_the_sparse_path_to_the_same_optimum():
+    """An extra relative pose across 30 steps (a loop closure) makes the pose system too wide
+    for the band: the sparse LU gives the reference optimum."""
+    base = _synthetic(60)
+    od = base.odometry
+    T = base.world_T_ee
+    rel = np.linalg.inv(T[5]) @ T[35]
+    odo = OdometryChain(
+        np.vstack([od.index, [[5, 35]]]),
+        np.concatenate([od.ee0_T_ee1, rel[None]]),
+        np.concatenate([od.covariance, np.eye(6)[None] * 1e-6]),
+    )
+    prob = replace(base, odometry=odo)
+    from oio_slam.estimation.batch_solver import _System
+
+    assert not _System(prob).banded and _System(base).banded
+    tight = 1e-12
+    sol = solve(prob, BatchSolverConfig(relative_tol=tight))
+    g, init = factor_graph(prob)
+    ref = levenberg_marquardt(g, init, max_iterations=100, relative_tol=tight)
+    assert sol.error_final == pytest.approx(ref.error_final, rel=1e-8)
+    pos = np.array([ref.values.atPoint3(L(j)) for j in range(2)])
+    assert np.max(np.linalg.norm(sol.landmarks_m - pos, axis=1)) < 1e-6
+
+
+def test_estimate_n_in_the_vectorised_engine(trial, est_cfg):
+    cfg = replace(est_cfg, isam2=replace(est_cfg.isam2, estimate_n=True))
+    online = Isam2Estimator(cfg, record=True)
+    for s in trial.steps:
+        online.add_step(s)
+    prob = problem_from_recording(online.graph)
+    assert prob.path_loss is not None and prob.path_loss.sigma == cfg.priors.n_sigma
+    ref = BatchEstimator.from_online(online, GTSAM)
+    fast = BatchEstimator.from_online(online, VECTORIZED)
+    assert (ref.engine, fast.engine) == ("gtsam", "vectorized")
+    bank, fast_bank = ref.bank(), fast.bank()
+    assert bank.landmarks and [a.j for a in fast_bank.landmarks] == [b.j for b in bank.landmarks]
+    for a, b in zip(fast_bank.landmarks, bank.landmarks, strict=True):
+        _assert_same_optimum(a.position_m, a.covariance_m2, b.position_m, b.covariance_m2)
+    n_ref = float(ref.result.values.atVector(N_KEY)[0])
+    assert float(fast.result.values.atVector(N_KEY)[0]) == pytest.approx(n_ref, abs=1e-4)
+    assert fast.result.error_final <= ref.result.error_final * (1 + 1e-6)
 
 
 # -- bad input -----------------------------------------------------------------------------
@@ -340,9 +423,8 @@ def test_bad_problems_raise_clear_errors():
         BatchProblem(**{**ok, "strengths_db": np.zeros(2)})
     with pytest.raises(ConfigError, match="RssiModel"):
         BatchProblem(**{**ok, "model": object()})
-    online = Isam2Estimator(replace(cfg, isam2=Isam2Config(estimate_n=True)), record=True)
-    with pytest.raises(EstimationError, match="estimate_n"):
-        problem_from_recording(online.graph)
+    with pytest.raises(MeasurementError, match="path-loss"):
+        PathLossPrior(initial=math.nan, mean=1.5, sigma=0.5)
     with pytest.raises(EstimationError, match="record=True"):
         problem_from_recording(Isam2Estimator(cfg).graph)
     with pytest.raises(ConfigError, match="batch.engine"):

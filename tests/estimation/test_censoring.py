@@ -69,7 +69,7 @@ def test_non_detections_never_enter_the_pool(name, trial, est_cfg):
     est = make_estimator(name, _censored(est_cfg, C))
     for s in floor_trial.steps[:20]:
         est.add_step(s)
-    manager = est._online.manager if name == "batch" else est.manager
+    manager = est.manager
     assert len(manager._pool) == 0 and manager.live_landmarks() == []
     assert est.counters.n_censored_unassociated == 2 * 20
 
