@@ -202,6 +202,18 @@ def add_replay_parser(sub, parents) -> None:
         "--out", type=Path, metavar="DIR", help="one JSON per log and a table (replay.md)"
     )
     rp.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --out: replay in N local processes (default: one per core)",
+    )
+    rp.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        help="with --out: replay on this Dask scheduler (workers must see the logs)",
+    )
+    rp.add_argument(
         "--config",
         type=Path,
         metavar="TRIAL.toml",
@@ -560,7 +572,13 @@ def _replay(args: argparse.Namespace) -> int:
         landmarks_csv=args.landmarks,
     )
     return replay_command(
-        args.logs, options, json_path=args.json, out_dir=args.out, config=args.config
+        args.logs,
+        options,
+        json_path=args.json,
+        out_dir=args.out,
+        config=args.config,
+        workers=args.workers,
+        scheduler=args.scheduler,
     )
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -293,28 +294,122 @@ def describe(log: Path, out: dict) -> str:
     return "\n".join(lines)
 
 
+def replay_one(log: Path, options: ReplayOptions) -> tuple[dict | None, str | None]:
+    """One log of several: (its replay JSON object with "log" first, None), or (None, what
+    went wrong) when it cannot be replayed (unreadable, truncated to nothing, or an
+    estimator failure), so one bad log never stops the others. Runs in a worker process."""
+    try:
+        return {"log": str(log), **replay_log(log, options)}, None
+    except OioSlamError as e:
+        return None, str(e)
+    except (RuntimeError, ValueError, OSError, np.linalg.LinAlgError) as e:
+        logger.debug("replay of %s failed", log, exc_info=True)
+        return None, f"{type(e).__name__}: {e}"
+
+
+def _run_local(
+    logs: Sequence[Path],
+    options: ReplayOptions,
+    workers: int,
+    finished: Callable[[int, tuple[dict | None, str | None]], None],
+) -> None:
+    if workers <= 1 or len(logs) <= 1:
+        for i, log in enumerate(logs):
+            finished(i, replay_one(log, options))
+        return
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(logs))) as pool:
+        futs = {pool.submit(replay_one, log, options): i for i, log in enumerate(logs)}
+        try:
+            for fut in as_completed(futs):
+                finished(futs[fut], fut.result())
+        except BaseException:
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+
+
+def _run_dask(
+    logs: Sequence[Path],
+    options: ReplayOptions,
+    scheduler: str,
+    finished: Callable[[int, tuple[dict | None, str | None]], None],
+) -> None:
+    """On a Dask cluster: every worker must see the log paths (a shared file system)."""
+    from distributed import Client, as_completed
+
+    try:
+        client = Client(scheduler, timeout="5s")
+    except OSError as e:
+        raise ConfigError(f"cannot reach the Dask scheduler at {scheduler}: {e}") from e
+    try:
+        futs = {
+            client.submit(replay_one, Path(log).resolve(), options, pure=False): i
+            for i, log in enumerate(logs)
+        }
+        for fut in as_completed(futs):
+            finished(futs[fut], fut.result())
+    finally:
+        client.close()
+
+
 def replay_many(
-    logs: Sequence[Path], options: ReplayOptions, out_dir: Path
+    logs: Sequence[Path],
+    options: ReplayOptions,
+    out_dir: Path,
+    *,
+    workers: int | None = 1,
+    scheduler: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> tuple[list[dict], list[str]]:
-    """Replay several logs: one JSON per log in out_dir (<log stem>.json) and a table
-    (replay.md). An unreadable log is reported (one line) and skipped. Returns (results,
-    problems)."""
+    """Replay several logs: one JSON per log in out_dir (<log stem>.json, written as each
+    finishes) and a table in log order (replay.md). Locally in ``workers`` processes (None:
+    one per core), or on the Dask scheduler at ``scheduler``. A log that cannot be replayed
+    is reported (one line) and skipped. progress(done, total) after each log. Returns
+    (results in log order, problems)."""
     import json
 
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
+    stems = [Path(log).stem for log in logs]
+    dup = sorted({s for s in stems if stems.count(s) > 1})
+    if dup:
+        raise ConfigError(
+            f"several logs are named {dup[0]}.mcap: their JSONs would overwrite each other in "
+            f"{out_dir}; replay them into different --out directories"
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
+    got: list[tuple[dict | None, str | None] | None] = [None] * len(logs)
+    done = 0
+
+    def finished(i: int, res: tuple[dict | None, str | None]) -> None:
+        nonlocal done
+        got[i] = res
+        r, problem = res
+        if r is not None:
+            (out_dir / f"{stems[i]}.json").write_text(
+                json.dumps(r, indent=2, allow_nan=False) + "\n"
+            )
+        else:
+            logger.warning("skipped %s: %s", logs[i], problem)
+        done += 1
+        if progress is not None:
+            progress(done, len(logs))
+
+    if progress is not None:
+        progress(0, len(logs))
+    if scheduler:
+        _run_dask(logs, options, scheduler, finished)
+    else:
+        _run_local(logs, options, workers or (os.cpu_count() or 1), finished)
     results, problems = [], []
     rows = ["| log | poses | landmarks | best sigma (m) | error (m) |", "|---|---|---|---|---|"]
-    for log in logs:
-        try:
-            r = replay_log(log, options)
-        except OioSlamError as e:
-            problems.append(f"{log}: {e}")
-            logger.warning("skipped %s: %s", log, e)
+    for log, res in zip(logs, got, strict=True):
+        assert res is not None  # every log finished above
+        r, problem = res
+        if r is None:
+            problems.append(f"{log}: {problem}")
             continue
-        r = {"log": str(log), **r}
-        (out_dir / f"{Path(log).stem}.json").write_text(
-            json.dumps(r, indent=2, allow_nan=False) + "\n"
-        )
         results.append(r)
         lm = r["landmarks"][0] if r["landmarks"] else None
         err = r["landmark_error_m"]
@@ -336,8 +431,12 @@ def replay_command(
     json_path: Path | None = None,
     out_dir: Path | None = None,
     config: Path | None = None,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> int:
-    """`oio-slam replay LOG...`: one log (its JSON to json_path), or several with out_dir.
+    """`oio-slam replay LOG...`: one log (its JSON to json_path), or several with out_dir
+    (in ``workers`` local processes, default one per core, or on the Dask ``scheduler``;
+    a progress bar on a terminal).
 
     config: a trial TOML: its [frontend] and [estimator] tables apply, and its
     range_calibration when options has none.
@@ -365,7 +464,20 @@ def replay_command(
         files.append(truth_tum_path(options.tum))
     prepare_outputs(files)
     if out_dir is not None:
-        results, problems = replay_many(logs, options, out_dir)
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(logs), desc="replays", unit="log", disable=None)
+
+        def progress(done: int, _total: int) -> None:
+            bar.n = done
+            bar.refresh()
+
+        try:
+            results, problems = replay_many(
+                logs, options, out_dir, workers=workers, scheduler=scheduler, progress=progress
+            )
+        finally:
+            bar.close()
         for p in problems:
             print(f"oio-slam replay: skipped {p}", file=sys.stderr)
         for r in results:

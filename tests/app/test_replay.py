@@ -9,8 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from oio_slam.app.replay import ReplayOptions, replay, replay_log, truth_tum_path
+from oio_slam.app.replay import (
+    ReplayOptions,
+    replay,
+    replay_log,
+    replay_many,
+    truth_tum_path,
+)
 from oio_slam.cli import main
+from oio_slam.errors import ConfigError
 from oio_slam.io import TrialLogReader, TrialLogWriter
 from oio_slam.io.tum import read_tum
 from oio_slam.types import JointState, SensorSample
@@ -187,3 +194,56 @@ def test_several_logs_with_out_one_json_each_and_a_table_bad_ones_skipped(
     assert "junk.mcap" in table and "unreadable" in table and str(sample) in table
     assert main(["replay", str(log), str(sample), "--json", str(tmp_path / "x.json")]) == 1
     assert "--out" in capsys.readouterr().err
+
+
+SAMPLES = sorted(DATA.glob("trial_isam2_*.mcap"))
+
+
+def _jsons(out: Path) -> dict[str, dict]:
+    """The replay JSONs of a directory without their wall times."""
+    return {
+        p.name: {k: v for k, v in json.loads(p.read_text()).items() if k != "wall_s"}
+        for p in sorted(out.glob("*.json"))
+    }
+
+
+def test_several_logs_in_worker_processes_equal_the_sequential_replay(tmp_path):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not a log")
+    logs = [*SAMPLES, junk]
+    one, two = tmp_path / "one", tmp_path / "two"
+    opts = ReplayOptions(estimator="batch")
+    seen: list[tuple[int, int]] = []
+    r1, p1 = replay_many(logs, opts, one, workers=1)
+    r2, p2 = replay_many(logs, opts, two, workers=2, progress=lambda d, n: seen.append((d, n)))
+    assert len(r1) == len(SAMPLES) == len(r2) and len(p1) == len(p2) == 1
+    assert "junk.mcap" in p2[0]
+    assert _jsons(one) == _jsons(two) and len(_jsons(two)) == len(SAMPLES)
+    assert [r["log"] for r in r2] == [str(p) for p in SAMPLES]  # log order, not finish order
+    assert seen[0] == (0, len(logs)) and seen[-1] == (len(logs), len(logs))
+    assert (two / "replay.md").read_text() == (one / "replay.md").read_text()
+
+
+def test_several_logs_on_a_dask_scheduler(tmp_path):
+    import distributed
+
+    logs = SAMPLES[:2]
+    local, out = tmp_path / "local", tmp_path / "dask"
+    opts = ReplayOptions(estimator="ekf")
+    replay_many(logs, opts, local, workers=1)
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+    ) as cluster:
+        results, problems = replay_many(logs, opts, out, scheduler=cluster.scheduler_address)
+    assert not problems and len(results) == 2
+    assert _jsons(out) == _jsons(local)
+
+
+def test_replay_many_refuses_logs_that_would_share_a_json(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    logs = [tmp_path / "a" / "t.mcap", tmp_path / "b" / "t.mcap"]
+    with pytest.raises(ConfigError, match="overwrite"):
+        replay_many(logs, ReplayOptions(), tmp_path / "o")
+    with pytest.raises(ConfigError, match="workers"):
+        replay_many(SAMPLES, ReplayOptions(), tmp_path / "o", workers=0)
