@@ -9,7 +9,8 @@ Per case (n_poses x n_sources), on one synthetic trial (oio_slam.estimation.synt
 - bare_builtin: plain gtsam.ISAM2 with the built-in RangeFactorWithTransform3D instead;
 both baselines in the same run; a baseline stops after --budget-s and is then compared on the
 same prefix of steps (ratio = ours / baseline on median step time).
-Plus: batch LM (+ marginals) over the whole recorded trial, and the EKF step cost.
+Plus: batch LM (+ marginals) over the whole recorded trial, the batch estimator standing
+alone (its own association pass over the steps, then one solve), and the EKF step cost.
 Writes out/bench/estimation.json and prints a table. Wall times, not for tests.
 """
 
@@ -321,6 +322,26 @@ def main() -> int:
                     "lm_plus_marginals_s": t2 - t0,
                     "iterations": res.iterations,
                     "n_factors": int(b.graph()[0].size()),
+                }
+                # the batch estimator standing alone: its own association pass, one solve
+                sb = BatchEstimator(cfg)
+                t0 = time.perf_counter()
+                for s in trial.steps:
+                    sb.add_step(s)
+                t1 = time.perf_counter()
+                sbank = sb.bank()
+                t2 = time.perf_counter()
+                sbest = sbank.best()
+                case["batch_standalone"] = {
+                    "add_steps_s": t1 - t0,
+                    "solve_plus_marginals_s": t2 - t1,
+                    "ratio_vs_online_add_steps": (t1 - t0) / float(np.sum(st)),
+                    "n_landmarks_found": len(sbank.landmarks),
+                    "best_error_m": (
+                        float(np.linalg.norm(sbest.position_m - trial.sources_m[0]))
+                        if sbest
+                        else None
+                    ),
                 }
             ekf = EkfEstimator(cfg)
             et = []

@@ -416,6 +416,9 @@ class _Point:
     t: np.ndarray
     lm: np.ndarray
     n: float | None
+    # the pose factors' residuals here, once computed: prior (P, 6), odometry (M, 6) and the
+    # odometry's relative poses (R (M, 3, 3), t (M, 3))
+    pose_residuals: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def matrices(self) -> np.ndarray:
         out = np.zeros((len(self.R), 4, 4))
@@ -625,18 +628,23 @@ class _System:
         r = x - self.prior_mean
         return 0.5 * float(np.sum(self.prior_w * r * r)), self.prior_w * r
 
+    def _pose_residuals(self, pt: _Point) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        if pt.pose_residuals is None:
+            ep, _ = se3.prior_residual(
+                pt.R[self.prior_k], pt.t[self.prior_k], self.prior_R, self.prior_t, jacobian=False
+            )
+            eo, relR, relt = se3.between_parts(
+                pt.R[self.k0], pt.t[self.k0], pt.R[self.k1], pt.t[self.k1], self.odo_R, self.odo_t
+            )
+            pt.pose_residuals = (ep, eo, relR, relt)
+        return pt.pose_residuals
+
     def error(self, pt: _Point) -> float:
         """The total error (0.5 chi^2 with robust losses) at pt."""
         lin = linearize_rssi(
             self.problem, pt.matrices(), pt.lm[:, :3], pt.lm[:, 3], jacobians=False, n=pt.n
         )
-        ep, _ = se3.prior_residual(
-            pt.R[self.prior_k], pt.t[self.prior_k], self.prior_R, self.prior_t, jacobian=False
-        )
-        eo, _, _ = se3.between_residual(
-            pt.R[self.k0], pt.t[self.k0], pt.R[self.k1], pt.t[self.k1],
-            self.odo_R, self.odo_t, jacobian=False,
-        )  # fmt: skip
+        ep, eo, _, _ = self._pose_residuals(pt)
         chi = np.einsum("pa,pab,pb->", ep, self.prior_info, ep)
         chi += np.einsum("pa,pab,pb->", eo, self.odo_info, eo)
         return float(lin.loss.sum()) + 0.5 * float(chi) + self._dense_prior(pt.dense())[0]
@@ -646,13 +654,9 @@ class _System:
         n, dim = self.n_poses, self.dim
         lin = linearize_rssi(self.problem, pt.matrices(), pt.lm[:, :3], pt.lm[:, 3], n=pt.n)
         # pose priors and odometry: J^T Lambda J and J^T Lambda e
-        ep, Jp = se3.prior_residual(
-            pt.R[self.prior_k], pt.t[self.prior_k], self.prior_R, self.prior_t
-        )
-        eo, J0, J1 = se3.between_residual(
-            pt.R[self.k0], pt.t[self.k0], pt.R[self.k1], pt.t[self.k1], self.odo_R, self.odo_t
-        )
-        assert Jp is not None and J0 is not None and J1 is not None  # jacobian=True
+        ep, eo, relR, relt = self._pose_residuals(pt)
+        Jp = se3.log_derivative(ep)
+        J0, J1 = se3.between_jacobians(eo, relR, relt)
         JptL = np.swapaxes(Jp, 1, 2) @ self.prior_info
         J0tL = np.swapaxes(J0, 1, 2) @ self.odo_info
         J1tL = np.swapaxes(J1, 1, 2) @ self.odo_info

@@ -70,6 +70,11 @@ def _coefs(th: np.ndarray) -> tuple[np.ndarray, ...]:
     return a, b, c, d, e
 
 
+def _hat2(w: np.ndarray, th: np.ndarray) -> np.ndarray:
+    """hat(w) @ hat(w) = w w^T - |w|^2 I, th = |w|."""
+    return w[..., :, None] * w[..., None, :] - (th * th)[..., None, None] * np.eye(3)
+
+
 def _mul(c: np.ndarray, m: np.ndarray) -> np.ndarray:
     return c[..., None, None] * m
 
@@ -80,7 +85,7 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     W = hat(w)
     s = _series(th, lambda t: np.sin(t) / t, (1.0, -1 / 6, 1 / 120))
     a = _series(th, lambda t: (1.0 - np.cos(t)) / (t * t), (0.5, -1 / 24, 1 / 720))
-    return np.eye(3) + _mul(s, W) + _mul(a, _mm(W, W))
+    return np.eye(3) + _mul(s, W) + _mul(a, _hat2(w, th))
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
@@ -91,7 +96,6 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     # Shepperd: the largest of 4 w^2, 4 x^2, 4 y^2, 4 z^2 picks the stable formula
     cand = np.stack([tr, 2 * d[..., 0] - tr, 2 * d[..., 1] - tr, 2 * d[..., 2] - tr], axis=-1)
     pick = np.argmax(cand, axis=-1)
-    q = np.zeros(R.shape[:-2] + (4,))
     r = np.sqrt(np.maximum(1.0 + np.take_along_axis(cand, pick[..., None], -1)[..., 0], 1e-300))
     s = 0.5 / r
     v21, v02, v10 = (
@@ -104,16 +108,17 @@ def so3_log(R: np.ndarray) -> np.ndarray:
         R[..., 0, 2] + R[..., 2, 0],
         R[..., 1, 2] + R[..., 2, 1],
     )
+    # case 0 (w largest: rotations below 120 degrees) for every row, the others where picked
+    q = np.stack([0.5 * r, v21 * s, v02 * s, v10 * s], axis=-1)
     rows = [
-        (0.5 * r, v21 * s, v02 * s, v10 * s),
         (v21 * s, 0.5 * r, p01 * s, p02 * s),
         (v02 * s, p01 * s, 0.5 * r, p12 * s),
         (v10 * s, p02 * s, p12 * s, 0.5 * r),
     ]
-    for case, row in enumerate(rows):
+    for case, row in enumerate(rows, start=1):
         m = pick == case
-        for c in range(4):
-            q[..., c] = np.where(m, row[c], q[..., c])
+        if np.any(m):
+            q = np.where(m[..., None], np.stack(row, axis=-1), q)
     q = np.where(q[..., :1] < 0.0, -q, q)  # w >= 0: the angle in [0, pi]
     vn = np.sqrt(np.einsum("...a,...a->...", q[..., 1:], q[..., 1:]))
     th = 2.0 * np.arctan2(vn, q[..., 0])
@@ -128,7 +133,7 @@ def exp(xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     th = _angle(w)
     a, b, *_ = _coefs(th)
     W = hat(w)
-    V = np.eye(3) + _mul(a, W) + _mul(b, _mm(W, W))
+    V = np.eye(3) + _mul(a, W) + _mul(b, _hat2(w, th))
     return so3_exp(w), _mv(V, rho)
 
 
@@ -138,7 +143,7 @@ def log(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     th = _angle(w)
     *_, e = _coefs(th)
     W = hat(w)
-    Vinv = np.eye(3) - 0.5 * W + _mul(e, _mm(W, W))
+    Vinv = np.eye(3) - 0.5 * W + _mul(e, _hat2(w, th))
     return np.concatenate([w, _mv(Vinv, t)], axis=-1)
 
 
@@ -201,7 +206,7 @@ def log_derivative(xi: np.ndarray) -> np.ndarray:
     wr = np.einsum("...a,...a->...", w, rho)
     eye = np.eye(3)
     W = hat(w)
-    ww = _outer(w, w) - _mul(th * th, eye)  # hat(w)^2
+    ww = _hat2(w, th)
     C = (
         -0.5 * hat(rho)
         + _mul(b, _outer(rho, w) + _outer(w, rho) - _mul(2.0 * wr, eye) + _mul(wr, W))
@@ -225,6 +230,37 @@ def prior_residual(
     return e, (log_derivative(e) if jacobian else None)
 
 
+def between_parts(
+    R0: np.ndarray,
+    t0: np.ndarray,
+    R1: np.ndarray,
+    t1: np.ndarray,
+    mR: np.ndarray,
+    mt: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """BetweenFactorPose3's residual Log(M^-1 T0^-1 T1) (..., 6) and the relative pose
+    T0^-1 T1 (R, t) its Jacobians need (:func:`between_jacobians`)."""
+    rel = compose(*inverse(R0, t0), R1, t1)
+    return log(*compose(*inverse(mR, mt), *rel)), rel[0], rel[1]
+
+
+def between_jacobians(
+    e: np.ndarray, relR: np.ndarray, relt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The Jacobians (..., 6, 6) of the between residual e in the tangents of T0 and T1, from
+    e and the relative pose T0^-1 T1."""
+    J1 = log_derivative(e)
+    # -J1 Ad(rel^-1) with J1 = [[A, 0], [B, A]], Ad(R, t) = [[R, 0], [t^ R, R]]
+    Ri, ti = inverse(relR, relt)
+    A, B = J1[..., :3, :3], J1[..., 3:, :3]
+    AR = _mm(A, Ri)
+    J0 = np.zeros_like(J1)
+    J0[..., :3, :3] = -AR
+    J0[..., 3:, 3:] = -AR
+    J0[..., 3:, :3] = -(_mm(B, Ri) + _mm(A, _mm(hat(ti), Ri)))
+    return J0, J1
+
+
 def between_residual(
     R0: np.ndarray,
     t0: np.ndarray,
@@ -236,17 +272,8 @@ def between_residual(
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """BetweenFactorPose3's residual Log(M^-1 T0^-1 T1) (..., 6) and its Jacobians in the
     tangents of T0 and T1 (None when jacobian is False)."""
-    rel = compose(*inverse(R0, t0), R1, t1)
-    e = log(*compose(*inverse(mR, mt), *rel))
+    e, relR, relt = between_parts(R0, t0, R1, t1, mR, mt)
     if not jacobian:
         return e, None, None
-    J1 = log_derivative(e)
-    # -J1 Ad(rel^-1) with J1 = [[A, 0], [B, A]], Ad(R, t) = [[R, 0], [t^ R, R]]
-    Ri, ti = inverse(*rel)
-    A, B = J1[..., :3, :3], J1[..., 3:, :3]
-    AR = _mm(A, Ri)
-    J0 = np.zeros_like(J1)
-    J0[..., :3, :3] = -AR
-    J0[..., 3:, 3:] = -AR
-    J0[..., 3:, :3] = -(_mm(B, Ri) + _mm(A, _mm(hat(ti), Ri)))
+    J0, J1 = between_jacobians(e, relR, relt)
     return e, J0, J1
