@@ -217,29 +217,28 @@ class LandmarkTracker:
         return x, (self.n0 + float(delta[-1]) if self.estimate_n else self.n)
 
     def update(self) -> None:
-        """Fold in the readings added since the last update and re-solve."""
+        """Fold in the readings added since the last update and solve once. As iSAM2: first
+        relinearise the landmarks whose last solution left the thresholds
+        (config.isam2.relinearize_*; every one when n did), then add the new readings at
+        the linearisation points, then one Gauss-Newton solve."""
         if not self.tracks:
             return
         ic = self.config.isam2
-        for tr in self.tracks.values():
-            self._linearize(tr, full=False)
-        x, n = self._solve()
-        relin_n = self.estimate_n and abs(n - self.n0) > ic.relinearize_threshold
-        moved = [
-            j
-            for j, xj in x.items()
-            if relin_n
-            or np.max(np.abs(xj[:3] - self.tracks[j].x0[:3])) > ic.relinearize_threshold
-            or abs(xj[3] - self.tracks[j].x0[3]) > ic.relinearize_strength_db
-        ]
-        if moved:
-            if relin_n:
-                self.n0 = n
-            for j in moved:
-                self.tracks[j].x0 = x[j].copy()
-                self._linearize(self.tracks[j], full=True)
-            x, n = self._solve()
-        self.x, self.n = x, n
+        relin_n = self.estimate_n and abs(self.n - self.n0) > ic.relinearize_threshold
+        if relin_n:
+            self.n0 = self.n
+        for j, tr in self.tracks.items():
+            xj = self.x[j]
+            if (
+                relin_n
+                or np.max(np.abs(xj[:3] - tr.x0[:3])) > ic.relinearize_threshold
+                or abs(xj[3] - tr.x0[3]) > ic.relinearize_strength_db
+            ):
+                tr.x0 = xj.copy()
+                self._linearize(tr, full=True)
+            else:
+                self._linearize(tr, full=False)
+        self.x, self.n = self._solve()
 
 
 # -- the estimator -------------------------------------------------------------------------
