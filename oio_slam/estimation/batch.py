@@ -12,8 +12,9 @@ from two cheap recursive estimators instead of iSAM2: a pose filter (odometry pr
 then the forward-kinematics prior as a measurement, in the Pose3 tangent) gives the latest
 fingertip pose, and :class:`LandmarkTracker` the landmark positions, strengths (and n) from
 their readings at the filtered sensor positions, linearised incrementally and relinearised
-past the smoother's thresholds (config.isam2.relinearize_*), as iSAM2 does. Only the
-association decisions depend on them: the batch solve starts from the recorded initial values.
+past the smoother's thresholds (config.isam2.relinearize_*), as iSAM2 does. They decide the
+association and give the recorded initial values (each pose predicted from the filtered one
+before it); the solve then moves every variable to the whole trial's optimum.
 """
 
 from __future__ import annotations
