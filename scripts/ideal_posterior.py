@@ -1,8 +1,9 @@
 """The ideal-posterior check on trial logs: how much the readings tell about the source,
 whatever the estimator (see oio_slam.app.ideal_posterior and docs/results/ideal-posterior.md).
 
-    python scripts/ideal_posterior.py LOG.mcap... [--sigma honest|independent]
-        [--lag-steps D] [--resolution M] [--observations logged|frontend] [--json PATH]
+    python scripts/ideal_posterior.py LOG.mcap... [--model inflated|independent|ar1]
+        [--ar1-chain sensor|nose] [--lag-steps D | --fit-lag [--max-lag D]]
+        [--resolution M] [--observations logged|frontend] [--json PATH]
 """
 
 from __future__ import annotations
@@ -18,11 +19,31 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("logs", nargs="+", type=Path, help="trial logs (.mcap) with ground truth")
     p.add_argument(
-        "--sigma",
-        choices=("honest", "independent"),
-        default="honest",
-        help="honest: the model's effective sigma (correlated readings counted "
-        "once); independent: the single-reading sigma",
+        "--model",
+        choices=("inflated", "independent", "ar1"),
+        default="inflated",
+        help="inflated: independent readings at the model's effective sigma (correlation "
+        "counted once); independent: at the single-reading sigma; ar1: Gauss-Markov "
+        "residuals, prewhitened (default inflated)",
+    )
+    p.add_argument(
+        "--ar1-chain",
+        choices=("sensor", "nose"),
+        default="sensor",
+        help="with --model ar1: one chain per sensor, or one over all readings (default sensor)",
+    )
+    p.add_argument(
+        "--fit-lag",
+        action="store_true",
+        help="fit the sensor lag online (largest marginal likelihood so far) instead of "
+        "--lag-steps",
+    )
+    p.add_argument(
+        "--max-lag",
+        type=int,
+        default=6,
+        metavar="D",
+        help="with --fit-lag: lags 0..D actions (default 6)",
     )
     p.add_argument(
         "--lag-steps",
@@ -68,7 +89,12 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         config = IdealPosteriorConfig(
-            sigma=args.sigma, lag_steps=args.lag_steps, resolution_m=args.resolution
+            model=args.model,
+            ar1_chain=args.ar1_chain,
+            lag_steps=args.lag_steps,
+            fit_lag=args.fit_lag,
+            max_lag_steps=args.max_lag,
+            resolution_m=args.resolution,
         )
         results = check_logs(args.logs, config, observations=args.observations)
     except OioSlamError as e:

@@ -17,11 +17,24 @@ After every action it scores the posterior against the logged ground truth: the 
 the mass within ``radius_m`` of the peak, and the ``hdr_mass`` highest-density region (the
 fewest cells holding that much mass): whether the truth's cell lies in it, and its volume.
 
-Two sigmas: ``honest`` is the model's effective sigma (its single-reading sigma inflated by the
-readings' correlation time, what the estimators use); ``independent`` takes the readings as
-independent (the single-reading sigma), an over-confident posterior that shows where the
-readings point when taken at face value. ``lag_steps`` attaches the observations of action k
-to the sensor positions of action k - lag_steps (the sensor reports air it sampled earlier).
+Candidate measurement models (``model``), each a stated likelihood:
+
+- ``inflated``: the readings independent, each at the model's effective sigma (its
+  single-reading sigma inflated by sqrt of the readings' correlation time, what the
+  estimators use);
+- ``independent``: the readings independent at the single-reading sigma, an over-confident
+  posterior that shows where the readings point when taken at face value;
+- ``ar1``: first-order Gauss-Markov residuals per chain of readings (one per sensor, or one
+  for the nose: ``ar1_chain``), prewhitened exactly; non-detections break the chain
+  (:class:`oio_slam.estimation.belief.GridBelief`, ``residuals="ar1"``).
+
+``lag_steps`` attaches the observations of action k to the sensor positions of action
+k - lag_steps (the sensor reports air it sampled earlier); ``fit_lag`` instead runs one
+posterior per lag 0..max_lag_steps and, after every action, scores the one whose readings so
+far have the largest marginal likelihood (the lag fitted online, from the past only).
+
+The declaration rule "mass within radius_m of the peak >= declare_mass" is scored too: when it
+would first fire and whether the peak was then within radius_m of the truth.
 
 The application layer: this module reads trial logs; it does not print.
 """
@@ -39,30 +52,37 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from oio_slam.errors import ConfigError, LogError
+from oio_slam.estimation.belief import AR1_CHAINS
 
 if TYPE_CHECKING:
     from oio_slam.estimation.belief import GridBelief
 
 logger = logging.getLogger(__name__)
 
-SIGMAS = ("honest", "independent")
+MODELS = ("inflated", "independent", "ar1")
 OBSERVATION_SOURCES = ("logged", "frontend")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class IdealPosteriorConfig:
-    """sigma: "honest" (the model's effective sigma, correlation counted) or "independent"
-    (the single-reading sigma). lag_steps: observations of action k go to the sensor
-    positions of action k - lag_steps (the first actions' to action 0). resolution_m: grid
-    spacing [m]. margin_m: how far the grid reaches beyond the workspace [m] (sources may sit
-    just outside the arm's reach). strength_offsets_db: source strengths marginalised, as
-    offsets from the calibrated A [dB]; strength_prior_sigma_db: their Gaussian prior [dB].
-    radius_m: the "near" radius for the peak's error and the mass about the peak [m].
-    hdr_mass: the mass of the highest-density region. concentrated_mass: the mass within
-    radius_m of the peak that counts as concentrated."""
+    """model: the measurement model, "inflated", "independent" or "ar1" (module docstring).
+    ar1_chain: with "ar1", "sensor" (one chain per sensor) or "nose" (one chain over all
+    readings in time order). lag_steps: observations of action k go to the sensor positions
+    of action k - lag_steps (the first actions' to action 0). fit_lag: choose the lag online
+    among 0..max_lag_steps by marginal likelihood (lag_steps is then ignored).
+    resolution_m: grid spacing [m]. margin_m: how far the grid reaches beyond the workspace
+    [m] (sources may sit just outside the arm's reach). strength_offsets_db: source strengths
+    marginalised, as offsets from the calibrated A [dB]; strength_prior_sigma_db: their
+    Gaussian prior [dB]. radius_m: the "near" radius for the peak's error and the mass about
+    the peak [m]. hdr_mass: the mass of the highest-density region. concentrated_mass: the
+    mass within radius_m of the peak that counts as concentrated. declare_mass: the mass
+    within radius_m of the peak at which the declaration rule fires."""
 
-    sigma: str = "honest"
+    model: str = "inflated"
+    ar1_chain: str = "sensor"
     lag_steps: int = 0
+    fit_lag: bool = False
+    max_lag_steps: int = 6
     resolution_m: float = 0.02
     margin_m: float = 0.05
     strength_offsets_db: tuple[float, ...] = tuple(float(v) for v in range(-24, 25, 2))
@@ -70,22 +90,34 @@ class IdealPosteriorConfig:
     radius_m: float = 0.10
     hdr_mass: float = 0.90
     concentrated_mass: float = 0.90
+    declare_mass: float = 0.95
 
     def __post_init__(self) -> None:
-        if self.sigma not in SIGMAS:
-            raise ConfigError(f"sigma must be one of {SIGMAS}, got {self.sigma!r}")
-        if not (isinstance(self.lag_steps, int) and self.lag_steps >= 0):
-            raise ConfigError(f"lag_steps must be an integer >= 0, got {self.lag_steps!r}")
+        if self.model not in MODELS:
+            raise ConfigError(f"model must be one of {MODELS}, got {self.model!r}")
+        for name in ("lag_steps", "max_lag_steps"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise ConfigError(f"{name} must be an integer >= 0, got {v!r}")
         for name in ("resolution_m", "radius_m", "strength_prior_sigma_db"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"IdealPosteriorConfig.{name} must be positive, got {v!r}")
         if not (math.isfinite(self.margin_m) and self.margin_m >= 0):
             raise ConfigError(f"IdealPosteriorConfig.margin_m must be >= 0, got {self.margin_m!r}")
-        for name in ("hdr_mass", "concentrated_mass"):
+        for name in ("hdr_mass", "concentrated_mass", "declare_mass"):
             v = getattr(self, name)
             if not (0.0 < v < 1.0):
                 raise ConfigError(f"IdealPosteriorConfig.{name} must be in (0, 1), got {v!r}")
+        if self.ar1_chain not in AR1_CHAINS:
+            raise ConfigError(f"ar1_chain must be one of {AR1_CHAINS}, got {self.ar1_chain!r}")
+
+    @property
+    def label(self) -> str:
+        """A short name of the model and lag: "ar1/sensor, lag fit<=6", "inflated, lag 2"."""
+        m = f"ar1/{self.ar1_chain}" if self.model == "ar1" else self.model
+        lag = f"fit<={self.max_lag_steps}" if self.fit_lag else str(self.lag_steps)
+        return f"{m}, lag {lag}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,7 +150,9 @@ class StepScore:
     """The posterior after one action. t_s [s]; peak_m (3,) [m]; peak_error_m: peak to the
     true source [m]; mass_near_peak: mass within radius_m of the peak; truth_in_hdr: the
     truth's cell lies in the highest-density region; hdr_volume_m3: that region's volume
-    [m^3]; n_readings: readings used so far."""
+    [m^3]; n_readings: readings used so far; lag_steps: the sensor lag of this posterior
+    [actions] (the fitted one with fit_lag); log_evidence: the log marginal likelihood of the
+    readings so far under it [nats]."""
 
     t_s: float
     peak_m: np.ndarray
@@ -127,6 +161,8 @@ class StepScore:
     truth_in_hdr: bool
     hdr_volume_m3: float
     n_readings: int
+    lag_steps: int = 0
+    log_evidence: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -137,7 +173,10 @@ class TrialResult:
     ("peak_near"), the mass within radius_m of the peak >= concentrated_mass
     ("concentrated"), the truth in the highest-density region ("truth_in_hdr"; true at the
     flat prior, so its held-from time is the informative one). truth_to_grid_m: distance
-    from the truth to its nearest cell [m] (at most about 0.9 cell inside the grid)."""
+    from the truth to its nearest cell [m] (at most about 0.9 cell inside the grid).
+    declared_s: when the declaration rule (mass within radius_m of the peak >= declare_mass)
+    would first fire [s] (None: never); declared_error_m: the peak's error then [m];
+    declared_right: that error is within radius_m (None without a declaration)."""
 
     name: str
     sensor: str
@@ -152,6 +191,9 @@ class TrialResult:
     held_truth_in_hdr_s: float | None
     truth_to_grid_m: float
     n_dropped: int
+    declared_s: float | None = None
+    declared_error_m: float | None = None
+    declared_right: bool | None = None
 
     @property
     def final(self) -> StepScore:
@@ -179,6 +221,11 @@ class TrialResult:
             "held_concentrated_s": self.held_concentrated_s,
             "held_truth_in_hdr_s": self.held_truth_in_hdr_s,
             "truth_to_grid_m": self.truth_to_grid_m,
+            "declared_s": self.declared_s,
+            "declared_error_m": self.declared_error_m,
+            "declared_right": self.declared_right,
+            "lag_steps": f.lag_steps,
+            "log_evidence": f.log_evidence,
             "steps": [
                 {
                     "t_s": s.t_s,
@@ -187,6 +234,8 @@ class TrialResult:
                     "truth_in_hdr": s.truth_in_hdr,
                     "hdr_volume_m3": s.hdr_volume_m3,
                     "n_readings": s.n_readings,
+                    "lag_steps": s.lag_steps,
+                    "log_evidence": s.log_evidence,
                 }
                 for s in self.steps
             ],
@@ -271,33 +320,41 @@ def read_trial(path: str | Path, observations: str = "logged") -> TrialReadings:
 
 
 # -- the posterior --------------------------------------------------------------------------
-def posterior_model(model, sigma: str):
-    """The range model the posterior uses: ``model`` itself for "honest"; for "independent"
-    the same model with its readings taken as independent (correlation time 1)."""
-    if sigma == "honest":
-        return model
-    if sigma == "independent":
+def posterior_model(model, config: IdealPosteriorConfig):
+    """The range model the posterior uses: ``model`` itself, except for "independent": the
+    same model with its readings taken as independent (correlation time 1)."""
+    if config.model == "independent":
         return dataclasses.replace(model, correlation_readings=1.0)
-    raise ConfigError(f"sigma must be one of {SIGMAS}, got {sigma!r}")
+    return model
+
+
+def belief_config(config: IdealPosteriorConfig):
+    """The GridBeliefConfig of the check's grid, strength marginal and residual model."""
+    from oio_slam.estimation.belief import GridBeliefConfig
+
+    return GridBeliefConfig(
+        resolution_m=config.resolution_m,
+        margin_m=config.margin_m,
+        strength_offsets_db=config.strength_offsets_db,
+        strength_prior_sigma_db=config.strength_prior_sigma_db,
+        residuals="ar1" if config.model == "ar1" else "inflated",
+        ar1_chain=config.ar1_chain,
+    )
 
 
 def make_belief(model, config: IdealPosteriorConfig, workspace=None):
     """A fresh GridBelief over the workspace (default: the SO-101's, as the trials use) with
-    the check's grid and strength marginal, and the sigma config.sigma asks for."""
-    from oio_slam.estimation.belief import GridBelief, GridBeliefConfig
+    the check's grid, strength marginal and measurement model (config.model)."""
+    from oio_slam.estimation.belief import GridBelief
 
     if workspace is None:
         from oio_slam.kinematics import ArmModel
         from oio_slam.trial import workspace_for
 
         workspace = workspace_for(ArmModel.default())
-    cfg = GridBeliefConfig(
-        resolution_m=config.resolution_m,
-        margin_m=config.margin_m,
-        strength_offsets_db=config.strength_offsets_db,
-        strength_prior_sigma_db=config.strength_prior_sigma_db,
+    return GridBelief.for_workspace(
+        workspace, posterior_model(model, config), belief_config(config)
     )
-    return GridBelief.for_workspace(workspace, posterior_model(model, config.sigma), cfg)
 
 
 def hdr_mask(weights: np.ndarray, mass: float) -> np.ndarray:
@@ -312,10 +369,15 @@ def hdr_mask(weights: np.ndarray, mass: float) -> np.ndarray:
 
 
 def score(
-    belief, source_m: np.ndarray, config: IdealPosteriorConfig, t_s: float, truth_cell: int
+    belief,
+    source_m: np.ndarray,
+    config: IdealPosteriorConfig,
+    t_s: float,
+    truth_cell: int,
+    lag_steps: int = 0,
 ) -> StepScore:
     """The posterior's scores against the true source (3,) [m] whose nearest cell is
-    truth_cell."""
+    truth_cell; lag_steps: the lag the belief was updated with [actions]."""
     w = belief.weights()
     peak = belief.peak()
     region = hdr_mask(w, config.hdr_mass)
@@ -327,20 +389,14 @@ def score(
         truth_in_hdr=bool(region[truth_cell]),
         hdr_volume_m3=float(np.count_nonzero(region)) * config.resolution_m**3,
         n_readings=int(belief.n_readings),
+        lag_steps=int(lag_steps),
+        log_evidence=float(belief.log_evidence),
     )
 
 
-def run_check(
-    readings: TrialReadings, model, config: IdealPosteriorConfig, belief=None
-) -> TrialResult:
-    """The ideal posterior of one trial, action by action. model: the calibrated range model
-    (the honest one; config.sigma chooses the sigma). belief: a GridBelief at its prior to
-    reuse (its .fresh() is taken; None builds one with :func:`make_belief`)."""
-    b = make_belief(model, config) if belief is None else belief.fresh()
-    src = np.asarray(readings.source_m, dtype=np.float64)
-    d_truth = np.linalg.norm(b.cells_m - src, axis=1)
-    truth_cell = int(np.argmin(d_truth))
-    steps: list[StepScore] = []
+def lagged_updates(readings: TrialReadings, lag_steps: int):
+    """Per action k of the trial: (its readings (R,) [dB], the sensor positions of action
+    k - lag_steps (R, 3) [m] (action 0's for the first actions), their sensor ids (R,))."""
     order = np.argsort(readings.obs_action, kind="stable")
     acts, sens, rssi = (
         readings.obs_action[order],
@@ -348,19 +404,62 @@ def run_check(
         readings.obs_rssi[order],
     )
     lo = 0
-    for k, t in enumerate(readings.t_s):
+    for k in range(readings.t_s.size):
         hi = int(np.searchsorted(acts, k, side="right"))
-        if hi > lo:
-            kp = max(k - config.lag_steps, 0)
-            b.update(rssi[lo:hi], readings.sensors_m[kp, sens[lo:hi]])
+        kp = max(k - lag_steps, 0)
+        yield rssi[lo:hi], readings.sensors_m[kp, sens[lo:hi]], sens[lo:hi]
         lo = hi
-        steps.append(score(b, src, config, float(t), truth_cell))
+
+
+def lag_evidence(readings: TrialReadings, belief, lags: Sequence[int]) -> np.ndarray:
+    """(len(lags), K) the log marginal likelihood [nats] of the readings of actions 0..k
+    under each sensor lag [actions], from fresh copies of belief (at its prior)."""
+    out = np.zeros((len(lags), readings.t_s.size))
+    for j, lag in enumerate(lags):
+        b = belief.fresh()
+        for k, (z, p, ids) in enumerate(lagged_updates(readings, lag)):
+            b.update(z, p, sensor_ids=ids, step=k)
+            out[j, k] = b.log_evidence
+    return out
+
+
+def fit_lag(readings: TrialReadings, belief, max_lag_steps: int) -> int:
+    """The sensor lag [actions] in 0..max_lag_steps of largest marginal likelihood of all the
+    trial's readings (belief: at its prior, with the model to use)."""
+    ev = lag_evidence(readings, belief, range(max_lag_steps + 1))
+    return int(np.argmax(ev[:, -1]))
+
+
+def run_check(
+    readings: TrialReadings, model, config: IdealPosteriorConfig, belief=None
+) -> TrialResult:
+    """The ideal posterior of one trial, action by action. model: the calibrated range model
+    (config.model chooses the likelihood). belief: a GridBelief at its prior to reuse (its
+    .fresh() is taken; None builds one with :func:`make_belief`). With config.fit_lag the
+    scored posterior after action k is that of the lag with the largest marginal likelihood
+    of the readings up to k."""
+    template = make_belief(model, config) if belief is None else belief
+    src = np.asarray(readings.source_m, dtype=np.float64)
+    d_truth = np.linalg.norm(template.cells_m - src, axis=1)
+    truth_cell = int(np.argmin(d_truth))
+    lags = list(range(config.max_lag_steps + 1)) if config.fit_lag else [config.lag_steps]
+    beliefs = [template.fresh() for _ in lags]
+    streams = [lagged_updates(readings, lag) for lag in lags]
+    steps: list[StepScore] = []
+    for k, t in enumerate(readings.t_s):
+        for b, stream in zip(beliefs, streams, strict=True):
+            z, p, ids = next(stream)
+            b.update(z, p, sensor_ids=ids, step=k)
+        j = int(np.argmax([b.log_evidence for b in beliefs]))
+        steps.append(score(beliefs[j], src, config, float(t), truth_cell, lags[j]))
     if not steps:
         raise LogError(f"{readings.name}: no actions to check")
     t_all = np.array([s.t_s for s in steps])
     near = _first_and_held(t_all, [s.peak_error_m <= config.radius_m for s in steps])
     conc = _first_and_held(t_all, [s.mass_near_peak >= config.concentrated_mass for s in steps])
     inside = _first_and_held(t_all, [s.truth_in_hdr for s in steps])
+    fired = [s for s in steps if s.mass_near_peak >= config.declare_mass]
+    declared = fired[0] if fired else None
     return TrialResult(
         name=readings.name,
         sensor=readings.sensor,
@@ -375,6 +474,9 @@ def run_check(
         held_truth_in_hdr_s=inside[1],
         truth_to_grid_m=float(d_truth[truth_cell]),
         n_dropped=readings.n_dropped,
+        declared_s=None if declared is None else declared.t_s,
+        declared_error_m=None if declared is None else declared.peak_error_m,
+        declared_right=None if declared is None else declared.peak_error_m <= config.radius_m,
     )
 
 
@@ -411,7 +513,7 @@ def check_logs(
 
 
 # -- summaries ------------------------------------------------------------------------------
-def _stats(values: Sequence[float]) -> dict:
+def _stats(values: Sequence[float | None]) -> dict:
     v = np.asarray([x for x in values if x is not None], dtype=np.float64)
     if v.size == 0:
         return {"median": None, "mean": None, "n": 0}
@@ -421,7 +523,9 @@ def _stats(values: Sequence[float]) -> dict:
 def summarise(results: Sequence[TrialResult]) -> list[dict]:
     """One row per (scenario, sensor): n logs, median/mean of the final peak error [m], mass
     near the peak and 90 % region volume [m^3], the fraction with the truth in that region,
-    and per event how many logs reached it and the median/mean time [s] among those."""
+    per event how many logs reached it and the median/mean time [s] among those, how many
+    logs the declaration rule fired in and was right in, its median/mean time [s], and the
+    final lag [actions]."""
     groups: dict[tuple[str, str], list[TrialResult]] = {}
     for r in results:
         groups.setdefault((r.scenario, r.sensor), []).append(r)
@@ -435,6 +539,10 @@ def summarise(results: Sequence[TrialResult]) -> list[dict]:
             "mass_near_peak": _stats([r.final.mass_near_peak for r in rs]),
             "truth_in_hdr_fraction": float(np.mean([r.final.truth_in_hdr for r in rs])),
             "hdr_volume_m3": _stats([r.final.hdr_volume_m3 for r in rs]),
+            "declared_n": sum(r.declared_s is not None for r in rs),
+            "declared_right_n": sum(bool(r.declared_right) for r in rs),
+            "declared_s": _stats([r.declared_s for r in rs]),
+            "lag_steps": _stats([r.final.lag_steps for r in rs]),
         }
         for key in (
             "first_peak_near_s",
@@ -463,15 +571,23 @@ def format_results(results: Sequence[TrialResult], config: IdealPosteriorConfig)
         return f"{_f(getattr(r, 'first_' + name), '.0f')}/{_f(getattr(r, 'held_' + name), '.0f')}"
 
     title = (
-        f"ideal posterior: sigma {config.sigma}, lag {config.lag_steps} actions, "
+        f"ideal posterior: {config.label} actions, "
         f"{100 * config.resolution_m:.0f} cm grid; events: peak within {r_cm} of the "
         f"truth (near), mass within {r_cm} of the peak >= {config.concentrated_mass:.2f} "
-        f"(conc), truth in the {hdr} region (in), as first/held-from time [s]"
+        f"(conc), truth in the {hdr} region (in), as first/held-from time [s]; "
+        f"declaration rule: mass within {r_cm} of the peak >= {config.declare_mass:.2f} "
+        f"(decl: time [s], + right / x wrong)"
     )
     columns = (
         f"{'log':32s} {'seed':>4s} {'peak err':>8s} {'m@peak':>6s} {'truth':>5s} "
-        f"{'vol L':>6s} {'near':>7s} {'conc':>7s} {'in':>7s}"
+        f"{'vol L':>6s} {'near':>7s} {'conc':>7s} {'in':>7s} {'decl':>5s} {'lag':>3s}"
     )
+
+    def decl(r: TrialResult) -> str:
+        if r.declared_s is None:
+            return "-"
+        return f"{r.declared_s:.0f}{'+' if r.declared_right else 'x'}"
+
     lines = [title, columns]
     for r in results:
         f = r.final
@@ -479,7 +595,8 @@ def format_results(results: Sequence[TrialResult], config: IdealPosteriorConfig)
             f"{r.name:32s} {'-' if r.seed is None else str(r.seed):>4s} {f.peak_error_m:8.3f} "
             f"{f.mass_near_peak:6.2f} {'in' if f.truth_in_hdr else 'out':>5s} "
             f"{1e3 * f.hdr_volume_m3:6.2f} {ev(r, 'peak_near_s'):>7s} "
-            f"{ev(r, 'concentrated_s'):>7s} {ev(r, 'truth_in_hdr_s'):>7s}"
+            f"{ev(r, 'concentrated_s'):>7s} {ev(r, 'truth_in_hdr_s'):>7s} "
+            f"{decl(r):>5s} {f.lag_steps:3d}"
         )
     lines += [
         "",
@@ -491,7 +608,7 @@ def format_results(results: Sequence[TrialResult], config: IdealPosteriorConfig)
     lines.append(
         f"{'scenario':10s} {'sensor':6s} {'n':>3s} {'peak err m':>13s} "
         f"{'m@peak':>11s} {'in':>5s} {'vol L':>13s} {'near':>9s} {'conc':>9s} "
-        f"{'in':>9s}"
+        f"{'in':>9s} {'decl right/n, s':>15s}"
     )
     for row in summarise(results):
 
@@ -501,12 +618,19 @@ def format_results(results: Sequence[TrialResult], config: IdealPosteriorConfig)
         def held(st: dict) -> str:
             return f"{st['n']}, {_f(st['median'], '.0f')}"
 
+        def dec(row: dict) -> str:
+            return (
+                f"{row['declared_right_n']}/{row['declared_n']}, "
+                f"{_f(row['declared_s']['median'], '.0f')}"
+            )
+
         lines.append(
             f"{row['scenario']:10s} {row['sensor']:6s} {row['n']:3d} "
             f"{mm(row['peak_error_m'], '.3f'):>13s} {mm(row['mass_near_peak'], '.2f'):>11s} "
             f"{row['truth_in_hdr_fraction']:5.2f} {mm(row['hdr_volume_m3'], '.1f', 1e3):>13s} "
             f"{held(row['held_peak_near_s']):>9s} {held(row['held_concentrated_s']):>9s} "
-            f"{held(row['held_truth_in_hdr_s']):>9s}"
+            f"{held(row['held_truth_in_hdr_s']):>9s} "
+            f"{dec(row):>15s}"
         )
     return "\n".join(lines)
 

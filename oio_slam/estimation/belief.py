@@ -10,8 +10,25 @@ calibrated one (with a Gaussian prior). Each reading z at sensor position p adds
 - a non-detection (z <= c): log Phi((c - pred) / s), "the RSSI here is below the level",
   which is what makes "nothing here" push the belief away from the places it visited.
 
-s is the model's honest per-reading sigma (the single-reading sigma inflated by the
-readings' correlation time, so that N correlated readings count as N / tau independent ones).
+Two residual models (:attr:`GridBeliefConfig.residuals`), each a stated likelihood:
+
+- ``"inflated"`` (default): the readings independent, s the model's effective sigma (the
+  single-reading sigma inflated by sqrt of the readings' correlation time tau, so that N
+  correlated readings count as N / tau independent ones);
+- ``"ar1"``: the residuals r_k = z_k - pred(|x - p_k|, A) of one chain of readings (one per
+  sensor, or one for the whole nose: :attr:`GridBeliefConfig.ar1_chain`) are a stationary
+  first-order Gauss-Markov sequence of marginal sigma s (the single-reading sigma) and
+  correlation phi^g between readings g steps apart, phi = (tau - 1) / (tau + 1) (the AR(1)
+  sequence whose integrated autocorrelation time is the model's tau). The exact likelihood
+  prewhitens: the first detection of a chain adds log N(r_k; 0, s^2), each later one
+  log N(r_k - phi^g r_prev; 0, s^2 (1 - phi^(2 g))), per cell and strength. A non-detection
+  breaks the chain (the next detection starts it again) and keeps its one-sided term
+  log Phi((c - pred) / s_eff) at the effective sigma (a run of non-detections at one place
+  repeats much of one reading: the inflated model's discount).
+
+:attr:`GridBelief.log_evidence` keeps the log marginal likelihood of every reading so far (the
+prior normalised over cells and strengths), so that models or sensor lags can be compared by
+their evidence on the same readings.
 
 :meth:`GridBelief.expected_information` scores candidate sensing points by the mutual
 information between the source position and the (discretised) outcome of one reading there:
@@ -25,7 +42,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -53,6 +70,23 @@ class RangeModel(Protocol):
     @property
     def censor_db(self) -> float | None: ...
 
+    @property
+    def correlation_readings(self) -> float: ...
+
+
+RESIDUAL_MODELS = ("inflated", "ar1")
+AR1_CHAINS = ("sensor", "nose")
+
+
+def ar1_coefficient(correlation_readings: float) -> float:
+    """phi of the AR(1) sequence whose integrated autocorrelation time
+    1 + 2 sum_k phi^k = (1 + phi) / (1 - phi) is correlation_readings [readings] (>= 1):
+    phi = (tau - 1) / (tau + 1), 0 for independent readings."""
+    tau = float(correlation_readings)
+    if not (math.isfinite(tau) and tau >= 1.0):
+        raise ConfigError(f"correlation_readings must be a finite number >= 1, got {tau!r}")
+    return (tau - 1.0) / (tau + 1.0)
+
 
 @dataclass(frozen=True, slots=True)
 class RssiLikelihood:
@@ -62,13 +96,15 @@ class RssiLikelihood:
     posterior uses [dB] (the model's effective sigma: correlation counted once). censor_db: the
     detection level [dB] (None: every reading is a detection). reading_sigma_db: the sigma of
     one reading on its own [dB] (what one new reading can tell, before its correlation with
-    earlier ones is discounted; see GridBeliefConfig.info_sigma).
+    earlier ones is discounted; see GridBeliefConfig.info_sigma). phi: the AR(1) coefficient
+    between consecutive readings (:func:`ar1_coefficient` of the model's correlation time).
     """
 
     model: RangeModel
     sigma_db: float
     censor_db: float | None
     reading_sigma_db: float
+    phi: float = 0.0
 
     @classmethod
     def from_model(cls, model: RangeModel) -> RssiLikelihood:
@@ -78,7 +114,8 @@ class RssiLikelihood:
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"the RSSI model's sigmas must be > 0, got {v!r}")
         c = model.censor_db
-        return cls(model, sigma, None if c is None else float(c), one)
+        phi = ar1_coefficient(getattr(model, "correlation_readings", 1.0))
+        return cls(model, sigma, None if c is None else float(c), one, phi)
 
     def predict(self, d_m: np.ndarray, a_db: np.ndarray) -> np.ndarray:
         """Expected RSSI [dB], shape d_m.shape + (len(a_db),), for ranges d_m [m] and strengths
@@ -127,7 +164,10 @@ class GridBeliefConfig:
     posterior's inflated sigma, an average discount). info_samples: cells
     drawn from the belief to score a candidate reading; info_levels_db: detected-RSSI
     bin edges above the detection level, in units of the per-reading sigma (an outcome is a
-    non-detection or one of these bins)."""
+    non-detection or one of these bins). residuals: the readings' likelihood, "inflated"
+    (independent readings at the effective sigma) or "ar1" (Gauss-Markov residuals,
+    prewhitened; see the module docstring). ar1_chain: with "ar1", "sensor" (one chain per
+    sensor id: update needs sensor_ids) or "nose" (one chain over every reading in order)."""
 
     resolution_m: float = 0.03
     margin_m: float = 0.0
@@ -136,6 +176,8 @@ class GridBeliefConfig:
     info_sigma: str = "reading"
     info_samples: int = 128
     info_levels_db: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 3.0)
+    residuals: str = "inflated"
+    ar1_chain: str = "sensor"
 
     def __post_init__(self) -> None:
         for name in ("resolution_m", "strength_prior_sigma_db"):
@@ -159,6 +201,23 @@ class GridBeliefConfig:
         lv = self.info_levels_db
         if not lv or any(b <= a for a, b in itertools.pairwise(lv)) or lv[0] <= 0:
             raise ConfigError("GridBeliefConfig.info_levels_db must be positive and increasing")
+        if self.residuals not in RESIDUAL_MODELS:
+            raise ConfigError(
+                f"GridBeliefConfig.residuals must be one of {RESIDUAL_MODELS}, "
+                f"got {self.residuals!r}"
+            )
+        if self.ar1_chain not in AR1_CHAINS:
+            raise ConfigError(
+                f"GridBeliefConfig.ar1_chain must be one of {AR1_CHAINS}, got {self.ar1_chain!r}"
+            )
+
+
+@dataclass(slots=True)
+class _Chain:
+    """The last detection of one AR(1) chain: its step and its (N, nA) residuals [dB]."""
+
+    step: int
+    residual: np.ndarray = field(repr=False)
 
 
 def workspace_cells(workspace, resolution_m: float, margin_m: float = 0.0) -> np.ndarray:
@@ -221,6 +280,9 @@ class GridBelief:
         self._log_post = self._log_prior.copy()  # (N, nA), unnormalised log posterior
         self.n_readings = 0
         self.n_censored = 0
+        self._log_shift = 0.0  # what has been subtracted from _log_post to keep it in range
+        self._step = -1  # the step of the latest update
+        self._chains: dict[int, _Chain] = {}  # AR(1) chain key -> its last detection
         # the model tabulated once on 1 mm range bins (lookups, not model calls,
         # in the per-reading and per-candidate loops): predicted RSSI, the non-detection
         # log-likelihood and the outcome probabilities per (range bin, strength)
@@ -240,6 +302,8 @@ class GridBelief:
             np.diff(np.concatenate([pad, cdf, pad + 1.0], axis=2), axis=2), 0.0, 1.0
         )  # (D, nA, B)
         self._joint: np.ndarray | None = None  # cached normalised posterior
+        self._cell_w = np.empty(0)  # cached cell marginal of _joint
+        self._log_z = 0.0  # cached log of the sum of exp(_log_post)
         self._outcome_tab: tuple[np.ndarray, np.ndarray] | None = None
 
     def _bins(self, d_m: np.ndarray) -> np.ndarray:
@@ -269,6 +333,9 @@ class GridBelief:
         out._outcome_tab = None
         out.n_readings = 0
         out.n_censored = 0
+        out._log_shift = 0.0
+        out._step = -1
+        out._chains = {}
         return out
 
     # -- update ---------------------------------------------------------------------------
@@ -291,9 +358,19 @@ class GridBelief:
                 out += -0.5 * r * r - math.log(s) - _LOG_SQRT_2PI
         return out
 
-    def update(self, rssi, sensor_positions_m) -> None:
+    def update(
+        self,
+        rssi,
+        sensor_positions_m,
+        sensor_ids=None,
+        step: int | None = None,
+    ) -> None:
         """Add readings rssi (R,) [dB] taken at sensor positions (R, 3) [m] (a detection or a
-        non-detection each). Readings that are not finite raise MeasurementError."""
+        non-detection each). sensor_ids (R,): each reading's sensor (the AR(1) chains per
+        sensor need them). step: the sensing action the readings belong to (non-decreasing
+        over updates; None: the one after the previous update's); the AR(1) correlation of
+        two readings of a chain g steps apart is phi^g (readings of one chain within one step
+        are taken one step apart). Readings that are not finite raise MeasurementError."""
         z = np.asarray(rssi, dtype=np.float64).reshape(-1)
         p = np.asarray(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
         if z.size == 0:
@@ -302,8 +379,20 @@ class GridBelief:
             raise MeasurementError(
                 "belief update needs finite readings and sensor positions; drop NaN readings first"
             )
-        self._log_post += self.log_likelihood(z, p)
-        self._log_post -= float(self._log_post.max())  # keep it in range
+        k = self._step + 1 if step is None else int(step)
+        if k < self._step:
+            raise MeasurementError(
+                f"belief update at step {k} after step {self._step}: steps must not decrease"
+            )
+        if self.config.residuals == "ar1":
+            ll = self._ar1_log_likelihood(z, p, self._chain_keys(z.size, sensor_ids), k)
+        else:
+            ll = self.log_likelihood(z, p)
+        self._step = k
+        self._log_post += ll
+        m = float(self._log_post.max())
+        self._log_post -= m  # keep it in range
+        self._log_shift += m
         self._joint = None
         self._outcome_tab = None
         self.n_readings += int(z.size)
@@ -311,13 +400,66 @@ class GridBelief:
         if c is not None:
             self.n_censored += int(np.count_nonzero(z <= c))
 
+    def _chain_keys(self, n: int, sensor_ids) -> np.ndarray:
+        """(n,) the AR(1) chain of each reading: its sensor id, or 0 for the nose chain."""
+        if self.config.ar1_chain == "nose":
+            return np.zeros(n, dtype=np.intp)
+        if sensor_ids is None:
+            raise MeasurementError(
+                "AR(1) chains per sensor need sensor_ids in GridBelief.update "
+                '(or GridBeliefConfig.ar1_chain="nose")'
+            )
+        ids = np.asarray(sensor_ids).reshape(-1)
+        if ids.size != n:
+            raise MeasurementError(f"{n} readings but {ids.size} sensor ids")
+        return ids.astype(np.intp)
+
+    def _ar1_log_likelihood(
+        self, z: np.ndarray, p: np.ndarray, chains: np.ndarray, step: int
+    ) -> np.ndarray:
+        """(N, nA) log-likelihood of readings z (R,) [dB] at sensor positions p (R, 3) [m]
+        under the AR(1) residual model (module docstring), updating the chains' states."""
+        out = np.zeros_like(self._log_post)
+        lk = self.likelihood
+        s, c = lk.reading_sigma_db, lk.censor_db
+        for zr, pr, key in zip(z, p, chains, strict=True):
+            i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
+            if self._cens_tab is not None and c is not None and zr <= c:
+                out += self._cens_tab[i]
+                self._chains.pop(int(key), None)  # a non-detection breaks the chain
+                continue
+            r = zr - self._mu_tab[i]  # (N, nA) residual under each hypothesis
+            prev = self._chains.get(int(key))
+            if prev is None or lk.phi == 0.0:
+                e, se = r.copy(), s
+            else:
+                rho = lk.phi ** max(step - prev.step, 1)
+                e, se = r - rho * prev.residual, s * math.sqrt(1.0 - rho * rho)
+            e *= 1.0 / se
+            np.square(e, out=e)
+            e *= -0.5
+            out += e
+            out -= math.log(se) + _LOG_SQRT_2PI
+            self._chains[int(key)] = _Chain(step, r)
+        return out
+
+    @property
+    def log_evidence(self) -> float:
+        """The log marginal likelihood of every reading so far [nats]: log of the sum over
+        cells and strengths of prior times likelihood (0 before the first reading)."""
+        self.joint()
+        return self._log_shift + self._log_z - math.log(self._log_post.shape[0])
+
     # -- queries --------------------------------------------------------------------------
     def joint(self) -> np.ndarray:
         """(N, nA) normalised posterior over (cell, strength)."""
         if self._joint is None:
             # floored at e^-700: below it exp returns subnormals, which are slow and weigh nothing
-            w = np.exp(np.maximum(self._log_post - self._log_post.max(), -700.0))
-            self._joint = w / w.sum()
+            m = float(self._log_post.max())
+            w = np.exp(np.maximum(self._log_post - m, -700.0))
+            total = float(w.sum())
+            self._log_z = m + math.log(total)  # log of the sum of exp(_log_post)
+            self._joint = w / total
             self._cell_w = self._joint.sum(axis=1)
         return self._joint
 

@@ -14,7 +14,9 @@ from oio_slam.app.ideal_posterior import (
     IdealPosteriorConfig,
     TrialReadings,
     check_logs,
+    fit_lag,
     hdr_mask,
+    lag_evidence,
     make_belief,
     read_trial,
     results_json,
@@ -76,11 +78,11 @@ def test_log_check_outputs_consistent(logged):
     assert b.mass_within(b.peak(), cfg.radius_m) == pytest.approx(res.final.mass_near_peak)
 
 
-def test_independent_sigma_is_sharper_than_honest(logged):
+def test_independent_sigma_is_sharper_than_inflated(logged):
     model = load_range_model(logged.sensor, logged.scenario)
-    honest = run_check(logged, model, IdealPosteriorConfig(resolution_m=0.04))
-    indep = run_check(logged, model, IdealPosteriorConfig(resolution_m=0.04, sigma="independent"))
-    assert indep.final.hdr_volume_m3 < honest.final.hdr_volume_m3
+    inflated = run_check(logged, model, IdealPosteriorConfig(resolution_m=0.04))
+    indep = run_check(logged, model, IdealPosteriorConfig(resolution_m=0.04, model="independent"))
+    assert indep.final.hdr_volume_m3 < inflated.final.hdr_volume_m3
 
 
 def test_script_writes_table_and_json(tmp_path, capsys):
@@ -98,11 +100,23 @@ def test_script_writes_table_and_json(tmp_path, capsys):
     assert log["seed"] == 0 and len(log["steps"]) == read_trial(LOG).t_s.size
     (row,) = data["summary"]
     assert row["n"] == 1 and row["peak_error_m"]["median"] == pytest.approx(log["peak_error_m"])
+    # the AR(1) nose chain with the lag fitted online
+    out2 = tmp_path / "ar1.json"
+    argv = [str(LOG), "--resolution", "0.04", "--model", "ar1", "--ar1-chain", "nose"]
+    assert script["main"]([*argv, "--fit-lag", "--max-lag", "3", "--json", str(out2)]) == 0
+    assert "ar1/nose, lag fit<=3" in capsys.readouterr().out
+    data = json.loads(out2.read_text())
+    assert data["config"]["model"] == "ar1" and data["config"]["fit_lag"] is True
+    assert all(0 <= s["lag_steps"] <= 3 for s in data["logs"][0]["steps"])
 
 
 def test_bad_config_and_log_errors(tmp_path):
-    with pytest.raises(ConfigError, match="sigma"):
-        IdealPosteriorConfig(sigma="loose")
+    with pytest.raises(ConfigError, match="model"):
+        IdealPosteriorConfig(model="loose")
+    with pytest.raises(ConfigError, match="ar1_chain"):
+        IdealPosteriorConfig(model="ar1", ar1_chain="pair")
+    with pytest.raises(ConfigError, match="max_lag_steps"):
+        IdealPosteriorConfig(fit_lag=True, max_lag_steps=-2)
     with pytest.raises(ConfigError, match="lag_steps"):
         IdealPosteriorConfig(lag_steps=-1)
     with pytest.raises(ConfigError, match="observations"):
@@ -127,14 +141,17 @@ MODEL = LogDistanceModel(
 SYNTH_CONFIG = IdealPosteriorConfig(resolution_m=0.03)
 
 
-def synthetic_readings(rng: np.random.Generator, n_actions: int = 80) -> TrialReadings:
+def synthetic_readings(
+    rng: np.random.Generator, n_actions: int = 80, lag_steps: int = 0
+) -> TrialReadings:
     """Readings generated from MODEL at random sensor positions of the workspace around
-    SOURCE: one per action, the censored ones reported at the detection level."""
+    SOURCE: one per action, the censored ones reported at the detection level. lag_steps:
+    the reading of action k is of the air at the position of action k - lag_steps."""
     r = rng.uniform(0.14, 0.42, n_actions)
     az = rng.uniform(-1.9, 1.9, n_actions)
     z = rng.uniform(0.04, 0.38, n_actions)
     pos = np.column_stack([r * np.cos(az), r * np.sin(az), z])
-    d = np.linalg.norm(pos - SOURCE, axis=1)
+    d = np.linalg.norm(pos[np.maximum(np.arange(n_actions) - lag_steps, 0)] - SOURCE, axis=1)
     rssi = MODEL.predict_rssi(d) + MODEL.sigma_db * rng.standard_normal(n_actions)
     rssi = np.maximum(rssi, MODEL.censor_db)
     k = np.arange(n_actions)
@@ -216,3 +233,34 @@ def test_summary_groups_by_scenario_and_sensor():
 def test_check_logs_loads_each_trials_model():
     (res,) = check_logs([LOG], IdealPosteriorConfig(resolution_m=0.04))
     assert res.name == LOG.stem and res.final.n_readings > 0
+
+
+def test_fitted_lag_recovers_the_lag_of_the_readings():
+    readings = synthetic_readings(np.random.default_rng(5), n_actions=60, lag_steps=3)
+    belief = make_belief(MODEL, SYNTH_CONFIG)
+    assert fit_lag(readings, belief, max_lag_steps=6) == 3
+    ev = lag_evidence(readings, belief, [0, 3])
+    assert ev.shape == (2, 60) and ev[1, -1] > ev[0, -1] + 10.0  # by a wide margin
+    # online: the scored posterior ends on lag 3, with more evidence than lag 0's
+    cfg = dataclasses.replace(SYNTH_CONFIG, fit_lag=True, max_lag_steps=6)
+    res = run_check(readings, MODEL, cfg, belief=belief)
+    assert res.final.lag_steps == 3
+    assert res.final.log_evidence == pytest.approx(ev[1, -1])
+    at0 = run_check(readings, MODEL, SYNTH_CONFIG, belief=belief)
+    assert at0.final.log_evidence < res.final.log_evidence
+
+
+def test_declaration_rule_fires_where_the_mass_first_reaches_it():
+    readings = synthetic_readings(np.random.default_rng(3))
+    res = run_check(readings, MODEL, SYNTH_CONFIG)
+    fired = [s for s in res.steps if s.mass_near_peak >= SYNTH_CONFIG.declare_mass]
+    assert fired, "the model's own readings concentrate the posterior"
+    assert res.declared_s == fired[0].t_s
+    assert res.declared_error_m == fired[0].peak_error_m
+    assert res.declared_right is (fired[0].peak_error_m <= SYNTH_CONFIG.radius_m)
+    # never with a rule no posterior can meet
+    strict = dataclasses.replace(SYNTH_CONFIG, declare_mass=1.0 - 1e-15)
+    never = run_check(readings, MODEL, strict)
+    assert never.declared_s is None and never.declared_right is None
+    (row,) = summarise([res, never])
+    assert row["declared_n"] == 1 and row["declared_right_n"] == int(bool(res.declared_right))
