@@ -67,7 +67,8 @@ OBSERVATION_SOURCES = ("logged", "frontend")
 class IdealPosteriorConfig:
     """model: the measurement model, "inflated", "independent" or "ar1" (module docstring).
     ar1_chain: with "ar1", "sensor" (one chain per sensor) or "nose" (one chain over all
-    readings in time order). lag_steps: observations of action k go to the sensor positions
+    readings in time order). ar1_phi: the AR(1) coefficient per action (None: from the
+    model's correlation time). lag_steps: observations of action k go to the sensor positions
     of action k - lag_steps (the first actions' to action 0). fit_lag: choose the lag online
     among 0..max_lag_steps by marginal likelihood (lag_steps is then ignored).
     resolution_m: grid spacing [m]. margin_m: how far the grid reaches beyond the workspace
@@ -80,6 +81,7 @@ class IdealPosteriorConfig:
 
     model: str = "inflated"
     ar1_chain: str = "sensor"
+    ar1_phi: float | None = None
     lag_steps: int = 0
     fit_lag: bool = False
     max_lag_steps: int = 6
@@ -111,11 +113,15 @@ class IdealPosteriorConfig:
                 raise ConfigError(f"IdealPosteriorConfig.{name} must be in (0, 1), got {v!r}")
         if self.ar1_chain not in AR1_CHAINS:
             raise ConfigError(f"ar1_chain must be one of {AR1_CHAINS}, got {self.ar1_chain!r}")
+        belief_config(self)  # the grid's own checks (ar1_phi)
 
     @property
     def label(self) -> str:
         """A short name of the model and lag: "ar1/sensor, lag fit<=6", "inflated, lag 2"."""
-        m = f"ar1/{self.ar1_chain}" if self.model == "ar1" else self.model
+        m = self.model
+        if m == "ar1":
+            phi = "" if self.ar1_phi is None else f" phi {self.ar1_phi:g}"
+            m = f"ar1/{self.ar1_chain}{phi}"
         lag = f"fit<={self.max_lag_steps}" if self.fit_lag else str(self.lag_steps)
         return f"{m}, lag {lag}"
 
@@ -339,6 +345,7 @@ def belief_config(config: IdealPosteriorConfig):
         strength_prior_sigma_db=config.strength_prior_sigma_db,
         residuals="ar1" if config.model == "ar1" else "inflated",
         ar1_chain=config.ar1_chain,
+        ar1_phi=config.ar1_phi,
     )
 
 

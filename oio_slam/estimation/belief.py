@@ -167,7 +167,9 @@ class GridBeliefConfig:
     non-detection or one of these bins). residuals: the readings' likelihood, "inflated"
     (independent readings at the effective sigma) or "ar1" (Gauss-Markov residuals,
     prewhitened; see the module docstring). ar1_chain: with "ar1", "sensor" (one chain per
-    sensor id: update needs sensor_ids) or "nose" (one chain over every reading in order)."""
+    sensor id: update needs sensor_ids) or "nose" (one chain over every reading in order).
+    ar1_phi: the AR(1) coefficient between consecutive steps, in [0, 1) (None: from the
+    model's correlation time, :func:`ar1_coefficient`)."""
 
     resolution_m: float = 0.03
     margin_m: float = 0.0
@@ -178,6 +180,7 @@ class GridBeliefConfig:
     info_levels_db: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 3.0)
     residuals: str = "inflated"
     ar1_chain: str = "sensor"
+    ar1_phi: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("resolution_m", "strength_prior_sigma_db"):
@@ -210,6 +213,9 @@ class GridBeliefConfig:
             raise ConfigError(
                 f"GridBeliefConfig.ar1_chain must be one of {AR1_CHAINS}, got {self.ar1_chain!r}"
             )
+        phi = self.ar1_phi
+        if phi is not None and not (math.isfinite(phi) and 0.0 <= phi < 1.0):
+            raise ConfigError(f"GridBeliefConfig.ar1_phi must be in [0, 1) or None, got {phi!r}")
 
 
 @dataclass(slots=True)
@@ -283,6 +289,8 @@ class GridBelief:
         self._log_shift = 0.0  # what has been subtracted from _log_post to keep it in range
         self._step = -1  # the step of the latest update
         self._chains: dict[int, _Chain] = {}  # AR(1) chain key -> its last detection
+        phi = self.config.ar1_phi
+        self.ar1_phi = likelihood.phi if phi is None else float(phi)
         # the model tabulated once on 1 mm range bins (lookups, not model calls,
         # in the per-reading and per-candidate loops): predicted RSSI, the non-detection
         # log-likelihood and the outcome probabilities per (range bin, strength)
@@ -430,10 +438,10 @@ class GridBelief:
                 continue
             r = zr - self._mu_tab[i]  # (N, nA) residual under each hypothesis
             prev = self._chains.get(int(key))
-            if prev is None or lk.phi == 0.0:
+            if prev is None or self.ar1_phi == 0.0:
                 e, se = r.copy(), s
             else:
-                rho = lk.phi ** max(step - prev.step, 1)
+                rho = self.ar1_phi ** max(step - prev.step, 1)
                 e, se = r - rho * prev.residual, s * math.sqrt(1.0 - rho * rho)
             e *= 1.0 / se
             np.square(e, out=e)

@@ -248,6 +248,11 @@ def test_ar1_bad_use_is_a_clear_error():
         GridBeliefConfig(residuals="ar2")
     with pytest.raises(ConfigError, match="ar1_chain"):
         GridBeliefConfig(ar1_chain="pair")
+    with pytest.raises(ConfigError, match="ar1_phi"):
+        GridBeliefConfig(ar1_phi=1.0)
+    # an explicit phi replaces the model's
+    assert _tiny(CELLS, residuals="ar1", ar1_phi=0.5).ar1_phi == 0.5
+    assert _tiny(CELLS, residuals="ar1").ar1_phi == ar1_coefficient(MODEL.correlation_readings)
 
 
 def test_log_evidence_of_the_inflated_model_is_the_brute_force_marginal():
