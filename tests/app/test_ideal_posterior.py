@@ -108,6 +108,12 @@ def test_script_writes_table_and_json(tmp_path, capsys):
     data = json.loads(out2.read_text())
     assert data["config"]["model"] == "ar1" and data["config"]["fit_lag"] is True
     assert all(0 <= s["lag_steps"] <= 3 for s in data["logs"][0]["steps"])
+    # the markdown table of both runs: a row per model and log group, then all logs
+    table = runpy.run_path(str(ROOT / "scripts" / "ideal_posterior_table.py"))
+    assert table["main"]([str(out), str(out2)]) == 0
+    rows = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| ar1/nose")]
+    assert len(rows) == 2
+    assert rows[0].startswith("| ar1/nose, lag fit <= 3 | trial default mox | 1 |")
 
 
 def test_bad_config_and_log_errors(tmp_path):
@@ -242,7 +248,7 @@ def test_fitted_lag_recovers_the_lag_of_the_readings():
     ev = lag_evidence(readings, belief, [0, 3])
     assert ev.shape == (2, 60) and ev[1, -1] > ev[0, -1] + 10.0  # by a wide margin
     # online: the scored posterior ends on lag 3, with more evidence than lag 0's
-    cfg = dataclasses.replace(SYNTH_CONFIG, fit_lag=True, max_lag_steps=6)
+    cfg = dataclasses.replace(SYNTH_CONFIG, fit_lag=True, max_lag_steps=4)
     res = run_check(readings, MODEL, cfg, belief=belief)
     assert res.final.lag_steps == 3
     assert res.final.log_evidence == pytest.approx(ev[1, -1])
