@@ -349,7 +349,9 @@ class GridBelief:
     # -- update ---------------------------------------------------------------------------
     def log_likelihood(self, rssi: np.ndarray, sensor_positions_m: np.ndarray) -> np.ndarray:
         """(N, nA) summed log-likelihood of readings rssi (R,) [dB] taken at sensor positions
-        (R, 3) [m] under every (cell, strength) hypothesis."""
+        (R, 3) [m] under every (cell, strength) hypothesis, the readings independent (the
+        "inflated" model; the "ar1" one depends on the chains' state and is applied by
+        :meth:`update`)."""
         z = np.asarray(rssi, dtype=np.float64).reshape(-1)
         p = np.asarray(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
         if z.shape[0] != p.shape[0]:
