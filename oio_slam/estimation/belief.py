@@ -48,6 +48,7 @@ from typing import Protocol
 import numpy as np
 
 from oio_slam.errors import ConfigError, MeasurementError
+from oio_slam.models.rssi import ar1_phi as ar1_coefficient  # the one definition of phi(tau)
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _TABLE_STEP_M = 1e-3  # range bins of the tabulated model [m] (<= 0.11 dB at the steepest slope)
@@ -76,16 +77,6 @@ class RangeModel(Protocol):
 
 RESIDUAL_MODELS = ("inflated", "ar1")
 AR1_CHAINS = ("sensor", "nose")
-
-
-def ar1_coefficient(correlation_readings: float) -> float:
-    """phi of the AR(1) sequence whose integrated autocorrelation time
-    1 + 2 sum_k phi^k = (1 + phi) / (1 - phi) is correlation_readings [readings] (>= 1):
-    phi = (tau - 1) / (tau + 1), 0 for independent readings."""
-    tau = float(correlation_readings)
-    if not (math.isfinite(tau) and tau >= 1.0):
-        raise ConfigError(f"correlation_readings must be a finite number >= 1, got {tau!r}")
-    return (tau - 1.0) / (tau + 1.0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -58,6 +58,16 @@ def paper_rssi(value):
     return float(out) if out.ndim == 0 else out
 
 
+def ar1_phi(correlation_readings: float) -> float:
+    """phi of the AR(1) sequence whose integrated autocorrelation time
+    1 + 2 sum_k phi^k = (1 + phi) / (1 - phi) is correlation_readings [readings] (>= 1):
+    phi = (tau - 1) / (tau + 1), 0 for independent readings (see RssiModel.ar1_phi)."""
+    tau = float(correlation_readings)
+    if not (math.isfinite(tau) and tau >= 1.0):
+        raise ConfigError(f"correlation_readings must be a finite number >= 1, got {tau!r}")
+    return (tau - 1.0) / (tau + 1.0)
+
+
 @dataclass(frozen=True, slots=True)
 class RangeEstimate:
     """A range implied by one rssi reading.
@@ -166,8 +176,7 @@ class RssiModel:
         already gets right: N readings inform a constant offset as N / tau independent ones.
         (exp(-1 / tau) would read tau as an e-folding time: twice the integrated time, so it
         halves the information on a constant and overweights differences.)"""
-        tau = self.correlation_readings
-        return (tau - 1.0) / (tau + 1.0)
+        return ar1_phi(self.correlation_readings)
 
     def ar1_coefficient(self, gap: int) -> float:
         """phi^gap: the AR(1) link between a reading and the one gap >= 1 readings before it
