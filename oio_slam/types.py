@@ -131,6 +131,31 @@ class Landmark:
 
 
 @dataclass(frozen=True, slots=True)
+class LandmarkProposal:
+    """A landmark hypothesis offered to an estimator from evidence outside its own factors
+    (e.g. the mode of a grid belief over the same readings).
+
+    position_m: (3,) prior mean [m]; covariance_m2: (3, 3) its Gaussian covariance [m^2].
+    strength_db / strength_sigma_db: the prior on the source strength A [dB]. The proposer's
+    posterior already holds the readings it was built from, so an estimator that accepts it
+    takes this prior in place of those readings (it never adds them again): the landmark's
+    covariance stays honest.
+    """
+
+    position_m: np.ndarray
+    covariance_m2: np.ndarray
+    strength_db: float
+    strength_sigma_db: float
+
+    @property
+    def sigma_m(self) -> float:
+        """sqrt of the largest eigenvalue of covariance_m2 [m] (inf if not finite)."""
+        if not np.all(np.isfinite(self.covariance_m2)):
+            return math.inf
+        return float(math.sqrt(max(float(np.linalg.eigvalsh(self.covariance_m2)[-1]), 0.0)))
+
+
+@dataclass(frozen=True, slots=True)
 class LandmarkBank:
     """The estimator's candidate sources at one time, sorted best first (rank 0)."""
 

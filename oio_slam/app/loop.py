@@ -18,7 +18,7 @@ import numpy as np
 from oio_slam.control.policy_base import Command, Policy, PolicyInput
 from oio_slam.devices import Arm, Clock, Nose
 from oio_slam.errors import ConfigError, OioSlamError
-from oio_slam.estimation.estimator_base import Estimator
+from oio_slam.estimation.estimator_base import Estimator, SeedableEstimator
 from oio_slam.kinematics import ArmModel, JointTrajectory, MotionLimits
 from oio_slam.types import JointState, LandmarkBank, Observation, SensorSample, Step
 
@@ -332,7 +332,9 @@ def run_trial(
                 bank = estimator.bank()
                 if first_landmark_t is None and bank.landmarks:
                     first_landmark_t = t
-            cmd = policy.act(PolicyInput(k, t, positions[0], positions[1:], obs, bank))
+            cmd = policy.act(PolicyInput(k, t, positions[0], positions[1:], obs, bank, js.q_rad))
+            if cmd.propose is not None and isinstance(estimator, SeedableEstimator):
+                estimator.propose(cmd.propose)  # in the bank from the next action on
             decision_ms.append(1e3 * (time.perf_counter() - tic))
             if cmd.done:
                 # the search ends here: hold the arm where it is and score the declaration

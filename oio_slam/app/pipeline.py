@@ -233,10 +233,12 @@ def make_policy(
     ws = workspace_for(arm_model)
     if algo in ESTIMATOR_POLICIES:
         from oio_slam.control.active import ActiveConfig, ActiveSeeker
+        from oio_slam.control.reach import ReachMap
 
         radius = spec.success_radius_m if spec.success_radius_m is not None else 0.10
         cfg = ActiveConfig(success_radius_m=radius).for_model(range_model)
-        return ActiveSeeker(algo, range_model, ws, _apply(cfg, overrides, "policy"))
+        reach = ReachMap(arm_model) if arm_model.facing_joint is not None else None
+        return ActiveSeeker(algo, range_model, ws, _apply(cfg, overrides, "policy"), reach=reach)
     if algo == "sweep":
         from oio_slam.control.sweep import SweepConfig, SweepPolicy
 

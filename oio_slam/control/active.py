@@ -9,7 +9,12 @@ first reading on; the estimator's landmark bank decides when to stop.
   k is placed at the sensor positions of action k - ``lag_steps``.
 - **Motion.** Candidate nose (sensor midpoint) targets: a fan of points one and three
   actions away along 26 directions, the spot the nose is on (dwell), the belief's peak and the
-  best landmark, all clipped to the reachable workspace (the loop's IK takes it from there).
+  best landmark, all clipped to the workspace; with a landmark, also a shell of points
+  ``shell_radii_m`` from it along 14 bearings (near-field refinement: a reading's information
+  about the position grows as the RSSI slope squared, largest a few cm from the source).
+  With a :class:`~oio_slam.control.reach.ReachMap` every candidate is checked against the
+  arm's reach (joint limits, by table IK) and timed by its jerk-limited joint move from the
+  current joints; without one, by the distance at ``nose_speed_mps``.
   Each is scored, infotaxis-style, by the expected entropy drop of a reading there: with
   probability p (the belief's mass within ``found_radius_m``) the source is there and all but
   the entropy of one success-radius ball is gone, else the reading tells its mutual information
@@ -20,14 +25,21 @@ first reading on; the estimator's landmark bank decides when to stop.
   there at the arm's speed (at least one sensing period): dwelling competes with moving on the
   same scale. Exploration is what this criterion does while the belief is flat: toward mass the
   non-detections have not ruled out. ``landmark_weight`` > 0 adds the best landmark's own
-  (D-optimal) information gain.
+  (D-optimal) information gain, in the same nats: exploration and refinement compete on one
+  criterion, re-ranked every action (when the bank changes its mind, so do the candidates).
+- **Seeding.** While the bank holds no landmark the grid has not ruled out, and once the grid
+  has a clear mode (its moment-matched covariance's largest sigma at most ``seed_sigma_m``,
+  after ``seed_min_detections`` detected readings), the command carries a
+  :class:`~oio_slam.types.LandmarkProposal`: the grid's mean and covariance (grid-quantised),
+  its strength marginal's mean and sigma. The loop offers it to the estimator, which starts a
+  landmark with that prior (the grid's readings are not added again).
 - **Declaration.** When the best landmark (the bank's rank order, skipping one where the grid
   belief has ruled the source out: density below ``min_belief_ratio`` of its peak) has a 95 %
   ellipsoid inside the success radius, the nose goes to it ("approach"), and once the nose is
   within ``at_estimate_m`` of it the policy declares it (the landmark's position and covariance).
   The bank is re-read every action: when it changes its mind the search resumes.
 
-Each Command carries its ``phase`` ("localise", "dwell", "approach", "declare") and its
+Each Command carries its ``phase`` ("localise", "refine", "dwell", "approach", "declare") and its
 ``expected_gain`` (expected nats per second of the chosen candidate; for approach, of a
 reading at the landmark).
 """
@@ -42,11 +54,23 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
+from oio_slam.control.reach import ReachMap
 from oio_slam.errors import ConfigError
 from oio_slam.estimation.belief import GridBelief, GridBeliefConfig, RangeModel
-from oio_slam.types import Landmark, LandmarkBank
+from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal
 
 logger = logging.getLogger(__name__)
+
+# the shell's bearings: the 6 axes and the 8 cube diagonals
+_SHELL = np.array(
+    [
+        v / np.linalg.norm(v)
+        for v in (
+            np.array([x, y, z], float) for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
+        )
+        if np.count_nonzero(v) in (1, 3)
+    ]
+)
 
 _DIRECTIONS = np.array(
     [
@@ -92,7 +116,10 @@ class ActiveConfig:
     landmark_weight: weight of the best landmark's own expected information (D-optimal, see
     :meth:`ActiveSeeker.landmark_information`) added to the grid's; 0 (default): measured to
     hold the nose at a biased landmark instead of exploring the belief.
-    info_points_max: cap on the candidates scored per action (cost bound)."""
+    shell_radii_m: radii of the near-field shell of candidates about the best landmark [m]
+    (empty: none). seed_sigma_m: the grid proposes a landmark once its moment-matched
+    covariance's largest sigma is at most this [m]; seed_min_detections: and it has seen at
+    least this many detected readings."""
 
     success_radius_m: float = 0.10
     found_radius_m: float = 0.10
@@ -106,7 +133,10 @@ class ActiveConfig:
     correlation_length_m: float = 0.03
     correlation_time_s: float = 6.0
     min_belief_ratio: float = 0.05
-    landmark_weight: float = 0.0
+    landmark_weight: float = 1.0
+    shell_radii_m: tuple[float, ...] = (0.03, 0.05, 0.08)
+    seed_sigma_m: float = 0.12
+    seed_min_detections: int = 3
     belief: GridBeliefConfig = field(default_factory=GridBeliefConfig)
 
     def __post_init__(self) -> None:
@@ -119,6 +149,7 @@ class ActiveConfig:
             "sensing_period_s",
             "correlation_length_m",
             "correlation_time_s",
+            "seed_sigma_m",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -135,6 +166,12 @@ class ActiveConfig:
             not isinstance(m, int) or m < 1 for m in self.lookahead_actions
         ):
             raise ConfigError("ActiveConfig.lookahead_actions must be integers >= 1")
+        if any(not (math.isfinite(r) and r > 0) for r in self.shell_radii_m):
+            raise ConfigError("ActiveConfig.shell_radii_m must be positive")
+        if not (math.isfinite(self.landmark_weight) and self.landmark_weight >= 0):
+            raise ConfigError("ActiveConfig.landmark_weight must be >= 0")
+        if not (isinstance(self.seed_min_detections, int) and self.seed_min_detections >= 0):
+            raise ConfigError("ActiveConfig.seed_min_detections must be an integer >= 0")
 
     def for_model(self, model) -> ActiveConfig:
         """This config with correlation_time_s from the model's correlation time in readings
@@ -155,10 +192,13 @@ class ActiveSeeker:
         workspace: Workspace | None = None,
         config: ActiveConfig | None = None,
         belief: GridBelief | None = None,
+        reach: ReachMap | None = None,
     ) -> None:
         """belief: the prior grid (its cells and likelihood are reused on every reset); None
-        builds one over the workspace from config.belief."""
+        builds one over the workspace from config.belief. reach: the arm's reach map (None:
+        candidates are checked against the workspace only, timed by distance)."""
         self.name = name
+        self.reach = reach
         self.model = model
         self.workspace = workspace or Workspace()
         self.config = config or ActiveConfig()
@@ -174,6 +214,7 @@ class ActiveSeeker:
         self._readings: deque[tuple[float, np.ndarray]] = deque(maxlen=32)
         self.last_candidates: np.ndarray | None = None
         self.last_scores: np.ndarray | None = None
+        self.n_unreachable = 0  # candidates the reach map ruled out
         self.n_dropped = 0  # observations with an unknown sensor or a non-finite rssi
 
     @property
@@ -187,6 +228,7 @@ class ActiveSeeker:
         self._sensor_history.clear()
         self._readings.clear()
         self.n_dropped = 0
+        self.n_unreachable = 0
 
     # -- the belief -----------------------------------------------------------------------
     def _ingest(self, inp: PolicyInput) -> None:
@@ -240,6 +282,24 @@ class ActiveSeeker:
         c = self.config
         return ellipsoid_radius_m(lm.covariance_m2, c.declare_probability) <= c.success_radius_m
 
+    def proposal(self) -> LandmarkProposal | None:
+        """The grid's landmark proposal (module docstring, Seeding), or None while it has no
+        clear mode."""
+        b, c = self.belief, self.config
+        if b.n_readings - b.n_censored < c.seed_min_detections:
+            return None
+        h = b.config.resolution_m
+        cov = b.covariance() + np.eye(3) * h * h / 12.0  # the grid's quantisation
+        if float(np.linalg.eigvalsh(cov)[-1]) > c.seed_sigma_m**2:
+            return None
+        pa = b.joint().sum(axis=0)
+        pa = pa / pa.sum()
+        a = b.strengths_db
+        mean_a = float(pa @ a)
+        step = float(np.min(np.diff(np.sort(a)))) if len(a) > 1 else 1.0
+        var_a = float(pa @ (a - mean_a) ** 2) + step * step / 12.0
+        return LandmarkProposal(b.mean(), cov, mean_a, math.sqrt(var_a))
+
     def _found_gain(self) -> float:
         """Entropy [nats] the belief loses if the source turns out to lie within found_radius_m
         of the nose: its entropy less that of a flat belief over the cells of one such ball
@@ -266,29 +326,48 @@ class ActiveSeeker:
         return 0.5 * np.log1p(g * g * var / lk.sigma_db**2)
 
     # -- motion ---------------------------------------------------------------------------
-    def candidates(self, nose: np.ndarray, extra: list[np.ndarray]) -> np.ndarray:
-        """(P, 3) reachable candidate nose targets [m]: the fan, the dwell spot, the extras."""
+    def candidates(
+        self, nose: np.ndarray, extra: list[np.ndarray], shell_about: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """((P, 3) candidate nose targets [m], (P,) which are on the near-field shell): the
+        dwell spot first, the fan, the extras, the shell about shell_about (3,) [m] (None:
+        no shell), clipped to the workspace, near-duplicates dropped."""
         c, ws = self.config, self.workspace
         fan = [ws.clip(nose)]
         for m in c.lookahead_actions:
             for u in _DIRECTIONS:
                 fan.append(ws.clip(nose + m * c.step_m * u))
         fan.extend(ws.clip(np.asarray(e, float)) for e in extra)
+        n_plain = len(fan)
+        if shell_about is not None:
+            centre = np.asarray(shell_about, float)
+            fan.extend(ws.clip(centre + r * u) for r in c.shell_radii_m for u in _SHELL)
         pts = np.array(fan)
+        shell = np.arange(len(pts)) >= n_plain
         # drop near-duplicates (clipping folds many fan points onto the boundary): keep a point
-        # unless an earlier one lies within a quarter step
+        # unless an earlier one lies within a quarter step (a shell point: 5 mm)
         d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
-        close = np.tril(d <= 0.25 * c.step_m, k=-1)
-        return pts[~close.any(axis=1)]
+        tol = np.where(shell, 5e-3, 0.25 * c.step_m)
+        close = np.tril(d <= tol[:, None], k=-1)
+        keep = ~close.any(axis=1)
+        return pts[keep], shell[keep]
 
-    def travel_time_s(self, nose: np.ndarray, points: np.ndarray) -> np.ndarray:
-        """(P,) time to bring the nose to each point and take a reading [s] (>= one period)."""
+    def travel_time_s(
+        self, nose: np.ndarray, points: np.ndarray, q_rad: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(P,) time to bring the nose to each point and take a reading [s] (at least one
+        sensing period; inf where the reach map says the arm cannot). With a reach map and the
+        joints q_rad (J,) [rad]: the jerk-limited joint move; else distance at nose_speed_mps
+        (the first point, the dwell spot, is always one period)."""
         c = self.config
-        d = np.linalg.norm(points - nose, axis=1)
-        return np.maximum(
-            c.sensing_period_s,
-            np.ceil(d / (c.nose_speed_mps * c.sensing_period_s)) * c.sensing_period_s,
-        )
+        if self.reach is not None and q_rad is not None:
+            ok, q = self.reach.solve(points)
+            t = self.reach.travel_time_s(q_rad, q)
+            t[0] = 0.0  # the dwell spot: where the arm is
+            self.n_unreachable += int(np.count_nonzero(~ok[1:]))
+        else:
+            t = np.linalg.norm(points - nose, axis=1) / c.nose_speed_mps
+        return np.maximum(c.sensing_period_s, t)
 
     def act(self, inp: PolicyInput) -> Command:
         c = self.config
@@ -311,18 +390,19 @@ class ActiveSeeker:
             self._phase = "approach"
             goal = self.workspace.clip(lm.position_m)
             gain = float(self.belief.expected_information(goal[None, :], self._rng)[0])
-            t = float(self.travel_time_s(nose, goal[None, :])[0])
+            t = float(self.travel_time_s(nose, np.vstack([nose, goal]), inp.q_rad)[1])
             return Command(
                 goal,
                 frame="nose",
                 note=f"approach landmark {lm.j}",
                 phase="approach",
-                expected_gain=gain / t,
+                expected_gain=gain / t if math.isfinite(t) else 0.0,
             )
+        propose = self.proposal() if lm is None else None
         extra = [self.belief.peak()]
         if lm is not None:
             extra.append(lm.position_m)
-        pts = self.candidates(nose, extra)
+        pts, shell = self.candidates(nose, extra, None if lm is None else lm.position_m)
         info, p_here = self.belief.sensing_value(pts, c.found_radius_m, self._rng)
         # infotaxis: a reading at p either finds the source there (probability p_here: what
         # is left to learn is where in that ball) or tells info nats about it; repeats count
@@ -330,14 +410,15 @@ class ActiveSeeker:
         gain = p_here * self._found_gain() + (1.0 - p_here) * info
         if lm is not None and c.landmark_weight > 0:  # what it tells the landmark
             gain = gain + c.landmark_weight * self.landmark_information(pts, lm)
-        score = gain * self._decorrelation(pts, inp.t_s) / self.travel_time_s(nose, pts)
+        score = gain * self._decorrelation(pts, inp.t_s) / self.travel_time_s(nose, pts, inp.q_rad)
         i = int(np.argmax(score))
         self.last_candidates, self.last_scores = pts, score
-        self._phase = "dwell" if i == 0 else "localise"
+        self._phase = "dwell" if i == 0 else ("refine" if shell[i] else "localise")
         return Command(
             pts[i],
             frame="nose",
             phase=self._phase,
             expected_gain=float(score[i]),
             note=f"{self._phase}: {score[i]:.4f} nats/s",
+            propose=propose,
         )

@@ -8,7 +8,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from oio_slam.errors import ConfigError
-from oio_slam.types import LandmarkBank, Observation
+from oio_slam.types import LandmarkBank, LandmarkProposal, Observation
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -51,6 +51,7 @@ class PolicyInput:
     world_t_sensors: (S, 3) sensor positions [m].
     observations: frontend observations new at this step.
     bank: the estimator's landmark bank (None for policies that run without an estimator).
+    q_rad: (J,) the arm's joint angles from the encoders [rad] (None where unknown).
     """
 
     k: int
@@ -59,6 +60,7 @@ class PolicyInput:
     world_t_sensors: np.ndarray
     observations: tuple[Observation, ...] = ()
     bank: LandmarkBank | None = None
+    q_rad: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +78,8 @@ class Command:
     phase: which part of the policy chose this action (e.g. "explore", "approach"), for logs.
     expected_gain: what the policy expected the action to gain (its own criterion, e.g.
     nats of information per second), or None.
+    propose: a landmark hypothesis the loop offers the estimator (one that has ``propose``)
+    before the next step, or None.
     """
 
     world_t_target: np.ndarray
@@ -86,6 +90,7 @@ class Command:
     declared_covariance_m2: np.ndarray | None = None
     phase: str = ""
     expected_gain: float | None = None
+    propose: LandmarkProposal | None = None
 
 
 @runtime_checkable

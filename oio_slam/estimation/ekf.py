@@ -23,8 +23,9 @@ import numpy as np
 from oio_slam.estimation.common import InputCounters, check_step_time, usable_observations
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, rank_landmarks
+from oio_slam.estimation.proposal import proposal_state
 from oio_slam.models.rssi import RssiModel
-from oio_slam.types import Landmark, LandmarkBank, Step
+from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal, Step
 
 logger = logging.getLogger(__name__)
 
@@ -148,6 +149,14 @@ class EkfEstimator:
             )
             P = np.linalg.inv(info)
             self.filters[hyp.j] = _LandmarkEkf(x, 0.5 * (P + P.T))
+
+    def propose(self, proposal: LandmarkProposal) -> int | None:
+        """Seed a landmark from a proposal (see LandmarkManager.propose): its j, or None."""
+        h = self.manager.propose(proposal, self._estimates())
+        if h is not None:
+            self.filters[h.j] = _LandmarkEkf(*proposal_state(h, proposal))
+            self._bank = None
+        return None if h is None else h.j
 
     def bank(self) -> LandmarkBank:
         if self._bank is None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
-from oio_slam.types import LandmarkBank, Step
+from oio_slam.types import LandmarkBank, LandmarkProposal, Step
 
 
 @runtime_checkable
@@ -17,4 +17,13 @@ class Estimator(Protocol):
 
     def bank(self) -> LandmarkBank:
         """The current landmark bank, ranked best first."""
+        ...
+
+
+@runtime_checkable
+class SeedableEstimator(Estimator, Protocol):
+    """An estimator that also takes landmark hypotheses from outside its own readings."""
+
+    def propose(self, proposal: LandmarkProposal) -> int | None:
+        """Seed a landmark at the proposal's prior; its index j, or None when rejected."""
         ...

@@ -31,6 +31,7 @@ from oio_slam.errors import EstimationError
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.graph import OlfactoryGraph
 from oio_slam.estimation.landmarks import rank_landmarks
+from oio_slam.estimation.proposal import seed_update
 from oio_slam.estimation.window import ChunkSlot, ChunkWindow, FactorSlot
 from oio_slam.factors import pose_prior_factor
 from oio_slam.factors.keys import (
@@ -43,7 +44,7 @@ from oio_slam.factors.keys import (
     key_index,
     key_name,
 )
-from oio_slam.types import Landmark, LandmarkBank, Step
+from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal, Step
 
 logger = logging.getLogger(__name__)
 
@@ -218,6 +219,14 @@ class Isam2Estimator:
         logger.warning(
             "iSAM2 rebuilt over %d variables and %d factors", values.size(), graph.size()
         )
+
+    def propose(self, proposal: LandmarkProposal) -> int | None:
+        """Seed a landmark from a proposal (see LandmarkManager.propose): its j, or None."""
+        h = self.manager.propose(proposal, self.graph.estimates(self._est))
+        if h is not None:
+            self._update(*seed_update(self.graph, self.window, self._est, h, proposal))
+            self._bank = None
+        return None if h is None else h.j
 
     # -- results ---------------------------------------------------------------------------
     def estimate(self) -> gtsam.Values:

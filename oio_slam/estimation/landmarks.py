@@ -22,6 +22,13 @@ Pruning: a hypothesis dies once its RSSI chi-square over the group's observation
 best sibling's by init.prune_delta_chi2, or within init.merge_distance_m of a better one.
 Every prediction and residual is the configured RssiModel's (EstimatorConfig.rssi).
 
+Proposals (:meth:`LandmarkManager.propose`): a landmark hypothesis from outside the pool (the
+seeker's grid belief, whose posterior already holds every reading so far, non-detections
+included, which the pool cannot use) starts a group of one at the proposed prior. It is
+accepted when its sigma is at most init.max_sigma_m, a live hypothesis is free and no live
+landmark lies within init.min_separation_m (else None). The pool is emptied: its readings are
+part of the proposer's evidence, so they are not added again (no double counting).
+
 Ranking: by Landmark.sigma_m (sqrt of the largest eigenvalue of the 3x3 marginal position
 covariance), smallest first; ties go to the landmark with more observations. Unresolved mirror
 siblings (not the lowest-chi-square hypothesis of their group) rank after every group leader:
@@ -40,7 +47,7 @@ import numpy as np
 
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.multilateration import fit_rssi_source, mirror_points, multilaterate
-from oio_slam.types import Landmark, LandmarkBank
+from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal
 
 logger = logging.getLogger(__name__)
 
@@ -248,6 +255,43 @@ class LandmarkManager:
             [np.round(h.position_m, 3).tolist() for h in hyps],
         )
         return Spawn(g, tuple(hyps), entries)
+
+    def propose(self, proposal: LandmarkProposal, est: Estimates) -> Hypothesis | None:
+        """A new group of one hypothesis at the proposal's prior mean, or None when it is
+        rejected (see the module docstring); est: the live landmarks' estimates."""
+        init = self._cfg.init
+        pos = np.asarray(proposal.position_m, dtype=np.float64)
+        cov = np.asarray(proposal.covariance_m2, dtype=np.float64)
+        if pos.shape != (3,) or cov.shape != (3, 3) or not np.all(np.isfinite(pos)):
+            logger.warning("landmark proposal dropped: needs a finite (3,) mean and (3, 3) cov")
+            return None
+        if not (math.isfinite(proposal.strength_db) and proposal.strength_sigma_db > 0):
+            logger.warning("landmark proposal dropped: its strength prior is not usable")
+            return None
+        sigma = proposal.sigma_m
+        if not (sigma <= init.max_sigma_m) or float(np.linalg.eigvalsh(cov)[0]) <= 0.0:
+            return None
+        if len(self.live_landmarks()) >= init.max_landmarks:
+            return None
+        if any(np.linalg.norm(pos - np.asarray(v[0])) < init.min_separation_m for v in est.values()):
+            return None
+        g = max(self._groups, default=-1) + 1
+        j = self._next_j
+        self._next_j += 1
+        self._group_of[j] = g
+        self._n_obs[j] = 0
+        self._groups[g] = _Group(g, [j])
+        self._leader[g] = j
+        self._pool.clear()
+        self._pool_new = 0
+        logger.info(
+            "landmark %d (group %d) proposed at %s, sigma %.3f m",
+            j,
+            g,
+            np.round(pos, 3).tolist(),
+            sigma,
+        )
+        return Hypothesis(j, g, pos.copy(), float(proposal.strength_db))
 
     # -- pruning ---------------------------------------------------------------------------
     def prune(self, est: Estimates, n: float) -> list[int]:
