@@ -295,6 +295,11 @@ def add_bench_parser(sub, parents) -> None:
         help="seek the target (map: not implemented yet)",
     )
     b.add_argument("--rl-model", type=Path)
+    b.add_argument(
+        "--shuffle-readings",
+        action="store_true",
+        help="ablation: permute each trial's readings in time (they still arrive, uninformative)",
+    )
 
 
 def add_dataset_parser(sub, parents) -> None:

@@ -67,13 +67,25 @@ _Z95 = 1.959963984540054  # standard normal quantile of 0.975
 
 
 # ---- rows ------------------------------------------------------------------------------------
+def trial_spec(job):
+    """The TrialSpec of a grid job (a TrialSpec, or a TrialConfig with a [loop] table)."""
+    return getattr(job, "trial", job)
+
+
+def is_shuffled(job) -> bool:
+    """The job runs the shuffled-readings ablation (LoopConfig.shuffle_readings)."""
+    return bool(getattr(job, "loop", {}).get("shuffle_readings", False))
+
+
 def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
     """A trial that raised instead of finishing, as a row with every trial summary key.
 
-    spec: the trial's TrialSpec (its time_limit_s and success_radius_m resolved). Outcomes
+    spec: the trial's job (a TrialSpec, its time_limit_s and success_radius_m resolved, or a
+    TrialConfig holding one). Outcomes
     that did not happen are False (no success, no declaration); everything unknown is None.
     This is the one list of the summary keys in this module: the CSV columns come from it.
     """
+    job, spec = spec, trial_spec(spec)
     return {
         "algo": spec.algo,
         "sensor": spec.sensor,
@@ -111,13 +123,20 @@ def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
         "ik_unreached": None,
         "source_m": None,
         "range_calibration": None,
-        **grid_fields(spec),
+        **grid_fields(job),
     }
 
 
-def grid_fields(spec) -> dict:
-    """What a row adds to the trial summary to say which grid cell and world it belongs to."""
-    return {"scenario": spec.scenario, "plume": spec.plume, "rl_model": spec.rl_model}
+def grid_fields(job) -> dict:
+    """What a row adds to the trial summary to say which grid cell and world it belongs to
+    (and whether its readings were shuffled in time)."""
+    spec = trial_spec(job)
+    return {
+        "scenario": spec.scenario,
+        "plume": spec.plume,
+        "rl_model": spec.rl_model,
+        "shuffle_readings": is_shuffled(job),
+    }
 
 
 def row_keys() -> tuple[str, ...]:
@@ -139,13 +158,15 @@ def job_key(
     plume: str | None,
     time_limit_s: float | None,
     rl_model: str | None,
+    shuffle_readings: bool = False,
 ) -> tuple:
     """What makes two trials the same trial (``--resume`` matches rows on it)."""
     limit = None if time_limit_s is None else float(time_limit_s)
-    return (algo, sensor, int(seed), scenario, plume, limit, rl_model)
+    return (algo, sensor, int(seed), scenario, plume, limit, rl_model, bool(shuffle_readings))
 
 
-def spec_key(spec) -> tuple:
+def spec_key(job) -> tuple:
+    spec = trial_spec(job)
     return job_key(
         spec.algo,
         spec.sensor,
@@ -154,6 +175,7 @@ def spec_key(spec) -> tuple:
         spec.plume,
         spec.time_limit_s,
         spec.rl_model,
+        is_shuffled(job),
     )
 
 
@@ -166,12 +188,13 @@ def row_key(row: dict) -> tuple:
         row.get("plume"),
         row.get("time_limit_s"),
         row.get("rl_model"),
+        row.get("shuffle_readings", False),
     )
 
 
 def run_job(spec) -> dict:
-    """Run one trial (a TrialSpec) in this process and return its row; never raises (a
-    failed trial is a row with its reason)."""
+    """Run one trial (a grid job: TrialSpec, or TrialConfig) in this process and return its
+    row; never raises (a failed trial is a row with its reason)."""
     import time
 
     from oio_slam.trial import run_sim_trial
@@ -282,7 +305,8 @@ class GridSpec:
     scenario: packaged scenario name or TOML path. plume: external ``module:factory`` or None
     (the scenario's built-in plume). rl_model: trained RL table (.npz) for ``rl``, or None
     (trained in memory). time_limit_s: override of the scenario's limit [s], or None.
-    task: "seek" ("map" is not implemented yet).
+    task: "seek" ("map" is not implemented yet). shuffle_readings: every trial runs the
+    ablation that permutes its readings in time (LoopConfig.shuffle_readings).
     """
 
     algos: tuple[str, ...]
@@ -294,6 +318,7 @@ class GridSpec:
     rl_model: str | None = None
     time_limit_s: float | None = None
     task: str = "seek"
+    shuffle_readings: bool = False
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -346,10 +371,11 @@ class GridSetup:
     def jobs(self) -> list:
         """Every trial of the grid as a TrialSpec, cell by cell, seeds in order (the same seeds
         in every cell: cells differ by policy and sensor, not by the luck of the draw)."""
+        from oio_slam.config import TrialConfig
         from oio_slam.trial import TrialSpec
 
         g = self.grid
-        return [
+        specs = [
             TrialSpec(
                 algo=a,
                 sensor=s,
@@ -364,6 +390,9 @@ class GridSetup:
             for s in g.sensors
             for i in range(g.trials)
         ]
+        if not g.shuffle_readings:
+            return specs
+        return [TrialConfig(trial=t, loop={"shuffle_readings": True}) for t in specs]
 
 
 def prepare_grid(grid: GridSpec) -> GridSetup:
@@ -693,6 +722,8 @@ def setup_text(setup: GridSetup) -> str:
     parts.append(f"{setup.time_limit_s:g} s limit")
     parts.append(f"success radius {setup.success_radius_m * 100:g} cm")
     parts.append(f"{sc.nose.sensing_period_s:g} s per sensing action")
+    if setup.grid.shuffle_readings:
+        parts.append("ABLATION: every trial's readings permuted in time (--shuffle-readings)")
     text = "Setup: " + "; ".join(parts) + "."
     text += (
         " A trial runs until the policy declares the source or the time limit. Declared "
@@ -1025,6 +1056,7 @@ def grid_from_args(args) -> GridSpec:
         rl_model=None if args.rl_model is None else str(args.rl_model),
         time_limit_s=args.time_limit,
         task=args.task,
+        shuffle_readings=bool(getattr(args, "shuffle_readings", False)),
     )
 
 

@@ -30,7 +30,10 @@ class LoopConfig:
     """time_limit_s / success_radius_m: the paper's 60 s and 10 cm. sensing_period_s: one
     sensing action (the paper: 1.0 s). score_dt_s: how finely success is checked between
     actions (simulation only). stall_s: a trial whose commanded target and arm both stay still
-    this long, with no source found, ends as stalled."""
+    this long, with no source found, ends as stalled. shuffle_readings: the ablation that
+    permutes the readings in time (:class:`ShuffledReadings`): the estimator and the policy
+    get the same number of readings, from the same sensors at the same times, but each one's
+    content is a reading taken at some other time of the trial."""
 
     time_limit_s: float = 60.0
     success_radius_m: float = 0.10
@@ -38,6 +41,7 @@ class LoopConfig:
     score_dt_s: float = 0.05
     stall_s: float = 15.0
     sensor_lag_steps: int = 0
+    shuffle_readings: bool = False
 
     def __post_init__(self) -> None:
         for name in (
@@ -56,6 +60,29 @@ class LoopConfig:
             raise ConfigError(
                 f"sensor_lag_steps must be an integer >= 0, got {self.sensor_lag_steps!r}"
             )
+
+
+class ShuffledReadings:
+    """The readings of a trial permuted in time, causally: each action's new readings join a
+    pool and as many readings leave it, drawn uniformly from the pool with rng; a reading
+    that leaves takes the time and sensor of the slot it fills (its rssi, range, value and
+    bout flag are the ones measured). Every reading is delivered at most once, so what the
+    estimator sees is a random permutation of the trial's readings, short of those still in
+    the pool at the end."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self._rng = rng
+        self._pool: list[Observation] = []
+
+    def __call__(self, obs: tuple[Observation, ...]) -> tuple[Observation, ...]:
+        from dataclasses import replace
+
+        self._pool.extend(obs)
+        out = []
+        for slot in obs:
+            o = self._pool.pop(int(self._rng.integers(len(self._pool))))
+            out.append(replace(o, t_s=slot.t_s, sensor_id=slot.sensor_id, warm=slot.warm))
+        return tuple(out)
 
 
 @dataclass(frozen=True, slots=True)
@@ -308,6 +335,8 @@ def run_trial(
     path_m = 0.0
     last_nose = None
     steps = StepBuilder(arm_model, config.sensor_lag_steps)
+    # the ablation's own stream (spawned: the trial's rng stream is the same either way)
+    shuffle = ShuffledReadings(rng.spawn(1)[0]) if config.shuffle_readings else None
 
     try:
         while True:
@@ -315,6 +344,8 @@ def run_trial(
             js = arm.read()
             samples = nose.read()
             obs = tuple(observe(samples))
+            if shuffle is not None:
+                obs = shuffle(obs)
             positions = arm_model.positions(js.q_rad)
             if truth is None:  # no ground truth: the path from forward kinematics per action
                 here = positions[1:].mean(axis=0)

@@ -100,6 +100,29 @@ def ellipsoid_radius_m(covariance_m2: np.ndarray, p: float = 0.95) -> float:
     return math.sqrt(max(lam, 0.0) * chi2_quantile_3(p))
 
 
+def grid_proposal(
+    belief: GridBelief, *, min_detections: int, max_sigma_m: float
+) -> LandmarkProposal | None:
+    """A landmark proposal from a grid belief: its moment-matched mean and covariance (plus
+    the grid's quantisation, resolution^2 / 12 per axis) and its strength marginal's mean and
+    sigma (plus the strength grid's quantisation); None before min_detections detected
+    readings or while the covariance's largest sigma exceeds max_sigma_m [m]."""
+    b = belief
+    if b.n_readings - b.n_censored < min_detections:
+        return None
+    h = b.config.resolution_m
+    cov = b.covariance() + np.eye(3) * h * h / 12.0
+    if float(np.linalg.eigvalsh(cov)[-1]) > max_sigma_m**2:
+        return None
+    pa = b.joint().sum(axis=0)
+    pa = pa / pa.sum()
+    a = b.strengths_db
+    mean_a = float(pa @ a)
+    step = float(np.min(np.diff(np.sort(a)))) if len(a) > 1 else 1.0
+    var_a = float(pa @ (a - mean_a) ** 2) + step * step / 12.0
+    return LandmarkProposal(b.mean(), cov, mean_a, math.sqrt(var_a))
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ActiveConfig:
     """success_radius_m: the trial's success radius [m]; a landmark is declarable when its
@@ -285,20 +308,10 @@ class ActiveSeeker:
     def proposal(self) -> LandmarkProposal | None:
         """The grid's landmark proposal (module docstring, Seeding), or None while it has no
         clear mode."""
-        b, c = self.belief, self.config
-        if b.n_readings - b.n_censored < c.seed_min_detections:
-            return None
-        h = b.config.resolution_m
-        cov = b.covariance() + np.eye(3) * h * h / 12.0  # the grid's quantisation
-        if float(np.linalg.eigvalsh(cov)[-1]) > c.seed_sigma_m**2:
-            return None
-        pa = b.joint().sum(axis=0)
-        pa = pa / pa.sum()
-        a = b.strengths_db
-        mean_a = float(pa @ a)
-        step = float(np.min(np.diff(np.sort(a)))) if len(a) > 1 else 1.0
-        var_a = float(pa @ (a - mean_a) ** 2) + step * step / 12.0
-        return LandmarkProposal(b.mean(), cov, mean_a, math.sqrt(var_a))
+        c = self.config
+        return grid_proposal(
+            self.belief, min_detections=c.seed_min_detections, max_sigma_m=c.seed_sigma_m
+        )
 
     def _found_gain(self) -> float:
         """Entropy [nats] the belief loses if the source turns out to lie within found_radius_m
@@ -332,17 +345,15 @@ class ActiveSeeker:
         """((P, 3) candidate nose targets [m], (P,) which are on the near-field shell): the
         dwell spot first, the fan, the extras, the shell about shell_about (3,) [m] (None:
         no shell), clipped to the workspace, near-duplicates dropped."""
-        c, ws = self.config, self.workspace
-        fan = [ws.clip(nose)]
-        for m in c.lookahead_actions:
-            for u in _DIRECTIONS:
-                fan.append(ws.clip(nose + m * c.step_m * u))
-        fan.extend(ws.clip(np.asarray(e, float)) for e in extra)
-        n_plain = len(fan)
+        c = self.config
+        parts = [np.asarray(nose, float)[None, :]]
+        parts += [nose + m * c.step_m * _DIRECTIONS for m in c.lookahead_actions]
+        parts += [np.asarray(e, float).reshape(1, 3) for e in extra]
+        n_plain = sum(len(q) for q in parts)
         if shell_about is not None:
             centre = np.asarray(shell_about, float)
-            fan.extend(ws.clip(centre + r * u) for r in c.shell_radii_m for u in _SHELL)
-        pts = np.array(fan)
+            parts += [centre + r * _SHELL for r in c.shell_radii_m]
+        pts = self.workspace.clip_many(np.vstack(parts))
         shell = np.arange(len(pts)) >= n_plain
         # drop near-duplicates (clipping folds many fan points onto the boundary): keep a point
         # unless an earlier one lies within a quarter step (a shell point: 5 mm)

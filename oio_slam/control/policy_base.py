@@ -35,12 +35,15 @@ class Workspace:
 
     def clip(self, p_m: np.ndarray) -> np.ndarray:
         """The point of the workspace nearest (in cylindrical coordinates) to p_m (3,)."""
-        r = float(np.hypot(p_m[0], p_m[1]))
-        az = float(np.arctan2(p_m[1], p_m[0]))
-        r = min(max(r, self.r_min_m), self.r_max_m)
-        az = min(max(az, self.azimuth_min_rad), self.azimuth_max_rad)
-        z = min(max(float(p_m[2]), self.z_min_m), self.z_max_m)
-        return np.array([r * np.cos(az), r * np.sin(az), z])
+        return self.clip_many(np.asarray(p_m, dtype=float).reshape(1, 3))[0]
+
+    def clip_many(self, points_m: np.ndarray) -> np.ndarray:
+        """(P, 3) :meth:`clip` of each row of points_m (P, 3) [m]."""
+        p = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        r = np.clip(np.hypot(p[:, 0], p[:, 1]), self.r_min_m, self.r_max_m)
+        az = np.clip(np.arctan2(p[:, 1], p[:, 0]), self.azimuth_min_rad, self.azimuth_max_rad)
+        z = np.clip(p[:, 2], self.z_min_m, self.z_max_m)
+        return np.column_stack([r * np.cos(az), r * np.sin(az), z])
 
 
 @dataclass(frozen=True, slots=True)

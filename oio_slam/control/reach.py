@@ -63,7 +63,7 @@ class ReachConfig:
             raise ConfigError(f"ReachConfig.samples must be an integer >= 4, got {self.samples!r}")
 
 
-_TABLES: dict[tuple, tuple[np.ndarray, dict[tuple[int, int], np.ndarray]]] = {}
+_TABLES: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
 
 class ReachMap:
@@ -102,10 +102,10 @@ class ReachMap:
             _TABLES[key] = self._tabulate()
         self._origin, self._table = _TABLES[key]
 
-    def _tabulate(self) -> tuple[np.ndarray, dict[tuple[int, int], np.ndarray]]:
+    def _tabulate(self) -> tuple[np.ndarray, np.ndarray]:
         """Forward kinematics over the grid of the in-plane joints (the yaw, and joints that
-        move the point less than 2 cm per radian at home, held at home): bin -> the sampled
-        q nearest home."""
+        move the point less than 2 cm per radian at home, held at home): the table origin
+        (radius, height) [m] and (n_r, n_z, J) joint vectors per bin, NaN where none."""
         m = self.arm_model
         home = m.home_q_rad.copy()
         J = m.point_jacobian(home, self.frame)
@@ -129,16 +129,16 @@ class ReachMap:
         rz = np.column_stack([np.linalg.norm(pts[:, :2] - self._axis_xy, axis=1), pts[:, 2]])
         origin = rz.min(axis=0)
         idx = np.floor((rz - origin) / self.config.bin_m).astype(int)
-        cost = np.linalg.norm(grid - home[moving], axis=1)
-        table: dict[tuple[int, int], np.ndarray] = {}
-        best: dict[tuple[int, int], float] = {}
-        for n in np.argsort(cost):
-            b = (int(idx[n, 0]), int(idx[n, 1]))
-            if b not in best:
-                best[b] = float(cost[n])
-                qq = home.copy()
-                qq[moving] = grid[n]
-                table[b] = qq
+        # per bin the sampled configuration nearest home (the first in cost order)
+        order = np.argsort(np.linalg.norm(grid - home[moving], axis=1), kind="stable")
+        shape = tuple(idx.max(axis=0) + 1)
+        flat = np.ravel_multi_index((idx[order, 0], idx[order, 1]), shape)
+        _, first = np.unique(flat, return_index=True)
+        table = np.full(shape + (len(home),), np.nan)
+        chosen = order[first]
+        q_rows = np.tile(home, (len(chosen), 1))
+        q_rows[:, moving] = grid[chosen]
+        table[idx[chosen, 0], idx[chosen, 1]] = q_rows
         return origin, table
 
     def solve(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -146,21 +146,26 @@ class ReachMap:
         points_m (P, 3) [m]."""
         m = self.arm_model
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-        rz = np.column_stack([np.linalg.norm(pts[:, :2] - self._axis_xy, axis=1), pts[:, 2]])
+        rel = pts[:, :2] - self._axis_xy
+        rz = np.column_stack([np.hypot(rel[:, 0], rel[:, 1]), pts[:, 2]])
         idx = np.floor((rz - self._origin) / self.config.bin_m).astype(int)
-        q = np.full((len(pts), len(m.home_q_rad)), np.nan)
-        ok = np.zeros(len(pts), dtype=bool)
-        for n, (i, k) in enumerate(idx):
-            row = self._table.get((int(i), int(k)))
-            if row is None:
-                continue
-            yaw = m.facing_angle(pts[n])
-            if not (m.lower_rad[self._yaw] <= yaw <= m.upper_rad[self._yaw]):
-                continue
-            q[n] = row
-            q[n, self._yaw] = yaw
-            ok[n] = True
+        inside = np.all((idx >= 0) & (idx < np.array(self._table.shape[:2])), axis=1)
+        q = np.full((len(pts), self._table.shape[2]), np.nan)
+        q[inside] = self._table[idx[inside, 0], idx[inside, 1]]
+        yaw = self._yaw_of(rel)
+        q[:, self._yaw] = yaw
+        lo, hi = m.lower_rad[self._yaw], m.upper_rad[self._yaw]
+        ok = inside & np.all(np.isfinite(q), axis=1) & (yaw >= lo) & (yaw <= hi)
+        q[~ok] = np.nan
         return ok, q
+
+    def _yaw_of(self, rel_xy: np.ndarray) -> np.ndarray:
+        """(P,) the facing yaw [rad] of targets at offsets rel_xy (P, 2) [m] from the yaw
+        axis (ArmModel.facing_angle, vectorised; it is checked against it in the tests)."""
+        m = self.arm_model
+        az = np.arctan2(rel_xy[:, 1], rel_xy[:, 0])
+        d = az - m._facing_az0
+        return m._facing_sign * (d - 2.0 * np.pi * np.round(d / (2.0 * np.pi)))
 
     def travel_time_s(self, q_from_rad: np.ndarray, q_to_rad: np.ndarray) -> np.ndarray:
         """(P,) rest-to-rest time [s] from joints q_from_rad (J,) to each row of q_to_rad

@@ -59,45 +59,63 @@ def fit_rssi_source(
     w_prior = 0.0 if strength_prior is None else 1.0 / strength_prior[1] ** 2
     a0 = 0.0 if strength_prior is None else float(strength_prior[0])
     w_meas = 1.0 / sigma_db**2
+    X = np.array([np.asarray(x0, dtype=np.float64).reshape(3) for x0 in starts_m]).reshape(-1, 3)
+    if len(X) == 0:
+        return []
 
-    def resid(x: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-        diff = x - c
-        g, dg = model.profile_terms(diff, n=n)  # the model at A = 0, its gradient
-        W = len(z) * w_meas + w_prior
-        A = float((w_meas * np.sum(z - g) + w_prior * a0) / W)
-        r = (z - g - A) / sigma_db
-        dA = -w_meas * dg.sum(axis=0) / W  # dA/dx
-        J = (-dg - dA) / sigma_db
+    def resid(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # every start at once: x (S, 3) -> r (S, R), A (S,), J (S, R, 3)
+        s_, n_ = len(x), len(c)
+        g, dg = model.profile_terms((x[:, None, :] - c[None, :, :]).reshape(-1, 3), n=n)
+        g, dg = g.reshape(s_, n_), dg.reshape(s_, n_, 3)  # the model at A = 0, its gradient
+        W = n_ * w_meas + w_prior
+        A = (w_meas * np.sum(z[None, :] - g, axis=1) + w_prior * a0) / W
+        r = (z[None, :] - g - A[:, None]) / sigma_db
+        dA = -w_meas * dg.sum(axis=1) / W  # dA/dx (S, 3)
+        J = (-dg - dA[:, None, :]) / sigma_db
         if w_prior > 0:
-            r = np.append(r, (A - a0) * math.sqrt(w_prior))
-            J = np.vstack([J, dA * math.sqrt(w_prior)])
+            r = np.concatenate([r, ((A - a0) * math.sqrt(w_prior))[:, None]], axis=1)
+            J = np.concatenate([J, (dA * math.sqrt(w_prior))[:, None, :]], axis=1)
         return r, A, J
 
+    # Levenberg-Marquardt from every start, batched: each start keeps its own damping and
+    # stops on its own (a step below 1e-7 m, or the damping above 1e8)
+    r, A, J = resid(X)
+    cost = (r[:, None, :] @ r[:, :, None])[:, 0, 0]
+    lam = np.full(len(X), 1e-3)
+    running = np.ones(len(X), dtype=bool)
+    for _ in range(iterations):
+        idx = np.flatnonzero(running)
+        if idx.size == 0:
+            break
+        Ji, ri = J[idx], r[idx]
+        Jt = Ji.transpose(0, 2, 1)
+        H = Jt @ Ji
+        D = np.diagonal(H, axis1=1, axis2=2) + 1e-12
+        M = H + lam[idx, None, None] * (D[:, :, None] * np.eye(3)[None])
+        step = np.linalg.solve(M, -(Jt @ ri[:, :, None]))[..., 0]
+        rn, An, Jn = resid(X[idx] + step)
+        cn = (rn[:, None, :] @ rn[:, :, None])[:, 0, 0]
+        better = cn < cost[idx]
+        acc = idx[better]
+        X[acc] += step[better]
+        r[acc], A[acc], J[acc], cost[acc] = rn[better], An[better], Jn[better], cn[better]
+        lam[acc] = np.maximum(lam[acc] / 10.0, 1e-9)
+        running[acc[np.linalg.norm(step[better], axis=1) < 1e-7]] = False
+        rej = idx[~better]
+        lam[rej] *= 10.0
+        running[rej[lam[rej] > 1e8]] = False
     fits = []
-    for x0 in starts_m:
-        x = np.asarray(x0, dtype=np.float64).copy()
-        r, A, J = resid(x)
-        cost = float(r @ r)
-        lam = 1e-3
-        for _ in range(iterations):
-            H = J.T @ J
-            step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-12), -J.T @ r)
-            xn = x + step
-            rn, An, Jn = resid(xn)
-            cn = float(rn @ rn)
-            if cn < cost:
-                x, r, A, J, cost = xn, rn, An, Jn, cn
-                lam = max(lam / 10.0, 1e-9)
-                if np.linalg.norm(step) < 1e-7:
-                    break
-            else:
-                lam *= 10.0
-                if lam > 1e8:
-                    break
+    for i in range(len(X)):
         try:
-            cov = np.linalg.inv(J.T @ J)
+            cov = np.linalg.inv(J[i].T @ J[i])
         except np.linalg.LinAlgError:
             cov = np.full((3, 3), np.inf)
-        fits.append(RssiFit(position_m=x, source_strength=A, chi2=cost, covariance_m2=cov))
+        fits.append(
+            RssiFit(
+                position_m=X[i].copy(), source_strength=float(A[i]), chi2=float(cost[i]),
+                covariance_m2=cov,
+            )
+        )
     fits.sort(key=lambda f: f.chi2)
     return fits
