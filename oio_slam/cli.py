@@ -298,7 +298,7 @@ def add_bench_parser(sub, parents) -> None:
     b.add_argument(
         "--shuffle-readings",
         action="store_true",
-        help="ablation: permute each trial's readings in time (they still arrive, uninformative)",
+        help="ablation: shuffle each trial's readings in time (each from a random earlier moment)",
     )
 
 

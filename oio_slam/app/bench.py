@@ -723,7 +723,7 @@ def setup_text(setup: GridSetup) -> str:
     parts.append(f"success radius {setup.success_radius_m * 100:g} cm")
     parts.append(f"{sc.nose.sensing_period_s:g} s per sensing action")
     if setup.grid.shuffle_readings:
-        parts.append("ABLATION: every trial's readings permuted in time (--shuffle-readings)")
+        parts.append("ABLATION: every trial's readings shuffled in time (--shuffle-readings)")
     text = "Setup: " + "; ".join(parts) + "."
     text += (
         " A trial runs until the policy declares the source or the time limit. Declared "

@@ -31,9 +31,9 @@ class LoopConfig:
     sensing action (the paper: 1.0 s). score_dt_s: how finely success is checked between
     actions (simulation only). stall_s: a trial whose commanded target and arm both stay still
     this long, with no source found, ends as stalled. shuffle_readings: the ablation that
-    permutes the readings in time (:class:`ShuffledReadings`): the estimator and the policy
+    shuffles the readings in time (:class:`ShuffledReadings`): the estimator and the policy
     get the same number of readings, from the same sensors at the same times, but each one's
-    content is a reading taken at some other time of the trial."""
+    content is a reading taken at a random earlier moment of the trial."""
 
     time_limit_s: float = 60.0
     success_radius_m: float = 0.10
@@ -63,24 +63,24 @@ class LoopConfig:
 
 
 class ShuffledReadings:
-    """The readings of a trial permuted in time, causally: each action's new readings join a
-    pool and as many readings leave it, drawn uniformly from the pool with rng; a reading
-    that leaves takes the time and sensor of the slot it fills (its rssi, range, value and
-    bout flag are the ones measured). Every reading is delivered at most once, so what the
-    estimator sees is a random permutation of the trial's readings, short of those still in
-    the pool at the end."""
+    """The readings of a trial shuffled in time, causally (the future is not known yet): each
+    new reading joins the trial's history, and the reading delivered in its slot is drawn
+    uniformly from that history (itself included) with rng. The delivered reading takes the
+    slot's time and sensor; its rssi, range, value and bout flag are the drawn one's. The
+    estimator and the policy get as many readings as without the ablation, from the same
+    sensors at the same times, but what each says belongs to a random moment of the trial."""
 
     def __init__(self, rng: np.random.Generator) -> None:
         self._rng = rng
-        self._pool: list[Observation] = []
+        self._history: list[Observation] = []
 
     def __call__(self, obs: tuple[Observation, ...]) -> tuple[Observation, ...]:
         from dataclasses import replace
 
-        self._pool.extend(obs)
+        self._history.extend(obs)
         out = []
         for slot in obs:
-            o = self._pool.pop(int(self._rng.integers(len(self._pool))))
+            o = self._history[int(self._rng.integers(len(self._history)))]
             out.append(replace(o, t_s=slot.t_s, sensor_id=slot.sensor_id, warm=slot.warm))
         return tuple(out)
 

@@ -373,7 +373,7 @@ class ActiveSeeker:
         c = self.config
         if self.reach is not None and q_rad is not None:
             ok, q = self.reach.solve(points)
-            t = self.reach.travel_time_s(q_rad, q)
+            t = self.reach.travel_time_s(q_rad, q, points)
             t[0] = 0.0  # the dwell spot: where the arm is
             self.n_unreachable += int(np.count_nonzero(~ok[1:]))
         else:

@@ -51,14 +51,18 @@ def rest_to_rest_time_s(dq_rad: np.ndarray, limits: MotionLimits) -> np.ndarray:
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ReachConfig:
     """bin_m: the (radius, height) bin of the table [m]; samples: grid points per sampled
-    joint (the joints that move the tool point in the arm's plane, each over its limits)."""
+    joint (the joints that move the tool point in the arm's plane, each over its limits);
+    local_m: targets this close to the nose are also timed by the local joint step [m]."""
 
     bin_m: float = 0.01
     samples: int = 32
+    local_m: float = 0.08
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.bin_m) and self.bin_m > 0):
             raise ConfigError(f"ReachConfig.bin_m must be positive, got {self.bin_m!r}")
+        if not (math.isfinite(self.local_m) and self.local_m >= 0):
+            raise ConfigError(f"ReachConfig.local_m must be >= 0, got {self.local_m!r}")
         if not (isinstance(self.samples, int) and self.samples >= 4):
             raise ConfigError(f"ReachConfig.samples must be an integer >= 4, got {self.samples!r}")
 
@@ -167,9 +171,23 @@ class ReachMap:
         d = az - m._facing_az0
         return m._facing_sign * (d - 2.0 * np.pi * np.round(d / (2.0 * np.pi)))
 
-    def travel_time_s(self, q_from_rad: np.ndarray, q_to_rad: np.ndarray) -> np.ndarray:
+    def travel_time_s(
+        self, q_from_rad: np.ndarray, q_to_rad: np.ndarray, points_m: np.ndarray | None = None
+    ) -> np.ndarray:
         """(P,) rest-to-rest time [s] from joints q_from_rad (J,) to each row of q_to_rad
-        (P, J) (inf for NaN rows)."""
+        (P, J) (inf for NaN rows). points_m (P, 3) [m]: the targets those rows reach; then a
+        target within local_m of the nose is also timed by the least-norm joint step of the
+        point Jacobian at q_from_rad (the table holds one configuration per bin, which may be
+        far in joint space from the current one), and the shorter time is taken."""
+        q0 = np.asarray(q_from_rad, dtype=np.float64)
         q_to = np.asarray(q_to_rad, dtype=np.float64)
-        t = rest_to_rest_time_s(q_to - np.asarray(q_from_rad, dtype=np.float64), self.limits)
-        return np.where(np.all(np.isfinite(q_to), axis=-1), t, np.inf)
+        t = rest_to_rest_time_s(q_to - q0, self.limits)
+        ok = np.all(np.isfinite(q_to), axis=-1)
+        if points_m is not None:
+            m = self.arm_model
+            dx = np.asarray(points_m, dtype=np.float64).reshape(-1, 3) - m.point(q0, self.frame)
+            near = ok & (np.linalg.norm(dx, axis=1) <= self.config.local_m)
+            if np.any(near):
+                dq = dx[near] @ np.linalg.pinv(m.point_jacobian(q0, self.frame)).T
+                t[near] = np.minimum(t[near], rest_to_rest_time_s(dq, self.limits))
+        return np.where(ok, t, np.inf)

@@ -503,3 +503,16 @@ def test_a_trial_that_cannot_start_is_a_row_not_a_crash():
     spec = prepare_grid(_grid(trials=1)).jobs()[0]
     row = run_job(replace(spec, plume="no_such_plume_module:factory"))
     assert bench.is_crash(row) and "cannot import" in row["reason"]
+
+
+def test_a_shuffled_grid_runs_the_ablation_and_keys_it_apart():
+    plain = prepare_grid(_grid(trials=1)).jobs()
+    shuffled = prepare_grid(_grid(trials=1, shuffle_readings=True)).jobs()
+    assert len(plain) == len(shuffled)
+    for p, s in zip(plain, shuffled, strict=True):
+        assert s.loop == {"shuffle_readings": True} and s.trial == p
+        assert bench.spec_key(p) != bench.spec_key(s)
+        row = crash_row(s, "")
+        assert row["shuffle_readings"] is True and row["algo"] == p.algo
+        assert bench.row_key(row) == bench.spec_key(s)
+    assert crash_row(plain[0], "")["shuffle_readings"] is False

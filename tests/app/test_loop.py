@@ -186,3 +186,24 @@ def test_declaration_scoring_names_the_nearest_source():
     assert d.source_index == 0 and d.success is False  # no sensor at the source
     assert abs(d.sigma_m - 0.02) < 1e-12
     assert score_declaration(1.0, sources[0], None, None, 0.1).success is None
+
+
+def test_shuffled_readings_come_from_random_earlier_moments():
+    from oio_slam.app.loop import ShuffledReadings
+    from oio_slam.types import Observation
+
+    def obs(t, i, rssi):
+        return Observation(t, i, rssi, 0.1, 0.05, False, 1.0)
+
+    stream = [(obs(float(k), k % 2, -30.0 + k),) for k in range(40)]
+    assert ShuffledReadings(np.random.default_rng(1))(()) == ()  # nothing in: nothing out
+    sh = ShuffledReadings(np.random.default_rng(1))
+    out = [sh(o) for o in stream]
+    got = np.array([o[0].rssi for o in out])
+    # the slots (time, sensor) are kept; each content is one measured at or before its slot
+    assert [(o[0].t_s, o[0].sensor_id) for o in out] == [(s[0].t_s, s[0].sensor_id) for s in stream]
+    measured_at = got + 30.0
+    assert np.all(measured_at <= np.arange(40)) and np.all(measured_at == np.round(measured_at))
+    assert np.mean(measured_at < np.arange(40)) > 0.5  # mostly from another moment
+    again = ShuffledReadings(np.random.default_rng(1))
+    assert [again(o)[0].rssi for o in stream] == got.tolist()  # seeded: bit for bit

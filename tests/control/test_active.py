@@ -164,3 +164,59 @@ def test_closed_loop_path_depends_on_the_readings(short_trials):
 def test_no_declaration_in_a_world_without_odour(short_trials):
     s, _ = short_trials["test_active:zero_plume"]
     assert not s["declared"] and s["n_landmarks"] == 0
+
+
+def test_a_landmark_adds_a_near_field_shell_of_candidates():
+    pol = _seeker()
+    lm = _landmark([0.30, -0.10, 0.15], sigma_m=0.05)
+    nose = np.array([0.30, 0.05, 0.15])
+    pts, shell = pol.candidates(nose, [], lm.position_m)
+    d = np.linalg.norm(pts[shell] - lm.position_m, axis=1)
+    assert shell.sum() >= 30 and np.all(d <= max(pol.config.shell_radii_m) + 1e-9)
+    assert not shell[0] and np.allclose(pts[0], nose)  # the dwell spot comes first
+    # a reading on the shell tells the landmark more than one from the nose's spot (the RSSI
+    # slope grows toward the source)
+    info = pol.landmark_information(pts, lm)
+    assert info[shell].max() > 2.0 * info[0]
+    _, none = pol.candidates(nose, [], None)
+    assert not none.any()
+
+
+def test_the_grid_proposes_a_landmark_once_it_has_a_clear_mode():
+    pol = _seeker()
+    src = np.array([0.30, -0.10, 0.15])
+    assert pol.proposal() is None  # a flat grid has no mode
+    rng = np.random.default_rng(5)
+    sensors = src + rng.normal(0.0, 0.10, (120, 3))
+    z = MODEL.predict(np.linalg.norm(sensors - src, axis=1)) + rng.normal(0, 1.0, 120)
+    pol.belief.update(z, sensors)
+    prop = pol.proposal()
+    assert prop is not None and prop.sigma_m <= pol.config.seed_sigma_m
+    e = prop.position_m - src
+    assert float(e @ np.linalg.solve(prop.covariance_m2, e)) < 11.3  # chi2(3) 99 %
+    # the command carries it while the bank has no landmark, and not once it has one
+    nose = src + [0.0, 0.12, 0.0]
+    assert pol.act(_inp(0, nose)).propose is not None
+    lm = _landmark(prop.position_m, sigma_m=0.06)
+    assert pol.act(_inp(1, nose, LandmarkBank(1.0, (lm,)))).propose is None
+
+
+def test_an_unreachable_candidate_is_never_chosen():
+    from oio_slam.control.reach import ReachMap
+    from oio_slam.kinematics import ArmModel
+
+    arm = ArmModel.default()
+    cfg = ActiveConfig(belief=GridBeliefConfig(resolution_m=0.04))
+    pol = ActiveSeeker("isam2", MODEL, Workspace(), cfg, reach=ReachMap(arm))
+    pol.reset(np.zeros(3), np.random.default_rng(0))
+    q = arm.home_q_rad.copy()
+    q[1:4] = [1.2, -1.2, 0.0]  # the nose near the top of its reach: many fan points beyond
+    p = arm.positions(q)
+    inp = PolicyInput(0, 0.0, p[0], p[1:], (), None, q)
+    cmd = pol.act(inp)
+    ok, _ = pol.reach.solve(pol.last_candidates)
+    t = pol.travel_time_s(p[1:].mean(axis=0), pol.last_candidates, q)
+    assert not ok[1:].all() and np.all(np.isinf(t[1:][~ok[1:]]))
+    assert np.all(pol.last_scores[1:][~ok[1:]] == 0.0)
+    chosen = int(np.argmin(np.linalg.norm(pol.last_candidates - cmd.world_t_target, axis=1)))
+    assert chosen == 0 or ok[chosen]
