@@ -123,7 +123,8 @@ def format_summary(s: dict) -> str:
             f"  final distance     {f(s['final_distance_m'], ' m', '.3f')}   "
             f"(success radius {f(s['success_radius_m'], ' m')})",
             f"  best landmark      error {f(s['landmark_error_m'], ' m', '.3f')}, "
-            f"sigma {f(s['landmark_sigma_m'], ' m', '.3f')}",
+            f"sigma {f(s['landmark_sigma_m'], ' m', '.3f')}   "
+            f"(first landmark at {f(s.get('first_landmark_s'), ' s', '.1f')})",
             f"  steps              {s['n_steps']} in {s['wall_s']:.2f} s wall",
         ]
     )

@@ -430,6 +430,7 @@ class ActiveSeeker:
             frame="nose",
             phase=self._phase,
             expected_gain=float(score[i]),
-            note=f"{self._phase}: {score[i]:.4f} nats/s",
+            note=f"{self._phase}: {score[i]:.4f} nats/s"
+            + ("" if propose is None else f"; proposes a landmark, sigma {propose.sigma_m:.3f} m"),
             propose=propose,
         )

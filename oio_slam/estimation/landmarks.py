@@ -273,7 +273,9 @@ class LandmarkManager:
             return None
         if len(self.live_landmarks()) >= init.max_landmarks:
             return None
-        if any(np.linalg.norm(pos - np.asarray(v[0])) < init.min_separation_m for v in est.values()):
+        if any(
+            np.linalg.norm(pos - np.asarray(v[0])) < init.min_separation_m for v in est.values()
+        ):
             return None
         g = max(self._groups, default=-1) + 1
         j = self._next_j

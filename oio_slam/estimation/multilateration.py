@@ -113,7 +113,9 @@ def fit_rssi_source(
             cov = np.full((3, 3), np.inf)
         fits.append(
             RssiFit(
-                position_m=X[i].copy(), source_strength=float(A[i]), chi2=float(cost[i]),
+                position_m=X[i].copy(),
+                source_strength=float(A[i]),
+                chi2=float(cost[i]),
                 covariance_m2=cov,
             )
         )

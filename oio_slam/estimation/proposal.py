@@ -45,7 +45,7 @@ def seed_update(
     stamps = {L(h.j): t, A(h.j): t}
     cov = np.asarray(proposal.covariance_m2, dtype=np.float64)
     a0 = np.array([h.source_strength])
-    new: list[tuple[int, object]] = [(L(h.j), h.position_m), (A(h.j), a0)]
+    new: list[tuple[int, np.ndarray]] = [(L(h.j), h.position_m), (A(h.j), a0)]
     factors: list[tuple[gtsam.NonlinearFactor, int | None]] = [
         (
             gtsam.PriorFactorPoint3(

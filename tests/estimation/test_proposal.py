@@ -78,7 +78,11 @@ def test_a_proposed_landmark_starts_at_its_prior(name):
 def _nees_of_proposed(name: str, seeds: range, n_early: int = 8, n_steps: int = 30):
     """(NEES of each accepted proposal, NEES of that landmark at the end of the trial)."""
     ws = Workspace(
-        r_min_m=0.15, r_max_m=0.5, z_min_m=0.02, z_max_m=0.4, azimuth_min_rad=-1.0,
+        r_min_m=0.15,
+        r_max_m=0.5,
+        z_min_m=0.02,
+        z_max_m=0.4,
+        azimuth_min_rad=-1.0,
         azimuth_max_rad=1.0,
     )
     at_prop, at_end = [], []
@@ -103,7 +107,10 @@ def _nees_of_proposed(name: str, seeds: range, n_early: int = 8, n_steps: int = 
             est.add_step(s)
             if s.k < n_early:  # the grid sees the early readings only
                 z = [o.rssi for o in s.observations]
-                p = [s.world_T_ee.compose(cfg.mounts[o.sensor_id]).translation() for o in s.observations]
+                p = [
+                    s.world_T_ee.compose(cfg.mounts[o.sensor_id]).translation()
+                    for o in s.observations
+                ]
                 belief.update(np.array(z), np.array(p))
             if s.k == n_early - 1:
                 prop = grid_proposal(belief, min_detections=3, max_sigma_m=0.12)
