@@ -142,6 +142,7 @@ class TrialRecorder:
                 note=r.command.note,
                 frame=str(r.command.frame),
                 done=r.command.done,
+                propose=r.command.propose,
             )
             if self.world is not None and self.arm_model is not None:
                 true_q = np.array(self.world.arm.true_q_rad, dtype=float)

@@ -101,6 +101,22 @@ def log_trial_config(
     return TrialConfig(trial=spec, frontend=stages.frontend, estimator=stages.estimator, arm=arm)
 
 
+def _logged_proposals(reader, n_steps: int) -> list:
+    """The landmark proposal logged with each step's command (None where none), one per
+    step; all None (logged) when the log's commands do not pair one to one with its steps."""
+    commands = reader.commands()
+    if len(commands) != n_steps:
+        if any(c.propose is not None for c in commands):
+            logger.warning(
+                "%s: %d commands for %d steps; the logged landmark proposals are not replayed",
+                reader.path,
+                len(commands),
+                n_steps,
+            )
+        return [None] * n_steps
+    return [c.propose for c in commands]
+
+
 def _pose_estimate(est, k: int):
     """The estimator's current pose estimate of step k, or None when it has none."""
     from oio_slam.estimation.isam2 import X
@@ -124,6 +140,7 @@ def replay(
     samples, obs) is called after each step."""
     from oio_slam.app.loop import StepBuilder
     from oio_slam.app.pipeline import build_arm_model, build_pipeline
+    from oio_slam.estimation.estimator_base import SeedableEstimator
     from oio_slam.estimation.isam2 import X
 
     if estimator_name not in ESTIMATORS:
@@ -137,6 +154,7 @@ def replay(
     if not steps:
         raise LogError(f"{reader.path} holds no joint states: nothing to replay")
     builder = StepBuilder(arm_model, config.trial.sensor_lag_steps)
+    proposals = _logged_proposals(reader, len(steps))
     traj: list[tuple[float, Any]] = []
     banks = []
     added: list[tuple[int, float, Any]] = []
@@ -151,6 +169,8 @@ def replay(
                 traj.append((step.t_s, pose if pose is not None else step.world_T_ee))
         if estimator_name != "batch":
             banks.append(est.bank())
+        if proposals[k] is not None and isinstance(est, SeedableEstimator):
+            est.propose(proposals[k])  # after the bank, as the loop does
         if on_step is not None:
             on_step(k, js, samples, obs)
     if estimator_name == "batch":

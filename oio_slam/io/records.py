@@ -19,6 +19,7 @@ from oio_slam.types import (
     JointState,
     Landmark,
     LandmarkBank,
+    LandmarkProposal,
     Observation,
     Odometry,
     SensorSample,
@@ -47,7 +48,8 @@ class CommandRecord:
     world_t_target: (3,) target of the tool point `frame` in the world frame [m] or None;
     frame: "ee" the fingertip, "nose" the sensor midpoint, or a sensor index (as in
     oio_slam.control.policy_base.Command); joint_target_rad: (5,) [rad] or None;
-    done: the policy declared the source found.
+    done: the policy declared the source found. propose: the landmark hypothesis the policy
+    offered the estimator with this command (replay offers it again), or None.
     """
 
     t_s: float
@@ -56,6 +58,7 @@ class CommandRecord:
     note: str = ""
     frame: str | int = "ee"
     done: bool = False
+    propose: LandmarkProposal | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -209,7 +212,26 @@ def encode_command(r: CommandRecord) -> dict[str, Any]:
         "note": str(r.note),
         "frame": r.frame if isinstance(r.frame, str) else int(r.frame),
         "done": bool(r.done),
+        "propose": None if r.propose is None else encode_proposal(r.propose),
     }
+
+
+def encode_proposal(p: LandmarkProposal) -> dict[str, Any]:
+    return {
+        "position_m": _arr(p.position_m),
+        "covariance_m2": _arr(p.covariance_m2),
+        "strength_db": float(p.strength_db),
+        "strength_sigma_db": float(p.strength_sigma_db),
+    }
+
+
+def decode_proposal(d: dict[str, Any]) -> LandmarkProposal:
+    return LandmarkProposal(
+        _uarr(d["position_m"]),
+        _uarr(d["covariance_m2"]),
+        float(d["strength_db"]),
+        float(d["strength_sigma_db"]),
+    )
 
 
 def encode_truth(r: GroundTruth) -> dict[str, Any]:
@@ -309,6 +331,7 @@ def decode_command(d: dict[str, Any]) -> CommandRecord:
         note=str(d.get("note", "")),
         frame=d.get("frame", "ee"),
         done=bool(d.get("done", False)),
+        propose=None if d.get("propose") is None else decode_proposal(d["propose"]),
     )
 
 

@@ -127,7 +127,21 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "note": {"type": "string"},
             "frame": {"type": ["string", "integer"]},
             "done": {"type": "boolean"},
+            "propose": {
+                "oneOf": [
+                    {"type": "null"},
+                    _obj(
+                        {
+                            "position_m": _vec(3),
+                            "covariance_m2": _mat(3, 3),
+                            "strength_db": _NUM,
+                            "strength_sigma_db": _NUM,
+                        }
+                    ),
+                ]
+            },
         },
+        required=["t_s", "world_t_target", "joint_target_rad", "note", "frame", "done"],
         title="oio_slam.Command",
     ),
     "oio_slam.GroundTruth": _obj(

@@ -47,7 +47,14 @@ from oio_slam.io.log.layout import (
 from oio_slam.io.log.urdf import urdf_identifier
 from oio_slam.io.records import CommandRecord, GroundTruth, TruePose
 from oio_slam.io.schemas import SCHEMA_VERSION, SCHEMAS
-from oio_slam.types import JointState, LandmarkBank, Observation, SensorSample, Step
+from oio_slam.types import (
+    JointState,
+    LandmarkBank,
+    LandmarkProposal,
+    Observation,
+    SensorSample,
+    Step,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -301,9 +308,11 @@ class TrialLogWriter:
         note: str = "",
         frame: str | int = "ee",
         done: bool = False,
+        propose: LandmarkProposal | None = None,
     ) -> None:
         """Controller command: target (3,) [m] of tool point `frame` ("ee" = fingertip,
-        "nose", or a sensor index) and/or the joint target (5,) [rad] IK gave for it."""
+        "nose", or a sensor index) and/or the joint target (5,) [rad] IK gave for it; the
+        landmark proposal it carried (None: none)."""
         ft = None if world_t_target is None else np.asarray(world_t_target, dtype=np.float64)
         if ft is not None and ft.shape != (3,):
             raise LogError(f"world_t_target must have shape (3,), got {ft.shape}")
@@ -313,7 +322,8 @@ class TrialLogWriter:
         if not isinstance(frame, str | int) or isinstance(frame, bool):
             raise LogError(f"frame must be 'ee', 'nose' or a sensor index, got {frame!r}")
         self._write_typed(
-            TOPIC_COMMAND, CommandRecord(float(t_s), ft, jt, str(note), frame, bool(done))
+            TOPIC_COMMAND,
+            CommandRecord(float(t_s), ft, jt, str(note), frame, bool(done), propose),
         )
 
     def write_truth(
