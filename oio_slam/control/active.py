@@ -142,7 +142,8 @@ class ActiveConfig:
     shell_radii_m: radii of the near-field shell of candidates about the best landmark [m]
     (empty: none). seed_sigma_m: the grid proposes a landmark once its moment-matched
     covariance's largest sigma is at most this [m]; seed_min_detections: and it has seen at
-    least this many detected readings."""
+    least this many detected readings. arrival_slack_s: a candidate is timed in whole sensing
+    periods, the first action at or after the arm's arrival less this slack [s] (>= 0)."""
 
     success_radius_m: float = 0.10
     found_radius_m: float = 0.10
@@ -160,6 +161,7 @@ class ActiveConfig:
     shell_radii_m: tuple[float, ...] = (0.03, 0.05, 0.08)
     seed_sigma_m: float = 0.12
     seed_min_detections: int = 3
+    arrival_slack_s: float = 0.25
     belief: GridBeliefConfig = field(default_factory=GridBeliefConfig)
 
     def __post_init__(self) -> None:
@@ -193,6 +195,8 @@ class ActiveConfig:
             raise ConfigError("ActiveConfig.shell_radii_m must be positive")
         if not (math.isfinite(self.landmark_weight) and self.landmark_weight >= 0):
             raise ConfigError("ActiveConfig.landmark_weight must be >= 0")
+        if not (math.isfinite(self.arrival_slack_s) and self.arrival_slack_s >= 0):
+            raise ConfigError("ActiveConfig.arrival_slack_s must be >= 0")
         if not (isinstance(self.seed_min_detections, int) and self.seed_min_detections >= 0):
             raise ConfigError("ActiveConfig.seed_min_detections must be an integer >= 0")
 
@@ -310,7 +314,9 @@ class ActiveSeeker:
         clear mode."""
         c = self.config
         return grid_proposal(
-            self.belief, min_detections=c.seed_min_detections, max_sigma_m=c.seed_sigma_m
+            self.belief,
+            min_detections=c.seed_min_detections,
+            max_sigma_m=c.seed_sigma_m,
         )
 
     def _found_gain(self) -> float:
@@ -366,8 +372,8 @@ class ActiveSeeker:
     def travel_time_s(
         self, nose: np.ndarray, points: np.ndarray, q_rad: np.ndarray | None = None
     ) -> np.ndarray:
-        """(P,) time to bring the nose to each point and take a reading [s] (at least one
-        sensing period; inf where the reach map says the arm cannot). With a reach map and the
+        """(P,) time to bring the nose to each point and take a reading there [s] (whole
+        sensing periods, at least one; inf where the reach map says the arm cannot). With a reach map and the
         joints q_rad (J,) [rad]: the jerk-limited joint move; else distance at nose_speed_mps
         (the first point, the dwell spot, is always one period)."""
         c = self.config
@@ -378,7 +384,11 @@ class ActiveSeeker:
             self.n_unreachable += int(np.count_nonzero(~ok[1:]))
         else:
             t = np.linalg.norm(points - nose, axis=1) / c.nose_speed_mps
-        return np.maximum(c.sensing_period_s, t)
+        # the reading at a target is the one of the first sensing action after the arm gets
+        # there (arriving up to arrival_slack_s late still counts: the reading spans the action)
+        with np.errstate(invalid="ignore"):
+            periods = np.ceil((t - c.arrival_slack_s) / c.sensing_period_s - 1e-9)
+        return np.maximum(c.sensing_period_s, periods * c.sensing_period_s)
 
     def act(self, inp: PolicyInput) -> Command:
         c = self.config
