@@ -25,8 +25,10 @@ first reading on; the estimator's landmark bank decides when to stop.
   there at the arm's speed (at least one sensing period): dwelling competes with moving on the
   same scale. Exploration is what this criterion does while the belief is flat: toward mass the
   non-detections have not ruled out. ``landmark_weight`` > 0 adds the best landmark's own
-  (D-optimal) information gain, in the same nats: exploration and refinement compete on one
-  criterion, re-ranked every action (when the bank changes its mind, so do the candidates).
+  (D-optimal) information gain, in the same nats, times the grid's probability that the
+  landmark is the source (its mass within ``found_radius_m``: a biased landmark the grid
+  doubts does not hold the nose): exploration and refinement compete on one criterion,
+  re-ranked every action (when the bank changes its mind, so do the candidates).
 - **Seeding.** While the bank holds no landmark the grid has not ruled out, and once the grid
   has a clear mode (its moment-matched covariance's largest sigma at most ``seed_sigma_m``,
   after ``seed_min_detections`` detected readings), the command carries a
@@ -137,8 +139,9 @@ class ActiveConfig:
     in readings times the sensing period; see :meth:`for_model`). min_belief_ratio: a landmark
     where the grid's density is below this fraction of its peak is not acted on.
     landmark_weight: weight of the best landmark's own expected information (D-optimal, see
-    :meth:`ActiveSeeker.landmark_information`) added to the grid's; 0 (default): measured to
-    hold the nose at a biased landmark instead of exploring the belief.
+    :meth:`ActiveSeeker.landmark_information`), times the grid's mass near the landmark,
+    added to the grid's (0: the grid alone; unweighted by that mass it was measured to hold
+    the nose at a biased landmark instead of exploring the belief).
     shell_radii_m: radii of the near-field shell of candidates about the best landmark [m]
     (empty: none). seed_sigma_m: the grid proposes a landmark once its moment-matched
     covariance's largest sigma is at most this [m]; seed_min_detections: and it has seen at
@@ -429,8 +432,12 @@ class ActiveSeeker:
         # is left to learn is where in that ball) or tells info nats about it; repeats count
         # less
         gain = p_here * self._found_gain() + (1.0 - p_here) * info
-        if lm is not None and c.landmark_weight > 0:  # what it tells the landmark
-            gain = gain + c.landmark_weight * self.landmark_information(pts, lm)
+        if lm is not None and c.landmark_weight > 0:
+            # what a reading tells the landmark, if the landmark is the source: weighed by the
+            # grid's probability that it is (its mass within found_radius_m of the landmark),
+            # so a landmark the grid doubts does not hold the nose
+            p_lm = self.belief.mass_within(lm.position_m, c.found_radius_m)
+            gain = gain + c.landmark_weight * p_lm * self.landmark_information(pts, lm)
         score = gain * self._decorrelation(pts, inp.t_s) / self.travel_time_s(nose, pts, inp.q_rad)
         i = int(np.argmax(score))
         self.last_candidates, self.last_scores = pts, score
