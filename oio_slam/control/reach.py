@@ -52,17 +52,22 @@ def rest_to_rest_time_s(dq_rad: np.ndarray, limits: MotionLimits) -> np.ndarray:
 class ReachConfig:
     """bin_m: the (radius, height) bin of the table [m]; samples: grid points per sampled
     joint (the joints that move the tool point in the arm's plane, each over its limits);
-    local_m: targets this close to the nose are also timed by the local joint step [m]."""
+    local_m: targets this close to the nose are also timed by the local joint step [m];
+    max_configs: cap on the tabulated configurations (samples per joint is lowered to keep
+    samples ** joints below it)."""
 
     bin_m: float = 0.01
     samples: int = 32
     local_m: float = 0.08
+    max_configs: int = 40000
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.bin_m) and self.bin_m > 0):
             raise ConfigError(f"ReachConfig.bin_m must be positive, got {self.bin_m!r}")
         if not (math.isfinite(self.local_m) and self.local_m >= 0):
             raise ConfigError(f"ReachConfig.local_m must be >= 0, got {self.local_m!r}")
+        if not (isinstance(self.max_configs, int) and self.max_configs >= 16):
+            raise ConfigError(f"ReachConfig.max_configs must be >= 16, got {self.max_configs!r}")
         if not (isinstance(self.samples, int) and self.samples >= 4):
             raise ConfigError(f"ReachConfig.samples must be an integer >= 4, got {self.samples!r}")
 
@@ -101,6 +106,7 @@ class ReachMap:
             str(frame),
             self.config.bin_m,
             self.config.samples,
+            self.config.max_configs,
         )
         if key not in _TABLES:
             _TABLES[key] = self._tabulate()
@@ -114,7 +120,9 @@ class ReachMap:
         home = m.home_q_rad.copy()
         J = m.point_jacobian(home, self.frame)
         moving = [i for i in range(len(home)) if i != self._yaw and np.linalg.norm(J[:, i]) > 0.02]
-        axes = [np.linspace(m.lower_rad[i], m.upper_rad[i], self.config.samples) for i in moving]
+        # at most max_configs configurations: fewer samples per joint on arms with more joints
+        n = min(self.config.samples, int(self.config.max_configs ** (1.0 / max(len(moving), 1))))
+        axes = [np.linspace(m.lower_rad[i], m.upper_rad[i], max(n, 2)) for i in moving]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, len(moving))
         offset = m.frame_offset(self.frame)
         pts = np.empty((len(grid), 3))
