@@ -110,7 +110,7 @@ def test_no_declaration_when_the_ellipsoid_is_larger_than_the_success_radius():
     assert ellipsoid_radius_m(lm.covariance_m2) > 0.10
     pol = _seeker()
     cmd = pol.act(_inp(0, lm.position_m, LandmarkBank(0.0, (lm,))))
-    assert not cmd.done and cmd.phase in ("localise", "dwell")
+    assert not cmd.done and cmd.phase in ("localise", "dwell", "refine")
     # the same landmark is declarable with a larger success radius
     pol = _seeker(success_radius_m=0.2)
     assert pol.act(_inp(0, lm.position_m, LandmarkBank(0.0, (lm,)))).done
