@@ -350,6 +350,11 @@ def add_bench_parser(sub, parents) -> None:
         help="range-model calibration TOML, one per sensor kind of the grid (repeat the flag; "
         "default: the packaged ones of the scenario)",
     )
+    b.add_argument(
+        "--shuffle-readings",
+        action="store_true",
+        help="ablation: shuffle each trial's readings in time (each from a random earlier moment)",
+    )
 
 
 def add_dataset_parser(sub, parents) -> None:

@@ -69,19 +69,25 @@ _Z95 = 1.959963984540054  # standard normal quantile of 0.975
 
 # ---- rows ------------------------------------------------------------------------------------
 def job_spec(job):
-    """The TrialSpec of a grid job (a TrialSpec, or a TrialConfig from --config)."""
+    """The TrialSpec of a grid job (a TrialSpec, or a TrialConfig from --config or with a
+    [loop] table)."""
     return getattr(job, "trial", job)
+
+
+def is_shuffled(job) -> bool:
+    """The job runs the shuffled-readings ablation (LoopConfig.shuffle_readings)."""
+    return bool(getattr(job, "loop", {}).get("shuffle_readings", False))
 
 
 def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
     """A trial that raised instead of finishing, as a row with every trial summary key.
 
-    spec: the trial's TrialSpec (its time_limit_s and success_radius_m resolved), or its
-    TrialConfig. Outcomes that did not happen are False (no success, no declaration);
-    everything unknown is None. This is the one list of the summary keys in this module: the
-    CSV columns come from it.
+    spec: the trial's job (a TrialSpec, its time_limit_s and success_radius_m resolved, or a
+    TrialConfig holding one). Outcomes that did not happen are False (no success, no
+    declaration); everything unknown is None. This is the one list of the summary keys in
+    this module: the CSV columns come from it.
     """
-    spec = job_spec(spec)
+    job, spec = spec, job_spec(spec)
     return {
         "algo": spec.algo,
         "sensor": spec.sensor,
@@ -124,13 +130,20 @@ def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
         "safety_refusals": None,
         "source_m": None,
         "range_calibration": spec.range_calibration,
-        **grid_fields(spec),
+        **grid_fields(job),
     }
 
 
-def grid_fields(spec) -> dict:
-    """What a row adds to the trial summary to say which grid cell and world it belongs to."""
-    return {"scenario": spec.scenario, "plume": spec.plume, "rl_model": spec.rl_model}
+def grid_fields(job) -> dict:
+    """What a row adds to the trial summary to say which grid cell and world it belongs to
+    (and whether its readings were shuffled in time)."""
+    spec = job_spec(job)
+    return {
+        "scenario": spec.scenario,
+        "plume": spec.plume,
+        "rl_model": spec.rl_model,
+        "shuffle_readings": is_shuffled(job),
+    }
 
 
 def row_keys() -> tuple[str, ...]:
@@ -158,15 +171,27 @@ def job_key(
     rl_model: str | None,
     range_calibration: str | None = None,
     task: str = "seek",
+    shuffle_readings: bool = False,
 ) -> tuple:
     """What makes two trials the same trial (``--resume`` matches rows on it).
     range_calibration: the file given (None: the packaged one)."""
     limit = None if time_limit_s is None else float(time_limit_s)
-    return (algo, sensor, int(seed), scenario, plume, limit, rl_model, range_calibration, task)
+    return (
+        algo,
+        sensor,
+        int(seed),
+        scenario,
+        plume,
+        limit,
+        rl_model,
+        range_calibration,
+        task,
+        bool(shuffle_readings),
+    )
 
 
-def spec_key(spec) -> tuple:
-    spec = job_spec(spec)
+def spec_key(job) -> tuple:
+    spec = job_spec(job)
     return job_key(
         spec.algo,
         spec.sensor,
@@ -177,6 +202,7 @@ def spec_key(spec) -> tuple:
         spec.rl_model,
         spec.range_calibration,
         spec.task,
+        is_shuffled(job),
     )
 
 
@@ -194,12 +220,13 @@ def row_key(row: dict) -> tuple:
         row.get("rl_model"),
         calib,
         row.get("task") or "seek",
+        row.get("shuffle_readings", False),
     )
 
 
 def run_job(spec) -> dict:
-    """Run one trial (a TrialSpec) in this process and return its row; never raises (a
-    failed trial is a row with its reason)."""
+    """Run one trial (a grid job: TrialSpec, or TrialConfig) in this process and return its
+    row; never raises (a failed trial is a row with its reason)."""
     import time
 
     from oio_slam.trial import run_sim_trial
@@ -210,7 +237,7 @@ def run_job(spec) -> dict:
     except Exception as e:  # one broken trial must not take the grid down; it is reported
         logger.exception("trial %s failed", job_spec(spec))
         return crash_row(spec, f"{type(e).__name__}: {e}", wall_s=time.perf_counter() - t0)
-    row.update(grid_fields(job_spec(spec)))
+    row.update(grid_fields(spec))
     return row
 
 
@@ -311,10 +338,11 @@ class GridSpec:
     (the scenario's built-in plume). rl_model: trained RL table (.npz) for ``rl``, or None
     (trained in memory). time_limit_s: override of the scenario's limit [s], or None.
     task: "seek" or "map" (every trial maps its world and is scored with OSPA).
-    range_calibrations: range-model TOMLs, one
-    per sensor kind of the grid (empty: the packaged ones). config: a trial configuration
-    TOML applied to every trial (its [trial] table gives what the grid's own fields leave
-    open; its stage, [arm] and [safety] tables apply as they do to ``oio-slam run``).
+    range_calibrations: range-model TOMLs, one per sensor kind of the grid (empty: the
+    packaged ones). config: a trial configuration TOML applied to every trial (its [trial]
+    table gives what the grid's own fields leave open; its stage, [arm] and [safety] tables
+    apply as they do to ``oio-slam run``). shuffle_readings: every trial runs the ablation
+    that permutes its readings in time (LoopConfig.shuffle_readings).
     """
 
     algos: tuple[str, ...]
@@ -328,6 +356,7 @@ class GridSpec:
     task: str = "seek"
     range_calibrations: tuple[str, ...] = ()
     config: str | None = None
+    shuffle_readings: bool = False
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -382,6 +411,7 @@ class GridSetup:
     def jobs(self) -> list:
         """Every trial of the grid as a TrialSpec, cell by cell, seeds in order (the same seeds
         in every cell: cells differ by policy and sensor, not by the luck of the draw)."""
+        from oio_slam.config import TrialConfig
         from oio_slam.trial import TrialSpec
 
         g = self.grid
@@ -405,9 +435,13 @@ class GridSetup:
             for s in g.sensors
             for i in range(g.trials)
         ]
-        if self.config is None:
+        if self.config is None and not g.shuffle_readings:
             return specs
-        return [dataclasses.replace(self.config, trial=spec) for spec in specs]
+        config = TrialConfig() if self.config is None else self.config
+        loop = dict(config.loop)
+        if g.shuffle_readings:
+            loop["shuffle_readings"] = True
+        return [dataclasses.replace(config, trial=spec, loop=loop) for spec in specs]
 
 
 def prepare_grid(grid: GridSpec) -> GridSetup:
@@ -807,6 +841,8 @@ def setup_text(setup: GridSetup) -> str:
     parts.append(f"{setup.time_limit_s:g} s limit")
     parts.append(f"success radius {setup.success_radius_m * 100:g} cm")
     parts.append(f"{sc.nose.sensing_period_s:g} s per sensing action")
+    if setup.grid.shuffle_readings:
+        parts.append("ABLATION: every trial's readings shuffled in time (--shuffle-readings)")
     text = "Setup: " + "; ".join(parts) + "."
     text += (
         " A trial runs until the policy declares the source or the time limit. Declared "
@@ -1161,6 +1197,7 @@ def grid_from_args(args) -> GridSpec:
         task=args.task,
         range_calibrations=tuple(str(p) for p in getattr(args, "range_calibration", None) or ()),
         config=None if config is None else str(config),
+        shuffle_readings=bool(getattr(args, "shuffle_readings", False)),
     )
 
 

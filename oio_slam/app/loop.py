@@ -18,7 +18,7 @@ import numpy as np
 from oio_slam.control.policy_base import Command, Policy, PolicyInput
 from oio_slam.devices import Arm, Clock, Nose
 from oio_slam.errors import ConfigError, OioSlamError
-from oio_slam.estimation.estimator_base import Estimator
+from oio_slam.estimation.estimator_base import Estimator, SeedableEstimator
 from oio_slam.kinematics import ArmModel, JointTrajectory, MotionLimits
 from oio_slam.types import JointState, LandmarkBank, Observation, SensorSample, Step
 
@@ -30,7 +30,10 @@ class LoopConfig:
     """time_limit_s / success_radius_m: the paper's 60 s and 10 cm. sensing_period_s: one
     sensing action (the paper: 1.0 s). score_dt_s: how finely success is checked between
     actions (simulation only). stall_s: a trial whose commanded target and arm both stay still
-    this long, with no source found, ends as stalled."""
+    this long, with no source found, ends as stalled. shuffle_readings: the ablation that
+    shuffles the readings in time (:class:`ShuffledReadings`): the estimator and the policy
+    get the same number of readings, from the same sensors at the same times, but each one's
+    content is a reading taken at a random earlier moment of the trial."""
 
     time_limit_s: float = 60.0
     success_radius_m: float = 0.10
@@ -38,6 +41,7 @@ class LoopConfig:
     score_dt_s: float = 0.05
     stall_s: float = 15.0
     sensor_lag_steps: int = 0
+    shuffle_readings: bool = False
 
     def __post_init__(self) -> None:
         for name in (
@@ -56,6 +60,29 @@ class LoopConfig:
             raise ConfigError(
                 f"sensor_lag_steps must be an integer >= 0, got {self.sensor_lag_steps!r}"
             )
+
+
+class ShuffledReadings:
+    """The readings of a trial shuffled in time, causally (the future is not known yet): each
+    new reading joins the trial's history, and the reading delivered in its slot is drawn
+    uniformly from that history (itself included) with rng. The delivered reading takes the
+    slot's time and sensor; its rssi, range, value and bout flag are the drawn one's. The
+    estimator and the policy get as many readings as without the ablation, from the same
+    sensors at the same times, but what each says belongs to a random moment of the trial."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self._rng = rng
+        self._history: list[Observation] = []
+
+    def __call__(self, obs: tuple[Observation, ...]) -> tuple[Observation, ...]:
+        from dataclasses import replace
+
+        self._history.extend(obs)
+        out = []
+        for slot in obs:
+            o = self._history[int(self._rng.integers(len(self._history)))]
+            out.append(replace(o, t_s=slot.t_s, sensor_id=slot.sensor_id, warm=slot.warm))
+        return tuple(out)
 
 
 @dataclass(frozen=True, slots=True)
@@ -308,6 +335,8 @@ def run_trial(
     path_m = 0.0
     last_nose = None
     steps = StepBuilder(arm_model, config.sensor_lag_steps)
+    # the ablation's own stream (spawned: the trial's rng stream is the same either way)
+    shuffle = ShuffledReadings(rng.spawn(1)[0]) if config.shuffle_readings else None
 
     try:
         while True:
@@ -315,6 +344,8 @@ def run_trial(
             js = arm.read()
             samples = nose.read()
             obs = tuple(observe(samples))
+            if shuffle is not None:
+                obs = shuffle(obs)
             positions = arm_model.positions(js.q_rad)
             if truth is None:  # no ground truth: the path from forward kinematics per action
                 here = positions[1:].mean(axis=0)
@@ -332,7 +363,9 @@ def run_trial(
                 bank = estimator.bank()
                 if first_landmark_t is None and bank.landmarks:
                     first_landmark_t = t
-            cmd = policy.act(PolicyInput(k, t, positions[0], positions[1:], obs, bank))
+            cmd = policy.act(PolicyInput(k, t, positions[0], positions[1:], obs, bank, js.q_rad))
+            if cmd.propose is not None and isinstance(estimator, SeedableEstimator):
+                estimator.propose(cmd.propose)  # in the bank from the next action on
             decision_ms.append(1e3 * (time.perf_counter() - tic))
             if cmd.done:
                 # the search ends here: hold the arm where it is and score the declaration

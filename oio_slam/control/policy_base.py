@@ -8,7 +8,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from oio_slam.errors import ConfigError
-from oio_slam.types import LandmarkBank, Observation
+from oio_slam.types import LandmarkBank, LandmarkProposal, Observation
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -35,12 +35,15 @@ class Workspace:
 
     def clip(self, p_m: np.ndarray) -> np.ndarray:
         """The point of the workspace nearest (in cylindrical coordinates) to p_m (3,)."""
-        r = float(np.hypot(p_m[0], p_m[1]))
-        az = float(np.arctan2(p_m[1], p_m[0]))
-        r = min(max(r, self.r_min_m), self.r_max_m)
-        az = min(max(az, self.azimuth_min_rad), self.azimuth_max_rad)
-        z = min(max(float(p_m[2]), self.z_min_m), self.z_max_m)
-        return np.array([r * np.cos(az), r * np.sin(az), z])
+        return self.clip_many(np.asarray(p_m, dtype=float).reshape(1, 3))[0]
+
+    def clip_many(self, points_m: np.ndarray) -> np.ndarray:
+        """(P, 3) :meth:`clip` of each row of points_m (P, 3) [m]."""
+        p = np.asarray(points_m, dtype=float).reshape(-1, 3)
+        r = np.clip(np.hypot(p[:, 0], p[:, 1]), self.r_min_m, self.r_max_m)
+        az = np.clip(np.arctan2(p[:, 1], p[:, 0]), self.azimuth_min_rad, self.azimuth_max_rad)
+        z = np.clip(p[:, 2], self.z_min_m, self.z_max_m)
+        return np.column_stack([r * np.cos(az), r * np.sin(az), z])
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,6 +54,7 @@ class PolicyInput:
     world_t_sensors: (S, 3) sensor positions [m].
     observations: frontend observations new at this step.
     bank: the estimator's landmark bank (None for policies that run without an estimator).
+    q_rad: (J,) the arm's joint angles from the encoders [rad] (None where unknown).
     """
 
     k: int
@@ -59,6 +63,7 @@ class PolicyInput:
     world_t_sensors: np.ndarray
     observations: tuple[Observation, ...] = ()
     bank: LandmarkBank | None = None
+    q_rad: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +81,8 @@ class Command:
     phase: which part of the policy chose this action (e.g. "explore", "approach"), for logs.
     expected_gain: what the policy expected the action to gain (its own criterion, e.g.
     nats of information per second), or None.
+    propose: a landmark hypothesis the loop offers the estimator (one that has ``propose``)
+    before the next step, or None.
     """
 
     world_t_target: np.ndarray
@@ -86,6 +93,7 @@ class Command:
     declared_covariance_m2: np.ndarray | None = None
     phase: str = ""
     expected_gain: float | None = None
+    propose: LandmarkProposal | None = None
 
 
 @runtime_checkable

@@ -273,6 +273,10 @@ def _z1_config(tmp_path: Path, **trial: str) -> Path:
     p = tmp_path / "z1.toml"
     p.write_text(
         f'[trial]\nurdf = "{urdf}"\n{extra}'
+        # this test is about loading and replaying another arm; the active seeker's first
+        # targets on the Z1 take its gripper below the table plane, which the safety checks
+        # (tested on their own) refuse, and the arm would only hold
+        "[safety]\nenabled = false\n"
         '[arm]\nee_frame = "link06"\nlocked_q = { jointGripper = 0.0 }\n'
         'facing_joint = "joint1"\n'
         "ee_t_sensor_m = [[0.0, 0.015, 0.05], [0.0, -0.015, 0.05]]\n"
