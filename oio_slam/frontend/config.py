@@ -13,6 +13,8 @@ TOML layout (every table and key optional; defaults shown by ``FrontendConfig().
     [validation]   # env_policy, saturation margins, ...
     [action]       # mox_action_s, pair_max_dt_s
     [ec_fit]       # window_start_s, window_end_s, min_samples, fit_background, estimator
+    [dynamics]     # enabled; [dynamics.mox] / [dynamics.ec]: tau_rise_s, tau_decay_s,
+                   # window_s, min_points (the response inversion, dynamics.py)
     [paper_bout]   # PaperBoutConfig
     [schmuker]     # SchmukerConfig
     [rssi]         # RssiModel
@@ -166,13 +168,81 @@ class EcFitConfig:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class ResponseConfig:
+    """The response lag of one sensor kind and the window its derivative is fitted over.
+
+    tau_rise_s / tau_decay_s: first-order time constants of the sensor while the air
+    concentration is above / below what it reads [s]: properties of the sensor (adsorption
+    is faster than desorption on a MOX surface; an EC cell's membrane is slower still),
+    not of the world. Datasheets give the rise as a t90 time: tau = t90 / ln 10.
+    window_s: the derivative is the slope of a line through the sensor's points (MOX: raw
+    samples; EC: one estimate per potential step) within this time before the observation's
+    last one [s]. min_points: fewer points in the window and the observation is dropped
+    (counted as dynamics_too_few); at least 3 for MOX (the scatter about the line gives the
+    noise), 2 for EC (each step's estimate carries its standard error).
+    """
+
+    tau_rise_s: float
+    tau_decay_s: float
+    window_s: float
+    min_points: int
+
+    def __post_init__(self) -> None:
+        for name in ("tau_rise_s", "tau_decay_s", "window_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"dynamics.{name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.min_points, int) and self.min_points >= 2):
+            raise ConfigError(
+                f"dynamics.min_points must be an integer >= 2, got {self.min_points!r}"
+            )
+
+
+def _mox_response() -> ResponseConfig:
+    # MICS-6814-like MOX: t90 rise ~5 s (tau 2 s), recovery several times slower. Window:
+    # one sensing action (10 samples at 10 Hz).
+    return ResponseConfig(tau_rise_s=2.0, tau_decay_s=8.0, window_s=1.0, min_points=3)
+
+
+def _ec_response() -> ResponseConfig:
+    # Electrochemical cell: t90 ~10 s behind its membrane, slower recovery. Window: this
+    # sensor's last steps (it measures every other action with the alternating pair).
+    return ResponseConfig(tau_rise_s=4.0, tau_decay_s=12.0, window_s=4.5, min_points=2)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DynamicsConfig:
+    """The response inversion (:mod:`oio_slam.frontend.dynamics`): before averaging and the
+    range model, each observation's concentration becomes y + tau dy/dt, the air the sensor
+    was exposed to rather than its lagged reading, and its standard error grows with the
+    derivative's noise. enabled: off by default (the packaged range-model calibrations are
+    fitted on the lagged readings). mox / ec: the response of each sensor kind.
+    """
+
+    enabled: bool = False
+    mox: ResponseConfig = field(default_factory=_mox_response)
+    ec: ResponseConfig = field(default_factory=_ec_response)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise ConfigError(f"dynamics.enabled must be true or false, got {self.enabled!r}")
+        for name in ("mox", "ec"):
+            if not isinstance(getattr(self, name), ResponseConfig):
+                raise ConfigError(f"dynamics.{name} must be a table of ResponseConfig fields")
+
+    def response(self, kind: str) -> ResponseConfig:
+        """The response of sensor kind "mox" or "ec"."""
+        return self.mox if kind == "mox" else self.ec
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class FrontendConfig:
     """The whole frontend: one fingertip pair of sensors of one kind.
 
     sensor_ids: the two sensors (or one) of the pair; their samples must carry this kind.
     bout_method: which detector sets Observation.bout ("paper" or "schmuker"); its input is
     the per-action concentration estimate [ppm]. strict: raise MeasurementError on a bad
-    sample instead of dropping and counting it.
+    sample instead of dropping and counting it. dynamics: the optional response inversion.
     """
 
     kind: Literal["mox", "ec"] = "mox"
@@ -186,6 +256,7 @@ class FrontendConfig:
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     action: ActionConfig = field(default_factory=ActionConfig)
     ec_fit: EcFitConfig = field(default_factory=EcFitConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     paper_bout: PaperBoutConfig = field(default_factory=PaperBoutConfig)
     schmuker: SchmukerConfig = field(default_factory=SchmukerConfig)
     rssi: RssiModel = field(default_factory=RssiModel)
@@ -239,7 +310,9 @@ def _to_plain(obj: Any) -> Any:
     return obj
 
 
-def _build(cls: type, data: Any, where: str) -> Any:
+def _build(cls: type, data: Any, where: str, base: Any = None) -> Any:
+    """cls from a TOML-shaped table; keys the table leaves out keep base's values (the
+    field's default instance for a nested table), else the class defaults."""
     if not isinstance(data, dict):
         raise ConfigError(f"[{where}] must be a table, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -252,10 +325,12 @@ def _build(cls: type, data: Any, where: str) -> Any:
     for name, value in data.items():
         f = fields[name]
         default = f.default
-        if default is dataclasses.MISSING and f.default_factory is not dataclasses.MISSING:
+        if base is not None:
+            default = getattr(base, name)
+        elif default is dataclasses.MISSING and f.default_factory is not dataclasses.MISSING:
             default = f.default_factory()
         if dataclasses.is_dataclass(default):
-            kwargs[name] = _build(type(default), value, f"{where}.{name}")
+            kwargs[name] = _build(type(default), value, f"{where}.{name}", default)
         elif isinstance(default, tuple):
             if not isinstance(value, (list, tuple)):
                 raise ConfigError(f"{where}.{name} must be an array, got {value!r}")
@@ -265,6 +340,6 @@ def _build(cls: type, data: Any, where: str) -> Any:
         else:
             kwargs[name] = value
     try:
-        return cls(**kwargs)
+        return cls(**kwargs) if base is None else dataclasses.replace(base, **kwargs)
     except TypeError as e:
         raise ConfigError(f"bad [{where}] table: {e}") from e

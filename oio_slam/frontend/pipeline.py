@@ -29,13 +29,23 @@ first time per sensor and reason, DEBUG after), or raise MeasurementError when
 nan_value, zero_voltage, negative_value, saturated, bad_step_time, bad_step_id, env_missing
 (env_policy "drop"), bad_compensation, ec_window_too_few, ec_fit_failed, nonfinite_output.
 A missing T/RH replaced by the last or reference values is counted as env_substituted.
+
+With ``dynamics.enabled`` each observation's concentration goes through the response
+inversion of :mod:`oio_slam.frontend.dynamics` before the range model: MOX, the action's
+mean reading plus tau times the slope of the sensor's raw samples in the last
+``dynamics.mox.window_s``; EC, the step's estimate plus tau times the slope of the sensor's
+step estimates in the last ``dynamics.ec.window_s`` (stamped at their potential steps). Its
+standard error carries the derivative's noise. Too few points for a slope: dropped, counted
+as dynamics_too_few; an EC step with no earlier step in the window (the sensor's first, or
+the first after a pause) yields none and counts as dynamics_warmup. ``Observation.value``
+stays the sensor's own (lagged) ratio.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
@@ -44,6 +54,7 @@ import numpy as np
 from oio_slam.errors import MeasurementError
 from oio_slam.frontend.bouts import BoutEvent, PaperBoutDetector, SchmukerBoutDetector
 from oio_slam.frontend.config import FrontendConfig
+from oio_slam.frontend.dynamics import invert_lag
 from oio_slam.frontend.ec import ec_ratio, fit_cottrell
 from oio_slam.frontend.mox import invert_mox, mox_baseline_resistance
 from oio_slam.frontend.stereo import RangeWindow, StereoPairer
@@ -73,6 +84,7 @@ DROP_REASONS = (
     "ec_window_too_few",
     "ec_fit_failed",
     "nonfinite_output",
+    "dynamics_too_few",
 )
 
 
@@ -81,7 +93,8 @@ class FrontendStats:
 
     Besides the drop reasons: samples_in, samples_used, observations, env_substituted,
     baseline_samples (MOX samples spent estimating R0), ec_outside_window (samples of a step
-    outside the fit window: not an error).
+    outside the fit window: not an error), dynamics_warmup (EC steps that start a sensor's
+    derivative window, at the start or after a pause: no observation, not an error).
     """
 
     def __init__(self) -> None:
@@ -127,6 +140,14 @@ class _SensorState:
     ec_i: list[float] = field(default_factory=list)
     ec_tc: list[float] = field(default_factory=list)
     ec_rh: list[float] = field(default_factory=list)
+    # response inversion: recent (t [s], y [ppm], se [ppm]) points of this sensor
+    recent: deque[tuple[float, float, float]] = field(default_factory=deque)
+
+    def remember(self, t_s: float, y_ppm: float, se_ppm: float, window_s: float) -> None:
+        """Keep the point and forget those more than window_s before it."""
+        self.recent.append((t_s, y_ppm, se_ppm))
+        while self.recent and self.recent[0][0] < t_s - window_s * (1.0 + 1e-9):
+            self.recent.popleft()
 
 
 class Frontend:
@@ -291,6 +312,9 @@ class Frontend:
         self.stats.counts["samples_used"] += 1
         a = self.config.action.mox_action_s
         if a == 0.0:
+            if self.config.dynamics.enabled:
+                st.remember(s.t_s, reading.c_ppm, math.nan, self.config.dynamics.mox.window_s)
+                return self._unlag_mox(sid, st, [s.t_s], reading.ratio)
             return [_Estimate(s.t_s, sid, reading.c_ppm, 0.0, reading.ratio)]
         full = a * (1.0 - 1e-6)
         out = []
@@ -301,6 +325,8 @@ class Frontend:
         if not st.acc_t:
             st.acc_start = s.t_s
         dt = s.t_s - st.acc_t[-1] if st.acc_t else 0.0
+        if self.config.dynamics.enabled:
+            st.remember(s.t_s, reading.c_ppm, math.nan, self.config.dynamics.mox.window_s)
         st.acc_t.append(s.t_s)
         st.acc_c.append(reading.c_ppm)
         st.acc_v.append(reading.ratio)
@@ -317,10 +343,47 @@ class Frontend:
             return None
         c = np.asarray(st.acc_c)
         n = c.size
+        if self.config.dynamics.enabled:
+            acc_t, value = st.acc_t, float(np.mean(st.acc_v))
+            st.acc_t, st.acc_c, st.acc_v, st.acc_start = [], [], [], math.nan
+            out = self._unlag_mox(sid, st, acc_t, value)
+            return out[0] if out else None
         se = float(np.std(c, ddof=1) / math.sqrt(n)) if n > 1 else 0.0
         e = _Estimate(st.acc_t[-1], sid, float(np.mean(c)), se, float(np.mean(st.acc_v)))
         st.acc_t, st.acc_c, st.acc_v, st.acc_start = [], [], [], math.nan
         return e
+
+    def _unlag_mox(
+        self, sid: int, st: _SensorState, acc_t: list[float], value: float
+    ) -> list[_Estimate]:
+        """The response inversion of one MOX action (sample times acc_t [s]): its mean reading
+        plus tau times the slope of the samples in the derivative window."""
+        resp = self.config.dynamics.mox
+        t_end = acc_t[-1]
+        pts = [p for p in st.recent if p[0] >= t_end - resp.window_s * (1.0 + 1e-9)]
+        first = acc_t[0]
+        t = np.array([p[0] for p in pts])
+        y = np.array([p[1] for p in pts])
+        # the action's samples in the window carry the mean (all of them with window_s at
+        # least the action's length; else the latest window_s of it)
+        in_action = t >= first
+        weights = in_action / max(int(np.count_nonzero(in_action)), 1)
+        if len(pts) < resp.min_points:
+            self._drop(
+                sid,
+                "dynamics_too_few",
+                f"{len(pts)} samples in the {resp.window_s} s derivative window at t={t_end}, "
+                f"need {resp.min_points}",
+            )
+            return []
+        try:
+            inv = invert_lag(
+                t, y, weights, tau_rise_s=resp.tau_rise_s, tau_decay_s=resp.tau_decay_s
+            )
+        except MeasurementError as e:
+            self._drop(sid, "dynamics_too_few", f"at t={t_end}: {e}")
+            return []
+        return [_Estimate(t_end, sid, inv.c_ppm, inv.c_se_ppm, value)]
 
     # --- EC ---------------------------------------------------------------------------------
 
@@ -398,7 +461,53 @@ class Frontend:
             )
             c = float(np.mean(cs))
             se = float(np.std(cs, ddof=1) / math.sqrt(cs.size))
-        return _Estimate(t[-1], sid, c, se, float(ec_ratio(c, w.window_end_s, p)))
+        value = float(ec_ratio(c, w.window_end_s, p))
+        if self.config.dynamics.enabled:
+            return self._unlag_ec(sid, st, t[-1], t[0] - ts[0], c, se, value)
+        return _Estimate(t[-1], sid, c, se, value)
+
+    def _unlag_ec(
+        self,
+        sid: int,
+        st: _SensorState,
+        t_obs: float,
+        t_step0: float,
+        c: float,
+        se: float,
+        value: float,
+    ) -> _Estimate | None:
+        """The response inversion of one EC step (its estimate c, se [ppm], the potential
+        step at t_step0 [s]): c plus tau times the slope of this sensor's recent steps."""
+        resp = self.config.dynamics.ec
+        st.remember(t_step0, c, se, resp.window_s)
+        pts = list(st.recent)
+        if len(pts) == 1 and resp.min_points > 1:
+            # the sensor's first step, or the first after a pause longer than the window
+            self.stats.counts["dynamics_warmup"] += 1
+            return None
+        if len(pts) < resp.min_points:
+            self._drop(
+                sid,
+                "dynamics_too_few",
+                f"step at t={t_step0}: {len(pts)} steps in the {resp.window_s} s derivative "
+                f"window, need {resp.min_points}",
+            )
+            return None
+        weights = np.zeros(len(pts))
+        weights[-1] = 1.0
+        try:
+            inv = invert_lag(
+                [p[0] for p in pts],
+                [p[1] for p in pts],
+                weights,
+                tau_rise_s=resp.tau_rise_s,
+                tau_decay_s=resp.tau_decay_s,
+                se_ppm=[p[2] for p in pts],
+            )
+        except MeasurementError as e:
+            self._drop(sid, "dynamics_too_few", f"step at t={t_step0}: {e}")
+            return None
+        return _Estimate(t_obs, sid, inv.c_ppm, inv.c_se_ppm, value)
 
     # --- estimate -> observation -----------------------------------------------------------
 
