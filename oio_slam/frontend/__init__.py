@@ -9,7 +9,9 @@ Public API (see each module's docstring):
 - rssi (from oio_slam.models.rssi): paper_rssi, RssiModel (= LogDistanceModel),
   RangeEstimate, fit_log_distance, LogDistanceFit, residual_correlation_time.
 - stereo: RangeWindow, range_window, StereoPairer.
-- config: FrontendConfig (+ WarmupConfig, ValidationConfig, ActionConfig, EcFitConfig).
+- dynamics: invert_lag, LagInversion, noise_gain (the response inversion).
+- config: FrontendConfig (+ WarmupConfig, ValidationConfig, ActionConfig, EcFitConfig,
+  DynamicsConfig, ResponseConfig).
 - pipeline: Frontend (online), run_frontend (batch), FrontendStats, FrontendResult.
 """
 
@@ -29,12 +31,15 @@ from oio_slam.frontend.bouts import (
 )
 from oio_slam.frontend.config import (
     ActionConfig,
+    DynamicsConfig,
     EcFitConfig,
     FrontendConfig,
     MoxBaselineConfig,
+    ResponseConfig,
     ValidationConfig,
     WarmupConfig,
 )
+from oio_slam.frontend.dynamics import LagInversion, invert_lag, noise_gain
 from oio_slam.frontend.ec import CottrellFit, ec_ratio, fit_cottrell
 from oio_slam.frontend.mox import MoxReading, invert_mox, mox_baseline_resistance, mox_ratio
 from oio_slam.frontend.pipeline import (
@@ -62,12 +67,14 @@ __all__ = [
     "ActionConfig",
     "BoutEvent",
     "CottrellFit",
+    "DynamicsConfig",
     "EcFitConfig",
     "EcParams",
     "Frontend",
     "FrontendConfig",
     "FrontendResult",
     "FrontendStats",
+    "LagInversion",
     "LogDistanceFit",
     "LogDistanceModel",
     "MoxBaselineConfig",
@@ -77,6 +84,7 @@ __all__ = [
     "PaperBoutDetector",
     "RangeEstimate",
     "RangeWindow",
+    "ResponseConfig",
     "RssiModel",
     "SchmukerBoutDetector",
     "SchmukerConfig",
@@ -87,9 +95,11 @@ __all__ = [
     "ec_ratio",
     "fit_cottrell",
     "fit_log_distance",
+    "invert_lag",
     "invert_mox",
     "mox_baseline_resistance",
     "mox_ratio",
+    "noise_gain",
     "paper_bouts",
     "detected_residuals",
     "paper_moving_average",
