@@ -9,9 +9,9 @@ Stated tolerances:
   concentration, for the MOX (2 s / 8 s) and EC (4 s /
   12 s) time constants; the uncorrected reading is off by 10-60 %.
 - Through the simulated nose with its noise (MOX, both sensors alternating): over the 6 s
-  after a step up or down, the mean absolute error of the inverted readings is at most a
-  third of the lagged readings' error; EC (one estimate per step, every 2 s per sensor):
-  at most half.
+  after a step up or down, the mean absolute error of the inverted readings is at most
+  0.15 of the lagged readings' error (measured 0.06: 0.026 against 0.43 ppm for a 1 ppm
+  step); EC (one estimate per step, every 2 s per sensor): at most 0.35 (measured 0.18).
 - Noise: at a constant concentration the inverted readings' scatter is at most the
   predicted amplification (noise_gain) of the lagged readings' scatter, and the reported
   standard error agrees with the scatter within a factor 1.5.
@@ -204,7 +204,7 @@ def _step(t: float) -> float:
     return 1.0 if 10.0 <= t < 30.0 else 0.0
 
 
-@pytest.mark.parametrize("kind,ratio", [("mox", 1 / 3), ("ec", 1 / 2)])
+@pytest.mark.parametrize("kind,ratio", [("mox", 0.15), ("ec", 0.35)])
 def test_inversion_removes_most_of_the_lag_after_steps(kind, ratio):
     err = {}
     for enabled in (False, True):
