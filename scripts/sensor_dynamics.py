@@ -102,7 +102,14 @@ def measure(
     )
     from oio_slam.trial import load_range_model
 
-    config = IdealPosteriorConfig(sigma=sigma, lag_steps=lag_steps)
+    # the check names its sigma "sigma" (honest | independent) or, in later versions, its
+    # measurement "model" (inflated = the honest sigma | independent | ar1)
+    names = {f.name for f in dataclasses.fields(IdealPosteriorConfig)}
+    if "model" in names:
+        choice = {"model": {"honest": "inflated"}.get(sigma, sigma)}
+    else:
+        choice = {"sigma": sigma}
+    config = IdealPosteriorConfig(lag_steps=lag_steps, **choice)
     beliefs: dict = {}
     models: dict = {}
     groups: dict[tuple[str, str, bool], dict] = {}
