@@ -130,7 +130,21 @@ def test_hw_sim_serves_scan_health_and_a_run(tmp_path, capsys):
             ports[name] = path
         assert set(ports) == {"arm", "nose"} and ports["arm"].startswith("/dev/")
         scan = subprocess.run(
-            [sys.executable, "-m", "oio_slam.cli", "hw", "scan", "--port", ports["arm"]],
+            # a few ids with a generous wait: the simulated bus is another process, which a
+            # loaded runner may not schedule within the 10 ms default
+            [
+                sys.executable,
+                "-m",
+                "oio_slam.cli",
+                "hw",
+                "scan",
+                "--port",
+                ports["arm"],
+                "--ids",
+                "1-8",
+                "--timeout-s",
+                "0.25",
+            ],
             env=env,
             capture_output=True,
             text=True,
@@ -140,7 +154,8 @@ def test_hw_sim_serves_scan_health_and_a_run(tmp_path, capsys):
         rows = scan.stdout.splitlines()
         assert [r.split()[0] for r in rows[1:6]] == ["1", "2", "3", "4", "5"]
         assert rows[6].startswith("5 servo(s) answered") and scan.stderr == ""
-        assert main(["hw", "health", "--port", ports["arm"], "--ids", "1-5"]) == 0
+        health = ["hw", "health", "--port", ports["arm"], "--ids", "1-5", "--timeout-s", "0.25"]
+        assert main(health) == 0
         assert "5 servo(s), all in range" in capsys.readouterr().out
         summary = tmp_path / "run.json"
         rc = main(
