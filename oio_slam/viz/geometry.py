@@ -123,6 +123,22 @@ def rank_colors(ranks: np.ndarray) -> np.ndarray:
     return out
 
 
+# one colour per sensor, the same in every signal plot (rerun's own pick hashes the entity
+# path, so one sensor would change colour from plot to plot and two could share one)
+_SENSOR_COLORS = np.array(
+    [[220, 70, 70], [60, 130, 230], [60, 180, 90], [230, 150, 30], [150, 90, 210]],
+    dtype=np.uint8,
+)
+
+
+def sensor_color(sensor_id: int) -> tuple[int, int, int]:
+    """RGB of sensor `sensor_id` (>= 0) in the signal plots; the palette repeats past 5."""
+    if sensor_id < 0:
+        raise ValueError(f"sensor id must be >= 0, got {sensor_id}")
+    r, g, b = (int(v) for v in _SENSOR_COLORS[sensor_id % len(_SENSOR_COLORS)])
+    return r, g, b
+
+
 def concentration_colors(values: np.ndarray, vmax: float | None = None) -> np.ndarray:
     """(N,) concentrations [ppm] >= 0 -> (N, 4) RGBA uint8 on a log scale (viridis), with
     alpha rising with concentration so an empty background stays see-through."""

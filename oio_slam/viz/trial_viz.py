@@ -53,6 +53,7 @@ from oio_slam.viz.geometry import (
     ellipsoids_from_covariances,
     plane_grid,
     rank_colors,
+    sensor_color,
 )
 
 logger = logging.getLogger(__name__)
@@ -477,9 +478,18 @@ class TrialViz:
 
     # ------------------------------------------------------------ signals
 
-    def _scalar(self, path: str, t_s: float, value: float, name: str | None = None) -> None:
+    def _scalar(
+        self,
+        path: str,
+        t_s: float,
+        value: float,
+        name: str | None = None,
+        color: tuple[int, int, int] | None = None,
+    ) -> None:
         if path not in self._styled and self.rec is not None:
-            self.rec.log(path, rr.SeriesLines(names=name or path.rsplit("/", 1)[-1]), static=True)
+            label = name or path.rsplit("/", 1)[-1]
+            style = rr.SeriesLines(names=label, colors=None if color is None else [color])
+            self.rec.log(path, style, static=True)
             self._styled.add(path)
         ts, vs = self._scalars[path]
         ts.append(float(t_s))
@@ -494,6 +504,7 @@ class TrialViz:
             sample.t_s,
             sample.value,
             f"{sample.kind} s{sample.sensor_id}",
+            sensor_color(sample.sensor_id),
         )
 
     def log_observation(self, obs: Observation) -> None:
@@ -501,10 +512,11 @@ class TrialViz:
         if self.rec is None:
             return
         i = obs.sensor_id
-        self._scalar(f"/signals/filtered/s{i}", obs.t_s, obs.value)
+        c = sensor_color(i)
+        self._scalar(f"/signals/filtered/s{i}", obs.t_s, obs.value, color=c)
         if math.isfinite(obs.rssi):
-            self._scalar(f"/signals/rssi/s{i}", obs.t_s, obs.rssi)
-        self._scalar(f"/signals/bout/s{i}", obs.t_s, 1.0 if obs.bout else 0.0)
+            self._scalar(f"/signals/rssi/s{i}", obs.t_s, obs.rssi, color=c)
+        self._scalar(f"/signals/bout/s{i}", obs.t_s, 1.0 if obs.bout else 0.0, color=c)
 
     def log_scalar(self, path: str, t_s: float, value: float) -> None:
         """Any other time series (e.g. '/signals/temperature/s0'); buffered like the rest."""

@@ -86,3 +86,27 @@ def test_the_viewing_copy_drops_collisions_and_keeps_mesh_paths(tmp_path):
     assert not copy.exists()  # the temporary copy is gone
     with _urdf_for_viewing(urdf, collision=True) as same:
         assert same == urdf
+
+
+def test_each_sensor_keeps_one_colour_in_every_signal_plot(tmp_path):
+    from oio_slam.types import Observation, SensorSample
+
+    path = tmp_path / "signals.rrd"
+    with TrialViz(VizConfig(rrd_path=str(path), urdf_meshes=False)) as v:
+        for k in range(6):
+            v.log_sample(SensorSample(0.1 * k, k % 2, "mox", 1.0 + 0.01 * k))
+            v.log_observation(Observation(0.1 * k, k % 2, -3.0, 0.3, 0.05, k % 3 == 0, 2.0))
+    colours: dict[str, list[int]] = {}
+    for c in chunk.RrdReader(path).stream():
+        if not c.entity_path.startswith("/signals/"):
+            continue
+        rb = c.to_record_batch()
+        if "SeriesLines:colors" in rb.schema.names:
+            colours[c.entity_path] = [
+                v for row in rb.column("SeriesLines:colors").to_pylist() for v in row
+            ]
+    plots = ("raw", "filtered", "rssi", "bout")
+    assert set(colours) == {f"/signals/{p}/s{i}" for p in plots for i in (0, 1)}
+    for i in (0, 1):
+        assert len({tuple(colours[f"/signals/{p}/s{i}"]) for p in plots}) == 1
+    assert colours["/signals/rssi/s0"] != colours["/signals/rssi/s1"]
