@@ -117,6 +117,15 @@ def format_summary(s: dict) -> str:
             f"sigma {f(s['declared_sigma_m'], ' m', '.3f')}"
         )
     limit = f(s["time_limit_s"], " s", ".0f")
+    extra = []
+    if s.get("task") == "map":
+        n_map = len(s.get("map") or [])
+        extra.append(
+            f"  map                OSPA {f(s.get('ospa_m'), ' m', '.3f')}, {n_map} landmark(s), "
+            f"cardinality error {f(s.get('cardinality_error'), '', 'd')}"
+        )
+    if s.get("safety_refusals"):
+        extra.append(f"  safety refusals    {s['safety_refusals']} target(s) refused")
     return "\n".join(
         [
             f"oio-slam run: {s['algo']} / {s['sensor']} / seed {s['seed']}",
@@ -128,6 +137,7 @@ def format_summary(s: dict) -> str:
             f"(success radius {f(s['success_radius_m'], ' m')})",
             f"  best landmark      error {f(s['landmark_error_m'], ' m', '.3f')}, "
             f"sigma {f(s['landmark_sigma_m'], ' m', '.3f')}",
+            *extra,
             f"  steps              {s['n_steps']} in {s['wall_s']:.2f} s wall",
         ]
     )

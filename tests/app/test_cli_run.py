@@ -86,7 +86,7 @@ def test_success_radius_override_runs_the_full_time(tmp_path):
     assert s["n_steps"] >= 11
 
 
-def test_run_task_map_through_a_plume_world(tmp_path):
+def test_run_task_map_through_a_plume_world(tmp_path, capsys):
     s = _run_json(
         tmp_path,
         "--task",
@@ -102,6 +102,14 @@ def test_run_task_map_through_a_plume_world(tmp_path):
     )
     assert set(s) >= CONTRACT_KEYS and s["task"] == "map" and s["n_steps"] == 5
     assert s["cardinality_error"] == len(s["map"]) - 3 and 0.0 <= s["ospa_m"] <= 0.2
+    # the terminal summary of a mapping trial names its score
+    printed = capsys.readouterr().out
+    assert f"OSPA {s['ospa_m']:.3f} m, {len(s['map'])} landmark(s)" in printed
+    assert f"cardinality error {s['cardinality_error']}" in printed
+    from oio_slam.app.run import format_summary
+
+    seek = format_summary({**s, "task": "seek", "safety_refusals": 3})
+    assert "OSPA" not in seek and "safety refusals    3 target(s) refused" in seek
 
 
 def test_bad_usage_exits_2():
