@@ -296,7 +296,13 @@ def add_bench_parser(sub, parents) -> None:
     b.add_argument(
         "--scheduler", metavar="ADDRESS", help="run the trials on a Dask distributed cluster"
     )
-    b.add_argument("--out", type=Path, default=Path("out/bench-grid"))
+    b.add_argument(
+        "--out",
+        type=Path,
+        metavar="DIR",
+        default=Path("out/bench-grid"),
+        help="where the results, summary.md and plots go (default out/bench-grid)",
+    )
     b.add_argument(
         "--resume",
         action="store_true",
@@ -323,7 +329,7 @@ def add_bench_parser(sub, parents) -> None:
         help="seek: find the target and declare it; map: explore the whole time limit and "
         "score the landmark bank against every source (OSPA)",
     )
-    b.add_argument("--rl-model", type=Path)
+    b.add_argument("--rl-model", type=Path, help="trained RL table (.npz) for the rl policy")
     b.add_argument(
         "--config",
         type=Path,

@@ -133,6 +133,20 @@ def test_bad_usage_exits_2():
     assert r.returncode == 2
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["run", "--algo", "pfste"],
+        ["replay", "--scheduler", "tcp://127.0.0.1:8786", "data/trial_truncated.mcap"],
+    ],
+)
+def test_what_the_contract_names_as_not_implemented_is_a_usage_error(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    assert "usage: oio-slam" in capsys.readouterr().err
+
+
 def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
     from oio_slam.app.replay import replay
     from oio_slam.io import TrialLogReader

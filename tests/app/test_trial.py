@@ -46,6 +46,8 @@ CONTRACT = (
     "ospa_m",
     "cardinality_error",
     "map",
+    "task",
+    "safety_refusals",
 )
 
 
