@@ -766,6 +766,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("oio-slam: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader of stdout went away (`oio-slam log info LOG | head`): stop quietly, as a
+        # command killed by SIGPIPE would; what is still buffered goes nowhere
+        import os
+
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -147,6 +147,28 @@ def test_what_the_contract_names_as_not_implemented_is_a_usage_error(argv, capsy
     assert "usage: oio-slam" in capsys.readouterr().err
 
 
+def test_a_closed_output_pipe_ends_the_command_quietly():
+    # as `oio-slam log info LOG | head -1`: the reader goes away before the output is written
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "oio_slam.cli",
+            "log",
+            "info",
+            "data/trial_isam2_ec_wide_seed3.mcap",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert p.stdout is not None and p.stderr is not None
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=60) == 141
+    assert "Traceback" not in err and "BrokenPipeError" not in err
+
+
 def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
     from oio_slam.app.replay import replay
     from oio_slam.io import TrialLogReader
