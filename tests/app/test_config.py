@@ -119,6 +119,16 @@ def test_the_example_trial_file_loads_and_flags_override_it():
     assert apply_overrides(cfg) is cfg
 
 
+def test_the_example_trial_file_names_every_trial_field():
+    import dataclasses
+    import re
+
+    table = EXAMPLE.read_text().split("\n[trial]\n", 1)[1].split("\n[", 1)[0]
+    named = set(re.findall(r"^#?\s*([a-z_]+) =", table, flags=re.MULTILINE))
+    fields = {f.name for f in dataclasses.fields(TrialSpec)}
+    assert fields - named == set(), "examples/trial.toml [trial] does not name these fields"
+
+
 def test_trial_file_errors_name_the_file_and_the_key(tmp_path):
     def bad(text: str, *words: str) -> None:
         p = tmp_path / "t.toml"
