@@ -86,7 +86,7 @@ def test_success_radius_override_runs_the_full_time(tmp_path):
     assert s["n_steps"] >= 11
 
 
-def test_run_task_map_through_a_plume_world(tmp_path):
+def test_run_task_map_through_a_plume_world(tmp_path, capsys):
     s = _run_json(
         tmp_path,
         "--task",
@@ -102,6 +102,14 @@ def test_run_task_map_through_a_plume_world(tmp_path):
     )
     assert set(s) >= CONTRACT_KEYS and s["task"] == "map" and s["n_steps"] == 5
     assert s["cardinality_error"] == len(s["map"]) - 3 and 0.0 <= s["ospa_m"] <= 0.2
+    # the terminal summary of a mapping trial names its score
+    printed = capsys.readouterr().out
+    assert f"OSPA {s['ospa_m']:.3f} m, {len(s['map'])} landmark(s)" in printed
+    assert f"cardinality error {s['cardinality_error']}" in printed
+    from oio_slam.app.run import format_summary
+
+    seek = format_summary({**s, "task": "seek", "safety_refusals": 3})
+    assert "OSPA" not in seek and "safety refusals    3 target(s) refused" in seek
 
 
 def test_bad_usage_exits_2():
@@ -123,6 +131,36 @@ def test_bad_usage_exits_2():
         text=True,
     )
     assert r.returncode == 2
+
+
+@pytest.mark.parametrize("argv", [["run", "--algo", "pfste"]])
+def test_what_the_contract_names_as_not_implemented_is_a_usage_error(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    assert "usage: oio-slam" in capsys.readouterr().err
+
+
+def test_a_closed_output_pipe_ends_the_command_quietly():
+    # as `oio-slam log info LOG | head -1`: the reader goes away before the output is written
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "oio_slam.cli",
+            "log",
+            "info",
+            "data/trial_isam2_ec_wide_seed3.mcap",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert p.stdout is not None and p.stderr is not None
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=60) == 141
+    assert "Traceback" not in err and "BrokenPipeError" not in err
 
 
 def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
