@@ -75,6 +75,21 @@ def _keys(keys: RssiKeys, sizes: tuple[int, int], what: str) -> tuple[int, ...]:
     return k
 
 
+def _sensor_range(
+    world_T_ee: gtsam.Pose3, ee_T_sensor: gtsam.Pose3, lm: np.ndarray, jacobians: bool
+) -> tuple[float, np.ndarray | None, np.ndarray | None]:
+    """Range [m] from the sensor on the fingertip pose world_T_ee to the landmark lm, with
+    its Jacobians (1, 6) in the pose and (1, 3) in the landmark when asked (else None)."""
+    if not jacobians:
+        return world_T_ee.compose(ee_T_sensor).range(lm), None, None
+    Hc = np.zeros((6, 6), order="F")
+    w_T_s = world_T_ee.compose(ee_T_sensor, Hc, None)
+    Hs = np.zeros((1, 6), order="F")
+    Hl = np.zeros((1, 3), order="F")
+    d = w_T_s.range(lm, Hs, Hl)
+    return d, Hs @ Hc, Hl
+
+
 def _rssi_error(
     model: RssiModel,
     z: float,
@@ -87,6 +102,8 @@ def _rssi_error(
     keys = this.keys()
     A = v.atVector(keys[2])[0]
     n = v.atVector(keys[3])[0] if len(keys) == 4 else None
+    Hx: np.ndarray | None = None
+    Hl: np.ndarray | None = None
     if ee_T_sensor is None:  # planar: Pose2 / Point2
         pose = v.atPose2(keys[0])
         lm = v.atPoint2(keys[1])
@@ -97,17 +114,9 @@ def _rssi_error(
             Hl = np.zeros((1, 2), order="F")
             d = pose.range(lm, Hx, Hl)
     else:
-        world_T_ee = v.atPose3(keys[0])
-        lm = v.atPoint3(keys[1])
-        if H is None:
-            d = world_T_ee.compose(ee_T_sensor).range(lm)
-        else:
-            Hc = np.zeros((6, 6), order="F")
-            w_T_s = world_T_ee.compose(ee_T_sensor, Hc, None)
-            Hs = np.zeros((1, 6), order="F")
-            Hl = np.zeros((1, 3), order="F")
-            d = w_T_s.range(lm, Hs, Hl)
-            Hx = Hs @ Hc
+        d, Hx, Hl = _sensor_range(
+            v.atPose3(keys[0]), ee_T_sensor, v.atPoint3(keys[1]), H is not None
+        )
     e, de_dpred = model.residual(model.predict(float(d), A, n=n), z)
     if H is not None:
         dims = (3, 2, 1, 1) if ee_T_sensor is None else (6, 3, 1, 1)  # tangent dims of X, L, A, N
@@ -115,6 +124,7 @@ def _rssi_error(
             for i, dim in enumerate(dims[: len(keys)]):
                 H[i] = np.zeros((1, dim))
             return np.zeros(1)
+        assert Hx is not None and Hl is not None
         dedd = model.slope(float(d), n=n)
         H[0] = dedd * Hx
         H[1] = dedd * Hl
@@ -231,21 +241,14 @@ def _rssi_ar1_error(
     keys = this.keys()
     A_ = v.atVector(keys[2])[0]
     n = v.atVector(keys[3])[0] if len(keys) == 4 else None
-    world_T_ee = v.atPose3(keys[0])
     lm = v.atPoint3(keys[1])
-    if H is None:
-        d = world_T_ee.compose(ee_T_sensor).range(lm)
-    else:
-        Hc = np.zeros((6, 6), order="F")
-        w_T_s = world_T_ee.compose(ee_T_sensor, Hc, None)
-        Hs = np.zeros((1, 6), order="F")
-        Hl = np.zeros((1, 3), order="F")
-        d = w_T_s.range(lm, Hs, Hl)
+    d, Hx, Hl = _sensor_range(v.atPose3(keys[0]), ee_T_sensor, lm, H is not None)
     dp, Hlp = _fixed_range(lm, prev_p)
     e = (model.predict(float(d), A_, n=n) - z) - c * (model.predict(dp, A_, n=n) - prev_z)
     if H is not None:
         s, sp = model.slope(float(d), n=n), model.slope(dp, n=n)
-        H[0] = s * (Hs @ Hc)
+        assert Hx is not None and Hl is not None
+        H[0] = s * Hx
         H[1] = s * Hl - c * sp * Hlp.reshape(1, 3)
         H[2] = np.array([[1.0 - c]])
         if len(keys) == 4:
