@@ -39,9 +39,16 @@ def pipeline(sensor: str, arm: ArmModel) -> Pipeline:
     )
 
 
-def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.Generator):
+def sweep(
+    sensor: str,
+    seed: int,
+    n_points: int,
+    hold_s: float,
+    rng: np.random.Generator,
+    min_distance_m: float = 0.04,
+):
     """One calibration run: the nose is sent through random points around the known source
-    (0.04-0.6 m away) at the trial's joint speeds, and every reading is paired with the true
+    (min_distance_m-0.6 m away, log-uniform) at the trial's joint speeds, and every reading is paired with the true
     sensor-source distance at its time. Moving readings are kept on purpose: a seeking arm
     reads while moving, and the MOX rise/decay lag biases moving readings low; a still-arm
     calibration would not see that bias. hold_s: dwell at each point [s]."""
@@ -61,7 +68,7 @@ def sweep(sensor: str, seed: int, n_points: int, hold_s: float, rng: np.random.G
     for _ in range(n_points):
         u = rng.normal(size=3)
         u /= np.linalg.norm(u)
-        d = float(np.exp(rng.uniform(np.log(0.04), np.log(0.6))))
+        d = float(np.exp(rng.uniform(np.log(min_distance_m), np.log(0.6))))
         target = src + d * u
         target[2] = np.clip(target[2], 0.03, 0.45)
         ik = arm.ik(target, q, frame="nose")
@@ -141,6 +148,20 @@ def main() -> None:
         help="near-field radius d0 of the model, d -> sqrt(d^2 + d0^2) [m] (0: plain log-distance)",
     )
     ap.add_argument(
+        "--min-distance",
+        type=float,
+        default=0.01,
+        metavar="M",
+        help="closest calibration point to the source [m]: the residual sigma near the source "
+        "is learnt from readings there",
+    )
+    ap.add_argument(
+        "--constant-sigma",
+        action="store_true",
+        help="fit one residual sigma at every distance (default: fit its growth with distance, "
+        "RssiModel.sigma_at, and the near-field radius, starting from --near-field)",
+    )
+    ap.add_argument(
         "--detect-ppm",
         type=float,
         default=0.01,
@@ -178,7 +199,7 @@ def main() -> None:
     label = 0
     for s in range(args.seeds):
         if args.motion in ("points", "both"):
-            d, r = sweep(args.sensor, 500_000 + s, args.points, args.hold, rng)
+            d, r = sweep(args.sensor, 500_000 + s, args.points, args.hold, rng, args.min_distance)
             ds.append(d)
             rs.append(r)
             runs.append(np.full(d.size, label))
@@ -192,7 +213,13 @@ def main() -> None:
     d = np.concatenate(ds)
     r = np.concatenate(rs)
     fit = fit_log_distance(
-        d, r, runs=np.concatenate(runs), near_field_m=args.near_field, detect_ppm=args.detect_ppm
+        d,
+        r,
+        runs=np.concatenate(runs),
+        near_field_m=args.near_field,
+        detect_ppm=args.detect_ppm,
+        heteroscedastic=not args.constant_sigma,
+        fit_near_field=not args.constant_sigma,
     )
     if args.tau_sweeps > 0:
         model = fit.to_model()
@@ -200,6 +227,8 @@ def main() -> None:
         for k in range(args.tau_sweeps):
             dd, rr = sweep_like_a_trial(args.sensor, 600_000 + k)
             mask, r_k = detected_residuals(model, dd, rr)
+            if model.heteroscedastic:
+                r_k = r_k / np.asarray(model.sigma_at(dd[mask]))
             res.append(r_k)
             lab.append(np.full(r_k.size, k))
         tau_sweep = residual_correlation_time(np.concatenate(res), np.concatenate(lab))
@@ -210,12 +239,14 @@ def main() -> None:
         fit = dataclasses.replace(fit, correlation_readings=tau_sweep)
     print(
         f"{args.sensor}: {len(d)} readings, A = {fit.a_db:.2f} dB, n = {fit.n:.3f}, "
-        f"sigma = {fit.sigma_db:.2f} dB, {fit.n_censored} non-detections, "
+        f"sigma = {fit.sigma_db:.2f} dB (near the source {fit.sigma_near_db:.2f} dB, "
+        f"length {fit.sigma_length_m:.3f} m; near field {fit.near_field_m:.3f} m), "
+        f"{fit.n_censored} non-detections, "
         f"residual correlation time {fit.correlation_readings:.1f} readings "
         f"(effective sigma {fit.to_model().effective_sigma_db:.2f} dB)"
     )
     print(f"  cov(A, n) = {fit.cov.tolist()}")
-    for lo, hi in ((0.0, 0.1), (0.1, 0.2), (0.2, 0.35), (0.35, 1.0)):
+    for lo, hi in ((0.0, 0.03), (0.03, 0.06), (0.06, 0.1), (0.1, 0.2), (0.2, 0.35), (0.35, 1.0)):
         m = (d >= lo) & (d < hi)
         if m.any():
             det = m & (r > (fit.to_model().censor_db if fit.detect_ppm > 0 else -np.inf))
@@ -223,14 +254,16 @@ def main() -> None:
             print(
                 f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings "
                 f"({m.sum() - det.sum()} non-detections), "
-                f"detected residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB"
+                f"detected residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB "
+                f"(model sigma {fit.to_model().sigma_at(0.5 * (lo + hi)):.2f} dB)"
             )
     path = args.out or OUT / f"{args.sensor}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     scen = "" if args.scenario == "default" else f" --scenario {args.scenario}"
     scen += (
         f" --near-field {args.near_field} --detect-ppm {args.detect_ppm} --motion {args.motion}"
-        f" --tau-sweeps {args.tau_sweeps}"
+        f" --tau-sweeps {args.tau_sweeps} --min-distance {args.min_distance}"
+        + (" --constant-sigma" if args.constant_sigma else "")
     )
     path.write_text(
         f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}{scen}\n"

@@ -111,6 +111,11 @@ class RssiModel:
     # how the estimators weigh correlated residuals: "inflated" (each reading independent
     # with factor_sigma_db) or "ar1" (a first-order Gauss-Markov residual, see ar1_phi)
     residual_model: str = "inflated"
+    # the residual sigma's growth with distance (see sigma_at): the sigma [dB] of a reading at
+    # the source (0 = off: sigma_db at every distance) and the length over which it grows to
+    # sigma_db [m]
+    sigma_near_db: float = 0.0
+    sigma_length_m: float = 0.1
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.a_db):
@@ -136,6 +141,15 @@ class RssiModel:
             raise ConfigError(
                 f"residual_model must be one of {RESIDUAL_MODELS}, got {self.residual_model!r}"
             )
+        if not (math.isfinite(self.sigma_near_db) and 0.0 <= self.sigma_near_db <= self.sigma_db):
+            raise ConfigError(
+                f"sigma_near_db must be in [0, sigma_db = {self.sigma_db}], "
+                f"got {self.sigma_near_db!r}"
+            )
+        if not (math.isfinite(self.sigma_length_m) and self.sigma_length_m > 0):
+            raise ConfigError(
+                f"sigma_length_m must be a positive finite number, got {self.sigma_length_m!r}"
+            )
 
     # -- loading ---------------------------------------------------------------------------
     @classmethod
@@ -156,6 +170,52 @@ class RssiModel:
     def effective_sigma_db(self) -> float:
         """Alias of :attr:`factor_sigma_db`."""
         return self.factor_sigma_db
+
+    # -- the residual sigma's growth with distance ------------------------------------------
+    @property
+    def heteroscedastic(self) -> bool:
+        """The residual sigma depends on the sensor-source distance (sigma_near_db > 0)."""
+        return self.sigma_near_db > 0.0
+
+    def sigma_at(self, d_m):
+        """The 1-sigma [dB] of one reading at sensor-source distance(s) d_m [m]::
+
+            sigma(d)^2 = sigma_near^2 + (sigma_db^2 - sigma_near^2) (1 - exp(-(d / ell)^2))
+
+        sigma_near = sigma_near_db, ell = sigma_length_m. A turbulent plume is intermittent:
+        next to the source every puff passes the sensor and the log-concentration varies by a
+        dB or two; farther out the sensor sees puffs and gaps and it varies by 5-10 dB. Without
+        a near sigma (sigma_near_db = 0) this is sigma_db at every distance. Floats in, floats
+        out; arrays broadcast."""
+        if not self.heteroscedastic:
+            if type(d_m) is float:
+                return self.sigma_db
+            out = np.full(np.shape(d_m), self.sigma_db)
+            return float(out) if out.ndim == 0 else out
+        s0, s1 = self.sigma_near_db, self.sigma_db
+        if type(d_m) is float:
+            g = 1.0 - math.exp(-((d_m / self.sigma_length_m) ** 2))
+            return math.sqrt(s0 * s0 + (s1 * s1 - s0 * s0) * g)
+        d = np.asarray(d_m, dtype=np.float64)
+        g = -np.expm1(-((d / self.sigma_length_m) ** 2))
+        out = np.sqrt(s0 * s0 + (s1 * s1 - s0 * s0) * g)
+        return float(out) if out.ndim == 0 else out
+
+    def factor_sigma_at(self, d_m, var_m2=0.0):
+        """The weight-carrying sigma [dB] of a reading at distance(s) d_m [m] from a source
+        whose position is known to a variance var_m2 (the trace of its 3x3 covariance [m^2]):
+        :meth:`sigma_at` at sqrt(d^2 + var) (the root of the expected squared distance),
+        times sqrt(correlation_readings) as :attr:`factor_sigma_db`. Equal to factor_sigma_db
+        at every distance without a near sigma. The estimators fix it per reading when the
+        reading arrives, from the landmark estimate of that moment: a weight, not a function
+        of the state (a state-dependent sigma would pull the estimate toward distances where
+        readings weigh less)."""
+        root = math.sqrt(self.correlation_readings)
+        if type(d_m) is float and type(var_m2) is float:
+            return self.sigma_at(math.sqrt(d_m * d_m + var_m2)) * root
+        d = np.asarray(d_m, dtype=np.float64)
+        out = np.asarray(self.sigma_at(np.sqrt(d * d + np.asarray(var_m2, np.float64)))) * root
+        return float(out) if out.ndim == 0 else out
 
     # -- the AR(1) residual model (residual_model = "ar1") ----------------------------------
     @property
@@ -466,10 +526,14 @@ class LogDistanceFit:
     near_field_m: float = 0.0
     detect_ppm: float = 0.0
     n_censored: int = 0
+    # the residual sigma's growth with distance (RssiModel.sigma_at); sigma_db is then the
+    # far-field sigma; 0: a constant sigma was fitted
+    sigma_near_db: float = 0.0
+    sigma_length_m: float = 0.1
 
     def to_model(self, **overrides) -> RssiModel:
-        """An RssiModel with the fitted A, n, sigma, correlation, near field and
-        detection level (other fields from overrides)."""
+        """An RssiModel with the fitted A, n, sigma (and its growth with distance),
+        correlation, near field and detection level (other fields from overrides)."""
         kw = {
             "a_db": self.a_db,
             "n": self.n,
@@ -477,6 +541,8 @@ class LogDistanceFit:
             "correlation_readings": self.correlation_readings,
             "near_field_m": self.near_field_m,
             "detect_ppm": self.detect_ppm,
+            "sigma_near_db": self.sigma_near_db,
+            "sigma_length_m": self.sigma_length_m,
             **overrides,
         }
         return RssiModel(**kw)
@@ -494,6 +560,9 @@ class LogDistanceFit:
             "detect_ppm": float(self.detect_ppm),
             "n_censored": int(self.n_censored),
         }
+        if self.sigma_near_db > 0.0:
+            table["sigma_near_db"] = float(self.sigma_near_db)
+            table["sigma_length_m"] = float(self.sigma_length_m)
         return tomli_w.dumps({"log_distance_fit": table})
 
     @classmethod
@@ -512,6 +581,8 @@ class LogDistanceFit:
                 near_field_m=float(table.get("near_field_m", 0.0)),
                 detect_ppm=float(table.get("detect_ppm", 0.0)),
                 n_censored=int(table.get("n_censored", 0)),
+                sigma_near_db=float(table.get("sigma_near_db", 0.0)),
+                sigma_length_m=float(table.get("sigma_length_m", 0.1)),
             )
         except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as e:
             raise ConfigError(f"not a log-distance fit TOML ([log_distance_fit] table): {e}") from e
@@ -537,9 +608,10 @@ def detected_residuals(model: RssiModel, distances_m, rssi) -> tuple[np.ndarray,
     if c is None:
         return np.ones(d.size, bool), y - mu
     det = y > c
-    a = (c - mu[det]) / model.sigma_db
+    s = np.asarray(model.sigma_at(d[det]), dtype=np.float64).reshape(-1)
+    a = (c - mu[det]) / s
     mills = np.exp(-0.5 * a * a - log_ndtr(-a)) / math.sqrt(2.0 * math.pi)  # phi(a) / (1 - Phi(a))
-    return det, y[det] - (mu[det] + model.sigma_db * mills)
+    return det, y[det] - (mu[det] + s * mills)
 
 
 def residual_correlation_time(residuals, runs) -> float:
@@ -593,6 +665,8 @@ def fit_log_distance(
     near_field_m: float = 0.0,
     floor_ppm: float = 0.01,
     detect_ppm: float = 0.0,
+    heteroscedastic: bool = False,
+    fit_near_field: bool = False,
 ) -> LogDistanceFit:
     """Fit A, n, sigma of rssi = A - 10 n log10(d_eff), d_eff = sqrt(d^2 + near_field_m^2).
 
@@ -606,6 +680,12 @@ def fit_log_distance(
     would take "nothing detected" for "the floor value was measured" and bend the curve down.
     Returns the estimates and the (2, 2) covariance of (A, n): sigma^2 (X^T X)^-1 for least
     squares, the inverse observed information for Tobit.
+    heteroscedastic: also fit the residual sigma's growth with distance (RssiModel.sigma_at:
+    sigma_near_db, sigma_length_m, and sigma_db as the far-field sigma) by maximum likelihood,
+    censored readings included; the correlation time is then measured on the standardised
+    residuals. fit_near_field (with heteroscedastic): the near-field radius is fitted too,
+    starting from near_field_m (> 0). Calibration readings close to the source (a few cm) are
+    what these parameters are learnt from.
     """
     d = np.asarray(distances_m, dtype=np.float64).ravel()
     y = np.asarray(rssi, dtype=np.float64).ravel()
@@ -649,6 +729,20 @@ def fit_log_distance(
         theta, sigma, cov = _tobit_fit(
             X, y, censored, theta, sigma, 10.0 * math.log10(floor_ppm + detect_ppm)
         )
+    sigma_near, sigma_length = 0.0, 0.1
+    if heteroscedastic:
+        if fit_near_field and near_field_m <= 0.0:
+            raise MeasurementError("fit_near_field needs a starting near_field_m > 0")
+        theta, sigma, sigma_near, sigma_length, near_field_m, cov = _heteroscedastic_fit(
+            d,
+            y,
+            censored,
+            theta,
+            sigma,
+            near_field_m,
+            10.0 * math.log10(floor_ppm + detect_ppm) if detect_ppm > 0 else None,
+            fit_near_field,
+        )
     tau = 1.0
     if runs is not None:
         fitted = RssiModel(
@@ -659,8 +753,12 @@ def fit_log_distance(
             near_field_m=near_field_m,
             detect_ppm=detect_ppm,
             min_range_m=min(float(d.min()), 0.005),
+            sigma_near_db=sigma_near,
+            sigma_length_m=sigma_length,
         )
         mask, resid = detected_residuals(fitted, d, y)
+        if fitted.heteroscedastic:
+            resid = resid / np.asarray(fitted.sigma_at(d[mask]))
         tau = residual_correlation_time(resid, np.asarray(runs).ravel()[mask])
     fit = LogDistanceFit(
         a_db=float(theta[0]),
@@ -672,6 +770,8 @@ def fit_log_distance(
         near_field_m=float(near_field_m),
         detect_ppm=float(detect_ppm),
         n_censored=int(censored.sum()),
+        sigma_near_db=float(sigma_near),
+        sigma_length_m=float(sigma_length),
     )
     logger.debug(
         "log-distance fit: A=%.3f dB n=%.3f sigma=%.3f dB (N=%d, %d censored)",
@@ -731,3 +831,76 @@ def _tobit_fit(
     except np.linalg.LinAlgError as e:
         raise MeasurementError(f"censored log-distance fit is degenerate: {e}") from e
     return p[:2].copy(), math.exp(p[2]), cov
+
+
+def _heteroscedastic_fit(
+    d: np.ndarray,
+    y: np.ndarray,
+    censored: np.ndarray,
+    theta0: np.ndarray,
+    sigma0: float,
+    near_field_m: float,
+    level_db: float | None,
+    fit_near_field: bool,
+) -> tuple[np.ndarray, float, float, float, float, np.ndarray]:
+    """Maximum likelihood of rssi ~ N(A - 10 n log10(d_eff), sigma(d)^2) with sigma(d) of
+    RssiModel.sigma_at and the censored rows known only to lie at or below level_db.
+
+    Parameters (A, n, log sigma_far, logit(sigma_near / sigma_far), log ell[, log d0]);
+    numerical gradients (a handful of parameters, N readings). Returns (A, n), sigma_far,
+    sigma_near, ell, d0 and the covariance of (A, n) from a finite-difference Hessian of the
+    negative log-likelihood."""
+    from scipy.optimize import minimize
+    from scipy.special import expit, log_ndtr
+
+    det = ~censored
+
+    def unpack(p):
+        d0 = math.exp(p[5]) if fit_near_field else near_field_m
+        s_far = math.exp(p[2])
+        s_near = s_far * float(expit(p[3]))
+        ell = math.exp(p[4])
+        return p[0], p[1], s_far, s_near, ell, d0
+
+    def nll(p):
+        a, n, s_far, s_near, ell, d0 = unpack(p)
+        mu = a - 10.0 * n * np.log10(np.hypot(d, d0))
+        g = -np.expm1(-((d / ell) ** 2))
+        s = np.sqrt(s_near * s_near + (s_far * s_far - s_near * s_near) * g)
+        rd = (y[det] - mu[det]) / s[det]
+        f = 0.5 * float(rd @ rd) + float(np.log(s[det]).sum())
+        if level_db is not None and censored.any():
+            f -= float(log_ndtr((level_db - mu[censored]) / s[censored]).sum())
+        return f
+
+    p0 = [theta0[0], theta0[1], math.log(max(sigma0, 1e-3)), 0.0, math.log(0.1)]
+    if fit_near_field:
+        p0.append(math.log(near_field_m))
+    p0 = np.asarray(p0, dtype=np.float64)
+    res = minimize(nll, p0, method="Nelder-Mead", options={"maxiter": 4000, "xatol": 1e-6})
+    res = minimize(nll, res.x, method="BFGS")
+    if not np.all(np.isfinite(res.x)):
+        raise MeasurementError(f"heteroscedastic log-distance fit failed: {res.message}")
+    p = res.x
+    k = p.size
+    h = 1e-4 * np.maximum(1.0, np.abs(p))
+    hess = np.empty((k, k))
+    f0 = nll(p)
+    for i in range(k):
+        for j in range(i, k):
+            ei = np.zeros(k)
+            ej = np.zeros(k)
+            ei[i], ej[j] = h[i], h[j]
+            if i == j:
+                v = (nll(p + ei) - 2.0 * f0 + nll(p - ei)) / (h[i] * h[i])
+            else:
+                v = (
+                    nll(p + ei + ej) - nll(p + ei - ej) - nll(p - ei + ej) + nll(p - ei - ej)
+                ) / (4.0 * h[i] * h[j])
+            hess[i, j] = hess[j, i] = v
+    try:
+        cov = np.linalg.inv(hess)[:2, :2]
+    except np.linalg.LinAlgError as e:
+        raise MeasurementError(f"heteroscedastic log-distance fit is degenerate: {e}") from e
+    a, n, s_far, s_near, ell, d0 = unpack(p)
+    return np.array([a, n]), s_far, s_near, ell, d0, cov
