@@ -61,6 +61,10 @@ class Observation:
     value: the compensated olfactory value (resistance or current ratio) rssi came from.
     bout: the bout detector fired on this sample (moving toward the source / odour hit).
     warm: False when taken before the sensor's configured warm-up finished.
+    still_s: how long the sensor had held still when the action's samples began [s]
+    (forward kinematics of the encoders; 0 = moving or unknown). A settled reading near a
+    source is far less noisy than a moving one (RssiModel.sigma_at); the estimators' step
+    builder sets it.
     """
 
     t_s: float
@@ -71,6 +75,7 @@ class Observation:
     bout: bool
     value: float
     warm: bool = True
+    still_s: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)

@@ -23,10 +23,12 @@ from oio_slam.config import TrialConfig, TrialSpec
 from oio_slam.frontend import detected_residuals, fit_log_distance, residual_correlation_time
 from oio_slam.frontend.rssi import LogDistanceModel
 from oio_slam.kinematics import ArmModel
+from oio_slam.models.rssi import STILL_RADIUS_M, still_time_s
 from oio_slam.sim.scenario import load_scenario
 from oio_slam.sim.world import SimWorld
 
 SCENARIO = "default"
+SETTLE_S = 4.0  # readings after this long still take the distance-dependent sigma [s]
 OUT = Path(__file__).resolve().parent.parent / "oio_slam" / "data" / "calibration"
 
 
@@ -48,16 +50,20 @@ def sweep(
     min_distance_m: float = 0.04,
 ):
     """One calibration run: the nose is sent through random points around the known source
-    (min_distance_m-0.6 m away, log-uniform) at the trial's joint speeds, and every reading is paired with the true
-    sensor-source distance at its time. Moving readings are kept on purpose: a seeking arm
-    reads while moving, and the MOX rise/decay lag biases moving readings low; a still-arm
-    calibration would not see that bias. hold_s: dwell at each point [s]."""
+    (min_distance_m to 0.6 m away, log-uniform) at the trial's joint speeds, and every reading
+    is paired with the true sensor-source distance at its time and the time the sensor had
+    held still. Moving readings are kept on purpose: a seeking arm reads while moving, and the
+    MOX rise/decay lag biases moving readings low; a still-arm calibration would not see that
+    bias. Held readings (hold_s [s] at each point) are what the near-source sigma is learnt
+    from."""
     sc = load_scenario(SCENARIO).with_sensor(sensor)
     arm = ArmModel.default()
     world = SimWorld(sc, seed, arm_model=arm)
     pipe = pipeline(sensor, arm)
     src = world.truth.target_m
-    d_out, r_out = [], []
+    d_out, r_out, still_out = [], [], []
+    hist_t: list[float] = []
+    hist_p: list[np.ndarray] = []
     t = 0.0
     q = world.arm.read().q_rad
     # a few actions off-plume first, for the clean-air baseline
@@ -78,15 +84,20 @@ def sweep(
             t += 1.0
             world.clock.sleep_until(t)
             pos = world.true_positions()[1:]
+            hist_t.append(t)
+            hist_p.append(pos.copy())
             for o in pipe.observe(world.nose.read()):
                 d_out.append(float(np.linalg.norm(pos[o.sensor_id] - src)))
                 r_out.append(o.rssi)
+                still_out.append(
+                    still_time_s(hist_t, [h[o.sensor_id] for h in hist_p], STILL_RADIUS_M)
+                )
             if world.arm.at_target:
                 held += 1.0
                 if held >= hold_s:
                     break
         q = world.arm.read().q_rad
-    return np.array(d_out), np.array(r_out)
+    return np.array(d_out), np.array(r_out), np.array(still_out)
 
 
 def sweep_like_a_trial(sensor: str, seed: int):
@@ -104,14 +115,19 @@ def sweep_like_a_trial(sensor: str, seed: int):
     world = SimWorld(sc, seed, arm_model=arm)
     pipe = pipeline(sensor, arm)
     src = world.truth.target_m
-    d_out, r_out = [], []
+    d_out, r_out, still_out = [], [], []
+    hist_t: list[float] = []
+    hist_p: list[np.ndarray] = []
 
     def observe(samples):
         obs = pipe.observe(samples)
         pos = world.true_positions()[1:]
+        hist_t.append(world.t_s)
+        hist_p.append(pos.copy())
         for o in obs:
             d_out.append(float(np.linalg.norm(pos[o.sensor_id] - src)))
             r_out.append(o.rssi)
+            still_out.append(still_time_s(hist_t, [h[o.sensor_id] for h in hist_p], STILL_RADIUS_M))
         return obs
 
     cfg = loop_config(sc, success_radius_m=1e-3)
@@ -130,7 +146,7 @@ def sweep_like_a_trial(sensor: str, seed: int):
         )
     finally:
         world.close()
-    return np.array(d_out), np.array(r_out)
+    return np.array(d_out), np.array(r_out), np.array(still_out)
 
 
 def main() -> None:
@@ -138,7 +154,7 @@ def main() -> None:
     ap.add_argument("--sensor", choices=("mox", "ec"), default="mox")
     ap.add_argument("--seeds", type=int, default=6)
     ap.add_argument("--points", type=int, default=12)
-    ap.add_argument("--hold", type=float, default=2.0)
+    ap.add_argument("--hold", type=float, default=8.0, help="seconds held at each point once there")
     ap.add_argument("--scenario", default="default", help="scenario name or TOML path")
     ap.add_argument(
         "--near-field",
@@ -195,19 +211,23 @@ def main() -> None:
     global SCENARIO
     SCENARIO = args.scenario
     rng = np.random.default_rng(12345)
-    ds, rs, runs = [], [], []
+    ds, rs, runs, stills = [], [], [], []
     label = 0
     for s in range(args.seeds):
         if args.motion in ("points", "both"):
-            d, r = sweep(args.sensor, 500_000 + s, args.points, args.hold, rng, args.min_distance)
+            d, r, st = sweep(
+                args.sensor, 500_000 + s, args.points, args.hold, rng, args.min_distance
+            )
             ds.append(d)
             rs.append(r)
+            stills.append(st)
             runs.append(np.full(d.size, label))
             label += 1
         if args.motion in ("sweep", "both"):
-            d, r = sweep_like_a_trial(args.sensor, 600_000 + s)
+            d, r, st = sweep_like_a_trial(args.sensor, 600_000 + s)
             ds.append(d)
             rs.append(r)
+            stills.append(st)
             runs.append(np.full(d.size, label))
             label += 1
     d = np.concatenate(ds)
@@ -220,15 +240,18 @@ def main() -> None:
         detect_ppm=args.detect_ppm,
         heteroscedastic=not args.constant_sigma,
         fit_near_field=not args.constant_sigma,
+        still_s=np.concatenate(stills),
+        settle_s=SETTLE_S,
+        still_radius_m=STILL_RADIUS_M,
     )
     if args.tau_sweeps > 0:
         model = fit.to_model()
         res, lab = [], []
         for k in range(args.tau_sweeps):
-            dd, rr = sweep_like_a_trial(args.sensor, 600_000 + k)
-            mask, r_k = detected_residuals(model, dd, rr)
+            dd, rr, st = sweep_like_a_trial(args.sensor, 600_000 + k)
+            mask, r_k = detected_residuals(model, dd, rr, st)
             if model.heteroscedastic:
-                r_k = r_k / np.asarray(model.sigma_at(dd[mask]))
+                r_k = r_k / np.asarray(model.sigma_at(dd[mask], st[mask]))
             res.append(r_k)
             lab.append(np.full(r_k.size, k))
         tau_sweep = residual_correlation_time(np.concatenate(res), np.concatenate(lab))

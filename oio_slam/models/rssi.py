@@ -41,6 +41,15 @@ RESIDUAL_MODELS: tuple[str, ...] = ("inflated", "ar1")
 #: an AR(1) chain link whose coefficient phi^gap falls below this is dropped: the reading
 #: starts a new chain (the link would change its information by less than 0.1 %)
 AR1_MIN_COEFFICIENT = 1e-3
+#: a sensor within this distance of where it is now has held still [m] (encoder quantisation
+#: and drift move forward kinematics by a millimetre or two at rest)
+STILL_RADIUS_M = 0.005
+#: the largest near-field radius a calibration fit may return [m]
+_MAX_NEAR_FIELD_M = 0.1
+#: the smallest near sigma a calibration fit may return, as a fraction of the far sigma: the
+#: sigma at the source is extrapolated from readings a centimetre or more away, and a 10:1
+#: range (100:1 in weight) is as far as such readings support
+_MIN_NEAR_SIGMA_RATIO = 0.1
 
 
 def paper_rssi(value):
@@ -66,6 +75,22 @@ def ar1_phi(correlation_readings: float) -> float:
     if not (math.isfinite(tau) and tau >= 1.0):
         raise ConfigError(f"correlation_readings must be a finite number >= 1, got {tau!r}")
     return (tau - 1.0) / (tau + 1.0)
+
+
+def still_time_s(times_s, positions_m, radius_m: float) -> float:
+    """How long [s] a sensor has held still at its latest position: the time from the last
+    sample farther than radius_m [m] from the latest position (or from the first sample) to
+    the latest one. times_s (N,) increasing [s], positions_m (N, 3) [m], oldest first; 0.0
+    for fewer than two samples (nothing says it was still)."""
+    t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    p = np.asarray(positions_m, dtype=np.float64).reshape(-1, 3)
+    if t.size != p.shape[0]:
+        raise MeasurementError(f"still_time_s: {t.size} times for {p.shape[0]} positions")
+    if t.size < 2:
+        return 0.0
+    far = np.flatnonzero(np.linalg.norm(p - p[-1], axis=1) > radius_m)
+    start = t[far[-1] + 1] if far.size else t[0]
+    return float(t[-1] - start)
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,6 +141,11 @@ class RssiModel:
     # sigma_db [m]
     sigma_near_db: float = 0.0
     sigma_length_m: float = 0.1
+    # how long the sensor must have held still [s] (within still_radius_m [m]) for a reading to
+    # take the distance-dependent sigma; a reading taken sooner or while moving keeps sigma_db
+    # (the sensor's lag makes it report air it passed: see sigma_at)
+    settle_s: float = 4.0
+    still_radius_m: float = STILL_RADIUS_M
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.a_db):
@@ -150,6 +180,10 @@ class RssiModel:
             raise ConfigError(
                 f"sigma_length_m must be a positive finite number, got {self.sigma_length_m!r}"
             )
+        for name in ("settle_s", "still_radius_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
 
     # -- loading ---------------------------------------------------------------------------
     @classmethod
@@ -177,44 +211,54 @@ class RssiModel:
         """The residual sigma depends on the sensor-source distance (sigma_near_db > 0)."""
         return self.sigma_near_db > 0.0
 
-    def sigma_at(self, d_m):
-        """The 1-sigma [dB] of one reading at sensor-source distance(s) d_m [m]::
+    def sigma_at(self, d_m, still_s=math.inf):
+        """The 1-sigma [dB] of one reading at sensor-source distance(s) d_m [m], taken after
+        the sensor had held still for still_s [s]::
 
             sigma(d)^2 = sigma_near^2 + (sigma_db^2 - sigma_near^2) (1 - exp(-(d / ell)^2))
 
-        sigma_near = sigma_near_db, ell = sigma_length_m. A turbulent plume is intermittent:
-        next to the source every puff passes the sensor and the log-concentration varies by a
-        dB or two; farther out the sensor sees puffs and gaps and it varies by 5-10 dB. Without
-        a near sigma (sigma_near_db = 0) this is sigma_db at every distance. Floats in, floats
-        out; arrays broadcast."""
+        for a settled reading (still_s >= settle_s), sigma_db for one taken sooner or while
+        moving; sigma_near = sigma_near_db, ell = sigma_length_m. A turbulent plume is
+        intermittent: next to the source every puff passes the sensor and the log-concentration
+        varies by a dB or two, farther out the sensor sees puffs and gaps and it varies by
+        5-10 dB. A moving MOX or EC sensor reports the air it passed seconds ago (its rise and
+        decay lag), which in the steep field near a source costs as much as the plume's own
+        variation, so only a settled reading gets the near-source sigma. Without a near sigma
+        (sigma_near_db = 0) this is sigma_db everywhere. Floats in, floats out; arrays
+        broadcast."""
         if not self.heteroscedastic:
-            if type(d_m) is float:
+            if type(d_m) is float and type(still_s) is float:
                 return self.sigma_db
-            out = np.full(np.shape(d_m), self.sigma_db)
+            out = np.full(np.broadcast(np.asarray(d_m), np.asarray(still_s)).shape, self.sigma_db)
             return float(out) if out.ndim == 0 else out
         s0, s1 = self.sigma_near_db, self.sigma_db
-        if type(d_m) is float:
+        if type(d_m) is float and type(still_s) is float:
+            if still_s < self.settle_s:
+                return s1
             g = 1.0 - math.exp(-((d_m / self.sigma_length_m) ** 2))
             return math.sqrt(s0 * s0 + (s1 * s1 - s0 * s0) * g)
         d = np.asarray(d_m, dtype=np.float64)
         g = -np.expm1(-((d / self.sigma_length_m) ** 2))
-        out = np.sqrt(s0 * s0 + (s1 * s1 - s0 * s0) * g)
+        settled = np.asarray(still_s, dtype=np.float64) >= self.settle_s
+        out = np.where(settled, np.sqrt(s0 * s0 + (s1 * s1 - s0 * s0) * g), s1)
         return float(out) if out.ndim == 0 else out
 
-    def factor_sigma_at(self, d_m, var_m2=0.0):
+    def factor_sigma_at(self, d_m, var_m2=0.0, still_s=math.inf):
         """The weight-carrying sigma [dB] of a reading at distance(s) d_m [m] from a source
-        whose position is known to a variance var_m2 (the trace of its 3x3 covariance [m^2]):
-        :meth:`sigma_at` at sqrt(d^2 + var) (the root of the expected squared distance),
-        times sqrt(correlation_readings) as :attr:`factor_sigma_db`. Equal to factor_sigma_db
-        at every distance without a near sigma. The estimators fix it per reading when the
-        reading arrives, from the landmark estimate of that moment: a weight, not a function
-        of the state (a state-dependent sigma would pull the estimate toward distances where
-        readings weigh less)."""
+        whose position is known to a variance var_m2 (the trace of its 3x3 covariance [m^2]),
+        taken after the sensor held still for still_s [s]: :meth:`sigma_at` at sqrt(d^2 + var)
+        (the root of the expected squared distance), times sqrt(correlation_readings) as
+        :attr:`factor_sigma_db`. Equal to factor_sigma_db everywhere without a near sigma.
+        The estimators fix it per reading when the reading arrives, from the landmark estimate
+        of that moment and the sensor's still time (:func:`still_time_s`): a weight, not a
+        function of the state (a state-dependent sigma would pull the estimate toward
+        distances where readings weigh less)."""
         root = math.sqrt(self.correlation_readings)
-        if type(d_m) is float and type(var_m2) is float:
-            return self.sigma_at(math.sqrt(d_m * d_m + var_m2)) * root
+        if type(d_m) is float and type(var_m2) is float and type(still_s) is float:
+            return self.sigma_at(math.sqrt(d_m * d_m + var_m2), still_s) * root
         d = np.asarray(d_m, dtype=np.float64)
-        out = np.asarray(self.sigma_at(np.sqrt(d * d + np.asarray(var_m2, np.float64)))) * root
+        r = np.sqrt(d * d + np.asarray(var_m2, np.float64))
+        out = np.asarray(self.sigma_at(r, np.asarray(still_s, np.float64))) * root
         return float(out) if out.ndim == 0 else out
 
     # -- the AR(1) residual model (residual_model = "ar1") ----------------------------------
@@ -530,6 +574,8 @@ class LogDistanceFit:
     # far-field sigma; 0: a constant sigma was fitted
     sigma_near_db: float = 0.0
     sigma_length_m: float = 0.1
+    settle_s: float = 4.0
+    still_radius_m: float = STILL_RADIUS_M
 
     def to_model(self, **overrides) -> RssiModel:
         """An RssiModel with the fitted A, n, sigma (and its growth with distance),
@@ -543,6 +589,8 @@ class LogDistanceFit:
             "detect_ppm": self.detect_ppm,
             "sigma_near_db": self.sigma_near_db,
             "sigma_length_m": self.sigma_length_m,
+            "settle_s": self.settle_s,
+            "still_radius_m": self.still_radius_m,
             **overrides,
         }
         return RssiModel(**kw)
@@ -563,6 +611,8 @@ class LogDistanceFit:
         if self.sigma_near_db > 0.0:
             table["sigma_near_db"] = float(self.sigma_near_db)
             table["sigma_length_m"] = float(self.sigma_length_m)
+            table["settle_s"] = float(self.settle_s)
+            table["still_radius_m"] = float(self.still_radius_m)
         return tomli_w.dumps({"log_distance_fit": table})
 
     @classmethod
@@ -583,6 +633,8 @@ class LogDistanceFit:
                 n_censored=int(table.get("n_censored", 0)),
                 sigma_near_db=float(table.get("sigma_near_db", 0.0)),
                 sigma_length_m=float(table.get("sigma_length_m", 0.1)),
+                settle_s=float(table.get("settle_s", 4.0)),
+                still_radius_m=float(table.get("still_radius_m", STILL_RADIUS_M)),
             )
         except (tomllib.TOMLDecodeError, KeyError, TypeError, ValueError) as e:
             raise ConfigError(f"not a log-distance fit TOML ([log_distance_fit] table): {e}") from e
@@ -591,7 +643,9 @@ class LogDistanceFit:
         return fit
 
 
-def detected_residuals(model: RssiModel, distances_m, rssi) -> tuple[np.ndarray, np.ndarray]:
+def detected_residuals(
+    model: RssiModel, distances_m, rssi, still_s=math.inf
+) -> tuple[np.ndarray, np.ndarray]:
     """(mask of detected readings, their residuals about E[rssi | detected, d]).
 
     Without a detection level this is rssi - predict(d) for every reading. With one, only
@@ -608,7 +662,8 @@ def detected_residuals(model: RssiModel, distances_m, rssi) -> tuple[np.ndarray,
     if c is None:
         return np.ones(d.size, bool), y - mu
     det = y > c
-    s = np.asarray(model.sigma_at(d[det]), dtype=np.float64).reshape(-1)
+    st = np.broadcast_to(np.asarray(still_s, dtype=np.float64), d.shape)
+    s = np.asarray(model.sigma_at(d[det], st[det]), dtype=np.float64).reshape(-1)
     a = (c - mu[det]) / s
     mills = np.exp(-0.5 * a * a - log_ndtr(-a)) / math.sqrt(2.0 * math.pi)  # phi(a) / (1 - Phi(a))
     return det, y[det] - (mu[det] + s * mills)
@@ -667,6 +722,9 @@ def fit_log_distance(
     detect_ppm: float = 0.0,
     heteroscedastic: bool = False,
     fit_near_field: bool = False,
+    still_s=None,
+    settle_s: float = 4.0,
+    still_radius_m: float = STILL_RADIUS_M,
 ) -> LogDistanceFit:
     """Fit A, n, sigma of rssi = A - 10 n log10(d_eff), d_eff = sqrt(d^2 + near_field_m^2).
 
@@ -684,8 +742,10 @@ def fit_log_distance(
     sigma_near_db, sigma_length_m, and sigma_db as the far-field sigma) by maximum likelihood,
     censored readings included; the correlation time is then measured on the standardised
     residuals. fit_near_field (with heteroscedastic): the near-field radius is fitted too,
-    starting from near_field_m (> 0). Calibration readings close to the source (a few cm) are
-    what these parameters are learnt from.
+    starting from near_field_m (> 0), within (0, 0.1] m. still_s: (N,) how long the sensor had
+    held still within still_radius_m when each reading was taken [s] (None: every reading
+    settled); readings with still_s < settle_s keep sigma_db (RssiModel.sigma_at), so the
+    near-source sigma is learnt from settled readings close to the source (a few cm).
     """
     d = np.asarray(distances_m, dtype=np.float64).ravel()
     y = np.asarray(rssi, dtype=np.float64).ravel()
@@ -733,10 +793,18 @@ def fit_log_distance(
     if heteroscedastic:
         if fit_near_field and near_field_m <= 0.0:
             raise MeasurementError("fit_near_field needs a starting near_field_m > 0")
+        settled = (
+            np.ones(d.size, bool)
+            if still_s is None
+            else np.asarray(still_s, dtype=np.float64).ravel() >= settle_s
+        )
+        if settled.size != d.size:
+            raise MeasurementError(f"still_s ({settled.size}) and readings ({d.size}) differ")
         theta, sigma, sigma_near, sigma_length, near_field_m, cov = _heteroscedastic_fit(
             d,
             y,
             censored,
+            settled,
             theta,
             sigma,
             near_field_m,
@@ -755,10 +823,12 @@ def fit_log_distance(
             min_range_m=min(float(d.min()), 0.005),
             sigma_near_db=sigma_near,
             sigma_length_m=sigma_length,
+            settle_s=settle_s,
         )
-        mask, resid = detected_residuals(fitted, d, y)
+        st = np.full(d.size, math.inf) if still_s is None else np.asarray(still_s, float).ravel()
+        mask, resid = detected_residuals(fitted, d, y, st)
         if fitted.heteroscedastic:
-            resid = resid / np.asarray(fitted.sigma_at(d[mask]))
+            resid = resid / np.asarray(fitted.sigma_at(d[mask], st[mask]))
         tau = residual_correlation_time(resid, np.asarray(runs).ravel()[mask])
     fit = LogDistanceFit(
         a_db=float(theta[0]),
@@ -772,6 +842,8 @@ def fit_log_distance(
         n_censored=int(censored.sum()),
         sigma_near_db=float(sigma_near),
         sigma_length_m=float(sigma_length),
+        settle_s=float(settle_s),
+        still_radius_m=float(still_radius_m),
     )
     logger.debug(
         "log-distance fit: A=%.3f dB n=%.3f sigma=%.3f dB (N=%d, %d censored)",
@@ -837,6 +909,7 @@ def _heteroscedastic_fit(
     d: np.ndarray,
     y: np.ndarray,
     censored: np.ndarray,
+    settled: np.ndarray,
     theta0: np.ndarray,
     sigma0: float,
     near_field_m: float,
@@ -846,7 +919,9 @@ def _heteroscedastic_fit(
     """Maximum likelihood of rssi ~ N(A - 10 n log10(d_eff), sigma(d)^2) with sigma(d) of
     RssiModel.sigma_at and the censored rows known only to lie at or below level_db.
 
-    Parameters (A, n, log sigma_far, logit(sigma_near / sigma_far), log ell[, log d0]);
+    Rows not settled keep sigma_far. Parameters (A, n, log sigma_far, the near sigma as a
+    logit within [_MIN_NEAR_SIGMA_RATIO, 1] x sigma_far, log ell[, logit(d0 / 0.1 m)]: a near
+    field beyond 10 cm is no near field);
     numerical gradients (a handful of parameters, N readings). Returns (A, n), sigma_far,
     sigma_near, ell, d0 and the covariance of (A, n) from a finite-difference Hessian of the
     negative log-likelihood."""
@@ -856,9 +931,11 @@ def _heteroscedastic_fit(
     det = ~censored
 
     def unpack(p):
-        d0 = math.exp(p[5]) if fit_near_field else near_field_m
+        d0 = _MAX_NEAR_FIELD_M * float(expit(p[5])) if fit_near_field else near_field_m
         s_far = math.exp(p[2])
-        s_near = s_far * float(expit(p[3]))
+        s_near = s_far * (
+            _MIN_NEAR_SIGMA_RATIO + (1.0 - _MIN_NEAR_SIGMA_RATIO) * float(expit(p[3]))
+        )
         ell = math.exp(p[4])
         return p[0], p[1], s_far, s_near, ell, d0
 
@@ -866,16 +943,19 @@ def _heteroscedastic_fit(
         a, n, s_far, s_near, ell, d0 = unpack(p)
         mu = a - 10.0 * n * np.log10(np.hypot(d, d0))
         g = -np.expm1(-((d / ell) ** 2))
-        s = np.sqrt(s_near * s_near + (s_far * s_far - s_near * s_near) * g)
+        s = np.where(
+            settled, np.sqrt(s_near * s_near + (s_far * s_far - s_near * s_near) * g), s_far
+        )
         rd = (y[det] - mu[det]) / s[det]
         f = 0.5 * float(rd @ rd) + float(np.log(s[det]).sum())
         if level_db is not None and censored.any():
             f -= float(log_ndtr((level_db - mu[censored]) / s[censored]).sum())
         return f
 
-    p0 = [theta0[0], theta0[1], math.log(max(sigma0, 1e-3)), 0.0, math.log(0.1)]
+    p0 = [theta0[0], theta0[1], math.log(max(sigma0, 1e-3)), -1.0, math.log(0.1)]
     if fit_near_field:
-        p0.append(math.log(near_field_m))
+        x = min(near_field_m / _MAX_NEAR_FIELD_M, 0.99)
+        p0.append(math.log(x / (1.0 - x)))
     p0 = np.asarray(p0, dtype=np.float64)
     res = minimize(nll, p0, method="Nelder-Mead", options={"maxiter": 4000, "xatol": 1e-6})
     res = minimize(nll, res.x, method="BFGS")
@@ -894,9 +974,9 @@ def _heteroscedastic_fit(
             if i == j:
                 v = (nll(p + ei) - 2.0 * f0 + nll(p - ei)) / (h[i] * h[i])
             else:
-                v = (
-                    nll(p + ei + ej) - nll(p + ei - ej) - nll(p - ei + ej) + nll(p - ei - ej)
-                ) / (4.0 * h[i] * h[j])
+                v = (nll(p + ei + ej) - nll(p + ei - ej) - nll(p - ei + ej) + nll(p - ei - ej)) / (
+                    4.0 * h[i] * h[j]
+                )
             hess[i, j] = hess[j, i] = v
     try:
         cov = np.linalg.inv(hess)[:2, :2]

@@ -50,3 +50,17 @@ def test_lag_attaches_readings_to_earlier_poses(arm):
 def test_lag_must_be_a_non_negative_integer():
     with pytest.raises(ConfigError):
         LoopConfig(sensor_lag_steps=-1)
+
+
+def test_readings_carry_how_long_their_sensor_held_still(arm):
+    b = StepBuilder(arm, 1)
+    q_moving = [np.array([-1.9 + 0.1 * k, 0.1, -0.1, 0.2, 0.0]) for k in range(3)]
+    held = q_moving[-1]
+    got = []
+    for k in range(8):
+        q = q_moving[k] if k < 3 else held.copy()
+        st = b.add(JointState(float(k), q), _obs(k))
+        if st is not None:
+            got.extend(o.still_s for o in st.observations)
+    # held from t = 2 on: the reading at t = k began at k - 1, after k - 3 s still
+    assert got == [0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 4.0]

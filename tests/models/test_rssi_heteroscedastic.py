@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from oio_slam.errors import ConfigError, MeasurementError
-from oio_slam.models.rssi import LogDistanceFit, RssiModel, fit_log_distance
+from oio_slam.models.rssi import LogDistanceFit, RssiModel, fit_log_distance, still_time_s
 
 
 def test_constant_without_a_near_sigma():
@@ -100,3 +100,42 @@ def test_fit_near_field_needs_a_start():
     _, d, y = _synthetic(np.random.default_rng(2), n=200)
     with pytest.raises(MeasurementError, match="near_field_m"):
         fit_log_distance(d, y, detect_ppm=0.01, heteroscedastic=True, fit_near_field=True)
+
+
+def test_moving_readings_keep_the_far_sigma():
+    m = RssiModel(sigma_db=6.0, sigma_near_db=1.0, sigma_length_m=0.1, settle_s=4.0)
+    assert m.sigma_at(0.0, 3.9) == 6.0
+    assert m.sigma_at(0.0, 4.0) == pytest.approx(1.0)
+    out = m.sigma_at(np.array([0.0, 0.0, 0.3]), np.array([0.0, 10.0, 10.0]))
+    np.testing.assert_allclose(out, [6.0, 1.0, m.sigma_at(0.3)])
+    assert m.factor_sigma_at(0.0, 0.0, 0.0) == pytest.approx(m.factor_sigma_db)
+
+
+def test_still_time():
+    t = np.arange(6.0)
+    p = np.zeros((6, 3))
+    p[:2, 0] = [0.10, 0.05]  # moving, then held from t = 2 on
+    p[2:, 0] = 0.001 * np.arange(4)  # encoder jitter within the radius
+    assert still_time_s(t, p, 0.005) == pytest.approx(3.0)
+    assert still_time_s(t, np.zeros((6, 3)), 0.005) == pytest.approx(5.0)
+    assert still_time_s(t[:1], p[:1], 0.005) == 0.0
+    with pytest.raises(MeasurementError):
+        still_time_s(t, p[:3], 0.005)
+
+
+def test_fit_learns_the_near_sigma_from_settled_readings_only():
+    rng = np.random.default_rng(3)
+    truth, d, y = _synthetic(rng, n=3000)
+    still = np.where(rng.random(d.size) < 0.5, 10.0, 0.0)
+    # moving readings: the far sigma at every distance
+    moving = still < 4.0
+    y = np.where(moving, truth.predict(d) + rng.normal(size=d.size) * 7.0, y)
+    y = np.maximum(y, truth.censor_db - 1.0)
+    fit = fit_log_distance(
+        d, y, near_field_m=0.03, detect_ppm=0.01, heteroscedastic=True, still_s=still
+    )
+    assert fit.sigma_near_db == pytest.approx(1.2, rel=0.25)
+    assert fit.sigma_db == pytest.approx(7.0, rel=0.06)
+    # taking every reading as settled mixes the moving ones in: a larger near sigma
+    mixed = fit_log_distance(d, y, near_field_m=0.03, detect_ppm=0.01, heteroscedastic=True)
+    assert mixed.sigma_near_db > 1.5 * fit.sigma_near_db
