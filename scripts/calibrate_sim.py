@@ -269,17 +269,28 @@ def main() -> None:
         f"(effective sigma {fit.to_model().effective_sigma_db:.2f} dB)"
     )
     print(f"  cov(A, n) = {fit.cov.tolist()}")
+    model = fit.to_model()
+    still = np.concatenate(stills)
+    censor = model.censor_db if fit.detect_ppm > 0 else -np.inf
     for lo, hi in ((0.0, 0.03), (0.03, 0.06), (0.06, 0.1), (0.1, 0.2), (0.2, 0.35), (0.35, 1.0)):
         m = (d >= lo) & (d < hi)
-        if m.any():
-            det = m & (r > (fit.to_model().censor_db if fit.detect_ppm > 0 else -np.inf))
-            res = r[det] - fit.to_model().predict_rssi(d[det])
-            print(
-                f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings "
-                f"({m.sum() - det.sum()} non-detections), "
-                f"detected residual mean {res.mean():+.2f} dB, std {res.std():.2f} dB "
-                f"(model sigma {fit.to_model().sigma_at(0.5 * (lo + hi)):.2f} dB)"
-            )
+        if not m.any():
+            continue
+        det = m & (r > censor)
+        parts = []
+        for name, cls in (("moving", still < SETTLE_S), ("settled", still >= SETTLE_S)):
+            k = det & cls
+            if k.sum() > 1:
+                res = r[k] - model.predict_rssi(d[k])
+                s_model = float(np.mean(model.sigma_at(d[k], still[k])))
+                parts.append(
+                    f"{name} {k.sum()}: mean {res.mean():+.2f}, std {res.std():.2f} "
+                    f"(model {s_model:.2f})"
+                )
+        print(
+            f"  d in [{lo:.2f}, {hi:.2f}) m: {m.sum():4d} readings "
+            f"({m.sum() - det.sum()} non-detections); detected residuals [dB] " + "; ".join(parts)
+        )
     path = args.out or OUT / f"{args.sensor}.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
     scen = "" if args.scenario == "default" else f" --scenario {args.scenario}"
