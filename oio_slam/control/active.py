@@ -335,7 +335,10 @@ class ActiveSeeker:
         """(P,) expected information [nats] of one reading at each point (P, 3) [m] about the
         landmark's position: 0.5 log(1 + g^2 u' P u / s^2), u the unit vector to the landmark,
         g the RSSI slope at that range, P its covariance, s the posterior's per-reading sigma
-        (D-optimal active sensing, one step ahead)."""
+        of a reading at that point (D-optimal active sensing, one step ahead). With a
+        heteroscedastic model s is the model's factor_sigma_at(|point - landmark|, trace P): a
+        reading next to the landmark, a dB or two noisy, is worth what it tells; without one,
+        the effective sigma at every point."""
         lk = self.belief.likelihood
         dv = np.asarray(lm.position_m, float)[None, :] - points
         d = np.linalg.norm(dv, axis=1)
@@ -345,7 +348,10 @@ class ActiveSeeker:
         if not np.all(np.isfinite(cov)):
             return np.zeros(len(points))
         var = np.einsum("pi,ij,pj->p", u, cov, u)
-        return 0.5 * np.log1p(g * g * var / lk.sigma_db**2)
+        if not lk.heteroscedastic:
+            return 0.5 * np.log1p(g * g * var / lk.sigma_db**2)
+        s = lk.sigma_at(d, float(np.trace(cov)))
+        return 0.5 * np.log1p(g * g * var / (s * s))
 
     # -- motion ---------------------------------------------------------------------------
     def candidates(

@@ -17,8 +17,9 @@ Three phases, driven only by the estimator's landmark bank and the fingertip kin
    lateral and vertical offsets) the one that maximises **expected information gain about the
    landmark plus progress toward it**. The gain of a range-type RSSI reading at sensor point
    p for a landmark l with covariance P is 0.5 log(1 + g^2 u' P u / sigma_rssi^2), with
-   u = (l - p)/|l - p| and g = 10 n / (ln(10) |l - p|) the RSSI slope: readings close to the
-   source and across the long axis of the covariance ellipsoid shrink it fastest (active
+   u = (l - p)/|l - p| and g = 10 n / (ln(10) |l - p|) the RSSI slope (sigma_rssi the sigma
+   of one reading there, smaller near the source with a heteroscedastic model): readings close
+   to the source and across the long axis of the covariance ellipsoid shrink it fastest (active
    sensing on the D-optimality criterion, one step ahead).
 3. **Declare found** when the nose is within ``found_radius_m`` of the estimate and sigma is
    below ``found_sigma_m``; keep sensing and re-ranking (the bank may change its mind; the
@@ -113,12 +114,18 @@ def information_gain(
     p_m: np.ndarray, landmark_m: np.ndarray, cov_m2: np.ndarray, *, model: RssiModel
 ) -> float:
     """Expected information [nats] one RSSI reading at p_m gives about the landmark (the
-    model's slope along the line of sight, its per-reading sigma)."""
+    model's slope along the line of sight, the sigma of one reading there: sigma_at of the
+    root expected squared distance sqrt(d^2 + trace P), as factor_sigma_at takes it without
+    the correlation discount; sigma_db at every point without a near sigma)."""
     d_vec = np.asarray(landmark_m) - np.asarray(p_m)
     d = max(float(np.linalg.norm(d_vec)), 0.02)  # epsilon at the source itself: no direction
     u = d_vec / d
     g = model.slope(d)
-    return 0.5 * math.log1p(g * g * float(u @ cov_m2 @ u) / model.sigma_db**2)
+    cov = np.asarray(cov_m2, dtype=np.float64)
+    s = model.sigma_db
+    if model.heteroscedastic:
+        s = model.sigma_at(math.sqrt(d * d + float(np.trace(cov))))
+    return 0.5 * math.log1p(g * g * float(u @ cov @ u) / s**2)
 
 
 class LandmarkSeeker:

@@ -10,11 +10,19 @@ calibrated one (with a Gaussian prior). Each reading z at sensor position p adds
 - a non-detection (z <= c): log Phi((c - pred) / s), "the RSSI here is below the level",
   which is what makes "nothing here" push the belief away from the places it visited.
 
+s may depend on the distance: with a heteroscedastic model (``sigma_near_db`` > 0, see
+:meth:`oio_slam.models.rssi.RssiModel.sigma_at`) each cell's s is the sigma of a reading at
+that cell's distance |x - p| from the sensor (the hypothesised true distance), so a reading
+next to a hypothesised source is weighed as the few-dB reading it would be there, and a far
+one as the many-dB one. The detection term keeps its -log s normalisation: the likelihood is
+compared across cells whose s differ, and dropping it would favour the cells where s is large.
+
 Two residual models (:attr:`GridBeliefConfig.residuals`), each a stated likelihood:
 
 - ``"inflated"`` (default): the readings independent, s the model's effective sigma (the
   single-reading sigma inflated by sqrt of the readings' correlation time tau, so that N
-  correlated readings count as N / tau independent ones);
+  correlated readings count as N / tau independent ones; heteroscedastic:
+  ``factor_sigma_at(|x - p|)``);
 - ``"ar1"``: the residuals r_k = z_k - pred(|x - p_k|, A) of one chain of readings (one per
   sensor, or one for the whole nose: :attr:`GridBeliefConfig.ar1_chain`) are a stationary
   first-order Gauss-Markov sequence of marginal sigma s (the single-reading sigma) and
@@ -24,7 +32,11 @@ Two residual models (:attr:`GridBeliefConfig.residuals`), each a stated likeliho
   log N(r_k - phi^g r_prev; 0, s^2 (1 - phi^(2 g))), per cell and strength. A non-detection
   breaks the chain (the next detection starts it again) and keeps its one-sided term
   log Phi((c - pred) / s_eff) at the effective sigma (a run of non-detections at one place
-  repeats much of one reading: the inflated model's discount).
+  repeats much of one reading: the inflated model's discount). With a heteroscedastic model
+  the chain runs on the standardised residuals e_k = r_k / s(d_k), s(d) = ``sigma_at(d)``: a
+  unit-variance AR(1) sequence, so z_k has the model's marginal N(pred, s(d_k)^2) and two
+  readings the correlation phi^g whatever their sigmas (covariance s_i s_j phi^g). Each later
+  detection adds log N(e_k - phi^g e_prev; 0, 1 - phi^(2 g)) - log s(d_k).
 
 :attr:`GridBelief.log_evidence` keeps the log marginal likelihood of every reading so far (the
 prior normalised over cells and strengths), so that models or sensor lags can be compared by
@@ -33,6 +45,13 @@ their evidence on the same readings.
 :meth:`GridBelief.expected_information` scores candidate sensing points by the mutual
 information between the source position and the (discretised) outcome of one reading there:
 a non-detection or one of a few detected RSSI levels, predicted over a sample of the belief.
+The levels are fixed dB edges, the same for every cell (mutual information needs one outcome
+partition for all hypotheses): above the detection level, steps of ``info_levels_db`` times a
+reading's sigma. With a constant sigma that sigma is one number and the ladder stops at the
+last level; with a heteroscedastic model each step is in units of the sigma of a reading whose
+prediction (at the calibrated strength) is that level, i.e. at the range where that RSSI is
+expected, and the ladder's last step repeats up to the largest prediction: near the source,
+where readings vary by a dB or two, the bins are that fine, far out they are wide.
 
 The RSSI model enters in exactly one place, :class:`RssiLikelihood` (``predict`` and the
 sigma/censoring level); everything else works on its predictions. Pure numpy, no I/O.
@@ -52,6 +71,7 @@ from oio_slam.models.rssi import ar1_phi as ar1_coefficient  # the one definitio
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 _TABLE_STEP_M = 1e-3  # range bins of the tabulated model [m] (<= 0.11 dB at the steepest slope)
+_MAX_LEVELS = 48  # most outcome bin edges of a heteroscedastic model's ladder
 
 
 class RangeModel(Protocol):
@@ -74,6 +94,13 @@ class RangeModel(Protocol):
     @property
     def correlation_readings(self) -> float: ...
 
+    @property
+    def heteroscedastic(self) -> bool: ...
+
+    def sigma_at(self, d_m): ...
+
+    def factor_sigma_at(self, d_m, var_m2=0.0): ...
+
 
 RESIDUAL_MODELS = ("inflated", "ar1")
 AR1_CHAINS = ("sensor", "nose")
@@ -89,6 +116,8 @@ class RssiLikelihood:
     one reading on its own [dB] (what one new reading can tell, before its correlation with
     earlier ones is discounted; see GridBeliefConfig.info_sigma). phi: the AR(1) coefficient
     between consecutive readings (:func:`ar1_coefficient` of the model's correlation time).
+    The two sigmas are the far-field ones of a heteroscedastic model; :meth:`sigma_at` and
+    :meth:`reading_sigma_at` give them at a distance.
     """
 
     model: RangeModel
@@ -107,6 +136,28 @@ class RssiLikelihood:
         c = model.censor_db
         phi = ar1_coefficient(getattr(model, "correlation_readings", 1.0))
         return cls(model, sigma, None if c is None else float(c), one, phi)
+
+    @property
+    def heteroscedastic(self) -> bool:
+        """The model's residual sigma depends on the sensor-source distance."""
+        return bool(getattr(self.model, "heteroscedastic", False))
+
+    def sigma_at(self, d_m: np.ndarray, var_m2: float = 0.0) -> np.ndarray:
+        """The posterior's per-reading sigma [dB] at sensor-source distances d_m [m] (shape
+        of d_m), for a source known to a variance var_m2 (trace of its covariance [m^2]): the
+        model's ``factor_sigma_at``; sigma_db everywhere without a near sigma."""
+        d = np.asarray(d_m, dtype=np.float64)
+        if not self.heteroscedastic:
+            return np.full(d.shape, self.sigma_db)
+        return np.asarray(self.model.factor_sigma_at(d, var_m2), dtype=np.float64)
+
+    def reading_sigma_at(self, d_m: np.ndarray) -> np.ndarray:
+        """One reading's own sigma [dB] at sensor-source distances d_m [m] (the model's
+        ``sigma_at``; reading_sigma_db everywhere without a near sigma)."""
+        d = np.asarray(d_m, dtype=np.float64)
+        if not self.heteroscedastic:
+            return np.full(d.shape, self.reading_sigma_db)
+        return np.asarray(self.model.sigma_at(d), dtype=np.float64)
 
     def predict(self, d_m: np.ndarray, a_db: np.ndarray) -> np.ndarray:
         """Expected RSSI [dB], shape d_m.shape + (len(a_db),), for ranges d_m [m] and strengths
@@ -155,7 +206,9 @@ class GridBeliefConfig:
     posterior's inflated sigma, an average discount). info_samples: cells
     drawn from the belief to score a candidate reading; info_levels_db: detected-RSSI
     bin edges above the detection level, in units of the per-reading sigma (an outcome is a
-    non-detection or one of these bins). residuals: the readings' likelihood, "inflated"
+    non-detection or one of these bins; with a heteroscedastic model, steps in units of the
+    sigma at the range where each level is expected, the last step repeated up to the
+    largest prediction: see the module docstring). residuals: the readings' likelihood, "inflated"
     (independent readings at the effective sigma) or "ar1" (Gauss-Markov residuals,
     prewhitened; see the module docstring). ar1_chain: with "ar1", "sensor" (one chain per
     sensor id: update needs sensor_ids) or "nose" (one chain over every reading in order).
@@ -214,7 +267,7 @@ class _Chain:
     """The last detection of one AR(1) chain: its step and its (N, nA) residuals [dB]."""
 
     step: int
-    residual: np.ndarray = field(repr=False)
+    residual: np.ndarray = field(repr=False)  # standardised (r / s(d)) when heteroscedastic
 
 
 def workspace_cells(workspace, resolution_m: float, margin_m: float = 0.0) -> np.ndarray:
@@ -290,11 +343,26 @@ class GridBelief:
         self._d_step = _TABLE_STEP_M
         d_tab = np.arange(0.0, d_max + self._d_step, self._d_step)
         self._mu_tab = likelihood.predict(d_tab, self.strengths_db)  # (D, nA)
-        s, c = likelihood.sigma_db, likelihood.censor_db
+        c = likelihood.censor_db
+        self.heteroscedastic = likelihood.heteroscedastic
+        if self.heteroscedastic:
+            # per range bin: the posterior's sigma, its log, one reading's own sigma (D,)
+            self._sig_tab = likelihood.sigma_at(d_tab)
+            self._log_sig_tab = np.log(self._sig_tab)
+            self._sig1_tab = likelihood.reading_sigma_at(d_tab)
+            s: float | np.ndarray = self._sig_tab[:, None]
+        else:
+            s = likelihood.sigma_db
         self._cens_tab = None if c is None else _log_ndtr((c - self._mu_tab) / s)
-        si = s if self.config.info_sigma == "effective" else likelihood.reading_sigma_db
         base = c if c is not None else float(np.median(self._mu_tab))
-        edges = base + si * np.concatenate([[0.0], self.config.info_levels_db])
+        if self.heteroscedastic:
+            si_tab = self._sig_tab if self.config.info_sigma == "effective" else self._sig1_tab
+            edges = self._level_edges(base, d_tab, si_tab)
+            si: float | np.ndarray = si_tab[:, None, None]
+        else:
+            si = s if self.config.info_sigma == "effective" else likelihood.reading_sigma_db
+            edges = base + si * np.concatenate([[0.0], self.config.info_levels_db])
+        self.outcome_edges_db = edges  # (E,) [dB] the outcome bins' edges (module docstring)
         cdf = _ndtr((edges[None, None, :] - self._mu_tab[..., None]) / si)  # (D, nA, E)
         pad = np.zeros(self._mu_tab.shape + (1,))
         self._probs_tab = np.clip(
@@ -304,6 +372,24 @@ class GridBelief:
         self._cell_w = np.empty(0)  # cached cell marginal of _joint
         self._log_z = 0.0  # cached log of the sum of exp(_log_post)
         self._outcome_tab: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _level_edges(self, base_db: float, d_tab: np.ndarray, si_tab: np.ndarray) -> np.ndarray:
+        """(E,) outcome bin edges [dB] for a heteroscedastic model (module docstring): from
+        base_db up, steps of the info_levels_db increments times the sigma si_tab (D,) of the
+        range bin d_tab (D,) [m] where the calibrated strength predicts the current edge, the
+        last increment repeated until an edge passes the largest prediction (at most
+        _MAX_LEVELS edges)."""
+        lv = np.asarray(self.config.info_levels_db, dtype=np.float64)
+        steps = np.diff(np.concatenate([[0.0], lv]))
+        mu0 = self.likelihood.predict(d_tab, np.array([self.likelihood.model.a_db]))[:, 0]
+        top = float(self._mu_tab.max())
+        edges = [float(base_db)]
+        while len(edges) < _MAX_LEVELS and (len(edges) <= lv.size or edges[-1] < top):
+            # mu0 does not increase with range: the first bin at or below the edge
+            k = min(int(np.searchsorted(-mu0, -edges[-1])), mu0.size - 1)
+            step = steps[min(len(edges) - 1, steps.size - 1)]
+            edges.append(edges[-1] + step * float(si_tab[k]))
+        return np.array(edges)
 
     def _bins(self, d_m: np.ndarray) -> np.ndarray:
         """Range bin index of distances d_m [m] (nearest bin, clipped to the table)."""
@@ -354,6 +440,13 @@ class GridBelief:
             i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
             if self._cens_tab is not None and lk.censor_db is not None and zr <= lk.censor_db:
                 out += self._cens_tab[i]
+            elif self.heteroscedastic:
+                # each cell at the sigma of its own distance, with its -log s
+                r = (zr - self._mu_tab[i]) / self._sig_tab[i][:, None]
+                r *= r
+                r *= -0.5
+                r -= (self._log_sig_tab[i] + _LOG_SQRT_2PI)[:, None]
+                out += r
             else:
                 r = (zr - self._mu_tab[i]) / s
                 out += -0.5 * r * r - math.log(s) - _LOG_SQRT_2PI
@@ -429,6 +522,9 @@ class GridBelief:
                 out += self._cens_tab[i]
                 self._chains.pop(int(key), None)  # a non-detection breaks the chain
                 continue
+            if self.heteroscedastic:
+                out += self._ar1_standardised(zr, i, int(key), step)
+                continue
             r = zr - self._mu_tab[i]  # (N, nA) residual under each hypothesis
             prev = self._chains.get(int(key))
             if prev is None or self.ar1_phi == 0.0:
@@ -443,6 +539,27 @@ class GridBelief:
             out -= math.log(se) + _LOG_SQRT_2PI
             self._chains[int(key)] = _Chain(step, r)
         return out
+
+    def _ar1_standardised(self, z_db: float, i: np.ndarray, key: int, step: int) -> np.ndarray:
+        """(N, nA) log-likelihood of one detection z_db [dB] whose cells lie in range bins i
+        (N,), the chain on standardised residuals (heteroscedastic model, module docstring);
+        updates the chain."""
+        s = self._sig1_tab[i]  # (N,) one reading's sigma at each cell's distance
+        e = (z_db - self._mu_tab[i]) / s[:, None]  # (N, nA) standardised residuals
+        prev = self._chains.get(key)
+        log_s = np.log(s) + _LOG_SQRT_2PI
+        if prev is None or self.ar1_phi == 0.0:
+            u, su = e.copy(), 1.0
+        else:
+            rho = self.ar1_phi ** max(step - prev.step, 1)
+            u, su = e - rho * prev.residual, math.sqrt(1.0 - rho * rho)
+            log_s += math.log(su)
+        u *= 1.0 / su
+        np.square(u, out=u)
+        u *= -0.5
+        u -= log_s[:, None]
+        self._chains[key] = _Chain(step, e)
+        return u
 
     @property
     def log_evidence(self) -> float:

@@ -220,3 +220,30 @@ def test_an_unreachable_candidate_is_never_chosen():
     assert np.all(pol.last_scores[1:][~ok[1:]] == 0.0)
     chosen = int(np.argmin(np.linalg.norm(pol.last_candidates - cmd.world_t_target, axis=1)))
     assert chosen == 0 or ok[chosen]
+
+
+def test_landmark_information_weighs_a_near_reading_by_its_own_sigma():
+    """With a residual sigma that grows with distance, a candidate next to the landmark scores
+    0.5 log(1 + g^2 u'Pu / s^2) at s = factor_sigma_at(d, trace P): more than a far one, and
+    more than under the constant model, whose one sigma treats it as far-noisy."""
+    import dataclasses
+
+    hetero = dataclasses.replace(
+        MODEL, sigma_db=7.0, sigma_near_db=1.2, sigma_length_m=0.12, near_field_m=0.03
+    )
+    constant = dataclasses.replace(hetero, sigma_near_db=0.0)
+    lm = _landmark([0.05, 0.28, 0.15], 0.03)
+    pts = np.array([[0.09, 0.28, 0.15], [0.35, 0.28, 0.15]])  # 4 cm and 30 cm away
+    info = {}
+    for name, model in (("hetero", hetero), ("constant", constant)):
+        cfg = ActiveConfig(belief=GridBeliefConfig(resolution_m=0.06))
+        info[name] = ActiveSeeker("isam2", model, Workspace(), cfg).landmark_information(pts, lm)
+    h, c = info["hetero"], info["constant"]
+    assert h[0] > 5.0 * h[1] > 0
+    assert h[0] > 3.0 * c[0]  # near: a 1-2 dB reading, not a 7 dB one
+    assert h[1] == pytest.approx(c[1], rel=0.1)  # far: about the far-field sigma
+    # the formula, at the near candidate
+    d = 0.04
+    g = float(RssiLikelihood.from_model(hetero).slope(np.array([d]), hetero.a_db)[0])
+    s = hetero.factor_sigma_at(d, float(np.trace(lm.covariance_m2)))
+    assert h[0] == pytest.approx(0.5 * math.log1p(g * g * 0.03**2 / s**2), rel=1e-9)

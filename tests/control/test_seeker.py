@@ -3,6 +3,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from oio_slam.control.policy_base import PolicyInput, Workspace
 from oio_slam.control.seeker import LandmarkSeeker, SeekerConfig, information_gain
@@ -33,6 +34,21 @@ def test_information_gain_prefers_close_readings_across_the_long_axis():
     far = information_gain(lm - [0.3, 0, 0], lm, cov, **kw)
     assert near > far > 0
     assert math.isfinite(information_gain(lm, lm, cov, **kw))  # epsilon at the source itself
+
+
+def test_information_gain_uses_the_sigma_of_a_reading_at_the_candidate():
+    lm = np.array([0.3, 0.0, 0.1])
+    cov = np.eye(3) * 0.03**2
+    hetero = RssiModel(n=1.5, sigma_db=7.0, sigma_near_db=1.2, sigma_length_m=0.12)
+    constant = RssiModel(n=1.5, sigma_db=7.0)
+    near, far = lm - [0.04, 0, 0], lm - [0.3, 0, 0]
+    gh = [information_gain(p, lm, cov, model=hetero) for p in (near, far)]
+    gc = [information_gain(p, lm, cov, model=constant) for p in (near, far)]
+    assert gh[0] > 2.0 * gc[0]  # near: the few-dB sigma of a reading there
+    assert gh[1] == pytest.approx(gc[1], rel=0.1)  # far: about the far-field sigma
+    s = hetero.sigma_at(math.sqrt(0.04**2 + 3 * 0.03**2))
+    g = hetero.slope(0.04)
+    assert gh[0] == pytest.approx(0.5 * math.log1p(g * g * 0.03**2 / s**2), rel=1e-12)
 
 
 def test_explores_toward_the_far_pan_limit_then_back():
