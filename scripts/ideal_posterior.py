@@ -3,7 +3,8 @@ whatever the estimator (see oio_slam.app.ideal_posterior and docs/results/ideal-
 
     python scripts/ideal_posterior.py LOG.mcap... [--model inflated|independent|ar1]
         [--ar1-chain sensor|nose] [--lag-steps D | --fit-lag [--max-lag D]]
-        [--resolution M] [--observations logged|frontend] [--json PATH]
+        [--resolution M] [--observations logged|frontend] [--range-calibration FILE]
+        [--json PATH]
 """
 
 from __future__ import annotations
@@ -67,6 +68,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "today's frontend on the logged raw samples",
     )
     p.add_argument(
+        "--range-calibration",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="range-model TOML for every log (default: the packaged calibration of each "
+        "log's sensor and scenario, as its trial loaded it)",
+    )
+    p.add_argument(
         "--json",
         type=Path,
         default=None,
@@ -96,7 +105,12 @@ def main(argv: list[str] | None = None) -> int:
             max_lag_steps=args.max_lag,
             resolution_m=args.resolution,
         )
-        results = check_logs(args.logs, config, observations=args.observations)
+        results = check_logs(
+            args.logs,
+            config,
+            observations=args.observations,
+            range_calibration=args.range_calibration,
+        )
     except OioSlamError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -501,10 +501,16 @@ def _first_and_held(t_s: np.ndarray, hits: Sequence[bool]) -> tuple[float | None
 
 
 def check_logs(
-    paths: Iterable[str | Path], config: IdealPosteriorConfig, observations: str = "logged"
+    paths: Iterable[str | Path],
+    config: IdealPosteriorConfig,
+    observations: str = "logged",
+    range_calibration: str | Path | None = None,
 ) -> list[TrialResult]:
     """:func:`run_check` on every log, each with the range model its trial loaded
-    (:func:`oio_slam.trial.load_range_model` for the log's sensor and scenario)."""
+    (:func:`oio_slam.trial.load_range_model` for the log's sensor and scenario), or the one of
+    the calibration TOML range_calibration for every log (a file that names its sensor kind
+    must match each log's: ConfigError otherwise)."""
+    from oio_slam.app.pipeline import load_calibration
     from oio_slam.trial import load_range_model
 
     beliefs: dict[tuple[str, str], GridBelief] = {}
@@ -513,7 +519,12 @@ def check_logs(
         r = read_trial(p, observations)
         key = (r.sensor, r.scenario)
         if key not in beliefs:
-            beliefs[key] = make_belief(load_range_model(r.sensor, r.scenario), config)
+            model = (
+                load_range_model(r.sensor, r.scenario)
+                if range_calibration is None
+                else load_calibration(r.sensor, r.scenario, path=range_calibration)
+            )
+            beliefs[key] = make_belief(model, config)
         b = beliefs[key]
         out.append(run_check(r, b.likelihood.model, config, belief=b))
     return out

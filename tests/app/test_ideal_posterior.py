@@ -270,3 +270,32 @@ def test_declaration_rule_fires_where_the_mass_first_reaches_it():
     assert never.declared_s is None and never.declared_right is None
     (row,) = summarise([res, never])
     assert row["declared_n"] == 1 and row["declared_right_n"] == int(bool(res.declared_right))
+
+
+def test_a_range_calibration_file_replaces_the_packaged_model(tmp_path):
+    from oio_slam.models.rssi import LogDistanceFit
+
+    packaged = load_range_model("mox", "default")
+    fit = LogDistanceFit(
+        a_db=packaged.a_db,
+        n=packaged.n,
+        sigma_db=packaged.sigma_db,
+        cov=np.eye(2),
+        n_samples=100,
+        correlation_readings=packaged.correlation_readings,
+        near_field_m=packaged.near_field_m,
+        detect_ppm=packaged.detect_ppm,
+        sigma_near_db=1.5,
+        sigma_length_m=0.1,
+    )
+    path = tmp_path / "hetero_mox.toml"
+    path.write_text(fit.to_toml())
+    cfg = IdealPosteriorConfig(resolution_m=0.04)
+    (same,) = check_logs([LOG], cfg)
+    (hetero,) = check_logs([LOG], cfg, range_calibration=path)
+    assert hetero.final.log_evidence != pytest.approx(same.final.log_evidence)
+    model = load_range_model("mox", "default")
+    again = run_check(read_trial(LOG), dataclasses.replace(model, sigma_near_db=1.5), cfg)
+    assert hetero.final.log_evidence == pytest.approx(again.final.log_evidence, rel=1e-9)
+    with pytest.raises(ConfigError):
+        check_logs([LOG], cfg, range_calibration=tmp_path / "missing.toml")
