@@ -4,7 +4,7 @@ whatever the estimator (see oio_slam.app.ideal_posterior and docs/results/ideal-
     python scripts/ideal_posterior.py LOG.mcap... [--model inflated|independent|ar1]
         [--ar1-chain sensor|nose] [--lag-steps D | --fit-lag [--max-lag D]]
         [--resolution M] [--observations logged|frontend] [--range-calibration FILE]
-        [--json PATH]
+        [--sigma-profile model|constant] [--json PATH]
 """
 
 from __future__ import annotations
@@ -68,6 +68,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "today's frontend on the logged raw samples",
     )
     p.add_argument(
+        "--sigma-profile",
+        choices=("model", "constant"),
+        default="model",
+        help="model: each cell at the residual sigma of its distance when the range model's "
+        "sigma grows with distance; constant: its far-field sigma everywhere (default model)",
+    )
+    p.add_argument(
         "--range-calibration",
         type=Path,
         default=None,
@@ -104,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             fit_lag=args.fit_lag,
             max_lag_steps=args.max_lag,
             resolution_m=args.resolution,
+            sigma_profile=args.sigma_profile,
         )
         results = check_logs(
             args.logs,

@@ -77,7 +77,9 @@ class IdealPosteriorConfig:
     Gaussian prior [dB]. radius_m: the "near" radius for the peak's error and the mass about
     the peak [m]. hdr_mass: the mass of the highest-density region. concentrated_mass: the
     mass within radius_m of the peak that counts as concentrated. declare_mass: the mass
-    within radius_m of the peak at which the declaration rule fires."""
+    within radius_m of the peak at which the declaration rule fires. sigma_profile: "model"
+    (each cell at the sigma of its distance when the range model's sigma grows with
+    distance) or "constant" (the far-field sigma everywhere; GridBeliefConfig.sigma_profile)."""
 
     model: str = "inflated"
     ar1_chain: str = "sensor"
@@ -93,6 +95,7 @@ class IdealPosteriorConfig:
     hdr_mass: float = 0.90
     concentrated_mass: float = 0.90
     declare_mass: float = 0.95
+    sigma_profile: str = "model"
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -346,6 +349,7 @@ def belief_config(config: IdealPosteriorConfig):
         residuals="ar1" if config.model == "ar1" else "inflated",
         ar1_chain=config.ar1_chain,
         ar1_phi=config.ar1_phi,
+        sigma_profile=config.sigma_profile,
     )
 
 

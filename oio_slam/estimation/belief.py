@@ -104,6 +104,7 @@ class RangeModel(Protocol):
 
 RESIDUAL_MODELS = ("inflated", "ar1")
 AR1_CHAINS = ("sensor", "nose")
+SIGMA_PROFILES = ("model", "constant")
 
 
 @dataclass(frozen=True, slots=True)
@@ -213,7 +214,14 @@ class GridBeliefConfig:
     prewhitened; see the module docstring). ar1_chain: with "ar1", "sensor" (one chain per
     sensor id: update needs sensor_ids) or "nose" (one chain over every reading in order).
     ar1_phi: the AR(1) coefficient between consecutive steps, in [0, 1) (None: from the
-    model's correlation time, :func:`ar1_coefficient`)."""
+    model's correlation time, :func:`ar1_coefficient`). sigma_profile: "model" (each cell at
+    the sigma of its distance when the model's sigma grows with distance) or "constant"
+    (default: the model's far-field sigma at every distance, as for a model without a near
+    sigma). "constant" is the default because on the simulator's trial readings the "model"
+    posterior concentrates on the wrong place: a spot where the nose dwelt, its smooth run of
+    readings explained as a weaker source right there (each reading's -log s(d) favours the
+    cells next to the sensor, and the correlated run counts it once per reading); see
+    docs/results/ideal-posterior.md."""
 
     resolution_m: float = 0.03
     margin_m: float = 0.0
@@ -225,6 +233,7 @@ class GridBeliefConfig:
     residuals: str = "inflated"
     ar1_chain: str = "sensor"
     ar1_phi: float | None = None
+    sigma_profile: str = "constant"
 
     def __post_init__(self) -> None:
         for name in ("resolution_m", "strength_prior_sigma_db"):
@@ -256,6 +265,11 @@ class GridBeliefConfig:
         if self.ar1_chain not in AR1_CHAINS:
             raise ConfigError(
                 f"GridBeliefConfig.ar1_chain must be one of {AR1_CHAINS}, got {self.ar1_chain!r}"
+            )
+        if self.sigma_profile not in SIGMA_PROFILES:
+            raise ConfigError(
+                f"GridBeliefConfig.sigma_profile must be one of {SIGMA_PROFILES}, "
+                f"got {self.sigma_profile!r}"
             )
         phi = self.ar1_phi
         if phi is not None and not (math.isfinite(phi) and 0.0 <= phi < 1.0):
@@ -344,7 +358,8 @@ class GridBelief:
         d_tab = np.arange(0.0, d_max + self._d_step, self._d_step)
         self._mu_tab = likelihood.predict(d_tab, self.strengths_db)  # (D, nA)
         c = likelihood.censor_db
-        self.heteroscedastic = likelihood.heteroscedastic
+        # each cell at the sigma of its own distance (else the far-field sigma everywhere)
+        self.heteroscedastic = likelihood.heteroscedastic and self.config.sigma_profile == "model"
         if self.heteroscedastic:
             # per range bin: the posterior's sigma, its log, one reading's own sigma (D,)
             self._sig_tab = likelihood.sigma_at(d_tab)

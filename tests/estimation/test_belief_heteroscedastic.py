@@ -10,6 +10,7 @@ import pytest
 from scipy.stats import norm
 
 from oio_slam.app.ideal_posterior import hdr_mask
+from oio_slam.errors import ConfigError
 from oio_slam.estimation.belief import GridBelief, GridBeliefConfig, RssiLikelihood
 from oio_slam.models.rssi import RssiModel, ar1_phi
 
@@ -29,6 +30,7 @@ OFFSETS = np.array([-3.0, 0.0, 3.0])
 
 
 def _tiny(model, cells=CELLS, **kw):
+    kw.setdefault("sigma_profile", "model")
     cfg = GridBeliefConfig(strength_offsets_db=tuple(OFFSETS), strength_prior_sigma_db=3.0, **kw)
     return GridBelief(np.asarray(cells, float), RssiLikelihood.from_model(model), cfg)
 
@@ -187,3 +189,23 @@ def test_outcome_levels_are_finer_near_the_source():
     c = _tiny(CONSTANT).outcome_edges_db
     lv = np.concatenate([[0.0], GridBeliefConfig().info_levels_db])
     np.testing.assert_allclose(c, CONSTANT.censor_db + CONSTANT.sigma_db * lv)
+
+
+def test_the_default_profile_is_constant():
+    assert GridBeliefConfig().sigma_profile == "constant"
+    b = GridBelief(CELLS, RssiLikelihood.from_model(HETERO), GridBeliefConfig())
+    assert not b.heteroscedastic and b.likelihood.heteroscedastic
+
+
+def test_a_constant_sigma_profile_is_the_far_field_model_bit_for_bit():
+    a = _tiny(HETERO, sigma_profile="constant")
+    b = _tiny(CONSTANT)
+    assert not a.heteroscedastic
+    z = np.array([12.0, HETERO.censor_db - 1.0, -2.0])
+    p = np.array([[0.0, 0, 0], [0.9, 0, 0], [0.12, 0, 0]])
+    a.update(z, p)
+    b.update(z, p)
+    np.testing.assert_array_equal(a.joint(), b.joint())
+    np.testing.assert_array_equal(a.outcome_edges_db, b.outcome_edges_db)
+    with pytest.raises(ConfigError, match="sigma_profile"):
+        GridBeliefConfig(sigma_profile="near")
