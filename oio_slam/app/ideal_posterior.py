@@ -77,7 +77,9 @@ class IdealPosteriorConfig:
     Gaussian prior [dB]. radius_m: the "near" radius for the peak's error and the mass about
     the peak [m]. hdr_mass: the mass of the highest-density region. concentrated_mass: the
     mass within radius_m of the peak that counts as concentrated. declare_mass: the mass
-    within radius_m of the peak at which the declaration rule fires."""
+    within radius_m of the peak at which the declaration rule fires. sigma_profile: "model"
+    (each cell at the sigma of its distance when the range model's sigma grows with
+    distance) or "constant" (the far-field sigma everywhere; GridBeliefConfig.sigma_profile)."""
 
     model: str = "inflated"
     ar1_chain: str = "sensor"
@@ -93,6 +95,7 @@ class IdealPosteriorConfig:
     hdr_mass: float = 0.90
     concentrated_mass: float = 0.90
     declare_mass: float = 0.95
+    sigma_profile: str = "model"
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -346,6 +349,7 @@ def belief_config(config: IdealPosteriorConfig):
         residuals="ar1" if config.model == "ar1" else "inflated",
         ar1_chain=config.ar1_chain,
         ar1_phi=config.ar1_phi,
+        sigma_profile=config.sigma_profile,
     )
 
 
@@ -501,10 +505,16 @@ def _first_and_held(t_s: np.ndarray, hits: Sequence[bool]) -> tuple[float | None
 
 
 def check_logs(
-    paths: Iterable[str | Path], config: IdealPosteriorConfig, observations: str = "logged"
+    paths: Iterable[str | Path],
+    config: IdealPosteriorConfig,
+    observations: str = "logged",
+    range_calibration: str | Path | None = None,
 ) -> list[TrialResult]:
     """:func:`run_check` on every log, each with the range model its trial loaded
-    (:func:`oio_slam.trial.load_range_model` for the log's sensor and scenario)."""
+    (:func:`oio_slam.trial.load_range_model` for the log's sensor and scenario), or the one of
+    the calibration TOML range_calibration for every log (a file that names its sensor kind
+    must match each log's: ConfigError otherwise)."""
+    from oio_slam.app.pipeline import load_calibration
     from oio_slam.trial import load_range_model
 
     beliefs: dict[tuple[str, str], GridBelief] = {}
@@ -513,7 +523,12 @@ def check_logs(
         r = read_trial(p, observations)
         key = (r.sensor, r.scenario)
         if key not in beliefs:
-            beliefs[key] = make_belief(load_range_model(r.sensor, r.scenario), config)
+            model = (
+                load_range_model(r.sensor, r.scenario)
+                if range_calibration is None
+                else load_calibration(r.sensor, r.scenario, path=range_calibration)
+            )
+            beliefs[key] = make_belief(model, config)
         b = beliefs[key]
         out.append(run_check(r, b.likelihood.model, config, belief=b))
     return out
