@@ -15,6 +15,12 @@ their readings at the filtered sensor positions, linearised incrementally and re
 past the smoother's thresholds (config.isam2.relinearize_*), as iSAM2 does. They decide the
 association and give the recorded initial values (each pose predicted from the filtered one
 before it); the solve then moves every variable to the whole trial's optimum.
+
+A heteroscedastic RSSI model (config.rssi.sigma_near_db > 0): the graph weighs each reading
+when it arrives, at the tracker's estimate and position variance; the solve then reweighs
+them at its own solution in config.batch.weight_rounds rounds (iteratively reweighted least
+squares, both engines alike: oio_slam.estimation.batch_solver.solve), and the landmark
+covariances are those at the final weights.
 """
 
 from __future__ import annotations
@@ -104,6 +110,7 @@ class _Track:
 
     positions: list[np.ndarray] = field(default_factory=list)
     z: list[float] = field(default_factory=list)
+    sigmas: list[float] = field(default_factory=list)  # factor sigma of each reading [dB]
     x0: np.ndarray = field(default_factory=lambda: np.zeros(4))
     h: np.ndarray = field(default_factory=lambda: np.zeros((4, 4)))
     hn: np.ndarray = field(default_factory=lambda: np.zeros(4))
@@ -126,6 +133,9 @@ class LandmarkTracker:
         self.config = config
         self.tracks: dict[int, _Track] = {}
         self.x: dict[int, np.ndarray] = {}  # j -> [position (3), strength] estimate
+        # j -> trace of its position covariance [m^2] at the last solve (a heteroscedastic
+        # model's per-reading sigma needs it; empty otherwise)
+        self.var: dict[int, float] = {}
         self.estimate_n = config.isam2.estimate_n
         self.n = config.rssi.n
         self.n0 = config.rssi.n  # linearisation point of n
@@ -141,11 +151,17 @@ class LandmarkTracker:
     def remove(self, j: int) -> None:
         self.tracks.pop(j, None)
         self.x.pop(j, None)
+        self.var.pop(j, None)
 
-    def add(self, j: int, position_m: np.ndarray, rssi: float) -> None:
+    def add(
+        self, j: int, position_m: np.ndarray, rssi: float, sigma_db: float | None = None
+    ) -> None:
+        """Landmark j's reading rssi [dB] at sensor position (3,) [m] with factor sigma
+        sigma_db [dB] (None: rssi.factor_sigma_db)."""
         tr = self.tracks[j]
         tr.positions.append(np.asarray(position_m, dtype=np.float64))
         tr.z.append(float(rssi))
+        tr.sigmas.append(self.config.rssi.factor_sigma_db if sigma_db is None else sigma_db)
 
     def _rows(
         self, tr: _Track, start: int
@@ -159,7 +175,7 @@ class LandmarkTracker:
         n = self.n0 if self.estimate_n else None
         pred = model.predict_sq(d_sq, tr.x0[3], n=n)
         r, dr = model.residual(pred, z)
-        sigma = model.factor_sigma_db
+        sigma = np.array(tr.sigmas[start:]) if model.heteroscedastic else model.factor_sigma_db
         e = np.asarray(r, dtype=np.float64) / sigma
         w = kernel_weight(e, cfg.robust.kernel, cfg.robust_factor_k)
         c = np.asarray(dr, dtype=np.float64) / sigma
@@ -211,6 +227,12 @@ class LandmarkTracker:
             g[-1] += w * (self.n0 - mean)
         try:
             delta = -np.linalg.solve(H, g)
+            if self.config.rssi.heteroscedastic:
+                cov = np.linalg.inv(H)
+                self.var = {
+                    j: float(np.trace(cov[4 * q : 4 * q + 3, 4 * q : 4 * q + 3]))
+                    for q, j in enumerate(js)
+                }
         except np.linalg.LinAlgError:
             logger.debug("landmark tracker: singular system; estimates kept")
             return dict(self.x), self.n
@@ -264,6 +286,8 @@ class BatchEstimator:
         self._bank: LandmarkBank | None = None
         self.result: LmResult | None = None
         self._covs: dict[int, np.ndarray] = {}  # landmark j -> (3, 3) [m^2], vectorized engine
+        # the gtsam engine's reading sigmas after its reweighting rounds (None: as recorded)
+        self._sigmas: list[float] | None = None
 
     @classmethod
     def from_recording(
@@ -312,7 +336,7 @@ class BatchEstimator:
         g = self._graph
         n_bad = g.counters.n_bad_odometry
         n_rec = len(g.recorded_readings)
-        up = g.step(step, self._est, self._window)
+        up = g.step(step, self._est, self._window, self._tracker.var)
         self._window.take_pending()
         used = (
             step.odometry is not None
@@ -327,7 +351,7 @@ class BatchEstimator:
         mounts = self.config.mounts
         for r in g.recorded_readings[n_rec:]:
             p = self._est.atPose3(X(r.k)).compose(mounts[r.i]).translation()
-            self._tracker.add(r.j, p, r.rssi)
+            self._tracker.add(r.j, p, r.rssi, r.sigma_db)
         self._tracker.update()
         for j, x in self._tracker.x.items():
             for key, v in ((L(j), x[:3]), (A(j), x[3:])):
@@ -346,11 +370,24 @@ class BatchEstimator:
         self._bank = None
         self.result = None
 
-    def graph(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-        """The whole trial's graph and initial values (recorded initial guesses)."""
+    def graph(
+        self, sigmas: list[float] | None = None
+    ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """The whole trial's graph and initial values (recorded initial guesses). sigmas:
+        one factor sigma [dB] per recorded reading (recording order) for its RSSI factor
+        (None: the reweighted sigmas of the last optimize(), else those fixed on arrival)."""
         pruned = self._graph.pruned
+        sigmas = self._sigmas if sigmas is None else sigmas
+        readings = self._graph.recorded_readings
         g = gtsam.NonlinearFactorGraph()
+        q = 0  # the recorded reading behind the next RSSI factor
         for f, j in self._graph.recorded_factors:
+            if sigmas is not None and isinstance(f, gtsam.CustomFactor):
+                r = readings[q]
+                q += 1
+                if j is not None and j in pruned:
+                    continue
+                f = self._graph.rssi_factor(r.k, r.j, r.i, r.rssi, sigmas[q - 1])
             if j is None or j not in pruned:
                 g.add(f)
         init = gtsam.Values()
@@ -371,9 +408,51 @@ class BatchEstimator:
             raise EstimationError("batch: no steps added yet; add steps before asking for a bank")
         if self.engine == "vectorized":
             return self._optimize_vectorized()
+        self._sigmas = None
         g, init = self.graph()
-        self.result = levenberg_marquardt(g, init, max_iterations=self.config.batch.max_iterations)
+        its = self.config.batch.max_iterations
+        self.result = levenberg_marquardt(g, init, max_iterations=its)
+        if self.config.rssi.heteroscedastic:
+            self.result = self._reweighted(self.result, its)
         return self.result
+
+    def _reweighted(self, result: LmResult, its: int) -> LmResult:
+        """The gtsam engine's reweighting rounds (config.batch.weight_rounds solves in all):
+        each reading's sigma re-evaluated at the last solution (its sensor-landmark distance,
+        the trace of the landmark's marginal covariance, rounded as the online graph rounds),
+        then Levenberg-Marquardt again from that solution; stops when no sigma changes."""
+        from oio_slam.estimation.common import reading_sigmas_db
+
+        model, mounts = self.config.rssi, self.config.mounts
+        readings = self._graph.recorded_readings
+        sigmas = [r.sigma_db for r in readings]
+        for _ in range(self.config.batch.weight_rounds - 1):
+            v = result.values
+            g, _ = self.graph(sigmas)
+            keys = [L(j) for j in self._graph.manager.live_landmarks() if v.exists(L(j))]
+            try:
+                covs = landmark_covariances(g.linearize(v), keys)
+            except (RuntimeError, np.linalg.LinAlgError) as e:
+                logger.warning("batch reweighting: marginals failed (%s); weights kept", e)
+                break
+            d = np.zeros(len(readings))
+            var = np.full(len(readings), np.inf)
+            for q, r in enumerate(readings):
+                if not v.exists(L(r.j)):
+                    continue  # a pruned hypothesis: its factors are not in the graph
+                p = v.atPose3(X(r.k)).compose(mounts[r.i]).translation()
+                d[q] = float(np.linalg.norm(p - v.atPoint3(L(r.j))))
+                c = covs.get(L(r.j))
+                if c is not None and np.all(np.isfinite(c)):
+                    var[q] = float(np.trace(c))
+            new = [float(x) for x in reading_sigmas_db(model, d, var)]
+            if new == sigmas:
+                break
+            sigmas = new
+            g, _ = self.graph(sigmas)
+            result = levenberg_marquardt(g, v, max_iterations=its)
+        self._sigmas = sigmas
+        return result
 
     def _optimize_vectorized(self) -> LmResult:
         """The optimum by oio_slam.estimation.batch_solver; its marginals kept for bank()."""
@@ -384,7 +463,10 @@ class BatchEstimator:
         )
 
         prob = problem_from_recording(self._graph)
-        sol = solve(prob, BatchSolverConfig(max_iterations=self.config.batch.max_iterations))
+        b = self.config.batch
+        sol = solve(
+            prob, BatchSolverConfig(max_iterations=b.max_iterations, weight_rounds=b.weight_rounds)
+        )
         values = gtsam.Values()
         assert prob.pose_ids is not None and prob.landmark_ids is not None  # set on construction
         for k, m in zip(prob.pose_ids.tolist(), sol.world_T_ee, strict=True):

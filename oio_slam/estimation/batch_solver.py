@@ -195,7 +195,9 @@ class BatchProblem:
     solver calls its predict, slope, residual and factor_sigma_db). robust_kernel ("huber", "tukey",
     "gaussian") and robust_k: the kernel on residual / model.factor_sigma_db, width in
     those units. pose_ids (N,) and landmark_ids (J,): the caller's labels (step index k,
-    landmark j); default 0..N-1 and 0..J-1.
+    landmark j); default 0..N-1 and 0..J-1. reading_sigma_db (R,) [dB]: each reading's
+    factor sigma (a heteroscedastic model: as fixed on arrival, the start of solve()'s
+    reweighting rounds); None: model.factor_sigma_db for every reading.
     """
 
     world_T_ee: np.ndarray
@@ -212,6 +214,7 @@ class BatchProblem:
     pose_ids: np.ndarray | None = None
     landmark_ids: np.ndarray | None = None
     path_loss: PathLossPrior | None = None
+    reading_sigma_db: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         poses = _pose_matrices(self.world_T_ee, "world_T_ee")
@@ -257,6 +260,11 @@ class BatchProblem:
             else _array(self.landmark_ids, (n_lm,), "landmark_ids", np.int64)
         )
         object.__setattr__(self, "landmark_ids", lids)
+        if self.reading_sigma_db is not None:
+            sig = _array(self.reading_sigma_db, (len(self.readings.z_db),), "reading_sigma_db")
+            if not np.all(np.isfinite(sig) & (sig > 0.0)):
+                raise MeasurementError("reading_sigma_db must be finite and > 0, one per reading")
+            object.__setattr__(self, "reading_sigma_db", sig)
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -268,6 +276,8 @@ class BatchSolverConfig:
     blas_threads: BLAS threads while solving (None: as configured outside). The products
     here are thin and memory-bound: more threads only spin, measured 2.5-4x slower on a
     loaded 2-core machine; run problems in parallel processes instead.
+    weight_rounds: solves at most with a heteroscedastic model (see :func:`solve`); 1 keeps
+    the weights the problem came with.
     """
 
     max_iterations: int = 50
@@ -275,10 +285,13 @@ class BatchSolverConfig:
     initial_radius: float | None = None
     min_radius: float = 1e-10
     blas_threads: int | None = 1
+    weight_rounds: int = 3
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
             raise ConfigError("batch solver: max_iterations must be >= 1")
+        if self.weight_rounds < 1:
+            raise ConfigError("batch solver: weight_rounds must be >= 1")
         for name in ("relative_tol", "min_radius"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
@@ -353,7 +366,11 @@ def linearize_rssi(
     d = np.sqrt(np.einsum("ra,ra->r", diff, diff))
     pred = model.predict(d, strengths_db[rd.j], n=n)
     r, dr_dpred = model.residual(pred, rd.z_db)
-    sigma = float(model.factor_sigma_db)
+    sigma = (
+        float(model.factor_sigma_db)
+        if problem.reading_sigma_db is None
+        else problem.reading_sigma_db
+    )
     e = np.asarray(r, dtype=np.float64) / sigma
     loss = kernel_loss(e, problem.robust_kernel, problem.robust_k)
     sw = np.sqrt(kernel_weight(e, problem.robust_kernel, problem.robust_k))
@@ -727,14 +744,73 @@ def _dogleg(step: _Step, gn: tuple[np.ndarray, np.ndarray], radius: float, cauch
 
 def solve(problem: BatchProblem, config: BatchSolverConfig | None = None) -> BatchSolution:
     """Minimise the problem's error from its initial values (Powell's dogleg over
-    Gauss-Newton on the vectorised linearisation); marginal covariances at the optimum."""
+    Gauss-Newton on the vectorised linearisation); marginal covariances at the optimum.
+
+    A heteroscedastic model (problem.model.sigma_near_db > 0) is solved by iteratively
+    reweighted rounds: the first with the problem's reading sigmas (those fixed on arrival),
+    then each reading's sigma is re-evaluated at the solution (:func:`reading_sigmas`: the
+    sensor-landmark distance and the trace of the landmark's marginal covariance) and the
+    problem solved again from it, up to config.weight_rounds solves or until no sigma
+    changes; the covariances are those of the last solve, at the final weights. Within one
+    solve the weights are constants (a sigma inside the error function would pull the
+    sources toward where readings weigh less)."""
     cfg = config if config is not None else BatchSolverConfig()
     if cfg.blas_threads is None:
-        return _solve(problem, cfg)
+        return _solve_reweighted(problem, cfg)
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=cfg.blas_threads, user_api="blas"):
-        return _solve(problem, cfg)
+        return _solve_reweighted(problem, cfg)
+
+
+def sensor_positions(problem: BatchProblem, world_T_ee: np.ndarray) -> np.ndarray:
+    """Each reading's sensor position (R, 3) [m] at fingertip poses world_T_ee (N, 4, 4)."""
+    rd = problem.readings
+    t_m = problem.ee_T_sensor[rd.i, :3, 3]
+    return np.einsum("rab,rb->ra", world_T_ee[rd.k, :3, :3], t_m) + world_T_ee[rd.k, :3, 3]
+
+
+def reading_sigmas(problem: BatchProblem, solution: BatchSolution) -> np.ndarray:
+    """Each reading's factor sigma (R,) [dB] at a solution: the model's factor_sigma_at at
+    the distance from its sensor to its landmark and that landmark's position variance
+    (trace of its marginal covariance; inf when the marginal failed: the far sigma),
+    rounded up as the online graph rounds (oio_slam.estimation.common.reading_sigmas_db)."""
+    from oio_slam.estimation.common import reading_sigmas_db
+
+    rd = problem.readings
+    diff = sensor_positions(problem, solution.world_T_ee) - solution.landmarks_m[rd.j]
+    d = np.sqrt(np.einsum("ra,ra->r", diff, diff))
+    var = np.trace(solution.landmark_covariances_m2, axis1=1, axis2=2)[rd.j]
+    var = np.where(np.isfinite(var), var, np.inf)
+    return np.asarray(reading_sigmas_db(problem.model, d, var), dtype=np.float64)
+
+
+def _solve_reweighted(problem: BatchProblem, cfg: BatchSolverConfig) -> BatchSolution:
+    sol = _solve(problem, cfg)
+    if not problem.model.heteroscedastic:
+        return sol
+    import dataclasses
+
+    sigma = problem.reading_sigma_db
+    for _ in range(cfg.weight_rounds - 1):
+        new = reading_sigmas(problem, sol)
+        if sigma is not None and np.array_equal(new, sigma):
+            break
+        sigma = new
+        problem = dataclasses.replace(
+            problem,
+            world_T_ee=sol.world_T_ee,
+            landmarks_m=sol.landmarks_m,
+            strengths_db=sol.strengths_db,
+            path_loss=(
+                None
+                if problem.path_loss is None or sol.path_loss_n is None
+                else dataclasses.replace(problem.path_loss, initial=sol.path_loss_n)
+            ),
+            reading_sigma_db=sigma,
+        )
+        sol = _solve(problem, cfg)
+    return sol
 
 
 def _solve(problem: BatchProblem, cfg: BatchSolverConfig) -> BatchSolution:
@@ -896,6 +972,11 @@ def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:
     rj = np.array([jpos[r.j] for r in readings], dtype=np.int64)
     ri = np.array([r.i for r in readings], dtype=np.int64)
     rz = np.array([r.rssi for r in readings], dtype=np.float64)
+    sigmas = (
+        np.array([r.sigma_db for r in readings], dtype=np.float64)
+        if cfg.rssi.heteroscedastic
+        else None
+    )
     return BatchProblem(
         world_T_ee=poses,
         pose_priors=PosePriors(
@@ -919,6 +1000,7 @@ def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:
         pose_ids=np.array(ks, dtype=np.int64),
         landmark_ids=np.array(js, dtype=np.int64),
         path_loss=path_loss if cfg.isam2.estimate_n else None,
+        reading_sigma_db=sigmas,
     )
 
 
@@ -927,7 +1009,7 @@ def factor_graph(problem: BatchProblem) -> tuple[gtsam.NonlinearFactorGraph, gts
     (oio_slam.factors.rssi_factor on X(k), L(j), A(j)[, N], k and j positions in the problem)
     with the problem's model, compiled pose priors and odometry, landmark / strength priors
     (and the n prior), with its initial values: the reference the vectorised solver
-    reproduces."""
+    reproduces (one solve: at the problem's reading sigmas)."""
     from oio_slam.factors import robust_noise, rssi_factor
 
     model = problem.model
@@ -957,6 +1039,8 @@ def factor_graph(problem: BatchProblem) -> tuple[gtsam.NonlinearFactorGraph, gts
             )
     kernel = problem.robust_kernel
     noise = robust_noise(model.factor_sigma_db, kernel, problem.robust_k)  # type: ignore[arg-type]
+    noises: dict[float, gtsam.noiseModel.Base] = {}
+    sig = problem.reading_sigma_db
     mounts = [gtsam.Pose3(m) for m in problem.ee_T_sensor]
     extra: tuple[int, ...] = ()
     pl = problem.path_loss
@@ -970,8 +1054,14 @@ def factor_graph(problem: BatchProblem) -> tuple[gtsam.NonlinearFactorGraph, gts
                 )
             )
     rd = problem.readings
-    for k, j, i, z in zip(
-        rd.k.tolist(), rd.j.tolist(), rd.i.tolist(), rd.z_db.tolist(), strict=True
+    for q, (k, j, i, z) in enumerate(
+        zip(rd.k.tolist(), rd.j.tolist(), rd.i.tolist(), rd.z_db.tolist(), strict=True)
     ):
-        g.add(rssi_factor((X(k), L(j), A(j), *extra), z, model, noise, mounts[i]))
+        nq = noise
+        if sig is not None:  # per-reading sigmas: one noise model per distinct value
+            s_q = float(sig[q])
+            nq = noises.get(s_q)
+            if nq is None:
+                nq = noises[s_q] = robust_noise(s_q, kernel, problem.robust_k)  # type: ignore[arg-type]
+        g.add(rssi_factor((X(k), L(j), A(j), *extra), z, model, nq, mounts[i]))
     return g, values

@@ -1,4 +1,5 @@
-"""Input checks and counters shared by the estimators."""
+"""Input checks and counters shared by the estimators, and the per-reading sigma of a
+heteroscedastic RSSI model (:func:`reading_sigma_db`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from oio_slam.errors import MeasurementError
+from oio_slam.models.rssi import RssiModel
 from oio_slam.types import Observation, Step
 
 logger = logging.getLogger(__name__)
@@ -81,3 +83,44 @@ def check_step_time(step: Step, last_k: int | None, last_t: float | None) -> Non
         raise MeasurementError(
             f"step {step.k}: time {step.t_s} s does not increase past {last_t} s"
         )
+
+
+# -- the per-reading sigma of a heteroscedastic RSSI model ---------------------------------
+#: per-reading sigmas of a heteroscedastic model are rounded up to a multiple of this [dB]:
+#: one GTSAM noise model per distinct value, not per factor (rounded up: conservative)
+SIGMA_STEP_DB = 0.05
+
+
+def reading_sigmas_db(model: RssiModel, d_m, var_m2):
+    """The weight-carrying sigma [dB] of readings at sensor-landmark distance(s) d_m [m] from
+    a landmark whose position variance (trace of its 3x3 covariance) is var_m2 [m^2]:
+    :meth:`RssiModel.factor_sigma_at`, rounded up to SIGMA_STEP_DB. Exactly
+    model.factor_sigma_db (not rounded) without a near sigma, so a constant model weighs as
+    before. var_m2 inf (no usable covariance) gives the far sigma. Floats in, float out;
+    arrays broadcast."""
+    if not model.heteroscedastic:
+        if np.ndim(d_m) == 0 and np.ndim(var_m2) == 0:
+            return model.factor_sigma_db
+        return np.full(
+            np.broadcast(np.asarray(d_m), np.asarray(var_m2)).shape, model.factor_sigma_db
+        )
+    if np.ndim(d_m) == 0 and np.ndim(var_m2) == 0:
+        s = model.factor_sigma_at(float(d_m), float(var_m2))
+        return math.ceil(s / SIGMA_STEP_DB - 1e-9) * SIGMA_STEP_DB
+    s = np.asarray(model.factor_sigma_at(np.asarray(d_m, float), np.asarray(var_m2, float)))
+    return np.ceil(s / SIGMA_STEP_DB - 1e-9) * SIGMA_STEP_DB
+
+
+def reading_sigma_db(
+    model: RssiModel, sensor_m: np.ndarray, landmark_m: np.ndarray | None, var_m2: float
+) -> float:
+    """:func:`reading_sigmas_db` of one reading at sensor position sensor_m (3,) [m] on a
+    landmark estimated at landmark_m (3,) [m] with position variance var_m2 [m^2], fixed when
+    the reading arrives (a weight, not a function of the state). landmark_m None (no estimate
+    yet): the far sigma."""
+    if not model.heteroscedastic:
+        return model.factor_sigma_db
+    if landmark_m is None:
+        return float(reading_sigmas_db(model, math.inf, 0.0))
+    diff = np.asarray(sensor_m, dtype=np.float64) - np.asarray(landmark_m, dtype=np.float64)
+    return float(reading_sigmas_db(model, math.sqrt(float(diff @ diff)), float(var_m2)))

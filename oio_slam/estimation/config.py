@@ -17,6 +17,12 @@ as a first-order Gauss-Markov residual instead (oio_slam.estimation.ar1: the iSA
 prewhitened factors and the EKF's differenced updates; robust kernel width robust.k
 innovation sigmas); exact on AR(1) data, overconfident in the simulated plumes, whose error
 is dominated by the sensors' response and the plume's shape (docs/results/ar1-residuals.md).
+A residual sigma that grows with distance (``rssi.sigma_near_db`` > 0, RssiModel.sigma_at)
+makes each reading's weight its own: the estimators fix it when the reading arrives, from the
+landmark estimate of that moment (``RssiModel.factor_sigma_at`` at the sensor-landmark distance
+and the trace of the landmark's position covariance; oio_slam.estimation.common.reading_sigma_db);
+the gates and the kernel width then count in that reading's sigma. It is not combined with
+``"ar1"`` (a ConfigError says so).
 Non-detections (``rssi.censor_db`` set, a reading at or below it) carry the one-sided residual
 max(0, pred - censor_db) everywhere the model is used; they give no sphere, so they never
 enter the initialisation pool (unassociated ones are counted in
@@ -212,10 +218,15 @@ class BatchConfig:
     # one numpy pass, dogleg: the same optimum, n included with isam2.estimate_n; speed
     # against both in benchmarks/bench_batch.py).
     engine: str = "vectorized"
+    # solves at most with a heteroscedastic RSSI model: each reweights the readings at the
+    # last solution (iteratively reweighted least squares); 1 keeps the arrival weights
+    weight_rounds: int = 3
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
             raise ConfigError("estimator config: batch.max_iterations must be >= 1")
+        if self.weight_rounds < 1:
+            raise ConfigError("estimator config: batch.weight_rounds must be >= 1")
         if self.engine not in BATCH_ENGINES:
             raise ConfigError(
                 f"estimator config: batch.engine must be one of {BATCH_ENGINES}, "
@@ -250,6 +261,12 @@ class EstimatorConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.rssi, RssiModel):
             raise ConfigError("estimator config: rssi must be an RssiModel")
+        if self.rssi.ar1 and self.rssi.heteroscedastic:
+            raise ConfigError(
+                "estimator config: the AR(1) residual model (rssi.residual_model = 'ar1') "
+                "assumes one stationary sigma; with a sigma that grows with distance "
+                "(rssi.sigma_near_db > 0) set residual_model = 'inflated', or sigma_near_db = 0"
+            )
         if len(self.mounts) == 0:
             raise ConfigError("estimator config: mounts needs at least one sensor mount")
         for i, m in enumerate(self.mounts):

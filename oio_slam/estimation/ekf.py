@@ -21,6 +21,10 @@ rssi_ar1_factor, linearised at the current x. The first reading of a chain updat
 stationary sigma_db; non-detections keep the inflated one-sided update; a gated reading does
 not advance its chain. The spawn's P0 is the inverse information of its readings chained the
 same way (oio_slam.estimation.ar1.chained_jacobian).
+A residual sigma that grows with distance (config.rssi.heteroscedastic): each update's R is
+RssiModel.factor_sigma_at at the prior estimate (the distance from the sensor to the filter's
+position, the trace of its 3x3 position covariance), as an EKF linearises there; the spawn's
+P0 weighs its readings with the far sigma (there is no estimate before the fit: conservative).
 Textbook letters (x, P, F, Q, R, H, K, y, S) are used inside the filter only.
 """
 
@@ -31,7 +35,12 @@ import logging
 import numpy as np
 
 from oio_slam.estimation.ar1 import Ar1Chains, Ar1Link, ChainEnd, ReadingClock, chained_jacobian
-from oio_slam.estimation.common import InputCounters, check_step_time, usable_observations
+from oio_slam.estimation.common import (
+    InputCounters,
+    check_step_time,
+    reading_sigma_db,
+    usable_observations,
+)
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, rank_landmarks
 from oio_slam.estimation.proposal import proposal_state
@@ -139,13 +148,17 @@ class EkfEstimator:
         for f in self.filters.values():
             f.predict(cfg.ekf.process_sigma_m**2)
         est = self._estimates()
+        het = model.heteroscedastic
+        # a heteroscedastic model: each filter's position variance after the prediction, the
+        # prior each reading's R is taken at
+        var = {j: float(np.trace(self.filters[j].P[:3, :3])) for j in est} if het else {}
         usable = usable_observations(step, len(cfg.mounts), self.counters)
         n0 = self.clock.n_readings  # reading index of usable[0]
         self.clock.add_step(step.k, tuple(obs.sensor_id for obs in usable))
         gate = 3.0 * cfg.robust.association_gate_sigma
         for q, obs in enumerate(usable):
             p = step.world_T_ee.compose(cfg.mounts[obs.sensor_id]).translation()
-            g = self.manager.associate(p, obs.rssi, est, n)
+            g = self.manager.associate(p, obs.rssi, est, n, var)
             if g is None:
                 if self.manager.is_censored(obs.rssi):  # a non-detection gives no sphere
                     self.counters.n_censored_unassociated += 1
@@ -157,7 +170,14 @@ class EkfEstimator:
                 )
                 continue
             chained = model.ar1 and not model.is_censored(obs.rssi)
-            for j in self.manager.record(g, p, obs.rssi):
+            sigmas: dict[int, float] = {}
+            if het:  # R at each filter's prior estimate (position and its variance)
+                for j in self.manager.live_in_group(g):
+                    f = self.filters[j]
+                    var_j = float(np.trace(f.P[:3, :3]))
+                    sigmas[j] = reading_sigma_db(model, p, f.x[:3], var_j)
+            common = min(sigmas.values()) if sigmas else None
+            for j in self.manager.record(g, p, obs.rssi, common):
                 ok: bool | None
                 if chained:
                     link = self.chains.link(j, n0 + q)
@@ -165,7 +185,8 @@ class EkfEstimator:
                     if ok:
                         self.chains.advance(j, ChainEnd(n0 + q, step.k, obs.sensor_id, p, obs.rssi))
                 else:
-                    ok = self.filters[j].update(obs.rssi, p, model, R, gate)
+                    R_j = sigmas[j] ** 2 if het else R
+                    ok = self.filters[j].update(obs.rssi, p, model, R_j, gate)
                 if ok is None:
                     self.n_censored_skipped += 1
                 elif not ok:

@@ -10,17 +10,27 @@ factors, values and stamps as a :class:`GraphUpdate`; record=True also keeps eve
 initial value on the poses they belong to (the batch estimator's whole-trial graph), and the
 plain (k, j, i, rssi) of every recorded RSSI factor (:class:`RecordedReading`).
 
+A residual sigma that grows with distance (config.rssi.heteroscedastic, RssiModel.sigma_at):
+each reading's factor sigma is fixed when it arrives, from the landmark estimate of that moment
+(RssiModel.factor_sigma_at at the sensor-landmark distance and the trace of the landmark's
+marginal covariance, which the estimator passes per step: no marginal per reading), rounded up
+to SIGMA_STEP_DB (oio_slam.estimation.common) so one noise model serves many factors; a weight,
+not a function of the state. The readings that start a landmark have no estimate yet and get
+the far sigma. A constant model gives every reading rssi.factor_sigma_db, as before.
+
 Under the AR(1) residual model (config.rssi.residual_model = "ar1") each landmark's detected
 readings form one chain over every sensor (oio_slam.estimation.ar1): a reading is an
 rssi_ar1_factor on its predecessor (sensor position fixed at its current estimate), the first
 of a chain an rssi_factor with the stationary sigma_db, a non-detection the inflated one-sided
-rssi_factor as before. Recording (the batch estimator's graph, whose vectorised solver weighs
+rssi_factor as before (a heteroscedastic residual sigma is not combined with it: the config
+refuses the pair). Recording (the batch estimator's graph, whose vectorised solver weighs
 readings as independent) supports only the inflated model: a ConfigError says so.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 import gtsam
@@ -28,9 +38,14 @@ import numpy as np
 
 from oio_slam.errors import ConfigError, MeasurementError
 from oio_slam.estimation.ar1 import Ar1Chains, Ar1Link, ChainEnd, ReadingClock
-from oio_slam.estimation.common import InputCounters, check_step_time, usable_observations
+from oio_slam.estimation.common import (
+    InputCounters,
+    check_step_time,
+    reading_sigma_db,
+    usable_observations,
+)
 from oio_slam.estimation.config import EstimatorConfig
-from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn
+from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, Variances
 from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot
 from oio_slam.factors import (
     odometry_factor,
@@ -59,12 +74,15 @@ class GraphUpdate:
 
 @dataclass(frozen=True, slots=True)
 class RecordedReading:
-    """The reading behind one recorded RSSI factor: step k, landmark j, sensor i, rssi [dB]."""
+    """The reading behind one recorded RSSI factor: step k, landmark j, sensor i, rssi [dB],
+    and the factor sigma [dB] it was given on arrival (rssi.factor_sigma_db for a constant
+    model)."""
 
     k: int
     j: int
     i: int
     rssi: float
+    sigma_db: float
 
 
 class OlfactoryGraph:
@@ -97,15 +115,38 @@ class OlfactoryGraph:
         self.clock = ReadingClock()
         self.chains = Ar1Chains(config.rssi)
         self._ar1_noise: dict[float, gtsam.noiseModel.Base] = {}  # link sigma [dB] -> noise
+        # a heteroscedastic model's noise models, one per (quantised) reading sigma [dB]
+        self._sigma_noise: dict[float, gtsam.noiseModel.Base] = {}
         self.last_k: int | None = None
         self.last_t: float | None = None
 
     # -- factors and estimates ---------------------------------------------------------------
-    def rssi_factor(self, k: int, j: int, i: int, rssi: float) -> gtsam.CustomFactor:
-        """The RSSI factor of reading rssi [dB] of sensor i at step k on landmark j."""
+    def noise(self, sigma_db: float | None) -> gtsam.noiseModel.Base:
+        """The robust noise of a reading weighed with factor sigma sigma_db [dB] (None, or a
+        constant model: rssi.factor_sigma_db); one object per distinct sigma (the graph's
+        sigmas are quantised, oio_slam.estimation.common.reading_sigma_db). The kernel width
+        stays robust.k in the reading's own sigma."""
+        if sigma_db is None or not self.config.rssi.heteroscedastic:
+            return self.rssi_noise
+        noise = self._sigma_noise.get(sigma_db)
+        if noise is None:
+            cfg = self.config
+            noise = robust_noise(
+                sigma_db,
+                cfg.robust.kernel,  # type: ignore[arg-type]
+                cfg.robust_factor_k,
+            )
+            self._sigma_noise[sigma_db] = noise
+        return noise
+
+    def rssi_factor(
+        self, k: int, j: int, i: int, rssi: float, sigma_db: float | None = None
+    ) -> gtsam.CustomFactor:
+        """The RSSI factor of reading rssi [dB] of sensor i at step k on landmark j, weighed
+        with factor sigma sigma_db [dB] (None: rssi.factor_sigma_db)."""
         cfg = self.config
         keys = (X(k), L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
-        return rssi_factor(keys, rssi, cfg.rssi, self.rssi_noise, cfg.mounts[i])
+        return rssi_factor(keys, rssi, cfg.rssi, self.noise(sigma_db), cfg.mounts[i])
 
     def ar1_rssi_factor(
         self, k: int, j: int, i: int, rssi: float, link: Ar1Link
@@ -178,20 +219,32 @@ class OlfactoryGraph:
         i: int,
         rssi: float,
         link: Ar1Link | None = None,
+        sigma_db: float | None = None,
     ) -> None:
-        """Add the factor of one reading: chained by link (AR(1) model), else independent."""
+        """Add the factor of one reading: chained by link (AR(1) model), else independent
+        with factor sigma sigma_db [dB] (None: rssi.factor_sigma_db)."""
         if link is None:
-            f = self.rssi_factor(k, j, i, rssi)
+            f = self.rssi_factor(k, j, i, rssi, sigma_db)
         else:
             f = self.ar1_rssi_factor(k, j, i, rssi, link)
-        self._add(window, graph, f, j, FactorSlot(k, j, i, rssi, f, link=link))
+        self._add(window, graph, f, j, FactorSlot(k, j, i, rssi, f, link=link, sigma_db=sigma_db))
         if self.record:
-            self.recorded_readings.append(RecordedReading(k, j, i, rssi))
+            sigma = self.config.rssi.factor_sigma_db if sigma_db is None else sigma_db
+            self.recorded_readings.append(RecordedReading(k, j, i, rssi, sigma))
 
     # -- one step ----------------------------------------------------------------------------
-    def step(self, step: Step, estimate: gtsam.Values, window: ChunkWindow) -> GraphUpdate:
+    def step(
+        self,
+        step: Step,
+        estimate: gtsam.Values,
+        window: ChunkWindow,
+        variances: Variances | None = None,
+    ) -> GraphUpdate:
         """The factors, values and stamps step k adds, given the current estimate (previous
-        pose, landmarks) and the window (live factors, freezing)."""
+        pose, landmarks) and the window (live factors, freezing). variances: the live
+        landmarks' position variance (trace of the 3x3 marginal covariance [m^2]) at the
+        estimate, which a heteroscedastic model's per-reading sigma needs (a landmark
+        missing from it gets the far sigma); unused with a constant model."""
         cfg, pri = self.config, self.config.priors
         check_step_time(step, self.last_k, self.last_t)
         k, t = step.k, step.t_s
@@ -244,10 +297,11 @@ class OlfactoryGraph:
         usable = usable_observations(step, len(cfg.mounts), self.counters)
         n0 = self.clock.n_readings  # reading index of usable[0]
         self.clock.add_step(k, tuple(obs.sensor_id for obs in usable))
-        ar1 = cfg.rssi.ar1
+        ar1, het = cfg.rssi.ar1, cfg.rssi.heteroscedastic
+        var = variances if variances is not None else {}
         for q, obs in enumerate(usable):
             p = pose0.compose(cfg.mounts[obs.sensor_id]).translation()
-            g = self.manager.associate(p, obs.rssi, est, n)
+            g = self.manager.associate(p, obs.rssi, est, n, var)
             if g is None:
                 if self.manager.is_censored(obs.rssi):  # a non-detection gives no sphere
                     self.counters.n_censored_unassociated += 1
@@ -257,13 +311,25 @@ class OlfactoryGraph:
                 )
                 continue
             chained = ar1 and not self.manager.is_censored(obs.rssi)
-            for j in self.manager.record(g, p, obs.rssi):
+            # each hypothesis weighs the reading at its own estimate (a weight fixed now);
+            # the group's chi-square takes the smallest, one sigma for every sibling
+            sigmas: dict[int, float | None] = {}
+            for j in self.manager.live_in_group(g):
+                sigmas[j] = (
+                    reading_sigma_db(
+                        cfg.rssi, p, est[j][0] if j in est else None, var.get(j, math.inf)
+                    )
+                    if het
+                    else None
+                )
+            common = min((x for x in sigmas.values() if x is not None), default=None)
+            for j in self.manager.record(g, p, obs.rssi, common):
                 link = (
                     self._link(j, n0 + q, k, obs.sensor_id, p, obs.rssi, estimate)
                     if chained
                     else None
                 )
-                self._add_rssi(window, graph, k, j, obs.sensor_id, obs.rssi, link)
+                self._add_rssi(window, graph, k, j, obs.sensor_id, obs.rssi, link, sigmas[j])
 
         # freeze before spawning: a new landmark's chunk must be the only one this update
         remove = window.freeze(graph, t, estimate, self.pruned)
@@ -336,7 +402,9 @@ class OlfactoryGraph:
                     old.append(ChunkRow(e.position_m, e.rssi, link))
                     if self.record:  # the batch graph keeps every reading on its pose
                         self.recorded_factors.append((self.rssi_factor(e.k, h.j, e.i, e.rssi), h.j))
-                        self.recorded_readings.append(RecordedReading(e.k, h.j, e.i, e.rssi))
+                        self.recorded_readings.append(
+                            RecordedReading(e.k, h.j, e.i, e.rssi, cfg.rssi.factor_sigma_db)
+                        )
             if old:
                 remove += window.extend_chunk(graph, h.j, old)
         return remove

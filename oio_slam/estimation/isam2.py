@@ -16,8 +16,12 @@ The estimator composes the graph construction (oio_slam.estimation.graph.Olfacto
 association, spawning, factors), that window, the smoother, its rebuild after a GTSAM failure,
 and the bank (marginal covariances). Non-detections (config.rssi.censor_db): both factor kinds
 give such readings the one-sided residual; unassociated ones are counted, not pooled. With
-config.rssi.residual_model = "ar1" the graph chains each landmark's detected readings as an
-AR(1) residual (prewhitened factors, their chunks likewise; see oio_slam.estimation.ar1).
+a heteroscedastic model (config.rssi.sigma_near_db > 0) each reading's factor sigma is fixed
+on arrival from the landmark's estimate and the trace of its marginal covariance in the bank
+of that moment (computed at most once per step, and not again when the caller already asked
+for the bank). With config.rssi.residual_model = "ar1" the graph chains each landmark's
+detected readings as an AR(1) residual (prewhitened factors, their chunks likewise; see
+oio_slam.estimation.ar1).
 """
 
 from __future__ import annotations
@@ -125,7 +129,14 @@ class Isam2Estimator:
     def add_step(self, step: Step) -> None:
         """Add step k: odometry factor from k-1 (or a prior at k = 0), RSSI factors for
         associated observations, new landmarks from the pool; one iSAM2 update."""
-        up = self.graph.step(step, self._est, self.window)
+        if self.config.rssi.heteroscedastic:
+            # the per-reading sigmas are fixed at the landmarks' marginals of this moment:
+            # the bank's (cached when the caller asked for it after the last step), so the
+            # weights do not depend on whether it did
+            variances = {lm.j: float(np.trace(lm.covariance_m2)) for lm in self.bank().landmarks}
+            up = self.graph.step(step, self._est, self.window, variances)
+        else:
+            up = self.graph.step(step, self._est, self.window)
         self._update(up.factors, up.values, up.stamps, up.remove)
         self._bank = None
         self.graph.finish(step, self._est)

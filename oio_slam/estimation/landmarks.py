@@ -29,6 +29,13 @@ accepted when its sigma is at most init.max_sigma_m, a live hypothesis is free a
 landmark lies within init.min_separation_m (else None). The pool is emptied: its readings are
 part of the proposer's evidence, so they are not added again (no double counting).
 
+A residual sigma that grows with distance (rssi.heteroscedastic, RssiModel.sigma_at): the
+association gate takes each residual in the reading's own sigma on that landmark (at its
+estimate and position variance when the reading arrives); the readings that start a group
+(the pool's fit and the group's chi-square) are weighed with the far sigma (sigma_db), as there
+is no estimate to weigh them at yet (conservative); later readings enter the chi-square with
+the sigma they were given on arrival, one per reading for every sibling.
+
 Ranking: by Landmark.sigma_m (sqrt of the largest eigenvalue of the 3x3 marginal position
 covariance), smallest first; ties go to the landmark with more observations. Unresolved mirror
 siblings (not the lowest-chi-square hypothesis of their group) rank after every group leader:
@@ -90,9 +97,11 @@ class _Group:
     live: list[int]
     positions: list[np.ndarray] = field(default_factory=list)
     rssi: list[float] = field(default_factory=list)
+    sigmas: list[float] = field(default_factory=list)  # factor sigma of each reading [dB]
 
 
 Estimates = Mapping[int, tuple[np.ndarray, float]]  # j -> (position (3,) [m], A [dB])
+Variances = Mapping[int, float]  # j -> trace of its 3x3 position covariance [m^2]
 
 
 class LandmarkManager:
@@ -137,9 +146,19 @@ class LandmarkManager:
 
     # -- association -----------------------------------------------------------------------
     def associate(
-        self, position_m: np.ndarray, rssi: float, est: Estimates, n: float
+        self,
+        position_m: np.ndarray,
+        rssi: float,
+        est: Estimates,
+        n: float,
+        variances: Variances | None = None,
     ) -> int | None:
-        """The group that explains this RSSI best within the gate, or None."""
+        """The group that explains this RSSI best within the gate, or None. With a
+        heteroscedastic model each residual is taken in the reading's own sigma on that
+        landmark (RssiModel.sigma_at at the root of the expected squared distance, variances
+        the landmarks' position variance; a landmark without one: the far sigma), expressed
+        in far sigmas (sigma_db) so the gate reads as before."""
+        model = self._model
         self._last_positions = {j: np.asarray(v[0]) for j, v in est.items()}
         best_g, best_r = None, math.inf
         for grp in self._groups.values():
@@ -149,8 +168,12 @@ class LandmarkManager:
                 lm_m, A = est[j]
                 # a non-detection (rssi <= censor_db): the one-sided residual, so one far
                 # from the landmark (predicted below the level) is explained exactly
-                pred = self._model.predict(np.linalg.norm(position_m - lm_m), A, n=n)
-                r = abs(self._model.residual(pred, rssi)[0])
+                d = np.linalg.norm(position_m - lm_m)
+                pred = model.predict(d, A, n=n)
+                r = abs(model.residual(pred, rssi)[0])
+                if model.heteroscedastic:
+                    var = math.inf if variances is None else variances.get(j, math.inf)
+                    r *= model.sigma_db / model.sigma_at(math.sqrt(float(d) ** 2 + var))
                 if r < best_r:
                     best_g, best_r = grp.g, r
         if (
@@ -160,11 +183,16 @@ class LandmarkManager:
             return best_g
         return None
 
-    def record(self, g: int, position_m: np.ndarray, rssi: float) -> list[int]:
-        """Store an associated observation; returns the live landmarks that receive it."""
+    def record(
+        self, g: int, position_m: np.ndarray, rssi: float, sigma_db: float | None = None
+    ) -> list[int]:
+        """Store an associated observation with the factor sigma [dB] its chi-square uses
+        (one for every hypothesis of the group, so siblings are compared on equal weights;
+        None: rssi.factor_sigma_db); returns the live landmarks that receive it."""
         grp = self._groups[g]
         grp.positions.append(np.asarray(position_m, dtype=np.float64))
         grp.rssi.append(float(rssi))
+        grp.sigmas.append(self._model.factor_sigma_db if sigma_db is None else float(sigma_db))
         for j in grp.live:
             self._n_obs[j] = self._n_obs.get(j, 0) + 1
         return list(grp.live)
@@ -243,7 +271,9 @@ class LandmarkManager:
             self._group_of[self._next_j] = g
             self._n_obs[self._next_j] = len(entries)
             self._next_j += 1
-        grp = _Group(g, [h.j for h in hyps], [e.position_m for e in entries], list(rssi))
+        # the readings that started the group have no estimate to be weighed at: far sigma
+        far = [model.factor_sigma_db] * len(entries)
+        grp = _Group(g, [h.j for h in hyps], [e.position_m for e in entries], list(rssi), far)
         self._groups[g] = grp
         self._pool.clear()
         self._retry_after = 1
@@ -305,6 +335,7 @@ class LandmarkManager:
                 continue
             p = np.array(grp.positions)
             z = np.array(grp.rssi)
+            sig = np.array(grp.sigmas)
             chi2 = {}
             for j in grp.live:
                 if j not in est:
@@ -312,7 +343,7 @@ class LandmarkManager:
                 lm_m, A = est[j]
                 pred = model.predict(np.linalg.norm(p - lm_m, axis=1), A, n=n)
                 r = model.residual(pred, z)[0]  # one-sided if censored
-                chi2[j] = float(np.sum((r / model.factor_sigma_db) ** 2))
+                chi2[j] = float(np.sum((r / sig) ** 2))
             if len(chi2) < 2:
                 continue
             order = sorted(chi2, key=chi2.__getitem__)

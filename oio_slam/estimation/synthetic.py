@@ -44,6 +44,10 @@ class SyntheticTrialConfig:
     # AR(1) coefficient of the rssi noise along the reading stream (every sensor, in order;
     # stationary 1-sigma rssi_sigma_db); 0: independent readings
     rssi_ar1_phi: float = 0.0
+    # the rssi noise's growth with distance to the nearest source (RssiModel.sigma_at, with
+    # rssi_sigma_db the far sigma): its sigma at the source [dB] (0: constant) and length [m]
+    rssi_sigma_near_db: float = 0.0
+    rssi_sigma_length_m: float = 0.1
     odo_rot_sigma_rad: float = 1e-3
     odo_trans_sigma_m: float = 1e-3
     ee_T_sensor: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 0.10), (0.0, 0.02, 0.10))
@@ -55,6 +59,8 @@ class SyntheticTrialConfig:
             raise ConfigError("synthetic trial: one strength per source, at least one source")
         if not 0.0 <= self.rssi_ar1_phi < 1.0:
             raise ConfigError("synthetic trial: rssi_ar1_phi must be in [0, 1)")
+        if self.rssi_sigma_near_db > 0.0 and self.rssi_ar1_phi > 0.0:
+            raise ConfigError("synthetic trial: rssi_sigma_near_db needs rssi_ar1_phi = 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,13 +82,16 @@ def _true_pose(cfg: SyntheticTrialConfig, t: float) -> gtsam.Pose3:
 
 def rssi_model(cfg: SyntheticTrialConfig) -> RssiModel:
     """The trial's RSSI model: calibrated strength, n and sigma, a 1 mm clamp, no near field
-    and no detection level (ranges are not capped in practice: max_range_m 1 km)."""
+    and no detection level (ranges are not capped in practice: max_range_m 1 km); the
+    noise's growth with distance when the trial has one."""
     return RssiModel(
         a_db=cfg.calibrated_strength_db,
         n=cfg.path_loss_n,
         sigma_db=cfg.rssi_sigma_db,
         min_range_m=1e-3,
         max_range_m=1e3,
+        sigma_near_db=cfg.rssi_sigma_near_db,
+        sigma_length_m=cfg.rssi_sigma_length_m,
     )
 
 
@@ -112,7 +121,9 @@ def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> Synthetic
             p = pose.compose(m).translation()
             # the sources add in the concentration domain
             lin = np.sum(10.0 ** (model.predict(np.linalg.norm(src - p, axis=1), strengths) / 10.0))
-            if phi == 0.0:
+            if model.heteroscedastic:
+                v = rng.normal(0.0, model.sigma_at(float(np.min(np.linalg.norm(src - p, axis=1)))))
+            elif phi == 0.0:
                 v = rng.normal(0.0, cfg.rssi_sigma_db)
             elif noise_db is None:
                 v = noise_db = rng.normal(0.0, cfg.rssi_sigma_db)

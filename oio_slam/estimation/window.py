@@ -28,8 +28,9 @@ from oio_slam.factors.keys import N_KEY, A, L, X
 @dataclass(slots=True, eq=False)
 class FactorSlot:
     """One RSSI reading's factor: step k, landmark j, sensor i, reading rssi [dB], the factor,
-    its iSAM2 index once added (None before), and its AR(1) chain link (None: a reading
-    weighed as independent, the inflated model or a non-detection). Compared by identity."""
+    its iSAM2 index once added (None before), its AR(1) chain link (None: a reading
+    weighed as independent, the inflated model or a non-detection), and the factor sigma it
+    was weighed with [dB] (None: rssi.factor_sigma_db). Compared by identity."""
 
     k: int
     j: int
@@ -38,16 +39,19 @@ class FactorSlot:
     factor: gtsam.NonlinearFactor
     isam_index: int | None = None
     link: Ar1Link | None = None
+    sigma_db: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
 class ChunkRow:
     """One reading of a chunk: sensor position (3,) [m] (fixed), rssi [dB], its AR(1) link
-    (None: weighed as independent with rssi.factor_sigma_db)."""
+    (None: weighed as independent) and its factor sigma [dB] (None: rssi.factor_sigma_db; a
+    heteroscedastic model keeps the sigma the reading was given on arrival)."""
 
     position_m: np.ndarray
     rssi: float
     link: Ar1Link | None = None
+    sigma_db: float | None = None
 
 
 @dataclass(slots=True, eq=False)
@@ -132,7 +136,7 @@ class ChunkWindow:
                 if slot.j in pruned:
                     continue
                 p = pose.compose(mounts[slot.i]).translation()
-                rows.setdefault(slot.j, []).append(ChunkRow(p, slot.rssi, slot.link))
+                rows.setdefault(slot.j, []).append(ChunkRow(p, slot.rssi, slot.link, slot.sigma_db))
         due_set = set(due)
         self._unfrozen = [k for k in self._unfrozen if k not in due_set]
         self.n_frozen_poses += len(due)
@@ -159,7 +163,8 @@ class ChunkWindow:
         return remove
 
     def _chunk_factor(self, j: int, rows: list[ChunkRow]) -> gtsam.CustomFactor:
-        """Landmark j's chunk factor over rows: the inflated model's rssi_batch_factor, or
+        """Landmark j's chunk factor over rows: the inflated model's rssi_batch_factor (each
+        row whitened by the sigma it was given on arrival), or
         under the AR(1) model rssi_ar1_batch_factor (chain links with their innovation sigma
         and a kernel of robust.k of them; independent rows as in the inflated model)."""
         cfg = self.config
@@ -167,7 +172,13 @@ class ChunkWindow:
         pos = np.array([r.position_m for r in rows])
         z = np.array([r.rssi for r in rows])
         if not cfg.rssi.ar1:
-            return rssi_batch_factor(keys, pos, z, cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k)
+            sig = None
+            if cfg.rssi.heteroscedastic:
+                far = cfg.rssi.factor_sigma_db
+                sig = np.array([far if r.sigma_db is None else r.sigma_db for r in rows])
+            return rssi_batch_factor(
+                keys, pos, z, cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k, sig
+            )
         links = [r.link for r in rows]
         ends = [None if lk is None else lk.prev for lk in links]
         ar1_rows = Ar1Rows(

@@ -147,7 +147,9 @@ def rssi_factor(
 
     model: the RSSI model (n unless N is a key, near field, clamp, detection level: a reading
     at or below model.censor_db is a non-detection with the one-sided residual).
-    noise: its noise model (e.g. robust_noise(model.factor_sigma_db, ...)).
+    noise: its noise model (e.g. robust_noise(model.factor_sigma_db, ...); with a
+    heteroscedastic model, the reading's sigma as fixed on arrival,
+    oio_slam.estimation.common.reading_sigma_db).
     ee_T_sensor: sensor mount on the fingertip (Pose3 poses); None for Pose2/Point2 graphs.
     """
     k = _keys(keys, (3, 4), "rssi_factor")
@@ -164,16 +166,18 @@ def _rssi_batch_error(
     z: np.ndarray,
     kernel: str,
     kernel_k: float,
+    sigma: np.ndarray | None,
     this: gtsam.CustomFactor,
     v: gtsam.Values,
     H: list | None,
 ) -> np.ndarray:
-    """Whitened residuals (M,) of M readings z at sensor positions p (M, 3) on (L, A[, N])."""
+    """Whitened residuals (M,) of M readings z at sensor positions p (M, 3) on (L, A[, N]),
+    each whitened by its sigma (M,) [dB] (None: model.factor_sigma_db)."""
     keys = this.keys()
     lm = v.atPoint3(keys[0])
     A_ = v.atVector(keys[1])[0]
     n = v.atVector(keys[2])[0] if len(keys) == 3 else None
-    sigma_db = model.factor_sigma_db
+    sigma_db = model.factor_sigma_db if sigma is None else sigma
     diff = lm - p
     d_sq = np.sum(diff * diff, axis=1)
     r, dr = model.residual(model.predict_sq(d_sq, A_, n=n), z)
@@ -196,15 +200,17 @@ def rssi_batch_factor(
     model: RssiModel,
     kernel: str = "huber",
     kernel_k: float = 2.0,
+    sigma_db: np.ndarray | None = None,
 ) -> gtsam.CustomFactor:
     """M RSSI readings from known sensor positions (M, 3) [m] as one factor on keys (L, A) or
-    (L, A, N); residual (M,) whitened by model.factor_sigma_db.
+    (L, A, N); residual (M,) whitened by model.factor_sigma_db, or row by row by sigma_db
+    (M,) [dB] (a heteroscedastic model: each reading's sigma as fixed when it arrived).
 
     Used for observations whose fingertip pose has left the online window: the pose is then
     known to ~1 mm, far below the range noise, so its reading keeps informing the landmark
     nonlinearly (relinearised at the current landmark estimate) instead of being frozen into
-    a linear marginal. Robust kernels (huber, tukey, gaussian; width kernel_k in factor
-    sigmas) act per row (IRLS weights, as GTSAM's Robust model). Rows at or below
+    a linear marginal. Robust kernels (huber, tukey, gaussian; width kernel_k in each row's
+    factor sigma) act per row (IRLS weights, as GTSAM's Robust model). Rows at or below
     model.censor_db are non-detections with the one-sided residual (zero row, zero Jacobian
     while the model predicts no detection; the kernel weights the positive part).
     """
@@ -215,7 +221,12 @@ def rssi_batch_factor(
         raise MeasurementError("rssi_batch_factor needs one position per reading, at least one")
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(z))):
         raise MeasurementError("rssi_batch_factor: positions and readings must be finite")
-    error = partial(_rssi_batch_error, model, p, z, kernel, float(kernel_k))
+    sig = None
+    if sigma_db is not None:
+        sig = np.array(sigma_db, dtype=np.float64).reshape(-1)
+        if sig.shape != z.shape or not np.all(np.isfinite(sig) & (sig > 0.0)):
+            raise MeasurementError("rssi_batch_factor: one finite sigma > 0 per reading")
+    error = partial(_rssi_batch_error, model, p, z, kernel, float(kernel_k), sig)
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(z)), list(k), error)
 
 
