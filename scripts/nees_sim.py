@@ -44,6 +44,12 @@ def main() -> None:
         default=None,
         help="the estimators' model of correlated readings (default: what trials run)",
     )
+    ap.add_argument(
+        "--range-calibration",
+        default=None,
+        metavar="FILE",
+        help="range-model TOML (default: the packaged calibration of the scenario and sensor)",
+    )
     ap.add_argument("--out", type=Path, default=None, help="output JSON (default under out/bench/)")
     args = ap.parse_args()
     jobs = [
@@ -54,6 +60,7 @@ def main() -> None:
             seed,
             args.sensor_lag_steps,
             args.residual_model,
+            args.range_calibration,
         )
         for seed in range(args.seed, args.seed + args.trials)
     ]
@@ -65,11 +72,14 @@ def main() -> None:
         "sensor": args.sensor,
         "sensor_lag_steps": args.sensor_lag_steps,
         "residual_model": args.residual_model,
+        "range_calibration": args.range_calibration,
         "first_seed": args.seed,
         **summarise(rows),
         "rows": rows,
     }
     tag = "" if args.residual_model is None else f"_{args.residual_model}"
+    if args.range_calibration is not None:
+        tag += "_" + Path(args.range_calibration).stem
     path = args.out or OUT / f"nees_sim_{args.scenario}_{args.estimator}_{args.sensor}{tag}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(out, indent=1))

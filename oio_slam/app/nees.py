@@ -16,14 +16,16 @@ from scipy.stats import chi2
 
 def nees_trial(args: tuple) -> dict:
     """One full-length trial (scenario, estimator, sensor, seed, sensor_lag_steps[,
-    residual_model]): the best landmark's NEES, error and sigma at every step that has one.
-    residual_model ("inflated" or "ar1", RssiModel.residual_model) is applied over the
-    calibrated range model; without it the trial runs the default. A tuple argument, so it
-    maps over a process pool."""
+    residual_model[, range_calibration]]): the best landmark's NEES, error and sigma at every
+    step that has one. residual_model ("inflated" or "ar1", RssiModel.residual_model) is
+    applied over the calibrated range model; without it the trial runs the default.
+    range_calibration: a range-model TOML path (None: the packaged calibration). A tuple
+    argument, so it maps over a process pool."""
     from oio_slam.app.trial import TrialConfig, TrialSpec, run_sim_trial
 
     scenario, estimator, sensor, seed, lag = args[:5]
     residual = args[5] if len(args) > 5 else None
+    calibration = args[6] if len(args) > 6 else None
     world, samples = {}, []
 
     def on_world(w):
@@ -50,6 +52,7 @@ def nees_trial(args: tuple) -> dict:
         scenario=scenario,
         success_radius_m=1e-3,
         sensor_lag_steps=lag,
+        range_calibration=calibration,
     )
     table = {} if residual is None else {"rssi": {"residual_model": residual}}
     run_sim_trial(TrialConfig(trial=spec, estimator=table), on_step=on_step, on_world=on_world)
