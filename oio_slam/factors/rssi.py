@@ -47,6 +47,12 @@ and rebuild treat both alike) and r_m is still relinearised at the current landm
 :func:`rssi_ar1_batch_factor` is its chunk form (per-row sigma and coefficient; c = 0 rows are
 chain starts or non-detections).
 
+A residual sigma that grows with distance (model.sigma_near_db > 0, RssiModel.sigma_at): the
+factors do not evaluate it. Each reading's sigma is a weight the estimator fixes when the
+reading arrives (in the noise model of :func:`rssi_factor`, per row in :func:`rssi_batch_factor`):
+a sigma that moved with the landmark inside the error function would pull the estimate toward
+distances where readings weigh less.
+
 Degenerate case: below model.min_range_m the effective range is clamped and the geometric Jacobians
 are zero (the direction to a coincident source is undefined); the residual stays finite. With
 d0 >= min_range_m the clamp never acts and d = 0 gives a finite residual and zero Jacobians.
