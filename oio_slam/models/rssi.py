@@ -894,9 +894,9 @@ def _heteroscedastic_fit(
             if i == j:
                 v = (nll(p + ei) - 2.0 * f0 + nll(p - ei)) / (h[i] * h[i])
             else:
-                v = (nll(p + ei + ej) - nll(p + ei - ej) - nll(p - ei + ej) + nll(p - ei - ej)) / (
-                    4.0 * h[i] * h[j]
-                )
+                v = (
+                    nll(p + ei + ej) - nll(p + ei - ej) - nll(p - ei + ej) + nll(p - ei - ej)
+                ) / (4.0 * h[i] * h[j])
             hess[i, j] = hess[j, i] = v
     try:
         cov = np.linalg.inv(hess)[:2, :2]
