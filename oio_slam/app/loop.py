@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -21,7 +20,7 @@ from oio_slam.devices import Arm, Clock, Nose
 from oio_slam.errors import ConfigError, OioSlamError
 from oio_slam.estimation.estimator_base import Estimator, SeedableEstimator
 from oio_slam.kinematics import ArmModel, JointTrajectory, MotionLimits
-from oio_slam.models.rssi import STILL_RADIUS_M, still_time_s
+from oio_slam.models.rssi import STILL_RADIUS_M, StillTracker
 from oio_slam.types import JointState, LandmarkBank, Observation, SensorSample, Step
 
 logger = logging.getLogger(__name__)
@@ -226,9 +225,6 @@ class StepBuilder:
     lag no longer matters, so that time is the same whatever lag_steps is.
     """
 
-    #: readings of sensor positions kept for the still time (60 actions: a minute at 1 Hz)
-    STILL_HISTORY = 60
-
     def __init__(
         self, arm_model: ArmModel, lag_steps: int = 0, still_radius_m: float = STILL_RADIUS_M
     ) -> None:
@@ -238,23 +234,7 @@ class StepBuilder:
         self._history: list[JointState] = []  # the last lag_steps + 2 readings
         self._n = 0  # readings seen
         self._pending: list[Observation] = []
-        self._times: deque[float] = deque(maxlen=self.STILL_HISTORY)
-        self._sensors: deque[np.ndarray] = deque(maxlen=self.STILL_HISTORY)
-
-    def _with_still_time(self, obs: tuple[Observation, ...]) -> tuple[Observation, ...]:
-        if not obs or len(self._times) < 2:
-            return obs
-        t = list(self._times)
-        action = t[-1] - t[-2]
-        pos = np.asarray(self._sensors)  # (H, S, 3)
-        out = []
-        for o in obs:
-            if not 0 <= o.sensor_id < pos.shape[1]:
-                out.append(o)
-                continue
-            held = still_time_s(t, pos[:, o.sensor_id], self.still_radius_m)
-            out.append(replace(o, still_s=max(0.0, held - action)))
-        return tuple(out)
+        self._still = StillTracker(self.still_radius_m)
 
     def add(self, js: JointState, obs: tuple[Observation, ...]) -> Step | None:
         """The Step for the estimator after one action's reading js and observations, or
@@ -262,9 +242,8 @@ class StepBuilder:
         self._history.append(js)
         del self._history[: -(self.lag_steps + 2)]
         self._n += 1
-        self._times.append(float(js.t_s))
-        self._sensors.append(self.arm_model.positions(js.q_rad)[1:])
-        self._pending.extend(self._with_still_time(obs))
+        self._still.add(js.t_s, self.arm_model.positions(js.q_rad)[1:])
+        self._pending.extend(replace(o, still_s=self._still.still_s(o.sensor_id)) for o in obs)
         k = self._n - 1 - self.lag_steps
         if k < 0:
             return None

@@ -59,6 +59,7 @@ from oio_slam.control.policy_base import Command, PolicyInput, Workspace
 from oio_slam.control.reach import ReachMap
 from oio_slam.errors import ConfigError
 from oio_slam.estimation.belief import GridBelief, GridBeliefConfig, RangeModel
+from oio_slam.models.rssi import STILL_RADIUS_M, StillTracker
 from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal
 
 logger = logging.getLogger(__name__)
@@ -242,6 +243,7 @@ class ActiveSeeker:
         self._rng = np.random.default_rng(0)
         self._sensor_history: deque[np.ndarray] = deque(maxlen=self.config.lag_steps + 1)
         self._readings: deque[tuple[float, np.ndarray]] = deque(maxlen=32)
+        self._still = StillTracker(float(getattr(model, "still_radius_m", STILL_RADIUS_M)))
         self.last_candidates: np.ndarray | None = None
         self.last_scores: np.ndarray | None = None
         self.n_unreachable = 0  # candidates the reach map ruled out
@@ -257,6 +259,7 @@ class ActiveSeeker:
         self._phase = "localise"
         self._sensor_history.clear()
         self._readings.clear()
+        self._still.clear()
         self.n_dropped = 0
         self.n_unreachable = 0
 
@@ -264,12 +267,14 @@ class ActiveSeeker:
     def _ingest(self, inp: PolicyInput) -> None:
         sensors = np.asarray(inp.world_t_sensors, dtype=float)
         self._sensor_history.append(sensors.copy())
+        self._still.add(inp.t_s, sensors)
         lagged = self._sensor_history[0]  # the sensors lag_steps actions ago (or the oldest)
-        z, p = [], []
+        z, p, still = [], [], []
         for o in inp.observations:
             if 0 <= o.sensor_id < len(lagged) and math.isfinite(o.rssi):
                 z.append(o.rssi)
                 p.append(lagged[o.sensor_id])
+                still.append(self._still.still_s(o.sensor_id))
             else:
                 self.n_dropped += 1
                 logger.warning(
@@ -281,7 +286,7 @@ class ActiveSeeker:
                     self.n_dropped,
                 )
         if z:
-            self.belief.update(np.array(z), np.array(p))
+            self.belief.update(np.array(z), np.array(p), still_s=np.array(still))
             self._readings.append((inp.t_s, np.mean(p, axis=0)))
 
     def _decorrelation(self, points: np.ndarray, t_s: float) -> np.ndarray:

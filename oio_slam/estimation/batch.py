@@ -445,7 +445,8 @@ class BatchEstimator:
                 c = covs.get(L(r.j))
                 if c is not None and np.all(np.isfinite(c)):
                     var[q] = float(np.trace(c))
-            new = [float(x) for x in reading_sigmas_db(model, d, var)]
+            still = np.array([r.still_s for r in readings], dtype=np.float64)
+            new = [float(x) for x in reading_sigmas_db(model, d, var, still)]
             if new == sigmas:
                 break
             sigmas = new

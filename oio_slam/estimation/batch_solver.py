@@ -129,12 +129,15 @@ class OdometryChain:
 @dataclass(frozen=True, slots=True)
 class RssiReadings:
     """R readings: pose index k (R,), landmark index j (R,), sensor index i (R,) (into the
-    problem's poses, landmarks and mounts) and the reading z_db (R,) [dB]."""
+    problem's poses, landmarks and mounts) and the reading z_db (R,) [dB]; still_s (R,) [s]:
+    how long each reading's sensor had held still (Observation.still_s; None: every reading
+    moving, the far sigma of a heteroscedastic model)."""
 
     k: np.ndarray
     j: np.ndarray
     i: np.ndarray
     z_db: np.ndarray
+    still_s: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         z = _array(self.z_db, (None,), "rssi readings")
@@ -143,6 +146,8 @@ class RssiReadings:
         object.__setattr__(self, "z_db", z)
         for name in ("k", "j", "i"):
             object.__setattr__(self, name, _array(getattr(self, name), (len(z),), name, np.int64))
+        still = np.zeros(len(z)) if self.still_s is None else self.still_s
+        object.__setattr__(self, "still_s", _array(still, (len(z),), "still_s"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -782,7 +787,7 @@ def reading_sigmas(problem: BatchProblem, solution: BatchSolution) -> np.ndarray
     d = np.sqrt(np.einsum("ra,ra->r", diff, diff))
     var = np.trace(solution.landmark_covariances_m2, axis1=1, axis2=2)[rd.j]
     var = np.where(np.isfinite(var), var, np.inf)
-    return np.asarray(reading_sigmas_db(problem.model, d, var), dtype=np.float64)
+    return np.asarray(reading_sigmas_db(problem.model, d, var, rd.still_s), dtype=np.float64)
 
 
 def _solve_reweighted(problem: BatchProblem, cfg: BatchSolverConfig) -> BatchSolution:
@@ -972,6 +977,7 @@ def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:
     rj = np.array([jpos[r.j] for r in readings], dtype=np.int64)
     ri = np.array([r.i for r in readings], dtype=np.int64)
     rz = np.array([r.rssi for r in readings], dtype=np.float64)
+    rs = np.array([r.still_s for r in readings], dtype=np.float64)
     sigmas = (
         np.array([r.sigma_db for r in readings], dtype=np.float64)
         if cfg.rssi.heteroscedastic
@@ -989,7 +995,7 @@ def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:
             np.reshape(odo_T, (-1, 4, 4)),
             np.reshape(odo_c, (-1, 6, 6)),
         ),
-        readings=RssiReadings(rk, rj, ri, rz),
+        readings=RssiReadings(rk, rj, ri, rz, rs),
         ee_T_sensor=np.array([m.matrix() for m in cfg.mounts]),
         landmarks_m=lms,
         strengths_db=strengths,
@@ -1060,8 +1066,8 @@ def factor_graph(problem: BatchProblem) -> tuple[gtsam.NonlinearFactorGraph, gts
         nq = noise
         if sig is not None:  # per-reading sigmas: one noise model per distinct value
             s_q = float(sig[q])
-            nq = noises.get(s_q)
-            if nq is None:
-                nq = noises[s_q] = robust_noise(s_q, kernel, problem.robust_k)  # type: ignore[arg-type]
+            if s_q not in noises:
+                noises[s_q] = robust_noise(s_q, kernel, problem.robust_k)  # type: ignore[arg-type]
+            nq = noises[s_q]
         g.add(rssi_factor((X(k), L(j), A(j), *extra), z, model, nq, mounts[i]))
     return g, values

@@ -369,6 +369,13 @@ class GridBelief:
         else:
             s = likelihood.sigma_db
         self._cens_tab = None if c is None else _log_ndtr((c - self._mu_tab) / s)
+        # a moving (or not yet settled) reading keeps the far sigma (RssiModel.sigma_at)
+        self._cens_far_tab = (
+            self._cens_tab
+            if c is None or not self.heteroscedastic
+            else _log_ndtr((c - self._mu_tab) / likelihood.sigma_db)
+        )
+        self.settle_s = float(getattr(likelihood.model, "settle_s", 0.0))
         base = c if c is not None else float(np.median(self._mu_tab))
         if self.heteroscedastic:
             si_tab = self._sig_tab if self.config.info_sigma == "effective" else self._sig1_tab
@@ -439,23 +446,40 @@ class GridBelief:
         return out
 
     # -- update ---------------------------------------------------------------------------
-    def log_likelihood(self, rssi: np.ndarray, sensor_positions_m: np.ndarray) -> np.ndarray:
+    def _settled(self, n: int, still_s) -> np.ndarray:
+        """(n,) which readings take the distance-dependent sigma: all without a
+        heteroscedastic profile or without still times (still_s None), else those whose
+        sensor had held still for the model's settle_s."""
+        if still_s is None or not self.heteroscedastic:
+            return np.ones(n, bool)
+        st = np.asarray(still_s, dtype=np.float64).reshape(-1)
+        if st.size != n:
+            raise MeasurementError(f"{n} readings but {st.size} still times")
+        return st >= self.settle_s
+
+    def log_likelihood(
+        self, rssi: np.ndarray, sensor_positions_m: np.ndarray, still_s=None
+    ) -> np.ndarray:
         """(N, nA) summed log-likelihood of readings rssi (R,) [dB] taken at sensor positions
         (R, 3) [m] under every (cell, strength) hypothesis, the readings independent (the
         "inflated" model; the "ar1" one depends on the chains' state and is applied by
-        :meth:`update`)."""
+        :meth:`update`). still_s (R,): how long each reading's sensor had held still [s]; with
+        a heteroscedastic profile a reading not yet settled keeps the far sigma (None: every
+        reading settled)."""
         z = np.asarray(rssi, dtype=np.float64).reshape(-1)
         p = np.asarray(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
         if z.shape[0] != p.shape[0]:
             raise MeasurementError(f"{z.size} readings but {p.shape[0]} sensor positions")
+        settled = self._settled(z.size, still_s)
         out = np.zeros_like(self._log_post)
         lk = self.likelihood
         s = lk.sigma_db
-        for zr, pr in zip(z, p, strict=True):
+        for zr, pr, ok in zip(z, p, settled, strict=True):
             i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
             if self._cens_tab is not None and lk.censor_db is not None and zr <= lk.censor_db:
-                out += self._cens_tab[i]
-            elif self.heteroscedastic:
+                far = self._cens_far_tab if self._cens_far_tab is not None else self._cens_tab
+                out += (self._cens_tab if ok else far)[i]
+            elif self.heteroscedastic and ok:
                 # each cell at the sigma of its own distance, with its -log s
                 r = (zr - self._mu_tab[i]) / self._sig_tab[i][:, None]
                 r *= r
@@ -473,13 +497,16 @@ class GridBelief:
         sensor_positions_m,
         sensor_ids=None,
         step: int | None = None,
+        still_s=None,
     ) -> None:
         """Add readings rssi (R,) [dB] taken at sensor positions (R, 3) [m] (a detection or a
         non-detection each). sensor_ids (R,): each reading's sensor (the AR(1) chains per
         sensor need them). step: the sensing action the readings belong to (non-decreasing
         over updates; None: the one after the previous update's); the AR(1) correlation of
         two readings of a chain g steps apart is phi^g (readings of one chain within one step
-        are taken one step apart). Readings that are not finite raise MeasurementError."""
+        are taken one step apart). still_s (R,): how long each reading's sensor had held still
+        [s] (:meth:`log_likelihood`; None: every reading settled). Readings that are not finite
+        raise MeasurementError."""
         z = np.asarray(rssi, dtype=np.float64).reshape(-1)
         p = np.asarray(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
         if z.size == 0:
@@ -494,9 +521,11 @@ class GridBelief:
                 f"belief update at step {k} after step {self._step}: steps must not decrease"
             )
         if self.config.residuals == "ar1":
-            ll = self._ar1_log_likelihood(z, p, self._chain_keys(z.size, sensor_ids), k)
+            ll = self._ar1_log_likelihood(
+                z, p, self._chain_keys(z.size, sensor_ids), k, self._settled(z.size, still_s)
+            )
         else:
-            ll = self.log_likelihood(z, p)
+            ll = self.log_likelihood(z, p, still_s)
         self._step = k
         self._log_post += ll
         m = float(self._log_post.max())
@@ -524,21 +553,28 @@ class GridBelief:
         return ids.astype(np.intp)
 
     def _ar1_log_likelihood(
-        self, z: np.ndarray, p: np.ndarray, chains: np.ndarray, step: int
+        self,
+        z: np.ndarray,
+        p: np.ndarray,
+        chains: np.ndarray,
+        step: int,
+        settled: np.ndarray | None = None,
     ) -> np.ndarray:
         """(N, nA) log-likelihood of readings z (R,) [dB] at sensor positions p (R, 3) [m]
         under the AR(1) residual model (module docstring), updating the chains' states."""
         out = np.zeros_like(self._log_post)
         lk = self.likelihood
         s, c = lk.reading_sigma_db, lk.censor_db
-        for zr, pr, key in zip(z, p, chains, strict=True):
+        ok_all = np.ones(z.size, bool) if settled is None else settled
+        for zr, pr, key, ok in zip(z, p, chains, ok_all, strict=True):
             i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
             if self._cens_tab is not None and c is not None and zr <= c:
-                out += self._cens_tab[i]
+                far = self._cens_far_tab if self._cens_far_tab is not None else self._cens_tab
+                out += (self._cens_tab if ok else far)[i]
                 self._chains.pop(int(key), None)  # a non-detection breaks the chain
                 continue
             if self.heteroscedastic:
-                out += self._ar1_standardised(zr, i, int(key), step)
+                out += self._ar1_standardised(zr, i, int(key), step, bool(ok))
                 continue
             r = zr - self._mu_tab[i]  # (N, nA) residual under each hypothesis
             prev = self._chains.get(int(key))
@@ -555,11 +591,17 @@ class GridBelief:
             self._chains[int(key)] = _Chain(step, r)
         return out
 
-    def _ar1_standardised(self, z_db: float, i: np.ndarray, key: int, step: int) -> np.ndarray:
+    def _ar1_standardised(
+        self, z_db: float, i: np.ndarray, key: int, step: int, settled: bool = True
+    ) -> np.ndarray:
         """(N, nA) log-likelihood of one detection z_db [dB] whose cells lie in range bins i
-        (N,), the chain on standardised residuals (heteroscedastic model, module docstring);
-        updates the chain."""
-        s = self._sig1_tab[i]  # (N,) one reading's sigma at each cell's distance
+        (N,), the chain on standardised residuals (heteroscedastic model, module docstring;
+        a reading not settled at the far sigma); updates the chain."""
+        s = (
+            self._sig1_tab[i]  # (N,) one reading's sigma at each cell's distance
+            if settled
+            else np.full(i.shape, self.likelihood.reading_sigma_db)
+        )
         e = (z_db - self._mu_tab[i]) / s[:, None]  # (N, nA) standardised residuals
         prev = self._chains.get(key)
         log_s = np.log(s) + _LOG_SQRT_2PI

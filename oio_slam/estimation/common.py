@@ -91,10 +91,11 @@ def check_step_time(step: Step, last_k: int | None, last_t: float | None) -> Non
 SIGMA_STEP_DB = 0.05
 
 
-def reading_sigmas_db(model: RssiModel, d_m, var_m2):
+def reading_sigmas_db(model: RssiModel, d_m, var_m2, still_s=math.inf):
     """The weight-carrying sigma [dB] of readings at sensor-landmark distance(s) d_m [m] from
-    a landmark whose position variance (trace of its 3x3 covariance) is var_m2 [m^2]:
-    :meth:`RssiModel.factor_sigma_at`, rounded up to SIGMA_STEP_DB. Exactly
+    a landmark whose position variance (trace of its 3x3 covariance) is var_m2 [m^2], taken
+    after their sensor held still for still_s [s] (Observation.still_s; a moving reading keeps
+    the far sigma): :meth:`RssiModel.factor_sigma_at`, rounded up to SIGMA_STEP_DB. Exactly
     model.factor_sigma_db (not rounded) without a near sigma, so a constant model weighs as
     before. var_m2 inf (no usable covariance) gives the far sigma. Floats in, float out;
     arrays broadcast."""
@@ -104,15 +105,23 @@ def reading_sigmas_db(model: RssiModel, d_m, var_m2):
         return np.full(
             np.broadcast(np.asarray(d_m), np.asarray(var_m2)).shape, model.factor_sigma_db
         )
-    if np.ndim(d_m) == 0 and np.ndim(var_m2) == 0:
-        s = model.factor_sigma_at(float(d_m), float(var_m2))
+    if np.ndim(d_m) == 0 and np.ndim(var_m2) == 0 and np.ndim(still_s) == 0:
+        s = model.factor_sigma_at(float(d_m), float(var_m2), float(still_s))
         return math.ceil(s / SIGMA_STEP_DB - 1e-9) * SIGMA_STEP_DB
-    s = np.asarray(model.factor_sigma_at(np.asarray(d_m, float), np.asarray(var_m2, float)))
+    s = np.asarray(
+        model.factor_sigma_at(
+            np.asarray(d_m, float), np.asarray(var_m2, float), np.asarray(still_s, float)
+        )
+    )
     return np.ceil(s / SIGMA_STEP_DB - 1e-9) * SIGMA_STEP_DB
 
 
 def reading_sigma_db(
-    model: RssiModel, sensor_m: np.ndarray, landmark_m: np.ndarray | None, var_m2: float
+    model: RssiModel,
+    sensor_m: np.ndarray,
+    landmark_m: np.ndarray | None,
+    var_m2: float,
+    still_s: float = math.inf,
 ) -> float:
     """:func:`reading_sigmas_db` of one reading at sensor position sensor_m (3,) [m] on a
     landmark estimated at landmark_m (3,) [m] with position variance var_m2 [m^2], fixed when
@@ -123,4 +132,6 @@ def reading_sigma_db(
     if landmark_m is None:
         return float(reading_sigmas_db(model, math.inf, 0.0))
     diff = np.asarray(sensor_m, dtype=np.float64) - np.asarray(landmark_m, dtype=np.float64)
-    return float(reading_sigmas_db(model, math.sqrt(float(diff @ diff)), float(var_m2)))
+    return float(
+        reading_sigmas_db(model, math.sqrt(float(diff @ diff)), float(var_m2), float(still_s))
+    )

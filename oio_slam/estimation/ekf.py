@@ -175,7 +175,7 @@ class EkfEstimator:
                 for j in self.manager.live_in_group(g):
                     f = self.filters[j]
                     var_j = float(np.trace(f.P[:3, :3]))
-                    sigmas[j] = reading_sigma_db(model, p, f.x[:3], var_j)
+                    sigmas[j] = reading_sigma_db(model, p, f.x[:3], var_j, obs.still_s)
             common = min(sigmas.values()) if sigmas else None
             for j in self.manager.record(g, p, obs.rssi, common):
                 ok: bool | None

@@ -83,6 +83,7 @@ class RecordedReading:
     i: int
     rssi: float
     sigma_db: float
+    still_s: float = 0.0  # how long the sensor had held still (Observation.still_s) [s]
 
 
 class OlfactoryGraph:
@@ -220,9 +221,11 @@ class OlfactoryGraph:
         rssi: float,
         link: Ar1Link | None = None,
         sigma_db: float | None = None,
+        still_s: float = 0.0,
     ) -> None:
         """Add the factor of one reading: chained by link (AR(1) model), else independent
-        with factor sigma sigma_db [dB] (None: rssi.factor_sigma_db)."""
+        with factor sigma sigma_db [dB] (None: rssi.factor_sigma_db); still_s: how long its
+        sensor had held still [s] (kept for the batch's reweighting)."""
         if link is None:
             f = self.rssi_factor(k, j, i, rssi, sigma_db)
         else:
@@ -230,7 +233,7 @@ class OlfactoryGraph:
         self._add(window, graph, f, j, FactorSlot(k, j, i, rssi, f, link=link, sigma_db=sigma_db))
         if self.record:
             sigma = self.config.rssi.factor_sigma_db if sigma_db is None else sigma_db
-            self.recorded_readings.append(RecordedReading(k, j, i, rssi, sigma))
+            self.recorded_readings.append(RecordedReading(k, j, i, rssi, sigma, still_s))
 
     # -- one step ----------------------------------------------------------------------------
     def step(
@@ -317,7 +320,11 @@ class OlfactoryGraph:
             for j in self.manager.live_in_group(g):
                 sigmas[j] = (
                     reading_sigma_db(
-                        cfg.rssi, p, est[j][0] if j in est else None, var.get(j, math.inf)
+                        cfg.rssi,
+                        p,
+                        est[j][0] if j in est else None,
+                        var.get(j, math.inf),
+                        obs.still_s,
                     )
                     if het
                     else None
@@ -329,7 +336,9 @@ class OlfactoryGraph:
                     if chained
                     else None
                 )
-                self._add_rssi(window, graph, k, j, obs.sensor_id, obs.rssi, link, sigmas[j])
+                self._add_rssi(
+                    window, graph, k, j, obs.sensor_id, obs.rssi, link, sigmas[j], obs.still_s
+                )
 
         # freeze before spawning: a new landmark's chunk must be the only one this update
         remove = window.freeze(graph, t, estimate, self.pruned)

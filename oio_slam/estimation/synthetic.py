@@ -142,6 +142,8 @@ def make_trial(cfg: SyntheticTrialConfig, rng: np.random.Generator) -> Synthetic
                     bout=False,
                     value=10.0 ** (rssi / 10.0),
                     warm=True,
+                    # drawn with the settled sigma: an instantaneous, lag-free sensor
+                    still_s=math.inf,
                 )
             )
         steps.append(Step(k=k, t_s=t, world_T_ee=fk, odometry=odo, observations=tuple(obs)))

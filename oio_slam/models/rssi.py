@@ -93,6 +93,38 @@ def still_time_s(times_s, positions_m, radius_m: float) -> float:
     return float(t[-1] - start)
 
 
+class StillTracker:
+    """Each sensor's still time from its recent positions: feed it one (t_s, (S, 3)
+    positions) per sensing action, ask :meth:`still_s` for a reading that arrived with the
+    latest one. The still time of a reading is its sensor's still time (:func:`still_time_s`)
+    less one action: the time the sensor had held still when the action that produced the
+    reading began."""
+
+    def __init__(self, radius_m: float = STILL_RADIUS_M, history: int = 60) -> None:
+        from collections import deque
+
+        self.radius_m = float(radius_m)
+        self._t: deque[float] = deque(maxlen=history)
+        self._p: deque[np.ndarray] = deque(maxlen=history)
+
+    def clear(self) -> None:
+        self._t.clear()
+        self._p.clear()
+
+    def add(self, t_s: float, sensors_m: np.ndarray) -> None:
+        self._t.append(float(t_s))
+        self._p.append(np.asarray(sensors_m, dtype=np.float64).reshape(-1, 3).copy())
+
+    def still_s(self, sensor_id: int) -> float:
+        """[s] for a reading of sensor_id arriving with the latest positions (0.0 before two
+        actions or for an unknown sensor)."""
+        if len(self._t) < 2 or not 0 <= sensor_id < self._p[-1].shape[0]:
+            return 0.0
+        t = list(self._t)
+        held = still_time_s(t, [p[sensor_id] for p in self._p], self.radius_m)
+        return max(0.0, held - (t[-1] - t[-2]))
+
+
 @dataclass(frozen=True, slots=True)
 class RangeEstimate:
     """A range implied by one rssi reading.
@@ -952,11 +984,11 @@ def _heteroscedastic_fit(
             f -= float(log_ndtr((level_db - mu[censored]) / s[censored]).sum())
         return f
 
-    p0 = [theta0[0], theta0[1], math.log(max(sigma0, 1e-3)), -1.0, math.log(0.1)]
+    start = [theta0[0], theta0[1], math.log(max(sigma0, 1e-3)), -1.0, math.log(0.1)]
     if fit_near_field:
         x = min(near_field_m / _MAX_NEAR_FIELD_M, 0.99)
-        p0.append(math.log(x / (1.0 - x)))
-    p0 = np.asarray(p0, dtype=np.float64)
+        start.append(math.log(x / (1.0 - x)))
+    p0 = np.asarray(start, dtype=np.float64)
     res = minimize(nll, p0, method="Nelder-Mead", options={"maxiter": 4000, "xatol": 1e-6})
     res = minimize(nll, res.x, method="BFGS")
     if not np.all(np.isfinite(res.x)):

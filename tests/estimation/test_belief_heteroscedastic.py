@@ -10,7 +10,7 @@ import pytest
 from scipy.stats import norm
 
 from oio_slam.app.ideal_posterior import hdr_mask
-from oio_slam.errors import ConfigError
+from oio_slam.errors import ConfigError, MeasurementError
 from oio_slam.estimation.belief import GridBelief, GridBeliefConfig, RssiLikelihood
 from oio_slam.models.rssi import RssiModel, ar1_phi
 
@@ -209,3 +209,24 @@ def test_a_constant_sigma_profile_is_the_far_field_model_bit_for_bit():
     np.testing.assert_array_equal(a.outcome_edges_db, b.outcome_edges_db)
     with pytest.raises(ConfigError, match="sigma_profile"):
         GridBeliefConfig(sigma_profile="near")
+
+
+@pytest.mark.parametrize("residuals", ["inflated", "ar1"])
+def test_readings_not_yet_settled_keep_the_far_sigma(residuals):
+    c = HETERO.censor_db
+    z = np.array([12.0, c - 1.0, -2.0, 9.0])
+    p = np.array([[0.0, 0, 0], [0.9, 0, 0], [0.12, 0, 0], [0.02, 0, 0]])
+    kw = {"residuals": residuals, "ar1_chain": "nose"}
+    moving = _tiny(HETERO, **kw)
+    moving.update(z, p, still_s=np.zeros(4))
+    far = _tiny(CONSTANT, **kw)
+    far.update(z, p)
+    np.testing.assert_allclose(moving.joint(), far.joint(), rtol=1e-12, atol=1e-300)
+    settled = _tiny(HETERO, **kw)
+    settled.update(z, p, still_s=np.full(4, HETERO.settle_s))
+    unsaid = _tiny(HETERO, **kw)
+    unsaid.update(z, p)  # no still times: every reading settled
+    np.testing.assert_array_equal(settled.joint(), unsaid.joint())
+    assert not np.allclose(settled.joint(), far.joint())
+    with pytest.raises(MeasurementError, match="still times"):
+        _tiny(HETERO, **kw).update(z, p, still_s=np.zeros(3))

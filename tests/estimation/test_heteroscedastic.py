@@ -62,10 +62,10 @@ def test_ar1_with_a_near_sigma_is_refused():
         EstimatorConfig(rssi=dataclasses.replace(HET, residual_model="ar1"))
 
 
-def _obs(t: float, i: int, rssi: float) -> Observation:
+def _obs(t: float, i: int, rssi: float, still_s: float = math.inf) -> Observation:
     return Observation(
         t_s=t, sensor_id=i, rssi=rssi, range_m=0.1, range_sigma_m=0.1, bout=False,
-        value=1.0, warm=True,
+        value=1.0, warm=True, still_s=still_s,
     )  # fmt: skip
 
 
@@ -173,3 +173,15 @@ def test_batch_engines_reach_the_same_reweighted_optimum():
         np.testing.assert_allclose(v.covariance_m2, g.covariance_m2, rtol=1e-3, atol=1e-9)
     moved = np.linalg.norm(out["vectorized", 3].position_m - out["vectorized", 1].position_m)
     assert moved > 1e-3
+
+
+def test_a_moving_reading_keeps_the_far_sigma():
+    est, step1, p = _proposed(Isam2Estimator)
+    lm = est.bank().best()
+    var = float(np.trace(lm.covariance_m2))
+    moving = tuple(dataclasses.replace(o, still_s=0.0) for o in step1.observations)
+    est.add_step(dataclasses.replace(step1, observations=moving))
+    slots = {lf.slot.i: lf.slot for lf in est.window.live if getattr(lf.slot, "k", None) == 1}
+    far = reading_sigma_db(HET, p[0], None, var)
+    assert slots[0].sigma_db == pytest.approx(far)  # 1 cm from it, but the sensor moved
+    assert slots[0].sigma_db > reading_sigma_db(HET, p[0], lm.position_m, var)
