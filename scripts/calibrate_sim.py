@@ -154,7 +154,7 @@ def main() -> None:
     ap.add_argument("--sensor", choices=("mox", "ec"), default="mox")
     ap.add_argument("--seeds", type=int, default=6)
     ap.add_argument("--points", type=int, default=12)
-    ap.add_argument("--hold", type=float, default=8.0, help="seconds held at each point once there")
+    ap.add_argument("--hold", type=float, default=2.0, help="seconds held at each point once there")
     ap.add_argument("--scenario", default="default", help="scenario name or TOML path")
     ap.add_argument(
         "--near-field",
@@ -166,16 +166,18 @@ def main() -> None:
     ap.add_argument(
         "--min-distance",
         type=float,
-        default=0.01,
+        default=0.04,
         metavar="M",
-        help="closest calibration point to the source [m]: the residual sigma near the source "
-        "is learnt from readings there",
+        help="closest calibration point to the source [m] (with --near-sigma, 0.01: the "
+        "residual sigma near the source is learnt from readings there)",
     )
     ap.add_argument(
-        "--constant-sigma",
+        "--near-sigma",
         action="store_true",
-        help="fit one residual sigma at every distance (default: fit its growth with distance, "
-        "RssiModel.sigma_at, and the near-field radius, starting from --near-field)",
+        help="also fit the settled readings' sigma growth with distance (RssiModel.sigma_at) "
+        "and the near-field radius, starting from --near-field; use with --hold 8 "
+        "--min-distance 0.01. Measured overconfident in closed loop "
+        "(docs/results/near-source-sigma.md): the packaged files fit one sigma",
     )
     ap.add_argument(
         "--detect-ppm",
@@ -238,8 +240,8 @@ def main() -> None:
         runs=np.concatenate(runs),
         near_field_m=args.near_field,
         detect_ppm=args.detect_ppm,
-        heteroscedastic=not args.constant_sigma,
-        fit_near_field=not args.constant_sigma,
+        heteroscedastic=args.near_sigma,
+        fit_near_field=args.near_sigma,
         still_s=np.concatenate(stills),
         settle_s=SETTLE_S,
         still_radius_m=STILL_RADIUS_M,
@@ -297,7 +299,7 @@ def main() -> None:
     scen += (
         f" --near-field {args.near_field} --detect-ppm {args.detect_ppm} --motion {args.motion}"
         f" --tau-sweeps {args.tau_sweeps} --min-distance {args.min_distance}"
-        + (" --constant-sigma" if args.constant_sigma else "")
+        + (f" --hold {args.hold} --near-sigma" if args.near_sigma else "")
     )
     path.write_text(
         f"# written by scripts/calibrate_sim.py --sensor {args.sensor} --seeds {args.seeds}{scen}\n"

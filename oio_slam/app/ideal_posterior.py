@@ -53,6 +53,7 @@ import numpy as np
 
 from oio_slam.errors import ConfigError, LogError
 from oio_slam.estimation.belief import AR1_CHAINS
+from oio_slam.models.rssi import STILL_RADIUS_M, StillTracker
 
 if TYPE_CHECKING:
     from oio_slam.estimation.belief import GridBelief
@@ -405,9 +406,23 @@ def score(
     )
 
 
+def still_times(readings: TrialReadings, radius_m: float = STILL_RADIUS_M) -> np.ndarray:
+    """(K, S) how long each sensor had held still for a reading arriving at action k [s]
+    (:class:`~oio_slam.models.rssi.StillTracker`, as the trial's estimators see it)."""
+    tracker = StillTracker(radius_m)
+    n_sensors = readings.sensors_m.shape[1]
+    out = np.zeros((readings.t_s.size, n_sensors))
+    for k, t in enumerate(readings.t_s):
+        tracker.add(float(t), readings.sensors_m[k])
+        out[k] = [tracker.still_s(i) for i in range(n_sensors)]
+    return out
+
+
 def lagged_updates(readings: TrialReadings, lag_steps: int):
     """Per action k of the trial: (its readings (R,) [dB], the sensor positions of action
-    k - lag_steps (R, 3) [m] (action 0's for the first actions), their sensor ids (R,))."""
+    k - lag_steps (R, 3) [m] (action 0's for the first actions), their sensor ids (R,), how
+    long their sensors had held still (R,) [s])."""
+    still = still_times(readings)
     order = np.argsort(readings.obs_action, kind="stable")
     acts, sens, rssi = (
         readings.obs_action[order],
@@ -418,7 +433,7 @@ def lagged_updates(readings: TrialReadings, lag_steps: int):
     for k in range(readings.t_s.size):
         hi = int(np.searchsorted(acts, k, side="right"))
         kp = max(k - lag_steps, 0)
-        yield rssi[lo:hi], readings.sensors_m[kp, sens[lo:hi]], sens[lo:hi]
+        yield rssi[lo:hi], readings.sensors_m[kp, sens[lo:hi]], sens[lo:hi], still[k, sens[lo:hi]]
         lo = hi
 
 
@@ -428,8 +443,8 @@ def lag_evidence(readings: TrialReadings, belief, lags: Sequence[int]) -> np.nda
     out = np.zeros((len(lags), readings.t_s.size))
     for j, lag in enumerate(lags):
         b = belief.fresh()
-        for k, (z, p, ids) in enumerate(lagged_updates(readings, lag)):
-            b.update(z, p, sensor_ids=ids, step=k)
+        for k, (z, p, ids, st) in enumerate(lagged_updates(readings, lag)):
+            b.update(z, p, sensor_ids=ids, step=k, still_s=st)
             out[j, k] = b.log_evidence
     return out
 
@@ -459,8 +474,8 @@ def run_check(
     steps: list[StepScore] = []
     for k, t in enumerate(readings.t_s):
         for b, stream in zip(beliefs, streams, strict=True):
-            z, p, ids = next(stream)
-            b.update(z, p, sensor_ids=ids, step=k)
+            z, p, ids, st = next(stream)
+            b.update(z, p, sensor_ids=ids, step=k, still_s=st)
         j = int(np.argmax([b.log_evidence for b in beliefs]))
         steps.append(score(beliefs[j], src, config, float(t), truth_cell, lags[j]))
     if not steps:
