@@ -1216,15 +1216,18 @@ def bench_command(args) -> dict:
         bar.n = done
         bar.refresh()
 
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     try:
-        result = run_grid(
-            setup,
-            args.out,
-            workers=args.workers,
-            scheduler=args.scheduler,
-            resume=args.resume,
-            progress=progress,
-        )
+        with logging_redirect_tqdm():  # log lines print above the bar, not through it
+            result = run_grid(
+                setup,
+                args.out,
+                workers=args.workers,
+                scheduler=args.scheduler,
+                resume=args.resume,
+                progress=progress,
+            )
     finally:
         bar.close()
     print((args.out / "summary.md").read_text())

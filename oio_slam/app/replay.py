@@ -492,10 +492,13 @@ def replay_command(
             bar.n = done
             bar.refresh()
 
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
         try:
-            results, problems = replay_many(
-                logs, options, out_dir, workers=workers, scheduler=scheduler, progress=progress
-            )
+            with logging_redirect_tqdm():  # log lines print above the bar, not through it
+                results, problems = replay_many(
+                    logs, options, out_dir, workers=workers, scheduler=scheduler, progress=progress
+                )
         finally:
             bar.close()
         for p in problems:

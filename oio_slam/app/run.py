@@ -266,13 +266,16 @@ def run_simulated(
             else spec.time_limit_s
         )
         bar, update = _progress_bar(limit, f"{spec.algo}/{spec.sensor} seed {spec.seed}")
-        summary = sim_trial(
-            config,
-            on_step=recorder.on_step,
-            on_world=recorder.on_world,
-            progress=update,
-            arm_model=arm_model,
-        ).to_dict()
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
+        with logging_redirect_tqdm():  # log lines print above the bar, not through it
+            summary = sim_trial(
+                config,
+                on_step=recorder.on_step,
+                on_world=recorder.on_world,
+                progress=update,
+                arm_model=arm_model,
+            ).to_dict()
     except BaseException as e:
         if bar is not None:
             bar.close()
