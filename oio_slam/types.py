@@ -118,6 +118,8 @@ class Landmark:
     position_m: (3,) world frame [m]; covariance_m2: (3, 3) marginal covariance [m^2].
     source_strength: the log-distance model's A for this source (estimated or fixed).
     rank: 0 is the best (least uncertain) landmark.
+    strength_sigma_db: the 1-sigma of source_strength from the estimator's marginal [dB]
+    (nan: not given; what tells P(target) how sure the strength ranking is).
     """
 
     j: int
@@ -126,6 +128,7 @@ class Landmark:
     source_strength: float
     n_observations: int
     rank: int = 0
+    strength_sigma_db: float = math.nan
 
     @property
     def sigma_m(self) -> float:

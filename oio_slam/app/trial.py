@@ -109,21 +109,28 @@ def _vec(a: Any) -> list | None:
 
 
 def bank_json(bank, *, target_strength_db: float | None = None) -> list[dict]:
-    """Each landmark of a bank, best first: position_m, covariance_m2, strength, p_target
-    (P(this landmark is the target) from the estimated strengths; target_strength_db: the
-    user's statement of the target's strength [dB]), rank, n_observations."""
+    """Each landmark of a bank, best first: position_m, covariance_m2, strength, its
+    strength_sigma_db (the estimator's marginal; null where it gave none), p_target (P(this
+    landmark is the target) from the estimated strengths and their sigmas, STRENGTH_SIGMA_DB
+    where a sigma is missing; target_strength_db: the user's statement of the target's
+    strength [dB]), rank, n_observations."""
     if bank is None:
         return []
-    from oio_slam.estimation.target import target_probabilities
+    from oio_slam.estimation.target import STRENGTH_SIGMA_DB, target_probabilities
 
+    sig = [
+        s if math.isfinite(s) and s > 0.0 else STRENGTH_SIGMA_DB
+        for s in (float(lm.strength_sigma_db) for lm in bank.landmarks)
+    ]
     p = target_probabilities(
-        [lm.source_strength for lm in bank.landmarks], target_strength_db=target_strength_db
+        [lm.source_strength for lm in bank.landmarks], sig, target_strength_db=target_strength_db
     )
     return [
         {
             "position_m": _vec(lm.position_m),
             "covariance_m2": _vec(lm.covariance_m2),
             "strength": _num(lm.source_strength),
+            "strength_sigma_db": _num(lm.strength_sigma_db),
             "p_target": _num(p[i]),
             "rank": int(lm.rank),
             "n_observations": int(lm.n_observations),

@@ -31,6 +31,7 @@ Textbook letters (x, P, F, Q, R, H, K, y, S) are used inside the filter only.
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 
@@ -247,6 +248,7 @@ class EkfEstimator:
                     covariance_m2=f.P[:3, :3].copy(),
                     source_strength=float(f.x[3]),
                     n_observations=self.manager.n_observations(j),
+                    strength_sigma_db=math.sqrt(max(float(f.P[3, 3]), 0.0)),
                 )
                 for j, f in self.filters.items()
                 if j in live

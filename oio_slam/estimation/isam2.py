@@ -258,6 +258,10 @@ class Isam2Estimator:
             except RuntimeError as e:
                 logger.warning("marginal covariance of %s failed: %s", key_name(L(j)), e)
                 cov = np.full((3, 3), math.inf)
+            try:
+                var_a = float(np.asarray(self._smoother.marginalCovariance(A(j)))[0, 0])
+            except RuntimeError:
+                var_a = math.nan
             lms.append(
                 Landmark(
                     j=j,
@@ -265,6 +269,7 @@ class Isam2Estimator:
                     covariance_m2=cov,
                     source_strength=float(self._est.atVector(A(j))[0]),
                     n_observations=self.manager.n_observations(j),
+                    strength_sigma_db=math.sqrt(var_a) if var_a >= 0.0 else math.nan,
                 )
             )
         self._bank = rank_landmarks(self.graph.last_t or 0.0, lms, self.manager.leaders())

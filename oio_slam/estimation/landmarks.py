@@ -44,6 +44,7 @@ a tight but less likely mirror must not drive the arm.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections import deque
@@ -383,15 +384,5 @@ def rank_landmarks(
             len(landmarks) - len(finite),
         )
     ordered = sorted(finite, key=key)
-    out = tuple(
-        Landmark(
-            j=lm.j,
-            position_m=lm.position_m,
-            covariance_m2=lm.covariance_m2,
-            source_strength=lm.source_strength,
-            n_observations=lm.n_observations,
-            rank=r,
-        )
-        for r, lm in enumerate(ordered)
-    )
+    out = tuple(dataclasses.replace(lm, rank=r) for r, lm in enumerate(ordered))
     return LandmarkBank(t_s=t_s, landmarks=out)

@@ -178,6 +178,7 @@ def encode_landmark(r: Landmark) -> dict[str, Any]:
         "source_strength": _f(r.source_strength),
         "n_observations": int(r.n_observations),
         "rank": int(r.rank),
+        "strength_sigma_db": _f(r.strength_sigma_db),
     }
 
 
@@ -292,6 +293,7 @@ def decode_landmark(d: dict[str, Any]) -> Landmark:
         source_strength=_uf(d["source_strength"]),
         n_observations=int(d["n_observations"]),
         rank=int(d.get("rank", 0)),
+        strength_sigma_db=_uf(d.get("strength_sigma_db")),
     )
 
 

@@ -242,3 +242,21 @@ def test_a_mapping_trial_runs_to_its_time_limit_and_is_scored_against_every_sour
     assert s["cardinality_error"] == len(s["map"]) - 2
     seek = run_sim_trial(TrialSpec(algo="gradient", scenario="pair", seed=1, time_limit_s=3.0))
     assert (seek["ospa_m"], seek["cardinality_error"], seek["map"]) == (None, None, None)
+
+
+def test_p_target_takes_each_landmarks_own_strength_sigma():
+    import dataclasses
+
+    from oio_slam.app.trial import bank_json
+
+    bank = _bank([0.2, -0.2, 0.15], [0.3, 0.0, 0.12], strengths=[-14.0, -11.0])
+    loose = bank_json(bank)  # no sigmas given: 3 dB each
+    assert [r["strength_sigma_db"] for r in loose] == [None, None]
+    sure = dataclasses.replace(
+        bank,
+        landmarks=tuple(dataclasses.replace(lm, strength_sigma_db=0.5) for lm in bank.landmarks),
+    )
+    tight = bank_json(sure)
+    assert [r["strength_sigma_db"] for r in tight] == [0.5, 0.5]
+    # 3 dB apart: 0.76 for the stronger with 3 dB sigmas, near certain with 0.5 dB ones
+    assert 0.6 < loose[1]["p_target"] < 0.9 and tight[1]["p_target"] > 0.99

@@ -38,6 +38,10 @@ def test_best_landmark_finds_the_source(fed, trial):
         assert err < 4.0 * best.sigma_m + 0.01
     assert best.n_observations > 20
     assert abs(best.source_strength - (-10.0)) < 3.0
+    if fed.name in ("isam2", "ekf"):  # the strength's marginal sigma comes with it
+        assert 0.0 < best.strength_sigma_db < 3.0
+    if fed.name == "isam2":  # (the EKF's, like its position covariance, is overconfident)
+        assert abs(best.source_strength - (-10.0)) < 5.0 * best.strength_sigma_db + 0.5
 
 
 def test_bank_is_ranked(fed):
