@@ -41,9 +41,19 @@ first reading on; the estimator's landmark bank decides when to stop.
   within ``at_estimate_m`` of it the policy declares it (the landmark's position and covariance).
   The bank is re-read every action: when it changes its mind the search resumes.
 
-Each Command carries its ``phase`` ("localise", "refine", "dwell", "approach", "declare") and its
-``expected_gain`` (expected nats per second of the chosen candidate; for approach, of a
-reading at the landmark).
+- **Refusals.** A target the arm refused (``PolicyInput.refused_target_m``: a safety check
+  held the arm instead) is remembered for ``refusal_memory_actions`` actions: no candidate
+  within ``refusal_radius_m`` of it is chosen (the dwell spot excepted: holding is what the arm
+  does anyway), and a landmark there is not approached, so the nose moves on.
+- **Ablations.** ``propose_landmarks = False``: the grid never proposes a landmark (landmarks
+  start only through the estimator's own initialisation gate). ``exploration = "sweep"``: while
+  no landmark is declarable, the motion is the coverage sweep of
+  :class:`~oio_slam.control.sweep.ExplorationSweep` (phase "sweep") instead of the information
+  criterion; the belief, the proposals, the approach and the declaration are unchanged.
+
+Each Command carries its ``phase`` ("localise", "refine", "dwell", "approach", "declare",
+"sweep") and its ``expected_gain`` (expected nats per second of the chosen candidate; for
+approach, of a reading at the landmark; None for a sweep action).
 """
 
 from __future__ import annotations
@@ -57,6 +67,7 @@ import numpy as np
 
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
 from oio_slam.control.reach import ReachMap
+from oio_slam.control.sweep import ExplorationSweep, SweepPattern
 from oio_slam.errors import ConfigError
 from oio_slam.estimation.belief import GridBelief, GridBeliefConfig, RangeModel
 from oio_slam.models.rssi import STILL_RADIUS_M, StillTracker
@@ -126,6 +137,10 @@ def grid_proposal(
     return LandmarkProposal(b.mean(), cov, mean_a, math.sqrt(var_a))
 
 
+#: ActiveConfig.exploration: the information criterion, or the coverage sweep (ablation).
+EXPLORATIONS = ("information", "sweep")
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ActiveConfig:
     """success_radius_m: the trial's success radius [m]; a landmark is declarable when its
@@ -147,7 +162,12 @@ class ActiveConfig:
     (empty: none). seed_sigma_m: the grid proposes a landmark once its moment-matched
     covariance's largest sigma is at most this [m]; seed_min_detections: and it has seen at
     least this many detected readings. arrival_slack_s: a candidate is timed in whole sensing
-    periods, the first action at or after the arm's arrival less this slack [s] (>= 0)."""
+    periods, the first action at or after the arm's arrival less this slack [s] (>= 0).
+    propose_landmarks: the grid seeds landmarks (False: the late-initialisation ablation).
+    exploration: "information" (the criterion above) or "sweep" (the coverage sweep of
+    ``sweep_pattern`` while no landmark is declarable: the exploration ablation).
+    refusal_radius_m: candidates this close to a refused target are not chosen [m];
+    refusal_memory_actions: for this many actions after the refusal (>= 1)."""
 
     success_radius_m: float = 0.10
     found_radius_m: float = 0.10
@@ -167,6 +187,11 @@ class ActiveConfig:
     seed_min_detections: int = 3
     arrival_slack_s: float = 0.25
     belief: GridBeliefConfig = field(default_factory=GridBeliefConfig)
+    propose_landmarks: bool = True
+    exploration: str = "information"
+    sweep_pattern: SweepPattern = field(default_factory=SweepPattern)
+    refusal_radius_m: float = 0.03
+    refusal_memory_actions: int = 10
 
     def __post_init__(self) -> None:
         for name in (
@@ -179,6 +204,7 @@ class ActiveConfig:
             "correlation_length_m",
             "correlation_time_s",
             "seed_sigma_m",
+            "refusal_radius_m",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -203,6 +229,20 @@ class ActiveConfig:
             raise ConfigError("ActiveConfig.arrival_slack_s must be >= 0")
         if not (isinstance(self.seed_min_detections, int) and self.seed_min_detections >= 0):
             raise ConfigError("ActiveConfig.seed_min_detections must be an integer >= 0")
+        if not isinstance(self.propose_landmarks, bool):
+            raise ConfigError(
+                f"ActiveConfig.propose_landmarks must be true or false, "
+                f"got {self.propose_landmarks!r}"
+            )
+        if self.exploration not in EXPLORATIONS:
+            raise ConfigError(
+                f"ActiveConfig.exploration must be one of {', '.join(EXPLORATIONS)}, "
+                f"got {self.exploration!r}"
+            )
+        if not (
+            isinstance(self.refusal_memory_actions, int) and self.refusal_memory_actions >= 1
+        ):
+            raise ConfigError("ActiveConfig.refusal_memory_actions must be an integer >= 1")
 
     def for_model(self, model) -> ActiveConfig:
         """This config with correlation_time_s from the model's correlation time in readings
@@ -248,6 +288,10 @@ class ActiveSeeker:
         self.last_scores: np.ndarray | None = None
         self.n_unreachable = 0  # candidates the reach map ruled out
         self.n_dropped = 0  # observations with an unknown sensor or a non-finite rssi
+        self.n_refused = 0  # targets the arm refused (PolicyInput.refused_target_m)
+        self._refused: deque[tuple[int, np.ndarray]] = deque()  # (action, target [m])
+        self._sweep = ExplorationSweep(self.config.sweep_pattern, self.workspace)
+        self._sweeping = False
 
     @property
     def phase(self) -> str:
@@ -262,6 +306,31 @@ class ActiveSeeker:
         self._still.clear()
         self.n_dropped = 0
         self.n_unreachable = 0
+        self.n_refused = 0
+        self._refused.clear()
+        self._sweep.reset(np.asarray(world_t_ee0, dtype=float))
+        self._sweeping = False
+
+    # -- refusals -------------------------------------------------------------------------
+    def _remember_refusal(self, inp: PolicyInput) -> None:
+        """Note the refused target of the last command, forget those older than the memory."""
+        if inp.refused_target_m is not None:
+            p = np.asarray(inp.refused_target_m, dtype=float).reshape(3)
+            if np.all(np.isfinite(p)):
+                self.n_refused += 1
+                self._refused.append((inp.k, p.copy()))
+        while self._refused and inp.k - self._refused[0][0] >= self.config.refusal_memory_actions:
+            self._refused.popleft()
+
+    def excluded(self, points: np.ndarray) -> np.ndarray:
+        """(P,) which of points (P, 3) [m] lie within refusal_radius_m of a remembered refused
+        target."""
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        if not self._refused:
+            return np.zeros(len(pts), dtype=bool)
+        ref = np.array([p for _, p in self._refused])
+        d = np.linalg.norm(pts[:, None, :] - ref[None, :, :], axis=2)
+        return np.any(d <= self.config.refusal_radius_m, axis=1)
 
     # -- the belief -----------------------------------------------------------------------
     def _ingest(self, inp: PolicyInput) -> None:
@@ -404,9 +473,25 @@ class ActiveSeeker:
             periods = np.ceil((t - c.arrival_slack_s) / c.sensing_period_s - 1e-9)
         return np.maximum(c.sensing_period_s, periods * c.sensing_period_s)
 
+    def _sweep_command(self, inp: PolicyInput, nose: np.ndarray, propose) -> Command:
+        """The exploration ablation's motion: the next target of the coverage sweep."""
+        if not self._sweeping:
+            self._sweep.restart()  # an approach or a refinement came in between
+        self._sweeping = True
+        self._phase = "sweep"
+        return Command(
+            self._sweep.next_target(inp.k, nose),
+            frame="nose",
+            phase="sweep",
+            note=f"sweep lap {self._sweep.lap}"
+            + ("" if propose is None else f"; proposes a landmark, sigma {propose.sigma_m:.3f} m"),
+            propose=propose,
+        )
+
     def act(self, inp: PolicyInput) -> Command:
         c = self.config
         self._ingest(inp)
+        self._remember_refusal(inp)
         nose = np.asarray(inp.world_t_sensors, dtype=float).mean(axis=0)
         lm = self._best_landmark(inp.bank)
         if lm is not None and self.declarable(lm):
@@ -422,18 +507,22 @@ class ActiveSeeker:
                     phase="declare",
                     expected_gain=0.0,
                 )
-            self._phase = "approach"
             goal = self.workspace.clip(lm.position_m)
-            gain = float(self.belief.expected_information(goal[None, :], self._rng)[0])
-            t = float(self.travel_time_s(nose, np.vstack([nose, goal]), inp.q_rad)[1])
-            return Command(
-                goal,
-                frame="nose",
-                note=f"approach landmark {lm.j}",
-                phase="approach",
-                expected_gain=gain / t if math.isfinite(t) else 0.0,
-            )
-        propose = self.proposal() if lm is None else None
+            if not self.excluded(goal)[0]:  # else the arm refused it: look elsewhere
+                self._phase = "approach"
+                self._sweeping = False
+                gain = float(self.belief.expected_information(goal[None, :], self._rng)[0])
+                t = float(self.travel_time_s(nose, np.vstack([nose, goal]), inp.q_rad)[1])
+                return Command(
+                    goal,
+                    frame="nose",
+                    note=f"approach landmark {lm.j}",
+                    phase="approach",
+                    expected_gain=gain / t if math.isfinite(t) else 0.0,
+                )
+        propose = self.proposal() if lm is None and c.propose_landmarks else None
+        if c.exploration == "sweep":
+            return self._sweep_command(inp, nose, propose)
         extra = [self.belief.peak()]
         if lm is not None:
             extra.append(lm.position_m)
@@ -450,6 +539,10 @@ class ActiveSeeker:
             p_lm = self.belief.mass_within(lm.position_m, c.found_radius_m)
             gain = gain + c.landmark_weight * p_lm * self.landmark_information(pts, lm)
         score = gain * self._decorrelation(pts, inp.t_s) / self.travel_time_s(nose, pts, inp.q_rad)
+        if self._refused:
+            refused = self.excluded(pts)
+            refused[0] = False  # the dwell spot: the arm holds there after a refusal anyway
+            score = np.where(refused, -np.inf, score)
         i = int(np.argmax(score))
         self.last_candidates, self.last_scores = pts, score
         self._phase = "dwell" if i == 0 else ("refine" if shell[i] else "localise")
