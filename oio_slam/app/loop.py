@@ -342,6 +342,7 @@ def run_trial(
     last_ee = None
     still_since = clock.now()
     counters = {"ik_unreached": 0}
+    refused_target = None  # the last command's target, when the arm refused it
     decision_ms: list[float] = []
     path_m = 0.0
     last_nose = None
@@ -374,7 +375,10 @@ def run_trial(
                 bank = estimator.bank()
                 if first_landmark_t is None and bank.landmarks:
                     first_landmark_t = t
-            cmd = policy.act(PolicyInput(k, t, positions[0], positions[1:], obs, bank, js.q_rad))
+            inp = PolicyInput(
+                k, t, positions[0], positions[1:], obs, bank, js.q_rad, refused_target
+            )
+            cmd = policy.act(inp)
             if cmd.propose is not None and isinstance(estimator, SeedableEstimator):
                 estimator.propose(cmd.propose)  # in the bank from the next action on
             decision_ms.append(1e3 * (time.perf_counter() - tic))
@@ -406,7 +410,12 @@ def run_trial(
             if not ik.reached:
                 counters["ik_unreached"] += 1
             q_target = ik.q_rad
+            # an arm behind safety checks (GuardedArm) counts the targets it refuses and holds:
+            # the policy hears of it at the next action
+            refusals = getattr(arm, "refusals", None)
             arm.command(q_target)
+            refused = refusals is not None and getattr(arm, "refusals", refusals) > refusals
+            refused_target = target.copy() if refused else None
             if on_step is not None:
                 on_step(StepRecord(k, t, js, tuple(samples), obs, bank, cmd, q_target, ik.reached))
             # still = the target and the fingertip both moved less than 5 mm (encoder drift and

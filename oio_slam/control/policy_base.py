@@ -55,6 +55,9 @@ class PolicyInput:
     observations: frontend observations new at this step.
     bank: the estimator's landmark bank (None for policies that run without an estimator).
     q_rad: (J,) the arm's joint angles from the encoders [rad] (None where unknown).
+    refused_target_m: (3,) the world_t_target [m] of the previous command (in that command's
+    frame) when the arm refused it (a safety check held the arm instead of moving it), else
+    None. A policy may ignore it; one that does not may keep choosing a target it cannot have.
     """
 
     k: int
@@ -64,6 +67,7 @@ class PolicyInput:
     observations: tuple[Observation, ...] = ()
     bank: LandmarkBank | None = None
     q_rad: np.ndarray | None = None
+    refused_target_m: np.ndarray | None = None
 
 
 @dataclass(frozen=True, slots=True)
