@@ -43,8 +43,8 @@ first reading on; the estimator's landmark bank decides when to stop.
 
 - **Refusals.** A target the arm refused (``PolicyInput.refused_target_m``: a safety check
   held the arm instead) is remembered for ``refusal_memory_actions`` actions: no candidate
-  within ``refusal_radius_m`` of it is chosen (the dwell spot excepted: holding is what the arm
-  does anyway), and a landmark there is not approached, so the nose moves on.
+  within ``refusal_radius_m`` of it is chosen (the spot the nose is on excepted: holding is
+  what the arm does anyway), and a landmark there is not approached, so the nose moves on.
 - **Ablations.** ``propose_landmarks = False``: the grid never proposes a landmark (landmarks
   start only through the estimator's own initialisation gate). ``exploration = "sweep"``: while
   no landmark is declarable, the motion is the coverage sweep of
@@ -136,6 +136,9 @@ def grid_proposal(
     var_a = float(pa @ (a - mean_a) ** 2) + step * step / 12.0
     return LandmarkProposal(b.mean(), cov, mean_a, math.sqrt(var_a))
 
+
+#: A candidate this close to the nose is a hold, never excluded by a refusal [m].
+_HOLD_M = 5e-3
 
 #: ActiveConfig.exploration: the information criterion, or the coverage sweep (ablation).
 EXPLORATIONS = ("information", "sweep")
@@ -540,8 +543,10 @@ class ActiveSeeker:
             gain = gain + c.landmark_weight * p_lm * self.landmark_information(pts, lm)
         score = gain * self._decorrelation(pts, inp.t_s) / self.travel_time_s(nose, pts, inp.q_rad)
         if self._refused:
-            refused = self.excluded(pts)
-            refused[0] = False  # the dwell spot: the arm holds there after a refusal anyway
+            # a refused target's neighbourhood is out, but not the spot the nose is on (the
+            # arm holds there after a refusal anyway; the dwell candidate is elsewhere only
+            # when the nose is outside the workspace)
+            refused = self.excluded(pts) & (np.linalg.norm(pts - nose, axis=1) > _HOLD_M)
             score = np.where(refused, -np.inf, score)
         i = int(np.argmax(score))
         self.last_candidates, self.last_scores = pts, score

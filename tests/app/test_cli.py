@@ -273,10 +273,6 @@ def _z1_config(tmp_path: Path, **trial: str) -> Path:
     p = tmp_path / "z1.toml"
     p.write_text(
         f'[trial]\nurdf = "{urdf}"\n{extra}'
-        # this test is about loading and replaying another arm; the active seeker's first
-        # targets on the Z1 take its gripper below the table plane, which the safety checks
-        # (tested on their own) refuse, and the arm would only hold
-        "[safety]\nenabled = false\n"
         '[arm]\nee_frame = "link06"\nlocked_q = { jointGripper = 0.0 }\n'
         'facing_joint = "joint1"\n'
         "ee_t_sensor_m = [[0.0, 0.015, 0.05], [0.0, -0.015, 0.05]]\n"
@@ -287,8 +283,11 @@ def _z1_config(tmp_path: Path, **trial: str) -> Path:
 def test_run_another_example_robot_data_arm_from_its_urdf_and_replay_it(tmp_path):
     cfg = _z1_config(tmp_path, algo='"isam2"')
     log = tmp_path / "z1.mcap"
-    s = _summary(tmp_path, "--config", str(cfg), "--time-limit", "5", "--log", str(log))
-    assert s["n_steps"] == 5 and s["path_length_m"] > 0.01  # the Z1 (6 joints) moved
+    s = _summary(tmp_path, "--config", str(cfg), "--time-limit", "10", "--log", str(log))
+    assert s["n_steps"] == 10 and s["path_length_m"] > 0.01  # the Z1 (6 joints) moved
+    # from the Z1's home most first targets fold the arm onto itself: the safety checks refuse
+    # them, the seeker hears of each refusal and moves on to targets that are allowed
+    assert 1 <= s["safety_refusals"] < s["n_steps"]
     from oio_slam.io import TrialLogReader
 
     reader = TrialLogReader(log)
@@ -296,7 +295,7 @@ def test_run_another_example_robot_data_arm_from_its_urdf_and_replay_it(tmp_path
     assert len(next(iter(reader.joint_states())).q_rad) == 6
     out = tmp_path / "r.json"
     assert main(["replay", str(log), "--json", str(out)]) == 0  # the log names its arm
-    assert json.loads(out.read_text())["n_poses"] == 5
+    assert json.loads(out.read_text())["n_poses"] == 10
 
 
 def test_arm_table_errors(tmp_path, capsys):
