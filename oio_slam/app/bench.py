@@ -134,15 +134,35 @@ def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
     }
 
 
+def config_tables(job) -> str | None:
+    """The job's --config override tables ([frontend], [estimator], [policy], [loop], [arm],
+    [safety]; the shuffle switch apart, it has its own key) as canonical JSON, or None when it
+    has none: two grids run with different --config files are different trials."""
+    tables = {}
+    for name in ("frontend", "estimator", "policy", "loop", "arm", "safety"):
+        table = _plain(getattr(job, name, {}))
+        if name == "loop":
+            table.pop("shuffle_readings", None)
+        if table:
+            tables[name] = table
+    return json.dumps(tables, sort_keys=True, separators=(",", ":")) if tables else None
+
+
+def _plain(table) -> dict:
+    """A (read-only, nested) config table as plain dicts."""
+    return {k: _plain(v) if isinstance(v, Mapping) else v for k, v in dict(table).items()}
+
+
 def grid_fields(job) -> dict:
     """What a row adds to the trial summary to say which grid cell and world it belongs to
-    (and whether its readings were shuffled in time)."""
+    (whether its readings were shuffled in time, and the --config tables it ran with)."""
     spec = job_spec(job)
     return {
         "scenario": spec.scenario,
         "plume": spec.plume,
         "rl_model": spec.rl_model,
         "shuffle_readings": is_shuffled(job),
+        "config_tables": config_tables(job),
     }
 
 
@@ -172,9 +192,11 @@ def job_key(
     range_calibration: str | None = None,
     task: str = "seek",
     shuffle_readings: bool = False,
+    config_tables: str | None = None,
 ) -> tuple:
     """What makes two trials the same trial (``--resume`` matches rows on it).
-    range_calibration: the file given (None: the packaged one)."""
+    range_calibration: the file given (None: the packaged one). config_tables: the --config
+    override tables (:func:`config_tables`; None: none)."""
     limit = None if time_limit_s is None else float(time_limit_s)
     return (
         algo,
@@ -187,6 +209,7 @@ def job_key(
         range_calibration,
         task,
         bool(shuffle_readings),
+        config_tables,
     )
 
 
@@ -203,6 +226,7 @@ def spec_key(job) -> tuple:
         spec.range_calibration,
         spec.task,
         is_shuffled(job),
+        config_tables(job),
     )
 
 
@@ -221,6 +245,7 @@ def row_key(row: dict) -> tuple:
         calib,
         row.get("task") or "seek",
         row.get("shuffle_readings", False),
+        row.get("config_tables"),
     )
 
 
