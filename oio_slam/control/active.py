@@ -242,9 +242,7 @@ class ActiveConfig:
                 f"ActiveConfig.exploration must be one of {', '.join(EXPLORATIONS)}, "
                 f"got {self.exploration!r}"
             )
-        if not (
-            isinstance(self.refusal_memory_actions, int) and self.refusal_memory_actions >= 1
-        ):
+        if not (isinstance(self.refusal_memory_actions, int) and self.refusal_memory_actions >= 1):
             raise ConfigError("ActiveConfig.refusal_memory_actions must be an integer >= 1")
 
     def for_model(self, model) -> ActiveConfig:

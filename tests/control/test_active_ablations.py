@@ -39,10 +39,7 @@ def _sensors(nose) -> np.ndarray:
 def _reading(k: int, sensors: np.ndarray, rng: np.random.Generator) -> tuple[Observation, ...]:
     """One noisy range-model reading per sensor of a source at SOURCE."""
     z = MODEL.predict(np.linalg.norm(sensors - SOURCE, axis=1)) + rng.normal(0, 1.0, len(sensors))
-    return tuple(
-        Observation(float(k), i, float(v), 0.0, 1.0, False, 0.0)
-        for i, v in enumerate(z)
-    )
+    return tuple(Observation(float(k), i, float(v), 0.0, 1.0, False, 0.0) for i, v in enumerate(z))
 
 
 def _inp(k, nose, *, bank=None, obs=(), refused=None) -> PolicyInput:
