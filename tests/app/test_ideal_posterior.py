@@ -287,6 +287,7 @@ def test_a_range_calibration_file_replaces_the_packaged_model(tmp_path):
         detect_ppm=packaged.detect_ppm,
         sigma_near_db=1.5,
         sigma_length_m=0.1,
+        settle_s=0.0,  # every reading settled: the near sigma applies from the first one
     )
     path = tmp_path / "hetero_mox.toml"
     path.write_text(fit.to_toml())
@@ -295,7 +296,9 @@ def test_a_range_calibration_file_replaces_the_packaged_model(tmp_path):
     (hetero,) = check_logs([LOG], cfg, range_calibration=path)
     assert hetero.final.log_evidence != pytest.approx(same.final.log_evidence)
     model = load_range_model("mox", "default")
-    again = run_check(read_trial(LOG), dataclasses.replace(model, sigma_near_db=1.5), cfg)
+    again = run_check(
+        read_trial(LOG), dataclasses.replace(model, sigma_near_db=1.5, settle_s=0.0), cfg
+    )
     assert hetero.final.log_evidence == pytest.approx(again.final.log_evidence, rel=1e-9)
     with pytest.raises(ConfigError):
         check_logs([LOG], cfg, range_calibration=tmp_path / "missing.toml")
