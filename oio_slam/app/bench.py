@@ -868,6 +868,10 @@ def setup_text(setup: GridSetup) -> str:
     parts.append(f"{sc.nose.sensing_period_s:g} s per sensing action")
     if setup.grid.shuffle_readings:
         parts.append("ABLATION: every trial's readings shuffled in time (--shuffle-readings)")
+    if setup.grid.config is not None:
+        parts.append(f"trial configuration {setup.grid.config} applied to every trial (--config)")
+    if setup.grid.range_calibrations:
+        parts.append("range calibrations " + ", ".join(setup.grid.range_calibrations))
     text = "Setup: " + "; ".join(parts) + "."
     text += (
         " A trial runs until the policy declares the source or the time limit. Declared "

@@ -134,6 +134,7 @@ def test_the_config_file_applies_to_every_trial(tmp_path, capsys):
     assert [(r["scenario"], r["time_limit_s"], r["safety_refusals"]) for r in rows] == [
         ("stillair", 2.0, None)
     ]
+    assert f"trial configuration {cfg} applied" in (out / "summary.md").read_text()
     # the grid's flags win over the file
     out2 = tmp_path / "grid2"
     argv2 = [a if a != str(out) else str(out2) for a in argv]
