@@ -418,11 +418,13 @@ def still_times(readings: TrialReadings, radius_m: float = STILL_RADIUS_M) -> np
     return out
 
 
-def lagged_updates(readings: TrialReadings, lag_steps: int):
+def lagged_updates(readings: TrialReadings, lag_steps: int, still: np.ndarray | None = None):
     """Per action k of the trial: (its readings (R,) [dB], the sensor positions of action
     k - lag_steps (R, 3) [m] (action 0's for the first actions), their sensor ids (R,), how
-    long their sensors had held still (R,) [s])."""
-    still = still_times(readings)
+    long their sensors had held still (R,) [s]). still: :func:`still_times` of the readings
+    when the caller has it (None: computed here)."""
+    if still is None:
+        still = still_times(readings)
     order = np.argsort(readings.obs_action, kind="stable")
     acts, sens, rssi = (
         readings.obs_action[order],
@@ -441,9 +443,10 @@ def lag_evidence(readings: TrialReadings, belief, lags: Sequence[int]) -> np.nda
     """(len(lags), K) the log marginal likelihood [nats] of the readings of actions 0..k
     under each sensor lag [actions], from fresh copies of belief (at its prior)."""
     out = np.zeros((len(lags), readings.t_s.size))
+    still = still_times(readings)
     for j, lag in enumerate(lags):
         b = belief.fresh()
-        for k, (z, p, ids, st) in enumerate(lagged_updates(readings, lag)):
+        for k, (z, p, ids, st) in enumerate(lagged_updates(readings, lag, still)):
             b.update(z, p, sensor_ids=ids, step=k, still_s=st)
             out[j, k] = b.log_evidence
     return out
@@ -470,7 +473,8 @@ def run_check(
     truth_cell = int(np.argmin(d_truth))
     lags = list(range(config.max_lag_steps + 1)) if config.fit_lag else [config.lag_steps]
     beliefs = [template.fresh() for _ in lags]
-    streams = [lagged_updates(readings, lag) for lag in lags]
+    still = still_times(readings)
+    streams = [lagged_updates(readings, lag, still) for lag in lags]
     steps: list[StepScore] = []
     for k, t in enumerate(readings.t_s):
         for b, stream in zip(beliefs, streams, strict=True):

@@ -236,13 +236,19 @@ class StepBuilder:
         self._pending: list[Observation] = []
         self._still = StillTracker(self.still_radius_m)
 
-    def add(self, js: JointState, obs: tuple[Observation, ...]) -> Step | None:
+    def add(
+        self, js: JointState, obs: tuple[Observation, ...], sensors_m: np.ndarray | None = None
+    ) -> Step | None:
         """The Step for the estimator after one action's reading js and observations, or
-        None while fewer than lag_steps + 1 readings have come (their observations wait)."""
+        None while fewer than lag_steps + 1 readings have come (their observations wait).
+        sensors_m: (S, 3) the sensor positions of js when the caller has them already [m]
+        (None: forward kinematics here)."""
         self._history.append(js)
         del self._history[: -(self.lag_steps + 2)]
         self._n += 1
-        self._still.add(js.t_s, self.arm_model.positions(js.q_rad)[1:])
+        if sensors_m is None:
+            sensors_m = self.arm_model.positions(js.q_rad)[1:]
+        self._still.add(js.t_s, sensors_m)
         self._pending.extend(replace(o, still_s=self._still.still_s(o.sensor_id)) for o in obs)
         k = self._n - 1 - self.lag_steps
         if k < 0:
@@ -369,7 +375,7 @@ def run_trial(
             tic = time.perf_counter()
             bank = None
             if estimator is not None:
-                step = steps.add(js, obs)
+                step = steps.add(js, obs, positions[1:])
                 if step is not None:
                     estimator.add_step(step)
                 bank = estimator.bank()
