@@ -52,6 +52,14 @@ def landmark_covariances(gfg: gtsam.GaussianFactorGraph, keys: list[int]) -> dic
     the joint marginal information of the keys, invert that small matrix. Much cheaper than
     gtsam.Marginals on a 10,000-pose graph (a full Bayes tree); linearise from Python first.
     """
+    return marginal_covariances(gfg, keys, [3] * len(keys))
+
+
+def marginal_covariances(
+    gfg: gtsam.GaussianFactorGraph, keys: list[int], dims: list[int]
+) -> dict[int, np.ndarray]:
+    """Marginal (d, d) covariance of each key (its dimension in ``dims``) from one joint
+    marginal of all of them (see :func:`landmark_covariances`)."""
     if not keys:
         return {}
     marginal = gfg.marginal(keys)
@@ -60,7 +68,12 @@ def landmark_covariances(gfg: gtsam.GaussianFactorGraph, keys: list[int]) -> dic
         ordering.push_back(key)
     info, _ = marginal.hessian(ordering)
     cov = np.linalg.inv(info)
-    return {key: cov[3 * i : 3 * i + 3, 3 * i : 3 * i + 3].copy() for i, key in enumerate(keys)}
+    out: dict[int, np.ndarray] = {}
+    start = 0
+    for key, dim in zip(keys, dims, strict=True):
+        out[key] = cov[start : start + dim, start : start + dim].copy()
+        start += dim
+    return out
 
 
 # -- the running estimate association needs ----------------------------------------------
@@ -286,6 +299,7 @@ class BatchEstimator:
         self._bank: LandmarkBank | None = None
         self.result: LmResult | None = None
         self._covs: dict[int, np.ndarray] = {}  # landmark j -> (3, 3) [m^2], vectorized engine
+        self._strength_sigmas: dict[int, float] = {}  # landmark j -> [dB], vectorized engine
         # the gtsam engine's reading sigmas after its reweighting rounds (None: as recorded)
         self._sigmas: list[float] | None = None
 
@@ -479,6 +493,7 @@ class BatchEstimator:
         if sol.path_loss_n is not None:
             values.insert(N_KEY, np.array([sol.path_loss_n]))
         self._covs = {j: sol.landmark_covariances_m2[q] for q, j in enumerate(ids)}
+        self._strength_sigmas = {j: float(sol.strength_sigmas_db[q]) for q, j in enumerate(ids)}
         self.result = LmResult(
             values, sol.iterations, sol.error_initial, sol.error_final, sol.converged
         )
@@ -492,13 +507,17 @@ class BatchEstimator:
         res = self.result if self.result is not None else self.optimize()
         live = [j for j in self._graph.manager.live_landmarks() if res.values.exists(L(j))]
         covs: dict[int, np.ndarray] = {}
+        strength_sigmas: dict[int, float] = {}
         if self.engine == "vectorized":
             covs = {j: self._covs[j] for j in live if j in self._covs}
+            strength_sigmas = {j: self._strength_sigmas[j] for j in live if j in self._covs}
         else:
             g, _ = self.graph()
             try:
-                covs = landmark_covariances(g.linearize(res.values), [L(j) for j in live])
-                covs = {j: covs[L(j)] for j in live}
+                keys = [key for j in live for key in (L(j), A(j))]
+                m = marginal_covariances(g.linearize(res.values), keys, [3, 1] * len(live))
+                covs = {j: m[L(j)] for j in live}
+                strength_sigmas = {j: math.sqrt(max(float(m[A(j)][0, 0]), 0.0)) for j in live}
             except (RuntimeError, np.linalg.LinAlgError) as e:
                 logger.warning("batch marginals failed (%s); covariances set to inf", e)
         lms = [
@@ -507,6 +526,7 @@ class BatchEstimator:
                 position_m=np.asarray(res.values.atPoint3(L(j))).copy(),
                 covariance_m2=covs.get(j, np.full((3, 3), math.inf)),
                 source_strength=float(res.values.atVector(A(j))[0]),
+                strength_sigma_db=strength_sigmas.get(j, math.nan),
                 n_observations=self._graph.manager.n_observations(j),
             )
             for j in live

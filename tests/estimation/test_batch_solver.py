@@ -267,6 +267,9 @@ def test_solver_matches_the_batch_estimator_on_a_recorded_trial(trial, est_cfg):
             sol.landmarks_m[q], sol.landmark_covariances_m2[q], lm.position_m, lm.covariance_m2
         )
         assert sol.strengths_db[q] == pytest.approx(lm.source_strength, abs=1e-4)
+        # the strength's marginal sigma, from the same factorisation as the position's
+        assert 0.0 < lm.strength_sigma_db < 20.0
+        assert sol.strength_sigmas_db[q] == pytest.approx(lm.strength_sigma_db, rel=0.01)
     # the estimator's vectorized engine gives the same bank
     fast = BatchEstimator.from_online(online, VECTORIZED)
     assert fast.engine == "vectorized"
@@ -274,6 +277,7 @@ def test_solver_matches_the_batch_estimator_on_a_recorded_trial(trial, est_cfg):
     assert [a.j for a in fast_bank.landmarks] == [b.j for b in bank.landmarks]
     for a, b in zip(fast_bank.landmarks, bank.landmarks, strict=True):
         _assert_same_optimum(a.position_m, a.covariance_m2, b.position_m, b.covariance_m2)
+        assert a.strength_sigma_db == pytest.approx(b.strength_sigma_db, rel=0.01)
     assert fast.result.error_final <= ref.result.error_final * (1 + 1e-6)
 
 
