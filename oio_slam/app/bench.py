@@ -134,11 +134,28 @@ def crash_row(spec, reason: str, *, wall_s: float = 0.0) -> dict:
     }
 
 
+#: TrialSpec fields that change a trial but have no place of their own in :func:`job_key`
+#: (a --config [trial] table may set them); keyed under "trial" when not at their default
+_UNKEYED_TRIAL_FIELDS = ("sensor_lag_steps", "urdf", "target_strength_db")
+
+
 def config_tables(job) -> str | None:
     """The job's --config override tables ([frontend], [estimator], [policy], [loop], [arm],
-    [safety]; the shuffle switch apart, it has its own key) as canonical JSON, or None when it
-    has none: two grids run with different --config files are different trials."""
+    [safety]; the shuffle switch apart, it has its own key) and the [trial] fields the key
+    does not hold otherwise (``_UNKEYED_TRIAL_FIELDS``, when not at their default) as
+    canonical JSON, or None when it has none: two grids run with different --config files
+    are different trials."""
+    from oio_slam.trial import TrialSpec
+
     tables = {}
+    spec, default = job_spec(job), TrialSpec()
+    trial = {
+        f: getattr(spec, f)
+        for f in _UNKEYED_TRIAL_FIELDS
+        if getattr(spec, f, None) != getattr(default, f)
+    }
+    if trial:
+        tables["trial"] = trial
     for name in ("frontend", "estimator", "policy", "loop", "arm", "safety"):
         table = _plain(getattr(job, name, {}))
         if name == "loop":

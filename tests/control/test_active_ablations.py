@@ -250,3 +250,8 @@ def test_bench_rows_of_two_config_files_are_different_trials(tmp_path):
         row = bench.crash_row(job, "")
         assert bench.row_key(row) == key
     assert bench.crash_row(jobs[1], "")["config_tables"] == '{"policy":{"propose_landmarks":false}}'
+    # [trial] fields that the key holds nowhere else make a different trial too
+    lagged = TrialConfig(trial=replace(spec, sensor_lag_steps=2))
+    assert bench.config_tables(lagged) == '{"trial":{"sensor_lag_steps":2}}'
+    assert bench.spec_key(lagged) != keys[0]
+    assert bench.row_key(bench.crash_row(lagged, "")) == bench.spec_key(lagged)
