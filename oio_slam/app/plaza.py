@@ -54,6 +54,7 @@ logger = logging.getLogger(__name__)
 PlazaRobust = Literal["none", "huber", "cauchy", "dcs"]
 PLAZA_ROBUST: tuple[str, ...] = ("none", "huber", "cauchy", "dcs")
 _MAD_TO_SIGMA = 1.4826
+_REJECTED = 0.1  # a range whose kernel weight is below this counts as rejected
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -226,7 +227,7 @@ def _lm(graph: gtsam.NonlinearFactorGraph, v: gtsam.Values, max_iterations: int)
 @dataclass(frozen=True, slots=True)
 class _Fit:
     """One converged phase: values, scale s, range sigma [m], raw residuals r - s pred (K,),
-    whitened residuals' kernel weights (K,), scale sd, LM iterations and solves."""
+    the ranges' kernel weights (K,), scale sd, LM iterations and solves."""
 
     values: gtsam.Values
     s: float
@@ -310,9 +311,8 @@ def _fit_phase(
                     step = -grad * sigma**2 / slope
             prev = (s, grad * sigma**2)
         new_sigma = sigma
-        if cfg.range_sigma_m is None:
-            inl = w > 0.5 if robust != "none" else np.ones(len(e), bool)
-            dev = raw[inl] - np.median(raw[inl])
+        if cfg.range_sigma_m is None:  # the median absolute deviation ignores outliers
+            dev = raw - np.median(raw)
             new_sigma = max(float(_MAD_TO_SIGMA * np.median(np.abs(dev))), 1e-3)
         logger.debug(
             "plaza %s solve %d: s %.6f step %+.2e (sd %.1e), sigma %.4f -> %.4f, %d LM its",
@@ -362,7 +362,8 @@ def solve_ranges(
         "range_scale_sd": float(fit.s_sd),
         "range_sigma_m": float(fit.sigma),
         "range_bias_m": biases,
-        "n_downweighted": int(np.sum(fit.weights < 0.5)),
+        "n_rejected": int(np.sum(fit.weights < _REJECTED)),
+        "rejected": [int(i) for i in np.flatnonzero(fit.weights < _REJECTED)],
         "n_beyond_3sigma": int(np.sum(np.abs(raw) > 3.0 * fit.sigma)),
         "per_beacon": {
             int(b): {
@@ -448,8 +449,12 @@ def run_plaza(name_or_path: str, config: PlazaConfig | None = None) -> dict:
     dataset, n_poses, n_ranges, landmark_rmse_m, ate_m (both after a 2-D rigid alignment of
     the trajectory to ground truth; None without ground truth), wall_s; plus range_scale,
     range_sigma_m, the per-beacon residuals and the solver's counts."""
+    return solve_plaza(load_plaza(name_or_path), config)
+
+
+def solve_plaza(data: PlazaData, config: PlazaConfig | None = None) -> dict:
+    """run_plaza on loaded data (wall_s counts the solve, not the loading)."""
     cfg = config if config is not None else PlazaConfig()
-    data = load_plaza(name_or_path)
     t0 = time.perf_counter()
     if cfg.previous:
         est, n_poses, n_ranges, fit = _run_previous(data, cfg)

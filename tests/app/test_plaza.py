@@ -22,9 +22,11 @@ def test_plaza2_learns_the_range_scale(plaza2):
     assert set(plaza2) >= KEYS
     assert plaza2["dataset"] == "Plaza2"
     assert plaza2["n_poses"] == 4091 and plaza2["n_ranges"] == 1816
-    assert plaza2["landmark_rmse_m"] < 0.5
-    assert plaza2["ate_m"] < 1.0
+    assert plaza2["landmark_rmse_m"] < 0.12
+    assert plaza2["ate_m"] < 0.5
     assert 1.05 < plaza2["range_scale"] < 1.09
+    assert 0.4 < plaza2["range_sigma_m"] < 0.7
+    assert set(plaza2["per_beacon"]) == {0, 1, 5, 6}
 
 
 def test_without_the_scale_the_landmarks_are_biased(plaza2):
