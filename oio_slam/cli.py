@@ -376,6 +376,17 @@ def add_dataset_parser(sub, parents) -> None:
         help="Plaza1 / Plaza2, or PlazaN_.mat, or PlazaN_DR.txt",
     )
     pl.add_argument("--json", type=Path, metavar="PATH")
+    pl.add_argument(
+        "--robust",
+        choices=("none", "huber", "cauchy", "dcs"),
+        default="none",
+        help="robust kernel on the ranges (default none: the Plaza ranges have no outliers)",
+    )
+    pl.add_argument(
+        "--previous",
+        action="store_true",
+        help="the previous pipeline (Python RSSI factors, ranges on the pose before them)",
+    )
 
 
 def add_train_parser(sub, parents) -> None:
@@ -658,9 +669,16 @@ def _bench(args: argparse.Namespace) -> int:
 
 
 def _dataset(args: argparse.Namespace) -> int:
-    from oio_slam.app.plaza import plaza_command
+    from oio_slam.app.plaza import PlazaConfig, plaza_command
+    from oio_slam.errors import ConfigError
 
-    plaza_command(args.path, json_path=args.json)
+    if args.previous:
+        if args.robust != "none":
+            raise ConfigError("dataset plaza: --previous has its own kernel; drop --robust")
+        config = PlazaConfig.previous_setting()
+    else:
+        config = PlazaConfig(robust=args.robust)
+    plaza_command(args.path, json_path=args.json, config=config)
     return 0
 
 

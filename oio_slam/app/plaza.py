@@ -1,37 +1,45 @@
 """``oio-slam dataset plaza``: range-only SLAM on a CMU Plaza dataset.
 
-Model (every choice below measured on Plaza1 and Plaza2 with one shared setting; the figures
-are in the README's Plaza section and ``benchmarks/bench_plaza.py`` re-measures them):
+Every choice below was measured on Plaza1 and Plaza2 with one shared setting (landmark RMSE
+after a rigid alignment, Plaza1 / Plaza2; ``benchmarks/bench_plaza.py`` re-measures them all
+in one run, the README's Plaza section has the table):
 
-- What the range residuals show. Against ground truth (true pose at each range time, true
-  beacon) every beacon reads ``r = s d`` with one shared ``s = 1.070`` (per-beacon least
-  squares ``r = s_b d + c_b``: ``s_b`` 1.068-1.071, ``c_b`` -0.02 to +0.11 m on both logs),
-  spread 0.54-0.60 m, the same at 5 m and at 80 m, kurtosis 0.03-0.05, the largest of 3,529
-  residuals 3.5 sigma. So: one shared scale (estimated), an additive bias per beacon off by
-  default (``beacon_bias``, tested, within noise here), no robust kernel by default
-  (``robust``: Huber, Cauchy or DCS via gtsam.noiseModel.Robust; nothing to reject here).
+- What the range residuals show. Against ground truth (the true position at each range's
+  time, the true beacon) every beacon reads ``r = s d`` with one shared ``s = 1.070``
+  (per-beacon least squares ``r = s_b d + c_b``: ``s_b`` 1.068-1.071, ``c_b`` -0.02 to
+  +0.11 m), spread 0.53-0.60 m, the same at 5 m as at 80 m, kurtosis 0.03-0.05, the largest
+  of the 5,345 residuals 3.5 sigma. So one shared scale is estimated; a bias per beacon
+  (``beacon_bias``) is there but off: it trades against the scale and the beacons (0.070 /
+  0.080 -> 0.179 / 0.196 m); no robust kernel by default, there is nothing to reject
+  (``robust``: Huber 0.072 / 0.087, Cauchy 0.103 / 0.104, both slower; DCS also offered).
+  A kernel starts from the converged Gaussian fit: from s = 1 the ranges are metres off.
 - The range sigma is estimated: 1.4826 x the median absolute residual of the current fit,
-  re-solved until it settles (``range_sigma_m`` fixes it instead).
+  re-solved until it settles (0.483 / 0.513 m; fixed at 0.5 m: 0.075 / 0.078 m).
 - Timing: a range falls between two odometry poses (Plaza2: up to 0.4 m apart). It is put
-  on the pose before it through the partial odometry step up to its time
-  (gtsam.RangeFactorWithTransform2D's body_T_sensor). Plaza2 landmark RMSE 0.18 -> 0.04 m at
-  a fixed scale, Plaza1 unchanged.
-- Odometry noise grows with the motion of the step: each sigma is the root sum of squares of
-  a floor, a part per metre travelled and (heading) a part per radian turned, so the same
-  setting fits Plaza1 (0.2 m steps) and Plaza2 (0.36 m steps).
+  on the pose before it through the partial odometry step up to its time (the body_T_sensor
+  of gtsam.RangeFactorWithTransform2D); on the pose before it: 0.076 / 0.198 m.
+- Odometry: constant sigmas per step, 0.05 m along and across, 0.002 rad of heading. The
+  landmark error is mostly the map's scale: the range scale and the trajectory's scale trade
+  off and only the odometry distances fix the latter, so the odometry sigmas set it (Plaza1
+  scale 1.0691 against 1.0701 from ground truth; one scale sd is 0.003). Measured with the
+  rest as here: the previous (0.05 m, 0.01 m, 0.02 rad) 0.126 / 0.074; (0.05, 0.05, 0.02)
+  0.106 / 0.066; (0.05, 0.05, 0.005) 0.075 / 0.074; (0.05, 0.05, 0.001) 0.068 / 0.077;
+  (0.02, 0.02, 0.002) 0.161 / 0.103; (0.1, 0.1, 0.002) 0.437 / 0.153. Sigmas growing with
+  the step's length and turn did worse on Plaza1 (0.146-0.200 m).
 - Solver: compiled GTSAM factors only (gtsam.BetweenFactorPose2, RangeFactorWithTransform2D)
   under gtsam.LevenbergMarquardtOptimizer, no Python factor. The scale ``s`` is not a graph
   variable: with measurement ``r / s`` and sigma ``sigma / s`` the whitened range residual is
   ``(r - s d) / sigma``, the joint cost's own, so the cost at a given ``s`` is one compiled
-  solve, and ``s`` takes Newton steps on that profile cost. Its gradient is exact at the
-  optimum of the others (envelope theorem) and its curvature is ``|a|^2 - |A w|^2`` with
-  ``a`` the whitened derivative of the ranges in ``s`` and ``A w`` its projection on the
-  other variables, read from one extra linear solve of the graph with every measurement
-  shifted along ``a``.
+  solve, and ``s`` takes Newton steps on that profile cost (4-5 solves). Its gradient is
+  exact at the optimum of the others (envelope theorem); its curvature is
+  ``|a|^2 - |A w|^2``, ``a`` the whitened derivative of the ranges in ``s`` and ``A w`` its
+  projection on the other variables, read from one extra linear solve of the graph with
+  every measurement shifted along ``a``. Under a kernel the curvature comes from a secant
+  on the gradient. 2.2x / 2.6x less CPU than the previous pipeline in the same run.
 
-``PlazaConfig.previous()`` is the setting this replaced (one Python RSSI factor per range
-with a shared strength variable, the project's Python-driven LM, ranges on the pose before
-them, constant odometry sigmas); the benchmark runs both.
+``PlazaConfig.previous_setting()`` is the pipeline this replaced (one Python RSSI factor per
+range with a shared strength variable, the project's Python-driven LM, ranges on the pose
+before them, Huber, constant odometry sigmas 0.05 m, 0.01 m, 0.02 rad): 0.148 / 0.204 m.
 """
 
 from __future__ import annotations

@@ -3,6 +3,9 @@
 Files: PlazaN_.mat holds DR (time [s], distance [m], heading change [rad]), TD (time,
 sender, beacon id, range [m]), GT (time, x, y, heading) and TL (beacon id, x, y); PlazaN_DR.txt
 and PlazaN_TD.txt hold DR and TD as text. 2-D: Pose2 robot poses and Point2 beacons.
+GT has one row per pose: row 0 before the first DR step, row k at DR row k - 1. Only its
+positions check an estimate: Plaza1's GT heading is the integrated DR heading itself (the
+per-step differences are 1e-16 rad) and Plaza2's points opposite to the direction of travel.
 This module loads them; the range-only SLAM on them is :mod:`oio_slam.app.plaza`.
 """
 
