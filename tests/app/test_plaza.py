@@ -55,3 +55,10 @@ def test_missing_and_malformed_inputs(tmp_path):
         load_plaza(str(bad))
     with pytest.raises(ConfigError):
         PlazaConfig(range_sigma_m=0.0)
+
+
+def test_the_command_refuses_previous_with_a_kernel(capsys):
+    from oio_slam.cli import main
+
+    assert main(["dataset", "plaza", "Plaza2", "--previous", "--robust", "huber"]) != 0
+    assert "--previous" in capsys.readouterr().err
