@@ -186,16 +186,23 @@ def _kept_ranges(data: PlazaData, times: np.ndarray, cfg: PlazaConfig) -> _Range
     return _Ranges(td[:, 3].copy(), k.astype(int), td[:, 2].astype(int), offsets)
 
 
+def _m_estimator(robust: PlazaRobust, k: float) -> gtsam.noiseModel.mEstimator.Base | None:
+    if robust == "huber":
+        return gtsam.noiseModel.mEstimator.Huber.Create(float(k))
+    if robust == "cauchy":
+        return gtsam.noiseModel.mEstimator.Cauchy.Create(float(k))
+    if robust == "dcs":
+        return gtsam.noiseModel.mEstimator.DCS.Create(float(k))
+    return None
+
+
 def _range_noise(sigma: float, robust: PlazaRobust, k: float) -> gtsam.noiseModel.Base:
     base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma))
-    if robust == "none":
-        return base
-    est = {
-        "huber": gtsam.noiseModel.mEstimator.Huber,
-        "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
-        "dcs": gtsam.noiseModel.mEstimator.DCS,
-    }[robust]
-    return gtsam.noiseModel.Robust.Create(est.Create(float(k)), base)
+    kernel = _m_estimator(robust, k)
+    return base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
+
+
+_RangeFactor = gtsam.RangeFactorWithTransform2D | gtsam.RangeFactorWithTransformBias2D
 
 
 def _range_factors(
@@ -204,19 +211,28 @@ def _range_factors(
     noise: gtsam.noiseModel.Base,
     beacon_bias: bool,
     shift: np.ndarray | None = None,
-) -> gtsam.NonlinearFactorGraph:
+) -> list[_RangeFactor]:
     """Range factors in units of s: measurement r / s (+ shift (K,)), noise of sigma / s."""
-    g = gtsam.NonlinearFactorGraph()
     m = rg.r / s if shift is None else rg.r / s + shift
+    out: list[_RangeFactor] = []
     for i in range(len(rg.r)):
         kx, kl = _pose_key(int(rg.k[i])), _beacon_key(int(rg.b[i]))
         if beacon_bias:
             kc = _bias_key(int(rg.b[i]))
-            g.add(
+            out.append(
                 gtsam.RangeFactorWithTransformBias2D(kx, kl, kc, float(m[i]), noise, rg.offsets[i])
             )
         else:
-            g.add(gtsam.RangeFactorWithTransform2D(kx, kl, float(m[i]), noise, rg.offsets[i]))
+            out.append(gtsam.RangeFactorWithTransform2D(kx, kl, float(m[i]), noise, rg.offsets[i]))
+    return out
+
+
+def _with(
+    prior_graph: gtsam.NonlinearFactorGraph, factors: list[_RangeFactor]
+) -> gtsam.NonlinearFactorGraph:
+    g = gtsam.NonlinearFactorGraph(prior_graph)
+    for f in factors:
+        g.add(f)
     return g
 
 
@@ -263,24 +279,21 @@ def _fit_phase(
     solves = 0
     converged = False
     s_sd = float("nan")
-    unit = _range_noise(1.0, robust, cfg.robust_k)
+    kernel = _m_estimator(robust, cfg.robust_k)
     prev: tuple[float, float] | None = None  # (s, gradient x sigma^2) of the last solve
     for solves in range(1, cfg.max_outer + 1):  # noqa: B007 (its last value is the count)
         noise = _range_noise(sigma / s, robust, cfg.robust_k)
         ranges = _range_factors(rg, s, noise, cfg.beacon_bias)
-        graph = gtsam.NonlinearFactorGraph(prior_graph)
-        graph.push_back(ranges)
-        v, its = _lm(graph, v, cfg.max_iterations)
+        v, its = _lm(_with(prior_graph, ranges), v, cfg.max_iterations)
         iterations += its
         # predicted range in units of s (distance + bias) = error + measurement
-        pred = np.array([ranges.at(i).unwhitenedError(v)[0] for i in range(len(rg.r))])
-        pred += rg.r / s
+        pred = np.array([f.unwhitenedError(v)[0] for f in ranges]) + rg.r / s
         raw = rg.r - s * pred
         e = raw / sigma
         w = (
             np.ones_like(e)
-            if robust == "none"
-            else np.array([unit.robust().weight(float(abs(x))) for x in e])
+            if kernel is None
+            else np.array([kernel.weight(float(abs(x))) for x in e])  # type: ignore[attr-defined]
         )
         step = 0.0
         if cfg.learn_scale:
@@ -289,16 +302,14 @@ def _fit_phase(
             # curvature of the Gaussian cost (a robust kernel's IRLS weights would enter
             # |a|^2 and |A w|^2 slightly differently, and the curvature is their difference)
             gauss = gtsam.noiseModel.Isotropic.Sigma(1, sigma / s)
-            shifted = gtsam.NonlinearFactorGraph(prior_graph)
-            shifted.push_back(_range_factors(rg, s, gauss, cfg.beacon_bias, pred / s))
+            shifted = _with(prior_graph, _range_factors(rg, s, gauss, cfg.beacon_bias, pred / s))
             lin = shifted.linearize(v)
             u = lin.optimize()
             zero = v.zeroVectors()
             if robust == "none":  # at the Gaussian optimum: the unshifted step is zero
                 projected = 2.0 * (lin.error(zero) - lin.error(u))
             else:  # away from it: D(x) = err0(x) - err1(x) is linear, D(0) - D(w) = |A w|^2
-                plain = gtsam.NonlinearFactorGraph(prior_graph)
-                plain.push_back(_range_factors(rg, s, gauss, cfg.beacon_bias))
+                plain = _with(prior_graph, _range_factors(rg, s, gauss, cfg.beacon_bias))
                 lin0 = plain.linearize(v)
                 wv = lin0.optimize().subtract(u)
                 projected = (lin0.error(zero) - lin.error(zero)) - (lin0.error(wv) - lin.error(wv))
