@@ -4,7 +4,9 @@ whatever the estimator (see oio_slam.app.ideal_posterior and docs/results/ideal-
     python scripts/ideal_posterior.py LOG.mcap... [--model inflated|independent|ar1]
         [--ar1-chain sensor|nose] [--lag-steps D | --fit-lag [--max-lag D]]
         [--resolution M] [--observations logged|frontend] [--range-calibration FILE]
-        [--sigma-profile model|constant] [--json PATH]
+        [--sigma-profile model|constant] [--drift none|marginal|oracle]
+        [--drift-magnitudes W...] [--drift-directions K] [--drift-zero-mass P]
+        [--drift-diffusivity D] [--json PATH]
 """
 
 from __future__ import annotations
@@ -75,6 +77,44 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "sigma grows with distance; constant: its far-field sigma everywhere (default model)",
     )
     p.add_argument(
+        "--drift",
+        choices=("none", "marginal", "oracle"),
+        default="none",
+        help="the plume's drift in the mean model: none (isotropic), marginal (marginalised "
+        "over a grid of horizontal drifts), oracle (the world's mean wind over 2 D; "
+        "default none)",
+    )
+    p.add_argument(
+        "--drift-magnitudes",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="W",
+        help="with --drift marginal: the non-zero drift magnitudes [1/m] (default 8 25)",
+    )
+    p.add_argument(
+        "--drift-directions",
+        type=int,
+        default=8,
+        metavar="K",
+        help="with --drift marginal: horizontal directions per magnitude (default 8)",
+    )
+    p.add_argument(
+        "--drift-zero-mass",
+        type=float,
+        default=0.5,
+        metavar="P",
+        help="with --drift marginal: the prior mass on no drift (default 0.5)",
+    )
+    p.add_argument(
+        "--drift-diffusivity",
+        type=float,
+        default=1.4e-3,
+        metavar="D",
+        help="with --drift oracle: the eddy diffusivity D [m^2/s] in w = V / (2 D) "
+        "(default 0.0014)",
+    )
+    p.add_argument(
         "--range-calibration",
         type=Path,
         default=None,
@@ -112,6 +152,15 @@ def main(argv: list[str] | None = None) -> int:
             max_lag_steps=args.max_lag,
             resolution_m=args.resolution,
             sigma_profile=args.sigma_profile,
+            drift=args.drift,
+            drift_directions=args.drift_directions,
+            drift_zero_mass=args.drift_zero_mass,
+            drift_diffusivity_m2_s=args.drift_diffusivity,
+            **(
+                {}
+                if args.drift_magnitudes is None
+                else {"drift_magnitudes_per_m": tuple(args.drift_magnitudes)}
+            ),
         )
         results = check_logs(
             args.logs,

@@ -34,6 +34,12 @@ def label(cfg: dict) -> str:
         phi = cfg.get("ar1_phi")
         m = f"ar1/{cfg['ar1_chain']}" + ("" if phi is None else f" phi {phi:g}")
     lag = f"fit <= {cfg['max_lag_steps']}" if cfg.get("fit_lag") else str(cfg["lag_steps"])
+    drift = cfg.get("drift", "none")
+    if drift == "oracle":
+        lag += f", drift oracle D {cfg['drift_diffusivity_m2_s']:g}"
+    elif drift == "marginal":
+        mags = "/".join(f"{v:g}" for v in cfg["drift_magnitudes_per_m"])
+        lag += f", drift marginal |w| 0/{mags} x {cfg['drift_directions']}"
     return f"{m}, lag {lag}"
 
 

@@ -33,6 +33,16 @@ k - lag_steps (the sensor reports air it sampled earlier); ``fit_lag`` instead r
 posterior per lag 0..max_lag_steps and, after every action, scores the one whose readings so
 far have the largest marginal likelihood (the lag fitted online, from the past only).
 
+The plume's drift (``drift``): the mean model's advection-diffusion term w (RssiModel.drift_per_m,
+w = V / (2 D) for a mean flow V and eddy diffusivity D):
+
+- ``none``: w = 0, the isotropic log-distance mean (the estimators' model today);
+- ``marginal``: w marginalised over a small grid of horizontal drifts (w = 0 with prior mass
+  ``drift_zero_mass``, the rest shared by ``drift_magnitudes_per_m`` x ``drift_directions``
+  equally spaced directions), one posterior per drift, mixed by prior times evidence;
+- ``oracle``: the world's mean wind V (the log's scenario) and the stated
+  ``drift_diffusivity_m2_s`` D, w = V / (2 D): an upper bound of what knowing the flow gives.
+
 The declaration rule "mass within radius_m of the peak >= declare_mass" is scored too: when it
 would first fire and whether the peak was then within radius_m of the truth.
 
@@ -62,6 +72,7 @@ logger = logging.getLogger(__name__)
 
 MODELS = ("inflated", "independent", "ar1")
 OBSERVATION_SOURCES = ("logged", "frontend")
+DRIFTS = ("none", "marginal", "oracle")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -80,7 +91,12 @@ class IdealPosteriorConfig:
     mass within radius_m of the peak that counts as concentrated. declare_mass: the mass
     within radius_m of the peak at which the declaration rule fires. sigma_profile: "model"
     (each cell at the sigma of its distance when the range model's sigma grows with
-    distance) or "constant" (the far-field sigma everywhere; GridBeliefConfig.sigma_profile)."""
+    distance) or "constant" (the far-field sigma everywhere; GridBeliefConfig.sigma_profile).
+    drift: "none", "marginal" or "oracle" (module docstring). drift_magnitudes_per_m: with
+    "marginal", the non-zero drift magnitudes |w| [1/m]; drift_directions: how many equally
+    spaced horizontal directions each takes (the first along +x); drift_zero_mass: the prior
+    mass on w = 0. drift_diffusivity_m2_s: with "oracle", the eddy diffusivity D [m^2/s] in
+    w = V / (2 D)."""
 
     model: str = "inflated"
     ar1_chain: str = "sensor"
@@ -97,8 +113,33 @@ class IdealPosteriorConfig:
     concentrated_mass: float = 0.90
     declare_mass: float = 0.95
     sigma_profile: str = "model"
+    drift: str = "none"
+    # 8 and 25 /m: about 15 and 46 dB between straight up- and downwind at 10 cm
+    drift_magnitudes_per_m: tuple[float, ...] = (8.0, 25.0)
+    drift_directions: int = 8
+    drift_zero_mass: float = 0.5
+    # fitted to the `default` world's mean field (docs/results/drift.md): |w| = 25 /m at 7 cm/s
+    drift_diffusivity_m2_s: float = 1.4e-3
 
     def __post_init__(self) -> None:
+        if self.drift not in DRIFTS:
+            raise ConfigError(f"drift must be one of {DRIFTS}, got {self.drift!r}")
+        mags = self.drift_magnitudes_per_m
+        if not mags or not all(math.isfinite(v) and v > 0 for v in mags):
+            raise ConfigError(
+                f"drift_magnitudes_per_m must be positive finite numbers [1/m], got {mags!r}"
+            )
+        if not (isinstance(self.drift_directions, int) and self.drift_directions >= 1):
+            raise ConfigError(
+                f"drift_directions must be an integer >= 1, got {self.drift_directions!r}"
+            )
+        if not (0.0 < self.drift_zero_mass < 1.0):
+            raise ConfigError(f"drift_zero_mass must be in (0, 1), got {self.drift_zero_mass!r}")
+        if not (math.isfinite(self.drift_diffusivity_m2_s) and self.drift_diffusivity_m2_s > 0):
+            raise ConfigError(
+                "drift_diffusivity_m2_s must be a positive finite number [m^2/s], "
+                f"got {self.drift_diffusivity_m2_s!r}"
+            )
         if self.model not in MODELS:
             raise ConfigError(f"model must be one of {MODELS}, got {self.model!r}")
         for name in ("lag_steps", "max_lag_steps"):
@@ -127,7 +168,65 @@ class IdealPosteriorConfig:
             phi = "" if self.ar1_phi is None else f" phi {self.ar1_phi:g}"
             m = f"ar1/{self.ar1_chain}{phi}"
         lag = f"fit<={self.max_lag_steps}" if self.fit_lag else str(self.lag_steps)
-        return f"{m}, lag {lag}"
+        return f"{m}, lag {lag}{drift_label(self)}"
+
+
+def drift_label(config: IdealPosteriorConfig) -> str:
+    """The drift part of a label: ", drift marginal", ", drift oracle D 0.0014" or ""."""
+    if config.drift == "none":
+        return ""
+    if config.drift == "oracle":
+        return f", drift oracle D {config.drift_diffusivity_m2_s:g}"
+    return ", drift marginal"
+
+
+@dataclass(frozen=True, slots=True)
+class DriftHypotheses:
+    """The drifts a check's posterior mixes: drifts_per_m (H, 3) [1/m] and their log prior
+    (H,) [nats] (normalised)."""
+
+    drifts_per_m: np.ndarray
+    log_prior: np.ndarray
+
+
+def drift_hypotheses(
+    config: IdealPosteriorConfig, wind_mps: Sequence[float] | None = None
+) -> DriftHypotheses:
+    """The drift hypotheses of config.drift: w = 0 alone ("none"), the grid of
+    horizontal drifts ("marginal"), or V / (2 D) of the world's mean wind wind_mps (3,) [m/s]
+    ("oracle"; ConfigError without a wind)."""
+    if config.drift == "none":
+        return DriftHypotheses(np.zeros((1, 3)), np.zeros(1))
+    if config.drift == "oracle":
+        if wind_mps is None:
+            raise ConfigError("the oracle drift needs the world's mean wind (a known scenario)")
+        w = np.asarray(wind_mps, dtype=np.float64).reshape(3) / (
+            2.0 * config.drift_diffusivity_m2_s
+        )
+        return DriftHypotheses(w[None, :], np.zeros(1))
+    k = config.drift_directions
+    ang = 2.0 * math.pi * np.arange(k) / k
+    unit = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(k)])
+    mags = np.asarray(config.drift_magnitudes_per_m, dtype=np.float64)
+    drifts = np.vstack([np.zeros((1, 3)), (mags[:, None, None] * unit[None]).reshape(-1, 3)])
+    rest = (1.0 - config.drift_zero_mass) / (drifts.shape[0] - 1)
+    prior = np.concatenate([[config.drift_zero_mass], np.full(drifts.shape[0] - 1, rest)])
+    return DriftHypotheses(drifts, np.log(prior))
+
+
+def scenario_wind(scenario: str) -> np.ndarray | None:
+    """(3,) the mean wind [m/s] of a scenario (name or path) by its plume model, None when
+    it cannot be loaded."""
+    from oio_slam.errors import OioSlamError
+    from oio_slam.sim.scenario import load_scenario
+
+    try:
+        sc = load_scenario(scenario)
+    except (OioSlamError, OSError) as e:
+        logger.warning("no mean wind for scenario %r: %s", scenario, e)
+        return None
+    cfg = sc.puff if sc.plume_model == "puff" else sc.steady
+    return np.asarray(cfg.wind_mps, dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,7 +261,8 @@ class StepScore:
     truth's cell lies in the highest-density region; hdr_volume_m3: that region's volume
     [m^3]; n_readings: readings used so far; lag_steps: the sensor lag of this posterior
     [actions] (the fitted one with fit_lag); log_evidence: the log marginal likelihood of the
-    readings so far under it [nats]."""
+    readings so far under it [nats]; drift_per_m: the posterior mean of the drift (3,) [1/m]
+    (0 without one)."""
 
     t_s: float
     peak_m: np.ndarray
@@ -173,6 +273,7 @@ class StepScore:
     n_readings: int
     lag_steps: int = 0
     log_evidence: float = 0.0
+    drift_per_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -236,6 +337,7 @@ class TrialResult:
             "declared_right": self.declared_right,
             "lag_steps": f.lag_steps,
             "log_evidence": f.log_evidence,
+            "drift_per_m": list(f.drift_per_m),
             "steps": [
                 {
                     "t_s": s.t_s,
@@ -369,6 +471,19 @@ def make_belief(model, config: IdealPosteriorConfig, workspace=None):
     )
 
 
+def make_beliefs(model, config: IdealPosteriorConfig, drifts: DriftHypotheses, workspace=None):
+    """One fresh GridBelief per drift hypothesis (:func:`make_belief` of the model with that
+    drift; the model itself for a zero drift when it has none), on the same cells."""
+    out = []
+    for w in drifts.drifts_per_m:
+        if not np.any(w) and not getattr(model, "has_drift", False):
+            m = model
+        else:
+            m = dataclasses.replace(model, drift_per_m=tuple(float(v) for v in w))
+        out.append(make_belief(m, config, workspace))
+    return out
+
+
 def hdr_mask(weights: np.ndarray, mass: float) -> np.ndarray:
     """(N,) bool: the highest-density region of cell weights (N,) summing to 1, the fewest
     cells (largest first) whose mass reaches ``mass`` (ties at the boundary all kept)."""
@@ -403,6 +518,46 @@ def score(
         n_readings=int(belief.n_readings),
         lag_steps=int(lag_steps),
         log_evidence=float(belief.log_evidence),
+    )
+
+
+def score_mixture(
+    beliefs: Sequence,
+    drifts: DriftHypotheses,
+    source_m: np.ndarray,
+    config: IdealPosteriorConfig,
+    t_s: float,
+    truth_cell: int,
+    lag_steps: int = 0,
+) -> StepScore:
+    """:func:`score` of the mixture of beliefs (one per drift hypothesis, on the same cells),
+    each weighed by its prior times its evidence; one belief is scored as it is."""
+    if len(beliefs) == 1:
+        out = score(beliefs[0], source_m, config, t_s, truth_cell, lag_steps)
+        return dataclasses.replace(out, drift_per_m=tuple(float(v) for v in drifts.drifts_per_m[0]))
+    lw = drifts.log_prior + np.array([b.log_evidence for b in beliefs])
+    top = float(lw.max())
+    post = np.exp(lw - top)
+    log_evidence = top + math.log(float(post.sum()))
+    post /= post.sum()
+    w = np.zeros(beliefs[0].cells_m.shape[0])
+    for pw, b in zip(post, beliefs, strict=True):
+        w += pw * b.weights()
+    cells = beliefs[0].cells_m
+    peak = cells[int(np.argmax(w))].copy()
+    near = np.linalg.norm(cells - peak, axis=1) <= config.radius_m
+    region = hdr_mask(w, config.hdr_mass)
+    return StepScore(
+        t_s=float(t_s),
+        peak_m=peak,
+        peak_error_m=float(np.linalg.norm(peak - source_m)),
+        mass_near_peak=float(w[near].sum()),
+        truth_in_hdr=bool(region[truth_cell]),
+        hdr_volume_m3=float(np.count_nonzero(region)) * config.resolution_m**3,
+        n_readings=int(beliefs[0].n_readings),
+        lag_steps=int(lag_steps),
+        log_evidence=float(log_evidence),
+        drift_per_m=tuple(float(v) for v in post @ drifts.drifts_per_m),
     )
 
 
@@ -460,28 +615,48 @@ def fit_lag(readings: TrialReadings, belief, max_lag_steps: int) -> int:
 
 
 def run_check(
-    readings: TrialReadings, model, config: IdealPosteriorConfig, belief=None
+    readings: TrialReadings,
+    model,
+    config: IdealPosteriorConfig,
+    belief=None,
+    drifts: DriftHypotheses | None = None,
 ) -> TrialResult:
     """The ideal posterior of one trial, action by action. model: the calibrated range model
-    (config.model chooses the likelihood). belief: a GridBelief at its prior to reuse (its
-    .fresh() is taken; None builds one with :func:`make_belief`). With config.fit_lag the
+    (config.model chooses the likelihood). belief: a GridBelief at its prior to reuse, or a
+    sequence of them, one per drift hypothesis (their .fresh() are taken; None builds them
+    with :func:`make_beliefs`). drifts: the drift hypotheses (None: :func:`drift_hypotheses`
+    of config.drift, the oracle's wind from the log's scenario). With config.fit_lag the
     scored posterior after action k is that of the lag with the largest marginal likelihood
-    of the readings up to k."""
-    template = make_belief(model, config) if belief is None else belief
+    of the readings up to k (the drift mixture's, with a drift)."""
+    if drifts is None:
+        wind = scenario_wind(readings.scenario) if config.drift == "oracle" else None
+        drifts = drift_hypotheses(config, wind)
+    if belief is None:
+        templates = make_beliefs(model, config, drifts)
+    else:
+        templates = list(belief) if isinstance(belief, Sequence) else [belief]
+    if len(templates) != drifts.drifts_per_m.shape[0]:
+        raise ConfigError(
+            f"{len(templates)} beliefs for {drifts.drifts_per_m.shape[0]} drift hypotheses"
+        )
     src = np.asarray(readings.source_m, dtype=np.float64)
-    d_truth = np.linalg.norm(template.cells_m - src, axis=1)
+    d_truth = np.linalg.norm(templates[0].cells_m - src, axis=1)
     truth_cell = int(np.argmin(d_truth))
     lags = list(range(config.max_lag_steps + 1)) if config.fit_lag else [config.lag_steps]
-    beliefs = [template.fresh() for _ in lags]
+    beliefs = [[t.fresh() for t in templates] for _ in lags]
     still = still_times(readings)
     streams = [lagged_updates(readings, lag, still) for lag in lags]
     steps: list[StepScore] = []
     for k, t in enumerate(readings.t_s):
-        for b, stream in zip(beliefs, streams, strict=True):
+        for group, stream in zip(beliefs, streams, strict=True):
             z, p, ids, st = next(stream)
-            b.update(z, p, sensor_ids=ids, step=k, still_s=st)
-        j = int(np.argmax([b.log_evidence for b in beliefs]))
-        steps.append(score(beliefs[j], src, config, float(t), truth_cell, lags[j]))
+            for b in group:
+                b.update(z, p, sensor_ids=ids, step=k, still_s=st)
+        scores = [
+            score_mixture(group, drifts, src, config, float(t), truth_cell, lag)
+            for group, lag in zip(beliefs, lags, strict=True)
+        ]
+        steps.append(scores[int(np.argmax([s.log_evidence for s in scores]))])
     if not steps:
         raise LogError(f"{readings.name}: no actions to check")
     t_all = np.array([s.t_s for s in steps])
@@ -536,7 +711,7 @@ def check_logs(
     from oio_slam.app.pipeline import load_calibration
     from oio_slam.trial import load_range_model
 
-    beliefs: dict[tuple[str, str], GridBelief] = {}
+    beliefs: dict[tuple[str, str], tuple[list[GridBelief], DriftHypotheses]] = {}
     out = []
     for p in paths:
         r = read_trial(p, observations)
@@ -547,9 +722,11 @@ def check_logs(
                 if range_calibration is None
                 else load_calibration(r.sensor, r.scenario, path=range_calibration)
             )
-            beliefs[key] = make_belief(model, config)
-        b = beliefs[key]
-        out.append(run_check(r, b.likelihood.model, config, belief=b))
+            wind = scenario_wind(r.scenario) if config.drift == "oracle" else None
+            drifts = drift_hypotheses(config, wind)
+            beliefs[key] = (make_beliefs(model, config, drifts), drifts)
+        bs, drifts = beliefs[key]
+        out.append(run_check(r, bs[0].likelihood.model, config, belief=bs, drifts=drifts))
     return out
 
 

@@ -53,6 +53,12 @@ prediction (at the calibrated strength) is that level, i.e. at the range where t
 expected, and the ladder's last step repeats up to the largest prediction: near the source,
 where readings vary by a dB or two, the bins are that fine, far out they are wide.
 
+A model with a drift (the plume carried by a mean flow, ``RssiModel.drift_per_m``) adds to
+each (cell, reading) prediction the cell's drift term at the offset sensor - cell
+(``RssiModel.drift_db``): the readings' likelihood is the anisotropic one. The outcome tables
+of :meth:`GridBelief.expected_information` stay tabulated by range: they use the isotropic
+mean.
+
 The RSSI model enters in exactly one place, :class:`RssiLikelihood` (``predict`` and the
 sigma/censoring level); everything else works on its predictions. Pure numpy, no I/O.
 """
@@ -168,6 +174,16 @@ class RssiLikelihood:
         for m, a in enumerate(a_db):
             out[..., m] = self.model.predict_rssi(d, float(a))
         return out
+
+    @property
+    def has_drift(self) -> bool:
+        """The model's mean carries the plume's drift (RssiModel.drift_per_m non-zero)."""
+        return bool(getattr(self.model, "has_drift", False))
+
+    def drift_db(self, offsets_m: np.ndarray) -> np.ndarray:
+        """(M,) the model's drift term [dB] at offsets sensor - source (M, 3) [m]
+        (RssiModel.drift_db): added to :meth:`predict` at |offset|."""
+        return np.asarray(self.model.drift_db(offsets_m), dtype=np.float64)
 
     def slope(self, d_m: np.ndarray, a_db: float) -> np.ndarray:
         """d RSSI / d range [dB/m] at ranges d_m [m] (central difference of :meth:`predict`,
@@ -376,6 +392,9 @@ class GridBelief:
             else _log_ndtr((c - self._mu_tab) / likelihood.sigma_db)
         )
         self.settle_s = float(getattr(likelihood.model, "settle_s", 0.0))
+        # the model's mean carries the plume's drift: each reading adds its per-cell drift
+        # term to the tabulated prediction (the censored terms are then computed, not looked up)
+        self.drift = likelihood.has_drift
         base = c if c is not None else float(np.median(self._mu_tab))
         if self.heteroscedastic:
             si_tab = self._sig_tab if self.config.info_sigma == "effective" else self._sig1_tab
@@ -476,6 +495,9 @@ class GridBelief:
         s = lk.sigma_db
         for zr, pr, ok in zip(z, p, settled, strict=True):
             i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
+            if self.drift:
+                out += self._drift_log_likelihood(float(zr), self._mu(i, pr), i, bool(ok))
+                continue
             if self._cens_tab is not None and lk.censor_db is not None and zr <= lk.censor_db:
                 far = self._cens_far_tab if self._cens_far_tab is not None else self._cens_tab
                 out += (self._cens_tab if ok else far)[i]
@@ -538,6 +560,34 @@ class GridBelief:
         if c is not None:
             self.n_censored += int(np.count_nonzero(z <= c))
 
+    def _mu(self, i: np.ndarray, sensor_m: np.ndarray) -> np.ndarray:
+        """(N, nA) predicted rssi [dB] of a reading at sensor_m (3,) [m] under every (cell,
+        strength) hypothesis, the cells in range bins i (N,): the tabulated prediction plus,
+        with a drift, each cell's drift term (RssiLikelihood.drift_db)."""
+        mu = self._mu_tab[i]
+        if self.drift:
+            mu += self.likelihood.drift_db(sensor_m - self.cells_m)[:, None]
+        return mu
+
+    def _drift_log_likelihood(
+        self, z_db: float, mu: np.ndarray, i: np.ndarray, settled: bool
+    ) -> np.ndarray:
+        """(N, nA) log-likelihood of one reading z_db [dB] whose predictions mu (N, nA) carry
+        the drift (cells in range bins i (N,)), the readings independent: as
+        :meth:`log_likelihood`, the censored term computed instead of looked up."""
+        lk = self.likelihood
+        if self.heteroscedastic and settled:
+            s: float | np.ndarray = self._sig_tab[i][:, None]
+            log_s: float | np.ndarray = self._log_sig_tab[i][:, None]
+        else:
+            s = lk.sigma_db
+            log_s = math.log(s)
+        c = lk.censor_db
+        if c is not None and z_db <= c:
+            return _log_ndtr((c - mu) / s)
+        r = (z_db - mu) / s
+        return -0.5 * r * r - log_s - _LOG_SQRT_2PI
+
     def _chain_keys(self, n: int, sensor_ids) -> np.ndarray:
         """(n,) the AR(1) chain of each reading: its sensor id, or 0 for the nose chain."""
         if self.config.ar1_chain == "nose":
@@ -568,15 +618,19 @@ class GridBelief:
         ok_all = np.ones(z.size, bool) if settled is None else settled
         for zr, pr, key, ok in zip(z, p, chains, ok_all, strict=True):
             i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
+            mu = self._mu(i, pr)
             if self._cens_tab is not None and c is not None and zr <= c:
-                far = self._cens_far_tab if self._cens_far_tab is not None else self._cens_tab
-                out += (self._cens_tab if ok else far)[i]
+                if self.drift:
+                    out += self._drift_log_likelihood(float(zr), mu, i, bool(ok))
+                else:
+                    far = self._cens_far_tab if self._cens_far_tab is not None else self._cens_tab
+                    out += (self._cens_tab if ok else far)[i]
                 self._chains.pop(int(key), None)  # a non-detection breaks the chain
                 continue
             if self.heteroscedastic:
-                out += self._ar1_standardised(zr, i, int(key), step, bool(ok))
+                out += self._ar1_standardised(zr, i, int(key), step, bool(ok), mu)
                 continue
-            r = zr - self._mu_tab[i]  # (N, nA) residual under each hypothesis
+            r = zr - mu  # (N, nA) residual under each hypothesis
             prev = self._chains.get(int(key))
             if prev is None or self.ar1_phi == 0.0:
                 e, se = r.copy(), s
@@ -592,17 +646,25 @@ class GridBelief:
         return out
 
     def _ar1_standardised(
-        self, z_db: float, i: np.ndarray, key: int, step: int, settled: bool = True
+        self,
+        z_db: float,
+        i: np.ndarray,
+        key: int,
+        step: int,
+        settled: bool = True,
+        mu: np.ndarray | None = None,
     ) -> np.ndarray:
         """(N, nA) log-likelihood of one detection z_db [dB] whose cells lie in range bins i
         (N,), the chain on standardised residuals (heteroscedastic model, module docstring;
-        a reading not settled at the far sigma); updates the chain."""
+        a reading not settled at the far sigma); updates the chain. mu: the (N, nA)
+        predictions (None: the tabulated ones of bins i)."""
         s = (
             self._sig1_tab[i]  # (N,) one reading's sigma at each cell's distance
             if settled
             else np.full(i.shape, self.likelihood.reading_sigma_db)
         )
-        e = (z_db - self._mu_tab[i]) / s[:, None]  # (N, nA) standardised residuals
+        mu = self._mu_tab[i] if mu is None else mu
+        e = (z_db - mu) / s[:, None]  # (N, nA) standardised residuals
         prev = self._chains.get(key)
         log_s = np.log(s) + _LOG_SQRT_2PI
         if prev is None or self.ar1_phi == 0.0:

@@ -139,12 +139,31 @@ class RangeEstimate:
     capped: bool
 
 
+@dataclass(frozen=True, slots=True)
+class RssiJacobians:
+    """A prediction and its Jacobians at M offsets (:meth:`RssiModel.predict_jacobians`).
+
+    pred_db: (M,) predicted rssi [dB]. d_source: (M, 3) d pred / d source position [dB/m].
+    d_a: (M,) d pred / d A [-] (ones). d_n: (M,) d pred / d n [dB]. d_drift: (M, 3) d pred /
+    d w [dB m] for the drift w [1/m]."""
+
+    pred_db: np.ndarray
+    d_source: np.ndarray
+    d_a: np.ndarray
+    d_n: np.ndarray
+    d_drift: np.ndarray
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RssiModel:
     """The calibrated log-distance model, the one place its formula is written::
 
         rssi = 10 log10(c_ppm + floor_ppm) = a_db - 10 n log10(d_eff / 1 m),
         d_eff = max(sqrt(d^2 + near_field_m^2), min_range_m)
+
+    and, for a plume carried by a mean flow, the advection-diffusion drift term
+    (10 / ln 10) (w . delta - |w| d), delta = sensor - source (:meth:`drift_db`; zero by
+    default).
 
     Every stage (frontend, factors, landmark manager, EKF, multilateration fit, seeker) takes
     this object whole. Methods are vectorised: array inputs broadcast and give arrays; a
@@ -178,8 +197,30 @@ class RssiModel:
     # (the sensor's lag makes it report air it passed: see sigma_at)
     settle_s: float = 4.0
     still_radius_m: float = STILL_RADIUS_M
+    # the plume's drift w = V / (2 D) [1/m], world frame: the mean air velocity V [m/s] over
+    # twice the eddy diffusivity D [m^2/s]. It adds (10 / ln 10) (w . delta - |w| d) [dB] to
+    # the prediction at offset delta = sensor - source, d = |delta| (see drift_db); (0, 0, 0)
+    # is the isotropic model. Only the methods that take offsets see it (drift_db,
+    # predict_offsets, predict_jacobians); the distance-only ones stay isotropic.
+    drift_per_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # smoothing of |w| at w = 0 [1/m]: |w| is taken as sqrt(|w|^2 + eps^2) - eps, which is 0
+    # with a zero gradient at w = 0 (|w| itself has no derivative there)
+    drift_eps_per_m: float = 0.1
 
     def __post_init__(self) -> None:
+        try:
+            drift = tuple(float(v) for v in self.drift_per_m)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(
+                f"drift_per_m must be three numbers [1/m], got {self.drift_per_m!r}"
+            ) from e
+        if len(drift) != 3 or not all(math.isfinite(v) for v in drift):
+            raise ConfigError(f"drift_per_m must be three finite numbers [1/m], got {drift!r}")
+        object.__setattr__(self, "drift_per_m", drift)
+        if not (math.isfinite(self.drift_eps_per_m) and self.drift_eps_per_m > 0):
+            raise ConfigError(
+                f"drift_eps_per_m must be a positive finite number, got {self.drift_eps_per_m!r}"
+            )
         if not math.isfinite(self.a_db):
             raise ConfigError(f"a_db must be finite, got {self.a_db!r}")
         for name in ("n", "sigma_db", "floor_ppm", "min_range_m", "max_range_m"):
@@ -478,6 +519,84 @@ class RssiModel:
         if r.ndim == 0:
             return float(r), float(dr)
         return r, dr
+
+    # -- the plume's drift: the mean flow's advection-diffusion term ----------------------------
+    @property
+    def has_drift(self) -> bool:
+        """The model has a non-zero drift (drift_per_m): its mean is not isotropic."""
+        return any(v != 0.0 for v in self.drift_per_m)
+
+    def _drift_array(self, drift_per_m) -> np.ndarray:
+        w = np.asarray(self.drift_per_m if drift_per_m is None else drift_per_m, np.float64)
+        if w.shape != (3,) or not np.all(np.isfinite(w)):
+            raise MeasurementError(f"a drift is three finite numbers [1/m], got {w!r}")
+        return w
+
+    def drift_db(self, offsets_m, drift_per_m=None) -> np.ndarray:
+        """The drift term [dB] at offsets delta = sensor - source (M, 3) [m]::
+
+            (10 / ln 10) (w . delta - |w|_s d),   d = |delta|,
+            |w|_s = sqrt(|w|^2 + eps^2) - eps,    eps = drift_eps_per_m
+
+        the log of the advection-diffusion mean exp((V . delta - |V| d) / (2 D)) with
+        w = V / (2 D) (drift_per_m, or the given (3,) drift_per_m [1/m]): about 0 straight
+        downwind (eps d (10 / ln 10) above it), -2 |w|_s d (10 / ln 10) straight upwind, 0
+        for w = 0 and at the source. Returns (M,)."""
+        delta = np.asarray(offsets_m, dtype=np.float64).reshape(-1, 3)
+        w = self._drift_array(drift_per_m)
+        eps = self.drift_eps_per_m
+        w_s = math.sqrt(float(w @ w) + eps * eps) - eps
+        d = np.sqrt(np.einsum("mk,mk->m", delta, delta))
+        return _TEN_OVER_LN10 * (delta @ w - w_s * d)
+
+    def predict_offsets(self, offsets_m, a_db=None, *, n: float | None = None, drift_per_m=None):
+        """Expected rssi [dB] (M,) at offsets delta = sensor - source (M, 3) [m]: the
+        log-distance prediction at |delta| (:meth:`predict_sq`, near field and clamp) plus
+        :meth:`drift_db`. a_db: strength(s) [dB] broadcast over M (None: calibrated); n: the
+        path-loss exponent (None: calibrated); drift_per_m (3,) [1/m] (None: the model's).
+        With a zero drift this equals predict_sq(|delta|^2)."""
+        delta = np.asarray(offsets_m, dtype=np.float64).reshape(-1, 3)
+        pred = self.predict_sq(np.einsum("mk,mk->m", delta, delta), a_db, n=n)
+        w = self._drift_array(drift_per_m)
+        if not np.any(w):
+            return pred
+        return pred + self.drift_db(delta, w)
+
+    def predict_jacobians(
+        self, offsets_m, a_db=None, *, n: float | None = None, drift_per_m=None
+    ) -> RssiJacobians:
+        """:meth:`predict_offsets` with its exact Jacobians in the source position, A, n and
+        the drift (w, as drift_per_m) at offsets delta = sensor - source (M, 3) [m]::
+
+            d pred / d source = 10 n / ln10 delta / d_eff^2 - (10 / ln10) (w - |w|_s delta / d)
+            d pred / d A      = 1
+            d pred / d n      = -10 log10(d_eff)
+            d pred / d w      = (10 / ln10) (delta - d w / sqrt(|w|^2 + eps^2))
+
+        The log-distance part's position derivative is 0 where d_eff is clamped (as in
+        :meth:`gradient`); the drift part's |w|_s delta / d is 0 at d = 0 (the source: a
+        subgradient of d there). d pred / d sensor = -d pred / d source."""
+        delta = np.asarray(offsets_m, dtype=np.float64).reshape(-1, 3)
+        w = self._drift_array(drift_per_m)
+        n_ = self.n if n is None else float(n)
+        d_sq = np.einsum("mk,mk->m", delta, delta)
+        pred = self.predict_sq(d_sq, a_db, n=n_)
+        pred = np.broadcast_to(pred, d_sq.shape).astype(np.float64, copy=True)
+        # the log-distance part: gradient() takes diff = source - sensor = -delta
+        d_src = self.gradient(-delta, n=n_)
+        d_n = -10.0 * self.log10_d_eff_sq(d_sq)
+        eps = self.drift_eps_per_m
+        root = math.sqrt(float(w @ w) + eps * eps)
+        w_s = root - eps
+        d = np.sqrt(d_sq)
+        safe = np.where(d > 0.0, d, 1.0)
+        unit = np.where((d > 0.0)[:, None], delta / safe[:, None], 0.0)  # d |delta| / d delta
+        pred += _TEN_OVER_LN10 * (delta @ w - w_s * d)
+        d_src -= _TEN_OVER_LN10 * (w[None, :] - w_s * unit)
+        d_w = _TEN_OVER_LN10 * (delta - d[:, None] * (w / root)[None, :])
+        return RssiJacobians(
+            pred_db=pred, d_source=d_src, d_a=np.ones(d_sq.shape), d_n=d_n, d_drift=d_w
+        )
 
     # -- concentrations and the inverse --------------------------------------------------------
     def rssi_from_concentration(self, c_ppm):
