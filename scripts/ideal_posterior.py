@@ -6,7 +6,7 @@ whatever the estimator (see oio_slam.app.ideal_posterior and docs/results/ideal-
         [--resolution M] [--observations logged|frontend] [--range-calibration FILE]
         [--sigma-profile model|constant] [--drift none|marginal|oracle]
         [--drift-magnitudes W...] [--drift-directions K] [--drift-zero-mass P]
-        [--drift-diffusivity D] [--json PATH]
+        [--drift-diffusivity D] [--drift-per-m WX WY WZ] [--json PATH]
 """
 
 from __future__ import annotations
@@ -78,11 +78,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument(
         "--drift",
-        choices=("none", "marginal", "oracle"),
+        choices=("none", "marginal", "oracle", "fixed"),
         default="none",
         help="the plume's drift in the mean model: none (isotropic), marginal (marginalised "
-        "over a grid of horizontal drifts), oracle (the world's mean wind over 2 D; "
-        "default none)",
+        "over a grid of horizontal drifts), oracle (the world's mean wind over 2 D), fixed "
+        "(--drift-per-m; default none)",
+    )
+    p.add_argument(
+        "--drift-per-m",
+        type=float,
+        nargs=3,
+        default=(0.0, 0.0, 0.0),
+        metavar=("WX", "WY", "WZ"),
+        help="with --drift fixed: the drift w [1/m] (e.g. from scripts/fit_drift.py)",
     )
     p.add_argument(
         "--drift-magnitudes",
@@ -156,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             drift_directions=args.drift_directions,
             drift_zero_mass=args.drift_zero_mass,
             drift_diffusivity_m2_s=args.drift_diffusivity,
+            drift_fixed_per_m=tuple(args.drift_per_m),
             **(
                 {}
                 if args.drift_magnitudes is None

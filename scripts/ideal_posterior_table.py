@@ -37,6 +37,8 @@ def label(cfg: dict) -> str:
     drift = cfg.get("drift", "none")
     if drift == "oracle":
         lag += f", drift oracle D {cfg['drift_diffusivity_m2_s']:g}"
+    elif drift == "fixed":
+        lag += ", drift fixed ({:.1f}, {:.1f}, {:.1f})".format(*cfg["drift_fixed_per_m"])
     elif drift == "marginal":
         mags = "/".join(f"{v:g}" for v in cfg["drift_magnitudes_per_m"])
         lag += f", drift marginal |w| 0/{mags} x {cfg['drift_directions']}"

@@ -41,7 +41,9 @@ w = V / (2 D) for a mean flow V and eddy diffusivity D):
   ``drift_zero_mass``, the rest shared by ``drift_magnitudes_per_m`` x ``drift_directions``
   equally spaced directions), one posterior per drift, mixed by prior times evidence;
 - ``oracle``: the world's mean wind V (the log's scenario) and the stated
-  ``drift_diffusivity_m2_s`` D, w = V / (2 D): an upper bound of what knowing the flow gives.
+  ``drift_diffusivity_m2_s`` D, w = V / (2 D): an upper bound of what knowing the flow gives;
+- ``fixed``: the given ``drift_fixed_per_m`` (e.g. a drift fitted to other trials' readings,
+  scripts/fit_drift.py).
 
 The declaration rule "mass within radius_m of the peak >= declare_mass" is scored too: when it
 would first fire and whether the peak was then within radius_m of the truth.
@@ -72,7 +74,7 @@ logger = logging.getLogger(__name__)
 
 MODELS = ("inflated", "independent", "ar1")
 OBSERVATION_SOURCES = ("logged", "frontend")
-DRIFTS = ("none", "marginal", "oracle")
+DRIFTS = ("none", "marginal", "oracle", "fixed")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -96,7 +98,7 @@ class IdealPosteriorConfig:
     "marginal", the non-zero drift magnitudes |w| [1/m]; drift_directions: how many equally
     spaced horizontal directions each takes (the first along +x); drift_zero_mass: the prior
     mass on w = 0. drift_diffusivity_m2_s: with "oracle", the eddy diffusivity D [m^2/s] in
-    w = V / (2 D)."""
+    w = V / (2 D). drift_fixed_per_m: with "fixed", the drift w (3,) [1/m]."""
 
     model: str = "inflated"
     ar1_chain: str = "sensor"
@@ -120,6 +122,7 @@ class IdealPosteriorConfig:
     drift_zero_mass: float = 0.5
     # fitted to the `default` world's mean field (docs/results/drift.md): |w| = 25 /m at 7 cm/s
     drift_diffusivity_m2_s: float = 1.4e-3
+    drift_fixed_per_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.drift not in DRIFTS:
@@ -140,6 +143,9 @@ class IdealPosteriorConfig:
                 "drift_diffusivity_m2_s must be a positive finite number [m^2/s], "
                 f"got {self.drift_diffusivity_m2_s!r}"
             )
+        fixed = tuple(self.drift_fixed_per_m)
+        if len(fixed) != 3 or not all(math.isfinite(v) for v in fixed):
+            raise ConfigError(f"drift_fixed_per_m must be three finite numbers, got {fixed!r}")
         if self.model not in MODELS:
             raise ConfigError(f"model must be one of {MODELS}, got {self.model!r}")
         for name in ("lag_steps", "max_lag_steps"):
@@ -177,6 +183,8 @@ def drift_label(config: IdealPosteriorConfig) -> str:
         return ""
     if config.drift == "oracle":
         return f", drift oracle D {config.drift_diffusivity_m2_s:g}"
+    if config.drift == "fixed":
+        return ", drift fixed ({:.1f}, {:.1f}, {:.1f})".format(*config.drift_fixed_per_m)
     return ", drift marginal"
 
 
@@ -193,10 +201,12 @@ def drift_hypotheses(
     config: IdealPosteriorConfig, wind_mps: Sequence[float] | None = None
 ) -> DriftHypotheses:
     """The drift hypotheses of config.drift: w = 0 alone ("none"), the grid of
-    horizontal drifts ("marginal"), or V / (2 D) of the world's mean wind wind_mps (3,) [m/s]
-    ("oracle"; ConfigError without a wind)."""
+    horizontal drifts ("marginal"), V / (2 D) of the world's mean wind wind_mps (3,) [m/s]
+    ("oracle"; ConfigError without a wind), or drift_fixed_per_m ("fixed")."""
     if config.drift == "none":
         return DriftHypotheses(np.zeros((1, 3)), np.zeros(1))
+    if config.drift == "fixed":
+        return DriftHypotheses(np.asarray(config.drift_fixed_per_m, float)[None, :], np.zeros(1))
     if config.drift == "oracle":
         if wind_mps is None:
             raise ConfigError("the oracle drift needs the world's mean wind (a known scenario)")

@@ -1007,6 +1007,126 @@ def fit_log_distance(
     return fit
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DriftFit:
+    """Maximum-likelihood fit of A, n, sigma and the drift w of the drift-aware mean
+    (:meth:`RssiModel.predict_offsets`) to readings at known offsets, the non-detections
+    censored (:func:`fit_log_distance_drift`).
+
+    a_db [dB], n, sigma_db [dB], drift_per_m (3,) [1/m]: the estimates. cov: (5, 5)
+    covariance of (A, n, w_x, w_y, w_z) from the inverse Hessian of the negative
+    log-likelihood (readings independent: scale by the correlation time for an honest one).
+    n_samples, n_censored: readings used, of them non-detections."""
+
+    a_db: float
+    n: float
+    sigma_db: float
+    drift_per_m: tuple[float, float, float]
+    cov: np.ndarray
+    n_samples: int
+    n_censored: int
+
+    def to_model(self, base: RssiModel) -> RssiModel:
+        """base with the fitted A, n, sigma and drift (its near field, detection level,
+        correlation time and the rest kept)."""
+        return replace(
+            base, a_db=self.a_db, n=self.n, sigma_db=self.sigma_db, drift_per_m=self.drift_per_m
+        )
+
+
+def fit_log_distance_drift(
+    offsets_m, rssi, model: RssiModel, *, horizontal: bool = True, fit_drift: bool = True
+) -> DriftFit:
+    """Fit A, n, sigma and the drift w of rssi ~ N(predict_offsets(delta), sigma^2) by
+    maximum likelihood (n > 0: fitted as log n), starting from model (its A, n, sigma;
+    w = 0), with model's near
+    field, clamp, drift smoothing and detection level (readings at or below censor_db are
+    non-detections: a Tobit term log Phi((c - pred) / sigma)).
+
+    offsets_m: (N, 3) sensor - source at each reading [m]; rssi: (N,) [dB], N >= 6.
+    horizontal: w_z is held at 0 (a horizontal mean flow). fit_drift=False holds w at 0 (the
+    isotropic model fitted the same way, for comparison). Analytic gradients from
+    :meth:`RssiModel.predict_jacobians`. Raises MeasurementError on bad input or a failed
+    fit."""
+    from scipy.optimize import minimize
+    from scipy.special import log_ndtr
+
+    delta = np.asarray(offsets_m, dtype=np.float64).reshape(-1, 3)
+    y = np.asarray(rssi, dtype=np.float64).reshape(-1)
+    if delta.shape[0] != y.size:
+        raise MeasurementError(f"{delta.shape[0]} offsets for {y.size} readings")
+    if y.size < 6 or not (np.all(np.isfinite(delta)) and np.all(np.isfinite(y))):
+        raise MeasurementError("a drift fit needs at least 6 finite readings at finite offsets")
+    c = model.censor_db
+    cen = np.zeros(y.size, bool) if c is None else y <= c
+    det = ~cen
+    if det.sum() < 4:
+        raise MeasurementError(f"a drift fit needs at least 4 detections, got {int(det.sum())}")
+    n_w = (2 if horizontal else 3) if fit_drift else 0
+
+    def unpack(p):
+        w = np.zeros(3)
+        w[:n_w] = p[2 : 2 + n_w]
+        return p[0], math.exp(p[1]), w, math.exp(p[-1])
+
+    def nll(p):
+        a, n, w, sig = unpack(p)
+        jac = model.predict_jacobians(delta, a, n=n, drift_per_m=w)
+        mu = jac.pred_db
+        rd = (y[det] - mu[det]) / sig
+        f = 0.5 * float(rd @ rd) + det.sum() * math.log(sig)
+        g_mu = np.zeros(y.size)
+        g_mu[det] = -rd / sig
+        g_ls = -float(rd @ rd) + float(det.sum())
+        if cen.any():
+            zc = (c - mu[cen]) / sig
+            lc = log_ndtr(zc)
+            f -= float(lc.sum())
+            mills = np.exp(-0.5 * zc * zc - lc) / math.sqrt(2.0 * math.pi)
+            g_mu[cen] = mills / sig
+            g_ls += float(mills @ zc)
+        grad = np.concatenate(
+            [[g_mu @ jac.d_a, n * (g_mu @ jac.d_n)], (g_mu @ jac.d_drift)[:n_w], [g_ls]]
+        )
+        return f, grad
+
+    p0 = np.concatenate(
+        [[model.a_db, math.log(model.n)], np.zeros(n_w), [math.log(model.sigma_db)]]
+    )
+    res = minimize(nll, p0, jac=True, method="BFGS")
+    if not np.all(np.isfinite(res.x)):
+        raise MeasurementError(f"drift fit failed: {res.message}")
+    p = res.x
+    k = p.size
+    h = 1e-5 * np.maximum(1.0, np.abs(p))
+    hess = np.empty((k, k))
+    for i in range(k):
+        e = np.zeros(k)
+        e[i] = h[i]
+        hess[:, i] = (nll(p + e)[1] - nll(p - e)[1]) / (2.0 * h[i])
+    hess = 0.5 * (hess + hess.T)
+    try:
+        inv = np.linalg.inv(hess)
+    except np.linalg.LinAlgError as e:
+        raise MeasurementError(f"drift fit is degenerate: {e}") from e
+    a, n, w, sig = unpack(p)
+    # back from log n to n: d n = n d(log n)
+    scale = np.ones(2 + n_w)
+    scale[1] = n
+    cov = np.zeros((5, 5))
+    idx = list(range(2 + n_w))
+    cov[np.ix_(idx, idx)] = inv[: 2 + n_w, : 2 + n_w] * np.outer(scale, scale)
+    return DriftFit(
+        a_db=float(a),
+        n=float(n),
+        sigma_db=float(sig),
+        drift_per_m=(float(w[0]), float(w[1]), float(w[2])),
+        cov=cov,
+        n_samples=int(y.size),
+        n_censored=int(cen.sum()),
+    )
+
+
 def _tobit_fit(
     X: np.ndarray,
     y: np.ndarray,

@@ -114,3 +114,34 @@ def test_a_single_zero_drift_is_the_isotropic_check():
     )
     assert [s.peak_error_m for s in a.steps] == [s.peak_error_m for s in b.steps]
     assert [s.log_evidence for s in a.steps] == [s.log_evidence for s in b.steps]
+
+
+def test_fixed_drift_is_the_given_one():
+    cfg = dataclasses.replace(CONFIG, drift="fixed", drift_fixed_per_m=(3.0, -1.0, 0.0))
+    np.testing.assert_array_equal(drift_hypotheses(cfg).drifts_per_m, [[3.0, -1.0, 0.0]])
+    with pytest.raises(ConfigError, match="drift_fixed_per_m"):
+        IdealPosteriorConfig(drift_fixed_per_m=(1.0, 2.0))
+
+
+def test_fit_drift_script_writes_a_calibration_file(tmp_path, capsys):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    from oio_slam.models.rssi import LogDistanceFit
+
+    root = Path(__file__).resolve().parents[2]
+    log = root / "data" / "trial_isam2_mox_default_seed0.mcap"
+    out = tmp_path / "fit.toml"
+    argv = sys.argv
+    sys.argv = ["fit_drift.py", str(log), "--out", str(out)]
+    try:
+        with pytest.raises(SystemExit) as done:
+            runpy.run_path(str(root / "scripts" / "fit_drift.py"), run_name="__main__")
+    finally:
+        sys.argv = argv
+    assert done.value.code == 0
+    text = capsys.readouterr().out
+    assert "implied D" in text and "w = (" in text
+    fit = LogDistanceFit.from_toml(out.read_text())
+    assert math.isfinite(fit.a_db) and fit.n > 0

@@ -136,3 +136,33 @@ def test_bad_drift_is_a_config_error():
         _model().drift_db(np.zeros((1, 3)), drift_per_m=(1.0, 2.0))
     # a list from a TOML table becomes a tuple
     assert _model(drift_per_m=[1, 0, 0]).drift_per_m == (1.0, 0.0, 0.0)
+
+
+def test_drift_fit_recovers_the_model_that_drew_the_readings():
+    from oio_slam.models.rssi import fit_log_distance_drift
+
+    rng = np.random.default_rng(8)
+    truth = _model(a_db=-8.0, n=1.7, sigma_db=3.0, drift_per_m=(14.0, -4.0, 0.0))
+    delta = _offsets(rng, 3000)
+    z = truth.predict_offsets(delta) + truth.sigma_db * rng.standard_normal(len(delta))
+    z = np.maximum(z, truth.censor_db)  # non-detections reported at the level
+    assert np.count_nonzero(z <= truth.censor_db) > 300  # censoring matters here
+    start = _model(a_db=-15.0, n=2.4, sigma_db=8.0)
+    fit = fit_log_distance_drift(delta, z, start)
+    se = np.sqrt(np.diag(fit.cov))
+    assert abs(fit.a_db - truth.a_db) < 4 * se[0]
+    assert abs(fit.n - truth.n) < 4 * se[1]
+    np.testing.assert_allclose(fit.drift_per_m[:2], truth.drift_per_m[:2], atol=4 * se[2:4].max())
+    assert fit.drift_per_m[2] == 0.0  # horizontal by default
+    assert fit.sigma_db == pytest.approx(3.0, rel=0.05)
+    model = fit.to_model(start)
+    assert model.drift_per_m == fit.drift_per_m and model.near_field_m == start.near_field_m
+
+
+def test_drift_fit_rejects_bad_input():
+    from oio_slam.models.rssi import fit_log_distance_drift
+
+    with pytest.raises(MeasurementError, match="offsets"):
+        fit_log_distance_drift(np.zeros((5, 3)), np.zeros(6), _model())
+    with pytest.raises(MeasurementError, match="finite"):
+        fit_log_distance_drift(np.full((6, 3), np.nan), np.zeros(6), _model())
