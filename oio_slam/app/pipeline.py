@@ -402,6 +402,11 @@ def build_pipeline(
 
         fe_cfg = replace(fe_cfg, bout_method=BOUT_METHOD)
     fe_cfg = _apply(fe_cfg, config.frontend, "frontend")
+    if fe_cfg.rssi.has_drift:
+        raise ConfigError(
+            "[frontend.rssi] drift_per_m: the estimators and policies use the isotropic mean; "
+            "the drift term is for the grid belief and scripts/ideal_posterior.py: remove it"
+        )
     name = (
         estimator
         if estimator is not None

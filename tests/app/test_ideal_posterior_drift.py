@@ -145,3 +145,15 @@ def test_fit_drift_script_writes_a_calibration_file(tmp_path, capsys):
     assert "implied D" in text and "w = (" in text
     fit = LogDistanceFit.from_toml(out.read_text())
     assert math.isfinite(fit.a_db) and fit.n > 0
+
+
+def test_a_trial_refuses_a_drift_its_estimators_would_ignore():
+    from oio_slam.app.pipeline import build_pipeline
+    from oio_slam.config import TrialConfig, TrialSpec
+    from oio_slam.kinematics import ArmModel
+
+    cfg = TrialConfig(
+        trial=TrialSpec(algo="ekf"), frontend={"rssi": {"drift_per_m": [10.0, 0.0, 0.0]}}
+    )
+    with pytest.raises(ConfigError, match="drift_per_m"):
+        build_pipeline(cfg, ArmModel.default())
