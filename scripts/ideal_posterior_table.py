@@ -41,7 +41,7 @@ def label(cfg: dict) -> str:
         lag += ", drift fixed ({:.1f}, {:.1f}, {:.1f})".format(*cfg["drift_fixed_per_m"])
     elif drift == "marginal":
         mags = "/".join(f"{v:g}" for v in cfg["drift_magnitudes_per_m"])
-        lag += f", drift marginal |w| 0/{mags} x {cfg['drift_directions']}"
+        lag += f", drift marginal, magnitudes 0/{mags} /m x {cfg['drift_directions']} directions"
     return f"{m}, lag {lag}"
 
 
