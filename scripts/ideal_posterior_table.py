@@ -34,6 +34,14 @@ def label(cfg: dict) -> str:
         phi = cfg.get("ar1_phi")
         m = f"ar1/{cfg['ar1_chain']}" + ("" if phi is None else f" phi {phi:g}")
     lag = f"fit <= {cfg['max_lag_steps']}" if cfg.get("fit_lag") else str(cfg["lag_steps"])
+    drift = cfg.get("drift", "none")
+    if drift == "oracle":
+        lag += f", drift oracle D {cfg['drift_diffusivity_m2_s']:g}"
+    elif drift == "fixed":
+        lag += ", drift fixed ({:.1f}, {:.1f}, {:.1f})".format(*cfg["drift_fixed_per_m"])
+    elif drift == "marginal":
+        mags = "/".join(f"{v:g}" for v in cfg["drift_magnitudes_per_m"])
+        lag += f", drift marginal, magnitudes 0/{mags} /m x {cfg['drift_directions']} directions"
     return f"{m}, lag {lag}"
 
 
