@@ -197,8 +197,14 @@ class DriftHypotheses:
     log_prior: np.ndarray
 
 
+def _vec3(v) -> tuple[float, float, float]:
+    """A (3,) vector as a tuple of floats."""
+    x, y, z = (float(c) for c in np.asarray(v, dtype=np.float64).reshape(3))
+    return (x, y, z)
+
+
 def drift_hypotheses(
-    config: IdealPosteriorConfig, wind_mps: Sequence[float] | None = None
+    config: IdealPosteriorConfig, wind_mps: Sequence[float] | np.ndarray | None = None
 ) -> DriftHypotheses:
     """The drift hypotheses of config.drift: w = 0 alone ("none"), the grid of
     horizontal drifts ("marginal"), V / (2 D) of the world's mean wind wind_mps (3,) [m/s]
@@ -544,7 +550,7 @@ def score_mixture(
     each weighed by its prior times its evidence; one belief is scored as it is."""
     if len(beliefs) == 1:
         out = score(beliefs[0], source_m, config, t_s, truth_cell, lag_steps)
-        return dataclasses.replace(out, drift_per_m=tuple(float(v) for v in drifts.drifts_per_m[0]))
+        return dataclasses.replace(out, drift_per_m=_vec3(drifts.drifts_per_m[0]))
     lw = drifts.log_prior + np.array([b.log_evidence for b in beliefs])
     top = float(lw.max())
     post = np.exp(lw - top)
@@ -567,7 +573,7 @@ def score_mixture(
         n_readings=int(beliefs[0].n_readings),
         lag_steps=int(lag_steps),
         log_evidence=float(log_evidence),
-        drift_per_m=tuple(float(v) for v in post @ drifts.drifts_per_m),
+        drift_per_m=_vec3(post @ drifts.drifts_per_m),
     )
 
 

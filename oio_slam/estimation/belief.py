@@ -107,6 +107,8 @@ class RangeModel(Protocol):
 
     def factor_sigma_at(self, d_m, var_m2=0.0): ...
 
+    def drift_db(self, offsets_m): ...
+
 
 RESIDUAL_MODELS = ("inflated", "ar1")
 AR1_CHAINS = ("sensor", "nose")
