@@ -87,6 +87,7 @@ class TrialRecorder:
         self._plume_every = plume_slice_every_s
         self._next_slice = 0.0
         self._spheres = BeliefSpheres()
+        self._policy = None  # the trial's policy, when it exposes last_decision
         if log_path is not None:
             from oio_slam.io import TrialLogWriter
             from oio_slam.io.records import sanitize
@@ -111,6 +112,11 @@ class TrialRecorder:
                 self.viz.log_arm(None)  # the packaged SO-101 and its joints
             else:
                 self.viz.log_arm(arm_model.urdf_path, joint_names=arm_model.joint_names)
+
+    def on_pipeline(self, pipe) -> None:
+        """Keep the trial's policy: one with ``last_decision`` (the active seeker) has each
+        action's candidates and belief drawn."""
+        self._policy = pipe.policy if hasattr(pipe.policy, "last_decision") else None
 
     def on_world(self, world) -> None:
         self.world = world
@@ -161,6 +167,9 @@ class TrialRecorder:
             if r.bank is not None:
                 v.log_bank(r.bank, k=r.k)
             v.log_command(r.t_s, r.command.world_t_target, k=r.k)
+            decision = None if self._policy is None else self._policy.last_decision
+            if decision is not None and decision.k == r.k:
+                v.log_decision(decision)
             if self.world is not None and r.t_s >= self._next_slice:
                 z = float(self.world.truth.target_m[2])
                 v.log_plume_model_slice(

@@ -273,6 +273,7 @@ def run_simulated(
                 config,
                 on_step=recorder.on_step,
                 on_world=recorder.on_world,
+                on_pipeline=recorder.on_pipeline,
                 progress=update,
                 arm_model=arm_model,
             ).to_dict()
@@ -339,6 +340,7 @@ def run_hardware(
 
     pipe = build_pipeline(config, arm_model)
     assert pipe.policy is not None  # built unless with_policy=False
+    recorder.on_pipeline(pipe)
     limit = spec.time_limit_s or LoopConfig().time_limit_s
     radius = spec.success_radius_m or LoopConfig().success_radius_m
     loop_cfg = LoopConfig(

@@ -69,7 +69,12 @@ from oio_slam.control.policy_base import Command, PolicyInput, Workspace
 from oio_slam.control.reach import ReachMap
 from oio_slam.control.sweep import ExplorationSweep, SweepPattern
 from oio_slam.errors import ConfigError
-from oio_slam.estimation.belief import GridBelief, GridBeliefConfig, RangeModel
+from oio_slam.estimation.belief import (
+    GridBelief,
+    GridBeliefConfig,
+    RangeModel,
+    pairwise_distances,
+)
 from oio_slam.models.rssi import STILL_RADIUS_M, StillTracker
 from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal
 
@@ -128,13 +133,56 @@ def grid_proposal(
     cov = b.covariance() + np.eye(3) * h * h / 12.0
     if float(np.linalg.eigvalsh(cov)[-1]) > max_sigma_m**2:
         return None
-    pa = b.joint().sum(axis=0)
+    pa = b.strength_weights()
     pa = pa / pa.sum()
     a = b.strengths_db
     mean_a = float(pa @ a)
     step = float(np.min(np.diff(np.sort(a)))) if len(a) > 1 else 1.0
     var_a = float(pa @ (a - mean_a) ** 2) + step * step / 12.0
     return LandmarkProposal(b.mean(), cov, mean_a, math.sqrt(var_a))
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """What the active seeker weighed at one action (:attr:`ActiveSeeker.last_decision`).
+
+    k: the action (PolicyInput.k); t_s: its time [s]. phase and expected_gain: the
+    Command's (expected nats per second; None for a sweep action). target_m: (3,) the nose
+    target [m]. candidates_m: (P, 3) the candidate nose targets scored [m] and scores: (P,)
+    their scores [nats/s] (-inf: excluded near a refused target); both empty when the action
+    was not chosen among candidates (approach, declare, sweep). chosen_index: the row of
+    candidates_m chosen, or None. belief_cells_m: (C, 3) centres [m] of the fewest grid cells
+    holding ``DECISION_BELIEF_MASS`` of the belief (at most ``DECISION_BELIEF_CELLS``),
+    heaviest first, and belief_mass: (C,) their posterior mass, after the action's readings.
+    """
+
+    k: int
+    t_s: float
+    phase: str
+    expected_gain: float | None
+    target_m: np.ndarray
+    candidates_m: np.ndarray
+    scores: np.ndarray
+    chosen_index: int | None
+    belief_cells_m: np.ndarray
+    belief_mass: np.ndarray
+
+
+#: The belief mass and the most cells a Decision carries.
+DECISION_BELIEF_MASS = 0.95
+DECISION_BELIEF_CELLS = 400
+
+
+@dataclass(frozen=True, slots=True)
+class _Decided:
+    """The last action's choice, kept until last_decision builds a Decision from it."""
+
+    k: int
+    t_s: float
+    command: Command
+    candidates_m: np.ndarray | None
+    scores: np.ndarray | None
+    chosen_index: int | None
 
 
 #: A candidate this close to the nose is a hold, never excluded by a refusal [m].
@@ -293,10 +341,47 @@ class ActiveSeeker:
         self._refused: deque[tuple[int, np.ndarray]] = deque()  # (action, target [m])
         self._sweep = ExplorationSweep(self.config.sweep_pattern, self.workspace)
         self._sweeping = False
+        self._decided: _Decided | None = None
 
     @property
     def phase(self) -> str:
         return self._phase
+
+    @property
+    def last_decision(self) -> Decision | None:
+        """What the last act weighed (candidates, scores, the choice, the belief), or None
+        before the first action of a trial. Built on access: acting costs nothing more."""
+        d = self._decided
+        if d is None:
+            return None
+        cmd = d.command
+        cells = self.belief.heaviest_cells(DECISION_BELIEF_MASS, DECISION_BELIEF_CELLS)
+        pts = np.zeros((0, 3)) if d.candidates_m is None else d.candidates_m.copy()
+        scores = np.zeros(0) if d.scores is None else d.scores.copy()
+        return Decision(
+            k=d.k,
+            t_s=d.t_s,
+            phase=cmd.phase,
+            expected_gain=cmd.expected_gain,
+            target_m=np.asarray(cmd.world_t_target, dtype=float).copy(),
+            candidates_m=pts,
+            scores=scores,
+            chosen_index=d.chosen_index,
+            belief_cells_m=self.belief.cells_m[cells].copy(),
+            belief_mass=self.belief.weights()[cells].copy(),
+        )
+
+    def _decide(
+        self,
+        inp: PolicyInput,
+        command: Command,
+        candidates_m: np.ndarray | None = None,
+        scores: np.ndarray | None = None,
+        chosen_index: int | None = None,
+    ) -> Command:
+        """Keep what this action weighed for :attr:`last_decision`; returns command."""
+        self._decided = _Decided(inp.k, float(inp.t_s), command, candidates_m, scores, chosen_index)
+        return command
 
     def reset(self, world_t_ee0: np.ndarray, rng: np.random.Generator) -> None:
         self.belief = self._template.fresh()
@@ -311,6 +396,7 @@ class ActiveSeeker:
         self._refused.clear()
         self._sweep.reset(np.asarray(world_t_ee0, dtype=float))
         self._sweeping = False
+        self._decided = None
 
     # -- refusals -------------------------------------------------------------------------
     def _remember_refusal(self, inp: PolicyInput) -> None:
@@ -330,7 +416,7 @@ class ActiveSeeker:
         if not self._refused:
             return np.zeros(len(pts), dtype=bool)
         ref = np.array([p for _, p in self._refused])
-        d = np.linalg.norm(pts[:, None, :] - ref[None, :, :], axis=2)
+        d = pairwise_distances(pts, ref)
         return np.any(d <= self.config.refusal_radius_m, axis=1)
 
     # -- the belief -----------------------------------------------------------------------
@@ -368,7 +454,7 @@ class ActiveSeeker:
         ts = np.array([r[0] for r in self._readings])
         ps = np.array([r[1] for r in self._readings])
         dt = (t_s + c.sensing_period_s) - ts
-        dx = np.linalg.norm(points[:, None, :] - ps[None, :, :], axis=2)
+        dx = pairwise_distances(points, ps)
         rho = np.exp(-dt / c.correlation_time_s)[None, :] * np.exp(-dx / c.correlation_length_m)
         return 1.0 - rho.max(axis=1)
 
@@ -447,7 +533,7 @@ class ActiveSeeker:
         shell = np.arange(len(pts)) >= n_plain
         # drop near-duplicates (clipping folds many fan points onto the boundary): keep a point
         # unless an earlier one lies within a quarter step (a shell point: 5 mm)
-        d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+        d = pairwise_distances(pts, pts)
         tol = np.where(shell, 5e-3, 0.25 * c.step_m)
         close = np.tril(d <= tol[:, None], k=-1)
         keep = ~close.any(axis=1)
@@ -498,15 +584,18 @@ class ActiveSeeker:
         if lm is not None and self.declarable(lm):
             if float(np.linalg.norm(nose - lm.position_m)) <= c.at_estimate_m:
                 self._phase = "declare"
-                return Command(
-                    self.workspace.clip(lm.position_m),
-                    done=True,
-                    frame="nose",
-                    note=f"declare landmark {lm.j} sigma {lm.sigma_m:.3f} m",
-                    declared_position_m=np.asarray(lm.position_m, float).copy(),
-                    declared_covariance_m2=np.asarray(lm.covariance_m2, float).copy(),
-                    phase="declare",
-                    expected_gain=0.0,
+                return self._decide(
+                    inp,
+                    Command(
+                        self.workspace.clip(lm.position_m),
+                        done=True,
+                        frame="nose",
+                        note=f"declare landmark {lm.j} sigma {lm.sigma_m:.3f} m",
+                        declared_position_m=np.asarray(lm.position_m, float).copy(),
+                        declared_covariance_m2=np.asarray(lm.covariance_m2, float).copy(),
+                        phase="declare",
+                        expected_gain=0.0,
+                    ),
                 )
             goal = self.workspace.clip(lm.position_m)
             if not self.excluded(goal)[0]:  # else the arm refused it: look elsewhere
@@ -514,16 +603,19 @@ class ActiveSeeker:
                 self._sweeping = False
                 gain = float(self.belief.expected_information(goal[None, :], self._rng)[0])
                 t = float(self.travel_time_s(nose, np.vstack([nose, goal]), inp.q_rad)[1])
-                return Command(
-                    goal,
-                    frame="nose",
-                    note=f"approach landmark {lm.j}",
-                    phase="approach",
-                    expected_gain=gain / t if math.isfinite(t) else 0.0,
+                return self._decide(
+                    inp,
+                    Command(
+                        goal,
+                        frame="nose",
+                        note=f"approach landmark {lm.j}",
+                        phase="approach",
+                        expected_gain=gain / t if math.isfinite(t) else 0.0,
+                    ),
                 )
         propose = self.proposal() if lm is None and c.propose_landmarks else None
         if c.exploration == "sweep":
-            return self._sweep_command(inp, nose, propose)
+            return self._decide(inp, self._sweep_command(inp, nose, propose))
         extra = [self.belief.peak()]
         if lm is not None:
             extra.append(lm.position_m)
@@ -549,7 +641,7 @@ class ActiveSeeker:
         i = int(np.argmax(score))
         self.last_candidates, self.last_scores = pts, score
         self._phase = "dwell" if i == 0 else ("refine" if shell[i] else "localise")
-        return Command(
+        command = Command(
             pts[i],
             frame="nose",
             phase=self._phase,
@@ -558,3 +650,4 @@ class ActiveSeeker:
             + ("" if propose is None else f"; proposes a landmark, sigma {propose.sigma_m:.3f} m"),
             propose=propose,
         )
+        return self._decide(inp, command, pts, score, i)

@@ -179,6 +179,24 @@ class RssiLikelihood:
         return (self.predict(d + h, a)[..., 0] - self.predict(lo, a)[..., 0]) / (d + h - lo)
 
 
+def pairwise_distances(a_m: np.ndarray, b_m: np.ndarray) -> np.ndarray:
+    """(P, M) Euclidean distances [m] between the rows of a_m (P, 3) and b_m (M, 3) [m].
+
+    The same numbers as ``np.linalg.norm(a[:, None] - b[None], axis=2)`` (the squares summed
+    in the same order, x then y then z), a few times faster: three (P, M) differences instead
+    of one (P, M, 3) array reduced along its short last axis.
+    """
+    a = np.asarray(a_m, dtype=np.float64).reshape(-1, 3)
+    b = np.asarray(b_m, dtype=np.float64).reshape(-1, 3)
+    d2 = np.subtract.outer(a[:, 0], b[:, 0])
+    d2 *= d2
+    for k in (1, 2):
+        dk = np.subtract.outer(a[:, k], b[:, k])
+        dk *= dk
+        d2 += dk
+    return np.sqrt(d2, out=d2)
+
+
 def _entropy(q: np.ndarray, axis: int) -> np.ndarray:
     q = np.clip(q, 1e-300, 1.0)
     return -(q * np.log(q)).sum(axis=axis)
@@ -392,6 +410,11 @@ class GridBelief:
         )  # (D, nA, B)
         self._joint: np.ndarray | None = None  # cached normalised posterior
         self._cell_w = np.empty(0)  # cached cell marginal of _joint
+        self._peak_index = 0  # cached argmax of _cell_w
+        self._peak_weight = 0.0  # cached max of _cell_w
+        self._entropy_nats: float | None = None  # cached entropy of _cell_w
+        self._strength_w: np.ndarray | None = None  # cached strength marginal of _joint
+        self._mean_m: np.ndarray | None = None  # cached posterior mean
         self._log_z = 0.0  # cached log of the sum of exp(_log_post)
         self._outcome_tab: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -416,7 +439,15 @@ class GridBelief:
     def _bins(self, d_m: np.ndarray) -> np.ndarray:
         """Range bin index of distances d_m [m] (nearest bin, clipped to the table)."""
         i = np.rint(np.asarray(d_m) / self._d_step).astype(np.intp)
-        return np.minimum(i, self._mu_tab.shape[0] - 1)
+        return np.minimum(i, self._mu_tab.shape[0] - 1, out=i)
+
+    def _cell_bins(self, point_m: np.ndarray) -> np.ndarray:
+        """(N,) range bin of every cell's distance from point_m (3,) [m]."""
+        return self._bins(self._cell_distances(point_m))
+
+    def _cell_distances(self, point_m: np.ndarray) -> np.ndarray:
+        """(N,) distance [m] of every cell from point_m (3,) [m]."""
+        return pairwise_distances(np.asarray(point_m, dtype=np.float64), self.cells_m)[0]
 
     @classmethod
     def for_workspace(
@@ -474,21 +505,28 @@ class GridBelief:
         out = np.zeros_like(self._log_post)
         lk = self.likelihood
         s = lk.sigma_db
+        log_s = math.log(s)
         for zr, pr, ok in zip(z, p, settled, strict=True):
-            i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
+            i = self._cell_bins(pr)
             if self._cens_tab is not None and lk.censor_db is not None and zr <= lk.censor_db:
                 far = self._cens_far_tab if self._cens_far_tab is not None else self._cens_tab
-                out += (self._cens_tab if ok else far)[i]
+                out += np.take(self._cens_tab if ok else far, i, axis=0)
             elif self.heteroscedastic and ok:
                 # each cell at the sigma of its own distance, with its -log s
-                r = (zr - self._mu_tab[i]) / self._sig_tab[i][:, None]
+                r = (zr - np.take(self._mu_tab, i, axis=0)) / self._sig_tab[i][:, None]
                 r *= r
                 r *= -0.5
                 r -= (self._log_sig_tab[i] + _LOG_SQRT_2PI)[:, None]
                 out += r
             else:
-                r = (zr - self._mu_tab[i]) / s
-                out += -0.5 * r * r - math.log(s) - _LOG_SQRT_2PI
+                # -0.5 r^2 - log s - log sqrt(2 pi), in place (the same operations in order)
+                r = zr - np.take(self._mu_tab, i, axis=0)
+                r /= s
+                q = r * -0.5
+                q *= r
+                q -= log_s
+                q -= _LOG_SQRT_2PI
+                out += q
         return out
 
     def update(
@@ -567,7 +605,7 @@ class GridBelief:
         s, c = lk.reading_sigma_db, lk.censor_db
         ok_all = np.ones(z.size, bool) if settled is None else settled
         for zr, pr, key, ok in zip(z, p, chains, ok_all, strict=True):
-            i = self._bins(np.linalg.norm(self.cells_m - pr, axis=1))
+            i = self._cell_bins(pr)
             if self._cens_tab is not None and c is not None and zr <= c:
                 far = self._cens_far_tab if self._cens_far_tab is not None else self._cens_tab
                 out += (self._cens_tab if ok else far)[i]
@@ -631,11 +669,24 @@ class GridBelief:
         if self._joint is None:
             # floored at e^-700: below it exp returns subnormals, which are slow and weigh nothing
             m = float(self._log_post.max())
-            w = np.exp(np.maximum(self._log_post - m, -700.0))
+            w = self._log_post - m
+            np.maximum(w, -700.0, out=w)
+            np.exp(w, out=w)
             total = float(w.sum())
             self._log_z = m + math.log(total)  # log of the sum of exp(_log_post)
-            self._joint = w / total
-            self._cell_w = self._joint.sum(axis=1)
+            w /= total
+            self._joint = w
+            # the strengths summed in order (what w.sum(axis=1) does on so short an axis,
+            # without its per-row reduction overhead)
+            cell_w = w[:, 0].copy()
+            for a in range(1, w.shape[1]):
+                cell_w += w[:, a]
+            self._cell_w = cell_w
+            self._strength_w = None
+            self._mean_m = None
+            self._peak_index = int(np.argmax(self._cell_w))
+            self._peak_weight = float(self._cell_w[self._peak_index])
+            self._entropy_nats = None
         return self._joint
 
     def weights(self) -> np.ndarray:
@@ -645,35 +696,64 @@ class GridBelief:
 
     def peak(self) -> np.ndarray:
         """(3,) the cell of largest posterior mass [m]."""
-        return self.cells_m[int(np.argmax(self.weights()))].copy()
+        self.joint()
+        return self.cells_m[self._peak_index].copy()
+
+    def strength_weights(self) -> np.ndarray:
+        """(nA,) posterior mass of each strength of ``strengths_db`` (the cells marginalised;
+        sums to 1 up to rounding), cached until the next update."""
+        self.joint()
+        if self._strength_w is None:
+            self._strength_w = self._joint.sum(axis=0)
+        return self._strength_w
 
     def mean(self) -> np.ndarray:
         """(3,) posterior mean [m]."""
-        return self.weights() @ self.cells_m
+        w = self.weights()
+        if self._mean_m is None:
+            self._mean_m = w @ self.cells_m
+        return self._mean_m.copy()
 
     def covariance(self) -> np.ndarray:
         """(3, 3) posterior covariance [m^2] (grid-quantised)."""
         w = self.weights()
-        dx = self.cells_m - w @ self.cells_m
+        dx = self.cells_m - self.mean()
         return (dx * w[:, None]).T @ dx
 
     def mass_within(self, point_m: np.ndarray, radius_m: float) -> float:
         """Posterior mass within radius_m [m] of point_m (3,) [m]."""
-        d = np.linalg.norm(self.cells_m - np.asarray(point_m, dtype=np.float64), axis=1)
+        d = self._cell_distances(point_m)
         return float(self.weights()[d <= radius_m].sum())
 
     def density_ratio(self, point_m: np.ndarray) -> float:
         """Posterior mass of the cell nearest point_m over that of the peak cell (1 at the
         peak, near 0 where the readings ruled the source out)."""
         w = self.weights()
-        j = int(np.argmin(np.linalg.norm(self.cells_m - np.asarray(point_m, float), axis=1)))
-        return float(w[j] / w.max())
+        j = int(np.argmin(self._cell_distances(point_m)))
+        return float(w[j] / self._peak_weight)
+
+    def heaviest_cells(self, mass: float = 0.95, max_cells: int = 400) -> np.ndarray:
+        """(C,) indices into cells_m of the fewest cells that hold at least ``mass`` of the
+        posterior (in (0, 1]), at most max_cells of them (>= 1), heaviest first."""
+        if not (0.0 < mass <= 1.0):
+            raise ConfigError(f"heaviest_cells needs a mass in (0, 1], got {mass!r}")
+        if max_cells < 1:
+            raise ConfigError(f"heaviest_cells needs max_cells >= 1, got {max_cells!r}")
+        w = self.weights()
+        n = min(int(max_cells), w.size)
+        idx = np.argpartition(-w, n - 1)[:n] if n < w.size else np.arange(w.size)
+        idx = idx[np.argsort(-w[idx], kind="stable")]
+        k = int(np.searchsorted(np.cumsum(w[idx]), mass)) + 1
+        return idx[: min(k, n)]
 
     def entropy(self) -> float:
-        """Entropy of the cell distribution [nats] (log N for a flat belief)."""
+        """Entropy of the cell distribution [nats] (log N for a flat belief), cached until the
+        next update."""
         w = self.weights()
-        w = w[w > 0]
-        return float(-(w * np.log(w)).sum())
+        if self._entropy_nats is None:
+            w = w[w > 0]
+            self._entropy_nats = float(-(w * np.log(w)).sum())
+        return self._entropy_nats
 
     # -- active sensing -------------------------------------------------------------------
     def sample(self, rng: np.random.Generator, m: int | None = None) -> np.ndarray:
@@ -691,7 +771,7 @@ class GridBelief:
         (GridBeliefConfig.info_levels_db)."""
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
         ci = np.asarray(cell_idx)
-        d = np.linalg.norm(pts[:, None, :] - self.cells_m[ci][None, :, :], axis=2)  # (P, m)
+        d = pairwise_distances(pts, self.cells_m[ci])  # (P, m)
         return self._outcomes(d, ci)
 
     def _outcomes(self, d: np.ndarray, ci: np.ndarray) -> np.ndarray:
@@ -704,7 +784,7 @@ class GridBelief:
         """((D, B) outcome probabilities per range bin, strength marginalised; (D,) their
         entropies), cached until the next update."""
         if self._outcome_tab is None:
-            pa = self.joint().sum(axis=0)  # (nA,)
+            pa = self.strength_weights()  # (nA,)
             tab = np.einsum("dab,a->db", self._probs_tab, pa / pa.sum())
             self._outcome_tab = (tab, _entropy(tab, 1))
         return self._outcome_tab
@@ -731,8 +811,13 @@ class GridBelief:
         :meth:`expected_information`)."""
         ci = self.sample(rng) if samples is None else np.asarray(samples)
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-        d = np.linalg.norm(pts[:, None, :] - self.cells_m[ci][None, :, :], axis=2)  # (P, m)
+        d = pairwise_distances(pts, self.cells_m[ci])  # (P, m)
         tab, ent = self._outcome_table()
         b = self._bins(d)
-        info = np.maximum(_entropy(tab[b].mean(axis=1), 1) - ent[b].mean(axis=1), 0.0)
+        # the outcome distribution averaged over the samples: gathered sample-major, (m, P, B),
+        # and summed over the samples in their order (the sum a mean over axis 1 of the
+        # (P, m, B) gather takes, without its strided reduction)
+        p_o = np.take(tab, b.T, axis=0).sum(axis=0)
+        p_o /= b.shape[1]
+        info = np.maximum(_entropy(p_o, 1) - ent[b].mean(axis=1), 0.0)
         return info, (d <= radius_m).mean(axis=1)

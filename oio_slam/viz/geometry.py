@@ -166,3 +166,35 @@ def plane_grid(
     ys = np.linspace(*y_range_m, n)
     X, Y = np.meshgrid(xs, ys, indexing="xy")
     return np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, float(z_m))])
+
+
+#: Colour of a candidate that cannot be chosen (a score of -inf or NaN), RGBA.
+EXCLUDED_COLOR = np.array([110, 110, 110, 160], dtype=np.uint8)
+
+
+def score_colors(scores: np.ndarray) -> np.ndarray:
+    """(P,) candidate scores -> (P, 4) RGBA uint8 (plasma, lowest finite score dark, highest
+    bright yellow); a score that is not finite (-inf: excluded) grey."""
+    from matplotlib import colormaps  # lazy: only decisions need it
+
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    ok = np.isfinite(s)
+    out = np.tile(EXCLUDED_COLOR, (len(s), 1))
+    if np.any(ok):
+        lo, hi = float(s[ok].min()), float(s[ok].max())
+        x = (s[ok] - lo) / (hi - lo) if hi > lo else np.ones(int(ok.sum()))
+        out[ok] = (colormaps["plasma"](x) * 255).astype(np.uint8)
+    return out
+
+
+def mass_colors(mass: np.ndarray) -> np.ndarray:
+    """(C,) posterior masses >= 0 -> (C, 4) RGBA uint8 (inferno, as a fraction of the largest
+    mass), alpha rising with the mass so a spread belief stays see-through."""
+    from matplotlib import colormaps  # lazy: only decisions need it
+
+    w = np.clip(np.nan_to_num(np.asarray(mass, dtype=np.float64).ravel(), nan=0.0), 0.0, None)
+    top = float(w.max()) if w.size else 0.0
+    x = w / top if top > 0 else np.zeros_like(w)
+    rgba = (colormaps["inferno"](0.25 + 0.75 * x) * 255).astype(np.uint8)
+    rgba[:, 3] = (60 + 195 * x).astype(np.uint8)
+    return rgba

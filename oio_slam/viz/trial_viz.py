@@ -10,11 +10,18 @@ Entity layout (world = robot base frame = URDF ``base_link``, z up, metres):
 - /world/trajectory/<part>/<block>        fingertip / sensor paths, one strip per block
 - /world/targets                 the controller's target point
 - /world/belief/spheres          range spheres of the belief map
+- /world/belief/grid             the active seeker's grid belief per action: the cells holding
+                                 most of its mass, coloured by their probability
+- /world/decision/candidates     the candidate nose targets of an action, coloured by score
+                                 (plasma: bright is best; grey: excluded)
+- /world/decision/chosen         the target chosen, labelled with the phase and expected gain
 - /world/landmarks               candidate landmarks: covariance ellipsoids + rank labels
 - /world/truth                   the true source(s), static (simulated trials)
 - /world/plume/slice             coloured concentration slice (simulated trials)
 - /signals/raw/s<i>, /signals/filtered/s<i>, /signals/rssi/s<i>, /signals/bout/s<i>
 - /landmarks/sigma/j<j>          sqrt(largest eigenvalue) of each landmark's covariance
+- /decision/gain                 expected gain of each action [nats/s]
+- /decision/log                  one text line per action: step, phase, gain, candidates
 
 Timelines: ``trial_time`` (duration, seconds since trial start) and ``step`` (sequence k).
 rerun's automatic ``log_time`` / ``log_tick`` timelines are turned off, and the blueprint
@@ -37,7 +44,7 @@ from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, cast
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import numpy as np
 import rerun as rr
@@ -51,10 +58,15 @@ from oio_slam.viz.geometry import (
     chi2_scale,
     concentration_colors,
     ellipsoids_from_covariances,
+    mass_colors,
     plane_grid,
     rank_colors,
+    score_colors,
     sensor_color,
 )
+
+if TYPE_CHECKING:
+    from oio_slam.control.active import Decision
 
 logger = logging.getLogger(__name__)
 
@@ -215,6 +227,8 @@ def default_blueprint(n_sensors: int = 2) -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin="/signals/rssi", name="olfactory RSSI"),
                 rrb.TimeSeriesView(origin="/signals/bout", name="bouts"),
                 rrb.TimeSeriesView(origin="/landmarks/sigma", name="landmark sigma [m]"),
+                rrb.TimeSeriesView(origin="/decision/gain", name="expected gain [nats/s]"),
+                rrb.TextLogView(origin="/decision/log", name="decisions"),
             ),
             column_shares=[3, 2],
         ),
@@ -248,6 +262,7 @@ class TrialViz:
         self._steps: list[tuple[int, float, np.ndarray | None, np.ndarray | None]] = []
         self._banks: list[tuple[float, int | None, LandmarkBank]] = []
         self._targets: list[tuple[float, int | None, np.ndarray]] = []
+        self._decisions: list[Decision] = []
         self._traj_tail: np.ndarray | None = None
         self._block = 0
         self._styled: set[str] = set()
@@ -328,6 +343,7 @@ class TrialViz:
         self._flush_steps()
         self._flush_banks()
         self._flush_targets()
+        self._flush_decisions()
         for path, (ts, vs) in self._scalars.items():
             if ts:
                 self.rec.send_columns(
@@ -640,6 +656,84 @@ class TrialViz:
             columns=rr.Points3D.columns(positions=np.array([r[2] for r in rows])),
         )
 
+    def log_decision(self, decision: Decision) -> None:
+        """One action of the active seeker (:class:`oio_slam.control.active.Decision`): its
+        grid belief, its candidates coloured by score, the chosen target, the phase and the
+        expected gain, at the decision's trial_time and step. Buffered like the steps."""
+        if self.rec is None:
+            return
+        self._decisions.append(decision)
+        g = decision.expected_gain
+        if g is not None and math.isfinite(g):
+            self._scalar("/decision/gain", decision.t_s, g, "expected gain")
+        if len(self._decisions) >= self.config.batch_steps:
+            self._flush_decisions()
+
+    def _flush_decisions(self) -> None:
+        if self.rec is None or not self._decisions:
+            return
+        rows, self._decisions = self._decisions, []
+        idx = [
+            rr.TimeColumn("trial_time", duration=np.array([d.t_s for d in rows])),
+            rr.TimeColumn("step", sequence=np.array([d.k for d in rows], dtype=np.int64)),
+        ]
+        if "world/decision" not in self._styled:
+            self.rec.log("world/belief/grid", rr.Points3D.from_fields(radii=0.005), static=True)
+            self.rec.log(
+                "world/decision/candidates", rr.Points3D.from_fields(radii=0.004), static=True
+            )
+            self.rec.log(
+                "world/decision/chosen",
+                rr.Points3D.from_fields(radii=0.009, colors=[[0, 255, 200]], show_labels=True),
+                static=True,
+            )
+            self._styled.add("world/decision")
+
+        def stacked(arrays: list[np.ndarray], width: int) -> np.ndarray:
+            return np.concatenate([a.reshape(-1, width) for a in arrays])
+
+        cells = [d.belief_cells_m for d in rows]
+        self.rec.send_columns(
+            "world/belief/grid",
+            indexes=idx,
+            columns=rr.Points3D.columns(
+                positions=stacked(cells, 3),
+                colors=stacked([mass_colors(d.belief_mass) for d in rows], 4),
+            ).partition([len(c) for c in cells]),
+        )
+        pts = [d.candidates_m for d in rows]
+        self.rec.send_columns(
+            "world/decision/candidates",
+            indexes=idx,
+            columns=rr.Points3D.columns(
+                positions=stacked(pts, 3),
+                colors=stacked([score_colors(d.scores) for d in rows], 4),
+            ).partition([len(p) for p in pts]),
+        )
+        labels = [_decision_label(d) for d in rows]
+        self.rec.send_columns(
+            "world/decision/chosen",
+            indexes=idx,
+            columns=rr.Points3D.columns(
+                positions=np.array([d.target_m for d in rows], dtype=np.float64).reshape(-1, 3),
+                labels=labels,
+            ),
+        )
+        self.rec.send_columns(
+            "decision/log",
+            indexes=idx,
+            columns=rr.TextLog.columns(
+                text=[
+                    f"step {d.k}: {lab}, {len(d.candidates_m)} candidates"
+                    + ("" if d.chosen_index is None else f", chose #{d.chosen_index}")
+                    + f", belief: {len(d.belief_mass)} cells hold "
+                    + f"{100 * float(np.sum(d.belief_mass)):.0f} %"
+                    for d, lab in zip(rows, labels, strict=True)
+                ],
+                level=["INFO"] * len(rows),
+            ),
+        )
+
     def log_truth(self, sources_m: np.ndarray) -> None:
         """True source positions (K, 3) [m], static."""
         if self.rec is None:
@@ -702,3 +796,10 @@ class TrialViz:
                 f"plume returned shape {c.shape} for {len(pts)} points; expected ({len(pts)},)"
             )
         self.log_plume_slice(t_s, pts, c, vmax_ppm)
+
+
+def _decision_label(d: Decision) -> str:
+    """The phase and the expected gain of a decision, for its chosen point and its log line."""
+    g = d.expected_gain
+    gain = "" if g is None else (f" {g:.4f} nats/s" if math.isfinite(g) else f" {g}")
+    return f"{d.phase}{gain}"
