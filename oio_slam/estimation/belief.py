@@ -197,9 +197,24 @@ def pairwise_distances(a_m: np.ndarray, b_m: np.ndarray) -> np.ndarray:
     return np.sqrt(d2, out=d2)
 
 
+def _row_sums(a: np.ndarray) -> np.ndarray:
+    """(N,) sums of the rows of a (N, K): on a short row (K < 8, which numpy sums one element
+    after the other) column by column in the same order, without numpy's per-row reduction
+    overhead; a longer row by numpy's own sum."""
+    if a.shape[1] >= 8:
+        return a.sum(axis=1)
+    out = a[:, 0].copy()
+    for j in range(1, a.shape[1]):
+        out += a[:, j]
+    return out
+
+
 def _entropy(q: np.ndarray, axis: int) -> np.ndarray:
     q = np.clip(q, 1e-300, 1.0)
-    return -(q * np.log(q)).sum(axis=axis)
+    h = np.log(q)
+    h *= q
+    h = _row_sums(h) if axis == 1 and h.ndim == 2 else h.sum(axis=axis)
+    return np.negative(h, out=h)
 
 
 def _log_ndtr(x: np.ndarray) -> np.ndarray:
@@ -676,12 +691,7 @@ class GridBelief:
             self._log_z = m + math.log(total)  # log of the sum of exp(_log_post)
             w /= total
             self._joint = w
-            # the strengths summed in order (what w.sum(axis=1) does on so short an axis,
-            # without its per-row reduction overhead)
-            cell_w = w[:, 0].copy()
-            for a in range(1, w.shape[1]):
-                cell_w += w[:, a]
-            self._cell_w = cell_w
+            self._cell_w = _row_sums(w)
             self._strength_w = None
             self._mean_m = None
             self._peak_index = int(np.argmax(self._cell_w))
