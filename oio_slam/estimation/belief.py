@@ -712,9 +712,9 @@ class GridBelief:
     def strength_weights(self) -> np.ndarray:
         """(nA,) posterior mass of each strength of ``strengths_db`` (the cells marginalised;
         sums to 1 up to rounding), cached until the next update."""
-        self.joint()
+        joint = self.joint()
         if self._strength_w is None:
-            self._strength_w = self._joint.sum(axis=0)
+            self._strength_w = joint.sum(axis=0)
         return self._strength_w
 
     def mean(self) -> np.ndarray:

@@ -85,9 +85,7 @@ def test_belief_queries_match_the_plain_formulas(residuals):
 
 
 def _obs(k: int, z: np.ndarray) -> tuple[Observation, ...]:
-    return tuple(
-        Observation(float(k), i, float(r), 0.1, 0.05, False, 0.0) for i, r in enumerate(z)
-    )
+    return tuple(Observation(float(k), i, float(r), 0.1, 0.05, False, 0.0) for i, r in enumerate(z))
 
 
 def _closed_loop(seed: int, config: ActiveConfig, n: int = 36):
