@@ -53,7 +53,9 @@ first reading on; the estimator's landmark bank decides when to stop.
 
 Each Command carries its ``phase`` ("localise", "refine", "dwell", "approach", "declare",
 "sweep") and its ``expected_gain`` (expected nats per second of the chosen candidate; for
-approach, of a reading at the landmark; None for a sweep action).
+approach, of a reading at the landmark; None for a sweep action). :attr:`ActiveSeeker.last_decision`
+gives what the last action weighed (its candidates and their scores, the one chosen, the
+belief's heaviest cells) for logs and the rerun recording.
 """
 
 from __future__ import annotations
