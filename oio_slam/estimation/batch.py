@@ -7,6 +7,14 @@ landmark marginals at the optimum. config.batch.engine picks the solver: "gtsam"
 recorded factors under oio_slam.estimation.lm) or "vectorized" (the same problem as arrays,
 oio_slam.estimation.batch_solver; n included when isam2.estimate_n).
 
+config.batch.measurement = "sum" (a trial TOML's ``[estimator.batch] measurement = "sum"``;
+the vectorized engine only) re-solves under the summed measurement: each reading is the sum
+in concentration of every landmark's contribution (oio_slam.models.rssi.RssiModel
+.residual_sum) instead of its associated landmark's alone. The landmark set is the one the
+association built (each group's leading hypothesis: its mirror siblings are alternatives, not
+further sources, and drop out of the bank), every recorded reading counted once; it does not
+spawn or merge landmarks.
+
 Association, initialisation and pruning need a current estimate at every step. Here it comes
 from two cheap recursive estimators instead of iSAM2: a pose filter (odometry prediction,
 then the forward-kinematics prior as a measurement, in the Pose3 tangent) gives the latest
@@ -477,10 +485,15 @@ class BatchEstimator:
             solve,
         )
 
-        prob = problem_from_recording(self._graph)
         b = self.config.batch
+        prob = problem_from_recording(self._graph, b.measurement)
         sol = solve(
-            prob, BatchSolverConfig(max_iterations=b.max_iterations, weight_rounds=b.weight_rounds)
+            prob,
+            BatchSolverConfig(
+                max_iterations=b.max_iterations,
+                weight_rounds=b.weight_rounds,
+                measurement=b.measurement,
+            ),
         )
         values = gtsam.Values()
         assert prob.pose_ids is not None and prob.landmark_ids is not None  # set on construction

@@ -24,6 +24,19 @@ Each iteration of solve():
 Landmark covariances: the marginal of M(j) in the Bayes tree of the system linearised at the
 optimum (the factorisation a next step would start from; the robust weights there matter);
 the landmarks are eliminated last, so they sit in the root clique: no second solve.
+
+The measurement (BatchSolverConfig.measurement): "one" explains each reading by the landmark
+it names (RssiReadings.j), the online graph's model; "sum" by the sum in concentration of
+every landmark's contribution, as a sensor reads several sources
+(oio_slam.models.rssi.RssiModel.residual_sum: its exact Jacobians w.r.t. every landmark's
+position and strength, and the sensor position, carried to the pose through the mount as
+under "one"; d/dn from the landmarks' shares). Every landmark contributes to every reading:
+no share threshold (the sum is a log-sum-exp, so a far landmark's share underflows to 0
+instead of being cut), which costs O(R J) and a dense (R, 4 J [+1]) block of rows: meant for
+the few landmarks of a trial (config.init.max_landmarks, 8 by default). A reading then
+couples its pose to every dense variable; the Schur complement over the poses handles that
+as it handles one landmark. Censoring and the robust kernel act on the summed residual; a
+heteroscedastic model's reweighting takes each reading's sigma at its nearest landmark.
 """
 
 from __future__ import annotations
@@ -43,6 +56,7 @@ import scipy.sparse.linalg
 
 from oio_slam.errors import ConfigError, EstimationError, MeasurementError
 from oio_slam.estimation import se3
+from oio_slam.estimation.config import BATCH_MEASUREMENTS
 from oio_slam.factors.keys import N_KEY, A, L, X, key_char, key_index
 from oio_slam.factors.noise import ROBUST_KERNELS
 from oio_slam.factors.robust import kernel_loss, kernel_weight
@@ -282,7 +296,9 @@ class BatchSolverConfig:
     here are thin and memory-bound: more threads only spin, measured 2.5-4x slower on a
     loaded 2-core machine; run problems in parallel processes instead.
     weight_rounds: solves at most with a heteroscedastic model (see :func:`solve`); 1 keeps
-    the weights the problem came with.
+    the weights the problem came with. measurement: "one" (each reading explained by its
+    landmark j) or "sum" (by every landmark, summed in concentration; see the module
+    docstring).
     """
 
     max_iterations: int = 50
@@ -291,10 +307,16 @@ class BatchSolverConfig:
     min_radius: float = 1e-10
     blas_threads: int | None = 1
     weight_rounds: int = 3
+    measurement: str = "one"
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
             raise ConfigError("batch solver: max_iterations must be >= 1")
+        if self.measurement not in BATCH_MEASUREMENTS:
+            raise ConfigError(
+                f"batch solver: measurement must be one of {BATCH_MEASUREMENTS}, "
+                f"got {self.measurement!r}"
+            )
         if self.weight_rounds < 1:
             raise ConfigError("batch solver: weight_rounds must be >= 1")
         for name in ("relative_tol", "min_radius"):
@@ -315,7 +337,9 @@ class BatchSolution:
     marginal failed); strength_sigmas_db (J,) marginal 1-sigma of the strengths;
     iterations (linearisations that produced a step), error_initial / error_final (0.5
     chi^2 with robust losses, the same number gtsam's graph.error gives), converged;
-    path_loss_n and its marginal 1-sigma path_loss_n_sigma when n is a variable (else None)."""
+    path_loss_n and its marginal 1-sigma path_loss_n_sigma when n is a variable (else None);
+    dense_covariance (D, D): the joint marginal covariance of [L(0), A(0), ..., L(J-1),
+    A(J-1)[, n]] [m^2, m dB, dB^2] the per-landmark ones come from (None if it failed)."""
 
     world_T_ee: np.ndarray
     landmarks_m: np.ndarray
@@ -328,6 +352,7 @@ class BatchSolution:
     converged: bool
     path_loss_n: float | None = None
     path_loss_n_sigma: float | None = None
+    dense_covariance: np.ndarray | None = None
 
 
 # -- the vectorised RSSI pass -----------------------------------------------------------
@@ -335,7 +360,9 @@ class BatchSolution:
 class RssiLinearization:
     """Whitened, robust-weighted rows of R readings: residual (R,) (= sqrt(w) r / sigma),
     d_pose (R, 6) [rotation, translation], d_landmark (R, 3), d_strength (R,), the robust
-    loss (R,) of each reading, and d_n (R,) (the path-loss exponent; empty when n is fixed)."""
+    loss (R,) of each reading, and d_n (R,) (the path-loss exponent; empty when n is fixed).
+    Under the summed measurement a reading has rows on every landmark: d_landmark (R, J, 3)
+    and d_strength (R, J)."""
 
     residual: np.ndarray
     d_pose: np.ndarray
@@ -352,11 +379,16 @@ def linearize_rssi(
     strengths_db: np.ndarray,
     jacobians: bool = True,
     n: float | None = None,
+    measurement: str = "one",
 ) -> RssiLinearization:
     """Every reading's robust whitened residual and Jacobian rows in one numpy pass, at poses
     world_T_ee (N, 4, 4) [or (N, 12) as gtsam.utilities.extractPose3 gives], landmarks
     (J, 3) [m] and strengths (J,) [dB]; n: the path-loss exponent as a variable (None: the
-    model's, no d_n rows). jacobians=False: residuals and losses only."""
+    model's, no d_n rows). jacobians=False: residuals and losses only. measurement: "one"
+    (each reading predicted by its landmark j) or "sum" (by all J, summed in concentration:
+    RssiModel.residual_sum)."""
+    if measurement not in BATCH_MEASUREMENTS:
+        raise ConfigError(f"measurement must be one of {BATCH_MEASUREMENTS}, got {measurement!r}")
     rd = problem.readings
     model = problem.model
     if world_T_ee.ndim == 2:  # (N, 12): row-major rotation, then translation
@@ -367,6 +399,8 @@ def linearize_rssi(
         trans = world_T_ee[rd.k, :3, 3]
     t_m = problem.ee_T_sensor[rd.i, :3, 3]  # sensor position in the fingertip frame
     p = np.einsum("rab,rb->ra", rot, t_m) + trans
+    if measurement == "sum" and len(landmarks_m):
+        return _linearize_sum(problem, rot, t_m, p, landmarks_m, strengths_db, jacobians, n)
     diff = p - landmarks_m[rd.j]
     d = np.sqrt(np.einsum("ra,ra->r", diff, diff))
     pred = model.predict(d, strengths_db[rd.j], n=n)
@@ -390,6 +424,52 @@ def linearize_rssi(
     d_pose = np.concatenate([np.cross(t_m, v), v], axis=1) * g[:, None]
     d_n = np.empty((0,)) if n is None else c * (-10.0 * np.asarray(model.log10_d_eff(d)))
     return RssiLinearization(sw * e, d_pose, -u * g[:, None], c, loss, d_n)
+
+
+def _whiten(problem: BatchProblem, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(e = r / sigma, the robust loss of e, d whitened row / d r = sqrt(w) / sigma) of
+    residuals r (R,) [dB] at the problem's reading sigmas."""
+    sigma = (
+        float(problem.model.factor_sigma_db)
+        if problem.reading_sigma_db is None
+        else problem.reading_sigma_db
+    )
+    e = np.asarray(r, dtype=np.float64) / sigma
+    loss = kernel_loss(e, problem.robust_kernel, problem.robust_k)
+    sw = np.sqrt(kernel_weight(e, problem.robust_kernel, problem.robust_k))
+    return e, loss, sw / sigma
+
+
+def _linearize_sum(
+    problem: BatchProblem,
+    rot: np.ndarray,
+    t_m: np.ndarray,
+    p: np.ndarray,
+    landmarks_m: np.ndarray,
+    strengths_db: np.ndarray,
+    jacobians: bool,
+    n: float | None,
+) -> RssiLinearization:
+    """:func:`linearize_rssi` under the summed measurement: rotations rot (R, 3, 3) of each
+    reading's pose, its sensor's mount offset t_m (R, 3) [m] and position p (R, 3) [m]."""
+    model = problem.model
+    r, d_src, d_a, d_x = model.residual_sum(p, landmarks_m, strengths_db, problem.readings.z_db, n=n)
+    e, loss, c = _whiten(problem, r)
+    sw_e = c * np.asarray(r, dtype=np.float64)  # sqrt(w) e
+    if not jacobians:
+        empty = np.empty((0,))
+        return RssiLinearization(sw_e, empty, empty, empty, loss)
+    v = np.einsum("rba,rb->ra", rot, d_x)  # d r / d sensor position, in the fingertip frame
+    # world_T_ee * Exp([w, t]) moves the sensor by R (w x t_m + t): d r / d xi = [t_m x v, v]
+    d_pose = np.concatenate([np.cross(t_m, v), v], axis=1) * c[:, None]
+    d_n = np.empty((0,))
+    if n is not None:  # d pred / d n = sum_j w_j d p_j / d n, d_a = dr/dpred w_j
+        diff = landmarks_m[None, :, :] - p[:, None, :]
+        log_de = np.asarray(model.log10_d_eff_sq(np.einsum("rjk,rjk->rj", diff, diff)))
+        d_n = c * np.einsum("rj,rj->r", d_a, -10.0 * log_de)
+    return RssiLinearization(
+        sw_e, d_pose, d_src * c[:, None, None], d_a * c[:, None], loss, d_n
+    )
 
 
 # -- the linear system ------------------------------------------------------------------
@@ -558,10 +638,18 @@ class _System:
     """The problem's normal equations from the vectorised linearisation: poses banded
     (odometry couples pose pairs), the dense variables (landmarks, strengths, n) coupled to
     every pose that observed them. Sums over factors are np.bincount over index arrays built
-    once here."""
+    once here. measurement "sum": every reading has rows on every dense variable; their
+    products are dense matrix products (a reading-to-pose selection for the pose coupling)."""
 
-    def __init__(self, problem: BatchProblem) -> None:
+    def __init__(self, problem: BatchProblem, measurement: str = "one") -> None:
+        if measurement not in BATCH_MEASUREMENTS:
+            raise ConfigError(
+                f"batch solver: measurement must be one of {BATCH_MEASUREMENTS}, "
+                f"got {measurement!r}"
+            )
         self.problem = problem
+        self.summed = measurement == "sum" and len(problem.landmarks_m) > 0
+        self.measurement = measurement
         self.n_poses = n = len(problem.world_T_ee)
         self.n_lm = len(problem.landmarks_m)
         self.estimate_n = problem.path_loss is not None
@@ -589,15 +677,21 @@ class _System:
             [(6 * k[:, None] + e6).ravel() for k in (self.prior_k, self.k0, self.k1, rd.k)]
         )
         # pose-dense coupling (6N * D): reading r's pose rows times its dense columns
-        cols = 4 * rd.j[:, None] + np.arange(4)[None, :]  # (R, 4)
-        if self.estimate_n:
-            cols = np.concatenate([cols, np.full((len(rd.k), 1), dim - 1)], axis=1)
-        self.cols = cols
-        self.hpl_idx = (
-            ((6 * rd.k[:, None] + e6)[:, :, None] * dim) + cols[:, None, :]
-        ).ravel()  # (R, 6, C)
-        self.hll_idx = (cols[:, :, None] * dim + cols[:, None, :]).ravel()  # (R, C, C)
-        self.gl_idx = cols.ravel()
+        if self.summed:  # every column: reading r -> pose k(r) as a sparse (N, R) selection
+            n_r = len(rd.k)
+            self.select = scipy.sparse.csr_matrix(
+                (np.ones(n_r), (rd.k, np.arange(n_r))), shape=(n, n_r)
+            )
+        else:
+            cols = 4 * rd.j[:, None] + np.arange(4)[None, :]  # (R, 4)
+            if self.estimate_n:
+                cols = np.concatenate([cols, np.full((len(rd.k), 1), dim - 1)], axis=1)
+            self.cols = cols
+            self.hpl_idx = (
+                ((6 * rd.k[:, None] + e6)[:, :, None] * dim) + cols[:, None, :]
+            ).ravel()  # (R, 6, C)
+            self.hll_idx = (cols[:, :, None] * dim + cols[:, None, :]).ravel()  # (R, C, C)
+            self.gl_idx = cols.ravel()
         if self.banded:
             a, b = np.tril_indices(6)
             base = 6 * np.arange(n)[:, None]
@@ -670,7 +764,13 @@ class _System:
     def error(self, pt: _Point) -> float:
         """The total error (0.5 chi^2 with robust losses) at pt."""
         lin = linearize_rssi(
-            self.problem, pt.matrices(), pt.lm[:, :3], pt.lm[:, 3], jacobians=False, n=pt.n
+            self.problem,
+            pt.matrices(),
+            pt.lm[:, :3],
+            pt.lm[:, 3],
+            jacobians=False,
+            n=pt.n,
+            measurement=self.measurement,
         )
         ep, eo, _, _ = self._pose_residuals(pt)
         chi = np.einsum("pa,pab,pb->", ep, self.prior_info, ep)
@@ -680,7 +780,14 @@ class _System:
     def linearize(self, pt: _Point) -> _Step:
         """The Gauss-Newton system at pt."""
         n, dim = self.n_poses, self.dim
-        lin = linearize_rssi(self.problem, pt.matrices(), pt.lm[:, :3], pt.lm[:, 3], n=pt.n)
+        lin = linearize_rssi(
+            self.problem,
+            pt.matrices(),
+            pt.lm[:, :3],
+            pt.lm[:, 3],
+            n=pt.n,
+            measurement=self.measurement,
+        )
         # pose priors and odometry: J^T Lambda J and J^T Lambda e
         ep, eo, relR, relt = self._pose_residuals(pt)
         Jp = se3.log_derivative(ep)
@@ -689,7 +796,14 @@ class _System:
         J0tL = np.swapaxes(J0, 1, 2) @ self.odo_info
         J1tL = np.swapaxes(J1, 1, 2) @ self.odo_info
         res, dp = lin.residual, lin.d_pose
-        rows = [lin.d_landmark, lin.d_strength[:, None]]
+        if self.summed:  # (R, J, 4) -> (R, 4 J): [L(0), A(0), L(1), ...]
+            rows = [
+                np.concatenate([lin.d_landmark, lin.d_strength[:, :, None]], axis=2).reshape(
+                    len(res), -1
+                )
+            ]
+        else:
+            rows = [lin.d_landmark, lin.d_strength[:, None]]
         if self.estimate_n:
             rows.append(lin.d_n[:, None])
         dense = np.concatenate(rows, axis=1)  # (R, C): reading r's rows on its dense columns
@@ -712,14 +826,25 @@ class _System:
         )
         gp = np.bincount(self.grad_idx, grad_vals, minlength=6 * n)
         off = J1tL @ J0  # H[k1, k0]
-        hpl = np.bincount(
-            self.hpl_idx, (dp[:, :, None] * dense[:, None, :]).ravel(), minlength=6 * n * dim
-        ).reshape(6 * n, dim)
         _, prior_grad = self._dense_prior(pt.dense())
-        hll = np.bincount(
-            self.hll_idx, (dense[:, :, None] * dense[:, None, :]).ravel(), minlength=dim * dim
-        ).reshape(dim, dim) + np.diag(self.prior_w)
-        gl = np.bincount(self.gl_idx, (dense * res[:, None]).ravel(), minlength=dim) + prior_grad
+        if self.summed:
+            prod = (dp[:, :, None] * dense[:, None, :]).reshape(len(res), 6 * dim)
+            hpl = np.asarray(self.select @ prod).reshape(6 * n, dim)
+            hll = dense.T @ dense + np.diag(self.prior_w)
+            gl = dense.T @ res + prior_grad
+        else:
+            hpl = np.bincount(
+                self.hpl_idx, (dp[:, :, None] * dense[:, None, :]).ravel(), minlength=6 * n * dim
+            ).reshape(6 * n, dim)
+            hll = np.bincount(
+                self.hll_idx,
+                (dense[:, :, None] * dense[:, None, :]).ravel(),
+                minlength=dim * dim,
+            ).reshape(dim, dim) + np.diag(self.prior_w)
+            gl = (
+                np.bincount(self.gl_idx, (dense * res[:, None]).ravel(), minlength=dim)
+                + prior_grad
+            )
         return _Step(self, gp, gl, self._pose_blocks(diag, off), hpl, hll)
 
 
@@ -775,17 +900,25 @@ def sensor_positions(problem: BatchProblem, world_T_ee: np.ndarray) -> np.ndarra
     return np.einsum("rab,rb->ra", world_T_ee[rd.k, :3, :3], t_m) + world_T_ee[rd.k, :3, 3]
 
 
-def reading_sigmas(problem: BatchProblem, solution: BatchSolution) -> np.ndarray:
+def reading_sigmas(
+    problem: BatchProblem, solution: BatchSolution, measurement: str = "one"
+) -> np.ndarray:
     """Each reading's factor sigma (R,) [dB] at a solution: the model's factor_sigma_at at
-    the distance from its sensor to its landmark and that landmark's position variance
-    (trace of its marginal covariance; inf when the marginal failed: the far sigma),
-    rounded up as the online graph rounds (oio_slam.estimation.common.reading_sigmas_db)."""
+    the distance from its sensor to its landmark (measurement "sum": to the nearest landmark)
+    and that landmark's position variance (trace of its marginal covariance; inf when the
+    marginal failed: the far sigma), rounded up as the online graph rounds
+    (oio_slam.estimation.common.reading_sigmas_db)."""
     from oio_slam.estimation.common import reading_sigmas_db
 
     rd = problem.readings
-    diff = sensor_positions(problem, solution.world_T_ee) - solution.landmarks_m[rd.j]
+    sensors = sensor_positions(problem, solution.world_T_ee)
+    j = rd.j
+    if measurement == "sum" and len(solution.landmarks_m):
+        off = solution.landmarks_m[None, :, :] - sensors[:, None, :]
+        j = np.argmin(np.einsum("rjk,rjk->rj", off, off), axis=1)
+    diff = sensors - solution.landmarks_m[j]
     d = np.sqrt(np.einsum("ra,ra->r", diff, diff))
-    var = np.trace(solution.landmark_covariances_m2, axis1=1, axis2=2)[rd.j]
+    var = np.trace(solution.landmark_covariances_m2, axis1=1, axis2=2)[j]
     var = np.where(np.isfinite(var), var, np.inf)
     return np.asarray(reading_sigmas_db(problem.model, d, var, rd.still_s), dtype=np.float64)
 
@@ -798,7 +931,7 @@ def _solve_reweighted(problem: BatchProblem, cfg: BatchSolverConfig) -> BatchSol
 
     sigma = problem.reading_sigma_db
     for _ in range(cfg.weight_rounds - 1):
-        new = reading_sigmas(problem, sol)
+        new = reading_sigmas(problem, sol, cfg.measurement)
         if sigma is not None and np.array_equal(new, sigma):
             break
         sigma = new
@@ -819,7 +952,7 @@ def _solve_reweighted(problem: BatchProblem, cfg: BatchSolverConfig) -> BatchSol
 
 
 def _solve(problem: BatchProblem, cfg: BatchSolverConfig) -> BatchSolution:
-    sysm = _System(problem)
+    sysm = _System(problem, cfg.measurement)
     pl = problem.path_loss
     pt = _Point(
         problem.world_T_ee[:, :3, :3].copy(),
@@ -873,12 +1006,14 @@ def _solve(problem: BatchProblem, cfg: BatchSolverConfig) -> BatchSolution:
     covs = np.full((sysm.n_lm, 3, 3), math.inf)
     a_sig = np.full(sysm.n_lm, math.inf)
     n_sig: float | None = None
+    dense_cov: np.ndarray | None = None
     if sysm.dim:
         try:
             cov = st.covariance()
         except np.linalg.LinAlgError as e:
             logger.warning("batch solver: landmark marginals failed: %s", e)
         else:
+            dense_cov = cov
             for j in range(sysm.n_lm):
                 c4 = cov[4 * j : 4 * j + 4, 4 * j : 4 * j + 4]
                 covs[j] = c4[:3, :3]
@@ -898,6 +1033,7 @@ def _solve(problem: BatchProblem, cfg: BatchSolverConfig) -> BatchSolution:
         converged,
         pt.n,
         n_sig,
+        dense_cov,
     )
 
 
@@ -907,16 +1043,32 @@ def _covariance(f: gtsam.NoiseModelFactor) -> np.ndarray:
     return np.asarray(f.noiseModel().covariance(), dtype=np.float64)  # type: ignore[attr-defined]
 
 
-def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:
+def problem_from_recording(graph: OlfactoryGraph, measurement: str = "one") -> BatchProblem:
     """The batch problem of what a recording OlfactoryGraph (record=True) has seen: its
     recorded initial values, pose priors, odometry, landmark and strength priors and RSSI
     readings, minus the pruned mirror hypotheses (the graph BatchEstimator.graph() builds, as
-    arrays), with the config's RSSI model and robust kernel."""
+    arrays), with the config's RSSI model and robust kernel.
+
+    measurement "sum" (the problem a summed solve takes): each group's leading hypothesis
+    only (LandmarkManager.leaders; its live siblings are alternatives for the same source,
+    which a sum would count twice), and each reading once: the online graph gives every
+    live hypothesis of a group its own copy, and a group's readings all reach its leader."""
     if not graph.record:
         raise EstimationError("batch solver: the graph was not recording; use record=True")
+    if measurement not in BATCH_MEASUREMENTS:
+        raise ConfigError(
+            f"batch solver: measurement must be one of {BATCH_MEASUREMENTS}, got {measurement!r}"
+        )
     cfg = graph.config
     rec = graph.recorded_initial
-    pruned = graph.pruned
+    pruned = set(graph.pruned)
+    if measurement == "sum":
+        leaders = graph.manager.leaders()
+        pruned |= {
+            key_index(key)
+            for key in rec.keys()  # noqa: SIM118 - gtsam.Values
+            if key_char(key) == "l" and key_index(key) not in leaders
+        }
     ks, js = [], []
     for key in rec.keys():  # noqa: SIM118 - gtsam.Values
         c, idx = key_char(key), key_index(key)
@@ -973,6 +1125,19 @@ def problem_from_recording(graph: OlfactoryGraph) -> BatchProblem:
             f"batch solver: {n_custom} recorded RSSI factors but {len(readings)} recorded "
             "readings; record every RSSI reading with its factor"
         )
+    if measurement == "sum":
+        seen: set[tuple[int, int]] = set()
+        unique = []
+        for r in readings:
+            if (r.k, r.i) not in seen:
+                seen.add((r.k, r.i))
+                unique.append(r)
+        if len(unique) < len(readings):
+            logger.info(
+                "batch solver: %d duplicate (step, sensor) readings; each kept once",
+                len(readings) - len(unique),
+            )
+        readings = unique
     rk = np.array([kpos[r.k] for r in readings], dtype=np.int64)
     rj = np.array([jpos[r.j] for r in readings], dtype=np.int64)
     ri = np.array([r.i for r in readings], dtype=np.int64)

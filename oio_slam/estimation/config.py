@@ -206,6 +206,8 @@ class EkfConfig:
 
 
 BATCH_ENGINES: tuple[str, ...] = ("gtsam", "vectorized")
+#: BatchConfig.measurement: what predicts a reading (see BatchConfig)
+BATCH_MEASUREMENTS: tuple[str, ...] = ("one", "sum")
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -221,6 +223,11 @@ class BatchConfig:
     # solves at most with a heteroscedastic RSSI model: each reweights the readings at the
     # last solution (iteratively reweighted least squares); 1 keeps the arrival weights
     weight_rounds: int = 3
+    # what predicts a reading: "one" (the landmark it was associated with, as in the online
+    # graph) or "sum" (the sum in concentration of every landmark's contribution, as a
+    # sensor reads several sources: RssiModel.residual_sum; each group's leading hypothesis
+    # only, every reading once; the vectorized engine only)
+    measurement: str = "one"
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
@@ -231,6 +238,16 @@ class BatchConfig:
             raise ConfigError(
                 f"estimator config: batch.engine must be one of {BATCH_ENGINES}, "
                 f"got {self.engine!r}"
+            )
+        if self.measurement not in BATCH_MEASUREMENTS:
+            raise ConfigError(
+                f"estimator config: batch.measurement must be one of {BATCH_MEASUREMENTS}, "
+                f"got {self.measurement!r}"
+            )
+        if self.measurement == "sum" and self.engine != "vectorized":
+            raise ConfigError(
+                "estimator config: batch.measurement = 'sum' needs batch.engine = "
+                "'vectorized' (the gtsam engine has one RSSI factor per landmark)"
             )
 
 
