@@ -453,7 +453,9 @@ def _linearize_sum(
     """:func:`linearize_rssi` under the summed measurement: rotations rot (R, 3, 3) of each
     reading's pose, its sensor's mount offset t_m (R, 3) [m] and position p (R, 3) [m]."""
     model = problem.model
-    r, d_src, d_a, d_x = model.residual_sum(p, landmarks_m, strengths_db, problem.readings.z_db, n=n)
+    r, d_src, d_a, d_x = model.residual_sum(
+        p, landmarks_m, strengths_db, problem.readings.z_db, n=n
+    )
     e, loss, c = _whiten(problem, r)
     sw_e = c * np.asarray(r, dtype=np.float64)  # sqrt(w) e
     if not jacobians:
@@ -467,9 +469,7 @@ def _linearize_sum(
         diff = landmarks_m[None, :, :] - p[:, None, :]
         log_de = np.asarray(model.log10_d_eff_sq(np.einsum("rjk,rjk->rj", diff, diff)))
         d_n = c * np.einsum("rj,rj->r", d_a, -10.0 * log_de)
-    return RssiLinearization(
-        sw_e, d_pose, d_src * c[:, None, None], d_a * c[:, None], loss, d_n
-    )
+    return RssiLinearization(sw_e, d_pose, d_src * c[:, None, None], d_a * c[:, None], loss, d_n)
 
 
 # -- the linear system ------------------------------------------------------------------
@@ -842,8 +842,7 @@ class _System:
                 minlength=dim * dim,
             ).reshape(dim, dim) + np.diag(self.prior_w)
             gl = (
-                np.bincount(self.gl_idx, (dense * res[:, None]).ravel(), minlength=dim)
-                + prior_grad
+                np.bincount(self.gl_idx, (dense * res[:, None]).ravel(), minlength=dim) + prior_grad
             )
         return _Step(self, gp, gl, self._pose_blocks(diag, off), hpl, hll)
 
