@@ -12,6 +12,25 @@ the model explains the readings to their noise), per model and seed, and their m
 Mind the bound: at 300 steps the Cramer-Rao bound of the summed model itself puts the
 inner sources' position 1-sigma at 0.10-0.14 m (the arc sweep hardly tells apart position
 and strength of sources 0.18 m apart), so the position RMSE of either model is near it.
+
+The batch solver (oio_slam.estimation.batch_solver) under its two measurements,
+BatchSolverConfig.measurement "one" and "sum", in two more sections; per source: found or not
+(a landmark within --found-radius, matched one to one, nearest first), its position error
+and NEES (3 dof: e^T P^-1 e with the landmark's marginal covariance):
+
+* ``solver``: the same synthetic trials (--trial five, or three: three sources 0.28 m
+  apart), full poses (a prior at every forward-kinematics pose,
+  no odometry: the synthetic odometry is those poses' differences), the five landmarks
+  started 3 cm and 2 dB off the truth, each reading on its nearest true source for "one";
+* ``estimator``: BatchEstimator on the same trials with its own association (the landmark
+  set it built), re-solved under each measurement ([estimator.batch] measurement);
+* ``--logs LOG.mcap ...``: recorded trials (e.g. ``oio-slam run --scenario pair --task map
+  --log ...``) replayed with the batch estimator under each measurement, scored against the
+  log's true sources.
+
+    .venv/bin/python benchmarks/bench_sum_model.py --sections solver,estimator \
+        --logs pair_map_1.mcap distractors_map_1.mcap
+
 Writes out/bench/sum_model.json.
 """
 
@@ -24,7 +43,14 @@ import numpy as np
 from _common import write
 
 from oio_slam.estimation.summed import fit_sources
-from oio_slam.estimation.synthetic import SyntheticTrialConfig, make_trial, rssi_model
+from oio_slam.estimation.synthetic import (
+    SyntheticTrialConfig,
+    estimator_config_kwargs,
+    make_trial,
+    rssi_model,
+)
+
+MEASUREMENTS = ("one", "sum")
 
 
 def five_sources(n_steps: int) -> SyntheticTrialConfig:
@@ -34,6 +60,26 @@ def five_sources(n_steps: int) -> SyntheticTrialConfig:
         rssi_sigma_db=2.0,
         sources_m=tuple((0.36 * math.cos(p), 0.36 * math.sin(p), 0.12) for p in phis),
         strengths_db=tuple(-10.0 - j for j in range(5)),
+    )
+
+
+def three_sources(n_steps: int) -> SyntheticTrialConfig:
+    """Three sources 0.28 m apart inside the sweep (heights 0.27 / 0.32 m), the sweep's
+    periods incommensurate with its 1 s steps (at the default 30 s period the path repeats
+    every 30 steps): a problem whose summed fit is near-Gaussian (tests/estimation/
+    test_batch_sum.py checks its NEES)."""
+    phis = np.linspace(-0.8, 0.8, 3)
+    return SyntheticTrialConfig(
+        n_steps=n_steps,
+        rssi_sigma_db=1.0,
+        radius_m=0.33,
+        radial_amplitude_m=0.12,
+        sweep_period_s=31.7,
+        sources_m=tuple(
+            (0.36 * math.cos(p), 0.36 * math.sin(p), 0.27 + 0.05 * (q % 2))
+            for q, p in enumerate(phis)
+        ),
+        strengths_db=tuple(-10.0 - j for j in range(3)),
     )
 
 
@@ -65,28 +111,216 @@ def run_seed(tc: SyntheticTrialConfig, seed: int) -> dict:
     return out
 
 
+def score(
+    sources_m: np.ndarray, positions_m: np.ndarray, covariances_m2: np.ndarray, radius_m: float
+) -> dict:
+    """Per true source (K, 3) [m]: the landmark (positions (J, 3), covariances (J, 3, 3))
+    matched to it one to one, nearest pairs first, if within radius_m [m]; its error [m] and
+    NEES (3 dof). Also the landmarks left unmatched."""
+    k, j = len(sources_m), len(positions_m)
+    d = (
+        np.linalg.norm(sources_m[:, None, :] - positions_m[None, :, :], axis=2)
+        if j
+        else np.zeros((k, 0))
+    )
+    match: dict[int, int] = {}
+    for flat in np.argsort(d, axis=None):
+        s, q = np.unravel_index(int(flat), d.shape)
+        if d[s, q] > radius_m:
+            break
+        if s not in match and q not in match.values():
+            match[int(s)] = int(q)
+    rows = []
+    for s in range(k):
+        q = match.get(s)
+        if q is None:
+            rows.append({"found": False, "error_m": None, "nees": None})
+            continue
+        e = positions_m[q] - sources_m[s]
+        cov = covariances_m2[q]
+        nees = float(e @ np.linalg.solve(cov, e)) if np.all(np.isfinite(cov)) else None
+        rows.append({"found": True, "error_m": float(np.linalg.norm(e)), "nees": nees})
+    return {"sources": rows, "n_landmarks": j, "n_unmatched": j - len(match)}
+
+
+def _solver_problem(tc: SyntheticTrialConfig, seed: int):
+    """The 5-source trial of seed as a batch problem (see the module docstring)."""
+    import gtsam
+
+    from oio_slam.estimation.batch_solver import (
+        BatchProblem,
+        LandmarkPriors,
+        OdometryChain,
+        PosePriors,
+        RssiReadings,
+    )
+
+    rng = np.random.default_rng(seed)
+    trial = make_trial(tc, rng)
+    poses = np.array([s.world_T_ee.matrix() for s in trial.steps])
+    n = len(poses)
+    sig = np.array([tc.odo_rot_sigma_rad] * 3 + [tc.odo_trans_sigma_m] * 3)
+    mounts = np.array([gtsam.Pose3(gtsam.Rot3(), np.array(m)).matrix() for m in tc.ee_T_sensor])
+    obs = [(s.k, o) for s in trial.steps for o in s.observations]
+    rk = np.array([k for k, _ in obs])
+    ri = np.array([o.sensor_id for _, o in obs])
+    sensors = np.einsum("rab,rb->ra", poses[rk, :3, :3], mounts[ri, :3, 3]) + poses[rk, :3, 3]
+    src = trial.sources_m
+    rj = np.argmin(np.linalg.norm(sensors[:, None, :] - src[None, :, :], axis=2), axis=1)
+    lm0 = src + rng.normal(0.0, 0.03, src.shape)
+    a0 = np.array(tc.strengths_db) + rng.normal(0.0, 2.0, len(src))
+    prob = BatchProblem(
+        world_T_ee=poses,
+        pose_priors=PosePriors(np.arange(n), poses, np.repeat(np.diag(sig**2)[None], n, 0)),
+        odometry=OdometryChain(np.zeros((0, 2)), np.zeros((0, 4, 4)), np.zeros((0, 6, 6))),
+        readings=RssiReadings(
+            rk, rj, ri, np.array([o.rssi for _, o in obs]), np.array([o.still_s for _, o in obs])
+        ),
+        ee_T_sensor=mounts,
+        landmarks_m=lm0,
+        strengths_db=a0,
+        landmark_priors=LandmarkPriors(lm0, np.ones(len(src)), a0, np.full(len(src), 10.0)),
+        model=rssi_model(tc),
+    )
+    return prob, src
+
+
+def run_solver(tc: SyntheticTrialConfig, seed: int, radius_m: float) -> dict:
+    from oio_slam.estimation.batch_solver import BatchSolverConfig, solve
+
+    prob, src = _solver_problem(tc, seed)
+    out: dict = {"seed": seed}
+    for m in MEASUREMENTS:
+        sol = solve(prob, BatchSolverConfig(measurement=m))
+        out[m] = score(src, sol.landmarks_m, sol.landmark_covariances_m2, radius_m)
+    return out
+
+
+def _bank_score(bank, sources_m: np.ndarray, radius_m: float) -> dict:
+    pos = np.array([lm.position_m for lm in bank.landmarks]).reshape(-1, 3)
+    cov = np.array([lm.covariance_m2 for lm in bank.landmarks]).reshape(-1, 3, 3)
+    return score(sources_m, pos, cov, radius_m)
+
+
+def run_estimator(tc: SyntheticTrialConfig, seed: int, radius_m: float) -> dict:
+    import dataclasses
+
+    from oio_slam.estimation import BatchEstimator, EstimatorConfig
+
+    trial = make_trial(tc, np.random.default_rng(seed))
+    cfg = EstimatorConfig(**estimator_config_kwargs(tc))
+    est = BatchEstimator(cfg)
+    for s in trial.steps:
+        est.add_step(s)
+    out: dict = {"seed": seed}
+    for m in MEASUREMENTS:
+        b = BatchEstimator.from_recording(
+            est.recording, dataclasses.replace(cfg.batch, measurement=m)
+        )
+        out[m] = _bank_score(b.bank(), trial.sources_m, radius_m)
+    return out
+
+
+def run_log(path: str, radius_m: float) -> dict:
+    from oio_slam.app.replay import replay
+    from oio_slam.config import TrialConfig
+    from oio_slam.io import TrialLogReader
+
+    out: dict = {"log": path}
+    for m in MEASUREMENTS:
+        reader = TrialLogReader(path)
+        if not reader.has_truth:
+            raise SystemExit(f"{path} holds no ground truth; record it with oio-slam run")
+        stages = TrialConfig(estimator={"batch": {"measurement": m}})
+        res = replay(reader, "batch", stages=stages)
+        out[m] = _bank_score(res.banks[-1], np.asarray(reader.truth.sources_m), radius_m)
+    return out
+
+
+def summarise(rows: list[dict]) -> dict:
+    """Per measurement: sources found / total, median and max error [m] and mean NEES of the
+    found ones, landmarks left unmatched."""
+    out = {}
+    for m in MEASUREMENTS:
+        src = [s for r in rows for s in r[m]["sources"]]
+        found = [s for s in src if s["found"]]
+        err = [s["error_m"] for s in found]
+        nees = [s["nees"] for s in found if s["nees"] is not None]
+        out[m] = {
+            "found": len(found),
+            "sources": len(src),
+            "error_median_m": float(np.median(err)) if err else None,
+            "error_max_m": float(np.max(err)) if err else None,
+            "nees_mean": float(np.mean(nees)) if nees else None,
+            "nees_median": float(np.median(nees)) if nees else None,
+            "unmatched_landmarks": int(sum(r[m]["n_unmatched"] for r in rows)),
+        }
+    return out
+
+
+def _print_rows(name: str, rows: list[dict], key: str) -> None:
+    for r in rows:
+        cells = []
+        for m in MEASUREMENTS:
+            parts = [
+                f"{s['error_m']:.3f}/{s['nees']:.1f}"
+                if s["found"] and s["nees"] is not None
+                else (f"{s['error_m']:.3f}/-" if s["found"] else "miss")
+                for s in r[m]["sources"]
+            ]
+            cells.append(f"{m}: [{', '.join(parts)}] +{r[m]['n_unmatched']}")
+        print(f"{name} {r[key]}: " + "  ".join(cells))
+    print(f"{name} summary: {summarise(rows)}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument(
+        "--sections",
+        default="fit",
+        help="comma-separated: fit (the scipy comparison), solver, estimator (default fit)",
+    )
+    ap.add_argument("--logs", nargs="*", default=[], help="trial logs to replay (MCAP)")
+    ap.add_argument("--found-radius", type=float, default=0.10, help="[m] (default 0.10)")
+    ap.add_argument(
+        "--trial",
+        choices=("five", "three"),
+        default="five",
+        help="synthetic sources: five (the 5-source bench, default) or three (0.28 m apart)",
+    )
     args = ap.parse_args()
-    tc = five_sources(args.steps)
-    rows = [run_seed(tc, seed) for seed in range(args.seeds)]
-    for r in rows:
-        print(
-            f"seed {r['seed']}: position RMSE sum {r['sum']['position_rmse_m']:.4f} m, "
-            f"one {r['one']['position_rmse_m']:.4f} m; strength RMSE sum "
-            f"{r['sum']['strength_rmse_db']:.2f} dB, one {r['one']['strength_rmse_db']:.2f} dB"
-        )
-    med = {
-        m: {
-            k: float(np.median([r[m][k] for r in rows]))
-            for k in ("position_rmse_m", "strength_rmse_db", "strength_bias_db", "cost_per_reading")
+    sections = {x.strip() for x in args.sections.split(",") if x.strip()}
+    unknown = sections - {"fit", "solver", "estimator"}
+    if unknown:
+        ap.error(f"unknown sections {sorted(unknown)}")
+    tc = five_sources(args.steps) if args.trial == "five" else three_sources(args.steps)
+    figures: dict = {"trial": args.trial, "steps": args.steps, "found_radius_m": args.found_radius}
+    if "fit" in sections:
+        rows = [run_seed(tc, seed) for seed in range(args.seeds)]
+        for r in rows:
+            print(
+                f"seed {r['seed']}: position RMSE sum {r['sum']['position_rmse_m']:.4f} m, "
+                f"one {r['one']['position_rmse_m']:.4f} m; strength RMSE sum "
+                f"{r['sum']['strength_rmse_db']:.2f} dB, one {r['one']['strength_rmse_db']:.2f} dB"
+            )
+        keys = ("position_rmse_m", "strength_rmse_db", "strength_bias_db", "cost_per_reading")
+        med = {
+            m: {k: float(np.median([r[m][k] for r in rows])) for k in keys} for m in ("sum", "one")
         }
-        for m in ("sum", "one")
-    }
-    print(f"median: {med}")
-    write("sum_model", {"steps": args.steps, "trials": rows, "median": med})
+        print(f"median: {med}")
+        figures.update({"trials": rows, "median": med})
+    for name, fn in (("solver", run_solver), ("estimator", run_estimator)):
+        if name in sections:
+            rows = [fn(tc, seed, args.found_radius) for seed in range(args.seeds)]
+            _print_rows(name, rows, "seed")
+            figures[name] = {"trials": rows, "summary": summarise(rows)}
+    if args.logs:
+        rows = [run_log(p, args.found_radius) for p in args.logs]
+        _print_rows("log", rows, "log")
+        figures["logs"] = {"trials": rows, "summary": summarise(rows)}
+    write("sum_model", figures)
 
 
 if __name__ == "__main__":

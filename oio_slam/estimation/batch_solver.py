@@ -456,7 +456,7 @@ def _linearize_sum(
     r, d_src, d_a, d_x = model.residual_sum(
         p, landmarks_m, strengths_db, problem.readings.z_db, n=n
     )
-    e, loss, c = _whiten(problem, r)
+    _, loss, c = _whiten(problem, r)
     sw_e = c * np.asarray(r, dtype=np.float64)  # sqrt(w) e
     if not jacobians:
         empty = np.empty((0,))
