@@ -18,10 +18,10 @@ BatchSolverConfig.measurement "one" and "sum", in two more sections; per source:
 (a landmark within --found-radius, matched one to one, nearest first), its position error
 and NEES (3 dof: e^T P^-1 e with the landmark's marginal covariance):
 
-* ``solver``: the same synthetic trials (--trial five, or three: three sources 0.28 m
-  apart), full poses (a prior at every forward-kinematics pose,
-  no odometry: the synthetic odometry is those poses' differences), the five landmarks
-  started 3 cm and 2 dB off the truth, each reading on its nearest true source for "one";
+* ``solver``: the synthetic trials (--trial five: the bench above; three: three sources
+  0.28 m apart), full poses (a prior at every forward-kinematics pose, no odometry: the
+  synthetic odometry is those poses' differences), one landmark per source started 3 cm
+  and 2 dB off the truth, each reading on its nearest true source for "one";
 * ``estimator``: BatchEstimator on the same trials with its own association (the landmark
   set it built), re-solved under each measurement ([estimator.batch] measurement);
 * ``--logs LOG.mcap ...``: recorded trials (e.g. ``oio-slam run --scenario pair --task map
@@ -29,7 +29,7 @@ and NEES (3 dof: e^T P^-1 e with the landmark's marginal covariance):
   log's true sources.
 
     .venv/bin/python benchmarks/bench_sum_model.py --sections solver,estimator \
-        --logs pair_map_1.mcap distractors_map_1.mcap
+        [--trial three] [--seeds 20] --logs pair_map_1.mcap distractors_map_1.mcap
 
 Writes out/bench/sum_model.json.
 """
