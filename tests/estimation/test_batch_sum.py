@@ -345,6 +345,33 @@ def test_batch_estimator_sum_switch_on_a_recorded_multi_source_trial():
     assert one.config.batch.measurement == "one" and one.bank().landmarks
 
 
+def test_summed_problem_keeps_each_groups_leader_and_every_reading_once():
+    """An arc with little height change leaves a mirror pair alive after 25 steps: "one"
+    solves both hypotheses, each with its own copy of the group's readings; "sum" only the
+    group's leader, every reading once (two live mirrors summed would count one source
+    twice), and its bank holds the leader alone."""
+    tc = SyntheticTrialConfig(
+        n_steps=25, rssi_sigma_db=1.0, z_amplitude_m=0.02, radial_amplitude_m=0.0
+    )
+    trial = make_trial(tc, np.random.default_rng(1))
+    cfg = EstimatorConfig(**estimator_config_kwargs(tc), batch=BatchConfig(measurement="sum"))
+    est = BatchEstimator(cfg)
+    for s in trial.steps:
+        est.add_step(s)
+    live, leaders = est.manager.live_landmarks(), est.manager.leaders()
+    assert len(live) == 2 and len(leaders) == 1  # the mirror pair this test is about
+    one = problem_from_recording(est.recording)
+    summed = problem_from_recording(est.recording, "sum")
+    assert one.landmark_ids is not None and summed.landmark_ids is not None
+    assert sorted(one.landmark_ids.tolist()) == sorted(live)
+    assert summed.landmark_ids.tolist() == sorted(leaders)
+    assert len(one.readings.z_db) == 2 * len(summed.readings.z_db)
+    pairs = set(zip(summed.readings.k.tolist(), summed.readings.i.tolist(), strict=True))
+    assert len(pairs) == len(summed.readings.z_db)
+    assert pairs == set(zip(one.readings.k.tolist(), one.readings.i.tolist(), strict=True))
+    assert [lm.j for lm in est.bank().landmarks] == sorted(leaders)
+
+
 def test_measurement_config_is_validated_and_loads_from_toml():
     cfg = EstimatorConfig.from_toml('[estimator.batch]\nmeasurement = "sum"\n')
     assert cfg.batch.measurement == "sum" and cfg.batch.engine == "vectorized"
