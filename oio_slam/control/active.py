@@ -50,9 +50,12 @@ first reading on; the estimator's landmark bank decides when to stop.
   no landmark is declarable, the motion is the coverage sweep of
   :class:`~oio_slam.control.sweep.ExplorationSweep` (phase "sweep") instead of the information
   criterion; the belief, the proposals, the approach and the declaration are unchanged.
+- **Probes.** ``probe = True`` (off by default): once the best landmark is close to declarable
+  but not yet declarable, the nose visits a small pattern of points about it and holds at each
+  until every sensor's readings are settled (:mod:`oio_slam.control.probe`, phase "probe").
 
 Each Command carries its ``phase`` ("localise", "refine", "dwell", "approach", "declare",
-"sweep") and its ``expected_gain`` (expected nats per second of the chosen candidate; for
+"sweep", "probe") and its ``expected_gain`` (expected nats per second of the chosen candidate; for
 approach, of a reading at the landmark; None for a sweep action).
 """
 
@@ -66,6 +69,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from oio_slam.control.policy_base import Command, PolicyInput, Workspace
+from oio_slam.control.probe import Probe, ProbePattern
 from oio_slam.control.reach import ReachMap
 from oio_slam.control.sweep import ExplorationSweep, SweepPattern
 from oio_slam.errors import ConfigError
@@ -170,7 +174,9 @@ class ActiveConfig:
     exploration: "information" (the criterion above) or "sweep" (the coverage sweep of
     ``sweep_pattern`` while no landmark is declarable: the exploration ablation).
     refusal_radius_m: candidates this close to a refused target are not chosen [m];
-    refusal_memory_actions: for this many actions after the refusal (>= 1)."""
+    refusal_memory_actions: for this many actions after the refusal (>= 1).
+    probe: settled probes about a landmark close to declarable (:mod:`oio_slam.control.probe`;
+    False: never); probe_pattern: where and how long they hold."""
 
     success_radius_m: float = 0.10
     found_radius_m: float = 0.10
@@ -195,6 +201,8 @@ class ActiveConfig:
     sweep_pattern: SweepPattern = field(default_factory=SweepPattern)
     refusal_radius_m: float = 0.03
     refusal_memory_actions: int = 10
+    probe: bool = False
+    probe_pattern: ProbePattern = field(default_factory=ProbePattern)
 
     def __post_init__(self) -> None:
         for name in (
@@ -244,6 +252,8 @@ class ActiveConfig:
             )
         if not (isinstance(self.refusal_memory_actions, int) and self.refusal_memory_actions >= 1):
             raise ConfigError("ActiveConfig.refusal_memory_actions must be an integer >= 1")
+        if not isinstance(self.probe, bool):
+            raise ConfigError(f"ActiveConfig.probe must be true or false, got {self.probe!r}")
 
     def for_model(self, model) -> ActiveConfig:
         """This config with correlation_time_s from the model's correlation time in readings
@@ -293,6 +303,7 @@ class ActiveSeeker:
         self._refused: deque[tuple[int, np.ndarray]] = deque()  # (action, target [m])
         self._sweep = ExplorationSweep(self.config.sweep_pattern, self.workspace)
         self._sweeping = False
+        self._probe = Probe.for_model(self.config.probe_pattern, model)
 
     @property
     def phase(self) -> str:
@@ -311,6 +322,7 @@ class ActiveSeeker:
         self._refused.clear()
         self._sweep.reset(np.asarray(world_t_ee0, dtype=float))
         self._sweeping = False
+        self._probe.reset()
 
     # -- refusals -------------------------------------------------------------------------
     def _remember_refusal(self, inp: PolicyInput) -> None:
@@ -521,6 +533,9 @@ class ActiveSeeker:
                     phase="approach",
                     expected_gain=gain / t if math.isfinite(t) else 0.0,
                 )
+        if c.probe and lm is not None and (probe := self._probe.act(inp, lm, self)) is not None:
+            self._phase, self._sweeping = "probe", False
+            return probe
         propose = self.proposal() if lm is None and c.propose_landmarks else None
         if c.exploration == "sweep":
             return self._sweep_command(inp, nose, propose)
