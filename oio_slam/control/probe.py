@@ -50,7 +50,7 @@ class ProbePattern:
     this long after choosing it whatever the readings [s]. clip_tolerance_m: skip a point the
     workspace moves by more than this [m]."""
 
-    start_sigma_m: float = 0.08
+    start_sigma_m: float = 0.12
     offsets_m: tuple[float, ...] = (0.03,)
     settled_readings: int = 1
     max_hold_s: float = 12.0

@@ -228,7 +228,7 @@ def test_the_next_point_is_taken_about_the_new_estimate():
 def test_without_a_probed_landmark_the_seeker_moves_as_with_the_probe_off():
     """A landmark too uncertain to probe, or none: the same commands and belief, bit for bit."""
     on, off = _seeker(probe=True), _seeker()
-    wide = _landmark(SOURCE, np.eye(3) * 0.12**2)
+    wide = _landmark(SOURCE, np.eye(3) * 0.15**2)
     for bank_lm in (None, wide):
         rng_on, rng_off = np.random.default_rng(3), np.random.default_rng(3)
         nose = START
