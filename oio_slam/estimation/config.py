@@ -200,9 +200,20 @@ class EkfConfig:
     """The reference EKF."""
 
     process_sigma_m: float = 1e-4  # random-walk sigma of a landmark per step [m]
+    # re-weigh settled readings (a heteroscedastic model only): when a filter's position or
+    # the root of its position variance has moved by reweight_move_m [m] since their sigmas
+    # were last taken, each settled reading it holds is weighed again at the new estimate
+    # (oio_slam.estimation.ekf, Re-weighting); False: a reading keeps its sigma of arrival
+    reweight_settled: bool = False
+    reweight_move_m: float = 0.01
 
     def __post_init__(self) -> None:
-        _check_positive(self, "ekf", ("process_sigma_m",))
+        _check_positive(self, "ekf", ("process_sigma_m", "reweight_move_m"))
+        if not isinstance(self.reweight_settled, bool):
+            raise ConfigError(
+                f"estimator config: ekf.reweight_settled must be true or false, "
+                f"got {self.reweight_settled!r}"
+            )
 
 
 BATCH_ENGINES: tuple[str, ...] = ("gtsam", "vectorized")

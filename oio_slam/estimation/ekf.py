@@ -25,6 +25,18 @@ A residual sigma that grows with distance (config.rssi.heteroscedastic): each up
 RssiModel.factor_sigma_at at the prior estimate (the distance from the sensor to the filter's
 position, the trace of its 3x3 position covariance), as an EKF linearises there; the spawn's
 P0 weighs its readings with the far sigma (there is no estimate before the fit: conservative).
+
+Re-weighting (config.ekf.reweight_settled, off by default): a reading's R is fixed at arrival
+from the filter's estimate of that moment, and a settled reading next to a landmark known to
+10 cm takes the sigma of sqrt(d^2 + trace P) ~ 17 cm, about the far one. With the switch on,
+each filter keeps the settled readings it took (still_s >= the model's settle_s; per-reading
+updates only, not the AR(1) chain's); when its position or the root of its position variance
+has moved by reweight_move_m since their sigmas were taken, each is weighed again at the
+present estimate: where the new sigma s' is smaller than the one it carries s, the filter
+takes the same reading again with R = 1 / (1 / s'^2 - 1 / s^2), linearised at the present x
+(for a linear measurement, exactly the information of the reading at s' in place of s), and
+the reading carries s' from then on. A sigma that grows is left as it is (an EKF cannot take
+information back; counted in n_reweight_kept).
 Textbook letters (x, P, F, Q, R, H, K, y, S) are used inside the filter only.
 """
 
@@ -32,6 +44,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -49,6 +62,26 @@ from oio_slam.models.rssi import RssiModel
 from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal, Step
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass(slots=True)
+class _SettledReading:
+    """A settled reading a filter took: sensor position (3,) [m], rssi [dB], still time [s]
+    and the sigma [dB] it carries now."""
+
+    position_m: np.ndarray
+    rssi: float
+    still_s: float
+    sigma_db: float
+
+
+@dataclass(slots=True)
+class _Reweighing:
+    """A filter's settled readings and the estimate their sigmas were last taken at."""
+
+    readings: list[_SettledReading]
+    position_m: np.ndarray
+    root_var_m: float
 
 
 class _LandmarkEkf:
@@ -132,6 +165,10 @@ class EkfEstimator:
         self.chains = Ar1Chains(self.config.rssi)
         self.n_gated = 0
         self.n_censored_skipped = 0  # non-detections the filter already explained (no update)
+        # re-weighting (config.ekf.reweight_settled): each filter's settled readings
+        self._settled: dict[int, _Reweighing] = {}
+        self.n_reweighted = 0  # settled readings taken again at a smaller sigma
+        self.n_reweight_kept = 0  # ... whose sigma would have grown (kept as it was)
         self._last_k: int | None = None
         self._last_t: float | None = None
         self._bank: LandmarkBank | None = None
@@ -188,19 +225,58 @@ class EkfEstimator:
                 else:
                     R_j = sigmas[j] ** 2 if het else R
                     ok = self.filters[j].update(obs.rssi, p, model, R_j, gate)
+                    if ok and het and cfg.ekf.reweight_settled and obs.still_s >= model.settle_s:
+                        self._keep_settled(j, _SettledReading(p, obs.rssi, obs.still_s, sigmas[j]))
                 if ok is None:
                     self.n_censored_skipped += 1
                 elif not ok:
                     self.n_gated += 1
+        if self._settled:
+            self._reweigh(gate)
         spawn = self.manager.try_spawn(n)
         if spawn is not None:
             self._spawn(spawn)
         for j in self.manager.prune(self._estimates(), n):
             self.filters.pop(j, None)
             self.chains.forget(j)
+            self._settled.pop(j, None)
         self._last_k, self._last_t = step.k, step.t_s
         self.counters.n_steps += 1
         self._bank = None
+
+    def _keep_settled(self, j: int, reading: _SettledReading) -> None:
+        """Remember a settled reading filter j took (for re-weighting)."""
+        f = self.filters[j]
+        if j not in self._settled:
+            root = math.sqrt(max(float(np.trace(f.P[:3, :3])), 0.0))
+            self._settled[j] = _Reweighing([], f.x[:3].copy(), root)
+        self._settled[j].readings.append(reading)
+
+    def _reweigh(self, gate: float) -> None:
+        """Re-weighting (module docstring): the settled readings of every filter whose
+        estimate or root position variance moved by reweight_move_m since they were last
+        weighed, at its present estimate."""
+        model, move = self.config.rssi, self.config.ekf.reweight_move_m
+        for j, rw in self._settled.items():
+            f = self.filters.get(j)
+            if f is None:
+                continue
+            var = max(float(np.trace(f.P[:3, :3])), 0.0)
+            root = math.sqrt(var)
+            moved = float(np.linalg.norm(f.x[:3] - rw.position_m))
+            if moved < move and abs(root - rw.root_var_m) < move:
+                continue
+            for r in rw.readings:
+                s_new = reading_sigma_db(model, r.position_m, f.x[:3], var, r.still_s)
+                w = 1.0 / (s_new * s_new) - 1.0 / (r.sigma_db * r.sigma_db)
+                if w <= 0.0:
+                    self.n_reweight_kept += int(s_new > r.sigma_db)
+                    continue
+                if f.update(r.rssi, r.position_m, model, 1.0 / w, gate):
+                    r.sigma_db = s_new
+                    self.n_reweighted += 1
+            rw.position_m = f.x[:3].copy()
+            rw.root_var_m = math.sqrt(max(float(np.trace(f.P[:3, :3])), 0.0))
 
     def _spawn(self, spawn: Spawn) -> None:
         """P0 = inverse Fisher information of the spawn's readings at the fit (the fit used
