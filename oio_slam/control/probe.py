@@ -62,8 +62,7 @@ class ProbePattern:
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"ProbePattern.{name} must be positive, got {v!r}")
         if any(
-            not (isinstance(r, int | float) and math.isfinite(r) and r > 0)
-            for r in self.offsets_m
+            not (isinstance(r, int | float) and math.isfinite(r) and r > 0) for r in self.offsets_m
         ):
             raise ConfigError(
                 f"ProbePattern.offsets_m must be positive distances [m], got {self.offsets_m!r}"
@@ -152,7 +151,9 @@ class Probe:
         landmark's sigma above start_sigma_m, or no pattern point is reachable)."""
         if lm.sigma_m > self.pattern.start_sigma_m:
             if self.engaged:
-                logger.debug("step %d: probe ends, landmark %d sigma %.3f m", inp.k, lm.j, lm.sigma_m)
+                logger.debug(
+                    "step %d: probe ends, landmark %d sigma %.3f m", inp.k, lm.j, lm.sigma_m
+                )
                 self._disengage()
             return None
         if self._landmark_j != lm.j or self._last_k is None or inp.k != self._last_k + 1:
@@ -189,9 +190,9 @@ class Probe:
     def _count_settled(self, inp: PolicyInput, hold: _Hold, n_sensors: int) -> None:
         """Add this action's settled readings (finite, of a known sensor, still >= settle_s)."""
         for o in inp.observations:
-            if 0 <= o.sensor_id < n_sensors and math.isfinite(o.rssi):
-                if self._tracker.still_s(o.sensor_id) >= self.settle_s:
-                    hold.settled[o.sensor_id] += 1
+            known = 0 <= o.sensor_id < n_sensors and math.isfinite(o.rssi)
+            if known and self._tracker.still_s(o.sensor_id) >= self.settle_s:
+                hold.settled[o.sensor_id] += 1
 
     def _choose(
         self, inp: PolicyInput, lm: Landmark, seeker: ActiveSeeker, n_sensors: int

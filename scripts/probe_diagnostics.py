@@ -1,0 +1,185 @@
+#!/usr/bin/env python
+"""Diagnostics of the active seeker's probe phase (docs/results/probes.md).
+
+record: one simulated trial whose probe pattern is centred on the true source (or on a point
+``--offset`` metres from it in a horizontal direction drawn from the seed), not on the
+estimator's landmark: the seeker is handed a stand-in best landmark there (sigma 5 cm, never
+declarable), so the probe phase runs for the whole trial, while the estimator runs as usual and
+its own bank is logged and scored. It tells what settled readings at known distances from the
+source do to the ideal posterior (scripts/ideal_posterior.py) and to the estimators, apart
+from how well the seeker finds the landmark. The trial TOML must turn the probe on
+([policy] probe = true).
+
+    python scripts/probe_diagnostics.py record --config TRIAL.toml --scenario stillair \\
+        --seed 0 --offset 0.05 --log OUT/s0.mcap --json OUT/s0.json
+
+score: for each log, the readings whose sensor had settled (still_s >= 4 s, lag 2 actions)
+in all and within 6 cm of the true source, then the log replayed through the EKF with
+re-weighting off and on (EkfConfig.reweight_settled): the final best landmark's error, sigma
+and NEES, and the first time it would have been declarable (95 % ellipsoid within 10 cm) and
+whether it then lay within 10 cm of the source.
+
+    python scripts/probe_diagnostics.py score --range-calibration CAL.toml LOGS/*.mcap
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+#: the stand-in landmark's sigma [m]: inside the probe's start sigma, never declarable
+STAND_IN_SIGMA_M = 0.05
+LAG_STEPS = 2
+NEAR_M = 0.06
+
+
+def record(args: argparse.Namespace) -> None:
+    from oio_slam.app.pipeline import build_arm_model, load_trial_config
+    from oio_slam.app.recorder import TrialRecorder
+    from oio_slam.app.trial import sim_trial
+    from oio_slam.types import Landmark, LandmarkBank
+
+    overrides = {"algo": "isam2", "scenario": args.scenario, "seed": args.seed, "sensor": "mox"}
+    config = load_trial_config(args.config, **overrides)
+    if not dict(config.policy).get("probe", False):
+        raise SystemExit(f"{args.config}: set [policy] probe = true")
+    spec = config.trial
+    arm_model = build_arm_model(config)
+    recorder = TrialRecorder(
+        log_path=Path(args.log),
+        spec=spec,
+        arm_model=arm_model,
+        arm_table=config.arm,
+        metadata={"range_calibration": spec.range_calibration},
+    )
+    az = np.random.default_rng(args.seed + 1000).uniform(0.0, 2.0 * np.pi)
+    offset = args.offset * np.array([np.cos(az), np.sin(az), 0.0])
+    centre: dict[str, np.ndarray] = {}
+
+    def on_world(world) -> None:
+        recorder.on_world(world)
+        centre["m"] = np.asarray(world.truth.target_m, float) + offset
+
+    def on_pipeline(pipe) -> None:
+        policy_act = pipe.policy.act
+
+        def act(inp):
+            lm = Landmark(
+                j=10**6,
+                position_m=centre["m"].copy(),
+                covariance_m2=np.eye(3) * STAND_IN_SIGMA_M**2,
+                source_strength=float(pipe.range_model.a_db),
+                n_observations=1,
+            )
+            return policy_act(replace(inp, bank=LandmarkBank(inp.t_s, (lm,))))
+
+        pipe.policy.act = act
+
+    summary = sim_trial(
+        config,
+        on_step=recorder.on_step,
+        on_world=on_world,
+        on_pipeline=on_pipeline,
+        arm_model=arm_model,
+    ).to_dict()
+    recorder.finish(summary)
+    Path(args.json).write_text(json.dumps(summary, indent=1))
+    print(
+        f"seed {args.seed}: landmark error {summary['landmark_error_m']}, "
+        f"sigma {summary['landmark_sigma_m']}, final distance {summary['final_distance_m']:.3f}"
+    )
+
+
+def _settled_counts(path: str) -> tuple[int, int]:
+    from oio_slam.app.ideal_posterior import read_trial, still_times
+
+    tr = read_trial(path)
+    st = still_times(tr)
+    k = tr.obs_action
+    pos = tr.sensors_m[np.maximum(k - LAG_STEPS, 0), tr.obs_sensor]
+    near = np.linalg.norm(pos - tr.source_m, axis=1) < NEAR_M
+    settled = st[k, tr.obs_sensor] >= 4.0
+    return int(settled.sum()), int((settled & near).sum())
+
+
+def _replay_scores(path: str, calibration: str | None, stages) -> dict:
+    from oio_slam.app.replay import replay
+    from oio_slam.control.active import ellipsoid_radius_m
+    from oio_slam.io.log.reader import TrialLogReader
+
+    with TrialLogReader(path) as r:
+        src = np.asarray(r.truth.sources_m, float)[0]
+        res = replay(r, "ekf", range_calibration=calibration, stages=stages)
+    out: dict = {"declarable_s": None, "declarable_right": None}
+    for b in res.banks:
+        lm = b.best()
+        if lm is not None and ellipsoid_radius_m(lm.covariance_m2) <= 0.10:
+            out["declarable_s"] = float(b.t_s)
+            out["declarable_right"] = bool(np.linalg.norm(lm.position_m - src) <= 0.10)
+            break
+    lm = res.banks[-1].best() if res.banks else None
+    if lm is None:
+        return {**out, "error_m": None, "sigma_m": None, "nees": None}
+    e = lm.position_m - src
+    nees = float(e @ np.linalg.solve(lm.covariance_m2, e))
+    return {**out, "error_m": float(np.linalg.norm(e)), "sigma_m": float(lm.sigma_m), "nees": nees}
+
+
+def score(args: argparse.Namespace) -> None:
+    from oio_slam.config import TrialConfig
+
+    stages = {
+        "off": None,
+        "on": TrialConfig(estimator={"ekf": {"reweight_settled": True}}),
+    }
+    rows = []
+    for path in args.logs:
+        n_settled, n_near = _settled_counts(path)
+        row = {"log": path, "settled": n_settled, "settled_near": n_near}
+        for name, st in stages.items():
+            row[name] = _replay_scores(path, args.range_calibration, st)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    print(
+        f"{'reweight':8} {'n':>3} {'settled':>8} {'near':>5} {'err m':>6} {'sigma m':>7} "
+        f"{'NEES':>6} {'decl':>4} {'right':>5}"
+    )
+    for name in stages:
+        ok = [r[name] for r in rows if r[name]["error_m"] is not None]
+        decl = [r[name] for r in rows if r[name]["declarable_s"] is not None]
+        print(
+            f"{name:8} {len(rows):3d} {sum(r['settled'] for r in rows):8d} "
+            f"{sum(r['settled_near'] for r in rows):5d} "
+            f"{np.median([o['error_m'] for o in ok]):6.3f} "
+            f"{np.median([o['sigma_m'] for o in ok]):7.3f} {np.mean([o['nees'] for o in ok]):6.2f} "
+            f"{len(decl):4d} {sum(d['declarable_right'] for d in decl):5d}"
+        )
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    rec = sub.add_parser("record", help="a trial probing about the true source (+ an offset)")
+    rec.add_argument("--config", required=True, help="trial TOML with [policy] probe = true")
+    rec.add_argument("--scenario", default="stillair")
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--offset", type=float, default=0.0, help="probe centre from the source [m]")
+    rec.add_argument("--log", required=True)
+    rec.add_argument("--json", required=True)
+    sc = sub.add_parser("score", help="settled readings and EKF replays (re-weighting off/on)")
+    sc.add_argument("logs", nargs="+")
+    sc.add_argument("--range-calibration", default=None)
+    sc.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    record(args) if args.command == "record" else score(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
