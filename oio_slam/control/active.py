@@ -55,8 +55,9 @@ first reading on; the estimator's landmark bank decides when to stop.
   until every sensor's readings are settled (:mod:`oio_slam.control.probe`, phase "probe").
 
 Each Command carries its ``phase`` ("localise", "refine", "dwell", "approach", "declare",
-"sweep", "probe") and its ``expected_gain`` (expected nats per second of the chosen candidate; for
-approach, of a reading at the landmark; None for a sweep action).
+"sweep", "probe") and its ``expected_gain`` (expected nats per second of the chosen candidate;
+for approach, of a reading at the landmark; for a probe, the landmark information of a reading
+at the held point per sensing period; None for a sweep action).
 """
 
 from __future__ import annotations
