@@ -36,6 +36,7 @@ from oio_slam.factors import (
     rssi_factor,
 )
 from oio_slam.models.rssi import RssiModel
+from oio_slam.types import LandmarkProposal
 
 
 def trial_config(n_steps: int, n_sources: int) -> SyntheticTrialConfig:
@@ -61,7 +62,20 @@ def pct(a: list[float]) -> dict:
     }
 
 
-def run_ours(trial, cfg: EstimatorConfig) -> tuple[Isam2Estimator, list[float], list[float]]:
+def source_proposals(tc: SyntheticTrialConfig, sigma_m: float) -> list[LandmarkProposal]:
+    """One landmark proposal per true source: its position with an isotropic sigma_m [m] and
+    its strength with a 3 dB sigma (what the bare baselines start from: the truth)."""
+    return [
+        LandmarkProposal(np.array(p, dtype=np.float64), np.eye(3) * sigma_m**2, a, 3.0)
+        for p, a in zip(tc.sources_m, tc.strengths_db, strict=True)
+    ]
+
+
+def run_ours(
+    trial, cfg: EstimatorConfig, proposals: list[LandmarkProposal] | None = None
+) -> tuple[Isam2Estimator, list[float], list[float]]:
+    """Time add_step and bank() per step; proposals: seeded after the first step (through
+    Isam2Estimator.propose, outside the timed calls)."""
     est = Isam2Estimator(cfg, record=True)
     step_t, bank_t = [], []
     for s in trial.steps:
@@ -72,6 +86,10 @@ def run_ours(trial, cfg: EstimatorConfig) -> tuple[Isam2Estimator, list[float], 
         t2 = time.perf_counter()
         step_t.append(t1 - t0)
         bank_t.append(t2 - t1)
+        if s.k == 0:
+            for prop in proposals or []:
+                if est.propose(prop) is None:
+                    raise SystemExit(f"the estimator refused the proposal at {prop.position_m}")
     return est, step_t, bank_t
 
 
@@ -265,6 +283,15 @@ def main() -> int:
         default="gauss_newton",
         help="our iSAM2's step (the trials use dogleg); the bare GTSAM baseline keeps Gauss-Newton",
     )
+    ap.add_argument(
+        "--seed-sources",
+        type=float,
+        default=None,
+        metavar="SIGMA_M",
+        help="multi-source cases: propose every true source as a landmark after the first "
+        "step (prior sigma SIGMA_M [m]); their readings add in concentration, which the "
+        "one-landmark-per-reading pool does not resolve into separate landmarks",
+    )
     ap.add_argument("--nees", type=int, default=0, help="also run N seeded NEES trials per setting")
     ap.add_argument("--only-nees", action="store_true")
     args = ap.parse_args()
@@ -287,11 +314,14 @@ def main() -> int:
             )
             kw["isam2"] = dataclasses.replace(kw["isam2"], optimizer=args.optimizer)
             cfg = EstimatorConfig(**kw)
-            est, st, bt = run_ours(trial, cfg)
+            seeded = args.seed_sources is not None and ns > 1
+            props = source_proposals(tc, args.seed_sources) if seeded else None
+            est, st, bt = run_ours(trial, cfg, props)
             case: dict = {
                 "n_poses": n,
                 "n_sources": ns,
                 "n_landmarks_found": len(est.bank().landmarks),
+                "seed_sources_sigma_m": args.seed_sources if seeded else None,
             }
             case["ours_step"] = pct(st)
             case["ours_bank"] = pct(bt)

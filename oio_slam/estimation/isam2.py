@@ -104,6 +104,9 @@ class Isam2Estimator:
         tmap.insert(("n", np.array([thr])))
         p.setRelinearizeThreshold(tmap)
         p.relinearizeSkip = 1
+        # the window removes and adds factors every step: reuse the freed slots, or iSAM2's
+        # factor list grows with the trial (null slots that every error evaluation walks)
+        p.findUnusedFactorSlots = True
         if ic.optimizer == "dogleg":
             # trust region: on a plume landmark's curved range ridge Gauss-Newton overshoots
             # from side to side (measured: 0.11 m of position and 0.17-0.69 m of sigma swing

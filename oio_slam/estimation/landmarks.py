@@ -169,12 +169,13 @@ class LandmarkManager:
                 lm_m, A = est[j]
                 # a non-detection (rssi <= censor_db): the one-sided residual, so one far
                 # from the landmark (predicted below the level) is explained exactly
-                d = np.linalg.norm(position_m - lm_m)
-                pred = model.predict(d, A, n=n)
-                r = abs(model.residual(pred, rssi)[0])
+                # Python floats: the model's scalar path (a reading meets every landmark)
+                d = float(np.linalg.norm(position_m - lm_m))
+                pred = model.predict(d, float(A), n=float(n))
+                r = abs(model.residual(pred, float(rssi))[0])
                 if model.heteroscedastic:
                     var = math.inf if variances is None else variances.get(j, math.inf)
-                    r *= model.sigma_db / model.sigma_at(math.sqrt(float(d) ** 2 + var))
+                    r *= model.sigma_db / model.sigma_at(math.sqrt(d**2 + var))
                 if r < best_r:
                     best_g, best_r = grp.g, r
         if (

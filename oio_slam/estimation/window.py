@@ -24,6 +24,8 @@ from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.factors import Ar1Rows, rssi_ar1_batch_factor, rssi_batch_factor
 from oio_slam.factors.keys import N_KEY, A, L, X
 
+_MIN_TRIM = 256  # live factors below which trim() does not filter
+
 
 @dataclass(slots=True, eq=False)
 class FactorSlot:
@@ -88,7 +90,11 @@ class ChunkWindow:
         self._by_k: dict[int, list[FactorSlot]] = {}  # registered readings per pose
         self._unfrozen: list[int] = []  # poses k with RSSI factors still in iSAM2
         self._chunk_rows: dict[int, list[ChunkRow]] = {}  # j -> every row of its chunk
+        # j -> its chunk's rows as arrays (positions (M, 3) [m], rssi (M,) [dB], factor sigma
+        # (M,) [dB]), extended in place of rebuilding them from the rows at every freeze
+        self._chunk_arrays: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._chunk: dict[int, ChunkSlot] = {}  # j -> its registered chunk
+        self._trim_at = _MIN_TRIM  # trim() filters the live factors once they are this many
 
     # -- adding ------------------------------------------------------------------------------
     def add(
@@ -152,6 +158,7 @@ class ChunkWindow:
         one); returns the iSAM2 index of the factor it replaces, if any."""
         all_rows = self._chunk_rows.setdefault(j, [])
         all_rows.extend(rows)
+        self._extend_arrays(j, rows)
         remove: list[int] = []
         old = self._chunk.pop(j, None)
         if old is not None:
@@ -169,16 +176,19 @@ class ChunkWindow:
         and a kernel of robust.k of them; independent rows as in the inflated model)."""
         cfg = self.config
         keys = (L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
+        if not cfg.rssi.ar1:
+            pos, z, sig = self._chunk_arrays[j]
+            return rssi_batch_factor(
+                keys,
+                pos,
+                z,
+                cfg.rssi,
+                cfg.robust.kernel,
+                cfg.robust_factor_k,
+                sig if cfg.rssi.heteroscedastic else None,
+            )
         pos = np.array([r.position_m for r in rows])
         z = np.array([r.rssi for r in rows])
-        if not cfg.rssi.ar1:
-            sig = None
-            if cfg.rssi.heteroscedastic:
-                far = cfg.rssi.factor_sigma_db
-                sig = np.array([far if r.sigma_db is None else r.sigma_db for r in rows])
-            return rssi_batch_factor(
-                keys, pos, z, cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k, sig
-            )
         links = [r.link for r in rows]
         ends = [None if lk is None else lk.prev for lk in links]
         ar1_rows = Ar1Rows(
@@ -202,6 +212,18 @@ class ChunkWindow:
             ),
         )
         return rssi_ar1_batch_factor(keys, ar1_rows, cfg.rssi, cfg.robust.kernel)
+
+    def _extend_arrays(self, j: int, rows: list[ChunkRow]) -> None:
+        """Append rows to landmark j's chunk arrays (a row without a sigma of its own gets
+        rssi.factor_sigma_db)."""
+        far = self.config.rssi.factor_sigma_db
+        pos = np.array([r.position_m for r in rows], dtype=np.float64).reshape(-1, 3)
+        z = np.array([r.rssi for r in rows], dtype=np.float64)
+        sig = np.array([far if r.sigma_db is None else r.sigma_db for r in rows], dtype=np.float64)
+        old = self._chunk_arrays.get(j)
+        if old is not None:
+            pos, z, sig = (np.concatenate([a, b]) for a, b in zip(old, (pos, z, sig), strict=True))
+        self._chunk_arrays[j] = (pos, z, sig)
 
     # -- registration ------------------------------------------------------------------------
     def take_pending(self) -> list[tuple[int, FactorSlot | ChunkSlot]]:
@@ -230,8 +252,10 @@ class ChunkWindow:
         self._unfrozen.clear()
 
     def trim(self, estimate: gtsam.Values) -> None:
-        """Drop live factors on marginalised variables once the list grows long."""
-        if len(self.live) > 4096 and self.active:
+        """Drop live factors on marginalised variables once the list has doubled since the
+        last trim (the freeze scans it: kept near the window's size, amortised O(1))."""
+        if len(self.live) > self._trim_at and self.active:
             self.live = [
                 lf for lf in self.live if all(estimate.exists(key) for key in lf.factor.keys())
             ]
+            self._trim_at = max(_MIN_TRIM, 2 * len(self.live))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import gtsam
 import numpy as np
@@ -21,8 +22,15 @@ def odometry_factor(key0: int, key1: int, odometry: Odometry) -> gtsam.BetweenFa
         raise MeasurementError(
             f"odometry covariance must be (6, 6), got {np.shape(odometry.covariance)}"
         )
-    noise = gaussian_from_covariance(odometry.covariance)
-    return gtsam.BetweenFactorPose3(key0, key1, odometry.ee0_T_ee1, noise)
+    cov = np.ascontiguousarray(odometry.covariance, dtype=np.float64)
+    return gtsam.BetweenFactorPose3(key0, key1, odometry.ee0_T_ee1, _odometry_noise(cov.tobytes()))
+
+
+@lru_cache(maxsize=64)
+def _odometry_noise(covariance: bytes) -> gtsam.noiseModel.Gaussian:
+    """The checked Gaussian noise of a (6, 6) covariance given as its float64 bytes: an arm's
+    odometry covariance repeats from step to step, and the check costs more than the factor."""
+    return gaussian_from_covariance(np.frombuffer(covariance, dtype=np.float64).reshape(6, 6))
 
 
 def pose_prior_factor(

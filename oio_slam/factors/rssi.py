@@ -96,50 +96,97 @@ def _sensor_range(
     return d, Hs @ Hc, Hl
 
 
+class _LastEvals:
+    """The last two evaluations of one factor's error function: their inputs (the values of
+    its variables), residuals and Jacobians (None: evaluated without). GTSAM's dogleg step
+    evaluates the whole graph's error at the linearisation point and at the trial point on
+    every iSAM2 update; a factor's inputs at the linearisation point repeat from its
+    linearisation or the previous update. The error functions are pure, so a repeat returns
+    the stored result."""
+
+    __slots__ = ("entries",)
+
+    def __init__(self) -> None:
+        # (inputs, residual, jacobians or None), the most recent first
+        self.entries: list[tuple[tuple, np.ndarray, list[np.ndarray] | None]] = []
+
+    def lookup(self, inputs: tuple, H: list | None) -> np.ndarray | None:
+        """The stored residual for inputs (with Jacobians when H asks for them, filling H),
+        or None."""
+        for got, residual, jacobians in self.entries:
+            if got == inputs:
+                if H is None:
+                    return residual
+                if jacobians is None:
+                    return None
+                for i, h in enumerate(jacobians):
+                    H[i] = h
+                return residual
+        return None
+
+    def store(
+        self, inputs: tuple, residual: np.ndarray, H: list | None, jacobians: list[np.ndarray]
+    ) -> np.ndarray:
+        """Keep this evaluation (jacobians: the ones computed, when H asked for them) and fill
+        H from it; returns residual. The arrays are our own: GTSAM's H holds its matrices."""
+        if H is not None:
+            for i, h in enumerate(jacobians):
+                H[i] = h
+        entry = (inputs, residual, None if H is None else jacobians)
+        self.entries = [entry] + [e for e in self.entries[:2] if e[0] != inputs][:1]
+        return residual
+
+
 def _rssi_error(
     model: RssiModel,
     z: float,
     ee_T_sensor: gtsam.Pose3 | None,
+    keys: tuple[int, ...],
+    last: _LastEvals,
     this: gtsam.CustomFactor,
     v: gtsam.Values,
     H: list | None,
 ) -> np.ndarray:
-    """Residual (1,) [dB] of one reading z on (X, L, A[, N]) and its Jacobians."""
-    keys = this.keys()
-    A = v.atVector(keys[2])[0]
-    n = v.atVector(keys[3])[0] if len(keys) == 4 else None
+    """Residual (1,) [dB] of one reading z on keys (X, L, A[, N]) and its Jacobians."""
+    A = float(v.atVector(keys[2])[0])
+    n = float(v.atVector(keys[3])[0]) if len(keys) == 4 else None
+    if ee_T_sensor is None:  # planar: Pose2 / Point2
+        pose2 = v.atPose2(keys[0])
+        lm = v.atPoint2(keys[1])
+        inputs: tuple = (pose2.x(), pose2.y(), pose2.theta(), lm.tobytes(), A, n)
+    else:
+        pose3 = v.atPose3(keys[0])
+        lm = v.atPoint3(keys[1])
+        inputs = (pose3.matrix().tobytes(), lm.tobytes(), A, n)
+    stored = last.lookup(inputs, H)
+    if stored is not None:
+        return stored
     Hx: np.ndarray | None = None
     Hl: np.ndarray | None = None
-    if ee_T_sensor is None:  # planar: Pose2 / Point2
-        pose = v.atPose2(keys[0])
-        lm = v.atPoint2(keys[1])
+    if ee_T_sensor is None:
         if H is None:
-            d = pose.range(lm)
+            d = pose2.range(lm)
         else:
             Hx = np.zeros((1, 3), order="F")
             Hl = np.zeros((1, 2), order="F")
-            d = pose.range(lm, Hx, Hl)
+            d = pose2.range(lm, Hx, Hl)
     else:
-        d, Hx, Hl = _sensor_range(
-            v.atPose3(keys[0]), ee_T_sensor, v.atPoint3(keys[1]), H is not None
-        )
+        d, Hx, Hl = _sensor_range(pose3, ee_T_sensor, lm, H is not None)
     e, de_dpred = model.residual(model.predict(float(d), A, n=n), z)
+    J: list[np.ndarray] = []
     if H is not None:
         dims = (3, 2, 1, 1) if ee_T_sensor is None else (6, 3, 1, 1)  # tangent dims of X, L, A, N
         if de_dpred == 0.0:  # a non-detection where none is predicted: no information
-            for i, dim in enumerate(dims[: len(keys)]):
-                H[i] = np.zeros((1, dim))
-            return np.zeros(1)
+            J = [np.zeros((1, dim)) for dim in dims[: len(keys)]]
+            return last.store(inputs, np.zeros(1), H, J)
         assert Hx is not None and Hl is not None
         dedd = model.slope(float(d), n=n)
-        H[0] = dedd * Hx
-        H[1] = dedd * Hl
-        H[2] = np.ones((1, 1))
+        J = [dedd * Hx, dedd * Hl, np.ones((1, 1))]
         if len(keys) == 4:
-            H[3] = np.array([[-10.0 * model.log10_d_eff(float(d))]])
+            J.append(np.array([[-10.0 * model.log10_d_eff(float(d))]]))
     elif de_dpred == 0.0:
-        return np.zeros(1)
-    return np.array([e])
+        return last.store(inputs, np.zeros(1), H, J)
+    return last.store(inputs, np.array([e]), H, J)
 
 
 def rssi_factor(
@@ -161,9 +208,8 @@ def rssi_factor(
     k = _keys(keys, (3, 4), "rssi_factor")
     if not math.isfinite(rssi_db):
         raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
-    return gtsam.CustomFactor(
-        noise, list(k), partial(_rssi_error, model, float(rssi_db), ee_T_sensor)
-    )
+    error = partial(_rssi_error, model, float(rssi_db), ee_T_sensor, k, _LastEvals())
+    return gtsam.CustomFactor(noise, list(k), error)
 
 
 def _rssi_batch_error(
@@ -173,16 +219,21 @@ def _rssi_batch_error(
     kernel: str,
     kernel_k: float,
     sigma: np.ndarray | None,
+    keys: tuple[int, ...],
+    last: _LastEvals,
     this: gtsam.CustomFactor,
     v: gtsam.Values,
     H: list | None,
 ) -> np.ndarray:
-    """Whitened residuals (M,) of M readings z at sensor positions p (M, 3) on (L, A[, N]),
+    """Whitened residuals (M,) of M readings z at sensor positions p (M, 3) on keys (L, A[, N]),
     each whitened by its sigma (M,) [dB] (None: model.factor_sigma_db)."""
-    keys = this.keys()
     lm = v.atPoint3(keys[0])
-    A_ = v.atVector(keys[1])[0]
-    n = v.atVector(keys[2])[0] if len(keys) == 3 else None
+    A_ = float(v.atVector(keys[1])[0])
+    n = float(v.atVector(keys[2])[0]) if len(keys) == 3 else None
+    inputs = (lm.tobytes(), A_, n)
+    stored = last.lookup(inputs, H)
+    if stored is not None:
+        return stored
     sigma_db = model.factor_sigma_db if sigma is None else sigma
     diff = lm - p
     d_sq = np.sum(diff * diff, axis=1)
@@ -190,13 +241,13 @@ def _rssi_batch_error(
     e = r / sigma_db
     # rows a non-detection explains (dr = 0): no residual, no gradient
     sw = np.where(dr > 0.0, np.sqrt(kernel_weight(e, kernel, kernel_k)), 0.0)
+    J: list[np.ndarray] = []
     if H is not None:
         m = len(z)
-        H[0] = (sw / sigma_db)[:, None] * model.gradient(diff, n=n)
-        H[1] = (sw / sigma_db).reshape(m, 1)
+        J = [(sw / sigma_db)[:, None] * model.gradient(diff, n=n), (sw / sigma_db).reshape(m, 1)]
         if len(keys) == 3:
-            H[2] = (sw * (-10.0 * model.log10_d_eff_sq(d_sq)) / sigma_db).reshape(m, 1)
-    return sw * e
+            J.append((sw * (-10.0 * model.log10_d_eff_sq(d_sq)) / sigma_db).reshape(m, 1))
+    return last.store(inputs, sw * e, H, J)
 
 
 def rssi_batch_factor(
@@ -232,7 +283,7 @@ def rssi_batch_factor(
         sig = np.array(sigma_db, dtype=np.float64).reshape(-1)
         if sig.shape != z.shape or not np.all(np.isfinite(sig) & (sig > 0.0)):
             raise MeasurementError("rssi_batch_factor: one finite sigma > 0 per reading")
-    error = partial(_rssi_batch_error, model, p, z, kernel, float(kernel_k), sig)
+    error = partial(_rssi_batch_error, model, p, z, kernel, float(kernel_k), sig, k, _LastEvals())
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(z)), list(k), error)
 
 
