@@ -1,6 +1,7 @@
 """Estimation benchmarks: online step latency, ranking, batch and EKF cost.
 
     .venv/bin/python benchmarks/bench_estimation.py [--sizes 600 10000] [--budget-s 60]
+        [--optimizer dogleg] [--seed-sources 0.05]
 
 Per case (n_poses x n_sources), on one synthetic trial (oio_slam.estimation.synthetic):
 - ours: Isam2Estimator.add_step (median, p99) and bank() (ranking by marginals) per step;
@@ -9,9 +10,15 @@ Per case (n_poses x n_sources), on one synthetic trial (oio_slam.estimation.synt
 - bare_builtin: plain gtsam.ISAM2 with the built-in RangeFactorWithTransform3D instead;
 both baselines in the same run; a baseline stops after --budget-s and is then compared on the
 same prefix of steps (ratio = ours / baseline on median step time).
+The multi-source trials' readings add in concentration (oio_slam.estimation.synthetic), which
+the one-landmark-per-reading initialisation does not split into one landmark per source (one
+landmark forms, at a compromise position with a strength well above any source's);
+--seed-sources SIGMA_M proposes every true source as a landmark after the first step
+(Isam2Estimator.propose, outside the timed calls), so the step is timed with every source live.
 Plus: batch LM (+ marginals) over the whole recorded trial, the batch estimator standing
 alone (its own association pass over the steps, then one solve), and the EKF step cost.
-Writes out/bench/estimation.json and prints a table. Wall times, not for tests.
+Writes out/bench/estimation.json and prints a table. Wall times, and the process CPU time of
+each step beside them (steadier than wall time on a shared machine); not for tests.
 """
 
 from __future__ import annotations
@@ -73,15 +80,17 @@ def source_proposals(tc: SyntheticTrialConfig, sigma_m: float) -> list[LandmarkP
 
 def run_ours(
     trial, cfg: EstimatorConfig, proposals: list[LandmarkProposal] | None = None
-) -> tuple[Isam2Estimator, list[float], list[float]]:
-    """Time add_step and bank() per step; proposals: seeded after the first step (through
-    Isam2Estimator.propose, outside the timed calls)."""
+) -> tuple[Isam2Estimator, list[float], list[float], list[float]]:
+    """Time add_step (wall and process CPU [s]) and bank() (wall) per step; proposals: seeded
+    after the first step (through Isam2Estimator.propose, outside the timed calls)."""
     est = Isam2Estimator(cfg, record=True)
-    step_t, bank_t = [], []
+    step_t, step_cpu, bank_t = [], [], []
     for s in trial.steps:
+        c0 = time.process_time()
         t0 = time.perf_counter()
         est.add_step(s)
         t1 = time.perf_counter()
+        step_cpu.append(time.process_time() - c0)
         est.bank()
         t2 = time.perf_counter()
         step_t.append(t1 - t0)
@@ -90,11 +99,14 @@ def run_ours(
             for prop in proposals or []:
                 if est.propose(prop) is None:
                     raise SystemExit(f"the estimator refused the proposal at {prop.position_m}")
-    return est, step_t, bank_t
+    return est, step_t, step_cpu, bank_t
 
 
-def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[float]:
-    """Plain ISAM2, same factor stream, true association and initial values at truth."""
+def run_bare(
+    trial, cfg: EstimatorConfig, kind: str, budget_s: float
+) -> tuple[list[float], list[float]]:
+    """Plain ISAM2, same factor stream, true association and initial values at truth: wall and
+    process CPU times [s] of update + calculateEstimate per step."""
     isam = gtsam.ISAM2(gtsam.ISAM2Params())
     src = trial.sources_m
     noise = robust_noise(cfg.rssi.sigma_db, cfg.robust.kernel, cfg.robust.k)  # type: ignore[arg-type]
@@ -102,6 +114,7 @@ def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[fl
     L = [gtsam.symbol("l", j) for j in range(len(src))]
     Akey = [gtsam.symbol("a", j) for j in range(len(src))]
     times: list[float] = []
+    cpu: list[float] = []
     t_start = time.perf_counter()
     for s, true_pose in zip(trial.steps, trial.true_world_T_ee, strict=True):
         g = gtsam.NonlinearFactorGraph()
@@ -149,13 +162,15 @@ def run_bare(trial, cfg: EstimatorConfig, kind: str, budget_s: float) -> list[fl
                         cfg.robust.k,
                     )
                 )  # type: ignore[arg-type]
+        c0 = time.process_time()
         t0 = time.perf_counter()
         isam.update(g, v)
         isam.calculateEstimate()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         if time.perf_counter() - t_start > budget_s:
             break
-    return times
+    return times, cpu
 
 
 def factor_costs() -> dict:
@@ -316,7 +331,7 @@ def main() -> int:
             cfg = EstimatorConfig(**kw)
             seeded = args.seed_sources is not None and ns > 1
             props = source_proposals(tc, args.seed_sources) if seeded else None
-            est, st, bt = run_ours(trial, cfg, props)
+            est, st, sc, bt = run_ours(trial, cfg, props)
             case: dict = {
                 "n_poses": n,
                 "n_sources": ns,
@@ -324,6 +339,7 @@ def main() -> int:
                 "seed_sources_sigma_m": args.seed_sources if seeded else None,
             }
             case["ours_step"] = pct(st)
+            case["ours_step_cpu"] = pct(sc)
             case["ours_bank"] = pct(bt)
             best = est.bank().best()
             case["best_sigma_m"] = best.sigma_m if best else None
@@ -333,13 +349,15 @@ def main() -> int:
                 float(np.linalg.norm(best.position_m - trial.sources_m[0])) if best else None
             )
             for kind in ("custom", "builtin"):
-                bare = run_bare(trial, cfg, kind, args.budget_s)
+                bare, bare_cpu = run_bare(trial, cfg, kind, args.budget_s)
                 m = len(bare)
                 case[f"bare_{kind}"] = pct(bare)
+                case[f"bare_{kind}_cpu"] = pct(bare_cpu)
                 case[f"ratio_vs_bare_{kind}"] = float(np.median(st[:m]) / np.median(bare))
                 case[f"ratio_vs_bare_{kind}_p99"] = float(
                     np.percentile(st[:m], 99) / np.percentile(bare, 99)
                 )
+                case[f"ratio_vs_bare_{kind}_cpu"] = float(np.median(sc[:m]) / np.median(bare_cpu))
             if n == max(args.sizes):
                 b = BatchEstimator.from_online(est)
                 t0 = time.perf_counter()
@@ -384,16 +402,20 @@ def main() -> int:
             results["cases"].append(case)
             print(
                 f"N={n:6d} sources={ns}: ours {case['ours_step']['median_ms']:.2f} ms median, "
-                f"{case['ours_step']['p99_ms']:.2f} ms p99 | "
+                f"{case['ours_step']['p99_ms']:.2f} ms p99 "
+                f"(CPU {case['ours_step_cpu']['median_ms']:.2f}/"
+                f"{case['ours_step_cpu']['p99_ms']:.2f}) | "
                 f"bank {case['ours_bank']['median_ms']:.3f} ms | "
                 f"bare custom {case['bare_custom']['median_ms']:.2f}/"
                 f"{case['bare_custom']['p99_ms']:.2f} ms "
                 f"({case['bare_custom']['steps']} steps), "
-                f"ratio {case['ratio_vs_bare_custom']:.2f} | "
+                f"ratio {case['ratio_vs_bare_custom']:.2f} "
+                f"(CPU {case['ratio_vs_bare_custom_cpu']:.2f}) | "
                 f"bare builtin {case['bare_builtin']['median_ms']:.2f}/"
                 f"{case['bare_builtin']['p99_ms']:.2f} ms "
                 f"({case['bare_builtin']['steps']} steps), "
-                f"ratio {case['ratio_vs_bare_builtin']:.2f} | "
+                f"ratio {case['ratio_vs_bare_builtin']:.2f} "
+                f"(CPU {case['ratio_vs_bare_builtin_cpu']:.2f}) | "
                 f"ekf {case['ekf_step']['median_ms']:.3f} ms | "
                 f"landmarks {case['n_landmarks_found']}"
                 + (

@@ -646,3 +646,49 @@ def test_bad_censor_level_rejected(bad):
         _f(1.0, UNIT, OFFSET, censor_db=bad)
     with pytest.raises(ConfigError):
         _bf(np.zeros((1, 3)), np.zeros(1), 1.0, censor_db=bad)
+
+
+def _values(pose: gtsam.Pose3, lm: np.ndarray, a_db: float) -> gtsam.Values:
+    v = gtsam.Values()
+    v.insert(X(0), pose)
+    v.insert(L(0), lm)
+    v.insert(A(0), np.array([a_db]))
+    return v
+
+
+def _linear(f: gtsam.CustomFactor, v: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    g = f.linearize(v)
+    return np.array(g.getA()), np.array(g.getb())  # copies: views die with g
+
+
+@pytest.mark.parametrize("kind", ["reading", "chunk"])
+def test_repeated_evaluations_equal_fresh_ones(kind):
+    """A factor keeps its last evaluations (GTSAM's dogleg re-evaluates at the linearisation
+    point): any sequence of error and linearize calls over several values gives what a fresh
+    factor gives at each, and an error-only evaluation never stands in for Jacobians."""
+    rng = np.random.default_rng(7)
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, 2.0)
+    p = rng.normal(0.0, 0.2, (6, 3))
+    z = rng.normal(-5.0, 2.0, 6)
+
+    def make() -> gtsam.CustomFactor:
+        if kind == "reading":
+            return _f(-4.0, noise, OFFSET)
+        return _bf(p, z, 2.0)
+
+    vs = [
+        _values(_random_pose(rng), rng.normal(0.3, 0.1, 3), float(rng.normal(-10.0, 2.0)))
+        for _ in range(3)
+    ]
+    f = make()
+    calls = [(0, "e"), (0, "l"), (1, "e"), (0, "e"), (2, "l"), (1, "l"), (0, "l"), (2, "e")]
+    for i, what in calls:
+        fresh = make()
+        if what == "e":
+            assert f.error(vs[i]) == fresh.error(vs[i])
+        else:
+            got, want = _linear(f, vs[i]), _linear(fresh, vs[i])
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_array_equal(got[1], want[1])
+    # the values differ: so do the errors (the store is keyed by them)
+    assert len({f.error(v) for v in vs}) == 3
