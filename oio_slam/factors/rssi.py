@@ -215,6 +215,7 @@ def rssi_factor(
 def _rssi_batch_error(
     model: RssiModel,
     p: np.ndarray,
+    pT: np.ndarray,
     z: np.ndarray,
     kernel: str,
     kernel_k: float,
@@ -226,7 +227,9 @@ def _rssi_batch_error(
     H: list | None,
 ) -> np.ndarray:
     """Whitened residuals (M,) of M readings z at sensor positions p (M, 3) on keys (L, A[, N]),
-    each whitened by its sigma (M,) [dB] (None: model.factor_sigma_db)."""
+    each whitened by its sigma (M,) [dB] (None: model.factor_sigma_db). pT: p.T, contiguous
+    (3, M): the squared ranges by columns (a sum along the rows' axis of length 3 costs an
+    order of magnitude more; the sum is the same, term by term)."""
     lm = v.atPoint3(keys[0])
     A_ = float(v.atVector(keys[1])[0])
     n = float(v.atVector(keys[2])[0]) if len(keys) == 3 else None
@@ -235,8 +238,8 @@ def _rssi_batch_error(
     if stored is not None:
         return stored
     sigma_db = model.factor_sigma_db if sigma is None else sigma
-    diff = lm - p
-    d_sq = np.sum(diff * diff, axis=1)
+    dx, dy, dz = lm[0] - pT[0], lm[1] - pT[1], lm[2] - pT[2]
+    d_sq = dx * dx + dy * dy + dz * dz
     r, dr = model.residual(model.predict_sq(d_sq, A_, n=n), z)
     e = r / sigma_db
     # rows a non-detection explains (dr = 0): no residual, no gradient
@@ -244,7 +247,10 @@ def _rssi_batch_error(
     J: list[np.ndarray] = []
     if H is not None:
         m = len(z)
-        J = [(sw / sigma_db)[:, None] * model.gradient(diff, n=n), (sw / sigma_db).reshape(m, 1)]
+        J = [
+            (sw / sigma_db)[:, None] * model.gradient(lm - p, n=n),
+            (sw / sigma_db).reshape(m, 1),
+        ]
         if len(keys) == 3:
             J.append((sw * (-10.0 * model.log10_d_eff_sq(d_sq)) / sigma_db).reshape(m, 1))
     return last.store(inputs, sw * e, H, J)
@@ -283,7 +289,10 @@ def rssi_batch_factor(
         sig = np.array(sigma_db, dtype=np.float64).reshape(-1)
         if sig.shape != z.shape or not np.all(np.isfinite(sig) & (sig > 0.0)):
             raise MeasurementError("rssi_batch_factor: one finite sigma > 0 per reading")
-    error = partial(_rssi_batch_error, model, p, z, kernel, float(kernel_k), sig, k, _LastEvals())
+    pT = np.ascontiguousarray(p.T)
+    error = partial(
+        _rssi_batch_error, model, p, pT, z, kernel, float(kernel_k), sig, k, _LastEvals()
+    )
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(z)), list(k), error)
 
 

@@ -430,7 +430,8 @@ class RssiModel:
         (zero_clamped=False: the clamped d_eff is used instead). Returns (M, 3)."""
         n_ = self.n if n is None else n
         diff = np.asarray(diff_m, dtype=np.float64).reshape(-1, 3)
-        d2 = np.sum(diff * diff, axis=1) + self.near_field_m**2
+        x, y, z = diff[:, 0], diff[:, 1], diff[:, 2]  # by columns: a row sum is far slower
+        d2 = (x * x + y * y + z * z) + self.near_field_m**2
         clamped = d2 < self.min_range_m**2
         d2 = np.where(clamped, self.min_range_m**2, d2)
         g = -n_ * _TEN_OVER_LN10 * diff / d2[:, None]

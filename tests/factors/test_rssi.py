@@ -648,14 +648,6 @@ def test_bad_censor_level_rejected(bad):
         _bf(np.zeros((1, 3)), np.zeros(1), 1.0, censor_db=bad)
 
 
-def _values(pose: gtsam.Pose3, lm: np.ndarray, a_db: float) -> gtsam.Values:
-    v = gtsam.Values()
-    v.insert(X(0), pose)
-    v.insert(L(0), lm)
-    v.insert(A(0), np.array([a_db]))
-    return v
-
-
 def _linear(f: gtsam.CustomFactor, v: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
     g = f.linearize(v)
     return np.array(g.getA()), np.array(g.getb())  # copies: views die with g
