@@ -149,6 +149,8 @@ class TrialRecorder:
                 frame=str(r.command.frame),
                 done=r.command.done,
                 propose=r.command.propose,
+                phase=r.command.phase,
+                expected_gain=r.command.expected_gain,
             )
             if self.world is not None and self.arm_model is not None:
                 true_q = np.array(self.world.arm.true_q_rad, dtype=float)

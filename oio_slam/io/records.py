@@ -49,7 +49,10 @@ class CommandRecord:
     frame: "ee" the fingertip, "nose" the sensor midpoint, or a sensor index (as in
     oio_slam.control.policy_base.Command); joint_target_rad: (5,) [rad] or None;
     done: the policy declared the source found. propose: the landmark hypothesis the policy
-    offered the estimator with this command (replay offers it again), or None.
+    offered the estimator with this command (replay offers it again), or None. phase: which
+    part of the policy chose the action ("" when it did not say; logs written before the
+    field was added read as ""); expected_gain: what the policy expected the action to gain
+    (its own criterion, e.g. nats per second), None when it gave none or a non-finite one.
     """
 
     t_s: float
@@ -59,6 +62,8 @@ class CommandRecord:
     frame: str | int = "ee"
     done: bool = False
     propose: LandmarkProposal | None = None
+    phase: str = ""
+    expected_gain: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -214,7 +219,17 @@ def encode_command(r: CommandRecord) -> dict[str, Any]:
         "frame": r.frame if isinstance(r.frame, str) else int(r.frame),
         "done": bool(r.done),
         "propose": None if r.propose is None else encode_proposal(r.propose),
+        "phase": str(r.phase),
+        "expected_gain": _finite_or_none(r.expected_gain),
     }
+
+
+def _finite_or_none(x: float | None) -> float | None:
+    """x as a float, or None when it is None or not finite (JSON has no inf or NaN)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
 
 
 def encode_proposal(p: LandmarkProposal) -> dict[str, Any]:
@@ -334,6 +349,8 @@ def decode_command(d: dict[str, Any]) -> CommandRecord:
         frame=d.get("frame", "ee"),
         done=bool(d.get("done", False)),
         propose=None if d.get("propose") is None else decode_proposal(d["propose"]),
+        phase=str(d.get("phase", "")),
+        expected_gain=_finite_or_none(d.get("expected_gain")),
     )
 
 

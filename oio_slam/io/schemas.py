@@ -127,6 +127,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "note": {"type": "string"},
             "frame": {"type": ["string", "integer"]},
             "done": {"type": "boolean"},
+            "phase": {"type": "string"},
+            "expected_gain": {"oneOf": [{"type": "null"}, _NUM]},
             "propose": {
                 "oneOf": [
                     {"type": "null"},

@@ -185,6 +185,10 @@ def test_log_replay_reproduces_the_online_estimates_exactly(tmp_path):
             np.testing.assert_array_equal(la.position_m, lb.position_m)
             np.testing.assert_array_equal(la.covariance_m2, lb.covariance_m2)
     assert reader.summary["seed"] == 1
+    # every command says which phase of the active seeker chose it, and what it expected
+    phases = {c.phase for c in reader.commands()}
+    assert phases and phases <= {"localise", "refine", "dwell", "approach", "declare", "sweep"}
+    assert any(c.expected_gain is not None and c.expected_gain > 0 for c in reader.commands())
     # replay CLI: JSON contract, TUM export, batch and EKF
     for est in ("isam2", "batch", "ekf"):
         out = tmp_path / f"r_{est}.json"

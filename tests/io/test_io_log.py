@@ -282,3 +282,21 @@ def test_concurrent_writers_lose_nothing(tmp_path):
     for src in ("arm", "nose"):
         assert [x.data for x in r.raw(src)] == [f"{src} {i}\n".encode() for i in range(500)]
     assert len(r.joint_states()) == 500
+
+
+def test_command_phase_and_expected_gain_round_trip(tmp_path):
+    from oio_slam.io.records import decode_command
+
+    p = tmp_path / "phase.mcap"
+    with TrialLogWriter(p, metadata={}) as w:
+        w.write_command(0.0, world_t_target=np.zeros(3), phase="localise", expected_gain=0.25)
+        w.write_command(1.0, world_t_target=np.zeros(3), phase="sweep", expected_gain=None)
+        w.write_command(2.0, world_t_target=np.zeros(3), phase="refine", expected_gain=-math.inf)
+        w.write_command(3.0, world_t_target=np.zeros(3))
+    got = [(c.phase, c.expected_gain) for c in TrialLogReader(p).commands()]
+    assert got == [("localise", 0.25), ("sweep", None), ("refine", None), ("", None)]
+    # a command written before the fields existed reads as "not given"
+    old = decode_command(
+        {"t_s": 0.0, "world_t_target": None, "joint_target_rad": None, "note": "", "frame": "ee"}
+    )
+    assert (old.phase, old.expected_gain) == ("", None)

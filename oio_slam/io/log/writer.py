@@ -309,10 +309,13 @@ class TrialLogWriter:
         frame: str | int = "ee",
         done: bool = False,
         propose: LandmarkProposal | None = None,
+        phase: str = "",
+        expected_gain: float | None = None,
     ) -> None:
         """Controller command: target (3,) [m] of tool point `frame` ("ee" = fingertip,
         "nose", or a sensor index) and/or the joint target (5,) [rad] IK gave for it; the
-        landmark proposal it carried (None: none)."""
+        landmark proposal it carried (None: none); the policy's phase and expected gain
+        (see :class:`oio_slam.io.records.CommandRecord`)."""
         ft = None if world_t_target is None else np.asarray(world_t_target, dtype=np.float64)
         if ft is not None and ft.shape != (3,):
             raise LogError(f"world_t_target must have shape (3,), got {ft.shape}")
@@ -323,7 +326,17 @@ class TrialLogWriter:
             raise LogError(f"frame must be 'ee', 'nose' or a sensor index, got {frame!r}")
         self._write_typed(
             TOPIC_COMMAND,
-            CommandRecord(float(t_s), ft, jt, str(note), frame, bool(done), propose),
+            CommandRecord(
+                float(t_s),
+                ft,
+                jt,
+                str(note),
+                frame,
+                bool(done),
+                propose,
+                phase=str(phase),
+                expected_gain=None if expected_gain is None else float(expected_gain),
+            ),
         )
 
     def write_truth(
