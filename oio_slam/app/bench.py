@@ -10,8 +10,9 @@ Outputs under ``--out``:
 
 * ``trials.jsonl``: one row per trial, appended and flushed as each trial finishes, so an
   interrupted grid keeps what it ran; ``--resume`` continues it without redoing finished
-  trials (matched on algo, sensor, seed, scenario, plume, time limit and RL model; crashed
-  trials are retried);
+  trials (matched on :func:`oio_slam.app.bench_rows.job_key`: algo, sensor, seed, scenario,
+  plume, time limit, RL model, range calibration, task, the shuffle switch and the --config
+  tables; crashed trials are retried);
 * built from that file at the end: ``results.json`` (``{"trials": [...], "summary": {...}}``,
   each trial with the trial summary keys), ``results.csv``, ``summary.md`` (per cell:
   declared success with a 95 % Wilson interval, false declarations, time to declare,
