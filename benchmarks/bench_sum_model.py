@@ -45,9 +45,11 @@ from _common import write
 from oio_slam.estimation.summed import fit_sources
 from oio_slam.estimation.synthetic import (
     SyntheticTrialConfig,
+    arc_sources,
     estimator_config_kwargs,
     make_trial,
     rssi_model,
+    summed_batch_problem,
 )
 
 MEASUREMENTS = ("one", "sum")
@@ -64,23 +66,10 @@ def five_sources(n_steps: int) -> SyntheticTrialConfig:
 
 
 def three_sources(n_steps: int) -> SyntheticTrialConfig:
-    """Three sources 0.28 m apart inside the sweep (heights 0.27 / 0.32 m), the sweep's
-    periods incommensurate with its 1 s steps (at the default 30 s period the path repeats
-    every 30 steps): a problem whose summed fit is near-Gaussian (tests/estimation/
-    test_batch_sum.py checks its NEES)."""
-    phis = np.linspace(-0.8, 0.8, 3)
-    return SyntheticTrialConfig(
-        n_steps=n_steps,
-        rssi_sigma_db=1.0,
-        radius_m=0.33,
-        radial_amplitude_m=0.12,
-        sweep_period_s=31.7,
-        sources_m=tuple(
-            (0.36 * math.cos(p), 0.36 * math.sin(p), 0.27 + 0.05 * (q % 2))
-            for q, p in enumerate(phis)
-        ),
-        strengths_db=tuple(-10.0 - j for j in range(3)),
-    )
+    """Three sources 0.28 m apart (:func:`oio_slam.estimation.synthetic.arc_sources`): a
+    problem whose summed fit is near-Gaussian (tests/estimation/test_batch_sum.py checks its
+    NEES)."""
+    return arc_sources(3, 0.8, n_steps=n_steps)
 
 
 def run_seed(tc: SyntheticTrialConfig, seed: int) -> dict:
@@ -143,52 +132,10 @@ def score(
     return {"sources": rows, "n_landmarks": j, "n_unmatched": j - len(match)}
 
 
-def _solver_problem(tc: SyntheticTrialConfig, seed: int):
-    """The 5-source trial of seed as a batch problem (see the module docstring)."""
-    import gtsam
-
-    from oio_slam.estimation.batch_solver import (
-        BatchProblem,
-        LandmarkPriors,
-        OdometryChain,
-        PosePriors,
-        RssiReadings,
-    )
-
-    rng = np.random.default_rng(seed)
-    trial = make_trial(tc, rng)
-    poses = np.array([s.world_T_ee.matrix() for s in trial.steps])
-    n = len(poses)
-    sig = np.array([tc.odo_rot_sigma_rad] * 3 + [tc.odo_trans_sigma_m] * 3)
-    mounts = np.array([gtsam.Pose3(gtsam.Rot3(), np.array(m)).matrix() for m in tc.ee_T_sensor])
-    obs = [(s.k, o) for s in trial.steps for o in s.observations]
-    rk = np.array([k for k, _ in obs])
-    ri = np.array([o.sensor_id for _, o in obs])
-    sensors = np.einsum("rab,rb->ra", poses[rk, :3, :3], mounts[ri, :3, 3]) + poses[rk, :3, 3]
-    src = trial.sources_m
-    rj = np.argmin(np.linalg.norm(sensors[:, None, :] - src[None, :, :], axis=2), axis=1)
-    lm0 = src + rng.normal(0.0, 0.03, src.shape)
-    a0 = np.array(tc.strengths_db) + rng.normal(0.0, 2.0, len(src))
-    prob = BatchProblem(
-        world_T_ee=poses,
-        pose_priors=PosePriors(np.arange(n), poses, np.repeat(np.diag(sig**2)[None], n, 0)),
-        odometry=OdometryChain(np.zeros((0, 2)), np.zeros((0, 4, 4)), np.zeros((0, 6, 6))),
-        readings=RssiReadings(
-            rk, rj, ri, np.array([o.rssi for _, o in obs]), np.array([o.still_s for _, o in obs])
-        ),
-        ee_T_sensor=mounts,
-        landmarks_m=lm0,
-        strengths_db=a0,
-        landmark_priors=LandmarkPriors(lm0, np.ones(len(src)), a0, np.full(len(src), 10.0)),
-        model=rssi_model(tc),
-    )
-    return prob, src
-
-
 def run_solver(tc: SyntheticTrialConfig, seed: int, radius_m: float) -> dict:
     from oio_slam.estimation.batch_solver import BatchSolverConfig, solve
 
-    prob, src = _solver_problem(tc, seed)
+    prob, src = summed_batch_problem(tc, seed)
     out: dict = {"seed": seed}
     for m in MEASUREMENTS:
         sol = solve(prob, BatchSolverConfig(measurement=m))

@@ -162,3 +162,70 @@ def estimator_config_kwargs(cfg: SyntheticTrialConfig) -> dict:
         "init": LandmarkInitConfig(max_sigma_m=0.10),
         "isam2": Isam2Config(optimizer="gauss_newton"),
     }
+
+
+def arc_sources(n_sources: int, spread_rad: float, *, n_steps: int = 300) -> SyntheticTrialConfig:
+    """A multi-source trial whose summed fit is near-Gaussian: n_sources on an arc 0.36 m from
+    the base at azimuths spread over +-spread_rad, inside the sweep (heights alternating 0.27 /
+    0.32 m), strengths -10, -11, ... dB, 1 dB readings, and the sweep's period incommensurate
+    with its 1 s steps (at the default 30 s period the path repeats every 30 steps)."""
+    phis = np.linspace(-spread_rad, spread_rad, n_sources)
+    return SyntheticTrialConfig(
+        n_steps=n_steps,
+        rssi_sigma_db=1.0,
+        radius_m=0.33,
+        radial_amplitude_m=0.12,
+        sweep_period_s=31.7,
+        sources_m=tuple(
+            (0.36 * math.cos(p), 0.36 * math.sin(p), 0.27 + 0.05 * (q % 2))
+            for q, p in enumerate(phis)
+        ),
+        strengths_db=tuple(-10.0 - j for j in range(n_sources)),
+    )
+
+
+def summed_batch_problem(cfg: SyntheticTrialConfig, seed: int, *, pose_sigma_scale: float = 1.0):
+    """The trial of seed (readings summed in concentration) as a
+    :class:`oio_slam.estimation.batch_solver.BatchProblem`: a prior at every forward-kinematics
+    pose with the trial's pose noise (times pose_sigma_scale), no odometry (the synthetic
+    odometry is the difference of those same poses: it would count them twice), each reading
+    on its nearest true source, landmarks started 3 cm and 2 dB off the truth with loose priors
+    there. Returns (the problem, the true sources (K, 3) [m])."""
+    from oio_slam.estimation.batch_solver import (
+        BatchProblem,
+        LandmarkPriors,
+        OdometryChain,
+        PosePriors,
+        RssiReadings,
+    )
+
+    rng = np.random.default_rng(seed)
+    trial = make_trial(cfg, rng)
+    poses = np.array([s.world_T_ee.matrix() for s in trial.steps])
+    n = len(poses)
+    sig = pose_sigma_scale * np.array([cfg.odo_rot_sigma_rad] * 3 + [cfg.odo_trans_sigma_m] * 3)
+    mounts = np.array(
+        [gtsam.Pose3(gtsam.Rot3(), np.array(m, dtype=np.float64)).matrix() for m in cfg.ee_T_sensor]
+    )
+    obs = [(s.k, o) for s in trial.steps for o in s.observations]
+    rk = np.array([k for k, _ in obs])
+    ri = np.array([o.sensor_id for _, o in obs])
+    src = trial.sources_m
+    sensors = np.einsum("rab,rb->ra", poses[rk, :3, :3], mounts[ri, :3, 3]) + poses[rk, :3, 3]
+    rj = np.argmin(np.linalg.norm(sensors[:, None, :] - src[None, :, :], axis=2), axis=1)
+    lm0 = src + rng.normal(0.0, 0.03, src.shape)
+    a0 = np.array(cfg.strengths_db) + rng.normal(0.0, 2.0, len(src))
+    prob = BatchProblem(
+        world_T_ee=poses,
+        pose_priors=PosePriors(np.arange(n), poses, np.repeat(np.diag(sig**2)[None], n, 0)),
+        odometry=OdometryChain(np.zeros((0, 2)), np.zeros((0, 4, 4)), np.zeros((0, 6, 6))),
+        readings=RssiReadings(
+            rk, rj, ri, np.array([o.rssi for _, o in obs]), np.array([o.still_s for _, o in obs])
+        ),
+        ee_T_sensor=mounts,
+        landmarks_m=lm0,
+        strengths_db=a0,
+        landmark_priors=LandmarkPriors(lm0, np.ones(len(src)), a0, np.full(len(src), 10.0)),
+        model=rssi_model(cfg),
+    )
+    return prob, src

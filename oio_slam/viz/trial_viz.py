@@ -689,26 +689,28 @@ class TrialViz:
             )
             self._styled.add("world/decision")
 
-        def stacked(arrays: list[np.ndarray], width: int) -> np.ndarray:
-            return np.concatenate([a.reshape(-1, width) for a in arrays])
+        rec = self.rec
 
-        cells = [d.belief_cells_m for d in rows]
-        self.rec.send_columns(
+        def send_points(entity: str, points: list[np.ndarray], colors: list[np.ndarray]) -> None:
+            # one batch of points per row, sent as one partitioned column
+            rec.send_columns(
+                entity,
+                indexes=idx,
+                columns=rr.Points3D.columns(
+                    positions=np.concatenate([p.reshape(-1, 3) for p in points]),
+                    colors=np.concatenate([c.reshape(-1, 4) for c in colors]),
+                ).partition([len(p) for p in points]),
+            )
+
+        send_points(
             "world/belief/grid",
-            indexes=idx,
-            columns=rr.Points3D.columns(
-                positions=stacked(cells, 3),
-                colors=stacked([mass_colors(d.belief_mass) for d in rows], 4),
-            ).partition([len(c) for c in cells]),
+            [d.belief_cells_m for d in rows],
+            [mass_colors(d.belief_mass) for d in rows],
         )
-        pts = [d.candidates_m for d in rows]
-        self.rec.send_columns(
+        send_points(
             "world/decision/candidates",
-            indexes=idx,
-            columns=rr.Points3D.columns(
-                positions=stacked(pts, 3),
-                colors=stacked([score_colors(d.scores) for d in rows], 4),
-            ).partition([len(p) for p in pts]),
+            [d.candidates_m for d in rows],
+            [score_colors(d.scores) for d in rows],
         )
         labels = [_decision_label(d) for d in rows]
         self.rec.send_columns(

@@ -6,7 +6,6 @@ and the BatchEstimator switch."""
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import gtsam
 import numpy as np
@@ -32,9 +31,10 @@ from oio_slam.estimation.common import reading_sigmas_db
 from oio_slam.estimation.summed import fit_sources
 from oio_slam.estimation.synthetic import (
     SyntheticTrialConfig,
+    arc_sources,
     estimator_config_kwargs,
     make_trial,
-    rssi_model,
+    summed_batch_problem,
 )
 from oio_slam.factors.robust import kernel_loss, kernel_weight
 from oio_slam.models.rssi import RssiModel
@@ -49,67 +49,6 @@ def _random_pose(rng: np.random.Generator) -> gtsam.Pose3:
 
 def _no_odometry() -> OdometryChain:
     return OdometryChain(np.zeros((0, 2)), np.zeros((0, 4, 4)), np.zeros((0, 6, 6)))
-
-
-def _sources(n_sources: int, spread_rad: float) -> SyntheticTrialConfig:
-    """Sources on an arc 0.36 m from the base inside the sweep (heights 0.27 / 0.32 m), the
-    sweep's periods incommensurate with its 1 s steps (the path does not repeat every 30
-    steps, as it does at the default 30 s period)."""
-    phis = np.linspace(-spread_rad, spread_rad, n_sources)
-    return SyntheticTrialConfig(
-        n_steps=300,
-        rssi_sigma_db=1.0,
-        radius_m=0.33,
-        radial_amplitude_m=0.12,
-        sweep_period_s=31.7,
-        sources_m=tuple(
-            (0.36 * math.cos(p), 0.36 * math.sin(p), 0.27 + 0.05 * (q % 2))
-            for q, p in enumerate(phis)
-        ),
-        strengths_db=tuple(-10.0 - j for j in range(n_sources)),
-    )
-
-
-def _trial_problem(
-    tc: SyntheticTrialConfig, seed: int, *, pose_sigma_scale: float = 1.0
-) -> tuple[BatchProblem, np.ndarray]:
-    """A synthetic trial (readings summed in concentration) as a batch problem: a prior at
-    every forward-kinematics pose with the trial's pose noise (times pose_sigma_scale), no
-    odometry (the synthetic odometry is the difference of those same poses: it would count
-    them twice), each reading on its nearest true source (what "one" explains it by),
-    landmarks started 3 cm and 2 dB off the truth with loose priors there. Returns the
-    problem and the true sources (K, 3) [m]."""
-    rng = np.random.default_rng(seed)
-    trial = make_trial(tc, rng)
-    poses = np.array([s.world_T_ee.matrix() for s in trial.steps])
-    n = len(poses)
-    sig = pose_sigma_scale * np.array([tc.odo_rot_sigma_rad] * 3 + [tc.odo_trans_sigma_m] * 3)
-    mounts = np.array(
-        [gtsam.Pose3(gtsam.Rot3(), np.array(m, dtype=np.float64)).matrix() for m in tc.ee_T_sensor]
-    )
-    rk = np.array([s.k for s in trial.steps for _ in s.observations])
-    ri = np.array([o.sensor_id for s in trial.steps for o in s.observations])
-    rz = np.array([o.rssi for s in trial.steps for o in s.observations])
-    still = np.array([o.still_s for s in trial.steps for o in s.observations])
-    src = trial.sources_m
-    sensors = np.einsum("rab,rb->ra", poses[rk, :3, :3], mounts[ri, :3, 3]) + poses[rk, :3, 3]
-    rj = np.argmin(np.linalg.norm(sensors[:, None, :] - src[None, :, :], axis=2), axis=1)
-    lm0 = src + rng.normal(0.0, 0.03, src.shape)
-    a0 = np.array(tc.strengths_db) + rng.normal(0.0, 2.0, len(src))
-    prob = BatchProblem(
-        world_T_ee=poses,
-        pose_priors=PosePriors(np.arange(n), poses, np.repeat(np.diag(sig**2)[None], n, 0)),
-        odometry=_no_odometry(),
-        readings=RssiReadings(rk, rj, ri, rz, still),
-        ee_T_sensor=mounts,
-        landmarks_m=lm0,
-        strengths_db=a0,
-        landmark_priors=LandmarkPriors(lm0, np.ones(len(src)), a0, np.full(len(src), 10.0)),
-        model=rssi_model(tc),
-        robust_kernel="huber",
-        robust_k=2.0,
-    )
-    return prob, src
 
 
 # -- rows ---------------------------------------------------------------------------------
@@ -212,7 +151,7 @@ def test_one_landmark_sum_equals_one():
     """With a single landmark the summed model is the one-landmark model: rows and the
     optimum agree to rounding (the summed path takes distances squared, the other their
     square roots), with n fixed and estimated."""
-    prob, _ = _trial_problem(dataclasses.replace(_sources(1, 0.0), n_steps=120), seed=3)
+    prob, _ = summed_batch_problem(dataclasses.replace(arc_sources(1, 0.0), n_steps=120), seed=3)
     lin1 = linearize_rssi(prob, prob.world_T_ee, prob.landmarks_m, prob.strengths_db, n=1.4)
     lin_s = linearize_rssi(
         prob, prob.world_T_ee, prob.landmarks_m, prob.strengths_db, n=1.4, measurement="sum"
@@ -245,8 +184,8 @@ def test_summed_optimum_equals_the_scipy_fit_at_known_sensor_positions():
     """Poses pinned by tight priors (sensor positions known), Gaussian kernel: the solver's
     landmarks and strengths are the least-squares fit of oio_slam.estimation.summed (scipy
     Levenberg-Marquardt, its own assembly of the residual_sum rows) with the same priors."""
-    tc = dataclasses.replace(_sources(3, 0.8), n_steps=150)
-    prob, _ = _trial_problem(tc, seed=4, pose_sigma_scale=1e-6)
+    tc = dataclasses.replace(arc_sources(3, 0.8), n_steps=150)
+    prob, _ = summed_batch_problem(tc, seed=4, pose_sigma_scale=1e-6)
     prob = dataclasses.replace(prob, robust_kernel="gaussian")
     sol = solve(prob, BatchSolverConfig(measurement="sum", relative_tol=1e-14))
     lp = prob.landmark_priors
@@ -275,11 +214,11 @@ def test_summed_solver_recovers_every_source_with_consistent_covariances():
     chi2(9 x 20) / 20 = [7.24, 10.95]."""
     from scipy.stats import chi2
 
-    tc = _sources(3, 0.8)
+    tc = arc_sources(3, 0.8)
     n_problems, dof = 20, 9
     nees, errors = [], []
     for seed in range(n_problems):
-        prob, truth = _trial_problem(tc, seed)
+        prob, truth = summed_batch_problem(tc, seed)
         sol = solve(prob, SUM)
         assert sol.converged and sol.dense_covariance is not None
         e = (sol.landmarks_m - truth).ravel()
@@ -295,9 +234,9 @@ def test_summed_solver_recovers_every_source_with_consistent_covariances():
 
 def test_heteroscedastic_weights_at_the_nearest_landmark():
     tc = dataclasses.replace(
-        _sources(2, 0.5), n_steps=150, rssi_sigma_db=2.0, rssi_sigma_near_db=0.5
+        arc_sources(2, 0.5), n_steps=150, rssi_sigma_db=2.0, rssi_sigma_near_db=0.5
     )
-    prob, truth = _trial_problem(tc, seed=2)
+    prob, truth = summed_batch_problem(tc, seed=2)
     assert prob.model.heteroscedastic
     sol = solve(prob, SUM)
     assert np.max(np.linalg.norm(sol.landmarks_m - truth, axis=1)) < 0.05
@@ -317,7 +256,7 @@ def test_batch_estimator_sum_switch_on_a_recorded_multi_source_trial():
     """Two sources 0.42 m apart: the estimator's own association forms one landmark per
     source; the summed re-solve is the solver's on the recording's summed problem and puts
     both within 3 cm (the one-landmark re-solve of the same recording: 8 and 16 cm)."""
-    tc = dataclasses.replace(_sources(2, 1.0), n_steps=200)
+    tc = dataclasses.replace(arc_sources(2, 1.0), n_steps=200)
     trial = make_trial(tc, np.random.default_rng(1))
     base = EstimatorConfig(**estimator_config_kwargs(tc))
     cfg = dataclasses.replace(base, batch=BatchConfig(measurement="sum"))
