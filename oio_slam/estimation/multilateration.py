@@ -15,6 +15,8 @@ import numpy as np
 from oio_slam.models.geometry import Candidate, mirror_points, multilaterate  # noqa: F401
 from oio_slam.models.rssi import RssiModel
 
+_LM_ITERATIONS = 30  # per start, at most
+
 
 @dataclass(frozen=True, slots=True)
 class RssiFit:
@@ -51,26 +53,35 @@ def fit_rssi_source(
     strength_prior: optional (A0, sigma_A) [dB], a Gaussian prior on A (a calibrated source
     strength). Without it, sensors on one arc or sphere cannot tell a source from its
     inversion in that sphere (the scale of all ranges trades against A); with it, they can.
-    A is then the prior-weighted mean and the prior adds one residual."""
+    A is then the prior-weighted mean and the prior adds one residual.
+
+    Levenberg-Marquardt from every start at once (Marquardt's diagonal scaling, damping from
+    1e-3, divided by 10 on an accepted step, multiplied by 10 on a rejected one): each start
+    stops on its own, once an accepted step is below 1e-7 m or its damping exceeds 1e8, and
+    after _LM_ITERATIONS iterations at most. The arrays are tiny (starts x readings), so the
+    cost is the number of numpy calls per iteration: every start is stepped each iteration
+    (a stopped one is carried unchanged), none is gathered or scattered by index."""
     c = np.asarray(centers_m, dtype=np.float64)
     z = np.asarray(rssi_db, dtype=np.float64)
-    sigma_db = model.factor_sigma_db
-    iterations = 30
-    w_prior = 0.0 if strength_prior is None else 1.0 / strength_prior[1] ** 2
-    a0 = 0.0 if strength_prior is None else float(strength_prior[0])
-    w_meas = 1.0 / sigma_db**2
     X = np.array([np.asarray(x0, dtype=np.float64).reshape(3) for x0 in starts_m]).reshape(-1, 3)
     if len(X) == 0:
         return []
+    sigma_db = model.factor_sigma_db
+    w_prior = 0.0 if strength_prior is None else 1.0 / strength_prior[1] ** 2
+    a0 = 0.0 if strength_prior is None else float(strength_prior[0])
+    w_meas = 1.0 / sigma_db**2
+    n_starts, n_readings = len(X), len(c)
+    W = n_readings * w_meas + w_prior
+    eye = np.eye(3)
 
     def resid(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         # every start at once: x (S, 3) -> r (S, R), A (S,), J (S, R, 3)
-        s_, n_ = len(x), len(c)
         g, dg = model.profile_terms((x[:, None, :] - c[None, :, :]).reshape(-1, 3), n=n)
-        g, dg = g.reshape(s_, n_), dg.reshape(s_, n_, 3)  # the model at A = 0, its gradient
-        W = n_ * w_meas + w_prior
-        A = (w_meas * np.sum(z[None, :] - g, axis=1) + w_prior * a0) / W
-        r = (z[None, :] - g - A[:, None]) / sigma_db
+        # the model at A = 0 and its gradient
+        g, dg = g.reshape(n_starts, n_readings), dg.reshape(n_starts, n_readings, 3)
+        zg = z[None, :] - g
+        A = (w_meas * np.sum(zg, axis=1) + w_prior * a0) / W
+        r = (zg - A[:, None]) / sigma_db
         dA = -w_meas * dg.sum(axis=1) / W  # dA/dx (S, 3)
         J = (-dg - dA[:, None, :]) / sigma_db
         if w_prior > 0:
@@ -78,33 +89,38 @@ def fit_rssi_source(
             J = np.concatenate([J, (dA * math.sqrt(w_prior))[:, None, :]], axis=1)
         return r, A, J
 
-    # Levenberg-Marquardt from every start, batched: each start keeps its own damping and
-    # stops on its own (a step below 1e-7 m, or the damping above 1e8)
+    def normal_equations(J: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, ...]:
+        # J^T J (S, 3, 3), -J^T r (S, 3, 1) and Marquardt's scaling diag(J^T J) (S, 3, 3)
+        Jt = J.transpose(0, 2, 1)
+        H = Jt @ J
+        D = (np.diagonal(H, axis1=1, axis2=2) + 1e-12)[:, :, None] * eye[None]
+        return H, -(Jt @ r[:, :, None]), D
+
     r, A, J = resid(X)
     cost = (r[:, None, :] @ r[:, :, None])[:, 0, 0]
-    lam = np.full(len(X), 1e-3)
-    running = np.ones(len(X), dtype=bool)
-    for _ in range(iterations):
-        idx = np.flatnonzero(running)
-        if idx.size == 0:
-            break
-        Ji, ri = J[idx], r[idx]
-        Jt = Ji.transpose(0, 2, 1)
-        H = Jt @ Ji
-        D = np.diagonal(H, axis1=1, axis2=2) + 1e-12
-        M = H + lam[idx, None, None] * (D[:, :, None] * np.eye(3)[None])
-        step = np.linalg.solve(M, -(Jt @ ri[:, :, None]))[..., 0]
-        rn, An, Jn = resid(X[idx] + step)
+    H, b, D = normal_equations(J, r)
+    lam = np.full(n_starts, 1e-3)
+    running = np.ones(n_starts, dtype=bool)
+    for _ in range(_LM_ITERATIONS):
+        M = H + lam[:, None, None] * D
+        if not running.all():
+            M[~running] = eye  # a stopped start's system is not solved again
+        step = np.linalg.solve(M, b)[..., 0]
+        xn = X + step
+        rn, An, Jn = resid(xn)
         cn = (rn[:, None, :] @ rn[:, :, None])[:, 0, 0]
-        better = cn < cost[idx]
-        acc = idx[better]
-        X[acc] += step[better]
-        r[acc], A[acc], J[acc], cost[acc] = rn[better], An[better], Jn[better], cn[better]
-        lam[acc] = np.maximum(lam[acc] / 10.0, 1e-9)
-        running[acc[np.linalg.norm(step[better], axis=1) < 1e-7]] = False
-        rej = idx[~better]
-        lam[rej] *= 10.0
-        running[rej[lam[rej] > 1e8]] = False
+        better = running & (cn < cost)
+        rejected = running & ~better
+        if better.any():
+            X[better], r[better], A[better] = xn[better], rn[better], An[better]
+            J[better], cost[better] = Jn[better], cn[better]
+            H, b, D = normal_equations(J, r)
+            lam[better] = np.maximum(lam[better] / 10.0, 1e-9)
+            running[better & (np.linalg.norm(step, axis=1) < 1e-7)] = False
+        lam[rejected] *= 10.0
+        running[rejected & (lam > 1e8)] = False
+        if not running.any():
+            break
     fits = []
     for i in range(len(X)):
         try:
