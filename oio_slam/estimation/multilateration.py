@@ -80,7 +80,7 @@ def fit_rssi_source(
         # the model at A = 0 and its gradient
         g, dg = g.reshape(n_starts, n_readings), dg.reshape(n_starts, n_readings, 3)
         zg = z[None, :] - g
-        A = (w_meas * np.sum(zg, axis=1) + w_prior * a0) / W
+        A = (w_meas * zg.sum(axis=1) + w_prior * a0) / W
         r = (zg - A[:, None]) / sigma_db
         dA = -w_meas * dg.sum(axis=1) / W  # dA/dx (S, 3)
         J = (-dg - dA[:, None, :]) / sigma_db
@@ -101,26 +101,38 @@ def fit_rssi_source(
     H, b, D = normal_equations(J, r)
     lam = np.full(n_starts, 1e-3)
     running = np.ones(n_starts, dtype=bool)
+    every_start_runs = True
     for _ in range(_LM_ITERATIONS):
         M = H + lam[:, None, None] * D
-        if not running.all():
+        if not every_start_runs:
             M[~running] = eye  # a stopped start's system is not solved again
         step = np.linalg.solve(M, b)[..., 0]
         xn = X + step
         rn, An, Jn = resid(xn)
         cn = (rn[:, None, :] @ rn[:, :, None])[:, 0, 0]
-        better = running & (cn < cost)
-        rejected = running & ~better
-        if better.any():
+        better = cn < cost
+        if not every_start_runs:
+            better &= running
+        rejected = running ^ better  # running and not better
+        if better.all():  # every start took its step: the trial arrays as they are
+            X, r, A, J, cost = xn, rn, An, Jn, cn
+        elif better.any():
             X[better], r[better], A[better] = xn[better], rn[better], An[better]
             J[better], cost[better] = Jn[better], cn[better]
+        else:
+            better = None
+        if better is not None:
             H, b, D = normal_equations(J, r)
-            lam[better] = np.maximum(lam[better] / 10.0, 1e-9)
-            running[better & (np.linalg.norm(step, axis=1) < 1e-7)] = False
-        lam[rejected] *= 10.0
-        running[rejected & (lam > 1e8)] = False
-        if not running.any():
-            break
+        lam = np.where(rejected, lam * 10.0, lam)
+        stop = rejected & (lam > 1e8)
+        if better is not None:
+            lam = np.where(better, np.maximum(lam / 10.0, 1e-9), lam)
+            stop |= better & (np.sqrt(np.add.reduce(step * step, axis=1)) < 1e-7)
+        if stop.any():
+            running = running & ~stop
+            every_start_runs = False
+            if not running.any():
+                break
     fits = []
     for i in range(len(X)):
         try:
