@@ -6,12 +6,15 @@ is within robust.association_gate_sigma * rssi.sigma_db; otherwise it goes to th
 pool. The pool keeps the last init.pool_size unexplained observations; once it holds
 init.min_observations spanning init.min_baseline_m, its spheres (radius = Observation.range_m,
 the range at the calibrated source strength) are intersected (two mirror points when the sensor
-positions are coplanar). From those points and six more on the mean-range shell around the
-sensors, the RSSI model is fitted with A profiled out (so a wrong calibration only scales the
-spheres). If the best fit's RMS residual is below init.gate_sigma sigmas a new group starts with
-it, plus the next distinct local optimum (typically the mirror) when its chi-square is within
-init.prune_delta_chi2 of the best: up to two hypotheses. Each hypothesis is its own landmark j with
-its own source strength A(j); every observation of the group is added to each live hypothesis.
+positions are coplanar). From those points, their mirror images (reflection across the
+sensors' plane, inversion in their sphere: mirror_points) and six more on the mean-range shell
+around the sensors, all in one batch, the RSSI model is fitted with A profiled out (so a wrong
+calibration only scales the spheres); when the spheres do not meet, the mirrors of the best fit
+are fitted after it. If the best fit's RMS residual is below init.gate_sigma sigmas a new
+group starts with it, plus the next distinct local optimum (typically the mirror) when its
+chi-square is within init.prune_delta_chi2 of the best: up to two hypotheses. Each hypothesis
+is its own landmark j with its own source strength A(j); every observation of the group is
+added to each live hypothesis.
 
 Non-detections (rssi.censor_db set, rssi <= it) carry the one-sided residual
 max(0, rssi_hat - censor) in association and pruning: one where the landmark predicts no
@@ -48,13 +51,19 @@ import dataclasses
 import logging
 import math
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from oio_slam.estimation.config import EstimatorConfig
-from oio_slam.estimation.multilateration import fit_rssi_source, mirror_points, multilaterate
+from oio_slam.estimation.multilateration import (
+    RssiFit,
+    fit_rssi_source,
+    mirror_points,
+    multilaterate,
+)
+from oio_slam.models.rssi import RssiModel
 from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal
 
 logger = logging.getLogger(__name__)
@@ -223,23 +232,9 @@ class LandmarkManager:
         span = float(np.max(np.linalg.norm(c[:, None, :] - c[None, :, :], axis=2)))
         if span < init.min_baseline_m:
             return None
-        r = np.array([e.range_m for e in entries])
-        s = np.array([e.range_sigma_m for e in entries])
-        rssi = np.array([e.rssi for e in entries])
-        # starts: the sphere intersections, and the shell of mean range around the centroid
-        starts = [cand.position_m for cand in multilaterate(c, r, s)]
-        centroid = c.mean(axis=0)
-        rm = float(np.median(r))
-        for axis in np.vstack([np.eye(3), -np.eye(3)]):
-            starts.append(centroid + rm * axis)
         pri = cfg.priors
         prior = None if pri.strength_db is None else (pri.strength_db, pri.strength_sigma_db)
-        fits = fit_rssi_source(c, rssi, model, starts, n=n, strength_prior=prior)
-        # and from the mirrors of the best local optimum (plane reflection, sphere inversion)
-        fits += fit_rssi_source(
-            c, rssi, model, mirror_points(c, fits[0].position_m), n=n, strength_prior=prior
-        )
-        fits.sort(key=lambda f: f.chi2)
+        fits = pool_fits(entries, model, n, strength_prior=prior)
         logger.debug(
             "pool fits (chi2, sigma, position): %s",
             [
@@ -275,7 +270,9 @@ class LandmarkManager:
             self._next_j += 1
         # the readings that started the group have no estimate to be weighed at: far sigma
         far = [model.factor_sigma_db] * len(entries)
-        grp = _Group(g, [h.j for h in hyps], [e.position_m for e in entries], list(rssi), far)
+        grp = _Group(
+            g, [h.j for h in hyps], [e.position_m for e in entries], [e.rssi for e in entries], far
+        )
         self._groups[g] = grp
         self._pool.clear()
         self._retry_after = 1
@@ -360,6 +357,38 @@ class LandmarkManager:
             self.n_pruned += len(pruned)
             logger.info("pruned landmark hypotheses %s", pruned)
         return pruned
+
+
+def pool_fits(
+    entries: Sequence[PoolEntry],
+    model: RssiModel,
+    n: float | None,
+    *,
+    strength_prior: tuple[float, float] | None = None,
+) -> list[RssiFit]:
+    """The RSSI fits of an initialisation pool (at least 4 entries), best (lowest chi2) first:
+    from the spheres' intersections, their mirror images (reflection across the sensors'
+    plane, inversion in their sphere: the other local optima of range-ratio sensing) and six
+    points on the shell of median range around the sensors' centroid, all in one batch (its
+    cost is per iteration, hardly per start); when the spheres do not meet, the mirrors of the
+    best fit are fitted after it. n: the path-loss exponent (None: model.n); strength_prior:
+    as for fit_rssi_source."""
+    c = np.array([e.position_m for e in entries])
+    r = np.array([e.range_m for e in entries])
+    s = np.array([e.range_sigma_m for e in entries])
+    rssi = np.array([e.rssi for e in entries])
+    crossings = [cand.position_m for cand in multilaterate(c, r, s)]
+    centroid = c.mean(axis=0)
+    rm = float(np.median(r))
+    starts = crossings + [centroid + rm * axis for axis in np.vstack([np.eye(3), -np.eye(3)])]
+    starts += [m for x in crossings for m in mirror_points(c, x)]
+    fits = fit_rssi_source(c, rssi, model, starts, n=n, strength_prior=strength_prior)
+    if not crossings:
+        fits += fit_rssi_source(
+            c, rssi, model, mirror_points(c, fits[0].position_m), n=n, strength_prior=strength_prior
+        )
+        fits.sort(key=lambda f: f.chi2)
+    return fits
 
 
 def rank_landmarks(

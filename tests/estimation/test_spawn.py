@@ -1,6 +1,11 @@
-"""Landmark spawning's RSSI fit against the path it replaced: fit_rssi_source must give the
-same fits, bit for bit, as the reference below (the batched Levenberg-Marquardt it replaced,
-which gathered the running starts by index each iteration)."""
+"""Landmark spawning (LandmarkManager.try_spawn) against the path it replaced.
+
+The RSSI fit (fit_rssi_source) must give the same fits, bit for bit, as the reference below:
+the batched Levenberg-Marquardt it replaced, which gathered the running starts by index each
+iteration. try_spawn fits the mirror images of the sphere intersections in the same batch as
+the other starts; the reference attempt fitted the mirrors of the best fit in a second batch
+after the first. On seeded pools both spawn, at equally good fits.
+"""
 
 from __future__ import annotations
 
@@ -10,8 +15,9 @@ import numpy as np
 import pytest
 
 from oio_slam.estimation.config import EstimatorConfig
-from oio_slam.estimation.landmarks import PoolEntry
+from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, pool_fits
 from oio_slam.estimation.multilateration import RssiFit, fit_rssi_source
+from oio_slam.models.geometry import mirror_points, multilaterate
 from oio_slam.models.rssi import RssiModel
 
 
@@ -102,6 +108,22 @@ def _pool(seed: int, n_readings: int = 30, arc: bool = True) -> tuple[list[PoolE
     return entries, model
 
 
+def _reference_attempt(entries: list[PoolEntry], model: RssiModel, n: float) -> list[RssiFit]:
+    """The fits of the replaced attempt: sphere intersections and shell, then the best's
+    mirrors in a second batch."""
+    c = np.array([e.position_m for e in entries])
+    r = np.array([e.range_m for e in entries])
+    s = np.array([e.range_sigma_m for e in entries])
+    z = np.array([e.rssi for e in entries])
+    starts = [cand.position_m for cand in multilaterate(c, r, s)]
+    rm = float(np.median(r))
+    starts += [c.mean(axis=0) + rm * axis for axis in np.vstack([np.eye(3), -np.eye(3)])]
+    fits = _reference_fit(c, z, model, starts, n=n)
+    fits += _reference_fit(c, z, model, mirror_points(c, fits[0].position_m), n=n)
+    fits.sort(key=lambda f: f.chi2)
+    return fits
+
+
 @pytest.mark.parametrize("prior", [None, (-10.0, 3.0)])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_fit_matches_the_reference_bit_for_bit(seed, prior):
@@ -118,3 +140,36 @@ def test_fit_matches_the_reference_bit_for_bit(seed, prior):
         np.testing.assert_array_equal(g.position_m, w.position_m)
         np.testing.assert_array_equal(g.covariance_m2, w.covariance_m2)
         assert g.chi2 == w.chi2 and g.source_strength == w.source_strength
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_one_batch_spawns_where_the_two_batch_attempt_did(seed):
+    entries, model = _pool(seed)
+    init = EstimatorConfig().init
+    ref = _reference_attempt(entries, model, model.n)
+    assert ref[0].sigma_m <= init.max_sigma_m  # the reference spawns: the test is not vacuous
+    m = LandmarkManager(EstimatorConfig())
+    for e in entries:
+        m.pool_add(e)
+    spawn = m.try_spawn(model.n)
+    assert spawn is not None
+    best = pool_fits(entries, model, model.n)[0]
+    np.testing.assert_array_equal(spawn.hypotheses[0].position_m, best.position_m)
+    # along the pool's flat valley of near-equal fits the two may stop at different points, but
+    # at an equally good one (chi-square within 0.01 in factor sigmas, the gates use 9 and a
+    # 2-sigma RMS) and within the reference's own sigma of it
+    assert best.chi2 <= ref[0].chi2 + 0.01
+    assert np.linalg.norm(best.position_m - ref[0].position_m) <= ref[0].sigma_m
+    assert best.sigma_m <= init.max_sigma_m
+
+
+def test_without_sphere_intersections_the_best_fits_mirrors_are_fitted_after_it():
+    entries, model = _pool(0, arc=False)  # collinear sensors: multilaterate finds nothing
+    c = np.array([e.position_m for e in entries])
+    assert multilaterate(c, np.array([e.range_m for e in entries])) == []
+    got = pool_fits(entries, model, model.n)
+    want = _reference_attempt(entries, model, model.n)  # the same two batches
+    assert len(got) == len(want) == 8
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g.position_m, w.position_m)
+        assert g.chi2 == w.chi2
