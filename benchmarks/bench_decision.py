@@ -4,7 +4,8 @@ For each scenario and seed, one trial per policy (``isam2``, ``ekf``: the active
 estimator; ``sweep``: the baseline without an estimator), interleaved so that machine load hits
 every policy alike. Per policy: the median and the 99th percentile over all actions of the
 loop's decision time (TrialOutcome.decision_ms: the estimator's step and bank plus the policy's
-act), split into the estimator part and the policy part, and the ratio of each policy's median
+act), split into the estimator part (and within it the landmark initialisation,
+LandmarkManager.try_spawn) and the policy part, and the ratio of each policy's median
 and p99 to the sweep's in the same run. Target: p99 <= 50 ms.
 
 Wall time on a shared machine is mostly other processes' load: the same figures are also given
@@ -39,22 +40,28 @@ CLOCKS = {"wall": time.perf_counter, "cpu": time.thread_time}
 
 class ActionTimer:
     """Time [ms] per action of the estimator (add_step, bank, propose: summed until the policy
-    acts) and of the policy's act, on the wall clock and in the thread's CPU time; attach()
-    wraps a pipeline's stages."""
+    acts), of its landmark initialisation inside it (LandmarkManager.try_spawn) and of the
+    policy's act, on the wall clock and in the thread's CPU time; attach() wraps a pipeline's
+    stages."""
 
     def __init__(self) -> None:
         self.estimator_ms: dict[str, list[float]] = {c: [] for c in CLOCKS}
+        self.spawn_ms: dict[str, list[float]] = {c: [] for c in CLOCKS}
         self.policy_ms: dict[str, list[float]] = {c: [] for c in CLOCKS}
         self._est = dict.fromkeys(CLOCKS, 0.0)
+        self._spawn = dict.fromkeys(CLOCKS, 0.0)
 
     def attach(self, pipe) -> None:
         if pipe.estimator is not None:
             for name in ("add_step", "bank", "propose"):
                 if hasattr(pipe.estimator, name):
-                    self._wrap(pipe.estimator, name, policy=False)
-        self._wrap(pipe.policy, "act", policy=True)
+                    self._wrap(pipe.estimator, name, "estimator")
+            manager = getattr(pipe.estimator, "manager", None)
+            if manager is not None:
+                self._wrap(manager, "try_spawn", "spawn")
+        self._wrap(pipe.policy, "act", "policy")
 
-    def _wrap(self, obj, name: str, policy: bool) -> None:
+    def _wrap(self, obj, name: str, kind: str) -> None:
         fn = getattr(obj, name)
 
         def wrapper(*args, **kwargs):
@@ -64,10 +71,13 @@ class ActionTimer:
             finally:
                 for c, clock in CLOCKS.items():
                     ms = 1e3 * (clock() - t0[c])
-                    if policy:
+                    if kind == "policy":
                         self.policy_ms[c].append(ms)
                         self.estimator_ms[c].append(self._est[c])
-                        self._est[c] = 0.0
+                        self.spawn_ms[c].append(self._spawn[c])
+                        self._est[c] = self._spawn[c] = 0.0
+                    elif kind == "spawn":
+                        self._spawn[c] += ms
                     else:
                         self._est[c] += ms
 
@@ -108,6 +118,7 @@ def bench_scenario(scenario: str, trials: int, sensor: str, arm: ArmModel) -> di
             figures[algo][c] = {
                 "decision": _stats(total),
                 "estimator": _stats(est),
+                "landmark_init": _stats(tm.spawn_ms[c]),
                 "policy": _stats(pol),
             }
     for c in CLOCKS:
@@ -127,9 +138,11 @@ def _print(scenario: str, figures: dict) -> None:
             f"{scenario:11s} {algo:6s} wall: median {d['median_ms']:7.2f} ms  p99 "
             f"{d['p99_ms']:7.2f} ms  max {d['max_ms']:7.2f} ms  (x{d['median_over_sweep']:.0f} / "
             f"x{d['p99_over_sweep']:.0f} the sweep's) | estimator p99 "
-            f"{w['estimator']['p99_ms']:6.2f} ms, policy p99 {w['policy']['p99_ms']:6.2f} ms"
+            f"{w['estimator']['p99_ms']:6.2f} ms (initialisation "
+            f"{w['landmark_init']['p99_ms']:6.2f}), policy p99 {w['policy']['p99_ms']:6.2f} ms"
             f" || cpu: median {c['decision']['median_ms']:6.2f} p99 "
             f"{c['decision']['p99_ms']:6.2f} (estimator p99 {c['estimator']['p99_ms']:6.2f}, "
+            f"initialisation p99 {c['landmark_init']['p99_ms']:6.2f}, "
             f"policy median {c['policy']['median_ms']:5.2f} p99 {c['policy']['p99_ms']:5.2f}) ms",
             flush=True,
         )
