@@ -6,11 +6,11 @@ is within robust.association_gate_sigma * rssi.sigma_db; otherwise it goes to th
 pool. The pool keeps the last init.pool_size unexplained observations; once it holds
 init.min_observations spanning init.min_baseline_m, its spheres (radius = Observation.range_m,
 the range at the calibrated source strength) are intersected (two mirror points when the sensor
-positions are coplanar). From those points, their mirror images (reflection across the
-sensors' plane, inversion in their sphere: mirror_points) and six more on the mean-range shell
-around the sensors, all in one batch, the RSSI model is fitted with A profiled out (so a wrong
-calibration only scales the spheres); when the spheres do not meet, the mirrors of the best fit
-are fitted after it. If the best fit's RMS residual is below init.gate_sigma sigmas a new
+positions are coplanar). From those points and six more on the mean-range shell around the
+sensors, the RSSI model is fitted with A profiled out (so a wrong calibration only scales the
+spheres), then again from the mirror images of the best fit (reflection across the sensors'
+plane, inversion in their sphere: mirror_points, the other local optima of range-ratio
+sensing). If the best fit's RMS residual is below init.gate_sigma sigmas a new
 group starts with it, plus the next distinct local optimum (typically the mirror) when its
 chi-square is within init.prune_delta_chi2 of the best: up to two hypotheses. Each hypothesis
 is its own landmark j with its own source strength A(j); every observation of the group is
@@ -367,27 +367,25 @@ def pool_fits(
     strength_prior: tuple[float, float] | None = None,
 ) -> list[RssiFit]:
     """The RSSI fits of an initialisation pool (at least 4 entries), best (lowest chi2) first:
-    from the spheres' intersections, their mirror images (reflection across the sensors'
-    plane, inversion in their sphere: the other local optima of range-ratio sensing) and six
-    points on the shell of median range around the sensors' centroid, all in one batch (its
-    cost is per iteration, hardly per start); when the spheres do not meet, the mirrors of the
-    best fit are fitted after it. n: the path-loss exponent (None: model.n); strength_prior:
-    as for fit_rssi_source."""
+    one batch from the spheres' intersections and six points on the shell of median range
+    around the sensors' centroid, then one from the mirror images of its best fit (reflection
+    across the sensors' plane, inversion in their sphere). The second batch starts where the
+    first one ended, so the two cannot share one: each costs about the same (per iteration,
+    hardly per start). n: the path-loss exponent (None: model.n); strength_prior: as for
+    fit_rssi_source."""
     c = np.array([e.position_m for e in entries])
     r = np.array([e.range_m for e in entries])
     s = np.array([e.range_sigma_m for e in entries])
     rssi = np.array([e.rssi for e in entries])
-    crossings = [cand.position_m for cand in multilaterate(c, r, s)]
+    starts = [cand.position_m for cand in multilaterate(c, r, s)]
     centroid = c.mean(axis=0)
     rm = float(np.median(r))
-    starts = crossings + [centroid + rm * axis for axis in np.vstack([np.eye(3), -np.eye(3)])]
-    starts += [m for x in crossings for m in mirror_points(c, x)]
+    starts += [centroid + rm * axis for axis in np.vstack([np.eye(3), -np.eye(3)])]
     fits = fit_rssi_source(c, rssi, model, starts, n=n, strength_prior=strength_prior)
-    if not crossings:
-        fits += fit_rssi_source(
-            c, rssi, model, mirror_points(c, fits[0].position_m), n=n, strength_prior=strength_prior
-        )
-        fits.sort(key=lambda f: f.chi2)
+    fits += fit_rssi_source(
+        c, rssi, model, mirror_points(c, fits[0].position_m), n=n, strength_prior=strength_prior
+    )
+    fits.sort(key=lambda f: f.chi2)
     return fits
 
 

@@ -1,10 +1,9 @@
-"""Landmark spawning (LandmarkManager.try_spawn) against the path it replaced.
+"""Landmark spawning (LandmarkManager.try_spawn, pool_fits) against the path it replaced.
 
 The RSSI fit (fit_rssi_source) must give the same fits, bit for bit, as the reference below:
 the batched Levenberg-Marquardt it replaced, which gathered the running starts by index each
-iteration. try_spawn fits the mirror images of the sphere intersections in the same batch as
-the other starts; the reference attempt fitted the mirrors of the best fit in a second batch
-after the first. On seeded pools both spawn, at equally good fits.
+iteration; and an initialisation attempt the same fits and spawn as the reference attempt
+(sphere intersections and shell, then the best fit's mirrors) built on it.
 """
 
 from __future__ import annotations
@@ -142,34 +141,31 @@ def test_fit_matches_the_reference_bit_for_bit(seed, prior):
         assert g.chi2 == w.chi2 and g.source_strength == w.source_strength
 
 
+@pytest.mark.parametrize(("seed", "arc"), [(1, True), (2, True), (3, True), (0, False)])
+def test_pool_fits_match_the_reference_attempt_bit_for_bit(seed, arc):
+    # the arc spawns; the collinear line gives no sphere intersection (only the shell starts)
+    entries, model = _pool(seed, arc=arc)
+    c = np.array([e.position_m for e in entries])
+    crossings = multilaterate(c, np.array([e.range_m for e in entries]))
+    assert (len(crossings) > 0) == arc
+    got = pool_fits(entries, model, model.n)
+    want = _reference_attempt(entries, model, model.n)
+    assert len(got) == len(want) == 6 + len(crossings) + 2
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g.position_m, w.position_m)
+        np.testing.assert_array_equal(g.covariance_m2, w.covariance_m2)
+        assert g.chi2 == w.chi2 and g.source_strength == w.source_strength
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_one_batch_spawns_where_the_two_batch_attempt_did(seed):
+def test_try_spawn_starts_the_reference_attempts_best_fit(seed):
     entries, model = _pool(seed)
-    init = EstimatorConfig().init
-    ref = _reference_attempt(entries, model, model.n)
-    assert ref[0].sigma_m <= init.max_sigma_m  # the reference spawns: the test is not vacuous
+    want = _reference_attempt(entries, model, model.n)
+    assert want[0].sigma_m <= EstimatorConfig().init.max_sigma_m  # observable: it spawns
     m = LandmarkManager(EstimatorConfig())
     for e in entries:
         m.pool_add(e)
     spawn = m.try_spawn(model.n)
-    assert spawn is not None
-    best = pool_fits(entries, model, model.n)[0]
-    np.testing.assert_array_equal(spawn.hypotheses[0].position_m, best.position_m)
-    # along the pool's flat valley of near-equal fits the two may stop at different points, but
-    # at an equally good one (chi-square within 0.01 in factor sigmas, the gates use 9 and a
-    # 2-sigma RMS) and within the reference's own sigma of it
-    assert best.chi2 <= ref[0].chi2 + 0.01
-    assert np.linalg.norm(best.position_m - ref[0].position_m) <= ref[0].sigma_m
-    assert best.sigma_m <= init.max_sigma_m
-
-
-def test_without_sphere_intersections_the_best_fits_mirrors_are_fitted_after_it():
-    entries, model = _pool(0, arc=False)  # collinear sensors: multilaterate finds nothing
-    c = np.array([e.position_m for e in entries])
-    assert multilaterate(c, np.array([e.range_m for e in entries])) == []
-    got = pool_fits(entries, model, model.n)
-    want = _reference_attempt(entries, model, model.n)  # the same two batches
-    assert len(got) == len(want) == 8
-    for g, w in zip(got, want, strict=True):
-        np.testing.assert_array_equal(g.position_m, w.position_m)
-        assert g.chi2 == w.chi2
+    assert spawn is not None and len(spawn.entries) == len(entries)
+    np.testing.assert_array_equal(spawn.hypotheses[0].position_m, want[0].position_m)
+    assert spawn.hypotheses[0].source_strength == want[0].source_strength
