@@ -114,18 +114,17 @@ def fit_rssi_source(
         if not every_start_runs:
             better &= running
         rejected = running ^ better  # running and not better
-        if better.all():  # every start took its step: the trial arrays as they are
+        moved = bool(better.any())
+        if moved and better.all():  # every start took its step: the trial arrays as they are
             X, r, A, J, cost = xn, rn, An, Jn, cn
-        elif better.any():
+        elif moved:
             X[better], r[better], A[better] = xn[better], rn[better], An[better]
             J[better], cost[better] = Jn[better], cn[better]
-        else:
-            better = None
-        if better is not None:
+        if moved:
             H, b, D = normal_equations(J, r)
         lam = np.where(rejected, lam * 10.0, lam)
         stop = rejected & (lam > 1e8)
-        if better is not None:
+        if moved:
             lam = np.where(better, np.maximum(lam / 10.0, 1e-9), lam)
             stop |= better & (np.sqrt(np.add.reduce(step * step, axis=1)) < 1e-7)
         if stop.any():
