@@ -445,7 +445,9 @@ class TrialConfig:
     policy's config (SeekerConfig for isam2/ekf, GradientConfig, BeliefMapConfig) and
     LoopConfig, applied over the configuration a trial runs (composed from the scenario, the
     range calibration and the arm). arm: an :class:`ArmConfig` table; safety: a
-    :class:`SafetyConfig` table. Checked against those classes when loaded.
+    :class:`SafetyConfig` table. nose: fields of the simulated nose
+    (:class:`oio_slam.sim.NoseConfig`, e.g. ``read_mode = "all"``) over the scenario's
+    (simulation only). Checked against those classes when loaded.
     """
 
     trial: TrialSpec = field(default_factory=TrialSpec)
@@ -455,6 +457,7 @@ class TrialConfig:
     loop: Mapping[str, Any] = field(default_factory=dict)
     arm: Mapping[str, Any] = field(default_factory=dict)
     safety: Mapping[str, Any] = field(default_factory=dict)
+    nose: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in _SECTIONS[1:]:
@@ -483,7 +486,7 @@ def _rebuild_trial_config(trial: TrialSpec, tables: dict[str, Any]) -> TrialConf
     return TrialConfig(trial=trial, **tables)
 
 
-_SECTIONS = ("trial", "frontend", "estimator", "policy", "loop", "arm", "safety")
+_SECTIONS = ("trial", "frontend", "estimator", "policy", "loop", "arm", "safety", "nose")
 
 
 def read_trial_config(path: str | Path | None = None, **overrides: Any) -> TrialConfig:

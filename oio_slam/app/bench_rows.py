@@ -108,7 +108,7 @@ _UNKEYED_TRIAL_FIELDS = ("sensor_lag_steps", "urdf", "target_strength_db")
 
 def config_tables(job) -> str | None:
     """The job's --config override tables ([frontend], [estimator], [policy], [loop], [arm],
-    [safety]; the shuffle switch apart, it has its own key) and the [trial] fields the key
+    [safety], [nose]; the shuffle switch apart, it has its own key) and the [trial] fields the key
     does not hold otherwise (``_UNKEYED_TRIAL_FIELDS``, when not at their default) as
     canonical JSON, or None when it has none: two grids run with different --config files
     are different trials."""
@@ -123,7 +123,7 @@ def config_tables(job) -> str | None:
     }
     if trial:
         tables["trial"] = trial
-    for name in ("frontend", "estimator", "policy", "loop", "arm", "safety"):
+    for name in ("frontend", "estimator", "policy", "loop", "arm", "safety", "nose"):
         table = _plain(getattr(job, name, {}))
         if name == "loop":
             table.pop("shuffle_readings", None)

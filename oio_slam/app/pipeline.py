@@ -151,6 +151,10 @@ def check_stage_tables(cfg: TrialConfig, where: str) -> None:
         if in_trial:
             raise ConfigError(f"{where} [loop]: set {', '.join(in_trial)} in [trial]")
         override(LoopConfig(), cfg.loop, f"{where} [loop]")
+    if cfg.nose:
+        from oio_slam.sim.sensors import NoseConfig
+
+        override(NoseConfig(), cfg.nose, f"{where} [nose]")
     if cfg.policy:
         cls = policy_config_class(cfg.trial.algo)
         if cls is None:

@@ -321,6 +321,11 @@ def run_hardware(
     from oio_slam.config import override
     from oio_slam.hardware.factory import open_arm, open_nose
 
+    if config.nose:
+        raise ConfigError(
+            "the [nose] table configures the simulated nose; on hardware the sensor board "
+            "decides which sensors it reads: remove the table for a hardware trial"
+        )
     spec = config.trial
     arm_model = build_arm_model(config)
     clock = WallClock()

@@ -423,6 +423,8 @@ def sim_trial(
     config = as_config(config)
     spec = config.trial
     scenario = trial_scenario(spec)
+    if config.nose:  # the trial file's [nose] fields over the scenario's
+        scenario = replace(scenario, nose=override(scenario.nose, config.nose, "nose"))
     arm_model = arm_model if arm_model is not None else build_arm_model(config)
     world = SimWorld(scenario, spec.seed, plume=spec.plume, arm_model=arm_model)
     try:

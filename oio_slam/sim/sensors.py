@@ -1,4 +1,4 @@
-"""Simulated fingertip sensors: MOX channel, electrochemical cell, T/RH, and the alternating nose.
+"""Simulated fingertip sensors: MOX channel, electrochemical cell, T/RH, and the nose.
 
 The steady-state maps come from :mod:`oio_slam.models.sensors` (the frontend inverts the
 same functions); this module adds what real sensors add on top. Assumptions:
@@ -21,10 +21,13 @@ same functions); this module adds what real sensors add on top. Assumptions:
   process per trial, the same air for both fingertip sensors); each T/RH sensor reports them
   with its own bias, white noise and 0.01 resolution, so compensation is imperfect as on the
   bench.
-* Alternation (the paper's redundancy scheme): sensing action a lasts ``sensing_period_s``;
-  sensor ``a % S`` is enabled and sampled, the others rest (their chemistry still follows the
-  air, they just produce no samples). Sensors are warm at t = 0 (the paper starts after
-  warm-up) and start at equilibrium with the air they sit in.
+* Alternation (the paper's redundancy scheme, ``read_mode = "alternate"``): sensing action a
+  lasts ``sensing_period_s``; sensor ``a % S`` is enabled and sampled, the others rest (their
+  chemistry still follows the air, they just produce no samples). With ``read_mode = "all"``
+  every sensor is sampled in every action, at the same instants (the two fingertip sensors 3 cm
+  apart then see the same puffs at the same time); for EC every cell makes its potential step
+  at the start of every action. Sensors are warm at t = 0 (the paper starts after warm-up) and
+  start at equilibrium with the air they sit in.
 * Every random draw comes from the injected ``numpy.random.Generator``.
 """
 
@@ -314,18 +317,24 @@ class ThSensor:
 
 # --- the nose --------------------------------------------------------------------------------
 
+#: NoseConfig.read_mode: one sensor per action in turn, or every sensor in every action
+READ_MODES = ("alternate", "all")
+
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class NoseConfig:
     """The fingertip board: which sensor kind, timing, and each part's config.
 
     kind: "mox" or "ec" (both fingertip sensors are of this kind).
-    sensing_period_s: one sensing action [s] (the paper: 1.0); the enabled sensor alternates
-    every action. sample_period_s: samples of the enabled sensor within an action [s] (must
-    divide sensing_period_s; for EC these are the t_step_s values).
+    sensing_period_s: one sensing action [s] (the paper: 1.0). read_mode: "alternate" (the
+    paper: one sensor enabled per action, in turn) or "all" (every sensor read in every
+    action, simultaneously). sample_period_s: samples of each enabled sensor within an action
+    [s] (must divide sensing_period_s; for EC these are the t_step_s values).
     """
 
     kind: SensorKind = "mox"
+    read_mode: str = "alternate"
     sensing_period_s: float = 1.0
     sample_period_s: float = 0.1
     mox: MoxSensorConfig = field(default_factory=MoxSensorConfig)
@@ -336,6 +345,10 @@ class NoseConfig:
     def __post_init__(self) -> None:
         if self.kind not in ("mox", "ec"):
             raise ConfigError(f"sensor kind must be 'mox' or 'ec', got {self.kind!r}")
+        if self.read_mode not in READ_MODES:
+            raise ConfigError(
+                f"NoseConfig.read_mode must be one of {READ_MODES}, got {self.read_mode!r}"
+            )
         _nonneg("NoseConfig", ("sensing_period_s", "sample_period_s"), self, strict=True)
         ratio = self.sensing_period_s / self.sample_period_s
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
@@ -389,13 +402,21 @@ class SimNose:
 
     @property
     def enabled_sensor(self) -> int:
-        """Index of the sensor enabled in the current action."""
+        """Index of the sensor enabled in the current action (with read_mode "alternate";
+        with "all" every sensor is: see :meth:`enabled_sensors`)."""
         return (self._tick // self._m_action) % self.n_sensors
+
+    def enabled_sensors(self, a: int | None = None) -> tuple[int, ...]:
+        """Indices of the sensors read in action a (None: the current one)."""
+        if self.config.read_mode == "all":
+            return tuple(range(self.n_sensors))
+        a = self._tick // self._m_action if a is None else a
+        return (a % self.n_sensors,)
 
     def _start_action(self, a: int) -> None:
         if self.config.kind == "ec":
-            ch = self.channels[a % self.n_sensors]
-            ch.potential_step()  # type: ignore[union-attr]
+            for i in self.enabled_sensors(a):
+                self.channels[i].potential_step()  # type: ignore[union-attr]
 
     def advance(self, c_ppm: np.ndarray) -> None:
         """One grid step of dt_s; c_ppm (S,) is the air at each sensor at the new time [ppm]."""
@@ -408,12 +429,13 @@ class SimNose:
         a_prev = (n - 1) // self._m_action
         k_in = n - a_prev * self._m_action
         if k_in % self._m_sample == 0:
-            self._emit(a_prev, k_in * dt, n * dt)
+            for i in self.enabled_sensors(a_prev):
+                self._emit(i, a_prev, k_in * dt, n * dt)
         if n % self._m_action == 0:
             self._start_action(n // self._m_action)
 
-    def _emit(self, a: int, t_step_s: float, t_s: float) -> None:
-        i = a % self.n_sensors
+    def _emit(self, i: int, a: int, t_step_s: float, t_s: float) -> None:
+        """Sample sensor i in action a (t_step_s [s] into it, at time t_s [s])."""
         amb = self.ambient
         t_rep, rh_rep = self.th[i].read(amb)
         ch = self.channels[i]

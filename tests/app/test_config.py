@@ -153,6 +153,8 @@ def test_trial_file_errors_name_the_file_and_the_key(tmp_path):
         "approach_sigma_m",
     )
     bad("[trial]\nalgo = 'rl'\n[policy]\nx = 1\n", "[policy]", "rl")
+    bad("[nose]\nread_mode = 'both'\n", "[nose]", "read_mode", "'all'")
+    bad("[nose]\nreed_mode = 'all'\n", "[nose]", "reed_mode", "read_mode")
     bad("[trial\n", "not valid TOML")
     with pytest.raises(ConfigError, match="missing.toml"):
         load_trial_config(tmp_path / "missing.toml")

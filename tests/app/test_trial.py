@@ -260,3 +260,20 @@ def test_p_target_takes_each_landmarks_own_strength_sigma():
     assert [r["strength_sigma_db"] for r in tight] == [0.5, 0.5]
     # 3 dB apart: 0.76 for the stronger with 3 dB sigmas, near certain with 0.5 dB ones
     assert 0.6 < loose[1]["p_target"] < 0.9 and tight[1]["p_target"] > 0.99
+
+
+def test_a_trial_file_nose_table_reads_both_sensors_in_every_action():
+    from oio_slam.config import TrialConfig
+
+    spec = TrialSpec(algo="sweep", seed=2, time_limit_s=6.0)
+    seen = {"alternate": [], "all": []}
+    for mode, records in seen.items():
+        cfg = TrialConfig(trial=spec, nose={"read_mode": mode})
+        run_sim_trial(cfg, on_step=records.append)
+    for mode, records in seen.items():
+        for rec in records[1:]:  # the first action's samples arrive with the second
+            ids = sorted({s.sensor_id for s in rec.samples})
+            assert ids == ([0, 1] if mode == "all" else [(rec.k - 1) % 2]), (mode, rec.k)
+    # one observation per sensor per action once the frontend's baseline is in
+    last = seen["all"][-1]
+    assert sorted(o.sensor_id for o in last.observations) == [0, 1]

@@ -72,3 +72,33 @@ def test_run_on_serial_devices_logs_raw_bytes(tmp_path):
     assert sum(ln.startswith(b"$OIO,MOX,") for ln in lines) >= len(list(r.sensor_samples()))
     assert len(list(r.joint_states())) == s["n_steps"]
     assert len(list(r.sensor_samples())) > 10
+
+
+def test_a_board_streaming_both_sensors_gives_one_observation_per_sensor_per_action(tmp_path):
+    # the line format carries each record's sensor index, so a board that reads both sensors
+    # at every tick (as the reference firmware streams its channels) needs nothing new
+    t0 = time.monotonic()
+    state = {"last": 0.0}
+
+    def samples():
+        now = time.monotonic() - t0
+        out = []
+        while state["last"] + 0.1 <= now:
+            state["last"] += 0.1
+            for i in (0, 1):
+                out.append(SensorSample(state["last"], i, "mox", 2.40 + 0.01 * i, 24.0, 45.0))
+        return out
+
+    with simulated_hardware(sample_source=samples, transport="oiosim") as hw:
+        log = tmp_path / "hw.mcap"
+        args = ["run", "--arm", hw.arm_url, "--nose", hw.nose_url, "--time-limit", "4"]
+        assert main([*args, "--algo", "gradient", "--log", str(log)]) == 0
+        config = tmp_path / "nose.toml"
+        config.write_text('[nose]\nread_mode = "all"\n')
+        assert main([*args, "--config", str(config)]) == 1  # the sim nose's table: refused
+    from oio_slam.io import TrialLogReader
+
+    obs = list(TrialLogReader(log).observations())
+    assert {o.sensor_id for o in obs} == {0, 1}
+    per_sensor = [sum(o.sensor_id == i for o in obs) for i in (0, 1)]
+    assert min(per_sensor) >= 2 and abs(per_sensor[0] - per_sensor[1]) <= 1

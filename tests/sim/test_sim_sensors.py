@@ -207,6 +207,35 @@ def test_nose_alternates_sensors_per_action(kind):
             assert s.step_id == -1 and math.isnan(s.t_step_s)
 
 
+@pytest.mark.parametrize("kind", ["mox", "ec"])
+def test_nose_reads_every_sensor_in_every_action_with_read_mode_all(kind):
+    nose = _nose(kind, read_mode="all")
+    for _ in range(80):  # 4 s
+        nose.advance(np.array([0.5, 0.5]))
+    samples = nose.read()
+    assert len(samples) == 80
+    assert nose.enabled_sensors() == (0, 1)
+    for sid in (0, 1):
+        mine = [s for s in samples if s.sensor_id == sid]
+        t = np.array([s.t_s for s in mine])
+        np.testing.assert_allclose(t, np.arange(1, 41) * 0.1, atol=1e-9)  # same instants
+        if kind == "ec":
+            for s in mine:  # every cell steps at the start of every action
+                action = int(math.floor((s.t_s - 1e-9) / 1.0))
+                assert s.step_id == action
+                assert s.t_step_s == pytest.approx(s.t_s - action * 1.0)
+
+
+def test_nose_read_mode_all_sees_what_each_sensor_sits_in():
+    nose = _nose("mox", read_mode="all", mox=MoxSensorConfig(**QUIET_MOX))
+    for _ in range(200):  # 10 s: sensor 1 in gas, sensor 0 in clean air
+        nose.advance(np.array([0.0, 2.0]))
+    last = {s.sensor_id: s.value for s in nose.read()[-2:]}
+    p = MoxParams()
+    assert _mox_ppm(last[1], p) > 1.5
+    assert _mox_ppm(last[0], p) < 0.05
+
+
 def test_resting_sensor_still_sees_the_air():
     nose = _nose("mox")
     for _ in range(20):  # action 0: sensor 0 enabled, sensor 1 rests in gas
@@ -220,6 +249,8 @@ def test_nose_config_validation():
         NoseConfig(kind="pid")
     with pytest.raises(ConfigError):
         NoseConfig(sensing_period_s=1.0, sample_period_s=0.3)
+    with pytest.raises(ConfigError, match="read_mode"):
+        NoseConfig(read_mode="both")
     with pytest.raises(ConfigError):
         MoxSensorConfig(tau_rise_s=0.0)
     with pytest.raises(ConfigError):
