@@ -48,6 +48,21 @@ w = V / (2 D) for a mean flow V and eddy diffusivity D):
 The declaration rule "mass within radius_m of the peak >= declare_mass" is scored too: when it
 would first fire and whether the peak was then within radius_m of the truth.
 
+Both fingertip sensors at once (logs of a nose that reads every sensor in every action,
+``NoseConfig.read_mode = "all"``): ``readings = "alternate"`` keeps only sensor k mod S of
+action k (the alternating nose's share of the same path); ``pair`` chooses how the two
+simultaneous readings z0, z1 of an action enter (:class:`PairPosterior`, noise
+:class:`PairNoise` calibrated on other logs by :func:`calibrate_pair_noise`):
+
+- ``none``: each reading on its own under ``model`` (both sensors independent);
+- ``pair``: their mean (z0 + z1) / 2 about the mean prediction, at the common-mode sigma, and
+  their difference z0 - z1 about the predicted difference (the source strength cancels), at
+  the difference sigma, the two independent; with one non-detection the detection's term
+  and the non-detection's one-sided term conditional on it (the bivariate normal the two
+  terms imply), with two the nearer sensor's one-sided term;
+- ``difference``: the difference of two detections alone (actions with a non-detection, or
+  one reading, add nothing).
+
 The application layer: this module reads trial logs; it does not print.
 """
 
@@ -56,14 +71,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from oio_slam.errors import ConfigError, LogError
+from oio_slam.errors import ConfigError, LogError, MeasurementError
 from oio_slam.estimation.belief import AR1_CHAINS
 from oio_slam.models.rssi import STILL_RADIUS_M, StillTracker
 
@@ -75,6 +90,10 @@ logger = logging.getLogger(__name__)
 MODELS = ("inflated", "independent", "ar1")
 OBSERVATION_SOURCES = ("logged", "frontend")
 DRIFTS = ("none", "marginal", "oracle", "fixed")
+#: IdealPosteriorConfig.readings: every logged reading, or the alternating nose's share
+READINGS = ("logged", "alternate")
+#: IdealPosteriorConfig.pair: how the two sensors' simultaneous readings enter
+PAIR_MODELS = ("none", "pair", "difference")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -98,7 +117,10 @@ class IdealPosteriorConfig:
     "marginal", the non-zero drift magnitudes |w| [1/m]; drift_directions: how many equally
     spaced horizontal directions each takes (the first along +x); drift_zero_mass: the prior
     mass on w = 0. drift_diffusivity_m2_s: with "oracle", the eddy diffusivity D [m^2/s] in
-    w = V / (2 D). drift_fixed_per_m: with "fixed", the drift w (3,) [1/m]."""
+    w = V / (2 D). drift_fixed_per_m: with "fixed", the drift w (3,) [1/m].
+    readings: "logged" (every reading) or "alternate" (sensor k mod S of action k only).
+    pair: "none", "pair" or "difference" (module docstring; the last two need a PairNoise,
+    model "inflated" and drift "none")."""
 
     model: str = "inflated"
     ar1_chain: str = "sensor"
@@ -123,8 +145,19 @@ class IdealPosteriorConfig:
     # fitted to the `default` world's mean field (docs/results/drift.md): |w| = 25 /m at 7 cm/s
     drift_diffusivity_m2_s: float = 1.4e-3
     drift_fixed_per_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    readings: str = "logged"
+    pair: str = "none"
 
     def __post_init__(self) -> None:
+        if self.readings not in READINGS:
+            raise ConfigError(f"readings must be one of {READINGS}, got {self.readings!r}")
+        if self.pair not in PAIR_MODELS:
+            raise ConfigError(f"pair must be one of {PAIR_MODELS}, got {self.pair!r}")
+        if self.pair != "none" and (self.model != "inflated" or self.drift != "none"):
+            raise ConfigError(
+                f"pair {self.pair!r} needs model 'inflated' and drift 'none' "
+                f"(got {self.model!r}, {self.drift!r})"
+            )
         if self.drift not in DRIFTS:
             raise ConfigError(f"drift must be one of {DRIFTS}, got {self.drift!r}")
         mags = self.drift_magnitudes_per_m
@@ -174,7 +207,9 @@ class IdealPosteriorConfig:
             phi = "" if self.ar1_phi is None else f" phi {self.ar1_phi:g}"
             m = f"ar1/{self.ar1_chain}{phi}"
         lag = f"fit<={self.max_lag_steps}" if self.fit_lag else str(self.lag_steps)
-        return f"{m}, lag {lag}{drift_label(self)}"
+        pair = "" if self.pair == "none" else f", {self.pair}"
+        alt = ", alternate readings" if self.readings == "alternate" else ""
+        return f"{m}{pair}, lag {lag}{drift_label(self)}{alt}"
 
 
 def drift_label(config: IdealPosteriorConfig) -> str:
@@ -254,7 +289,8 @@ class TrialReadings:
     sensors_m: (K, S, 3) sensor positions at each action [m] (FK of the encoder readings).
     obs_action: (M,) action index of each observation; obs_sensor: (M,) its sensor id;
     obs_rssi: (M,) its rssi [dB]. source_m: (3,) the true target source [m].
-    n_dropped: observations left out (not finite, or an unknown sensor id).
+    n_dropped: observations left out (not finite, or an unknown sensor id). algo: the
+    trial's policy (None when the log names none).
     """
 
     name: str
@@ -268,6 +304,16 @@ class TrialReadings:
     obs_rssi: np.ndarray
     source_m: np.ndarray
     n_dropped: int = 0
+    algo: str | None = None
+
+    @property
+    def simultaneous(self) -> bool:
+        """Some action holds readings of two different sensors (a nose that reads every
+        sensor in every action)."""
+        for k in np.unique(self.obs_action):
+            if np.unique(self.obs_sensor[self.obs_action == k]).size > 1:
+                return True
+        return False
 
 
 @dataclass(frozen=True, slots=True)
@@ -444,6 +490,7 @@ def read_trial(path: str | Path, observations: str = "logged") -> TrialReadings:
         obs_rssi=np.array([o.rssi for _, o in keep], dtype=np.float64),
         source_m=np.asarray(reader.truth.sources_m, dtype=np.float64)[0].copy(),
         n_dropped=n_dropped,
+        algo=None if cfg.get("algo") is None else str(cfg.get("algo")),
     )
 
 
@@ -487,9 +534,23 @@ def make_belief(model, config: IdealPosteriorConfig, workspace=None):
     )
 
 
-def make_beliefs(model, config: IdealPosteriorConfig, drifts: DriftHypotheses, workspace=None):
+def make_beliefs(
+    model,
+    config: IdealPosteriorConfig,
+    drifts: DriftHypotheses,
+    workspace=None,
+    pair_noise: PairNoise | None = None,
+):
     """One fresh GridBelief per drift hypothesis (:func:`make_belief` of the model with that
-    drift; the model itself for a zero drift when it has none), on the same cells."""
+    drift; the model itself for a zero drift when it has none), on the same cells. With
+    config.pair "pair" or "difference", one :class:`PairPosterior` with pair_noise instead
+    (ConfigError without it)."""
+    if config.pair != "none":
+        if pair_noise is None:
+            raise ConfigError(
+                f"pair {config.pair!r} needs the pair noise (calibrate_pair_noise on other logs)"
+            )
+        return [PairPosterior(make_belief(model, config, workspace), pair_noise, config.pair)]
     out = []
     for w in drifts.drifts_per_m:
         if not np.any(w) and not getattr(model, "has_drift", False):
@@ -636,19 +697,24 @@ def run_check(
     config: IdealPosteriorConfig,
     belief=None,
     drifts: DriftHypotheses | None = None,
+    pair_noise: PairNoise | None = None,
 ) -> TrialResult:
     """The ideal posterior of one trial, action by action. model: the calibrated range model
     (config.model chooses the likelihood). belief: a GridBelief at its prior to reuse, or a
     sequence of them, one per drift hypothesis (their .fresh() are taken; None builds them
-    with :func:`make_beliefs`). drifts: the drift hypotheses (None: :func:`drift_hypotheses`
-    of config.drift, the oracle's wind from the log's scenario). With config.fit_lag the
+    with :func:`make_beliefs`, with pair_noise for config.pair). drifts: the drift hypotheses
+    (None: :func:`drift_hypotheses` of config.drift, the oracle's wind from the log's
+    scenario). With config.readings "alternate" the readings are first thinned to the
+    alternating nose's (:func:`alternate_readings`). With config.fit_lag the
     scored posterior after action k is that of the lag with the largest marginal likelihood
     of the readings up to k (the drift mixture's, with a drift)."""
+    if config.readings == "alternate":
+        readings = alternate_readings(readings)
     if drifts is None:
         wind = scenario_wind(readings.scenario) if config.drift == "oracle" else None
         drifts = drift_hypotheses(config, wind)
     if belief is None:
-        templates = make_beliefs(model, config, drifts)
+        templates = make_beliefs(model, config, drifts, pair_noise=pair_noise)
     else:
         templates = list(belief) if isinstance(belief, Sequence) else [belief]
     if len(templates) != drifts.drifts_per_m.shape[0]:
@@ -719,15 +785,17 @@ def check_logs(
     config: IdealPosteriorConfig,
     observations: str = "logged",
     range_calibration: str | Path | None = None,
+    pair_noise: Mapping[tuple[str, str], PairNoise] | None = None,
 ) -> list[TrialResult]:
     """:func:`run_check` on every log, each with the range model its trial loaded
     (:func:`oio_slam.trial.load_range_model` for the log's sensor and scenario), or the one of
     the calibration TOML range_calibration for every log (a file that names its sensor kind
-    must match each log's: ConfigError otherwise)."""
+    must match each log's: ConfigError otherwise). pair_noise: with config.pair, the
+    :class:`PairNoise` of each (scenario, sensor) (ConfigError for a log without one)."""
     from oio_slam.app.pipeline import load_calibration
     from oio_slam.trial import load_range_model
 
-    beliefs: dict[tuple[str, str], tuple[list[GridBelief], DriftHypotheses]] = {}
+    beliefs: dict[tuple[str, str], tuple[list, DriftHypotheses]] = {}
     out = []
     for p in paths:
         r = read_trial(p, observations)
@@ -740,9 +808,352 @@ def check_logs(
             )
             wind = scenario_wind(r.scenario) if config.drift == "oracle" else None
             drifts = drift_hypotheses(config, wind)
-            beliefs[key] = (make_beliefs(model, config, drifts), drifts)
+            noise = None if pair_noise is None else pair_noise.get(key)
+            beliefs[key] = (make_beliefs(model, config, drifts, pair_noise=noise), drifts)
         bs, drifts = beliefs[key]
         out.append(run_check(r, bs[0].likelihood.model, config, belief=bs, drifts=drifts))
+    return out
+
+
+# -- both sensors at once -------------------------------------------------------------------
+def alternate_readings(readings: TrialReadings) -> TrialReadings:
+    """The readings an alternating nose would have had on the same path: of action k, only
+    sensor k mod S's (S sensors)."""
+    n_sensors = readings.sensors_m.shape[1]
+    keep = readings.obs_sensor == readings.obs_action % n_sensors
+    return dataclasses.replace(
+        readings,
+        obs_action=readings.obs_action[keep],
+        obs_sensor=readings.obs_sensor[keep],
+        obs_rssi=readings.obs_rssi[keep],
+    )
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PairNoise:
+    """The residual noise of the two fingertip sensors' simultaneous readings, split into
+    their common mode (mean) and their difference (:func:`calibrate_pair_noise`).
+
+    common_sigma_db / difference_sigma_db: 1-sigma of one action's mean (r0 + r1) / 2 and
+    difference r0 - r1 of the two residuals [dB]. common_correlation_readings /
+    difference_correlation_readings: their integrated autocorrelation times [actions] (>= 1;
+    each is weighed at sigma sqrt(tau), as the inflated model weighs one reading).
+    difference_mean_db: the difference residuals' mean [dB] (a unit offset the model leaves
+    out; reported, not used). n_pairs: the pairs of detections the calibration used."""
+
+    common_sigma_db: float
+    common_correlation_readings: float = 1.0
+    difference_sigma_db: float
+    difference_correlation_readings: float = 1.0
+    difference_mean_db: float = 0.0
+    n_pairs: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("common_sigma_db", "difference_sigma_db"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"PairNoise.{name} must be positive [dB], got {v!r}")
+        for name in ("common_correlation_readings", "difference_correlation_readings"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 1.0):
+                raise ConfigError(f"PairNoise.{name} must be >= 1 [actions], got {v!r}")
+
+    @property
+    def common_factor_sigma_db(self) -> float:
+        """common_sigma_db sqrt(common_correlation_readings) [dB]."""
+        return self.common_sigma_db * math.sqrt(self.common_correlation_readings)
+
+    @property
+    def difference_factor_sigma_db(self) -> float:
+        """difference_sigma_db sqrt(difference_correlation_readings) [dB]."""
+        return self.difference_sigma_db * math.sqrt(self.difference_correlation_readings)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> PairNoise:
+        """The noise of :meth:`to_dict` (ConfigError for unknown or missing keys)."""
+        try:
+            return cls(**dict(data))
+        except TypeError as e:
+            raise ConfigError(f"not a PairNoise table: {e}") from e
+
+
+def _log_normal(x, sigma: float):
+    """log N(x; 0, sigma^2), elementwise."""
+    return -0.5 * (x / sigma) ** 2 - math.log(sigma) - 0.5 * math.log(2.0 * math.pi)
+
+
+def _log_phi(x):
+    from scipy.special import log_ndtr
+
+    return log_ndtr(x)
+
+
+class PairPosterior:
+    """The grid posterior of the source position and strength when the two fingertip
+    sensors' simultaneous readings enter as a pair (module docstring, ``pair``).
+
+    template: a GridBelief at its prior: its cells, strengths, strength prior and range
+    model (a constant sigma and no drift: its detections' own term, for actions with one
+    reading, is the template's). noise: the pair's calibrated noise. mode: "pair" (mean and
+    difference) or "difference" (the difference alone). pair_ids: the two sensors paired.
+    The queries score() needs: weights, peak, mass_within, n_readings, log_evidence, cells_m,
+    likelihood, fresh, and :meth:`update` with GridBelief's arguments."""
+
+    def __init__(
+        self,
+        template: GridBelief,
+        noise: PairNoise,
+        mode: str = "pair",
+        pair_ids: tuple[int, int] = (0, 1),
+    ) -> None:
+        if mode not in PAIR_MODELS[1:]:
+            raise ConfigError(f"PairPosterior mode must be 'pair' or 'difference', got {mode!r}")
+        if template.heteroscedastic or template.drift:
+            raise ConfigError(
+                "the pair posterior takes a range model with a constant sigma and no drift "
+                "(sigma_profile 'constant', or a model without a near sigma)"
+            )
+        self.template = template.fresh()
+        self.noise = noise
+        self.mode = mode
+        self.pair_ids = (int(pair_ids[0]), int(pair_ids[1]))
+        self.cells_m = template.cells_m
+        self.likelihood = template.likelihood
+        self.strengths_db = template.strengths_db
+        cfg = template.config
+        off = np.asarray(cfg.strength_offsets_db, dtype=np.float64)
+        prior_a = -0.5 * (off / cfg.strength_prior_sigma_db) ** 2
+        prior_a -= math.log(float(np.exp(prior_a).sum()))
+        self._log_prior = np.broadcast_to(prior_a, (self.cells_m.shape[0], off.size)).copy()
+        self.fresh_state()
+
+    def fresh_state(self) -> None:
+        self._log_post = self._log_prior.copy()
+        self._log_shift = 0.0
+        self.n_readings = 0
+        self.n_pairs = 0
+
+    def fresh(self) -> PairPosterior:
+        out = PairPosterior.__new__(PairPosterior)
+        for name in ("template", "noise", "mode", "pair_ids", "cells_m", "likelihood"):
+            setattr(out, name, getattr(self, name))
+        out.strengths_db = self.strengths_db
+        out._log_prior = self._log_prior
+        out.fresh_state()
+        return out
+
+    def _mu(self, sensor_m: np.ndarray) -> np.ndarray:
+        """(N, nA) predicted rssi [dB] of a reading at sensor_m (3,) [m] per (cell, A)."""
+        d = np.linalg.norm(self.cells_m - sensor_m, axis=1)
+        return np.asarray(self.likelihood.predict(d, self.strengths_db), dtype=np.float64)
+
+    def pair_log_likelihood(
+        self, z0_db: float, z1_db: float, sensor0_m: np.ndarray, sensor1_m: np.ndarray
+    ) -> np.ndarray:
+        """(N, nA) log-likelihood of one simultaneous pair of readings z0, z1 [dB] of the
+        paired sensors at sensor0_m, sensor1_m (3,) [m] (module docstring)."""
+        mu0, mu1 = self._mu(sensor0_m), self._mu(sensor1_m)
+        c = self.likelihood.censor_db
+        det0 = c is None or z0_db > c
+        det1 = c is None or z1_db > c
+        sd = self.noise.difference_factor_sigma_db
+        if det0 and det1:
+            # the strength cancels in the predicted difference: (N,), one column broadcast
+            diff = _log_normal((z0_db - z1_db) - (mu0[:, :1] - mu1[:, :1]), sd)
+            if self.mode == "difference":
+                return np.broadcast_to(diff, mu0.shape).copy()
+            sc = self.noise.common_factor_sigma_db
+            return diff + _log_normal(0.5 * (z0_db + z1_db) - 0.5 * (mu0 + mu1), sc)
+        if self.mode == "difference":
+            return np.zeros_like(mu0)
+        assert c is not None  # a non-detection needs a detection level
+        sc = self.noise.common_factor_sigma_db
+        # each residual r_i = m +- e / 2: variance V, correlation rho between the two
+        var = sc * sc + 0.25 * sd * sd
+        rho = (sc * sc - 0.25 * sd * sd) / var
+        if not (det0 or det1):
+            return _log_phi((c - np.maximum(mu0, mu1)) / math.sqrt(var))
+        z_d, mu_d, mu_c = (z0_db, mu0, mu1) if det0 else (z1_db, mu1, mu0)
+        r_d = z_d - mu_d
+        cond_sd = math.sqrt(max(1.0 - rho * rho, 1e-12) * var)
+        return _log_normal(r_d, math.sqrt(var)) + _log_phi((c - mu_c - rho * r_d) / cond_sd)
+
+    def update(self, rssi, sensor_positions_m, sensor_ids=None, step=None, still_s=None) -> None:
+        """Add one action's readings rssi (R,) [dB] at sensor positions (R, 3) [m] of sensors
+        sensor_ids (R,): one reading of each paired sensor enters as a pair, the others
+        ("pair") on their own as the template's model takes them ("difference": not at all).
+        step and still_s are accepted for GridBelief's signature and not used."""
+        z = np.asarray(rssi, dtype=np.float64).reshape(-1)
+        p = np.asarray(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
+        if z.size == 0:
+            return
+        if sensor_ids is None:
+            raise MeasurementError("the pair posterior needs each reading's sensor id")
+        ids = np.asarray(sensor_ids).reshape(-1)
+        if not (ids.size == z.size == p.shape[0]):
+            raise MeasurementError(f"{z.size} readings, {p.shape[0]} positions, {ids.size} ids")
+        if not (np.all(np.isfinite(z)) and np.all(np.isfinite(p))):
+            raise MeasurementError("pair update needs finite readings and sensor positions")
+        a, b = self.pair_ids
+        ia, ib = np.flatnonzero(ids == a), np.flatnonzero(ids == b)
+        paired = np.zeros(z.size, bool)
+        ll = np.zeros_like(self._log_post)
+        if ia.size == 1 and ib.size == 1:
+            i, j = int(ia[0]), int(ib[0])
+            ll += self.pair_log_likelihood(float(z[i]), float(z[j]), p[i], p[j])
+            paired[[i, j]] = True
+            self.n_pairs += 1
+        if self.mode == "pair" and not paired.all():
+            ll += self.template.log_likelihood(z[~paired], p[~paired])
+        self._log_post += ll
+        m = float(self._log_post.max())
+        self._log_post -= m
+        self._log_shift += m
+        self.n_readings += int(z.size)
+
+    def _joint(self) -> tuple[np.ndarray, float]:
+        w = np.exp(np.maximum(self._log_post, -700.0))
+        total = float(w.sum())
+        return w / total, math.log(total)
+
+    @property
+    def log_evidence(self) -> float:
+        """The log marginal likelihood of the readings so far [nats] (0 before any)."""
+        _, log_z = self._joint()
+        return self._log_shift + log_z - math.log(self._log_post.shape[0])
+
+    def weights(self) -> np.ndarray:
+        """(N,) posterior mass of each cell (A marginalised)."""
+        return self._joint()[0].sum(axis=1)
+
+    def peak(self) -> np.ndarray:
+        """(3,) the cell of largest mass [m]."""
+        return self.cells_m[int(np.argmax(self.weights()))].copy()
+
+    def mass_within(self, point_m: np.ndarray, radius_m: float) -> float:
+        """Posterior mass within radius_m [m] of point_m (3,) [m]."""
+        d = np.linalg.norm(self.cells_m - np.asarray(point_m, dtype=np.float64), axis=1)
+        return float(self.weights()[d <= radius_m].sum())
+
+
+@dataclass(frozen=True, slots=True)
+class PairResiduals:
+    """The simultaneous readings of the paired sensors of some trials about the model's
+    prediction at the true distance (calibrated A), one row per action with both readings.
+
+    run: (P,) log index; action: (P,) action index; distance_m: (P, 2) each sensor's true
+    distance [m] (the positions of the lagged action); rssi: (P, 2) [dB]; residual: (P, 2)
+    reading - prediction [dB]; detected: (P, 2) above the detection level."""
+
+    run: np.ndarray
+    action: np.ndarray
+    distance_m: np.ndarray
+    rssi: np.ndarray
+    residual: np.ndarray
+    detected: np.ndarray
+
+    @property
+    def both(self) -> np.ndarray:
+        """(P,) both readings detected."""
+        return self.detected.all(axis=1)
+
+
+def pair_residuals(
+    readings: Sequence[TrialReadings],
+    model,
+    lag_steps: int = 0,
+    pair_ids: tuple[int, int] = (0, 1),
+) -> PairResiduals:
+    """:class:`PairResiduals` of the actions where both paired sensors gave a reading, each
+    at the sensor positions of action k - lag_steps (as the check places them)."""
+    rows: list[tuple] = []
+    for j, r in enumerate(readings):
+        for k in np.unique(r.obs_action):
+            sel = r.obs_action == k
+            ids = r.obs_sensor[sel]
+            z = r.obs_rssi[sel]
+            if not (
+                np.count_nonzero(ids == pair_ids[0]) == 1
+                and np.count_nonzero(ids == pair_ids[1]) == 1
+            ):
+                continue
+            kp = max(int(k) - lag_steps, 0)
+            pos = r.sensors_m[kp, list(pair_ids)]
+            d = np.linalg.norm(pos - r.source_m, axis=1)
+            zz = np.array([z[ids == pair_ids[0]][0], z[ids == pair_ids[1]][0]])
+            rows.append((j, int(k), d, zz))
+    if not rows:
+        raise LogError(
+            "no action with a reading of both paired sensors: record the trials with "
+            "NoseConfig.read_mode = 'all'"
+        )
+    d = np.array([row[2] for row in rows])
+    z = np.array([row[3] for row in rows])
+    pred = np.asarray(model.predict(d), dtype=np.float64)
+    c = model.censor_db
+    det = np.ones(z.shape, bool) if c is None else z > c
+    return PairResiduals(
+        run=np.array([row[0] for row in rows], dtype=np.intp),
+        action=np.array([row[1] for row in rows], dtype=np.intp),
+        distance_m=d,
+        rssi=z,
+        residual=z - pred,
+        detected=det,
+    )
+
+
+def calibrate_pair_noise(res: PairResiduals) -> PairNoise:
+    """The pair noise of the pairs of detections in res: RMS (about 0) of the common mode
+    (r0 + r1) / 2 and of the difference r0 - r1 [dB], and their integrated autocorrelation
+    times over consecutive actions of each run (:func:`residual_correlation_time`, gaps
+    left by non-detections closed up)."""
+    from oio_slam.models.rssi import residual_correlation_time
+
+    both = res.both
+    if np.count_nonzero(both) < 10:
+        raise LogError(f"{int(both.sum())} pairs of detections: too few to calibrate (>= 10)")
+    r = res.residual[both]
+    runs = res.run[both]
+    common = 0.5 * (r[:, 0] + r[:, 1])
+    diff = r[:, 0] - r[:, 1]
+    return PairNoise(
+        common_sigma_db=float(np.sqrt(np.mean(common**2))),
+        common_correlation_readings=residual_correlation_time(common, runs),
+        difference_sigma_db=float(np.sqrt(np.mean(diff**2))),
+        difference_correlation_readings=residual_correlation_time(diff, runs),
+        difference_mean_db=float(np.mean(diff)),
+        n_pairs=int(both.sum()),
+    )
+
+
+def pair_residual_table(res: PairResiduals, edges_m: Sequence[float]) -> list[dict]:
+    """Per bin of the pair's mean true distance (edges_m [m], increasing), over the pairs of
+    detections: n, each sensor's residual sigma, their correlation, the common-mode and the
+    difference RMS [dB], the difference's mean [dB], and the predicted difference's RMS at
+    the true positions [dB] (the signal the difference carries)."""
+    both = res.both
+    dm = res.distance_m.mean(axis=1)
+    out = []
+    for lo, hi in zip(edges_m[:-1], edges_m[1:], strict=True):
+        sel = both & (dm >= lo) & (dm < hi)
+        n = int(sel.sum())
+        row: dict = {"lo_m": float(lo), "hi_m": float(hi), "n": n}
+        if n >= 3:
+            r = res.residual[sel]
+            pred_diff = (res.rssi[sel, 0] - r[:, 0]) - (res.rssi[sel, 1] - r[:, 1])
+            row.update(
+                sigma0_db=float(np.std(r[:, 0])),
+                sigma1_db=float(np.std(r[:, 1])),
+                correlation=float(np.corrcoef(r[:, 0], r[:, 1])[0, 1]),
+                common_rms_db=float(np.sqrt(np.mean((0.5 * (r[:, 0] + r[:, 1])) ** 2))),
+                difference_rms_db=float(np.sqrt(np.mean((r[:, 0] - r[:, 1]) ** 2))),
+                difference_mean_db=float(np.mean(r[:, 0] - r[:, 1])),
+                signal_rms_db=float(np.sqrt(np.mean(pred_diff**2))),
+            )
+        out.append(row)
     return out
 
 

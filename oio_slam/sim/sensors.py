@@ -321,7 +321,6 @@ class ThSensor:
 READ_MODES = ("alternate", "all")
 
 
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class NoseConfig:
     """The fingertip board: which sensor kind, timing, and each part's config.
