@@ -935,6 +935,7 @@ class PairPosterior:
         self._log_shift = 0.0
         self.n_readings = 0
         self.n_pairs = 0
+        self._cached: tuple[np.ndarray, float] | None = None  # (cell weights, log z)
 
     def fresh(self) -> PairPosterior:
         out = PairPosterior.__new__(PairPosterior)
@@ -946,9 +947,11 @@ class PairPosterior:
         return out
 
     def _mu(self, sensor_m: np.ndarray) -> np.ndarray:
-        """(N, nA) predicted rssi [dB] of a reading at sensor_m (3,) [m] per (cell, A)."""
+        """(N, nA) predicted rssi [dB] of a reading at sensor_m (3,) [m] per (cell, A): the
+        log-distance prediction is A plus a function of the distance."""
         d = np.linalg.norm(self.cells_m - sensor_m, axis=1)
-        return np.asarray(self.likelihood.predict(d, self.strengths_db), dtype=np.float64)
+        base = np.asarray(self.likelihood.model.predict(d, 0.0), dtype=np.float64)
+        return base[:, None] + self.strengths_db[None, :]
 
     def pair_log_likelihood(
         self, z0_db: float, z1_db: float, sensor0_m: np.ndarray, sensor1_m: np.ndarray
@@ -1013,21 +1016,29 @@ class PairPosterior:
         self._log_post -= m
         self._log_shift += m
         self.n_readings += int(z.size)
+        self._cached = None
 
     def _joint(self) -> tuple[np.ndarray, float]:
+        """((N, nA) normalised posterior, log of its normaliser)."""
         w = np.exp(np.maximum(self._log_post, -700.0))
         total = float(w.sum())
         return w / total, math.log(total)
 
+    def _cell_weights(self) -> tuple[np.ndarray, float]:
+        if self._cached is None:
+            joint, log_z = self._joint()
+            self._cached = (joint.sum(axis=1), log_z)
+        return self._cached
+
     @property
     def log_evidence(self) -> float:
         """The log marginal likelihood of the readings so far [nats] (0 before any)."""
-        _, log_z = self._joint()
+        log_z = self._cell_weights()[1]
         return self._log_shift + log_z - math.log(self._log_post.shape[0])
 
     def weights(self) -> np.ndarray:
         """(N,) posterior mass of each cell (A marginalised)."""
-        return self._joint()[0].sum(axis=1)
+        return self._cell_weights()[0]
 
     def peak(self) -> np.ndarray:
         """(3,) the cell of largest mass [m]."""

@@ -1,0 +1,233 @@
+"""Both fingertip sensors at once: calibrate the pair noise, then score the ideal posterior of
+each way of using the two simultaneous readings (docs/results/two-sensor.md).
+
+    python scripts/two_sensor.py calibrate CAL_LOG.mcap... --out NOISE.json [--lag-steps D]
+    python scripts/two_sensor.py check LOG.mcap... --noise NOISE.json [--lag-steps D]
+        [--resolution M] [--times S...] [--json PATH]
+
+calibrate: the logs of trials recorded with ``[nose] read_mode = "all"`` (and ground truth);
+per scenario and sensor, the residuals of the two simultaneous readings about the range
+model's prediction at the true distance: the common-mode and difference noise
+(oio_slam.app.ideal_posterior.calibrate_pair_noise) and a table by distance to the source.
+
+check: logs of either nose. On an alternating nose's logs the posterior of today's model
+("alternating nose"); on logs with both sensors in every action: the alternating nose's share
+of the same readings ("alternate readings"), (a) both readings independent under today's model
+("independent"), (b) their mean and difference ("pair"), (c) the difference alone
+("difference"). Per scenario, sensor and policy: the median peak error, the median mass within
+10 cm of the peak and how many logs hold the truth in the 90 % region, at each of --times.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+#: (variant name, IdealPosteriorConfig fields, which logs: "alternate" or "all" nose)
+VARIANTS = (
+    ("alternating nose", {}, "alternate"),
+    ("alternate readings", {"readings": "alternate"}, "all"),
+    ("(a) independent", {}, "all"),
+    ("(b) pair", {"pair": "pair"}, "all"),
+    ("(c) difference", {"pair": "difference"}, "all"),
+)
+DISTANCE_EDGES_M = (0.0, 0.05, 0.10, 0.15, 0.20, 0.30, 0.50, 2.0)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    cal = sub.add_parser("calibrate", help="the pair noise from logs with both sensors")
+    cal.add_argument("logs", nargs="+", type=Path)
+    cal.add_argument("--out", type=Path, required=True, metavar="NOISE.json")
+    chk = sub.add_parser("check", help="the ideal posterior of each way of using the pair")
+    chk.add_argument("logs", nargs="+", type=Path)
+    chk.add_argument("--noise", type=Path, required=True, metavar="NOISE.json")
+    chk.add_argument("--resolution", type=float, default=0.03, metavar="M")
+    chk.add_argument("--times", type=float, nargs="+", default=[30.0, 60.0], metavar="S")
+    chk.add_argument("--json", type=Path, default=None, metavar="PATH")
+    for q in (cal, chk):
+        q.add_argument(
+            "--lag-steps",
+            type=int,
+            default=2,
+            metavar="D",
+            help="readings of action k at the sensor positions of action k - D (default 2)",
+        )
+    return p.parse_args(argv)
+
+
+def _groups(readings):
+    out: dict[tuple[str, str], list] = {}
+    for r in readings:
+        out.setdefault((r.scenario, r.sensor), []).append(r)
+    return out
+
+
+def calibrate(args: argparse.Namespace) -> int:
+    from oio_slam.app.ideal_posterior import (
+        calibrate_pair_noise,
+        pair_residual_table,
+        pair_residuals,
+        read_trial,
+    )
+    from oio_slam.trial import load_range_model
+
+    readings = [read_trial(p) for p in args.logs]
+    out = {"lag_steps": args.lag_steps, "logs": [str(p) for p in args.logs], "noise": []}
+    for (scenario, sensor), rs in sorted(_groups(readings).items()):
+        model = load_range_model(sensor, scenario)
+        res = pair_residuals(rs, model, args.lag_steps)
+        noise = calibrate_pair_noise(res)
+        table = pair_residual_table(res, DISTANCE_EDGES_M)
+        out["noise"].append(
+            {"scenario": scenario, "sensor": sensor, "n_logs": len(rs), **noise.to_dict()}
+        )
+        out.setdefault("tables", []).append({"scenario": scenario, "sensor": sensor, "rows": table})
+        print(
+            f"{scenario} {sensor}: {len(rs)} logs, {res.run.size} actions with both readings, "
+            f"{noise.n_pairs} both detected; model sigma {model.sigma_db:.2f} dB x "
+            f"sqrt({model.correlation_readings:.1f}) = {model.factor_sigma_db:.1f} dB; common "
+            f"{noise.common_sigma_db:.2f} dB x sqrt({noise.common_correlation_readings:.1f}) = "
+            f"{noise.common_factor_sigma_db:.1f} dB; difference {noise.difference_sigma_db:.2f}"
+            f" dB x sqrt({noise.difference_correlation_readings:.1f}) = "
+            f"{noise.difference_factor_sigma_db:.1f} dB (mean {noise.difference_mean_db:+.2f})"
+        )
+        print(
+            "| distance m | pairs | sigma 0 / 1 dB | correlation | common RMS dB | "
+            "difference RMS dB | difference mean dB | predicted difference RMS dB |"
+        )
+        print("|---|---|---|---|---|---|---|---|")
+        for row in table:
+            head = f"| {row['lo_m']:.2f}-{row['hi_m']:.2f} | {row['n']} |"
+            if "correlation" not in row:
+                print(head + " - | - | - | - | - | - |")
+                continue
+            print(
+                f"{head} {row['sigma0_db']:.1f} / {row['sigma1_db']:.1f} | "
+                f"{row['correlation']:.2f} | {row['common_rms_db']:.1f} | "
+                f"{row['difference_rms_db']:.2f} | {row['difference_mean_db']:+.2f} | "
+                f"{row['signal_rms_db']:.2f} |"
+            )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1))
+    return 0
+
+
+def _at(result, t_s: float):
+    """The step score nearest t_s [s]."""
+    ts = np.array([s.t_s for s in result.steps])
+    return result.steps[int(np.argmin(np.abs(ts - t_s)))]
+
+
+def check(args: argparse.Namespace) -> int:
+    from oio_slam.app.ideal_posterior import (
+        IdealPosteriorConfig,
+        PairNoise,
+        drift_hypotheses,
+        make_beliefs,
+        read_trial,
+        run_check,
+    )
+    from oio_slam.trial import load_range_model
+
+    table = json.loads(args.noise.read_text())
+    noise = {
+        (n["scenario"], n["sensor"]): PairNoise.from_dict(
+            {k: v for k, v in n.items() if k not in ("scenario", "sensor", "n_logs")}
+        )
+        for n in table["noise"]
+    }
+    readings = [read_trial(p) for p in args.logs]
+    rows = []
+    for name, fields, nose in VARIANTS:
+        cfg = IdealPosteriorConfig(resolution_m=args.resolution, lag_steps=args.lag_steps, **fields)
+        for key, rs in sorted(_groups(readings).items()):
+            rs = [r for r in rs if r.simultaneous == (nose == "all")]
+            if not rs:
+                continue
+            model = load_range_model(key[1], key[0])
+            templates = make_beliefs(model, cfg, drift_hypotheses(cfg), pair_noise=noise.get(key))
+            for r in rs:
+                res = run_check(r, model, cfg, belief=templates)
+                row = {
+                    "variant": name,
+                    "scenario": r.scenario,
+                    "sensor": r.sensor,
+                    "algo": r.algo,
+                    "seed": r.seed,
+                    "log": r.name,
+                }
+                for t in args.times:
+                    s = _at(res, t)
+                    row[f"{t:g}"] = {
+                        "t_s": s.t_s,
+                        "peak_error_m": s.peak_error_m,
+                        "mass_near_peak": s.mass_near_peak,
+                        "truth_in_hdr": s.truth_in_hdr,
+                        "hdr_volume_m3": s.hdr_volume_m3,
+                        "n_readings": s.n_readings,
+                    }
+                rows.append(row)
+    print(format_table(rows, args.times))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"times_s": args.times, "rows": rows}, indent=1))
+    return 0
+
+
+def format_table(rows: list[dict], times: list[float]) -> str:
+    """Markdown: one line per scenario, sensor, policy and variant."""
+    keys = sorted({(r["scenario"], r["sensor"], r["algo"] or "-") for r in rows})
+    names = [v[0] for v in VARIANTS]
+    ts = [f"{t:g}" for t in times]
+    head = (
+        "| scenario | sensor | policy | readings | n | "
+        + " | ".join(f"peak error m {t} s" for t in ts)
+        + " | "
+        + " | ".join(f"mass within 10 cm {t} s" for t in ts)
+        + " | "
+        + " | ".join(f"truth in 90 % {t} s" for t in ts)
+        + " |"
+    )
+    lines = [head, "|" + "---|" * (5 + 3 * len(ts))]
+    for scenario, sensor, algo in keys:
+        for name in names:
+            sel = [
+                r
+                for r in rows
+                if (r["scenario"], r["sensor"], r["algo"] or "-") == (scenario, sensor, algo)
+                and r["variant"] == name
+            ]
+            if not sel:
+                continue
+            err = [f"{np.median([r[t]['peak_error_m'] for r in sel]):.3f}" for t in ts]
+            mass = [f"{np.median([r[t]['mass_near_peak'] for r in sel]):.2f}" for t in ts]
+            inside = [f"{sum(r[t]['truth_in_hdr'] for r in sel)}/{len(sel)}" for t in ts]
+            lines.append(
+                f"| {scenario} | {sensor} | {algo} | {name} | {len(sel)} | "
+                + " | ".join(err + mass + inside)
+                + " |"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from oio_slam.errors import OioSlamError
+
+    try:
+        return calibrate(args) if args.command == "calibrate" else check(args)
+    except OioSlamError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
