@@ -14,7 +14,8 @@ check: logs of either nose. On an alternating nose's logs the posterior of today
 ("alternating nose"); on logs with both sensors in every action: the alternating nose's share
 of the same readings ("alternate readings"), (a) both readings independent under today's model
 ("independent"), (b) their mean and difference ("pair"), (c) the difference alone
-("difference"). Per scenario, sensor and policy: the median peak error, the median mass within
+("difference"), each also with a per-trial offset of the difference marginalised
+("offset"). Per scenario, sensor and policy: the median peak error, the median mass within
 10 cm of the peak and how many logs hold the truth in the 90 % region, at each of --times.
 """
 
@@ -28,13 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
-#: (variant name, IdealPosteriorConfig fields, which logs: "alternate" or "all" nose)
+#: (variant name, IdealPosteriorConfig fields, which logs: "alternate" or "all" nose, which
+#: pair noise: "noise" or "noise_offset" (a per-trial difference offset marginalised))
 VARIANTS = (
-    ("alternating nose", {}, "alternate"),
-    ("alternate readings", {"readings": "alternate"}, "all"),
-    ("(a) independent", {}, "all"),
-    ("(b) pair", {"pair": "pair"}, "all"),
-    ("(c) difference", {"pair": "difference"}, "all"),
+    ("alternating nose", {}, "alternate", "noise"),
+    ("alternate readings", {"readings": "alternate"}, "all", "noise"),
+    ("(a) independent", {}, "all", "noise"),
+    ("(b) pair", {"pair": "pair"}, "all", "noise"),
+    ("(b) pair, offset", {"pair": "pair"}, "all", "noise_offset"),
+    ("(c) difference", {"pair": "difference"}, "all", "noise"),
+    ("(c) difference, offset", {"pair": "difference"}, "all", "noise_offset"),
 )
 DISTANCE_EDGES_M = (0.0, 0.05, 0.10, 0.15, 0.20, 0.30, 0.50, 2.0)
 
@@ -79,15 +83,22 @@ def calibrate(args: argparse.Namespace) -> int:
     from oio_slam.trial import load_range_model
 
     readings = [read_trial(p) for p in args.logs]
-    out = {"lag_steps": args.lag_steps, "logs": [str(p) for p in args.logs], "noise": []}
+    out = {
+        "lag_steps": args.lag_steps,
+        "logs": [str(p) for p in args.logs],
+        "noise": [],
+        "noise_offset": [],
+    }
     for (scenario, sensor), rs in sorted(_groups(readings).items()):
         model = load_range_model(sensor, scenario)
         res = pair_residuals(rs, model, args.lag_steps)
         noise = calibrate_pair_noise(res)
+        with_offset = calibrate_pair_noise(res, offset=True)
         table = pair_residual_table(res, DISTANCE_EDGES_M)
-        out["noise"].append(
-            {"scenario": scenario, "sensor": sensor, "n_logs": len(rs), **noise.to_dict()}
-        )
+        for key, n in (("noise", noise), ("noise_offset", with_offset)):
+            out[key].append(
+                {"scenario": scenario, "sensor": sensor, "n_logs": len(rs), **n.to_dict()}
+            )
         out.setdefault("tables", []).append({"scenario": scenario, "sensor": sensor, "rows": table})
         print(
             f"{scenario} {sensor}: {len(rs)} logs, {res.run.size} actions with both readings, "
@@ -96,7 +107,11 @@ def calibrate(args: argparse.Namespace) -> int:
             f"{noise.common_sigma_db:.2f} dB x sqrt({noise.common_correlation_readings:.1f}) = "
             f"{noise.common_factor_sigma_db:.1f} dB; difference {noise.difference_sigma_db:.2f}"
             f" dB x sqrt({noise.difference_correlation_readings:.1f}) = "
-            f"{noise.difference_factor_sigma_db:.1f} dB (mean {noise.difference_mean_db:+.2f})"
+            f"{noise.difference_factor_sigma_db:.1f} dB (mean {noise.difference_mean_db:+.2f});"
+            f" with a per-log offset: offset sigma {with_offset.difference_offset_sigma_db:.2f}"
+            f" dB, about it {with_offset.difference_sigma_db:.2f} dB x "
+            f"sqrt({with_offset.difference_correlation_readings:.1f}) = "
+            f"{with_offset.difference_factor_sigma_db:.1f} dB"
         )
         print(
             "| distance m | pairs | sigma 0 / 1 dB | correlation | common RMS dB | "
@@ -137,15 +152,21 @@ def check(args: argparse.Namespace) -> int:
     from oio_slam.trial import load_range_model
 
     table = json.loads(args.noise.read_text())
-    noise = {
-        (n["scenario"], n["sensor"]): PairNoise.from_dict(
-            {k: v for k, v in n.items() if k not in ("scenario", "sensor", "n_logs")}
-        )
-        for n in table["noise"]
+    noises = {
+        which: {
+            (n["scenario"], n["sensor"]): PairNoise.from_dict(
+                {k: v for k, v in n.items() if k not in ("scenario", "sensor", "n_logs")}
+            )
+            for n in table.get(which, [])
+        }
+        for which in ("noise", "noise_offset")
     }
     readings = [read_trial(p) for p in args.logs]
     rows = []
-    for name, fields, nose in VARIANTS:
+    for name, fields, nose, which in VARIANTS:
+        noise = noises[which]
+        if fields.get("pair") and not noise:
+            continue
         cfg = IdealPosteriorConfig(resolution_m=args.resolution, lag_steps=args.lag_steps, **fields)
         for key, rs in sorted(_groups(readings).items()):
             rs = [r for r in rs if r.simultaneous == (nose == "all")]

@@ -838,14 +838,19 @@ class PairNoise:
     difference r0 - r1 of the two residuals [dB]. common_correlation_readings /
     difference_correlation_readings: their integrated autocorrelation times [actions] (>= 1;
     each is weighed at sigma sqrt(tau), as the inflated model weighs one reading).
-    difference_mean_db: the difference residuals' mean [dB] (a unit offset the model leaves
-    out; reported, not used). n_pairs: the pairs of detections the calibration used."""
+    difference_mean_db: the difference residuals' mean [dB] (reported, not used).
+    difference_offset_sigma_db: the spread of a per-trial offset of the difference [dB] (the
+    two units' calibration differing), marginalised over difference_offset_steps values
+    within +-3 sigma by :class:`PairPosterior`; 0: no offset (difference_sigma_db then holds
+    it). n_pairs: the pairs of detections the calibration used."""
 
     common_sigma_db: float
     common_correlation_readings: float = 1.0
     difference_sigma_db: float
     difference_correlation_readings: float = 1.0
     difference_mean_db: float = 0.0
+    difference_offset_sigma_db: float = 0.0
+    difference_offset_steps: int = 13
     n_pairs: int = 0
 
     def __post_init__(self) -> None:
@@ -857,6 +862,33 @@ class PairNoise:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 1.0):
                 raise ConfigError(f"PairNoise.{name} must be >= 1 [actions], got {v!r}")
+        v = self.difference_offset_sigma_db
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"PairNoise.difference_offset_sigma_db must be >= 0, got {v!r}")
+        if not (
+            isinstance(self.difference_offset_steps, int) and self.difference_offset_steps >= 3
+        ):
+            raise ConfigError(
+                "PairNoise.difference_offset_steps must be an integer >= 3, "
+                f"got {self.difference_offset_steps!r}"
+            )
+
+    @property
+    def offsets_db(self) -> np.ndarray:
+        """(B,) the difference offsets marginalised [dB] ([0] without an offset)."""
+        if self.difference_offset_sigma_db == 0.0:
+            return np.zeros(1)
+        return (
+            np.linspace(-3.0, 3.0, self.difference_offset_steps) * self.difference_offset_sigma_db
+        )
+
+    @property
+    def offset_log_prior(self) -> np.ndarray:
+        """(B,) the normalised log prior of :attr:`offsets_db`."""
+        if self.difference_offset_sigma_db == 0.0:
+            return np.zeros(1)
+        lp = -0.5 * (self.offsets_db / self.difference_offset_sigma_db) ** 2
+        return lp - math.log(float(np.exp(lp).sum()))
 
     @property
     def common_factor_sigma_db(self) -> float:
@@ -932,6 +964,10 @@ class PairPosterior:
 
     def fresh_state(self) -> None:
         self._log_post = self._log_prior.copy()
+        # the difference's offset b: a factor of its own, (N, B), the difference terms
+        # depend on (cell, b) only (the strength cancels), the others on (cell, A) only
+        prior_b = self.noise.offset_log_prior
+        self._log_diff = np.broadcast_to(prior_b, (self.cells_m.shape[0], prior_b.size)).copy()
         self._log_shift = 0.0
         self.n_readings = 0
         self.n_pairs = 0
@@ -955,34 +991,40 @@ class PairPosterior:
 
     def pair_log_likelihood(
         self, z0_db: float, z1_db: float, sensor0_m: np.ndarray, sensor1_m: np.ndarray
-    ) -> np.ndarray:
-        """(N, nA) log-likelihood of one simultaneous pair of readings z0, z1 [dB] of the
-        paired sensors at sensor0_m, sensor1_m (3,) [m] (module docstring)."""
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(the (N, nA) terms in (cell, A), the (N, B) terms in (cell, difference offset)) of
+        the log-likelihood of one simultaneous pair of readings z0, z1 [dB] of the paired
+        sensors at sensor0_m, sensor1_m (3,) [m] (module docstring); their sum over the
+        broadcast axes is the pair's log-likelihood."""
         mu0, mu1 = self._mu(sensor0_m), self._mu(sensor1_m)
         c = self.likelihood.censor_db
         det0 = c is None or z0_db > c
         det1 = c is None or z1_db > c
         sd = self.noise.difference_factor_sigma_db
+        b = self.noise.offsets_db
+        no_diff = np.zeros((mu0.shape[0], b.size))
         if det0 and det1:
-            # the strength cancels in the predicted difference: (N,), one column broadcast
-            diff = _log_normal((z0_db - z1_db) - (mu0[:, :1] - mu1[:, :1]), sd)
+            # the strength cancels in the predicted difference: (N,) per offset
+            pred = (mu0[:, :1] - mu1[:, :1]) + b[None, :]
+            diff = _log_normal((z0_db - z1_db) - pred, sd)
             if self.mode == "difference":
-                return np.broadcast_to(diff, mu0.shape).copy()
+                return np.zeros_like(mu0), diff
             sc = self.noise.common_factor_sigma_db
-            return diff + _log_normal(0.5 * (z0_db + z1_db) - 0.5 * (mu0 + mu1), sc)
+            return _log_normal(0.5 * (z0_db + z1_db) - 0.5 * (mu0 + mu1), sc), diff
         if self.mode == "difference":
-            return np.zeros_like(mu0)
+            return np.zeros_like(mu0), no_diff
         assert c is not None  # a non-detection needs a detection level
         sc = self.noise.common_factor_sigma_db
         # each residual r_i = m +- e / 2: variance V, correlation rho between the two
         var = sc * sc + 0.25 * sd * sd
         rho = (sc * sc - 0.25 * sd * sd) / var
         if not (det0 or det1):
-            return _log_phi((c - np.maximum(mu0, mu1)) / math.sqrt(var))
+            return _log_phi((c - np.maximum(mu0, mu1)) / math.sqrt(var)), no_diff
         z_d, mu_d, mu_c = (z0_db, mu0, mu1) if det0 else (z1_db, mu1, mu0)
         r_d = z_d - mu_d
         cond_sd = math.sqrt(max(1.0 - rho * rho, 1e-12) * var)
-        return _log_normal(r_d, math.sqrt(var)) + _log_phi((c - mu_c - rho * r_d) / cond_sd)
+        one = _log_normal(r_d, math.sqrt(var)) + _log_phi((c - mu_c - rho * r_d) / cond_sd)
+        return one, no_diff
 
     def update(self, rssi, sensor_positions_m, sensor_ids=None, step=None, still_s=None) -> None:
         """Add one action's readings rssi (R,) [dB] at sensor positions (R, 3) [m] of sensors
@@ -1003,24 +1045,28 @@ class PairPosterior:
         a, b = self.pair_ids
         ia, ib = np.flatnonzero(ids == a), np.flatnonzero(ids == b)
         paired = np.zeros(z.size, bool)
-        ll = np.zeros_like(self._log_post)
         if ia.size == 1 and ib.size == 1:
             i, j = int(ia[0]), int(ib[0])
-            ll += self.pair_log_likelihood(float(z[i]), float(z[j]), p[i], p[j])
+            ll, ld = self.pair_log_likelihood(float(z[i]), float(z[j]), p[i], p[j])
+            self._log_post += ll
+            self._log_diff += ld
             paired[[i, j]] = True
             self.n_pairs += 1
         if self.mode == "pair" and not paired.all():
-            ll += self.template.log_likelihood(z[~paired], p[~paired])
-        self._log_post += ll
-        m = float(self._log_post.max())
-        self._log_post -= m
-        self._log_shift += m
+            self._log_post += self.template.log_likelihood(z[~paired], p[~paired])
+        for name in ("_log_post", "_log_diff"):
+            a = getattr(self, name)
+            m = float(a.max())
+            a -= m
+            self._log_shift += m
         self.n_readings += int(z.size)
         self._cached = None
 
     def _joint(self) -> tuple[np.ndarray, float]:
-        """((N, nA) normalised posterior, log of its normaliser)."""
+        """((N, nA) normalised posterior of (cell, A), log of its normaliser): the offset
+        factor summed out per cell."""
         w = np.exp(np.maximum(self._log_post, -700.0))
+        w *= np.exp(np.maximum(self._log_diff, -700.0)).sum(axis=1)[:, None]
         total = float(w.sum())
         return w / total, math.log(total)
 
@@ -1116,11 +1162,14 @@ def pair_residuals(
     )
 
 
-def calibrate_pair_noise(res: PairResiduals) -> PairNoise:
+def calibrate_pair_noise(res: PairResiduals, offset: bool = False) -> PairNoise:
     """The pair noise of the pairs of detections in res: RMS (about 0) of the common mode
     (r0 + r1) / 2 and of the difference r0 - r1 [dB], and their integrated autocorrelation
     times over consecutive actions of each run (:func:`residual_correlation_time`, gaps
-    left by non-detections closed up)."""
+    left by non-detections closed up). offset: the difference gets a per-run offset, its
+    sigma the spread of the runs' mean differences less what their own noise explains
+    (var of the means - tau var / n per run), difference_sigma_db the RMS about each run's
+    mean."""
     from oio_slam.models.rssi import residual_correlation_time
 
     both = res.both
@@ -1130,12 +1179,24 @@ def calibrate_pair_noise(res: PairResiduals) -> PairNoise:
     runs = res.run[both]
     common = 0.5 * (r[:, 0] + r[:, 1])
     diff = r[:, 0] - r[:, 1]
+    tau_d = residual_correlation_time(diff, runs)
+    sigma_d = float(np.sqrt(np.mean(diff**2)))
+    offset_sigma = 0.0
+    if offset:
+        labels = np.unique(runs)
+        means = np.array([diff[runs == u].mean() for u in labels])
+        counts = np.array([np.count_nonzero(runs == u) for u in labels])
+        within = np.concatenate([diff[runs == u] - diff[runs == u].mean() for u in labels])
+        sigma_d = float(np.sqrt(np.mean(within**2)))
+        explained = float(np.mean(tau_d * sigma_d**2 / counts))
+        offset_sigma = float(math.sqrt(max(float(np.mean(means**2)) - explained, 0.0)))
     return PairNoise(
         common_sigma_db=float(np.sqrt(np.mean(common**2))),
         common_correlation_readings=residual_correlation_time(common, runs),
-        difference_sigma_db=float(np.sqrt(np.mean(diff**2))),
-        difference_correlation_readings=residual_correlation_time(diff, runs),
+        difference_sigma_db=sigma_d,
+        difference_correlation_readings=tau_d,
         difference_mean_db=float(np.mean(diff)),
+        difference_offset_sigma_db=offset_sigma,
         n_pairs=int(both.sum()),
     )
 

@@ -96,7 +96,7 @@ def _bivariate(noise: PairNoise):
 def test_pair_of_detections_is_the_bivariate_normal_of_the_two_readings(posterior):
     p0, p1 = np.array([0.2, -0.1, 0.2]), np.array([0.2, -0.07, 0.2])
     z0, z1 = 2.0, 0.5  # both above the detection level (-5 dB)
-    ll = posterior.pair_log_likelihood(z0, z1, p0, p1)
+    ll = sum(posterior.pair_log_likelihood(z0, z1, p0, p1))  # no offset: (N, 1) broadcast
     mu0, mu1 = posterior._mu(p0), posterior._mu(p1)
     cov = _bivariate(NOISE)
     for i, a in ((0, 0), (517, 3), (2000, 12)):
@@ -104,15 +104,15 @@ def test_pair_of_detections_is_the_bivariate_normal_of_the_two_readings(posterio
         assert ll[i, a] == pytest.approx(want, rel=1e-9, abs=1e-9)
     # the difference alone does not depend on the source strength
     diff = PairPosterior(make_belief(MODEL, CONFIG), NOISE, "difference")
-    d = diff.pair_log_likelihood(z0, z1, p0, p1)
-    np.testing.assert_allclose(d, d[:, :1] * np.ones((1, d.shape[1])))
+    strength_terms, d = diff.pair_log_likelihood(z0, z1, p0, p1)
+    assert not strength_terms.any() and d.shape == (mu0.shape[0], 1)
 
 
 def test_one_non_detection_is_the_bivariate_normal_integrated_below_the_level(posterior):
     p0, p1 = np.array([0.25, -0.1, 0.2]), np.array([0.25, -0.07, 0.2])
     c = MODEL.censor_db
     z0 = -1.0
-    ll = posterior.pair_log_likelihood(z0, c, p0, p1)  # sensor 1 did not detect
+    ll = sum(posterior.pair_log_likelihood(z0, c, p0, p1))  # sensor 1 did not detect
     mu0, mu1 = posterior._mu(p0), posterior._mu(p1)
     rv = stats.multivariate_normal(mean=[0.0, 0.0], cov=_bivariate(NOISE))
     for i, a in ((10, 5), (3000, 12)):
@@ -120,7 +120,7 @@ def test_one_non_detection_is_the_bivariate_normal_integrated_below_the_level(po
         want, _ = integrate.quad(lambda z1, m0=m0, m1=m1: rv.pdf([z0 - m0, z1 - m1]), -np.inf, c)
         assert ll[i, a] == pytest.approx(math.log(want), rel=1e-6)
     # the same with the roles swapped
-    swapped = posterior.pair_log_likelihood(c, z0, p1, p0)
+    swapped = sum(posterior.pair_log_likelihood(c, z0, p1, p0))
     np.testing.assert_allclose(swapped, ll, rtol=1e-12)
 
 
@@ -170,6 +170,35 @@ def test_difference_alone_locates_the_source_of_pair_model_readings():
     prior = np.exp(b._log_prior[0])
     if readings.obs_rssi[:2].min() > MODEL.censor_db:
         np.testing.assert_allclose(w, prior / prior.sum(), rtol=1e-9)
+
+
+def test_a_difference_offset_is_marginalised_and_calibrated():
+    rng = np.random.default_rng(11)
+    noise = PairNoise(common_sigma_db=6.0, difference_sigma_db=0.8)
+    offsets = rng.normal(0.0, 2.0, 8)
+    rs = []
+    for b in offsets:
+        r = pair_readings(rng, noise, n_actions=100)
+        z = r.obs_rssi.reshape(-1, 2).copy()
+        det = z > MODEL.censor_db
+        z[:, 0] = np.where(det[:, 0], z[:, 0] + 0.5 * b, z[:, 0])
+        z[:, 1] = np.where(det[:, 1], z[:, 1] - 0.5 * b, z[:, 1])
+        rs.append(dataclasses.replace(r, obs_rssi=z.reshape(-1)))
+    res = pair_residuals(rs, MODEL)
+    cal = calibrate_pair_noise(res, offset=True)
+    assert 1.0 < cal.difference_offset_sigma_db < 3.5
+    assert cal.difference_sigma_db == pytest.approx(0.8, rel=0.25)
+    plain = calibrate_pair_noise(res)
+    assert plain.difference_offset_sigma_db == 0.0 and plain.difference_sigma_db > 1.2
+    # the largest offset: without it marginalised the difference points elsewhere
+    j = int(np.argmax(np.abs(offsets)))
+    cfg = dataclasses.replace(CONFIG, pair="difference")
+    with_offset = run_check(rs[j], MODEL, cfg, pair_noise=cal)
+    ignored = run_check(
+        rs[j], MODEL, cfg, pair_noise=dataclasses.replace(cal, difference_offset_sigma_db=0.0)
+    )
+    assert with_offset.final.peak_error_m <= 0.06  # a 4 cm grid
+    assert with_offset.final.log_evidence > ignored.final.log_evidence
 
 
 def test_pair_noise_calibration_recovers_the_noise_it_was_drawn_with():
