@@ -4,6 +4,7 @@ each way of using the two simultaneous readings (docs/results/two-sensor.md).
     python scripts/two_sensor.py calibrate CAL_LOG.mcap... --out NOISE.json [--lag-steps D]
     python scripts/two_sensor.py check LOG.mcap... --noise NOISE.json [--lag-steps D]
         [--resolution M] [--times S...] [--json PATH]
+    python scripts/two_sensor.py table CHECK.json...
 
 calibrate: the logs of trials recorded with ``[nose] read_mode = "all"`` (and ground truth);
 per scenario and sensor, the residuals of the two simultaneous readings about the range
@@ -55,6 +56,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     chk.add_argument("--resolution", type=float, default=0.03, metavar="M")
     chk.add_argument("--times", type=float, nargs="+", default=[30.0, 60.0], metavar="S")
     chk.add_argument("--json", type=Path, default=None, metavar="PATH")
+    tab = sub.add_parser("table", help="one markdown table of several check --json files")
+    tab.add_argument("results", nargs="+", type=Path)
     for q in (cal, chk):
         q.add_argument(
             "--lag-steps",
@@ -238,11 +241,26 @@ def format_table(rows: list[dict], times: list[float]) -> str:
     return "\n".join(lines)
 
 
+def table(args: argparse.Namespace) -> int:
+    rows, times = [], None
+    for p in args.results:
+        data = json.loads(p.read_text())
+        if times is not None and data["times_s"] != times:
+            print(f"error: {p} scores other times than {args.results[0]}", file=sys.stderr)
+            return 1
+        times = data["times_s"]
+        rows += data["rows"]
+    print(format_table(rows, times))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from oio_slam.errors import OioSlamError
 
+    if args.command == "table":
+        return table(args)
     try:
         return calibrate(args) if args.command == "calibrate" else check(args)
     except OioSlamError as e:

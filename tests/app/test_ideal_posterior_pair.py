@@ -281,6 +281,9 @@ def test_script_checks_a_recorded_trial_with_both_sensors(tmp_path, capsys):
     ]
     data = json.loads(out.read_text())
     assert {r["variant"] for r in data["rows"]} == {r.split(" | ")[3] for r in rows}
+    assert script["main"](["table", str(out), str(out)]) == 0  # the same rows twice
+    again = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| default")]
+    assert [r.split(" | ")[4] for r in again] == ["2"] * len(rows)
     # a log without a pair of readings in any action cannot calibrate the pair noise
     assert (
         script["main"](
