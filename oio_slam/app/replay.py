@@ -242,7 +242,9 @@ def _draw(rrd: Path, reader, result: ReplayResult, estimator: str) -> None:
 
 def replay_log(log: Path, options: ReplayOptions) -> dict:
     """Replay one log; the replay JSON object (estimator, landmarks, landmark_error_m,
-    n_poses, wall_s, and diagnostics). Writes options.tum / options.rrd when given."""
+    n_poses, wall_s, and diagnostics; where the log has ground truth, ospa_m and
+    cardinality_error of the replayed bank against every true source, as the mapping task
+    scores its map). Writes options.tum / options.rrd when given."""
     from oio_slam.io import TrialLogReader
 
     t0 = time.perf_counter()
@@ -273,6 +275,12 @@ def replay_log(log: Path, options: ReplayOptions) -> dict:
     best = bank.best()
     if reader.has_truth and best is not None:
         out["landmark_error_m"] = float(np.linalg.norm(best.position_m - reader.truth.sources_m[0]))
+    if reader.has_truth:  # the mapping task's score of the replayed bank, every true source
+        from oio_slam.app.trial import map_dict
+
+        scored = map_dict("map", bank, np.asarray(reader.truth.sources_m, dtype=float))
+        out["ospa_m"] = scored["ospa_m"]
+        out["cardinality_error"] = scored["cardinality_error"]
     online = list(reader.banks())
     online_best = online[-1].best() if online else None
     if online_best is not None and best is not None:
@@ -306,6 +314,10 @@ def describe(log: Path, out: dict) -> str:
         lines.append(
             f"  best landmark at {np.round(b['position_m'], 3).tolist()} m, "
             f"sigma {b['sigma_m']:.3f} m" + ("" if err is None else f", error {err:.3f} m")
+        )
+    if out.get("ospa_m") is not None:
+        lines.append(
+            f"  map: OSPA {out['ospa_m']:.3f} m, cardinality error {out['cardinality_error']:+d}"
         )
     if "difference_from_online_m" in out:
         lines.append(

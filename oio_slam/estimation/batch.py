@@ -12,8 +12,12 @@ the vectorized engine only) re-solves under the summed measurement: each reading
 in concentration of every landmark's contribution (oio_slam.models.rssi.RssiModel
 .residual_sum) instead of its associated landmark's alone. The landmark set is the one the
 association built (each group's leading hypothesis: its mirror siblings are alternatives, not
-further sources, and drop out of the bank), every recorded reading counted once; it does not
-spawn or merge landmarks.
+further sources, and drop out of the bank), every recorded reading counted once. With
+``count = "fixed"`` (the default) it keeps that set; ``count = "bic"`` lets the summed fit
+choose how many sources there are (oio_slam.estimation.batch_count.select_count: landmarks
+spawned where the readings stay unexplained, pruned or merged where they do not pay, by the
+Bayesian information criterion). A spawned landmark gets a fresh index j past every recorded
+one and leads its own group in the bank; a pruned or merged one drops out of it.
 
 Association, initialisation and pruning need a current estimate at every step. Here it comes
 from two cheap recursive estimators instead of iSAM2: a pose filter (odometry prediction,
@@ -37,6 +41,7 @@ import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
@@ -51,6 +56,10 @@ from oio_slam.estimation.window import ChunkWindow
 from oio_slam.factors.keys import N_KEY, A, L, X, copy_value, key_char, key_index, key_name
 from oio_slam.factors.robust import kernel_weight
 from oio_slam.types import Landmark, LandmarkBank, Step
+
+if TYPE_CHECKING:
+    from oio_slam.estimation.batch_count import CountSelection
+    from oio_slam.estimation.batch_solver import BatchProblem, BatchSolution, BatchSolverConfig
 
 logger = logging.getLogger(__name__)
 
@@ -308,6 +317,10 @@ class BatchEstimator:
         self.result: LmResult | None = None
         self._covs: dict[int, np.ndarray] = {}  # landmark j -> (3, 3) [m^2], vectorized engine
         self._strength_sigmas: dict[int, float] = {}  # landmark j -> [dB], vectorized engine
+        # count = "bic": the landmarks the count kept or spawned (j -> readings nearest it);
+        # None: the recorded set (count = "fixed")
+        self._counted: dict[int, int] | None = None
+        self.count_selection: CountSelection | None = None  # the last one (count = "bic")
         # the gtsam engine's reading sigmas after its reweighting rounds (None: as recorded)
         self._sigmas: list[float] | None = None
 
@@ -487,14 +500,16 @@ class BatchEstimator:
 
         b = self.config.batch
         prob = problem_from_recording(self._graph, b.measurement)
-        sol = solve(
-            prob,
-            BatchSolverConfig(
-                max_iterations=b.max_iterations,
-                weight_rounds=b.weight_rounds,
-                measurement=b.measurement,
-            ),
+        solver = BatchSolverConfig(
+            max_iterations=b.max_iterations,
+            weight_rounds=b.weight_rounds,
+            measurement=b.measurement,
         )
+        self._counted = None
+        if b.count == "bic":
+            prob, sol = self._select_count(prob, solver)
+        else:
+            sol = solve(prob, solver)
         values = gtsam.Values()
         assert prob.pose_ids is not None and prob.landmark_ids is not None  # set on construction
         for k, m in zip(prob.pose_ids.tolist(), sol.world_T_ee, strict=True):
@@ -512,13 +527,58 @@ class BatchEstimator:
         )
         return self.result
 
+    def _select_count(
+        self, prob: BatchProblem, solver: BatchSolverConfig
+    ) -> tuple[BatchProblem, BatchSolution]:
+        """(the chosen count's problem, with the caller's landmark indices, and its
+        solution): oio_slam.estimation.batch_count.select_count from the recording's summed
+        problem; kept landmarks keep their index j, spawned ones get new ones."""
+        from oio_slam.estimation.batch_count import CountConfig, select_count
+        from oio_slam.estimation.batch_solver import sensor_positions
+
+        b, pri = self.config.batch, self.config.priors
+        cfg = CountConfig(
+            max_sources=b.count_max_sources,
+            penalty=b.count_penalty,
+            position_sigma_m=pri.landmark_sigma_m,
+            strength_sigma_db=pri.strength_sigma_db,
+        )
+        sel = select_count(prob, solver, cfg)
+        self.count_selection = sel
+        assert prob.landmark_ids is not None  # set on construction
+        recorded = [
+            key_index(key)
+            for key in self._graph.recorded_initial.keys()  # noqa: SIM118 - gtsam.Values
+            if key_char(key) == "l"
+        ]
+        fresh = max(recorded, default=-1) + 1
+        ids = []
+        for o in sel.best.origin:
+            if o >= 0:
+                ids.append(int(prob.landmark_ids[o]))
+            else:
+                ids.append(fresh)
+                fresh += 1
+        sol = sel.best.solution
+        chosen = dataclasses.replace(sel.best.problem, landmark_ids=np.array(ids, dtype=np.int64))
+        sensors = sensor_positions(chosen, sol.world_T_ee)
+        off = sensors[:, None, :] - sol.landmarks_m[None, :, :]
+        nearest = np.argmin(np.einsum("rjk,rjk->rj", off, off), axis=1)
+        counts = np.bincount(nearest, minlength=len(ids))
+        self._counted = {j: int(c) for j, c in zip(ids, counts, strict=True)}
+        return chosen, sol
+
     def bank(self) -> LandmarkBank:
         if self._bank is not None:
             return self._bank
         if self._graph.counters.n_steps == 0:
             return LandmarkBank(t_s=0.0)
         res = self.result if self.result is not None else self.optimize()
-        live = [j for j in self._graph.manager.live_landmarks() if res.values.exists(L(j))]
+        counted = self._counted if self.engine == "vectorized" else None
+        if counted is not None:
+            live = list(counted)
+        else:
+            live = [j for j in self._graph.manager.live_landmarks() if res.values.exists(L(j))]
         covs: dict[int, np.ndarray] = {}
         strength_sigmas: dict[int, float] = {}
         if self.engine == "vectorized":
@@ -540,11 +600,14 @@ class BatchEstimator:
                 covariance_m2=covs.get(j, np.full((3, 3), math.inf)),
                 source_strength=float(res.values.atVector(A(j))[0]),
                 strength_sigma_db=strength_sigmas.get(j, math.nan),
-                n_observations=self._graph.manager.n_observations(j),
+                n_observations=(
+                    self._graph.manager.n_observations(j) if counted is None else counted[j]
+                ),
             )
             for j in live
         ]
         t = self._graph.last_t or 0.0
         logger.debug("batch: %d landmarks %s", len(lms), [key_name(L(j)) for j in live])
-        self._bank = rank_landmarks(t, lms, self._graph.manager.leaders())
+        leaders = self._graph.manager.leaders() if counted is None else set(counted)
+        self._bank = rank_landmarks(t, lms, leaders)
         return self._bank

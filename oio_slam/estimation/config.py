@@ -219,6 +219,7 @@ class EkfConfig:
 BATCH_ENGINES: tuple[str, ...] = ("gtsam", "vectorized")
 #: BatchConfig.measurement: what predicts a reading (see BatchConfig)
 BATCH_MEASUREMENTS: tuple[str, ...] = ("one", "sum")
+BATCH_COUNTS: tuple[str, ...] = ("fixed", "bic")
 
 
 @dataclass(frozen=True, kw_only=True, slots=True)
@@ -239,10 +240,32 @@ class BatchConfig:
     # sensor reads several sources: RssiModel.residual_sum; each group's leading hypothesis
     # only, every reading once; the vectorized engine only)
     measurement: str = "one"
+    # how many sources: "fixed" (the landmarks the association formed) or "bic" (the summed
+    # fit chooses the count: spawn, prune and merge landmarks while the Bayesian information
+    # criterion falls, oio_slam.estimation.batch_count; needs measurement = "sum")
+    count: str = "fixed"
+    count_max_sources: int = 4  # the most sources a "bic" count may choose
+    # scale of the criterion's penalty per source (1: plain BIC; larger: fewer sources)
+    count_penalty: float = 1.0
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
             raise ConfigError("estimator config: batch.max_iterations must be >= 1")
+        if self.count not in BATCH_COUNTS:
+            raise ConfigError(
+                f"estimator config: batch.count must be one of {BATCH_COUNTS}, got {self.count!r}"
+            )
+        if self.count == "bic" and self.measurement != "sum":
+            raise ConfigError(
+                "estimator config: batch.count = 'bic' needs batch.measurement = 'sum' (the "
+                "count is chosen under the summed measurement)"
+            )
+        if self.count_max_sources < 1:
+            raise ConfigError("estimator config: batch.count_max_sources must be >= 1")
+        if not (math.isfinite(self.count_penalty) and self.count_penalty > 0.0):
+            raise ConfigError(
+                f"estimator config: batch.count_penalty must be > 0, got {self.count_penalty}"
+            )
         if self.weight_rounds < 1:
             raise ConfigError("estimator config: batch.weight_rounds must be >= 1")
         if self.engine not in BATCH_ENGINES:
