@@ -31,6 +31,20 @@ and NEES (3 dof: e^T P^-1 e with the landmark's marginal covariance):
     .venv/bin/python benchmarks/bench_sum_model.py --sections solver,estimator \
         [--trial three] [--seeds 20] --logs pair_map_1.mcap distractors_map_1.mcap
 
+The count (oio_slam.estimation.batch_count.select_count, ``[estimator.batch] count``):
+
+* ``count``: summed synthetic problems with J = 1, 2, 3 sources (--counts; arc_sources at
+  0.8 rad, the problem of ``solver``) started from the first source's landmark alone, and
+  for J = 1 also from two landmarks 2 cm either side of the source (a split to undo); per
+  problem the chosen count, OSPA (cut-off 0.2 m, order 2) and the solves it took;
+* ``--logs`` (with ``--count``): each log replayed once with the batch estimator, its
+  recording re-solved under "one" / fixed, "sum" / fixed and "sum" / bic, each bank scored
+  like the mapping task (OSPA, cardinality error against every true source).
+
+    .venv/bin/python benchmarks/bench_sum_model.py --sections count --seeds 10 --steps 150
+    .venv/bin/python benchmarks/bench_sum_model.py --sections none --count \
+        --logs pair_mox_*.mcap trio_mox_*.mcap
+
 Writes out/bench/sum_model.json.
 """
 
@@ -168,6 +182,113 @@ def run_estimator(tc: SyntheticTrialConfig, seed: int, radius_m: float) -> dict:
     return out
 
 
+COUNT_CONFIGS = (("one", "fixed"), ("sum", "fixed"), ("sum", "bic"))
+
+
+def _ospa(sources_m: np.ndarray, positions_m: np.ndarray) -> dict:
+    from oio_slam.eval.ospa import ospa
+
+    r = ospa(np.asarray(positions_m, dtype=float).reshape(-1, 3), sources_m)
+    return {
+        "ospa_m": r.distance_m,
+        "cardinality_error": r.cardinality_error,
+        "n_landmarks": len(positions_m),
+    }
+
+
+def run_count(n_sources: int, seed: int, n_steps: int, split: bool) -> dict:
+    """One summed synthetic problem with n_sources, the count chosen from the first source's
+    landmark (split: two landmarks 2 cm either side of it, n_sources = 1 only)."""
+    import dataclasses
+
+    from oio_slam.estimation.batch_count import keep_landmarks, select_count, with_landmarks
+
+    prob, src = summed_batch_problem(arc_sources(n_sources, 0.8, n_steps=n_steps), seed)
+    start = keep_landmarks(prob, [0])
+    if split:
+        off = np.array([[0.0, 0.02, 0.0], [0.0, -0.02, 0.0]])
+        pri = start.landmark_priors
+        two = dataclasses.replace(
+            pri,
+            position_m=src[0] + off,
+            position_sigma_m=np.repeat(pri.position_sigma_m, 2),
+            strength_db=np.repeat(pri.strength_db, 2) - 3.0,
+            strength_sigma_db=np.repeat(pri.strength_sigma_db, 2),
+        )
+        start = with_landmarks(start, src[0] + off, two.strength_db, two)
+    sel = select_count(start)
+    sol = sel.best.solution
+    return {
+        "sources": n_sources,
+        "seed": seed,
+        "start": "split" if split else "first",
+        "chosen": len(sol.landmarks_m),
+        "moves": [f.move for f in sel.path],
+        "n_solves": sel.n_solves,
+        **_ospa(src, sol.landmarks_m),
+    }
+
+
+def summarise_count(rows: list[dict]) -> dict:
+    """Per (sources, start): problems, count right, OSPA median [m]."""
+    out: dict = {}
+    for r in rows:
+        out.setdefault(f"{r['sources']}/{r['start']}", []).append(r)
+    return {
+        key: {
+            "problems": len(g),
+            "count_right": sum(r["chosen"] == r["sources"] for r in g),
+            "chosen": [r["chosen"] for r in g],
+            "ospa_median_m": float(np.median([r["ospa_m"] for r in g])),
+        }
+        for key, g in out.items()
+    }
+
+
+def run_log_counts(path: str) -> dict:
+    """A log replayed once with the batch estimator, its recording re-solved per
+    COUNT_CONFIGS, each bank scored like the mapping task."""
+    from typing import cast
+
+    from oio_slam.app.replay import replay
+    from oio_slam.estimation import BatchConfig, BatchEstimator
+    from oio_slam.io import TrialLogReader
+
+    reader = TrialLogReader(path)
+    if not reader.has_truth:
+        raise SystemExit(f"{path} holds no ground truth; record it with oio-slam run")
+    sources = np.asarray(reader.truth.sources_m, dtype=float)
+    res = replay(reader, "batch")
+    out: dict = {"log": path, "scenario": (reader.config or {}).get("scenario")}
+    for m, c in COUNT_CONFIGS:
+        est = cast("BatchEstimator", res.estimator).with_batch(
+            BatchConfig(measurement=m, count=c)
+        )
+        pos = np.array([lm.position_m for lm in est.bank().landmarks]).reshape(-1, 3)
+        row = _ospa(sources, pos)
+        if est.count_selection is not None:
+            row["moves"] = [f.move for f in est.count_selection.path]
+        out[f"{m}/{c}"] = row
+    return out
+
+
+def summarise_log_counts(rows: list[dict]) -> dict:
+    """Per scenario and configuration: logs, cardinality right, OSPA median [m]."""
+    out: dict = {}
+    for sc in sorted({str(r["scenario"]) for r in rows}):
+        g = [r for r in rows if str(r["scenario"]) == sc]
+        out[sc] = {
+            f"{m}/{c}": {
+                "logs": len(g),
+                "cardinality_right": sum(r[f"{m}/{c}"]["cardinality_error"] == 0 for r in g),
+                "ospa_median_m": float(np.median([r[f"{m}/{c}"]["ospa_m"] for r in g])),
+                "landmarks": [r[f"{m}/{c}"]["n_landmarks"] for r in g],
+            }
+            for m, c in COUNT_CONFIGS
+        }
+    return out
+
+
 def run_log(path: str, radius_m: float) -> dict:
     from oio_slam.app.replay import replay
     from oio_slam.config import TrialConfig
@@ -227,7 +348,16 @@ def main() -> None:
     ap.add_argument(
         "--sections",
         default="fit",
-        help="comma-separated: fit (the scipy comparison), solver, estimator (default fit)",
+        help="comma-separated: fit (the scipy comparison), solver, estimator, count, none "
+        "(default fit)",
+    )
+    ap.add_argument(
+        "--counts", default="1,2,3", help="count section: source counts (default 1,2,3)"
+    )
+    ap.add_argument(
+        "--count",
+        action="store_true",
+        help="--logs: compare the count configurations (one/fixed, sum/fixed, sum/bic)",
     )
     ap.add_argument("--logs", nargs="*", default=[], help="trial logs to replay (MCAP)")
     ap.add_argument("--found-radius", type=float, default=0.10, help="[m] (default 0.10)")
@@ -239,7 +369,7 @@ def main() -> None:
     )
     args = ap.parse_args()
     sections = {x.strip() for x in args.sections.split(",") if x.strip()}
-    unknown = sections - {"fit", "solver", "estimator"}
+    unknown = sections - {"fit", "solver", "estimator", "count", "none"}
     if unknown:
         ap.error(f"unknown sections {sorted(unknown)}")
     tc = five_sources(args.steps) if args.trial == "five" else three_sources(args.steps)
@@ -263,7 +393,34 @@ def main() -> None:
             rows = [fn(tc, seed, args.found_radius) for seed in range(args.seeds)]
             _print_rows(name, rows, "seed")
             figures[name] = {"trials": rows, "summary": summarise(rows)}
-    if args.logs:
+    if "count" in sections:
+        rows = []
+        for j in (int(x) for x in args.counts.split(",") if x.strip()):
+            for seed in range(args.seeds):
+                for split in (False, True) if j == 1 else (False,):
+                    r = run_count(j, seed, args.steps, split)
+                    print(
+                        f"count J={j} seed {seed} {r['start']}: chose {r['chosen']}, OSPA "
+                        f"{r['ospa_m']:.3f} m, {r['n_solves']} solves, {r['moves']}"
+                    )
+                    rows.append(r)
+        figures["count"] = {"trials": rows, "summary": summarise_count(rows)}
+        print(f"count summary: {figures['count']['summary']}")
+    if args.logs and args.count:
+        rows = []
+        for p in args.logs:
+            r = run_log_counts(p)
+            print(
+                f"log {p}: "
+                + "  ".join(
+                    f"{m}/{c} J {r[f'{m}/{c}']['n_landmarks']} OSPA {r[f'{m}/{c}']['ospa_m']:.3f}"
+                    for m, c in COUNT_CONFIGS
+                )
+            )
+            rows.append(r)
+        figures["log_counts"] = {"trials": rows, "summary": summarise_log_counts(rows)}
+        print(f"log count summary: {figures['log_counts']['summary']}")
+    elif args.logs:
         rows = [run_log(p, args.found_radius) for p in args.logs]
         _print_rows("log", rows, "log")
         figures["logs"] = {"trials": rows, "summary": summarise(rows)}

@@ -47,9 +47,9 @@ import gtsam
 import numpy as np
 
 from oio_slam.errors import EstimationError
-from oio_slam.estimation.common import InputCounters
+from oio_slam.estimation.common import InputCounters, observation_problem
 from oio_slam.estimation.config import BatchConfig, EstimatorConfig
-from oio_slam.estimation.graph import OlfactoryGraph
+from oio_slam.estimation.graph import OlfactoryGraph, RecordedReading
 from oio_slam.estimation.landmarks import LandmarkManager, rank_landmarks
 from oio_slam.estimation.lm import LmResult, levenberg_marquardt
 from oio_slam.estimation.window import ChunkWindow
@@ -320,6 +320,9 @@ class BatchEstimator:
         # count = "bic": the landmarks the count kept or spawned (j -> readings nearest it);
         # None: the recorded set (count = "fixed")
         self._counted: dict[int, int] | None = None
+        # every usable reading of the steps this estimator was given (standalone only): the
+        # readings count = "bic" explains, associated or not, detections or not
+        self._observed: list[RecordedReading] = []
         self.count_selection: CountSelection | None = None  # the last one (count = "bic")
         # the gtsam engine's reading sigmas after its reweighting rounds (None: as recorded)
         self._sigmas: list[float] | None = None
@@ -336,6 +339,13 @@ class BatchEstimator:
         b = cls(cfg)
         b._graph = graph
         b._standalone = False
+        return b
+
+    def with_batch(self, batch: BatchConfig) -> BatchEstimator:
+        """What this estimator has seen (its recording and, standalone, every usable
+        reading), to re-solve with other batch settings."""
+        b = BatchEstimator.from_recording(self._graph, batch)
+        b._observed = list(self._observed)
         return b
 
     @classmethod
@@ -371,6 +381,14 @@ class BatchEstimator:
         g = self._graph
         n_bad = g.counters.n_bad_odometry
         n_rec = len(g.recorded_readings)
+        n_sensors = len(self.config.mounts)
+        self._observed.extend(
+            RecordedReading(
+                step.k, -1, o.sensor_id, o.rssi, self.config.rssi.factor_sigma_db, o.still_s
+            )
+            for o in step.observations
+            if o.warm and observation_problem(o, n_sensors) is None
+        )
         up = g.step(step, self._est, self._window, self._tracker.var)
         self._window.take_pending()
         used = (
@@ -506,7 +524,7 @@ class BatchEstimator:
             measurement=b.measurement,
         )
         self._counted = None
-        if b.count == "bic":
+        if b.count == "bic" and len(prob.landmarks_m):  # no landmark: no reading to count
             prob, sol = self._select_count(prob, solver)
         else:
             sol = solve(prob, solver)
@@ -537,6 +555,7 @@ class BatchEstimator:
         from oio_slam.estimation.batch_solver import sensor_positions
 
         b, pri = self.config.batch, self.config.priors
+        prob = self._every_reading(prob)
         cfg = CountConfig(
             max_sources=b.count_max_sources,
             penalty=b.count_penalty,
@@ -567,6 +586,39 @@ class BatchEstimator:
         counts = np.bincount(nearest, minlength=len(ids))
         self._counted = {j: int(c) for j, c in zip(ids, counts, strict=True)}
         return chosen, sol
+
+    def _every_reading(self, prob: BatchProblem) -> BatchProblem:
+        """prob with every usable reading of the trial (standalone: what add_step saw,
+        non-detections and readings no landmark took included; each reading's sigma the
+        recorded one where it has one, else rssi.factor_sigma_db); a re-solved recording
+        keeps its recorded readings."""
+        if not self._observed:
+            return prob
+        from oio_slam.estimation.batch_count import with_landmarks
+        from oio_slam.estimation.batch_solver import RssiReadings
+
+        assert prob.pose_ids is not None  # set on construction
+        kpos = {int(k): q for q, k in enumerate(prob.pose_ids.tolist())}
+        obs = [r for r in self._observed if r.k in kpos]
+        sig = {(r.k, r.i): r.sigma_db for r in self._graph.recorded_readings}
+        readings = RssiReadings(
+            np.array([kpos[r.k] for r in obs], dtype=np.int64),
+            np.zeros(len(obs), dtype=np.int64),
+            np.array([r.i for r in obs], dtype=np.int64),
+            np.array([r.rssi for r in obs], dtype=np.float64),
+            np.array([r.still_s for r in obs], dtype=np.float64),
+        )
+        sigmas = None
+        if self.config.rssi.heteroscedastic:
+            sigmas = np.array([sig.get((r.k, r.i), r.sigma_db) for r in obs], dtype=np.float64)
+        logger.debug(
+            "batch count: %d readings (%d recorded with a landmark)",
+            len(obs),
+            len(prob.readings.z_db),
+        )
+        full = dataclasses.replace(prob, readings=readings, reading_sigma_db=sigmas)
+        full = with_landmarks(full, full.landmarks_m, full.strengths_db, full.landmark_priors)
+        return dataclasses.replace(full, landmark_ids=prob.landmark_ids)
 
     def bank(self) -> LandmarkBank:
         if self._bank is not None:

@@ -14,7 +14,10 @@ it moves one landmark at a time and keeps a move while the criterion falls:
   in full (poses, every landmark, strengths, n) from the current solution plus the point;
 * prune: each landmark removed, the rest re-solved;
 * merge: each pair closer than merge_radius_m replaced by one landmark at their
-  concentration-weighted mean with their summed strength, re-solved.
+  concentration-weighted mean with their summed strength, re-solved;
+* relocate: each landmark moved to the scan's best point given the others as they are,
+  re-solved (a landmark started between two sources stays at a local optimum of
+  the fit until moved).
 
 The criterion (the Bayesian information criterion with the noise scale profiled out and the
 effective number of readings)::
@@ -49,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oio_slam.errors import ConfigError, EstimationError, MeasurementError
+from oio_slam.errors import ConfigError, EstimationError
 from oio_slam.estimation.batch_solver import (
     BatchProblem,
     BatchSolution,
@@ -92,7 +95,7 @@ class CountConfig:
     margin_m: float = 0.10
     strength_span_db: tuple[float, float] = (-24.0, 12.0)
     strength_step_db: float = 6.0
-    candidates: int = 3
+    candidates: int = 2
     position_sigma_m: float = 1.0
     strength_sigma_db: float = 10.0
     max_rounds: int = 10
@@ -197,10 +200,8 @@ def with_landmarks(
 ) -> BatchProblem:
     """problem with this landmark set (J, 3) [m], (J,) [dB] and its priors, started from
     solution's poses and n when given; each reading names its nearest landmark (the summed
-    measurement reads them all; the name only keeps the problem well-formed)."""
+    measurement reads them all; the name only keeps the problem well-formed). J >= 1."""
     lms = np.asarray(landmarks_m, dtype=np.float64).reshape(-1, 3)
-    if len(lms) == 0:
-        raise MeasurementError("count selection: a summed problem needs at least one landmark")
     poses = problem.world_T_ee if solution is None else solution.world_T_ee
     sensors = sensor_positions(problem, poses)
     off = sensors[:, None, :] - lms[None, :, :]
@@ -219,6 +220,17 @@ def with_landmarks(
         landmark_priors=priors,
         landmark_ids=ids,
         path_loss=pl,
+    )
+
+
+def keep_landmarks(problem: BatchProblem, rows: list[int]) -> BatchProblem:
+    """problem with only the landmarks of these rows (their initial values and priors)."""
+    idx = [int(q) for q in rows]
+    return with_landmarks(
+        problem,
+        problem.landmarks_m[idx],
+        problem.strengths_db[idx],
+        _take(problem.landmark_priors, idx),
     )
 
 
@@ -319,7 +331,7 @@ def spawn_candidates(
         if any(np.linalg.norm(local[u] - c[0]) <= cfg.merge_radius_m for c in out):
             continue
         out.append((local[u].copy(), float(a_best[u]), current - float(c_local[u])))
-    return out
+    return sorted(out, key=lambda c: -c[2])
 
 
 def _away(points: np.ndarray, landmarks_m: np.ndarray, cfg: CountConfig) -> np.ndarray:
@@ -364,8 +376,14 @@ class _Search:
     def __init__(self, start: BatchProblem, solver: BatchSolverConfig, cfg: CountConfig) -> None:
         self.start = start
         self.solver = dataclasses.replace(solver, measurement="sum")
+        # the moves are compared at a looser optimum; the chosen one is polished at solver's
+        self.screen = dataclasses.replace(
+            self.solver,
+            relative_tol=max(solver.relative_tol, 1e-5),
+            max_iterations=min(solver.max_iterations, 15),
+        )
         self.cfg = cfg
-        self._one = dataclasses.replace(cfg, candidates=1)
+        self._relocate = dataclasses.replace(cfg, candidates=min(cfg.candidates, 2))
         self.n_solves = 0
 
     def fit(
@@ -376,9 +394,11 @@ class _Search:
         origin: tuple[int, ...],
         move: str,
         from_fit: CountFit | None,
+        final: bool = False,
     ) -> CountFit | None:
-        """The fit of this landmark set from from_fit's poses (None: the start's); None when
-        the solve fails (a singular system: that move is not offered)."""
+        """The fit of this landmark set from from_fit's poses (None: the start's), at the
+        screening tolerance (final: at the solver's); None when the solve fails (a singular
+        system: that move is not offered)."""
         prob = with_landmarks(
             self.start,
             landmarks_m,
@@ -388,7 +408,7 @@ class _Search:
         )
         self.n_solves += 1
         try:
-            sol = solve(prob, self.solver)
+            sol = solve(prob, self.solver if final else self.screen)
         except EstimationError as e:
             logger.debug("count selection: %s failed: %s", move, e)
             return None
@@ -436,10 +456,11 @@ class _Search:
                             cur,
                         )
                     )
-        for q in range(n_lm):  # relocate: landmark q re-spawned where the others leave most
+        # relocate each landmark to where the others, as they are, leave the most unexplained
+        for q in range(n_lm):
             keep = [x for x in range(n_lm) if x != q]
             found = spawn_candidates(
-                self.start, sol.world_T_ee, lm[keep], a[keep], sol.path_loss_n, self._one
+                self.start, sol.world_T_ee, lm[keep], a[keep], sol.path_loss_n, self._relocate
             )
             for p, s, _ in found:
                 out.append(
@@ -475,41 +496,26 @@ def select_count(
     config: CountConfig | None = None,
 ) -> CountSelection:
     """Choose the number of sources of a summed batch problem by BIC (see the module
-    docstring), starting from its landmarks (none: the first is spawned by the scan).
-    solver: the solves' settings (its measurement is taken as "sum"). Raises
+    docstring), starting from its landmarks (at least one). solver: the solves' settings (its measurement is taken as "sum"). Raises
     EstimationError when not even the start (or a first spawned source) can be solved."""
     cfg = config if config is not None else CountConfig()
     search = _Search(problem, solver if solver is not None else BatchSolverConfig(), cfg)
     n0 = len(problem.landmarks_m)
-    cur: CountFit | None = None
-    if n0:
-        cur = search.fit(
-            problem.landmarks_m,
-            problem.strengths_db,
-            problem.landmark_priors,
-            tuple(range(n0)),
-            "start",
-            None,
+    if n0 == 0:
+        raise EstimationError(
+            "count selection: the problem has no landmark (and so no reading); start from "
+            "the landmarks an association formed"
         )
-        if cur is None:
-            raise EstimationError("count selection: the start problem cannot be solved")
-    else:
-        empty = problem.world_T_ee
-        for p, s, _ in spawn_candidates(
-            problem, empty, np.zeros((0, 3)), np.zeros(0), None, cfg
-        ):
-            pri = LandmarkPriors(
-                p[None, :], np.array([cfg.position_sigma_m]), np.array([s]),
-                np.array([cfg.strength_sigma_db]),
-            )  # fmt: skip
-            f = search.fit(p[None, :], np.array([s]), pri, (-1,), "first spawn", None)
-            if f is not None and (cur is None or f.bic < cur.bic):
-                cur = f
-        if cur is None:
-            raise EstimationError(
-                "count selection: no landmark and no point where a source explains the "
-                "readings; nothing to map"
-            )
+    cur = search.fit(
+        problem.landmarks_m,
+        problem.strengths_db,
+        problem.landmark_priors,
+        tuple(range(n0)),
+        "start",
+        None,
+    )
+    if cur is None:
+        raise EstimationError("count selection: the start problem cannot be solved")
     path = [cur]
     for _ in range(cfg.max_rounds):
         options = search.moves(cur)
@@ -520,6 +526,19 @@ def select_count(
             break
         cur = best
         path.append(cur)
+    sol = cur.solution
+    polished = search.fit(
+        sol.landmarks_m,
+        sol.strengths_db,
+        cur.problem.landmark_priors,
+        cur.origin,
+        cur.move,
+        cur,
+        final=True,
+    )
+    if polished is not None:  # else keep the screened fit
+        cur = polished
+        path[-1] = cur
     logger.info(
         "count selection: %d -> %d sources (%s), %d solves",
         n0,
