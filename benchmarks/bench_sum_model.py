@@ -261,9 +261,7 @@ def run_log_counts(path: str) -> dict:
     res = replay(reader, "batch")
     out: dict = {"log": path, "scenario": (reader.config or {}).get("scenario")}
     for m, c in COUNT_CONFIGS:
-        est = cast("BatchEstimator", res.estimator).with_batch(
-            BatchConfig(measurement=m, count=c)
-        )
+        est = cast("BatchEstimator", res.estimator).with_batch(BatchConfig(measurement=m, count=c))
         pos = np.array([lm.position_m for lm in est.bank().landmarks]).reshape(-1, 3)
         row = _ospa(sources, pos)
         if est.count_selection is not None:

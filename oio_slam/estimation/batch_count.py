@@ -79,13 +79,14 @@ class CountConfig:
     penalty (1: plain BIC; larger: fewer sources). merge_radius_m [m]: landmarks closer
     than this are offered a merge, and the spawn scan keeps this far from every landmark.
     grid_m [m]: spacing of the spawn scan's grid over the sensors' bounding box widened by
-    margin_m [m], each of the best points refined on a grid a third as fine around it.
+    margin_m [m]; each of the best points is refined on a grid a third as fine around it.
     strength_span_db (low, high) [dB] and strength_step_db [dB]: the scan's strengths,
-    relative to the model's calibrated a_db (refined to a sixth of the step). candidates: scan points solved in
-    full per spawn. position_sigma_m [m], strength_sigma_db [dB]: the loose priors a spawned
-    landmark gets at its scan point and strength (as an association's landmark gets them at
-    its initialisation). max_rounds: moves at most. min_improvement: the least fall of the
-    criterion that makes a move (a move that changes nothing is not taken).
+    relative to the model's calibrated a_db (refined to a sixth of the step). candidates:
+    scan points solved in full per spawn (relocations: at most 2). position_sigma_m [m],
+    strength_sigma_db [dB]: the loose priors a spawned landmark gets at its scan point and
+    strength (as an association's landmark gets them at its initialisation). max_rounds:
+    moves at most. min_improvement: the least fall of the criterion that makes a move (a
+    move that changes nothing is not taken).
     """
 
     max_sources: int = 4
@@ -496,8 +497,10 @@ def select_count(
     config: CountConfig | None = None,
 ) -> CountSelection:
     """Choose the number of sources of a summed batch problem by BIC (see the module
-    docstring), starting from its landmarks (at least one). solver: the solves' settings (its measurement is taken as "sum"). Raises
-    EstimationError when not even the start (or a first spawned source) can be solved."""
+    docstring), starting from its landmarks (at least one). solver: the solves' settings
+    (its measurement taken as "sum"; the moves are compared at a looser tolerance, the
+    chosen fit re-solved at this one). Raises EstimationError when the problem has no
+    landmark or its start cannot be solved."""
     cfg = config if config is not None else CountConfig()
     search = _Search(problem, solver if solver is not None else BatchSolverConfig(), cfg)
     n0 = len(problem.landmarks_m)

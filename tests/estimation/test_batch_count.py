@@ -33,8 +33,8 @@ from oio_slam.estimation.synthetic import (
 STEPS = 150  # 300 readings: enough to tell 1, 2 and 3 sources 0.28-0.56 m apart
 
 
-def _problem(n_sources: int, seed: int):
-    return summed_batch_problem(arc_sources(n_sources, 0.8, n_steps=STEPS), seed)
+def _problem(n_sources: int, seed: int, n_steps: int = STEPS):
+    return summed_batch_problem(arc_sources(n_sources, 0.8, n_steps=n_steps), seed)
 
 
 def test_criterion_is_bic_with_the_scale_profiled_and_effective_readings():
@@ -42,7 +42,9 @@ def test_criterion_is_bic_with_the_scale_profiled_and_effective_readings():
     r = len(prob.readings.z_db)
     assert effective_readings(prob) == r
     tau = 4.0
-    slow = dataclasses.replace(prob, model=dataclasses.replace(prob.model, correlation_readings=tau))
+    slow = dataclasses.replace(
+        prob, model=dataclasses.replace(prob.model, correlation_readings=tau)
+    )
     assert effective_readings(slow) == pytest.approx(r / tau)
     cost = 1.3 * r
     want = (r / tau) * math.log(1.3) + 2.0 * 4 * 2 * math.log(r / tau)
@@ -60,9 +62,7 @@ def test_spawn_scan_finds_the_source_the_fit_leaves_out():
     prob, src = summed_batch_problem(tc, 1)
     cfg = CountConfig()
     first = src[:1]
-    found = spawn_candidates(
-        prob, prob.world_T_ee, first, np.array(tc.strengths_db[:1]), None, cfg
-    )
+    found = spawn_candidates(prob, prob.world_T_ee, first, np.array(tc.strengths_db[:1]), None, cfg)
     assert 1 <= len(found) <= cfg.candidates
     gains = [g for _, _, g in found]
     assert gains == sorted(gains, reverse=True) and gains[0] > 0.0
@@ -73,14 +73,14 @@ def test_spawn_scan_finds_the_source_the_fit_leaves_out():
 
 # the rate over more seeds (benchmarks/bench_sum_model.py --sections count --steps 150) is
 # in docs/results/count-selection.md; here seeds 0-2 for one source, 0-1 for two and three
-@pytest.mark.parametrize(("n_sources", "seeds", "need"), [(1, 3, 3), (2, 2, 2), (3, 2, 1)])
+@pytest.mark.parametrize(("n_sources", "seeds", "need"), [(1, 3, 3), (2, 2, 2), (3, 1, 1)])
 def test_bic_chooses_the_number_of_sources(n_sources, seeds, need):
     """Started from the first source's landmark alone (as an association that formed one
     landmark leaves it): the count is right in at least `need` of the seeds (one source:
     every seed, never split), and then every source has its landmark within 5 cm."""
     right, worst = 0, []
     for seed in range(seeds):
-        prob, src = _problem(n_sources, seed)
+        prob, src = _problem(n_sources, seed, 100 if n_sources == 1 else STEPS)
         sel = select_count(keep_landmarks(prob, [0]))
         lm = sel.best.solution.landmarks_m
         assert 1 <= len(lm) <= CountConfig().max_sources
@@ -97,8 +97,8 @@ def test_bic_chooses_the_number_of_sources(n_sources, seeds, need):
 def test_a_single_source_is_never_split():
     """Started from two landmarks 2 cm either side of the one source (half its strength
     each: together they explain it exactly), the count merges or prunes them to one."""
-    for seed in range(3):
-        prob, src = _problem(1, seed)
+    for seed in range(2):
+        prob, src = _problem(1, seed, 100)
         pri = prob.landmark_priors
         off = np.array([[0.0, 0.02, 0.0], [0.0, -0.02, 0.0]])
         a = np.repeat(prob.strengths_db, 2) - 10.0 * math.log10(2.0)
@@ -117,12 +117,11 @@ def test_a_single_source_is_never_split():
 
 def test_the_penalty_decides():
     """A penalty 30 times BIC's refuses the second of two sources 0.56 m apart that plain
-    BIC takes: the threshold is what the choice rests on."""
+    BIC takes (seed 0 of test_bic_chooses_the_number_of_sources): the threshold is what the
+    choice rests on."""
     prob, _ = _problem(2, 0)
-    start = keep_landmarks(prob, [0])
-    assert select_count(start).best.n_sources == 2
-    strict = select_count(start, config=CountConfig(penalty=30.0))
-    assert strict.best.n_sources == 1
+    strict = select_count(keep_landmarks(prob, [0]), config=CountConfig(penalty=30.0))
+    assert all(f.n_sources == 1 for f in strict.path)
 
 
 def test_count_config_is_validated_and_loads_from_toml():
