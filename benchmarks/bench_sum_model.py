@@ -245,9 +245,30 @@ def summarise_count(rows: list[dict]) -> dict:
     }
 
 
-def run_log_counts(path: str) -> dict:
+def critical_penalty(selection) -> float | None:
+    """The smallest count penalty at which a CountSelection's best two-source fit would not
+    beat its best one-source fit (None when there is no selection or it holds no fit of
+    either count): N_eff
+    ln(C(1) / C(2)) / (4 ln N_eff), the likelihood-ratio statistic in units of the BIC
+    penalty."""
+    from oio_slam.estimation.batch_count import effective_readings
+
+    if selection is None:  # no landmark formed: nothing was counted
+        return None
+    cost: dict[int, float] = {}
+    for f in selection.path:
+        cost[f.n_sources] = min(cost.get(f.n_sources, math.inf), f.data_cost)
+    if 1 not in cost or 2 not in cost:
+        return None
+    n_eff = effective_readings(selection.best.problem)
+    return n_eff * math.log(cost[1] / cost[2]) / (4.0 * math.log(n_eff))
+
+
+def run_log_counts(path: str, penalty: float) -> dict:
     """A log replayed once with the batch estimator, its recording re-solved per
-    COUNT_CONFIGS, each bank scored like the mapping task."""
+    COUNT_CONFIGS (bic at count_penalty = penalty), each bank scored like the mapping task;
+    and the log's critical penalty (:func:`critical_penalty` of a search that takes every
+    move, penalty 0.01, at most 3 sources)."""
     from typing import cast
 
     from oio_slam.app.replay import replay
@@ -261,12 +282,19 @@ def run_log_counts(path: str) -> dict:
     res = replay(reader, "batch")
     out: dict = {"log": path, "scenario": (reader.config or {}).get("scenario")}
     for m, c in COUNT_CONFIGS:
-        est = cast("BatchEstimator", res.estimator).with_batch(BatchConfig(measurement=m, count=c))
+        est = cast("BatchEstimator", res.estimator).with_batch(
+            BatchConfig(measurement=m, count=c, count_penalty=penalty)
+        )
         pos = np.array([lm.position_m for lm in est.bank().landmarks]).reshape(-1, 3)
         row = _ospa(sources, pos)
         if est.count_selection is not None:
             row["moves"] = [f.move for f in est.count_selection.path]
         out[f"{m}/{c}"] = row
+    loose = cast("BatchEstimator", res.estimator).with_batch(
+        BatchConfig(measurement="sum", count="bic", count_penalty=0.01, count_max_sources=3)
+    )
+    loose.bank()
+    out["critical_penalty"] = critical_penalty(loose.count_selection)
     return out
 
 
@@ -284,6 +312,8 @@ def summarise_log_counts(rows: list[dict]) -> dict:
             }
             for m, c in COUNT_CONFIGS
         }
+        crit = [r["critical_penalty"] for r in g if r["critical_penalty"] is not None]
+        out[sc]["critical_penalty"] = sorted(round(x, 3) for x in crit)
     return out
 
 
@@ -357,6 +387,12 @@ def main() -> None:
         action="store_true",
         help="--logs: compare the count configurations (one/fixed, sum/fixed, sum/bic)",
     )
+    ap.add_argument(
+        "--count-penalty",
+        type=float,
+        default=1.0,
+        help="--count: the bic configuration's count_penalty (default 1, plain BIC)",
+    )
     ap.add_argument("--logs", nargs="*", default=[], help="trial logs to replay (MCAP)")
     ap.add_argument("--found-radius", type=float, default=0.10, help="[m] (default 0.10)")
     ap.add_argument(
@@ -407,13 +443,14 @@ def main() -> None:
     if args.logs and args.count:
         rows = []
         for p in args.logs:
-            r = run_log_counts(p)
+            r = run_log_counts(p, args.count_penalty)
             print(
                 f"log {p}: "
                 + "  ".join(
                     f"{m}/{c} J {r[f'{m}/{c}']['n_landmarks']} OSPA {r[f'{m}/{c}']['ospa_m']:.3f}"
                     for m, c in COUNT_CONFIGS
                 )
+                + f"  critical penalty {r['critical_penalty']}"
             )
             rows.append(r)
         figures["log_counts"] = {"trials": rows, "summary": summarise_log_counts(rows)}
