@@ -17,7 +17,11 @@ further sources, and drop out of the bank), every recorded reading counted once.
 choose how many sources there are (oio_slam.estimation.batch_count.select_count: landmarks
 spawned where the readings stay unexplained, pruned or merged where they do not pay, by the
 Bayesian information criterion). A spawned landmark gets a fresh index j past every recorded
-one and leads its own group in the bank; a pruned or merged one drops out of it.
+one and leads its own group in the bank; a pruned or merged one drops out of it. A
+standalone run counts from every usable reading it was given (non-detections and readings
+no landmark took included: the recording holds only the associated ones); a recording
+handed in alone (from_recording) from its recorded readings; with_batch re-solves what an
+estimator has seen, those readings kept.
 
 Association, initialisation and pruning need a current estimate at every step. Here it comes
 from two cheap recursive estimators instead of iSAM2: a pose filter (odometry prediction,
