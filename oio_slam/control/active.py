@@ -192,6 +192,31 @@ class _Decided:
     chosen_index: int | None
 
 
+@dataclass(frozen=True, slots=True)
+class _Plan:
+    """The far waypoint the nose is committed to (ActiveConfig.horizon): its position (3,)
+    [m] and the action it was chosen at."""
+
+    waypoint_m: np.ndarray
+    k0: int
+
+
+@dataclass(frozen=True, slots=True)
+class _Paths:
+    """The readings a move to each of P candidates takes on the way (ActiveConfig.horizon).
+
+    points_m: (P, L, 3) where the nose is at each reading [m] (the last valid one: the
+    candidate); valid: (P, L) which of the L slots hold a reading; weight: (P, L) how many
+    sensing actions each reading stands for (more than one when a long path is thinned to
+    path_readings_max); ahead_s: (P, L) when each reading is taken, from now [s].
+    """
+
+    points_m: np.ndarray
+    valid: np.ndarray
+    weight: np.ndarray
+    ahead_s: np.ndarray
+
+
 #: A candidate this close to the nose is a hold, never excluded by a refusal [m].
 _HOLD_M = 5e-3
 
@@ -254,6 +279,12 @@ class ActiveConfig:
     refusal_memory_actions: int = 10
     probe: bool = False
     probe_pattern: ProbePattern = field(default_factory=ProbePattern)
+    horizon: bool = False
+    waypoint_grid: tuple[int, int, int] = (10, 3, 3)
+    path_readings_max: int = 8
+    found_samples: int = 512
+    switch_margin: float = 0.25
+    commit_max_actions: int = 30
 
     def __post_init__(self) -> None:
         for name in (
@@ -305,6 +336,22 @@ class ActiveConfig:
             raise ConfigError("ActiveConfig.refusal_memory_actions must be an integer >= 1")
         if not isinstance(self.probe, bool):
             raise ConfigError(f"ActiveConfig.probe must be true or false, got {self.probe!r}")
+        if not isinstance(self.horizon, bool):
+            raise ConfigError(f"ActiveConfig.horizon must be true or false, got {self.horizon!r}")
+        g = self.waypoint_grid
+        if len(g) != 3 or any(not isinstance(n, int) or n < 1 for n in g):
+            raise ConfigError(
+                f"ActiveConfig.waypoint_grid must be three integers >= 1 (azimuths, radii, "
+                f"heights), got {g!r}"
+            )
+        if not (isinstance(self.path_readings_max, int) and self.path_readings_max >= 1):
+            raise ConfigError("ActiveConfig.path_readings_max must be an integer >= 1")
+        if not (isinstance(self.found_samples, int) and self.found_samples >= 8):
+            raise ConfigError("ActiveConfig.found_samples must be an integer >= 8")
+        if not (math.isfinite(self.switch_margin) and self.switch_margin >= 0):
+            raise ConfigError("ActiveConfig.switch_margin must be >= 0")
+        if not (isinstance(self.commit_max_actions, int) and self.commit_max_actions >= 1):
+            raise ConfigError("ActiveConfig.commit_max_actions must be an integer >= 1")
 
     def for_model(self, model) -> ActiveConfig:
         """This config with correlation_time_s from the model's correlation time in readings
@@ -356,6 +403,8 @@ class ActiveSeeker:
         self._sweeping = False
         self._decided: _Decided | None = None
         self._probe = Probe.for_model(self.config.probe_pattern, model)
+        self._waypoints = self._waypoint_lattice() if self.config.horizon else np.zeros((0, 3))
+        self._plan: _Plan | None = None
 
     @property
     def phase(self) -> str:
@@ -412,6 +461,7 @@ class ActiveSeeker:
         self._sweeping = False
         self._decided = None
         self._probe.reset()
+        self._plan = None
 
     # -- refusals -------------------------------------------------------------------------
     def _remember_refusal(self, inp: PolicyInput) -> None:
@@ -575,6 +625,159 @@ class ActiveSeeker:
             periods = np.ceil((t - c.arrival_slack_s) / c.sensing_period_s - 1e-9)
         return np.maximum(c.sensing_period_s, periods * c.sensing_period_s)
 
+    # -- receding-horizon exploration (ActiveConfig.horizon) ------------------------------
+    def _waypoint_lattice(self) -> np.ndarray:
+        """(W, 3) the far waypoints [m]: the centres of a waypoint_grid (azimuths, radii,
+        heights) of equal cells of the workspace shell, those the reach map rules out
+        dropped. Uniform over the workspace: no place where a source is thought likelier."""
+        ws, (n_az, n_r, n_z) = self.workspace, self.config.waypoint_grid
+
+        def centres(lo: float, hi: float, n: int) -> np.ndarray:
+            return lo + (hi - lo) * (np.arange(n) + 0.5) / n
+
+        az, r, z = np.meshgrid(
+            centres(ws.azimuth_min_rad, ws.azimuth_max_rad, n_az),
+            centres(ws.r_min_m, ws.r_max_m, n_r),
+            centres(ws.z_min_m, ws.z_max_m, n_z),
+            indexing="ij",
+        )
+        az, r, z = az.ravel(), r.ravel(), z.ravel()
+        pts = np.column_stack([r * np.cos(az), r * np.sin(az), z])
+        if self.reach is not None:
+            pts = pts[self.reach.solve(pts)[0]]
+        return pts
+
+    @property
+    def waypoints(self) -> np.ndarray:
+        """(W, 3) the far waypoints [m] (empty unless ActiveConfig.horizon)."""
+        return self._waypoints.copy()
+
+    def paths(self, nose: np.ndarray, points: np.ndarray, travel_s: np.ndarray) -> _Paths:
+        """The readings on the way to each of points (P, 3) [m] from nose (3,) [m], the move
+        taking travel_s (P,) [s] (whole sensing periods, :meth:`travel_time_s`; inf: one
+        reading, at the point). One reading per sensing action, at an equal fraction of the
+        move each (the arm's moves are time-synchronised joint lines at their velocity limit
+        most of the way; the base yaw turns the azimuth at a steady rate), interpolated in
+        cylindrical coordinates about the base z axis; a path of more than path_readings_max
+        actions keeps that many readings, each standing for its share of them."""
+        c = self.config
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        t = np.asarray(travel_s, dtype=float)
+        n = np.where(np.isfinite(t), np.rint(t / c.sensing_period_s), 1.0).clip(min=1.0)
+        m = np.minimum(n, c.path_readings_max)
+        L = int(m.max()) if len(m) else 1
+        slot = np.arange(1, L + 1)[None, :]
+        valid = slot <= m[:, None]
+        frac = np.minimum(slot / m[:, None], 1.0)  # (P, L), 1 at the candidate
+        nose = np.asarray(nose, dtype=float)
+        r0, az0 = math.hypot(nose[0], nose[1]), math.atan2(nose[1], nose[0])
+        r1, az1 = np.hypot(pts[:, 0], pts[:, 1]), np.arctan2(pts[:, 1], pts[:, 0])
+        r = r0 + frac * (r1 - r0)[:, None]
+        az = az0 + frac * (az1 - az0)[:, None]
+        z = nose[2] + frac * (pts[:, 2] - nose[2])[:, None]
+        path = np.stack([r * np.cos(az), r * np.sin(az), z], axis=-1)
+        path[:, -1][m == L] = pts[m == L]  # exactly the candidate at its own slot
+        rows = np.arange(len(pts))
+        path[rows, (m - 1).astype(int)] = pts
+        span = np.where(np.isfinite(t), t, c.sensing_period_s)
+        ahead = frac * span[:, None]
+        weight = np.where(valid, (n / m)[:, None], 0.0)
+        return _Paths(path, valid, weight, ahead)
+
+    def _path_decorrelation(self, paths: _Paths, t_s: float) -> np.ndarray:
+        """(P, L) 1 - the largest correlation of each reading of the paths with the readings
+        already taken and with the path's own earlier readings (the factor of
+        :meth:`_decorrelation`, each reading at its own time)."""
+        c = self.config
+        P, L, _ = paths.points_m.shape
+        rho = np.zeros((P, L))
+        if self._readings:
+            ts = np.array([r[0] for r in self._readings])
+            ps = np.array([r[1] for r in self._readings])
+            dt = (t_s + paths.ahead_s.reshape(-1, 1)) - ts[None, :]
+            dx = pairwise_distances(paths.points_m.reshape(-1, 3), ps)
+            past = np.exp(-dt / c.correlation_time_s) * np.exp(-dx / c.correlation_length_m)
+            rho = past.max(axis=1).reshape(P, L)
+        if L > 1:
+            x = paths.points_m
+            dx = np.linalg.norm(x[:, :, None, :] - x[:, None, :, :], axis=-1)  # (P, L, L)
+            dt = paths.ahead_s[:, :, None] - paths.ahead_s[:, None, :]
+            own = np.exp(-np.abs(dt) / c.correlation_time_s) * np.exp(-dx / c.correlation_length_m)
+            earlier = np.tril(np.ones((L, L), dtype=bool), k=-1)[None, :, :]  # k' < k
+            own = np.where(earlier & paths.valid[:, None, :], own, 0.0).max(axis=2)
+            rho = np.maximum(rho, own)
+        return 1.0 - rho
+
+    def path_scores(
+        self,
+        nose: np.ndarray,
+        points: np.ndarray,
+        t_s: float,
+        q_rad: np.ndarray | None,
+        lm: Landmark | None,
+    ) -> np.ndarray:
+        """(P,) expected nats per second of a move to each of points (P, 3) [m] with the
+        readings on the way (:meth:`paths`): the found outcome on the union of the path's
+        found_radius_m balls (probability p_found that the path passes the source), and, if
+        not found, each reading's information about the source and (weighted as in
+        :meth:`act`) about the best landmark lm, times its decorrelation, summed over the
+        path; divided by the move's time. A one-reading path scores what :meth:`act`'s
+        one-step criterion gives."""
+        c = self.config
+        b = self.belief
+        travel = self.travel_time_s(nose, points, q_rad)
+        paths = self.paths(nose, points, travel)
+        P, L, _ = paths.points_m.shape
+        valid = paths.valid
+        flat = paths.points_m[valid]  # (Q, 3): the readings only, not the padding
+        ci = b.sample(self._rng)
+        info = np.zeros((P, L))
+        info[valid] = b.sensing_value(flat, c.found_radius_m, self._rng, ci)[0]
+        # the found outcome on its own, larger sample: on a flat belief it decides between
+        # far waypoints, and a small sample's noise would
+        cf = b.sample(self._rng, c.found_samples)
+        near = np.zeros((P, L, len(cf)), dtype=bool)
+        near[valid] = pairwise_distances(flat, b.cells_m[cf]) <= c.found_radius_m
+        p_found = near.any(axis=1).mean(axis=1)  # (P,)
+        per = (1.0 - p_found)[:, None] * info
+        if lm is not None and c.landmark_weight > 0:
+            p_lm = b.mass_within(lm.position_m, c.found_radius_m)
+            li = np.zeros((P, L))
+            li[valid] = self.landmark_information(flat, lm)
+            per = per + c.landmark_weight * p_lm * li
+        decor = self._path_decorrelation(paths, t_s)
+        w = paths.weight
+        mean_decor = (w * decor).sum(axis=1) / w.sum(axis=1)
+        gain = p_found * self._found_gain() * mean_decor + (w * decor * per).sum(axis=1)
+        return gain / travel
+
+    def _horizon_choice(self, k: int, nose: np.ndarray, pts: np.ndarray, score: np.ndarray) -> int:
+        """The candidate to take under the receding-horizon plan: the best, unless the
+        committed waypoint (while not reached, for at most commit_max_actions) scores within
+        switch_margin of it; a far waypoint chosen becomes the plan."""
+        c = self.config
+        i = int(np.argmax(score))
+        plan = self._plan
+        if plan is not None:
+            reached = float(np.linalg.norm(nose - plan.waypoint_m)) <= 0.5 * c.step_m
+            if reached or k - plan.k0 >= c.commit_max_actions:
+                plan = None
+        if plan is not None:
+            d = np.linalg.norm(pts - plan.waypoint_m, axis=1)
+            j = int(np.argmin(d))
+            if (
+                d[j] <= 0.25 * c.step_m
+                and np.isfinite(score[j])
+                and score[i] <= (1.0 + c.switch_margin) * score[j]
+            ):
+                self._plan = plan
+                return j
+        far = len(self._waypoints) > 0 and (
+            float(np.min(np.linalg.norm(self._waypoints - pts[i], axis=1))) <= 1e-9
+        )
+        self._plan = _Plan(pts[i].copy(), k) if far else None
+        return i
+
     def _sweep_command(self, inp: PolicyInput, nose: np.ndarray, propose) -> Command:
         """The exploration ablation's motion: the next target of the coverage sweep."""
         if not self._sweeping:
@@ -616,6 +819,7 @@ class ActiveSeeker:
             if not self.excluded(goal)[0]:  # else the arm refused it: look elsewhere
                 self._phase = "approach"
                 self._sweeping = False
+                self._plan = None
                 gain = float(self.belief.expected_information(goal[None, :], self._rng)[0])
                 t = float(self.travel_time_s(nose, np.vstack([nose, goal]), inp.q_rad)[1])
                 return self._decide(
@@ -629,7 +833,7 @@ class ActiveSeeker:
                     ),
                 )
         if c.probe and lm is not None and (probe := self._probe.act(inp, lm, self)) is not None:
-            self._phase, self._sweeping = "probe", False
+            self._phase, self._sweeping, self._plan = "probe", False, None
             return self._decide(inp, probe)
         propose = self.proposal() if lm is None and c.propose_landmarks else None
         if c.exploration == "sweep":
@@ -637,6 +841,8 @@ class ActiveSeeker:
         extra = [self.belief.peak()]
         if lm is not None:
             extra.append(lm.position_m)
+        if c.horizon:
+            return self._act_horizon(inp, nose, lm, extra, propose)
         pts, shell = self.candidates(nose, extra, None if lm is None else lm.position_m)
         info, p_here = self.belief.sensing_value(pts, c.found_radius_m, self._rng)
         # infotaxis: a reading at p either finds the source there (probability p_here: what
@@ -665,6 +871,41 @@ class ActiveSeeker:
             phase=self._phase,
             expected_gain=float(score[i]),
             note=f"{self._phase}: {score[i]:.4f} nats/s"
+            + ("" if propose is None else f"; proposes a landmark, sigma {propose.sigma_m:.3f} m"),
+            propose=propose,
+        )
+        return self._decide(inp, command, pts, score, i)
+
+    def _act_horizon(
+        self,
+        inp: PolicyInput,
+        nose: np.ndarray,
+        lm: Landmark | None,
+        extra: list[np.ndarray],
+        propose: LandmarkProposal | None,
+    ) -> Command:
+        """act's motion under ActiveConfig.horizon: the candidates of :meth:`candidates`
+        plus the far waypoints (and the committed one), each scored over its path
+        (:meth:`path_scores`), chosen by :meth:`_horizon_choice`."""
+        c = self.config
+        if self._plan is not None:
+            extra = extra + [self._plan.waypoint_m]
+        extra = extra + list(self._waypoints)
+        pts, shell = self.candidates(nose, extra, None if lm is None else lm.position_m)
+        score = self.path_scores(nose, pts, inp.t_s, inp.q_rad, lm)
+        if self._refused:
+            refused = self.excluded(pts) & (np.linalg.norm(pts - nose, axis=1) > _HOLD_M)
+            score = np.where(refused, -np.inf, score)
+        i = self._horizon_choice(inp.k, nose, pts, score)
+        self.last_candidates, self.last_scores = pts, score
+        self._phase = "dwell" if i == 0 else ("refine" if shell[i] else "localise")
+        what = "waypoint" if self._plan is not None else self._phase
+        command = Command(
+            pts[i],
+            frame="nose",
+            phase=self._phase,
+            expected_gain=float(score[i]),
+            note=f"{what}: {score[i]:.4f} nats/s"
             + ("" if propose is None else f"; proposes a landmark, sigma {propose.sigma_m:.3f} m"),
             propose=propose,
         )
