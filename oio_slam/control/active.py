@@ -887,7 +887,6 @@ class ActiveSeeker:
         """act's motion under ActiveConfig.horizon: the candidates of :meth:`candidates`
         plus the far waypoints (and the committed one), each scored over its path
         (:meth:`path_scores`), chosen by :meth:`_horizon_choice`."""
-        c = self.config
         if self._plan is not None:
             extra = extra + [self._plan.waypoint_m]
         extra = extra + list(self._waypoints)

@@ -138,12 +138,13 @@ def test_a_seed_reproduces_the_horizon_decisions(arm, reach):
     for _ in range(2):
         pol = _seeker(reach, seed=11, horizon=True)
         out = []
+        target = arm.positions(q)[1:].mean(axis=0)
         for k in range(4):
             if k:  # a few readings between actions, the same in both runs
-                pts = np.asarray(cmd.world_t_target) + np.array([[0.0, 0.0, 0.0], [0.02, 0, 0]])
+                pts = target + np.array([[0.0, 0.0, 0.0], [0.02, 0, 0]])
                 pol.belief.update(np.array([MODEL.censor_db + 4.0, MODEL.censor_db - 1.0]), pts)
-            cmd = pol.act(_inp(arm, k, q))
-            out.append((np.asarray(cmd.world_t_target), pol.last_scores.copy()))
+            target = np.asarray(pol.act(_inp(arm, k, q)).world_t_target)
+            out.append((target, pol.last_scores.copy()))
         runs.append(out)
     for (ta, sa), (tb, sb) in zip(*runs, strict=True):
         np.testing.assert_array_equal(ta, tb)
