@@ -109,6 +109,17 @@ _DIRECTIONS = np.array(
 )
 
 
+def _within(a_m: np.ndarray, b_m: np.ndarray, radius_m: float) -> np.ndarray:
+    """(P, M) which rows of b_m (M, 3) [m] lie within radius_m [m] of each row of a_m (P, 3)
+    [m] (squared distances against the squared radius: no square roots)."""
+    d2 = np.zeros((len(a_m), len(b_m)))
+    for k in range(3):
+        dk = np.subtract.outer(a_m[:, k], b_m[:, k])
+        dk *= dk
+        d2 += dk
+    return d2 <= radius_m * radius_m
+
+
 def chi2_quantile_3(p: float) -> float:
     """The p quantile of the chi-square distribution with 3 degrees of freedom."""
     from scipy.special import gammaincinv
@@ -282,7 +293,7 @@ class ActiveConfig:
     horizon: bool = False
     waypoint_grid: tuple[int, int, int] = (10, 3, 3)
     path_readings_max: int = 8
-    found_samples: int = 512
+    found_samples: int = 256
     switch_margin: float = 0.25
     commit_max_actions: int = 30
 
@@ -737,7 +748,7 @@ class ActiveSeeker:
         # far waypoints, and a small sample's noise would
         cf = b.sample(self._rng, c.found_samples)
         near = np.zeros((P, L, len(cf)), dtype=bool)
-        near[valid] = pairwise_distances(flat, b.cells_m[cf]) <= c.found_radius_m
+        near[valid] = _within(flat, b.cells_m[cf], c.found_radius_m)
         p_found = near.any(axis=1).mean(axis=1)  # (P,)
         per = (1.0 - p_found)[:, None] * info
         if lm is not None and c.landmark_weight > 0:
