@@ -50,6 +50,17 @@ first reading on; the estimator's landmark bank decides when to stop.
   no landmark is declarable, the motion is the coverage sweep of
   :class:`~oio_slam.control.sweep.ExplorationSweep` (phase "sweep") instead of the information
   criterion; the belief, the proposals, the approach and the declaration are unchanged.
+- **Horizon.** ``horizon = True`` (off by default): receding-horizon exploration. The
+  candidates also hold far waypoints, the centres of a ``waypoint_grid`` of equal cells over
+  the whole workspace shell (azimuth x radius x height, those the reach map rules out dropped:
+  uniform, no place favoured), and every candidate is scored over the readings the move takes
+  on its way, one per sensing action (:meth:`ActiveSeeker.path_scores`): the found outcome on
+  the union of the path's ``found_radius_m`` balls, each reading's information (decorrelated
+  from the readings taken and from the path's own earlier ones), over the move's jerk-limited
+  time. A one-action candidate scores what the one-step criterion gives. A far waypoint
+  chosen becomes the plan: it is kept while no candidate scores more than ``switch_margin``
+  above it, until the nose is there or ``commit_max_actions`` actions have passed, so the arm
+  crosses the workspace at its joint speed instead of stopping every action.
 - **Probes.** ``probe = True`` (off by default): once the best landmark is close to declarable
   but not yet declarable, the nose visits a small pattern of points about it and holds at each
   until every sensor's readings are settled (:mod:`oio_slam.control.probe`, phase "probe").
@@ -263,7 +274,14 @@ class ActiveConfig:
     refusal_radius_m: candidates this close to a refused target are not chosen [m];
     refusal_memory_actions: for this many actions after the refusal (>= 1).
     probe: settled probes about a landmark close to declarable (:mod:`oio_slam.control.probe`;
-    False: never); probe_pattern: where and how long they hold."""
+    False: never); probe_pattern: where and how long they hold.
+    horizon: receding-horizon exploration (module docstring, Horizon; False: the one-step
+    criterion over the fan). waypoint_grid: (azimuths, radii, heights) cells of the far
+    waypoints' lattice over the workspace; path_readings_max: a longer path keeps this many
+    of its readings, each standing for its share; found_samples: belief samples for the path's
+    found outcome; switch_margin: a candidate must score this fraction above the committed
+    waypoint to replace it (>= 0); commit_max_actions: the plan is dropped after this many
+    actions."""
 
     success_radius_m: float = 0.10
     found_radius_m: float = 0.10

@@ -78,7 +78,11 @@ def test_new_fields_are_validated():
 
 @pytest.mark.parametrize(
     ("name", "field", "value"),
-    [("late-init", "propose_landmarks", False), ("sweep-exploration", "exploration", "sweep")],
+    [
+        ("late-init", "propose_landmarks", False),
+        ("sweep-exploration", "exploration", "sweep"),
+        ("horizon-exploration", "horizon", True),
+    ],
 )
 def test_the_example_ablation_configs_reach_the_seeker(name, field, value):
     from oio_slam.app.pipeline import load_trial_config, make_policy
