@@ -705,9 +705,7 @@ class ActiveSeeker:
         az = az0 + frac * (az1 - az0)[:, None]
         z = nose[2] + frac * (pts[:, 2] - nose[2])[:, None]
         path = np.stack([r * np.cos(az), r * np.sin(az), z], axis=-1)
-        path[:, -1][m == L] = pts[m == L]  # exactly the candidate at its own slot
-        rows = np.arange(len(pts))
-        path[rows, (m - 1).astype(int)] = pts
+        path[np.arange(len(pts)), (m - 1).astype(int)] = pts  # exactly the candidate, last
         span = np.where(np.isfinite(t), t, c.sensing_period_s)
         ahead = frac * span[:, None]
         weight = np.where(valid, (n / m)[:, None], 0.0)
