@@ -224,7 +224,7 @@ class _Plan:
 
 
 @dataclass(frozen=True, slots=True)
-class _Paths:
+class PathReadings:
     """The readings a move to each of P candidates takes on the way (ActiveConfig.horizon).
 
     points_m: (P, L, 3) where the nose is at each reading [m] (the last valid one: the
@@ -681,7 +681,7 @@ class ActiveSeeker:
         """(W, 3) the far waypoints [m] (empty unless ActiveConfig.horizon)."""
         return self._waypoints.copy()
 
-    def paths(self, nose: np.ndarray, points: np.ndarray, travel_s: np.ndarray) -> _Paths:
+    def paths(self, nose: np.ndarray, points: np.ndarray, travel_s: np.ndarray) -> PathReadings:
         """The readings on the way to each of points (P, 3) [m] from nose (3,) [m], the move
         taking travel_s (P,) [s] (whole sensing periods, :meth:`travel_time_s`; inf: one
         reading, at the point). One reading per sensing action, at an equal fraction of the
@@ -709,9 +709,9 @@ class ActiveSeeker:
         span = np.where(np.isfinite(t), t, c.sensing_period_s)
         ahead = frac * span[:, None]
         weight = np.where(valid, (n / m)[:, None], 0.0)
-        return _Paths(path, valid, weight, ahead)
+        return PathReadings(path, valid, weight, ahead)
 
-    def _path_decorrelation(self, paths: _Paths, t_s: float) -> np.ndarray:
+    def _path_decorrelation(self, paths: PathReadings, t_s: float) -> np.ndarray:
         """(P, L) 1 - the largest correlation of each reading of the paths with the readings
         already taken and with the path's own earlier readings (the factor of
         :meth:`_decorrelation`, each reading at its own time)."""
