@@ -3,7 +3,8 @@
 The online smoother keeps poses in a fixed-lag window. Before a pose leaves it (at half the
 window's age) its RSSI factors are removed from iSAM2 and their readings re-added as one
 nonlinear chunk factor per landmark on (L, A) with the sensor position fixed at the pose's
-estimate (oio_slam.factors.rssi_batch_factor; under the AR(1) residual model
+estimate (oio_slam.factors.RssiChunk, the rows of rssi_batch_factor in a compressed factor
+whose size does not grow with them; under the AR(1) residual model
 oio_slam.factors.rssi_ar1_batch_factor, each row keeping its reading's chain link); the pose
 then leaves with its odometry factors only. This module holds that bookkeeping: each live
 factor, the RSSI reading behind each per-reading factor (:class:`FactorSlot`) and each
@@ -21,7 +22,7 @@ import numpy as np
 
 from oio_slam.estimation.ar1 import Ar1Link
 from oio_slam.estimation.config import EstimatorConfig
-from oio_slam.factors import Ar1Rows, rssi_ar1_batch_factor, rssi_batch_factor
+from oio_slam.factors import Ar1Rows, RssiChunk, rssi_ar1_batch_factor
 from oio_slam.factors.keys import N_KEY, A, L, X
 
 _MIN_TRIM = 256  # live factors below which trim() does not filter
@@ -89,10 +90,10 @@ class ChunkWindow:
         self._pending: list[tuple[int, FactorSlot | ChunkSlot]] = []  # (graph position, slot)
         self._by_k: dict[int, list[FactorSlot]] = {}  # registered readings per pose
         self._unfrozen: list[int] = []  # poses k with RSSI factors still in iSAM2
-        self._chunk_rows: dict[int, list[ChunkRow]] = {}  # j -> every row of its chunk
-        # j -> its chunk's rows as arrays (positions (M, 3) [m], rssi (M,) [dB], factor sigma
-        # (M,) [dB]), extended in place of rebuilding them from the rows at every freeze
-        self._chunk_arrays: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._chunk_rows: dict[int, list[ChunkRow]] = {}  # j -> every row of its AR(1) chunk
+        # j -> its chunk's rows under the inflated model, extended at every freeze; its
+        # successive factors share their evaluations (oio_slam.factors.RssiChunk)
+        self._chunks: dict[int, RssiChunk] = {}
         self._chunk: dict[int, ChunkSlot] = {}  # j -> its registered chunk
         self._trim_at = _MIN_TRIM  # trim() filters the live factors once they are this many
 
@@ -156,9 +157,12 @@ class ChunkWindow:
     ) -> list[int]:
         """Append readings to landmark j's chunk factor (one per landmark, replaced by a longer
         one); returns the iSAM2 index of the factor it replaces, if any."""
-        all_rows = self._chunk_rows.setdefault(j, [])
-        all_rows.extend(rows)
-        self._extend_arrays(j, rows)
+        if self.config.rssi.ar1:
+            all_rows = self._chunk_rows.setdefault(j, [])
+            all_rows.extend(rows)
+        else:
+            all_rows = rows
+            self._extend_chunk_rows(j, rows)
         remove: list[int] = []
         old = self._chunk.pop(j, None)
         if old is not None:
@@ -170,23 +174,15 @@ class ChunkWindow:
         return remove
 
     def _chunk_factor(self, j: int, rows: list[ChunkRow]) -> gtsam.CustomFactor:
-        """Landmark j's chunk factor over rows: the inflated model's rssi_batch_factor (each
-        row whitened by the sigma it was given on arrival), or
-        under the AR(1) model rssi_ar1_batch_factor (chain links with their innovation sigma
-        and a kernel of robust.k of them; independent rows as in the inflated model)."""
+        """Landmark j's chunk factor over all its rows: under the inflated model its
+        RssiChunk's compressed factor (the rows of rssi_batch_factor, each whitened by the
+        sigma it was given on arrival), under the AR(1) model rssi_ar1_batch_factor over rows
+        (chain links with their innovation sigma and a kernel of robust.k of them;
+        independent rows as in the inflated model)."""
         cfg = self.config
         keys = (L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
         if not cfg.rssi.ar1:
-            pos, z, sig = self._chunk_arrays[j]
-            return rssi_batch_factor(
-                keys,
-                pos,
-                z,
-                cfg.rssi,
-                cfg.robust.kernel,
-                cfg.robust_factor_k,
-                sig if cfg.rssi.heteroscedastic else None,
-            )
+            return self._chunks[j].factor()
         pos = np.array([r.position_m for r in rows])
         z = np.array([r.rssi for r in rows])
         links = [r.link for r in rows]
@@ -213,17 +209,25 @@ class ChunkWindow:
         )
         return rssi_ar1_batch_factor(keys, ar1_rows, cfg.rssi, cfg.robust.kernel)
 
-    def _extend_arrays(self, j: int, rows: list[ChunkRow]) -> None:
-        """Append rows to landmark j's chunk arrays (a row without a sigma of its own gets
-        rssi.factor_sigma_db)."""
-        far = self.config.rssi.factor_sigma_db
-        pos = np.array([r.position_m for r in rows], dtype=np.float64).reshape(-1, 3)
-        z = np.array([r.rssi for r in rows], dtype=np.float64)
-        sig = np.array([far if r.sigma_db is None else r.sigma_db for r in rows], dtype=np.float64)
-        old = self._chunk_arrays.get(j)
-        if old is not None:
-            pos, z, sig = (np.concatenate([a, b]) for a, b in zip(old, (pos, z, sig), strict=True))
-        self._chunk_arrays[j] = (pos, z, sig)
+    def _extend_chunk_rows(self, j: int, rows: list[ChunkRow]) -> None:
+        """Append rows to landmark j's RssiChunk (a row without a sigma of its own, or any row
+        of a constant model, gets rssi.factor_sigma_db)."""
+        cfg = self.config
+        chunk = self._chunks.get(j)
+        if chunk is None:
+            keys = (L(j), A(j)) + ((N_KEY,) if cfg.isam2.estimate_n else ())
+            chunk = RssiChunk(keys, cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k)
+            self._chunks[j] = chunk
+        far = cfg.rssi.factor_sigma_db
+        het = cfg.rssi.heteroscedastic
+        chunk.extend(
+            np.array([r.position_m for r in rows], dtype=np.float64).reshape(-1, 3),
+            np.array([r.rssi for r in rows], dtype=np.float64),
+            np.array(
+                [far if r.sigma_db is None or not het else r.sigma_db for r in rows],
+                dtype=np.float64,
+            ),
+        )
 
     # -- registration ------------------------------------------------------------------------
     def take_pending(self) -> list[tuple[int, FactorSlot | ChunkSlot]]:

@@ -7,6 +7,7 @@ from oio_slam.factors.odometry import odometry_factor, pose_prior_factor
 from oio_slam.factors.range import range_factor
 from oio_slam.factors.rssi import (
     Ar1Rows,
+    RssiChunk,
     rssi_ar1_batch_factor,
     rssi_ar1_factor,
     rssi_batch_factor,
@@ -17,6 +18,7 @@ __all__ = [
     "N_KEY",
     "Ar1Rows",
     "ROBUST_KERNELS",
+    "RssiChunk",
     "A",
     "L",
     "N",

@@ -28,7 +28,8 @@ def kernel_weight(e: np.ndarray, kernel: str, k: float | np.ndarray) -> np.ndarr
     e = np.asarray(e, dtype=np.float64)
     a = np.abs(e)
     if kernel == "huber":
-        return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+        # min(1, k / |e|) is 1 exactly where |e| <= k (and cheaper than a select)
+        return np.minimum(1.0, k / np.maximum(a, 1e-300))
     if kernel == "tukey":
         return np.where(a <= k, (1.0 - (e / k) ** 2) ** 2, 0.0)
     return np.ones_like(e)

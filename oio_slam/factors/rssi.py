@@ -67,9 +67,13 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from oio_slam.errors import MeasurementError
+from oio_slam.errors import ConfigError, MeasurementError
+from oio_slam.factors.noise import ROBUST_KERNELS
 from oio_slam.factors.robust import kernel_weight
 from oio_slam.models.rssi import RssiModel
+
+_TEN_OVER_LN10 = 10.0 / math.log(10.0)
+_HALF_OVER_LN10 = 0.5 / math.log(10.0)
 
 RssiKeys = tuple[int, ...]  # (X, L, A) or (X, L, A, N) per reading; (L, A) or (L, A, N) per chunk
 
@@ -294,6 +298,207 @@ def rssi_batch_factor(
         _rssi_batch_error, model, p, pT, z, kernel, float(kernel_k), sig, k, _LastEvals()
     )
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(z)), list(k), error)
+
+
+@dataclass(frozen=True, slots=True)
+class _ChunkEval:
+    """An evaluation of a chunk's first m rows at inputs (the values of its variables): the sum
+    of their squared whitened residuals, and with Jacobians their Gram matrix
+    gram = B^T B (D + 1, D + 1) of the rows B = [J | r] and its root (D + 1, D + 1)."""
+
+    inputs: tuple
+    m: int
+    sumsq: float
+    gram: np.ndarray | None = None
+    root: np.ndarray | None = None
+
+
+def _gram_root(gram: np.ndarray) -> np.ndarray:
+    """A square matrix R with R^T R = gram (symmetric positive semi-definite): the Cholesky
+    factor, or from the eigen-decomposition when gram is singular (fewer independent rows than
+    columns)."""
+    try:
+        return np.linalg.cholesky(gram).T
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(gram)
+        return np.sqrt(np.maximum(w, 0.0))[:, None] * V.T
+
+
+class RssiChunk:
+    """One landmark's RSSI readings at fixed sensor positions, growing over a trial, and the
+    compressed factor over all of them so far on keys (L, A) or (L, A, N).
+
+    The rows are those of :func:`rssi_batch_factor` (each reading whitened by its own sigma,
+    the robust kernel per row, the one-sided residual of a non-detection). The factor's
+    residual is not one row per reading but their exact square root of dimension D + 1 (D = 4,
+    or 5 with N): with B = [J | r] the (M, D + 1) whitened rows at the linearisation point and
+    R^T R = B^T B, the factor returns r_c = R[:, D] with Jacobian J_c = R[:, :D], so
+    J_c^T J_c = J^T J, J_c^T r_c = J^T r and |r_c|^2 = |r|^2: the same Gaussian factor, the
+    same error, at a size independent of M (GTSAM eliminates and copies D + 1 rows, not M).
+    Without Jacobians the factor returns (|r|, 0, ...).
+
+    Readings are appended (:meth:`extend`) and :meth:`factor` makes the factor over every row
+    so far; the factors of one chunk share its evaluations: a longer factor evaluated where a
+    shorter one was adds only the new rows' sums (the rows are independent given the
+    variables), and a repeat of the same factor at the same inputs is free (the error
+    functions are pure). The last few evaluations are kept.
+    """
+
+    _KEEP = 3  # evaluations kept
+
+    def __init__(
+        self,
+        keys: RssiKeys,
+        model: RssiModel,
+        kernel: str = "huber",
+        kernel_k: float = 2.0,
+    ) -> None:
+        self.keys = _keys(keys, (2, 3), "RssiChunk")
+        if kernel not in ROBUST_KERNELS:
+            raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
+        if not (math.isfinite(kernel_k) and kernel_k > 0.0):
+            raise ConfigError(f"the robust kernel width must be finite and > 0, got {kernel_k}")
+        self.model = model
+        self.kernel = kernel
+        self.kernel_k = float(kernel_k)
+        self.dim = 4 + (len(self.keys) == 3)  # tangent dimension of (L, A[, N])
+        self.n_rows = 0
+        self._pT = np.empty((3, 64))  # sensor positions by columns [m]
+        self._z = np.empty(64)  # readings [dB]
+        self._sigma = np.empty(64)  # factor sigmas [dB]
+        self._evals: list[_ChunkEval] = []  # the most recent first
+
+    def extend(
+        self,
+        sensor_positions_m: np.ndarray,
+        rssi_db: np.ndarray,
+        sigma_db: np.ndarray | None = None,
+    ) -> None:
+        """Append M readings: sensor positions (M, 3) [m], readings (M,) [dB], factor sigmas
+        (M,) [dB] (None: model.factor_sigma_db)."""
+        p = np.array(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
+        z = np.array(rssi_db, dtype=np.float64).reshape(-1)
+        if len(p) != len(z) or len(z) == 0:
+            raise MeasurementError("RssiChunk.extend needs one position per reading, at least one")
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(z))):
+            raise MeasurementError("RssiChunk.extend: positions and readings must be finite")
+        if sigma_db is None:
+            sig = np.full(len(z), self.model.factor_sigma_db)
+        else:
+            sig = np.array(sigma_db, dtype=np.float64).reshape(-1)
+            if sig.shape != z.shape or not np.all(np.isfinite(sig) & (sig > 0.0)):
+                raise MeasurementError("RssiChunk.extend: one finite sigma > 0 per reading")
+        m0, m1 = self.n_rows, self.n_rows + len(z)
+        if m1 > len(self._z):
+            cap = max(2 * len(self._z), m1)
+            self._pT = np.concatenate([self._pT[:, :m0], np.empty((3, cap - m0))], axis=1)
+            self._z = np.concatenate([self._z[:m0], np.empty(cap - m0)])
+            self._sigma = np.concatenate([self._sigma[:m0], np.empty(cap - m0)])
+        self._pT[:, m0:m1] = p.T
+        self._z[m0:m1] = z
+        self._sigma[m0:m1] = sig
+        self.n_rows = m1
+
+    def factor(self) -> gtsam.CustomFactor:
+        """The compressed factor over the rows so far (later rows do not change it)."""
+        if self.n_rows == 0:
+            raise MeasurementError("RssiChunk.factor: extend the chunk with readings first")
+        error = partial(_rssi_chunk_error, self, self.n_rows)
+        return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(self.dim + 1), list(self.keys), error)
+
+    def evaluate(
+        self, inputs: tuple, lm: np.ndarray, a: float, n: float | None, m: int, jacobians: bool
+    ) -> _ChunkEval:
+        """The evaluation of the first m rows at landmark lm (3,) [m], strength a [dB] and n
+        (None: the model's), inputs their exact values; from a kept one where it can."""
+        base: _ChunkEval | None = None
+        for ev in self._evals:
+            if ev.inputs == inputs and ev.m <= m and (ev.gram is not None or not jacobians):
+                if base is None or ev.m > base.m:
+                    base = ev
+        if base is not None and base.m == m:
+            if jacobians and base.root is None:
+                base = _ChunkEval(inputs, m, base.sumsq, base.gram, _gram_root(base.gram))
+                self._keep(base)
+            return base
+        m0 = 0 if base is None else base.m
+        sumsq, gram = self._rows(m0, m, lm, a, n, jacobians)
+        if base is not None:
+            sumsq += base.sumsq
+            if gram is not None:
+                gram += base.gram
+        ev = _ChunkEval(inputs, m, sumsq, gram, None if gram is None else _gram_root(gram))
+        self._keep(ev)
+        return ev
+
+    def _keep(self, ev: _ChunkEval) -> None:
+        rest = [e for e in self._evals if not (e.inputs == ev.inputs and e.m <= ev.m)]
+        self._evals = [ev] + rest[: self._KEEP - 1]
+
+    def _rows(
+        self, m0: int, m1: int, lm: np.ndarray, a: float, n: float | None, jacobians: bool
+    ) -> tuple[float, np.ndarray | None]:
+        """Rows m0..m1: the sum of their squared whitened residuals, and with Jacobians their
+        Gram matrix (D + 1, D + 1)."""
+        model = self.model
+        pT, z, sig = self._pT[:, m0:m1], self._z[m0:m1], self._sigma[m0:m1]
+        dx, dy, dz = lm[0] - pT[0], lm[1] - pT[1], lm[2] - pT[2]
+        d_sq = dx * dx
+        d_sq += dy * dy
+        d_sq += dz * dz
+        d2 = d_sq + model.near_field_m**2 if model.near_field_m > 0.0 else d_sq
+        # log10(d_eff) through the natural log (twice as fast here; equal up to rounding)
+        lg = np.log(np.maximum(d2, model.min_range_m**2))
+        lg *= _HALF_OVER_LN10
+        n_ = model.n if n is None else n
+        pred = a - 10.0 * n_ * lg
+        if model.censor_db is None:
+            e = pred - z
+            e /= sig
+            sw = np.sqrt(kernel_weight(e, self.kernel, self.kernel_k))
+        else:
+            r, dr = model.residual(pred, z)
+            e = r / sig
+            # rows a non-detection explains: no residual, no gradient
+            sw = np.sqrt(kernel_weight(e, self.kernel, self.kernel_k)) * (dr > 0.0)
+        rw = sw * e
+        sumsq = float(rw @ rw)
+        if not jacobians:
+            return sumsq, None
+        c = sw / sig
+        B = np.empty((self.dim + 1, m1 - m0))
+        clamped = d2 < model.min_range_m**2
+        g = c * (-n_ * _TEN_OVER_LN10) / np.maximum(d2, model.min_range_m**2)
+        if np.any(clamped):  # the direction to a coincident source is undefined
+            g = g * ~clamped
+        B[0], B[1], B[2] = g * dx, g * dy, g * dz
+        B[3] = c
+        if self.dim == 5:
+            B[4] = c * (-10.0 * lg)
+        B[self.dim] = rw
+        return sumsq, B @ B.T
+
+
+def _rssi_chunk_error(
+    chunk: RssiChunk, m: int, this: gtsam.CustomFactor, v: gtsam.Values, H: list | None
+) -> np.ndarray:
+    """The compressed residual (D + 1,) of the chunk's first m rows and its Jacobians."""
+    keys = chunk.keys
+    lm = v.atPoint3(keys[0])
+    a = float(v.atVector(keys[1])[0])
+    n = float(v.atVector(keys[2])[0]) if len(keys) == 3 else None
+    ev = chunk.evaluate((lm.tobytes(), a, n), lm, a, n, m, H is not None)
+    if H is None:
+        out = np.zeros(chunk.dim + 1)
+        out[0] = math.sqrt(ev.sumsq)
+        return out
+    R = ev.root
+    assert R is not None  # evaluate() computes it when Jacobians are asked for
+    H[0] = R[:, 0:3]
+    H[1] = R[:, 3:4]
+    if chunk.dim == 5:
+        H[2] = R[:, 4:5]
+    return R[:, chunk.dim].copy()
 
 
 def _fixed_range(lm: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:

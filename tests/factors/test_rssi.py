@@ -684,3 +684,72 @@ def test_repeated_evaluations_equal_fresh_ones(kind):
             np.testing.assert_array_equal(got[1], want[1])
     # the values differ: so do the errors (the store is keyed by them)
     assert len({f.error(v) for v in vs}) == 3
+
+
+def _chunk_values(lm, a, n=None) -> gtsam.Values:
+    v = gtsam.Values()
+    v.insert(L(0), lm)
+    v.insert(A(0), np.array([a]))
+    if n is not None:
+        v.insert(N(0), np.array([n]))
+    return v
+
+
+@pytest.mark.parametrize("with_n", [False, True])
+@pytest.mark.parametrize("censor_db", [None, -8.0])
+def test_compressed_chunk_is_the_batch_factor_in_information_form(with_n, censor_db):
+    """RssiChunk's factor of D + 1 rows has the error and the augmented information matrix
+    [J r]^T [J r] of rssi_batch_factor over the same rows (per-row sigmas, huber kernel,
+    non-detections), whether its rows came in one extension or in several."""
+    from oio_slam.factors import RssiChunk
+
+    rng = np.random.default_rng(7)
+    model = _model(censor_db=censor_db, sigma_db=2.0)
+    keys = (L(0), A(0)) + ((N(0),) if with_n else ())
+    m = 40
+    p = rng.normal(0.0, 0.3, (m, 3))
+    lm = np.array([0.3, 0.1, 0.1])
+    z = model.predict(np.linalg.norm(p - lm, axis=1), -10.0) + rng.normal(0.0, 4.0, m)
+    sig = rng.uniform(1.0, 3.0, m)
+    ref = rssi_batch_factor(keys, p, z, model, "huber", 1.5, sig)
+    v = _chunk_values(lm + 0.02, -9.0, 1.4 if with_n else None)
+    whole = RssiChunk(keys, model, "huber", 1.5)
+    whole.extend(p, z, sig)
+    parts = RssiChunk(keys, model, "huber", 1.5)
+    parts.extend(p[:15], z[:15], sig[:15])
+    parts.factor().linearize(v)  # the longer factor below adds only its new rows to this
+    parts.extend(p[15:], z[15:], sig[15:])
+    info = ref.linearize(v).augmentedInformation()
+    assert np.any(ref.linearize(v).jacobian()[1] != 0.0)
+    for f in (whole.factor(), parts.factor()):
+        assert f.dim() == len(keys) + 3
+        assert f.error(v) == pytest.approx(ref.error(v), rel=1e-12)
+        got = f.linearize(v).augmentedInformation()
+        np.testing.assert_allclose(got, info, rtol=1e-10, atol=1e-10 * np.abs(info).max())
+
+
+def test_compressed_chunk_with_fewer_rows_than_columns_and_bad_input():
+    """One reading (a rank-one Gram matrix) still gives its exact information; an empty
+    chunk, a bad kernel and non-finite rows are refused."""
+    from oio_slam.factors import RssiChunk
+
+    model = _model(sigma_db=2.0)
+    p, z = np.array([[0.1, 0.0, 0.2]]), np.array([-6.0])
+    ch = RssiChunk((L(0), A(0)), model, "gaussian", 2.0)
+    with pytest.raises(MeasurementError):
+        ch.factor()
+    ch.extend(p, z)
+    v = _chunk_values(np.array([0.3, 0.1, 0.1]), -10.0)
+    ref = rssi_batch_factor((L(0), A(0)), p, z, model, "gaussian", 2.0)
+    np.testing.assert_allclose(
+        ch.factor().linearize(v).augmentedInformation(),
+        ref.linearize(v).augmentedInformation(),
+        atol=1e-12,
+    )
+    assert ch.factor().error(v) == pytest.approx(ref.error(v), rel=1e-12)
+    with pytest.raises(ConfigError):
+        RssiChunk((L(0), A(0)), model, "cauchy", 2.0)
+    with pytest.raises(MeasurementError):
+        ch.extend(np.array([[np.nan, 0.0, 0.0]]), np.array([-6.0]))
+    with pytest.raises(MeasurementError):
+        ch.extend(p, z, np.array([0.0]))
