@@ -141,17 +141,46 @@ class _LastEvals:
         return residual
 
 
+def _pose3_sensor_range(
+    world_T_ee: np.ndarray, ee_t_sensor: tuple[float, float, float], lm: np.ndarray
+) -> tuple[float, tuple[float, ...], tuple[float, ...]]:
+    """Range d [m] from the sensor at ee_t_sensor (3,) [m] on the fingertip pose (its 4x4
+    matrix) to the landmark lm (3,) [m], with the unit direction u = (lm - sensor) / d in the
+    world frame and R^T u in the fingertip frame (zeros at d = 0). In floats: a handful of
+    products cost less than GTSAM's compose and range calls. With GTSAM's right perturbation
+    of the pose (rotation then translation), d range / d pose = [(R^T u) x ee_t_sensor,
+    -(R^T u)] and d range / d lm = u."""
+    r00, r01, r02, t0, r10, r11, r12, t1, r20, r21, r22, t2 = world_T_ee.ravel()[:12].tolist()
+    m0, m1, m2 = ee_t_sensor
+    lx, ly, lz = lm.tolist()
+    dx = lx - (r00 * m0 + r01 * m1 + r02 * m2 + t0)
+    dy = ly - (r10 * m0 + r11 * m1 + r12 * m2 + t1)
+    dz = lz - (r20 * m0 + r21 * m1 + r22 * m2 + t2)
+    d = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if d == 0.0:
+        return 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+    u = (dx / d, dy / d, dz / d)
+    ub = (
+        r00 * u[0] + r10 * u[1] + r20 * u[2],
+        r01 * u[0] + r11 * u[1] + r21 * u[2],
+        r02 * u[0] + r12 * u[1] + r22 * u[2],
+    )
+    return d, u, ub
+
+
 def _rssi_error(
     model: RssiModel,
     z: float,
     ee_T_sensor: gtsam.Pose3 | None,
+    ee_t_sensor: tuple[float, float, float] | None,
     keys: tuple[int, ...],
     last: _LastEvals,
     this: gtsam.CustomFactor,
     v: gtsam.Values,
     H: list | None,
 ) -> np.ndarray:
-    """Residual (1,) [dB] of one reading z on keys (X, L, A[, N]) and its Jacobians."""
+    """Residual (1,) [dB] of one reading z on keys (X, L, A[, N]) and its Jacobians
+    (ee_t_sensor: the translation of ee_T_sensor, as floats)."""
     A = float(v.atVector(keys[2])[0])
     n = float(v.atVector(keys[3])[0]) if len(keys) == 4 else None
     if ee_T_sensor is None:  # planar: Pose2 / Point2
@@ -159,9 +188,9 @@ def _rssi_error(
         lm = v.atPoint2(keys[1])
         inputs: tuple = (pose2.x(), pose2.y(), pose2.theta(), lm.tobytes(), A, n)
     else:
-        pose3 = v.atPose3(keys[0])
+        world_T_ee = v.atPose3(keys[0]).matrix()
         lm = v.atPoint3(keys[1])
-        inputs = (pose3.matrix().tobytes(), lm.tobytes(), A, n)
+        inputs = (world_T_ee.tobytes(), lm.tobytes(), A, n)
     stored = last.lookup(inputs, H)
     if stored is not None:
         return stored
@@ -175,7 +204,8 @@ def _rssi_error(
             Hl = np.zeros((1, 2), order="F")
             d = pose2.range(lm, Hx, Hl)
     else:
-        d, Hx, Hl = _sensor_range(pose3, ee_T_sensor, lm, H is not None)
+        assert ee_t_sensor is not None  # rssi_factor sets both
+        d, u, ub = _pose3_sensor_range(world_T_ee, ee_t_sensor, lm)
     e, de_dpred = model.residual(model.predict(float(d), A, n=n), z)
     J: list[np.ndarray] = []
     if H is not None:
@@ -183,9 +213,28 @@ def _rssi_error(
         if de_dpred == 0.0:  # a non-detection where none is predicted: no information
             J = [np.zeros((1, dim)) for dim in dims[: len(keys)]]
             return last.store(inputs, np.zeros(1), H, J)
-        assert Hx is not None and Hl is not None
         dedd = model.slope(float(d), n=n)
-        J = [dedd * Hx, dedd * Hl, np.ones((1, 1))]
+        if ee_T_sensor is None:
+            assert Hx is not None and Hl is not None
+            J = [dedd * Hx, dedd * Hl, np.ones((1, 1))]
+        else:
+            m0, m1, m2 = ee_t_sensor
+            J = [
+                np.array(
+                    [
+                        [
+                            dedd * (ub[1] * m2 - ub[2] * m1),
+                            dedd * (ub[2] * m0 - ub[0] * m2),
+                            dedd * (ub[0] * m1 - ub[1] * m0),
+                            -dedd * ub[0],
+                            -dedd * ub[1],
+                            -dedd * ub[2],
+                        ]
+                    ]
+                ),
+                np.array([[dedd * u[0], dedd * u[1], dedd * u[2]]]),
+                np.ones((1, 1)),
+            ]
         if len(keys) == 4:
             J.append(np.array([[-10.0 * model.log10_d_eff(float(d))]]))
     elif de_dpred == 0.0:
@@ -212,7 +261,10 @@ def rssi_factor(
     k = _keys(keys, (3, 4), "rssi_factor")
     if not math.isfinite(rssi_db):
         raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
-    error = partial(_rssi_error, model, float(rssi_db), ee_T_sensor, k, _LastEvals())
+    mount_t = None
+    if ee_T_sensor is not None:
+        mount_t = tuple(float(x) for x in ee_T_sensor.translation())
+    error = partial(_rssi_error, model, float(rssi_db), ee_T_sensor, mount_t, k, _LastEvals())
     return gtsam.CustomFactor(noise, list(k), error)
 
 
@@ -341,10 +393,11 @@ class RssiChunk:
     so far; the factors of one chunk share its evaluations: a longer factor evaluated where a
     shorter one was adds only the new rows' sums (the rows are independent given the
     variables), and a repeat of the same factor at the same inputs is free (the error
-    functions are pure). The last few evaluations are kept.
+    functions are pure). The last few evaluations of each kind (with and without Jacobians)
+    are kept.
     """
 
-    _KEEP = 3  # evaluations kept
+    _KEEP = 2  # evaluations kept of each kind (with and without Jacobians)
 
     def __init__(
         self,
@@ -404,7 +457,8 @@ class RssiChunk:
         if self.n_rows == 0:
             raise MeasurementError("RssiChunk.factor: extend the chunk with readings first")
         error = partial(_rssi_chunk_error, self, self.n_rows)
-        return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(self.dim + 1), list(self.keys), error)
+        noise = gtsam.noiseModel.Unit.Create(self.dim + 1)
+        return gtsam.CustomFactor(noise, list(self.keys), error)
 
     def evaluate(
         self, inputs: tuple, lm: np.ndarray, a: float, n: float | None, m: int, jacobians: bool
@@ -413,9 +467,9 @@ class RssiChunk:
         (None: the model's), inputs their exact values; from a kept one where it can."""
         base: _ChunkEval | None = None
         for ev in self._evals:
-            if ev.inputs == inputs and ev.m <= m and (ev.gram is not None or not jacobians):
-                if base is None or ev.m > base.m:
-                    base = ev
+            usable = ev.inputs == inputs and ev.m <= m and (ev.gram is not None or not jacobians)
+            if usable and (base is None or ev.m > base.m):
+                base = ev
         if base is not None and base.m == m:
             if jacobians and base.root is None:
                 base = _ChunkEval(inputs, m, base.sumsq, base.gram, _gram_root(base.gram))
@@ -432,8 +486,13 @@ class RssiChunk:
         return ev
 
     def _keep(self, ev: _ChunkEval) -> None:
+        """Keep ev and the most recent others: _KEEP of each kind (with and without
+        Jacobians), so the trial points of dogleg steps do not push out the evaluation at the
+        linearisation point that the next, longer factor extends."""
         rest = [e for e in self._evals if not (e.inputs == ev.inputs and e.m <= ev.m)]
-        self._evals = [ev] + rest[: self._KEEP - 1]
+        with_j = [e for e in rest if e.gram is not None][: self._KEEP - (ev.gram is not None)]
+        without = [e for e in rest if e.gram is None][: self._KEEP - (ev.gram is None)]
+        self._evals = [ev] + with_j + without
 
     def _rows(
         self, m0: int, m1: int, lm: np.ndarray, a: float, n: float | None, jacobians: bool
