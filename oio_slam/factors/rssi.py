@@ -471,9 +471,6 @@ class RssiChunk:
             if usable and (base is None or ev.m > base.m):
                 base = ev
         if base is not None and base.m == m:
-            if jacobians and base.root is None:
-                base = _ChunkEval(inputs, m, base.sumsq, base.gram, _gram_root(base.gram))
-                self._keep(base)
             return base
         m0 = 0 if base is None else base.m
         sumsq, gram = self._rows(m0, m, lm, a, n, jacobians)
