@@ -218,6 +218,7 @@ def _rssi_error(
             assert Hx is not None and Hl is not None
             J = [dedd * Hx, dedd * Hl, np.ones((1, 1))]
         else:
+            assert ee_t_sensor is not None  # rssi_factor sets both
             m0, m1, m2 = ee_t_sensor
             J = [
                 np.array(
@@ -261,9 +262,10 @@ def rssi_factor(
     k = _keys(keys, (3, 4), "rssi_factor")
     if not math.isfinite(rssi_db):
         raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
-    mount_t = None
+    mount_t: tuple[float, float, float] | None = None
     if ee_T_sensor is not None:
-        mount_t = tuple(float(x) for x in ee_T_sensor.translation())
+        tx, ty, tz = (float(x) for x in ee_T_sensor.translation())
+        mount_t = (tx, ty, tz)
     error = partial(_rssi_error, model, float(rssi_db), ee_T_sensor, mount_t, k, _LastEvals())
     return gtsam.CustomFactor(noise, list(k), error)
 
