@@ -986,7 +986,7 @@ class PairPosterior:
         """(N, nA) predicted rssi [dB] of a reading at sensor_m (3,) [m] per (cell, A): the
         log-distance prediction is A plus a function of the distance."""
         d = np.linalg.norm(self.cells_m - sensor_m, axis=1)
-        base = np.asarray(self.likelihood.model.predict(d, 0.0), dtype=np.float64)
+        base = np.asarray(self.likelihood.model.predict_rssi(d, 0.0), dtype=np.float64)
         return base[:, None] + self.strengths_db[None, :]
 
     def pair_log_likelihood(
@@ -1115,7 +1115,7 @@ class PairResiduals:
     @property
     def both(self) -> np.ndarray:
         """(P,) both readings detected."""
-        return self.detected.all(axis=1)
+        return np.asarray(self.detected.all(axis=1), dtype=bool)
 
 
 def pair_residuals(
