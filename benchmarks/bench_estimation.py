@@ -8,7 +8,9 @@ Per case (n_poses x n_sources), on one synthetic trial (oio_slam.estimation.synt
 - bare_custom: plain gtsam.ISAM2 fed the same kind of factors (odometry + one RSSI
   CustomFactor per reading, true association, values at truth), update + calculateEstimate;
 - bare_builtin: plain gtsam.ISAM2 with the built-in RangeFactorWithTransform3D instead;
-both baselines in the same run; a baseline stops after --budget-s and is then compared on the
+both with GTSAM's default ISAM2Params, and with --bare-matched also with our smoother's
+settings (bare_*_matched: dogleg when ours runs dogleg, relinearisation checked every update);
+all baselines in the same run; a baseline stops after --budget-s and is then compared on the
 same prefix of steps (ratio = ours / baseline on median step time).
 The multi-source trials' readings add in concentration (oio_slam.estimation.synthetic), which
 the one-landmark-per-reading initialisation does not split into one landmark per source (one
@@ -102,12 +104,39 @@ def run_ours(
     return est, step_t, step_cpu, bank_t
 
 
+def bare_params(cfg: EstimatorConfig, matched: bool) -> gtsam.ISAM2Params:
+    """GTSAM's default ISAM2Params (Gauss-Newton, relinearise every 10th update), or, matched,
+    the settings our smoother runs with (its optimizer, per-type relinearisation thresholds,
+    relinearisation checked at every update, freed factor slots reused)."""
+    p = gtsam.ISAM2Params()
+    if not matched:
+        return p
+    ic = cfg.isam2
+    tmap = gtsam.ISAM2ThresholdMap()
+    for sym, thr in (
+        ("x", np.full(6, ic.relinearize_threshold)),
+        ("l", np.full(3, ic.relinearize_threshold)),
+        ("a", np.array([ic.relinearize_strength_db])),
+    ):
+        tmap.insert((sym, thr))
+    p.setRelinearizeThreshold(tmap)
+    p.relinearizeSkip = 1
+    p.findUnusedFactorSlots = True
+    if ic.optimizer == "dogleg":
+        d = gtsam.ISAM2DoglegParams()
+        d.setInitialDelta(ic.dogleg_initial_delta)
+        p.setOptimizationParams(d)
+    if ic.factorization == "QR":
+        p.setFactorization("QR")
+    return p
+
+
 def run_bare(
-    trial, cfg: EstimatorConfig, kind: str, budget_s: float
+    trial, cfg: EstimatorConfig, kind: str, budget_s: float, matched: bool = False
 ) -> tuple[list[float], list[float]]:
     """Plain ISAM2, same factor stream, true association and initial values at truth: wall and
-    process CPU times [s] of update + calculateEstimate per step."""
-    isam = gtsam.ISAM2(gtsam.ISAM2Params())
+    process CPU times [s] of update + calculateEstimate per step (settings: bare_params)."""
+    isam = gtsam.ISAM2(bare_params(cfg, matched))
     src = trial.sources_m
     noise = robust_noise(cfg.rssi.sigma_db, cfg.robust.kernel, cfg.robust.k)  # type: ignore[arg-type]
     A0 = -10.0
@@ -296,7 +325,14 @@ def main() -> int:
         "--optimizer",
         choices=("gauss_newton", "dogleg"),
         default="gauss_newton",
-        help="our iSAM2's step (the trials use dogleg); the bare GTSAM baseline keeps Gauss-Newton",
+        help="our iSAM2's step (the trials use dogleg); the bare GTSAM baseline keeps "
+        "Gauss-Newton unless --bare-matched",
+    )
+    ap.add_argument(
+        "--bare-matched",
+        action="store_true",
+        help="also time the bare GTSAM baselines with our smoother's settings (optimizer, "
+        "relinearisation thresholds, relinearisation at every update, factor slot reuse)",
     )
     ap.add_argument(
         "--seed-sources",
@@ -348,8 +384,12 @@ def main() -> int:
             case["best_error_m"] = (
                 float(np.linalg.norm(best.position_m - trial.sources_m[0])) if best else None
             )
-            for kind in ("custom", "builtin"):
-                bare, bare_cpu = run_bare(trial, cfg, kind, args.budget_s)
+            kinds = [("custom", False), ("builtin", False)]
+            if args.bare_matched:
+                kinds += [("custom", True), ("builtin", True)]
+            for base, matched in kinds:
+                kind = f"{base}_matched" if matched else base
+                bare, bare_cpu = run_bare(trial, cfg, base, args.budget_s, matched)
                 m = len(bare)
                 case[f"bare_{kind}"] = pct(bare)
                 case[f"bare_{kind}_cpu"] = pct(bare_cpu)
@@ -416,7 +456,16 @@ def main() -> int:
                 f"({case['bare_builtin']['steps']} steps), "
                 f"ratio {case['ratio_vs_bare_builtin']:.2f} "
                 f"(CPU {case['ratio_vs_bare_builtin_cpu']:.2f}) | "
-                f"ekf {case['ekf_step']['median_ms']:.3f} ms | "
+                + "".join(
+                    f"bare {k} matched {case[f'bare_{k}_matched']['median_ms']:.2f}/"
+                    f"{case[f'bare_{k}_matched']['p99_ms']:.2f} ms "
+                    f"({case[f'bare_{k}_matched']['steps']} steps), "
+                    f"ratio {case[f'ratio_vs_bare_{k}_matched']:.2f} "
+                    f"(CPU {case[f'ratio_vs_bare_{k}_matched_cpu']:.2f}) | "
+                    for k in ("custom", "builtin")
+                    if f"bare_{k}_matched" in case
+                )
+                + f"ekf {case['ekf_step']['median_ms']:.3f} ms | "
                 f"landmarks {case['n_landmarks_found']}"
                 + (
                     f" | batch LM {case['batch']['lm_s']:.1f} s "
