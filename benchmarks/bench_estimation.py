@@ -36,6 +36,7 @@ import gtsam
 import numpy as np
 
 from oio_slam.estimation import BatchEstimator, EkfEstimator, EstimatorConfig, Isam2Estimator
+from oio_slam.estimation.isam2 import smoother_params
 from oio_slam.estimation.synthetic import SyntheticTrialConfig, estimator_config_kwargs, make_trial
 from oio_slam.factors import (
     odometry_factor,
@@ -106,29 +107,8 @@ def run_ours(
 
 def bare_params(cfg: EstimatorConfig, matched: bool) -> gtsam.ISAM2Params:
     """GTSAM's default ISAM2Params (Gauss-Newton, relinearise every 10th update), or, matched,
-    the settings our smoother runs with (its optimizer, per-type relinearisation thresholds,
-    relinearisation checked at every update, freed factor slots reused)."""
-    p = gtsam.ISAM2Params()
-    if not matched:
-        return p
-    ic = cfg.isam2
-    tmap = gtsam.ISAM2ThresholdMap()
-    for sym, thr in (
-        ("x", np.full(6, ic.relinearize_threshold)),
-        ("l", np.full(3, ic.relinearize_threshold)),
-        ("a", np.array([ic.relinearize_strength_db])),
-    ):
-        tmap.insert((sym, thr))
-    p.setRelinearizeThreshold(tmap)
-    p.relinearizeSkip = 1
-    p.findUnusedFactorSlots = True
-    if ic.optimizer == "dogleg":
-        d = gtsam.ISAM2DoglegParams()
-        d.setInitialDelta(ic.dogleg_initial_delta)
-        p.setOptimizationParams(d)
-    if ic.factorization == "QR":
-        p.setFactorization("QR")
-    return p
+    the settings our smoother runs with (isam2.smoother_params)."""
+    return smoother_params(cfg.isam2) if matched else gtsam.ISAM2Params()
 
 
 def run_bare(

@@ -34,7 +34,7 @@ import gtsam
 import numpy as np
 
 from oio_slam.errors import EstimationError
-from oio_slam.estimation.config import EstimatorConfig
+from oio_slam.estimation.config import EstimatorConfig, Isam2Config
 from oio_slam.estimation.graph import OlfactoryGraph
 from oio_slam.estimation.landmarks import rank_landmarks
 from oio_slam.estimation.proposal import seed_update
@@ -60,6 +60,36 @@ _BIG_LAG_S = 1e12
 def _failing_key(e: RuntimeError) -> str:
     m = re.search(r"near variable (\d+)", str(e))
     return key_name(int(m.group(1))) if m else "unknown key"
+
+
+def smoother_params(ic: Isam2Config) -> gtsam.ISAM2Params:
+    """The ISAM2Params of the online smoother for ic (also what a benchmark's bare iSAM2 runs
+    with to be compared on equal settings)."""
+    p = gtsam.ISAM2Params()
+    # per variable type: poses [rad, m] and landmarks [m] at relinearize_threshold, the
+    # source strength and n at their own (a 0.01 dB change is noise, and relinearising A
+    # relinearises every RSSI and chunk factor of its landmark)
+    thr = ic.relinearize_threshold
+    tmap = gtsam.ISAM2ThresholdMap()
+    tmap.insert(("x", np.full(6, thr)))
+    tmap.insert(("l", np.full(3, thr)))
+    tmap.insert(("a", np.array([ic.relinearize_strength_db])))
+    tmap.insert(("n", np.array([thr])))
+    p.setRelinearizeThreshold(tmap)
+    p.relinearizeSkip = 1
+    # the window removes and adds factors every step: reuse the freed slots, or iSAM2's
+    # factor list grows with the trial (null slots that every error evaluation walks)
+    p.findUnusedFactorSlots = True
+    if ic.optimizer == "dogleg":
+        # trust region: on a plume landmark's curved range ridge Gauss-Newton overshoots
+        # from side to side (measured: 0.11 m of position and 0.17-0.69 m of sigma swing
+        # per step, error steady at 0.1 m); Powell's dogleg steps stay on it (7 mm)
+        d = gtsam.ISAM2DoglegParams()
+        d.setInitialDelta(ic.dogleg_initial_delta)
+        p.setOptimizationParams(d)
+    if ic.factorization == "QR":
+        p.setFactorization("QR")
+    return p
 
 
 class Isam2Estimator:
@@ -91,32 +121,7 @@ class Isam2Estimator:
 
     # -- plumbing --------------------------------------------------------------------------
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
-        p = gtsam.ISAM2Params()
-        # per variable type: poses [rad, m] and landmarks [m] at relinearize_threshold, the
-        # source strength and n at their own (a 0.01 dB change is noise, and relinearising A
-        # relinearises every RSSI and chunk factor of its landmark)
-        ic = self.config.isam2
-        thr = ic.relinearize_threshold
-        tmap = gtsam.ISAM2ThresholdMap()
-        tmap.insert(("x", np.full(6, thr)))
-        tmap.insert(("l", np.full(3, thr)))
-        tmap.insert(("a", np.array([ic.relinearize_strength_db])))
-        tmap.insert(("n", np.array([thr])))
-        p.setRelinearizeThreshold(tmap)
-        p.relinearizeSkip = 1
-        # the window removes and adds factors every step: reuse the freed slots, or iSAM2's
-        # factor list grows with the trial (null slots that every error evaluation walks)
-        p.findUnusedFactorSlots = True
-        if ic.optimizer == "dogleg":
-            # trust region: on a plume landmark's curved range ridge Gauss-Newton overshoots
-            # from side to side (measured: 0.11 m of position and 0.17-0.69 m of sigma swing
-            # per step, error steady at 0.1 m); Powell's dogleg steps stay on it (7 mm)
-            d = gtsam.ISAM2DoglegParams()
-            d.setInitialDelta(ic.dogleg_initial_delta)
-            p.setOptimizationParams(d)
-        if ic.factorization == "QR":
-            p.setFactorization("QR")
-        return gtsam.IncrementalFixedLagSmoother(self._lag, p)
+        return gtsam.IncrementalFixedLagSmoother(self._lag, smoother_params(self.config.isam2))
 
     def _smoother_update(
         self,
