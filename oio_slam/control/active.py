@@ -883,13 +883,32 @@ class ActiveSeeker:
             p_lm = self.belief.mass_within(lm.position_m, c.found_radius_m)
             gain = gain + c.landmark_weight * p_lm * self.landmark_information(pts, lm)
         score = gain * self._decorrelation(pts, inp.t_s) / self.travel_time_s(nose, pts, inp.q_rad)
-        if self._refused:
-            # a refused target's neighbourhood is out, but not the spot the nose is on (the
-            # arm holds there after a refusal anyway; the dwell candidate is elsewhere only
-            # when the nose is outside the workspace)
-            refused = self.excluded(pts) & (np.linalg.norm(pts - nose, axis=1) > _HOLD_M)
-            score = np.where(refused, -np.inf, score)
-        i = int(np.argmax(score))
+        score = self._mask_refused(pts, nose, score)
+        return self._choose(inp, pts, shell, score, int(np.argmax(score)), propose)
+
+    def _mask_refused(self, pts: np.ndarray, nose: np.ndarray, score: np.ndarray) -> np.ndarray:
+        """score with the candidates near a refused target at -inf: a refused target's
+        neighbourhood is out, but not the spot the nose is on (the arm holds there after a
+        refusal anyway; the dwell candidate is elsewhere only when the nose is outside the
+        workspace)."""
+        if not self._refused:
+            return score
+        refused = self.excluded(pts) & (np.linalg.norm(pts - nose, axis=1) > _HOLD_M)
+        return np.where(refused, -np.inf, score)
+
+    def _choose(
+        self,
+        inp: PolicyInput,
+        pts: np.ndarray,
+        shell: np.ndarray,
+        score: np.ndarray,
+        i: int,
+        propose: LandmarkProposal | None,
+        label: str | None = None,
+    ) -> Command:
+        """The command to candidate i of pts (scored by score), its phase from where it lies
+        (0: dwell, on the landmark shell: refine, else localise); label names it in the
+        command's note (None: the phase)."""
         self.last_candidates, self.last_scores = pts, score
         self._phase = "dwell" if i == 0 else ("refine" if shell[i] else "localise")
         command = Command(
@@ -897,7 +916,7 @@ class ActiveSeeker:
             frame="nose",
             phase=self._phase,
             expected_gain=float(score[i]),
-            note=f"{self._phase}: {score[i]:.4f} nats/s"
+            note=f"{label or self._phase}: {score[i]:.4f} nats/s"
             + ("" if propose is None else f"; proposes a landmark, sigma {propose.sigma_m:.3f} m"),
             propose=propose,
         )
@@ -919,20 +938,7 @@ class ActiveSeeker:
         extra = extra + list(self._waypoints)
         pts, shell = self.candidates(nose, extra, None if lm is None else lm.position_m)
         score = self.path_scores(nose, pts, inp.t_s, inp.q_rad, lm)
-        if self._refused:
-            refused = self.excluded(pts) & (np.linalg.norm(pts - nose, axis=1) > _HOLD_M)
-            score = np.where(refused, -np.inf, score)
+        score = self._mask_refused(pts, nose, score)
         i = self._horizon_choice(inp.k, nose, pts, score)
-        self.last_candidates, self.last_scores = pts, score
-        self._phase = "dwell" if i == 0 else ("refine" if shell[i] else "localise")
-        what = "waypoint" if self._plan is not None else self._phase
-        command = Command(
-            pts[i],
-            frame="nose",
-            phase=self._phase,
-            expected_gain=float(score[i]),
-            note=f"{what}: {score[i]:.4f} nats/s"
-            + ("" if propose is None else f"; proposes a landmark, sigma {propose.sigma_m:.3f} m"),
-            propose=propose,
-        )
-        return self._decide(inp, command, pts, score, i)
+        label = "waypoint" if self._plan is not None else None
+        return self._choose(inp, pts, shell, score, i, propose, label)
