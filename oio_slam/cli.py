@@ -245,7 +245,7 @@ def add_replay_parser(sub, parents) -> None:
         "--config",
         type=Path,
         metavar="TRIAL.toml",
-        help="trial configuration ([frontend] / [estimator] tables apply)",
+        help="trial configuration: its [frontend] / [estimator] tables replace the log's",
     )
     rp.add_argument(
         "--range-calibration",

@@ -473,6 +473,11 @@ class TrialConfig:
             (self.trial, {n: _thawed(getattr(self, n)) for n in _SECTIONS[1:]}),
         )
 
+    def stage_tables(self) -> dict[str, Mapping[str, Any]]:
+        """The override tables other than [trial] and [arm], by name (frontend, estimator,
+        policy, loop, safety, nose), the empty ones included."""
+        return {n: getattr(self, n) for n in _SECTIONS[1:] if n != "arm"}
+
     def safety_config(self) -> SafetyConfig:
         """The [safety] table as a SafetyConfig (the defaults where it is empty)."""
         return load(SafetyConfig, self.safety, "safety")

@@ -65,8 +65,12 @@ class TrialRecorder:
     """Feeds every step of a trial to the MCAP log and the rerun recording (each optional).
 
     log_path: the MCAP log (its folder must exist: outputs are checked before a trial runs).
-    metadata: extra log metadata (e.g. the range calibration used), JSON values. A simulated
-    trial's log also gets the true fingertip pose of every step (/sim/true_pose).
+    metadata: extra log metadata (e.g. the range calibration used), JSON values. tables: the
+    trial file's override tables by name (frontend, estimator, policy, loop, safety, nose:
+    :class:`oio_slam.config.TrialConfig`); the attached config holds each non-empty one as a
+    table of its name beside the [trial] fields, so that a replay of the log runs the stages
+    the trial ran. A simulated trial's log also gets the true fingertip pose of every step
+    (/sim/true_pose).
     """
 
     def __init__(
@@ -78,6 +82,7 @@ class TrialRecorder:
         arm_model=None,
         arm_table: Mapping[str, Any] | None = None,
         metadata: dict[str, Any] | None = None,
+        tables: Mapping[str, Mapping[str, Any]] | None = None,
         plume_slice_every_s: float = 5.0,
     ) -> None:
         self.writer = None
@@ -102,6 +107,9 @@ class TrialRecorder:
                 config = {k: v for k, v in asdict(spec).items() if v is not None}
                 if arm_table:
                     config["arm"] = _plain(arm_table)
+                for name, table in (tables or {}).items():
+                    if table:
+                        config[name] = _plain(table)
                 self.writer.write_config(config)
         if viz_config is not None and viz_config.enabled:
             from oio_slam.viz import TrialViz

@@ -81,9 +81,10 @@ def replay_steps(reader, n_joints: int | None = None) -> tuple[list[tuple[Any, l
 def log_trial_config(
     reader, *, range_calibration: str | None = None, estimator: str = "isam2", stages=None
 ):
-    """The TrialConfig a log was recorded with (sensor, scenario, lag, calibration), for the
-    pipeline that replays it. range_calibration overrides the log's; stages (a TrialConfig)
-    gives the [frontend] and [estimator] tables."""
+    """The TrialConfig a log was recorded with (sensor, scenario, lag, calibration, and the
+    [frontend] and [estimator] tables the trial ran with, where its attached config holds
+    them), for the pipeline that replays it. range_calibration overrides the log's; stages (a
+    TrialConfig) overrides each of the two tables that it gives (non-empty)."""
     from oio_slam.config import TrialConfig, TrialSpec
 
     cfg = reader.config or {}
@@ -96,10 +97,15 @@ def log_trial_config(
         range_calibration=calib,
         urdf=cfg.get("urdf"),
     )
-    arm = cfg.get("arm", {})
-    if stages is None:
-        return TrialConfig(trial=spec, arm=arm)
-    return TrialConfig(trial=spec, frontend=stages.frontend, estimator=stages.estimator, arm=arm)
+    tables = {}
+    for name in ("frontend", "estimator"):
+        given = getattr(stages, name, None) if stages is not None else None
+        logged = cfg.get(name)
+        if given:
+            tables[name] = given
+        elif isinstance(logged, dict):
+            tables[name] = logged
+    return TrialConfig(trial=spec, arm=cfg.get("arm", {}), **tables)
 
 
 def _logged_proposals(reader, n_steps: int) -> list:
@@ -137,8 +143,8 @@ def replay(
     on_step: Callable[..., None] | None = None,
 ) -> ReplayResult:
     """Run the logged raw data through the pipeline with a fresh estimator (isam2, batch or
-    ekf). stages: a TrialConfig whose [frontend] / [estimator] tables apply. on_step(k, js,
-    samples, obs) is called after each step."""
+    ekf). stages: a TrialConfig whose [frontend] / [estimator] tables apply over the log's.
+    on_step(k, js, samples, obs) is called after each step."""
     from oio_slam.app.loop import StepBuilder
     from oio_slam.app.pipeline import build_arm_model, build_pipeline
     from oio_slam.estimation.estimator_base import SeedableEstimator

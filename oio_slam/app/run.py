@@ -257,6 +257,7 @@ def run_simulated(
         arm_model=arm_model,
         arm_table=config.arm,
         metadata={"range_calibration": calib},
+        tables=config.stage_tables(),
     )
     bar = None
     try:  # from here on, whatever stops the run (Ctrl-C too), the log keeps what was recorded
@@ -336,6 +337,7 @@ def run_hardware(
         arm_model=arm_model,
         arm_table=config.arm,
         metadata={"range_calibration": calib},
+        tables=config.stage_tables(),
     )
     w = recorder.writer
 

@@ -247,3 +247,34 @@ def test_replay_many_refuses_logs_that_would_share_a_json(tmp_path):
         replay_many(logs, ReplayOptions(), tmp_path / "o")
     with pytest.raises(ConfigError, match="workers"):
         replay_many(SAMPLES, ReplayOptions(), tmp_path / "o", workers=0)
+
+
+def test_the_log_keeps_the_trial_files_tables_and_a_replay_runs_them(tmp_path):
+    from oio_slam.app.replay import log_trial_config
+    from oio_slam.config import TrialConfig
+
+    trial = tmp_path / "trial.toml"
+    trial.write_text(
+        '[estimator.rssi]\nresidual_model = "ar1"\n'
+        '[nose]\nread_mode = "all"\n'
+        "[policy]\nprobe = false\n"
+    )
+    log = tmp_path / "t.mcap"
+    argv = ["run", "--seed", "1", "--time-limit", "3", "--config", str(trial), "--log", str(log)]
+    assert main(argv) == 0
+    logged = TrialLogReader(log).config
+    assert logged["estimator"] == {"rssi": {"residual_model": "ar1"}}
+    assert logged["nose"] == {"read_mode": "all"}
+    assert logged["policy"] == {"probe": False}
+    assert "frontend" not in logged  # empty tables are not written
+    assert logged["seed"] == 1  # the trial's fields stay at the top level
+    reader = TrialLogReader(log)
+    config = log_trial_config(reader)
+    assert config.estimator["rssi"]["residual_model"] == "ar1"
+    assert dict(config.frontend) == {}
+    own = TrialConfig(estimator={"rssi": {"residual_model": "inflated"}})
+    config = log_trial_config(reader, stages=own)
+    assert config.estimator["rssi"]["residual_model"] == "inflated"
+    # the replay runs what the trial ran: the AR(1) residual model reaches the estimator
+    res = replay(reader, "isam2")
+    assert res.estimator.config.rssi.residual_model == "ar1"
