@@ -6,7 +6,8 @@ whatever the estimator (see oio_slam.app.ideal_posterior and docs/results/ideal-
         [--resolution M] [--observations logged|frontend] [--range-calibration FILE]
         [--sigma-profile model|constant] [--drift none|marginal|oracle]
         [--drift-magnitudes W...] [--drift-directions K] [--drift-zero-mass P]
-        [--drift-diffusivity D] [--drift-per-m WX WY WZ] [--json PATH]
+        [--drift-diffusivity D] [--drift-per-m WX WY WZ] [--response none|forward]
+        [--response-substeps M] [--json PATH]
 """
 
 from __future__ import annotations
@@ -54,6 +55,21 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=0,
         metavar="D",
         help="attach the observations of each action to the pose D actions earlier",
+    )
+    p.add_argument(
+        "--response",
+        choices=("none", "forward"),
+        default="none",
+        help="none: each reading predicted at its (lagged) sensor position; forward: through "
+        "the sensor's rise/decay response applied to the predicted air along its path "
+        "(with lag 0; default none)",
+    )
+    p.add_argument(
+        "--response-substeps",
+        type=int,
+        default=10,
+        metavar="M",
+        help="with --response forward: grid times per action along the path (default 10)",
     )
     p.add_argument(
         "--resolution",
@@ -165,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
             drift_zero_mass=args.drift_zero_mass,
             drift_diffusivity_m2_s=args.drift_diffusivity,
             drift_fixed_per_m=tuple(args.drift_per_m),
+            response=args.response,
+            response_substeps=args.response_substeps,
             **(
                 {}
                 if args.drift_magnitudes is None

@@ -32,6 +32,11 @@ Candidate measurement models (``model``), each a stated likelihood:
 k - lag_steps (the sensor reports air it sampled earlier); ``fit_lag`` instead runs one
 posterior per lag 0..max_lag_steps and, after every action, scores the one whose readings so
 far have the largest marginal likelihood (the lag fitted online, from the past only).
+``response = "forward"`` instead predicts each reading through the sensor's rise/decay
+response (:mod:`oio_slam.models.response`) applied to the predicted air along the sensor's
+path, the path between two logged actions interpolated linearly on ``response_substeps``
+grid times (:func:`response_predictions`); the time constants are the frontend's
+``[frontend.dynamics]`` ones of the log's sensor kind.
 
 The plume's drift (``drift``): the mean model's advection-diffusion term w (RssiModel.drift_per_m,
 w = V / (2 D) for a mean flow V and eddy diffusivity D):
@@ -94,6 +99,8 @@ DRIFTS = ("none", "marginal", "oracle", "fixed")
 READINGS = ("logged", "alternate")
 #: IdealPosteriorConfig.pair: how the two sensors' simultaneous readings enter
 PAIR_MODELS = ("none", "pair", "difference")
+#: IdealPosteriorConfig.response: the reading at the sensor's position, or the forward model
+RESPONSES = ("none", "forward")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -120,7 +127,10 @@ class IdealPosteriorConfig:
     w = V / (2 D). drift_fixed_per_m: with "fixed", the drift w (3,) [1/m].
     readings: "logged" (every reading) or "alternate" (sensor k mod S of action k only).
     pair: "none", "pair" or "difference" (module docstring; the last two need a PairNoise,
-    model "inflated" and drift "none")."""
+    model "inflated" and drift "none"). response: "none" (each reading predicted at its
+    sensor position, lag_steps) or "forward" (through the sensor's response along its path;
+    lag 0, no pair). response_substeps: grid times per action of the forward model (10: the
+    MOX samples of a 1 s action)."""
 
     model: str = "inflated"
     ar1_chain: str = "sensor"
@@ -147,8 +157,23 @@ class IdealPosteriorConfig:
     drift_fixed_per_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     readings: str = "logged"
     pair: str = "none"
+    response: str = "none"
+    response_substeps: int = 10
 
     def __post_init__(self) -> None:
+        if self.response not in RESPONSES:
+            raise ConfigError(f"response must be one of {RESPONSES}, got {self.response!r}")
+        if not (isinstance(self.response_substeps, int) and self.response_substeps >= 1):
+            raise ConfigError(
+                f"response_substeps must be an integer >= 1, got {self.response_substeps!r}"
+            )
+        if self.response == "forward" and (
+            self.lag_steps != 0 or self.fit_lag or self.pair != "none"
+        ):
+            raise ConfigError(
+                "the forward response places each reading in time itself: use it with lag 0, "
+                "no fitted lag and pair 'none'"
+            )
         if self.readings not in READINGS:
             raise ConfigError(f"readings must be one of {READINGS}, got {self.readings!r}")
         if self.pair not in PAIR_MODELS:
@@ -209,6 +234,8 @@ class IdealPosteriorConfig:
         lag = f"fit<={self.max_lag_steps}" if self.fit_lag else str(self.lag_steps)
         pair = "" if self.pair == "none" else f", {self.pair}"
         alt = ", alternate readings" if self.readings == "alternate" else ""
+        if self.response == "forward":
+            return f"{m}, response forward{drift_label(self)}{alt}"
         return f"{m}{pair}, lag {lag}{drift_label(self)}{alt}"
 
 
@@ -671,6 +698,61 @@ def lagged_updates(readings: TrialReadings, lag_steps: int, still: np.ndarray | 
         lo = hi
 
 
+def sensor_response(kind: str, tau_scale: float = 1.0):
+    """The :class:`~oio_slam.models.response.SensorResponse` of sensor kind "mox" or "ec":
+    the frontend's ``[frontend.dynamics]`` time constants of that kind (the simulator's),
+    times tau_scale."""
+    from oio_slam.frontend.config import DynamicsConfig
+    from oio_slam.models.response import SensorResponse
+
+    if kind not in ("mox", "ec"):
+        raise ConfigError(f"no sensor response for kind {kind!r}: 'mox' or 'ec'")
+    r = DynamicsConfig().response(kind)
+    return SensorResponse.for_kind(kind, tau_scale * r.tau_rise_s, tau_scale * r.tau_decay_s)
+
+
+def response_predictions(
+    readings: TrialReadings, model, response, substeps: int, sources_m: np.ndarray
+) -> np.ndarray:
+    """(K, S, N) the forward model's predicted reading [dB, at source strength 0 dB] of every
+    sensor at every action for a source at each of sources_m (N, 3) [m].
+
+    The air at each sensor is the model's static prediction (``predict_offsets``: near field,
+    drift) along its path, the path between two logged actions a straight line on substeps + 1
+    evenly spaced grid times; the sensors start at equilibrium with the air at action 0 (as the
+    simulator's do). A reading logged with action k was taken over the action before it (the
+    nose's samples between the joint states of k - 1 and k), so it is the response's readout
+    of that interval (:class:`oio_slam.models.response.ResponseTracker`); action 0's is the
+    equilibrium state."""
+    from oio_slam.models.response import ResponseTracker
+
+    src = np.asarray(sources_m, dtype=np.float64).reshape(-1, 3)
+    pos = readings.sensors_m
+    n_act, n_sens = pos.shape[:2]
+    t = readings.t_s
+    if n_act > 1 and not np.all(np.diff(t) > 0.0):
+        raise LogError(f"{readings.name}: action times must increase for the forward response")
+
+    def static(p: np.ndarray) -> np.ndarray:  # (S, 3) sensor positions -> (S, N) [dB]
+        off = (p[:, None, :] - src[None, :, :]).reshape(-1, 3)
+        return np.asarray(model.predict_offsets(off, a_db=0.0)).reshape(n_sens, src.shape[0])
+
+    tracker = ResponseTracker(response, substeps)
+    out = np.empty((n_act, n_sens, src.shape[0]))
+    prev = static(pos[0])
+    tracker.start(prev)
+    out[0] = prev
+    frac = np.arange(substeps + 1, dtype=np.float64) / substeps
+    for k in range(1, n_act):
+        grid = np.empty((substeps + 1, n_sens, src.shape[0]))
+        grid[0] = prev
+        for j in range(1, substeps + 1):
+            grid[j] = static(pos[k - 1] + frac[j] * (pos[k] - pos[k - 1]))
+        prev = grid[-1]
+        out[k] = tracker.action(grid, float(t[k] - t[k - 1]) / substeps)
+    return out
+
+
 def lag_evidence(readings: TrialReadings, belief, lags: Sequence[int]) -> np.ndarray:
     """(len(lags), K) the log marginal likelihood [nats] of the readings of actions 0..k
     under each sensor lag [actions], from fresh copies of belief (at its prior)."""
@@ -728,12 +810,26 @@ def run_check(
     beliefs = [[t.fresh() for t in templates] for _ in lags]
     still = still_times(readings)
     streams = [lagged_updates(readings, lag, still) for lag in lags]
+    given = None
+    if config.response == "forward":
+        resp = sensor_response(readings.sensor)
+        given = [
+            response_predictions(
+                readings, t.likelihood.model, resp, config.response_substeps, t.cells_m
+            )
+            for t in templates
+        ]
     steps: list[StepScore] = []
     for k, t in enumerate(readings.t_s):
         for group, stream in zip(beliefs, streams, strict=True):
             z, p, ids, st = next(stream)
-            for b in group:
-                b.update(z, p, sensor_ids=ids, step=k, still_s=st)
+            for h, b in enumerate(group):
+                if given is None:
+                    b.update(z, p, sensor_ids=ids, step=k, still_s=st)
+                else:
+                    b.update(
+                        z, p, sensor_ids=ids, step=k, still_s=st, predicted_db=given[h][k, ids]
+                    )
         scores = [
             score_mixture(group, drifts, src, config, float(t), truth_cell, lag)
             for group, lag in zip(beliefs, lags, strict=True)
@@ -1227,6 +1323,104 @@ def pair_residual_table(res: PairResiduals, edges_m: Sequence[float]) -> list[di
             )
         out.append(row)
     return out
+
+
+# -- residuals about the truth ---------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class TruthResiduals:
+    """The readings of some trials about the model's prediction for the true source (its
+    calibrated strength), each reading either at its sensor's position lag_steps actions
+    earlier or through the forward response (response "forward").
+
+    run: (M,) log index; action: (M,) action index; sensor: (M,) sensor id; pred_db: (M,)
+    the prediction [dB]; rssi: (M,) the reading [dB]; detected: (M,) above the detection
+    level; residual: (M,) reading minus its expected value given detected
+    (:func:`oio_slam.models.rssi.detected_residuals_at`; NaN for non-detections)."""
+
+    run: np.ndarray
+    action: np.ndarray
+    sensor: np.ndarray
+    pred_db: np.ndarray
+    rssi: np.ndarray
+    detected: np.ndarray
+    residual: np.ndarray
+
+
+def truth_residuals(
+    readings: Sequence[TrialReadings],
+    model,
+    response: str = "none",
+    lag_steps: int = 0,
+    substeps: int = 10,
+) -> TruthResiduals:
+    """:class:`TruthResiduals` of the trials' readings under one range model (the
+    calibrated strength; response "none" with lag_steps, or "forward" through the sensor's
+    response of each log's kind, :func:`response_predictions` with substeps)."""
+    from oio_slam.models.rssi import detected_residuals_at
+
+    if response not in RESPONSES:
+        raise ConfigError(f"response must be one of {RESPONSES}, got {response!r}")
+    cols: list[list[np.ndarray]] = [[] for _ in range(6)]
+    for j, r in enumerate(readings):
+        order = np.argsort(r.obs_action, kind="stable")
+        act, sen, z = r.obs_action[order], r.obs_sensor[order], r.obs_rssi[order]
+        if response == "forward":
+            pred = response_predictions(
+                r, model, sensor_response(r.sensor), substeps, r.source_m[None, :]
+            )[act, sen, 0] + float(model.a_db)
+        else:
+            pos = r.sensors_m[np.maximum(act - lag_steps, 0), sen]
+            pred = np.asarray(model.predict(np.linalg.norm(pos - r.source_m, axis=1)))
+        det, res = detected_residuals_at(model, pred, z, model.sigma_db)
+        full = np.full(z.size, np.nan)
+        full[det] = res
+        for col, v in zip(cols, (np.full(z.size, j), act, sen, pred, z, full), strict=True):
+            col.append(v)
+    run, act, sen, pred, z, res = (np.concatenate(c) for c in cols)
+    return TruthResiduals(
+        run=run.astype(np.intp),
+        action=act.astype(np.intp),
+        sensor=sen.astype(np.intp),
+        pred_db=pred,
+        rssi=z,
+        detected=np.isfinite(res),
+        residual=res,
+    )
+
+
+def residual_statistics(res: TruthResiduals, max_lag: int = 4) -> dict:
+    """The detected residuals' statistics: n, detected share, RMS about each run's mean
+    [dB], the correlation of residuals g actions apart for g = 1..max_lag (pooled over runs,
+    each demeaned), and the integrated autocorrelation time over consecutive detections of
+    each run (:func:`oio_slam.models.rssi.residual_correlation_time`, gaps closed up)
+    [readings]."""
+    from oio_slam.models.rssi import residual_correlation_time
+
+    det = res.detected
+    r = res.residual.copy()
+    for u in np.unique(res.run):
+        sel = (res.run == u) & det
+        if sel.any():
+            r[sel] -= r[sel].mean()
+    corr = {}
+    for g in range(1, max_lag + 1):
+        pairs = []
+        for u in np.unique(res.run):
+            sel = res.run == u
+            by_action = dict(zip(res.action[sel].tolist(), r[sel].tolist(), strict=True))
+            for k, v in by_action.items():
+                w = by_action.get(k - g)
+                if w is not None and math.isfinite(v) and math.isfinite(w):
+                    pairs.append((v, w))
+        a = np.array(pairs).reshape(-1, 2)
+        corr[g] = float(np.corrcoef(a[:, 0], a[:, 1])[0, 1]) if a.shape[0] > 2 else None
+    return {
+        "n": int(det.size),
+        "detected": float(np.mean(det)) if det.size else 0.0,
+        "rms_db": float(np.sqrt(np.nanmean(r[det] ** 2))) if det.any() else None,
+        "correlation": corr,
+        "tau_readings": residual_correlation_time(r[det], res.run[det]) if det.any() else None,
+    }
 
 
 # -- summaries ------------------------------------------------------------------------------

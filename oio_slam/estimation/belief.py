@@ -525,27 +525,30 @@ class GridBelief:
         return st >= self.settle_s
 
     def log_likelihood(
-        self, rssi: np.ndarray, sensor_positions_m: np.ndarray, still_s=None
+        self, rssi: np.ndarray, sensor_positions_m: np.ndarray, still_s=None, predicted_db=None
     ) -> np.ndarray:
         """(N, nA) summed log-likelihood of readings rssi (R,) [dB] taken at sensor positions
         (R, 3) [m] under every (cell, strength) hypothesis, the readings independent (the
         "inflated" model; the "ar1" one depends on the chains' state and is applied by
         :meth:`update`). still_s (R,): how long each reading's sensor had held still [s]; with
         a heteroscedastic profile a reading not yet settled keeps the far sigma (None: every
-        reading settled)."""
+        reading settled). predicted_db (R, N): the caller's prediction of each reading at every
+        cell (:meth:`update`)."""
         z = np.asarray(rssi, dtype=np.float64).reshape(-1)
         p = np.asarray(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
         if z.shape[0] != p.shape[0]:
             raise MeasurementError(f"{z.size} readings but {p.shape[0]} sensor positions")
         settled = self._settled(z.size, still_s)
+        given = self._predicted(z.size, predicted_db)
         out = np.zeros_like(self._log_post)
         lk = self.likelihood
         s = lk.sigma_db
         log_s = math.log(s)
-        for zr, pr, ok in zip(z, p, settled, strict=True):
+        for r_i, (zr, pr, ok) in enumerate(zip(z, p, settled, strict=True)):
             i = self._cell_bins(pr)
-            if self.drift:
-                out += self._drift_log_likelihood(float(zr), self._mu(i, pr), i, bool(ok))
+            if self.drift or given is not None:
+                mu = self._mu(i, pr, None if given is None else given[r_i])
+                out += self._drift_log_likelihood(float(zr), mu, i, bool(ok))
                 continue
             if self._cens_tab is not None and lk.censor_db is not None and zr <= lk.censor_db:
                 far = self._cens_far_tab if self._cens_far_tab is not None else self._cens_tab
@@ -575,6 +578,7 @@ class GridBelief:
         sensor_ids=None,
         step: int | None = None,
         still_s=None,
+        predicted_db=None,
     ) -> None:
         """Add readings rssi (R,) [dB] taken at sensor positions (R, 3) [m] (a detection or a
         non-detection each). sensor_ids (R,): each reading's sensor (the AR(1) chains per
@@ -582,8 +586,12 @@ class GridBelief:
         over updates; None: the one after the previous update's); the AR(1) correlation of
         two readings of a chain g steps apart is phi^g (readings of one chain within one step
         are taken one step apart). still_s (R,): how long each reading's sensor had held still
-        [s] (:meth:`log_likelihood`; None: every reading settled). Readings that are not finite
-        raise MeasurementError."""
+        [s] (:meth:`log_likelihood`; None: every reading settled). predicted_db (R, N): each
+        reading's predicted rssi [dB] at every cell for a source of strength 0 dB, when the
+        caller predicts it (e.g. the sensor's response along its path,
+        oio_slam.models.response); the strengths are added to it and the terms are computed as
+        for a drift (None: the model at each cell's distance from the sensor position).
+        Readings that are not finite raise MeasurementError."""
         z = np.asarray(rssi, dtype=np.float64).reshape(-1)
         p = np.asarray(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
         if z.size == 0:
@@ -599,10 +607,15 @@ class GridBelief:
             )
         if self.config.residuals == "ar1":
             ll = self._ar1_log_likelihood(
-                z, p, self._chain_keys(z.size, sensor_ids), k, self._settled(z.size, still_s)
+                z,
+                p,
+                self._chain_keys(z.size, sensor_ids),
+                k,
+                self._settled(z.size, still_s),
+                self._predicted(z.size, predicted_db),
             )
         else:
-            ll = self.log_likelihood(z, p, still_s)
+            ll = self.log_likelihood(z, p, still_s, predicted_db)
         self._step = k
         self._log_post += ll
         m = float(self._log_post.max())
@@ -615,10 +628,24 @@ class GridBelief:
         if c is not None:
             self.n_censored += int(np.count_nonzero(z <= c))
 
-    def _mu(self, i: np.ndarray, sensor_m: np.ndarray) -> np.ndarray:
+    def _predicted(self, n: int, predicted_db) -> np.ndarray | None:
+        """predicted_db of :meth:`update` as a finite (n, N) array (None stays None)."""
+        if predicted_db is None:
+            return None
+        g = np.asarray(predicted_db, dtype=np.float64)
+        if g.shape != (n, self.cells_m.shape[0]) or not np.all(np.isfinite(g)):
+            raise MeasurementError(
+                f"predicted_db must be finite ({n}, {self.cells_m.shape[0]}), got {g.shape}"
+            )
+        return g
+
+    def _mu(self, i: np.ndarray, sensor_m: np.ndarray, given: np.ndarray | None = None):
         """(N, nA) predicted rssi [dB] of a reading at sensor_m (3,) [m] under every (cell,
         strength) hypothesis, the cells in range bins i (N,): the tabulated prediction plus,
-        with a drift, each cell's drift term (RssiLikelihood.drift_db)."""
+        with a drift, each cell's drift term (RssiLikelihood.drift_db); given (N,): the
+        caller's prediction at strength 0 dB instead (the strengths added)."""
+        if given is not None:
+            return given[:, None] + self.strengths_db[None, :]
         mu = self._mu_tab[i]
         if self.drift:
             mu += self.likelihood.drift_db(sensor_m - self.cells_m)[:, None]
@@ -664,18 +691,20 @@ class GridBelief:
         chains: np.ndarray,
         step: int,
         settled: np.ndarray | None = None,
+        given: np.ndarray | None = None,
     ) -> np.ndarray:
         """(N, nA) log-likelihood of readings z (R,) [dB] at sensor positions p (R, 3) [m]
-        under the AR(1) residual model (module docstring), updating the chains' states."""
+        under the AR(1) residual model (module docstring), updating the chains' states.
+        given (R, N): the caller's predictions at strength 0 dB (:meth:`update`)."""
         out = np.zeros_like(self._log_post)
         lk = self.likelihood
         s, c = lk.reading_sigma_db, lk.censor_db
         ok_all = np.ones(z.size, bool) if settled is None else settled
-        for zr, pr, key, ok in zip(z, p, chains, ok_all, strict=True):
+        for r_i, (zr, pr, key, ok) in enumerate(zip(z, p, chains, ok_all, strict=True)):
             i = self._cell_bins(pr)
-            mu = self._mu(i, pr)
+            mu = self._mu(i, pr, None if given is None else given[r_i])
             if self._cens_tab is not None and c is not None and zr <= c:
-                if self.drift:
+                if self.drift or given is not None:
                     out += self._drift_log_likelihood(float(zr), mu, i, bool(ok))
                 else:
                     far = self._cens_far_tab if self._cens_far_tab is not None else self._cens_tab

@@ -805,17 +805,30 @@ def detected_residuals(
     mu + sigma phi(a) / (1 - Phi(a)), a = (censor_db - mu) / sigma: far from the source only the
     high readings are detected, so plain residuals carry a distance-dependent offset that a
     sweep (distance changing slowly) turns into spurious correlation."""
+    d = np.asarray(distances_m, dtype=np.float64).ravel()
+    mu = np.asarray(model.predict(d), dtype=np.float64).reshape(-1)
+    st = np.broadcast_to(np.asarray(still_s, dtype=np.float64), d.shape)
+    return detected_residuals_at(model, mu, rssi, model.sigma_at(d, st))
+
+
+def detected_residuals_at(
+    model: RssiModel, pred_db, rssi, sigma_db
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`detected_residuals` about given predictions: pred_db (M,) [dB] the predicted
+    readings (e.g. through the sensor's response, oio_slam.models.response), rssi (M,) [dB]
+    the readings, sigma_db (M,) or scalar [dB] each reading's sigma (the truncated-normal
+    mean's scale). Returns (mask of detected readings (M,), their residuals)."""
     from scipy.special import log_ndtr
 
-    d = np.asarray(distances_m, dtype=np.float64).ravel()
+    mu = np.asarray(pred_db, dtype=np.float64).ravel()
     y = np.asarray(rssi, dtype=np.float64).ravel()
-    mu = np.asarray(model.predict(d), dtype=np.float64).reshape(-1)
+    if mu.shape != y.shape:
+        raise MeasurementError(f"{mu.size} predictions for {y.size} readings")
     c = model.censor_db
     if c is None:
-        return np.ones(d.size, bool), y - mu
+        return np.ones(y.size, bool), y - mu
     det = y > c
-    st = np.broadcast_to(np.asarray(still_s, dtype=np.float64), d.shape)
-    s = np.asarray(model.sigma_at(d[det], st[det]), dtype=np.float64).reshape(-1)
+    s = np.broadcast_to(np.asarray(sigma_db, dtype=np.float64), y.shape)[det]
     a = (c - mu[det]) / s
     mills = np.exp(-0.5 * a * a - log_ndtr(-a)) / math.sqrt(2.0 * math.pi)  # phi(a) / (1 - Phi(a))
     return det, y[det] - (mu[det] + s * mills)
