@@ -1413,7 +1413,8 @@ def residual_statistics(res: TruthResiduals, max_lag: int = 4) -> dict:
                 if w is not None and math.isfinite(v) and math.isfinite(w):
                     pairs.append((v, w))
         a = np.array(pairs).reshape(-1, 2)
-        corr[g] = float(np.corrcoef(a[:, 0], a[:, 1])[0, 1]) if a.shape[0] > 2 else None
+        spread = a.shape[0] > 2 and bool(np.all(np.std(a, axis=0) > 0.0))
+        corr[g] = float(np.corrcoef(a[:, 0], a[:, 1])[0, 1]) if spread else None
     return {
         "n": int(det.size),
         "detected": float(np.mean(det)) if det.size else 0.0,
