@@ -1402,9 +1402,9 @@ def residual_statistics(res: TruthResiduals, max_lag: int = 4) -> dict:
         sel = (res.run == u) & det
         if sel.any():
             r[sel] -= r[sel].mean()
-    corr = {}
+    corr: dict[int, float | None] = {}
     for g in range(1, max_lag + 1):
-        pairs = []
+        pairs: list[tuple[float, float]] = []
         for u in np.unique(res.run):
             sel = res.run == u
             by_action = dict(zip(res.action[sel].tolist(), r[sel].tolist(), strict=True))
@@ -1412,7 +1412,7 @@ def residual_statistics(res: TruthResiduals, max_lag: int = 4) -> dict:
                 w = by_action.get(k - g)
                 if w is not None and math.isfinite(v) and math.isfinite(w):
                     pairs.append((v, w))
-        a = np.array(pairs).reshape(-1, 2)
+        a = np.asarray(pairs, dtype=np.float64).reshape(-1, 2)
         spread = a.shape[0] > 2 and bool(np.all(np.std(a, axis=0) > 0.0))
         corr[g] = float(np.corrcoef(a[:, 0], a[:, 1])[0, 1]) if spread else None
     return {
