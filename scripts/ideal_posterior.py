@@ -7,7 +7,7 @@ whatever the estimator (see oio_slam.app.ideal_posterior and docs/results/ideal-
         [--sigma-profile model|constant] [--drift none|marginal|oracle]
         [--drift-magnitudes W...] [--drift-directions K] [--drift-zero-mass P]
         [--drift-diffusivity D] [--drift-per-m WX WY WZ] [--response none|forward]
-        [--response-substeps M] [--json PATH]
+        [--response-substeps M] [--response-tau-scale F] [--json PATH]
 """
 
 from __future__ import annotations
@@ -70,6 +70,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=10,
         metavar="M",
         help="with --response forward: grid times per action along the path (default 10)",
+    )
+    p.add_argument(
+        "--response-tau-scale",
+        type=float,
+        default=1.0,
+        metavar="F",
+        help="with --response forward: the sensor's time constants times F (default 1)",
     )
     p.add_argument(
         "--resolution",
@@ -183,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
             drift_fixed_per_m=tuple(args.drift_per_m),
             response=args.response,
             response_substeps=args.response_substeps,
+            response_tau_scale=args.response_tau_scale,
             **(
                 {}
                 if args.drift_magnitudes is None

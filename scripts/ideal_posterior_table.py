@@ -45,7 +45,9 @@ def label(cfg: dict) -> str:
         mags = "/".join(f"{v:g}" for v in cfg["drift_magnitudes_per_m"])
         extra = f", drift marginal, magnitudes 0/{mags} /m x {cfg['drift_directions']} directions"
     if cfg.get("response", "none") == "forward":
-        return f"{m}, response forward{extra}"
+        scale = cfg.get("response_tau_scale", 1.0)
+        tau = "" if scale == 1.0 else f" tau x{scale:g}"
+        return f"{m}, response forward{tau}{extra}"
     return f"{m}, lag {lag}{extra}"
 
 

@@ -130,7 +130,8 @@ class IdealPosteriorConfig:
     model "inflated" and drift "none"). response: "none" (each reading predicted at its
     sensor position, lag_steps) or "forward" (through the sensor's response along its path;
     lag 0, no pair). response_substeps: grid times per action of the forward model (10: the
-    MOX samples of a 1 s action)."""
+    MOX samples of a 1 s action). response_tau_scale: the response's time constants are the
+    frontend's times this (1: the sensor's own; other values probe what the readings prefer)."""
 
     model: str = "inflated"
     ar1_chain: str = "sensor"
@@ -159,6 +160,7 @@ class IdealPosteriorConfig:
     pair: str = "none"
     response: str = "none"
     response_substeps: int = 10
+    response_tau_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.response not in RESPONSES:
@@ -166,6 +168,10 @@ class IdealPosteriorConfig:
         if not (isinstance(self.response_substeps, int) and self.response_substeps >= 1):
             raise ConfigError(
                 f"response_substeps must be an integer >= 1, got {self.response_substeps!r}"
+            )
+        if not (math.isfinite(self.response_tau_scale) and self.response_tau_scale > 0):
+            raise ConfigError(
+                f"response_tau_scale must be a positive number, got {self.response_tau_scale!r}"
             )
         if self.response == "forward" and (
             self.lag_steps != 0 or self.fit_lag or self.pair != "none"
@@ -235,7 +241,8 @@ class IdealPosteriorConfig:
         pair = "" if self.pair == "none" else f", {self.pair}"
         alt = ", alternate readings" if self.readings == "alternate" else ""
         if self.response == "forward":
-            return f"{m}, response forward{drift_label(self)}{alt}"
+            tau = "" if self.response_tau_scale == 1.0 else f" tau x{self.response_tau_scale:g}"
+            return f"{m}, response forward{tau}{drift_label(self)}{alt}"
         return f"{m}{pair}, lag {lag}{drift_label(self)}{alt}"
 
 
@@ -812,7 +819,7 @@ def run_check(
     streams = [lagged_updates(readings, lag, still) for lag in lags]
     given = None
     if config.response == "forward":
-        resp = sensor_response(readings.sensor)
+        resp = sensor_response(readings.sensor, config.response_tau_scale)
         given = [
             response_predictions(
                 readings, t.likelihood.model, resp, config.response_substeps, t.cells_m
