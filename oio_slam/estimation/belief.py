@@ -60,7 +60,11 @@ of :meth:`GridBelief.expected_information` stay tabulated by range: they use the
 mean.
 
 The RSSI model enters in exactly one place, :class:`RssiLikelihood` (``predict`` and the
-sigma/censoring level); everything else works on its predictions. Pure numpy, no I/O.
+sigma/censoring level); everything else works on its predictions. A caller that predicts a
+reading otherwise (the sensor's rise/decay response along its path,
+:mod:`oio_slam.models.response`) hands each reading's per-cell prediction at strength 0 dB to
+:meth:`GridBelief.update` (``predicted_db``); the terms are then computed as for a drift.
+Pure numpy, no I/O.
 """
 
 from __future__ import annotations
