@@ -618,8 +618,10 @@ class GridBelief:
                 self._settled(z.size, still_s),
                 self._predicted(z.size, predicted_db),
             )
+        elif predicted_db is None:
+            ll = self.log_likelihood(z, p, still_s)
         else:
-            ll = self.log_likelihood(z, p, still_s, predicted_db)
+            ll = self.log_likelihood(z, p, still_s, predicted_db=predicted_db)
         self._step = k
         self._log_post += ll
         m = float(self._log_post.max())
