@@ -487,7 +487,8 @@ class RssiModel:
         zeroed); equal to :meth:`predict_sq` and :meth:`gradient` up to rounding."""
         k = 10.0 * (self.n if n is None else n) / np.log(10.0)
         diff = np.asarray(diff_m, dtype=np.float64).reshape(-1, 3)
-        d2 = self.d_eff_sq(np.sum(diff**2, axis=1))
+        sq = diff * diff  # summed by column: np.sum(diff**2, axis=1)'s order, 2x faster
+        d2 = self.d_eff_sq(sq[:, 0] + sq[:, 1] + sq[:, 2])
         return -0.5 * k * np.log(d2), -k * diff / d2[:, None]
 
     def gradient_at(self, diff_m: np.ndarray, d_m: float) -> np.ndarray:
