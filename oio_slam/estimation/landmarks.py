@@ -235,13 +235,14 @@ class LandmarkManager:
         pri = cfg.priors
         prior = None if pri.strength_db is None else (pri.strength_db, pri.strength_sigma_db)
         fits = pool_fits(entries, model, n, strength_prior=prior)
-        logger.debug(
-            "pool fits (chi2, sigma, position): %s",
-            [
-                (round(f.chi2, 1), round(f.sigma_m, 3), np.round(f.position_m, 3).tolist())
-                for f in fits
-            ],
-        )
+        if logger.isEnabledFor(logging.DEBUG):  # the list costs more than a fit's iteration
+            logger.debug(
+                "pool fits (chi2, sigma, position): %s",
+                [
+                    (round(f.chi2, 1), round(f.sigma_m, 3), np.round(f.position_m, 3).tolist())
+                    for f in fits
+                ],
+            )
         dof = max(len(entries) - 4, 1)
         best = fits[0]
         # chi2 is in factor sigmas; the RMS gate is in per-reading sigmas

@@ -45,15 +45,20 @@ def refine_spheres(
     damping: added to J^T J's diagonal (keeps rank-deficient, coplanar problems sane); stops
     after iterations or once a step is shorter than tol_m [m]. Returns the refined x (3,).
     """
+    damp = damping * np.eye(3)
+    w_col = weights[:, None]
     for _ in range(iterations):
         diff = x - centres_m
-        d = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)  # epsilon at a sphere centre
+        # np.linalg.norm(diff, axis=1) and np.linalg.norm(step), the same arithmetic without
+        # their wrappers (this loop runs at every landmark initialisation attempt)
+        sq = diff * diff
+        d = np.maximum(np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2]), 1e-9)  # epsilon at a centre
         r = (d - radii_m) * weights
-        J = diff / d[:, None] * weights[:, None]
-        JtJ = J.T @ J + damping * np.eye(3)
+        J = diff / d[:, None] * w_col
+        JtJ = J.T @ J + damp
         step = np.linalg.solve(JtJ, -J.T @ r)
         x = x + step
-        if np.linalg.norm(step) < tol_m:
+        if math.sqrt(step.dot(step)) < tol_m:
             break
     return x
 
