@@ -1,9 +1,13 @@
-"""Landmark spawning (LandmarkManager.try_spawn, pool_fits) against the path it replaced.
+"""Landmark spawning (LandmarkManager.try_spawn, pool_fits) against the paths it replaced.
 
 The RSSI fit (fit_rssi_source) must give the same fits, bit for bit, as the reference below:
 the batched Levenberg-Marquardt it replaced, which gathered the running starts by index each
-iteration; and an initialisation attempt the same fits and spawn as the reference attempt
-(sphere intersections and shell, then the best fit's mirrors) built on it.
+iteration, kept J itself and inverted each start's J^T J on its own; and an initialisation
+attempt the same fits and spawn as the reference attempt (sphere intersections and shell,
+then the best fit's mirrors) built on it. The pieces the fit and the sphere intersection
+were made cheaper with (the LAPACK solve without its wrapper, the batched inverse, the
+model's squared distances by column, the squared step-norm test, the sphere refinement's
+norms) are held to the numpy calls they replaced, also bit for bit.
 """
 
 from __future__ import annotations
@@ -13,10 +17,11 @@ import math
 import numpy as np
 import pytest
 
+from oio_slam.estimation import multilateration
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, pool_fits
 from oio_slam.estimation.multilateration import RssiFit, fit_rssi_source
-from oio_slam.models.geometry import mirror_points, multilaterate
+from oio_slam.models.geometry import mirror_points, multilaterate, refine_spheres
 from oio_slam.models.rssi import RssiModel
 
 
@@ -169,3 +174,76 @@ def test_try_spawn_starts_the_reference_attempts_best_fit(seed):
     assert spawn is not None and len(spawn.entries) == len(entries)
     np.testing.assert_array_equal(spawn.hypotheses[0].position_m, want[0].position_m)
     assert spawn.hypotheses[0].source_strength == want[0].source_strength
+
+
+def test_solve_is_np_linalg_solve_bit_for_bit():
+    rng = np.random.default_rng(4)
+    J = rng.normal(size=(9, 30, 3))
+    H = J.transpose(0, 2, 1) @ J
+    M = (
+        H
+        + rng.uniform(1e-9, 1e3, (9, 1, 1))
+        * np.eye(3)
+        * np.diagonal(H, axis1=1, axis2=2)[:, :, None]
+    )
+    b = rng.normal(size=(9, 3, 1))
+    np.testing.assert_array_equal(multilateration._solve(M, b), np.linalg.solve(M, b))
+
+
+def test_inverses_match_one_by_one_and_a_singular_one_is_inf():
+    rng = np.random.default_rng(5)
+    J = rng.normal(size=(4, 12, 3))
+    H = J.transpose(0, 2, 1) @ J
+    H[2] = np.outer([1.0, 2.0, 3.0], [1.0, 2.0, 3.0])  # rank one: singular
+    got = multilateration._inverses(H)
+    for i in (0, 1, 3):
+        np.testing.assert_array_equal(got[i], np.linalg.inv(J[i].T @ J[i]))
+    assert np.all(np.isinf(got[2]))
+
+
+def test_squared_step_threshold_is_the_norm_test():
+    t = multilateration._STEP_TOL_SQ
+    tol = multilateration._STEP_TOL_M
+    assert math.sqrt(t) >= tol > math.sqrt(math.nextafter(t, 0.0))
+    rng = np.random.default_rng(6)
+    steps = rng.normal(size=(20000, 3)) * 10.0 ** rng.uniform(-8.5, -6.5, (20000, 1))
+    ss = np.add.reduce(steps * steps, axis=1)
+    np.testing.assert_array_equal(ss < t, np.sqrt(ss) < tol)
+
+
+def test_profile_terms_square_by_column_in_np_sum_order():
+    model = EstimatorConfig().rssi
+    rng = np.random.default_rng(7)
+    diff = rng.normal(size=(5000, 3)) * 10.0 ** rng.uniform(-3, 1, (5000, 1))
+    g, dg = model.profile_terms(diff, n=1.4)
+    k = 10.0 * 1.4 / np.log(10.0)
+    d2 = model.d_eff_sq(np.sum(diff**2, axis=1))
+    np.testing.assert_array_equal(g, -0.5 * k * np.log(d2))
+    np.testing.assert_array_equal(dg, -k * diff / d2[:, None])
+
+
+def _reference_refine(x, c, r, w, damping=1e-9, tol_m=1e-9, iterations=10):
+    """The sphere refinement before its norms lost np.linalg.norm's wrapper."""
+    for _ in range(iterations):
+        diff = x - c
+        d = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
+        res = (d - r) * w
+        J = diff / d[:, None] * w[:, None]
+        step = np.linalg.solve(J.T @ J + damping * np.eye(3), -J.T @ res)
+        x = x + step
+        if np.linalg.norm(step) < tol_m:
+            break
+    return x
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_refine_spheres_matches_the_reference_bit_for_bit(seed):
+    entries, _ = _pool(seed)
+    c = np.array([e.position_m for e in entries])
+    r = np.array([e.range_m for e in entries])
+    w = 1.0 / np.array([e.range_sigma_m for e in entries])
+    x0 = c.mean(axis=0) + 0.1
+    for kw in ({}, {"damping": 1e-6, "tol_m": 1e-7}, {"iterations": 3}):
+        np.testing.assert_array_equal(
+            refine_spheres(x0, c, r, w, **kw), _reference_refine(x0, c, r, w, **kw)
+        )
