@@ -130,10 +130,7 @@ def fit_rssi_source(
         # the model at A = 0 and its gradient
         g, dg = g.reshape(s, n_readings), dg.reshape(s, n_readings, 3)
         zg = z - g
-        if w_prior > 0:
-            A = (w_meas * np.add.reduce(zg, axis=1) + w_prior * a0) / W
-        else:
-            A = w_meas * np.add.reduce(zg, axis=1) / W
+        A = (w_meas * np.add.reduce(zg, axis=1) + w_prior * a0) / W
         r = (zg - A[:, None]) / sigma_db
         minus_dA = w_meas * np.add.reduce(dg, axis=1) / W  # -dA/dx (S, 3)
         minus_J = (dg - minus_dA[:, None, :]) / sigma_db
@@ -190,12 +187,8 @@ def fit_rssi_source(
         if not np.count_nonzero(stop):
             continue
         done = rows[stop]
-        fit_X[done], fit_A[done], fit_cost[done], fit_H[done] = (
-            X[stop],
-            A[stop],
-            cost[stop],
-            H[stop],
-        )
+        fit_X[done], fit_A[done] = X[stop], A[stop]
+        fit_cost[done], fit_H[done] = cost[stop], H[stop]
         keep = ~stop
         rows, X, r, A, mJ, cost = rows[keep], X[keep], r[keep], A[keep], mJ[keep], cost[keep]
         H, b, D, lam = H[keep], b[keep], D[keep], lam[keep]
