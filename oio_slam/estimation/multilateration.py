@@ -58,8 +58,10 @@ class RssiFit:
 
 def _solve(M: np.ndarray, b: np.ndarray) -> np.ndarray:
     """np.linalg.solve of stacked systems M (S, 3, 3), b (S, 3, 1): the same LAPACK call per
-    system, without the wrapper's per-call checks (about 70 % of its cost at this size). A
-    singular system gives a NaN solution (the fit rejects that step) instead of an error."""
+    system, without the wrapper's per-call checks (about 70 % of its cost at this size). The
+    fit's M (damped normal equations) is positive definite for finite readings; a singular one
+    gives a NaN solution, with numpy's invalid-value warning, which the fit rejects as a step
+    (np.linalg.solve would raise)."""
     if _gufunc_solve is None:
         return np.linalg.solve(M, b)
     return _gufunc_solve(M, b, signature="dd->d")
