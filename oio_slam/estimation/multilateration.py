@@ -32,10 +32,8 @@ def _below_sqrt_threshold(tol: float) -> float:
 
 _STEP_TOL_SQ = _below_sqrt_threshold(_STEP_TOL_M)
 
-try:  # the gufunc behind np.linalg.solve (see _solve)
-    from numpy.linalg._umath_linalg import solve as _gufunc_solve
-except ImportError:  # another numpy layout: np.linalg.solve itself
-    _gufunc_solve = None
+# the gufunc behind np.linalg.solve (see _solve); None with another numpy layout
+_gufunc_solve = getattr(getattr(np.linalg, "_umath_linalg", None), "solve", None)
 
 
 @dataclass(frozen=True, slots=True)
