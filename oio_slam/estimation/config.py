@@ -195,11 +195,34 @@ class Isam2Config:
             raise ConfigError("estimator config: isam2.extra_updates must be >= 0")
 
 
+#: EkfConfig.measurement: what predicts a reading (see EkfConfig)
+EKF_MEASUREMENTS: tuple[str, ...] = ("one", "sum")
+
+
 @dataclass(frozen=True, kw_only=True, slots=True)
 class EkfConfig:
     """The reference EKF."""
 
     process_sigma_m: float = 1e-4  # random-walk sigma of a landmark per step [m]
+    # what predicts a reading: "one" (one filter per landmark, each reading on the landmark
+    # group it is associated with) or "sum" (one joint filter over every landmark group's
+    # leading hypothesis, each reading the sum in concentration of their contributions:
+    # oio_slam.estimation.ekf_sum; not with the AR(1) residual model or reweight_settled)
+    measurement: str = "one"
+    # "sum": a landmark takes a reading's update when its own prediction lies within this
+    # many dB of the summed prediction (its share of the concentration >= 10^(-x / 10)) [dB]
+    sum_contribute_db: float = 20.0
+    # "sum": a detection above the summed prediction by more than this many per-reading
+    # sigmas is unexplained: its excess over the prediction goes to the initialisation pool
+    sum_unexplained_sigma: float = 3.0
+    # "sum": the landmark-count test looks back over this many usable readings: a leader
+    # whose removal raises their chi-square by less than the penalty, judged once it
+    # contributes to init.min_observations of them, is pruned; a spawn beside landmarks
+    # already there must lower it by the penalty
+    sum_window_readings: int = 200
+    # "sum": the penalty per source in units of the BIC's 4 ln(N_eff), N_eff = the window's
+    # readings / rssi.correlation_readings (1: plain BIC)
+    sum_count_penalty: float = 1.0
     # re-weigh settled readings (a heteroscedastic model only): when a filter's position or
     # the root of its position variance has moved by reweight_move_m [m] since their sigmas
     # were last taken, each settled reading it holds is weighed again at the new estimate
@@ -208,7 +231,29 @@ class EkfConfig:
     reweight_move_m: float = 0.01
 
     def __post_init__(self) -> None:
-        _check_positive(self, "ekf", ("process_sigma_m", "reweight_move_m"))
+        _check_positive(
+            self,
+            "ekf",
+            (
+                "process_sigma_m",
+                "reweight_move_m",
+                "sum_contribute_db",
+                "sum_unexplained_sigma",
+                "sum_count_penalty",
+            ),
+        )
+        if self.measurement not in EKF_MEASUREMENTS:
+            raise ConfigError(
+                f"estimator config: ekf.measurement must be one of {EKF_MEASUREMENTS}, "
+                f"got {self.measurement!r}"
+            )
+        if self.sum_window_readings < 1:
+            raise ConfigError("estimator config: ekf.sum_window_readings must be >= 1")
+        if self.measurement == "sum" and self.reweight_settled:
+            raise ConfigError(
+                "estimator config: ekf.reweight_settled re-takes readings one filter at a "
+                "time; with ekf.measurement = 'sum' set reweight_settled = false"
+            )
         if not isinstance(self.reweight_settled, bool):
             raise ConfigError(
                 f"estimator config: ekf.reweight_settled must be true or false, "
@@ -326,6 +371,11 @@ class EstimatorConfig:
         for name, cls in _PARTS.items():
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"estimator config: {name} must be a {cls.__name__}")
+        if self.ekf.measurement == "sum" and self.rssi.ar1:
+            raise ConfigError(
+                "estimator config: ekf.measurement = 'sum' weighs readings as independent; "
+                "set rssi.residual_model = 'inflated', or ekf.measurement = 'one'"
+            )
 
     @property
     def robust_factor_k(self) -> float:

@@ -55,7 +55,7 @@ from oio_slam.estimation.common import (
     reading_sigma_db,
     usable_observations,
 )
-from oio_slam.estimation.config import EstimatorConfig
+from oio_slam.estimation.config import EstimatorConfig, PriorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, rank_landmarks
 from oio_slam.estimation.proposal import proposal_state
 from oio_slam.models.rssi import RssiModel
@@ -143,11 +143,38 @@ class _LandmarkEkf:
         return True
 
     def _correct(self, y: float, H: np.ndarray, S: float, R: float) -> None:
-        K = self.P @ H.T / S
-        self.x = self.x + (K * y).ravel()
-        # Joseph form: P stays symmetric positive semi-definite under rounding and gating
-        I_KH = np.eye(4) - K @ H
-        self.P = I_KH @ self.P @ I_KH.T + R * (K @ K.T)
+        self.x, self.P = joseph_correct(self.x, self.P, y, H, S, R)
+
+
+def joseph_correct(
+    x: np.ndarray, P: np.ndarray, y: float, H: np.ndarray, S: float, R: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """One scalar EKF correction of state x (N,) with covariance P (N, N): innovation y,
+    measurement Jacobian H (1, N), innovation variance S = H P H^T + R, noise variance R.
+    Returns the new (x, P)."""
+    K = P @ H.T / S
+    x = x + (K * y).ravel()
+    # Joseph form: P stays symmetric positive semi-definite under rounding and gating
+    I_KH = np.eye(len(x)) - K @ H
+    return x, I_KH @ P @ I_KH.T + R * (K @ K.T)
+
+
+def independent_jacobian(model: RssiModel, position_m: np.ndarray, sensors_m: np.ndarray):
+    """The whitened Jacobian (M, 4) of M independent readings at sensors_m (M, 3) [m] in
+    [source position, A] at position_m (3,) [m]: one row per reading, in factor sigmas (the
+    clamped d_eff, never zeroed)."""
+    g = model.gradient(position_m - sensors_m, zero_clamped=False)
+    return np.hstack([g, np.ones((len(sensors_m), 1))]) / model.factor_sigma_db
+
+
+def spawn_covariance(priors: PriorConfig, J: np.ndarray) -> np.ndarray:
+    """P0 (4, 4) of a landmark started by a fit: the inverse of the information J^T J of its
+    readings (J: the whitened Jacobian (M, 4)) plus the loose landmark and strength priors."""
+    info = J.T @ J + np.diag(
+        [1.0 / priors.landmark_sigma_m**2] * 3 + [1.0 / priors.strength_sigma_db**2]
+    )
+    P = np.linalg.inv(info)
+    return 0.5 * (P + P.T)
 
 
 class EkfEstimator:
@@ -297,14 +324,8 @@ class EkfEstimator:
                     self.chains.advance(hyp.j, ChainEnd(r_n, e.k, e.i, e.position_m, e.rssi))
                 J = chained_jacobian(model, hyp.position_m, c, links)
             else:
-                g = model.gradient(hyp.position_m - c, zero_clamped=False)
-                J = np.hstack([g, np.ones((len(c), 1))]) / model.factor_sigma_db
-            pri = cfg.priors
-            info = J.T @ J + np.diag(
-                [1.0 / pri.landmark_sigma_m**2] * 3 + [1.0 / pri.strength_sigma_db**2]
-            )
-            P = np.linalg.inv(info)
-            self.filters[hyp.j] = _LandmarkEkf(x, 0.5 * (P + P.T))
+                J = independent_jacobian(model, hyp.position_m, c)
+            self.filters[hyp.j] = _LandmarkEkf(x, spawn_covariance(cfg.priors, J))
 
     def propose(self, proposal: LandmarkProposal) -> int | None:
         """Seed a landmark from a proposal (see LandmarkManager.propose): its j, or None."""

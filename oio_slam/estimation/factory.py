@@ -19,7 +19,8 @@ def make_estimator(
     name: str, config: EstimatorConfig | Mapping[str, Any] | None = None
 ) -> Estimator:
     """name in {"isam2", "batch", "ekf"}; config an EstimatorConfig, a dict of its fields, or
-    None for the defaults."""
+    None for the defaults. "ekf" with ekf.measurement = "sum" is the joint EKF under the
+    summed measurement (oio_slam.estimation.ekf_sum)."""
     if config is None:
         cfg = EstimatorConfig()
     elif isinstance(config, EstimatorConfig):
@@ -35,5 +36,9 @@ def make_estimator(
     if name == "batch":
         return BatchEstimator(cfg)
     if name == "ekf":
+        if cfg.ekf.measurement == "sum":
+            from oio_slam.estimation.ekf_sum import SumEkfEstimator
+
+            return SumEkfEstimator(cfg)
         return EkfEstimator(cfg)
     raise ConfigError(f"unknown estimator {name!r}; choose one of {', '.join(ESTIMATORS)}")

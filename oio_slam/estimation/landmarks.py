@@ -358,6 +358,26 @@ class LandmarkManager:
             logger.info("pruned landmark hypotheses %s", pruned)
         return pruned
 
+    # -- for an estimator that explains readings by the sum of its landmarks ---------------
+    def note_estimates(self, est: Estimates) -> None:
+        """The live landmarks' estimates a spawn keeps init.min_separation_m from, for an
+        estimator that does not call :meth:`associate` (which notes them otherwise)."""
+        self._last_positions = {j: np.asarray(v[0]) for j, v in est.items()}
+
+    def retire(self, js: Sequence[int]) -> list[int]:
+        """Remove live landmarks an estimator's own test ruled out (counted in n_pruned);
+        returns those that were live."""
+        out = []
+        for j in js:
+            grp = self._groups.get(self._group_of.get(j, -1))
+            if grp is not None and j in grp.live:
+                grp.live.remove(j)
+                out.append(j)
+        self.n_pruned += len(out)
+        if out:
+            logger.info("retired landmark hypotheses %s", out)
+        return out
+
 
 def pool_fits(
     entries: Sequence[PoolEntry],

@@ -1,0 +1,510 @@
+"""Joint EKF under the summed measurement (EkfConfig.measurement = "sum").
+
+A sensor reads the sum, in concentration, of every source around it
+(:meth:`oio_slam.models.rssi.RssiModel.residual_sum`). This filter keeps one joint state over
+the leading hypothesis of every landmark group (LandmarkManager.leaders),
+
+    x = [t_0 (3) [m], A_0 [dB], t_1, A_1, ...],   P (4J, 4J),
+
+with the full covariance: a summed update couples every landmark it touches, so the
+cross-covariances are real. The fingertip pose comes from the step's forward kinematics, as in
+the per-landmark EKF (oio_slam.estimation.ekf), whose Joseph-form correction, spawn covariance
+and proposal prior this filter reuses. The path-loss exponent is the model's (not estimated).
+
+A reading z at sensor position p:
+
+* **Prediction**: pred = 10 log10(sum_j 10^(p_j / 10)) over the joint landmarks; landmark j
+  *contributes* when its share of the summed concentration is at least
+  10^(-sum_contribute_db / 10) (its own prediction within sum_contribute_db of pred). The
+  update's Jacobian H (1, 4J) keeps the exact derivatives of the contributing landmarks and
+  zeros the others' (a landmark 20 dB below the sum moves the prediction by under 1 %); the
+  others still move through their cross-covariances, as a joint filter should.
+* **Censoring**, exactly as the per-landmark EKF: a non-detection the state predicts at or
+  below the level is explained (no update, n_censored_skipped); one predicted above it
+  updates as a reading at the level.
+* **Unexplained**: a detection above pred by more than sum_unexplained_sigma per-reading
+  sigmas (and above every mirror alternative's prediction, below) goes to the spawn pool of
+  the LandmarkManager (n_unexplained), with its *excess*, the concentration the landmarks
+  leave unexplained, 10 log10(10^(z / 10) - 10^(pred / 10)), as its rssi: a new source is
+  fitted to what the known ones do not explain. With no landmark yet every detection goes to
+  the pool as it is (as in the per-landmark EKF); non-detections never do.
+* Otherwise the joint state updates (innovation gate 3 * robust.association_gate_sigma, as the
+  per-landmark EKF's; n_gated), R = rssi.factor_sigma_db^2 (a heteroscedastic model: the
+  smallest reading_sigma_db over the contributing landmarks, at their prior estimates).
+
+Mirror hypotheses stay as today: a spawn's best hypothesis enters the joint state, a second
+one (its mirror) is kept as its own 4x4 filter, updated by each reading under the sum of the
+*other* groups' joint landmarks plus itself (the background held at its estimate). Readings
+are recorded in the manager's groups as the per-landmark EKF records them, so mirror pruning
+(LandmarkManager.prune) compares siblings on the same chi-square as today; when it makes a
+sibling the leader, the two swap places (the one leaving keeps its marginal block, the one
+entering starts with zero cross-covariance).
+
+How many sources: besides the spawn, after every step the count test looks at the last
+sum_window_readings usable readings. For each joint landmark j that contributes to at least
+init.min_observations of them, its removal's cost is the rise of their chi-square
+(factor sigmas, one-sided for non-detections) when j is left out of the sum, at the present
+estimate (a lone landmark left out predicts the floor, rssi_from_concentration(0)). When the
+smallest cost is below init.prune_delta_chi2 that landmark's group is retired
+(n_count_pruned). Two joint landmarks within init.merge_distance_m merge into the stronger:
+its position the concentration-weighted mean, its strength the summed one (n_merged).
+Not combined with the AR(1) residual model or ekf.reweight_settled (ConfigError).
+Textbook letters (x, P, H, R, S, K, y) inside the filter only.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from oio_slam.estimation.common import (
+    InputCounters,
+    check_step_time,
+    reading_sigma_db,
+    usable_observations,
+)
+from oio_slam.estimation.config import EstimatorConfig
+from oio_slam.estimation.ekf import (
+    _LandmarkEkf,
+    independent_jacobian,
+    joseph_correct,
+    spawn_covariance,
+)
+from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, rank_landmarks
+from oio_slam.estimation.proposal import proposal_state
+from oio_slam.models.rssi import RssiModel
+from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal, Observation, Step
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class SummedReading:
+    """One reading under the summed model of J landmarks.
+
+    r: pred - z [dB] (one-sided for a non-detection); H: (1, 4J) d r / d x in the stacked
+    order, zero outside the contributing landmarks; shares: (J,) each landmark's share of the
+    summed concentration (zeros when the reading is not informative); contributes: (J,) bool;
+    informative: False for a non-detection predicted at or below the level (no update)."""
+
+    r: float
+    H: np.ndarray
+    shares: np.ndarray
+    contributes: np.ndarray
+    informative: bool
+
+
+def summed_reading(
+    model: RssiModel, sensor_m: np.ndarray, X: np.ndarray, z_db: float, contribute_db: float
+) -> SummedReading:
+    """The reading z_db [dB] at sensor_m (3,) [m] under the summed model of landmarks X
+    (J, 4) [t (3) m, A dB], by RssiModel.residual_sum. A landmark contributes when its share
+    is at least 10^(-contribute_db / 10); for a non-detection predicted below the level (no
+    share), when its own prediction is within contribute_db of the level."""
+    r, d_src, d_a, _ = model.residual_sum(
+        sensor_m[None, :], X[:, :3], X[:, 3], np.array([z_db], dtype=np.float64)
+    )
+    shares = d_a[0]
+    informative = bool(np.any(shares > 0.0))
+    if informative:
+        mask = shares >= 10.0 ** (-contribute_db / 10.0)
+    else:  # only a non-detection carries no information (the model has a level)
+        own = model.predict(np.linalg.norm(X[:, :3] - sensor_m, axis=1), X[:, 3])
+        mask = np.asarray(own) >= float(model.censor_db or -math.inf) - contribute_db
+    H = (np.concatenate([d_src[0], shares[:, None]], axis=1) * mask[:, None]).reshape(1, -1)
+    return SummedReading(float(r[0]), H, shares.copy(), mask, informative)
+
+
+class JointEkf:
+    """The stacked state x (4J,) and its joint covariance P (4J, 4J) of the landmarks in
+    order (landmark j of order[i] holds x[4i : 4i + 4] = [t (3) [m], A [dB]])."""
+
+    def __init__(self) -> None:
+        self.x = np.zeros(0)
+        self.P = np.zeros((0, 0))
+        self.order: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+    def __contains__(self, j: object) -> bool:
+        return j in self.order
+
+    def landmarks(self) -> np.ndarray:
+        """(J, 4) [t (3) m, A dB], one row per landmark in order."""
+        return self.x.reshape(-1, 4)
+
+    def block(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Landmark j's state (4,) and marginal covariance (4, 4) (copies)."""
+        i = 4 * self.order.index(j)
+        return self.x[i : i + 4].copy(), self.P[i : i + 4, i : i + 4].copy()
+
+    def add(self, j: int, x: np.ndarray, P: np.ndarray) -> None:
+        """Append landmark j with state x (4,) and covariance P (4, 4), uncorrelated with the
+        rest."""
+        n = len(self.x)
+        Pn = np.zeros((n + 4, n + 4))
+        Pn[:n, :n] = self.P
+        Pn[n:, n:] = P
+        self.x = np.concatenate([self.x, np.asarray(x, dtype=np.float64)])
+        self.P = Pn
+        self.order.append(j)
+
+    def remove(self, j: int) -> tuple[np.ndarray, np.ndarray]:
+        """Take landmark j out (marginalise it); returns its state and marginal block."""
+        out = self.block(j)
+        i = self.order.index(j)
+        keep = np.ones(len(self.x), bool)
+        keep[4 * i : 4 * i + 4] = False
+        self.x = self.x[keep]
+        self.P = self.P[np.ix_(keep, keep)]
+        del self.order[i]
+        return out
+
+    def predict(self, q_m2: float) -> None:
+        """Static sources: F = I, Q = q_m2 on every position coordinate."""
+        d = np.arange(len(self.x))
+        pos = d[d % 4 != 3]
+        self.P[pos, pos] += q_m2
+
+    def correct(self, reading: SummedReading, R: float, gate: float) -> bool:
+        """The update by one informative reading with noise variance R [dB^2]; False (no
+        update) when the innovation fails the gate [innovation sigmas]."""
+        y = -reading.r
+        H = reading.H
+        S = float((H @ self.P @ H.T)[0, 0]) + R
+        if y * y / S > gate * gate:
+            return False
+        self.x, self.P = joseph_correct(self.x, self.P, y, H, S, R)
+        return True
+
+
+class SumEkfEstimator:
+    """The joint EKF under the summed measurement, on the Estimator protocol (see the module
+    docstring)."""
+
+    name = "ekf"
+
+    def __init__(self, config: EstimatorConfig | None = None) -> None:
+        self.config = config if config is not None else EstimatorConfig()
+        self.manager = LandmarkManager(self.config)
+        self.counters = InputCounters()
+        self.joint = JointEkf()
+        self.siblings: dict[int, _LandmarkEkf] = {}  # mirror hypotheses outside the joint state
+        self.n_gated = 0
+        self.n_censored_skipped = 0  # non-detections the state already explained (no update)
+        self.n_unexplained = 0  # detections the landmarks left unexplained (pooled)
+        self.n_count_pruned = 0  # groups retired by the count test
+        self.n_merged = 0
+        self.n_spawns_refused = 0  # spawns whose refined landmark did not pay
+        # the count test's window: (sensor position (3,) [m], rssi [dB], factor sigma [dB])
+        self._window: deque[tuple[np.ndarray, float, float]] = deque(
+            maxlen=self.config.ekf.sum_window_readings
+        )
+        self._last_k: int | None = None
+        self._last_t: float | None = None
+        self._bank: LandmarkBank | None = None
+
+    # -- the state ---------------------------------------------------------------------------
+    def estimates(self) -> dict[int, tuple[np.ndarray, float]]:
+        """Every live hypothesis (joint and mirror): j -> (position (3,) [m], A [dB])."""
+        out = {
+            j: (row[:3].copy(), float(row[3]))
+            for j, row in zip(self.joint.order, self.joint.landmarks(), strict=True)
+        }
+        out.update({j: (f.x[:3].copy(), float(f.x[3])) for j, f in self.siblings.items()})
+        return out
+
+    def _drop(self, j: int) -> None:
+        if j in self.joint:
+            self.joint.remove(j)
+        else:
+            self.siblings.pop(j, None)
+
+    # -- one step ----------------------------------------------------------------------------
+    def add_step(self, step: Step) -> None:
+        cfg = self.config
+        check_step_time(step, self._last_k, self._last_t)
+        q = cfg.ekf.process_sigma_m**2
+        self.joint.predict(q)
+        for f in self.siblings.values():
+            f.predict(q)
+        for obs in usable_observations(step, len(cfg.mounts), self.counters):
+            p = step.world_T_ee.compose(cfg.mounts[obs.sensor_id]).translation()
+            self._take(step, obs, p)
+        n = cfg.rssi.n
+        self.manager.note_estimates(self.estimates())
+        spawn = self.manager.try_spawn(n)
+        if spawn is not None:
+            self._spawn(spawn)
+        for j in self.manager.prune(self.estimates(), n):
+            self._drop(j)
+        self._sync_leaders()
+        self._count_test()
+        self._merge()
+        self._sync_leaders()
+        self._last_k, self._last_t = step.k, step.t_s
+        self.counters.n_steps += 1
+        self._bank = None
+
+    def _sigma(self, p: np.ndarray, js: list[int], still_s: float) -> float:
+        """The reading's factor sigma [dB]: the smallest over landmarks js at their prior
+        estimates (a heteroscedastic model; none: the far sigma)."""
+        model = self.config.rssi
+        if not model.heteroscedastic:
+            return model.factor_sigma_db
+        if not js:
+            return reading_sigma_db(model, p, None, 0.0)
+        out = math.inf
+        for j in js:
+            x, P = (
+                self.joint.block(j) if j in self.joint else (self.siblings[j].x, self.siblings[j].P)
+            )
+            out = min(out, reading_sigma_db(model, p, x[:3], float(np.trace(P[:3, :3])), still_s))
+        return out
+
+    def _take(self, step: Step, obs: Observation, p: np.ndarray) -> None:
+        """One usable observation at sensor position p (3,) [m]."""
+        cfg, model = self.config, self.config.rssi
+        ekf = cfg.ekf
+        z = obs.rssi
+        if not self.joint.order:
+            self._window.append((p, z, self._sigma(p, [], obs.still_s)))
+            if model.is_censored(z):  # a non-detection gives no sphere
+                self.counters.n_censored_unassociated += 1
+                return
+            self.manager.pool_add(
+                PoolEntry(step.k, step.t_s, obs.sensor_id, p, z, obs.range_m, obs.range_sigma_m)
+            )
+            return
+        X = self.joint.landmarks()
+        rd = summed_reading(model, p, X, z, ekf.sum_contribute_db)
+        touched = [j for j, c in zip(self.joint.order, rd.contributes, strict=True) if c]
+        # each mirror sibling: the sum of the other groups' joint landmarks and itself
+        alts: list[tuple[int, SummedReading]] = []
+        for s, f in self.siblings.items():
+            g = self.manager.group_of(s)
+            rows = [i for i, j in enumerate(self.joint.order) if self.manager.group_of(j) != g]
+            Xs = np.vstack([X[rows], f.x[None, :]])
+            alts.append((s, summed_reading(model, p, Xs, z, ekf.sum_contribute_db)))
+        sigma = self._sigma(p, touched + [s for s, a in alts if a.contributes[-1]], obs.still_s)
+        self._window.append((p, z, sigma))
+        if not model.is_censored(z):
+            limit = ekf.sum_unexplained_sigma * sigma / math.sqrt(model.correlation_readings)
+            if -rd.r > limit and all(-a.r > limit for _, a in alts):
+                self._pool(step, obs, p, z + rd.r)
+                return
+        groups = {self.manager.group_of(j) for j in touched}
+        groups |= {self.manager.group_of(s) for s, a in alts if a.contributes[-1]}
+        for g in sorted(groups):
+            self.manager.record(g, p, z, sigma)
+        gate = 3.0 * cfg.robust.association_gate_sigma
+        R = sigma * sigma
+        if not rd.informative:
+            self.n_censored_skipped += 1
+        elif not self.joint.correct(rd, R, gate):
+            self.n_gated += 1
+        for s, a in alts:
+            if not (a.informative and a.contributes[-1]):
+                continue
+            f = self.siblings[s]
+            H = a.H[:, -4:]
+            y = -a.r
+            S = float((H @ f.P @ H.T)[0, 0]) + R
+            if y * y / S > gate * gate:
+                self.n_gated += 1
+                continue
+            f.x, f.P = joseph_correct(f.x, f.P, y, H, S, R)
+
+    def _pool(self, step: Step, obs: Observation, p: np.ndarray, pred_db: float) -> None:
+        """Pool an unexplained detection with its excess over the prediction pred_db [dB]."""
+        model = self.config.rssi
+        excess_db = obs.rssi + 10.0 * math.log10(1.0 - 10.0 ** ((pred_db - obs.rssi) / 10.0))
+        rng = model.range_from_rssi(excess_db)
+        self.manager.pool_add(
+            PoolEntry(step.k, step.t_s, obs.sensor_id, p, excess_db, rng.range_m, rng.sigma_m)
+        )
+        self.n_unexplained += 1
+
+    # -- how many sources ------------------------------------------------------------------
+    def _spawn(self, spawn: Spawn) -> None:
+        """The group's best hypothesis joins the joint state, a mirror stays its own filter;
+        P0 as the per-landmark EKF's (inverse Fisher information of the pool's readings).
+        Beside landmarks already there, each hypothesis is first refined on the window's
+        readings under the sum, the others held (the pool saw only the readings that exceed
+        the prediction), and the group is retired unless the refined best one pays: adding
+        it lowers the window's chi-square by init.prune_delta_chi2 or more."""
+        cfg = self.config
+        c = np.array([e.position_m for e in spawn.entries])
+        for q, hyp in enumerate(spawn.hypotheses):
+            x = np.concatenate([hyp.position_m, [hyp.source_strength]])
+            P = spawn_covariance(cfg.priors, independent_jacobian(cfg.rssi, hyp.position_m, c))
+            if len(self.joint) > 0:
+                x, gain = self._refine(x)
+                if q == 0 and gain < self._penalty():
+                    logger.info(
+                        "landmark group %d: its refined spawn gains chi2 %.2f; retired",
+                        spawn.g,
+                        gain,
+                    )
+                    self.manager.retire([h.j for h in spawn.hypotheses])
+                    self.n_spawns_refused += 1
+                    return
+            if q == 0:
+                self.joint.add(hyp.j, x, P)
+            else:
+                self.siblings[hyp.j] = _LandmarkEkf(x, P)
+
+    def _refine(self, x0: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, float]:
+        """Gauss-Newton on one new landmark x0 (4,) [t m, A dB] over the window's readings
+        under the sum with the joint landmarks held, the loose landmark and strength priors
+        about x0 (steps halved until the cost falls). Returns (x, the chi-square the window
+        loses by adding it)."""
+        cfg, model = self.config, self.config.rssi
+        pos = np.array([w[0] for w in self._window])
+        z = np.array([w[1] for w in self._window])
+        sig = np.array([w[2] for w in self._window])
+        X = self.joint.landmarks()
+        pri = cfg.priors
+        lam = np.array([1.0 / pri.landmark_sigma_m**2] * 3 + [1.0 / pri.strength_sigma_db**2])
+
+        def terms(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+            Xs = np.vstack([X, x[None, :]])
+            r, d_src, d_a, _ = model.residual_sum(pos, Xs[:, :3], Xs[:, 3], z)
+            e = r / sig
+            Jr = np.hstack([d_src[:, -1, :], d_a[:, -1:]]) / sig[:, None]
+            dx = x - x0
+            return float(e @ e + dx @ (lam * dx)), e, Jr
+
+        x = x0.copy()
+        cost, e, Jr = terms(x)
+        for _ in range(iterations):
+            step = np.linalg.solve(Jr.T @ Jr + np.diag(lam), -(Jr.T @ e + lam * (x - x0)))
+            for _half in range(6):
+                c_new, e_new, J_new = terms(x + step)
+                if c_new < cost:
+                    break
+                step = 0.5 * step
+            else:
+                break
+            x, cost, e, Jr = x + step, c_new, e_new, J_new
+            if float(np.max(np.abs(step))) < 1e-6:
+                break
+        r_without = model.residual_sum(pos, X[:, :3], X[:, 3], z)[0]
+        with_x = float(e @ e)
+        return x, float(np.sum((r_without / sig) ** 2)) - with_x
+
+    def _sync_leaders(self) -> None:
+        """The joint state holds each group's leader: swap a sibling the mirror pruning made
+        leader with the group's joint landmark, and promote a leader whose group has none."""
+        mgr = self.manager
+        leaders = mgr.leaders()
+        in_joint = {mgr.group_of(j): j for j in self.joint.order}
+        for s in [s for s in self.siblings if s in leaders]:
+            g = mgr.group_of(s)
+            f = self.siblings.pop(s)
+            old = in_joint.get(g)
+            if old is not None:
+                self.siblings[old] = _LandmarkEkf(*self.joint.remove(old))
+            self.joint.add(s, f.x, f.P)
+
+    def _penalty(self) -> float:
+        """What one source must earn in the window's chi-square: sum_count_penalty times the
+        BIC's 4 ln(N_eff) (position and strength), N_eff = window readings / tau."""
+        n_eff = len(self._window) / self.config.rssi.correlation_readings
+        return self.config.ekf.sum_count_penalty * 4.0 * math.log(max(n_eff, math.e))
+
+    def _retire_group(self, j: int) -> None:
+        mgr = self.manager
+        for k in mgr.retire(mgr.live_in_group(mgr.group_of(j))):
+            self._drop(k)
+
+    def _count_test(self) -> None:
+        """Retire the joint landmark whose removal costs least, if below prune_delta_chi2
+        over the window's readings it contributes to (see the module docstring)."""
+        cfg, model = self.config, self.config.rssi
+        J = len(self.joint)
+        if J == 0 or not self._window:
+            return
+        pos = np.array([w[0] for w in self._window])
+        z = np.array([w[1] for w in self._window])
+        sig = np.array([w[2] for w in self._window])
+        X = self.joint.landmarks()
+        r_all, _, d_a, _ = model.residual_sum(pos, X[:, :3], X[:, 3], z)
+        chi_all = float(np.sum((r_all / sig) ** 2))
+        thr = 10.0 ** (-cfg.ekf.sum_contribute_db / 10.0)
+        penalty = self._penalty()
+        worst: tuple[int, float] | None = None
+        for i, j in enumerate(self.joint.order):
+            if int(np.sum(d_a[:, i] >= thr)) < cfg.init.min_observations:
+                continue  # not seen enough in the window: no verdict
+            if J == 1:
+                floor = np.full(len(z), model.rssi_from_concentration(0.0))
+                r_without = np.asarray(model.residual(floor, z)[0])
+            else:
+                keep = np.arange(J) != i
+                r_without = model.residual_sum(pos, X[keep, :3], X[keep, 3], z)[0]
+            cost = float(np.sum((r_without / sig) ** 2)) - chi_all
+            if cost < penalty and (worst is None or cost < worst[1]):
+                worst = (j, cost)
+        if worst is not None:
+            logger.info("landmark %d: removal costs chi2 %.2f; retired", worst[0], worst[1])
+            self._retire_group(worst[0])
+            self.n_count_pruned += 1
+
+    def _merge(self) -> None:
+        """Merge the first two joint landmarks within init.merge_distance_m (see the module
+        docstring)."""
+        X = self.joint.landmarks()
+        order = self.joint.order
+        for a in range(len(order)):
+            for b in range(a + 1, len(order)):
+                if np.linalg.norm(X[a, :3] - X[b, :3]) >= self.config.init.merge_distance_m:
+                    continue
+                keep, drop = (a, b) if X[a, 3] >= X[b, 3] else (b, a)
+                w = 10.0 ** ((X[[keep, drop], 3] - X[keep, 3]) / 10.0)
+                i = 4 * keep
+                self.joint.x[i : i + 3] = (w[0] * X[keep, :3] + w[1] * X[drop, :3]) / w.sum()
+                self.joint.x[i + 3] = X[keep, 3] + 10.0 * math.log10(float(w.sum()))
+                j_keep, j_drop = order[keep], order[drop]
+                logger.info("landmark %d merged into landmark %d", j_drop, j_keep)
+                self._retire_group(j_drop)
+                self.n_merged += 1
+                return
+
+    # -- outside hypotheses and the bank ---------------------------------------------------
+    def propose(self, proposal: LandmarkProposal) -> int | None:
+        """Seed a landmark from a proposal (see LandmarkManager.propose): its j, or None. It
+        leads a group of one, so it joins the joint state."""
+        h = self.manager.propose(proposal, self.estimates())
+        if h is not None:
+            self.joint.add(h.j, *proposal_state(h, proposal))
+            self._bank = None
+        return None if h is None else h.j
+
+    def bank(self) -> LandmarkBank:
+        if self._bank is None:
+            lms = []
+            for j in self.manager.live_landmarks():
+                if j in self.joint:
+                    x, P = self.joint.block(j)
+                elif j in self.siblings:
+                    x, P = self.siblings[j].x, self.siblings[j].P
+                else:
+                    continue
+                lms.append(
+                    Landmark(
+                        j=j,
+                        position_m=x[:3].copy(),
+                        covariance_m2=P[:3, :3].copy(),
+                        source_strength=float(x[3]),
+                        n_observations=self.manager.n_observations(j),
+                        strength_sigma_db=math.sqrt(max(float(P[3, 3]), 0.0)),
+                    )
+                )
+            self._bank = rank_landmarks(self._last_t or 0.0, lms, self.manager.leaders())
+        return self._bank
