@@ -31,6 +31,17 @@ and NEES (3 dof: e^T P^-1 e with the landmark's marginal covariance):
     .venv/bin/python benchmarks/bench_sum_model.py --sections solver,estimator \
         [--trial three] [--seeds 20] --logs pair_map_1.mcap distractors_map_1.mcap
 
+The online EKF under each measurement (``[estimator.ekf] measurement``, "one": one filter per
+landmark; "sum": the joint EKF of oio_slam.estimation.ekf_sum), no seeding:
+
+* ``online``: the synthetic trial of each seed (--trial; arc5: arc_sources(5, 1.0), five
+  sources 0.18 m apart at 1 dB) fed step by step to make_estimator("ekf") with the trial's
+  estimator settings; its final bank scored per source as in ``solver`` (--found-radius),
+  plus the landmarks it holds and its median step time.
+
+    .venv/bin/python benchmarks/bench_sum_model.py --sections online --trial arc5 \
+        --seeds 5 --found-radius 0.05
+
 The count (oio_slam.estimation.batch_count.select_count, ``[estimator.batch] count``):
 
 * ``count``: summed synthetic problems with J = 1, 2, 3 sources (--counts; arc_sources at
@@ -84,6 +95,12 @@ def three_sources(n_steps: int) -> SyntheticTrialConfig:
     problem whose summed fit is near-Gaussian (tests/estimation/test_batch_sum.py checks its
     NEES)."""
     return arc_sources(3, 0.8, n_steps=n_steps)
+
+
+def arc_five_sources(n_steps: int) -> SyntheticTrialConfig:
+    """Five sources 0.18 m apart inside the sweep, 1 dB readings
+    (:func:`oio_slam.estimation.synthetic.arc_sources`)."""
+    return arc_sources(5, 1.0, n_steps=n_steps)
 
 
 def run_seed(tc: SyntheticTrialConfig, seed: int) -> dict:
@@ -179,6 +196,27 @@ def run_estimator(tc: SyntheticTrialConfig, seed: int, radius_m: float) -> dict:
             est.recording, dataclasses.replace(cfg.batch, measurement=m)
         )
         out[m] = _bank_score(b.bank(), trial.sources_m, radius_m)
+    return out
+
+
+def run_online(tc: SyntheticTrialConfig, seed: int, radius_m: float) -> dict:
+    """The online EKF under each measurement on the trial of seed, scored at the end."""
+    import time
+
+    from oio_slam.estimation import EkfConfig, EstimatorConfig, make_estimator
+
+    trial = make_trial(tc, np.random.default_rng(seed))
+    out: dict = {"seed": seed}
+    for m in MEASUREMENTS:
+        cfg = EstimatorConfig(**estimator_config_kwargs(tc), ekf=EkfConfig(measurement=m))
+        est = make_estimator("ekf", cfg)
+        step_s = []
+        for s in trial.steps:
+            t0 = time.perf_counter()
+            est.add_step(s)
+            step_s.append(time.perf_counter() - t0)
+        out[m] = _bank_score(est.bank(), trial.sources_m, radius_m)
+        out[m]["step_ms_median"] = 1e3 * float(np.median(step_s))
     return out
 
 
@@ -350,7 +388,10 @@ def summarise(rows: list[dict]) -> dict:
             "nees_mean": float(np.mean(nees)) if nees else None,
             "nees_median": float(np.median(nees)) if nees else None,
             "unmatched_landmarks": int(sum(r[m]["n_unmatched"] for r in rows)),
+            "landmarks": [r[m]["n_landmarks"] for r in rows],
         }
+        if all("step_ms_median" in r[m] for r in rows):
+            out[m]["step_ms_median"] = float(np.median([r[m]["step_ms_median"] for r in rows]))
     return out
 
 
@@ -376,8 +417,8 @@ def main() -> None:
     ap.add_argument(
         "--sections",
         default="fit",
-        help="comma-separated: fit (the scipy comparison), solver, estimator, count, none "
-        "(default fit)",
+        help="comma-separated: fit (the scipy comparison), solver, estimator, online, count, "
+        "none (default fit)",
     )
     ap.add_argument(
         "--counts", default="1,2,3", help="count section: source counts (default 1,2,3)"
@@ -397,16 +438,18 @@ def main() -> None:
     ap.add_argument("--found-radius", type=float, default=0.10, help="[m] (default 0.10)")
     ap.add_argument(
         "--trial",
-        choices=("five", "three"),
+        choices=("five", "three", "arc5"),
         default="five",
-        help="synthetic sources: five (the 5-source bench, default) or three (0.28 m apart)",
+        help="synthetic sources: five (the 5-source bench, default), three (0.28 m apart) or "
+        "arc5 (arc_sources(5, 1.0): five 0.18 m apart at 1 dB, inside the sweep)",
     )
     args = ap.parse_args()
     sections = {x.strip() for x in args.sections.split(",") if x.strip()}
-    unknown = sections - {"fit", "solver", "estimator", "count", "none"}
+    unknown = sections - {"fit", "solver", "estimator", "online", "count", "none"}
     if unknown:
         ap.error(f"unknown sections {sorted(unknown)}")
-    tc = five_sources(args.steps) if args.trial == "five" else three_sources(args.steps)
+    trials = {"five": five_sources, "three": three_sources, "arc5": arc_five_sources}
+    tc = trials[args.trial](args.steps)
     figures: dict = {"trial": args.trial, "steps": args.steps, "found_radius_m": args.found_radius}
     if "fit" in sections:
         rows = [run_seed(tc, seed) for seed in range(args.seeds)]
@@ -422,7 +465,7 @@ def main() -> None:
         }
         print(f"median: {med}")
         figures.update({"trials": rows, "median": med})
-    for name, fn in (("solver", run_solver), ("estimator", run_estimator)):
+    for name, fn in (("solver", run_solver), ("estimator", run_estimator), ("online", run_online)):
         if name in sections:
             rows = [fn(tc, seed, args.found_radius) for seed in range(args.seeds)]
             _print_rows(name, rows, "seed")

@@ -223,6 +223,11 @@ class EkfConfig:
     # "sum": the penalty per source in units of the BIC's 4 ln(N_eff), N_eff = the window's
     # readings / rssi.correlation_readings (1: plain BIC)
     sum_count_penalty: float = 1.0
+    # "sum": every this many steps (0: never) a scan looks for one more source: the point of
+    # a grid over the window's sensor positions, sum_scan_grid_m apart [m], and strength that
+    # lower the window's chi-square most (oio_slam.estimation.ekf_sum)
+    sum_scan_every: int = 10
+    sum_scan_grid_m: float = 0.10
     # re-weigh settled readings (a heteroscedastic model only): when a filter's position or
     # the root of its position variance has moved by reweight_move_m [m] since their sigmas
     # were last taken, each settled reading it holds is weighed again at the new estimate
@@ -240,6 +245,7 @@ class EkfConfig:
                 "sum_contribute_db",
                 "sum_unexplained_sigma",
                 "sum_count_penalty",
+                "sum_scan_grid_m",
             ),
         )
         if self.measurement not in EKF_MEASUREMENTS:
@@ -249,6 +255,8 @@ class EkfConfig:
             )
         if self.sum_window_readings < 1:
             raise ConfigError("estimator config: ekf.sum_window_readings must be >= 1")
+        if self.sum_scan_every < 0:
+            raise ConfigError("estimator config: ekf.sum_scan_every must be >= 0 (0: no scan)")
         if self.measurement == "sum" and self.reweight_settled:
             raise ConfigError(
                 "estimator config: ekf.reweight_settled re-takes readings one filter at a "

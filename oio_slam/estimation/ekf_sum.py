@@ -40,14 +40,36 @@ are recorded in the manager's groups as the per-landmark EKF records them, so mi
 sibling the leader, the two swap places (the one leaving keeps its marginal block, the one
 entering starts with zero cross-covariance).
 
-How many sources: besides the spawn, after every step the count test looks at the last
-sum_window_readings usable readings. For each joint landmark j that contributes to at least
-init.min_observations of them, its removal's cost is the rise of their chi-square
-(factor sigmas, one-sided for non-detections) when j is left out of the sum, at the present
-estimate (a lone landmark left out predicts the floor, rssi_from_concentration(0)). When the
-smallest cost is below init.prune_delta_chi2 that landmark's group is retired
-(n_count_pruned). Two joint landmarks within init.merge_distance_m merge into the stronger:
-its position the concentration-weighted mean, its strength the summed one (n_merged).
+How many sources, online, over a window of the last sum_window_readings usable readings
+(detections and non-detections, with the factor sigma each was weighed with); chi-squares in
+factor sigmas, one-sided for non-detections, at the present estimate; the penalty of one
+source is sum_count_penalty * 4 ln(N_eff), N_eff = the window's readings /
+rssi.correlation_readings (the BIC of 4 parameters):
+
+* **Spawn** (the manager's, from the pool): with no landmark yet exactly the per-landmark
+  EKF's first spawn. Beside landmarks already there, the pool saw only readings that exceed
+  the prediction, so the spawned hypothesis is first refined by Gauss-Newton on the window's
+  readings under the sum, the joint landmarks held; the group is retired unless the refined
+  best one lowers the window's chi-square by the penalty (n_spawns_refused).
+* **Scan**, every sum_scan_every steps: a grid over the window's sensor positions (widened
+  by SCAN_MARGIN_M, sum_scan_grid_m apart, init.min_separation_m from every live landmark)
+  times SCAN_STRENGTHS_DB about the calibrated a_db: the source that, added to the sum,
+  lowers the window's chi-square most, refined as a spawn; proposed to the manager
+  (LandmarkManager.propose: sigma, separation and count checks) when it pays the penalty
+  (n_scan_spawns). Else each joint landmark is replaced, in turn, by the best one source
+  (relocate) or two (split, one penalty more) given the others, and the best move is taken
+  when it lowers the chi-square by init.prune_delta_chi2 (n_relocated): a one-source fit of
+  several sources stays at a far-and-strong compromise otherwise. A moved or scanned
+  landmark starts with the inverse information of the window's readings (which the joint
+  state has already taken for the others: an approximation) and no cross-covariance.
+* **Prune**: each joint landmark that contributes to init.min_observations readings of the
+  window is weighed by its removal's cost, the rise of the window's chi-square when it is
+  left out of the sum; when the smallest cost is below the penalty that landmark's group is
+  retired (n_count_pruned). A lone landmark is not weighed against none (its spawn passed the
+  manager's gate): under a plume's inflated sigma no single landmark would pay.
+* **Merge**: two joint landmarks within init.merge_distance_m become the stronger one, at
+  their concentration-weighted mean position with their summed strength (n_merged).
+
 Not combined with the AR(1) residual model or ekf.reweight_settled (ConfigError).
 Textbook letters (x, P, H, R, S, K, y) inside the filter only.
 """
@@ -80,6 +102,13 @@ from oio_slam.models.rssi import RssiModel
 from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal, Observation, Step
 
 logger = logging.getLogger(__name__)
+
+#: the scan's grid covers the window's sensor positions widened by this on every side [m]
+SCAN_MARGIN_M = 0.10
+#: the strengths the scan tries at every grid point, about the model's calibrated a_db [dB]
+SCAN_STRENGTHS_DB = np.arange(-24.0, 12.1, 6.0)
+#: the scan evaluates at most this many (point, strength, reading) terms at once
+SCAN_CHUNK = 2_000_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -201,6 +230,8 @@ class SumEkfEstimator:
         self.n_count_pruned = 0  # groups retired by the count test
         self.n_merged = 0
         self.n_spawns_refused = 0  # spawns whose refined landmark did not pay
+        self.n_scan_spawns = 0  # landmarks the scan started
+        self.n_relocated = 0  # joint landmarks the scan moved
         # the count test's window: (sensor position (3,) [m], rssi [dB], factor sigma [dB])
         self._window: deque[tuple[np.ndarray, float, float]] = deque(
             maxlen=self.config.ekf.sum_window_readings
@@ -244,6 +275,9 @@ class SumEkfEstimator:
         for j in self.manager.prune(self.estimates(), n):
             self._drop(j)
         self._sync_leaders()
+        every = cfg.ekf.sum_scan_every
+        if every > 0 and spawn is None and (step.k + 1) % every == 0:
+            self._scan()
         self._count_test()
         self._merge()
         self._sync_leaders()
@@ -344,7 +378,9 @@ class SumEkfEstimator:
             x = np.concatenate([hyp.position_m, [hyp.source_strength]])
             P = spawn_covariance(cfg.priors, independent_jacobian(cfg.rssi, hyp.position_m, c))
             if len(self.joint) > 0:
-                x, gain = self._refine(x)
+                X = self.joint.landmarks()
+                x, cost, _ = self._refine(x, X)
+                gain = self._window_chi2(X) - cost
                 if q == 0 and gain < self._penalty():
                     logger.info(
                         "landmark group %d: its refined spawn gains chi2 %.2f; retired",
@@ -359,21 +395,30 @@ class SumEkfEstimator:
             else:
                 self.siblings[hyp.j] = _LandmarkEkf(x, P)
 
-    def _refine(self, x0: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, float]:
-        """Gauss-Newton on one new landmark x0 (4,) [t m, A dB] over the window's readings
-        under the sum with the joint landmarks held, the loose landmark and strength priors
-        about x0 (steps halved until the cost falls). Returns (x, the chi-square the window
-        loses by adding it)."""
+    def _window_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The window's sensor positions (M, 3) [m], readings (M,) [dB], factor sigmas (M,)."""
+        w = self._window
+        return (
+            np.array([e[0] for e in w]).reshape(-1, 3),
+            np.array([e[1] for e in w]),
+            np.array([e[2] for e in w]),
+        )
+
+    def _refine(
+        self, x0: np.ndarray, X: np.ndarray, iterations: int = 10
+    ) -> tuple[np.ndarray, float, np.ndarray]:
+        """Gauss-Newton on one landmark x0 (4,) [t m, A dB] over the window's readings under
+        the sum with landmarks X (J, 4) held (J may be 0), the loose landmark and strength
+        priors about x0 (steps halved until the cost falls). Returns (x, the window's
+        chi-square with x, the inverse information (4, 4) of the window's readings and the
+        priors at x)."""
         cfg, model = self.config, self.config.rssi
-        pos = np.array([w[0] for w in self._window])
-        z = np.array([w[1] for w in self._window])
-        sig = np.array([w[2] for w in self._window])
-        X = self.joint.landmarks()
+        pos, z, sig = self._window_arrays()
         pri = cfg.priors
         lam = np.array([1.0 / pri.landmark_sigma_m**2] * 3 + [1.0 / pri.strength_sigma_db**2])
 
         def terms(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-            Xs = np.vstack([X, x[None, :]])
+            Xs = np.vstack([X.reshape(-1, 4), x[None, :]])
             r, d_src, d_a, _ = model.residual_sum(pos, Xs[:, :3], Xs[:, 3], z)
             e = r / sig
             Jr = np.hstack([d_src[:, -1, :], d_a[:, -1:]]) / sig[:, None]
@@ -394,9 +439,147 @@ class SumEkfEstimator:
             x, cost, e, Jr = x + step, c_new, e_new, J_new
             if float(np.max(np.abs(step))) < 1e-6:
                 break
-        r_without = model.residual_sum(pos, X[:, :3], X[:, 3], z)[0]
-        with_x = float(e @ e)
-        return x, float(np.sum((r_without / sig) ** 2)) - with_x
+        P = np.linalg.inv(Jr.T @ Jr + np.diag(lam))
+        return x, float(e @ e), 0.5 * (P + P.T)
+
+    def _window_chi2(self, X: np.ndarray) -> float:
+        """The window's chi-square under the sum of landmarks X (J, 4) (J = 0: the floor)."""
+        model = self.config.rssi
+        pos, z, sig = self._window_arrays()
+        if len(X) == 0:
+            floor = np.full(len(z), model.rssi_from_concentration(0.0))
+            r = np.asarray(model.residual(floor, z)[0])
+        else:
+            r = model.residual_sum(pos, X[:, :3], X[:, 3], z)[0]
+        return float(np.sum((r / sig) ** 2))
+
+    def _grid(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The scan's grid (G, 3) [m]: the window's sensors' box widened by SCAN_MARGIN_M,
+        sum_scan_grid_m apart; each point's source at the calibrated a_db in concentration at
+        every window reading (G, M); the box's corners (2, 3) [m]."""
+        cfg, model = self.config, self.config.rssi
+        pos, _, _ = self._window_arrays()
+        lo, hi = pos.min(axis=0) - SCAN_MARGIN_M, pos.max(axis=0) + SCAN_MARGIN_M
+        axes = [np.arange(lo[k], hi[k] + 1e-9, cfg.ekf.sum_scan_grid_m) for k in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        off = grid[:, None, :] - pos[None, :, :]
+        lin = np.power(10.0, model.predict_sq(np.einsum("gmk,gmk->gm", off, off)) / 10.0)
+        return grid, lin, np.array([lo, hi])
+
+    def _best_addition(
+        self, X: np.ndarray, away_m: np.ndarray, grid: np.ndarray, lin: np.ndarray
+    ) -> tuple[float, np.ndarray]:
+        """The grid point and strength (x0 (4,)) whose source, added to the sum of landmarks
+        X (J, 4), gives the window's lowest chi-square (returned with it), over the points of
+        grid (G, 3) [m] (lin: :meth:`_grid`'s) init.min_separation_m from every position in
+        away_m (K, 3) [m]. (inf, nan) when no point is left."""
+        cfg, model = self.config, self.config.rssi
+        pos, z, sig = self._window_arrays()
+        if len(X):  # the summed prediction in concentration: a point's source adds to it
+            base = np.power(10.0, model.predict_sum(pos, X[:, :3], X[:, 3])[0] / 10.0)
+        else:
+            base = np.zeros(len(z))
+        ok = np.ones(len(grid), bool)
+        if len(away_m):
+            gap = np.min(np.linalg.norm(grid[:, None, :] - away_m[None, :, :], axis=2), axis=1)
+            ok = gap >= cfg.init.min_separation_m
+        idx = np.flatnonzero(ok)
+        if len(idx) == 0:
+            return math.inf, np.full(4, math.nan)
+        scale = np.power(10.0, SCAN_STRENGTHS_DB / 10.0)  # about the calibrated a_db
+        best = (math.inf, 0, 0)
+        chunk = max(1, SCAN_CHUNK // (len(scale) * len(z)))
+        for s0 in range(0, len(idx), chunk):
+            rows = idx[s0 : s0 + chunk]
+            total = 10.0 * np.log10(base + lin[rows][:, None, :] * scale[None, :, None])
+            r = np.asarray(model.residual(total, z)[0])
+            c = np.sum((r / sig) ** 2, axis=2)  # (points, strengths)
+            q = int(np.argmin(c))
+            if c.flat[q] < best[0]:
+                best = (float(c.flat[q]), int(rows[q // len(scale)]), q % len(scale))
+        x0 = np.concatenate([grid[best[1]], [model.a_db + SCAN_STRENGTHS_DB[best[2]]]])
+        return best[0], x0
+
+    def _scan(self) -> None:
+        """The scan (module docstring): one more source, refined and proposed to the manager
+        (LandmarkManager.propose: its sigma, separation and count checks) when it pays the
+        penalty; else the relocation of the joint landmark that gains most, if it gains
+        init.prune_delta_chi2."""
+        cfg = self.config
+        if len(self.joint) == 0 or len(self._window) < cfg.init.min_observations:
+            return
+        X = self.joint.landmarks().copy()
+        now = self._window_chi2(X)
+        live = np.array([v[0] for v in self.estimates().values()]).reshape(-1, 3)
+        grid, lin, box = self._grid()
+
+        def inside(x: np.ndarray) -> bool:  # a refined source left in the scanned box
+            return bool(np.all(np.isfinite(x)) and np.all((x[:3] >= box[0]) & (x[:3] <= box[1])))
+
+        if len(self.manager.live_landmarks()) < cfg.init.max_landmarks:
+            cost, x0 = self._best_addition(X, live, grid, lin)
+            if now - cost >= self._penalty():
+                x, cost, P = self._refine(x0, X)
+                if now - cost >= self._penalty() and inside(x):
+                    prop = LandmarkProposal(x[:3].copy(), P[:3, :3].copy(), float(x[3]), 1.0)
+                    h = self.manager.propose(prop, self.estimates())
+                    if h is not None:
+                        logger.info(
+                            "landmark %d spawned by scan at %s (chi2 %.1f -> %.1f)",
+                            h.j,
+                            np.round(x[:3], 3).tolist(),
+                            now,
+                            cost,
+                        )
+                        self.joint.add(h.j, x, P)
+                        self.n_scan_spawns += 1
+                        return
+        # relocate or split: each joint landmark replaced by the best one or two sources given
+        # the others (a one-source fit of several sources stays at its compromise otherwise)
+        margin, penalty = cfg.init.prune_delta_chi2, self._penalty()
+        best: tuple[float, int, list[tuple[np.ndarray, np.ndarray]]] | None = None
+        for i, j in enumerate(self.joint.order):
+            held = X[np.arange(len(X)) != i]
+            away = np.array([v[0] for k, v in self.estimates().items() if k != j])
+            cost, x0 = self._best_addition(held, away.reshape(-1, 3), grid, lin)
+            if not math.isfinite(cost):
+                continue
+            x1, c1, P1 = self._refine(x0, held)
+            if not inside(x1):
+                continue
+            moves = [(c1, [(x1, P1)])]
+            if len(self.manager.live_landmarks()) < cfg.init.max_landmarks:
+                both = np.vstack([held, x1[None, :]])
+                away2 = np.vstack([away.reshape(-1, 3), x1[:3]])
+                cost, x0 = self._best_addition(both, away2, grid, lin)
+                if math.isfinite(cost):
+                    x2, c2, P2 = self._refine(x0, both)
+                    if inside(x2):
+                        moves.append((c2 + penalty, [(x1, P1), (x2, P2)]))
+            score, new = min(moves, key=lambda m: m[0])
+            if score < now - margin and (best is None or score < best[0]):
+                best = (score, j, new)
+        if best is None:
+            return
+        score, j, new = best
+        logger.info(
+            "landmark %d %s %s (chi2 %.1f -> %.1f with the penalty)",
+            j,
+            "relocated to" if len(new) == 1 else "split into",
+            [np.round(x[:3], 3).tolist() for x, _ in new],
+            now,
+            score,
+        )
+        self.joint.remove(j)
+        self.joint.add(j, *new[0])
+        self.n_relocated += 1
+        if len(new) == 2:
+            x, P = new[1]
+            prop = LandmarkProposal(x[:3].copy(), P[:3, :3].copy(), float(x[3]), 1.0)
+            h = self.manager.propose(prop, self.estimates())
+            if h is not None:
+                self.joint.add(h.j, x, P)
+                self.n_scan_spawns += 1
 
     def _sync_leaders(self) -> None:
         """The joint state holds each group's leader: swap a sibling the mirror pruning made
@@ -424,15 +607,14 @@ class SumEkfEstimator:
             self._drop(k)
 
     def _count_test(self) -> None:
-        """Retire the joint landmark whose removal costs least, if below prune_delta_chi2
-        over the window's readings it contributes to (see the module docstring)."""
+        """Retire the joint landmark whose removal costs least, if below the penalty over the
+        window's readings (see the module docstring); a lone landmark is not weighed against
+        none (a spawn passed the manager's gate)."""
         cfg, model = self.config, self.config.rssi
         J = len(self.joint)
-        if J == 0 or not self._window:
+        if J < 2 or not self._window:
             return
-        pos = np.array([w[0] for w in self._window])
-        z = np.array([w[1] for w in self._window])
-        sig = np.array([w[2] for w in self._window])
+        pos, z, sig = self._window_arrays()
         X = self.joint.landmarks()
         r_all, _, d_a, _ = model.residual_sum(pos, X[:, :3], X[:, 3], z)
         chi_all = float(np.sum((r_all / sig) ** 2))
@@ -442,13 +624,7 @@ class SumEkfEstimator:
         for i, j in enumerate(self.joint.order):
             if int(np.sum(d_a[:, i] >= thr)) < cfg.init.min_observations:
                 continue  # not seen enough in the window: no verdict
-            if J == 1:
-                floor = np.full(len(z), model.rssi_from_concentration(0.0))
-                r_without = np.asarray(model.residual(floor, z)[0])
-            else:
-                keep = np.arange(J) != i
-                r_without = model.residual_sum(pos, X[keep, :3], X[keep, 3], z)[0]
-            cost = float(np.sum((r_without / sig) ** 2)) - chi_all
+            cost = self._window_chi2(X[np.arange(J) != i]) - chi_all
             if cost < penalty and (worst is None or cost < worst[1]):
                 worst = (j, cost)
         if worst is not None:
