@@ -143,7 +143,8 @@ def summed_reading(
         mask = shares >= 10.0 ** (-contribute_db / 10.0)
     else:  # only a non-detection carries no information (the model has a level)
         own = model.predict(np.linalg.norm(X[:, :3] - sensor_m, axis=1), X[:, 3])
-        mask = np.asarray(own) >= float(model.censor_db or -math.inf) - contribute_db
+        level = -math.inf if model.censor_db is None else model.censor_db
+        mask = np.asarray(own) >= level - contribute_db
     H = (np.concatenate([d_src[0], shares[:, None]], axis=1) * mask[:, None]).reshape(1, -1)
     return SummedReading(float(r[0]), H, shares.copy(), mask, informative)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from contracts.estimator_contract import EstimatorContract
@@ -11,7 +13,7 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def test_every_estimator_has_a_contract_class():
-    names = {c.name for c in (TestIsam2, TestBatch, TestEkf)}
+    names = {c.name for c in (TestIsam2, TestBatch, TestEkf, TestEkfSum)}
     assert names == set(ESTIMATORS)
 
 
@@ -35,3 +37,14 @@ class TestEkf(EstimatorContract):
 
     def make(self, config):
         return make_estimator(self.name, config)
+
+
+class TestEkfSum(EstimatorContract):
+    """The EKF under the summed measurement ([estimator.ekf] measurement = "sum")."""
+
+    name = "ekf"
+    uses_odometry = False
+
+    def make(self, config):
+        ekf = dataclasses.replace(config.ekf, measurement="sum")
+        return make_estimator(self.name, dataclasses.replace(config, ekf=ekf))
