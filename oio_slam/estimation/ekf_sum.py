@@ -408,28 +408,31 @@ class SumEkfEstimator:
     def _refine(
         self, x0: np.ndarray, X: np.ndarray, iterations: int = 10
     ) -> tuple[np.ndarray, float, np.ndarray]:
-        """Gauss-Newton on one landmark x0 (4,) [t m, A dB] over the window's readings under
-        the sum with landmarks X (J, 4) held (J may be 0), the loose landmark and strength
-        priors about x0 (steps halved until the cost falls). Returns (x, the window's
-        chi-square with x, the inverse information (4, 4) of the window's readings and the
-        priors at x)."""
+        """Gauss-Newton on new landmarks x0 ((4,) or (K, 4)) [t m, A dB] over the window's
+        readings under the sum with landmarks X (J, 4) held (J may be 0), the loose landmark
+        and strength priors about x0 (steps halved until the cost falls). Returns (x, shaped
+        as x0, the window's chi-square with it, the inverse information (4K, 4K) of the
+        window's readings and the priors at x)."""
         cfg, model = self.config, self.config.rssi
         pos, z, sig = self._window_arrays()
         pri = cfg.priors
-        lam = np.array([1.0 / pri.landmark_sigma_m**2] * 3 + [1.0 / pri.strength_sigma_db**2])
+        k = x0.size // 4
+        lam = np.tile([1.0 / pri.landmark_sigma_m**2] * 3 + [1.0 / pri.strength_sigma_db**2], k)
+        flat0 = x0.ravel()
 
         def terms(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-            Xs = np.vstack([X.reshape(-1, 4), x[None, :]])
+            Xs = np.vstack([X.reshape(-1, 4), x.reshape(-1, 4)])
             r, d_src, d_a, _ = model.residual_sum(pos, Xs[:, :3], Xs[:, 3], z)
             e = r / sig
-            Jr = np.hstack([d_src[:, -1, :], d_a[:, -1:]]) / sig[:, None]
-            dx = x - x0
+            Jr = np.concatenate([d_src[:, -k:, :], d_a[:, -k:, None]], axis=2)
+            Jr = Jr.reshape(len(z), 4 * k) / sig[:, None]
+            dx = x - flat0
             return float(e @ e + dx @ (lam * dx)), e, Jr
 
-        x = x0.copy()
+        x = flat0.copy()
         cost, e, Jr = terms(x)
         for _ in range(iterations):
-            step = np.linalg.solve(Jr.T @ Jr + np.diag(lam), -(Jr.T @ e + lam * (x - x0)))
+            step = np.linalg.solve(Jr.T @ Jr + np.diag(lam), -(Jr.T @ e + lam * (x - flat0)))
             for _half in range(6):
                 c_new, e_new, J_new = terms(x + step)
                 if c_new < cost:
@@ -441,7 +444,7 @@ class SumEkfEstimator:
             if float(np.max(np.abs(step))) < 1e-6:
                 break
         P = np.linalg.inv(Jr.T @ Jr + np.diag(lam))
-        return x, float(e @ e), 0.5 * (P + P.T)
+        return x.reshape(x0.shape), float(e @ e), 0.5 * (P + P.T)
 
     def _window_chi2(self, X: np.ndarray) -> float:
         """The window's chi-square under the sum of landmarks X (J, 4) (J = 0: the floor)."""
@@ -553,10 +556,13 @@ class SumEkfEstimator:
                 both = np.vstack([held, x1[None, :]])
                 away2 = np.vstack([away.reshape(-1, 3), x1[:3]])
                 cost, x0 = self._best_addition(both, away2, grid, lin)
-                if math.isfinite(cost):
-                    x2, c2, P2 = self._refine(x0, both)
-                    if inside(x2):
-                        moves.append((c2 + penalty, [(x1, P1), (x2, P2)]))
+                if math.isfinite(cost):  # the two refined together: x1 may leave its compromise
+                    pair, c2, P2 = self._refine(np.vstack([x1, x0]), held)
+                    if inside(pair[0]) and inside(pair[1]):
+                        blocks = [
+                            (pair[q], P2[4 * q : 4 * q + 4, 4 * q : 4 * q + 4]) for q in (0, 1)
+                        ]
+                        moves.append((c2 + penalty, blocks))
             score, new = min(moves, key=lambda m: m[0])
             if score < now - margin and (best is None or score < best[0]):
                 best = (score, j, new)
