@@ -224,13 +224,20 @@ class OlfactoryGraph:
         still_s: float = 0.0,
     ) -> None:
         """Add the factor of one reading: chained by link (AR(1) model), else independent
-        with factor sigma sigma_db [dB] (None: rssi.factor_sigma_db); still_s: how long its
-        sensor had held still [s] (kept for the batch's reweighting)."""
-        if link is None:
-            f = self.rssi_factor(k, j, i, rssi, sigma_db)
+        with factor sigma sigma_db [dB] (None: rssi.factor_sigma_db), in the window factor
+        when the window bundles them; still_s: how long its sensor had held still [s] (kept
+        for the batch's reweighting)."""
+        if link is None and window.bundled:
+            window.add_reading(k, j, i, rssi, sigma_db)
+            if self.record:  # the batch graph keeps one factor per reading
+                self.recorded_factors.append((self.rssi_factor(k, j, i, rssi, sigma_db), j))
         else:
-            f = self.ar1_rssi_factor(k, j, i, rssi, link)
-        self._add(window, graph, f, j, FactorSlot(k, j, i, rssi, f, link=link, sigma_db=sigma_db))
+            if link is None:
+                f = self.rssi_factor(k, j, i, rssi, sigma_db)
+            else:
+                f = self.ar1_rssi_factor(k, j, i, rssi, link)
+            slot = FactorSlot(k, j, i, rssi, f, link=link, sigma_db=sigma_db)
+            self._add(window, graph, f, j, slot)
         if self.record:
             sigma = self.config.rssi.factor_sigma_db if sigma_db is None else sigma_db
             self.recorded_readings.append(RecordedReading(k, j, i, rssi, sigma, still_s))
@@ -345,6 +352,7 @@ class OlfactoryGraph:
         spawn = self.manager.try_spawn(n)
         if spawn is not None:
             remove += self._add_spawn(spawn, graph, values, k, t, estimate, window)
+        remove += window.flush(graph, set(self.manager.live_landmarks()))
 
         for j in self.manager.live_landmarks():
             stamps[L(j)] = t

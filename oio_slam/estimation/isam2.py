@@ -38,7 +38,7 @@ from oio_slam.estimation.config import EstimatorConfig, Isam2Config
 from oio_slam.estimation.graph import OlfactoryGraph
 from oio_slam.estimation.landmarks import rank_landmarks
 from oio_slam.estimation.proposal import seed_update
-from oio_slam.estimation.window import ChunkSlot, ChunkWindow, FactorSlot
+from oio_slam.estimation.window import ChunkWindow, Slot
 from oio_slam.factors import pose_prior_factor
 from oio_slam.factors.keys import (
     N_KEY,  # noqa: F401  (re-exported: the old import path)
@@ -193,7 +193,7 @@ class Isam2Estimator:
                 if not values.exists(key):
                     copy_value(src, values, key)
         graph = gtsam.NonlinearFactorGraph()
-        carried: list[tuple[gtsam.NonlinearFactor, FactorSlot | ChunkSlot | None]] = []
+        carried: list[tuple[gtsam.NonlinearFactor, Slot | None]] = []
         for lf in self.window.live:
             if all(values.exists(key) for key in lf.factor.keys()):
                 carried.append((lf.factor, lf.slot))

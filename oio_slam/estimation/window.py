@@ -10,6 +10,17 @@ then leaves with its odometry factors only. This module holds that bookkeeping: 
 factor, the RSSI reading behind each per-reading factor (:class:`FactorSlot`) and each
 landmark's chunk (:class:`ChunkSlot`), with their iSAM2 factor indices once the smoother has
 taken them. No optimisation happens here.
+
+Under the inflated residual model (independent readings) in a finite window a pose's readings
+are not one factor each but one factor together (:class:`PoseSlot`,
+oio_slam.factors.rssi.rssi_pose_factor), and the chunks of the live landmarks one factor
+together (:class:`ChunksSlot`, oio_slam.factors.rssi.rssi_chunks_factor, replaced whenever a
+chunk grows): the same Gaussian factors and errors as the per-reading factors and the
+per-landmark chunks, in fewer Python calls (GTSAM's dogleg evaluates every
+factor at the linearisation point and at its trial point on each update, and copies the Values
+into each Python call). A landmark that leaves the live set (a pruned mirror hypothesis) takes
+its chunk out of the shared factor, as a factor of its own that the smoother marginalises with
+the landmark. The AR(1) model and the full smoother (no window) keep one factor per reading.
 """
 
 from __future__ import annotations
@@ -24,6 +35,7 @@ from oio_slam.estimation.ar1 import Ar1Link
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.factors import Ar1Rows, RssiChunk, rssi_ar1_batch_factor
 from oio_slam.factors.keys import N_KEY, A, L, X
+from oio_slam.factors.rssi import PoseReadings, rssi_chunks_factor, rssi_pose_factor
 
 _MIN_TRIM = 256  # live factors below which trim() does not filter
 
@@ -66,12 +78,49 @@ class ChunkSlot:
     isam_index: int | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class WindowReading:
+    """One reading in the window factor: step k, landmark j, sensor i, reading rssi [dB] and
+    the factor sigma it was weighed with [dB] (None: rssi.factor_sigma_db)."""
+
+    k: int
+    j: int
+    i: int
+    rssi: float
+    sigma_db: float | None = None
+
+
+@dataclass(slots=True, eq=False)
+class PoseSlot:
+    """The factor of independent readings of step k added in one update (one pose's
+    rssi_pose_factor), those readings, and its iSAM2 index once added. Compared by
+    identity."""
+
+    k: int
+    factor: gtsam.NonlinearFactor
+    readings: tuple[WindowReading, ...]
+    isam_index: int | None = None
+
+
+@dataclass(slots=True, eq=False)
+class ChunksSlot:
+    """The factor of the live landmarks' chunks (landmarks js), and its iSAM2 index once
+    added. Compared by identity."""
+
+    js: tuple[int, ...]
+    factor: gtsam.NonlinearFactor
+    isam_index: int | None = None
+
+
 @dataclass(slots=True, eq=False)
 class LiveFactor:
     """A factor given to iSAM2 and not removed since; slot: the reading or chunk it carries."""
 
     factor: gtsam.NonlinearFactor
-    slot: FactorSlot | ChunkSlot | None = None
+    slot: FactorSlot | ChunkSlot | PoseSlot | ChunksSlot | None = None
+
+
+Slot = FactorSlot | ChunkSlot | PoseSlot | ChunksSlot
 
 
 class ChunkWindow:
@@ -87,7 +136,7 @@ class ChunkWindow:
         self.live: list[LiveFactor] = []
         self.t_of_k: dict[int, float] = {}
         self.n_frozen_poses = 0
-        self._pending: list[tuple[int, FactorSlot | ChunkSlot]] = []  # (graph position, slot)
+        self._pending: list[tuple[int, Slot]] = []  # (graph position, slot)
         self._by_k: dict[int, list[FactorSlot]] = {}  # registered readings per pose
         self._unfrozen: list[int] = []  # poses k with RSSI factors still in iSAM2
         self._chunk_rows: dict[int, list[ChunkRow]] = {}  # j -> every row of its AR(1) chunk
@@ -96,13 +145,21 @@ class ChunkWindow:
         self._chunks: dict[int, RssiChunk] = {}
         self._chunk: dict[int, ChunkSlot] = {}  # j -> its registered chunk
         self._trim_at = _MIN_TRIM  # trim() filters the live factors once they are this many
+        # the inflated model in a finite window: one window factor (see the module docstring)
+        self.bundled = self.active and not config.rssi.ar1
+        # k -> readings of step k not yet in a factor (the next flush() makes it)
+        self._new: dict[int, tuple[PoseReadings, list[WindowReading]]] = {}
+        self._pose_slots: dict[int, list[PoseSlot]] = {}  # registered pose factors per k
+        self._bundle: ChunksSlot | None = None  # the live landmarks' shared chunk factor
+        self._alone: set[int] = set()  # landmarks whose chunk left the shared factor
+        self._chunks_changed = False  # the shared chunk factor is out of date
 
     # -- adding ------------------------------------------------------------------------------
     def add(
         self,
         graph: gtsam.NonlinearFactorGraph,
         f: gtsam.NonlinearFactor,
-        slot: FactorSlot | ChunkSlot | None = None,
+        slot: Slot | None = None,
     ) -> None:
         """Add f to this update's graph and to the live factors (slot: what it carries)."""
         if slot is not None:
@@ -112,6 +169,59 @@ class ChunkWindow:
 
     def note_pose(self, k: int, t_s: float) -> None:
         self.t_of_k[k] = t_s
+
+    def add_reading(self, k: int, j: int, i: int, rssi: float, sigma_db: float | None) -> None:
+        """Queue an independent reading (sensor i at step k on landmark j, rssi [dB], factor
+        sigma sigma_db [dB] or None for rssi.factor_sigma_db) for step k's pose factor (bundled
+        windows only), which the next :meth:`flush` adds."""
+        cfg = self.config
+        new = self._new.get(k)
+        if new is None:
+            new = (PoseReadings(X(k), cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k), [])
+            self._new[k] = new
+        het = cfg.rssi.heteroscedastic
+        sigma = cfg.rssi.factor_sigma_db if sigma_db is None or not het else sigma_db
+        new[0].add(L(j), A(j), cfg.mounts[i], rssi, sigma)
+        new[1].append(WindowReading(k, j, i, rssi, sigma_db))
+
+    def pose_readings(self, k: int) -> list[WindowReading]:
+        """The independent readings of step k in pose factors (none once frozen)."""
+        out = [r for slot in self._pose_slots.get(k, []) for r in slot.readings]
+        return out + (list(self._new[k][1]) if k in self._new else [])
+
+    def flush(self, graph: gtsam.NonlinearFactorGraph, live: set[int]) -> list[int]:
+        """Add the queued readings' pose factors to this update's graph, move the chunk of a
+        landmark no longer live to a factor of its own, and replace the shared chunk factor
+        when a chunk changed; returns the iSAM2 index of the factor it replaces, if any."""
+        if not self.bundled:
+            return []
+        n_key = N_KEY if self.config.isam2.estimate_n else None
+        for k, (pr, readings) in sorted(self._new.items()):
+            f = rssi_pose_factor(pr, n_key)
+            self.add(graph, f, PoseSlot(k, f, tuple(readings)))
+        self._new.clear()
+        for j, chunk in self._chunks.items():
+            if j not in live and j not in self._alone:
+                f = chunk.factor()
+                self.add(graph, f, ChunkSlot(j, f))
+                self._alone.add(j)
+                self._chunks_changed = True
+        if not self._chunks_changed:
+            return []
+        self._chunks_changed = False
+        remove: list[int] = []
+        old = self._bundle
+        if old is not None:
+            assert old.isam_index is not None  # registered when its factor was added
+            remove.append(old.isam_index)
+            self.live = [lf for lf in self.live if lf.slot is not old]
+            self._bundle = None
+        js = tuple(j for j in sorted(self._chunks) if j not in self._alone)
+        if js:
+            f = rssi_chunks_factor([(self._chunks[j], self._chunks[j].n_rows) for j in js])
+            self._bundle = ChunksSlot(js, f)
+            self.add(graph, f, self._bundle)
+        return remove
 
     # -- freezing ----------------------------------------------------------------------------
     def freeze(
@@ -133,7 +243,7 @@ class ChunkWindow:
         mounts = self.config.mounts
         rows: dict[int, list[ChunkRow]] = {}
         remove: list[int] = []
-        removed: set[FactorSlot] = set()
+        removed: set[FactorSlot | PoseSlot] = set()
         for k in due:
             pose = estimate.atPose3(X(k))
             for slot in self._by_k.pop(k, []):
@@ -144,6 +254,15 @@ class ChunkWindow:
                     continue
                 p = pose.compose(mounts[slot.i]).translation()
                 rows.setdefault(slot.j, []).append(ChunkRow(p, slot.rssi, slot.link, slot.sigma_db))
+            for ps in self._pose_slots.pop(k, []):
+                assert ps.isam_index is not None  # registered when its factor was added
+                remove.append(ps.isam_index)
+                removed.add(ps)
+                for rd in ps.readings:
+                    if rd.j in pruned:
+                        continue
+                    p = pose.compose(mounts[rd.i]).translation()
+                    rows.setdefault(rd.j, []).append(ChunkRow(p, rd.rssi, None, rd.sigma_db))
         due_set = set(due)
         self._unfrozen = [k for k in self._unfrozen if k not in due_set]
         self.n_frozen_poses += len(due)
@@ -156,7 +275,12 @@ class ChunkWindow:
         self, graph: gtsam.NonlinearFactorGraph, j: int, rows: list[ChunkRow]
     ) -> list[int]:
         """Append readings to landmark j's chunk factor (one per landmark, replaced by a longer
-        one); returns the iSAM2 index of the factor it replaces, if any."""
+        one; in a bundled window its rows in the shared chunk factor, which the next flush()
+        replaces); returns the iSAM2 index of the factor it replaces, if any."""
+        if self.bundled:
+            self._extend_chunk_rows(j, rows)
+            self._chunks_changed = True
+            return []
         if self.config.rssi.ar1:
             all_rows = self._chunk_rows.setdefault(j, [])
             all_rows.extend(rows)
@@ -230,12 +354,12 @@ class ChunkWindow:
         )
 
     # -- registration ------------------------------------------------------------------------
-    def take_pending(self) -> list[tuple[int, FactorSlot | ChunkSlot]]:
+    def take_pending(self) -> list[tuple[int, Slot]]:
         """The slots added since the last update, with their positions in its graph."""
         pending, self._pending = self._pending, []
         return pending
 
-    def register(self, new_indices, pending: list[tuple[int, FactorSlot | ChunkSlot]]) -> None:
+    def register(self, new_indices, pending: list[tuple[int, Slot]]) -> None:
         """Record the iSAM2 indices (new_indices[graph position]) of the slots just added."""
         if not self.active:
             return
@@ -245,7 +369,10 @@ class ChunkWindow:
             if isinstance(slot, FactorSlot):
                 self._by_k.setdefault(slot.k, []).append(slot)
                 ks.add(slot.k)
-            else:
+            elif isinstance(slot, PoseSlot):
+                self._pose_slots.setdefault(slot.k, []).append(slot)
+                ks.add(slot.k)
+            elif isinstance(slot, ChunkSlot):
                 self._chunk[slot.j] = slot
         self._unfrozen = sorted(set(self._unfrozen) | ks)
 
@@ -254,6 +381,7 @@ class ChunkWindow:
         self._by_k.clear()
         self._chunk.clear()
         self._unfrozen.clear()
+        self._pose_slots.clear()
 
     def trim(self, estimate: gtsam.Values) -> None:
         """Drop live factors on marginalised variables once the list has doubled since the

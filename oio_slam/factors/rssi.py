@@ -500,10 +500,10 @@ class RssiChunk:
         Gram matrix (D + 1, D + 1)."""
         model = self.model
         pT, z, sig = self._pT[:, m0:m1], self._z[m0:m1], self._sigma[m0:m1]
-        dx, dy, dz = lm[0] - pT[0], lm[1] - pT[1], lm[2] - pT[2]
-        d_sq = dx * dx
-        d_sq += dy * dy
-        d_sq += dz * dz
+        diff = lm[:, None] - pT  # (3, M): landmark - sensor
+        sq = diff * diff
+        d_sq = sq[0] + sq[1]
+        d_sq += sq[2]
         d2 = d_sq + model.near_field_m**2 if model.near_field_m > 0.0 else d_sq
         # log10(d_eff) through the natural log (twice as fast here; equal up to rounding)
         lg = np.log(np.maximum(d2, model.min_range_m**2))
@@ -513,6 +513,10 @@ class RssiChunk:
         if model.censor_db is None:
             e = pred - z
             e /= sig
+            if not jacobians and self.kernel == "huber":
+                # sum of w e^2, w = min(1, k / |e|): e^2 within the kernel, k |e| beyond it
+                ae = np.abs(e)
+                return float(ae @ np.minimum(ae, self.kernel_k)), None
             sw = np.sqrt(kernel_weight(e, self.kernel, self.kernel_k))
         else:
             r, dr = model.residual(pred, z)
@@ -529,7 +533,7 @@ class RssiChunk:
         g = c * (-n_ * _TEN_OVER_LN10) / np.maximum(d2, model.min_range_m**2)
         if np.any(clamped):  # the direction to a coincident source is undefined
             g = g * ~clamped
-        B[0], B[1], B[2] = g * dx, g * dy, g * dz
+        np.multiply(g, diff, out=B[0:3])
         B[3] = c
         if self.dim == 5:
             B[4] = c * (-10.0 * lg)
@@ -712,3 +716,286 @@ def rssi_ar1_batch_factor(
     k = _keys(keys, (2, 3), "rssi_ar1_batch_factor")
     error = partial(_rssi_ar1_batch_error, model, rows, kernel)
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(rows.rssi_db)), list(k), error)
+
+
+# -- the window factor: every in-window reading and every chunk in one Python factor ----------
+
+
+def _robust_row(u: float, kernel: str, k: float) -> tuple[float, float]:
+    """(sqrt of the IRLS weight, robust loss) of one whitened residual u, as GTSAM's Robust
+    noise model on a 1-dimensional factor (its whitening, mEstimator weight and loss; the
+    "gaussian" kernel is the plain Gaussian: weight 1, loss u^2 / 2)."""
+    a = abs(u)
+    if kernel == "huber":
+        if a <= k:
+            return 1.0, u * u / 2.0
+        return math.sqrt(k / a), k * (a - k / 2.0)
+    if kernel == "tukey":
+        if a <= k:
+            t = 1.0 - u * u / (k * k)
+            return math.sqrt(t * t), k * k * (1.0 - t * t * t) / 6.0
+        return 0.0, k * k / 6.0
+    return 1.0, 0.5 * (u * u)
+
+
+@dataclass(frozen=True, slots=True)
+class _PoseEval:
+    """One evaluation of a pose's readings: inputs, the sum of their robust losses, the
+    error-only residual (sqrt(2 loss), 0, ...), and with Jacobians the whitened residuals (R,)
+    and the Jacobian blocks in the factor's key order (pose (R, 6), then each landmark's
+    (R, 3) and (R, 1), then n's (R, 1))."""
+
+    inputs: tuple
+    loss: float
+    out: np.ndarray
+    r: np.ndarray | None = None
+    blocks: list[np.ndarray] | None = None
+
+
+class PoseReadings:
+    """The independent RSSI readings taken at one fingertip pose, on keys (X, L_j, A_j[, N])
+    per reading, for :func:`rssi_pose_factor`: the rows of :func:`rssi_factor` (each whitened
+    by its own factor sigma, its robust kernel of width kernel_k sigmas, the one-sided
+    residual of a non-detection). The error functions are pure: the last evaluations (with
+    and without Jacobians) are kept and a repeat at the same inputs is free."""
+
+    __slots__ = ("pose_key", "model", "kernel", "kernel_k", "rows", "landmarks", "_evals")
+
+    def __init__(self, pose_key: int, model: RssiModel, kernel: str, kernel_k: float) -> None:
+        if kernel not in ROBUST_KERNELS:
+            raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
+        if not (math.isfinite(kernel_k) and kernel_k > 0.0):
+            raise ConfigError(f"the robust kernel width must be finite and > 0, got {kernel_k}")
+        self.pose_key = int(pose_key)
+        self.model = model
+        self.kernel = kernel
+        self.kernel_k = float(kernel_k)
+        # (landmark number in self.landmarks, ee_t_sensor (x, y, z) [m], rssi [dB],
+        # 1 / factor sigma [1/dB])
+        self.rows: list[tuple[int, tuple[float, float, float], float, float]] = []
+        self.landmarks: list[tuple[int, int]] = []  # distinct (L, A) keys, in order of arrival
+        self._evals: list[_PoseEval] = []
+
+    def add(
+        self, lm_key: int, a_key: int, ee_T_sensor: gtsam.Pose3, rssi_db: float, sigma_db: float
+    ) -> None:
+        """Append reading rssi_db [dB] of the sensor at ee_T_sensor on landmark (lm_key,
+        a_key), weighed with factor sigma sigma_db [dB]."""
+        if not math.isfinite(rssi_db):
+            raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
+        if not (math.isfinite(sigma_db) and sigma_db > 0.0):
+            raise MeasurementError(f"a reading's factor sigma must be finite and > 0: {sigma_db}")
+        tx, ty, tz = (float(x) for x in ee_T_sensor.translation())
+        pair = (int(lm_key), int(a_key))
+        if pair not in self.landmarks:
+            self.landmarks.append(pair)
+        # GTSAM's isotropic noise whitens by its stored 1 / sigma
+        self.rows.append((self.landmarks.index(pair), (tx, ty, tz), float(rssi_db), 1.0 / sigma_db))
+        self._evals = []
+
+    def evaluate(
+        self,
+        world_T_ee: np.ndarray,
+        inputs: tuple,
+        lms: list[np.ndarray],
+        strengths: list[float],
+        n: float | None,
+        jacobians: bool,
+    ) -> _PoseEval:
+        """The readings at the pose with matrix world_T_ee (4, 4), landmark positions lms
+        ((3,) [m] each) and strengths [dB] in the order of self.landmarks, and n (None: the
+        model's); inputs: their exact values (the cache key)."""
+        for ev in self._evals:
+            if ev.inputs == inputs and (ev.r is not None or not jacobians):
+                return ev
+        model, kernel, kk = self.model, self.kernel, self.kernel_k
+        m12 = world_T_ee.ravel()[:12].tolist()
+        n_rows = len(self.rows)
+        loss = 0.0
+        rows_j = n_rows if jacobians else 0  # no arrays to fill without Jacobians
+        r = np.zeros(rows_j)
+        jx = np.zeros((rows_j, 6))
+        jl = np.zeros((rows_j, 3))
+        ja = np.zeros((rows_j, 1))
+        jn = np.zeros((rows_j, 1))
+        lm_pts = [p.tolist() for p in lms]
+        for q, (jq, mount, z, inv) in enumerate(self.rows):
+            d, u, ub = _range_terms(m12, mount, lm_pts[jq])
+            e, de_dpred = model.residual(model.predict(d, strengths[jq], n=n), z)
+            if de_dpred == 0.0:  # a non-detection where none is predicted: no information
+                continue
+            uw = e * inv
+            sw, rho = _robust_row(uw, kernel, kk)
+            loss += rho
+            if not jacobians:
+                continue
+            r[q] = uw * sw
+            dedd = model.slope(d, n=n)
+            m0, m1, m2 = mount
+            # the rows of rssi_factor's Jacobians, whitened as GTSAM does: by 1 / sigma, then
+            # by the square root of the kernel's weight
+            jx[q] = (
+                (dedd * (ub[1] * m2 - ub[2] * m1)) * inv * sw,
+                (dedd * (ub[2] * m0 - ub[0] * m2)) * inv * sw,
+                (dedd * (ub[0] * m1 - ub[1] * m0)) * inv * sw,
+                (-dedd * ub[0]) * inv * sw,
+                (-dedd * ub[1]) * inv * sw,
+                (-dedd * ub[2]) * inv * sw,
+            )
+            jl[q] = ((dedd * u[0]) * inv * sw, (dedd * u[1]) * inv * sw, (dedd * u[2]) * inv * sw)
+            ja[q, 0] = inv * sw
+            if n is not None:
+                jn[q, 0] = (-10.0 * model.log10_d_eff(d)) * inv * sw
+        out = np.zeros(n_rows)
+        out[0] = math.sqrt(2.0 * loss)
+        if not jacobians:
+            ev = _PoseEval(inputs, loss, out)
+        else:
+            blocks = [jx]
+            if len(self.landmarks) == 1:
+                blocks += [jl, ja]
+            else:  # each landmark's columns hold only its own readings' rows
+                on = np.array([row[0] for row in self.rows])
+                for jq in range(len(self.landmarks)):
+                    mask = (on == jq)[:, None]
+                    blocks += [jl * mask, ja * mask]
+            if n is not None:
+                blocks.append(jn)
+            ev = _PoseEval(inputs, loss, out, r, blocks)
+        # keep the last two of each kind (the linearisation point and a dogleg trial point)
+        with_j = [e for e in self._evals if e.r is not None and e.inputs != inputs]
+        without = [e for e in self._evals if e.r is None and e.inputs != inputs]
+        self._evals = [ev] + with_j[: 2 - jacobians] + without[: 1 + jacobians]
+        return ev
+
+
+def _range_terms(
+    m12: list[float], ee_t_sensor: tuple[float, float, float], lm: list[float]
+) -> tuple[float, tuple[float, ...], tuple[float, ...]]:
+    """:func:`_pose3_sensor_range` from the first 12 entries of the pose matrix, row by row,
+    and the landmark as floats."""
+    r00, r01, r02, t0, r10, r11, r12, t1, r20, r21, r22, t2 = m12
+    m0, m1, m2 = ee_t_sensor
+    lx, ly, lz = lm
+    dx = lx - (r00 * m0 + r01 * m1 + r02 * m2 + t0)
+    dy = ly - (r10 * m0 + r11 * m1 + r12 * m2 + t1)
+    dz = lz - (r20 * m0 + r21 * m1 + r22 * m2 + t2)
+    d = math.sqrt(dx * dx + dy * dy + dz * dz)
+    if d == 0.0:
+        return 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+    u = (dx / d, dy / d, dz / d)
+    ub = (
+        r00 * u[0] + r10 * u[1] + r20 * u[2],
+        r01 * u[0] + r11 * u[1] + r21 * u[2],
+        r02 * u[0] + r12 * u[1] + r22 * u[2],
+    )
+    return d, u, ub
+
+
+def _pose_error(
+    pr: PoseReadings, n_key: int | None, this: gtsam.CustomFactor, v: gtsam.Values, H: list | None
+) -> np.ndarray:
+    """The pose factor's residual and Jacobians. Without Jacobians the residual is
+    (sqrt(2 E), 0, ...), E the sum of the readings' robust losses (the errors of their
+    rssi_factor's), so the factor's error is E."""
+    n = float(v.atVector(n_key)[0]) if n_key is not None else None
+    world_T_ee = v.atPose3(pr.pose_key).matrix()
+    lms: list[np.ndarray] = []
+    strengths: list[float] = []
+    lm_in: list = [world_T_ee.tobytes(), n]
+    for lk, ak in pr.landmarks:
+        p = v.atPoint3(lk)
+        a = float(v.atVector(ak)[0])
+        lms.append(p)
+        strengths.append(a)
+        lm_in += [p.tobytes(), a]
+    ev = pr.evaluate(world_T_ee, tuple(lm_in), lms, strengths, n, H is not None)
+    if H is None:
+        return ev.out
+    assert ev.r is not None and ev.blocks is not None  # evaluated with Jacobians
+    for i, h in enumerate(ev.blocks):
+        H[i] = h
+    return ev.r
+
+
+def rssi_pose_factor(readings: PoseReadings, n_key: int | None = None) -> gtsam.CustomFactor:
+    """One factor for every reading of one pose (:class:`PoseReadings`), on the pose, each
+    landmark's (L, A) in order of arrival, and n_key (the path-loss exponent) when it is
+    estimated. Its Gaussian factor at a linearisation point is the stack of those of the
+    readings' :func:`rssi_factor`'s, its error the sum of theirs: one Python call per
+    evaluation instead of one per reading (GTSAM copies the Values into each)."""
+    if not readings.rows:
+        raise MeasurementError("rssi_pose_factor needs at least one reading")
+    keys = [readings.pose_key] + [k for pair in readings.landmarks for k in pair]
+    if n_key is not None:
+        keys.append(int(n_key))
+    noise = gtsam.noiseModel.Unit.Create(len(readings.rows))
+    return gtsam.CustomFactor(noise, keys, partial(_pose_error, readings, n_key))
+
+
+def _chunks_error(
+    chunks: list[tuple[RssiChunk, int]],
+    n_rows: int,
+    this: gtsam.CustomFactor,
+    v: gtsam.Values,
+    H: list | None,
+) -> np.ndarray:
+    """The stacked compressed residuals of the chunks (their first m rows each) and their
+    block Jacobians; without Jacobians (sqrt(2 E), 0, ...), E the sum of the chunks'
+    errors."""
+    keys = chunks[0][0].keys
+    n = float(v.atVector(keys[2])[0]) if len(keys) == 3 else None
+    evs = []
+    for chunk, m in chunks:
+        lk, ak = chunk.keys[0], chunk.keys[1]
+        lm = v.atPoint3(lk)
+        a = float(v.atVector(ak)[0])
+        evs.append(chunk.evaluate((lm.tobytes(), a, n), lm, a, n, m, H is not None))
+    if H is None:
+        out = np.zeros(n_rows)
+        out[0] = math.sqrt(sum(ev.sumsq for ev in evs))
+        return out
+    r = np.empty(n_rows)
+    jn = np.zeros((n_rows, 1)) if n is not None else None
+    row = 0
+    for q, ((chunk, _), ev) in enumerate(zip(chunks, evs, strict=True)):
+        R = ev.root
+        assert R is not None  # evaluate() computes it when Jacobians are asked for
+        r1 = row + chunk.dim + 1
+        hl = np.zeros((n_rows, 3))
+        ha = np.zeros((n_rows, 1))
+        hl[row:r1] = R[:, 0:3]
+        ha[row:r1] = R[:, 3:4]
+        H[2 * q] = hl
+        H[2 * q + 1] = ha
+        if jn is not None:
+            jn[row:r1] = R[:, 4:5]
+        r[row:r1] = R[:, chunk.dim]
+        row = r1
+    if jn is not None:
+        H[2 * len(chunks)] = jn
+    return r
+
+
+def rssi_chunks_factor(chunks: list[tuple[RssiChunk, int]]) -> gtsam.CustomFactor:
+    """One factor for the first m rows of several landmarks' chunks ((RssiChunk, m) pairs,
+    one per landmark, all on n or none), on each landmark's (L, A) in the given order and n
+    when they are on it: the stack of their RssiChunk.factor's compressed rows, the sum of
+    their errors, in one Python call per evaluation instead of one per chunk."""
+    if not chunks:
+        raise MeasurementError("rssi_chunks_factor needs at least one chunk")
+    with_n = len(chunks[0][0].keys) == 3
+    keys: list[int] = []
+    for chunk, m in chunks:
+        if not 0 < m <= chunk.n_rows:
+            raise MeasurementError(f"a chunk of {chunk.n_rows} rows has no first {m} rows")
+        if (len(chunk.keys) == 3) != with_n or (with_n and chunk.keys[2] != chunks[0][0].keys[2]):
+            raise MeasurementError("rssi_chunks_factor: the chunks must share n, or all lack it")
+        keys += [chunk.keys[0], chunk.keys[1]]
+    if len(set(keys)) != len(keys):
+        raise MeasurementError("rssi_chunks_factor: one chunk per landmark")
+    if with_n:
+        keys.append(chunks[0][0].keys[2])
+    n_rows = sum(chunk.dim + 1 for chunk, _ in chunks)
+    noise = gtsam.noiseModel.Unit.Create(n_rows)
+    return gtsam.CustomFactor(noise, keys, partial(_chunks_error, list(chunks), n_rows))

@@ -10,7 +10,7 @@ import pytest
 
 from oio_slam.estimation import Isam2Estimator
 from oio_slam.estimation.graph import GraphUpdate, OlfactoryGraph
-from oio_slam.estimation.window import ChunkSlot, ChunkWindow, FactorSlot
+from oio_slam.estimation.window import ChunkSlot, ChunksSlot, ChunkWindow, PoseSlot
 from oio_slam.factors.keys import A, L, X, key_char
 
 
@@ -68,23 +68,31 @@ def test_window_freezes_old_readings_into_one_chunk_per_landmark(est_cfg, trial)
     k = freezing[-1]
     before, after = live[k - 1], live[k]
     removed = set(updates[k].remove)
-    frozen = [s for s in before if isinstance(s, FactorSlot) and s.isam_index in removed]
+    frozen = [s for s in before if isinstance(s, PoseSlot) and s.isam_index in removed]
     assert frozen and all(s not in after for s in frozen)  # out of iSAM2 and of the live list
     assert all(trial.steps[k].t_s - trial.steps[s.k].t_s >= 0.5 * lag for s in frozen)
-    # at most one chunk per landmark is live, each registered with an iSAM2 index
-    chunks = [s for s in after if isinstance(s, ChunkSlot)]
-    assert chunks and len({c.j for c in chunks}) == len(chunks)
-    assert all(c.isam_index is not None for c in chunks)
-    # readings still on poses in the window are registered under their iSAM2 indices
-    young = [s for s in after if isinstance(s, FactorSlot) and s.k < len(trial.steps) - 1]
+    # the live landmarks' chunks are one factor, replaced by a longer one at the freeze
+    shared = [s for s in after if isinstance(s, ChunksSlot)]
+    assert len(shared) == 1 and shared[0].isam_index is not None
+    old = [s for s in before if isinstance(s, ChunksSlot)]
+    assert len(old) == 1 and old[0].isam_index in removed and old[0] not in after
+    assert len(set(shared[0].js)) == len(shared[0].js) > 0
+    # a pruned hypothesis's chunk is a factor of its own, which the smoother marginalises
+    alone = {s.j for s in after if isinstance(s, ChunkSlot)}
+    assert not alone & set(shared[0].js) and not alone & set(est.manager.live_landmarks())
+    # readings still on poses in the window are registered under their iSAM2 indices, one
+    # factor per pose and update
+    young = [s for s in after if isinstance(s, PoseSlot) and s.k < len(trial.steps) - 1]
     assert young and all(s.isam_index is not None for s in young)
+    assert all(r.k == s.k for s in young for r in s.readings)
 
 
 def test_recording_keeps_every_reading_on_its_pose(est_cfg, trial):
     est, updates, live = _driven(est_cfg, trial, record=True)
     recorded = est.graph.recorded_factors
     on_poses = [f for f, j in recorded if j is not None and key_char(f.keys()[0]) == "x"]
-    frozen_or_live = {(s.k, s.j, s.i) for slots in live for s in slots if isinstance(s, FactorSlot)}
+    pose_slots = [s for slots in live for s in slots if isinstance(s, PoseSlot)]
+    frozen_or_live = {(r.k, r.j, r.i) for s in pose_slots for r in s.readings}
     assert len(on_poses) >= len(frozen_or_live) > 0
     # chunks are the window's business: none is recorded (the batch graph keeps poses)
     assert not any([key_char(k) for k in f.keys()] == ["l", "a"] for f, _ in recorded)

@@ -103,13 +103,17 @@ def test_isam2_weighs_each_reading_at_the_landmark_estimate_of_its_arrival():
     lm = est.bank().best()
     var = float(np.trace(lm.covariance_m2))
     est.add_step(step1)
-    slots = {lf.slot.i: lf.slot for lf in est.window.live if getattr(lf.slot, "k", None) == 1}
+    slots = {r.i: r for r in est.window.pose_readings(1)}
     assert set(slots) == {0, 1}
     for i in (0, 1):
         assert slots[i].sigma_db == reading_sigma_db(HET, p[i], lm.position_m, var)
-        noise = slots[i].factor.noiseModel()
-        assert noise.noise().sigmas()[0] == pytest.approx(slots[i].sigma_db)
     assert slots[0].sigma_db < 0.6 * slots[1].sigma_db  # 1 cm from it vs 0.3 m
+    # the pose's factor weighs each reading with its sigma: the error of the per-reading
+    # factors with those noise models
+    (pose_factor,) = [lf.factor for lf in est.window.live if getattr(lf.slot, "k", None) == 1]
+    single = [est.graph.rssi_factor(1, r.j, r.i, r.rssi, r.sigma_db) for r in slots.values()]
+    x = est.estimate()
+    assert pose_factor.error(x) == pytest.approx(sum(f.error(x) for f in single), rel=1e-12)
 
 
 def test_ekf_update_r_is_taken_at_the_prior_estimate():
@@ -181,7 +185,7 @@ def test_a_moving_reading_keeps_the_far_sigma():
     var = float(np.trace(lm.covariance_m2))
     moving = tuple(dataclasses.replace(o, still_s=0.0) for o in step1.observations)
     est.add_step(dataclasses.replace(step1, observations=moving))
-    slots = {lf.slot.i: lf.slot for lf in est.window.live if getattr(lf.slot, "k", None) == 1}
+    slots = {r.i: r for r in est.window.pose_readings(1)}
     far = reading_sigma_db(HET, p[0], None, var)
     assert slots[0].sigma_db == pytest.approx(far)  # 1 cm from it, but the sensor moved
     assert slots[0].sigma_db > reading_sigma_db(HET, p[0], lm.position_m, var)
