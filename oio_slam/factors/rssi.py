@@ -63,6 +63,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import partial
+from typing import NamedTuple
 
 import gtsam
 import numpy as np
@@ -506,17 +507,19 @@ class RssiChunk:
         d_sq += sq[2]
         d2 = d_sq + model.near_field_m**2 if model.near_field_m > 0.0 else d_sq
         # log10(d_eff) through the natural log (twice as fast here; equal up to rounding)
-        lg = np.log(np.maximum(d2, model.min_range_m**2))
+        lg = np.maximum(d2, model.min_range_m**2)
+        np.log(lg, out=lg)
         lg *= _HALF_OVER_LN10
         n_ = model.n if n is None else n
-        pred = a - 10.0 * n_ * lg
+        pred = lg * (10.0 * n_)
+        np.subtract(a, pred, out=pred)
         if model.censor_db is None:
             e = pred - z
             e /= sig
             if not jacobians and self.kernel == "huber":
                 # sum of w e^2, w = min(1, k / |e|): e^2 within the kernel, k |e| beyond it
-                ae = np.abs(e)
-                return float(ae @ np.minimum(ae, self.kernel_k)), None
+                np.abs(e, out=e)
+                return float(e @ np.minimum(e, self.kernel_k)), None
             sw = np.sqrt(kernel_weight(e, self.kernel, self.kernel_k))
         else:
             r, dr = model.residual(pred, z)
@@ -738,8 +741,7 @@ def _robust_row(u: float, kernel: str, k: float) -> tuple[float, float]:
     return 1.0, 0.5 * (u * u)
 
 
-@dataclass(frozen=True, slots=True)
-class _PoseEval:
+class _PoseEval(NamedTuple):
     """One evaluation of a pose's readings: inputs, the sum of their robust losses, the
     error-only residual (sqrt(2 loss), 0, ...), and with Jacobians the whitened residuals (R,)
     and the Jacobian blocks in the factor's key order (pose (R, 6), then each landmark's
@@ -808,17 +810,56 @@ class PoseReadings:
         for ev in self._evals:
             if ev.inputs == inputs and (ev.r is not None or not jacobians):
                 return ev
-        model, kernel, kk = self.model, self.kernel, self.kernel_k
         m12 = world_T_ee.ravel()[:12].tolist()
+        lm_pts = [p.tolist() for p in lms]
+        if jacobians:
+            ev = self._linearized(inputs, m12, lm_pts, strengths, n)
+        else:
+            ev = self._loss(inputs, m12, lm_pts, strengths, n)
+        # keep the last two of each kind (the linearisation point and a dogleg trial point)
+        with_j = [e for e in self._evals if e.r is not None and e.inputs != inputs]
+        without = [e for e in self._evals if e.r is None and e.inputs != inputs]
+        self._evals = [ev] + with_j[: 2 - jacobians] + without[: 1 + jacobians]
+        return ev
+
+    def _loss(
+        self,
+        inputs: tuple,
+        m12: list[float],
+        lm_pts: list[list[float]],
+        strengths: list[float],
+        n: float | None,
+    ) -> _PoseEval:
+        """The sum of the readings' robust losses (see :meth:`evaluate`)."""
+        model, kernel, kk = self.model, self.kernel, self.kernel_k
+        loss = 0.0
+        for jq, mount, z, inv in self.rows:
+            d, _, _ = _range_terms(m12, mount, lm_pts[jq])
+            e, de_dpred = model.residual(model.predict(d, strengths[jq], n=n), z)
+            if de_dpred != 0.0:  # else a non-detection where none is predicted: no information
+                loss += _robust_row(e * inv, kernel, kk)[1]
+        out = np.zeros(len(self.rows))
+        out[0] = math.sqrt(2.0 * loss)
+        return _PoseEval(inputs, loss, out)
+
+    def _linearized(
+        self,
+        inputs: tuple,
+        m12: list[float],
+        lm_pts: list[list[float]],
+        strengths: list[float],
+        n: float | None,
+    ) -> _PoseEval:
+        """The readings' losses, whitened residuals and Jacobian blocks (see
+        :meth:`evaluate`)."""
+        model, kernel, kk = self.model, self.kernel, self.kernel_k
         n_rows = len(self.rows)
         loss = 0.0
-        rows_j = n_rows if jacobians else 0  # no arrays to fill without Jacobians
-        r = np.zeros(rows_j)
-        jx = np.zeros((rows_j, 6))
-        jl = np.zeros((rows_j, 3))
-        ja = np.zeros((rows_j, 1))
-        jn = np.zeros((rows_j, 1))
-        lm_pts = [p.tolist() for p in lms]
+        r = np.zeros(n_rows)
+        jx = np.zeros((n_rows, 6))
+        jl = np.zeros((n_rows, 3))
+        ja = np.zeros((n_rows, 1))
+        jn = np.zeros((n_rows, 1))
         for q, (jq, mount, z, inv) in enumerate(self.rows):
             d, u, ub = _range_terms(m12, mount, lm_pts[jq])
             e, de_dpred = model.residual(model.predict(d, strengths[jq], n=n), z)
@@ -827,8 +868,6 @@ class PoseReadings:
             uw = e * inv
             sw, rho = _robust_row(uw, kernel, kk)
             loss += rho
-            if not jacobians:
-                continue
             r[q] = uw * sw
             dedd = model.slope(d, n=n)
             m0, m1, m2 = mount
@@ -848,25 +887,17 @@ class PoseReadings:
                 jn[q, 0] = (-10.0 * model.log10_d_eff(d)) * inv * sw
         out = np.zeros(n_rows)
         out[0] = math.sqrt(2.0 * loss)
-        if not jacobians:
-            ev = _PoseEval(inputs, loss, out)
-        else:
-            blocks = [jx]
-            if len(self.landmarks) == 1:
-                blocks += [jl, ja]
-            else:  # each landmark's columns hold only its own readings' rows
-                on = np.array([row[0] for row in self.rows])
-                for jq in range(len(self.landmarks)):
-                    mask = (on == jq)[:, None]
-                    blocks += [jl * mask, ja * mask]
-            if n is not None:
-                blocks.append(jn)
-            ev = _PoseEval(inputs, loss, out, r, blocks)
-        # keep the last two of each kind (the linearisation point and a dogleg trial point)
-        with_j = [e for e in self._evals if e.r is not None and e.inputs != inputs]
-        without = [e for e in self._evals if e.r is None and e.inputs != inputs]
-        self._evals = [ev] + with_j[: 2 - jacobians] + without[: 1 + jacobians]
-        return ev
+        blocks = [jx]
+        if len(self.landmarks) == 1:
+            blocks += [jl, ja]
+        else:  # each landmark's columns hold only its own readings' rows
+            on = np.array([row[0] for row in self.rows])
+            for jq in range(len(self.landmarks)):
+                mask = (on == jq)[:, None]
+                blocks += [jl * mask, ja * mask]
+        if n is not None:
+            blocks.append(jn)
+        return _PoseEval(inputs, loss, out, r, blocks)
 
 
 def _range_terms(
