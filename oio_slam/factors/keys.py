@@ -9,25 +9,38 @@ from __future__ import annotations
 
 import gtsam
 
+# gtsam.Symbol's layout: the character in the top 8 bits, the index in the low 56; the keys
+# are built in Python (the online step makes dozens; gtsam.symbol is a pybind call each)
+_INDEX_BITS = 56
+_MAX_INDEX = (1 << _INDEX_BITS) - 1
+
+
+def _symbol(c: str, i: int) -> int:
+    """gtsam.symbol(c, i), the same integer."""
+    i = int(i)
+    if not 0 <= i <= _MAX_INDEX:
+        raise ValueError(f"a key index must be in [0, 2^56), got {i}")
+    return (ord(c) << _INDEX_BITS) | i
+
 
 def X(k: int) -> int:  # noqa: N802 (GTSAM's symbol-shorthand names)
     """Key of the fingertip pose of step k."""
-    return gtsam.symbol("x", k)
+    return _symbol("x", k)
 
 
 def L(j: int) -> int:  # noqa: N802 (GTSAM's symbol-shorthand names)
     """Key of landmark j's position."""
-    return gtsam.symbol("l", j)
+    return _symbol("l", j)
 
 
 def A(j: int) -> int:  # noqa: N802 (GTSAM's symbol-shorthand names)
     """Key of landmark j's source strength."""
-    return gtsam.symbol("a", j)
+    return _symbol("a", j)
 
 
 def N(i: int = 0) -> int:  # noqa: N802 (GTSAM's symbol-shorthand names)
     """Key of the path-loss exponent (one shared variable: i = 0)."""
-    return gtsam.symbol("n", i)
+    return _symbol("n", i)
 
 
 N_KEY = N(0)

@@ -964,9 +964,23 @@ def rssi_pose_factor(readings: PoseReadings, n_key: int | None = None) -> gtsam.
     return gtsam.CustomFactor(noise, keys, partial(_pose_error, readings, n_key))
 
 
+class _ChunksEvals:
+    """The last evaluations of one :func:`rssi_chunks_factor`: (inputs, residual) without
+    Jacobians and (inputs, residual, Jacobian blocks) with them, the most recent first (its
+    error functions are pure: GTSAM linearises a new factor twice in a batch step, and
+    evaluates the error at the linearisation point on every dogleg step)."""
+
+    __slots__ = ("errors", "linear")
+
+    def __init__(self) -> None:
+        self.errors: list[tuple[tuple, np.ndarray]] = []
+        self.linear: list[tuple[tuple, np.ndarray, list[np.ndarray]]] = []
+
+
 def _chunks_error(
     chunks: list[tuple[RssiChunk, int]],
     n_rows: int,
+    last: _ChunksEvals,
     this: gtsam.CustomFactor,
     v: gtsam.Values,
     H: list | None,
@@ -976,20 +990,38 @@ def _chunks_error(
     errors."""
     keys = chunks[0][0].keys
     n = float(v.atVector(keys[2])[0]) if len(keys) == 3 else None
-    evs = []
-    for chunk, m in chunks:
-        lk, ak = chunk.keys[0], chunk.keys[1]
-        lm = v.atPoint3(lk)
-        a = float(v.atVector(ak)[0])
-        evs.append(chunk.evaluate((lm.tobytes(), a, n), lm, a, n, m, H is not None))
+    pts, strengths, inputs = [], [], []
+    for chunk, _ in chunks:
+        lm = v.atPoint3(chunk.keys[0])
+        a = float(v.atVector(chunk.keys[1])[0])
+        pts.append(lm)
+        strengths.append(a)
+        inputs.append((lm.tobytes(), a, n))
+    key = tuple(inputs)
+    if H is None:
+        for got, out in last.errors:
+            if got == key:
+                return out
+    else:
+        for got, r, blocks in last.linear:
+            if got == key:
+                for i, h in enumerate(blocks):
+                    H[i] = h
+                return r
+    evs = [
+        chunk.evaluate(inp, lm, a, n, m, H is not None)
+        for (chunk, m), inp, lm, a in zip(chunks, inputs, pts, strengths, strict=True)
+    ]
     if H is None:
         out = np.zeros(n_rows)
         out[0] = math.sqrt(sum(ev.sumsq for ev in evs))
+        last.errors = [(key, out)] + last.errors[:1]
         return out
     r = np.empty(n_rows)
+    blocks: list[np.ndarray] = []
     jn = np.zeros((n_rows, 1)) if n is not None else None
     row = 0
-    for q, ((chunk, _), ev) in enumerate(zip(chunks, evs, strict=True)):
+    for (chunk, _), ev in zip(chunks, evs, strict=True):
         R = ev.root
         assert R is not None  # evaluate() computes it when Jacobians are asked for
         r1 = row + chunk.dim + 1
@@ -997,14 +1029,16 @@ def _chunks_error(
         ha = np.zeros((n_rows, 1))
         hl[row:r1] = R[:, 0:3]
         ha[row:r1] = R[:, 3:4]
-        H[2 * q] = hl
-        H[2 * q + 1] = ha
+        blocks += [hl, ha]
         if jn is not None:
             jn[row:r1] = R[:, 4:5]
         r[row:r1] = R[:, chunk.dim]
         row = r1
     if jn is not None:
-        H[2 * len(chunks)] = jn
+        blocks.append(jn)
+    for i, h in enumerate(blocks):
+        H[i] = h
+    last.linear = [(key, r, blocks)] + last.linear[:1]
     return r
 
 
@@ -1029,4 +1063,5 @@ def rssi_chunks_factor(chunks: list[tuple[RssiChunk, int]]) -> gtsam.CustomFacto
         keys.append(chunks[0][0].keys[2])
     n_rows = sum(chunk.dim + 1 for chunk, _ in chunks)
     noise = gtsam.noiseModel.Unit.Create(n_rows)
-    return gtsam.CustomFactor(noise, keys, partial(_chunks_error, list(chunks), n_rows))
+    error = partial(_chunks_error, list(chunks), n_rows, _ChunksEvals())
+    return gtsam.CustomFactor(noise, keys, error)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+import pytest
 
 from oio_slam.factors.keys import N_KEY, A, L, N, X, copy_value, key_char, key_index, key_name
 
@@ -12,6 +13,18 @@ def test_symbols_names_and_indices():
     assert [key_name(k) for k in (X(12), L(3), A(3), N_KEY)] == ["x12", "l3", "a3", "n0"]
     assert N(0) == N_KEY and X(1) != L(1) != A(1)
     assert key_char(L(7)) == "l" and key_index(L(7)) == 7
+
+
+def test_keys_are_gtsam_symbols():
+    """The keys built in Python are gtsam.symbol's integers, at both ends of the index range;
+    an index out of it is refused."""
+    for make, c in ((X, "x"), (L, "l"), (A, "a"), (N, "n")):
+        for i in (0, 1, 12345, (1 << 56) - 1):
+            assert make(i) == gtsam.symbol(c, i) and type(make(i)) is int
+        assert make(np.int64(7)) == gtsam.symbol(c, 7)
+        for bad in (-1, 1 << 56):
+            with pytest.raises(ValueError):
+                make(bad)
 
 
 def test_copy_value_keeps_each_type():
