@@ -224,10 +224,10 @@ class OlfactoryGraph:
         still_s: float = 0.0,
     ) -> None:
         """Add the factor of one reading: chained by link (AR(1) model), else independent
-        with factor sigma sigma_db [dB] (None: rssi.factor_sigma_db), in the window factor
-        when the window bundles them; still_s: how long its sensor had held still [s] (kept
+        with factor sigma sigma_db [dB] (None: rssi.factor_sigma_db), in its pose's factor
+        when the window has one per pose; still_s: how long its sensor had held still [s] (kept
         for the batch's reweighting)."""
-        if link is None and window.bundled:
+        if link is None and window.per_pose:
             window.add_reading(k, j, i, rssi, sigma_db)
             if self.record:  # the batch graph keeps one factor per reading
                 self.recorded_factors.append((self.rssi_factor(k, j, i, rssi, sigma_db), j))
@@ -347,12 +347,13 @@ class OlfactoryGraph:
                     window, graph, k, j, obs.sensor_id, obs.rssi, link, sigmas[j], obs.still_s
                 )
 
+        window.flush(graph)  # this step's readings: their pose's factor
         # freeze before spawning: a new landmark's chunk must be the only one this update
         remove = window.freeze(graph, t, estimate, self.pruned)
         spawn = self.manager.try_spawn(n)
         if spawn is not None:
             remove += self._add_spawn(spawn, graph, values, k, t, estimate, window)
-        remove += window.flush(graph, set(self.manager.live_landmarks()))
+            window.flush(graph)  # the new landmarks' young readings
 
         for j in self.manager.live_landmarks():
             stamps[L(j)] = t

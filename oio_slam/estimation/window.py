@@ -13,14 +13,11 @@ taken them. No optimisation happens here.
 
 Under the inflated residual model (independent readings) in a finite window a pose's readings
 are not one factor each but one factor together (:class:`PoseSlot`,
-oio_slam.factors.rssi.rssi_pose_factor), and the chunks of the live landmarks one factor
-together (:class:`ChunksSlot`, oio_slam.factors.rssi.rssi_chunks_factor, replaced whenever a
-chunk grows): the same Gaussian factors and errors as the per-reading factors and the
-per-landmark chunks, in fewer Python calls (GTSAM's dogleg evaluates every
-factor at the linearisation point and at its trial point on each update, and copies the Values
-into each Python call). A landmark that leaves the live set (a pruned mirror hypothesis) takes
-its chunk out of the shared factor, as a factor of its own that the smoother marginalises with
-the landmark. The AR(1) model and the full smoother (no window) keep one factor per reading.
+oio_slam.factors.rssi.rssi_pose_factor): the same Gaussian factor and error as the per-reading
+factors, in one Python call instead of one per reading (GTSAM's dogleg evaluates every factor
+at the linearisation point and at its trial point on each update, and copies the Values into
+each Python call). The AR(1) model and the full smoother (no window) keep one factor per
+reading.
 """
 
 from __future__ import annotations
@@ -35,7 +32,7 @@ from oio_slam.estimation.ar1 import Ar1Link
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.factors import Ar1Rows, RssiChunk, rssi_ar1_batch_factor
 from oio_slam.factors.keys import N_KEY, A, L, X
-from oio_slam.factors.rssi import PoseReadings, rssi_chunks_factor, rssi_pose_factor
+from oio_slam.factors.rssi import PoseReadings, rssi_pose_factor
 
 _MIN_TRIM = 256  # live factors below which trim() does not filter
 
@@ -80,8 +77,8 @@ class ChunkSlot:
 
 @dataclass(frozen=True, slots=True)
 class WindowReading:
-    """One reading in the window factor: step k, landmark j, sensor i, reading rssi [dB] and
-    the factor sigma it was weighed with [dB] (None: rssi.factor_sigma_db)."""
+    """One reading in a pose factor: step k, landmark j, sensor i, reading rssi [dB] and the
+    factor sigma it was weighed with [dB] (None: rssi.factor_sigma_db)."""
 
     k: int
     j: int
@@ -103,24 +100,14 @@ class PoseSlot:
 
 
 @dataclass(slots=True, eq=False)
-class ChunksSlot:
-    """The factor of the live landmarks' chunks (landmarks js), and its iSAM2 index once
-    added. Compared by identity."""
-
-    js: tuple[int, ...]
-    factor: gtsam.NonlinearFactor
-    isam_index: int | None = None
-
-
-@dataclass(slots=True, eq=False)
 class LiveFactor:
     """A factor given to iSAM2 and not removed since; slot: the reading or chunk it carries."""
 
     factor: gtsam.NonlinearFactor
-    slot: FactorSlot | ChunkSlot | PoseSlot | ChunksSlot | None = None
+    slot: FactorSlot | ChunkSlot | PoseSlot | None = None
 
 
-Slot = FactorSlot | ChunkSlot | PoseSlot | ChunksSlot
+Slot = FactorSlot | ChunkSlot | PoseSlot
 
 
 class ChunkWindow:
@@ -145,14 +132,12 @@ class ChunkWindow:
         self._chunks: dict[int, RssiChunk] = {}
         self._chunk: dict[int, ChunkSlot] = {}  # j -> its registered chunk
         self._trim_at = _MIN_TRIM  # trim() filters the live factors once they are this many
-        # the inflated model in a finite window: one window factor (see the module docstring)
-        self.bundled = self.active and not config.rssi.ar1
+        # the inflated model in a finite window: one factor per pose for its readings (see
+        # the module docstring)
+        self.per_pose = self.active and not config.rssi.ar1
         # k -> readings of step k not yet in a factor (the next flush() makes it)
         self._new: dict[int, tuple[PoseReadings, list[WindowReading]]] = {}
         self._pose_slots: dict[int, list[PoseSlot]] = {}  # registered pose factors per k
-        self._bundle: ChunksSlot | None = None  # the live landmarks' shared chunk factor
-        self._alone: set[int] = set()  # landmarks whose chunk left the shared factor
-        self._chunks_changed = False  # the shared chunk factor is out of date
 
     # -- adding ------------------------------------------------------------------------------
     def add(
@@ -172,7 +157,7 @@ class ChunkWindow:
 
     def add_reading(self, k: int, j: int, i: int, rssi: float, sigma_db: float | None) -> None:
         """Queue an independent reading (sensor i at step k on landmark j, rssi [dB], factor
-        sigma sigma_db [dB] or None for rssi.factor_sigma_db) for step k's pose factor (bundled
+        sigma sigma_db [dB] or None for rssi.factor_sigma_db) for step k's pose factor (per_pose
         windows only), which the next :meth:`flush` adds."""
         cfg = self.config
         new = self._new.get(k)
@@ -189,39 +174,13 @@ class ChunkWindow:
         out = [r for slot in self._pose_slots.get(k, []) for r in slot.readings]
         return out + (list(self._new[k][1]) if k in self._new else [])
 
-    def flush(self, graph: gtsam.NonlinearFactorGraph, live: set[int]) -> list[int]:
-        """Add the queued readings' pose factors to this update's graph, move the chunk of a
-        landmark no longer live to a factor of its own, and replace the shared chunk factor
-        when a chunk changed; returns the iSAM2 index of the factor it replaces, if any."""
-        if not self.bundled:
-            return []
+    def flush(self, graph: gtsam.NonlinearFactorGraph) -> None:
+        """Add the queued readings' pose factors to this update's graph."""
         n_key = N_KEY if self.config.isam2.estimate_n else None
         for k, (pr, readings) in sorted(self._new.items()):
             f = rssi_pose_factor(pr, n_key)
             self.add(graph, f, PoseSlot(k, f, tuple(readings)))
         self._new.clear()
-        for j, chunk in self._chunks.items():
-            if j not in live and j not in self._alone:
-                f = chunk.factor()
-                self.add(graph, f, ChunkSlot(j, f))
-                self._alone.add(j)
-                self._chunks_changed = True
-        if not self._chunks_changed:
-            return []
-        self._chunks_changed = False
-        remove: list[int] = []
-        old = self._bundle
-        if old is not None:
-            assert old.isam_index is not None  # registered when its factor was added
-            remove.append(old.isam_index)
-            self.live = [lf for lf in self.live if lf.slot is not old]
-            self._bundle = None
-        js = tuple(j for j in sorted(self._chunks) if j not in self._alone)
-        if js:
-            f = rssi_chunks_factor([(self._chunks[j], self._chunks[j].n_rows) for j in js])
-            self._bundle = ChunksSlot(js, f)
-            self.add(graph, f, self._bundle)
-        return remove
 
     # -- freezing ----------------------------------------------------------------------------
     def freeze(
@@ -275,12 +234,7 @@ class ChunkWindow:
         self, graph: gtsam.NonlinearFactorGraph, j: int, rows: list[ChunkRow]
     ) -> list[int]:
         """Append readings to landmark j's chunk factor (one per landmark, replaced by a longer
-        one; in a bundled window its rows in the shared chunk factor, which the next flush()
-        replaces); returns the iSAM2 index of the factor it replaces, if any."""
-        if self.bundled:
-            self._extend_chunk_rows(j, rows)
-            self._chunks_changed = True
-            return []
+        one); returns the iSAM2 index of the factor it replaces, if any."""
         if self.config.rssi.ar1:
             all_rows = self._chunk_rows.setdefault(j, [])
             all_rows.extend(rows)

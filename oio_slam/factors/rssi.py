@@ -53,6 +53,11 @@ reading arrives (in the noise model of :func:`rssi_factor`, per row in :func:`rs
 a sigma that moved with the landmark inside the error function would pull the estimate toward
 distances where readings weigh less.
 
+Fewer Python calls (GTSAM copies the Values into each, and its dogleg step evaluates every
+factor at the linearisation point and at the trial point on each iSAM2 update):
+:func:`rssi_pose_factor` is every reading of one pose (:class:`PoseReadings`) as one factor,
+with the stacked Gaussian factor and the summed error of their :func:`rssi_factor`'s.
+
 Degenerate case: below model.min_range_m the effective range is clamped and the geometric Jacobians
 are zero (the direction to a coincident source is undefined); the residual stays finite. With
 d0 >= min_range_m the clamp never acts and d = 0 gives a finite residual and zero Jacobians.
@@ -721,7 +726,7 @@ def rssi_ar1_batch_factor(
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(rows.rssi_db)), list(k), error)
 
 
-# -- the window factor: every in-window reading and every chunk in one Python factor ----------
+# -- one factor for a pose's readings --------------------------------------------------------
 
 
 def _robust_row(u: float, kernel: str, k: float) -> tuple[float, float]:
@@ -962,106 +967,3 @@ def rssi_pose_factor(readings: PoseReadings, n_key: int | None = None) -> gtsam.
         keys.append(int(n_key))
     noise = gtsam.noiseModel.Unit.Create(len(readings.rows))
     return gtsam.CustomFactor(noise, keys, partial(_pose_error, readings, n_key))
-
-
-class _ChunksEvals:
-    """The last evaluations of one :func:`rssi_chunks_factor`: (inputs, residual) without
-    Jacobians and (inputs, residual, Jacobian blocks) with them, the most recent first (its
-    error functions are pure: GTSAM linearises a new factor twice in a batch step, and
-    evaluates the error at the linearisation point on every dogleg step)."""
-
-    __slots__ = ("errors", "linear")
-
-    def __init__(self) -> None:
-        self.errors: list[tuple[tuple, np.ndarray]] = []
-        self.linear: list[tuple[tuple, np.ndarray, list[np.ndarray]]] = []
-
-
-def _chunks_error(
-    chunks: list[tuple[RssiChunk, int]],
-    n_rows: int,
-    last: _ChunksEvals,
-    this: gtsam.CustomFactor,
-    v: gtsam.Values,
-    H: list | None,
-) -> np.ndarray:
-    """The stacked compressed residuals of the chunks (their first m rows each) and their
-    block Jacobians; without Jacobians (sqrt(2 E), 0, ...), E the sum of the chunks'
-    errors."""
-    keys = chunks[0][0].keys
-    n = float(v.atVector(keys[2])[0]) if len(keys) == 3 else None
-    pts, strengths, inputs = [], [], []
-    for chunk, _ in chunks:
-        lm = v.atPoint3(chunk.keys[0])
-        a = float(v.atVector(chunk.keys[1])[0])
-        pts.append(lm)
-        strengths.append(a)
-        inputs.append((lm.tobytes(), a, n))
-    key = tuple(inputs)
-    if H is None:
-        for got, out in last.errors:
-            if got == key:
-                return out
-    else:
-        for got, r, blocks in last.linear:
-            if got == key:
-                for i, h in enumerate(blocks):
-                    H[i] = h
-                return r
-    evs = [
-        chunk.evaluate(inp, lm, a, n, m, H is not None)
-        for (chunk, m), inp, lm, a in zip(chunks, inputs, pts, strengths, strict=True)
-    ]
-    if H is None:
-        out = np.zeros(n_rows)
-        out[0] = math.sqrt(sum(ev.sumsq for ev in evs))
-        last.errors = [(key, out)] + last.errors[:1]
-        return out
-    r = np.empty(n_rows)
-    blocks: list[np.ndarray] = []
-    jn = np.zeros((n_rows, 1)) if n is not None else None
-    row = 0
-    for (chunk, _), ev in zip(chunks, evs, strict=True):
-        R = ev.root
-        assert R is not None  # evaluate() computes it when Jacobians are asked for
-        r1 = row + chunk.dim + 1
-        hl = np.zeros((n_rows, 3))
-        ha = np.zeros((n_rows, 1))
-        hl[row:r1] = R[:, 0:3]
-        ha[row:r1] = R[:, 3:4]
-        blocks += [hl, ha]
-        if jn is not None:
-            jn[row:r1] = R[:, 4:5]
-        r[row:r1] = R[:, chunk.dim]
-        row = r1
-    if jn is not None:
-        blocks.append(jn)
-    for i, h in enumerate(blocks):
-        H[i] = h
-    last.linear = [(key, r, blocks)] + last.linear[:1]
-    return r
-
-
-def rssi_chunks_factor(chunks: list[tuple[RssiChunk, int]]) -> gtsam.CustomFactor:
-    """One factor for the first m rows of several landmarks' chunks ((RssiChunk, m) pairs,
-    one per landmark, all on n or none), on each landmark's (L, A) in the given order and n
-    when they are on it: the stack of their RssiChunk.factor's compressed rows, the sum of
-    their errors, in one Python call per evaluation instead of one per chunk."""
-    if not chunks:
-        raise MeasurementError("rssi_chunks_factor needs at least one chunk")
-    with_n = len(chunks[0][0].keys) == 3
-    keys: list[int] = []
-    for chunk, m in chunks:
-        if not 0 < m <= chunk.n_rows:
-            raise MeasurementError(f"a chunk of {chunk.n_rows} rows has no first {m} rows")
-        if (len(chunk.keys) == 3) != with_n or (with_n and chunk.keys[2] != chunks[0][0].keys[2]):
-            raise MeasurementError("rssi_chunks_factor: the chunks must share n, or all lack it")
-        keys += [chunk.keys[0], chunk.keys[1]]
-    if len(set(keys)) != len(keys):
-        raise MeasurementError("rssi_chunks_factor: one chunk per landmark")
-    if with_n:
-        keys.append(chunks[0][0].keys[2])
-    n_rows = sum(chunk.dim + 1 for chunk, _ in chunks)
-    noise = gtsam.noiseModel.Unit.Create(n_rows)
-    error = partial(_chunks_error, list(chunks), n_rows, _ChunksEvals())
-    return gtsam.CustomFactor(noise, keys, error)

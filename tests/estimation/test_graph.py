@@ -10,7 +10,7 @@ import pytest
 
 from oio_slam.estimation import Isam2Estimator
 from oio_slam.estimation.graph import GraphUpdate, OlfactoryGraph
-from oio_slam.estimation.window import ChunkSlot, ChunksSlot, ChunkWindow, PoseSlot
+from oio_slam.estimation.window import ChunkSlot, ChunkWindow, PoseSlot
 from oio_slam.factors.keys import A, L, X, key_char
 
 
@@ -71,15 +71,10 @@ def test_window_freezes_old_readings_into_one_chunk_per_landmark(est_cfg, trial)
     frozen = [s for s in before if isinstance(s, PoseSlot) and s.isam_index in removed]
     assert frozen and all(s not in after for s in frozen)  # out of iSAM2 and of the live list
     assert all(trial.steps[k].t_s - trial.steps[s.k].t_s >= 0.5 * lag for s in frozen)
-    # the live landmarks' chunks are one factor, replaced by a longer one at the freeze
-    shared = [s for s in after if isinstance(s, ChunksSlot)]
-    assert len(shared) == 1 and shared[0].isam_index is not None
-    old = [s for s in before if isinstance(s, ChunksSlot)]
-    assert len(old) == 1 and old[0].isam_index in removed and old[0] not in after
-    assert len(set(shared[0].js)) == len(shared[0].js) > 0
-    # a pruned hypothesis's chunk is a factor of its own, which the smoother marginalises
-    alone = {s.j for s in after if isinstance(s, ChunkSlot)}
-    assert not alone & set(shared[0].js) and not alone & set(est.manager.live_landmarks())
+    # at most one chunk per landmark is live, each registered with an iSAM2 index
+    chunks = [s for s in after if isinstance(s, ChunkSlot)]
+    assert chunks and len({c.j for c in chunks}) == len(chunks)
+    assert all(c.isam_index is not None for c in chunks)
     # readings still on poses in the window are registered under their iSAM2 indices, one
     # factor per pose and update
     young = [s for s in after if isinstance(s, PoseSlot) and s.k < len(trial.steps) - 1]

@@ -1,6 +1,6 @@
-"""The online window's shared factors: rssi_pose_factor (one pose's readings) against the
-per-reading rssi_factor's it stands for, rssi_chunks_factor against the per-landmark chunk
-factors, numerical Jacobians, repeated evaluations, degenerate and bad input."""
+"""rssi_pose_factor (one pose's readings in one factor, the online window's) against the
+per-reading rssi_factor's it stands for, numerical Jacobians, repeated evaluations,
+degenerate and bad input."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import pytest
 from gtsam.symbol_shorthand import A, L, N, X
 
 from oio_slam.errors import ConfigError, MeasurementError
-from oio_slam.factors import RssiChunk, robust_noise, rssi_factor
-from oio_slam.factors.rssi import PoseReadings, rssi_chunks_factor, rssi_pose_factor
+from oio_slam.factors import robust_noise, rssi_factor
+from oio_slam.factors.rssi import PoseReadings, rssi_pose_factor
 from oio_slam.models.rssi import RssiModel
 
 MOUNTS = (
@@ -131,35 +131,6 @@ def test_pose_factor_jacobians_match_numerical_derivative():
         col0 += dim
 
 
-@pytest.mark.parametrize("with_n", [False, True])
-def test_chunks_factor_is_its_chunk_factors(with_n):
-    """Two landmarks' chunks in one factor: the stack of their compressed factors (same error,
-    same augmented information), for any first m rows of each."""
-    rng = np.random.default_rng(11)
-    model = _model()
-    v = _values(rng, with_n)
-    chunks = []
-    for j in range(2):
-        keys = (L(j), A(j)) + ((N(0),) if with_n else ())
-        ch = RssiChunk(keys, model, "huber", 1.5)
-        p = rng.normal(0.3, 0.2, (30, 3))
-        ch.extend(p, rng.normal(-8.0, 3.0, 30), rng.uniform(1.0, 3.0, 30))
-        chunks.append(ch)
-    parts = [(chunks[0], 30), (chunks[1], 17)]
-    f = rssi_chunks_factor(parts)
-    keys = [L(0), A(0), L(1), A(1)] + ([N(0)] if with_n else [])
-    assert list(f.keys()) == keys
-    # the reference: each chunk's own factor over its first m rows
-    ref_chunks = []
-    for ch, m in parts:
-        r = RssiChunk(ch.keys, model, "huber", 1.5)
-        r.extend(ch._pT[:, :m].T, ch._z[:m], ch._sigma[:m])
-        ref_chunks.append(r.factor())
-    assert f.error(v) == pytest.approx(sum(r.error(v) for r in ref_chunks), rel=1e-12)
-    got, ref = _hessian([f], v, keys), _hessian(ref_chunks, v, keys)
-    np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())
-
-
 def test_repeated_evaluations_equal_fresh_ones():
     """Any sequence of error and linearize calls at several values gives what a fresh factor
     gives at each (the kept evaluations are keyed by the values)."""
@@ -211,15 +182,3 @@ def test_bad_input_is_refused():
         PoseReadings(X(0), model, "cauchy", 1.5)
     with pytest.raises(ConfigError):
         PoseReadings(X(0), model, "huber", 0.0)
-    ch = RssiChunk((L(0), A(0)), model)
-    ch.extend(np.zeros((2, 3)), np.array([-5.0, -6.0]))
-    ch_n = RssiChunk((L(1), A(1), N(0)), model)
-    ch_n.extend(np.zeros((1, 3)), np.array([-5.0]))
-    with pytest.raises(MeasurementError):
-        rssi_chunks_factor([])
-    with pytest.raises(MeasurementError):
-        rssi_chunks_factor([(ch, 3)])  # more rows than the chunk has
-    with pytest.raises(MeasurementError):
-        rssi_chunks_factor([(ch, 2), (ch_n, 1)])  # one on n, one not
-    with pytest.raises(MeasurementError):
-        rssi_chunks_factor([(ch, 1), (ch, 2)])  # one chunk per landmark
