@@ -254,13 +254,25 @@ class Isam2Estimator:
         """The current estimate of the live variables (poses in the window, landmarks, A)."""
         return self._est
 
-    def bank(self) -> LandmarkBank:
-        if self._bank is not None:
-            return self._bank
-        lms = []
-        for j in self.manager.live_landmarks():
-            if not self._est.exists(L(j)):
-                continue
+    def _marginals(self, js: list[int]) -> dict[int, tuple[np.ndarray, float]]:
+        """j -> (position covariance (3, 3) [m^2], strength variance [dB^2]) of landmarks js:
+        the blocks of one joint marginal of all their variables (one pass over the Bayes
+        tree instead of one per variable), or each variable's own marginal where that fails
+        (inf covariance, nan variance where those fail too)."""
+        keys = [L(j) for j in js] + [A(j) for j in js]
+        try:
+            joint = self._smoother.getISAM2().jointMarginalCovariance(gtsam.KeyVector(keys))
+            return {
+                j: (
+                    np.array(joint.at(L(j), L(j))),
+                    float(np.asarray(joint.at(A(j), A(j)))[0, 0]),
+                )
+                for j in js
+            }
+        except RuntimeError as e:
+            logger.warning("joint marginal of the landmarks failed (%s); one by one", e)
+        out = {}
+        for j in js:
             try:
                 cov = np.asarray(self._smoother.marginalCovariance(L(j)))
             except RuntimeError as e:
@@ -270,6 +282,17 @@ class Isam2Estimator:
                 var_a = float(np.asarray(self._smoother.marginalCovariance(A(j)))[0, 0])
             except RuntimeError:
                 var_a = math.nan
+            out[j] = (cov, var_a)
+        return out
+
+    def bank(self) -> LandmarkBank:
+        if self._bank is not None:
+            return self._bank
+        lms = []
+        js = [j for j in self.manager.live_landmarks() if self._est.exists(L(j))]
+        marginals = self._marginals(js) if js else {}
+        for j in js:
+            cov, var_a = marginals[j]
             lms.append(
                 Landmark(
                     j=j,
