@@ -156,22 +156,7 @@ def _pose3_sensor_range(
     products cost less than GTSAM's compose and range calls. With GTSAM's right perturbation
     of the pose (rotation then translation), d range / d pose = [(R^T u) x ee_t_sensor,
     -(R^T u)] and d range / d lm = u."""
-    r00, r01, r02, t0, r10, r11, r12, t1, r20, r21, r22, t2 = world_T_ee.ravel()[:12].tolist()
-    m0, m1, m2 = ee_t_sensor
-    lx, ly, lz = lm.tolist()
-    dx = lx - (r00 * m0 + r01 * m1 + r02 * m2 + t0)
-    dy = ly - (r10 * m0 + r11 * m1 + r12 * m2 + t1)
-    dz = lz - (r20 * m0 + r21 * m1 + r22 * m2 + t2)
-    d = math.sqrt(dx * dx + dy * dy + dz * dz)
-    if d == 0.0:
-        return 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
-    u = (dx / d, dy / d, dz / d)
-    ub = (
-        r00 * u[0] + r10 * u[1] + r20 * u[2],
-        r01 * u[0] + r11 * u[1] + r21 * u[2],
-        r02 * u[0] + r12 * u[1] + r22 * u[2],
-    )
-    return d, u, ub
+    return _range_terms(world_T_ee.ravel()[:12].tolist(), ee_t_sensor, lm.tolist())
 
 
 def _rssi_error(
@@ -908,8 +893,8 @@ class PoseReadings:
 def _range_terms(
     m12: list[float], ee_t_sensor: tuple[float, float, float], lm: list[float]
 ) -> tuple[float, tuple[float, ...], tuple[float, ...]]:
-    """:func:`_pose3_sensor_range` from the first 12 entries of the pose matrix, row by row,
-    and the landmark as floats."""
+    """:func:`_pose3_sensor_range` (the formula, for it and the pose factor) from the first 12
+    entries of the pose matrix, row by row, and the landmark as floats."""
     r00, r01, r02, t0, r10, r11, r12, t1, r20, r21, r22, t2 = m12
     m0, m1, m2 = ee_t_sensor
     lx, ly, lz = lm
