@@ -38,7 +38,7 @@ from oio_slam.estimation.config import EstimatorConfig, Isam2Config
 from oio_slam.estimation.graph import OlfactoryGraph
 from oio_slam.estimation.landmarks import rank_landmarks
 from oio_slam.estimation.proposal import seed_update
-from oio_slam.estimation.window import ChunkSlot, ChunkWindow, FactorSlot
+from oio_slam.estimation.window import ChunkWindow, Slot
 from oio_slam.factors import pose_prior_factor
 from oio_slam.factors.keys import (
     N_KEY,  # noqa: F401  (re-exported: the old import path)
@@ -193,7 +193,7 @@ class Isam2Estimator:
                 if not values.exists(key):
                     copy_value(src, values, key)
         graph = gtsam.NonlinearFactorGraph()
-        carried: list[tuple[gtsam.NonlinearFactor, FactorSlot | ChunkSlot | None]] = []
+        carried: list[tuple[gtsam.NonlinearFactor, Slot | None]] = []
         for lf in self.window.live:
             if all(values.exists(key) for key in lf.factor.keys()):
                 carried.append((lf.factor, lf.slot))
@@ -254,13 +254,25 @@ class Isam2Estimator:
         """The current estimate of the live variables (poses in the window, landmarks, A)."""
         return self._est
 
-    def bank(self) -> LandmarkBank:
-        if self._bank is not None:
-            return self._bank
-        lms = []
-        for j in self.manager.live_landmarks():
-            if not self._est.exists(L(j)):
-                continue
+    def _marginals(self, js: list[int]) -> dict[int, tuple[np.ndarray, float]]:
+        """j -> (position covariance (3, 3) [m^2], strength variance [dB^2]) of landmarks js:
+        the blocks of one joint marginal of all their variables (one pass over the Bayes
+        tree instead of one per variable), or each variable's own marginal where that fails
+        (inf covariance, nan variance where those fail too)."""
+        keys = [L(j) for j in js] + [A(j) for j in js]
+        try:
+            joint = self._smoother.getISAM2().jointMarginalCovariance(gtsam.KeyVector(keys))
+            return {
+                j: (
+                    np.array(joint.at(L(j), L(j))),
+                    float(np.asarray(joint.at(A(j), A(j)))[0, 0]),
+                )
+                for j in js
+            }
+        except RuntimeError as e:
+            logger.warning("joint marginal of the landmarks failed (%s); one by one", e)
+        out = {}
+        for j in js:
             try:
                 cov = np.asarray(self._smoother.marginalCovariance(L(j)))
             except RuntimeError as e:
@@ -270,6 +282,17 @@ class Isam2Estimator:
                 var_a = float(np.asarray(self._smoother.marginalCovariance(A(j)))[0, 0])
             except RuntimeError:
                 var_a = math.nan
+            out[j] = (cov, var_a)
+        return out
+
+    def bank(self) -> LandmarkBank:
+        if self._bank is not None:
+            return self._bank
+        lms = []
+        js = [j for j in self.manager.live_landmarks() if self._est.exists(L(j))]
+        marginals = self._marginals(js) if js else {}
+        for j in js:
+            cov, var_a = marginals[j]
             lms.append(
                 Landmark(
                     j=j,
