@@ -206,7 +206,7 @@ class EkfConfig:
     process_sigma_m: float = 1e-4  # random-walk sigma of a landmark per step [m]
     # what predicts a reading: "one" (one filter per landmark, each reading on the landmark
     # group it is associated with) or "sum" (one joint filter over every landmark group's
-    # leading hypothesis, each reading the sum in concentration of their contributions:
+    # first-ranked hypothesis, each reading the sum in concentration of their contributions:
     # oio_slam.estimation.ekf_sum; not with the AR(1) residual model or reweight_settled)
     measurement: str = "one"
     # "sum": a landmark takes a reading's update when its own prediction lies within this
@@ -215,10 +215,10 @@ class EkfConfig:
     # "sum": a detection above the summed prediction by more than this many per-reading
     # sigmas is unexplained: its excess over the prediction goes to the initialisation pool
     sum_unexplained_sigma: float = 3.0
-    # "sum": the landmark-count test looks back over this many usable readings: a leader
-    # whose removal raises their chi-square by less than the penalty, judged once it
-    # contributes to init.min_observations of them, is pruned; a spawn beside landmarks
-    # already there must lower it by the penalty
+    # "sum": the landmark-count test looks back over this many usable readings: a group's
+    # first-ranked landmark whose removal raises their chi-square by less than the penalty,
+    # judged once it contributes to init.min_observations of them, is pruned; a spawn beside
+    # landmarks already there must lower it by the penalty
     sum_window_readings: int = 200
     # "sum": the penalty per source in units of the BIC's 4 ln(N_eff), N_eff = the window's
     # readings / rssi.correlation_readings (1: plain BIC)
@@ -290,7 +290,7 @@ class BatchConfig:
     weight_rounds: int = 3
     # what predicts a reading: "one" (the landmark it was associated with, as in the online
     # graph) or "sum" (the sum in concentration of every landmark's contribution, as a
-    # sensor reads several sources: RssiModel.residual_sum; each group's leading hypothesis
+    # sensor reads several sources: RssiModel.residual_sum; each group's first-ranked hypothesis
     # only, every reading once; the vectorized engine only)
     measurement: str = "one"
     # how many sources: "fixed" (the landmarks the association formed) or "bic" (the summed

@@ -2,7 +2,8 @@
 
 A sensor reads the sum, in concentration, of every source around it
 (:meth:`oio_slam.models.rssi.RssiModel.residual_sum`). This filter keeps one joint state over
-the leading hypothesis of every landmark group (LandmarkManager.leaders),
+the hypothesis each landmark group ranks first (its lowest chi-square; the set that
+LandmarkManager.leaders() returns),
 
     x = [t_0 (3) [m], A_0 [dB], t_1, A_1, ...],   P (4J, 4J),
 
@@ -37,7 +38,7 @@ one (its mirror) is kept as its own 4x4 filter, updated by each reading under th
 *other* groups' joint landmarks plus itself (the background held at its estimate). Readings
 are recorded in the manager's groups as the per-landmark EKF records them, so mirror pruning
 (LandmarkManager.prune) compares siblings on the same chi-square as today; when it makes a
-sibling the leader, the two swap places (the one leaving keeps its marginal block, the one
+sibling the group's first, the two swap places (the one leaving keeps its marginal block, the one
 entering starts with zero cross-covariance).
 
 How many sources, online, over a window of the last sum_window_readings usable readings
@@ -589,8 +590,9 @@ class SumEkfEstimator:
                 self.n_scan_spawns += 1
 
     def _sync_leaders(self) -> None:
-        """The joint state holds each group's leader: swap a sibling the mirror pruning made
-        leader with the group's joint landmark, and promote a leader whose group has none."""
+        """The joint state holds each group's first-ranked hypothesis: swap a sibling the
+        mirror pruning ranked first with the group's joint landmark, and promote a first-ranked
+        hypothesis whose group has none in the joint state."""
         mgr = self.manager
         leaders = mgr.leaders()
         in_joint = {mgr.group_of(j): j for j in self.joint.order}
@@ -662,7 +664,7 @@ class SumEkfEstimator:
     # -- outside hypotheses and the bank ---------------------------------------------------
     def propose(self, proposal: LandmarkProposal) -> int | None:
         """Seed a landmark from a proposal (see LandmarkManager.propose): its j, or None. It
-        leads a group of one, so it joins the joint state."""
+        is the only hypothesis of its group, so it joins the joint state."""
         h = self.manager.propose(proposal, self.estimates())
         if h is not None:
             self.joint.add(h.j, *proposal_state(h, proposal))
