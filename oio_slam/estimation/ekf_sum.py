@@ -80,7 +80,6 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -99,7 +98,12 @@ from oio_slam.estimation.ekf import (
 )
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, rank_landmarks
 from oio_slam.estimation.proposal import proposal_state
-from oio_slam.models.rssi import RssiModel
+from oio_slam.estimation.summed import (
+    SummedReading,
+    excess_entry,
+    is_unexplained,
+    summed_reading,
+)
 from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal, Observation, Step
 
 logger = logging.getLogger(__name__)
@@ -110,44 +114,6 @@ SCAN_MARGIN_M = 0.10
 SCAN_STRENGTHS_DB = np.arange(-24.0, 12.1, 6.0)
 #: the scan evaluates at most this many (point, strength, reading) terms at once
 SCAN_CHUNK = 2_000_000
-
-
-@dataclass(frozen=True, slots=True)
-class SummedReading:
-    """One reading under the summed model of J landmarks.
-
-    r: pred - z [dB] (one-sided for a non-detection); H: (1, 4J) d r / d x in the stacked
-    order, zero outside the contributing landmarks; shares: (J,) each landmark's share of the
-    summed concentration (zeros when the reading is not informative); contributes: (J,) bool;
-    informative: False for a non-detection predicted at or below the level (no update)."""
-
-    r: float
-    H: np.ndarray
-    shares: np.ndarray
-    contributes: np.ndarray
-    informative: bool
-
-
-def summed_reading(
-    model: RssiModel, sensor_m: np.ndarray, X: np.ndarray, z_db: float, contribute_db: float
-) -> SummedReading:
-    """The reading z_db [dB] at sensor_m (3,) [m] under the summed model of landmarks X
-    (J, 4) [t (3) m, A dB], by RssiModel.residual_sum. A landmark contributes when its share
-    is at least 10^(-contribute_db / 10); for a non-detection predicted below the level (no
-    share), when its own prediction is within contribute_db of the level."""
-    r, d_src, d_a, _ = model.residual_sum(
-        sensor_m[None, :], X[:, :3], X[:, 3], np.array([z_db], dtype=np.float64)
-    )
-    shares = d_a[0]
-    informative = bool(np.any(shares > 0.0))
-    if informative:
-        mask = shares >= 10.0 ** (-contribute_db / 10.0)
-    else:  # only a non-detection carries no information (the model has a level)
-        own = model.predict(np.linalg.norm(X[:, :3] - sensor_m, axis=1), X[:, 3])
-        level = -math.inf if model.censor_db is None else model.censor_db
-        mask = np.asarray(own) >= level - contribute_db
-    H = (np.concatenate([d_src[0], shares[:, None]], axis=1) * mask[:, None]).reshape(1, -1)
-    return SummedReading(float(r[0]), H, shares.copy(), mask, informative)
 
 
 class JointEkf:
@@ -329,11 +295,12 @@ class SumEkfEstimator:
             alts.append((s, summed_reading(model, p, Xs, z, ekf.sum_contribute_db)))
         sigma = self._sigma(p, touched + [s for s, a in alts if a.contributes[-1]], obs.still_s)
         self._window.append((p, z, sigma))
-        if not model.is_censored(z):
-            limit = ekf.sum_unexplained_sigma * sigma / math.sqrt(model.correlation_readings)
-            if -rd.r > limit and all(-a.r > limit for _, a in alts):
-                self._pool(step, obs, p, z + rd.r)
-                return
+        n_sig = ekf.sum_unexplained_sigma
+        if is_unexplained(model, z, rd.r, sigma, n_sig) and all(
+            is_unexplained(model, z, a.r, sigma, n_sig) for _, a in alts
+        ):
+            self._pool(step, obs, p, z + rd.r)
+            return
         groups = {self.manager.group_of(j) for j in touched}
         groups |= {self.manager.group_of(s) for s, a in alts if a.contributes[-1]}
         for g in sorted(groups):
@@ -358,12 +325,8 @@ class SumEkfEstimator:
 
     def _pool(self, step: Step, obs: Observation, p: np.ndarray, pred_db: float) -> None:
         """Pool an unexplained detection with its excess over the prediction pred_db [dB]."""
-        model = self.config.rssi
-        excess_db = obs.rssi + 10.0 * math.log10(1.0 - 10.0 ** ((pred_db - obs.rssi) / 10.0))
-        rng = model.range_from_rssi(excess_db)
-        self.manager.pool_add(
-            PoolEntry(step.k, step.t_s, obs.sensor_id, p, excess_db, rng.range_m, rng.sigma_m)
-        )
+        entry = excess_entry(self.config.rssi, step.k, step.t_s, obs, p, pred_db)
+        self.manager.pool_add(entry)
         self.n_unexplained += 1
 
     # -- how many sources ------------------------------------------------------------------

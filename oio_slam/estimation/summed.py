@@ -11,17 +11,27 @@ Sensor positions are taken as known (the forward-kinematics positions of a trial
 landmark part of the problem alone). Weak Gaussian priors about the initial guess
 (``prior_sigma_m``, ``prior_sigma_db``) keep an unobserved source from drifting away.
 Levenberg-Marquardt by scipy.optimize.least_squares with the model's exact Jacobians.
+
+The online estimators under the summed measurement (the joint EKF, oio_slam.estimation.ekf_sum,
+and the iSAM2 graph with isam2.measurement = "sum", oio_slam.estimation.graph) share the rule
+that decides, for one reading, which landmarks it is weighed against (:func:`summed_reading`:
+a landmark contributes when its share of the summed concentration is at least
+10^(-contribute_db / 10)), when a detection is left unexplained (:func:`is_unexplained`) and
+the excess that then goes to the initialisation pool (:func:`excess_entry`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
 from oio_slam.errors import MeasurementError
+from oio_slam.estimation.landmarks import PoolEntry
 from oio_slam.models.rssi import RssiModel
+from oio_slam.types import Observation
 
 Association = Literal["sum", "one"]
 
@@ -131,3 +141,75 @@ def fit_sources(
         p, a, cost = _solve(model, x, z, p0, a0, assoc, prior)
         rounds += 1
     return SourceFit(p, a, cost, rounds)
+
+
+# -- one reading under the summed model (the online estimators) ------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class SummedReading:
+    """One reading under the summed model of J landmarks.
+
+    r: pred - z [dB] (one-sided for a non-detection); H: (1, 4J) d r / d x in the stacked
+    order [t_j (3) m, A_j dB], zero outside the contributing landmarks; shares: (J,) each
+    landmark's share of the summed concentration (zeros when the reading is not informative);
+    contributes: (J,) bool; informative: False for a non-detection predicted at or below the
+    level (no update); background_db: the summed prediction of the landmarks that do not
+    contribute [dB] (None when every landmark contributes)."""
+
+    r: float
+    H: np.ndarray
+    shares: np.ndarray
+    contributes: np.ndarray
+    informative: bool
+    background_db: float | None = None
+
+
+def summed_reading(
+    model: RssiModel, sensor_m: np.ndarray, X: np.ndarray, z_db: float, contribute_db: float
+) -> SummedReading:
+    """The reading z_db [dB] at sensor_m (3,) [m] under the summed model of landmarks X
+    (J, 4) [t (3) m, A dB], by RssiModel.residual_sum. A landmark contributes when its share
+    is at least 10^(-contribute_db / 10); for a non-detection predicted below the level (no
+    share), when its own prediction is within contribute_db of the level."""
+    r, d_src, d_a, _ = model.residual_sum(
+        sensor_m[None, :], X[:, :3], X[:, 3], np.array([z_db], dtype=np.float64)
+    )
+    shares = d_a[0]
+    informative = bool(np.any(shares > 0.0))
+    own = np.asarray(model.predict(np.linalg.norm(X[:, :3] - sensor_m, axis=1), X[:, 3]))
+    if informative:
+        mask = shares >= 10.0 ** (-contribute_db / 10.0)
+    else:  # only a non-detection carries no information (the model has a level)
+        level = -math.inf if model.censor_db is None else model.censor_db
+        mask = own >= level - contribute_db
+    H = (np.concatenate([d_src[0], shares[:, None]], axis=1) * mask[:, None]).reshape(1, -1)
+    background = None
+    if not np.all(mask):
+        rest = own[~mask]
+        top = float(np.max(rest))
+        background = top + 10.0 * math.log10(float(np.sum(10.0 ** ((rest - top) / 10.0))))
+    return SummedReading(float(r[0]), H, shares.copy(), mask, informative, background)
+
+
+def is_unexplained(
+    model: RssiModel, z_db: float, r_db: float, sigma_db: float, n_sigma: float
+) -> bool:
+    """A detection z_db [dB] whose summed prediction (residual r_db = pred - z) falls short
+    by more than n_sigma per-reading sigmas (sigma_db: the reading's factor sigma [dB], the
+    correlation time taken out); never a non-detection."""
+    if model.is_censored(z_db):
+        return False
+    return -r_db > n_sigma * sigma_db / math.sqrt(model.correlation_readings)
+
+
+def excess_entry(
+    model: RssiModel, k: int, t_s: float, obs: Observation, sensor_m: np.ndarray, pred_db: float
+) -> PoolEntry:
+    """The pool entry of an unexplained detection obs (step k at t_s [s], sensor at sensor_m
+    (3,) [m]): its excess over the summed prediction pred_db [dB], the concentration the
+    landmarks leave unexplained, 10 log10(10^(z / 10) - 10^(pred / 10)), as its rssi, with
+    the model's range sphere for it."""
+    excess_db = obs.rssi + 10.0 * math.log10(1.0 - 10.0 ** ((pred_db - obs.rssi) / 10.0))
+    rng = model.range_from_rssi(excess_db)
+    return PoolEntry(k, t_s, obs.sensor_id, sensor_m, excess_db, rng.range_m, rng.sigma_m)

@@ -12,6 +12,8 @@ from oio_slam.factors.rssi import (
     rssi_ar1_factor,
     rssi_batch_factor,
     rssi_factor,
+    rssi_sum_batch_factor,
+    rssi_sum_factor,
 )
 
 __all__ = [
@@ -34,4 +36,6 @@ __all__ = [
     "rssi_ar1_factor",
     "rssi_batch_factor",
     "rssi_factor",
+    "rssi_sum_batch_factor",
+    "rssi_sum_factor",
 ]

@@ -952,3 +952,158 @@ def rssi_pose_factor(readings: PoseReadings, n_key: int | None = None) -> gtsam.
         keys.append(int(n_key))
     noise = gtsam.noiseModel.Unit.Create(len(readings.rows))
     return gtsam.CustomFactor(noise, keys, partial(_pose_error, readings, n_key))
+
+
+# -- the summed measurement: one reading of several sources ----------------------------------
+
+
+def _sum_keys(keys: RssiKeys, lead: int, what: str) -> tuple[int, ...]:
+    """keys: lead keys (the pose, or none), then (L_j, A_j) pairs, at least one."""
+    k = tuple(int(x) for x in keys)
+    if len(k) < lead + 2 or (len(k) - lead) % 2:
+        raise MeasurementError(
+            f"{what} needs {'a pose key and ' if lead else ''}(L, A) key pairs, got {len(k)} keys"
+        )
+    return k
+
+
+def _rssi_sum_error(
+    model: RssiModel,
+    z: float,
+    mount: np.ndarray,
+    background_db: np.ndarray | None,
+    keys: tuple[int, ...],
+    last: _LastEvals,
+    this: gtsam.CustomFactor,
+    v: gtsam.Values,
+    H: list | None,
+) -> np.ndarray:
+    """Residual (1,) [dB] of one reading z under the summed model on keys (X, L_1, A_1, ...)
+    and its Jacobians (mount: the sensor's translation on the fingertip (3,) [m])."""
+    world_T_ee = v.atPose3(keys[0]).matrix()
+    lms = np.array([v.atPoint3(keys[q]) for q in range(1, len(keys), 2)])
+    a = np.array([float(v.atVector(keys[q])[0]) for q in range(2, len(keys), 2)])
+    inputs = (world_T_ee.tobytes(), lms.tobytes(), a.tobytes())
+    stored = last.lookup(inputs, H)
+    if stored is not None:
+        return stored
+    R, t = world_T_ee[:3, :3], world_T_ee[:3, 3]
+    sensor = R @ mount + t
+    r, d_src, d_a, d_x = model.residual_sum(
+        sensor[None, :], lms, a, np.array([z]), background_db=background_db
+    )
+    J: list[np.ndarray] = []
+    if H is not None:
+        # GTSAM's right perturbation of the pose (rotation w, then translation v): d sensor =
+        # R (w x mount) + R v, so d r / d w = mount x (R^T g) and d r / d v = R^T g
+        ub = R.T @ d_x[0]
+        J = [np.concatenate([np.cross(mount, ub), ub]).reshape(1, 6)]
+        for q in range(len(a)):
+            J += [d_src[0, q].reshape(1, 3).copy(), np.array([[d_a[0, q]]])]
+    return last.store(inputs, np.array([float(r[0])]), H, J)
+
+
+def rssi_sum_factor(
+    keys: RssiKeys,
+    rssi_db: float,
+    model: RssiModel,
+    noise: gtsam.noiseModel.Base,
+    ee_T_sensor: gtsam.Pose3,
+    background_db: float | None = None,
+) -> gtsam.CustomFactor:
+    """A CustomFactor for one RSSI reading rssi_db [dB] under the summed model
+    (RssiModel.residual_sum) of several landmarks, on keys (X, L_1, A_1, ..., L_J, A_J):
+    pred = 10 log10(sum_j 10^(p_j / 10) + 10^(background_db / 10)), background_db [dB] a
+    contribution held fixed (None: none), each p_j the one-source prediction (near field,
+    clamp). Residual (1,) [dB] = pred - measured, the one-sided residual of a non-detection;
+    exact Jacobians (the pose's by GTSAM's right perturbation). With one landmark and no
+    background it is :func:`rssi_factor` (Pose3 poses, the calibrated n). noise: as
+    :func:`rssi_factor`'s. ee_T_sensor: the sensor's mount on the fingertip."""
+    k = _sum_keys(keys, 1, "rssi_sum_factor")
+    if not math.isfinite(rssi_db):
+        raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
+    bg = None
+    if background_db is not None:
+        if not (math.isfinite(background_db) or background_db == -math.inf):
+            raise MeasurementError(f"background must be finite or -inf, got {background_db}")
+        bg = np.array([float(background_db)])
+    mount = np.array(ee_T_sensor.translation(), dtype=np.float64)
+    error = partial(_rssi_sum_error, model, float(rssi_db), mount, bg, k, _LastEvals())
+    return gtsam.CustomFactor(noise, list(k), error)
+
+
+def _rssi_sum_batch_error(
+    model: RssiModel,
+    p: np.ndarray,
+    z: np.ndarray,
+    sigma: np.ndarray,
+    background_db: np.ndarray | None,
+    kernel: str,
+    kernel_k: float,
+    keys: tuple[int, ...],
+    last: _LastEvals,
+    this: gtsam.CustomFactor,
+    v: gtsam.Values,
+    H: list | None,
+) -> np.ndarray:
+    """Whitened residuals (M,) of M summed readings on keys (L_1, A_1, ..., L_J, A_J)."""
+    lms = np.array([v.atPoint3(keys[q]) for q in range(0, len(keys), 2)])
+    a = np.array([float(v.atVector(keys[q])[0]) for q in range(1, len(keys), 2)])
+    inputs = (lms.tobytes(), a.tobytes())
+    stored = last.lookup(inputs, H)
+    if stored is not None:
+        return stored
+    r, d_src, d_a, _ = model.residual_sum(p, lms, a, z, background_db=background_db)
+    e = r / sigma
+    # rows a non-detection explains (no share: d r / d A = 0): no residual, no gradient
+    informative = np.any(d_a > 0.0, axis=1)
+    sw = np.where(informative, np.sqrt(kernel_weight(e, kernel, kernel_k)), 0.0)
+    J: list[np.ndarray] = []
+    if H is not None:
+        w = sw / sigma
+        for q in range(len(a)):
+            J += [w[:, None] * d_src[:, q, :], (w * d_a[:, q]).reshape(-1, 1)]
+    return last.store(inputs, sw * e, H, J)
+
+
+def rssi_sum_batch_factor(
+    keys: RssiKeys,
+    sensor_positions_m: np.ndarray,
+    rssi_db: np.ndarray,
+    model: RssiModel,
+    kernel: str = "huber",
+    kernel_k: float = 2.0,
+    sigma_db: np.ndarray | None = None,
+    background_db: np.ndarray | None = None,
+) -> gtsam.CustomFactor:
+    """M RSSI readings from known sensor positions (M, 3) [m] under the summed model of the
+    landmarks on keys (L_1, A_1, ..., L_J, A_J), each with its fixed background (M,) [dB]
+    (None: none; -inf: none for that row), as one factor: :func:`rssi_batch_factor`'s rows
+    (whitened by sigma_db (M,) [dB], None: model.factor_sigma_db; the robust kernel per row;
+    the one-sided residual of a non-detection) with :func:`rssi_sum_factor`'s prediction.
+    The online window's chunk of readings whose poses have left it."""
+    k = _sum_keys(keys, 0, "rssi_sum_batch_factor")
+    p = np.array(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
+    z = np.array(rssi_db, dtype=np.float64).reshape(-1)
+    if len(p) != len(z) or len(z) == 0:
+        raise MeasurementError("rssi_sum_batch_factor needs one position per reading, at least one")
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(z))):
+        raise MeasurementError("rssi_sum_batch_factor: positions and readings must be finite")
+    sig = np.full(len(z), model.factor_sigma_db)
+    if sigma_db is not None:
+        sig = np.array(sigma_db, dtype=np.float64).reshape(-1)
+        if sig.shape != z.shape or not np.all(np.isfinite(sig) & (sig > 0.0)):
+            raise MeasurementError("rssi_sum_batch_factor: one finite sigma > 0 per reading")
+    bg = None
+    if background_db is not None:
+        bg = np.array(background_db, dtype=np.float64).reshape(-1)
+        if bg.shape != z.shape or np.any(np.isnan(bg) | (bg == math.inf)):
+            raise MeasurementError("rssi_sum_batch_factor: one background per reading, or -inf")
+        if np.all(bg == -math.inf):
+            bg = None
+    if kernel not in ROBUST_KERNELS:
+        raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
+    error = partial(
+        _rssi_sum_batch_error, model, p, z, sig, bg, kernel, float(kernel_k), k, _LastEvals()
+    )
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(z)), list(k), error)

@@ -644,7 +644,7 @@ class RssiModel:
 
     # -- several sources at once ------------------------------------------------------------
     def predict_sum(
-        self, sensors_m, sources_m, a_db, *, n: float | None = None
+        self, sensors_m, sources_m, a_db, *, n: float | None = None, background_db=None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The reading when several sources add in concentration, with its exact Jacobians.
 
@@ -660,7 +660,12 @@ class RssiModel:
         [dB/m]). d pred / d p_j is source j's share w_j of the summed concentration (each row
         of d pred / d a_db sums to 1); a source whose d_eff is clamped contributes no position
         derivative (as in :meth:`gradient`). The sum is taken by log-sum-exp, so a source far
-        below the others neither underflows nor matters."""
+        below the others neither underflows nor matters.
+
+        background_db (M,) [dB] (None: none): a contribution held fixed, added in concentration
+        to each reading's sum (sources whose estimate is taken as known; -inf: none for that
+        reading); the shares are then each source's of the whole sum, background included,
+        and a row of d pred / d a_db sums to 1 minus the background's share."""
         x = np.asarray(sensors_m, dtype=np.float64).reshape(-1, 3)
         src = np.asarray(sources_m, dtype=np.float64).reshape(-1, 3)
         a = np.asarray(a_db, dtype=np.float64).reshape(-1)
@@ -672,24 +677,34 @@ class RssiModel:
         diff = src[None, :, :] - x[:, None, :]  # (M, J, 3) source - sensor
         d_sq = np.einsum("mjk,mjk->mj", diff, diff)
         p = self.predict_sq(d_sq, a[None, :], n=n)  # (M, J)
+        if background_db is not None:  # one more column, held fixed: no derivatives
+            bg = np.asarray(background_db, dtype=np.float64).reshape(-1)
+            if bg.shape != (x.shape[0],) or np.any(np.isnan(bg)) or np.any(bg == math.inf):
+                raise MeasurementError(
+                    f"predict_sum: one background per sensor position (M = {x.shape[0]}), "
+                    "finite or -inf"
+                )
+            p = np.concatenate([p, bg[:, None]], axis=1)
         top = np.max(p, axis=1, keepdims=True)
         lin = np.power(10.0, (p - top) / 10.0)
         total = lin.sum(axis=1, keepdims=True)
         pred = top[:, 0] + 10.0 * np.log10(total[:, 0])
-        w = lin / total  # (M, J): d pred / d p_j
+        w = lin[:, : src.shape[0]] / total  # (M, J): d pred / d p_j
         g = self.gradient(diff.reshape(-1, 3), n=n).reshape(diff.shape)  # d p_j / d source_j
         d_src = w[:, :, None] * g
         return pred, d_src, w, -d_src.sum(axis=1)
 
     def residual_sum(
-        self, sensors_m, sources_m, a_db, z_db, *, n: float | None = None
+        self, sensors_m, sources_m, a_db, z_db, *, n: float | None = None, background_db=None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Residuals of readings z_db (M,) [dB] at sensors_m (M, 3) [m] under the summed model
-        of :meth:`predict_sum`, with the single-source censoring rule of :meth:`residual`
-        (a non-detection is one-sided: no residual while the prediction is at or below
-        censor_db). Returns (r (M,) [dB], d r / d sources_m (M, J, 3), d r / d a_db (M, J),
-        d r / d sensors_m (M, 3))."""
-        pred, d_src, d_a, d_x = self.predict_sum(sensors_m, sources_m, a_db, n=n)
+        of :meth:`predict_sum` (background_db: its fixed contribution), with the single-source
+        censoring rule of :meth:`residual` (a non-detection is one-sided: no residual while
+        the prediction is at or below censor_db). Returns (r (M,) [dB], d r / d sources_m
+        (M, J, 3), d r / d a_db (M, J), d r / d sensors_m (M, 3))."""
+        pred, d_src, d_a, d_x = self.predict_sum(
+            sensors_m, sources_m, a_db, n=n, background_db=background_db
+        )
         z = np.asarray(z_db, dtype=np.float64).reshape(-1)
         if z.shape != pred.shape:
             raise MeasurementError(f"{z.size} readings for {pred.size} sensor positions")
