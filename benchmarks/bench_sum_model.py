@@ -35,9 +35,12 @@ The online EKF under each measurement (``[estimator.ekf] measurement``, "one": o
 landmark; "sum": the joint EKF of oio_slam.estimation.ekf_sum), no seeding:
 
 * ``online``: the synthetic trial of each seed (--trial; arc5: arc_sources(5, 1.0), five
-  sources 0.18 m apart at 1 dB) fed step by step to make_estimator("ekf") with the trial's
-  estimator settings; its final bank scored per source as in ``solver`` (--found-radius),
-  plus the landmarks it holds and its median step time.
+  sources 0.18 m apart at 1 dB) fed step by step to make_estimator("ekf") and, beside it,
+  make_estimator("isam2") under ``[estimator.isam2] measurement`` "one" and "sum" (rows
+  isam2/one, isam2/sum; --online picks the estimators), with the trial's estimator
+  settings; each final bank scored per source as in ``solver`` (--found-radius), plus the
+  landmarks it holds and the median and 99th percentile of its step time (the medians over
+  the seeds in the summary).
 
     .venv/bin/python benchmarks/bench_sum_model.py --sections online --trial arc5 \
         --seeds 5 --found-radius 0.05
@@ -199,24 +202,42 @@ def run_estimator(tc: SyntheticTrialConfig, seed: int, radius_m: float) -> dict:
     return out
 
 
-def run_online(tc: SyntheticTrialConfig, seed: int, radius_m: float) -> dict:
-    """The online EKF under each measurement on the trial of seed, scored at the end."""
+#: the online section's estimators and measurements (the EKF's keep their old names)
+ONLINE = {"one": ("ekf", "one"), "sum": ("ekf", "sum")}
+ONLINE.update({f"isam2/{m}": ("isam2", m) for m in MEASUREMENTS})
+
+
+def run_online(
+    tc: SyntheticTrialConfig, seed: int, radius_m: float, keys: tuple[str, ...] = tuple(ONLINE)
+) -> dict:
+    """The online estimators of keys (ONLINE: the EKF and the iSAM2, each under each
+    measurement) on the trial of seed, scored at the end, with the median and 99th
+    percentile of their step times."""
+    import dataclasses
     import time
 
-    from oio_slam.estimation import EkfConfig, EstimatorConfig, make_estimator
+    from oio_slam.estimation import EstimatorConfig, Isam2Config, make_estimator
 
     trial = make_trial(tc, np.random.default_rng(seed))
     out: dict = {"seed": seed}
-    for m in MEASUREMENTS:
-        cfg = EstimatorConfig(**estimator_config_kwargs(tc), ekf=EkfConfig(measurement=m))
-        est = make_estimator("ekf", cfg)
+    for key in keys:
+        name, m = ONLINE[key]
+        kw = estimator_config_kwargs(tc)
+        cfg = EstimatorConfig(**kw)
+        if name == "ekf":
+            cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, measurement=m))
+        else:
+            isam2 = kw.get("isam2", Isam2Config())
+            cfg = dataclasses.replace(cfg, isam2=dataclasses.replace(isam2, measurement=m))
+        est = make_estimator(name, cfg)
         step_s = []
         for s in trial.steps:
             t0 = time.perf_counter()
             est.add_step(s)
             step_s.append(time.perf_counter() - t0)
-        out[m] = _bank_score(est.bank(), trial.sources_m, radius_m)
-        out[m]["step_ms_median"] = 1e3 * float(np.median(step_s))
+        out[key] = _bank_score(est.bank(), trial.sources_m, radius_m)
+        out[key]["step_ms_median"] = 1e3 * float(np.median(step_s))
+        out[key]["step_ms_p99"] = 1e3 * float(np.percentile(step_s, 99))
     return out
 
 
@@ -371,11 +392,12 @@ def run_log(path: str, radius_m: float) -> dict:
     return out
 
 
-def summarise(rows: list[dict]) -> dict:
-    """Per measurement: sources found / total, median and max error [m] and mean NEES of the
-    found ones, landmarks left unmatched."""
+def summarise(rows: list[dict], keys: tuple[str, ...] = MEASUREMENTS) -> dict:
+    """Per measurement (keys): sources found / total, median and max error [m] and mean NEES
+    of the found ones, landmarks left unmatched; the step times' medians over the rows when
+    they have them."""
     out = {}
-    for m in MEASUREMENTS:
+    for m in keys:
         src = [s for r in rows for s in r[m]["sources"]]
         found = [s for s in src if s["found"]]
         err = [s["error_m"] for s in found]
@@ -390,15 +412,18 @@ def summarise(rows: list[dict]) -> dict:
             "unmatched_landmarks": int(sum(r[m]["n_unmatched"] for r in rows)),
             "landmarks": [r[m]["n_landmarks"] for r in rows],
         }
-        if all("step_ms_median" in r[m] for r in rows):
-            out[m]["step_ms_median"] = float(np.median([r[m]["step_ms_median"] for r in rows]))
+        for t in ("step_ms_median", "step_ms_p99"):
+            if all(t in r[m] for r in rows):
+                out[m][t] = float(np.median([r[m][t] for r in rows]))
     return out
 
 
-def _print_rows(name: str, rows: list[dict], key: str) -> None:
+def _print_rows(
+    name: str, rows: list[dict], key: str, keys: tuple[str, ...] = MEASUREMENTS
+) -> None:
     for r in rows:
         cells = []
-        for m in MEASUREMENTS:
+        for m in keys:
             parts = [
                 f"{s['error_m']:.3f}/{s['nees']:.1f}"
                 if s["found"] and s["nees"] is not None
@@ -407,7 +432,7 @@ def _print_rows(name: str, rows: list[dict], key: str) -> None:
             ]
             cells.append(f"{m}: [{', '.join(parts)}] +{r[m]['n_unmatched']}")
         print(f"{name} {r[key]}: " + "  ".join(cells))
-    print(f"{name} summary: {summarise(rows)}")
+    print(f"{name} summary: {summarise(rows, keys)}")
 
 
 def main() -> None:
@@ -433,6 +458,11 @@ def main() -> None:
         type=float,
         default=1.0,
         help="--count: the bic configuration's count_penalty (default 1, plain BIC)",
+    )
+    ap.add_argument(
+        "--online",
+        default="ekf,isam2",
+        help="online section: comma-separated estimators, ekf and/or isam2 (default both)",
     )
     ap.add_argument("--logs", nargs="*", default=[], help="trial logs to replay (MCAP)")
     ap.add_argument("--found-radius", type=float, default=0.10, help="[m] (default 0.10)")
@@ -465,11 +495,16 @@ def main() -> None:
         }
         print(f"median: {med}")
         figures.update({"trials": rows, "median": med})
-    for name, fn in (("solver", run_solver), ("estimator", run_estimator), ("online", run_online)):
+    for name, fn in (("solver", run_solver), ("estimator", run_estimator)):
         if name in sections:
             rows = [fn(tc, seed, args.found_radius) for seed in range(args.seeds)]
             _print_rows(name, rows, "seed")
             figures[name] = {"trials": rows, "summary": summarise(rows)}
+    if "online" in sections:
+        keys = tuple(k for k in ONLINE if ONLINE[k][0] in args.online.split(","))
+        rows = [run_online(tc, seed, args.found_radius, keys) for seed in range(args.seeds)]
+        _print_rows("online", rows, "seed", keys)
+        figures["online"] = {"trials": rows, "summary": summarise(rows, keys)}
     if "count" in sections:
         rows = []
         for j in (int(x) for x in args.counts.split(",") if x.strip()):

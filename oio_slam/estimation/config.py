@@ -161,6 +161,10 @@ class RobustConfig:
             )
 
 
+#: Isam2Config.measurement: what predicts a reading (see Isam2Config)
+ISAM2_MEASUREMENTS: tuple[str, ...] = ("one", "sum")
+
+
 @dataclass(frozen=True, kw_only=True, slots=True)
 class Isam2Config:
     """The online smoother (iSAM2 in a fixed-lag window; the batch estimator shares
@@ -176,8 +180,24 @@ class Isam2Config:
     optimizer: str = "dogleg"
     dogleg_initial_delta: float = 1.0  # dogleg's initial trust radius
     estimate_n: bool = False  # one shared path-loss exponent variable (iSAM2 and batch)
+    # what predicts a reading: "one" (the landmark group it is associated with) or "sum" (the
+    # sum in concentration of every group's first-ranked landmark that contributes, the
+    # thresholds ekf.sum_contribute_db and ekf.sum_unexplained_sigma shared with the joint
+    # EKF: oio_slam.estimation.graph); "sum" not with estimate_n, the AR(1) residual model or
+    # the batch estimator's recording
+    measurement: str = "one"
 
     def __post_init__(self) -> None:
+        if self.measurement not in ISAM2_MEASUREMENTS:
+            raise ConfigError(
+                f"estimator config: isam2.measurement must be one of {ISAM2_MEASUREMENTS}, "
+                f"got {self.measurement!r}"
+            )
+        if self.measurement == "sum" and self.estimate_n:
+            raise ConfigError(
+                "estimator config: isam2.measurement = 'sum' uses the calibrated path-loss "
+                "exponent; set isam2.estimate_n = false"
+            )
         _positive("isam2", "window_s", float(self.window_s), allow_inf=True)
         _check_positive(
             self,
@@ -379,6 +399,11 @@ class EstimatorConfig:
         for name, cls in _PARTS.items():
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"estimator config: {name} must be a {cls.__name__}")
+        if self.isam2.measurement == "sum" and self.rssi.ar1:
+            raise ConfigError(
+                "estimator config: isam2.measurement = 'sum' weighs readings as independent; "
+                "set rssi.residual_model = 'inflated', or isam2.measurement = 'one'"
+            )
         if self.ekf.measurement == "sum" and self.rssi.ar1:
             raise ConfigError(
                 "estimator config: ekf.measurement = 'sum' weighs readings as independent; "

@@ -25,6 +25,35 @@ of a chain an rssi_factor with the stationary sigma_db, a non-detection the infl
 rssi_factor as before (a heteroscedastic residual sigma is not combined with it: the config
 refuses the pair). Recording (the batch estimator's graph, whose vectorised solver weighs
 readings as independent) supports only the inflated model: a ConfigError says so.
+
+Under the summed measurement (config.isam2.measurement = "sum") a sensor reads the sum in
+concentration of every source around it (RssiModel.residual_sum), as in the joint EKF
+(oio_slam.estimation.ekf_sum, whose rule this shares through oio_slam.estimation.summed):
+
+* **Which landmarks**: the reading is predicted from the first-ranked hypothesis of every
+  landmark group (LandmarkManager.leaders) at the estimate of its arrival; those whose share
+  of the summed concentration is at least 10^(-ekf.sum_contribute_db / 10) are the keys of
+  its factor (oio_slam.factors.rssi_sum_factor on X(k) and their (L_j, A_j)); the others'
+  prediction, at that estimate, is its fixed background. The set is fixed at arrival and not
+  revised later (a landmark spawned afterwards does not join an older reading's sum; one the
+  mirror pruning removes leaves it at the next freeze, oio_slam.estimation.window). A
+  non-detection predicted below the level takes the landmarks whose own prediction is within
+  sum_contribute_db of the level (none: it is counted in n_censored_unassociated and dropped).
+* **Censoring and the near field**: the one-sided residual and d_eff of the model, as today.
+* **Unexplained**: a detection above the summed prediction by more than
+  ekf.sum_unexplained_sigma per-reading sigmas (and above every mirror alternative's) goes to
+  the initialisation pool with its excess over the prediction (n_unexplained); with no
+  landmark yet every detection goes to the pool as it is. A landmark the pool spawns takes
+  its readings' excess with no background (the other landmarks held at their estimates of
+  the readings' arrival).
+* **Mirrors**: a group's other hypotheses take the reading under the sum of the other
+  groups' first-ranked landmarks, held at their estimate as the factor's background, and
+  itself (keys X(k), L_s, A_s), when it contributes; the reading is recorded in the group of
+  every contributing landmark, so the mirror pruning compares siblings as today.
+* **Weights**: with a heteroscedastic model the smallest reading sigma over the landmarks the
+  reading is weighed against (as the joint EKF). No innovation gate: the robust kernel is.
+
+Not with estimate_n, the AR(1) residual model or recording (ConfigError).
 """
 
 from __future__ import annotations
@@ -46,16 +75,23 @@ from oio_slam.estimation.common import (
 )
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, Variances
-from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot
+from oio_slam.estimation.summed import (
+    SummedReading,
+    excess_entry,
+    is_unexplained,
+    summed_reading,
+)
+from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot, SumRow, SumSlot
 from oio_slam.factors import (
     odometry_factor,
     pose_prior_factor,
     robust_noise,
     rssi_ar1_factor,
     rssi_factor,
+    rssi_sum_factor,
 )
 from oio_slam.factors.keys import N_KEY, A, L, X
-from oio_slam.types import Step
+from oio_slam.types import Observation, Step
 
 logger = logging.getLogger(__name__)
 
@@ -90,6 +126,12 @@ class OlfactoryGraph:
     """Graph construction: association, spawning, factor creation, optional recording."""
 
     def __init__(self, config: EstimatorConfig, record: bool = False) -> None:
+        if record and config.isam2.measurement == "sum":
+            raise ConfigError(
+                "the batch estimator records one landmark per reading; for the summed "
+                'measurement in the batch fit set [estimator.batch] measurement = "sum" '
+                'and keep [estimator.isam2] measurement = "one"'
+            )
         if record and config.rssi.ar1:
             raise ConfigError(
                 "the batch estimator weighs RSSI readings as independent (residual_model "
@@ -120,6 +162,8 @@ class OlfactoryGraph:
         self._sigma_noise: dict[float, gtsam.noiseModel.Base] = {}
         self.last_k: int | None = None
         self.last_t: float | None = None
+        self.summed = config.isam2.measurement == "sum"
+        self.n_unexplained = 0  # "sum": detections the landmarks left unexplained (pooled)
 
     # -- factors and estimates ---------------------------------------------------------------
     def noise(self, sigma_db: float | None) -> gtsam.noiseModel.Base:
@@ -311,6 +355,9 @@ class OlfactoryGraph:
         var = variances if variances is not None else {}
         for q, obs in enumerate(usable):
             p = pose0.compose(cfg.mounts[obs.sensor_id]).translation()
+            if self.summed:
+                self._take_summed(window, graph, k, t, obs, p, est, var)
+                continue
             g = self.manager.associate(p, obs.rssi, est, n, var)
             if g is None:
                 if self.manager.is_censored(obs.rssi):  # a non-detection gives no sphere
@@ -405,10 +452,17 @@ class OlfactoryGraph:
                 h.j,
             )
             old: list[ChunkRow] = []
+            rows: list[SumRow] = []
             entries = spawn.entries
             if cfg.rssi.ar1:  # a chain runs in reading order (the pool holds detections only)
                 entries = tuple(sorted(entries, key=lambda e: self.clock.n(e.k, e.i)))
             for e in entries:
+                if self.summed:  # the excess, on the new landmark alone
+                    if e.k == k or (estimate.exists(X(e.k)) and t - e.t_s < 0.4 * window.lag_s):
+                        self._add_summed(window, graph, e.k, (h.j,), e.i, e.rssi, None, None)
+                    else:
+                        rows.append(SumRow(e.position_m, e.rssi))
+                    continue
                 link = None
                 if cfg.rssi.ar1:
                     r_n = self.clock.n(e.k, e.i)
@@ -425,7 +479,101 @@ class OlfactoryGraph:
                         )
             if old:
                 remove += window.extend_chunk(graph, h.j, old)
+            if rows:
+                remove += window.extend_sum_chunk(graph, (h.j,), rows)
         return remove
+
+    # -- the summed measurement --------------------------------------------------------------
+    def _add_summed(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        k: int,
+        js: tuple[int, ...],
+        i: int,
+        rssi: float,
+        background_db: float | None,
+        sigma_db: float | None,
+    ) -> None:
+        """The summed factor of one reading (sensor i at step k, rssi [dB]) on landmarks js
+        with the fixed background [dB] (None: none), weighed with sigma_db [dB] (None:
+        rssi.factor_sigma_db)."""
+        cfg = self.config
+        keys = (X(k),) + tuple(key for j in js for key in (L(j), A(j)))
+        f = rssi_sum_factor(
+            keys, rssi, cfg.rssi, self.noise(sigma_db), cfg.mounts[i], background_db
+        )
+        window.add(graph, f, SumSlot(k, js, i, rssi, f, background_db, sigma_db))
+
+    def _take_summed(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        k: int,
+        t: float,
+        obs: Observation,
+        p: np.ndarray,
+        est: dict[int, tuple[np.ndarray, float]],
+        var: Variances,
+    ) -> None:
+        """One usable observation at sensor position p (3,) [m] under the summed measurement
+        (see the module docstring)."""
+        cfg, model, mgr = self.config, self.config.rssi, self.manager
+        z = obs.rssi
+        leaders = [j for j in sorted(mgr.leaders()) if j in est]
+        if not leaders:
+            if mgr.is_censored(z):  # a non-detection gives no sphere
+                self.counters.n_censored_unassociated += 1
+                return
+            mgr.pool_add(PoolEntry(k, t, obs.sensor_id, p, z, obs.range_m, obs.range_sigma_m))
+            return
+        contribute = cfg.ekf.sum_contribute_db
+        Xl = np.array([[*est[j][0], est[j][1]] for j in leaders])
+        rd = summed_reading(model, p, Xl, z, contribute)
+        touched = [j for j, c in zip(leaders, rd.contributes, strict=True) if c]
+        # each mirror sibling: itself under the other groups' first-ranked landmarks, held
+        alts: list[tuple[int, SummedReading, float | None]] = []
+        for s in mgr.live_landmarks():
+            if s in leaders or s not in est:
+                continue
+            rows = [q for q, j in enumerate(leaders) if mgr.group_of(j) != mgr.group_of(s)]
+            Xs = np.vstack([Xl[rows], [[*est[s][0], est[s][1]]]])
+            a = summed_reading(model, p, Xs, z, contribute)
+            bg = None
+            if rows:
+                bg = float(model.predict_sum(p[None, :], Xl[rows, :3], Xl[rows, 3])[0][0])
+            alts.append((s, a, bg))
+        mirrors = [(s, bg) for s, a, bg in alts if a.contributes[-1]]
+        sigma: float | None = None
+        if model.heteroscedastic:
+            sigma = (
+                min(
+                    reading_sigma_db(model, p, est[j][0], var.get(j, math.inf), obs.still_s)
+                    for j in touched + [s for s, _ in mirrors]
+                )
+                if touched or mirrors
+                else reading_sigma_db(model, p, None, 0.0)
+            )
+        s_f = model.factor_sigma_db if sigma is None else sigma
+        n_sig = cfg.ekf.sum_unexplained_sigma
+        if is_unexplained(model, z, rd.r, s_f, n_sig) and all(
+            is_unexplained(model, z, a.r, s_f, n_sig) for _, a, _ in alts
+        ):
+            mgr.pool_add(excess_entry(model, k, t, obs, p, z + rd.r))
+            self.n_unexplained += 1
+            return
+        if not touched and not mirrors:  # a non-detection no landmark comes near explaining
+            self.counters.n_censored_unassociated += 1
+            return
+        groups = {mgr.group_of(j) for j in touched} | {mgr.group_of(s) for s, _ in mirrors}
+        for g in sorted(groups):
+            mgr.record(g, p, z, sigma)
+        if touched:
+            self._add_summed(
+                window, graph, k, tuple(touched), obs.sensor_id, z, rd.background_db, sigma
+            )
+        for s, bg in mirrors:
+            self._add_summed(window, graph, k, (s,), obs.sensor_id, z, bg, sigma)
 
     def finish(self, step: Step, estimate: gtsam.Values) -> list[int]:
         """After the smoother took step k's update: mark it done, prune mirror hypotheses the

@@ -21,7 +21,10 @@ on arrival from the landmark's estimate and the trace of its marginal covariance
 of that moment (computed at most once per step, and not again when the caller already asked
 for the bank). With config.rssi.residual_model = "ar1" the graph chains each landmark's
 detected readings as an AR(1) residual (prewhitened factors, their chunks likewise; see
-oio_slam.estimation.ar1).
+oio_slam.estimation.ar1). With config.isam2.measurement = "sum" a reading is the sum in
+concentration of the landmarks around it: one factor on its pose and every first-ranked
+landmark that contributes, fixed at its arrival, frozen into one chunk per landmark set
+(oio_slam.estimation.graph and oio_slam.estimation.window say how).
 """
 
 from __future__ import annotations
@@ -118,6 +121,7 @@ class Isam2Estimator:
     recorded_initial = property(lambda self: self.graph.recorded_initial)
     pruned = property(lambda self: self.graph.pruned)
     n_frozen_poses = property(lambda self: self.window.n_frozen_poses)
+    n_unexplained = property(lambda self: self.graph.n_unexplained)
 
     # -- plumbing --------------------------------------------------------------------------
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:

@@ -11,6 +11,15 @@ factor, the RSSI reading behind each per-reading factor (:class:`FactorSlot`) an
 landmark's chunk (:class:`ChunkSlot`), with their iSAM2 factor indices once the smoother has
 taken them. No optimisation happens here.
 
+Under the summed measurement (isam2.measurement = "sum") a reading's factor is on its pose and
+on every landmark it is weighed against (:class:`SumSlot`, oio_slam.factors.rssi_sum_factor,
+one factor per reading). Its readings freeze as the others do, into one chunk per landmark set
+(:class:`SumChunkSlot`, oio_slam.factors.rssi_sum_batch_factor on the (L_j, A_j) of the set,
+each row keeping its fixed background): a summed row depends on the set jointly, so it cannot
+be split into per-landmark chunks. A landmark the mirror pruning removed leaves the sum of the
+rows that name it at the next freeze (its chunks are rebuilt on the set without it; a row left
+with no landmark is dropped, as a pruned landmark's readings are under "one").
+
 Under the inflated residual model (independent readings) in a finite window a pose's readings
 are not one factor each but one factor together (:class:`PoseSlot`,
 oio_slam.factors.rssi.rssi_pose_factor): the same Gaussian factor and error as the per-reading
@@ -30,7 +39,7 @@ import numpy as np
 
 from oio_slam.estimation.ar1 import Ar1Link
 from oio_slam.estimation.config import EstimatorConfig
-from oio_slam.factors import Ar1Rows, RssiChunk, rssi_ar1_batch_factor
+from oio_slam.factors import Ar1Rows, RssiChunk, rssi_ar1_batch_factor, rssi_sum_batch_factor
 from oio_slam.factors.keys import N_KEY, A, L, X
 from oio_slam.factors.rssi import PoseReadings, rssi_pose_factor
 
@@ -100,14 +109,52 @@ class PoseSlot:
 
 
 @dataclass(slots=True, eq=False)
+class SumSlot:
+    """One reading's summed factor: step k, the landmarks js it is weighed against (the
+    factor's key order), sensor i, reading rssi [dB], the factor, its fixed background [dB]
+    (None: none), the factor sigma it was weighed with [dB] (None: rssi.factor_sigma_db) and
+    its iSAM2 index once added. Compared by identity."""
+
+    k: int
+    js: tuple[int, ...]
+    i: int
+    rssi: float
+    factor: gtsam.NonlinearFactor
+    background_db: float | None = None
+    sigma_db: float | None = None
+    isam_index: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SumRow:
+    """One reading of a summed chunk: sensor position (3,) [m] (fixed), rssi [dB], factor sigma
+    [dB] (None: rssi.factor_sigma_db) and fixed background [dB] (None: none)."""
+
+    position_m: np.ndarray
+    rssi: float
+    sigma_db: float | None = None
+    background_db: float | None = None
+
+
+@dataclass(slots=True, eq=False)
+class SumChunkSlot:
+    """The summed chunk factor of landmark set js and its iSAM2 index once added. Compared by
+    identity."""
+
+    js: tuple[int, ...]
+    factor: gtsam.NonlinearFactor
+    isam_index: int | None = None
+
+
+@dataclass(slots=True, eq=False)
 class LiveFactor:
     """A factor given to iSAM2 and not removed since; slot: the reading or chunk it carries."""
 
     factor: gtsam.NonlinearFactor
-    slot: FactorSlot | ChunkSlot | PoseSlot | None = None
+    slot: FactorSlot | ChunkSlot | PoseSlot | SumSlot | SumChunkSlot | None = None
 
 
-Slot = FactorSlot | ChunkSlot | PoseSlot
+Slot = FactorSlot | ChunkSlot | PoseSlot | SumSlot | SumChunkSlot
 
 
 class ChunkWindow:
@@ -138,6 +185,11 @@ class ChunkWindow:
         # k -> readings of step k not yet in a factor (the next flush() makes it)
         self._new: dict[int, tuple[PoseReadings, list[WindowReading]]] = {}
         self._pose_slots: dict[int, list[PoseSlot]] = {}  # registered pose factors per k
+        # the summed measurement: registered reading factors per k, each landmark set's
+        # chunk rows and its registered chunk
+        self._sum_by_k: dict[int, list[SumSlot]] = {}
+        self._sum_rows: dict[tuple[int, ...], list[SumRow]] = {}
+        self._sum_chunk: dict[tuple[int, ...], SumChunkSlot] = {}
 
     # -- adding ------------------------------------------------------------------------------
     def add(
@@ -202,7 +254,7 @@ class ChunkWindow:
         mounts = self.config.mounts
         rows: dict[int, list[ChunkRow]] = {}
         remove: list[int] = []
-        removed: set[FactorSlot | PoseSlot] = set()
+        removed: set[FactorSlot | PoseSlot | SumSlot] = set()
         for k in due:
             pose = estimate.atPose3(X(k))
             for slot in self._by_k.pop(k, []):
@@ -222,12 +274,77 @@ class ChunkWindow:
                         continue
                     p = pose.compose(mounts[rd.i]).translation()
                     rows.setdefault(rd.j, []).append(ChunkRow(p, rd.rssi, None, rd.sigma_db))
+        sum_rows: dict[tuple[int, ...], list[SumRow]] = {}
+        for k in due:
+            pose = estimate.atPose3(X(k))
+            for ss in self._sum_by_k.pop(k, []):
+                assert ss.isam_index is not None  # registered when its factor was added
+                remove.append(ss.isam_index)
+                removed.add(ss)
+                js = tuple(j for j in ss.js if j not in pruned)
+                if js:
+                    p = pose.compose(mounts[ss.i]).translation()
+                    row = SumRow(p, ss.rssi, ss.sigma_db, ss.background_db)
+                    sum_rows.setdefault(js, []).append(row)
         due_set = set(due)
         self._unfrozen = [k for k in self._unfrozen if k not in due_set]
         self.n_frozen_poses += len(due)
         self.live = [lf for lf in self.live if lf.slot not in removed]
         for j, new_rows in rows.items():
             remove += self.extend_chunk(graph, j, new_rows)
+        remove += self._rekey_sum_chunks(graph, pruned, sum_rows)
+        for js, new_sum_rows in sum_rows.items():
+            remove += self.extend_sum_chunk(graph, js, new_sum_rows)
+        return remove
+
+    def _rekey_sum_chunks(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        pruned: set[int],
+        sum_rows: dict[tuple[int, ...], list[SumRow]],
+    ) -> list[int]:
+        """Take the summed chunks that name a pruned landmark out (returns their iSAM2
+        indices); their rows join sum_rows under the set without it (none left: dropped)."""
+        remove: list[int] = []
+        for js in [js for js in self._sum_rows if pruned.intersection(js)]:
+            old_rows = self._sum_rows.pop(js)
+            old = self._sum_chunk.pop(js, None)
+            if old is not None:
+                assert old.isam_index is not None  # registered when its factor was added
+                remove.append(old.isam_index)
+                self.live = [lf for lf in self.live if lf.factor is not old.factor]
+            keep = tuple(j for j in js if j not in pruned)
+            if keep:
+                sum_rows.setdefault(keep, []).extend(old_rows)
+        return remove
+
+    def extend_sum_chunk(
+        self, graph: gtsam.NonlinearFactorGraph, js: tuple[int, ...], rows: list[SumRow]
+    ) -> list[int]:
+        """Append summed readings to the chunk of landmark set js (one per set, replaced by a
+        longer one); returns the iSAM2 index of the factor it replaces, if any."""
+        cfg = self.config
+        all_rows = self._sum_rows.setdefault(js, [])
+        all_rows.extend(rows)
+        remove: list[int] = []
+        old = self._sum_chunk.pop(js, None)
+        if old is not None:
+            assert old.isam_index is not None  # registered when its factor was added
+            remove.append(old.isam_index)
+            self.live = [lf for lf in self.live if lf.factor is not old.factor]
+        far = cfg.rssi.factor_sigma_db
+        het = cfg.rssi.heteroscedastic
+        f = rssi_sum_batch_factor(
+            tuple(key for j in js for key in (L(j), A(j))),
+            np.array([r.position_m for r in all_rows], dtype=np.float64).reshape(-1, 3),
+            np.array([r.rssi for r in all_rows], dtype=np.float64),
+            cfg.rssi,
+            cfg.robust.kernel,
+            cfg.robust_factor_k,
+            np.array([far if r.sigma_db is None or not het else r.sigma_db for r in all_rows]),
+            np.array([-math.inf if r.background_db is None else r.background_db for r in all_rows]),
+        )
+        self.add(graph, f, SumChunkSlot(js, f))
         return remove
 
     def extend_chunk(
@@ -328,6 +445,11 @@ class ChunkWindow:
                 ks.add(slot.k)
             elif isinstance(slot, ChunkSlot):
                 self._chunk[slot.j] = slot
+            elif isinstance(slot, SumSlot):
+                self._sum_by_k.setdefault(slot.k, []).append(slot)
+                ks.add(slot.k)
+            elif isinstance(slot, SumChunkSlot):
+                self._sum_chunk[slot.js] = slot
         self._unfrozen = sorted(set(self._unfrozen) | ks)
 
     def forget_indices(self) -> None:
@@ -336,6 +458,8 @@ class ChunkWindow:
         self._chunk.clear()
         self._unfrozen.clear()
         self._pose_slots.clear()
+        self._sum_by_k.clear()
+        self._sum_chunk.clear()
 
     def trim(self, estimate: gtsam.Values) -> None:
         """Drop live factors on marginalised variables once the list has doubled since the
