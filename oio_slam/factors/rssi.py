@@ -970,7 +970,7 @@ def _sum_keys(keys: RssiKeys, lead: int, what: str) -> tuple[int, ...]:
 def _rssi_sum_error(
     model: RssiModel,
     z: float,
-    mount: np.ndarray,
+    mount: tuple[float, float, float],
     background_db: np.ndarray | None,
     keys: tuple[int, ...],
     last: _LastEvals,
@@ -988,7 +988,7 @@ def _rssi_sum_error(
     if stored is not None:
         return stored
     R, t = world_T_ee[:3, :3], world_T_ee[:3, 3]
-    sensor = R @ mount + t
+    sensor = R @ np.array(mount) + t
     r, d_src, d_a, d_x = model.residual_sum(
         sensor[None, :], lms, a, np.array([z]), background_db=background_db
     )
@@ -996,8 +996,9 @@ def _rssi_sum_error(
     if H is not None:
         # GTSAM's right perturbation of the pose (rotation w, then translation v): d sensor =
         # R (w x mount) + R v, so d r / d w = mount x (R^T g) and d r / d v = R^T g
-        ub = R.T @ d_x[0]
-        J = [np.concatenate([np.cross(mount, ub), ub]).reshape(1, 6)]
+        u0, u1, u2 = (R.T @ d_x[0]).tolist()
+        m0, m1, m2 = mount
+        J = [np.array([[m1 * u2 - m2 * u1, m2 * u0 - m0 * u2, m0 * u1 - m1 * u0, u0, u1, u2]])]
         for q in range(len(a)):
             J += [d_src[0, q].reshape(1, 3).copy(), np.array([[d_a[0, q]]])]
     return last.store(inputs, np.array([float(r[0])]), H, J)
@@ -1027,7 +1028,7 @@ def rssi_sum_factor(
         if not (math.isfinite(background_db) or background_db == -math.inf):
             raise MeasurementError(f"background must be finite or -inf, got {background_db}")
         bg = np.array([float(background_db)])
-    mount = np.array(ee_T_sensor.translation(), dtype=np.float64)
+    mount = tuple(float(x) for x in ee_T_sensor.translation())
     error = partial(_rssi_sum_error, model, float(rssi_db), mount, bg, k, _LastEvals())
     return gtsam.CustomFactor(noise, list(k), error)
 
