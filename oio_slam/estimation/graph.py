@@ -81,7 +81,7 @@ from oio_slam.estimation.summed import (
     is_unexplained,
     summed_reading,
 )
-from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot, SumRow, SumSlot
+from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot, SumReading, SumRow
 from oio_slam.factors import (
     odometry_factor,
     pose_prior_factor,
@@ -498,12 +498,15 @@ class OlfactoryGraph:
         """The summed factor of one reading (sensor i at step k, rssi [dB]) on landmarks js
         with the fixed background [dB] (None: none), weighed with sigma_db [dB] (None:
         rssi.factor_sigma_db)."""
+        if window.per_pose:  # in its pose's factor (the next flush)
+            window.add_sum_reading(SumReading(k, js, i, rssi, background_db, sigma_db))
+            return
         cfg = self.config
         keys = (X(k),) + tuple(key for j in js for key in (L(j), A(j)))
         f = rssi_sum_factor(
             keys, rssi, cfg.rssi, self.noise(sigma_db), cfg.mounts[i], background_db
         )
-        window.add(graph, f, SumSlot(k, js, i, rssi, f, background_db, sigma_db))
+        window.add(graph, f, None)  # the full smoother: never frozen
 
     def _take_summed(
         self,

@@ -12,8 +12,10 @@ landmark's chunk (:class:`ChunkSlot`), with their iSAM2 factor indices once the 
 taken them. No optimisation happens here.
 
 Under the summed measurement (isam2.measurement = "sum") a reading's factor is on its pose and
-on every landmark it is weighed against (:class:`SumSlot`, oio_slam.factors.rssi_sum_factor,
-one factor per reading). Its readings freeze as the others do, into one chunk per landmark set
+on every landmark it is weighed against; in a finite window one factor holds every such reading
+of a pose (:class:`SumPoseSlot`, oio_slam.factors.rssi.rssi_sum_pose_factor; the full smoother
+keeps one oio_slam.factors.rssi_sum_factor per reading). They freeze as the others do, into one
+chunk per landmark set
 (:class:`SumChunkSlot`, oio_slam.factors.rssi_sum_batch_factor on the (L_j, A_j) of the set,
 each row keeping its fixed background): a summed row depends on the set jointly, so it cannot
 be split into per-landmark chunks. A landmark the mirror pruning removed leaves the sum of the
@@ -41,7 +43,12 @@ from oio_slam.estimation.ar1 import Ar1Link
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.factors import Ar1Rows, RssiChunk, rssi_ar1_batch_factor, rssi_sum_batch_factor
 from oio_slam.factors.keys import N_KEY, A, L, X
-from oio_slam.factors.rssi import PoseReadings, rssi_pose_factor
+from oio_slam.factors.rssi import (
+    PoseReadings,
+    SumPoseReadings,
+    rssi_pose_factor,
+    rssi_sum_pose_factor,
+)
 
 _MIN_TRIM = 256  # live factors below which trim() does not filter
 
@@ -108,20 +115,29 @@ class PoseSlot:
     isam_index: int | None = None
 
 
-@dataclass(slots=True, eq=False)
-class SumSlot:
-    """One reading's summed factor: step k, the landmarks js it is weighed against (the
-    factor's key order), sensor i, reading rssi [dB], the factor, its fixed background [dB]
-    (None: none), the factor sigma it was weighed with [dB] (None: rssi.factor_sigma_db) and
-    its iSAM2 index once added. Compared by identity."""
+@dataclass(frozen=True, slots=True)
+class SumReading:
+    """One reading under the summed measurement: step k, the landmarks js it is weighed
+    against, sensor i, reading rssi [dB], its fixed background [dB] (None: none) and the
+    factor sigma it was weighed with [dB] (None: rssi.factor_sigma_db)."""
 
     k: int
     js: tuple[int, ...]
     i: int
     rssi: float
-    factor: gtsam.NonlinearFactor
     background_db: float | None = None
     sigma_db: float | None = None
+
+
+@dataclass(slots=True, eq=False)
+class SumPoseSlot:
+    """The factor of the summed readings of step k added in one update (one pose's
+    rssi_sum_pose_factor), those readings, and its iSAM2 index once added. Compared by
+    identity."""
+
+    k: int
+    factor: gtsam.NonlinearFactor
+    readings: tuple[SumReading, ...]
     isam_index: int | None = None
 
 
@@ -151,10 +167,10 @@ class LiveFactor:
     """A factor given to iSAM2 and not removed since; slot: the reading or chunk it carries."""
 
     factor: gtsam.NonlinearFactor
-    slot: FactorSlot | ChunkSlot | PoseSlot | SumSlot | SumChunkSlot | None = None
+    slot: FactorSlot | ChunkSlot | PoseSlot | SumPoseSlot | SumChunkSlot | None = None
 
 
-Slot = FactorSlot | ChunkSlot | PoseSlot | SumSlot | SumChunkSlot
+Slot = FactorSlot | ChunkSlot | PoseSlot | SumPoseSlot | SumChunkSlot
 
 
 class ChunkWindow:
@@ -185,9 +201,10 @@ class ChunkWindow:
         # k -> readings of step k not yet in a factor (the next flush() makes it)
         self._new: dict[int, tuple[PoseReadings, list[WindowReading]]] = {}
         self._pose_slots: dict[int, list[PoseSlot]] = {}  # registered pose factors per k
-        # the summed measurement: registered reading factors per k, each landmark set's
-        # chunk rows and its registered chunk
-        self._sum_by_k: dict[int, list[SumSlot]] = {}
+        # the summed measurement: readings of step k not yet in a factor, registered pose
+        # factors per k, each landmark set's chunk rows and its registered chunk
+        self._sum_new: dict[int, tuple[SumPoseReadings, list[SumReading]]] = {}
+        self._sum_pose: dict[int, list[SumPoseSlot]] = {}
         self._sum_rows: dict[tuple[int, ...], list[SumRow]] = {}
         self._sum_chunk: dict[tuple[int, ...], SumChunkSlot] = {}
 
@@ -221,6 +238,21 @@ class ChunkWindow:
         new[0].add(L(j), A(j), cfg.mounts[i], rssi, sigma)
         new[1].append(WindowReading(k, j, i, rssi, sigma_db))
 
+    def add_sum_reading(self, rd: SumReading) -> None:
+        """Queue a summed reading for its pose's factor (per_pose windows only), which the next
+        :meth:`flush` adds."""
+        cfg = self.config
+        new = self._sum_new.get(rd.k)
+        if new is None:
+            pr = SumPoseReadings(X(rd.k), cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k)
+            new = (pr, [])
+            self._sum_new[rd.k] = new
+        het = cfg.rssi.heteroscedastic
+        sigma = cfg.rssi.factor_sigma_db if rd.sigma_db is None or not het else rd.sigma_db
+        pairs = [(L(j), A(j)) for j in rd.js]
+        new[0].add(pairs, cfg.mounts[rd.i], rd.rssi, sigma, rd.background_db)
+        new[1].append(rd)
+
     def pose_readings(self, k: int) -> list[WindowReading]:
         """The independent readings of step k in pose factors (none once frozen)."""
         out = [r for slot in self._pose_slots.get(k, []) for r in slot.readings]
@@ -233,6 +265,10 @@ class ChunkWindow:
             f = rssi_pose_factor(pr, n_key)
             self.add(graph, f, PoseSlot(k, f, tuple(readings)))
         self._new.clear()
+        for k, (spr, sum_readings) in sorted(self._sum_new.items()):
+            f = rssi_sum_pose_factor(spr)
+            self.add(graph, f, SumPoseSlot(k, f, tuple(sum_readings)))
+        self._sum_new.clear()
 
     # -- freezing ----------------------------------------------------------------------------
     def freeze(
@@ -254,7 +290,7 @@ class ChunkWindow:
         mounts = self.config.mounts
         rows: dict[int, list[ChunkRow]] = {}
         remove: list[int] = []
-        removed: set[FactorSlot | PoseSlot | SumSlot] = set()
+        removed: set[FactorSlot | PoseSlot | SumPoseSlot] = set()
         for k in due:
             pose = estimate.atPose3(X(k))
             for slot in self._by_k.pop(k, []):
@@ -277,15 +313,16 @@ class ChunkWindow:
         sum_rows: dict[tuple[int, ...], list[SumRow]] = {}
         for k in due:
             pose = estimate.atPose3(X(k))
-            for ss in self._sum_by_k.pop(k, []):
-                assert ss.isam_index is not None  # registered when its factor was added
-                remove.append(ss.isam_index)
-                removed.add(ss)
-                js = tuple(j for j in ss.js if j not in pruned)
-                if js:
-                    p = pose.compose(mounts[ss.i]).translation()
-                    row = SumRow(p, ss.rssi, ss.sigma_db, ss.background_db)
-                    sum_rows.setdefault(js, []).append(row)
+            for sp in self._sum_pose.pop(k, []):
+                assert sp.isam_index is not None  # registered when its factor was added
+                remove.append(sp.isam_index)
+                removed.add(sp)
+                for sr in sp.readings:
+                    js = tuple(j for j in sr.js if j not in pruned)
+                    if js:
+                        p = pose.compose(mounts[sr.i]).translation()
+                        row = SumRow(p, sr.rssi, sr.sigma_db, sr.background_db)
+                        sum_rows.setdefault(js, []).append(row)
         due_set = set(due)
         self._unfrozen = [k for k in self._unfrozen if k not in due_set]
         self.n_frozen_poses += len(due)
@@ -445,8 +482,8 @@ class ChunkWindow:
                 ks.add(slot.k)
             elif isinstance(slot, ChunkSlot):
                 self._chunk[slot.j] = slot
-            elif isinstance(slot, SumSlot):
-                self._sum_by_k.setdefault(slot.k, []).append(slot)
+            elif isinstance(slot, SumPoseSlot):
+                self._sum_pose.setdefault(slot.k, []).append(slot)
                 ks.add(slot.k)
             elif isinstance(slot, SumChunkSlot):
                 self._sum_chunk[slot.js] = slot
@@ -458,7 +495,7 @@ class ChunkWindow:
         self._chunk.clear()
         self._unfrozen.clear()
         self._pose_slots.clear()
-        self._sum_by_k.clear()
+        self._sum_pose.clear()
         self._sum_chunk.clear()
 
     def trim(self, estimate: gtsam.Values) -> None:

@@ -14,6 +14,7 @@ from oio_slam.factors.rssi import (
     rssi_factor,
     rssi_sum_batch_factor,
     rssi_sum_factor,
+    rssi_sum_pose_factor,
 )
 
 __all__ = [
@@ -38,4 +39,5 @@ __all__ = [
     "rssi_factor",
     "rssi_sum_batch_factor",
     "rssi_sum_factor",
+    "rssi_sum_pose_factor",
 ]

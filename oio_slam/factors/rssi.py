@@ -75,7 +75,7 @@ import numpy as np
 
 from oio_slam.errors import ConfigError, MeasurementError
 from oio_slam.factors.noise import ROBUST_KERNELS
-from oio_slam.factors.robust import kernel_weight
+from oio_slam.factors.robust import kernel_loss, kernel_weight
 from oio_slam.models.rssi import RssiModel
 
 _TEN_OVER_LN10 = 10.0 / math.log(10.0)
@@ -1108,3 +1108,127 @@ def rssi_sum_batch_factor(
         _rssi_sum_batch_error, model, p, z, sig, bg, kernel, float(kernel_k), k, _LastEvals()
     )
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(z)), list(k), error)
+
+
+class SumPoseReadings:
+    """The summed readings taken at one fingertip pose, for :func:`rssi_sum_pose_factor`: each
+    the row of :func:`rssi_sum_factor` on its own landmarks (a subset of the factor's, in
+    order of arrival) with its fixed background, whitened by its own factor sigma, under a
+    robust kernel of width kernel_k sigmas (the one-sided residual of a non-detection).
+    Readings on the same landmarks share one RssiModel.residual_sum call."""
+
+    __slots__ = ("pose_key", "model", "kernel", "kernel_k", "rows", "landmarks", "_last")
+
+    def __init__(self, pose_key: int, model: RssiModel, kernel: str, kernel_k: float) -> None:
+        if kernel not in ROBUST_KERNELS:
+            raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
+        if not (math.isfinite(kernel_k) and kernel_k > 0.0):
+            raise ConfigError(f"the robust kernel width must be finite and > 0, got {kernel_k}")
+        self.pose_key = int(pose_key)
+        self.model = model
+        self.kernel = kernel
+        self.kernel_k = float(kernel_k)
+        # (landmark numbers in self.landmarks, ee_t_sensor (3,) [m], rssi [dB], sigma [dB],
+        # background [dB] or -inf)
+        self.rows: list[tuple[tuple[int, ...], np.ndarray, float, float, float]] = []
+        self.landmarks: list[tuple[int, int]] = []  # distinct (L, A) keys, in order of arrival
+        self._last = _LastEvals()
+
+    def add(
+        self,
+        pairs: list[tuple[int, int]],
+        ee_T_sensor: gtsam.Pose3,
+        rssi_db: float,
+        sigma_db: float,
+        background_db: float | None = None,
+    ) -> None:
+        """Append reading rssi_db [dB] of the sensor at ee_T_sensor on the landmarks pairs
+        ((L, A) keys, at least one), weighed with factor sigma sigma_db [dB], with the fixed
+        background background_db [dB] (None: none)."""
+        if not math.isfinite(rssi_db):
+            raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
+        if not (math.isfinite(sigma_db) and sigma_db > 0.0):
+            raise MeasurementError(f"a reading's factor sigma must be finite and > 0: {sigma_db}")
+        bg = -math.inf if background_db is None else float(background_db)
+        if not (math.isfinite(bg) or bg == -math.inf) or not pairs:
+            raise MeasurementError("a summed reading needs a landmark and a background < inf")
+        idx = []
+        for pair in pairs:
+            pair = (int(pair[0]), int(pair[1]))
+            if pair not in self.landmarks:
+                self.landmarks.append(pair)
+            idx.append(self.landmarks.index(pair))
+        mount = np.array(ee_T_sensor.translation(), dtype=np.float64)
+        self.rows.append((tuple(idx), mount, float(rssi_db), float(sigma_db), bg))
+        self._last = _LastEvals()
+
+    def error(self, v: gtsam.Values, H: list | None) -> np.ndarray:
+        """The factor's residual: with Jacobians the whitened rows (R,) (and H's blocks: the
+        pose (R, 6), then each landmark's (R, 3) and (R, 1)); without, (sqrt(2 E), 0, ...),
+        E the sum of the rows' robust losses (the errors of their rssi_sum_factor's)."""
+        world_T_ee = v.atPose3(self.pose_key).matrix()
+        lms = np.array([v.atPoint3(lk) for lk, _ in self.landmarks])
+        a = np.array([float(v.atVector(ak)[0]) for _, ak in self.landmarks])
+        inputs = (world_T_ee.tobytes(), lms.tobytes(), a.tobytes())
+        stored = self._last.lookup(inputs, H)
+        if stored is not None:
+            return stored
+        R, t = world_T_ee[:3, :3], world_T_ee[:3, 3]
+        n_rows = len(self.rows)
+        e = np.zeros(n_rows)
+        informative = np.zeros(n_rows, dtype=bool)
+        jx = np.zeros((n_rows, 6))
+        jl = np.zeros((n_rows, len(self.landmarks), 4))
+        sets: dict[tuple[int, ...], list[int]] = {}
+        for q, row in enumerate(self.rows):
+            sets.setdefault(row[0], []).append(q)
+        for idx, qs in sets.items():
+            rows = [self.rows[q] for q in qs]
+            mounts = np.array([row[1] for row in rows])
+            sensors = mounts @ R.T + t
+            bg = np.array([row[4] for row in rows])
+            r, d_src, d_a, d_x = self.model.residual_sum(
+                sensors,
+                lms[list(idx)],
+                a[list(idx)],
+                np.array([row[2] for row in rows]),
+                background_db=None if np.all(bg == -math.inf) else bg,
+            )
+            inv = 1.0 / np.array([row[3] for row in rows])
+            e[qs] = r * inv
+            informative[qs] = np.any(d_a > 0.0, axis=1)
+            if H is not None:
+                ub = (d_x @ R) * inv[:, None]  # R^T g per row, whitened
+                jx[qs, :3] = np.cross(mounts, ub)
+                jx[qs, 3:] = ub
+                for c, jq in enumerate(idx):
+                    jl[qs, jq, :3] = d_src[:, c, :] * inv[:, None]
+                    jl[qs, jq, 3] = d_a[:, c] * inv
+        if H is None:
+            loss = float(np.sum(kernel_loss(e[informative], self.kernel, self.kernel_k)))
+            out = np.zeros(n_rows)
+            out[0] = math.sqrt(2.0 * loss)
+            return self._last.store(inputs, out, None, [])
+        sw = np.where(informative, np.sqrt(kernel_weight(e, self.kernel, self.kernel_k)), 0.0)
+        blocks = [sw[:, None] * jx]
+        for jq in range(len(self.landmarks)):
+            blocks += [sw[:, None] * jl[:, jq, :3], (sw * jl[:, jq, 3]).reshape(-1, 1)]
+        return self._last.store(inputs, sw * e, H, blocks)
+
+
+def _sum_pose_error(
+    pr: SumPoseReadings, this: gtsam.CustomFactor, v: gtsam.Values, H: list | None
+) -> np.ndarray:
+    return pr.error(v, H)
+
+
+def rssi_sum_pose_factor(readings: SumPoseReadings) -> gtsam.CustomFactor:
+    """One factor for every summed reading of one pose (:class:`SumPoseReadings`), on the pose
+    and each landmark's (L, A) in order of arrival: the stacked Gaussian factor and the summed
+    error of the readings' :func:`rssi_sum_factor`'s (under their robust noise), in one
+    Python call per evaluation."""
+    if not readings.rows:
+        raise MeasurementError("rssi_sum_pose_factor needs at least one reading")
+    keys = [readings.pose_key] + [k for pair in readings.landmarks for k in pair]
+    noise = gtsam.noiseModel.Unit.Create(len(readings.rows))
+    return gtsam.CustomFactor(noise, keys, partial(_sum_pose_error, readings))

@@ -201,3 +201,63 @@ def test_bad_input_is_refused():
         rssi_sum_batch_factor((L(0), A(0)), np.zeros((2, 3)), [1.0], model)
     with pytest.raises(MeasurementError):
         rssi_sum_batch_factor((L(0), A(0)), np.zeros((1, 3)), [1.0], model, background_db=[1, 2])
+
+
+@pytest.mark.parametrize("kernel", ["huber", "tukey", "gaussian"])
+def test_pose_factor_is_the_per_reading_factors_stacked(kernel):
+    from oio_slam.factors.rssi import SumPoseReadings, rssi_sum_pose_factor
+
+    rng = np.random.default_rng(6)
+    model = _model(-3.0)
+    v = _values(rng, LMS)
+    mounts = (MOUNT, gtsam.Pose3(gtsam.Rot3(), np.array([0.0, -0.02, 0.1])))
+    pr = SumPoseReadings(X(0), model, kernel, 1.5)
+    single = []
+    # (landmarks, sensor, offset from the prediction, background): one beyond the kernel,
+    # one non-detection, two on the same set (one residual_sum call)
+    spec = [
+        ((0, 1), 0, 0.5, None),
+        ((0, 1), 1, 9.0, None),
+        ((2,), 0, -1.0, -8.0),
+        ((1, 0, 2), 1, 0.0, None),
+        ((0,), 1, math.nan, None),
+    ]
+    for q, (js, i, off, bg) in enumerate(spec):
+        keys = (X(0),) + tuple(k for j in js for k in (L(j), A(j)))
+        p = v.atPose3(X(0)).compose(mounts[i]).translation()
+        src = np.array([LMS[j][0] for j in js])
+        a = np.array([LMS[j][1] for j in js])
+        pred = model.predict_sum(p[None], src, a, background_db=None if bg is None else [bg])[0]
+        z = model.censor_db - 1.0 if math.isnan(off) else float(pred[0]) + off
+        sigma = 1.5 + 0.3 * q
+        pr.add([(L(j), A(j)) for j in js], mounts[i], z, sigma, bg)
+        single.append(
+            rssi_sum_factor(keys, z, model, robust_noise(sigma, kernel, 1.5), mounts[i], bg)
+        )
+    f = rssi_sum_pose_factor(pr)
+    want = sum(s.error(v) for s in single)
+    assert f.error(v) == pytest.approx(want, rel=1e-12)
+    assert want > 0.0
+    # the linearisations: the same normal equations (rows stacked, keys in f's order)
+    order = list(f.keys())
+    gf = f.linearize(v)
+    Af, bf = gf.jacobian()
+    cols = {
+        key: (6 if key == X(0) else (3 if gtsam.Symbol(key).chr() == ord("l") else 1))
+        for key in order
+    }
+    start = np.cumsum([0] + [cols[k] for k in order])
+    rows = []
+    for s in single:
+        A_s, b_s = s.linearize(v).jacobian()
+        full = np.zeros((1, start[-1]))
+        c = 0
+        for key in s.keys():
+            q = order.index(key)
+            full[:, start[q] : start[q + 1]] = A_s[:, c : c + cols[key]]
+            c += cols[key]
+        rows.append((full, b_s))
+    As = np.vstack([r[0] for r in rows])
+    bs = np.concatenate([r[1] for r in rows])
+    np.testing.assert_allclose(Af.T @ Af, As.T @ As, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(Af.T @ bf, As.T @ bs, rtol=1e-10, atol=1e-12)
