@@ -81,7 +81,7 @@ from oio_slam.estimation.summed import (
     is_unexplained,
     summed_reading,
 )
-from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot, SumReading, SumRow
+from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot, SumReading
 from oio_slam.factors import (
     odometry_factor,
     pose_prior_factor,
@@ -452,7 +452,7 @@ class OlfactoryGraph:
                 h.j,
             )
             old: list[ChunkRow] = []
-            rows: list[SumRow] = []
+            rows: list[ChunkRow] = []
             entries = spawn.entries
             if cfg.rssi.ar1:  # a chain runs in reading order (the pool holds detections only)
                 entries = tuple(sorted(entries, key=lambda e: self.clock.n(e.k, e.i)))
@@ -461,7 +461,7 @@ class OlfactoryGraph:
                     if e.k == k or (estimate.exists(X(e.k)) and t - e.t_s < 0.4 * window.lag_s):
                         self._add_summed(window, graph, e.k, (h.j,), e.i, e.rssi, None, None)
                     else:
-                        rows.append(SumRow(e.position_m, e.rssi))
+                        rows.append(ChunkRow(e.position_m, e.rssi))
                     continue
                 link = None
                 if cfg.rssi.ar1:

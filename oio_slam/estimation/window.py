@@ -13,14 +13,14 @@ taken them. No optimisation happens here.
 
 Under the summed measurement (isam2.measurement = "sum") a reading's factor is on its pose and
 on every landmark it is weighed against; in a finite window one factor holds every such reading
-of a pose (:class:`SumPoseSlot`, oio_slam.factors.rssi.rssi_sum_pose_factor; the full smoother
-keeps one oio_slam.factors.rssi_sum_factor per reading). They freeze as the others do, into one
-chunk per landmark set
-(:class:`SumChunkSlot`, oio_slam.factors.rssi_sum_batch_factor on the (L_j, A_j) of the set,
-each row keeping its fixed background): a summed row depends on the set jointly, so it cannot
-be split into per-landmark chunks. A landmark the mirror pruning removed leaves the sum of the
-rows that name it at the next freeze (its chunks are rebuilt on the set without it; a row left
-with no landmark is dropped, as a pruned landmark's readings are under "one").
+of a pose (a :class:`PoseSlot` of :class:`SumReading`'s,
+oio_slam.factors.rssi.rssi_sum_pose_factor; the full smoother keeps one
+oio_slam.factors.rssi_sum_factor per reading). They freeze as the others do, into one chunk per
+landmark set (:class:`SumChunkSlot`, oio_slam.factors.rssi_sum_batch_factor on the (L_j, A_j) of
+the set, each row keeping its fixed background): a summed row depends on the set jointly, so it
+cannot be split into per-landmark chunks. A landmark the mirror pruning removed leaves the sum
+of the rows that name it at the next freeze (its chunks are rebuilt on the set without it; a
+row left with no landmark is dropped, as a pruned landmark's readings are under "one").
 
 Under the inflated residual model (independent readings) in a finite window a pose's readings
 are not one factor each but one factor together (:class:`PoseSlot`,
@@ -74,12 +74,14 @@ class FactorSlot:
 class ChunkRow:
     """One reading of a chunk: sensor position (3,) [m] (fixed), rssi [dB], its AR(1) link
     (None: weighed as independent) and its factor sigma [dB] (None: rssi.factor_sigma_db; a
-    heteroscedastic model keeps the sigma the reading was given on arrival)."""
+    heteroscedastic model keeps the sigma the reading was given on arrival); under the summed
+    measurement its fixed background [dB] (None: none)."""
 
     position_m: np.ndarray
     rssi: float
     link: Ar1Link | None = None
     sigma_db: float | None = None
+    background_db: float | None = None
 
 
 @dataclass(slots=True, eq=False)
@@ -106,12 +108,12 @@ class WindowReading:
 @dataclass(slots=True, eq=False)
 class PoseSlot:
     """The factor of independent readings of step k added in one update (one pose's
-    rssi_pose_factor), those readings, and its iSAM2 index once added. Compared by
-    identity."""
+    rssi_pose_factor, or under the summed measurement rssi_sum_pose_factor), those readings,
+    and its iSAM2 index once added. Compared by identity."""
 
     k: int
     factor: gtsam.NonlinearFactor
-    readings: tuple[WindowReading, ...]
+    readings: tuple[WindowReading, ...] | tuple[SumReading, ...]
     isam_index: int | None = None
 
 
@@ -130,29 +132,6 @@ class SumReading:
 
 
 @dataclass(slots=True, eq=False)
-class SumPoseSlot:
-    """The factor of the summed readings of step k added in one update (one pose's
-    rssi_sum_pose_factor), those readings, and its iSAM2 index once added. Compared by
-    identity."""
-
-    k: int
-    factor: gtsam.NonlinearFactor
-    readings: tuple[SumReading, ...]
-    isam_index: int | None = None
-
-
-@dataclass(frozen=True, slots=True)
-class SumRow:
-    """One reading of a summed chunk: sensor position (3,) [m] (fixed), rssi [dB], factor sigma
-    [dB] (None: rssi.factor_sigma_db) and fixed background [dB] (None: none)."""
-
-    position_m: np.ndarray
-    rssi: float
-    sigma_db: float | None = None
-    background_db: float | None = None
-
-
-@dataclass(slots=True, eq=False)
 class SumChunkSlot:
     """The summed chunk factor of landmark set js and its iSAM2 index once added. Compared by
     identity."""
@@ -167,10 +146,10 @@ class LiveFactor:
     """A factor given to iSAM2 and not removed since; slot: the reading or chunk it carries."""
 
     factor: gtsam.NonlinearFactor
-    slot: FactorSlot | ChunkSlot | PoseSlot | SumPoseSlot | SumChunkSlot | None = None
+    slot: FactorSlot | ChunkSlot | PoseSlot | SumChunkSlot | None = None
 
 
-Slot = FactorSlot | ChunkSlot | PoseSlot | SumPoseSlot | SumChunkSlot
+Slot = FactorSlot | ChunkSlot | PoseSlot | SumChunkSlot
 
 
 class ChunkWindow:
@@ -201,11 +180,10 @@ class ChunkWindow:
         # k -> readings of step k not yet in a factor (the next flush() makes it)
         self._new: dict[int, tuple[PoseReadings, list[WindowReading]]] = {}
         self._pose_slots: dict[int, list[PoseSlot]] = {}  # registered pose factors per k
-        # the summed measurement: readings of step k not yet in a factor, registered pose
-        # factors per k, each landmark set's chunk rows and its registered chunk
+        # the summed measurement: readings of step k not yet in a factor, each landmark set's
+        # chunk rows and its registered chunk
         self._sum_new: dict[int, tuple[SumPoseReadings, list[SumReading]]] = {}
-        self._sum_pose: dict[int, list[SumPoseSlot]] = {}
-        self._sum_rows: dict[tuple[int, ...], list[SumRow]] = {}
+        self._sum_rows: dict[tuple[int, ...], list[ChunkRow]] = {}
         self._sum_chunk: dict[tuple[int, ...], SumChunkSlot] = {}
 
     # -- adding ------------------------------------------------------------------------------
@@ -255,7 +233,12 @@ class ChunkWindow:
 
     def pose_readings(self, k: int) -> list[WindowReading]:
         """The independent readings of step k in pose factors (none once frozen)."""
-        out = [r for slot in self._pose_slots.get(k, []) for r in slot.readings]
+        out = [
+            r
+            for slot in self._pose_slots.get(k, [])
+            for r in slot.readings
+            if isinstance(r, WindowReading)
+        ]
         return out + (list(self._new[k][1]) if k in self._new else [])
 
     def flush(self, graph: gtsam.NonlinearFactorGraph) -> None:
@@ -267,7 +250,7 @@ class ChunkWindow:
         self._new.clear()
         for k, (spr, sum_readings) in sorted(self._sum_new.items()):
             f = rssi_sum_pose_factor(spr)
-            self.add(graph, f, SumPoseSlot(k, f, tuple(sum_readings)))
+            self.add(graph, f, PoseSlot(k, f, tuple(sum_readings)))
         self._sum_new.clear()
 
     # -- freezing ----------------------------------------------------------------------------
@@ -289,8 +272,9 @@ class ChunkWindow:
             return []
         mounts = self.config.mounts
         rows: dict[int, list[ChunkRow]] = {}
+        sum_rows: dict[tuple[int, ...], list[ChunkRow]] = {}
         remove: list[int] = []
-        removed: set[FactorSlot | PoseSlot | SumPoseSlot] = set()
+        removed: set[FactorSlot | PoseSlot] = set()
         for k in due:
             pose = estimate.atPose3(X(k))
             for slot in self._by_k.pop(k, []):
@@ -306,23 +290,17 @@ class ChunkWindow:
                 remove.append(ps.isam_index)
                 removed.add(ps)
                 for rd in ps.readings:
+                    if isinstance(rd, SumReading):  # the summed measurement's rows
+                        js = tuple(j for j in rd.js if j not in pruned)
+                        if js:
+                            p = pose.compose(mounts[rd.i]).translation()
+                            row = ChunkRow(p, rd.rssi, None, rd.sigma_db, rd.background_db)
+                            sum_rows.setdefault(js, []).append(row)
+                        continue
                     if rd.j in pruned:
                         continue
                     p = pose.compose(mounts[rd.i]).translation()
                     rows.setdefault(rd.j, []).append(ChunkRow(p, rd.rssi, None, rd.sigma_db))
-        sum_rows: dict[tuple[int, ...], list[SumRow]] = {}
-        for k in due:
-            pose = estimate.atPose3(X(k))
-            for sp in self._sum_pose.pop(k, []):
-                assert sp.isam_index is not None  # registered when its factor was added
-                remove.append(sp.isam_index)
-                removed.add(sp)
-                for sr in sp.readings:
-                    js = tuple(j for j in sr.js if j not in pruned)
-                    if js:
-                        p = pose.compose(mounts[sr.i]).translation()
-                        row = SumRow(p, sr.rssi, sr.sigma_db, sr.background_db)
-                        sum_rows.setdefault(js, []).append(row)
         due_set = set(due)
         self._unfrozen = [k for k in self._unfrozen if k not in due_set]
         self.n_frozen_poses += len(due)
@@ -334,41 +312,41 @@ class ChunkWindow:
             remove += self.extend_sum_chunk(graph, js, new_sum_rows)
         return remove
 
+    def _take_out(self, old: ChunkSlot | SumChunkSlot | None) -> list[int]:
+        """A registered chunk leaves the live factors: its iSAM2 index to remove (none for
+        None)."""
+        if old is None:
+            return []
+        assert old.isam_index is not None  # registered when its factor was added
+        self.live = [lf for lf in self.live if lf.factor is not old.factor]
+        return [old.isam_index]
+
     def _rekey_sum_chunks(
         self,
         graph: gtsam.NonlinearFactorGraph,
         pruned: set[int],
-        sum_rows: dict[tuple[int, ...], list[SumRow]],
+        sum_rows: dict[tuple[int, ...], list[ChunkRow]],
     ) -> list[int]:
         """Take the summed chunks that name a pruned landmark out (returns their iSAM2
         indices); their rows join sum_rows under the set without it (none left: dropped)."""
         remove: list[int] = []
         for js in [js for js in self._sum_rows if pruned.intersection(js)]:
             old_rows = self._sum_rows.pop(js)
-            old = self._sum_chunk.pop(js, None)
-            if old is not None:
-                assert old.isam_index is not None  # registered when its factor was added
-                remove.append(old.isam_index)
-                self.live = [lf for lf in self.live if lf.factor is not old.factor]
+            remove += self._take_out(self._sum_chunk.pop(js, None))
             keep = tuple(j for j in js if j not in pruned)
             if keep:
                 sum_rows.setdefault(keep, []).extend(old_rows)
         return remove
 
     def extend_sum_chunk(
-        self, graph: gtsam.NonlinearFactorGraph, js: tuple[int, ...], rows: list[SumRow]
+        self, graph: gtsam.NonlinearFactorGraph, js: tuple[int, ...], rows: list[ChunkRow]
     ) -> list[int]:
         """Append summed readings to the chunk of landmark set js (one per set, replaced by a
         longer one); returns the iSAM2 index of the factor it replaces, if any."""
         cfg = self.config
         all_rows = self._sum_rows.setdefault(js, [])
         all_rows.extend(rows)
-        remove: list[int] = []
-        old = self._sum_chunk.pop(js, None)
-        if old is not None:
-            assert old.isam_index is not None  # registered when its factor was added
-            remove.append(old.isam_index)
-            self.live = [lf for lf in self.live if lf.factor is not old.factor]
+        remove = self._take_out(self._sum_chunk.pop(js, None))
         far = cfg.rssi.factor_sigma_db
         het = cfg.rssi.heteroscedastic
         f = rssi_sum_batch_factor(
@@ -395,12 +373,7 @@ class ChunkWindow:
         else:
             all_rows = rows
             self._extend_chunk_rows(j, rows)
-        remove: list[int] = []
-        old = self._chunk.pop(j, None)
-        if old is not None:
-            assert old.isam_index is not None  # registered when its factor was added
-            remove.append(old.isam_index)
-            self.live = [lf for lf in self.live if lf.factor is not old.factor]
+        remove = self._take_out(self._chunk.pop(j, None))
         f = self._chunk_factor(j, all_rows)
         self.add(graph, f, ChunkSlot(j, f))
         return remove
@@ -482,9 +455,6 @@ class ChunkWindow:
                 ks.add(slot.k)
             elif isinstance(slot, ChunkSlot):
                 self._chunk[slot.j] = slot
-            elif isinstance(slot, SumPoseSlot):
-                self._sum_pose.setdefault(slot.k, []).append(slot)
-                ks.add(slot.k)
             elif isinstance(slot, SumChunkSlot):
                 self._sum_chunk[slot.js] = slot
         self._unfrozen = sorted(set(self._unfrozen) | ks)
@@ -495,7 +465,6 @@ class ChunkWindow:
         self._chunk.clear()
         self._unfrozen.clear()
         self._pose_slots.clear()
-        self._sum_pose.clear()
         self._sum_chunk.clear()
 
     def trim(self, estimate: gtsam.Values) -> None:

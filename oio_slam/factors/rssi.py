@@ -106,6 +106,13 @@ def _sensor_range(
     return d, Hs @ Hc, Hl
 
 
+def _check_kernel(kernel: str, kernel_k: float) -> None:
+    if kernel not in ROBUST_KERNELS:
+        raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
+    if not (math.isfinite(kernel_k) and kernel_k > 0.0):
+        raise ConfigError(f"the robust kernel width must be finite and > 0, got {kernel_k}")
+
+
 class _LastEvals:
     """The last two evaluations of one factor's error function: their inputs (the values of
     its variables), residuals and Jacobians (None: evaluated without). GTSAM's dogleg step
@@ -400,10 +407,7 @@ class RssiChunk:
         kernel_k: float = 2.0,
     ) -> None:
         self.keys = _keys(keys, (2, 3), "RssiChunk")
-        if kernel not in ROBUST_KERNELS:
-            raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
-        if not (math.isfinite(kernel_k) and kernel_k > 0.0):
-            raise ConfigError(f"the robust kernel width must be finite and > 0, got {kernel_k}")
+        _check_kernel(kernel, kernel_k)
         self.model = model
         self.kernel = kernel
         self.kernel_k = float(kernel_k)
@@ -754,10 +758,7 @@ class PoseReadings:
     __slots__ = ("pose_key", "model", "kernel", "kernel_k", "rows", "landmarks", "_evals")
 
     def __init__(self, pose_key: int, model: RssiModel, kernel: str, kernel_k: float) -> None:
-        if kernel not in ROBUST_KERNELS:
-            raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
-        if not (math.isfinite(kernel_k) and kernel_k > 0.0):
-            raise ConfigError(f"the robust kernel width must be finite and > 0, got {kernel_k}")
+        _check_kernel(kernel, kernel_k)
         self.pose_key = int(pose_key)
         self.model = model
         self.kernel = kernel
@@ -1028,8 +1029,8 @@ def rssi_sum_factor(
         if not (math.isfinite(background_db) or background_db == -math.inf):
             raise MeasurementError(f"background must be finite or -inf, got {background_db}")
         bg = np.array([float(background_db)])
-    mount = tuple(float(x) for x in ee_T_sensor.translation())
-    error = partial(_rssi_sum_error, model, float(rssi_db), mount, bg, k, _LastEvals())
+    tx, ty, tz = (float(x) for x in ee_T_sensor.translation())
+    error = partial(_rssi_sum_error, model, float(rssi_db), (tx, ty, tz), bg, k, _LastEvals())
     return gtsam.CustomFactor(noise, list(k), error)
 
 
@@ -1120,10 +1121,7 @@ class SumPoseReadings:
     __slots__ = ("pose_key", "model", "kernel", "kernel_k", "rows", "landmarks", "_last")
 
     def __init__(self, pose_key: int, model: RssiModel, kernel: str, kernel_k: float) -> None:
-        if kernel not in ROBUST_KERNELS:
-            raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
-        if not (math.isfinite(kernel_k) and kernel_k > 0.0):
-            raise ConfigError(f"the robust kernel width must be finite and > 0, got {kernel_k}")
+        _check_kernel(kernel, kernel_k)
         self.pose_key = int(pose_key)
         self.model = model
         self.kernel = kernel

@@ -14,7 +14,7 @@ from oio_slam.errors import ConfigError
 from oio_slam.estimation import BatchEstimator, EstimatorConfig, Isam2Config, make_estimator
 from oio_slam.estimation.isam2 import Isam2Estimator
 from oio_slam.estimation.synthetic import arc_sources, estimator_config_kwargs, make_trial
-from oio_slam.estimation.window import ChunkWindow, SumChunkSlot, SumRow
+from oio_slam.estimation.window import ChunkRow, ChunkWindow, SumChunkSlot
 from oio_slam.models.rssi import RssiModel
 
 
@@ -58,7 +58,7 @@ def test_a_pruned_landmark_leaves_the_summed_chunks():
     cfg = EstimatorConfig(rssi=RssiModel(n=1.5, sigma_db=1.0, min_range_m=1e-3))
     w = ChunkWindow(cfg, 10.0)
     graph = gtsam.NonlinearFactorGraph()
-    row = SumRow(np.array([0.3, 0.0, 0.2]), -5.0)
+    row = ChunkRow(np.array([0.3, 0.0, 0.2]), -5.0)
     w.extend_sum_chunk(graph, (1, 2), [row, row])
     w.extend_sum_chunk(graph, (2,), [row])
     w.extend_sum_chunk(graph, (1,), [row])
