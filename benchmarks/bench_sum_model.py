@@ -40,7 +40,8 @@ landmark; "sum": the joint EKF of oio_slam.estimation.ekf_sum), no seeding:
   isam2/one, isam2/sum; --online picks the estimators), with the trial's estimator
   settings; each final bank scored per source as in ``solver`` (--found-radius), plus the
   landmarks it holds and the median and 99th percentile of its step time (the medians over
-  the seeds in the summary).
+  the seeds in the summary); --ekf-scan-every 0 runs the summed EKF without its scan (what
+  the iSAM2 under the sum does not have).
 
     .venv/bin/python benchmarks/bench_sum_model.py --sections online --trial arc5 \
         --seeds 5 --found-radius 0.05
@@ -208,11 +209,16 @@ ONLINE.update({f"isam2/{m}": ("isam2", m) for m in MEASUREMENTS})
 
 
 def run_online(
-    tc: SyntheticTrialConfig, seed: int, radius_m: float, keys: tuple[str, ...] = tuple(ONLINE)
+    tc: SyntheticTrialConfig,
+    seed: int,
+    radius_m: float,
+    keys: tuple[str, ...] = tuple(ONLINE),
+    scan_every: int | None = None,
 ) -> dict:
     """The online estimators of keys (ONLINE: the EKF and the iSAM2, each under each
     measurement) on the trial of seed, scored at the end, with the median and 99th
-    percentile of their step times."""
+    percentile of their step times; scan_every: the summed EKF's ekf.sum_scan_every (None:
+    the config's)."""
     import dataclasses
     import time
 
@@ -225,7 +231,9 @@ def run_online(
         kw = estimator_config_kwargs(tc)
         cfg = EstimatorConfig(**kw)
         if name == "ekf":
-            cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, measurement=m))
+            scan = cfg.ekf.sum_scan_every if scan_every is None else scan_every
+            ekf = dataclasses.replace(cfg.ekf, measurement=m, sum_scan_every=scan)
+            cfg = dataclasses.replace(cfg, ekf=ekf)
         else:
             isam2 = kw.get("isam2", Isam2Config())
             cfg = dataclasses.replace(cfg, isam2=dataclasses.replace(isam2, measurement=m))
@@ -464,6 +472,13 @@ def main() -> None:
         default="ekf,isam2",
         help="online section: comma-separated estimators, ekf and/or isam2 (default both)",
     )
+    ap.add_argument(
+        "--ekf-scan-every",
+        type=int,
+        default=None,
+        help="online section: the summed EKF's sum_scan_every (0: no scan; default the "
+        "config's, 10)",
+    )
     ap.add_argument("--logs", nargs="*", default=[], help="trial logs to replay (MCAP)")
     ap.add_argument("--found-radius", type=float, default=0.10, help="[m] (default 0.10)")
     ap.add_argument(
@@ -502,7 +517,10 @@ def main() -> None:
             figures[name] = {"trials": rows, "summary": summarise(rows)}
     if "online" in sections:
         keys = tuple(k for k in ONLINE if ONLINE[k][0] in args.online.split(","))
-        rows = [run_online(tc, seed, args.found_radius, keys) for seed in range(args.seeds)]
+        rows = [
+            run_online(tc, seed, args.found_radius, keys, args.ekf_scan_every)
+            for seed in range(args.seeds)
+        ]
         _print_rows("online", rows, "seed", keys)
         figures["online"] = {"trials": rows, "summary": summarise(rows, keys)}
     if "count" in sections:
