@@ -52,10 +52,11 @@ rssi.correlation_readings (the BIC of 4 parameters):
   the prediction, so the spawned hypothesis is first refined by Gauss-Newton on the window's
   readings under the sum, the joint landmarks held; the group is retired unless the refined
   best one lowers the window's chi-square by the penalty (n_spawns_refused).
-* **Scan**, every sum_scan_every steps: a grid over the window's sensor positions (widened
-  by SCAN_MARGIN_M, sum_scan_grid_m apart, init.min_separation_m from every live landmark)
-  times SCAN_STRENGTHS_DB about the calibrated a_db: the source that, added to the sum,
-  lowers the window's chi-square most, refined as a spawn; proposed to the manager
+* **Scan**, every sum_scan_every steps (oio_slam.estimation.sum_window): a grid over the
+  window's sensor positions (widened by SCAN_MARGIN_M, sum_scan_grid_m apart,
+  init.min_separation_m from every live landmark) times SCAN_STRENGTHS_DB about the calibrated
+  a_db: the source that, added to the sum, lowers the window's chi-square most, refined as a
+  spawn; proposed to the manager
   (LandmarkManager.propose: sigma, separation and count checks) when it pays the penalty
   (n_scan_spawns). Else each joint landmark is replaced, in turn, by the best one source
   (relocate) or two (split, one penalty more) given the others, and the best move is taken
@@ -79,7 +80,6 @@ from __future__ import annotations
 
 import logging
 import math
-from collections import deque
 
 import numpy as np
 
@@ -98,6 +98,7 @@ from oio_slam.estimation.ekf import (
 )
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, rank_landmarks
 from oio_slam.estimation.proposal import proposal_state
+from oio_slam.estimation.sum_window import SumWindow, inside
 from oio_slam.estimation.summed import (
     SummedReading,
     excess_entry,
@@ -107,13 +108,6 @@ from oio_slam.estimation.summed import (
 from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal, Observation, Step
 
 logger = logging.getLogger(__name__)
-
-#: the scan's grid covers the window's sensor positions widened by this on every side [m]
-SCAN_MARGIN_M = 0.10
-#: the strengths the scan tries at every grid point, about the model's calibrated a_db [dB]
-SCAN_STRENGTHS_DB = np.arange(-24.0, 12.1, 6.0)
-#: the scan evaluates at most this many (point, strength, reading) terms at once
-SCAN_CHUNK = 2_000_000
 
 
 class JointEkf:
@@ -201,9 +195,7 @@ class SumEkfEstimator:
         self.n_scan_spawns = 0  # landmarks the scan started
         self.n_relocated = 0  # joint landmarks the scan moved
         # the count test's window: (sensor position (3,) [m], rssi [dB], factor sigma [dB])
-        self._window: deque[tuple[np.ndarray, float, float]] = deque(
-            maxlen=self.config.ekf.sum_window_readings
-        )
+        self._window = SumWindow(self.config)
         self._last_k: int | None = None
         self._last_t: float | None = None
         self._bank: LandmarkBank | None = None
@@ -344,9 +336,9 @@ class SumEkfEstimator:
             P = spawn_covariance(cfg.priors, independent_jacobian(cfg.rssi, hyp.position_m, c))
             if len(self.joint) > 0:
                 X = self.joint.landmarks()
-                x, cost, _ = self._refine(x, X)
-                gain = self._window_chi2(X) - cost
-                if q == 0 and gain < self._penalty():
+                x, cost, _ = self._window.refine(x, X)
+                gain = self._window.chi2(X) - cost
+                if q == 0 and gain < self._window.penalty():
                     logger.info(
                         "landmark group %d: its refined spawn gains chi2 %.2f; retired",
                         spawn.g,
@@ -360,114 +352,6 @@ class SumEkfEstimator:
             else:
                 self.siblings[hyp.j] = _LandmarkEkf(x, P)
 
-    def _window_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The window's sensor positions (M, 3) [m], readings (M,) [dB], factor sigmas (M,)."""
-        w = self._window
-        return (
-            np.array([e[0] for e in w]).reshape(-1, 3),
-            np.array([e[1] for e in w]),
-            np.array([e[2] for e in w]),
-        )
-
-    def _refine(
-        self, x0: np.ndarray, X: np.ndarray, iterations: int = 10
-    ) -> tuple[np.ndarray, float, np.ndarray]:
-        """Gauss-Newton on new landmarks x0 ((4,) or (K, 4)) [t m, A dB] over the window's
-        readings under the sum with landmarks X (J, 4) held (J may be 0), the loose landmark
-        and strength priors about x0 (steps halved until the cost falls). Returns (x, shaped
-        as x0, the window's chi-square with it, the inverse information (4K, 4K) of the
-        window's readings and the priors at x)."""
-        cfg, model = self.config, self.config.rssi
-        pos, z, sig = self._window_arrays()
-        pri = cfg.priors
-        k = x0.size // 4
-        lam = np.tile([1.0 / pri.landmark_sigma_m**2] * 3 + [1.0 / pri.strength_sigma_db**2], k)
-        flat0 = x0.ravel()
-
-        def terms(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-            Xs = np.vstack([X.reshape(-1, 4), x.reshape(-1, 4)])
-            r, d_src, d_a, _ = model.residual_sum(pos, Xs[:, :3], Xs[:, 3], z)
-            e = r / sig
-            Jr = np.concatenate([d_src[:, -k:, :], d_a[:, -k:, None]], axis=2)
-            Jr = Jr.reshape(len(z), 4 * k) / sig[:, None]
-            dx = x - flat0
-            return float(e @ e + dx @ (lam * dx)), e, Jr
-
-        x = flat0.copy()
-        cost, e, Jr = terms(x)
-        for _ in range(iterations):
-            step = np.linalg.solve(Jr.T @ Jr + np.diag(lam), -(Jr.T @ e + lam * (x - flat0)))
-            for _half in range(6):
-                c_new, e_new, J_new = terms(x + step)
-                if c_new < cost:
-                    break
-                step = 0.5 * step
-            else:
-                break
-            x, cost, e, Jr = x + step, c_new, e_new, J_new
-            if float(np.max(np.abs(step))) < 1e-6:
-                break
-        P = np.linalg.inv(Jr.T @ Jr + np.diag(lam))
-        return x.reshape(x0.shape), float(e @ e), 0.5 * (P + P.T)
-
-    def _window_chi2(self, X: np.ndarray) -> float:
-        """The window's chi-square under the sum of landmarks X (J, 4) (J = 0: the floor)."""
-        model = self.config.rssi
-        pos, z, sig = self._window_arrays()
-        if len(X) == 0:
-            floor = np.full(len(z), model.rssi_from_concentration(0.0))
-            r = np.asarray(model.residual(floor, z)[0])
-        else:
-            r = model.residual_sum(pos, X[:, :3], X[:, 3], z)[0]
-        return float(np.sum((r / sig) ** 2))
-
-    def _grid(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The scan's grid (G, 3) [m]: the window's sensors' box widened by SCAN_MARGIN_M,
-        sum_scan_grid_m apart; each point's source at the calibrated a_db in concentration at
-        every window reading (G, M); the box's corners (2, 3) [m]."""
-        cfg, model = self.config, self.config.rssi
-        pos, _, _ = self._window_arrays()
-        lo, hi = pos.min(axis=0) - SCAN_MARGIN_M, pos.max(axis=0) + SCAN_MARGIN_M
-        axes = [np.arange(lo[k], hi[k] + 1e-9, cfg.ekf.sum_scan_grid_m) for k in range(3)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-        off = grid[:, None, :] - pos[None, :, :]
-        lin = np.power(10.0, model.predict_sq(np.einsum("gmk,gmk->gm", off, off)) / 10.0)
-        return grid, lin, np.array([lo, hi])
-
-    def _best_addition(
-        self, X: np.ndarray, away_m: np.ndarray, grid: np.ndarray, lin: np.ndarray
-    ) -> tuple[float, np.ndarray]:
-        """The grid point and strength (x0 (4,)) whose source, added to the sum of landmarks
-        X (J, 4), gives the window's lowest chi-square (returned with it), over the points of
-        grid (G, 3) [m] (lin: :meth:`_grid`'s) init.min_separation_m from every position in
-        away_m (K, 3) [m]. (inf, nan) when no point is left."""
-        cfg, model = self.config, self.config.rssi
-        pos, z, sig = self._window_arrays()
-        if len(X):  # the summed prediction in concentration: a point's source adds to it
-            base = np.power(10.0, model.predict_sum(pos, X[:, :3], X[:, 3])[0] / 10.0)
-        else:
-            base = np.zeros(len(z))
-        ok = np.ones(len(grid), bool)
-        if len(away_m):
-            gap = np.min(np.linalg.norm(grid[:, None, :] - away_m[None, :, :], axis=2), axis=1)
-            ok = gap >= cfg.init.min_separation_m
-        idx = np.flatnonzero(ok)
-        if len(idx) == 0:
-            return math.inf, np.full(4, math.nan)
-        scale = np.power(10.0, SCAN_STRENGTHS_DB / 10.0)  # about the calibrated a_db
-        best = (math.inf, 0, 0)
-        chunk = max(1, SCAN_CHUNK // (len(scale) * len(z)))
-        for s0 in range(0, len(idx), chunk):
-            rows = idx[s0 : s0 + chunk]
-            total = 10.0 * np.log10(base + lin[rows][:, None, :] * scale[None, :, None])
-            r = np.asarray(model.residual(total, z)[0])
-            c = np.sum((r / sig) ** 2, axis=2)  # (points, strengths)
-            q = int(np.argmin(c))
-            if c.flat[q] < best[0]:
-                best = (float(c.flat[q]), int(rows[q // len(scale)]), q % len(scale))
-        x0 = np.concatenate([grid[best[1]], [model.a_db + SCAN_STRENGTHS_DB[best[2]]]])
-        return best[0], x0
-
     def _scan(self) -> None:
         """The scan (module docstring): one more source, refined and proposed to the manager
         (LandmarkManager.propose: its sigma, separation and count checks) when it pays the
@@ -477,52 +361,47 @@ class SumEkfEstimator:
         if len(self.joint) == 0 or len(self._window) < cfg.init.min_observations:
             return
         X = self.joint.landmarks().copy()
-        now = self._window_chi2(X)
+        now = self._window.chi2(X)
         live = np.array([v[0] for v in self.estimates().values()]).reshape(-1, 3)
-        grid, lin, box = self._grid()
-
-        def inside(x: np.ndarray) -> bool:  # a refined source left in the scanned box
-            return bool(np.all(np.isfinite(x)) and np.all((x[:3] >= box[0]) & (x[:3] <= box[1])))
-
+        grid, lin, box = scan = self._window.grid()
         if len(self.manager.live_landmarks()) < cfg.init.max_landmarks:
-            cost, x0 = self._best_addition(X, live, grid, lin)
-            if now - cost >= self._penalty():
-                x, cost, P = self._refine(x0, X)
-                if now - cost >= self._penalty() and inside(x):
-                    prop = LandmarkProposal(x[:3].copy(), P[:3, :3].copy(), float(x[3]), 1.0)
-                    h = self.manager.propose(prop, self.estimates())
-                    if h is not None:
-                        logger.info(
-                            "landmark %d spawned by scan at %s (chi2 %.1f -> %.1f)",
-                            h.j,
-                            np.round(x[:3], 3).tolist(),
-                            now,
-                            cost,
-                        )
-                        self.joint.add(h.j, x, P)
-                        self.n_scan_spawns += 1
-                        return
+            add = self._window.addition(X, live, now, scan)
+            if add is not None:
+                x, P, cost = add
+                prop = LandmarkProposal(x[:3].copy(), P[:3, :3].copy(), float(x[3]), 1.0)
+                h = self.manager.propose(prop, self.estimates())
+                if h is not None:
+                    logger.info(
+                        "landmark %d spawned by scan at %s (chi2 %.1f -> %.1f)",
+                        h.j,
+                        np.round(x[:3], 3).tolist(),
+                        now,
+                        cost,
+                    )
+                    self.joint.add(h.j, x, P)
+                    self.n_scan_spawns += 1
+                    return
         # relocate or split: each joint landmark replaced by the best one or two sources given
         # the others (a one-source fit of several sources stays at its compromise otherwise)
-        margin, penalty = cfg.init.prune_delta_chi2, self._penalty()
+        margin, penalty = cfg.init.prune_delta_chi2, self._window.penalty()
         best: tuple[float, int, list[tuple[np.ndarray, np.ndarray]]] | None = None
         for i, j in enumerate(self.joint.order):
             held = X[np.arange(len(X)) != i]
             away = np.array([v[0] for k, v in self.estimates().items() if k != j])
-            cost, x0 = self._best_addition(held, away.reshape(-1, 3), grid, lin)
+            cost, x0 = self._window.best_addition(held, away.reshape(-1, 3), grid, lin)
             if not math.isfinite(cost):
                 continue
-            x1, c1, P1 = self._refine(x0, held)
-            if not inside(x1):
+            x1, c1, P1 = self._window.refine(x0, held)
+            if not inside(x1, box):
                 continue
             moves = [(c1, [(x1, P1)])]
             if len(self.manager.live_landmarks()) < cfg.init.max_landmarks:
                 both = np.vstack([held, x1[None, :]])
                 away2 = np.vstack([away.reshape(-1, 3), x1[:3]])
-                cost, x0 = self._best_addition(both, away2, grid, lin)
+                cost, x0 = self._window.best_addition(both, away2, grid, lin)
                 if math.isfinite(cost):  # the two refined together: x1 may leave its compromise
-                    pair, c2, P2 = self._refine(np.vstack([x1, x0]), held)
-                    if inside(pair[0]) and inside(pair[1]):
+                    pair, c2, P2 = self._window.refine(np.vstack([x1, x0]), held)
+                    if inside(pair[0], box) and inside(pair[1], box):
                         blocks = [
                             (pair[q], P2[4 * q : 4 * q + 4, 4 * q : 4 * q + 4]) for q in (0, 1)
                         ]
@@ -567,12 +446,6 @@ class SumEkfEstimator:
                 self.siblings[old] = _LandmarkEkf(*self.joint.remove(old))
             self.joint.add(s, f.x, f.P)
 
-    def _penalty(self) -> float:
-        """What one source must earn in the window's chi-square: sum_count_penalty times the
-        BIC's 4 ln(N_eff) (position and strength), N_eff = window readings / tau."""
-        n_eff = len(self._window) / self.config.rssi.correlation_readings
-        return self.config.ekf.sum_count_penalty * 4.0 * math.log(max(n_eff, math.e))
-
     def _retire_group(self, j: int) -> None:
         mgr = self.manager
         for k in mgr.retire(mgr.live_in_group(mgr.group_of(j))):
@@ -586,17 +459,17 @@ class SumEkfEstimator:
         J = len(self.joint)
         if J < 2 or not self._window:
             return
-        pos, z, sig = self._window_arrays()
+        pos, z, sig = self._window.arrays()
         X = self.joint.landmarks()
         r_all, _, d_a, _ = model.residual_sum(pos, X[:, :3], X[:, 3], z)
         chi_all = float(np.sum((r_all / sig) ** 2))
         thr = 10.0 ** (-cfg.ekf.sum_contribute_db / 10.0)
-        penalty = self._penalty()
+        penalty = self._window.penalty()
         worst: tuple[int, float] | None = None
         for i, j in enumerate(self.joint.order):
             if int(np.sum(d_a[:, i] >= thr)) < cfg.init.min_observations:
                 continue  # not seen enough in the window: no verdict
-            cost = self._window_chi2(X[np.arange(J) != i]) - chi_all
+            cost = self._window.chi2(X[np.arange(J) != i]) - chi_all
             if cost < penalty and (worst is None or cost < worst[1]):
                 worst = (j, cost)
         if worst is not None:
