@@ -52,6 +52,9 @@ concentration of every source around it (RssiModel.residual_sum), as in the join
   every contributing landmark, so the mirror pruning compares siblings as today.
 * **Weights**: with a heteroscedastic model the smallest reading sigma over the landmarks the
   reading is weighed against (as the joint EKF). No innovation gate: the robust kernel is.
+* **Scan**: every usable reading also enters :attr:`OlfactoryGraph.sum_window`
+  (oio_slam.estimation.sum_window.SumWindow), over which the estimator looks for one more
+  source (Isam2Estimator, ekf.sum_scan_every).
 
 Not with estimate_n, the AR(1) residual model or recording (ConfigError).
 """
@@ -75,6 +78,7 @@ from oio_slam.estimation.common import (
 )
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, Variances
+from oio_slam.estimation.sum_window import SumWindow
 from oio_slam.estimation.summed import (
     SummedReading,
     excess_entry,
@@ -164,6 +168,8 @@ class OlfactoryGraph:
         self.last_t: float | None = None
         self.summed = config.isam2.measurement == "sum"
         self.n_unexplained = 0  # "sum": detections the landmarks left unexplained (pooled)
+        # "sum": the recent usable readings with their factor sigmas, for the scan
+        self.sum_window = SumWindow(config)
 
     # -- factors and estimates ---------------------------------------------------------------
     def noise(self, sigma_db: float | None) -> gtsam.noiseModel.Base:
@@ -525,6 +531,8 @@ class OlfactoryGraph:
         z = obs.rssi
         leaders = [j for j in sorted(mgr.leaders()) if j in est]
         if not leaders:
+            far = reading_sigma_db(model, p, None, 0.0) if model.heteroscedastic else None
+            self.sum_window.append((p, z, model.factor_sigma_db if far is None else far))
             if mgr.is_censored(z):  # a non-detection gives no sphere
                 self.counters.n_censored_unassociated += 1
                 return
@@ -558,6 +566,7 @@ class OlfactoryGraph:
                 else reading_sigma_db(model, p, None, 0.0)
             )
         s_f = model.factor_sigma_db if sigma is None else sigma
+        self.sum_window.append((p, z, s_f))
         n_sig = cfg.ekf.sum_unexplained_sigma
         if is_unexplained(model, z, rd.r, s_f, n_sig) and all(
             is_unexplained(model, z, a.r, s_f, n_sig) for _, a, _ in alts

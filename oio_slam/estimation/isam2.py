@@ -24,7 +24,15 @@ detected readings as an AR(1) residual (prewhitened factors, their chunks likewi
 oio_slam.estimation.ar1). With config.isam2.measurement = "sum" a reading is the sum in
 concentration of the landmarks around it: one factor on its pose and every first-ranked
 landmark that contributes, fixed at its arrival, frozen into one chunk per landmark set
-(oio_slam.estimation.graph and oio_slam.estimation.window say how).
+(oio_slam.estimation.graph and oio_slam.estimation.window say how); every ekf.sum_scan_every
+steps (0: never) without a spawn, the scan of the joint EKF looks for one more source over
+the last ekf.sum_window_readings readings (oio_slam.estimation.sum_window: the grid point and
+strength that, added to the sum of the first-ranked landmarks, lower the window's chi-square
+most, refined with the others held, kept when it pays the penalty), and a source found is
+proposed (LandmarkManager.propose) with the refined position and strength as its prior (the
+window's readings inform it through that prior only: their factors keep the landmarks they
+were given at arrival). The joint EKF's relocation, split, count test and merge are not
+done here.
 """
 
 from __future__ import annotations
@@ -112,6 +120,7 @@ class Isam2Estimator:
         self.window = ChunkWindow(self.config, self._lag)
         self._est = gtsam.Values()
         self._bank: LandmarkBank | None = None
+        self.n_scan_spawns = 0  # "sum": landmarks the scan started
 
     # the graph's state, under the names the estimators share
     manager = property(lambda self: self.graph.manager)
@@ -153,6 +162,37 @@ class Isam2Estimator:
         self._bank = None
         self.graph.finish(step, self._est)
         self.window.trim(self._est)
+        every = self.config.ekf.sum_scan_every
+        if self.graph.summed and every > 0 and up.spawned is None and (step.k + 1) % every == 0:
+            self._scan()
+
+    def _scan(self) -> None:
+        """One more source under the summed measurement (see the module docstring)."""
+        cfg, win = self.config, self.graph.sum_window
+        est = self.graph.estimates(self._est)
+        leaders = [j for j in sorted(self.manager.leaders()) if j in est]
+        if not leaders or len(win) < cfg.init.min_observations:
+            return
+        if len(self.manager.live_landmarks()) >= cfg.init.max_landmarks:
+            return
+        X = np.array([[*est[j][0], est[j][1]] for j in leaders])
+        now = win.chi2(X)
+        live = np.array([v[0] for v in est.values()]).reshape(-1, 3)
+        add = win.addition(X, live, now, win.grid())
+        if add is None:
+            return
+        x, P, cost = add
+        prop = LandmarkProposal(x[:3].copy(), P[:3, :3].copy(), float(x[3]), math.sqrt(P[3, 3]))
+        j = self.propose(prop)
+        if j is not None:
+            logger.info(
+                "landmark %d spawned by scan at %s (chi2 %.1f -> %.1f)",
+                j,
+                np.round(x[:3], 3).tolist(),
+                now,
+                cost,
+            )
+            self.n_scan_spawns += 1
 
     def _update(
         self,
