@@ -40,8 +40,8 @@ landmark; "sum": the joint EKF of oio_slam.estimation.ekf_sum), no seeding:
   isam2/one, isam2/sum; --online picks the estimators), with the trial's estimator
   settings; each final bank scored per source as in ``solver`` (--found-radius), plus the
   landmarks it holds and the median and 99th percentile of its step time (the medians over
-  the seeds in the summary); --ekf-scan-every 0 runs the summed EKF without its scan (what
-  the iSAM2 under the sum does not have).
+  the seeds in the summary); --scan-every 0 runs the summed EKF and iSAM2 without their scan
+  for one more source (ekf.sum_scan_every = 0).
 
     .venv/bin/python benchmarks/bench_sum_model.py --sections online --trial arc5 \
         --seeds 5 --found-radius 0.05
@@ -217,8 +217,8 @@ def run_online(
 ) -> dict:
     """The online estimators of keys (ONLINE: the EKF and the iSAM2, each under each
     measurement) on the trial of seed, scored at the end, with the median and 99th
-    percentile of their step times; scan_every: the summed EKF's ekf.sum_scan_every (None:
-    the config's)."""
+    percentile of their step times; scan_every: ekf.sum_scan_every of the summed EKF and the
+    summed iSAM2 (None: the config's)."""
     import dataclasses
     import time
 
@@ -230,10 +230,10 @@ def run_online(
         name, m = ONLINE[key]
         kw = estimator_config_kwargs(tc)
         cfg = EstimatorConfig(**kw)
+        scan = cfg.ekf.sum_scan_every if scan_every is None else scan_every
+        cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, sum_scan_every=scan))
         if name == "ekf":
-            scan = cfg.ekf.sum_scan_every if scan_every is None else scan_every
-            ekf = dataclasses.replace(cfg.ekf, measurement=m, sum_scan_every=scan)
-            cfg = dataclasses.replace(cfg, ekf=ekf)
+            cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, measurement=m))
         else:
             isam2 = kw.get("isam2", Isam2Config())
             cfg = dataclasses.replace(cfg, isam2=dataclasses.replace(isam2, measurement=m))
@@ -473,11 +473,11 @@ def main() -> None:
         help="online section: comma-separated estimators, ekf and/or isam2 (default both)",
     )
     ap.add_argument(
-        "--ekf-scan-every",
+        "--scan-every",
         type=int,
         default=None,
-        help="online section: the summed EKF's sum_scan_every (0: no scan; default the "
-        "config's, 10)",
+        help="online section: ekf.sum_scan_every of the summed EKF and iSAM2 (0: no scan; "
+        "default the config's, 10)",
     )
     ap.add_argument("--logs", nargs="*", default=[], help="trial logs to replay (MCAP)")
     ap.add_argument("--found-radius", type=float, default=0.10, help="[m] (default 0.10)")
@@ -518,7 +518,7 @@ def main() -> None:
     if "online" in sections:
         keys = tuple(k for k in ONLINE if ONLINE[k][0] in args.online.split(","))
         rows = [
-            run_online(tc, seed, args.found_radius, keys, args.ekf_scan_every)
+            run_online(tc, seed, args.found_radius, keys, args.scan_every)
             for seed in range(args.seeds)
         ]
         _print_rows("online", rows, "seed", keys)
