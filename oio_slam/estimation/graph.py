@@ -529,8 +529,8 @@ class OlfactoryGraph:
         (see the module docstring)."""
         cfg, model, mgr = self.config, self.config.rssi, self.manager
         z = obs.rssi
-        leaders = [j for j in sorted(mgr.leaders()) if j in est]
-        if not leaders:
+        firsts = [j for j in sorted(mgr.leaders()) if j in est]
+        if not firsts:
             far = reading_sigma_db(model, p, None, 0.0) if model.heteroscedastic else None
             self.sum_window.append((p, z, model.factor_sigma_db if far is None else far))
             if mgr.is_censored(z):  # a non-detection gives no sphere
@@ -539,15 +539,15 @@ class OlfactoryGraph:
             mgr.pool_add(PoolEntry(k, t, obs.sensor_id, p, z, obs.range_m, obs.range_sigma_m))
             return
         contribute = cfg.ekf.sum_contribute_db
-        Xl = np.array([[*est[j][0], est[j][1]] for j in leaders])
+        Xl = np.array([[*est[j][0], est[j][1]] for j in firsts])
         rd = summed_reading(model, p, Xl, z, contribute)
-        touched = [j for j, c in zip(leaders, rd.contributes, strict=True) if c]
+        touched = [j for j, c in zip(firsts, rd.contributes, strict=True) if c]
         # each mirror sibling: itself under the other groups' first-ranked landmarks, held
         alts: list[tuple[int, SummedReading, float | None]] = []
         for s in mgr.live_landmarks():
-            if s in leaders or s not in est:
+            if s in firsts or s not in est:
                 continue
-            rows = [q for q, j in enumerate(leaders) if mgr.group_of(j) != mgr.group_of(s)]
+            rows = [q for q, j in enumerate(firsts) if mgr.group_of(j) != mgr.group_of(s)]
             Xs = np.vstack([Xl[rows], [[*est[s][0], est[s][1]]]])
             a = summed_reading(model, p, Xs, z, contribute)
             bg = None

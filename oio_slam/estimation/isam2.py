@@ -170,12 +170,12 @@ class Isam2Estimator:
         """One more source under the summed measurement (see the module docstring)."""
         cfg, win = self.config, self.graph.sum_window
         est = self.graph.estimates(self._est)
-        leaders = [j for j in sorted(self.manager.leaders()) if j in est]
-        if not leaders or len(win) < cfg.init.min_observations:
+        firsts = [j for j in sorted(self.manager.leaders()) if j in est]
+        if not firsts or len(win) < cfg.init.min_observations:
             return
         if len(self.manager.live_landmarks()) >= cfg.init.max_landmarks:
             return
-        X = np.array([[*est[j][0], est[j][1]] for j in leaders])
+        X = np.array([[*est[j][0], est[j][1]] for j in firsts])
         now = win.chi2(X)
         live = np.array([v[0] for v in est.values()]).reshape(-1, 3)
         add = win.addition(X, live, now, win.grid())

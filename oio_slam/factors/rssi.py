@@ -958,12 +958,12 @@ def rssi_pose_factor(readings: PoseReadings, n_key: int | None = None) -> gtsam.
 # -- the summed measurement: one reading of several sources ----------------------------------
 
 
-def _sum_keys(keys: RssiKeys, lead: int, what: str) -> tuple[int, ...]:
-    """keys: lead keys (the pose, or none), then (L_j, A_j) pairs, at least one."""
+def _sum_keys(keys: RssiKeys, first: int, what: str) -> tuple[int, ...]:
+    """keys: first keys (the pose, or none), then (L_j, A_j) pairs, at least one."""
     k = tuple(int(x) for x in keys)
-    if len(k) < lead + 2 or (len(k) - lead) % 2:
+    if len(k) < first + 2 or (len(k) - first) % 2:
         raise MeasurementError(
-            f"{what} needs {'a pose key and ' if lead else ''}(L, A) key pairs, got {len(k)} keys"
+            f"{what} needs {'a pose key and ' if first else ''}(L, A) key pairs, got {len(k)} keys"
         )
     return k
 

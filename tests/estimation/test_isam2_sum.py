@@ -86,3 +86,20 @@ def test_the_switch_is_validated():
     assert cfg.isam2.measurement == "sum"
     assert EstimatorConfig().isam2.measurement == "one"
     assert math.isfinite(cfg.isam2.window_s)
+
+
+@pytest.mark.slow
+def test_the_scan_adds_a_source_the_pool_alone_does_not_find():
+    tc = arc_sources(5, 1.0, n_steps=300)  # five sources 0.18 m apart (the bench's arc5)
+    trial = make_trial(tc, np.random.default_rng(0))
+    found = {}
+    for every in (10, 0):
+        cfg = _config(tc, "sum")
+        cfg = dataclasses.replace(cfg, ekf=dataclasses.replace(cfg.ekf, sum_scan_every=every))
+        est = make_estimator("isam2", cfg)
+        assert isinstance(est, Isam2Estimator)
+        for s in trial.steps:
+            est.add_step(s)
+        assert (est.n_scan_spawns > 0) == (every > 0)
+        found[every] = int(np.sum(np.min(_errors(est, trial.sources_m), axis=1) < 0.05))
+    assert found[10] >= 1 and found[0] == 0
