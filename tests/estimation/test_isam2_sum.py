@@ -18,9 +18,10 @@ from oio_slam.estimation.window import ChunkRow, ChunkWindow, SumChunkSlot
 from oio_slam.models.rssi import RssiModel
 
 
-def _config(tc, measurement: str) -> EstimatorConfig:
+def _config(tc, measurement: str, window_s: float = 10.0) -> EstimatorConfig:
     kw = estimator_config_kwargs(tc)
-    kw["isam2"] = dataclasses.replace(kw.get("isam2", Isam2Config()), measurement=measurement)
+    isam2 = kw.get("isam2", Isam2Config())
+    kw["isam2"] = dataclasses.replace(isam2, measurement=measurement, window_s=window_s)
     return EstimatorConfig(**kw)
 
 
@@ -29,10 +30,11 @@ def _errors(est: Isam2Estimator, sources_m: np.ndarray) -> np.ndarray:
     return np.linalg.norm(sources_m[:, None] - pos[None], axis=2)
 
 
-def test_two_sources_the_summed_isam2_finds_both():
+@pytest.mark.parametrize("window_s", [10.0, math.inf])
+def test_two_sources_the_summed_isam2_finds_both(window_s):
     tc = arc_sources(2, 0.8, n_steps=100)  # two sources 0.56 m apart
     trial = make_trial(tc, np.random.default_rng(3))
-    est = make_estimator("isam2", _config(tc, "sum"))
+    est = make_estimator("isam2", _config(tc, "sum", window_s))
     assert isinstance(est, Isam2Estimator)
     for s in trial.steps:
         est.add_step(s)
@@ -42,6 +44,9 @@ def test_two_sources_the_summed_isam2_finds_both():
     assert np.all(np.min(d, axis=1) < 0.05)
     # the second landmark came from readings the first left unexplained
     assert est.n_unexplained >= est.config.init.min_observations
+    if not math.isfinite(window_s):  # the full smoother: one factor per reading, none frozen
+        assert est.n_frozen_poses == 0
+        return
     # readings left the window into chunks, some of them on both landmarks jointly
     assert est.n_frozen_poses > 0
     assert any(len(js) == 2 for js in est.window._sum_rows)
@@ -85,7 +90,6 @@ def test_the_switch_is_validated():
     cfg = EstimatorConfig.from_toml('[estimator.isam2]\nmeasurement = "sum"\n')
     assert cfg.isam2.measurement == "sum"
     assert EstimatorConfig().isam2.measurement == "one"
-    assert math.isfinite(cfg.isam2.window_s)
 
 
 @pytest.mark.slow
