@@ -12,6 +12,9 @@ from oio_slam.factors.rssi import (
     rssi_ar1_factor,
     rssi_batch_factor,
     rssi_factor,
+    rssi_sum_batch_factor,
+    rssi_sum_factor,
+    rssi_sum_pose_factor,
 )
 
 __all__ = [
@@ -34,4 +37,7 @@ __all__ = [
     "rssi_ar1_factor",
     "rssi_batch_factor",
     "rssi_factor",
+    "rssi_sum_batch_factor",
+    "rssi_sum_factor",
+    "rssi_sum_pose_factor",
 ]
