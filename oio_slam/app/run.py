@@ -266,7 +266,13 @@ def run_simulated(
             if spec.time_limit_s is None
             else spec.time_limit_s
         )
-        bar, update = _progress_bar(limit, f"{spec.algo}/{spec.sensor} seed {spec.seed}")
+        bar, show = _progress_bar(limit, f"{spec.algo}/{spec.sensor} seed {spec.seed}")
+
+        def update(t_s: float) -> None:
+            show(t_s)
+            if stop is not None:
+                stop.check()  # once per action, as the hardware clock's sleeps do
+
         from tqdm.contrib.logging import logging_redirect_tqdm
 
         with logging_redirect_tqdm():  # log lines print above the bar, not through it
@@ -289,17 +295,22 @@ def run_simulated(
 
 
 class WallClock:
-    """Real time since construction (the Clock protocol for hardware runs)."""
+    """Real time since construction (the Clock protocol for hardware runs). stop: an
+    emergency stop its sleeps wait on (they raise as the stop's SIGINT does, see
+    EStop.check)."""
 
-    def __init__(self) -> None:
+    def __init__(self, stop: EStop | None = None) -> None:
         self._t0 = time.monotonic()
+        self._stop = stop
 
     def now(self) -> float:
         return time.monotonic() - self._t0
 
     def sleep_until(self, t_s: float) -> None:
         dt = t_s - self.now()
-        if dt > 0:
+        if self._stop is not None:
+            self._stop.wait(dt)
+        elif dt > 0:
             time.sleep(dt)
 
 
@@ -318,7 +329,7 @@ def run_hardware(
     from oio_slam.app.loop import LoopConfig, Truth, run_trial
     from oio_slam.app.pipeline import build_arm_model, build_pipeline
     from oio_slam.app.recorder import TrialRecorder
-    from oio_slam.app.trial import guarded_arm, safety_refusals, trial_summary
+    from oio_slam.app.trial import guarded_arm, safety_checker, safety_refusals, trial_summary
     from oio_slam.config import override
     from oio_slam.hardware.factory import open_arm, open_nose
 
@@ -329,7 +340,6 @@ def run_hardware(
         )
     spec = config.trial
     arm_model = build_arm_model(config)
-    clock = WallClock()
     recorder = TrialRecorder(
         log_path=outputs.log,
         viz_config=viz_cfg,
@@ -360,6 +370,12 @@ def run_hardware(
     try:
         # Hardware checks that both URLs are given
         assert hardware.arm is not None and hardware.nose is not None
+        source = None if spec.source_at is None else np.asarray(spec.source_at, dtype=float)
+        # the vial stands at --source-at, if given; the slow part of the set-up (collision
+        # meshes) comes before the trial clock starts, so that it does not eat into the time
+        # limit while the devices are already open
+        checker = safety_checker(arm_model, config, vials_m=source)
+        clock = WallClock(stop)
         arm = open_arm(
             hardware.arm,
             calibration=hardware.calibration,
@@ -368,11 +384,9 @@ def run_hardware(
         )
         nose = open_nose(hardware.nose, clock=clock.now, on_raw=on_raw)
         truth = None
-        source = None if spec.source_at is None else np.asarray(spec.source_at, dtype=float)
         if source is not None:
             truth = Truth(source, lambda: arm_model.positions(arm.read().q_rad)[1:])
-        # every target checked before it is sent; the vial stands at --source-at, if given
-        guarded = guarded_arm(arm, arm_model, config, vials_m=source)
+        guarded = guarded_arm(arm, checker)  # every target checked before it is sent
         outcome = run_trial(
             arm=guarded,
             nose=nose,

@@ -58,6 +58,7 @@ from oio_slam.kinematics import ArmModel, MotionLimits
 
 if TYPE_CHECKING:
     from oio_slam.devices import Arm
+    from oio_slam.kinematics.safety import SafetyChecker
     from oio_slam.types import SensorKind
 
 logger = logging.getLogger(__name__)
@@ -355,15 +356,28 @@ def _warn_if_unreachable(
         )
 
 
-def guarded_arm(arm: Arm, arm_model: ArmModel, config: TrialConfig, *, vials_m=None) -> Arm:
-    """arm behind the trial's [safety] checks (a GuardedArm), or arm itself when they are
-    disabled. vials_m: (V, 3) vial tops [m] where [safety] declares none."""
+def safety_checker(
+    arm_model: ArmModel, config: TrialConfig, *, vials_m=None
+) -> SafetyChecker | None:
+    """The trial's [safety] checks for arm_model, or None when they are disabled. vials_m:
+    (V, 3) vial tops [m] where [safety] declares none. Building loads the URDF's collision
+    meshes, which takes seconds on a busy machine: a hardware run builds it before its trial
+    clock starts."""
     safety = config.safety_config()
     if not safety.enabled:
-        return arm
-    from oio_slam.kinematics.safety import GuardedArm, SafetyChecker
+        return None
+    from oio_slam.kinematics.safety import SafetyChecker
 
-    return GuardedArm(arm, SafetyChecker(arm_model, safety, vials_m=vials_m))
+    return SafetyChecker(arm_model, safety, vials_m=vials_m)
+
+
+def guarded_arm(arm: Arm, checker: SafetyChecker | None) -> Arm:
+    """arm behind checker (a GuardedArm), or arm itself when there is none."""
+    if checker is None:
+        return arm
+    from oio_slam.kinematics.safety import GuardedArm
+
+    return GuardedArm(arm, checker)
 
 
 def safety_refusals(arm: Arm) -> int | None:
@@ -452,7 +466,7 @@ def sim_trial(
         _warn_if_unreachable(arm_model, q_start, world.truth.target_m, loop_cfg.success_radius_m)
         rng = np.random.default_rng(np.random.SeedSequence([spec.seed, 7]))
         vials = world.truth.sources_m if config.safety_config().vials_at_sources else None
-        arm = guarded_arm(world.arm, arm_model, config, vials_m=vials)
+        arm = guarded_arm(world.arm, safety_checker(arm_model, config, vials_m=vials))
         outcome = run_trial(
             arm=arm,
             nose=world.nose,

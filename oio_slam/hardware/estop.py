@@ -12,6 +12,12 @@ same path: the arm's torque goes off, the sensor board is stopped and the trial 
 the caller then sees :attr:`EStop.triggered` and ends with an
 :class:`~oio_slam.errors.EStopError`
 instead of the Ctrl-C exit.
+
+The stop does not rest on that signal alone: a run's waits (the hardware clock's
+``sleep_until``, a simulated run's progress) call :meth:`EStop.check`, which raises the same
+KeyboardInterrupt once the stop has fired, so a signal that is lost (handled while the main
+thread runs a finaliser, where Python only prints the exception) still ends the run within one
+wait.
 """
 
 from __future__ import annotations
@@ -63,6 +69,7 @@ class EStop:
         self._thread: threading.Thread | None = None
         self._saved_tty: list | None = None
         self._t0 = time.monotonic()
+        self._fired = threading.Event()
         self.triggered: str | None = None
         self.triggered_after_s: float | None = None
 
@@ -100,6 +107,16 @@ class EStop:
         self._thread.start()
         logger.info("e-stop armed: %s", self.hint)
         return self
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt (what the stop's SIGINT raises) once the stop has fired."""
+        if self._fired.is_set():
+            raise KeyboardInterrupt(f"emergency stop ({self.triggered})")
+
+    def wait(self, timeout_s: float) -> None:
+        """Sleep up to timeout_s [s]; :meth:`check` when the stop fires or the time is up."""
+        self._fired.wait(max(0.0, timeout_s))
+        self.check()
 
     def stop(self) -> None:
         """End the watch and restore the terminal. Idempotent."""
@@ -147,3 +164,5 @@ class EStop:
         self.triggered_after_s = time.monotonic() - self._t0
         logger.warning("e-stop: %s: stopping the run", self.triggered)
         os.kill(os.getpid(), signal.SIGINT)  # wakes the main thread even in a sleep
+        # after the signal, so that a delivered signal unwinds the run before a wait sees this
+        self._fired.set()

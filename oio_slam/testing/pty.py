@@ -48,6 +48,8 @@ class PtyDevice:
         self.n_rx_bytes = 0
         self.n_tx_bytes = 0
         self.n_ptys = 0
+        self._idle = threading.Condition()
+        self._idle_passes = 0  # loop passes that found nothing to read
 
     @property
     def tty_path(self) -> str:
@@ -94,6 +96,16 @@ class PtyDevice:
         with contextlib.suppress(OSError):
             os.rmdir(self._dir)
 
+    def drain(self, timeout_s: float = 30.0) -> None:
+        """Wait until the device has received every byte written to the pty before this call
+        (the loop found the pty empty twice since, so a pass that began after the call saw
+        it empty). A client's last command, e.g. one a process sent just before it exited, is
+        then in the device's state, however busy the machine. DeviceError after timeout_s."""
+        with self._idle:
+            n = self._idle_passes
+            if not self._idle.wait_for(lambda: self._idle_passes >= n + 2, timeout_s):
+                raise DeviceError(f"pty {self.path}: not drained within {timeout_s} s")
+
     def __enter__(self) -> PtyDevice:
         return self.start()
 
@@ -117,6 +129,11 @@ class PtyDevice:
             self.n_tx_bytes += n
             view = view[n:]
 
+    def _passed_idle(self) -> None:
+        with self._idle:
+            self._idle_passes += 1
+            self._idle.notify_all()
+
     def _run(self) -> None:
         while not self._stop.is_set():
             present = self.device.present
@@ -126,12 +143,15 @@ class PtyDevice:
             elif present and self._master is None:
                 self._open_pty()
             if self._master is None:
+                self._passed_idle()
                 self._stop.wait(self.tick_s)
                 continue
             try:
                 ready, _, _ = select.select([self._master], [], [], self.tick_s)
             except (OSError, ValueError):
                 continue
+            if not ready:
+                self._passed_idle()
             if ready:
                 try:
                     data = os.read(self._master, 4096)

@@ -5,8 +5,10 @@ effect when stdin is a pipe and the stop was not asked for."""
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -20,9 +22,15 @@ from oio_slam.hardware.sim_servo import SimServoBus
 from oio_slam.io import TrialLogReader
 from oio_slam.testing.pty import PtyDevice
 
-from .test_run_safety import Stream, goal_writes, torque
+from .test_run_safety import (
+    START_DEADLINE_S,
+    SUBPROCESS_TIMEOUT_S,
+    Stream,
+    torque,
+    wait_until_moving,
+)
 
-pytestmark = pytest.mark.timeout(180)
+pytestmark = pytest.mark.timeout(SUBPROCESS_TIMEOUT_S)
 ROOT = Path(__file__).resolve().parents[2]
 needs_pty = pytest.mark.skipif(not sys.platform.startswith(("linux", "darwin")), reason="ptys")
 
@@ -63,11 +71,7 @@ def test_q_on_the_terminal_stops_a_hardware_run_torque_off_and_log_closed(tmp_pa
         )
         os.close(slave)
         try:
-            deadline = time.monotonic() + 90
-            while not (torque(sim) == [1] * 5 and board.streaming and goal_writes(sim) >= 3):
-                assert proc.poll() is None, proc.communicate()[1]
-                assert time.monotonic() < deadline, "the run did not start"
-                time.sleep(0.05)
+            wait_until_moving(proc, sim, board)
             os.write(master, b"q")
             _, err = proc.communicate(timeout=60)
         finally:
@@ -76,6 +80,9 @@ def test_q_on_the_terminal_stops_a_hardware_run_torque_off_and_log_closed(tmp_pa
             os.close(master)
         assert proc.returncode == 1, err
         assert "emergency stop" in err and "'q' pressed" in err and "torque is off" in err
+        # the run's last bytes (torque off, STOP) may still be in the ptys: let them arrive
+        arm_pty.drain()
+        nose_pty.drain()
         assert torque(sim) == [0] * 5
         assert board.commands[-1] == "STOP"
     r = TrialLogReader(log)
@@ -95,7 +102,7 @@ def test_a_line_on_a_pipe_stops_a_simulated_run_when_asked(tmp_path):
         text=True,
     )
     try:
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + START_DEADLINE_S
         while not log.is_file():  # the trial has started recording
             assert proc.poll() is None, proc.communicate()[1]
             assert time.monotonic() < deadline, "the run did not start"
@@ -115,7 +122,12 @@ def test_a_pipe_is_not_watched_unless_asked(tmp_path):
     out = tmp_path / "s.json"
     args = ["--algo", "gradient", "--time-limit", "5", "--json", str(out)]
     proc = subprocess.run(
-        _cli(*args), env=_env(), input="q\n", capture_output=True, text=True, timeout=150
+        _cli(*args),
+        env=_env(),
+        input="q\n",
+        capture_output=True,
+        text=True,
+        timeout=START_DEADLINE_S,
     )
     assert proc.returncode == 0, proc.stderr
     assert out.is_file() and "emergency stop" not in proc.stderr
@@ -133,13 +145,58 @@ def test_the_watch_restores_the_terminal_and_ignores_other_keys():
             assert stop.active and "q or space" in stop.hint
             assert termios.tcgetattr(slave) != before  # cbreak while watching
             os.write(master, b"x")
-            time.sleep(0.3)
+            _wait_read(slave)  # the watch has read the key (and ignored it, checked below)
             stop.stop()
             assert stop.triggered is None
             assert termios.tcgetattr(slave) == before
     finally:
         os.close(master)
         os.close(slave)
+
+
+def _wait_read(fd: int, timeout_s: float = 60.0) -> None:
+    """Until nothing written to the terminal fd is left unread."""
+    import fcntl
+    import struct
+    import termios
+
+    deadline = time.monotonic() + timeout_s
+    while struct.unpack("i", fcntl.ioctl(fd, termios.FIONREAD, b"\0" * 4))[0] > 0:
+        assert time.monotonic() < deadline, "the watch did not read the key"
+        time.sleep(0.01)
+
+
+@needs_pty
+def test_a_stop_whose_signal_is_lost_still_ends_the_hardware_clock_wait():
+    # the stop's SIGINT goes to a handler that does nothing, as when Python handles it in a
+    # finaliser and only prints the KeyboardInterrupt: the trial clock's sleep ends anyway
+    from oio_slam.app.run import WallClock
+
+    signals = []
+    previous = signal.signal(signal.SIGINT, lambda *a: signals.append(a[0]))
+    master, slave = os.openpty()
+    try:
+        with os.fdopen(os.dup(slave)) as stream, EStop("auto", stream) as stop:
+            clock = WallClock(stop)
+            threading.Timer(0.2, os.write, args=(master, b"q")).start()
+            t0 = time.monotonic()
+            with pytest.raises(KeyboardInterrupt, match="'q' pressed"):
+                clock.sleep_until(clock.now() + 600.0)
+            assert time.monotonic() - t0 < 120.0  # the wait ended with the stop, not at 600 s
+            assert signals == [signal.SIGINT] and stop.triggered == "'q' pressed"
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        os.close(master)
+        os.close(slave)
+
+
+def test_the_clock_of_a_run_without_a_stop_sleeps_as_before():
+    from oio_slam.app.run import WallClock
+
+    for clock in (WallClock(), WallClock(EStop("off"))):
+        t = clock.now()
+        clock.sleep_until(t + 0.05)
+        assert clock.now() >= t + 0.05
 
 
 def test_off_and_unknown_modes():

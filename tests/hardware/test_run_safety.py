@@ -29,6 +29,12 @@ from oio_slam.types import SensorSample
 pytestmark = pytest.mark.timeout(120)
 ROOT = Path(__file__).resolve().parents[2]
 CFG = SerialArmConfig(timeout_s=0.02)
+# A run in a new process starts the interpreter, imports GTSAM and Pinocchio and loads the
+# URDF's collision meshes before it moves the arm: a few seconds on an idle machine, minutes on
+# a loaded 2-core runner (measured: over 90 s). Only this wait is long; what the run does once
+# it is moving is checked as before.
+START_DEADLINE_S = 300.0
+SUBPROCESS_TIMEOUT_S = START_DEADLINE_S + 120.0
 
 
 def goal_writes(sim: SimServoBus) -> int:
@@ -47,6 +53,16 @@ def goal_writes(sim: SimServoBus) -> int:
 
 def torque(sim: SimServoBus) -> list[int]:
     return [s.get("Torque_Enable") for s in sim.servos.values()]
+
+
+def wait_until_moving(proc: subprocess.Popen, sim: SimServoBus, board: SimBoard) -> None:
+    """Until the run in proc is moving the arm: torque on, the board started, a few goals
+    sent (AssertionError with its stderr if it ends first or does not start in time)."""
+    deadline = time.monotonic() + START_DEADLINE_S
+    while not (torque(sim) == [1] * 5 and board.streaming and goal_writes(sim) >= 3):
+        assert proc.poll() is None, proc.communicate()[1]
+        assert time.monotonic() < deadline, "the run did not start"
+        time.sleep(0.05)
 
 
 class Stream:
@@ -179,6 +195,7 @@ def test_lost_sensor_board_ends_the_run_limp_with_the_log_readable(tmp_path):
 
 
 @pytest.mark.skipif(not sys.platform.startswith(("linux", "darwin")), reason="needs ptys")
+@pytest.mark.timeout(SUBPROCESS_TIMEOUT_S)
 def test_ctrl_c_over_ptys_torque_off_and_log_finished(tmp_path):
     sim = SimServoBus.from_calibration(ArmCalibration())
     board = SimBoard(Stream())
@@ -208,19 +225,17 @@ def test_ctrl_c_over_ptys_torque_off_and_log_finished(tmp_path):
             text=True,
         )
         try:
-            deadline = time.monotonic() + 60
-            # running: torque on, the board started, and a few goals sent
-            while not (torque(sim) == [1] * 5 and board.streaming and goal_writes(sim) >= 3):
-                assert proc.poll() is None, proc.communicate()[1]
-                assert time.monotonic() < deadline, "the run did not start"
-                time.sleep(0.05)
+            wait_until_moving(proc, sim, board)
             proc.send_signal(signal.SIGINT)
-            _, err = proc.communicate(timeout=30)
+            _, err = proc.communicate(timeout=60)
         finally:
             if proc.poll() is None:
                 proc.kill()
         assert proc.returncode == 130, err
         assert "interrupted" in err
+        # the run's last bytes (torque off, STOP) may still be in the ptys: let them arrive
+        arm_pty.drain()
+        nose_pty.drain()
         assert torque(sim) == [0] * 5
         assert board.commands[-1] == "STOP"
     r = TrialLogReader(log)
