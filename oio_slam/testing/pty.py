@@ -3,7 +3,9 @@
 Rules (each one bites otherwise): the slave is made raw right after openpty (a cooked pty
 echoes, buffers lines, swallows XOFF/^C and maps CR); the slave fd stays open in here for the
 whole life of the device so the client may close and reopen the port (EIO on the master,
-which happens when no slave fd is open, is treated as EOF); a select loop thread moves bytes.
+which happens when no slave fd is open, is treated as EOF); a select loop thread moves bytes,
+and the device's output waits in a queue while the pty is full, so that a client that stops
+reading (one that has exited) never stops the device from reading its last command.
 
 The client opens ``path``, a symlink to the current /dev/pts/N (like /dev/serial/by-id/...).
 When the device's ``present`` goes False the pty is torn down (the client's reads and writes
@@ -49,6 +51,7 @@ class PtyDevice:
         self.n_tx_bytes = 0
         self.n_ptys = 0
         self._idle = threading.Condition()
+        self._out = bytearray()  # device output the pty has not taken yet
         self._idle_passes = 0  # loop passes that found nothing to read
 
     @property
@@ -81,6 +84,7 @@ class PtyDevice:
                 with contextlib.suppress(OSError):
                     os.close(fd)
         self._master = self._slave = None
+        self._out.clear()  # what an unplugged line had not sent is lost
 
     def start(self) -> PtyDevice:
         self._open_pty()
@@ -114,20 +118,21 @@ class PtyDevice:
 
     # -- loop ---------------------------------------------------------------------------------
 
-    def _write(self, data: bytes) -> None:
-        view = memoryview(data)
-        while view and self._master is not None:
+    def _send(self) -> None:
+        """Write what the pty takes of the device's pending output (never blocks: a client
+        that does not read, e.g. one that has exited, cannot stop the device from reading)."""
+        while self._out and self._master is not None:
             try:
-                n = os.write(self._master, view)
+                n = os.write(self._master, self._out)
             except BlockingIOError:
-                select.select([], [self._master], [], self.tick_s)
-                continue
+                return  # the pty is full: the rest goes when the client reads
             except OSError as e:
                 if e.errno == errno.EIO:
-                    return  # no reader: bytes are lost as on an unplugged line
+                    self._out.clear()  # no reader: bytes are lost as on an unplugged line
+                    return
                 raise
             self.n_tx_bytes += n
-            view = view[n:]
+            del self._out[:n]
 
     def _passed_idle(self) -> None:
         with self._idle:
@@ -146,13 +151,12 @@ class PtyDevice:
                 self._passed_idle()
                 self._stop.wait(self.tick_s)
                 continue
+            writing = [self._master] if self._out else []
             try:
-                ready, _, _ = select.select([self._master], [], [], self.tick_s)
+                ready, _, _ = select.select([self._master], writing, [], self.tick_s)
             except (OSError, ValueError):
                 continue
-            if not ready:
-                self._passed_idle()
-            if ready:
+            if self._master in ready:
                 try:
                     data = os.read(self._master, 4096)
                 except BlockingIOError:
@@ -164,12 +168,11 @@ class PtyDevice:
                     self._stop.wait(self.tick_s)
                 if data:
                     self.n_rx_bytes += len(data)
-                    reply = self.device.receive(data)
-                    if reply:
-                        self._write(reply)
-            out = self.device.poll()
-            if out:
-                self._write(out)
+                    self._out += self.device.receive(data) or b""
+            else:
+                self._passed_idle()
+            self._out += self.device.poll() or b""
+            self._send()
 
 
 def main(argv: list[str] | None = None) -> int:
