@@ -19,6 +19,8 @@ landmark forms, at a compromise position with a strength well above any source's
 (Isam2Estimator.propose, outside the timed calls), so the step is timed with every source live.
 Plus: batch LM (+ marginals) over the whole recorded trial, the batch estimator standing
 alone (its own association pass over the steps, then one solve), and the EKF step cost.
+best_error_m: the distance [m] from the first-ranked landmark to the nearest true source
+(with several sources, the one it found).
 Writes out/bench/estimation.json and prints a table. Wall times, and the process CPU time of
 each step beside them (steadier than wall time on a shared machine); not for tests.
 """
@@ -70,6 +72,12 @@ def pct(a: list[float]) -> dict:
         "max_ms": float(x.max()),
         "steps": int(len(x)),
     }
+
+
+def nearest_source_error_m(position_m: np.ndarray, sources_m: np.ndarray) -> float:
+    """Distance [m] from position_m (3,) to the nearest of sources_m (S, 3)."""
+    d = np.linalg.norm(np.asarray(sources_m, dtype=float).reshape(-1, 3) - position_m, axis=1)
+    return float(np.min(d))
 
 
 def source_proposals(tc: SyntheticTrialConfig, sigma_m: float) -> list[LandmarkProposal]:
@@ -362,7 +370,7 @@ def main() -> int:
             case["fk_prior_sigma"] = args.fk_prior_sigma
             case["optimizer"] = args.optimizer
             case["best_error_m"] = (
-                float(np.linalg.norm(best.position_m - trial.sources_m[0])) if best else None
+                nearest_source_error_m(best.position_m, trial.sources_m) if best else None
             )
             kinds = [("custom", False), ("builtin", False)]
             if args.bare_matched:
@@ -406,9 +414,7 @@ def main() -> int:
                     "ratio_vs_online_add_steps": (t1 - t0) / float(np.sum(st)),
                     "n_landmarks_found": len(sbank.landmarks),
                     "best_error_m": (
-                        float(np.linalg.norm(sbest.position_m - trial.sources_m[0]))
-                        if sbest
-                        else None
+                        nearest_source_error_m(sbest.position_m, trial.sources_m) if sbest else None
                     ),
                 }
             ekf = EkfEstimator(cfg)

@@ -103,11 +103,31 @@ class Spawn:
 
 @dataclass(slots=True)
 class _Group:
+    """A landmark group: its live hypotheses and every reading it was given (sensor position
+    [m], RSSI, factor sigma [dB]), kept in arrays that grow by doubling, so that pruning reads
+    them as they are instead of building them again from lists at every step."""
+
     g: int
     live: list[int]
-    positions: list[np.ndarray] = field(default_factory=list)
-    rssi: list[float] = field(default_factory=list)
-    sigmas: list[float] = field(default_factory=list)  # factor sigma of each reading [dB]
+    n: int = 0
+    _p: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
+    _z: np.ndarray = field(default_factory=lambda: np.empty(0))
+    _s: np.ndarray = field(default_factory=lambda: np.empty(0))
+
+    def add(self, position_m: np.ndarray, rssi: float, sigma_db: float) -> None:
+        if self.n == len(self._z):
+            cap = max(16, 2 * self.n)
+            self._p = np.concatenate([self._p, np.empty((cap - self.n, 3))])
+            self._z = np.concatenate([self._z, np.empty(cap - self.n)])
+            self._s = np.concatenate([self._s, np.empty(cap - self.n)])
+        self._p[self.n] = position_m
+        self._z[self.n] = rssi
+        self._s[self.n] = sigma_db
+        self.n += 1
+
+    def readings(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions (n, 3) [m], RSSI (n,), factor sigmas (n,) [dB]: views, not copies."""
+        return self._p[: self.n], self._z[: self.n], self._s[: self.n]
 
 
 Estimates = Mapping[int, tuple[np.ndarray, float]]  # j -> (position (3,) [m], A [dB])
@@ -129,6 +149,7 @@ class LandmarkManager:
         self._last_positions: dict[int, np.ndarray] | None = None
         self._leader: dict[int, int] = {}
         self._pool_new = 0  # entries since the last initialisation attempt
+        # new pool entries an attempt waits for: 1 (an attempt per new sphere, none without one)
         self._retry_after = 1
 
     # -- queries ---------------------------------------------------------------------------
@@ -201,9 +222,8 @@ class LandmarkManager:
         (one for every hypothesis of the group, so siblings are compared on equal weights;
         None: rssi.factor_sigma_db); returns the live landmarks that receive it."""
         grp = self._groups[g]
-        grp.positions.append(np.asarray(position_m, dtype=np.float64))
-        grp.rssi.append(float(rssi))
-        grp.sigmas.append(self._model.factor_sigma_db if sigma_db is None else float(sigma_db))
+        sigma = self._model.factor_sigma_db if sigma_db is None else float(sigma_db)
+        grp.add(np.asarray(position_m, dtype=np.float64), float(rssi), sigma)
         for j in grp.live:
             self._n_obs[j] = self._n_obs.get(j, 0) + 1
         return list(grp.live)
@@ -222,7 +242,8 @@ class LandmarkManager:
         cfg, init, model = self._cfg, self._cfg.init, self._model
         if len(self._pool) < init.min_observations or self._pool_new < self._retry_after:
             return None
-        # after a failed attempt, retry once a few new spheres arrived (bounded cost per step)
+        # an attempt only when a new sphere arrived since the previous one (_retry_after is 1:
+        # one attempt per new pool entry at most, none while the pool is unchanged)
         self._pool_new = 0
         self._retry_after = 1
         if len(self.live_landmarks()) >= init.max_landmarks:
@@ -269,11 +290,10 @@ class LandmarkManager:
             self._group_of[self._next_j] = g
             self._n_obs[self._next_j] = len(entries)
             self._next_j += 1
-        # the readings that started the group have no estimate to be weighed at: far sigma
-        far = [model.factor_sigma_db] * len(entries)
-        grp = _Group(
-            g, [h.j for h in hyps], [e.position_m for e in entries], [e.rssi for e in entries], far
-        )
+        grp = _Group(g, [h.j for h in hyps])
+        for e in entries:
+            # the readings that started the group have no estimate to be weighed at: far sigma
+            grp.add(e.position_m, e.rssi, model.factor_sigma_db)
         self._groups[g] = grp
         self._pool.clear()
         self._retry_after = 1
@@ -333,9 +353,9 @@ class LandmarkManager:
         for grp in self._groups.values():
             if len(grp.live) < 2:
                 continue
-            p = np.array(grp.positions)
-            z = np.array(grp.rssi)
-            sig = np.array(grp.sigmas)
+            # the chi-square is at the current estimates, so every reading of the group is
+            # predicted again: this work grows with the group while two hypotheses live
+            p, z, sig = grp.readings()
             chi2 = {}
             for j in grp.live:
                 if j not in est:
