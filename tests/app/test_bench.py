@@ -106,10 +106,16 @@ def _cells_without_timing(summary: dict) -> dict:
 
 
 # ---- running ---------------------------------------------------------------------------------
+# Five short trials, two worker processes and three plots: about 12 s on an idle 2-core
+# machine, over 300 s on a loaded one (measured); nothing here depends on how long it takes.
+@pytest.mark.timeout(900)
 def test_grid_in_local_processes_writes_every_output(tmp_path):
     setup = prepare_grid(_grid(seed=3))
-    result = run_grid(setup, tmp_path, workers=2)
     jobs = setup.jobs()
+    # first in this process: the workers, forked after it, start with what it loaded (the
+    # URDF's collision meshes) instead of loading it again each
+    here = run_job(jobs[0])
+    result = run_grid(setup, tmp_path, workers=2)
     assert [(t["algo"], t["seed"]) for t in result.trials] == [(j.algo, j.seed) for j in jobs]
     assert result.n_run == 4 and result.n_reused == 0 and result.n_crashed == 0
     assert set(result.summary["cells"]) == {"gradient/mox", "isam2/mox"}
@@ -129,7 +135,7 @@ def test_grid_in_local_processes_writes_every_output(tmp_path):
     header = (tmp_path / "results.csv").read_text().splitlines()[0].split(",")
     assert "declared_success" in header and "first_pass_s" in header and "bank" not in header
     # the same trial in a worker process and here gives the same row, up to measured times
-    assert _measured_out(run_job(jobs[0])) == _measured_out(result.trials[0])
+    assert _measured_out(here) == _measured_out(result.trials[0])
 
 
 @pytest.mark.timeout(240)
