@@ -20,6 +20,16 @@ and NEES, and the first time it would have been declarable (95 % ellipsoid withi
 whether it then lay within 10 cm of the source.
 
     python scripts/probe_diagnostics.py score --range-calibration CAL.toml LOGS/*.mcap
+
+geometry: one markdown table of probe patterns from ``scripts/two_sensor.py check --json``
+files of record logs, one line per log group and posterior variant. A log's group is its file
+stem without the trailing ``_sN`` (seed), so name the logs GROUP_sN.mcap. Per line: the median
+peak error, the median mass within 10 cm of the peak, how many logs hold the truth in the 90 %
+region, the median 90 % region's volume, how often the declaration rule (mass within 10 cm of
+the peak >= 0.95) fired and was right, all at --time; and from the logs themselves (--logs) the
+pattern's timing: the median hold and the median time of one full round of its points.
+
+    python scripts/probe_diagnostics.py geometry CHECK.json... --logs LOGS/*.mcap --time 60
 """
 
 from __future__ import annotations
@@ -44,7 +54,7 @@ def record(args: argparse.Namespace) -> None:
     from oio_slam.app.trial import sim_trial
     from oio_slam.types import Landmark, LandmarkBank
 
-    overrides = {"algo": "isam2", "scenario": args.scenario, "seed": args.seed, "sensor": "mox"}
+    overrides = {"algo": args.algo, "scenario": args.scenario, "seed": args.seed, "sensor": "mox"}
     config = load_trial_config(args.config, **overrides)
     if not dict(config.policy).get("probe", False):
         raise SystemExit(f"{args.config}: set [policy] probe = true")
@@ -163,12 +173,92 @@ def score(args: argparse.Namespace) -> None:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 
 
+def _group(stem: str) -> str:
+    """A log's group: its file stem without the trailing _sN (seed)."""
+    head, _, tail = stem.rpartition("_s")
+    return head if head and tail.isdigit() else stem
+
+
+def probe_timing(path: str) -> dict:
+    """The probe pattern's timing in one log, from its commands' notes ("probe landmark J
+    point I: ..."): the holds as (point, first, last command time) runs of one point, their
+    median length [s] (last - first + one sensing period), and the median time of a full
+    round [s] (from the start of a round's first hold to the start of the next round's; a
+    round ends where the point index falls back)."""
+    import re
+
+    from oio_slam.io.log.reader import TrialLogReader
+
+    with TrialLogReader(path) as r:
+        cmds = [c for c in r.commands() if c.phase == "probe"]
+    holds: list[list[float]] = []
+    for c in cmds:
+        m = re.search(r"point (\d+):", c.note)
+        if m is None:
+            continue
+        i = int(m.group(1))
+        if holds and holds[-1][0] == i and c.t_s - holds[-1][2] < 1.5:
+            holds[-1][2] = c.t_s
+        else:
+            holds.append([i, c.t_s, c.t_s])
+    period = float(np.median(np.diff([c.t_s for c in cmds]))) if len(cmds) > 1 else 1.0
+    starts = [h[1] for j, h in enumerate(holds) if j == 0 or h[0] <= holds[j - 1][0]]
+    return {
+        "n_probe_actions": len(cmds),
+        "n_holds": len(holds),
+        "hold_s": float(np.median([h[2] - h[1] + period for h in holds])) if holds else None,
+        "round_s": float(np.median(np.diff(starts))) if len(starts) > 1 else None,
+        "n_rounds": max(len(starts) - 1, 0),
+    }
+
+
+def geometry(args: argparse.Namespace) -> None:
+    t = f"{args.time:g}"
+    rows = []
+    for p in args.results:
+        rows += json.loads(Path(p).read_text())["rows"]
+    timing: dict[str, list[dict]] = {}
+    for p in args.logs or []:
+        timing.setdefault(_group(Path(p).stem), []).append(probe_timing(p))
+    keys = sorted({(_group(r["log"]), r["variant"]) for r in rows})
+    print(
+        "| logs | posterior | n | peak error m (median) | mass within 10 cm (median) | "
+        "truth in 90 % | 90 % region L (median) | rule fired / right | hold s | round s |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for group, variant in keys:
+        sel = [r for r in rows if _group(r["log"]) == group and r["variant"] == variant]
+        at = [r[t] for r in sel]
+        fired = [r for r in sel if r.get("declared_s") is not None and r["declared_s"] <= args.time]
+        tim = timing.get(group, [])
+        hold = [x["hold_s"] for x in tim if x["hold_s"] is not None]
+        rnd = [x["round_s"] for x in tim if x["round_s"] is not None]
+        print(
+            f"| {group} | {variant} | {len(sel)} | "
+            f"{np.median([a['peak_error_m'] for a in at]):.3f} | "
+            f"{np.median([a['mass_near_peak'] for a in at]):.2f} | "
+            f"{sum(bool(a['truth_in_hdr']) for a in at)}/{len(at)} | "
+            f"{1000 * np.median([a['hdr_volume_m3'] for a in at]):.1f} | "
+            f"{len(fired)} / {sum(bool(r['declared_right']) for r in fired)} | "
+            + (f"{np.median(hold):.1f}" if hold else "-")
+            + " | "
+            + (f"{np.median(rnd):.0f} ({len(rnd)})" if rnd else "-")
+            + " |"
+        )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     rec = sub.add_parser("record", help="a trial probing about the true source (+ an offset)")
     rec.add_argument("--config", required=True, help="trial TOML with [policy] probe = true")
     rec.add_argument("--scenario", default="stillair")
+    rec.add_argument(
+        "--algo",
+        choices=("isam2", "ekf"),
+        default="isam2",
+        help="the estimator that runs beside the probe (the seeker's path does not depend on it)",
+    )
     rec.add_argument("--seed", type=int, default=0)
     rec.add_argument("--offset", type=float, default=0.0, help="probe centre from the source [m]")
     rec.add_argument("--log", required=True)
@@ -177,8 +267,12 @@ def main(argv: list[str] | None = None) -> None:
     sc.add_argument("logs", nargs="+")
     sc.add_argument("--range-calibration", default=None)
     sc.add_argument("--json", default=None)
+    geo = sub.add_parser("geometry", help="a table of probe patterns' ideal posteriors")
+    geo.add_argument("results", nargs="+", help="scripts/two_sensor.py check --json files")
+    geo.add_argument("--logs", nargs="*", default=None, help="the logs, for the timing")
+    geo.add_argument("--time", type=float, default=60.0, help="score at this time [s]")
     args = parser.parse_args(argv)
-    record(args) if args.command == "record" else score(args)
+    {"record": record, "score": score, "geometry": geometry}[args.command](args)
 
 
 if __name__ == "__main__":

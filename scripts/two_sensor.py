@@ -186,6 +186,8 @@ def check(args: argparse.Namespace) -> int:
                     "algo": r.algo,
                     "seed": r.seed,
                     "log": r.name,
+                    "declared_s": res.declared_s,
+                    "declared_right": res.declared_right,
                 }
                 for t in args.times:
                     s = _at(res, t)

@@ -9,10 +9,14 @@ point until every sensor has given ``settled_readings`` settled readings there (
 enables one sensor per sensing action, so with two sensors a hold lasts about settle_s plus
 two actions per settled reading of each), then moves on.
 
-The pattern: the landmark estimate, then points ``offsets_m`` from it along each principal
-axis of its covariance, both signs, the most uncertain axis first. Each point is taken from
-the estimate and covariance of the moment it is chosen (the probe re-centres on the new
-estimate after every hold); after the last point a new round starts. A point the workspace
+The pattern (``ProbePattern.layout``): "axes" (the default) is the landmark estimate, then
+points ``offsets_m`` from it along each principal axis of its covariance, both signs, the most
+uncertain axis first; "ring" is the estimate, then for each offset ``ring_points`` points on the
+horizontal circle of that radius about it (in order around the circle, starting along the
+horizontal part of the covariance's most uncertain axis), then with ``vertical`` the points that
+far above and below it. ``include_estimate`` False leaves the estimate itself out. Each point
+is taken from the estimate and covariance of the moment it is chosen (the probe re-centres on
+the new estimate after every hold); after the last point a new round starts. A point the workspace
 clips away by more than ``clip_tolerance_m``, the arm's reach map rules out, or that lies next
 to a target the arm refused is skipped. A hold ends early after ``max_hold_s`` (an arm that
 creeps never settles). A new best landmark, or the best landmark's sigma above start_sigma_m,
@@ -38,6 +42,9 @@ if TYPE_CHECKING:
 
 logger = logging.getLogger(__name__)
 
+#: ProbePattern.layout values
+LAYOUTS = ("axes", "ring")
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ProbePattern:
@@ -48,13 +55,20 @@ class ProbePattern:
     settled_readings: hold at a point until every sensor has given this many settled readings
     there (still for at least the range model's settle_s; >= 1). max_hold_s: leave a point
     this long after choosing it whatever the readings [s]. clip_tolerance_m: skip a point the
-    workspace moves by more than this [m]."""
+    workspace moves by more than this [m]. layout: "axes" (the estimate, then +- each offset
+    along each covariance axis) or "ring" (the estimate, then ring_points on the horizontal
+    circle of each offset, then with vertical the points that far above and below; see the
+    module docstring). include_estimate: the estimate itself is the round's first point."""
 
     start_sigma_m: float = 0.12
     offsets_m: tuple[float, ...] = (0.03,)
     settled_readings: int = 1
     max_hold_s: float = 12.0
     clip_tolerance_m: float = 0.01
+    layout: str = "axes"
+    ring_points: int = 6
+    vertical: bool = True
+    include_estimate: bool = True
 
     def __post_init__(self) -> None:
         for name in ("start_sigma_m", "max_hold_s", "clip_tolerance_m"):
@@ -70,28 +84,70 @@ class ProbePattern:
         s = self.settled_readings
         if not (isinstance(s, int) and not isinstance(s, bool) and s >= 1):
             raise ConfigError(f"ProbePattern.settled_readings must be an integer >= 1, got {s!r}")
+        if self.layout not in LAYOUTS:
+            raise ConfigError(f"ProbePattern.layout must be one of {LAYOUTS}, got {self.layout!r}")
+        n = self.ring_points
+        if not (isinstance(n, int) and not isinstance(n, bool) and n >= 2):
+            raise ConfigError(f"ProbePattern.ring_points must be an integer >= 2, got {n!r}")
+        for name in ("vertical", "include_estimate"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(
+                    f"ProbePattern.{name} must be true or false, got {getattr(self, name)!r}"
+                )
+        if not self.offsets_m and not self.include_estimate:
+            raise ConfigError("ProbePattern: no offsets_m and include_estimate false: no points")
 
     @property
     def n_points(self) -> int:
-        """Points in one round: the estimate and two per axis per offset."""
-        return 1 + 6 * len(self.offsets_m)
+        """Points in one round: the estimate (if included) and, per offset, two per axis
+        ("axes") or ring_points plus two vertical ones ("ring", vertical)."""
+        ring = self.ring_points + 2 * int(self.vertical)
+        per_offset = 6 if self.layout == "axes" else ring
+        return int(self.include_estimate) + per_offset * len(self.offsets_m)
+
+
+def _covariance_axes(cov: np.ndarray) -> np.ndarray:
+    """(3, 3) rows: the unit eigenvectors of cov, the largest eigenvalue first (the world axes
+    for a covariance that is not finite)."""
+    if not np.all(np.isfinite(cov)):
+        return np.eye(3)
+    lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
+    return vec[:, np.argsort(lam)[::-1]].T
+
+
+def _ring_start(axes: np.ndarray) -> float:
+    """The ring's first azimuth [rad]: that of the horizontal part of the most uncertain axis
+    with one (world x when every axis is vertical)."""
+    for v in axes:
+        if math.hypot(v[0], v[1]) > 1e-6:
+            return math.atan2(v[1], v[0])
+    return 0.0
 
 
 def pattern_points(pattern: ProbePattern, lm: Landmark) -> np.ndarray:
-    """(P, 3) one round of probe points about the landmark [m]: its estimate, then for each
-    offset the estimate +- offset along each eigenvector of its covariance, the largest
-    eigenvalue first."""
+    """(P, 3) one round of probe points about the landmark [m], P = pattern.n_points.
+
+    "axes": the estimate, then for each offset the estimate +- offset along each eigenvector
+    of its covariance, the largest eigenvalue first. "ring": the estimate, then for each
+    offset ring_points points on the horizontal circle of that radius, in order around it
+    from the azimuth of :func:`_ring_start`, then (vertical) the points offset above and below.
+    Without include_estimate the estimate is left out."""
     centre = np.asarray(lm.position_m, dtype=float).reshape(3)
-    cov = np.asarray(lm.covariance_m2, dtype=float).reshape(3, 3)
-    if np.all(np.isfinite(cov)):
-        lam, vec = np.linalg.eigh(0.5 * (cov + cov.T))
-        axes = vec[:, np.argsort(lam)[::-1]].T
-    else:
-        axes = np.eye(3)
-    pts = [centre]
+    axes = _covariance_axes(np.asarray(lm.covariance_m2, dtype=float).reshape(3, 3))
+    pts = [centre] if pattern.include_estimate else []
+    if pattern.layout == "axes":
+        for r in pattern.offsets_m:
+            for v in axes:
+                pts += [centre + r * v, centre - r * v]
+        return np.vstack(pts)
+    az0 = _ring_start(axes)
+    up = np.array([0.0, 0.0, 1.0])
     for r in pattern.offsets_m:
-        for v in axes:
-            pts += [centre + r * v, centre - r * v]
+        az = az0 + 2.0 * np.pi * np.arange(pattern.ring_points) / pattern.ring_points
+        ring = np.column_stack([np.cos(az), np.sin(az), np.zeros_like(az)])
+        pts += list(centre + r * ring)
+        if pattern.vertical:
+            pts += [centre + r * up, centre - r * up]
     return np.vstack(pts)
 
 

@@ -91,6 +91,12 @@ def test_off_by_default_and_validated():
         {"settled_readings": True},
         {"max_hold_s": float("nan")},
         {"clip_tolerance_m": -1.0},
+        {"layout": "cube"},
+        {"ring_points": 1},
+        {"ring_points": 6.0},
+        {"vertical": 1},
+        {"include_estimate": "no"},
+        {"include_estimate": False, "offsets_m": ()},
     ):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             ProbePattern(**bad)
@@ -109,6 +115,67 @@ def test_the_pattern_is_the_estimate_then_the_covariance_axes_largest_first():
     rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # x axis -> y axis
     turned = pattern_points(ProbePattern(), _landmark(SOURCE, rot @ COV @ rot.T))
     assert np.allclose(np.abs(turned[1] - SOURCE), [0.0, 0.03, 0.0])
+
+
+def test_the_default_pattern_is_the_axes_layout_point_for_point():
+    """Today's pattern, written out: the estimate, then +-3 cm along x, z, y (sigma 5, 3, 2 cm)."""
+    assert ProbePattern().layout == "axes" and ProbePattern().n_points == 7
+    lm = _landmark(SOURCE, COV)
+    steps = [[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 0, 1], [0, 0, -1], [0, 1, 0], [0, -1, 0]]
+    expected = SOURCE + 0.03 * np.array(steps, float)
+    pts = pattern_points(ProbePattern(), lm)
+    assert np.allclose(pts, expected, atol=1e-15)
+    # the eigenvector signs are numpy's: compare the explicit layout bit for bit as well
+    explicit = ProbePattern(layout="axes", ring_points=4, vertical=False, include_estimate=True)
+    assert np.array_equal(pattern_points(explicit, lm), pts)
+    # a covariance that is not finite: the world axes
+    nan = _landmark(SOURCE, np.full((3, 3), np.nan))
+    assert np.allclose(np.abs(pattern_points(ProbePattern(), nan)[1::2] - SOURCE), np.eye(3) * 0.03)
+
+
+def test_the_ring_layout_circles_then_goes_above_and_below():
+    lm = _landmark(SOURCE, COV)  # most uncertain along x: the ring starts along +-x
+    pat = ProbePattern(layout="ring", offsets_m=(0.06, 0.09), ring_points=6)
+    pts = pattern_points(pat, lm)
+    assert pts.shape == (pat.n_points, 3) == (1 + 2 * 8, 3)
+    assert np.array_equal(pts[0], SOURCE)
+    for m, r in enumerate((0.06, 0.09)):
+        block = pts[1 + 8 * m : 9 + 8 * m] - SOURCE
+        ring, above, below = block[:6], block[6], block[7]
+        assert np.allclose(ring[:, 2], 0.0) and np.allclose(np.linalg.norm(ring, axis=1), r)
+        assert np.allclose(np.abs(ring[0]), [r, 0, 0])  # the first along the x axis
+        az = np.unwrap(np.arctan2(ring[:, 1], ring[:, 0]))
+        assert np.allclose(np.abs(np.diff(az)), np.pi / 3)  # in order around the circle
+        assert np.allclose(np.diff(az), np.diff(az)[0])
+        assert np.allclose(above, [0, 0, r]) and np.allclose(below, [0, 0, -r])
+    # turned so that the most uncertain axis is y: the ring starts along y
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    turned = pattern_points(pat, _landmark(SOURCE, rot @ COV @ rot.T))
+    assert np.allclose(np.abs(turned[1] - SOURCE), [0.0, 0.06, 0.0])
+    # most uncertain along z (no horizontal part): the next axis's azimuth
+    tall = pattern_points(pat, _landmark(SOURCE, np.diag([0.02, 0.03, 0.05]) ** 2))
+    assert np.allclose(np.abs(tall[1] - SOURCE), [0.0, 0.06, 0.0])
+    flat = ProbePattern(layout="ring", offsets_m=(0.05,), ring_points=4, vertical=False)
+    assert flat.n_points == 5 and pattern_points(flat, lm).shape == (5, 3)
+    bare = ProbePattern(offsets_m=(0.05,), include_estimate=False)
+    assert bare.n_points == 6
+    assert np.allclose(
+        pattern_points(bare, lm), pattern_points(ProbePattern(offsets_m=(0.05,)), lm)[1:]
+    )
+
+
+def test_a_ring_point_below_the_workspace_is_skipped_and_the_round_goes_on():
+    ws = Workspace()
+    low = np.array([0.30, -0.10, ws.z_min_m + 0.03])
+    pat = ProbePattern(layout="ring", offsets_m=(0.06,), ring_points=4, max_hold_s=1.0)
+    lm = _landmark(low, COV)
+    pts = pattern_points(pat, lm)
+    assert pts[-1][2] < ws.z_min_m - pat.clip_tolerance_m  # the point below is clipped away
+    pol = _seeker(probe=True, probe_pattern=pat)
+    targets = np.array([c.world_t_target for c in _fly(pol, lm, pat.n_points + 1)])
+    assert np.allclose(targets[: pat.n_points - 1], pts[:-1])  # in order, the last skipped
+    assert np.allclose(targets[pat.n_points - 1], pts[0])  # and a new round
+    assert pol._probe.n_skipped == 1
 
 
 def test_a_hold_lasts_until_both_sensors_have_a_settled_reading():
