@@ -27,7 +27,8 @@ stem without the trailing ``_sN`` (seed), so name the logs GROUP_sN.mcap. Per li
 peak error, the median mass within 10 cm of the peak, how many logs hold the truth in the 90 %
 region, the median 90 % region's volume, how often the declaration rule (mass within 10 cm of
 the peak >= 0.95) fired and was right, all at --time; and from the logs themselves (--logs) the
-pattern's timing: the median hold and the median time of one full round of its points.
+pattern's timing: the median hold, the median time of one full round of its points (and in how
+many logs a round was completed) and the median number of distinct points held.
 
     python scripts/probe_diagnostics.py geometry CHECK.json... --logs LOGS/*.mcap --time 60
 """
@@ -184,7 +185,8 @@ def probe_timing(path: str) -> dict:
     point I: ..."): the holds as (point, first, last command time) runs of one point, their
     median length [s] (last - first + one sensing period), and the median time of a full
     round [s] (from the start of a round's first hold to the start of the next round's; a
-    round ends where the point index falls back)."""
+    round ends where the point index falls back); n_points: the distinct points held (the
+    others were out of reach or clipped by the workspace)."""
     import re
 
     from oio_slam.io.log.reader import TrialLogReader
@@ -209,6 +211,7 @@ def probe_timing(path: str) -> dict:
         "hold_s": float(np.median([h[2] - h[1] + period for h in holds])) if holds else None,
         "round_s": float(np.median(np.diff(starts))) if len(starts) > 1 else None,
         "n_rounds": max(len(starts) - 1, 0),
+        "n_points": len({h[0] for h in holds}),
     }
 
 
@@ -223,9 +226,10 @@ def geometry(args: argparse.Namespace) -> None:
     keys = sorted({(_group(r["log"]), r["variant"]) for r in rows})
     print(
         "| logs | posterior | n | peak error m (median) | mass within 10 cm (median) | "
-        "truth in 90 % | 90 % region L (median) | rule fired / right | hold s | round s |"
+        "truth in 90 % | 90 % region L (median) | rule fired / right | hold s | round s (logs) | "
+        "points held (range) |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for group, variant in keys:
         sel = [r for r in rows if _group(r["log"]) == group and r["variant"] == variant]
         at = [r[t] for r in sel]
@@ -233,6 +237,7 @@ def geometry(args: argparse.Namespace) -> None:
         tim = timing.get(group, [])
         hold = [x["hold_s"] for x in tim if x["hold_s"] is not None]
         rnd = [x["round_s"] for x in tim if x["round_s"] is not None]
+        pts = [x["n_points"] for x in tim]
         print(
             f"| {group} | {variant} | {len(sel)} | "
             f"{np.median([a['peak_error_m'] for a in at]):.3f} | "
@@ -243,6 +248,8 @@ def geometry(args: argparse.Namespace) -> None:
             + (f"{np.median(hold):.1f}" if hold else "-")
             + " | "
             + (f"{np.median(rnd):.0f} ({len(rnd)})" if rnd else "-")
+            + " | "
+            + (f"{np.median(pts):.0f} ({min(pts)}-{max(pts)})" if pts else "-")
             + " |"
         )
 

@@ -341,3 +341,47 @@ def test_the_example_probe_config_reaches_the_seeker():
     default = make_policy(config.trial, ArmModel.default(), MODEL)
     assert pol.config.probe_pattern == default.config.probe_pattern  # the file states defaults
     assert replace(pol.config, probe=False) == default.config
+
+
+def test_a_recorded_ring_probe_holds_at_its_points_and_is_timed(tmp_path, capsys):
+    """scripts/probe_diagnostics.py record with a ring pattern about a point 10 cm from the
+    source (the grid's veto off, min_belief_ratio 0): every command is a probe command, at the
+    centre or a ring point about it, and the timing helper finds the holds in the log's
+    command notes."""
+    import json
+    import runpy
+
+    toml = tmp_path / "ring.toml"
+    toml.write_text(
+        "[trial]\ntime_limit_s = 36.0\n[policy]\nprobe = true\nmin_belief_ratio = 0.0\n"
+        "[policy.probe_pattern]\n"
+        'layout = "ring"\noffsets_m = [0.09]\n[nose]\nread_mode = "all"\n'
+    )
+    script = runpy.run_path(str(ABLATIONS.parents[1] / "scripts" / "probe_diagnostics.py"))
+    log, out = tmp_path / "ring_s0.mcap", tmp_path / "ring_s0.json"
+    argv = ["record", "--config", str(toml), "--seed", "0", "--offset", "0.10"]
+    script["main"]([*argv, "--algo", "ekf", "--log", str(log), "--json", str(out)])
+    assert json.loads(out.read_text())["n_steps"] >= 30
+    from oio_slam.io.log.reader import TrialLogReader
+
+    with TrialLogReader(log) as r:
+        cmds = r.commands()
+        src = np.asarray(r.truth.sources_m, float)[0]
+    assert cmds and all(c.phase == "probe" for c in cmds)
+    targets = np.array([c.world_t_target for c in cmds])
+    centre = (
+        targets[0]
+        - pattern_points(
+            ProbePattern(layout="ring", offsets_m=(0.09,)),
+            _landmark(np.zeros(3), np.eye(3)),
+        )[int(cmds[0].note.split("point ")[1].split(":")[0])]
+    )
+    assert np.isclose(np.linalg.norm((centre - src)[:2]), 0.10) and np.isclose(centre[2], src[2])
+    d = np.linalg.norm(targets - centre, axis=1)
+    assert np.all(np.isclose(d, 0.0) | np.isclose(d, 0.09))  # the estimate or a ring point
+    timing = script["probe_timing"](str(log))
+    assert timing["n_probe_actions"] == len(cmds)
+    assert timing["n_holds"] >= 2 and timing["hold_s"] > 4.0  # settle_s and the travel
+    assert 2 <= timing["n_points"] <= timing["n_holds"]
+    assert script["_group"]("ring9_all_off0.1_s12") == "ring9_all_off0.1"
+    assert script["_group"]("nosuffix") == "nosuffix"
