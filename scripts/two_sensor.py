@@ -3,7 +3,7 @@ each way of using the two simultaneous readings (docs/results/two-sensor.md).
 
     python scripts/two_sensor.py calibrate CAL_LOG.mcap... --out NOISE.json [--lag-steps D]
     python scripts/two_sensor.py check LOG.mcap... --noise NOISE.json [--lag-steps D]
-        [--resolution M] [--times S...] [--json PATH]
+        [--resolution M] [--times S...] [--variants NAME...] [--json PATH]
     python scripts/two_sensor.py table CHECK.json...
 
 calibrate: the logs of trials recorded with ``[nose] read_mode = "all"`` (and ground truth);
@@ -56,6 +56,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     chk.add_argument("--resolution", type=float, default=0.03, metavar="M")
     chk.add_argument("--times", type=float, nargs="+", default=[30.0, 60.0], metavar="S")
     chk.add_argument("--json", type=Path, default=None, metavar="PATH")
+    chk.add_argument(
+        "--variants",
+        nargs="+",
+        choices=[v[0] for v in VARIANTS],
+        default=None,
+        metavar="NAME",
+        help="score only these variants (default: all of them)",
+    )
     tab = sub.add_parser("table", help="one markdown table of several check --json files")
     tab.add_argument("results", nargs="+", type=Path)
     for q in (cal, chk):
@@ -167,6 +175,8 @@ def check(args: argparse.Namespace) -> int:
     readings = [read_trial(p) for p in args.logs]
     rows = []
     for name, fields, nose, which in VARIANTS:
+        if args.variants is not None and name not in args.variants:
+            continue
         noise = noises[which]
         if fields.get("pair") and not noise:
             continue

@@ -281,6 +281,12 @@ def test_script_checks_a_recorded_trial_with_both_sensors(tmp_path, capsys):
     ]
     data = json.loads(out.read_text())
     assert {r["variant"] for r in data["rows"]} == {r.split(" | ")[3] for r in rows}
+    assert all("declared_s" in r and "declared_right" in r for r in data["rows"])
+    # --variants scores only those
+    one = tmp_path / "one.json"
+    assert script["main"]([*argv, "--variants", "(b) pair", "--json", str(one)]) == 0
+    assert {r["variant"] for r in json.loads(one.read_text())["rows"]} == {"(b) pair"}
+    capsys.readouterr()
     assert script["main"](["table", str(out), str(out)]) == 0  # the same rows twice
     again = [r for r in capsys.readouterr().out.splitlines() if r.startswith("| default")]
     assert [r.split(" | ")[4] for r in again] == ["2"] * len(rows)
