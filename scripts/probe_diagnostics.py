@@ -27,8 +27,9 @@ stem without the trailing ``_sN`` (seed), so name the logs GROUP_sN.mcap. Per li
 peak error, the median mass within 10 cm of the peak, how many logs hold the truth in the 90 %
 region, the median 90 % region's volume, how often the declaration rule (mass within 10 cm of
 the peak >= 0.95) fired and was right, all at --time; and from the logs themselves (--logs) the
-pattern's timing: the median hold, the median time of one full round of its points (and in how
-many logs a round was completed) and the median number of distinct points held.
+pattern's timing (:func:`probe_timing`): the median hold after the first, when the first hold
+(which holds the move from the start pose too) ended, the median number of holds and of
+distinct points held, and the range of the latter.
 
     python scripts/probe_diagnostics.py geometry CHECK.json... --logs LOGS/*.mcap --time 60
 """
@@ -182,11 +183,11 @@ def _group(stem: str) -> str:
 
 def probe_timing(path: str) -> dict:
     """The probe pattern's timing in one log, from its commands' notes ("probe landmark J
-    point I: ..."): the holds as (point, first, last command time) runs of one point, their
-    median length [s] (last - first + one sensing period), and the median time of a full
-    round [s] (from the start of a round's first hold to the start of the next round's; a
-    round ends where the point index falls back); n_points: the distinct points held (the
-    others were out of reach or clipped by the workspace)."""
+    point I: ..."): the holds, as runs of commands at one point; n_holds; hold_s, the median
+    length of a hold after the first [s] (last - first command time + one sensing period; the
+    first hold also holds the move from the start pose); first_hold_end_s, when the first hold
+    ended [s]; n_points, the distinct points held (the others were out of reach or clipped by
+    the workspace)."""
     import re
 
     from oio_slam.io.log.reader import TrialLogReader
@@ -204,13 +205,12 @@ def probe_timing(path: str) -> dict:
         else:
             holds.append([i, c.t_s, c.t_s])
     period = float(np.median(np.diff([c.t_s for c in cmds]))) if len(cmds) > 1 else 1.0
-    starts = [h[1] for j, h in enumerate(holds) if j == 0 or h[0] <= holds[j - 1][0]]
+    later = [h[2] - h[1] + period for h in holds[1:]]
     return {
         "n_probe_actions": len(cmds),
         "n_holds": len(holds),
-        "hold_s": float(np.median([h[2] - h[1] + period for h in holds])) if holds else None,
-        "round_s": float(np.median(np.diff(starts))) if len(starts) > 1 else None,
-        "n_rounds": max(len(starts) - 1, 0),
+        "hold_s": float(np.median(later)) if later else None,
+        "first_hold_end_s": holds[0][2] + period if holds else None,
         "n_points": len({h[0] for h in holds}),
     }
 
@@ -226,8 +226,8 @@ def geometry(args: argparse.Namespace) -> None:
     keys = sorted({(_group(r["log"]), r["variant"]) for r in rows})
     print(
         "| logs | posterior | n | peak error m (median) | mass within 10 cm (median) | "
-        "truth in 90 % | 90 % region L (median) | rule fired / right | hold s | round s (logs) | "
-        "points held (range) |"
+        "truth in 90 % | 90 % region L (median) | rule fired / right | hold s | "
+        "first hold ends s | holds / points held (range of points) |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for group, variant in keys:
@@ -236,7 +236,8 @@ def geometry(args: argparse.Namespace) -> None:
         fired = [r for r in sel if r.get("declared_s") is not None and r["declared_s"] <= args.time]
         tim = timing.get(group, [])
         hold = [x["hold_s"] for x in tim if x["hold_s"] is not None]
-        rnd = [x["round_s"] for x in tim if x["round_s"] is not None]
+        first = [x["first_hold_end_s"] for x in tim if x["first_hold_end_s"] is not None]
+        n_holds = [x["n_holds"] for x in tim]
         pts = [x["n_points"] for x in tim]
         print(
             f"| {group} | {variant} | {len(sel)} | "
@@ -247,9 +248,13 @@ def geometry(args: argparse.Namespace) -> None:
             f"{len(fired)} / {sum(bool(r['declared_right']) for r in fired)} | "
             + (f"{np.median(hold):.1f}" if hold else "-")
             + " | "
-            + (f"{np.median(rnd):.0f} ({len(rnd)})" if rnd else "-")
+            + (f"{np.median(first):.0f}" if first else "-")
             + " | "
-            + (f"{np.median(pts):.0f} ({min(pts)}-{max(pts)})" if pts else "-")
+            + (
+                f"{np.median(n_holds):.0f} / {np.median(pts):.0f} ({min(pts)}-{max(pts)})"
+                if pts
+                else "-"
+            )
             + " |"
         )
 

@@ -382,6 +382,7 @@ def test_a_recorded_ring_probe_holds_at_its_points_and_is_timed(tmp_path, capsys
     timing = script["probe_timing"](str(log))
     assert timing["n_probe_actions"] == len(cmds)
     assert timing["n_holds"] >= 2 and timing["hold_s"] > 4.0  # settle_s and the travel
+    assert timing["first_hold_end_s"] > 10.0  # the move from the start pose
     assert 2 <= timing["n_points"] <= timing["n_holds"]
     assert script["_group"]("ring9_all_off0.1_s12") == "ring9_all_off0.1"
     assert script["_group"]("nosuffix") == "nosuffix"
