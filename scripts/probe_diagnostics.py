@@ -29,9 +29,11 @@ region, the median 90 % region's volume, how often the declaration rule (mass wi
 the peak >= 0.95) fired and was right, all at --time; and from the logs themselves (--logs) the
 pattern's timing (:func:`probe_timing`): the median hold after the first, when the first hold
 (which holds the move from the start pose too) ended, the median number of holds and of
-distinct points held, and the range of the latter.
+distinct points held, and the range of the latter. --pooled adds one line per posterior
+variant over all the groups (group "all").
 
-    python scripts/probe_diagnostics.py geometry CHECK.json... --logs LOGS/*.mcap --time 60
+    python scripts/probe_diagnostics.py geometry CHECK.json... --logs LOGS/*.mcap --time 60 \\
+        [--pooled]
 """
 
 from __future__ import annotations
@@ -224,6 +226,8 @@ def geometry(args: argparse.Namespace) -> None:
     for p in args.logs or []:
         timing.setdefault(_group(Path(p).stem), []).append(probe_timing(p))
     keys = sorted({(_group(r["log"]), r["variant"]) for r in rows})
+    if args.pooled:
+        keys += [("all", v) for v in sorted({r["variant"] for r in rows})]
     print(
         "| logs | posterior | n | peak error m (median) | mass within 10 cm (median) | "
         "truth in 90 % | 90 % region L (median) | rule fired / right | hold s | "
@@ -231,10 +235,10 @@ def geometry(args: argparse.Namespace) -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for group, variant in keys:
-        sel = [r for r in rows if _group(r["log"]) == group and r["variant"] == variant]
+        sel = [r for r in rows if group in ("all", _group(r["log"])) and r["variant"] == variant]
         at = [r[t] for r in sel]
         fired = [r for r in sel if r.get("declared_s") is not None and r["declared_s"] <= args.time]
-        tim = timing.get(group, [])
+        tim = timing.get(group, []) if group != "all" else sum(timing.values(), [])
         hold = [x["hold_s"] for x in tim if x["hold_s"] is not None]
         first = [x["first_hold_end_s"] for x in tim if x["first_hold_end_s"] is not None]
         n_holds = [x["n_holds"] for x in tim]
@@ -283,6 +287,9 @@ def main(argv: list[str] | None = None) -> None:
     geo.add_argument("results", nargs="+", help="scripts/two_sensor.py check --json files")
     geo.add_argument("--logs", nargs="*", default=None, help="the logs, for the timing")
     geo.add_argument("--time", type=float, default=60.0, help="score at this time [s]")
+    geo.add_argument(
+        "--pooled", action="store_true", help="also one line per posterior over every group"
+    )
     args = parser.parse_args(argv)
     {"record": record, "score": score, "geometry": geometry}[args.command](args)
 
