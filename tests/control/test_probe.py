@@ -386,3 +386,18 @@ def test_a_recorded_ring_probe_holds_at_its_points_and_is_timed(tmp_path, capsys
     assert 2 <= timing["n_points"] <= timing["n_holds"]
     assert script["_group"]("ring9_all_off0.1_s12") == "ring9_all_off0.1"
     assert script["_group"]("nosuffix") == "nosuffix"
+
+
+def test_the_ring_example_config_reaches_the_seeker():
+    from oio_slam.app.pipeline import load_trial_config, make_policy
+    from oio_slam.kinematics import ArmModel
+
+    config = load_trial_config(ABLATIONS / "probe-ring.toml", algo="isam2")
+    assert set(config.policy) == {"probe", "probe_pattern"}
+    assert dict(config.nose) == {"read_mode": "all"}
+    pol = make_policy(config.trial, ArmModel.default(), MODEL, overrides=config.policy)
+    pat = pol.config.probe_pattern
+    assert pol.config.probe is True and pat.layout == "ring" and pat.offsets_m == (0.06,)
+    assert pat.n_points == 9
+    default = make_policy(config.trial, ArmModel.default(), MODEL).config.probe_pattern
+    assert replace(pat, layout="axes", offsets_m=(0.03,)) == default  # the rest as default
