@@ -346,7 +346,7 @@ def test_the_example_probe_config_reaches_the_seeker():
 def test_a_recorded_ring_probe_holds_at_its_points_and_is_timed(tmp_path, capsys):
     """scripts/probe_diagnostics.py record with a ring pattern about a point 10 cm from the
     source (the grid's veto off, min_belief_ratio 0): every command is a probe command, at the
-    centre or a ring point about it, and the timing helper finds the holds in the log's
+    centre or a ring point about it, and probe_timing finds the holds in the log's
     command notes."""
     import json
     import runpy
