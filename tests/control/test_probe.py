@@ -91,6 +91,12 @@ def test_off_by_default_and_validated():
         {"settled_readings": True},
         {"max_hold_s": float("nan")},
         {"clip_tolerance_m": -1.0},
+        {"layout": "cube"},
+        {"ring_points": 1},
+        {"ring_points": 6.0},
+        {"vertical": 1},
+        {"include_estimate": "no"},
+        {"include_estimate": False, "offsets_m": ()},
     ):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             ProbePattern(**bad)
@@ -109,6 +115,67 @@ def test_the_pattern_is_the_estimate_then_the_covariance_axes_largest_first():
     rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # x axis -> y axis
     turned = pattern_points(ProbePattern(), _landmark(SOURCE, rot @ COV @ rot.T))
     assert np.allclose(np.abs(turned[1] - SOURCE), [0.0, 0.03, 0.0])
+
+
+def test_the_default_pattern_is_the_axes_layout_point_for_point():
+    """Today's pattern, written out: the estimate, then +-3 cm along x, z, y (sigma 5, 3, 2 cm)."""
+    assert ProbePattern().layout == "axes" and ProbePattern().n_points == 7
+    lm = _landmark(SOURCE, COV)
+    steps = [[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 0, 1], [0, 0, -1], [0, 1, 0], [0, -1, 0]]
+    expected = SOURCE + 0.03 * np.array(steps, float)
+    pts = pattern_points(ProbePattern(), lm)
+    assert np.allclose(pts, expected, atol=1e-15)
+    # the eigenvector signs are numpy's: compare the explicit layout bit for bit as well
+    explicit = ProbePattern(layout="axes", ring_points=4, vertical=False, include_estimate=True)
+    assert np.array_equal(pattern_points(explicit, lm), pts)
+    # a covariance that is not finite: the world axes
+    nan = _landmark(SOURCE, np.full((3, 3), np.nan))
+    assert np.allclose(np.abs(pattern_points(ProbePattern(), nan)[1::2] - SOURCE), np.eye(3) * 0.03)
+
+
+def test_the_ring_layout_circles_then_goes_above_and_below():
+    lm = _landmark(SOURCE, COV)  # most uncertain along x: the ring starts along +-x
+    pat = ProbePattern(layout="ring", offsets_m=(0.06, 0.09), ring_points=6)
+    pts = pattern_points(pat, lm)
+    assert pts.shape == (pat.n_points, 3) == (1 + 2 * 8, 3)
+    assert np.array_equal(pts[0], SOURCE)
+    for m, r in enumerate((0.06, 0.09)):
+        block = pts[1 + 8 * m : 9 + 8 * m] - SOURCE
+        ring, above, below = block[:6], block[6], block[7]
+        assert np.allclose(ring[:, 2], 0.0) and np.allclose(np.linalg.norm(ring, axis=1), r)
+        assert np.allclose(np.abs(ring[0]), [r, 0, 0])  # the first along the x axis
+        az = np.unwrap(np.arctan2(ring[:, 1], ring[:, 0]))
+        assert np.allclose(np.abs(np.diff(az)), np.pi / 3)  # in order around the circle
+        assert np.allclose(np.diff(az), np.diff(az)[0])
+        assert np.allclose(above, [0, 0, r]) and np.allclose(below, [0, 0, -r])
+    # turned so that the most uncertain axis is y: the ring starts along y
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    turned = pattern_points(pat, _landmark(SOURCE, rot @ COV @ rot.T))
+    assert np.allclose(np.abs(turned[1] - SOURCE), [0.0, 0.06, 0.0])
+    # most uncertain along z (no horizontal part): the next axis's azimuth
+    tall = pattern_points(pat, _landmark(SOURCE, np.diag([0.02, 0.03, 0.05]) ** 2))
+    assert np.allclose(np.abs(tall[1] - SOURCE), [0.0, 0.06, 0.0])
+    flat = ProbePattern(layout="ring", offsets_m=(0.05,), ring_points=4, vertical=False)
+    assert flat.n_points == 5 and pattern_points(flat, lm).shape == (5, 3)
+    bare = ProbePattern(offsets_m=(0.05,), include_estimate=False)
+    assert bare.n_points == 6
+    assert np.allclose(
+        pattern_points(bare, lm), pattern_points(ProbePattern(offsets_m=(0.05,)), lm)[1:]
+    )
+
+
+def test_a_ring_point_below_the_workspace_is_skipped_and_the_round_goes_on():
+    ws = Workspace()
+    low = np.array([0.30, -0.10, ws.z_min_m + 0.03])
+    pat = ProbePattern(layout="ring", offsets_m=(0.06,), ring_points=4, max_hold_s=1.0)
+    lm = _landmark(low, COV)
+    pts = pattern_points(pat, lm)
+    assert pts[-1][2] < ws.z_min_m - pat.clip_tolerance_m  # the point below is clipped away
+    pol = _seeker(probe=True, probe_pattern=pat)
+    targets = np.array([c.world_t_target for c in _fly(pol, lm, pat.n_points + 1)])
+    assert np.allclose(targets[: pat.n_points - 1], pts[:-1])  # in order, the last skipped
+    assert np.allclose(targets[pat.n_points - 1], pts[0])  # and a new round
+    assert pol._probe.n_skipped == 1
 
 
 def test_a_hold_lasts_until_both_sensors_have_a_settled_reading():
@@ -274,3 +341,63 @@ def test_the_example_probe_config_reaches_the_seeker():
     default = make_policy(config.trial, ArmModel.default(), MODEL)
     assert pol.config.probe_pattern == default.config.probe_pattern  # the file states defaults
     assert replace(pol.config, probe=False) == default.config
+
+
+def test_a_recorded_ring_probe_holds_at_its_points_and_is_timed(tmp_path, capsys):
+    """scripts/probe_diagnostics.py record with a ring pattern about a point 10 cm from the
+    source (the grid's veto off, min_belief_ratio 0): every command is a probe command, at the
+    centre or a ring point about it, and probe_timing finds the holds in the log's
+    command notes."""
+    import json
+    import runpy
+
+    toml = tmp_path / "ring.toml"
+    toml.write_text(
+        "[trial]\ntime_limit_s = 36.0\n[policy]\nprobe = true\nmin_belief_ratio = 0.0\n"
+        "[policy.probe_pattern]\n"
+        'layout = "ring"\noffsets_m = [0.09]\n[nose]\nread_mode = "all"\n'
+    )
+    script = runpy.run_path(str(ABLATIONS.parents[1] / "scripts" / "probe_diagnostics.py"))
+    log, out = tmp_path / "ring_s0.mcap", tmp_path / "ring_s0.json"
+    argv = ["record", "--config", str(toml), "--seed", "0", "--offset", "0.10"]
+    script["main"]([*argv, "--algo", "ekf", "--log", str(log), "--json", str(out)])
+    assert json.loads(out.read_text())["n_steps"] >= 30
+    from oio_slam.io.log.reader import TrialLogReader
+
+    with TrialLogReader(log) as r:
+        cmds = r.commands()
+        src = np.asarray(r.truth.sources_m, float)[0]
+    assert cmds and all(c.phase == "probe" for c in cmds)
+    targets = np.array([c.world_t_target for c in cmds])
+    centre = (
+        targets[0]
+        - pattern_points(
+            ProbePattern(layout="ring", offsets_m=(0.09,)),
+            _landmark(np.zeros(3), np.eye(3)),
+        )[int(cmds[0].note.split("point ")[1].split(":")[0])]
+    )
+    assert np.isclose(np.linalg.norm((centre - src)[:2]), 0.10) and np.isclose(centre[2], src[2])
+    d = np.linalg.norm(targets - centre, axis=1)
+    assert np.all(np.isclose(d, 0.0) | np.isclose(d, 0.09))  # the estimate or a ring point
+    timing = script["probe_timing"](str(log))
+    assert timing["n_probe_actions"] == len(cmds)
+    assert timing["n_holds"] >= 2 and timing["hold_s"] > 4.0  # settle_s and the travel
+    assert timing["first_hold_end_s"] > 10.0  # the move from the start pose
+    assert 2 <= timing["n_points"] <= timing["n_holds"]
+    assert script["_group"]("ring9_all_off0.1_s12") == "ring9_all_off0.1"
+    assert script["_group"]("nosuffix") == "nosuffix"
+
+
+def test_the_ring_example_config_reaches_the_seeker():
+    from oio_slam.app.pipeline import load_trial_config, make_policy
+    from oio_slam.kinematics import ArmModel
+
+    config = load_trial_config(ABLATIONS / "probe-ring.toml", algo="isam2")
+    assert set(config.policy) == {"probe", "probe_pattern"}
+    assert dict(config.nose) == {"read_mode": "all"}
+    pol = make_policy(config.trial, ArmModel.default(), MODEL, overrides=config.policy)
+    pat = pol.config.probe_pattern
+    assert pol.config.probe is True and pat.layout == "ring" and pat.offsets_m == (0.06,)
+    assert pat.n_points == 9
+    default = make_policy(config.trial, ArmModel.default(), MODEL).config.probe_pattern
+    assert replace(pat, layout="axes", offsets_m=(0.03,)) == default  # the rest as default
