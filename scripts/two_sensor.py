@@ -146,12 +146,12 @@ def _at(result, t_s: float):
 def check(args: argparse.Namespace) -> int:
     from oio_slam.app.ideal_posterior import (
         IdealPosteriorConfig,
-        PairNoise,
         drift_hypotheses,
         make_beliefs,
         read_trial,
         run_check,
     )
+    from oio_slam.models.pair import PairNoise
     from oio_slam.trial import load_range_model
 
     table = json.loads(args.noise.read_text())

@@ -85,6 +85,7 @@ import numpy as np
 
 from oio_slam.errors import ConfigError, LogError, MeasurementError
 from oio_slam.estimation.belief import AR1_CHAINS
+from oio_slam.models.pair import PairNoise, pair_rows
 from oio_slam.models.rssi import STILL_RADIUS_M, StillTracker
 
 if TYPE_CHECKING:
@@ -932,89 +933,6 @@ def alternate_readings(readings: TrialReadings) -> TrialReadings:
     )
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class PairNoise:
-    """The residual noise of the two fingertip sensors' simultaneous readings, split into
-    their common mode (mean) and their difference (:func:`calibrate_pair_noise`).
-
-    common_sigma_db / difference_sigma_db: 1-sigma of one action's mean (r0 + r1) / 2 and
-    difference r0 - r1 of the two residuals [dB]. common_correlation_readings /
-    difference_correlation_readings: their integrated autocorrelation times [actions] (>= 1;
-    each is weighed at sigma sqrt(tau), as the inflated model weighs one reading).
-    difference_mean_db: the difference residuals' mean [dB] (reported, not used).
-    difference_offset_sigma_db: the spread of a per-trial offset of the difference [dB] (the
-    two units' calibration differing), marginalised over difference_offset_steps values
-    within +-3 sigma by :class:`PairPosterior`; 0: no offset (difference_sigma_db then holds
-    it). n_pairs: the pairs of detections the calibration used."""
-
-    common_sigma_db: float
-    common_correlation_readings: float = 1.0
-    difference_sigma_db: float
-    difference_correlation_readings: float = 1.0
-    difference_mean_db: float = 0.0
-    difference_offset_sigma_db: float = 0.0
-    difference_offset_steps: int = 13
-    n_pairs: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("common_sigma_db", "difference_sigma_db"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ConfigError(f"PairNoise.{name} must be positive [dB], got {v!r}")
-        for name in ("common_correlation_readings", "difference_correlation_readings"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 1.0):
-                raise ConfigError(f"PairNoise.{name} must be >= 1 [actions], got {v!r}")
-        v = self.difference_offset_sigma_db
-        if not (math.isfinite(v) and v >= 0):
-            raise ConfigError(f"PairNoise.difference_offset_sigma_db must be >= 0, got {v!r}")
-        if not (
-            isinstance(self.difference_offset_steps, int) and self.difference_offset_steps >= 3
-        ):
-            raise ConfigError(
-                "PairNoise.difference_offset_steps must be an integer >= 3, "
-                f"got {self.difference_offset_steps!r}"
-            )
-
-    @property
-    def offsets_db(self) -> np.ndarray:
-        """(B,) the difference offsets marginalised [dB] ([0] without an offset)."""
-        if self.difference_offset_sigma_db == 0.0:
-            return np.zeros(1)
-        return (
-            np.linspace(-3.0, 3.0, self.difference_offset_steps) * self.difference_offset_sigma_db
-        )
-
-    @property
-    def offset_log_prior(self) -> np.ndarray:
-        """(B,) the normalised log prior of :attr:`offsets_db`."""
-        if self.difference_offset_sigma_db == 0.0:
-            return np.zeros(1)
-        lp = -0.5 * (self.offsets_db / self.difference_offset_sigma_db) ** 2
-        return lp - math.log(float(np.exp(lp).sum()))
-
-    @property
-    def common_factor_sigma_db(self) -> float:
-        """common_sigma_db sqrt(common_correlation_readings) [dB]."""
-        return self.common_sigma_db * math.sqrt(self.common_correlation_readings)
-
-    @property
-    def difference_factor_sigma_db(self) -> float:
-        """difference_sigma_db sqrt(difference_correlation_readings) [dB]."""
-        return self.difference_sigma_db * math.sqrt(self.difference_correlation_readings)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: Mapping) -> PairNoise:
-        """The noise of :meth:`to_dict` (ConfigError for unknown or missing keys)."""
-        try:
-            return cls(**dict(data))
-        except TypeError as e:
-            raise ConfigError(f"not a PairNoise table: {e}") from e
-
-
 def _log_normal(x, sigma: float):
     """log N(x; 0, sigma^2), elementwise."""
     return -0.5 * (x / sigma) ** 2 - math.log(sigma) - 0.5 * math.log(2.0 * math.pi)
@@ -1107,20 +1025,19 @@ class PairPosterior:
         b = self.noise.offsets_db
         no_diff = np.zeros((mu0.shape[0], b.size))
         if det0 and det1:
+            mean_z, diff_z = pair_rows(z0_db, z1_db)
             # the strength cancels in the predicted difference: (N,) per offset
-            pred = (mu0[:, :1] - mu1[:, :1]) + b[None, :]
-            diff = _log_normal((z0_db - z1_db) - pred, sd)
+            pred = pair_rows(mu0[:, :1], mu1[:, :1], 0.0, b[None, :])[1]
+            diff = _log_normal(diff_z - pred, sd)
             if self.mode == "difference":
                 return np.zeros_like(mu0), diff
             sc = self.noise.common_factor_sigma_db
-            return _log_normal(0.5 * (z0_db + z1_db) - 0.5 * (mu0 + mu1), sc), diff
+            return _log_normal(mean_z - pair_rows(mu0, mu1)[0], sc), diff
         if self.mode == "difference":
             return np.zeros_like(mu0), no_diff
         assert c is not None  # a non-detection needs a detection level
-        sc = self.noise.common_factor_sigma_db
         # each residual r_i = m +- e / 2: variance V, correlation rho between the two
-        var = sc * sc + 0.25 * sd * sd
-        rho = (sc * sc - 0.25 * sd * sd) / var
+        var, rho = self.noise.reading_covariance
         if not (det0 or det1):
             return _log_phi((c - np.maximum(mu0, mu1)) / math.sqrt(var)), no_diff
         z_d, mu_d, mu_c = (z0_db, mu0, mu1) if det0 else (z1_db, mu1, mu0)

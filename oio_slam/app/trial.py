@@ -24,7 +24,7 @@ import dataclasses
 import json
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, cast
 
@@ -53,7 +53,7 @@ from oio_slam.app.pipeline import (
     workspace_for,
 )
 from oio_slam.config import ALGOS, SENSORS, TrialConfig, TrialSpec, override
-from oio_slam.errors import PlumeError
+from oio_slam.errors import ConfigError, PlumeError
 from oio_slam.kinematics import ArmModel, MotionLimits
 
 if TYPE_CHECKING:
@@ -393,6 +393,18 @@ def trial_scenario(spec: TrialSpec):
     return replace(scenario, protocol=proto)
 
 
+def check_pair_nose(config: TrialConfig, read_mode: str) -> None:
+    """ConfigError when the trial's estimator takes the two sensors' simultaneous pair
+    ([estimator.pair] mode = "pair") but the nose reads one sensor per action."""
+    pair = config.estimator.get("pair", {})
+    if isinstance(pair, Mapping) and pair.get("mode", "off") == "pair" and read_mode != "all":
+        raise ConfigError(
+            "[estimator.pair] mode = 'pair' takes both sensors' readings of an action at once; "
+            f"the nose reads one sensor per action (read_mode {read_mode!r}): set [nose] "
+            "read_mode = 'all', or [estimator.pair] mode = 'off'"
+        )
+
+
 def run_sim_trial(
     config: TrialConfig | TrialSpec,
     *,
@@ -425,6 +437,7 @@ def sim_trial(
     scenario = trial_scenario(spec)
     if config.nose:  # the trial file's [nose] fields over the scenario's
         scenario = replace(scenario, nose=override(scenario.nose, config.nose, "nose"))
+    check_pair_nose(config, scenario.nose.read_mode)
     arm_model = arm_model if arm_model is not None else build_arm_model(config)
     world = SimWorld(scenario, spec.seed, plume=spec.plume, arm_model=arm_model)
     try:

@@ -7,6 +7,7 @@ from oio_slam.estimation.config import (
     EstimatorConfig,
     Isam2Config,
     LandmarkInitConfig,
+    PairConfig,
     PriorConfig,
     RobustConfig,
 )
@@ -26,6 +27,7 @@ __all__ = [
     "Isam2Config",
     "Isam2Estimator",
     "LandmarkInitConfig",
+    "PairConfig",
     "PriorConfig",
     "RobustConfig",
     "make_estimator",

@@ -27,6 +27,14 @@ Non-detections (``rssi.censor_db`` set, a reading at or below it) carry the one-
 max(0, pred - censor_db) everywhere the model is used; they give no sphere, so they never
 enter the initialisation pool (unassociated ones are counted in
 InputCounters.n_censored_unassociated and dropped).
+
+The two fingertip sensors' simultaneous pair (``pair.mode = "pair"``, off by default; in a
+trial TOML ``[estimator.pair] mode = "pair"`` with the calibrated noise in
+``[estimator.pair.noise]``, oio_slam.models.pair.PairNoise): an action's two detections enter
+the EKF as one two-row update, their mean and their difference (oio_slam.models.pair), with
+the difference's per-trial offset a state of each landmark filter. It needs a nose that reads
+both sensors in every action (``[nose] read_mode = "all"``: the simulated trial refuses it
+otherwise), the EKF with ``ekf.measurement = "one"`` and the inflated residual model.
 """
 
 from __future__ import annotations
@@ -43,6 +51,7 @@ import numpy as np
 
 from oio_slam.errors import ConfigError
 from oio_slam.factors.noise import ROBUST_KERNELS
+from oio_slam.models.pair import PairNoise
 from oio_slam.models.rssi import RssiModel
 
 
@@ -269,6 +278,55 @@ class EkfConfig:
             )
 
 
+#: PairConfig.mode: "off" (each reading on its own) or "pair" (an action's two detections as
+#: one observation, oio_slam.models.pair)
+PAIR_MODES: tuple[str, ...] = ("off", "pair")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class PairConfig:
+    """The two fingertip sensors' simultaneous pair (module docstring).
+
+    mode: one of PAIR_MODES. sensors: the two sensor channels paired (Observation.sensor_id;
+    each must have a mount). noise: the pair's calibrated noise (a PairNoise or its table;
+    needed with mode "pair")."""
+
+    mode: str = "off"
+    sensors: tuple[int, int] = (0, 1)
+    noise: PairNoise | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in PAIR_MODES:
+            raise ConfigError(
+                f"estimator config: pair.mode must be one of {PAIR_MODES}, got {self.mode!r}"
+            )
+        if isinstance(self.noise, Mapping):
+            object.__setattr__(self, "noise", PairNoise.from_dict(self.noise))
+        if self.noise is not None and not isinstance(self.noise, PairNoise):
+            raise ConfigError("estimator config: pair.noise must be a PairNoise table")
+        if self.mode == "pair" and self.noise is None:
+            raise ConfigError(
+                "estimator config: pair.mode = 'pair' needs the pair's noise in "
+                "[estimator.pair.noise] (scripts/two_sensor.py calibrate measures it)"
+            )
+        try:
+            a, b = (int(v) for v in self.sensors)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(
+                f"estimator config: pair.sensors must be two sensor channels, got {self.sensors!r}"
+            ) from e
+        if a == b or min(a, b) < 0:
+            raise ConfigError(
+                f"estimator config: pair.sensors must be two different channels >= 0, got {(a, b)}"
+            )
+        object.__setattr__(self, "sensors", (a, b))
+
+    @property
+    def on(self) -> bool:
+        """The pair observation is used (mode "pair")."""
+        return self.mode == "pair"
+
+
 BATCH_ENGINES: tuple[str, ...] = ("gtsam", "vectorized")
 #: BatchConfig.measurement: what predicts a reading (see BatchConfig)
 BATCH_MEASUREMENTS: tuple[str, ...] = ("one", "sum")
@@ -345,6 +403,7 @@ _PARTS: dict[str, type] = {
     "isam2": Isam2Config,
     "ekf": EkfConfig,
     "batch": BatchConfig,
+    "pair": PairConfig,
 }
 
 
@@ -361,6 +420,7 @@ class EstimatorConfig:
     isam2: Isam2Config = field(default_factory=Isam2Config)
     ekf: EkfConfig = field(default_factory=EkfConfig)
     batch: BatchConfig = field(default_factory=BatchConfig)
+    pair: PairConfig = field(default_factory=PairConfig)
 
     def __post_init__(self) -> None:
         if not isinstance(self.rssi, RssiModel):
@@ -384,6 +444,31 @@ class EstimatorConfig:
                 "estimator config: ekf.measurement = 'sum' weighs readings as independent; "
                 "set rssi.residual_model = 'inflated', or ekf.measurement = 'one'"
             )
+        if self.pair.on:
+            self._check_pair()
+
+    def _check_pair(self) -> None:
+        """The pair observation's requirements (module docstring)."""
+        if max(self.pair.sensors) >= len(self.mounts):
+            raise ConfigError(
+                f"estimator config: pair.sensors {self.pair.sensors} needs a mount for each "
+                f"({len(self.mounts)} mounts)"
+            )
+        if self.rssi.ar1:
+            raise ConfigError(
+                "estimator config: pair.mode = 'pair' weighs the pair's rows as independent "
+                "actions; set rssi.residual_model = 'inflated'"
+            )
+        if self.rssi.has_drift:
+            raise ConfigError(
+                "estimator config: pair.mode = 'pair' takes an isotropic range model "
+                "(rssi.drift_per_m = 0)"
+            )
+        if self.ekf.measurement != "one":
+            raise ConfigError(
+                "estimator config: pair.mode = 'pair' is an update of one landmark filter; "
+                "set ekf.measurement = 'one'"
+            )
 
     @property
     def robust_factor_k(self) -> float:
@@ -394,7 +479,8 @@ class EstimatorConfig:
     @classmethod
     def from_dict(cls, values: Mapping[str, Any]) -> EstimatorConfig:
         """Build from a mapping (e.g. a TOML table) with one sub-table per part: ``rssi`` (the
-        RssiModel's fields), ``priors``, ``init``, ``robust``, ``isam2``, ``ekf``, ``batch``;
+        RssiModel's fields), ``priors``, ``init``, ``robust``, ``isam2``, ``ekf``, ``batch``,
+        ``pair``;
         ``mounts`` a list of [x, y, z] translations [m] or of 4x4 matrices. An unknown key is
         a ConfigError that names it."""
         known = {f.name for f in fields(cls)}

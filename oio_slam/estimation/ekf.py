@@ -37,6 +37,17 @@ takes the same reading again with R = 1 / (1 / s'^2 - 1 / s^2), linearised at th
 (for a linear measurement, exactly the information of the reading at s' in place of s), and
 the reading carries s' from then on. A sigma that grows is left as it is (an EKF cannot take
 information back; counted in n_reweight_kept).
+The two sensors' simultaneous pair (config.pair.mode = "pair", off by default): when an action
+holds one detection of each paired sensor and both are associated with the same landmark
+group, each live filter of the group takes them as one two-row update (the pair's mean and
+difference, oio_slam.models.pair, R the rows' calibrated sigmas squared, the gate on the
+innovation's Mahalanobis distance squared against the per-reading gate squared). With a
+difference offset (pair.noise.difference_offset_sigma_db > 0) every filter's state is
+x = [source (3), A, B], B the difference's offset with that prior sigma (each filter holds its
+own B: the trial's one offset, not shared between filters). An action with a non-detection of
+a paired sensor, only one of the two readings, or the two associated with different groups
+takes its readings one by one as before (counted in n_pair_unpaired). Association and
+initialisation take single readings.
 Textbook letters (x, P, F, Q, R, H, K, y, S) are used inside the filter only.
 """
 
@@ -58,6 +69,7 @@ from oio_slam.estimation.common import (
 from oio_slam.estimation.config import EstimatorConfig, PriorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, rank_landmarks
 from oio_slam.estimation.proposal import proposal_state
+from oio_slam.models.pair import PairModel
 from oio_slam.models.rssi import RssiModel
 from oio_slam.types import Landmark, LandmarkBank, LandmarkProposal, Step
 
@@ -86,7 +98,8 @@ class _Reweighing:
 
 class _LandmarkEkf:
     """x (4,), P (4, 4); measurement z = model.predict(|p - l|, A) + v, v ~ N(0, R) (the RSSI
-    model's d_eff: near field and clamp)."""
+    model's d_eff: near field and clamp). With the pair's difference offset: x (5,), P (5, 5),
+    x[4] = B (module docstring)."""
 
     def __init__(self, x: np.ndarray, P: np.ndarray) -> None:
         self.x = x.astype(np.float64)
@@ -94,13 +107,13 @@ class _LandmarkEkf:
 
     def predict(self, q_m2: float) -> None:
         # static source: F = I; Q on the position only
-        Q = np.diag([q_m2, q_m2, q_m2, 0.0])
+        Q = np.diag([q_m2, q_m2, q_m2] + [0.0] * (len(self.x) - 3))
         self.P = self.P + Q
 
     def h(self, p: np.ndarray, model: RssiModel) -> tuple[float, np.ndarray]:
         diff = self.x[:3] - p
         d = float(np.linalg.norm(diff))
-        H = np.zeros((1, 4))
+        H = np.zeros((1, len(self.x)))
         H[0, :3] = model.gradient_at(diff, d)
         H[0, 3] = 1.0
         return model.predict(d, self.x[3]), H
@@ -140,6 +153,29 @@ class _LandmarkEkf:
         if y * y / S > gate * gate:
             return False
         self._correct(y, H, S, R)
+        return True
+
+    def update_pair(
+        self, z0: float, z1: float, sensors_m: np.ndarray, pair: PairModel, gate: float
+    ) -> bool:
+        """One two-row update with the pair of detections z0, z1 [dB] at sensor positions
+        sensors_m (2, 3) [m] (module docstring); False (no update) when gated."""
+        b = float(self.x[4]) if len(self.x) > 4 else 0.0
+        pp = pair.predict(self.x[:3], sensors_m, float(self.x[3]), b)
+        H = np.zeros((2, len(self.x)))
+        H[:, :3] = pp.d_source
+        H[:, 3] = pp.d_a
+        if len(self.x) > 4:
+            H[:, 4] = pp.d_b
+        y = pair.observe(z0, z1) - pp.pred_db
+        R = np.diag(pair.noise.row_sigmas_db**2)
+        S = H @ self.P @ H.T + R
+        if float(y @ np.linalg.solve(S, y)) > gate * gate:
+            return False
+        K = np.linalg.solve(S, H @ self.P).T  # P H^T S^-1 (S, P symmetric)
+        self.x = self.x + K @ y
+        I_KH = np.eye(len(self.x)) - K @ H
+        self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T
         return True
 
     def _correct(self, y: float, H: np.ndarray, S: float, R: float) -> None:
@@ -196,9 +232,47 @@ class EkfEstimator:
         self._settled: dict[int, _Reweighing] = {}
         self.n_reweighted = 0  # settled readings taken again at a smaller sigma
         self.n_reweight_kept = 0  # ... whose sigma would have grown (kept as it was)
+        # the pair observation (config.pair): its model, and the actions it took as a pair,
+        # the pair updates gated, and the actions taken one reading at a time instead
+        self.pair = (
+            PairModel(self.config.rssi, self.config.pair.noise)
+            if self.config.pair.on and self.config.pair.noise is not None
+            else None
+        )
+        self.n_pair_updates = 0
+        self.n_pair_gated = 0
+        self.n_pair_unpaired = 0
         self._last_k: int | None = None
         self._last_t: float | None = None
         self._bank: LandmarkBank | None = None
+
+    def _new_filter(self, x: np.ndarray, P: np.ndarray) -> _LandmarkEkf:
+        """A landmark filter of state x (4,), P (4, 4); with the pair's difference offset, B
+        appended at 0 with its prior variance, independent of the rest."""
+        noise = self.config.pair.noise
+        if self.pair is None or noise is None or noise.difference_offset_sigma_db == 0.0:
+            return _LandmarkEkf(x, P)
+        P5 = np.zeros((5, 5))
+        P5[:4, :4] = P
+        P5[4, 4] = noise.difference_offset_sigma_db**2
+        return _LandmarkEkf(np.concatenate([x, [0.0]]), P5)
+
+    def _paired(self, usable: list) -> tuple[int, int] | None:
+        """The indices in usable of the pair's two detections of this action, or None (the
+        readings then go one by one: counted in n_pair_unpaired when a paired sensor read)."""
+        assert self.pair is not None
+        a, b = self.config.pair.sensors
+        ia = [q for q, obs in enumerate(usable) if obs.sensor_id == a]
+        ib = [q for q, obs in enumerate(usable) if obs.sensor_id == b]
+        if (
+            len(ia) == 1
+            and len(ib) == 1
+            and self.pair.both_detected(usable[ia[0]].rssi, usable[ib[0]].rssi)
+        ):
+            return ia[0], ib[0]
+        if ia or ib:
+            self.n_pair_unpaired += 1
+        return None
 
     def _estimates(self) -> dict[int, tuple[np.ndarray, float]]:
         live = set(self.manager.live_landmarks())
@@ -209,7 +283,6 @@ class EkfEstimator:
         check_step_time(step, self._last_k, self._last_t)
         model = cfg.rssi
         n = model.n
-        R = model.factor_sigma_db**2
         for f in self.filters.values():
             f.predict(cfg.ekf.process_sigma_m**2)
         est = self._estimates()
@@ -221,6 +294,8 @@ class EkfEstimator:
         n0 = self.clock.n_readings  # reading index of usable[0]
         self.clock.add_step(step.k, tuple(obs.sensor_id for obs in usable))
         gate = 3.0 * cfg.robust.association_gate_sigma
+        paired = self._paired(usable) if self.pair is not None else None
+        held: list[tuple[int, int, np.ndarray, list[int], dict[int, float]]] = []
         for q, obs in enumerate(usable):
             p = step.world_T_ee.compose(cfg.mounts[obs.sensor_id]).translation()
             g = self.manager.associate(p, obs.rssi, est, n, var)
@@ -242,22 +317,14 @@ class EkfEstimator:
                     var_j = float(np.trace(f.P[:3, :3]))
                     sigmas[j] = reading_sigma_db(model, p, f.x[:3], var_j, obs.still_s)
             common = min(sigmas.values()) if sigmas else None
-            for j in self.manager.record(g, p, obs.rssi, common):
-                ok: bool | None
-                if chained:
-                    link = self.chains.link(j, n0 + q)
-                    ok = self.filters[j].update_chained(obs.rssi, p, link, model, gate)
-                    if ok:
-                        self.chains.advance(j, ChainEnd(n0 + q, step.k, obs.sensor_id, p, obs.rssi))
-                else:
-                    R_j = sigmas[j] ** 2 if het else R
-                    ok = self.filters[j].update(obs.rssi, p, model, R_j, gate)
-                    if ok and het and cfg.ekf.reweight_settled and obs.still_s >= model.settle_s:
-                        self._keep_settled(j, _SettledReading(p, obs.rssi, obs.still_s, sigmas[j]))
-                if ok is None:
-                    self.n_censored_skipped += 1
-                elif not ok:
-                    self.n_gated += 1
+            js = self.manager.record(g, p, obs.rssi, common)
+            if paired is not None and q in paired:  # the pair's update waits for both
+                held.append((q, g, p, js, sigmas))
+                continue
+            for j in js:
+                self._update_one(j, obs, p, n0 + q, step.k, sigmas, gate, chained)
+        if held:
+            self._update_held(usable, held, n0, step.k, gate)
         if self._settled:
             self._reweigh(gate)
         spawn = self.manager.try_spawn(n)
@@ -270,6 +337,58 @@ class EkfEstimator:
         self._last_k, self._last_t = step.k, step.t_s
         self.counters.n_steps += 1
         self._bank = None
+
+    def _update_one(
+        self,
+        j: int,
+        obs,
+        p: np.ndarray,
+        r_n: int,
+        k: int,
+        sigmas: dict[int, float],
+        gate: float,
+        chained: bool,
+    ) -> None:
+        """Filter j takes one reading obs at sensor position p (3,) [m] (reading index r_n of
+        step k; sigmas: each filter's R at arrival with a heteroscedastic model)."""
+        cfg, model = self.config, self.config.rssi
+        het = model.heteroscedastic
+        ok: bool | None
+        if chained:
+            link = self.chains.link(j, r_n)
+            ok = self.filters[j].update_chained(obs.rssi, p, link, model, gate)
+            if ok:
+                self.chains.advance(j, ChainEnd(r_n, k, obs.sensor_id, p, obs.rssi))
+        else:
+            R_j = sigmas[j] ** 2 if het else model.factor_sigma_db**2
+            ok = self.filters[j].update(obs.rssi, p, model, R_j, gate)
+            if ok and het and cfg.ekf.reweight_settled and obs.still_s >= model.settle_s:
+                self._keep_settled(j, _SettledReading(p, obs.rssi, obs.still_s, sigmas[j]))
+        if ok is None:
+            self.n_censored_skipped += 1
+        elif not ok:
+            self.n_gated += 1
+
+    def _update_held(self, usable: list, held: list, n0: int, k: int, gate: float) -> None:
+        """The pair's two associated detections held back in add_step: one pair update per
+        live filter of their group, or, associated with different groups (or only one of
+        them associated), each on its own."""
+        assert self.pair is not None
+        if len(held) == 2 and held[0][1] == held[1][1]:
+            (q0, _, p0, _, _), (q1, _, p1, js, _) = held
+            sensors = np.array([p0, p1])
+            for j in js:
+                if self.filters[j].update_pair(
+                    usable[q0].rssi, usable[q1].rssi, sensors, self.pair, gate
+                ):
+                    self.n_pair_updates += 1
+                else:
+                    self.n_pair_gated += 1
+            return
+        self.n_pair_unpaired += 1
+        for q, _, p, js, sigmas in held:
+            for j in js:
+                self._update_one(j, usable[q], p, n0 + q, k, sigmas, gate, False)
 
     def _keep_settled(self, j: int, reading: _SettledReading) -> None:
         """Remember a settled reading filter j took (for re-weighting)."""
@@ -325,13 +444,13 @@ class EkfEstimator:
                 J = chained_jacobian(model, hyp.position_m, c, links)
             else:
                 J = independent_jacobian(model, hyp.position_m, c)
-            self.filters[hyp.j] = _LandmarkEkf(x, spawn_covariance(cfg.priors, J))
+            self.filters[hyp.j] = self._new_filter(x, spawn_covariance(cfg.priors, J))
 
     def propose(self, proposal: LandmarkProposal) -> int | None:
         """Seed a landmark from a proposal (see LandmarkManager.propose): its j, or None."""
         h = self.manager.propose(proposal, self._estimates())
         if h is not None:
-            self.filters[h.j] = _LandmarkEkf(*proposal_state(h, proposal))
+            self.filters[h.j] = self._new_filter(*proposal_state(h, proposal))
             self._bank = None
         return None if h is None else h.j
 

@@ -16,7 +16,6 @@ from scipy import integrate, stats
 
 from oio_slam.app.ideal_posterior import (
     IdealPosteriorConfig,
-    PairNoise,
     PairPosterior,
     TrialReadings,
     alternate_readings,
@@ -29,6 +28,7 @@ from oio_slam.app.ideal_posterior import (
     run_check,
 )
 from oio_slam.errors import ConfigError, LogError, MeasurementError
+from oio_slam.models.pair import PairNoise
 from oio_slam.models.rssi import RssiModel
 
 ROOT = Path(__file__).resolve().parents[2]
