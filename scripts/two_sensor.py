@@ -50,6 +50,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     cal = sub.add_parser("calibrate", help="the pair noise from logs with both sensors")
     cal.add_argument("logs", nargs="+", type=Path)
     cal.add_argument("--out", type=Path, required=True, metavar="NOISE.json")
+    cal.add_argument(
+        "--toml-dir",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="also write DIR/pair_SCENARIO_SENSOR.toml per group: a trial file with both "
+        "sensors read and the estimator's pair observation on, its noise the calibration's "
+        "with the per-log offset",
+    )
     chk = sub.add_parser("check", help="the ideal posterior of each way of using the pair")
     chk.add_argument("logs", nargs="+", type=Path)
     chk.add_argument("--noise", type=Path, required=True, metavar="NOISE.json")
@@ -134,7 +143,34 @@ def calibrate(args: argparse.Namespace) -> int:
             )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))
+    if args.toml_dir is not None:
+        _write_trial_tomls(args.toml_dir, out["noise_offset"], args.lag_steps)
     return 0
+
+
+def _write_trial_tomls(directory: Path, noises: list[dict], lag_steps: int) -> None:
+    """One trial file per calibrated group: [nose] read_mode = "all" and [estimator.pair]
+    mode = "pair" with the group's noise."""
+    import tomli_w
+
+    from oio_slam.models.pair import PairNoise
+
+    directory.mkdir(parents=True, exist_ok=True)
+    for n in noises:
+        noise = PairNoise.from_dict(
+            {k: v for k, v in n.items() if k not in ("scenario", "sensor", "n_logs")}
+        )
+        path = directory / f"pair_{n['scenario']}_{n['sensor']}.toml"
+        head = (
+            f"# the pair observation, noise calibrated by scripts/two_sensor.py calibrate on "
+            f"{n['n_logs']} {n['scenario']} {n['sensor']} logs (lag {lag_steps} actions)\n"
+        )
+        table = {
+            "nose": {"read_mode": "all"},
+            "estimator": {"pair": {"mode": "pair", "noise": noise.to_dict()}},
+        }
+        path.write_text(head + tomli_w.dumps(table))
+        print(f"wrote {path}")
 
 
 def _at(result, t_s: float):

@@ -289,11 +289,15 @@ class PairConfig:
 
     mode: one of PAIR_MODES. sensors: the two sensor channels paired (Observation.sensor_id;
     each must have a mount). noise: the pair's calibrated noise (a PairNoise or its table;
-    needed with mode "pair")."""
+    needed with mode "pair"). iterations: linearisations of the EKF's pair update at most
+    (1: the plain EKF update; more: the iterated EKF, oio_slam.estimation.ekf: the
+    difference row is precise and its Jacobian turns within centimetres of the source, so
+    one linearisation at a prior a few centimetres off overshoots)."""
 
     mode: str = "off"
     sensors: tuple[int, int] = (0, 1)
     noise: PairNoise | None = None
+    iterations: int = 5
 
     def __post_init__(self) -> None:
         if self.mode not in PAIR_MODES:
@@ -320,6 +324,15 @@ class PairConfig:
                 f"estimator config: pair.sensors must be two different channels >= 0, got {(a, b)}"
             )
         object.__setattr__(self, "sensors", (a, b))
+        if not (
+            isinstance(self.iterations, int)
+            and not isinstance(self.iterations, bool)
+            and self.iterations >= 1
+        ):
+            raise ConfigError(
+                f"estimator config: pair.iterations must be an integer >= 1, "
+                f"got {self.iterations!r}"
+            )
 
     @property
     def on(self) -> bool:

@@ -41,7 +41,14 @@ The two sensors' simultaneous pair (config.pair.mode = "pair", off by default): 
 holds one detection of each paired sensor and both are associated with the same landmark
 group, each live filter of the group takes them as one two-row update (the pair's mean and
 difference, oio_slam.models.pair, R the rows' calibrated sigmas squared, the gate on the
-innovation's Mahalanobis distance squared against the per-reading gate squared). With a
+innovation's Mahalanobis distance squared against the per-reading gate squared), iterated
+(config.pair.iterations linearisations at most, Gauss-Newton on the update's cost with the
+step halved where it does not lower it): the difference row is precise (sigma a dB or two
+against the mean's 10-25 dB) and its Jacobian turns within centimetres of the source, so a
+single linearisation at a prior a few centimetres off overshoots (100 filters with a 5 cm
+prior, each taking 100 pairs drawn from the pair model 10-30 cm from the source: the mean
+NEES of [source, A] was 107 with one linearisation, 6.1-7.0 with 3-10; the median 5.3 and
+4.3-4.5; tests/estimation/test_ekf_pair.py draws the same). With a
 difference offset (pair.noise.difference_offset_sigma_db > 0) every filter's state is
 x = [source (3), A, B], B the difference's offset with that prior sigma (each filter holds its
 own B: the trial's one offset, not shared between filters). An action with a non-detection of
@@ -156,25 +163,68 @@ class _LandmarkEkf:
         return True
 
     def update_pair(
-        self, z0: float, z1: float, sensors_m: np.ndarray, pair: PairModel, gate: float
+        self,
+        z0: float,
+        z1: float,
+        sensors_m: np.ndarray,
+        pair: PairModel,
+        gate: float,
+        iterations: int = 1,
     ) -> bool:
         """One two-row update with the pair of detections z0, z1 [dB] at sensor positions
-        sensors_m (2, 3) [m] (module docstring); False (no update) when gated."""
-        b = float(self.x[4]) if len(self.x) > 4 else 0.0
-        pp = pair.predict(self.x[:3], sensors_m, float(self.x[3]), b)
-        H = np.zeros((2, len(self.x)))
-        H[:, :3] = pp.d_source
-        H[:, 3] = pp.d_a
-        if len(self.x) > 4:
-            H[:, 4] = pp.d_b
-        y = pair.observe(z0, z1) - pp.pred_db
-        R = np.diag(pair.noise.row_sigmas_db**2)
+        sensors_m (2, 3) [m] (module docstring); False (no update) when gated (on the
+        innovation at the prior). iterations > 1: the iterated EKF, Gauss-Newton on the
+        update's cost (prior plus the two rows), relinearised at each iterate at most that
+        many times, a step that does not lower the cost halved (up to 5 times) or the
+        iteration stopped; P from the last linearisation."""
+        n = len(self.x)
+        x0 = self.x
+        zr = pair.observe(z0, z1)
+        r_var = pair.noise.row_sigmas_db**2
+        R = np.diag(r_var)
+        P_inv = np.linalg.inv(self.P) if iterations > 1 else None
+
+        def linearise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            pp = pair.predict(x[:3], sensors_m, float(x[3]), float(x[4]) if n > 4 else 0.0)
+            H = np.zeros((2, n))
+            H[:, :3] = pp.d_source
+            H[:, 3] = pp.d_a
+            if n > 4:
+                H[:, 4] = pp.d_b
+            return zr - pp.pred_db, H
+
+        def cost(x: np.ndarray, y: np.ndarray) -> float:
+            assert P_inv is not None
+            dx = x - x0
+            return float(dx @ P_inv @ dx + y @ (y / r_var))
+
+        xi = x0
+        y, H = linearise(xi)
         S = H @ self.P @ H.T + R
         if float(y @ np.linalg.solve(S, y)) > gate * gate:
             return False
-        K = np.linalg.solve(S, H @ self.P).T  # P H^T S^-1 (S, P symmetric)
-        self.x = self.x + K @ y
-        I_KH = np.eye(len(self.x)) - K @ H
+        for it in range(iterations):
+            K = np.linalg.solve(S, H @ self.P).T  # P H^T S^-1 (S, P symmetric)
+            x_next = x0 + K @ (y - H @ (x0 - xi))
+            if it == iterations - 1:
+                xi = x_next
+                break
+            c_old = cost(xi, y)
+            for _ in range(5):
+                y_next, H_next = linearise(x_next)
+                if cost(x_next, y_next) < c_old:
+                    break
+                x_next = 0.5 * (xi + x_next)
+            else:
+                break  # no lower cost along the step: keep xi and its linearisation
+            done = float(np.linalg.norm(x_next - xi)) < 1e-9
+            xi, y, H = x_next, y_next, H_next
+            S = H @ self.P @ H.T + R
+            if done:
+                K = np.linalg.solve(S, H @ self.P).T
+                break
+        self.x = xi
+        I_KH = np.eye(n) - K @ H
         self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T
         return True
 
@@ -379,7 +429,12 @@ class EkfEstimator:
             sensors = np.array([p0, p1])
             for j in js:
                 if self.filters[j].update_pair(
-                    usable[q0].rssi, usable[q1].rssi, sensors, self.pair, gate
+                    usable[q0].rssi,
+                    usable[q1].rssi,
+                    sensors,
+                    self.pair,
+                    gate,
+                    self.config.pair.iterations,
                 ):
                     self.n_pair_updates += 1
                 else:
