@@ -5,6 +5,7 @@ each way of using the two simultaneous readings (docs/results/two-sensor.md).
     python scripts/two_sensor.py check LOG.mcap... --noise NOISE.json [--lag-steps D]
         [--resolution M] [--times S...] [--json PATH]
     python scripts/two_sensor.py table CHECK.json...
+    python scripts/two_sensor.py closed TRIAL.json...
 
 calibrate: the logs of trials recorded with ``[nose] read_mode = "all"`` (and ground truth);
 per scenario and sensor, the residuals of the two simultaneous readings about the range
@@ -18,6 +19,12 @@ of the same readings ("alternate readings"), (a) both readings independent under
 ("difference"), each also with a per-trial offset of the difference marginalised
 ("offset"). Per scenario, sensor and policy: the median peak error, the median mass within
 10 cm of the peak and how many logs hold the truth in the 90 % region, at each of --times.
+
+closed: trial summaries (``oio-slam run --json``) of closed-loop runs, grouped by their file
+name without the trailing ``_s<seed>``: per group the trials' first pass, declarations (and
+how many succeeded or were false), the best landmark's final error and sigma (medians), and
+its NEES e' P^-1 e against the source at the end of the trial (median, mean, and how many
+trials lie within the chi-square(3) 95 % level 7.81).
 """
 
 from __future__ import annotations
@@ -67,6 +74,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     chk.add_argument("--json", type=Path, default=None, metavar="PATH")
     tab = sub.add_parser("table", help="one markdown table of several check --json files")
     tab.add_argument("results", nargs="+", type=Path)
+    clo = sub.add_parser("closed", help="one markdown table of closed-loop trial summaries")
+    clo.add_argument("results", nargs="+", type=Path)
     for q in (cal, chk):
         q.add_argument(
             "--lag-steps",
@@ -290,6 +299,48 @@ def table(args: argparse.Namespace) -> int:
     return 0
 
 
+#: chi-square(3) at 95 %: a landmark's NEES within it is consistent at that level
+CHI2_3_95 = 7.815
+
+
+def _median(values: list, fmt: str = "{:.3f}") -> str:
+    return fmt.format(float(np.median(values))) if values else "-"
+
+
+def closed(args: argparse.Namespace) -> int:
+    groups: dict[str, list[dict]] = {}
+    for path in args.results:
+        name = path.stem.rsplit("_s", 1)[0]
+        groups.setdefault(name, []).append(json.loads(path.read_text()))
+    print(
+        "| trials | n | first pass s (median of those that passed) | passed | declared | "
+        "declared success | false | landmark error m | landmark sigma m | NEES median | "
+        "NEES mean | NEES <= 7.81 |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, trials in sorted(groups.items()):
+        passes = [t["first_pass_s"] for t in trials if t.get("first_pass_s") is not None]
+        nees = []
+        for t in trials:
+            best = next((b for b in t.get("bank") or [] if b.get("rank") == 0), None)
+            if best is None or t.get("source_m") is None:
+                continue
+            e = np.asarray(best["position_m"]) - np.asarray(t["source_m"])
+            nees.append(float(e @ np.linalg.solve(np.asarray(best["covariance_m2"]), e)))
+        err = [t["landmark_error_m"] for t in trials if t.get("landmark_error_m") is not None]
+        sig = [t["landmark_sigma_m"] for t in trials if t.get("landmark_sigma_m") is not None]
+        print(
+            f"| {name} | {len(trials)} | {_median(passes, '{:.1f}')} | {len(passes)} | "
+            f"{sum(bool(t.get('declared')) for t in trials)} | "
+            f"{sum(bool(t.get('declared_success')) for t in trials)} | "
+            f"{sum(bool(t.get('false_declaration')) for t in trials)} | {_median(err)} | "
+            f"{_median(sig)} | {_median(nees, '{:.1f}')} | "
+            f"{f'{np.mean(nees):.1f}' if nees else '-'} | "
+            f"{sum(v <= CHI2_3_95 for v in nees)}/{len(nees)} |"
+        )
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -297,6 +348,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.command == "table":
         return table(args)
+    if args.command == "closed":
+        return closed(args)
     try:
         return calibrate(args) if args.command == "calibrate" else check(args)
     except OioSlamError as e:

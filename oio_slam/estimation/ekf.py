@@ -425,6 +425,8 @@ class EkfEstimator:
         them associated), each on its own."""
         assert self.pair is not None
         if len(held) == 2 and held[0][1] == held[1][1]:
+            if usable[held[0][0]].sensor_id != self.config.pair.sensors[0]:
+                held = held[::-1]  # rows in the order of pair.sensors (B's sign)
             (q0, _, p0, _, _), (q1, _, p1, js, _) = held
             sensors = np.array([p0, p1])
             for j in js:

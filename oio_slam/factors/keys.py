@@ -3,6 +3,7 @@
 X(k): fingertip pose of step k (Pose3)     L(j): landmark j position (Point3)
 A(j): source strength of landmark j (1-vector [dB])
 N(0): the shared path-loss exponent, when estimated (1-vector)
+B(j): the two sensors' difference offset in landmark j's pair factors (1-vector [dB])
 """
 
 from __future__ import annotations
@@ -46,8 +47,14 @@ def N(i: int = 0) -> int:  # noqa: N802 (GTSAM's symbol-shorthand names)
 N_KEY = N(0)
 
 
+def B(j: int) -> int:  # noqa: N802 (GTSAM's symbol-shorthand names)
+    """Key of the pair's difference offset in landmark j's pair factors
+    (oio_slam.factors.pair)."""
+    return _symbol("b", j)
+
+
 def key_char(key: int) -> str:
-    """The symbol character of a key ('x', 'l', 'a' or 'n')."""
+    """The symbol character of a key ('x', 'l', 'a', 'n' or 'b')."""
     return chr(gtsam.Symbol(key).chr())
 
 
