@@ -1,5 +1,6 @@
-"""Input checks and counters shared by the estimators, and the per-reading sigma of a
-heteroscedastic RSSI model (:func:`reading_sigma_db`)."""
+"""Input checks and counters shared by the estimators, the per-reading sigma of a
+heteroscedastic RSSI model (:func:`reading_sigma_db`), and the two sensors' pair of an action
+(:func:`paired_readings`)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from oio_slam.errors import MeasurementError
+from oio_slam.models.pair import PairModel
 from oio_slam.models.rssi import RssiModel
 from oio_slam.types import Observation, Step
 
@@ -135,3 +137,16 @@ def reading_sigma_db(
     return float(
         reading_sigmas_db(model, math.sqrt(float(diff @ diff)), float(var_m2), float(still_s))
     )
+
+
+def paired_readings(
+    usable: list[Observation], sensors: tuple[int, int], pair: PairModel
+) -> tuple[tuple[int, int] | None, bool]:
+    """(the indices in usable of the action's pair: one detection of each of sensors, in that
+    order, or None; whether either paired sensor gave a reading at all). Without a pair the
+    action's readings go one by one (oio_slam.models.pair)."""
+    ia = [q for q, obs in enumerate(usable) if obs.sensor_id == sensors[0]]
+    ib = [q for q, obs in enumerate(usable) if obs.sensor_id == sensors[1]]
+    if len(ia) == 1 and len(ib) == 1 and pair.both_detected(usable[ia[0]].rssi, usable[ib[0]].rssi):
+        return (ia[0], ib[0]), True
+    return None, bool(ia or ib)

@@ -32,9 +32,12 @@ The two fingertip sensors' simultaneous pair (``pair.mode = "pair"``, off by def
 trial TOML ``[estimator.pair] mode = "pair"`` with the calibrated noise in
 ``[estimator.pair.noise]``, oio_slam.models.pair.PairNoise): an action's two detections enter
 the EKF as one two-row update, their mean and their difference (oio_slam.models.pair), with
-the difference's per-trial offset a state of each landmark filter. It needs a nose that reads
+the difference's per-trial offset a state of each landmark filter (in the iSAM2 graph a
+variable B(j) per landmark). It needs a nose that reads
 both sensors in every action (``[nose] read_mode = "all"``: the simulated trial refuses it
-otherwise), the EKF with ``ekf.measurement = "one"`` and the inflated residual model.
+otherwise), the inflated residual model, an isotropic mean, the calibrated n and, in the EKF,
+``ekf.measurement = "one"``; the iSAM2 graph takes the same rows as factors
+(oio_slam.factors.pair), the batch estimator does not take them.
 """
 
 from __future__ import annotations
@@ -476,6 +479,11 @@ class EstimatorConfig:
             raise ConfigError(
                 "estimator config: pair.mode = 'pair' takes an isotropic range model "
                 "(rssi.drift_per_m = 0)"
+            )
+        if self.isam2.estimate_n:
+            raise ConfigError(
+                "estimator config: pair.mode = 'pair' takes the calibrated n; set "
+                "isam2.estimate_n = false"
             )
         if self.ekf.measurement != "one":
             raise ConfigError(

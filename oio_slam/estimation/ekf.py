@@ -70,6 +70,7 @@ from oio_slam.estimation.ar1 import Ar1Chains, Ar1Link, ChainEnd, ReadingClock, 
 from oio_slam.estimation.common import (
     InputCounters,
     check_step_time,
+    paired_readings,
     reading_sigma_db,
     usable_observations,
 )
@@ -307,23 +308,6 @@ class EkfEstimator:
         P5[4, 4] = noise.difference_offset_sigma_db**2
         return _LandmarkEkf(np.concatenate([x, [0.0]]), P5)
 
-    def _paired(self, usable: list) -> tuple[int, int] | None:
-        """The indices in usable of the pair's two detections of this action, or None (the
-        readings then go one by one: counted in n_pair_unpaired when a paired sensor read)."""
-        assert self.pair is not None
-        a, b = self.config.pair.sensors
-        ia = [q for q, obs in enumerate(usable) if obs.sensor_id == a]
-        ib = [q for q, obs in enumerate(usable) if obs.sensor_id == b]
-        if (
-            len(ia) == 1
-            and len(ib) == 1
-            and self.pair.both_detected(usable[ia[0]].rssi, usable[ib[0]].rssi)
-        ):
-            return ia[0], ib[0]
-        if ia or ib:
-            self.n_pair_unpaired += 1
-        return None
-
     def _estimates(self) -> dict[int, tuple[np.ndarray, float]]:
         live = set(self.manager.live_landmarks())
         return {j: (f.x[:3].copy(), float(f.x[3])) for j, f in self.filters.items() if j in live}
@@ -344,8 +328,11 @@ class EkfEstimator:
         n0 = self.clock.n_readings  # reading index of usable[0]
         self.clock.add_step(step.k, tuple(obs.sensor_id for obs in usable))
         gate = 3.0 * cfg.robust.association_gate_sigma
-        paired = self._paired(usable) if self.pair is not None else None
-        held: list[tuple[int, int, np.ndarray, list[int], dict[int, float]]] = []
+        paired = None
+        if self.pair is not None:
+            paired, read = paired_readings(usable, cfg.pair.sensors, self.pair)
+            self.n_pair_unpaired += int(paired is None and read)
+        held: dict[int, tuple[int, np.ndarray, list[int], dict[int, float]]] = {}
         for q, obs in enumerate(usable):
             p = step.world_T_ee.compose(cfg.mounts[obs.sensor_id]).translation()
             g = self.manager.associate(p, obs.rssi, est, n, var)
@@ -369,12 +356,13 @@ class EkfEstimator:
             common = min(sigmas.values()) if sigmas else None
             js = self.manager.record(g, p, obs.rssi, common)
             if paired is not None and q in paired:  # the pair's update waits for both
-                held.append((q, g, p, js, sigmas))
+                held[q] = (g, p, js, sigmas)
                 continue
             for j in js:
                 self._update_one(j, obs, p, n0 + q, step.k, sigmas, gate, chained)
         if held:
-            self._update_held(usable, held, n0, step.k, gate)
+            assert paired is not None  # readings are held only of a pair
+            self._update_held(usable, paired, held, n0, step.k, gate)
         if self._settled:
             self._reweigh(gate)
         spawn = self.manager.try_spawn(n)
@@ -419,17 +407,24 @@ class EkfEstimator:
         elif not ok:
             self.n_gated += 1
 
-    def _update_held(self, usable: list, held: list, n0: int, k: int, gate: float) -> None:
-        """The pair's two associated detections held back in add_step: one pair update per
-        live filter of their group, or, associated with different groups (or only one of
-        them associated), each on its own."""
+    def _update_held(
+        self,
+        usable: list,
+        paired: tuple[int, int],
+        held: dict[int, tuple[int, np.ndarray, list[int], dict[int, float]]],
+        n0: int,
+        k: int,
+        gate: float,
+    ) -> None:
+        """The pair's associated detections held back in add_step (q -> group, sensor
+        position, filters, sigmas): one pair update per live filter of their group, or,
+        associated with different groups (or only one of them associated), each on its
+        own."""
         assert self.pair is not None
-        if len(held) == 2 and held[0][1] == held[1][1]:
-            if usable[held[0][0]].sensor_id != self.config.pair.sensors[0]:
-                held = held[::-1]  # rows in the order of pair.sensors (B's sign)
-            (q0, _, p0, _, _), (q1, _, p1, js, _) = held
-            sensors = np.array([p0, p1])
-            for j in js:
+        q0, q1 = paired
+        if q0 in held and q1 in held and held[q0][0] == held[q1][0]:
+            sensors = np.array([held[q0][1], held[q1][1]])
+            for j in held[q1][2]:
                 if self.filters[j].update_pair(
                     usable[q0].rssi,
                     usable[q1].rssi,
@@ -443,7 +438,7 @@ class EkfEstimator:
                     self.n_pair_gated += 1
             return
         self.n_pair_unpaired += 1
-        for q, _, p, js, sigmas in held:
+        for q, (_, p, js, sigmas) in held.items():
             for j in js:
                 self._update_one(j, usable[q], p, n0 + q, k, sigmas, gate, False)
 

@@ -31,10 +31,10 @@ def make_estimator(
         raise ConfigError(
             f"estimator config must be EstimatorConfig or a mapping, got {type(config).__name__}"
         )
-    if cfg.pair.on and name != "ekf":
+    if cfg.pair.on and name == "batch":
         raise ConfigError(
-            f"estimator {name!r}: pair.mode = 'pair' is implemented in the EKF only (--algo ekf);"
-            " the iSAM2 and batch estimators take each reading on its own (pair.mode = 'off')"
+            "estimator 'batch': pair.mode = 'pair' is implemented in the EKF and iSAM2; the "
+            "batch estimator takes each reading on its own (pair.mode = 'off')"
         )
     if name == "isam2":
         return Isam2Estimator(cfg)

@@ -25,6 +25,16 @@ of a chain an rssi_factor with the stationary sigma_db, a non-detection the infl
 rssi_factor as before (a heteroscedastic residual sigma is not combined with it: the config
 refuses the pair). Recording (the batch estimator's graph, whose vectorised solver weighs
 readings as independent) supports only the inflated model: a ConfigError says so.
+
+The two sensors' simultaneous pair (config.pair.mode = "pair"): when an action holds one
+detection of each paired sensor and both are associated with the same landmark group, each
+live hypothesis j of the group gets one pair factor (oio_slam.factors.pair.rssi_pair_factor)
+on (X(k), L(j), A(j)) and, with a difference offset (pair.noise.difference_offset_sigma_db >
+0), B(j): each landmark its own offset, as each EKF filter has, created at its first pair
+factor with a prior of that sigma and kept alive with the landmark. Otherwise (a
+non-detection, one reading, the two in different groups) the readings go one by one as
+before. The pair factors freeze into per-landmark pair chunks (oio_slam.estimation.window).
+Not with recording (the batch estimator), the AR(1) model or an estimated n (ConfigError).
 """
 
 from __future__ import annotations
@@ -41,12 +51,13 @@ from oio_slam.estimation.ar1 import Ar1Chains, Ar1Link, ChainEnd, ReadingClock
 from oio_slam.estimation.common import (
     InputCounters,
     check_step_time,
+    paired_readings,
     reading_sigma_db,
     usable_observations,
 )
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.estimation.landmarks import LandmarkManager, PoolEntry, Spawn, Variances
-from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot
+from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot, PairSlot
 from oio_slam.factors import (
     odometry_factor,
     pose_prior_factor,
@@ -54,7 +65,9 @@ from oio_slam.factors import (
     rssi_ar1_factor,
     rssi_factor,
 )
-from oio_slam.factors.keys import N_KEY, A, L, X
+from oio_slam.factors.keys import N_KEY, A, B, L, X
+from oio_slam.factors.pair import rssi_pair_factor
+from oio_slam.models.pair import PairModel
 from oio_slam.types import Step
 
 logger = logging.getLogger(__name__)
@@ -96,6 +109,11 @@ class OlfactoryGraph:
                 "'inflated'); set [estimator.rssi] residual_model = \"inflated\" for it, or use "
                 "the isam2 or ekf estimator with 'ar1'"
             )
+        if record and config.pair.on:
+            raise ConfigError(
+                "the batch estimator takes each reading on its own; set [estimator.pair] "
+                "mode = 'off' for it, or use the isam2 or ekf estimator with the pair"
+            )
         self.config = config
         self.manager = LandmarkManager(config)
         self.counters = InputCounters()
@@ -118,6 +136,16 @@ class OlfactoryGraph:
         self._ar1_noise: dict[float, gtsam.noiseModel.Base] = {}  # link sigma [dB] -> noise
         # a heteroscedastic model's noise models, one per (quantised) reading sigma [dB]
         self._sigma_noise: dict[float, gtsam.noiseModel.Base] = {}
+        # the pair observation (config.pair): its model, the landmarks with a B variable, and
+        # the pair factors added and the actions taken one reading at a time instead
+        self.pair = (
+            PairModel(config.rssi, config.pair.noise)
+            if config.pair.on and config.pair.noise is not None
+            else None
+        )
+        self._with_b: set[int] = set()
+        self.n_pair_factors = 0
+        self.n_pair_unpaired = 0
         self.last_k: int | None = None
         self.last_t: float | None = None
 
@@ -309,6 +337,11 @@ class OlfactoryGraph:
         self.clock.add_step(k, tuple(obs.sensor_id for obs in usable))
         ar1, het = cfg.rssi.ar1, cfg.rssi.heteroscedastic
         var = variances if variances is not None else {}
+        paired = None
+        if self.pair is not None:
+            paired, read = paired_readings(usable, cfg.pair.sensors, self.pair)
+            self.n_pair_unpaired += int(paired is None and read)
+        held: dict[int, tuple[int, list[int], dict[int, float | None]]] = {}
         for q, obs in enumerate(usable):
             p = pose0.compose(cfg.mounts[obs.sensor_id]).translation()
             g = self.manager.associate(p, obs.rssi, est, n, var)
@@ -337,7 +370,11 @@ class OlfactoryGraph:
                     else None
                 )
             common = min((x for x in sigmas.values() if x is not None), default=None)
-            for j in self.manager.record(g, p, obs.rssi, common):
+            js = self.manager.record(g, p, obs.rssi, common)
+            if paired is not None and q in paired:  # the pair's factors wait for both
+                held[q] = (g, js, sigmas)
+                continue
+            for j in js:
                 link = (
                     self._link(j, n0 + q, k, obs.sensor_id, p, obs.rssi, estimate)
                     if chained
@@ -347,6 +384,9 @@ class OlfactoryGraph:
                     window, graph, k, j, obs.sensor_id, obs.rssi, link, sigmas[j], obs.still_s
                 )
 
+        if held:
+            assert paired is not None  # readings are held only of a pair
+            self._add_held(window, graph, values, k, usable, paired, held)
         window.flush(graph)  # this step's readings: their pose's factor
         # freeze before spawning: a new landmark's chunk must be the only one this update
         remove = window.freeze(graph, t, estimate, self.pruned)
@@ -358,9 +398,55 @@ class OlfactoryGraph:
         for j in self.manager.live_landmarks():
             stamps[L(j)] = t
             stamps[A(j)] = t
+            if j in self._with_b:
+                stamps[B(j)] = t
         if cfg.isam2.estimate_n and (estimate.exists(N_KEY) or values.exists(N_KEY)):
             stamps[N_KEY] = t
         return GraphUpdate(graph, values, stamps, spawn, remove)
+
+    def _add_held(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        k: int,
+        usable: list,
+        paired: tuple[int, int],
+        held: dict[int, tuple[int, list[int], dict[int, float | None]]],
+    ) -> None:
+        """The pair's associated detections held back in step (q -> group, hypotheses,
+        sigmas): one pair factor per live hypothesis of their group, or, associated with
+        different groups (or only one of them associated), each reading on its own."""
+        assert self.pair is not None
+        cfg = self.config
+        q0, q1 = paired
+        o0, o1 = usable[q0], usable[q1]
+        if not (q0 in held and q1 in held and held[q0][0] == held[q1][0]):
+            self.n_pair_unpaired += 1
+            for q, (_, js, sigmas) in held.items():
+                obs = usable[q]
+                for j in js:
+                    self._add_rssi(
+                        window, graph, k, j, obs.sensor_id, obs.rssi, None, sigmas[j], obs.still_s
+                    )
+            return
+        with_b = self.pair.noise.difference_offset_sigma_db > 0.0
+        mounts = (cfg.mounts[o0.sensor_id], cfg.mounts[o1.sensor_id])
+        for j in held[q1][1]:
+            keys: tuple[int, ...] = (X(k), L(j), A(j))
+            if with_b:
+                keys += (B(j),)
+                if j not in self._with_b:  # its first pair factor: B(j) and its prior
+                    self._with_b.add(j)
+                    values.insert(B(j), np.zeros(1))
+                    noise = gtsam.noiseModel.Isotropic.Sigma(
+                        1, self.pair.noise.difference_offset_sigma_db
+                    )
+                    self._add(window, graph, gtsam.PriorFactorVector(B(j), np.zeros(1), noise), j)
+            f = rssi_pair_factor(keys, o0.rssi, o1.rssi, self.pair, mounts)
+            slot = PairSlot(k, j, o0.sensor_id, o1.sensor_id, o0.rssi, o1.rssi, f)
+            window.add(graph, f, slot)
+            self.n_pair_factors += 1
 
     def _add_spawn(
         self,

@@ -67,14 +67,16 @@ def smoother_params(ic: Isam2Config) -> gtsam.ISAM2Params:
     with to be compared on equal settings)."""
     p = gtsam.ISAM2Params()
     # per variable type: poses [rad, m] and landmarks [m] at relinearize_threshold, the
-    # source strength and n at their own (a 0.01 dB change is noise, and relinearising A
-    # relinearises every RSSI and chunk factor of its landmark)
+    # source strength (and the pair's difference offset) and n at their own (a 0.01 dB
+    # change is noise, and relinearising A relinearises every RSSI and chunk factor of its
+    # landmark)
     thr = ic.relinearize_threshold
     tmap = gtsam.ISAM2ThresholdMap()
     tmap.insert(("x", np.full(6, thr)))
     tmap.insert(("l", np.full(3, thr)))
     tmap.insert(("a", np.array([ic.relinearize_strength_db])))
     tmap.insert(("n", np.array([thr])))
+    tmap.insert(("b", np.array([ic.relinearize_strength_db])))  # the pair's offset [dB]
     p.setRelinearizeThreshold(tmap)
     p.relinearizeSkip = 1
     # the window removes and adds factors every step: reuse the freed slots, or iSAM2's

@@ -18,6 +18,11 @@ factors, in one Python call instead of one per reading (GTSAM's dogleg evaluates
 at the linearisation point and at its trial point on each update, and copies the Values into
 each Python call). The AR(1) model and the full smoother (no window) keep one factor per
 reading.
+
+The two sensors' simultaneous pair (config.pair.mode = "pair"): a pair factor
+(oio_slam.factors.pair.rssi_pair_factor, :class:`PairSlot`) freezes like a reading, into
+its landmark's pair chunk (oio_slam.factors.pair.PairChunk on (L, A[, B]), one per landmark
+beside its chunk of single readings): the exact square root of the frozen pairs' rows.
 """
 
 from __future__ import annotations
@@ -31,8 +36,10 @@ import numpy as np
 from oio_slam.estimation.ar1 import Ar1Link
 from oio_slam.estimation.config import EstimatorConfig
 from oio_slam.factors import Ar1Rows, RssiChunk, rssi_ar1_batch_factor
-from oio_slam.factors.keys import N_KEY, A, L, X
+from oio_slam.factors.keys import N_KEY, A, B, L, X
+from oio_slam.factors.pair import PairChunk
 from oio_slam.factors.rssi import PoseReadings, rssi_pose_factor
+from oio_slam.models.pair import PairModel
 
 _MIN_TRIM = 256  # live factors below which trim() does not filter
 
@@ -100,14 +107,40 @@ class PoseSlot:
 
 
 @dataclass(slots=True, eq=False)
+class PairSlot:
+    """One pair factor: step k, landmark j, the paired sensors i0, i1 and their readings z0,
+    z1 [dB] (in pair.sensors order), the factor, its iSAM2 index once added. Compared by
+    identity."""
+
+    k: int
+    j: int
+    i0: int
+    i1: int
+    z0: float
+    z1: float
+    factor: gtsam.NonlinearFactor
+    isam_index: int | None = None
+
+
+@dataclass(slots=True, eq=False)
+class PairChunkSlot:
+    """Landmark j's pair chunk factor and its iSAM2 index once added. Compared by
+    identity."""
+
+    j: int
+    factor: gtsam.NonlinearFactor
+    isam_index: int | None = None
+
+
+@dataclass(slots=True, eq=False)
 class LiveFactor:
     """A factor given to iSAM2 and not removed since; slot: the reading or chunk it carries."""
 
     factor: gtsam.NonlinearFactor
-    slot: FactorSlot | ChunkSlot | PoseSlot | None = None
+    slot: FactorSlot | ChunkSlot | PoseSlot | PairSlot | PairChunkSlot | None = None
 
 
-Slot = FactorSlot | ChunkSlot | PoseSlot
+Slot = FactorSlot | ChunkSlot | PoseSlot | PairSlot | PairChunkSlot
 
 
 class ChunkWindow:
@@ -138,6 +171,16 @@ class ChunkWindow:
         # k -> readings of step k not yet in a factor (the next flush() makes it)
         self._new: dict[int, tuple[PoseReadings, list[WindowReading]]] = {}
         self._pose_slots: dict[int, list[PoseSlot]] = {}  # registered pose factors per k
+        # the pair observation: its model, the registered pair factors per k, each landmark's
+        # pair chunk and its registered factor
+        self.pair = (
+            PairModel(config.rssi, config.pair.noise)
+            if config.pair.on and config.pair.noise is not None
+            else None
+        )
+        self._pair_by_k: dict[int, list[PairSlot]] = {}
+        self._pair_chunks: dict[int, PairChunk] = {}
+        self._pair_chunk: dict[int, PairChunkSlot] = {}
 
     # -- adding ------------------------------------------------------------------------------
     def add(
@@ -202,9 +245,20 @@ class ChunkWindow:
         mounts = self.config.mounts
         rows: dict[int, list[ChunkRow]] = {}
         remove: list[int] = []
-        removed: set[FactorSlot | PoseSlot] = set()
+        removed: set[FactorSlot | PoseSlot | PairSlot] = set()
+        pair_rows: dict[int, list[tuple[np.ndarray, tuple[float, float]]]] = {}
         for k in due:
             pose = estimate.atPose3(X(k))
+            for pslot in self._pair_by_k.pop(k, []):
+                assert pslot.isam_index is not None  # registered when its factor was added
+                remove.append(pslot.isam_index)
+                removed.add(pslot)
+                if pslot.j in pruned:
+                    continue
+                sensors = np.array(
+                    [pose.compose(mounts[i]).translation() for i in (pslot.i0, pslot.i1)]
+                )
+                pair_rows.setdefault(pslot.j, []).append((sensors, (pslot.z0, pslot.z1)))
             for slot in self._by_k.pop(k, []):
                 assert slot.isam_index is not None  # registered when its factor was added
                 remove.append(slot.isam_index)
@@ -228,6 +282,34 @@ class ChunkWindow:
         self.live = [lf for lf in self.live if lf.slot not in removed]
         for j, new_rows in rows.items():
             remove += self.extend_chunk(graph, j, new_rows)
+        for j, pairs in pair_rows.items():
+            remove += self._extend_pair_chunk(graph, j, pairs)
+        return remove
+
+    def _extend_pair_chunk(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        j: int,
+        pairs: list[tuple[np.ndarray, tuple[float, float]]],
+    ) -> list[int]:
+        """Append frozen pairs ((2, 3) sensor positions [m], (z0, z1) [dB]) to landmark j's
+        pair chunk, replacing its factor by the longer one; returns the iSAM2 index of the
+        factor it replaces, if any."""
+        assert self.pair is not None  # pair slots exist only with the pair on
+        chunk = self._pair_chunks.get(j)
+        if chunk is None:
+            with_b = self.pair.noise.difference_offset_sigma_db > 0.0
+            chunk = PairChunk((L(j), A(j)) + ((B(j),) if with_b else ()), self.pair)
+            self._pair_chunks[j] = chunk
+        chunk.extend(np.array([p for p, _ in pairs]), np.array([z for _, z in pairs]))
+        remove: list[int] = []
+        old = self._pair_chunk.pop(j, None)
+        if old is not None:
+            assert old.isam_index is not None  # registered when its factor was added
+            remove.append(old.isam_index)
+            self.live = [lf for lf in self.live if lf.factor is not old.factor]
+        f = chunk.factor()
+        self.add(graph, f, PairChunkSlot(j, f))
         return remove
 
     def extend_chunk(
@@ -328,6 +410,11 @@ class ChunkWindow:
                 ks.add(slot.k)
             elif isinstance(slot, ChunkSlot):
                 self._chunk[slot.j] = slot
+            elif isinstance(slot, PairSlot):
+                self._pair_by_k.setdefault(slot.k, []).append(slot)
+                ks.add(slot.k)
+            elif isinstance(slot, PairChunkSlot):
+                self._pair_chunk[slot.j] = slot
         self._unfrozen = sorted(set(self._unfrozen) | ks)
 
     def forget_indices(self) -> None:
@@ -336,6 +423,8 @@ class ChunkWindow:
         self._chunk.clear()
         self._unfrozen.clear()
         self._pose_slots.clear()
+        self._pair_by_k.clear()
+        self._pair_chunk.clear()
 
     def trim(self, estimate: gtsam.Values) -> None:
         """Drop live factors on marginalised variables once the list has doubled since the

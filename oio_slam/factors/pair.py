@@ -32,9 +32,7 @@ def _offset(v: gtsam.Values, keys: tuple[int, ...], i: int) -> float:
     return float(v.atVector(keys[i])[0]) if len(keys) > i else 0.0
 
 
-def _pose_jacobian(
-    R: np.ndarray, mounts_t: np.ndarray, d_sensors: np.ndarray
-) -> np.ndarray:
+def _pose_jacobian(R: np.ndarray, mounts_t: np.ndarray, d_sensors: np.ndarray) -> np.ndarray:
     """(2, 6) d rows / d fingertip pose (GTSAM's right perturbation, rotation then
     translation) from d rows / d sensor positions d_sensors (2, 2, 3) in the world frame, the
     fingertip rotation R (3, 3) and the mounts' translations mounts_t (2, 3) [m]: a sensor at
@@ -92,7 +90,7 @@ def rssi_pair_factor(
     if not pair.both_detected(z0_db, z1_db):
         raise MeasurementError("a pair factor takes two detections; a non-detection goes alone")
     noise = gtsam.noiseModel.Diagonal.Sigmas(pair.noise.row_sigmas_db)
-    error = partial(_pair_error, pair, pair.observe(z0_db, z1_db), tuple(mounts), k)
+    error = partial(_pair_error, pair, pair.observe(z0_db, z1_db), (mounts[0], mounts[1]), k)
     return gtsam.CustomFactor(noise, list(k), error)
 
 

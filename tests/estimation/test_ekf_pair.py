@@ -8,14 +8,16 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import gtsam
 import numpy as np
 import pytest
 
 from oio_slam.config import TrialConfig
 from oio_slam.errors import ConfigError
 from oio_slam.estimation import EstimatorConfig, PairConfig, make_estimator
-from oio_slam.estimation.config import EkfConfig
+from oio_slam.estimation.config import EkfConfig, Isam2Config
 from oio_slam.estimation.ekf import EkfEstimator, _LandmarkEkf
+from oio_slam.estimation.isam2 import Isam2Estimator
 from oio_slam.estimation.synthetic import (
     SyntheticTrialConfig,
     estimator_config_kwargs,
@@ -135,8 +137,6 @@ def _pair_trial(seed: int, noise: PairNoise, n_steps: int = 120):
         e = rng.normal(0.0, noise.difference_factor_sigma_db)
         obs = []
         for o, sign in zip(step.observations, (0.5, -0.5), strict=True):
-            import gtsam
-
             p = pose.compose(gtsam.Pose3(gtsam.Rot3(), np.array(cfg.ee_T_sensor[o.sensor_id])))
             h = model.predict(float(np.linalg.norm(src - p.translation())), cfg.strengths_db[0])
             obs.append(dataclasses.replace(o, rssi=h + m + sign * e))
@@ -151,11 +151,11 @@ def test_estimator_takes_each_action_as_one_pair_and_is_less_overconfident():
         cfg, steps, src = _pair_trial(seed, noise)
         kw = estimator_config_kwargs(cfg)
         # each reading's marginal sigma: what an independent-readings model would calibrate
-        kw["rssi"] = dataclasses.replace(kw["rssi"], sigma_db=math.sqrt(noise.reading_covariance[0]))
+        kw["rssi"] = dataclasses.replace(
+            kw["rssi"], sigma_db=math.sqrt(noise.reading_covariance[0])
+        )
         for mode in ("off", "pair"):
-            est = EkfEstimator(
-                EstimatorConfig(**kw, pair=PairConfig(mode=mode, noise=noise))
-            )
+            est = EkfEstimator(EstimatorConfig(**kw, pair=PairConfig(mode=mode, noise=noise)))
             for s in steps:
                 est.add_step(s)
             best = est.bank().best()
@@ -167,6 +167,36 @@ def test_estimator_takes_each_action_as_one_pair_and_is_less_overconfident():
             else:
                 assert est.n_pair_updates == 0
     assert np.mean(nees["pair"]) < np.mean(nees["off"]), nees
+
+
+def test_isam2_takes_pair_factors_and_its_window_matches_the_full_smoother():
+    """The graph's pair factors, frozen into pair chunks in the window, against the full
+    smoother (no window: every pair factor on its pose) on the same readings."""
+    noise = PairNoise(common_sigma_db=2.0, difference_sigma_db=0.3, difference_offset_sigma_db=0.2)
+    cfg, steps, src = _pair_trial(0, noise)
+    kw = estimator_config_kwargs(cfg)
+    kw["rssi"] = dataclasses.replace(kw["rssi"], sigma_db=math.sqrt(noise.reading_covariance[0]))
+    pair = PairConfig(mode="pair", noise=noise)
+    out = {}
+    for window_s in (10.0, math.inf):
+        isam = kw["isam2"]
+        est = Isam2Estimator(
+            EstimatorConfig(
+                **{**kw, "isam2": dataclasses.replace(isam, window_s=window_s)}, pair=pair
+            )
+        )
+        for s in steps:
+            est.add_step(s)
+        assert est.graph.n_pair_factors > 50
+        assert est.counters.n_failures == 0
+        best = est.bank().best()
+        assert best is not None
+        out[window_s] = best
+        if math.isfinite(window_s):
+            assert est.window.n_frozen_poses > 50 and est.window._pair_chunks
+    assert np.linalg.norm(out[10.0].position_m - src) < 0.08
+    np.testing.assert_allclose(out[10.0].position_m, out[math.inf].position_m, atol=0.01)
+    np.testing.assert_allclose(out[10.0].sigma_m, out[math.inf].sigma_m, rtol=0.2)
 
 
 def test_default_config_has_the_pair_off():
@@ -203,10 +233,14 @@ difference_correlation_readings = 4.3
         EstimatorConfig(rssi=RssiModel(drift_per_m=(1.0, 0.0, 0.0)), pair=on)
     with pytest.raises(ConfigError, match="mount"):
         EstimatorConfig(pair=PairConfig(mode="pair", noise=NOISE, sensors=(0, 2)))
-    for name in ("isam2", "batch"):
-        with pytest.raises(ConfigError, match="EKF only"):
-            make_estimator(name, EstimatorConfig(pair=on))
+    with pytest.raises(ConfigError, match="batch"):
+        make_estimator("batch", EstimatorConfig(pair=on))
+    with pytest.raises(ConfigError, match="estimate_n"):
+        EstimatorConfig(isam2=Isam2Config(estimate_n=True), pair=on)
+    with pytest.raises(ConfigError, match="iterations"):
+        PairConfig(mode="pair", noise=NOISE, iterations=0)
     assert isinstance(make_estimator("ekf", EstimatorConfig(pair=on)), EkfEstimator)
+    assert isinstance(make_estimator("isam2", EstimatorConfig(pair=on)), Isam2Estimator)
 
 
 def test_a_trial_with_the_pair_needs_a_nose_that_reads_both_sensors():

@@ -20,9 +20,7 @@ from oio_slam.factors.pair import PairChunk, rssi_pair_factor
 from oio_slam.models.pair import PairModel, PairNoise
 from oio_slam.models.rssi import RssiModel
 
-MODEL = RssiModel(
-    a_db=-13.0, n=1.9, sigma_db=5.0, near_field_m=0.01, detect_ppm=10**-0.5 - 0.01
-)
+MODEL = RssiModel(a_db=-13.0, n=1.9, sigma_db=5.0, near_field_m=0.01, detect_ppm=10**-0.5 - 0.01)
 NOISE = PairNoise(
     common_sigma_db=4.0,
     common_correlation_readings=2.0,

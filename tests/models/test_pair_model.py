@@ -11,9 +11,7 @@ from oio_slam.errors import ConfigError, MeasurementError
 from oio_slam.models.pair import PAIR_ROWS, SINGLE_ROW, PairModel, PairNoise, pair_rows
 from oio_slam.models.rssi import RssiModel
 
-MODEL = RssiModel(
-    a_db=-13.4, n=1.9, sigma_db=6.0, near_field_m=0.02, detect_ppm=10**-0.5 - 0.01
-)
+MODEL = RssiModel(a_db=-13.4, n=1.9, sigma_db=6.0, near_field_m=0.02, detect_ppm=10**-0.5 - 0.01)
 NOISE = PairNoise(
     common_sigma_db=5.0,
     common_correlation_readings=4.0,
@@ -81,7 +79,9 @@ def test_jacobians_match_numerical_derivatives():
     )
     # the mean row's gradient is the average of the two readings', the difference's their
     # difference
-    g = np.array([MODEL.gradient_at(SOURCE - s, float(np.linalg.norm(SOURCE - s))) for s in SENSORS])
+    g = np.array(
+        [MODEL.gradient_at(SOURCE - s, float(np.linalg.norm(SOURCE - s))) for s in SENSORS]
+    )
     np.testing.assert_allclose(pp.d_source, [0.5 * (g[0] + g[1]), g[0] - g[1]], rtol=1e-14)
 
 
