@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -150,3 +151,22 @@ def paired_readings(
     if len(ia) == 1 and len(ib) == 1 and pair.both_detected(usable[ia[0]].rssi, usable[ib[0]].rssi):
         return (ia[0], ib[0]), True
     return None, bool(ia or ib)
+
+
+def paired_entries(entries: Sequence, sensors: tuple[int, int], pair: PairModel):
+    """The readings that start a landmark (PoolEntry-like: k, i, position_m, rssi) as the
+    pairs of the actions that gave one detection of each of sensors (tuples in that order) and
+    the rest (each on its own), both in the entries' order (:func:`paired_readings`' rule)."""
+    by_k: dict[int, list] = {}
+    for e in entries:
+        by_k.setdefault(e.k, []).append(e)
+    pairs, rest = [], []
+    for group in by_k.values():
+        a = [e for e in group if e.i == sensors[0]]
+        b = [e for e in group if e.i == sensors[1]]
+        if len(a) == 1 and len(b) == 1 and pair.both_detected(a[0].rssi, b[0].rssi):
+            pairs.append((a[0], b[0]))
+            rest += [e for e in group if e is not a[0] and e is not b[0]]
+        else:
+            rest += group
+    return pairs, rest

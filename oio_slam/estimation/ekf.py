@@ -70,6 +70,7 @@ from oio_slam.estimation.ar1 import Ar1Chains, Ar1Link, ChainEnd, ReadingClock, 
 from oio_slam.estimation.common import (
     InputCounters,
     check_step_time,
+    paired_entries,
     paired_readings,
     reading_sigma_db,
     usable_observations,
@@ -254,11 +255,42 @@ def independent_jacobian(model: RssiModel, position_m: np.ndarray, sensors_m: np
     return np.hstack([g, np.ones((len(sensors_m), 1))]) / model.factor_sigma_db
 
 
+def pair_jacobian(
+    pair: PairModel,
+    position_m: np.ndarray,
+    pairs: list,
+    with_b: bool,
+    rows: tuple[int, ...] = (0, 1),
+) -> np.ndarray:
+    """The whitened Jacobian (len(rows) P, 4 or 5) of P pairs (PoolEntry-like tuples in
+    pair.sensors order) in [source position, A(, B)] at position_m (3,) [m]: the rows of
+    :data:`oio_slam.models.pair.PAIR_ROWS` chosen (0: the mean, 1: the difference) over their
+    sigmas."""
+    sig = pair.noise.row_sigmas_db
+    out = []
+    for e0, e1 in pairs:
+        pp = pair.predict(position_m, np.array([e0.position_m, e1.position_m]), 0.0)
+        cols = [pp.d_source, pp.d_a[:, None]] + ([pp.d_b[:, None]] if with_b else [])
+        out.append((np.hstack(cols) / sig[:, None])[list(rows)])
+    return np.vstack(out) if out else np.zeros((0, 4 + int(with_b)))
+
+
 def spawn_covariance(priors: PriorConfig, J: np.ndarray) -> np.ndarray:
     """P0 (4, 4) of a landmark started by a fit: the inverse of the information J^T J of its
     readings (J: the whitened Jacobian (M, 4)) plus the loose landmark and strength priors."""
     info = J.T @ J + np.diag(
         [1.0 / priors.landmark_sigma_m**2] * 3 + [1.0 / priors.strength_sigma_db**2]
+    )
+    P = np.linalg.inv(info)
+    return 0.5 * (P + P.T)
+
+
+def pair_spawn_covariance(priors: PriorConfig, J: np.ndarray, offset_sigma_db: float) -> np.ndarray:
+    """P0 (5, 5) of :func:`spawn_covariance` with the pair's difference offset B: J (M, 5),
+    B's prior of sigma offset_sigma_db [dB]."""
+    info = J.T @ J + np.diag(
+        [1.0 / priors.landmark_sigma_m**2] * 3
+        + [1.0 / priors.strength_sigma_db**2, 1.0 / offset_sigma_db**2]
     )
     P = np.linalg.inv(info)
     return 0.5 * (P + P.T)
@@ -479,12 +511,16 @@ class EkfEstimator:
     def _spawn(self, spawn: Spawn) -> None:
         """P0 = inverse Fisher information of the spawn's readings at the fit (the fit used
         them, so they are not replayed as updates). The pool holds detected readings only
-        (non-detections are never pooled), so every row here is an exact reading."""
+        (non-detections are never pooled), so every row here is an exact reading. With the
+        pair on, the readings' information as the pair takes them (:meth:`_spawn_pairs`)."""
         cfg, model = self.config, self.config.rssi
         entries = spawn.entries
         if model.ar1:  # chained in reading order, as the factor graph chains them
             entries = tuple(sorted(entries, key=lambda e: self.clock.n(e.k, e.i)))
         c = np.array([e.position_m for e in entries])
+        if self.pair is not None:
+            self._spawn_pairs(spawn)
+            return
         for hyp in spawn.hypotheses:
             x = np.concatenate([hyp.position_m, [hyp.source_strength]])
             if model.ar1:
@@ -497,6 +533,31 @@ class EkfEstimator:
             else:
                 J = independent_jacobian(model, hyp.position_m, c)
             self.filters[hyp.j] = self._new_filter(x, spawn_covariance(cfg.priors, J))
+
+    def _spawn_pairs(self, spawn: Spawn) -> None:
+        """_spawn with the pair on: P0 = the inverse information of the spawn's readings with
+        an action's two detections as one reading's worth, their mean row (the fit placed the
+        landmark from the readings' levels, not from their differences: the difference rows'
+        information is not claimed for its position), the other readings one by one, plus
+        the priors."""
+        cfg = self.config
+        assert self.pair is not None and cfg.pair.noise is not None
+        pairs, rest = paired_entries(spawn.entries, cfg.pair.sensors, self.pair)
+        offset = cfg.pair.noise.difference_offset_sigma_db
+        with_b = offset > 0.0
+        for hyp in spawn.hypotheses:
+            J1 = independent_jacobian(
+                cfg.rssi, hyp.position_m, np.array([e.position_m for e in rest]).reshape(-1, 3)
+            )
+            if with_b:
+                J1 = np.hstack([J1, np.zeros((len(J1), 1))])
+            J = np.vstack([J1, pair_jacobian(self.pair, hyp.position_m, pairs, with_b, (0,))])
+            x = np.concatenate([hyp.position_m, [hyp.source_strength]])
+            if with_b:
+                P0 = pair_spawn_covariance(cfg.priors, J, offset)
+                self.filters[hyp.j] = _LandmarkEkf(np.concatenate([x, [0.0]]), P0)
+            else:
+                self.filters[hyp.j] = _LandmarkEkf(x, spawn_covariance(cfg.priors, J))
 
     def propose(self, proposal: LandmarkProposal) -> int | None:
         """Seed a landmark from a proposal (see LandmarkManager.propose): its j, or None."""

@@ -51,6 +51,7 @@ from oio_slam.estimation.ar1 import Ar1Chains, Ar1Link, ChainEnd, ReadingClock
 from oio_slam.estimation.common import (
     InputCounters,
     check_step_time,
+    paired_entries,
     paired_readings,
     reading_sigma_db,
     usable_observations,
@@ -418,7 +419,6 @@ class OlfactoryGraph:
         sigmas): one pair factor per live hypothesis of their group, or, associated with
         different groups (or only one of them associated), each reading on its own."""
         assert self.pair is not None
-        cfg = self.config
         q0, q1 = paired
         o0, o1 = usable[q0], usable[q1]
         if not (q0 in held and q1 in held and held[q0][0] == held[q1][0]):
@@ -430,23 +430,30 @@ class OlfactoryGraph:
                         window, graph, k, j, obs.sensor_id, obs.rssi, None, sigmas[j], obs.still_s
                     )
             return
-        with_b = self.pair.noise.difference_offset_sigma_db > 0.0
-        mounts = (cfg.mounts[o0.sensor_id], cfg.mounts[o1.sensor_id])
         for j in held[q1][1]:
-            keys: tuple[int, ...] = (X(k), L(j), A(j))
-            if with_b:
-                keys += (B(j),)
-                if j not in self._with_b:  # its first pair factor: B(j) and its prior
-                    self._with_b.add(j)
-                    values.insert(B(j), np.zeros(1))
-                    noise = gtsam.noiseModel.Isotropic.Sigma(
-                        1, self.pair.noise.difference_offset_sigma_db
-                    )
-                    self._add(window, graph, gtsam.PriorFactorVector(B(j), np.zeros(1), noise), j)
-            f = rssi_pair_factor(keys, o0.rssi, o1.rssi, self.pair, mounts)
-            slot = PairSlot(k, j, o0.sensor_id, o1.sensor_id, o0.rssi, o1.rssi, f)
-            window.add(graph, f, slot)
-            self.n_pair_factors += 1
+            self._add_pair(
+                window, graph, values, k, j, (o0.sensor_id, o1.sensor_id), o0.rssi, o1.rssi
+            )
+
+    def _add_pair(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        k: int,
+        j: int,
+        sensors: tuple[int, int],
+        z0: float,
+        z1: float,
+    ) -> None:
+        """Landmark j's pair factor of detections z0, z1 [dB] of sensors (in pair.sensors
+        order) at step k; B(j) and its prior with its first one."""
+        assert self.pair is not None
+        keys = (X(k), L(j), A(j)) + self._offset_key(window, graph, values, j)
+        mounts = (self.config.mounts[sensors[0]], self.config.mounts[sensors[1]])
+        f = rssi_pair_factor(keys, z0, z1, self.pair, mounts)
+        window.add(graph, f, PairSlot(k, j, sensors[0], sensors[1], z0, z1, f))
+        self.n_pair_factors += 1
 
     def _add_spawn(
         self,
@@ -494,6 +501,10 @@ class OlfactoryGraph:
             entries = spawn.entries
             if cfg.rssi.ar1:  # a chain runs in reading order (the pool holds detections only)
                 entries = tuple(sorted(entries, key=lambda e: self.clock.n(e.k, e.i)))
+            if self.pair is not None:  # the spawn's pairs as pair factors, the rest alone
+                pairs, rest = paired_entries(entries, cfg.pair.sensors, self.pair)
+                entries = tuple(rest)
+                remove += self._add_spawn_pairs(window, graph, values, k, t, estimate, h.j, pairs)
             for e in entries:
                 link = None
                 if cfg.rssi.ar1:
@@ -512,6 +523,54 @@ class OlfactoryGraph:
             if old:
                 remove += window.extend_chunk(graph, h.j, old)
         return remove
+
+    def _add_spawn_pairs(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        k: int,
+        t: float,
+        estimate: gtsam.Values,
+        j: int,
+        pairs: list,
+    ) -> list[int]:
+        """The pairs among the readings that started landmark j: pair factors on their poses
+        while those are young, else rows of its pair chunk at their positions (as
+        _add_spawn's single readings); returns the iSAM2 indices the chunk replaces."""
+        old = []
+        for e0, e1 in pairs:
+            young = e0.k == k or (estimate.exists(X(e0.k)) and t - e0.t_s < 0.4 * window.lag_s)
+            if young:
+                self._add_pair(window, graph, values, e0.k, j, (e0.i, e1.i), e0.rssi, e1.rssi)
+            else:
+                old.append((np.array([e0.position_m, e1.position_m]), (e0.rssi, e1.rssi)))
+        if not old:
+            return []
+        self._offset_key(window, graph, values, j)
+        return window.extend_pair_chunk(graph, j, old)
+
+    def _offset_key(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        j: int,
+    ) -> tuple[int, ...]:
+        """(B(j),) with the pair's difference offset, B(j) and its prior added the first time
+        (); without an offset."""
+        assert self.pair is not None
+        sigma = self.pair.noise.difference_offset_sigma_db
+        if sigma == 0.0:
+            return ()
+        if j not in self._with_b:
+            self._with_b.add(j)
+            values.insert(B(j), np.zeros(1))
+            prior = gtsam.PriorFactorVector(
+                B(j), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+            )
+            self._add(window, graph, prior, j)
+        return (B(j),)
 
     def finish(self, step: Step, estimate: gtsam.Values) -> list[int]:
         """After the smoother took step k's update: mark it done, prune mirror hypotheses the

@@ -283,10 +283,10 @@ class ChunkWindow:
         for j, new_rows in rows.items():
             remove += self.extend_chunk(graph, j, new_rows)
         for j, pairs in pair_rows.items():
-            remove += self._extend_pair_chunk(graph, j, pairs)
+            remove += self.extend_pair_chunk(graph, j, pairs)
         return remove
 
-    def _extend_pair_chunk(
+    def extend_pair_chunk(
         self,
         graph: gtsam.NonlinearFactorGraph,
         j: int,

@@ -251,3 +251,31 @@ def test_a_trial_with_the_pair_needs_a_nose_that_reads_both_sensors():
         check_pair_nose(cfg, "alternate")
     check_pair_nose(cfg, "all")
     check_pair_nose(TrialConfig(), "alternate")
+
+
+def test_paired_readings_and_entries_follow_the_pair_rule():
+    from oio_slam.estimation.common import paired_entries, paired_readings
+    from oio_slam.estimation.landmarks import PoolEntry
+    from oio_slam.types import Observation
+
+    model = RssiModel(detect_ppm=10**-0.5 - 0.01)  # detection level -5 dB
+    pm = PairModel(model, NOISE)
+
+    def obs(i, z):
+        return Observation(
+            t_s=0.0, sensor_id=i, rssi=z, range_m=0.1, range_sigma_m=0.1, bout=False, value=1.0
+        )
+
+    assert paired_readings([obs(1, 0.0), obs(0, 1.0)], (0, 1), pm) == ((1, 0), True)
+    assert paired_readings([obs(0, 0.0), obs(1, -9.0)], (0, 1), pm) == (None, True)
+    assert paired_readings([obs(0, 0.0)], (0, 1), pm) == (None, True)
+    assert paired_readings([obs(2, 0.0)], (0, 1), pm) == (None, False)
+
+    def entry(k, i, z):
+        return PoolEntry(k, float(k), i, np.full(3, 0.1 * k), z, 0.1, 0.1)
+
+    entries = [entry(0, 0, 1.0), entry(0, 1, 2.0), entry(1, 1, 1.0), entry(2, 1, 0.0),
+               entry(2, 0, 3.0), entry(3, 0, -9.0), entry(3, 1, 0.0)]  # fmt: skip
+    pairs, rest = paired_entries(entries, (0, 1), pm)
+    assert [(a.k, a.i, b.k, b.i) for a, b in pairs] == [(0, 0, 0, 1), (2, 0, 2, 1)]
+    assert [(e.k, e.i) for e in rest] == [(1, 1), (3, 0), (3, 1)]
