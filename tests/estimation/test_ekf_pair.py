@@ -279,3 +279,17 @@ def test_paired_readings_and_entries_follow_the_pair_rule():
     pairs, rest = paired_entries(entries, (0, 1), pm)
     assert [(a.k, a.i, b.k, b.i) for a, b in pairs] == [(0, 0, 0, 1), (2, 0, 2, 1)]
     assert [(e.k, e.i) for e in rest] == [(1, 1), (3, 0), (3, 1)]
+
+
+def test_the_example_trial_file_loads_with_the_pair_on():
+    from pathlib import Path
+
+    from oio_slam.app.pipeline import load_trial_config
+    from oio_slam.config import override
+
+    path = Path(__file__).resolve().parents[2] / "examples/ablations/pair-stillair-mox.toml"
+    cfg = load_trial_config(path)
+    assert cfg.nose["read_mode"] == "all"
+    est = override(EstimatorConfig(), cfg.estimator, "estimator")
+    assert est.pair.on and est.pair.noise is not None
+    assert est.pair.noise.difference_offset_sigma_db > 0.0
