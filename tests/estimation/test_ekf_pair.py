@@ -229,6 +229,8 @@ difference_correlation_readings = 4.3
         EstimatorConfig(rssi=RssiModel(residual_model="ar1"), pair=on)
     with pytest.raises(ConfigError, match="measurement = 'one'"):
         EstimatorConfig(ekf=EkfConfig(measurement="sum"), pair=on)
+    with pytest.raises(ConfigError, match="isam2.measurement = 'one'"):
+        EstimatorConfig(isam2=Isam2Config(measurement="sum"), pair=on)
     with pytest.raises(ConfigError, match="isotropic"):
         EstimatorConfig(rssi=RssiModel(drift_per_m=(1.0, 0.0, 0.0)), pair=on)
     with pytest.raises(ConfigError, match="mount"):
