@@ -35,8 +35,8 @@ the EKF as one two-row update, their mean and their difference (oio_slam.models.
 the difference's per-trial offset a state of each landmark filter (in the iSAM2 graph a
 variable B(j) per landmark). It needs a nose that reads
 both sensors in every action (``[nose] read_mode = "all"``: the simulated trial refuses it
-otherwise), the inflated residual model, an isotropic mean, the calibrated n and, in the EKF,
-``ekf.measurement = "one"``; the iSAM2 graph takes the same rows as factors
+otherwise), the inflated residual model, an isotropic mean, the calibrated n and
+``ekf.measurement = isam2.measurement = "one"``; the iSAM2 graph takes the same rows as factors
 (oio_slam.factors.pair), the batch estimator does not take them.
 """
 
@@ -173,6 +173,10 @@ class RobustConfig:
             )
 
 
+#: Isam2Config.measurement: what predicts a reading (see Isam2Config)
+ISAM2_MEASUREMENTS: tuple[str, ...] = ("one", "sum")
+
+
 @dataclass(frozen=True, kw_only=True, slots=True)
 class Isam2Config:
     """The online smoother (iSAM2 in a fixed-lag window; the batch estimator shares
@@ -188,8 +192,24 @@ class Isam2Config:
     optimizer: str = "dogleg"
     dogleg_initial_delta: float = 1.0  # dogleg's initial trust radius
     estimate_n: bool = False  # one shared path-loss exponent variable (iSAM2 and batch)
+    # what predicts a reading: "one" (the landmark group it is associated with) or "sum" (the
+    # sum in concentration of every group's first-ranked landmark that contributes, the
+    # thresholds ekf.sum_contribute_db and ekf.sum_unexplained_sigma shared with the joint
+    # EKF: oio_slam.estimation.graph); "sum" not with estimate_n, the AR(1) residual model or
+    # the batch estimator's recording
+    measurement: str = "one"
 
     def __post_init__(self) -> None:
+        if self.measurement not in ISAM2_MEASUREMENTS:
+            raise ConfigError(
+                f"estimator config: isam2.measurement must be one of {ISAM2_MEASUREMENTS}, "
+                f"got {self.measurement!r}"
+            )
+        if self.measurement == "sum" and self.estimate_n:
+            raise ConfigError(
+                "estimator config: isam2.measurement = 'sum' uses the calibrated path-loss "
+                "exponent; set isam2.estimate_n = false"
+            )
         _positive("isam2", "window_s", float(self.window_s), allow_inf=True)
         _check_positive(
             self,
@@ -455,6 +475,11 @@ class EstimatorConfig:
         for name, cls in _PARTS.items():
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"estimator config: {name} must be a {cls.__name__}")
+        if self.isam2.measurement == "sum" and self.rssi.ar1:
+            raise ConfigError(
+                "estimator config: isam2.measurement = 'sum' weighs readings as independent; "
+                "set rssi.residual_model = 'inflated', or isam2.measurement = 'one'"
+            )
         if self.ekf.measurement == "sum" and self.rssi.ar1:
             raise ConfigError(
                 "estimator config: ekf.measurement = 'sum' weighs readings as independent; "
@@ -485,10 +510,10 @@ class EstimatorConfig:
                 "estimator config: pair.mode = 'pair' takes the calibrated n; set "
                 "isam2.estimate_n = false"
             )
-        if self.ekf.measurement != "one":
+        if self.ekf.measurement != "one" or self.isam2.measurement != "one":
             raise ConfigError(
-                "estimator config: pair.mode = 'pair' is an update of one landmark filter; "
-                "set ekf.measurement = 'one'"
+                "estimator config: pair.mode = 'pair' is an observation of one landmark; "
+                "set ekf.measurement = 'one' and isam2.measurement = 'one'"
             )
 
     @property

@@ -11,6 +11,17 @@ factor, the RSSI reading behind each per-reading factor (:class:`FactorSlot`) an
 landmark's chunk (:class:`ChunkSlot`), with their iSAM2 factor indices once the smoother has
 taken them. No optimisation happens here.
 
+Under the summed measurement (isam2.measurement = "sum") a reading's factor is on its pose and
+on every landmark it is weighed against; in a finite window one factor holds every such reading
+of a pose (a :class:`PoseSlot` of :class:`SumReading`'s,
+oio_slam.factors.rssi.rssi_sum_pose_factor; the full smoother keeps one
+oio_slam.factors.rssi_sum_factor per reading). They freeze as the others do, into one chunk per
+landmark set (:class:`SumChunkSlot`, oio_slam.factors.rssi_sum_batch_factor on the (L_j, A_j) of
+the set, each row keeping its fixed background): a summed row depends on the set jointly, so it
+cannot be split into per-landmark chunks. A landmark the mirror pruning removed leaves the sum
+of the rows that name it at the next freeze (its chunks are rebuilt on the set without it; a
+row left with no landmark is dropped, as a pruned landmark's readings are under "one").
+
 Under the inflated residual model (independent readings) in a finite window a pose's readings
 are not one factor each but one factor together (:class:`PoseSlot`,
 oio_slam.factors.rssi.rssi_pose_factor): the same Gaussian factor and error as the per-reading
@@ -35,10 +46,15 @@ import numpy as np
 
 from oio_slam.estimation.ar1 import Ar1Link
 from oio_slam.estimation.config import EstimatorConfig
-from oio_slam.factors import Ar1Rows, RssiChunk, rssi_ar1_batch_factor
+from oio_slam.factors import Ar1Rows, RssiChunk, rssi_ar1_batch_factor, rssi_sum_batch_factor
 from oio_slam.factors.keys import N_KEY, A, B, L, X
 from oio_slam.factors.pair import PairChunk
-from oio_slam.factors.rssi import PoseReadings, rssi_pose_factor
+from oio_slam.factors.rssi import (
+    PoseReadings,
+    SumPoseReadings,
+    rssi_pose_factor,
+    rssi_sum_pose_factor,
+)
 from oio_slam.models.pair import PairModel
 
 _MIN_TRIM = 256  # live factors below which trim() does not filter
@@ -65,12 +81,14 @@ class FactorSlot:
 class ChunkRow:
     """One reading of a chunk: sensor position (3,) [m] (fixed), rssi [dB], its AR(1) link
     (None: weighed as independent) and its factor sigma [dB] (None: rssi.factor_sigma_db; a
-    heteroscedastic model keeps the sigma the reading was given on arrival)."""
+    heteroscedastic model keeps the sigma the reading was given on arrival); under the summed
+    measurement its fixed background [dB] (None: none)."""
 
     position_m: np.ndarray
     rssi: float
     link: Ar1Link | None = None
     sigma_db: float | None = None
+    background_db: float | None = None
 
 
 @dataclass(slots=True, eq=False)
@@ -97,12 +115,36 @@ class WindowReading:
 @dataclass(slots=True, eq=False)
 class PoseSlot:
     """The factor of independent readings of step k added in one update (one pose's
-    rssi_pose_factor), those readings, and its iSAM2 index once added. Compared by
-    identity."""
+    rssi_pose_factor, or under the summed measurement rssi_sum_pose_factor), those readings,
+    and its iSAM2 index once added. Compared by identity."""
 
     k: int
     factor: gtsam.NonlinearFactor
-    readings: tuple[WindowReading, ...]
+    readings: tuple[WindowReading, ...] | tuple[SumReading, ...]
+    isam_index: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SumReading:
+    """One reading under the summed measurement: step k, the landmarks js it is weighed
+    against, sensor i, reading rssi [dB], its fixed background [dB] (None: none) and the
+    factor sigma it was weighed with [dB] (None: rssi.factor_sigma_db)."""
+
+    k: int
+    js: tuple[int, ...]
+    i: int
+    rssi: float
+    background_db: float | None = None
+    sigma_db: float | None = None
+
+
+@dataclass(slots=True, eq=False)
+class SumChunkSlot:
+    """The summed chunk factor of landmark set js and its iSAM2 index once added. Compared by
+    identity."""
+
+    js: tuple[int, ...]
+    factor: gtsam.NonlinearFactor
     isam_index: int | None = None
 
 
@@ -137,10 +179,10 @@ class LiveFactor:
     """A factor given to iSAM2 and not removed since; slot: the reading or chunk it carries."""
 
     factor: gtsam.NonlinearFactor
-    slot: FactorSlot | ChunkSlot | PoseSlot | PairSlot | PairChunkSlot | None = None
+    slot: FactorSlot | ChunkSlot | PoseSlot | SumChunkSlot | PairSlot | PairChunkSlot | None = None
 
 
-Slot = FactorSlot | ChunkSlot | PoseSlot | PairSlot | PairChunkSlot
+Slot = FactorSlot | ChunkSlot | PoseSlot | SumChunkSlot | PairSlot | PairChunkSlot
 
 
 class ChunkWindow:
@@ -171,6 +213,11 @@ class ChunkWindow:
         # k -> readings of step k not yet in a factor (the next flush() makes it)
         self._new: dict[int, tuple[PoseReadings, list[WindowReading]]] = {}
         self._pose_slots: dict[int, list[PoseSlot]] = {}  # registered pose factors per k
+        # the summed measurement: readings of step k not yet in a factor, each landmark set's
+        # chunk rows and its registered chunk
+        self._sum_new: dict[int, tuple[SumPoseReadings, list[SumReading]]] = {}
+        self._sum_rows: dict[tuple[int, ...], list[ChunkRow]] = {}
+        self._sum_chunk: dict[tuple[int, ...], SumChunkSlot] = {}
         # the pair observation: its model, the registered pair factors per k, each landmark's
         # pair chunk and its registered factor
         self.pair = (
@@ -212,9 +259,29 @@ class ChunkWindow:
         new[0].add(L(j), A(j), cfg.mounts[i], rssi, sigma)
         new[1].append(WindowReading(k, j, i, rssi, sigma_db))
 
+    def add_sum_reading(self, rd: SumReading) -> None:
+        """Queue a summed reading for its pose's factor (per_pose windows only), which the next
+        :meth:`flush` adds."""
+        cfg = self.config
+        new = self._sum_new.get(rd.k)
+        if new is None:
+            pr = SumPoseReadings(X(rd.k), cfg.rssi, cfg.robust.kernel, cfg.robust_factor_k)
+            new = (pr, [])
+            self._sum_new[rd.k] = new
+        het = cfg.rssi.heteroscedastic
+        sigma = cfg.rssi.factor_sigma_db if rd.sigma_db is None or not het else rd.sigma_db
+        pairs = [(L(j), A(j)) for j in rd.js]
+        new[0].add(pairs, cfg.mounts[rd.i], rd.rssi, sigma, rd.background_db)
+        new[1].append(rd)
+
     def pose_readings(self, k: int) -> list[WindowReading]:
         """The independent readings of step k in pose factors (none once frozen)."""
-        out = [r for slot in self._pose_slots.get(k, []) for r in slot.readings]
+        out = [
+            r
+            for slot in self._pose_slots.get(k, [])
+            for r in slot.readings
+            if isinstance(r, WindowReading)
+        ]
         return out + (list(self._new[k][1]) if k in self._new else [])
 
     def flush(self, graph: gtsam.NonlinearFactorGraph) -> None:
@@ -224,6 +291,10 @@ class ChunkWindow:
             f = rssi_pose_factor(pr, n_key)
             self.add(graph, f, PoseSlot(k, f, tuple(readings)))
         self._new.clear()
+        for k, (spr, sum_readings) in sorted(self._sum_new.items()):
+            f = rssi_sum_pose_factor(spr)
+            self.add(graph, f, PoseSlot(k, f, tuple(sum_readings)))
+        self._sum_new.clear()
 
     # -- freezing ----------------------------------------------------------------------------
     def freeze(
@@ -244,6 +315,7 @@ class ChunkWindow:
             return []
         mounts = self.config.mounts
         rows: dict[int, list[ChunkRow]] = {}
+        sum_rows: dict[tuple[int, ...], list[ChunkRow]] = {}
         remove: list[int] = []
         removed: set[FactorSlot | PoseSlot | PairSlot] = set()
         pair_rows: dict[int, list[tuple[np.ndarray, tuple[float, float]]]] = {}
@@ -272,6 +344,13 @@ class ChunkWindow:
                 remove.append(ps.isam_index)
                 removed.add(ps)
                 for rd in ps.readings:
+                    if isinstance(rd, SumReading):  # the summed measurement's rows
+                        js = tuple(j for j in rd.js if j not in pruned)
+                        if js:
+                            p = pose.compose(mounts[rd.i]).translation()
+                            row = ChunkRow(p, rd.rssi, None, rd.sigma_db, rd.background_db)
+                            sum_rows.setdefault(js, []).append(row)
+                        continue
                     if rd.j in pruned:
                         continue
                     p = pose.compose(mounts[rd.i]).translation()
@@ -284,6 +363,59 @@ class ChunkWindow:
             remove += self.extend_chunk(graph, j, new_rows)
         for j, pairs in pair_rows.items():
             remove += self.extend_pair_chunk(graph, j, pairs)
+        remove += self._rekey_sum_chunks(graph, pruned, sum_rows)
+        for js, new_sum_rows in sum_rows.items():
+            remove += self.extend_sum_chunk(graph, js, new_sum_rows)
+        return remove
+
+    def _take_out(self, old: ChunkSlot | SumChunkSlot | PairChunkSlot | None) -> list[int]:
+        """A registered chunk leaves the live factors: its iSAM2 index to remove (none for
+        None)."""
+        if old is None:
+            return []
+        assert old.isam_index is not None  # registered when its factor was added
+        self.live = [lf for lf in self.live if lf.factor is not old.factor]
+        return [old.isam_index]
+
+    def _rekey_sum_chunks(
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        pruned: set[int],
+        sum_rows: dict[tuple[int, ...], list[ChunkRow]],
+    ) -> list[int]:
+        """Take the summed chunks that name a pruned landmark out (returns their iSAM2
+        indices); their rows join sum_rows under the set without it (none left: dropped)."""
+        remove: list[int] = []
+        for js in [js for js in self._sum_rows if pruned.intersection(js)]:
+            old_rows = self._sum_rows.pop(js)
+            remove += self._take_out(self._sum_chunk.pop(js, None))
+            keep = tuple(j for j in js if j not in pruned)
+            if keep:
+                sum_rows.setdefault(keep, []).extend(old_rows)
+        return remove
+
+    def extend_sum_chunk(
+        self, graph: gtsam.NonlinearFactorGraph, js: tuple[int, ...], rows: list[ChunkRow]
+    ) -> list[int]:
+        """Append summed readings to the chunk of landmark set js (one per set, replaced by a
+        longer one); returns the iSAM2 index of the factor it replaces, if any."""
+        cfg = self.config
+        all_rows = self._sum_rows.setdefault(js, [])
+        all_rows.extend(rows)
+        remove = self._take_out(self._sum_chunk.pop(js, None))
+        far = cfg.rssi.factor_sigma_db
+        het = cfg.rssi.heteroscedastic
+        f = rssi_sum_batch_factor(
+            tuple(key for j in js for key in (L(j), A(j))),
+            np.array([r.position_m for r in all_rows], dtype=np.float64).reshape(-1, 3),
+            np.array([r.rssi for r in all_rows], dtype=np.float64),
+            cfg.rssi,
+            cfg.robust.kernel,
+            cfg.robust_factor_k,
+            np.array([far if r.sigma_db is None or not het else r.sigma_db for r in all_rows]),
+            np.array([-math.inf if r.background_db is None else r.background_db for r in all_rows]),
+        )
+        self.add(graph, f, SumChunkSlot(js, f))
         return remove
 
     def extend_pair_chunk(
@@ -302,12 +434,7 @@ class ChunkWindow:
             chunk = PairChunk((L(j), A(j)) + ((B(j),) if with_b else ()), self.pair)
             self._pair_chunks[j] = chunk
         chunk.extend(np.array([p for p, _ in pairs]), np.array([z for _, z in pairs]))
-        remove: list[int] = []
-        old = self._pair_chunk.pop(j, None)
-        if old is not None:
-            assert old.isam_index is not None  # registered when its factor was added
-            remove.append(old.isam_index)
-            self.live = [lf for lf in self.live if lf.factor is not old.factor]
+        remove = self._take_out(self._pair_chunk.pop(j, None))
         f = chunk.factor()
         self.add(graph, f, PairChunkSlot(j, f))
         return remove
@@ -323,12 +450,7 @@ class ChunkWindow:
         else:
             all_rows = rows
             self._extend_chunk_rows(j, rows)
-        remove: list[int] = []
-        old = self._chunk.pop(j, None)
-        if old is not None:
-            assert old.isam_index is not None  # registered when its factor was added
-            remove.append(old.isam_index)
-            self.live = [lf for lf in self.live if lf.factor is not old.factor]
+        remove = self._take_out(self._chunk.pop(j, None))
         f = self._chunk_factor(j, all_rows)
         self.add(graph, f, ChunkSlot(j, f))
         return remove
@@ -410,6 +532,8 @@ class ChunkWindow:
                 ks.add(slot.k)
             elif isinstance(slot, ChunkSlot):
                 self._chunk[slot.j] = slot
+            elif isinstance(slot, SumChunkSlot):
+                self._sum_chunk[slot.js] = slot
             elif isinstance(slot, PairSlot):
                 self._pair_by_k.setdefault(slot.k, []).append(slot)
                 ks.add(slot.k)
@@ -423,6 +547,7 @@ class ChunkWindow:
         self._chunk.clear()
         self._unfrozen.clear()
         self._pose_slots.clear()
+        self._sum_chunk.clear()
         self._pair_by_k.clear()
         self._pair_chunk.clear()
 

@@ -75,7 +75,7 @@ import numpy as np
 
 from oio_slam.errors import ConfigError, MeasurementError
 from oio_slam.factors.noise import ROBUST_KERNELS
-from oio_slam.factors.robust import kernel_weight
+from oio_slam.factors.robust import kernel_loss, kernel_weight
 from oio_slam.models.rssi import RssiModel
 
 _TEN_OVER_LN10 = 10.0 / math.log(10.0)
@@ -104,6 +104,13 @@ def _sensor_range(
     Hl = np.zeros((1, 3), order="F")
     d = w_T_s.range(lm, Hs, Hl)
     return d, Hs @ Hc, Hl
+
+
+def _check_kernel(kernel: str, kernel_k: float) -> None:
+    if kernel not in ROBUST_KERNELS:
+        raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
+    if not (math.isfinite(kernel_k) and kernel_k > 0.0):
+        raise ConfigError(f"the robust kernel width must be finite and > 0, got {kernel_k}")
 
 
 class _LastEvals:
@@ -400,10 +407,7 @@ class RssiChunk:
         kernel_k: float = 2.0,
     ) -> None:
         self.keys = _keys(keys, (2, 3), "RssiChunk")
-        if kernel not in ROBUST_KERNELS:
-            raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
-        if not (math.isfinite(kernel_k) and kernel_k > 0.0):
-            raise ConfigError(f"the robust kernel width must be finite and > 0, got {kernel_k}")
+        _check_kernel(kernel, kernel_k)
         self.model = model
         self.kernel = kernel
         self.kernel_k = float(kernel_k)
@@ -754,10 +758,7 @@ class PoseReadings:
     __slots__ = ("pose_key", "model", "kernel", "kernel_k", "rows", "landmarks", "_evals")
 
     def __init__(self, pose_key: int, model: RssiModel, kernel: str, kernel_k: float) -> None:
-        if kernel not in ROBUST_KERNELS:
-            raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
-        if not (math.isfinite(kernel_k) and kernel_k > 0.0):
-            raise ConfigError(f"the robust kernel width must be finite and > 0, got {kernel_k}")
+        _check_kernel(kernel, kernel_k)
         self.pose_key = int(pose_key)
         self.model = model
         self.kernel = kernel
@@ -952,3 +953,280 @@ def rssi_pose_factor(readings: PoseReadings, n_key: int | None = None) -> gtsam.
         keys.append(int(n_key))
     noise = gtsam.noiseModel.Unit.Create(len(readings.rows))
     return gtsam.CustomFactor(noise, keys, partial(_pose_error, readings, n_key))
+
+
+# -- the summed measurement: one reading of several sources ----------------------------------
+
+
+def _sum_keys(keys: RssiKeys, first: int, what: str) -> tuple[int, ...]:
+    """keys: first keys (the pose, or none), then (L_j, A_j) pairs, at least one."""
+    k = tuple(int(x) for x in keys)
+    if len(k) < first + 2 or (len(k) - first) % 2:
+        raise MeasurementError(
+            f"{what} needs {'a pose key and ' if first else ''}(L, A) key pairs, got {len(k)} keys"
+        )
+    return k
+
+
+def _rssi_sum_error(
+    model: RssiModel,
+    z: float,
+    mount: tuple[float, float, float],
+    background_db: np.ndarray | None,
+    keys: tuple[int, ...],
+    last: _LastEvals,
+    this: gtsam.CustomFactor,
+    v: gtsam.Values,
+    H: list | None,
+) -> np.ndarray:
+    """Residual (1,) [dB] of one reading z under the summed model on keys (X, L_1, A_1, ...)
+    and its Jacobians (mount: the sensor's translation on the fingertip (3,) [m])."""
+    world_T_ee = v.atPose3(keys[0]).matrix()
+    lms = np.array([v.atPoint3(keys[q]) for q in range(1, len(keys), 2)])
+    a = np.array([float(v.atVector(keys[q])[0]) for q in range(2, len(keys), 2)])
+    inputs = (world_T_ee.tobytes(), lms.tobytes(), a.tobytes())
+    stored = last.lookup(inputs, H)
+    if stored is not None:
+        return stored
+    R, t = world_T_ee[:3, :3], world_T_ee[:3, 3]
+    sensor = R @ np.array(mount) + t
+    r, d_src, d_a, d_x = model.residual_sum(
+        sensor[None, :], lms, a, np.array([z]), background_db=background_db
+    )
+    J: list[np.ndarray] = []
+    if H is not None:
+        # GTSAM's right perturbation of the pose (rotation w, then translation v): d sensor =
+        # R (w x mount) + R v, so d r / d w = mount x (R^T g) and d r / d v = R^T g
+        u0, u1, u2 = (R.T @ d_x[0]).tolist()
+        m0, m1, m2 = mount
+        J = [np.array([[m1 * u2 - m2 * u1, m2 * u0 - m0 * u2, m0 * u1 - m1 * u0, u0, u1, u2]])]
+        for q in range(len(a)):
+            J += [d_src[0, q].reshape(1, 3).copy(), np.array([[d_a[0, q]]])]
+    return last.store(inputs, np.array([float(r[0])]), H, J)
+
+
+def rssi_sum_factor(
+    keys: RssiKeys,
+    rssi_db: float,
+    model: RssiModel,
+    noise: gtsam.noiseModel.Base,
+    ee_T_sensor: gtsam.Pose3,
+    background_db: float | None = None,
+) -> gtsam.CustomFactor:
+    """A CustomFactor for one RSSI reading rssi_db [dB] under the summed model
+    (RssiModel.residual_sum) of several landmarks, on keys (X, L_1, A_1, ..., L_J, A_J):
+    pred = 10 log10(sum_j 10^(p_j / 10) + 10^(background_db / 10)), background_db [dB] a
+    contribution held fixed (None: none), each p_j the one-source prediction (near field,
+    clamp). Residual (1,) [dB] = pred - measured, the one-sided residual of a non-detection;
+    exact Jacobians (the pose's by GTSAM's right perturbation). With one landmark and no
+    background it is :func:`rssi_factor` (Pose3 poses, the calibrated n). noise: as
+    :func:`rssi_factor`'s. ee_T_sensor: the sensor's mount on the fingertip."""
+    k = _sum_keys(keys, 1, "rssi_sum_factor")
+    if not math.isfinite(rssi_db):
+        raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
+    bg = None
+    if background_db is not None:
+        if not (math.isfinite(background_db) or background_db == -math.inf):
+            raise MeasurementError(f"background must be finite or -inf, got {background_db}")
+        bg = np.array([float(background_db)])
+    tx, ty, tz = (float(x) for x in ee_T_sensor.translation())
+    error = partial(_rssi_sum_error, model, float(rssi_db), (tx, ty, tz), bg, k, _LastEvals())
+    return gtsam.CustomFactor(noise, list(k), error)
+
+
+def _rssi_sum_batch_error(
+    model: RssiModel,
+    p: np.ndarray,
+    z: np.ndarray,
+    sigma: np.ndarray,
+    background_db: np.ndarray | None,
+    kernel: str,
+    kernel_k: float,
+    keys: tuple[int, ...],
+    last: _LastEvals,
+    this: gtsam.CustomFactor,
+    v: gtsam.Values,
+    H: list | None,
+) -> np.ndarray:
+    """Whitened residuals (M,) of M summed readings on keys (L_1, A_1, ..., L_J, A_J)."""
+    lms = np.array([v.atPoint3(keys[q]) for q in range(0, len(keys), 2)])
+    a = np.array([float(v.atVector(keys[q])[0]) for q in range(1, len(keys), 2)])
+    inputs = (lms.tobytes(), a.tobytes())
+    stored = last.lookup(inputs, H)
+    if stored is not None:
+        return stored
+    r, d_src, d_a, _ = model.residual_sum(p, lms, a, z, background_db=background_db)
+    e = r / sigma
+    # rows a non-detection explains (no share: d r / d A = 0): no residual, no gradient
+    informative = np.any(d_a > 0.0, axis=1)
+    sw = np.where(informative, np.sqrt(kernel_weight(e, kernel, kernel_k)), 0.0)
+    J: list[np.ndarray] = []
+    if H is not None:
+        w = sw / sigma
+        for q in range(len(a)):
+            J += [w[:, None] * d_src[:, q, :], (w * d_a[:, q]).reshape(-1, 1)]
+    return last.store(inputs, sw * e, H, J)
+
+
+def rssi_sum_batch_factor(
+    keys: RssiKeys,
+    sensor_positions_m: np.ndarray,
+    rssi_db: np.ndarray,
+    model: RssiModel,
+    kernel: str = "huber",
+    kernel_k: float = 2.0,
+    sigma_db: np.ndarray | None = None,
+    background_db: np.ndarray | None = None,
+) -> gtsam.CustomFactor:
+    """M RSSI readings from known sensor positions (M, 3) [m] under the summed model of the
+    landmarks on keys (L_1, A_1, ..., L_J, A_J), each with its fixed background (M,) [dB]
+    (None: none; -inf: none for that row), as one factor: :func:`rssi_batch_factor`'s rows
+    (whitened by sigma_db (M,) [dB], None: model.factor_sigma_db; the robust kernel per row;
+    the one-sided residual of a non-detection) with :func:`rssi_sum_factor`'s prediction.
+    The online window's chunk of readings whose poses have left it."""
+    k = _sum_keys(keys, 0, "rssi_sum_batch_factor")
+    p = np.array(sensor_positions_m, dtype=np.float64).reshape(-1, 3)
+    z = np.array(rssi_db, dtype=np.float64).reshape(-1)
+    if len(p) != len(z) or len(z) == 0:
+        raise MeasurementError("rssi_sum_batch_factor needs one position per reading, at least one")
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(z))):
+        raise MeasurementError("rssi_sum_batch_factor: positions and readings must be finite")
+    sig = np.full(len(z), model.factor_sigma_db)
+    if sigma_db is not None:
+        sig = np.array(sigma_db, dtype=np.float64).reshape(-1)
+        if sig.shape != z.shape or not np.all(np.isfinite(sig) & (sig > 0.0)):
+            raise MeasurementError("rssi_sum_batch_factor: one finite sigma > 0 per reading")
+    bg = None
+    if background_db is not None:
+        bg = np.array(background_db, dtype=np.float64).reshape(-1)
+        if bg.shape != z.shape or np.any(np.isnan(bg) | (bg == math.inf)):
+            raise MeasurementError("rssi_sum_batch_factor: one background per reading, or -inf")
+        if np.all(bg == -math.inf):
+            bg = None
+    if kernel not in ROBUST_KERNELS:
+        raise ConfigError(f"robust kernel must be one of {ROBUST_KERNELS}, got {kernel!r}")
+    error = partial(
+        _rssi_sum_batch_error, model, p, z, sig, bg, kernel, float(kernel_k), k, _LastEvals()
+    )
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(z)), list(k), error)
+
+
+class SumPoseReadings:
+    """The summed readings taken at one fingertip pose, for :func:`rssi_sum_pose_factor`: each
+    the row of :func:`rssi_sum_factor` on its own landmarks (a subset of the factor's, in
+    order of arrival) with its fixed background, whitened by its own factor sigma, under a
+    robust kernel of width kernel_k sigmas (the one-sided residual of a non-detection).
+    Readings on the same landmarks share one RssiModel.residual_sum call."""
+
+    __slots__ = ("pose_key", "model", "kernel", "kernel_k", "rows", "landmarks", "_last")
+
+    def __init__(self, pose_key: int, model: RssiModel, kernel: str, kernel_k: float) -> None:
+        _check_kernel(kernel, kernel_k)
+        self.pose_key = int(pose_key)
+        self.model = model
+        self.kernel = kernel
+        self.kernel_k = float(kernel_k)
+        # (landmark numbers in self.landmarks, ee_t_sensor (3,) [m], rssi [dB], sigma [dB],
+        # background [dB] or -inf)
+        self.rows: list[tuple[tuple[int, ...], np.ndarray, float, float, float]] = []
+        self.landmarks: list[tuple[int, int]] = []  # distinct (L, A) keys, in order of arrival
+        self._last = _LastEvals()
+
+    def add(
+        self,
+        pairs: list[tuple[int, int]],
+        ee_T_sensor: gtsam.Pose3,
+        rssi_db: float,
+        sigma_db: float,
+        background_db: float | None = None,
+    ) -> None:
+        """Append reading rssi_db [dB] of the sensor at ee_T_sensor on the landmarks pairs
+        ((L, A) keys, at least one), weighed with factor sigma sigma_db [dB], with the fixed
+        background background_db [dB] (None: none)."""
+        if not math.isfinite(rssi_db):
+            raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
+        if not (math.isfinite(sigma_db) and sigma_db > 0.0):
+            raise MeasurementError(f"a reading's factor sigma must be finite and > 0: {sigma_db}")
+        bg = -math.inf if background_db is None else float(background_db)
+        if not (math.isfinite(bg) or bg == -math.inf) or not pairs:
+            raise MeasurementError("a summed reading needs a landmark and a background < inf")
+        idx = []
+        for pair in pairs:
+            pair = (int(pair[0]), int(pair[1]))
+            if pair not in self.landmarks:
+                self.landmarks.append(pair)
+            idx.append(self.landmarks.index(pair))
+        mount = np.array(ee_T_sensor.translation(), dtype=np.float64)
+        self.rows.append((tuple(idx), mount, float(rssi_db), float(sigma_db), bg))
+        self._last = _LastEvals()
+
+    def error(self, v: gtsam.Values, H: list | None) -> np.ndarray:
+        """The factor's residual: with Jacobians the whitened rows (R,) (and H's blocks: the
+        pose (R, 6), then each landmark's (R, 3) and (R, 1)); without, (sqrt(2 E), 0, ...),
+        E the sum of the rows' robust losses (the errors of their rssi_sum_factor's)."""
+        world_T_ee = v.atPose3(self.pose_key).matrix()
+        lms = np.array([v.atPoint3(lk) for lk, _ in self.landmarks])
+        a = np.array([float(v.atVector(ak)[0]) for _, ak in self.landmarks])
+        inputs = (world_T_ee.tobytes(), lms.tobytes(), a.tobytes())
+        stored = self._last.lookup(inputs, H)
+        if stored is not None:
+            return stored
+        R, t = world_T_ee[:3, :3], world_T_ee[:3, 3]
+        n_rows = len(self.rows)
+        e = np.zeros(n_rows)
+        informative = np.zeros(n_rows, dtype=bool)
+        jx = np.zeros((n_rows, 6))
+        jl = np.zeros((n_rows, len(self.landmarks), 4))
+        sets: dict[tuple[int, ...], list[int]] = {}
+        for q, row in enumerate(self.rows):
+            sets.setdefault(row[0], []).append(q)
+        for idx, qs in sets.items():
+            rows = [self.rows[q] for q in qs]
+            mounts = np.array([row[1] for row in rows])
+            sensors = mounts @ R.T + t
+            bg = np.array([row[4] for row in rows])
+            r, d_src, d_a, d_x = self.model.residual_sum(
+                sensors,
+                lms[list(idx)],
+                a[list(idx)],
+                np.array([row[2] for row in rows]),
+                background_db=None if np.all(bg == -math.inf) else bg,
+            )
+            inv = 1.0 / np.array([row[3] for row in rows])
+            e[qs] = r * inv
+            informative[qs] = np.any(d_a > 0.0, axis=1)
+            if H is not None:
+                ub = (d_x @ R) * inv[:, None]  # R^T g per row, whitened
+                jx[qs, :3] = np.cross(mounts, ub)
+                jx[qs, 3:] = ub
+                for c, jq in enumerate(idx):
+                    jl[qs, jq, :3] = d_src[:, c, :] * inv[:, None]
+                    jl[qs, jq, 3] = d_a[:, c] * inv
+        if H is None:
+            loss = float(np.sum(kernel_loss(e[informative], self.kernel, self.kernel_k)))
+            out = np.zeros(n_rows)
+            out[0] = math.sqrt(2.0 * loss)
+            return self._last.store(inputs, out, None, [])
+        sw = np.where(informative, np.sqrt(kernel_weight(e, self.kernel, self.kernel_k)), 0.0)
+        blocks = [sw[:, None] * jx]
+        for jq in range(len(self.landmarks)):
+            blocks += [sw[:, None] * jl[:, jq, :3], (sw * jl[:, jq, 3]).reshape(-1, 1)]
+        return self._last.store(inputs, sw * e, H, blocks)
+
+
+def _sum_pose_error(
+    pr: SumPoseReadings, this: gtsam.CustomFactor, v: gtsam.Values, H: list | None
+) -> np.ndarray:
+    return pr.error(v, H)
+
+
+def rssi_sum_pose_factor(readings: SumPoseReadings) -> gtsam.CustomFactor:
+    """One factor for every summed reading of one pose (:class:`SumPoseReadings`), on the pose
+    and each landmark's (L, A) in order of arrival: the stacked Gaussian factor and the summed
+    error of the readings' :func:`rssi_sum_factor`'s (under their robust noise), in one
+    Python call per evaluation."""
+    if not readings.rows:
+        raise MeasurementError("rssi_sum_pose_factor needs at least one reading")
+    keys = [readings.pose_key] + [k for pair in readings.landmarks for k in pair]
+    noise = gtsam.noiseModel.Unit.Create(len(readings.rows))
+    return gtsam.CustomFactor(noise, keys, partial(_sum_pose_error, readings))
