@@ -57,6 +57,17 @@ concentration of every source around it (RssiModel.residual_sum), as in the join
   source (Isam2Estimator, ekf.sum_scan_every).
 
 Not with estimate_n, the AR(1) residual model or recording (ConfigError).
+
+The two sensors' simultaneous pair (config.pair.mode = "pair"): when an action holds one
+detection of each paired sensor and both are associated with the same landmark group, each
+live hypothesis j of the group gets one pair factor (oio_slam.factors.pair.rssi_pair_factor)
+on (X(k), L(j), A(j)) and, with a difference offset (pair.noise.difference_offset_sigma_db >
+0), B(j): each landmark its own offset, as each EKF filter has, created at its first pair
+factor with a prior of that sigma and kept alive with the landmark. Otherwise (a
+non-detection, one reading, the two in different groups) the readings go one by one as
+before. The pair factors freeze into per-landmark pair chunks (oio_slam.estimation.window).
+Not with recording (the batch estimator), the AR(1) model, an estimated n or the summed
+measurement (ConfigError).
 """
 
 from __future__ import annotations
@@ -73,6 +84,8 @@ from oio_slam.estimation.ar1 import Ar1Chains, Ar1Link, ChainEnd, ReadingClock
 from oio_slam.estimation.common import (
     InputCounters,
     check_step_time,
+    paired_entries,
+    paired_readings,
     reading_sigma_db,
     usable_observations,
 )
@@ -85,7 +98,7 @@ from oio_slam.estimation.summed import (
     is_unexplained,
     summed_reading,
 )
-from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot, SumReading
+from oio_slam.estimation.window import ChunkRow, ChunkWindow, FactorSlot, PairSlot, SumReading
 from oio_slam.factors import (
     odometry_factor,
     pose_prior_factor,
@@ -94,7 +107,9 @@ from oio_slam.factors import (
     rssi_factor,
     rssi_sum_factor,
 )
-from oio_slam.factors.keys import N_KEY, A, L, X
+from oio_slam.factors.keys import N_KEY, A, B, L, X
+from oio_slam.factors.pair import rssi_pair_factor
+from oio_slam.models.pair import PairModel
 from oio_slam.types import Observation, Step
 
 logger = logging.getLogger(__name__)
@@ -142,6 +157,11 @@ class OlfactoryGraph:
                 "'inflated'); set [estimator.rssi] residual_model = \"inflated\" for it, or use "
                 "the isam2 or ekf estimator with 'ar1'"
             )
+        if record and config.pair.on:
+            raise ConfigError(
+                "the batch estimator takes each reading on its own; set [estimator.pair] "
+                "mode = 'off' for it, or use the isam2 or ekf estimator with the pair"
+            )
         self.config = config
         self.manager = LandmarkManager(config)
         self.counters = InputCounters()
@@ -164,6 +184,16 @@ class OlfactoryGraph:
         self._ar1_noise: dict[float, gtsam.noiseModel.Base] = {}  # link sigma [dB] -> noise
         # a heteroscedastic model's noise models, one per (quantised) reading sigma [dB]
         self._sigma_noise: dict[float, gtsam.noiseModel.Base] = {}
+        # the pair observation (config.pair): its model, the landmarks with a B variable, and
+        # the pair factors added and the actions taken one reading at a time instead
+        self.pair = (
+            PairModel(config.rssi, config.pair.noise)
+            if config.pair.on and config.pair.noise is not None
+            else None
+        )
+        self._with_b: set[int] = set()
+        self.n_pair_factors = 0
+        self.n_pair_unpaired = 0
         self.last_k: int | None = None
         self.last_t: float | None = None
         self.summed = config.isam2.measurement == "sum"
@@ -359,6 +389,11 @@ class OlfactoryGraph:
         self.clock.add_step(k, tuple(obs.sensor_id for obs in usable))
         ar1, het = cfg.rssi.ar1, cfg.rssi.heteroscedastic
         var = variances if variances is not None else {}
+        paired = None
+        if self.pair is not None:
+            paired, read = paired_readings(usable, cfg.pair.sensors, self.pair)
+            self.n_pair_unpaired += int(paired is None and read)
+        held: dict[int, tuple[int, list[int], dict[int, float | None]]] = {}
         for q, obs in enumerate(usable):
             p = pose0.compose(cfg.mounts[obs.sensor_id]).translation()
             if self.summed:
@@ -390,7 +425,11 @@ class OlfactoryGraph:
                     else None
                 )
             common = min((x for x in sigmas.values() if x is not None), default=None)
-            for j in self.manager.record(g, p, obs.rssi, common):
+            js = self.manager.record(g, p, obs.rssi, common)
+            if paired is not None and q in paired:  # the pair's factors wait for both
+                held[q] = (g, js, sigmas)
+                continue
+            for j in js:
                 link = (
                     self._link(j, n0 + q, k, obs.sensor_id, p, obs.rssi, estimate)
                     if chained
@@ -400,6 +439,9 @@ class OlfactoryGraph:
                     window, graph, k, j, obs.sensor_id, obs.rssi, link, sigmas[j], obs.still_s
                 )
 
+        if held:
+            assert paired is not None  # readings are held only of a pair
+            self._add_held(window, graph, values, k, usable, paired, held)
         window.flush(graph)  # this step's readings: their pose's factor
         # freeze before spawning: a new landmark's chunk must be the only one this update
         remove = window.freeze(graph, t, estimate, self.pruned)
@@ -411,9 +453,61 @@ class OlfactoryGraph:
         for j in self.manager.live_landmarks():
             stamps[L(j)] = t
             stamps[A(j)] = t
+            if j in self._with_b:
+                stamps[B(j)] = t
         if cfg.isam2.estimate_n and (estimate.exists(N_KEY) or values.exists(N_KEY)):
             stamps[N_KEY] = t
         return GraphUpdate(graph, values, stamps, spawn, remove)
+
+    def _add_held(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        k: int,
+        usable: list,
+        paired: tuple[int, int],
+        held: dict[int, tuple[int, list[int], dict[int, float | None]]],
+    ) -> None:
+        """The pair's associated detections held back in step (q -> group, hypotheses,
+        sigmas): one pair factor per live hypothesis of their group, or, associated with
+        different groups (or only one of them associated), each reading on its own."""
+        assert self.pair is not None
+        q0, q1 = paired
+        o0, o1 = usable[q0], usable[q1]
+        if not (q0 in held and q1 in held and held[q0][0] == held[q1][0]):
+            self.n_pair_unpaired += 1
+            for q, (_, js, sigmas) in held.items():
+                obs = usable[q]
+                for j in js:
+                    self._add_rssi(
+                        window, graph, k, j, obs.sensor_id, obs.rssi, None, sigmas[j], obs.still_s
+                    )
+            return
+        for j in held[q1][1]:
+            self._add_pair(
+                window, graph, values, k, j, (o0.sensor_id, o1.sensor_id), o0.rssi, o1.rssi
+            )
+
+    def _add_pair(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        k: int,
+        j: int,
+        sensors: tuple[int, int],
+        z0: float,
+        z1: float,
+    ) -> None:
+        """Landmark j's pair factor of detections z0, z1 [dB] of sensors (in pair.sensors
+        order) at step k; B(j) and its prior with its first one."""
+        assert self.pair is not None
+        keys = (X(k), L(j), A(j)) + self._offset_key(window, graph, values, j)
+        mounts = (self.config.mounts[sensors[0]], self.config.mounts[sensors[1]])
+        f = rssi_pair_factor(keys, z0, z1, self.pair, mounts)
+        window.add(graph, f, PairSlot(k, j, sensors[0], sensors[1], z0, z1, f))
+        self.n_pair_factors += 1
 
     def _add_spawn(
         self,
@@ -462,6 +556,10 @@ class OlfactoryGraph:
             entries = spawn.entries
             if cfg.rssi.ar1:  # a chain runs in reading order (the pool holds detections only)
                 entries = tuple(sorted(entries, key=lambda e: self.clock.n(e.k, e.i)))
+            if self.pair is not None:  # the spawn's pairs as pair factors, the rest alone
+                pairs, rest = paired_entries(entries, cfg.pair.sensors, self.pair)
+                entries = tuple(rest)
+                remove += self._add_spawn_pairs(window, graph, values, k, t, estimate, h.j, pairs)
             for e in entries:
                 if self.summed:  # the excess, on the new landmark alone
                     if e.k == k or (estimate.exists(X(e.k)) and t - e.t_s < 0.4 * window.lag_s):
@@ -488,6 +586,54 @@ class OlfactoryGraph:
             if rows:
                 remove += window.extend_sum_chunk(graph, (h.j,), rows)
         return remove
+
+    def _add_spawn_pairs(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        k: int,
+        t: float,
+        estimate: gtsam.Values,
+        j: int,
+        pairs: list,
+    ) -> list[int]:
+        """The pairs among the readings that started landmark j: pair factors on their poses
+        while those are young, else rows of its pair chunk at their positions (as
+        _add_spawn's single readings); returns the iSAM2 indices the chunk replaces."""
+        old = []
+        for e0, e1 in pairs:
+            young = e0.k == k or (estimate.exists(X(e0.k)) and t - e0.t_s < 0.4 * window.lag_s)
+            if young:
+                self._add_pair(window, graph, values, e0.k, j, (e0.i, e1.i), e0.rssi, e1.rssi)
+            else:
+                old.append((np.array([e0.position_m, e1.position_m]), (e0.rssi, e1.rssi)))
+        if not old:
+            return []
+        self._offset_key(window, graph, values, j)
+        return window.extend_pair_chunk(graph, j, old)
+
+    def _offset_key(
+        self,
+        window: ChunkWindow,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        j: int,
+    ) -> tuple[int, ...]:
+        """(B(j),) with the pair's difference offset, B(j) and its prior added the first time
+        (); without an offset."""
+        assert self.pair is not None
+        sigma = self.pair.noise.difference_offset_sigma_db
+        if sigma == 0.0:
+            return ()
+        if j not in self._with_b:
+            self._with_b.add(j)
+            values.insert(B(j), np.zeros(1))
+            prior = gtsam.PriorFactorVector(
+                B(j), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, sigma)
+            )
+            self._add(window, graph, prior, j)
+        return (B(j),)
 
     # -- the summed measurement --------------------------------------------------------------
     def _add_summed(
