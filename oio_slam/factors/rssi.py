@@ -748,14 +748,13 @@ class _PoseEval(NamedTuple):
     blocks: list[np.ndarray] | None = None
 
 
-class PoseReadings:
-    """The independent RSSI readings taken at one fingertip pose, on keys (X, L_j, A_j[, N])
-    per reading, for :func:`rssi_pose_factor`: the rows of :func:`rssi_factor` (each whitened
-    by its own factor sigma, its robust kernel of width kernel_k sigmas, the one-sided
-    residual of a non-detection). The error functions are pure: the last evaluations (with
-    and without Jacobians) are kept and a repeat at the same inputs is free."""
+class _PoseRows:
+    """What the readings of one fingertip pose keep for a per-pose factor
+    (:class:`PoseReadings`, :class:`SumPoseReadings`): the pose key, the range model, the
+    robust kernel of width kernel_k sigmas, and the distinct (L, A) landmark keys the rows
+    name, in order of arrival."""
 
-    __slots__ = ("pose_key", "model", "kernel", "kernel_k", "rows", "landmarks", "_evals")
+    __slots__ = ("pose_key", "model", "kernel", "kernel_k", "landmarks")
 
     def __init__(self, pose_key: int, model: RssiModel, kernel: str, kernel_k: float) -> None:
         _check_kernel(kernel, kernel_k)
@@ -763,10 +762,37 @@ class PoseReadings:
         self.model = model
         self.kernel = kernel
         self.kernel_k = float(kernel_k)
+        self.landmarks: list[tuple[int, int]] = []
+
+    @staticmethod
+    def _check_reading(rssi_db: float, sigma_db: float) -> None:
+        if not math.isfinite(rssi_db):
+            raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
+        if not (math.isfinite(sigma_db) and sigma_db > 0.0):
+            raise MeasurementError(f"a reading's factor sigma must be finite and > 0: {sigma_db}")
+
+    def _landmark_index(self, lm_key: int, a_key: int) -> int:
+        """The number of landmark (lm_key, a_key) in self.landmarks, appended if new."""
+        pair = (int(lm_key), int(a_key))
+        if pair not in self.landmarks:
+            self.landmarks.append(pair)
+        return self.landmarks.index(pair)
+
+
+class PoseReadings(_PoseRows):
+    """The independent RSSI readings taken at one fingertip pose, on keys (X, L_j, A_j[, N])
+    per reading, for :func:`rssi_pose_factor`: the rows of :func:`rssi_factor` (each whitened
+    by its own factor sigma, its robust kernel of width kernel_k sigmas, the one-sided
+    residual of a non-detection). The error functions are pure: the last evaluations (with
+    and without Jacobians) are kept and a repeat at the same inputs is free."""
+
+    __slots__ = ("rows", "_evals")
+
+    def __init__(self, pose_key: int, model: RssiModel, kernel: str, kernel_k: float) -> None:
+        super().__init__(pose_key, model, kernel, kernel_k)
         # (landmark number in self.landmarks, ee_t_sensor (x, y, z) [m], rssi [dB],
         # 1 / factor sigma [1/dB])
         self.rows: list[tuple[int, tuple[float, float, float], float, float]] = []
-        self.landmarks: list[tuple[int, int]] = []  # distinct (L, A) keys, in order of arrival
         self._evals: list[_PoseEval] = []
 
     def add(
@@ -774,16 +800,11 @@ class PoseReadings:
     ) -> None:
         """Append reading rssi_db [dB] of the sensor at ee_T_sensor on landmark (lm_key,
         a_key), weighed with factor sigma sigma_db [dB]."""
-        if not math.isfinite(rssi_db):
-            raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
-        if not (math.isfinite(sigma_db) and sigma_db > 0.0):
-            raise MeasurementError(f"a reading's factor sigma must be finite and > 0: {sigma_db}")
+        self._check_reading(rssi_db, sigma_db)
         tx, ty, tz = (float(x) for x in ee_T_sensor.translation())
-        pair = (int(lm_key), int(a_key))
-        if pair not in self.landmarks:
-            self.landmarks.append(pair)
+        j = self._landmark_index(lm_key, a_key)
         # GTSAM's isotropic noise whitens by its stored 1 / sigma
-        self.rows.append((self.landmarks.index(pair), (tx, ty, tz), float(rssi_db), 1.0 / sigma_db))
+        self.rows.append((j, (tx, ty, tz), float(rssi_db), 1.0 / sigma_db))
         self._evals = []
 
     def evaluate(
@@ -1111,25 +1132,20 @@ def rssi_sum_batch_factor(
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(len(z)), list(k), error)
 
 
-class SumPoseReadings:
+class SumPoseReadings(_PoseRows):
     """The summed readings taken at one fingertip pose, for :func:`rssi_sum_pose_factor`: each
     the row of :func:`rssi_sum_factor` on its own landmarks (a subset of the factor's, in
     order of arrival) with its fixed background, whitened by its own factor sigma, under a
     robust kernel of width kernel_k sigmas (the one-sided residual of a non-detection).
     Readings on the same landmarks share one RssiModel.residual_sum call."""
 
-    __slots__ = ("pose_key", "model", "kernel", "kernel_k", "rows", "landmarks", "_last")
+    __slots__ = ("rows", "_last")
 
     def __init__(self, pose_key: int, model: RssiModel, kernel: str, kernel_k: float) -> None:
-        _check_kernel(kernel, kernel_k)
-        self.pose_key = int(pose_key)
-        self.model = model
-        self.kernel = kernel
-        self.kernel_k = float(kernel_k)
+        super().__init__(pose_key, model, kernel, kernel_k)
         # (landmark numbers in self.landmarks, ee_t_sensor (3,) [m], rssi [dB], sigma [dB],
         # background [dB] or -inf)
         self.rows: list[tuple[tuple[int, ...], np.ndarray, float, float, float]] = []
-        self.landmarks: list[tuple[int, int]] = []  # distinct (L, A) keys, in order of arrival
         self._last = _LastEvals()
 
     def add(
@@ -1143,19 +1159,11 @@ class SumPoseReadings:
         """Append reading rssi_db [dB] of the sensor at ee_T_sensor on the landmarks pairs
         ((L, A) keys, at least one), weighed with factor sigma sigma_db [dB], with the fixed
         background background_db [dB] (None: none)."""
-        if not math.isfinite(rssi_db):
-            raise MeasurementError(f"rssi must be finite, got {rssi_db}; drop this observation")
-        if not (math.isfinite(sigma_db) and sigma_db > 0.0):
-            raise MeasurementError(f"a reading's factor sigma must be finite and > 0: {sigma_db}")
+        self._check_reading(rssi_db, sigma_db)
         bg = -math.inf if background_db is None else float(background_db)
         if not (math.isfinite(bg) or bg == -math.inf) or not pairs:
             raise MeasurementError("a summed reading needs a landmark and a background < inf")
-        idx = []
-        for pair in pairs:
-            pair = (int(pair[0]), int(pair[1]))
-            if pair not in self.landmarks:
-                self.landmarks.append(pair)
-            idx.append(self.landmarks.index(pair))
+        idx = [self._landmark_index(lk, ak) for lk, ak in pairs]
         mount = np.array(ee_T_sensor.translation(), dtype=np.float64)
         self.rows.append((tuple(idx), mount, float(rssi_db), float(sigma_db), bg))
         self._last = _LastEvals()
