@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TypeVar
 
 import gtsam
 import numpy as np
@@ -185,6 +186,19 @@ class LiveFactor:
 Slot = FactorSlot | ChunkSlot | PoseSlot | SumChunkSlot | PairSlot | PairChunkSlot
 
 
+_Slot = TypeVar("_Slot", FactorSlot, PoseSlot, PairSlot)
+
+
+def _retire(slots: list[_Slot], remove: list[int], removed: set) -> list[_Slot]:
+    """The slots leave the window: their iSAM2 indices go into remove, the slots into removed;
+    returns the slots."""
+    for slot in slots:
+        assert slot.isam_index is not None  # registered when its factor was added
+        remove.append(slot.isam_index)
+        removed.add(slot)
+    return slots
+
+
 class ChunkWindow:
     """The live factors of the online smoother and the freeze-to-chunk rule.
 
@@ -321,28 +335,19 @@ class ChunkWindow:
         pair_rows: dict[int, list[tuple[np.ndarray, tuple[float, float]]]] = {}
         for k in due:
             pose = estimate.atPose3(X(k))
-            for pslot in self._pair_by_k.pop(k, []):
-                assert pslot.isam_index is not None  # registered when its factor was added
-                remove.append(pslot.isam_index)
-                removed.add(pslot)
+            for pslot in _retire(self._pair_by_k.pop(k, []), remove, removed):
                 if pslot.j in pruned:
                     continue
                 sensors = np.array(
                     [pose.compose(mounts[i]).translation() for i in (pslot.i0, pslot.i1)]
                 )
                 pair_rows.setdefault(pslot.j, []).append((sensors, (pslot.z0, pslot.z1)))
-            for slot in self._by_k.pop(k, []):
-                assert slot.isam_index is not None  # registered when its factor was added
-                remove.append(slot.isam_index)
-                removed.add(slot)
+            for slot in _retire(self._by_k.pop(k, []), remove, removed):
                 if slot.j in pruned:
                     continue
                 p = pose.compose(mounts[slot.i]).translation()
                 rows.setdefault(slot.j, []).append(ChunkRow(p, slot.rssi, slot.link, slot.sigma_db))
-            for ps in self._pose_slots.pop(k, []):
-                assert ps.isam_index is not None  # registered when its factor was added
-                remove.append(ps.isam_index)
-                removed.add(ps)
+            for ps in _retire(self._pose_slots.pop(k, []), remove, removed):
                 for rd in ps.readings:
                     if isinstance(rd, SumReading):  # the summed measurement's rows
                         js = tuple(j for j in rd.js if j not in pruned)
